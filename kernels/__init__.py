@@ -1,0 +1,1 @@
+"""Warp kernels of the solve (imported as lgi_gpu.kernels)."""
