@@ -85,6 +85,10 @@ class IctFace:
     def n_vertices(self) -> int:
         return self.neutral.shape[0]
 
+    def __repr__(self) -> str:
+        return (f"IctFace({self.n_vertices} vertices, {self.faces.shape[0]} quads, "
+                f"{len(self.expression_names)} expressions, {self.identities.shape[0]} identities)")
+
     def expression(self, name: str) -> np.ndarray:
         """(V, 3) float32: the displacement of the expression ``name``."""
         try:
@@ -423,7 +427,8 @@ class ActorFace:
         # motion) from getting weights out of noise.
         floor = (0.05 * np.linalg.norm(rigid[fit], axis=1).mean()) ** 2
         skin = np.einsum("vd,vd->v", jaw, rigid) / (np.einsum("vd,vd->v", rigid, rigid) + floor)
-        self.jaw_skin_weights = np.clip(skin, 0.0, 1.0)
+        # Weights below 2% are noise of a nearly still vertex (the upper face): ramp them to zero.
+        self.jaw_skin_weights = np.clip((skin - 0.02) / 0.98, 0.0, 1.0)
         # What the rotation does not explain (lip and skin stretch) stays a linear shape.
         self.jaw_remainder = jaw - self.jaw_skin_weights[:, None] * rigid  # (V, 3)
         jaw_remainder = self.jaw_remainder
