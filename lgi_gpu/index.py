@@ -1,0 +1,265 @@
+"""The index: everything the solve needs, precomputed by the build, saved as one NPZ file.
+
+The file holds plain arrays only (``np.load(..., allow_pickle=False)``), a format version, and
+fingerprints of the dataset and layout it was built from. It is written to a temporary file and
+renamed, so an interrupted save never leaves a half-written index.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+import zipfile
+from dataclasses import dataclass, field, fields
+from pathlib import Path
+
+import numpy as np
+
+FORMAT_VERSION = 1
+FORMAT_MAGIC = "lgi_gpu-index"
+
+__all__ = ["LgiIndex", "FORMAT_VERSION", "save_index", "load_index", "IndexFileError"]
+
+
+class IndexFileError(ValueError):
+    """An index file that is not one, is truncated, of another version, or stale."""
+
+
+@dataclass
+class LgiIndex:
+    """Precomputed local geometric index (see ``lgi_gpu.pipeline.build_index``).
+
+    Shapes
+    ------
+    V vertices, S+1 shapes (id 0 the neutral), J bundles, T simplices, H hull facets,
+    C grid cells, E grid entries.
+
+    Attributes
+    ----------
+    neutral : (V, 3) float32
+    triangles : (Tr, 3) int64
+        Mesh triangles (for OBJ output and geodesics).
+    faces, face_uv, uv : the dataset's mesh and UVs, kept for output.
+    shapes : (S + 1, V, 3) float32
+        Displacements, row 0 zero (the neutral).
+    shape_names : (S + 1,) str
+    bundle_names : (J,) str
+    bundle_triangles : (J, 3) int64
+    bundle_barycentric : (J, 3) float64
+    bundle_points : (S + 1, J, 3) float64
+        Every bundle on every shape (the clouds before pruning).
+    cloud_offsets : (J + 1,) int64 ; cloud_shapes : (P,) int64
+        Kept shape ids per bundle.
+    bundle_rank : (J,) int64 ; span_origin : (J, 3) ; span_projector : (J, 3, 3)
+        Affine rank of each cloud and the projector onto its span (identity for rank 3).
+    simplex_offsets : (J + 1,) int64 ; simplex_shapes : (T, 4) int64
+        Global simplex ids are rows of ``simplex_shapes``; bundle j owns rows
+        ``simplex_offsets[j]:simplex_offsets[j+1]``.
+    facet_offsets : (J + 1,) int64 ; facet_shapes : (H, 3) int64 ; facet_owner : (H,) int64
+        Hull facets per bundle and a global simplex holding each.
+    grid_origin, grid_cell_size : (J, 3) float64 ; grid_dims : (J, 3) int64
+    grid_cell_offset : (J + 1,) int64 ; grid_cell_start : (C + 1,) int64 ;
+    grid_cell_simplices : (E,) int64
+    neighbour_offsets : (J + 1,) int64 ; neighbours : (K,) int64
+        Bundles whose fit decides between overlapping simplices (geodesic Voronoi adjacency).
+    geodesic_distances : (J, V) float32
+        From each bundle, for re-weighting when markers are missing.
+    stitch_offsets : (V + 1,) int64 ; stitch_bundles : (W,) int64 ; stitch_weights : (W,) float64
+        Natural-neighbour weights with every bundle present.
+    marker_region : int
+    params : dict
+        Build parameters (JSON in the file).
+    dataset_fingerprint, layout_fingerprint : str
+    """
+
+    neutral: np.ndarray
+    triangles: np.ndarray
+    faces: np.ndarray
+    face_uv: np.ndarray
+    uv: np.ndarray
+    shapes: np.ndarray
+    shape_names: np.ndarray
+    bundle_names: np.ndarray
+    bundle_triangles: np.ndarray
+    bundle_barycentric: np.ndarray
+    bundle_points: np.ndarray
+    cloud_offsets: np.ndarray
+    cloud_shapes: np.ndarray
+    bundle_rank: np.ndarray
+    span_origin: np.ndarray
+    span_projector: np.ndarray
+    simplex_offsets: np.ndarray
+    simplex_shapes: np.ndarray
+    facet_offsets: np.ndarray
+    facet_shapes: np.ndarray
+    facet_owner: np.ndarray
+    grid_origin: np.ndarray
+    grid_cell_size: np.ndarray
+    grid_dims: np.ndarray
+    grid_cell_offset: np.ndarray
+    grid_cell_start: np.ndarray
+    grid_cell_simplices: np.ndarray
+    neighbour_offsets: np.ndarray
+    neighbours: np.ndarray
+    geodesic_distances: np.ndarray
+    stitch_offsets: np.ndarray
+    stitch_bundles: np.ndarray
+    stitch_weights: np.ndarray
+    marker_region: int
+    params: dict
+    dataset_fingerprint: str
+    layout_fingerprint: str
+    _derived: dict = field(default_factory=dict, repr=False, compare=False)
+
+    @property
+    def n_bundles(self) -> int:
+        return int(self.bundle_names.shape[0])
+
+    @property
+    def n_vertices(self) -> int:
+        return int(self.neutral.shape[0])
+
+    @property
+    def n_shapes(self) -> int:
+        """Shapes including the neutral (S + 1)."""
+        return int(self.shapes.shape[0])
+
+    @property
+    def n_simplices(self) -> int:
+        return int(self.simplex_shapes.shape[0])
+
+    @property
+    def simplex_bundle(self) -> np.ndarray:
+        """(T,) int64: the bundle owning each simplex."""
+        if "simplex_bundle" not in self._derived:
+            counts = np.diff(self.simplex_offsets)
+            self._derived["simplex_bundle"] = np.repeat(np.arange(self.n_bundles), counts)
+        return self._derived["simplex_bundle"]
+
+    @property
+    def simplex_corners(self) -> np.ndarray:
+        """(T, 4, 3) float64: corner positions (the bundle's position on each corner shape)."""
+        if "simplex_corners" not in self._derived:
+            self._derived["simplex_corners"] = self.bundle_points[
+                self.simplex_shapes, self.simplex_bundle[:, None], :]
+        return self._derived["simplex_corners"]
+
+    @property
+    def simplex_matrices(self) -> np.ndarray:
+        """(T, 3, 3) float64 barycentric matrices (derived, not stored)."""
+        if "simplex_matrices" not in self._derived:
+            from lgi_gpu.fallback.index_build import simplex_barycentric_matrices
+
+            ranks = self.bundle_rank[self.simplex_bundle]
+            self._derived["simplex_matrices"] = simplex_barycentric_matrices(self.simplex_corners, ranks)
+        return self._derived["simplex_matrices"]
+
+    def stitching(self):
+        """The natural-neighbour stitching state, for re-weighting when markers are missing."""
+        if "stitching" not in self._derived:
+            from lgi_gpu.fallback.stitching import StitchingData
+            from lgi_gpu.model import BundleLayout, Dataset
+
+            mesh = Dataset(neutral=self.neutral, faces=self.faces, uv=self.uv, face_uv=self.face_uv,
+                           shapes=self.shapes[:1], names=("neutral",), marker_region=self.marker_region)
+            layout = BundleLayout(tuple(self.bundle_names), self.bundle_triangles, self.bundle_barycentric)
+            self._derived["stitching"] = StitchingData.build(mesh, layout, distances=self.geodesic_distances)
+        return self._derived["stitching"]
+
+    def summary(self) -> dict:
+        counts = np.diff(self.simplex_offsets)
+        points = np.diff(self.cloud_offsets)
+        return {
+            "bundles": self.n_bundles,
+            "shapes": self.n_shapes - 1,
+            "vertices": self.n_vertices,
+            "points_kept": int(points.sum()),
+            "points_per_bundle_mean": float(points.mean()),
+            "simplices": self.n_simplices,
+            "simplices_per_bundle_max": int(counts.max()),
+            "ranks": {int(r): int((self.bundle_rank == r).sum()) for r in np.unique(self.bundle_rank)},
+            "grid_entries": int(self.grid_cell_simplices.size),
+        }
+
+
+_STRING_FIELDS = {"params", "dataset_fingerprint", "layout_fingerprint"}
+
+
+def save_index(index: LgiIndex, path: str | os.PathLike) -> Path:
+    """Write ``index`` to ``path`` atomically (temporary file in the same folder, then rename)."""
+    path = Path(path)
+    arrays = {"format_magic": np.array(FORMAT_MAGIC), "format_version": np.array(FORMAT_VERSION)}
+    for f in fields(LgiIndex):
+        if f.name.startswith("_"):
+            continue
+        value = getattr(index, f.name)
+        if f.name == "params":
+            value = json.dumps(value, sort_keys=True)
+        arrays[f.name] = np.asarray(value)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    handle, temp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(handle, "wb") as stream:
+            np.savez_compressed(stream, **arrays)
+            stream.flush()
+            os.fsync(stream.fileno())
+        os.replace(temp, path)
+    except BaseException:
+        if os.path.exists(temp):
+            os.unlink(temp)
+        raise
+    return path
+
+
+def load_index(path: str | os.PathLike, *, dataset_fingerprint: str | None = None,
+               layout_fingerprint: str | None = None) -> LgiIndex:
+    """Read an index file, refusing anything that is not a complete index of this version.
+
+    Parameters
+    ----------
+    path : path-like
+    dataset_fingerprint, layout_fingerprint : str, optional
+        When given, the index must have been built from exactly these inputs (else it is stale).
+
+    Raises
+    ------
+    IndexFileError
+        Not an index, truncated or corrupt, another format version, or stale.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise IndexFileError(f"index file {str(path)!r} does not exist")
+    try:
+        with np.load(path, allow_pickle=False) as data:
+            if "format_magic" not in data.files or str(data["format_magic"]) != FORMAT_MAGIC:
+                raise IndexFileError(f"{str(path)!r} is not an lgi_gpu index file")
+            version = int(data["format_version"])
+            if version != FORMAT_VERSION:
+                raise IndexFileError(
+                    f"index file {str(path)!r} has format version {version}; this lgi_gpu reads version "
+                    f"{FORMAT_VERSION}: rebuild it with `lgi build`")
+            values = {}
+            for f in fields(LgiIndex):
+                if f.name.startswith("_"):
+                    continue
+                if f.name not in data.files:
+                    raise IndexFileError(f"index file {str(path)!r} lacks {f.name!r}: rebuild it")
+                value = data[f.name]
+                if f.name == "params":
+                    value = json.loads(str(value))
+                elif f.name in _STRING_FIELDS:
+                    value = str(value)
+                elif f.name == "marker_region":
+                    value = int(value)
+                values[f.name] = value
+    except IndexFileError:
+        raise
+    except (zipfile.BadZipFile, EOFError, OSError, ValueError, KeyError) as exc:
+        raise IndexFileError(f"index file {str(path)!r} is truncated or corrupt ({type(exc).__name__}: {exc})") from None
+    index = LgiIndex(**values)
+    if dataset_fingerprint is not None and dataset_fingerprint != index.dataset_fingerprint:
+        raise IndexFileError(f"index file {str(path)!r} is stale: it was built from another dataset; rebuild it")
+    if layout_fingerprint is not None and layout_fingerprint != index.layout_fingerprint:
+        raise IndexFileError(f"index file {str(path)!r} is stale: it was built for another marker layout; rebuild it")
+    return index

@@ -1,0 +1,281 @@
+"""The whole data flow: build stages, then solve stages, in order.
+
+Build (once per dataset and marker layout)::
+
+    dataset, layout
+      -> stitching: geodesic distances, Voronoi neighbours, natural-neighbour weights in UV
+      -> point clouds: every bundle on every shape
+      -> pruning, simplices (overlapping tetrahedra), hull facets, per bundle
+      -> uniform grid over each bundle's simplices
+      -> LgiIndex (saved with lgi_gpu.index.save_index)
+
+Solve (per take; every stage is the same call on every backend)::
+
+    markers (F, J, 3), NaN = missing
+      -> project onto each cloud's span
+      -> containing simplices (grid lookup + barycentric weights)
+      -> projection onto the hull for bundles outside every simplex
+      -> neighbour-fit cost of every candidate
+      -> choice along time per bundle
+      -> natural-neighbour blend of the local geometry into dense meshes
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import asdict, dataclass
+
+import numpy as np
+from tqdm.auto import tqdm
+
+from lgi_gpu.backends import get_backend
+from lgi_gpu.fallback import index_build
+from lgi_gpu.fallback.index_build import TetParams
+from lgi_gpu.fallback.stitching import StitchingData
+from lgi_gpu.index import LgiIndex
+from lgi_gpu.model import BundleLayout, Dataset, SolveResult
+
+__all__ = ["BuildParams", "SolveParams", "build_index", "solve", "validate_markers"]
+
+
+@dataclass(frozen=True)
+class BuildParams:
+    """Index build options (see :class:`lgi_gpu.fallback.index_build.TetParams`)."""
+
+    tets: TetParams = TetParams()
+    grid_target_per_cell: float = 4.0
+
+
+@dataclass(frozen=True)
+class SolveParams:
+    """Solve options.
+
+    Attributes
+    ----------
+    temporal_weight : float
+        Cost (dataset units, like the neighbour fit RMS) of switching to a simplex sharing no
+        shape with the previous frame's; 0 turns the temporal criterion off.
+    """
+
+    temporal_weight: float = 0.01
+
+
+def _progress(iterable, enabled: bool, **kwargs):
+    return tqdm(iterable, disable=not enabled, leave=False, mininterval=0.5, **kwargs)
+
+
+def build_index(dataset: Dataset, layout: BundleLayout, *, params: BuildParams | None = None,
+                progress: bool = False, log=print) -> LgiIndex:
+    """Build the local geometric index of ``dataset`` for the markers of ``layout``.
+
+    Parameters
+    ----------
+    dataset : Dataset
+    layout : BundleLayout
+    params : BuildParams, optional
+    progress : bool
+        Show a progress bar over the bundles.
+    log : callable or None
+        Receives one line of counts (points kept, simplices kept and removed, seconds).
+
+    Returns
+    -------
+    LgiIndex
+    """
+    params = params or BuildParams()
+    layout.check_against(dataset)
+    start = time.perf_counter()
+    n_bundles = layout.n_bundles
+
+    # Stage 1: stitching. Natural-neighbour weights in UV over the geodesic Voronoi diagram;
+    # bundles whose patches overlap are each other's neighbours.
+    stitching = StitchingData.build(dataset, layout)
+    stitch_offsets, stitch_bundles, stitch_weights = stitching.weights(np.ones(n_bundles, dtype=bool))
+    neighbour_offsets, neighbours = index_build.patch_overlap_neighbours(stitch_offsets, stitch_bundles, n_bundles)
+
+    # Stage 2: point clouds. Every bundle on every shape (row 0: the neutral).
+    bundle_points = index_build.bundle_point_clouds(dataset.shapes, layout.triangles, layout.barycentric,
+                                                    dataset.neutral)
+    extent = float(np.ptp(dataset.neutral, axis=0).max())
+    absolute_tolerance = max(params.tets.prune_tolerance, 1e-7 * extent)
+
+    # Stage 3: per bundle, pruning, simplices and hull facets.
+    cloud_shapes, simplex_shapes, facet_shapes, facet_owner = [], [], [], []
+    ranks = np.zeros(n_bundles, dtype=np.int64)
+    origins, projectors = np.zeros((n_bundles, 3)), np.zeros((n_bundles, 3, 3))
+    removed_degenerate = removed_quality = 0
+    simplex_count = 0
+    for j in _progress(range(n_bundles), progress, desc="tetrahedralising", unit="bundle"):
+        kept = index_build.prune_point_cloud(
+            bundle_points, j, neighbours[neighbour_offsets[j]:neighbour_offsets[j + 1]], absolute_tolerance)
+        cloud = index_build.tetrahedralise_cloud(bundle_points[kept, j], params.tets, absolute_tolerance)
+        ranks[j], origins[j], projectors[j] = cloud["rank"], cloud["origin"], cloud["projector"]
+        cloud_shapes.append(kept)
+        simplex_shapes.append(kept[cloud["simplices"]])
+        facet_shapes.append(kept[cloud["facets"]])
+        facet_owner.append(cloud["facet_owner"] + simplex_count)
+        simplex_count += len(cloud["simplices"])
+        removed_degenerate += cloud["removed_degenerate"]
+        removed_quality += cloud["removed_quality"]
+
+    def offsets(parts):
+        return np.concatenate([[0], np.cumsum([len(p) for p in parts])]).astype(np.int64)
+
+    simplex_offsets = offsets(simplex_shapes)
+    all_simplices = np.concatenate(simplex_shapes)
+    simplex_bundle = np.repeat(np.arange(n_bundles), np.diff(simplex_offsets))
+
+    # Stage 4: a uniform grid per bundle over its simplices' bounding boxes.
+    corners = bundle_points[all_simplices, simplex_bundle[:, None], :]
+    grid = index_build.build_uniform_grid(corners.min(axis=1), corners.max(axis=1), simplex_bundle, n_bundles,
+                                          target_per_cell=params.grid_target_per_cell)
+
+    index = LgiIndex(
+        neutral=dataset.neutral.astype(np.float32),
+        triangles=dataset.triangles(),
+        faces=dataset.faces, face_uv=dataset.face_uv, uv=dataset.uv.astype(np.float32),
+        shapes=np.concatenate([np.zeros((1,) + dataset.shapes.shape[1:], np.float32),
+                               dataset.shapes.astype(np.float32)]),
+        shape_names=np.array(("neutral",) + dataset.names),
+        bundle_names=np.array(layout.names),
+        bundle_triangles=layout.triangles, bundle_barycentric=layout.barycentric,
+        bundle_points=bundle_points,
+        cloud_offsets=offsets(cloud_shapes), cloud_shapes=np.concatenate(cloud_shapes),
+        bundle_rank=ranks, span_origin=origins, span_projector=projectors,
+        simplex_offsets=simplex_offsets, simplex_shapes=all_simplices,
+        facet_offsets=offsets(facet_shapes), facet_shapes=np.concatenate(facet_shapes),
+        facet_owner=np.concatenate(facet_owner),
+        grid_origin=grid["origin"], grid_cell_size=grid["cell_size"], grid_dims=grid["dims"],
+        grid_cell_offset=grid["cell_offset"], grid_cell_start=grid["cell_start"],
+        grid_cell_simplices=grid["cell_simplices"],
+        neighbour_offsets=neighbour_offsets, neighbours=neighbours,
+        geodesic_distances=stitching.distances.astype(np.float32),
+        stitch_offsets=stitch_offsets, stitch_bundles=stitch_bundles, stitch_weights=stitch_weights,
+        marker_region=int(dataset.marker_region),
+        params={"tets": asdict(params.tets), "grid_target_per_cell": params.grid_target_per_cell},
+        dataset_fingerprint=dataset.fingerprint(), layout_fingerprint=layout.fingerprint(),
+    )
+    index._derived["stitching"] = stitching
+    if log is not None:
+        summary = index.summary()
+        log(f"index: {n_bundles} bundles, {dataset.n_shapes} shapes, points kept {summary['points_kept']} "
+            f"(mean {summary['points_per_bundle_mean']:.1f}/bundle), simplices kept {index.n_simplices}, "
+            f"removed {removed_degenerate} degenerate + {removed_quality} badly shaped, "
+            f"cloud ranks {summary['ranks']}, {time.perf_counter() - start:.1f} s")
+    return index
+
+
+def validate_markers(markers, n_bundles: int, names=None, bundle_names=None) -> np.ndarray:
+    """Check a take's markers; return (F, J, 3) float64 with NaN for missing samples.
+
+    A marker with any NaN coordinate is missing. Infinite values, a wrong shape or wrong names
+    raise ValueError naming the markers.
+    """
+    try:
+        markers = np.asarray(markers, dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"markers are not a numeric array: {exc}") from None
+    if markers.ndim == 2 and markers.shape[1] == 3:
+        markers = markers[None]
+    if markers.ndim != 3 or markers.shape[2] != 3:
+        raise ValueError(f"markers must have shape (frames, bundles, 3), got {markers.shape}")
+    if markers.shape[0] == 0:
+        raise ValueError("markers hold no frames")
+    if markers.shape[1] != n_bundles:
+        raise ValueError(f"markers have {markers.shape[1]} bundles but the index has {n_bundles}")
+    if np.isinf(markers).any():
+        frame, bundle = np.argwhere(np.isinf(markers).any(axis=2))[0]
+        raise ValueError(f"markers hold infinite values (first at frame {frame}, bundle {bundle}); "
+                         "use NaN for a missing marker")
+    if names is not None and bundle_names is not None:
+        names = [str(n) for n in names]
+        if names != [str(n) for n in bundle_names]:
+            missing = sorted(set(map(str, bundle_names)) - set(names))
+            extra = sorted(set(names) - set(map(str, bundle_names)))
+            raise ValueError(f"marker names do not match the index's bundles: missing {missing[:5]}, "
+                             f"unknown {extra[:5]}" + ("" if missing or extra else " (order differs)"))
+    missing = np.isnan(markers).any(axis=2)
+    markers[missing] = np.nan
+    return markers
+
+
+def solve(index: LgiIndex, markers, *, backend: str = "numpy", params: SolveParams | None = None,
+          progress: bool = False, vertices: bool = True) -> SolveResult:
+    """Reconstruct a dense mesh per frame from the markers of a take.
+
+    Parameters
+    ----------
+    index : LgiIndex
+    markers : (F, J, 3) float array
+        Bundle positions per frame; NaN marks a missing marker (solved without it).
+    backend : {"numpy", "warp-cpu", "warp-cuda", "auto"}
+    params : SolveParams, optional
+    progress : bool
+        Show a progress bar over the blend.
+    vertices : bool
+        Skip the dense blend when False (the result's ``vertices`` is then empty).
+
+    Returns
+    -------
+    SolveResult
+    """
+    params = params or SolveParams()
+    stages = get_backend(backend)
+    markers = validate_markers(markers, index.n_bundles)
+    n_frames, n_bundles = markers.shape[:2]
+    present = ~np.isnan(markers).any(axis=2)
+    pair_frame, pair_bundle = np.nonzero(present)  # pairs ordered by frame, then bundle
+    pair_markers = markers[pair_frame, pair_bundle]
+
+    # Stage 1: onto each cloud's span (identity for full-rank clouds).
+    spanned = stages.project_to_span(pair_markers, pair_bundle, index.span_origin, index.span_projector)
+    # Stage 2: containing simplices, via the grid.
+    pair, simplex, weights = stages.containing_simplices(spanned, pair_bundle, index)
+    # Stage 3: pairs no simplex contains are projected onto the hull.
+    outside = np.setdiff1d(np.arange(pair_frame.size), pair)
+    if outside.size:
+        _, o_pair, o_simplex, o_weights = stages.project_outside(spanned[outside], pair_bundle[outside], index)
+        pair = np.concatenate([pair, outside[o_pair]])
+        simplex = np.concatenate([simplex, o_simplex])
+        weights = np.concatenate([weights, o_weights])
+        order = np.lexsort((simplex, pair))
+        pair, simplex, weights = pair[order], simplex[order], weights[order]
+    inside_pair = np.ones(pair_frame.size, dtype=bool)
+    inside_pair[outside] = False
+    # Stage 4: how well each candidate's local geometry fits the neighbouring markers, plus the
+    # candidate's own distance to its marker (non-zero only for projected bundles).
+    reproduced = stages.reproduced_points(simplex, weights, index, pair_bundle[pair])
+    own = np.linalg.norm(pair_markers[pair] - reproduced, axis=1)
+    fit = stages.neighbour_fit_costs(pair, simplex, weights, pair_frame, pair_bundle, markers, present, index)
+    # Stage 5: one candidate per pair, along time.
+    chosen = stages.choose_over_time(pair, simplex, fit + own, pair_frame, pair_bundle, n_frames, n_bundles,
+                                     index, params.temporal_weight)
+
+    result_simplex = np.full((n_frames, n_bundles), -1, dtype=np.int64)
+    result_shapes = np.zeros((n_frames, n_bundles, 4), dtype=np.int64)
+    result_weights = np.zeros((n_frames, n_bundles, 4))
+    result_weights[..., 0] = 1.0  # missing bundles: the neutral, never blended (weight 0)
+    result_residual = np.zeros((n_frames, n_bundles, 3))
+    result_inside = np.zeros((n_frames, n_bundles), dtype=bool)
+    result_simplex[pair_frame, pair_bundle] = simplex[chosen]
+    result_shapes[pair_frame, pair_bundle] = index.simplex_shapes[simplex[chosen]]
+    result_weights[pair_frame, pair_bundle] = weights[chosen]
+    result_residual[pair_frame, pair_bundle] = pair_markers - reproduced[chosen]
+    result_inside[pair_frame, pair_bundle] = inside_pair
+
+    # Stage 6: the natural-neighbour blend, with weights recomputed for each set of present markers.
+    dense = np.zeros((n_frames if vertices else 0, index.n_vertices, 3))
+    if vertices:
+        stitching = index.stitching()
+        masks, mask_of_frame = np.unique(present, axis=0, return_inverse=True)
+        for m, mask in enumerate(masks):
+            frames = np.flatnonzero(mask_of_frame.ravel() == m)
+            if not mask.any():
+                dense[frames] = index.neutral  # no marker at all: nothing to reconstruct from
+                continue
+            weights_csr = stitching.weights(mask)
+            dense[frames] = stages.blend_vertices(index, result_shapes[frames], result_weights[frames],
+                                                  result_residual[frames], *weights_csr,
+                                                  progress=progress)
+    return SolveResult(simplex=result_simplex, shape_ids=result_shapes, weights=result_weights,
+                       inside=result_inside, residual=result_residual, present=present, vertices=dense)
