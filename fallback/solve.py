@@ -19,6 +19,7 @@ import numpy as np
 
 __all__ = [
     "CONTAINMENT_TOLERANCE",
+    "TIE_TOLERANCE",
     "project_to_span",
     "grid_cells",
     "containing_simplices",
@@ -34,6 +35,9 @@ __all__ = [
 # Barycentric coordinates down to -1e-9 count as inside: a bundle exactly on a shared face or
 # vertex is inside every simplex that has it, whatever the rounding of the matrix product.
 CONTAINMENT_TOLERANCE = 1e-9
+# Fit costs (dataset units) this close to a pair's lowest count as tied (see choose_over_time):
+# ~1e-5 suits float32 costs on a face of ~20 cm in cm (float32 rounding there is ~1e-6).
+TIE_TOLERANCE = 1e-5
 # Bounded candidate expansion: pairs are processed in chunks so memory stays flat.
 _CHUNK = 4096
 
@@ -319,12 +323,14 @@ def shared_shape_fraction(shape_ids: np.ndarray, previous: np.ndarray) -> np.nda
 
 def choose_over_time(pair: np.ndarray, simplex: np.ndarray, fit_cost: np.ndarray, pair_frame: np.ndarray,
                      pair_bundle: np.ndarray, n_frames: int, n_bundles: int, index,
-                     temporal_weight: float) -> np.ndarray:
+                     temporal_weight: float, *, tie_tolerance: float = TIE_TOLERANCE) -> np.ndarray:
     """Pick one candidate per pair, frame after frame (the paper's greedy temporal bias).
 
     cost = fit_cost + temporal_weight * (1 - shared fraction with the previous frame's simplex of
-    the same bundle). Ties go to the lowest simplex id. A bundle missing in a frame keeps its last
-    choice as the reference for the next present frame.
+    the same bundle). Costs within ``tie_tolerance`` of the pair's lowest cost tie, and ties go to
+    the lowest simplex id: the chosen row is the first (lowest simplex id) with
+    ``cost <= min(cost) + tie_tolerance``. A bundle missing in a frame keeps its last choice as the
+    reference for the next present frame.
 
     Parameters
     ----------
@@ -335,6 +341,10 @@ def choose_over_time(pair: np.ndarray, simplex: np.ndarray, fit_cost: np.ndarray
     index : LgiIndex
     temporal_weight : float
         In dataset units (a cost in the same units as ``fit_cost``).
+    tie_tolerance : float
+        In dataset units. Candidates with identical local geometry (a bundle on a face shared by
+        two simplices) have equal costs only up to rounding, which differs between float64 and
+        the float32 kernels; treating near-equal costs as equal makes both pick the same one.
 
     Returns
     -------
@@ -355,8 +365,13 @@ def choose_over_time(pair: np.ndarray, simplex: np.ndarray, fit_cost: np.ndarray
             prev = previous_simplex[bundles]
             prev_ids = np.where(prev[:, None] >= 0, index.simplex_shapes[np.maximum(prev, 0)], -1)
             cost += temporal_weight * (1.0 - shared_shape_fraction(index.simplex_shapes[simplex[rows]], prev_ids))
-        order = np.lexsort((simplex[rows], cost, pair[rows]))
-        first = order[np.r_[True, pair[rows][order][1:] != pair[rows][order][:-1]]]
+        # Rows are sorted by (pair, simplex): per pair, the first row within the tolerance of the
+        # pair's lowest cost is the lowest simplex id among the tied ones.
+        starts = np.r_[0, np.flatnonzero(pair[rows][1:] != pair[rows][:-1]) + 1]
+        lowest = np.minimum.reduceat(cost, starts)
+        run = np.repeat(np.arange(starts.size), np.diff(np.r_[starts, rows.size]))
+        tied = np.flatnonzero(cost <= lowest[run] + tie_tolerance)
+        first = tied[np.r_[True, run[tied][1:] != run[tied][:-1]]]
         chosen[pair[rows][first]] = rows[first]
         previous_simplex[bundles[first]] = simplex[rows][first]
     return chosen

@@ -8,25 +8,11 @@ from __future__ import annotations
 
 from types import SimpleNamespace
 
-import numpy as np
-from tqdm.auto import tqdm
-
 from lgi_gpu.fallback import solve as oracle
 
 BACKENDS = ("numpy", "warp-cpu", "warp-cuda", "auto")
 STAGES = ("project_to_span", "containing_simplices", "project_outside", "reproduced_points",
           "neighbour_fit_costs", "choose_over_time", "blend_vertices")
-
-
-def _numpy_blend(index, shape_ids, weights, residual, offsets, bundles, stitch_weights, progress=False):
-    chunk = 64
-    out = np.empty((shape_ids.shape[0], index.n_vertices, 3))
-    for start in tqdm(range(0, shape_ids.shape[0], chunk), disable=not progress, leave=False,
-                      mininterval=0.5, desc="blending", unit="chunk"):
-        sl = slice(start, min(start + chunk, shape_ids.shape[0]))
-        out[sl] = oracle.blend_vertices(index, shape_ids[sl], weights[sl], residual[sl], offsets, bundles,
-                                        stitch_weights)
-    return out
 
 
 def warp_available(device: str) -> bool:
@@ -54,7 +40,6 @@ def get_backend(name: str):
         name = "warp-cuda" if warp_available("cuda") else "numpy"
     if name == "numpy":
         stages = {stage: getattr(oracle, stage) for stage in STAGES}
-        stages["blend_vertices"] = _numpy_blend
         return SimpleNamespace(name="numpy", **stages)
     device = name.split("-", 1)[1]
     if not warp_available(device):

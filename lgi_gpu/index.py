@@ -196,7 +196,11 @@ def save_index(index: LgiIndex, path: str | os.PathLike) -> Path:
         value = getattr(index, f.name)
         if f.name == "params":
             value = json.dumps(value, sort_keys=True)
-        arrays[f.name] = np.asarray(value)
+        value = np.asarray(value)
+        # Index arrays are int64 in memory; int32 on disk halves the file (ids stay < 2**31).
+        if value.dtype == np.int64 and value.size and np.abs(value).max() < 2**31:
+            value = value.astype(np.int32)
+        arrays[f.name] = value
     path.parent.mkdir(parents=True, exist_ok=True)
     handle, temp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
     try:
@@ -231,7 +235,8 @@ def load_index(path: str | os.PathLike, *, dataset_fingerprint: str | None = Non
     if not path.is_file():
         raise IndexFileError(f"index file {str(path)!r} does not exist")
     try:
-        with np.load(path, allow_pickle=False) as data:
+        # Our own handle: np.load leaks its file when the zip is corrupt.
+        with open(path, "rb") as stream, np.load(stream, allow_pickle=False) as data:
             if "format_magic" not in data.files or str(data["format_magic"]) != FORMAT_MAGIC:
                 raise IndexFileError(f"{str(path)!r} is not an lgi_gpu index file")
             version = int(data["format_version"])
@@ -252,6 +257,8 @@ def load_index(path: str | os.PathLike, *, dataset_fingerprint: str | None = Non
                     value = str(value)
                 elif f.name == "marker_region":
                     value = int(value)
+                elif value.dtype == np.int32:
+                    value = value.astype(np.int64)
                 values[f.name] = value
     except IndexFileError:
         raise

@@ -35,6 +35,8 @@ from lgi_gpu.fallback.stitching import StitchingData
 from lgi_gpu.index import LgiIndex
 from lgi_gpu.model import BundleLayout, Dataset, SolveResult
 
+BLEND_CHUNK_FRAMES = 64  # frames per blend call: bounds memory, paces the progress bar
+
 __all__ = ["BuildParams", "SolveParams", "build_index", "solve", "validate_markers"]
 
 
@@ -89,13 +91,16 @@ def build_index(dataset: Dataset, layout: BundleLayout, *, params: BuildParams |
 
     # Stage 1: stitching. Natural-neighbour weights in UV over the geodesic Voronoi diagram;
     # bundles whose patches overlap are each other's neighbours.
-    stitching = StitchingData.build(dataset, layout)
+    distances = StitchingData.build(dataset, layout).distances.astype(np.float32)
+    # Rebuilt from the float32 distances the index stores, so a loaded index stitches identically.
+    stitching = StitchingData.build(dataset, layout, distances=distances)
     stitch_offsets, stitch_bundles, stitch_weights = stitching.weights(np.ones(n_bundles, dtype=bool))
     neighbour_offsets, neighbours = index_build.patch_overlap_neighbours(stitch_offsets, stitch_bundles, n_bundles)
 
     # Stage 2: point clouds. Every bundle on every shape (row 0: the neutral).
-    bundle_points = index_build.bundle_point_clouds(dataset.shapes, layout.triangles, layout.barycentric,
-                                                    dataset.neutral)
+    # From the float32 arrays the index stores, so the blend reproduces every bundle exactly.
+    neutral32, shapes32 = dataset.neutral.astype(np.float32), dataset.shapes.astype(np.float32)
+    bundle_points = index_build.bundle_point_clouds(shapes32, layout.triangles, layout.barycentric, neutral32)
     extent = float(np.ptp(dataset.neutral, axis=0).max())
     absolute_tolerance = max(params.tets.prune_tolerance, 1e-7 * extent)
 
@@ -131,11 +136,10 @@ def build_index(dataset: Dataset, layout: BundleLayout, *, params: BuildParams |
                                           target_per_cell=params.grid_target_per_cell)
 
     index = LgiIndex(
-        neutral=dataset.neutral.astype(np.float32),
+        neutral=neutral32,
         triangles=dataset.triangles(),
         faces=dataset.faces, face_uv=dataset.face_uv, uv=dataset.uv.astype(np.float32),
-        shapes=np.concatenate([np.zeros((1,) + dataset.shapes.shape[1:], np.float32),
-                               dataset.shapes.astype(np.float32)]),
+        shapes=np.concatenate([np.zeros((1,) + shapes32.shape[1:], np.float32), shapes32]),
         shape_names=np.array(("neutral",) + dataset.names),
         bundle_names=np.array(layout.names),
         bundle_triangles=layout.triangles, bundle_barycentric=layout.barycentric,
@@ -149,7 +153,7 @@ def build_index(dataset: Dataset, layout: BundleLayout, *, params: BuildParams |
         grid_cell_offset=grid["cell_offset"], grid_cell_start=grid["cell_start"],
         grid_cell_simplices=grid["cell_simplices"],
         neighbour_offsets=neighbour_offsets, neighbours=neighbours,
-        geodesic_distances=stitching.distances.astype(np.float32),
+        geodesic_distances=distances,
         stitch_offsets=stitch_offsets, stitch_bundles=stitch_bundles, stitch_weights=stitch_weights,
         marker_region=int(dataset.marker_region),
         params={"tets": asdict(params.tets), "grid_target_per_cell": params.grid_target_per_cell},
@@ -268,14 +272,20 @@ def solve(index: LgiIndex, markers, *, backend: str = "numpy", params: SolvePara
     if vertices:
         stitching = index.stitching()
         masks, mask_of_frame = np.unique(present, axis=0, return_inverse=True)
+        mask_of_frame = mask_of_frame.ravel()
+        bar = tqdm(total=n_frames, disable=not progress, leave=False, mininterval=0.5, desc="blending",
+                   unit="frame")
         for m, mask in enumerate(masks):
-            frames = np.flatnonzero(mask_of_frame.ravel() == m)
+            frames = np.flatnonzero(mask_of_frame == m)
             if not mask.any():
                 dense[frames] = index.neutral  # no marker at all: nothing to reconstruct from
-                continue
-            weights_csr = stitching.weights(mask)
-            dense[frames] = stages.blend_vertices(index, result_shapes[frames], result_weights[frames],
-                                                  result_residual[frames], *weights_csr,
-                                                  progress=progress)
+            else:
+                weights_csr = ((index.stitch_offsets, index.stitch_bundles, index.stitch_weights) if mask.all()
+                               else stitching.weights(mask))
+                for chunk in np.array_split(frames, -(-frames.size // BLEND_CHUNK_FRAMES)):
+                    dense[chunk] = stages.blend_vertices(index, result_shapes[chunk], result_weights[chunk],
+                                                         result_residual[chunk], *weights_csr)
+                    bar.update(chunk.size)
+        bar.close()
     return SolveResult(simplex=result_simplex, shape_ids=result_shapes, weights=result_weights,
                        inside=result_inside, residual=result_residual, present=present, vertices=dense)

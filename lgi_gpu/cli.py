@@ -1,0 +1,256 @@
+"""The ``lgi`` command: build, solve, verify, demo.
+
+Every error a user can cause (a bad file, wrong markers, a stale index) ends in one line
+``lgi: error: ...`` and exit status 2, never a traceback.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+__all__ = ["main"]
+
+UNITS_PER_MM = 0.1  # the ICT face and the embedded dataset are in centimetres
+
+
+def _load_dataset(spec: str, poses: int):
+    if spec == "default":
+        from lgi_gpu.ict import default_dataset
+
+        return default_dataset(n_poses=poses)
+    path = Path(spec)
+    if not path.is_dir():
+        raise ValueError(f"--dataset {spec!r} is neither 'default' nor a folder of OBJ files")
+    from lgi_gpu.obj_dataset import load_obj_folder
+
+    return load_obj_folder(path)
+
+
+def _load_layout(spec: str, dataset):
+    from lgi_gpu.layouts import default_layout, load_layout
+
+    if spec == "default":
+        return default_layout(dataset)
+    return load_layout(spec, n_vertices=dataset.n_vertices)
+
+
+def _atomic_savez(path: Path, **arrays) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    handle, temp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(handle, "wb") as stream:
+            np.savez_compressed(stream, **arrays)
+        os.replace(temp, path)
+    except BaseException:
+        if os.path.exists(temp):
+            os.unlink(temp)
+        raise
+
+
+def save_result(path, result, index) -> Path:
+    """Write a solve result as NPZ (no pickle), atomically."""
+    path = Path(path)
+    _atomic_savez(path, vertices=result.vertices.astype(np.float32), simplex=result.simplex,
+                  shape_ids=result.shape_ids, weights=result.weights, inside=result.inside,
+                  residual=result.residual, present=result.present, bundle_names=index.bundle_names,
+                  shape_names=index.shape_names)
+    return path
+
+
+def write_frame_objs(folder, vertices, index, frames, prefix="frame") -> list[Path]:
+    """One OBJ per listed frame, with the dataset's UVs."""
+    from lgi_gpu.obj_dataset import write_obj
+
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    paths = []
+    for f in frames:
+        path = folder / f"{prefix}_{int(f):05d}.obj"
+        write_obj(path, vertices[f], index.faces, uv=index.uv, face_uv=index.face_uv)
+        paths.append(path)
+    return paths
+
+
+def _read_markers_for(index, path):
+    from lgi_gpu.markers import read_markers
+
+    markers, names = read_markers(path)
+    bundle_names = [str(n) for n in index.bundle_names]
+    names = [str(n) for n in names]
+    if names and names != bundle_names:
+        if sorted(names) != sorted(bundle_names):
+            missing = sorted(set(bundle_names) - set(names))
+            unknown = sorted(set(names) - set(bundle_names))
+            raise ValueError(f"markers in {str(path)!r} do not match the index's bundles: "
+                             f"missing {missing[:5]}, unknown {unknown[:5]}")
+        order = [names.index(n) for n in bundle_names]  # same markers, another order
+        markers = markers[:, order]
+    return markers
+
+
+def cmd_build(args) -> int:
+    from lgi_gpu.index import save_index
+    from lgi_gpu.pipeline import build_index
+
+    dataset = _load_dataset(args.dataset, args.poses)
+    layout = _load_layout(args.layout, dataset)
+    index = build_index(dataset, layout, progress=not args.quiet)
+    path = save_index(index, args.out)
+    print(f"wrote {path} ({path.stat().st_size / 1e6:.1f} MB)")
+    return 0
+
+
+def cmd_solve(args) -> int:
+    from lgi_gpu.index import load_index
+    from lgi_gpu.pipeline import SolveParams, solve
+
+    index = load_index(args.index)
+    markers = _read_markers_for(index, args.markers)
+    start = time.perf_counter()
+    result = solve(index, markers, backend=args.backend, progress=not args.quiet,
+                   params=SolveParams(temporal_weight=args.temporal_weight))
+    seconds = time.perf_counter() - start
+    save_result(args.out, result, index)
+    print(f"solved {result.n_frames} frames in {seconds:.1f} s ({result.n_frames / seconds:.1f} frames/s); "
+          f"{100 * result.inside[result.present].mean():.1f}% of present markers inside a tet; wrote {args.out}")
+    if args.obj_dir:
+        frames = range(0, result.n_frames, max(1, args.obj_every))
+        paths = write_frame_objs(args.obj_dir, result.vertices, index, frames)
+        print(f"wrote {len(paths)} OBJ files to {args.obj_dir}")
+    return 0
+
+
+def cmd_verify(args) -> int:
+    from lgi_gpu.index import load_index
+    from lgi_gpu.verify import verify_index
+
+    if args.index:
+        index = load_index(args.index)
+    else:
+        from lgi_gpu.pipeline import build_index
+
+        dataset = _load_dataset(args.dataset, args.poses)
+        index = build_index(dataset, _load_layout(args.layout, dataset), progress=not args.quiet)
+    report = verify_index(index, backend=args.backend, threshold=args.threshold_mm * UNITS_PER_MM,
+                          progress=not args.quiet)
+    for line in report.lines(UNITS_PER_MM):
+        print(line)
+    return 0 if len(report.failures) == 0 else 1
+
+
+def cmd_demo(args) -> int:
+    from lgi_gpu.ict import ActorFace, default_dataset, load_embedded_take
+    from lgi_gpu.index import save_index
+    from lgi_gpu.layouts import default_layout, save_layout
+    from lgi_gpu.markers import corrupt_markers, write_markers
+    from lgi_gpu.metrics import bundle_residual, vertex_errors
+    from lgi_gpu.pipeline import build_index, solve
+    from lgi_gpu.verify import verify_index
+
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    print("1/4 dataset: the ICT face driven by the embedded alex_rom_3 range-of-motion take")
+    dataset = default_dataset()
+    layout = default_layout(dataset)
+    save_layout(layout, out / "layout.json")
+    print(f"    {dataset.n_shapes} shapes, {dataset.n_vertices} vertices, {layout.n_bundles} markers")
+    print("2/4 index build")
+    index = build_index(dataset, layout, progress=not args.quiet)
+    save_index(index, out / "index.npz")
+    print("3/4 verification: every dataset shape from its own bundles")
+    report = verify_index(index, backend=args.backend, progress=not args.quiet)
+    for line in report.lines(UNITS_PER_MM):
+        print("    " + line)
+    print(f"4/4 held-out take {args.take}: {args.frames} frames, markers with 0.5 mm noise and occlusion gaps")
+    take = load_embedded_take(args.take)
+    weights = take.weights[: args.frames]
+    truth = dataset.neutral[None].astype(np.float64) + ActorFace().displacements(weights)
+    clean = layout.positions(truth)
+    markers = corrupt_markers(clean, seed=0)
+    write_markers(out / "markers.npz", markers, layout.names)
+    start = time.perf_counter()
+    result = solve(index, markers, backend=args.backend, progress=not args.quiet)
+    seconds = time.perf_counter() - start
+    save_result(out / "result.npz", result, index)
+    errors = vertex_errors(result.vertices, truth, dataset.marker_region)
+    residual = bundle_residual(layout, result.vertices, markers)
+    print(f"    solved {result.n_frames} frames in {seconds:.1f} s ({result.n_frames / seconds:.1f} frames/s, "
+          f"backend {args.backend}); {100 * result.inside[result.present].mean():.1f}% of markers inside a tet")
+    print(f"    vertex error vs ground truth (narrow face): mean {errors['mean']:.3f} mm, p95 {errors['p95']:.3f} mm, "
+          f"max {errors['max']:.3f} mm; bundle residual max {residual['max']:.2e} mm")
+    frames = list(range(0, result.n_frames, max(1, args.frames // 10)))
+    write_frame_objs(out / "obj", result.vertices, index, frames, prefix="lgi")
+    write_frame_objs(out / "obj", truth, index, frames, prefix="truth")
+    print(f"wrote {out}/: index.npz, layout.json, markers.npz, result.npz, obj/lgi_*.obj and obj/truth_*.obj "
+          f"({len(frames)} frames each)")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    from lgi_gpu.backends import BACKENDS
+
+    parser = argparse.ArgumentParser(prog="lgi", description=__doc__.splitlines()[0])
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    def common(p, backend=True):
+        p.add_argument("--quiet", action="store_true", help="no progress bars")
+        if backend:
+            p.add_argument("--backend", default="numpy", choices=BACKENDS)
+
+    def dataset_args(p):
+        p.add_argument("--dataset", default="default", help="'default' (embedded ICT) or a folder of OBJ files")
+        p.add_argument("--layout", default="default", help="'default' or a layout JSON/CSV")
+        p.add_argument("--poses", type=int, default=300, help="range-of-motion poses in the default dataset")
+
+    p = sub.add_parser("build", help="build an index file from a dataset and a marker layout")
+    dataset_args(p)
+    p.add_argument("--out", default="index.npz")
+    common(p, backend=False)
+    p.set_defaults(func=cmd_build)
+
+    p = sub.add_parser("solve", help="reconstruct a take's frames from its markers")
+    p.add_argument("--index", required=True)
+    p.add_argument("--markers", required=True, help="NPZ or CSV, frames x bundles x 3, NaN = missing")
+    p.add_argument("--out", default="result.npz")
+    p.add_argument("--obj-dir", help="also write one OBJ per frame here")
+    p.add_argument("--obj-every", type=int, default=1, help="with --obj-dir: every Nth frame")
+    p.add_argument("--temporal-weight", type=float, default=0.01,
+                   help="cost (dataset units) of a simplex sharing no shape with the previous frame's")
+    common(p)
+    p.set_defaults(func=cmd_solve)
+
+    p = sub.add_parser("verify", help="reconstruct every dataset shape from its own bundles")
+    p.add_argument("--index", help="an index file; default: build one from --dataset/--layout")
+    dataset_args(p)
+    p.add_argument("--threshold-mm", type=float, default=0.01)
+    common(p)
+    p.set_defaults(func=cmd_verify)
+
+    p = sub.add_parser("demo", help="the whole job on the embedded default dataset")
+    p.add_argument("--out", default="lgi_demo")
+    p.add_argument("--take", default="S07-001", help="embedded take to reconstruct (held out from the dataset)")
+    p.add_argument("--frames", type=int, default=300)
+    common(p)
+    p.set_defaults(func=cmd_demo)
+    return parser
+
+
+def main(argv=None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return args.func(args)
+    except (ValueError, FileNotFoundError) as exc:
+        print(f"lgi: error: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,124 @@
+"""The paper's verification (section 7, Fig. 2): each dataset shape from its own bundles.
+
+Markers evaluated on a dataset shape must reconstruct that shape. Shapes that another dataset
+shape (or the neutral) matches at every bundle cannot be told apart by the markers: they are listed
+with their error instead of counted as failures.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from lgi_gpu.index import LgiIndex
+
+__all__ = ["VerificationReport", "verify_index"]
+
+
+@dataclass(frozen=True)
+class VerificationReport:
+    """Per-shape reconstruction error of the verification, in dataset units.
+
+    Attributes
+    ----------
+    names : (S,) str
+    max_error, mean_error : (S,) float64
+        Over the marker region (the narrow face area).
+    max_bundle_residual : float
+        Largest distance between a bundle's surface point on the reconstruction and its marker.
+    twin : (S,) int64
+        For each shape, the shape id (0 = neutral) nearest to it at the bundles, -1 when the
+        nearest differs somewhere by more than ``twin_tolerance``.
+    twin_tolerance : float
+    threshold : float
+        Error above which a distinguishable shape fails.
+    """
+
+    names: tuple[str, ...]
+    max_error: np.ndarray
+    mean_error: np.ndarray
+    max_bundle_residual: float
+    twin: np.ndarray
+    twin_tolerance: float
+    threshold: float
+
+    @property
+    def indistinguishable(self) -> np.ndarray:
+        """Indices of shapes another shape matches at every bundle."""
+        return np.flatnonzero(self.twin >= 0)
+
+    @property
+    def failures(self) -> np.ndarray:
+        """Indices of distinguishable shapes whose max error exceeds the threshold."""
+        return np.flatnonzero((self.max_error > self.threshold) & (self.twin < 0))
+
+    def lines(self, units_per_mm: float = 0.1) -> list[str]:
+        """Human-readable summary, errors in mm."""
+        mm = 1.0 / units_per_mm
+        worst = int(np.argmax(self.max_error))
+        out = [f"verification: {len(self.names)} shapes; max vertex error {self.max_error.max() * mm:.6f} mm "
+               f"({self.names[worst]}), mean {self.mean_error.mean() * mm:.2e} mm; "
+               f"max bundle residual {self.max_bundle_residual * mm:.2e} mm",
+               f"shapes above {self.threshold * mm:g} mm: {len(self.failures)} distinguishable, "
+               f"{int(np.sum(self.max_error[self.indistinguishable] > self.threshold))} indistinguishable"]
+        for s in self.indistinguishable:
+            partner = "neutral" if self.twin[s] == 0 else self.names[self.twin[s] - 1]
+            out.append(f"  indistinguishable at every bundle: {self.names[s]} ~ {partner}: "
+                       f"max error {self.max_error[s] * mm:.4f} mm")
+        for s in self.failures:
+            out.append(f"  FAIL {self.names[s]}: max error {self.max_error[s] * mm:.4f} mm")
+        return out
+
+
+def verify_index(index: LgiIndex, *, backend: str = "numpy", threshold: float = 0.001,
+                 twin_tolerance: float | None = None, shapes: np.ndarray | None = None,
+                 progress: bool = False) -> VerificationReport:
+    """Reconstruct every dataset shape from its own bundles.
+
+    Parameters
+    ----------
+    index : LgiIndex
+    backend : str
+    threshold : float
+        Max vertex error allowed (dataset units; 0.001 cm = 0.01 mm).
+    twin_tolerance : float, optional
+        Two shapes closer than this at every bundle are indistinguishable (default: the index's
+        prune tolerance).
+    shapes : (K,) int array, optional
+        Dataset shape indices to verify (0-based, neutral excluded); default all.
+    progress : bool
+
+    Returns
+    -------
+    VerificationReport
+    """
+    from lgi_gpu.pipeline import SolveParams, solve
+
+    if twin_tolerance is None:
+        twin_tolerance = float(index.params["tets"]["prune_tolerance"]) * 10
+    chosen = np.arange(index.n_shapes - 1) if shapes is None else np.asarray(shapes, dtype=np.int64)
+    markers = index.bundle_points[chosen + 1]
+    # Shapes are not a sequence: no temporal criterion.
+    result = solve(index, markers, backend=backend, params=SolveParams(temporal_weight=0.0), progress=progress)
+    region = index.marker_region
+    truth = index.neutral[None, :region].astype(np.float64) + index.shapes[chosen + 1, :region]
+    error = np.linalg.norm(result.vertices[:, :region] - truth, axis=2)
+    tri, bary = index.bundle_triangles, index.bundle_barycentric
+    on_surface = np.einsum("fjcd,jc->fjd", result.vertices[:, tri], bary)
+    residual = float(np.linalg.norm(on_surface - markers, axis=2).max())
+
+    # Nearest other shape at the bundles (max over bundles of the distance), neutral included.
+    flat = index.bundle_points.reshape(index.n_shapes, -1)
+    twin = np.full(chosen.size, -1, dtype=np.int64)
+    for row, s in enumerate(chosen):
+        gap = np.abs(flat - flat[s + 1]).reshape(index.n_shapes, -1, 3)
+        distance = np.linalg.norm(gap, axis=2).max(axis=1)
+        distance[s + 1] = np.inf
+        nearest = int(np.argmin(distance))
+        if distance[nearest] <= twin_tolerance:
+            twin[row] = nearest
+    names = tuple(str(index.shape_names[s + 1]) for s in chosen)
+    return VerificationReport(names=names, max_error=error.max(axis=1), mean_error=error.mean(axis=1),
+                              max_bundle_residual=residual, twin=twin, twin_tolerance=twin_tolerance,
+                              threshold=threshold)

@@ -1,0 +1,84 @@
+"""Shared input factories: small seeded datasets whose answers can be checked by hand."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from lgi_gpu.model import BundleLayout, Dataset
+
+
+def grid_mesh(n: int = 13, size: float = 4.0):
+    """A gently curved n x n grid of quads in the xy plane, UVs = normalised xy.
+
+    Returns
+    -------
+    neutral (n*n, 3), faces (F, 4), uv (n*n, 2), face_uv (F, 4)
+    """
+    xs = np.linspace(0.0, size, n)
+    x, y = np.meshgrid(xs, xs, indexing="ij")
+    z = 0.2 * np.sin(x / size * np.pi) * np.sin(y / size * np.pi)
+    neutral = np.stack([x.ravel(), y.ravel(), z.ravel()], axis=1)
+    ids = np.arange(n * n).reshape(n, n)
+    faces = np.stack([ids[:-1, :-1].ravel(), ids[1:, :-1].ravel(), ids[1:, 1:].ravel(), ids[:-1, 1:].ravel()], axis=1)
+    uv = neutral[:, :2] / size
+    return neutral, faces, uv, faces.copy()
+
+
+def smooth_shapes(neutral: np.ndarray, n_shapes: int, seed: int, amplitude: float = 0.3) -> np.ndarray:
+    """Random smooth displacement fields: a few Gaussian bumps each, with random 3-D directions.
+
+    Returns
+    -------
+    (n_shapes, V, 3) float64
+    """
+    rng = np.random.default_rng(seed)
+    span = np.ptp(neutral[:, :2], axis=0).max()
+    shapes = np.zeros((n_shapes, neutral.shape[0], 3))
+    for s in range(n_shapes):
+        for _ in range(3):
+            centre = neutral[rng.integers(neutral.shape[0])]
+            radius = span * rng.uniform(0.15, 0.4)
+            falloff = np.exp(-np.sum((neutral - centre) ** 2, axis=1) / (2 * radius**2))
+            shapes[s] += falloff[:, None] * rng.normal(scale=amplitude, size=3)
+    return shapes
+
+
+def grid_dataset(n: int = 13, n_shapes: int = 24, seed: int = 0) -> Dataset:
+    neutral, faces, uv, face_uv = grid_mesh(n)
+    shapes = smooth_shapes(neutral, n_shapes, seed)
+    return Dataset(neutral=neutral, faces=faces, uv=uv, face_uv=face_uv, shapes=shapes,
+                   names=tuple(f"shape_{i:02d}" for i in range(n_shapes)))
+
+
+def grid_layout(n: int = 13, step: int = 4) -> BundleLayout:
+    """Bundles on a regular sub-grid of vertices (never sharing a triangle)."""
+    rows = np.arange(step // 2, n, step)
+    vertices = [int(i * n + j) for i in rows for j in rows]
+    return BundleLayout.from_vertices([f"b{k:02d}" for k in range(len(vertices))], vertices)
+
+
+@pytest.fixture(scope="session")
+def small_dataset() -> Dataset:
+    return grid_dataset()
+
+
+@pytest.fixture(scope="session")
+def small_layout() -> BundleLayout:
+    return grid_layout()
+
+
+@pytest.fixture(scope="session")
+def small_index(small_dataset, small_layout):
+    from lgi_gpu.pipeline import build_index
+
+    return build_index(small_dataset, small_layout, log=None)
+
+
+@pytest.fixture(scope="session")
+def factories():
+    """The factory functions above, for tests that need variants (tests cannot import conftest)."""
+    from types import SimpleNamespace
+
+    return SimpleNamespace(grid_mesh=grid_mesh, smooth_shapes=smooth_shapes, grid_dataset=grid_dataset,
+                           grid_layout=grid_layout)

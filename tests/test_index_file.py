@@ -1,0 +1,87 @@
+"""Index files: round trip without pickle, and refusal of wrong, stale or truncated files."""
+
+from __future__ import annotations
+
+import zipfile
+from dataclasses import fields
+
+import numpy as np
+import pytest
+
+from lgi_gpu.index import FORMAT_VERSION, IndexFileError, LgiIndex, load_index, save_index
+
+
+def test_round_trip_is_exact(small_index, tmp_path):
+    path = save_index(small_index, tmp_path / "index.npz")
+    loaded = load_index(path)
+    for f in fields(LgiIndex):
+        if f.name.startswith("_"):
+            continue
+        a, b = getattr(small_index, f.name), getattr(loaded, f.name)
+        if isinstance(a, np.ndarray):
+            assert a.shape == b.shape and np.array_equal(a, b), f.name
+        else:
+            assert a == b, f.name
+    # Plain arrays only: the file opens without pickle.
+    with np.load(path, allow_pickle=False) as data:
+        assert int(data["format_version"]) == FORMAT_VERSION
+    assert not list(tmp_path.glob("*.tmp"))
+
+
+def test_solve_from_a_loaded_index_matches(small_index, tmp_path):
+    from lgi_gpu.pipeline import solve
+
+    loaded = load_index(save_index(small_index, tmp_path / "i.npz"))
+    markers = small_index.bundle_points[[2, 5, 9]]
+    np.testing.assert_array_equal(solve(loaded, markers).vertices, solve(small_index, markers).vertices)
+
+
+def test_truncated_file_is_refused(small_index, tmp_path):
+    path = save_index(small_index, tmp_path / "index.npz")
+    data = path.read_bytes()
+    path.write_bytes(data[: len(data) // 2])
+    with pytest.raises(IndexFileError, match="truncated or corrupt"):
+        load_index(path)
+
+
+def test_not_an_index_and_missing_file(tmp_path):
+    other = tmp_path / "other.npz"
+    np.savez(other, x=np.zeros(3))
+    with pytest.raises(IndexFileError, match="not an lgi_gpu index"):
+        load_index(other)
+    with pytest.raises(IndexFileError, match="does not exist"):
+        load_index(tmp_path / "nope.npz")
+    text = tmp_path / "text.npz"
+    text.write_text("hello")
+    with pytest.raises(IndexFileError, match="truncated or corrupt"):
+        load_index(text)
+
+
+def test_other_format_version_is_refused(small_index, tmp_path):
+    path = save_index(small_index, tmp_path / "index.npz")
+    with np.load(path) as data:
+        arrays = {k: data[k] for k in data.files}
+    arrays["format_version"] = np.array(FORMAT_VERSION + 1)
+    np.savez(path, **arrays)
+    with pytest.raises(IndexFileError, match="format version"):
+        load_index(path)
+
+
+def test_stale_index_is_refused(small_index, small_dataset, small_layout, factories, tmp_path):
+    path = save_index(small_index, tmp_path / "index.npz")
+    load_index(path, dataset_fingerprint=small_dataset.fingerprint(), layout_fingerprint=small_layout.fingerprint())
+    changed = factories.grid_dataset(seed=1)
+    with pytest.raises(IndexFileError, match="stale"):
+        load_index(path, dataset_fingerprint=changed.fingerprint())
+    with pytest.raises(IndexFileError, match="stale"):
+        load_index(path, layout_fingerprint=factories.grid_layout(step=3).fingerprint())
+
+
+def test_missing_member_is_refused(small_index, tmp_path):
+    path = save_index(small_index, tmp_path / "index.npz")
+    with np.load(path) as data:
+        arrays = {k: data[k] for k in data.files if k != "simplex_shapes"}
+    np.savez(path, **arrays)
+    with pytest.raises(IndexFileError, match="simplex_shapes"):
+        load_index(path)
+    assert zipfile.is_zipfile(path)
