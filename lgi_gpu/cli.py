@@ -7,6 +7,7 @@ Every error a user can cause (a bad file, wrong markers, a stale index) ends in 
 from __future__ import annotations
 
 import argparse
+import importlib
 import os
 import sys
 import tempfile
@@ -18,6 +19,10 @@ import numpy as np
 __all__ = ["main"]
 
 UNITS_PER_MM = 0.1  # the ICT face and the embedded dataset are in centimetres
+
+# Modules adding subcommands: each has add_parser(subparsers), registering a parser whose
+# `func(args) -> int` runs the command.
+EXTENSION_COMMANDS: tuple[str, ...] = ()
 
 
 def _load_dataset(spec: str, poses: int):
@@ -239,6 +244,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--frames", type=int, default=300)
     common(p)
     p.set_defaults(func=cmd_demo)
+
+    for module_name in EXTENSION_COMMANDS:
+        importlib.import_module(module_name).add_parser(sub)
     return parser
 
 

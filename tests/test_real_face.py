@@ -1,0 +1,48 @@
+"""The method on the real ICT face: verification and a held-out take from noisy markers.
+
+A reduced range-of-motion dataset (60 sampled poses + single shapes + in-betweens) keeps this
+fast; the full default dataset is exercised by `lgi demo` and perf/heldout_benchmark.py.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from lgi_gpu import ict, layouts, pipeline
+from lgi_gpu.markers import corrupt_markers
+from lgi_gpu.verify import verify_index
+
+MM = 0.1  # the ICT face is in centimetres
+
+
+@pytest.fixture(scope="module")
+def face_index():
+    dataset = ict.make_rom_dataset(ict.load_embedded_take("alex_rom_3").weights, n_poses=60)
+    layout = layouts.default_layout(dataset)
+    return dataset, layout, pipeline.build_index(dataset, layout, log=None)
+
+
+def test_verification_on_the_ict_face(face_index):
+    """Issue target: max vertex error <= 0.01 mm over the narrow face, except shapes that another
+    shape matches at every bundle (listed by the report, none expected to fail)."""
+    _, _, index = face_index
+    report = verify_index(index, threshold=0.01 * MM)
+    assert len(report.failures) == 0, "\n".join(report.lines(MM))
+    assert report.max_bundle_residual < 1e-4 * MM
+
+
+def test_held_out_take_passes_through_every_present_marker(face_index):
+    dataset, layout, index = face_index
+    take = ict.load_embedded_take("S07-001").weights[::40][:40]
+    truth = dataset.neutral[None].astype(np.float64) + ict.ActorFace().displacements(take)
+    markers = corrupt_markers(layout.positions(truth), missing_fraction=0.05, seed=1)
+    result = pipeline.solve(index, markers)
+    present = ~np.isnan(markers).any(axis=2)
+    assert np.isfinite(result.vertices).all()
+    assert (~result.inside[present]).any(), "expected some markers outside every tet on a held-out take"
+    on_surface = layout.positions(result.vertices)
+    residual = np.linalg.norm(on_surface - markers, axis=2)[present]
+    assert residual.max() <= 1e-4 * MM  # issue target, projected bundles included
+    error = np.linalg.norm(result.vertices - truth, axis=2)[:, : dataset.marker_region]
+    assert error.mean() < 2.0 * MM  # a sanity bound: the benchmark reports the real numbers
