@@ -1,0 +1,192 @@
+"""Bundles outside every simplex: the closest point on the hull, then the candidates there.
+
+One thread per outside pair scans its bundle's hull facets (Ericson's closest point on a
+triangle, padded facets included); then, as in :mod:`lgi_gpu.kernels.containment`, a count pass,
+a prefix sum and a fill pass list every simplex containing the closest point plus the nearest
+facet's owner, merged in ascending simplex id without a sort.
+"""
+
+from __future__ import annotations
+
+import warp as wp
+
+from lgi_gpu.kernels.containment import barycentric, clip_convex, exclusive_offsets, grid_cell, min4
+
+__all__ = ["PROJECTION_TOLERANCE_F32", "project_outside", "closest_point_on_triangle"]
+
+# The closest point lies on a hull facet: a barycentric coordinate that is exactly 0 in the
+# facet's owner and in every simplex sharing that facet. Its float32 rounding is that of
+# containment, covered by each simplex's rounding bound; on top of it, the oracle's 1e-7.
+PROJECTION_TOLERANCE_F32 = 1.0e-7
+
+
+@wp.func
+def closest_point_on_triangle(p: wp.vec3f, a: wp.vec3f, b: wp.vec3f, c: wp.vec3f) -> wp.vec3f:
+    """Ericson's region tests (Real-Time Collision Detection 5.1.5), in the oracle's order."""
+    ab = b - a
+    ac = c - a
+    ap = p - a
+    d1 = wp.dot(ab, ap)
+    d2 = wp.dot(ac, ap)
+    if d1 <= 0.0 and d2 <= 0.0:
+        return a
+    bp = p - b
+    d3 = wp.dot(ab, bp)
+    d4 = wp.dot(ac, bp)
+    if d3 >= 0.0 and d4 <= d3:
+        return b
+    vc = d1 * d4 - d3 * d2
+    if vc <= 0.0 and d1 >= 0.0 and d3 <= 0.0:
+        t = float(0.0)
+        if d1 - d3 != 0.0:
+            t = d1 / (d1 - d3)
+        return a + t * ab
+    cp = p - c
+    d5 = wp.dot(ab, cp)
+    d6 = wp.dot(ac, cp)
+    if d6 >= 0.0 and d5 <= d6:
+        return c
+    vb = d5 * d2 - d1 * d6
+    if vb <= 0.0 and d2 >= 0.0 and d6 <= 0.0:
+        t = float(0.0)
+        if d2 - d6 != 0.0:
+            t = d2 / (d2 - d6)
+        return a + t * ac
+    va = d3 * d6 - d5 * d4
+    if va <= 0.0 and (d4 - d3) >= 0.0 and (d5 - d6) >= 0.0:
+        t = float(0.0)
+        denom_bc = (d4 - d3) + (d5 - d6)
+        if denom_bc != 0.0:
+            t = (d4 - d3) / denom_bc
+        return b + t * (c - b)
+    denom = va + vb + vc
+    v = float(0.0)
+    w = float(0.0)
+    if denom != 0.0:
+        v = vb / denom
+        w = vc / denom
+    return a + v * ab + w * ac
+
+
+def project_outside(points: wp.array, bundle: wp.array, dindex, tolerance: float):
+    """Closest hull point of each (outside) pair and the candidate simplices holding it.
+
+    Parameters
+    ----------
+    points : (N,) vec3f local, bundle : (N,) int32
+    dindex : DeviceIndex
+    tolerance : float
+
+    Returns
+    -------
+    closest : (N,) vec3f local
+    offsets : (N + 1,) int32 ; simplex : (C,) int32 ; weights : (C,) vec4f
+        As :func:`lgi_gpu.kernels.containment.containing_simplices`; every pair has >= 1.
+    """
+    device = points.device
+    n = points.shape[0]
+    closest = wp.empty(n, dtype=wp.vec3f, device=device)
+    owner = wp.empty(n, dtype=wp.int32, device=device)
+    wp.launch(nearest_facet_kernel, dim=n,
+              inputs=[points, bundle, dindex.points, dindex.facet_offsets, dindex.facet_shapes, dindex.facet_owner],
+              outputs=[closest, owner], device=device)
+    counts = wp.zeros(n + 1, dtype=wp.int32, device=device)
+    grid = [dindex.grid_origin, dindex.grid_cell_size, dindex.grid_dims, dindex.grid_cell_offset,
+            dindex.grid_cell_start, dindex.grid_cell_simplices, dindex.simplex_p0, dindex.simplex_matrix, dindex.simplex_rounding]
+    wp.launch(hull_candidates_count_kernel, dim=n, inputs=[closest, bundle, owner, *grid, tolerance],
+              outputs=[counts], device=device)
+    offsets, total = exclusive_offsets(counts)
+    simplex = wp.empty(total, dtype=wp.int32, device=device)
+    weights = wp.empty(total, dtype=wp.vec4f, device=device)
+    wp.launch(hull_candidates_fill_kernel, dim=n, inputs=[closest, bundle, owner, *grid, tolerance, offsets],
+              outputs=[simplex, weights], device=device)
+    return closest, offsets, simplex, weights
+
+
+@wp.kernel
+def nearest_facet_kernel(points: wp.array(dtype=wp.vec3f), bundle: wp.array(dtype=wp.int32),
+                         bundle_points: wp.array2d(dtype=wp.vec3f), facet_offsets: wp.array(dtype=wp.int32),
+                         facet_shapes: wp.array(dtype=wp.vec3i), facet_owner: wp.array(dtype=wp.int32),
+                         closest: wp.array(dtype=wp.vec3f), owner: wp.array(dtype=wp.int32)):
+    i = wp.tid()
+    j = bundle[i]
+    p = points[i]
+    best = float(3.0e38)
+    best_point = p
+    best_facet = int(-1)
+    for h in range(facet_offsets[j], facet_offsets[j + 1]):
+        ids = facet_shapes[h]
+        q = closest_point_on_triangle(p, bundle_points[ids[0], j], bundle_points[ids[1], j], bundle_points[ids[2], j])
+        d = wp.length(q - p)
+        if d < best:  # strict: the lowest facet id wins ties, as in the oracle
+            best = d
+            best_point = q
+            best_facet = h
+    closest[i] = best_point
+    owner[i] = facet_owner[best_facet]
+
+
+@wp.kernel
+def hull_candidates_count_kernel(points: wp.array(dtype=wp.vec3f), bundle: wp.array(dtype=wp.int32),
+                                 owner: wp.array(dtype=wp.int32),
+                                 grid_origin: wp.array(dtype=wp.vec3f), grid_cell_size: wp.array(dtype=wp.vec3f),
+                                 grid_dims: wp.array(dtype=wp.vec3i), grid_cell_offset: wp.array(dtype=wp.int32),
+                                 grid_cell_start: wp.array(dtype=wp.int32),
+                                 grid_cell_simplices: wp.array(dtype=wp.int32),
+                                 simplex_p0: wp.array(dtype=wp.vec3f), simplex_matrix: wp.array(dtype=wp.mat33f),
+                             simplex_rounding: wp.array(dtype=wp.float32),
+                                 tolerance: float, counts: wp.array(dtype=wp.int32)):
+    i = wp.tid()
+    j = bundle[i]
+    p = points[i]
+    o = owner[i]
+    cell = grid_cell(p, grid_origin[j], grid_cell_size[j], grid_dims[j], grid_cell_offset[j])
+    count = int(0)
+    has_owner = int(0)
+    if cell >= 0:
+        for e in range(grid_cell_start[cell], grid_cell_start[cell + 1]):
+            s = grid_cell_simplices[e]
+            if min4(barycentric(p, simplex_p0[s], simplex_matrix[s])) >= -(tolerance + simplex_rounding[s]):
+                count += 1
+                if s == o:
+                    has_owner = 1
+    counts[i] = count + 1 - has_owner
+
+
+@wp.kernel
+def hull_candidates_fill_kernel(points: wp.array(dtype=wp.vec3f), bundle: wp.array(dtype=wp.int32),
+                                owner: wp.array(dtype=wp.int32),
+                                grid_origin: wp.array(dtype=wp.vec3f), grid_cell_size: wp.array(dtype=wp.vec3f),
+                                grid_dims: wp.array(dtype=wp.vec3i), grid_cell_offset: wp.array(dtype=wp.int32),
+                                grid_cell_start: wp.array(dtype=wp.int32),
+                                grid_cell_simplices: wp.array(dtype=wp.int32),
+                                simplex_p0: wp.array(dtype=wp.vec3f), simplex_matrix: wp.array(dtype=wp.mat33f),
+                             simplex_rounding: wp.array(dtype=wp.float32),
+                                tolerance: float, offsets: wp.array(dtype=wp.int32),
+                                simplex: wp.array(dtype=wp.int32), weights: wp.array(dtype=wp.vec4f)):
+    i = wp.tid()
+    j = bundle[i]
+    p = points[i]
+    o = owner[i]
+    owner_weights = clip_convex(barycentric(p, simplex_p0[o], simplex_matrix[o]))
+    owner_written = int(0)
+    row = int(offsets[i])
+    cell = grid_cell(p, grid_origin[j], grid_cell_size[j], grid_dims[j], grid_cell_offset[j])
+    if cell >= 0:
+        for e in range(grid_cell_start[cell], grid_cell_start[cell + 1]):
+            s = grid_cell_simplices[e]
+            w = barycentric(p, simplex_p0[s], simplex_matrix[s])
+            if min4(w) >= -(tolerance + simplex_rounding[s]):
+                if owner_written == 0 and o < s:  # the owner goes in its place in id order
+                    simplex[row] = o
+                    weights[row] = owner_weights
+                    row += 1
+                    owner_written = 1
+                simplex[row] = s
+                weights[row] = clip_convex(w)
+                row += 1
+                if s == o:
+                    owner_written = 1
+    if owner_written == 0:
+        simplex[row] = o
+        weights[row] = owner_weights

@@ -1,0 +1,390 @@
+"""Parity of every Warp solve stage with the NumPy float64 oracle (lgi_gpu.fallback.solve).
+
+Each stage gets the oracle's own inputs on every available device (warp-cpu always, warp-cuda
+where ``warp.is_cuda_available()``), on seeded random datasets (a flat grid whose clouds have rank
+1, 2 and 3; a one-bundle index) and on the ICT face (a subset of the default layout), with the
+edge cases: markers exactly on simplex vertices and faces, far outside every simplex, missing
+(NaN), one frame, one bundle. Tolerances are per quantity and explained where they are set.
+
+Where float32 cannot decide, kernel and oracle may differ, and only there:
+
+* containment: a simplex may be in one candidate list only if the point is on its boundary to
+  within the kernel's float32 rounding bound (``DeviceIndex.rounding``, per simplex);
+* the choice: given the same candidates and costs, none (costs within ``TIE_TOLERANCE`` are ties
+  on both sides, broken by the lowest simplex id).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import warp as wp
+
+from lgi_gpu import pipeline
+from lgi_gpu.fallback import solve as oracle
+from lgi_gpu.kernels import stages
+from lgi_gpu.kernels.device_index import device_index
+from lgi_gpu.model import BundleLayout, Dataset
+
+wp.config.quiet = True
+wp.init()
+
+DEVICES = [
+    pytest.param("cpu", id="warp-cpu"),
+    pytest.param("cuda", id="warp-cuda", marks=pytest.mark.skipif(
+        not wp.is_cuda_available(), reason="warp.is_cuda_available() is False: no CUDA device here")),
+]
+
+# Float32 positions in the bundles' local frames (a few cm on the ICT face, < 1 on the grid)
+# round to u = 6e-8 of their magnitude; a stage does a handful of operations on them, so 2e-6
+# times the largest local coordinate bounds every position it returns with a tenfold margin.
+POSITION_RTOL = 2e-6
+
+
+# ------------------------------------------------------------------------------------------
+# Cases
+# ------------------------------------------------------------------------------------------
+
+def grid_dataset(seed: int, n: int = 17, n_shapes: int = 10) -> Dataset:
+    """Unit grid (UV = xy) with smooth random shapes; x-motion only for x > 0.35 and y-motion
+    only for x > 0.6, so clouds on the left are rank 1, in the middle rank 2, on the right rank 3."""
+    rng = np.random.default_rng(seed)
+    x, y = np.meshgrid(np.linspace(0, 1, n), np.linspace(0, 1, n))
+    vertices = np.stack([x.ravel(), y.ravel(), np.zeros(n * n)], axis=1)
+    idx = np.arange(n * n).reshape(n, n)
+    a, b, c, d = idx[:-1, :-1].ravel(), idx[:-1, 1:].ravel(), idx[1:, 1:].ravel(), idx[1:, :-1].ravel()
+    triangles = np.concatenate([np.stack([a, b, c], 1), np.stack([a, c, d], 1)])
+    shapes = np.zeros((n_shapes, n * n, 3))
+    for s in range(n_shapes):
+        for k in range(3):
+            freq, phase = rng.normal(size=2) * 3, rng.random() * 6
+            shapes[s, :, k] = 0.1 * rng.normal() * np.sin(freq[0] * vertices[:, 0] + freq[1] * vertices[:, 1] + phase)
+    shapes[:, :, 0] *= np.clip((vertices[:, 0] - 0.35) / 0.1, 0, 1)[None]
+    shapes[:, :, 1] *= np.clip((vertices[:, 0] - 0.6) / 0.1, 0, 1)[None]
+    return Dataset(vertices, triangles, vertices[:, :2], triangles, shapes, tuple(f"s{i}" for i in range(n_shapes)))
+
+
+def edge_case_markers(index, rng, n_random: int, scale: float) -> np.ndarray:
+    """(F, J, 3): random blends of the clouds (some pushed outside), then the edge cases."""
+    points = index.bundle_points  # (S + 1, J, 3)
+    n_shapes, n_bundles = points.shape[:2]
+    frames = []
+    for _ in range(n_random):  # convex blends of 3 shapes, pushed out by up to 30 %, plus noise
+        ids = rng.integers(0, n_shapes, 3)
+        w = rng.dirichlet(np.ones(3)) * rng.uniform(0.8, 1.3)
+        frames.append(points[0] + np.tensordot(w, points[ids] - points[0], 1) + rng.normal(0, 0.01 * scale, (n_bundles, 3)))
+    frames.append(points[rng.integers(1, n_shapes)])  # exactly on simplex vertices
+    # Exactly on a face: the centroid of 3 corners of one of each bundle's simplices.
+    simplex = index.simplex_offsets[:-1] + rng.integers(0, np.diff(index.simplex_offsets))
+    frames.append(index.simplex_corners[simplex, :3].mean(axis=1))
+    frames.append(points[0] + 5.0 * scale * rng.normal(size=(n_bundles, 3)))  # far outside every simplex
+    frames.append(frames[0])  # then a frame with one bundle
+    markers = np.stack(frames)
+    missing = rng.random(markers.shape[:2]) < 0.1  # missing markers
+    missing[-2] = False
+    missing[-1, :] = True
+    missing[-1, 0] = False
+    markers[missing] = np.nan
+    return markers
+
+
+class Case:
+    def __init__(self, name, index, markers):
+        self.name, self.index, self.markers = name, index, markers
+        self.scale = float(np.nanmax(np.abs(index.bundle_points - index.bundle_points[:1]))) + 1e-3
+        self.staged = _oracle_stages(index, markers)
+
+
+def _oracle_stages(index, markers) -> dict:
+    """Every oracle stage's inputs and outputs, as pipeline.solve wires them."""
+    present = ~np.isnan(markers).any(axis=2)
+    pair_frame, pair_bundle = np.nonzero(present)
+    pair_markers = markers[pair_frame, pair_bundle]
+    spanned = oracle.project_to_span(pair_markers, pair_bundle, index.span_origin, index.span_projector)
+    pair, simplex, weights = oracle.containing_simplices(spanned, pair_bundle, index)
+    outside = np.setdiff1d(np.arange(pair_frame.size), pair)
+    closest, o_pair, o_simplex, o_weights = oracle.project_outside(spanned[outside], pair_bundle[outside], index)
+    all_pair = np.concatenate([pair, outside[o_pair]])
+    order = np.lexsort((np.concatenate([simplex, o_simplex]), all_pair))
+    all_simplex = np.concatenate([simplex, o_simplex])[order]
+    all_weights = np.concatenate([weights, o_weights])[order]
+    all_pair = all_pair[order]
+    reproduced = oracle.reproduced_points(all_simplex, all_weights, index, pair_bundle[all_pair])
+    own = np.linalg.norm(pair_markers[all_pair] - reproduced, axis=1)
+    fit = oracle.neighbour_fit_costs(all_pair, all_simplex, all_weights, pair_frame, pair_bundle, markers, present, index)
+    return dict(present=present, pair_frame=pair_frame, pair_bundle=pair_bundle, pair_markers=pair_markers,
+                spanned=spanned, pair=pair, simplex=simplex, weights=weights, outside=outside, closest=closest,
+                o_pair=o_pair, o_simplex=o_simplex, o_weights=o_weights, all_pair=all_pair,
+                all_simplex=all_simplex, all_weights=all_weights, reproduced=reproduced, cost=fit + own)
+
+
+def make_grid_case():
+    dataset = grid_dataset(0)
+    n = 17
+    vertices = [i * n + j for i in range(2, n, 4) for j in range(2, n, 4)]
+    layout = BundleLayout.from_vertices([f"b{i}" for i in range(len(vertices))], np.array(vertices))
+    index = pipeline.build_index(dataset, layout, log=None)
+    assert set(index.bundle_rank.tolist()) == {1, 2, 3}
+    return Case("grid", index, edge_case_markers(index, np.random.default_rng(1), 12, 0.1))
+
+
+def make_one_bundle_case():
+    dataset = grid_dataset(2, n_shapes=8)
+    index = pipeline.build_index(dataset, BundleLayout.from_vertices(["only"], np.array([150])), log=None)
+    return Case("one-bundle", index, edge_case_markers(index, np.random.default_rng(3), 6, 0.1))
+
+
+def make_ict_case():
+    from lgi_gpu import ict, layouts
+
+    take = ict.load_embedded_take("alex_rom_3")
+    actor = ict.ActorFace()
+    dataset = ict.make_rom_dataset(take.weights, n_poses=12, actor=actor)
+    full = layouts.default_layout(dataset)
+    keep = np.arange(0, full.n_bundles, 5)  # 30 of the 150 bundles, spread over the face
+    layout = BundleLayout(tuple(full.names[k] for k in keep), full.triangles[keep], full.barycentric[keep])
+    index = pipeline.build_index(dataset, layout, log=None)
+    rng = np.random.default_rng(4)
+    # Held-out actor poses (another take) and the synthetic edge cases.
+    other = ict.load_embedded_take("alex_rom_4").weights
+    poses = layout.positions(actor.neutral[None] + actor.displacements(other[rng.integers(0, len(other), 10)]))
+    markers = np.concatenate([poses, edge_case_markers(index, rng, 4, 1.0)])
+    return Case("ict", index, markers)
+
+
+@pytest.fixture(scope="module")
+def grid_case():
+    return make_grid_case()
+
+
+@pytest.fixture(scope="module")
+def one_bundle_case():
+    return make_one_bundle_case()
+
+
+@pytest.fixture(scope="module")
+def ict_case():
+    return make_ict_case()
+
+
+CASES = ["grid_case", "one_bundle_case", "ict_case"]
+
+
+@pytest.fixture(params=CASES)
+def case(request):
+    return request.getfixturevalue(request.param)
+
+
+# ------------------------------------------------------------------------------------------
+# Comparison helpers
+# ------------------------------------------------------------------------------------------
+
+def assert_close(what: str, got, want, atol) -> None:
+    """Elementwise |got - want| <= atol (scalar or per row); the message names the worst row."""
+    got, want = np.asarray(got, dtype=np.float64), np.asarray(want, dtype=np.float64)
+    assert got.shape == want.shape, f"{what}: shape {got.shape}, expected {want.shape}"
+    if got.size == 0:
+        return
+    err = np.abs(got - want).reshape(got.shape[0], -1).max(axis=1)
+    limit = np.asarray(atol, dtype=np.float64)
+    limit = np.broadcast_to(limit.reshape(-1) if limit.size == err.size else limit.max(), err.shape)
+    worst = int(np.argmax(err - limit))
+    assert np.all(err <= limit), (f"{what}: max error {err.max():.3g} (row {int(np.argmax(err))}); worst row {worst} "
+                                  f"err {err[worst]:.3g} > tolerance {limit[worst]:.3g}: got {got[worst]}, "
+                                  f"expected {want[worst]}")
+
+
+def compare_candidates(what, index, dindex, points, o_pair, o_simplex, o_weights, k_pair, k_simplex, k_weights,
+                       tolerance):
+    """Candidate lists equal, except simplices whose boundary the point is on within float32 rounding."""
+    key_o = o_pair * index.n_simplices + o_simplex
+    key_k = k_pair * index.n_simplices + k_simplex
+    assert np.all(np.diff(key_k) > 0), f"{what}: kernel candidates not sorted by (pair, simplex)"
+    only = np.setxor1d(key_o, key_k)
+    if only.size:
+        pair, simplex = only // index.n_simplices, only % index.n_simplices
+        w = oracle.barycentric_weights(points[pair], simplex, index.simplex_corners, index.simplex_matrices)
+        # |min coordinate| within the band where float64 and float32 decisions may legitimately differ
+        band = tolerance + 2 * dindex.rounding[simplex]
+        bad = np.abs(w.min(axis=1)) > band
+        assert not bad.any(), (
+            f"{what}: {int(bad.sum())} candidates differ outside the rounding band, first pair {pair[bad][0]} "
+            f"simplex {simplex[bad][0]} min barycentric {w.min(axis=1)[bad][0]:.3g} (band {band[bad][0]:.3g}); "
+            f"in oracle: {np.isin(only[bad][0], key_o)}")
+    common_o = np.isin(key_o, key_k)
+    common_k = np.isin(key_k, key_o)
+    # Weights: barycentric rounding is bounded by the simplex's rounding bound; clipping and
+    # renormalising at most double it (+1e-6 for the renormalisation of weights near 1).
+    assert_close(f"{what} weights", k_weights[common_k], o_weights[common_o],
+                 2 * dindex.rounding[o_simplex[common_o]][:, None] + 1e-6)
+    return only.size
+
+
+# ------------------------------------------------------------------------------------------
+# Stage parity
+# ------------------------------------------------------------------------------------------
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_project_to_span(device, case):
+    s, index = case.staged, case.index
+    got = stages.make_backend(device).project_to_span(s["pair_markers"], s["pair_bundle"], index.span_origin,
+                                                      index.span_projector)
+    offset = np.abs(s["pair_markers"] - index.span_origin[s["pair_bundle"]]).max(axis=1)
+    assert_close(f"{case.name} span projection", got, s["spanned"], POSITION_RTOL * (offset[:, None] + case.scale))
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_containing_simplices(device, case):
+    s, index = case.staged, case.index
+    backend = stages.make_backend(device)
+    k_pair, k_simplex, k_weights = backend.containing_simplices(s["spanned"], s["pair_bundle"], index)
+    compare_candidates(f"{case.name} containment", index, backend.device_index(index), s["spanned"], s["pair"],
+                       s["simplex"], s["weights"], k_pair, k_simplex, k_weights, oracle.CONTAINMENT_TOLERANCE)
+    # The case covers what it claims: the far frame (second to last) is outside for most bundles
+    # (a rank-1 cloud's span projection may still land inside), and the kernel agrees pair by pair.
+    far = np.flatnonzero(s["pair_frame"] == case.markers.shape[0] - 2)
+    assert np.isin(far, s["outside"]).mean() >= 0.5
+    np.testing.assert_array_equal(np.isin(far, k_pair), np.isin(far, s["pair"]))
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_project_outside(device, case):
+    s, index = case.staged, case.index
+    backend = stages.make_backend(device)
+    points, bundle = s["spanned"][s["outside"]], s["pair_bundle"][s["outside"]]
+    assert points.shape[0] > 0, "the case has no outside pair"
+    closest, k_pair, k_simplex, k_weights = backend.project_outside(points, bundle, index)
+    assert_close(f"{case.name} closest hull point", closest, s["closest"],
+                 POSITION_RTOL * (np.abs(points - index.bundle_points[0, bundle]).max(axis=1)[:, None] + case.scale))
+    assert np.array_equal(np.unique(k_pair), np.arange(points.shape[0])), "a pair outside got no candidate"
+    compare_candidates(f"{case.name} hull candidates", index, backend.device_index(index), s["closest"], s["o_pair"],
+                       s["o_simplex"], s["o_weights"], k_pair, k_simplex, k_weights, 1e-7)
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_reproduced_points(device, case):
+    s, index = case.staged, case.index
+    backend = stages.make_backend(device)
+    bundles = s["pair_bundle"][s["all_pair"]]
+    got = backend.reproduced_points(s["all_simplex"], s["all_weights"], index, bundles)
+    assert_close(f"{case.name} reproduced points", got, s["reproduced"], POSITION_RTOL * case.scale)
+    many = np.stack([bundles, (bundles + 1) % index.n_bundles], axis=1)  # (C, K) form
+    got = backend.reproduced_points(s["all_simplex"], s["all_weights"], index, many)
+    want = oracle.reproduced_points(s["all_simplex"], s["all_weights"], index, many)
+    assert_close(f"{case.name} reproduced points (C, K)", got, want, POSITION_RTOL * case.scale)
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_neighbour_fit_costs(device, case):
+    s, index = case.staged, case.index
+    got = stages.make_backend(device).neighbour_fit_costs(s["all_pair"], s["all_simplex"], s["all_weights"],
+                                                          s["pair_frame"], s["pair_bundle"], case.markers,
+                                                          s["present"], index)
+    want = oracle.neighbour_fit_costs(s["all_pair"], s["all_simplex"], s["all_weights"], s["pair_frame"],
+                                      s["pair_bundle"], case.markers, s["present"], index)
+    # An RMS of position differences: its float32 error is that of the positions (far outside
+    # markers included: their local coordinates are up to 5x the scale, hence the factor).
+    scale = float(np.nanmax(np.abs(case.markers - index.bundle_points[0][None]))) + case.scale
+    assert_close(f"{case.name} neighbour fit costs", got, want, POSITION_RTOL * scale)
+
+
+@pytest.mark.parametrize("temporal_weight", [0.0, 0.01])
+@pytest.mark.parametrize("device", DEVICES)
+def test_choose_over_time(device, case, temporal_weight):
+    s, index = case.staged, case.index
+    args = (s["all_pair"], s["all_simplex"], s["cost"], s["pair_frame"], s["pair_bundle"], case.markers.shape[0],
+            index.n_bundles, index, temporal_weight)
+    want = oracle.choose_over_time(*args)
+    got = stages.make_backend(device).choose_over_time(*args)
+    differ = np.flatnonzero(got != want)
+    assert differ.size == 0, (
+        f"{case.name}: {differ.size} of {want.size} choices differ; first pair {differ[0]}: kernel row {got[differ[0]]} "
+        f"(cost {s['cost'][got[differ[0]]]:.9g}), oracle row {want[differ[0]]} (cost {s['cost'][want[differ[0]]]:.9g})")
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_choice_tie_tolerance(device, grid_case):
+    """Costs within the tie tolerance go to the lowest simplex id on both sides; beyond it, the
+    lowest cost wins; with the temporal bias the first choice is kept."""
+    index = grid_case.index
+    tol = oracle.TIE_TOLERANCE
+    j = int(np.flatnonzero(index.bundle_rank == 3)[0])
+    first = int(index.simplex_offsets[j])
+    s0, s1 = first, first + 1
+    # 3 frames of one bundle, two candidates each: a tie (the higher id cheaper by tol / 2),
+    # a clear win of the higher id (by 2 tol), and a tie again.
+    pair = np.repeat(np.arange(3), 2)
+    simplex = np.tile([s0, s1], 3)
+    cost = np.array([0.5, 0.5 - tol / 2, 0.3, 0.3 - 2 * tol, 0.2 - tol / 4, 0.2])
+    pair_frame, pair_bundle = np.arange(3), np.full(3, j)
+    for backend in (oracle, stages.make_backend(device)):
+        chosen = backend.choose_over_time(pair, simplex, cost, pair_frame, pair_bundle, 3, index.n_bundles, index, 0.0)
+        np.testing.assert_array_equal(simplex[chosen], [s0, s1, s0], err_msg=f"{backend}: no temporal bias")
+        # With the bias, leaving s0 costs 0.01 * (1 - shared fraction) >= 0.0025 >> 2 tol: s0 throughout.
+        chosen = backend.choose_over_time(pair, simplex, cost, pair_frame, pair_bundle, 3, index.n_bundles, index, 0.01)
+        np.testing.assert_array_equal(simplex[chosen], [s0, s0, s0], err_msg=f"{backend}: temporal bias")
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_blend_vertices(device, case):
+    index = case.index
+    result = pipeline.solve(index, case.markers, vertices=False)
+    present = result.present[0]
+    offsets, bundles, weights = index.stitching().weights(present)
+    frames = np.flatnonzero(np.all(result.present == present, axis=1))
+    args = (index, result.shape_ids[frames], result.weights[frames], result.residual[frames], offsets, bundles, weights)
+    want = oracle.blend_vertices(*args)
+    got = stages.make_backend(device).blend_vertices(*args)
+    # Float32 sums of float32 shapes: the neutral (up to ~15 cm on the ICT face) rounds to 1e-6;
+    # each weighted displacement adds u of its size. 4u of the largest coordinate plus 1e-6 of
+    # the scale bounds it.
+    assert_close(f"{case.name} blend", got.reshape(got.shape[0], -1), want.reshape(want.shape[0], -1),
+                 4 * 2.0**-24 * float(np.abs(want).max()) + 1e-6 * case.scale)
+
+
+# ------------------------------------------------------------------------------------------
+# End to end
+# ------------------------------------------------------------------------------------------
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_solve_end_to_end(device, case):
+    """pipeline.solve on Warp vs NumPy: the same choices, vertices within float32 tolerance.
+
+    Choices may differ only where a chosen simplex is in the float32 rounding band of containment
+    (the point on its boundary to within a few ulps); from there on, that bundle's temporal
+    reference differs, so its later frames are not compared, nor the vertices of frames with any
+    difference.
+    """
+    index = case.index
+    want = pipeline.solve(index, case.markers, backend="numpy")
+    got = pipeline.solve(index, case.markers, backend=f"warp-{device}")
+    np.testing.assert_array_equal(got.present, want.present)
+    np.testing.assert_array_equal(got.inside, want.inside, err_msg=f"{case.name}: inside flags differ")
+    dindex = device_index(index, device)
+    differ = got.simplex != want.simplex
+    after_first = np.cumsum(differ, axis=0) > differ  # frames after a bundle's first difference
+    first = differ & ~after_first
+    for f, j in np.argwhere(first):
+        for s in (got.simplex[f, j], want.simplex[f, j]):
+            x = pipeline.validate_markers(case.markers, index.n_bundles)[f, j]
+            x = oracle.project_to_span(x[None], np.array([j]), index.span_origin, index.span_projector)
+            w = oracle.barycentric_weights(x, np.array([s]), index.simplex_corners, index.simplex_matrices)[0]
+            on_boundary = abs(w.min()) <= oracle.CONTAINMENT_TOLERANCE + 2 * dindex.rounding[s]
+            if on_boundary:
+                break
+        else:
+            raise AssertionError(f"{case.name}: frame {f} bundle {j}: kernel chose simplex {got.simplex[f, j]}, "
+                                 f"oracle {want.simplex[f, j]}, and neither is in the rounding band there")
+    assert differ.mean() <= 0.05, f"{case.name}: {differ.mean():.1%} of the choices differ"
+    same = ~differ.any(axis=1)
+    assert same.mean() >= 0.5, f"{case.name}: only {same.sum()} of {same.size} frames have identical choices"
+    assert_close(f"{case.name} weights", got.weights[~differ], want.weights[~differ],
+                 2 * dindex.rounding[np.maximum(want.simplex[~differ], 0)][:, None] + 1e-6)
+    assert_close(f"{case.name} vertices", got.vertices[same].reshape(same.sum(), -1),
+                 want.vertices[same].reshape(same.sum(), -1),
+                 4 * 2.0**-24 * float(np.abs(want.vertices).max()) + 2e-6 * case.scale)
+
+
+def test_make_backend_rejects_unknown_device():
+    with pytest.raises(ValueError, match="device must be"):
+        stages.make_backend("tpu")
