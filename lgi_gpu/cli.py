@@ -22,7 +22,7 @@ UNITS_PER_MM = 0.1  # the ICT face and the embedded dataset are in centimetres
 
 # Modules adding subcommands: each has add_parser(subparsers), registering a parser whose
 # `func(args) -> int` runs the command.
-EXTENSION_COMMANDS: tuple[str, ...] = ()
+EXTENSION_COMMANDS: tuple[str, ...] = ("lgi_gpu.batch",)
 
 
 def _load_dataset(spec: str, poses: int):
@@ -113,11 +113,13 @@ def cmd_build(args) -> int:
 
 
 def cmd_solve(args) -> int:
+    from lgi_gpu.capture.cli_support import read_take_for_solve, write_take_outputs
     from lgi_gpu.index import load_index
     from lgi_gpu.pipeline import SolveParams, solve
 
     index = load_index(args.index)
-    markers = _read_markers_for(index, args.markers)
+    take = read_take_for_solve(index, args)  # C3D/TRC/CSV/NPZ, --mapping/--units/--stabilise/--fill-gaps
+    markers = take.markers
     start = time.perf_counter()
     result = solve(index, markers, backend=args.backend, progress=not args.quiet,
                    params=SolveParams(temporal_weight=args.temporal_weight))
@@ -129,6 +131,7 @@ def cmd_solve(args) -> int:
         frames = range(0, result.n_frames, max(1, args.obj_every))
         paths = write_frame_objs(args.obj_dir, result.vertices, index, frames)
         print(f"wrote {len(paths)} OBJ files to {args.obj_dir}")
+    write_take_outputs(args, result, index, take)  # --usd, --head-motion
     return 0
 
 
@@ -222,12 +225,15 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("solve", help="reconstruct a take's frames from its markers")
     p.add_argument("--index", required=True)
-    p.add_argument("--markers", required=True, help="NPZ or CSV, frames x bundles x 3, NaN = missing")
+    p.add_argument("--markers", required=True, help="C3D, TRC, CSV or NPZ take, NaN/occluded = missing")
     p.add_argument("--out", default="result.npz")
     p.add_argument("--obj-dir", help="also write one OBJ per frame here")
     p.add_argument("--obj-every", type=int, default=1, help="with --obj-dir: every Nth frame")
     p.add_argument("--temporal-weight", type=float, default=0.01,
                    help="cost (dataset units) of a simplex sharing no shape with the previous frame's")
+    from lgi_gpu.capture.cli_support import add_take_options
+
+    add_take_options(p)
     common(p)
     p.set_defaults(func=cmd_solve)
 

@@ -1,0 +1,639 @@
+"""Batch solves on Ray: many takes in, one solved cache (result NPZ) per take out.
+
+``lgi batch --index index.npz --out-dir solved/ 'takes/*.npz' takes/extra.csv``
+
+* **Ray, not a scheduler of our own.** ``ray.init()`` starts a local Ray (``num_cpus``
+  configurable) unless ``--address`` names an existing cluster. The index goes into the object
+  store once (``ray.put`` of its arrays and its stitching state); every task gets a reference
+  and each worker process keeps the index it last used, so the index is deserialised once per
+  worker, not once per task. A task asks for ``num_gpus=1`` when the backend is warp-cuda.
+* **Only the driver touches files.** It reads each take, ships the markers through the object
+  store and writes each output, so the workers of a remote cluster need no shared file system
+  (they need lgi_gpu installed).
+* **Failures.** A take that cannot be read or whose solve raises is reported (take, error) and
+  the others go on. A worker that dies (killed, out of memory, node lost) is a system failure:
+  Ray re-runs its task (``max_retries``); an exception raised by the solve is not retried (it
+  would raise again).
+* **Reruns.** An output that exists, loads, has the take's frame count and carries the
+  fingerprint of (index, markers, solve settings) is skipped; anything else is solved again.
+  Outputs are written to a temporary file beside the target and renamed, so a crash never leaves
+  a half-written output that a rerun would take for finished.
+
+Chunks and the temporal criterion
+---------------------------------
+``choose_over_time`` is greedy with memory: bundle j's choice at frame t depends on the frame's
+candidates and costs (which depend on frame t alone) and on the *state*
+``prev[j]`` = j's choice at its last present frame before t (-1 before its first one). So a
+solve started at any frame reproduces the whole-take choices from frame s on **if and only if its
+state entering s equals the whole-take state entering s** -- everything after s is then the same
+deterministic function of the same inputs. (Per bundle, two choice chains that once agree agree
+for ever: they have re-synchronised.)
+
+A take split into chunks of ``chunk_frames`` frames is solved as one task per chunk; the task for
+the chunk starting at frame s also solves an *overlap* of frames [o, s) before it, discarded
+afterwards, whose only purpose is to bring the state to where the whole-take solve has it:
+
+1. **Overlap rule.** o is the latest frame such that every bundle has at least ``overlap``
+   present samples in [o, s), or all of its present samples before s if it has fewer
+   (:func:`overlap_start`). Counting present samples, not frames, keeps a marker occluded across
+   the boundary from entering the chunk with no state at all. A bundle with all its history in
+   the overlap starts exactly like the whole-take solve (from -1).
+2. **Check.** The driver accepts chunks in order. Entering chunk c, it knows the exact state
+   (from the accepted chunks before it: per bundle, the last chosen simplex). The task returns
+   its own state at s (the last choice of each bundle within the overlap frames, i.e. the
+   overlap's choices at each bundle's last present overlap frame). Equal: the chunk equals the
+   whole-take solve, frame for frame and bit for bit (same stages on the same per-frame inputs).
+3. **Extension.** Not equal: the chains had not re-synchronised within the overlap. The chunk is
+   solved again with twice the overlap, and so on; at o = 0 the chunk's solve *is* the whole-take
+   prefix, so the loop ends. Chunks after it need no redo: each is checked against the state of
+   the accepted (corrected) chunks before it.
+
+Hence chunked results equal the whole-take solve always, and the overlap only sets how often a
+chunk is redone (the report counts these extensions). The default overlap of 16 present samples
+is redone rarely at the default temporal weight (0.01: the chains re-synchronise within a few
+frames); a large temporal weight makes the choice sticky and needs longer overlaps.
+"""
+
+from __future__ import annotations
+
+import glob
+import os
+import tempfile
+import time
+import zipfile
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, field, fields
+from pathlib import Path
+
+import numpy as np
+
+__all__ = ["BatchSettings", "TakeOutcome", "BatchReport", "expand_takes", "output_paths", "overlap_start",
+           "entry_state", "index_fingerprint", "solve_fingerprint", "finished_output", "save_batch_result",
+           "run_batch", "add_parser"]
+
+RESULT_KEYS = ("vertices", "simplex", "shape_ids", "weights", "inside", "residual", "present", "bundle_names",
+               "shape_names")  # what `lgi solve` writes (lgi_gpu.cli.save_result)
+FINGERPRINT_KEY = "batch_fingerprint"
+TAKE_KEY = "take"
+DEFAULT_OVERLAP = 16
+
+
+@dataclass(frozen=True)
+class BatchSettings:
+    """How every take of a batch is solved.
+
+    Attributes
+    ----------
+    backend : str
+        As for ``lgi solve``; "warp-cuda" tasks ask Ray for ``gpus_per_task`` GPUs.
+    temporal_weight : float
+    chunk_frames : int or None
+        Frames per task; None (or 0): one task per take.
+    overlap : int
+        Present samples per bundle solved before each chunk (see the module docstring).
+    max_retries : int
+        Ray re-runs of a task whose worker died.
+    gpus_per_task : float
+        GPUs a warp-cuda task asks for.
+    """
+
+    backend: str = "numpy"
+    temporal_weight: float = 0.01
+    chunk_frames: int | None = None
+    overlap: int = DEFAULT_OVERLAP
+    max_retries: int = 3
+    gpus_per_task: float = 1.0
+
+    def __post_init__(self):
+        from lgi_gpu.backends import BACKENDS
+
+        if self.backend not in BACKENDS:
+            raise ValueError(f"backend must be one of {BACKENDS}, got {self.backend!r}")
+        if self.chunk_frames is not None and self.chunk_frames < 0:
+            raise ValueError(f"chunk_frames must be positive (or 0/None for one task per take), got {self.chunk_frames}")
+        if self.overlap < 1:
+            raise ValueError(f"overlap must be at least 1 present sample, got {self.overlap}")
+        if self.max_retries < 0:
+            raise ValueError(f"max_retries must be >= 0, got {self.max_retries}")
+
+    @property
+    def num_gpus(self) -> float:
+        return self.gpus_per_task if self.backend == "warp-cuda" else 0.0
+
+
+@dataclass
+class TakeOutcome:
+    """What happened to one take: status "solved", "skipped" (finished output found) or "failed"."""
+
+    take: Path
+    output: Path
+    status: str
+    error: str | None = None
+    frames: int = 0
+    seconds: float = 0.0
+    chunks: int = 0
+    extensions: int = 0  # chunks solved again with a longer overlap
+
+    def line(self) -> str:
+        if self.status == "failed":
+            return f"{self.take}: failed: {self.error}"
+        if self.status == "skipped":
+            return f"{self.take}: skipped ({self.output} is finished)"
+        extra = f", {self.chunks} chunks, {self.extensions} overlap extensions" if self.chunks > 1 else ""
+        return f"{self.take}: solved {self.frames} frames in {self.seconds:.1f} s{extra} -> {self.output}"
+
+
+@dataclass
+class BatchReport:
+    outcomes: list[TakeOutcome] = field(default_factory=list)
+    seconds: float = 0.0
+
+    def _with(self, status):
+        return [o for o in self.outcomes if o.status == status]
+
+    @property
+    def solved(self) -> list[TakeOutcome]:
+        return self._with("solved")
+
+    @property
+    def skipped(self) -> list[TakeOutcome]:
+        return self._with("skipped")
+
+    @property
+    def failed(self) -> list[TakeOutcome]:
+        return self._with("failed")
+
+    def outcome(self, take) -> TakeOutcome:
+        take = Path(take)
+        return next(o for o in self.outcomes if o.take == take)
+
+    def summary(self) -> str:
+        frames = sum(o.frames for o in self.solved)
+        rate = f" ({frames / self.seconds:.1f} frames/s)" if self.seconds > 0 and frames else ""
+        return (f"{len(self.solved)} solved, {len(self.skipped)} skipped, {len(self.failed)} failed; "
+                f"{frames} frames in {self.seconds:.1f} s{rate}")
+
+
+# ------------------------------------------------------------------------------------ takes and outputs
+
+def expand_takes(specs) -> list[Path]:
+    """Marker files from paths and glob patterns (``**`` recurses), in order, without duplicates.
+
+    Raises ValueError for a pattern that matches nothing or a path that is not a file.
+    """
+    takes, seen = [], set()
+    for spec in specs:
+        spec = str(spec)
+        if glob.has_magic(spec):
+            matches = sorted(glob.glob(spec, recursive=True))
+            matches = [m for m in matches if Path(m).suffix.lower() in (".npz", ".csv") and Path(m).is_file()]
+            if not matches:
+                raise ValueError(f"no marker file (.npz, .csv) matches {spec!r}")
+        else:
+            if not Path(spec).is_file():
+                raise ValueError(f"take {spec!r} is not a file")
+            matches = [spec]
+        for m in matches:
+            key = os.path.abspath(m)
+            if key not in seen:
+                seen.add(key)
+                takes.append(Path(m))
+    return takes
+
+
+def output_paths(takes, out_dir) -> list[Path]:
+    """``out_dir/<take stem>.npz`` per take; two takes with one stem are refused (ValueError)."""
+    out_dir = Path(out_dir)
+    outputs = [out_dir / f"{Path(t).stem}.npz" for t in takes]
+    by_output = {}
+    for take, out in zip(takes, outputs):
+        by_output.setdefault(out, []).append(str(take))
+    clashes = {str(o): t for o, t in by_output.items() if len(t) > 1}
+    if clashes:
+        first = next(iter(clashes.items()))
+        raise ValueError(f"{len(clashes)} outputs would be written by several takes, e.g. {first[0]} by {first[1]}; "
+                         "rename the takes or batch them into different --out-dir folders")
+    return outputs
+
+
+def index_fingerprint(index) -> str:
+    """SHA-256 of every stored field of the index (what the solve reads)."""
+    from lgi_gpu.model import fingerprint_arrays
+
+    arrays, extra = [], []
+    for f in fields(index):
+        if f.name.startswith("_"):
+            continue
+        value = getattr(index, f.name)
+        if isinstance(value, np.ndarray):
+            arrays.append(value)
+        else:
+            extra.append(f"{f.name}={value!r}")
+    return fingerprint_arrays(*arrays, extra="|".join(extra))
+
+
+def solve_fingerprint(index_print: str, markers: np.ndarray, settings: BatchSettings) -> str:
+    """What an output is a function of: the index, the markers and the solve settings.
+
+    Chunking, retries and GPUs per task are left out: they do not change the result.
+    """
+    from lgi_gpu.model import fingerprint_arrays
+
+    return fingerprint_arrays(np.asarray(markers, dtype=np.float64),
+                              extra=f"{index_print}|backend={settings.backend}|"
+                                    f"temporal_weight={float(settings.temporal_weight)!r}")
+
+
+def _npz_member_shape(archive: zipfile.ZipFile, key: str):
+    with archive.open(key + ".npy") as member:
+        version = np.lib.format.read_magic(member)
+        read_header = (np.lib.format.read_array_header_1_0 if version == (1, 0)
+                       else np.lib.format.read_array_header_2_0)
+        shape, _, _ = read_header(member)
+    return shape
+
+
+def finished_output(path, fingerprint: str, n_frames: int) -> bool:
+    """Whether ``path`` is a complete output of this exact solve (a rerun may skip it).
+
+    Reads the small members and the array headers only, not the meshes.
+    """
+    path = Path(path)
+    if not path.is_file():
+        return False
+    try:
+        with zipfile.ZipFile(path) as archive:
+            names = set(archive.namelist())
+            if not all(k + ".npy" in names for k in RESULT_KEYS + (FINGERPRINT_KEY,)):
+                return False
+            with archive.open(FINGERPRINT_KEY + ".npy") as member:
+                stored = str(np.lib.format.read_array(member, allow_pickle=False))
+            if stored != fingerprint:
+                return False
+            return all(_npz_member_shape(archive, k)[:1] == (n_frames,)
+                       for k in ("vertices", "simplex", "weights", "present"))
+    except (zipfile.BadZipFile, OSError, ValueError, KeyError, EOFError):
+        return False
+
+
+def save_batch_result(path, result, index, fingerprint: str, take: str = "") -> Path:
+    """The arrays ``lgi solve`` writes, plus the fingerprint and the take; atomic (temp file + rename)."""
+    path = Path(path)
+    arrays = dict(vertices=result.vertices.astype(np.float32), simplex=result.simplex,
+                  shape_ids=result.shape_ids, weights=result.weights, inside=result.inside,
+                  residual=result.residual, present=result.present, bundle_names=index.bundle_names,
+                  shape_names=index.shape_names)
+    arrays[FINGERPRINT_KEY] = np.array(fingerprint)
+    arrays[TAKE_KEY] = np.array(str(take))
+    path.parent.mkdir(parents=True, exist_ok=True)
+    handle, temp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(handle, "wb") as stream:
+            np.savez_compressed(stream, **arrays)
+            stream.flush()
+            os.fsync(stream.fileno())
+        os.replace(temp, path)
+    except BaseException:
+        if os.path.exists(temp):
+            os.unlink(temp)
+        raise
+    return path
+
+
+# ------------------------------------------------------------------------------- the chunk/overlap rule
+
+def overlap_start(present: np.ndarray, start: int, overlap: int) -> int:
+    """First frame of the overlap solved before a chunk starting at ``start``.
+
+    The latest frame o such that every bundle has ``overlap`` present samples in [o, start), or all
+    of its present samples before ``start`` when it has fewer. 0 for ``start`` = 0.
+
+    Parameters
+    ----------
+    present : (F, J) bool array
+    start : int
+    overlap : int
+    """
+    if start <= 0:
+        return 0
+    before = present[:start]
+    counts = before.sum(axis=0)
+    o = start
+    for j in np.flatnonzero(counts):
+        frames = np.flatnonzero(before[:, j])
+        o = min(o, int(frames[-min(overlap, frames.size)]))
+    return o
+
+
+def entry_state(simplex: np.ndarray, initial: np.ndarray | None = None) -> np.ndarray:
+    """Each bundle's last chosen simplex over the frames of ``simplex`` (F, J), -1 where missing.
+
+    This is the state ``choose_over_time`` carries into the next frame; ``initial`` is the state
+    before these frames (default: none, -1).
+    """
+    state = np.full(simplex.shape[1], -1, dtype=np.int64) if initial is None else np.array(initial, dtype=np.int64)
+    if simplex.shape[0] == 0:
+        return state
+    seen = simplex >= 0
+    last = simplex.shape[0] - 1 - np.argmax(seen[::-1], axis=0)
+    has = seen.any(axis=0)
+    state[has] = simplex[last[has], np.flatnonzero(has)]
+    return state
+
+
+# ------------------------------------------------------------------------------------------ Ray tasks
+
+_WORKER_INDEX: dict = {}  # per worker process: the index last used, by fingerprint
+
+
+def _index_payload(index) -> dict:
+    payload = {f.name: getattr(index, f.name) for f in fields(index) if not f.name.startswith("_")}
+    payload["_stitching"] = index.stitching()
+    return payload
+
+
+def _worker_index(box):
+    """The LgiIndex of ``box`` = (fingerprint, [object ref]), fetched once per worker process."""
+    import ray
+
+    from lgi_gpu.index import LgiIndex
+
+    key, (ref,) = box
+    if key not in _WORKER_INDEX:
+        payload = dict(ray.get(ref))
+        stitching = payload.pop("_stitching")
+        index = LgiIndex(**payload)
+        index._derived["stitching"] = stitching
+        _WORKER_INDEX.clear()  # one index per worker: a new batch's index replaces the old one
+        _WORKER_INDEX[key] = index
+    return _WORKER_INDEX[key]
+
+
+def _solve_chunk(index_box, markers, lead_start: int, start: int, stop: int, backend: str,
+                 temporal_weight: float, solve_fn):
+    """Solve frames [lead_start, stop); return (state entering ``start``, result of [start, stop))."""
+    from lgi_gpu.model import SolveResult
+    from lgi_gpu.pipeline import SolveParams, solve
+
+    index = _worker_index(index_box)
+    window = np.array(markers[lead_start:stop], dtype=np.float64)  # a writable copy of the window
+    result = (solve_fn or solve)(index, window, backend=backend, params=SolveParams(temporal_weight=temporal_weight))
+    lead = start - lead_start
+    state = entry_state(result.simplex[:lead])
+    own = SolveResult(**{f.name: np.ascontiguousarray(getattr(result, f.name)[lead:]) for f in fields(result)})
+    return state, own
+
+
+def _concatenate(parts):
+    from lgi_gpu.model import SolveResult
+
+    return SolveResult(**{f.name: np.concatenate([getattr(p, f.name) for p in parts]) for f in fields(parts[0])})
+
+
+def _error_text(exc: BaseException) -> str:
+    import ray
+
+    cause = exc
+    if isinstance(exc, ray.exceptions.RayTaskError):
+        cause = exc.cause if getattr(exc, "cause", None) is not None else exc
+        if isinstance(cause, ray.exceptions.RayTaskError):  # no cause kept: first line of the remote error
+            return str(cause).strip().splitlines()[-1]
+    text = str(cause).strip().splitlines()
+    return f"{type(cause).__name__}: {text[0] if text else ''}".rstrip(": ")
+
+
+class _Take:
+    """One take in flight: its chunks, the accepted prefix and the running state."""
+
+    def __init__(self, number, path, output, markers, fingerprint, chunk_frames):
+        self.number, self.path, self.output = number, path, output
+        self.markers, self.fingerprint = markers, fingerprint
+        self.present = ~np.isnan(markers).any(axis=2)
+        n = markers.shape[0]
+        size = n if not chunk_frames else chunk_frames
+        self.bounds = [(s, min(s + size, n)) for s in range(0, n, size)]
+        self.results = [None] * len(self.bounds)  # (state, result) as returned, per chunk
+        self.overlaps = [0] * len(self.bounds)  # present samples per bundle asked for, per chunk
+        self.accepted = 0
+        self.state = np.full(markers.shape[1], -1, dtype=np.int64)
+        self.parts = []
+        self.extensions = 0
+        self.started = time.perf_counter()
+        self.markers_ref = None
+
+
+def run_batch(index, takes, out_dir, *, settings: BatchSettings | None = None, address: str | None = None,
+              num_cpus: int | None = None, num_gpus: int | None = None, force: bool = False,
+              max_pending_tasks: int | None = None, writers: int = 2, log=print, solve_fn=None) -> BatchReport:
+    """Solve every take on Ray and write one output per take into ``out_dir``.
+
+    Parameters
+    ----------
+    index : LgiIndex
+    takes : sequence of paths
+        Marker files (.npz or .csv; see :func:`expand_takes` for globs).
+    out_dir : path
+        Outputs ``<take stem>.npz``, in the format of ``lgi solve`` plus ``batch_fingerprint`` and
+        ``take``.
+    settings : BatchSettings
+    address : str, optional
+        An existing Ray cluster; default: a local Ray started here (and shut down at the end).
+        When Ray is already initialised in this process it is used as it is.
+    num_cpus, num_gpus : int, optional
+        Resources of the local Ray started here.
+    force : bool
+        Solve again even where a finished output exists.
+    max_pending_tasks : int, optional
+        Tasks submitted and not yet collected (Ray's usual back-pressure); default 2 per CPU.
+    writers : int
+        Threads compressing and writing outputs while the solves go on.
+    log : callable or None
+        Receives one line per take.
+    solve_fn : callable, optional
+        Replaces ``lgi_gpu.pipeline.solve`` inside the tasks (same signature); for instrumentation
+        and fault-injection tests.
+
+    Returns
+    -------
+    BatchReport
+    """
+    import ray
+
+    from lgi_gpu.cli import _read_markers_for
+    from lgi_gpu.pipeline import validate_markers
+
+    settings = settings or BatchSettings()
+    log = log or (lambda line: None)
+    takes = [Path(t) for t in takes]
+    outputs = output_paths(takes, out_dir)
+    started_here = False
+    if not ray.is_initialized():
+        if address is not None and (num_cpus is not None or num_gpus is not None):
+            raise ValueError("num_cpus/num_gpus configure a local Ray; a cluster at --address has its own")
+        ray.init(address=address, num_cpus=num_cpus, num_gpus=num_gpus, include_dashboard=False,
+                 logging_level="WARNING")
+        started_here = True
+    start_time = time.perf_counter()
+    report = BatchReport()
+    try:
+        gpus = ray.cluster_resources().get("GPU", 0)
+        if settings.num_gpus > 0 and gpus < settings.num_gpus:
+            raise ValueError(f"backend {settings.backend} asks {settings.num_gpus:g} GPU per task but the Ray cluster "
+                             f"has {gpus:g}: its tasks could never run")
+        if max_pending_tasks is None:
+            max_pending_tasks = max(2, 2 * int(ray.cluster_resources().get("CPU", 1)))
+        index_print = index_fingerprint(index)
+        box = (index_print, [ray.put(_index_payload(index))])  # the index goes into the object store once
+        remote = ray.remote(_solve_chunk).options(num_cpus=1, num_gpus=settings.num_gpus,
+                                                  max_retries=settings.max_retries, retry_exceptions=False)
+        pending = {}  # object ref -> (take, chunk number)
+        waiting = list(enumerate(zip(takes, outputs)))[::-1]  # a stack: takes not yet read
+        writes = {}  # future -> take
+        outcomes = {}
+
+        def finish(take, status, error=None):
+            outcome = TakeOutcome(take=take.path, output=take.output, status=status, error=error,
+                                  frames=take.markers.shape[0], chunks=len(take.bounds),
+                                  extensions=take.extensions, seconds=time.perf_counter() - take.started)
+            outcomes[take.number] = outcome
+            log(outcome.line())
+
+        def submit(take, chunk):
+            start, stop = take.bounds[chunk]
+            lead_start = overlap_start(take.present, start, take.overlaps[chunk])
+            ref = remote.remote(box, take.markers_ref, lead_start, start, stop, settings.backend,
+                                float(settings.temporal_weight), solve_fn)
+            pending[ref] = (take, chunk)
+
+        def advance(take):
+            """Accept the chunks that are in, in order; redo a chunk whose state differs."""
+            while take.accepted < len(take.bounds) and take.results[take.accepted] is not None:
+                c = take.accepted
+                state, part = take.results[c]
+                if c > 0 and not np.array_equal(state, take.state):
+                    start = take.bounds[c][0]
+                    if overlap_start(take.present, start, take.overlaps[c]) == 0:
+                        raise RuntimeError(f"chunk at frame {start} differs from the whole-take solve although "
+                                           "its overlap reaches frame 0: the solve is not deterministic")
+                    take.results[c] = None
+                    take.overlaps[c] *= 2
+                    take.extensions += 1
+                    submit(take, c)
+                    return
+                take.state = entry_state(part.simplex, take.state)
+                take.parts.append(part)
+                take.results[c] = None
+                take.accepted += 1
+            if take.accepted == len(take.bounds):
+                result = _concatenate(take.parts)
+                take.parts = []
+                take.markers_ref = None
+                writes[pool.submit(save_batch_result, take.output, result, index, take.fingerprint,
+                                   str(take.path))] = take
+
+        def read_next():
+            number, (path, output) = waiting.pop()
+            try:
+                markers = validate_markers(_read_markers_for(index, path), index.n_bundles)
+            except Exception as exc:  # an unreadable or mismatched take: report it, go on
+                outcomes[number] = TakeOutcome(take=path, output=output, status="failed", error=_error_text(exc))
+                log(outcomes[number].line())
+                return
+            fingerprint = solve_fingerprint(index_print, markers, settings)
+            take = _Take(number, path, output, markers, fingerprint, settings.chunk_frames)
+            if not force and finished_output(output, fingerprint, markers.shape[0]):
+                finish(take, "skipped")
+                return
+            take.markers_ref = ray.put(markers)
+            take.overlaps = [settings.overlap] * len(take.bounds)
+            for c in range(len(take.bounds)):
+                submit(take, c)
+
+        with ThreadPoolExecutor(max_workers=max(1, writers)) as pool:
+            failed_takes = set()
+            while waiting or pending or writes:
+                while waiting and len(pending) < max_pending_tasks:
+                    read_next()
+                for future in [f for f in writes if f.done()]:
+                    take = writes.pop(future)
+                    try:
+                        future.result()
+                        finish(take, "solved")
+                    except Exception as exc:
+                        finish(take, "failed", f"writing {take.output}: {_error_text(exc)}")
+                if not pending:
+                    if writes:
+                        time.sleep(0.01)
+                    continue
+                done, _ = ray.wait(list(pending), num_returns=1, timeout=0.2)
+                for ref in done:
+                    take, chunk = pending.pop(ref)
+                    if take.number in failed_takes:
+                        continue
+                    try:
+                        take.results[chunk] = ray.get(ref)
+                        advance(take)
+                    except Exception as exc:  # the solve raised, or its worker died past max_retries
+                        # Its other chunks still run; their results are dropped when they come in.
+                        failed_takes.add(take.number)
+                        take.results, take.parts, take.markers_ref = [None] * len(take.bounds), [], None
+                        finish(take, "failed", _error_text(exc))
+        report.outcomes = [outcomes[n] for n in sorted(outcomes)]
+    finally:
+        report.seconds = time.perf_counter() - start_time
+        if started_here:
+            ray.shutdown()
+    return report
+
+
+# ------------------------------------------------------------------------------------------------ CLI
+
+def cmd_batch(args) -> int:
+    from lgi_gpu.index import load_index
+
+    specs = list(args.takes)
+    if args.takes_from:
+        lines = Path(args.takes_from).read_text().splitlines()
+        specs += [line.strip() for line in lines if line.strip() and not line.lstrip().startswith("#")]
+    if not specs:
+        raise ValueError("no takes given: list marker files or glob patterns, or --takes-from FILE")
+    takes = expand_takes(specs)
+    index = load_index(args.index)
+    settings = BatchSettings(backend=args.backend, temporal_weight=args.temporal_weight,
+                             chunk_frames=args.chunk_frames or None, overlap=args.overlap,
+                             max_retries=args.max_retries, gpus_per_task=args.gpus_per_task)
+    report = run_batch(index, takes, args.out_dir, settings=settings, address=args.address,
+                       num_cpus=args.num_cpus, num_gpus=args.num_gpus, force=args.force,
+                       log=None if args.quiet else print)
+    import sys
+
+    for outcome in report.failed:
+        print(f"lgi batch: {outcome.line()}", file=sys.stderr)
+    print(report.summary())
+    return 1 if report.failed else 0
+
+
+def add_parser(subparsers) -> None:
+    from lgi_gpu.backends import BACKENDS
+
+    p = subparsers.add_parser("batch", help="solve many takes on Ray, one output per take",
+                              description="Solve many takes on Ray (local by default, or a cluster at --address); "
+                                          "writes <out-dir>/<take stem>.npz per take and skips finished ones.")
+    p.add_argument("takes", nargs="*", help="marker files (.npz/.csv) or quoted glob patterns ('takes/**/*.npz')")
+    p.add_argument("--takes-from", help="a file listing takes or patterns, one a line")
+    p.add_argument("--index", required=True)
+    p.add_argument("--out-dir", required=True)
+    p.add_argument("--backend", default="numpy", choices=BACKENDS)
+    p.add_argument("--temporal-weight", type=float, default=0.01,
+                   help="cost (dataset units) of a simplex sharing no shape with the previous frame's")
+    p.add_argument("--chunk-frames", type=int, default=0, help="frames per task (default 0: one task per take)")
+    p.add_argument("--overlap", type=int, default=DEFAULT_OVERLAP,
+                   help="present samples per bundle solved before each chunk (extended automatically when short)")
+    p.add_argument("--address", help="an existing Ray cluster (default: start a local Ray)")
+    p.add_argument("--num-cpus", type=int, help="CPUs of the local Ray (default: all)")
+    p.add_argument("--num-gpus", type=int, help="GPUs of the local Ray (default: detected)")
+    p.add_argument("--gpus-per-task", type=float, default=1.0, help="GPUs a warp-cuda task asks for")
+    p.add_argument("--max-retries", type=int, default=3, help="re-runs of a task whose worker died")
+    p.add_argument("--force", action="store_true", help="solve again even where a finished output exists")
+    p.add_argument("--quiet", action="store_true", help="only the summary and the failures")
+    p.set_defaults(func=cmd_batch)

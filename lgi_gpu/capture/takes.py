@@ -1,0 +1,492 @@
+"""Reading a captured take: C3D, TRC, CSV or NPZ marker trajectories, as the index's bundles.
+
+A take's markers come out as ``(F, J, 3)`` float64 in the dataset's units (the ICT face is in
+centimetres), one column per bundle in the order asked for, NaN where a sample is missing.
+
+Formats (picked by the file suffix):
+
+* ``.c3d`` (read with ezc3d): labels from ``POINT:LABELS`` (and ``LABELS2``...), the rate from the
+  header, units from ``POINT:UNITS``. A sample is missing when it is NaN, exactly (0, 0, 0), or its
+  residual is negative (the C3D convention for an invalid point).
+* ``.trc`` (OpenSim / Motion Analysis): the tab-separated header gives ``DataRate`` and ``Units``;
+  empty fields are missing.
+* ``.csv``: a header ``frame,<label>_x,<label>_y,<label>_z,...`` (the project's format, see
+  :mod:`lgi_gpu.markers`); the axis may also be upper case or joined by ``.``, ``:`` or a space, a
+  ``time`` column (seconds) gives the rate, and ``# units: mm`` / ``# fps: 120`` comment lines
+  before the header are read. Empty fields and ``nan`` are missing.
+* ``.npz``: keys ``markers`` (F, J, 3) and ``names`` (the project's format), optionally ``fps``
+  and ``units``.
+
+Labels become bundle names through a mapping (a JSON object ``{"label": "bundle"}`` or a two-column
+CSV ``label,bundle``; a label mapped to ``null`` or an empty field is ignored), else by equal name;
+a ``Subject:`` prefix (Vicon) is dropped when the full label does not match. Units: those the file
+states, else ``units``, else the dataset's own (CSV and NPZ are the project's formats, written in
+dataset units); an explicit ``units`` overrides the file.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import re
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+__all__ = ["Take", "read_take", "read_mapping", "unit_scale", "UNITS_IN_METRES"]
+
+#: Length units understood, in metres.
+UNITS_IN_METRES = {"mm": 1e-3, "cm": 1e-2, "m": 1.0}
+_UNIT_ALIASES = {
+    "mm": "mm", "millimeter": "mm", "millimeters": "mm", "millimetre": "mm", "millimetres": "mm",
+    "cm": "cm", "centimeter": "cm", "centimeters": "cm", "centimetre": "cm", "centimetres": "cm",
+    "m": "m", "meter": "m", "meters": "m", "metre": "m", "metres": "m",
+}
+#: Labels ignored without a mapping entry: Vicon's unlabelled trajectories (``*12``) and Motive's
+#: (``Unlabeled 1003``).
+UNLABELLED = re.compile(r"^(\*\d+|unlabell?ed[ _]?\d*)$", re.IGNORECASE)
+
+
+@dataclass(frozen=True, eq=False)
+class Take:
+    """Marker trajectories of one take, as the index's bundles.
+
+    Attributes
+    ----------
+    markers : (F, J, 3) float64
+        Bundle positions in the dataset's units; NaN where missing.
+    fps : float
+        Frames per second.
+    source_labels : tuple of J str
+        The file's label read into each bundle.
+    head_motion : HeadMotion or None
+        The rigid head motion removed by :func:`lgi_gpu.capture.stabilise.stabilise` (None if the
+        take was not stabilised).
+    bundle_names : tuple of J str
+    units : str
+        The units the file's coordinates were in (before conversion).
+    path : str
+    """
+
+    markers: np.ndarray
+    fps: float
+    source_labels: tuple[str, ...]
+    head_motion: object = None
+    bundle_names: tuple[str, ...] = ()
+    units: str = ""
+    path: str = ""
+
+    @property
+    def n_frames(self) -> int:
+        return self.markers.shape[0]
+
+    @property
+    def present(self) -> np.ndarray:
+        """(F, J) bool: samples that are not missing."""
+        return ~np.isnan(self.markers).any(axis=2)
+
+
+def _norm_unit(value, source: str) -> str:
+    text = str(value).strip().lower()
+    if text not in _UNIT_ALIASES:
+        raise ValueError(f"{source}: unknown length unit {value!r}; use one of mm, cm, m")
+    return _UNIT_ALIASES[text]
+
+
+def unit_scale(from_units: str, to_units: str) -> float:
+    """Factor turning lengths in ``from_units`` into ``to_units`` (mm, cm or m)."""
+    return UNITS_IN_METRES[_norm_unit(from_units, "units")] / UNITS_IN_METRES[_norm_unit(to_units, "units")]
+
+
+# ------------------------------------------------------------------------------------ the formats
+
+def _read_c3d(path: Path) -> tuple[np.ndarray, list[str], float, str | None]:
+    try:
+        import ezc3d
+    except ImportError:  # pragma: no cover - a dependency
+        raise ValueError(f"{path}: reading C3D needs the ezc3d package (pip install ezc3d)") from None
+    try:
+        c3d = ezc3d.c3d(str(path))
+    except Exception as exc:  # ezc3d raises RuntimeError / IOError on bad files
+        raise ValueError(f"{path}: not a readable C3D file ({exc})") from None
+    point = c3d["parameters"].get("POINT", {})
+    points = np.asarray(c3d["data"]["points"], dtype=np.float64)  # (4, N, F)
+    if points.ndim != 3 or points.shape[0] < 3:
+        raise ValueError(f"{path}: C3D point data has shape {points.shape}, expected (4, points, frames)")
+    n_points = points.shape[1]
+    labels: list[str] = []
+    for key in ["LABELS"] + [f"LABELS{k}" for k in range(2, 10)]:
+        if key in point and len(labels) < n_points:
+            labels.extend(str(label).strip() for label in point[key]["value"])
+    labels = labels[:n_points]
+    if len(labels) < n_points:
+        labels += [f"point{k:03d}" for k in range(len(labels), n_points)]
+    xyz = points[:3].transpose(2, 1, 0).copy()  # (F, N, 3)
+    missing = np.isnan(xyz).any(axis=2) | np.all(xyz == 0.0, axis=2)
+    residuals = c3d["data"].get("meta_points", {}).get("residuals")
+    if residuals is not None and np.size(residuals):
+        residuals = np.asarray(residuals, dtype=np.float64)
+        if residuals.shape[-2:] == (n_points, xyz.shape[0]):
+            missing |= (residuals.reshape(-1, n_points, xyz.shape[0])[0] < 0).T
+    xyz[missing] = np.nan
+    rate = float(c3d["header"]["points"]["frame_rate"])
+    if not rate > 0 and "RATE" in point:
+        rate = float(np.asarray(point["RATE"]["value"]).ravel()[0])
+    units = None
+    if "UNITS" in point:
+        value = [str(v).strip() for v in np.asarray(point["UNITS"]["value"]).ravel() if str(v).strip()]
+        units = _norm_unit(value[0], f"{path}: POINT:UNITS") if value else None
+    return xyz, labels, rate, units
+
+
+def _read_trc(path: Path) -> tuple[np.ndarray, list[str], float | None, str | None]:
+    try:
+        lines = path.read_text(encoding="utf-8-sig").splitlines()
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ValueError(f"{path}: cannot read TRC file: {exc}") from None
+    if len(lines) < 5 or not lines[0].startswith("PathFileType"):
+        raise ValueError(f"{path}: not a TRC file (the first line must start with 'PathFileType')")
+    keys = [k.strip() for k in lines[1].split("\t")]
+    values = [v.strip() for v in lines[2].split("\t")]
+    header = dict(zip(keys, values))
+    rate = None
+    for key in ("DataRate", "CameraRate"):
+        try:
+            rate = float(header[key])
+            break
+        except (KeyError, ValueError):
+            continue
+    units = _norm_unit(header["Units"], f"{path}: Units") if header.get("Units") else None
+    names_row = lines[3].split("\t")
+    if len(names_row) < 3 or names_row[0].strip().lower() not in ("frame#", "frame"):
+        raise ValueError(f"{path}, line 4: expected 'Frame#<TAB>Time<TAB><marker>...', got {lines[3][:60]!r}")
+    labels = [n.strip() for n in names_row[2:] if n.strip()]
+    try:
+        declared = int(header.get("NumMarkers", len(labels)))
+    except ValueError:
+        declared = len(labels)
+    if declared != len(labels):
+        raise ValueError(f"{path}: the header declares {declared} markers but line 4 names {len(labels)}")
+    width = 2 + 3 * len(labels)
+    rows = []
+    for number, line in enumerate(lines[5:], start=6):
+        if not line.strip():
+            continue
+        fields = line.split("\t")
+        if len(fields) > width and any(f.strip() for f in fields[width:]):
+            raise ValueError(f"{path}, line {number}: {len(fields)} fields, more than the {width} of "
+                             f"{len(labels)} markers")
+        fields = (fields + [""] * width)[:width]  # trailing missing markers may be left off
+        row = np.full(3 * len(labels), np.nan)
+        for k, field in enumerate(fields[2:]):
+            field = field.strip()
+            if field and field.lower() != "nan":
+                try:
+                    row[k] = float(field)
+                except ValueError:
+                    raise ValueError(f"{path}, line {number}: {field!r} is not a number") from None
+        rows.append(row)
+    if not rows:
+        raise ValueError(f"{path}: the TRC file holds no frame")
+    return np.array(rows).reshape(len(rows), len(labels), 3), labels, rate, units
+
+
+_AXIS_COLUMN = re.compile(r"^(?P<label>.+?)[_.: ](?P<axis>[xyzXYZ])$")
+
+
+def _read_csv(path: Path) -> tuple[np.ndarray, list[str], float | None, str | None]:
+    try:
+        text = path.read_text(encoding="utf-8-sig")
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ValueError(f"{path}: cannot read marker CSV: {exc}") from None
+    lines = text.splitlines()
+    meta: dict[str, str] = {}
+    start = 0
+    while start < len(lines) and (lines[start].startswith("#") or not lines[start].strip()):
+        match = re.match(r"#\s*(\w+)\s*[:=]\s*(\S+)", lines[start])
+        if match:
+            meta[match.group(1).lower()] = match.group(2)
+        start += 1
+    rows = list(csv.reader(io.StringIO("\n".join(lines[start:]))))
+    if not rows:
+        raise ValueError(f"{path}: empty marker CSV; expected a header frame,<label>_x,<label>_y,<label>_z,...")
+    header = [h.strip() for h in rows[0]]
+    if not header or header[0].lower().rstrip("#") != "frame":
+        raise ValueError(f"{path}: bad header; the first column must be 'frame', got {','.join(header[:4])!r}")
+    time_column = None
+    columns: dict[str, dict[str, int]] = {}
+    for k, name in enumerate(header[1:], start=1):
+        if name.lower() in ("time", "time_s", "seconds", "timestamp"):
+            time_column = k
+            continue
+        match = _AXIS_COLUMN.match(name)
+        if not match:
+            raise ValueError(f"{path}: bad header column {name!r}; expected <label>_x, <label>_y, <label>_z")
+        axes = columns.setdefault(match.group("label"), {})
+        axis = match.group("axis").lower()
+        if axis in axes:
+            raise ValueError(f"{path}: column {name!r} repeats label {match.group('label')!r} axis {axis}")
+        axes[axis] = k
+    if not columns:
+        raise ValueError(f"{path}: the header names no marker column")
+    incomplete = [label for label, axes in columns.items() if len(axes) != 3]
+    if incomplete:
+        raise ValueError(f"{path}: labels {incomplete[:5]} lack an x, y or z column")
+    labels = list(columns)
+    order = np.array([[columns[label][a] for a in "xyz"] for label in labels])
+    data = np.full((len(rows) - 1, len(header)), np.nan)
+    for i, row in enumerate(rows[1:], start=start + 2):
+        if len(row) != len(header):
+            if not any(cell.strip() for cell in row):
+                continue
+            raise ValueError(f"{path}, line {i}: {len(row)} fields, the header has {len(header)}")
+        for k, field in enumerate(row):
+            field = field.strip()
+            if field == "" or field.lower() == "nan":
+                continue
+            try:
+                data[i - start - 2, k] = float(field)
+            except ValueError:
+                raise ValueError(f"{path}, line {i}, column {header[k]}: {field!r} is not a number") from None
+    data = data[~np.all(np.isnan(data), axis=1)]
+    if data.shape[0] == 0:
+        raise ValueError(f"{path}: the marker CSV holds no frame")
+    rate = float(meta["fps"]) if "fps" in meta else None
+    if rate is None and time_column is not None:
+        steps = np.diff(data[:, time_column])
+        steps = steps[np.isfinite(steps) & (steps > 0)]
+        rate = float(1.0 / np.median(steps)) if steps.size else None
+    units = _norm_unit(meta["units"], f"{path}: '# units'") if "units" in meta else None
+    return data[:, order], labels, rate, units
+
+
+def _read_npz(path: Path) -> tuple[np.ndarray, list[str], float | None, str | None]:
+    from lgi_gpu.markers import read_markers
+
+    markers, names = read_markers(path)
+    rate = units = None
+    with np.load(path, allow_pickle=False) as data:
+        if "fps" in data.files:
+            rate = float(np.asarray(data["fps"]).ravel()[0])
+        if "units" in data.files:
+            units = _norm_unit(str(np.asarray(data["units"]).ravel()[0]), f"{path}: units")
+    return markers, list(names), rate, units
+
+
+_READERS = {".c3d": _read_c3d, ".trc": _read_trc, ".csv": _read_csv, ".npz": _read_npz}
+
+
+# ------------------------------------------------------------------------------------ the mapping
+
+def read_mapping(path) -> dict[str, str | None]:
+    """Read a label mapping: source label -> bundle name (None: ignore the label).
+
+    JSON: ``{"label": "bundle", ...}`` or a list of ``{"label": ..., "bundle": ...}``.
+    CSV: two columns ``label,bundle`` (a header row naming them is skipped); an empty bundle
+    ignores the label.
+    """
+    path = Path(path)
+    try:
+        text = path.read_text(encoding="utf-8-sig")
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ValueError(f"{path}: cannot read marker mapping: {exc}") from None
+    mapping: dict[str, str | None] = {}
+
+    def add(label, bundle, where):
+        if not isinstance(label, str) or not label.strip():
+            raise ValueError(f"{path}, {where}: empty or non-text label {label!r}")
+        if bundle is not None and not isinstance(bundle, str):
+            raise ValueError(f"{path}, {where}: bundle for {label!r} must be text or null, got {bundle!r}")
+        label = label.strip()
+        if label in mapping:
+            raise ValueError(f"{path}, {where}: label {label!r} is mapped twice")
+        bundle = bundle.strip() if bundle else None
+        mapping[label] = bundle or None
+
+    if path.suffix.lower() == ".json" or text.lstrip()[:1] in "[{":
+        try:
+            data = json.loads(text)
+        except json.JSONDecodeError as exc:
+            raise ValueError(f"{path}: not valid JSON: {exc}") from None
+        if isinstance(data, dict):
+            for label, bundle in data.items():
+                add(label, bundle, f"key {label!r}")
+        elif isinstance(data, list):
+            for number, entry in enumerate(data, start=1):
+                if not isinstance(entry, dict) or "label" not in entry:
+                    raise ValueError(f"{path}, entry {number}: expected {{'label': ..., 'bundle': ...}}")
+                add(entry["label"], entry.get("bundle"), f"entry {number}")
+        else:
+            raise ValueError(f"{path}: a mapping is a JSON object or list, got {type(data).__name__}")
+    else:
+        for number, row in enumerate(csv.reader(io.StringIO(text)), start=1):
+            if not row or all(not c.strip() for c in row) or row[0].lstrip().startswith("#"):
+                continue
+            if len(row) not in (1, 2):
+                raise ValueError(f"{path}, line {number}: expected 'label,bundle', got {len(row)} fields")
+            cells = [c.strip() for c in row] + [""]
+            if number == 1 and cells[0].lower() in ("label", "source", "marker", "source_label") \
+                    and cells[1].lower() in ("bundle", "target", "name", "bundle_name"):
+                continue
+            add(cells[0], cells[1], f"line {number}")
+    if not mapping:
+        raise ValueError(f"{path}: the marker mapping is empty")
+    return mapping
+
+
+def _resolve_labels(source: str, labels: list[str], bundle_names: list[str], mapping, ignore_unknown: bool,
+                    allow_missing: bool) -> tuple[list[int | None], list[str]]:
+    """Per bundle, the column of the file read into it (None: missing), and its label."""
+    bundle_set = set(bundle_names)
+    mapping = dict(mapping or {})
+    bad_targets = sorted({b for b in mapping.values() if b is not None and b not in bundle_set})
+    if bad_targets:
+        raise ValueError(f"{source}: the mapping names bundles the index does not have: {bad_targets[:5]}")
+    column_of: dict[str, int] = {}
+    label_of: dict[str, str] = {}
+    unknown = []
+    for k, label in enumerate(labels):
+        candidates = [label] + ([label.rsplit(":", 1)[1]] if ":" in label else [])
+        target, known = None, False
+        for candidate in candidates:
+            if candidate in mapping:
+                target, known = mapping[candidate], True
+                break
+            if candidate in bundle_set:
+                target, known = candidate, True
+                break
+        if not known:
+            if not UNLABELLED.match(label):
+                unknown.append(label)
+            continue
+        if target is None:
+            continue  # mapped to null: ignored on purpose
+        if target in column_of:
+            raise ValueError(f"{source}: labels {label_of[target]!r} and {label!r} both map to bundle {target!r}")
+        column_of[target] = k
+        label_of[target] = label
+    if unknown and not ignore_unknown:
+        raise ValueError(f"{source}: {len(unknown)} labels are neither bundles of the index nor in the mapping: "
+                         f"{unknown[:8]}; map them in a mapping file (to null to ignore a label)")
+    missing = [name for name in bundle_names if name not in column_of]
+    if missing and not allow_missing:
+        raise ValueError(f"{source}: {len(missing)} of the index's {len(bundle_names)} bundles have no marker in "
+                         f"the take: {missing[:8]}" + ("" if mapping else "; give a mapping file if the labels differ"))
+    return [column_of.get(name) for name in bundle_names], [label_of.get(name, "") for name in bundle_names]
+
+
+def _spread(points: np.ndarray) -> float:
+    """Median over frames of the RMS distance of the present points from their centroid."""
+    values = []
+    for frame in points:
+        frame = frame[~np.isnan(frame).any(axis=1)]
+        if len(frame) >= 3:
+            values.append(np.sqrt(np.mean(np.sum((frame - frame.mean(axis=0)) ** 2, axis=1))))
+    return float(np.median(values)) if values else float("nan")
+
+
+def read_take(path, *, bundle_names, mapping=None, units: str | None = None, dataset_units: str = "cm",
+              fps: float | None = None, reference=None, ignore_unknown: bool = False,
+              allow_missing_bundles: bool = False) -> Take:
+    """Read a take's marker trajectories as the given bundles.
+
+    Parameters
+    ----------
+    path : str or path-like
+        ``.c3d``, ``.trc``, ``.csv`` or ``.npz``.
+    bundle_names : sequence of J str
+        The index's bundles, in the order wanted.
+    mapping : dict, str or path-like, optional
+        Source label -> bundle name (None ignores the label), or a mapping file (see
+        :func:`read_mapping`). Labels equal to a bundle name need no entry.
+    units : {"mm", "cm", "m"}, optional
+        Units of the file's coordinates; overrides what the file states. Needed for files that do
+        not state them unless they are in ``dataset_units``.
+    dataset_units : str
+        The dataset's units (the ICT face: cm).
+    fps : float, optional
+        Frame rate; overrides the file's (files without one default to 30).
+    reference : (J, 3) float array, optional
+        The bundles on the dataset's neutral (dataset units): if given, a take whose marker spread is
+        more than 3x off it is refused as being in the wrong units.
+    ignore_unknown : bool
+        Skip labels that are neither bundles nor in the mapping instead of refusing the file.
+    allow_missing_bundles : bool
+        Let bundles without a marker in the file be missing (NaN) in every frame.
+
+    Returns
+    -------
+    Take
+
+    Raises
+    ------
+    ValueError
+        Naming the file: unknown format, unreadable or malformed file, unknown labels, bundles
+        without a marker, two labels for one bundle, unknown units, no frame.
+    """
+    path = Path(path)
+    source = str(path)
+    suffix = path.suffix.lower()
+    if suffix not in _READERS:
+        raise ValueError(f"{source}: unknown marker file format {suffix!r}; use .c3d, .trc, .csv or .npz")
+    if not path.is_file():
+        raise ValueError(f"{source}: no such marker file")
+    if mapping is not None and not isinstance(mapping, dict):
+        mapping = read_mapping(mapping)
+    xyz, labels, rate, file_units = _READERS[suffix](path)
+    if xyz.shape[0] == 0:
+        raise ValueError(f"{source}: the take holds no frame")
+    if len(set(labels)) != len(labels):
+        dupes = sorted({label for label in labels if labels.count(label) > 1})
+        raise ValueError(f"{source}: labels {dupes[:5]} appear more than once")
+    bundle_names = [str(n) for n in bundle_names]
+    columns, source_labels = _resolve_labels(source, labels, bundle_names, mapping, ignore_unknown,
+                                             allow_missing_bundles)
+    if units is not None:
+        take_units = _norm_unit(units, source)
+    elif file_units is not None:
+        take_units = file_units
+    elif suffix == ".c3d":
+        take_units = "mm"  # the C3D default
+    else:
+        take_units = _norm_unit(dataset_units, "dataset_units")
+    scale = unit_scale(take_units, dataset_units)
+    markers = np.full((xyz.shape[0], len(bundle_names), 3), np.nan)
+    for j, column in enumerate(columns):
+        if column is not None:
+            markers[:, j] = xyz[:, column] * scale
+    markers[np.isnan(markers).any(axis=2)] = np.nan
+    if np.isinf(markers).any():
+        raise ValueError(f"{source}: the take holds infinite coordinates")
+    if np.isnan(markers).all():
+        raise ValueError(f"{source}: every marker sample of the take is missing")
+    if reference is not None:
+        ratio = _spread(markers) / _spread(np.asarray(reference, dtype=np.float64)[None])
+        if np.isfinite(ratio) and not 1 / 3 < ratio < 3:
+            raise ValueError(f"{source}: the markers span {ratio:.3g} times the index's bundles after reading "
+                             f"them as {take_units}; are the units wrong? (give the units: mm, cm or m)")
+    rate = float(fps) if fps is not None else (rate if rate and rate > 0 else 30.0)
+    return Take(markers=markers, fps=rate, source_labels=tuple(source_labels), bundle_names=tuple(bundle_names),
+                units=take_units, path=source)
+
+
+def write_trc(path, markers, labels, fps: float, units: str = "mm") -> None:
+    """Write marker trajectories (F, N, 3) as a TRC file (empty fields where NaN), atomically."""
+    from lgi_gpu.markers import _atomic_write_bytes
+
+    path = Path(path)
+    markers = np.asarray(markers, dtype=np.float64)
+    labels = [str(label) for label in labels]
+    n_frames, n_markers = markers.shape[:2]
+    lines = [f"PathFileType\t4\t(X/Y/Z)\t{path.name}",
+             "DataRate\tCameraRate\tNumFrames\tNumMarkers\tUnits\tOrigDataRate\tOrigDataStartFrame\tOrigNumFrames",
+             f"{fps:g}\t{fps:g}\t{n_frames}\t{n_markers}\t{units}\t{fps:g}\t1\t{n_frames}",
+             "Frame#\tTime\t" + "\t\t\t".join(labels) + "\t\t",
+             "\t\t" + "\t".join(f"{a}{k + 1}" for k in range(n_markers) for a in "XYZ"),
+             ""]
+    for f in range(n_frames):
+        values = ["" if np.isnan(v) else repr(float(v)) for v in markers[f].ravel()]
+        lines.append("\t".join([str(f + 1), f"{f / fps:.6f}"] + values))
+    _atomic_write_bytes(path, ("\n".join(lines) + "\n").encode())

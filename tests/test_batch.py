@@ -1,0 +1,318 @@
+"""Batch solves on Ray (lgi_gpu.batch): equal to the serial solve, chunking, failures, reruns, retries.
+
+One local Ray (2 CPU workers) serves the whole module: starting it costs ~8 s, so it is started
+once and shut down at the end. Tests that need no Ray (the overlap rule, fingerprints) come first
+and do not start it.
+"""
+
+from __future__ import annotations
+
+import os
+import zipfile
+
+import numpy as np
+import pytest
+
+from lgi_gpu import batch, cli
+from lgi_gpu.markers import write_markers
+from lgi_gpu.pipeline import SolveParams, solve
+
+ray = pytest.importorskip("ray")
+
+STICKY = 1.0  # a temporal weight this large keeps choices for long: chains re-synchronise slowly
+
+
+def make_take(index, n_frames: int, seed: int, gap=None) -> np.ndarray:
+    """Markers of a smooth random walk through the index's shapes, with noise and an optional gap.
+
+    gap : (bundle, first frame, stop frame), a marker occluded over those frames
+    """
+    rng = np.random.default_rng(seed)
+    n_shapes = index.n_shapes - 1
+    knots = rng.uniform(0, 0.6, size=(n_frames // 8 + 2, n_shapes)) * (rng.random((n_frames // 8 + 2, n_shapes)) < 0.3)
+    t = np.linspace(0, len(knots) - 1, n_frames)
+    weights = np.stack([np.interp(t, np.arange(len(knots)), knots[:, s]) for s in range(n_shapes)], axis=1)
+    points = index.bundle_points
+    markers = points[0][None] + np.einsum("fs,sjd->fjd", weights, points[1:] - points[0][None])
+    markers = markers + rng.normal(scale=0.01, size=markers.shape)
+    if gap is not None:
+        markers[gap[1]:gap[2], gap[0]] = np.nan
+    return markers
+
+
+def write_take(index, path, markers):
+    write_markers(path, markers, [str(n) for n in index.bundle_names])
+    return path
+
+
+def assert_same_as_serial(index, output, markers, temporal_weight=0.01):
+    """The output equals pipeline.solve of the whole take, exactly (numpy backend)."""
+    want = solve(index, markers, params=SolveParams(temporal_weight=temporal_weight))
+    with np.load(output, allow_pickle=False) as got:
+        for key in ("simplex", "shape_ids", "weights", "inside", "residual", "present"):
+            np.testing.assert_array_equal(got[key], getattr(want, key), err_msg=key)
+        np.testing.assert_array_equal(got["vertices"], want.vertices.astype(np.float32))
+
+
+# ------------------------------------------------------------------------------------ no Ray needed
+
+def test_overlap_start_counts_present_samples_per_bundle():
+    present = np.ones((40, 3), dtype=bool)
+    assert batch.overlap_start(present, 0, 5) == 0
+    assert batch.overlap_start(present, 20, 5) == 15
+    assert batch.overlap_start(present, 3, 5) == 0  # fewer frames than the overlap: from the start
+    present[10:20, 1] = False  # bundle 1 occluded over the 10 frames before the chunk
+    assert batch.overlap_start(present, 20, 5) == 5  # back to bundle 1's 5th last present sample
+    present[:20, 2] = False  # bundle 2 never present before the chunk: no state to rebuild
+    assert batch.overlap_start(present, 20, 5) == 5
+    present[:8, 1] = False  # bundle 1 has only 2 present samples (8, 9) before frame 20: all of them
+    assert batch.overlap_start(present, 20, 5) == 8
+
+
+def test_entry_state_is_the_last_choice_of_each_bundle():
+    simplex = np.array([[3, -1, 7, -1],
+                        [4, 5, -1, -1],
+                        [-1, -1, -1, -1]])
+    np.testing.assert_array_equal(batch.entry_state(simplex), [4, 5, 7, -1])
+    np.testing.assert_array_equal(batch.entry_state(simplex, initial=[0, 0, 0, 9]), [4, 5, 7, 9])
+    np.testing.assert_array_equal(batch.entry_state(simplex[:0], initial=[1, 2, 3, 4]), [1, 2, 3, 4])
+
+
+def test_naive_chunks_differ_from_the_whole_take(small_index):
+    """Why the check exists: a short overlap alone does not reproduce the sticky serial choices."""
+    markers = make_take(small_index, 48, seed=1)
+    params = SolveParams(temporal_weight=STICKY)
+    whole = solve(small_index, markers, params=params, vertices=False).simplex
+    differs = 0
+    for start in range(8, 48, 8):
+        lead = batch.overlap_start(np.ones(markers.shape[:2], bool), start, 1)
+        part = solve(small_index, markers[lead:start + 8], params=params, vertices=False).simplex[start - lead:]
+        differs += not np.array_equal(part, whole[start:start + 8])
+    assert differs > 0
+
+
+def test_settings_and_fingerprints(small_index):
+    assert batch.BatchSettings(backend="warp-cuda").num_gpus == 1.0
+    assert batch.BatchSettings(backend="numpy").num_gpus == 0.0
+    with pytest.raises(ValueError, match="backend"):
+        batch.BatchSettings(backend="cuda")
+    with pytest.raises(ValueError, match="overlap"):
+        batch.BatchSettings(overlap=0)
+    markers = make_take(small_index, 5, seed=0)
+    base = batch.index_fingerprint(small_index)
+    one = batch.solve_fingerprint(base, markers, batch.BatchSettings())
+    assert one == batch.solve_fingerprint(base, markers.copy(), batch.BatchSettings(chunk_frames=2))
+    assert one != batch.solve_fingerprint(base, markers + 1e-9, batch.BatchSettings())
+    assert one != batch.solve_fingerprint(base, markers, batch.BatchSettings(temporal_weight=0.02))
+    assert one != batch.solve_fingerprint("other index", markers, batch.BatchSettings())
+
+
+def test_output_names_and_globs(tmp_path):
+    (tmp_path / "a").mkdir()
+    (tmp_path / "b").mkdir()
+    for p in ("a/x.npz", "a/y.csv", "b/x.npz", "a/notes.txt"):
+        (tmp_path / p).write_text("")
+    got = batch.expand_takes([str(tmp_path / "a" / "*"), str(tmp_path / "a" / "x.npz")])
+    assert got == [tmp_path / "a" / "x.npz", tmp_path / "a" / "y.csv"]  # no .txt, no duplicate
+    with pytest.raises(ValueError, match="matches"):
+        batch.expand_takes([str(tmp_path / "c" / "*.npz")])
+    with pytest.raises(ValueError, match="not a file"):
+        batch.expand_takes([str(tmp_path / "missing.npz")])
+    with pytest.raises(ValueError, match="several takes"):
+        batch.output_paths(batch.expand_takes([str(tmp_path / "**" / "x.npz")]), tmp_path / "out")
+
+
+# --------------------------------------------------------------------------------------- on Ray
+
+@pytest.fixture(scope="module")
+def local_ray():
+    # log_to_driver=False: worker stdout/stderr (a killed worker's last words) stay in Ray's logs.
+    ray.init(num_cpus=2, include_dashboard=False, logging_level="ERROR", log_to_driver=False)
+    yield
+    ray.shutdown()
+
+
+@pytest.fixture
+def takes(small_index, tmp_path):
+    """Three small takes of different lengths, one with a marker occluded across frames 10-24."""
+    specs = [(40, 0, (3, 10, 25)), (47, 1, None), (33, 2, None)]
+    paths, markers = [], {}
+    for n, seed, gap in specs:
+        m = make_take(small_index, n, seed, gap)
+        path = write_take(small_index, tmp_path / "takes" / f"take{seed}.npz", m)
+        paths.append(path)
+        markers[path] = m
+    return paths, markers
+
+
+def test_batch_equals_serial_solve(local_ray, small_index, takes, tmp_path):
+    paths, markers = takes
+    report = batch.run_batch(small_index, paths, tmp_path / "out", log=None)
+    assert [o.status for o in report.outcomes] == ["solved"] * 3
+    for path in paths:
+        outcome = report.outcome(path)
+        assert outcome.frames == markers[path].shape[0] and outcome.chunks == 1
+        assert_same_as_serial(small_index, outcome.output, markers[path])
+
+
+def test_output_format_is_that_of_lgi_solve(local_ray, small_index, takes, tmp_path):
+    paths, markers = takes
+    report = batch.run_batch(small_index, paths[:1], tmp_path / "out", log=None)
+    cli.save_result(tmp_path / "serial.npz", solve(small_index, markers[paths[0]]), small_index)
+    with np.load(tmp_path / "serial.npz") as want, np.load(report.outcomes[0].output) as got:
+        assert set(got.files) == set(want.files) | {batch.FINGERPRINT_KEY, batch.TAKE_KEY}
+        for key in want.files:
+            np.testing.assert_array_equal(got[key], want[key], err_msg=key)
+            assert got[key].dtype == want[key].dtype
+        assert str(got[batch.TAKE_KEY]) == str(paths[0])
+
+
+@pytest.mark.parametrize("temporal_weight, overlap", [(0.01, 16), (STICKY, 1)])
+def test_chunked_equals_whole_take(local_ray, small_index, takes, tmp_path, temporal_weight, overlap):
+    """Chunks of 8 frames (one boundary inside an occlusion) give the whole-take solve exactly.
+
+    With the sticky weight and an overlap of 1 sample, some chunks enter with another state than
+    the whole-take solve: the check must catch them and extend their overlaps (extensions > 0).
+    """
+    paths, markers = takes
+    settings = batch.BatchSettings(temporal_weight=temporal_weight, chunk_frames=8, overlap=overlap)
+    report = batch.run_batch(small_index, paths, tmp_path / "out", settings=settings, log=None)
+    assert [o.status for o in report.outcomes] == ["solved"] * 3
+    for path in paths:
+        outcome = report.outcome(path)
+        assert outcome.chunks == -(-markers[path].shape[0] // 8)
+        assert_same_as_serial(small_index, outcome.output, markers[path], temporal_weight)
+    extensions = sum(o.extensions for o in report.outcomes)
+    if temporal_weight == STICKY:
+        assert extensions > 0
+
+
+def test_bad_takes_are_reported_and_the_rest_finish(local_ray, small_index, takes, tmp_path):
+    paths, markers = takes
+    broken = tmp_path / "takes" / "broken.csv"
+    broken.write_text("frame,x\n0,1\n")
+    renamed = tmp_path / "takes" / "renamed.npz"
+    write_markers(renamed, markers[paths[0]], [f"other{j}" for j in range(small_index.n_bundles)])
+    boom_frames = markers[paths[1]].shape[0]
+
+    def failing_solve(index, window, **kwargs):  # the solve itself raises for one take
+        if window.shape[0] == boom_frames:
+            raise RuntimeError("solver exploded")
+        return solve(index, window, **kwargs)
+
+    lines = []
+    report = batch.run_batch(small_index, [broken, *paths, renamed], tmp_path / "out", log=lines.append,
+                             solve_fn=failing_solve)
+    status = {o.take.name: o.status for o in report.outcomes}
+    assert status == {"broken.csv": "failed", "take0.npz": "solved", "take1.npz": "failed", "take2.npz": "solved",
+                      "renamed.npz": "failed"}
+    assert "bad header" in report.outcome(broken).error
+    assert "do not match the index's bundles" in report.outcome(renamed).error
+    assert report.outcome(paths[1]).error == "RuntimeError: solver exploded"
+    assert not report.outcome(paths[1]).output.exists()
+    assert any(line.startswith(f"{paths[1]}: failed: RuntimeError") for line in lines)
+    assert_same_as_serial(small_index, report.outcome(paths[2]).output, markers[paths[2]])
+
+
+def test_rerun_skips_finished_outputs_only(local_ray, small_index, takes, tmp_path):
+    paths, markers = takes
+    out = tmp_path / "out"
+    first = batch.run_batch(small_index, paths, out, log=None)
+    assert len(first.solved) == 3
+    stamps = {p: os.stat(first.outcome(p).output).st_mtime_ns for p in paths}
+
+    # Damage one output (truncated), make another stale (its take changed), leave a temp file behind.
+    damaged = first.outcome(paths[0]).output
+    damaged.write_bytes(damaged.read_bytes()[: damaged.stat().st_size // 2])
+    changed = markers[paths[1]].copy()
+    changed[5, 2] += 0.05
+    write_take(small_index, paths[1], changed)
+    (out / ".take2.npz.abc.tmp").write_bytes(b"half")
+    assert not batch.finished_output(damaged, "x", 1)
+
+    second = batch.run_batch(small_index, paths, out, log=None)
+    assert {o.take: o.status for o in second.outcomes} == {paths[0]: "solved", paths[1]: "solved",
+                                                           paths[2]: "skipped"}
+    assert os.stat(second.outcome(paths[2]).output).st_mtime_ns == stamps[paths[2]]
+    assert_same_as_serial(small_index, damaged, markers[paths[0]])
+    assert_same_as_serial(small_index, second.outcome(paths[1]).output, changed)
+
+    # Another temporal weight is another solve: nothing is skipped; --force solves everything again.
+    third = batch.run_batch(small_index, paths, out, settings=batch.BatchSettings(temporal_weight=0.02), log=None)
+    assert len(third.solved) == 3
+    assert len(batch.run_batch(small_index, paths, out, settings=batch.BatchSettings(temporal_weight=0.02),
+                               log=None).skipped) == 3
+    assert len(batch.run_batch(small_index, paths, out, settings=batch.BatchSettings(temporal_weight=0.02),
+                               force=True, log=None).solved) == 3
+
+
+def test_outputs_are_written_atomically(small_index, tmp_path, monkeypatch):
+    result = solve(small_index, make_take(small_index, 4, seed=0))
+    target = batch.save_batch_result(tmp_path / "r.npz", result, small_index, "f1")
+    before = target.read_bytes()
+
+    def crash(*args, **kwargs):
+        raise OSError("disk full")
+
+    monkeypatch.setattr(np, "savez_compressed", crash)
+    with pytest.raises(OSError):
+        batch.save_batch_result(target, result, small_index, "f2")
+    assert target.read_bytes() == before  # the old output is intact
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["r.npz"]  # and no temporary file is left
+
+
+def test_killed_worker_is_retried(local_ray, small_index, takes, tmp_path):
+    """A worker that dies (os._exit) on its first attempt: Ray re-runs the task, the take is solved."""
+    paths, markers = takes
+    victim_frames = markers[paths[0]].shape[0]
+    flag = str(tmp_path / "killed-once")
+
+    def dying_solve(index, window, **kwargs):
+        if window.shape[0] == victim_frames and not os.path.exists(flag):
+            open(flag, "w").close()
+            os._exit(1)  # the worker process dies: a system failure, not an exception
+        return solve(index, window, **kwargs)
+
+    report = batch.run_batch(small_index, paths, tmp_path / "out", log=None, solve_fn=dying_solve)
+    assert os.path.exists(flag)  # the worker really died once
+    assert [o.status for o in report.outcomes] == ["solved"] * 3
+    assert_same_as_serial(small_index, report.outcome(paths[0]).output, markers[paths[0]])
+
+    # Without retries the same death is reported as that take's failure; the others still finish.
+    os.unlink(flag)
+    report = batch.run_batch(small_index, paths, tmp_path / "out0", settings=batch.BatchSettings(max_retries=0),
+                             log=None, solve_fn=dying_solve)
+    assert [o.status for o in report.outcomes] == ["failed", "solved", "solved"]
+    assert "died" in report.outcomes[0].error.lower() or "crash" in report.outcomes[0].error.lower()
+
+
+def test_gpu_backend_needs_a_gpu_in_the_cluster(local_ray, small_index, takes, tmp_path):
+    paths, _ = takes
+    with pytest.raises(ValueError, match="GPU"):
+        batch.run_batch(small_index, paths, tmp_path / "out", settings=batch.BatchSettings(backend="warp-cuda"),
+                        log=None)
+
+
+def test_cli_batch(local_ray, small_index, takes, tmp_path, capsys):
+    from lgi_gpu.index import load_index, save_index
+
+    paths, markers = takes
+    index_path = save_index(small_index, tmp_path / "index.npz")
+    # Compared with the serial solve of the loaded index: a loaded index rebuilds its stitching from
+    # float32 arrays and blends frames with missing markers ~1e-8 away from the in-memory one.
+    loaded = load_index(index_path)
+    listing = tmp_path / "list.txt"
+    listing.write_text(f"# takes\n{paths[2]}\n")
+    (tmp_path / "takes" / "broken.csv").write_text("frame\n")
+    argv = ["batch", "--index", str(index_path), "--out-dir", str(tmp_path / "out"), "--chunk-frames", "16",
+            "--takes-from", str(listing), "--quiet", str(tmp_path / "takes" / "take[01].npz")]
+    assert cli.main(argv) == 0
+    assert "3 solved, 0 skipped, 0 failed" in capsys.readouterr().out
+    for path in paths:
+        assert_same_as_serial(loaded, tmp_path / "out" / path.name, markers[path])
+    assert cli.main(argv + [str(tmp_path / "takes" / "*.csv")]) == 1
+    captured = capsys.readouterr()
+    assert "0 solved, 3 skipped, 1 failed" in captured.out
+    assert "broken.csv: failed" in captured.err
+    assert cli.main(["batch", "--index", str(index_path), "--out-dir", str(tmp_path / "o"),
+                     str(tmp_path / "nothing*.npz")]) == 2

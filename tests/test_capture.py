@@ -1,0 +1,293 @@
+"""The capture workflow: a C3D take from another marker set through ``lgi solve`` to USD, and the
+capture tools (takes, stabilisation, gaps, layout and actor fitting, rigs, augmentation)."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from lgi_gpu.capture import stabilise, takes
+from lgi_gpu.ict import ActorFace, load_embedded_take, load_ict_face, make_rom_dataset
+from lgi_gpu.layouts import default_layout
+
+ezc3d = pytest.importorskip("ezc3d")
+
+FPS = 60.0
+N_FRAMES = 24
+
+
+@pytest.fixture(scope="module")
+def actor():
+    return ActorFace()
+
+
+@pytest.fixture(scope="module")
+def dataset(actor):
+    return make_rom_dataset(load_embedded_take("alex_rom_3").weights, n_poses=40, actor=actor)
+
+
+@pytest.fixture(scope="module")
+def layout(dataset):
+    return default_layout(dataset)
+
+
+@pytest.fixture(scope="module")
+def index_file(dataset, layout, tmp_path_factory):
+    from lgi_gpu.index import save_index
+    from lgi_gpu.pipeline import build_index
+
+    index = build_index(dataset, layout, log=None)
+    path = save_index(index, tmp_path_factory.mktemp("index") / "index.npz")
+    return index, path
+
+
+def head_motion(n_frames: int):
+    """A smooth rigid head motion: up to ~8 degrees and ~25 mm (cm, like the face)."""
+    t = np.linspace(0.0, 1.0, n_frames)
+    rotvec = np.stack([0.12 * np.sin(2 * np.pi * t), 0.08 * np.sin(3 * np.pi * t), 0.04 * np.cos(2 * np.pi * t)], 1)
+    translation = np.stack([2.0 * np.sin(2 * np.pi * t), 1.0 * t, -1.5 * t], 1)
+    return Rotation.from_rotvec(rotvec).as_matrix(), translation
+
+
+@pytest.fixture(scope="module")
+def capture(actor, dataset, layout):
+    """Ground truth of a synthetic take: S07-001 through the actor, markers moved by a head motion."""
+    weights = load_embedded_take("S07-001").weights[:10 * N_FRAMES:10]
+    truth = dataset.neutral[None].astype(np.float64) + actor.displacements(weights)
+    clean = layout.positions(truth)
+    rotations, translations = head_motion(N_FRAMES)
+    moved = np.einsum("fij,fnj->fni", rotations, clean) + translations[:, None]
+    noisy = moved + np.random.default_rng(3).normal(scale=0.01, size=moved.shape)  # 0.1 mm
+    return {"truth": truth, "clean": clean, "moved": moved, "noisy": noisy, "rotations": rotations,
+            "translations": translations}
+
+
+def write_c3d_take(path, capture, layout, rng_seed=0):
+    """The capture as a real C3D file (ezc3d), in mm, with another marker set's labels.
+
+    Labels ``Actor:M000`` ... in a shuffled order, plus two helmet markers and an unlabelled
+    trajectory; occlusions as a negative residual, as all-zero points and as NaN.
+    Returns the mapping (label -> bundle) and the occluded (frame, bundle) samples.
+    """
+    rng = np.random.default_rng(rng_seed)
+    n_bundles = layout.n_bundles
+    order = rng.permutation(n_bundles)
+    labels = [f"Actor:M{k:03d}" for k in range(n_bundles)]
+    mapping = {f"M{k:03d}": layout.names[order[k]] for k in range(n_bundles)}
+    mapping.update({"HelmetL": None, "HelmetR": None})
+    markers_mm = 10.0 * capture["noisy"][:, order]  # (F, N, 3)
+    helmet = 10.0 * (capture["translations"][:, None] + np.array([[[9.0, 12.0, -4.0], [-9.0, 12.0, -4.0]]]))
+    unlabelled = np.full((N_FRAMES, 1, 3), 50.0)
+    points = np.concatenate([markers_mm, helmet, unlabelled], axis=1)
+    labels += ["HelmetL", "HelmetR", "*7"]
+    residuals = np.zeros((1, points.shape[1], N_FRAMES))
+    occluded = np.zeros((N_FRAMES, n_bundles), dtype=bool)
+    for kind, count in (("residual", 12), ("zero", 8), ("nan", 8)):
+        for _ in range(count):
+            f, k = int(rng.integers(N_FRAMES)), int(rng.integers(n_bundles))
+            occluded[f, order[k]] = True
+            if kind == "residual":
+                residuals[0, k, f] = -1.0
+                points[f, k] = 123.0  # garbage under a negative residual
+            elif kind == "zero":
+                points[f, k] = 0.0
+            else:
+                points[f, k] = np.nan
+    c3d = ezc3d.c3d()
+    c3d["parameters"]["POINT"]["RATE"]["value"] = [FPS]
+    c3d["parameters"]["POINT"]["LABELS"]["value"] = tuple(labels)
+    c3d["parameters"]["POINT"]["UNITS"]["value"] = ["mm"]
+    homogeneous = np.ones((4, points.shape[1], N_FRAMES))
+    homogeneous[:3] = points.transpose(2, 1, 0)
+    c3d["data"]["points"] = homogeneous
+    c3d["data"]["meta_points"] = {"residuals": residuals}
+    c3d.write(str(path))
+    return mapping, occluded
+
+
+@pytest.fixture(scope="module")
+def c3d_take(capture, layout, tmp_path_factory):
+    folder = tmp_path_factory.mktemp("take")
+    mapping, occluded = write_c3d_take(folder / "take.c3d", capture, layout)
+    (folder / "mapping.json").write_text(json.dumps(mapping))
+    return folder / "take.c3d", folder / "mapping.json", mapping, occluded
+
+
+# ------------------------------------------------------------------------------------------ takes
+
+def test_read_c3d_take(c3d_take, capture, layout):
+    path, mapping_path, _, occluded = c3d_take
+    take = takes.read_take(path, bundle_names=layout.names, mapping=mapping_path)
+    assert take.markers.shape == (N_FRAMES, layout.n_bundles, 3)
+    assert take.fps == FPS and take.units == "mm"
+    np.testing.assert_array_equal(~take.present, occluded)
+    # mm -> cm, float32 in the file
+    np.testing.assert_allclose(take.markers[~occluded], capture["noisy"][~occluded], atol=1e-5)
+    j = layout.names.index(take.bundle_names[5])
+    assert take.source_labels[5].startswith("Actor:M") and j == 5
+
+
+def test_read_take_formats_agree(c3d_take, capture, layout, tmp_path):
+    from lgi_gpu.markers import write_markers
+
+    path, mapping_path, mapping, occluded = c3d_take
+    reference = takes.read_take(path, bundle_names=layout.names, mapping=mapping_path)
+    markers_m = reference.markers / 100.0
+    labels = [f"T{j}" for j in range(layout.n_bundles)]
+    takes.write_trc(tmp_path / "take.trc", markers_m, labels, fps=FPS, units="m")
+    csv_mapping = tmp_path / "map.csv"
+    csv_mapping.write_text("label,bundle\n" + "".join(f"T{j},{n}\n" for j, n in enumerate(layout.names)))
+    trc = takes.read_take(tmp_path / "take.trc", bundle_names=layout.names, mapping=csv_mapping)
+    assert trc.units == "m" and trc.fps == FPS
+    np.testing.assert_allclose(trc.markers, reference.markers, atol=1e-9)
+    # The project's CSV (dataset units) and NPZ; bundle names need no mapping.
+    write_markers(tmp_path / "take.csv", reference.markers, layout.names)
+    write_markers(tmp_path / "take.npz", reference.markers, layout.names)
+    for name in ("take.csv", "take.npz"):
+        other = takes.read_take(tmp_path / name, bundle_names=layout.names[::-1])
+        np.testing.assert_array_equal(other.markers, reference.markers[:, ::-1])
+    # A generic CSV: upper-case axes, a time column, a units comment, columns in another order.
+    rows = ["# units: mm", "Frame,Time," + ",".join(f"{n}.{a}" for n in labels[::-1] for a in "ZYX")]
+    for f in range(N_FRAMES):
+        values = (reference.markers[f, ::-1, ::-1] * 10.0).ravel()
+        rows.append(f"{f},{f / FPS}," + ",".join("" if np.isnan(v) else repr(float(v)) for v in values))
+    (tmp_path / "generic.csv").write_text("\n".join(rows) + "\n")
+    generic = takes.read_take(tmp_path / "generic.csv", bundle_names=layout.names,
+                              mapping={f"T{j}": n for j, n in enumerate(layout.names)})
+    assert generic.units == "mm" and generic.fps == pytest.approx(FPS)
+    np.testing.assert_allclose(generic.markers, reference.markers, atol=1e-9)
+    # Units given override the file: the same mm file read as cm is 10x larger, and refused
+    # when a reference says how large the face is.
+    with pytest.raises(ValueError, match="units"):
+        takes.read_take(tmp_path / "generic.csv", bundle_names=layout.names, units="cm",
+                        mapping={f"T{j}": n for j, n in enumerate(layout.names)},
+                        reference=layout.positions(load_ict_face().neutral))
+
+
+def test_read_take_errors(c3d_take, layout, tmp_path):
+    path, mapping_path, mapping, _ = c3d_take
+    with pytest.raises(ValueError, match=r"take\.c3d.*neither bundles .*Actor:M0"):
+        takes.read_take(path, bundle_names=layout.names)
+    partial = {k: v for k, v in mapping.items() if k not in ("M003", "M004")}
+    with pytest.raises(ValueError, match=r"take\.c3d.*M00[34]"):
+        takes.read_take(path, bundle_names=layout.names, mapping=partial)
+    partial.update({"M003": None, "M004": None})
+    with pytest.raises(ValueError, match=r"take\.c3d: 2 of the index's 150 bundles have no marker"):
+        takes.read_take(path, bundle_names=layout.names, mapping=partial)
+    loose = takes.read_take(path, bundle_names=layout.names, mapping=partial, allow_missing_bundles=True)
+    assert np.isnan(loose.markers[:, [layout.names.index(mapping["M003"])]]).all()
+    twice = dict(mapping, M001=mapping["M000"])
+    with pytest.raises(ValueError, match="both map to bundle"):
+        takes.read_take(path, bundle_names=layout.names, mapping=twice)
+    with pytest.raises(ValueError, match="does not have"):
+        takes.read_take(path, bundle_names=layout.names, mapping=dict(mapping, M000="nose_99"))
+    bad = tmp_path / "bad.c3d"
+    bad.write_bytes(b"not a c3d file at all" * 10)
+    with pytest.raises(ValueError, match=r"bad\.c3d: not a readable C3D"):
+        takes.read_take(bad, bundle_names=layout.names)
+    (tmp_path / "x.fbx").write_text("")
+    with pytest.raises(ValueError, match=r"x\.fbx: unknown marker file format"):
+        takes.read_take(tmp_path / "x.fbx", bundle_names=layout.names)
+    (tmp_path / "bad.csv").write_text("frame,a_x,a_y\n0,1,2\n")
+    with pytest.raises(ValueError, match=r"bad\.csv: labels \['a'\] lack"):
+        takes.read_take(tmp_path / "bad.csv", bundle_names=["a"])
+    (tmp_path / "bad.trc").write_text("hello\n")
+    with pytest.raises(ValueError, match=r"bad\.trc: not a TRC"):
+        takes.read_take(tmp_path / "bad.trc", bundle_names=["a"])
+    (tmp_path / "map.json").write_text("{oops")
+    with pytest.raises(ValueError, match=r"map\.json: not valid JSON"):
+        takes.read_take(path, bundle_names=layout.names, mapping=tmp_path / "map.json")
+
+
+# ---------------------------------------------------------------------------------- stabilisation
+
+def test_stabilise_recovers_head_motion(c3d_take, capture, layout, index_file):
+    index, _ = index_file
+    path, mapping_path, _, _ = c3d_take
+    take = stabilise.stabilise_take(takes.read_take(path, bundle_names=layout.names, mapping=mapping_path), index)
+    motion = take.head_motion
+    residual = np.einsum("fji,fjk->fik", motion.rotations, capture["rotations"])
+    angle_error = np.degrees(np.arccos(np.clip((np.trace(residual, axis1=1, axis2=2) - 1) / 2, -1, 1)))
+    translation_error_mm = 10.0 * np.linalg.norm(motion.translations - capture["translations"], axis=1)
+    true_angles = np.degrees(np.linalg.norm(Rotation.from_matrix(capture["rotations"]).as_rotvec(), axis=1))
+    assert true_angles.max() > 6.0
+    # Stated tolerance: 0.3 degrees and 1 mm per frame, with the expressions of S07-001 moving the
+    # "stable" markers too and 0.1 mm noise.
+    assert angle_error.max() < 0.3, angle_error.max()
+    assert translation_error_mm.max() < 1.0, translation_error_mm.max()
+    np.testing.assert_allclose(motion.rotation_degrees, true_angles, atol=0.3)
+    present = take.present
+    error_mm = 10.0 * np.linalg.norm(take.markers - capture["clean"], axis=2)[present]
+    assert np.median(error_mm) < 0.5
+    # The markers chosen are the ones the dataset's expressions move least: no lips, no chin.
+    used = [n for n, w in zip(layout.names, motion.weights) if w > 0]
+    assert not any(n.startswith(("lip", "chin")) for n in used)
+    assert any(n.startswith("forehead") for n in used) and any(n.startswith("nose") for n in used)
+
+
+def test_stabilise_handles_sparse_frames(capture, layout, dataset):
+    spread = stabilise.spread_from_dataset(dataset, layout)
+    markers = capture["moved"].copy()
+    weights = stabilise.stable_weights(spread)
+    markers[3][weights > 0] = np.nan  # no stable marker in frame 3
+    out, motion = stabilise.stabilise_markers(markers, layout.positions(dataset.neutral), spread)
+    assert not motion.valid[3] and motion.valid.sum() == N_FRAMES - 1
+    np.testing.assert_array_equal(motion.rotations[3], motion.rotations[2])  # the nearest frame's pose
+    np.testing.assert_allclose(motion.apply(out), markers, atol=1e-9, equal_nan=True)
+    assert "frames without 3 stable markers" in motion.summary()
+    with pytest.raises(ValueError, match="cannot stabilise"):
+        stabilise.stabilise_markers(np.full_like(markers, np.nan), layout.positions(dataset.neutral), spread)
+
+
+# ------------------------------------------------------------------------------------- lgi solve
+
+def test_c3d_take_through_lgi_solve_to_usd(c3d_take, capture, layout, index_file, tmp_path, capsys):
+    """The issue's done-criterion: a C3D take from another marker set goes through ``lgi solve``
+    to a USD file that usd-core reads back frame for frame."""
+    from pxr import Usd, UsdGeom
+
+    from lgi_gpu.cli import main
+
+    index, index_path = index_file
+    path, mapping_path, _, occluded = c3d_take
+    out, usd, motion_csv = tmp_path / "result.npz", tmp_path / "take.usd", tmp_path / "head.csv"
+    code = main(["solve", "--index", str(index_path), "--markers", str(path), "--mapping", str(mapping_path),
+                 "--stabilise", "--usd", str(usd), "--head-motion", str(motion_csv), "--out", str(out), "--quiet"])
+    printed = capsys.readouterr()
+    assert code == 0, printed.err
+    assert "head motion removed" in printed.out and "(mm)" in printed.out
+    with np.load(out) as result:
+        vertices, present = result["vertices"], result["present"]
+    np.testing.assert_array_equal(present, ~occluded)
+    stage = Usd.Stage.Open(str(usd))
+    assert stage.GetTimeCodesPerSecond() == FPS and stage.GetFramesPerSecond() == FPS
+    assert (stage.GetStartTimeCode(), stage.GetEndTimeCode()) == (0.0, N_FRAMES - 1.0)
+    meshes = [UsdGeom.Mesh(p) for p in stage.Traverse() if p.IsA(UsdGeom.Mesh)]
+    assert len(meshes) == 1
+    points = meshes[0].GetPointsAttr()
+    assert len(points.GetTimeSamples()) == N_FRAMES
+    for f, t in enumerate(points.GetTimeSamples()):
+        np.testing.assert_array_equal(np.asarray(points.Get(t)), vertices[f].astype(np.float32))
+    st = UsdGeom.PrimvarsAPI(meshes[0]).GetPrimvar("st")
+    assert st.GetInterpolation() == UsdGeom.Tokens.faceVarying
+    np.testing.assert_array_equal(np.asarray(st.ComputeFlattened()), index.uv[index.face_uv.ravel()])
+    # The reconstruction is the stabilised face: close to the ground truth on the narrow face.
+    region = index.marker_region
+    error_mm = 10.0 * np.linalg.norm(vertices[:, :region] - capture["truth"][:, :region], axis=2)
+    assert np.mean(error_mm) < 1.0, np.mean(error_mm)
+    rows = motion_csv.read_text().splitlines()
+    assert rows[0].startswith("frame,rotation_deg") and len(rows) == N_FRAMES + 1
+
+
+def test_lgi_solve_take_errors(c3d_take, index_file, tmp_path, capsys):
+    from lgi_gpu.cli import main
+
+    _, index_path = index_file
+    path, _, _, _ = c3d_take
+    code = main(["solve", "--index", str(index_path), "--markers", str(path), "--out", str(tmp_path / "r.npz"),
+                 "--quiet"])
+    assert code == 2
+    assert "lgi: error:" in capsys.readouterr().err and not (tmp_path / "r.npz").exists()
