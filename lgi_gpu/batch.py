@@ -68,8 +68,8 @@ from pathlib import Path
 import numpy as np
 
 __all__ = ["BatchSettings", "TakeOutcome", "BatchReport", "expand_takes", "output_paths", "overlap_start",
-           "entry_state", "index_fingerprint", "solve_fingerprint", "finished_output", "save_batch_result",
-           "run_batch", "add_parser"]
+           "entry_state", "read_take", "index_fingerprint", "solve_fingerprint", "finished_output",
+           "save_batch_result", "run_batch", "add_parser"]
 
 RESULT_KEYS = ("vertices", "simplex", "shape_ids", "weights", "inside", "residual", "present", "bundle_names",
                "shape_names")  # what `lgi solve` writes (lgi_gpu.cli.save_result)
@@ -110,7 +110,7 @@ class BatchSettings:
         if self.backend not in BACKENDS:
             raise ValueError(f"backend must be one of {BACKENDS}, got {self.backend!r}")
         if self.chunk_frames is not None and self.chunk_frames < 0:
-            raise ValueError(f"chunk_frames must be positive (or 0/None for one task per take), got {self.chunk_frames}")
+            raise ValueError(f"chunk_frames must be positive (or 0/None: one task per take), got {self.chunk_frames}")
         if self.overlap < 1:
             raise ValueError(f"overlap must be at least 1 present sample, got {self.overlap}")
         if self.max_retries < 0:
@@ -384,6 +384,28 @@ def _solve_chunk(index_box, markers, lead_start: int, start: int, stop: int, bac
     return state, own
 
 
+def read_take(index, path) -> np.ndarray:
+    """A take's markers (F, J, 3) in the index's bundle order, as ``lgi solve`` reads them.
+
+    A file whose names are the index's bundles in another order is reordered; other names raise
+    ValueError.
+    """
+    from lgi_gpu.markers import read_markers
+    from lgi_gpu.pipeline import validate_markers
+
+    markers, names = read_markers(path)
+    bundle_names = [str(n) for n in index.bundle_names]
+    names = [str(n) for n in names]
+    if names and names != bundle_names:
+        if sorted(names) != sorted(bundle_names):
+            missing = sorted(set(bundle_names) - set(names))
+            unknown = sorted(set(names) - set(bundle_names))
+            raise ValueError(f"markers in {str(path)!r} do not match the index's bundles: "
+                             f"missing {missing[:5]}, unknown {unknown[:5]}")
+        markers = markers[:, [names.index(n) for n in bundle_names]]
+    return validate_markers(markers, index.n_bundles)
+
+
 def _concatenate(parts):
     from lgi_gpu.model import SolveResult
 
@@ -459,9 +481,6 @@ def run_batch(index, takes, out_dir, *, settings: BatchSettings | None = None, a
     """
     import ray
 
-    from lgi_gpu.cli import _read_markers_for
-    from lgi_gpu.pipeline import validate_markers
-
     settings = settings or BatchSettings()
     log = log or (lambda line: None)
     takes = [Path(t) for t in takes]
@@ -534,7 +553,7 @@ def run_batch(index, takes, out_dir, *, settings: BatchSettings | None = None, a
         def read_next():
             number, (path, output) = waiting.pop()
             try:
-                markers = validate_markers(_read_markers_for(index, path), index.n_bundles)
+                markers = read_take(index, path)
             except Exception as exc:  # an unreadable or mismatched take: report it, go on
                 outcomes[number] = TakeOutcome(take=path, output=output, status="failed", error=_error_text(exc))
                 log(outcomes[number].line())

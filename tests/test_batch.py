@@ -193,6 +193,8 @@ def test_bad_takes_are_reported_and_the_rest_finish(local_ray, small_index, take
     broken.write_text("frame,x\n0,1\n")
     renamed = tmp_path / "takes" / "renamed.npz"
     write_markers(renamed, markers[paths[0]], [f"other{j}" for j in range(small_index.n_bundles)])
+    shuffled = tmp_path / "takes" / "shuffled.npz"  # the same markers in another order: fine
+    write_markers(shuffled, markers[paths[2]][:, ::-1], [str(n) for n in small_index.bundle_names][::-1])
     boom_frames = markers[paths[1]].shape[0]
 
     def failing_solve(index, window, **kwargs):  # the solve itself raises for one take
@@ -201,11 +203,12 @@ def test_bad_takes_are_reported_and_the_rest_finish(local_ray, small_index, take
         return solve(index, window, **kwargs)
 
     lines = []
-    report = batch.run_batch(small_index, [broken, *paths, renamed], tmp_path / "out", log=lines.append,
-                             solve_fn=failing_solve)
+    report = batch.run_batch(small_index, [broken, *paths, renamed, shuffled], tmp_path / "out",
+                             log=lines.append, solve_fn=failing_solve)
     status = {o.take.name: o.status for o in report.outcomes}
     assert status == {"broken.csv": "failed", "take0.npz": "solved", "take1.npz": "failed", "take2.npz": "solved",
-                      "renamed.npz": "failed"}
+                      "renamed.npz": "failed", "shuffled.npz": "solved"}
+    assert_same_as_serial(small_index, report.outcome(shuffled).output, markers[paths[2]])
     assert "bad header" in report.outcome(broken).error
     assert "do not match the index's bundles" in report.outcome(renamed).error
     assert report.outcome(paths[1]).error == "RuntimeError: solver exploded"
