@@ -1,0 +1,261 @@
+"""Rasterised natural-neighbour (discrete Sibson) counts in UV space with pyopencl.
+
+The same lattice, passes and counts as :mod:`lgi_gpu.kernels.nn_raster_gl` (see
+:mod:`lgi_gpu.kernels.nn_raster_common`): the chart mask by an exact integer edge test per UV
+triangle (``mask_chart_kernel``, twin of :func:`chart_mask_reference`), then per frame the
+nearest-site map and the steal with integer atomics. Prefers a GPU device, else any (PoCL's CPU
+device on machines without one).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from lgi_gpu.kernels.nn_raster_common import PlatformUnavailable, RasterGrid, chart_triangles
+
+__all__ = ["CLRaster", "create_context"]
+
+_SOURCE = r"""
+__kernel void mask_chart_kernel(__global const int2 *corners, const int n_triangles, const int R, const int S,
+                                __global uchar *mask)
+{
+    int t = get_global_id(0);
+    if (t >= n_triangles) return;
+    int2 a = corners[3 * t], b = corners[3 * t + 1], c = corners[3 * t + 2];
+    long area = (long)(b.x - a.x) * (c.y - a.y) - (long)(b.y - a.y) * (c.x - a.x);
+    if (area == 0) return;
+    long sign = area > 0 ? 1 : -1;
+    int2 lo = min(min(a, b), c), hi = max(max(a, b), c);
+    int h = S / 2;
+    /* first pixel centre >= lo, last <= hi (centres at i * S + S / 2) */
+    if (hi.x - h < 0 || hi.y - h < 0) return;
+    int i0 = lo.x - h > 0 ? (lo.x - h + S - 1) / S : 0, j0 = lo.y - h > 0 ? (lo.y - h + S - 1) / S : 0;
+    int i1 = min((hi.x - h) / S, R - 1), j1 = min((hi.y - h) / S, R - 1);
+    for (int j = j0; j <= j1; ++j) {
+        long cy = (long)j * S + h;
+        for (int i = i0; i <= i1; ++i) {
+            long cx = (long)i * S + h;
+            long e0 = ((long)(b.x - a.x) * (cy - a.y) - (long)(b.y - a.y) * (cx - a.x)) * sign;
+            long e1 = ((long)(c.x - b.x) * (cy - b.y) - (long)(c.y - b.y) * (cx - b.x)) * sign;
+            long e2 = ((long)(a.x - c.x) * (cy - c.y) - (long)(a.y - c.y) * (cx - c.x)) * sign;
+            if (e0 >= 0 && e1 >= 0 && e2 >= 0) mask[j * R + i] = 1;
+        }
+    }
+}
+
+__kernel void mask_and_kernel(__global uchar *mask, __global const uchar *box, const int n)
+{
+    int k = get_global_id(0);
+    if (k < n) mask[k] = mask[k] & box[k];
+}
+
+__kernel void label_kernel(__global const uchar *mask, __global const int2 *sites, const int n_sites,
+                           const int R, const int S, __global int *labels, __global uint *dist)
+{
+    int i = get_global_id(0), j = get_global_id(1);
+    if (i >= R || j >= R) return;
+    int at = j * R + i;
+    if (!mask[at]) { labels[at] = -1; dist[at] = 0u; return; }
+    int2 c = (int2)(i * S + S / 2, j * S + S / 2);
+    uint best = 0xFFFFFFFFu;
+    int arg = -1;
+    for (int k = 0; k < n_sites; ++k) {
+        int2 e = c - sites[k];
+        uint d = (uint)(e.x * e.x) + (uint)(e.y * e.y);
+        if (d < best) { best = d; arg = k; }
+    }
+    labels[at] = arg;
+    dist[at] = best;
+}
+
+__kernel void steal_kernel(__global const int *labels, __global const uint *dist, __global const int2 *qpos,
+                           __global const int *qid, __global const int *bin_start, __global const int *cand_off,
+                           __global const int *cand, const int R, const int S, const int G,
+                           volatile __global uint *counts)
+{
+    int i = get_global_id(0), j = get_global_id(1);
+    if (i >= R || j >= R) return;
+    int at = j * R + i;
+    int n = labels[at];
+    uint d = dist[at];
+    if (n < 0 || d == 0u) return;
+    int E = R * S;
+    int2 c = (int2)(i * S + S / 2, j * S + S / 2);
+    int r = (int)ceil(sqrt((float)d)) + 1;
+    int2 lo = min(max(c - r, (int2)(0)) * G / E, (int2)(G - 1));
+    int2 hi = min(min(c + r, (int2)(E)) * G / E, (int2)(G - 1));
+    for (int by = lo.y; by <= hi.y; ++by) {
+        for (int bx = lo.x; bx <= hi.x; ++bx) {
+            int b = by * G + bx;
+            for (int t = bin_start[b]; t < bin_start[b + 1]; ++t) {
+                int2 e = c - qpos[t];
+                uint dq = (uint)(e.x * e.x) + (uint)(e.y * e.y);
+                if (dq >= d) continue;
+                int q = qid[t];
+                for (int k = cand_off[q]; k < cand_off[q + 1]; ++k) {
+                    if (cand[k] == n) { atomic_inc(&counts[k]); break; }
+                }
+            }
+        }
+    }
+}
+"""
+
+
+def create_context():
+    """``(context, queue)`` on an OpenCL GPU device, else any device; :class:`PlatformUnavailable` if none."""
+    try:
+        import pyopencl as cl
+    except ImportError as exc:
+        raise PlatformUnavailable(f"pyopencl is not installed ({exc}); pip install pyopencl "
+                                  "(and pocl-binary-distribution for a CPU device)") from exc
+    try:
+        platforms = cl.get_platforms()
+    except Exception as exc:  # pyopencl raises LogicError when no ICD is installed
+        raise PlatformUnavailable(f"no OpenCL platform found ({exc}); install an OpenCL driver (ICD), e.g. "
+                                  "pip install pocl-binary-distribution for PoCL's CPU device") from exc
+    devices = []
+    for platform in platforms:
+        try:
+            devices += platform.get_devices()
+        except Exception:  # a platform without devices raises DEVICE_NOT_FOUND
+            continue
+    if not devices:
+        raise PlatformUnavailable("OpenCL platforms exist but none has a device; install an OpenCL driver, e.g. "
+                                  "pip install pocl-binary-distribution")
+    gpus = [d for d in devices if d.type & cl.device_type.GPU]
+    device = (gpus or devices)[0]
+    try:
+        ctx = cl.Context([device])
+        return ctx, cl.CommandQueue(ctx)
+    except Exception as exc:
+        raise PlatformUnavailable(f"could not create an OpenCL context on {device.name!r}: {exc}") from exc
+
+
+class CLRaster:
+    """Cached OpenCL state for one query set, domain, chart and resolution; :meth:`counts` per frame.
+
+    Parameters are those of :class:`lgi_gpu.kernels.nn_raster_gl.GLRaster`, with ``ctx`` a
+    ``(context, queue)`` pair.
+    """
+
+    def __init__(self, domain, query_uv, resolution: int, *, chart=None, mask=None, ctx=None):
+        query_uv = np.asarray(query_uv, dtype=np.float64).reshape(-1, 2)
+        self.grid = grid = RasterGrid.make(domain, resolution, len(query_uv))
+        self.n_queries = len(query_uv)
+        self.ctx, self.queue = ctx if ctx is not None else create_context()
+        import pyopencl as cl
+        self.renderer = self.queue.device.name
+        self.is_gpu = bool(self.queue.device.type & cl.device_type.GPU)
+        self._program = cl.Program(self.ctx, _SOURCE).build()
+        self._k_label = self._program.label_kernel
+        self._k_steal = self._program.steal_kernel
+        R = grid.resolution
+        mf = cl.mem_flags
+
+        box = grid.box_mask().astype(np.uint8)
+        triangles = chart_triangles(chart)
+        if mask is not None:
+            mask = np.asarray(mask, dtype=bool)
+            if mask.shape != (R, R):
+                raise ValueError(f"mask must have shape {(R, R)}, got {mask.shape}")
+            self._mask = cl.Buffer(self.ctx, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=mask.astype(np.uint8))
+        elif triangles is None:
+            self._mask = cl.Buffer(self.ctx, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=box)
+        else:
+            self._mask = cl.Buffer(self.ctx, mf.READ_WRITE, size=R * R)
+            cl.enqueue_fill_buffer(self.queue, self._mask, np.uint8(0), 0, R * R)
+            corners = grid.snap(triangles.reshape(-1, 2)).astype(np.int32)
+            corner_buf = cl.Buffer(self.ctx, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=corners)
+            box_buf = cl.Buffer(self.ctx, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=box)
+            n_tri = len(triangles)
+            self._program.mask_chart_kernel(self.queue, (max(n_tri, 1),), None, corner_buf, np.int32(n_tri),
+                                            np.int32(R), np.int32(grid.subpixel), self._mask)
+            self._program.mask_and_kernel(self.queue, (R * R,), None, self._mask, box_buf, np.int32(R * R))
+            self.queue.finish()
+
+        q = grid.snap(query_uv)
+        bin_start, order = grid.query_bins(q)
+        self._qpos = self._const(np.ascontiguousarray(q[order]).astype(np.int32))
+        self._qid = self._const(order.astype(np.int32))
+        self._bins = self._const(bin_start.astype(np.int32))
+        self._labels = cl.Buffer(self.ctx, mf.READ_WRITE, size=4 * R * R)
+        self._dist = cl.Buffer(self.ctx, mf.READ_WRITE, size=4 * R * R)
+        self._bufs, self._cap = {}, {}
+
+    def _const(self, array: np.ndarray):
+        import pyopencl as cl
+
+        if array.size == 0:
+            array = np.zeros(1, dtype=array.dtype)
+        return cl.Buffer(self.ctx, cl.mem_flags.READ_ONLY | cl.mem_flags.COPY_HOST_PTR, hostbuf=array)
+
+    def _upload(self, name: str, data: np.ndarray, nbytes: int = 0):
+        """Copy ``data`` into the named cached buffer (at least ``nbytes``), growing it when too small."""
+        import pyopencl as cl
+
+        data = np.ascontiguousarray(data)
+        size = max(data.nbytes, nbytes, 4)
+        if self._cap.get(name, 0) < size:
+            cap = 1 << (max(size, 1024) - 1).bit_length()
+            self._bufs[name] = cl.Buffer(self.ctx, cl.mem_flags.READ_WRITE, size=cap)
+            self._cap[name] = cap
+        if data.nbytes:
+            cl.enqueue_copy(self.queue, self._bufs[name], data, is_blocking=False)
+        return self._bufs[name]
+
+    def mask(self) -> np.ndarray:
+        """(R, R) bool chart mask, ``[row, column]``."""
+        import pyopencl as cl
+
+        R = self.grid.resolution
+        out = np.empty(R * R, dtype=np.uint8)
+        cl.enqueue_copy(self.queue, out, self._mask)
+        return out.reshape(R, R) > 0
+
+    def _run_labels(self, site_uv) -> None:
+        sites = self.grid.snap(site_uv).astype(np.int32)
+        R = self.grid.resolution
+        buf = self._upload("sites", sites)
+        self._k_label(self.queue, (R, R), None, self._mask, buf, np.int32(len(sites)), np.int32(R),
+                      np.int32(self.grid.subpixel), self._labels, self._dist)
+
+    def label_map(self, site_uv) -> tuple[np.ndarray, np.ndarray]:
+        """(R, R) int32 nearest site (-1 outside the mask) and (R, R) uint32 squared lattice distance."""
+        import pyopencl as cl
+
+        self._run_labels(site_uv)
+        R = self.grid.resolution
+        labels, dist = np.empty(R * R, np.int32), np.empty(R * R, np.uint32)
+        cl.enqueue_copy(self.queue, labels, self._labels)
+        cl.enqueue_copy(self.queue, dist, self._dist)
+        return labels.reshape(R, R), dist.reshape(R, R)
+
+    def counts(self, site_uv, cand_offsets, cand) -> np.ndarray:
+        """Stolen pixels per candidate slot (see :meth:`lgi_gpu.kernels.nn_raster_gl.GLRaster.counts`)."""
+        import pyopencl as cl
+
+        cand_offsets = np.asarray(cand_offsets, dtype=np.int32)
+        cand = np.asarray(cand, dtype=np.int32)
+        if cand_offsets.shape != (self.n_queries + 1,):
+            raise ValueError(f"cand_offsets must have shape {(self.n_queries + 1,)}, got {cand_offsets.shape}")
+        R, grid = self.grid.resolution, self.grid
+        self._run_labels(site_uv)
+        off_buf = self._upload("cand_off", cand_offsets)
+        cand_buf = self._upload("cand", cand)
+        counts_buf = self._upload("counts", np.zeros(0, np.uint32), 4 * cand.size)
+        if cand.size:
+            cl.enqueue_fill_buffer(self.queue, counts_buf, np.uint32(0), 0, 4 * cand.size)
+        self._k_steal(self.queue, (R, R), None, self._labels, self._dist, self._qpos, self._qid, self._bins,
+                      off_buf, cand_buf, np.int32(R), np.int32(grid.subpixel), np.int32(grid.bins), counts_buf)
+        out = np.empty(cand.size, dtype=np.uint32)
+        if cand.size:
+            cl.enqueue_copy(self.queue, out, counts_buf)
+        else:
+            self.queue.finish()
+        return out.astype(np.int64)
+
+    def release(self) -> None:
+        """Drop the buffers (pyopencl frees them with their last reference)."""
+        self._bufs.clear()
+        self._mask = self._labels = self._dist = self._qpos = self._qid = self._bins = None

@@ -1,0 +1,348 @@
+"""Rasterised natural-neighbour weights (moderngl and OpenCL) against the NumPy twin and the exact oracle.
+
+Tolerances: the kernels and ``nn_raster_common``'s reference work on the same integer lattice, so
+their counts must be equal, bit for bit. Against the exact (area) oracle the discrete weights
+carry a discretisation error of about a pixel's share of a stolen area: we check that its max and
+95th percentile fall as the resolution doubles, and loose absolute bounds at the resolutions used.
+
+The platforms are created here on Mesa llvmpipe (EGL) and PoCL; a test skips only when its
+platform cannot be created, and fails instead when ``CI`` or ``LGI_REQUIRE_RASTER`` is set.
+"""
+
+from __future__ import annotations
+
+import os
+
+import numpy as np
+import pytest
+from scipy import ndimage
+
+from lgi_gpu import nn_weights
+from lgi_gpu.fallback import stitching as st
+from lgi_gpu.kernels import nn_raster_common as common
+from lgi_gpu.model import Dataset
+from lgi_gpu.nn_weights import NaturalNeighbourSession, natural_neighbour_weights
+
+METHODS = ("moderngl", "opencl")
+REQUIRE = bool(os.environ.get("CI") or os.environ.get("LGI_REQUIRE_RASTER"))
+
+
+@pytest.fixture(scope="module", params=METHODS)
+def method(request):
+    ok, why = nn_weights.platform_available(request.param)
+    if not ok:
+        if REQUIRE:
+            pytest.fail(f"{request.param} must run here (CI/LGI_REQUIRE_RASTER set) but: {why}")
+        pytest.skip(f"{request.param} unavailable: {why}")
+    return request.param
+
+
+def raster_class(method):
+    if method == "moderngl":
+        from lgi_gpu.kernels.nn_raster_gl import GLRaster
+
+        return GLRaster
+    from lgi_gpu.kernels.nn_raster_cl import CLRaster
+
+    return CLRaster
+
+
+def dense(offsets, ids, weights, n_cols):
+    out = np.zeros((len(offsets) - 1, n_cols))
+    np.add.at(out, (np.repeat(np.arange(len(offsets) - 1), np.diff(offsets)), ids), weights)
+    return out
+
+
+def errors(a, b):
+    """Per-row max abs difference of two dense weight arrays -> (max, p95)."""
+    e = np.abs(a - b).max(axis=1)
+    return float(e.max()), float(np.percentile(e, 95))
+
+
+def holed_square(n=21, hole=(0.2, 0.8, 0.45, 0.6)):
+    """(T, 3, 2) triangles of the unit square on an n x n grid, without those whose centroid is in ``hole``."""
+    x, y = np.meshgrid(np.linspace(0, 1, n), np.linspace(0, 1, n))
+    p = np.stack([x.ravel(), y.ravel()], 1)
+    idx = np.arange(n * n).reshape(n, n)
+    a, b, c, d = idx[:-1, :-1].ravel(), idx[:-1, 1:].ravel(), idx[1:, 1:].ravel(), idx[1:, :-1].ravel()
+    tri = p[np.concatenate([np.stack([a, b, c], 1), np.stack([a, c, d], 1)])]
+    centre = tri.mean(axis=1)
+    x0, x1, y0, y1 = hole
+    inside = (centre[:, 0] > x0) & (centre[:, 0] < x1) & (centre[:, 1] > y0) & (centre[:, 1] < y1)
+    return tri[~inside]
+
+
+def all_candidates(n_queries, n_sites):
+    return np.arange(n_queries + 1) * n_sites, np.tile(np.arange(n_sites), n_queries)
+
+
+# ------------------------------------------------------------------------------------------
+# Kernels against their NumPy twin: bit-exact counts
+# ------------------------------------------------------------------------------------------
+
+def test_counts_equal_numpy_twin(method):
+    rng = np.random.default_rng(3)
+    sites, queries = rng.random((25, 2)), rng.random((200, 2))
+    domain = (-0.05, -0.05, 1.05, 1.1)
+    grid = common.RasterGrid.make(domain, 96, len(queries))
+    mask = common.chart_mask_reference(grid, holed_square())
+    # Random candidate rows (some empty), as the stitching's owner + neighbours would be.
+    degree = rng.integers(0, 7, size=len(queries))
+    offsets = np.concatenate([[0], np.cumsum(degree)])
+    cand = np.concatenate([rng.choice(len(sites), k, replace=False) for k in degree])
+    raster = raster_class(method)(domain, queries, 96, mask=mask)
+    try:
+        np.testing.assert_array_equal(raster.mask(), mask)
+        labels, dist = raster.label_map(sites)
+        ref_labels, ref_dist = common.label_map_reference(grid, mask, grid.snap(sites))
+        np.testing.assert_array_equal(labels, ref_labels)
+        np.testing.assert_array_equal(dist, ref_dist)
+        got = raster.counts(sites, offsets, cand)
+        want = common.steal_counts_reference(grid, mask, grid.snap(sites), grid.snap(queries), offsets, cand)
+        bad = np.flatnonzero(got != want)
+        assert bad.size == 0, f"{bad.size} slots differ, first {bad[:5]}: {got[bad[:5]]} vs {want[bad[:5]]}"
+        assert want.sum() > 0
+        # A second frame with other sites reuses the cached buffers.
+        sites2 = rng.random((40, 2))
+        offsets2, cand2 = all_candidates(len(queries), len(sites2))
+        want2 = common.steal_counts_reference(grid, mask, grid.snap(sites2), grid.snap(queries), offsets2, cand2)
+        np.testing.assert_array_equal(raster.counts(sites2, offsets2, cand2), want2)
+    finally:
+        raster.release()
+
+
+def test_chart_mask(method):
+    domain = (-0.05, -0.05, 1.05, 1.05)
+    tri = holed_square()
+    raster = raster_class(method)(domain, np.zeros((1, 2)), 128, chart=tri)
+    try:
+        got = raster.mask()
+    finally:
+        raster.release()
+    want = common.chart_mask_reference(common.RasterGrid.make(domain, 128, 1), tri)
+    if method == "opencl":
+        np.testing.assert_array_equal(got, want)  # the same integer edge test
+    else:
+        # The GL rasteriser's tie rule differs only on pixel centres on a chart edge.
+        differ = got != want
+        edge = want & ~ndimage.binary_erosion(want) | ~want & ndimage.binary_dilation(want)
+        assert differ.sum() <= 0.01 * want.sum() and not np.any(differ & ~edge), f"{differ.sum()} pixels differ"
+    centres = common.RasterGrid.make(domain, 128, 1).pixel_centres()
+    in_hole = (centres[..., 0] > 0.21) & (centres[..., 0] < 0.79) & (centres[..., 1] > 0.46) & (centres[..., 1] < 0.59)
+    solid = (np.abs(centres[..., 0] - 0.5) < 0.45) & (centres[..., 1] > 0.65) & (centres[..., 1] < 0.95)
+    assert not np.any(got & in_hole) and np.all(got[solid])
+
+
+# ------------------------------------------------------------------------------------------
+# Random sites: convergence to the exact Sibson coordinates
+# ------------------------------------------------------------------------------------------
+
+def test_random_sites_converge_to_oracle(method):
+    rng = np.random.default_rng(7)
+    sites, queries = rng.random((30, 2)), rng.random((300, 2))
+    domain = (-0.05, -0.05, 1.05, 1.05)
+    offsets, cand = all_candidates(len(queries), len(sites))
+    exact = dense(*st.sibson_weights(sites, queries, (offsets, cand), domain=domain), len(sites))
+    results = []
+    for resolution in (64, 128, 256):
+        raster = raster_class(method)(domain, queries, resolution)
+        try:
+            counts = raster.counts(sites, offsets, cand).reshape(len(queries), len(sites))
+        finally:
+            raster.release()
+        weights = counts / counts.sum(axis=1, keepdims=True)
+        results.append(errors(weights, exact))
+    (max64, p64), (max128, p128), (max256, p256) = results
+    assert p256 < p128 < p64, results
+    assert max256 < max64, results
+    assert p256 < 0.01 and max256 < 0.05, results
+
+
+# ------------------------------------------------------------------------------------------
+# The ICT face through the session
+# ------------------------------------------------------------------------------------------
+
+@pytest.fixture(scope="module")
+def ict_case():
+    from lgi_gpu import ict, layouts
+
+    face = ict.load_ict_face()
+    dataset = Dataset(neutral=face.neutral, faces=face.faces, uv=face.uv, face_uv=face.face_uv,
+                      shapes=np.zeros((1, face.n_vertices, 3), np.float32), names=("neutral",))
+    layout = layouts.default_layout(face)
+    stitching = st.StitchingData.build(dataset, layout)
+    rng = np.random.default_rng(11)
+    present = np.ones(layout.n_bundles, dtype=bool)
+    present[rng.choice(layout.n_bundles, 10, replace=False)] = False
+    exact = dense(*stitching.weights(), layout.n_bundles)
+    exact_missing = dense(*stitching.weights(present), layout.n_bundles)
+    return dataset, layout, stitching, present, exact, exact_missing
+
+
+def check_rows(offsets, ids, weights, stitching, present):
+    assert offsets.shape == (stitching.n_vertices + 1,) and offsets[0] == 0 and offsets[-1] == ids.size
+    assert np.all(np.isfinite(weights)) and np.all(weights > 0)
+    sums = np.add.reduceat(weights, offsets[:-1])
+    np.testing.assert_allclose(sums, 1.0, rtol=0, atol=1e-12)
+    rows = np.repeat(np.arange(stitching.n_vertices), np.diff(offsets))
+    assert np.all(np.diff(ids)[np.diff(rows) == 0] > 0), "ids must be sorted and unique within a row"
+    assert np.all(present[ids]), "weight on a missing bundle"
+    # Pinned vertices: their bundle alone, weight exactly 1.
+    for j in np.flatnonzero(present):
+        for v in stitching.pinned[j][stitching.pinned[j] >= 0]:
+            lo, hi = offsets[v], offsets[v + 1]
+            assert hi - lo == 1 and ids[lo] == j and weights[lo] == 1.0, f"pinned vertex {v} of bundle {j}"
+
+
+def test_ict_box_converges_to_oracle(method, ict_case):
+    dataset, layout, stitching, present, exact, exact_missing = ict_case
+    all_present = np.ones(layout.n_bundles, dtype=bool)
+    results = []
+    for resolution in (128, 256):
+        session = NaturalNeighbourSession(stitching, method=method, resolution=resolution)
+        try:
+            assert session.method == method
+            out = session.weights()
+            assert out.method == method
+            check_rows(*out, stitching, all_present)
+            results.append(errors(dense(*out, layout.n_bundles), exact))
+            missing = session.weights(present)
+            check_rows(*missing, stitching, present)
+            results.append(errors(dense(*missing, layout.n_bundles), exact_missing))
+        finally:
+            session.close()
+    (max128, p128), (max128m, p128m), (max256, p256), (max256m, p256m) = results
+    assert p256 < p128 and max256 < max128, results
+    assert p256m < p128m and max256m < max128m, results
+    assert p256 < 0.04 and p256m < 0.04 and max256 < 0.15, results
+
+
+def test_ict_chart_holes_never_count(method, ict_case):
+    dataset, layout, stitching, present, exact, _ = ict_case
+    session = NaturalNeighbourSession(stitching, method=method, resolution=256, chart=dataset)
+    try:
+        out = session.weights()
+        mask, grid = session.raster.mask(), session.raster.grid
+        check_rows(*out, stitching, np.ones(layout.n_bundles, dtype=bool))
+        missing = session.weights(present)
+        check_rows(*missing, stitching, present)
+    finally:
+        session.close()
+    # The mouth: the largest hole of the chart mask not touching the raster's border.
+    labels, count = ndimage.label(~mask)
+    border = set(np.unique(np.concatenate([labels[0], labels[-1], labels[:, 0], labels[:, -1]])))
+    inner = [k for k in range(1, count + 1) if k not in border]
+    assert inner, "the chart mask has no hole"
+    mouth = max(inner, key=lambda k: np.count_nonzero(labels == k))
+    centres = grid.pixel_centres()[labels == mouth]
+    (x0, y0), (x1, y1) = centres.min(axis=0), centres.max(axis=0)
+    assert 0.3 < x0 < x1 < 0.7 and y1 - y0 < 0.1
+    weights = dense(*out, layout.n_bundles)
+    uv, vertex = stitching.query_uv, stitching.query_vertex
+    # Vertices near the mouth (the inner lips' uvs fold around the hole, so which lip a vertex is
+    # on is its geodesic owner, not its side of the hole in uv): they take weight only from their
+    # owner and its geodesic neighbours, never from a bundle that is near in uv but across the mouth.
+    near = np.unique(vertex[(uv[:, 0] > x0 - 0.03) & (uv[:, 0] < x1 + 0.03)
+                            & (uv[:, 1] > y0 - 0.03) & (uv[:, 1] < y1 + 0.03)])
+    adj_off, adj = stitching.adjacency
+    crossing = 0
+    for v in near:
+        owner = stitching.owner[v]
+        allowed = np.zeros(layout.n_bundles, dtype=bool)
+        allowed[owner] = True
+        allowed[adj[adj_off[owner]:adj_off[owner + 1]]] = True
+        assert np.all(weights[v, ~allowed] == 0), f"vertex {v} near the mouth takes weight across it"
+        # Bundles closer in uv than the owner's farthest neighbour but not geodesic neighbours exist
+        # here: the restriction does work.
+        crossing += np.count_nonzero(~allowed & (np.linalg.norm(stitching.bundle_uv - uv[vertex == v][0], axis=1)
+                                                 < 0.08))
+    assert near.size > 50 and crossing > 0
+    # Away from the chart's border and holes the chart mask changes nothing but discretisation.
+    diff = np.abs(weights - exact).max(axis=1)
+    inside = np.unique(vertex[(np.abs(uv - 0.5).max(axis=1) < 0.3)
+                              & ((uv[:, 0] < x0 - 0.1) | (uv[:, 0] > x1 + 0.1) | (np.abs(uv[:, 1] - y0) > 0.1))])
+    assert np.percentile(diff[inside], 95) < 0.04
+
+
+def test_hole_pixels_take_no_area(method):
+    # A slot hole swallows the whole region q would steal from B: no weight from B with the chart,
+    # some with the oracle's box.
+    sites = np.array([[0.5, 0.25], [0.5, 0.75], [0.1, 0.5], [0.9, 0.5]])
+    queries = np.array([[0.5, 0.42]])
+    domain = (-0.05, -0.05, 1.05, 1.05)
+    offsets, cand = all_candidates(1, 4)
+    exact = dense(*st.sibson_weights(sites, queries, (offsets, cand), domain=domain), 4)[0]
+    assert exact[1] > 0.01
+    Raster = raster_class(method)
+    for chart, b_weight in ((None, exact[1]), (holed_square(), 0.0)):
+        raster = Raster(domain, queries, 256, chart=chart)
+        try:
+            counts = raster.counts(sites, offsets, cand)
+        finally:
+            raster.release()
+        w = counts / counts.sum()
+        assert abs(w[1] - b_weight) < 0.01, (chart is None, w, exact)
+
+
+# ------------------------------------------------------------------------------------------
+# The public function: methods, caching, absent platforms
+# ------------------------------------------------------------------------------------------
+
+def test_exact_and_cached_sessions(ict_case):
+    dataset, layout, stitching, present, exact, exact_missing = ict_case
+    out = natural_neighbour_weights(stitching, present, method="exact")
+    assert out.method == "exact"
+    for a, b in zip(out, stitching.weights(present)):
+        np.testing.assert_array_equal(a, b)
+    auto = natural_neighbour_weights(stitching, present, method="auto", resolution=128)
+    assert auto.method in ("moderngl", "opencl", "exact")
+    check_rows(*auto, stitching, present)
+    again = natural_neighbour_weights(stitching, present, method="auto", resolution=128)
+    assert again.method == auto.method
+    cached = [e for e in nn_weights._SESSIONS if e[0]() is stitching and e[1] == "auto"]
+    assert len(cached) == 1
+    with pytest.raises(ValueError, match="method must be one of"):
+        natural_neighbour_weights(stitching, method="vulkan")
+    with pytest.raises(ValueError, match="present must be"):
+        natural_neighbour_weights(stitching, np.ones(3, bool), method="auto", resolution=128)
+    with pytest.raises(ValueError, match="resolution must be"):
+        NaturalNeighbourSession(stitching, method="opencl", resolution=4)
+
+
+def small_stitching():
+    x, y = np.meshgrid(np.linspace(0, 1, 9), np.linspace(0, 1, 9))
+    vertices = np.stack([x.ravel(), y.ravel(), np.zeros(81)], 1)
+    idx = np.arange(81).reshape(9, 9)
+    a, b, c, d = idx[:-1, :-1].ravel(), idx[:-1, 1:].ravel(), idx[1:, 1:].ravel(), idx[1:, :-1].ravel()
+    triangles = np.concatenate([np.stack([a, b, c], 1), np.stack([a, c, d], 1)])
+    dataset = Dataset(vertices, triangles, vertices[:, :2], triangles, np.zeros((1, 81, 3)), ("dummy",))
+    from lgi_gpu.model import BundleLayout
+
+    layout = BundleLayout.from_vertices(["a", "b", "c"], [10, 40, 70])
+    return st.StitchingData.build(dataset, layout)
+
+
+def test_absent_platforms_raise_or_fall_back(monkeypatch):
+    moderngl = pytest.importorskip("moderngl")
+    cl = pytest.importorskip("pyopencl")
+    stitching = small_stitching()
+
+    def no_egl(*args, **kwargs):
+        raise Exception("eglGetDisplay failed (simulated)")
+
+    def no_icd():
+        raise RuntimeError("clGetPlatformIDs failed: PLATFORM_NOT_FOUND_KHR (simulated)")
+
+    monkeypatch.setattr(moderngl, "create_standalone_context", no_egl)
+    monkeypatch.setattr(cl, "get_platforms", no_icd)
+    with pytest.raises(ValueError, match=r"moderngl.*EGL OpenGL 4\.3 context.*eglGetDisplay failed"):
+        NaturalNeighbourSession(stitching, method="moderngl", resolution=64)
+    with pytest.raises(ValueError, match=r"opencl.*no OpenCL platform found.*PLATFORM_NOT_FOUND"):
+        natural_neighbour_weights(stitching, method="opencl", resolution=64)
+    session = NaturalNeighbourSession(stitching, method="auto", resolution=64)
+    assert session.method == "exact" and set(session.fallbacks) == {"moderngl", "opencl"}
+    out = session.weights()
+    assert out.method == "exact"
+    for a, b in zip(out, stitching.weights()):
+        np.testing.assert_array_equal(a, b)
+    assert nn_weights.platform_available("moderngl")[0] is False
