@@ -1,0 +1,168 @@
+"""Takes/s and frames/s of ``lgi batch`` (lgi_gpu.batch.run_batch) on a local Ray.
+
+Usage::
+
+    python perf/bench_batch.py                                   # numpy backend: serial, 1 and 2 workers
+    python perf/bench_batch.py --workers 1,2,4 --takes 8 --frames 48
+    python perf/bench_batch.py --backend warp-cuda --workers 1   # one GPU: tasks ask num_gpus=1
+    python perf/bench_batch.py --chunk-frames 16                 # chunked tasks (overlap 16 samples)
+
+Index: the default ICT dataset (``--poses`` range-of-motion poses, 150-marker default layout),
+built once and cached in ``--cache-dir``. Takes: ``--takes`` consecutive ``--frames``-frame
+pieces of the embedded held-out take S07-001 (looped) through ``ict.ActorFace``, with capture
+noise and occlusion gaps (``markers.corrupt_markers``), written as NPZ marker files.
+
+Rows:
+
+* ``serial``: ``pipeline.solve`` + the batch's output write in this process, take after take
+  (no Ray): the baseline.
+* ``ray N``: a local Ray with N CPUs (and one GPU for warp-cuda). A first batch (cold: worker
+  processes start, fetch the index, build its derived arrays, Warp compiles) is reported apart;
+  the row's rates are from the following ``--repeat`` batches (``force=True``, warm workers),
+  the fastest of them. Ray's start is not counted.
+
+Wall-clock rates are only as good as the machine is quiet: the load average is printed with the
+table. The serial baseline runs NumPy with its default threads; Ray workers get one thread per
+task (OMP_NUM_THREADS=1, set by Ray).
+
+Every batch output is compared with the serial run's (same backend): equal for numpy; for Warp
+they are equal if the kernels are deterministic. A mismatch is printed, not fatal.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from lgi_gpu import batch, ict, layouts, pipeline
+from lgi_gpu.index import IndexFileError, load_index, save_index
+from lgi_gpu.markers import corrupt_markers, write_markers
+from lgi_gpu.model import BundleLayout
+
+
+def cached_index(poses: int, cache_dir: Path, log):
+    path = cache_dir / f"ict_default_{poses}.npz"
+    try:
+        return load_index(path)
+    except IndexFileError:
+        pass
+    start = time.perf_counter()
+    dataset = ict.default_dataset(n_poses=poses)
+    index = pipeline.build_index(dataset, layouts.default_layout(dataset), log=None)
+    save_index(index, path)
+    log(f"built {path}: {index.n_shapes - 1} shapes, {index.n_simplices} simplices in "
+        f"{time.perf_counter() - start:.0f} s")
+    return load_index(path)  # the batch ships what a loaded index holds
+
+
+def make_takes(index, n_takes: int, n_frames: int, folder: Path) -> list[Path]:
+    weights = ict.load_embedded_take("S07-001").weights
+    layout = BundleLayout(tuple(index.bundle_names), index.bundle_triangles, index.bundle_barycentric)
+    actor = ict.ActorFace()
+    paths = []
+    for k in range(n_takes):
+        rows = (k * n_frames + np.arange(n_frames)) % weights.shape[0]
+        clean = layout.positions(actor.neutral[None] + actor.displacements(weights[rows]))
+        path = folder / f"take_{k:03d}.npz"
+        write_markers(path, corrupt_markers(clean, seed=k), [str(n) for n in index.bundle_names])
+        paths.append(path)
+    return paths
+
+
+def serial(index, takes, out_dir: Path, settings) -> float:
+    fingerprint = batch.index_fingerprint(index)
+    start = time.perf_counter()
+    for take in takes:
+        markers = batch.read_take(index, take)
+        result = pipeline.solve(index, markers, backend=settings.backend,
+                                params=pipeline.SolveParams(temporal_weight=settings.temporal_weight))
+        batch.save_batch_result(out_dir / f"{take.stem}.npz", result, index,
+                                batch.solve_fingerprint(fingerprint, markers, settings), str(take))
+    return time.perf_counter() - start
+
+
+def mismatches(reference: Path, other: Path, takes) -> int:
+    bad = 0
+    for take in takes:
+        with np.load(reference / f"{take.stem}.npz") as a, np.load(other / f"{take.stem}.npz") as b:
+            bad += not all(np.array_equal(a[k], b[k]) for k in batch.RESULT_KEYS)
+    return bad
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--backend", default="numpy", choices=("numpy", "warp-cpu", "warp-cuda"))
+    parser.add_argument("--workers", default="1,2", help="comma-separated local Ray CPU counts")
+    parser.add_argument("--takes", type=int, default=6)
+    parser.add_argument("--frames", type=int, default=24, help="frames per take")
+    parser.add_argument("--poses", type=int, default=300, help="range-of-motion poses of the default dataset")
+    parser.add_argument("--chunk-frames", type=int, default=0, help="frames per task (0: one task per take)")
+    parser.add_argument("--gpus-per-task", type=float, default=1.0)
+    parser.add_argument("--repeat", type=int, default=1, help="warm batches per row (the fastest is kept)")
+    parser.add_argument("--no-serial", action="store_true", help="skip the serial baseline")
+    parser.add_argument("--cache-dir", default=os.environ.get("LGI_BENCH_CACHE", "/tmp/lgi_bench"))
+    args = parser.parse_args(argv)
+
+    import ray
+
+    def log(line):
+        print(line, file=sys.stderr, flush=True)
+
+    load_before = os.getloadavg()[0]
+    cache = Path(args.cache_dir)
+    cache.mkdir(parents=True, exist_ok=True)
+    index = cached_index(args.poses, cache, log)
+    work = Path(tempfile.mkdtemp(prefix="bench_batch_"))
+    takes = make_takes(index, args.takes, args.frames, work / "takes")
+    frames = args.takes * args.frames
+    settings = batch.BatchSettings(backend=args.backend, chunk_frames=args.chunk_frames or None,
+                                   gpus_per_task=args.gpus_per_task)
+    gpu = args.backend == "warp-cuda"
+    rows = []
+    if not args.no_serial:
+        log(f"serial: {args.takes} takes x {args.frames} frames")
+        serial(index, takes[:1], work / "warm", settings)  # imports, Warp compile
+        seconds = min(serial(index, takes, work / "serial", settings) for _ in range(max(1, args.repeat)))
+        rows.append(("serial (no Ray)", 0, "-", seconds, 0))
+    for n in [int(w) for w in args.workers.split(",") if w]:
+        log(f"ray {n}: start")
+        t = time.perf_counter()
+        ray.init(num_cpus=n, num_gpus=1 if gpu else 0, include_dashboard=False, logging_level="ERROR",
+                 log_to_driver=False)
+        init = time.perf_counter() - t
+        cold = batch.run_batch(index, takes, work / f"ray{n}_cold", settings=settings, log=None)
+        warms = [batch.run_batch(index, takes, work / f"ray{n}", settings=settings, force=True, log=None)
+                 for _ in range(max(1, args.repeat))]
+        warm = min(warms, key=lambda r: r.seconds)
+        ray.shutdown()
+        failed = cold.failed + [o for r in warms for o in r.failed]
+        if failed:
+            log(f"ray {n}: {len(failed)} failures, first: {failed[0].line()}")
+        bad = 0 if args.no_serial else mismatches(work / "serial", work / f"ray{n}", takes)
+        if bad:
+            log(f"ray {n}: {bad} outputs differ from the serial solve")
+        extensions = sum(o.extensions for o in warm.outcomes)
+        rows.append((f"ray, {n} CPU" + (" + 1 GPU" if gpu else ""), n, f"{init:.1f} / {cold.seconds:.1f}",
+                     warm.seconds, extensions))
+
+    base = next((r[3] for r in rows if r[1] == 1), rows[0][3])
+    print(f"\n{args.takes} takes x {args.frames} frames ({frames} frames), backend {args.backend}, "
+          f"{index.n_shapes - 1} shapes, {index.n_bundles} markers, {index.n_vertices} vertices, "
+          f"chunks: {args.chunk_frames or 'per take'}; {os.cpu_count()} CPU cores here, load average "
+          f"{load_before:.1f} before, {os.getloadavg()[0]:.1f} after\n")
+    print("| run | Ray start / cold batch (s) | batch (s) | takes/s | frames/s | vs 1 worker | overlap redos |")
+    print("| --- | --- | --- | --- | --- | --- | --- |")
+    for name, _, cold, seconds, ext in rows:
+        print(f"| {name} | {cold} | {seconds:.2f} | {args.takes / seconds:.2f} | {frames / seconds:.1f} | "
+              f"{base / seconds:.2f}x | {ext} |")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
