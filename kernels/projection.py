@@ -134,7 +134,7 @@ def hull_candidates_count_kernel(points: wp.array(dtype=wp.vec3f), bundle: wp.ar
                                  grid_cell_start: wp.array(dtype=wp.int32),
                                  grid_cell_simplices: wp.array(dtype=wp.int32),
                                  simplex_p0: wp.array(dtype=wp.vec3f), simplex_matrix: wp.array(dtype=wp.mat33f),
-                             simplex_rounding: wp.array(dtype=wp.float32),
+                                 simplex_rounding: wp.array(dtype=wp.float32),
                                  tolerance: float, counts: wp.array(dtype=wp.int32)):
     i = wp.tid()
     j = bundle[i]
@@ -161,7 +161,7 @@ def hull_candidates_fill_kernel(points: wp.array(dtype=wp.vec3f), bundle: wp.arr
                                 grid_cell_start: wp.array(dtype=wp.int32),
                                 grid_cell_simplices: wp.array(dtype=wp.int32),
                                 simplex_p0: wp.array(dtype=wp.vec3f), simplex_matrix: wp.array(dtype=wp.mat33f),
-                             simplex_rounding: wp.array(dtype=wp.float32),
+                                simplex_rounding: wp.array(dtype=wp.float32),
                                 tolerance: float, offsets: wp.array(dtype=wp.int32),
                                 simplex: wp.array(dtype=wp.int32), weights: wp.array(dtype=wp.vec4f)):
     i = wp.tid()

@@ -350,18 +350,18 @@ def test_blend_vertices(device, case):
 def test_solve_end_to_end(device, case):
     """pipeline.solve on Warp vs NumPy: the same choices, vertices within float32 tolerance.
 
-    Choices may differ only where a chosen simplex is in the float32 rounding band of containment
-    (the point on its boundary to within a few ulps); from there on, that bundle's temporal
-    reference differs, so its later frames are not compared, nor the vertices of frames with any
-    difference.
+    Choices (and inside flags) may differ only where a chosen simplex is in the float32 rounding
+    band of containment (the point on its boundary to within a few ulps); from there on, that
+    bundle's temporal reference differs, so its later frames are not compared, nor the vertices
+    of frames with any difference.
     """
     index = case.index
     want = pipeline.solve(index, case.markers, backend="numpy")
     got = pipeline.solve(index, case.markers, backend=f"warp-{device}")
     np.testing.assert_array_equal(got.present, want.present)
-    np.testing.assert_array_equal(got.inside, want.inside, err_msg=f"{case.name}: inside flags differ")
     dindex = device_index(index, device)
-    differ = got.simplex != want.simplex
+    # An inside flag flips only with a simplex in the rounding band: checked like a choice.
+    differ = (got.simplex != want.simplex) | (got.inside != want.inside)
     after_first = np.cumsum(differ, axis=0) > differ  # frames after a bundle's first difference
     first = differ & ~after_first
     for f, j in np.argwhere(first):
