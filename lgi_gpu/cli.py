@@ -22,7 +22,7 @@ UNITS_PER_MM = 0.1  # the ICT face and the embedded dataset are in centimetres
 
 # Modules adding subcommands: each has add_parser(subparsers), registering a parser whose
 # `func(args) -> int` runs the command.
-EXTENSION_COMMANDS: tuple[str, ...] = ("lgi_gpu.batch", "lgi_gpu.viz.render")
+EXTENSION_COMMANDS: tuple[str, ...] = ("lgi_gpu.batch", "lgi_gpu.capture.commands", "lgi_gpu.viz.render")
 
 
 def _load_dataset(spec: str, poses: int):
@@ -106,7 +106,10 @@ def cmd_build(args) -> int:
 
     dataset = _load_dataset(args.dataset, args.poses)
     layout = _load_layout(args.layout, dataset)
-    index = build_index(dataset, layout, progress=not args.quiet)
+    from lgi_gpu.pipeline import BuildParams
+
+    params = BuildParams(weight_method=args.weights, weight_resolution=args.weight_resolution)
+    index = build_index(dataset, layout, params=params, progress=not args.quiet)
     path = save_index(index, args.out)
     print(f"wrote {path} ({path.stat().st_size / 1e6:.1f} MB)")
     return 0
@@ -220,6 +223,9 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("build", help="build an index file from a dataset and a marker layout")
     dataset_args(p)
     p.add_argument("--out", default="index.npz")
+    p.add_argument("--weights", default="exact", choices=("exact", "moderngl", "opencl", "auto"),
+                   help="natural-neighbour weights: exact Sibson, or rasterised in UV by GL/OpenCL")
+    p.add_argument("--weight-resolution", type=int, default=1024, help="UV raster size for moderngl/opencl")
     common(p, backend=False)
     p.set_defaults(func=cmd_build)
 

@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["write_usd", "write_obj_sequence", "read_usd_points"]
+__all__ = ["write_usd", "write_obj_sequence", "read_usd_points", "write_npz", "write_bytes"]
 
 
 @contextlib.contextmanager
@@ -220,3 +220,24 @@ def write_obj_sequence(folder, vertices, faces, uv=None, face_uv=None, *, prefix
         write_obj(target, vertices[int(f)], faces, uv=uv, face_uv=face_uv)
         paths.append(target)
     return paths
+
+
+def write_npz(path, **arrays) -> Path:
+    """``np.savez_compressed`` of plain arrays (no objects: readable without pickle), atomically."""
+    path = Path(path)
+    for key, value in arrays.items():
+        if np.asarray(value).dtype.kind == "O":
+            raise ValueError(f"{path}: array {key!r} holds Python objects; only plain arrays are written")
+    with _atomic_target(path, ".npz") as temp:
+        with open(temp, "wb") as stream:
+            np.savez_compressed(stream, **arrays)
+    return path
+
+
+def write_bytes(path, payload: bytes) -> Path:
+    """Write ``payload`` to ``path`` atomically."""
+    path = Path(path)
+    with _atomic_target(path, path.suffix) as temp:
+        with open(temp, "wb") as stream:
+            stream.write(payload)
+    return path

@@ -291,3 +291,53 @@ def test_lgi_solve_take_errors(c3d_take, index_file, tmp_path, capsys):
                  "--quiet"])
     assert code == 2
     assert "lgi: error:" in capsys.readouterr().err and not (tmp_path / "r.npz").exists()
+
+
+# ------------------------------------------------------------------------------------------- gaps
+
+def test_fill_gaps(capture):
+    from lgi_gpu.capture.gaps import RIGID, SHORT, fill_gaps, find_gaps
+
+    truth = capture["moved"]  # markers riding on the moving head: rigid fill has work to do
+    markers = truth.copy()
+    markers[6:9, 10] = np.nan      # short interior gap (3 frames)
+    markers[3:21, 20] = np.nan     # long interior gap (18 frames)
+    markers[:5, 30] = np.nan       # gap at the start
+    markers[:, 40] = np.nan        # never seen: stays missing
+    assert find_gaps(~np.isnan(markers[:, 20, 0])) == [(3, 21)]
+    filled, report = fill_gaps(markers, max_short=4, method="cubic")
+    assert (report.filled[6:9, 10] == SHORT).all()
+    assert (report.filled[3:21, 20] == RIGID).all() and (report.filled[:5, 30] == RIGID).all()
+    assert report.still_missing[:, 40].all() and report.still_missing.sum() == N_FRAMES
+    np.testing.assert_array_equal(filled[~np.isnan(markers)], truth[~np.isnan(markers)])  # seen samples kept
+    error_mm = lambda f, j, frames: 10.0 * np.linalg.norm(f[frames, j] - truth[frames, j], axis=1).max()  # noqa: E731
+    # The long gap: the rigid fill follows the head; interpolating across 18 frames does not.
+    linear, _ = fill_gaps(markers, max_short=30, method="linear", rigid=False)
+    rigid_error, linear_error = error_mm(filled, 20, slice(3, 21)), error_mm(linear, 20, slice(3, 21))
+    assert rigid_error < 0.5 * linear_error, (rigid_error, linear_error)
+    assert error_mm(filled, 30, slice(0, 5)) < 4.0  # one-sided rigid fill: the marker's own motion is lost
+    assert error_mm(filled, 10, slice(6, 9)) < 4.0
+    # Without filling, nothing changes; an unknown method is refused.
+    untouched, none = fill_gaps(markers, max_short=0, rigid=False)
+    np.testing.assert_array_equal(np.isnan(untouched), np.isnan(markers))
+    assert none.n_short == none.n_rigid == 0
+    with pytest.raises(ValueError, match="linear' or 'cubic"):
+        fill_gaps(markers, method="spline")
+
+
+def test_solve_options_fill_and_stabilise(c3d_take, index_file):
+    """``lgi solve``'s take reading with --stabilise and --fill-gaps (without the solve)."""
+    from types import SimpleNamespace
+
+    from lgi_gpu.capture.cli_support import read_take_for_solve
+
+    index, _ = index_file
+    path, mapping_path, _, occluded = c3d_take
+    lines = []
+    args = SimpleNamespace(markers=str(path), mapping=str(mapping_path), units=None, fps=None, stabilise=True,
+                           fill_gaps=3, fill_method="linear")
+    take = read_take_for_solve(index, args, log=lines.append)
+    assert take.head_motion is not None and take.present.all()
+    assert any("gap fill" in line for line in lines) and any("head motion" in line for line in lines)
+    with pytest.raises(ValueError, match="fill-gaps"):
+        read_take_for_solve(index, SimpleNamespace(**{**vars(args), "fill_gaps": -1}), log=lines.append)

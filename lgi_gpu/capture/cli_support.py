@@ -73,7 +73,7 @@ def write_head_motion_csv(path, motion, units_per_mm: float = UNITS_PER_MM) -> P
     """Per frame: rotation angle (degrees), rotation vector (degrees), translation (mm), RMS (mm), valid."""
     from scipy.spatial.transform import Rotation
 
-    from lgi_gpu.markers import _atomic_write_bytes
+    from lgi_gpu.export import write_bytes
 
     path = Path(path)
     rotvec = np.degrees(Rotation.from_matrix(motion.rotations).as_rotvec())
@@ -85,7 +85,7 @@ def write_head_motion_csv(path, motion, units_per_mm: float = UNITS_PER_MM) -> P
         t = motion.translations[f] / units_per_mm
         writer.writerow([f, f"{motion.rotation_degrees[f]:.6f}"] + [f"{v:.6f}" for v in rotvec[f]]
                         + [f"{v:.6f}" for v in t] + [f"{motion.rms[f] / units_per_mm:.6f}", int(motion.valid[f])])
-    _atomic_write_bytes(path, text.getvalue().encode())
+    write_bytes(path, text.getvalue().encode())
     return path
 
 

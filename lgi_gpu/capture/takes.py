@@ -387,7 +387,7 @@ def _spread(points: np.ndarray) -> float:
     return float(np.median(values)) if values else float("nan")
 
 
-def read_take(path, *, bundle_names, mapping=None, units: str | None = None, dataset_units: str = "cm",
+def read_take(path, *, bundle_names=None, mapping=None, units: str | None = None, dataset_units: str = "cm",
               fps: float | None = None, reference=None, ignore_unknown: bool = False,
               allow_missing_bundles: bool = False) -> Take:
     """Read a take's marker trajectories as the given bundles.
@@ -396,8 +396,10 @@ def read_take(path, *, bundle_names, mapping=None, units: str | None = None, dat
     ----------
     path : str or path-like
         ``.c3d``, ``.trc``, ``.csv`` or ``.npz``.
-    bundle_names : sequence of J str
-        The index's bundles, in the order wanted.
+    bundle_names : sequence of J str, optional
+        The index's bundles, in the order wanted. Default: every labelled marker of the file, in
+        the file's order, named by the mapping where it names them (for a new marker set, e.g.
+        :func:`lgi_gpu.capture.layout_from_take.layout_from_take`).
     mapping : dict, str or path-like, optional
         Source label -> bundle name (None ignores the label), or a mapping file (see
         :func:`read_mapping`). Labels equal to a bundle name need no entry.
@@ -441,6 +443,20 @@ def read_take(path, *, bundle_names, mapping=None, units: str | None = None, dat
     if len(set(labels)) != len(labels):
         dupes = sorted({label for label in labels if labels.count(label) > 1})
         raise ValueError(f"{source}: labels {dupes[:5]} appear more than once")
+    if bundle_names is None:
+        mapped = mapping or {}
+        bundle_names = []
+        for label in labels:
+            bare = label.rsplit(":", 1)[-1]
+            key = label if label in mapped else bare
+            if key in mapped:
+                if mapped[key] is not None:
+                    bundle_names.append(mapped[key])
+            elif not UNLABELLED.match(label):
+                bundle_names.append(bare if ":" in label and bare not in labels else label)
+        if len(set(bundle_names)) != len(bundle_names):
+            dupes = sorted({n for n in bundle_names if bundle_names.count(n) > 1})
+            raise ValueError(f"{source}: markers {dupes[:5]} appear more than once (after the mapping)")
     bundle_names = [str(n) for n in bundle_names]
     columns, source_labels = _resolve_labels(source, labels, bundle_names, mapping, ignore_unknown,
                                              allow_missing_bundles)
@@ -474,7 +490,7 @@ def read_take(path, *, bundle_names, mapping=None, units: str | None = None, dat
 
 def write_trc(path, markers, labels, fps: float, units: str = "mm") -> None:
     """Write marker trajectories (F, N, 3) as a TRC file (empty fields where NaN), atomically."""
-    from lgi_gpu.markers import _atomic_write_bytes
+    from lgi_gpu.export import write_bytes
 
     path = Path(path)
     markers = np.asarray(markers, dtype=np.float64)
@@ -489,4 +505,4 @@ def write_trc(path, markers, labels, fps: float, units: str = "mm") -> None:
     for f in range(n_frames):
         values = ["" if np.isnan(v) else repr(float(v)) for v in markers[f].ravel()]
         lines.append("\t".join([str(f + 1), f"{f / fps:.6f}"] + values))
-    _atomic_write_bytes(path, ("\n".join(lines) + "\n").encode())
+    write_bytes(path, ("\n".join(lines) + "\n").encode())

@@ -1,0 +1,151 @@
+"""``lgi`` subcommands of the capture workflow: ``layout-from-take``, ``fit-actor``, ``rig``.
+
+Registered through ``EXTENSION_COMMANDS`` in :mod:`lgi_gpu.cli`.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+
+UNITS_PER_MM = 0.1  # the ICT face is in centimetres
+
+__all__ = ["add_parser"]
+
+
+def _read_frame(args):
+    from lgi_gpu.capture.takes import read_take
+
+    take = read_take(args.take, mapping=args.mapping, units=args.units)
+    if not -take.n_frames <= args.frame < take.n_frames:
+        raise ValueError(f"{args.take}: --frame {args.frame} is outside the take's {take.n_frames} frames")
+    return take, take.markers[args.frame]
+
+
+def cmd_layout_from_take(args) -> int:
+    from lgi_gpu.capture.layout_from_take import layout_from_points
+    from lgi_gpu.ict import load_ict_face
+    from lgi_gpu.layouts import save_layout
+
+    take, points = _read_frame(args)
+    face = load_ict_face()
+    if args.neutral:
+        from lgi_gpu.obj_dataset import read_obj
+
+        vertices, faces, _, _ = read_obj(args.neutral)
+        if faces is None:
+            raise ValueError(f"{args.neutral}: the neutral has no faces")
+        region = None
+    else:
+        vertices, faces, region = face.neutral, face.faces, face.narrow_face_vertex_count
+    fit = layout_from_points(points, take.bundle_names, vertices, faces, marker_region=region,
+                             max_distance=args.max_distance_mm * UNITS_PER_MM, snap_to_vertex=args.snap)
+    save_layout(fit.layout, args.out)
+    d = fit.distances / UNITS_PER_MM
+    print(f"wrote {args.out}: {fit.layout.n_bundles} bundles from frame {args.frame} of {args.take}; distance to the "
+          f"surface after alignment mean {d.mean():.2f} mm, max {d.max():.2f} mm")
+    return 0
+
+
+def cmd_fit_actor(args) -> int:
+    from lgi_gpu.capture.actor_fit import fit_actor_neutral, fit_actor_to_take, retarget_dataset
+    from lgi_gpu.export import write_npz
+    from lgi_gpu.ict import load_ict_face
+    from lgi_gpu.layouts import load_layout, save_layout
+    from lgi_gpu.obj_dataset import write_obj
+
+    face = load_ict_face()
+    take, points = _read_frame(args)
+    if args.layout:
+        layout = load_layout(args.layout, n_vertices=face.n_vertices)
+        order = [take.bundle_names.index(n) if n in take.bundle_names else -1 for n in layout.names]
+        missing = [n for n, k in zip(layout.names, order) if k < 0]
+        if missing:
+            raise ValueError(f"{args.take}: no marker for the layout's bundles {missing[:8]}")
+        fit = fit_actor_neutral(points[order], layout, noise=args.noise_mm * UNITS_PER_MM)
+    else:
+        fit = fit_actor_to_take(points, take.bundle_names, noise=args.noise_mm * UNITS_PER_MM,
+                                max_distance=args.max_distance_mm * UNITS_PER_MM)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    write_obj(out / "neutral.obj", fit.neutral, face.faces, uv=face.uv, face_uv=face.face_uv)
+    save_layout(fit.layout, out / "layout.json")
+    write_npz(out / "actor.npz", neutral=fit.neutral, coefficients=fit.coefficients, rotation=fit.rotation,
+              translation=fit.translation, residual=fit.residual)
+    print(f"fitted {len(fit.coefficients)} identity coefficients to {fit.layout.n_bundles} markers: residual RMS "
+          f"{fit.rms() / UNITS_PER_MM:.2f} mm; wrote {out}/neutral.obj, layout.json, actor.npz")
+    if args.dataset_out:
+        from lgi_gpu.ict import default_dataset
+
+        dataset = retarget_dataset(default_dataset(n_poses=args.poses), fit.neutral)
+        folder = Path(args.dataset_out)
+        folder.mkdir(parents=True, exist_ok=True)
+        write_obj(folder / "neutral.obj", dataset.neutral, dataset.faces, uv=dataset.uv, face_uv=dataset.face_uv)
+        for name, shape in zip(dataset.names, dataset.shapes):
+            write_obj(folder / f"{name}.obj", dataset.neutral + shape, dataset.faces)
+        (folder / "README.txt").write_text(
+            "The default dataset's displacements on the fitted neutral. Build with\n"
+            f"  lgi build --dataset {folder} --layout {out / 'layout.json'}\n"
+            f"(marker region: the first {dataset.marker_region} vertices)\n")
+        print(f"wrote the default dataset ({dataset.n_shapes} shapes) on the fitted neutral to {folder}")
+    return 0
+
+
+def cmd_rig(args) -> int:
+    from lgi_gpu.capture.rig import DEFAULT_COMBINATIONS, build_actor_rig, parse_combinations, write_rig
+    from lgi_gpu.index import load_index
+
+    index = load_index(args.index)
+    combinations = parse_combinations(args.combinations) if args.combinations is not None else DEFAULT_COMBINATIONS
+    singles = [s.strip() for s in args.singles.split(",") if s.strip()] if args.singles else None
+    rig = build_actor_rig(index, combinations=combinations, singles=singles, backend=args.backend,
+                          progress=not args.quiet)
+    paths = write_rig(rig, args.out, index.faces, index.uv, index.face_uv)
+    print(f"wrote {len(paths['blendshapes'])} actor blendshapes and {len(paths['correctives'])} correctives to "
+          f"{args.out} (OBJ + {paths['npz'].name}); bundle residual max "
+          f"{rig.template_residual.max() / UNITS_PER_MM:.2e} mm")
+    summary = {rig.combination_name(c): float(np.linalg.norm(rig.correctives[c], axis=1).max() / UNITS_PER_MM)
+               for c in range(len(rig.combinations))}
+    if summary and not args.quiet:
+        print("largest corrective displacement (mm): " + json.dumps({k: round(v, 2) for k, v in summary.items()}))
+    return 0
+
+
+def add_parser(sub) -> None:
+    from lgi_gpu.backends import BACKENDS
+
+    def take_args(p):
+        p.add_argument("--take", required=True, help="C3D, TRC, CSV or NPZ take")
+        p.add_argument("--frame", type=int, default=0, help="a frame where the actor holds the neutral pose")
+        p.add_argument("--mapping", help="JSON/CSV renaming the take's labels (null: leave a label out)")
+        p.add_argument("--units", choices=("mm", "cm", "m"), help="units of the take (default: what the file says)")
+        p.add_argument("--max-distance-mm", type=float, default=3.0,
+                       help="refuse markers farther than this from the surface after alignment")
+
+    p = sub.add_parser("layout-from-take", help="a bundle layout from a neutral-pose frame of a take")
+    take_args(p)
+    p.add_argument("--neutral", help="the actor's neutral OBJ (default: the ICT neutral)")
+    p.add_argument("--snap", action="store_true", help="put each bundle on its nearest vertex")
+    p.add_argument("--out", default="layout.json")
+    p.set_defaults(func=cmd_layout_from_take)
+
+    p = sub.add_parser("fit-actor", help="fit an actor's neutral (ICT identity modes) to a neutral-pose frame")
+    take_args(p)
+    p.add_argument("--layout", help="where the markers sit on the ICT face, if known (default: found with the fit)")
+    p.add_argument("--noise-mm", type=float, default=0.5, help="marker noise: weighs the data against the prior")
+    p.add_argument("--out", default="actor", help="folder for neutral.obj, layout.json, actor.npz")
+    p.add_argument("--dataset-out", help="also write the default dataset on the fitted neutral here (OBJ folder)")
+    p.add_argument("--poses", type=int, default=300, help="with --dataset-out: range-of-motion poses")
+    p.set_defaults(func=cmd_fit_actor)
+
+    p = sub.add_parser("rig", help="actor-specific blendshapes and correctives from the ICT template rig")
+    p.add_argument("--index", required=True, help="the actor's index")
+    p.add_argument("--out", default="rig")
+    p.add_argument("--combinations", help="e.g. 'noseSneer_L+mouthUpperUp_L,jawOpen+mouthFunnel' "
+                                          "(default: a set of common pairs and triples)")
+    p.add_argument("--singles", help="comma-separated template shapes to reconstruct (default: all 53)")
+    p.add_argument("--backend", default="numpy", choices=BACKENDS)
+    p.add_argument("--quiet", action="store_true")
+    p.set_defaults(func=cmd_rig)
