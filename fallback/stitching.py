@@ -414,6 +414,8 @@ class StitchingData:
         Bundle surface points on the neutral (for unreferenced vertices).
     domain : (x0, y0, x1, y1) floats
         The UV box the Voronoi cells are clipped to.
+    uv_triangles : (T, 3, 2) float64 array
+        The UV chart's triangles: the rasterised weights count only pixels inside them.
     """
 
     distances: np.ndarray
@@ -428,6 +430,7 @@ class StitchingData:
     neutral: np.ndarray
     bundle_xyz: np.ndarray
     domain: tuple[float, float, float, float]
+    uv_triangles: np.ndarray | None = None
 
     @classmethod
     def build(cls, dataset: Dataset, layout: BundleLayout, distances: np.ndarray | None = None) -> "StitchingData":
@@ -460,7 +463,8 @@ class StitchingData:
         return cls(distances=distances, owner=owner, adjacency=adjacency, bundle_uv=sites,
                    query_vertex=pairs[:, 0].astype(np.int64), query_uv=query_uv, edges=edges,
                    pinned=pinned, referenced=referenced, neutral=neutral,
-                   bundle_xyz=layout.positions(neutral), domain=domain)
+                   bundle_xyz=layout.positions(neutral), domain=domain,
+                   uv_triangles=dataset.uv[dataset.triangle_uvs()].astype(np.float64))
 
     @property
     def n_bundles(self) -> int:

@@ -42,10 +42,26 @@ __all__ = ["BuildParams", "SolveParams", "build_index", "solve", "validate_marke
 
 @dataclass(frozen=True)
 class BuildParams:
-    """Index build options (see :class:`lgi_gpu.fallback.index_build.TetParams`)."""
+    """Index build options.
+
+    Attributes
+    ----------
+    tets : TetParams
+        Pruning and tetrahedralisation (:class:`lgi_gpu.fallback.index_build.TetParams`).
+    grid_target_per_cell : float
+        Roughly how many simplices each grid cell lists.
+    weight_method : {"exact", "moderngl", "opencl", "auto"}
+        How natural-neighbour weights are computed, at build time and whenever markers drop out:
+        exact Sibson coordinates (NumPy), or rasterised in UV by a GL or OpenCL device
+        (:mod:`lgi_gpu.nn_weights`). "auto" uses a GPU rasteriser when one exists, else exact.
+    weight_resolution : int
+        Pixels per side of the rasterised UV chart.
+    """
 
     tets: TetParams = TetParams()
     grid_target_per_cell: float = 4.0
+    weight_method: str = "exact"
+    weight_resolution: int = 1024
 
 
 @dataclass(frozen=True)
@@ -60,6 +76,14 @@ class SolveParams:
     """
 
     temporal_weight: float = 0.01
+
+
+def stitching_weights(stitching: StitchingData, present: np.ndarray, method: str, resolution: int):
+    """Natural-neighbour weights over the present bundles: CSR (offsets, bundle ids, weights)."""
+    from lgi_gpu.nn_weights import natural_neighbour_weights
+
+    offsets, bundles, weights = natural_neighbour_weights(stitching, present, method=method, resolution=resolution)
+    return offsets, bundles, weights
 
 
 def _progress(iterable, enabled: bool, **kwargs):
@@ -94,7 +118,8 @@ def build_index(dataset: Dataset, layout: BundleLayout, *, params: BuildParams |
     distances = StitchingData.build(dataset, layout).distances.astype(np.float32)
     # Rebuilt from the float32 distances the index stores, so a loaded index stitches identically.
     stitching = StitchingData.build(dataset, layout, distances=distances)
-    stitch_offsets, stitch_bundles, stitch_weights = stitching.weights(np.ones(n_bundles, dtype=bool))
+    stitch_offsets, stitch_bundles, stitch_weights = stitching_weights(
+        stitching, np.ones(n_bundles, dtype=bool), params.weight_method, params.weight_resolution)
     neighbour_offsets, neighbours = index_build.patch_overlap_neighbours(stitch_offsets, stitch_bundles, n_bundles)
 
     # Stage 2: point clouds. Every bundle on every shape (row 0: the neutral).
@@ -156,7 +181,8 @@ def build_index(dataset: Dataset, layout: BundleLayout, *, params: BuildParams |
         geodesic_distances=distances,
         stitch_offsets=stitch_offsets, stitch_bundles=stitch_bundles, stitch_weights=stitch_weights,
         marker_region=int(dataset.marker_region),
-        params={"tets": asdict(params.tets), "grid_target_per_cell": params.grid_target_per_cell},
+        params={"tets": asdict(params.tets), "grid_target_per_cell": params.grid_target_per_cell,
+                "weight_method": params.weight_method, "weight_resolution": params.weight_resolution},
         dataset_fingerprint=dataset.fingerprint(), layout_fingerprint=layout.fingerprint(),
     )
     index._derived["stitching"] = stitching
@@ -281,7 +307,8 @@ def solve(index: LgiIndex, markers, *, backend: str = "numpy", params: SolvePara
                 dense[frames] = index.neutral  # no marker at all: nothing to reconstruct from
             else:
                 weights_csr = ((index.stitch_offsets, index.stitch_bundles, index.stitch_weights) if mask.all()
-                               else stitching.weights(mask))
+                               else stitching_weights(stitching, mask, index.params.get("weight_method", "exact"),
+                                                      index.params.get("weight_resolution", 1024)))
                 for chunk in np.array_split(frames, -(-frames.size // BLEND_CHUNK_FRAMES)):
                     dense[chunk] = stages.blend_vertices(index, result_shapes[chunk], result_weights[chunk],
                                                          result_residual[chunk], *weights_csr)

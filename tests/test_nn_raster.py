@@ -11,6 +11,8 @@ platform cannot be created, and fails instead when ``CI`` or ``LGI_REQUIRE_RASTE
 
 from __future__ import annotations
 
+import dataclasses
+
 import os
 
 import numpy as np
@@ -196,6 +198,7 @@ def check_rows(offsets, ids, weights, stitching, present):
 
 def test_ict_box_converges_to_oracle(method, ict_case):
     dataset, layout, stitching, present, exact, exact_missing = ict_case
+    stitching = dataclasses.replace(stitching, uv_triangles=None)  # the oracle's box, no chart mask
     all_present = np.ones(layout.n_bundles, dtype=bool)
     results = []
     for resolution in (128, 256):
