@@ -459,7 +459,8 @@ def run_batch(index, takes, out_dir, *, settings: BatchSettings | None = None, a
         ``take``.
     settings : BatchSettings
     address : str, optional
-        An existing Ray cluster; default: a local Ray started here (and shut down at the end).
+        An existing Ray cluster ("auto": the one running on this machine, or "ray://host:10001");
+        default: a new local Ray started here (and shut down at the end).
         When Ray is already initialised in this process it is used as it is.
     num_cpus, num_gpus : int, optional
         Resources of the local Ray started here.
@@ -489,7 +490,8 @@ def run_batch(index, takes, out_dir, *, settings: BatchSettings | None = None, a
     if not ray.is_initialized():
         if address is not None and (num_cpus is not None or num_gpus is not None):
             raise ValueError("num_cpus/num_gpus configure a local Ray; a cluster at --address has its own")
-        ray.init(address=address, num_cpus=num_cpus, num_gpus=num_gpus, include_dashboard=False,
+        # "local": always a new local Ray, never a cluster that happens to run on this machine.
+        ray.init(address=address or "local", num_cpus=num_cpus, num_gpus=num_gpus, include_dashboard=False,
                  logging_level="WARNING")
         started_here = True
     start_time = time.perf_counter()
@@ -648,7 +650,8 @@ def add_parser(subparsers) -> None:
     p.add_argument("--chunk-frames", type=int, default=0, help="frames per task (default 0: one task per take)")
     p.add_argument("--overlap", type=int, default=DEFAULT_OVERLAP,
                    help="present samples per bundle solved before each chunk (extended automatically when short)")
-    p.add_argument("--address", help="an existing Ray cluster (default: start a local Ray)")
+    p.add_argument("--address", help="an existing Ray cluster: 'auto' (the one on this machine), host:port or "
+                                     "ray://host:10001 (default: start a local Ray)")
     p.add_argument("--num-cpus", type=int, help="CPUs of the local Ray (default: all)")
     p.add_argument("--num-gpus", type=int, help="GPUs of the local Ray (default: detected)")
     p.add_argument("--gpus-per-task", type=float, default=1.0, help="GPUs a warp-cuda task asks for")

@@ -133,7 +133,7 @@ def main(argv=None) -> int:
     for n in [int(w) for w in args.workers.split(",") if w]:
         log(f"ray {n}: start")
         t = time.perf_counter()
-        ray.init(num_cpus=n, num_gpus=1 if gpu else 0, include_dashboard=False, logging_level="ERROR",
+        ray.init(address="local", num_cpus=n, num_gpus=1 if gpu else 0, include_dashboard=False, logging_level="ERROR",
                  log_to_driver=False)
         init = time.perf_counter() - t
         cold = batch.run_batch(index, takes, work / f"ray{n}_cold", settings=settings, log=None)

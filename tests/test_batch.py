@@ -127,7 +127,7 @@ def test_output_names_and_globs(tmp_path):
 @pytest.fixture(scope="module")
 def local_ray():
     # log_to_driver=False: worker stdout/stderr (a killed worker's last words) stay in Ray's logs.
-    ray.init(num_cpus=2, include_dashboard=False, logging_level="ERROR", log_to_driver=False)
+    ray.init(address="local", num_cpus=2, include_dashboard=False, logging_level="ERROR", log_to_driver=False)
     yield
     ray.shutdown()
 
