@@ -158,13 +158,9 @@ class LgiIndex:
     def stitching(self):
         """The natural-neighbour stitching state, for re-weighting when markers are missing."""
         if "stitching" not in self._derived:
-            from lgi_gpu.fallback.stitching import StitchingData
-            from lgi_gpu.model import BundleLayout, Dataset
-
-            mesh = Dataset(neutral=self.neutral, faces=self.faces, uv=self.uv, face_uv=self.face_uv,
-                           shapes=self.shapes[:1], names=("neutral",), marker_region=self.marker_region)
-            layout = BundleLayout(tuple(self.bundle_names), self.bundle_triangles, self.bundle_barycentric)
-            self._derived["stitching"] = StitchingData.build(mesh, layout, distances=self.geodesic_distances)
+            self._derived["stitching"] = mesh_stitching(
+                self.neutral, self.faces, self.uv, self.face_uv, self.marker_region, self.bundle_names,
+                self.bundle_triangles, self.bundle_barycentric, self.geodesic_distances)
         return self._derived["stitching"]
 
     def summary(self) -> dict:
@@ -181,6 +177,22 @@ class LgiIndex:
             "ranks": {int(r): int((self.bundle_rank == r).sum()) for r in np.unique(self.bundle_rank)},
             "grid_entries": int(self.grid_cell_simplices.size),
         }
+
+
+def mesh_stitching(neutral, faces, uv, face_uv, marker_region, bundle_names, bundle_triangles,
+                   bundle_barycentric, geodesic_distances):
+    """The stitching state from the arrays an index stores (float32 mesh and distances).
+
+    The build and a loaded index both come through here, so both stitch bit-identically.
+    """
+    from lgi_gpu.fallback.stitching import StitchingData
+    from lgi_gpu.model import BundleLayout, Dataset
+
+    mesh = Dataset(neutral=np.asarray(neutral, np.float32), faces=faces, uv=np.asarray(uv, np.float32),
+                   face_uv=face_uv, shapes=np.zeros((1, len(neutral), 3), np.float32), names=("neutral",),
+                   marker_region=marker_region)
+    layout = BundleLayout(tuple(str(n) for n in bundle_names), bundle_triangles, bundle_barycentric)
+    return StitchingData.build(mesh, layout, distances=np.asarray(geodesic_distances, np.float32))
 
 
 _STRING_FIELDS = {"params", "dataset_fingerprint", "layout_fingerprint"}

@@ -32,7 +32,7 @@ from lgi_gpu.backends import get_backend
 from lgi_gpu.fallback import index_build
 from lgi_gpu.fallback.index_build import TetParams
 from lgi_gpu.fallback.stitching import StitchingData
-from lgi_gpu.index import LgiIndex
+from lgi_gpu.index import LgiIndex, mesh_stitching
 from lgi_gpu.model import BundleLayout, Dataset, SolveResult
 
 BLEND_CHUNK_FRAMES = 64  # frames per blend call: bounds memory, paces the progress bar
@@ -116,8 +116,9 @@ def build_index(dataset: Dataset, layout: BundleLayout, *, params: BuildParams |
     # Stage 1: stitching. Natural-neighbour weights in UV over the geodesic Voronoi diagram;
     # bundles whose patches overlap are each other's neighbours.
     distances = StitchingData.build(dataset, layout).distances.astype(np.float32)
-    # Rebuilt from the float32 distances the index stores, so a loaded index stitches identically.
-    stitching = StitchingData.build(dataset, layout, distances=distances)
+    # Rebuilt from the float32 arrays the index stores, so a loaded index stitches identically.
+    stitching = mesh_stitching(dataset.neutral, dataset.faces, dataset.uv, dataset.face_uv, dataset.marker_region,
+                               layout.names, layout.triangles, layout.barycentric, distances)
     stitch_offsets, stitch_bundles, stitch_weights = stitching_weights(
         stitching, np.ones(n_bundles, dtype=bool), params.weight_method, params.weight_resolution)
     neighbour_offsets, neighbours = index_build.patch_overlap_neighbours(stitch_offsets, stitch_bundles, n_bundles)

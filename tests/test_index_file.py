@@ -85,3 +85,13 @@ def test_missing_member_is_refused(small_index, tmp_path):
     with pytest.raises(IndexFileError, match="simplex_shapes"):
         load_index(path)
     assert zipfile.is_zipfile(path)
+
+
+def test_loaded_index_reweights_missing_markers_identically(small_index, tmp_path):
+    from lgi_gpu.pipeline import solve
+
+    loaded = load_index(save_index(small_index, tmp_path / "i.npz"))
+    markers = small_index.bundle_points[[2, 5, 9]].copy()
+    markers[0, 3] = np.nan
+    markers[2, [1, 4]] = np.nan
+    np.testing.assert_array_equal(solve(loaded, markers).vertices, solve(small_index, markers).vertices)
