@@ -115,3 +115,66 @@ def test_lgi_render_rejects_bad_inputs(small_take, tmp_path, capsys):
     assert "ground truth" in capsys.readouterr().err
     assert main(base + ["--result", str(folder / "result.npz"), "--frames", "50:60"]) == 2
     assert "selects no frame" in capsys.readouterr().err
+
+
+# ------------------------------------------------------------------------------------------ report
+
+def test_lgi_report_html_has_every_method_and_embedded_images(small_take, tmp_path):
+    import base64
+    import json
+    from html.parser import HTMLParser
+
+    folder, _, _, _ = small_take
+    out = tmp_path / "report"
+    assert main(["report", "--index", str(folder / "index.npz"), "--frames", "6", "--start", "300", "--worst", "1",
+                 "--backend", "numpy", "--out", str(out), "--quiet"]) == 0
+    text = (out / "report.html").read_text(encoding="utf-8")
+
+    class Page(HTMLParser):
+        def __init__(self):
+            super().__init__()
+            self.rows, self.images, self.tables, self.links = [], [], [], []
+
+        def handle_starttag(self, tag, attrs):
+            attrs = dict(attrs)
+            if tag == "tr" and "data-method" in attrs:
+                self.rows.append(attrs["data-method"])
+            if tag == "img":
+                self.images.append(attrs)
+            if tag == "table":
+                self.tables.append(attrs.get("id"))
+            for key in ("src", "href"):
+                if key in attrs and not attrs[key].startswith("data:"):
+                    self.links.append(attrs[key])
+
+    page = Page()
+    page.feed(text)
+    assert page.rows == ["lgi", "blendshape-dataset", "blendshape-ict", "rbf", "truth"]
+    assert {"results", "index-stats", "shape-usage", "tet-usage"} <= set(page.tables)
+    assert page.links == [], f"the report must be self-contained, links to {page.links}"
+    ids = [i.get("id") for i in page.images]
+    assert "error-plot" in ids and "index-plot" in ids
+    heatmaps = [i for i in page.images if i.get("class") == "heatmap"]
+    assert len(heatmaps) == 1
+    for image in page.images:
+        payload = base64.b64decode(image["src"].split(",", 1)[1])
+        assert payload[:8] == b"\x89PNG\r\n\x1a\n" and len(payload) > 2000
+    for header in ("mean (mm)", "p95 (mm)", "max (mm)", "bundle residual max (mm)", "jitter", "frames/s"):
+        assert header in text
+    metrics = json.loads((out / "metrics.json").read_text())
+    rows = {r["key"]: r for r in metrics["rows"]}
+    assert set(rows) == {"lgi", "blendshape-dataset", "blendshape-ict", "rbf"}
+    # LGI interpolates its markers; the fits do not.
+    assert rows["lgi"]["residual_max"] < 1e-3 < rows["blendshape-dataset"]["residual_max"]
+    assert all(0 < r["mean"] <= r["p95"] <= r["max"] for r in rows.values())
+
+
+def test_index_statistics_count_every_choice(small_take):
+    from lgi_gpu.viz.report import index_statistics
+
+    _, index, _, result = small_take
+    stats = index_statistics(index, result)
+    assert stats["tet_counts"].sum() == stats["choices"] == int(result.present.sum())
+    assert stats["tet_counts"].shape == (index.n_simplices,)
+    assert np.isclose(stats["shape_weight"].sum(), result.present.sum())
+    assert (stats["distinct_per_bundle"] <= stats["tets_per_bundle"]).all()

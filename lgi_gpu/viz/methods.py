@@ -194,8 +194,10 @@ def run_methods(index, markers, *, methods=METHODS, params: dict | None = None, 
             seconds = time.perf_counter() - start
         else:
             seconds = float("nan")
+        from lgi_gpu.backends import get_backend
+
         out["lgi"] = {"vertices": lgi_result.vertices.astype(np.float32), "seconds": seconds,
-                      "result": lgi_result}
+                      "result": lgi_result, "backend": get_backend(backend).name}
         if log is not None:
             log(f"  {LABELS['lgi']}: {seconds:.1f} s")
     for key, solver in make_baselines(index, params, methods).items():
