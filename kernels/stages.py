@@ -21,10 +21,18 @@ from lgi_gpu.kernels.containment import CONTAINMENT_TOLERANCE_F32
 from lgi_gpu.kernels.device_index import device_index
 from lgi_gpu.kernels.projection import PROJECTION_TOLERANCE_F32
 
-__all__ = ["WarpBackend", "make_backend"]
+__all__ = ["WarpBackend", "make_backend", "quiet_warp"]
 
 # Frames per blend launch are chosen so one launch's output stays below this many bytes.
 _BLEND_BYTES_PER_LAUNCH = 1 << 30
+
+
+def quiet_warp() -> None:
+    """Keep Warp's init and module-load lines off stdout (log level in 1.19, ``quiet`` before)."""
+    if hasattr(wp, "LOG_WARNING"):
+        wp.config.log_level = wp.LOG_WARNING
+    else:
+        wp.config.quiet = True
 
 
 def _i32(array) -> np.ndarray:
@@ -45,7 +53,7 @@ class WarpBackend:
     """The stage functions on one Warp device ("cpu" or "cuda")."""
 
     def __init__(self, device: str) -> None:
-        wp.config.quiet = True
+        quiet_warp()
         wp.init()
         self.device = wp.get_device(device)
         self.name = "warp-cuda" if self.device.is_cuda else "warp-cpu"

@@ -351,6 +351,12 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
 
     log = lambda *a: print(*a, file=sys.stderr, flush=True)  # noqa: E731
+    try:  # keep Warp's init lines out of the table on stdout
+        from lgi_gpu.kernels.stages import quiet_warp
+
+        quiet_warp()
+    except ImportError:
+        pass
     cache_dir = Path(args.cache_dir)
     cache_dir.mkdir(parents=True, exist_ok=True)
     backends = []

@@ -26,7 +26,7 @@ from lgi_gpu.kernels import stages
 from lgi_gpu.kernels.device_index import device_index
 from lgi_gpu.model import BundleLayout, Dataset
 
-wp.config.quiet = True
+stages.quiet_warp()
 wp.init()
 
 DEVICES = [
