@@ -255,7 +255,8 @@ def test_c3d_take_through_lgi_solve_to_usd(c3d_take, capture, layout, index_file
     path, mapping_path, _, occluded = c3d_take
     out, usd, motion_csv = tmp_path / "result.npz", tmp_path / "take.usd", tmp_path / "head.csv"
     code = main(["solve", "--index", str(index_path), "--markers", str(path), "--mapping", str(mapping_path),
-                 "--stabilise", "--usd", str(usd), "--head-motion", str(motion_csv), "--out", str(out), "--quiet"])
+                 "--stabilise", "--usd", str(usd), "--usd-head", "--head-motion", str(motion_csv), "--out", str(out),
+                 "--quiet"])
     printed = capsys.readouterr()
     assert code == 0, printed.err
     assert "head motion removed" in printed.out and "(mm)" in printed.out
@@ -278,6 +279,12 @@ def test_c3d_take_through_lgi_solve_to_usd(c3d_take, capture, layout, index_file
     region = index.marker_region
     error_mm = 10.0 * np.linalg.norm(vertices[:, :region] - capture["truth"][:, :region], axis=2)
     assert np.mean(error_mm) < 1.0, np.mean(error_mm)
+    # With --usd-head the mesh's parent carries the head motion: in world space the face is back
+    # where the capture saw it.
+    world = np.array([np.asarray(meshes[0].ComputeLocalToWorldTransform(Usd.TimeCode(t))) for t in range(N_FRAMES)])
+    bundles_world = np.einsum("fnd,fde->fne", layout.positions(vertices), world[:, :3, :3]) + world[:, None, 3, :3]
+    error_mm = 10.0 * np.linalg.norm(bundles_world - capture["moved"], axis=2)[present]
+    assert np.median(error_mm) < 0.5, np.median(error_mm)
     rows = motion_csv.read_text().splitlines()
     assert rows[0].startswith("frame,rotation_deg") and len(rows) == N_FRAMES + 1
 

@@ -253,3 +253,32 @@ def test_augment_dataset_with_arap_inbetweens():
         augment.augment_dataset(dataset, [("nope", "jawOpen")])
     with_neutral = augment.augment_dataset(dataset, [("neutral", "jawOpen")], steps=1)
     assert with_neutral.names[-1] == "neutral~jawOpen@0.500"
+
+
+def test_fit_actor_and_layout_commands(face, identity, tmp_path, capsys):
+    from lgi_gpu.cli import main
+    from lgi_gpu.layouts import load_layout, save_layout
+    from lgi_gpu.obj_dataset import read_obj
+
+    layout = default_layout()
+    save_layout(layout, tmp_path / "ict_layout.json")
+    actor_neutral = face.neutral + np.tensordot(identity, face.identities, 1)
+    markers = moved(layout.positions(actor_neutral))[None]
+    write_trc(tmp_path / "neutral.trc", 10.0 * markers, layout.names, fps=60)
+    code = main(["fit-actor", "--take", str(tmp_path / "neutral.trc"), "--layout", str(tmp_path / "ict_layout.json"),
+                 "--noise-mm", "0.1", "--out", str(tmp_path / "actor")])
+    assert code == 0, capsys.readouterr().err
+    fitted = read_obj(tmp_path / "actor" / "neutral.obj")[0]
+    region = face.narrow_face_vertex_count
+    assert 10.0 * np.linalg.norm(fitted - actor_neutral, axis=1)[:region].mean() < 0.2
+    with np.load(tmp_path / "actor" / "actor.npz") as data:
+        assert data["coefficients"].shape == (100,)
+    # The layout of the same markers found on the fitted neutral.
+    code = main(["layout-from-take", "--take", str(tmp_path / "neutral.trc"), "--neutral",
+                 str(tmp_path / "actor" / "neutral.obj"), "--out", str(tmp_path / "found.json")])
+    assert code == 0, capsys.readouterr().err
+    found = load_layout(tmp_path / "found.json")
+    assert found.names == layout.names
+    assert 10.0 * np.linalg.norm(found.positions(actor_neutral) - layout.positions(actor_neutral), axis=1).max() < 0.5
+    assert main(["layout-from-take", "--take", str(tmp_path / "neutral.trc"), "--frame", "5"]) == 2
+    assert "outside the take's 1 frames" in capsys.readouterr().err

@@ -36,12 +36,19 @@ def add_take_options(parser) -> None:
                         help="interpolation of short gaps with --fill-gaps")
     parser.add_argument("--head-motion", metavar="CSV", help="with --stabilise: write the head motion removed, per frame")
     parser.add_argument("--usd", metavar="PATH", help="also write the solved frames as one animated USD mesh")
+    parser.add_argument("--usd-head", action="store_true",
+                        help="with --stabilise and --usd: animate the mesh's parent Xform with the head motion "
+                             "removed, so the face moves with the head as captured")
 
 
 def read_take_for_solve(index, args, log=print):
     """The ``--markers`` take as the index's bundles, stabilised and gap-filled as the options ask."""
     from lgi_gpu.capture.takes import read_take
 
+    if getattr(args, "head_motion", None) and not getattr(args, "stabilise", False):
+        raise ValueError("--head-motion needs --stabilise (there is no head motion to write otherwise)")
+    if getattr(args, "usd_head", False) and not (getattr(args, "stabilise", False) and getattr(args, "usd", None)):
+        raise ValueError("--usd-head needs --stabilise and --usd")
     bundle_names = [str(n) for n in index.bundle_names]
     reference = np.asarray(index.bundle_points[0], dtype=np.float64)
     take = read_take(args.markers, bundle_names=bundle_names, mapping=getattr(args, "mapping", None),
@@ -99,6 +106,7 @@ def write_take_outputs(args, result, index, take, log=print) -> None:
     if getattr(args, "usd", None):
         from lgi_gpu.export import write_usd
 
+        head = take.head_motion.usd_transforms() if getattr(args, "usd_head", False) else None
         path = write_usd(args.usd, result.vertices, index.faces, index.uv, index.face_uv, fps=take.fps,
-                         meters_per_unit=0.01 if DATASET_UNITS == "cm" else 1.0)
+                         meters_per_unit=0.01 if DATASET_UNITS == "cm" else 1.0, head_transforms=head)
         log(f"wrote {result.n_frames} frames at {take.fps:g} fps to {path}")
