@@ -284,16 +284,34 @@ class BlendshapeFit:
         return flat.reshape(weights.shape[0], *self.neutral.shape)
 
 
+# Kernels of scipy.interpolate.RBFInterpolator evaluated here directly (r already scaled by epsilon),
+# and scipy's default polynomial degree (its minimum degree, at least 0). Others, and degrees above 1
+# (the quintic's minimum is 2), go through scipy itself.
+_KERNELS = {
+    "thin_plate_spline": lambda r: np.where(r > 0.0, r * r * np.log(np.maximum(r, 1e-300)), 0.0),
+    "cubic": lambda r: r ** 3,
+    "linear": lambda r: -r,
+    "multiquadric": lambda r: -np.sqrt(1.0 + r * r),
+    "inverse_multiquadric": lambda r: 1.0 / np.sqrt(1.0 + r * r),
+    "gaussian": lambda r: np.exp(-r * r),
+}
+_DEFAULT_DEGREE = {"thin_plate_spline": 1, "cubic": 1}
+
+
 class RbfInterpolation:
     """Marker displacements interpolated smoothly over the neutral with a radial basis function.
 
     The displacement field ``d(x)`` over 3-D neutral positions interpolates (or, with smoothing,
     approximates) each present marker's displacement from its bundle point on the neutral; every
     vertex moves by ``d`` at its neutral position. This carries no detail beyond the neutral's: it is
-    the paper's Fig. 4 Middle Left (interpolation as in its [6]).
+    the paper's Fig. 4 Middle Left (interpolation as in its [6]). The interpolant is that of
+    :class:`scipy.interpolate.RBFInterpolator` with the same kernel, smoothing, epsilon and degree.
 
-    Since the interpolant is linear in the marker displacements, one evaluation matrix ``(V, J')``
-    per distinct set of present markers serves every frame with that set.
+    For the kernels of scipy with a polynomial of degree at most 1 (the thin-plate spline among
+    them) the kernel matrices between the vertices and the markers are computed once; each distinct
+    set of present markers then costs one small (J' + 4) solve, and each frame one product.
+    Because bundles sit inside triangles, the surface point of a bundle is a blend of its corners'
+    interpolated positions and so misses the marker by a little (exact for bundles on vertices).
 
     Parameters
     ----------
@@ -303,9 +321,10 @@ class RbfInterpolation:
         A :class:`scipy.interpolate.RBFInterpolator` kernel; the thin-plate spline is scale-free and
         needs no shape parameter.
     smoothing : float
-        RBFInterpolator smoothing (0 interpolates the markers; more trades fit for less noise).
+        Added to the kernel matrix's diagonal, as in scipy (0 interpolates the markers; more trades
+        fit for less noise).
     epsilon : float, optional
-        Shape parameter, for kernels that need one.
+        Shape parameter (scipy's default 1 for the scale-free kernels).
     degree : int, optional
         Degree of the added polynomial (scipy's default for the kernel when None).
     """
@@ -328,19 +347,63 @@ class RbfInterpolation:
         self.dtype = np.result_type(neutral.dtype, np.float32)
         self._centres = layout.positions(neutral)  # (J, 3) float64
         self._points = neutral.astype(np.float64)
+        self._fast = None
+        if kernel in _KERNELS:
+            function = _KERNELS[kernel]
+            deg = _DEFAULT_DEGREE.get(kernel, 0) if degree is None else int(degree)
+            if deg <= 1 and not (epsilon is None and kernel in ("multiquadric", "inverse_multiquadric", "gaussian")):
+                eps = 1.0 if epsilon is None else float(epsilon)
+                # The polynomial on shifted and scaled coordinates (as scipy does, for conditioning;
+                # the interpolant does not depend on it).
+                shift = self._centres.mean(axis=0)
+                scale = max(float(np.ptp(self._centres, axis=0).max()) / 2.0, 1e-30)
+
+                def poly(x):
+                    cols = [np.ones((x.shape[0], 1))] if deg >= 0 else []
+                    if deg >= 1:
+                        cols.append((x - shift) / scale)
+                    return np.concatenate(cols, axis=1) if cols else np.zeros((x.shape[0], 0))
+
+                def kmat(x, y):
+                    return function(eps * np.sqrt(((x[:, None, :] - y[None, :, :]) ** 2).sum(-1)))
+
+                kvc = np.concatenate([kmat(self._points[s:s + 2048], self._centres)
+                                      for s in range(0, self._points.shape[0], 2048)])
+                self._fast = (kvc, kmat(self._centres, self._centres), poly(self._points), poly(self._centres))
+
+    def _coefficients(self, present: np.ndarray, values: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Kernel and polynomial coefficients for data ``values`` (J', n) at the present markers."""
+        kvc, kcc, pv, pc = self._fast
+        p = np.flatnonzero(present)
+        m = pc.shape[1]
+        system = np.zeros((p.size + m, p.size + m))
+        system[:p.size, :p.size] = kcc[np.ix_(p, p)]
+        system[np.arange(p.size), np.arange(p.size)] += self.smoothing
+        system[:p.size, p.size:] = pc[p]
+        system[p.size:, :p.size] = pc[p].T
+        rhs = np.zeros((p.size + m, values.shape[1]))
+        rhs[:p.size] = values
+        try:
+            sol = np.linalg.solve(system, rhs)
+        except np.linalg.LinAlgError:
+            raise ValueError(f"the RBF system of {p.size} present markers is singular (too few markers "
+                             "for the polynomial, or markers on one plane)") from None
+        return sol[:p.size], sol[p.size:]
 
     def evaluation_matrix(self, present: np.ndarray) -> np.ndarray:
         """(V, J') float64: vertex displacement per unit displacement of each present marker."""
         present = np.asarray(present, dtype=bool)
-        centres = self._centres[present]
+        if self._fast is not None:
+            alpha, beta = self._coefficients(present, np.eye(int(present.sum())))
+            return self._fast[0][:, present] @ alpha + self._fast[2] @ beta
         kwargs = {"kernel": self.kernel, "smoothing": self.smoothing}
         if self.epsilon is not None:
             kwargs["epsilon"] = self.epsilon
         if self.degree is not None:
             kwargs["degree"] = self.degree
+        centres = self._centres[present]
         # Interpolating the identity gives the cardinal functions of the present markers.
-        interp = RBFInterpolator(centres, np.eye(centres.shape[0]), **kwargs)
-        return interp(self._points)
+        return RBFInterpolator(centres, np.eye(centres.shape[0]), **kwargs)(self._points)
 
     def solve(self, markers) -> np.ndarray:
         """Reconstruct meshes from markers.
@@ -356,14 +419,25 @@ class RbfInterpolation:
         """
         markers = _check_markers(markers, self.layout.n_bundles)
         present = ~np.any(np.isnan(markers), axis=2)
-        out = np.empty((markers.shape[0],) + self.neutral.shape, dtype=self.dtype)
+        n_vertices = self.neutral.shape[0]
+        out = np.empty((markers.shape[0], n_vertices, 3), dtype=self.dtype)
         out[:] = self.neutral
         displacement = markers - self._centres
         for frames, mask in _present_groups(present):
             if not mask.any():
                 continue
-            E = self.evaluation_matrix(mask)
-            out[frames] += np.einsum("vj,fjd->fvd", E, displacement[frames][:, mask]).astype(self.dtype)
+            d = displacement[frames][:, mask]  # (n, J', 3)
+            n_present = d.shape[1]
+            # Apply the interpolant to the data directly while that is cheaper than forming the
+            # (V, J') evaluation matrix, which pays off only for many frames with one marker set.
+            if self._fast is not None and 3 * frames.size < n_present:
+                values = d.transpose(1, 0, 2).reshape(n_present, -1)  # (J', n * 3)
+                alpha, beta = self._coefficients(mask, values)
+                field = self._fast[0][:, mask] @ alpha + self._fast[2] @ beta  # (V, n * 3)
+                out[frames] += field.reshape(n_vertices, frames.size, 3).transpose(1, 0, 2).astype(self.dtype)
+            else:
+                E = self.evaluation_matrix(mask)
+                out[frames] += np.einsum("vj,fjd->fvd", E, d).astype(self.dtype)
         return out
 
 

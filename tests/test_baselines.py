@@ -148,3 +148,21 @@ def test_tune_ridge_prefers_a_strong_ridge_for_noisy_redundant_rigs():
                               units_per_mm=1.0, return_scores=True)
     assert best in grid and best > 1e-8
     assert scores[best] < scores[1e-8]
+
+
+@pytest.mark.parametrize("kernel, kwargs", [("thin_plate_spline", {}), ("thin_plate_spline", {"smoothing": 0.3}),
+                                            ("cubic", {}), ("linear", {}), ("gaussian", {"epsilon": 2.0}),
+                                            ("quintic", {})])
+def test_rbf_matches_scipy(kernel, kwargs):
+    from scipy.interpolate import RBFInterpolator
+
+    neutral, rig, layout, rng = _setup()
+    markers = layout.positions(neutral + rig[:3])
+    markers[0, 2] = np.nan
+    markers[2, :4] = np.nan
+    out = RbfInterpolation(neutral, layout, kernel=kernel, **kwargs).solve(markers)
+    centres = layout.positions(neutral)
+    for f in range(3):
+        p = ~np.isnan(markers[f, :, 0])
+        ref = RBFInterpolator(centres[p], (markers[f] - centres)[p], kernel=kernel, **kwargs)(neutral)
+        np.testing.assert_allclose(out[f], neutral + ref, atol=1e-8)
