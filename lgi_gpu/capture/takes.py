@@ -9,7 +9,7 @@ Formats (picked by the file suffix):
   header, units from ``POINT:UNITS``. A sample is missing when it is NaN, exactly (0, 0, 0), or its
   residual is negative (the C3D convention for an invalid point).
 * ``.trc`` (OpenSim / Motion Analysis): the tab-separated header gives ``DataRate`` and ``Units``;
-  empty fields are missing.
+  empty fields, and a marker at exactly (0, 0, 0), are missing.
 * ``.csv``: a header ``frame,<label>_x,<label>_y,<label>_z,...`` (the project's format, see
   :mod:`lgi_gpu.markers`); the axis may also be upper case or joined by ``.``, ``:`` or a space, a
   ``time`` column (seconds) gives the rate, and ``# units: mm`` / ``# fps: 120`` comment lines
@@ -190,7 +190,9 @@ def _read_trc(path: Path) -> tuple[np.ndarray, list[str], float | None, str | No
         rows.append(row)
     if not rows:
         raise ValueError(f"{path}: the TRC file holds no frame")
-    return np.array(rows).reshape(len(rows), len(labels), 3), labels, rate, units
+    xyz = np.array(rows).reshape(len(rows), len(labels), 3)
+    xyz[np.all(xyz == 0.0, axis=2)] = np.nan  # some exporters write an occluded marker as 0 0 0
+    return xyz, labels, rate, units
 
 
 _AXIS_COLUMN = re.compile(r"^(?P<label>.+?)[_.: ](?P<axis>[xyzXYZ])$")
