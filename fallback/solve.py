@@ -32,9 +32,21 @@ __all__ = [
     "blend_vertices",
 ]
 
-# Barycentric coordinates down to -1e-9 count as inside: a bundle exactly on a shared face or
-# vertex is inside every simplex that has it, whatever the rounding of the matrix product.
+# Barycentric coordinates down to -(1e-9 + rounding bound) count as inside, so a bundle exactly on
+# a shared face or vertex is inside every simplex that has it. The rounding bound of simplex s is
+# 8 eps ||M_s||_inf max|corner|: thin simplices have large matrices and amplify the float64
+# rounding of (x - P0) well past 1e-9 (measured up to 2.6e-8 on the ICT index).
 CONTAINMENT_TOLERANCE = 1e-9
+ROUNDING_FACTOR = 8.0 * np.finfo(np.float64).eps
+
+
+def simplex_tolerances(index) -> np.ndarray:
+    """(T,) float64: each simplex's containment tolerance on barycentric coordinates."""
+    if "simplex_tolerances" not in index._derived:
+        norm = np.abs(index.simplex_matrices).sum(axis=2).max(axis=1)
+        scale = np.abs(index.simplex_corners).max(axis=(1, 2))
+        index._derived["simplex_tolerances"] = CONTAINMENT_TOLERANCE + ROUNDING_FACTOR * norm * scale
+    return index._derived["simplex_tolerances"]
 # Fit costs (dataset units) this close to a pair's lowest count as tied (see choose_over_time):
 # ~1e-5 suits float32 costs on a face of ~20 cm in cm (float32 rounding there is ~1e-6).
 TIE_TOLERANCE = 1e-5
@@ -107,7 +119,7 @@ def _expand_cells(cell: np.ndarray, cell_start: np.ndarray, cell_simplices: np.n
     return pair, cell_simplices[np.repeat(starts, counts) + offsets]
 
 
-def containing_simplices(points: np.ndarray, bundle: np.ndarray, index, tolerance: float = CONTAINMENT_TOLERANCE):
+def containing_simplices(points: np.ndarray, bundle: np.ndarray, index, tolerance: float = 0.0):
     """Every simplex of each point's bundle that contains it, with convex weights.
 
     Parameters
@@ -117,7 +129,8 @@ def containing_simplices(points: np.ndarray, bundle: np.ndarray, index, toleranc
     bundle : (N,) int array
     index : LgiIndex
     tolerance : float
-        Smallest barycentric coordinate still counted as inside.
+        Extra slack on the barycentric coordinates, beyond each simplex's own rounding tolerance
+        (:func:`simplex_tolerances`).
 
     Returns
     -------
@@ -131,7 +144,7 @@ def containing_simplices(points: np.ndarray, bundle: np.ndarray, index, toleranc
                           index.grid_dims, index.grid_cell_offset)
         pair, simplex = _expand_cells(cell, index.grid_cell_start, index.grid_cell_simplices)
         w = barycentric_weights(points[start:stop][pair], simplex, index.simplex_corners, index.simplex_matrices)
-        keep = w.min(axis=1) >= -tolerance
+        keep = w.min(axis=1) >= -(tolerance + simplex_tolerances(index)[simplex])
         pairs.append(pair[keep] + start)
         simplices.append(simplex[keep])
         weights.append(w[keep])

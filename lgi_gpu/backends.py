@@ -21,7 +21,9 @@ def warp_available(device: str) -> bool:
         import warp as wp
     except ImportError:
         return False
-    wp.config.quiet = True
+    from lgi_gpu.kernels.stages import quiet_warp
+
+    quiet_warp()
     wp.init()
     if device == "cuda":
         return wp.is_cuda_available()

@@ -60,7 +60,7 @@ def test_containment_inside_outside_and_on_a_shared_face(small_index):
     for p in range(3):
         w = oracle.barycentric_weights(np.repeat(points[p:p + 1], rows.size, 0), rows, index.simplex_corners,
                                        index.simplex_matrices)
-        assert found[p] == set(rows[w.min(axis=1) >= -oracle.CONTAINMENT_TOLERANCE].tolist())
+        assert found[p] == set(rows[w.min(axis=1) >= -oracle.simplex_tolerances(index)[rows]].tolist())
     # Weights are convex and reproduce the point.
     np.testing.assert_allclose(weights.sum(axis=1), 1.0)
     assert weights.min() >= 0
