@@ -178,3 +178,228 @@ def test_index_statistics_count_every_choice(small_take):
     assert stats["tet_counts"].shape == (index.n_simplices,)
     assert np.isclose(stats["shape_weight"].sum(), result.present.sum())
     assert (stats["distinct_per_bundle"] <= stats["tets_per_bundle"]).all()
+
+
+# ------------------------------------------------------------------------------------------ preview
+
+CHROMIUM = "/usr/bin/chromium"
+CHROMIUM_ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
+                 "--disable-component-update", "--disable-sync", "--no-first-run", "--enable-unsafe-swiftshader"]
+SCREENSHOT_COPY = "/tmp/lgi_viz_screenshots"
+
+
+@pytest.fixture(scope="module")
+def preview(small_take):
+    """A running preview server on a free loopback port, every method solved."""
+    from lgi_gpu.viz.preview import PreviewServer, PreviewSession
+
+    _, index, take, result = small_take
+    session = PreviewSession(index, take.markers, truth=take.truth, name=take.name, fps=take.fps,
+                             solved={"lgi": result.vertices}, backend="auto")
+    server = PreviewServer(session, port=0, max_idle=300).start()
+    try:
+        assert session.wait(120), "the baselines did not finish"
+        assert set(session.status.values()) == {"ready"}, session.errors
+        yield server
+    finally:
+        server.stop()
+
+
+@pytest.fixture(scope="module")
+def browser():
+    import os
+
+    if not os.path.exists(CHROMIUM):
+        pytest.fail(f"{CHROMIUM} is missing: apt-get install -y chromium")
+    from playwright.sync_api import sync_playwright
+
+    with sync_playwright() as playwright:
+        chromium = playwright.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
+        try:
+            yield chromium
+        finally:
+            chromium.close()
+
+
+def _screenshot(page, path):
+    import shutil
+    from pathlib import Path
+
+    page.screenshot(path=str(path))
+    Path(SCREENSHOT_COPY).mkdir(parents=True, exist_ok=True)
+    shutil.copy(path, Path(SCREENSHOT_COPY) / Path(path).name)
+    import cv2
+
+    return cv2.imread(str(path)).astype(int)
+
+
+def _vertices(page):
+    values = page.evaluate("window.lgiPreview.currentVertices()")
+    assert values is not None
+    return np.array(values, dtype=np.float32).reshape(-1, 3)
+
+
+def test_preview_page_plays_switches_and_follows_a_dragged_marker(preview, browser, small_take, tmp_path):
+    _, index, take, result = small_take
+    page = browser.new_page(viewport={"width": 1000, "height": 760})
+    errors = []
+    page.on("pageerror", lambda exc: errors.append(str(exc)))
+    try:
+        page.goto(preview.url)
+        page.wait_for_function("window.lgiPreview && window.lgiPreview.ready", timeout=30000)
+        first = _screenshot(page, tmp_path / "preview_loaded.png")
+        canvas = first[100:700, 200:800]
+        assert (np.abs(canvas - canvas[5, 5]).sum(axis=2) > 30).mean() > 0.15, "the face is not drawn"
+        # What is drawn is the server's LGI frame 0.
+        assert np.allclose(_vertices(page), result.vertices[0], atol=1e-5)
+
+        # Play: frames advance; pause stops them.
+        page.click("#play")
+        page.wait_for_function("window.lgiPreview.frame >= 3", timeout=20000)
+        page.click("#play")
+        assert not page.evaluate("window.lgiPreview.playing")
+        # Scrub with the keyboard and the slider.
+        page.evaluate("window.lgiPreview.setFrame(2)")
+        page.keyboard.press("ArrowRight")
+        assert page.evaluate("window.lgiPreview.frame") == 3
+        page.locator("#scrub").fill("5")
+        assert page.evaluate("window.lgiPreview.frame") == 5
+        page.wait_for_function("window.lgiPreview.ready", timeout=10000)
+        assert np.allclose(_vertices(page), result.vertices[5], atol=1e-5)
+
+        # Switch to a baseline and to ground truth.
+        page.select_option("#method", "rbf")
+        page.wait_for_function("window.lgiPreview.ready && window.lgiPreview.state.method === 'rbf'", timeout=10000)
+        assert np.allclose(_vertices(page), preview.session.vertices["rbf"][5], atol=1e-5)
+        page.select_option("#method", "truth")
+        page.wait_for_function("window.lgiPreview.ready", timeout=10000)
+        assert np.allclose(_vertices(page), take.truth[5], atol=1e-4)
+        page.select_option("#method", "lgi")
+        page.check("#show-heatmap")
+        page.wait_for_function("window.lgiPreview.ready", timeout=10000)
+        heat = _screenshot(page, tmp_path / "preview_heatmap.png")
+        assert page.is_visible("#legend")
+
+        # Drag a visible marker (the frontmost present one) 40 px right: the frame is re-solved.
+        markers = take.markers[5]
+        j = int(np.nanargmax(np.where(np.isnan(markers[:, 2]), -np.inf, markers[:, 2])))
+        x, y, _ = page.evaluate(f"window.lgiPreview.markerScreen({j})")
+        box = page.locator("#canvas").bounding_box()
+        before = _vertices(page)
+        page.mouse.move(box["x"] + x, box["y"] + y)
+        page.mouse.down()
+        for k in range(1, 5):
+            page.mouse.move(box["x"] + x + 10 * k, box["y"] + y)
+        page.mouse.up()
+        page.wait_for_function("window.lgiPreview.solves > 0 && !window.lgiPreview.busy", timeout=30000)
+        page.wait_for_function("window.lgiPreview.state.dirty === false", timeout=10000)
+        after = _vertices(page)
+        moved = np.linalg.norm(after - before, axis=1)
+        assert moved.max() > 0.1, f"the mesh did not follow the marker (max move {moved.max():.4f} cm)"
+        assert "edited" in page.inner_text("#frame-label")
+        dragged = _screenshot(page, tmp_path / "preview_dragged.png")
+        assert np.abs(dragged - heat).sum(axis=2).astype(bool).mean() > 0.001, "the picture did not change"
+        # The dragged marker went where the pointer went, and the surface passes through it (LGI).
+        edited = np.array(page.evaluate(f"Array.from(window.lgiPreview.state.edits[5].markers)")).reshape(-1, 3)
+        assert np.linalg.norm(edited[j] - markers[j]) > 0.1
+        from lgi_gpu.viz.methods import index_layout
+
+        surface = index_layout(index).positions(after.astype(np.float64))
+        assert np.linalg.norm(surface[j] - edited[j]) < 1e-3
+        # Reset frame restores the solved take.
+        page.click("#reset-frame")
+        page.wait_for_function("window.lgiPreview.state.dirty === false", timeout=10000)
+        assert np.allclose(_vertices(page), result.vertices[5], atol=1e-5)
+        assert errors == []
+    finally:
+        page.close()
+
+
+def test_preview_api_solves_and_validates(preview, small_take):
+    import json
+    import urllib.error
+    import urllib.request
+
+    from lgi_gpu.pipeline import solve
+
+    _, index, take, _ = small_take
+
+    def post(path, payload, raw=None):
+        data = raw if raw is not None else json.dumps(payload).encode()
+        request = urllib.request.Request(preview.url + path.lstrip("/"), data=data, method="POST",
+                                         headers={"Content-Type": "application/json"})
+        return urllib.request.urlopen(request, timeout=60)
+
+    markers = [None if np.isnan(p).any() else [float(c) for c in p] for p in take.markers[2]]
+    with post("/api/solve", {"frame": 2, "method": "lgi", "markers": markers}) as response:
+        vertices = np.frombuffer(response.read(), dtype=np.float32).reshape(-1, 3)
+        assert float(response.headers["X-Solve-Seconds"]) > 0
+    expected = solve(index, take.markers[2:3], backend="auto").vertices[0]
+    assert np.allclose(vertices, expected, atol=1e-5)
+    with urllib.request.urlopen(preview.url + "api/frames?method=lgi&start=0&count=2", timeout=10) as response:
+        assert len(response.read()) == 2 * index.n_vertices * 3 * 4
+    for path, payload, raw, status in [
+        ("/api/solve", {"frame": 99, "method": "lgi", "markers": markers}, None, 400),
+        ("/api/solve", {"frame": 2, "method": "lgi", "markers": markers[:3]}, None, 400),
+        ("/api/solve", {"frame": 2, "method": "truth", "markers": markers}, None, 400),
+        ("/api/solve", None, b"not json", 400),
+        ("/api/nothing", {}, None, 404),
+    ]:
+        with pytest.raises(urllib.error.HTTPError) as caught:
+            post(path, payload, raw)
+        with caught.value:  # an HTTPError holds the response open
+            assert caught.value.code == status, (path, caught.value.read())
+    with pytest.raises(urllib.error.HTTPError) as caught:
+        urllib.request.urlopen(preview.url + "api/frames?method=nope&start=0&count=1", timeout=10)
+    with caught.value:
+        assert caught.value.code == 404
+    # A body over the cap is refused from its Content-Length, before it is read.
+    import http.client
+
+    connection = http.client.HTTPConnection("127.0.0.1", preview.port, timeout=10)
+    try:
+        connection.putrequest("POST", "/api/solve")
+        connection.putheader("Content-Length", str(64 * 1024 * 1024))
+        connection.endheaders()
+        assert connection.getresponse().status == 413
+    finally:
+        connection.close()
+
+
+def test_preview_server_is_loopback_only_and_stops_when_asked(small_take):
+    import urllib.request
+
+    from lgi_gpu.viz.preview import PreviewServer, PreviewSession
+
+    _, index, take, result = small_take
+    session = PreviewSession(index, take.markers, methods=("lgi",), solved={"lgi": result.vertices})
+    with pytest.raises(ValueError, match="loopback"):
+        PreviewServer(session, host="0.0.0.0", port=0)
+    server = PreviewServer(session, port=0).start()
+    request = urllib.request.Request(server.url + "api/shutdown", data=b"", method="POST")
+    with urllib.request.urlopen(request, timeout=10) as response:
+        assert json_ok(response.read())
+    assert server.wait(10), "the server did not stop"
+    with pytest.raises(OSError):
+        urllib.request.urlopen(server.url + "api/meta", timeout=2)
+    # And by itself once idle.
+    idle = PreviewServer(session, port=0, max_idle=0.5).start()
+    assert idle.wait(10), "the idle server did not stop"
+
+
+def json_ok(body: bytes) -> bool:
+    import json
+
+    return json.loads(body) == {"stopping": True}
+
+
+def test_lgi_preview_command_serves_until_idle(small_take, capsys):
+    folder, _, _, _ = small_take
+    # No browser connects: the server stops by itself after a second without a request.
+    assert main(["preview", "--index", str(folder / "index.npz"), "--frames", "4", "--no-baselines",
+                 "--port", "0", "--max-idle", "1", "--backend", "numpy"]) == 0
+    out = capsys.readouterr().out
+    assert "LGI preview of S07-001 (4 frames) at http://127.0.0.1:" in out and "preview stopped" in out
+    with pytest.raises(SystemExit):  # argparse refuses a non-loopback host
+        main(["preview", "--index", str(folder / "index.npz"), "--host", "0.0.0.0"])
+    assert "invalid choice: '0.0.0.0'" in capsys.readouterr().err
