@@ -23,6 +23,8 @@ Solve (per take; every stage is the same call on every backend)::
 from __future__ import annotations
 
 import time
+import weakref
+from collections import OrderedDict
 from dataclasses import asdict, dataclass
 
 import numpy as np
@@ -78,12 +80,33 @@ class SolveParams:
     temporal_weight: float = 0.01
 
 
+WEIGHTS_CACHE_SIZE = 64  # distinct sets of present markers kept per index (occlusions come in runs)
+
+
 def stitching_weights(stitching: StitchingData, present: np.ndarray, method: str, resolution: int):
-    """Natural-neighbour weights over the present bundles: CSR (offsets, bundle ids, weights)."""
+    """Natural-neighbour weights over the present bundles: CSR (offsets, bundle ids, weights).
+
+    The last WEIGHTS_CACHE_SIZE results are kept per stitching state, so a preview session that
+    solves frame after frame re-weights once per new set of missing markers, not once per frame.
+    """
     from lgi_gpu.nn_weights import natural_neighbour_weights
 
+    if id(stitching) not in _WEIGHTS_CACHE:
+        _WEIGHTS_CACHE[id(stitching)] = OrderedDict()
+        weakref.finalize(stitching, _WEIGHTS_CACHE.pop, id(stitching), None)  # dies with its state
+    cache = _WEIGHTS_CACHE[id(stitching)]
+    key = (np.asarray(present, dtype=bool).tobytes(), method, int(resolution))
+    if key in cache:
+        cache.move_to_end(key)
+        return cache[key]
     offsets, bundles, weights = natural_neighbour_weights(stitching, present, method=method, resolution=resolution)
-    return offsets, bundles, weights
+    cache[key] = (offsets, bundles, weights)
+    if len(cache) > WEIGHTS_CACHE_SIZE:
+        cache.popitem(last=False)
+    return cache[key]
+
+
+_WEIGHTS_CACHE: dict[int, OrderedDict] = {}
 
 
 def _progress(iterable, enabled: bool, **kwargs):

@@ -1,0 +1,63 @@
+"""Interactive preview latency: one frame (solve + blend) at a time, as a preview session does.
+
+Times ``pipeline.solve`` on single frames of a held-out take (S07-001 through the actor model,
+noisy markers) against the embedded default index, per backend, after a warm-up. The issue's CPU
+target is 16 ms per frame on the ICT face.
+
+    python perf/bench_interactive.py [--frames 200] [--backends numpy,warp-cpu]
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import numpy as np
+
+from lgi_gpu import ict, layouts, pipeline
+from lgi_gpu.backends import BACKENDS, get_backend
+from lgi_gpu.markers import corrupt_markers
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--frames", type=int, default=200)
+    parser.add_argument("--backends", default="numpy,warp-cpu,warp-cuda")
+    args = parser.parse_args()
+
+    dataset = ict.default_dataset()
+    layout = layouts.default_layout(dataset)
+    index = pipeline.build_index(dataset, layout, log=None)
+    take = ict.load_embedded_take("S07-001").weights
+    frames = np.linspace(0, take.shape[0] - 1, args.frames).astype(int)
+    truth = dataset.neutral[None].astype(np.float64) + ict.ActorFace().displacements(take[frames])
+    takes = {"all markers": corrupt_markers(layout.positions(truth), missing_fraction=0.0, seed=0),
+             "3% occluded": corrupt_markers(layout.positions(truth), missing_fraction=0.03, seed=0)}
+
+    print(f"ICT face: {index.n_vertices} vertices, {index.n_shapes - 1} shapes, {index.n_bundles} bundles, "
+          f"{index.n_simplices} simplices; {args.frames} single-frame solves per backend\n")
+    print("| backend | markers | median ms/frame | p95 ms/frame | frames/s (1/median) |")
+    print("|---|---|---:|---:|---:|")
+    for name in args.backends.split(","):
+        if name not in BACKENDS:
+            raise SystemExit(f"unknown backend {name!r}")
+        try:
+            get_backend(name)
+        except ValueError as exc:
+            print(f"| {name} | | unavailable: {exc} | | |")
+            continue
+        for label, markers in takes.items():
+            for f in range(3):  # warm-up: kernel compiles, device upload
+                pipeline.solve(index, markers[f:f + 1], backend=name)
+            times = []
+            for f in range(args.frames):
+                start = time.perf_counter()
+                pipeline.solve(index, markers[f:f + 1], backend=name)
+                times.append(time.perf_counter() - start)
+            times = np.array(times) * 1e3
+            print(f"| {name} | {label} | {np.median(times):.1f} | {np.percentile(times, 95):.1f} | "
+                  f"{1e3 / np.median(times):.0f} |")
+
+
+if __name__ == "__main__":
+    main()
