@@ -62,7 +62,7 @@ from lgi_gpu.metrics import bundle_residual, format_table, jitter, vertex_errors
 UNITS_PER_MM = 0.1  # ICT is in centimetres
 REPORTED = ("S07-001", "alex_rom_4")
 RIDGE_GRID = tuple(float(v) for v in 10.0 ** np.arange(-3.0, 2.01, 0.5))
-SMOOTHING_GRID = (0.0, 0.01, 0.1, 0.3, 1.0, 3.0, 10.0, 30.0)
+SMOOTHING_GRID = (0.0, 0.1, 0.3, 1.0, 3.0, 10.0, 30.0, 100.0, 300.0)
 TAKE_SEED = {"S07-001": 11, "alex_rom_4": 12, "alex_rom_3": 13}
 TUNE_SEED_OFFSET = 100  # tuning markers use other noise than reported markers of the same take
 
