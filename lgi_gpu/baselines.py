@@ -10,6 +10,10 @@
 Markers are ``(F, J, 3)`` float arrays in the dataset's units, NaN where missing. Both baselines
 return ``(F, V, 3)`` meshes in the dtype of their inputs (float32 in, float32 out: the meshes are
 large and a float32 centimetre is far finer than any error reported).
+
+Speed: both baselines do many small dense solves. On a small shared machine OpenBLAS's threads
+make those 10-100x slower than one thread (measured on a 2-core box: RBF 15 vs 270 frames/s);
+run with ``OPENBLAS_NUM_THREADS=1`` there (``perf/heldout_benchmark.py`` sets it).
 """
 
 from __future__ import annotations
