@@ -1,0 +1,212 @@
+"""Temporal smoothing of shape weights, the RBF variant, and tag clouds."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from lgi_gpu.index_set import Blender, load_index_set, save_index_set
+from lgi_gpu.metrics import bundle_residual, jitter
+from lgi_gpu.model import Dataset
+from lgi_gpu.rbf_variant import RbfWeightBlend
+from lgi_gpu.smoothing import merge_pairs, moving_average_weights, smooth_solve
+from lgi_gpu.tag_clouds import build_tag_index, choose_clouds, solve_tags
+
+
+def noisy_take(dataset, layout, n_frames: int = 40, noise: float = 0.02, seed: int = 0):
+    """A smooth take over the first four shapes, and its markers with noise and one gap."""
+    t = np.linspace(0.0, 1.0, n_frames)
+    w = 0.4 * (1.0 + np.sin(2 * np.pi * t[:, None] * np.arange(1, 5) + np.arange(4)))
+    truth = dataset.neutral[None] + np.einsum("fk,kvd->fvd", w / 2, dataset.shapes[:4])
+    rng = np.random.default_rng(seed)
+    markers = layout.positions(truth) + rng.normal(scale=noise, size=(n_frames, layout.n_bundles, 3))
+    markers[5:11, 2] = np.nan
+    return truth, markers
+
+
+# ----------------------------------------------------------------------------------- moving average
+
+def test_merge_pairs_sums_repeats_and_drops_zeros():
+    ids = np.array([[3, 1, 3, 0, 1, 5]])
+    w = np.array([[0.2, 0.1, 0.3, 0.0, 0.4, 0.0]])
+    out_ids, out_w = merge_pairs(ids, w)
+    assert out_ids.shape == (1, 2)
+    np.testing.assert_array_equal(out_ids[0], [1, 3])
+    np.testing.assert_allclose(out_w[0], [0.5, 0.5])
+
+
+def test_moving_average_rows_stay_convex_and_skip_missing():
+    rng = np.random.default_rng(0)
+    ids = rng.integers(0, 6, size=(7, 3, 4))
+    w = rng.random((7, 3, 4))
+    w /= w.sum(axis=2, keepdims=True)
+    present = np.ones((7, 3), dtype=bool)
+    present[2, 1] = False
+    out_ids, out_w, _ = moving_average_weights(ids, w, present, 1)
+    for f in range(7):  # window 1 keeps each row's shape weights
+        for j in range(3):
+            a = np.bincount(ids[f, j], w[f, j], minlength=6)
+            b = np.bincount(out_ids[f, j], out_w[f, j], minlength=6)
+            np.testing.assert_allclose(a, b, atol=1e-12)
+    out_ids, out_w, _ = moving_average_weights(ids, w, present, 3)
+    np.testing.assert_allclose(out_w[present].sum(axis=1), 1.0)
+    # Frame 1 of bundle 1 averages frames 0 and 1 only (frame 2 is missing there).
+    expect = (np.bincount(ids[0, 1], w[0, 1], minlength=6) + np.bincount(ids[1, 1], w[1, 1], minlength=6)) / 2
+    np.testing.assert_allclose(np.bincount(out_ids[1, 1], out_w[1, 1], minlength=6), expect, atol=1e-12)
+    with pytest.raises(ValueError, match="odd"):
+        moving_average_weights(ids, w, present, 4)
+
+
+# ----------------------------------------------------------------------------------- smoothing
+
+def test_window_one_reproduces_the_solve(small_dataset, small_layout, small_index):
+    from lgi_gpu.pipeline import solve
+
+    _, markers = noisy_take(small_dataset, small_layout)
+    result = solve(small_index, markers)
+    again = smooth_solve(Blender.from_index(small_index), result, markers, window=1)
+    err = np.abs(again.vertices - result.vertices).max()
+    assert err < 1e-12, f"window 1 differs from the solve by {err:.3g}"
+
+
+def test_smoothing_reduces_jitter_on_a_noisy_take(small_dataset, small_layout, small_index):
+    from lgi_gpu.pipeline import solve
+
+    truth, markers = noisy_take(small_dataset, small_layout)
+    result = solve(small_index, markers)
+    blender = Blender.from_index(small_index)
+    raw = jitter(result.vertices, units_per_mm=1.0)
+    target = jitter(truth, units_per_mm=1.0)
+    assert raw > 1.5 * target  # the noise is what makes it jitter
+    smooth = smooth_solve(blender, result, markers, window=5)
+    recarried = smooth_solve(blender, result, markers, window=5, recarry=True)
+    j_smooth = jitter(smooth.vertices, units_per_mm=1.0)
+    j_recarried = jitter(recarried.vertices, units_per_mm=1.0)
+    assert abs(j_smooth - target) < 0.5 * abs(raw - target), f"jitter {j_smooth:.4f} (raw {raw:.4f}, truth {target:.4f})"
+    assert j_recarried <= raw, f"re-carried jitter {j_recarried:.4f} above raw {raw:.4f}"
+    res_smooth = bundle_residual(small_layout, smooth.vertices, markers, units_per_mm=1.0)["max"]
+    res_recarried = bundle_residual(small_layout, recarried.vertices, markers, units_per_mm=1.0)["max"]
+    assert res_recarried < 1e-9, f"re-carried residual {res_recarried:.3g}"
+    assert res_smooth < 10 * 0.02 * np.sqrt(3), f"smoothed residual {res_smooth:.3g} (noise 0.02 per axis)"
+
+
+def test_jaw_path_smoothing_leaves_the_jaw_alone(factories):
+    """Only the jaw moves, and jitters: smoothing the unskinned weights must not smooth it away."""
+    from lgi_gpu.jaw import JawRig, build_jaw_index, solve_jaw_detailed
+    from lgi_gpu.pipeline import build_index, solve
+
+    neutral, faces, uv, face_uv = factories.grid_mesh()
+    rig = JawRig([0.0, 0.0, -1.5], [1.0, 0.0, 0.0], np.clip((neutral[:, 1] - 1.0) / 2.0, 0.0, 1.0))
+    rng = np.random.default_rng(2)
+    soft = factories.smooth_shapes(neutral, 16, 2, amplitude=0.2)
+    angles = rng.uniform(0.0, 0.35, 16)
+    shapes = rig.skin(neutral[None] + soft, angles[:, None]) - neutral
+    dataset = Dataset(neutral=neutral, faces=faces, uv=uv, face_uv=face_uv, shapes=shapes,
+                      names=tuple(f"s{i}" for i in range(16)), jaw=angles[:, None])
+    layout = factories.grid_layout()
+    jaw_index = build_jaw_index(dataset, layout, rig, bins=1, log=None)
+    theta = 0.15 + 0.1 * np.sin(np.linspace(0.0, 3.0, 30)) + rng.normal(scale=0.02, size=30)
+    truth = rig.skin(np.repeat(neutral[None], 30, axis=0), theta[:, None])
+    markers = layout.positions(truth)
+    solved = solve_jaw_detailed(jaw_index, markers, jaw=theta)
+    smooth = smooth_solve(jaw_index.blender(), solved.result, markers, window=7, jaw=solved.jaw)
+    err = np.abs(smooth.vertices - truth).max()
+    assert err < 1e-5, f"jaw-path smoothing moved a jaw-only take by {err:.3g}"
+    # Smoothing the same take's weights in the skinned space averages the jaw away.
+    plain = build_index(dataset, layout, log=None)
+    skinned = smooth_solve(Blender.from_index(plain), solve(plain, markers), markers, window=7)
+    assert np.abs(skinned.vertices - truth).max() > 100 * max(err, 1e-7)
+
+
+# ----------------------------------------------------------------------------------- RBF variant
+
+def test_rbf_variant_passes_through_bundles_after_the_residual_step(small_dataset, small_layout, small_index):
+    from lgi_gpu.pipeline import solve
+
+    truth, markers = noisy_take(small_dataset, small_layout, n_frames=12)
+    result = solve(small_index, markers)
+    rbf = RbfWeightBlend(Blender.from_index(small_index))
+    with_step = rbf.solve(result, markers)
+    without = rbf.solve(result, markers, residual_step=False)
+    res_with = bundle_residual(small_layout, with_step, markers, units_per_mm=1.0)["max"]
+    res_without = bundle_residual(small_layout, without, markers, units_per_mm=1.0)["max"]
+    assert res_with < 1e-9, f"after the residual step the surface misses a bundle by {res_with:.3g}"
+    assert res_without > 1e-3, "Gaussian-interpolated weights alone should not interpolate the bundles"
+    err = np.abs(with_step - truth).mean()
+    assert err < 3 * np.abs(result.vertices - truth).mean(), f"RBF variant error {err:.3g}"
+
+
+def test_rbf_interpolation_matrix_is_cardinal(small_index, small_layout):
+    rbf = RbfWeightBlend(Blender.from_index(small_index), metric="euclidean", width_scale=0.8)
+    mask = np.ones(small_layout.n_bundles, dtype=bool)
+    mask[4] = False
+    R = rbf.interpolation_matrix(mask)
+    at_bundles = R[small_layout.triangles[mask, 0]]
+    err = np.abs(at_bundles - np.eye(mask.sum())).max()
+    assert err < 1e-6, f"R is not the identity at the present bundles (error {err:.3g})"
+
+
+# ----------------------------------------------------------------------------------- tag clouds
+
+@pytest.fixture(scope="module")
+def tagged(factories):
+    base = factories.grid_dataset(n_shapes=24, seed=5)
+    happy = np.zeros(24, dtype=bool)
+    happy[:8] = True
+    angry = np.zeros(24, dtype=bool)
+    angry[8:16] = True
+    dataset = Dataset(neutral=base.neutral, faces=base.faces, uv=base.uv, face_uv=base.face_uv, shapes=base.shapes,
+                      names=base.names, tags={"happy": happy, "angry": angry})
+    layout = factories.grid_layout()
+    return dataset, layout, build_tag_index(dataset, layout, log=None)
+
+
+def test_tag_clouds_hold_tagged_plus_untagged_shapes(tagged):
+    dataset, layout, index_set = tagged
+    assert index_set.names == ("angry", "happy")
+    happy = index_set.entry("happy").shape_map[1:] - 1
+    np.testing.assert_array_equal(happy, np.r_[0:8, 16:24])
+    angry = index_set.entry("angry").shape_map[1:] - 1
+    np.testing.assert_array_equal(angry, np.r_[8:24])
+
+
+def test_tag_selection_by_fit_picks_the_right_tag(tagged):
+    dataset, layout, index_set = tagged
+    rng = np.random.default_rng(1)
+    frames, labels = [], []
+    for tag, group in (("happy", np.arange(8)), ("angry", np.arange(8, 16))):
+        for _ in range(10):
+            a, b = rng.choice(group, 2, replace=False)
+            wa, wb = rng.uniform(0.3, 0.6, 2)
+            frames.append(dataset.neutral + wa * dataset.shapes[a] + wb * dataset.shapes[b])
+            labels.append(tag)
+    truth = np.stack(frames)
+    markers = layout.positions(truth)
+    solved = solve_tags(index_set, markers)
+    right = np.mean(np.array(solved.tags) == np.array(labels))
+    assert right >= 0.9, f"picked the right tag in {right:.0%} of frames; costs {solved.costs}"
+    # Given tags: the frames come out of their clouds and still pass through the markers.
+    given = solve_tags(index_set, markers, tag=labels)
+    assert given.tags == tuple(labels)
+    res = np.linalg.norm(layout.positions(given.result.vertices) - markers, axis=2).max()
+    assert res < 1e-9, f"tag-cloud surface misses a marker by {res:.3g}"
+    with pytest.raises(ValueError, match="unknown tags"):
+        solve_tags(index_set, markers, tag="sleepy")
+
+
+def test_switch_cost_path():
+    costs = np.array([[0.0, 1.0], [0.6, 0.5], [0.0, 1.0], [1.0, 0.0], [1.0, 0.0]])
+    np.testing.assert_array_equal(choose_clouds(costs), [0, 1, 0, 1, 1])
+    # Switching costs 0.5: the lone dip in frame 1 is not worth two switches.
+    np.testing.assert_array_equal(choose_clouds(costs, 0.5), [0, 0, 0, 1, 1])
+
+
+def test_tag_index_set_round_trip(tagged, tmp_path):
+    dataset, layout, index_set = tagged
+    path = save_index_set(index_set, tmp_path / "tags.npz")
+    loaded = load_index_set(path)
+    markers = layout.positions(dataset.neutral[None] + dataset.shapes[[0, 9, 17]])
+    a = solve_tags(index_set, markers)
+    b = solve_tags(loaded, markers)
+    assert a.tags == b.tags
+    np.testing.assert_array_equal(a.result.vertices, b.result.vertices)
