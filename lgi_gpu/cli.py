@@ -22,7 +22,7 @@ UNITS_PER_MM = 0.1  # the ICT face and the embedded dataset are in centimetres
 
 # Modules adding subcommands: each has add_parser(subparsers), registering a parser whose
 # `func(args) -> int` runs the command.
-EXTENSION_COMMANDS: tuple[str, ...] = ("lgi_gpu.batch", "lgi_gpu.capture.commands", "lgi_gpu.viz.render", "lgi_gpu.viz.report", "lgi_gpu.viz.preview")
+EXTENSION_COMMANDS: tuple[str, ...] = ("lgi_gpu.batch", "lgi_gpu.capture.commands", "lgi_gpu.viz.render", "lgi_gpu.viz.report", "lgi_gpu.viz.preview", "lgi_gpu.set_commands")
 
 
 def _load_dataset(spec: str, poses: int):

@@ -6,12 +6,18 @@ with Gaussian radial basis functions, and only then applied to the shapes:
     R = Phi_vb Phi_bb^-1                              (V, J'), over the present bundles
     x_v = x0_v + sum_b R_vb * (sum_k w_bk * shapes[s_bk, v])
 
-``Phi(d) = exp(-(d / width)^2)`` with ``d`` the geodesic distance on the neutral (the stitching's
-distances from each bundle; ``metric="euclidean"`` uses straight-line distances, which leak across
-the lips) and ``width`` about the mean distance from a bundle to its nearest other bundle (tune
-``width_scale`` on a take other than the one reported). Because ``R`` is applied to weights, the
-result keeps the dataset's high-resolution detail, but it does not pass through the bundles;
-the remaining bundle residuals are then interpolated smoothly over the neutral with a thin-plate
+``Phi(d) = exp(-(d / width)^2)`` with ``d`` the straight-line distance between neutral positions
+(``metric="geodesic"`` uses the stitching's geodesic distances instead; a Gaussian of geodesic
+distance is not positive definite, and wide ones blow up) and ``width`` about the mean distance
+from a bundle to its nearest other bundle (tune ``width_scale`` on a take other than the one
+reported). ``degree=0`` (default) adds a constant to the interpolant, as scipy's
+``RBFInterpolator`` does for the Gaussian: the rows of R then sum to 1, so a weight every bundle
+shares (a dataset shape seen by all markers) is reproduced everywhere instead of fading to the
+neutral between and beyond the bundles; ``degree=-1`` is the bare ``Phi_vb Phi_bb^-1``. Because ``R`` is applied to weights, the
+result keeps the dataset's high-resolution detail, but it does not pass through the bundles in
+general: ``R`` is cardinal at the bundle points, so a bundle on a vertex gets exactly its own local
+geometry and misses its marker by its projection residual only, but a bundle inside a triangle (its
+corners blend the neighbours' weights) and every projected bundle miss; the remaining bundle residuals are then interpolated smoothly over the neutral with a thin-plate
 spline (:class:`lgi_gpu.baselines.RbfInterpolation`, as the paper's [6]) and added, so the surface
 passes through every present bundle again (exactly for bundles on vertices; a triangle bundle's
 point misses by what the spline does inside the triangle).
@@ -46,20 +52,25 @@ class RbfWeightBlend:
     width : float, optional
         Gaussian width in dataset units; default ``width_scale`` x the mean bundle spacing.
     width_scale : float
-    metric : {"geodesic", "euclidean"}
+    metric : {"euclidean", "geodesic"}
+    degree : {0, -1}
+        0: a constant term (rows of R sum to 1); -1: none.
     ridge : float
         Added to Phi_bb's diagonal (relative to 1 on it) for conditioning.
     residual_kernel : str
         Kernel of the residual interpolation (a :class:`lgi_gpu.baselines.RbfInterpolation` kernel).
     """
 
-    def __init__(self, blender, *, width: float | None = None, width_scale: float = 1.0, metric: str = "geodesic",
-                 ridge: float = 1e-8, residual_kernel: str = "thin_plate_spline") -> None:
+    def __init__(self, blender, *, width: float | None = None, width_scale: float = 1.0, metric: str = "euclidean",
+                 degree: int = 0, ridge: float = 1e-10, residual_kernel: str = "thin_plate_spline") -> None:
         from lgi_gpu.baselines import RbfInterpolation
         from lgi_gpu.fallback.stitching import _dominant_vertices
 
         if metric not in ("geodesic", "euclidean"):
             raise ValueError(f"metric must be 'geodesic' or 'euclidean', got {metric!r}")
+        if degree not in (-1, 0):
+            raise ValueError(f"degree must be -1 (no polynomial) or 0 (a constant), got {degree}")
+        self.degree = int(degree)
         self.blender = blender
         self.layout = blender.layout
         neutral = np.asarray(blender.neutral, dtype=np.float64)
@@ -86,20 +97,34 @@ class RbfWeightBlend:
         self._inverse: dict[bytes, np.ndarray] = {}
         self.residual_interpolation = RbfInterpolation(neutral, self.layout, kernel=residual_kernel)
 
-    def _phi_inverse(self, mask: np.ndarray) -> np.ndarray:
+    def _cardinal(self, mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(alpha (J', J'), beta (J',)): the cardinal functions' kernel and constant coefficients.
+
+        ``R = Phi_vp alpha + 1 beta'``; without the constant (degree -1) ``alpha = Phi_pp^-1``.
+        """
         key = np.packbits(mask).tobytes()
         if key not in self._inverse:
             if len(self._inverse) > 512:
                 self._inverse.clear()
             p = np.flatnonzero(mask)
             phi = self._phi_bb[np.ix_(p, p)] + self.ridge * np.eye(p.size)
-            self._inverse[key] = np.linalg.pinv(phi, rcond=1e-12, hermitian=True)
+            if self.degree < 0:
+                self._inverse[key] = (np.linalg.solve(phi, np.eye(p.size)), np.zeros(p.size))
+            else:
+                system = np.zeros((p.size + 1, p.size + 1))
+                system[:p.size, :p.size] = phi
+                system[:p.size, p.size] = system[p.size, :p.size] = 1.0
+                rhs = np.zeros((p.size + 1, p.size))
+                rhs[:p.size] = np.eye(p.size)
+                sol = np.linalg.solve(system, rhs)
+                self._inverse[key] = (sol[:p.size], sol[p.size])
         return self._inverse[key]
 
     def interpolation_matrix(self, mask) -> np.ndarray:
-        """(V, J') R = Phi_vb Phi_bb^-1 over the present bundles ``mask``."""
+        """(V, J') R = Phi_vb Phi_bb^-1 (plus the constant term) over the present bundles ``mask``."""
         mask = np.asarray(mask, dtype=bool)
-        return self._phi_vb[:, mask] @ self._phi_inverse(mask)
+        alpha, beta = self._cardinal(mask)
+        return self._phi_vb[:, mask] @ alpha + beta[None, :]
 
     def weight_blend(self, shape_ids, weights, present, jaw=None) -> np.ndarray:
         """(F, V, 3) float64: the RBF-interpolated weights applied to the basis (skinned with ``jaw``)."""
@@ -125,7 +150,9 @@ class RbfWeightBlend:
             if used.size == 0:
                 out[f] = neutral
                 continue
-            coefficients = self._phi_vb[:, p] @ (self._phi_inverse(mask) @ w[:, used].toarray())  # (V, U)
+            alpha, beta = self._cardinal(mask)
+            dense = w[:, used].toarray()  # (J', U)
+            coefficients = self._phi_vb[:, p] @ (alpha @ dense) + (beta @ dense)[None, :]  # (V, U)
             out[f] = neutral + np.einsum("vu,uvd->vd", coefficients, basis[used], optimize=True)
         rig = self.blender.rig
         if jaw is not None and rig is not None:

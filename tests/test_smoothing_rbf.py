@@ -124,16 +124,26 @@ def test_rbf_variant_passes_through_bundles_after_the_residual_step(small_datase
     from lgi_gpu.pipeline import solve
 
     truth, markers = noisy_take(small_dataset, small_layout, n_frames=12)
+    # Exaggerated motion: some bundles fall outside their clouds and are projected (a residual).
+    rest = small_layout.positions(small_dataset.neutral)
+    markers = rest + 1.4 * (markers - rest)
     result = solve(small_index, markers)
+    assert not result.inside[result.present].all()
     rbf = RbfWeightBlend(Blender.from_index(small_index))
     with_step = rbf.solve(result, markers)
     without = rbf.solve(result, markers, residual_step=False)
     res_with = bundle_residual(small_layout, with_step, markers, units_per_mm=1.0)["max"]
     res_without = bundle_residual(small_layout, without, markers, units_per_mm=1.0)["max"]
     assert res_with < 1e-9, f"after the residual step the surface misses a bundle by {res_with:.3g}"
-    assert res_without > 1e-3, "Gaussian-interpolated weights alone should not interpolate the bundles"
-    err = np.abs(with_step - truth).mean()
-    assert err < 3 * np.abs(result.vertices - truth).mean(), f"RBF variant error {err:.3g}"
+    # R is cardinal at the bundles: without the step a bundle on a vertex gets exactly its own local
+    # geometry, so it misses its marker by its projection residual (0 inside its cloud).
+    projection = np.linalg.norm(result.residual, axis=2)[result.present].max()
+    assert res_without > 1e-3
+    np.testing.assert_allclose(res_without, projection, rtol=1e-6)
+    err = np.abs(with_step - 1.4 * (truth - small_dataset.neutral) - small_dataset.neutral).mean()
+    nn_err = np.abs(solve(small_index, markers).vertices - 1.4 * (truth - small_dataset.neutral)
+                    - small_dataset.neutral).mean()
+    assert err < 3 * nn_err, f"RBF variant error {err:.3g} vs natural neighbours {nn_err:.3g}"
 
 
 def test_rbf_interpolation_matrix_is_cardinal(small_index, small_layout):
@@ -210,3 +220,33 @@ def test_tag_index_set_round_trip(tagged, tmp_path):
     b = solve_tags(loaded, markers)
     assert a.tags == b.tags
     np.testing.assert_array_equal(a.result.vertices, b.result.vertices)
+
+
+# ----------------------------------------------------------------------------------- commands
+
+def test_solve_set_command_smooths_a_plain_index_and_solves_a_tag_set(small_dataset, small_layout, small_index,
+                                                                     tagged, tmp_path):
+    from lgi_gpu.cli import main
+    from lgi_gpu.index import save_index
+    from lgi_gpu.markers import write_markers
+
+    truth, markers = noisy_take(small_dataset, small_layout, n_frames=12)
+    take = tmp_path / "take.npz"
+    write_markers(take, markers, small_layout.names)
+    index_path = save_index(small_index, tmp_path / "index.npz")
+    out = tmp_path / "smooth.npz"
+    assert main(["solve-set", "--index", str(index_path), "--markers", str(take), "--out", str(out),
+                 "--smooth", "3", "--recarry", "--quiet"]) == 0
+    with np.load(out, allow_pickle=False) as data:
+        vertices, present = data["vertices"], data["present"]
+    res = np.linalg.norm(small_layout.positions(vertices.astype(np.float64)) - markers, axis=2)[present].max()
+    assert res < 1e-5, f"smoothed, re-carried surface misses a marker by {res:.3g} (float32 output)"
+    assert main(["solve-set", "--index", str(index_path), "--markers", str(take), "--out", str(out),
+                 "--tag", "happy"]) == 2  # a plain index has no tag clouds: one-line error, status 2
+    dataset, layout, index_set = tagged
+    set_path = save_index_set(index_set, tmp_path / "tags.npz")
+    tag_take = tmp_path / "tag_take.npz"
+    write_markers(tag_take, layout.positions(dataset.neutral[None] + 0.5 * dataset.shapes[[1, 2, 9]]), layout.names)
+    assert main(["solve-set", "--index", str(set_path), "--markers", str(tag_take), "--out", str(out), "--quiet"]) == 0
+    with np.load(out, allow_pickle=False) as data:
+        assert [str(data["cloud_names"][c]) for c in data["cloud"]] == ["happy", "happy", "angry"]

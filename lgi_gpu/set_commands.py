@@ -1,0 +1,239 @@
+"""``lgi build-set`` and ``lgi solve-set``: jaw bins, tag clouds, temporal smoothing, the RBF variant.
+
+``lgi build-set --kind jaw --out jaw.npz`` builds one index per jaw bin (:mod:`lgi_gpu.jaw`);
+``lgi build-set --kind tags --tags-file tags.json --out tags.npz`` one per tag (:mod:`lgi_gpu.tag_clouds`).
+``lgi solve-set --index FILE --markers TAKE`` solves through such a set, or a plain index, with the
+options ``--jaw`` (angles per frame; default: estimated), ``--tag``/``--switch-cost`` (tag clouds),
+``--smooth W [--recarry]`` (:mod:`lgi_gpu.smoothing`) and ``--rbf SCALE`` (:mod:`lgi_gpu.rbf_variant`).
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+from types import SimpleNamespace
+
+import numpy as np
+
+__all__ = ["add_parser"]
+
+
+def _rig(spec: str, dataset):
+    from lgi_gpu.jaw import JawRig
+
+    if spec == "actor":
+        from lgi_gpu.ict import ActorFace
+
+        actor = ActorFace()
+        if actor.n_vertices != dataset.n_vertices:
+            raise ValueError(f"--rig actor is the ICT face's hinge ({actor.n_vertices} vertices); the dataset has "
+                             f"{dataset.n_vertices}: give --rig a rig NPZ (origin, axis, skin_weights)")
+        return JawRig.from_actor(actor)
+    path = Path(spec)
+    if not path.is_file():
+        raise ValueError(f"--rig {spec!r} is neither 'actor' nor a rig NPZ file")
+    with np.load(path, allow_pickle=False) as data:
+        missing = [k for k in ("origin", "axis", "skin_weights") if k not in data.files]
+        if missing:
+            raise ValueError(f"{path}: a rig NPZ needs keys origin, axis, skin_weights; lacks {missing}")
+        translation = bool(data["translation"]) if "translation" in data.files else False
+        return JawRig(data["origin"], data["axis"], data["skin_weights"], translation=translation)
+
+
+def _with_tags(dataset, path: str):
+    from dataclasses import replace
+
+    try:
+        spec = json.loads(Path(path).read_text())
+    except (OSError, json.JSONDecodeError) as exc:
+        raise ValueError(f"--tags-file {path!r}: {exc}") from None
+    if not isinstance(spec, dict):
+        raise ValueError(f"--tags-file {path!r}: expected a JSON object {{tag: [shape names]}}")
+    tags = {}
+    for tag, names in spec.items():
+        unknown = sorted(set(map(str, names)) - set(dataset.names))
+        if unknown:
+            raise ValueError(f"--tags-file {path!r}: tag {tag!r} names unknown shapes {unknown[:5]}")
+        tags[str(tag)] = np.isin(np.array(dataset.names), [str(n) for n in names])
+    return replace(dataset, tags=tags)
+
+
+def cmd_build_set(args) -> int:
+    from lgi_gpu.cli import _load_dataset, _load_layout
+    from lgi_gpu.index_set import save_index_set
+    from lgi_gpu.pipeline import BuildParams
+
+    dataset = _load_dataset(args.dataset, args.poses)
+    layout = _load_layout(args.layout, dataset)
+    params = BuildParams(weight_method=args.weights, weight_resolution=args.weight_resolution)
+    start = time.perf_counter()
+    if args.kind == "jaw":
+        from lgi_gpu.jaw import build_jaw_index
+
+        index_set = build_jaw_index(dataset, layout, _rig(args.rig, dataset), bins=args.bins, overlap=args.overlap,
+                                    spacing=args.spacing, params=params, progress=not args.quiet)
+    else:
+        from lgi_gpu.tag_clouds import build_tag_index
+
+        if args.tags_file:
+            dataset = _with_tags(dataset, args.tags_file)
+        index_set = build_tag_index(dataset, layout, include_untagged=not args.no_untagged, with_all=args.with_all,
+                                    params=params, progress=not args.quiet)
+    path = save_index_set(index_set, args.out)
+    print(f"built {index_set.n_entries} {args.kind} indexes in {time.perf_counter() - start:.1f} s; wrote {path} "
+          f"({path.stat().st_size / 1e6:.1f} MB)")
+    return 0
+
+
+def _load_any(path):
+    """(index set or None, plain index or None) from an index or index-set file."""
+    from lgi_gpu.index import IndexFileError, load_index
+    from lgi_gpu.index_set import load_index_set
+
+    try:
+        return load_index_set(path), None
+    except IndexFileError as exc:
+        if "not an lgi_gpu index set" not in str(exc):
+            raise ValueError(str(exc)) from None
+    try:
+        return None, load_index(path)
+    except IndexFileError as exc:
+        raise ValueError(str(exc)) from None
+
+
+def _per_frame(path: str, n_frames: int, what: str) -> list[str]:
+    text = Path(path).read_text().split()
+    if len(text) != n_frames:
+        raise ValueError(f"{what} {path!r} has {len(text)} entries for {n_frames} frames")
+    return text
+
+
+def _set_proxy(index_set):
+    """What the take reader and stabiliser read of an index: rest bundle points of every shape."""
+    layout = index_set.layout()
+    blender = index_set.blender()
+    n = index_set.basis.shape[0]
+    ids = np.arange(n)[:, None, None].repeat(layout.n_bundles, axis=1)
+    points = blender.bundle_points(ids, np.ones(ids.shape))
+    if index_set.rig is not None and index_set.basis_jaw is not None:
+        points = index_set.rig.skin(points, index_set.basis_jaw, skin=index_set.rig.bundle_skin(layout))
+    first = index_set.first
+    return SimpleNamespace(bundle_names=first.bundle_names, bundle_points=points, faces=first.faces, uv=first.uv,
+                           face_uv=first.face_uv)
+
+
+def cmd_solve_set(args) -> int:
+    from lgi_gpu.capture.cli_support import read_take_for_solve, write_take_outputs
+    from lgi_gpu.cli import _atomic_savez, write_frame_objs
+    from lgi_gpu.index_set import Blender
+    from lgi_gpu.pipeline import SolveParams, solve
+
+    index_set, index = _load_any(args.index)
+    reader = _set_proxy(index_set) if index_set is not None else index
+    if args.tag and (index_set is None or index_set.kind != "tags"):
+        raise ValueError("--tag needs a tag index set (lgi build-set --kind tags)")
+    if args.jaw and (index_set is None or index_set.kind != "jaw"):
+        raise ValueError("--jaw needs a jaw index set (lgi build-set --kind jaw)")
+    if args.recarry and not args.smooth:
+        raise ValueError("--recarry needs --smooth")
+    take = read_take_for_solve(reader, args)
+    markers = take.markers
+    params = SolveParams(temporal_weight=args.temporal_weight)
+    extra = {}
+    start = time.perf_counter()
+    jaw = None
+    if index is not None:
+        result = solve(index, markers, backend=args.backend, params=params, vertices=not args.rbf)
+        blender = Blender.from_index(index)
+    elif index_set.kind == "jaw":
+        from lgi_gpu.jaw import solve_jaw_detailed
+
+        given = None
+        if args.jaw:
+            given = np.loadtxt(args.jaw, ndmin=1) if not args.jaw.endswith(".npy") else np.load(args.jaw)
+        solved = solve_jaw_detailed(index_set, markers, jaw=given, backend=args.backend, params=params,
+                                    vertices=not args.rbf)
+        result, jaw, blender = solved.result, solved.jaw, index_set.blender()
+        extra = {"jaw": jaw, "jaw_bin": solved.bins}
+    else:
+        from lgi_gpu.tag_clouds import solve_tags
+
+        tag = None
+        if args.tag:
+            tag = _per_frame(args.tag[1:], markers.shape[0], "--tag") if args.tag.startswith("@") else args.tag
+        solved = solve_tags(index_set, markers, tag=tag, switch_cost=args.switch_cost, backend=args.backend,
+                            params=params, vertices=not args.rbf)
+        result, blender = solved.result, index_set.blender()
+        extra = {"cloud": solved.cloud, "cloud_names": np.array(index_set.names)}
+    if args.smooth:
+        from lgi_gpu.smoothing import smooth_solve
+
+        result = smooth_solve(blender, result, markers, window=args.smooth, recarry=args.recarry, jaw=jaw)
+    vertices = result.vertices
+    if args.rbf:
+        from dataclasses import replace
+
+        from lgi_gpu.rbf_variant import RbfWeightBlend
+
+        vertices = RbfWeightBlend(blender, width_scale=args.rbf).solve(result, markers, jaw=jaw)
+        result = replace(result, vertices=vertices)
+    seconds = time.perf_counter() - start
+    names = index_set.basis_names if index_set is not None else index.shape_names
+    _atomic_savez(Path(args.out), vertices=vertices.astype(np.float32), simplex=result.simplex,
+                  shape_ids=result.shape_ids, weights=result.weights, inside=result.inside, residual=result.residual,
+                  present=result.present, bundle_names=reader.bundle_names, shape_names=np.array(names), **extra)
+    print(f"solved {result.n_frames} frames in {seconds:.1f} s ({result.n_frames / max(seconds, 1e-9):.1f} frames/s); "
+          f"{100 * result.inside[result.present].mean():.1f}% of present markers inside a tet; wrote {args.out}")
+    if args.obj_dir:
+        paths = write_frame_objs(args.obj_dir, vertices, reader, range(0, result.n_frames, max(1, args.obj_every)))
+        print(f"wrote {len(paths)} OBJ files to {args.obj_dir}")
+    write_take_outputs(args, result, reader, take)
+    return 0
+
+
+def add_parser(subparsers) -> None:
+    from lgi_gpu.backends import BACKENDS
+    from lgi_gpu.capture.cli_support import add_take_options
+
+    p = subparsers.add_parser("build-set", help="build several indexes in one file: jaw bins or tag clouds")
+    p.add_argument("--kind", choices=("jaw", "tags"), required=True)
+    p.add_argument("--dataset", default="default", help="'default' (embedded ICT) or a folder of OBJ files")
+    p.add_argument("--layout", default="default", help="'default' or a layout JSON/CSV")
+    p.add_argument("--poses", type=int, default=300, help="range-of-motion poses in the default dataset")
+    p.add_argument("--out", default="index_set.npz")
+    p.add_argument("--weights", default="exact", choices=("exact", "moderngl", "opencl", "auto"))
+    p.add_argument("--weight-resolution", type=int, default=1024)
+    p.add_argument("--rig", default="actor", help="jaw: 'actor' (the ICT actor's hinge) or an NPZ with origin, axis, "
+                                                  "skin_weights (and optional translation)")
+    p.add_argument("--bins", type=int, default=1, help="jaw: number of jaw-angle bins")
+    p.add_argument("--overlap", type=float, default=0.25, help="jaw: bin overlap, a fraction of a bin's width")
+    p.add_argument("--spacing", choices=("uniform", "quantile"), default="uniform", help="jaw: bin edges")
+    p.add_argument("--tags-file", help="tags: JSON {tag: [shape names]} (default: the dataset's own tags)")
+    p.add_argument("--no-untagged", action="store_true", help="tags: clouds of tagged shapes only")
+    p.add_argument("--with-all", action="store_true", help="tags: also a cloud 'all' of every shape")
+    p.add_argument("--quiet", action="store_true", help="no progress bars")
+    p.set_defaults(func=cmd_build_set)
+
+    p = subparsers.add_parser("solve-set", help="solve a take through an index set (or an index) with jaw, tag, "
+                                                "smoothing or RBF options")
+    p.add_argument("--index", required=True, help="an index-set file (lgi build-set) or an index file (lgi build)")
+    p.add_argument("--markers", required=True, help="C3D, TRC, CSV or NPZ take, NaN/occluded = missing")
+    p.add_argument("--out", default="result.npz")
+    p.add_argument("--obj-dir", help="also write one OBJ per frame here")
+    p.add_argument("--obj-every", type=int, default=1)
+    p.add_argument("--temporal-weight", type=float, default=0.01)
+    p.add_argument("--jaw", help="jaw set: a text or .npy file of jaw angles per frame (default: estimated)")
+    p.add_argument("--tag", help="tag set: the cloud for every frame, or @FILE with one tag per frame "
+                                 "(default: chosen per frame by fit)")
+    p.add_argument("--switch-cost", type=float, default=0.0,
+                   help="tag set, chosen by fit: cost (dataset units) of changing clouds between frames")
+    p.add_argument("--smooth", type=int, default=0, metavar="W", help="moving average of the shape weights over W "
+                                                                      "(odd) frames")
+    p.add_argument("--recarry", action="store_true", help="with --smooth: pass through the markers again")
+    p.add_argument("--rbf", type=float, default=0.0, metavar="SCALE",
+                   help="RBF variant: Gaussian width SCALE x the mean bundle spacing (0: natural neighbours)")
+    add_take_options(p)
+    p.add_argument("--backend", default="numpy", choices=BACKENDS)
+    p.add_argument("--quiet", action="store_true", help="no progress bars")
+    p.set_defaults(func=cmd_solve_set)
