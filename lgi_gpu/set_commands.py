@@ -5,6 +5,10 @@
 ``lgi solve-set --index FILE --markers TAKE`` solves through such a set, or a plain index, with the
 options ``--jaw`` (angles per frame; default: estimated), ``--tag``/``--switch-cost`` (tag clouds),
 ``--smooth W [--recarry]`` (:mod:`lgi_gpu.smoothing`) and ``--rbf SCALE`` (:mod:`lgi_gpu.rbf_variant`).
+
+The same options can join ``lgi build`` / ``lgi solve``: :func:`add_set_build_options` and
+:func:`add_set_solve_options` add them to a parser, :func:`wants_set_build` / :func:`wants_set_solve`
+say whether the parsed arguments need this module, and :func:`build_set` / :func:`cmd_solve_set` run them.
 """
 
 from __future__ import annotations
@@ -16,7 +20,8 @@ from types import SimpleNamespace
 
 import numpy as np
 
-__all__ = ["add_parser"]
+__all__ = ["add_parser", "add_set_build_options", "add_set_solve_options", "build_set", "cmd_solve_set",
+           "wants_set_build", "wants_set_solve", "is_index_set_file"]
 
 
 def _rig(spec: str, dataset):
@@ -59,20 +64,22 @@ def _with_tags(dataset, path: str):
     return replace(dataset, tags=tags)
 
 
-def cmd_build_set(args) -> int:
-    from lgi_gpu.cli import _load_dataset, _load_layout
-    from lgi_gpu.index_set import save_index_set
-    from lgi_gpu.pipeline import BuildParams
+def wants_set_build(args) -> bool:
+    """Whether ``lgi build`` options ask for an index set (``--jaw-bins`` > 0 or ``--tag-clouds``)."""
+    return getattr(args, "jaw_bins", 0) > 0 or getattr(args, "tag_clouds", False)
 
-    dataset = _load_dataset(args.dataset, args.poses)
-    layout = _load_layout(args.layout, dataset)
-    params = BuildParams(weight_method=args.weights, weight_resolution=args.weight_resolution)
+
+def build_set(args, dataset, layout, params, kind: str):
+    """Build and save the index set ``kind`` ("jaw" or "tags") the options describe; print a line."""
+    from lgi_gpu.index_set import save_index_set
+
     start = time.perf_counter()
-    if args.kind == "jaw":
+    if kind == "jaw":
         from lgi_gpu.jaw import build_jaw_index
 
-        index_set = build_jaw_index(dataset, layout, _rig(args.rig, dataset), bins=args.bins, overlap=args.overlap,
-                                    spacing=args.spacing, params=params, progress=not args.quiet)
+        index_set = build_jaw_index(dataset, layout, _rig(args.rig, dataset), bins=max(1, args.jaw_bins),
+                                    overlap=args.jaw_overlap, spacing=args.jaw_spacing, params=params,
+                                    progress=not args.quiet)
     else:
         from lgi_gpu.tag_clouds import build_tag_index
 
@@ -81,9 +88,19 @@ def cmd_build_set(args) -> int:
         index_set = build_tag_index(dataset, layout, include_untagged=not args.no_untagged, with_all=args.with_all,
                                     params=params, progress=not args.quiet)
     path = save_index_set(index_set, args.out)
-    print(f"built {index_set.n_entries} {args.kind} indexes in {time.perf_counter() - start:.1f} s; wrote {path} "
+    print(f"built {index_set.n_entries} {kind} indexes in {time.perf_counter() - start:.1f} s; wrote {path} "
           f"({path.stat().st_size / 1e6:.1f} MB)")
     return 0
+
+
+def cmd_build_set(args) -> int:
+    from lgi_gpu.cli import _load_dataset, _load_layout
+    from lgi_gpu.pipeline import BuildParams
+
+    dataset = _load_dataset(args.dataset, args.poses)
+    layout = _load_layout(args.layout, dataset)
+    params = BuildParams(weight_method=args.weights, weight_resolution=args.weight_resolution)
+    return build_set(args, dataset, layout, params, args.kind)
 
 
 def _load_any(path):
@@ -121,6 +138,23 @@ def _set_proxy(index_set):
     first = index_set.first
     return SimpleNamespace(bundle_names=first.bundle_names, bundle_points=points, faces=first.faces, uv=first.uv,
                            face_uv=first.face_uv)
+
+
+def is_index_set_file(path) -> bool:
+    """Whether ``path`` is an index-set file (an NPZ with a manifest), without loading it."""
+    import zipfile
+
+    try:
+        with zipfile.ZipFile(path) as archive:
+            return "manifest.npy" in archive.namelist()
+    except (OSError, zipfile.BadZipFile):
+        return False
+
+
+def wants_set_solve(args) -> bool:
+    """Whether ``lgi solve`` should go through :func:`cmd_solve_set`: an index set or a set option."""
+    return bool(getattr(args, "smooth", 0) or getattr(args, "rbf", 0.0) or getattr(args, "jaw", None)
+                or getattr(args, "tag", None) or is_index_set_file(args.index))
 
 
 def cmd_solve_set(args) -> int:
@@ -192,6 +226,34 @@ def cmd_solve_set(args) -> int:
     return 0
 
 
+def add_set_build_options(p) -> None:
+    """Index-set options of a build parser (``lgi build-set``, or ``lgi build`` once wired)."""
+    p.add_argument("--rig", default="actor", help="jaw: 'actor' (the ICT actor's hinge) or an NPZ with origin, axis, "
+                                                  "skin_weights (and optional translation)")
+    p.add_argument("--jaw-bins", type=int, default=0, help="jaw: number of jaw-angle bins (build-set --kind jaw: "
+                                                           "default 1; lgi build: 0 = a plain index)")
+    p.add_argument("--jaw-overlap", type=float, default=0.25, help="jaw: bin overlap, a fraction of a bin's width")
+    p.add_argument("--jaw-spacing", choices=("uniform", "quantile"), default="uniform", help="jaw: bin edges")
+    p.add_argument("--tag-clouds", action="store_true", help="one index per dataset tag (lgi build)")
+    p.add_argument("--tags-file", help="tags: JSON {tag: [shape names]} (default: the dataset's own tags)")
+    p.add_argument("--no-untagged", action="store_true", help="tags: clouds of tagged shapes only")
+    p.add_argument("--with-all", action="store_true", help="tags: also a cloud 'all' of every shape")
+
+
+def add_set_solve_options(p) -> None:
+    """Index-set, smoothing and RBF options of a solve parser (``lgi solve-set``, or ``lgi solve``)."""
+    p.add_argument("--jaw", help="jaw set: a text or .npy file of jaw angles per frame (default: estimated)")
+    p.add_argument("--tag", help="tag set: the cloud for every frame, or @FILE with one tag per frame "
+                                 "(default: chosen per frame by fit)")
+    p.add_argument("--switch-cost", type=float, default=0.0,
+                   help="tag set, chosen by fit: cost (dataset units) of changing clouds between frames")
+    p.add_argument("--smooth", type=int, default=0, metavar="W", help="moving average of the shape weights over W "
+                                                                      "(odd) frames")
+    p.add_argument("--recarry", action="store_true", help="with --smooth: pass through the markers again")
+    p.add_argument("--rbf", type=float, default=0.0, metavar="SCALE",
+                   help="RBF variant: Gaussian width SCALE x the mean bundle spacing (0: natural neighbours)")
+
+
 def add_parser(subparsers) -> None:
     from lgi_gpu.backends import BACKENDS
     from lgi_gpu.capture.cli_support import add_take_options
@@ -204,14 +266,7 @@ def add_parser(subparsers) -> None:
     p.add_argument("--out", default="index_set.npz")
     p.add_argument("--weights", default="exact", choices=("exact", "moderngl", "opencl", "auto"))
     p.add_argument("--weight-resolution", type=int, default=1024)
-    p.add_argument("--rig", default="actor", help="jaw: 'actor' (the ICT actor's hinge) or an NPZ with origin, axis, "
-                                                  "skin_weights (and optional translation)")
-    p.add_argument("--bins", type=int, default=1, help="jaw: number of jaw-angle bins")
-    p.add_argument("--overlap", type=float, default=0.25, help="jaw: bin overlap, a fraction of a bin's width")
-    p.add_argument("--spacing", choices=("uniform", "quantile"), default="uniform", help="jaw: bin edges")
-    p.add_argument("--tags-file", help="tags: JSON {tag: [shape names]} (default: the dataset's own tags)")
-    p.add_argument("--no-untagged", action="store_true", help="tags: clouds of tagged shapes only")
-    p.add_argument("--with-all", action="store_true", help="tags: also a cloud 'all' of every shape")
+    add_set_build_options(p)
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     p.set_defaults(func=cmd_build_set)
 
@@ -223,16 +278,7 @@ def add_parser(subparsers) -> None:
     p.add_argument("--obj-dir", help="also write one OBJ per frame here")
     p.add_argument("--obj-every", type=int, default=1)
     p.add_argument("--temporal-weight", type=float, default=0.01)
-    p.add_argument("--jaw", help="jaw set: a text or .npy file of jaw angles per frame (default: estimated)")
-    p.add_argument("--tag", help="tag set: the cloud for every frame, or @FILE with one tag per frame "
-                                 "(default: chosen per frame by fit)")
-    p.add_argument("--switch-cost", type=float, default=0.0,
-                   help="tag set, chosen by fit: cost (dataset units) of changing clouds between frames")
-    p.add_argument("--smooth", type=int, default=0, metavar="W", help="moving average of the shape weights over W "
-                                                                      "(odd) frames")
-    p.add_argument("--recarry", action="store_true", help="with --smooth: pass through the markers again")
-    p.add_argument("--rbf", type=float, default=0.0, metavar="SCALE",
-                   help="RBF variant: Gaussian width SCALE x the mean bundle spacing (0: natural neighbours)")
+    add_set_solve_options(p)
     add_take_options(p)
     p.add_argument("--backend", default="numpy", choices=BACKENDS)
     p.add_argument("--quiet", action="store_true", help="no progress bars")
