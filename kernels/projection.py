@@ -21,51 +21,49 @@ PROJECTION_TOLERANCE_F32 = 1.0e-7
 
 
 @wp.func
+def safe_ratio(num: float, den: float) -> float:
+    t = float(0.0)
+    if den != 0.0:
+        t = num / den
+    return t
+
+
+@wp.func
 def closest_point_on_triangle(p: wp.vec3f, a: wp.vec3f, b: wp.vec3f, c: wp.vec3f) -> wp.vec3f:
-    """Ericson's region tests (Real-Time Collision Detection 5.1.5), in the oracle's order."""
+    """Ericson's region tests (Real-Time Collision Detection 5.1.5), in the oracle's order.
+
+    One if/elif chain over precomputed region tests and a single return: early returns inside
+    branches compiled differently on CUDA than on the CPU (a CUDA parity failure on flat clouds).
+    """
     ab = b - a
     ac = c - a
     ap = p - a
+    bp = p - b
+    cp = p - c
     d1 = wp.dot(ab, ap)
     d2 = wp.dot(ac, ap)
-    if d1 <= 0.0 and d2 <= 0.0:
-        return a
-    bp = p - b
     d3 = wp.dot(ab, bp)
     d4 = wp.dot(ac, bp)
-    if d3 >= 0.0 and d4 <= d3:
-        return b
-    vc = d1 * d4 - d3 * d2
-    if vc <= 0.0 and d1 >= 0.0 and d3 <= 0.0:
-        t = float(0.0)
-        if d1 - d3 != 0.0:
-            t = d1 / (d1 - d3)
-        return a + t * ab
-    cp = p - c
     d5 = wp.dot(ab, cp)
     d6 = wp.dot(ac, cp)
-    if d6 >= 0.0 and d5 <= d6:
-        return c
+    vc = d1 * d4 - d3 * d2
     vb = d5 * d2 - d1 * d6
-    if vb <= 0.0 and d2 >= 0.0 and d6 <= 0.0:
-        t = float(0.0)
-        if d2 - d6 != 0.0:
-            t = d2 / (d2 - d6)
-        return a + t * ac
     va = d3 * d6 - d5 * d4
-    if va <= 0.0 and (d4 - d3) >= 0.0 and (d5 - d6) >= 0.0:
-        t = float(0.0)
-        denom_bc = (d4 - d3) + (d5 - d6)
-        if denom_bc != 0.0:
-            t = (d4 - d3) / denom_bc
-        return b + t * (c - b)
     denom = va + vb + vc
-    v = float(0.0)
-    w = float(0.0)
-    if denom != 0.0:
-        v = vb / denom
-        w = vc / denom
-    return a + v * ab + w * ac
+    result = a + safe_ratio(vb, denom) * ab + safe_ratio(vc, denom) * ac  # the face region
+    if d1 <= 0.0 and d2 <= 0.0:
+        result = a
+    elif d3 >= 0.0 and d4 <= d3:
+        result = b
+    elif vc <= 0.0 and d1 >= 0.0 and d3 <= 0.0:
+        result = a + safe_ratio(d1, d1 - d3) * ab
+    elif d6 >= 0.0 and d5 <= d6:
+        result = c
+    elif vb <= 0.0 and d2 >= 0.0 and d6 <= 0.0:
+        result = a + safe_ratio(d2, d2 - d6) * ac
+    elif va <= 0.0 and (d4 - d3) >= 0.0 and (d5 - d6) >= 0.0:
+        result = b + safe_ratio(d4 - d3, (d4 - d3) + (d5 - d6)) * (c - b)
+    return result
 
 
 def project_outside(points: wp.array, bundle: wp.array, dindex, tolerance: float):

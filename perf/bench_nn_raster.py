@@ -12,6 +12,7 @@ markers dropped (the session's prepare / raster / assemble split) next to the or
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import time
 
 import numpy as np
@@ -120,8 +121,10 @@ def main(argv=None):
     print(f"| ICT {n_bundles} markers, {stitching.n_vertices} vertices | exact | - | 0 | 0 | {1e3 * t_exact:.1f} |")
     for method in methods:
         for resolution in args.resolutions:
-            for chart, label in ((None, "box"), (dataset, "chart")):
-                session = NaturalNeighbourSession(stitching, method=method, resolution=resolution, chart=chart)
+            # The box rows drop the chart from the stitching state (which otherwise supplies it).
+            boxed = dataclasses.replace(stitching, uv_triangles=None)
+            for state, chart, label in ((boxed, None, "box"), (stitching, dataset, "chart")):
+                session = NaturalNeighbourSession(state, method=method, resolution=resolution, chart=chart)
                 out, t = timed(session.weights, args.repeat)
                 session.close()
                 e_max, e95 = errors(dense(*out, n_bundles), exact_d)

@@ -14,7 +14,7 @@ mkdir -p /tmp/pkg/lgi_gpu && ln -sf "$PWD"/lgi_gpu/* /tmp/pkg/lgi_gpu/ && ln -sf
 export PYTHONPATH=/tmp/warp:/tmp/site:/tmp/pkg PYTHONUNBUFFERED=1
 nvidia-smi -L | tee "$out/gpu.txt"
 step() { local name=$1 limit=$2; shift 2; echo "== $name"; timeout "$limit" "$@" 2>&1 | tee "$out/$name.txt" | tail -40; }
-step parity 150 python3 -P -m pytest tests/test_kernel_parity.py -q -x -k "not warp-cpu" -p no:cacheprovider
+step parity 200 python3 -P -m pytest tests/test_kernel_parity.py -q -k "not warp-cpu" -p no:cacheprovider
 step interactive 90 python3 -P perf/bench_interactive.py --frames 100 --backends warp-cuda,numpy
 step raster 90 python3 -P perf/bench_nn_raster.py --methods moderngl opencl --resolutions 512 1024 2048 --repeat 10
 step backends 300 python3 -P perf/bench_backends.py --backends numpy,warp-cuda --meshes base --shapes 200,1000 --frames 1000 --baseline-frames 20 --cache-dir /tmp/lgi_bench
