@@ -178,6 +178,21 @@ class WarpBackend:
             out[sl] = dense.numpy()
         return out
 
+    # A whole take -------------------------------------------------------------------------
+    def solve_take(self, index, markers, present, temporal_weight: float, *, tie_tolerance: float = TIE_TOLERANCE,
+                   weights_for_mask=None, vertices: bool = True) -> dict:
+        """Every solve stage on the device, one upload and one download: see
+        :func:`lgi_gpu.kernels.batch.solve_on_device` (same kernels as the stages above).
+
+        Returns a dict of NumPy arrays: simplex, shape_ids, weights, residual, inside (F, J ...),
+        vertices (F, V, 3) float32, unblended_frames (frames with missing markers, when
+        ``weights_for_mask`` is None), n_outside, n_candidates.
+        """
+        from lgi_gpu.kernels.batch import solve_on_device
+
+        return solve_on_device(index, self.device_index(index), markers, present, temporal_weight=temporal_weight,
+                               tie_tolerance=tie_tolerance, weights_for_mask=weights_for_mask, vertices=vertices)
+
 
 def make_backend(device: str) -> WarpBackend:
     """The Warp backend on ``device`` ("cpu" or "cuda"): the only place a device is chosen."""

@@ -278,6 +278,17 @@ def solve(index: LgiIndex, markers, *, backend: str = "numpy", params: SolvePara
     markers = validate_markers(markers, index.n_bundles)
     n_frames, n_bundles = markers.shape[:2]
     present = ~np.isnan(markers).any(axis=2)
+    if vertices and hasattr(stages, "solve_take"):
+        # Warp: the whole take on the device (the same stage kernels, one upload, one download;
+        # lgi_gpu.kernels.batch). Vertices come back float32.
+        stitching = index.stitching()
+        out = stages.solve_take(index, markers, present, params.temporal_weight,
+                                weights_for_mask=lambda mask: stitching_weights(
+                                    stitching, mask, index.params.get("weight_method", "exact"),
+                                    index.params.get("weight_resolution", 1024)))
+        return SolveResult(simplex=out["simplex"], shape_ids=out["shape_ids"], weights=out["weights"],
+                           inside=out["inside"], residual=out["residual"], present=present,
+                           vertices=out["vertices"])
     pair_frame, pair_bundle = np.nonzero(present)  # pairs ordered by frame, then bundle
     pair_markers = markers[pair_frame, pair_bundle]
 

@@ -16,6 +16,9 @@ Stages timed (each after a warm-up call on a few frames, so Warp's compile is no
 
 * containment: span projection, grid lookup + containment, hull projection of the outside pairs
 * choice: reproduced points, neighbour-fit costs, the choice along time
+* batch (Warp): the whole take end to end through ``WarpBackend.solve_take``
+  (:mod:`lgi_gpu.kernels.batch`): markers up once, every stage and the blend on the device,
+  the results and float32 vertices down once (best of 3)
 * blend: the dense natural-neighbour blend; for Warp also the kernel alone on device-resident
   inputs (no upload, no download), beside the memory-bandwidth floor: the bytes that must move
   (float32 output written once, each distinct (shape, vertex) row a vertex needs read once per
@@ -255,6 +258,25 @@ def warp_blend_kernel_seconds(stages, index, shape_ids, weights, residual, offse
     return best / frames  # seconds per frame
 
 
+def warp_batch_seconds(stages, index, markers, repeat: int = 3) -> float:
+    """The whole take through ``WarpBackend.solve_take``: upload, every stage, the blend, the
+    float32 download (best of ``repeat``, after a warm-up on a few frames)."""
+    present = ~np.isnan(markers).any(axis=2)
+    stitching = index.stitching()
+
+    def weights_for_mask(mask):
+        return pipeline.stitching_weights(stitching, mask, index.params.get("weight_method", "exact"),
+                                          index.params.get("weight_resolution", 1024))
+
+    stages.solve_take(index, markers[:4], present[:4], 0.01, weights_for_mask=weights_for_mask)
+    best = np.inf
+    for _ in range(repeat):
+        _, seconds = timed(lambda: stages.solve_take(index, markers, present, 0.01,
+                                                     weights_for_mask=weights_for_mask))
+        best = min(best, seconds)
+    return best
+
+
 # ------------------------------------------------------------------------------------------
 # Memory
 # ------------------------------------------------------------------------------------------
@@ -314,6 +336,9 @@ def bench_one(backend_name, index, markers, baseline_frames, log):
                choice=fmt_rate(frames, t_choice), blend=fmt_rate(blend_frames, t_blend),
                candidates=c["simplex"].size, outside=c["n_outside"])
     if backend_name.startswith("warp"):
+        t_batch = warp_batch_seconds(stages, index, m)
+        row["batch"] = fmt_rate(frames, t_batch)
+        row["staged_sum"] = fmt_rate(frames, t_contain + t_choice + t_blend)
         per_frame = warp_blend_kernel_seconds(stages, index, shape_ids, weights, residual, offsets, bundles,
                                               stitch_weights)
         row["kernel"] = f"{1.0 / per_frame:,.0f}"
@@ -325,6 +350,7 @@ def bench_one(backend_name, index, markers, baseline_frames, log):
         row["device_index"] = fmt_bytes(dindex.nbytes())
         row["solve_mem"] = fmt_bytes(solve_bytes)
     else:
+        row["batch"] = "-"
         row["kernel"] = "-"
         row["device_index"] = "-"
         row["solve_mem"] = fmt_bytes(c["simplex"].size * (8 + 32 + 8 + 8) + frames * index.n_vertices * 24)
@@ -398,9 +424,9 @@ def main(argv=None) -> int:
             del index
 
     header = ["mesh", "vertices", "shapes", "simplices", "backend", "frames", "containment f/s", "choice f/s",
-              "blend f/s", "blend kernel f/s", "blend floor f/s", "copy bandwidth", "candidates",
+              "blend f/s", "batch f/s", "blend kernel f/s", "blend floor f/s", "copy bandwidth", "candidates",
               "host index", "device index", "solve memory"]
-    keys = ["mesh", "vertices", "shapes", "simplices", "backend", "frames", "contain", "choice", "blend", "kernel",
+    keys = ["mesh", "vertices", "shapes", "simplices", "backend", "frames", "contain", "choice", "blend", "batch", "kernel",
             "floor", "bandwidth", "candidates", "host_index", "device_index", "solve_mem"]
     print("| " + " | ".join(header) + " |")
     print("|" + "---|" * len(header))
@@ -409,7 +435,9 @@ def main(argv=None) -> int:
     print()
     print("containment = span projection + containing simplices + hull projection; choice = reproduced points + "
           "neighbour-fit costs + choice along time; blend = dense blend, NumPy in and out (for Warp: upload, "
-          "kernel, float32 download); blend kernel = the Warp kernel alone on device-resident inputs; blend floor = "
+          "kernel, float32 download); batch = the whole take end to end through WarpBackend.solve_take "
+          "(markers up once, every stage and the blend on the device, results and float32 vertices down once; "
+          "best of 3); blend kernel = the Warp kernel alone on device-resident inputs; blend floor = "
           "copy bandwidth / (float32 output + distinct shape rows read per frame). The NumPy baseline is timed on "
           f"{args.baseline_frames} frames spread over the take.")
     for line in skipped:
