@@ -239,8 +239,12 @@ class Blender:
     def n_vertices(self) -> int:
         return int(self.neutral.shape[0])
 
+    def clear_cache(self) -> None:
+        """Forget the natural-neighbour weights cached per set of present markers."""
+        self._weights_cache.clear()
+
     def stitch_weights(self, mask: np.ndarray):
-        """CSR natural-neighbour weights over the present bundles ``mask`` (J,)."""
+        """CSR natural-neighbour weights over the present bundles ``mask`` (J,), cached per mask."""
         mask = np.asarray(mask, dtype=bool)
         if mask.all():
             return self.full_weights

@@ -216,14 +216,14 @@ def estimate_jaw(rig: JawRig, neutral, layout: BundleLayout, markers, *, min_ski
     For the bundles with skin weight >= ``min_skin`` (chin and lower lip), minimise
     ``sum_j w_j |T_j(theta, t) p0_j - m_j|^2`` over the frame's parameters, where ``p0_j`` is the
     bundle on the neutral. The angle has a closed form: with ``e_j = p0_j + s_j t - m_j``, ``u_j``
-    the part of ``p0_j - o`` normal to the axis and ``v_j = a x (p0_j - o)``, the objective is
-    ``K + 2 (A - C) cos(theta) + 2 B sin(theta)`` with ``A = sum w s e.u``, ``B = sum w s e.v``,
-    ``C = sum w s^2 |u|^2``, minimised by ``theta = atan2(-B, C - A)``. With a translation the
-    closed-form angle starts a joint Gauss-Newton on ``(theta, t)`` (the residual is linear in t). Robust: started from the
-    lever-weighted median of every bundle's own closed-form angle, then iteratively reweighted with
-    Tukey's biweight on each bundle's residual (scale 1.4826 x the frame's median residual), so lip
-    markers pulled by other expressions (a smile, a funnel) stop pulling the jaw. Every frame at
-    once (vectorised over frames and bundles).
+    the part of ``p0_j - o`` normal to the axis and ``v_j = a x (p0_j - o)``, the objective is ``K +
+    2 (A - C) cos(theta) + 2 B sin(theta)`` with ``A = sum w s e.u``, ``B = sum w s e.v``, ``C = sum
+    w s^2 |u|^2``, minimised by ``theta = atan2(-B, C - A)``. With a translation the closed-form
+    angle starts a joint Gauss-Newton on ``(theta, t)`` (the residual is linear in t). Robust:
+    started from the lever-weighted median of every bundle's own closed-form angle, then iteratively
+    reweighted with Tukey's biweight on each bundle's residual (scale 1.4826 x the frame's median
+    residual), so lip markers pulled by other expressions (a smile, a funnel) stop pulling the jaw.
+    Every frame at once (vectorised over frames and bundles).
 
     Parameters
     ----------

@@ -8,19 +8,20 @@ with Gaussian radial basis functions, and only then applied to the shapes:
 
 ``Phi(d) = exp(-(d / width)^2)`` with ``d`` the straight-line distance between neutral positions
 (``metric="geodesic"`` uses the stitching's geodesic distances instead; a Gaussian of geodesic
-distance is not positive definite, and wide ones blow up) and ``width`` about the mean distance
-from a bundle to its nearest other bundle (tune ``width_scale`` on a take other than the one
-reported). ``degree=0`` (default) adds a constant to the interpolant, as scipy's
-``RBFInterpolator`` does for the Gaussian: the rows of R then sum to 1, so a weight every bundle
-shares (a dataset shape seen by all markers) is reproduced everywhere instead of fading to the
-neutral between and beyond the bundles; ``degree=-1`` is the bare ``Phi_vb Phi_bb^-1``. Because ``R`` is applied to weights, the
+distance is not positive definite, and wide ones blow up) and ``width`` about the mean distance from
+a bundle to its nearest other bundle (tune ``width_scale`` on a take other than the one reported).
+``degree=0`` (default) adds a constant to the interpolant, as scipy's ``RBFInterpolator`` does for
+the Gaussian: the rows of R then sum to 1, so a weight every bundle shares (a dataset shape seen by
+all markers) is reproduced everywhere instead of fading to the neutral between and beyond the
+bundles; ``degree=-1`` is the bare ``Phi_vb Phi_bb^-1``. Because ``R`` is applied to weights, the
 result keeps the dataset's high-resolution detail, but it does not pass through the bundles in
 general: ``R`` is cardinal at the bundle points, so a bundle on a vertex gets exactly its own local
 geometry and misses its marker by its projection residual only, but a bundle inside a triangle (its
-corners blend the neighbours' weights) and every projected bundle miss; the remaining bundle residuals are then interpolated smoothly over the neutral with a thin-plate
-spline (:class:`lgi_gpu.baselines.RbfInterpolation`, as the paper's [6]) and added, so the surface
-passes through every present bundle again (exactly for bundles on vertices; a triangle bundle's
-point misses by what the spline does inside the triangle).
+corners blend the neighbours' weights) and every projected bundle miss; the remaining bundle
+residuals are then interpolated smoothly over the neutral with a thin-plate spline
+(:class:`lgi_gpu.baselines.RbfInterpolation`, as the paper's [6]) and added, so the surface passes
+through every present bundle again (exactly for bundles on vertices; a triangle bundle's point
+misses by what the spline does inside the triangle).
 
 With a rig (jaw path) the weights are over the unskinned basis: ``x = T(theta) x_unskinned``, then
 the residual step in the skinned space.

@@ -82,7 +82,8 @@ def test_smoothing_reduces_jitter_on_a_noisy_take(small_dataset, small_layout, s
     recarried = smooth_solve(blender, result, markers, window=5, recarry=True)
     j_smooth = jitter(smooth.vertices, units_per_mm=1.0)
     j_recarried = jitter(recarried.vertices, units_per_mm=1.0)
-    assert abs(j_smooth - target) < 0.5 * abs(raw - target), f"jitter {j_smooth:.4f} (raw {raw:.4f}, truth {target:.4f})"
+    assert abs(j_smooth - target) < 0.5 * abs(raw - target), \
+        f"jitter {j_smooth:.4f} (raw {raw:.4f}, truth {target:.4f})"
     assert j_recarried <= raw, f"re-carried jitter {j_recarried:.4f} above raw {raw:.4f}"
     res_smooth = bundle_residual(small_layout, smooth.vertices, markers, units_per_mm=1.0)["max"]
     res_recarried = bundle_residual(small_layout, recarried.vertices, markers, units_per_mm=1.0)["max"]
