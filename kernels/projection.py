@@ -32,8 +32,8 @@ def safe_ratio(num: float, den: float) -> float:
 def closest_point_on_triangle(p: wp.vec3f, a: wp.vec3f, b: wp.vec3f, c: wp.vec3f) -> wp.vec3f:
     """Ericson's region tests (Real-Time Collision Detection 5.1.5), in the oracle's order.
 
-    One if/elif chain over precomputed region tests and a single return: early returns inside
-    branches compiled differently on CUDA than on the CPU (a CUDA parity failure on flat clouds).
+    One if/elif chain over precomputed region tests and a single return. For proper triangles
+    only: padded facets go through :func:`closest_point_on_facet`.
     """
     ab = b - a
     ac = c - a
@@ -63,6 +63,25 @@ def closest_point_on_triangle(p: wp.vec3f, a: wp.vec3f, b: wp.vec3f, c: wp.vec3f
         result = a + safe_ratio(d2, d2 - d6) * ac
     elif va <= 0.0 and (d4 - d3) >= 0.0 and (d5 - d6) >= 0.0:
         result = b + safe_ratio(d4 - d3, (d4 - d3) + (d5 - d6)) * (c - b)
+    return result
+
+
+@wp.func
+def closest_point_on_facet(p: wp.vec3f, ids: wp.vec3i, a: wp.vec3f, b: wp.vec3f, c: wp.vec3f) -> wp.vec3f:
+    """Closest point on a hull facet, its padding read from the ids.
+
+    Padded facets (segments ``(a, b, b)`` of flat clouds, points ``(a, a, a)`` of linear ones) get
+    their own exact formulas: in Ericson's tests their region determinants are exactly 0 only
+    without fused multiply-adds, and CUDA contracts ``d1 * d4 - d3 * d2`` into an FMA whose
+    rounding residue sends a segment's points into the face branch (0/0 weights).
+    """
+    result = a
+    if ids[1] == ids[2] and ids[0] != ids[1]:
+        ab = b - a
+        t = wp.clamp(safe_ratio(wp.dot(p - a, ab), wp.dot(ab, ab)), 0.0, 1.0)
+        result = a + t * ab
+    elif ids[0] != ids[1]:
+        result = closest_point_on_triangle(p, a, b, c)
     return result
 
 
@@ -114,7 +133,7 @@ def nearest_facet_kernel(points: wp.array(dtype=wp.vec3f), bundle: wp.array(dtyp
     best_facet = int(-1)
     for h in range(facet_offsets[j], facet_offsets[j + 1]):
         ids = facet_shapes[h]
-        q = closest_point_on_triangle(p, bundle_points[ids[0], j], bundle_points[ids[1], j], bundle_points[ids[2], j])
+        q = closest_point_on_facet(p, ids, bundle_points[ids[0], j], bundle_points[ids[1], j], bundle_points[ids[2], j])
         d = wp.length(q - p)
         if d < best:  # strict: the lowest facet id wins ties, as in the oracle
             best = d
