@@ -16,6 +16,8 @@ from pathlib import Path
 
 import numpy as np
 
+from lgi_gpu import set_commands
+
 __all__ = ["main"]
 
 UNITS_PER_MM = 0.1  # the ICT face and the embedded dataset are in centimetres
@@ -109,6 +111,8 @@ def cmd_build(args) -> int:
     from lgi_gpu.pipeline import BuildParams
 
     params = BuildParams(weight_method=args.weights, weight_resolution=args.weight_resolution)
+    if set_commands.wants_set_build(args):  # jaw bins or tag clouds: several indexes in one file
+        return set_commands.build_set(args, dataset, layout, params, "jaw" if args.jaw_bins > 0 else "tags")
     index = build_index(dataset, layout, params=params, progress=not args.quiet)
     path = save_index(index, args.out)
     print(f"wrote {path} ({path.stat().st_size / 1e6:.1f} MB)")
@@ -116,6 +120,8 @@ def cmd_build(args) -> int:
 
 
 def cmd_solve(args) -> int:
+    if set_commands.wants_set_solve(args):  # an index set, --smooth or --rbf
+        return set_commands.cmd_solve_set(args)
     from lgi_gpu.capture.cli_support import read_take_for_solve, write_take_outputs
     from lgi_gpu.index import load_index
     from lgi_gpu.pipeline import SolveParams, solve
@@ -226,6 +232,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--weights", default="exact", choices=("exact", "moderngl", "opencl", "auto"),
                    help="natural-neighbour weights: exact Sibson, or rasterised in UV by GL/OpenCL")
     p.add_argument("--weight-resolution", type=int, default=1024, help="UV raster size for moderngl/opencl")
+    set_commands.add_set_build_options(p)
     common(p, backend=False)
     p.set_defaults(func=cmd_build)
 
@@ -238,6 +245,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--temporal-weight", type=float, default=0.01,
                    help="cost (dataset units) of a simplex sharing no shape with the previous frame's")
     from lgi_gpu.capture.cli_support import add_take_options
+
+    set_commands.add_set_solve_options(p)
 
     add_take_options(p)
     common(p)
