@@ -58,7 +58,6 @@ from __future__ import annotations
 
 import glob
 import os
-import tempfile
 import time
 import zipfile
 from concurrent.futures import ThreadPoolExecutor
@@ -66,6 +65,8 @@ from dataclasses import dataclass, field, fields
 from pathlib import Path
 
 import numpy as np
+
+from lgi_gpu.atomic import atomic_open
 
 __all__ = ["BatchSettings", "TakeOutcome", "BatchReport", "expand_takes", "output_paths", "overlap_start",
            "entry_state", "read_take", "index_fingerprint", "solve_fingerprint", "finished_output",
@@ -285,18 +286,8 @@ def save_batch_result(path, result, index, fingerprint: str, take: str = "") -> 
                   shape_names=index.shape_names)
     arrays[FINGERPRINT_KEY] = np.array(fingerprint)
     arrays[TAKE_KEY] = np.array(str(take))
-    path.parent.mkdir(parents=True, exist_ok=True)
-    handle, temp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(handle, "wb") as stream:
-            np.savez_compressed(stream, **arrays)
-            stream.flush()
-            os.fsync(stream.fileno())
-        os.replace(temp, path)
-    except BaseException:
-        if os.path.exists(temp):
-            os.unlink(temp)
-        raise
+    with atomic_open(path) as stream:
+        np.savez_compressed(stream, **arrays)
     return path
 
 

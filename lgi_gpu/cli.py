@@ -8,15 +8,14 @@ from __future__ import annotations
 
 import argparse
 import importlib
-import os
 import sys
-import tempfile
 import time
 from pathlib import Path
 
 import numpy as np
 
 from lgi_gpu import set_commands
+from lgi_gpu.atomic import atomic_open
 
 __all__ = ["main"]
 
@@ -49,16 +48,8 @@ def _load_layout(spec: str, dataset):
 
 
 def _atomic_savez(path: Path, **arrays) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    handle, temp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(handle, "wb") as stream:
-            np.savez_compressed(stream, **arrays)
-        os.replace(temp, path)
-    except BaseException:
-        if os.path.exists(temp):
-            os.unlink(temp)
-        raise
+    with atomic_open(path) as stream:
+        np.savez_compressed(stream, **arrays)
 
 
 def save_result(path, result, index) -> Path:

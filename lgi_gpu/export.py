@@ -7,32 +7,18 @@ half-written one, and no temporary file behind.
 
 from __future__ import annotations
 
-import contextlib
-import os
-import tempfile
 from pathlib import Path
 
 import numpy as np
 
+from lgi_gpu.atomic import atomic_path
+
 __all__ = ["write_usd", "write_obj_sequence", "read_usd_points", "write_npz", "write_bytes"]
 
 
-@contextlib.contextmanager
 def _atomic_target(path: Path, suffix: str):
-    """Yield a temporary path beside ``path`` (ending in ``suffix``); rename it over ``path`` on success."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    handle, temp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=f".tmp{suffix}", dir=path.parent)
-    os.close(handle)
-    try:
-        yield temp
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(temp, 0o666 & ~umask)  # mkstemp makes it private; the output is an ordinary file
-        os.replace(temp, path)
-    except BaseException:
-        if os.path.exists(temp):
-            os.unlink(temp)
-        raise
+    """A temporary path beside ``path`` (ending in ``suffix``), renamed over it on success."""
+    return atomic_path(path, suffix)
 
 
 def _check_mesh(vertices, faces, uv, face_uv, source: str):

@@ -9,12 +9,13 @@ from __future__ import annotations
 
 import json
 import os
-import tempfile
 import zipfile
 from dataclasses import dataclass, field, fields
 from pathlib import Path
 
 import numpy as np
+
+from lgi_gpu.atomic import atomic_open
 
 FORMAT_VERSION = 1
 FORMAT_MAGIC = "lgi_gpu-index"
@@ -213,18 +214,8 @@ def save_index(index: LgiIndex, path: str | os.PathLike) -> Path:
         if value.dtype == np.int64 and value.size and np.abs(value).max() < 2**31:
             value = value.astype(np.int32)
         arrays[f.name] = value
-    path.parent.mkdir(parents=True, exist_ok=True)
-    handle, temp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(handle, "wb") as stream:
-            np.savez_compressed(stream, **arrays)
-            stream.flush()
-            os.fsync(stream.fileno())
-        os.replace(temp, path)
-    except BaseException:
-        if os.path.exists(temp):
-            os.unlink(temp)
-        raise
+    with atomic_open(path) as stream:
+        np.savez_compressed(stream, **arrays)
     return path
 
 

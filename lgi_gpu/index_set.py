@@ -29,13 +29,14 @@ from __future__ import annotations
 import hashlib
 import json
 import os
-import tempfile
 import zipfile
 from dataclasses import dataclass, field, fields
 from pathlib import Path
 from types import SimpleNamespace
 
 import numpy as np
+
+from lgi_gpu.atomic import atomic_open
 
 from lgi_gpu.index import FORMAT_VERSION as INDEX_FORMAT_VERSION
 from lgi_gpu.index import IndexFileError, LgiIndex, mesh_stitching
@@ -439,18 +440,8 @@ def save_index_set(index_set: IndexSet, path: str | os.PathLike) -> Path:
         "layout_fingerprint": index_set.layout_fingerprint, "keys": keys,
         "blobs": {name: [blob.dtype.str, list(blob.shape)] for name, blob in blobs.items()},
     }
-    path.parent.mkdir(parents=True, exist_ok=True)
-    handle, temp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(handle, "wb") as stream:
-            np.savez_compressed(stream, manifest=np.array(json.dumps(manifest, sort_keys=True)), **blobs)
-            stream.flush()
-            os.fsync(stream.fileno())
-        os.replace(temp, path)
-    except BaseException:
-        if os.path.exists(temp):
-            os.unlink(temp)
-        raise
+    with atomic_open(path) as stream:
+        np.savez_compressed(stream, manifest=np.array(json.dumps(manifest, sort_keys=True)), **blobs)
     return path
 
 

@@ -10,13 +10,13 @@ from __future__ import annotations
 
 import csv
 import json
-import os
-import tempfile
 from pathlib import Path
 
 import numpy as np
 
-from lgi_gpu.model import BundleLayout, Dataset
+from lgi_gpu.atomic import atomic_open
+
+from lgi_gpu.model import BundleLayout
 
 __all__ = ["default_layout", "default_layout_exclusions", "load_layout", "save_layout"]
 
@@ -380,13 +380,5 @@ def save_layout(layout: BundleLayout, path) -> None:
             entries.append({"name": name, "triangle": [int(v) for v in tri],
                             "barycentric": [float(b) for b in bary]})
     text = json.dumps(entries, indent=1) + "\n"
-    handle, temp = tempfile.mkstemp(dir=path.parent if str(path.parent) else ".", prefix=f".{path.name}.",
-                                    suffix=".tmp")
-    try:
-        with os.fdopen(handle, "w", encoding="utf-8") as out:
-            out.write(text)
-        os.replace(temp, path)
-    except BaseException:
-        if os.path.exists(temp):
-            os.unlink(temp)
-        raise
+    with atomic_open(path, "w", encoding="utf-8") as out:
+        out.write(text)

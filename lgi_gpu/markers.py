@@ -11,11 +11,11 @@ from __future__ import annotations
 
 import csv
 import io
-import os
-import tempfile
 from pathlib import Path
 
 import numpy as np
+
+from lgi_gpu.atomic import atomic_open
 
 from lgi_gpu.model import BundleLayout
 
@@ -150,20 +150,8 @@ def _format_of(path: Path) -> str:
 def _atomic_write_bytes(path: Path, payload: bytes) -> None:
     # Write to a temporary file beside the target and rename it over, so that a reader never sees a
     # half-written file and a crash leaves the old file intact.
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as handle:
-            handle.write(payload)
-            handle.flush()
-            os.fsync(handle.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except FileNotFoundError:
-            pass
-        raise
+    with atomic_open(path) as handle:
+        handle.write(payload)
 
 
 def write_markers(path, markers: np.ndarray, names) -> None:

@@ -10,11 +10,11 @@ indices of ``f v/vt`` records are kept as ``face_uv``.
 
 from __future__ import annotations
 
-import os
-import tempfile
 from pathlib import Path
 
 import numpy as np
+
+from lgi_gpu.atomic import atomic_open
 
 from lgi_gpu.model import Dataset
 
@@ -223,12 +223,5 @@ def write_obj(path, vertices, faces, uv=None, face_uv=None) -> None:
     else:
         parts.append("\n".join("f " + " ".join(str(a) for a in fv) for fv in one.tolist()))
     text = "\n".join(p for p in parts if p) + "\n"
-    handle, temp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(handle, "w", encoding="utf-8") as out:
-            out.write(text)
-        os.replace(temp, path)
-    except BaseException:
-        if os.path.exists(temp):
-            os.unlink(temp)
-        raise
+    with atomic_open(path, "w", encoding="utf-8") as out:
+        out.write(text)
