@@ -141,6 +141,22 @@ def _voronoi_on_edges(distances: np.ndarray, edges: np.ndarray) -> tuple[np.ndar
     return owner, _pairs_to_csr(pairs, n_sites)
 
 
+# Below this fraction of bundles present, a full recompute is as cheap as the bookkeeping.
+INCREMENTAL_MIN_PRESENT = 0.75
+
+
+def _delaunay_neighbours(sites: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """CSR of each site's UV Delaunay neighbours (every other site when Delaunay fails)."""
+    n = sites.shape[0]
+    try:
+        offsets, neighbours = Delaunay(sites).vertex_neighbor_vertices
+        return offsets.astype(np.int64), neighbours.astype(np.int64)
+    except (QhullError, ValueError):
+        everyone = [np.delete(np.arange(n), i) for i in range(n)]
+        return (np.concatenate([[0], np.cumsum([len(e) for e in everyone])]).astype(np.int64),
+                np.concatenate(everyone).astype(np.int64) if n > 1 else np.zeros(0, np.int64))
+
+
 def _pairs_to_csr(pairs: np.ndarray, n_rows: int) -> tuple[np.ndarray, np.ndarray]:
     """CSR of the unique (row, column) ``pairs``, rows sorted."""
     pairs = pairs.reshape(-1, 2).astype(np.int64)
@@ -525,8 +541,13 @@ class StitchingData:
         slot = np.flatnonzero(is_neighbour)
         rank = slot - np.repeat(cand_off[:-1] + 1, degree)
         cand[slot] = adj[np.repeat(adj_off[query_owner], degree) + rank]
-        _, site_ids, w = sibson_weights(self.bundle_uv[live], self.query_uv[kept], (cand_off, cand),
-                                        domain=self.domain)
+        if live.size == n_bundles or live.size < INCREMENTAL_MIN_PRESENT * n_bundles:
+            _, site_ids, w = sibson_weights(self.bundle_uv[live], self.query_uv[kept], (cand_off, cand),
+                                            domain=self.domain)
+            if live.size == n_bundles:
+                self._cache["full"] = (np.flatnonzero(kept), cand_off, site_ids, w)
+        else:
+            site_ids, w = self._reweight_incrementally(present, live, owner, kept, cand_off, cand)
 
         # Average the queries of each vertex (seam vertices have several uvs).
         per_vertex = np.bincount(query_vertex, minlength=n_vertices).astype(np.float64)
@@ -558,6 +579,73 @@ class StitchingData:
         matrix = matrix.tocsr()
         matrix.sort_indices()
         return matrix.indptr.astype(np.int64), matrix.indices.astype(np.int64), matrix.data.astype(np.float64)
+
+    @property
+    def _cache(self) -> dict:
+        """Derived state kept across calls (the dataclass is frozen, its arrays are not rebuilt)."""
+        if "_derived" not in self.__dict__:
+            object.__setattr__(self, "_derived", {})
+        return self.__dict__["_derived"]
+
+    def _reweight_incrementally(self, present, live, owner, kept, cand_off, cand):
+        """Sibson weights of the kept queries for a present set, recomputing only what changed.
+
+        Removing bundles changes (a) the owner of the vertices they owned, (b) the geodesic
+        adjacency of their neighbours and of those vertices' new owners, (c) the UV Voronoi cells
+        of their UV Delaunay neighbours. A query whose owner, owner's adjacency row and candidate
+        cells are all untouched has exactly the weights of the all-present diagram: those are
+        copied; the rest are recomputed. Equal to a full recompute (tested).
+        """
+        if "full" not in self._cache:
+            self.weights(None)
+        full_queries, full_off, full_sites, full_w = self._cache["full"]
+        if "uv_neighbours" not in self._cache:
+            self._cache["uv_neighbours"] = _delaunay_neighbours(self.bundle_uv)
+        uv_off, uv_nbr = self._cache["uv_neighbours"]
+        adj_off, adj = self.adjacency
+        missing = np.flatnonzero(~present)
+        owner_global = live[owner]
+        reassigned = np.isin(self.owner, missing)
+        changed_adjacency = np.zeros(self.n_bundles, dtype=bool)
+        changed_adjacency[np.concatenate([adj[adj_off[m]:adj_off[m + 1]] for m in missing])] = True
+        changed_adjacency[owner_global[reassigned]] = True
+        changed_cell = np.zeros(self.n_bundles, dtype=bool)
+        changed_cell[np.concatenate([uv_nbr[uv_off[m]:uv_off[m + 1]] for m in missing])] = True
+
+        query_index = np.flatnonzero(kept)
+        vertex = self.query_vertex[query_index]
+        touches = changed_cell[live[cand]].astype(np.int64)
+        affected = (reassigned[vertex] | changed_adjacency[owner_global[vertex]]
+                    | (np.add.reduceat(touches, cand_off[:-1]) > 0))
+        full_row = np.full(self.query_vertex.size, -1, dtype=np.int64)
+        full_row[full_queries] = np.arange(full_queries.size)
+        affected |= full_row[query_index] < 0  # not a query of the full diagram (was unreachable)
+
+        lengths = np.diff(cand_off)
+        site_ids = np.empty(cand.size, dtype=np.int64)
+        w = np.empty(cand.size)
+        # Untouched rows: the all-present rows, same candidates in the same order.
+        keep_rows = np.flatnonzero(~affected)
+        if keep_rows.size:
+            src = full_row[query_index[keep_rows]]
+            src_start = np.repeat(full_off[src], lengths[keep_rows])
+            dst_start = np.repeat(cand_off[keep_rows], lengths[keep_rows])
+            within = np.arange(dst_start.size) - np.repeat(np.cumsum(lengths[keep_rows]) - lengths[keep_rows],
+                                                           lengths[keep_rows])
+            dst = dst_start + within
+            local_of = np.full(self.n_bundles, -1, dtype=np.int64)
+            local_of[live] = np.arange(live.size)
+            site_ids[dst] = local_of[full_sites[src_start + within]]
+            w[dst] = full_w[src_start + within]
+        redo = np.flatnonzero(affected)
+        if redo.size:
+            sub_off = np.concatenate([[0], np.cumsum(lengths[redo])])
+            rows = np.repeat(redo, lengths[redo])
+            dst = np.repeat(cand_off[redo], lengths[redo]) + (np.arange(rows.size) - np.repeat(sub_off[:-1], lengths[redo]))
+            _, sub_sites, sub_w = sibson_weights(self.bundle_uv[live], self.query_uv[query_index[redo]],
+                                                 (sub_off, cand[dst]), domain=self.domain)
+            site_ids[dst], w[dst] = sub_sites, sub_w
+        return site_ids, w
 
     def neighbours(self) -> tuple[np.ndarray, np.ndarray]:
         """CSR ``(offsets (J + 1,), neighbours)``: the geodesic-Voronoi adjacency of all bundles."""

@@ -7,6 +7,7 @@ import time
 
 import numpy as np
 import pytest
+import scipy.sparse as sp
 
 from lgi_gpu.fallback import stitching as st
 from lgi_gpu.model import BundleLayout, Dataset
@@ -344,3 +345,37 @@ def test_ict_missing_bundles(ict):
     assert np.all(present[ids])
     assert np.all(np.isfinite(w)) and np.all(w > 0)
     np.testing.assert_allclose(np.add.reduceat(w, offsets[:-1]), 1.0, atol=1e-12)
+
+
+def test_incremental_reweighting_equals_a_full_recompute(monkeypatch):
+    """Missing markers: the incremental path (copy untouched rows) must equal recomputing all."""
+    import lgi_gpu.fallback.stitching as stitching_module
+
+    dataset, layout = _ict_case_for_incremental()
+    state = stitching_module.StitchingData.build(dataset, layout)
+    rng = np.random.default_rng(11)
+    masks = []
+    for n_missing in (1, 3, 8, 15):
+        mask = np.ones(layout.n_bundles, dtype=bool)
+        mask[rng.choice(layout.n_bundles, n_missing, replace=False)] = False
+        masks.append(mask)
+    incremental = [state.weights(m) for m in masks]
+    monkeypatch.setattr(stitching_module, "INCREMENTAL_MIN_PRESENT", 1.01)  # force full recomputes
+    fresh = stitching_module.StitchingData.build(dataset, layout, distances=state.distances)
+    for mask, got in zip(masks, incremental):
+        want = fresh.weights(mask)
+        a = sp.csr_matrix((got[2], got[1], got[0]), shape=(dataset.n_vertices, layout.n_bundles)).toarray()
+        b = sp.csr_matrix((want[2], want[1], want[0]), shape=(dataset.n_vertices, layout.n_bundles)).toarray()
+        assert np.abs(a - b).max() <= 1e-12, f"{(~mask).sum()} missing: max difference {np.abs(a - b).max():.3g}"
+        assert not a[:, ~mask].any()
+
+
+def _ict_case_for_incremental():
+    from lgi_gpu.ict import load_ict_face
+    from lgi_gpu.layouts import default_layout
+
+    face = load_ict_face()
+    dataset = Dataset(neutral=face.neutral, faces=face.faces, uv=face.uv, face_uv=face.face_uv,
+                      shapes=np.zeros((1, face.neutral.shape[0], 3), np.float32), names=("zero",),
+                      marker_region=int(face.narrow_face_vertex_count))
+    return dataset, default_layout(dataset)
