@@ -514,17 +514,7 @@ class StitchingData:
         live = np.flatnonzero(present)
         if live.size == 0:
             raise ValueError("no bundle is present: the stitching weights need at least one")
-        if live.size == n_bundles:
-            owner, (adj_off, adj) = self.owner, self.adjacency  # all present: reuse the full diagram
-        else:
-            owner, (adj_off, adj) = _voronoi_on_edges(self.distances[live], self.edges)  # local ids
-        # Vertices that no bundle reaches geodesically (unreferenced, or on a component with no
-        # present bundle) take the Euclidean-nearest present bundle, alone.
-        lost = owner < 0
-        if np.any(lost):
-            gap = self.neutral[lost][:, None, :] - self.bundle_xyz[live][None]
-            owner = owner.copy()
-            owner[lost] = np.argmin(np.einsum("vjk,vjk->vj", gap, gap), axis=1)
+        owner, (adj_off, adj), lost = self.present_diagram(live)
 
         # Candidates of each (vertex, uv) query: its vertex's owner first, then the owner's
         # geodesic neighbours (so no weight comes from across a hole).
@@ -579,6 +569,28 @@ class StitchingData:
         matrix = matrix.tocsr()
         matrix.sort_indices()
         return matrix.indptr.astype(np.int64), matrix.indices.astype(np.int64), matrix.data.astype(np.float64)
+
+    def present_diagram(self, live: np.ndarray):
+        """The geodesic Voronoi diagram over the present bundles ``live`` (ascending global ids).
+
+        Returns
+        -------
+        owner : (V,) int64
+            Nearest present bundle of each vertex, as an index into ``live``; a vertex no present
+            bundle reaches geodesically (``lost``) gets the Euclidean-nearest one.
+        adjacency : CSR (offsets, neighbours) over indices into ``live``
+        lost : (V,) bool
+        """
+        if live.size == self.n_bundles:
+            owner, adjacency = self.owner, self.adjacency  # all present: reuse the full diagram
+        else:
+            owner, adjacency = _voronoi_on_edges(self.distances[live], self.edges)
+        lost = owner < 0
+        if np.any(lost):
+            gap = self.neutral[lost][:, None, :] - self.bundle_xyz[live][None]
+            owner = owner.copy()
+            owner[lost] = np.argmin(np.einsum("vjk,vjk->vj", gap, gap), axis=1)
+        return owner, adjacency, lost
 
     @property
     def _cache(self) -> dict:

@@ -25,7 +25,7 @@ import weakref
 
 import numpy as np
 
-from lgi_gpu.fallback.stitching import _ON_SITE, StitchingData, _voronoi_on_edges
+from lgi_gpu.fallback.stitching import _ON_SITE, StitchingData
 from lgi_gpu.kernels.nn_raster_common import PlatformUnavailable
 
 __all__ = ["METHODS", "NaturalNeighbourSession", "StitchingWeights", "natural_neighbour_weights",
@@ -158,15 +158,7 @@ class NaturalNeighbourSession:
         if live.size == 0:
             raise ValueError("no bundle is present: the stitching weights need at least one")
         # The geodesic Voronoi over the present bundles, from the cached distances (the oracle's helper).
-        if live.size == n_bundles:
-            owner, (adj_off, adj) = sd.owner, sd.adjacency
-        else:
-            owner, (adj_off, adj) = _voronoi_on_edges(sd.distances[live], sd.edges)  # local ids
-        lost = owner < 0
-        if np.any(lost):
-            gap = sd.neutral[lost][:, None, :] - sd.bundle_xyz[live][None]
-            owner = owner.copy()
-            owner[lost] = np.argmin(np.einsum("vjk,vjk->vj", gap, gap), axis=1)
+        owner, (adj_off, adj), lost = sd.present_diagram(live)
 
         # Candidates of every query: owner first, then the owner's geodesic neighbours; queries of
         # lost vertices get an empty row (the kernels skip them).
