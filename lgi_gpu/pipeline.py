@@ -253,6 +253,38 @@ def validate_markers(markers, n_bundles: int, names=None, bundle_names=None) -> 
     return markers
 
 
+def candidate_simplices(stages, index: LgiIndex, pair_markers: np.ndarray, pair_bundle: np.ndarray):
+    """Solve stages 1-3 for present (frame, bundle) pairs: every candidate simplex with its weights.
+
+    Parameters
+    ----------
+    stages : a backend (:func:`lgi_gpu.backends.get_backend`)
+    index : LgiIndex
+    pair_markers : (N, 3) float array ; pair_bundle : (N,) int array
+
+    Returns
+    -------
+    pair, simplex : (C,) int64 ; weights : (C, 4) float64
+        Sorted by (pair, simplex); every pair has at least one candidate.
+    outside : (K,) int64
+        Pairs no simplex contained (their candidates hold the closest hull point).
+    """
+    # Stage 1: onto each cloud's span (identity for full-rank clouds).
+    spanned = stages.project_to_span(pair_markers, pair_bundle, index.span_origin, index.span_projector)
+    # Stage 2: containing simplices, via the grid.
+    pair, simplex, weights = stages.containing_simplices(spanned, pair_bundle, index)
+    # Stage 3: pairs no simplex contains are projected onto the hull.
+    outside = np.setdiff1d(np.arange(pair_markers.shape[0]), pair)
+    if outside.size:
+        _, o_pair, o_simplex, o_weights = stages.project_outside(spanned[outside], pair_bundle[outside], index)
+        pair = np.concatenate([pair, outside[o_pair]])
+        simplex = np.concatenate([simplex, o_simplex])
+        weights = np.concatenate([weights, o_weights])
+        order = np.lexsort((simplex, pair))
+        pair, simplex, weights = pair[order], simplex[order], weights[order]
+    return pair, simplex, weights, outside
+
+
 def solve(index: LgiIndex, markers, *, backend: str = "numpy", params: SolveParams | None = None,
           progress: bool = False, vertices: bool = True) -> SolveResult:
     """Reconstruct a dense mesh per frame from the markers of a take.
@@ -292,19 +324,8 @@ def solve(index: LgiIndex, markers, *, backend: str = "numpy", params: SolvePara
     pair_frame, pair_bundle = np.nonzero(present)  # pairs ordered by frame, then bundle
     pair_markers = markers[pair_frame, pair_bundle]
 
-    # Stage 1: onto each cloud's span (identity for full-rank clouds).
-    spanned = stages.project_to_span(pair_markers, pair_bundle, index.span_origin, index.span_projector)
-    # Stage 2: containing simplices, via the grid.
-    pair, simplex, weights = stages.containing_simplices(spanned, pair_bundle, index)
-    # Stage 3: pairs no simplex contains are projected onto the hull.
-    outside = np.setdiff1d(np.arange(pair_frame.size), pair)
-    if outside.size:
-        _, o_pair, o_simplex, o_weights = stages.project_outside(spanned[outside], pair_bundle[outside], index)
-        pair = np.concatenate([pair, outside[o_pair]])
-        simplex = np.concatenate([simplex, o_simplex])
-        weights = np.concatenate([weights, o_weights])
-        order = np.lexsort((simplex, pair))
-        pair, simplex, weights = pair[order], simplex[order], weights[order]
+    # Stages 1-3: span projection, containing simplices, hull projection for the rest.
+    pair, simplex, weights, outside = candidate_simplices(stages, index, pair_markers, pair_bundle)
     inside_pair = np.ones(pair_frame.size, dtype=bool)
     inside_pair[outside] = False
     # Stage 4: how well each candidate's local geometry fits the neighbouring markers, plus the

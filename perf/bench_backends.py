@@ -158,16 +158,7 @@ def run_containment(stages, index, markers):
     present = ~np.isnan(markers).any(axis=2)
     pair_frame, pair_bundle = np.nonzero(present)
     pair_markers = markers[pair_frame, pair_bundle]
-    spanned = stages.project_to_span(pair_markers, pair_bundle, index.span_origin, index.span_projector)
-    pair, simplex, weights = stages.containing_simplices(spanned, pair_bundle, index)
-    outside = np.setdiff1d(np.arange(pair_frame.size), pair)
-    if outside.size:
-        _, o_pair, o_simplex, o_weights = stages.project_outside(spanned[outside], pair_bundle[outside], index)
-        pair = np.concatenate([pair, outside[o_pair]])
-        simplex = np.concatenate([simplex, o_simplex])
-        weights = np.concatenate([weights, o_weights])
-        order = np.lexsort((simplex, pair))
-        pair, simplex, weights = pair[order], simplex[order], weights[order]
+    pair, simplex, weights, outside = pipeline.candidate_simplices(stages, index, pair_markers, pair_bundle)
     return dict(present=present, pair_frame=pair_frame, pair_bundle=pair_bundle, pair_markers=pair_markers,
                 pair=pair, simplex=simplex, weights=weights, n_outside=int(outside.size))
 
