@@ -6,6 +6,7 @@ Usage::
     python perf/bench_batch.py --workers 1,2,4 --takes 8 --frames 48
     python perf/bench_batch.py --backend warp-cuda --workers 1   # one GPU: tasks ask num_gpus=1
     python perf/bench_batch.py --chunk-frames 16                 # chunked tasks (overlap 16 samples)
+    python perf/bench_batch.py --backend warp-cuda --gpus 1,2,4  # multi-GPU scaling, one worker per GPU
 
 Index: the default ICT dataset (``--poses`` range-of-motion poses, 150-marker default layout),
 built once and cached in ``--cache-dir``. Takes: ``--takes`` consecutive ``--frames``-frame
@@ -16,6 +17,10 @@ Rows:
 
 * ``serial``: ``pipeline.solve`` + the batch's output write in this process, take after take
   (no Ray): the baseline.
+* ``ray, N GPU`` (``--gpus``, warp-cuda): a local Ray with N GPUs and N CPUs, one worker per GPU
+  (each task asks one GPU, Ray pins it through CUDA_VISIBLE_DEVICES); beside it the scaling
+  efficiency (rate / (N x the 1-GPU rate)) and whether every output equals the 1-GPU batch's.
+  GPU counts above what this machine has are reported as not run.
 * ``ray N``: a local Ray with N CPUs (and one GPU for warp-cuda). A first batch (cold: worker
   processes start, fetch the index, build its derived arrays, Warp compiles) is reported apart;
   the row's rates are from the following ``--repeat`` batches (``force=True``, warm workers),
@@ -104,6 +109,8 @@ def main(argv=None) -> int:
     parser.add_argument("--poses", type=int, default=300, help="range-of-motion poses of the default dataset")
     parser.add_argument("--chunk-frames", type=int, default=0, help="frames per task (0: one task per take)")
     parser.add_argument("--gpus-per-task", type=float, default=1.0)
+    parser.add_argument("--gpus", default="", help="warp-cuda: comma-separated GPU counts (one worker per GPU); "
+                        "replaces --workers")
     parser.add_argument("--repeat", type=int, default=1, help="warm batches per row (the fastest is kept)")
     parser.add_argument("--no-serial", action="store_true", help="skip the serial baseline")
     parser.add_argument("--cache-dir", default=os.environ.get("LGI_BENCH_CACHE", "/tmp/lgi_bench"))
@@ -129,11 +136,20 @@ def main(argv=None) -> int:
         log(f"serial: {args.takes} takes x {args.frames} frames")
         serial(index, takes[:1], work / "warm", settings)  # imports, Warp compile
         seconds = min(serial(index, takes, work / "serial", settings) for _ in range(max(1, args.repeat)))
-        rows.append(("serial (no Ray)", 0, "-", seconds, 0))
-    for n in [int(w) for w in args.workers.split(",") if w]:
+        rows.append(("serial (no Ray)", 0, "-", seconds, 0, "-"))
+    gpu_counts = [int(g) for g in args.gpus.split(",") if g]
+    if gpu_counts and not gpu:
+        parser.error("--gpus needs --backend warp-cuda")
+    visible = visible_gpus() if gpu_counts else 0
+    not_run = [g for g in gpu_counts if g > visible]
+    # One row per local Ray: (CPUs, GPUs). With --gpus one worker (CPU) per GPU.
+    configs = ([(g, g) for g in gpu_counts if g <= visible] if gpu_counts
+               else [(int(w), 1 if gpu else 0) for w in args.workers.split(",") if w])
+    reference = None  # the first Ray row's outputs: later rows are checked equal to them
+    for n, n_gpus in configs:
         log(f"ray {n}: start")
         t = time.perf_counter()
-        ray.init(address="local", num_cpus=n, num_gpus=1 if gpu else 0, include_dashboard=False, logging_level="ERROR",
+        ray.init(address="local", num_cpus=n, num_gpus=n_gpus, include_dashboard=False, logging_level="ERROR",
                  log_to_driver=False)
         init = time.perf_counter() - t
         cold = batch.run_batch(index, takes, work / f"ray{n}_cold", settings=settings, log=None)
@@ -147,21 +163,41 @@ def main(argv=None) -> int:
         bad = 0 if args.no_serial else mismatches(work / "serial", work / f"ray{n}", takes)
         if bad:
             log(f"ray {n}: {bad} outputs differ from the serial solve")
+        if reference is None:
+            reference, equal = work / f"ray{n}", "-"
+        else:
+            differ = mismatches(reference, work / f"ray{n}", takes)
+            equal = "yes" if differ == 0 else f"no ({differ} takes differ)"
         extensions = sum(o.extensions for o in warm.outcomes)
-        rows.append((f"ray, {n} CPU" + (" + 1 GPU" if gpu else ""), n, f"{init:.1f} / {cold.seconds:.1f}",
-                     warm.seconds, extensions))
+        name = f"ray, {n} GPU ({n} workers)" if gpu_counts else f"ray, {n} CPU" + (" + 1 GPU" if gpu else "")
+        rows.append((name, n, f"{init:.1f} / {cold.seconds:.1f}", warm.seconds, extensions, equal))
 
+    if not rows:
+        print(f"no row could run: GPU counts {not_run} asked, {visible} GPU(s) here")
+        return 1
     base = next((r[3] for r in rows if r[1] == 1), rows[0][3])
     print(f"\n{args.takes} takes x {args.frames} frames ({frames} frames), backend {args.backend}, "
           f"{index.n_shapes - 1} shapes, {index.n_bundles} markers, {index.n_vertices} vertices, "
           f"chunks: {args.chunk_frames or 'per take'}; {os.cpu_count()} CPU cores here, load average "
           f"{load_before:.1f} before, {os.getloadavg()[0]:.1f} after\n")
-    print("| run | Ray start / cold batch (s) | batch (s) | takes/s | frames/s | vs 1 worker | overlap redos |")
-    print("| --- | --- | --- | --- | --- | --- | --- |")
-    for name, _, cold, seconds, ext in rows:
+    print("| run | Ray start / cold batch (s) | batch (s) | takes/s | frames/s | vs 1 worker | efficiency "
+          "| overlap redos | equal to first Ray row |")
+    print("| --- | --- | --- | --- | --- | --- | --- | --- | --- |")
+    for name, n, cold, seconds, ext, equal in rows:
+        efficiency = f"{base / seconds / n:.0%}" if n else "-"
         print(f"| {name} | {cold} | {seconds:.2f} | {args.takes / seconds:.2f} | {frames / seconds:.1f} | "
-              f"{base / seconds:.2f}x | {ext} |")
+              f"{base / seconds:.2f}x | {efficiency} | {ext} | {equal} |")
+    for g in not_run:
+        print(f"| ray, {g} GPU | not run: {visible} GPU(s) on this machine | | | | | | | |")
     return 0
+
+
+def visible_gpus() -> int:
+    """CUDA devices Warp sees here (0 when CUDA is absent)."""
+    import warp as wp
+
+    wp.init()
+    return wp.get_cuda_device_count()
 
 
 if __name__ == "__main__":
