@@ -35,4 +35,7 @@ step raster 120 python3 -P perf/bench_nn_raster.py --methods moderngl opencl --r
 step backends 300 python3 -P perf/bench_backends.py --backends numpy,warp-cuda --meshes base --shapes 200,1000 --frames 1000 --baseline-frames 20 --cache-dir /tmp/lgi_bench
 step sub2 400 python3 -P perf/bench_backends.py --backends warp-cuda --meshes sub2 --shapes 200,1000 --frames 1000 --cache-dir /tmp/lgi_bench
 step big 560 python3 -P perf/bench_backends.py --backends warp-cuda --meshes base,sub2 --shapes 5000 --frames 1000 --cache-dir /tmp/lgi_bench
-step batch 300 python3 -P perf/bench_batch.py --backend warp-cuda --workers 1 --takes 8 --frames 300 --repeat 2
+# From an empty folder: Ray puts the driver's working directory on its workers' sys.path ahead of
+# PYTHONPATH, and the checkout's lgi_gpu/ (without kernels/ and fallback/ mapped in) would shadow /tmp/pkg.
+repo=$PWD; mkdir -p /tmp/run
+step batch 300 bash -c "cd /tmp/run && python3 -P $repo/perf/bench_batch.py --backend warp-cuda --gpus 1,2 --takes 8 --frames 300 --repeat 2"
