@@ -95,6 +95,9 @@ def serial(index, takes, out_dir: Path, settings) -> float:
 def mismatches(reference: Path, other: Path, takes) -> int:
     bad = 0
     for take in takes:
+        if not (reference / f"{take.stem}.npz").is_file() or not (other / f"{take.stem}.npz").is_file():
+            bad += 1  # a failed take has no output: it counts as differing
+            continue
         with np.load(reference / f"{take.stem}.npz") as a, np.load(other / f"{take.stem}.npz") as b:
             bad += not all(np.array_equal(a[k], b[k]) for k in batch.RESULT_KEYS)
     return bad
