@@ -4,6 +4,11 @@ Times ``pipeline.solve`` on single frames of a held-out take (S07-001 through th
 noisy markers) against the embedded default index, per backend, after a warm-up. The issue's CPU
 target is 16 ms per frame on the ICT face.
 
+Each series starts with an empty natural-neighbour weight cache, so every backend pays for the
+same re-weightings: a frame whose set of missing markers is new to the series re-weights the
+stitching (``--weight-method``: exact NumPy, or a rasteriser), later frames with that set reuse it.
+The re-weighting frames are also reported apart.
+
     python perf/bench_interactive.py [--frames 200] [--backends numpy,warp-cpu]
 """
 
@@ -23,11 +28,14 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--frames", type=int, default=200)
     parser.add_argument("--backends", default="numpy,warp-cpu,warp-cuda")
+    parser.add_argument("--weight-method", default="exact", choices=("exact", "moderngl", "opencl", "auto"),
+                        help="how missing markers re-weight the stitching (a build option of the index)")
     args = parser.parse_args()
 
     dataset = ict.default_dataset()
     layout = layouts.default_layout(dataset)
-    index = pipeline.build_index(dataset, layout, log=None)
+    index = pipeline.build_index(dataset, layout, params=pipeline.BuildParams(weight_method=args.weight_method),
+                                 log=None)
     take = ict.load_embedded_take("S07-001").weights
     frames = np.linspace(0, take.shape[0] - 1, args.frames).astype(int)
     truth = dataset.neutral[None].astype(np.float64) + ict.ActorFace().displacements(take[frames])
@@ -35,9 +43,10 @@ def main() -> None:
              "3% occluded": corrupt_markers(layout.positions(truth), missing_fraction=0.03, seed=0)}
 
     print(f"ICT face: {index.n_vertices} vertices, {index.n_shapes - 1} shapes, {index.n_bundles} bundles, "
-          f"{index.n_simplices} simplices; {args.frames} single-frame solves per backend\n")
-    print("| backend | markers | median ms/frame | p95 ms/frame | frames/s (1/median) |")
-    print("|---|---|---:|---:|---:|")
+          f"{index.n_simplices} simplices; {args.frames} single-frame solves per backend; re-weighting: {args.weight_method}\n")
+    print("| backend | markers | median ms/frame | p95 ms/frame | frames/s (1/median) | re-weighting frames "
+          "| their median ms |")
+    print("|---|---|---:|---:|---:|---:|---:|")
     for name in args.backends.split(","):
         if name not in BACKENDS:
             raise SystemExit(f"unknown backend {name!r}")
@@ -49,14 +58,19 @@ def main() -> None:
         for label, markers in takes.items():
             for f in range(3):  # warm-up: kernel compiles, device upload
                 pipeline.solve(index, markers[f:f + 1], backend=name)
-            times = []
+            pipeline._WEIGHTS_CACHE.clear()  # every series re-weights the same missing sets afresh
+            times, new_set, seen = [], [], set()
             for f in range(args.frames):
+                missing = np.isnan(markers[f]).any(axis=1)
+                new_set.append(missing.any() and missing.tobytes() not in seen)
+                seen.add(missing.tobytes())
                 start = time.perf_counter()
                 pipeline.solve(index, markers[f:f + 1], backend=name)
                 times.append(time.perf_counter() - start)
-            times = np.array(times) * 1e3
+            times, new_set = np.array(times) * 1e3, np.array(new_set)
+            reweighting = f"{np.median(times[new_set]):.1f}" if new_set.any() else "-"
             print(f"| {name} | {label} | {np.median(times):.1f} | {np.percentile(times, 95):.1f} | "
-                  f"{1e3 / np.median(times):.0f} |")
+                  f"{1e3 / np.median(times):.0f} | {int(new_set.sum())} | {reweighting} |")
 
 
 if __name__ == "__main__":
