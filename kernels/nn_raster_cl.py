@@ -5,6 +5,10 @@ The same lattice, passes and counts as :mod:`lgi_gpu.kernels.nn_raster_gl` (see
 triangle (``mask_chart_kernel``, twin of :func:`chart_mask_reference`), then per frame the
 nearest-site map and the steal with integer atomics. Prefers a GPU device, else any (PoCL's CPU
 device on machines without one).
+
+Labels carry caller-given site ids and each query's candidates are a ``[start, end)`` span into
+one candidate array, so a per-frame caller can keep a fixed base candidate array on the device
+and upload only the rows that changed (:meth:`CLRaster.span_counts`).
 """
 
 from __future__ import annotations
@@ -49,8 +53,8 @@ __kernel void mask_and_kernel(__global uchar *mask, __global const uchar *box, c
     if (k < n) mask[k] = mask[k] & box[k];
 }
 
-__kernel void label_kernel(__global const uchar *mask, __global const int2 *sites, const int n_sites,
-                           const int R, const int S, __global int *labels, __global uint *dist)
+__kernel void label_kernel(__global const uchar *mask, __global const int2 *sites, __global const int *site_ids,
+                           const int n_sites, const int R, const int S, __global int *labels, __global uint *dist)
 {
     int i = get_global_id(0), j = get_global_id(1);
     if (i >= R || j >= R) return;
@@ -64,12 +68,12 @@ __kernel void label_kernel(__global const uchar *mask, __global const int2 *site
         uint d = (uint)(e.x * e.x) + (uint)(e.y * e.y);
         if (d < best) { best = d; arg = k; }
     }
-    labels[at] = arg;
+    labels[at] = arg < 0 ? -1 : site_ids[arg];
     dist[at] = best;
 }
 
 __kernel void steal_kernel(__global const int *labels, __global const uint *dist, __global const int2 *qpos,
-                           __global const int *qid, __global const int *bin_start, __global const int *cand_off,
+                           __global const int *qid, __global const int *bin_start, __global const int2 *cand_span,
                            __global const int *cand, const int R, const int S, const int G,
                            volatile __global uint *counts)
 {
@@ -91,8 +95,8 @@ __kernel void steal_kernel(__global const int *labels, __global const uint *dist
                 int2 e = c - qpos[t];
                 uint dq = (uint)(e.x * e.x) + (uint)(e.y * e.y);
                 if (dq >= d) continue;
-                int q = qid[t];
-                for (int k = cand_off[q]; k < cand_off[q + 1]; ++k) {
+                int2 span = cand_span[qid[t]];
+                for (int k = span.x; k < span.y; ++k) {
                     if (cand[k] == n) { atomic_inc(&counts[k]); break; }
                 }
             }
@@ -182,6 +186,7 @@ class CLRaster:
         self._labels = cl.Buffer(self.ctx, mf.READ_WRITE, size=4 * R * R)
         self._dist = cl.Buffer(self.ctx, mf.READ_WRITE, size=4 * R * R)
         self._bufs, self._cap = {}, {}
+        self._base = np.zeros(0, np.int32)
 
     def _const(self, array: np.ndarray):
         import pyopencl as cl
@@ -213,11 +218,15 @@ class CLRaster:
         cl.enqueue_copy(self.queue, out, self._mask)
         return out.reshape(R, R) > 0
 
-    def _run_labels(self, site_uv) -> None:
+    def _run_labels(self, site_uv, site_ids=None) -> None:
         sites = self.grid.snap(site_uv).astype(np.int32)
+        ids = np.arange(len(sites), dtype=np.int32) if site_ids is None else np.asarray(site_ids, dtype=np.int32)
+        if ids.shape != (len(sites),):
+            raise ValueError(f"site_ids must have shape {(len(sites),)}, got {ids.shape}")
         R = self.grid.resolution
         buf = self._upload("sites", sites)
-        self._k_label(self.queue, (R, R), None, self._mask, buf, np.int32(len(sites)), np.int32(R),
+        id_buf = self._upload("site_ids", ids)
+        self._k_label(self.queue, (R, R), None, self._mask, buf, id_buf, np.int32(len(sites)), np.int32(R),
                       np.int32(self.grid.subpixel), self._labels, self._dist)
 
     def label_map(self, site_uv) -> tuple[np.ndarray, np.ndarray]:
@@ -233,27 +242,73 @@ class CLRaster:
 
     def counts(self, site_uv, cand_offsets, cand) -> np.ndarray:
         """Stolen pixels per candidate slot (see :meth:`lgi_gpu.kernels.nn_raster_gl.GLRaster.counts`)."""
-        import pyopencl as cl
-
         cand_offsets = np.asarray(cand_offsets, dtype=np.int32)
         cand = np.asarray(cand, dtype=np.int32)
         if cand_offsets.shape != (self.n_queries + 1,):
             raise ValueError(f"cand_offsets must have shape {(self.n_queries + 1,)}, got {cand_offsets.shape}")
-        R, grid = self.grid.resolution, self.grid
+        spans = np.stack([cand_offsets[:-1], cand_offsets[1:]], axis=1)
         self._run_labels(site_uv)
-        off_buf = self._upload("cand_off", cand_offsets)
         cand_buf = self._upload("cand", cand)
-        counts_buf = self._upload("counts", np.zeros(0, np.uint32), 4 * cand.size)
-        if cand.size:
-            cl.enqueue_fill_buffer(self.queue, counts_buf, np.uint32(0), 0, 4 * cand.size)
+        return self._run_steal(spans, cand_buf, cand.size).astype(np.int64)
+
+    def set_base_candidates(self, cand) -> None:
+        """Keep ``cand`` ((C0,) int, site ids) on the device for :meth:`span_counts` (uploaded once)."""
+        self._base = np.ascontiguousarray(cand, dtype=np.int32)
+        self._upload("span_cand", self._base)
+
+    def span_counts(self, site_uv, site_ids, spans, extra) -> np.ndarray:
+        """Stolen pixels per slot of the base candidates followed by ``extra``, rows given as spans.
+
+        Parameters
+        ----------
+        site_uv : (J', 2) float array
+            This frame's sites.
+        site_ids : (J',) int array
+            The id each site has in the candidate arrays (labels carry these ids).
+        spans : (P, 2) int array
+            ``[start, end)`` of each query's candidates in ``base ++ extra`` (:meth:`set_base_candidates`);
+            ``start == end`` skips the query.
+        extra : (E,) int array
+            Candidate ids appended after the base this frame (only these are uploaded).
+
+        Returns
+        -------
+        (C0 + E,) uint32 array
+            Counts per slot; slots no span covers stay 0.
+        """
+        import pyopencl as cl
+
+        spans = np.asarray(spans, dtype=np.int32)
+        if spans.shape != (self.n_queries, 2):
+            raise ValueError(f"spans must have shape {(self.n_queries, 2)}, got {spans.shape}")
+        extra = np.ascontiguousarray(extra, dtype=np.int32)
+        n_base = self._base.size
+        self._run_labels(site_uv, site_ids)
+        grown = self._cap.get("span_cand", 0) < 4 * (n_base + extra.size)
+        cand_buf = self._upload("span_cand", np.zeros(0, np.int32), 4 * (n_base + extra.size))
+        if grown and n_base:  # a new, larger buffer: the base goes in again
+            cl.enqueue_copy(self.queue, cand_buf, self._base, is_blocking=False)
+        if extra.size:
+            cl.enqueue_copy(self.queue, cand_buf, extra, dst_offset=4 * n_base, is_blocking=False)
+        return self._run_steal(spans, cand_buf, n_base + extra.size)
+
+    def _run_steal(self, spans: np.ndarray, cand_buf, n_slots: int) -> np.ndarray:
+        """Run the steal over ``spans`` into ``cand_buf`` (labels already computed); (n_slots,) uint32."""
+        import pyopencl as cl
+
+        R, grid = self.grid.resolution, self.grid
+        span_buf = self._upload("spans", spans)
+        counts_buf = self._upload("counts", np.zeros(0, np.uint32), 4 * n_slots)
+        if n_slots:
+            cl.enqueue_fill_buffer(self.queue, counts_buf, np.uint32(0), 0, 4 * n_slots)
         self._k_steal(self.queue, (R, R), None, self._labels, self._dist, self._qpos, self._qid, self._bins,
-                      off_buf, cand_buf, np.int32(R), np.int32(grid.subpixel), np.int32(grid.bins), counts_buf)
-        out = np.empty(cand.size, dtype=np.uint32)
-        if cand.size:
+                      span_buf, cand_buf, np.int32(R), np.int32(grid.subpixel), np.int32(grid.bins), counts_buf)
+        out = np.empty(n_slots, dtype=np.uint32)
+        if n_slots:
             cl.enqueue_copy(self.queue, out, counts_buf)
         else:
             self.queue.finish()
-        return out.astype(np.int64)
+        return out
 
     def release(self) -> None:
         """Drop the buffers (pyopencl frees them with their last reference)."""

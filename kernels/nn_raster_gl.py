@@ -3,7 +3,9 @@
 The chart mask is drawn by the GL rasteriser (the UV triangles into an R8 framebuffer, pixel
 centre rule), then two compute shaders (GL 4.3) run per frame: the nearest-site map and the
 steal, whose SSBO integer atomics make the counts deterministic. The lattice, the passes and the
-NumPy twin are described in :mod:`lgi_gpu.kernels.nn_raster_common`.
+NumPy twin are described in :mod:`lgi_gpu.kernels.nn_raster_common`. As in
+:mod:`lgi_gpu.kernels.nn_raster_cl`, labels carry caller-given site ids and candidates are spans
+into one array whose fixed base stays on the device (:meth:`GLRaster.span_counts`).
 """
 
 from __future__ import annotations
@@ -35,6 +37,7 @@ _LABEL_CS = """
 #version 430
 layout(local_size_x = %(L)d, local_size_y = %(L)d) in;
 layout(std430, binding = 0) readonly buffer Sites { ivec2 sites[]; };
+layout(std430, binding = 9) readonly buffer SiteIds { int site_ids[]; };
 layout(std430, binding = 1) writeonly buffer Labels { int labels[]; };
 layout(std430, binding = 2) writeonly buffer Dist { uint dist[]; };
 uniform sampler2D mask;
@@ -54,7 +57,7 @@ void main() {
         uint d = uint(e.x * e.x) + uint(e.y * e.y);
         if (d < best) { best = d; arg = k; }
     }
-    labels[at] = arg;
+    labels[at] = arg < 0 ? -1 : site_ids[arg];
     dist[at] = best;
 }
 """
@@ -67,7 +70,7 @@ layout(std430, binding = 2) readonly buffer Dist { uint dist[]; };
 layout(std430, binding = 3) readonly buffer QueryPos { ivec2 qpos[]; };
 layout(std430, binding = 4) readonly buffer QueryId { int qid[]; };
 layout(std430, binding = 5) readonly buffer BinStart { int bin_start[]; };
-layout(std430, binding = 6) readonly buffer CandOff { int cand_off[]; };
+layout(std430, binding = 6) readonly buffer CandSpan { ivec2 cand_span[]; };
 layout(std430, binding = 7) readonly buffer Cand { int cand[]; };
 layout(std430, binding = 8) buffer Counts { uint counts[]; };
 uniform int R;
@@ -92,8 +95,8 @@ void main() {
                 ivec2 e = c - qpos[t];
                 uint dq = uint(e.x * e.x) + uint(e.y * e.y);
                 if (dq >= d) continue;
-                int q = qid[t];
-                for (int k = cand_off[q]; k < cand_off[q + 1]; ++k) {
+                ivec2 span = cand_span[qid[t]];
+                for (int k = span.x; k < span.y; ++k) {
                     if (cand[k] == n) { atomicAdd(counts[k], 1u); break; }
                 }
             }
@@ -178,8 +181,9 @@ class GLRaster:
         self._bins = ctx.buffer(bin_start.astype(np.int32).tobytes())
         self._labels = ctx.buffer(reserve=4 * R * R)
         self._dist = ctx.buffer(reserve=4 * R * R)
-        self._sites = self._cand_off = self._cand = self._counts = None
+        self._sites = self._site_ids = self._spans = self._cand = self._span_cand = self._counts = None
         self._cap = {}
+        self._base = np.zeros(0, np.int32)
 
     def _draw_chart(self, triangles: np.ndarray) -> None:
         import moderngl
@@ -207,26 +211,35 @@ class GLRaster:
         R = self.grid.resolution
         return np.frombuffer(self._mask_tex.read(), dtype=np.uint8).reshape(R, R) > 127
 
-    def _upload(self, name: str, data: np.ndarray):
-        """Write ``data`` into the named cached buffer, growing it when too small."""
-        raw = np.ascontiguousarray(data).tobytes() or b"\0" * 4
+    def _upload(self, name: str, data: np.ndarray, nbytes: int = 0):
+        """Write ``data`` into the named cached buffer (at least ``nbytes``), growing it when too small.
+
+        Growing drops the old contents; returns ``(buffer, grown)``.
+        """
+        raw = np.ascontiguousarray(data).tobytes()
         buf = getattr(self, name)
-        if buf is None or self._cap[name] < len(raw):
+        size = max(len(raw), nbytes, 4)
+        grown = buf is None or self._cap[name] < size
+        if grown:
             if buf is not None:
                 buf.release()
-            cap = max(len(raw), 1024)
-            cap = 1 << (cap - 1).bit_length()
+            cap = 1 << (max(size, 1024) - 1).bit_length()
             buf = self.ctx.buffer(reserve=cap)
             setattr(self, name, buf)
             self._cap[name] = cap
-        buf.write(raw)
-        return buf
+        if raw:
+            buf.write(raw)
+        return buf, grown
 
-    def _run_labels(self, site_uv) -> None:
+    def _run_labels(self, site_uv, site_ids=None) -> None:
         import moderngl
 
         sites = self.grid.snap(site_uv)
-        self._upload("_sites", sites.astype(np.int32)).bind_to_storage_buffer(0)
+        ids = np.arange(len(sites), dtype=np.int32) if site_ids is None else np.asarray(site_ids, dtype=np.int32)
+        if ids.shape != (len(sites),):
+            raise ValueError(f"site_ids must have shape {(len(sites),)}, got {ids.shape}")
+        self._upload("_sites", sites.astype(np.int32))[0].bind_to_storage_buffer(0)
+        self._upload("_site_ids", ids)[0].bind_to_storage_buffer(9)
         self._label["n_sites"].value = len(sites)
         self._labels.bind_to_storage_buffer(1)
         self._dist.bind_to_storage_buffer(2)
@@ -266,9 +279,55 @@ class GLRaster:
         if cand_offsets.shape != (self.n_queries + 1,):
             raise ValueError(f"cand_offsets must have shape {(self.n_queries + 1,)}, got {cand_offsets.shape}")
         self._run_labels(site_uv)
-        self._upload("_cand_off", cand_offsets).bind_to_storage_buffer(6)
-        self._upload("_cand", cand).bind_to_storage_buffer(7)
-        counts = self._upload("_counts", np.zeros(cand.size, dtype=np.uint32))
+        cand_buf = self._upload("_cand", cand)[0]
+        spans = np.stack([cand_offsets[:-1], cand_offsets[1:]], axis=1)
+        return self._run_steal(spans, cand_buf, cand.size).astype(np.int64)
+
+    def set_base_candidates(self, cand) -> None:
+        """Keep ``cand`` ((C0,) int, site ids) on the device for :meth:`span_counts` (uploaded once)."""
+        self._base = np.ascontiguousarray(cand, dtype=np.int32)
+        self._upload("_span_cand", self._base)
+
+    def span_counts(self, site_uv, site_ids, spans, extra) -> np.ndarray:
+        """Stolen pixels per slot of the base candidates followed by ``extra``, rows given as spans.
+
+        Parameters
+        ----------
+        site_uv : (J', 2) float array
+            This frame's sites.
+        site_ids : (J',) int array
+            The id each site has in the candidate arrays (labels carry these ids).
+        spans : (P, 2) int array
+            ``[start, end)`` of each query's candidates in ``base ++ extra`` (:meth:`set_base_candidates`);
+            ``start == end`` skips the query.
+        extra : (E,) int array
+            Candidate ids appended after the base this frame (only these are uploaded).
+
+        Returns
+        -------
+        (C0 + E,) uint32 array
+            Counts per slot; slots no span covers stay 0.
+        """
+        spans = np.asarray(spans, dtype=np.int32)
+        if spans.shape != (self.n_queries, 2):
+            raise ValueError(f"spans must have shape {(self.n_queries, 2)}, got {spans.shape}")
+        extra = np.ascontiguousarray(extra, dtype=np.int32)
+        n_base = self._base.size
+        self._run_labels(site_uv, site_ids)
+        cand_buf, grown = self._upload("_span_cand", np.zeros(0, np.int32), 4 * (n_base + extra.size))
+        if grown and n_base:  # a new, larger buffer: the base goes in again
+            cand_buf.write(self._base.tobytes())
+        if extra.size:
+            cand_buf.write(extra.tobytes(), offset=4 * n_base)
+        return self._run_steal(spans, cand_buf, n_base + extra.size)
+
+    def _run_steal(self, spans: np.ndarray, cand_buf, n_slots: int) -> np.ndarray:
+        """Run the steal over ``spans`` into ``cand_buf`` (labels already computed); (n_slots,) uint32."""
+        self._upload("_spans", np.ascontiguousarray(spans, dtype=np.int32))[0].bind_to_storage_buffer(6)
+        cand_buf.bind_to_storage_buffer(7)
+        counts, _ = self._upload("_counts", np.zeros(0, np.uint32), 4 * n_slots)
+        if n_slots:
+            counts.clear(size=4 * n_slots)
         counts.bind_to_storage_buffer(8)
         self._labels.bind_to_storage_buffer(1)
         self._dist.bind_to_storage_buffer(2)
@@ -278,13 +337,14 @@ class GLRaster:
         groups = -(-self.grid.resolution // _LOCAL)
         self._steal.run(groups, groups, 1)
         self.ctx.memory_barrier()
-        out = np.frombuffer(counts.read(size=4 * cand.size), dtype=np.uint32) if cand.size else np.zeros(0, np.uint32)
-        return out.astype(np.int64)
+        if not n_slots:
+            return np.zeros(0, np.uint32)
+        return np.frombuffer(counts.read(size=4 * n_slots), dtype=np.uint32)
 
     def release(self) -> None:
         """Free the GL objects (the context too, when this object created it)."""
-        for name in ("_sites", "_cand_off", "_cand", "_counts", "_qpos", "_qid", "_bins", "_labels", "_dist",
-                     "_mask_tex", "_label", "_steal"):
+        for name in ("_sites", "_site_ids", "_spans", "_cand", "_span_cand", "_counts", "_qpos", "_qid", "_bins",
+                     "_labels", "_dist", "_mask_tex", "_label", "_steal"):
             obj = getattr(self, name, None)
             if obj is not None:
                 obj.release()

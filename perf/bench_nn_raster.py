@@ -2,17 +2,21 @@
 
 Prints markdown: for random sites and for the ICT layout, per rasteriser and resolution, the max
 and 95th-percentile (over rows) of the max abs weight error against the exact oracle, and the time
-per call after a warm-up (median of ``--repeat``); then the per-frame re-weighting with ``--missing``
-markers dropped (the session's prepare / raster / assemble split) next to the oracle.
+per call after a warm-up (median of ``--repeat``; the ICT rows time the full rebuild); then the
+per-frame re-weighting with each of ``--missing`` markers dropped (``--sets`` random sets each):
+the session's prepare / raster / assemble split, medians over sets and repeats, for the
+incremental path (what a session does per frame) and the full rebuild, next to the oracle.
 
     .venv/bin/python perf/bench_nn_raster.py                       # everything
     .venv/bin/python perf/bench_nn_raster.py --methods opencl --resolutions 256 1024
+    .venv/bin/python perf/bench_nn_raster.py --methods opencl --only-reweight --missing 1 5 10
 """
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
+import functools
 import time
 
 import numpy as np
@@ -66,16 +70,21 @@ def random_case(n_sites=150, n_queries=9000, seed=0):
     return sites, queries, offsets, np.concatenate(rows), (-0.05, -0.05, 1.05, 1.05)
 
 
-def ict_case(missing, seed=0):
+@functools.lru_cache(maxsize=1)
+def ict_stitching():
     from lgi_gpu import ict, layouts
 
     face = ict.load_ict_face()
     dataset = Dataset(neutral=face.neutral, faces=face.faces, uv=face.uv, face_uv=face.face_uv,
                       shapes=np.zeros((1, face.n_vertices, 3), np.float32), names=("neutral",))
-    layout = layouts.default_layout(face)
-    stitching = st.StitchingData.build(dataset, layout)
-    present = np.ones(layout.n_bundles, dtype=bool)
-    present[np.random.default_rng(seed).choice(layout.n_bundles, missing, replace=False)] = False
+    return dataset, st.StitchingData.build(dataset, layouts.default_layout(face))
+
+
+def ict_case(missing, seed=0):
+    """The ICT face's dataset, stitching state (built once) and a present mask with ``missing`` random bundles off."""
+    dataset, stitching = ict_stitching()
+    present = np.ones(stitching.n_bundles, dtype=bool)
+    present[np.random.default_rng(seed).choice(stitching.n_bundles, missing, replace=False)] = False
     return dataset, stitching, present
 
 
@@ -84,8 +93,11 @@ def main(argv=None):
     parser.add_argument("--methods", nargs="+", default=["moderngl", "opencl"], choices=["moderngl", "opencl"])
     parser.add_argument("--resolutions", nargs="+", type=int, default=[256, 512, 1024, 2048])
     parser.add_argument("--repeat", type=int, default=3)
-    parser.add_argument("--missing", type=int, default=10)
+    parser.add_argument("--missing", nargs="+", type=int, default=[1, 5, 10],
+                        help="markers dropped per re-weighting frame (one table row each)")
+    parser.add_argument("--sets", type=int, default=3, help="random missing sets per --missing count")
     parser.add_argument("--reweight-resolution", type=int, default=1024)
+    parser.add_argument("--only-reweight", action="store_true", help="skip the error / resolution tables")
     args = parser.parse_args(argv)
 
     methods = []
@@ -96,6 +108,12 @@ def main(argv=None):
             methods.append(method)
     print()
 
+    if not args.only_reweight:
+        accuracy_tables(methods, args)
+    reweight_table(methods, args)
+
+
+def accuracy_tables(methods, args):
     print("| case | method | resolution | max error | p95 error | ms / call |")
     print("| --- | --- | ---: | ---: | ---: | ---: |")
     sites, queries, offsets, cand, domain = random_case()
@@ -114,7 +132,7 @@ def main(argv=None):
             np.maximum.at(e, row, np.abs(w - exact_w))
             print(f"| random | {method} | {resolution} | {e.max():.4f} | {np.percentile(e, 95):.4f} | {1e3 * t:.1f} |")
 
-    dataset, stitching, present = ict_case(args.missing)
+    dataset, stitching, _ = ict_case(0)
     n_bundles = stitching.n_bundles
     exact, t_exact = timed(stitching.weights, 1)
     exact_d = dense(*exact, n_bundles)
@@ -125,32 +143,52 @@ def main(argv=None):
             boxed = dataclasses.replace(stitching, uv_triangles=None)
             for state, chart, label in ((boxed, None, "box"), (stitching, dataset, "chart")):
                 session = NaturalNeighbourSession(state, method=method, resolution=resolution, chart=chart)
-                out, t = timed(session.weights, args.repeat)
+                # The full rebuild: with every marker present the session would return its kept solution.
+                out, t = timed(lambda: session.weights(incremental=False), args.repeat)
                 session.close()
                 e_max, e95 = errors(dense(*out, n_bundles), exact_d)
                 print(f"| ICT ({label} mask) | {method} | {resolution} | {e_max:.4f} | {e95:.4f} | {1e3 * t:.1f} |")
+    print()
 
+
+def reweight_table(methods, args):
+    dataset, stitching, _ = ict_case(0)
+    n_bundles = stitching.n_bundles
+    print(f"Per-frame re-weighting, ICT ({n_bundles} markers, {stitching.n_vertices} vertices), resolution "
+          f"{args.reweight_resolution} (chart mask), {args.sets} random missing sets x {args.repeat} repeats, "
+          "medians; rebuilt = query rows / vertex rows recomputed:")
     print()
-    print(f"Per-frame re-weighting, ICT, {args.missing} markers missing, resolution {args.reweight_resolution}"
-          " (chart mask), median of repeats:")
-    print()
-    print("| method | total ms | prepare ms (Voronoi over present, candidates) | raster ms | assemble ms | "
-          "max / p95 error vs exact |")
-    print("| --- | ---: | ---: | ---: | ---: | ---: |")
-    exact_m, t_exact_m = timed(lambda: stitching.weights(present), args.repeat)
-    exact_md = dense(*exact_m, n_bundles)
-    print(f"| exact | {1e3 * t_exact_m:.1f} | - | - | - | 0 |")
+    print("| method | path | missing | total ms | prepare ms | raster ms | assemble ms | prepare + assemble ms | "
+          "rebuilt | max / p95 error vs exact |")
+    print("| --- | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |")
+    cases = {m: [ict_case(m, seed=s)[2] for s in range(args.sets)] for m in args.missing}
+    for missing, sets in cases.items():
+        times = []
+        for present in sets:
+            _, t = timed(lambda present=present: stitching.weights(present), args.repeat)
+            times.append(t)
+        print(f"| exact | incremental oracle | {missing} | {1e3 * np.median(times):.1f} | - | - | - | - | - | 0 |")
     for method in methods:
         session = NaturalNeighbourSession(stitching, method=method, resolution=args.reweight_resolution, chart=dataset)
-        session.weights(present)
-        splits = []
-        for _ in range(args.repeat):
-            out = session.weights(present)
-            splits.append([session.timings[k] for k in ("total", "prepare", "raster", "assemble")])
+        session.weights()  # warm-up: compiles, keeps the all-present solution
+        for missing, sets in cases.items():
+            for label, incremental in (("incremental", True), ("full rebuild", False)):
+                splits, rebuilt, errs = [], [], []
+                for present in sets:
+                    out = session.weights(present, incremental=incremental)  # warm-up (buffer sizes)
+                    for _ in range(args.repeat):
+                        out = session.weights(present, incremental=incremental)
+                        splits.append([session.timings[k] for k in ("total", "prepare", "raster", "assemble")])
+                    rebuilt.append([session.rebuilt["queries"], session.rebuilt["vertices"]])
+                    errs.append(errors(dense(*out, n_bundles), dense(*stitching.weights(present), n_bundles)))
+                splits = np.array(splits) * 1e3
+                total, prepare, raster, assemble = np.median(splits, axis=0)
+                cpu = np.median(splits[:, 1] + splits[:, 3])
+                queries, vertices = np.median(np.array(rebuilt), axis=0)
+                e_max, e95 = np.max([e[0] for e in errs]), np.max([e[1] for e in errs])
+                print(f"| {method} | {label} | {missing} | {total:.2f} | {prepare:.2f} | {raster:.2f} | "
+                      f"{assemble:.2f} | {cpu:.2f} | {queries:.0f} / {vertices:.0f} | {e_max:.3f} / {e95:.3f} |")
         session.close()
-        total, prepare, raster, assemble = np.median(np.array(splits), axis=0) * 1e3
-        e_max, e95 = errors(dense(*out, n_bundles), exact_md)
-        print(f"| {method} | {total:.1f} | {prepare:.1f} | {raster:.1f} | {assemble:.1f} | {e_max:.3f} / {e95:.3f} |")
 
 
 if __name__ == "__main__":

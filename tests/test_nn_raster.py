@@ -22,7 +22,7 @@ from scipy import ndimage
 from lgi_gpu import nn_weights
 from lgi_gpu.fallback import stitching as st
 from lgi_gpu.kernels import nn_raster_common as common
-from lgi_gpu.model import Dataset
+from lgi_gpu.model import BundleLayout, Dataset
 from lgi_gpu.nn_weights import NaturalNeighbourSession, natural_neighbour_weights
 
 METHODS = ("moderngl", "opencl")
@@ -113,6 +113,54 @@ def test_counts_equal_numpy_twin(method):
         raster.release()
 
 
+def test_span_counts_equal_numpy_twin(method):
+    # The per-frame form: labels carry global site ids, rows are spans into a device-resident base
+    # followed by this frame's extra slots, in another order than the reference's CSR.
+    rng = np.random.default_rng(5)
+    n_global = 40
+    sites_all, queries = rng.random((n_global, 2)), rng.random((150, 2))
+    live = np.sort(rng.choice(n_global, 28, replace=False))
+    domain = (-0.05, -0.05, 1.05, 1.05)
+    grid = common.RasterGrid.make(domain, 80, len(queries))
+    mask = common.chart_mask_reference(grid, holed_square())
+    rows = [rng.choice(live, rng.integers(0, 7), replace=False) for _ in queries]
+    local = np.full(n_global, -1)
+    local[live] = np.arange(live.size)
+    offsets = np.concatenate([[0], np.cumsum([len(r) for r in rows])])
+    want = common.steal_counts_reference(grid, mask, grid.snap(sites_all[live]), grid.snap(queries), offsets,
+                                         local[np.concatenate(rows)])
+    assert want.sum() > 0
+    raster = raster_class(method)(domain, queries, 80, mask=mask)
+    try:
+        # Base: every row reversed, laid out back to front.
+        order = np.arange(len(queries))[::-1]
+        base = np.concatenate([rows[q][::-1] for q in order])
+        base_start = np.concatenate([[0], np.cumsum([len(rows[q]) for q in order])])[:-1][np.argsort(order)]
+        raster.set_base_candidates(base)
+        for n_extra in (10, 120):  # 120: the extra outgrows the buffer, the base goes in again
+            moved = rng.choice(len(queries), n_extra, replace=False)
+            extra = np.concatenate([rows[q] for q in moved])
+            extra_start = base.size + np.concatenate([[0], np.cumsum([len(rows[q]) for q in moved])])[:-1]
+            spans = np.stack([base_start, base_start + [len(r) for r in rows]], axis=1)
+            spans[moved, 0] = extra_start
+            spans[moved, 1] = extra_start + [len(rows[q]) for q in moved]
+            got = raster.span_counts(sites_all[live], live, spans, extra)
+            assert got.shape == (base.size + extra.size,)
+            for q in range(len(queries)):
+                ref = dict(zip(rows[q], want[offsets[q]:offsets[q + 1]]))
+                start, end = spans[q]
+                pool = np.concatenate([base, extra])
+                assert {int(k): int(c) for k, c in zip(pool[start:end], got[start:end])} == ref, f"query {q}"
+            # Base slots of the queries moved to the extra slots are not counted.
+            for q in moved:
+                lo = base_start[q]
+                assert np.all(got[lo:lo + len(rows[q])] == 0)
+        # The CSR form still works beside it (its own buffers).
+        np.testing.assert_array_equal(raster.counts(sites_all[live], offsets, local[np.concatenate(rows)]), want)
+    finally:
+        raster.release()
+
+
 def test_chart_mask(method):
     domain = (-0.05, -0.05, 1.05, 1.05)
     tri = holed_square()
@@ -189,11 +237,15 @@ def check_rows(offsets, ids, weights, stitching, present):
     rows = np.repeat(np.arange(stitching.n_vertices), np.diff(offsets))
     assert np.all(np.diff(ids)[np.diff(rows) == 0] > 0), "ids must be sorted and unique within a row"
     assert np.all(present[ids]), "weight on a missing bundle"
-    # Pinned vertices: their bundle alone, weight exactly 1.
+    # Pinned vertices: their bundle alone, weight exactly 1 (shared by the bundles pinning it, if several).
+    pins = {}
     for j in np.flatnonzero(present):
         for v in stitching.pinned[j][stitching.pinned[j] >= 0]:
-            lo, hi = offsets[v], offsets[v + 1]
-            assert hi - lo == 1 and ids[lo] == j and weights[lo] == 1.0, f"pinned vertex {v} of bundle {j}"
+            pins.setdefault(int(v), set()).add(int(j))
+    for v, bundles in pins.items():
+        lo, hi = offsets[v], offsets[v + 1]
+        assert list(ids[lo:hi]) == sorted(bundles), f"pinned vertex {v} of bundles {bundles}"
+        assert np.all(weights[lo:hi] == 1.0 / len(bundles)), f"pinned vertex {v} of bundles {bundles}"
 
 
 def test_ict_box_converges_to_oracle(method, ict_case):
@@ -285,6 +337,162 @@ def test_hole_pixels_take_no_area(method):
             raster.release()
         w = counts / counts.sum()
         assert abs(w[1] - b_weight) < 0.01, (chart is None, w, exact)
+
+
+# ------------------------------------------------------------------------------------------
+# Per-frame re-weighting: the incremental path against the full rebuild
+# ------------------------------------------------------------------------------------------
+
+def random_face(seed, n=24, n_bundles=40):
+    """A synthetic face with random sites: an n x n jittered grid with a slot hole and a UV seam
+    down the middle (seam vertices carry two uvs), a detached 4 x 4 patch holding the last bundle
+    (its vertices are lost when that bundle is missing), a detached triangle and an unused vertex
+    that no bundle reaches; bundles at random points of random triangles (a few on a vertex)."""
+    rng = np.random.default_rng(seed)
+    x, y = np.meshgrid(np.linspace(0, 1, n), np.linspace(0, 1, n), indexing="ij")
+    grid = np.stack([x.ravel(), y.ravel()], 1) + rng.uniform(-0.3, 0.3, (n * n, 2)) / n
+    ids = np.arange(n * n).reshape(n, n)
+    a, b, c, d = ids[:-1, :-1].ravel(), ids[1:, :-1].ravel(), ids[1:, 1:].ravel(), ids[:-1, 1:].ravel()
+    tri = np.concatenate([np.stack([a, b, c], 1), np.stack([a, c, d], 1)])
+    centre = grid[tri].mean(axis=1)
+    tri = tri[~((np.abs(centre[:, 0] - 0.5) < 0.25) & (np.abs(centre[:, 1] - 0.55) < 0.03))]
+    # The right half's uvs are shifted: vertices of the seam column get a second uv.
+    right = np.flatnonzero(ids.ravel() // n >= n // 2)
+    uv_right = np.full(n * n, -1)
+    uv_right[right] = n * n + np.arange(right.size)
+    face_uv = tri.copy()
+    in_right = np.all(tri // n >= n // 2, axis=1)
+    face_uv[in_right] = uv_right[tri[in_right]]
+    px, py = np.meshgrid(np.linspace(0, 0.2, 4), np.linspace(0, 0.2, 4), indexing="ij")
+    patch = np.stack([px.ravel(), py.ravel()], 1) + [1.2, 0.3]
+    pid = n * n + np.arange(16).reshape(4, 4)
+    pa, pb, pc, pd = pid[:-1, :-1].ravel(), pid[1:, :-1].ravel(), pid[1:, 1:].ravel(), pid[:-1, 1:].ravel()
+    patch_tri = np.concatenate([np.stack([pa, pb, pc], 1), np.stack([pa, pc, pd], 1)])
+    lone, lone_tri = np.array([[1.2, 0.7], [1.3, 0.7], [1.25, 0.8]]), n * n + 16 + np.arange(3)[None]
+    xy = np.concatenate([grid, patch, lone, [[1.4, 1.0]]])
+    n_uv = n * n + right.size
+    dataset = Dataset(neutral=np.concatenate([xy, 0.05 * np.sin(3 * xy[:, :1])], axis=1),
+                      faces=np.concatenate([tri, patch_tri, lone_tri]),
+                      uv=np.concatenate([grid, grid[right] + [0.08, 0.0], patch, lone, [[1.4, 1.0]]]),
+                      face_uv=np.concatenate([face_uv, patch_tri - n * n + n_uv, lone_tri - n * n + n_uv]),
+                      shapes=np.zeros((1, len(xy), 3)), names=("neutral",))
+    bary = rng.dirichlet(np.ones(3), n_bundles - 1)
+    bary[:5] = np.eye(3)[rng.integers(0, 3, 5)]
+    layout = BundleLayout(tuple(f"b{k}" for k in range(n_bundles)),
+                          np.concatenate([tri[rng.choice(len(tri), n_bundles - 1, replace=False)], patch_tri[[4]]]),
+                          np.concatenate([bary, [[0.2, 0.3, 0.5]]]))
+    return st.StitchingData.build(dataset, layout)
+
+
+def assert_incremental_equals_full(session, sets):
+    """Each set through the incremental path (all present between them) equals the full rebuild.
+
+    Tolerance: offsets and ids exactly equal; weights within 1e-12 (both paths sum the same
+    floats in the same order, so they agree to the last bit here; the bound allows a reordered
+    summation). Returns the :attr:`NaturalNeighbourSession.rebuilt` of each set.
+    """
+    stitching = session.stitching
+    rebuilt = []
+    for present in sets:
+        full = session.weights(present, incremental=False)
+        fast = session.weights(present)
+        rebuilt.append(dict(session.rebuilt))
+        check_rows(*fast, stitching, present)
+        np.testing.assert_array_equal(fast[0], full[0])
+        np.testing.assert_array_equal(fast[1], full[1])
+        np.testing.assert_allclose(fast[2], full[2], rtol=0, atol=1e-12)
+        # The returned arrays are the caller's: scribbling on them changes no later frame.
+        fast[1][:] = 0
+        fast[2][:] = -1.0
+        again = session.weights(present)
+        np.testing.assert_array_equal(again[1], full[1])
+        np.testing.assert_allclose(again[2], full[2], rtol=0, atol=1e-12)
+        everyone = session.weights()
+        np.testing.assert_allclose(everyone[2], session.weights(incremental=False)[2], rtol=0, atol=1e-12)
+    return rebuilt
+
+
+def test_incremental_equals_full_ict(method, ict_case):
+    dataset, layout, stitching, _, _, _ = ict_case
+    rng = np.random.default_rng(23)
+    sets = []
+    for missing in (1, 1, 5, 5, 10, 10):
+        present = np.ones(layout.n_bundles, dtype=bool)
+        present[rng.choice(layout.n_bundles, missing, replace=False)] = False
+        sets.append(present)
+    # A whole region: the 15 bundles nearest one bundle in uv.
+    region = np.ones(layout.n_bundles, dtype=bool)
+    region[np.argsort(np.linalg.norm(stitching.bundle_uv - stitching.bundle_uv[40], axis=1))[:15]] = False
+    sets.append(region)
+    session = NaturalNeighbourSession(stitching, method=method, resolution=256, chart=dataset)
+    try:
+        rebuilt = assert_incremental_equals_full(session, sets)
+    finally:
+        session.close()
+    # The fast path did rebuild only part of the face, and did meet rows whose counts alone moved.
+    assert all(r["vertices"] < stitching.n_vertices // 2 for r in rebuilt[:4]), rebuilt
+    assert all(r["queries"] > 0 for r in rebuilt), rebuilt
+    assert sum(r["stale"] for r in rebuilt) > 0, rebuilt
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_incremental_equals_full_random_sites(method, seed):
+    stitching = random_face(seed)
+    J = stitching.n_bundles
+    assert np.count_nonzero(stitching.owner < 0) == 4  # the lone triangle and the unused vertex
+    assert np.any(np.bincount(stitching.query_vertex) > 1)  # seam vertices
+    rng = np.random.default_rng(seed)
+    sets = []
+    for missing in (1, 2, 3, 6, 10, 15, 25):  # 25 of 40: below the incremental threshold
+        present = np.ones(J, dtype=bool)
+        present[rng.choice(J, missing, replace=False)] = False
+        sets.append(present)
+    patch = np.ones(J, dtype=bool)
+    patch[[J - 1, 0]] = False  # the patch's vertices are lost: they take their nearest bundle
+    sets.append(patch)
+    shared = np.flatnonzero(np.bincount(stitching.pinned[stitching.pinned >= 0], minlength=stitching.n_vertices) > 1)
+    if shared.size:  # a vertex two bundles pin: drop one of them
+        present = np.ones(J, dtype=bool)
+        present[np.flatnonzero(np.any(stitching.pinned == shared[0], axis=1))[0]] = False
+        sets.append(present)
+    session = NaturalNeighbourSession(stitching, method=method, resolution=128)
+    try:
+        rebuilt = assert_incremental_equals_full(session, sets + sets[::-1])
+        lost = stitching.n_vertices - 16 - 4
+        out = session.weights(patch)
+        rows = np.repeat(np.arange(stitching.n_vertices), np.diff(out[0]))
+        patch_rows = (rows >= lost) & (rows < lost + 16)
+        assert np.all(out[2][patch_rows] == 1.0) and np.all(np.diff(out[0])[lost:lost + 16] == 1)
+    finally:
+        session.close()
+    assert rebuilt[0]["vertices"] < stitching.n_vertices // 2, rebuilt
+
+
+def test_slot_weights_independent_of_row_order():
+    # The full rebuild lists each row owner first, the incremental path in ascending bundle order:
+    # the special rows must come out the same. Row 0: on two sites, the owner (2) among them;
+    # row 1: on two sites, not the owner's; row 2: steals nothing (takes its owner); row 3: plain.
+    session = NaturalNeighbourSession(small_stitching(), method="exact")
+    J = session.stitching.n_bundles
+    session._on_site = np.sort(np.array([0 * J + 2, 0 * J + 0, 1 * J + 0, 1 * J + 1]))
+    session._near_site = np.zeros(session.stitching.query_vertex.size, dtype=bool)
+    session._near_site[[0, 1]] = True
+    owners = np.array([2, 2, 1, 1])
+    counts = {0: [5, 1, 4], 1: [2, 3, 6], 2: [0, 0, 0], 3: [1, 2, 7]}
+    results = []
+    for rows in ([[o] + [b for b in range(3) if b != o] for o in owners], [list(range(3))] * 4):
+        cand = np.concatenate(rows)
+        offsets = np.arange(5) * 3
+        row = np.repeat(np.arange(4), 3)
+        first = cand == owners[row]
+        got = session._slot_weights(offsets, row, first, np.array([counts[r][b] for r, b in zip(row, cand)]), cand,
+                                    np.arange(4))
+        dense_w = np.zeros((4, 3))
+        dense_w[row, cand] = got
+        results.append(dense_w)
+    np.testing.assert_array_equal(results[0], results[1])
+    np.testing.assert_array_equal(results[0][:3], [[0, 0, 1], [1, 0, 0], [0, 1, 0]])
+    np.testing.assert_allclose(results[0][3], np.array([1, 2, 7]) / 10, rtol=0, atol=1e-15)
 
 
 # ------------------------------------------------------------------------------------------
