@@ -8,7 +8,9 @@ device on machines without one).
 
 Labels carry caller-given site ids and each query's candidates are a ``[start, end)`` span into
 one candidate array, so a per-frame caller can keep a fixed base candidate array on the device
-and upload only the rows that changed (:meth:`CLRaster.span_counts`).
+and upload only the rows that changed (:meth:`CLRaster.span_counts`); the label pass then flags
+the cells that grew against the base label map and the steal skips the base rows' slots of the
+others (their counts are the base's).
 """
 
 from __future__ import annotations
@@ -54,7 +56,8 @@ __kernel void mask_and_kernel(__global uchar *mask, __global const uchar *box, c
 }
 
 __kernel void label_kernel(__global const uchar *mask, __global const int2 *sites, __global const int *site_ids,
-                           const int n_sites, const int R, const int S, __global int *labels, __global uint *dist)
+                           const int n_sites, const int R, const int S, __global int *labels, __global uint *dist,
+                           const int track, __global const int *base_labels, __global int *changed)
 {
     int i = get_global_id(0), j = get_global_id(1);
     if (i >= R || j >= R) return;
@@ -68,13 +71,28 @@ __kernel void label_kernel(__global const uchar *mask, __global const int2 *site
         uint d = (uint)(e.x * e.x) + (uint)(e.y * e.y);
         if (d < best) { best = d; arg = k; }
     }
-    labels[at] = arg < 0 ? -1 : site_ids[arg];
+    int g = arg < 0 ? -1 : site_ids[arg];
+    labels[at] = g;
     dist[at] = best;
+    /* A cell only grows when sites drop out: it changed iff it took a pixel of another site. */
+    if (track && g >= 0 && g != base_labels[at]) changed[g] = 1;
+}
+
+/* Base slots start at the base count where their site's cell is unchanged (the steal then skips
+   them), every other slot at 0. */
+__kernel void init_counts_kernel(__global const int *cand, __global const uint *base_counts,
+                                 __global const int *changed, const int n_base, const int n_slots,
+                                 __global uint *counts)
+{
+    int k = get_global_id(0);
+    if (k >= n_slots) return;
+    counts[k] = (k < n_base && !changed[cand[k]]) ? base_counts[k] : 0u;
 }
 
 __kernel void steal_kernel(__global const int *labels, __global const uint *dist, __global const int2 *qpos,
                            __global const int *qid, __global const int *bin_start, __global const int2 *cand_span,
-                           __global const int *cand, const int R, const int S, const int G,
+                           __global const int *cand, const int R, const int S, const int G, const int n_base,
+                           __global const int *changed, __global const uchar *hot_bin,
                            volatile __global uint *counts)
 {
     int i = get_global_id(0), j = get_global_id(1);
@@ -83,6 +101,8 @@ __kernel void steal_kernel(__global const int *labels, __global const uint *dist
     int n = labels[at];
     uint d = dist[at];
     if (n < 0 || d == 0u) return;
+    /* An unchanged cell counts only for rows outside the base (their slots start at 0). */
+    int skip_base = n_base > 0 && !changed[n];
     int E = R * S;
     int2 c = (int2)(i * S + S / 2, j * S + S / 2);
     int r = (int)ceil(sqrt((float)d)) + 1;
@@ -91,11 +111,13 @@ __kernel void steal_kernel(__global const int *labels, __global const uint *dist
     for (int by = lo.y; by <= hi.y; ++by) {
         for (int bx = lo.x; bx <= hi.x; ++bx) {
             int b = by * G + bx;
+            if (skip_base && !hot_bin[b]) continue;  /* no row outside the base here */
             for (int t = bin_start[b]; t < bin_start[b + 1]; ++t) {
                 int2 e = c - qpos[t];
                 uint dq = (uint)(e.x * e.x) + (uint)(e.y * e.y);
                 if (dq >= d) continue;
                 int2 span = cand_span[qid[t]];
+                if (skip_base && span.x < n_base) continue;
                 for (int k = span.x; k < span.y; ++k) {
                     if (cand[k] == n) { atomic_inc(&counts[k]); break; }
                 }
@@ -154,6 +176,7 @@ class CLRaster:
         self._program = cl.Program(self.ctx, _SOURCE).build()
         self._k_label = self._program.label_kernel
         self._k_steal = self._program.steal_kernel
+        self._k_init = self._program.init_counts_kernel
         R = grid.resolution
         mf = cl.mem_flags
 
@@ -180,13 +203,17 @@ class CLRaster:
 
         q = grid.snap(query_uv)
         bin_start, order = grid.query_bins(q)
+        b = grid.bin_of(q)
+        self._query_bin = b[:, 1] * grid.bins + b[:, 0]
         self._qpos = self._const(np.ascontiguousarray(q[order]).astype(np.int32))
         self._qid = self._const(order.astype(np.int32))
         self._bins = self._const(bin_start.astype(np.int32))
         self._labels = cl.Buffer(self.ctx, mf.READ_WRITE, size=4 * R * R)
         self._dist = cl.Buffer(self.ctx, mf.READ_WRITE, size=4 * R * R)
         self._bufs, self._cap = {}, {}
+        self._pending = []  # events of copies in flight (each holds its host array)
         self._base = np.zeros(0, np.int32)
+        self._base_labels = None
 
     def _const(self, array: np.ndarray):
         import pyopencl as cl
@@ -206,7 +233,8 @@ class CLRaster:
             self._bufs[name] = cl.Buffer(self.ctx, cl.mem_flags.READ_WRITE, size=cap)
             self._cap[name] = cap
         if data.nbytes:
-            cl.enqueue_copy(self.queue, self._bufs[name], data, is_blocking=False)
+            # Keep the event (it holds ``data``) instead of dropping it, which would wait for the copy.
+            self._pending.append(cl.enqueue_copy(self.queue, self._bufs[name], data, is_blocking=False))
         return self._bufs[name]
 
     def mask(self) -> np.ndarray:
@@ -218,7 +246,9 @@ class CLRaster:
         cl.enqueue_copy(self.queue, out, self._mask)
         return out.reshape(R, R) > 0
 
-    def _run_labels(self, site_uv, site_ids=None) -> None:
+    def _run_labels(self, site_uv, site_ids=None, changed=None) -> None:
+        """Label map of ``site_uv`` (labels = ``site_ids``); with ``changed`` ((N,) int32 flags, uploaded
+        first) also flag the cells that took a pixel of another site than in the base label map."""
         sites = self.grid.snap(site_uv).astype(np.int32)
         ids = np.arange(len(sites), dtype=np.int32) if site_ids is None else np.asarray(site_ids, dtype=np.int32)
         if ids.shape != (len(sites),):
@@ -226,8 +256,11 @@ class CLRaster:
         R = self.grid.resolution
         buf = self._upload("sites", sites)
         id_buf = self._upload("site_ids", ids)
+        changed_buf = self._upload("changed", np.zeros(1, np.int32) if changed is None else changed)
+        base_labels = self._base_labels if changed is not None else self._labels
         self._k_label(self.queue, (R, R), None, self._mask, buf, id_buf, np.int32(len(sites)), np.int32(R),
-                      np.int32(self.grid.subpixel), self._labels, self._dist)
+                      np.int32(self.grid.subpixel), self._labels, self._dist, np.int32(changed is not None),
+                      base_labels, changed_buf)
 
     def label_map(self, site_uv) -> tuple[np.ndarray, np.ndarray]:
         """(R, R) int32 nearest site (-1 outside the mask) and (R, R) uint32 squared lattice distance."""
@@ -238,6 +271,7 @@ class CLRaster:
         labels, dist = np.empty(R * R, np.int32), np.empty(R * R, np.uint32)
         cl.enqueue_copy(self.queue, labels, self._labels)
         cl.enqueue_copy(self.queue, dist, self._dist)
+        self._pending.clear()
         return labels.reshape(R, R), dist.reshape(R, R)
 
     def counts(self, site_uv, cand_offsets, cand) -> np.ndarray:
@@ -251,10 +285,36 @@ class CLRaster:
         cand_buf = self._upload("cand", cand)
         return self._run_steal(spans, cand_buf, cand.size).astype(np.int64)
 
-    def set_base_candidates(self, cand) -> None:
-        """Keep ``cand`` ((C0,) int, site ids) on the device for :meth:`span_counts` (uploaded once)."""
+    def set_base(self, site_uv, site_ids, cand, counts) -> None:
+        """Keep a base frame on the device for :meth:`span_counts`: its label map, candidates and counts.
+
+        Parameters
+        ----------
+        site_uv : (J, 2) float array
+            The base frame's sites (every site a later frame may have).
+        site_ids : (J,) int array
+            Their ids (non-negative).
+        cand : (C0,) int array
+            Base candidate ids, uploaded once.
+        counts : (C0,) int array
+            Their counts under the base sites (as :meth:`span_counts` returned them).
+        """
+        import pyopencl as cl
+
         self._base = np.ascontiguousarray(cand, dtype=np.int32)
+        counts = np.ascontiguousarray(counts, dtype=np.uint32)
+        if counts.shape != self._base.shape:
+            raise ValueError(f"counts must have shape {self._base.shape}, got {counts.shape}")
+        self._n_ids = int(max(np.max(site_ids, initial=-1), np.max(self._base, initial=-1))) + 1
         self._upload("span_cand", self._base)
+        self._upload("base_counts", counts)
+        self._run_labels(site_uv, site_ids)
+        R = self.grid.resolution
+        if self._base_labels is None:
+            self._base_labels = cl.Buffer(self.ctx, cl.mem_flags.READ_WRITE, size=4 * R * R)
+        cl.enqueue_copy(self.queue, self._base_labels, self._labels)
+        self.queue.finish()
+        self._pending.clear()
 
     def span_counts(self, site_uv, site_ids, spans, extra) -> np.ndarray:
         """Stolen pixels per slot of the base candidates followed by ``extra``, rows given as spans.
@@ -266,7 +326,7 @@ class CLRaster:
         site_ids : (J',) int array
             The id each site has in the candidate arrays (labels carry these ids).
         spans : (P, 2) int array
-            ``[start, end)`` of each query's candidates in ``base ++ extra`` (:meth:`set_base_candidates`);
+            ``[start, end)`` of each query's candidates in ``base ++ extra`` (:meth:`set_base`);
             ``start == end`` skips the query.
         extra : (E,) int array
             Candidate ids appended after the base this frame (only these are uploaded).
@@ -274,8 +334,33 @@ class CLRaster:
         Returns
         -------
         (C0 + E,) uint32 array
-            Counts per slot; slots no span covers stay 0.
+            Counts of every slot a span covers (exact, as from :meth:`counts`); the other slots
+            hold garbage.
+
+        Notes
+        -----
+        With a base set, a slot of the base whose site's cell is the base's (no pixel changed site)
+        keeps its base count and the steal skips it: only the grown cells and the extra rows are
+        counted. Without a base every covered slot is counted.
         """
+        self.frame_labels(site_uv, site_ids)
+        return self.frame_counts(spans, extra)
+
+    def frame_labels(self, site_uv, site_ids) -> None:
+        """Queue this frame's label pass (the first half of :meth:`span_counts`).
+
+        The device runs it while the caller builds the candidates for :meth:`frame_counts`.
+        """
+        site_ids = np.asarray(site_ids, dtype=np.int32)
+        changed = None
+        if self._base.size:
+            # Sites absent this frame count as changed: their base slots start at 0 (and stay there).
+            changed = np.ones(self._n_ids, dtype=np.int32)
+            changed[site_ids] = 0
+        self._run_labels(site_uv, site_ids, changed)
+
+    def frame_counts(self, spans, extra) -> np.ndarray:
+        """The steal of :meth:`span_counts` after :meth:`frame_labels`; same spans, extra and result."""
         import pyopencl as cl
 
         spans = np.asarray(spans, dtype=np.int32)
@@ -283,34 +368,46 @@ class CLRaster:
             raise ValueError(f"spans must have shape {(self.n_queries, 2)}, got {spans.shape}")
         extra = np.ascontiguousarray(extra, dtype=np.int32)
         n_base = self._base.size
-        self._run_labels(site_uv, site_ids)
         grown = self._cap.get("span_cand", 0) < 4 * (n_base + extra.size)
         cand_buf = self._upload("span_cand", np.zeros(0, np.int32), 4 * (n_base + extra.size))
         if grown and n_base:  # a new, larger buffer: the base goes in again
-            cl.enqueue_copy(self.queue, cand_buf, self._base, is_blocking=False)
+            self._pending.append(cl.enqueue_copy(self.queue, cand_buf, self._base, is_blocking=False))
         if extra.size:
-            cl.enqueue_copy(self.queue, cand_buf, extra, dst_offset=4 * n_base, is_blocking=False)
-        return self._run_steal(spans, cand_buf, n_base + extra.size)
+            self._pending.append(cl.enqueue_copy(self.queue, cand_buf, extra, dst_offset=4 * n_base,
+                                                 is_blocking=False))
+        return self._run_steal(spans, cand_buf, n_base + extra.size, n_base)
 
-    def _run_steal(self, spans: np.ndarray, cand_buf, n_slots: int) -> np.ndarray:
+    def _run_steal(self, spans: np.ndarray, cand_buf, n_slots: int, n_base: int = 0) -> np.ndarray:
         """Run the steal over ``spans`` into ``cand_buf`` (labels already computed); (n_slots,) uint32."""
         import pyopencl as cl
 
         R, grid = self.grid.resolution, self.grid
         span_buf = self._upload("spans", spans)
         counts_buf = self._upload("counts", np.zeros(0, np.uint32), 4 * n_slots)
-        if n_slots:
+        if n_base:
+            self._k_init(self.queue, (n_slots,), None, cand_buf, self._bufs["base_counts"], self._bufs["changed"],
+                         np.int32(n_base), np.int32(n_slots), counts_buf)
+        elif n_slots:
             cl.enqueue_fill_buffer(self.queue, counts_buf, np.uint32(0), 0, 4 * n_slots)
+        # Bins holding a query whose row is outside the base: only they matter on unchanged cells.
+        hot = np.zeros(grid.bins * grid.bins, dtype=np.uint8)
+        if n_base:
+            hot[self._query_bin[spans[:, 0] >= n_base]] = 1
+        hot_buf = self._upload("hot_bin", hot)
         self._k_steal(self.queue, (R, R), None, self._labels, self._dist, self._qpos, self._qid, self._bins,
-                      span_buf, cand_buf, np.int32(R), np.int32(grid.subpixel), np.int32(grid.bins), counts_buf)
+                      span_buf, cand_buf, np.int32(R), np.int32(grid.subpixel), np.int32(grid.bins), np.int32(n_base),
+                      self._bufs["changed"], hot_buf, counts_buf)
         out = np.empty(n_slots, dtype=np.uint32)
         if n_slots:
             cl.enqueue_copy(self.queue, out, counts_buf)
         else:
             self.queue.finish()
+        self._pending.clear()  # the in-order queue has run everything before the blocking read
         return out
 
     def release(self) -> None:
         """Drop the buffers (pyopencl frees them with their last reference)."""
+        self.queue.finish()
+        self._pending.clear()
         self._bufs.clear()
-        self._mask = self._labels = self._dist = self._qpos = self._qid = self._bins = None
+        self._mask = self._labels = self._dist = self._qpos = self._qid = self._bins = self._base_labels = None

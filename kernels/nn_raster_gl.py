@@ -5,7 +5,8 @@ centre rule), then two compute shaders (GL 4.3) run per frame: the nearest-site 
 steal, whose SSBO integer atomics make the counts deterministic. The lattice, the passes and the
 NumPy twin are described in :mod:`lgi_gpu.kernels.nn_raster_common`. As in
 :mod:`lgi_gpu.kernels.nn_raster_cl`, labels carry caller-given site ids and candidates are spans
-into one array whose fixed base stays on the device (:meth:`GLRaster.span_counts`).
+into one array whose fixed base stays on the device, and the steal skips the base slots of
+cells that did not grow (:meth:`GLRaster.span_counts`).
 """
 
 from __future__ import annotations
@@ -40,10 +41,13 @@ layout(std430, binding = 0) readonly buffer Sites { ivec2 sites[]; };
 layout(std430, binding = 9) readonly buffer SiteIds { int site_ids[]; };
 layout(std430, binding = 1) writeonly buffer Labels { int labels[]; };
 layout(std430, binding = 2) writeonly buffer Dist { uint dist[]; };
+layout(std430, binding = 10) readonly buffer BaseLabels { int base_labels[]; };
+layout(std430, binding = 11) buffer Changed { int changed[]; };
 uniform sampler2D mask;
 uniform int R;
 uniform int S;
 uniform int n_sites;
+uniform int track;
 void main() {
     ivec2 pix = ivec2(gl_GlobalInvocationID.xy);
     if (pix.x >= R || pix.y >= R) return;
@@ -57,8 +61,29 @@ void main() {
         uint d = uint(e.x * e.x) + uint(e.y * e.y);
         if (d < best) { best = d; arg = k; }
     }
-    labels[at] = arg < 0 ? -1 : site_ids[arg];
+    int g = arg < 0 ? -1 : site_ids[arg];
+    labels[at] = g;
     dist[at] = best;
+    // A cell only grows when sites drop out: it changed iff it took a pixel of another site.
+    if (track != 0 && g >= 0 && g != base_labels[at]) changed[g] = 1;
+}
+"""
+
+# Base slots start at the base count where their site's cell is unchanged (the steal then skips
+# them), every other slot at 0.
+_INIT_CS = """
+#version 430
+layout(local_size_x = 256) in;
+layout(std430, binding = 7) readonly buffer Cand { int cand[]; };
+layout(std430, binding = 12) readonly buffer BaseCounts { uint base_counts[]; };
+layout(std430, binding = 11) readonly buffer Changed { int changed[]; };
+layout(std430, binding = 8) writeonly buffer Counts { uint counts[]; };
+uniform int n_base;
+uniform int n_slots;
+void main() {
+    int k = int(gl_GlobalInvocationID.x);
+    if (k >= n_slots) return;
+    counts[k] = (k < n_base && changed[cand[k]] == 0) ? base_counts[k] : 0u;
 }
 """
 
@@ -73,9 +98,12 @@ layout(std430, binding = 5) readonly buffer BinStart { int bin_start[]; };
 layout(std430, binding = 6) readonly buffer CandSpan { ivec2 cand_span[]; };
 layout(std430, binding = 7) readonly buffer Cand { int cand[]; };
 layout(std430, binding = 8) buffer Counts { uint counts[]; };
+layout(std430, binding = 11) readonly buffer Changed { int changed[]; };
+layout(std430, binding = 13) readonly buffer HotBin { int hot_bin[]; };
 uniform int R;
 uniform int S;
 uniform int G;
+uniform int n_base;
 void main() {
     ivec2 pix = ivec2(gl_GlobalInvocationID.xy);
     if (pix.x >= R || pix.y >= R) return;
@@ -83,6 +111,8 @@ void main() {
     int n = labels[at];
     uint d = dist[at];
     if (n < 0 || d == 0u) return;
+    // An unchanged cell counts only for rows outside the base (their slots start at 0).
+    bool skip_base = n_base > 0 && changed[n] == 0;
     int E = R * S;
     ivec2 c = pix * S + S / 2;
     int r = int(ceil(sqrt(float(d)))) + 1;
@@ -91,11 +121,13 @@ void main() {
     for (int by = lo.y; by <= hi.y; ++by) {
         for (int bx = lo.x; bx <= hi.x; ++bx) {
             int b = by * G + bx;
+            if (skip_base && hot_bin[b] == 0) continue;  // no row outside the base here
             for (int t = bin_start[b]; t < bin_start[b + 1]; ++t) {
                 ivec2 e = c - qpos[t];
                 uint dq = uint(e.x * e.x) + uint(e.y * e.y);
                 if (dq >= d) continue;
                 ivec2 span = cand_span[qid[t]];
+                if (skip_base && span.x < n_base) continue;
                 for (int k = span.x; k < span.y; ++k) {
                     if (cand[k] == n) { atomicAdd(counts[k], 1u); break; }
                 }
@@ -104,7 +136,6 @@ void main() {
     }
 }
 """
-
 
 def create_context():
     """A headless moderngl context (EGL, GL 4.3+), or :class:`PlatformUnavailable` saying what is missing."""
@@ -154,6 +185,7 @@ class GLRaster:
         src = {"L": _LOCAL}
         self._label = ctx.compute_shader(_LABEL_CS % src)
         self._steal = ctx.compute_shader(_STEAL_CS % src)
+        self._init = ctx.compute_shader(_INIT_CS)
         for prog in (self._label, self._steal):
             prog["R"].value, prog["S"].value = R, grid.subpixel
         self._steal["G"].value = grid.bins
@@ -176,12 +208,15 @@ class GLRaster:
         # Fixed per session: the queries in bin order.
         q = grid.snap(query_uv)
         bin_start, order = grid.query_bins(q)
+        b = grid.bin_of(q)
+        self._query_bin = b[:, 1] * grid.bins + b[:, 0]
         self._qpos = ctx.buffer(np.ascontiguousarray(q[order]).astype(np.int32).tobytes())
         self._qid = ctx.buffer(order.astype(np.int32).tobytes() or b"\0" * 4)
         self._bins = ctx.buffer(bin_start.astype(np.int32).tobytes())
         self._labels = ctx.buffer(reserve=4 * R * R)
         self._dist = ctx.buffer(reserve=4 * R * R)
         self._sites = self._site_ids = self._spans = self._cand = self._span_cand = self._counts = None
+        self._changed = self._base_counts = self._base_labels = self._hot_bin = None
         self._cap = {}
         self._base = np.zeros(0, np.int32)
 
@@ -231,7 +266,9 @@ class GLRaster:
             buf.write(raw)
         return buf, grown
 
-    def _run_labels(self, site_uv, site_ids=None) -> None:
+    def _run_labels(self, site_uv, site_ids=None, changed=None) -> None:
+        """Label map of ``site_uv`` (labels = ``site_ids``); with ``changed`` ((N,) int32 flags, uploaded
+        first) also flag the cells that took a pixel of another site than in the base label map."""
         import moderngl
 
         sites = self.grid.snap(site_uv)
@@ -240,7 +277,10 @@ class GLRaster:
             raise ValueError(f"site_ids must have shape {(len(sites),)}, got {ids.shape}")
         self._upload("_sites", sites.astype(np.int32))[0].bind_to_storage_buffer(0)
         self._upload("_site_ids", ids)[0].bind_to_storage_buffer(9)
+        self._upload("_changed", np.zeros(1, np.int32) if changed is None else changed)[0].bind_to_storage_buffer(11)
+        (self._base_labels if changed is not None else self._labels).bind_to_storage_buffer(10)
         self._label["n_sites"].value = len(sites)
+        self._label["track"].value = int(changed is not None)
         self._labels.bind_to_storage_buffer(1)
         self._dist.bind_to_storage_buffer(2)
         self._mask_tex.use(location=0)
@@ -283,57 +323,87 @@ class GLRaster:
         spans = np.stack([cand_offsets[:-1], cand_offsets[1:]], axis=1)
         return self._run_steal(spans, cand_buf, cand.size).astype(np.int64)
 
-    def set_base_candidates(self, cand) -> None:
-        """Keep ``cand`` ((C0,) int, site ids) on the device for :meth:`span_counts` (uploaded once)."""
+    def set_base(self, site_uv, site_ids, cand, counts) -> None:
+        """Keep a base frame on the device for :meth:`span_counts`: its label map, candidates and counts.
+
+        Parameters are those of :meth:`lgi_gpu.kernels.nn_raster_cl.CLRaster.set_base`.
+        """
         self._base = np.ascontiguousarray(cand, dtype=np.int32)
+        counts = np.ascontiguousarray(counts, dtype=np.uint32)
+        if counts.shape != self._base.shape:
+            raise ValueError(f"counts must have shape {self._base.shape}, got {counts.shape}")
+        self._n_ids = int(max(np.max(site_ids, initial=-1), np.max(self._base, initial=-1))) + 1
         self._upload("_span_cand", self._base)
+        self._upload("_base_counts", counts)
+        self._run_labels(site_uv, site_ids)
+        R = self.grid.resolution
+        if self._base_labels is None:
+            self._base_labels = self.ctx.buffer(reserve=4 * R * R)
+        self.ctx.copy_buffer(self._base_labels, self._labels)
+        self.ctx.finish()
 
     def span_counts(self, site_uv, site_ids, spans, extra) -> np.ndarray:
         """Stolen pixels per slot of the base candidates followed by ``extra``, rows given as spans.
 
-        Parameters
-        ----------
-        site_uv : (J', 2) float array
-            This frame's sites.
-        site_ids : (J',) int array
-            The id each site has in the candidate arrays (labels carry these ids).
-        spans : (P, 2) int array
-            ``[start, end)`` of each query's candidates in ``base ++ extra`` (:meth:`set_base_candidates`);
-            ``start == end`` skips the query.
-        extra : (E,) int array
-            Candidate ids appended after the base this frame (only these are uploaded).
-
-        Returns
-        -------
-        (C0 + E,) uint32 array
-            Counts per slot; slots no span covers stay 0.
+        Parameters, result and notes are those of :meth:`lgi_gpu.kernels.nn_raster_cl.CLRaster.span_counts`.
         """
+        self.frame_labels(site_uv, site_ids)
+        return self.frame_counts(spans, extra)
+
+    def frame_labels(self, site_uv, site_ids) -> None:
+        """Queue this frame's label pass (the first half of :meth:`span_counts`).
+
+        The device runs it while the caller builds the candidates for :meth:`frame_counts`.
+        """
+        site_ids = np.asarray(site_ids, dtype=np.int32)
+        changed = None
+        if self._base.size:
+            # Sites absent this frame count as changed: their base slots start at 0 (and stay there).
+            changed = np.ones(self._n_ids, dtype=np.int32)
+            changed[site_ids] = 0
+        self._run_labels(site_uv, site_ids, changed)
+
+    def frame_counts(self, spans, extra) -> np.ndarray:
+        """The steal of :meth:`span_counts` after :meth:`frame_labels`; same spans, extra and result."""
         spans = np.asarray(spans, dtype=np.int32)
         if spans.shape != (self.n_queries, 2):
             raise ValueError(f"spans must have shape {(self.n_queries, 2)}, got {spans.shape}")
         extra = np.ascontiguousarray(extra, dtype=np.int32)
         n_base = self._base.size
-        self._run_labels(site_uv, site_ids)
         cand_buf, grown = self._upload("_span_cand", np.zeros(0, np.int32), 4 * (n_base + extra.size))
         if grown and n_base:  # a new, larger buffer: the base goes in again
             cand_buf.write(self._base.tobytes())
         if extra.size:
             cand_buf.write(extra.tobytes(), offset=4 * n_base)
-        return self._run_steal(spans, cand_buf, n_base + extra.size)
+        return self._run_steal(spans, cand_buf, n_base + extra.size, n_base)
 
-    def _run_steal(self, spans: np.ndarray, cand_buf, n_slots: int) -> np.ndarray:
+    def _run_steal(self, spans: np.ndarray, cand_buf, n_slots: int, n_base: int = 0) -> np.ndarray:
         """Run the steal over ``spans`` into ``cand_buf`` (labels already computed); (n_slots,) uint32."""
+        import moderngl
+
         self._upload("_spans", np.ascontiguousarray(spans, dtype=np.int32))[0].bind_to_storage_buffer(6)
         cand_buf.bind_to_storage_buffer(7)
         counts, _ = self._upload("_counts", np.zeros(0, np.uint32), 4 * n_slots)
-        if n_slots:
-            counts.clear(size=4 * n_slots)
         counts.bind_to_storage_buffer(8)
+        self._changed.bind_to_storage_buffer(11)
+        if n_base:
+            self._base_counts.bind_to_storage_buffer(12)
+            self._init["n_base"].value, self._init["n_slots"].value = n_base, n_slots
+            self._init.run(-(-n_slots // 256), 1, 1)
+            self.ctx.memory_barrier(moderngl.SHADER_STORAGE_BARRIER_BIT)
+        elif n_slots:
+            counts.clear(size=4 * n_slots)
         self._labels.bind_to_storage_buffer(1)
         self._dist.bind_to_storage_buffer(2)
         self._qpos.bind_to_storage_buffer(3)
         self._qid.bind_to_storage_buffer(4)
         self._bins.bind_to_storage_buffer(5)
+        # Bins holding a query whose row is outside the base: only they matter on unchanged cells.
+        hot = np.zeros(self.grid.bins * self.grid.bins, dtype=np.int32)
+        if n_base:
+            hot[self._query_bin[spans[:, 0] >= n_base]] = 1
+        self._upload("_hot_bin", hot)[0].bind_to_storage_buffer(13)
+        self._steal["n_base"].value = n_base
         groups = -(-self.grid.resolution // _LOCAL)
         self._steal.run(groups, groups, 1)
         self.ctx.memory_barrier()
@@ -343,8 +413,9 @@ class GLRaster:
 
     def release(self) -> None:
         """Free the GL objects (the context too, when this object created it)."""
-        for name in ("_sites", "_site_ids", "_spans", "_cand", "_span_cand", "_counts", "_qpos", "_qid", "_bins",
-                     "_labels", "_dist", "_mask_tex", "_label", "_steal"):
+        for name in ("_sites", "_site_ids", "_spans", "_cand", "_span_cand", "_counts", "_changed", "_hot_bin",
+                     "_base_counts", "_base_labels", "_qpos", "_qid", "_bins", "_labels", "_dist", "_mask_tex",
+                     "_label", "_steal", "_init"):
             obj = getattr(self, name, None)
             if obj is not None:
                 obj.release()

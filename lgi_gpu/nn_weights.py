@@ -39,6 +39,8 @@ METHODS = ("exact", "moderngl", "opencl", "auto")
 # Below this fraction of bundles present the incremental re-weighting costs more than a full
 # rebuild (measured on the ICT face: equal at about 70 of 150 missing).
 INCREMENTAL_MIN_PRESENT = 0.5
+# Nearest bundles kept per vertex for re-owning it when its bundle drops out.
+_NEAREST = 8
 
 
 class StitchingWeights(tuple):
@@ -286,7 +288,9 @@ class NaturalNeighbourSession:
         near_rows = np.flatnonzero(self._near_site[queries])
         near = _segments(offsets[near_rows], length[near_rows])
         if near.size:
-            hit = near[np.isin(queries[row[near]] * sd.n_bundles + cand[near], self._on_site)]
+            key = queries[row[near]] * sd.n_bundles + cand[near]
+            at = np.minimum(np.searchsorted(self._on_site, key), self._on_site.size - 1)
+            hit = near[self._on_site[at] == key]
             if hit.size:
                 hit_rows = np.unique(row[hit])
                 w[_segments(offsets[hit_rows], length[hit_rows])] = 0.0
@@ -466,7 +470,8 @@ class _Base:
     * so the candidate rows of the queries owned by a changed row; those rows get new device
       slots, the other queries keep the base slots already on the device;
     * the counts of a row with unchanged candidates move only where a candidate's cell took
-      pixels of a missing bundle: such rows are found by comparing with the base counts.
+      pixels of a missing bundle (the device recounts only those slots and the new rows): such
+      rows are found by comparing with the base counts.
 
     Vertices with a rebuilt query or a new owner (unless a present bundle pins them) and those a
     missing bundle pinned are reassembled and spliced into the base CSR; every other row is the
@@ -483,16 +488,19 @@ class _Base:
         self.query_owner_key = owner_key[qv]
         self.owned = np.split(np.argsort(owner_key, kind="stable"),
                               np.cumsum(np.bincount(owner_key, minlength=J + 1))[:-1])
-        # Per cell, what a frame missing its bundle reads: the (n, J) distances of its vertices and
-        # the (vertex, mesh neighbour) pairs at them.
-        dist_t = np.ascontiguousarray(sd.distances.T)
+        # Per cell, what a frame missing its bundle reads: its vertices' nearest bundles (the first
+        # _NEAREST, ties by id: the first present one is the oracle's argmin unless none is present
+        # or the row holds a NaN) and the (vertex, mesh neighbour) pairs at them.
+        self.dist_t = np.ascontiguousarray(sd.distances.T)
+        nearest = np.argsort(self.dist_t, axis=1, kind="stable")[:, :_NEAREST]
+        self.nan_row = np.isnan(self.dist_t).any(axis=1)
         ends = np.concatenate([sd.edges, sd.edges[:, ::-1]])
         ends = ends[np.argsort(ends[:, 0], kind="stable")]
         n_nbr = np.bincount(ends[:, 0], minlength=V)
         nbr_start = np.cumsum(n_nbr) - n_nbr
-        self.cell_dist = [dist_t[v] for v in self.owned]
+        self.cell_nearest = [nearest[v] for v in self.owned]
         self.cell_pairs = [(np.repeat(v, n_nbr[v]), ends[_segments(nbr_start[v], n_nbr[v]), 1]) for v in self.owned]
-        # Queries of each vertex (ascending) and the mesh edges at each vertex.
+        # Queries of each vertex (ascending).
         n_queries_of = np.bincount(qv, minlength=V)
         self.v_qoff = np.concatenate([[0], np.cumsum(n_queries_of)])
         self.v_queries = np.argsort(qv, kind="stable")
@@ -518,29 +526,52 @@ class _Base:
         self.n_base = self.cand.size
         self.spans = np.stack([cand_off[:-1], cand_off[1:]], axis=1).astype(np.int32)
         self.slot_query = np.repeat(np.arange(Q), self.q_len)
-        session.raster.set_base_candidates(self.cand)
+        session.raster.set_base(sd.bundle_uv, np.arange(J), self.cand, self.counts)
         self.out_len = np.diff(self.out[0])
         self.cand_pool, self.w_pool = _Pool(self.cand), _Pool(w)
         self.ids_pool, self.vals_pool = _Pool(self.out[1]), _Pool(self.out[2])
 
     def frame(self, present, live, rebuild_all=False):
-        """CSR weights for ``present``, the (prepare, raster) end times and the rebuilt slots.
+        """One frame's weights, rebuilding only what ``present`` changes against the base.
 
-        ``rebuild_all`` (the base itself) treats every row as changed.
+        Parameters
+        ----------
+        present : (J,) bool array
+        live : (L,) int array
+            ``flatnonzero(present)``.
+        rebuild_all : bool
+            Treat every row as changed (how the base itself is built, with all present).
+
+        Returns
+        -------
+        out : ``(offsets (V + 1,), ids (W,), weights (W,))``
+        times : (prepare end, raster end) from ``time.perf_counter``
+        slots : ``(cand_off (P + 1,), cand (C,), owner flag (C,), counts (C',), weights (C,))`` of
+            the rebuilt rows (the base, when ``rebuild_all``).
         """
         session, sd = self.session, self.session.stitching
         J, V = sd.n_bundles, sd.n_vertices
         qv = sd.query_vertex
         missing = np.flatnonzero(~present)
+        # The label pass needs only the sites: a GPU runs it while the candidates are built (a CPU
+        # device, PoCL or llvmpipe, would only take the cores the building needs).
+        early = session.raster.is_gpu
+        if early:
+            session.raster.frame_labels(sd.bundle_uv[live], live)
 
         # Owners: only the vertices of missing (or no) bundles move, to their nearest present bundle
         # (argmin with the missing columns at inf keeps the oracle's lowest-id tie rule).
         cells = [*missing, J]
         moved = np.concatenate([self.owned[c] for c in cells])
-        d = np.concatenate([self.cell_dist[c] for c in cells])
-        d[:, missing] = np.inf
-        nearest = np.argmin(d, axis=1)
-        reached = np.isfinite(d[np.arange(moved.size), nearest])
+        ranked = np.concatenate([self.cell_nearest[c] for c in cells])
+        first = np.argmax(present[ranked], axis=1)
+        nearest = ranked[np.arange(moved.size), first]
+        exact = np.flatnonzero(~present[nearest] | self.nan_row[moved])
+        if exact.size:  # no near bundle present, or NaN distances: the oracle's argmin itself
+            d = self.dist_t[moved[exact]]
+            d[:, missing] = np.inf
+            nearest[exact] = np.argmin(d, axis=1)
+        reached = np.isfinite(self.dist_t[moved, nearest])
         owner = sd.owner.copy()
         owner[moved] = np.where(reached, nearest, -1)
         owner_fb = owner
@@ -586,15 +617,18 @@ class _Base:
         spans[redo_q, 1] = self.n_base + p_end
         t1 = time.perf_counter()
 
-        counts = session.raster.span_counts(sd.bundle_uv[live], live, spans, p_cand)
+        if not early:
+            session.raster.frame_labels(sd.bundle_uv[live], live)
+        counts = session.raster.frame_counts(spans, p_cand)
         t2 = time.perf_counter()
 
         # Rows with base candidates whose counts moved (a candidate's cell took missing pixels).
         if rebuild_all:
             stale = np.zeros(0, np.int64)
         else:
-            stale = self.slot_query[np.flatnonzero(counts[:self.n_base] != self.counts)]
-            stale = np.unique(stale[~redone[stale]])
+            moved_counts = np.zeros(qv.size, dtype=bool)
+            moved_counts[self.slot_query[np.flatnonzero(counts[:self.n_base] != self.counts)]] = True
+            stale = np.flatnonzero(moved_counts & ~redone)
         s_len = self.q_len[stale] if stale.size else np.zeros(0, np.int64)
         s_idx = _segments(self.cand_off[stale], s_len)
         rows_q = np.concatenate([redo_q, stale])

@@ -115,48 +115,79 @@ def test_counts_equal_numpy_twin(method):
 
 def test_span_counts_equal_numpy_twin(method):
     # The per-frame form: labels carry global site ids, rows are spans into a device-resident base
-    # followed by this frame's extra slots, in another order than the reference's CSR.
+    # (its counts kept from the base frame, recounted only in cells that grew) followed by this
+    # frame's extra slots, in another order than the reference's CSR.
     rng = np.random.default_rng(5)
     n_global = 40
     sites_all, queries = rng.random((n_global, 2)), rng.random((150, 2))
-    live = np.sort(rng.choice(n_global, 28, replace=False))
     domain = (-0.05, -0.05, 1.05, 1.05)
     grid = common.RasterGrid.make(domain, 80, len(queries))
     mask = common.chart_mask_reference(grid, holed_square())
-    rows = [rng.choice(live, rng.integers(0, 7), replace=False) for _ in queries]
-    local = np.full(n_global, -1)
-    local[live] = np.arange(live.size)
-    offsets = np.concatenate([[0], np.cumsum([len(r) for r in rows])])
-    want = common.steal_counts_reference(grid, mask, grid.snap(sites_all[live]), grid.snap(queries), offsets,
-                                         local[np.concatenate(rows)])
-    assert want.sum() > 0
+    snap_q = grid.snap(queries)
+
+    def reference(ids, rows):
+        """Counts of the CSR ``rows`` (global ids) with only the sites ``ids`` present."""
+        local = np.full(n_global, -1)
+        local[ids] = np.arange(ids.size)
+        offsets = np.concatenate([[0], np.cumsum([len(r) for r in rows])])
+        cand = local[np.concatenate(rows)] if offsets[-1] else np.zeros(0, np.int64)
+        # A candidate absent from the frame steals nothing: count it against a dummy site.
+        keep = cand >= 0
+        counts = np.zeros(cand.size, np.int64)
+        sub_off = np.concatenate([[0], np.cumsum([np.count_nonzero(local[r] >= 0) for r in rows])])
+        counts[keep] = common.steal_counts_reference(grid, mask, grid.snap(sites_all[ids]), snap_q, sub_off,
+                                                     cand[keep])
+        return offsets, counts
+
+    # Base: every site present, each row reversed and the rows laid out back to front.
+    base_rows = [rng.choice(n_global, rng.integers(0, 7), replace=False) for _ in queries]
+    order = np.arange(len(queries))[::-1]
+    base = np.concatenate([base_rows[q][::-1] for q in order])
+    base_start = np.concatenate([[0], np.cumsum([len(base_rows[q]) for q in order])])[:-1][np.argsort(order)]
+    base_len = np.array([len(r) for r in base_rows])
+    _, q_counts = reference(np.arange(n_global), [r[::-1] for r in base_rows])
+    base_counts = np.zeros(base.size, np.int64)
+    base_counts[np.concatenate([np.arange(a, a + n) for a, n in zip(base_start, base_len)])] = q_counts
+    assert base_counts.sum() > 0
     raster = raster_class(method)(domain, queries, 80, mask=mask)
     try:
-        # Base: every row reversed, laid out back to front.
-        order = np.arange(len(queries))[::-1]
-        base = np.concatenate([rows[q][::-1] for q in order])
-        base_start = np.concatenate([[0], np.cumsum([len(rows[q]) for q in order])])[:-1][np.argsort(order)]
-        raster.set_base_candidates(base)
-        for n_extra in (10, 120):  # 120: the extra outgrows the buffer, the base goes in again
+        raster.set_base(sites_all, np.arange(n_global), base, base_counts)
+        for n_missing, n_extra in ((3, 10), (8, 120)):  # 120: the extra outgrows the buffer, the base goes in again
+            live = np.sort(rng.choice(n_global, n_global - n_missing, replace=False))
             moved = rng.choice(len(queries), n_extra, replace=False)
-            extra = np.concatenate([rows[q] for q in moved])
-            extra_start = base.size + np.concatenate([[0], np.cumsum([len(rows[q]) for q in moved])])[:-1]
-            spans = np.stack([base_start, base_start + [len(r) for r in rows]], axis=1)
+            rows = [rng.choice(live, rng.integers(0, 7), replace=False) for _ in moved]
+            extra = np.concatenate(rows)
+            extra_start = base.size + np.concatenate([[0], np.cumsum([len(r) for r in rows])])[:-1]
+            spans = np.stack([base_start, base_start + base_len], axis=1)
             spans[moved, 0] = extra_start
-            spans[moved, 1] = extra_start + [len(rows[q]) for q in moved]
+            spans[moved, 1] = extra_start + [len(r) for r in rows]
             got = raster.span_counts(sites_all[live], live, spans, extra)
             assert got.shape == (base.size + extra.size,)
-            for q in range(len(queries)):
-                ref = dict(zip(rows[q], want[offsets[q]:offsets[q + 1]]))
-                start, end = spans[q]
-                pool = np.concatenate([base, extra])
-                assert {int(k): int(c) for k, c in zip(pool[start:end], got[start:end])} == ref, f"query {q}"
-            # Base slots of the queries moved to the extra slots are not counted.
-            for q in moved:
-                lo = base_start[q]
-                assert np.all(got[lo:lo + len(rows[q])] == 0)
-        # The CSR form still works beside it (its own buffers).
-        np.testing.assert_array_equal(raster.counts(sites_all[live], offsets, local[np.concatenate(rows)]), want)
+            pool = np.concatenate([base, extra])
+            frame_rows = [pool[a:b] for a, b in spans]
+            _, want = reference(live, frame_rows)
+            covered = np.concatenate([np.arange(a, b) for a, b in spans])
+            bad = np.flatnonzero(got[covered] != want)
+            assert bad.size == 0, f"{bad.size} slots differ, first {bad[:5]}"
+            # Both kinds of base slot occur: on cells that grew (recounted) and on cells that did not
+            # (kept), each with pixels stolen.
+            old_labels, _ = common.label_map_reference(grid, mask, grid.snap(sites_all))
+            new_labels, _ = common.label_map_reference(grid, mask, grid.snap(sites_all[live]))
+            grew = np.zeros(n_global, dtype=bool)
+            new_ids = np.where(new_labels >= 0, live[np.maximum(new_labels, 0)], -1)
+            grew[new_ids[(new_ids >= 0) & (new_ids != old_labels)]] = True
+            in_base = covered < base.size
+            stolen = got[covered] > 0
+            assert np.any(in_base & stolen & grew[pool[covered]]) and np.any(in_base & stolen & ~grew[pool[covered]])
+        # The CSR form still works beside it (its own buffers), and a base with wrong counts shows
+        # in the rows it keeps.
+        present_rows = [r[np.isin(r, live)] for r in frame_rows]
+        present_off, present_want = reference(live, present_rows)
+        local_rows = np.concatenate([np.searchsorted(live, r) for r in present_rows])
+        np.testing.assert_array_equal(raster.counts(sites_all[live], present_off, local_rows), present_want)
+        raster.set_base(sites_all, np.arange(n_global), base, base_counts + 1)
+        wrong = raster.span_counts(sites_all[live], live, spans, extra)
+        assert np.any(wrong[covered] != want)
     finally:
         raster.release()
 
