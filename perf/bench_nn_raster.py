@@ -95,7 +95,7 @@ def main(argv=None):
     parser.add_argument("--repeat", type=int, default=3)
     parser.add_argument("--missing", nargs="+", type=int, default=[1, 5, 10],
                         help="markers dropped per re-weighting frame (one table row each)")
-    parser.add_argument("--sets", type=int, default=3, help="random missing sets per --missing count")
+    parser.add_argument("--sets", type=int, default=2, help="random missing sets per --missing count")
     parser.add_argument("--reweight-resolution", type=int, default=1024)
     parser.add_argument("--only-reweight", action="store_true", help="skip the error / resolution tables")
     args = parser.parse_args(argv)
@@ -154,9 +154,12 @@ def accuracy_tables(methods, args):
 def reweight_table(methods, args):
     dataset, stitching, _ = ict_case(0)
     n_bundles = stitching.n_bundles
+    # The references (oracle, full rebuild) get fewer repeats: a slow platform keeps the run short.
+    ref_repeat = min(args.repeat, 3)
     print(f"Per-frame re-weighting, ICT ({n_bundles} markers, {stitching.n_vertices} vertices), resolution "
-          f"{args.reweight_resolution} (chart mask), {args.sets} random missing sets x {args.repeat} repeats, "
-          "medians; rebuilt = query rows / vertex rows recomputed:")
+          f"{args.reweight_resolution} (chart mask), {args.sets} random missing sets x {args.repeat} repeats "
+          f"({ref_repeat} for the oracle and the full rebuild), medians; rebuilt = query rows / vertex rows "
+          "recomputed:")
     print()
     print("| method | path | missing | total ms | prepare ms | raster ms | assemble ms | prepare + assemble ms | "
           "rebuilt | max / p95 error vs exact |")
@@ -165,7 +168,7 @@ def reweight_table(methods, args):
     for missing, sets in cases.items():
         times = []
         for present in sets:
-            _, t = timed(lambda present=present: stitching.weights(present), args.repeat)
+            _, t = timed(lambda present=present: stitching.weights(present), ref_repeat)
             times.append(t)
         print(f"| exact | incremental oracle | {missing} | {1e3 * np.median(times):.1f} | - | - | - | - | - | 0 |")
     for method in methods:
@@ -176,7 +179,7 @@ def reweight_table(methods, args):
                 splits, rebuilt, errs = [], [], []
                 for present in sets:
                     out = session.weights(present, incremental=incremental)  # warm-up (buffer sizes)
-                    for _ in range(args.repeat):
+                    for _ in range(args.repeat if incremental else ref_repeat):
                         out = session.weights(present, incremental=incremental)
                         splits.append([session.timings[k] for k in ("total", "prepare", "raster", "assemble")])
                     rebuilt.append([session.rebuilt["queries"], session.rebuilt["vertices"]])
