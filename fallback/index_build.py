@@ -116,14 +116,38 @@ def prune_point_cloud(points: np.ndarray, bundle: int, neighbours: np.ndarray,
     signature = points[:, columns, :].reshape(points.shape[0], -1)
     candidates = np.arange(points.shape[0]) if allowed is None else np.flatnonzero(allowed)
     candidates = candidates[candidates != 0]
-    kept = [0]
-    tree_points = [signature[0]]
-    for shape_id in candidates:
-        distances = np.max(np.abs(np.asarray(tree_points) - signature[shape_id]), axis=1)
-        if distances.min() > tolerance:
-            kept.append(int(shape_id))
-            tree_points.append(signature[shape_id])
-    return np.asarray(kept, dtype=np.int64)
+    # Greedy in id order: a shape is kept unless an earlier kept shape (the neutral first) is
+    # within the tolerance (max-norm over the signature). Comparing each shape with every kept
+    # one costs O(S^2) per bundle (most shapes are kept); instead only the close pairs a k-d tree
+    # finds are examined, which gives the same answer: a pruned shape never prunes another.
+    rows = np.concatenate([[0], candidates]).astype(np.int64)
+    keep = np.ones(rows.size, dtype=bool)
+    # Shapes at the neutral (not moving this patch): pruned by the neutral, and kept out of the tree.
+    keep[1:] = _max_distance(signature[rows[1:]], signature[:1]) > tolerance
+    live = np.flatnonzero(keep)
+    if tolerance >= 0 and live.size > 1:
+        live_signature = signature[rows[live]]
+        # The tree's radius has a margin; each pair is then re-tested with the exact comparison.
+        pairs = cKDTree(live_signature).query_pairs(r=2 * tolerance, p=np.inf, output_type="ndarray")
+        pairs = np.sort(pairs.reshape(-1, 2), axis=1)
+        close = np.zeros(len(pairs), dtype=bool)
+        for start in range(0, len(pairs), 1 << 16):  # bounds the (pairs, signature) temporaries
+            chunk = pairs[start:start + (1 << 16)]
+            close[start:start + len(chunk)] = ~(
+                _max_distance(live_signature[chunk[:, 0]], live_signature[chunk[:, 1]]) > tolerance)
+        pairs = live[pairs[close]]  # rows, earlier first
+        pairs = pairs[np.lexsort((pairs[:, 0], pairs[:, 1]))]
+        later, first = np.unique(pairs[:, 1], return_index=True)
+        ends = np.append(first[1:], len(pairs))
+        for row, a, b in zip(later, first, ends):  # ascending: earlier rows are final
+            if keep[pairs[a:b, 0]].any():
+                keep[row] = False
+    return rows[keep]
+
+
+def _max_distance(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Max-norm distance of the rows of a to those of b (broadcast), (N, D) -> (N,)."""
+    return np.max(np.abs(a - b), axis=1)
 
 
 def cloud_subspace(cloud: np.ndarray, rank_tolerance: float, absolute_tolerance: float):
@@ -191,13 +215,12 @@ def _pad(simplices: np.ndarray, width: int) -> np.ndarray:
 
 def _boundary_facets(delaunay: Delaunay, rank: int) -> tuple[np.ndarray, np.ndarray]:
     """Hull facets (local point indices) of a Delaunay triangulation and the simplex owning each."""
-    facets, owners = [], []
-    for simplex_index, (simplex, neighbour_row) in enumerate(zip(delaunay.simplices, delaunay.neighbors)):
-        for k in range(rank + 1):
-            if neighbour_row[k] == -1:
-                facets.append(np.delete(simplex, k))
-                owners.append(simplex_index)
-    return np.asarray(facets, dtype=np.int64).reshape(-1, rank), np.asarray(owners, dtype=np.int64)
+    # Facet k of a simplex (all its vertices but the k-th) is on the hull where it has no
+    # neighbour; ordered by simplex, then k.
+    owners, k = np.nonzero(delaunay.neighbors == -1)
+    others = np.arange(rank + 1)[None, :] != k[:, None]
+    facets = delaunay.simplices[owners][others].astype(np.int64).reshape(-1, rank)
+    return facets, owners.astype(np.int64)
 
 
 def tetrahedralise_cloud(cloud: np.ndarray, params: TetParams, absolute_tolerance: float):
@@ -291,7 +314,13 @@ def tetrahedralise_cloud(cloud: np.ndarray, params: TetParams, absolute_toleranc
         simplices = np.concatenate([simplices, extra], axis=0)
     # Canonical order inside each simplex and no repeats (keep first: Delaunay first).
     canonical = np.sort(simplices, axis=1)
-    _, first = np.unique(canonical, axis=0, return_index=True)
+    if n_points ** canonical.shape[1] < 2**62:  # one integer key per row: much faster to sort than rows
+        key = np.zeros(len(canonical), dtype=np.int64)
+        for column in canonical.T:
+            key = key * n_points + column
+        _, first = np.unique(key, return_index=True)  # first occurrences: the same rows as by rows
+    else:
+        _, first = np.unique(canonical, axis=0, return_index=True)
     keep_rows = np.sort(first)
     is_delaunay = keep_rows < n_delaunay
     simplices = simplices[keep_rows]
