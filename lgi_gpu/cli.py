@@ -104,7 +104,7 @@ def cmd_build(args) -> int:
     params = BuildParams(weight_method=args.weights, weight_resolution=args.weight_resolution)
     if set_commands.wants_set_build(args):  # jaw bins or tag clouds: several indexes in one file
         return set_commands.build_set(args, dataset, layout, params, "jaw" if args.jaw_bins > 0 else "tags")
-    index = build_index(dataset, layout, params=params, progress=not args.quiet)
+    index = build_index(dataset, layout, params=params, progress=not args.quiet, workers=args.workers)
     path = save_index(index, args.out)
     print(f"wrote {path} ({path.stat().st_size / 1e6:.1f} MB)")
     return 0
@@ -223,6 +223,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--weights", default="exact", choices=("exact", "moderngl", "opencl", "auto"),
                    help="natural-neighbour weights: exact Sibson, or rasterised in UV by GL/OpenCL")
     p.add_argument("--weight-resolution", type=int, default=1024, help="UV raster size for moderngl/opencl")
+    p.add_argument("--workers", type=int, default=0,
+                   help="processes tetrahedralising bundles: 0 (default) every core, 1 in this process; the index "
+                        "is identical whatever the number (index sets, --jaw-bins/--tag-clouds, build in one)")
     set_commands.add_set_build_options(p)
     common(p, backend=False)
     p.set_defaults(func=cmd_build)

@@ -22,9 +22,15 @@ Solve (per take; every stage is the same call on every backend)::
 
 from __future__ import annotations
 
+import contextlib
+import multiprocessing
+import os
+import tempfile
 import time
 import weakref
 from collections import OrderedDict
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from concurrent.futures.process import BrokenProcessPool
 from dataclasses import asdict, dataclass
 
 import numpy as np
@@ -113,8 +119,163 @@ def _progress(iterable, enabled: bool, **kwargs):
     return tqdm(iterable, disable=not enabled, leave=False, mininterval=0.5, **kwargs)
 
 
+def default_build_workers() -> int:
+    """Cores this process may run on (its CPU affinity where the OS reports one)."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # macOS, Windows
+        return os.cpu_count() or 1
+
+
+def _build_workers(workers: int | None, n_bundles: int) -> int:
+    if workers is None or workers == 0:
+        workers = default_build_workers()
+    if int(workers) != workers or workers < 0:
+        raise ValueError(f"workers must be a whole number >= 0 (0 or None: every core), got {workers!r}")
+    return max(1, min(int(workers), n_bundles))
+
+
+def _bundle_simplices(bundle_points: np.ndarray, bundle: int, neighbours: np.ndarray, tolerance: float,
+                      tets: TetParams, target_per_cell: float) -> dict:
+    """Stage 3 for one bundle, and its part of stage 4 (each bundle's grid is its own).
+
+    Parameters
+    ----------
+    bundle_points : (S + 1, J, 3) float64 array
+    bundle : int
+    neighbours : (K,) int array
+    tolerance : float
+    tets : TetParams
+    target_per_cell : float
+
+    Returns
+    -------
+    dict with ``kept`` (P,) shape ids; ``simplices`` (N, 4), ``facets`` (H, 3) shape ids;
+    ``facet_owner`` (H,) rows of ``simplices``; ``rank``, ``origin`` (3,), ``projector`` (3, 3);
+    the two removal counts; ``grid``: :func:`index_build.build_uniform_grid` over this bundle alone
+    (local simplex rows and cells).
+    """
+    kept = index_build.prune_point_cloud(bundle_points, bundle, neighbours, tolerance)
+    cloud = index_build.tetrahedralise_cloud(bundle_points[kept, bundle], tets, tolerance)
+    simplices = kept[cloud["simplices"]]
+    corners = bundle_points[simplices, bundle]  # (N, 4, 3)
+    # The grid of a bundle depends on its simplices alone and its cells are a contiguous block of
+    # the global grid, so the per-bundle grids concatenate to exactly the grid built over all of them.
+    grid = index_build.build_uniform_grid(corners.min(axis=1), corners.max(axis=1),
+                                          np.zeros(len(simplices), dtype=np.int64), 1,
+                                          target_per_cell=target_per_cell)
+    return dict(kept=kept, simplices=simplices, facets=kept[cloud["facets"]], facet_owner=cloud["facet_owner"],
+                rank=cloud["rank"], origin=cloud["origin"], projector=cloud["projector"],
+                removed_degenerate=cloud["removed_degenerate"], removed_quality=cloud["removed_quality"],
+                grid=grid)
+
+
+_THREAD_COUNT_VARIABLES = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "BLIS_NUM_THREADS",
+                           "VECLIB_MAXIMUM_THREADS")
+
+
+@contextlib.contextmanager
+def _environment(**values: str):
+    """Environment variables set for what starts inside the block (spawned processes), then restored."""
+    saved = {name: os.environ.get(name) for name in values}
+    os.environ.update(values)
+    try:
+        yield
+    finally:
+        for name, value in saved.items():
+            if value is None:
+                os.environ.pop(name, None)
+            else:
+                os.environ[name] = value
+
+
+_WORKER_INPUTS: dict = {}  # set once per build worker process by _init_build_worker
+
+
+def _init_build_worker(arrays_path: str, tolerance: float, tets: TetParams, target_per_cell: float):
+    # Every bundle's cloud (tens of MB for thousands of shapes) reaches each worker once, here,
+    # not once per task. Through a file rather than the initializer's arguments: "spawn" pickles
+    # those into a pipe that a worker failing at start-up never drains, which hangs the parent;
+    # with small arguments the failure surfaces as BrokenProcessPool.
+    with np.load(arrays_path) as arrays:
+        _WORKER_INPUTS.update({name: arrays[name] for name in arrays.files})
+    _WORKER_INPUTS.update(tolerance=tolerance, tets=tets, target_per_cell=target_per_cell)
+
+
+def _bundle_simplices_in_worker(bundle: int) -> dict:
+    w = _WORKER_INPUTS
+    offsets = w["neighbour_offsets"]
+    return _bundle_simplices(w["bundle_points"], bundle, w["neighbours"][offsets[bundle]:offsets[bundle + 1]],
+                             w["tolerance"], w["tets"], w["target_per_cell"])
+
+
+def _all_bundle_simplices(bundle_points, neighbour_offsets, neighbours, tolerance, tets, target_per_cell,
+                          workers: int, bar) -> list[dict]:
+    """:func:`_bundle_simplices` of every bundle, in bundle order, on ``workers`` processes."""
+    n_bundles = bundle_points.shape[1]
+    args = (tolerance, tets, target_per_cell)
+    if workers == 1:
+        parts = []
+        for j in range(n_bundles):
+            parts.append(_bundle_simplices(bundle_points, j, neighbours[neighbour_offsets[j]:neighbour_offsets[j + 1]],
+                                           *args))
+            bar.update(1)
+        return parts
+    # "spawn": each worker is a fresh interpreter (it imports this module and the main script,
+    # which must guard its work with `if __name__ == "__main__":`). The parent may hold threads
+    # and device contexts (Warp/CUDA, OpenCL, GL, BLAS and tqdm threads) that "fork" would copy
+    # half-initialised: forking after threads can deadlock. "forkserver" is safe too but
+    # POSIX-only, with the same main-script rule. Spawning costs under a second of imports per
+    # worker, next to builds of minutes.
+    context = multiprocessing.get_context("spawn")
+    parts = [None] * n_bundles
+    with tempfile.TemporaryDirectory(prefix="lgi_build_") as folder:
+        arrays_path = os.path.join(folder, "inputs.npz")
+        np.savez(arrays_path, bundle_points=bundle_points, neighbour_offsets=neighbour_offsets, neighbours=neighbours)
+        pool = ProcessPoolExecutor(max_workers=workers, mp_context=context, initializer=_init_build_worker,
+                                   initargs=(arrays_path,) + args)
+        try:
+            # One task per bundle (only its index travels: tasks are cheap, and small ones balance
+            # the load), results put back in bundle order. The workers start during these submits,
+            # each with one BLAS/OpenMP thread: the processes are the parallelism, and N workers of
+            # N BLAS threads each would oversubscribe the cores (joblib's loky does the same).
+            with _environment(**{name: "1" for name in _THREAD_COUNT_VARIABLES}):
+                futures = {pool.submit(_bundle_simplices_in_worker, j): j for j in range(n_bundles)}
+            for future in as_completed(futures):
+                parts[futures[future]] = future.result()
+                bar.update(1)
+        except BrokenProcessPool as exc:
+            pool.shutdown(wait=False, cancel_futures=True)
+            raise RuntimeError(
+                "an index build worker died (out of memory, or it failed to start: a script that builds with "
+                "workers != 1 must do so under `if __name__ == \"__main__\":`, since every spawned worker "
+                "imports the main script)") from exc
+        except BaseException:
+            pool.shutdown(wait=False, cancel_futures=True)
+            raise
+        pool.shutdown()
+    return parts
+
+
+def _concatenate_grids(grids: list[dict], simplex_offsets: np.ndarray) -> dict:
+    """Per-bundle grids (each over its own simplices, one bundle) as one grid over all bundles:
+    the same arrays :func:`index_build.build_uniform_grid` builds over all simplices at once."""
+    dims = np.concatenate([g["dims"] for g in grids])
+    cell_offset = np.concatenate([[0], np.cumsum(np.prod(dims, axis=1))])
+    entries = np.concatenate([[0], np.cumsum([g["cell_simplices"].size for g in grids])]).astype(np.int64)
+    cell_start = np.empty(cell_offset[-1] + 1, dtype=np.int64)
+    cell_simplices = np.empty(entries[-1], dtype=np.int64)
+    for j, g in enumerate(grids):  # filled in place: the entries are the index's largest array
+        np.add(g["cell_start"][:-1], entries[j], out=cell_start[cell_offset[j]:cell_offset[j + 1]])
+        np.add(g["cell_simplices"], simplex_offsets[j], out=cell_simplices[entries[j]:entries[j + 1]])
+    cell_start[-1] = entries[-1]
+    return dict(origin=np.concatenate([g["origin"] for g in grids]),
+                cell_size=np.concatenate([g["cell_size"] for g in grids]), dims=dims,
+                cell_offset=cell_offset, cell_start=cell_start, cell_simplices=cell_simplices)
+
+
 def build_index(dataset: Dataset, layout: BundleLayout, *, params: BuildParams | None = None,
-                progress: bool = False, log=print) -> LgiIndex:
+                progress: bool = False, log=print, workers: int | None = 1) -> LgiIndex:
     """Build the local geometric index of ``dataset`` for the markers of ``layout``.
 
     Parameters
@@ -125,7 +286,13 @@ def build_index(dataset: Dataset, layout: BundleLayout, *, params: BuildParams |
     progress : bool
         Show a progress bar over the bundles.
     log : callable or None
-        Receives one line of counts (points kept, simplices kept and removed, seconds).
+        Receives one line of counts (points kept, simplices kept and removed, seconds, workers).
+    workers : int or None
+        Processes tetrahedralising bundles (stage 3 and the grid): 1 builds in this process;
+        None or 0 uses every core this process may run on. The index is identical whatever the
+        number (each bundle is built alone and the results are gathered in bundle order), so it
+        is not recorded in the index. Workers are spawned processes that import the main
+        script: a script building with workers != 1 must do so under ``if __name__ == "__main__":``.
 
     Returns
     -------
@@ -135,6 +302,7 @@ def build_index(dataset: Dataset, layout: BundleLayout, *, params: BuildParams |
     layout.check_against(dataset)
     start = time.perf_counter()
     n_bundles = layout.n_bundles
+    workers = _build_workers(workers, n_bundles)
 
     # Stage 1: stitching. Natural-neighbour weights in UV over the geodesic Voronoi diagram;
     # bundles whose patches overlap are each other's neighbours.
@@ -153,36 +321,25 @@ def build_index(dataset: Dataset, layout: BundleLayout, *, params: BuildParams |
     extent = float(np.ptp(dataset.neutral, axis=0).max())
     absolute_tolerance = max(params.tets.prune_tolerance, 1e-7 * extent)
 
-    # Stage 3: per bundle, pruning, simplices and hull facets.
-    cloud_shapes, simplex_shapes, facet_shapes, facet_owner = [], [], [], []
-    ranks = np.zeros(n_bundles, dtype=np.int64)
-    origins, projectors = np.zeros((n_bundles, 3)), np.zeros((n_bundles, 3, 3))
-    removed_degenerate = removed_quality = 0
-    simplex_count = 0
-    for j in _progress(range(n_bundles), progress, desc="tetrahedralising", unit="bundle"):
-        kept = index_build.prune_point_cloud(
-            bundle_points, j, neighbours[neighbour_offsets[j]:neighbour_offsets[j + 1]], absolute_tolerance)
-        cloud = index_build.tetrahedralise_cloud(bundle_points[kept, j], params.tets, absolute_tolerance)
-        ranks[j], origins[j], projectors[j] = cloud["rank"], cloud["origin"], cloud["projector"]
-        cloud_shapes.append(kept)
-        simplex_shapes.append(kept[cloud["simplices"]])
-        facet_shapes.append(kept[cloud["facets"]])
-        facet_owner.append(cloud["facet_owner"] + simplex_count)
-        simplex_count += len(cloud["simplices"])
-        removed_degenerate += cloud["removed_degenerate"]
-        removed_quality += cloud["removed_quality"]
+    # Stage 3: per bundle, pruning, simplices and hull facets (and stage 4's grid over them).
+    bar = _progress(None, progress, total=n_bundles, desc="tetrahedralising", unit="bundle")
+    parts = _all_bundle_simplices(bundle_points, neighbour_offsets, neighbours, absolute_tolerance, params.tets,
+                                  params.grid_target_per_cell, workers, bar)
+    bar.close()
 
-    def offsets(parts):
-        return np.concatenate([[0], np.cumsum([len(p) for p in parts])]).astype(np.int64)
+    def offsets(arrays):
+        return np.concatenate([[0], np.cumsum([len(a) for a in arrays])]).astype(np.int64)
 
-    simplex_offsets = offsets(simplex_shapes)
-    all_simplices = np.concatenate(simplex_shapes)
-    simplex_bundle = np.repeat(np.arange(n_bundles), np.diff(simplex_offsets))
+    simplex_offsets = offsets([p["simplices"] for p in parts])
+    facet_owner = np.concatenate([p["facet_owner"] + simplex_offsets[j] for j, p in enumerate(parts)])
+    ranks = np.array([p["rank"] for p in parts], dtype=np.int64)
+    origins = np.array([p["origin"] for p in parts], dtype=np.float64).reshape(n_bundles, 3)
+    projectors = np.array([p["projector"] for p in parts], dtype=np.float64).reshape(n_bundles, 3, 3)
+    removed_degenerate = sum(p["removed_degenerate"] for p in parts)
+    removed_quality = sum(p["removed_quality"] for p in parts)
 
-    # Stage 4: a uniform grid per bundle over its simplices' bounding boxes.
-    corners = bundle_points[all_simplices, simplex_bundle[:, None], :]
-    grid = index_build.build_uniform_grid(corners.min(axis=1), corners.max(axis=1), simplex_bundle, n_bundles,
-                                          target_per_cell=params.grid_target_per_cell)
+    # Stage 4: a uniform grid per bundle over its simplices' bounding boxes (built with stage 3).
+    grid = _concatenate_grids([p["grid"] for p in parts], simplex_offsets)
 
     index = LgiIndex(
         neutral=neutral32,
@@ -193,11 +350,13 @@ def build_index(dataset: Dataset, layout: BundleLayout, *, params: BuildParams |
         bundle_names=np.array(layout.names),
         bundle_triangles=layout.triangles, bundle_barycentric=layout.barycentric,
         bundle_points=bundle_points,
-        cloud_offsets=offsets(cloud_shapes), cloud_shapes=np.concatenate(cloud_shapes),
+        cloud_offsets=offsets([p["kept"] for p in parts]),
+        cloud_shapes=np.concatenate([p["kept"] for p in parts]),
         bundle_rank=ranks, span_origin=origins, span_projector=projectors,
-        simplex_offsets=simplex_offsets, simplex_shapes=all_simplices,
-        facet_offsets=offsets(facet_shapes), facet_shapes=np.concatenate(facet_shapes),
-        facet_owner=np.concatenate(facet_owner),
+        simplex_offsets=simplex_offsets, simplex_shapes=np.concatenate([p["simplices"] for p in parts]),
+        facet_offsets=offsets([p["facets"] for p in parts]),
+        facet_shapes=np.concatenate([p["facets"] for p in parts]),
+        facet_owner=facet_owner,
         grid_origin=grid["origin"], grid_cell_size=grid["cell_size"], grid_dims=grid["dims"],
         grid_cell_offset=grid["cell_offset"], grid_cell_start=grid["cell_start"],
         grid_cell_simplices=grid["cell_simplices"],
@@ -215,7 +374,8 @@ def build_index(dataset: Dataset, layout: BundleLayout, *, params: BuildParams |
         log(f"index: {n_bundles} bundles, {dataset.n_shapes} shapes, points kept {summary['points_kept']} "
             f"(mean {summary['points_per_bundle_mean']:.1f}/bundle), simplices kept {index.n_simplices}, "
             f"removed {removed_degenerate} degenerate + {removed_quality} badly shaped, "
-            f"cloud ranks {summary['ranks']}, {time.perf_counter() - start:.1f} s")
+            f"cloud ranks {summary['ranks']}, {time.perf_counter() - start:.1f} s "
+            f"({workers} worker{'s' if workers > 1 else ''})")
     return index
 
 

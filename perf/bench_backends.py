@@ -26,7 +26,9 @@ Stages timed (each after a warm-up call on a few frames, so Warp's compile is no
 
 The NumPy backend (the float64 oracle, vectorised NumPy/SciPy) is the baseline; it is timed on
 ``--baseline-frames`` frames spread evenly over the take, its rate per frame. Indexes are cached
-in ``--cache-dir``. Configurations that would not fit this machine's memory are skipped, saying so.
+in ``--cache-dir``; a missing one is built on ``--build-workers`` processes (default: every core)
+and the table is followed by what building took. Configurations that would not fit this machine's
+memory are skipped, saying so.
 """
 
 from __future__ import annotations
@@ -122,19 +124,32 @@ def mesh_dataset(mesh: str, n_shapes: int, actor) -> tuple[Dataset, BundleLayout
     return subdivided(base, int(mesh.removeprefix("sub"))), layout
 
 
-def cached_index(mesh: str, n_shapes: int, actor, cache_dir: Path, log):
+def cached_index(mesh: str, n_shapes: int, actor, cache_dir: Path, log, workers: int = 0):
+    """The index of ``mesh_dataset(mesh, n_shapes)``, loaded from ``cache_dir`` or built on
+    ``workers`` processes (0: every core) and saved there.
+
+    Returns
+    -------
+    index : LgiIndex
+    build : str or None
+        One line of what building took (None when the cache had it).
+    """
     path = cache_dir / f"ict_{mesh}_{n_shapes}.npz"
     try:
-        return load_index(path)
+        return load_index(path), None
     except IndexFileError:
         pass
     start = time.perf_counter()
     dataset, layout = mesh_dataset(mesh, n_shapes, actor)
-    index = pipeline.build_index(dataset, layout, log=None)
-    save_index(index, path)
-    log(f"built {path.name}: {index.n_vertices} vertices, {index.n_shapes - 1} shapes, "
-        f"{index.n_simplices} simplices in {time.perf_counter() - start:.0f} s")
-    return index
+    t_dataset = time.perf_counter() - start
+    workers = min(workers or pipeline.default_build_workers(), layout.n_bundles)  # what the build will use
+    index, t_build = timed(lambda: pipeline.build_index(dataset, layout, log=None, workers=workers))
+    _, t_save = timed(save_index, index, path)
+    build = (f"{path.name}: {index.n_vertices} vertices, {index.n_shapes - 1} shapes, {index.n_simplices:,} "
+             f"simplices; dataset {t_dataset:.1f} s, build {t_build:.1f} s on {workers} worker"
+             f"{'s' if workers > 1 else ''}, save {t_save:.1f} s")
+    log("built " + build)
+    return index, build
 
 
 def take_markers(index, actor, n_frames: int) -> np.ndarray:
@@ -363,6 +378,8 @@ def main(argv=None) -> int:
     parser.add_argument("--baseline-frames", type=int, default=100,
                         help="frames the NumPy baseline is timed on (its rate is per frame)")
     parser.add_argument("--cache-dir", default=os.environ.get("LGI_BENCH_CACHE", "/tmp/lgi_bench"))
+    parser.add_argument("--build-workers", type=int, default=0,
+                        help="processes building an index missing from the cache (0: every core)")
     parser.add_argument("--memory-fraction", type=float, default=0.8,
                         help="skip configurations estimated above this fraction of available memory")
     args = parser.parse_args(argv)
@@ -383,7 +400,7 @@ def main(argv=None) -> int:
             continue
         backends.append(name)
     actor = ict.ActorFace()
-    rows, skipped = [], []
+    rows, skipped, builds = [], [], []
     for mesh in args.meshes.split(","):
         vertices = {"base": ict.load_ict_face().n_vertices}.get(mesh)
         for n_shapes in [int(s) for s in args.shapes.split(",")]:
@@ -396,7 +413,9 @@ def main(argv=None) -> int:
                 log("skipping", skipped[-1])
                 continue
             log(f"{mesh}, {n_shapes} shapes:")
-            index = cached_index(mesh, n_shapes, actor, cache_dir, log)
+            index, build = cached_index(mesh, n_shapes, actor, cache_dir, log, workers=args.build_workers)
+            if build:
+                builds.append(build)
             markers = take_markers(index, actor, args.frames)
             for backend in backends:
                 if backend == "warp-cuda":
@@ -431,6 +450,8 @@ def main(argv=None) -> int:
           "best of 3); blend kernel = the Warp kernel alone on device-resident inputs; blend floor = "
           "copy bandwidth / (float32 output + distinct shape rows read per frame). The NumPy baseline is timed on "
           f"{args.baseline_frames} frames spread over the take.")
+    for line in builds:
+        print(f"- built {line}")
     for line in skipped:
         print(f"- skipped {line}")
     return 0
