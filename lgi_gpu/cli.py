@@ -225,7 +225,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--weight-resolution", type=int, default=1024, help="UV raster size for moderngl/opencl")
     p.add_argument("--workers", type=int, default=0,
                    help="processes tetrahedralising bundles: 0 (default) every core, 1 in this process; the index "
-                        "is identical whatever the number (index sets, --jaw-bins/--tag-clouds, build in one)")
+                        "is identical whatever the number (also for index sets: --jaw-bins, --tag-clouds)")
     set_commands.add_set_build_options(p)
     common(p, backend=False)
     p.set_defaults(func=cmd_build)

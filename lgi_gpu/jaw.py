@@ -376,7 +376,8 @@ def jaw_bins(angles, bins: int = 3, *, overlap: float = 0.25, edges=None, spacin
 
 def build_jaw_index(dataset: Dataset, layout: BundleLayout, rig: JawRig, *, bins: int = 3,
                     overlap: float = 0.25, edges=None, spacing: str = "uniform", jaw=None,
-                    params=None, min_shapes: int = 8, progress: bool = False, log=print) -> IndexSet:
+                    params=None, min_shapes: int = 8, progress: bool = False, workers: int = 1,
+                    log=print) -> IndexSet:
     """One local geometric index per jaw bin, over unskinned shapes re-posed to the bin's middle.
 
     Parameters
@@ -394,6 +395,8 @@ def build_jaw_index(dataset: Dataset, layout: BundleLayout, rig: JawRig, *, bins
     min_shapes : int
         A bin holding fewer shapes is refused (ValueError: use fewer bins or more overlap).
     progress : bool
+    workers : int
+        Processes per index build (:func:`lgi_gpu.pipeline.build_index`).
     log : callable or None
 
     Returns
@@ -444,7 +447,7 @@ def build_jaw_index(dataset: Dataset, layout: BundleLayout, rig: JawRig, *, bins
         if log is not None:
             log(f"jaw bin {k}: angles [{edges[k]:.4f}, {edges[k + 1]:.4f}], reference {reference[0]:.4f}, "
                 f"{members.size} shapes (angles {lo:.4f} to {hi:.4f})")
-        index = build_index(sub, layout, params=params, progress=progress, log=log)
+        index = build_index(sub, layout, params=params, progress=progress, workers=workers, log=log)
         entries.append(IndexEntry(name=f"jaw{k}", index=index, shape_map=shape_map, reference=reference,
                                   core=np.array([edges[k], edges[k + 1]]), members=np.array([lo, hi])))
     rest = Dataset(neutral=neutral32, faces=dataset.faces, uv=dataset.uv, face_uv=dataset.face_uv,

@@ -79,14 +79,14 @@ def build_set(args, dataset, layout, params, kind: str):
 
         index_set = build_jaw_index(dataset, layout, _rig(args.rig, dataset), bins=max(1, args.jaw_bins),
                                     overlap=args.jaw_overlap, spacing=args.jaw_spacing, params=params,
-                                    progress=not args.quiet)
+                                    progress=not args.quiet, workers=getattr(args, "workers", 1))
     else:
         from lgi_gpu.tag_clouds import build_tag_index
 
         if args.tags_file:
             dataset = _with_tags(dataset, args.tags_file)
         index_set = build_tag_index(dataset, layout, include_untagged=not args.no_untagged, with_all=args.with_all,
-                                    params=params, progress=not args.quiet)
+                                    params=params, progress=not args.quiet, workers=getattr(args, "workers", 1))
     path = save_index_set(index_set, args.out)
     print(f"built {index_set.n_entries} {kind} indexes in {time.perf_counter() - start:.1f} s; wrote {path} "
           f"({path.stat().st_size / 1e6:.1f} MB)")
@@ -267,6 +267,7 @@ def add_parser(subparsers) -> None:
     p.add_argument("--weights", default="exact", choices=("exact", "moderngl", "opencl", "auto"))
     p.add_argument("--weight-resolution", type=int, default=1024)
     add_set_build_options(p)
+    p.add_argument("--workers", type=int, default=0, help="processes per index build (0: every core)")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     p.set_defaults(func=cmd_build_set)
 

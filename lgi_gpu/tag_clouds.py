@@ -42,7 +42,7 @@ __all__ = ["TagSolve", "build_tag_index", "frame_costs", "choose_clouds", "solve
 
 def build_tag_index(dataset: Dataset, layout: BundleLayout, *, tags=None, include_untagged: bool = True,
                     with_all: bool = False, params=None, min_shapes: int = 4, progress: bool = False,
-                    log=print) -> IndexSet:
+                    workers: int = 1, log=print) -> IndexSet:
     """One index per tag (see the module docstring for which shapes each holds).
 
     Parameters
@@ -57,6 +57,10 @@ def build_tag_index(dataset: Dataset, layout: BundleLayout, *, tags=None, includ
     params : lgi_gpu.pipeline.BuildParams, optional
     min_shapes : int
         A cloud with fewer shapes is refused.
+    progress : bool
+    workers : int
+        Processes per index build (:func:`lgi_gpu.pipeline.build_index`).
+    log : callable or None
 
     Returns
     -------
@@ -94,7 +98,7 @@ def build_tag_index(dataset: Dataset, layout: BundleLayout, *, tags=None, includ
                       names=tuple(basis_names[i] for i in members), marker_region=dataset.marker_region)
         if log is not None:
             log(f"tag cloud {name!r}: {members.size} shapes")
-        index = build_index(sub, layout, params=params, progress=progress, log=log)
+        index = build_index(sub, layout, params=params, progress=progress, workers=workers, log=log)
         entries.append(IndexEntry(name=name, index=index, shape_map=shape_map, tag=name))
     first = entries[0].index
     # Every cloud has the same neutral, so its stitching is the rest stitching (stored once).

@@ -155,3 +155,21 @@ def test_unguarded_script_fails_with_advice_instead_of_hanging(tmp_path):
                             cwd=tmp_path)
     assert result.returncode != 0
     assert 'if __name__ == "__main__":' in result.stderr
+
+
+def test_index_sets_build_on_workers_to_the_serial_indexes(factories):
+    # build_tag_index (and build_jaw_index, the same pass-through) hands `workers` to every entry's build.
+    from lgi_gpu.tag_clouds import build_tag_index
+
+    base = factories.grid_dataset(n_shapes=16, seed=5)
+    happy = np.zeros(16, dtype=bool)
+    happy[:6] = True
+    dataset = replace(base, tags={"happy": happy})
+    layout = factories.grid_layout()
+    lines = []
+    serial = build_tag_index(dataset, layout, log=None, workers=1)
+    parallel = build_tag_index(dataset, layout, log=lines.append, workers=2)
+    assert serial.names == parallel.names
+    for name in serial.names:
+        assert_same_index(serial.entry(name).index, parallel.entry(name).index)
+    assert any(line.endswith("(2 workers)") for line in lines)
