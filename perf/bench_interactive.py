@@ -7,7 +7,9 @@ target is 16 ms per frame on the ICT face.
 Each series starts with an empty natural-neighbour weight cache, so every backend pays for the
 same re-weightings: a frame whose set of missing markers is new to the series re-weights the
 stitching (``--weight-method``: exact NumPy, or a rasteriser), later frames with that set reuse it.
-The re-weighting frames are also reported apart.
+The re-weighting frames are also reported apart. Occluded series come twice: frames spread evenly
+over the take (nearly every frame a new missing set) and playback (consecutive frames, as a
+preview session steps through a take).
 
     python perf/bench_interactive.py [--frames 200] [--backends numpy,warp-cpu]
 """
@@ -39,8 +41,16 @@ def main() -> None:
     take = ict.load_embedded_take("S07-001").weights
     frames = np.linspace(0, take.shape[0] - 1, args.frames).astype(int)
     truth = dataset.neutral[None].astype(np.float64) + ict.ActorFace().displacements(take[frames])
+    # Playback: consecutive frames (from the take's middle), occlusions in runs of ~15 frames as
+    # corrupt_markers makes them; a new set of missing markers appears whenever one starts or ends.
+    start = max(0, take.shape[0] // 2 - args.frames // 2)
+    run = np.arange(start, min(take.shape[0], start + args.frames))
+    run_truth = dataset.neutral[None].astype(np.float64) + ict.ActorFace().displacements(take[run])
     takes = {"all markers": corrupt_markers(layout.positions(truth), missing_fraction=0.0, seed=0),
-             "3% occluded": corrupt_markers(layout.positions(truth), missing_fraction=0.03, seed=0)}
+             "3% occluded, frames spread over the take": corrupt_markers(layout.positions(truth),
+                                                                        missing_fraction=0.03, seed=0),
+             "3% occluded, playback (consecutive frames)": corrupt_markers(layout.positions(run_truth),
+                                                                          missing_fraction=0.03, seed=0)}
 
     print(f"ICT face: {index.n_vertices} vertices, {index.n_shapes - 1} shapes, {index.n_bundles} bundles, "
           f"{index.n_simplices} simplices; {args.frames} single-frame solves per backend; re-weighting: {args.weight_method}\n")
@@ -60,7 +70,7 @@ def main() -> None:
                 pipeline.solve(index, markers[f:f + 1], backend=name)
             pipeline._WEIGHTS_CACHE.clear()  # every series re-weights the same missing sets afresh
             times, new_set, seen = [], [], set()
-            for f in range(args.frames):
+            for f in range(len(markers)):
                 missing = np.isnan(markers[f]).any(axis=1)
                 new_set.append(missing.any() and missing.tobytes() not in seen)
                 seen.add(missing.tobytes())
