@@ -36,6 +36,7 @@ __all__ = ["METHODS", "NaturalNeighbourSession", "StitchingWeights", "natural_ne
            "platform_available"]
 
 METHODS = ("exact", "moderngl", "opencl", "auto")
+AUTO_ORDER = ("opencl", "moderngl")  # the rasterisers "auto" tries on a GPU, fastest measured first
 # Below this fraction of bundles present the incremental re-weighting costs more than a full
 # rebuild (measured on the ICT face: equal at about 70 of 150 missing).
 INCREMENTAL_MIN_PRESENT = 0.5
@@ -90,8 +91,11 @@ class NaturalNeighbourSession:
     ----------
     stitching : StitchingData
     method : {"exact", "moderngl", "opencl", "auto"}
-        ``"auto"`` takes moderngl on a hardware GPU, else OpenCL on a GPU device, else the
-        exact oracle (on a CPU, llvmpipe or PoCL, the oracle is exact and faster); :attr:`method` says which it took and :attr:`fallbacks` why it skipped the others.
+        ``"auto"`` takes OpenCL on a GPU device, else moderngl on a hardware GPU, else the
+        exact oracle (on a CPU, llvmpipe or PoCL, the oracle is exact and faster); :attr:`method`
+        says which it took and :attr:`fallbacks` why it skipped the others. OpenCL comes first
+        because on an H100 it measured 50-300x faster than moderngl on the NVIDIA GL driver for
+        the same passes (perf/bench_nn_raster.py).
     resolution : int
         Raster pixels per side (rasterised methods).
     chart : Dataset or (T, 3, 2) float array, optional
@@ -118,7 +122,7 @@ class NaturalNeighbourSession:
         self.rebuilt: dict[str, int] = {}  # rows the last rasterised call recomputed (queries, stale, vertices)
         self._base = None  # the all-present solution and the index arrays of the incremental path
         if method == "auto":
-            for candidate in ("moderngl", "opencl"):
+            for candidate in AUTO_ORDER:
                 try:
                     raster = _make_raster(candidate, stitching, self.resolution, self.chart)
                 except PlatformUnavailable as exc:

@@ -588,3 +588,32 @@ def test_absent_platforms_raise_or_fall_back(monkeypatch):
     for a, b in zip(out, stitching.weights()):
         np.testing.assert_array_equal(a, b)
     assert nn_weights.platform_available("moderngl")[0] is False
+
+
+def test_auto_prefers_opencl_on_a_gpu(monkeypatch):
+    # Both platforms claiming a GPU: "auto" takes OpenCL, measured far faster than moderngl on the
+    # NVIDIA GL driver; moderngl is only tried when OpenCL is absent or not a GPU.
+    tried = []
+
+    class FakeRaster:
+        def __init__(self, name, is_gpu):
+            self.name, self.is_gpu, self.renderer = name, is_gpu, f"fake {name}"
+
+        def release(self):
+            pass
+
+    def fake_make(gpus):
+        def make(method, stitching, resolution, chart):
+            tried.append(method)
+            return FakeRaster(method, method in gpus)
+        return make
+
+    stitching = small_stitching()
+    monkeypatch.setattr(nn_weights, "_make_raster", fake_make({"moderngl", "opencl"}))
+    assert NaturalNeighbourSession(stitching, method="auto", resolution=64).method == "opencl"
+    assert tried == ["opencl"]
+    tried.clear()
+    monkeypatch.setattr(nn_weights, "_make_raster", fake_make({"moderngl"}))
+    session = NaturalNeighbourSession(stitching, method="auto", resolution=64)
+    assert session.method == "moderngl" and tried == ["opencl", "moderngl"]
+    assert session.fallbacks["opencl"] == "not a GPU: fake opencl"
