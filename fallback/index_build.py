@@ -28,6 +28,8 @@ __all__ = [
     "tetrahedralise_cloud",
     "simplex_barycentric_matrices",
     "build_uniform_grid",
+    "bundle_simplices",
+    "concatenate_grids",
 ]
 
 
@@ -477,3 +479,55 @@ def patch_overlap_neighbours(stitch_offsets: np.ndarray, stitch_bundles: np.ndar
     rows, cols = np.nonzero(overlap)
     offsets = np.concatenate([[0], np.cumsum(np.bincount(rows, minlength=n_bundles))]).astype(np.int64)
     return offsets, cols.astype(np.int64)
+
+
+def bundle_simplices(bundle_points: np.ndarray, bundle: int, neighbours: np.ndarray, tolerance: float,
+                     tets: TetParams, target_per_cell: float) -> dict:
+    """Stage 3 for one bundle, and its part of stage 4 (each bundle's grid is its own).
+
+    Parameters
+    ----------
+    bundle_points : (S + 1, J, 3) float64 array
+    bundle : int
+    neighbours : (K,) int array
+    tolerance : float
+    tets : TetParams
+    target_per_cell : float
+
+    Returns
+    -------
+    dict with ``kept`` (P,) shape ids; ``simplices`` (N, 4), ``facets`` (H, 3) shape ids;
+    ``facet_owner`` (H,) rows of ``simplices``; ``rank``, ``origin`` (3,), ``projector`` (3, 3);
+    the two removal counts; ``grid``: :func:`build_uniform_grid` over this bundle alone
+    (local simplex rows and cells).
+    """
+    kept = prune_point_cloud(bundle_points, bundle, neighbours, tolerance)
+    cloud = tetrahedralise_cloud(bundle_points[kept, bundle], tets, tolerance)
+    simplices = kept[cloud["simplices"]]
+    corners = bundle_points[simplices, bundle]  # (N, 4, 3)
+    # The grid of a bundle depends on its simplices alone and its cells are a contiguous block of
+    # the global grid, so the per-bundle grids concatenate to exactly the grid built over all of them.
+    grid = build_uniform_grid(corners.min(axis=1), corners.max(axis=1),
+                                          np.zeros(len(simplices), dtype=np.int64), 1,
+                                          target_per_cell=target_per_cell)
+    return dict(kept=kept, simplices=simplices, facets=kept[cloud["facets"]], facet_owner=cloud["facet_owner"],
+                rank=cloud["rank"], origin=cloud["origin"], projector=cloud["projector"],
+                removed_degenerate=cloud["removed_degenerate"], removed_quality=cloud["removed_quality"],
+                grid=grid)
+
+
+def concatenate_grids(grids: list[dict], simplex_offsets: np.ndarray) -> dict:
+    """Per-bundle grids (each over its own simplices, one bundle) as one grid over all bundles:
+    the same arrays :func:`build_uniform_grid` builds over all simplices at once."""
+    dims = np.concatenate([g["dims"] for g in grids])
+    cell_offset = np.concatenate([[0], np.cumsum(np.prod(dims, axis=1))])
+    entries = np.concatenate([[0], np.cumsum([g["cell_simplices"].size for g in grids])]).astype(np.int64)
+    cell_start = np.empty(cell_offset[-1] + 1, dtype=np.int64)
+    cell_simplices = np.empty(entries[-1], dtype=np.int64)
+    for j, g in enumerate(grids):  # filled in place: the entries are the index's largest array
+        np.add(g["cell_start"][:-1], entries[j], out=cell_start[cell_offset[j]:cell_offset[j + 1]])
+        np.add(g["cell_simplices"], simplex_offsets[j], out=cell_simplices[entries[j]:entries[j + 1]])
+    cell_start[-1] = entries[-1]
+    return dict(origin=np.concatenate([g["origin"] for g in grids]),
+                cell_size=np.concatenate([g["cell_size"] for g in grids]), dims=dims,
+                cell_offset=cell_offset, cell_start=cell_start, cell_simplices=cell_simplices)

@@ -22,20 +22,15 @@ Solve (per take; every stage is the same call on every backend)::
 
 from __future__ import annotations
 
-import contextlib
-import multiprocessing
-import os
-import tempfile
 import time
 import weakref
 from collections import OrderedDict
-from concurrent.futures import ProcessPoolExecutor, as_completed
-from concurrent.futures.process import BrokenProcessPool
 from dataclasses import asdict, dataclass
 
 import numpy as np
 from tqdm.auto import tqdm
 
+from lgi_gpu import build_workers
 from lgi_gpu.backends import get_backend
 from lgi_gpu.fallback import index_build
 from lgi_gpu.fallback.index_build import TetParams
@@ -119,161 +114,6 @@ def _progress(iterable, enabled: bool, **kwargs):
     return tqdm(iterable, disable=not enabled, leave=False, mininterval=0.5, **kwargs)
 
 
-def default_build_workers() -> int:
-    """Cores this process may run on (its CPU affinity where the OS reports one)."""
-    try:
-        return len(os.sched_getaffinity(0))
-    except AttributeError:  # macOS, Windows
-        return os.cpu_count() or 1
-
-
-def _build_workers(workers: int | None, n_bundles: int) -> int:
-    if workers is None or workers == 0:
-        workers = default_build_workers()
-    if int(workers) != workers or workers < 0:
-        raise ValueError(f"workers must be a whole number >= 0 (0 or None: every core), got {workers!r}")
-    return max(1, min(int(workers), n_bundles))
-
-
-def _bundle_simplices(bundle_points: np.ndarray, bundle: int, neighbours: np.ndarray, tolerance: float,
-                      tets: TetParams, target_per_cell: float) -> dict:
-    """Stage 3 for one bundle, and its part of stage 4 (each bundle's grid is its own).
-
-    Parameters
-    ----------
-    bundle_points : (S + 1, J, 3) float64 array
-    bundle : int
-    neighbours : (K,) int array
-    tolerance : float
-    tets : TetParams
-    target_per_cell : float
-
-    Returns
-    -------
-    dict with ``kept`` (P,) shape ids; ``simplices`` (N, 4), ``facets`` (H, 3) shape ids;
-    ``facet_owner`` (H,) rows of ``simplices``; ``rank``, ``origin`` (3,), ``projector`` (3, 3);
-    the two removal counts; ``grid``: :func:`index_build.build_uniform_grid` over this bundle alone
-    (local simplex rows and cells).
-    """
-    kept = index_build.prune_point_cloud(bundle_points, bundle, neighbours, tolerance)
-    cloud = index_build.tetrahedralise_cloud(bundle_points[kept, bundle], tets, tolerance)
-    simplices = kept[cloud["simplices"]]
-    corners = bundle_points[simplices, bundle]  # (N, 4, 3)
-    # The grid of a bundle depends on its simplices alone and its cells are a contiguous block of
-    # the global grid, so the per-bundle grids concatenate to exactly the grid built over all of them.
-    grid = index_build.build_uniform_grid(corners.min(axis=1), corners.max(axis=1),
-                                          np.zeros(len(simplices), dtype=np.int64), 1,
-                                          target_per_cell=target_per_cell)
-    return dict(kept=kept, simplices=simplices, facets=kept[cloud["facets"]], facet_owner=cloud["facet_owner"],
-                rank=cloud["rank"], origin=cloud["origin"], projector=cloud["projector"],
-                removed_degenerate=cloud["removed_degenerate"], removed_quality=cloud["removed_quality"],
-                grid=grid)
-
-
-_THREAD_COUNT_VARIABLES = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "BLIS_NUM_THREADS",
-                           "VECLIB_MAXIMUM_THREADS")
-
-
-@contextlib.contextmanager
-def _environment(**values: str):
-    """Environment variables set for what starts inside the block (spawned processes), then restored."""
-    saved = {name: os.environ.get(name) for name in values}
-    os.environ.update(values)
-    try:
-        yield
-    finally:
-        for name, value in saved.items():
-            if value is None:
-                os.environ.pop(name, None)
-            else:
-                os.environ[name] = value
-
-
-_WORKER_INPUTS: dict = {}  # set once per build worker process by _init_build_worker
-
-
-def _init_build_worker(arrays_path: str, tolerance: float, tets: TetParams, target_per_cell: float):
-    # Every bundle's cloud (tens of MB for thousands of shapes) reaches each worker once, here,
-    # not once per task. Through a file rather than the initializer's arguments: "spawn" pickles
-    # those into a pipe that a worker failing at start-up never drains, which hangs the parent;
-    # with small arguments the failure surfaces as BrokenProcessPool.
-    with np.load(arrays_path) as arrays:
-        _WORKER_INPUTS.update({name: arrays[name] for name in arrays.files})
-    _WORKER_INPUTS.update(tolerance=tolerance, tets=tets, target_per_cell=target_per_cell)
-
-
-def _bundle_simplices_in_worker(bundle: int) -> dict:
-    w = _WORKER_INPUTS
-    offsets = w["neighbour_offsets"]
-    return _bundle_simplices(w["bundle_points"], bundle, w["neighbours"][offsets[bundle]:offsets[bundle + 1]],
-                             w["tolerance"], w["tets"], w["target_per_cell"])
-
-
-def _all_bundle_simplices(bundle_points, neighbour_offsets, neighbours, tolerance, tets, target_per_cell,
-                          workers: int, bar) -> list[dict]:
-    """:func:`_bundle_simplices` of every bundle, in bundle order, on ``workers`` processes."""
-    n_bundles = bundle_points.shape[1]
-    args = (tolerance, tets, target_per_cell)
-    if workers == 1:
-        parts = []
-        for j in range(n_bundles):
-            parts.append(_bundle_simplices(bundle_points, j, neighbours[neighbour_offsets[j]:neighbour_offsets[j + 1]],
-                                           *args))
-            bar.update(1)
-        return parts
-    # "spawn": each worker is a fresh interpreter (it imports this module and the main script,
-    # which must guard its work with `if __name__ == "__main__":`). The parent may hold threads
-    # and device contexts (Warp/CUDA, OpenCL, GL, BLAS and tqdm threads) that "fork" would copy
-    # half-initialised: forking after threads can deadlock. "forkserver" is safe too but
-    # POSIX-only, with the same main-script rule. Spawning costs under a second of imports per
-    # worker, next to builds of minutes.
-    context = multiprocessing.get_context("spawn")
-    parts = [None] * n_bundles
-    with tempfile.TemporaryDirectory(prefix="lgi_build_") as folder:
-        arrays_path = os.path.join(folder, "inputs.npz")
-        np.savez(arrays_path, bundle_points=bundle_points, neighbour_offsets=neighbour_offsets, neighbours=neighbours)
-        pool = ProcessPoolExecutor(max_workers=workers, mp_context=context, initializer=_init_build_worker,
-                                   initargs=(arrays_path,) + args)
-        try:
-            # One task per bundle (only its index travels: tasks are cheap, and small ones balance
-            # the load), results put back in bundle order. The workers start during these submits,
-            # each with one BLAS/OpenMP thread: the processes are the parallelism, and N workers of
-            # N BLAS threads each would oversubscribe the cores (joblib's loky does the same).
-            with _environment(**{name: "1" for name in _THREAD_COUNT_VARIABLES}):
-                futures = {pool.submit(_bundle_simplices_in_worker, j): j for j in range(n_bundles)}
-            for future in as_completed(futures):
-                parts[futures[future]] = future.result()
-                bar.update(1)
-        except BrokenProcessPool as exc:
-            pool.shutdown(wait=False, cancel_futures=True)
-            raise RuntimeError(
-                "an index build worker died (out of memory, or it failed to start: a script that builds with "
-                "workers != 1 must do so under `if __name__ == \"__main__\":`, since every spawned worker "
-                "imports the main script)") from exc
-        except BaseException:
-            pool.shutdown(wait=False, cancel_futures=True)
-            raise
-        pool.shutdown()
-    return parts
-
-
-def _concatenate_grids(grids: list[dict], simplex_offsets: np.ndarray) -> dict:
-    """Per-bundle grids (each over its own simplices, one bundle) as one grid over all bundles:
-    the same arrays :func:`index_build.build_uniform_grid` builds over all simplices at once."""
-    dims = np.concatenate([g["dims"] for g in grids])
-    cell_offset = np.concatenate([[0], np.cumsum(np.prod(dims, axis=1))])
-    entries = np.concatenate([[0], np.cumsum([g["cell_simplices"].size for g in grids])]).astype(np.int64)
-    cell_start = np.empty(cell_offset[-1] + 1, dtype=np.int64)
-    cell_simplices = np.empty(entries[-1], dtype=np.int64)
-    for j, g in enumerate(grids):  # filled in place: the entries are the index's largest array
-        np.add(g["cell_start"][:-1], entries[j], out=cell_start[cell_offset[j]:cell_offset[j + 1]])
-        np.add(g["cell_simplices"], simplex_offsets[j], out=cell_simplices[entries[j]:entries[j + 1]])
-    cell_start[-1] = entries[-1]
-    return dict(origin=np.concatenate([g["origin"] for g in grids]),
-                cell_size=np.concatenate([g["cell_size"] for g in grids]), dims=dims,
-                cell_offset=cell_offset, cell_start=cell_start, cell_simplices=cell_simplices)
-
-
 def build_index(dataset: Dataset, layout: BundleLayout, *, params: BuildParams | None = None,
                 progress: bool = False, log=print, workers: int | None = 1) -> LgiIndex:
     """Build the local geometric index of ``dataset`` for the markers of ``layout``.
@@ -302,7 +142,7 @@ def build_index(dataset: Dataset, layout: BundleLayout, *, params: BuildParams |
     layout.check_against(dataset)
     start = time.perf_counter()
     n_bundles = layout.n_bundles
-    workers = _build_workers(workers, n_bundles)
+    workers = build_workers.resolve_workers(workers, n_bundles)
 
     # Stage 1: stitching. Natural-neighbour weights in UV over the geodesic Voronoi diagram;
     # bundles whose patches overlap are each other's neighbours.
@@ -323,8 +163,8 @@ def build_index(dataset: Dataset, layout: BundleLayout, *, params: BuildParams |
 
     # Stage 3: per bundle, pruning, simplices and hull facets (and stage 4's grid over them).
     bar = _progress(None, progress, total=n_bundles, desc="tetrahedralising", unit="bundle")
-    parts = _all_bundle_simplices(bundle_points, neighbour_offsets, neighbours, absolute_tolerance, params.tets,
-                                  params.grid_target_per_cell, workers, bar)
+    parts = build_workers.map_bundles(bundle_points, neighbour_offsets, neighbours, absolute_tolerance, params.tets,
+                                      params.grid_target_per_cell, workers, bar)
     bar.close()
 
     def offsets(arrays):
@@ -339,7 +179,7 @@ def build_index(dataset: Dataset, layout: BundleLayout, *, params: BuildParams |
     removed_quality = sum(p["removed_quality"] for p in parts)
 
     # Stage 4: a uniform grid per bundle over its simplices' bounding boxes (built with stage 3).
-    grid = _concatenate_grids([p["grid"] for p in parts], simplex_offsets)
+    grid = index_build.concatenate_grids([p["grid"] for p in parts], simplex_offsets)
 
     index = LgiIndex(
         neutral=neutral32,

@@ -42,7 +42,7 @@ from pathlib import Path
 import numpy as np
 import scipy.sparse as sp
 
-from lgi_gpu import ict, layouts, pipeline
+from lgi_gpu import build_workers, ict, layouts, pipeline
 from lgi_gpu.backends import get_backend, warp_available
 from lgi_gpu.index import IndexFileError, load_index, save_index
 from lgi_gpu.model import BundleLayout, Dataset
@@ -142,7 +142,7 @@ def cached_index(mesh: str, n_shapes: int, actor, cache_dir: Path, log, workers:
     start = time.perf_counter()
     dataset, layout = mesh_dataset(mesh, n_shapes, actor)
     t_dataset = time.perf_counter() - start
-    workers = min(workers or pipeline.default_build_workers(), layout.n_bundles)  # what the build will use
+    workers = min(workers or build_workers.default_build_workers(), layout.n_bundles)  # what the build will use
     index, t_build = timed(lambda: pipeline.build_index(dataset, layout, log=None, workers=workers))
     _, t_save = timed(save_index, index, path)
     build = (f"{path.name}: {index.n_vertices} vertices, {index.n_shapes - 1} shapes, {index.n_simplices:,} "

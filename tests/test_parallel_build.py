@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from lgi_gpu import pipeline
+from lgi_gpu import build_workers, pipeline
 from lgi_gpu.fallback import index_build
 from lgi_gpu.index import LgiIndex, load_index
 from lgi_gpu.model import Dataset
@@ -117,14 +117,14 @@ def test_prune_equals_the_greedy_rule(tolerance):
 
 
 def test_worker_count_resolution():
-    cores = pipeline.default_build_workers()
+    cores = build_workers.default_build_workers()
     assert cores >= 1
-    assert pipeline._build_workers(None, 1000) == pipeline._build_workers(0, 1000) == min(cores, 1000)
-    assert pipeline._build_workers(1, 9) == 1
-    assert pipeline._build_workers(64, 9) == 9  # never more processes than bundles
+    assert build_workers.resolve_workers(None, 1000) == build_workers.resolve_workers(0, 1000) == min(cores, 1000)
+    assert build_workers.resolve_workers(1, 9) == 1
+    assert build_workers.resolve_workers(64, 9) == 9  # never more processes than bundles
     for bad in (-1, 1.5):
         with pytest.raises(ValueError, match="workers"):
-            pipeline._build_workers(bad, 9)
+            build_workers.resolve_workers(bad, 9)
 
 
 def test_cli_build_on_every_core_writes_the_serial_index(tmp_path):
