@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from lgi_gpu.kernels.nn_raster_common import PlatformUnavailable, RasterGrid, chart_triangles
+from lgi_gpu.kernels.nn_raster_common import PlatformUnavailable, RasterGrid, SpanCounts, chart_triangles
 
 __all__ = ["CLRaster", "create_context"]
 
@@ -158,7 +158,7 @@ def create_context():
         raise PlatformUnavailable(f"could not create an OpenCL context on {device.name!r}: {exc}") from exc
 
 
-class CLRaster:
+class CLRaster(SpanCounts):
     """Cached OpenCL state for one query set, domain, chart and resolution; :meth:`counts` per frame.
 
     Parameters are those of :class:`lgi_gpu.kernels.nn_raster_gl.GLRaster`, with ``ctx`` a
@@ -316,57 +316,11 @@ class CLRaster:
         self.queue.finish()
         self._pending.clear()
 
-    def span_counts(self, site_uv, site_ids, spans, extra) -> np.ndarray:
-        """Stolen pixels per slot of the base candidates followed by ``extra``, rows given as spans.
-
-        Parameters
-        ----------
-        site_uv : (J', 2) float array
-            This frame's sites.
-        site_ids : (J',) int array
-            The id each site has in the candidate arrays (labels carry these ids).
-        spans : (P, 2) int array
-            ``[start, end)`` of each query's candidates in ``base ++ extra`` (:meth:`set_base`);
-            ``start == end`` skips the query.
-        extra : (E,) int array
-            Candidate ids appended after the base this frame (only these are uploaded).
-
-        Returns
-        -------
-        (C0 + E,) uint32 array
-            Counts of every slot a span covers (exact, as from :meth:`counts`); the other slots
-            hold garbage.
-
-        Notes
-        -----
-        With a base set, a slot of the base whose site's cell is the base's (no pixel changed site)
-        keeps its base count and the steal skips it: only the grown cells and the extra rows are
-        counted. Without a base every covered slot is counted.
-        """
-        self.frame_labels(site_uv, site_ids)
-        return self.frame_counts(spans, extra)
-
-    def frame_labels(self, site_uv, site_ids) -> None:
-        """Queue this frame's label pass (the first half of :meth:`span_counts`).
-
-        The device runs it while the caller builds the candidates for :meth:`frame_counts`.
-        """
-        site_ids = np.asarray(site_ids, dtype=np.int32)
-        changed = None
-        if self._base.size:
-            # Sites absent this frame count as changed: their base slots start at 0 (and stay there).
-            changed = np.ones(self._n_ids, dtype=np.int32)
-            changed[site_ids] = 0
-        self._run_labels(site_uv, site_ids, changed)
-
-    def frame_counts(self, spans, extra) -> np.ndarray:
-        """The steal of :meth:`span_counts` after :meth:`frame_labels`; same spans, extra and result."""
+    def _span_candidates(self, extra: np.ndarray):
+        """The device buffer of ``base ++ extra`` (:class:`SpanCounts`): only ``extra`` is uploaded,
+        the base again only when the buffer had to grow."""
         import pyopencl as cl
 
-        spans = np.asarray(spans, dtype=np.int32)
-        if spans.shape != (self.n_queries, 2):
-            raise ValueError(f"spans must have shape {(self.n_queries, 2)}, got {spans.shape}")
-        extra = np.ascontiguousarray(extra, dtype=np.int32)
         n_base = self._base.size
         grown = self._cap.get("span_cand", 0) < 4 * (n_base + extra.size)
         cand_buf = self._upload("span_cand", np.zeros(0, np.int32), 4 * (n_base + extra.size))
@@ -375,7 +329,7 @@ class CLRaster:
         if extra.size:
             self._pending.append(cl.enqueue_copy(self.queue, cand_buf, extra, dst_offset=4 * n_base,
                                                  is_blocking=False))
-        return self._run_steal(spans, cand_buf, n_base + extra.size, n_base)
+        return cand_buf
 
     def _run_steal(self, spans: np.ndarray, cand_buf, n_slots: int, n_base: int = 0) -> np.ndarray:
         """Run the steal over ``spans`` into ``cand_buf`` (labels already computed); (n_slots,) uint32."""

@@ -131,6 +131,74 @@ class RasterGrid:
         return np.minimum(np.asarray(lattice, dtype=np.int64) * self.bins // self.extent, self.bins - 1)
 
 
+class SpanCounts:
+    """The per-frame interface both rasterisers share (:class:`~lgi_gpu.kernels.nn_raster_gl.GLRaster`,
+    :class:`~lgi_gpu.kernels.nn_raster_cl.CLRaster`): :meth:`span_counts` is :meth:`frame_labels`
+    then :meth:`frame_counts`.
+
+    A subclass keeps ``_base`` ((C0,) int32 base candidates) and ``_n_ids`` (set by its
+    ``set_base``), and provides ``_run_labels(site_uv, site_ids, changed)``,
+    ``_span_candidates(extra)`` (the device buffer of ``base ++ extra``) and
+    ``_run_steal(spans, cand_buf, n_slots, n_base)``.
+    """
+
+    n_queries: int
+    _base: np.ndarray
+    _n_ids: int
+
+    def span_counts(self, site_uv, site_ids, spans, extra) -> np.ndarray:
+        """Stolen pixels per slot of the base candidates followed by ``extra``, rows given as spans.
+
+        Parameters
+        ----------
+        site_uv : (J', 2) float array
+            This frame's sites.
+        site_ids : (J',) int array
+            The id each site has in the candidate arrays (labels carry these ids).
+        spans : (P, 2) int array
+            ``[start, end)`` of each query's candidates in ``base ++ extra`` (``set_base``);
+            ``start == end`` skips the query.
+        extra : (E,) int array
+            Candidate ids appended after the base this frame (only these are uploaded).
+
+        Returns
+        -------
+        (C0 + E,) uint32 array
+            Counts of every slot a span covers (exact, as from ``counts``); the other slots
+            hold garbage.
+
+        Notes
+        -----
+        With a base set, a slot of the base whose site's cell is the base's (no pixel changed site)
+        keeps its base count and the steal skips it: only the grown cells and the extra rows are
+        counted. Without a base every covered slot is counted.
+        """
+        self.frame_labels(site_uv, site_ids)
+        return self.frame_counts(spans, extra)
+
+    def frame_labels(self, site_uv, site_ids) -> None:
+        """Queue this frame's label pass (the first half of :meth:`span_counts`).
+
+        The device runs it while the caller builds the candidates for :meth:`frame_counts`.
+        """
+        site_ids = np.asarray(site_ids, dtype=np.int32)
+        changed = None
+        if self._base.size:
+            # Sites absent this frame count as changed: their base slots start at 0 (and stay there).
+            changed = np.ones(self._n_ids, dtype=np.int32)
+            changed[site_ids] = 0
+        self._run_labels(site_uv, site_ids, changed)
+
+    def frame_counts(self, spans, extra) -> np.ndarray:
+        """The steal of :meth:`span_counts` after :meth:`frame_labels`; same spans, extra and result."""
+        spans = np.asarray(spans, dtype=np.int32)
+        if spans.shape != (self.n_queries, 2):
+            raise ValueError(f"spans must have shape {(self.n_queries, 2)}, got {spans.shape}")
+        extra = np.ascontiguousarray(extra, dtype=np.int32)
+        n_base = self._base.size
+        return self._run_steal(spans, self._span_candidates(extra), n_base + extra.size, n_base)
+
+
 def chart_triangles(chart) -> np.ndarray | None:
     """(T, 3, 2) float64 UV triangles of ``chart``: a Dataset, an array of them, or None."""
     if chart is None:

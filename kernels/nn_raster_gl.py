@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from lgi_gpu.kernels.nn_raster_common import PlatformUnavailable, RasterGrid, chart_triangles
+from lgi_gpu.kernels.nn_raster_common import PlatformUnavailable, RasterGrid, SpanCounts, chart_triangles
 
 __all__ = ["GLRaster", "create_context"]
 
@@ -152,7 +152,7 @@ def create_context():
             "driver's EGL vendor library") from exc
 
 
-class GLRaster:
+class GLRaster(SpanCounts):
     """Cached GL state for one query set, domain, chart and resolution; :meth:`counts` per frame.
 
     Parameters
@@ -342,40 +342,16 @@ class GLRaster:
         self.ctx.copy_buffer(self._base_labels, self._labels)
         self.ctx.finish()
 
-    def span_counts(self, site_uv, site_ids, spans, extra) -> np.ndarray:
-        """Stolen pixels per slot of the base candidates followed by ``extra``, rows given as spans.
-
-        Parameters, result and notes are those of :meth:`lgi_gpu.kernels.nn_raster_cl.CLRaster.span_counts`.
-        """
-        self.frame_labels(site_uv, site_ids)
-        return self.frame_counts(spans, extra)
-
-    def frame_labels(self, site_uv, site_ids) -> None:
-        """Queue this frame's label pass (the first half of :meth:`span_counts`).
-
-        The device runs it while the caller builds the candidates for :meth:`frame_counts`.
-        """
-        site_ids = np.asarray(site_ids, dtype=np.int32)
-        changed = None
-        if self._base.size:
-            # Sites absent this frame count as changed: their base slots start at 0 (and stay there).
-            changed = np.ones(self._n_ids, dtype=np.int32)
-            changed[site_ids] = 0
-        self._run_labels(site_uv, site_ids, changed)
-
-    def frame_counts(self, spans, extra) -> np.ndarray:
-        """The steal of :meth:`span_counts` after :meth:`frame_labels`; same spans, extra and result."""
-        spans = np.asarray(spans, dtype=np.int32)
-        if spans.shape != (self.n_queries, 2):
-            raise ValueError(f"spans must have shape {(self.n_queries, 2)}, got {spans.shape}")
-        extra = np.ascontiguousarray(extra, dtype=np.int32)
+    def _span_candidates(self, extra: np.ndarray):
+        """The buffer of ``base ++ extra`` (:class:`SpanCounts`): only ``extra`` is written, the base
+        again only when the buffer had to grow."""
         n_base = self._base.size
         cand_buf, grown = self._upload("_span_cand", np.zeros(0, np.int32), 4 * (n_base + extra.size))
         if grown and n_base:  # a new, larger buffer: the base goes in again
             cand_buf.write(self._base.tobytes())
         if extra.size:
             cand_buf.write(extra.tobytes(), offset=4 * n_base)
-        return self._run_steal(spans, cand_buf, n_base + extra.size, n_base)
+        return cand_buf
 
     def _run_steal(self, spans: np.ndarray, cand_buf, n_slots: int, n_base: int = 0) -> np.ndarray:
         """Run the steal over ``spans`` into ``cand_buf`` (labels already computed); (n_slots,) uint32."""
