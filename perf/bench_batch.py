@@ -134,16 +134,19 @@ def main(argv=None) -> int:
     settings = batch.BatchSettings(backend=args.backend, chunk_frames=args.chunk_frames or None,
                                    gpus_per_task=args.gpus_per_task)
     gpu = args.backend == "warp-cuda"
+    gpu_counts = [int(g) for g in args.gpus.split(",") if g]
+    if gpu_counts and not gpu:
+        parser.error("--gpus needs --backend warp-cuda")
+    visible = visible_gpus() if gpu else 0
+    if gpu and visible == 0:
+        print(f"not run: backend warp-cuda asked for, but Warp sees no CUDA device here (GPU counts {gpu_counts or [1]})")
+        return 1
     rows = []
     if not args.no_serial:
         log(f"serial: {args.takes} takes x {args.frames} frames")
         serial(index, takes[:1], work / "warm", settings)  # imports, Warp compile
         seconds = min(serial(index, takes, work / "serial", settings) for _ in range(max(1, args.repeat)))
         rows.append(("serial (no Ray)", 0, "-", seconds, 0, "-"))
-    gpu_counts = [int(g) for g in args.gpus.split(",") if g]
-    if gpu_counts and not gpu:
-        parser.error("--gpus needs --backend warp-cuda")
-    visible = visible_gpus() if gpu_counts else 0
     not_run = [g for g in gpu_counts if g > visible]
     # One row per local Ray: (CPUs, GPUs). With --gpus one worker (CPU) per GPU.
     configs = ([(g, g) for g in gpu_counts if g <= visible] if gpu_counts
