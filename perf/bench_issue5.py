@@ -54,6 +54,7 @@ from pathlib import Path  # noqa: E402
 import numpy as np  # noqa: E402
 
 from lgi_gpu import ict, layouts, pipeline  # noqa: E402
+from lgi_gpu.atomic import atomic_open  # noqa: E402
 from lgi_gpu.index import load_index, save_index  # noqa: E402
 from lgi_gpu.index_set import Blender, load_index_set, save_index_set  # noqa: E402
 from lgi_gpu.jaw import JawRig, build_jaw_index, solve_jaw_detailed  # noqa: E402
@@ -278,11 +279,8 @@ def main(argv=None) -> int:
     report = "\n".join(lines) + "\n"
     print(report)
     if args.out:
-        out_path = Path(args.out)
-        out_path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = out_path.with_name(f".{out_path.name}.tmp")
-        tmp.write_text(report)
-        os.replace(tmp, out_path)
+        with atomic_open(args.out, "w", encoding="utf-8") as stream:
+            stream.write(report)
     return 0
 
 

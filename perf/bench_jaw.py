@@ -41,6 +41,7 @@ from pathlib import Path  # noqa: E402
 import numpy as np  # noqa: E402
 
 from lgi_gpu import ict, layouts, pipeline  # noqa: E402
+from lgi_gpu.atomic import atomic_open  # noqa: E402
 from lgi_gpu.index import load_index, save_index  # noqa: E402
 from lgi_gpu.index_set import load_index_set, save_index_set  # noqa: E402
 from lgi_gpu.jaw import JawRig, build_jaw_index, solve_jaw_detailed  # noqa: E402
@@ -182,11 +183,8 @@ def main(argv=None) -> int:
     report = "\n".join(lines) + "\n"
     print(report)
     if args.out:
-        out = Path(args.out)
-        out.parent.mkdir(parents=True, exist_ok=True)
-        tmp = out.with_name(f".{out.name}.tmp")
-        tmp.write_text(report)
-        os.replace(tmp, out)
+        with atomic_open(args.out, "w", encoding="utf-8") as stream:
+            stream.write(report)
     return 0
 
 

@@ -50,11 +50,11 @@ import argparse  # noqa: E402
 import platform  # noqa: E402
 import sys  # noqa: E402
 import time  # noqa: E402
-from pathlib import Path  # noqa: E402
 
 import numpy as np  # noqa: E402
 
 from lgi_gpu import ict, layouts, pipeline  # noqa: E402
+from lgi_gpu.atomic import atomic_open  # noqa: E402
 from lgi_gpu.baselines import BlendshapeFit, RbfInterpolation, tune_parameter, tune_ridge  # noqa: E402
 from lgi_gpu.markers import corrupt_markers  # noqa: E402
 from lgi_gpu.metrics import bundle_residual, format_table, jitter, vertex_errors  # noqa: E402
@@ -285,11 +285,8 @@ def main(argv=None) -> int:
     report = "\n".join(lines) + "\n"
     print(report)
     if args.out:
-        out = Path(args.out)
-        out.parent.mkdir(parents=True, exist_ok=True)
-        tmp = out.with_name(f".{out.name}.tmp")
-        tmp.write_text(report)
-        os.replace(tmp, out)
+        with atomic_open(args.out, "w", encoding="utf-8") as stream:
+            stream.write(report)
     return 0
 
 

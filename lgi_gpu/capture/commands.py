@@ -10,6 +10,8 @@ from pathlib import Path
 
 import numpy as np
 
+from lgi_gpu.atomic import atomic_open
+
 UNITS_PER_MM = 0.1  # the ICT face is in centimetres
 
 __all__ = ["add_parser"]
@@ -85,10 +87,10 @@ def cmd_fit_actor(args) -> int:
         write_obj(folder / "neutral.obj", dataset.neutral, dataset.faces, uv=dataset.uv, face_uv=dataset.face_uv)
         for name, shape in zip(dataset.names, dataset.shapes):
             write_obj(folder / f"{name}.obj", dataset.neutral + shape, dataset.faces)
-        (folder / "README.txt").write_text(
-            "The default dataset's displacements on the fitted neutral. Build with\n"
-            f"  lgi build --dataset {folder} --layout {out / 'layout.json'}\n"
-            f"(marker region: the first {dataset.marker_region} vertices)\n")
+        with atomic_open(folder / "README.txt", "w", encoding="utf-8") as stream:
+            stream.write("The default dataset's displacements on the fitted neutral. Build with\n"
+                         f"  lgi build --dataset {folder} --layout {out / 'layout.json'}\n"
+                         f"(marker region: the first {dataset.marker_region} vertices)\n")
         print(f"wrote the default dataset ({dataset.n_shapes} shapes) on the fitted neutral to {folder}")
     return 0
 

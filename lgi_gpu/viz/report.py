@@ -24,6 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
+from lgi_gpu.atomic import atomic_open
 from lgi_gpu.viz import methods as m
 
 __all__ = ["compute_report", "write_html", "index_statistics", "add_parser"]
@@ -393,10 +394,8 @@ def write_html(report: dict, path, *, n_worst: int = 3) -> Path:
         parts.append(f"<img id='index-plot' alt='tet usage' src='{iplot}'>")
     parts.append("</body></html>")
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text("\n".join(parts), encoding="utf-8")
-    tmp.replace(path)
+    with atomic_open(path, "w", encoding="utf-8") as stream:
+        stream.write("\n".join(parts))
     return path
 
 
@@ -444,7 +443,8 @@ def cmd_report(args) -> int:
                             tuning=tuning)
     out = Path(args.out)
     path = write_html(report, out / "report.html", n_worst=args.worst)
-    (out / "metrics.json").write_text(json.dumps(_metrics_json(report), indent=1, default=float))
+    with atomic_open(out / "metrics.json", "w", encoding="utf-8") as stream:
+        json.dump(_metrics_json(report), stream, indent=1, default=float)
     from lgi_gpu.metrics import format_table
 
     print(format_table(report["rows"], [("label", "method"), ("mean", "mean mm"), ("p95", "p95 mm"),
