@@ -12,7 +12,7 @@ import os
 import tempfile
 from pathlib import Path
 
-__all__ = ["atomic_open", "atomic_path"]
+__all__ = ["atomic_open", "atomic_path", "write_bytes"]
 
 
 def _publish(temp: str, path: Path) -> None:
@@ -47,3 +47,11 @@ def atomic_open(path, mode: str = "wb", encoding: str | None = None):
             yield stream
             stream.flush()
             os.fsync(stream.fileno())
+
+
+def write_bytes(path, payload: bytes) -> Path:
+    """Write ``payload`` to ``path`` atomically; returns the path."""
+    path = Path(path)
+    with atomic_open(path) as stream:
+        stream.write(payload)
+    return path

@@ -67,9 +67,10 @@ from pathlib import Path
 import numpy as np
 
 from lgi_gpu.atomic import atomic_open
+from lgi_gpu.markers import read_markers_for
 
 __all__ = ["BatchSettings", "TakeOutcome", "BatchReport", "expand_takes", "output_paths", "overlap_start",
-           "entry_state", "read_take", "index_fingerprint", "solve_fingerprint", "finished_output",
+           "entry_state", "index_fingerprint", "solve_fingerprint", "finished_output",
            "save_batch_result", "run_batch", "add_parser"]
 
 RESULT_KEYS = ("vertices", "simplex", "shape_ids", "weights", "inside", "residual", "present", "bundle_names",
@@ -375,28 +376,6 @@ def _solve_chunk(index_box, markers, lead_start: int, start: int, stop: int, bac
     return state, own
 
 
-def read_take(index, path) -> np.ndarray:
-    """A take's markers (F, J, 3) in the index's bundle order, as ``lgi solve`` reads them.
-
-    A file whose names are the index's bundles in another order is reordered; other names raise
-    ValueError.
-    """
-    from lgi_gpu.markers import read_markers
-    from lgi_gpu.pipeline import validate_markers
-
-    markers, names = read_markers(path)
-    bundle_names = [str(n) for n in index.bundle_names]
-    names = [str(n) for n in names]
-    if names and names != bundle_names:
-        if sorted(names) != sorted(bundle_names):
-            missing = sorted(set(bundle_names) - set(names))
-            unknown = sorted(set(names) - set(bundle_names))
-            raise ValueError(f"markers in {str(path)!r} do not match the index's bundles: "
-                             f"missing {missing[:5]}, unknown {unknown[:5]}")
-        markers = markers[:, [names.index(n) for n in bundle_names]]
-    return validate_markers(markers, index.n_bundles)
-
-
 def _concatenate(parts):
     from lgi_gpu.model import SolveResult
 
@@ -546,7 +525,7 @@ def run_batch(index, takes, out_dir, *, settings: BatchSettings | None = None, a
         def read_next():
             number, (path, output) = waiting.pop()
             try:
-                markers = read_take(index, path)
+                markers = read_markers_for(index, path)
             except Exception as exc:  # an unreadable or mismatched take: report it, go on
                 outcomes[number] = TakeOutcome(take=path, output=output, status="failed", error=_error_text(exc))
                 log(outcomes[number].line())

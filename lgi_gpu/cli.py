@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from lgi_gpu import set_commands
-from lgi_gpu.atomic import atomic_open
+from lgi_gpu.export import write_npz, write_obj_sequence
 
 __all__ = ["main"]
 
@@ -47,50 +47,20 @@ def _load_layout(spec: str, dataset):
     return load_layout(spec, n_vertices=dataset.n_vertices)
 
 
-def _atomic_savez(path: Path, **arrays) -> None:
-    with atomic_open(path) as stream:
-        np.savez_compressed(stream, **arrays)
-
-
 def save_result(path, result, index) -> Path:
     """Write a solve result as NPZ (no pickle), atomically."""
     path = Path(path)
-    _atomic_savez(path, vertices=result.vertices.astype(np.float32), simplex=result.simplex,
-                  shape_ids=result.shape_ids, weights=result.weights, inside=result.inside,
-                  residual=result.residual, present=result.present, bundle_names=index.bundle_names,
-                  shape_names=index.shape_names)
+    write_npz(path, vertices=result.vertices.astype(np.float32), simplex=result.simplex,
+              shape_ids=result.shape_ids, weights=result.weights, inside=result.inside,
+              residual=result.residual, present=result.present, bundle_names=index.bundle_names,
+              shape_names=index.shape_names)
     return path
 
 
 def write_frame_objs(folder, vertices, index, frames, prefix="frame") -> list[Path]:
-    """One OBJ per listed frame, with the dataset's UVs."""
-    from lgi_gpu.obj_dataset import write_obj
-
-    folder = Path(folder)
-    folder.mkdir(parents=True, exist_ok=True)
-    paths = []
-    for f in frames:
-        path = folder / f"{prefix}_{int(f):05d}.obj"
-        write_obj(path, vertices[f], index.faces, uv=index.uv, face_uv=index.face_uv)
-        paths.append(path)
-    return paths
-
-
-def _read_markers_for(index, path):
-    from lgi_gpu.markers import read_markers
-
-    markers, names = read_markers(path)
-    bundle_names = [str(n) for n in index.bundle_names]
-    names = [str(n) for n in names]
-    if names and names != bundle_names:
-        if sorted(names) != sorted(bundle_names):
-            missing = sorted(set(bundle_names) - set(names))
-            unknown = sorted(set(names) - set(bundle_names))
-            raise ValueError(f"markers in {str(path)!r} do not match the index's bundles: "
-                             f"missing {missing[:5]}, unknown {unknown[:5]}")
-        order = [names.index(n) for n in bundle_names]  # same markers, another order
-        markers = markers[:, order]
-    return markers
+    """One OBJ per listed frame, with the dataset's UVs (:func:`lgi_gpu.export.write_obj_sequence`)."""
+    return write_obj_sequence(folder, vertices, index.faces, uv=index.uv, face_uv=index.face_uv, prefix=prefix,
+                              frames=frames)
 
 
 def cmd_build(args) -> int:

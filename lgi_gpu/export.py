@@ -11,14 +11,9 @@ from pathlib import Path
 
 import numpy as np
 
-from lgi_gpu.atomic import atomic_path
+from lgi_gpu.atomic import atomic_path, write_bytes  # write_bytes: re-exported, the one byte writer
 
 __all__ = ["write_usd", "write_obj_sequence", "read_usd_points", "write_npz", "write_bytes"]
-
-
-def _atomic_target(path: Path, suffix: str):
-    """A temporary path beside ``path`` (ending in ``suffix``), renamed over it on success."""
-    return atomic_path(path, suffix)
 
 
 def _check_mesh(vertices, faces, uv, face_uv, source: str):
@@ -132,7 +127,7 @@ def write_usd(path, vertices, faces, uv=None, face_uv=None, fps: float = 30.0, *
         op = UsdGeom.Xformable(stage.GetPrimAtPath(parents[-1])).AddTransformOp()
         for f in range(n_frames):
             op.Set(Gf.Matrix4d(head_transforms[f].tolist()), Usd.TimeCode(start_frame + f))
-    with _atomic_target(path, path.suffix) as temp:
+    with atomic_path(path, path.suffix) as temp:
         _export_layer(stage.GetRootLayer(), temp)
     return path
 
@@ -214,16 +209,9 @@ def write_npz(path, **arrays) -> Path:
     for key, value in arrays.items():
         if np.asarray(value).dtype.kind == "O":
             raise ValueError(f"{path}: array {key!r} holds Python objects; only plain arrays are written")
-    with _atomic_target(path, ".npz") as temp:
+    with atomic_path(path, ".npz") as temp:
         with open(temp, "wb") as stream:
             np.savez_compressed(stream, **arrays)
     return path
 
 
-def write_bytes(path, payload: bytes) -> Path:
-    """Write ``payload`` to ``path`` atomically."""
-    path = Path(path)
-    with _atomic_target(path, path.suffix) as temp:
-        with open(temp, "wb") as stream:
-            stream.write(payload)
-    return path

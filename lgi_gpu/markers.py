@@ -15,11 +15,11 @@ from pathlib import Path
 
 import numpy as np
 
-from lgi_gpu.atomic import atomic_open
+from lgi_gpu.atomic import write_bytes
 
 from lgi_gpu.model import BundleLayout
 
-__all__ = ["bundle_positions", "corrupt_markers", "read_markers", "write_markers"]
+__all__ = ["bundle_positions", "corrupt_markers", "read_markers", "read_markers_for", "write_markers"]
 
 
 def bundle_positions(layout: BundleLayout, vertices: np.ndarray) -> np.ndarray:
@@ -147,13 +147,6 @@ def _format_of(path: Path) -> str:
     return suffix[1:]
 
 
-def _atomic_write_bytes(path: Path, payload: bytes) -> None:
-    # Write to a temporary file beside the target and rename it over, so that a reader never sees a
-    # half-written file and a crash leaves the old file intact.
-    with atomic_open(path) as handle:
-        handle.write(payload)
-
-
 def write_markers(path, markers: np.ndarray, names) -> None:
     """Write marker trajectories to ``path`` (.npz or .csv), atomically.
 
@@ -177,7 +170,7 @@ def write_markers(path, markers: np.ndarray, names) -> None:
     if fmt == "npz":
         buffer = io.BytesIO()
         np.savez(buffer, markers=markers, names=np.array(names, dtype=str))
-        _atomic_write_bytes(path, buffer.getvalue())
+        write_bytes(path, buffer.getvalue())
         return
     bad = [n for n in names if not n or any(c in n for c in ',"\r\n')]
     if bad:
@@ -189,7 +182,7 @@ def write_markers(path, markers: np.ndarray, names) -> None:
     for frame, row in enumerate(flat):
         # repr-precision floats round-trip exactly; an empty field is a missing sample.
         writer.writerow([frame] + ["" if np.isnan(v) else repr(float(v)) for v in row])
-    _atomic_write_bytes(path, text.getvalue().encode())
+    write_bytes(path, text.getvalue().encode())
 
 
 def read_markers(path) -> tuple[np.ndarray, tuple[str, ...]]:
@@ -273,3 +266,24 @@ def _read_csv(path: Path) -> tuple[np.ndarray, tuple[str, ...]]:
             except ValueError:
                 raise ValueError(f"{path}: line {i}, column {header[k + 1]}: {field!r} is not a number") from None
     return data.reshape(data.shape[0], -1, 3), tuple(names)
+
+
+def read_markers_for(index, path) -> np.ndarray:
+    """A marker file's (F, J, 3) markers in ``index``'s bundle order, validated (NaN: missing).
+
+    A file whose names are the index's bundles in another order is reordered; other names raise
+    ValueError.
+    """
+    from lgi_gpu.pipeline import validate_markers  # pipeline imports the stages; markers stays light
+
+    markers, names = read_markers(path)
+    bundle_names = [str(n) for n in index.bundle_names]
+    names = [str(n) for n in names]
+    if names and names != bundle_names:
+        if sorted(names) != sorted(bundle_names):
+            missing = sorted(set(bundle_names) - set(names))
+            unknown = sorted(set(names) - set(bundle_names))
+            raise ValueError(f"markers in {str(path)!r} do not match the index's bundles: "
+                             f"missing {missing[:5]}, unknown {unknown[:5]}")
+        markers = markers[:, [names.index(n) for n in bundle_names]]
+    return validate_markers(markers, index.n_bundles)

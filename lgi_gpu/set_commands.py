@@ -159,7 +159,8 @@ def wants_set_solve(args) -> bool:
 
 def cmd_solve_set(args) -> int:
     from lgi_gpu.capture.cli_support import read_take_for_solve, write_take_outputs
-    from lgi_gpu.cli import _atomic_savez, write_frame_objs
+    from lgi_gpu.cli import write_frame_objs
+    from lgi_gpu.export import write_npz
     from lgi_gpu.index_set import Blender
     from lgi_gpu.pipeline import SolveParams, solve
 
@@ -214,9 +215,9 @@ def cmd_solve_set(args) -> int:
         result = replace(result, vertices=vertices)
     seconds = time.perf_counter() - start
     names = index_set.basis_names if index_set is not None else index.shape_names
-    _atomic_savez(Path(args.out), vertices=vertices.astype(np.float32), simplex=result.simplex,
-                  shape_ids=result.shape_ids, weights=result.weights, inside=result.inside, residual=result.residual,
-                  present=result.present, bundle_names=reader.bundle_names, shape_names=np.array(names), **extra)
+    write_npz(Path(args.out), vertices=vertices.astype(np.float32), simplex=result.simplex,
+              shape_ids=result.shape_ids, weights=result.weights, inside=result.inside, residual=result.residual,
+              present=result.present, bundle_names=reader.bundle_names, shape_names=np.array(names), **extra)
     print(f"solved {result.n_frames} frames in {seconds:.1f} s ({result.n_frames / max(seconds, 1e-9):.1f} frames/s); "
           f"{100 * result.inside[result.present].mean():.1f}% of present markers inside a tet; wrote {args.out}")
     if args.obj_dir:

@@ -47,7 +47,7 @@ import numpy as np
 
 from lgi_gpu import batch, ict, layouts, pipeline
 from lgi_gpu.index import IndexFileError, load_index, save_index
-from lgi_gpu.markers import corrupt_markers, write_markers
+from lgi_gpu.markers import corrupt_markers, read_markers_for, write_markers
 from lgi_gpu.model import BundleLayout
 
 
@@ -84,7 +84,7 @@ def serial(index, takes, out_dir: Path, settings) -> float:
     fingerprint = batch.index_fingerprint(index)
     start = time.perf_counter()
     for take in takes:
-        markers = batch.read_take(index, take)
+        markers = read_markers_for(index, take)
         result = pipeline.solve(index, markers, backend=settings.backend,
                                 params=pipeline.SolveParams(temporal_weight=settings.temporal_weight))
         batch.save_batch_result(out_dir / f"{take.stem}.npz", result, index,

@@ -8,7 +8,6 @@ and do not start it.
 from __future__ import annotations
 
 import os
-import zipfile
 
 import numpy as np
 import pytest

@@ -300,7 +300,7 @@ def test_preview_page_plays_switches_and_follows_a_dragged_marker(preview, brows
         dragged = _screenshot(page, tmp_path / "preview_dragged.png")
         assert np.abs(dragged - heat).sum(axis=2).astype(bool).mean() > 0.001, "the picture did not change"
         # The dragged marker went where the pointer went, and the surface passes through it (LGI).
-        edited = np.array(page.evaluate(f"Array.from(window.lgiPreview.state.edits[5].markers)")).reshape(-1, 3)
+        edited = np.array(page.evaluate("Array.from(window.lgiPreview.state.edits[5].markers)")).reshape(-1, 3)
         assert np.linalg.norm(edited[j] - markers[j]) > 0.1
         from lgi_gpu.viz.methods import index_layout
 

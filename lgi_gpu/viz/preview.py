@@ -403,7 +403,7 @@ class PreviewServer:
 # ------------------------------------------------------------------------------------- command
 
 def _session_from_args(args) -> PreviewSession:
-    from lgi_gpu.cli import _read_markers_for
+    from lgi_gpu.markers import read_markers_for
     from lgi_gpu.index import load_index
     from lgi_gpu.pipeline import build_index
 
@@ -423,7 +423,7 @@ def _session_from_args(args) -> PreviewSession:
 
         solved["lgi"] = read_result(args.result)["vertices"]
     if args.markers:
-        markers = _read_markers_for(index, args.markers)
+        markers = read_markers_for(index, args.markers)
         truth = None
         if args.truth:
             with np.load(args.truth, allow_pickle=False) as data:
