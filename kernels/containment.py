@@ -118,8 +118,7 @@ def containing_simplices(points: wp.array, bundle: wp.array, dindex, tolerance: 
     device = points.device
     n = points.shape[0]
     counts = wp.zeros(n + 1, dtype=wp.int32, device=device)
-    grid = [dindex.grid_origin, dindex.grid_cell_size, dindex.grid_dims, dindex.grid_cell_offset,
-            dindex.grid_cell_start, dindex.grid_cell_simplices, dindex.simplex_p0, dindex.simplex_matrix, dindex.simplex_rounding]
+    grid = dindex.grid_arguments()
     wp.launch(containment_count_kernel, dim=n, inputs=[points, bundle, *grid, tolerance], outputs=[counts],
               device=device)
     offsets, total = exclusive_offsets(counts)

@@ -105,6 +105,11 @@ class DeviceIndex:
         self.neutral = None
         self.shapes = None
 
+    def grid_arguments(self) -> list:
+        """The grid and simplex arrays, in the order every containment-style kernel takes them."""
+        return [self.grid_origin, self.grid_cell_size, self.grid_dims, self.grid_cell_offset, self.grid_cell_start,
+                self.grid_cell_simplices, self.simplex_p0, self.simplex_matrix, self.simplex_rounding]
+
     def mesh(self):
         """(neutral, shapes) on the device, uploaded on first use."""
         if self.shapes is None:

@@ -108,8 +108,7 @@ def project_outside(points: wp.array, bundle: wp.array, dindex, tolerance: float
               inputs=[points, bundle, dindex.points, dindex.facet_offsets, dindex.facet_shapes, dindex.facet_owner],
               outputs=[closest, owner], device=device)
     counts = wp.zeros(n + 1, dtype=wp.int32, device=device)
-    grid = [dindex.grid_origin, dindex.grid_cell_size, dindex.grid_dims, dindex.grid_cell_offset,
-            dindex.grid_cell_start, dindex.grid_cell_simplices, dindex.simplex_p0, dindex.simplex_matrix, dindex.simplex_rounding]
+    grid = dindex.grid_arguments()
     wp.launch(hull_candidates_count_kernel, dim=n, inputs=[closest, bundle, owner, *grid, tolerance],
               outputs=[counts], device=device)
     offsets, total = exclusive_offsets(counts)
