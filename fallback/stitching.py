@@ -508,12 +508,7 @@ class StitchingData:
             Non-negative, each row summing to 1.
         """
         n_bundles, n_vertices = self.n_bundles, self.n_vertices
-        present = np.ones(n_bundles, dtype=bool) if present is None else np.asarray(present, dtype=bool)
-        if present.shape != (n_bundles,):
-            raise ValueError(f"present must be a ({n_bundles},) bool array, got shape {present.shape}")
-        live = np.flatnonzero(present)
-        if live.size == 0:
-            raise ValueError("no bundle is present: the stitching weights need at least one")
+        present, live = self.checked_present(present)
         owner, (adj_off, adj), lost = self.present_diagram(live)
 
         # Candidates of each (vertex, uv) query: its vertex's owner first, then the owner's
@@ -569,6 +564,18 @@ class StitchingData:
         matrix = matrix.tocsr()
         matrix.sort_indices()
         return matrix.indptr.astype(np.int64), matrix.indices.astype(np.int64), matrix.data.astype(np.float64)
+
+    def checked_present(self, present: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
+        """``present`` as a (J,) bool array (default all) and its ascending ids ``live``; ValueError
+        for a wrong shape or when no bundle is present."""
+        n_bundles = self.n_bundles
+        present = np.ones(n_bundles, dtype=bool) if present is None else np.asarray(present, dtype=bool)
+        if present.shape != (n_bundles,):
+            raise ValueError(f"present must be a ({n_bundles},) bool array, got shape {present.shape}")
+        live = np.flatnonzero(present)
+        if live.size == 0:
+            raise ValueError("no bundle is present: the stitching weights need at least one")
+        return present, live
 
     def present_diagram(self, live: np.ndarray):
         """The geodesic Voronoi diagram over the present bundles ``live`` (ascending global ids).

@@ -188,12 +188,7 @@ class NaturalNeighbourSession:
         sd = self.stitching
         t0 = time.perf_counter()
         n_bundles = sd.n_bundles
-        present = np.ones(n_bundles, dtype=bool) if present is None else np.asarray(present, dtype=bool)
-        if present.shape != (n_bundles,):
-            raise ValueError(f"present must be a ({n_bundles},) bool array, got shape {present.shape}")
-        live = np.flatnonzero(present)
-        if live.size == 0:
-            raise ValueError("no bundle is present: the stitching weights need at least one")
+        present, live = sd.checked_present(present)
         setup = {}
         # With most bundles gone nearly every row changes: the full rebuild is then the cheaper one.
         incremental = incremental and live.size >= INCREMENTAL_MIN_PRESENT * n_bundles
