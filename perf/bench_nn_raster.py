@@ -20,6 +20,7 @@ import functools
 import time
 
 import numpy as np
+import scipy.sparse as sp
 from scipy.spatial import Delaunay
 
 from lgi_gpu import nn_weights
@@ -29,9 +30,8 @@ from lgi_gpu.nn_weights import NaturalNeighbourSession
 
 
 def dense(offsets, ids, weights, n_cols):
-    out = np.zeros((len(offsets) - 1, n_cols))
-    np.add.at(out, (np.repeat(np.arange(len(offsets) - 1), np.diff(offsets)), ids), weights)
-    return out
+    """CSR weights (repeated ids summed) as a dense (rows, n_cols) array."""
+    return sp.csr_matrix((weights, ids, offsets), shape=(len(offsets) - 1, n_cols)).toarray()
 
 
 def errors(a, b):

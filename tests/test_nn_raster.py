@@ -16,6 +16,7 @@ import dataclasses
 import os
 
 import numpy as np
+import scipy.sparse as sp
 import pytest
 from scipy import ndimage
 
@@ -50,9 +51,8 @@ def raster_class(method):
 
 
 def dense(offsets, ids, weights, n_cols):
-    out = np.zeros((len(offsets) - 1, n_cols))
-    np.add.at(out, (np.repeat(np.arange(len(offsets) - 1), np.diff(offsets)), ids), weights)
-    return out
+    """CSR weights (repeated ids summed) as a dense (rows, n_cols) array."""
+    return sp.csr_matrix((weights, ids, offsets), shape=(len(offsets) - 1, n_cols)).toarray()
 
 
 def errors(a, b):
