@@ -94,7 +94,7 @@ class NaturalNeighbourSession:
         ``"auto"`` takes OpenCL on a GPU device, else moderngl on a hardware GPU, else the
         exact oracle (on a CPU, llvmpipe or PoCL, the oracle is exact and faster); :attr:`method`
         says which it took and :attr:`fallbacks` why it skipped the others. OpenCL comes first
-        because on an H100 it measured 50-300x faster than moderngl on the NVIDIA GL driver for
+        because on an H100 it measured 40-120x faster than moderngl on the NVIDIA GL driver for
         the same passes (perf/bench_nn_raster.py).
     resolution : int
         Raster pixels per side (rasterised methods).

@@ -84,6 +84,12 @@ class SolveParams:
 WEIGHTS_CACHE_SIZE = 64  # distinct sets of present markers kept per index (occlusions come in runs)
 
 
+def clear_weight_cache() -> None:
+    """Forget every cached re-weighting (a benchmark's fresh start; solves then re-weight anew)."""
+    for cache in _WEIGHTS_CACHE.values():
+        cache.clear()
+
+
 def stitching_weights(stitching: StitchingData, present: np.ndarray, method: str, resolution: int):
     """Natural-neighbour weights over the present bundles: CSR (offsets, bundle ids, weights).
 

@@ -68,7 +68,7 @@ def main() -> None:
         for label, markers in takes.items():
             for f in range(3):  # warm-up: kernel compiles, device upload
                 pipeline.solve(index, markers[f:f + 1], backend=name)
-            pipeline._WEIGHTS_CACHE.clear()  # every series re-weights the same missing sets afresh
+            pipeline.clear_weight_cache()  # every series re-weights the same missing sets afresh
             times, new_set, seen = [], [], set()
             for f in range(len(markers)):
                 missing = np.isnan(markers[f]).any(axis=1)

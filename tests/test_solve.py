@@ -144,6 +144,25 @@ def test_missing_markers_are_solved_without_them(small_index):
     np.testing.assert_allclose(result.vertices[3], index.neutral)
 
 
+def test_reweightings_are_cached_per_missing_set_and_can_be_cleared(small_index, monkeypatch):
+    from lgi_gpu import nn_weights
+
+    calls = []
+    real = nn_weights.natural_neighbour_weights
+    monkeypatch.setattr(nn_weights, "natural_neighbour_weights", lambda *a, **k: calls.append(1) or real(*a, **k))
+    markers = small_index.bundle_points[[1, 2]].copy()
+    markers[:, 4] = np.nan  # the same missing set in both frames
+    pipeline.clear_weight_cache()
+    first = pipeline.solve(small_index, markers)
+    assert len(calls) == 1  # re-weighted once for the set, reused for the second frame
+    pipeline.solve(small_index, markers)
+    assert len(calls) == 1  # and for the next solve
+    pipeline.clear_weight_cache()
+    again = pipeline.solve(small_index, markers)
+    assert len(calls) == 2
+    np.testing.assert_array_equal(first.vertices, again.vertices)
+
+
 def test_one_frame_and_one_bundle(factories):
     dataset = factories.grid_dataset(n=9, n_shapes=8, seed=3)
     from lgi_gpu.model import BundleLayout
