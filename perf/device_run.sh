@@ -43,4 +43,4 @@ step big-sub2 560 python3 -P perf/bench_backends.py --backends warp-cuda --meshe
 repo=$PWD; mkdir -p /tmp/run
 step batch 300 bash -c "cd /tmp/run && python3 -P $repo/perf/bench_batch.py --backend warp-cuda --gpus 1,2 --takes 8 --frames 300 --repeat 2"
 # Two takes at once on one GPU (each task asks half of it): does a second worker fill the GPU?
-step batch-share 300 bash -c "cd /tmp/run && python3 -P $repo/perf/bench_batch.py --backend warp-cuda --workers 2,4 --gpus-per-task 0.5 --takes 8 --frames 300 --repeat 2 --no-serial"
+step batch-share 300 bash -c "cd /tmp/run && python3 -P $repo/perf/bench_batch.py --backend warp-cuda --workers 1,2 --gpus-per-task 0.5 --takes 8 --frames 300 --repeat 2 --no-serial"
