@@ -47,7 +47,6 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 import argparse  # noqa: E402
 import platform  # noqa: E402
-import sys  # noqa: E402
 import time  # noqa: E402
 from pathlib import Path  # noqa: E402
 
@@ -62,25 +61,11 @@ from lgi_gpu.markers import corrupt_markers  # noqa: E402
 from lgi_gpu.metrics import bundle_residual, format_table, jitter, vertex_errors  # noqa: E402
 from lgi_gpu.rbf_variant import RbfWeightBlend  # noqa: E402
 from lgi_gpu.smoothing import smooth_solve  # noqa: E402
+from bench_common import cached, log  # noqa: E402
 
 UNITS_PER_MM = 0.1
 REPORTED, TUNING = "S07-001", "alex_rom_4"
 REPORTED_SEED, TUNING_SEED = 11, 112
-
-
-def log(message: str) -> None:
-    print(message, file=sys.stderr, flush=True)
-
-
-def cached(cache: Path | None, name: str, fingerprint: str, build, save, load):
-    if cache is None:
-        return build(), False
-    path = cache / f"{name}-{fingerprint[:16]}.npz"
-    if path.is_file():
-        return load(path), True
-    value = build()
-    save(value, path)
-    return value, False
 
 
 def frame_windows(n_frames: int, frames: int, windows: int) -> list[np.ndarray]:

@@ -34,7 +34,6 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 import argparse  # noqa: E402
 import platform  # noqa: E402
-import sys  # noqa: E402
 import time  # noqa: E402
 from pathlib import Path  # noqa: E402
 
@@ -47,27 +46,12 @@ from lgi_gpu.index_set import load_index_set, save_index_set  # noqa: E402
 from lgi_gpu.jaw import JawRig, build_jaw_index, solve_jaw_detailed  # noqa: E402
 from lgi_gpu.markers import corrupt_markers  # noqa: E402
 from lgi_gpu.metrics import bundle_residual, format_table, vertex_errors  # noqa: E402
+from bench_common import cached, log  # noqa: E402
 
 UNITS_PER_MM = 0.1
 COMBINED = ("mouthSmile", "mouthFunnel", "mouthPucker", "mouthStretch", "mouthFrown", "mouthLowerDown",
             "mouthRollLower", "mouthShrugLower", "mouthLeft", "mouthPress", "browInnerUp", "cheekPuff",
             "mouthClose", "noseSneer", "mouthDimple")
-
-
-def log(message: str) -> None:
-    print(message, file=sys.stderr, flush=True)
-
-
-def cached(cache: Path | None, name: str, fingerprint: str, build, save, load):
-    """Build, or load from ``cache`` a file keyed by the inputs' fingerprint."""
-    if cache is None:
-        return build(), False
-    path = cache / f"{name}-{fingerprint[:16]}.npz"
-    if path.is_file():
-        return load(path), True
-    value = build()
-    save(value, path)
-    return value, False
 
 
 def weights_of(names, **levels) -> np.ndarray:

@@ -82,3 +82,16 @@ def factories():
 
     return SimpleNamespace(grid_mesh=grid_mesh, smooth_shapes=smooth_shapes, grid_dataset=grid_dataset,
                            grid_layout=grid_layout)
+
+
+@pytest.fixture(params=[pytest.param("cpu", id="warp-cpu"), pytest.param("cuda", id="warp-cuda")])
+def warp_device(request):
+    """Every Warp device a parity test runs on: warp-cpu always, warp-cuda where there is a GPU.
+
+    Warp is imported here, not at the top, so tests that never ask for a device do not load it.
+    """
+    import warp as wp
+
+    if request.param == "cuda" and not wp.is_cuda_available():
+        pytest.skip("warp.is_cuda_available() is False: no CUDA device here")
+    return request.param

@@ -27,11 +27,6 @@ from lgi_gpu.model import BundleLayout
 stages.quiet_warp()
 wp.init()
 
-DEVICES = [
-    pytest.param("cpu", id="warp-cpu"),
-    pytest.param("cuda", id="warp-cuda", marks=pytest.mark.skipif(
-        not wp.is_cuda_available(), reason="warp.is_cuda_available() is False: no CUDA device here")),
-]
 ULP = 2.0**-24
 
 
@@ -118,10 +113,9 @@ def case_markers(name, small_index, one_bundle_index):
 
 
 @pytest.mark.parametrize("name", ["mixed", "all_present", "one_frame", "one_bundle"])
-@pytest.mark.parametrize("device", DEVICES)
-def test_batch_equals_staged_and_oracle(device, name, small_index, one_bundle_index):
+def test_batch_equals_staged_and_oracle(warp_device, name, small_index, one_bundle_index):
     index, markers = case_markers(name, small_index, one_bundle_index)
-    backend = f"warp-{device}"
+    backend = f"warp-{warp_device}"
     batch = pipeline.solve(index, markers, backend=backend)  # routed through solve_take
     staged, staged_vertices = staged_solve(index, markers, backend)
     assert_batch_equals_staged(batch, staged, staged_vertices)
@@ -133,20 +127,19 @@ def test_batch_equals_staged_and_oracle(device, name, small_index, one_bundle_in
         np.testing.assert_array_equal(batch.vertices[-2], index.neutral)  # no marker: the neutral
 
 
-@pytest.mark.parametrize("device", DEVICES)
-def test_solve_take_counts_and_unblended(device, small_index):
+def test_solve_take_counts_and_unblended(warp_device, small_index):
     """Without weights_for_mask, frames with missing markers are listed and left NaN; the rest
     equal the full solve. The counts (outside pairs, candidates) are those of the staged path."""
     index = small_index
     markers = take_markers(index, np.random.default_rng(5), 10, missing=0.05)
     markers[0] = take_markers(index, np.random.default_rng(6), 1, missing=0.0, edge_frames=False)[0]
     present = ~np.isnan(markers).any(axis=2)
-    backend = stages.make_backend(device)
+    backend = stages.make_backend(warp_device)
     out = backend.solve_take(index, markers, present, 0.01)
     partial = np.flatnonzero(present.any(axis=1) & ~present.all(axis=1))
     np.testing.assert_array_equal(out["unblended_frames"], partial)
     assert np.isnan(out["vertices"][partial]).all()
-    full = pipeline.solve(index, markers, backend=f"warp-{device}")
+    full = pipeline.solve(index, markers, backend=f"warp-{warp_device}")
     done = np.setdiff1d(np.arange(markers.shape[0]), partial)
     np.testing.assert_array_equal(out["vertices"][done], full.vertices[done])
     np.testing.assert_array_equal(out["simplex"], full.simplex)
@@ -165,11 +158,10 @@ def test_solve_take_counts_and_unblended(device, small_index):
     np.testing.assert_array_equal(no_vertices["simplex"], out["simplex"])
 
 
-@pytest.mark.parametrize("device", DEVICES)
-def test_solve_take_without_markers(device, small_index):
+def test_solve_take_without_markers(warp_device, small_index):
     """A take with no marker at all: every bundle missing, every frame the neutral."""
     markers = np.full((3, small_index.n_bundles, 3), np.nan)
-    result = pipeline.solve(small_index, markers, backend=f"warp-{device}")
+    result = pipeline.solve(small_index, markers, backend=f"warp-{warp_device}")
     assert (result.simplex == -1).all() and not result.inside.any()
     np.testing.assert_array_equal(result.weights[..., 0], 1.0)
     np.testing.assert_array_equal(result.vertices, np.broadcast_to(small_index.neutral, result.vertices.shape))

@@ -29,11 +29,6 @@ from lgi_gpu.model import BundleLayout, Dataset
 stages.quiet_warp()
 wp.init()
 
-DEVICES = [
-    pytest.param("cpu", id="warp-cpu"),
-    pytest.param("cuda", id="warp-cuda", marks=pytest.mark.skipif(
-        not wp.is_cuda_available(), reason="warp.is_cuda_available() is False: no CUDA device here")),
-]
 
 # Float32 positions in the bundles' local frames (a few cm on the ICT face, < 1 on the grid)
 # round to u = 6e-8 of their magnitude; a stage does a handful of operations on them, so 2e-6
@@ -224,19 +219,17 @@ def compare_candidates(what, index, dindex, points, o_pair, o_simplex, o_weights
 # Stage parity
 # ------------------------------------------------------------------------------------------
 
-@pytest.mark.parametrize("device", DEVICES)
-def test_project_to_span(device, case):
+def test_project_to_span(warp_device, case):
     s, index = case.staged, case.index
-    got = stages.make_backend(device).project_to_span(s["pair_markers"], s["pair_bundle"], index.span_origin,
+    got = stages.make_backend(warp_device).project_to_span(s["pair_markers"], s["pair_bundle"], index.span_origin,
                                                       index.span_projector)
     offset = np.abs(s["pair_markers"] - index.span_origin[s["pair_bundle"]]).max(axis=1)
     assert_close(f"{case.name} span projection", got, s["spanned"], POSITION_RTOL * (offset[:, None] + case.scale))
 
 
-@pytest.mark.parametrize("device", DEVICES)
-def test_containing_simplices(device, case):
+def test_containing_simplices(warp_device, case):
     s, index = case.staged, case.index
-    backend = stages.make_backend(device)
+    backend = stages.make_backend(warp_device)
     k_pair, k_simplex, k_weights = backend.containing_simplices(s["spanned"], s["pair_bundle"], index)
     compare_candidates(f"{case.name} containment", index, backend.device_index(index), s["spanned"], s["pair"],
                        s["simplex"], s["weights"], k_pair, k_simplex, k_weights, oracle.CONTAINMENT_TOLERANCE)
@@ -247,10 +240,9 @@ def test_containing_simplices(device, case):
     np.testing.assert_array_equal(np.isin(far, k_pair), np.isin(far, s["pair"]))
 
 
-@pytest.mark.parametrize("device", DEVICES)
-def test_project_outside(device, case):
+def test_project_outside(warp_device, case):
     s, index = case.staged, case.index
-    backend = stages.make_backend(device)
+    backend = stages.make_backend(warp_device)
     points, bundle = s["spanned"][s["outside"]], s["pair_bundle"][s["outside"]]
     assert points.shape[0] > 0, "the case has no outside pair"
     closest, k_pair, k_simplex, k_weights = backend.project_outside(points, bundle, index)
@@ -261,10 +253,9 @@ def test_project_outside(device, case):
                        s["o_simplex"], s["o_weights"], k_pair, k_simplex, k_weights, 1e-7)
 
 
-@pytest.mark.parametrize("device", DEVICES)
-def test_reproduced_points(device, case):
+def test_reproduced_points(warp_device, case):
     s, index = case.staged, case.index
-    backend = stages.make_backend(device)
+    backend = stages.make_backend(warp_device)
     bundles = s["pair_bundle"][s["all_pair"]]
     got = backend.reproduced_points(s["all_simplex"], s["all_weights"], index, bundles)
     assert_close(f"{case.name} reproduced points", got, s["reproduced"], POSITION_RTOL * case.scale)
@@ -274,10 +265,9 @@ def test_reproduced_points(device, case):
     assert_close(f"{case.name} reproduced points (C, K)", got, want, POSITION_RTOL * case.scale)
 
 
-@pytest.mark.parametrize("device", DEVICES)
-def test_neighbour_fit_costs(device, case):
+def test_neighbour_fit_costs(warp_device, case):
     s, index = case.staged, case.index
-    got = stages.make_backend(device).neighbour_fit_costs(s["all_pair"], s["all_simplex"], s["all_weights"],
+    got = stages.make_backend(warp_device).neighbour_fit_costs(s["all_pair"], s["all_simplex"], s["all_weights"],
                                                           s["pair_frame"], s["pair_bundle"], case.markers,
                                                           s["present"], index)
     want = oracle.neighbour_fit_costs(s["all_pair"], s["all_simplex"], s["all_weights"], s["pair_frame"],
@@ -289,21 +279,19 @@ def test_neighbour_fit_costs(device, case):
 
 
 @pytest.mark.parametrize("temporal_weight", [0.0, 0.01])
-@pytest.mark.parametrize("device", DEVICES)
-def test_choose_over_time(device, case, temporal_weight):
+def test_choose_over_time(warp_device, case, temporal_weight):
     s, index = case.staged, case.index
     args = (s["all_pair"], s["all_simplex"], s["cost"], s["pair_frame"], s["pair_bundle"], case.markers.shape[0],
             index.n_bundles, index, temporal_weight)
     want = oracle.choose_over_time(*args)
-    got = stages.make_backend(device).choose_over_time(*args)
+    got = stages.make_backend(warp_device).choose_over_time(*args)
     differ = np.flatnonzero(got != want)
     assert differ.size == 0, (
         f"{case.name}: {differ.size} of {want.size} choices differ; first pair {differ[0]}: kernel row {got[differ[0]]} "
         f"(cost {s['cost'][got[differ[0]]]:.9g}), oracle row {want[differ[0]]} (cost {s['cost'][want[differ[0]]]:.9g})")
 
 
-@pytest.mark.parametrize("device", DEVICES)
-def test_choice_tie_tolerance(device, grid_case):
+def test_choice_tie_tolerance(warp_device, grid_case):
     """Costs within the tie tolerance go to the lowest simplex id on both sides; beyond it, the
     lowest cost wins; with the temporal bias the first choice is kept."""
     index = grid_case.index
@@ -317,7 +305,7 @@ def test_choice_tie_tolerance(device, grid_case):
     simplex = np.tile([s0, s1], 3)
     cost = np.array([0.5, 0.5 - tol / 2, 0.3, 0.3 - 2 * tol, 0.2 - tol / 4, 0.2])
     pair_frame, pair_bundle = np.arange(3), np.full(3, j)
-    for backend in (oracle, stages.make_backend(device)):
+    for backend in (oracle, stages.make_backend(warp_device)):
         chosen = backend.choose_over_time(pair, simplex, cost, pair_frame, pair_bundle, 3, index.n_bundles, index, 0.0)
         np.testing.assert_array_equal(simplex[chosen], [s0, s1, s0], err_msg=f"{backend}: no temporal bias")
         # With the bias, leaving s0 costs 0.01 * (1 - shared fraction) >= 0.0025 >> 2 tol: s0 throughout.
@@ -325,8 +313,7 @@ def test_choice_tie_tolerance(device, grid_case):
         np.testing.assert_array_equal(simplex[chosen], [s0, s0, s0], err_msg=f"{backend}: temporal bias")
 
 
-@pytest.mark.parametrize("device", DEVICES)
-def test_blend_vertices(device, case):
+def test_blend_vertices(warp_device, case):
     index = case.index
     result = pipeline.solve(index, case.markers, vertices=False)
     present = result.present[0]
@@ -334,7 +321,7 @@ def test_blend_vertices(device, case):
     frames = np.flatnonzero(np.all(result.present == present, axis=1))
     args = (index, result.shape_ids[frames], result.weights[frames], result.residual[frames], offsets, bundles, weights)
     want = oracle.blend_vertices(*args)
-    got = stages.make_backend(device).blend_vertices(*args)
+    got = stages.make_backend(warp_device).blend_vertices(*args)
     # Float32 sums of float32 shapes: the neutral (up to ~15 cm on the ICT face) rounds to 1e-6;
     # each weighted displacement adds u of its size. 4u of the largest coordinate plus 1e-6 of
     # the scale bounds it.
@@ -346,8 +333,7 @@ def test_blend_vertices(device, case):
 # End to end
 # ------------------------------------------------------------------------------------------
 
-@pytest.mark.parametrize("device", DEVICES)
-def test_solve_end_to_end(device, case):
+def test_solve_end_to_end(warp_device, case):
     """pipeline.solve on Warp vs NumPy: the same choices, vertices within float32 tolerance.
 
     Choices (and inside flags) may differ only where a chosen simplex is in the float32 rounding
@@ -357,9 +343,9 @@ def test_solve_end_to_end(device, case):
     """
     index = case.index
     want = pipeline.solve(index, case.markers, backend="numpy")
-    got = pipeline.solve(index, case.markers, backend=f"warp-{device}")
+    got = pipeline.solve(index, case.markers, backend=f"warp-{warp_device}")
     np.testing.assert_array_equal(got.present, want.present)
-    dindex = device_index(index, device)
+    dindex = device_index(index, warp_device)
     # An inside flag flips only with a simplex in the rounding band: checked like a choice.
     differ = (got.simplex != want.simplex) | (got.inside != want.inside)
     after_first = np.cumsum(differ, axis=0) > differ  # frames after a bundle's first difference
