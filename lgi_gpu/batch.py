@@ -68,6 +68,7 @@ import numpy as np
 
 from lgi_gpu.atomic import atomic_open
 from lgi_gpu.markers import read_markers_for
+from lgi_gpu.npz import write_npz_stream
 
 __all__ = ["BatchSettings", "TakeOutcome", "BatchReport", "expand_takes", "output_paths", "overlap_start",
            "entry_state", "index_fingerprint", "solve_fingerprint", "finished_output",
@@ -288,7 +289,7 @@ def save_batch_result(path, result, index, fingerprint: str, take: str = "") -> 
     arrays[FINGERPRINT_KEY] = np.array(fingerprint)
     arrays[TAKE_KEY] = np.array(str(take))
     with atomic_open(path) as stream:
-        np.savez_compressed(stream, **arrays)
+        write_npz_stream(stream, arrays)
     return path
 
 

@@ -11,7 +11,12 @@ from pathlib import Path
 
 import numpy as np
 
-from lgi_gpu.atomic import atomic_path, write_bytes  # write_bytes: re-exported, the one byte writer
+from lgi_gpu.atomic import (  # write_bytes: re-exported, the one byte writer
+    atomic_open,
+    atomic_path,
+    write_bytes,
+)
+from lgi_gpu.npz import write_npz_stream
 
 __all__ = ["write_usd", "write_obj_sequence", "read_usd_points", "write_npz", "write_bytes"]
 
@@ -204,14 +209,13 @@ def write_obj_sequence(folder, vertices, faces, uv=None, face_uv=None, *, prefix
 
 
 def write_npz(path, **arrays) -> Path:
-    """``np.savez_compressed`` of plain arrays (no objects: readable without pickle), atomically."""
+    """Plain arrays (no objects: readable without pickle) as ``path``, atomically; see ``lgi_gpu.npz``."""
     path = Path(path)
     for key, value in arrays.items():
         if np.asarray(value).dtype.kind == "O":
             raise ValueError(f"{path}: array {key!r} holds Python objects; only plain arrays are written")
-    with atomic_path(path, ".npz") as temp:
-        with open(temp, "wb") as stream:
-            np.savez_compressed(stream, **arrays)
+    with atomic_open(path) as stream:
+        write_npz_stream(stream, arrays)
     return path
 
 

@@ -16,6 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from lgi_gpu.atomic import atomic_open
+from lgi_gpu.npz import write_npz_stream
 
 FORMAT_VERSION = 1
 FORMAT_MAGIC = "lgi_gpu-index"
@@ -215,7 +216,7 @@ def save_index(index: LgiIndex, path: str | os.PathLike) -> Path:
             value = value.astype(np.int32)
         arrays[f.name] = value
     with atomic_open(path) as stream:
-        np.savez_compressed(stream, **arrays)
+        write_npz_stream(stream, arrays)
     return path
 
 

@@ -37,9 +37,9 @@ from types import SimpleNamespace
 import numpy as np
 
 from lgi_gpu.atomic import atomic_open
-
 from lgi_gpu.index import FORMAT_VERSION as INDEX_FORMAT_VERSION
 from lgi_gpu.index import IndexFileError, LgiIndex, mesh_stitching
+from lgi_gpu.npz import write_npz_stream
 
 __all__ = ["IndexEntry", "IndexSet", "Blender", "save_index_set", "load_index_set", "IndexFileError",
            "SET_FORMAT_VERSION"]
@@ -441,7 +441,7 @@ def save_index_set(index_set: IndexSet, path: str | os.PathLike) -> Path:
         "blobs": {name: [blob.dtype.str, list(blob.shape)] for name, blob in blobs.items()},
     }
     with atomic_open(path) as stream:
-        np.savez_compressed(stream, manifest=np.array(json.dumps(manifest, sort_keys=True)), **blobs)
+        write_npz_stream(stream, {"manifest": np.array(json.dumps(manifest, sort_keys=True)), **blobs})
     return path
 
 

@@ -253,10 +253,17 @@ def test_outputs_are_written_atomically(small_index, tmp_path, monkeypatch):
     target = batch.save_batch_result(tmp_path / "r.npz", result, small_index, "f1")
     before = target.read_bytes()
 
-    def crash(*args, **kwargs):
-        raise OSError("disk full")
+    real_write_array = np.lib.format.write_array
+    calls = []
 
-    monkeypatch.setattr(np, "savez_compressed", crash)
+    def crash(member, array, **kwargs):  # the disk fills up after the first member
+        if calls:
+            member.write(b"partial")
+            raise OSError("disk full")
+        calls.append(1)
+        real_write_array(member, array, **kwargs)
+
+    monkeypatch.setattr(np.lib.format, "write_array", crash)
     with pytest.raises(OSError):
         batch.save_batch_result(target, result, small_index, "f2")
     assert target.read_bytes() == before  # the old output is intact

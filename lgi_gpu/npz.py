@@ -1,0 +1,36 @@
+"""How every ``.npz`` the package writes is laid out: plain arrays, readable by ``np.load``.
+
+Float members (vertices, shapes, distances) are stored, not deflated: float32 geometry compresses by
+about 6 % at some 35 MB/s, which made compression, not the GPU, the bottleneck of a batch solve. Integer
+and boolean members (simplex ids, the containment grid, presence masks) deflate 2-3x and are
+compressed at level 1, as small as level 6 within 5 % and twice as fast.
+"""
+
+from __future__ import annotations
+
+import zipfile
+from typing import BinaryIO
+
+import numpy as np
+
+__all__ = ["write_npz_stream"]
+
+
+def write_npz_stream(stream: BinaryIO, arrays: dict) -> None:
+    """Write ``arrays`` (name -> array-like) to the open binary ``stream`` as an ``.npz`` archive.
+
+    Raises
+    ------
+    ValueError
+        An array holds Python objects (it could only be read back with pickle).
+    """
+    with zipfile.ZipFile(stream, "w", compression=zipfile.ZIP_DEFLATED, compresslevel=1,
+                         allowZip64=True) as archive:
+        for name, value in arrays.items():
+            value = np.asanyarray(value)
+            if value.dtype.kind == "O":
+                raise ValueError(f"array {name!r} holds Python objects; only plain arrays are written")
+            # ZipFile.open(name, "w") takes the archive's current method, so switch it per member.
+            archive.compression = zipfile.ZIP_STORED if value.dtype.kind in "fc" else zipfile.ZIP_DEFLATED
+            with archive.open(f"{name}.npy", "w", force_zip64=True) as member:
+                np.lib.format.write_array(member, value, allow_pickle=False)

@@ -1,0 +1,34 @@
+"""lgi_gpu.npz: archives np.load reads back exactly, floats stored, integers deflated."""
+
+from __future__ import annotations
+
+import io
+import zipfile
+
+import numpy as np
+import pytest
+
+from lgi_gpu.npz import write_npz_stream
+
+
+def test_round_trip_and_member_methods():
+    rng = np.random.default_rng(3)
+    arrays = {"vertices": rng.normal(size=(5, 40, 3)).astype(np.float32), "ids": np.repeat(np.arange(50), 20),
+              "present": rng.random((5, 7)) > 0.5, "name": np.array("take"), "empty": np.zeros((0, 3))}
+    stream = io.BytesIO()
+    write_npz_stream(stream, arrays)
+    stream.seek(0)
+    with np.load(stream, allow_pickle=False) as back:
+        assert sorted(back.files) == sorted(arrays)
+        for key, value in arrays.items():
+            assert back[key].dtype == value.dtype and np.array_equal(back[key], value), key
+    methods = {i.filename: i.compress_type for i in zipfile.ZipFile(stream).infolist()}
+    assert methods["vertices.npy"] == methods["empty.npy"] == zipfile.ZIP_STORED
+    assert methods["ids.npy"] == methods["present.npy"] == zipfile.ZIP_DEFLATED
+    # The repetitive ids deflate: the archive is smaller than the raw ids alone.
+    assert zipfile.ZipFile(stream).getinfo("ids.npy").compress_size < arrays["ids"].nbytes / 4
+
+
+def test_object_arrays_are_refused_by_name():
+    with pytest.raises(ValueError, match="'labels'"):
+        write_npz_stream(io.BytesIO(), {"labels": np.array([{"a": 1}], dtype=object)})
