@@ -32,7 +32,7 @@ step() { local name=$1 limit=$2; shift 2; [[ $wanted == *" $name "* ]] || return
 step parity 240 python3 -P -m pytest tests/test_kernel_parity.py tests/test_kernel_batch.py -q -k "not warp-cpu" -p no:cacheprovider
 step interactive 150 python3 -P perf/bench_interactive.py --frames 100 --backends warp-cuda,numpy
 step interactive-cl 150 python3 -P perf/bench_interactive.py --frames 100 --backends warp-cuda --weight-method opencl
-step raster 240 python3 -P perf/bench_nn_raster.py --methods moderngl opencl --resolutions 512 1024 2048 --repeat 10
+step raster 240 python3 -P perf/bench_nn_raster.py --methods moderngl opencl --resolutions 512 1024 --repeat 10 --sets 3
 step backends 300 python3 -P perf/bench_backends.py --backends numpy,warp-cuda --meshes base --shapes 200,1000 --frames 1000 --baseline-frames 20 --cache-dir /tmp/lgi_bench
 step sub2 400 python3 -P perf/bench_backends.py --backends warp-cuda --meshes sub2 --shapes 200,1000 --frames 1000 --cache-dir /tmp/lgi_bench
 step big 400 python3 -P perf/bench_backends.py --backends numpy,warp-cuda --meshes base --shapes 5000 --frames 1000 --baseline-frames 10 --cache-dir /tmp/lgi_bench
