@@ -35,12 +35,12 @@ step interactive-cl 150 python3 -P perf/bench_interactive.py --frames 100 --back
 step raster 240 python3 -P perf/bench_nn_raster.py --methods moderngl opencl --resolutions 512 1024 --repeat 10 --sets 3
 step backends 300 python3 -P perf/bench_backends.py --backends numpy,warp-cuda --meshes base --shapes 200,1000 --frames 1000 --baseline-frames 20 --cache-dir /tmp/lgi_bench
 step sub2 400 python3 -P perf/bench_backends.py --backends warp-cuda --meshes sub2 --shapes 200,1000 --frames 1000 --cache-dir /tmp/lgi_bench
-step big 400 python3 -P perf/bench_backends.py --backends numpy,warp-cuda --meshes base --shapes 5000 --frames 1000 --baseline-frames 10 --cache-dir /tmp/lgi_bench
+step big 330 python3 -P perf/bench_backends.py --backends numpy,warp-cuda --meshes base --shapes 5000 --frames 1000 --baseline-frames 10 --cache-dir /tmp/lgi_bench
 # ~9 GB of float32 shapes and a long dataset build: a call of its own.
 step big-sub2 560 python3 -P perf/bench_backends.py --backends warp-cuda --meshes sub2 --shapes 5000 --frames 1000 --cache-dir /tmp/lgi_bench
 # From an empty folder: Ray puts the driver's working directory on its workers' sys.path ahead of
 # PYTHONPATH, and the checkout's lgi_gpu/ (without kernels/ and fallback/ mapped in) would shadow /tmp/pkg.
 repo=$PWD; mkdir -p /tmp/run
-step batch 300 bash -c "cd /tmp/run && python3 -P $repo/perf/bench_batch.py --backend warp-cuda --gpus 1,2 --takes 8 --frames 300 --repeat 2"
+step batch 250 bash -c "cd /tmp/run && python3 -P $repo/perf/bench_batch.py --backend warp-cuda --gpus 1,2 --takes 8 --frames 300 --repeat 2"
 # Two takes at once on one GPU (each task asks half of it): does a second worker fill the GPU?
 step batch-share 300 bash -c "cd /tmp/run && python3 -P $repo/perf/bench_batch.py --backend warp-cuda --workers 1,2 --gpus-per-task 0.5 --takes 8 --frames 300 --repeat 2 --no-serial"
