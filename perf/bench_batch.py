@@ -92,6 +92,35 @@ def serial(index, takes, out_dir: Path, settings) -> float:
     return time.perf_counter() - start
 
 
+def _probe_worker() -> dict:
+    """What a Ray worker sees: its GPU pinning, and how long importing lgi_gpu and starting Warp take."""
+    start = time.perf_counter()
+    import lgi_gpu.pipeline  # noqa: F401
+    import warp as wp
+
+    wp.init()
+    return {"pid": os.getpid(), "CUDA_VISIBLE_DEVICES": os.environ.get("CUDA_VISIBLE_DEVICES"),
+            "warp devices": [str(d) for d in wp.get_cuda_devices()] if wp.is_cuda_available() else [],
+            "import + init s": round(time.perf_counter() - start, 1)}
+
+
+def probe_workers(ray, n_gpus: int, timeout: float, log) -> bool:
+    """One task per GPU before the row, so a worker that cannot start or see its GPU is named here
+    (with the cluster's free resources) instead of hanging the batch in ray.wait."""
+    task = ray.remote(_probe_worker).options(num_cpus=1, num_gpus=1 if n_gpus else 0)
+    refs = [task.remote() for _ in range(max(1, n_gpus))]
+    try:
+        for seen in ray.get(refs, timeout=timeout):
+            log(f"  worker probe: {seen}")
+        return True
+    except ray.exceptions.GetTimeoutError:
+        log(f"  worker probe: no answer in {timeout:.0f} s; free resources {ray.available_resources()}, "
+            f"cluster {ray.cluster_resources()}")
+    except Exception as exc:  # the worker raised or died: that is the finding
+        log(f"  worker probe failed: {type(exc).__name__}: {exc}")
+    return False
+
+
 def mismatches(reference: Path, other: Path, takes) -> int:
     bad = 0
     for take in takes:
@@ -116,6 +145,8 @@ def main(argv=None) -> int:
                         "replaces --workers")
     parser.add_argument("--repeat", type=int, default=1, help="warm batches per row (the fastest is kept)")
     parser.add_argument("--no-serial", action="store_true", help="skip the serial baseline")
+    parser.add_argument("--probe-timeout", type=float, default=120.0,
+                        help="seconds a worker may take to start, import lgi_gpu and init Warp before its row is dropped")
     parser.add_argument("--cache-dir", default=os.environ.get("LGI_BENCH_CACHE", "/tmp/lgi_bench"))
     args = parser.parse_args(argv)
 
@@ -146,8 +177,10 @@ def main(argv=None) -> int:
         log(f"serial: {args.takes} takes x {args.frames} frames")
         serial(index, takes[:1], work / "warm", settings)  # imports, Warp compile
         seconds = min(serial(index, takes, work / "serial", settings) for _ in range(max(1, args.repeat)))
+        log(f"serial: {seconds:.2f} s, {frames / seconds:.0f} frames/s")
         rows.append(("serial (no Ray)", 0, "-", seconds, 0, "-"))
     not_run = [g for g in gpu_counts if g > visible]
+    unanswered = []  # rows whose workers failed the probe
     # One row per local Ray: (CPUs, GPUs). With --gpus one worker (CPU) per GPU.
     configs = ([(g, g) for g in gpu_counts if g <= visible] if gpu_counts
                else [(int(w), 1 if gpu else 0) for w in args.workers.split(",") if w])
@@ -155,10 +188,17 @@ def main(argv=None) -> int:
     for n, n_gpus in configs:
         log(f"ray {n}: start")
         t = time.perf_counter()
+        # Worker output reaches this process's stderr: on a machine seen only through its logs, a
+        # worker's Warp or import error is the first thing to read.
         ray.init(address="local", num_cpus=n, num_gpus=n_gpus, include_dashboard=False, logging_level="ERROR",
-                 log_to_driver=False)
+                 log_to_driver=True)
         init = time.perf_counter() - t
-        cold = batch.run_batch(index, takes, work / f"ray{n}_cold", settings=settings, log=None)
+        if not probe_workers(ray, n_gpus, args.probe_timeout, log):
+            ray.shutdown()
+            unanswered.append(n)
+            continue
+        cold = batch.run_batch(index, takes, work / f"ray{n}_cold", settings=settings, log=log)
+        log(f"ray {n}: cold batch {cold.seconds:.1f} s")
         warms = [batch.run_batch(index, takes, work / f"ray{n}", settings=settings, force=True, log=None)
                  for _ in range(max(1, args.repeat))]
         warm = min(warms, key=lambda r: r.seconds)
@@ -179,7 +219,8 @@ def main(argv=None) -> int:
         rows.append((name, n, f"{init:.1f} / {cold.seconds:.1f}", warm.seconds, extensions, equal))
 
     if not rows:
-        print(f"no row could run: GPU counts {not_run} asked, {visible} GPU(s) here")
+        print(f"no row could run: GPU counts {not_run} asked, {visible} GPU(s) here; rows whose workers "
+              f"failed the probe: {unanswered}")
         return 1
     base = next((r[3] for r in rows if r[1] == 1), rows[0][3])
     print(f"\n{args.takes} takes x {args.frames} frames ({frames} frames), backend {args.backend}, "
@@ -195,6 +236,9 @@ def main(argv=None) -> int:
               f"{base / seconds:.2f}x | {efficiency} | {ext} | {equal} |")
     for g in not_run:
         print(f"| ray, {g} GPU | not run: {visible} GPU(s) on this machine | | | | | | | |")
+    for n in unanswered:
+        print(f"| ray, {n} {'GPU' if gpu_counts else 'CPU'} | not run: its workers failed the probe (see the log) "
+              "| | | | | | | |")
     return 0
 
 
