@@ -11,11 +11,7 @@ from pathlib import Path
 
 import numpy as np
 
-from lgi_gpu.atomic import (  # write_bytes: re-exported, the one byte writer
-    atomic_open,
-    atomic_path,
-    write_bytes,
-)
+from lgi_gpu.atomic import atomic_open, atomic_path, write_bytes  # write_bytes: re-exported
 from lgi_gpu.npz import write_npz_stream
 
 __all__ = ["write_usd", "write_obj_sequence", "read_usd_points", "write_npz", "write_bytes"]
@@ -211,11 +207,11 @@ def write_obj_sequence(folder, vertices, faces, uv=None, face_uv=None, *, prefix
 def write_npz(path, **arrays) -> Path:
     """Plain arrays (no objects: readable without pickle) as ``path``, atomically; see ``lgi_gpu.npz``."""
     path = Path(path)
-    for key, value in arrays.items():
-        if np.asarray(value).dtype.kind == "O":
-            raise ValueError(f"{path}: array {key!r} holds Python objects; only plain arrays are written")
-    with atomic_open(path) as stream:
-        write_npz_stream(stream, arrays)
+    try:
+        with atomic_open(path) as stream:  # an object array fails before anything is published
+            write_npz_stream(stream, arrays)
+    except ValueError as exc:
+        raise ValueError(f"{path}: {exc}") from None
     return path
 
 

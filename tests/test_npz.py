@@ -32,3 +32,12 @@ def test_round_trip_and_member_methods():
 def test_object_arrays_are_refused_by_name():
     with pytest.raises(ValueError, match="'labels'"):
         write_npz_stream(io.BytesIO(), {"labels": np.array([{"a": 1}], dtype=object)})
+
+
+def test_write_npz_names_the_file_and_publishes_nothing_on_refusal(tmp_path):
+    from lgi_gpu.export import write_npz
+
+    target = tmp_path / "result.npz"
+    with pytest.raises(ValueError, match=r"result\.npz.*'labels'"):
+        write_npz(target, vertices=np.zeros((2, 3), np.float32), labels=np.array([None, 1], dtype=object))
+    assert list(tmp_path.iterdir()) == []  # no target, no temporary file
