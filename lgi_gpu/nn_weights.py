@@ -735,16 +735,15 @@ def natural_neighbour_weights(stitching: StitchingData, present: np.ndarray | No
         raise ValueError(f"method must be one of {METHODS}, got {method!r}")
     if method == "exact":
         return StitchingWeights(*stitching.weights(present), method="exact")
-    for entry in _SESSIONS:
-        ref, asked, res, ch, session = entry
+    # Entries are found and dropped by position, never by ==: comparing two live weakrefs compares
+    # their StitchingData, whose array fields have no truth value.
+    for k, (ref, asked, res, ch, session) in enumerate(_SESSIONS):
         if ref() is stitching and asked == method and res == int(resolution) and ch is chart:
-            _SESSIONS.remove(entry)
-            _SESSIONS.append(entry)
+            _SESSIONS.append(_SESSIONS.pop(k))
             return session.weights(present)
     session = NaturalNeighbourSession(stitching, method=method, resolution=resolution, chart=chart)
     _SESSIONS.append((weakref.ref(stitching), method, int(resolution), chart, session))
     while len(_SESSIONS) > _MAX_SESSIONS or any(e[0]() is None for e in _SESSIONS):
-        dead = next((e for e in _SESSIONS if e[0]() is None), _SESSIONS[0])
-        _SESSIONS.remove(dead)
-        dead[4].close()
+        k = next((k for k, e in enumerate(_SESSIONS) if e[0]() is None), 0)
+        _SESSIONS.pop(k)[4].close()
     return session.weights(present)

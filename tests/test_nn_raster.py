@@ -617,3 +617,45 @@ def test_auto_prefers_opencl_on_a_gpu(monkeypatch):
     session = NaturalNeighbourSession(stitching, method="auto", resolution=64)
     assert session.method == "moderngl" and tried == ["opencl", "moderngl"]
     assert session.fallbacks["opencl"] == "not a GPU: fake opencl"
+
+
+# ------------------------------------------------------------------------------------------
+# End to end: an index built with rasterised weights, solved with markers dropping out
+# ------------------------------------------------------------------------------------------
+
+# numpy solves in float64: a present bundle is reproduced to rounding (1e-9 on this 4-unit grid).
+# warp-cpu blends float32 shapes: positions of magnitude <= 4 round to ~5e-7, a handful of
+# operations stay well inside 1e-5.
+PASS_THROUGH_ATOL = {"numpy": 1e-9, "warp-cpu": 1e-5}
+
+
+@pytest.mark.parametrize("backend", sorted(PASS_THROUGH_ATOL))
+def test_solve_with_dropped_markers_passes_through_every_present_one(method, backend, small_dataset, small_layout):
+    from lgi_gpu import pipeline
+
+    index = pipeline.build_index(small_dataset, small_layout, log=None,
+                                 params=pipeline.BuildParams(weight_method=method, weight_resolution=128))
+    assert index.params["weight_method"] == method
+    rng = np.random.default_rng(21)
+    markers = index.bundle_points[rng.integers(1, index.n_shapes, size=8)].copy()
+    markers += rng.normal(scale=0.02, size=markers.shape)  # off the dataset: blends and outside tets too
+    markers[1, 4] = np.nan
+    markers[2, [0, 3, 5]] = np.nan
+    markers[5, ::2] = np.nan  # half the bundles gone in one frame
+    result = pipeline.solve(index, markers, backend=backend)
+    present = ~np.isnan(markers).any(axis=2)
+    assert np.isfinite(result.vertices).all()
+    on_surface = np.einsum("fjcd,jc->fjd", result.vertices[:, index.bundle_triangles], index.bundle_barycentric)
+    np.testing.assert_allclose(on_surface[present], markers[present], atol=PASS_THROUGH_ATOL[backend])
+
+
+def test_cached_sessions_of_several_stitchings(method):
+    """Two live stitchings, used in turn: each call finds its own session (a lookup that compared
+    entries with == compared the StitchingData arrays and raised)."""
+    first, second = small_stitching(), small_stitching()
+    present = np.array([True, False, True])
+    for stitching in (first, second, first, second):
+        out = natural_neighbour_weights(stitching, present, method=method, resolution=64)
+        check_rows(*out, stitching, present)
+    for stitching in (first, second):
+        assert sum(e[0]() is stitching and e[1] == method for e in nn_weights._SESSIONS) == 1
