@@ -400,7 +400,7 @@ def bundle_uvs(dataset: Dataset, layout: BundleLayout) -> np.ndarray:
     return result
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class StitchingData:
     """Everything the per-frame stitching weights need, precomputed once per dataset and layout.
 

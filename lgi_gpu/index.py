@@ -28,7 +28,7 @@ class IndexFileError(ValueError):
     """An index file that is not one, is truncated, of another version, or stale."""
 
 
-@dataclass
+@dataclass(eq=False)
 class LgiIndex:
     """Precomputed local geometric index (see ``lgi_gpu.pipeline.build_index``).
 

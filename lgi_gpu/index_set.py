@@ -53,7 +53,7 @@ _SET_ARRAYS = ("neutral", "basis", "basis_jaw", "rest_geodesic_distances", "rest
 _RIG_ARRAYS = ("origin", "axis", "skin_weights")
 
 
-@dataclass
+@dataclass(eq=False)
 class IndexEntry:
     """One point cloud per bundle: an index over a subset of the basis shapes.
 
@@ -82,7 +82,7 @@ class IndexEntry:
     tag: str | None = None
 
 
-@dataclass
+@dataclass(eq=False)
 class IndexSet:
     """Several indexes over one face (see the module docstring).
 

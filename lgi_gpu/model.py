@@ -67,7 +67,9 @@ def fingerprint_arrays(*arrays: np.ndarray, extra: str = "") -> str:
     return digest.hexdigest()
 
 
-@dataclass(frozen=True)
+# eq=False on every dataclass that holds arrays (here, the index, the stitching state): a generated ==
+# would compare the arrays, which have no truth value, and raise; identity is what caches and lookups need.
+@dataclass(frozen=True, eq=False)
 class Dataset:
     """A neutral mesh and facial shapes on its topology.
 
@@ -195,7 +197,7 @@ def _triangulate(faces: np.ndarray) -> np.ndarray:
     return np.concatenate([faces[:, [0, 1, 2]], faces[:, [0, 2, 3]]], axis=0)
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class BundleLayout:
     """Named surface points on the neutral: where each marker ("bundle") sits.
 
@@ -300,7 +302,7 @@ class BundleLayout:
         return fingerprint_arrays(self.triangles, self.barycentric, extra="|".join(self.names))
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class SolveResult:
     """What a solve gives, per frame and bundle, and the dense meshes.
 
