@@ -28,3 +28,15 @@ def cached(cache: Path | None, name: str, fingerprint: str, build, save, load):
     value = build()
     save(value, path)
     return value, False
+
+
+def write_report(lines: list[str], out) -> str:
+    """Join ``lines`` into the report, print it, and write it atomically to ``out`` when given."""
+    from lgi_gpu.atomic import atomic_open
+
+    report = "\n".join(lines) + "\n"
+    print(report)
+    if out:
+        with atomic_open(out, "w", encoding="utf-8") as stream:
+            stream.write(report)
+    return report

@@ -40,13 +40,12 @@ from pathlib import Path  # noqa: E402
 import numpy as np  # noqa: E402
 
 from lgi_gpu import ict, layouts, pipeline  # noqa: E402
-from lgi_gpu.atomic import atomic_open  # noqa: E402
 from lgi_gpu.index import load_index, save_index  # noqa: E402
 from lgi_gpu.index_set import load_index_set, save_index_set  # noqa: E402
 from lgi_gpu.jaw import JawRig, build_jaw_index, solve_jaw_detailed  # noqa: E402
 from lgi_gpu.markers import corrupt_markers  # noqa: E402
 from lgi_gpu.metrics import bundle_residual, format_table, vertex_errors  # noqa: E402
-from bench_common import cached, log  # noqa: E402
+from bench_common import cached, log, write_report  # noqa: E402
 
 UNITS_PER_MM = 0.1
 COMBINED = ("mouthSmile", "mouthFunnel", "mouthPucker", "mouthStretch", "mouthFrown", "mouthLowerDown",
@@ -164,11 +163,7 @@ def main(argv=None) -> int:
         lines += [f"## {condition} markers" + (" (0.5 mm per axis, 1 mm depth, 3% missing in runs)"
                                               if condition == "noisy" else ""), "", table]
     lines.append(f"Total wall time {time.perf_counter() - wall:.0f} s.")
-    report = "\n".join(lines) + "\n"
-    print(report)
-    if args.out:
-        with atomic_open(args.out, "w", encoding="utf-8") as stream:
-            stream.write(report)
+    write_report(lines, args.out)
     return 0
 
 

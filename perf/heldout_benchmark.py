@@ -48,16 +48,15 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 import argparse  # noqa: E402
 import platform  # noqa: E402
-import sys  # noqa: E402
 import time  # noqa: E402
 
 import numpy as np  # noqa: E402
 
 from lgi_gpu import ict, layouts, pipeline  # noqa: E402
-from lgi_gpu.atomic import atomic_open  # noqa: E402
 from lgi_gpu.baselines import BlendshapeFit, RbfInterpolation, tune_parameter, tune_ridge  # noqa: E402
 from lgi_gpu.markers import corrupt_markers  # noqa: E402
 from lgi_gpu.metrics import bundle_residual, format_table, jitter, vertex_errors  # noqa: E402
+from bench_common import log, write_report  # noqa: E402
 
 UNITS_PER_MM = 0.1  # ICT is in centimetres
 REPORTED = ("S07-001", "alex_rom_4")
@@ -65,10 +64,6 @@ RIDGE_GRID = tuple(float(v) for v in 10.0 ** np.arange(-3.0, 2.01, 0.5))
 SMOOTHING_GRID = (0.0, 0.1, 0.3, 1.0, 3.0, 10.0, 30.0, 100.0, 300.0)
 TAKE_SEED = {"S07-001": 11, "alex_rom_4": 12, "alex_rom_3": 13}
 TUNE_SEED_OFFSET = 100  # tuning markers use other noise than reported markers of the same take
-
-
-def log(message: str) -> None:
-    print(message, file=sys.stderr, flush=True)
 
 
 def frame_windows(n_frames: int, frames: int, windows: int) -> list[np.ndarray]:
@@ -282,11 +277,7 @@ def main(argv=None) -> int:
             lines.append(f"  - {key} mean error (mm) by value: {text}")
     lines.append("")
     lines.append(f"Total wall time {time.perf_counter() - wall:.0f} s.")
-    report = "\n".join(lines) + "\n"
-    print(report)
-    if args.out:
-        with atomic_open(args.out, "w", encoding="utf-8") as stream:
-            stream.write(report)
+    write_report(lines, args.out)
     return 0
 
 
