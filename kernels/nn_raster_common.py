@@ -40,7 +40,7 @@ class PlatformUnavailable(RuntimeError):
     """The GL or OpenCL platform a rasteriser needs cannot be created here; the message says what is missing."""
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class RasterGrid:
     """The pixel and subpixel lattice of one raster.
 

@@ -469,7 +469,7 @@ def build_jaw_index(dataset: Dataset, layout: BundleLayout, rig: JawRig, *, bins
 # Solve
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class JawSolve:
     """A jaw-path solve.
 

@@ -172,7 +172,7 @@ def choose_clouds(costs: np.ndarray, switch_cost: float = 0.0) -> np.ndarray:
     return path
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class TagSolve:
     """A solve through tag clouds.
 

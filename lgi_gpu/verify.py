@@ -16,7 +16,7 @@ from lgi_gpu.index import LgiIndex
 __all__ = ["VerificationReport", "verify_index"]
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class VerificationReport:
     """Per-shape reconstruction error of the verification, in dataset units.
 

@@ -133,7 +133,7 @@ def tune_baselines(index, markers, truth, *, log=print) -> tuple[dict, dict]:
     return params, scores
 
 
-@dataclass
+@dataclass(eq=False)
 class Take:
     """A take to reconstruct: ground truth (when known), clean and corrupted markers."""
 
