@@ -16,7 +16,8 @@ noise and occlusion gaps (``markers.corrupt_markers``), written as NPZ marker fi
 Rows:
 
 * ``serial``: ``pipeline.solve`` + the batch's output write in this process, take after take
-  (no Ray): the baseline.
+  (no Ray): the baseline. It runs after the Ray rows, so this process holds no CUDA context while
+  the workers start, as with ``lgi batch``, whose driver never solves.
 * ``ray, N GPU`` (``--gpus``, warp-cuda): a local Ray with N GPUs and N CPUs, one worker per GPU
   (each task asks one GPU, Ray pins it through CUDA_VISIBLE_DEVICES); beside it the scaling
   efficiency (rate / (N x the 1-GPU rate)) and whether every output equals the 1-GPU batch's.
@@ -173,12 +174,6 @@ def main(argv=None) -> int:
         print(f"not run: backend warp-cuda asked for, but Warp sees no CUDA device here (GPU counts {gpu_counts or [1]})")
         return 1
     rows = []
-    if not args.no_serial:
-        log(f"serial: {args.takes} takes x {args.frames} frames")
-        serial(index, takes[:1], work / "warm", settings)  # imports, Warp compile
-        seconds = min(serial(index, takes, work / "serial", settings) for _ in range(max(1, args.repeat)))
-        log(f"serial: {seconds:.2f} s, {frames / seconds:.0f} frames/s")
-        rows.append(("serial (no Ray)", 0, "-", seconds, 0, "-"))
     not_run = [g for g in gpu_counts if g > visible]
     unanswered = []  # rows whose workers failed the probe
     # One row per local Ray: (CPUs, GPUs). With --gpus one worker (CPU) per GPU.
@@ -206,9 +201,6 @@ def main(argv=None) -> int:
         failed = cold.failed + [o for r in warms for o in r.failed]
         if failed:
             log(f"ray {n}: {len(failed)} failures, first: {failed[0].line()}")
-        bad = 0 if args.no_serial else mismatches(work / "serial", work / f"ray{n}", takes)
-        if bad:
-            log(f"ray {n}: {bad} outputs differ from the serial solve")
         if reference is None:
             reference, equal = work / f"ray{n}", "-"
         else:
@@ -217,6 +209,20 @@ def main(argv=None) -> int:
         extensions = sum(o.extensions for o in warm.outcomes)
         name = f"ray, {n} GPU ({n} workers)" if gpu_counts else f"ray, {n} CPU" + (" + 1 GPU" if gpu else "")
         rows.append((name, n, f"{init:.1f} / {cold.seconds:.1f}", warm.seconds, extensions, equal))
+
+    # The serial baseline runs after the Ray rows: with warp-cuda it gives this process a CUDA context,
+    # and `lgi batch`'s driver never holds one while its workers start (on a GPU in exclusive-process
+    # mode a second context would be refused).
+    if not args.no_serial:
+        log(f"serial: {args.takes} takes x {args.frames} frames")
+        serial(index, takes[:1], work / "warm", settings)  # imports, Warp compile
+        seconds = min(serial(index, takes, work / "serial", settings) for _ in range(max(1, args.repeat)))
+        log(f"serial: {seconds:.2f} s, {frames / seconds:.0f} frames/s")
+        rows.insert(0, ("serial (no Ray)", 0, "-", seconds, 0, "-"))
+        for name, n, *_ in rows[1:]:
+            bad = mismatches(work / "serial", work / f"ray{n}", takes)
+            if bad:
+                log(f"{name}: {bad} outputs differ from the serial solve")
 
     if not rows:
         print(f"no row could run: GPU counts {not_run} asked, {visible} GPU(s) here; rows whose workers "
@@ -243,11 +249,14 @@ def main(argv=None) -> int:
 
 
 def visible_gpus() -> int:
-    """CUDA devices Warp sees here (0 when CUDA is absent)."""
-    import warp as wp
+    """CUDA devices Warp sees here (0 when CUDA is absent), counted in a child process so that this
+    one holds no CUDA context while Ray's workers create theirs."""
+    import subprocess
 
-    wp.init()
-    return wp.get_cuda_device_count()
+    probe = "import warp as wp; wp.config.quiet = True; wp.init(); print(wp.get_cuda_device_count())"
+    done = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, timeout=300)
+    lines = done.stdout.split()
+    return int(lines[-1]) if done.returncode == 0 and lines and lines[-1].isdigit() else 0
 
 
 if __name__ == "__main__":

@@ -26,6 +26,8 @@ rm -rf /tmp/pkg && mkdir -p /tmp/pkg/lgi_gpu && ln -sf "$PWD"/lgi_gpu/* /tmp/pkg
 # Ray's dependencies (protobuf, yaml...) go last so the image's own come first where present.
 export PYTHONPATH=/tmp/warp:/tmp/site:/tmp/pkg:/tmp/raypkg PYTHONUNBUFFERED=1 RAY_AUTH_MODE=disabled
 nvidia-smi -L | tee "$out/gpu.txt"
+# Exclusive-process compute mode lets one process per GPU hold a context (a Ray worker beside a driver that solved).
+nvidia-smi --query-gpu=index,name,compute_mode,mig.mode.current --format=csv 2>&1 | tee -a "$out/gpu.txt"
 # Steps to run: the arguments (default: those the warp/whl/gl call can run).
 wanted=" ${*:-parity interactive raster backends sub2} "
 step() { local name=$1 limit=$2; shift 2; [[ $wanted == *" $name "* ]] || return 0
