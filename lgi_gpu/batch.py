@@ -61,7 +61,7 @@ import os
 import time
 import zipfile
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
 
 import numpy as np
@@ -72,7 +72,7 @@ from lgi_gpu.npz import write_npz_stream
 
 __all__ = ["BatchSettings", "TakeOutcome", "BatchReport", "expand_takes", "output_paths", "overlap_start",
            "entry_state", "index_fingerprint", "solve_fingerprint", "finished_output",
-           "save_batch_result", "run_batch", "add_parser"]
+           "save_batch_result", "cluster_backend", "run_batch", "add_parser"]
 
 RESULT_KEYS = ("vertices", "simplex", "shape_ids", "weights", "inside", "residual", "present", "bundle_names",
                "shape_names")  # what `lgi solve` writes (lgi_gpu.cli.save_result)
@@ -88,7 +88,9 @@ class BatchSettings:
     Attributes
     ----------
     backend : str
-        As for ``lgi solve``; "warp-cuda" tasks ask Ray for ``gpus_per_task`` GPUs.
+        As for ``lgi solve``; "warp-cuda" tasks ask Ray for ``gpus_per_task`` GPUs. "auto" is
+        decided once for the cluster, not per worker: warp-cuda (tasks asking GPUs) where the Ray
+        cluster has a GPU per task, else numpy (see :func:`run_batch`).
     temporal_weight : float
     chunk_frames : int or None
         Frames per task; None (or 0): one task per take.
@@ -148,8 +150,12 @@ class TakeOutcome:
 
 @dataclass
 class BatchReport:
+    """What a batch did: one outcome per take, the wall time, and the backend the tasks used
+    ("auto" resolved)."""
+
     outcomes: list[TakeOutcome] = field(default_factory=list)
     seconds: float = 0.0
+    backend: str = ""
 
     def _with(self, status):
         return [o for o in self.outcomes if o.status == status]
@@ -175,6 +181,15 @@ class BatchReport:
         rate = f" ({frames / self.seconds:.1f} frames/s)" if self.seconds > 0 and frames else ""
         return (f"{len(self.solved)} solved, {len(self.skipped)} skipped, {len(self.failed)} failed; "
                 f"{frames} frames in {self.seconds:.1f} s{rate}")
+
+
+def cluster_backend(settings: BatchSettings, cluster_gpus: float) -> BatchSettings:
+    """``settings`` with backend "auto" decided for the whole cluster: warp-cuda where it has a GPU
+    per task (the tasks then ask Ray for them), else numpy. Decided per worker instead, "auto"
+    would run every task on a GPU Ray does not know is in use."""
+    if settings.backend != "auto":
+        return settings
+    return replace(settings, backend="warp-cuda" if cluster_gpus >= settings.gpus_per_task > 0 else "numpy")
 
 
 # ------------------------------------------------------------------------------------ takes and outputs
@@ -469,6 +484,10 @@ def run_batch(index, takes, out_dir, *, settings: BatchSettings | None = None, a
     report = BatchReport()
     try:
         gpus = ray.cluster_resources().get("GPU", 0)
+        if settings.backend == "auto":
+            settings = cluster_backend(settings, gpus)
+            log(f"backend auto: {settings.backend} (the Ray cluster has {gpus:g} GPU{'s' if gpus != 1 else ''})")
+        report.backend = settings.backend
         if settings.num_gpus > 0 and gpus < settings.num_gpus:
             raise ValueError(f"backend {settings.backend} asks {settings.num_gpus:g} GPU per task but the Ray cluster "
                              f"has {gpus:g}: its tasks could never run")
@@ -615,7 +634,8 @@ def add_parser(subparsers) -> None:
     p.add_argument("--takes-from", help="a file listing takes or patterns, one a line")
     p.add_argument("--index", required=True)
     p.add_argument("--out-dir", required=True)
-    p.add_argument("--backend", default="numpy", choices=BACKENDS)
+    p.add_argument("--backend", default="numpy", choices=BACKENDS,
+                   help="auto: warp-cuda where the Ray cluster has a GPU per task (tasks then ask for one), else numpy")
     p.add_argument("--temporal-weight", type=float, default=0.01,
                    help="cost (dataset units) of a simplex sharing no shape with the previous frame's")
     p.add_argument("--chunk-frames", type=int, default=0, help="frames per task (default 0: one task per take)")

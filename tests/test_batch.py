@@ -295,6 +295,35 @@ def test_killed_worker_is_retried(local_ray, small_index, takes, tmp_path):
     assert "died" in report.outcomes[0].error.lower() or "crash" in report.outcomes[0].error.lower()
 
 
+def test_auto_is_decided_for_the_cluster():
+    auto = batch.BatchSettings(backend="auto")
+    assert batch.cluster_backend(auto, 0).backend == "numpy"
+    assert batch.cluster_backend(auto, 0).num_gpus == 0
+    on_gpus = batch.cluster_backend(auto, 4)
+    assert on_gpus.backend == "warp-cuda" and on_gpus.num_gpus == 1.0  # its tasks ask Ray for a GPU
+    half = batch.BatchSettings(backend="auto", gpus_per_task=2.0)
+    assert batch.cluster_backend(half, 1).backend == "numpy"  # not enough GPU for one task
+    assert batch.cluster_backend(batch.BatchSettings(backend="numpy"), 8).backend == "numpy"  # only auto changes
+
+
+def test_auto_batch_on_a_cpu_cluster_solves_with_numpy(local_ray, small_index, takes, tmp_path):
+    paths, markers = takes
+    if ray_gpus() > 0:
+        pytest.skip("this Ray cluster has a GPU: auto means warp-cuda here (covered by the unit test above)")
+    lines = []
+    report = batch.run_batch(small_index, paths, tmp_path / "out", settings=batch.BatchSettings(backend="auto"),
+                             log=lines.append)
+    assert report.backend == "numpy" and any("backend auto: numpy" in line for line in lines)
+    assert [o.status for o in report.outcomes] == ["solved"] * len(paths)
+    assert_same_as_serial(small_index, report.outcome(paths[0]).output, markers[paths[0]])
+
+
+def ray_gpus() -> float:
+    import ray
+
+    return ray.cluster_resources().get("GPU", 0)
+
+
 def test_gpu_backend_needs_a_gpu_in_the_cluster(local_ray, small_index, takes, tmp_path):
     paths, _ = takes
     with pytest.raises(ValueError, match="GPU"):
