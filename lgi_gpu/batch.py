@@ -183,6 +183,22 @@ class BatchReport:
                 f"{frames} frames in {self.seconds:.1f} s{rate}")
 
 
+def _check_worker_imports() -> None:
+    """Refuse a working directory whose ``lgi_gpu/`` is not the package running here.
+
+    Ray puts the driver's working directory on every worker's ``sys.path``, ahead of the installed
+    packages: started inside a source checkout with a regular install, the workers would import the
+    checkout's ``lgi_gpu/``, where ``kernels/`` and ``fallback/`` are not mapped in, and every take would fail.
+    """
+    import lgi_gpu
+
+    shadow = Path.cwd() / "lgi_gpu"
+    if (shadow / "__init__.py").is_file() and shadow.resolve() != Path(lgi_gpu.__file__).resolve().parent:
+        raise ValueError(f"the working directory {str(Path.cwd())!r} holds another lgi_gpu/ package, which Ray's workers "
+                         "would import instead of the installed one: run the batch from another folder (or install "
+                         "this checkout with pip install -e)")
+
+
 def cluster_backend(settings: BatchSettings, cluster_gpus: float) -> BatchSettings:
     """``settings`` with backend "auto" decided for the whole cluster: warp-cuda where it has a GPU
     per task (the tasks then ask Ray for them), else numpy. Decided per worker instead, "auto"
@@ -470,6 +486,7 @@ def run_batch(index, takes, out_dir, *, settings: BatchSettings | None = None, a
 
     settings = settings or BatchSettings()
     log = log or (lambda line: None)
+    _check_worker_imports()
     takes = [Path(t) for t in takes]
     outputs = output_paths(takes, out_dir)
     started_here = False

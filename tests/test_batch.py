@@ -354,3 +354,15 @@ def test_cli_batch(local_ray, small_index, takes, tmp_path, capsys):
     assert "broken.csv: failed" in captured.err
     assert cli.main(["batch", "--index", str(index_path), "--out-dir", str(tmp_path / "o"),
                      str(tmp_path / "nothing*.npz")]) == 2
+
+
+def test_a_shadowing_lgi_gpu_folder_is_refused(small_index, takes, tmp_path, monkeypatch):
+    """Ray puts the working directory on its workers' sys.path: another lgi_gpu/ there would be
+    imported by every worker. Refused before Ray starts (no local_ray fixture needed)."""
+    paths, _ = takes
+    (tmp_path / "checkout" / "lgi_gpu").mkdir(parents=True)
+    (tmp_path / "checkout" / "lgi_gpu" / "__init__.py").write_text("")
+    monkeypatch.chdir(tmp_path / "checkout")
+    with pytest.raises(ValueError, match="another lgi_gpu/ package"):
+        batch.run_batch(small_index, paths, tmp_path / "out", log=None)
+    assert not (tmp_path / "out").exists()
