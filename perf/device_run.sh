@@ -49,7 +49,7 @@ step batch 250 bash -c "cd /tmp/run && python3 -P $repo/perf/bench_batch.py --ba
 # keep the tails of Ray's own logs of every batch step.
 raylogs() { for f in /tmp/ray/session_latest/logs/{raylet.out,raylet.err,gcs_server.err} /tmp/ray/session_latest/logs/worker-*.{out,err} /tmp/ray/session_latest/logs/python-core-worker-*.log; do
               [ -s "$f" ] && { echo "== $f"; tail -n 40 "$f"; }; done > "$out/raylogs-$1.txt" 2>&1; }
-[[ $wanted == *" batch "* ]] && raylogs batch
+[[ $wanted == *" batch "* ]] && raylogs batch || true
 # Two takes at once on one GPU (each task asks half of it): does a second worker fill the GPU?
 step batch-share 300 bash -c "cd /tmp/run && python3 -P $repo/perf/bench_batch.py --backend warp-cuda --workers 1,2 --gpus-per-task 0.5 --takes 8 --frames 300 --repeat 2 --no-serial --probe-timeout 90"
-[[ $wanted == *" batch-share "* ]] && raylogs batch-share
+[[ $wanted == *" batch-share "* ]] && raylogs batch-share || true
