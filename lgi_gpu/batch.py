@@ -471,7 +471,7 @@ def run_batch(index, takes, out_dir, *, settings: BatchSettings | None = None, a
     max_pending_tasks : int, optional
         Tasks submitted and not yet collected (Ray's usual back-pressure); default 2 per CPU.
     writers : int
-        Threads compressing and writing outputs while the solves go on.
+        Threads writing outputs (see lgi_gpu.npz) while the solves go on.
     log : callable or None
         Receives one line per take.
     solve_fn : callable, optional
