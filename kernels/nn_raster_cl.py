@@ -285,30 +285,13 @@ class CLRaster(SpanCounts):
         cand_buf = self._upload("cand", cand)
         return self._run_steal(spans, cand_buf, cand.size).astype(np.int64)
 
-    def set_base(self, site_uv, site_ids, cand, counts) -> None:
-        """Keep a base frame on the device for :meth:`span_counts`: its label map, candidates and counts.
-
-        Parameters
-        ----------
-        site_uv : (J, 2) float array
-            The base frame's sites (every site a later frame may have).
-        site_ids : (J,) int array
-            Their ids (non-negative).
-        cand : (C0,) int array
-            Base candidate ids, uploaded once.
-        counts : (C0,) int array
-            Their counts under the base sites (as :meth:`span_counts` returned them).
-        """
-        import pyopencl as cl
-
-        self._base = np.ascontiguousarray(cand, dtype=np.int32)
-        counts = np.ascontiguousarray(counts, dtype=np.uint32)
-        if counts.shape != self._base.shape:
-            raise ValueError(f"counts must have shape {self._base.shape}, got {counts.shape}")
-        self._n_ids = int(max(np.max(site_ids, initial=-1), np.max(self._base, initial=-1))) + 1
+    def _upload_base(self, counts: np.ndarray) -> None:
         self._upload("span_cand", self._base)
         self._upload("base_counts", counts)
-        self._run_labels(site_uv, site_ids)
+
+    def _keep_base_labels(self) -> None:
+        import pyopencl as cl
+
         R = self.grid.resolution
         if self._base_labels is None:
             self._base_labels = cl.Buffer(self.ctx, cl.mem_flags.READ_WRITE, size=4 * R * R)

@@ -136,8 +136,9 @@ class SpanCounts:
     :class:`~lgi_gpu.kernels.nn_raster_cl.CLRaster`): :meth:`span_counts` is :meth:`frame_labels`
     then :meth:`frame_counts`.
 
-    A subclass keeps ``_base`` ((C0,) int32 base candidates) and ``_n_ids`` (set by its
-    ``set_base``), and provides ``_run_labels(site_uv, site_ids, changed)``,
+    A subclass starts with an empty ``_base`` and provides ``_upload_base(counts)`` (the base
+    candidates ``_base`` and their counts to the device), ``_keep_base_labels()`` (a device copy
+    of the label map just drawn), ``_run_labels(site_uv, site_ids, changed)``,
     ``_span_candidates(extra)`` (the device buffer of ``base ++ extra``) and
     ``_run_steal(spans, cand_buf, n_slots, n_base)``.
     """
@@ -145,6 +146,29 @@ class SpanCounts:
     n_queries: int
     _base: np.ndarray
     _n_ids: int
+
+    def set_base(self, site_uv, site_ids, cand, counts) -> None:
+        """Keep a base frame on the device for :meth:`span_counts`: its label map, candidates and counts.
+
+        Parameters
+        ----------
+        site_uv : (J, 2) float array
+            The base frame's sites (every site a later frame may have).
+        site_ids : (J,) int array
+            Their ids (non-negative).
+        cand : (C0,) int array
+            Base candidate ids, uploaded once.
+        counts : (C0,) int array
+            Their counts under the base sites (as :meth:`span_counts` returned them).
+        """
+        self._base = np.ascontiguousarray(cand, dtype=np.int32)
+        counts = np.ascontiguousarray(counts, dtype=np.uint32)
+        if counts.shape != self._base.shape:
+            raise ValueError(f"counts must have shape {self._base.shape}, got {counts.shape}")
+        self._n_ids = int(max(np.max(site_ids, initial=-1), np.max(self._base, initial=-1))) + 1
+        self._upload_base(counts)
+        self._run_labels(site_uv, site_ids)
+        self._keep_base_labels()
 
     def span_counts(self, site_uv, site_ids, spans, extra) -> np.ndarray:
         """Stolen pixels per slot of the base candidates followed by ``extra``, rows given as spans.

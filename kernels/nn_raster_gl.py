@@ -323,19 +323,11 @@ class GLRaster(SpanCounts):
         spans = np.stack([cand_offsets[:-1], cand_offsets[1:]], axis=1)
         return self._run_steal(spans, cand_buf, cand.size).astype(np.int64)
 
-    def set_base(self, site_uv, site_ids, cand, counts) -> None:
-        """Keep a base frame on the device for :meth:`span_counts`: its label map, candidates and counts.
-
-        Parameters are those of :meth:`lgi_gpu.kernels.nn_raster_cl.CLRaster.set_base`.
-        """
-        self._base = np.ascontiguousarray(cand, dtype=np.int32)
-        counts = np.ascontiguousarray(counts, dtype=np.uint32)
-        if counts.shape != self._base.shape:
-            raise ValueError(f"counts must have shape {self._base.shape}, got {counts.shape}")
-        self._n_ids = int(max(np.max(site_ids, initial=-1), np.max(self._base, initial=-1))) + 1
+    def _upload_base(self, counts: np.ndarray) -> None:
         self._upload("_span_cand", self._base)
         self._upload("_base_counts", counts)
-        self._run_labels(site_uv, site_ids)
+
+    def _keep_base_labels(self) -> None:
         R = self.grid.resolution
         if self._base_labels is None:
             self._base_labels = self.ctx.buffer(reserve=4 * R * R)
