@@ -8,6 +8,10 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
+import numpy as np
+
+ICT_UNITS_PER_MM = 0.1  # the ICT face is in centimetres
+
 
 def log(message: str) -> None:
     """Progress on stderr, so stdout holds only the tables."""
@@ -40,3 +44,39 @@ def write_report(lines: list[str], out) -> str:
         with atomic_open(out, "w", encoding="utf-8") as stream:
             stream.write(report)
     return report
+
+
+def frame_windows(n_frames: int, frames: int, windows: int) -> list[np.ndarray]:
+    """Frame indices of ``windows`` contiguous windows, ``frames`` in all, spread over the take
+    (0, or at least the take: every frame, one window)."""
+    if frames <= 0 or frames >= n_frames:
+        return [np.arange(n_frames)]
+    windows = max(1, min(windows, frames // 3))
+    length = frames // windows
+    starts = np.linspace(0, n_frames - length, windows).round().astype(int)
+    return [np.arange(s, s + length) for s in starts]
+
+
+def window_jitter(windows, region: int, units_per_mm: float = ICT_UNITS_PER_MM) -> float:
+    """Mean second-difference norm (mm) pooled over windows, each window its own sequence."""
+    from lgi_gpu.metrics import jitter
+
+    total, count = 0.0, 0
+    for vertices in windows:
+        if vertices.shape[0] < 3:
+            continue
+        n = (vertices.shape[0] - 2) * region
+        total += jitter(vertices, region, units_per_mm=units_per_mm) * n
+        count += n
+    return total / count if count else float("nan")
+
+
+def jaw_benchmark_face(poses: int):
+    """The jaw benchmarks' face: the ICT actor, its jaw hinge, the alex_rom_3 range-of-motion dataset of
+    ``poses`` poses on that actor (seed 0) and the default layout. Returns (actor, rig, dataset, layout)."""
+    from lgi_gpu import ict, layouts
+    from lgi_gpu.jaw import JawRig
+
+    actor = ict.ActorFace()
+    dataset = ict.make_rom_dataset(ict.load_embedded_take("alex_rom_3").weights, n_poses=poses, seed=0, actor=actor)
+    return actor, JawRig.from_actor(actor), dataset, layouts.default_layout(dataset)

@@ -52,39 +52,21 @@ from pathlib import Path  # noqa: E402
 
 import numpy as np  # noqa: E402
 
-from lgi_gpu import ict, layouts, pipeline  # noqa: E402
+from lgi_gpu import ict, pipeline  # noqa: E402
 from lgi_gpu.index import load_index, save_index  # noqa: E402
 from lgi_gpu.index_set import Blender, load_index_set, save_index_set  # noqa: E402
-from lgi_gpu.jaw import JawRig, build_jaw_index, solve_jaw_detailed  # noqa: E402
+from lgi_gpu.jaw import build_jaw_index, solve_jaw_detailed  # noqa: E402
 from lgi_gpu.markers import corrupt_markers  # noqa: E402
-from lgi_gpu.metrics import bundle_residual, format_table, jitter, vertex_errors  # noqa: E402
+from lgi_gpu.metrics import bundle_residual, format_table, vertex_errors  # noqa: E402
 from lgi_gpu.rbf_variant import RbfWeightBlend  # noqa: E402
 from lgi_gpu.smoothing import smooth_solve  # noqa: E402
-from bench_common import cached, log, write_report  # noqa: E402
+from bench_common import cached, jaw_benchmark_face, frame_windows, log, window_jitter, write_report  # noqa: E402
 
 UNITS_PER_MM = 0.1
 REPORTED, TUNING = "S07-001", "alex_rom_4"
 REPORTED_SEED, TUNING_SEED = 11, 112
 
 
-def frame_windows(n_frames: int, frames: int, windows: int) -> list[np.ndarray]:
-    if frames <= 0 or frames >= n_frames:
-        return [np.arange(n_frames)]
-    windows = max(1, min(windows, frames // 3))
-    length = frames // windows
-    starts = np.linspace(0, n_frames - length, windows).round().astype(int)
-    return [np.arange(s, s + length) for s in starts]
-
-
-def window_jitter(windows, region) -> float:
-    total, count = 0.0, 0
-    for vertices in windows:
-        if vertices.shape[0] < 3:
-            continue
-        n = (vertices.shape[0] - 2) * region
-        total += jitter(vertices, region, units_per_mm=UNITS_PER_MM) * n
-        count += n
-    return total / count if count else float("nan")
 
 
 def take_data(actor, dataset, layout, name, frames, windows, seed):
@@ -134,11 +116,7 @@ def main(argv=None) -> int:
     if cache:
         cache.mkdir(parents=True, exist_ok=True)
 
-    actor = ict.ActorFace()
-    rig = JawRig.from_actor(actor)
-    dataset = ict.make_rom_dataset(ict.load_embedded_take("alex_rom_3").weights, n_poses=args.poses, seed=0,
-                                   actor=actor)
-    layout = layouts.default_layout(dataset)
+    actor, rig, dataset, layout = jaw_benchmark_face(args.poses)
     region = int(dataset.marker_region)
     key = dataset.fingerprint() + layout.fingerprint()
     start = time.perf_counter()

@@ -39,13 +39,13 @@ from pathlib import Path  # noqa: E402
 
 import numpy as np  # noqa: E402
 
-from lgi_gpu import ict, layouts, pipeline  # noqa: E402
+from lgi_gpu import ict, pipeline  # noqa: E402
 from lgi_gpu.index import load_index, save_index  # noqa: E402
 from lgi_gpu.index_set import load_index_set, save_index_set  # noqa: E402
-from lgi_gpu.jaw import JawRig, build_jaw_index, solve_jaw_detailed  # noqa: E402
+from lgi_gpu.jaw import build_jaw_index, solve_jaw_detailed  # noqa: E402
 from lgi_gpu.markers import corrupt_markers  # noqa: E402
 from lgi_gpu.metrics import bundle_residual, format_table, vertex_errors  # noqa: E402
-from bench_common import cached, log, write_report  # noqa: E402
+from bench_common import cached, jaw_benchmark_face, log, write_report  # noqa: E402
 
 UNITS_PER_MM = 0.1
 COMBINED = ("mouthSmile", "mouthFunnel", "mouthPucker", "mouthStretch", "mouthFrown", "mouthLowerDown",
@@ -93,11 +93,7 @@ def main(argv=None) -> int:
         cache.mkdir(parents=True, exist_ok=True)
     bin_counts = [int(b) for b in args.bins.split(",") if b.strip()]
 
-    actor = ict.ActorFace()
-    rig = JawRig.from_actor(actor)
-    dataset = ict.make_rom_dataset(ict.load_embedded_take("alex_rom_3").weights, n_poses=args.poses, seed=0,
-                                   actor=actor)
-    layout = layouts.default_layout(dataset)
+    actor, rig, dataset, layout = jaw_benchmark_face(args.poses)
     region = int(dataset.marker_region)
     key = dataset.fingerprint() + layout.fingerprint()
     log(f"dataset: {dataset.n_shapes} shapes, {layout.n_bundles} markers, jaw angles up to "

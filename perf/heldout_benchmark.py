@@ -55,8 +55,8 @@ import numpy as np  # noqa: E402
 from lgi_gpu import ict, layouts, pipeline  # noqa: E402
 from lgi_gpu.baselines import BlendshapeFit, RbfInterpolation, tune_parameter, tune_ridge  # noqa: E402
 from lgi_gpu.markers import corrupt_markers  # noqa: E402
-from lgi_gpu.metrics import bundle_residual, format_table, jitter, vertex_errors  # noqa: E402
-from bench_common import log, write_report  # noqa: E402
+from lgi_gpu.metrics import bundle_residual, format_table, vertex_errors  # noqa: E402
+from bench_common import frame_windows, log, window_jitter, write_report  # noqa: E402
 
 UNITS_PER_MM = 0.1  # ICT is in centimetres
 REPORTED = ("S07-001", "alex_rom_4")
@@ -65,15 +65,6 @@ SMOOTHING_GRID = (0.0, 0.1, 0.3, 1.0, 3.0, 10.0, 30.0, 100.0, 300.0)
 TAKE_SEED = {"S07-001": 11, "alex_rom_4": 12, "alex_rom_3": 13}
 TUNE_SEED_OFFSET = 100  # tuning markers use other noise than reported markers of the same take
 
-
-def frame_windows(n_frames: int, frames: int, windows: int) -> list[np.ndarray]:
-    """Frame indices of ``windows`` contiguous windows, ``frames`` in all, spread over the take."""
-    if frames <= 0 or frames >= n_frames:
-        return [np.arange(n_frames)]
-    windows = max(1, min(windows, frames // 3))
-    length = frames // windows
-    starts = np.linspace(0, n_frames - length, windows).round().astype(int)
-    return [np.arange(s, s + length) for s in starts]
 
 
 def tuning_frames(n_frames: int, count: int) -> np.ndarray:
@@ -113,17 +104,6 @@ def run_windows(solve, markers_windows):
         outputs.append(np.asarray(vertices, dtype=np.float32))
     return outputs, seconds
 
-
-def window_jitter(windows, region) -> float:
-    # Mean second-difference norm pooled over windows (each window is its own sequence).
-    total, count = 0.0, 0
-    for vertices in windows:
-        if vertices.shape[0] < 3:
-            continue
-        n = (vertices.shape[0] - 2) * region
-        total += jitter(vertices, region, units_per_mm=UNITS_PER_MM) * n
-        count += n
-    return total / count if count else float("nan")
 
 
 def main(argv=None) -> int:
