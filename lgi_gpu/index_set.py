@@ -222,7 +222,6 @@ class Blender:
         # What fallback.solve.blend_vertices reads of an index.
         self._as_index = SimpleNamespace(n_vertices=int(self.neutral.shape[0]), neutral=self.neutral,
                                          shapes=self.basis)
-        self._weights_cache: dict[bytes, tuple] = {}
 
     @classmethod
     def from_index(cls, index: LgiIndex) -> "Blender":
@@ -241,23 +240,20 @@ class Blender:
         return int(self.neutral.shape[0])
 
     def clear_cache(self) -> None:
-        """Forget the natural-neighbour weights cached per set of present markers."""
-        self._weights_cache.clear()
+        """Forget the natural-neighbour weights cached per set of present markers (for this stitching)."""
+        from lgi_gpu.pipeline import clear_weight_cache
+
+        clear_weight_cache(self.stitching)
 
     def stitch_weights(self, mask: np.ndarray):
-        """CSR natural-neighbour weights over the present bundles ``mask`` (J,), cached per mask."""
+        """CSR natural-neighbour weights over the present bundles ``mask`` (J,), cached per mask
+        (:func:`lgi_gpu.pipeline.stitching_weights`)."""
+        from lgi_gpu.pipeline import stitching_weights
+
         mask = np.asarray(mask, dtype=bool)
         if mask.all():
             return self.full_weights
-        key = np.packbits(mask).tobytes()
-        if key not in self._weights_cache:
-            from lgi_gpu.pipeline import stitching_weights
-
-            if len(self._weights_cache) > 256:
-                self._weights_cache.clear()
-            self._weights_cache[key] = tuple(stitching_weights(self.stitching, mask, self.weight_method,
-                                                               self.weight_resolution))
-        return self._weights_cache[key]
+        return stitching_weights(self.stitching, mask, self.weight_method, self.weight_resolution)
 
     def bundle_points(self, shape_ids, weights, residual=None) -> np.ndarray:
         """Each bundle's own surface point on its local geometry, in the basis space (unskinned).

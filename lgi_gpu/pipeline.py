@@ -84,9 +84,11 @@ class SolveParams:
 WEIGHTS_CACHE_SIZE = 64  # distinct sets of present markers kept per index (occlusions come in runs)
 
 
-def clear_weight_cache() -> None:
-    """Forget every cached re-weighting (a benchmark's fresh start; solves then re-weight anew)."""
-    for cache in _WEIGHTS_CACHE.values():
+def clear_weight_cache(stitching: StitchingData | None = None) -> None:
+    """Forget the cached re-weightings of ``stitching`` (default: of every stitching state), for a
+    benchmark's fresh start; solves then re-weight anew."""
+    caches = _WEIGHTS_CACHE.values() if stitching is None else [_WEIGHTS_CACHE.get(id(stitching), {})]
+    for cache in caches:
         cache.clear()
 
 
@@ -114,6 +116,15 @@ def stitching_weights(stitching: StitchingData, present: np.ndarray, method: str
 
 
 _WEIGHTS_CACHE: dict[int, OrderedDict] = {}
+
+
+def present_weights(index: LgiIndex, present: np.ndarray):
+    """The stitching CSR of one frame's present markers: the index's own when all are present,
+    else re-weighted by the index's weight method (cached, :func:`stitching_weights`)."""
+    if present.all():
+        return index.stitch_offsets, index.stitch_bundles, index.stitch_weights
+    return stitching_weights(index.stitching(), present, index.params.get("weight_method", "exact"),
+                             index.params.get("weight_resolution", 1024))
 
 
 def _progress(iterable, enabled: bool, **kwargs):
@@ -319,11 +330,8 @@ def solve(index: LgiIndex, markers, *, backend: str = "numpy", params: SolvePara
     if vertices and hasattr(stages, "solve_take"):
         # Warp: the whole take on the device (the same stage kernels, one upload, one download;
         # lgi_gpu.kernels.batch). Vertices come back float32.
-        stitching = index.stitching()
         out = stages.solve_take(index, markers, present, params.temporal_weight,
-                                weights_for_mask=lambda mask: stitching_weights(
-                                    stitching, mask, index.params.get("weight_method", "exact"),
-                                    index.params.get("weight_resolution", 1024)))
+                                weights_for_mask=lambda mask: present_weights(index, mask))
         return SolveResult(simplex=out["simplex"], shape_ids=out["shape_ids"], weights=out["weights"],
                            inside=out["inside"], residual=out["residual"], present=present,
                            vertices=out["vertices"])
@@ -358,7 +366,6 @@ def solve(index: LgiIndex, markers, *, backend: str = "numpy", params: SolvePara
     # Stage 6: the natural-neighbour blend, with weights recomputed for each set of present markers.
     dense = np.zeros((n_frames if vertices else 0, index.n_vertices, 3))
     if vertices:
-        stitching = index.stitching()
         masks, mask_of_frame = np.unique(present, axis=0, return_inverse=True)
         mask_of_frame = mask_of_frame.ravel()
         bar = tqdm(total=n_frames, disable=not progress, leave=False, mininterval=0.5, desc="blending",
@@ -368,9 +375,7 @@ def solve(index: LgiIndex, markers, *, backend: str = "numpy", params: SolvePara
             if not mask.any():
                 dense[frames] = index.neutral  # no marker at all: nothing to reconstruct from
             else:
-                weights_csr = ((index.stitch_offsets, index.stitch_bundles, index.stitch_weights) if mask.all()
-                               else stitching_weights(stitching, mask, index.params.get("weight_method", "exact"),
-                                                      index.params.get("weight_resolution", 1024)))
+                weights_csr = present_weights(index, mask)
                 for chunk in np.array_split(frames, -(-frames.size // BLEND_CHUNK_FRAMES)):
                     dense[chunk] = stages.blend_vertices(index, result_shapes[chunk], result_weights[chunk],
                                                          result_residual[chunk], *weights_csr)

@@ -268,11 +268,9 @@ def warp_batch_seconds(stages, index, markers, repeat: int = 3) -> float:
     """The whole take through ``WarpBackend.solve_take``: upload, every stage, the blend, the
     float32 download (best of ``repeat``, after a warm-up on a few frames)."""
     present = ~np.isnan(markers).any(axis=2)
-    stitching = index.stitching()
 
     def weights_for_mask(mask):
-        return pipeline.stitching_weights(stitching, mask, index.params.get("weight_method", "exact"),
-                                          index.params.get("weight_resolution", 1024))
+        return pipeline.present_weights(index, mask)
 
     stages.solve_take(index, markers[:4], present[:4], 0.01, weights_for_mask=weights_for_mask)
     best = np.inf

@@ -52,7 +52,6 @@ def staged_solve(index, markers, backend):
     """The staged Warp path: pipeline.solve without vertices, then the per-mask blend it did."""
     result = pipeline.solve(index, markers, backend=backend, vertices=False)
     stage_fns = stages.make_backend(backend.split("-", 1)[1])
-    stitching = index.stitching()
     dense = np.zeros((markers.shape[0], index.n_vertices, 3))
     masks, inverse = np.unique(result.present, axis=0, return_inverse=True)
     for m, mask in enumerate(masks):
@@ -60,9 +59,7 @@ def staged_solve(index, markers, backend):
         if not mask.any():
             dense[frames] = index.neutral
             continue
-        csr = ((index.stitch_offsets, index.stitch_bundles, index.stitch_weights) if mask.all()
-               else pipeline.stitching_weights(stitching, mask, index.params.get("weight_method", "exact"),
-                                               index.params.get("weight_resolution", 1024)))
+        csr = pipeline.present_weights(index, mask)
         dense[frames] = stage_fns.blend_vertices(index, result.shape_ids[frames], result.weights[frames],
                                                  result.residual[frames], *csr)
     return result, dense

@@ -144,7 +144,8 @@ def test_missing_markers_are_solved_without_them(small_index):
     np.testing.assert_allclose(result.vertices[3], index.neutral)
 
 
-def test_reweightings_are_cached_per_missing_set_and_can_be_cleared(small_index, monkeypatch):
+def test_reweightings_are_cached_per_missing_set_and_can_be_cleared(small_index, small_dataset, small_layout,
+                                                                   monkeypatch):
     from lgi_gpu import nn_weights
 
     calls = []
@@ -161,6 +162,15 @@ def test_reweightings_are_cached_per_missing_set_and_can_be_cleared(small_index,
     again = pipeline.solve(small_index, markers)
     assert len(calls) == 2
     np.testing.assert_array_equal(first.vertices, again.vertices)
+    # Clearing another stitching state's cache keeps this one's; clearing this one's re-weights.
+    from lgi_gpu.fallback.stitching import StitchingData
+
+    pipeline.clear_weight_cache(StitchingData.build(small_dataset, small_layout))
+    pipeline.solve(small_index, markers)
+    assert len(calls) == 2
+    pipeline.clear_weight_cache(small_index.stitching())
+    pipeline.solve(small_index, markers)
+    assert len(calls) == 3
 
 
 def test_one_frame_and_one_bundle(factories):
