@@ -448,7 +448,8 @@ class _Take:
 
 def run_batch(index, takes, out_dir, *, settings: BatchSettings | None = None, address: str | None = None,
               num_cpus: int | None = None, num_gpus: int | None = None, force: bool = False,
-              max_pending_tasks: int | None = None, writers: int = 2, log=print, solve_fn=None) -> BatchReport:
+              max_pending_tasks: int | None = None, writers: int = 2, log=print, solve_fn=None,
+              stall_seconds: float = 300.0) -> BatchReport:
     """Solve every take on Ray and write one output per take into ``out_dir``.
 
     Parameters
@@ -477,6 +478,10 @@ def run_batch(index, takes, out_dir, *, settings: BatchSettings | None = None, a
     solve_fn : callable, optional
         Replaces ``lgi_gpu.pipeline.solve`` inside the tasks (same signature); for instrumentation
         and fault-injection tests.
+    stall_seconds : float
+        When no task has finished for this long, ``log`` gets a line with the tasks pending and the
+        cluster's free resources (again every ``stall_seconds``): a cluster whose workers cannot
+        start, or whose free resources fit no task, otherwise waits without a word.
 
     Returns
     -------
@@ -579,6 +584,7 @@ def run_batch(index, takes, out_dir, *, settings: BatchSettings | None = None, a
 
         with ThreadPoolExecutor(max_workers=max(1, writers)) as pool:
             failed_takes = set()
+            last_progress = time.perf_counter()
             while waiting or pending or writes:
                 while waiting and len(pending) < max_pending_tasks:
                     read_next()
@@ -594,6 +600,12 @@ def run_batch(index, takes, out_dir, *, settings: BatchSettings | None = None, a
                         time.sleep(0.01)
                     continue
                 done, _ = ray.wait(list(pending), num_returns=1, timeout=0.2)
+                if done:
+                    last_progress = time.perf_counter()
+                elif time.perf_counter() - last_progress > stall_seconds:
+                    last_progress = time.perf_counter()
+                    log(f"waiting: no task has finished for {stall_seconds:.0f} s; {len(pending)} pending, free "
+                        f"resources {ray.available_resources()} (Ray's logs: /tmp/ray/session_latest/logs)")
                 for ref in done:
                     take, chunk = pending.pop(ref)
                     if take.number in failed_takes:

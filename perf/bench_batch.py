@@ -42,6 +42,7 @@ import os
 import sys
 import tempfile
 import time
+from dataclasses import fields
 from pathlib import Path
 
 import numpy as np
@@ -93,8 +94,14 @@ def serial(index, takes, out_dir: Path, settings) -> float:
     return time.perf_counter() - start
 
 
-def _probe_worker() -> dict:
-    """What a Ray worker sees: its GPU pinning, and how long importing lgi_gpu and starting Warp take."""
+def _bare_worker() -> dict:
+    """A task that imports nothing: does a worker process start and register at all?"""
+    return {"pid": os.getpid(), "python": sys.executable, "CUDA_VISIBLE_DEVICES": os.environ.get("CUDA_VISIBLE_DEVICES")}
+
+
+def _probe_worker(payload) -> dict:
+    """What a GPU worker sees: its pinning, how long importing lgi_gpu and starting Warp take, and
+    whether an object-store payload the size of the index arrives."""
     start = time.perf_counter()
     import lgi_gpu.pipeline  # noqa: F401
     import warp as wp
@@ -102,24 +109,36 @@ def _probe_worker() -> dict:
     wp.init()
     return {"pid": os.getpid(), "CUDA_VISIBLE_DEVICES": os.environ.get("CUDA_VISIBLE_DEVICES"),
             "warp devices": [str(d) for d in wp.get_cuda_devices()] if wp.is_cuda_available() else [],
-            "import + init s": round(time.perf_counter() - start, 1)}
+            "import + init s": round(time.perf_counter() - start, 1), "payload MB": round(payload.nbytes / 1e6)}
 
 
-def probe_workers(ray, n_gpus: int, timeout: float, log) -> bool:
-    """One task per GPU before the row, so a worker that cannot start or see its GPU is named here
-    (with the cluster's free resources) instead of hanging the batch in ray.wait."""
+def probe_workers(ray, n_gpus: int, payload_bytes: int, timeout: float, log) -> bool:
+    """Before a row: a bare CPU task, then one task per GPU that imports lgi_gpu, starts Warp and
+    receives ``payload_bytes`` through the object store, so that a worker that cannot start, see its
+    GPU or get the index is named here (with the cluster's free resources) instead of hanging the batch."""
+    stages = [("bare worker", [ray.remote(_bare_worker).options(num_cpus=1).remote()])]
+    payload = ray.put(np.zeros(payload_bytes, dtype=np.uint8))
     task = ray.remote(_probe_worker).options(num_cpus=1, num_gpus=1 if n_gpus else 0)
-    refs = [task.remote() for _ in range(max(1, n_gpus))]
-    try:
-        for seen in ray.get(refs, timeout=timeout):
-            log(f"  worker probe: {seen}")
-        return True
-    except ray.exceptions.GetTimeoutError:
-        log(f"  worker probe: no answer in {timeout:.0f} s; free resources {ray.available_resources()}, "
-            f"cluster {ray.cluster_resources()}")
-    except Exception as exc:  # the worker raised or died: that is the finding
-        log(f"  worker probe failed: {type(exc).__name__}: {exc}")
-    return False
+    stages.append(("worker", [task.remote(payload) for _ in range(max(1, n_gpus))]))
+    for name, refs in stages:
+        start = time.perf_counter()
+        try:
+            for seen in ray.get(refs, timeout=timeout):
+                log(f"  {name} probe ({time.perf_counter() - start:.1f} s): {seen}")
+        except ray.exceptions.GetTimeoutError:
+            log(f"  {name} probe: no answer in {timeout:.0f} s; free resources {ray.available_resources()}, "
+                f"cluster {ray.cluster_resources()}")
+            return False
+        except Exception as exc:  # the worker raised or died: that is the finding
+            log(f"  {name} probe failed: {type(exc).__name__}: {exc}")
+            return False
+    return True
+
+
+def payload_nbytes(index) -> int:
+    """Bytes of the index's arrays (what run_batch puts in the object store, its stitching aside)."""
+    return sum(getattr(index, f.name).nbytes for f in fields(index)
+               if not f.name.startswith("_") and isinstance(getattr(index, f.name), np.ndarray))
 
 
 def mismatches(reference: Path, other: Path, takes) -> int:
@@ -185,10 +204,12 @@ def main(argv=None) -> int:
         t = time.perf_counter()
         # Worker output reaches this process's stderr: on a machine seen only through its logs, a
         # worker's Warp or import error is the first thing to read.
-        ray.init(address="local", num_cpus=n, num_gpus=n_gpus, include_dashboard=False, logging_level="ERROR",
+        # WARNING: Ray's own warnings (a worker that failed to start, an unschedulable task, /dev/shm
+        # too small) are what explains a hang on a machine seen only through its logs.
+        ray.init(address="local", num_cpus=n, num_gpus=n_gpus, include_dashboard=False, logging_level="WARNING",
                  log_to_driver=True)
         init = time.perf_counter() - t
-        if not probe_workers(ray, n_gpus, args.probe_timeout, log):
+        if not probe_workers(ray, n_gpus, payload_nbytes(index), args.probe_timeout, log):
             ray.shutdown()
             unanswered.append(n)
             continue

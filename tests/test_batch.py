@@ -8,6 +8,7 @@ and do not start it.
 from __future__ import annotations
 
 import os
+import time
 
 import numpy as np
 import pytest
@@ -293,6 +294,27 @@ def test_killed_worker_is_retried(local_ray, small_index, takes, tmp_path):
                              log=None, solve_fn=dying_solve)
     assert [o.status for o in report.outcomes] == ["failed", "solved", "solved"]
     assert "died" in report.outcomes[0].error.lower() or "crash" in report.outcomes[0].error.lower()
+
+
+def test_a_stalled_batch_says_what_it_waits_for(local_ray, small_index, takes, tmp_path):
+    """Tasks that finish nothing for longer than stall_seconds: the log names how many are pending and
+    the cluster's free resources, and the batch still completes."""
+    paths, _ = takes
+
+    def slow_solve(index, window, **kwargs):
+        time.sleep(1.5)
+        return solve(index, window, **kwargs)
+
+    lines = []
+    report = batch.run_batch(small_index, paths[:1], tmp_path / "out", log=lines.append, solve_fn=slow_solve,
+                             stall_seconds=0.5)
+    waits = [line for line in lines if line.startswith("waiting:")]
+    assert waits and "1 pending" in waits[0] and "free resources" in waits[0]
+    assert [o.status for o in report.outcomes] == ["solved"]
+
+    lines = []
+    batch.run_batch(small_index, paths[:1], tmp_path / "out2", log=lines.append)  # default: nothing to report
+    assert not any(line.startswith("waiting:") for line in lines)
 
 
 def test_auto_is_decided_for_the_cluster():
