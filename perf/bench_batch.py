@@ -9,7 +9,9 @@ Usage::
     python perf/bench_batch.py --backend warp-cuda --gpus 1,2,4  # multi-GPU scaling, one worker per GPU
 
 Index: the default ICT dataset (``--poses`` range-of-motion poses, 150-marker default layout),
-built once and cached in ``--cache-dir``. Takes: ``--takes`` consecutive ``--frames``-frame
+built once per ``--weights`` method and cached in ``--cache-dir``. The weight method matters: every
+distinct set of missing markers in a take is one re-weighting (about 40 ms exact on one CPU
+core, a few ms rasterised on a GPU), and the default takes have ~120 of them per 300 frames. Takes: ``--takes`` consecutive ``--frames``-frame
 pieces of the embedded held-out take S07-001 (looped) through ``ict.ActorFace``, with capture
 noise and occlusion gaps (``markers.corrupt_markers``), written as NPZ marker files.
 
@@ -24,8 +26,9 @@ Rows:
   GPU counts above what this machine has are reported as not run.
 * ``ray N``: a local Ray with N CPUs (and one GPU for warp-cuda). A first batch (cold: worker
   processes start, fetch the index, build its derived arrays, Warp compiles) is reported apart;
-  the row's rates are from the following ``--repeat`` batches (``force=True``, warm workers),
-  the fastest of them. Ray's start is not counted.
+  the row's rates are from the following ``--repeat`` batches (warm workers), the fastest of
+  them, each on a take set of its own (other frames, other noise and gaps: nothing of the
+  batch before is cached). Ray's start is not counted.
 
 Wall-clock rates are only as good as the machine is quiet: the load average is printed with the
 table. The serial baseline runs NumPy with its default threads; Ray workers get one thread per
@@ -53,31 +56,36 @@ from lgi_gpu.markers import corrupt_markers, read_markers_for, write_markers
 from lgi_gpu.model import BundleLayout
 
 
-def cached_index(poses: int, cache_dir: Path, log):
-    path = cache_dir / f"ict_default_{poses}.npz"
+def cached_index(poses: int, cache_dir: Path, log, weights: str = "exact"):
+    path = cache_dir / (f"ict_default_{poses}.npz" if weights == "exact" else f"ict_default_{poses}_{weights}.npz")
     try:
         return load_index(path)
     except IndexFileError:
         pass
     start = time.perf_counter()
     dataset = ict.default_dataset(n_poses=poses)
-    index = pipeline.build_index(dataset, layouts.default_layout(dataset), log=None)
+    index = pipeline.build_index(dataset, layouts.default_layout(dataset), log=None,
+                                 params=pipeline.BuildParams(weight_method=weights))
     save_index(index, path)
     log(f"built {path}: {index.n_shapes - 1} shapes, {index.n_simplices} simplices in "
         f"{time.perf_counter() - start:.0f} s")
     return load_index(path)  # the batch ships what a loaded index holds
 
 
-def make_takes(index, n_takes: int, n_frames: int, folder: Path) -> list[Path]:
+def make_takes(index, n_takes: int, n_frames: int, folder: Path, set_number: int = 0) -> list[Path]:
+    """``n_takes`` takes of ``n_frames`` frames; each set (``set_number``) has its own frames and
+    noise, so a warm batch re-weights its own sets of missing markers, not the cached ones of the last."""
     weights = ict.load_embedded_take("S07-001").weights
     layout = BundleLayout(tuple(index.bundle_names), index.bundle_triangles, index.bundle_barycentric)
     actor = ict.ActorFace()
+    folder.mkdir(parents=True, exist_ok=True)
     paths = []
     for k in range(n_takes):
-        rows = (k * n_frames + np.arange(n_frames)) % weights.shape[0]
+        first = (set_number * n_takes + k) * n_frames
+        rows = (first + np.arange(n_frames)) % weights.shape[0]
         clean = layout.positions(actor.neutral[None] + actor.displacements(weights[rows]))
         path = folder / f"take_{k:03d}.npz"
-        write_markers(path, corrupt_markers(clean, seed=k), [str(n) for n in index.bundle_names])
+        write_markers(path, corrupt_markers(clean, seed=1000 * set_number + k), [str(n) for n in index.bundle_names])
         paths.append(path)
     return paths
 
@@ -107,9 +115,16 @@ def _probe_worker(payload) -> dict:
     import warp as wp
 
     wp.init()
-    return {"pid": os.getpid(), "CUDA_VISIBLE_DEVICES": os.environ.get("CUDA_VISIBLE_DEVICES"),
+    seen = {"pid": os.getpid(), "CUDA_VISIBLE_DEVICES": os.environ.get("CUDA_VISIBLE_DEVICES"),
             "warp devices": [str(d) for d in wp.get_cuda_devices()] if wp.is_cuda_available() else [],
             "import + init s": round(time.perf_counter() - start, 1), "payload MB": round(payload.nbytes / 1e6)}
+    try:  # the rasterised weights' device, where an index asks for them
+        import pyopencl as cl
+
+        seen["opencl devices"] = [d.name for p in cl.get_platforms() for d in p.get_devices()]
+    except Exception as exc:
+        seen["opencl devices"] = f"none ({type(exc).__name__})"
+    return seen
 
 
 def probe_workers(ray, n_gpus: int, payload_bytes: int, timeout: float, log) -> bool:
@@ -159,6 +174,9 @@ def main(argv=None) -> int:
     parser.add_argument("--takes", type=int, default=6)
     parser.add_argument("--frames", type=int, default=24, help="frames per take")
     parser.add_argument("--poses", type=int, default=300, help="range-of-motion poses of the default dataset")
+    parser.add_argument("--weights", default="exact", choices=("exact", "opencl", "moderngl"),
+                        help="the index's natural-neighbour weight method, also used to re-weight every frame "
+                             "with missing markers (exact: NumPy on the worker's CPU; opencl/moderngl: rasterised)")
     parser.add_argument("--chunk-frames", type=int, default=0, help="frames per task (0: one task per take)")
     parser.add_argument("--gpus-per-task", type=float, default=1.0)
     parser.add_argument("--gpus", default="", help="warp-cuda: comma-separated GPU counts (one worker per GPU); "
@@ -178,10 +196,16 @@ def main(argv=None) -> int:
     load_before = os.getloadavg()[0]
     cache = Path(args.cache_dir)
     cache.mkdir(parents=True, exist_ok=True)
-    index = cached_index(args.poses, cache, log)
+    index = cached_index(args.poses, cache, log, args.weights)
     work = Path(tempfile.mkdtemp(prefix="bench_batch_"))
-    takes = make_takes(index, args.takes, args.frames, work / "takes")
+    # Set 0: the cold batch (and the serial warm-up); sets 1..repeat: the timed batches, each with
+    # takes of its own (a batch of takes already solved would find their re-weightings cached).
+    take_sets = [make_takes(index, args.takes, args.frames, work / f"takes{r}", r) for r in range(1 + max(1, args.repeat))]
+    takes = take_sets[1]  # the set whose outputs every row is compared on
     frames = args.takes * args.frames
+    # Each distinct set of missing markers in a take is one re-weighting (cached per worker, 64 kept).
+    distinct_masks = sum(len({tuple(r) for r in np.isnan(read_markers_for(index, t)).any(axis=2) if r.any()})
+                         for t in takes)
     settings = batch.BatchSettings(backend=args.backend, chunk_frames=args.chunk_frames or None,
                                    gpus_per_task=args.gpus_per_task)
     gpu = args.backend == "warp-cuda"
@@ -213,10 +237,11 @@ def main(argv=None) -> int:
             ray.shutdown()
             unanswered.append(n)
             continue
-        cold = batch.run_batch(index, takes, work / f"ray{n}_cold", settings=settings, log=log)
+        cold = batch.run_batch(index, take_sets[0], work / f"ray{n}_cold", settings=settings, log=log)
         log(f"ray {n}: cold batch {cold.seconds:.1f} s")
-        warms = [batch.run_batch(index, takes, work / f"ray{n}", settings=settings, force=True, log=None)
-                 for _ in range(max(1, args.repeat))]
+        warms = [batch.run_batch(index, take_set, work / (f"ray{n}" if r == 1 else f"ray{n}_set{r}"),
+                                 settings=settings, log=None)
+                 for r, take_set in enumerate(take_sets) if r > 0]
         warm = min(warms, key=lambda r: r.seconds)
         ray.shutdown()
         failed = cold.failed + [o for r in warms for o in r.failed]
@@ -236,8 +261,9 @@ def main(argv=None) -> int:
     # mode a second context would be refused).
     if not args.no_serial:
         log(f"serial: {args.takes} takes x {args.frames} frames")
-        serial(index, takes[:1], work / "warm", settings)  # imports, Warp compile
-        seconds = min(serial(index, takes, work / "serial", settings) for _ in range(max(1, args.repeat)))
+        serial(index, take_sets[0][:1], work / "warm", settings)  # imports, Warp compile
+        seconds = min(serial(index, take_set, work / ("serial" if r == 1 else f"serial_set{r}"), settings)
+                      for r, take_set in enumerate(take_sets) if r > 0)
         log(f"serial: {seconds:.2f} s, {frames / seconds:.0f} frames/s")
         rows.insert(0, ("serial (no Ray)", 0, "-", seconds, 0, "-"))
         for name, n, *_ in rows[1:]:
@@ -252,6 +278,7 @@ def main(argv=None) -> int:
     base = next((r[3] for r in rows if r[1] == 1), rows[0][3])
     print(f"\n{args.takes} takes x {args.frames} frames ({frames} frames), backend {args.backend}, "
           f"{index.n_shapes - 1} shapes, {index.n_bundles} markers, {index.n_vertices} vertices, "
+          f"{args.weights} weights, {distinct_masks} distinct sets of missing markers, "
           f"chunks: {args.chunk_frames or 'per take'}; {os.cpu_count()} CPU cores here, load average "
           f"{load_before:.1f} before, {os.getloadavg()[0]:.1f} after\n")
     print("| run | Ray start / cold batch (s) | batch (s) | takes/s | frames/s | vs 1 worker | efficiency "

@@ -3,8 +3,9 @@
 # needs travels over back-to-back calls on one warm machine (it is given back after ~30 s idle), each
 # unpacking what it carries (setup is idempotent). Warp is split so that its second part fits beside Ray:
 #   call 1: carry .device/warp/part.aa   command: bash perf/device_run.sh env
-#   call 2: carry .device/warp/part.ab .device/ray .whl/tqdm-4.70.1-py3-none-any.whl
-#           command: bash perf/device_run.sh batch batch-share parity
+#   call 2: carry .device/warp/part.ab .device/ray and the wheels a batch imports that the image lacks
+#           (.whl/ tqdm, potpourri3d, pyopencl, pytools, platformdirs, siphash24; exact names)
+#           command: bash perf/device_run.sh batch-cl batch batch-share
 #   call 3 (raster, interactive): carry .whl .gl   command: bash perf/device_run.sh raster interactive-cl
 # (warp: ../shared/tools/warp-for-device.sh, re-split by perf/pack_ray_for_device.sh; .device/ray/ray.tar.xz:
 # the ray wheel and its pure dependencies unpacked, Java jars / RLlib / Data / Serve / Train / Tune /
@@ -56,10 +57,15 @@ for name in "$@"; do
     big-sub2) run big-sub2 560 python3 -P perf/bench_backends.py --backends warp-cuda --meshes sub2 --shapes 5000 --frames 1000 --cache-dir /tmp/lgi_bench ;;
     # From an empty folder: Ray puts the driver's working directory on its workers' sys.path ahead of
     # PYTHONPATH, and the checkout's lgi_gpu/ (without kernels/ and fallback/ mapped in) would shadow /tmp/pkg.
-    batch) run batch 240 bash -c "cd /tmp/run && python3 -P $repo/perf/bench_batch.py --backend warp-cuda --gpus 1,2 --takes 8 --frames 300 --repeat 2 --probe-timeout 60"
+    # Each batch step ends with Ray's own logs (session 3: a 1-GPU row ran out of time with no output;
+    # it was not hung: 300-frame takes with ~120 sets of missing markers re-weight for ~8 s each on one core).
+    batch) run batch 200 bash -c "cd /tmp/run && python3 -P $repo/perf/bench_batch.py --backend warp-cuda --gpus 1,2 --takes 3 --frames 300 --repeat 1 --probe-timeout 60"
            raylogs batch ;;
+    # The same with the index's weights rasterised by OpenCL on the GPU (re-weighting in a few ms).
+    batch-cl) run batch-cl 150 bash -c "cd /tmp/run && python3 -P $repo/perf/bench_batch.py --backend warp-cuda --weights opencl --gpus 1,2 --takes 8 --frames 300 --repeat 2 --probe-timeout 60"
+              raylogs batch-cl ;;
     # Two takes at once on one GPU (each task asks half of it): does a second worker fill the GPU?
-    batch-share) run batch-share 200 bash -c "cd /tmp/run && python3 -P $repo/perf/bench_batch.py --backend warp-cuda --workers 1,2 --gpus-per-task 0.5 --takes 8 --frames 300 --repeat 2 --no-serial --probe-timeout 60"
+    batch-share) run batch-share 150 bash -c "cd /tmp/run && python3 -P $repo/perf/bench_batch.py --backend warp-cuda --weights opencl --workers 1,2 --gpus-per-task 0.5 --takes 8 --frames 300 --repeat 2 --no-serial --probe-timeout 60"
                  raylogs batch-share ;;
     *) echo "unknown step $name" ;;
   esac
