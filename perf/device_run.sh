@@ -1,11 +1,13 @@
 #!/usr/bin/env bash
 # The GPU-machine run. The device tool takes 64 MiB a call (the 12 MB tree included), so what the run
 # needs travels over back-to-back calls on one warm machine (it is given back after ~30 s idle), each
-# unpacking what it carries (setup is idempotent). Warp is split so that its second part fits beside Ray:
-#   call 1: carry .device/warp/part.aa   command: bash perf/device_run.sh env
-#   call 2: carry .device/warp/part.ab .device/ray and the wheels a batch imports that the image lacks
+# unpacking what it carries (setup is idempotent). Warp is split so that its parts fit beside the wheels
+# and beside Ray:
+#   call 1: carry .device/warp/part.aa and the wheels a batch imports that the image lacks
 #           (.whl/ tqdm, potpourri3d, pyopencl, pytools, platformdirs, siphash24; exact names)
-#           command: bash perf/device_run.sh batch-cl batch batch-share
+#           command: bash perf/device_run.sh prebuild      (the batch's index, built in the background)
+#   call 2: carry .device/warp/part.ab .device/ray
+#           command: bash perf/device_run.sh batch-min [batch-cl batch-share batch]
 #   call 3 (raster, interactive): carry .whl .gl   command: bash perf/device_run.sh raster interactive-cl
 # (warp: ../shared/tools/warp-for-device.sh, re-split by perf/pack_ray_for_device.sh; .device/ray/ray.tar.xz:
 # the ray wheel and its pure dependencies unpacked, Java jars / RLlib / Data / Serve / Train / Tune /
@@ -67,6 +69,16 @@ for name in "$@"; do
     # Two takes at once on one GPU (each task asks half of it): does a second worker fill the GPU?
     batch-share) run batch-share 150 bash -c "cd /tmp/run && python3 -P $repo/perf/bench_batch.py --backend warp-cuda --weights opencl --workers 1,2 --gpus-per-task 0.5 --takes 8 --frames 300 --repeat 2 --no-serial --probe-timeout 60"
                  raylogs batch-share ;;
+    # Call 1 (warp not whole yet): the batch's index built in the background on a copy of the package
+    # (call 2 re-sends the tree under it), so that call 2's batch finds it cached (batch-min waits for it).
+    prebuild) mkdir -p /tmp/lgi_bench && rm -rf /tmp/pkg_pre && cp -rL /tmp/pkg /tmp/pkg_pre && cp -r perf /tmp/pkg_pre/perf
+              PYTHONPATH=/tmp/site:/tmp/pkg_pre setsid nohup bash -c "cd /tmp && python3 -P -c \"import sys; sys.path.insert(0, '/tmp/pkg_pre/perf'); from pathlib import Path; from bench_batch import cached_index; cached_index(300, Path('/tmp/lgi_bench'), print, 'opencl')\"; echo rc=\$? >> /tmp/lgi_bench/prebuild.log" > /tmp/lgi_bench/prebuild.log 2>&1 < /dev/null &
+              echo $! > /tmp/lgi_bench/prebuild.pid; echo "prebuild started (pid $!)" ;;
+    # The one-GPU figure in the least device time: 4 takes x 300 frames, OpenCL weights, one timed batch.
+    batch-min) p=$(cat /tmp/lgi_bench/prebuild.pid 2>/dev/null); for i in $(seq 60); do [ -n "$p" ] && kill -0 "$p" 2>/dev/null || break; sleep 1; done
+               cat /tmp/lgi_bench/prebuild.log 2>/dev/null | tail -3
+               run batch-min 150 bash -c "cd /tmp/run && python3 -P $repo/perf/bench_batch.py --backend warp-cuda --weights opencl --gpus 1 --takes 4 --frames 300 --repeat 1 --probe-timeout 45"
+               raylogs batch-min ;;
     *) echo "unknown step $name" ;;
   esac
 done

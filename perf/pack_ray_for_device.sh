@@ -18,16 +18,16 @@ find "$tmp/site" -name __pycache__ -prune -exec rm -rf {} +
 # The raylet, GCS server and _raylet.so ship with their symbol tables: stripped, 23 MB -> 18 MB packed.
 find "$tmp/site" \( -name "*.so" -o -path "*/core/src/ray/*" \) -type f -exec strip --strip-unneeded {} + 2>/dev/null || true
 mkdir -p "$out"; (cd "$tmp/site" && tar -cf - . | xz -T0 -9e) > "$out/ray.tar.xz.part" && mv "$out/ray.tar.xz.part" "$out/ray.tar.xz"
-# Warp's two parts (../shared/tools/warp-for-device.sh) re-split so that the second one travels with
-# Ray and the two wheels a batch solve imports that the image lacks (tqdm, potpourri3d) in one call:
-# part.ab = 64 MiB - the tracked tree - ray.tar.xz - those wheels - 2.5 MB of margin.
+# Warp's two parts (../shared/tools/warp-for-device.sh) re-split so that the first one travels with the
+# wheels a batch imports that the image lacks (.whl/: tqdm, potpourri3d, pyopencl, pytools, platformdirs,
+# siphash24), which call 1 installs before it builds the batch's index in the background, and the second
+# one with Ray: part.aa = 64 MiB - the tracked tree - those wheels - 1.5 MB of margin.
 warp="$top/.device/warp"
 if [ -f "$warp/part.aa" ] && [ -f "$warp/part.ab" ]; then
   tree=$(git -C "$top" ls-files -z | (cd "$top" && xargs -0 du -cb) | tail -1 | cut -f1)
-  total=$(cat "$warp"/part.* | wc -c)
-  wheels=$(cat "$top"/.whl/tqdm-*.whl "$top"/.whl/potpourri3d-*.whl | wc -c)
-  second=$(( 67108864 - tree - $(stat -c %s "$out/ray.tar.xz") - wheels - 2500000 ))
+  wheels=$(cat "$top"/.whl/*.whl | wc -c)
+  first=$(( 67108864 - tree - wheels - 1500000 ))
   cat "$warp"/part.aa "$warp"/part.ab > "$tmp/warp.xz" && rm "$warp"/part.*
-  split -b $(( total - second )) "$tmp/warp.xz" "$warp/part."
+  split -b "$first" "$tmp/warp.xz" "$warp/part."
 fi
 ls -la "$out" "$warp"
