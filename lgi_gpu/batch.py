@@ -7,6 +7,10 @@
   store once (``ray.put`` of its arrays and its stitching state); every task gets a reference
   and each worker process keeps the index it last used, so the index is deserialised once per
   worker, not once per task. A task asks for ``num_gpus=1`` when the backend is warp-cuda.
+* **"auto" is decided once for the cluster.** The backend by the cluster's GPUs; an index's
+  weight method "auto" by one probe task with a task's resources, whose answer (a rasteriser or
+  exact) every task then uses: decided per worker, two chunks of one take could re-weight
+  differently and no longer equal the whole-take solve.
 * **Only the driver touches files.** It reads each take, ships the markers through the object
   store and writes each output, so the workers of a remote cluster need no shared file system
   (they need lgi_gpu installed).
@@ -150,12 +154,13 @@ class TakeOutcome:
 
 @dataclass
 class BatchReport:
-    """What a batch did: one outcome per take, the wall time, and the backend the tasks used
-    ("auto" resolved)."""
+    """What a batch did: one outcome per take, the wall time, and the backend and weight method
+    the tasks used ("auto" resolved)."""
 
     outcomes: list[TakeOutcome] = field(default_factory=list)
     seconds: float = 0.0
     backend: str = ""
+    weight_method: str = ""  # how the tasks re-weighted for missing markers (an index's "auto" resolved)
 
     def _with(self, status):
         return [o for o in self.outcomes if o.status == status]
@@ -179,8 +184,9 @@ class BatchReport:
     def summary(self) -> str:
         frames = sum(o.frames for o in self.solved)
         rate = f" ({frames / self.seconds:.1f} frames/s)" if self.seconds > 0 and frames else ""
+        how = f"; backend {self.backend}, {self.weight_method} weights" if self.backend and self.weight_method else ""
         return (f"{len(self.solved)} solved, {len(self.skipped)} skipped, {len(self.failed)} failed; "
-                f"{frames} frames in {self.seconds:.1f} s{rate}")
+                f"{frames} frames in {self.seconds:.1f} s{rate}{how}")
 
 
 def _check_worker_imports() -> None:
@@ -377,20 +383,37 @@ def _index_payload(index) -> dict:
 
 
 def _worker_index(box):
-    """The LgiIndex of ``box`` = (fingerprint, [object ref]), fetched once per worker process."""
+    """The LgiIndex of ``box`` = (key, [object ref], weight method or None), fetched once per worker
+    process; a weight method given replaces the index's own (its "auto", resolved for the cluster)."""
     import ray
 
     from lgi_gpu.index import LgiIndex
 
-    key, (ref,) = box
+    key, (ref,), weight_method = box
     if key not in _WORKER_INDEX:
         payload = dict(ray.get(ref))
         stitching = payload.pop("_stitching")
+        if weight_method is not None:
+            payload["params"] = {**payload["params"], "weight_method": weight_method}
         index = LgiIndex(**payload)
         index._derived["stitching"] = stitching
         _WORKER_INDEX.clear()  # one index per worker: a new batch's index replaces the old one
         _WORKER_INDEX[key] = index
     return _WORKER_INDEX[key]
+
+
+def _resolve_weight_method(index_box) -> tuple[str, str]:
+    """What the index's weight method "auto" is on this worker: (method, device or fallback reasons)."""
+    from lgi_gpu.nn_weights import NaturalNeighbourSession
+
+    index = _worker_index(index_box)
+    session = NaturalNeighbourSession(index.stitching(), method="auto",
+                                      resolution=int(index.params.get("weight_resolution", 1024)))
+    try:
+        why = "; ".join(f"{m}: {reason}" for m, reason in session.fallbacks.items())
+        return session.method, session.device if session.raster is not None else why
+    finally:
+        session.close()
 
 
 def _solve_chunk(index_box, markers, lead_start: int, start: int, stop: int, backend: str,
@@ -516,7 +539,18 @@ def run_batch(index, takes, out_dir, *, settings: BatchSettings | None = None, a
         if max_pending_tasks is None:
             max_pending_tasks = max(2, 2 * int(ray.cluster_resources().get("CPU", 1)))
         index_print = index_fingerprint(index)
-        box = (index_print, [ray.put(_index_payload(index))])  # the index goes into the object store once
+        box = (index_print, [ray.put(_index_payload(index))], None)  # the index goes into the object store once
+        report.weight_method = index.params.get("weight_method", "exact")
+        if report.weight_method == "auto":
+            # Decided once, on a worker with a task's resources: per worker, one take (or one chunk of
+            # a take) could be rasterised and the next exact. A worker that cannot then run the method
+            # fails its take with the reason instead of stitching differently.
+            probe = ray.remote(_resolve_weight_method).options(num_cpus=1, num_gpus=settings.num_gpus,
+                                                               max_retries=settings.max_retries)
+            report.weight_method, found = ray.get(probe.remote(box))
+            log(f"weights auto: {report.weight_method} on every task ({found})")
+            index_print = f"{index_print}|weights={report.weight_method}"
+            box = (index_print, box[1], report.weight_method)
         remote = ray.remote(_solve_chunk).options(num_cpus=1, num_gpus=settings.num_gpus,
                                                   max_retries=settings.max_retries, retry_exceptions=False)
         pending = {}  # object ref -> (take, chunk number)

@@ -340,6 +340,33 @@ def test_auto_batch_on_a_cpu_cluster_solves_with_numpy(local_ray, small_index, t
     assert_same_as_serial(small_index, report.outcome(paths[0]).output, markers[paths[0]])
 
 
+def test_an_auto_weight_method_is_decided_once_for_the_cluster(local_ray, small_index, takes, tmp_path):
+    """An index built with weight_method "auto" re-weights the same way in every task: decided on one
+    worker, passed to all (a chunk rasterised next to a chunk solved exactly would not stitch alike)."""
+    import dataclasses
+
+    from lgi_gpu.nn_weights import NaturalNeighbourSession
+
+    paths, markers = takes  # take0 loses a marker over frames 10-24: it re-weights
+    auto_index = dataclasses.replace(small_index, params={**small_index.params, "weight_method": "auto"})
+
+    def decided_solve(index, window, **kwargs):
+        if index.params["weight_method"] == "auto":
+            raise AssertionError("the task was left to resolve weight_method auto itself")
+        return solve(index, window, **kwargs)
+
+    lines = []
+    report = batch.run_batch(auto_index, paths[:1], tmp_path / "out", log=lines.append, solve_fn=decided_solve,
+                             settings=batch.BatchSettings(chunk_frames=16))
+    assert [o.status for o in report.outcomes] == ["solved"], lines
+    here = NaturalNeighbourSession(small_index.stitching(), method="auto")  # this machine's answer
+    here.close()
+    assert report.weight_method == here.method != "auto"
+    assert any(f"weights auto: {here.method} on every task" in line for line in lines)
+    if report.weight_method == "exact":  # on a CPU: the same as the exact index's serial solve
+        assert_same_as_serial(small_index, report.outcome(paths[0]).output, markers[paths[0]])
+
+
 def ray_gpus() -> float:
     import ray
 
@@ -367,7 +394,8 @@ def test_cli_batch(local_ray, small_index, takes, tmp_path, capsys):
     argv = ["batch", "--index", str(index_path), "--out-dir", str(tmp_path / "out"), "--chunk-frames", "16",
             "--takes-from", str(listing), "--quiet", str(tmp_path / "takes" / "take[01].npz")]
     assert cli.main(argv) == 0
-    assert "3 solved, 0 skipped, 0 failed" in capsys.readouterr().out
+    assert "3 solved, 0 skipped, 0 failed" in (out := capsys.readouterr().out)
+    assert "backend numpy, exact weights" in out  # what the tasks ran, "auto" resolved
     for path in paths:
         assert_same_as_serial(loaded, tmp_path / "out" / path.name, markers[path])
     assert cli.main(argv + [str(tmp_path / "takes" / "*.csv")]) == 1
