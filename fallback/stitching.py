@@ -135,10 +135,15 @@ def _voronoi_on_edges(distances: np.ndarray, edges: np.ndarray) -> tuple[np.ndar
         return np.full(n_vertices, -1, dtype=np.int64), (np.zeros(1, dtype=np.int64), np.zeros(0, dtype=np.int64))
     owner = np.argmin(distances, axis=0).astype(np.int64)
     owner[~np.isfinite(distances[owner, np.arange(n_vertices)])] = -1
+    return owner, _cell_adjacency(owner, edges, n_sites)
+
+
+def _cell_adjacency(owner: np.ndarray, edges: np.ndarray, n_sites: int) -> tuple[np.ndarray, np.ndarray]:
+    """CSR adjacency of the cells ``owner`` (V,) (-1: no cell) across the mesh ``edges`` (E, 2)."""
     a, b = owner[edges[:, 0]], owner[edges[:, 1]]
     cut = (a != b) & (a >= 0) & (b >= 0)
     pairs = np.concatenate([np.stack([a[cut], b[cut]], 1), np.stack([b[cut], a[cut]], 1)])
-    return owner, _pairs_to_csr(pairs, n_sites)
+    return _pairs_to_csr(pairs, n_sites)
 
 
 # Below this fraction of bundles present, a full recompute is as cheap as the bookkeeping.
@@ -240,6 +245,13 @@ def _clipped_area(polygons: np.ndarray, normal: np.ndarray, point: np.ndarray) -
     return 0.5 * (total.sum(axis=1) + cross(exit_point, entry_point))
 
 
+def _polygon_sizes(polygons: np.ndarray) -> np.ndarray:
+    """(N,) vertices of padded polygons (N, M, 2) before their padding (the last vertex repeated)."""
+    padding = np.all(polygons == polygons[:, -1:], axis=2)[:, ::-1]  # trailing run, reversed
+    run = np.where(padding.all(axis=1), polygons.shape[1], np.argmin(padding, axis=1))
+    return np.maximum(polygons.shape[1] - run + 1, 1)
+
+
 def _voronoi_cells(sites: np.ndarray, domain: tuple[float, float, float, float]) -> np.ndarray:
     """(J, M, 2): each site's Voronoi cell clipped to the ``domain`` box, as padded convex polygons.
 
@@ -325,9 +337,16 @@ def sibson_weights(sites: np.ndarray, queries: np.ndarray, candidates=None, *,
         raise ValueError(f"candidate site ids must be in [0, {n_sites})")
     row = np.repeat(np.arange(n_queries), counts)
     q, s = queries[row], sites[ids]
-    cells = _voronoi_cells(sites, domain)[ids]
-    # Stolen area: the part of cell s closer to q than to s; round-off below zero is clipped.
-    area = np.maximum(_clipped_area(cells, s - q, 0.5 * (q + s)), 0.0)
+    cells = _voronoi_cells(sites, domain)
+    sizes = _polygon_sizes(cells)[ids]
+    # Stolen area: the part of cell s closer to q than to s; round-off below zero is clipped. Pairs
+    # are clipped in groups of one cell size: padded to the largest cell, most would do twice the work.
+    normal, point = s - q, 0.5 * (q + s)
+    area = np.empty(ids.size)
+    for size in np.unique(sizes):
+        pick = np.flatnonzero(sizes == size)
+        area[pick] = _clipped_area(cells[ids[pick], :size], normal[pick], point[pick])
+    area = np.maximum(area, 0.0)
     total = np.bincount(row, weights=area, minlength=n_queries)
     first = np.zeros(ids.size, dtype=bool)
     first[offsets[:-1]] = True
@@ -591,7 +610,15 @@ class StitchingData:
         if live.size == self.n_bundles:
             owner, adjacency = self.owner, self.adjacency  # all present: reuse the full diagram
         else:
-            owner, adjacency = _voronoi_on_edges(self.distances[live], self.edges)
+            # A vertex whose nearest bundle is present keeps it (the first minimum over a subset that
+            # holds the first minimum over all); only the vertices of missing bundles look again.
+            local_of = np.full(self.n_bundles + 1, -1, dtype=np.int64)  # [-1]: no owner stays none
+            local_of[live] = np.arange(live.size)
+            owner = local_of[self.owner]
+            moved = np.flatnonzero((self.owner >= 0) & (owner < 0))
+            if moved.size:
+                owner[moved] = _voronoi_on_edges(self.distances[np.ix_(live, moved)], np.zeros((0, 2), np.int64))[0]
+            adjacency = _cell_adjacency(owner, self.edges, live.size)
         lost = owner < 0
         if np.any(lost):
             gap = self.neutral[lost][:, None, :] - self.bundle_xyz[live][None]

@@ -146,6 +146,57 @@ def test_candidate_restriction_and_degenerate_fallback():
 # Geodesics and the geodesic Voronoi diagram
 # ------------------------------------------------------------------------------------------
 
+def test_clipping_a_polygon_without_its_padding_gives_the_same_area():
+    """sibson_weights clips each cell with only its own vertices (_polygon_sizes): the padded and
+    the trimmed polygon must clip to the same area, whatever the half-plane."""
+    rng = np.random.default_rng(5)
+    polygons, sizes = [], []
+    for n in rng.integers(3, 10, size=300):
+        angles = np.sort(rng.uniform(0, 2 * np.pi, n))
+        ring = rng.uniform(-1, 1, 2) + rng.uniform(0.2, 2) * np.stack([np.cos(angles), np.sin(angles)], 1)
+        polygons.append(np.concatenate([ring, np.repeat(ring[-1:], 12 - n, axis=0)]))  # padded to 12
+        sizes.append(n)
+    polygons = np.stack(polygons)
+    polygons[0] = 0.0  # an empty cell (all zeros) has no vertex before its padding but one point
+    sizes[0] = 1
+    np.testing.assert_array_equal(st._polygon_sizes(polygons), sizes)
+    normal, point = rng.normal(size=(300, 2)), rng.uniform(-1.5, 1.5, (300, 2))
+    padded = st._clipped_area(polygons, normal, point)
+    trimmed = np.array([st._clipped_area(polygons[k:k + 1, :n], normal[k:k + 1], point[k:k + 1])[0]
+                        for k, n in enumerate(sizes)])
+    np.testing.assert_allclose(trimmed, padded, rtol=0, atol=1e-14)
+    assert 50 < np.count_nonzero(padded > 1e-3) < 290  # the clips cut: neither all kept nor all gone
+
+
+def test_present_diagram_is_the_diagram_of_the_present_bundles():
+    """present_diagram re-assigns only the vertices of missing bundles: it must equal the geodesic
+    Voronoi diagram computed afresh over the present ones (a hole and an unreachable island too)."""
+    vertices, triangles = grid_mesh(21, hole=(0.3, 0.7, 0.3, 0.7))
+    island = np.array([[2.0, 2.0, 0.0], [2.1, 2.0, 0.0], [2.0, 2.1, 0.0]])  # no bundle reaches it
+    triangles = np.concatenate([triangles, [[len(vertices), len(vertices) + 1, len(vertices) + 2]]])
+    vertices = np.concatenate([vertices, island])
+    dataset = grid_dataset(vertices, triangles)
+    rng = np.random.default_rng(8)
+    spots = rng.uniform(0.05, 0.95, (12, 2))
+    spots = spots[~((np.abs(spots - 0.5) < 0.25).all(axis=1))]
+    corners = [triangles[np.argmin(np.linalg.norm(vertices[triangles].mean(1)[:, :2] - p, axis=1))] for p in spots]
+    layout = BundleLayout(tuple(f"b{k}" for k in range(len(corners))), np.array(corners),
+                          np.tile([0.5, 0.3, 0.2], (len(corners), 1)))
+    data = st.StitchingData.build(dataset, layout)
+    assert np.all(data.owner[-3:] == -1)  # the island has no owner in the full diagram
+    for n_missing in (1, 2, 4):
+        present = np.ones(layout.n_bundles, dtype=bool)
+        present[rng.choice(layout.n_bundles, n_missing, replace=False)] = False
+        live = np.flatnonzero(present)
+        owner, (offsets, neighbours), lost = data.present_diagram(live)
+        want_owner, (want_offsets, want_neighbours) = st.geodesic_voronoi(data.distances[live], triangles)
+        np.testing.assert_array_equal(lost, want_owner < 0)
+        np.testing.assert_array_equal(owner[~lost], want_owner[~lost])
+        np.testing.assert_array_equal(offsets, want_offsets)
+        np.testing.assert_array_equal(neighbours, want_neighbours)
+        assert np.any(np.isin(data.owner, np.flatnonzero(~present)))  # some vertices did move
+
+
 def test_geodesic_distances_flat_grid():
     # Heat method on a 31 x 31 unit grid (spacing h = 1/30): within 2h of Euclidean distance.
     vertices, triangles = grid_mesh(31)
