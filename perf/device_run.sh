@@ -11,7 +11,13 @@
 #   call 3 (raster, interactive): carry .whl .gl   command: bash perf/device_run.sh raster interactive-cl
 # (warp: ../shared/tools/warp-for-device.sh, re-split by perf/pack_ray_for_device.sh; .device/ray/ray.tar.xz:
 # the ray wheel and its pure dependencies unpacked, Java jars / RLlib / Data / Serve / Train / Tune /
-# dashboard client removed.)
+# dashboard client removed.) On a fresh checkout, in this order (~4 min, nothing here needs the device):
+#   bash ../shared/tools/warp-for-device.sh 1.19.0
+#   python3 -m pip download --no-deps --only-binary=:all: --python-version 3.12 --implementation cp \
+#     --platform manylinux_2_28_x86_64 --platform manylinux_2_27_x86_64 --platform manylinux_2_17_x86_64 \
+#     --platform manylinux2014_x86_64 -d .whl tqdm==4.70.1 potpourri3d==1.4.0 pyopencl==2026.1.5 \
+#     pytools==2026.1.1 platformdirs==4.14.10 siphash24==1.9
+#   PATH=$PWD/.venv/bin:$PATH bash perf/pack_ray_for_device.sh    (the venv's Ray version; re-splits warp)
 # Steps run in the order given; each writes its table under $OUT; one failing does not stop the rest.
 set -u
 out=${OUT:-/tmp/out}
