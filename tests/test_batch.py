@@ -187,6 +187,30 @@ def test_chunked_equals_whole_take(local_ray, small_index, takes, tmp_path, temp
         assert extensions > 0
 
 
+def test_warp_batch_equals_its_serial_solve(local_ray, small_index, takes, tmp_path, warp_device):
+    """Ray workers on a Warp backend (Warp started in each worker): the batch, chunked across an
+    occlusion, equals the serial solve on that backend. Choices exactly; floats exactly on the CPU
+    and within 1e-5 (float32 round-off of unit-scale positions) on CUDA, whose kernels may sum in
+    another order from run to run."""
+    backend = f"warp-{warp_device}"
+    if backend == "warp-cuda" and ray_gpus() < 1:
+        pytest.skip("the local Ray has no GPU for a warp-cuda task")
+    paths, markers = takes
+    report = batch.run_batch(small_index, paths[:2], tmp_path / "out", log=None,
+                             settings=batch.BatchSettings(backend=backend, chunk_frames=16))
+    assert [o.status for o in report.outcomes] == ["solved"] * 2, [o.line() for o in report.outcomes]
+    assert report.backend == backend
+    tolerance = 1e-5 if backend == "warp-cuda" else 0.0
+    for path in paths[:2]:
+        want = solve(small_index, markers[path], backend=backend)
+        with np.load(report.outcome(path).output, allow_pickle=False) as got:
+            for key in ("simplex", "shape_ids", "inside", "present"):
+                np.testing.assert_array_equal(got[key], getattr(want, key), err_msg=key)
+            for key in ("weights", "residual"):
+                np.testing.assert_allclose(got[key], getattr(want, key), rtol=0, atol=tolerance, err_msg=key)
+            np.testing.assert_allclose(got["vertices"], want.vertices.astype(np.float32), rtol=0, atol=tolerance)
+
+
 def test_bad_takes_are_reported_and_the_rest_finish(local_ray, small_index, takes, tmp_path):
     paths, markers = takes
     broken = tmp_path / "takes" / "broken.csv"
