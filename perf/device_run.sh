@@ -7,7 +7,7 @@
 #           (.whl/ tqdm, potpourri3d, pyopencl, pytools, platformdirs, siphash24; exact names)
 #           command: bash perf/device_run.sh prebuild      (the batch's index, built in the background)
 #   call 2: carry .device/warp/part.ab .device/ray
-#           command: bash perf/device_run.sh batch-min [batch-cl batch-share batch]
+#           command: bash perf/device_run.sh batch-min batch-test [batch-cl batch-share batch]
 #   call 3 (raster, interactive): carry .whl .gl   command: bash perf/device_run.sh raster interactive-cl
 # (warp: ../shared/tools/warp-for-device.sh, re-split by perf/pack_ray_for_device.sh; .device/ray/ray.tar.xz:
 # the ray wheel and its pure dependencies unpacked, Java jars / RLlib / Data / Serve / Train / Tune /
@@ -85,6 +85,8 @@ for name in "$@"; do
                cat /tmp/lgi_bench/prebuild.log 2>/dev/null | tail -3
                run batch-min 150 bash -c "cd /tmp/run && python3 -P $repo/perf/bench_batch.py --backend warp-cuda --weights opencl --gpus 1 --takes 4 --frames 300 --repeat 1 --probe-timeout 45"
                raylogs batch-min ;;
+    # The Ray batch test on warp-cuda (a GPU task per chunk), from an empty folder as above.
+    batch-test) run batch-test 120 bash -c "cd /tmp/run && python3 -P -m pytest $repo/tests/test_batch.py -q -rs -k warp_batch -p no:cacheprovider" ;;
     *) echo "unknown step $name" ;;
   esac
 done
