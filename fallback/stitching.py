@@ -133,9 +133,16 @@ def _voronoi_on_edges(distances: np.ndarray, edges: np.ndarray) -> tuple[np.ndar
     n_sites, n_vertices = distances.shape
     if n_sites == 0:
         return np.full(n_vertices, -1, dtype=np.int64), (np.zeros(1, dtype=np.int64), np.zeros(0, dtype=np.int64))
-    owner = np.argmin(distances, axis=0).astype(np.int64)
-    owner[~np.isfinite(distances[owner, np.arange(n_vertices)])] = -1
+    owner = _nearest_sites(distances)
     return owner, _cell_adjacency(owner, edges, n_sites)
+
+
+def _nearest_sites(distances: np.ndarray) -> np.ndarray:
+    """(V,) row of the smallest of each column of ``distances`` (J >= 1, V), the first on ties;
+    -1 where the column has no finite distance."""
+    owner = np.argmin(distances, axis=0).astype(np.int64)
+    owner[~np.isfinite(distances[owner, np.arange(distances.shape[1])])] = -1
+    return owner
 
 
 def _cell_adjacency(owner: np.ndarray, edges: np.ndarray, n_sites: int) -> tuple[np.ndarray, np.ndarray]:
@@ -617,7 +624,7 @@ class StitchingData:
             owner = local_of[self.owner]
             moved = np.flatnonzero((self.owner >= 0) & (owner < 0))
             if moved.size:
-                owner[moved] = _voronoi_on_edges(self.distances[np.ix_(live, moved)], np.zeros((0, 2), np.int64))[0]
+                owner[moved] = _nearest_sites(self.distances[np.ix_(live, moved)])
             adjacency = _cell_adjacency(owner, self.edges, live.size)
         lost = owner < 0
         if np.any(lost):
