@@ -449,6 +449,11 @@ def _error_text(exc: BaseException) -> str:
     return f"{type(cause).__name__}: {text[0] if text else ''}".rstrip(": ")
 
 
+def _stall_line(ray, stall_seconds: float, n_pending: int) -> str:
+    return (f"waiting: no task has finished for {stall_seconds:.0f} s; {n_pending} pending, free resources "
+            f"{ray.available_resources()} (Ray's logs: /tmp/ray/session_latest/logs)")
+
+
 class _Take:
     """One take in flight: its chunks, the accepted prefix and the running state."""
 
@@ -547,7 +552,10 @@ def run_batch(index, takes, out_dir, *, settings: BatchSettings | None = None, a
             # fails its take with the reason instead of stitching differently.
             probe = ray.remote(_resolve_weight_method).options(num_cpus=1, num_gpus=settings.num_gpus,
                                                                max_retries=settings.max_retries)
-            report.weight_method, found = ray.get(probe.remote(box))
+            ref = probe.remote(box)
+            while not ray.wait([ref], timeout=stall_seconds)[0]:  # a worker that cannot start: say so
+                log(_stall_line(ray, stall_seconds, 1))
+            report.weight_method, found = ray.get(ref)
             log(f"weights auto: {report.weight_method} on every task ({found})")
             index_print = f"{index_print}|weights={report.weight_method}"
             box = (index_print, box[1], report.weight_method)
@@ -638,8 +646,7 @@ def run_batch(index, takes, out_dir, *, settings: BatchSettings | None = None, a
                     last_progress = time.perf_counter()
                 elif time.perf_counter() - last_progress > stall_seconds:
                     last_progress = time.perf_counter()
-                    log(f"waiting: no task has finished for {stall_seconds:.0f} s; {len(pending)} pending, free "
-                        f"resources {ray.available_resources()} (Ray's logs: /tmp/ray/session_latest/logs)")
+                    log(_stall_line(ray, stall_seconds, len(pending)))
                 for ref in done:
                     take, chunk = pending.pop(ref)
                     if take.number in failed_takes:

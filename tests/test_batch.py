@@ -341,6 +341,26 @@ def test_a_stalled_batch_says_what_it_waits_for(local_ray, small_index, takes, t
     assert not any(line.startswith("waiting:") for line in lines)
 
 
+def test_a_weight_probe_that_cannot_start_says_what_it_waits_for(local_ray, small_index, takes, tmp_path):
+    """The weight-method probe waits like any task: while both CPUs are taken it logs the waiting
+    line, then the batch goes on."""
+    import dataclasses
+
+    paths, _ = takes
+    auto_index = dataclasses.replace(small_index, params={**small_index.params, "weight_method": "auto"})
+    def hold_a_cpu():
+        time.sleep(2.5)
+
+    busy = [ray.remote(hold_a_cpu).options(num_cpus=1).remote() for _ in range(2)]  # the cluster's 2 CPUs
+    lines = []
+    report = batch.run_batch(auto_index, paths[:1], tmp_path / "out", log=lines.append, stall_seconds=0.5)
+    ray.get(busy)
+    waits = [line for line in lines if line.startswith("waiting:")]
+    assert waits and "1 pending" in waits[0]
+    assert lines.index(waits[0]) < next(k for k, line in enumerate(lines) if line.startswith("weights auto:"))
+    assert [o.status for o in report.outcomes] == ["solved"]
+
+
 def test_auto_is_decided_for_the_cluster():
     auto = batch.BatchSettings(backend="auto")
     assert batch.cluster_backend(auto, 0).backend == "numpy"
