@@ -373,7 +373,7 @@ def entry_state(simplex: np.ndarray, initial: np.ndarray | None = None) -> np.nd
 
 # ------------------------------------------------------------------------------------------ Ray tasks
 
-_WORKER_INDEX: dict = {}  # per worker process: the index last used, by fingerprint
+_WORKER_INDEX: dict = {}  # per worker process: the index last fetched, by the fingerprint of what was put
 
 
 def _index_payload(index) -> dict:
@@ -384,7 +384,11 @@ def _index_payload(index) -> dict:
 
 def _worker_index(box):
     """The LgiIndex of ``box`` = (key, [object ref], weight method or None), fetched once per worker
-    process; a weight method given replaces the index's own (its "auto", resolved for the cluster)."""
+    process; a weight method given replaces the index's own (its "auto", resolved for the cluster).
+
+    ``key`` names what was put in the object store, so the probe that resolves "auto" and the tasks
+    after it share one fetch: the resolved method only makes a shallow copy with other params.
+    """
     import ray
 
     from lgi_gpu.index import LgiIndex
@@ -393,13 +397,18 @@ def _worker_index(box):
     if key not in _WORKER_INDEX:
         payload = dict(ray.get(ref))
         stitching = payload.pop("_stitching")
-        if weight_method is not None:
-            payload["params"] = {**payload["params"], "weight_method": weight_method}
         index = LgiIndex(**payload)
         index._derived["stitching"] = stitching
         _WORKER_INDEX.clear()  # one index per worker: a new batch's index replaces the old one
         _WORKER_INDEX[key] = index
-    return _WORKER_INDEX[key]
+    index = _WORKER_INDEX[key]
+    if weight_method is None or index.params.get("weight_method") == weight_method:
+        return index
+    if (key, weight_method) not in _WORKER_INDEX:  # kept, so what its solves derive is derived once
+        resolved = replace(index, params={**index.params, "weight_method": weight_method})
+        resolved._derived.update(index._derived)  # the same arrays, so the same derived ones
+        _WORKER_INDEX[key, weight_method] = resolved
+    return _WORKER_INDEX[key, weight_method]
 
 
 def _resolve_weight_method(index_box) -> tuple[str, str]:
@@ -557,8 +566,8 @@ def run_batch(index, takes, out_dir, *, settings: BatchSettings | None = None, a
                 log(_stall_line(ray, stall_seconds, 1))
             report.weight_method, found = ray.get(ref)
             log(f"weights auto: {report.weight_method} on every task ({found})")
+            box = (box[0], box[1], report.weight_method)  # the same fetch; outputs get the method
             index_print = f"{index_print}|weights={report.weight_method}"
-            box = (index_print, box[1], report.weight_method)
         remote = ray.remote(_solve_chunk).options(num_cpus=1, num_gpus=settings.num_gpus,
                                                   max_retries=settings.max_retries, retry_exceptions=False)
         pending = {}  # object ref -> (take, chunk number)

@@ -411,6 +411,29 @@ def test_an_auto_weight_method_is_decided_once_for_the_cluster(local_ray, small_
         assert_same_as_serial(small_index, report.outcome(paths[0]).output, markers[paths[0]])
 
 
+def test_the_probe_and_the_tasks_share_one_fetch_of_the_index(local_ray, small_index, monkeypatch):
+    """A worker fetches the index once per batch: resolving "auto" makes a shallow copy with the
+    resolved method, not a second fetch and deserialisation of the whole index."""
+    import dataclasses
+
+    import ray
+
+    auto_index = dataclasses.replace(small_index, params={**small_index.params, "weight_method": "auto"})
+    box = ("key", [ray.put(batch._index_payload(auto_index))], None)
+    fetches = []
+    real_get = ray.get
+    monkeypatch.setattr(ray, "get", lambda ref: fetches.append(ref) or real_get(ref))
+    monkeypatch.setattr(batch, "_WORKER_INDEX", {})
+    probed = batch._worker_index(box)  # the probe's view: "auto"
+    resolved = batch._worker_index((box[0], box[1], "exact"))  # the tasks' view: the cluster's answer
+    assert len(fetches) == 1
+    assert probed.params["weight_method"] == "auto" and resolved.params["weight_method"] == "exact"
+    assert resolved.shapes is probed.shapes and resolved.stitching() is probed.stitching()
+    assert batch._worker_index((box[0], box[1], "exact")) is resolved  # derived caches persist per task
+    batch._worker_index(("other", box[1], "exact"))  # a new batch's index replaces the old one
+    assert len(fetches) == 2 and set(batch._WORKER_INDEX) == {"other", ("other", "exact")}
+
+
 def ray_gpus() -> float:
     import ray
 
