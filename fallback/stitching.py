@@ -137,6 +137,14 @@ def _voronoi_on_edges(distances: np.ndarray, edges: np.ndarray) -> tuple[np.ndar
     return owner, _cell_adjacency(owner, edges, n_sites)
 
 
+def _local_ids(live: np.ndarray, n_bundles: int) -> np.ndarray:
+    """(n_bundles + 1,) int64: the index into ``live`` of each global bundle id, -1 for a missing
+    bundle; the extra last entry is -1 too, so an owner of -1 (none) maps to none."""
+    local = np.full(n_bundles + 1, -1, dtype=np.int64)
+    local[live] = np.arange(live.size)
+    return local
+
+
 def _nearest_sites(distances: np.ndarray) -> np.ndarray:
     """(V,) row of the smallest of each column of ``distances`` (J >= 1, V), the first on ties;
     -1 where the column has no finite distance."""
@@ -619,9 +627,7 @@ class StitchingData:
         else:
             # A vertex whose nearest bundle is present keeps it (the first minimum over a subset that
             # holds the first minimum over all); only the vertices of missing bundles look again.
-            local_of = np.full(self.n_bundles + 1, -1, dtype=np.int64)  # [-1]: no owner stays none
-            local_of[live] = np.arange(live.size)
-            owner = local_of[self.owner]
+            owner = _local_ids(live, self.n_bundles)[self.owner]
             moved = np.flatnonzero((self.owner >= 0) & (owner < 0))
             if moved.size:
                 owner[moved] = _nearest_sites(self.distances[np.ix_(live, moved)])
@@ -686,9 +692,7 @@ class StitchingData:
             within = np.arange(dst_start.size) - np.repeat(np.cumsum(lengths[keep_rows]) - lengths[keep_rows],
                                                            lengths[keep_rows])
             dst = dst_start + within
-            local_of = np.full(self.n_bundles, -1, dtype=np.int64)
-            local_of[live] = np.arange(live.size)
-            site_ids[dst] = local_of[full_sites[src_start + within]]
+            site_ids[dst] = _local_ids(live, self.n_bundles)[full_sites[src_start + within]]
             w[dst] = full_w[src_start + within]
         redo = np.flatnonzero(affected)
         if redo.size:
