@@ -100,7 +100,7 @@ def exclusive_offsets(counts: wp.array) -> tuple[wp.array, int]:
     return offsets, total
 
 
-def containing_simplices(points: wp.array, bundle: wp.array, dindex, tolerance: float):
+def containing_simplices(points: wp.array, bundle: wp.array, dindex, tolerance: float, owner: wp.array | None = None):
     """Every simplex of each point's bundle that contains it, with clipped convex weights.
 
     Parameters
@@ -109,6 +109,10 @@ def containing_simplices(points: wp.array, bundle: wp.array, dindex, tolerance: 
     dindex : DeviceIndex
     tolerance : float
         Added to each simplex's rounding bound.
+    owner : (N,) int32, optional
+        A simplex that is a candidate of its pair whether or not the test admits it (the facet owner
+        of a closest hull point, :func:`lgi_gpu.kernels.projection.project_outside`), merged in its
+        place in id order; -1 or None: none.
 
     Returns
     -------
@@ -117,60 +121,86 @@ def containing_simplices(points: wp.array, bundle: wp.array, dindex, tolerance: 
     """
     device = points.device
     n = points.shape[0]
+    if owner is None:
+        owner = wp.full(n, -1, dtype=wp.int32, device=device)
     counts = wp.zeros(n + 1, dtype=wp.int32, device=device)
     grid = dindex.grid_arguments()
-    wp.launch(containment_count_kernel, dim=n, inputs=[points, bundle, *grid, tolerance], outputs=[counts],
+    wp.launch(candidates_count_kernel, dim=n, inputs=[points, bundle, owner, *grid, tolerance], outputs=[counts],
               device=device)
     offsets, total = exclusive_offsets(counts)
     simplex = wp.empty(total, dtype=wp.int32, device=device)
     weights = wp.empty(total, dtype=wp.vec4f, device=device)
-    wp.launch(containment_fill_kernel, dim=n, inputs=[points, bundle, *grid, tolerance, offsets],
+    wp.launch(candidates_fill_kernel, dim=n, inputs=[points, bundle, owner, *grid, tolerance, offsets],
               outputs=[simplex, weights], device=device)
     return offsets, simplex, weights
 
 
 @wp.kernel
-def containment_count_kernel(points: wp.array(dtype=wp.vec3f), bundle: wp.array(dtype=wp.int32),
-                             grid_origin: wp.array(dtype=wp.vec3f), grid_cell_size: wp.array(dtype=wp.vec3f),
-                             grid_dims: wp.array(dtype=wp.vec3i), grid_cell_offset: wp.array(dtype=wp.int32),
-                             grid_cell_start: wp.array(dtype=wp.int32),
-                             grid_cell_simplices: wp.array(dtype=wp.int32),
-                             simplex_p0: wp.array(dtype=wp.vec3f), simplex_matrix: wp.array(dtype=wp.mat33f),
-                             simplex_rounding: wp.array(dtype=wp.float32),
-                             tolerance: float, counts: wp.array(dtype=wp.int32)):
-    i = wp.tid()
-    j = bundle[i]
-    p = points[i]
-    cell = grid_cell(p, grid_origin[j], grid_cell_size[j], grid_dims[j], grid_cell_offset[j])
-    count = int(0)
-    if cell >= 0:
-        for e in range(grid_cell_start[cell], grid_cell_start[cell + 1]):
-            s = grid_cell_simplices[e]
-            if min4(barycentric(p, simplex_p0[s], simplex_matrix[s])) >= -(tolerance + simplex_rounding[s]):
-                count += 1
-    counts[i] = count
-
-
-@wp.kernel
-def containment_fill_kernel(points: wp.array(dtype=wp.vec3f), bundle: wp.array(dtype=wp.int32),
+def candidates_count_kernel(points: wp.array(dtype=wp.vec3f), bundle: wp.array(dtype=wp.int32),
+                            owner: wp.array(dtype=wp.int32),
                             grid_origin: wp.array(dtype=wp.vec3f), grid_cell_size: wp.array(dtype=wp.vec3f),
                             grid_dims: wp.array(dtype=wp.vec3i), grid_cell_offset: wp.array(dtype=wp.int32),
                             grid_cell_start: wp.array(dtype=wp.int32),
                             grid_cell_simplices: wp.array(dtype=wp.int32),
                             simplex_p0: wp.array(dtype=wp.vec3f), simplex_matrix: wp.array(dtype=wp.mat33f),
                             simplex_rounding: wp.array(dtype=wp.float32),
-                            tolerance: float, offsets: wp.array(dtype=wp.int32),
-                            simplex: wp.array(dtype=wp.int32), weights: wp.array(dtype=wp.vec4f)):
+                            tolerance: float, counts: wp.array(dtype=wp.int32)):
     i = wp.tid()
     j = bundle[i]
     p = points[i]
+    o = owner[i]
     cell = grid_cell(p, grid_origin[j], grid_cell_size[j], grid_dims[j], grid_cell_offset[j])
+    count = int(0)
+    owner_extra = int(0)  # 1 while the owner is a candidate the test has not admitted
+    if o >= 0:
+        owner_extra = 1
+    if cell >= 0:
+        for e in range(grid_cell_start[cell], grid_cell_start[cell + 1]):
+            s = grid_cell_simplices[e]
+            if min4(barycentric(p, simplex_p0[s], simplex_matrix[s])) >= -(tolerance + simplex_rounding[s]):
+                count += 1
+                if s == o:
+                    owner_extra = 0
+    counts[i] = count + owner_extra
+
+
+@wp.kernel
+def candidates_fill_kernel(points: wp.array(dtype=wp.vec3f), bundle: wp.array(dtype=wp.int32),
+                           owner: wp.array(dtype=wp.int32),
+                           grid_origin: wp.array(dtype=wp.vec3f), grid_cell_size: wp.array(dtype=wp.vec3f),
+                           grid_dims: wp.array(dtype=wp.vec3i), grid_cell_offset: wp.array(dtype=wp.int32),
+                           grid_cell_start: wp.array(dtype=wp.int32),
+                           grid_cell_simplices: wp.array(dtype=wp.int32),
+                           simplex_p0: wp.array(dtype=wp.vec3f), simplex_matrix: wp.array(dtype=wp.mat33f),
+                           simplex_rounding: wp.array(dtype=wp.float32),
+                           tolerance: float, offsets: wp.array(dtype=wp.int32),
+                           simplex: wp.array(dtype=wp.int32), weights: wp.array(dtype=wp.vec4f)):
+    i = wp.tid()
+    j = bundle[i]
+    p = points[i]
+    o = owner[i]
+    owner_weights = wp.vec4f(0.0, 0.0, 0.0, 0.0)
+    owner_written = int(1)  # no owner: nothing to merge
+    if o >= 0:
+        owner_weights = clip_convex(barycentric(p, simplex_p0[o], simplex_matrix[o]))
+        owner_written = 0
     row = int(offsets[i])
+    cell = grid_cell(p, grid_origin[j], grid_cell_size[j], grid_dims[j], grid_cell_offset[j])
     if cell >= 0:
         for e in range(grid_cell_start[cell], grid_cell_start[cell + 1]):
             s = grid_cell_simplices[e]
             w = barycentric(p, simplex_p0[s], simplex_matrix[s])
             if min4(w) >= -(tolerance + simplex_rounding[s]):
+                if owner_written == 0 and o < s:  # the owner goes in its place in id order
+                    simplex[row] = o
+                    weights[row] = owner_weights
+                    row += 1
+                    owner_written = 1
                 simplex[row] = s
                 weights[row] = clip_convex(w)
                 row += 1
+                if s == o:
+                    owner_written = 1
+    if owner_written == 0:
+        simplex[row] = o
+        weights[row] = owner_weights

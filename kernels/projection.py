@@ -1,16 +1,17 @@
 """Bundles outside every simplex: the closest point on the hull, then the candidates there.
 
 One thread per outside pair scans its bundle's hull facets (Ericson's closest point on a
-triangle, padded facets included); then, as in :mod:`lgi_gpu.kernels.containment`, a count pass,
-a prefix sum and a fill pass list every simplex containing the closest point plus the nearest
-facet's owner, merged in ascending simplex id without a sort.
+triangle, padded facets included); then the containment passes of
+:func:`lgi_gpu.kernels.containment.containing_simplices`, given the nearest facet's owner, list
+every simplex containing the closest point plus that owner, merged in ascending simplex id
+without a sort.
 """
 
 from __future__ import annotations
 
 import warp as wp
 
-from lgi_gpu.kernels.containment import barycentric, clip_convex, exclusive_offsets, grid_cell, min4
+from lgi_gpu.kernels.containment import containing_simplices
 
 __all__ = ["PROJECTION_TOLERANCE_F32", "project_outside", "closest_point_on_triangle"]
 
@@ -107,15 +108,7 @@ def project_outside(points: wp.array, bundle: wp.array, dindex, tolerance: float
     wp.launch(nearest_facet_kernel, dim=n,
               inputs=[points, bundle, dindex.points, dindex.facet_offsets, dindex.facet_shapes, dindex.facet_owner],
               outputs=[closest, owner], device=device)
-    counts = wp.zeros(n + 1, dtype=wp.int32, device=device)
-    grid = dindex.grid_arguments()
-    wp.launch(hull_candidates_count_kernel, dim=n, inputs=[closest, bundle, owner, *grid, tolerance],
-              outputs=[counts], device=device)
-    offsets, total = exclusive_offsets(counts)
-    simplex = wp.empty(total, dtype=wp.int32, device=device)
-    weights = wp.empty(total, dtype=wp.vec4f, device=device)
-    wp.launch(hull_candidates_fill_kernel, dim=n, inputs=[closest, bundle, owner, *grid, tolerance, offsets],
-              outputs=[simplex, weights], device=device)
+    offsets, simplex, weights = containing_simplices(closest, bundle, dindex, tolerance, owner=owner)
     return closest, offsets, simplex, weights
 
 
@@ -140,69 +133,3 @@ def nearest_facet_kernel(points: wp.array(dtype=wp.vec3f), bundle: wp.array(dtyp
             best_facet = h
     closest[i] = best_point
     owner[i] = facet_owner[best_facet]
-
-
-@wp.kernel
-def hull_candidates_count_kernel(points: wp.array(dtype=wp.vec3f), bundle: wp.array(dtype=wp.int32),
-                                 owner: wp.array(dtype=wp.int32),
-                                 grid_origin: wp.array(dtype=wp.vec3f), grid_cell_size: wp.array(dtype=wp.vec3f),
-                                 grid_dims: wp.array(dtype=wp.vec3i), grid_cell_offset: wp.array(dtype=wp.int32),
-                                 grid_cell_start: wp.array(dtype=wp.int32),
-                                 grid_cell_simplices: wp.array(dtype=wp.int32),
-                                 simplex_p0: wp.array(dtype=wp.vec3f), simplex_matrix: wp.array(dtype=wp.mat33f),
-                                 simplex_rounding: wp.array(dtype=wp.float32),
-                                 tolerance: float, counts: wp.array(dtype=wp.int32)):
-    i = wp.tid()
-    j = bundle[i]
-    p = points[i]
-    o = owner[i]
-    cell = grid_cell(p, grid_origin[j], grid_cell_size[j], grid_dims[j], grid_cell_offset[j])
-    count = int(0)
-    has_owner = int(0)
-    if cell >= 0:
-        for e in range(grid_cell_start[cell], grid_cell_start[cell + 1]):
-            s = grid_cell_simplices[e]
-            if min4(barycentric(p, simplex_p0[s], simplex_matrix[s])) >= -(tolerance + simplex_rounding[s]):
-                count += 1
-                if s == o:
-                    has_owner = 1
-    counts[i] = count + 1 - has_owner
-
-
-@wp.kernel
-def hull_candidates_fill_kernel(points: wp.array(dtype=wp.vec3f), bundle: wp.array(dtype=wp.int32),
-                                owner: wp.array(dtype=wp.int32),
-                                grid_origin: wp.array(dtype=wp.vec3f), grid_cell_size: wp.array(dtype=wp.vec3f),
-                                grid_dims: wp.array(dtype=wp.vec3i), grid_cell_offset: wp.array(dtype=wp.int32),
-                                grid_cell_start: wp.array(dtype=wp.int32),
-                                grid_cell_simplices: wp.array(dtype=wp.int32),
-                                simplex_p0: wp.array(dtype=wp.vec3f), simplex_matrix: wp.array(dtype=wp.mat33f),
-                                simplex_rounding: wp.array(dtype=wp.float32),
-                                tolerance: float, offsets: wp.array(dtype=wp.int32),
-                                simplex: wp.array(dtype=wp.int32), weights: wp.array(dtype=wp.vec4f)):
-    i = wp.tid()
-    j = bundle[i]
-    p = points[i]
-    o = owner[i]
-    owner_weights = clip_convex(barycentric(p, simplex_p0[o], simplex_matrix[o]))
-    owner_written = int(0)
-    row = int(offsets[i])
-    cell = grid_cell(p, grid_origin[j], grid_cell_size[j], grid_dims[j], grid_cell_offset[j])
-    if cell >= 0:
-        for e in range(grid_cell_start[cell], grid_cell_start[cell + 1]):
-            s = grid_cell_simplices[e]
-            w = barycentric(p, simplex_p0[s], simplex_matrix[s])
-            if min4(w) >= -(tolerance + simplex_rounding[s]):
-                if owner_written == 0 and o < s:  # the owner goes in its place in id order
-                    simplex[row] = o
-                    weights[row] = owner_weights
-                    row += 1
-                    owner_written = 1
-                simplex[row] = s
-                weights[row] = clip_convex(w)
-                row += 1
-                if s == o:
-                    owner_written = 1
-    if owner_written == 0:
-        simplex[row] = o
-        weights[row] = owner_weights
