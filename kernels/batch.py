@@ -38,6 +38,7 @@ import warp as wp
 
 from lgi_gpu.fallback.solve import TIE_TOLERANCE
 from lgi_gpu.kernels import blend, choice, containment, projection
+from lgi_gpu.kernels.blend import blended_vertex
 from lgi_gpu.kernels.containment import CONTAINMENT_TOLERANCE_F32, exclusive_offsets
 from lgi_gpu.kernels.device_index import DeviceIndex
 from lgi_gpu.kernels.projection import PROJECTION_TOLERANCE_F32
@@ -223,19 +224,12 @@ def blend_frames_kernel(neutral: wp.array(dtype=wp.vec3f), shapes: wp.array2d(dt
                         residual: wp.array2d(dtype=wp.vec3f), stitch_offsets: wp.array(dtype=wp.int32),
                         stitch_bundles: wp.array(dtype=wp.int32), stitch_weights: wp.array(dtype=wp.float32),
                         frames: wp.array(dtype=wp.int32), first_frame: int, out: wp.array2d(dtype=wp.vec3f)):
-    """:func:`lgi_gpu.kernels.blend.blend_vertices_kernel` (the same arithmetic) for a listed subset
-    of frames, written at row ``frames[k] - first_frame`` of ``out``."""
+    """:func:`lgi_gpu.kernels.blend.blend_vertices_kernel` for a listed subset of frames, written at
+    row ``frames[k] - first_frame`` of ``out``."""
     k, v = wp.tid()
     f = frames[k]
-    acc = wp.vec3f(0.0, 0.0, 0.0)
-    for e in range(stitch_offsets[v], stitch_offsets[v + 1]):
-        b = stitch_bundles[e]
-        ids = shape_ids[f, b]
-        w = weights[f, b]
-        local = (w[0] * shapes[ids[0], v] + w[1] * shapes[ids[1], v] + w[2] * shapes[ids[2], v]
-                 + w[3] * shapes[ids[3], v] + residual[f, b])
-        acc += stitch_weights[e] * local
-    out[f - first_frame, v] = neutral[v] + acc
+    out[f - first_frame, v] = blended_vertex(f, v, neutral, shapes, shape_ids, weights, residual, stitch_offsets,
+                                             stitch_bundles, stitch_weights)
 
 
 # ------------------------------------------------------------------------------------------

@@ -39,13 +39,13 @@ def blend_vertices(neutral: wp.array, shapes: wp.array, shape_ids: wp.array, wei
     return out
 
 
-@wp.kernel
-def blend_vertices_kernel(neutral: wp.array(dtype=wp.vec3f), shapes: wp.array2d(dtype=wp.vec3f),
-                          shape_ids: wp.array2d(dtype=wp.vec4i), weights: wp.array2d(dtype=wp.vec4f),
-                          residual: wp.array2d(dtype=wp.vec3f), stitch_offsets: wp.array(dtype=wp.int32),
-                          stitch_bundles: wp.array(dtype=wp.int32), stitch_weights: wp.array(dtype=wp.float32),
-                          out: wp.array2d(dtype=wp.vec3f)):
-    f, v = wp.tid()
+@wp.func
+def blended_vertex(f: int, v: int, neutral: wp.array(dtype=wp.vec3f), shapes: wp.array2d(dtype=wp.vec3f),
+                   shape_ids: wp.array2d(dtype=wp.vec4i), weights: wp.array2d(dtype=wp.vec4f),
+                   residual: wp.array2d(dtype=wp.vec3f), stitch_offsets: wp.array(dtype=wp.int32),
+                   stitch_bundles: wp.array(dtype=wp.int32), stitch_weights: wp.array(dtype=wp.float32)) -> wp.vec3f:
+    """Vertex ``v`` of frame ``f``: the neutral plus its stitching-weighted sum of the bundles' local
+    geometry (four blended shapes and the bundle's residual)."""
     acc = wp.vec3f(0.0, 0.0, 0.0)
     for e in range(stitch_offsets[v], stitch_offsets[v + 1]):
         b = stitch_bundles[e]
@@ -54,4 +54,15 @@ def blend_vertices_kernel(neutral: wp.array(dtype=wp.vec3f), shapes: wp.array2d(
         local = (w[0] * shapes[ids[0], v] + w[1] * shapes[ids[1], v] + w[2] * shapes[ids[2], v]
                  + w[3] * shapes[ids[3], v] + residual[f, b])
         acc += stitch_weights[e] * local
-    out[f, v] = neutral[v] + acc
+    return neutral[v] + acc
+
+
+@wp.kernel
+def blend_vertices_kernel(neutral: wp.array(dtype=wp.vec3f), shapes: wp.array2d(dtype=wp.vec3f),
+                          shape_ids: wp.array2d(dtype=wp.vec4i), weights: wp.array2d(dtype=wp.vec4f),
+                          residual: wp.array2d(dtype=wp.vec3f), stitch_offsets: wp.array(dtype=wp.int32),
+                          stitch_bundles: wp.array(dtype=wp.int32), stitch_weights: wp.array(dtype=wp.float32),
+                          out: wp.array2d(dtype=wp.vec3f)):
+    f, v = wp.tid()
+    out[f, v] = blended_vertex(f, v, neutral, shapes, shape_ids, weights, residual, stitch_offsets,
+                               stitch_bundles, stitch_weights)
