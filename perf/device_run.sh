@@ -7,7 +7,7 @@
 #           (.whl/ tqdm, potpourri3d, pyopencl, pytools, platformdirs, siphash24; exact names)
 #           command: bash perf/device_run.sh prebuild      (the batch's index, built in the background)
 #   call 2: carry .device/warp/part.ab .device/ray
-#           command: bash perf/device_run.sh batch-min batch-test [batch-cl batch-share batch]
+#           command: bash perf/device_run.sh batch-min parity batch-test [batch-cl batch-share batch]
 #   call 3 (raster, interactive): carry .whl .gl   command: bash perf/device_run.sh raster interactive-cl
 # (warp: ../shared/tools/warp-for-device.sh, re-split by perf/pack_ray_for_device.sh; .device/ray/ray.tar.xz:
 # the ray wheel and its pure dependencies unpacked, Java jars / RLlib / Data / Serve / Train / Tune /
