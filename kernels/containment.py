@@ -2,7 +2,7 @@
 
 All (frame, bundle) pairs go in one launch per pass. The candidate lists are ragged (a pair lies
 in any number of overlapping simplices), written by a count pass, an exclusive prefix sum and a
-fill pass that recomputes the same test: exact sizes, no capacity to guess and no atomics, and
+fill pass, one kernel run twice (the same test, the same rows): exact sizes, no capacity to guess and no atomics, and
 each pair's candidates come out in ascending simplex id (a grid cell lists its simplices
 ascending), the oracle's (pair, simplex) order, without a sort. The price is the test done twice
 and one read of the total back to the host to allocate the output.
@@ -125,56 +125,32 @@ def containing_simplices(points: wp.array, bundle: wp.array, dindex, tolerance: 
         owner = wp.full(n, -1, dtype=wp.int32, device=device)
     counts = wp.zeros(n + 1, dtype=wp.int32, device=device)
     grid = dindex.grid_arguments()
-    wp.launch(candidates_count_kernel, dim=n, inputs=[points, bundle, owner, *grid, tolerance], outputs=[counts],
-              device=device)
+    nothing = (wp.empty(0, dtype=wp.int32, device=device), wp.empty(0, dtype=wp.vec4f, device=device))
+    # Count: offsets unread (counts stands in), nothing written but the counts.
+    wp.launch(candidates_kernel, dim=n, inputs=[points, bundle, owner, *grid, tolerance, 0, counts],
+              outputs=[counts, *nothing], device=device)
     offsets, total = exclusive_offsets(counts)
     simplex = wp.empty(total, dtype=wp.int32, device=device)
     weights = wp.empty(total, dtype=wp.vec4f, device=device)
-    wp.launch(candidates_fill_kernel, dim=n, inputs=[points, bundle, owner, *grid, tolerance, offsets],
-              outputs=[simplex, weights], device=device)
+    wp.launch(candidates_kernel, dim=n, inputs=[points, bundle, owner, *grid, tolerance, 1, offsets],
+              outputs=[counts, simplex, weights], device=device)
     return offsets, simplex, weights
 
 
 @wp.kernel
-def candidates_count_kernel(points: wp.array(dtype=wp.vec3f), bundle: wp.array(dtype=wp.int32),
-                            owner: wp.array(dtype=wp.int32),
-                            grid_origin: wp.array(dtype=wp.vec3f), grid_cell_size: wp.array(dtype=wp.vec3f),
-                            grid_dims: wp.array(dtype=wp.vec3i), grid_cell_offset: wp.array(dtype=wp.int32),
-                            grid_cell_start: wp.array(dtype=wp.int32),
-                            grid_cell_simplices: wp.array(dtype=wp.int32),
-                            simplex_p0: wp.array(dtype=wp.vec3f), simplex_matrix: wp.array(dtype=wp.mat33f),
-                            simplex_rounding: wp.array(dtype=wp.float32),
-                            tolerance: float, counts: wp.array(dtype=wp.int32)):
-    i = wp.tid()
-    j = bundle[i]
-    p = points[i]
-    o = owner[i]
-    cell = grid_cell(p, grid_origin[j], grid_cell_size[j], grid_dims[j], grid_cell_offset[j])
-    count = int(0)
-    owner_extra = int(0)  # 1 while the owner is a candidate the test has not admitted
-    if o >= 0:
-        owner_extra = 1
-    if cell >= 0:
-        for e in range(grid_cell_start[cell], grid_cell_start[cell + 1]):
-            s = grid_cell_simplices[e]
-            if min4(barycentric(p, simplex_p0[s], simplex_matrix[s])) >= -(tolerance + simplex_rounding[s]):
-                count += 1
-                if s == o:
-                    owner_extra = 0
-    counts[i] = count + owner_extra
-
-
-@wp.kernel
-def candidates_fill_kernel(points: wp.array(dtype=wp.vec3f), bundle: wp.array(dtype=wp.int32),
-                           owner: wp.array(dtype=wp.int32),
-                           grid_origin: wp.array(dtype=wp.vec3f), grid_cell_size: wp.array(dtype=wp.vec3f),
-                           grid_dims: wp.array(dtype=wp.vec3i), grid_cell_offset: wp.array(dtype=wp.int32),
-                           grid_cell_start: wp.array(dtype=wp.int32),
-                           grid_cell_simplices: wp.array(dtype=wp.int32),
-                           simplex_p0: wp.array(dtype=wp.vec3f), simplex_matrix: wp.array(dtype=wp.mat33f),
-                           simplex_rounding: wp.array(dtype=wp.float32),
-                           tolerance: float, offsets: wp.array(dtype=wp.int32),
-                           simplex: wp.array(dtype=wp.int32), weights: wp.array(dtype=wp.vec4f)):
+def candidates_kernel(points: wp.array(dtype=wp.vec3f), bundle: wp.array(dtype=wp.int32),
+                      owner: wp.array(dtype=wp.int32),
+                      grid_origin: wp.array(dtype=wp.vec3f), grid_cell_size: wp.array(dtype=wp.vec3f),
+                      grid_dims: wp.array(dtype=wp.vec3i), grid_cell_offset: wp.array(dtype=wp.int32),
+                      grid_cell_start: wp.array(dtype=wp.int32),
+                      grid_cell_simplices: wp.array(dtype=wp.int32),
+                      simplex_p0: wp.array(dtype=wp.vec3f), simplex_matrix: wp.array(dtype=wp.mat33f),
+                      simplex_rounding: wp.array(dtype=wp.float32),
+                      tolerance: float, fill: int, offsets: wp.array(dtype=wp.int32),
+                      counts: wp.array(dtype=wp.int32), simplex: wp.array(dtype=wp.int32),
+                      weights: wp.array(dtype=wp.vec4f)):
+    """Pair i's candidates: with ``fill`` 0 their number into ``counts[i]``; with ``fill`` 1 the
+    rows themselves from ``offsets[i]`` on. One body for both passes, so their rows always agree."""
     i = wp.tid()
     j = bundle[i]
     p = points[i]
@@ -182,9 +158,12 @@ def candidates_fill_kernel(points: wp.array(dtype=wp.vec3f), bundle: wp.array(dt
     owner_weights = wp.vec4f(0.0, 0.0, 0.0, 0.0)
     owner_written = int(1)  # no owner: nothing to merge
     if o >= 0:
-        owner_weights = clip_convex(barycentric(p, simplex_p0[o], simplex_matrix[o]))
         owner_written = 0
-    row = int(offsets[i])
+        if fill != 0:
+            owner_weights = clip_convex(barycentric(p, simplex_p0[o], simplex_matrix[o]))
+    row = int(0)
+    if fill != 0:
+        row = offsets[i]
     cell = grid_cell(p, grid_origin[j], grid_cell_size[j], grid_dims[j], grid_cell_offset[j])
     if cell >= 0:
         for e in range(grid_cell_start[cell], grid_cell_start[cell + 1]):
@@ -192,15 +171,21 @@ def candidates_fill_kernel(points: wp.array(dtype=wp.vec3f), bundle: wp.array(dt
             w = barycentric(p, simplex_p0[s], simplex_matrix[s])
             if min4(w) >= -(tolerance + simplex_rounding[s]):
                 if owner_written == 0 and o < s:  # the owner goes in its place in id order
-                    simplex[row] = o
-                    weights[row] = owner_weights
+                    if fill != 0:
+                        simplex[row] = o
+                        weights[row] = owner_weights
                     row += 1
                     owner_written = 1
-                simplex[row] = s
-                weights[row] = clip_convex(w)
+                if fill != 0:
+                    simplex[row] = s
+                    weights[row] = clip_convex(w)
                 row += 1
                 if s == o:
                     owner_written = 1
     if owner_written == 0:
-        simplex[row] = o
-        weights[row] = owner_weights
+        if fill != 0:
+            simplex[row] = o
+            weights[row] = owner_weights
+        row += 1
+    if fill == 0:
+        counts[i] = row
