@@ -23,6 +23,7 @@ __all__ = [
     "project_to_span",
     "grid_cells",
     "containing_simplices",
+    "merge_candidates",
     "closest_point_on_triangles",
     "project_outside",
     "reproduced_points",
@@ -244,13 +245,30 @@ def project_outside(points: np.ndarray, bundle: np.ndarray, index, tolerance: fl
     near_pair, near_simplex, near_weights = containing_simplices(closest, bundle, index, tolerance)
     owner_simplex = index.facet_owner[best_facet]
     owner_weights = barycentric_weights(closest, owner_simplex, index.simplex_corners, index.simplex_matrices)
-    pair_all = np.concatenate([near_pair, np.arange(points.shape[0])])
-    simplex_all = np.concatenate([near_simplex, owner_simplex])
-    weights_all = np.concatenate([near_weights, _clip_convex(owner_weights)])
+    return (closest, *merge_candidates(near_pair, near_simplex, near_weights, np.arange(points.shape[0]),
+                                       owner_simplex, _clip_convex(owner_weights)))
+
+
+def merge_candidates(pair, simplex, weights, extra_pair, extra_simplex, extra_weights):
+    """Candidates (pair, simplex, weights) plus extra ones, sorted by (pair, simplex); a simplex
+    listed twice for a pair is kept once (its first copy).
+
+    Parameters
+    ----------
+    pair, simplex : (C,) int ; weights : (C, 4) float
+    extra_pair, extra_simplex : (X,) int ; extra_weights : (X, 4) float
+
+    Returns
+    -------
+    pair, simplex : (M,) int64 ; weights : (M, 4) float64, M <= C + X
+    """
+    pair_all = np.concatenate([pair, extra_pair]).astype(np.int64)
+    simplex_all = np.concatenate([simplex, extra_simplex]).astype(np.int64)
+    weights_all = np.concatenate([weights, extra_weights]).astype(np.float64)
     order = np.lexsort((simplex_all, pair_all))
     pair_all, simplex_all, weights_all = pair_all[order], simplex_all[order], weights_all[order]
     unique = np.r_[True, (pair_all[1:] != pair_all[:-1]) | (simplex_all[1:] != simplex_all[:-1])]
-    return closest, pair_all[unique], simplex_all[unique], weights_all[unique]
+    return pair_all[unique], simplex_all[unique], weights_all[unique]
 
 
 def reproduced_points(simplex: np.ndarray, weights: np.ndarray, index, bundles: np.ndarray) -> np.ndarray:

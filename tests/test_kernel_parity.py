@@ -240,6 +240,42 @@ def test_containing_simplices(warp_device, case):
     np.testing.assert_array_equal(np.isin(far, k_pair), np.isin(far, s["pair"]))
 
 
+def test_containment_with_an_owner(warp_device, case):
+    """The candidates kernel given an owner per pair (as project_outside gives it the nearest facet's):
+    the owner is merged in id order whether the test admits it or not, at the end of a pair's list
+    too, as the oracle's merge_candidates does."""
+    from lgi_gpu.kernels import containment
+
+    s, index = case.staged, case.index
+    backend = stages.make_backend(warp_device)
+    dindex = backend.device_index(index)
+    points, bundle = s["spanned"], s["pair_bundle"]
+    rng = np.random.default_rng(3)
+    first, last = index.simplex_offsets[bundle], index.simplex_offsets[bundle + 1] - 1
+    owner = np.where(rng.random(bundle.size) < 0.5, last, rng.integers(first, last + 1))  # last: the highest id
+    owner[rng.random(bundle.size) < 0.2] = -1  # none
+    has = np.flatnonzero(owner >= 0)
+    owner_weights = oracle._clip_convex(oracle.barycentric_weights(points[has], owner[has], index.simplex_corners,
+                                                                   index.simplex_matrices))
+    o_pair, o_simplex, o_weights = oracle.merge_candidates(s["pair"], s["simplex"], s["weights"], has, owner[has],
+                                                           owner_weights)
+    up = lambda a, t: wp.array(a, dtype=t, device=dindex.device)  # noqa: E731
+    offsets, k_simplex, k_weights = containment.containing_simplices(
+        up(dindex.to_local(points, bundle), wp.vec3f), up(bundle.astype(np.int32), wp.int32), dindex,
+        containment.CONTAINMENT_TOLERANCE_F32, owner=up(owner.astype(np.int32), wp.int32))
+    k_pair = np.repeat(np.arange(bundle.size), np.diff(offsets.numpy()))
+    k_simplex, k_weights = k_simplex.numpy().astype(np.int64), k_weights.numpy().astype(np.float64)
+    assert np.all(np.isin(has * index.n_simplices + owner[has], k_pair * index.n_simplices + k_simplex)), \
+        "an owner is missing from its pair's candidates"
+    compare_candidates(f"{case.name} containment with owners", index, dindex, points, o_pair, o_simplex, o_weights,
+                       k_pair, k_simplex, k_weights, oracle.CONTAINMENT_TOLERANCE)
+    # The case covers what it claims: owners the test does not admit, after every admitted simplex.
+    contained = np.isin(has * index.n_simplices + owner[has], s["pair"] * index.n_simplices + s["simplex"])
+    last_admitted = np.full(bundle.size, -1)
+    np.maximum.at(last_admitted, s["pair"], s["simplex"])
+    assert np.count_nonzero(~contained & (owner[has] > last_admitted[has])) > 0
+
+
 def test_project_outside(warp_device, case):
     s, index = case.staged, case.index
     backend = stages.make_backend(warp_device)
