@@ -446,6 +446,10 @@ def _concatenate(parts):
     return SolveResult(**{f.name: np.concatenate([getattr(p, f.name) for p in parts]) for f in fields(parts[0])})
 
 
+class BatchError(RuntimeError):
+    """The batch as a whole cannot run (not one take's failure, which its outcome reports)."""
+
+
 def _error_text(exc: BaseException) -> str:
     import ray
 
@@ -564,7 +568,12 @@ def run_batch(index, takes, out_dir, *, settings: BatchSettings | None = None, a
             ref = probe.remote(box)
             while not ray.wait([ref], timeout=stall_seconds)[0]:  # a worker that cannot start: say so
                 log(_stall_line(ray, stall_seconds, 1))
-            report.weight_method, found = ray.get(ref)
+            try:
+                report.weight_method, found = ray.get(ref)
+            except ray.exceptions.RayError as exc:  # every take would need the answer: stop, with the reason
+                raise BatchError(f"weights auto: the probe task that decides the weight method for every take "
+                                 f"failed ({_error_text(exc)}); no take was started. Fix the workers, or rebuild "
+                                 f"the index with `lgi build --weights exact` (or opencl, moderngl)") from None
             log(f"weights auto: {report.weight_method} on every task ({found})")
             box = (box[0], box[1], report.weight_method)  # the same fetch; outputs get the method
             index_print = f"{index_print}|weights={report.weight_method}"
@@ -692,11 +701,15 @@ def cmd_batch(args) -> int:
     settings = BatchSettings(backend=args.backend, temporal_weight=args.temporal_weight,
                              chunk_frames=args.chunk_frames or None, overlap=args.overlap,
                              max_retries=args.max_retries, gpus_per_task=args.gpus_per_task)
-    report = run_batch(index, takes, args.out_dir, settings=settings, address=args.address,
-                       num_cpus=args.num_cpus, num_gpus=args.num_gpus, force=args.force,
-                       log=None if args.quiet else print)
     import sys
 
+    try:
+        report = run_batch(index, takes, args.out_dir, settings=settings, address=args.address,
+                           num_cpus=args.num_cpus, num_gpus=args.num_gpus, force=args.force,
+                           log=None if args.quiet else print)
+    except BatchError as exc:
+        print(f"lgi batch: error: {exc}", file=sys.stderr)
+        return 1
     for outcome in report.failed:
         print(f"lgi batch: {outcome.line()}", file=sys.stderr)
     print(report.summary())

@@ -411,6 +411,28 @@ def test_an_auto_weight_method_is_decided_once_for_the_cluster(local_ray, small_
         assert_same_as_serial(small_index, report.outcome(paths[0]).output, markers[paths[0]])
 
 
+def test_a_failing_weight_probe_stops_the_batch_with_its_reason(local_ray, small_index, takes, tmp_path, capsys):
+    """Every take needs the probe's answer, so a probe that raises on its worker stops the batch
+    before any take starts, with the worker's reason (not a Ray traceback); nothing is written."""
+    import dataclasses
+
+    from lgi_gpu.index import save_index
+
+    paths, _ = takes
+    # A raster resolution out of range: the worker's first rasteriser raises ValueError.
+    broken = dataclasses.replace(small_index, params={**small_index.params, "weight_method": "auto",
+                                                      "weight_resolution": 3})
+    with pytest.raises(batch.BatchError, match=r"probe task .* failed \(ValueError: resolution must be in") as info:
+        batch.run_batch(broken, paths[:1], tmp_path / "out", log=None)
+    assert "no take was started" in str(info.value) and "lgi build --weights exact" in str(info.value)
+    assert not (tmp_path / "out").exists() or not any((tmp_path / "out").iterdir())
+    index_path = save_index(broken, tmp_path / "broken.npz")
+    assert cli.main(["batch", "--index", str(index_path), "--out-dir", str(tmp_path / "o"), "--quiet",
+                     str(paths[0])]) == 1
+    err = capsys.readouterr().err
+    assert err.startswith("lgi batch: error: weights auto:") and "Traceback" not in err
+
+
 def test_the_probe_and_the_tasks_share_one_fetch_of_the_index(local_ray, small_index, monkeypatch):
     """A worker fetches the index once per batch: resolving "auto" makes a shallow copy with the
     resolved method, not a second fetch and deserialisation of the whole index."""
