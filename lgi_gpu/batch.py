@@ -256,6 +256,18 @@ def output_paths(takes, out_dir) -> list[Path]:
     return outputs
 
 
+def _check_out_dir(out_dir: Path) -> None:
+    """Create ``out_dir`` (and its parents); ValueError naming it when it cannot hold outputs."""
+    import os
+
+    try:
+        out_dir.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:  # a file in the way, or a parent we may not write
+        raise ValueError(f"out_dir {out_dir}: cannot be created as a folder ({exc.strerror or exc})") from None
+    if not os.access(out_dir, os.W_OK | os.X_OK):
+        raise ValueError(f"out_dir {out_dir}: this user cannot write into it")
+
+
 def index_fingerprint(index) -> str:
     """SHA-256 of every stored field of the index (what the solve reads)."""
     from lgi_gpu.model import fingerprint_arrays
@@ -535,6 +547,7 @@ def run_batch(index, takes, out_dir, *, settings: BatchSettings | None = None, a
     _check_worker_imports()
     takes = [Path(t) for t in takes]
     outputs = output_paths(takes, out_dir)
+    _check_out_dir(Path(out_dir))  # before any solve: a folder that cannot take outputs fails every take
     started_here = False
     if not ray.is_initialized():
         if address is not None and (num_cpus is not None or num_gpus is not None):

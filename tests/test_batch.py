@@ -241,6 +241,22 @@ def test_bad_takes_are_reported_and_the_rest_finish(local_ray, small_index, take
     assert_same_as_serial(small_index, report.outcome(paths[2]).output, markers[paths[2]])
 
 
+def test_an_out_dir_that_cannot_be_a_folder_is_refused_before_any_solve(local_ray, small_index, takes, tmp_path):
+    """A file where the output folder should be fails at once, naming it (not after every take has
+    been solved and then failed to write)."""
+    paths, _ = takes
+    (tmp_path / "blocked").write_text("a file, not a folder")
+
+    def no_solve(*args, **kwargs):
+        raise AssertionError("a take was solved")
+
+    for out_dir in (tmp_path / "blocked", tmp_path / "blocked" / "sub"):
+        with pytest.raises(ValueError, match=f"out_dir {out_dir}: cannot be created as a folder"):
+            batch.run_batch(small_index, paths, out_dir, log=None, solve_fn=no_solve)
+    batch.run_batch(small_index, [], tmp_path / "new" / "deep", log=None)  # missing parents are made
+    assert (tmp_path / "new" / "deep").is_dir()
+
+
 def test_rerun_skips_finished_outputs_only(local_ray, small_index, takes, tmp_path):
     paths, markers = takes
     out = tmp_path / "out"
