@@ -44,6 +44,20 @@ def test_truncated_file_is_refused(small_index, tmp_path):
         load_index(path)
 
 
+def test_a_corrupt_member_is_refused(small_index, tmp_path):
+    """A flipped byte inside the largest array (read on a worker thread) is caught by its CRC."""
+    import zipfile
+
+    path = save_index(small_index, tmp_path / "index.npz")
+    with zipfile.ZipFile(path) as archive:
+        member = max(archive.infolist(), key=lambda info: info.compress_size)
+    data = bytearray(path.read_bytes())
+    data[member.header_offset + 30 + len(member.filename) + member.compress_size // 2] ^= 0xFF
+    path.write_bytes(bytes(data))
+    with pytest.raises(IndexFileError, match=f"truncated or corrupt .*{member.filename}"):
+        load_index(path)
+
+
 def test_not_an_index_and_missing_file(tmp_path):
     other = tmp_path / "other.npz"
     np.savez(other, x=np.zeros(3))
