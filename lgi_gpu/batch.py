@@ -256,6 +256,27 @@ def output_paths(takes, out_dir) -> list[Path]:
     return outputs
 
 
+def _check_cluster_address(address: str | None, timeout: float = 5.0) -> None:
+    """ValueError unless something listens at a host:port (or ray://host:port) ``address``.
+
+    Ray itself retries an address where nothing answers for many minutes, printing connection
+    warnings, so a mistyped host or port would look like a hung batch. ``None`` and "auto" are
+    Ray's to resolve (it fails at once when this machine runs no cluster).
+    """
+    import socket
+
+    if address is None or address in ("auto", "local"):
+        return
+    host, colon, port = address.split("://", 1)[-1].rpartition(":")
+    if not colon or not host or not port.isdigit():
+        raise ValueError(f"address {address!r}: expected host:port, ray://host:port or 'auto'")
+    try:
+        socket.create_connection((host.strip("[]"), int(port)), timeout=timeout).close()
+    except OSError as exc:
+        raise ValueError(f"address {address!r}: no Ray cluster answers there ({exc.strerror or exc}); check the "
+                         f"host and port, or start one with `ray start --head`") from None
+
+
 def _check_out_dir(out_dir: Path) -> None:
     """Create ``out_dir`` (and its parents); ValueError naming it when it cannot hold outputs."""
     import os
@@ -552,9 +573,13 @@ def run_batch(index, takes, out_dir, *, settings: BatchSettings | None = None, a
     if not ray.is_initialized():
         if address is not None and (num_cpus is not None or num_gpus is not None):
             raise ValueError("num_cpus/num_gpus configure a local Ray; a cluster at --address has its own")
+        _check_cluster_address(address)
         # "local": always a new local Ray, never a cluster that happens to run on this machine.
-        ray.init(address=address or "local", num_cpus=num_cpus, num_gpus=num_gpus, include_dashboard=False,
-                 logging_level="WARNING")
+        try:
+            ray.init(address=address or "local", num_cpus=num_cpus, num_gpus=num_gpus, include_dashboard=False,
+                     logging_level="WARNING")
+        except ConnectionError as exc:  # "auto" where this machine runs no cluster, or one that went away
+            raise ValueError(f"address {address!r}: {exc}") from None
         started_here = True
     start_time = time.perf_counter()
     report = BatchReport()

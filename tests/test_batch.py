@@ -122,6 +122,27 @@ def test_output_names_and_globs(tmp_path):
         batch.output_paths(batch.expand_takes([str(tmp_path / "**" / "x.npz")]), tmp_path / "out")
 
 
+def free_port() -> int:
+    import socket
+
+    with socket.socket() as probe:
+        probe.bind(("127.0.0.1", 0))
+        return probe.getsockname()[1]
+
+
+def test_an_address_where_no_cluster_answers_is_refused_at_once():
+    """Ray would retry such an address for minutes; the batch names it instead."""
+    port = free_port()  # bound and released: nothing listens there now
+    for address in (f"127.0.0.1:{port}", f"ray://127.0.0.1:{port}"):
+        with pytest.raises(ValueError, match=f"address '{address}': no Ray cluster answers there"):
+            batch._check_cluster_address(address, timeout=2.0)
+    for address in ("127.0.0.1", "ray://host", ":6379", "host:port"):
+        with pytest.raises(ValueError, match="expected host:port"):
+            batch._check_cluster_address(address)
+    batch._check_cluster_address(None)  # a local Ray, and "auto", are Ray's to resolve
+    batch._check_cluster_address("auto")
+
+
 # --------------------------------------------------------------------------------------- on Ray
 
 @pytest.fixture(scope="module")
@@ -521,3 +542,60 @@ def test_a_shadowing_lgi_gpu_folder_is_refused(small_index, takes, tmp_path, mon
     with pytest.raises(ValueError, match="another lgi_gpu/ package"):
         batch.run_batch(small_index, paths, tmp_path / "out", log=None)
     assert not (tmp_path / "out").exists()
+
+
+def test_cli_batch_on_an_existing_cluster_at_an_address(small_index, takes, tmp_path):
+    """`lgi batch --address host:port` runs on a cluster started apart (`ray start --head`), in a
+    process of its own as a TD would run it, and matches the serial solve; a port where nothing
+    listens is refused with its name, not retried for minutes (the timeout only guards the test)."""
+    import signal
+    import socket
+    import subprocess
+    import sys
+
+    from lgi_gpu.index import load_index, save_index
+
+    paths, markers = takes
+    index_path = save_index(small_index, tmp_path / "index.npz")
+    port = free_port()
+    ray_cli = os.path.join(os.path.dirname(sys.executable), "ray")
+    head_log = tmp_path / "ray-head.log"  # a file, not a pipe nobody reads (a full pipe would stall the head)
+    with open(head_log, "wb") as log:
+        head = subprocess.Popen([ray_cli, "start", "--head", "--block", "--port", str(port), "--num-cpus", "1",
+                                 "--include-dashboard", "false", "--disable-usage-stats"],
+                                start_new_session=True, stdout=log, stderr=subprocess.STDOUT)
+    lgi = [sys.executable, "-m", "lgi_gpu.cli", "batch", "--index", str(index_path), "--quiet"]
+    try:
+        deadline = time.monotonic() + 60
+        while True:
+            try:
+                socket.create_connection(("127.0.0.1", port), timeout=1).close()
+                break
+            except OSError:
+                assert head.poll() is None, head_log.read_text()
+                assert time.monotonic() < deadline, "the Ray head did not start within 60 s"
+                time.sleep(0.2)
+        run = subprocess.run(lgi + ["--out-dir", str(tmp_path / "out"), "--address", f"127.0.0.1:{port}",
+                                    *map(str, paths)], cwd=tmp_path, capture_output=True, text=True, timeout=240)
+        assert run.returncode == 0, run.stderr
+        assert "3 solved, 0 skipped, 0 failed" in run.stdout
+        loaded = load_index(index_path)
+        for path in paths:
+            assert_same_as_serial(loaded, tmp_path / "out" / path.name, markers[path])
+    finally:
+        # The head, its raylet and workers are one process group. SIGTERM first, for a clean stop;
+        # Ray's graceful stop can take ~30 s, so then SIGKILL.
+        os.killpg(head.pid, signal.SIGTERM)
+        try:
+            head.wait(5)
+        except subprocess.TimeoutExpired:
+            pass
+        try:
+            os.killpg(head.pid, signal.SIGKILL)
+        except ProcessLookupError:
+            pass
+        head.wait(60)
+    refused = subprocess.run(lgi + ["--out-dir", str(tmp_path / "out2"), "--address", f"127.0.0.1:{port}",
+                                    str(paths[0])], cwd=tmp_path, capture_output=True, text=True, timeout=120)
+    assert refused.returncode == 2 and f"address '127.0.0.1:{port}': no Ray cluster answers there" in refused.stderr
+    assert not (tmp_path / "out2" / paths[0].name).exists()
