@@ -748,6 +748,10 @@ def cmd_batch(args) -> int:
     except BatchError as exc:
         print(f"lgi batch: error: {exc}", file=sys.stderr)
         return 1
+    except KeyboardInterrupt:  # Ray is shut down by run_batch; every output on disk is whole
+        print("lgi batch: interrupted; the outputs written so far are complete and kept: run the same command "
+              "again to solve the rest", file=sys.stderr)
+        return 130
     for outcome in report.failed:
         print(f"lgi batch: {outcome.line()}", file=sys.stderr)
     print(report.summary())

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import os
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -599,3 +600,37 @@ def test_cli_batch_on_an_existing_cluster_at_an_address(small_index, takes, tmp_
                                     str(paths[0])], cwd=tmp_path, capture_output=True, text=True, timeout=120)
     assert refused.returncode == 2 and f"address '127.0.0.1:{port}': no Ray cluster answers there" in refused.stderr
     assert not (tmp_path / "out2" / paths[0].name).exists()
+
+
+def test_an_interrupted_cli_batch_keeps_whole_outputs_and_a_rerun_finishes(local_ray, small_index, tmp_path):
+    """Ctrl-C (SIGINT) during `lgi batch`: exit status 130 and one line, no traceback; every output
+    on disk is a complete one (the writes in flight finish, none is half-written) and a rerun
+    skips exactly those and solves the rest."""
+    import signal
+    import subprocess
+    import sys
+
+    from lgi_gpu.index import load_index, save_index
+
+    index_path = save_index(small_index, tmp_path / "index.npz")
+    # Enough work on one worker (~6 s) that the interrupt lands mid-batch.
+    paths = [write_take(small_index, tmp_path / "takes" / f"t{k:02d}.npz", make_take(small_index, 200, k))
+             for k in range(30)]
+    out_dir = tmp_path / "out"
+    argv = ["batch", "--index", str(index_path), "--out-dir", str(out_dir), str(tmp_path / "takes" / "*.npz")]
+    child = subprocess.Popen([sys.executable, "-m", "lgi_gpu.cli", *argv, "--num-cpus", "1"], cwd=tmp_path,
+                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                             preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
+    for line in child.stdout:
+        if ": solved " in line:
+            child.send_signal(signal.SIGINT)
+            break
+    _, err = child.communicate(timeout=120)
+    assert child.returncode == 130, err
+    assert "lgi batch: interrupted" in err and "Traceback" not in err
+    written = sorted(out_dir.glob("*.npz"))
+    assert 1 <= len(written) < len(paths)
+    assert sorted(p.name for p in out_dir.iterdir()) == [p.name for p in written]  # no temporary left
+    report = batch.run_batch(load_index(index_path), paths, out_dir, log=None)
+    assert sorted(Path(o.take).name for o in report.skipped) == [p.name for p in written]
+    assert len(report.solved) == len(paths) - len(written) and not report.failed
