@@ -124,6 +124,11 @@ class BatchSettings:
             raise ValueError(f"overlap must be at least 1 present sample, got {self.overlap}")
         if self.max_retries < 0:
             raise ValueError(f"max_retries must be >= 0, got {self.max_retries}")
+        if not (np.isfinite(self.gpus_per_task) and self.gpus_per_task > 0):
+            raise ValueError(f"gpus_per_task must be > 0 (a fraction shares a GPU), got {self.gpus_per_task}")
+        from lgi_gpu.pipeline import SolveParams
+
+        SolveParams(temporal_weight=self.temporal_weight)  # its check, before any task starts
 
     @property
     def num_gpus(self) -> float:
@@ -573,6 +578,10 @@ def run_batch(index, takes, out_dir, *, settings: BatchSettings | None = None, a
     if not ray.is_initialized():
         if address is not None and (num_cpus is not None or num_gpus is not None):
             raise ValueError("num_cpus/num_gpus configure a local Ray; a cluster at --address has its own")
+        if num_cpus is not None and num_cpus < 1:  # Ray would abort in C++ with no message
+            raise ValueError(f"num_cpus must be at least 1 (a task needs a CPU), got {num_cpus}")
+        if num_gpus is not None and num_gpus < 0:
+            raise ValueError(f"num_gpus must be >= 0, got {num_gpus}")
         _check_cluster_address(address)
         # "local": always a new local Ray, never a cluster that happens to run on this machine.
         try:

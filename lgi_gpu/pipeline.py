@@ -80,6 +80,11 @@ class SolveParams:
 
     temporal_weight: float = 0.01
 
+    def __post_init__(self):
+        # A negative weight would reward switching shapes; NaN would make every choice compare false.
+        if not (np.isfinite(self.temporal_weight) and self.temporal_weight >= 0):
+            raise ValueError(f"temporal_weight must be a finite number >= 0, got {self.temporal_weight}")
+
 
 WEIGHTS_CACHE_SIZE = 64  # distinct sets of present markers kept per index (occlusions come in runs)
 

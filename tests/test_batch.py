@@ -99,6 +99,12 @@ def test_settings_and_fingerprints(small_index):
         batch.BatchSettings(backend="cuda")
     with pytest.raises(ValueError, match="overlap"):
         batch.BatchSettings(overlap=0)
+    for bad in (0.0, -1.0, float("nan")):
+        with pytest.raises(ValueError, match="gpus_per_task must be > 0"):
+            batch.BatchSettings(backend="warp-cuda", gpus_per_task=bad)
+    for bad in (float("nan"), -0.5):
+        with pytest.raises(ValueError, match="temporal_weight must be a finite number >= 0"):
+            batch.BatchSettings(temporal_weight=bad)
     markers = make_take(small_index, 5, seed=0)
     base = batch.index_fingerprint(small_index)
     one = batch.solve_fingerprint(base, markers, batch.BatchSettings())
@@ -121,6 +127,16 @@ def test_output_names_and_globs(tmp_path):
         batch.expand_takes([str(tmp_path / "missing.npz")])
     with pytest.raises(ValueError, match="several takes"):
         batch.output_paths(batch.expand_takes([str(tmp_path / "**" / "x.npz")]), tmp_path / "out")
+
+
+def test_local_ray_resources_that_cannot_run_a_task_are_refused(small_index, tmp_path):
+    """Checked before Ray starts: num_cpus=0 would make Ray abort in C++ without a message."""
+    assert not ray.is_initialized()
+    with pytest.raises(ValueError, match="num_cpus must be at least 1"):
+        batch.run_batch(small_index, [], tmp_path / "out", num_cpus=0, log=None)
+    with pytest.raises(ValueError, match="num_gpus must be >= 0"):
+        batch.run_batch(small_index, [], tmp_path / "out", num_gpus=-1, log=None)
+    assert not ray.is_initialized()
 
 
 def free_port() -> int:

@@ -223,3 +223,11 @@ def test_bad_markers_are_refused_naming_them(small_index, bad, message):
 def test_unknown_backend_is_refused(small_index):
     with pytest.raises(ValueError, match="backend"):
         pipeline.solve(small_index, small_index.bundle_points[1:2], backend="tpu")
+
+
+def test_solve_params_refuse_a_temporal_weight_that_is_not_a_cost():
+    """Negative would reward switching shapes and NaN would make every comparison false."""
+    for bad in (float("nan"), float("inf"), -0.01):
+        with pytest.raises(ValueError, match="temporal_weight must be a finite number >= 0"):
+            pipeline.SolveParams(temporal_weight=bad)
+    assert pipeline.SolveParams(temporal_weight=0.0).temporal_weight == 0.0  # off is allowed
