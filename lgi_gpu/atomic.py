@@ -27,7 +27,10 @@ def atomic_path(path, suffix: str = ""):
     """Yield a temporary path beside ``path`` (ending in ``suffix``, for writers that pick a format
     by extension, such as USD) and rename it over ``path`` once the block succeeds."""
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+    except (FileExistsError, NotADirectoryError):  # a file where a folder of the path should be
+        raise NotADirectoryError(f"cannot write {path}: a file is in the way of its folder {path.parent}") from None
     handle, temp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=f".tmp{suffix}", dir=path.parent)
     os.close(handle)
     try:

@@ -240,7 +240,7 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
     try:
         return args.func(args)
-    except (ValueError, FileNotFoundError) as exc:
+    except (ValueError, OSError) as exc:  # bad input, or a path that cannot be read or written: one line
         print(f"lgi: error: {exc}", file=sys.stderr)
         return 2
 

@@ -29,3 +29,24 @@ def test_complete_write_replaces_with_umask_permissions(tmp_path):
     umask = os.umask(0)
     os.umask(umask)
     assert stat.S_IMODE(target.stat().st_mode) == 0o666 & ~umask
+
+
+def test_a_file_in_the_way_of_the_folder_is_named(small_index, tmp_path, capsys):
+    """A file where a folder of the output path should be: an OSError that says so, which `lgi solve`
+    prints as one line (exit status 2), and nothing written."""
+    from lgi_gpu.cli import main
+    from lgi_gpu.index import save_index
+    from lgi_gpu.markers import write_markers
+
+    (tmp_path / "blocked").write_text("a file")
+    for target in (tmp_path / "blocked" / "out.bin", tmp_path / "blocked" / "deeper" / "out.bin"):
+        with pytest.raises(NotADirectoryError, match=f"cannot write {target}: a file is in the way"):
+            with atomic_open(target) as stream:
+                stream.write(b"never")
+    index_path = save_index(small_index, tmp_path / "index.npz")
+    markers = tmp_path / "take.npz"
+    write_markers(markers, small_index.bundle_points[:1], [str(n) for n in small_index.bundle_names])  # the neutral
+    out = tmp_path / "blocked" / "result.npz"
+    assert main(["solve", "--index", str(index_path), "--markers", str(markers), "--out", str(out), "--quiet"]) == 2
+    assert f"lgi: error: cannot write {out}: a file is in the way" in capsys.readouterr().err
+    assert (tmp_path / "blocked").read_text() == "a file"
