@@ -500,6 +500,15 @@ def _error_text(exc: BaseException) -> str:
     return f"{type(cause).__name__}: {text[0] if text else ''}".rstrip(": ")
 
 
+def _duration(seconds: float) -> str:
+    """A rough duration for a log line: 42 s, 7 min, 3.5 h."""
+    if seconds < 90:
+        return f"{seconds:.0f} s"
+    if seconds < 5400:
+        return f"{seconds / 60:.0f} min"
+    return f"{seconds / 3600:.1f} h"
+
+
 def _stall_line(ray, stall_seconds: float, n_pending: int) -> str:
     return (f"waiting: no task has finished for {stall_seconds:.0f} s; {n_pending} pending, free resources "
             f"{ray.available_resources()} (Ray's logs: /tmp/ray/session_latest/logs)")
@@ -631,12 +640,21 @@ def run_batch(index, takes, out_dir, *, settings: BatchSettings | None = None, a
         writes = {}  # future -> take
         outcomes = {}
 
+        def record(number, outcome):
+            """Keep a take's outcome; log it with the count done and, once takes have run, the time left."""
+            outcomes[number] = outcome
+            ran = sum(o.status != "skipped" for o in outcomes.values())
+            left = len(takes) - len(outcomes)
+            eta = ""
+            if ran and left:  # throughput so far over the takes that ran (skipped ones cost nothing)
+                eta = f", ~{_duration(left * (time.perf_counter() - start_time) / ran)} left"
+            log(f"[{len(outcomes)}/{len(takes)}{eta}] {outcome.line()}")
+
         def finish(take, status, error=None):
             outcome = TakeOutcome(take=take.path, output=take.output, status=status, error=error,
                                   frames=take.markers.shape[0], chunks=len(take.bounds),
                                   extensions=take.extensions, seconds=time.perf_counter() - take.started)
-            outcomes[take.number] = outcome
-            log(outcome.line())
+            record(take.number, outcome)
 
         def submit(take, chunk):
             start, stop = take.bounds[chunk]
@@ -676,8 +694,7 @@ def run_batch(index, takes, out_dir, *, settings: BatchSettings | None = None, a
             try:
                 markers = read_markers_for(index, path)
             except Exception as exc:  # an unreadable or mismatched take: report it, go on
-                outcomes[number] = TakeOutcome(take=path, output=output, status="failed", error=_error_text(exc))
-                log(outcomes[number].line())
+                record(number, TakeOutcome(take=path, output=output, status="failed", error=_error_text(exc)))
                 return
             fingerprint = solve_fingerprint(index_print, markers, settings)
             take = _Take(number, path, output, markers, fingerprint, settings.chunk_frames)

@@ -275,7 +275,11 @@ def test_bad_takes_are_reported_and_the_rest_finish(local_ray, small_index, take
     assert "do not match the index's bundles" in report.outcome(renamed).error
     assert report.outcome(paths[1]).error == "RuntimeError: solver exploded"
     assert not report.outcome(paths[1]).output.exists()
-    assert any(line.startswith(f"{paths[1]}: failed: RuntimeError") for line in lines)
+    assert any(line.endswith(f"] {paths[1]}: failed: RuntimeError: solver exploded") for line in lines)
+    # One line per take, counting up to 6, with the time left until the last.
+    counted = [line for line in lines if line.startswith("[")]
+    assert [line.split("]")[0].split(",")[0] for line in counted] == [f"[{k}/6" for k in range(1, 7)]
+    assert all(" left]" in line for line in counted[1:-1]) and " left]" not in counted[-1]
     assert_same_as_serial(small_index, report.outcome(paths[2]).output, markers[paths[2]])
 
 
