@@ -11,7 +11,6 @@ import json
 import os
 import zipfile
 import zlib
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field, fields
 from pathlib import Path
 
@@ -260,11 +259,9 @@ def load_index(path: str | os.PathLike, *, dataset_fingerprint: str | None = Non
             for name in names:
                 if name not in data.files:
                     raise IndexFileError(f"index file {str(path)!r} lacks {name!r}: rebuild it")
-            # Members inflated side by side: zlib and the int32 -> int64 widening release the GIL,
-            # ZipFile serialises only the raw reads, and its reference count of the file cannot close
-            # a handle passed in (0.29 -> 0.21 s median for the 300-pose ICT index on 2 cores).
-            with ThreadPoolExecutor(max_workers=min(8, os.cpu_count() or 1)) as pool:
-                read = dict(zip(names, pool.map(lambda name: _read_member(data, name), names)))
+            # One member at a time: reading members of one ZipFile on a thread pool passed on Python 3.11
+            # but failed on 3.12 (BadZipFile "Overlapped entries", the GPU machine, session 7).
+            read = {name: _read_member(data, name) for name in names}
             values = {}
             for name in names:
                 value = read[name]
