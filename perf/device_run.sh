@@ -85,8 +85,9 @@ for name in "$@"; do
                cat /tmp/lgi_bench/prebuild.log 2>/dev/null | tail -3
                run batch-min 150 bash -c "cd /tmp/run && python3 -P $repo/perf/bench_batch.py --backend warp-cuda --weights opencl --gpus 1 --takes 4 --frames 300 --repeat 1 --probe-timeout 45"
                raylogs batch-min ;;
-    # The Ray batch test on warp-cuda (a GPU task per chunk), from an empty folder as above.
-    batch-test) run batch-test 120 bash -c "cd /tmp/run && python3 -P -m pytest $repo/tests/test_batch.py -q -rs -k warp_batch -p no:cacheprovider" ;;
+    # The Ray batch test on warp-cuda (a GPU task per chunk), from an empty folder as above (the pack has
+    # no warp-clang, so no warp-cpu here).
+    batch-test) run batch-test 120 bash -c "cd /tmp/run && python3 -P -m pytest $repo/tests/test_batch.py -q -rs -k 'warp_batch and not warp-cpu' -p no:cacheprovider" ;;
     *) echo "unknown step $name" ;;
   esac
 done
