@@ -284,8 +284,6 @@ def _check_cluster_address(address: str | None, timeout: float = 5.0) -> None:
 
 def _check_out_dir(out_dir: Path) -> None:
     """Create ``out_dir`` (and its parents); ValueError naming it when it cannot hold outputs."""
-    import os
-
     try:
         out_dir.mkdir(parents=True, exist_ok=True)
     except OSError as exc:  # a file in the way, or a parent we may not write

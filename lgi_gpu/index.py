@@ -221,12 +221,6 @@ def save_index(index: LgiIndex, path: str | os.PathLike) -> Path:
     return path
 
 
-def _read_member(data, name: str) -> np.ndarray:
-    """One array of an open index file, ids widened back to the in-memory int64."""
-    value = data[name]
-    return value.astype(np.int64) if value.dtype == np.int32 else value
-
-
 def load_index(path: str | os.PathLike, *, dataset_fingerprint: str | None = None,
                layout_fingerprint: str | None = None) -> LgiIndex:
     """Read an index file, refusing anything that is not a complete index of this version.
@@ -255,23 +249,24 @@ def load_index(path: str | os.PathLike, *, dataset_fingerprint: str | None = Non
                 raise IndexFileError(
                     f"index file {str(path)!r} has format version {version}; this lgi_gpu reads version "
                     f"{FORMAT_VERSION}: rebuild it with `lgi build`")
-            names = [f.name for f in fields(LgiIndex) if not f.name.startswith("_")]
-            for name in names:
-                if name not in data.files:
-                    raise IndexFileError(f"index file {str(path)!r} lacks {name!r}: rebuild it")
-            # One member at a time: reading members of one ZipFile on a thread pool passed on Python 3.11
-            # but failed on 3.12 (BadZipFile "Overlapped entries", the GPU machine, session 7).
-            read = {name: _read_member(data, name) for name in names}
             values = {}
-            for name in names:
-                value = read[name]
-                if name == "params":
+            for f in fields(LgiIndex):
+                if f.name.startswith("_"):
+                    continue
+                if f.name not in data.files:
+                    raise IndexFileError(f"index file {str(path)!r} lacks {f.name!r}: rebuild it")
+                # One member at a time: a thread pool over the members passed on Python 3.11 but
+                # failed on 3.12 (BadZipFile "Overlapped entries", the GPU machine, session 7).
+                value = data[f.name]
+                if f.name == "params":
                     value = json.loads(str(value))
-                elif name in _STRING_FIELDS:
+                elif f.name in _STRING_FIELDS:
                     value = str(value)
-                elif name == "marker_region":
+                elif f.name == "marker_region":
                     value = int(value)
-                values[name] = value
+                elif value.dtype == np.int32:
+                    value = value.astype(np.int64)
+                values[f.name] = value
     except IndexFileError:
         raise
     except (zipfile.BadZipFile, zlib.error, EOFError, OSError, ValueError, KeyError) as exc:
