@@ -11,12 +11,14 @@ Precision: float32 positions in per-bundle local frames, int32 ids
 
 from __future__ import annotations
 
+import weakref
+
 import numpy as np
 import warp as wp
 from tqdm.auto import tqdm
 
 from lgi_gpu.fallback.solve import TIE_TOLERANCE
-from lgi_gpu.kernels import blend, choice, containment, projection
+from lgi_gpu.kernels import blend, choice, containment, local_fit, projection
 from lgi_gpu.kernels.containment import CONTAINMENT_TOLERANCE_F32
 from lgi_gpu.kernels.device_index import device_index
 from lgi_gpu.kernels.projection import PROJECTION_TOLERANCE_F32
@@ -192,6 +194,64 @@ class WarpBackend:
 
         return solve_on_device(index, self.device_index(index), markers, present, temporal_weight=temporal_weight,
                                tie_tolerance=tie_tolerance, weights_for_mask=weights_for_mask, vertices=vertices)
+
+
+    # The neighbourhood fit ----------------------------------------------------------------------
+    def _fit_arrays(self, model):
+        """The fit model's device arrays (uploaded on first use, then cached with the model)."""
+        key = (id(model), str(self.device))
+        cached = _FIT_ARRAYS.get(key)
+        if cached is None:
+            n_vertices = model.cross.shape[0]
+            cross = np.ascontiguousarray(np.transpose(model.cross, (2, 0, 1)))  # (3J, V, 3)
+            cached = ({
+                "gram": wp.array(model.gram, dtype=wp.float64, device=self.device),
+                "cross": wp.array(cross.reshape(-1, n_vertices, 3), dtype=wp.vec3d, device=self.device),
+                "rows": self._up(_i32(model.rows), wp.int32),
+            },)
+            _FIT_ARRAYS[key] = cached
+            weakref.finalize(model, _FIT_ARRAYS.pop, key, None)  # the device copy dies with its model
+        return cached[0]
+
+    def global_coefficients(self, global_inverse, operator, displacement) -> np.ndarray:
+        """See :func:`lgi_gpu.fallback.local_fit.global_coefficients`."""
+        displacement = np.ascontiguousarray(displacement, dtype=np.float64)
+        if displacement.shape[0] == 0:
+            return np.zeros(displacement.shape)
+        beta = local_fit.global_coefficients(self._up(np.ascontiguousarray(global_inverse, dtype=np.float64), wp.float64),
+                                             self._up(_i32(operator), wp.int32), self._up(displacement, wp.float64))
+        return beta.numpy()
+
+    def local_coefficients(self, model, local_inverse, operator, displacement, beta, global_prior: float) -> np.ndarray:
+        """See :func:`lgi_gpu.fallback.local_fit.local_coefficients`."""
+        arrays = self._fit_arrays(model)
+        displacement = np.ascontiguousarray(displacement, dtype=np.float64)
+        if displacement.shape[0] == 0:
+            return np.zeros((0,) + model.rows.shape)
+        alpha = local_fit.local_coefficients(
+            arrays["gram"], self._up(np.ascontiguousarray(local_inverse, dtype=np.float64), wp.float64),
+            self._up(_i32(operator), wp.int32), arrays["rows"], self._up(displacement, wp.float64),
+            self._up(np.ascontiguousarray(beta, dtype=np.float64), wp.float64), float(global_prior))
+        return alpha.numpy()
+
+    def blend_fit(self, model, beta, alpha, global_prior: float, local_prior: float, neutral, stitch_offsets,
+                  stitch_bundles, stitch_weights) -> np.ndarray:
+        """See :func:`lgi_gpu.fallback.local_fit.blend_fit`."""
+        arrays = self._fit_arrays(model)
+        beta = np.ascontiguousarray(beta, dtype=np.float64)
+        if beta.shape[0] == 0:
+            return np.zeros((0, model.cross.shape[0], 3))
+        dense = local_fit.blend_fit(
+            arrays["cross"], arrays["rows"], self._up(beta, wp.float64),
+            self._up(np.ascontiguousarray(alpha, dtype=np.float64), wp.float64), float(global_prior),
+            float(local_prior), self._up(np.ascontiguousarray(neutral, dtype=np.float64), wp.vec3d),
+            self._up(_i32(stitch_offsets), wp.int32), self._up(_i32(stitch_bundles), wp.int32),
+            self._up(np.ascontiguousarray(stitch_weights, dtype=np.float64), wp.float64))
+        return dense.numpy()
+
+
+# Device copies of fit models, keyed by (id(model), device), each dropped when its model dies.
+_FIT_ARRAYS: dict = {}
 
 
 def make_backend(device: str) -> WarpBackend:

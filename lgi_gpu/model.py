@@ -322,6 +322,14 @@ class SolveResult:
         Markers that were given (not NaN).
     vertices : (N, V, 3) float array
         Reconstructed meshes.
+    method : {"paper", "fit"}
+        The solve that made it (``lgi_gpu.pipeline.SolveParams.method``). A "fit" result has no
+        simplices: ``simplex`` is -1, ``shape_ids`` 0, ``weights`` (1, 0, 0, 0), ``inside`` False,
+        and ``residual`` is each present marker minus its point on the surface.
+    noise_mm : (float, float) or None
+        "fit": the marker noise assumed (mm, across and along depth), given or estimated.
+    fitted_markers : (N, J, 3) float array or None
+        "fit": the markers the fit used (after the temporal filter), NaN where missing.
     """
 
     simplex: np.ndarray
@@ -331,6 +339,9 @@ class SolveResult:
     residual: np.ndarray
     present: np.ndarray
     vertices: np.ndarray
+    method: str = "paper"
+    noise_mm: tuple | None = None
+    fitted_markers: np.ndarray | None = None
 
     @property
     def n_frames(self) -> int:

@@ -9,7 +9,18 @@ Build (once per dataset and marker layout)::
       -> uniform grid over each bundle's simplices
       -> LgiIndex (saved with lgi_gpu.index.save_index)
 
-Solve (per take; every stage is the same call on every backend)::
+Solve (per take; every stage is the same call on every backend). The default, the neighbourhood
+fit (``SolveParams.method = "fit"``, :mod:`lgi_gpu.fallback.local_fit`)::
+
+    markers (F, J, 3), NaN = missing
+      -> noise: given, or estimated from the take (Kalman likelihood)
+      -> temporal filter: Kalman + RTS smoother per marker, its motion chosen by likelihood
+      -> per set of present markers: the global and local inverses (host, float64, cached)
+      -> global coefficients: a ridge fit of every shape to every marker
+      -> local coefficients: per bundle, every shape fitted to its neighbourhood's markers
+      -> natural-neighbour blend of the local fits into dense meshes
+
+The paper's solve (``method = "paper"``)::
 
     markers (F, J, 3), NaN = missing
       -> project onto each cloud's span
@@ -32,7 +43,7 @@ from tqdm.auto import tqdm
 
 from lgi_gpu import build_workers
 from lgi_gpu.backends import get_backend
-from lgi_gpu.fallback import index_build
+from lgi_gpu.fallback import index_build, local_fit, temporal
 from lgi_gpu.fallback.index_build import TetParams
 from lgi_gpu.fallback.stitching import StitchingData
 from lgi_gpu.index import LgiIndex, mesh_stitching
@@ -67,23 +78,68 @@ class BuildParams:
     weight_resolution: int = 1024
 
 
+SOLVE_METHODS = ("fit", "paper")
+
+
 @dataclass(frozen=True)
 class SolveParams:
     """Solve options.
 
     Attributes
     ----------
+    method : {"fit", "paper"}
+        "fit" (default): each bundle's local geometry is every dataset shape fitted to its own and
+        its neighbours' markers, weighted by their noise, pulled toward a global fit
+        (:mod:`lgi_gpu.fallback.local_fit`), on markers filtered over time. "paper": the paper's
+        solve, four shapes of a tetrahedron through each marker, exact through every marker.
+    noise_mm : (float, float) or None
+        Marker noise standard deviation in mm, across and along the depth axis. None estimates
+        it from the take (:func:`lgi_gpu.fallback.temporal.estimate_noise`). (0, 0) means exact
+        markers: the fit then passes through every present marker. "fit" only.
+    depth_axis : int
+        The capture's depth axis (0, 1 or 2) in dataset coordinates. "fit" only.
+    temporal_filter : bool
+        Smooth the markers over time before the fit ("fit" only; needs the frame rate).
+    global_prior, local_prior : float
+        Prior standard deviation of a shape weight in the global fit, and of a bundle's deviation
+        from it. Chosen on the held-out take alex_rom_4 (``perf/heldout_benchmark.py``).
+    rings : int
+        A bundle's neighbourhood: itself and its stitching neighbours out to this many rings.
+    units_per_mm : float
+        Dataset units per millimetre (0.1: the ICT face is in centimetres).
     temporal_weight : float
-        Cost (dataset units, like the neighbour fit RMS) of switching to a simplex sharing no
-        shape with the previous frame's; 0 turns the temporal criterion off.
+        "paper" only: cost (dataset units, like the neighbour fit RMS) of switching to a simplex
+        sharing no shape with the previous frame's; 0 turns the temporal criterion off.
     """
 
+    method: str = "fit"
+    noise_mm: tuple | None = None
+    depth_axis: int = 2
+    temporal_filter: bool = True
+    global_prior: float = 0.03
+    local_prior: float = 0.01
+    rings: int = 2
+    units_per_mm: float = 0.1
     temporal_weight: float = 0.01
 
     def __post_init__(self):
+        if self.method not in SOLVE_METHODS:
+            raise ValueError(f"method must be one of {SOLVE_METHODS}, got {self.method!r}")
         # A negative weight would reward switching shapes; NaN would make every choice compare false.
         if not (np.isfinite(self.temporal_weight) and self.temporal_weight >= 0):
             raise ValueError(f"temporal_weight must be a finite number >= 0, got {self.temporal_weight}")
+        for name in ("global_prior", "local_prior", "units_per_mm"):
+            value = getattr(self, name)
+            if not (np.isfinite(value) and value > 0):
+                raise ValueError(f"{name} must be a finite number > 0, got {value}")
+        if self.noise_mm is not None:
+            noise = np.asarray(self.noise_mm, dtype=np.float64)
+            if noise.shape != (2,) or not np.all(np.isfinite(noise)) or np.any(noise < 0):
+                raise ValueError(f"noise_mm must be two finite numbers >= 0 (across, along depth), got {self.noise_mm}")
+        if self.depth_axis not in (0, 1, 2):
+            raise ValueError(f"depth_axis must be 0, 1 or 2, got {self.depth_axis}")
+        if int(self.rings) != self.rings or self.rings < 0:
+            raise ValueError(f"rings must be an integer >= 0, got {self.rings}")
 
 
 WEIGHTS_CACHE_SIZE = 64  # distinct sets of present markers kept per index (occlusions come in runs)
@@ -308,7 +364,7 @@ def candidate_simplices(stages, index: LgiIndex, pair_markers: np.ndarray, pair_
 
 
 def solve(index: LgiIndex, markers, *, backend: str = "numpy", params: SolveParams | None = None,
-          progress: bool = False, vertices: bool = True) -> SolveResult:
+          progress: bool = False, vertices: bool = True, fps: float = 30.0) -> SolveResult:
     """Reconstruct a dense mesh per frame from the markers of a take.
 
     Parameters
@@ -322,6 +378,8 @@ def solve(index: LgiIndex, markers, *, backend: str = "numpy", params: SolvePara
         Show a progress bar over the blend.
     vertices : bool
         Skip the dense blend when False (the result's ``vertices`` is then empty).
+    fps : float
+        The take's frames per second: the temporal filter's clock (the ARKit takes are 30).
 
     Returns
     -------
@@ -330,6 +388,10 @@ def solve(index: LgiIndex, markers, *, backend: str = "numpy", params: SolvePara
     params = params or SolveParams()
     stages = get_backend(backend)
     markers = validate_markers(markers, index.n_bundles)
+    if params.method == "fit":
+        if not (np.isfinite(fps) and fps > 0):
+            raise ValueError(f"fps must be a finite number > 0, got {fps}")
+        return solve_fit(stages, index, markers, params, fps=float(fps), progress=progress, vertices=vertices)
     n_frames, n_bundles = markers.shape[:2]
     present = ~np.isnan(markers).any(axis=2)
     if vertices and hasattr(stages, "solve_take"):
@@ -388,3 +450,119 @@ def solve(index: LgiIndex, markers, *, backend: str = "numpy", params: SolvePara
         bar.close()
     return SolveResult(simplex=result_simplex, shape_ids=result_shapes, weights=result_weights,
                        inside=result_inside, residual=result_residual, present=present, vertices=dense)
+
+
+# Noise assumed for takes too short to estimate their own (under a second): a typical optical
+# capture's, mm across and along depth.
+SHORT_TAKE_NOISE_MM = (0.3, 0.6)
+# Added to every marker variance (mm): keeps the fit's inverses well conditioned with exact markers,
+# far below any capture's noise. With exact markers the residual it leaves is carried (see solve_fit).
+NOISE_FLOOR_MM = 0.01
+OPERATOR_CACHE_SIZE = 64  # sets of present markers whose fit inverses are kept per fit model
+
+
+def fit_model(index: LgiIndex, rings: int) -> local_fit.FitModel:
+    """The index's fit matrices for neighbourhoods of ``rings`` rings (derived once, cached)."""
+    key = ("fit_model", int(rings))
+    if key not in index._derived:
+        index._derived[key] = local_fit.fit_model(index.bundle_points, index.shapes, index.neighbour_offsets,
+                                                  index.neighbours, int(rings))
+    return index._derived[key]
+
+
+_OPERATOR_CACHE: dict[int, OrderedDict] = {}
+
+
+def fit_operators(model: local_fit.FitModel, present: np.ndarray, variance: np.ndarray, params: SolveParams):
+    """:func:`lgi_gpu.fallback.local_fit.fit_operators` for one set of present markers, cached:
+    a take's gaps repeat the same sets frame after frame."""
+    if id(model) not in _OPERATOR_CACHE:
+        _OPERATOR_CACHE[id(model)] = OrderedDict()
+        weakref.finalize(model, _OPERATOR_CACHE.pop, id(model), None)
+    cache = _OPERATOR_CACHE[id(model)]
+    key = (np.asarray(present, bool).tobytes(), np.asarray(variance, np.float64).tobytes(),
+           params.global_prior, params.local_prior)
+    if key in cache:
+        cache.move_to_end(key)
+        return cache[key]
+    cache[key] = local_fit.fit_operators(model, present, variance, params.global_prior, params.local_prior)
+    if len(cache) > OPERATOR_CACHE_SIZE:
+        cache.popitem(last=False)
+    return cache[key]
+
+
+def marker_noise_mm(markers: np.ndarray, params: SolveParams, fps: float) -> tuple[float, float]:
+    """The noise (mm, across and along depth) the fit assumes: given, estimated, or for a short take assumed."""
+    if params.noise_mm is not None:
+        return float(params.noise_mm[0]), float(params.noise_mm[1])
+    if markers.shape[0] < fps:
+        return SHORT_TAKE_NOISE_MM
+    return temporal.estimate_noise(markers, fps, units_per_mm=params.units_per_mm, depth_axis=params.depth_axis)
+
+
+def solve_fit(stages, index: LgiIndex, markers: np.ndarray, params: SolveParams, *, fps: float,
+              progress: bool = False, vertices: bool = True) -> SolveResult:
+    """The neighbourhood fit (``SolveParams.method == "fit"``) of validated markers; see :func:`solve`."""
+    n_frames, n_bundles = markers.shape[:2]
+    present = ~np.isnan(markers).any(axis=2)
+    noise_mm = marker_noise_mm(markers, params, fps)
+    exact = noise_mm == (0.0, 0.0)
+    axis_noise = np.full(3, noise_mm[0])
+    axis_noise[params.depth_axis] = noise_mm[1]
+    noise_variance = np.tile((axis_noise * params.units_per_mm) ** 2, (n_bundles, 1))
+
+    # Temporal filter: the markers smoothed over the take, and their variance after smoothing.
+    fitted = markers
+    variance = noise_variance
+    if params.temporal_filter and not exact and n_frames >= 3 and present.any():
+        filtered = temporal.filter_markers(markers, noise_variance, fps)
+        fitted, variance = filtered.markers, filtered.variance
+    variance = variance + (NOISE_FLOOR_MM * params.units_per_mm) ** 2
+
+    model = fit_model(index, params.rings)
+    masks, operator = np.unique(present, axis=0, return_inverse=True)
+    operator = operator.ravel()
+    # Stage: the inverses per set of present markers (host, float64).
+    operators = [fit_operators(model, mask, variance, params) for mask in masks]
+    global_inverse = np.stack([o[0] for o in operators])
+    local_inverse = np.stack([o[1] for o in operators])
+    displacement = np.where(present[..., None], fitted - model.rest[None], 0.0).reshape(n_frames, 3 * n_bundles)
+    # Stages: global, then local coefficients of every frame.
+    beta = stages.global_coefficients(global_inverse, operator, displacement)
+    alpha = stages.local_coefficients(model, local_inverse, operator, displacement, beta, params.global_prior)
+
+    # Stage: the natural-neighbour blend, one call per set of present markers.
+    dense = np.zeros((n_frames if vertices else 0, index.n_vertices, 3))
+    residual = np.zeros((n_frames, n_bundles, 3))
+    if vertices:
+        bar = tqdm(total=n_frames, disable=not progress, leave=False, mininterval=0.5, desc="blending", unit="frame")
+        for m, mask in enumerate(masks):
+            frames = np.flatnonzero(operator == m)
+            if not mask.any():
+                dense[frames] = index.neutral  # no marker at all: nothing to reconstruct from
+                bar.update(frames.size)
+                continue
+            offsets, bundles, weights = present_weights(index, mask)
+            for chunk in np.array_split(frames, -(-frames.size // BLEND_CHUNK_FRAMES)):
+                dense[chunk] = stages.blend_fit(model, beta[chunk], alpha[chunk], params.global_prior,
+                                                params.local_prior, index.neutral, offsets, bundles, weights)
+                if exact:
+                    # Exact markers: carry what the noise floor left, so the surface passes through
+                    # each present marker (its triangle is stitched to it alone).
+                    surface = _bundle_points(index, dense[chunk])
+                    carried = np.where(mask[None, :, None], markers[chunk] - surface, 0.0)
+                    vertex = np.repeat(np.arange(index.n_vertices), np.diff(offsets))
+                    np.add.at(dense, (chunk[:, None], vertex[None]), weights[None, :, None] * carried[:, bundles])
+                bar.update(chunk.size)
+        bar.close()
+        residual = np.where(present[..., None], markers - _bundle_points(index, dense), 0.0)
+    return SolveResult(simplex=np.full((n_frames, n_bundles), -1, dtype=np.int64),
+                       shape_ids=np.zeros((n_frames, n_bundles, 4), dtype=np.int64),
+                       weights=np.tile(np.array([1.0, 0.0, 0.0, 0.0]), (n_frames, n_bundles, 1)),
+                       inside=np.zeros((n_frames, n_bundles), dtype=bool), residual=residual, present=present,
+                       vertices=dense, method="fit", noise_mm=noise_mm, fitted_markers=fitted)
+
+
+def _bundle_points(index: LgiIndex, vertices: np.ndarray) -> np.ndarray:
+    """(F, J, 3): each bundle's surface point on meshes (F, V, 3)."""
+    return np.einsum("fjkc,jk->fjc", vertices[:, index.bundle_triangles], index.bundle_barycentric)

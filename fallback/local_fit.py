@@ -1,0 +1,262 @@
+"""The neighbourhood fit: the default solve's stages in NumPy, float64 (the oracle of
+:mod:`lgi_gpu.kernels.local_fit`).
+
+The paper gives each bundle four dataset shapes that reproduce its own marker. Between markers
+that predicts the surface worse than a fit constrained by all markers, so here each bundle's local
+geometry is a combination of *all* dataset shapes fitted to its own marker and its neighbours'
+markers, pulled toward a global fit and weighted by the markers' noise. With ``b`` the marker
+displacements from the neutral bundle positions (3J,), ``A`` (3J, K) the bundles' displacements on
+the K dataset shapes and ``R`` the noise variances (diagonal, per bundle and axis)::
+
+    global     w_g = tg^2 A^T beta,                 beta    = (tg^2 A A^T + R)^-1 b
+    local      w_j = w_g + tl^2 A_Nj^T alpha_j,     alpha_j = (tl^2 A_Nj A_Nj^T + R_Nj)^-1 (b_Nj - A_Nj w_g)
+    dense      x_v = n_v + S_v sum_j nn(v, j) w_j
+
+``N_j`` is bundle j with its stitching neighbours out to ``rings`` rings, ``nn(v, j)`` the
+natural-neighbour stitching weights, ``S_v`` (3, K) vertex v's rows of the shapes. Each w is the
+most probable weight vector under a Gaussian prior (global weights of standard deviation ``tg``,
+a bundle's deviation from them of ``tl``) given markers with noise R: the prior is what bounds
+the combination, as the tet's convex weights do in the paper. The paper's tet is the special case
+of one marker and four shapes.
+
+Only the markers' Gram matrix ``A A^T`` and the cross matrix ``S A^T`` (3V, 3J) are needed per
+frame, so the per-frame cost does not grow with the number of shapes. The inverses depend only
+on which markers are present; :func:`fit_operators` computes them once per set of present markers.
+
+Stages, in order (``lgi_gpu.pipeline.solve`` calls them, or their kernel twins):
+
+1. :func:`fit_operators`       per set of present markers: the global and local inverses (host)
+2. :func:`global_coefficients` beta per frame
+3. :func:`local_coefficients`  alpha per frame and bundle, from the misfit of the global fit
+4. :func:`blend_fit`           the stitched dense meshes
+
+Precision: every array float64. ``beta`` and ``alpha`` are dual coefficients that cancel in the
+blend (with clean markers they scale like 1 / noise), which is why the kernels are float64 too.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+__all__ = [
+    "FitModel",
+    "fit_model",
+    "neighbourhoods",
+    "fit_operators",
+    "global_coefficients",
+    "local_coefficients",
+    "blend_fit",
+    "bundle_rows",
+]
+
+
+def neighbourhoods(neighbour_offsets: np.ndarray, neighbours: np.ndarray, n_bundles: int, rings: int) -> list:
+    """Each bundle with its stitching neighbours out to ``rings`` rings.
+
+    Parameters
+    ----------
+    neighbour_offsets : (J + 1,) int array ; neighbours : (E,) int array
+        The index's patch-overlap neighbours (CSR).
+    rings : int
+        0 is the bundle alone, 1 adds its neighbours, 2 their neighbours too.
+
+    Returns
+    -------
+    list of J sorted (n_j,) int64 arrays, each holding its own bundle
+    """
+    ring1 = [np.concatenate([[j], neighbours[neighbour_offsets[j]:neighbour_offsets[j + 1]]]) for j in range(n_bundles)]
+    out = []
+    for j in range(n_bundles):
+        members = np.array([j])
+        for _ in range(rings):
+            members = np.unique(np.concatenate([ring1[i] for i in members]))
+        out.append(np.unique(members).astype(np.int64))
+    return out
+
+
+def bundle_rows(bundles: np.ndarray) -> np.ndarray:
+    """(3n,) int64: the rows (x, y, z of each) of ``bundles`` in a (3J,) marker vector."""
+    bundles = np.asarray(bundles, dtype=np.int64)
+    return (3 * bundles[:, None] + np.arange(3)[None]).ravel()
+
+
+@dataclass(frozen=True, eq=False)
+class FitModel:
+    """What the fit needs of an index, derived once.
+
+    Attributes
+    ----------
+    rest : (J, 3) float64
+        Bundle positions on the neutral.
+    gram : (3J, 3J) float64
+        ``A A^T``: how the bundles' displacements co-vary over the dataset shapes.
+    cross : (V, 3, 3J) float64
+        ``S A^T``: how each vertex's displacement co-varies with each bundle's.
+    rows : (J, M) int64
+        Rows of each bundle's neighbourhood in the (3J,) marker vector, padded with -1.
+    """
+
+    rest: np.ndarray
+    gram: np.ndarray
+    cross: np.ndarray
+    rows: np.ndarray
+
+    @property
+    def n_bundles(self) -> int:
+        return int(self.rest.shape[0])
+
+
+def fit_model(bundle_points: np.ndarray, shapes: np.ndarray, neighbour_offsets: np.ndarray,
+              neighbours: np.ndarray, rings: int) -> FitModel:
+    """Derive the fit's matrices from an index's arrays.
+
+    Parameters
+    ----------
+    bundle_points : (S + 1, J, 3) float array
+        Every bundle on every shape, row 0 the neutral (``LgiIndex.bundle_points``).
+    shapes : (S + 1, V, 3) float array
+        Displacements, row 0 zero (``LgiIndex.shapes``).
+    neighbour_offsets, neighbours : the index's neighbour CSR
+    rings : int
+        Neighbourhood size (:func:`neighbourhoods`).
+    """
+    points = np.asarray(bundle_points, dtype=np.float64)
+    rest = points[0]
+    n_bundles = rest.shape[0]
+    design = (points[1:] - rest[None]).reshape(points.shape[0] - 1, 3 * n_bundles).T  # A: (3J, K)
+    displacements = np.asarray(shapes, dtype=np.float64)[1:]                          # (K, V, 3)
+    n_vertices = displacements.shape[1]
+    cross = (displacements.reshape(displacements.shape[0], 3 * n_vertices).T @ design.T).reshape(n_vertices, 3, -1)
+    members = neighbourhoods(neighbour_offsets, neighbours, n_bundles, rings)
+    width = 3 * max(m.size for m in members)
+    rows = np.full((n_bundles, width), -1, dtype=np.int64)
+    for j, m in enumerate(members):
+        r = bundle_rows(m)
+        rows[j, :r.size] = r
+    return FitModel(rest=rest, gram=design @ design.T, cross=cross, rows=rows)
+
+
+def fit_operators(model: FitModel, present: np.ndarray, variance: np.ndarray, global_prior: float,
+                  local_prior: float) -> tuple[np.ndarray, np.ndarray]:
+    """The global and local inverses for one set of present markers.
+
+    Parameters
+    ----------
+    model : FitModel
+    present : (J,) bool
+    variance : (J, 3) float array
+        Noise variance of each bundle's coordinates (dataset units squared), > 0.
+    global_prior, local_prior : float
+        ``tg`` and ``tl`` of the module docstring (shape-weight standard deviations).
+
+    Returns
+    -------
+    global_inverse : (3J, 3J) float64
+        ``(tg^2 A_p A_p^T + R_p)^-1`` over the present rows, zero in missing rows and columns.
+    local_inverse : (J, M, M) float64
+        Per bundle, ``(tl^2 A_Nj A_Nj^T + R_Nj)^-1`` over the present rows of its neighbourhood
+        (ordered as ``model.rows[j]``), zero in missing and padded rows and columns.
+    """
+    n_rows = 3 * model.n_bundles
+    noise = np.asarray(variance, dtype=np.float64).reshape(n_rows)
+    row_present = np.repeat(np.asarray(present, dtype=bool), 3)
+    p = np.flatnonzero(row_present)
+    global_inverse = np.zeros((n_rows, n_rows))
+    if p.size:
+        block = global_prior ** 2 * model.gram[np.ix_(p, p)] + np.diag(noise[p])
+        global_inverse[np.ix_(p, p)] = np.linalg.inv(block)
+
+    # Local blocks, all bundles at once: absent rows (missing or padding) become identity rows so
+    # the stack stays invertible, and are zeroed afterwards.
+    rows = model.rows
+    valid = rows >= 0
+    safe = np.where(valid, rows, 0)
+    use = valid & row_present[safe]
+    blocks = local_prior ** 2 * model.gram[safe[:, :, None], safe[:, None, :]]
+    blocks[..., np.arange(rows.shape[1]), np.arange(rows.shape[1])] += noise[safe]
+    keep = use[:, :, None] & use[:, None, :]
+    blocks = np.where(keep, blocks, 0.0)
+    blocks[..., np.arange(rows.shape[1]), np.arange(rows.shape[1])] += ~use
+    local_inverse = np.where(keep, np.linalg.inv(blocks), 0.0)
+    return global_inverse, local_inverse
+
+
+def global_coefficients(global_inverse: np.ndarray, operator: np.ndarray, displacement: np.ndarray) -> np.ndarray:
+    """Stage 2: ``beta`` of every frame.
+
+    Parameters
+    ----------
+    global_inverse : (O, 3J, 3J) float array
+        One inverse per set of present markers (:func:`fit_operators`).
+    operator : (F,) int array
+        Which set each frame has.
+    displacement : (F, 3J) float array
+        Markers minus the neutral bundle positions, 0 where missing.
+
+    Returns
+    -------
+    (F, 3J) float64
+    """
+    beta = np.zeros_like(displacement, dtype=np.float64)
+    for o in np.unique(operator):
+        frames = np.flatnonzero(operator == o)
+        beta[frames] = displacement[frames] @ global_inverse[o].T
+    return beta
+
+
+def local_coefficients(model: FitModel, local_inverse: np.ndarray, operator: np.ndarray, displacement: np.ndarray,
+                       beta: np.ndarray, global_prior: float) -> np.ndarray:
+    """Stage 3: ``alpha`` of every frame and bundle, from what the global fit leaves unexplained.
+
+    Parameters
+    ----------
+    model : FitModel
+    local_inverse : (O, J, M, M) float array ; operator : (F,) int array
+    displacement : (F, 3J) float array ; beta : (F, 3J) float array
+
+    Returns
+    -------
+    (F, J, M) float64, zero in missing and padded rows
+    """
+    misfit = displacement - global_prior ** 2 * beta @ model.gram          # b - A w_g, (F, 3J)
+    padded = np.concatenate([misfit, np.zeros((misfit.shape[0], 1))], axis=1)
+    local_misfit = padded[:, np.where(model.rows >= 0, model.rows, -1)]   # (F, J, M)
+    alpha = np.zeros_like(local_misfit)
+    for o in np.unique(operator):
+        frames = np.flatnonzero(operator == o)
+        alpha[frames] = np.einsum("jmn,fjn->fjm", local_inverse[o], local_misfit[frames])
+    return alpha
+
+
+def blend_fit(model: FitModel, beta: np.ndarray, alpha: np.ndarray, global_prior: float, local_prior: float,
+              neutral: np.ndarray, stitch_offsets: np.ndarray, stitch_bundles: np.ndarray,
+              stitch_weights: np.ndarray) -> np.ndarray:
+    """Stage 4: ``x_v = n_v + cross_v (tg^2 beta + tl^2 sum_j nn(v, j) alpha_j)``, every frame.
+
+    Parameters
+    ----------
+    model : FitModel
+    beta : (F, 3J) float array ; alpha : (F, J, M) float array
+    neutral : (V, 3) float array
+    stitch_offsets : (V + 1,) int array ; stitch_bundles : (W,) int array ; stitch_weights : (W,) float array
+        Natural-neighbour weights over the frames' present markers (CSR over vertices).
+
+    Returns
+    -------
+    (F, V, 3) float64
+    """
+    n_vertices = model.cross.shape[0]
+    dense = np.asarray(neutral, dtype=np.float64)[None] + global_prior ** 2 * (
+        beta @ model.cross.reshape(3 * n_vertices, -1).T).reshape(beta.shape[0], n_vertices, 3)
+    vertex = np.repeat(np.arange(n_vertices), np.diff(stitch_offsets))
+    for j in range(model.n_bundles):
+        entries = np.flatnonzero(stitch_bundles == j)            # the vertices bundle j stitches
+        if entries.size == 0:
+            continue
+        valid = model.rows[j] >= 0
+        patch = model.cross[vertex[entries]][:, :, model.rows[j][valid]]   # (n, 3, m)
+        local = (alpha[:, j, valid] @ patch.reshape(-1, patch.shape[2]).T).reshape(-1, entries.size, 3)
+        dense[:, vertex[entries]] += (local_prior ** 2 * stitch_weights[entries])[None, :, None] * local
+    return dense
