@@ -45,6 +45,7 @@ __all__ = [
     "fit_model",
     "neighbourhoods",
     "fit_operators",
+    "downdated_operators",
     "global_coefficients",
     "local_coefficients",
     "blend_fit",
@@ -183,6 +184,58 @@ def fit_operators(model: FitModel, present: np.ndarray, variance: np.ndarray, gl
     return global_inverse, local_inverse
 
 
+def downdated_operators(model: FitModel, present: np.ndarray, full_global: np.ndarray,
+                        full_local: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`fit_operators` for ``present`` from the all-present operators, without a new inverse.
+
+    The inverse of a principal block is a Schur complement of the whole inverse H:
+    ``inv(C_pp) = H_pp - H_pm inv(H_mm) H_mp`` over the kept rows p and removed rows m, so a set
+    of missing markers costs a solve of the size of what is missing, and only the bundles whose
+    neighbourhood lost a marker change at all. Same results as :func:`fit_operators` up to
+    rounding (tested).
+
+    Parameters
+    ----------
+    model : FitModel ; present : (J,) bool
+    full_global : (3J, 3J) float array ; full_local : (J, M, M) float array
+        :func:`fit_operators` with every marker present, same variance and priors.
+
+    Returns
+    -------
+    global_inverse : (3J, 3J) float64 ; local_inverse : (J, M, M) float64
+    changed : (J,) bool
+        Bundles whose neighbourhood lost a marker (the others' blocks equal ``full_local``).
+    """
+    row_present = np.repeat(np.asarray(present, dtype=bool), 3)
+    global_inverse = _principal_inverse(full_global, row_present)
+    local_inverse = np.array(full_local, dtype=np.float64, copy=True)
+    rows = model.rows
+    valid = rows >= 0
+    lost = valid & ~row_present[np.where(valid, rows, 0)]
+    changed = lost.any(axis=1)
+    for j in np.flatnonzero(changed):
+        local_inverse[j] = _principal_inverse(full_local[j], valid[j] & ~lost[j])
+    return global_inverse, local_inverse, changed
+
+
+def _principal_inverse(inverse: np.ndarray, keep: np.ndarray) -> np.ndarray:
+    """The inverse of the kept principal block of a matrix whose inverse is ``inverse``, scattered
+    back with zeros in the other rows and columns (which must already be zero or be dropped)."""
+    p, m = np.flatnonzero(keep), np.flatnonzero(~keep)
+    out = np.zeros_like(inverse, dtype=np.float64)
+    if p.size == 0:
+        return out
+    block = inverse[np.ix_(p, p)]
+    if m.size and np.any(inverse[np.ix_(m, m)]):
+        h_mm = inverse[np.ix_(m, m)]
+        live = np.flatnonzero(np.diag(h_mm) != 0)  # rows that were present (padding is zero)
+        if live.size:
+            ml = m[live]
+            block = block - inverse[np.ix_(p, ml)] @ np.linalg.solve(inverse[np.ix_(ml, ml)], inverse[np.ix_(ml, p)])
+    out[np.ix_(p, p)] = block
+    return out
+
+
 def global_coefficients(global_inverse: np.ndarray, operator: np.ndarray, displacement: np.ndarray) -> np.ndarray:
     """Stage 2: ``beta`` of every frame.
 
@@ -206,15 +259,18 @@ def global_coefficients(global_inverse: np.ndarray, operator: np.ndarray, displa
     return beta
 
 
-def local_coefficients(model: FitModel, local_inverse: np.ndarray, operator: np.ndarray, displacement: np.ndarray,
-                       beta: np.ndarray, global_prior: float) -> np.ndarray:
+def local_coefficients(model: FitModel, local_blocks: np.ndarray, block_of: np.ndarray, operator: np.ndarray,
+                       displacement: np.ndarray, beta: np.ndarray, global_prior: float) -> np.ndarray:
     """Stage 3: ``alpha`` of every frame and bundle, from what the global fit leaves unexplained.
 
     Parameters
     ----------
     model : FitModel
-    local_inverse : (O, J, M, M) float array ; operator : (F,) int array
-    displacement : (F, 3J) float array ; beta : (F, 3J) float array
+    local_blocks : (U, M, M) float array
+        Distinct local inverses (rows of :func:`fit_operators`'s ``local_inverse``).
+    block_of : (O, J) int array
+        The block of each bundle under each set of present markers.
+    operator : (F,) int array ; displacement : (F, 3J) float array ; beta : (F, 3J) float array
 
     Returns
     -------
@@ -226,7 +282,7 @@ def local_coefficients(model: FitModel, local_inverse: np.ndarray, operator: np.
     alpha = np.zeros_like(local_misfit)
     for o in np.unique(operator):
         frames = np.flatnonzero(operator == o)
-        alpha[frames] = np.einsum("jmn,fjn->fjm", local_inverse[o], local_misfit[frames])
+        alpha[frames] = np.einsum("jmn,fjn->fjm", local_blocks[block_of[o]], local_misfit[frames])
     return alpha
 
 
@@ -256,7 +312,7 @@ def blend_fit(model: FitModel, beta: np.ndarray, alpha: np.ndarray, global_prior
         if entries.size == 0:
             continue
         valid = model.rows[j] >= 0
-        patch = model.cross[vertex[entries]][:, :, model.rows[j][valid]]   # (n, 3, m)
-        local = (alpha[:, j, valid] @ patch.reshape(-1, patch.shape[2]).T).reshape(-1, entries.size, 3)
+        patch = model.cross[vertex[entries][:, None], :, model.rows[j][valid][None, :]]   # (n, m, 3)
+        local = np.tensordot(alpha[:, j, valid], patch, axes=([1], [1]))                 # (F, n, 3)
         dense[:, vertex[entries]] += (local_prior ** 2 * stitch_weights[entries])[None, :, None] * local
     return dense

@@ -17,13 +17,60 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["MOTION_GRID", "NOISE_GRID_MM", "FilteredMarkers", "smooth_chains", "filter_markers", "estimate_noise"]
+__all__ = ["MOTION_GRID", "NOISE_GRID_MM", "FilteredMarkers", "chain_log_likelihood", "smooth_chains", "filter_markers",
+           "estimate_noise"]
 
 # Candidate white-acceleration densities, dataset units^2 / s^3 (cm for ICT): from a marker that
 # barely moves (forehead) to a jaw snapping open; the likelihood picks one per marker.
 MOTION_GRID = 10.0 ** np.arange(-1.0, 6.01, 0.5)
 # Candidate noise standard deviations (mm) when the take's own noise is estimated.
 NOISE_GRID_MM = np.array([0.01, 0.05, 0.1, 0.15, 0.2, 0.3, 0.4, 0.5, 0.7, 1.0, 1.4, 2.0])
+
+
+def _forward(z, r, q, dt, store: bool):
+    """The Kalman filter over frames, the 2 x 2 algebra written out per component so that every
+    chain advances in one vectorised step. Returns the log-likelihood (C,) and, when ``store``,
+    the per-frame filtered and predicted states (x0, x1, p00, p01, p11 each (F, C))."""
+    n_frames, n_chains = z.shape
+    observed = ~np.isnan(z)
+    first = np.where(observed.any(axis=0), observed.argmax(axis=0), 0)
+    start = z[first, np.arange(n_chains)]
+    x0, x1 = np.where(np.isfinite(start), start, 0.0), np.zeros(n_chains)
+    # Vague start: the first observation decides the position, the next ones the velocity.
+    p00, p01, p11 = np.full(n_chains, 1e4 * float(np.max(r, initial=1.0)) + 1.0), np.zeros(n_chains), np.full(n_chains, 1e6)
+    q00, q01, q11 = q * dt ** 3 / 3.0, q * dt ** 2 / 2.0, q * dt
+    log_likelihood = np.zeros(n_chains)
+    seen = np.zeros(n_chains, dtype=bool)
+    names = ("x0", "x1", "p00", "p01", "p11")
+    filtered = {k: np.empty((n_frames, n_chains)) for k in names} if store else None
+    predicted = {k: np.empty((n_frames, n_chains)) for k in names} if store else None
+    for f in range(n_frames):
+        if f:
+            x0 = x0 + dt * x1
+            p00, p01, p11 = p00 + 2 * dt * p01 + dt * dt * p11 + q00, p01 + dt * p11 + q01, p11 + q11
+        if store:
+            for k, v in zip(names, (x0, x1, p00, p01, p11)):
+                predicted[k][f] = v
+        obs = observed[f]
+        s = p00 + r
+        innovation = np.where(obs, z[f] - x0, 0.0)
+        k0, k1 = np.where(obs, p00 / s, 0.0), np.where(obs, p01 / s, 0.0)
+        x0, x1 = x0 + k0 * innovation, x1 + k1 * innovation
+        p00, p01, p11 = p00 - k0 * p00, p01 - k0 * p01, p11 - k1 * p01
+        counted = obs & seen
+        log_likelihood -= np.where(counted, 0.5 * (np.log(2 * np.pi * s) + innovation ** 2 / s), 0.0)
+        seen |= obs
+        if store:
+            for k, v in zip(names, (x0, x1, p00, p01, p11)):
+                filtered[k][f] = v
+    return log_likelihood, filtered, predicted
+
+
+def chain_log_likelihood(z: np.ndarray, variance: np.ndarray, q: np.ndarray, dt: float) -> np.ndarray:
+    """(C,) log-likelihood of each chain's observations after its first, under the filter's model
+    (the forward pass alone: no per-frame storage). Arguments as :func:`smooth_chains`."""
+    z = np.asarray(z, dtype=np.float64)
+    return _forward(z, np.asarray(variance, np.float64), np.asarray(q, np.float64), float(dt), store=False)[0]
 
 
 def smooth_chains(z: np.ndarray, variance: np.ndarray, q: np.ndarray, dt: float):
@@ -49,44 +96,30 @@ def smooth_chains(z: np.ndarray, variance: np.ndarray, q: np.ndarray, dt: float)
         Of each chain's observations after its first (the innovations' Gaussian log density).
     """
     z = np.asarray(z, dtype=np.float64)
-    n_frames, n_chains = z.shape
-    r = np.asarray(variance, dtype=np.float64)
-    transition = np.array([[1.0, dt], [0.0, 1.0]])
-    process = np.asarray(q, dtype=np.float64)[:, None, None] * np.array([[dt ** 3 / 3, dt ** 2 / 2],
-                                                                         [dt ** 2 / 2, dt]])[None]
-    observed = ~np.isnan(z)
-    first = np.where(observed.any(axis=0), observed.argmax(axis=0), 0)
-    start = z[first, np.arange(n_chains)]
-    state = np.stack([np.where(np.isfinite(start), start, 0.0), np.zeros(n_chains)], axis=1)
-    cov = np.zeros((n_chains, 2, 2))
-    cov[:, 0, 0] = 1e4 * r.max(initial=1.0) + 1.0  # vague: the first observation decides
-    cov[:, 1, 1] = 1e6
-    filtered, filtered_cov = np.empty((n_frames, n_chains, 2)), np.empty((n_frames, n_chains, 2, 2))
-    predicted, predicted_cov = np.empty_like(filtered), np.empty_like(filtered_cov)
-    log_likelihood = np.zeros(n_chains)
-    seen = np.zeros(n_chains, dtype=bool)
-    for f in range(n_frames):
-        if f:
-            state = state @ transition.T
-            cov = transition[None] @ cov @ transition.T[None] + process
-        predicted[f], predicted_cov[f] = state, cov
-        obs = observed[f]
-        innovation_var = cov[:, 0, 0] + r
-        innovation = np.where(obs, z[f] - state[:, 0], 0.0)
-        gain = np.where(obs[:, None], cov[:, :, 0] / innovation_var[:, None], 0.0)
-        state = state + gain * innovation[:, None]
-        cov = cov - gain[:, :, None] * cov[:, None, 0, :]
-        counted = obs & seen
-        log_likelihood -= np.where(counted, 0.5 * (np.log(2 * np.pi * innovation_var)
-                                                   + innovation ** 2 / innovation_var), 0.0)
-        seen |= obs
-        filtered[f], filtered_cov[f] = state, cov
-    smoothed, smoothed_cov = filtered.copy(), filtered_cov.copy()
+    dt = float(dt)
+    log_likelihood, fil, pre = _forward(z, np.asarray(variance, np.float64), np.asarray(q, np.float64), dt, store=True)
+    n_frames = z.shape[0]
+    x0, x1 = fil["x0"][-1].copy(), fil["x1"][-1].copy()
+    s00, s01, s11 = fil["p00"][-1].copy(), fil["p01"][-1].copy(), fil["p11"][-1].copy()
+    smoothed, smoothed_var = np.empty_like(z), np.empty_like(z)
+    smoothed[-1], smoothed_var[-1] = x0, s00
     for f in range(n_frames - 2, -1, -1):
-        gain = filtered_cov[f] @ transition.T[None] @ np.linalg.inv(predicted_cov[f + 1])
-        smoothed[f] = filtered[f] + np.einsum("cij,cj->ci", gain, smoothed[f + 1] - predicted[f + 1])
-        smoothed_cov[f] = filtered_cov[f] + gain @ (smoothed_cov[f + 1] - predicted_cov[f + 1]) @ np.swapaxes(gain, 1, 2)
-    return smoothed[..., 0], smoothed_cov[..., 0, 0], log_likelihood
+        f00, f01, f11 = fil["p00"][f], fil["p01"][f], fil["p11"][f]
+        a00, a01, a11 = pre["p00"][f + 1], pre["p01"][f + 1], pre["p11"][f + 1]
+        # G = P_f A^T P_pred^-1, with P_f A^T = [[f00 + dt f01, f01], [f01 + dt f11, f11]].
+        det = a00 * a11 - a01 * a01
+        m00, m01, m10, m11 = f00 + dt * f01, f01, f01 + dt * f11, f11
+        g00, g01 = (m00 * a11 - m01 * a01) / det, (m01 * a00 - m00 * a01) / det
+        g10, g11 = (m10 * a11 - m11 * a01) / det, (m11 * a00 - m10 * a01) / det
+        d0, d1 = x0 - pre["x0"][f + 1], x1 - pre["x1"][f + 1]
+        x0, x1 = fil["x0"][f] + g00 * d0 + g01 * d1, fil["x1"][f] + g10 * d0 + g11 * d1
+        e00, e01, e11 = s00 - a00, s01 - a01, s11 - a11
+        # P_s = P_f + G E G^T
+        t00, t01 = g00 * e00 + g01 * e01, g00 * e01 + g01 * e11
+        t10, t11 = g10 * e00 + g11 * e01, g10 * e01 + g11 * e11
+        s00, s01, s11 = f00 + t00 * g00 + t01 * g01, f01 + t00 * g10 + t01 * g11, f11 + t10 * g10 + t11 * g11
+        smoothed[f], smoothed_var[f] = x0, s00
+    return smoothed, smoothed_var, log_likelihood
 
 
 @dataclass(frozen=True)
@@ -111,10 +144,17 @@ class FilteredMarkers:
     motion: np.ndarray
 
 
-def _per_marker_motion(z, variance, dt, n_markers, grid):
-    """The grid density of highest likelihood for each marker (its three coordinates together)."""
-    scores = np.stack([smooth_chains(z, variance, np.full(z.shape[1], q), dt)[2].reshape(n_markers, 3).sum(axis=1)
-                       for q in grid])
+def _best_motion(z, variance, dt, n_markers, grid):
+    """For each marker (its coordinates together), the grid density of highest likelihood and
+    that likelihood. Every candidate is one more set of chains of a single filter pass.
+
+    z : (F, n_markers * c) ; variance : (n_markers * c,) ; grid : (G,)
+    """
+    n_chains = z.shape[1]
+    per_marker = n_chains // n_markers
+    chains = np.tile(z, (1, grid.size))
+    log_likelihood = chain_log_likelihood(chains, np.tile(variance, grid.size), np.repeat(grid, n_chains), dt)
+    scores = log_likelihood.reshape(grid.size, n_markers, per_marker).sum(axis=2)   # (G, n_markers)
     return grid[scores.argmax(axis=0)], scores.max(axis=0)
 
 
@@ -142,7 +182,7 @@ def filter_markers(markers: np.ndarray, noise_variance: np.ndarray, fps: float, 
     noise = np.broadcast_to(np.asarray(noise_variance, dtype=np.float64), (n_markers, 3)).copy()
     z = markers.reshape(n_frames, 3 * n_markers)
     dt = 1.0 / float(fps)
-    motion, _ = _per_marker_motion(z, noise.ravel(), dt, n_markers, np.asarray(motion_grid, dtype=np.float64))
+    motion, _ = _best_motion(z, noise.ravel(), dt, n_markers, np.asarray(motion_grid, dtype=np.float64))
     smoothed, smoothed_var, _ = smooth_chains(z, noise.ravel(), np.repeat(motion, 3), dt)
     smoothed = smoothed.reshape(n_frames, n_markers, 3)
     missing = np.isnan(markers).any(axis=2)
@@ -181,11 +221,7 @@ def estimate_noise(markers: np.ndarray, fps: float, *, units_per_mm: float, dept
     best = []
     for axes in ([a for a in range(3) if a != depth_axis], [depth_axis]):
         z = markers[:, :, axes].reshape(n_frames, n_markers * len(axes))
-        totals = []
-        for sigma in noise_grid_mm:
-            var = np.full(z.shape[1], (sigma * units_per_mm) ** 2)
-            scores = np.stack([smooth_chains(z, var, np.full(z.shape[1], q), dt)[2].reshape(n_markers, len(axes)).sum(axis=1)
-                               for q in grid])
-            totals.append(scores.max(axis=0).sum())
+        totals = [_best_motion(z, np.full(z.shape[1], (sigma * units_per_mm) ** 2), dt, n_markers, grid)[1].sum()
+                  for sigma in noise_grid_mm]
         best.append(float(noise_grid_mm[int(np.argmax(totals))]))
     return best[0], best[1]

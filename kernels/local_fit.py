@@ -54,26 +54,27 @@ def misfit_kernel(gram: wp.array2d(dtype=wp.float64), displacement: wp.array2d(d
 
 
 @wp.kernel
-def local_coefficients_kernel(local_inverse: wp.array4d(dtype=wp.float64), frame_operator: wp.array(dtype=wp.int32),
-                              rows: wp.array2d(dtype=wp.int32), misfit: wp.array2d(dtype=wp.float64),
-                              alpha: wp.array3d(dtype=wp.float64)):
+def local_coefficients_kernel(local_blocks: wp.array3d(dtype=wp.float64), block_of: wp.array2d(dtype=wp.int32),
+                              frame_operator: wp.array(dtype=wp.int32), rows: wp.array2d(dtype=wp.int32),
+                              misfit: wp.array2d(dtype=wp.float64), alpha: wp.array3d(dtype=wp.float64)):
     f, j, m = wp.tid()
-    o = frame_operator[f]
+    blk = block_of[frame_operator[f], j]
     acc = wp.float64(0.0)
     for n in range(rows.shape[1]):
         r = rows[j, n]
         if r >= 0:
-            acc += local_inverse[o, j, m, n] * misfit[f, r]
+            acc += local_blocks[blk, m, n] * misfit[f, r]
     alpha[f, j, m] = acc
 
 
-def local_coefficients(gram: wp.array, local_inverse: wp.array, frame_operator: wp.array, rows: wp.array,
-                       displacement: wp.array, beta: wp.array, global_prior: float) -> wp.array:
-    """``alpha[f, j] = local_inverse[frame_operator[f], j] @ (b - tg^2 gram beta)[f, rows[j]]``.
+def local_coefficients(gram: wp.array, local_blocks: wp.array, block_of: wp.array, frame_operator: wp.array,
+                       rows: wp.array, displacement: wp.array, beta: wp.array, global_prior: float) -> wp.array:
+    """``alpha[f, j] = local_blocks[block_of[frame_operator[f], j]] @ (b - tg^2 gram beta)[f, rows[j]]``.
 
     Parameters
     ----------
-    gram : (3J, 3J) float64 ; local_inverse : (O, J, M, M) float64 ; frame_operator : (F,) int32
+    gram : (3J, 3J) float64 ; local_blocks : (U, M, M) float64 ; block_of : (O, J) int32
+    frame_operator : (F,) int32
     rows : (J, M) int32, -1 padded ; displacement, beta : (F, 3J) float64
 
     Returns
@@ -86,7 +87,7 @@ def local_coefficients(gram: wp.array, local_inverse: wp.array, frame_operator: 
               outputs=[misfit], device=device)
     n_frames = displacement.shape[0]
     alpha = wp.empty((n_frames, rows.shape[0], rows.shape[1]), dtype=wp.float64, device=device)
-    wp.launch(local_coefficients_kernel, dim=alpha.shape, inputs=[local_inverse, frame_operator, rows, misfit],
+    wp.launch(local_coefficients_kernel, dim=alpha.shape, inputs=[local_blocks, block_of, frame_operator, rows, misfit],
               outputs=[alpha], device=device)
     return alpha
 

@@ -222,16 +222,18 @@ class WarpBackend:
                                              self._up(_i32(operator), wp.int32), self._up(displacement, wp.float64))
         return beta.numpy()
 
-    def local_coefficients(self, model, local_inverse, operator, displacement, beta, global_prior: float) -> np.ndarray:
+    def local_coefficients(self, model, local_blocks, block_of, operator, displacement, beta,
+                           global_prior: float) -> np.ndarray:
         """See :func:`lgi_gpu.fallback.local_fit.local_coefficients`."""
         arrays = self._fit_arrays(model)
         displacement = np.ascontiguousarray(displacement, dtype=np.float64)
         if displacement.shape[0] == 0:
             return np.zeros((0,) + model.rows.shape)
         alpha = local_fit.local_coefficients(
-            arrays["gram"], self._up(np.ascontiguousarray(local_inverse, dtype=np.float64), wp.float64),
-            self._up(_i32(operator), wp.int32), arrays["rows"], self._up(displacement, wp.float64),
-            self._up(np.ascontiguousarray(beta, dtype=np.float64), wp.float64), float(global_prior))
+            arrays["gram"], self._up(np.ascontiguousarray(local_blocks, dtype=np.float64), wp.float64),
+            self._up(_i32(block_of), wp.int32), self._up(_i32(operator), wp.int32), arrays["rows"],
+            self._up(displacement, wp.float64), self._up(np.ascontiguousarray(beta, dtype=np.float64), wp.float64),
+            float(global_prior))
         return alpha.numpy()
 
     def blend_fit(self, model, beta, alpha, global_prior: float, local_prior: float, neutral, stitch_offsets,

@@ -474,8 +474,10 @@ _OPERATOR_CACHE: dict[int, OrderedDict] = {}
 
 
 def fit_operators(model: local_fit.FitModel, present: np.ndarray, variance: np.ndarray, params: SolveParams):
-    """:func:`lgi_gpu.fallback.local_fit.fit_operators` for one set of present markers, cached:
-    a take's gaps repeat the same sets frame after frame."""
+    """:func:`lgi_gpu.fallback.local_fit.fit_operators` for one set of present markers, cached (a
+    take's gaps repeat the same sets frame after frame), and which bundles' local blocks differ
+    from the all-present ones. Sets with missing markers are downdated from the all-present
+    inverses (:func:`lgi_gpu.fallback.local_fit.downdated_operators`)."""
     if id(model) not in _OPERATOR_CACHE:
         _OPERATOR_CACHE[id(model)] = OrderedDict()
         weakref.finalize(model, _OPERATOR_CACHE.pop, id(model), None)
@@ -485,7 +487,14 @@ def fit_operators(model: local_fit.FitModel, present: np.ndarray, variance: np.n
     if key in cache:
         cache.move_to_end(key)
         return cache[key]
-    cache[key] = local_fit.fit_operators(model, present, variance, params.global_prior, params.local_prior)
+    present = np.asarray(present, bool)
+    if present.all():
+        global_inverse, local_inverse = local_fit.fit_operators(model, present, variance, params.global_prior,
+                                                                params.local_prior)
+        cache[key] = (global_inverse, local_inverse, np.zeros(present.size, dtype=bool))
+    else:
+        full = fit_operators(model, np.ones_like(present), variance, params)
+        cache[key] = local_fit.downdated_operators(model, present, *full[:2])
     if len(cache) > OPERATOR_CACHE_SIZE:
         cache.popitem(last=False)
     return cache[key]
@@ -525,11 +534,20 @@ def solve_fit(stages, index: LgiIndex, markers: np.ndarray, params: SolveParams,
     # Stage: the inverses per set of present markers (host, float64).
     operators = [fit_operators(model, mask, variance, params) for mask in masks]
     global_inverse = np.stack([o[0] for o in operators])
-    local_inverse = np.stack([o[1] for o in operators])
+    # Local blocks, each distinct one once: the all-present blocks, then those a gap changed.
+    full_local = fit_operators(model, np.ones(n_bundles, dtype=bool), variance, params)[1]
+    blocks, block_of = [full_local], np.tile(np.arange(n_bundles), (len(operators), 1))
+    n_blocks = n_bundles
+    for o, (_, local_inverse, changed) in enumerate(operators):
+        ids = np.flatnonzero(changed)
+        blocks.append(local_inverse[ids])
+        block_of[o, ids] = n_blocks + np.arange(ids.size)
+        n_blocks += ids.size
+    local_blocks = np.concatenate(blocks)
     displacement = np.where(present[..., None], fitted - model.rest[None], 0.0).reshape(n_frames, 3 * n_bundles)
     # Stages: global, then local coefficients of every frame.
     beta = stages.global_coefficients(global_inverse, operator, displacement)
-    alpha = stages.local_coefficients(model, local_inverse, operator, displacement, beta, params.global_prior)
+    alpha = stages.local_coefficients(model, local_blocks, block_of, operator, displacement, beta, params.global_prior)
 
     # Stage: the natural-neighbour blend, one call per set of present markers.
     dense = np.zeros((n_frames if vertices else 0, index.n_vertices, 3))
