@@ -128,7 +128,7 @@ class BatchSettings:
             raise ValueError(f"gpus_per_task must be > 0 (a fraction shares a GPU), got {self.gpus_per_task}")
         from lgi_gpu.pipeline import SolveParams
 
-        SolveParams(temporal_weight=self.temporal_weight)  # its check, before any task starts
+        SolveParams(method="paper", temporal_weight=self.temporal_weight)  # its check, before any task starts
 
     @property
     def num_gpus(self) -> float:
@@ -469,17 +469,26 @@ def _solve_chunk(index_box, markers, lead_start: int, start: int, stop: int, bac
 
     index = _worker_index(index_box)
     window = np.array(markers[lead_start:stop], dtype=np.float64)  # a writable copy of the window
-    result = (solve_fn or solve)(index, window, backend=backend, params=SolveParams(temporal_weight=temporal_weight))
+    # The paper's solve: its chunks continue one another exactly through the entry state.
+    result = (solve_fn or solve)(index, window, backend=backend,
+                                 params=SolveParams(method="paper", temporal_weight=temporal_weight))
     lead = start - lead_start
     state = entry_state(result.simplex[:lead])
-    own = SolveResult(**{f.name: np.ascontiguousarray(getattr(result, f.name)[lead:]) for f in fields(result)})
+    own = SolveResult(**{f.name: _frames_of(getattr(result, f.name), slice(lead, None)) for f in fields(result)})
     return state, own
 
 
 def _concatenate(parts):
     from lgi_gpu.model import SolveResult
 
-    return SolveResult(**{f.name: np.concatenate([getattr(p, f.name) for p in parts]) for f in fields(parts[0])})
+    return SolveResult(**{f.name: np.concatenate([getattr(p, f.name) for p in parts])
+                          if isinstance(getattr(parts[0], f.name), np.ndarray) else getattr(parts[0], f.name)
+                          for f in fields(parts[0])})
+
+
+def _frames_of(value, frames: slice):
+    """A result field's frames (per-frame arrays), or the field itself (method, noise)."""
+    return np.ascontiguousarray(value[frames]) if isinstance(value, np.ndarray) else value
 
 
 class BatchError(RuntimeError):

@@ -174,7 +174,8 @@ def cmd_solve_set(args) -> int:
         raise ValueError("--recarry needs --smooth")
     take = read_take_for_solve(reader, args)
     markers = take.markers
-    params = SolveParams(temporal_weight=args.temporal_weight)
+    # The variants (--smooth, --rbf, --jaw, --tag) work on the paper's simplices and weights.
+    params = SolveParams(method="paper", temporal_weight=args.temporal_weight)
     extra = {}
     start = time.perf_counter()
     jaw = None

@@ -210,14 +210,19 @@ def solve_tags(index_set: IndexSet, markers, tag=None, *, switch_cost: float = 0
         See :func:`choose_clouds` (dataset units, like the costs).
     candidates : sequence of str, optional
         Entries competing in the fit (default all).
-    backend, params : as :func:`lgi_gpu.pipeline.solve`
+    backend, params : as :func:`lgi_gpu.pipeline.solve`; the clouds are chosen by the paper's
+        solve's fit costs, so ``params.method`` is always "paper" here.
     vertices : bool
 
     Returns
     -------
     TagSolve
     """
-    from lgi_gpu.pipeline import solve, validate_markers
+    from dataclasses import replace
+
+    from lgi_gpu.pipeline import SolveParams, solve, validate_markers
+
+    params = replace(params or SolveParams(), method="paper")
 
     if index_set.kind != "tags":
         raise ValueError(f"solve_tags needs a tag index set, got kind {index_set.kind!r}")

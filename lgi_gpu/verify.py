@@ -100,7 +100,7 @@ def verify_index(index: LgiIndex, *, backend: str = "numpy", threshold: float = 
     chosen = np.arange(index.n_shapes - 1) if shapes is None else np.asarray(shapes, dtype=np.int64)
     markers = index.bundle_points[chosen + 1]
     # Shapes are not a sequence: no temporal criterion.
-    result = solve(index, markers, backend=backend, params=SolveParams(temporal_weight=0.0), progress=progress)
+    result = solve(index, markers, backend=backend, params=SolveParams(method="paper", temporal_weight=0.0), progress=progress)
     region = index.marker_region
     truth = index.neutral[None, :region].astype(np.float64) + index.shapes[chosen + 1, :region]
     error = np.linalg.norm(result.vertices[:, :region] - truth, axis=2)

@@ -18,6 +18,8 @@ from lgi_gpu import batch, cli
 from lgi_gpu.markers import write_markers
 from lgi_gpu.pipeline import SolveParams, solve
 
+PAPER = SolveParams(method="paper")  # the paper's solve, whose internals these tests check
+
 ray = pytest.importorskip("ray")
 
 STICKY = 1.0  # a temporal weight this large keeps choices for long: chains re-synchronise slowly
@@ -48,7 +50,7 @@ def write_take(index, path, markers):
 
 def assert_same_as_serial(index, output, markers, temporal_weight=0.01):
     """The output equals pipeline.solve of the whole take, exactly (numpy backend)."""
-    want = solve(index, markers, params=SolveParams(temporal_weight=temporal_weight))
+    want = solve(index, markers, params=SolveParams(method="paper", temporal_weight=temporal_weight))
     with np.load(output, allow_pickle=False) as got:
         for key in ("simplex", "shape_ids", "weights", "inside", "residual", "present"):
             np.testing.assert_array_equal(got[key], getattr(want, key), err_msg=key)
@@ -82,7 +84,7 @@ def test_entry_state_is_the_last_choice_of_each_bundle():
 def test_naive_chunks_differ_from_the_whole_take(small_index):
     """Why the check exists: a short overlap alone does not reproduce the sticky serial choices."""
     markers = make_take(small_index, 48, seed=1)
-    params = SolveParams(temporal_weight=STICKY)
+    params = SolveParams(method="paper", temporal_weight=STICKY)
     whole = solve(small_index, markers, params=params, vertices=False).simplex
     differs = 0
     for start in range(8, 48, 8):
@@ -196,7 +198,7 @@ def test_batch_equals_serial_solve(local_ray, small_index, takes, tmp_path):
 def test_output_format_is_that_of_lgi_solve(local_ray, small_index, takes, tmp_path):
     paths, markers = takes
     report = batch.run_batch(small_index, paths[:1], tmp_path / "out", log=None)
-    cli.save_result(tmp_path / "serial.npz", solve(small_index, markers[paths[0]]), small_index)
+    cli.save_result(tmp_path / "serial.npz", solve(small_index, markers[paths[0]], params=PAPER), small_index)
     with np.load(tmp_path / "serial.npz") as want, np.load(report.outcomes[0].output) as got:
         assert set(got.files) == set(want.files) | {batch.FINGERPRINT_KEY, batch.TAKE_KEY}
         for key in want.files:
@@ -240,7 +242,7 @@ def test_warp_batch_equals_its_serial_solve(local_ray, small_index, takes, tmp_p
     assert report.backend == backend
     tolerance = 1e-5 if backend == "warp-cuda" else 0.0
     for path in paths[:2]:
-        want = solve(small_index, markers[path], backend=backend)
+        want = solve(small_index, markers[path], backend=backend, params=PAPER)
         with np.load(report.outcome(path).output, allow_pickle=False) as got:
             for key in ("simplex", "shape_ids", "inside", "present"):
                 np.testing.assert_array_equal(got[key], getattr(want, key), err_msg=key)
@@ -262,7 +264,7 @@ def test_bad_takes_are_reported_and_the_rest_finish(local_ray, small_index, take
     def failing_solve(index, window, **kwargs):  # the solve itself raises for one take
         if window.shape[0] == boom_frames:
             raise RuntimeError("solver exploded")
-        return solve(index, window, **kwargs)
+        return solve(index, window, **kwargs, params=PAPER)
 
     lines = []
     report = batch.run_batch(small_index, [broken, *paths, renamed, shuffled], tmp_path / "out",
@@ -332,7 +334,7 @@ def test_rerun_skips_finished_outputs_only(local_ray, small_index, takes, tmp_pa
 
 
 def test_outputs_are_written_atomically(small_index, tmp_path, monkeypatch):
-    result = solve(small_index, make_take(small_index, 4, seed=0))
+    result = solve(small_index, make_take(small_index, 4, seed=0), params=PAPER)
     target = batch.save_batch_result(tmp_path / "r.npz", result, small_index, "f1")
     before = target.read_bytes()
 
@@ -363,7 +365,7 @@ def test_killed_worker_is_retried(local_ray, small_index, takes, tmp_path):
         if window.shape[0] == victim_frames and not os.path.exists(flag):
             open(flag, "w").close()
             os._exit(1)  # the worker process dies: a system failure, not an exception
-        return solve(index, window, **kwargs)
+        return solve(index, window, **kwargs, params=PAPER)
 
     report = batch.run_batch(small_index, paths, tmp_path / "out", log=None, solve_fn=dying_solve)
     assert os.path.exists(flag)  # the worker really died once
@@ -385,7 +387,7 @@ def test_a_stalled_batch_says_what_it_waits_for(local_ray, small_index, takes, t
 
     def slow_solve(index, window, **kwargs):
         time.sleep(1.5)
-        return solve(index, window, **kwargs)
+        return solve(index, window, **kwargs, params=PAPER)
 
     lines = []
     report = batch.run_batch(small_index, paths[:1], tmp_path / "out", log=lines.append, solve_fn=slow_solve,
@@ -455,7 +457,7 @@ def test_an_auto_weight_method_is_decided_once_for_the_cluster(local_ray, small_
     def decided_solve(index, window, **kwargs):
         if index.params["weight_method"] == "auto":
             raise AssertionError("the task was left to resolve weight_method auto itself")
-        return solve(index, window, **kwargs)
+        return solve(index, window, **kwargs, params=PAPER)
 
     lines = []
     report = batch.run_batch(auto_index, paths[:1], tmp_path / "out", log=lines.append, solve_fn=decided_solve,

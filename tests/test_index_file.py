@@ -10,6 +10,10 @@ import pytest
 
 from lgi_gpu.index import FORMAT_VERSION, IndexFileError, LgiIndex, load_index, save_index
 
+from lgi_gpu.pipeline import SolveParams  # noqa: E402
+
+PAPER = SolveParams(method="paper")  # the paper's solve, whose internals these tests check
+
 
 def test_round_trip_is_exact(small_index, tmp_path):
     path = save_index(small_index, tmp_path / "index.npz")
@@ -33,6 +37,8 @@ def test_solve_from_a_loaded_index_matches(small_index, tmp_path):
 
     loaded = load_index(save_index(small_index, tmp_path / "i.npz"))
     markers = small_index.bundle_points[[2, 5, 9]]
+    np.testing.assert_array_equal(solve(loaded, markers, params=PAPER).vertices,
+                                  solve(small_index, markers, params=PAPER).vertices)
     np.testing.assert_array_equal(solve(loaded, markers).vertices, solve(small_index, markers).vertices)
 
 
@@ -108,4 +114,6 @@ def test_loaded_index_reweights_missing_markers_identically(small_index, tmp_pat
     markers = small_index.bundle_points[[2, 5, 9]].copy()
     markers[0, 3] = np.nan
     markers[2, [1, 4]] = np.nan
+    np.testing.assert_array_equal(solve(loaded, markers, params=PAPER).vertices,
+                                  solve(small_index, markers, params=PAPER).vertices)
     np.testing.assert_array_equal(solve(loaded, markers).vertices, solve(small_index, markers).vertices)

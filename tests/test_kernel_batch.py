@@ -24,6 +24,8 @@ from lgi_gpu.kernels import stages
 from lgi_gpu.kernels.device_index import device_index
 from lgi_gpu.model import BundleLayout
 
+PAPER = pipeline.SolveParams(method="paper")  # the paper's solve, whose internals these tests check
+
 stages.quiet_warp()
 wp.init()
 
@@ -50,7 +52,7 @@ def take_markers(index, rng, n_frames: int, *, missing: float = 0.1, edge_frames
 
 def staged_solve(index, markers, backend):
     """The staged Warp path: pipeline.solve without vertices, then the per-mask blend it did."""
-    result = pipeline.solve(index, markers, backend=backend, vertices=False)
+    result = pipeline.solve(index, markers, backend=backend, vertices=False, params=PAPER)
     stage_fns = stages.make_backend(backend.split("-", 1)[1])
     dense = np.zeros((markers.shape[0], index.n_vertices, 3))
     masks, inverse = np.unique(result.present, axis=0, return_inverse=True)
@@ -113,10 +115,10 @@ def case_markers(name, small_index, one_bundle_index):
 def test_batch_equals_staged_and_oracle(warp_device, name, small_index, one_bundle_index):
     index, markers = case_markers(name, small_index, one_bundle_index)
     backend = f"warp-{warp_device}"
-    batch = pipeline.solve(index, markers, backend=backend)  # routed through solve_take
+    batch = pipeline.solve(index, markers, backend=backend, params=PAPER)  # routed through solve_take
     staged, staged_vertices = staged_solve(index, markers, backend)
     assert_batch_equals_staged(batch, staged, staged_vertices)
-    assert_batch_matches_oracle(index, batch, pipeline.solve(index, markers, backend="numpy"))
+    assert_batch_matches_oracle(index, batch, pipeline.solve(index, markers, backend="numpy", params=PAPER))
     present = batch.present
     if name == "mixed":  # the case covers what it claims
         assert (present & ~batch.inside).sum() > 0, "no outside bundle"
@@ -136,7 +138,7 @@ def test_solve_take_counts_and_unblended(warp_device, small_index):
     partial = np.flatnonzero(present.any(axis=1) & ~present.all(axis=1))
     np.testing.assert_array_equal(out["unblended_frames"], partial)
     assert np.isnan(out["vertices"][partial]).all()
-    full = pipeline.solve(index, markers, backend=f"warp-{warp_device}")
+    full = pipeline.solve(index, markers, backend=f"warp-{warp_device}", params=PAPER)
     done = np.setdiff1d(np.arange(markers.shape[0]), partial)
     np.testing.assert_array_equal(out["vertices"][done], full.vertices[done])
     np.testing.assert_array_equal(out["simplex"], full.simplex)
@@ -158,11 +160,11 @@ def test_solve_take_counts_and_unblended(warp_device, small_index):
 def test_solve_take_without_markers(warp_device, small_index):
     """A take with no marker at all: every bundle missing, every frame the neutral."""
     markers = np.full((3, small_index.n_bundles, 3), np.nan)
-    result = pipeline.solve(small_index, markers, backend=f"warp-{warp_device}")
+    result = pipeline.solve(small_index, markers, backend=f"warp-{warp_device}", params=PAPER)
     assert (result.simplex == -1).all() and not result.inside.any()
     np.testing.assert_array_equal(result.weights[..., 0], 1.0)
     np.testing.assert_array_equal(result.vertices, np.broadcast_to(small_index.neutral, result.vertices.shape))
-    want = pipeline.solve(small_index, markers, backend="numpy")
+    want = pipeline.solve(small_index, markers, backend="numpy", params=PAPER)
     np.testing.assert_array_equal(result.shape_ids, want.shape_ids)
     np.testing.assert_array_equal(result.residual, want.residual)
 

@@ -26,6 +26,8 @@ from lgi_gpu.kernels import stages
 from lgi_gpu.kernels.device_index import device_index
 from lgi_gpu.model import BundleLayout, Dataset
 
+PAPER = pipeline.SolveParams(method="paper")  # the paper's solve, whose internals these tests check
+
 stages.quiet_warp()
 wp.init()
 
@@ -351,7 +353,7 @@ def test_choice_tie_tolerance(warp_device, grid_case):
 
 def test_blend_vertices(warp_device, case):
     index = case.index
-    result = pipeline.solve(index, case.markers, vertices=False)
+    result = pipeline.solve(index, case.markers, vertices=False, params=PAPER)
     present = result.present[0]
     offsets, bundles, weights = index.stitching().weights(present)
     frames = np.flatnonzero(np.all(result.present == present, axis=1))
@@ -378,8 +380,8 @@ def test_solve_end_to_end(warp_device, case):
     of frames with any difference.
     """
     index = case.index
-    want = pipeline.solve(index, case.markers, backend="numpy")
-    got = pipeline.solve(index, case.markers, backend=f"warp-{warp_device}")
+    want = pipeline.solve(index, case.markers, backend="numpy", params=PAPER)
+    got = pipeline.solve(index, case.markers, backend=f"warp-{warp_device}", params=PAPER)
     np.testing.assert_array_equal(got.present, want.present)
     dindex = device_index(index, warp_device)
     # An inside flag flips only with a simplex in the rounding band: checked like a choice.

@@ -26,6 +26,10 @@ from lgi_gpu.kernels import nn_raster_common as common
 from lgi_gpu.model import BundleLayout, Dataset
 from lgi_gpu.nn_weights import NaturalNeighbourSession, natural_neighbour_weights
 
+from lgi_gpu.pipeline import SolveParams  # noqa: E402
+
+PAPER = SolveParams(method="paper")  # the paper's solve, whose internals these tests check
+
 METHODS = ("moderngl", "opencl")
 REQUIRE = bool(os.environ.get("CI") or os.environ.get("LGI_REQUIRE_RASTER"))
 
@@ -642,7 +646,7 @@ def test_solve_with_dropped_markers_passes_through_every_present_one(method, bac
     markers[1, 4] = np.nan
     markers[2, [0, 3, 5]] = np.nan
     markers[5, ::2] = np.nan  # half the bundles gone in one frame
-    result = pipeline.solve(index, markers, backend=backend)
+    result = pipeline.solve(index, markers, backend=backend, params=PAPER)
     present = ~np.isnan(markers).any(axis=2)
     assert np.isfinite(result.vertices).all()
     on_surface = np.einsum("fjcd,jc->fjd", result.vertices[:, index.bundle_triangles], index.bundle_barycentric)

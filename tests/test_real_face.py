@@ -13,6 +13,8 @@ from lgi_gpu import ict, layouts, pipeline
 from lgi_gpu.markers import corrupt_markers
 from lgi_gpu.verify import verify_index
 
+PAPER = pipeline.SolveParams(method="paper")  # the paper's solve, whose internals these tests check
+
 MM = 0.1  # the ICT face is in centimetres
 
 
@@ -37,7 +39,7 @@ def test_held_out_take_passes_through_every_present_marker(face_index):
     take = ict.load_embedded_take("S07-001").weights[::40][:40]
     truth = dataset.neutral[None].astype(np.float64) + ict.ActorFace().displacements(take)
     markers = corrupt_markers(layout.positions(truth), missing_fraction=0.05, seed=1)
-    result = pipeline.solve(index, markers)
+    result = pipeline.solve(index, markers, params=PAPER)
     present = ~np.isnan(markers).any(axis=2)
     assert np.isfinite(result.vertices).all()
     assert (~result.inside[present]).any(), "expected some markers outside every tet on a held-out take"

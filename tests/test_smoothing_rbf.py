@@ -12,6 +12,10 @@ from lgi_gpu.rbf_variant import RbfWeightBlend
 from lgi_gpu.smoothing import merge_pairs, moving_average_weights, smooth_solve
 from lgi_gpu.tag_clouds import build_tag_index, choose_clouds, solve_tags
 
+from lgi_gpu.pipeline import SolveParams  # noqa: E402
+
+PAPER = SolveParams(method="paper")  # the paper's solve, whose internals these tests check
+
 
 def noisy_take(dataset, layout, n_frames: int = 40, noise: float = 0.02, seed: int = 0):
     """A smooth take over the first four shapes, and its markers with noise and one gap."""
@@ -63,7 +67,7 @@ def test_window_one_reproduces_the_solve(small_dataset, small_layout, small_inde
     from lgi_gpu.pipeline import solve
 
     _, markers = noisy_take(small_dataset, small_layout)
-    result = solve(small_index, markers)
+    result = solve(small_index, markers, params=PAPER)
     again = smooth_solve(Blender.from_index(small_index), result, markers, window=1)
     err = np.abs(again.vertices - result.vertices).max()
     assert err < 1e-12, f"window 1 differs from the solve by {err:.3g}"
@@ -73,7 +77,7 @@ def test_smoothing_reduces_jitter_on_a_noisy_take(small_dataset, small_layout, s
     from lgi_gpu.pipeline import solve
 
     truth, markers = noisy_take(small_dataset, small_layout)
-    result = solve(small_index, markers)
+    result = solve(small_index, markers, params=PAPER)
     blender = Blender.from_index(small_index)
     raw = jitter(result.vertices, units_per_mm=1.0)
     target = jitter(truth, units_per_mm=1.0)
@@ -128,7 +132,7 @@ def test_rbf_variant_passes_through_bundles_after_the_residual_step(small_datase
     # Exaggerated motion: some bundles fall outside their clouds and are projected (a residual).
     rest = small_layout.positions(small_dataset.neutral)
     markers = rest + 1.4 * (markers - rest)
-    result = solve(small_index, markers)
+    result = solve(small_index, markers, params=PAPER)
     assert not result.inside[result.present].all()
     rbf = RbfWeightBlend(Blender.from_index(small_index))
     with_step = rbf.solve(result, markers)
@@ -142,7 +146,7 @@ def test_rbf_variant_passes_through_bundles_after_the_residual_step(small_datase
     assert res_without > 1e-3
     np.testing.assert_allclose(res_without, projection, rtol=1e-6)
     err = np.abs(with_step - 1.4 * (truth - small_dataset.neutral) - small_dataset.neutral).mean()
-    nn_err = np.abs(solve(small_index, markers).vertices - 1.4 * (truth - small_dataset.neutral)
+    nn_err = np.abs(solve(small_index, markers, params=PAPER).vertices - 1.4 * (truth - small_dataset.neutral)
                     - small_dataset.neutral).mean()
     assert err < 3 * nn_err, f"RBF variant error {err:.3g} vs natural neighbours {nn_err:.3g}"
 

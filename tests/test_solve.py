@@ -9,6 +9,8 @@ from lgi_gpu import pipeline
 from lgi_gpu.fallback import solve as oracle
 from lgi_gpu.verify import verify_index
 
+PAPER = pipeline.SolveParams(method="paper")  # the paper's solve, whose internals these tests check
+
 
 def _on_surface(index, vertices):
     return np.einsum("fjcd,jc->fjd", vertices[:, index.bundle_triangles], index.bundle_barycentric)
@@ -119,7 +121,7 @@ def test_bundles_outside_every_tet_still_pass_through_their_markers(small_index)
     rng = np.random.default_rng(7)
     rest = index.bundle_points[0]
     markers = rest + rng.normal(scale=2.0, size=(5,) + rest.shape)  # far beyond the range of motion
-    result = pipeline.solve(index, markers)
+    result = pipeline.solve(index, markers, params=PAPER)
     assert not result.inside.all()
     assert np.isfinite(result.vertices).all()
     np.testing.assert_allclose(_on_surface(index, result.vertices), markers, atol=1e-9)
@@ -134,7 +136,7 @@ def test_missing_markers_are_solved_without_them(small_index):
     markers[1, 4] = np.nan
     markers[2, [0, 3]] = np.nan
     markers[3] = np.nan  # a frame with no marker at all
-    result = pipeline.solve(index, markers)
+    result = pipeline.solve(index, markers, params=PAPER)
     assert np.isfinite(result.vertices).all()
     present = ~np.isnan(markers).any(axis=2)
     assert (result.present == present).all()
@@ -154,22 +156,22 @@ def test_reweightings_are_cached_per_missing_set_and_can_be_cleared(small_index,
     markers = small_index.bundle_points[[1, 2]].copy()
     markers[:, 4] = np.nan  # the same missing set in both frames
     pipeline.clear_weight_cache()
-    first = pipeline.solve(small_index, markers)
+    first = pipeline.solve(small_index, markers, params=PAPER)
     assert len(calls) == 1  # re-weighted once for the set, reused for the second frame
-    pipeline.solve(small_index, markers)
+    pipeline.solve(small_index, markers, params=PAPER)
     assert len(calls) == 1  # and for the next solve
     pipeline.clear_weight_cache()
-    again = pipeline.solve(small_index, markers)
+    again = pipeline.solve(small_index, markers, params=PAPER)
     assert len(calls) == 2
     np.testing.assert_array_equal(first.vertices, again.vertices)
     # Clearing another stitching state's cache keeps this one's; clearing this one's re-weights.
     from lgi_gpu.fallback.stitching import StitchingData
 
     pipeline.clear_weight_cache(StitchingData.build(small_dataset, small_layout))
-    pipeline.solve(small_index, markers)
+    pipeline.solve(small_index, markers, params=PAPER)
     assert len(calls) == 2
     pipeline.clear_weight_cache(small_index.stitching())
-    pipeline.solve(small_index, markers)
+    pipeline.solve(small_index, markers, params=PAPER)
     assert len(calls) == 3
 
 
@@ -179,7 +181,7 @@ def test_one_frame_and_one_bundle(factories):
 
     layout = BundleLayout.from_vertices(["only"], [40])
     index = pipeline.build_index(dataset, layout, log=None)
-    result = pipeline.solve(index, index.bundle_points[3, :, :])  # (J, 3): one frame
+    result = pipeline.solve(index, index.bundle_points[3, :, :], params=PAPER)  # (J, 3): one frame
     assert result.vertices.shape == (1, dataset.n_vertices, 3)
     np.testing.assert_allclose(_on_surface(index, result.vertices)[0], index.bundle_points[3], atol=1e-9)
 
@@ -204,7 +206,7 @@ def test_lower_dimensional_clouds(factories):
     assert report.max_bundle_residual < 1e-6
     # Off-plane and off-line markers: projected, the residual carried, surface through them.
     markers = index.bundle_points[1:4] + rng.normal(scale=0.05, size=(3, 3, 3))
-    result = pipeline.solve(index, markers)
+    result = pipeline.solve(index, markers, params=PAPER)
     np.testing.assert_allclose(_on_surface(index, result.vertices), markers, atol=1e-9)
 
 
@@ -217,17 +219,17 @@ def test_lower_dimensional_clouds(factories):
 ])
 def test_bad_markers_are_refused_naming_them(small_index, bad, message):
     with pytest.raises(ValueError, match=message):
-        pipeline.solve(small_index, bad)
+        pipeline.solve(small_index, bad, params=PAPER)
 
 
 def test_unknown_backend_is_refused(small_index):
     with pytest.raises(ValueError, match="backend"):
-        pipeline.solve(small_index, small_index.bundle_points[1:2], backend="tpu")
+        pipeline.solve(small_index, small_index.bundle_points[1:2], backend="tpu", params=PAPER)
 
 
 def test_solve_params_refuse_a_temporal_weight_that_is_not_a_cost():
     """Negative would reward switching shapes and NaN would make every comparison false."""
     for bad in (float("nan"), float("inf"), -0.01):
         with pytest.raises(ValueError, match="temporal_weight must be a finite number >= 0"):
-            pipeline.SolveParams(temporal_weight=bad)
-    assert pipeline.SolveParams(temporal_weight=0.0).temporal_weight == 0.0  # off is allowed
+            pipeline.SolveParams(method="paper", temporal_weight=bad)
+    assert pipeline.SolveParams(method="paper", temporal_weight=0.0).temporal_weight == 0.0  # off is allowed

@@ -146,7 +146,7 @@ def build_actor_rig(index, *, template=None, names=None, combinations=DEFAULT_CO
                           index.bundle_barycentric)
     bundles = layout.positions(targets)
     # Frames are independent shapes, not a performance: no temporal criterion.
-    result = solve(index, bundles, backend=backend, params=SolveParams(temporal_weight=0.0), progress=progress)
+    result = solve(index, bundles, backend=backend, params=SolveParams(method="paper", temporal_weight=0.0), progress=progress)
     shapes = result.vertices - neutral[None]
     singles, combined = shapes[: len(names)], shapes[len(names):]
     correctives = np.array([combined[c] - singles[ids].sum(axis=0) for c, ids in enumerate(member_ids)])

@@ -1,0 +1,265 @@
+"""The default solve (the neighbourhood fit) and its temporal filter: the oracle's guarantees, and
+the Warp kernels against the oracle on every Warp device.
+
+Tolerances: the kernels and the oracle both compute in float64 and differ only in summation order;
+the dual coefficients reach ~1 / noise floor (1e3-1e4 for the grid datasets), so the meshes agree
+to ~1e-9 dataset units and coefficients to 1e-9 relative. A looser bound would hide a wrong index.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from lgi_gpu import pipeline
+from lgi_gpu.backends import get_backend
+from lgi_gpu.fallback import local_fit, temporal
+
+EXACT = pipeline.SolveParams(noise_mm=(0.0, 0.0))
+
+
+def _on_surface(index, vertices):
+    return np.einsum("fjkc,jk->fjc", vertices[:, index.bundle_triangles], index.bundle_barycentric)
+
+
+def _random_markers(index, n_frames, seed, scale=0.3, missing=0.0):
+    """Markers on random combinations of the dataset's bundle clouds, some missing."""
+    rng = np.random.default_rng(seed)
+    points = index.bundle_points
+    weights = rng.dirichlet(np.full(points.shape[0], 0.3), size=n_frames)  # (F, S + 1)
+    markers = np.einsum("fs,sjc->fjc", weights, points) + rng.normal(scale=0.01 * scale, size=(n_frames,) + points.shape[1:])
+    if missing:
+        drop = rng.random(markers.shape[:2]) < missing
+        markers[drop] = np.nan
+    return markers
+
+
+# ---------------------------------------------------------------------------------------------
+# The oracle
+# ---------------------------------------------------------------------------------------------
+
+def test_neighbourhoods_grow_by_rings(small_index):
+    index = small_index
+    n = index.n_bundles
+    zero = local_fit.neighbourhoods(index.neighbour_offsets, index.neighbours, n, 0)
+    one = local_fit.neighbourhoods(index.neighbour_offsets, index.neighbours, n, 1)
+    two = local_fit.neighbourhoods(index.neighbour_offsets, index.neighbours, n, 2)
+    for j in range(n):
+        assert zero[j].tolist() == [j]
+        direct = set(index.neighbours[index.neighbour_offsets[j]:index.neighbour_offsets[j + 1]].tolist()) | {j}
+        assert set(one[j].tolist()) == direct
+        assert set(one[j].tolist()) <= set(two[j].tolist())
+    assert any(len(two[j]) > len(one[j]) for j in range(n))
+
+
+def test_exact_markers_pass_through_every_present_marker(small_index):
+    index = small_index
+    markers = _random_markers(index, 6, seed=1, missing=0.15)
+    result = pipeline.solve(index, markers, params=EXACT)
+    present = result.present
+    gap = np.abs(_on_surface(index, result.vertices) - markers)[present]
+    assert gap.max() < 1e-5  # dataset units; the grid is ~4 units across, so < 1e-4 mm at ICT scale
+    assert np.isfinite(result.vertices).all()
+    assert result.method == "fit" and result.noise_mm == (0.0, 0.0)
+
+
+def test_a_dataset_shape_is_reproduced_from_its_own_markers_when_the_data_decide(small_index):
+    """27 marker coordinates tell the grid's 24 shapes apart: with weak priors the fit is that
+    unique combination, everywhere on the mesh, not only at the markers."""
+    index = small_index
+    weak = pipeline.SolveParams(noise_mm=(0.0, 0.0), global_prior=100.0, local_prior=100.0)
+    for shape in (1, 5, 17):
+        truth = index.neutral[None] + index.shapes[shape][None]
+        result = pipeline.solve(index, index.bundle_points[shape][None], params=weak)
+        assert np.abs(result.vertices - truth).max() < 1e-4, shape
+
+
+def test_noisy_markers_are_missed_by_about_the_noise_and_beat_the_raw_markers(small_index):
+    index = small_index
+    rng = np.random.default_rng(4)
+    n_frames = 60
+    t = np.linspace(0.0, 2.0, n_frames)[:, None]
+    points = index.bundle_points
+    weights = 0.5 + 0.4 * np.sin(2 * np.pi * t * np.array([0.5, 0.8, 0.3])[None])    # (F, 3) smooth motion
+    clean = points[0][None] + np.einsum("fs,sjc->fjc", weights, points[[3, 7, 11]] - points[0][None])
+    sigma = 0.01  # dataset units
+    noisy = clean + rng.normal(scale=sigma, size=clean.shape)
+    params = pipeline.SolveParams(noise_mm=(sigma / 0.1, sigma / 0.1), units_per_mm=0.1)
+    result = pipeline.solve(index, noisy, params=params, fps=30.0)
+    surface = _on_surface(index, result.vertices)
+    missed = np.linalg.norm(surface - noisy, axis=2)
+    assert np.median(missed) < 4 * sigma
+    # The fit, knowing the noise and using time, is closer to the clean markers than the markers are.
+    assert np.sqrt(np.mean((surface - clean) ** 2)) < 0.7 * np.sqrt(np.mean((noisy - clean) ** 2))
+
+
+def test_downdated_operators_equal_a_new_inverse(small_index):
+    index = small_index
+    model = pipeline.fit_model(index, 2)
+    n = index.n_bundles
+    rng = np.random.default_rng(2)
+    variance = rng.uniform(1e-6, 1e-4, size=(n, 3))
+    full = local_fit.fit_operators(model, np.ones(n, dtype=bool), variance, 0.3, 0.1)
+    neighbours = index.neighbours[index.neighbour_offsets[0]:index.neighbour_offsets[1]]
+    cases = [rng.random(n) < 0.2 for _ in range(3)]                      # random sets
+    cases.append(np.isin(np.arange(n), [0, neighbours[0]]))               # an adjacent pair
+    cases.append(np.isin(np.arange(n), np.concatenate([[0], neighbours])))  # a whole neighbourhood
+    for missing in cases:
+        present = ~missing
+        want_g, want_l = local_fit.fit_operators(model, present, variance, 0.3, 0.1)
+        got_g, got_l, changed = local_fit.downdated_operators(model, present, *full)
+        np.testing.assert_allclose(got_g, want_g, atol=1e-9 * np.abs(want_g).max())
+        np.testing.assert_allclose(got_l, want_l, atol=1e-9 * np.abs(want_l).max())
+        rows = model.rows
+        touched = np.array([np.any(missing[rows[j][rows[j] >= 0] // 3]) for j in range(n)])
+        assert np.array_equal(changed, touched)
+
+
+def test_the_paper_solve_stays_an_option(small_index):
+    markers = _random_markers(small_index, 3, seed=3)
+    paper = pipeline.solve(small_index, markers, params=pipeline.SolveParams(method="paper"))
+    assert paper.method == "paper" and (paper.simplex >= 0).all()
+    np.testing.assert_allclose(_on_surface(small_index, paper.vertices), markers, atol=1e-9)
+
+
+def test_solve_params_refuse_what_is_not_a_setting():
+    for bad in (dict(method="blend"), dict(noise_mm=(-1.0, 0.5)), dict(noise_mm=(np.nan, 1.0)), dict(noise_mm=(1.0,)),
+                dict(global_prior=0.0), dict(local_prior=np.inf), dict(depth_axis=3), dict(rings=-1)):
+        with pytest.raises(ValueError):
+            pipeline.SolveParams(**bad)
+
+
+# ---------------------------------------------------------------------------------------------
+# The temporal filter
+# ---------------------------------------------------------------------------------------------
+
+def _trajectories(fps, seconds=4.0, n_markers=12, seed=0):
+    t = np.arange(int(seconds * fps)) / fps
+    rng = np.random.default_rng(seed)
+    freq = rng.uniform(0.3, 2.0, size=(1, n_markers, 3))
+    return 0.5 * np.sin(2 * np.pi * freq * t[:, None, None] + rng.uniform(0, 6, size=(1, n_markers, 3)))
+
+
+def test_filter_reduces_noise_and_keeps_gaps():
+    truth = _trajectories(30.0)
+    rng = np.random.default_rng(1)
+    noisy = truth + rng.normal(scale=0.05, size=truth.shape)
+    noisy[40:55, 2] = np.nan
+    out = temporal.filter_markers(noisy, np.full(3, 0.05 ** 2), 30.0)
+    assert np.isnan(out.markers[40:55, 2]).all() and not np.isnan(np.delete(out.markers, 2, axis=1)).any()
+    error = np.sqrt(np.nanmean((out.markers - truth) ** 2))
+    assert error < 0.6 * 0.05
+    assert np.all(out.variance < 0.05 ** 2)
+
+
+def test_filter_settings_hold_at_any_frame_rate():
+    """The same motion sampled at 30 and 120 Hz picks the same motion density (a setting in seconds)."""
+    picked = []
+    for fps in (30.0, 120.0):
+        truth = _trajectories(fps, seed=5)
+        noisy = truth + np.random.default_rng(2).normal(scale=0.02, size=truth.shape)
+        picked.append(temporal.filter_markers(noisy, np.full(3, 0.02 ** 2), fps).motion)
+    assert np.all(np.abs(np.log10(picked[0]) - np.log10(picked[1])) <= 0.5 + 1e-9)
+
+
+def test_noise_is_estimated_from_the_take():
+    truth = _trajectories(30.0, seconds=6.0, n_markers=20, seed=3)
+    rng = np.random.default_rng(3)
+    noisy = truth.copy()
+    noisy[..., :2] += rng.normal(scale=0.03, size=noisy[..., :2].shape)   # 0.3 mm across (cm data)
+    noisy[..., 2] += rng.normal(scale=0.07, size=noisy[..., 2].shape)     # 0.7 mm along depth
+    across, depth = temporal.estimate_noise(noisy, 30.0, units_per_mm=0.1, depth_axis=2)
+    assert 0.2 <= across <= 0.4 and 0.5 <= depth <= 1.0
+
+
+def test_smoother_equals_the_kalman_recursion_it_writes_out():
+    """The per-component 2x2 algebra against the matrix form of the same filter and smoother."""
+    rng = np.random.default_rng(6)
+    z = np.cumsum(rng.normal(size=(25, 4)), axis=0)
+    z[5:8, 1] = np.nan
+    r, q, dt = np.array([0.5, 1.0, 2.0, 0.1]), np.array([1.0, 10.0, 0.1, 3.0]), 0.1
+    got, got_var, got_ll = temporal.smooth_chains(z, r, q, dt)
+    A = np.array([[1.0, dt], [0.0, 1.0]])
+    for c in range(z.shape[1]):
+        Q = q[c] * np.array([[dt ** 3 / 3, dt ** 2 / 2], [dt ** 2 / 2, dt]])
+        first = np.flatnonzero(~np.isnan(z[:, c]))[0]
+        x, P = np.array([z[first, c], 0.0]), np.diag([1e4 * r.max() + 1.0, 1e6])
+        xs, Ps, xp, Pp, ll, seen = [], [], [], [], 0.0, False
+        for f in range(z.shape[0]):
+            if f:
+                x, P = A @ x, A @ P @ A.T + Q
+            xp.append(x), Pp.append(P)
+            if not np.isnan(z[f, c]):
+                s = P[0, 0] + r[c]
+                k = P[:, 0] / s
+                innov = z[f, c] - x[0]
+                if seen:
+                    ll -= 0.5 * (np.log(2 * np.pi * s) + innov ** 2 / s)
+                x, P, seen = x + k * innov, P - np.outer(k, P[0]), True
+            xs.append(x), Ps.append(P)
+        sx, sP = [xs[-1]], [Ps[-1]]
+        for f in range(z.shape[0] - 2, -1, -1):
+            G = Ps[f] @ A.T @ np.linalg.inv(Pp[f + 1])
+            sx.insert(0, xs[f] + G @ (sx[0] - xp[f + 1]))
+            sP.insert(0, Ps[f] + G @ (sP[0] - Pp[f + 1]) @ G.T)
+        np.testing.assert_allclose(got[:, c], [v[0] for v in sx], rtol=1e-9, atol=1e-9)
+        np.testing.assert_allclose(got_var[:, c], [p[0, 0] for p in sP], rtol=1e-7, atol=1e-9)
+        np.testing.assert_allclose(got_ll[c], ll, rtol=1e-9)
+
+
+# ---------------------------------------------------------------------------------------------
+# Kernels against the oracle
+# ---------------------------------------------------------------------------------------------
+
+def _stage_inputs(index, markers, variance, priors=(0.3, 0.1)):
+    model = pipeline.fit_model(index, 2)
+    present = ~np.isnan(markers).any(axis=2)
+    masks, operator = np.unique(present, axis=0, return_inverse=True)
+    ops = [local_fit.fit_operators(model, mask, variance, *priors) for mask in masks]
+    global_inverse = np.stack([o[0] for o in ops])
+    blocks = np.concatenate([o[1] for o in ops])
+    block_of = np.arange(len(ops) * index.n_bundles).reshape(len(ops), index.n_bundles)
+    displacement = np.where(present[..., None], markers - model.rest[None], 0.0).reshape(markers.shape[0], -1)
+    return model, masks, operator.ravel(), global_inverse, blocks, block_of, displacement
+
+
+def _check_stage_parity(index, markers, variance, warp_device):
+    oracle = get_backend("numpy")
+    warp = get_backend(f"warp-{warp_device}")
+    model, masks, operator, g, blocks, block_of, disp = _stage_inputs(index, markers, variance)
+    beta = oracle.global_coefficients(g, operator, disp)
+    np.testing.assert_allclose(warp.global_coefficients(g, operator, disp), beta, rtol=1e-9,
+                               atol=1e-9 * np.abs(beta).max())
+    alpha = oracle.local_coefficients(model, blocks, block_of, operator, disp, beta, 0.3)
+    got = warp.local_coefficients(model, blocks, block_of, operator, disp, beta, 0.3)
+    np.testing.assert_allclose(got, alpha, rtol=1e-9, atol=1e-9 * np.abs(alpha).max())
+    for m, mask in enumerate(masks):
+        frames = np.flatnonzero(operator == m)
+        csr = pipeline.present_weights(index, mask)
+        want = oracle.blend_fit(model, beta[frames], alpha[frames], 0.3, 0.1, index.neutral, *csr)
+        got = warp.blend_fit(model, beta[frames], alpha[frames], 0.3, 0.1, index.neutral, *csr)
+        err = np.abs(got - want).max()
+        assert err < 1e-9, f"blend differs by {err:.3g} (frames {frames.tolist()})"
+
+
+def test_fit_kernels_match_the_oracle_on_seeded_inputs(small_index, warp_device):
+    rng = np.random.default_rng(8)
+    markers = _random_markers(small_index, 7, seed=8, missing=0.2)
+    variance = rng.uniform(1e-6, 1e-3, size=(small_index.n_bundles, 3))
+    _check_stage_parity(small_index, markers, variance, warp_device)
+
+
+def test_fit_kernels_match_the_oracle_on_another_dataset(factories, warp_device):
+    dataset = factories.grid_dataset(n=11, n_shapes=30, seed=5)
+    layout = factories.grid_layout(n=11, step=3)
+    index = pipeline.build_index(dataset, layout, log=None)
+    markers = _random_markers(index, 5, seed=9, missing=0.1)
+    _check_stage_parity(index, markers, np.full((index.n_bundles, 3), 1e-6), warp_device)
+
+
+def test_whole_fit_solve_matches_the_oracle(small_index, warp_device):
+    markers = _random_markers(small_index, 12, seed=10, missing=0.1)
+    params = pipeline.SolveParams(noise_mm=(0.2, 0.4))
+    want = pipeline.solve(small_index, markers, params=params)
+    got = pipeline.solve(small_index, markers, params=params, backend=f"warp-{warp_device}")
+    assert np.abs(got.vertices - want.vertices).max() < 1e-9
