@@ -13,6 +13,7 @@ output: the solve treats them as it treats any missing marker.
 
 from __future__ import annotations
 
+import sys
 from dataclasses import dataclass
 
 import numpy as np
@@ -144,7 +145,7 @@ class FilteredMarkers:
     motion: np.ndarray
 
 
-def _best_motion(z, variance, dt, n_markers, grid):
+def _best_motion(z, variance, dt, n_markers, grid, chains):
     """For each marker (its coordinates together), the grid density of highest likelihood and
     that likelihood. Every candidate is one more set of chains of a single filter pass.
 
@@ -152,14 +153,14 @@ def _best_motion(z, variance, dt, n_markers, grid):
     """
     n_chains = z.shape[1]
     per_marker = n_chains // n_markers
-    chains = np.tile(z, (1, grid.size))
-    log_likelihood = chain_log_likelihood(chains, np.tile(variance, grid.size), np.repeat(grid, n_chains), dt)
+    log_likelihood = chains.chain_log_likelihood(np.tile(z, (1, grid.size)), np.tile(variance, grid.size),
+                                                 np.repeat(grid, n_chains), dt)
     scores = log_likelihood.reshape(grid.size, n_markers, per_marker).sum(axis=2)   # (G, n_markers)
     return grid[scores.argmax(axis=0)], scores.max(axis=0)
 
 
 def filter_markers(markers: np.ndarray, noise_variance: np.ndarray, fps: float, *,
-                   motion_grid: np.ndarray = MOTION_GRID) -> FilteredMarkers:
+                   motion_grid: np.ndarray = MOTION_GRID, chains=None) -> FilteredMarkers:
     """Smooth each marker's trajectory with its own motion density, chosen by likelihood.
 
     Parameters
@@ -172,18 +173,21 @@ def filter_markers(markers: np.ndarray, noise_variance: np.ndarray, fps: float, 
         Frames per second of the take.
     motion_grid : (G,) float array
         Candidate white-acceleration densities (dataset units^2 / s^3).
+    chains : object with ``smooth_chains`` and ``chain_log_likelihood``, optional
+        Who runs the chains: a backend (:func:`lgi_gpu.backends.get_backend`); default this module.
 
     Returns
     -------
     FilteredMarkers
     """
+    chains = chains or _THIS
     markers = np.asarray(markers, dtype=np.float64)
     n_frames, n_markers, _ = markers.shape
     noise = np.broadcast_to(np.asarray(noise_variance, dtype=np.float64), (n_markers, 3)).copy()
     z = markers.reshape(n_frames, 3 * n_markers)
     dt = 1.0 / float(fps)
-    motion, _ = _best_motion(z, noise.ravel(), dt, n_markers, np.asarray(motion_grid, dtype=np.float64))
-    smoothed, smoothed_var, _ = smooth_chains(z, noise.ravel(), np.repeat(motion, 3), dt)
+    motion, _ = _best_motion(z, noise.ravel(), dt, n_markers, np.asarray(motion_grid, dtype=np.float64), chains)
+    smoothed, smoothed_var, _ = chains.smooth_chains(z, noise.ravel(), np.repeat(motion, 3), dt)
     smoothed = smoothed.reshape(n_frames, n_markers, 3)
     missing = np.isnan(markers).any(axis=2)
     smoothed[missing] = np.nan
@@ -196,7 +200,8 @@ def filter_markers(markers: np.ndarray, noise_variance: np.ndarray, fps: float, 
 
 
 def estimate_noise(markers: np.ndarray, fps: float, *, units_per_mm: float, depth_axis: int = 2,
-                   noise_grid_mm: np.ndarray = NOISE_GRID_MM, motion_grid: np.ndarray = MOTION_GRID) -> tuple[float, float]:
+                   noise_grid_mm: np.ndarray = NOISE_GRID_MM, motion_grid: np.ndarray = MOTION_GRID,
+                   chains=None) -> tuple[float, float]:
     """The take's marker noise (mm) across and along depth, by likelihood of the filter's model.
 
     Every marker's likelihood is maximised over its own motion density for each candidate noise;
@@ -209,11 +214,13 @@ def estimate_noise(markers: np.ndarray, fps: float, *, units_per_mm: float, dept
     units_per_mm : float
         Dataset units per millimetre (0.1 for centimetres).
     depth_axis : int
+    chains : as :func:`filter_markers`
 
     Returns
     -------
     (noise across depth, noise along depth), in mm
     """
+    chains = chains or _THIS
     markers = np.asarray(markers, dtype=np.float64)
     n_frames, n_markers, _ = markers.shape
     dt = 1.0 / float(fps)
@@ -221,7 +228,10 @@ def estimate_noise(markers: np.ndarray, fps: float, *, units_per_mm: float, dept
     best = []
     for axes in ([a for a in range(3) if a != depth_axis], [depth_axis]):
         z = markers[:, :, axes].reshape(n_frames, n_markers * len(axes))
-        totals = [_best_motion(z, np.full(z.shape[1], (sigma * units_per_mm) ** 2), dt, n_markers, grid)[1].sum()
+        totals = [_best_motion(z, np.full(z.shape[1], (sigma * units_per_mm) ** 2), dt, n_markers, grid, chains)[1].sum()
                   for sigma in noise_grid_mm]
         best.append(float(noise_grid_mm[int(np.argmax(totals))]))
     return best[0], best[1]
+
+
+_THIS = sys.modules[__name__]  # the default runner of the chains: the functions above

@@ -18,7 +18,7 @@ import warp as wp
 from tqdm.auto import tqdm
 
 from lgi_gpu.fallback.solve import TIE_TOLERANCE
-from lgi_gpu.kernels import blend, choice, containment, local_fit, projection
+from lgi_gpu.kernels import blend, choice, containment, local_fit, projection, temporal
 from lgi_gpu.kernels.containment import CONTAINMENT_TOLERANCE_F32
 from lgi_gpu.kernels.device_index import device_index
 from lgi_gpu.kernels.projection import PROJECTION_TOLERANCE_F32
@@ -250,6 +250,27 @@ class WarpBackend:
             self._up(_i32(stitch_offsets), wp.int32), self._up(_i32(stitch_bundles), wp.int32),
             self._up(np.ascontiguousarray(stitch_weights, dtype=np.float64), wp.float64))
         return dense.numpy()
+
+
+    # The temporal filter ----------------------------------------------------------------------
+    def _chains(self, z, variance, q):
+        return (self._up(np.ascontiguousarray(z, dtype=np.float64), wp.float64),
+                self._up(np.ascontiguousarray(variance, dtype=np.float64), wp.float64),
+                self._up(np.ascontiguousarray(q, dtype=np.float64), wp.float64))
+
+    def chain_log_likelihood(self, z, variance, q, dt: float) -> np.ndarray:
+        """See :func:`lgi_gpu.fallback.temporal.chain_log_likelihood`."""
+        if np.asarray(z).size == 0:
+            return np.zeros(np.asarray(z).shape[1])
+        return temporal.chain_log_likelihood(*self._chains(z, variance, q), float(dt)).numpy()
+
+    def smooth_chains(self, z, variance, q, dt: float):
+        """See :func:`lgi_gpu.fallback.temporal.smooth_chains`."""
+        z = np.asarray(z, dtype=np.float64)
+        if z.size == 0:
+            return z.copy(), z.copy(), np.zeros(z.shape[1])
+        smoothed, var, ll = temporal.smooth_chains(*self._chains(z, variance, q), float(dt))
+        return smoothed.numpy(), var.numpy(), ll.numpy()
 
 
 # Device copies of fit models, keyed by (id(model), device), each dropped when its model dies.

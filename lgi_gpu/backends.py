@@ -8,13 +8,14 @@ from __future__ import annotations
 
 from types import SimpleNamespace
 
-from lgi_gpu.fallback import local_fit
+from lgi_gpu.fallback import local_fit, temporal
 from lgi_gpu.fallback import solve as oracle
 
 BACKENDS = ("numpy", "warp-cpu", "warp-cuda", "auto")
 STAGES = ("project_to_span", "containing_simplices", "project_outside", "reproduced_points",
           "neighbour_fit_costs", "choose_over_time", "blend_vertices")
 FIT_STAGES = ("global_coefficients", "local_coefficients", "blend_fit")
+FILTER_STAGES = ("chain_log_likelihood", "smooth_chains")
 
 
 def warp_available(device: str) -> bool:
@@ -45,6 +46,7 @@ def get_backend(name: str):
     if name == "numpy":
         stages = {stage: getattr(oracle, stage) for stage in STAGES}
         stages.update({stage: getattr(local_fit, stage) for stage in FIT_STAGES})
+        stages.update({stage: getattr(temporal, stage) for stage in FILTER_STAGES})
         return SimpleNamespace(name="numpy", **stages)
     device = name.split("-", 1)[1]
     if not warp_available(device):

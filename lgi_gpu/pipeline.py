@@ -500,13 +500,14 @@ def fit_operators(model: local_fit.FitModel, present: np.ndarray, variance: np.n
     return cache[key]
 
 
-def marker_noise_mm(markers: np.ndarray, params: SolveParams, fps: float) -> tuple[float, float]:
+def marker_noise_mm(stages, markers: np.ndarray, params: SolveParams, fps: float) -> tuple[float, float]:
     """The noise (mm, across and along depth) the fit assumes: given, estimated, or for a short take assumed."""
     if params.noise_mm is not None:
         return float(params.noise_mm[0]), float(params.noise_mm[1])
     if markers.shape[0] < fps:
         return SHORT_TAKE_NOISE_MM
-    return temporal.estimate_noise(markers, fps, units_per_mm=params.units_per_mm, depth_axis=params.depth_axis)
+    return temporal.estimate_noise(markers, fps, units_per_mm=params.units_per_mm, depth_axis=params.depth_axis,
+                                   chains=stages)
 
 
 def solve_fit(stages, index: LgiIndex, markers: np.ndarray, params: SolveParams, *, fps: float,
@@ -514,7 +515,7 @@ def solve_fit(stages, index: LgiIndex, markers: np.ndarray, params: SolveParams,
     """The neighbourhood fit (``SolveParams.method == "fit"``) of validated markers; see :func:`solve`."""
     n_frames, n_bundles = markers.shape[:2]
     present = ~np.isnan(markers).any(axis=2)
-    noise_mm = marker_noise_mm(markers, params, fps)
+    noise_mm = marker_noise_mm(stages, markers, params, fps)
     exact = noise_mm == (0.0, 0.0)
     axis_noise = np.full(3, noise_mm[0])
     axis_noise[params.depth_axis] = noise_mm[1]
@@ -524,7 +525,7 @@ def solve_fit(stages, index: LgiIndex, markers: np.ndarray, params: SolveParams,
     fitted = markers
     variance = noise_variance
     if params.temporal_filter and not exact and n_frames >= 3 and present.any():
-        filtered = temporal.filter_markers(markers, noise_variance, fps)
+        filtered = temporal.filter_markers(markers, noise_variance, fps, chains=stages)
         fitted, variance = filtered.markers, filtered.variance
     variance = variance + (NOISE_FLOOR_MM * params.units_per_mm) ** 2
 

@@ -263,3 +263,18 @@ def test_whole_fit_solve_matches_the_oracle(small_index, warp_device):
     want = pipeline.solve(small_index, markers, params=params)
     got = pipeline.solve(small_index, markers, params=params, backend=f"warp-{warp_device}")
     assert np.abs(got.vertices - want.vertices).max() < 1e-9
+
+
+def test_filter_kernels_match_the_oracle(warp_device):
+    rng = np.random.default_rng(11)
+    z = np.cumsum(rng.normal(scale=0.1, size=(40, 30)), axis=0)
+    z[rng.random(z.shape) < 0.1] = np.nan
+    z[:3, 4] = np.nan                                         # a chain that starts late
+    r = rng.uniform(1e-4, 1e-2, size=30)
+    q = 10.0 ** rng.uniform(-1, 4, size=30)
+    oracle, warp = get_backend("numpy"), get_backend(f"warp-{warp_device}")
+    want = oracle.smooth_chains(z, r, q, 1 / 30)
+    got = warp.smooth_chains(z, r, q, 1 / 30)
+    for a, b, what in zip(got, want, ("smoothed", "variance", "log-likelihood")):
+        np.testing.assert_allclose(a, b, rtol=1e-9, atol=1e-12, err_msg=what)
+    np.testing.assert_allclose(warp.chain_log_likelihood(z, r, q, 1 / 30), want[2], rtol=1e-9)

@@ -1,0 +1,162 @@
+"""The temporal filter as Warp kernels (twins of :mod:`lgi_gpu.fallback.temporal`): one thread per
+chain (a coordinate of a marker under one candidate motion density), frames in order inside it.
+
+The recursion is the oracle's, component by component, in float64: a chain's filter is sequential
+in time, and thousands of chains (markers x coordinates x candidates) make the parallelism.
+"""
+
+from __future__ import annotations
+
+import warp as wp
+
+__all__ = ["chain_log_likelihood", "smooth_chains"]
+
+
+@wp.func
+def _first_observation(z: wp.array2d(dtype=wp.float64), c: int) -> wp.float64:
+    for f in range(z.shape[0]):
+        if not wp.isnan(z[f, c]):
+            return z[f, c]
+    return wp.float64(0.0)
+
+
+@wp.kernel
+def filter_chains_kernel(z: wp.array2d(dtype=wp.float64), r: wp.array(dtype=wp.float64),
+                         q: wp.array(dtype=wp.float64), dt: wp.float64, start_var: wp.float64, store: int,
+                         log_likelihood: wp.array(dtype=wp.float64), filtered: wp.array3d(dtype=wp.float64),
+                         predicted: wp.array3d(dtype=wp.float64)):
+    c = wp.tid()
+    rc = r[c]
+    x0 = _first_observation(z, c)
+    x1 = wp.float64(0.0)
+    p00 = start_var
+    p01 = wp.float64(0.0)
+    p11 = wp.float64(1.0e6)
+    q00 = q[c] * dt * dt * dt / wp.float64(3.0)
+    q01 = q[c] * dt * dt / wp.float64(2.0)
+    q11 = q[c] * dt
+    ll = wp.float64(0.0)
+    seen = int(0)
+    for f in range(z.shape[0]):
+        if f > 0:
+            x0 = x0 + dt * x1
+            n00 = p00 + wp.float64(2.0) * dt * p01 + dt * dt * p11 + q00
+            n01 = p01 + dt * p11 + q01
+            n11 = p11 + q11
+            p00 = n00
+            p01 = n01
+            p11 = n11
+        if store != 0:
+            predicted[0, f, c] = x0
+            predicted[1, f, c] = x1
+            predicted[2, f, c] = p00
+            predicted[3, f, c] = p01
+            predicted[4, f, c] = p11
+        obs = z[f, c]
+        if not wp.isnan(obs):
+            s = p00 + rc
+            innovation = obs - x0
+            k0 = p00 / s
+            k1 = p01 / s
+            x0 = x0 + k0 * innovation
+            x1 = x1 + k1 * innovation
+            u11 = p11 - k1 * p01
+            u01 = p01 - k0 * p01
+            u00 = p00 - k0 * p00
+            p00 = u00
+            p01 = u01
+            p11 = u11
+            if seen != 0:
+                ll -= wp.float64(0.5) * (wp.log(wp.float64(6.283185307179586) * s) + innovation * innovation / s)
+            seen = 1
+        if store != 0:
+            filtered[0, f, c] = x0
+            filtered[1, f, c] = x1
+            filtered[2, f, c] = p00
+            filtered[3, f, c] = p01
+            filtered[4, f, c] = p11
+    log_likelihood[c] = ll
+
+
+@wp.kernel
+def smooth_backward_kernel(filtered: wp.array3d(dtype=wp.float64), predicted: wp.array3d(dtype=wp.float64),
+                           dt: wp.float64, smoothed: wp.array2d(dtype=wp.float64),
+                           smoothed_var: wp.array2d(dtype=wp.float64)):
+    c = wp.tid()
+    last = filtered.shape[1] - 1
+    x0 = filtered[0, last, c]
+    x1 = filtered[1, last, c]
+    s00 = filtered[2, last, c]
+    s01 = filtered[3, last, c]
+    s11 = filtered[4, last, c]
+    smoothed[last, c] = x0
+    smoothed_var[last, c] = s00
+    for step in range(last):
+        f = last - 1 - step
+        f00 = filtered[2, f, c]
+        f01 = filtered[3, f, c]
+        f11 = filtered[4, f, c]
+        a00 = predicted[2, f + 1, c]
+        a01 = predicted[3, f + 1, c]
+        a11 = predicted[4, f + 1, c]
+        det = a00 * a11 - a01 * a01
+        m00 = f00 + dt * f01
+        m01 = f01
+        m10 = f01 + dt * f11
+        m11 = f11
+        g00 = (m00 * a11 - m01 * a01) / det
+        g01 = (m01 * a00 - m00 * a01) / det
+        g10 = (m10 * a11 - m11 * a01) / det
+        g11 = (m11 * a00 - m10 * a01) / det
+        d0 = x0 - predicted[0, f + 1, c]
+        d1 = x1 - predicted[1, f + 1, c]
+        x0 = filtered[0, f, c] + g00 * d0 + g01 * d1
+        x1 = filtered[1, f, c] + g10 * d0 + g11 * d1
+        e00 = s00 - a00
+        e01 = s01 - a01
+        e11 = s11 - a11
+        t00 = g00 * e00 + g01 * e01
+        t01 = g00 * e01 + g01 * e11
+        t10 = g10 * e00 + g11 * e01
+        t11 = g10 * e01 + g11 * e11
+        n00 = f00 + t00 * g00 + t01 * g01
+        n01 = f01 + t00 * g10 + t01 * g11
+        n11 = f11 + t10 * g10 + t11 * g11
+        s00 = n00
+        s01 = n01
+        s11 = n11
+        smoothed[f, c] = x0
+        smoothed_var[f, c] = s00
+
+
+def _start_variance(r) -> float:
+    # As the oracle: vague enough that the first observation decides.
+    return 1e4 * float(r.numpy().max(initial=1.0)) + 1.0
+
+
+def chain_log_likelihood(z: wp.array, r: wp.array, q: wp.array, dt: float) -> wp.array:
+    """(C,) float64 log-likelihood per chain. z : (F, C) float64 (NaN missing); r, q : (C,) float64."""
+    device = z.device
+    ll = wp.empty(z.shape[1], dtype=wp.float64, device=device)
+    empty = wp.empty((5, 0, 0), dtype=wp.float64, device=device)
+    wp.launch(filter_chains_kernel, dim=z.shape[1],
+              inputs=[z, r, q, wp.float64(dt), wp.float64(_start_variance(r)), 0], outputs=[ll, empty, empty],
+              device=device)
+    return ll
+
+
+def smooth_chains(z: wp.array, r: wp.array, q: wp.array, dt: float):
+    """Smoothed positions (F, C), their variances (F, C) and the log-likelihood (C,), float64."""
+    device = z.device
+    n_frames, n_chains = z.shape
+    ll = wp.empty(n_chains, dtype=wp.float64, device=device)
+    filtered = wp.empty((5, n_frames, n_chains), dtype=wp.float64, device=device)
+    predicted = wp.empty((5, n_frames, n_chains), dtype=wp.float64, device=device)
+    wp.launch(filter_chains_kernel, dim=n_chains,
+              inputs=[z, r, q, wp.float64(dt), wp.float64(_start_variance(r)), 1], outputs=[ll, filtered, predicted],
+              device=device)
+    smoothed = wp.empty((n_frames, n_chains), dtype=wp.float64, device=device)
+    smoothed_var = wp.empty((n_frames, n_chains), dtype=wp.float64, device=device)
+    wp.launch(smooth_backward_kernel, dim=n_chains, inputs=[filtered, predicted, wp.float64(dt)],
+              outputs=[smoothed, smoothed_var], device=device)
+    return smoothed, smoothed_var, ll

@@ -1,0 +1,133 @@
+"""Frames per second of the default solve (the neighbourhood fit), per backend, on the ICT face.
+
+Usage::
+
+    python perf/bench_fit.py                                   # numpy and warp-cpu, 408 shapes
+    python perf/bench_fit.py --backends warp-cuda --shapes 408,1000 --frames 2000
+
+Datasets and take as ``perf/bench_backends.py`` (the actor's range of motion with about
+``--shapes`` shapes, the 150-marker default layout, the held-out take alex_rom_4 looped to
+``--frames``), markers with 0.5 mm noise across and 1 mm along depth, given to the solve.
+
+Rows, each the best of ``--repeat`` after a warm-up (Warp's compile is not counted):
+
+* whole solve: ``pipeline.solve`` end to end - the temporal filter and the per-set inverses on the
+  host, the three fit stages on the backend, the meshes down - on all markers, and with 3% of the
+  samples missing in runs (every new set of present markers then costs a host downdate and a
+  re-weighting of the stitching, both cached within the take);
+* kernels alone: the three fit stages on one set of present markers with their inputs already on
+  the device and the meshes left there (Warp backends only): what the GPU itself sustains.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+
+import numpy as np
+
+from lgi_gpu import ict, pipeline
+from lgi_gpu.backends import get_backend, warp_available
+from lgi_gpu.markers import corrupt_markers
+from lgi_gpu.metrics import format_table
+
+sys.path.insert(0, __file__.rsplit("/", 1)[0])
+from bench_backends import cached_index, take_markers  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+PARAMS = pipeline.SolveParams(noise_mm=(0.5, 1.0))
+
+
+def log(message):
+    print(message, file=sys.stderr, flush=True)
+
+
+def best_of(repeat, fn):
+    times = []
+    for _ in range(repeat):
+        start = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - start)
+    return min(times)
+
+
+def kernels_alone(backend_name, index, markers, repeat):
+    """Seconds of the three fit stages on device-resident inputs, every marker present."""
+    import warp as wp
+
+    from lgi_gpu.fallback import local_fit as oracle
+    from lgi_gpu.kernels import local_fit as kernels
+
+    stages = get_backend(backend_name)
+    model = pipeline.fit_model(index, PARAMS.rings)
+    variance = np.tile((np.array([0.5, 0.5, 1.0]) * PARAMS.units_per_mm) ** 2, (index.n_bundles, 1))
+    g, local = oracle.fit_operators(model, np.ones(index.n_bundles, bool), variance, PARAMS.global_prior,
+                                    PARAMS.local_prior)
+    arrays = stages._fit_arrays(model)
+    device = stages.device
+    n_frames = markers.shape[0]
+    disp = wp.array((markers - model.rest[None]).reshape(n_frames, -1), dtype=wp.float64, device=device)
+    g_d = wp.array(g[None], dtype=wp.float64, device=device)
+    blocks = wp.array(local, dtype=wp.float64, device=device)
+    block_of = wp.array(np.arange(index.n_bundles, dtype=np.int32)[None], dtype=wp.int32, device=device)
+    frame_op = wp.zeros(n_frames, dtype=wp.int32, device=device)
+    neutral = wp.array(index.neutral.astype(np.float64), dtype=wp.vec3d, device=device)
+    csr = (wp.array(index.stitch_offsets.astype(np.int32), dtype=wp.int32, device=device),
+           wp.array(index.stitch_bundles.astype(np.int32), dtype=wp.int32, device=device),
+           wp.array(index.stitch_weights.astype(np.float64), dtype=wp.float64, device=device))
+
+    def run():
+        beta = kernels.global_coefficients(g_d, frame_op, disp)
+        alpha = kernels.local_coefficients(arrays["gram"], blocks, block_of, frame_op, arrays["rows"], disp, beta,
+                                           PARAMS.global_prior)
+        kernels.blend_fit(arrays["cross"], arrays["rows"], beta, alpha, PARAMS.global_prior, PARAMS.local_prior,
+                          neutral, *csr)
+        wp.synchronize_device(device)
+
+    run()
+    return best_of(repeat, run)
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--backends", default="numpy,warp-cpu")
+    parser.add_argument("--shapes", default="408", help="comma-separated dataset sizes")
+    parser.add_argument("--frames", type=int, default=300)
+    parser.add_argument("--repeat", type=int, default=3)
+    parser.add_argument("--cache-dir", default="/tmp/lgi_bench")
+    args = parser.parse_args(argv)
+    cache = Path(args.cache_dir)
+    cache.mkdir(parents=True, exist_ok=True)
+    actor = ict.ActorFace()
+    rows = []
+    for n_shapes in [int(s) for s in args.shapes.split(",")]:
+        index, _ = cached_index("base", n_shapes, actor, cache, log)
+        clean = take_markers(index, actor, args.frames)
+        noisy = corrupt_markers(clean, seed=0, missing_fraction=0.0)
+        gappy = corrupt_markers(clean, seed=0)
+        for name in args.backends.split(","):
+            device = name.split("-", 1)[-1]
+            if name.startswith("warp") and not warp_available(device):
+                log(f"{name}: not available here, skipped")
+                continue
+            for label, markers in (("all markers", noisy), ("3% missing in runs", gappy)):
+                pipeline.solve(index, markers[:8], backend=name, params=PARAMS)  # compile, fit model
+                pipeline.clear_weight_cache()
+                seconds = best_of(args.repeat, lambda: pipeline.solve(index, markers, backend=name, params=PARAMS))
+                n_sets = np.unique(~np.isnan(markers).any(axis=2), axis=0).shape[0]
+                rows.append({"shapes": n_shapes, "backend": name, "what": f"whole solve, {label} ({n_sets} sets)",
+                             "frames": args.frames, "fps": args.frames / seconds})
+                log(f"{rows[-1]}")
+            if name.startswith("warp"):
+                seconds = kernels_alone(name, index, noisy, args.repeat)
+                rows.append({"shapes": n_shapes, "backend": name, "what": "kernels alone, device-resident",
+                             "frames": args.frames, "fps": args.frames / seconds})
+                log(f"{rows[-1]}")
+    print(format_table(rows, [("shapes", "shapes"), ("backend", "backend"), ("what", "what"), ("frames", "frames"),
+                              ("fps", "frames/s")], floatfmt=".1f"))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
