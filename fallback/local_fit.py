@@ -39,6 +39,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+import scipy.sparse as sp
 
 __all__ = [
     "FitModel",
@@ -303,16 +304,19 @@ def blend_fit(model: FitModel, beta: np.ndarray, alpha: np.ndarray, global_prior
     -------
     (F, V, 3) float64
     """
+    # Per vertex, one coefficient vector over the 3J marker rows: the global beta plus its bundles'
+    # alphas, each scattered to its neighbourhood's rows and weighted by the stitching; the vertex is
+    # then one dot product with its row of the cross matrix.
+    n_frames, n_rows = beta.shape
     n_vertices = model.cross.shape[0]
-    dense = np.asarray(neutral, dtype=np.float64)[None] + global_prior ** 2 * (
-        beta @ model.cross.reshape(3 * n_vertices, -1).T).reshape(beta.shape[0], n_vertices, 3)
-    vertex = np.repeat(np.arange(n_vertices), np.diff(stitch_offsets))
-    for j in range(model.n_bundles):
-        entries = np.flatnonzero(stitch_bundles == j)            # the vertices bundle j stitches
-        if entries.size == 0:
-            continue
-        valid = model.rows[j] >= 0
-        patch = model.cross[vertex[entries][:, None], :, model.rows[j][valid][None, :]]   # (n, m, 3)
-        local = np.tensordot(alpha[:, j, valid], patch, axes=([1], [1]))                 # (F, n, 3)
-        dense[:, vertex[entries]] += (local_prior ** 2 * stitch_weights[entries])[None, :, None] * local
+    stitch = sp.csr_matrix((np.asarray(stitch_weights, dtype=np.float64), stitch_bundles, stitch_offsets),
+                           shape=(n_vertices, model.n_bundles))
+    valid = model.rows >= 0
+    bundle_of_row = np.repeat(np.arange(model.n_bundles), valid.sum(axis=1))
+    dense = np.empty((n_frames, n_vertices, 3))
+    for f in range(n_frames):
+        scattered = np.zeros((model.n_bundles, n_rows))                      # alpha_j on rows N_j
+        scattered[bundle_of_row, model.rows[valid]] = alpha[f][valid]
+        coefficients = global_prior ** 2 * beta[f][None] + local_prior ** 2 * (stitch @ scattered)  # (V, 3J)
+        dense[f] = neutral + np.einsum("vcr,vr->vc", model.cross, coefficients)
     return dense

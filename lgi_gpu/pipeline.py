@@ -39,6 +39,7 @@ from collections import OrderedDict
 from dataclasses import asdict, dataclass
 
 import numpy as np
+import scipy.sparse as sp
 from tqdm.auto import tqdm
 
 from lgi_gpu import build_workers
@@ -569,9 +570,10 @@ def solve_fit(stages, index: LgiIndex, markers: np.ndarray, params: SolveParams,
                     # Exact markers: carry what the noise floor left, so the surface passes through
                     # each present marker (its triangle is stitched to it alone).
                     surface = _bundle_points(index, dense[chunk])
-                    carried = np.where(mask[None, :, None], markers[chunk] - surface, 0.0)
-                    vertex = np.repeat(np.arange(index.n_vertices), np.diff(offsets))
-                    np.add.at(dense, (chunk[:, None], vertex[None]), weights[None, :, None] * carried[:, bundles])
+                    carried = np.where(mask[None, :, None], markers[chunk] - surface, 0.0)   # (f, J, 3)
+                    stitch = sp.csr_matrix((weights, bundles, offsets), shape=(index.n_vertices, n_bundles))
+                    spread = stitch @ carried.transpose(1, 0, 2).reshape(n_bundles, -1)
+                    dense[chunk] += spread.reshape(index.n_vertices, chunk.size, 3).transpose(1, 0, 2)
                 bar.update(chunk.size)
         bar.close()
         residual = np.where(present[..., None], markers - _bundle_points(index, dense), 0.0)
