@@ -3,16 +3,31 @@
 A reader never sees a half-written file, and an interrupted write (an exception, Ctrl-C, a killed
 worker) leaves the old file, or none, in place. The result gets ordinary permissions (the
 process umask), not mkstemp's private 0600.
+
+A temporary file is named ``.<target name>.<host>-<pid>.<random>.tmp[suffix]``. A process killed
+outright (SIGKILL, a power cut) cannot remove its own, so every write to a path first removes the
+temporary files of earlier writes to that same path whose process, on this host, is gone.
+
+:func:`check_output_file` and :func:`check_output_dir` let a command check where it will write
+before it does any work: a folder in the way, a file in the way of a folder, a folder that cannot be
+written, an empty path.
 """
 
 from __future__ import annotations
 
 import contextlib
 import os
+import re
+import socket
 import tempfile
 from pathlib import Path
 
-__all__ = ["atomic_open", "atomic_path", "write_bytes"]
+__all__ = ["atomic_open", "atomic_path", "write_bytes", "check_output_file", "check_output_dir",
+           "remove_stale_temps"]
+
+_HOST = re.sub(r"[^A-Za-z0-9_]", "_", socket.gethostname())[:40] or "host"
+# mkstemp's names before the host and pid were part of them: removed once older than this.
+_LEGACY_STALE_SECONDS = 3600.0
 
 
 def _publish(temp: str, path: Path) -> None:
@@ -20,6 +35,55 @@ def _publish(temp: str, path: Path) -> None:
     os.umask(umask)
     os.chmod(temp, 0o666 & ~umask)
     os.replace(temp, path)
+
+
+def _pid_alive(pid: int) -> bool:
+    if pid == os.getpid():
+        return True
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # someone else's process
+        return True
+    return True
+
+
+def remove_stale_temps(path, suffix: str = "") -> list[Path]:
+    """Remove the temporary files that earlier, killed writes to ``path`` left beside it.
+
+    Only names of this module's pattern for exactly this target are considered: those of a process
+    of this host that no longer runs, and unattributed ones (older releases) untouched for an hour.
+    Returns the removed paths.
+    """
+    import time
+
+    path = Path(path)
+    ours = re.compile(re.escape(f".{path.name}.") + r"(?P<host>[A-Za-z0-9_]+)-(?P<pid>\d+)\.[A-Za-z0-9_]+"
+                      + re.escape(f".tmp{suffix}") + "$")
+    legacy = re.compile(re.escape(f".{path.name}.") + r"[a-z0-9_]{8}" + re.escape(f".tmp{suffix}") + "$")
+    removed = []
+    try:
+        entries = list(os.scandir(path.parent))
+    except OSError:
+        return removed
+    for entry in entries:
+        if not entry.name.startswith(f".{path.name}."):
+            continue
+        match = ours.match(entry.name)
+        try:
+            if match:
+                stale = match["host"] == _HOST and not _pid_alive(int(match["pid"]))
+            elif legacy.match(entry.name):
+                stale = time.time() - entry.stat().st_mtime > _LEGACY_STALE_SECONDS
+            else:
+                continue
+            if stale and entry.is_file(follow_symlinks=False):
+                os.unlink(entry.path)
+                removed.append(Path(entry.path))
+        except OSError:  # gone meanwhile, or not ours to remove: leave it
+            continue
+    return removed
 
 
 @contextlib.contextmanager
@@ -31,7 +95,14 @@ def atomic_path(path, suffix: str = ""):
         path.parent.mkdir(parents=True, exist_ok=True)
     except (FileExistsError, NotADirectoryError):  # a file where a folder of the path should be
         raise NotADirectoryError(f"cannot write {path}: a file is in the way of its folder {path.parent}") from None
-    handle, temp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=f".tmp{suffix}", dir=path.parent)
+    if path.is_dir():
+        raise IsADirectoryError(f"cannot write {path}: it is a folder; give a file path")
+    remove_stale_temps(path, suffix)
+    try:
+        handle, temp = tempfile.mkstemp(prefix=f".{path.name}.{_HOST}-{os.getpid()}.", suffix=f".tmp{suffix}",
+                                        dir=path.parent)
+    except OSError as exc:
+        raise OSError(f"cannot write {path}: {exc.strerror or exc} (in its folder {path.parent})") from None
     os.close(handle)
     try:
         yield temp
@@ -57,4 +128,52 @@ def write_bytes(path, payload: bytes) -> Path:
     path = Path(path)
     with atomic_open(path) as stream:
         stream.write(payload)
+    return path
+
+
+def _nearest_existing(folder: Path) -> Path:
+    while not folder.exists() and folder != folder.parent:
+        folder = folder.parent
+    return folder
+
+
+def _probe_folder(folder: Path, path: Path, option: str) -> None:
+    """Raise OSError naming ``path`` and ``option`` unless a file can be created in ``folder`` (or, where
+    it does not exist yet, in the nearest existing folder above it, where it would be made)."""
+    existing = _nearest_existing(folder)
+    if not existing.is_dir():
+        which = "" if existing == folder else f", {existing} is a file"
+        raise NotADirectoryError(f"cannot write {path}: a file is in the way of its folder {folder} ({option}{which})")
+    try:
+        handle, probe = tempfile.mkstemp(prefix=".lgi-write-check.", dir=existing)
+    except OSError as exc:
+        raise OSError(f"cannot write {path} ({option}): the folder {existing} is not writable "
+                      f"({exc.strerror or exc}); give a path in a folder you can write") from None
+    os.close(handle)
+    os.unlink(probe)
+
+
+def check_output_file(path, option: str = "output") -> Path:
+    """Check, before any work, that ``path`` can be written as a file; return it as a Path.
+
+    Raises ValueError for an empty path or an existing folder, OSError for a folder of the path that is
+    a file or cannot be written; each names ``option`` and the path.
+    """
+    if path is None or not str(path).strip():
+        raise ValueError(f"{option} is empty: give a file path")
+    path = Path(path)
+    if path.is_dir():
+        raise ValueError(f"{option} {str(path)!r} is an existing folder: give a file path")
+    _probe_folder(path.parent, path, option)
+    return path
+
+
+def check_output_dir(path, option: str = "output folder") -> Path:
+    """Check, before any work, that ``path`` is or can be made a writable folder; return it as a Path."""
+    if path is None or not str(path).strip():
+        raise ValueError(f"{option} is empty: give a folder path")
+    path = Path(path)
+    if path.exists() and not path.is_dir():
+        raise ValueError(f"{option} {str(path)!r} is a file, not a folder")
+    _probe_folder(path, path, option)
     return path

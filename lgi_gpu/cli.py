@@ -1,7 +1,9 @@
-"""The ``lgi`` command: build, solve, verify, demo.
+"""The ``lgi`` command and its subcommands (``lgi --help`` lists them).
 
-Every error a user can cause (a bad file, wrong markers, a stale index) ends in one line
-``lgi: error: ...`` and exit status 2, never a traceback.
+Every error a user can cause (a bad file, wrong markers, a stale index, a bad option) ends in one line
+``lgi: error: ...`` and exit status 2, never a traceback; Ctrl-C ends in one line and exit status 130.
+Paths are checked before any work: an output that is an input, a folder where a file goes (or the
+reverse), a folder that cannot be written.
 """
 
 from __future__ import annotations
@@ -15,6 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from lgi_gpu import set_commands
+from lgi_gpu.arguments import LgiArgumentParser, number, whole
 from lgi_gpu.export import write_npz, write_obj_sequence
 
 __all__ = ["main"]
@@ -47,14 +50,56 @@ def _load_layout(spec: str, dataset):
     return load_layout(spec, n_vertices=dataset.n_vertices)
 
 
-def save_result(path, result, index) -> Path:
-    """Write a solve result as NPZ (no pickle), atomically."""
+DESCRIPTION = "lgi: a dense face mesh per frame from sparse facial markers, by local geometric indexing."
+
+
+def warn(message: str) -> None:
+    """A warning line on stderr, ``lgi: warning: ...``."""
+    print(f"lgi: warning: {message}", file=sys.stderr)
+
+
+def save_result(path, result, index, **extra) -> Path:
+    """Write a solve result as NPZ (no pickle), atomically.
+
+    ``empty_frames`` (F,) bool marks the frames without any marker (their mesh is the neutral).
+    """
     path = Path(path)
+    extra.setdefault("empty_frames", ~result.present.any(axis=1))
     write_npz(path, vertices=result.vertices.astype(np.float32), simplex=result.simplex,
               shape_ids=result.shape_ids, weights=result.weights, inside=result.inside,
               residual=result.residual, present=result.present, bundle_names=index.bundle_names,
-              shape_names=index.shape_names)
+              shape_names=index.shape_names, **extra)
     return path
+
+
+def warn_static_bundles(dataset, layout) -> np.ndarray:
+    """Warn when some bundles are moved by no dataset shape; return the (J,) bool mask of those."""
+    moved = np.abs(layout.positions(dataset.shapes)).max(axis=(0, 2)) if dataset.n_shapes else np.zeros(0)
+    extent = float(np.ptp(dataset.neutral, axis=0).max())
+    static = moved <= 1e-7 * max(extent, 1e-12)
+    if static.all():
+        warn(f"the dataset does not move these bundles: every one of its {dataset.n_shapes} shapes equals the "
+             f"neutral at all {layout.n_bundles} bundles, so the index can only give the neutral face; "
+             "check that the shapes are displacements on the neutral's topology")
+    elif static.any():
+        names = [layout.names[j] for j in np.flatnonzero(static)]
+        warn(f"the dataset does not move these bundles ({len(names)} of {layout.n_bundles}): "
+             f"{', '.join(names[:8])}{', ...' if len(names) > 8 else ''}; their markers can only give the neutral "
+             "there: add shapes that move them, or move the bundles")
+    return static
+
+
+def _check_build_paths(args) -> None:
+    """Before any work: ``--out`` is a writable file path that is none of the build's inputs."""
+    from lgi_gpu.capture.cli_support import refuse_overwriting_inputs
+
+    inputs = {"--layout": None if args.layout == "default" else args.layout,
+              "--tags-file": getattr(args, "tags_file", None),
+              "--rig": None if getattr(args, "rig", "actor") == "actor" else getattr(args, "rig", None)}
+    if args.dataset != "default" and Path(args.dataset).is_dir():
+        for k, obj in enumerate(sorted(Path(args.dataset).glob("*.obj"))):
+            inputs[f"--dataset file {obj.name}"] = str(obj)
+    refuse_overwriting_inputs(inputs, {"--out": args.out}, {})
 
 
 def write_frame_objs(folder, vertices, index, frames, prefix="frame") -> list[Path]:
@@ -67,8 +112,11 @@ def cmd_build(args) -> int:
     from lgi_gpu.index import save_index
     from lgi_gpu.pipeline import build_index
 
+    _check_build_paths(args)
     dataset = _load_dataset(args.dataset, args.poses)
     layout = _load_layout(args.layout, dataset)
+    layout.check_against(dataset)
+    warn_static_bundles(dataset, layout)
     from lgi_gpu.pipeline import BuildParams
 
     params = BuildParams(weight_method=args.weights, weight_resolution=args.weight_resolution)
@@ -81,20 +129,24 @@ def cmd_build(args) -> int:
 
 
 def cmd_solve(args) -> int:
+    from lgi_gpu.capture.cli_support import check_solve_paths, read_take_for_solve, warn_empty_frames, \
+        write_take_outputs
+
+    check_solve_paths(args)  # before any work: no output overwrites an input, every output can be written
     if set_commands.wants_set_solve(args):  # an index set, --smooth or --rbf
         return set_commands.cmd_solve_set(args)
-    from lgi_gpu.capture.cli_support import read_take_for_solve, write_take_outputs
     from lgi_gpu.index import load_index
     from lgi_gpu.pipeline import SolveParams, solve
 
     index = load_index(args.index)
     take = read_take_for_solve(index, args)  # C3D/TRC/CSV/NPZ, --mapping/--units/--stabilise/--fill-gaps
     markers = take.markers
+    empty = warn_empty_frames(take, args.out, warn)
     start = time.perf_counter()
     result = solve(index, markers, backend=args.backend, progress=not args.quiet,
                    params=SolveParams(temporal_weight=args.temporal_weight))
-    seconds = time.perf_counter() - start
-    save_result(args.out, result, index)
+    seconds = max(time.perf_counter() - start, 1e-9)
+    save_result(args.out, result, index, empty_frames=empty)
     print(f"solved {result.n_frames} frames in {seconds:.1f} s ({result.n_frames / seconds:.1f} frames/s); "
           f"{100 * result.inside[result.present].mean():.1f}% of present markers inside a tet; wrote {args.out}")
     if args.obj_dir:
@@ -115,12 +167,32 @@ def cmd_verify(args) -> int:
         from lgi_gpu.pipeline import build_index
 
         dataset = _load_dataset(args.dataset, args.poses)
-        index = build_index(dataset, _load_layout(args.layout, dataset), progress=not args.quiet)
+        layout = _load_layout(args.layout, dataset)
+        layout.check_against(dataset)
+        warn_static_bundles(dataset, layout)
+        index = build_index(dataset, layout, progress=not args.quiet)
+    if not args.quiet:
+        print(f"verifying {index.n_shapes - 1} shapes of {index.n_bundles} bundles (backend {args.backend})",
+              flush=True)
     report = verify_index(index, backend=args.backend, threshold=args.threshold_mm * UNITS_PER_MM,
                           progress=not args.quiet)
     for line in report.lines(UNITS_PER_MM):
         print(line)
-    return 0 if len(report.failures) == 0 else 1
+    return 0 if report.passed else 1
+
+
+def _check_demo_args(args):
+    """Before any work: the take exists, the frame count fits it, the output folder can be written."""
+    from lgi_gpu.atomic import check_output_dir
+    from lgi_gpu.ict import embedded_take_names, load_embedded_take
+
+    known = [n for n in embedded_take_names()]
+    if args.take not in known:
+        raise ValueError(f"--take {args.take!r} is not an embedded take; known takes: {', '.join(known)}")
+    available = load_embedded_take(args.take).weights.shape[0]
+    if args.frames > available:
+        raise ValueError(f"--frames {args.frames}: the take {args.take} has {available} frames; give at most that")
+    check_output_dir(args.out, "--out")
 
 
 def cmd_demo(args) -> int:
@@ -132,6 +204,7 @@ def cmd_demo(args) -> int:
     from lgi_gpu.pipeline import build_index, solve
     from lgi_gpu.verify import verify_index
 
+    _check_demo_args(args)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     print("1/4 dataset: the ICT face driven by the embedded alex_rom_3 range-of-motion take")
@@ -142,7 +215,7 @@ def cmd_demo(args) -> int:
     print("2/4 index build")
     index = build_index(dataset, layout, progress=not args.quiet)
     save_index(index, out / "index.npz")
-    print("3/4 verification: every dataset shape from its own bundles")
+    print("3/4 verification: every dataset shape from its own bundles", flush=True)
     report = verify_index(index, backend=args.backend, progress=not args.quiet)
     for line in report.lines(UNITS_PER_MM):
         print("    " + line)
@@ -155,7 +228,7 @@ def cmd_demo(args) -> int:
     write_markers(out / "markers.npz", markers, layout.names)
     start = time.perf_counter()
     result = solve(index, markers, backend=args.backend, progress=not args.quiet)
-    seconds = time.perf_counter() - start
+    seconds = max(time.perf_counter() - start, 1e-9)
     save_result(out / "result.npz", result, index)
     errors = vertex_errors(result.vertices, truth, dataset.marker_region)
     residual = bundle_residual(layout, result.vertices, markers)
@@ -174,8 +247,10 @@ def cmd_demo(args) -> int:
 def build_parser() -> argparse.ArgumentParser:
     from lgi_gpu.backends import BACKENDS
 
-    parser = argparse.ArgumentParser(prog="lgi", description=__doc__.splitlines()[0])
-    sub = parser.add_subparsers(dest="command", required=True)
+    parser = LgiArgumentParser(prog="lgi", usage="lgi [-h] COMMAND ...", description=DESCRIPTION,
+                               formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND", help=argparse.SUPPRESS,
+                                parser_class=LgiArgumentParser)
 
     def common(p, backend=True):
         p.add_argument("--quiet", action="store_true", help="no progress bars")
@@ -185,15 +260,15 @@ def build_parser() -> argparse.ArgumentParser:
     def dataset_args(p):
         p.add_argument("--dataset", default="default", help="'default' (embedded ICT) or a folder of OBJ files")
         p.add_argument("--layout", default="default", help="'default' or a layout JSON/CSV")
-        p.add_argument("--poses", type=int, default=300, help="range-of-motion poses in the default dataset")
+        p.add_argument("--poses", type=whole(1), default=300, help="range-of-motion poses in the default dataset")
 
     p = sub.add_parser("build", help="build an index file from a dataset and a marker layout")
     dataset_args(p)
     p.add_argument("--out", default="index.npz")
     p.add_argument("--weights", default="exact", choices=("exact", "moderngl", "opencl", "auto"),
                    help="natural-neighbour weights: exact Sibson, or rasterised in UV by GL/OpenCL")
-    p.add_argument("--weight-resolution", type=int, default=1024, help="UV raster size for moderngl/opencl")
-    p.add_argument("--workers", type=int, default=0,
+    p.add_argument("--weight-resolution", type=whole(1), default=1024, help="UV raster size for moderngl/opencl")
+    p.add_argument("--workers", type=whole(0), default=0,
                    help="processes tetrahedralising bundles: 0 (default) every core, 1 in this process; the index "
                         "is identical whatever the number (also for index sets: --jaw-bins, --tag-clouds)")
     set_commands.add_set_build_options(p)
@@ -205,8 +280,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--markers", required=True, help="C3D, TRC, CSV or NPZ take, NaN/occluded = missing")
     p.add_argument("--out", default="result.npz")
     p.add_argument("--obj-dir", help="also write one OBJ per frame here")
-    p.add_argument("--obj-every", type=int, default=1, help="with --obj-dir: every Nth frame")
-    p.add_argument("--temporal-weight", type=float, default=0.01,
+    p.add_argument("--obj-every", type=whole(1), default=1, help="with --obj-dir: every Nth frame")
+    p.add_argument("--temporal-weight", type=number(0.0), default=0.01,
                    help="cost (dataset units) of a simplex sharing no shape with the previous frame's")
     from lgi_gpu.capture.cli_support import add_take_options
 
@@ -219,19 +294,24 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("verify", help="reconstruct every dataset shape from its own bundles")
     p.add_argument("--index", help="an index file; default: build one from --dataset/--layout")
     dataset_args(p)
-    p.add_argument("--threshold-mm", type=float, default=0.01)
+    p.add_argument("--threshold-mm", type=number(0.0, strict=True), default=0.01,
+                   help="a distinguishable shape fails above this max vertex error (mm)")
     common(p)
     p.set_defaults(func=cmd_verify)
 
     p = sub.add_parser("demo", help="the whole job on the embedded default dataset")
     p.add_argument("--out", default="lgi_demo")
     p.add_argument("--take", default="S07-001", help="embedded take to reconstruct (held out from the dataset)")
-    p.add_argument("--frames", type=int, default=300)
+    p.add_argument("--frames", type=whole(1), default=300, help="frames of the take to reconstruct")
     common(p)
     p.set_defaults(func=cmd_demo)
 
     for module_name in EXTENSION_COMMANDS:
         importlib.import_module(module_name).add_parser(sub)
+    width = max(len(name) for name in sub.choices) + 2
+    helps = {action.dest: action.help for action in sub._choices_actions}
+    parser.epilog = "commands (lgi COMMAND --help for each):\n" + "\n".join(
+        f"  {name:<{width}}{' '.join(str(helps.get(name, '')).split())}" for name in sub.choices)
     return parser
 
 
@@ -240,8 +320,12 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
     try:
         return args.func(args)
+    except KeyboardInterrupt:  # Ctrl-C: every file written so far is whole (atomic writes), none half-written
+        print(f"\nlgi {args.command}: interrupted; nothing half-written is left (every output is written whole "
+              "or not at all)", file=sys.stderr)
+        return 130
     except (ValueError, OSError) as exc:  # bad input, or a path that cannot be read or written: one line
-        print(f"lgi: error: {exc}", file=sys.stderr)
+        print(f"lgi: error: {' '.join(str(exc).split())}", file=sys.stderr)
         return 2
 
 

@@ -22,7 +22,7 @@ from lgi_gpu.npz import write_npz_stream
 FORMAT_VERSION = 1
 FORMAT_MAGIC = "lgi_gpu-index"
 
-__all__ = ["LgiIndex", "FORMAT_VERSION", "save_index", "load_index", "IndexFileError"]
+__all__ = ["LgiIndex", "FORMAT_VERSION", "save_index", "load_index", "validate_index", "IndexFileError"]
 
 
 class IndexFileError(ValueError):
@@ -272,8 +272,118 @@ def load_index(path: str | os.PathLike, *, dataset_fingerprint: str | None = Non
     except (zipfile.BadZipFile, zlib.error, EOFError, OSError, ValueError, KeyError) as exc:
         raise IndexFileError(f"index file {str(path)!r} is truncated or corrupt ({type(exc).__name__}: {exc})") from None
     index = LgiIndex(**values)
+    validate_index(index, f"index file {str(path)!r}")
     if dataset_fingerprint is not None and dataset_fingerprint != index.dataset_fingerprint:
         raise IndexFileError(f"index file {str(path)!r} is stale: it was built from another dataset; rebuild it")
     if layout_fingerprint is not None and layout_fingerprint != index.layout_fingerprint:
         raise IndexFileError(f"index file {str(path)!r} is stale: it was built for another marker layout; rebuild it")
     return index
+
+
+class _Corrupt(Exception):
+    pass
+
+
+def _shape(name, array, shape):
+    if array.ndim != len(shape) or any(want is not None and have != want for have, want in zip(array.shape, shape)):
+        want = "(" + ", ".join("*" if w is None else str(w) for w in shape) + ")"
+        raise _Corrupt(f"{name} has shape {array.shape}, expected {want}")
+
+
+def _ints(name, array, shape, upper, lower=0):
+    _shape(name, array, shape)
+    if array.dtype.kind not in "iu":
+        raise _Corrupt(f"{name} holds {array.dtype} values, expected integer ids")
+    if array.size and (array.min() < lower or array.max() >= upper):
+        bad = int(array.max()) if array.max() >= upper else int(array.min())
+        raise _Corrupt(f"{name} holds id {bad}, outside [{lower}, {upper})")
+
+
+def _floats(name, array, shape, allow_inf=False):
+    _shape(name, array, shape)
+    if array.dtype.kind != "f":
+        raise _Corrupt(f"{name} holds {array.dtype} values, expected floats")
+    bad = np.isnan(array) if allow_inf else ~np.isfinite(array)
+    if bad.any():
+        raise _Corrupt(f"{name} holds {int(bad.sum())} NaN{'' if allow_inf else ' or infinite'} values")
+
+
+def _offsets(name, array, groups, total):
+    _ints(name, array, (groups + 1,), total + 1)
+    if array[0] != 0 or array[-1] != total or np.any(np.diff(array) < 0):
+        raise _Corrupt(f"{name} is not a run of offsets from 0 to {total} (first {int(array[0])}, last "
+                       f"{int(array[-1])}{', decreasing somewhere' if np.any(np.diff(array) < 0) else ''})")
+
+
+def _within_owner(name, ids, owner, offsets):
+    """Every id of ``ids`` lies in the range ``offsets[owner]:offsets[owner + 1]`` of its owner."""
+    if ids.size and np.any((ids < offsets[owner]) | (ids >= offsets[owner + 1])):
+        k = int(np.flatnonzero((ids < offsets[owner]) | (ids >= offsets[owner + 1]))[0])
+        raise _Corrupt(f"{name}[{k}] = {int(ids[k])} is not a simplex of its own bundle {int(owner[k])}")
+
+
+def validate_index(index: LgiIndex, source: str = "index") -> None:
+    """Check an index's arrays against each other: shapes, finite values, ids in range, offsets that
+    run from 0 to the length of what they index. Raises IndexFileError naming ``source`` and the first
+    array that is wrong (a corrupt or hand-edited file), so a solve never indexes out of range or
+    reconstructs from NaN."""
+    try:
+        v, j = index.neutral.shape[0] if index.neutral.ndim == 2 else -1, index.bundle_names.shape[0]
+        _floats("neutral", index.neutral, (None, 3))
+        s1 = index.shapes.shape[0] if index.shapes.ndim == 3 else -1
+        _floats("shapes", index.shapes, (None, v, 3))
+        if s1 < 1:
+            raise _Corrupt("shapes is empty: it must hold at least the neutral")
+        _shape("shape_names", index.shape_names, (s1,))
+        _shape("bundle_names", index.bundle_names, (j,))
+        if j < 1:
+            raise _Corrupt("the index has no bundle")
+        _ints("triangles", index.triangles, (None, 3), v)
+        _ints("faces", index.faces, (None, None), v)
+        _floats("uv", index.uv, (None, 2))
+        _ints("face_uv", index.face_uv, index.faces.shape, index.uv.shape[0])
+        _ints("bundle_triangles", index.bundle_triangles, (j, 3), v)
+        _floats("bundle_barycentric", index.bundle_barycentric, (j, 3))
+        _floats("bundle_points", index.bundle_points, (s1, j, 3))
+        _offsets("cloud_offsets", index.cloud_offsets, j, index.cloud_shapes.shape[0])
+        _ints("cloud_shapes", index.cloud_shapes, (None,), s1)
+        _ints("bundle_rank", index.bundle_rank, (j,), 4)
+        _floats("span_origin", index.span_origin, (j, 3))
+        _floats("span_projector", index.span_projector, (j, 3, 3))
+        t = index.simplex_shapes.shape[0]
+        _ints("simplex_shapes", index.simplex_shapes, (None, 4), s1)
+        _offsets("simplex_offsets", index.simplex_offsets, j, t)
+        h = index.facet_shapes.shape[0]
+        _ints("facet_shapes", index.facet_shapes, (None, 3), s1)
+        _offsets("facet_offsets", index.facet_offsets, j, h)
+        _ints("facet_owner", index.facet_owner, (h,), t)
+        _within_owner("facet_owner", index.facet_owner, np.repeat(np.arange(j), np.diff(index.facet_offsets)),
+                      index.simplex_offsets)
+        _floats("grid_origin", index.grid_origin, (j, 3))
+        _floats("grid_cell_size", index.grid_cell_size, (j, 3))
+        if np.any(index.grid_cell_size <= 0):
+            raise _Corrupt("grid_cell_size holds a size <= 0")
+        _ints("grid_dims", index.grid_dims, (j, 3), 2**31, lower=1)
+        cells = np.prod(index.grid_dims, axis=1)
+        _offsets("grid_cell_offset", index.grid_cell_offset, j, int(cells.sum()))
+        if np.any(np.diff(index.grid_cell_offset) != cells):
+            raise _Corrupt("grid_cell_offset does not match grid_dims")
+        c, e = int(cells.sum()), index.grid_cell_simplices.shape[0]
+        _offsets("grid_cell_start", index.grid_cell_start, c, e)
+        _ints("grid_cell_simplices", index.grid_cell_simplices, (e,), t)
+        cell_bundle = np.repeat(np.arange(j), cells)
+        entry_bundle = np.repeat(cell_bundle, np.diff(index.grid_cell_start))
+        _within_owner("grid_cell_simplices", index.grid_cell_simplices, entry_bundle, index.simplex_offsets)
+        _ints("neighbours", index.neighbours, (None,), j)
+        _offsets("neighbour_offsets", index.neighbour_offsets, j, index.neighbours.shape[0])
+        _floats("geodesic_distances", index.geodesic_distances, (j, v), allow_inf=True)
+        w = index.stitch_bundles.shape[0]
+        _ints("stitch_bundles", index.stitch_bundles, (w,), j)
+        _offsets("stitch_offsets", index.stitch_offsets, v, w)
+        _floats("stitch_weights", index.stitch_weights, (w,))
+        if np.any(index.stitch_weights < 0):
+            raise _Corrupt("stitch_weights holds negative weights")
+        if not 0 < index.marker_region <= v:
+            raise _Corrupt(f"marker_region {index.marker_region} is outside (0, {v}]")
+    except _Corrupt as exc:
+        raise IndexFileError(f"{source} is corrupt: {exc}; rebuild it with `lgi build`") from None

@@ -11,6 +11,8 @@ from __future__ import annotations
 
 import csv
 import io
+import zipfile
+import zlib
 from pathlib import Path
 
 import numpy as np
@@ -206,6 +208,7 @@ def read_markers(path) -> tuple[np.ndarray, tuple[str, ...]]:
     if not path.is_file():
         raise ValueError(f"{path}: no such marker file")
     if fmt == "npz":
+        _check_npz_archive(path)
         try:
             with np.load(path, allow_pickle=False) as data:
                 if "markers" not in data or "names" not in data:
@@ -216,8 +219,9 @@ def read_markers(path) -> tuple[np.ndarray, tuple[str, ...]]:
             if str(path) in str(exc):
                 raise
             raise ValueError(f"{path}: not a readable marker NPZ ({exc})") from None
-        except OSError as exc:
-            raise ValueError(f"{path}: not a readable marker NPZ ({exc})") from None
+        except (OSError, EOFError, zipfile.BadZipFile, zlib.error, KeyError) as exc:
+            raise ValueError(f"{path}: not a markers file: its NPZ archive is unreadable ({type(exc).__name__}: "
+                             f"{exc})") from None
         markers = _as_markers(f"{path}: markers", markers)
         if len(names) != markers.shape[1]:
             raise ValueError(f"{path}: {len(names)} names for {markers.shape[1]} markers")
@@ -228,6 +232,21 @@ def read_markers(path) -> tuple[np.ndarray, tuple[str, ...]]:
     markers = markers.copy()
     markers[np.any(np.isnan(markers), axis=2)] = np.nan
     return markers, names
+
+
+def _check_npz_archive(path: Path) -> None:
+    """Refuse, naming the file, what is not a ZIP archive (an NPZ is one) before numpy sees it: numpy
+    would read anything else as a pickle, and an empty file as an EOFError."""
+    try:
+        size = path.stat().st_size
+        with open(path, "rb") as stream:
+            head = stream.read(4)
+    except OSError as exc:
+        raise ValueError(f"{path}: cannot read the markers file ({exc.strerror or exc})") from None
+    if size == 0:
+        raise ValueError(f"{path}: not a markers file: it is empty (0 bytes)")
+    if head not in (b"PK\x03\x04", b"PK\x05\x06") or not zipfile.is_zipfile(path):
+        raise ValueError(f"{path}: not a markers file: not an NPZ archive (keys 'markers' and 'names')")
 
 
 def _read_csv(path: Path) -> tuple[np.ndarray, tuple[str, ...]]:

@@ -244,9 +244,11 @@ def build_index(dataset: Dataset, layout: BundleLayout, *, params: BuildParams |
 def validate_markers(markers, n_bundles: int, names=None, bundle_names=None) -> np.ndarray:
     """Check a take's markers; return (F, J, 3) float64 with NaN for missing samples.
 
-    A marker with any NaN coordinate is missing. Infinite values, a wrong shape or wrong names
-    raise ValueError naming the markers.
+    A marker with any NaN coordinate is missing. Infinite values, a coordinate beyond any plausible
+    face extent (more than 1e6 dataset units from the origin), a wrong shape or wrong names raise
+    ValueError naming the markers.
     """
+    max_coordinate = 1e6  # dataset units: 10 km for a face in centimetres, 1 km in millimetres
     try:
         markers = np.asarray(markers, dtype=np.float64)
     except (TypeError, ValueError) as exc:
@@ -263,6 +265,13 @@ def validate_markers(markers, n_bundles: int, names=None, bundle_names=None) -> 
         frame, bundle = np.argwhere(np.isinf(markers).any(axis=2))[0]
         raise ValueError(f"markers hold infinite values (first at frame {frame}, bundle {bundle}); "
                          "use NaN for a missing marker")
+    with np.errstate(invalid="ignore"):
+        huge = np.abs(markers) > max_coordinate  # NaN compares false: missing samples pass
+    if huge.any():
+        frame, bundle = np.argwhere(huge.any(axis=2))[0]
+        raise ValueError(f"markers hold {int(huge.any(axis=2).sum())} samples beyond any plausible face extent "
+                         f"(|coordinate| > {max_coordinate:g} dataset units; first at frame {frame}, bundle "
+                         f"{bundle}: {markers[frame, bundle].tolist()}); fix them or use NaN for a missing marker")
     if names is not None and bundle_names is not None:
         names = [str(n) for n in names]
         if names != [str(n) for n in bundle_names]:

@@ -20,6 +20,8 @@ from types import SimpleNamespace
 
 import numpy as np
 
+from lgi_gpu.arguments import number, whole
+
 __all__ = ["add_parser", "add_set_build_options", "add_set_solve_options", "build_set", "cmd_solve_set",
            "wants_set_build", "wants_set_solve", "is_index_set_file"]
 
@@ -94,11 +96,14 @@ def build_set(args, dataset, layout, params, kind: str):
 
 
 def cmd_build_set(args) -> int:
-    from lgi_gpu.cli import _load_dataset, _load_layout
+    from lgi_gpu.cli import _check_build_paths, _load_dataset, _load_layout, warn_static_bundles
     from lgi_gpu.pipeline import BuildParams
 
+    _check_build_paths(args)
     dataset = _load_dataset(args.dataset, args.poses)
     layout = _load_layout(args.layout, dataset)
+    layout.check_against(dataset)
+    warn_static_bundles(dataset, layout)
     params = BuildParams(weight_method=args.weights, weight_resolution=args.weight_resolution)
     return build_set(args, dataset, layout, params, args.kind)
 
@@ -158,12 +163,14 @@ def wants_set_solve(args) -> bool:
 
 
 def cmd_solve_set(args) -> int:
-    from lgi_gpu.capture.cli_support import read_take_for_solve, write_take_outputs
-    from lgi_gpu.cli import write_frame_objs
+    from lgi_gpu.capture.cli_support import check_solve_paths, read_take_for_solve, warn_empty_frames, \
+        write_take_outputs
+    from lgi_gpu.cli import warn, write_frame_objs
     from lgi_gpu.export import write_npz
     from lgi_gpu.index_set import Blender
     from lgi_gpu.pipeline import SolveParams, solve
 
+    check_solve_paths(args)  # before any work: no output overwrites an input, every output can be written
     index_set, index = _load_any(args.index)
     reader = _set_proxy(index_set) if index_set is not None else index
     if args.tag and (index_set is None or index_set.kind != "tags"):
@@ -174,6 +181,7 @@ def cmd_solve_set(args) -> int:
         raise ValueError("--recarry needs --smooth")
     take = read_take_for_solve(reader, args)
     markers = take.markers
+    empty = warn_empty_frames(take, args.out, warn)
     params = SolveParams(temporal_weight=args.temporal_weight)
     extra = {}
     start = time.perf_counter()
@@ -217,7 +225,8 @@ def cmd_solve_set(args) -> int:
     names = index_set.basis_names if index_set is not None else index.shape_names
     write_npz(Path(args.out), vertices=vertices.astype(np.float32), simplex=result.simplex,
               shape_ids=result.shape_ids, weights=result.weights, inside=result.inside, residual=result.residual,
-              present=result.present, bundle_names=reader.bundle_names, shape_names=np.array(names), **extra)
+              present=result.present, bundle_names=reader.bundle_names, shape_names=np.array(names), empty_frames=empty,
+              **extra)
     print(f"solved {result.n_frames} frames in {seconds:.1f} s ({result.n_frames / max(seconds, 1e-9):.1f} frames/s); "
           f"{100 * result.inside[result.present].mean():.1f}% of present markers inside a tet; wrote {args.out}")
     if args.obj_dir:
@@ -231,9 +240,9 @@ def add_set_build_options(p) -> None:
     """Index-set options of a build parser (``lgi build-set``, or ``lgi build`` once wired)."""
     p.add_argument("--rig", default="actor", help="jaw: 'actor' (the ICT actor's hinge) or an NPZ with origin, axis, "
                                                   "skin_weights (and optional translation)")
-    p.add_argument("--jaw-bins", type=int, default=0, help="jaw: number of jaw-angle bins (build-set --kind jaw: "
+    p.add_argument("--jaw-bins", type=whole(0), default=0, help="jaw: number of jaw-angle bins (build-set --kind jaw: "
                                                            "default 1; lgi build: 0 = a plain index)")
-    p.add_argument("--jaw-overlap", type=float, default=0.25, help="jaw: bin overlap, a fraction of a bin's width")
+    p.add_argument("--jaw-overlap", type=number(0.0), default=0.25, help="jaw: bin overlap, a fraction of a bin's width")
     p.add_argument("--jaw-spacing", choices=("uniform", "quantile"), default="uniform", help="jaw: bin edges")
     p.add_argument("--tag-clouds", action="store_true", help="one index per dataset tag (lgi build)")
     p.add_argument("--tags-file", help="tags: JSON {tag: [shape names]} (default: the dataset's own tags)")
@@ -246,12 +255,12 @@ def add_set_solve_options(p) -> None:
     p.add_argument("--jaw", help="jaw set: a text or .npy file of jaw angles per frame (default: estimated)")
     p.add_argument("--tag", help="tag set: the cloud for every frame, or @FILE with one tag per frame "
                                  "(default: chosen per frame by fit)")
-    p.add_argument("--switch-cost", type=float, default=0.0,
+    p.add_argument("--switch-cost", type=number(0.0), default=0.0,
                    help="tag set, chosen by fit: cost (dataset units) of changing clouds between frames")
-    p.add_argument("--smooth", type=int, default=0, metavar="W", help="moving average of the shape weights over W "
+    p.add_argument("--smooth", type=whole(0), default=0, metavar="W", help="moving average of the shape weights over W "
                                                                       "(odd) frames")
     p.add_argument("--recarry", action="store_true", help="with --smooth: pass through the markers again")
-    p.add_argument("--rbf", type=float, default=0.0, metavar="SCALE",
+    p.add_argument("--rbf", type=number(0.0), default=0.0, metavar="SCALE",
                    help="RBF variant: Gaussian width SCALE x the mean bundle spacing (0: natural neighbours)")
 
 
@@ -263,12 +272,12 @@ def add_parser(subparsers) -> None:
     p.add_argument("--kind", choices=("jaw", "tags"), required=True)
     p.add_argument("--dataset", default="default", help="'default' (embedded ICT) or a folder of OBJ files")
     p.add_argument("--layout", default="default", help="'default' or a layout JSON/CSV")
-    p.add_argument("--poses", type=int, default=300, help="range-of-motion poses in the default dataset")
+    p.add_argument("--poses", type=whole(1), default=300, help="range-of-motion poses in the default dataset")
     p.add_argument("--out", default="index_set.npz")
     p.add_argument("--weights", default="exact", choices=("exact", "moderngl", "opencl", "auto"))
-    p.add_argument("--weight-resolution", type=int, default=1024)
+    p.add_argument("--weight-resolution", type=whole(1), default=1024)
     add_set_build_options(p)
-    p.add_argument("--workers", type=int, default=0, help="processes per index build (0: every core)")
+    p.add_argument("--workers", type=whole(0), default=0, help="processes per index build (0: every core)")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     p.set_defaults(func=cmd_build_set)
 
@@ -278,8 +287,8 @@ def add_parser(subparsers) -> None:
     p.add_argument("--markers", required=True, help="C3D, TRC, CSV or NPZ take, NaN/occluded = missing")
     p.add_argument("--out", default="result.npz")
     p.add_argument("--obj-dir", help="also write one OBJ per frame here")
-    p.add_argument("--obj-every", type=int, default=1)
-    p.add_argument("--temporal-weight", type=float, default=0.01)
+    p.add_argument("--obj-every", type=whole(1), default=1, help="with --obj-dir: every Nth frame")
+    p.add_argument("--temporal-weight", type=number(0.0), default=0.01)
     add_set_solve_options(p)
     add_take_options(p)
     p.add_argument("--backend", default="numpy", choices=BACKENDS)

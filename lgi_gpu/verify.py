@@ -10,8 +10,11 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from tqdm.auto import tqdm
 
 from lgi_gpu.index import LgiIndex
+
+VERIFY_CHUNK_SHAPES = 24  # shapes per solve call: paces the progress bar
 
 __all__ = ["VerificationReport", "verify_index"]
 
@@ -49,13 +52,31 @@ class VerificationReport:
         return np.flatnonzero(self.twin >= 0)
 
     @property
+    def not_finite(self) -> np.ndarray:
+        """Indices of shapes whose reconstruction holds NaN or infinite values (always failures)."""
+        return np.flatnonzero(~np.isfinite(self.max_error) | ~np.isfinite(self.mean_error))
+
+    @property
     def failures(self) -> np.ndarray:
-        """Indices of distinguishable shapes whose max error exceeds the threshold."""
-        return np.flatnonzero((self.max_error > self.threshold) & (self.twin < 0))
+        """Indices of shapes that fail: a distinguishable shape whose max error exceeds the threshold,
+        or any shape whose error is not a finite number."""
+        above = ~(self.max_error <= self.threshold) & (self.twin < 0)  # NaN compares false: it fails here
+        return np.flatnonzero(above | ~np.isfinite(self.max_error) | ~np.isfinite(self.mean_error))
+
+    @property
+    def passed(self) -> bool:
+        """No failing shape, and a finite bundle residual."""
+        return len(self.failures) == 0 and bool(np.isfinite(self.max_bundle_residual))
 
     def lines(self, units_per_mm: float = 0.1) -> list[str]:
         """Human-readable summary, errors in mm."""
         mm = 1.0 / units_per_mm
+        if len(self.not_finite) or not np.isfinite(self.max_bundle_residual):
+            names = [self.names[s] for s in self.not_finite[:5]]
+            which = f": {', '.join(names)}{', ...' if len(self.not_finite) > 5 else ''}" if names else ""
+            return [f"verification FAILED: the reconstruction holds NaN or infinite values ({len(self.not_finite)} of "
+                    f"{len(self.names)} shapes{which}; bundle residual {self.max_bundle_residual * mm:.3g} mm); "
+                    f"the index is unusable: rebuild it with `lgi build`"]
         worst = int(np.argmax(self.max_error))
         out = [f"verification: {len(self.names)} shapes; max vertex error {self.max_error.max() * mm:.6f} mm "
                f"({self.names[worst]}), mean {self.mean_error.mean() * mm:.2e} mm; "
@@ -88,6 +109,8 @@ def verify_index(index: LgiIndex, *, backend: str = "numpy", threshold: float = 
     shapes : (K,) int array, optional
         Dataset shape indices to verify (0-based, neutral excluded); default all.
     progress : bool
+        A progress bar over the shapes, shown from the start (the shapes are solved in chunks; with
+        no temporal criterion each is solved alone, so chunking changes nothing).
 
     Returns
     -------
@@ -99,14 +122,26 @@ def verify_index(index: LgiIndex, *, backend: str = "numpy", threshold: float = 
         twin_tolerance = float(index.params["tets"]["prune_tolerance"]) * 10
     chosen = np.arange(index.n_shapes - 1) if shapes is None else np.asarray(shapes, dtype=np.int64)
     markers = index.bundle_points[chosen + 1]
-    # Shapes are not a sequence: no temporal criterion.
-    result = solve(index, markers, backend=backend, params=SolveParams(temporal_weight=0.0), progress=progress)
     region = index.marker_region
-    truth = index.neutral[None, :region].astype(np.float64) + index.shapes[chosen + 1, :region]
-    error = np.linalg.norm(result.vertices[:, :region] - truth, axis=2)
     tri, bary = index.bundle_triangles, index.bundle_barycentric
-    on_surface = np.einsum("fjcd,jc->fjd", result.vertices[:, tri], bary)
-    residual = float(np.linalg.norm(on_surface - markers, axis=2).max())
+    max_error = np.zeros(chosen.size)
+    mean_error = np.zeros(chosen.size)
+    residual = 0.0
+    bar = tqdm(total=chosen.size, disable=not progress, desc="verifying", unit="shape", leave=False, mininterval=0.5)
+    bar.refresh()  # drawn now, before the first chunk's solve
+    for rows in np.array_split(np.arange(chosen.size), max(1, -(-chosen.size // VERIFY_CHUNK_SHAPES))):
+        if rows.size == 0:
+            continue
+        # Shapes are not a sequence: no temporal criterion.
+        result = solve(index, markers[rows], backend=backend, params=SolveParams(temporal_weight=0.0))
+        truth = index.neutral[None, :region].astype(np.float64) + index.shapes[chosen[rows] + 1, :region]
+        error = np.linalg.norm(result.vertices[:, :region] - truth, axis=2)
+        max_error[rows], mean_error[rows] = error.max(axis=1), error.mean(axis=1)
+        on_surface = np.einsum("fjcd,jc->fjd", result.vertices[:, tri], bary)
+        gap = np.linalg.norm(on_surface - markers[rows], axis=2)
+        residual = float(np.max([residual, gap.max()]))  # NaN propagates: a NaN residual fails
+        bar.update(rows.size)
+    bar.close()
 
     # Nearest other shape at the bundles (max over bundles of the distance), neutral included.
     flat = index.bundle_points.reshape(index.n_shapes, -1)
@@ -119,6 +154,6 @@ def verify_index(index: LgiIndex, *, backend: str = "numpy", threshold: float = 
         if distance[nearest] <= twin_tolerance:
             twin[row] = nearest
     names = tuple(str(index.shape_names[s + 1]) for s in chosen)
-    return VerificationReport(names=names, max_error=error.max(axis=1), mean_error=error.mean(axis=1),
+    return VerificationReport(names=names, max_error=max_error, mean_error=mean_error,
                               max_bundle_residual=residual, twin=twin, twin_tolerance=twin_tolerance,
                               threshold=threshold)

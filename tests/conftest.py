@@ -95,3 +95,29 @@ def warp_device(request):
     if request.param == "cuda" and not wp.is_cuda_available():
         pytest.skip("warp.is_cuda_available() is False: no CUDA device here")
     return request.param
+
+
+# ------------------------------------------------------------------------------------ the fast subset
+
+# `pytest -m "not slow"` is the edit loop's subset (README, "Tests"): it leaves out what takes seconds
+# a test on 2 cores, for the reason given. The whole suite stays the README's test command and CI's.
+SLOW_MODULES = {
+    "test_batch.py": "starts local Ray clusters and worker processes",
+    "test_real_face.py": "builds and verifies an index of the full ICT face",
+    "test_parallel_build.py": "spawns build worker processes",
+    "test_capture_tools.py": "fits actors and rigs on the ICT face",
+    "test_jaw.py": "builds jaw index sets of the ICT actor",
+    "test_viz.py": "builds a 30-pose ICT index, renders it and serves the preview",
+}
+SLOW_TESTS = {
+    ("test_nn_raster.py", "test_incremental_equals_full_ict"): "rasterises the full ICT face, twice",
+    ("test_nn_raster.py", "test_ict_box_converges_to_oracle"): "rasterises the full ICT face at rising sizes",
+}
+
+
+def pytest_collection_modifyitems(config, items):
+    for item in items:
+        module = item.path.name
+        reason = SLOW_MODULES.get(module) or SLOW_TESTS.get((module, getattr(item, "originalname", item.name)))
+        if reason:
+            item.add_marker(pytest.mark.slow(reason=reason))

@@ -1,7 +1,5 @@
 """The shipped ICT face and takes, the ARKit CSV reader, the non-linear actor, the ROM dataset."""
 
-import time
-
 import numpy as np
 import pytest
 
@@ -177,11 +175,10 @@ def test_combinations_are_not_sums(actor, face):
     assert np.abs(half - 0.5 * full).max() > 0.005
 
 
-def test_displacements_vectorised_and_fast(actor):
+def test_displacements_vectorised(actor):
+    """Chunked and whole evaluation agree (the time it takes: perf/bench_unit_timings.py)."""
     take = load_embedded_take("S07-001").weights[:1000]
-    start = time.perf_counter()
     out = actor.displacements(take, chunk=128)
-    assert time.perf_counter() - start < 10.0
     assert out.shape == (1000, 9409, 3) and out.dtype == np.float32
     np.testing.assert_allclose(actor.displacements(take[:7], chunk=3), out[:7], atol=1e-5)
     with pytest.raises(ValueError, match="weights"):
@@ -216,10 +213,8 @@ def test_rom_dataset_small(actor, face):
 
 
 def test_default_dataset_deterministic():
-    start = time.perf_counter()
+    """Two builds of the default dataset are identical (its build time: perf/bench_unit_timings.py)."""
     first = default_dataset()
-    elapsed = time.perf_counter() - start
     assert 300 < first.n_shapes < 1000
-    assert elapsed < 15.0
     second = default_dataset()
     assert first.fingerprint() == second.fingerprint()

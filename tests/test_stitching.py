@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import os
-import time
 
 import numpy as np
 import pytest
@@ -350,18 +349,14 @@ def ict():
                       ("dummy",), marker_region=int(data["narrow_face_vertex_count"]))
     vertices = farthest_points(neutral[:6706].astype(np.float64), 150)
     layout = BundleLayout.from_vertices([f"b{k}" for k in range(150)], vertices)
-    start = time.perf_counter()
     stitching = st.StitchingData.build(dataset, layout)
-    build_s = time.perf_counter() - start
-    return dataset, layout, stitching, build_s
+    return dataset, layout, stitching
 
 
 def test_ict_weights(ict):
-    dataset, layout, stitching, build_s = ict
-    start = time.perf_counter()
+    """The full weights of the ICT face (their time: perf/bench_unit_timings.py)."""
+    dataset, layout, stitching = ict
     offsets, ids, w = stitching.weights()
-    full_s = build_s + time.perf_counter() - start
-    assert full_s < 2.0, f"full recompute took {full_s:.2f} s"
     n = dataset.n_vertices
     assert offsets.shape == (n + 1,) and np.all(np.diff(offsets) >= 1)  # every vertex covered
     assert np.all(np.isfinite(w)) and np.all(w > 0)
@@ -387,12 +382,11 @@ def test_ict_weights(ict):
 
 
 def test_ict_missing_bundles(ict):
-    dataset, layout, stitching, _ = ict
+    """Re-weighting with 10 bundles missing (its time: perf/bench_unit_timings.py)."""
+    dataset, layout, stitching = ict
     present = np.ones(layout.n_bundles, dtype=bool)
     present[np.random.default_rng(3).choice(layout.n_bundles, 10, replace=False)] = False
-    start = time.perf_counter()
     offsets, ids, w = stitching.weights(present)
-    assert time.perf_counter() - start < 1.0
     assert np.all(present[ids])
     assert np.all(np.isfinite(w)) and np.all(w > 0)
     np.testing.assert_allclose(np.add.reduceat(w, offsets[:-1]), 1.0, atol=1e-12)

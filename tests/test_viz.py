@@ -2,9 +2,15 @@
 
 One small index (30 range-of-motion poses, default layout) and one short noisy take are built once
 for the module; every test reads them.
+
+Renders need a headless OpenGL (Mesa's EGL) and the preview page a Chromium: system packages, not
+pip's. Where one is missing its tests skip, saying which, unless ``CI`` or ``LGI_REQUIRE_RASTER``
+is set (``.ci/run`` installs both and sets it): then they fail.
 """
 
 from __future__ import annotations
+
+import os
 
 import numpy as np
 import pytest
@@ -12,6 +18,26 @@ import pytest
 from lgi_gpu.cli import main, save_result
 
 FRAMES = 8
+REQUIRE = bool(os.environ.get("CI") or os.environ.get("LGI_REQUIRE_RASTER"))
+
+
+def _missing(component: str, why: str, install: str):
+    message = f"{component} unavailable: {why} (Debian: apt-get install -y {install})"
+    if REQUIRE:
+        pytest.fail(f"{message}; CI/LGI_REQUIRE_RASTER is set, so it must run here")
+    pytest.skip(message)
+
+
+@pytest.fixture(scope="module")
+def egl():
+    """A headless OpenGL context can be made (the renders); else skip, or fail where CI requires it."""
+    from lgi_gpu.viz.render import MeshRenderer, RenderError
+
+    try:
+        with MeshRenderer(np.array([[0, 1, 2]]), width=16, height=16, supersample=1):
+            pass
+    except RenderError as exc:
+        _missing("headless OpenGL (EGL)", str(exc).split(";")[0], "libegl1 libegl-mesa0 libgl1-mesa-dri")
 
 
 @pytest.fixture(scope="module")
@@ -47,7 +73,7 @@ def _not_blank(image: np.ndarray) -> None:
 
 # ------------------------------------------------------------------------------------------ render
 
-def test_render_face_is_upright_lit_and_framed(small_take):
+def test_render_face_is_upright_lit_and_framed(small_take, egl):
     from lgi_gpu.viz.render import MeshRenderer, default_camera
 
     _, index, take, _ = small_take
@@ -72,7 +98,7 @@ def test_render_face_is_upright_lit_and_framed(small_take):
     _not_blank(shaded)
 
 
-def test_lgi_render_writes_png_frames_and_mp4(small_take, tmp_path):
+def test_lgi_render_writes_png_frames_and_mp4(small_take, tmp_path, egl):
     import cv2
 
     folder, index, take, _ = small_take
@@ -119,7 +145,7 @@ def test_lgi_render_rejects_bad_inputs(small_take, tmp_path, capsys):
 
 # ------------------------------------------------------------------------------------------ report
 
-def test_lgi_report_html_has_every_method_and_embedded_images(small_take, tmp_path):
+def test_lgi_report_html_has_every_method_and_embedded_images(small_take, tmp_path, egl):
     import base64
     import json
     from html.parser import HTMLParser
@@ -207,10 +233,8 @@ def preview(small_take):
 
 @pytest.fixture(scope="module")
 def browser():
-    import os
-
     if not os.path.exists(CHROMIUM):
-        pytest.fail(f"{CHROMIUM} is missing: apt-get install -y chromium")
+        _missing("Chromium", f"{CHROMIUM} is missing", "chromium fonts-dejavu-core")
     from playwright.sync_api import sync_playwright
 
     with sync_playwright() as playwright:

@@ -8,14 +8,139 @@ from __future__ import annotations
 
 import csv
 import io
+import os
 from pathlib import Path
 
 import numpy as np
 
-__all__ = ["add_take_options", "read_take_for_solve", "write_take_outputs"]
+__all__ = ["add_take_options", "read_take_for_solve", "write_take_outputs", "check_solve_paths",
+           "refuse_overwriting_inputs", "warn_empty_frames", "check_take_frame"]
 
 DATASET_UNITS = "cm"  # the ICT face and the embedded dataset
 UNITS_PER_MM = 0.1
+#: A sample farther than this share of the face's extent outside its bundle's cloud is "far outside".
+FAR_OUTSIDE_SHARE = 0.05
+#: A take where more than this share of the present samples are far outside is refused.
+FAR_OUTSIDE_LIMIT = 0.5
+
+
+def _same_file(a, b) -> bool:
+    try:
+        return os.path.samefile(a, b)
+    except OSError:
+        return os.path.realpath(os.path.abspath(a)) == os.path.realpath(os.path.abspath(b))
+
+
+def refuse_overwriting_inputs(inputs: dict, files: dict, folders: dict) -> None:
+    """Before any work: refuse an output that is an input or another output, then check that every
+    output file and folder can be written. ``inputs``, ``files`` and ``folders`` map an option to a path
+    (None: not given)."""
+    from lgi_gpu.atomic import check_output_dir, check_output_file
+
+    outputs = {**{k: v for k, v in files.items() if v is not None},
+               **{k: v for k, v in folders.items() if v is not None}}
+    for option, path in outputs.items():
+        if not str(path).strip():
+            raise ValueError(f"{option} is empty: give a {'folder' if option in folders else 'file'} path")
+        for source, given in inputs.items():
+            if given is not None and str(given).strip() and _same_file(path, given):
+                raise ValueError(f"{option} {str(path)!r} is the input {source}: it would be overwritten; "
+                                 "write the output to another path")
+    names = list(outputs)
+    for a in range(len(names)):
+        for b in range(a + 1, len(names)):
+            if _same_file(outputs[names[a]], outputs[names[b]]):
+                raise ValueError(f"{names[a]} and {names[b]} are the same path {str(outputs[names[a]])!r}: "
+                                 "give each output its own")
+    for option, path in files.items():
+        if path is not None:
+            check_output_file(path, option)
+    for option, path in folders.items():
+        if path is not None:
+            check_output_dir(path, option)
+
+
+def check_solve_paths(args) -> None:
+    """``lgi solve`` / ``solve-set``, before any work: every output can be written and none is an input."""
+    tag = getattr(args, "tag", None)
+    inputs = {"--index": args.index, "--markers": args.markers, "--mapping": getattr(args, "mapping", None),
+              "--jaw": getattr(args, "jaw", None), "--tag": tag[1:] if tag and tag.startswith("@") else None}
+    files = {"--out": args.out, "--usd": getattr(args, "usd", None), "--head-motion": getattr(args, "head_motion", None)}
+    refuse_overwriting_inputs(inputs, files, {"--obj-dir": getattr(args, "obj_dir", None)})
+
+
+def warn_empty_frames(take, out, warn) -> np.ndarray:
+    """Warn about the frames without any marker (they come out as the neutral face); their (F,) mask."""
+    empty = ~take.present.any(axis=1)
+    if empty.any():
+        frames = np.flatnonzero(empty)
+        shown = ", ".join(str(int(f)) for f in frames[:8]) + (", ..." if frames.size > 8 else "")
+        warn(f"{frames.size} of {take.n_frames} frames of {take.path} have no marker at all (frames {shown}): "
+             f"they come out as the neutral face, marked True in {out}'s 'empty_frames'")
+    return empty
+
+
+def _similarity(points: np.ndarray, reference: np.ndarray):
+    """Scale s, rotation angle (degrees) and offset of the best fit ``reference ~ s R points + t``."""
+    mp, mr = points.mean(axis=0), reference.mean(axis=0)
+    p, r = points - mp, reference - mr
+    u, sigma, vt = np.linalg.svd(r.T @ p)
+    d = np.sign(np.linalg.det(u @ vt)) or 1.0
+    rotation = u @ np.diag([1.0, 1.0, d]) @ vt
+    variance = float(np.sum(p ** 2))
+    scale = float((sigma * [1.0, 1.0, d]).sum() / variance) if variance > 0 else 1.0
+    angle = float(np.degrees(np.arccos(np.clip((np.trace(rotation) - 1) / 2, -1.0, 1.0))))
+    return scale, angle, mp - mr
+
+
+def _face_box(index):
+    clouds = np.asarray(index.bundle_points, dtype=np.float64)  # (S + 1, J, 3)
+    reference = clouds[0]
+    centre = 0.5 * (reference.min(axis=0) + reference.max(axis=0))
+    extent = float(np.linalg.norm(reference.max(axis=0) - reference.min(axis=0))) or 1.0
+    return clouds, reference, centre, extent
+
+
+def check_take_frame(take, index, *, stabilised: bool = False) -> None:
+    """Refuse a take whose markers cannot be this index's face as they stand, saying why and what to do.
+
+    When most present samples lie far outside every cloud of their bundle, a similarity fit of the
+    markers to the neutral tells wrong units (a scale) from another coordinate frame (an offset or
+    rotation).
+    """
+    clouds, reference, centre, extent = _face_box(index)
+    markers = take.markers
+    present = take.present
+    low, high = clouds.min(axis=0), clouds.max(axis=0)  # (J, 3) each bundle's cloud box
+    outside = np.linalg.norm(np.maximum(low - markers, 0) + np.maximum(markers - high, 0), axis=2)
+    far = present & (outside > FAR_OUTSIDE_SHARE * extent)
+    share = far.sum() / max(int(present.sum()), 1)
+    if share <= FAR_OUTSIDE_LIMIT:
+        return
+    frames = [f for f in np.flatnonzero(present.sum(axis=1) >= 3)]
+    frames = frames[:: max(1, len(frames) // 50)]
+    fits = [_similarity(markers[f, present[f]], reference[present[f]]) for f in frames]
+    if not fits:
+        return  # too few markers per frame to tell; refused elsewhere
+    scale = float(np.median([1.0 / s if s > 0 else np.inf for s, _, _ in fits]))  # the markers' size / the face's
+    angle = float(np.median([a for _, a, _ in fits]))
+    offset = float(np.median([np.linalg.norm(t) for _, _, t in fits])) / UNITS_PER_MM
+    head = (f"{take.path}: {100 * share:.0f} % of the present marker samples lie far (> "
+            f"{FAR_OUTSIDE_SHARE * extent / UNITS_PER_MM:.0f} mm) outside every cloud of their bundle")
+    if not 0.85 < scale < 1.0 / 0.85:
+        hint = " (2.54: inches)" if abs(scale - 2.54) < 0.15 or abs(scale - 1 / 2.54) < 0.03 else ""
+        raise ValueError(
+            f"{head}: the markers are about {scale:.2g} times the size of the index's face{hint} after reading them as "
+            f"{take.units}: wrong units? give --units mm|cm|m, or convert the take to one of them "
+            f"(the index is in {DATASET_UNITS}); --skip-frame-check solves anyway")
+    if stabilised:
+        raise ValueError(
+            f"{head}, even after --stabilise: the take's face is not the index's (another actor or layout?); "
+            "build an index for this actor (lgi fit-actor), or --skip-frame-check to solve anyway")
+    raise ValueError(
+        f"{head}: the take is offset about {offset:.0f} mm and turned {angle:.0f} degrees from the index's face: another "
+        "coordinate frame (head motion, the capture volume's origin); --stabilise aligns every frame to the "
+        "neutral; --skip-frame-check solves anyway")
 
 
 def add_take_options(parser) -> None:
@@ -25,17 +150,23 @@ def add_take_options(parser) -> None:
     parser.add_argument("--units", choices=("mm", "cm", "m"),
                         help="units of the take's coordinates (default: what the file states; C3D default mm; "
                              "CSV/NPZ without a statement: the dataset's cm)")
-    parser.add_argument("--fps", type=float, help="frame rate (default: the file's; 30 if it has none)")
+    from lgi_gpu.arguments import number, whole
+
+    parser.add_argument("--fps", type=number(0.0, strict=True),
+                        help="frame rate (default: the file's; 30 if it has none)")
     parser.add_argument("--stabilise", action="store_true",
                         help="remove the rigid head motion (align each frame to the neutral on the least-moving "
                              "markers, weighted by how non-rigid each is in the dataset)")
-    parser.add_argument("--fill-gaps", type=int, metavar="N", default=None,
+    parser.add_argument("--fill-gaps", type=whole(0), metavar="N", default=None,
                         help="fill missing markers: gaps of <= N frames by interpolation, longer ones rigidly "
                              "from neighbouring markers (default: leave gaps to the solve)")
     parser.add_argument("--fill-method", choices=("linear", "cubic"), default="cubic",
                         help="interpolation of short gaps with --fill-gaps")
     parser.add_argument("--head-motion", metavar="CSV", help="with --stabilise: write the head motion removed, per frame")
     parser.add_argument("--usd", metavar="PATH", help="also write the solved frames as one animated USD mesh")
+    parser.add_argument("--skip-frame-check", action="store_true",
+                        help="solve even when most markers lie far outside the index's clouds (refused otherwise "
+                             "as wrong units or another coordinate frame)")
     parser.add_argument("--usd-head", action="store_true",
                         help="with --stabilise and --usd: animate the mesh's parent Xform with the head motion "
                              "removed, so the face moves with the head as captured")
@@ -62,6 +193,8 @@ def read_take_for_solve(index, args, log=print):
 
         take = stabilise_take(take, index)
         log(take.head_motion.summary(UNITS_PER_MM))
+    if not getattr(args, "skip_frame_check", False):
+        check_take_frame(take, index, stabilised=bool(getattr(args, "stabilise", False)))
     if getattr(args, "fill_gaps", None) is not None:
         from dataclasses import replace
 

@@ -379,14 +379,54 @@ def _resolve_labels(source: str, labels: list[str], bundle_names: list[str], map
     return [column_of.get(name) for name in bundle_names], [label_of.get(name, "") for name in bundle_names]
 
 
-def _spread(points: np.ndarray) -> float:
-    """Median over frames of the RMS distance of the present points from their centroid."""
+def _rms_spread(points: np.ndarray) -> float:
+    return float(np.sqrt(np.mean(np.sum((points - points.mean(axis=0)) ** 2, axis=1))))
+
+
+def _spread_ratio(markers: np.ndarray, reference: np.ndarray) -> float:
+    """Median over frames of the markers' spread (RMS distance from their centroid) over the spread of
+    the same bundles on the reference: only the bundles present in each frame are compared."""
     values = []
-    for frame in points:
-        frame = frame[~np.isnan(frame).any(axis=1)]
-        if len(frame) >= 3:
-            values.append(np.sqrt(np.mean(np.sum((frame - frame.mean(axis=0)) ** 2, axis=1))))
+    for frame in markers:
+        present = ~np.isnan(frame).any(axis=1)
+        if present.sum() >= 3:
+            below = _rms_spread(reference[present])
+            if below > 0:
+                values.append(_rms_spread(frame[present]) / below)
     return float(np.median(values)) if values else float("nan")
+
+
+#: A sample farther than this many face extents from the reference face is no marker of it.
+IMPLAUSIBLE_EXTENTS = 50.0
+#: Fewest markers a frame needs (and this share of the bundles) for the take to be solved.
+MIN_MARKERS, MIN_MARKER_SHARE = 4, 0.1
+
+
+def check_plausible(markers: np.ndarray, reference: np.ndarray, source: str, bundle_names, units: str = "") -> None:
+    """Refuse a take that cannot be markers of the ``reference`` face (the bundles on the neutral): a
+    sample beyond any plausible face extent (refused like an infinite one), or too few markers in
+    every frame to reconstruct a face from."""
+    low, high = reference.min(axis=0), reference.max(axis=0)
+    centre, extent = 0.5 * (low + high), float(np.linalg.norm(high - low)) or 1.0
+    present = ~np.isnan(markers).any(axis=2)
+    with np.errstate(over="ignore", invalid="ignore"):
+        distance = np.linalg.norm(markers - centre, axis=2)
+    implausible = present & ~(distance <= IMPLAUSIBLE_EXTENTS * extent)
+    if implausible.any():
+        frame, bundle = (int(v) for v in np.argwhere(implausible)[0])
+        raise ValueError(
+            f"{source}: {int(implausible.sum())} marker samples lie beyond any plausible face extent (first: frame "
+            f"{frame}, marker {bundle_names[bundle]!r} at {np.array2string(markers[frame, bundle], precision=3)}, "
+            f"{distance[frame, bundle]:.3g} {units} from a face {extent:.3g} {units} across); fix or delete those "
+            "samples (NaN is a missing marker)")
+    counts = present.sum(axis=1)
+    need = min(len(bundle_names), max(MIN_MARKERS, int(np.ceil(MIN_MARKER_SHARE * len(bundle_names)))))
+    if counts.max() < need:
+        with_marker = int(present.any(axis=0).sum())
+        raise ValueError(
+            f"{source}: too few markers: at most {int(counts.max())} of the index's {len(bundle_names)} bundles have "
+            f"a marker in any frame ({with_marker} in the whole take), and a face needs at least {need}; are the "
+            "take's labels mapped to the bundles (--mapping)?")
 
 
 def read_take(path, *, bundle_names=None, mapping=None, units: str | None = None, dataset_units: str = "cm",
@@ -481,7 +521,9 @@ def read_take(path, *, bundle_names=None, mapping=None, units: str | None = None
     if np.isnan(markers).all():
         raise ValueError(f"{source}: every marker sample of the take is missing")
     if reference is not None:
-        ratio = _spread(markers) / _spread(np.asarray(reference, dtype=np.float64)[None])
+        reference = np.asarray(reference, dtype=np.float64)
+        check_plausible(markers, reference, source, bundle_names, dataset_units)
+        ratio = _spread_ratio(markers, reference)
         if np.isfinite(ratio) and not 1 / 3 < ratio < 3:
             raise ValueError(f"{source}: the markers span {ratio:.3g} times the index's bundles after reading "
                              f"them as {take_units}; are the units wrong? (give the units: mm, cm or m)")

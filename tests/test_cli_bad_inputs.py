@@ -1,0 +1,549 @@
+"""Every bad input a new user's probe found, through the ``lgi`` command line.
+
+Each test feeds one bad input to ``main([...])`` (or to ``lgi`` in a subprocess where a signal is
+involved) and asserts what the user sees: one line on stderr that names the input, exit status 2
+(130 for Ctrl-C), no traceback, no NaN in an output, no input overwritten, no file half-written.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import io
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+import zipfile
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from lgi_gpu.cli import build_parser, main
+from lgi_gpu.index import save_index
+from lgi_gpu.markers import write_markers
+from lgi_gpu.npz import write_npz_stream
+
+README = Path(__file__).resolve().parents[1] / "README.md"
+
+
+# ------------------------------------------------------------------------------------------ helpers
+
+@pytest.fixture(scope="module")
+def index_path(small_index, tmp_path_factory):
+    return save_index(small_index, tmp_path_factory.mktemp("index") / "index.npz")
+
+
+def _names(index):
+    return [str(n) for n in index.bundle_names]
+
+
+def _take(index, folder: Path, name: str = "take.npz", markers=None) -> Path:
+    """Eight frames: the markers of dataset shapes 1..8 (an index's own shapes: inside its clouds)."""
+    if markers is None:
+        markers = _clean_markers(index)
+    path = folder / name
+    write_markers(path, markers, _names(index))
+    return path
+
+
+def _clean_markers(index, frames: int = 8) -> np.ndarray:
+    return np.array(index.bundle_points[1:frames + 1], dtype=np.float64)
+
+
+def _run(capsys, argv):
+    """``main(argv)``: (exit status, stdout, stderr); argparse's refusals (SystemExit) included."""
+    try:
+        code = main([str(a) for a in argv])
+    except SystemExit as exc:
+        code = exc.code
+    captured = capsys.readouterr()
+    return code, captured.out, captured.err
+
+
+def _error_line(err: str) -> str:
+    """The one error line of stderr (progress bars and warnings aside); fails on a traceback."""
+    assert "Traceback" not in err, err
+    lines = [line for line in err.splitlines() if "error:" in line]
+    assert len(lines) == 1, err
+    return lines[0]
+
+
+def _refused(capsys, argv, *needles):
+    code, out, err = _run(capsys, argv)
+    assert code == 2, (code, out, err)
+    line = _error_line(err)
+    for needle in needles:
+        assert needle in line, (needle, line)
+    return line
+
+
+def _digest(path: Path) -> str:
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
+
+
+def _rewrite_index(src: Path, dst: Path, **changes) -> Path:
+    """A copy of the index file ``src`` with some members replaced (a corrupt or hand-edited index)."""
+    with np.load(src, allow_pickle=False) as data:
+        arrays = {name: data[name] for name in data.files}
+    for name, change in changes.items():
+        arrays[name] = change(arrays[name].copy())
+    buffer = io.BytesIO()
+    write_npz_stream(buffer, arrays)
+    dst.write_bytes(buffer.getvalue())
+    return dst
+
+
+def _solve_must_not_run(monkeypatch):
+    import lgi_gpu.pipeline
+
+    def refuse(*args, **kwargs):
+        raise AssertionError("the solve ran: the bad input was not refused first")
+
+    monkeypatch.setattr(lgi_gpu.pipeline, "solve", refuse)
+
+
+# ------------------------------------------------------------------------------------- marker files
+
+def test_zero_byte_markers_file_is_one_line_naming_it(index_path, tmp_path, capsys):
+    empty = tmp_path / "empty.npz"
+    empty.write_bytes(b"")
+    _refused(capsys, ["solve", "--index", index_path, "--markers", empty, "--out", tmp_path / "r.npz", "--quiet"],
+             str(empty), "not a markers file", "empty")
+    assert not (tmp_path / "r.npz").exists()
+
+
+def test_random_bytes_markers_file_is_not_a_markers_file(index_path, tmp_path, capsys):
+    noise = tmp_path / "noise.npz"
+    noise.write_bytes(np.random.default_rng(0).integers(0, 256, 4096, dtype=np.uint8).tobytes())
+    line = _refused(capsys, ["solve", "--index", index_path, "--markers", noise, "--out", tmp_path / "r.npz",
+                             "--quiet"], str(noise), "not a markers file")
+    assert "pickle" not in line
+
+
+# ------------------------------------------------------------------------------------- index files
+
+@pytest.mark.parametrize("member, change, named", [
+    ("simplex_shapes", lambda a: (a.__setitem__((0, 0), 10**6), a)[1], "simplex_shapes"),
+    ("grid_cell_simplices", lambda a: (a.__setitem__(0, 10**6), a)[1], "grid_cell_simplices"),
+    ("simplex_offsets", lambda a: (a.__setitem__(-1, a[-1] + 5), a)[1], "simplex_offsets"),
+    ("stitch_bundles", lambda a: (a.__setitem__(0, -1), a)[1], "stitch_bundles"),
+], ids=["simplex-id", "grid-entry", "offsets", "negative-bundle"])
+@pytest.mark.parametrize("command", ["solve", "verify"])
+def test_an_index_with_out_of_range_ids_is_refused_as_corrupt_at_load(index_path, small_index, tmp_path, capsys,
+                                                                      member, change, named, command):
+    bad = _rewrite_index(index_path, tmp_path / "bad.npz", **{member: change})
+    argv = ["verify", "--index", bad, "--quiet"] if command == "verify" else \
+        ["solve", "--index", bad, "--markers", _take(small_index, tmp_path), "--out", tmp_path / "r.npz", "--quiet"]
+    _refused(capsys, argv, str(bad), "corrupt", named, "rebuild")
+    assert not (tmp_path / "r.npz").exists()
+
+
+@pytest.mark.parametrize("command", ["solve", "verify"])
+def test_an_index_whose_shapes_hold_nan_is_refused_at_load(index_path, small_index, tmp_path, capsys, command):
+    def poison(shapes):
+        shapes[3, 5, 1] = np.nan
+        return shapes
+
+    bad = _rewrite_index(index_path, tmp_path / "nan.npz", shapes=poison)
+    argv = ["verify", "--index", bad, "--quiet"] if command == "verify" else \
+        ["solve", "--index", bad, "--markers", _take(small_index, tmp_path), "--out", tmp_path / "r.npz", "--quiet"]
+    _refused(capsys, argv, str(bad), "corrupt", "shapes", "NaN")
+    assert not (tmp_path / "r.npz").exists()
+
+
+def test_verify_fails_on_any_nan_in_the_reconstruction(index_path, monkeypatch, capsys):
+    """Whatever makes a reconstruction NaN, verify exits 1 and says so: never 'max vertex error nan'."""
+    import lgi_gpu.pipeline
+
+    real = lgi_gpu.pipeline.solve
+
+    def nan_solve(index, markers, **kwargs):
+        from dataclasses import replace
+
+        result = real(index, markers, **kwargs)
+        vertices = result.vertices.copy()
+        vertices[0, 0, 0] = np.nan
+        return replace(result, vertices=vertices)
+
+    monkeypatch.setattr(lgi_gpu.pipeline, "solve", nan_solve)
+    code, out, err = _run(capsys, ["verify", "--index", index_path, "--quiet"])
+    assert code == 1
+    assert "FAILED" in out and "NaN" in out
+    assert "error nan" not in out
+
+
+# ----------------------------------------------------------------------------------------- markers
+
+@pytest.mark.parametrize("extra", [[], ["--smooth", "3"], ["--usd", "take.usda"]], ids=["plain", "smooth", "usd"])
+def test_a_marker_sample_at_1e30_is_refused_like_inf(small_index, index_path, tmp_path, capsys, extra):
+    markers = _clean_markers(small_index)
+    markers[2, 3] = [1e30, 0.0, 0.0]
+    take = _take(small_index, tmp_path, markers=markers)
+    extra = [str(tmp_path / e) if e.endswith(".usda") else e for e in extra]
+    _refused(capsys, ["solve", "--index", index_path, "--markers", take, "--out", tmp_path / "r.npz", "--quiet",
+                      *extra], str(take), "beyond any plausible face extent", "frame 2")
+    assert not (tmp_path / "r.npz").exists() and not (tmp_path / "take.usda").exists()
+
+
+def test_validate_markers_refuses_a_sample_at_1e30(small_index):
+    from lgi_gpu.pipeline import validate_markers
+
+    markers = _clean_markers(small_index)
+    markers[1, 0, 2] = -1e30
+    with pytest.raises(ValueError, match="beyond any plausible face extent"):
+        validate_markers(markers, small_index.n_bundles)
+
+
+@pytest.mark.parametrize("transform, needles", [
+    (lambda m: m * 2.0, ["about 2.1 times the size", "units", "--units"]),
+    (lambda m: m * 2.54, ["about 2.6 times the size", "inches", "--units"]),
+    (lambda m: m + np.array([100.0, 0.0, 0.0]), ["offset about 1001 mm", "coordinate frame", "--stabilise"]),
+], ids=["x2", "inches", "translated-1m"])
+def test_markers_far_outside_every_cloud_are_refused_saying_units_or_frame(small_index, index_path, tmp_path, capsys,
+                                                                           monkeypatch, transform, needles):
+    take = _take(small_index, tmp_path, markers=transform(_clean_markers(small_index)))
+    _solve_must_not_run(monkeypatch)
+    _refused(capsys, ["solve", "--index", index_path, "--markers", take, "--out", tmp_path / "r.npz", "--quiet"],
+             str(take), "far", "outside every cloud", *needles)
+    monkeypatch.undo()
+    # The user who knows better solves anyway.
+    code, _, err = _run(capsys, ["solve", "--index", index_path, "--markers", take, "--out", tmp_path / "r.npz",
+                                 "--quiet", "--skip-frame-check"])
+    assert code == 0, err and (tmp_path / "r.npz").is_file()
+
+
+def test_a_translated_take_solves_with_stabilise(small_index, index_path, tmp_path, capsys):
+    take = _take(small_index, tmp_path, markers=_clean_markers(small_index) + np.array([100.0, 0.0, 0.0]))
+    code, out, err = _run(capsys, ["solve", "--index", index_path, "--markers", take, "--out", tmp_path / "r.npz",
+                                   "--quiet", "--stabilise"])
+    assert code == 0, err
+
+
+def test_all_nan_frames_are_warned_and_marked_in_the_result(small_index, index_path, tmp_path, capsys):
+    markers = _clean_markers(small_index)
+    markers[[2, 5]] = np.nan
+    take = _take(small_index, tmp_path, markers=markers)
+    out = tmp_path / "r.npz"
+    code, _, err = _run(capsys, ["solve", "--index", index_path, "--markers", take, "--out", out, "--quiet"])
+    assert code == 0, err
+    assert "warning" in err and "2 of 8 frames" in err and "no marker" in err and "empty_frames" in err
+    with np.load(out, allow_pickle=False) as result:
+        assert result["empty_frames"].tolist() == [False, False, True, False, False, True, False, False]
+        assert np.all(np.isfinite(result["vertices"]))
+
+
+def test_all_nan_frames_are_marked_through_the_set_solve_too(small_index, index_path, tmp_path, capsys):
+    markers = _clean_markers(small_index)
+    markers[0] = np.nan
+    take = _take(small_index, tmp_path, markers=markers)
+    out = tmp_path / "r.npz"
+    code, _, err = _run(capsys, ["solve", "--index", index_path, "--markers", take, "--out", out, "--quiet",
+                                 "--smooth", "3"])
+    assert code == 0, err
+    assert "1 of 8 frames" in err
+    with np.load(out, allow_pickle=False) as result:
+        assert result["empty_frames"].tolist() == [True] + [False] * 7
+
+
+def test_only_three_markers_present_says_too_few_markers(small_index, index_path, tmp_path, capsys):
+    markers = _clean_markers(small_index)
+    markers[:, 3:] = np.nan
+    take = _take(small_index, tmp_path, markers=markers)
+    line = _refused(capsys, ["solve", "--index", index_path, "--markers", take, "--out", tmp_path / "r.npz",
+                             "--quiet"], str(take), "too few markers", "at most 3 of the index's 9 bundles")
+    assert "units" not in line
+
+
+# ------------------------------------------------------------------------------------------- paths
+
+@pytest.mark.parametrize("which", ["--markers", "--index"])
+def test_out_equal_to_an_input_is_refused_before_any_work(small_index, index_path, tmp_path, capsys, monkeypatch,
+                                                          which):
+    import shutil
+
+    index_copy = Path(shutil.copy(index_path, tmp_path / "index.npz"))
+    take = _take(small_index, tmp_path)
+    before = {p: _digest(p) for p in (index_copy, take)}
+    target = take if which == "--markers" else index_copy
+    _solve_must_not_run(monkeypatch)
+    _refused(capsys, ["solve", "--index", index_copy, "--markers", take, "--out", target, "--quiet"],
+             "--out", str(target), which, "overwritten")
+    # Through another spelling of the same path, and for the other outputs.
+    _refused(capsys, ["solve", "--index", index_copy, "--markers", take, "--out", tmp_path / "r.npz",
+                      "--usd", tmp_path / "." / target.name, "--quiet"], "--usd", which)
+    assert {p: _digest(p) for p in (index_copy, take)} == before
+
+
+def test_build_out_equal_to_the_layout_is_refused_before_any_work(small_layout, tmp_path, capsys, monkeypatch):
+    from lgi_gpu.layouts import save_layout
+    import lgi_gpu.ict
+
+    layout = tmp_path / "layout.json"
+    save_layout(small_layout, layout)
+    before = _digest(layout)
+
+    def no_dataset(*args, **kwargs):
+        raise AssertionError("the dataset was loaded: the bad --out was not refused first")
+
+    monkeypatch.setattr(lgi_gpu.ict, "default_dataset", no_dataset)
+    for command in (["build"], ["build-set", "--kind", "jaw"]):
+        _refused(capsys, [*command, "--layout", layout, "--out", layout, "--quiet"], "--out", "--layout",
+                 "overwritten")
+    assert _digest(layout) == before
+
+
+def _unwritable_folder(tmp_path: Path) -> Path:
+    if os.geteuid() == 0:  # root writes through any permission bits: a folder no one can create files in
+        return Path("/proc")
+    folder = tmp_path / "readonly"
+    folder.mkdir()
+    folder.chmod(0o555)
+    return folder
+
+
+@pytest.mark.parametrize("case", ["read-only folder", "existing folder", "empty"])
+def test_an_unwritable_out_is_refused_before_the_solve_naming_it(small_index, index_path, tmp_path, capsys,
+                                                                 monkeypatch, case):
+    take = _take(small_index, tmp_path)
+    if case == "read-only folder":
+        out, needles = _unwritable_folder(tmp_path) / "result.npz", ["not writable"]
+    elif case == "existing folder":
+        out, needles = tmp_path / "a_folder", ["is an existing folder"]
+        out.mkdir()
+    else:
+        out, needles = "", ["--out is empty"]
+    _solve_must_not_run(monkeypatch)
+    line = _refused(capsys, ["solve", "--index", index_path, "--markers", take, "--out", out, "--quiet"],
+                    "--out", *needles)
+    assert ".tmp" not in line
+    if case != "empty":
+        assert str(out) in line
+
+
+def test_obj_dir_that_is_a_file_is_refused_before_any_output_is_written(small_index, index_path, tmp_path, capsys,
+                                                                         monkeypatch):
+    take = _take(small_index, tmp_path)
+    blocker = tmp_path / "frames"
+    blocker.write_text("a file")
+    _solve_must_not_run(monkeypatch)
+    _refused(capsys, ["solve", "--index", index_path, "--markers", take, "--out", tmp_path / "r.npz",
+                      "--obj-dir", blocker, "--quiet"], "--obj-dir", str(blocker), "is a file")
+    assert not (tmp_path / "r.npz").exists() and blocker.read_text() == "a file"
+
+
+_DYING_SOLVE = textwrap.dedent("""
+    import os, signal, sys
+    import lgi_gpu.export
+
+    def dying_write(stream, arrays):
+        stream.write(b"half of a result " * 4096)
+        stream.flush()
+        os.kill(os.getpid(), signal.SIGKILL)
+
+    lgi_gpu.export.write_npz_stream = dying_write
+    from lgi_gpu.cli import main
+    sys.exit(main(sys.argv[1:]))
+""")
+
+
+def test_a_write_killed_by_sigkill_leaves_a_temp_file_that_the_next_write_removes(small_index, index_path, tmp_path,
+                                                                                   capsys):
+    take = _take(small_index, tmp_path)
+    out = tmp_path / "result.npz"
+    out.write_bytes(b"the previous result")
+    argv = ["solve", "--index", str(index_path), "--markers", str(take), "--out", str(out), "--quiet"]
+    killed = subprocess.run([sys.executable, "-c", _DYING_SOLVE, *argv], capture_output=True, text=True, timeout=300)
+    assert killed.returncode == -signal.SIGKILL, killed.stderr
+    stale = [p for p in tmp_path.iterdir() if p.name.startswith(".result.npz.") and p.name.endswith(".tmp")]
+    assert len(stale) == 1 and stale[0].stat().st_size > 0
+    assert out.read_bytes() == b"the previous result"
+    code, _, err = _run(capsys, argv)
+    assert code == 0, err
+    assert not stale[0].exists()
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["result.npz", "take.npz"]
+    with np.load(out, allow_pickle=False) as result:
+        assert result["vertices"].shape[0] == 8
+
+
+def test_a_temp_file_of_a_live_writer_is_left_alone(tmp_path):
+    """Only temp files whose writer is gone are removed: a concurrent write to the same path keeps its own."""
+    from lgi_gpu.atomic import _HOST, atomic_open
+
+    target = tmp_path / "out.bin"
+    live = tmp_path / f".out.bin.{_HOST}-{os.getppid()}.abcdefgh.tmp"  # the parent of this process: alive
+    live.write_bytes(b"in flight")
+    other_target = tmp_path / f".other.bin.{_HOST}-999999999.abcdefgh.tmp"
+    other_target.write_bytes(b"not ours to judge")
+    with atomic_open(target) as stream:
+        stream.write(b"new")
+    assert live.exists() and other_target.exists() and target.read_bytes() == b"new"
+
+
+# -------------------------------------------------------------------------------------------- demo
+
+def _demo_must_not_build(monkeypatch):
+    import lgi_gpu.ict
+
+    def refuse(*args, **kwargs):
+        raise AssertionError("the demo started building: the bad option was not refused first")
+
+    monkeypatch.setattr(lgi_gpu.ict, "default_dataset", refuse)
+
+
+@pytest.mark.parametrize("argv, needles", [
+    (["--frames", "-5"], ["--frames", ">= 1"]),
+    (["--frames", "0"], ["--frames", ">= 1"]),
+    (["--frames", "99999"], ["--frames 99999", "frames"]),
+    (["--take", "NOPE"], ["--take 'NOPE'", "S07-001"]),
+], ids=["frames-negative", "frames-zero", "frames-beyond-the-take", "unknown-take"])
+def test_demo_refuses_bad_options_before_any_work(tmp_path, capsys, monkeypatch, argv, needles):
+    _demo_must_not_build(monkeypatch)
+    out = tmp_path / "demo"
+    _refused(capsys, ["demo", "--out", out, "--quiet", *argv], *needles)
+    assert not out.exists()
+
+
+# ---------------------------------------------------------------------------------------- numbers
+
+@pytest.mark.parametrize("argv, needles", [
+    (["verify", "--index", "{index}", "--threshold-mm", "nan"], ["--threshold-mm", "finite"]),
+    (["verify", "--index", "{index}", "--threshold-mm", "-1"], ["--threshold-mm", "> 0"]),
+    (["solve", "--index", "{index}", "--markers", "{take}", "--obj-every", "-3"], ["--obj-every", ">= 1"]),
+    (["solve", "--index", "{index}", "--markers", "{take}", "--fps", "nan"], ["--fps", "finite"]),
+    (["solve", "--index", "{index}", "--markers", "{take}", "--fps", "-5"], ["--fps", "> 0"]),
+    (["solve", "--index", "{index}", "--markers", "{take}", "--temporal-weight", "inf"], ["--temporal-weight"]),
+    (["solve-set", "--index", "{index}", "--markers", "{take}", "--obj-every", "0"], ["--obj-every"]),
+], ids=["threshold-nan", "threshold-negative", "obj-every-negative", "fps-nan", "fps-negative", "temporal-inf",
+        "solve-set-obj-every"])
+def test_numbers_that_mean_nothing_are_refused(small_index, index_path, tmp_path, capsys, monkeypatch, argv, needles):
+    take = _take(small_index, tmp_path)
+    _solve_must_not_run(monkeypatch)
+    argv = [a.format(index=index_path, take=take) for a in argv]
+    _refused(capsys, [*argv, "--out", tmp_path / "r.npz"] if argv[0] != "verify" else argv, *needles)
+    assert not (tmp_path / "r.npz").exists()
+
+
+# ----------------------------------------------------------------------------------------- dataset
+
+def test_a_dataset_whose_shapes_all_equal_the_neutral_is_warned(factories, small_layout, tmp_path, capsys):
+    from lgi_gpu.layouts import save_layout
+    from lgi_gpu.obj_dataset import write_obj
+
+    neutral, faces, uv, face_uv = factories.grid_mesh()
+    folder = tmp_path / "dataset"
+    write_obj(folder / "neutral.obj", neutral, faces, uv=uv, face_uv=face_uv)
+    for k in range(3):
+        write_obj(folder / f"still_{k}.obj", neutral, faces, uv=uv, face_uv=face_uv)
+    save_layout(small_layout, tmp_path / "layout.json")
+    code, _, err = _run(capsys, ["build", "--dataset", folder, "--layout", tmp_path / "layout.json", "--out",
+                                 tmp_path / "index.npz", "--workers", "1", "--quiet"])
+    assert "does not move these bundles" in err and "every one of its 3 shapes" in err
+    assert code == 0, err
+
+
+def test_a_dataset_that_moves_only_some_bundles_names_the_still_ones(factories, small_layout, capsys):
+    from lgi_gpu.cli import warn_static_bundles
+    from lgi_gpu.model import Dataset
+
+    neutral, faces, uv, face_uv = factories.grid_mesh()
+    shapes = np.zeros((2,) + neutral.shape)
+    moved = small_layout.triangles[0, 0]
+    shapes[0, moved] = [0.0, 0.0, 0.5]
+    dataset = Dataset(neutral, faces, uv, face_uv, shapes, ("a", "b"))
+    static = warn_static_bundles(dataset, small_layout)
+    assert static.sum() == small_layout.n_bundles - 1 and not static[0]
+    err = capsys.readouterr().err
+    assert f"({small_layout.n_bundles - 1} of {small_layout.n_bundles})" in err and small_layout.names[1] in err
+
+
+# --------------------------------------------------------------------------------------- interrupts
+
+_SLOW_SOLVE = textwrap.dedent("""
+    import sys, time
+    import lgi_gpu.pipeline
+
+    def slow_solve(*args, **kwargs):
+        print("solving", flush=True)
+        time.sleep(120)
+
+    lgi_gpu.pipeline.solve = slow_solve
+    from lgi_gpu.cli import main
+    sys.exit(main(sys.argv[1:]))
+""")
+
+
+def test_ctrl_c_in_lgi_solve_exits_130_with_one_line(small_index, index_path, tmp_path):
+    take = _take(small_index, tmp_path)
+    process = subprocess.Popen([sys.executable, "-c", _SLOW_SOLVE, "solve", "--index", str(index_path), "--markers",
+                                str(take), "--out", str(tmp_path / "r.npz"), "--quiet"],
+                               stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        for line in process.stdout:
+            if line.strip() == "solving":
+                break
+        process.send_signal(signal.SIGINT)
+        _, err = process.communicate(timeout=60)
+    finally:
+        if process.poll() is None:
+            process.kill()
+    assert process.returncode == 130, err
+    assert "Traceback" not in err and "KeyboardInterrupt" not in err
+    lines = [line for line in err.splitlines() if line.strip()]
+    assert len(lines) == 1 and "lgi solve: interrupted" in lines[0]
+    assert not (tmp_path / "r.npz").exists()
+
+
+# -------------------------------------------------------------------------------------------- help
+
+def test_help_lists_every_command_with_one_line_each(capsys):
+    code, out, _ = _run(capsys, ["--help"])
+    assert code == 0
+    assert "``" not in out
+    parser = build_parser()
+    commands = next(a for a in parser._actions if isinstance(a, type(parser._subparsers._group_actions[0])))
+    names = list(commands.choices)
+    assert len(names) >= 13
+    lines = out.splitlines()
+    for name in names:
+        rows = [line for line in lines if line.split()[:1] == [name]]
+        assert len(rows) == 1, (name, out)
+        assert len(rows[0].split()) > 2  # the name and a description on the same line
+        following = lines[lines.index(rows[0]) + 1] if lines.index(rows[0]) + 1 < len(lines) else ""
+        assert following.split()[:1] in ([], *[[n] for n in names]), (name, following)  # no wrapped remainder
+
+
+# ---------------------------------------------------------------------------------------- progress
+
+def test_verify_shows_a_progress_bar_from_the_start(index_path, small_index, capsys):
+    code, out, err = _run(capsys, ["verify", "--index", index_path])
+    assert code == 0, err
+    assert out.splitlines()[0].startswith("verifying 24 shapes")
+    assert "verifying" in err and "0/24" in err
+
+
+def test_demo_step_3_shows_a_progress_bar_from_the_start(small_dataset, small_layout, small_index, tmp_path, capsys,
+                                                         monkeypatch):
+    """The demo's verification (step 3) draws its bar before the first shape is solved; the build and the
+    held-out take are stood in for by the small grid case (the real ones take minutes)."""
+    import lgi_gpu.ict
+    import lgi_gpu.layouts
+    import lgi_gpu.pipeline
+
+    monkeypatch.setattr(lgi_gpu.ict, "default_dataset", lambda *a, **k: small_dataset)
+    monkeypatch.setattr(lgi_gpu.layouts, "default_layout", lambda *a, **k: small_layout)
+    monkeypatch.setattr(lgi_gpu.pipeline, "build_index", lambda *a, **k: small_index)
+
+    def stop(*args, **kwargs):  # step 4 would drive the ICT actor: the test ends here, as Ctrl-C would
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(lgi_gpu.ict, "ActorFace", stop)
+    code, out, err = _run(capsys, ["demo", "--out", tmp_path / "demo", "--frames", "10"])
+    assert code == 130
+    assert "3/4 verification" in out and "verifying" in err and "0/24" in err
+
+
+def test_readme_says_how_long_the_install_takes():
+    head = README.read_text().split("\n## ")[0]
+    assert "pip -q" in head and "prints nothing" in head and "about 2 minutes" in head
