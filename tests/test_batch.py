@@ -587,15 +587,15 @@ def test_cli_batch_on_an_existing_cluster_at_an_address(small_index, takes, tmp_
                                 start_new_session=True, stdout=log, stderr=subprocess.STDOUT)
     lgi = [sys.executable, "-m", "lgi_gpu.cli", "batch", "--index", str(index_path), "--quiet"]
     try:
-        deadline = time.monotonic() + 60
-        while True:
+        for _ in range(600):  # a hang guard of at least 2 minutes, not a speed check: no clock is read
             try:
                 socket.create_connection(("127.0.0.1", port), timeout=1).close()
                 break
             except OSError:
                 assert head.poll() is None, head_log.read_text()
-                assert time.monotonic() < deadline, "the Ray head did not start within 60 s"
                 time.sleep(0.2)
+        else:
+            pytest.fail(f"the Ray head did not listen after 600 polls: {head_log.read_text()}")
         run = subprocess.run(lgi + ["--out-dir", str(tmp_path / "out"), "--address", f"127.0.0.1:{port}",
                                     *map(str, paths)], cwd=tmp_path, capture_output=True, text=True, timeout=240)
         assert run.returncode == 0, run.stderr

@@ -37,7 +37,7 @@ def egl():
         with MeshRenderer(np.array([[0, 1, 2]]), width=16, height=16, supersample=1):
             pass
     except RenderError as exc:
-        _missing("headless OpenGL (EGL)", str(exc).split(";")[0], "libegl1 libegl-mesa0 libgl1-mesa-dri")
+        _missing("headless OpenGL (EGL)", str(exc).split(";")[0], "libegl1 libgl1 libegl-mesa0 libgl1-mesa-dri")
 
 
 @pytest.fixture(scope="module")
