@@ -114,10 +114,19 @@ def _load_any(path):
     from lgi_gpu.index_set import load_index_set
 
     try:
-        return load_index_set(path), None
+        index_set = load_index_set(path)
     except IndexFileError as exc:
         if "not an lgi_gpu index set" not in str(exc):
             raise ValueError(str(exc)) from None
+    else:
+        from lgi_gpu.index import validate_index
+
+        for entry in index_set.entries:  # ids in range, no NaN: as load_index checks a plain index
+            try:
+                validate_index(entry.index, f"index set file {str(path)!r}, entry {entry.name!r},")
+            except IndexFileError as exc:
+                raise ValueError(str(exc)) from None
+        return index_set, None
     try:
         return None, load_index(path)
     except IndexFileError as exc:

@@ -153,6 +153,27 @@ def test_an_index_whose_shapes_hold_nan_is_refused_at_load(index_path, small_ind
     assert not (tmp_path / "r.npz").exists()
 
 
+def test_an_index_set_with_an_out_of_range_id_is_refused_at_load(small_dataset, small_layout, small_index, tmp_path,
+                                                                 capsys):
+    from dataclasses import replace
+
+    from lgi_gpu.index_set import save_index_set
+    from lgi_gpu.tag_clouds import build_tag_index
+
+    half = np.arange(small_dataset.n_shapes) < small_dataset.n_shapes // 2
+    tagged = replace(small_dataset, tags={"first": half, "second": ~half})
+    index_set = build_tag_index(tagged, small_layout, log=None)
+    good = save_index_set(index_set, tmp_path / "tags.npz")
+    index_set.entries[0].index.simplex_shapes[0, 0] = 10**6  # a file whose arrays disagree, as a bad edit makes
+    bad = save_index_set(index_set, tmp_path / "bad_tags.npz")
+    take = _take(small_index, tmp_path)
+    code, _, err = _run(capsys, ["solve", "--index", good, "--markers", take, "--out", tmp_path / "r.npz", "--quiet"])
+    assert code == 0, err
+    _refused(capsys, ["solve", "--index", bad, "--markers", take, "--out", tmp_path / "r2.npz", "--quiet"],
+             str(bad), "corrupt", "simplex_shapes")
+    assert not (tmp_path / "r2.npz").exists()
+
+
 def test_verify_fails_on_any_nan_in_the_reconstruction(index_path, monkeypatch, capsys):
     """Whatever makes a reconstruction NaN, verify exits 1 and says so: never 'max vertex error nan'."""
     import lgi_gpu.pipeline
