@@ -97,7 +97,7 @@ def _check_build_paths(args) -> None:
               "--tags-file": getattr(args, "tags_file", None),
               "--rig": None if getattr(args, "rig", "actor") == "actor" else getattr(args, "rig", None)}
     if args.dataset != "default" and Path(args.dataset).is_dir():
-        for k, obj in enumerate(sorted(Path(args.dataset).glob("*.obj"))):
+        for obj in sorted(Path(args.dataset).glob("*.obj")):
             inputs[f"--dataset file {obj.name}"] = str(obj)
     refuse_overwriting_inputs(inputs, {"--out": args.out}, {})
 

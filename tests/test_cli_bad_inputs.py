@@ -402,6 +402,24 @@ def test_a_temp_file_of_a_live_writer_is_left_alone(tmp_path):
     assert live.exists() and other_target.exists() and target.read_bytes() == b"new"
 
 
+def test_stale_temp_files_of_older_releases_and_other_hosts(tmp_path):
+    """mkstemp names without host and pid (older releases) go once untouched for an hour; another host's
+    temp files are never judged from here (its processes cannot be seen)."""
+    from lgi_gpu.atomic import atomic_open
+
+    target = tmp_path / "out.bin"
+    old = tmp_path / ".out.bin.k2j4_x9q.tmp"
+    old.write_bytes(b"killed long ago")
+    os.utime(old, (0, 0))
+    young = tmp_path / ".out.bin.a1b2c3d4.tmp"
+    young.write_bytes(b"maybe in flight")
+    elsewhere = tmp_path / ".out.bin.another_host-1.abcdefgh.tmp"
+    elsewhere.write_bytes(b"another machine's")
+    with atomic_open(target) as stream:
+        stream.write(b"new")
+    assert not old.exists() and young.exists() and elsewhere.exists()
+
+
 # -------------------------------------------------------------------------------------------- demo
 
 def _demo_must_not_build(monkeypatch):
