@@ -64,12 +64,22 @@ def save_result(path, result, index, **extra) -> Path:
     ``empty_frames`` (F,) bool marks the frames without any marker (their mesh is the neutral).
     """
     path = Path(path)
+    check_finite_vertices(result.vertices, path)
     extra.setdefault("empty_frames", ~result.present.any(axis=1))
     write_npz(path, vertices=result.vertices.astype(np.float32), simplex=result.simplex,
               shape_ids=result.shape_ids, weights=result.weights, inside=result.inside,
               residual=result.residual, present=result.present, bundle_names=index.bundle_names,
               shape_names=index.shape_names, **extra)
     return path
+
+
+def check_finite_vertices(vertices, path) -> None:
+    """Refuse to write an output whose meshes hold NaN or infinite values (never NaN in an output)."""
+    vertices = np.asarray(vertices)
+    if vertices.size and not np.all(np.isfinite(vertices)):
+        frames = np.flatnonzero(~np.isfinite(vertices).all(axis=tuple(range(1, vertices.ndim))))
+        raise ValueError(f"{path} not written: the solve gave NaN or infinite vertices in {frames.size} frames (first "
+                         f"{int(frames[0])}); the index or the markers are broken: check the index with lgi verify")
 
 
 def warn_static_bundles(dataset, layout) -> np.ndarray:

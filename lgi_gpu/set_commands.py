@@ -174,7 +174,7 @@ def wants_set_solve(args) -> bool:
 def cmd_solve_set(args) -> int:
     from lgi_gpu.capture.cli_support import check_solve_paths, read_take_for_solve, warn_empty_frames, \
         write_take_outputs
-    from lgi_gpu.cli import warn, write_frame_objs
+    from lgi_gpu.cli import check_finite_vertices, warn, write_frame_objs
     from lgi_gpu.export import write_npz
     from lgi_gpu.index_set import Blender
     from lgi_gpu.pipeline import SolveParams, solve
@@ -232,6 +232,7 @@ def cmd_solve_set(args) -> int:
         result = replace(result, vertices=vertices)
     seconds = time.perf_counter() - start
     names = index_set.basis_names if index_set is not None else index.shape_names
+    check_finite_vertices(vertices, args.out)
     write_npz(Path(args.out), vertices=vertices.astype(np.float32), simplex=result.simplex,
               shape_ids=result.shape_ids, weights=result.weights, inside=result.inside, residual=result.residual,
               present=result.present, bundle_names=reader.bundle_names, shape_names=np.array(names), empty_frames=empty,

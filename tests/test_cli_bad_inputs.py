@@ -195,6 +195,36 @@ def test_verify_fails_on_any_nan_in_the_reconstruction(index_path, monkeypatch, 
     assert "error nan" not in out
 
 
+@pytest.mark.parametrize("extra", [[], ["--smooth", "3"]], ids=["plain", "smooth"])
+def test_a_solve_that_gives_nan_writes_nothing(small_index, index_path, tmp_path, capsys, monkeypatch, extra):
+    """Never NaN in an output: whatever went wrong upstream, the result is refused, not written."""
+    import lgi_gpu.pipeline
+
+    real = lgi_gpu.pipeline.solve
+
+    def poison(result):
+        from dataclasses import replace
+
+        vertices = np.array(result.vertices, dtype=np.float64)
+        vertices[3, 0, 0] = np.nan
+        return replace(result, vertices=vertices)
+
+    def nan_solve(index, markers, **kwargs):
+        return poison(real(index, markers, **kwargs))
+
+    monkeypatch.setattr(lgi_gpu.pipeline, "solve", nan_solve)
+    if extra:  # the set solve blends again after smoothing: the NaN comes from there
+        import lgi_gpu.smoothing
+
+        real_smooth = lgi_gpu.smoothing.smooth_solve
+        monkeypatch.setattr(lgi_gpu.smoothing, "smooth_solve",
+                            lambda *a, **k: poison(real_smooth(*a, **k)))
+    out = tmp_path / "r.npz"
+    _refused(capsys, ["solve", "--index", index_path, "--markers", _take(small_index, tmp_path), "--out", out,
+                      "--quiet", *extra], str(out), "not written", "NaN", "first 3")
+    assert not out.exists()
+
+
 # ----------------------------------------------------------------------------------------- markers
 
 @pytest.mark.parametrize("extra", [[], ["--smooth", "3"], ["--usd", "take.usda"]], ids=["plain", "smooth", "usd"])
