@@ -358,7 +358,7 @@ def save_batch_result(path, result, index, fingerprint: str, take: str = "") -> 
     arrays = dict(vertices=result.vertices.astype(np.float32), simplex=result.simplex,
                   shape_ids=result.shape_ids, weights=result.weights, inside=result.inside,
                   residual=result.residual, present=result.present, bundle_names=index.bundle_names,
-                  shape_names=index.shape_names)
+                  shape_names=index.shape_names, empty_frames=~result.present.any(axis=1))
     arrays[FINGERPRINT_KEY] = np.array(fingerprint)
     arrays[TAKE_KEY] = np.array(str(take))
     with atomic_open(path) as stream:

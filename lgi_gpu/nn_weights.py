@@ -55,12 +55,28 @@ class StitchingWeights(tuple):
         return self
 
 
+def _check_opencl_linker(device) -> None:
+    """PoCL links every kernel with the system linker ``ld`` (binutils) at its first launch, and aborts
+    the whole process when there is none: refuse such a device up front, as an unavailable platform."""
+    import shutil
+
+    platform = str(getattr(getattr(device, "platform", None), "name", "")).lower()
+    if ("portable computing language" in platform or "pocl" in platform) and shutil.which("ld") is None:
+        raise PlatformUnavailable(f"PoCL ({device.name}) links its OpenCL kernels with the system linker 'ld', "
+                                  "which is not on PATH; install binutils (Debian: apt-get install -y binutils)")
+
+
 def _make_raster(method: str, stitching: StitchingData, resolution: int, chart):
     """A GLRaster or CLRaster owning its context; PlatformUnavailable when the platform is absent."""
     if method == "moderngl":
         from lgi_gpu.kernels.nn_raster_gl import GLRaster as Raster
     else:
+        from lgi_gpu.kernels import nn_raster_cl
         from lgi_gpu.kernels.nn_raster_cl import CLRaster as Raster
+        from lgi_gpu.kernels.nn_raster_common import RasterGrid
+
+        RasterGrid.make(stitching.domain, resolution, len(stitching.query_uv))  # bad arguments first
+        _check_opencl_linker(nn_raster_cl.create_context()[1].device)
     return Raster(stitching.domain, stitching.query_uv, resolution, chart=chart)
 
 
@@ -78,6 +94,7 @@ def platform_available(method: str) -> tuple[bool, str]:
             from lgi_gpu.kernels import nn_raster_cl
 
             _, queue = nn_raster_cl.create_context()
+            _check_opencl_linker(queue.device)
             return True, queue.device.name
     except PlatformUnavailable as exc:
         return False, str(exc)

@@ -512,6 +512,41 @@ def test_a_dataset_whose_shapes_all_equal_the_neutral_is_warned(factories, small
     assert code == 0, err
 
 
+def _grid_obj_dataset(factories, folder: Path, shapes) -> Path:
+    from lgi_gpu.obj_dataset import write_obj
+
+    neutral, faces, uv, face_uv = factories.grid_mesh()
+    write_obj(folder / "neutral.obj", neutral, faces, uv=uv, face_uv=face_uv)
+    for k, shape in enumerate(shapes):
+        write_obj(folder / f"shape_{k}.obj", neutral + shape, faces, uv=uv, face_uv=face_uv)
+    return folder
+
+
+def test_opencl_weights_without_the_linker_are_one_line_not_an_abort(factories, small_layout, tmp_path, capsys,
+                                                                      monkeypatch):
+    """PoCL aborts the process at its first kernel launch when binutils' ld is missing (a fresh machine):
+    ``--weights opencl`` is refused with one line instead, and the rasteriser tests skip, naming binutils."""
+    import shutil
+
+    from lgi_gpu import nn_weights
+    from lgi_gpu.layouts import save_layout
+
+    ok, device = nn_weights.platform_available("opencl")
+    if not ok or "pthread" not in device.lower() and "cpu" not in device.lower():
+        pytest.skip(f"the OpenCL device here is not PoCL's CPU device: {device}")
+    real_which = shutil.which
+    monkeypatch.setattr(shutil, "which", lambda name, *a, **k: None if name == "ld" else real_which(name, *a, **k))
+    ok, why = nn_weights.platform_available("opencl")
+    assert not ok and "binutils" in why
+    neutral = factories.grid_mesh()[0]
+    folder = _grid_obj_dataset(factories, tmp_path / "dataset", factories.smooth_shapes(neutral, 6, seed=1))
+    save_layout(small_layout, tmp_path / "layout.json")
+    _refused(capsys, ["build", "--dataset", folder, "--layout", tmp_path / "layout.json", "--out",
+                      tmp_path / "index.npz", "--weights", "opencl", "--workers", "1", "--quiet"],
+             "opencl", "not available", "binutils")
+    assert not (tmp_path / "index.npz").exists()
+
+
 def test_a_dataset_that_moves_only_some_bundles_names_the_still_ones(factories, small_layout, capsys):
     from lgi_gpu.cli import warn_static_bundles
     from lgi_gpu.model import Dataset
