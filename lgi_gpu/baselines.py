@@ -1,4 +1,4 @@
-"""The baselines that LGI is judged against (BENCHMARK.md, the paper's section 7 and Fig. 4).
+"""The baselines that LGI is judged against (docs/BENCHMARK.md, the paper's section 7 and Fig. 4).
 
 - :class:`BlendshapeFit`: a linear rig fitted to the markers per frame, with a ridge term on the
   weights and a soft penalty keeping them in [0, 1] (the paper's Fig. 4 Middle).

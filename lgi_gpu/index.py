@@ -256,7 +256,7 @@ def load_index(path: str | os.PathLike, *, dataset_fingerprint: str | None = Non
                 if f.name not in data.files:
                     raise IndexFileError(f"index file {str(path)!r} lacks {f.name!r}: rebuild it")
                 # One member at a time: a thread pool over the members passed on Python 3.11 but
-                # failed on 3.12 (BadZipFile "Overlapped entries", the GPU machine, session 7).
+                # failed on Python 3.12 with BadZipFile "Overlapped entries".
                 value = data[f.name]
                 if f.name == "params":
                     value = json.loads(str(value))

@@ -526,7 +526,9 @@ def solve_jaw_detailed(index_set: IndexSet, markers, jaw=None, *, backend: str =
     -------
     JawSolve
     """
-    from lgi_gpu.pipeline import solve, validate_markers
+    from dataclasses import replace
+
+    from lgi_gpu.pipeline import SolveParams, solve, validate_markers
 
     if index_set.kind != "jaw" or index_set.rig is None:
         raise ValueError(f"solve_jaw needs a jaw index set, got kind {index_set.kind!r}")
@@ -552,7 +554,9 @@ def solve_jaw_detailed(index_set: IndexSet, markers, jaw=None, *, backend: str =
         if frames.size == 0:
             continue
         posed = rig.repose(markers[frames], source=jaw[frames], target=entry.reference, skin=skin_b)
-        sub = solve(entry.index, posed, backend=backend, params=params, vertices=False)
+        # The paper's solve: the jaw path blends its simplices (method "paper" whatever params say).
+        sub = solve(entry.index, posed, backend=backend, params=replace(params or SolveParams(), method="paper"),
+                    vertices=False)
         simplex[frames] = sub.simplex
         shape_ids[frames] = entry.shape_map[sub.shape_ids]
         weights[frames] = sub.weights

@@ -1,4 +1,4 @@
-"""Reconstruction quality numbers of BENCHMARK.md, in millimetres.
+"""Reconstruction quality numbers of docs/BENCHMARK.md, in millimetres.
 
 All inputs are in the dataset's units (the ICT face is in centimetres: ``units_per_mm=0.1``).
 ``region`` is the number of leading vertices that count (the dataset's ``marker_region``, the

@@ -96,7 +96,7 @@ def serial(index, takes, out_dir: Path, settings) -> float:
     for take in takes:
         markers = read_markers_for(index, take)
         result = pipeline.solve(index, markers, backend=settings.backend,
-                                params=pipeline.SolveParams(temporal_weight=settings.temporal_weight))
+                                params=pipeline.SolveParams(method="paper", temporal_weight=settings.temporal_weight))
         batch.save_batch_result(out_dir / f"{take.stem}.npz", result, index,
                                 batch.solve_fingerprint(fingerprint, markers, settings), str(take))
     return time.perf_counter() - start

@@ -1,4 +1,4 @@
-"""Jaw path vs no jaw (issue 5, the paper's section 6) on a face whose jaw really rotates.
+"""Jaw path vs no jaw (the paper's section 6) on a face whose jaw really rotates.
 
 Usage::
 
@@ -46,6 +46,8 @@ from lgi_gpu.jaw import build_jaw_index, solve_jaw_detailed  # noqa: E402
 from lgi_gpu.markers import corrupt_markers  # noqa: E402
 from lgi_gpu.metrics import bundle_residual, format_table, vertex_errors  # noqa: E402
 from bench_common import cached, jaw_benchmark_face, log, write_report  # noqa: E402
+
+PAPER = pipeline.SolveParams(method="paper")  # the paper's solve and its variants
 
 UNITS_PER_MM = 0.1
 COMBINED = ("mouthSmile", "mouthFunnel", "mouthPucker", "mouthStretch", "mouthFrown", "mouthLowerDown",
@@ -125,7 +127,7 @@ def main(argv=None) -> int:
             if condition == "noisy":
                 markers = corrupt_markers(markers, seed=500 + p, units_per_mm=UNITS_PER_MM)
             angle = actor.jaw_angle(w)
-            methods = [("no jaw", lambda m: (pipeline.solve(plain, m, backend=args.backend).vertices, None))]
+            methods = [("no jaw", lambda m: (pipeline.solve(plain, m, backend=args.backend, params=PAPER).vertices, None))]
             for bins, index_set in jaw_sets.items():
                 for given in (True, False):
                     def run(m, index_set=index_set, given=given):
@@ -147,7 +149,7 @@ def main(argv=None) -> int:
                    ("angle", "angle error (deg)")]
         tables.append((condition, format_table(rows, columns, floatfmt=".3f")))
 
-    lines = ["# Jaw path vs no jaw (issue 5)", "",
+    lines = ["# Jaw path vs no jaw", "",
              f"Ground truth: `ict.ActorFace` (hinge jaw, LBS; correctives; saturation). Dataset: "
              f"`make_rom_dataset(alex_rom_3, n_poses={args.poses})`, {dataset.n_shapes} shapes, jaw angles 0 to "
              f"{np.degrees(dataset.jaw.max()):.2f} deg; {layout.n_bundles} markers (`default_layout`); errors over "

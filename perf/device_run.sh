@@ -46,7 +46,7 @@ nvidia-smi --query-gpu=index,name,compute_mode,mig.mode.current --format=csv 2>&
 [ -d /tmp/warp/warp ] || echo "warp not unpacked yet (call 1 copies part.aa, call 2 brings part.ab)"
 
 repo=$PWD; mkdir -p /tmp/run
-# Ray's own logs after a batch step (session 3: a 1-GPU row hung in ray.wait with no output from its workers).
+# Ray's own logs after a batch step.
 raylogs() { for f in /tmp/ray/session_latest/logs/{raylet.out,raylet.err,gcs_server.err,runtime_env_agent.log,dashboard_agent.log} \
                      /tmp/ray/session_latest/logs/worker-*.{out,err} /tmp/ray/session_latest/logs/python-core-worker-*.log; do
               [ -s "$f" ] && { echo "== $f"; tail -n 40 "$f"; }; done > "$out/raylogs-$1.txt" 2>&1; }
@@ -65,7 +65,7 @@ for name in "$@"; do
     big-sub2) run big-sub2 560 python3 -P perf/bench_backends.py --backends warp-cuda --meshes sub2 --shapes 5000 --frames 1000 --cache-dir /tmp/lgi_bench ;;
     # From an empty folder: Ray puts the driver's working directory on its workers' sys.path ahead of
     # PYTHONPATH, and the checkout's lgi_gpu/ (without kernels/ and fallback/ mapped in) would shadow /tmp/pkg.
-    # Each batch step ends with Ray's own logs (session 3: a 1-GPU row ran out of time with no output;
+    # Each batch step ends with Ray's own logs (a 1-GPU row once ran out of time with no output;
     # it was not hung: 300-frame takes with ~120 sets of missing markers re-weight for ~8 s each on one core).
     batch) run batch 200 bash -c "cd /tmp/run && python3 -P $repo/perf/bench_batch.py --backend warp-cuda --gpus 1,2 --takes 3 --frames 300 --repeat 1 --probe-timeout 60"
            raylogs batch ;;

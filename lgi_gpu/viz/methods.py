@@ -1,4 +1,4 @@
-"""LGI and the baselines on one take, with the same inputs (BENCHMARK.md).
+"""LGI and the baselines on one take, with the same inputs (docs/BENCHMARK.md).
 
 The baselines are those of :mod:`lgi_gpu.baselines`, built from what an index file holds (the
 neutral, the dataset shapes, the bundle layout) and, where the index is on the ICT topology, the 53

@@ -1,6 +1,6 @@
 """``lgi report``: one take through LGI and the baselines, as a self-contained HTML page.
 
-The page holds the table of BENCHMARK.md (vertex error mean / p95 / max in mm over the narrow face,
+The page holds the table of docs/BENCHMARK.md (vertex error mean / p95 / max in mm over the narrow face,
 bundle residual, jitter against ground truth's own, frames per second), error-over-time plots,
 heatmap renders at the worst frames, and the index statistics the paper's section 4.1 says let the
 tetrahedral database evolve: points and tets per bundle, and how often each tet and each shape is

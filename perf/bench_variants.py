@@ -1,9 +1,9 @@
-"""Issue 5 in one table: LGI, LGI + jaw, LGI + temporal smoothing, the RBF variant, on a held-out take.
+"""The paper's solve and its variants in one table: LGI, LGI + jaw, LGI + temporal smoothing, the RBF variant, on a held-out take.
 
 Usage::
 
-    python perf/bench_issue5.py                         # 300 frames of S07-001 in 5 windows
-    python perf/bench_issue5.py --frames 120 --windows 2 --cache /tmp/lgi_cache --out issue5.md
+    python perf/bench_variants.py                         # 300 frames of S07-001 in 5 windows
+    python perf/bench_variants.py --frames 120 --windows 2 --cache /tmp/lgi_cache --out variants.md
 
 Setup (the held-out benchmark's, perf/heldout_benchmark.py): dataset ``make_rom_dataset(alex_rom_3,
 n_poses=--poses)`` (300 = ``default_dataset()``) through the non-linear ``ict.ActorFace``; layout
@@ -61,6 +61,8 @@ from lgi_gpu.metrics import bundle_residual, format_table, vertex_errors  # noqa
 from lgi_gpu.rbf_variant import RbfWeightBlend  # noqa: E402
 from lgi_gpu.smoothing import smooth_solve  # noqa: E402
 from bench_common import cached, jaw_benchmark_face, frame_windows, log, window_jitter, write_report  # noqa: E402
+
+PAPER = pipeline.SolveParams(method="paper")  # the paper's solve and its variants
 
 UNITS_PER_MM = 0.1
 REPORTED, TUNING = "S07-001", "alex_rom_4"
@@ -135,7 +137,7 @@ def main(argv=None) -> int:
     # ---- tuning on alex_rom_4
     tune = take_data(actor, dataset, layout, TUNING, args.tune_frames, max(1, args.tune_frames // 60), TUNING_SEED)
     tune_truth = np.concatenate(tune["truth"])
-    tune_solves = [pipeline.solve(plain, m, backend=args.backend) for m in tune["markers"]]
+    tune_solves = [pipeline.solve(plain, m, backend=args.backend, params=PAPER) for m in tune["markers"]]
 
     def tune_error(outputs):
         return vertex_errors(np.concatenate(outputs), tune_truth, region, units_per_mm=UNITS_PER_MM)["mean"]
@@ -176,7 +178,7 @@ def main(argv=None) -> int:
             outputs.append(value)
         return outputs, seconds
 
-    solves, t_lgi = timed(lambda i, m: pipeline.solve(plain, m, backend=args.backend))
+    solves, t_lgi = timed(lambda i, m: pipeline.solve(plain, m, backend=args.backend, params=PAPER))
     rows.append(measure(layout, region, truth, markers, [r.vertices for r in solves], t_lgi,
                         "LGI (natural neighbours)"))
     angles = [actor.jaw_angle(w) for w in data["weights"]]
@@ -189,7 +191,7 @@ def main(argv=None) -> int:
     jaw_light, t_jaw_light = timed(lambda i, m: solve_jaw_detailed(jaw_set, m, backend=args.backend, vertices=False))
     angle_error = np.degrees(np.abs(np.concatenate([s.jaw[:, 0] for s in jaw_est]) - np.concatenate(angles)))
     # Smoothing and the RBF variant need only the chosen local geometry: their solves skip the blend.
-    light, t_light = timed(lambda i, m: pipeline.solve(plain, m, backend=args.backend, vertices=False))
+    light, t_light = timed(lambda i, m: pipeline.solve(plain, m, backend=args.backend, params=PAPER, vertices=False))
     smoothing_runs = [(best_window[False], False, ""), (best_window[True], True, "")]
     if args.smooth_reference and args.smooth_reference != best_window[False]:
         smoothing_runs.insert(0, (args.smooth_reference, False, ", untuned"))

@@ -1,0 +1,31 @@
+#!/usr/bin/env bash
+# The default solve on the GPU machine: warp-cuda parity of its kernels, then its rates.
+# Needs warp unpacked in /tmp/warp (../shared/tools/warp-for-device.sh; parts travel under .device/warp)
+# and the wheels the image lacks under .whl (potpourri3d, for the stitching's geodesics).
+#   bash perf/device_fit.sh unpack parity bench
+set -u
+out=${OUT:-/tmp/out}
+mkdir -p /tmp/warp "$out"
+for step in "$@"; do
+  case $step in
+    copy-aa) cp .device/warp/part.aa /tmp/warp/ ;;
+    unpack)
+      [ -f .device/warp/part.aa ] && cp .device/warp/part.aa /tmp/warp/
+      if [ ! -d /tmp/warp/warp ]; then cat /tmp/warp/part.aa .device/warp/part.ab | xz -d | tar -x -C /tmp/warp || echo "warp unpack failed"; fi
+      for w in .whl/*.whl; do [ -f "$w" ] && python3 -m pip install -q --no-index --no-deps --no-compile --target /tmp/site "$w"; done
+      ;;
+  esac
+done
+# The package layout without a build step: kernels/ and fallback/ inside lgi_gpu, as installed.
+rm -rf /tmp/pkg && mkdir -p /tmp/pkg/lgi_gpu && ln -sf "$PWD"/lgi_gpu/* /tmp/pkg/lgi_gpu/ \
+  && ln -sfn "$PWD/kernels" /tmp/pkg/lgi_gpu/kernels && ln -sfn "$PWD/fallback" /tmp/pkg/lgi_gpu/fallback
+export PYTHONPATH=/tmp/warp:/tmp/site:/tmp/pkg PYTHONUNBUFFERED=1
+nvidia-smi -L | tee "$out/gpu.txt"
+for step in "$@"; do
+  case $step in
+    parity) timeout 300 python3 -P -m pytest tests/test_local_fit.py tests/test_kernel_parity.py -q -k "not warp-cpu" \
+              -p no:cacheprovider 2>&1 | tee "$out/parity.txt" | tail -15 ;;
+    bench) timeout 400 python3 -P perf/bench_fit.py --backends warp-cuda --shapes 408,1000 --frames 2000 \
+             --repeat 3 --cache-dir /tmp/lgi_bench 2>&1 | tee "$out/bench_fit.txt" | tail -20 ;;
+  esac
+done
