@@ -278,3 +278,56 @@ def test_filter_kernels_match_the_oracle(warp_device):
     for a, b, what in zip(got, want, ("smoothed", "variance", "log-likelihood")):
         np.testing.assert_allclose(a, b, rtol=1e-9, atol=1e-12, err_msg=what)
     np.testing.assert_allclose(warp.chain_log_likelihood(z, r, q, 1 / 30), want[2], rtol=1e-9)
+
+
+# ---------------------------------------------------------------------------------------------
+# Through the command line
+# ---------------------------------------------------------------------------------------------
+
+def _cli(capsys, argv):
+    from lgi_gpu.cli import main
+
+    try:
+        code = main([str(a) for a in argv])
+    except SystemExit as exc:
+        code = exc.code
+    captured = capsys.readouterr()
+    return code, captured.out, captured.err
+
+
+def test_lgi_solve_runs_the_default_and_the_paper_solve(small_index, tmp_path, capsys):
+    from lgi_gpu.index import save_index
+    from lgi_gpu.markers import write_markers
+
+    index_path = save_index(small_index, tmp_path / "index.npz")
+    markers = _random_markers(small_index, 40, seed=12, missing=0.05)
+    take = tmp_path / "take.npz"
+    write_markers(take, markers, [str(n) for n in small_index.bundle_names])
+
+    code, out, err = _cli(capsys, ["solve", "--index", index_path, "--markers", take, "--out", tmp_path / "fit.npz",
+                                   "--noise-mm", "0,0", "--quiet"])
+    assert code == 0, err
+    assert "fit solve" in out and "bundle residual p95 0.00 mm" in out
+    with np.load(tmp_path / "fit.npz", allow_pickle=False) as data:
+        assert str(data["method"]) == "fit" and data["noise_mm"].tolist() == [0.0, 0.0]
+        assert data["fitted_markers"].shape == markers.shape
+        vertices = data["vertices"].astype(np.float64)
+    present = ~np.isnan(markers).any(axis=2)
+    assert np.abs(_on_surface(small_index, vertices) - markers)[present].max() < 1e-5
+
+    code, out, err = _cli(capsys, ["solve", "--index", index_path, "--markers", take, "--out", tmp_path / "paper.npz",
+                                   "--method", "paper", "--quiet"])
+    assert code == 0, err
+    assert "paper solve" in out and "inside a tet" in out
+    with np.load(tmp_path / "paper.npz", allow_pickle=False) as data:
+        assert str(data["method"]) == "paper" and (data["simplex"][present] >= 0).all()
+
+
+@pytest.mark.parametrize("value", ["nan,1", "-1,0.5", "1,2,3", "loud"])
+def test_lgi_solve_refuses_a_noise_that_is_not_one(small_index, tmp_path, capsys, value):
+    from lgi_gpu.index import save_index
+
+    index_path = save_index(small_index, tmp_path / "index.npz")
+    code, _, err = _cli(capsys, ["solve", "--index", index_path, "--markers", tmp_path / "none.npz",
+                                 "--noise-mm", value])
+    assert code == 2 and "--noise-mm" in err and "Traceback" not in err
