@@ -193,9 +193,10 @@ def filter_markers(markers: np.ndarray, noise_variance: np.ndarray, fps: float, 
     smoothed[missing] = np.nan
     smoothed_var = smoothed_var.reshape(n_frames, n_markers, 3)
     var = np.where(missing[..., None], np.nan, smoothed_var)
-    with np.errstate(all="ignore"):
-        median = np.nanmedian(var, axis=0) if (~missing).any() else np.full((n_markers, 3), np.nan)
-    variance = np.where(np.isfinite(median), median, noise)
+    seen = (~missing).any(axis=0)      # a marker missing in every frame keeps its measurement noise
+    variance = noise.copy()
+    if seen.any():
+        variance[seen] = np.nanmedian(var[:, seen], axis=0)
     return FilteredMarkers(markers=smoothed, variance=variance, noise_variance=noise, motion=motion)
 
 

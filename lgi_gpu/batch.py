@@ -355,10 +355,7 @@ def finished_output(path, fingerprint: str, n_frames: int) -> bool:
 def save_batch_result(path, result, index, fingerprint: str, take: str = "") -> Path:
     """The arrays ``lgi solve`` writes, plus the fingerprint and the take; atomic (temp file + rename)."""
     path = Path(path)
-    arrays = dict(vertices=result.vertices.astype(np.float32), simplex=result.simplex,
-                  shape_ids=result.shape_ids, weights=result.weights, inside=result.inside,
-                  residual=result.residual, present=result.present, bundle_names=index.bundle_names,
-                  shape_names=index.shape_names, empty_frames=~result.present.any(axis=1))
+    arrays = result.file_arrays(index.bundle_names, index.shape_names)
     arrays[FINGERPRINT_KEY] = np.array(fingerprint)
     arrays[TAKE_KEY] = np.array(str(take))
     with atomic_open(path) as stream:

@@ -65,15 +65,9 @@ def save_result(path, result, index, **extra) -> Path:
     """
     path = Path(path)
     check_finite_vertices(result.vertices, path)
-    extra.setdefault("empty_frames", ~result.present.any(axis=1))
-    if result.method == "fit":
-        # The default solve: the noise it assumed and the (filtered) markers it fitted.
-        extra.setdefault("noise_mm", np.asarray(result.noise_mm, dtype=np.float64))
-        extra.setdefault("fitted_markers", np.asarray(result.fitted_markers, dtype=np.float32))
-    write_npz(path, vertices=result.vertices.astype(np.float32), simplex=result.simplex,
-              shape_ids=result.shape_ids, weights=result.weights, inside=result.inside,
-              residual=result.residual, present=result.present, bundle_names=index.bundle_names,
-              shape_names=index.shape_names, method=np.array(result.method), **extra)
+    arrays = result.file_arrays(index.bundle_names, index.shape_names)
+    arrays.update(extra)
+    write_npz(path, **arrays)
     return path
 
 

@@ -346,3 +346,15 @@ class SolveResult:
     @property
     def n_frames(self) -> int:
         return self.vertices.shape[0]
+
+    def file_arrays(self, bundle_names, shape_names) -> dict:
+        """The arrays of a result file (``lgi solve``'s and ``lgi batch``'s), NumPy only, no objects."""
+        arrays = dict(vertices=np.asarray(self.vertices, dtype=np.float32), simplex=self.simplex,
+                      shape_ids=self.shape_ids, weights=self.weights, inside=self.inside, residual=self.residual,
+                      present=self.present, bundle_names=np.asarray(bundle_names), shape_names=np.asarray(shape_names),
+                      method=np.array(self.method), empty_frames=~np.asarray(self.present).any(axis=1))
+        if self.method == "fit":
+            # The default solve: the noise it assumed and the (filtered) markers it fitted.
+            arrays["noise_mm"] = np.asarray(self.noise_mm, dtype=np.float64)
+            arrays["fitted_markers"] = np.asarray(self.fitted_markers, dtype=np.float32)
+        return arrays

@@ -264,7 +264,7 @@ def test_bad_takes_are_reported_and_the_rest_finish(local_ray, small_index, take
     def failing_solve(index, window, **kwargs):  # the solve itself raises for one take
         if window.shape[0] == boom_frames:
             raise RuntimeError("solver exploded")
-        return solve(index, window, **kwargs, params=PAPER)
+        return solve(index, window, **kwargs)
 
     lines = []
     report = batch.run_batch(small_index, [broken, *paths, renamed, shuffled], tmp_path / "out",
@@ -365,7 +365,7 @@ def test_killed_worker_is_retried(local_ray, small_index, takes, tmp_path):
         if window.shape[0] == victim_frames and not os.path.exists(flag):
             open(flag, "w").close()
             os._exit(1)  # the worker process dies: a system failure, not an exception
-        return solve(index, window, **kwargs, params=PAPER)
+        return solve(index, window, **kwargs)
 
     report = batch.run_batch(small_index, paths, tmp_path / "out", log=None, solve_fn=dying_solve)
     assert os.path.exists(flag)  # the worker really died once
@@ -387,7 +387,7 @@ def test_a_stalled_batch_says_what_it_waits_for(local_ray, small_index, takes, t
 
     def slow_solve(index, window, **kwargs):
         time.sleep(1.5)
-        return solve(index, window, **kwargs, params=PAPER)
+        return solve(index, window, **kwargs)
 
     lines = []
     report = batch.run_batch(small_index, paths[:1], tmp_path / "out", log=lines.append, solve_fn=slow_solve,
@@ -457,7 +457,7 @@ def test_an_auto_weight_method_is_decided_once_for_the_cluster(local_ray, small_
     def decided_solve(index, window, **kwargs):
         if index.params["weight_method"] == "auto":
             raise AssertionError("the task was left to resolve weight_method auto itself")
-        return solve(index, window, **kwargs, params=PAPER)
+        return solve(index, window, **kwargs)
 
     lines = []
     report = batch.run_batch(auto_index, paths[:1], tmp_path / "out", log=lines.append, solve_fn=decided_solve,

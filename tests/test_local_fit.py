@@ -331,3 +331,10 @@ def test_lgi_solve_refuses_a_noise_that_is_not_one(small_index, tmp_path, capsys
     code, _, err = _cli(capsys, ["solve", "--index", index_path, "--markers", tmp_path / "none.npz",
                                  "--noise-mm", value])
     assert code == 2 and "--noise-mm" in err and "Traceback" not in err
+
+
+def test_a_marker_missing_in_every_frame_is_solved_without(small_index):
+    markers = _random_markers(small_index, 20, seed=13)
+    markers[:, 2] = np.nan
+    result = pipeline.solve(small_index, markers, params=pipeline.SolveParams(noise_mm=(0.1, 0.2)))
+    assert np.isfinite(result.vertices).all() and not result.present[:, 2].any()
