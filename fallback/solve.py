@@ -48,9 +48,17 @@ def simplex_tolerances(index) -> np.ndarray:
         scale = np.abs(index.simplex_corners).max(axis=(1, 2))
         index._derived["simplex_tolerances"] = CONTAINMENT_TOLERANCE + ROUNDING_FACTOR * norm * scale
     return index._derived["simplex_tolerances"]
-# Fit costs (dataset units) this close to a pair's lowest count as tied (see choose_over_time):
-# ~1e-5 suits float32 costs on a face of ~20 cm in cm (float32 rounding there is ~1e-6).
-TIE_TOLERANCE = 1e-5
+# Fit costs (dataset units) this close to a pair's lowest count as tied (see choose_over_time).
+# A tie is a difference no backend can resolve, not a near-equal cost: the band is the float32
+# resolution of the data (the dataset's displacements are float32; a 1 cm displacement is known to
+# an ulp of 1.2e-7 cm) and of the kernels' costs, which on the other-identity ICT index (5.8 M
+# candidates) differ from the float64 ones by 3e-8 at the 99.9th percentile and 4e-7 at most.
+# Candidates with the same local geometry (a bundle on a face two simplices share) cost the same up
+# to that rounding and tie; a candidate that explains the neighbours measurably worse (by 4e-7 cm
+# RMS on the other-identity verification, where the exact shape costs 0) never wins by its id.
+# The band was 1e-5, wider than the build's prune tolerance (1e-6: positions the index keeps
+# apart), and let lower-id shapes win over the exact one: verification failed on in-betweens.
+TIE_TOLERANCE = 1e-7
 # Bounded candidate expansion: pairs are processed in chunks so memory stays flat.
 _CHUNK = 4096
 
@@ -358,10 +366,12 @@ def choose_over_time(pair: np.ndarray, simplex: np.ndarray, fit_cost: np.ndarray
     """Pick one candidate per pair, frame after frame (the paper's greedy temporal bias).
 
     cost = fit_cost + temporal_weight * (1 - shared fraction with the previous frame's simplex of
-    the same bundle). Costs within ``tie_tolerance`` of the pair's lowest cost tie, and ties go to
-    the lowest simplex id: the chosen row is the first (lowest simplex id) with
-    ``cost <= min(cost) + tie_tolerance``. A bundle missing in a frame keeps its last choice as the
-    reference for the next present frame.
+    the same bundle). The lowest cost wins. Costs within ``tie_tolerance`` of the pair's lowest
+    cost tie, and ties go to the lowest simplex id: the chosen row is the first (lowest simplex id)
+    with ``cost <= min(cost) + tie_tolerance``. The band is the float resolution of the costs
+    (:data:`TIE_TOLERANCE`), so a tie is a difference neither float64 nor float32 can order:
+    candidates with the same local geometry, where any of them gives the same surface. A bundle
+    missing in a frame keeps its last choice as the reference for the next present frame.
 
     Parameters
     ----------
@@ -375,7 +385,9 @@ def choose_over_time(pair: np.ndarray, simplex: np.ndarray, fit_cost: np.ndarray
     tie_tolerance : float
         In dataset units. Candidates with identical local geometry (a bundle on a face shared by
         two simplices) have equal costs only up to rounding, which differs between float64 and
-        the float32 kernels; treating near-equal costs as equal makes both pick the same one.
+        the float32 kernels; treating costs within the rounding as equal makes both pick the same
+        one. It must stay below the cost gaps that matter: a wider band lets a candidate that
+        fits the neighbours worse win by its lower id.
 
     Returns
     -------

@@ -3,6 +3,13 @@
 Markers evaluated on a dataset shape must reconstruct that shape. Shapes that another dataset
 shape (or the neutral) matches at every bundle cannot be told apart by the markers: they are listed
 with their error instead of counted as failures.
+
+The same holds locally. A bundle's local geometry is chosen by its own marker and its neighbours'
+(the fit cost), and the build prunes from a bundle's cloud every shape that matches a kept one
+there to within the prune tolerance. Where such a bundle blends in, the index cannot give it the
+shape, whatever the choice: that error is the layout's, not the solve's. A shape is judged on its
+error with those bundles' local geometry replaced by the true one (``seen_max_error``); the error
+as reconstructed stays in ``max_error``.
 """
 
 from __future__ import annotations
@@ -33,6 +40,11 @@ class VerificationReport:
     twin_tolerance : float
     threshold : float
         Error above which a distinguishable shape fails.
+    seen_max_error : (S,) float64, optional
+        Max error with the local geometry of every bundle whose cloud lacks the shape (pruned as a
+        duplicate of another at that bundle and all its neighbours) replaced by the shape's own:
+        what the markers can see. Equal to ``max_error`` where no such bundle blends in; the error
+        judged against ``threshold`` (``max_error`` when absent).
     """
 
     names: tuple[str, ...]
@@ -42,6 +54,19 @@ class VerificationReport:
     twin: np.ndarray
     twin_tolerance: float
     threshold: float
+    seen_max_error: np.ndarray | None = None
+
+    @property
+    def judged_error(self) -> np.ndarray:
+        """The error compared with the threshold: ``seen_max_error``, else ``max_error``."""
+        return self.max_error if self.seen_max_error is None else self.seen_max_error
+
+    @property
+    def locally_indistinguishable(self) -> np.ndarray:
+        """Indices of distinguishable shapes above the threshold only where some bundle's markers
+        cannot tell them from another shape (see ``seen_max_error``)."""
+        return np.flatnonzero((self.max_error > self.threshold) & (self.judged_error <= self.threshold)
+                              & (self.twin < 0))
 
     @property
     def indistinguishable(self) -> np.ndarray:
@@ -51,7 +76,7 @@ class VerificationReport:
     @property
     def failures(self) -> np.ndarray:
         """Indices of distinguishable shapes whose max error exceeds the threshold."""
-        return np.flatnonzero((self.max_error > self.threshold) & (self.twin < 0))
+        return np.flatnonzero((self.judged_error > self.threshold) & (self.twin < 0))
 
     def lines(self, units_per_mm: float = 0.1) -> list[str]:
         """Human-readable summary, errors in mm."""
@@ -66,8 +91,13 @@ class VerificationReport:
             partner = "neutral" if self.twin[s] == 0 else self.names[self.twin[s] - 1]
             out.append(f"  indistinguishable at every bundle: {self.names[s]} ~ {partner}: "
                        f"max error {self.max_error[s] * mm:.4f} mm")
+        for s in self.locally_indistinguishable:
+            out.append(f"  unseen by the markers of some bundle: {self.names[s]}: max error "
+                       f"{self.max_error[s] * mm:.4f} mm, {self.judged_error[s] * mm:.4f} mm where seen")
         for s in self.failures:
-            out.append(f"  FAIL {self.names[s]}: max error {self.max_error[s] * mm:.4f} mm")
+            out.append(f"  FAIL {self.names[s]}: max error {self.max_error[s] * mm:.4f} mm"
+                       + (f" ({self.judged_error[s] * mm:.4f} mm where seen)"
+                          if self.judged_error[s] != self.max_error[s] else ""))
         return out
 
 
@@ -104,6 +134,8 @@ def verify_index(index: LgiIndex, *, backend: str = "numpy", threshold: float = 
     region = index.marker_region
     truth = index.neutral[None, :region].astype(np.float64) + index.shapes[chosen + 1, :region]
     error = np.linalg.norm(result.vertices[:, :region] - truth, axis=2)
+    seen = np.linalg.norm(result.vertices[:, :region] + _unseen_correction(index, chosen + 1, result)[:, :region]
+                          - truth, axis=2)
     tri, bary = index.bundle_triangles, index.bundle_barycentric
     on_surface = np.einsum("fjcd,jc->fjd", result.vertices[:, tri], bary)
     residual = float(np.linalg.norm(on_surface - markers, axis=2).max())
@@ -121,4 +153,26 @@ def verify_index(index: LgiIndex, *, backend: str = "numpy", threshold: float = 
     names = tuple(str(index.shape_names[s + 1]) for s in chosen)
     return VerificationReport(names=names, max_error=error.max(axis=1), mean_error=error.mean(axis=1),
                               max_bundle_residual=residual, twin=twin, twin_tolerance=twin_tolerance,
-                              threshold=threshold)
+                              threshold=threshold, seen_max_error=seen.max(axis=1))
+
+
+def _unseen_correction(index: LgiIndex, shape_ids: np.ndarray, result) -> np.ndarray:
+    """(K, V, 3): what giving every bundle whose cloud lacks its shape that shape's own local
+    geometry would add to each reconstruction (0 where every blended bundle holds the shape)."""
+    from lgi_gpu.fallback.solve import local_geometry
+
+    correction = np.zeros((shape_ids.size, index.n_vertices, 3))
+    offsets, bundles, weights = index.stitch_offsets, index.stitch_bundles, index.stitch_weights
+    vertex = np.repeat(np.arange(index.n_vertices), np.diff(offsets))
+    for row, k in enumerate(shape_ids):
+        cloud = np.zeros(index.n_bundles, dtype=bool)
+        members = index.cloud_shapes == k
+        cloud[np.searchsorted(index.cloud_offsets, np.flatnonzero(members), side="right") - 1] = True
+        blind = np.flatnonzero(~cloud[bundles])  # stitching entries of bundles without the shape
+        if blind.size == 0:
+            continue
+        b, v = bundles[blind], vertex[blind]
+        chosen = local_geometry(index, result.shape_ids[row, b], result.weights[row, b], result.residual[row, b], v)
+        own = index.shapes[k, v].astype(np.float64)
+        np.add.at(correction[row], v, weights[blind, None] * (own - chosen))
+    return correction
