@@ -20,6 +20,7 @@ import numpy as np
 __all__ = [
     "CONTAINMENT_TOLERANCE",
     "TIE_TOLERANCE",
+    "TIE_RELATIVE",
     "project_to_span",
     "grid_cells",
     "containing_simplices",
@@ -59,6 +60,10 @@ def simplex_tolerances(index) -> np.ndarray:
 # The band was 1e-5, wider than the build's prune tolerance (1e-6: positions the index keeps
 # apart), and let lower-id shapes win over the exact one: verification failed on in-betweens.
 TIE_TOLERANCE = 1e-7
+# Plus this fraction of the lowest cost: float32 rounds a cost relative to its size, and markers
+# far outside every simplex cost up to ~20 cm (measured float32 error there: 1.1e-6 at 13 cm,
+# 1.4e-7 at 2, i.e. up to ~1.4 ulps). 2**-20 is 16 float32 ulps.
+TIE_RELATIVE = 2.0**-20
 # Bounded candidate expansion: pairs are processed in chunks so memory stays flat.
 _CHUNK = 4096
 
@@ -362,14 +367,16 @@ def shared_shape_fraction(shape_ids: np.ndarray, previous: np.ndarray) -> np.nda
 
 def choose_over_time(pair: np.ndarray, simplex: np.ndarray, fit_cost: np.ndarray, pair_frame: np.ndarray,
                      pair_bundle: np.ndarray, n_frames: int, n_bundles: int, index,
-                     temporal_weight: float, *, tie_tolerance: float = TIE_TOLERANCE) -> np.ndarray:
+                     temporal_weight: float, *, tie_tolerance: float = TIE_TOLERANCE,
+                     tie_relative: float = TIE_RELATIVE) -> np.ndarray:
     """Pick one candidate per pair, frame after frame (the paper's greedy temporal bias).
 
     cost = fit_cost + temporal_weight * (1 - shared fraction with the previous frame's simplex of
-    the same bundle). The lowest cost wins. Costs within ``tie_tolerance`` of the pair's lowest
-    cost tie, and ties go to the lowest simplex id: the chosen row is the first (lowest simplex id)
-    with ``cost <= min(cost) + tie_tolerance``. The band is the float resolution of the costs
-    (:data:`TIE_TOLERANCE`), so a tie is a difference neither float64 nor float32 can order:
+    the same bundle). The lowest cost wins. Costs within ``tie_tolerance + tie_relative * min(cost)``
+    of the pair's lowest cost tie, and ties go to the lowest simplex id: the chosen row is the first
+    (lowest simplex id) with ``cost <= min(cost) * (1 + tie_relative) + tie_tolerance``. The band is
+    the float resolution of the costs (:data:`TIE_TOLERANCE`, :data:`TIE_RELATIVE`), so a tie is a
+    difference neither float64 nor float32 can order:
     candidates with the same local geometry, where any of them gives the same surface. A bundle
     missing in a frame keeps its last choice as the reference for the next present frame.
 
@@ -388,6 +395,8 @@ def choose_over_time(pair: np.ndarray, simplex: np.ndarray, fit_cost: np.ndarray
         the float32 kernels; treating costs within the rounding as equal makes both pick the same
         one. It must stay below the cost gaps that matter: a wider band lets a candidate that
         fits the neighbours worse win by its lower id.
+    tie_relative : float
+        Added to the band per unit of the lowest cost (float rounding is relative).
 
     Returns
     -------
@@ -413,7 +422,7 @@ def choose_over_time(pair: np.ndarray, simplex: np.ndarray, fit_cost: np.ndarray
         starts = np.r_[0, np.flatnonzero(pair[rows][1:] != pair[rows][:-1]) + 1]
         lowest = np.minimum.reduceat(cost, starts)
         run = np.repeat(np.arange(starts.size), np.diff(np.r_[starts, rows.size]))
-        tied = np.flatnonzero(cost <= lowest[run] + tie_tolerance)
+        tied = np.flatnonzero(cost <= lowest[run] + (tie_tolerance + tie_relative * lowest[run]))
         first = tied[np.r_[True, run[tied][1:] != run[tied][:-1]]]
         chosen[pair[rows][first]] = rows[first]
         previous_simplex[bundles[first]] = simplex[rows][first]

@@ -36,7 +36,7 @@ from __future__ import annotations
 import numpy as np
 import warp as wp
 
-from lgi_gpu.fallback.solve import TIE_TOLERANCE
+from lgi_gpu.fallback.solve import TIE_RELATIVE, TIE_TOLERANCE
 from lgi_gpu.kernels import blend, choice, containment, projection
 from lgi_gpu.kernels.blend import blended_vertex
 from lgi_gpu.kernels.containment import CONTAINMENT_TOLERANCE_F32, exclusive_offsets
@@ -270,7 +270,7 @@ def _total(offsets: wp.array) -> int:
 
 
 def solve_on_device(index, dindex: DeviceIndex, markers: np.ndarray, present: np.ndarray, *,
-                    temporal_weight: float, tie_tolerance: float = TIE_TOLERANCE,
+                    temporal_weight: float, tie_tolerance: float = TIE_TOLERANCE, tie_relative: float = TIE_RELATIVE,
                     weights_for_mask=None, vertices: bool = True,
                     containment_tolerance: float = CONTAINMENT_TOLERANCE_F32,
                     projection_tolerance: float = PROJECTION_TOLERANCE_F32) -> dict:
@@ -282,7 +282,7 @@ def solve_on_device(index, dindex: DeviceIndex, markers: np.ndarray, present: np
     dindex : DeviceIndex
         ``index`` on the device (:func:`lgi_gpu.kernels.device_index.device_index`).
     markers : (F, J, 3) float array, NaN where missing ; present : (F, J) bool
-    temporal_weight, tie_tolerance : float
+    temporal_weight, tie_tolerance, tie_relative : float
         As in :func:`lgi_gpu.fallback.solve.choose_over_time`.
     weights_for_mask : callable or None
         ``mask (J,) bool -> (offsets, bundles, weights)``: the stitching CSR of a partial mask.
@@ -383,7 +383,7 @@ def solve_on_device(index, dindex: DeviceIndex, markers: np.ndarray, present: np
                   device=device)
         # 7. The choice along time.
         chosen = choice.choose_over_time(offsets, simplex, cost, pair_of, dindex, float(temporal_weight),
-                                         float(tie_tolerance))
+                                         float(tie_tolerance), float(tie_relative))
     else:  # no marker at all: every output is the "missing" value
         chosen = simplex = cand_pair = wp.zeros(1, dtype=wp.int32, device=device)
         weights = wp.zeros(1, dtype=wp.vec4f, device=device)

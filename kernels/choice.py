@@ -142,7 +142,7 @@ def shared_shape_fraction(ids: wp.vec4i, previous: wp.vec4i) -> float:
 
 
 def choose_over_time(candidate_offsets: wp.array, simplex: wp.array, cost: wp.array, pair_of: wp.array,
-                     dindex, temporal_weight: float, tie_tolerance: float) -> wp.array:
+                     dindex, temporal_weight: float, tie_tolerance: float, tie_relative: float) -> wp.array:
     """The greedy choice along time: one thread per bundle walks its frames.
 
     Parameters
@@ -151,7 +151,7 @@ def choose_over_time(candidate_offsets: wp.array, simplex: wp.array, cost: wp.ar
     simplex : (C,) int32 ; cost : (C,) float32 (fit + own distance)
     pair_of : (F, J) int32, the pair of each frame and bundle, -1 where the marker is missing
     dindex : DeviceIndex
-    temporal_weight, tie_tolerance : float
+    temporal_weight, tie_tolerance, tie_relative : float
         As in :func:`lgi_gpu.fallback.solve.choose_over_time`.
 
     Returns
@@ -162,7 +162,7 @@ def choose_over_time(candidate_offsets: wp.array, simplex: wp.array, cost: wp.ar
     chosen = wp.full(n_pairs, -1, dtype=wp.int32, device=simplex.device)
     wp.launch(choose_over_time_kernel, dim=pair_of.shape[1],
               inputs=[candidate_offsets, simplex, cost, pair_of, dindex.simplex_shapes, temporal_weight,
-                      tie_tolerance], outputs=[chosen], device=simplex.device)
+                      tie_tolerance, tie_relative], outputs=[chosen], device=simplex.device)
     return chosen
 
 
@@ -175,7 +175,7 @@ def temporal_cost(cost: float, ids: wp.vec4i, previous: wp.vec4i, temporal_weigh
 def choose_over_time_kernel(candidate_offsets: wp.array(dtype=wp.int32), simplex: wp.array(dtype=wp.int32),
                             cost: wp.array(dtype=wp.float32), pair_of: wp.array2d(dtype=wp.int32),
                             simplex_shapes: wp.array(dtype=wp.vec4i), temporal_weight: float,
-                            tie_tolerance: float, chosen: wp.array(dtype=wp.int32)):
+                            tie_tolerance: float, tie_relative: float, chosen: wp.array(dtype=wp.int32)):
     j = wp.tid()
     previous = wp.vec4i(-1, -1, -1, -1)
     for f in range(pair_of.shape[0]):
@@ -186,10 +186,11 @@ def choose_over_time_kernel(candidate_offsets: wp.array(dtype=wp.int32), simplex
             lowest = float(3.0e38)
             for r in range(lo, hi):
                 lowest = wp.min(lowest, temporal_cost(cost[r], simplex_shapes[simplex[r]], previous, temporal_weight))
-            # Candidates are in ascending simplex id: the first within the tolerance wins.
+            # Candidates are in ascending simplex id: the first within the band of the lowest wins.
+            bound = lowest + (tie_tolerance + tie_relative * lowest)
             pick = int(hi - 1)
             for r in range(lo, hi):
-                if temporal_cost(cost[r], simplex_shapes[simplex[r]], previous, temporal_weight) <= lowest + tie_tolerance:
+                if temporal_cost(cost[r], simplex_shapes[simplex[r]], previous, temporal_weight) <= bound:
                     pick = r
                     break
             chosen[p] = pick

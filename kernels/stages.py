@@ -15,7 +15,7 @@ import numpy as np
 import warp as wp
 from tqdm.auto import tqdm
 
-from lgi_gpu.fallback.solve import TIE_TOLERANCE
+from lgi_gpu.fallback.solve import TIE_RELATIVE, TIE_TOLERANCE
 from lgi_gpu.kernels import blend, choice, containment, projection
 from lgi_gpu.kernels.containment import CONTAINMENT_TOLERANCE_F32
 from lgi_gpu.kernels.device_index import device_index
@@ -141,7 +141,8 @@ class WarpBackend:
 
     # Stage 5 ---------------------------------------------------------------------------------
     def choose_over_time(self, pair, simplex, fit_cost, pair_frame, pair_bundle, n_frames: int, n_bundles: int,
-                         index, temporal_weight: float, *, tie_tolerance: float = TIE_TOLERANCE) -> np.ndarray:
+                         index, temporal_weight: float, *, tie_tolerance: float = TIE_TOLERANCE,
+                         tie_relative: float = TIE_RELATIVE) -> np.ndarray:
         """See :func:`lgi_gpu.fallback.solve.choose_over_time` (the same greedy rule, same tolerance)."""
         dindex = self.device_index(index)
         pair = np.asarray(pair, dtype=np.int64)
@@ -153,7 +154,7 @@ class WarpBackend:
         pair_of[np.asarray(pair_frame), np.asarray(pair_bundle)] = np.arange(n_pairs)
         chosen = choice.choose_over_time(
             self._up(_i32(offsets), wp.int32), self._up(_i32(simplex), wp.int32), self._up(_f32(fit_cost), wp.float32),
-            self._up(pair_of, wp.int32), dindex, float(temporal_weight), float(tie_tolerance))
+            self._up(pair_of, wp.int32), dindex, float(temporal_weight), float(tie_tolerance), float(tie_relative))
         return chosen.numpy().astype(np.int64)
 
     # Stage 6 ---------------------------------------------------------------------------------
@@ -180,7 +181,7 @@ class WarpBackend:
 
     # A whole take -------------------------------------------------------------------------
     def solve_take(self, index, markers, present, temporal_weight: float, *, tie_tolerance: float = TIE_TOLERANCE,
-                   weights_for_mask=None, vertices: bool = True) -> dict:
+                   tie_relative: float = TIE_RELATIVE, weights_for_mask=None, vertices: bool = True) -> dict:
         """Every solve stage on the device, one upload and one download: see
         :func:`lgi_gpu.kernels.batch.solve_on_device` (same kernels as the stages above).
 
@@ -191,7 +192,8 @@ class WarpBackend:
         from lgi_gpu.kernels.batch import solve_on_device
 
         return solve_on_device(index, self.device_index(index), markers, present, temporal_weight=temporal_weight,
-                               tie_tolerance=tie_tolerance, weights_for_mask=weights_for_mask, vertices=vertices)
+                               tie_tolerance=tie_tolerance, tie_relative=tie_relative,
+                               weights_for_mask=weights_for_mask, vertices=vertices)
 
 
 def make_backend(device: str) -> WarpBackend:

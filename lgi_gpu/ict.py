@@ -31,6 +31,8 @@ __all__ = [
     "load_embedded_take",
     "embedded_take_names",
     "make_rom_dataset",
+    "other_identity_dataset",
+    "identity_actor",
     "default_dataset",
 ]
 
@@ -625,3 +627,34 @@ def default_dataset(n_poses: int = 300) -> Dataset:
     Deterministic (fixed seed), built in memory each call (nothing is cached on disk).
     """
     return make_rom_dataset(load_embedded_take("alex_rom_3").weights, n_poses=n_poses, seed=0)
+
+
+def other_identity_dataset(identity_seed: int, n_poses: int = 300, *, face: IctFace | None = None) -> Dataset:
+    """A dataset built like :func:`default_dataset` on another actor's neutral.
+
+    The neutral is the ICT face plus every identity mode with a coefficient drawn from N(0, 1)
+    (``numpy.random.default_rng(identity_seed)``); the shapes are the farthest-point range of
+    motion of ``alex_rom_3``, the 53 singles and the 53 halves, evaluated through that actor.
+
+    Parameters
+    ----------
+    identity_seed : int
+    n_poses : int
+        Range-of-motion poses (fewer build a smaller index for tests).
+    face : IctFace, optional
+        Defaults to :func:`load_ict_face`.
+
+    Returns
+    -------
+    Dataset
+    """
+    return make_rom_dataset(load_embedded_take("alex_rom_3").weights, n_poses=n_poses, seed=0,
+                            actor=identity_actor(identity_seed, face=face))
+
+
+def identity_actor(identity_seed: int, *, face: IctFace | None = None) -> ActorFace:
+    """The actor of :func:`other_identity_dataset`: every ICT identity mode with a coefficient
+    drawn from N(0, 1) by ``numpy.random.default_rng(identity_seed)``."""
+    face = load_ict_face() if face is None else face
+    coefficients = np.random.default_rng(identity_seed).normal(size=face.identities.shape[0])
+    return ActorFace(face, identity=coefficients)

@@ -10,8 +10,10 @@ Where float32 cannot decide, kernel and oracle may differ, and only there:
 
 * containment: a simplex may be in one candidate list only if the point is on its boundary to
   within the kernel's float32 rounding bound (``DeviceIndex.rounding``, per simplex);
-* the choice: given the same candidates and costs, none (costs within ``TIE_TOLERANCE`` are ties
-  on both sides, broken by the lowest simplex id).
+* the choice: given the same candidates and costs, none (costs within the tie band,
+  ``TIE_TOLERANCE + TIE_RELATIVE * lowest``, are ties on both sides, broken by the lowest simplex
+  id); given each side's own costs, only where the two choices' float64 costs are within the
+  band plus the float32 error of the costs.
 """
 
 from __future__ import annotations
@@ -328,25 +330,36 @@ def test_choose_over_time(warp_device, case, temporal_weight):
 
 
 def test_choice_tie_tolerance(warp_device, grid_case):
-    """Costs within the tie tolerance go to the lowest simplex id on both sides; beyond it, the
-    lowest cost wins; with the temporal bias the first choice is kept."""
+    """Costs within the tie band (float resolution: TIE_TOLERANCE + TIE_RELATIVE * lowest) go to the
+    lowest simplex id on both sides; beyond it the lowest cost wins, even by a margin far below the
+    old band of 1e-5 (a lower id must not win by its id); with the temporal bias the first choice
+    is kept."""
     index = grid_case.index
-    tol = oracle.TIE_TOLERANCE
     j = int(np.flatnonzero(index.bundle_rank == 3)[0])
     first = int(index.simplex_offsets[j])
     s0, s1 = first, first + 1
-    # 3 frames of one bundle, two candidates each: a tie (the higher id cheaper by tol / 2),
-    # a clear win of the higher id (by 2 tol), and a tie again.
-    pair = np.repeat(np.arange(3), 2)
-    simplex = np.tile([s0, s1], 3)
-    cost = np.array([0.5, 0.5 - tol / 2, 0.3, 0.3 - 2 * tol, 0.2 - tol / 4, 0.2])
-    pair_frame, pair_bundle = np.arange(3), np.full(3, j)
+
+    def band(c):
+        return oracle.TIE_TOLERANCE + oracle.TIE_RELATIVE * c
+
+    # 4 frames of one bundle, two candidates each: a tie (the higher id cheaper by band / 2), a
+    # win of the higher id (by 10 bands, 1e-6 here: a tie under the old rule), a win by 10 bands at
+    # a cost of 2 (the relative part), and a tie again.
+    pair = np.repeat(np.arange(4), 2)
+    simplex = np.tile([s0, s1], 4)
+    cost = np.array([0.005, 0.005 - band(0.005) / 2, 0.003 + 10 * band(0.003), 0.003,
+                     2.0 + 10 * band(2.0), 2.0, 0.002 - band(0.002) / 4, 0.002])
+    pair_frame, pair_bundle = np.arange(4), np.full(4, j)
     for backend in (oracle, stages.make_backend(warp_device)):
-        chosen = backend.choose_over_time(pair, simplex, cost, pair_frame, pair_bundle, 3, index.n_bundles, index, 0.0)
-        np.testing.assert_array_equal(simplex[chosen], [s0, s1, s0], err_msg=f"{backend}: no temporal bias")
-        # With the bias, leaving s0 costs 0.01 * (1 - shared fraction) >= 0.0025 >> 2 tol: s0 throughout.
-        chosen = backend.choose_over_time(pair, simplex, cost, pair_frame, pair_bundle, 3, index.n_bundles, index, 0.01)
-        np.testing.assert_array_equal(simplex[chosen], [s0, s0, s0], err_msg=f"{backend}: temporal bias")
+        chosen = backend.choose_over_time(pair, simplex, cost, pair_frame, pair_bundle, 4, index.n_bundles, index, 0.0)
+        np.testing.assert_array_equal(simplex[chosen], [s0, s1, s1, s0], err_msg=f"{backend}: no temporal bias")
+        # The old band of 1e-5 let the lower id win frame 1.
+        old = backend.choose_over_time(pair, simplex, cost, pair_frame, pair_bundle, 4, index.n_bundles, index, 0.0,
+                                       tie_tolerance=1e-5, tie_relative=0.0)
+        assert simplex[old[1]] == s0
+        # With the bias, leaving s0 costs 0.01 * (1 - shared fraction) >= 0.0025 >> 10 bands: s0 throughout.
+        chosen = backend.choose_over_time(pair, simplex, cost, pair_frame, pair_bundle, 4, index.n_bundles, index, 0.01)
+        np.testing.assert_array_equal(simplex[chosen], [s0, s0, s0, s0], err_msg=f"{backend}: temporal bias")
 
 
 def test_blend_vertices(warp_device, case):
