@@ -91,16 +91,19 @@ def local_markers_kernel(markers: wp.array2d(dtype=wp.vec3d), anchor: wp.array(d
 def span_local_kernel(markers: wp.array2d(dtype=wp.vec3d), pair_frame: wp.array(dtype=wp.int32),
                       pair_bundle: wp.array(dtype=wp.int32), span_origin: wp.array(dtype=wp.vec3d),
                       span_normal: wp.array(dtype=wp.mat33f), anchor: wp.array(dtype=wp.vec3d),
-                      pair_markers: wp.array(dtype=wp.vec3d), points: wp.array(dtype=wp.vec3f)):
-    """Each pair's marker (float64) and its span projection in its bundle's local frame (float32),
-    computed as WarpBackend.project_to_span and DeviceIndex.to_local do it."""
+                      pair_markers: wp.array(dtype=wp.vec3d), points: wp.array(dtype=wp.vec3f),
+                      spanned: wp.array(dtype=wp.vec3d)):
+    """Each pair's marker (float64) and its span projection in its bundle's local frame (float32)
+    and in global float64 coordinates (for the containment weights), computed as
+    WarpBackend.project_to_span and DeviceIndex.to_local do it."""
     p = wp.tid()
     j = pair_bundle[p]
     x = markers[pair_frame[p], j]
     pair_markers[p] = x
     offset = to_f32(x - span_origin[j])
     removed = span_normal[j] @ offset
-    points[p] = to_f32((x - to_f64(removed)) - anchor[j])
+    spanned[p] = x - to_f64(removed)
+    points[p] = to_f32(spanned[p] - anchor[j])
 
 
 @wp.kernel
@@ -115,14 +118,16 @@ def outside_flag_kernel(offsets: wp.array(dtype=wp.int32), flags: wp.array(dtype
 @wp.kernel
 def compact_outside_kernel(flags: wp.array(dtype=wp.int32), slot: wp.array(dtype=wp.int32),
                            points: wp.array(dtype=wp.vec3f), pair_bundle: wp.array(dtype=wp.int32),
+                           spanned: wp.array(dtype=wp.vec3d),
                            o_pair: wp.array(dtype=wp.int32), o_points: wp.array(dtype=wp.vec3f),
-                           o_bundle: wp.array(dtype=wp.int32)):
+                           o_bundle: wp.array(dtype=wp.int32), o_spanned: wp.array(dtype=wp.vec3d)):
     p = wp.tid()
     if flags[p] != 0:
         k = slot[p]
         o_pair[k] = p
         o_points[k] = points[p]
         o_bundle[k] = pair_bundle[p]
+        o_spanned[k] = spanned[p]
 
 
 @wp.kernel
@@ -331,12 +336,14 @@ def solve_on_device(index, dindex: DeviceIndex, markers: np.ndarray, present: np
         # 2. Span projection, local frames.
         pair_markers = wp.empty(n_pairs, dtype=wp.vec3d, device=device)
         points = wp.empty(n_pairs, dtype=wp.vec3f, device=device)
+        spanned = wp.empty(n_pairs, dtype=wp.vec3d, device=device)
         wp.launch(span_local_kernel, dim=n_pairs,
                   inputs=[markers_d, pair_frame, pair_bundle, extras["span_origin"], extras["span_normal"], anchor],
-                  outputs=[pair_markers, points], device=device)
-        # 3. Containment.
+                  outputs=[pair_markers, points, spanned], device=device)
+        # 3. Containment (float32 test, the oracle's float64 weights).
         in_offsets, in_simplex, in_weights = containment.containing_simplices(
-            points, pair_bundle, dindex, float(containment_tolerance))
+            points, pair_bundle, dindex, float(containment_tolerance),
+            exact=(spanned, *containment.exact_weights_arguments(index, device)))
         n_inside_candidates = int(in_simplex.shape[0])
         # 4. Outside pairs: flagged, compacted, projected onto the hull.
         flags = wp.zeros(n_pairs + 1, dtype=wp.int32, device=device)
@@ -346,10 +353,12 @@ def solve_on_device(index, dindex: DeviceIndex, markers: np.ndarray, present: np
             o_pair = wp.empty(n_outside, dtype=wp.int32, device=device)
             o_points = wp.empty(n_outside, dtype=wp.vec3f, device=device)
             o_bundle = wp.empty(n_outside, dtype=wp.int32, device=device)
-            wp.launch(compact_outside_kernel, dim=n_pairs, inputs=[flags, slot, points, pair_bundle],
-                      outputs=[o_pair, o_points, o_bundle], device=device)
-            _, o_offsets, o_simplex, o_weights = projection.project_outside(
-                o_points, o_bundle, dindex, float(projection_tolerance))
+            o_spanned = wp.empty(n_outside, dtype=wp.vec3d, device=device)
+            wp.launch(compact_outside_kernel, dim=n_pairs, inputs=[flags, slot, points, pair_bundle, spanned],
+                      outputs=[o_pair, o_points, o_bundle, o_spanned], device=device)
+            _, o_offsets, o_simplex, o_weights, _ = projection.project_outside(
+                o_points, o_bundle, dindex, float(projection_tolerance),
+                exact=(o_spanned, *projection.exact_projection_arguments(index, dindex)))
             # 5. One list per pair, ascending simplex id.
             counts = wp.zeros(n_pairs + 1, dtype=wp.int32, device=device)
             wp.launch(merged_count_kernel, dim=n_pairs, inputs=[in_offsets, flags, slot, o_offsets],

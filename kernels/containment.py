@@ -12,10 +12,11 @@ Positions are float32 in the bundles' local frames (see :mod:`lgi_gpu.kernels.de
 
 from __future__ import annotations
 
+import numpy as np
 import warp as wp
 
 __all__ = ["CONTAINMENT_TOLERANCE_F32", "span_correction", "containing_simplices", "exclusive_offsets",
-           "grid_cell", "barycentric", "clip_convex"]
+           "grid_cell", "barycentric", "clip_convex", "exact_weights_arguments"]
 
 # Smallest barycentric coordinate still counted as inside, on top of each simplex's float32
 # rounding bound (DeviceIndex.simplex_rounding): the kernels accept w >= -(tolerance + rounding[s]).
@@ -92,6 +93,29 @@ def min4(w: wp.vec4f) -> float:
     return wp.min(wp.min(w[0], w[1]), wp.min(w[2], w[3]))
 
 
+@wp.func
+def barycentric_exact(p: wp.vec3d, p0: wp.vec3d, matrix: wp.mat33d) -> wp.vec4f:
+    """The oracle's weights, in float64 from float64 inputs (global coordinates), clipped convex,
+    then rounded to float32: ``lam = M @ (p - P0)``, ``w0 = 1 - sum(lam)``."""
+    lam = matrix @ (p - p0)
+    w = wp.vec4d(wp.float64(1.0) - lam[0] - lam[1] - lam[2], lam[0], lam[1], lam[2])
+    zero = wp.float64(0.0)
+    c = wp.vec4d(wp.max(w[0], zero), wp.max(w[1], zero), wp.max(w[2], zero), wp.max(w[3], zero))
+    c = c / (c[0] + c[1] + c[2] + c[3])
+    return wp.vec4f(wp.float32(c[0]), wp.float32(c[1]), wp.float32(c[2]), wp.float32(c[3]))
+
+
+def exact_weights_arguments(index, device) -> tuple[wp.array, wp.array]:
+    """Float64 first corners and barycentric matrices of every simplex (global coordinates) on
+    ``device``, uploaded on first use and cached with the index: 96 bytes a simplex."""
+    key = ("warp_exact_weights", str(wp.get_device(device)))
+    if key not in index._derived:
+        index._derived[key] = (
+            wp.array(np.ascontiguousarray(index.simplex_corners[:, 0], dtype=np.float64), dtype=wp.vec3d, device=device),
+            wp.array(np.ascontiguousarray(index.simplex_matrices, dtype=np.float64), dtype=wp.mat33d, device=device))
+    return index._derived[key]
+
+
 def exclusive_offsets(counts: wp.array) -> tuple[wp.array, int]:
     """CSR offsets (N + 1,) int32 of per-row counts (N + 1,) whose last entry is 0, and the total."""
     offsets = wp.empty_like(counts)
@@ -100,8 +124,16 @@ def exclusive_offsets(counts: wp.array) -> tuple[wp.array, int]:
     return offsets, total
 
 
-def containing_simplices(points: wp.array, bundle: wp.array, dindex, tolerance: float, owner: wp.array | None = None):
+def containing_simplices(points: wp.array, bundle: wp.array, dindex, tolerance: float, owner: wp.array | None = None,
+                         exact: tuple | None = None):
     """Every simplex of each point's bundle that contains it, with clipped convex weights.
+
+    The test is float32. The weights are too, unless ``exact`` gives the points in float64: then
+    each admitted candidate's weights are the oracle's (float64 arithmetic on float64 corners and
+    matrices), rounded to float32. Float32 weights err by up to the simplex's rounding bound
+    (5e-3 for the thinnest ICT simplices), so two simplices sharing the face a point lies on get
+    visibly different weights and costs, and the choice between them (a tie) would differ from
+    the oracle's.
 
     Parameters
     ----------
@@ -113,6 +145,9 @@ def containing_simplices(points: wp.array, bundle: wp.array, dindex, tolerance: 
         A simplex that is a candidate of its pair whether or not the test admits it (the facet owner
         of a closest hull point, :func:`lgi_gpu.kernels.projection.project_outside`), merged in its
         place in id order; -1 or None: none.
+    exact : (points64, corners0, matrices), optional
+        (N,) vec3d the same points in global float64 coordinates, and
+        :func:`exact_weights_arguments` of the index.
 
     Returns
     -------
@@ -125,14 +160,21 @@ def containing_simplices(points: wp.array, bundle: wp.array, dindex, tolerance: 
         owner = wp.full(n, -1, dtype=wp.int32, device=device)
     counts = wp.zeros(n + 1, dtype=wp.int32, device=device)
     grid = dindex.grid_arguments()
+    if exact is None:
+        exact = (wp.empty(0, dtype=wp.vec3d, device=device), wp.empty(0, dtype=wp.vec3d, device=device),
+                 wp.empty(0, dtype=wp.mat33d, device=device))
+        use_exact = 0
+    else:
+        use_exact = 1
     nothing = (wp.empty(0, dtype=wp.int32, device=device), wp.empty(0, dtype=wp.vec4f, device=device))
     # Count: offsets unread (counts stands in), nothing written but the counts.
-    wp.launch(candidates_kernel, dim=n, inputs=[points, bundle, owner, *grid, tolerance, 0, counts],
+    wp.launch(candidates_kernel, dim=n, inputs=[points, bundle, owner, *grid, tolerance, 0, counts,
+                                                use_exact, *exact],
               outputs=[counts, *nothing], device=device)
     offsets, total = exclusive_offsets(counts)
     simplex = wp.empty(total, dtype=wp.int32, device=device)
     weights = wp.empty(total, dtype=wp.vec4f, device=device)
-    wp.launch(candidates_kernel, dim=n, inputs=[points, bundle, owner, *grid, tolerance, 1, offsets],
+    wp.launch(candidates_kernel, dim=n, inputs=[points, bundle, owner, *grid, tolerance, 1, offsets, use_exact, *exact],
               outputs=[counts, simplex, weights], device=device)
     return offsets, simplex, weights
 
@@ -147,10 +189,13 @@ def candidates_kernel(points: wp.array(dtype=wp.vec3f), bundle: wp.array(dtype=w
                       simplex_p0: wp.array(dtype=wp.vec3f), simplex_matrix: wp.array(dtype=wp.mat33f),
                       simplex_rounding: wp.array(dtype=wp.float32),
                       tolerance: float, fill: int, offsets: wp.array(dtype=wp.int32),
+                      exact: int, exact_points: wp.array(dtype=wp.vec3d), exact_p0: wp.array(dtype=wp.vec3d),
+                      exact_matrix: wp.array(dtype=wp.mat33d),
                       counts: wp.array(dtype=wp.int32), simplex: wp.array(dtype=wp.int32),
                       weights: wp.array(dtype=wp.vec4f)):
     """Pair i's candidates: with ``fill`` 0 their number into ``counts[i]``; with ``fill`` 1 the
-    rows themselves from ``offsets[i]`` on. One body for both passes, so their rows always agree."""
+    rows themselves from ``offsets[i]`` on. One body for both passes, so their rows always agree.
+    With ``exact`` 1 the written weights are computed in float64 from the ``exact_*`` arrays."""
     i = wp.tid()
     j = bundle[i]
     p = points[i]
@@ -160,7 +205,10 @@ def candidates_kernel(points: wp.array(dtype=wp.vec3f), bundle: wp.array(dtype=w
     if o >= 0:
         owner_written = 0
         if fill != 0:
-            owner_weights = clip_convex(barycentric(p, simplex_p0[o], simplex_matrix[o]))
+            if exact != 0:
+                owner_weights = barycentric_exact(exact_points[i], exact_p0[o], exact_matrix[o])
+            else:
+                owner_weights = clip_convex(barycentric(p, simplex_p0[o], simplex_matrix[o]))
     row = int(0)
     if fill != 0:
         row = offsets[i]
@@ -178,7 +226,10 @@ def candidates_kernel(points: wp.array(dtype=wp.vec3f), bundle: wp.array(dtype=w
                     owner_written = 1
                 if fill != 0:
                     simplex[row] = s
-                    weights[row] = clip_convex(w)
+                    if exact != 0:
+                        weights[row] = barycentric_exact(exact_points[i], exact_p0[s], exact_matrix[s])
+                    else:
+                        weights[row] = clip_convex(w)
                 row += 1
                 if s == o:
                     owner_written = 1

@@ -91,9 +91,11 @@ class WarpBackend:
         bundle = np.asarray(bundle, dtype=np.int64)
         if bundle.size == 0:
             return np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros((0, 4))
+        exact = (self._up(np.ascontiguousarray(points, dtype=np.float64), wp.vec3d),
+                 *containment.exact_weights_arguments(index, self.device))
         offsets, simplex, weights = containment.containing_simplices(
             self._up(dindex.to_local(points, bundle), wp.vec3f), self._up(_i32(bundle), wp.int32), dindex,
-            float(tolerance))
+            float(tolerance), exact=exact)
         return (_ragged_pairs(offsets.numpy()), simplex.numpy().astype(np.int64),
                 weights.numpy().astype(np.float64))
 
@@ -104,10 +106,12 @@ class WarpBackend:
         bundle = np.asarray(bundle, dtype=np.int64)
         if bundle.size == 0:
             return np.zeros((0, 3)), np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros((0, 4))
-        closest, offsets, simplex, weights = projection.project_outside(
+        exact = (self._up(np.ascontiguousarray(points, dtype=np.float64), wp.vec3d),
+                 *projection.exact_projection_arguments(index, dindex))
+        _, offsets, simplex, weights, closest = projection.project_outside(
             self._up(dindex.to_local(points, bundle), wp.vec3f), self._up(_i32(bundle), wp.int32), dindex,
-            float(tolerance))
-        return (dindex.to_global(closest.numpy(), bundle), _ragged_pairs(offsets.numpy()),
+            float(tolerance), exact=exact)
+        return (closest.numpy().astype(np.float64), _ragged_pairs(offsets.numpy()),
                 simplex.numpy().astype(np.int64), weights.numpy().astype(np.float64))
 
     # Stage 4 ---------------------------------------------------------------------------------
