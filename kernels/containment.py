@@ -8,6 +8,11 @@ ascending), the oracle's (pair, simplex) order, without a sort. The price is the
 and one read of the total back to the host to allocate the output.
 
 Positions are float32 in the bundles' local frames (see :mod:`lgi_gpu.kernels.device_index`).
+The solve (staged stages and the batch path) passes the points in float64 too: the test stays
+float32, and each admitted candidate's weights are computed in float64 from the index's float64
+corners and matrices (``exact``, 96 bytes a simplex on the device), the oracle's weights rounded
+to float32. Ties in the choice are candidates with the same local geometry; float32 weights would
+make their costs differ by up to the simplex's rounding bound and the choice between them differ.
 """
 
 from __future__ import annotations

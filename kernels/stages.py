@@ -6,7 +6,9 @@ take and return device arrays, so a whole take can also stay on the device betwe
 The index is uploaded once per (index, device) and cached in ``index._derived``.
 
 Precision: float32 positions in per-bundle local frames, int32 ids
-(see :mod:`lgi_gpu.kernels.device_index`). Results come back as float64 / int64.
+(see :mod:`lgi_gpu.kernels.device_index`). Results come back as float64 / int64. Containment and
+hull candidates get the oracle's float64 weights (and hull points), rounded to float32
+(:func:`lgi_gpu.kernels.containment.containing_simplices`, ``exact``).
 """
 
 from __future__ import annotations

@@ -191,8 +191,14 @@ def assert_close(what: str, got, want, atol) -> None:
                                   f"expected {want[worst]}")
 
 
+# Weights the kernels compute in float64 (the staged stages and the batch path: the oracle's
+# arithmetic on the oracle's float64 inputs) and round to float32: 6e-8 for a weight <= 1, plus
+# the float64 differences of summation order (eps times the matrix norm, < 3e-8 on the ICT index).
+EXACT_WEIGHT_ATOL = 1e-6
+
+
 def compare_candidates(what, index, dindex, points, o_pair, o_simplex, o_weights, k_pair, k_simplex, k_weights,
-                       tolerance):
+                       tolerance, exact_weights: bool = True):
     """Candidate lists equal, except simplices whose boundary the point is on within float32 rounding."""
     key_o = o_pair * index.n_simplices + o_simplex
     key_k = k_pair * index.n_simplices + k_simplex
@@ -210,10 +216,11 @@ def compare_candidates(what, index, dindex, points, o_pair, o_simplex, o_weights
             f"in oracle: {np.isin(only[bad][0], key_o)}")
     common_o = np.isin(key_o, key_k)
     common_k = np.isin(key_k, key_o)
-    # Weights: barycentric rounding is bounded by the simplex's rounding bound; clipping and
-    # renormalising at most double it (+1e-6 for the renormalisation of weights near 1).
-    assert_close(f"{what} weights", k_weights[common_k], o_weights[common_o],
-                 2 * dindex.rounding[o_simplex[common_o]][:, None] + 1e-6)
+    # Weights: float32 barycentric rounding is bounded by the simplex's rounding bound; clipping and
+    # renormalising at most double it (+1e-6 for the renormalisation of weights near 1). Float64
+    # weights (exact_weights) are the oracle's to float32 rounding.
+    atol = EXACT_WEIGHT_ATOL if exact_weights else 2 * dindex.rounding[o_simplex[common_o]][:, None] + 1e-6
+    assert_close(f"{what} weights", k_weights[common_k], o_weights[common_o], atol)
     return only.size
 
 
@@ -270,7 +277,7 @@ def test_containment_with_an_owner(warp_device, case):
     assert np.all(np.isin(has * index.n_simplices + owner[has], k_pair * index.n_simplices + k_simplex)), \
         "an owner is missing from its pair's candidates"
     compare_candidates(f"{case.name} containment with owners", index, dindex, points, o_pair, o_simplex, o_weights,
-                       k_pair, k_simplex, k_weights, oracle.CONTAINMENT_TOLERANCE)
+                       k_pair, k_simplex, k_weights, oracle.CONTAINMENT_TOLERANCE, exact_weights=False)
     # The case covers what it claims: owners the test does not admit, after every admitted simplex.
     contained = np.isin(has * index.n_simplices + owner[has], s["pair"] * index.n_simplices + s["simplex"])
     last_admitted = np.full(bundle.size, -1)

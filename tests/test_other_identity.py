@@ -15,7 +15,10 @@ on a neutral made from the ICT identity modes, with the default layout. With the
 Parity (warp-cpu here, warp-cuda where there is a GPU): the kernels' float32 costs differ from the
 oracle's float64 ones by up to ~4e-7 cm on these indexes; choices may differ only where the two
 chosen candidates' float64 costs are within the tie band plus that error, or a simplex is in the
-containment rounding band.
+containment rounding band. On the 300-pose seed-1 index and 300 frames of alex_rom_4 through that
+actor, warp-cpu and numpy chose differently for 0.116 % of the pairs (0.098 % without the temporal
+bias) before, 0.042 % (0.022 %) now, every first difference a simplex the float32 containment test
+admits within its rounding band.
 """
 
 from __future__ import annotations
