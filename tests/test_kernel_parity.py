@@ -291,8 +291,10 @@ def test_project_outside(warp_device, case):
     points, bundle = s["spanned"][s["outside"]], s["pair_bundle"][s["outside"]]
     assert points.shape[0] > 0, "the case has no outside pair"
     closest, k_pair, k_simplex, k_weights = backend.project_outside(points, bundle, index)
+    # Found in float64 from the float64 points, as the oracle finds it: equal to float64 rounding
+    # (the FMA contraction a compiler may apply), far below float32's POSITION_RTOL.
     assert_close(f"{case.name} closest hull point", closest, s["closest"],
-                 POSITION_RTOL * (np.abs(points - index.bundle_points[0, bundle]).max(axis=1)[:, None] + case.scale))
+                 1e-12 * (np.abs(points - index.bundle_points[0, bundle]).max(axis=1)[:, None] + case.scale))
     assert np.array_equal(np.unique(k_pair), np.arange(points.shape[0])), "a pair outside got no candidate"
     compare_candidates(f"{case.name} hull candidates", index, backend.device_index(index), s["closest"], s["o_pair"],
                        s["o_simplex"], s["o_weights"], k_pair, k_simplex, k_weights, 1e-7)
@@ -425,6 +427,21 @@ def test_solve_end_to_end(warp_device, case):
     assert_close(f"{case.name} vertices", got.vertices[same].reshape(same.sum(), -1),
                  want.vertices[same].reshape(same.sum(), -1),
                  4 * 2.0**-24 * float(np.abs(want.vertices).max()) + 2e-6 * case.scale)
+
+
+def test_tie_band_defaults_are_the_oracles():
+    """The staged stage, the whole-take path and the oracle break ties within the same band."""
+    import inspect
+
+    from lgi_gpu.kernels import batch
+
+    for fn in (batch.solve_on_device, stages.WarpBackend.choose_over_time, stages.WarpBackend.solve_take,
+               oracle.choose_over_time):
+        params = inspect.signature(fn).parameters
+        assert params["tie_tolerance"].default == oracle.TIE_TOLERANCE, fn
+        assert params["tie_relative"].default == oracle.TIE_RELATIVE, fn
+    # Below the build's prune tolerance: the band never merges positions the index keeps apart.
+    assert oracle.TIE_TOLERANCE < 1e-6
 
 
 def test_make_backend_rejects_unknown_device():
