@@ -376,9 +376,11 @@ def choose_over_time(pair: np.ndarray, simplex: np.ndarray, fit_cost: np.ndarray
     of the pair's lowest cost tie, and ties go to the lowest simplex id: the chosen row is the first
     (lowest simplex id) with ``cost <= min(cost) * (1 + tie_relative) + tie_tolerance``. The band is
     the float resolution of the costs (:data:`TIE_TOLERANCE`, :data:`TIE_RELATIVE`), so a tie is a
-    difference neither float64 nor float32 can order:
-    candidates with the same local geometry, where any of them gives the same surface. A bundle
-    missing in a frame keeps its last choice as the reference for the next present frame.
+    difference neither float64 nor float32 can order: candidates with the same local geometry,
+    where any of them gives the same surface (the kernels give such candidates the oracle's float64
+    weights, so their costs agree to float32 rounding). A candidate that costs more than the band
+    above the lowest never wins by its id. A bundle missing in a frame keeps its last choice as the
+    reference for the next present frame.
 
     Parameters
     ----------
