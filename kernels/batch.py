@@ -340,10 +340,11 @@ def solve_on_device(index, dindex: DeviceIndex, markers: np.ndarray, present: np
         wp.launch(span_local_kernel, dim=n_pairs,
                   inputs=[markers_d, pair_frame, pair_bundle, extras["span_origin"], extras["span_normal"], anchor],
                   outputs=[pair_markers, points, spanned], device=device)
-        # 3. Containment (float32 test, the oracle's float64 weights).
+        # 3. Containment (float32 preselection, the oracle's float64 test and weights).
         in_offsets, in_simplex, in_weights = containment.containing_simplices(
             points, pair_bundle, dindex, float(containment_tolerance),
-            exact=(spanned, *containment.exact_weights_arguments(index, device)))
+            exact=(spanned, *containment.exact_weights_arguments(index, device)),
+            exact_tolerance=float(containment_tolerance) - CONTAINMENT_TOLERANCE_F32)
         n_inside_candidates = int(in_simplex.shape[0])
         # 4. Outside pairs: flagged, compacted, projected onto the hull.
         flags = wp.zeros(n_pairs + 1, dtype=wp.int32, device=device)

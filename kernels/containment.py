@@ -99,25 +99,36 @@ def min4(w: wp.vec4f) -> float:
 
 
 @wp.func
-def barycentric_exact(p: wp.vec3d, p0: wp.vec3d, matrix: wp.mat33d) -> wp.vec4f:
-    """The oracle's weights, in float64 from float64 inputs (global coordinates), clipped convex,
-    then rounded to float32: ``lam = M @ (p - P0)``, ``w0 = 1 - sum(lam)``."""
+def barycentric_f64(p: wp.vec3d, p0: wp.vec3d, matrix: wp.mat33d) -> wp.vec4d:
+    """The oracle's barycentric coordinates, float64 from float64 inputs (global coordinates):
+    ``lam = M @ (p - P0)``, ``w0 = 1 - sum(lam)``."""
     lam = matrix @ (p - p0)
-    w = wp.vec4d(wp.float64(1.0) - lam[0] - lam[1] - lam[2], lam[0], lam[1], lam[2])
+    return wp.vec4d(wp.float64(1.0) - lam[0] - lam[1] - lam[2], lam[0], lam[1], lam[2])
+
+
+@wp.func
+def barycentric_exact(p: wp.vec3d, p0: wp.vec3d, matrix: wp.mat33d) -> wp.vec4f:
+    """The oracle's weights (:func:`barycentric_f64`) clipped convex, then rounded to float32."""
+    w = barycentric_f64(p, p0, matrix)
     zero = wp.float64(0.0)
     c = wp.vec4d(wp.max(w[0], zero), wp.max(w[1], zero), wp.max(w[2], zero), wp.max(w[3], zero))
     c = c / (c[0] + c[1] + c[2] + c[3])
     return wp.vec4f(wp.float32(c[0]), wp.float32(c[1]), wp.float32(c[2]), wp.float32(c[3]))
 
 
-def exact_weights_arguments(index, device) -> tuple[wp.array, wp.array]:
-    """Float64 first corners and barycentric matrices of every simplex (global coordinates) on
-    ``device``, uploaded on first use and cached with the index: 96 bytes a simplex."""
+def exact_weights_arguments(index, device) -> tuple[wp.array, wp.array, wp.array]:
+    """Float64 first corners, barycentric matrices and the oracle's containment tolerances
+    (:func:`lgi_gpu.fallback.solve.simplex_tolerances`) of every simplex, global coordinates, on
+    ``device``; uploaded on first use and cached with the index: 104 bytes a simplex."""
+    from lgi_gpu.fallback.solve import simplex_tolerances
+
     key = ("warp_exact_weights", str(wp.get_device(device)))
     if key not in index._derived:
         index._derived[key] = (
             wp.array(np.ascontiguousarray(index.simplex_corners[:, 0], dtype=np.float64), dtype=wp.vec3d, device=device),
-            wp.array(np.ascontiguousarray(index.simplex_matrices, dtype=np.float64), dtype=wp.mat33d, device=device))
+            wp.array(np.ascontiguousarray(index.simplex_matrices, dtype=np.float64), dtype=wp.mat33d, device=device),
+            wp.array(np.ascontiguousarray(simplex_tolerances(index), dtype=np.float64), dtype=wp.float64,
+                     device=device))
     return index._derived[key]
 
 
@@ -130,15 +141,19 @@ def exclusive_offsets(counts: wp.array) -> tuple[wp.array, int]:
 
 
 def containing_simplices(points: wp.array, bundle: wp.array, dindex, tolerance: float, owner: wp.array | None = None,
-                         exact: tuple | None = None):
+                         exact: tuple | None = None, exact_tolerance: float = 0.0):
     """Every simplex of each point's bundle that contains it, with clipped convex weights.
 
-    The test is float32. The weights are too, unless ``exact`` gives the points in float64: then
-    each admitted candidate's weights are the oracle's (float64 arithmetic on float64 corners and
-    matrices), rounded to float32. Float32 weights err by up to the simplex's rounding bound
-    (5e-3 for the thinnest ICT simplices), so two simplices sharing the face a point lies on get
-    visibly different weights and costs, and the choice between them (a tie) would differ from
-    the oracle's.
+    The test and the weights are float32, unless ``exact`` gives the points in float64: then the
+    oracle decides and weighs. A simplex whose float32 coordinates are within twice its float32
+    rounding bound of the float32 test (a superset of what the oracle admits) is tested again in
+    float64 with the oracle's arithmetic and tolerance (``exact_tolerance`` plus the oracle's
+    per-simplex tolerance), and an admitted candidate gets the oracle's float64 weights, rounded
+    to float32. The candidates are then the oracle's but for float64 summation order. Float32
+    weights err by up to the simplex's rounding bound (5e-3 for the thinnest ICT simplices), so
+    two simplices sharing the face a point lies on get visibly different weights and costs, and
+    the choice between them (a tie) would differ from the oracle's; and a float32 test admits or
+    drops simplices whose boundary the point is on.
 
     Parameters
     ----------
@@ -150,9 +165,11 @@ def containing_simplices(points: wp.array, bundle: wp.array, dindex, tolerance: 
         A simplex that is a candidate of its pair whether or not the test admits it (the facet owner
         of a closest hull point, :func:`lgi_gpu.kernels.projection.project_outside`), merged in its
         place in id order; -1 or None: none.
-    exact : (points64, corners0, matrices), optional
+    exact : (points64, corners0, matrices, tolerances), optional
         (N,) vec3d the same points in global float64 coordinates, and
         :func:`exact_weights_arguments` of the index.
+    exact_tolerance : float
+        With ``exact``: the oracle's ``tolerance`` (0 for containment, its 1e-7 for hull points).
 
     Returns
     -------
@@ -167,19 +184,20 @@ def containing_simplices(points: wp.array, bundle: wp.array, dindex, tolerance: 
     grid = dindex.grid_arguments()
     if exact is None:
         exact = (wp.empty(0, dtype=wp.vec3d, device=device), wp.empty(0, dtype=wp.vec3d, device=device),
-                 wp.empty(0, dtype=wp.mat33d, device=device))
+                 wp.empty(0, dtype=wp.mat33d, device=device), wp.empty(0, dtype=wp.float64, device=device))
         use_exact = 0
     else:
         use_exact = 1
     nothing = (wp.empty(0, dtype=wp.int32, device=device), wp.empty(0, dtype=wp.vec4f, device=device))
     # Count: offsets unread (counts stands in), nothing written but the counts.
     wp.launch(candidates_kernel, dim=n, inputs=[points, bundle, owner, *grid, tolerance, 0, counts,
-                                                use_exact, *exact],
+                                                use_exact, *exact, wp.float64(exact_tolerance)],
               outputs=[counts, *nothing], device=device)
     offsets, total = exclusive_offsets(counts)
     simplex = wp.empty(total, dtype=wp.int32, device=device)
     weights = wp.empty(total, dtype=wp.vec4f, device=device)
-    wp.launch(candidates_kernel, dim=n, inputs=[points, bundle, owner, *grid, tolerance, 1, offsets, use_exact, *exact],
+    wp.launch(candidates_kernel, dim=n, inputs=[points, bundle, owner, *grid, tolerance, 1, offsets, use_exact, *exact,
+                                                wp.float64(exact_tolerance)],
               outputs=[counts, simplex, weights], device=device)
     return offsets, simplex, weights
 
@@ -195,12 +213,14 @@ def candidates_kernel(points: wp.array(dtype=wp.vec3f), bundle: wp.array(dtype=w
                       simplex_rounding: wp.array(dtype=wp.float32),
                       tolerance: float, fill: int, offsets: wp.array(dtype=wp.int32),
                       exact: int, exact_points: wp.array(dtype=wp.vec3d), exact_p0: wp.array(dtype=wp.vec3d),
-                      exact_matrix: wp.array(dtype=wp.mat33d),
+                      exact_matrix: wp.array(dtype=wp.mat33d), exact_simplex_tolerance: wp.array(dtype=wp.float64),
+                      exact_tolerance: wp.float64,
                       counts: wp.array(dtype=wp.int32), simplex: wp.array(dtype=wp.int32),
                       weights: wp.array(dtype=wp.vec4f)):
     """Pair i's candidates: with ``fill`` 0 their number into ``counts[i]``; with ``fill`` 1 the
     rows themselves from ``offsets[i]`` on. One body for both passes, so their rows always agree.
-    With ``exact`` 1 the written weights are computed in float64 from the ``exact_*`` arrays."""
+    With ``exact`` 1 the float32 test only preselects (with twice the rounding bound) and the
+    oracle's float64 test and weights, from the ``exact_*`` arrays, decide."""
     i = wp.tid()
     j = bundle[i]
     p = points[i]
@@ -222,7 +242,16 @@ def candidates_kernel(points: wp.array(dtype=wp.vec3f), bundle: wp.array(dtype=w
         for e in range(grid_cell_start[cell], grid_cell_start[cell + 1]):
             s = grid_cell_simplices[e]
             w = barycentric(p, simplex_p0[s], simplex_matrix[s])
-            if min4(w) >= -(tolerance + simplex_rounding[s]):
+            admitted = int(0)
+            if exact != 0:
+                if min4(w) >= -(tolerance + wp.float32(exact_tolerance) + 2.0 * simplex_rounding[s]):
+                    w64 = barycentric_f64(exact_points[i], exact_p0[s], exact_matrix[s])
+                    lowest = wp.min(wp.min(w64[0], w64[1]), wp.min(w64[2], w64[3]))
+                    if lowest >= -(exact_tolerance + exact_simplex_tolerance[s]):
+                        admitted = 1
+            elif min4(w) >= -(tolerance + simplex_rounding[s]):
+                admitted = 1
+            if admitted != 0:
                 if owner_written == 0 and o < s:  # the owner goes in its place in id order
                     if fill != 0:
                         simplex[row] = o

@@ -107,12 +107,12 @@ def project_outside(points: wp.array, bundle: wp.array, dindex, tolerance: float
     points : (N,) vec3f local, bundle : (N,) int32
     dindex : DeviceIndex
     tolerance : float
-    exact : (points64, bundle_points64, anchor64, corners0, matrices), optional
+    exact : (points64, bundle_points64, anchor64, corners0, matrices, tolerances), optional
         The same points in global float64 coordinates (N,) vec3d, the index's bundle points
         (S + 1, J) vec3d and anchors (J,) vec3d, and
         :func:`lgi_gpu.kernels.containment.exact_weights_arguments`: the closest point is then
         found in float64, as the oracle finds it, and the candidates' weights computed there in
-        float64. A float32 closest point lies off the hull facet, edge or vertex it projects on by
+        float64 (``tolerance`` is then the oracle's too). A float32 closest point lies off the hull facet, edge or vertex it projects on by
         float32 rounding, and the weights the simplices sharing that facet give it (the same
         local geometry: a tie) then differ by up to the simplex's rounding bound.
 
@@ -133,14 +133,15 @@ def project_outside(points: wp.array, bundle: wp.array, dindex, tolerance: float
                   outputs=[closest, owner], device=device)
         offsets, simplex, weights = containing_simplices(closest, bundle, dindex, tolerance, owner=owner)
         return closest, offsets, simplex, weights, None
-    points64, bundle_points64, anchor64, corners0, matrices = exact
+    points64, bundle_points64, anchor64, corners0, matrices, tolerances = exact
     closest64 = wp.empty(n, dtype=wp.vec3d, device=device)
     wp.launch(nearest_facet_f64_kernel, dim=n,
               inputs=[points64, bundle, bundle_points64, anchor64, dindex.facet_offsets, dindex.facet_shapes,
                       dindex.facet_owner],
               outputs=[closest64, closest, owner], device=device)
     offsets, simplex, weights = containing_simplices(closest, bundle, dindex, tolerance, owner=owner,
-                                                     exact=(closest64, corners0, matrices))
+                                                     exact=(closest64, corners0, matrices, tolerances),
+                                                     exact_tolerance=tolerance)
     return closest, offsets, simplex, weights, closest64
 
 

@@ -97,7 +97,7 @@ class WarpBackend:
                  *containment.exact_weights_arguments(index, self.device))
         offsets, simplex, weights = containment.containing_simplices(
             self._up(dindex.to_local(points, bundle), wp.vec3f), self._up(_i32(bundle), wp.int32), dindex,
-            float(tolerance), exact=exact)
+            float(tolerance), exact=exact, exact_tolerance=float(tolerance) - CONTAINMENT_TOLERANCE_F32)
         return (_ragged_pairs(offsets.numpy()), simplex.numpy().astype(np.int64),
                 weights.numpy().astype(np.float64))
 
