@@ -6,7 +6,11 @@ where ``warp.is_cuda_available()``), on seeded random datasets (a flat grid whos
 edge cases: markers exactly on simplex vertices and faces, far outside every simplex, missing
 (NaN), one frame, one bundle. Tolerances are per quantity and explained where they are set.
 
-Where float32 cannot decide, kernel and oracle may differ, and only there:
+The stages as the solve calls them hand the kernels the points in float64 too: containment (and
+the hull point) is then decided and weighed by the oracle's float64 arithmetic, float32 only
+preselecting, so candidate lists, inside flags and choices are the oracle's and weights equal to
+float32 rounding. Where float32 alone decides (the candidates kernel without float64 points),
+kernel and oracle may differ, and only there:
 
 * containment: a simplex may be in one candidate list only if the point is on its boundary to
   within the kernel's float32 rounding bound (``DeviceIndex.rounding``, per simplex);
@@ -240,8 +244,11 @@ def test_containing_simplices(warp_device, case):
     s, index = case.staged, case.index
     backend = stages.make_backend(warp_device)
     k_pair, k_simplex, k_weights = backend.containing_simplices(s["spanned"], s["pair_bundle"], index)
-    compare_candidates(f"{case.name} containment", index, backend.device_index(index), s["spanned"], s["pair"],
-                       s["simplex"], s["weights"], k_pair, k_simplex, k_weights, oracle.CONTAINMENT_TOLERANCE)
+    differ = compare_candidates(f"{case.name} containment", index, backend.device_index(index), s["spanned"],
+                                s["pair"], s["simplex"], s["weights"], k_pair, k_simplex, k_weights,
+                                oracle.CONTAINMENT_TOLERANCE)
+    # Given the float64 points, the oracle's float64 test decides: the same candidates.
+    assert differ == 0, f"{case.name}: {differ} candidates differ"
     # The case covers what it claims: the far frame (second to last) is outside for most bundles
     # (a rank-1 cloud's span projection may still land inside), and the kernel agrees pair by pair.
     far = np.flatnonzero(s["pair_frame"] == case.markers.shape[0] - 2)
@@ -296,8 +303,9 @@ def test_project_outside(warp_device, case):
     assert_close(f"{case.name} closest hull point", closest, s["closest"],
                  1e-12 * (np.abs(points - index.bundle_points[0, bundle]).max(axis=1)[:, None] + case.scale))
     assert np.array_equal(np.unique(k_pair), np.arange(points.shape[0])), "a pair outside got no candidate"
-    compare_candidates(f"{case.name} hull candidates", index, backend.device_index(index), s["closest"], s["o_pair"],
-                       s["o_simplex"], s["o_weights"], k_pair, k_simplex, k_weights, 1e-7)
+    differ = compare_candidates(f"{case.name} hull candidates", index, backend.device_index(index), s["closest"],
+                                s["o_pair"], s["o_simplex"], s["o_weights"], k_pair, k_simplex, k_weights, 1e-7)
+    assert differ == 0, f"{case.name}: {differ} hull candidates differ"
 
 
 def test_reproduced_points(warp_device, case):
@@ -394,10 +402,11 @@ def test_blend_vertices(warp_device, case):
 def test_solve_end_to_end(warp_device, case):
     """pipeline.solve on Warp vs NumPy: the same choices, vertices within float32 tolerance.
 
-    Choices (and inside flags) may differ only where a chosen simplex is in the float32 rounding
-    band of containment (the point on its boundary to within a few ulps); from there on, that
-    bundle's temporal reference differs, so its later frames are not compared, nor the vertices
-    of frames with any difference.
+    The kernels' candidates are the oracle's (float64 test and weights), so every choice and
+    inside flag is the same. Should one differ, it is named, and said whether a chosen simplex is
+    in the float32 rounding band of containment (what a float32 test could not decide); from
+    there on, that bundle's temporal reference differs, so its later frames are not compared, nor
+    the vertices of frames with any difference.
     """
     index = case.index
     want = pipeline.solve(index, case.markers, backend="numpy")
@@ -420,6 +429,7 @@ def test_solve_end_to_end(warp_device, case):
             raise AssertionError(f"{case.name}: frame {f} bundle {j}: kernel chose simplex {got.simplex[f, j]}, "
                                  f"oracle {want.simplex[f, j]}, and neither is in the rounding band there")
     assert differ.mean() <= 0.05, f"{case.name}: {differ.mean():.1%} of the choices differ"
+    assert not differ.any(), f"{case.name}: {int(differ.sum())} choices differ"  # the oracle's candidates
     same = ~differ.any(axis=1)
     assert same.mean() >= 0.5, f"{case.name}: only {same.sum()} of {same.size} frames have identical choices"
     assert_close(f"{case.name} weights", got.weights[~differ], want.weights[~differ],

@@ -12,13 +12,13 @@ on a neutral made from the ICT identity modes, with the default layout. With the
   markers of eyeLookIn_R and eyeLookDown_R are identical (the build keeps the earlier one), so no
   choice can give the later one; verification reports them as unseen by the markers.
 
-Parity (warp-cpu here, warp-cuda where there is a GPU): the kernels' float32 costs differ from the
-oracle's float64 ones by up to ~4e-7 cm on these indexes; choices may differ only where the two
-chosen candidates' float64 costs are within the tie band plus that error, or a simplex is in the
-containment rounding band. On the 300-pose seed-1 index and 300 frames of alex_rom_4 through that
-actor, warp-cpu and numpy chose differently for 0.116 % of the pairs (0.098 % without the temporal
-bias) before, 0.042 % (0.022 %) now, every first difference a simplex the float32 containment test
-admits within its rounding band.
+Parity (warp-cpu here, warp-cuda where there is a GPU). Given the same candidates, the kernels'
+float32 costs differ from the oracle's float64 ones by up to ~4e-7 cm on these indexes, and choices
+may differ only where the two chosen candidates' float64 costs are within the tie band plus that
+error. The solve itself gives the kernels the float64 points: containment, hull points and weights
+are then the oracle's, and only that cost band is left. On the 300-pose seed-1 index and 300
+frames of alex_rom_4 through that actor, warp-cpu and numpy chose differently for 0.116 % of the
+pairs (0.098 % without the temporal bias) with the old band and float32 containment, for none now.
 """
 
 from __future__ import annotations
@@ -218,9 +218,14 @@ def test_solve_parity_on_another_identity(warp_device, seed1_index, seed1_marker
         in_band |= abs(cost[0] - cost[1]) <= band(cost.min()) + 2 * COST_F32_ERROR
         assert in_band, (f"frame {f} bundle {j}: kernel {got.simplex[f, j]}, oracle {want.simplex[f, j]}, "
                          f"float64 costs {cost}")
-    assert differ.mean() <= 0.01, f"{differ.mean():.2%} of the choices differ"
+    # The oracle's candidates on both sides (float64 containment, hull points, weights): what is
+    # left is the float32 fit cost, which cannot order candidates whose float64 costs differ by
+    # less than its error (here one pair of 3000, by 1.75e-7 cm, and that bundle's next frames).
+    assert differ.mean() <= 0.005, f"{int(differ.sum())} of {differ.size} choices differ"
+    np.testing.assert_array_equal(got.inside, want.inside)
     same = ~differ.any(axis=1)
     assert same.mean() >= 0.5
+    # Float32 vertices: the neutral (~15 cm) rounds to 1e-6 cm.
     np.testing.assert_allclose(got.vertices[same], want.vertices[same], atol=1e-5)
 
 
