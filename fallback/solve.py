@@ -20,6 +20,7 @@ import numpy as np
 __all__ = [
     "CONTAINMENT_TOLERANCE",
     "TIE_TOLERANCE",
+    "TIE_RELATIVE",
     "project_to_span",
     "grid_cells",
     "containing_simplices",
@@ -48,9 +49,21 @@ def simplex_tolerances(index) -> np.ndarray:
         scale = np.abs(index.simplex_corners).max(axis=(1, 2))
         index._derived["simplex_tolerances"] = CONTAINMENT_TOLERANCE + ROUNDING_FACTOR * norm * scale
     return index._derived["simplex_tolerances"]
-# Fit costs (dataset units) this close to a pair's lowest count as tied (see choose_over_time):
-# ~1e-5 suits float32 costs on a face of ~20 cm in cm (float32 rounding there is ~1e-6).
-TIE_TOLERANCE = 1e-5
+# Fit costs (dataset units) this close to a pair's lowest count as tied (see choose_over_time).
+# A tie is a difference no backend can resolve, not a near-equal cost: the band is the float32
+# resolution of the data (the dataset's displacements are float32; a 1 cm displacement is known to
+# an ulp of 1.2e-7 cm) and of the kernels' costs, which on the other-identity ICT index (5.8 M
+# candidates) differ from the float64 ones by 3e-8 at the 99.9th percentile and 4e-7 at most.
+# Candidates with the same local geometry (a bundle on a face two simplices share) cost the same up
+# to that rounding and tie; a candidate that explains the neighbours measurably worse (by 4e-7 cm
+# RMS on the other-identity verification, where the exact shape costs 0) never wins by its id.
+# The band was 1e-5, wider than the build's prune tolerance (1e-6: positions the index keeps
+# apart), and let lower-id shapes win over the exact one: verification failed on in-betweens.
+TIE_TOLERANCE = 1e-7
+# Plus this fraction of the lowest cost: float32 rounds a cost relative to its size, and markers
+# far outside every simplex cost up to ~20 cm (measured float32 error there: 1.1e-6 at 13 cm,
+# 1.4e-7 at 2, i.e. up to ~1.4 ulps). 2**-20 is 16 float32 ulps.
+TIE_RELATIVE = 2.0**-20
 # Bounded candidate expansion: pairs are processed in chunks so memory stays flat.
 _CHUNK = 4096
 
@@ -354,13 +367,19 @@ def shared_shape_fraction(shape_ids: np.ndarray, previous: np.ndarray) -> np.nda
 
 def choose_over_time(pair: np.ndarray, simplex: np.ndarray, fit_cost: np.ndarray, pair_frame: np.ndarray,
                      pair_bundle: np.ndarray, n_frames: int, n_bundles: int, index,
-                     temporal_weight: float, *, tie_tolerance: float = TIE_TOLERANCE) -> np.ndarray:
+                     temporal_weight: float, *, tie_tolerance: float = TIE_TOLERANCE,
+                     tie_relative: float = TIE_RELATIVE) -> np.ndarray:
     """Pick one candidate per pair, frame after frame (the paper's greedy temporal bias).
 
     cost = fit_cost + temporal_weight * (1 - shared fraction with the previous frame's simplex of
-    the same bundle). Costs within ``tie_tolerance`` of the pair's lowest cost tie, and ties go to
-    the lowest simplex id: the chosen row is the first (lowest simplex id) with
-    ``cost <= min(cost) + tie_tolerance``. A bundle missing in a frame keeps its last choice as the
+    the same bundle). The lowest cost wins. Costs within ``tie_tolerance + tie_relative * min(cost)``
+    of the pair's lowest cost tie, and ties go to the lowest simplex id: the chosen row is the first
+    (lowest simplex id) with ``cost <= min(cost) * (1 + tie_relative) + tie_tolerance``. The band is
+    the float resolution of the costs (:data:`TIE_TOLERANCE`, :data:`TIE_RELATIVE`), so a tie is a
+    difference neither float64 nor float32 can order: candidates with the same local geometry,
+    where any of them gives the same surface (the kernels give such candidates the oracle's float64
+    weights, so their costs agree to float32 rounding). A candidate that costs more than the band
+    above the lowest never wins by its id. A bundle missing in a frame keeps its last choice as the
     reference for the next present frame.
 
     Parameters
@@ -375,7 +394,11 @@ def choose_over_time(pair: np.ndarray, simplex: np.ndarray, fit_cost: np.ndarray
     tie_tolerance : float
         In dataset units. Candidates with identical local geometry (a bundle on a face shared by
         two simplices) have equal costs only up to rounding, which differs between float64 and
-        the float32 kernels; treating near-equal costs as equal makes both pick the same one.
+        the float32 kernels; treating costs within the rounding as equal makes both pick the same
+        one. It must stay below the cost gaps that matter: a wider band lets a candidate that
+        fits the neighbours worse win by its lower id.
+    tie_relative : float
+        Added to the band per unit of the lowest cost (float rounding is relative).
 
     Returns
     -------
@@ -401,7 +424,7 @@ def choose_over_time(pair: np.ndarray, simplex: np.ndarray, fit_cost: np.ndarray
         starts = np.r_[0, np.flatnonzero(pair[rows][1:] != pair[rows][:-1]) + 1]
         lowest = np.minimum.reduceat(cost, starts)
         run = np.repeat(np.arange(starts.size), np.diff(np.r_[starts, rows.size]))
-        tied = np.flatnonzero(cost <= lowest[run] + tie_tolerance)
+        tied = np.flatnonzero(cost <= lowest[run] + (tie_tolerance + tie_relative * lowest[run]))
         first = tied[np.r_[True, run[tied][1:] != run[tied][:-1]]]
         chosen[pair[rows][first]] = rows[first]
         previous_simplex[bundles[first]] = simplex[rows][first]

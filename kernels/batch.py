@@ -36,7 +36,7 @@ from __future__ import annotations
 import numpy as np
 import warp as wp
 
-from lgi_gpu.fallback.solve import TIE_TOLERANCE
+from lgi_gpu.fallback.solve import TIE_RELATIVE, TIE_TOLERANCE
 from lgi_gpu.kernels import blend, choice, containment, projection
 from lgi_gpu.kernels.blend import blended_vertex
 from lgi_gpu.kernels.containment import CONTAINMENT_TOLERANCE_F32, exclusive_offsets
@@ -91,16 +91,19 @@ def local_markers_kernel(markers: wp.array2d(dtype=wp.vec3d), anchor: wp.array(d
 def span_local_kernel(markers: wp.array2d(dtype=wp.vec3d), pair_frame: wp.array(dtype=wp.int32),
                       pair_bundle: wp.array(dtype=wp.int32), span_origin: wp.array(dtype=wp.vec3d),
                       span_normal: wp.array(dtype=wp.mat33f), anchor: wp.array(dtype=wp.vec3d),
-                      pair_markers: wp.array(dtype=wp.vec3d), points: wp.array(dtype=wp.vec3f)):
-    """Each pair's marker (float64) and its span projection in its bundle's local frame (float32),
-    computed as WarpBackend.project_to_span and DeviceIndex.to_local do it."""
+                      pair_markers: wp.array(dtype=wp.vec3d), points: wp.array(dtype=wp.vec3f),
+                      spanned: wp.array(dtype=wp.vec3d)):
+    """Each pair's marker (float64) and its span projection in its bundle's local frame (float32)
+    and in global float64 coordinates (for the containment weights), computed as
+    WarpBackend.project_to_span and DeviceIndex.to_local do it."""
     p = wp.tid()
     j = pair_bundle[p]
     x = markers[pair_frame[p], j]
     pair_markers[p] = x
     offset = to_f32(x - span_origin[j])
     removed = span_normal[j] @ offset
-    points[p] = to_f32((x - to_f64(removed)) - anchor[j])
+    spanned[p] = x - to_f64(removed)
+    points[p] = to_f32(spanned[p] - anchor[j])
 
 
 @wp.kernel
@@ -115,14 +118,16 @@ def outside_flag_kernel(offsets: wp.array(dtype=wp.int32), flags: wp.array(dtype
 @wp.kernel
 def compact_outside_kernel(flags: wp.array(dtype=wp.int32), slot: wp.array(dtype=wp.int32),
                            points: wp.array(dtype=wp.vec3f), pair_bundle: wp.array(dtype=wp.int32),
+                           spanned: wp.array(dtype=wp.vec3d),
                            o_pair: wp.array(dtype=wp.int32), o_points: wp.array(dtype=wp.vec3f),
-                           o_bundle: wp.array(dtype=wp.int32)):
+                           o_bundle: wp.array(dtype=wp.int32), o_spanned: wp.array(dtype=wp.vec3d)):
     p = wp.tid()
     if flags[p] != 0:
         k = slot[p]
         o_pair[k] = p
         o_points[k] = points[p]
         o_bundle[k] = pair_bundle[p]
+        o_spanned[k] = spanned[p]
 
 
 @wp.kernel
@@ -270,7 +275,7 @@ def _total(offsets: wp.array) -> int:
 
 
 def solve_on_device(index, dindex: DeviceIndex, markers: np.ndarray, present: np.ndarray, *,
-                    temporal_weight: float, tie_tolerance: float = TIE_TOLERANCE,
+                    temporal_weight: float, tie_tolerance: float = TIE_TOLERANCE, tie_relative: float = TIE_RELATIVE,
                     weights_for_mask=None, vertices: bool = True,
                     containment_tolerance: float = CONTAINMENT_TOLERANCE_F32,
                     projection_tolerance: float = PROJECTION_TOLERANCE_F32) -> dict:
@@ -282,7 +287,7 @@ def solve_on_device(index, dindex: DeviceIndex, markers: np.ndarray, present: np
     dindex : DeviceIndex
         ``index`` on the device (:func:`lgi_gpu.kernels.device_index.device_index`).
     markers : (F, J, 3) float array, NaN where missing ; present : (F, J) bool
-    temporal_weight, tie_tolerance : float
+    temporal_weight, tie_tolerance, tie_relative : float
         As in :func:`lgi_gpu.fallback.solve.choose_over_time`.
     weights_for_mask : callable or None
         ``mask (J,) bool -> (offsets, bundles, weights)``: the stitching CSR of a partial mask.
@@ -331,12 +336,15 @@ def solve_on_device(index, dindex: DeviceIndex, markers: np.ndarray, present: np
         # 2. Span projection, local frames.
         pair_markers = wp.empty(n_pairs, dtype=wp.vec3d, device=device)
         points = wp.empty(n_pairs, dtype=wp.vec3f, device=device)
+        spanned = wp.empty(n_pairs, dtype=wp.vec3d, device=device)
         wp.launch(span_local_kernel, dim=n_pairs,
                   inputs=[markers_d, pair_frame, pair_bundle, extras["span_origin"], extras["span_normal"], anchor],
-                  outputs=[pair_markers, points], device=device)
-        # 3. Containment.
+                  outputs=[pair_markers, points, spanned], device=device)
+        # 3. Containment (float32 preselection, the oracle's float64 test and weights).
         in_offsets, in_simplex, in_weights = containment.containing_simplices(
-            points, pair_bundle, dindex, float(containment_tolerance))
+            points, pair_bundle, dindex, float(containment_tolerance),
+            exact=(spanned, *containment.exact_weights_arguments(index, device)),
+            exact_tolerance=float(containment_tolerance) - CONTAINMENT_TOLERANCE_F32)
         n_inside_candidates = int(in_simplex.shape[0])
         # 4. Outside pairs: flagged, compacted, projected onto the hull.
         flags = wp.zeros(n_pairs + 1, dtype=wp.int32, device=device)
@@ -346,10 +354,12 @@ def solve_on_device(index, dindex: DeviceIndex, markers: np.ndarray, present: np
             o_pair = wp.empty(n_outside, dtype=wp.int32, device=device)
             o_points = wp.empty(n_outside, dtype=wp.vec3f, device=device)
             o_bundle = wp.empty(n_outside, dtype=wp.int32, device=device)
-            wp.launch(compact_outside_kernel, dim=n_pairs, inputs=[flags, slot, points, pair_bundle],
-                      outputs=[o_pair, o_points, o_bundle], device=device)
-            _, o_offsets, o_simplex, o_weights = projection.project_outside(
-                o_points, o_bundle, dindex, float(projection_tolerance))
+            o_spanned = wp.empty(n_outside, dtype=wp.vec3d, device=device)
+            wp.launch(compact_outside_kernel, dim=n_pairs, inputs=[flags, slot, points, pair_bundle, spanned],
+                      outputs=[o_pair, o_points, o_bundle, o_spanned], device=device)
+            _, o_offsets, o_simplex, o_weights, _ = projection.project_outside(
+                o_points, o_bundle, dindex, float(projection_tolerance),
+                exact=(o_spanned, *projection.exact_projection_arguments(index, dindex)))
             # 5. One list per pair, ascending simplex id.
             counts = wp.zeros(n_pairs + 1, dtype=wp.int32, device=device)
             wp.launch(merged_count_kernel, dim=n_pairs, inputs=[in_offsets, flags, slot, o_offsets],
@@ -383,7 +393,7 @@ def solve_on_device(index, dindex: DeviceIndex, markers: np.ndarray, present: np
                   device=device)
         # 7. The choice along time.
         chosen = choice.choose_over_time(offsets, simplex, cost, pair_of, dindex, float(temporal_weight),
-                                         float(tie_tolerance))
+                                         float(tie_tolerance), float(tie_relative))
     else:  # no marker at all: every output is the "missing" value
         chosen = simplex = cand_pair = wp.zeros(1, dtype=wp.int32, device=device)
         weights = wp.zeros(1, dtype=wp.vec4f, device=device)

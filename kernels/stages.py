@@ -6,7 +6,9 @@ take and return device arrays, so a whole take can also stay on the device betwe
 The index is uploaded once per (index, device) and cached in ``index._derived``.
 
 Precision: float32 positions in per-bundle local frames, int32 ids
-(see :mod:`lgi_gpu.kernels.device_index`). Results come back as float64 / int64.
+(see :mod:`lgi_gpu.kernels.device_index`). Results come back as float64 / int64. Containment and
+hull candidates get the oracle's float64 weights (and hull points), rounded to float32
+(:func:`lgi_gpu.kernels.containment.containing_simplices`, ``exact``).
 """
 
 from __future__ import annotations
@@ -17,7 +19,7 @@ import numpy as np
 import warp as wp
 from tqdm.auto import tqdm
 
-from lgi_gpu.fallback.solve import TIE_TOLERANCE
+from lgi_gpu.fallback.solve import TIE_RELATIVE, TIE_TOLERANCE
 from lgi_gpu.kernels import blend, choice, containment, local_fit, projection, temporal
 from lgi_gpu.kernels.containment import CONTAINMENT_TOLERANCE_F32
 from lgi_gpu.kernels.device_index import device_index
@@ -93,9 +95,11 @@ class WarpBackend:
         bundle = np.asarray(bundle, dtype=np.int64)
         if bundle.size == 0:
             return np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros((0, 4))
+        exact = (self._up(np.ascontiguousarray(points, dtype=np.float64), wp.vec3d),
+                 *containment.exact_weights_arguments(index, self.device))
         offsets, simplex, weights = containment.containing_simplices(
             self._up(dindex.to_local(points, bundle), wp.vec3f), self._up(_i32(bundle), wp.int32), dindex,
-            float(tolerance))
+            float(tolerance), exact=exact, exact_tolerance=float(tolerance) - CONTAINMENT_TOLERANCE_F32)
         return (_ragged_pairs(offsets.numpy()), simplex.numpy().astype(np.int64),
                 weights.numpy().astype(np.float64))
 
@@ -106,10 +110,12 @@ class WarpBackend:
         bundle = np.asarray(bundle, dtype=np.int64)
         if bundle.size == 0:
             return np.zeros((0, 3)), np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros((0, 4))
-        closest, offsets, simplex, weights = projection.project_outside(
+        exact = (self._up(np.ascontiguousarray(points, dtype=np.float64), wp.vec3d),
+                 *projection.exact_projection_arguments(index, dindex))
+        _, offsets, simplex, weights, closest = projection.project_outside(
             self._up(dindex.to_local(points, bundle), wp.vec3f), self._up(_i32(bundle), wp.int32), dindex,
-            float(tolerance))
-        return (dindex.to_global(closest.numpy(), bundle), _ragged_pairs(offsets.numpy()),
+            float(tolerance), exact=exact)
+        return (closest.numpy().astype(np.float64), _ragged_pairs(offsets.numpy()),
                 simplex.numpy().astype(np.int64), weights.numpy().astype(np.float64))
 
     # Stage 4 ---------------------------------------------------------------------------------
@@ -143,7 +149,8 @@ class WarpBackend:
 
     # Stage 5 ---------------------------------------------------------------------------------
     def choose_over_time(self, pair, simplex, fit_cost, pair_frame, pair_bundle, n_frames: int, n_bundles: int,
-                         index, temporal_weight: float, *, tie_tolerance: float = TIE_TOLERANCE) -> np.ndarray:
+                         index, temporal_weight: float, *, tie_tolerance: float = TIE_TOLERANCE,
+                         tie_relative: float = TIE_RELATIVE) -> np.ndarray:
         """See :func:`lgi_gpu.fallback.solve.choose_over_time` (the same greedy rule, same tolerance)."""
         dindex = self.device_index(index)
         pair = np.asarray(pair, dtype=np.int64)
@@ -155,7 +162,7 @@ class WarpBackend:
         pair_of[np.asarray(pair_frame), np.asarray(pair_bundle)] = np.arange(n_pairs)
         chosen = choice.choose_over_time(
             self._up(_i32(offsets), wp.int32), self._up(_i32(simplex), wp.int32), self._up(_f32(fit_cost), wp.float32),
-            self._up(pair_of, wp.int32), dindex, float(temporal_weight), float(tie_tolerance))
+            self._up(pair_of, wp.int32), dindex, float(temporal_weight), float(tie_tolerance), float(tie_relative))
         return chosen.numpy().astype(np.int64)
 
     # Stage 6 ---------------------------------------------------------------------------------
@@ -182,7 +189,7 @@ class WarpBackend:
 
     # A whole take -------------------------------------------------------------------------
     def solve_take(self, index, markers, present, temporal_weight: float, *, tie_tolerance: float = TIE_TOLERANCE,
-                   weights_for_mask=None, vertices: bool = True) -> dict:
+                   tie_relative: float = TIE_RELATIVE, weights_for_mask=None, vertices: bool = True) -> dict:
         """Every solve stage on the device, one upload and one download: see
         :func:`lgi_gpu.kernels.batch.solve_on_device` (same kernels as the stages above).
 
@@ -193,7 +200,8 @@ class WarpBackend:
         from lgi_gpu.kernels.batch import solve_on_device
 
         return solve_on_device(index, self.device_index(index), markers, present, temporal_weight=temporal_weight,
-                               tie_tolerance=tie_tolerance, weights_for_mask=weights_for_mask, vertices=vertices)
+                               tie_tolerance=tie_tolerance, tie_relative=tie_relative,
+                               weights_for_mask=weights_for_mask, vertices=vertices)
 
 
     # The neighbourhood fit ----------------------------------------------------------------------

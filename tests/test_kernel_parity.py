@@ -6,12 +6,18 @@ where ``warp.is_cuda_available()``), on seeded random datasets (a flat grid whos
 edge cases: markers exactly on simplex vertices and faces, far outside every simplex, missing
 (NaN), one frame, one bundle. Tolerances are per quantity and explained where they are set.
 
-Where float32 cannot decide, kernel and oracle may differ, and only there:
+The stages as the solve calls them hand the kernels the points in float64 too: containment (and
+the hull point) is then decided and weighed by the oracle's float64 arithmetic, float32 only
+preselecting, so candidate lists, inside flags and choices are the oracle's and weights equal to
+float32 rounding. Where float32 alone decides (the candidates kernel without float64 points),
+kernel and oracle may differ, and only there:
 
 * containment: a simplex may be in one candidate list only if the point is on its boundary to
   within the kernel's float32 rounding bound (``DeviceIndex.rounding``, per simplex);
-* the choice: given the same candidates and costs, none (costs within ``TIE_TOLERANCE`` are ties
-  on both sides, broken by the lowest simplex id).
+* the choice: given the same candidates and costs, none (costs within the tie band,
+  ``TIE_TOLERANCE + TIE_RELATIVE * lowest``, are ties on both sides, broken by the lowest simplex
+  id); given each side's own costs, only where the two choices' float64 costs are within the
+  band plus the float32 error of the costs.
 """
 
 from __future__ import annotations
@@ -191,8 +197,14 @@ def assert_close(what: str, got, want, atol) -> None:
                                   f"expected {want[worst]}")
 
 
+# Weights the kernels compute in float64 (the staged stages and the batch path: the oracle's
+# arithmetic on the oracle's float64 inputs) and round to float32: 6e-8 for a weight <= 1, plus
+# the float64 differences of summation order (eps times the matrix norm, < 3e-8 on the ICT index).
+EXACT_WEIGHT_ATOL = 1e-6
+
+
 def compare_candidates(what, index, dindex, points, o_pair, o_simplex, o_weights, k_pair, k_simplex, k_weights,
-                       tolerance):
+                       tolerance, exact_weights: bool = True):
     """Candidate lists equal, except simplices whose boundary the point is on within float32 rounding."""
     key_o = o_pair * index.n_simplices + o_simplex
     key_k = k_pair * index.n_simplices + k_simplex
@@ -210,10 +222,11 @@ def compare_candidates(what, index, dindex, points, o_pair, o_simplex, o_weights
             f"in oracle: {np.isin(only[bad][0], key_o)}")
     common_o = np.isin(key_o, key_k)
     common_k = np.isin(key_k, key_o)
-    # Weights: barycentric rounding is bounded by the simplex's rounding bound; clipping and
-    # renormalising at most double it (+1e-6 for the renormalisation of weights near 1).
-    assert_close(f"{what} weights", k_weights[common_k], o_weights[common_o],
-                 2 * dindex.rounding[o_simplex[common_o]][:, None] + 1e-6)
+    # Weights: float32 barycentric rounding is bounded by the simplex's rounding bound; clipping and
+    # renormalising at most double it (+1e-6 for the renormalisation of weights near 1). Float64
+    # weights (exact_weights) are the oracle's to float32 rounding.
+    atol = EXACT_WEIGHT_ATOL if exact_weights else 2 * dindex.rounding[o_simplex[common_o]][:, None] + 1e-6
+    assert_close(f"{what} weights", k_weights[common_k], o_weights[common_o], atol)
     return only.size
 
 
@@ -233,8 +246,11 @@ def test_containing_simplices(warp_device, case):
     s, index = case.staged, case.index
     backend = stages.make_backend(warp_device)
     k_pair, k_simplex, k_weights = backend.containing_simplices(s["spanned"], s["pair_bundle"], index)
-    compare_candidates(f"{case.name} containment", index, backend.device_index(index), s["spanned"], s["pair"],
-                       s["simplex"], s["weights"], k_pair, k_simplex, k_weights, oracle.CONTAINMENT_TOLERANCE)
+    differ = compare_candidates(f"{case.name} containment", index, backend.device_index(index), s["spanned"],
+                                s["pair"], s["simplex"], s["weights"], k_pair, k_simplex, k_weights,
+                                oracle.CONTAINMENT_TOLERANCE)
+    # Given the float64 points, the oracle's float64 test decides: the same candidates.
+    assert differ == 0, f"{case.name}: {differ} candidates differ"
     # The case covers what it claims: the far frame (second to last) is outside for most bundles
     # (a rank-1 cloud's span projection may still land inside), and the kernel agrees pair by pair.
     far = np.flatnonzero(s["pair_frame"] == case.markers.shape[0] - 2)
@@ -270,7 +286,7 @@ def test_containment_with_an_owner(warp_device, case):
     assert np.all(np.isin(has * index.n_simplices + owner[has], k_pair * index.n_simplices + k_simplex)), \
         "an owner is missing from its pair's candidates"
     compare_candidates(f"{case.name} containment with owners", index, dindex, points, o_pair, o_simplex, o_weights,
-                       k_pair, k_simplex, k_weights, oracle.CONTAINMENT_TOLERANCE)
+                       k_pair, k_simplex, k_weights, oracle.CONTAINMENT_TOLERANCE, exact_weights=False)
     # The case covers what it claims: owners the test does not admit, after every admitted simplex.
     contained = np.isin(has * index.n_simplices + owner[has], s["pair"] * index.n_simplices + s["simplex"])
     last_admitted = np.full(bundle.size, -1)
@@ -284,11 +300,14 @@ def test_project_outside(warp_device, case):
     points, bundle = s["spanned"][s["outside"]], s["pair_bundle"][s["outside"]]
     assert points.shape[0] > 0, "the case has no outside pair"
     closest, k_pair, k_simplex, k_weights = backend.project_outside(points, bundle, index)
+    # Found in float64 from the float64 points, as the oracle finds it: equal to float64 rounding
+    # (the FMA contraction a compiler may apply), far below float32's POSITION_RTOL.
     assert_close(f"{case.name} closest hull point", closest, s["closest"],
-                 POSITION_RTOL * (np.abs(points - index.bundle_points[0, bundle]).max(axis=1)[:, None] + case.scale))
+                 1e-12 * (np.abs(points - index.bundle_points[0, bundle]).max(axis=1)[:, None] + case.scale))
     assert np.array_equal(np.unique(k_pair), np.arange(points.shape[0])), "a pair outside got no candidate"
-    compare_candidates(f"{case.name} hull candidates", index, backend.device_index(index), s["closest"], s["o_pair"],
-                       s["o_simplex"], s["o_weights"], k_pair, k_simplex, k_weights, 1e-7)
+    differ = compare_candidates(f"{case.name} hull candidates", index, backend.device_index(index), s["closest"],
+                                s["o_pair"], s["o_simplex"], s["o_weights"], k_pair, k_simplex, k_weights, 1e-7)
+    assert differ == 0, f"{case.name}: {differ} hull candidates differ"
 
 
 def test_reproduced_points(warp_device, case):
@@ -330,25 +349,36 @@ def test_choose_over_time(warp_device, case, temporal_weight):
 
 
 def test_choice_tie_tolerance(warp_device, grid_case):
-    """Costs within the tie tolerance go to the lowest simplex id on both sides; beyond it, the
-    lowest cost wins; with the temporal bias the first choice is kept."""
+    """Costs within the tie band (float resolution: TIE_TOLERANCE + TIE_RELATIVE * lowest) go to the
+    lowest simplex id on both sides; beyond it the lowest cost wins, even by a margin far below the
+    old band of 1e-5 (a lower id must not win by its id); with the temporal bias the first choice
+    is kept."""
     index = grid_case.index
-    tol = oracle.TIE_TOLERANCE
     j = int(np.flatnonzero(index.bundle_rank == 3)[0])
     first = int(index.simplex_offsets[j])
     s0, s1 = first, first + 1
-    # 3 frames of one bundle, two candidates each: a tie (the higher id cheaper by tol / 2),
-    # a clear win of the higher id (by 2 tol), and a tie again.
-    pair = np.repeat(np.arange(3), 2)
-    simplex = np.tile([s0, s1], 3)
-    cost = np.array([0.5, 0.5 - tol / 2, 0.3, 0.3 - 2 * tol, 0.2 - tol / 4, 0.2])
-    pair_frame, pair_bundle = np.arange(3), np.full(3, j)
+
+    def band(c):
+        return oracle.TIE_TOLERANCE + oracle.TIE_RELATIVE * c
+
+    # 4 frames of one bundle, two candidates each: a tie (the higher id cheaper by band / 2), a
+    # win of the higher id (by 10 bands, 1e-6 here: a tie under the old rule), a win by 10 bands at
+    # a cost of 2 (the relative part), and a tie again.
+    pair = np.repeat(np.arange(4), 2)
+    simplex = np.tile([s0, s1], 4)
+    cost = np.array([0.005, 0.005 - band(0.005) / 2, 0.003 + 10 * band(0.003), 0.003,
+                     2.0 + 10 * band(2.0), 2.0, 0.002 - band(0.002) / 4, 0.002])
+    pair_frame, pair_bundle = np.arange(4), np.full(4, j)
     for backend in (oracle, stages.make_backend(warp_device)):
-        chosen = backend.choose_over_time(pair, simplex, cost, pair_frame, pair_bundle, 3, index.n_bundles, index, 0.0)
-        np.testing.assert_array_equal(simplex[chosen], [s0, s1, s0], err_msg=f"{backend}: no temporal bias")
-        # With the bias, leaving s0 costs 0.01 * (1 - shared fraction) >= 0.0025 >> 2 tol: s0 throughout.
-        chosen = backend.choose_over_time(pair, simplex, cost, pair_frame, pair_bundle, 3, index.n_bundles, index, 0.01)
-        np.testing.assert_array_equal(simplex[chosen], [s0, s0, s0], err_msg=f"{backend}: temporal bias")
+        chosen = backend.choose_over_time(pair, simplex, cost, pair_frame, pair_bundle, 4, index.n_bundles, index, 0.0)
+        np.testing.assert_array_equal(simplex[chosen], [s0, s1, s1, s0], err_msg=f"{backend}: no temporal bias")
+        # The old band of 1e-5 let the lower id win frame 1.
+        old = backend.choose_over_time(pair, simplex, cost, pair_frame, pair_bundle, 4, index.n_bundles, index, 0.0,
+                                       tie_tolerance=1e-5, tie_relative=0.0)
+        assert simplex[old[1]] == s0
+        # With the bias, leaving s0 costs 0.01 * (1 - shared fraction) >= 0.0025 >> 10 bands: s0 throughout.
+        chosen = backend.choose_over_time(pair, simplex, cost, pair_frame, pair_bundle, 4, index.n_bundles, index, 0.01)
+        np.testing.assert_array_equal(simplex[chosen], [s0, s0, s0, s0], err_msg=f"{backend}: temporal bias")
 
 
 def test_blend_vertices(warp_device, case):
@@ -374,10 +404,11 @@ def test_blend_vertices(warp_device, case):
 def test_solve_end_to_end(warp_device, case):
     """pipeline.solve on Warp vs NumPy: the same choices, vertices within float32 tolerance.
 
-    Choices (and inside flags) may differ only where a chosen simplex is in the float32 rounding
-    band of containment (the point on its boundary to within a few ulps); from there on, that
-    bundle's temporal reference differs, so its later frames are not compared, nor the vertices
-    of frames with any difference.
+    The kernels' candidates are the oracle's (float64 test and weights), so every choice and
+    inside flag is the same. Should one differ, it is named, and said whether a chosen simplex is
+    in the float32 rounding band of containment (what a float32 test could not decide); from
+    there on, that bundle's temporal reference differs, so its later frames are not compared, nor
+    the vertices of frames with any difference.
     """
     index = case.index
     want = pipeline.solve(index, case.markers, backend="numpy", params=PAPER)
@@ -400,6 +431,7 @@ def test_solve_end_to_end(warp_device, case):
             raise AssertionError(f"{case.name}: frame {f} bundle {j}: kernel chose simplex {got.simplex[f, j]}, "
                                  f"oracle {want.simplex[f, j]}, and neither is in the rounding band there")
     assert differ.mean() <= 0.05, f"{case.name}: {differ.mean():.1%} of the choices differ"
+    assert not differ.any(), f"{case.name}: {int(differ.sum())} choices differ"  # the oracle's candidates
     same = ~differ.any(axis=1)
     assert same.mean() >= 0.5, f"{case.name}: only {same.sum()} of {same.size} frames have identical choices"
     assert_close(f"{case.name} weights", got.weights[~differ], want.weights[~differ],
@@ -407,6 +439,21 @@ def test_solve_end_to_end(warp_device, case):
     assert_close(f"{case.name} vertices", got.vertices[same].reshape(same.sum(), -1),
                  want.vertices[same].reshape(same.sum(), -1),
                  4 * 2.0**-24 * float(np.abs(want.vertices).max()) + 2e-6 * case.scale)
+
+
+def test_tie_band_defaults_are_the_oracles():
+    """The staged stage, the whole-take path and the oracle break ties within the same band."""
+    import inspect
+
+    from lgi_gpu.kernels import batch
+
+    for fn in (batch.solve_on_device, stages.WarpBackend.choose_over_time, stages.WarpBackend.solve_take,
+               oracle.choose_over_time):
+        params = inspect.signature(fn).parameters
+        assert params["tie_tolerance"].default == oracle.TIE_TOLERANCE, fn
+        assert params["tie_relative"].default == oracle.TIE_RELATIVE, fn
+    # Below the build's prune tolerance: the band never merges positions the index keeps apart.
+    assert oracle.TIE_TOLERANCE < 1e-6
 
 
 def test_make_backend_rejects_unknown_device():
