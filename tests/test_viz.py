@@ -190,15 +190,18 @@ def test_lgi_report_html_has_every_method_and_embedded_images(small_take, tmp_pa
     metrics = json.loads((out / "metrics.json").read_text())
     rows = {r["key"]: r for r in metrics["rows"]}
     assert set(rows) == {"lgi", "blendshape-dataset", "blendshape-ict", "rbf"}
-    # LGI interpolates its markers; the fits do not.
-    assert rows["lgi"]["residual_max"] < 1e-3 < rows["blendshape-dataset"]["residual_max"]
+    # The default solve misses its noisy markers (0.5 mm per axis, 1 mm in depth) by about that noise.
+    assert 0.2 < rows["lgi"]["residual_mean"] < 2.0
     assert all(0 < r["mean"] <= r["p95"] <= r["max"] for r in rows.values())
 
 
 def test_index_statistics_count_every_choice(small_take):
     from lgi_gpu.viz.report import index_statistics
 
-    _, index, _, result = small_take
+    from lgi_gpu.pipeline import SolveParams, solve
+
+    _, index, take, _ = small_take
+    result = solve(index, take.markers, params=SolveParams(method="paper"))  # the statistics of the paper's tets
     stats = index_statistics(index, result)
     assert stats["tet_counts"].sum() == stats["choices"] == int(result.present.sum())
     assert stats["tet_counts"].shape == (index.n_simplices,)
