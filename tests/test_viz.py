@@ -347,7 +347,7 @@ def test_preview_api_solves_and_validates(preview, small_take):
     import urllib.error
     import urllib.request
 
-    from lgi_gpu.pipeline import solve
+    from lgi_gpu.pipeline import SolveParams, solve
 
     _, index, take, _ = small_take
 
@@ -361,7 +361,7 @@ def test_preview_api_solves_and_validates(preview, small_take):
     with post("/api/solve", {"frame": 2, "method": "lgi", "markers": markers}) as response:
         vertices = np.frombuffer(response.read(), dtype=np.float32).reshape(-1, 3)
         assert float(response.headers["X-Solve-Seconds"]) > 0
-    expected = solve(index, take.markers[2:3], backend="auto").vertices[0]
+    expected = solve(index, take.markers[2:3], backend="auto", params=SolveParams(noise_mm=(0.0, 0.0))).vertices[0]
     assert np.allclose(vertices, expected, atol=1e-5)
     with urllib.request.urlopen(preview.url + "api/frames?method=lgi&start=0&count=2", timeout=10) as response:
         assert len(response.read()) == 2 * index.n_vertices * 3 * 4

@@ -194,9 +194,12 @@ class PreviewSession:
         start = time.perf_counter()
         with self._locks[method]:
             if method == "lgi":
-                from lgi_gpu.pipeline import solve
+                from lgi_gpu.pipeline import SolveParams, solve
 
-                verts = solve(self.index, array, backend=self.backend).vertices[0]
+                # An edited frame's markers are where the user put them, not measurements: exact, so the
+                # surface passes through each (the take itself is solved with its noise).
+                verts = solve(self.index, array, backend=self.backend,
+                              params=SolveParams(noise_mm=(0.0, 0.0))).vertices[0]
             else:
                 verts = self._baselines[method].solve(array)[0]
         return np.ascontiguousarray(verts, dtype=np.float32), time.perf_counter() - start
