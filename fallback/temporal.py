@@ -18,14 +18,19 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["MOTION_GRID", "NOISE_GRID_MM", "FilteredMarkers", "chain_log_likelihood", "smooth_chains", "filter_markers",
-           "estimate_noise"]
+__all__ = ["MOTION_GRID", "NOISE_GRID_MM", "FilteredMarkers", "start_variance", "chain_log_likelihood", "smooth_chains",
+           "filter_markers", "estimate_noise"]
 
 # Candidate white-acceleration densities, dataset units^2 / s^3 (cm for ICT): from a marker that
 # barely moves (forehead) to a jaw snapping open; the likelihood picks one per marker.
 MOTION_GRID = 10.0 ** np.arange(-1.0, 6.01, 0.5)
 # Candidate noise standard deviations (mm) when the take's own noise is estimated.
 NOISE_GRID_MM = np.array([0.01, 0.05, 0.1, 0.15, 0.2, 0.3, 0.4, 0.5, 0.7, 1.0, 1.4, 2.0])
+
+
+def start_variance(variance: np.ndarray) -> float:
+    """The position variance a chain starts from: vague enough that its first observation decides."""
+    return 1e4 * float(np.max(variance, initial=1.0)) + 1.0
 
 
 def _forward(z, r, q, dt, store: bool):
@@ -38,7 +43,7 @@ def _forward(z, r, q, dt, store: bool):
     start = z[first, np.arange(n_chains)]
     x0, x1 = np.where(np.isfinite(start), start, 0.0), np.zeros(n_chains)
     # Vague start: the first observation decides the position, the next ones the velocity.
-    p00, p01, p11 = np.full(n_chains, 1e4 * float(np.max(r, initial=1.0)) + 1.0), np.zeros(n_chains), np.full(n_chains, 1e6)
+    p00, p01, p11 = np.full(n_chains, start_variance(r)), np.zeros(n_chains), np.full(n_chains, 1e6)
     q00, q01, q11 = q * dt ** 3 / 3.0, q * dt ** 2 / 2.0, q * dt
     log_likelihood = np.zeros(n_chains)
     seen = np.zeros(n_chains, dtype=bool)

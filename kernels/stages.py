@@ -20,6 +20,7 @@ import warp as wp
 from tqdm.auto import tqdm
 
 from lgi_gpu.fallback.solve import TIE_RELATIVE, TIE_TOLERANCE
+from lgi_gpu.fallback.temporal import start_variance
 from lgi_gpu.kernels import blend, choice, containment, local_fit, projection, temporal
 from lgi_gpu.kernels.containment import CONTAINMENT_TOLERANCE_F32
 from lgi_gpu.kernels.device_index import device_index
@@ -270,14 +271,14 @@ class WarpBackend:
         """See :func:`lgi_gpu.fallback.temporal.chain_log_likelihood`."""
         if np.asarray(z).size == 0:
             return np.zeros(np.asarray(z).shape[1])
-        return temporal.chain_log_likelihood(*self._chains(z, variance, q), float(dt)).numpy()
+        return temporal.chain_log_likelihood(*self._chains(z, variance, q), float(dt), start_variance(variance)).numpy()
 
     def smooth_chains(self, z, variance, q, dt: float):
         """See :func:`lgi_gpu.fallback.temporal.smooth_chains`."""
         z = np.asarray(z, dtype=np.float64)
         if z.size == 0:
             return z.copy(), z.copy(), np.zeros(z.shape[1])
-        smoothed, var, ll = temporal.smooth_chains(*self._chains(z, variance, q), float(dt))
+        smoothed, var, ll = temporal.smooth_chains(*self._chains(z, variance, q), float(dt), start_variance(variance))
         return smoothed.numpy(), var.numpy(), ll.numpy()
 
 

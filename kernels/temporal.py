@@ -20,6 +20,16 @@ def _first_observation(z: wp.array2d(dtype=wp.float64), c: int) -> wp.float64:
     return wp.float64(0.0)
 
 
+@wp.func
+def _store_state(states: wp.array3d(dtype=wp.float64), f: int, c: int, x0: wp.float64, x1: wp.float64,
+                 p00: wp.float64, p01: wp.float64, p11: wp.float64):
+    states[0, f, c] = x0
+    states[1, f, c] = x1
+    states[2, f, c] = p00
+    states[3, f, c] = p01
+    states[4, f, c] = p11
+
+
 @wp.kernel
 def filter_chains_kernel(z: wp.array2d(dtype=wp.float64), r: wp.array(dtype=wp.float64),
                          q: wp.array(dtype=wp.float64), dt: wp.float64, start_var: wp.float64, store: int,
@@ -47,11 +57,7 @@ def filter_chains_kernel(z: wp.array2d(dtype=wp.float64), r: wp.array(dtype=wp.f
             p01 = n01
             p11 = n11
         if store != 0:
-            predicted[0, f, c] = x0
-            predicted[1, f, c] = x1
-            predicted[2, f, c] = p00
-            predicted[3, f, c] = p01
-            predicted[4, f, c] = p11
+            _store_state(predicted, f, c, x0, x1, p00, p01, p11)
         obs = z[f, c]
         if not wp.isnan(obs):
             s = p00 + rc
@@ -70,11 +76,7 @@ def filter_chains_kernel(z: wp.array2d(dtype=wp.float64), r: wp.array(dtype=wp.f
                 ll -= wp.float64(0.5) * (wp.log(wp.float64(6.283185307179586) * s) + innovation * innovation / s)
             seen = 1
         if store != 0:
-            filtered[0, f, c] = x0
-            filtered[1, f, c] = x1
-            filtered[2, f, c] = p00
-            filtered[3, f, c] = p01
-            filtered[4, f, c] = p11
+            _store_state(filtered, f, c, x0, x1, p00, p01, p11)
     log_likelihood[c] = ll
 
 
@@ -129,31 +131,29 @@ def smooth_backward_kernel(filtered: wp.array3d(dtype=wp.float64), predicted: wp
         smoothed_var[f, c] = s00
 
 
-def _start_variance(r) -> float:
-    # As the oracle: vague enough that the first observation decides.
-    return 1e4 * float(r.numpy().max(initial=1.0)) + 1.0
-
-
-def chain_log_likelihood(z: wp.array, r: wp.array, q: wp.array, dt: float) -> wp.array:
-    """(C,) float64 log-likelihood per chain. z : (F, C) float64 (NaN missing); r, q : (C,) float64."""
+def chain_log_likelihood(z: wp.array, r: wp.array, q: wp.array, dt: float, start_variance: float) -> wp.array:
+    """(C,) float64 log-likelihood per chain. z : (F, C) float64 (NaN missing); r, q : (C,) float64;
+    ``start_variance``: the position variance before the first observation
+    (:func:`lgi_gpu.fallback.temporal.start_variance`)."""
     device = z.device
     ll = wp.empty(z.shape[1], dtype=wp.float64, device=device)
     empty = wp.empty((5, 0, 0), dtype=wp.float64, device=device)
     wp.launch(filter_chains_kernel, dim=z.shape[1],
-              inputs=[z, r, q, wp.float64(dt), wp.float64(_start_variance(r)), 0], outputs=[ll, empty, empty],
+              inputs=[z, r, q, wp.float64(dt), wp.float64(start_variance), 0], outputs=[ll, empty, empty],
               device=device)
     return ll
 
 
-def smooth_chains(z: wp.array, r: wp.array, q: wp.array, dt: float):
-    """Smoothed positions (F, C), their variances (F, C) and the log-likelihood (C,), float64."""
+def smooth_chains(z: wp.array, r: wp.array, q: wp.array, dt: float, start_variance: float):
+    """Smoothed positions (F, C), their variances (F, C) and the log-likelihood (C,), float64
+    (arguments as :func:`chain_log_likelihood`)."""
     device = z.device
     n_frames, n_chains = z.shape
     ll = wp.empty(n_chains, dtype=wp.float64, device=device)
     filtered = wp.empty((5, n_frames, n_chains), dtype=wp.float64, device=device)
     predicted = wp.empty((5, n_frames, n_chains), dtype=wp.float64, device=device)
     wp.launch(filter_chains_kernel, dim=n_chains,
-              inputs=[z, r, q, wp.float64(dt), wp.float64(_start_variance(r)), 1], outputs=[ll, filtered, predicted],
+              inputs=[z, r, q, wp.float64(dt), wp.float64(start_variance), 1], outputs=[ll, filtered, predicted],
               device=device)
     smoothed = wp.empty((n_frames, n_chains), dtype=wp.float64, device=device)
     smoothed_var = wp.empty((n_frames, n_chains), dtype=wp.float64, device=device)
