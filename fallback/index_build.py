@@ -252,61 +252,21 @@ def tetrahedralise_cloud(cloud: np.ndarray, params: TetParams, absolute_toleranc
     """
     n_points = cloud.shape[0]
     rank, origin, projector, basis = cloud_subspace(cloud, params.rank_tolerance, absolute_tolerance)
-    stats = {"removed_degenerate": 0, "removed_quality": 0}
     if rank == 0:
         return dict(rank=0, origin=origin, projector=projector, simplices=np.zeros((1, 4), np.int64),
-                    facets=np.zeros((1, 3), np.int64), facet_owner=np.zeros(1, np.int64), **stats)
+                    facets=np.zeros((1, 3), np.int64), facet_owner=np.zeros(1, np.int64),
+                    removed_degenerate=0, removed_quality=0)
 
     local = (cloud - origin) @ basis  # (P, rank)
-    # Coincident points (same position at this bundle, different at a neighbour) share one
-    # representative in the Delaunay; each gets its own copies of the representative's simplices.
-    representative = np.arange(n_points)
-    tree = cKDTree(local)
-    for a, b in sorted(tree.query_pairs(absolute_tolerance)):
-        representative[b] = min(representative[b], representative[a])
+    representative = _coincident_representatives(local, absolute_tolerance)
     distinct = np.flatnonzero(representative == np.arange(n_points))
-
-    if rank == 1:
-        order = distinct[np.argsort(local[distinct, 0], kind="stable")]
-        base = np.stack([order[:-1], order[1:]], axis=1)
-        delaunay_simplices = base
-        facets = np.array([[order[0]], [order[-1]]])
-        facet_owner = np.array([0, len(base) - 1])
-    else:
-        delaunay = _delaunay(local[distinct])
-        delaunay_simplices = distinct[delaunay.simplices]
-        local_facets, facet_owner = _boundary_facets(delaunay, rank)
-        facets = distinct[local_facets]
-
-    alternatives, twins = [], []
+    delaunay_simplices, facets, facet_owner = _hull_covering_simplices(local, distinct, rank)
     if n_points <= params.all_combinations_max_points:
-        alternatives.append(np.array(list(itertools.combinations(range(n_points), rank + 1)), dtype=np.int64))
+        alternatives = [np.array(list(itertools.combinations(range(n_points), rank + 1)), dtype=np.int64)]
+        twins = []
     else:
-        rng = np.random.default_rng(params.seed)
-        if rank >= 2:
-            for _ in range(params.subset_delaunay):
-                others = distinct[1:]
-                take = others[rng.random(others.size) < 0.5]
-                subset = np.concatenate([distinct[:1], take])
-                if subset.size > rank + 1:
-                    try:
-                        alternatives.append(subset[_delaunay(local[subset]).simplices])
-                    except (QhullError, ValueError):
-                        pass  # a flat subset adds nothing
-        k = min(params.knn, distinct.size - 1)
-        if k >= rank:
-            _, nearest = cKDTree(local[distinct]).query(local[distinct], k=k + 1)
-            combos = np.array(list(itertools.combinations(range(1, k + 1), rank)), dtype=np.int64)
-            local_combos = np.concatenate(
-                [nearest[:, :1].repeat(len(combos), 0).reshape(-1, 1),
-                 nearest[:, combos].reshape(-1, rank)], axis=1)
-            alternatives.append(distinct[local_combos])
-        # Copies of the Delaunay simplices for every coincident point, so that each shape is the
-        # vertex of some simplex (its own position must be able to give weight 1 to it).
-        for point in np.flatnonzero(representative != np.arange(n_points)):
-            rep = representative[point]
-            touching = delaunay_simplices[np.any(delaunay_simplices == rep, axis=1)]
-            twins.append(np.where(touching == rep, point, touching))
+        alternatives = _overlapping_alternatives(local, distinct, rank, params)
+        twins = _coincident_twins(representative, delaunay_simplices)
 
     # Twins of Delaunay simplices are as essential as the Delaunay itself: exempt from quality.
     simplices = np.concatenate([delaunay_simplices] + [t.reshape(-1, rank + 1) for t in twins], axis=0)
@@ -314,7 +274,88 @@ def tetrahedralise_cloud(cloud: np.ndarray, params: TetParams, absolute_toleranc
     if alternatives:
         extra = np.concatenate([a.reshape(-1, rank + 1) for a in alternatives], axis=0)
         simplices = np.concatenate([simplices, extra], axis=0)
-    # Canonical order inside each simplex and no repeats (keep first: Delaunay first).
+    keep_rows = _first_occurrences(simplices, n_points)
+    is_delaunay = keep_rows < n_delaunay
+    simplices = simplices[keep_rows]
+    keep, removed_degenerate, removed_quality = _well_shaped(local, simplices, is_delaunay, params.min_quality)
+    old_rows = np.flatnonzero(keep)
+    simplices = simplices[keep]
+    facets, facet_owner = _repoint_facets(facets, facet_owner, simplices, keep_rows[old_rows], n_delaunay, rank)
+    return dict(rank=rank, origin=origin, projector=projector, simplices=_pad(simplices, 4),
+                facets=facets, facet_owner=facet_owner, removed_degenerate=removed_degenerate,
+                removed_quality=removed_quality)
+
+
+def _coincident_representatives(local: np.ndarray, absolute_tolerance: float) -> np.ndarray:
+    """(P,) int: each point's lowest-numbered coincident point (itself when it coincides with none).
+
+    Coincident points (same position at this bundle, different at a neighbour) share one
+    representative in the Delaunay; each gets its own copies of the representative's simplices.
+    """
+    representative = np.arange(local.shape[0])
+    for a, b in sorted(cKDTree(local).query_pairs(absolute_tolerance)):
+        representative[b] = min(representative[b], representative[a])
+    return representative
+
+
+def _hull_covering_simplices(local: np.ndarray, distinct: np.ndarray, rank: int):
+    """The Delaunay simplices of the distinct points (segments along a line) and their hull facets.
+
+    Returns
+    -------
+    simplices : (N, rank + 1) int, facets : (H, rank) int
+        Local point ids.
+    facet_owner : (H,) int
+        The row of ``simplices`` each facet bounds.
+    """
+    if rank == 1:
+        order = distinct[np.argsort(local[distinct, 0], kind="stable")]
+        simplices = np.stack([order[:-1], order[1:]], axis=1)
+        return simplices, np.array([[order[0]], [order[-1]]]), np.array([0, len(simplices) - 1])
+    delaunay = _delaunay(local[distinct])
+    local_facets, facet_owner = _boundary_facets(delaunay, rank)
+    return distinct[delaunay.simplices], distinct[local_facets], facet_owner
+
+
+def _overlapping_alternatives(local: np.ndarray, distinct: np.ndarray, rank: int, params: TetParams) -> list:
+    """Simplices of a large cloud beside its Delaunay: Delaunays of random half-subsets (each with
+    the neutral) and every simplex of a point with ``rank`` of its ``knn`` nearest points."""
+    alternatives = []
+    rng = np.random.default_rng(params.seed)
+    if rank >= 2:
+        for _ in range(params.subset_delaunay):
+            others = distinct[1:]
+            take = others[rng.random(others.size) < 0.5]
+            subset = np.concatenate([distinct[:1], take])
+            if subset.size > rank + 1:
+                try:
+                    alternatives.append(subset[_delaunay(local[subset]).simplices])
+                except (QhullError, ValueError):
+                    pass  # a flat subset adds nothing
+    k = min(params.knn, distinct.size - 1)
+    if k >= rank:
+        _, nearest = cKDTree(local[distinct]).query(local[distinct], k=k + 1)
+        combos = np.array(list(itertools.combinations(range(1, k + 1), rank)), dtype=np.int64)
+        local_combos = np.concatenate(
+            [nearest[:, :1].repeat(len(combos), 0).reshape(-1, 1),
+             nearest[:, combos].reshape(-1, rank)], axis=1)
+        alternatives.append(distinct[local_combos])
+    return alternatives
+
+
+def _coincident_twins(representative: np.ndarray, delaunay_simplices: np.ndarray) -> list:
+    """Copies of the Delaunay simplices for every coincident point, so that each shape is the
+    vertex of some simplex (its own position must be able to give weight 1 to it)."""
+    twins = []
+    for point in np.flatnonzero(representative != np.arange(representative.size)):
+        rep = representative[point]
+        touching = delaunay_simplices[np.any(delaunay_simplices == rep, axis=1)]
+        twins.append(np.where(touching == rep, point, touching))
+    return twins
+
+
+def _first_occurrences(simplices: np.ndarray, n_points: int) -> np.ndarray:
+    """Sorted rows of ``simplices`` that are the first of their point set (order inside a row aside)."""
     canonical = np.sort(simplices, axis=1)
     if n_points ** canonical.shape[1] < 2**62:  # one integer key per row: much faster to sort than rows
         key = np.zeros(len(canonical), dtype=np.int64)
@@ -323,26 +364,31 @@ def tetrahedralise_cloud(cloud: np.ndarray, params: TetParams, absolute_toleranc
         _, first = np.unique(key, return_index=True)  # first occurrences: the same rows as by rows
     else:
         _, first = np.unique(canonical, axis=0, return_index=True)
-    keep_rows = np.sort(first)
-    is_delaunay = keep_rows < n_delaunay
-    simplices = simplices[keep_rows]
-    volume, quality = _simplex_volumes(local, simplices)
-    # Scale-free degeneracy: a normalised volume of 1e-6 is a simplex flattened a million-fold,
-    # whose barycentric matrix would amplify rounding beyond any tolerance.
-    degenerate = quality < 1e-6
-    bad_shape = (~is_delaunay) & (quality < params.min_quality) & ~degenerate
-    stats["removed_degenerate"] = int(degenerate.sum())
-    stats["removed_quality"] = int(bad_shape.sum())
-    keep = ~(degenerate | bad_shape)
-    old_rows = np.flatnonzero(keep)
-    simplices = simplices[keep]
+    return np.sort(first)
 
-    # Re-point facet owners to the kept rows (a degenerate owner is replaced by any kept simplex
-    # holding the facet; with none left, the facet is dropped).
-    delaunay_row_of = {}
-    for new_row, old_row in enumerate(old_rows):
-        if keep_rows[old_row] < n_delaunay:
-            delaunay_row_of[int(keep_rows[old_row])] = new_row
+
+def _well_shaped(local: np.ndarray, simplices: np.ndarray, is_delaunay: np.ndarray, min_quality: float):
+    """(N,) bool of the simplices kept, and the counts removed as degenerate and as badly shaped.
+
+    Scale-free degeneracy: a normalised volume of 1e-6 is a simplex flattened a million-fold, whose
+    barycentric matrix would amplify rounding beyond any tolerance. Only alternatives (not
+    Delaunay simplices) are removed for a quality below ``min_quality``.
+    """
+    _, quality = _simplex_volumes(local, simplices)
+    degenerate = quality < 1e-6
+    bad_shape = (~is_delaunay) & (quality < min_quality) & ~degenerate
+    return ~(degenerate | bad_shape), int(degenerate.sum()), int(bad_shape.sum())
+
+
+def _repoint_facets(facets: np.ndarray, facet_owner: np.ndarray, simplices: np.ndarray, source_rows: np.ndarray,
+                    n_delaunay: int, rank: int):
+    """Hull facets with owners re-pointed to the kept ``simplices``, padded to 3 ids.
+
+    ``source_rows[i]`` is the row that kept simplex i had before deduplication and filtering (rows
+    below ``n_delaunay`` are Delaunay ones, which ``facet_owner`` names). A facet whose owner was
+    removed goes to any kept simplex holding it; with none left, the facet is dropped.
+    """
+    delaunay_row_of = {int(old): new for new, old in enumerate(source_rows) if old < n_delaunay}
     kept_facets, kept_owner = [], []
     for facet, owner in zip(facets, facet_owner):
         row = delaunay_row_of.get(int(owner))
@@ -353,9 +399,8 @@ def tetrahedralise_cloud(cloud: np.ndarray, params: TetParams, absolute_toleranc
             row = int(holders[0])
         kept_facets.append(facet)
         kept_owner.append(row)
-    facets = _pad(np.asarray(kept_facets, dtype=np.int64).reshape(-1, rank), 3)
-    return dict(rank=rank, origin=origin, projector=projector, simplices=_pad(simplices, 4),
-                facets=facets, facet_owner=np.asarray(kept_owner, dtype=np.int64), **stats)
+    return (_pad(np.asarray(kept_facets, dtype=np.int64).reshape(-1, rank), 3),
+            np.asarray(kept_owner, dtype=np.int64))
 
 
 def simplex_barycentric_matrices(corners: np.ndarray, ranks: np.ndarray) -> np.ndarray:
