@@ -71,12 +71,13 @@ from pathlib import Path
 import numpy as np
 
 from lgi_gpu.atomic import atomic_open
-from lgi_gpu.markers import read_markers_for
+from lgi_gpu.capture.takes import MARKER_SUFFIXES, read_mapping, read_take_for_index
+from lgi_gpu.cli_common import BUILD_DEFAULTS, DEFAULT_BACKEND, SOLVE_DEFAULTS
 from lgi_gpu.npz import write_npz_stream
 
 __all__ = ["BatchSettings", "TakeOutcome", "BatchReport", "expand_takes", "output_paths", "overlap_start",
            "entry_state", "index_fingerprint", "solve_fingerprint", "finished_output",
-           "save_batch_result", "cluster_backend", "run_batch", "add_parser"]
+           "save_batch_result", "cluster_backend", "take_markers", "run_batch", "settings_from_args", "add_parser"]
 
 RESULT_KEYS = ("vertices", "simplex", "shape_ids", "weights", "inside", "residual", "present", "bundle_names",
                "shape_names")  # what `lgi solve` writes (lgi_gpu.cli.save_result)
@@ -106,8 +107,8 @@ class BatchSettings:
         GPUs a warp-cuda task asks for.
     """
 
-    backend: str = "numpy"
-    temporal_weight: float = 0.01
+    backend: str = DEFAULT_BACKEND
+    temporal_weight: float = SOLVE_DEFAULTS.temporal_weight
     chunk_frames: int | None = None
     overlap: int = DEFAULT_OVERLAP
     max_retries: int = 3
@@ -231,9 +232,9 @@ def expand_takes(specs) -> list[Path]:
         spec = str(spec)
         if glob.has_magic(spec):
             matches = sorted(glob.glob(spec, recursive=True))
-            matches = [m for m in matches if Path(m).suffix.lower() in (".npz", ".csv") and Path(m).is_file()]
+            matches = [m for m in matches if Path(m).suffix.lower() in MARKER_SUFFIXES and Path(m).is_file()]
             if not matches:
-                raise ValueError(f"no marker file (.npz, .csv) matches {spec!r}")
+                raise ValueError(f"no marker file ({', '.join(MARKER_SUFFIXES)}) matches {spec!r}")
         else:
             if not Path(spec).is_file():
                 raise ValueError(f"take {spec!r} is not a file")
@@ -450,7 +451,7 @@ def _resolve_weight_method(index_box) -> tuple[str, str]:
 
     index = _worker_index(index_box)
     session = NaturalNeighbourSession(index.stitching(), method="auto",
-                                      resolution=int(index.params.get("weight_resolution", 1024)))
+                                      resolution=int(index.params.get("weight_resolution", BUILD_DEFAULTS.weight_resolution)))
     try:
         why = "; ".join(f"{m}: {reason}" for m, reason in session.fallbacks.items())
         return session.method, session.device if session.raster is not None else why
@@ -538,17 +539,249 @@ class _Take:
         self.markers_ref = None
 
 
+def take_markers(index, path, *, mapping=None, units: str | None = None) -> np.ndarray:
+    """A take's (F, J, 3) markers in the index's bundle order, as every batch task solves them.
+
+    Read by :func:`lgi_gpu.capture.takes.read_take_for_index`, the reader of ``lgi solve`` (which may
+    then stabilise or fill gaps, on request): the same formats, units, label mapping and refusals.
+    """
+    return read_take_for_index(index, path, mapping=mapping, units=units).markers
+
+
+def _start_local_ray(ray, address: str | None, num_cpus: int | None, num_gpus: int | None) -> bool:
+    """Connect to the cluster at ``address`` or start a local Ray, unless Ray is running in this
+    process already; whether it was started here (and so is shut down at the end)."""
+    if ray.is_initialized():
+        return False
+    if address is not None and (num_cpus is not None or num_gpus is not None):
+        raise ValueError("num_cpus/num_gpus configure a local Ray; a cluster at --address has its own")
+    if num_cpus is not None and num_cpus < 1:  # Ray would abort in C++ with no message
+        raise ValueError(f"num_cpus must be at least 1 (a task needs a CPU), got {num_cpus}")
+    if num_gpus is not None and num_gpus < 0:
+        raise ValueError(f"num_gpus must be >= 0, got {num_gpus}")
+    _check_cluster_address(address)
+    # "local": always a new local Ray, never a cluster that happens to run on this machine.
+    try:
+        ray.init(address=address or "local", num_cpus=num_cpus, num_gpus=num_gpus, include_dashboard=False,
+                 logging_level="WARNING")
+    except ConnectionError as exc:  # "auto" where this machine runs no cluster, or one that went away
+        raise ValueError(f"address {address!r}: {exc}") from None
+    return True
+
+
+def _settle_backend(ray, settings: BatchSettings, log) -> BatchSettings:
+    """``settings`` with backend "auto" decided for the cluster; refused when its tasks could never
+    get the GPUs they ask for."""
+    gpus = ray.cluster_resources().get("GPU", 0)
+    if settings.backend == "auto":
+        settings = cluster_backend(settings, gpus)
+        log(f"backend auto: {settings.backend} (the Ray cluster has {gpus:g} GPU{'s' if gpus != 1 else ''})")
+    if settings.num_gpus > 0 and gpus < settings.num_gpus:
+        raise ValueError(f"backend {settings.backend} asks {settings.num_gpus:g} GPU per task but the Ray cluster "
+                         f"has {gpus:g}: its tasks could never run")
+    return settings
+
+
+def _put_index(ray, index, settings: BatchSettings, log, stall_seconds: float):
+    """Put the index into the object store once; decide its weight method "auto" for every task.
+
+    Returns
+    -------
+    box : tuple
+        What each task gets (see :func:`_worker_index`).
+    index_print : str
+        The index's part of every output's fingerprint (with the weight method "auto" resolved to).
+    weight_method : str
+        How the tasks re-weight for missing markers.
+    """
+    index_print = index_fingerprint(index)
+    box = (index_print, [ray.put(_index_payload(index))], None)
+    weight_method = index.params.get("weight_method", BUILD_DEFAULTS.weight_method)
+    if weight_method != "auto":
+        return box, index_print, weight_method
+    # Decided once, on a worker with a task's resources: per worker, one take (or one chunk of a take)
+    # could be rasterised and the next exact. A worker that cannot then run the method fails its take
+    # with the reason instead of stitching differently.
+    probe = ray.remote(_resolve_weight_method).options(num_cpus=1, num_gpus=settings.num_gpus,
+                                                       max_retries=settings.max_retries)
+    ref = probe.remote(box)
+    while not ray.wait([ref], timeout=stall_seconds)[0]:  # a worker that cannot start: say so
+        log(_stall_line(ray, stall_seconds, 1))
+    try:
+        weight_method, found = ray.get(ref)
+    except ray.exceptions.RayError as exc:  # every take would need the answer: stop, with the reason
+        raise BatchError(f"weights auto: the probe task that decides the weight method for every take "
+                         f"failed ({_error_text(exc)}); no take was started. Fix the workers, or rebuild "
+                         f"the index with `lgi build --weights exact` (or opencl, moderngl)") from None
+    log(f"weights auto: {weight_method} on every task ({found})")
+    # The same fetch; outputs get the method.
+    return (box[0], box[1], weight_method), f"{index_print}|weights={weight_method}", weight_method
+
+
+class _BatchRun:
+    """The driver's loop over a batch's takes: read each take, submit its chunks as Ray tasks, accept
+    the chunks in order (redoing one whose entry state differs), and write each finished take's output
+    on a writer thread.
+
+    Parameters
+    ----------
+    ray : module
+    index : LgiIndex
+    box : tuple
+        The index in the object store (:func:`_put_index`).
+    index_print : str
+    settings : BatchSettings
+        With the backend decided (:func:`_settle_backend`).
+    force : bool
+    solve_fn : callable or None
+    log : callable
+    start_time : float
+        ``time.perf_counter()`` when the batch started: the time-left estimate counts from it.
+    n_takes : int
+    read_options : dict
+        ``mapping`` and ``units`` for :func:`take_markers`.
+    """
+
+    def __init__(self, ray, index, box, index_print: str, settings: BatchSettings, *, force: bool, solve_fn, log,
+                 start_time: float, n_takes: int, read_options: dict):
+        self.ray, self.index, self.box, self.index_print, self.settings = ray, index, box, index_print, settings
+        self.force, self.solve_fn, self.log = force, solve_fn, log
+        self.start_time, self.n_takes, self.read_options = start_time, n_takes, read_options
+        self.remote = ray.remote(_solve_chunk).options(num_cpus=1, num_gpus=settings.num_gpus,
+                                                       max_retries=settings.max_retries, retry_exceptions=False)
+        self.pending = {}  # object ref -> (take, chunk number)
+        self.writes = {}  # future -> take
+        self.outcomes = {}  # take number -> TakeOutcome
+        self.failed_takes = set()
+        self.pool = None  # the writer threads, while solve_all runs
+
+    def solve_all(self, takes, outputs, *, max_pending_tasks: int, writers: int, stall_seconds: float) -> list:
+        """Solve every take; its outcomes, in the order of ``takes``."""
+        waiting = list(enumerate(zip(takes, outputs)))[::-1]  # a stack: takes not yet read
+        with ThreadPoolExecutor(max_workers=max(1, writers)) as self.pool:
+            last_progress = time.perf_counter()
+            while waiting or self.pending or self.writes:
+                while waiting and len(self.pending) < max_pending_tasks:
+                    number, (path, output) = waiting.pop()
+                    self.read(number, path, output)
+                self.collect_writes()
+                if not self.pending:
+                    if self.writes:
+                        time.sleep(0.01)
+                    continue
+                done, _ = self.ray.wait(list(self.pending), num_returns=1, timeout=0.2)
+                if done:
+                    last_progress = time.perf_counter()
+                elif time.perf_counter() - last_progress > stall_seconds:
+                    last_progress = time.perf_counter()
+                    self.log(_stall_line(self.ray, stall_seconds, len(self.pending)))
+                self.collect_results(done)
+        return [self.outcomes[n] for n in sorted(self.outcomes)]
+
+    def record(self, number: int, outcome: TakeOutcome) -> None:
+        """Keep a take's outcome; log it with the count done and, once takes have run, the time left."""
+        self.outcomes[number] = outcome
+        ran = sum(o.status != "skipped" for o in self.outcomes.values())
+        left = self.n_takes - len(self.outcomes)
+        eta = ""
+        if ran and left:  # throughput so far over the takes that ran (skipped ones cost nothing)
+            eta = f", ~{_duration(left * (time.perf_counter() - self.start_time) / ran)} left"
+        self.log(f"[{len(self.outcomes)}/{self.n_takes}{eta}] {outcome.line()}")
+
+    def finish(self, take: _Take, status: str, error: str | None = None) -> None:
+        outcome = TakeOutcome(take=take.path, output=take.output, status=status, error=error,
+                              frames=take.markers.shape[0], chunks=len(take.bounds),
+                              extensions=take.extensions, seconds=time.perf_counter() - take.started)
+        self.record(take.number, outcome)
+
+    def read(self, number: int, path: Path, output: Path) -> None:
+        """Read a take; skip it when its output is finished, else submit every chunk."""
+        try:
+            markers = take_markers(self.index, path, **self.read_options)
+        except Exception as exc:  # an unreadable or mismatched take: report it, go on
+            self.record(number, TakeOutcome(take=path, output=output, status="failed", error=_error_text(exc)))
+            return
+        fingerprint = solve_fingerprint(self.index_print, markers, self.settings)
+        take = _Take(number, path, output, markers, fingerprint, self.settings.chunk_frames)
+        if not self.force and finished_output(output, fingerprint, markers.shape[0]):
+            self.finish(take, "skipped")
+            return
+        take.markers_ref = self.ray.put(markers)
+        take.overlaps = [self.settings.overlap] * len(take.bounds)
+        for c in range(len(take.bounds)):
+            self.submit(take, c)
+
+    def submit(self, take: _Take, chunk: int) -> None:
+        start, stop = take.bounds[chunk]
+        lead_start = overlap_start(take.present, start, take.overlaps[chunk])
+        ref = self.remote.remote(self.box, take.markers_ref, lead_start, start, stop, self.settings.backend,
+                                 float(self.settings.temporal_weight), self.solve_fn)
+        self.pending[ref] = (take, chunk)
+
+    def advance(self, take: _Take) -> None:
+        """Accept the chunks that are in, in order; redo a chunk whose state differs."""
+        while take.accepted < len(take.bounds) and take.results[take.accepted] is not None:
+            c = take.accepted
+            state, part = take.results[c]
+            if c > 0 and not np.array_equal(state, take.state):
+                start = take.bounds[c][0]
+                if overlap_start(take.present, start, take.overlaps[c]) == 0:
+                    raise RuntimeError(f"chunk at frame {start} differs from the whole-take solve although "
+                                       "its overlap reaches frame 0: the solve is not deterministic")
+                take.results[c] = None
+                take.overlaps[c] *= 2
+                take.extensions += 1
+                self.submit(take, c)
+                return
+            take.state = entry_state(part.simplex, take.state)
+            take.parts.append(part)
+            take.results[c] = None
+            take.accepted += 1
+        if take.accepted == len(take.bounds):
+            result = _concatenate(take.parts)
+            take.parts = []
+            take.markers_ref = None
+            self.writes[self.pool.submit(save_batch_result, take.output, result, self.index, take.fingerprint,
+                                         str(take.path))] = take
+
+    def collect_writes(self) -> None:
+        """Outcomes of the outputs written since the last call."""
+        for future in [f for f in self.writes if f.done()]:
+            take = self.writes.pop(future)
+            try:
+                future.result()
+                self.finish(take, "solved")
+            except Exception as exc:
+                self.finish(take, "failed", f"writing {take.output}: {_error_text(exc)}")
+
+    def collect_results(self, done) -> None:
+        """Take in the finished tasks ``done``; a task that raised fails its take."""
+        for ref in done:
+            take, chunk = self.pending.pop(ref)
+            if take.number in self.failed_takes:
+                continue
+            try:
+                take.results[chunk] = self.ray.get(ref)
+                self.advance(take)
+            except Exception as exc:  # the solve raised, or its worker died past max_retries
+                # Its other chunks still run; their results are dropped when they come in.
+                self.failed_takes.add(take.number)
+                take.results, take.parts, take.markers_ref = [None] * len(take.bounds), [], None
+                self.finish(take, "failed", _error_text(exc))
+
+
 def run_batch(index, takes, out_dir, *, settings: BatchSettings | None = None, address: str | None = None,
               num_cpus: int | None = None, num_gpus: int | None = None, force: bool = False,
               max_pending_tasks: int | None = None, writers: int = 2, log=print, solve_fn=None,
-              stall_seconds: float = 300.0) -> BatchReport:
+              stall_seconds: float = 300.0, mapping=None, units: str | None = None) -> BatchReport:
     """Solve every take on Ray and write one output per take into ``out_dir``.
 
     Parameters
     ----------
     index : LgiIndex
     takes : sequence of paths
-        Marker files (.npz or .csv; see :func:`expand_takes` for globs).
+        Marker files (.c3d, .trc, .csv or .npz; see :func:`expand_takes` for globs), read as
+        ``lgi solve`` reads them (:func:`take_markers`).
     out_dir : path
         Outputs ``<take stem>.npz``, in the format of ``lgi solve`` plus ``batch_fingerprint`` and
         ``take``.
@@ -574,6 +807,10 @@ def run_batch(index, takes, out_dir, *, settings: BatchSettings | None = None, a
         When no task has finished for this long, ``log`` gets a line with the tasks pending and the
         cluster's free resources (again every ``stall_seconds``): a cluster whose workers cannot
         start, or whose free resources fit no task, otherwise waits without a word.
+    mapping : dict, str or path-like, optional
+        Every take's label mapping (:func:`lgi_gpu.capture.takes.read_take`).
+    units : {"mm", "cm", "m"}, optional
+        Every take's units; default: what each file states, else the dataset's.
 
     Returns
     -------
@@ -587,165 +824,22 @@ def run_batch(index, takes, out_dir, *, settings: BatchSettings | None = None, a
     takes = [Path(t) for t in takes]
     outputs = output_paths(takes, out_dir)
     _check_out_dir(Path(out_dir))  # before any solve: a folder that cannot take outputs fails every take
-    started_here = False
-    if not ray.is_initialized():
-        if address is not None and (num_cpus is not None or num_gpus is not None):
-            raise ValueError("num_cpus/num_gpus configure a local Ray; a cluster at --address has its own")
-        if num_cpus is not None and num_cpus < 1:  # Ray would abort in C++ with no message
-            raise ValueError(f"num_cpus must be at least 1 (a task needs a CPU), got {num_cpus}")
-        if num_gpus is not None and num_gpus < 0:
-            raise ValueError(f"num_gpus must be >= 0, got {num_gpus}")
-        _check_cluster_address(address)
-        # "local": always a new local Ray, never a cluster that happens to run on this machine.
-        try:
-            ray.init(address=address or "local", num_cpus=num_cpus, num_gpus=num_gpus, include_dashboard=False,
-                     logging_level="WARNING")
-        except ConnectionError as exc:  # "auto" where this machine runs no cluster, or one that went away
-            raise ValueError(f"address {address!r}: {exc}") from None
-        started_here = True
+    if mapping is not None and not isinstance(mapping, dict):
+        mapping = read_mapping(mapping)  # read once, and refused before Ray starts
+    started_here = _start_local_ray(ray, address, num_cpus, num_gpus)
     start_time = time.perf_counter()
     report = BatchReport()
     try:
-        gpus = ray.cluster_resources().get("GPU", 0)
-        if settings.backend == "auto":
-            settings = cluster_backend(settings, gpus)
-            log(f"backend auto: {settings.backend} (the Ray cluster has {gpus:g} GPU{'s' if gpus != 1 else ''})")
+        settings = _settle_backend(ray, settings, log)
         report.backend = settings.backend
-        if settings.num_gpus > 0 and gpus < settings.num_gpus:
-            raise ValueError(f"backend {settings.backend} asks {settings.num_gpus:g} GPU per task but the Ray cluster "
-                             f"has {gpus:g}: its tasks could never run")
         if max_pending_tasks is None:
             max_pending_tasks = max(2, 2 * int(ray.cluster_resources().get("CPU", 1)))
-        index_print = index_fingerprint(index)
-        box = (index_print, [ray.put(_index_payload(index))], None)  # the index goes into the object store once
-        report.weight_method = index.params.get("weight_method", "exact")
-        if report.weight_method == "auto":
-            # Decided once, on a worker with a task's resources: per worker, one take (or one chunk of
-            # a take) could be rasterised and the next exact. A worker that cannot then run the method
-            # fails its take with the reason instead of stitching differently.
-            probe = ray.remote(_resolve_weight_method).options(num_cpus=1, num_gpus=settings.num_gpus,
-                                                               max_retries=settings.max_retries)
-            ref = probe.remote(box)
-            while not ray.wait([ref], timeout=stall_seconds)[0]:  # a worker that cannot start: say so
-                log(_stall_line(ray, stall_seconds, 1))
-            try:
-                report.weight_method, found = ray.get(ref)
-            except ray.exceptions.RayError as exc:  # every take would need the answer: stop, with the reason
-                raise BatchError(f"weights auto: the probe task that decides the weight method for every take "
-                                 f"failed ({_error_text(exc)}); no take was started. Fix the workers, or rebuild "
-                                 f"the index with `lgi build --weights exact` (or opencl, moderngl)") from None
-            log(f"weights auto: {report.weight_method} on every task ({found})")
-            box = (box[0], box[1], report.weight_method)  # the same fetch; outputs get the method
-            index_print = f"{index_print}|weights={report.weight_method}"
-        remote = ray.remote(_solve_chunk).options(num_cpus=1, num_gpus=settings.num_gpus,
-                                                  max_retries=settings.max_retries, retry_exceptions=False)
-        pending = {}  # object ref -> (take, chunk number)
-        waiting = list(enumerate(zip(takes, outputs)))[::-1]  # a stack: takes not yet read
-        writes = {}  # future -> take
-        outcomes = {}
-
-        def record(number, outcome):
-            """Keep a take's outcome; log it with the count done and, once takes have run, the time left."""
-            outcomes[number] = outcome
-            ran = sum(o.status != "skipped" for o in outcomes.values())
-            left = len(takes) - len(outcomes)
-            eta = ""
-            if ran and left:  # throughput so far over the takes that ran (skipped ones cost nothing)
-                eta = f", ~{_duration(left * (time.perf_counter() - start_time) / ran)} left"
-            log(f"[{len(outcomes)}/{len(takes)}{eta}] {outcome.line()}")
-
-        def finish(take, status, error=None):
-            outcome = TakeOutcome(take=take.path, output=take.output, status=status, error=error,
-                                  frames=take.markers.shape[0], chunks=len(take.bounds),
-                                  extensions=take.extensions, seconds=time.perf_counter() - take.started)
-            record(take.number, outcome)
-
-        def submit(take, chunk):
-            start, stop = take.bounds[chunk]
-            lead_start = overlap_start(take.present, start, take.overlaps[chunk])
-            ref = remote.remote(box, take.markers_ref, lead_start, start, stop, settings.backend,
-                                float(settings.temporal_weight), solve_fn)
-            pending[ref] = (take, chunk)
-
-        def advance(take):
-            """Accept the chunks that are in, in order; redo a chunk whose state differs."""
-            while take.accepted < len(take.bounds) and take.results[take.accepted] is not None:
-                c = take.accepted
-                state, part = take.results[c]
-                if c > 0 and not np.array_equal(state, take.state):
-                    start = take.bounds[c][0]
-                    if overlap_start(take.present, start, take.overlaps[c]) == 0:
-                        raise RuntimeError(f"chunk at frame {start} differs from the whole-take solve although "
-                                           "its overlap reaches frame 0: the solve is not deterministic")
-                    take.results[c] = None
-                    take.overlaps[c] *= 2
-                    take.extensions += 1
-                    submit(take, c)
-                    return
-                take.state = entry_state(part.simplex, take.state)
-                take.parts.append(part)
-                take.results[c] = None
-                take.accepted += 1
-            if take.accepted == len(take.bounds):
-                result = _concatenate(take.parts)
-                take.parts = []
-                take.markers_ref = None
-                writes[pool.submit(save_batch_result, take.output, result, index, take.fingerprint,
-                                   str(take.path))] = take
-
-        def read_next():
-            number, (path, output) = waiting.pop()
-            try:
-                markers = read_markers_for(index, path)
-            except Exception as exc:  # an unreadable or mismatched take: report it, go on
-                record(number, TakeOutcome(take=path, output=output, status="failed", error=_error_text(exc)))
-                return
-            fingerprint = solve_fingerprint(index_print, markers, settings)
-            take = _Take(number, path, output, markers, fingerprint, settings.chunk_frames)
-            if not force and finished_output(output, fingerprint, markers.shape[0]):
-                finish(take, "skipped")
-                return
-            take.markers_ref = ray.put(markers)
-            take.overlaps = [settings.overlap] * len(take.bounds)
-            for c in range(len(take.bounds)):
-                submit(take, c)
-
-        with ThreadPoolExecutor(max_workers=max(1, writers)) as pool:
-            failed_takes = set()
-            last_progress = time.perf_counter()
-            while waiting or pending or writes:
-                while waiting and len(pending) < max_pending_tasks:
-                    read_next()
-                for future in [f for f in writes if f.done()]:
-                    take = writes.pop(future)
-                    try:
-                        future.result()
-                        finish(take, "solved")
-                    except Exception as exc:
-                        finish(take, "failed", f"writing {take.output}: {_error_text(exc)}")
-                if not pending:
-                    if writes:
-                        time.sleep(0.01)
-                    continue
-                done, _ = ray.wait(list(pending), num_returns=1, timeout=0.2)
-                if done:
-                    last_progress = time.perf_counter()
-                elif time.perf_counter() - last_progress > stall_seconds:
-                    last_progress = time.perf_counter()
-                    log(_stall_line(ray, stall_seconds, len(pending)))
-                for ref in done:
-                    take, chunk = pending.pop(ref)
-                    if take.number in failed_takes:
-                        continue
-                    try:
-                        take.results[chunk] = ray.get(ref)
-                        advance(take)
-                    except Exception as exc:  # the solve raised, or its worker died past max_retries
-                        # Its other chunks still run; their results are dropped when they come in.
-                        failed_takes.add(take.number)
-                        take.results, take.parts, take.markers_ref = [None] * len(take.bounds), [], None
-                        finish(take, "failed", _error_text(exc))
-        report.outcomes = [outcomes[n] for n in sorted(outcomes)]
+        box, index_print, report.weight_method = _put_index(ray, index, settings, log, stall_seconds)
+        run = _BatchRun(ray, index, box, index_print, settings, force=force, solve_fn=solve_fn, log=log,
+                        start_time=start_time, n_takes=len(takes),
+                        read_options={"mapping": mapping, "units": units})
+        report.outcomes = run.solve_all(takes, outputs, max_pending_tasks=max_pending_tasks, writers=writers,
+                                        stall_seconds=stall_seconds)
     finally:
         report.seconds = time.perf_counter() - start_time
         if started_here:
@@ -755,7 +849,16 @@ def run_batch(index, takes, out_dir, *, settings: BatchSettings | None = None, a
 
 # ------------------------------------------------------------------------------------------------ CLI
 
+def settings_from_args(args) -> BatchSettings:
+    """BatchSettings from ``lgi batch``'s options."""
+    return BatchSettings(backend=args.backend, temporal_weight=args.temporal_weight,
+                         chunk_frames=args.chunk_frames or None, overlap=args.overlap,
+                         max_retries=args.max_retries, gpus_per_task=args.gpus_per_task)
+
+
 def cmd_batch(args) -> int:
+    import sys
+
     from lgi_gpu.index import load_index
 
     specs = list(args.takes)
@@ -766,15 +869,11 @@ def cmd_batch(args) -> int:
         raise ValueError("no takes given: list marker files or glob patterns, or --takes-from FILE")
     takes = expand_takes(specs)
     index = load_index(args.index)
-    settings = BatchSettings(backend=args.backend, temporal_weight=args.temporal_weight,
-                             chunk_frames=args.chunk_frames or None, overlap=args.overlap,
-                             max_retries=args.max_retries, gpus_per_task=args.gpus_per_task)
-    import sys
-
+    settings = settings_from_args(args)
     try:
         report = run_batch(index, takes, args.out_dir, settings=settings, address=args.address,
                            num_cpus=args.num_cpus, num_gpus=args.num_gpus, force=args.force,
-                           log=None if args.quiet else print)
+                           log=None if args.quiet else print, mapping=args.mapping, units=args.units)
     except BatchError as exc:
         print(f"lgi batch: error: {exc}", file=sys.stderr)
         return 1
@@ -789,28 +888,38 @@ def cmd_batch(args) -> int:
 
 
 def add_parser(subparsers) -> None:
+    from lgi_gpu.arguments import number, whole
     from lgi_gpu.backends import BACKENDS
+    from lgi_gpu.capture.cli_support import add_reading_options
+    from lgi_gpu.cli_common import add_temporal_weight_option
 
+    defaults = BatchSettings()
     p = subparsers.add_parser("batch", help="solve many takes on Ray, one output per take",
                               description="Solve many takes on Ray (local by default, or a cluster at --address); "
                                           "writes <out-dir>/<take stem>.npz per take and skips finished ones.")
-    p.add_argument("takes", nargs="*", help="marker files (.npz/.csv) or quoted glob patterns ('takes/**/*.npz')")
+    p.add_argument("takes", nargs="*", help=f"marker files ({', '.join(MARKER_SUFFIXES)}) or quoted glob patterns "
+                                            "('takes/**/*.npz'), read as lgi solve reads them")
     p.add_argument("--takes-from", help="a file listing takes or patterns, one a line")
     p.add_argument("--index", required=True)
     p.add_argument("--out-dir", required=True)
-    p.add_argument("--backend", default="numpy", choices=BACKENDS,
-                   help="auto: warp-cuda where the Ray cluster has a GPU per task (tasks then ask for one), else numpy")
-    p.add_argument("--temporal-weight", type=float, default=0.01,
-                   help="cost (dataset units) of a simplex sharing no shape with the previous frame's")
-    p.add_argument("--chunk-frames", type=int, default=0, help="frames per task (default 0: one task per take)")
-    p.add_argument("--overlap", type=int, default=DEFAULT_OVERLAP,
-                   help="present samples per bundle solved before each chunk (extended automatically when short)")
+    add_reading_options(p)
+    p.add_argument("--backend", default=defaults.backend, choices=BACKENDS,
+                   help="auto: warp-cuda where the Ray cluster has a GPU per task (tasks then ask for one), else numpy "
+                        "(default %(default)s)")
+    add_temporal_weight_option(p)
+    p.add_argument("--chunk-frames", type=whole(0), default=defaults.chunk_frames,
+                   help="frames per task (default: one task per take)")
+    p.add_argument("--overlap", type=whole(1), default=defaults.overlap,
+                   help="present samples per bundle solved before each chunk (extended automatically when short; "
+                        "default %(default)s)")
     p.add_argument("--address", help="an existing Ray cluster: 'auto' (the one on this machine), host:port or "
                                      "ray://host:10001 (default: start a local Ray)")
     p.add_argument("--num-cpus", type=int, help="CPUs of the local Ray (default: all)")
     p.add_argument("--num-gpus", type=int, help="GPUs of the local Ray (default: detected)")
-    p.add_argument("--gpus-per-task", type=float, default=1.0, help="GPUs a warp-cuda task asks for")
-    p.add_argument("--max-retries", type=int, default=3, help="re-runs of a task whose worker died")
+    p.add_argument("--gpus-per-task", type=number(0.0, strict=True), default=defaults.gpus_per_task,
+                   help="GPUs a warp-cuda task asks for (default %(default)s)")
+    p.add_argument("--max-retries", type=whole(0), default=defaults.max_retries,
+                   help="re-runs of a task whose worker died (default %(default)s)")
     p.add_argument("--force", action="store_true", help="solve again even where a finished output exists")
     p.add_argument("--quiet", action="store_true", help="only the summary and the failures")
     p.set_defaults(func=cmd_batch)

@@ -18,44 +18,20 @@ import numpy as np
 
 from lgi_gpu import set_commands
 from lgi_gpu.arguments import LgiArgumentParser, number, whole
-from lgi_gpu.export import write_npz, write_obj_sequence
+from lgi_gpu.cli_common import (SOLVE_DEFAULTS, UNITS_PER_MM, VERIFY_THRESHOLD, add_backend_option, add_dataset_options,
+                                add_method_options, add_solve_io_options, add_temporal_weight_option,
+                                add_weight_options, add_workers_option, check_build_paths, check_finite_vertices, load_dataset,
+                                load_layout, warn, warn_static_bundles, write_frame_objs)
+from lgi_gpu.export import write_npz
 
-__all__ = ["main"]
-
-UNITS_PER_MM = 0.1  # the ICT face and the embedded dataset are in centimetres
+__all__ = ["main", "build_parser", "save_result", "warn", "warn_static_bundles"]
 
 # Modules adding subcommands: each has add_parser(subparsers), registering a parser whose
 # `func(args) -> int` runs the command.
 EXTENSION_COMMANDS: tuple[str, ...] = ("lgi_gpu.batch", "lgi_gpu.capture.commands", "lgi_gpu.viz.render", "lgi_gpu.viz.report", "lgi_gpu.viz.preview", "lgi_gpu.set_commands")
 
 
-def _load_dataset(spec: str, poses: int):
-    if spec == "default":
-        from lgi_gpu.ict import default_dataset
-
-        return default_dataset(n_poses=poses)
-    path = Path(spec)
-    if not path.is_dir():
-        raise ValueError(f"--dataset {spec!r} is neither 'default' nor a folder of OBJ files")
-    from lgi_gpu.obj_dataset import load_obj_folder
-
-    return load_obj_folder(path)
-
-
-def _load_layout(spec: str, dataset):
-    from lgi_gpu.layouts import default_layout, load_layout
-
-    if spec == "default":
-        return default_layout(dataset)
-    return load_layout(spec, n_vertices=dataset.n_vertices)
-
-
 DESCRIPTION = "lgi: a dense face mesh per frame from sparse facial markers, by local geometric indexing."
-
-
-def warn(message: str) -> None:
-    """A warning line on stderr, ``lgi: warning: ...``."""
-    print(f"lgi: warning: {message}", file=sys.stderr)
 
 
 def save_result(path, result, index, **extra) -> Path:
@@ -86,7 +62,7 @@ def solve_params(args):
     from lgi_gpu.pipeline import SolveParams
 
     return SolveParams(method=args.method, noise_mm=args.noise_mm, depth_axis=args.depth_axis,
-                       temporal_filter=not args.no_temporal_filter, temporal_weight=args.temporal_weight)
+                       temporal_filter=args.temporal_filter, temporal_weight=args.temporal_weight)
 
 
 def noise_option(text: str):
@@ -106,58 +82,13 @@ def noise_option(text: str):
     return (values[0], values[1])
 
 
-def check_finite_vertices(vertices, path) -> None:
-    """Refuse to write an output whose meshes hold NaN or infinite values (never NaN in an output)."""
-    vertices = np.asarray(vertices)
-    if vertices.size and not np.all(np.isfinite(vertices)):
-        frames = np.flatnonzero(~np.isfinite(vertices).all(axis=tuple(range(1, vertices.ndim))))
-        raise ValueError(f"{path} not written: the solve gave NaN or infinite vertices in {frames.size} frames (first "
-                         f"{int(frames[0])}); the index or the markers are broken: check the index with lgi verify")
-
-
-def warn_static_bundles(dataset, layout) -> np.ndarray:
-    """Warn when some bundles are moved by no dataset shape; return the (J,) bool mask of those."""
-    moved = np.abs(layout.positions(dataset.shapes)).max(axis=(0, 2)) if dataset.n_shapes else np.zeros(0)
-    extent = float(np.ptp(dataset.neutral, axis=0).max())
-    static = moved <= 1e-7 * max(extent, 1e-12)
-    if static.all():
-        warn(f"the dataset does not move these bundles: every one of its {dataset.n_shapes} shapes equals the "
-             f"neutral at all {layout.n_bundles} bundles, so the index can only give the neutral face; "
-             "check that the shapes are displacements on the neutral's topology")
-    elif static.any():
-        names = [layout.names[j] for j in np.flatnonzero(static)]
-        warn(f"the dataset does not move these bundles ({len(names)} of {layout.n_bundles}): "
-             f"{', '.join(names[:8])}{', ...' if len(names) > 8 else ''}; their markers can only give the neutral "
-             "there: add shapes that move them, or move the bundles")
-    return static
-
-
-def _check_build_paths(args) -> None:
-    """Before any work: ``--out`` is a writable file path that is none of the build's inputs."""
-    from lgi_gpu.capture.cli_support import refuse_overwriting_inputs
-
-    inputs = {"--layout": None if args.layout == "default" else args.layout,
-              "--tags-file": getattr(args, "tags_file", None),
-              "--rig": None if getattr(args, "rig", "actor") == "actor" else getattr(args, "rig", None)}
-    if args.dataset != "default" and Path(args.dataset).is_dir():
-        for obj in sorted(Path(args.dataset).glob("*.obj")):
-            inputs[f"--dataset file {obj.name}"] = str(obj)
-    refuse_overwriting_inputs(inputs, {"--out": args.out}, {})
-
-
-def write_frame_objs(folder, vertices, index, frames, prefix="frame") -> list[Path]:
-    """One OBJ per listed frame, with the dataset's UVs (:func:`lgi_gpu.export.write_obj_sequence`)."""
-    return write_obj_sequence(folder, vertices, index.faces, uv=index.uv, face_uv=index.face_uv, prefix=prefix,
-                              frames=frames)
-
-
 def cmd_build(args) -> int:
     from lgi_gpu.index import save_index
     from lgi_gpu.pipeline import build_index
 
-    _check_build_paths(args)
-    dataset = _load_dataset(args.dataset, args.poses)
-    layout = _load_layout(args.layout, dataset)
+    check_build_paths(args)
+    dataset = load_dataset(args.dataset, args.poses)
+    layout = load_layout(args.layout, dataset)
     layout.check_against(dataset)
     warn_static_bundles(dataset, layout)
     from lgi_gpu.pipeline import BuildParams
@@ -209,16 +140,16 @@ def cmd_verify(args) -> int:
     else:
         from lgi_gpu.pipeline import build_index
 
-        dataset = _load_dataset(args.dataset, args.poses)
-        layout = _load_layout(args.layout, dataset)
+        dataset = load_dataset(args.dataset, args.poses)
+        layout = load_layout(args.layout, dataset)
         layout.check_against(dataset)
         warn_static_bundles(dataset, layout)
         index = build_index(dataset, layout, progress=not args.quiet)
     if not args.quiet:
         print(f"verifying {index.n_shapes - 1} shapes of {index.n_bundles} bundles (backend {args.backend})",
               flush=True)
-    report = verify_index(index, backend=args.backend, threshold=args.threshold_mm * UNITS_PER_MM,
-                          progress=not args.quiet)
+    threshold = {} if args.threshold_mm is None else {"threshold": args.threshold_mm * UNITS_PER_MM}
+    report = verify_index(index, backend=args.backend, progress=not args.quiet, **threshold)
     for line in report.lines(UNITS_PER_MM):
         print(line)
     return 0 if report.passed else 1
@@ -288,7 +219,7 @@ def cmd_demo(args) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from lgi_gpu.backends import BACKENDS
+    from lgi_gpu.capture.cli_support import add_take_options
 
     parser = LgiArgumentParser(prog="lgi", usage="lgi [-h] COMMAND ...", description=DESCRIPTION,
                                formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -298,55 +229,36 @@ def build_parser() -> argparse.ArgumentParser:
     def common(p, backend=True):
         p.add_argument("--quiet", action="store_true", help="no progress bars")
         if backend:
-            p.add_argument("--backend", default="numpy", choices=BACKENDS)
-
-    def dataset_args(p):
-        p.add_argument("--dataset", default="default", help="'default' (embedded ICT) or a folder of OBJ files")
-        p.add_argument("--layout", default="default", help="'default' or a layout JSON/CSV")
-        p.add_argument("--poses", type=whole(1), default=300, help="range-of-motion poses in the default dataset")
+            add_backend_option(p)
 
     p = sub.add_parser("build", help="build an index file from a dataset and a marker layout")
-    dataset_args(p)
+    add_dataset_options(p)
     p.add_argument("--out", default="index.npz")
-    p.add_argument("--weights", default="exact", choices=("exact", "moderngl", "opencl", "auto"),
-                   help="natural-neighbour weights: exact Sibson, or rasterised in UV by GL/OpenCL")
-    p.add_argument("--weight-resolution", type=whole(1), default=1024, help="UV raster size for moderngl/opencl")
-    p.add_argument("--workers", type=whole(0), default=0,
-                   help="processes tetrahedralising bundles: 0 (default) every core, 1 in this process; the index "
-                        "is identical whatever the number (also for index sets: --jaw-bins, --tag-clouds)")
+    add_weight_options(p)
+    add_workers_option(p, "processes tetrahedralising bundles: 0 (default) every core, 1 in this process; the index "
+                          "is identical whatever the number (also for index sets: --jaw-bins, --tag-clouds)")
     set_commands.add_set_build_options(p)
     common(p, backend=False)
     p.set_defaults(func=cmd_build)
 
     p = sub.add_parser("solve", help="reconstruct a take's frames from its markers")
-    p.add_argument("--index", required=True)
-    p.add_argument("--markers", required=True, help="C3D, TRC, CSV or NPZ take, NaN/occluded = missing")
-    p.add_argument("--out", default="result.npz")
-    p.add_argument("--obj-dir", help="also write one OBJ per frame here")
-    p.add_argument("--obj-every", type=whole(1), default=1, help="with --obj-dir: every Nth frame")
-    p.add_argument("--method", choices=("fit", "paper"), default="fit",
-                   help="fit (default): every shape fitted to each marker's neighbourhood, weighted by the noise, "
-                        "on markers filtered over time; paper: the paper's tets, exact through every marker")
-    p.add_argument("--noise-mm", type=noise_option, default=None, metavar="auto|ACROSS,DEPTH",
+    add_solve_io_options(p)
+    add_method_options(p)
+    p.add_argument("--noise-mm", type=noise_option, default=SOLVE_DEFAULTS.noise_mm, metavar="auto|ACROSS,DEPTH",
                    help="marker noise in mm across and along the depth axis (default auto: estimated from the take; "
                         "0,0: exact markers, passed through)")
-    p.add_argument("--depth-axis", type=int, choices=(0, 1, 2), default=2, help="the capture's depth axis (x=0, y=1, z=2)")
-    p.add_argument("--no-temporal-filter", action="store_true", help="fit each frame alone (no Kalman smoothing)")
-    p.add_argument("--temporal-weight", type=number(0.0), default=0.01,
-                   help="--method paper: cost (dataset units) of a simplex sharing no shape with the previous frame's")
-    from lgi_gpu.capture.cli_support import add_take_options
-
+    add_temporal_weight_option(p, "--method paper: ")
     set_commands.add_set_solve_options(p)
-
     add_take_options(p)
     common(p)
     p.set_defaults(func=cmd_solve)
 
     p = sub.add_parser("verify", help="reconstruct every dataset shape from its own bundles")
     p.add_argument("--index", help="an index file; default: build one from --dataset/--layout")
-    dataset_args(p)
-    p.add_argument("--threshold-mm", type=number(0.0, strict=True), default=0.01,
-                   help="a distinguishable shape fails above this max vertex error (mm)")
+    add_dataset_options(p)
+    p.add_argument("--threshold-mm", type=number(0.0, strict=True), default=None,
+                   help="a distinguishable shape fails above this max vertex error (mm; default "
+                        f"{VERIFY_THRESHOLD / UNITS_PER_MM:g}, lgi_gpu.verify.verify_index's)")
     common(p)
     p.set_defaults(func=cmd_verify)
 

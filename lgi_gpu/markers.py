@@ -1,18 +1,18 @@
-"""Marker trajectories: evaluate them on meshes, corrupt them like a capture would, read and write them.
+"""Marker trajectories: evaluate them on meshes, corrupt them like a capture would, write them.
 
 A marker array is ``(F, J, 3)`` float: frame, bundle, xyz, in the dataset's units (the ICT face is in
 centimetres). A missing sample (an occluded marker) is NaN in all three coordinates.
 
-Files are NPZ (keys ``markers`` and ``names``, readable without pickle) or CSV with the header
-``frame,<name>_x,<name>_y,<name>_z,...``, where an empty field or ``nan`` is missing.
+Files are written as NPZ (keys ``markers`` and ``names``, readable without pickle) or CSV with the header
+``frame,<name>_x,<name>_y,<name>_z,...``, where an empty field is missing. Every command reads them, and
+C3D and TRC captures, with one reader: :func:`lgi_gpu.capture.takes.read_take` (an index's bundles:
+:func:`lgi_gpu.capture.takes.read_take_for_index`).
 """
 
 from __future__ import annotations
 
 import csv
 import io
-import zipfile
-import zlib
 from pathlib import Path
 
 import numpy as np
@@ -21,7 +21,7 @@ from lgi_gpu.atomic import write_bytes
 
 from lgi_gpu.model import BundleLayout
 
-__all__ = ["bundle_positions", "corrupt_markers", "read_markers", "read_markers_for", "write_markers"]
+__all__ = ["bundle_positions", "corrupt_markers", "write_markers"]
 
 
 def bundle_positions(layout: BundleLayout, vertices: np.ndarray) -> np.ndarray:
@@ -185,124 +185,3 @@ def write_markers(path, markers: np.ndarray, names) -> None:
         # repr-precision floats round-trip exactly; an empty field is a missing sample.
         writer.writerow([frame] + ["" if np.isnan(v) else repr(float(v)) for v in row])
     write_bytes(path, text.getvalue().encode())
-
-
-def read_markers(path) -> tuple[np.ndarray, tuple[str, ...]]:
-    """Read marker trajectories written by :func:`write_markers` (or by hand, for CSV).
-
-    A marker sample with any coordinate missing is treated as missing in all three.
-
-    Parameters
-    ----------
-    path : str or Path
-        A .npz or .csv file.
-
-    Returns
-    -------
-    markers : (F, J, 3) float64 array
-        NaN where missing.
-    names : tuple of J str
-    """
-    path = Path(path)
-    fmt = _format_of(path)
-    if not path.is_file():
-        raise ValueError(f"{path}: no such marker file")
-    if fmt == "npz":
-        _check_npz_archive(path)
-        try:
-            with np.load(path, allow_pickle=False) as data:
-                if "markers" not in data or "names" not in data:
-                    raise ValueError(f"{path}: NPZ must hold keys 'markers' and 'names', has {sorted(data.files)}")
-                markers = np.asarray(data["markers"])
-                names = tuple(str(n) for n in np.asarray(data["names"]).reshape(-1))
-        except ValueError as exc:
-            if str(path) in str(exc):
-                raise
-            raise ValueError(f"{path}: not a readable marker NPZ ({exc})") from None
-        except (OSError, EOFError, zipfile.BadZipFile, zlib.error, KeyError) as exc:
-            raise ValueError(f"{path}: not a markers file: its NPZ archive is unreadable ({type(exc).__name__}: "
-                             f"{exc})") from None
-        markers = _as_markers(f"{path}: markers", markers)
-        if len(names) != markers.shape[1]:
-            raise ValueError(f"{path}: {len(names)} names for {markers.shape[1]} markers")
-    else:
-        markers, names = _read_csv(path)
-    if len(set(names)) != len(names):
-        raise ValueError(f"{path}: marker names must be unique")
-    markers = markers.copy()
-    markers[np.any(np.isnan(markers), axis=2)] = np.nan
-    return markers, names
-
-
-def _check_npz_archive(path: Path) -> None:
-    """Refuse, naming the file, what is not a ZIP archive (an NPZ is one) before numpy sees it: numpy
-    would read anything else as a pickle, and an empty file as an EOFError."""
-    try:
-        size = path.stat().st_size
-        with open(path, "rb") as stream:
-            head = stream.read(4)
-    except OSError as exc:
-        raise ValueError(f"{path}: cannot read the markers file ({exc.strerror or exc})") from None
-    if size == 0:
-        raise ValueError(f"{path}: not a markers file: it is empty (0 bytes)")
-    if head not in (b"PK\x03\x04", b"PK\x05\x06") or not zipfile.is_zipfile(path):
-        raise ValueError(f"{path}: not a markers file: not an NPZ archive (keys 'markers' and 'names')")
-
-
-def _read_csv(path: Path) -> tuple[np.ndarray, tuple[str, ...]]:
-    with open(path, newline="") as handle:
-        rows = list(csv.reader(handle))
-    if not rows:
-        raise ValueError(f"{path}: empty marker CSV; expected a header frame,<name>_x,<name>_y,<name>_z,...")
-    header = [h.strip() for h in rows[0]]
-    if not header or header[0] != "frame" or (len(header) - 1) % 3 != 0 or len(header) == 1:
-        raise ValueError(
-            f"{path}: bad header; expected frame,<name>_x,<name>_y,<name>_z,... got {','.join(header[:7])}"
-        )
-    names = []
-    for j in range((len(header) - 1) // 3):
-        cols = header[1 + 3 * j: 4 + 3 * j]
-        stem = cols[0][:-2]
-        if not stem or [c for c in cols] != [f"{stem}_x", f"{stem}_y", f"{stem}_z"]:
-            raise ValueError(f"{path}: bad header columns {cols}; expected <name>_x,<name>_y,<name>_z")
-        names.append(stem)
-    n_cols = len(header)
-    data = np.empty((len(rows) - 1, n_cols - 1))
-    for i, row in enumerate(rows[1:], start=2):
-        if len(row) != n_cols:
-            raise ValueError(f"{path}: line {i} has {len(row)} fields, the header has {n_cols}")
-        try:
-            int(row[0])
-        except ValueError:
-            raise ValueError(f"{path}: line {i}: frame {row[0]!r} is not an integer") from None
-        for k, field in enumerate(row[1:]):
-            field = field.strip()
-            if field == "" or field.lower() == "nan":
-                data[i - 2, k] = np.nan
-                continue
-            try:
-                data[i - 2, k] = float(field)
-            except ValueError:
-                raise ValueError(f"{path}: line {i}, column {header[k + 1]}: {field!r} is not a number") from None
-    return data.reshape(data.shape[0], -1, 3), tuple(names)
-
-
-def read_markers_for(index, path) -> np.ndarray:
-    """A marker file's (F, J, 3) markers in ``index``'s bundle order, validated (NaN: missing).
-
-    A file whose names are the index's bundles in another order is reordered; other names raise
-    ValueError.
-    """
-    from lgi_gpu.pipeline import validate_markers  # pipeline imports the stages; markers stays light
-
-    markers, names = read_markers(path)
-    bundle_names = [str(n) for n in index.bundle_names]
-    names = [str(n) for n in names]
-    if names and names != bundle_names:
-        if sorted(names) != sorted(bundle_names):
-            missing = sorted(set(bundle_names) - set(names))
-            unknown = sorted(set(names) - set(bundle_names))
-            raise ValueError(f"markers in {str(path)!r} do not match the index's bundles: "
-                             f"missing {missing[:5]}, unknown {unknown[:5]}")
-        markers = markers[:, [names.index(n) for n in bundle_names]]
-    return validate_markers(markers, index.n_bundles)

@@ -96,12 +96,12 @@ def build_set(args, dataset, layout, params, kind: str):
 
 
 def cmd_build_set(args) -> int:
-    from lgi_gpu.cli import _check_build_paths, _load_dataset, _load_layout, warn_static_bundles
+    from lgi_gpu.cli_common import check_build_paths, load_dataset, load_layout, warn_static_bundles
     from lgi_gpu.pipeline import BuildParams
 
-    _check_build_paths(args)
-    dataset = _load_dataset(args.dataset, args.poses)
-    layout = _load_layout(args.layout, dataset)
+    check_build_paths(args)
+    dataset = load_dataset(args.dataset, args.poses)
+    layout = load_layout(args.layout, dataset)
     layout.check_against(dataset)
     warn_static_bundles(dataset, layout)
     params = BuildParams(weight_method=args.weights, weight_resolution=args.weight_resolution)
@@ -174,7 +174,7 @@ def wants_set_solve(args) -> bool:
 def cmd_solve_set(args) -> int:
     from lgi_gpu.capture.cli_support import check_solve_paths, read_take_for_solve, warn_empty_frames, \
         write_take_outputs
-    from lgi_gpu.cli import check_finite_vertices, warn, write_frame_objs
+    from lgi_gpu.cli_common import check_finite_vertices, warn, write_frame_objs
     from lgi_gpu.export import write_npz
     from lgi_gpu.index_set import Blender
     from lgi_gpu.pipeline import SolveParams, solve
@@ -276,32 +276,26 @@ def add_set_solve_options(p) -> None:
 
 
 def add_parser(subparsers) -> None:
-    from lgi_gpu.backends import BACKENDS
     from lgi_gpu.capture.cli_support import add_take_options
+    from lgi_gpu.cli_common import (add_backend_option, add_dataset_options, add_solve_io_options,
+                                    add_temporal_weight_option, add_weight_options, add_workers_option)
 
     p = subparsers.add_parser("build-set", help="build several indexes in one file: jaw bins or tag clouds")
     p.add_argument("--kind", choices=("jaw", "tags"), required=True)
-    p.add_argument("--dataset", default="default", help="'default' (embedded ICT) or a folder of OBJ files")
-    p.add_argument("--layout", default="default", help="'default' or a layout JSON/CSV")
-    p.add_argument("--poses", type=whole(1), default=300, help="range-of-motion poses in the default dataset")
+    add_dataset_options(p)
     p.add_argument("--out", default="index_set.npz")
-    p.add_argument("--weights", default="exact", choices=("exact", "moderngl", "opencl", "auto"))
-    p.add_argument("--weight-resolution", type=whole(1), default=1024)
+    add_weight_options(p)
     add_set_build_options(p)
-    p.add_argument("--workers", type=whole(0), default=0, help="processes per index build (0: every core)")
+    add_workers_option(p, "processes per index build (0: every core)")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     p.set_defaults(func=cmd_build_set)
 
     p = subparsers.add_parser("solve-set", help="solve a take through an index set (or an index) with jaw, tag, "
                                                 "smoothing or RBF options")
-    p.add_argument("--index", required=True, help="an index-set file (lgi build-set) or an index file (lgi build)")
-    p.add_argument("--markers", required=True, help="C3D, TRC, CSV or NPZ take, NaN/occluded = missing")
-    p.add_argument("--out", default="result.npz")
-    p.add_argument("--obj-dir", help="also write one OBJ per frame here")
-    p.add_argument("--obj-every", type=whole(1), default=1, help="with --obj-dir: every Nth frame")
-    p.add_argument("--temporal-weight", type=number(0.0), default=0.01)
+    add_solve_io_options(p, "an index-set file (lgi build-set) or an index file (lgi build)")
+    add_temporal_weight_option(p)
     add_set_solve_options(p)
     add_take_options(p)
-    p.add_argument("--backend", default="numpy", choices=BACKENDS)
+    add_backend_option(p)
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     p.set_defaults(func=cmd_solve_set)

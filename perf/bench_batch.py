@@ -51,8 +51,9 @@ from pathlib import Path
 import numpy as np
 
 from lgi_gpu import batch, ict, layouts, pipeline
+from lgi_gpu.capture.takes import read_take_for_index
 from lgi_gpu.index import IndexFileError, load_index, save_index
-from lgi_gpu.markers import corrupt_markers, read_markers_for, write_markers
+from lgi_gpu.markers import corrupt_markers, write_markers
 from lgi_gpu.model import BundleLayout
 
 
@@ -94,7 +95,7 @@ def serial(index, takes, out_dir: Path, settings) -> float:
     fingerprint = batch.index_fingerprint(index)
     start = time.perf_counter()
     for take in takes:
-        markers = read_markers_for(index, take)
+        markers = read_take_for_index(index, take).markers
         result = pipeline.solve(index, markers, backend=settings.backend,
                                 params=pipeline.SolveParams(method="paper", temporal_weight=settings.temporal_weight))
         batch.save_batch_result(out_dir / f"{take.stem}.npz", result, index,
@@ -204,8 +205,8 @@ def main(argv=None) -> int:
     takes = take_sets[1]  # the set whose outputs every row is compared on
     frames = args.takes * args.frames
     # Each distinct set of missing markers in a take is one re-weighting (cached per worker, 64 kept).
-    distinct_masks = sum(len({tuple(r) for r in np.isnan(read_markers_for(index, t)).any(axis=2) if r.any()})
-                         for t in takes)
+    distinct_masks = sum(len({tuple(r) for r in np.isnan(read_take_for_index(index, t).markers).any(axis=2)
+                              if r.any()}) for t in takes)
     settings = batch.BatchSettings(backend=args.backend, chunk_frames=args.chunk_frames or None,
                                    gpus_per_task=args.gpus_per_task)
     gpu = args.backend == "warp-cuda"

@@ -8,56 +8,19 @@ from __future__ import annotations
 
 import csv
 import io
-import os
 from pathlib import Path
 
 import numpy as np
 
-__all__ = ["add_take_options", "read_take_for_solve", "write_take_outputs", "check_solve_paths",
-           "refuse_overwriting_inputs", "warn_empty_frames", "check_take_frame"]
+from lgi_gpu.capture.takes import DATASET_UNITS, UNITS_IN_METRES
+from lgi_gpu.cli_common import UNITS_PER_MM, refuse_overwriting_inputs
 
-DATASET_UNITS = "cm"  # the ICT face and the embedded dataset
-UNITS_PER_MM = 0.1
+__all__ = ["add_take_options", "add_reading_options", "read_take_for_solve", "write_take_outputs", "check_solve_paths",
+           "refuse_overwriting_inputs", "warn_empty_frames", "check_take_frame"]
 #: A sample farther than this share of the face's extent outside its bundle's cloud is "far outside".
 FAR_OUTSIDE_SHARE = 0.05
 #: A take where more than this share of the present samples are far outside is refused.
 FAR_OUTSIDE_LIMIT = 0.5
-
-
-def _same_file(a, b) -> bool:
-    try:
-        return os.path.samefile(a, b)
-    except OSError:
-        return os.path.realpath(os.path.abspath(a)) == os.path.realpath(os.path.abspath(b))
-
-
-def refuse_overwriting_inputs(inputs: dict, files: dict, folders: dict) -> None:
-    """Before any work: refuse an output that is an input or another output, then check that every
-    output file and folder can be written. ``inputs``, ``files`` and ``folders`` map an option to a path
-    (None: not given)."""
-    from lgi_gpu.atomic import check_output_dir, check_output_file
-
-    outputs = {**{k: v for k, v in files.items() if v is not None},
-               **{k: v for k, v in folders.items() if v is not None}}
-    for option, path in outputs.items():
-        if not str(path).strip():
-            raise ValueError(f"{option} is empty: give a {'folder' if option in folders else 'file'} path")
-        for source, given in inputs.items():
-            if given is not None and str(given).strip() and _same_file(path, given):
-                raise ValueError(f"{option} {str(path)!r} is the input {source}: it would be overwritten; "
-                                 "write the output to another path")
-    names = list(outputs)
-    for a in range(len(names)):
-        for b in range(a + 1, len(names)):
-            if _same_file(outputs[names[a]], outputs[names[b]]):
-                raise ValueError(f"{names[a]} and {names[b]} are the same path {str(outputs[names[a]])!r}: "
-                                 "give each output its own")
-    for option, path in files.items():
-        if path is not None:
-            check_output_file(path, option)
-    for option, path in folders.items():
-        if path is not None:
-            check_output_dir(path, option)
 
 
 def check_solve_paths(args) -> None:
@@ -143,14 +106,23 @@ def check_take_frame(take, index, *, stabilised: bool = False) -> None:
         "neutral; --skip-frame-check solves anyway")
 
 
-def add_take_options(parser) -> None:
-    """Add the take-reading and output options to the ``solve`` parser."""
+def add_reading_options(parser) -> None:
+    """``--mapping`` and ``--units``: how :func:`lgi_gpu.capture.takes.read_take_for_index` reads a take."""
     parser.add_argument("--mapping", help="JSON or CSV mapping the take's marker labels to the index's bundles "
                                           "(a label mapped to null / an empty field is ignored)")
-    parser.add_argument("--units", choices=("mm", "cm", "m"),
+    parser.add_argument("--units", choices=tuple(UNITS_IN_METRES),
                         help="units of the take's coordinates (default: what the file states; C3D default mm; "
-                             "CSV/NPZ without a statement: the dataset's cm)")
+                             f"CSV/NPZ without a statement: the dataset's {DATASET_UNITS})")
+
+
+def add_take_options(parser) -> None:
+    """Add the take-reading and output options to the ``solve`` parser."""
+    import inspect
+
     from lgi_gpu.arguments import number, whole
+    from lgi_gpu.capture.gaps import fill_gaps
+
+    add_reading_options(parser)
 
     parser.add_argument("--fps", type=number(0.0, strict=True),
                         help="frame rate (default: the file's; 30 if it has none)")
@@ -160,8 +132,9 @@ def add_take_options(parser) -> None:
     parser.add_argument("--fill-gaps", type=whole(0), metavar="N", default=None,
                         help="fill missing markers: gaps of <= N frames by interpolation, longer ones rigidly "
                              "from neighbouring markers (default: leave gaps to the solve)")
-    parser.add_argument("--fill-method", choices=("linear", "cubic"), default="cubic",
-                        help="interpolation of short gaps with --fill-gaps")
+    parser.add_argument("--fill-method", choices=("linear", "cubic"),
+                        default=inspect.signature(fill_gaps).parameters["method"].default,
+                        help="interpolation of short gaps with --fill-gaps (default %(default)s)")
     parser.add_argument("--head-motion", metavar="CSV", help="with --stabilise: write the head motion removed, per frame")
     parser.add_argument("--usd", metavar="PATH", help="also write the solved frames as one animated USD mesh")
     parser.add_argument("--skip-frame-check", action="store_true",
@@ -174,19 +147,17 @@ def add_take_options(parser) -> None:
 
 def read_take_for_solve(index, args, log=print):
     """The ``--markers`` take as the index's bundles, stabilised and gap-filled as the options ask."""
-    from lgi_gpu.capture.takes import read_take
+    from lgi_gpu.capture.takes import read_take_for_index
 
     if getattr(args, "head_motion", None) and not getattr(args, "stabilise", False):
         raise ValueError("--head-motion needs --stabilise (there is no head motion to write otherwise)")
     if getattr(args, "usd_head", False) and not (getattr(args, "stabilise", False) and getattr(args, "usd", None)):
         raise ValueError("--usd-head needs --stabilise and --usd")
-    bundle_names = [str(n) for n in index.bundle_names]
+    take = read_take_for_index(index, args.markers, mapping=getattr(args, "mapping", None),
+                               units=getattr(args, "units", None), fps=getattr(args, "fps", None))
     reference = np.asarray(index.bundle_points[0], dtype=np.float64)
-    take = read_take(args.markers, bundle_names=bundle_names, mapping=getattr(args, "mapping", None),
-                     units=getattr(args, "units", None), dataset_units=DATASET_UNITS,
-                     fps=getattr(args, "fps", None), reference=reference)
     missing = 100.0 * (1.0 - take.present.mean())
-    log(f"read {take.n_frames} frames of {len(bundle_names)} markers at {take.fps:g} fps from {args.markers} "
+    log(f"read {take.n_frames} frames of {len(take.bundle_names)} markers at {take.fps:g} fps from {args.markers} "
         f"({take.units}); {missing:.1f}% of samples missing")
     if getattr(args, "stabilise", False):
         from lgi_gpu.capture.stabilise import stabilise_take

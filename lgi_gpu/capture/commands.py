@@ -5,16 +5,27 @@ Registered through ``EXTENSION_COMMANDS`` in :mod:`lgi_gpu.cli`.
 
 from __future__ import annotations
 
+import inspect
 import json
 from pathlib import Path
 
 import numpy as np
 
 from lgi_gpu.atomic import atomic_open
-
-UNITS_PER_MM = 0.1  # the ICT face is in centimetres
+from lgi_gpu.cli_common import UNITS_PER_MM
 
 __all__ = ["add_parser"]
+
+
+def _keyword_default(function, name: str):
+    """The default of ``function``'s keyword ``name``: the one place that default is written."""
+    return inspect.signature(function).parameters[name].default
+
+
+def _dataset_units(args, option: str, name: str) -> dict:
+    """``{name: value in dataset units}`` of an mm option given, else {} (the function's own default)."""
+    value = getattr(args, option)
+    return {} if value is None else {name: value * UNITS_PER_MM}
 
 
 def _read_frame(args):
@@ -43,7 +54,7 @@ def cmd_layout_from_take(args) -> int:
     else:
         vertices, faces, region = face.neutral, face.faces, face.narrow_face_vertex_count
     fit = layout_from_points(points, take.bundle_names, vertices, faces, marker_region=region,
-                             max_distance=args.max_distance_mm * UNITS_PER_MM, snap_to_vertex=args.snap)
+                             snap_to_vertex=args.snap, **_dataset_units(args, "max_distance_mm", "max_distance"))
     save_layout(fit.layout, args.out)
     d = fit.distances / UNITS_PER_MM
     print(f"wrote {args.out}: {fit.layout.n_bundles} bundles from frame {args.frame} of {args.take}; distance to the "
@@ -66,10 +77,10 @@ def cmd_fit_actor(args) -> int:
         missing = [n for n, k in zip(layout.names, order) if k < 0]
         if missing:
             raise ValueError(f"{args.take}: no marker for the layout's bundles {missing[:8]}")
-        fit = fit_actor_neutral(points[order], layout, noise=args.noise_mm * UNITS_PER_MM)
+        fit = fit_actor_neutral(points[order], layout, **_dataset_units(args, "noise_mm", "noise"))
     else:
-        fit = fit_actor_to_take(points, take.bundle_names, noise=args.noise_mm * UNITS_PER_MM,
-                                max_distance=args.max_distance_mm * UNITS_PER_MM)
+        fit = fit_actor_to_take(points, take.bundle_names, **_dataset_units(args, "noise_mm", "noise"),
+                                **_dataset_units(args, "max_distance_mm", "max_distance"))
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     write_obj(out / "neutral.obj", fit.neutral, face.faces, uv=face.uv, face_uv=face.face_uv)
@@ -116,15 +127,24 @@ def cmd_rig(args) -> int:
 
 
 def add_parser(sub) -> None:
-    from lgi_gpu.backends import BACKENDS
+    from lgi_gpu.arguments import number, whole
+    from lgi_gpu.capture.actor_fit import fit_actor_neutral
+    from lgi_gpu.capture.layout_from_take import layout_from_points
+    from lgi_gpu.capture.takes import UNITS_IN_METRES
+    from lgi_gpu.cli_common import DEFAULT_POSES, add_backend_option
+
+    max_distance_mm = _keyword_default(layout_from_points, "max_distance") / UNITS_PER_MM
+    noise_mm = _keyword_default(fit_actor_neutral, "noise") / UNITS_PER_MM
 
     def take_args(p):
         p.add_argument("--take", required=True, help="C3D, TRC, CSV or NPZ take")
         p.add_argument("--frame", type=int, default=0, help="a frame where the actor holds the neutral pose")
         p.add_argument("--mapping", help="JSON/CSV renaming the take's labels (null: leave a label out)")
-        p.add_argument("--units", choices=("mm", "cm", "m"), help="units of the take (default: what the file says)")
-        p.add_argument("--max-distance-mm", type=float, default=3.0,
-                       help="refuse markers farther than this from the surface after alignment")
+        p.add_argument("--units", choices=tuple(UNITS_IN_METRES),
+                       help="units of the take (default: what the file says)")
+        p.add_argument("--max-distance-mm", type=number(0.0, strict=True), default=None,
+                       help=f"refuse markers farther than this from the surface after alignment "
+                            f"(default {max_distance_mm:g})")
 
     p = sub.add_parser("layout-from-take", help="a bundle layout from a neutral-pose frame of a take")
     take_args(p)
@@ -136,10 +156,12 @@ def add_parser(sub) -> None:
     p = sub.add_parser("fit-actor", help="fit an actor's neutral (ICT identity modes) to a neutral-pose frame")
     take_args(p)
     p.add_argument("--layout", help="where the markers sit on the ICT face, if known (default: found with the fit)")
-    p.add_argument("--noise-mm", type=float, default=0.5, help="marker noise: weighs the data against the prior")
+    p.add_argument("--noise-mm", type=number(0.0, strict=True), default=None,
+                   help=f"marker noise: weighs the data against the prior (default {noise_mm:g})")
     p.add_argument("--out", default="actor", help="folder for neutral.obj, layout.json, actor.npz")
     p.add_argument("--dataset-out", help="also write the default dataset on the fitted neutral here (OBJ folder)")
-    p.add_argument("--poses", type=int, default=300, help="with --dataset-out: range-of-motion poses")
+    p.add_argument("--poses", type=whole(1), default=DEFAULT_POSES,
+                   help="with --dataset-out: range-of-motion poses (default %(default)s)")
     p.set_defaults(func=cmd_fit_actor)
 
     p = sub.add_parser("rig", help="actor-specific blendshapes and correctives from the ICT template rig")
@@ -148,6 +170,6 @@ def add_parser(sub) -> None:
     p.add_argument("--combinations", help="e.g. 'noseSneer_L+mouthUpperUp_L,jawOpen+mouthFunnel' "
                                           "(default: a set of common pairs and triples)")
     p.add_argument("--singles", help="comma-separated template shapes to reconstruct (default: all 53)")
-    p.add_argument("--backend", default="numpy", choices=BACKENDS)
+    add_backend_option(p)
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(func=cmd_rig)

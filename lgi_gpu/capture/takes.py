@@ -30,12 +30,18 @@ import csv
 import io
 import json
 import re
+import zipfile
+import zlib
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
-__all__ = ["Take", "read_take", "read_mapping", "unit_scale", "UNITS_IN_METRES"]
+__all__ = ["Take", "read_take", "read_take_for_index", "read_mapping", "unit_scale", "check_plausible",
+           "write_trc", "UNITS_IN_METRES", "MARKER_SUFFIXES", "DATASET_UNITS"]
+
+#: The units of the embedded dataset and the ICT face.
+DATASET_UNITS = "cm"
 
 #: Length units understood, in metres.
 UNITS_IN_METRES = {"mm": 1e-3, "cm": 1e-2, "m": 1.0}
@@ -264,20 +270,51 @@ def _read_csv(path: Path) -> tuple[np.ndarray, list[str], float | None, str | No
     return data[:, order], labels, rate, units
 
 
-def _read_npz(path: Path) -> tuple[np.ndarray, list[str], float | None, str | None]:
-    from lgi_gpu.markers import read_markers
+def _check_npz_archive(path: Path) -> None:
+    """Refuse, naming the file, what is not a ZIP archive (an NPZ is one) before numpy sees it: numpy
+    would read anything else as a pickle, and an empty file as an EOFError."""
+    try:
+        size = path.stat().st_size
+        with open(path, "rb") as stream:
+            head = stream.read(4)
+    except OSError as exc:
+        raise ValueError(f"{path}: cannot read the markers file ({exc.strerror or exc})") from None
+    if size == 0:
+        raise ValueError(f"{path}: not a markers file: it is empty (0 bytes)")
+    if head not in (b"PK\x03\x04", b"PK\x05\x06") or not zipfile.is_zipfile(path):
+        raise ValueError(f"{path}: not a markers file: not an NPZ archive (keys 'markers' and 'names')")
 
-    markers, names = read_markers(path)
-    rate = units = None
-    with np.load(path, allow_pickle=False) as data:
-        if "fps" in data.files:
-            rate = float(np.asarray(data["fps"]).ravel()[0])
-        if "units" in data.files:
-            units = _norm_unit(str(np.asarray(data["units"]).ravel()[0]), f"{path}: units")
-    return markers, list(names), rate, units
+
+def _read_npz(path: Path) -> tuple[np.ndarray, list[str], float | None, str | None]:
+    _check_npz_archive(path)
+    try:
+        with np.load(path, allow_pickle=False) as data:
+            if "markers" not in data.files or "names" not in data.files:
+                raise ValueError(f"{path}: NPZ must hold keys 'markers' and 'names', has {sorted(data.files)}")
+            markers = np.asarray(data["markers"])
+            labels = [str(n) for n in np.asarray(data["names"]).reshape(-1)]
+            rate = float(np.asarray(data["fps"]).ravel()[0]) if "fps" in data.files else None
+            units = str(np.asarray(data["units"]).ravel()[0]) if "units" in data.files else None
+    except ValueError as exc:
+        if str(path) in str(exc):
+            raise
+        raise ValueError(f"{path}: not a readable marker NPZ ({exc})") from None
+    except (OSError, EOFError, zipfile.BadZipFile, zlib.error, KeyError) as exc:
+        raise ValueError(f"{path}: not a markers file: its NPZ archive is unreadable ({type(exc).__name__}: "
+                         f"{exc})") from None
+    if markers.dtype.kind not in "fiu":
+        raise ValueError(f"{path}: markers must be numeric, got dtype {markers.dtype}")
+    if markers.ndim != 3 or markers.shape[2] != 3:
+        raise ValueError(f"{path}: markers must be an (F, J, 3) array, got shape {markers.shape}")
+    if len(labels) != markers.shape[1]:
+        raise ValueError(f"{path}: {len(labels)} names for {markers.shape[1]} markers")
+    units = _norm_unit(units, f"{path}: units") if units is not None else None
+    return markers.astype(np.float64), labels, rate, units
 
 
 _READERS = {".c3d": _read_c3d, ".trc": _read_trc, ".csv": _read_csv, ".npz": _read_npz}
+#: The suffixes of the marker files every command reads.
+MARKER_SUFFIXES = tuple(_READERS)
 
 
 # ------------------------------------------------------------------------------------ the mapping
@@ -429,7 +466,7 @@ def check_plausible(markers: np.ndarray, reference: np.ndarray, source: str, bun
             "take's labels mapped to the bundles (--mapping)?")
 
 
-def read_take(path, *, bundle_names=None, mapping=None, units: str | None = None, dataset_units: str = "cm",
+def read_take(path, *, bundle_names=None, mapping=None, units: str | None = None, dataset_units: str = DATASET_UNITS,
               fps: float | None = None, reference=None, ignore_unknown: bool = False,
               allow_missing_bundles: bool = False) -> Take:
     """Read a take's marker trajectories as the given bundles.
@@ -474,7 +511,7 @@ def read_take(path, *, bundle_names=None, mapping=None, units: str | None = None
     source = str(path)
     suffix = path.suffix.lower()
     if suffix not in _READERS:
-        raise ValueError(f"{source}: unknown marker file format {suffix!r}; use .c3d, .trc, .csv or .npz")
+        raise ValueError(f"{source}: unknown marker file format {suffix!r}; use {', '.join(MARKER_SUFFIXES)}")
     if not path.is_file():
         raise ValueError(f"{source}: no such marker file")
     if mapping is not None and not isinstance(mapping, dict):
@@ -530,6 +567,37 @@ def read_take(path, *, bundle_names=None, mapping=None, units: str | None = None
     rate = float(fps) if fps is not None else (rate if rate and rate > 0 else 30.0)
     return Take(markers=markers, fps=rate, source_labels=tuple(source_labels), bundle_names=tuple(bundle_names),
                 units=take_units, path=source)
+
+
+def read_take_for_index(index, path, *, mapping=None, units: str | None = None, fps: float | None = None) -> Take:
+    """A take read as an index's bundles: the reader of every command that solves or shows a take.
+
+    Every option of :func:`read_take` that the index knows is taken from it: the bundles wanted, in
+    the index's order, and their positions on its neutral, against which a take in the wrong units or
+    beyond any plausible face is refused.
+
+    Parameters
+    ----------
+    index : LgiIndex or an object with ``bundle_names`` (J,) and ``bundle_points`` (S + 1, J, 3)
+        Its dataset is in :data:`DATASET_UNITS`.
+    path : str or path-like
+        ``.c3d``, ``.trc``, ``.csv`` or ``.npz``.
+    mapping, units, fps
+        As for :func:`read_take`.
+
+    Returns
+    -------
+    Take
+        ``markers`` (F, J, 3) float64 in the index's bundle order, NaN where missing.
+
+    Raises
+    ------
+    ValueError
+        One line naming the file (see :func:`read_take`).
+    """
+    return read_take(path, bundle_names=[str(n) for n in index.bundle_names], mapping=mapping, units=units,
+                     dataset_units=DATASET_UNITS, fps=fps,
+                     reference=np.asarray(index.bundle_points[0], dtype=np.float64))
 
 
 def write_trc(path, markers, labels, fps: float, units: str = "mm") -> None:

@@ -406,7 +406,7 @@ class PreviewServer:
 # ------------------------------------------------------------------------------------- command
 
 def _session_from_args(args) -> PreviewSession:
-    from lgi_gpu.markers import read_markers_for
+    from lgi_gpu.capture.takes import read_take_for_index
     from lgi_gpu.index import load_index
     from lgi_gpu.pipeline import build_index
 
@@ -426,7 +426,7 @@ def _session_from_args(args) -> PreviewSession:
 
         solved["lgi"] = read_result(args.result)["vertices"]
     if args.markers:
-        markers = read_markers_for(index, args.markers)
+        markers = read_take_for_index(index, args.markers).markers
         truth = None
         if args.truth:
             with np.load(args.truth, allow_pickle=False) as data:

@@ -517,7 +517,7 @@ def _frame_selection(spec: str | None, n_frames: int) -> np.ndarray:
 
 
 def cmd_render(args) -> int:
-    from lgi_gpu.markers import read_markers_for
+    from lgi_gpu.capture.takes import read_take_for_index
     from lgi_gpu.index import load_index
     from lgi_gpu.viz import methods as m
 
@@ -529,7 +529,7 @@ def cmd_render(args) -> int:
         raise ValueError(f"{args.result}: {vertices.shape[1]} vertices, but the index mesh has {index.n_vertices}")
     n_frames = vertices.shape[0]
     frames = _frame_selection(args.frames, n_frames)
-    markers = read_markers_for(index, args.markers) if args.markers else None
+    markers = read_take_for_index(index, args.markers).markers if args.markers else None
     if markers is not None and markers.shape[0] != n_frames:
         raise ValueError(f"{args.markers}: {markers.shape[0]} frames, the result has {n_frames}")
     if markers is None and "present" in result:  # the bundles' surface points where markers were given
