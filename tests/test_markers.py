@@ -1,9 +1,18 @@
-"""corrupt_markers statistics, bundle positions, and marker file round trips and errors."""
+"""corrupt_markers statistics, bundle positions, marker file round trips and errors, and the one reader:
+every command reads a marker file the same way (formats, units, label mapping, refusals)."""
+
+import json
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
 
-from lgi_gpu.markers import bundle_positions, corrupt_markers, read_markers, write_markers
+from lgi_gpu import batch
+from lgi_gpu.capture.cli_support import read_take_for_solve
+from lgi_gpu.capture.takes import read_take, read_take_for_index, write_trc
+from lgi_gpu.cli import build_parser, main
+from lgi_gpu.index import save_index
+from lgi_gpu.markers import bundle_positions, corrupt_markers, write_markers
 from lgi_gpu.model import BundleLayout
 
 
@@ -63,6 +72,14 @@ def test_corrupt_rejects_bad_input():
         corrupt_markers(np.zeros((10, 3, 3)), missing_fraction=1.5)
 
 
+# ----------------------------------------------------------------------------------- file round trips
+
+def read_markers(path):
+    """A marker file's markers and names as written: the reader with the file's own labels."""
+    take = read_take(path)
+    return take.markers, take.bundle_names
+
+
 @pytest.mark.parametrize("suffix", [".npz", ".csv"])
 def test_round_trip(tmp_path, suffix):
     rng = np.random.default_rng(0)
@@ -86,14 +103,22 @@ def test_csv_reads_empty_and_nan_as_missing(tmp_path):
     np.testing.assert_array_equal(markers[1, 1], [7, 8, 9])
 
 
+def test_csv_columns_in_any_axis_order_and_a_units_line(tmp_path):
+    path = tmp_path / "hand.csv"
+    path.write_text("# units: mm\nframe,a_x,a_z,a_y\n0,10,30,20\n")
+    markers, names = read_markers(path)
+    assert names == ("a",)
+    np.testing.assert_allclose(markers[0, 0], [1.0, 2.0, 3.0])  # mm read into the dataset's cm
+
+
 @pytest.mark.parametrize("text, match", [
     ("", "empty"),
     ("time,a_x,a_y,a_z\n0,1,2,3\n", "bad header"),
-    ("frame,a_x,a_y\n0,1,2\n", "bad header"),
-    ("frame,a_x,a_z,a_y\n0,1,2,3\n", "bad header columns"),
-    ("frame,a_x,a_y,a_z\n0,1,2\n", "line 2 has 3 fields"),
+    ("frame,a_x,a_y\n0,1,2\n", "lack an x, y or z column"),
+    ("frame,a_x,a_y,a_w\n0,1,2,3\n", "bad header column 'a_w'"),
+    ("frame,a_x,a_y,a_z\n0,1,2\n", "line 2: 3 fields, the header has 4"),
     ("frame,a_x,a_y,a_z\n0,1,two,3\n", "'two' is not a number"),
-    ("frame,a_x,a_y,a_z\nzero,1,2,3\n", "not an integer"),
+    ("frame,a_x,a_y,a_z,a_x\n0,1,2,3,4\n", "repeats label 'a'"),
 ])
 def test_bad_csv_names_the_file(tmp_path, text, match):
     path = tmp_path / "bad.csv"
@@ -108,11 +133,14 @@ def test_bad_npz_names_the_file(tmp_path):
     np.savez(path, markers=np.zeros((3, 2, 2)), names=np.array(["a", "b"]))
     with pytest.raises(ValueError, match=r"bad\.npz.*\(F, J, 3\)"):
         read_markers(path)
+    np.savez(path, markers=np.zeros((3, 2, 3)), names=np.array(["a"]))
+    with pytest.raises(ValueError, match=r"bad\.npz: 1 names for 2 markers"):
+        read_markers(path)
     np.savez(path, points=np.zeros((3, 2, 3)))
     with pytest.raises(ValueError, match=r"bad\.npz.*'markers' and 'names'"):
         read_markers(path)
     path.write_bytes(b"not a zip")
-    with pytest.raises(ValueError, match=r"bad\.npz"):
+    with pytest.raises(ValueError, match=r"bad\.npz: not a markers file"):
         read_markers(path)
 
 
@@ -128,3 +156,164 @@ def test_write_rejects_bad_input(tmp_path):
     with pytest.raises(ValueError, match="no such marker file"):
         read_markers(tmp_path / "missing.npz")
     assert list(tmp_path.iterdir()) == []
+
+
+# ------------------------------------------------------------------------------- one reader, every command
+
+def _names(index):
+    return [str(n) for n in index.bundle_names]
+
+
+def _clean(index, frames: int = 8) -> np.ndarray:
+    """The markers of the index's own shapes 1..frames (inside its clouds), NaN gaps in two samples."""
+    markers = np.array(index.bundle_points[1:frames + 1], dtype=np.float64)
+    markers[2, 1] = np.nan
+    markers[5, 4] = np.nan
+    return markers
+
+
+def _write_c3d(path, markers_mm, labels, fps=60.0):
+    ezc3d = pytest.importorskip("ezc3d")
+    c3d = ezc3d.c3d()
+    c3d["parameters"]["POINT"]["RATE"]["value"] = [fps]
+    c3d["parameters"]["POINT"]["LABELS"]["value"] = tuple(labels)
+    c3d["parameters"]["POINT"]["UNITS"]["value"] = ["mm"]
+    points = np.ones((4, markers_mm.shape[1], markers_mm.shape[0]))
+    points[:3] = markers_mm.transpose(2, 1, 0)
+    c3d["data"]["points"] = points
+    c3d.write(str(path))
+
+
+def _take_file(index, folder, fmt: str):
+    """The same take in format ``fmt``; (path, extra options, what the file states, atol of the units).
+
+    CSV and NPZ are written in the dataset's units (exact); TRC and C3D in mm with the labels in
+    reverse order under another name, mapped by a mapping file (C3D stores float32: 1e-5 cm).
+    """
+    markers = _clean(index)
+    names = _names(index)
+    if fmt in ("npz", "csv"):
+        path = folder / f"take.{fmt}"
+        write_markers(path, markers, names)
+        return path, [], 0.0
+    labels = [f"Actor:L{k}" for k in range(len(names))][::-1]
+    mapping = folder / "mapping.json"
+    mapping.write_text(json.dumps({f"L{k}": name for k, name in enumerate(names)}))
+    reordered = 10.0 * markers[:, ::-1]  # cm -> mm, in the labels' order
+    path = folder / f"take.{fmt}"
+    if fmt == "trc":
+        write_trc(path, reordered, labels, fps=60.0, units="mm")
+        return path, ["--mapping", mapping], 1e-12
+    _write_c3d(path, np.nan_to_num(reordered), labels)  # C3D: a missing point is (0, 0, 0)
+    return path, ["--mapping", mapping], 1e-5
+
+
+@pytest.fixture(scope="module")
+def index_path(small_index, tmp_path_factory):
+    return save_index(small_index, tmp_path_factory.mktemp("index") / "index.npz")
+
+
+@pytest.mark.parametrize("fmt", ["npz", "csv", "trc", "c3d"])
+def test_solve_and_batch_read_a_file_into_the_same_markers(small_index, index_path, tmp_path, fmt):
+    """Through each command's own parser and reading function: identical arrays, and the take's truth
+    within the float precision of the file's units."""
+    path, extra, atol = _take_file(small_index, tmp_path, fmt)
+    parser = build_parser()
+    solve_args = parser.parse_args([str(a) for a in ["solve", "--index", index_path, "--markers", path, *extra]])
+    batch_args = parser.parse_args([str(a) for a in ["batch", "--index", index_path, "--out-dir", tmp_path / "out",
+                                                     path, *extra]])
+    solved = read_take_for_solve(small_index, solve_args, log=lambda line: None).markers
+    batched = batch.take_markers(small_index, batch_args.takes[0], mapping=batch_args.mapping,
+                                 units=batch_args.units)
+    np.testing.assert_array_equal(batched, solved)
+    truth = _clean(small_index)
+    np.testing.assert_array_equal(np.isnan(solved), np.isnan(truth))
+    np.testing.assert_allclose(solved, truth, rtol=0, atol=atol)
+
+
+def test_units_given_to_batch_are_read_as_solve_reads_them(small_index, tmp_path):
+    """A CSV in mm (it cannot say so): --units mm scales it by 0.1 through both commands; without, the
+    spread check refuses it the same way through both."""
+    path = tmp_path / "take_mm.csv"
+    write_markers(path, 10.0 * _clean(small_index), _names(small_index))
+    args = SimpleNamespace(markers=path, mapping=None, units="mm", fps=None)
+    solved = read_take_for_solve(small_index, args, log=lambda line: None).markers
+    np.testing.assert_array_equal(batch.take_markers(small_index, path, units="mm"), solved)
+    np.testing.assert_allclose(solved, _clean(small_index), rtol=1e-15, atol=0)  # x * 10 * 0.1
+    errors = []
+    for read in (lambda: read_take_for_solve(small_index, SimpleNamespace(**{**vars(args), "units": None}),
+                                             log=lambda line: None),
+                 lambda: batch.take_markers(small_index, path)):
+        with pytest.raises(ValueError, match="are the units wrong") as info:
+            read()
+        errors.append(str(info.value))
+    assert errors[0] == errors[1] and str(path) in errors[0]
+
+
+def test_render_and_preview_read_through_the_same_reader():
+    """Every command that reads a take against an index calls read_take_for_index (no second reader)."""
+    import inspect
+
+    from lgi_gpu.viz import preview, render
+
+    for function in (render.cmd_render, preview._session_from_args, batch.take_markers, read_take_for_solve):
+        assert "read_take_for_index(" in inspect.getsource(function), function.__qualname__
+
+
+BAD_FILES = {
+    "empty.npz": b"",
+    "noise.npz": b"\x00\x01 random bytes, not a zip",
+    "header.csv": b"time,a_x,a_y,a_z\n0,1,2,3\n",
+    "field.csv": b"frame,a_x,a_y,a_z\n0,1,two,3\n",
+    "take.trc": b"not a trc\n1\n2\n3\n4\n",
+    "take.txt": b"frame,a_x,a_y,a_z\n",
+}
+
+
+def _one_error_line(capsys, argv):
+    try:
+        code = main([str(a) for a in argv])
+    except SystemExit as exc:
+        code = exc.code
+    err = capsys.readouterr().err
+    assert "Traceback" not in err, err
+    lines = [line for line in err.splitlines() if "error:" in line]
+    assert len(lines) == 1, err
+    return code, lines[0]
+
+
+@pytest.mark.parametrize("name", sorted(BAD_FILES))
+@pytest.mark.parametrize("command", ["solve", "solve-set", "layout-from-take"])
+def test_a_bad_marker_file_is_one_line_naming_it_and_exit_2(small_index, index_path, tmp_path, capsys, name,
+                                                             command):
+    path = tmp_path / name
+    path.write_bytes(BAD_FILES[name])
+    if command == "layout-from-take":
+        argv = [command, "--take", path, "--out", tmp_path / "layout.json"]
+    else:
+        argv = [command, "--index", index_path, "--markers", path, "--out", tmp_path / "r.npz", "--quiet"]
+    code, line = _one_error_line(capsys, argv)
+    assert code == 2 and str(path) in line, line
+    # batch reports the take with the same reason (its other takes go on): the same reader's message
+    with pytest.raises(ValueError) as info:
+        batch.take_markers(small_index, path)
+    assert " ".join(str(info.value).split()) in line
+    assert not (tmp_path / "r.npz").exists() and not (tmp_path / "layout.json").exists()
+
+
+def test_a_missing_marker_file_is_one_line_naming_it(index_path, tmp_path, capsys):
+    path = tmp_path / "nowhere.csv"
+    code, line = _one_error_line(capsys, ["solve", "--index", index_path, "--markers", path, "--out",
+                                          tmp_path / "r.npz"])
+    assert code == 2 and str(path) in line and "no such marker file" in line
+
+
+def test_read_take_for_index_orders_by_the_index_and_refuses_other_bundles(small_index, tmp_path):
+    markers, names = _clean(small_index), _names(small_index)
+    path = tmp_path / "shuffled.npz"
+    order = np.random.default_rng(1).permutation(len(names))
+    write_markers(path, markers[:, order], [names[k] for k in order])
+    np.testing.assert_array_equal(read_take_for_index(small_index, path).markers, markers)
+    write_markers(path, markers, names[:-1] + ["stranger"])
+    with pytest.raises(ValueError, match=r"shuffled\.npz: 1 labels are neither bundles of the index.*stranger"):
+        read_take_for_index(small_index, path)
