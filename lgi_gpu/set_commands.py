@@ -13,6 +13,7 @@ say whether the parsed arguments need this module, and :func:`build_set` / :func
 
 from __future__ import annotations
 
+import inspect
 import json
 import time
 from pathlib import Path
@@ -249,12 +250,17 @@ def cmd_solve_set(args) -> int:
 
 def add_set_build_options(p) -> None:
     """Index-set options of a build parser (``lgi build-set``, or ``lgi build`` once wired)."""
+    from lgi_gpu.jaw import build_jaw_index
+
+    jaw_defaults = inspect.signature(build_jaw_index).parameters
     p.add_argument("--rig", default="actor", help="jaw: 'actor' (the ICT actor's hinge) or an NPZ with origin, axis, "
                                                   "skin_weights (and optional translation)")
     p.add_argument("--jaw-bins", type=whole(0), default=0, help="jaw: number of jaw-angle bins (build-set --kind jaw: "
                                                            "default 1; lgi build: 0 = a plain index)")
-    p.add_argument("--jaw-overlap", type=number(0.0), default=0.25, help="jaw: bin overlap, a fraction of a bin's width")
-    p.add_argument("--jaw-spacing", choices=("uniform", "quantile"), default="uniform", help="jaw: bin edges")
+    p.add_argument("--jaw-overlap", type=number(0.0), default=jaw_defaults["overlap"].default,
+                   help="jaw: bin overlap, a fraction of a bin's width (default %(default)s)")
+    p.add_argument("--jaw-spacing", choices=("uniform", "quantile"), default=jaw_defaults["spacing"].default,
+                   help="jaw: bin edges (default %(default)s)")
     p.add_argument("--tag-clouds", action="store_true", help="one index per dataset tag (lgi build)")
     p.add_argument("--tags-file", help="tags: JSON {tag: [shape names]} (default: the dataset's own tags)")
     p.add_argument("--no-untagged", action="store_true", help="tags: clouds of tagged shapes only")
@@ -263,11 +269,15 @@ def add_set_build_options(p) -> None:
 
 def add_set_solve_options(p) -> None:
     """Index-set, smoothing and RBF options of a solve parser (``lgi solve-set``, or ``lgi solve``)."""
+    from lgi_gpu.tag_clouds import solve_tags
+
     p.add_argument("--jaw", help="jaw set: a text or .npy file of jaw angles per frame (default: estimated)")
     p.add_argument("--tag", help="tag set: the cloud for every frame, or @FILE with one tag per frame "
                                  "(default: chosen per frame by fit)")
-    p.add_argument("--switch-cost", type=number(0.0), default=0.0,
-                   help="tag set, chosen by fit: cost (dataset units) of changing clouds between frames")
+    p.add_argument("--switch-cost", type=number(0.0),
+                   default=inspect.signature(solve_tags).parameters["switch_cost"].default,
+                   help="tag set, chosen by fit: cost (dataset units) of changing clouds between frames "
+                        "(default %(default)s)")
     p.add_argument("--smooth", type=whole(0), default=0, metavar="W", help="moving average of the shape weights over W "
                                                                       "(odd) frames")
     p.add_argument("--recarry", action="store_true", help="with --smooth: pass through the markers again")

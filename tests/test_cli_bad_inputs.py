@@ -547,7 +547,7 @@ def test_opencl_weights_without_the_linker_are_one_line_not_an_abort(factories, 
 
 
 def test_a_dataset_that_moves_only_some_bundles_names_the_still_ones(factories, small_layout, capsys):
-    from lgi_gpu.cli import warn_static_bundles
+    from lgi_gpu.cli_common import warn_static_bundles
     from lgi_gpu.model import Dataset
 
     neutral, faces, uv, face_uv = factories.grid_mesh()
@@ -564,9 +564,10 @@ def test_a_dataset_that_moves_only_some_bundles_names_the_still_ones(factories, 
 # --------------------------------------------------------------------------------------- interrupts
 
 _SLOW_SOLVE = textwrap.dedent("""
-    import sys, time
+    import functools, sys, time
     import lgi_gpu.pipeline
 
+    @functools.wraps(lgi_gpu.pipeline.solve)  # its signature: the command line reads its defaults from it
     def slow_solve(*args, **kwargs):
         print("solving", flush=True)
         time.sleep(120)
