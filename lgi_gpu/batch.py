@@ -451,7 +451,8 @@ def _resolve_weight_method(index_box) -> tuple[str, str]:
 
     index = _worker_index(index_box)
     session = NaturalNeighbourSession(index.stitching(), method="auto",
-                                      resolution=int(index.params.get("weight_resolution", BUILD_DEFAULTS.weight_resolution)))
+                                      resolution=int(index.params.get("weight_resolution",
+                                                                      BUILD_DEFAULTS.weight_resolution)))
     try:
         why = "; ".join(f"{m}: {reason}" for m, reason in session.fallbacks.items())
         return session.method, session.device if session.raster is not None else why

@@ -18,13 +18,14 @@ import numpy as np
 
 from lgi_gpu import set_commands
 from lgi_gpu.arguments import LgiArgumentParser, number, whole
-from lgi_gpu.cli_common import (SOLVE_DEFAULTS, UNITS_PER_MM, VERIFY_THRESHOLD, add_backend_option, add_dataset_options,
-                                add_method_options, add_solve_io_options, add_temporal_weight_option,
-                                add_weight_options, add_workers_option, check_build_paths, check_finite_vertices, load_dataset,
-                                load_layout, warn, warn_static_bundles, write_frame_objs)
+from lgi_gpu.cli_common import (SOLVE_DEFAULTS, UNITS_PER_MM, VERIFY_THRESHOLD, add_backend_option,
+                                add_dataset_options, add_method_options, add_solve_io_options,
+                                add_temporal_weight_option, add_weight_options, add_workers_option, check_build_paths,
+                                check_finite_vertices, load_dataset, load_layout, warn, warn_static_bundles,
+                                write_frame_objs)
 from lgi_gpu.export import write_npz
 
-__all__ = ["main", "build_parser", "save_result", "warn", "warn_static_bundles"]
+__all__ = ["main", "build_parser", "save_result", "solve_params"]
 
 # Modules adding subcommands: each has add_parser(subparsers), registering a parser whose
 # `func(args) -> int` runs the command.

@@ -1,8 +1,10 @@
 """What the ``lgi`` subcommands share: their defaults, option groups, input loading and output checks.
 
 Every default an option shows is read from where its parameter is defined (:class:`SolveParams`,
-:class:`BuildParams`, the keyword defaults of :func:`lgi_gpu.pipeline.solve` and
-:func:`lgi_gpu.ict.default_dataset`), so a default changed there changes every command with it.
+:class:`BuildParams`, the keyword defaults of :func:`lgi_gpu.pipeline.solve`,
+:func:`lgi_gpu.ict.default_dataset` and :func:`lgi_gpu.verify.verify_index`), so a default changed there
+changes every command with it. Options in mm whose function takes dataset units default to None: the
+function's own default then applies, and the help shows it in mm.
 Both :mod:`lgi_gpu.cli` and the modules adding subcommands import this module; it imports none of them.
 """
 
@@ -24,9 +26,9 @@ from lgi_gpu.verify import verify_index
 
 __all__ = ["SOLVE_DEFAULTS", "BUILD_DEFAULTS", "DEFAULT_BACKEND", "DEFAULT_POSES", "VERIFY_THRESHOLD",
            "UNITS_PER_MM", "WEIGHT_METHODS", "add_backend_option", "add_dataset_options", "add_method_options",
-           "add_weight_options", "add_workers_option",
-           "add_solve_io_options", "add_temporal_weight_option", "load_dataset", "load_layout",
-           "check_build_paths", "refuse_overwriting_inputs", "warn", "check_finite_vertices", "warn_static_bundles", "write_frame_objs"]
+           "add_weight_options", "add_workers_option", "add_solve_io_options", "add_temporal_weight_option",
+           "load_dataset", "load_layout", "check_build_paths", "refuse_overwriting_inputs", "warn",
+           "check_finite_vertices", "warn_static_bundles", "write_frame_objs"]
 
 SOLVE_DEFAULTS = SolveParams()
 BUILD_DEFAULTS = BuildParams()

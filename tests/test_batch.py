@@ -274,7 +274,8 @@ def test_bad_takes_are_reported_and_the_rest_finish(local_ray, small_index, take
                       "renamed.npz": "failed", "shuffled.npz": "solved"}
     assert_same_as_serial(small_index, report.outcome(shuffled).output, markers[paths[2]])
     assert "bad header" in report.outcome(broken).error
-    assert "do not match the index's bundles" in report.outcome(renamed).error
+    # the reason lgi solve gives for the same file (one reader)
+    assert "labels are neither bundles of the index nor in the mapping" in report.outcome(renamed).error
     assert report.outcome(paths[1]).error == "RuntimeError: solver exploded"
     assert not report.outcome(paths[1]).output.exists()
     assert any(line.endswith(f"] {paths[1]}: failed: RuntimeError: solver exploded") for line in lines)
@@ -553,6 +554,32 @@ def test_cli_batch(local_ray, small_index, takes, tmp_path, capsys):
     assert "broken.csv: failed" in captured.err
     assert cli.main(["batch", "--index", str(index_path), "--out-dir", str(tmp_path / "o"),
                      str(tmp_path / "nothing*.npz")]) == 2
+
+
+def test_a_capture_in_mm_with_other_labels_solves_through_batch_as_through_solve(local_ray, small_index, takes,
+                                                                                 tmp_path, capsys):
+    """One reader: a TRC take in mm whose labels a mapping renames gives `lgi batch` exactly the result of
+    `lgi solve --method paper` (the batch's solve), array for array."""
+    import json
+
+    from lgi_gpu.capture.takes import write_trc
+    from lgi_gpu.index import save_index
+
+    paths, markers = takes
+    index_path = save_index(small_index, tmp_path / "index.npz")
+    names = [str(n) for n in small_index.bundle_names]
+    labels = [f"L{k}" for k in range(len(names))]
+    (tmp_path / "map.json").write_text(json.dumps(dict(zip(labels, names))))
+    take = tmp_path / "capture.trc"
+    write_trc(take, 10.0 * markers[paths[0]], labels, fps=30.0, units="mm")  # the index is in cm
+    common = ["--index", str(index_path), "--mapping", str(tmp_path / "map.json"), "--quiet"]
+    assert cli.main(["solve", "--markers", str(take), "--method", "paper", "--out", str(tmp_path / "solved.npz"),
+                     *common]) == 0
+    assert cli.main(["batch", "--out-dir", str(tmp_path / "out"), str(take), *common]) == 0
+    assert "1 solved" in capsys.readouterr().out
+    with np.load(tmp_path / "solved.npz") as solved, np.load(tmp_path / "out" / "capture.npz") as batched:
+        for key in ("vertices", "simplex", "shape_ids", "weights", "inside", "residual", "present"):
+            np.testing.assert_array_equal(batched[key], solved[key], err_msg=key)
 
 
 def test_a_shadowing_lgi_gpu_folder_is_refused(small_index, takes, tmp_path, monkeypatch):
