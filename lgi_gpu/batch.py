@@ -93,10 +93,11 @@ class BatchSettings:
     Attributes
     ----------
     backend : str
-        As for ``lgi solve``; "warp-cuda" tasks ask Ray for ``gpus_per_task`` GPUs. "auto" is
+        As for ``lgi solve`` (and its default); "warp-cuda" tasks ask Ray for ``gpus_per_task`` GPUs. "auto" is
         decided once for the cluster, not per worker: warp-cuda (tasks asking GPUs) where the Ray
         cluster has a GPU per task, else numpy (see :func:`run_batch`).
     temporal_weight : float
+        :attr:`lgi_gpu.pipeline.SolveParams.temporal_weight` of the paper's solve (and its default).
     chunk_frames : int or None
         Frames per task; None (or 0): one task per take.
     overlap : int
@@ -549,7 +550,7 @@ def take_markers(index, path, *, mapping=None, units: str | None = None) -> np.n
     return read_take_for_index(index, path, mapping=mapping, units=units).markers
 
 
-def _start_local_ray(ray, address: str | None, num_cpus: int | None, num_gpus: int | None) -> bool:
+def _init_ray(ray, address: str | None, num_cpus: int | None, num_gpus: int | None) -> bool:
     """Connect to the cluster at ``address`` or start a local Ray, unless Ray is running in this
     process already; whether it was started here (and so is shut down at the end)."""
     if ray.is_initialized():
@@ -827,7 +828,7 @@ def run_batch(index, takes, out_dir, *, settings: BatchSettings | None = None, a
     _check_out_dir(Path(out_dir))  # before any solve: a folder that cannot take outputs fails every take
     if mapping is not None and not isinstance(mapping, dict):
         mapping = read_mapping(mapping)  # read once, and refused before Ray starts
-    started_here = _start_local_ray(ray, address, num_cpus, num_gpus)
+    started_here = _init_ray(ray, address, num_cpus, num_gpus)
     start_time = time.perf_counter()
     report = BatchReport()
     try:
