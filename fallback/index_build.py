@@ -274,7 +274,7 @@ def tetrahedralise_cloud(cloud: np.ndarray, params: TetParams, absolute_toleranc
     if alternatives:
         extra = np.concatenate([a.reshape(-1, rank + 1) for a in alternatives], axis=0)
         simplices = np.concatenate([simplices, extra], axis=0)
-    keep_rows = _first_occurrences(simplices, n_points)
+    keep_rows = _first_occurrences(simplices, n_points)  # no repeats; of each, the first: a Delaunay one
     is_delaunay = keep_rows < n_delaunay
     simplices = simplices[keep_rows]
     keep, removed_degenerate, removed_quality = _well_shaped(local, simplices, is_delaunay, params.min_quality)

@@ -121,3 +121,22 @@ def test_verify_without_a_threshold_uses_verify_index_default(small_index, tmp_p
     capsys.readouterr()
     assert "threshold" not in calls[0]
     assert calls[1]["threshold"] == pytest.approx(0.5 * SolveParams().units_per_mm)
+
+
+def test_no_subcommand_module_imports_the_cli_back():
+    """`lgi_gpu.cli` imports the modules adding subcommands; they take what they share from
+    `lgi_gpu.cli_common`, never from `lgi_gpu.cli` (an import cycle) nor private names across modules."""
+    import ast
+    import importlib
+
+    from lgi_gpu import cli
+
+    for name in (*cli.EXTENSION_COMMANDS, "lgi_gpu.cli_common", "lgi_gpu.capture.cli_support"):
+        tree = ast.parse(inspect.getsource(importlib.import_module(name)))
+        for node in ast.walk(tree):
+            if isinstance(node, ast.ImportFrom) and node.module and node.module.startswith("lgi_gpu"):
+                assert node.module != "lgi_gpu.cli", f"{name} imports lgi_gpu.cli"
+                private = [alias.name for alias in node.names if alias.name.startswith("_")]
+                assert not private, f"{name} imports private {private} from {node.module}"
+            elif isinstance(node, ast.Import):
+                assert all(alias.name != "lgi_gpu.cli" for alias in node.names), f"{name} imports lgi_gpu.cli"

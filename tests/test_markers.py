@@ -139,6 +139,13 @@ def test_bad_npz_names_the_file(tmp_path):
     np.savez(path, points=np.zeros((3, 2, 3)))
     with pytest.raises(ValueError, match=r"bad\.npz.*'markers' and 'names'"):
         read_markers(path)
+    for fps in (np.array([]), np.array(["fast"])):
+        np.savez(path, markers=np.zeros((3, 2, 3)), names=np.array(["a", "b"]), fps=fps)
+        with pytest.raises(ValueError, match=r"bad\.npz: not a readable marker NPZ"):
+            read_markers(path)
+    np.savez(path, markers=np.zeros((3, 2, 3)), names=np.array(["a", "b"]), units=np.array("inch"))
+    with pytest.raises(ValueError, match=r"bad\.npz: units: unknown length unit 'inch'"):
+        read_markers(path)
     path.write_bytes(b"not a zip")
     with pytest.raises(ValueError, match=r"bad\.npz: not a markers file"):
         read_markers(path)

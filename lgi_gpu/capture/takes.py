@@ -295,7 +295,7 @@ def _read_npz(path: Path) -> tuple[np.ndarray, list[str], float | None, str | No
             labels = [str(n) for n in np.asarray(data["names"]).reshape(-1)]
             rate = float(np.asarray(data["fps"]).ravel()[0]) if "fps" in data.files else None
             units = str(np.asarray(data["units"]).ravel()[0]) if "units" in data.files else None
-    except ValueError as exc:
+    except (ValueError, IndexError, TypeError) as exc:  # IndexError, TypeError: an empty or odd fps / units
         if str(path) in str(exc):
             raise
         raise ValueError(f"{path}: not a readable marker NPZ ({exc})") from None
