@@ -13,6 +13,7 @@ say whether the parsed arguments need this module, and :func:`build_set` / :func
 
 from __future__ import annotations
 
+import inspect
 import json
 import time
 from pathlib import Path
@@ -96,12 +97,12 @@ def build_set(args, dataset, layout, params, kind: str):
 
 
 def cmd_build_set(args) -> int:
-    from lgi_gpu.cli import _check_build_paths, _load_dataset, _load_layout, warn_static_bundles
+    from lgi_gpu.cli_common import check_build_paths, load_dataset, load_layout, warn_static_bundles
     from lgi_gpu.pipeline import BuildParams
 
-    _check_build_paths(args)
-    dataset = _load_dataset(args.dataset, args.poses)
-    layout = _load_layout(args.layout, dataset)
+    check_build_paths(args)
+    dataset = load_dataset(args.dataset, args.poses)
+    layout = load_layout(args.layout, dataset)
     layout.check_against(dataset)
     warn_static_bundles(dataset, layout)
     params = BuildParams(weight_method=args.weights, weight_resolution=args.weight_resolution)
@@ -174,7 +175,7 @@ def wants_set_solve(args) -> bool:
 def cmd_solve_set(args) -> int:
     from lgi_gpu.capture.cli_support import check_solve_paths, read_take_for_solve, warn_empty_frames, \
         write_take_outputs
-    from lgi_gpu.cli import check_finite_vertices, warn, write_frame_objs
+    from lgi_gpu.cli_common import check_finite_vertices, warn, write_frame_objs
     from lgi_gpu.export import write_npz
     from lgi_gpu.index_set import Blender
     from lgi_gpu.pipeline import SolveParams, solve
@@ -249,12 +250,17 @@ def cmd_solve_set(args) -> int:
 
 def add_set_build_options(p) -> None:
     """Index-set options of a build parser (``lgi build-set``, or ``lgi build`` once wired)."""
+    from lgi_gpu.jaw import build_jaw_index
+
+    jaw_defaults = inspect.signature(build_jaw_index).parameters
     p.add_argument("--rig", default="actor", help="jaw: 'actor' (the ICT actor's hinge) or an NPZ with origin, axis, "
                                                   "skin_weights (and optional translation)")
     p.add_argument("--jaw-bins", type=whole(0), default=0, help="jaw: number of jaw-angle bins (build-set --kind jaw: "
                                                            "default 1; lgi build: 0 = a plain index)")
-    p.add_argument("--jaw-overlap", type=number(0.0), default=0.25, help="jaw: bin overlap, a fraction of a bin's width")
-    p.add_argument("--jaw-spacing", choices=("uniform", "quantile"), default="uniform", help="jaw: bin edges")
+    p.add_argument("--jaw-overlap", type=number(0.0), default=jaw_defaults["overlap"].default,
+                   help="jaw: bin overlap, a fraction of a bin's width (default %(default)s)")
+    p.add_argument("--jaw-spacing", choices=("uniform", "quantile"), default=jaw_defaults["spacing"].default,
+                   help="jaw: bin edges (default %(default)s)")
     p.add_argument("--tag-clouds", action="store_true", help="one index per dataset tag (lgi build)")
     p.add_argument("--tags-file", help="tags: JSON {tag: [shape names]} (default: the dataset's own tags)")
     p.add_argument("--no-untagged", action="store_true", help="tags: clouds of tagged shapes only")
@@ -263,11 +269,15 @@ def add_set_build_options(p) -> None:
 
 def add_set_solve_options(p) -> None:
     """Index-set, smoothing and RBF options of a solve parser (``lgi solve-set``, or ``lgi solve``)."""
+    from lgi_gpu.tag_clouds import solve_tags
+
     p.add_argument("--jaw", help="jaw set: a text or .npy file of jaw angles per frame (default: estimated)")
     p.add_argument("--tag", help="tag set: the cloud for every frame, or @FILE with one tag per frame "
                                  "(default: chosen per frame by fit)")
-    p.add_argument("--switch-cost", type=number(0.0), default=0.0,
-                   help="tag set, chosen by fit: cost (dataset units) of changing clouds between frames")
+    p.add_argument("--switch-cost", type=number(0.0),
+                   default=inspect.signature(solve_tags).parameters["switch_cost"].default,
+                   help="tag set, chosen by fit: cost (dataset units) of changing clouds between frames "
+                        "(default %(default)s)")
     p.add_argument("--smooth", type=whole(0), default=0, metavar="W", help="moving average of the shape weights over W "
                                                                       "(odd) frames")
     p.add_argument("--recarry", action="store_true", help="with --smooth: pass through the markers again")
@@ -276,32 +286,26 @@ def add_set_solve_options(p) -> None:
 
 
 def add_parser(subparsers) -> None:
-    from lgi_gpu.backends import BACKENDS
     from lgi_gpu.capture.cli_support import add_take_options
+    from lgi_gpu.cli_common import (add_backend_option, add_dataset_options, add_solve_io_options,
+                                    add_temporal_weight_option, add_weight_options, add_workers_option)
 
     p = subparsers.add_parser("build-set", help="build several indexes in one file: jaw bins or tag clouds")
     p.add_argument("--kind", choices=("jaw", "tags"), required=True)
-    p.add_argument("--dataset", default="default", help="'default' (embedded ICT) or a folder of OBJ files")
-    p.add_argument("--layout", default="default", help="'default' or a layout JSON/CSV")
-    p.add_argument("--poses", type=whole(1), default=300, help="range-of-motion poses in the default dataset")
+    add_dataset_options(p)
     p.add_argument("--out", default="index_set.npz")
-    p.add_argument("--weights", default="exact", choices=("exact", "moderngl", "opencl", "auto"))
-    p.add_argument("--weight-resolution", type=whole(1), default=1024)
+    add_weight_options(p)
     add_set_build_options(p)
-    p.add_argument("--workers", type=whole(0), default=0, help="processes per index build (0: every core)")
+    add_workers_option(p, "processes per index build (0: every core)")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     p.set_defaults(func=cmd_build_set)
 
     p = subparsers.add_parser("solve-set", help="solve a take through an index set (or an index) with jaw, tag, "
                                                 "smoothing or RBF options")
-    p.add_argument("--index", required=True, help="an index-set file (lgi build-set) or an index file (lgi build)")
-    p.add_argument("--markers", required=True, help="C3D, TRC, CSV or NPZ take, NaN/occluded = missing")
-    p.add_argument("--out", default="result.npz")
-    p.add_argument("--obj-dir", help="also write one OBJ per frame here")
-    p.add_argument("--obj-every", type=whole(1), default=1, help="with --obj-dir: every Nth frame")
-    p.add_argument("--temporal-weight", type=number(0.0), default=0.01)
+    add_solve_io_options(p, "an index-set file (lgi build-set) or an index file (lgi build)")
+    add_temporal_weight_option(p)
     add_set_solve_options(p)
     add_take_options(p)
-    p.add_argument("--backend", default="numpy", choices=BACKENDS)
+    add_backend_option(p)
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     p.set_defaults(func=cmd_solve_set)
