@@ -1,8 +1,13 @@
-"""The Warp backend: the solve stages of :mod:`lgi_gpu.fallback.solve`, NumPy in and NumPy out.
+"""The Warp backend.
 
-Every stage function has the oracle's signature (tolerances default to their float32 values) and
-is upload -> kernels -> download; the kernels' launchers (``lgi_gpu.kernels.containment`` ...)
-take and return device arrays, so a whole take can also stay on the device between stages.
+:class:`WarpStages` is the backend the solve runs (:class:`lgi_gpu.stages.SolveStages`): its paper
+stages take and return device arrays, so a take is uploaded once and its results downloaded once
+(the glue kernels between the stages are :mod:`lgi_gpu.kernels.batch`); the fit and filter stages
+take host arrays.
+
+:class:`WarpBackend` puts each paper stage's kernels behind the oracle's own signature
+(:mod:`lgi_gpu.fallback.solve`; tolerances default to their float32 values), NumPy in and NumPy out,
+so a parity test can feed one kernel stage the oracle's inputs alone.
 The index is uploaded once per (index, device) and cached in ``index._derived``.
 
 Precision: float32 positions in per-bundle local frames, int32 ids
@@ -21,12 +26,13 @@ from tqdm.auto import tqdm
 
 from lgi_gpu.fallback.solve import TIE_RELATIVE, TIE_TOLERANCE
 from lgi_gpu.fallback.temporal import start_variance
-from lgi_gpu.kernels import blend, choice, containment, local_fit, projection, temporal
+from lgi_gpu.kernels import batch, blend, choice, containment, local_fit, projection, temporal
 from lgi_gpu.kernels.containment import CONTAINMENT_TOLERANCE_F32
 from lgi_gpu.kernels.device_index import device_index
 from lgi_gpu.kernels.projection import PROJECTION_TOLERANCE_F32
+from lgi_gpu.stages import Candidates, Costs, HullCandidates, LocalGeometry, PaperChoice, Spanned, TakePairs
 
-__all__ = ["WarpBackend", "make_backend", "quiet_warp"]
+__all__ = ["WarpBackend", "WarpStages", "make_backend", "quiet_warp"]
 
 # Frames per blend launch are chosen so one launch's output stays below this many bytes.
 _BLEND_BYTES_PER_LAUNCH = 1 << 30
@@ -55,7 +61,7 @@ def _ragged_pairs(offsets: np.ndarray) -> np.ndarray:
 
 
 class WarpBackend:
-    """The stage functions on one Warp device ("cpu" or "cuda")."""
+    """The paper's stage kernels behind the oracle's signatures on one Warp device ("cpu" or "cuda")."""
 
     def __init__(self, device: str) -> None:
         quiet_warp()
@@ -188,22 +194,226 @@ class WarpBackend:
             out[sl] = dense.numpy()
         return out
 
-    # A whole take -------------------------------------------------------------------------
-    def solve_take(self, index, markers, present, temporal_weight: float, *, tie_tolerance: float = TIE_TOLERANCE,
-                   tie_relative: float = TIE_RELATIVE, weights_for_mask=None, vertices: bool = True) -> dict:
-        """Every solve stage on the device, one upload and one download: see
-        :func:`lgi_gpu.kernels.batch.solve_on_device` (same kernels as the stages above).
 
-        Returns a dict of NumPy arrays: simplex, shape_ids, weights, residual, inside (F, J ...),
-        vertices (F, V, 3) float32, unblended_frames (frames with missing markers, when
-        ``weights_for_mask`` is None), n_outside, n_candidates.
-        """
-        from lgi_gpu.kernels.batch import solve_on_device
+# Device copies of fit models, keyed by (id(model), device), each dropped when its model dies.
+_FIT_ARRAYS: dict = {}
 
-        return solve_on_device(index, self.device_index(index), markers, present, temporal_weight=temporal_weight,
-                               tie_tolerance=tie_tolerance, tie_relative=tie_relative,
-                               weights_for_mask=weights_for_mask, vertices=vertices)
 
+def make_backend(device: str) -> WarpBackend:
+    """The kernels behind the oracle's stage signatures on ``device`` ("cpu" or "cuda")."""
+    if device not in ("cpu", "cuda"):
+        raise ValueError(f"device must be 'cpu' or 'cuda', got {device!r}")
+    return WarpBackend(device)
+
+
+# Device copies of host constants (stitching CSRs, blend meshes), keyed by (id(array), dtype,
+# device), each dropped when its host array dies.
+_CONSTANTS: dict = {}
+
+
+class WarpStages:
+    """The solve stages (:class:`lgi_gpu.stages.SolveStages`) on one Warp device, on device arrays.
+
+    The paper's stages keep the whole take on the device (see :mod:`lgi_gpu.kernels.batch`): the
+    markers go up once (:meth:`upload_take`), results and blended chunks come down through
+    :meth:`to_host`. The same kernels as :class:`WarpBackend`'s stages on the same float32 inputs,
+    so the choices, shape ids, weights and residuals equal those of the per-stage path.
+    """
+
+    vertex_dtype = np.float32
+
+    def __init__(self, device: str) -> None:
+        if device not in ("cpu", "cuda"):
+            raise ValueError(f"device must be 'cpu' or 'cuda', got {device!r}")
+        quiet_warp()
+        wp.init()
+        self.device = wp.get_device(device)
+        self.name = "warp-cuda" if self.device.is_cuda else "warp-cpu"
+
+    def __repr__(self) -> str:
+        return f"WarpStages({str(self.device)!r})"
+
+    def _up(self, array, dtype) -> wp.array:
+        return wp.array(array, dtype=dtype, device=self.device)
+
+    def _empty(self, shape, dtype) -> wp.array:
+        return wp.empty(shape, dtype=dtype, device=self.device)
+
+    def _constant(self, array: np.ndarray, dtype, cast) -> wp.array:
+        """``array`` on the device (``cast`` applied on the host), uploaded once while it lives."""
+        key = (id(array), dtype, str(self.device))
+        cached = _CONSTANTS.get(key)
+        if cached is None:
+            cached = _CONSTANTS[key] = self._up(cast(array), dtype)
+            weakref.finalize(array, _CONSTANTS.pop, key, None)
+        return cached
+
+    def _extras(self, index) -> dict:
+        """Float64 anchors and span origins, float32 span normals of ``index`` (cached with it)."""
+        key = ("warp_stage_extras", str(self.device))
+        if key not in index._derived:
+            index._derived[key] = dict(
+                anchor=self._up(np.ascontiguousarray(index.bundle_points[0], dtype=np.float64), wp.vec3d),
+                span_origin=self._up(np.ascontiguousarray(index.span_origin, dtype=np.float64), wp.vec3d),
+                span_normal=self._up(_f32(np.eye(3)[None] - index.span_projector), wp.mat33f))
+        return index._derived[key]
+
+    # Transfers ---------------------------------------------------------------------------------
+    def upload_take(self, markers, present) -> TakePairs:
+        n_frames, n_bundles = present.shape
+        n_pairs = int(np.count_nonzero(present))
+        markers_d = self._up(np.ascontiguousarray(markers, dtype=np.float64), wp.vec3d)
+        # The mask flat, with one trailing 0 so its exclusive scan ends in the total.
+        flat = np.zeros(n_frames * n_bundles + 1, dtype=np.int32)
+        flat[:-1] = present.ravel()
+        flat_d = self._up(flat, wp.int32)
+        scan = wp.empty_like(flat_d)
+        wp.utils.array_scan(flat_d, scan, inclusive=False)
+        pair_of = self._empty((n_frames, n_bundles), wp.int32)
+        pair_frame, pair_bundle = self._empty(n_pairs, wp.int32), self._empty(n_pairs, wp.int32)
+        pair_markers = self._empty(n_pairs, wp.vec3d)
+        wp.launch(batch.pair_index_kernel, dim=n_frames * n_bundles, inputs=[flat_d, scan, n_bundles, markers_d],
+                  outputs=[pair_of, pair_frame, pair_bundle, pair_markers], device=self.device)
+        return TakePairs(n_frames=int(n_frames), n_bundles=int(n_bundles), n_pairs=n_pairs, markers=markers_d,
+                         present=flat_d[:n_frames * n_bundles].reshape((n_frames, n_bundles)), pair_frame=pair_frame,
+                         pair_bundle=pair_bundle, pair_markers=pair_markers, pair_of=pair_of)
+
+    def upload_pairs(self, pair_markers, pair_bundle) -> TakePairs:
+        return TakePairs(n_frames=0, n_bundles=0, n_pairs=int(np.asarray(pair_bundle).size), markers=None,
+                         present=None, pair_frame=None, pair_bundle=self._up(_i32(pair_bundle), wp.int32),
+                         pair_markers=self._up(np.ascontiguousarray(pair_markers, dtype=np.float64), wp.vec3d))
+
+    def upload_geometry(self, shape_ids, weights, residual) -> LocalGeometry:
+        shape_ids = np.asarray(shape_ids)
+        if shape_ids.shape[2] == 4:
+            ids_d, weights_d = self._up(_i32(shape_ids), wp.vec4i), self._up(_f32(weights), wp.vec4f)
+        else:  # any K: (F, J, K) scalars, blend_frames_any_kernel
+            ids_d, weights_d = self._up(_i32(shape_ids), wp.int32), self._up(_f32(weights), wp.float32)
+        return LocalGeometry(shape_ids=ids_d, weights=weights_d, residual=self._up(_f32(residual), wp.vec3f),
+                             n_frames=int(shape_ids.shape[0]))
+
+    def to_host(self, array) -> np.ndarray:
+        return array.numpy()
+
+    # The paper's solve -------------------------------------------------------------------------
+    def project_to_span(self, take: TakePairs, index) -> Spanned:
+        extras = self._extras(index)
+        points, spanned = self._empty(take.n_pairs, wp.vec3f), self._empty(take.n_pairs, wp.vec3d)
+        wp.launch(batch.span_local_kernel, dim=take.n_pairs,
+                  inputs=[take.pair_markers, take.pair_bundle, extras["span_origin"], extras["span_normal"],
+                          extras["anchor"]], outputs=[points, spanned], device=self.device)
+        return Spanned(points=spanned, local=points)
+
+    def containing_simplices(self, spanned: Spanned, take: TakePairs, index,
+                             tolerance: float = CONTAINMENT_TOLERANCE_F32) -> Candidates:
+        """Float32 preselection, the oracle's float64 test and weights (rounded to float32)."""
+        offsets, simplex, weights = containment.containing_simplices(
+            spanned.local, take.pair_bundle, device_index(index, self.device), float(tolerance),
+            exact=(spanned.points, *containment.exact_weights_arguments(index, self.device)),
+            exact_tolerance=float(tolerance) - CONTAINMENT_TOLERANCE_F32)
+        return Candidates(simplex=simplex, weights=weights, offsets=offsets)
+
+    def project_outside(self, spanned: Spanned, inside: Candidates, take: TakePairs, index,
+                        tolerance: float = PROJECTION_TOLERANCE_F32) -> HullCandidates:
+        n_pairs = take.n_pairs
+        flags = wp.zeros(n_pairs + 1, dtype=wp.int32, device=self.device)
+        wp.launch(batch.outside_flag_kernel, dim=n_pairs, inputs=[inside.offsets], outputs=[flags], device=self.device)
+        slot, n_outside = containment.exclusive_offsets(flags)
+        if not n_outside:
+            return HullCandidates(n_outside=0, outside=self._empty(0, wp.int32), candidates=None, flags=flags,
+                                  slot=slot)
+        o_pair, o_points = self._empty(n_outside, wp.int32), self._empty(n_outside, wp.vec3f)
+        o_bundle, o_spanned = self._empty(n_outside, wp.int32), self._empty(n_outside, wp.vec3d)
+        wp.launch(batch.compact_outside_kernel, dim=n_pairs, inputs=[flags, slot, spanned.local, take.pair_bundle,
+                                                                    spanned.points],
+                  outputs=[o_pair, o_points, o_bundle, o_spanned], device=self.device)
+        dindex = device_index(index, self.device)
+        _, o_offsets, o_simplex, o_weights, _ = projection.project_outside(
+            o_points, o_bundle, dindex, float(tolerance),
+            exact=(o_spanned, *projection.exact_projection_arguments(index, dindex)))
+        return HullCandidates(n_outside=int(n_outside), outside=o_pair,
+                              candidates=Candidates(simplex=o_simplex, weights=o_weights, offsets=o_offsets),
+                              flags=flags, slot=slot)
+
+    def merge_candidates(self, inside: Candidates, hull: HullCandidates, take: TakePairs) -> Candidates:
+        n_pairs = take.n_pairs
+        if hull.candidates is None:
+            n = int(inside.simplex.shape[0])
+            pair, bundle = self._empty(n, wp.int32), self._empty(n, wp.int32)
+            wp.launch(batch.candidate_pairs_kernel, dim=n_pairs, inputs=[inside.offsets, take.pair_bundle],
+                      outputs=[pair, bundle], device=self.device)
+            return Candidates(simplex=inside.simplex, weights=inside.weights, pair=pair, offsets=inside.offsets,
+                              bundle=bundle)
+        outer = hull.candidates
+        counts = wp.zeros(n_pairs + 1, dtype=wp.int32, device=self.device)
+        wp.launch(batch.merged_count_kernel, dim=n_pairs, inputs=[inside.offsets, hull.flags, hull.slot, outer.offsets],
+                  outputs=[counts], device=self.device)
+        offsets = wp.empty_like(counts)
+        wp.utils.array_scan(counts, offsets, inclusive=False)
+        n = int(inside.simplex.shape[0]) + int(outer.simplex.shape[0])
+        simplex, weights = self._empty(n, wp.int32), self._empty(n, wp.vec4f)
+        pair, bundle = self._empty(n, wp.int32), self._empty(n, wp.int32)
+        wp.launch(batch.merged_fill_kernel, dim=n_pairs,
+                  inputs=[inside.offsets, inside.simplex, inside.weights, hull.flags, hull.slot, outer.offsets,
+                          outer.simplex, outer.weights, offsets, take.pair_bundle],
+                  outputs=[simplex, weights, pair, bundle], device=self.device)
+        return Candidates(simplex=simplex, weights=weights, pair=pair, offsets=offsets, bundle=bundle)
+
+    def costs(self, candidates: Candidates, take: TakePairs, index) -> Costs:
+        dindex = device_index(index, self.device)
+        anchor = self._extras(index)["anchor"]
+        reproduced = choice.reproduced_points(candidates.simplex, candidates.weights, candidates.bundle, dindex)
+        local_markers = self._empty((take.n_frames, take.n_bundles), wp.vec3f)
+        wp.launch(batch.local_markers_kernel, dim=(take.n_frames, take.n_bundles), inputs=[take.markers, anchor],
+                  outputs=[local_markers], device=self.device)
+        fit = choice.neighbour_fit_costs(candidates.pair, candidates.simplex, candidates.weights, take.pair_frame,
+                                         take.pair_bundle, local_markers, take.present, dindex)
+        total = self._empty(int(candidates.simplex.shape[0]), wp.float32)
+        wp.launch(batch.total_cost_kernel, dim=int(candidates.simplex.shape[0]),
+                  inputs=[reproduced, fit, candidates.pair, candidates.bundle, take.pair_markers, anchor],
+                  outputs=[total], device=self.device)
+        return Costs(total=total, reproduced=reproduced)
+
+    def choose_over_time(self, candidates: Candidates, costs: Costs, take: TakePairs, index, temporal_weight: float,
+                         *, tie_tolerance: float = TIE_TOLERANCE, tie_relative: float = TIE_RELATIVE):
+        return choice.choose_over_time(candidates.offsets, candidates.simplex, costs.total, take.pair_of,
+                                       device_index(index, self.device), float(temporal_weight), float(tie_tolerance),
+                                       float(tie_relative))
+
+    def gather(self, take: TakePairs, index, candidates, hull, costs, chosen) -> PaperChoice:
+        shape = (take.n_frames, take.n_bundles)
+        out = dict(simplex=self._empty(shape, wp.int32), shape_ids=self._empty(shape, wp.vec4i),
+                   weights=self._empty(shape, wp.vec4f), residual=self._empty(shape, wp.vec3d),
+                   residual32=self._empty(shape, wp.vec3f), inside=self._empty(shape, wp.int32))
+        if take.n_pairs:
+            inputs = [take.pair_of, chosen, candidates.simplex, candidates.weights, costs.reproduced, take.pair_markers,
+                      self._extras(index)["anchor"], hull.flags]
+        else:  # no marker at all: every (frame, bundle) gets the "missing" values, nothing is read
+            one = wp.zeros(1, dtype=wp.int32, device=self.device)
+            inputs = [take.pair_of, one, one, wp.zeros(1, dtype=wp.vec4f, device=self.device),
+                      wp.zeros(1, dtype=wp.vec3f, device=self.device), wp.zeros(1, dtype=wp.vec3d, device=self.device),
+                      self._extras(index)["anchor"], one]
+        wp.launch(batch.gather_kernel, dim=shape, inputs=[*inputs, device_index(index, self.device).simplex_shapes],
+                  outputs=list(out.values()), device=self.device)
+        return PaperChoice(simplex=out["simplex"], inside=out["inside"], residual=out["residual"],
+                           geometry=LocalGeometry(out["shape_ids"], out["weights"], out["residual32"], take.n_frames))
+
+    # The blend ---------------------------------------------------------------------------------
+    def blend_chunk_frames(self, n_vertices: int) -> int:
+        return max(1, _BLEND_BYTES_PER_LAUNCH // (12 * int(n_vertices)))
+
+    def blend_vertices(self, mesh, geometry: LocalGeometry, frames, stitching) -> wp.array:
+        offsets, bundles, weights = stitching
+        neutral = self._constant(mesh.neutral, wp.vec3f, _f32)
+        shapes = self._constant(mesh.shapes, wp.vec3f, _f32)
+        csr = (self._constant(offsets, wp.int32, _i32), self._constant(bundles, wp.int32, _i32),
+               self._constant(weights, wp.float32, _f32))
+        frames_d = self._up(_i32(frames), wp.int32)
+        out = self._empty((int(frames_d.shape[0]), mesh.n_vertices), wp.vec3f)
+        kernel = batch.blend_frames_kernel if geometry.shape_ids.ndim == 2 else batch.blend_frames_any_kernel
+        wp.launch(kernel, dim=out.shape, inputs=[neutral, shapes, geometry.shape_ids, geometry.weights,
+                                                 geometry.residual, *csr, frames_d], outputs=[out], device=self.device)
+        return out
 
     # The neighbourhood fit ----------------------------------------------------------------------
     def _fit_arrays(self, model):
@@ -281,13 +491,3 @@ class WarpBackend:
         smoothed, var, ll = temporal.smooth_chains(*self._chains(z, variance, q), float(dt), start_variance(variance))
         return smoothed.numpy(), var.numpy(), ll.numpy()
 
-
-# Device copies of fit models, keyed by (id(model), device), each dropped when its model dies.
-_FIT_ARRAYS: dict = {}
-
-
-def make_backend(device: str) -> WarpBackend:
-    """The Warp backend on ``device`` ("cpu" or "cuda"): the only place a device is chosen."""
-    if device not in ("cpu", "cuda"):
-        raise ValueError(f"device must be 'cpu' or 'cuda', got {device!r}")
-    return WarpBackend(device)

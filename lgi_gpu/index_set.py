@@ -32,17 +32,19 @@ import os
 import zipfile
 from dataclasses import dataclass, field, fields
 from pathlib import Path
-from types import SimpleNamespace
 
 import numpy as np
 
 from lgi_gpu.atomic import atomic_open
+from lgi_gpu.backends import as_stages
 from lgi_gpu.index import FORMAT_VERSION as INDEX_FORMAT_VERSION
 from lgi_gpu.index import IndexFileError, LgiIndex, mesh_stitching
 from lgi_gpu.npz import write_npz_stream
+from lgi_gpu.pipeline import blend_take, clear_weight_cache, stitching_weights
+from lgi_gpu.stages import BlendMesh, SolveStages
 
-__all__ = ["IndexEntry", "IndexSet", "Blender", "save_index_set", "load_index_set", "IndexFileError",
-           "SET_FORMAT_VERSION"]
+__all__ = ["IndexEntry", "IndexSet", "Blender", "entry_neutral_and_shapes", "save_index_set", "load_index_set",
+           "IndexFileError", "SET_FORMAT_VERSION"]
 
 SET_FORMAT_MAGIC = "lgi_gpu-index-set"
 SET_FORMAT_VERSION = 1
@@ -192,8 +194,8 @@ class Blender:
     """Natural-neighbour blend of per-bundle local geometry over a basis of shapes.
 
     ``x[f, v] = x0[v] + sum_b W[v, b] * (sum_k w[f, b, k] * basis[s[f, b, k], v] + r[f, b])``, the
-    core's stage 6 (:func:`lgi_gpu.fallback.solve.blend_vertices`) with any number K of (shape,
-    weight) pairs per bundle, then, with a rig and jaw parameters per frame, skinned:
+    solve's stage 6 (:func:`lgi_gpu.pipeline.blend_take`, on any backend) with any number K of
+    (shape, weight) pairs per bundle, then, with a rig and jaw parameters per frame, skinned:
     ``T(theta_f) x[f]`` (Eq. 2).
 
     Parameters
@@ -219,9 +221,7 @@ class Blender:
         self.weight_method = weight_method
         self.weight_resolution = int(weight_resolution)
         self.rig = rig
-        # What fallback.solve.blend_vertices reads of an index.
-        self._as_index = SimpleNamespace(n_vertices=int(self.neutral.shape[0]), neutral=self.neutral,
-                                         shapes=self.basis)
+        self.mesh = BlendMesh(self.neutral, self.basis)
 
     @classmethod
     def from_index(cls, index: LgiIndex) -> "Blender":
@@ -241,15 +241,11 @@ class Blender:
 
     def clear_cache(self) -> None:
         """Forget the natural-neighbour weights cached per set of present markers (for this stitching)."""
-        from lgi_gpu.pipeline import clear_weight_cache
-
         clear_weight_cache(self.stitching)
 
     def stitch_weights(self, mask: np.ndarray):
         """CSR natural-neighbour weights over the present bundles ``mask`` (J,), cached per mask
         (:func:`lgi_gpu.pipeline.stitching_weights`)."""
-        from lgi_gpu.pipeline import stitching_weights
-
         mask = np.asarray(mask, dtype=bool)
         if mask.all():
             return self.full_weights
@@ -276,7 +272,7 @@ class Blender:
         return out
 
     def blend(self, shape_ids, weights, residual, present, jaw=None, *, markers=None,
-              exact_bundles: bool = True) -> np.ndarray:
+              exact_bundles: bool = True, backend: str | SolveStages = "numpy") -> np.ndarray:
         """Dense meshes from per-bundle local geometry.
 
         Parameters
@@ -292,31 +288,21 @@ class Blender:
             present triangle bundles (minimum-norm, ``dx_c = beta_c r / |beta|^2``) so the bundle
             point lands on its marker; bundles on vertices need no nudge (skinning a vertex is
             exactly what unskinned its marker) beyond float rounding.
+        backend : {"numpy", "warp-cpu", "warp-cuda", "auto"} or SolveStages
+            Who blends (:func:`lgi_gpu.backends.get_backend`); skinning and nudging run on the host.
 
         Returns
         -------
         (F, V, 3) float64
         """
-        from lgi_gpu.fallback.solve import blend_vertices
-
+        stages = as_stages(backend)
         shape_ids = np.asarray(shape_ids)
         weights = np.asarray(weights, dtype=np.float64)
         residual = np.asarray(residual, dtype=np.float64)
         present = np.asarray(present, dtype=bool)
         n_frames = shape_ids.shape[0]
-        out = np.empty((n_frames, self.n_vertices, 3))
-        masks, mask_of_frame = np.unique(present, axis=0, return_inverse=True)
-        mask_of_frame = mask_of_frame.ravel()
-        per_chunk = max(1, 32 // max(4, shape_ids.shape[2]))
-        for m, mask in enumerate(masks):
-            frames = np.flatnonzero(mask_of_frame == m)
-            if not mask.any():
-                out[frames] = self.neutral
-                continue
-            csr = self.stitch_weights(mask)
-            for chunk in np.array_split(frames, -(-frames.size // 64)):
-                out[chunk] = blend_vertices(self._as_index, shape_ids[chunk], weights[chunk], residual[chunk],
-                                            *csr, frames_per_chunk=per_chunk)
+        geometry = stages.upload_geometry(shape_ids, weights, residual)
+        out = blend_take(stages, self.mesh, geometry, present, self.stitch_weights).astype(np.float64, copy=False)
         if jaw is not None and self.rig is not None:
             jaw = np.asarray(jaw, dtype=np.float64)
             for chunk in np.array_split(np.arange(n_frames), -(-n_frames // 32)):
@@ -348,7 +334,7 @@ def nudge_to_markers(vertices: np.ndarray, layout, markers: np.ndarray) -> np.nd
 # The file
 
 
-def _entry_neutral_and_shapes(neutral32: np.ndarray, basis32: np.ndarray, shape_map: np.ndarray, rig,
+def entry_neutral_and_shapes(neutral32: np.ndarray, basis32: np.ndarray, shape_map: np.ndarray, rig,
                               reference) -> tuple[np.ndarray, np.ndarray]:
     """An entry's neutral and shapes (float32) from the basis: the same operations at build and load.
 
@@ -516,7 +502,7 @@ def load_index_set(path: str | os.PathLike, *, dataset_fingerprint: str | None =
                         value = int(value)
                     values[name] = value
                 reference = None if meta["reference"] is None else np.array(meta["reference"])
-                _, shapes = _entry_neutral_and_shapes(neutral, basis, shape_map, rig, reference)
+                _, shapes = entry_neutral_and_shapes(neutral, basis, shape_map, rig, reference)
                 values["shapes"] = np.concatenate([np.zeros((1,) + shapes.shape[1:], np.float32), shapes])
                 if values["shapes"].shape[0] != meta["n_shapes"]:
                     raise IndexFileError(f"index set file {str(path)!r}: entry {meta['name']!r} has "

@@ -39,7 +39,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from lgi_gpu.index_set import IndexEntry, IndexSet, _entry_neutral_and_shapes, rest_stitching_arrays
+from lgi_gpu.backends import as_stages
+from lgi_gpu.index_set import IndexEntry, IndexSet, entry_neutral_and_shapes, rest_stitching_arrays
 from lgi_gpu.model import BundleLayout, Dataset, SolveResult
 
 __all__ = ["JawRig", "JawSolve", "estimate_jaw", "jaw_bins", "build_jaw_index", "solve_jaw",
@@ -441,7 +442,7 @@ def build_jaw_index(dataset: Dataset, layout: BundleLayout, rig: JawRig, *, bins
         reference = np.zeros(rig.n_params)
         reference[0] = 0.5 * (edges[k] + edges[k + 1])
         shape_map = np.concatenate([[0], members]).astype(np.int64)
-        posed_neutral, shapes = _entry_neutral_and_shapes(neutral32, basis, shape_map, rig, reference)
+        posed_neutral, shapes = entry_neutral_and_shapes(neutral32, basis, shape_map, rig, reference)
         sub = Dataset(neutral=posed_neutral, faces=dataset.faces, uv=dataset.uv, face_uv=dataset.face_uv,
                       shapes=shapes, names=tuple(basis_names[i] for i in members), marker_region=dataset.marker_region)
         if log is not None:
@@ -513,7 +514,7 @@ def solve_jaw_detailed(index_set: IndexSet, markers, jaw=None, *, backend: str =
     markers : (F, J, 3) float array, NaN where missing
     jaw : (F, P) or (F,) float array, optional
         Jaw parameters per frame; estimated from the markers when None (:func:`estimate_jaw`).
-    backend, params : as :func:`lgi_gpu.pipeline.solve`
+    backend, params : as :func:`lgi_gpu.pipeline.solve`; the blend runs on ``backend`` too.
     estimate : dict, optional
         Keyword arguments of :func:`estimate_jaw`.
     exact_bundles : bool
@@ -534,6 +535,7 @@ def solve_jaw_detailed(index_set: IndexSet, markers, jaw=None, *, backend: str =
         raise ValueError(f"solve_jaw needs a jaw index set, got kind {index_set.kind!r}")
     rig = index_set.rig
     layout = index_set.layout()
+    stages = as_stages(backend)
     markers = validate_markers(markers, index_set.n_bundles)
     n_frames, n_bundles = markers.shape[:2]
     estimated = jaw is None
@@ -555,7 +557,7 @@ def solve_jaw_detailed(index_set: IndexSet, markers, jaw=None, *, backend: str =
             continue
         posed = rig.repose(markers[frames], source=jaw[frames], target=entry.reference, skin=skin_b)
         # The paper's solve: the jaw path blends its simplices (method "paper" whatever params say).
-        sub = solve(entry.index, posed, backend=backend, params=replace(params or SolveParams(), method="paper"),
+        sub = solve(entry.index, posed, backend=stages, params=replace(params or SolveParams(), method="paper"),
                     vertices=False)
         simplex[frames] = sub.simplex
         shape_ids[frames] = entry.shape_map[sub.shape_ids]
@@ -565,8 +567,8 @@ def solve_jaw_detailed(index_set: IndexSet, markers, jaw=None, *, backend: str =
     blender = index_set.blender()
     unskinned = rig.unskin(markers, jaw, skin=skin_b)
     residual = np.where(present[..., None], unskinned - blender.bundle_points(shape_ids, weights), 0.0)
-    dense = (blender.blend(shape_ids, weights, residual, present, jaw, markers=markers, exact_bundles=exact_bundles)
-             if vertices else np.zeros((0, index_set.n_vertices, 3)))
+    dense = (blender.blend(shape_ids, weights, residual, present, jaw, markers=markers, exact_bundles=exact_bundles,
+                           backend=stages) if vertices else np.zeros((0, index_set.n_vertices, 3)))
     result = SolveResult(simplex=simplex, shape_ids=shape_ids, weights=weights, inside=inside, residual=residual,
                          present=present, vertices=dense)
     return JawSolve(result=result, jaw=jaw, estimated=estimated, bins=bins)

@@ -43,16 +43,17 @@ import scipy.sparse as sp
 from tqdm.auto import tqdm
 
 from lgi_gpu import build_workers
-from lgi_gpu.backends import get_backend
+from lgi_gpu.backends import as_stages
 from lgi_gpu.fallback import index_build, local_fit, temporal
 from lgi_gpu.fallback.index_build import TetParams
 from lgi_gpu.fallback.stitching import StitchingData
 from lgi_gpu.index import LgiIndex, mesh_stitching
 from lgi_gpu.model import BundleLayout, Dataset, SolveResult
+from lgi_gpu.stages import (Candidates, Costs, HullCandidates, LocalGeometry, PaperChoice, SolveStages, Spanned,
+                            TakePairs)
 
-BLEND_CHUNK_FRAMES = 64  # frames per blend call: bounds memory, paces the progress bar
-
-__all__ = ["BuildParams", "SolveParams", "build_index", "solve", "validate_markers"]
+__all__ = ["BuildParams", "SolveParams", "build_index", "solve", "solve_fit", "paper_stages", "blend_take",
+           "validate_markers"]
 
 
 @dataclass(frozen=True)
@@ -341,12 +342,12 @@ def validate_markers(markers, n_bundles: int, names=None, bundle_names=None) -> 
     return markers
 
 
-def candidate_simplices(stages, index: LgiIndex, pair_markers: np.ndarray, pair_bundle: np.ndarray):
-    """Solve stages 1-3 for present (frame, bundle) pairs: every candidate simplex with its weights.
+def candidate_simplices(stages: SolveStages, index: LgiIndex, pair_markers: np.ndarray, pair_bundle: np.ndarray):
+    """The paper solve's candidate stages (1-3) alone, for pairs given without their take.
 
     Parameters
     ----------
-    stages : a backend (:func:`lgi_gpu.backends.get_backend`)
+    stages : SolveStages (:func:`lgi_gpu.backends.get_backend`)
     index : LgiIndex
     pair_markers : (N, 3) float array ; pair_bundle : (N,) int array
 
@@ -357,23 +358,112 @@ def candidate_simplices(stages, index: LgiIndex, pair_markers: np.ndarray, pair_
     outside : (K,) int64
         Pairs no simplex contained (their candidates hold the closest hull point).
     """
-    # Stage 1: onto each cloud's span (identity for full-rank clouds).
-    spanned = stages.project_to_span(pair_markers, pair_bundle, index.span_origin, index.span_projector)
-    # Stage 2: containing simplices, via the grid.
-    pair, simplex, weights = stages.containing_simplices(spanned, pair_bundle, index)
-    # Stage 3: pairs no simplex contains are projected onto the hull.
-    outside = np.setdiff1d(np.arange(pair_markers.shape[0]), pair)
-    if outside.size:
-        _, o_pair, o_simplex, o_weights = stages.project_outside(spanned[outside], pair_bundle[outside], index)
-        pair = np.concatenate([pair, outside[o_pair]])
-        simplex = np.concatenate([simplex, o_simplex])
-        weights = np.concatenate([weights, o_weights])
-        order = np.lexsort((simplex, pair))
-        pair, simplex, weights = pair[order], simplex[order], weights[order]
-    return pair, simplex, weights, outside
+    take = stages.upload_pairs(np.asarray(pair_markers, dtype=np.float64), np.asarray(pair_bundle, dtype=np.int64))
+    if take.n_pairs == 0:
+        return np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros((0, 4)), np.zeros(0, np.int64)
+    trace = paper_stages(stages, index, take, temporal_weight=0.0, candidates_only=True)
+    host = stages.to_host
+    return (np.asarray(host(trace.candidates.pair), dtype=np.int64),
+            np.asarray(host(trace.candidates.simplex), dtype=np.int64),
+            np.asarray(host(trace.candidates.weights), dtype=np.float64),
+            np.asarray(host(trace.hull.outside), dtype=np.int64))
 
 
-def solve(index: LgiIndex, markers, *, backend: str = "numpy", params: SolveParams | None = None,
+@dataclass(eq=False)
+class PaperStages:
+    """What each stage of the paper's solve returned (backend-native, :mod:`lgi_gpu.stages`); the
+    candidate stages' fields only when the take has a present marker."""
+
+    take: TakePairs
+    spanned: Spanned | None = None
+    inside: Candidates | None = None
+    hull: HullCandidates | None = None
+    candidates: Candidates | None = None
+    costs: Costs | None = None
+    chosen: object | None = None
+    choice: PaperChoice | None = None
+
+
+def paper_stages(stages: SolveStages, index: LgiIndex, take: TakePairs, temporal_weight: float, *,
+                 candidates_only: bool = False) -> PaperStages:
+    """The paper's solve, stages 1-5, in order: the one place their order is written.
+
+    Parameters
+    ----------
+    stages : SolveStages
+    index : LgiIndex
+    take : TakePairs
+        From ``stages.upload_take`` (or ``stages.upload_pairs`` with ``candidates_only``).
+    temporal_weight : float
+        :attr:`SolveParams.temporal_weight`.
+    candidates_only : bool
+        Stop after the candidates (stages 1-3): ``costs``, ``chosen`` and ``choice`` stay None.
+
+    Returns
+    -------
+    PaperStages
+    """
+    trace = PaperStages(take=take)
+    if take.n_pairs:
+        # Stage 1: onto each cloud's span (identity for full-rank clouds).
+        trace.spanned = stages.project_to_span(take, index)
+        # Stage 2: containing simplices, via the grid.
+        trace.inside = stages.containing_simplices(trace.spanned, take, index)
+        # Stage 3: pairs no simplex contains are projected onto the hull; one candidate list per pair.
+        trace.hull = stages.project_outside(trace.spanned, trace.inside, take, index)
+        trace.candidates = stages.merge_candidates(trace.inside, trace.hull, take)
+        if candidates_only:
+            return trace
+        # Stage 4: how well each candidate's local geometry fits the neighbouring markers, plus the
+        # candidate's own distance to its marker (non-zero only for projected bundles).
+        trace.costs = stages.costs(trace.candidates, take, index)
+        # Stage 5: one candidate per pair, along time, gathered into (F, J) arrays.
+        trace.chosen = stages.choose_over_time(trace.candidates, trace.costs, take, index, temporal_weight)
+    trace.choice = stages.gather(take, index, trace.candidates, trace.hull, trace.costs, trace.chosen)
+    return trace
+
+
+def blend_take(stages: SolveStages, mesh, geometry: LocalGeometry, present: np.ndarray, weights_for_mask, *,
+               progress: bool = False) -> np.ndarray:
+    """Stage 6 of both solves: the natural-neighbour blend, one stitching per set of present markers.
+
+    Parameters
+    ----------
+    stages : SolveStages
+    mesh : LgiIndex or lgi_gpu.stages.BlendMesh
+        What the shape ids index (``neutral``, ``shapes``, ``n_vertices``).
+    geometry : LocalGeometry
+        Backend-native, (F, J, K).
+    present : (F, J) bool
+    weights_for_mask : callable
+        ``mask (J,) bool -> (offsets, bundles, weights)``, the stitching CSR over the present bundles.
+    progress : bool
+
+    Returns
+    -------
+    (F, V, 3) host array in ``stages.vertex_dtype``; frames with no marker are the neutral.
+    """
+    n_frames = present.shape[0]
+    dense = np.zeros((n_frames, mesh.n_vertices, 3), dtype=stages.vertex_dtype)
+    masks, mask_of_frame = np.unique(present, axis=0, return_inverse=True)
+    mask_of_frame = mask_of_frame.ravel()
+    per_call = stages.blend_chunk_frames(mesh.n_vertices)
+    bar = tqdm(total=n_frames, disable=not progress, leave=False, mininterval=0.5, desc="blending", unit="frame")
+    for m, mask in enumerate(masks):
+        frames = np.flatnonzero(mask_of_frame == m)
+        if not mask.any():
+            dense[frames] = mesh.neutral  # no marker at all: nothing to reconstruct from
+            bar.update(frames.size)
+            continue
+        stitching = weights_for_mask(mask)
+        for chunk in np.array_split(frames, -(-frames.size // per_call)):
+            dense[chunk] = stages.to_host(stages.blend_vertices(mesh, geometry, chunk, stitching))
+            bar.update(chunk.size)
+    bar.close()
+    return dense
+
+
+def solve(index: LgiIndex, markers, *, backend: str | SolveStages = "numpy", params: SolveParams | None = None,
           progress: bool = False, vertices: bool = True, fps: float = 30.0) -> SolveResult:
     """Reconstruct a dense mesh per frame from the markers of a take.
 
@@ -382,7 +472,7 @@ def solve(index: LgiIndex, markers, *, backend: str = "numpy", params: SolvePara
     index : LgiIndex
     markers : (F, J, 3) float array
         Bundle positions per frame; NaN marks a missing marker (solved without it).
-    backend : {"numpy", "warp-cpu", "warp-cuda", "auto"}
+    backend : {"numpy", "warp-cpu", "warp-cuda", "auto"} or SolveStages
     params : SolveParams, optional
     progress : bool
         Show a progress bar over the blend.
@@ -394,72 +484,26 @@ def solve(index: LgiIndex, markers, *, backend: str = "numpy", params: SolvePara
     Returns
     -------
     SolveResult
+        Vertices are float64 on NumPy, float32 on Warp.
     """
     params = params or SolveParams()
-    stages = get_backend(backend)
+    stages = as_stages(backend)
     markers = validate_markers(markers, index.n_bundles)
     if params.method == "fit":
         if not (np.isfinite(fps) and fps > 0):
             raise ValueError(f"fps must be a finite number > 0, got {fps}")
         return solve_fit(stages, index, markers, params, fps=float(fps), progress=progress, vertices=vertices)
-    n_frames, n_bundles = markers.shape[:2]
     present = ~np.isnan(markers).any(axis=2)
-    if vertices and hasattr(stages, "solve_take"):
-        # Warp: the whole take on the device (the same stage kernels, one upload, one download;
-        # lgi_gpu.kernels.batch). Vertices come back float32.
-        out = stages.solve_take(index, markers, present, params.temporal_weight,
-                                weights_for_mask=lambda mask: present_weights(index, mask))
-        return SolveResult(simplex=out["simplex"], shape_ids=out["shape_ids"], weights=out["weights"],
-                           inside=out["inside"], residual=out["residual"], present=present,
-                           vertices=out["vertices"])
-    pair_frame, pair_bundle = np.nonzero(present)  # pairs ordered by frame, then bundle
-    pair_markers = markers[pair_frame, pair_bundle]
-
-    # Stages 1-3: span projection, containing simplices, hull projection for the rest.
-    pair, simplex, weights, outside = candidate_simplices(stages, index, pair_markers, pair_bundle)
-    inside_pair = np.ones(pair_frame.size, dtype=bool)
-    inside_pair[outside] = False
-    # Stage 4: how well each candidate's local geometry fits the neighbouring markers, plus the
-    # candidate's own distance to its marker (non-zero only for projected bundles).
-    reproduced = stages.reproduced_points(simplex, weights, index, pair_bundle[pair])
-    own = np.linalg.norm(pair_markers[pair] - reproduced, axis=1)
-    fit = stages.neighbour_fit_costs(pair, simplex, weights, pair_frame, pair_bundle, markers, present, index)
-    # Stage 5: one candidate per pair, along time.
-    chosen = stages.choose_over_time(pair, simplex, fit + own, pair_frame, pair_bundle, n_frames, n_bundles,
-                                     index, params.temporal_weight)
-
-    result_simplex = np.full((n_frames, n_bundles), -1, dtype=np.int64)
-    result_shapes = np.zeros((n_frames, n_bundles, 4), dtype=np.int64)
-    result_weights = np.zeros((n_frames, n_bundles, 4))
-    result_weights[..., 0] = 1.0  # missing bundles: the neutral, never blended (weight 0)
-    result_residual = np.zeros((n_frames, n_bundles, 3))
-    result_inside = np.zeros((n_frames, n_bundles), dtype=bool)
-    result_simplex[pair_frame, pair_bundle] = simplex[chosen]
-    result_shapes[pair_frame, pair_bundle] = index.simplex_shapes[simplex[chosen]]
-    result_weights[pair_frame, pair_bundle] = weights[chosen]
-    result_residual[pair_frame, pair_bundle] = pair_markers - reproduced[chosen]
-    result_inside[pair_frame, pair_bundle] = inside_pair
-
-    # Stage 6: the natural-neighbour blend, with weights recomputed for each set of present markers.
-    dense = np.zeros((n_frames if vertices else 0, index.n_vertices, 3))
-    if vertices:
-        masks, mask_of_frame = np.unique(present, axis=0, return_inverse=True)
-        mask_of_frame = mask_of_frame.ravel()
-        bar = tqdm(total=n_frames, disable=not progress, leave=False, mininterval=0.5, desc="blending",
-                   unit="frame")
-        for m, mask in enumerate(masks):
-            frames = np.flatnonzero(mask_of_frame == m)
-            if not mask.any():
-                dense[frames] = index.neutral  # no marker at all: nothing to reconstruct from
-            else:
-                weights_csr = present_weights(index, mask)
-                for chunk in np.array_split(frames, -(-frames.size // BLEND_CHUNK_FRAMES)):
-                    dense[chunk] = stages.blend_vertices(index, result_shapes[chunk], result_weights[chunk],
-                                                         result_residual[chunk], *weights_csr)
-                    bar.update(chunk.size)
-        bar.close()
-    return SolveResult(simplex=result_simplex, shape_ids=result_shapes, weights=result_weights,
-                       inside=result_inside, residual=result_residual, present=present, vertices=dense)
+    take = stages.upload_take(markers, present)
+    choice = paper_stages(stages, index, take, params.temporal_weight).choice
+    dense = (blend_take(stages, index, choice.geometry, present, lambda mask: present_weights(index, mask),
+                        progress=progress) if vertices else np.zeros((0, index.n_vertices, 3)))
+    host = stages.to_host
+    return SolveResult(simplex=np.asarray(host(choice.simplex), dtype=np.int64),
+                       shape_ids=np.asarray(host(choice.geometry.shape_ids), dtype=np.int64),
+                       weights=np.asarray(host(choice.geometry.weights), dtype=np.float64),
+                       inside=np.asarray(host(choice.inside), dtype=bool),
+                       residual=np.asarray(host(choice.residual), dtype=np.float64), present=present, vertices=dense)
 
 
 # Noise assumed for takes too short to estimate their own (under a second): a typical optical
@@ -469,6 +513,7 @@ SHORT_TAKE_NOISE_MM = (0.3, 0.6)
 # far below any capture's noise. With exact markers the residual it leaves is carried (see solve_fit).
 NOISE_FLOOR_MM = 0.01
 OPERATOR_CACHE_SIZE = 64  # sets of present markers whose fit inverses are kept per fit model
+FIT_BLEND_CHUNK_FRAMES = 64  # frames per blend_fit call: bounds memory, paces the progress bar
 
 
 def fit_model(index: LgiIndex, rings: int) -> local_fit.FitModel:
@@ -510,7 +555,7 @@ def fit_operators(model: local_fit.FitModel, present: np.ndarray, variance: np.n
     return cache[key]
 
 
-def marker_noise_mm(stages, markers: np.ndarray, params: SolveParams, fps: float) -> tuple[float, float]:
+def marker_noise_mm(stages: SolveStages, markers: np.ndarray, params: SolveParams, fps: float) -> tuple[float, float]:
     """The noise (mm, across and along depth) the fit assumes: given, estimated, or for a short take assumed."""
     if params.noise_mm is not None:
         return float(params.noise_mm[0]), float(params.noise_mm[1])
@@ -520,7 +565,7 @@ def marker_noise_mm(stages, markers: np.ndarray, params: SolveParams, fps: float
                                    chains=stages)
 
 
-def solve_fit(stages, index: LgiIndex, markers: np.ndarray, params: SolveParams, *, fps: float,
+def solve_fit(stages: SolveStages, index: LgiIndex, markers: np.ndarray, params: SolveParams, *, fps: float,
               progress: bool = False, vertices: bool = True) -> SolveResult:
     """The neighbourhood fit (``SolveParams.method == "fit"``) of validated markers; see :func:`solve`."""
     n_frames, n_bundles = markers.shape[:2]
@@ -572,7 +617,7 @@ def solve_fit(stages, index: LgiIndex, markers: np.ndarray, params: SolveParams,
                 bar.update(frames.size)
                 continue
             offsets, bundles, weights = present_weights(index, mask)
-            for chunk in np.array_split(frames, -(-frames.size // BLEND_CHUNK_FRAMES)):
+            for chunk in np.array_split(frames, -(-frames.size // FIT_BLEND_CHUNK_FRAMES)):
                 dense[chunk] = stages.blend_fit(model, beta[chunk], alpha[chunk], params.global_prior,
                                                 params.local_prior, index.neutral, offsets, bundles, weights)
                 if exact:

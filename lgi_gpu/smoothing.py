@@ -4,8 +4,8 @@ Each bundle's local geometry in a frame is a sparse vector of shape weights (the
 shape ids and convex weights, :class:`lgi_gpu.model.SolveResult`). Smoothing takes a central moving
 average of these vectors over ``window`` frames (only frames where the bundle's marker is present
 count), merges repeated shape ids, and re-blends with :class:`lgi_gpu.index_set.Blender`, which
-accepts any number K of (shape, weight) pairs per bundle (``fallback.solve.blend_vertices``
-contracts over k with einsum; shorter rows are padded with weight 0).
+accepts any number K of (shape, weight) pairs per bundle on every backend (shorter rows are padded
+with weight 0).
 
 On the jaw path the weights are over the *unskinned* basis and each frame keeps its own jaw
 parameters: the average is relative to the jaw-skinned neutral, so the jaw animation itself is not
@@ -22,6 +22,7 @@ from __future__ import annotations
 import numpy as np
 
 from lgi_gpu.model import SolveResult
+from lgi_gpu.stages import SolveStages
 
 __all__ = ["moving_average_weights", "merge_pairs", "smooth_solve"]
 
@@ -123,7 +124,7 @@ def moving_average_weights(shape_ids, weights, present, window: int, residual=No
 
 
 def smooth_solve(blender, result: SolveResult, markers, *, window: int, recarry: bool = False,
-                 jaw=None) -> SolveResult:
+                 jaw=None, backend: str | SolveStages = "numpy") -> SolveResult:
     """Smooth a solve's local geometry over time and re-blend it.
 
     Parameters
@@ -141,6 +142,8 @@ def smooth_solve(blender, result: SolveResult, markers, *, window: int, recarry:
         (unskinned on the jaw path), so the surface passes through the markers again.
     jaw : (F, P) float array, optional
         The jaw parameters of a jaw solve (``JawSolve.jaw``); the blend is skinned by them.
+    backend : {"numpy", "warp-cpu", "warp-cuda", "auto"} or SolveStages
+        Who blends (:meth:`lgi_gpu.index_set.Blender.blend`).
 
     Returns
     -------
@@ -158,6 +161,6 @@ def smooth_solve(blender, result: SolveResult, markers, *, window: int, recarry:
             target = blender.rig.unskin(markers, jaw, skin=blender.rig.bundle_skin(blender.layout))
         res = np.where(present[..., None], target - blender.bundle_points(ids, w), 0.0)
     vertices = blender.blend(ids, w, res, present, jaw, markers=markers if recarry else None,
-                             exact_bundles=recarry)
+                             exact_bundles=recarry, backend=backend)
     return SolveResult(simplex=result.simplex, shape_ids=ids, weights=w, inside=result.inside, residual=res,
                        present=present, vertices=vertices)

@@ -34,7 +34,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from lgi_gpu.index_set import IndexEntry, IndexSet, _entry_neutral_and_shapes
+from lgi_gpu.backends import as_stages
+from lgi_gpu.index_set import IndexEntry, IndexSet, entry_neutral_and_shapes
 from lgi_gpu.model import BundleLayout, Dataset, SolveResult
 
 __all__ = ["TagSolve", "build_tag_index", "frame_costs", "choose_clouds", "solve_tags"]
@@ -93,7 +94,7 @@ def build_tag_index(dataset: Dataset, layout: BundleLayout, *, tags=None, includ
         if members.size < min_shapes:
             raise ValueError(f"the cloud of tag {name!r} holds {members.size} shapes, fewer than {min_shapes}")
         shape_map = np.concatenate([[0], members]).astype(np.int64)
-        _, shapes = _entry_neutral_and_shapes(neutral32, basis, shape_map, None, None)
+        _, shapes = entry_neutral_and_shapes(neutral32, basis, shape_map, None, None)
         sub = Dataset(neutral=neutral32, faces=dataset.faces, uv=dataset.uv, face_uv=dataset.face_uv, shapes=shapes,
                       names=tuple(basis_names[i] for i in members), marker_region=dataset.marker_region)
         if log is not None:
@@ -210,8 +211,8 @@ def solve_tags(index_set: IndexSet, markers, tag=None, *, switch_cost: float = 0
         See :func:`choose_clouds` (dataset units, like the costs).
     candidates : sequence of str, optional
         Entries competing in the fit (default all).
-    backend, params : as :func:`lgi_gpu.pipeline.solve`; the clouds are chosen by the paper's
-        solve's fit costs, so ``params.method`` is always "paper" here.
+    backend, params : as :func:`lgi_gpu.pipeline.solve` (the blend runs on ``backend`` too); the clouds
+        are chosen by the paper's solve's fit costs, so ``params.method`` is always "paper" here.
     vertices : bool
 
     Returns
@@ -223,6 +224,7 @@ def solve_tags(index_set: IndexSet, markers, tag=None, *, switch_cost: float = 0
     from lgi_gpu.pipeline import SolveParams, solve, validate_markers
 
     params = replace(params or SolveParams(), method="paper")
+    stages = as_stages(backend)
 
     if index_set.kind != "tags":
         raise ValueError(f"solve_tags needs a tag index set, got kind {index_set.kind!r}")
@@ -236,7 +238,7 @@ def solve_tags(index_set: IndexSet, markers, tag=None, *, switch_cost: float = 0
                                                                     for c in candidates]
         costs = np.full((n_frames, len(names)), np.inf)
         for c in cands:
-            subs[c] = solve(index_set.entries[c].index, markers, backend=backend, params=params, vertices=False)
+            subs[c] = solve(index_set.entries[c].index, markers, backend=stages, params=params, vertices=False)
             costs[:, c] = frame_costs(index_set.entries[c].index, subs[c], markers)
         cloud = choose_clouds(costs, switch_cost)
     else:
@@ -261,14 +263,14 @@ def solve_tags(index_set: IndexSet, markers, tag=None, *, switch_cost: float = 0
             sub = subs[c]
             take = frames
         else:
-            sub = solve(entry.index, markers[frames], backend=backend, params=params, vertices=False)
+            sub = solve(entry.index, markers[frames], backend=stages, params=params, vertices=False)
             take = slice(None)
         simplex[frames] = sub.simplex[take]
         shape_ids[frames] = entry.shape_map[sub.shape_ids[take]]
         weights[frames] = sub.weights[take]
         residual[frames] = sub.residual[take]
         inside[frames] = sub.inside[take]
-    dense = (index_set.blender().blend(shape_ids, weights, residual, present) if vertices
+    dense = (index_set.blender().blend(shape_ids, weights, residual, present, backend=stages) if vertices
              else np.zeros((0, index_set.n_vertices, 3)))
     result = SolveResult(simplex=simplex, shape_ids=shape_ids, weights=weights, inside=inside, residual=residual,
                          present=present, vertices=dense)
