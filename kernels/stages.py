@@ -328,12 +328,12 @@ class WarpStages:
                                                                     spanned.points],
                   outputs=[o_pair, o_points, o_bundle, o_spanned], device=self.device)
         dindex = device_index(index, self.device)
-        _, o_offsets, o_simplex, o_weights, _ = projection.project_outside(
+        _, o_offsets, o_simplex, o_weights, closest = projection.project_outside(
             o_points, o_bundle, dindex, float(tolerance),
             exact=(o_spanned, *projection.exact_projection_arguments(index, dindex)))
         return HullCandidates(n_outside=int(n_outside), outside=o_pair,
                               candidates=Candidates(simplex=o_simplex, weights=o_weights, offsets=o_offsets),
-                              flags=flags, slot=slot)
+                              closest=closest, flags=flags, slot=slot)
 
     def merge_candidates(self, inside: Candidates, hull: HullCandidates, take: TakePairs) -> Candidates:
         n_pairs = take.n_pairs

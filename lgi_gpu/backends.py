@@ -74,10 +74,11 @@ class NumpyStages:
         outside = np.setdiff1d(np.arange(take.n_pairs), inside.pair)
         if not outside.size:
             return HullCandidates(n_outside=0, outside=outside, candidates=None)
-        _, o_pair, o_simplex, o_weights = oracle.project_outside(spanned.points[outside], take.pair_bundle[outside],
-                                                                 index)
+        closest, o_pair, o_simplex, o_weights = oracle.project_outside(spanned.points[outside],
+                                                                       take.pair_bundle[outside], index)
         return HullCandidates(n_outside=int(outside.size), outside=outside,
-                              candidates=Candidates(simplex=o_simplex, weights=o_weights, pair=outside[o_pair]))
+                              candidates=Candidates(simplex=o_simplex, weights=o_weights, pair=outside[o_pair]),
+                              closest=closest)
 
     def merge_candidates(self, inside: Candidates, hull: HullCandidates, take: TakePairs) -> Candidates:
         if hull.candidates is None:

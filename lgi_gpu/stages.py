@@ -106,6 +106,8 @@ class HullCandidates:
     candidates : Candidates or None
         Their candidates (None when no pair is outside). NumPy: ``pair`` holds take pair ids;
         Warp: CSR rows per outside pair, in pair order.
+    closest : (K, 3) float64 native or None
+        The closest hull point of each outside pair (None when no pair is outside).
     flags, slot : (N + 1,) native or None
         Warp: 1 for an outside pair (0 inside; one trailing 0), and each pair's row among the
         outside pairs (an exclusive scan of the flags).
@@ -114,6 +116,7 @@ class HullCandidates:
     n_outside: int
     outside: Native
     candidates: Candidates | None
+    closest: Native | None = None
     flags: Native | None = None
     slot: Native | None = None
 

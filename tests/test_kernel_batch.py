@@ -1,11 +1,11 @@
-"""The batch path (a whole take on the device, lgi_gpu.kernels.batch) against the staged Warp
-path (NumPy in and out per stage) and the NumPy oracle.
+"""The driver on Warp (lgi_gpu.kernels.stages.WarpStages: a whole take on the device, the glue
+kernels of lgi_gpu.kernels.batch) against the NumPy oracle, on whole takes.
 
-Batch == staged: the same kernels on the same float32 inputs, so choices, shape ids, inside flags
-and weights must be identical, residuals too (float64 differences of the same values); vertices
-agree to 4 float32 ulps of the largest coordinate (identical in practice: the batch blend is the
-same arithmetic, a compiler could only contract it differently). Batch == oracle: within the
-tolerances of tests/test_kernel_parity.py (test_solve_end_to_end).
+Warp == oracle within the tolerances of tests/test_kernel_parity.py (test_solve_end_to_end): the
+same choices, shape ids and inside flags (the float64 test decides), weights to the simplex's
+float32 rounding, vertices to 4 float32 ulps of the largest coordinate plus 2e-6 of the scale.
+Also: the device take's counts (outside pairs, candidates) are the oracle's; a solve without
+vertices has the same choices; a take with no marker; the blend of K != 4 (shape, weight) pairs.
 
 Cases on the small grid dataset (tests/conftest.py): missing markers, bundles outside every
 simplex, a frame with no marker and one with a single marker; all markers present; one frame;
@@ -19,6 +19,7 @@ import pytest
 import warp as wp
 
 from lgi_gpu import pipeline
+from lgi_gpu.backends import NumpyStages
 from lgi_gpu.fallback import solve as oracle
 from lgi_gpu.kernels import stages
 from lgi_gpu.kernels.device_index import device_index
@@ -50,48 +51,20 @@ def take_markers(index, rng, n_frames: int, *, missing: float = 0.1, edge_frames
     return markers
 
 
-def staged_solve(index, markers, backend):
-    """The staged Warp path: pipeline.solve without vertices, then the per-mask blend it did."""
-    result = pipeline.solve(index, markers, backend=backend, vertices=False, params=PAPER)
-    stage_fns = stages.make_backend(backend.split("-", 1)[1])
-    dense = np.zeros((markers.shape[0], index.n_vertices, 3))
-    masks, inverse = np.unique(result.present, axis=0, return_inverse=True)
-    for m, mask in enumerate(masks):
-        frames = np.flatnonzero(inverse.ravel() == m)
-        if not mask.any():
-            dense[frames] = index.neutral
-            continue
-        csr = pipeline.present_weights(index, mask)
-        dense[frames] = stage_fns.blend_vertices(index, result.shape_ids[frames], result.weights[frames],
-                                                 result.residual[frames], *csr)
-    return result, dense
-
-
-def assert_batch_equals_staged(batch, staged, staged_vertices):
-    for key in ("present", "simplex", "shape_ids", "inside", "weights", "residual"):
-        got, want = getattr(batch, key), getattr(staged, key)
-        assert got.dtype == want.dtype, f"{key}: dtype {got.dtype}, staged {want.dtype}"
-        np.testing.assert_array_equal(got, want, err_msg=f"{key}: batch differs from the staged path")
-    assert batch.vertices.dtype == np.float32 and batch.vertices.shape == staged_vertices.shape
-    tol = 4 * ULP * float(np.abs(staged_vertices).max())
-    np.testing.assert_allclose(batch.vertices, staged_vertices, rtol=0, atol=tol,
-                               err_msg="vertices: batch differs from the staged path")
-
-
-def assert_batch_matches_oracle(index, batch, want):
+def assert_matches_oracle(index, got, want):
     """test_kernel_parity.test_solve_end_to_end's criteria, on whole frames."""
     rounding = device_index(index, "cpu").rounding
-    np.testing.assert_array_equal(batch.present, want.present)
-    differ = (batch.simplex != want.simplex) | (batch.inside != want.inside)
+    np.testing.assert_array_equal(got.present, want.present)
+    differ = (got.simplex != want.simplex) | (got.inside != want.inside)
     assert differ.mean() <= 0.05, f"{differ.mean():.1%} of the choices differ from the oracle"
     same = ~differ.any(axis=1)
     assert same.mean() >= 0.5, f"only {same.sum()} of {same.size} frames have the oracle's choices"
     keep = ~differ & want.present
-    np.testing.assert_array_less(np.abs(batch.weights[keep] - want.weights[keep]).max(axis=1),
+    np.testing.assert_array_less(np.abs(got.weights[keep] - want.weights[keep]).max(axis=1),
                                  2 * rounding[want.simplex[keep]] + 1e-6 + 1e-300)
     scale = float(np.abs(index.bundle_points - index.bundle_points[:1]).max()) + 1e-3
     tol = 4 * ULP * float(np.abs(want.vertices).max()) + 2e-6 * scale
-    np.testing.assert_allclose(batch.vertices[same], want.vertices[same], rtol=0, atol=tol)
+    np.testing.assert_allclose(got.vertices[same], want.vertices[same], rtol=0, atol=tol)
 
 
 @pytest.fixture(scope="module")
@@ -112,52 +85,46 @@ def case_markers(name, small_index, one_bundle_index):
 
 
 @pytest.mark.parametrize("name", ["mixed", "all_present", "one_frame", "one_bundle"])
-def test_batch_equals_staged_and_oracle(warp_device, name, small_index, one_bundle_index):
+def test_warp_take_matches_oracle(warp_device, name, small_index, one_bundle_index):
     index, markers = case_markers(name, small_index, one_bundle_index)
-    backend = f"warp-{warp_device}"
-    batch = pipeline.solve(index, markers, backend=backend, params=PAPER)  # routed through solve_take
-    staged, staged_vertices = staged_solve(index, markers, backend)
-    assert_batch_equals_staged(batch, staged, staged_vertices)
-    assert_batch_matches_oracle(index, batch, pipeline.solve(index, markers, backend="numpy", params=PAPER))
-    present = batch.present
+    got = pipeline.solve(index, markers, backend=f"warp-{warp_device}", params=PAPER)
+    assert got.vertices.dtype == np.float32
+    assert_matches_oracle(index, got, pipeline.solve(index, markers, backend="numpy", params=PAPER))
+    without = pipeline.solve(index, markers, backend=f"warp-{warp_device}", params=PAPER, vertices=False)
+    assert without.vertices.shape == (0, index.n_vertices, 3)
+    for key in ("simplex", "shape_ids", "inside", "weights", "residual"):
+        np.testing.assert_array_equal(getattr(without, key), getattr(got, key), err_msg=key)
+    present = got.present
     if name == "mixed":  # the case covers what it claims
-        assert (present & ~batch.inside).sum() > 0, "no outside bundle"
+        assert (present & ~got.inside).sum() > 0, "no outside bundle"
         assert (present.any(axis=1) & ~present.all(axis=1)).sum() >= 3, "too few frames with missing markers"
-        np.testing.assert_array_equal(batch.vertices[-2], index.neutral)  # no marker: the neutral
+        np.testing.assert_array_equal(got.vertices[-2], index.neutral)  # no marker: the neutral
 
 
-def test_solve_take_counts_and_unblended(warp_device, small_index):
-    """Without weights_for_mask, frames with missing markers are listed and left NaN; the rest
-    equal the full solve. The counts (outside pairs, candidates) are those of the staged path."""
+def test_device_take_counts_are_the_oracles(warp_device, small_index):
+    """The device take's pairs, outside pairs and candidate count equal the oracle's (the same driver)."""
     index = small_index
     markers = take_markers(index, np.random.default_rng(5), 10, missing=0.05)
-    markers[0] = take_markers(index, np.random.default_rng(6), 1, missing=0.0, edge_frames=False)[0]
     present = ~np.isnan(markers).any(axis=2)
-    backend = stages.make_backend(warp_device)
-    out = backend.solve_take(index, markers, present, 0.01)
-    partial = np.flatnonzero(present.any(axis=1) & ~present.all(axis=1))
-    np.testing.assert_array_equal(out["unblended_frames"], partial)
-    assert np.isnan(out["vertices"][partial]).all()
-    full = pipeline.solve(index, markers, backend=f"warp-{warp_device}", params=PAPER)
-    done = np.setdiff1d(np.arange(markers.shape[0]), partial)
-    np.testing.assert_array_equal(out["vertices"][done], full.vertices[done])
-    np.testing.assert_array_equal(out["simplex"], full.simplex)
-
+    traces = {}
+    for name, backend in (("oracle", NumpyStages()), ("warp", stages.WarpStages(warp_device))):
+        traces[name] = (backend, pipeline.paper_stages(backend, index, backend.upload_take(markers, present), 0.01))
+    (np_stages, want), (warp_stages, got) = traces["oracle"], traces["warp"]
+    assert got.take.n_pairs == want.take.n_pairs == int(present.sum())
+    assert got.hull.n_outside == want.hull.n_outside > 0
+    np.testing.assert_array_equal(warp_stages.to_host(got.hull.outside), want.hull.outside)
+    assert got.candidates.simplex.shape[0] == want.candidates.simplex.shape[0]
+    # The host-pair entry to the candidate stages gives the same lists on both backends.
     pair_frame, pair_bundle = np.nonzero(present)
-    spanned = backend.project_to_span(markers[pair_frame, pair_bundle], pair_bundle, index.span_origin,
-                                      index.span_projector)
-    pair, simplex, _ = backend.containing_simplices(spanned, pair_bundle, index)
-    outside = np.setdiff1d(np.arange(pair_frame.size), pair)
-    _, o_pair, _, _ = backend.project_outside(spanned[outside], pair_bundle[outside], index)
-    assert out["n_outside"] == outside.size > 0
-    assert out["n_candidates"] == simplex.size + o_pair.size
-
-    no_vertices = backend.solve_take(index, markers, present, 0.01, vertices=False)
-    assert no_vertices["vertices"].shape == (0, index.n_vertices, 3)
-    np.testing.assert_array_equal(no_vertices["simplex"], out["simplex"])
+    for backend in (np_stages, warp_stages):
+        pair, simplex, _, outside = pipeline.candidate_simplices(backend, index, markers[pair_frame, pair_bundle],
+                                                                 pair_bundle)
+        np.testing.assert_array_equal(pair, want.candidates.pair)
+        np.testing.assert_array_equal(simplex, want.candidates.simplex)
+        np.testing.assert_array_equal(outside, want.hull.outside)
 
 
-def test_solve_take_without_markers(warp_device, small_index):
+def test_take_without_markers(warp_device, small_index):
     """A take with no marker at all: every bundle missing, every frame the neutral."""
     markers = np.full((3, small_index.n_bundles, 3), np.nan)
     result = pipeline.solve(small_index, markers, backend=f"warp-{warp_device}", params=PAPER)
@@ -169,15 +136,40 @@ def test_solve_take_without_markers(warp_device, small_index):
     np.testing.assert_array_equal(result.residual, want.residual)
 
 
-def test_tolerance_defaults_are_the_staged_ones():
-    """The batch path uses the staged stages' float32 tolerances and the oracle's tie tolerance."""
+@pytest.mark.parametrize("n_pairs", [1, 4, 7])
+def test_blend_of_any_number_of_pairs(warp_device, small_index, n_pairs):
+    """blend_take on Warp with K (shape, weight) pairs per bundle (K = 4: the solve's kernel, else the
+    K-general one) equals the oracle's blend: float32 sums of float32 shapes, 4 ulps of the largest
+    coordinate plus 1e-6 of the shapes' scale (test_kernel_parity.test_blend_vertices's bound)."""
+    index = small_index
+    rng = np.random.default_rng(n_pairs)
+    n_frames = 9
+    shape_ids = rng.integers(0, index.n_shapes, (n_frames, index.n_bundles, n_pairs))
+    weights = rng.dirichlet(np.ones(n_pairs), (n_frames, index.n_bundles))
+    residual = rng.normal(0, 0.01, (n_frames, index.n_bundles, 3))
+    present = rng.random((n_frames, index.n_bundles)) > 0.1
+    present[0] = True
+    present[1] = False
+    weights_for_mask = lambda mask: pipeline.present_weights(index, mask)  # noqa: E731
+    results = {}
+    for name, backend in (("oracle", NumpyStages()), ("warp", stages.WarpStages(warp_device))):
+        geometry = backend.upload_geometry(shape_ids, weights, residual)
+        results[name] = pipeline.blend_take(backend, index, geometry, present, weights_for_mask)
+    want, got = results["oracle"], results["warp"]
+    assert got.dtype == np.float32 and want.dtype == np.float64
+    np.testing.assert_array_equal(got[1], np.broadcast_to(index.neutral, got[1].shape))
+    scale = float(np.abs(index.shapes).max())
+    np.testing.assert_allclose(got, want, rtol=0, atol=4 * ULP * float(np.abs(want).max()) + 1e-6 * scale)
+
+
+def test_tolerance_defaults_are_the_per_stage_ones():
+    """The driver's Warp stages use the per-stage kernels' float32 tolerances and the oracle's tie band."""
     import inspect
 
-    from lgi_gpu.kernels import batch
-
-    params = inspect.signature(batch.solve_on_device).parameters
+    for name in ("containing_simplices", "project_outside"):
+        driver = inspect.signature(getattr(stages.WarpStages, name)).parameters
+        per_stage = inspect.signature(getattr(stages.WarpBackend, name)).parameters
+        assert driver["tolerance"].default == per_stage["tolerance"].default, name
+    params = inspect.signature(stages.WarpStages.choose_over_time).parameters
     assert params["tie_tolerance"].default == oracle.TIE_TOLERANCE
-    staged = inspect.signature(stages.WarpBackend.containing_simplices).parameters
-    assert params["containment_tolerance"].default == staged["tolerance"].default
-    staged = inspect.signature(stages.WarpBackend.project_outside).parameters
-    assert params["projection_tolerance"].default == staged["tolerance"].default
+    assert params["tie_relative"].default == oracle.TIE_RELATIVE

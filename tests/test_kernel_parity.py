@@ -1,6 +1,10 @@
 """Parity of every Warp solve stage with the NumPy float64 oracle (lgi_gpu.fallback.solve).
 
-Each stage gets the oracle's own inputs on every available device (warp-cpu always, warp-cuda
+The oracle's stage inputs and outputs come from the production driver (``pipeline.paper_stages``
+on :class:`lgi_gpu.backends.NumpyStages`). Each kernel stage gets the oracle's own inputs
+(:class:`lgi_gpu.kernels.stages.WarpBackend`, the kernels behind the oracle's signatures), and the
+driver on :class:`lgi_gpu.kernels.stages.WarpStages` is compared with it stage by stage and end to
+end, on every available device (warp-cpu always, warp-cuda
 where ``warp.is_cuda_available()``), on seeded random datasets (a flat grid whose clouds have rank
 1, 2 and 3; a one-bundle index) and on the ICT face (a subset of the default layout), with the
 edge cases: markers exactly on simplex vertices and faces, far outside every simplex, missing
@@ -27,6 +31,7 @@ import pytest
 import warp as wp
 
 from lgi_gpu import pipeline
+from lgi_gpu.backends import NumpyStages
 from lgi_gpu.fallback import solve as oracle
 from lgi_gpu.kernels import stages
 from lgi_gpu.kernels.device_index import device_index
@@ -99,26 +104,19 @@ class Case:
 
 
 def _oracle_stages(index, markers) -> dict:
-    """Every oracle stage's inputs and outputs, as pipeline.solve wires them."""
+    """Every oracle stage's inputs and outputs, from the production driver (pipeline.paper_stages)."""
     present = ~np.isnan(markers).any(axis=2)
-    pair_frame, pair_bundle = np.nonzero(present)
-    pair_markers = markers[pair_frame, pair_bundle]
-    spanned = oracle.project_to_span(pair_markers, pair_bundle, index.span_origin, index.span_projector)
-    pair, simplex, weights = oracle.containing_simplices(spanned, pair_bundle, index)
-    outside = np.setdiff1d(np.arange(pair_frame.size), pair)
-    closest, o_pair, o_simplex, o_weights = oracle.project_outside(spanned[outside], pair_bundle[outside], index)
-    all_pair = np.concatenate([pair, outside[o_pair]])
-    order = np.lexsort((np.concatenate([simplex, o_simplex]), all_pair))
-    all_simplex = np.concatenate([simplex, o_simplex])[order]
-    all_weights = np.concatenate([weights, o_weights])[order]
-    all_pair = all_pair[order]
-    reproduced = oracle.reproduced_points(all_simplex, all_weights, index, pair_bundle[all_pair])
-    own = np.linalg.norm(pair_markers[all_pair] - reproduced, axis=1)
-    fit = oracle.neighbour_fit_costs(all_pair, all_simplex, all_weights, pair_frame, pair_bundle, markers, present, index)
-    return dict(present=present, pair_frame=pair_frame, pair_bundle=pair_bundle, pair_markers=pair_markers,
-                spanned=spanned, pair=pair, simplex=simplex, weights=weights, outside=outside, closest=closest,
-                o_pair=o_pair, o_simplex=o_simplex, o_weights=o_weights, all_pair=all_pair,
-                all_simplex=all_simplex, all_weights=all_weights, reproduced=reproduced, cost=fit + own)
+    trace = pipeline.paper_stages(NumpyStages(), index, NumpyStages().upload_take(markers, present),
+                                  PAPER.temporal_weight)
+    take, inside, hull, merged = trace.take, trace.inside, trace.hull, trace.candidates
+    assert hull.candidates is not None, "every case has pairs outside every simplex"
+    return dict(present=present, pair_frame=take.pair_frame, pair_bundle=take.pair_bundle,
+                pair_markers=take.pair_markers, spanned=trace.spanned.points, pair=inside.pair,
+                simplex=inside.simplex, weights=inside.weights, outside=hull.outside, closest=hull.closest,
+                o_pair=np.searchsorted(hull.outside, hull.candidates.pair), o_simplex=hull.candidates.simplex,
+                o_weights=hull.candidates.weights, all_pair=merged.pair, all_simplex=merged.simplex,
+                all_weights=merged.weights, reproduced=trace.costs.reproduced, cost=trace.costs.total,
+                chosen=trace.chosen)
 
 
 def make_grid_case():
@@ -197,7 +195,7 @@ def assert_close(what: str, got, want, atol) -> None:
                                   f"expected {want[worst]}")
 
 
-# Weights the kernels compute in float64 (the staged stages and the batch path: the oracle's
+# Weights the kernels compute in float64 (every Warp containment and hull stage: the oracle's
 # arithmetic on the oracle's float64 inputs) and round to float32: 6e-8 for a weight <= 1, plus
 # the float64 differences of summation order (eps times the matrix norm, < 3e-8 on the ICT index).
 EXACT_WEIGHT_ATOL = 1e-6
@@ -401,6 +399,34 @@ def test_blend_vertices(warp_device, case):
 # End to end
 # ------------------------------------------------------------------------------------------
 
+def test_driver_stages_on_warp_match_the_oracle(warp_device, case):
+    """pipeline.paper_stages on WarpStages, stage by stage, against the same driver on NumPy: the
+    production wiring, each stage fed its own backend's previous outputs.
+
+    Span points to float32 rounding (POSITION_RTOL); the candidates, the outside pairs and the
+    choices are the oracle's (the float64 test decides and weighs, see the module docstring);
+    weights to EXACT_WEIGHT_ATOL; costs to the float32 rounding of positions, as the
+    neighbour-fit stage test."""
+    s, index = case.staged, case.index
+    warp_stages = stages.WarpStages(warp_device)
+    trace = pipeline.paper_stages(warp_stages, index, warp_stages.upload_take(case.markers, s["present"]),
+                                  PAPER.temporal_weight)
+    host = warp_stages.to_host
+    np.testing.assert_array_equal(host(trace.take.pair_frame), s["pair_frame"])
+    np.testing.assert_array_equal(host(trace.take.pair_bundle), s["pair_bundle"])
+    offset = np.abs(s["pair_markers"] - index.span_origin[s["pair_bundle"]]).max(axis=1)
+    assert_close(f"{case.name} driver span", host(trace.spanned.points), s["spanned"],
+                 POSITION_RTOL * (offset[:, None] + case.scale))
+    np.testing.assert_array_equal(host(trace.hull.outside), s["outside"])
+    merged = trace.candidates
+    np.testing.assert_array_equal(host(merged.pair), s["all_pair"])
+    np.testing.assert_array_equal(host(merged.simplex), s["all_simplex"])
+    assert_close(f"{case.name} driver weights", host(merged.weights), s["all_weights"], EXACT_WEIGHT_ATOL)
+    scale = float(np.nanmax(np.abs(case.markers - index.bundle_points[0][None]))) + case.scale
+    assert_close(f"{case.name} driver costs", host(trace.costs.total), s["cost"], POSITION_RTOL * scale)
+    np.testing.assert_array_equal(host(trace.chosen), s["chosen"])
+
+
 def test_solve_end_to_end(warp_device, case):
     """pipeline.solve on Warp vs NumPy: the same choices, vertices within float32 tolerance.
 
@@ -442,13 +468,10 @@ def test_solve_end_to_end(warp_device, case):
 
 
 def test_tie_band_defaults_are_the_oracles():
-    """The staged stage, the whole-take path and the oracle break ties within the same band."""
+    """The per-stage kernels, the driver's Warp stage and the oracle break ties within the same band."""
     import inspect
 
-    from lgi_gpu.kernels import batch
-
-    for fn in (batch.solve_on_device, stages.WarpBackend.choose_over_time, stages.WarpBackend.solve_take,
-               oracle.choose_over_time):
+    for fn in (stages.WarpStages.choose_over_time, stages.WarpBackend.choose_over_time, oracle.choose_over_time):
         params = inspect.signature(fn).parameters
         assert params["tie_tolerance"].default == oracle.TIE_TOLERANCE, fn
         assert params["tie_relative"].default == oracle.TIE_RELATIVE, fn
