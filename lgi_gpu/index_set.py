@@ -12,7 +12,7 @@ on a sub-dataset, plus what every entry shares:
   different entries can be blended (and smoothed) together.
 * the rest stitching: geodesic distances from the bundles on the rest neutral and the
   natural-neighbour weights with every bundle present, for blending in the basis space.
-* an optional :class:`lgi_gpu.jaw.JawRig` (origin, axis, skin weights).
+* an optional :class:`lgi_gpu.model.JawRig` (origin, axis, skin weights).
 
 File format: ONE NPZ (no pickle), written to a temporary file and renamed. Key ``manifest`` is a
 JSON document (magic, format version, the LgiIndex format version, kind, entries, the key of every
@@ -39,6 +39,7 @@ from lgi_gpu.atomic import atomic_open
 from lgi_gpu.backends import as_stages
 from lgi_gpu.index import FORMAT_VERSION as INDEX_FORMAT_VERSION
 from lgi_gpu.index import IndexFileError, LgiIndex, mesh_stitching
+from lgi_gpu.model import BundleLayout, JawRig
 from lgi_gpu.npz import write_npz_stream
 from lgi_gpu.pipeline import blend_take, clear_weight_cache, stitching_weights
 from lgi_gpu.stages import BlendMesh, SolveStages
@@ -154,8 +155,6 @@ class IndexSet:
 
     def layout(self):
         """The bundle layout every entry was built for."""
-        from lgi_gpu.model import BundleLayout
-
         first = self.first
         return BundleLayout(tuple(str(n) for n in first.bundle_names), first.bundle_triangles,
                             first.bundle_barycentric)
@@ -226,8 +225,6 @@ class Blender:
     @classmethod
     def from_index(cls, index: LgiIndex) -> "Blender":
         """The blend of a plain index: its own shapes, neutral and stitching (no rig)."""
-        from lgi_gpu.model import BundleLayout
-
         layout = BundleLayout(tuple(str(n) for n in index.bundle_names), index.bundle_triangles,
                               index.bundle_barycentric)
         return cls(index.neutral, index.shapes, index.stitching(),
@@ -436,8 +433,6 @@ def load_index_set(path: str | os.PathLike, *, dataset_fingerprint: str | None =
     IndexFileError
         Not an index set, truncated or corrupt, another format version, or stale.
     """
-    from lgi_gpu.jaw import JawRig
-
     path = Path(path)
     if not path.is_file():
         raise IndexFileError(f"index set file {str(path)!r} does not exist")
@@ -538,7 +533,6 @@ def rest_stitching_arrays(dataset, layout, weight_method: str = "exact", weight_
     built from a dataset equals the blend of that dataset's plain index.
     """
     from lgi_gpu.fallback.stitching import StitchingData
-    from lgi_gpu.pipeline import stitching_weights
 
     distances = StitchingData.build(dataset, layout).distances.astype(np.float32)
     stitching = mesh_stitching(dataset.neutral.astype(np.float32), dataset.faces, dataset.uv.astype(np.float32),

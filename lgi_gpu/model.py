@@ -1,4 +1,4 @@
-"""The data model: a dataset of facial shapes, a bundle layout, and solve results.
+"""The data model: a dataset of facial shapes, a bundle layout, solve results, and the jaw rig.
 
 Every array is validated at construction, so a bad input fails here with a message that names it,
 never deep inside a stage. Dtype policy: positions and displacements are stored as given (float32 or
@@ -12,7 +12,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-__all__ = ["Dataset", "BundleLayout", "SolveResult", "fingerprint_arrays"]
+__all__ = ["Dataset", "BundleLayout", "SolveResult", "JawRig", "fingerprint_arrays"]
 
 
 def _finite(name: str, array: np.ndarray) -> None:
@@ -358,3 +358,119 @@ class SolveResult:
             arrays["noise_mm"] = np.asarray(self.noise_mm, dtype=np.float64)
             arrays["fitted_markers"] = np.asarray(self.fitted_markers, dtype=np.float32)
         return arrays
+
+
+class JawRig:
+    """A hinge jaw skinned by linear blend skinning.
+
+    Parameters
+    ----------
+    origin : (3,) float array
+        A point on the hinge axis.
+    axis : (3,) float array
+        Hinge direction (normalised here); positive angles turn by the right-hand rule.
+    skin_weights : (V,) float array in [0, 1]
+        How much of the jaw motion each vertex follows.
+    translation : bool
+        Parameters are ``(theta,)`` or, with translation, ``(theta, tx, ty, tz)`` (a slide of the
+        jaw, blended by the same skin weights).
+    """
+
+    def __init__(self, origin, axis, skin_weights, *, translation: bool = False) -> None:
+        origin = np.asarray(origin, dtype=np.float64).reshape(-1)
+        axis = np.asarray(axis, dtype=np.float64).reshape(-1)
+        skin = np.asarray(skin_weights, dtype=np.float64).reshape(-1)
+        if origin.shape != (3,) or axis.shape != (3,):
+            raise ValueError(f"origin and axis must be 3-vectors, got {origin.shape} and {axis.shape}")
+        length = np.linalg.norm(axis)
+        if not np.isfinite(length) or length == 0:
+            raise ValueError("axis must be a finite non-zero vector")
+        if not np.all(np.isfinite(skin)) or skin.min(initial=0.0) < 0 or skin.max(initial=0.0) > 1:
+            raise ValueError("skin_weights must be finite and in [0, 1]")
+        self.origin = origin
+        self.axis = axis / length
+        self.skin_weights = skin
+        self.translation = bool(translation)
+
+    @classmethod
+    def from_actor(cls, actor, *, translation: bool = False) -> "JawRig":
+        """The hinge of an :class:`lgi_gpu.ict.ActorFace` (its ground truth jaw, angle = parameter)."""
+        return cls(actor.jaw_hinge_origin, actor.jaw_hinge_axis, actor.jaw_skin_weights, translation=translation)
+
+    @property
+    def n_params(self) -> int:
+        return 4 if self.translation else 1
+
+    @property
+    def n_vertices(self) -> int:
+        return int(self.skin_weights.size)
+
+    def bundle_skin(self, layout: BundleLayout) -> np.ndarray:
+        """(J,) each bundle's skin weight: the barycentric blend of its triangle corners'."""
+        return np.einsum("jc,jc->j", self.skin_weights[layout.triangles], layout.barycentric)
+
+    def params(self, jaw, n_frames: int | None = None) -> np.ndarray:
+        """Jaw parameters as a float64 ``(..., P)`` array (a bare angle or angles get zero translation)."""
+        jaw = np.asarray(jaw, dtype=np.float64)
+        if n_frames is not None and jaw.ndim == 1 and jaw.shape[0] == n_frames and not (
+                n_frames == self.n_params and self.n_params > 1):
+            jaw = jaw[:, None]
+        if jaw.ndim == 0:
+            jaw = jaw[None]
+        if jaw.shape[-1] == 1 and self.n_params == 4:
+            jaw = np.concatenate([jaw, np.zeros(jaw.shape[:-1] + (3,))], axis=-1)
+        if jaw.shape[-1] != self.n_params:
+            raise ValueError(f"jaw parameters must have {self.n_params} values per frame "
+                             f"({'theta, tx, ty, tz' if self.translation else 'theta'}), got shape {jaw.shape}")
+        if not np.all(np.isfinite(jaw)):
+            raise ValueError("jaw parameters hold NaN or infinite values")
+        if n_frames is not None and (jaw.ndim != 2 or jaw.shape[0] != n_frames):
+            raise ValueError(f"jaw parameters must have one row per frame ({n_frames}), got shape {jaw.shape}")
+        return jaw
+
+    def _z(self, params, skin):
+        theta = params[..., 0][..., None]
+        return 1.0 - skin + skin * np.exp(1j * theta)
+
+    def repose(self, points, source=None, target=None, skin=None) -> np.ndarray:
+        """``T(target) T(source)^-1 points``: from one jaw pose to another (None = the rest pose).
+
+        Parameters
+        ----------
+        points : (..., n, 3) float array
+        source, target : (..., P) or (P,) float arrays, optional
+            Jaw parameters, with the leading axes of ``points`` (or none, shared by all).
+        skin : (n,) float array, optional
+            Skin weight of each point; default the rig's per-vertex weights (n = V).
+
+        Returns
+        -------
+        (..., n, 3) float64
+        """
+        p = np.asarray(points, dtype=np.float64)
+        skin = self.skin_weights if skin is None else np.asarray(skin, dtype=np.float64)
+        if p.shape[-2] != skin.shape[0]:
+            raise ValueError(f"points have {p.shape[-2]} rows but there are {skin.shape[0]} skin weights")
+        zero = np.zeros(self.n_params)
+        src = zero if source is None else np.asarray(source, dtype=np.float64)
+        tgt = zero if target is None else np.asarray(target, dtype=np.float64)
+        z_src, z_tgt = self._z(src, skin), self._z(tgt, skin)
+        if np.any(np.abs(z_src) < 1e-9):
+            raise ValueError("the source jaw pose is not invertible (a half-skinned vertex turned by pi)")
+        z = z_tgt / z_src
+        q = p - self.origin
+        if self.translation and source is not None:
+            q = q - skin[:, None] * src[..., None, 1:4]
+        along = (q @ self.axis)[..., None] * self.axis
+        out = self.origin + along + z.real[..., None] * (q - along) + z.imag[..., None] * np.cross(self.axis, q)
+        if self.translation and target is not None:
+            out = out + skin[:, None] * tgt[..., None, 1:4]
+        return out
+
+    def skin(self, points, jaw, skin=None) -> np.ndarray:
+        """``T(jaw) points``."""
+        return self.repose(points, target=jaw, skin=skin)
+
+    def unskin(self, points, jaw, skin=None) -> np.ndarray:
+        """``T(jaw)^-1 points``."""
+        return self.repose(points, source=jaw, skin=skin)

@@ -43,7 +43,7 @@ import scipy.sparse as sp
 from tqdm.auto import tqdm
 
 from lgi_gpu import build_workers
-from lgi_gpu.backends import as_stages
+from lgi_gpu.backends import as_stages, get_backend  # noqa: F401  (get_backend: callers reach the backends here too)
 from lgi_gpu.fallback import index_build, local_fit, temporal
 from lgi_gpu.fallback.index_build import TetParams
 from lgi_gpu.fallback.stitching import StitchingData

@@ -25,7 +25,7 @@ import pytest
 from lgi_gpu.index_set import Blender
 from lgi_gpu.jaw import JawRig, build_jaw_index, solve_jaw_detailed
 from lgi_gpu.model import Dataset
-from lgi_gpu.pipeline import SolveParams, build_index, solve
+from lgi_gpu.pipeline import SolveParams, solve
 from lgi_gpu.smoothing import smooth_solve
 from lgi_gpu.tag_clouds import build_tag_index, solve_tags
 
