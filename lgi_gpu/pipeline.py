@@ -9,7 +9,11 @@ Build (once per dataset and marker layout)::
       -> uniform grid over each bundle's simplices
       -> LgiIndex (saved with lgi_gpu.index.save_index)
 
-Solve (per take; every stage is the same call on every backend). The default, the neighbourhood
+Solve (per take). Every stage is a method of a backend (:class:`lgi_gpu.stages.SolveStages`:
+:class:`lgi_gpu.backends.NumpyStages` or :class:`lgi_gpu.kernels.stages.WarpStages`), and this module
+is the only place their order is written: :func:`solve_fit` for the fit, :func:`paper_stages` for
+the paper's stages 1-5, :func:`blend_take` for the blend of both (the jaw, tag and smoothing paths
+blend through it too, :class:`lgi_gpu.index_set.Blender`). The default, the neighbourhood
 fit (``SolveParams.method = "fit"``, :mod:`lgi_gpu.fallback.local_fit`)::
 
     markers (F, J, 3), NaN = missing
@@ -23,12 +27,15 @@ fit (``SolveParams.method = "fit"``, :mod:`lgi_gpu.fallback.local_fit`)::
 The paper's solve (``method = "paper"``)::
 
     markers (F, J, 3), NaN = missing
-      -> project onto each cloud's span
-      -> containing simplices (grid lookup + barycentric weights)
-      -> projection onto the hull for bundles outside every simplex
-      -> neighbour-fit cost of every candidate
-      -> choice along time per bundle
-      -> natural-neighbour blend of the local geometry into dense meshes
+      -> the present (frame, bundle) pairs (upload_take: on Warp the take goes up once)
+      -> project onto each cloud's span (project_to_span)
+      -> containing simplices (containing_simplices: grid lookup + barycentric weights)
+      -> projection onto the hull for bundles outside every simplex (project_outside),
+         one candidate list per pair (merge_candidates)
+      -> neighbour-fit cost of every candidate (costs)
+      -> choice along time per bundle, gathered into (F, J) arrays (choose_over_time, gather)
+      -> natural-neighbour blend of the local geometry into dense meshes (blend_vertices per set of
+         present markers; results and vertices come down once, to_host)
 """
 
 from __future__ import annotations

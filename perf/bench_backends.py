@@ -16,7 +16,7 @@ Stages timed (each after a warm-up call on a few frames, so Warp's compile is no
 
 * containment: span projection, grid lookup + containment, hull projection of the outside pairs
 * choice: reproduced points, neighbour-fit costs, the choice along time
-* batch (Warp): the whole take end to end through ``WarpBackend.solve_take``
+* batch (Warp): the whole take end to end through ``pipeline.solve`` on ``WarpStages``
   (:mod:`lgi_gpu.kernels.batch`): markers up once, every stage and the blend on the device,
   the results and float32 vertices down once (best of 3)
 * blend: the dense natural-neighbour blend; for Warp also the kernel alone on device-resident
@@ -44,6 +44,7 @@ import scipy.sparse as sp
 
 from lgi_gpu import build_workers, ict, layouts, pipeline
 from lgi_gpu.backends import get_backend, warp_available
+from lgi_gpu.fallback import solve as oracle
 from lgi_gpu.index import IndexFileError, load_index, save_index
 from lgi_gpu.model import BundleLayout, Dataset
 
@@ -265,18 +266,13 @@ def warp_blend_kernel_seconds(stages, index, shape_ids, weights, residual, offse
 
 
 def warp_batch_seconds(stages, index, markers, repeat: int = 3) -> float:
-    """The whole take through ``WarpBackend.solve_take``: upload, every stage, the blend, the
-    float32 download (best of ``repeat``, after a warm-up on a few frames)."""
-    present = ~np.isnan(markers).any(axis=2)
-
-    def weights_for_mask(mask):
-        return pipeline.present_weights(index, mask)
-
-    stages.solve_take(index, markers[:4], present[:4], 0.01, weights_for_mask=weights_for_mask)
+    """The whole take through ``pipeline.solve`` on the Warp stages: upload, every stage, the blend,
+    the float32 download (best of ``repeat``, after a warm-up on a few frames)."""
+    paper = pipeline.SolveParams(method="paper")
+    pipeline.solve(index, markers[:4], backend=stages, params=paper)
     best = np.inf
     for _ in range(repeat):
-        _, seconds = timed(lambda: stages.solve_take(index, markers, present, 0.01,
-                                                     weights_for_mask=weights_for_mask))
+        _, seconds = timed(lambda: pipeline.solve(index, markers, backend=stages, params=paper))
         best = min(best, seconds)
     return best
 
@@ -322,17 +318,24 @@ def fmt_bytes(n: float) -> str:
 # ------------------------------------------------------------------------------------------
 
 def bench_one(backend_name, index, markers, baseline_frames, log):
-    stages = get_backend(backend_name)
+    solve_stages = get_backend(backend_name)
+    # Each stage alone, host arrays in and out: the oracle's functions, or the kernels behind them.
+    if backend_name == "numpy":
+        stages = oracle
+    else:
+        from lgi_gpu.kernels.stages import make_backend  # Warp only where it is asked for
+
+        stages = make_backend(backend_name.split("-", 1)[1])
     frames = markers.shape[0] if backend_name != "numpy" else min(baseline_frames, markers.shape[0])
     # The baseline gets frames spread evenly over the take (outside pairs included in proportion).
     m = markers[np.linspace(0, markers.shape[0] - 1, frames).astype(int)] if frames < markers.shape[0] else markers
     # Warm-up: compile kernels, upload the index (the upload is per index, once).
-    warm = run_containment(stages, index, m[:4])
+    warm = run_containment(solve_stages, index, m[:4])
     sid, w, r = run_choice(stages, index, m[:4], warm)
     offsets, bundles, stitch_weights = index.stitching().weights(np.ones(index.n_bundles, dtype=bool))
     stages.blend_vertices(index, sid[:2], w[:2], r[:2], offsets, bundles, stitch_weights)
 
-    c, t_contain = timed(run_containment, stages, index, m)
+    c, t_contain = timed(run_containment, solve_stages, index, m)
     (shape_ids, weights, residual), t_choice = timed(run_choice, stages, index, m, c)
     blend_frames = frames
     _, t_blend = timed(stages.blend_vertices, index, shape_ids, weights, residual, offsets, bundles, stitch_weights)
@@ -340,7 +343,7 @@ def bench_one(backend_name, index, markers, baseline_frames, log):
                choice=fmt_rate(frames, t_choice), blend=fmt_rate(blend_frames, t_blend),
                candidates=c["simplex"].size, outside=c["n_outside"])
     if backend_name.startswith("warp"):
-        t_batch = warp_batch_seconds(stages, index, m)
+        t_batch = warp_batch_seconds(solve_stages, index, m)
         row["batch"] = fmt_rate(frames, t_batch)
         row["staged_sum"] = fmt_rate(frames, t_contain + t_choice + t_blend)
         per_frame = warp_blend_kernel_seconds(stages, index, shape_ids, weights, residual, offsets, bundles,
@@ -443,7 +446,7 @@ def main(argv=None) -> int:
     print()
     print("containment = span projection + containing simplices + hull projection; choice = reproduced points + "
           "neighbour-fit costs + choice along time; blend = dense blend, NumPy in and out (for Warp: upload, "
-          "kernel, float32 download); batch = the whole take end to end through WarpBackend.solve_take "
+          "kernel, float32 download); batch = the whole take end to end through pipeline.solve on WarpStages "
           "(markers up once, every stage and the blend on the device, results and float32 vertices down once; "
           "best of 3); blend kernel = the Warp kernel alone on device-resident inputs; blend floor = "
           "copy bandwidth / (float32 output + distinct shape rows read per frame). The NumPy baseline is timed on "
