@@ -5,7 +5,8 @@ Warp == oracle within the tolerances of tests/test_kernel_parity.py (test_solve_
 same choices, shape ids and inside flags (the float64 test decides), weights to the simplex's
 float32 rounding, vertices to 4 float32 ulps of the largest coordinate plus 2e-6 of the scale.
 Also: the device take's counts (outside pairs, candidates) are the oracle's; a solve without
-vertices has the same choices; a take with no marker; the blend of K != 4 (shape, weight) pairs.
+vertices has the same choices; a take with no marker; the blend of K != 4 (shape, weight) pairs;
+both backends implement the stage protocol (lgi_gpu.stages.SolveStages).
 
 Cases on the small grid dataset (tests/conftest.py): missing markers, bundles outside every
 simplex, a frame with no marker and one with a single marker; all markers present; one frame;
@@ -173,3 +174,21 @@ def test_tolerance_defaults_are_the_per_stage_ones():
     params = inspect.signature(stages.WarpStages.choose_over_time).parameters
     assert params["tie_tolerance"].default == oracle.TIE_TOLERANCE
     assert params["tie_relative"].default == oracle.TIE_RELATIVE
+
+
+def test_both_backends_implement_the_stage_protocol(warp_device):
+    """NumpyStages and WarpStages have every SolveStages method, with the protocol's positional
+    parameters in its order (a backend may add keyword-only or defaulted tolerances after them)."""
+    import inspect
+
+    from lgi_gpu.stages import SolveStages
+
+    methods = [name for name, value in vars(SolveStages).items() if inspect.isfunction(value)
+               and not name.startswith("_")]
+    assert len(methods) >= 17
+    for backend in (NumpyStages(), stages.WarpStages(warp_device)):
+        assert isinstance(backend, SolveStages), backend
+        for name in methods:
+            want = [p for p in inspect.signature(getattr(SolveStages, name)).parameters if p != "self"]
+            got = list(inspect.signature(getattr(backend, name)).parameters)[:len(want)]
+            assert got == want, f"{backend!r}.{name}{got} is not the protocol's {want}"
