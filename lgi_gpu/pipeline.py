@@ -50,7 +50,7 @@ import scipy.sparse as sp
 from tqdm.auto import tqdm
 
 from lgi_gpu import build_workers
-from lgi_gpu.backends import as_stages, get_backend  # noqa: F401  (get_backend: callers reach the backends here too)
+from lgi_gpu.backends import as_stages, get_backend
 from lgi_gpu.fallback import index_build, local_fit, temporal
 from lgi_gpu.fallback.index_build import TetParams
 from lgi_gpu.fallback.stitching import StitchingData
@@ -60,7 +60,7 @@ from lgi_gpu.stages import (Candidates, Costs, HullCandidates, LocalGeometry, Pa
                             TakePairs)
 
 __all__ = ["BuildParams", "SolveParams", "build_index", "solve", "solve_fit", "paper_stages", "blend_take",
-           "validate_markers"]
+           "candidate_simplices", "get_backend", "validate_markers"]
 
 
 @dataclass(frozen=True)

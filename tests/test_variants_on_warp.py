@@ -113,7 +113,8 @@ def tag_case(factories):
     for group in (np.arange(8), np.arange(8, 16)):
         for _ in range(10):
             a, b = rng.choice(group, 2, replace=False)
-            frames.append(base.neutral + rng.uniform(0.3, 0.6) * base.shapes[a] + rng.uniform(0.3, 0.6) * base.shapes[b])
+            wa, wb = rng.uniform(0.3, 0.6, 2)
+            frames.append(base.neutral + wa * base.shapes[a] + wb * base.shapes[b])
     markers = with_gaps(layout.positions(np.stack(frames)), rng)
     return build_tag_index(dataset, layout, log=None), markers, float(np.abs(base.shapes).max())
 
