@@ -74,7 +74,16 @@ def test_layout_from_take_refuses_far_markers(face, other_marker_set):
                          for k in (1, 2)))
     off = truth.copy()
     off[17] += 0.8 * normals[17] / np.linalg.norm(normals[17])  # 8 mm off the skin
-    with pytest.raises(ValueError, match=r"1 markers are farther than 3\.0 mm.*M017 [78]\.\d mm"):
+    # Under the 1 cm default: accepted, named with its distance; the others still land where they are.
+    accepted = layout_from_points(moved(off), other_marker_set.names, face.neutral, face.faces)
+    assert [name for name, _ in accepted.far] == ["M017"] and 7.0 < accepted.far[0][1] < 8.5
+    assert "M017 7." in accepted.far_summary() or "M017 8." in accepted.far_summary()
+    others = np.arange(len(truth)) != 17
+    assert 10.0 * np.abs(accepted.layout.positions(face.neutral) - truth)[others].max() < 0.01
+    with pytest.raises(ValueError, match=r"1 of 120 markers are farther than 3\.0 mm.*M017 [78]\.\d mm"):
+        layout_from_points(moved(off), other_marker_set.names, face.neutral, face.faces, max_distance=0.3)
+    off[17] += 0.8 * normals[17] / np.linalg.norm(normals[17])  # 16 mm: refused by default
+    with pytest.raises(ValueError, match=r"farther than 10\.0 mm.*M017 1[56]\.\d mm"):
         layout_from_points(moved(off), other_marker_set.names, face.neutral, face.faces)
     close = truth.copy()
     close[5] = close[6] + 0.01

@@ -18,7 +18,7 @@ fitting the neutral to those bundles.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -43,6 +43,10 @@ class ActorFit:
         Aligned marker minus the fitted bundle (NaN where missing), dataset units.
     layout : BundleLayout or None
         The layout found (by :func:`fit_actor_to_take`), else the one given.
+    far : tuple of (str, float)
+        Markers found off the face area (by :func:`fit_actor_to_take`): name and distance in mm,
+        farthest first. Their bundle is the nearest point of the face area; those on the skin
+        outside the area are left out of the identity fit.
     """
 
     neutral: np.ndarray
@@ -51,6 +55,7 @@ class ActorFit:
     translation: np.ndarray
     residual: np.ndarray
     layout: BundleLayout | None = None
+    far: tuple = ()
 
     def rms(self) -> float:
         present = ~np.isnan(self.residual).any(axis=1)
@@ -168,14 +173,19 @@ def fit_actor_neutral(markers, layout: BundleLayout, *, face=None, n_modes: int 
                     residual=residual, layout=layout)
 
 
-def fit_actor_to_take(points, names, *, face=None, rounds: int = 4, max_distance: float = 0.3,
-                      snap_to_vertex: bool = False, tangential_weight: float = 0.01, **options) -> ActorFit:
+def fit_actor_to_take(points, names, *, face=None, rounds: int = 4, max_distance: float = 1.0,
+                      near_distance: float = 0.3, snap_to_vertex: bool = False, tangential_weight: float = 0.01,
+                      landmarks=None, **options) -> ActorFit:
     """Fit an actor's neutral and their marker layout together, from a neutral-pose frame.
 
-    Round 1 finds the layout on the generic ICT neutral (markers of another face are up to a
-    centimetre off it, so no distance is refused yet), fits the identity to it; each next round
-    finds the layout again on the neutral fitted last and refits. The last round refuses markers
-    farther than ``max_distance`` from the surface.
+    Round 1 aligns the markers to the generic ICT neutral from wherever the capture put them
+    (:func:`lgi_gpu.capture.alignment.align_markers`), finds the layout on its face area (markers
+    of another face are up to a centimetre off it, so no distance is refused yet) and fits the
+    identity to it; each next round starts from the last pose, finds the layout again on the neutral
+    fitted last and refits, leaving out of the identity fit the markers on the skin but off the
+    face area (by more than ``near_distance``). Last, the layout is found once more on the fitted
+    neutral: markers farther than ``near_distance`` from its face area are named (``far``), those
+    farther than ``max_distance`` refused.
 
     Parameters
     ----------
@@ -184,8 +194,10 @@ def fit_actor_to_take(points, names, *, face=None, rounds: int = 4, max_distance
     names : sequence of J str
     face : IctFace, optional
     rounds : int
-    max_distance : float
-        Dataset units.
+    max_distance, near_distance : float
+        Dataset units (1 cm, 3 mm): see :func:`lgi_gpu.capture.layout_from_take.layout_from_points`.
+    landmarks : dict of str -> int, optional
+        Marker name -> ICT vertex it sits on: one more starting pose for the first alignment.
     tangential_weight : float
         See :func:`fit_actor_neutral`: the layout is found by projection, so the fit trusts the
         markers' distance across the surface more than their place along it.
@@ -199,7 +211,7 @@ def fit_actor_to_take(points, names, *, face=None, rounds: int = 4, max_distance
     ActorFit
         ``layout`` is the marker layout on the fitted neutral (on the ICT topology).
     """
-    from lgi_gpu.capture.layout_from_take import layout_from_points
+    from lgi_gpu.capture.layout_from_take import closest_points, layout_from_points
     from lgi_gpu.ict import load_ict_face
 
     face = load_ict_face() if face is None else face
@@ -208,14 +220,28 @@ def fit_actor_to_take(points, names, *, face=None, rounds: int = 4, max_distance
     region = face.narrow_face_vertex_count
     initial = None
     rounds = max(1, int(rounds))
+    skin = np.concatenate([face.faces[:, [0, 1, 2]], face.faces[:, [0, 2, 3]]]) if face.faces.shape[1] == 4 \
+        else face.faces
     for round_ in range(rounds):
-        found = layout_from_points(points, names, neutral, face.faces, marker_region=region,
-                                   max_distance=max_distance if round_ == rounds - 1 else np.inf,
-                                   initial=initial, snap_to_vertex=snap_to_vertex)
-        fit = fit_actor_neutral(points, found.layout, face=face, initial=(found.rotation, found.translation),
+        found = layout_from_points(points, names, neutral, face.faces, marker_region=region, max_distance=np.inf,
+                                   near_distance=near_distance, initial=initial,
+                                   landmarks=landmarks if initial is None else None)
+        # A marker on the skin but off the face area (a forehead row above it) is left out of the
+        # identity fit once the neutral is the actor's: fitted to the area's edge, it would stretch the
+        # area towards itself. One off both (the identity not fitted yet) stays in.
+        used = points.copy()
+        if round_ > 0:
+            on_skin = closest_points(found.aligned, neutral, skin)[0]
+            off_area = found.distances > np.maximum(near_distance, on_skin + near_distance)
+            if (~off_area).sum() >= 4:
+                used[off_area] = np.nan
+        fit = fit_actor_neutral(used, found.layout, face=face, initial=(found.rotation, found.translation),
                                 tangential_weight=tangential_weight, **options)
         neutral, initial = fit.neutral, (fit.rotation, fit.translation)
-    return fit
+    # The index's layout: on the fitted neutral's face area, where bundles may go.
+    found = layout_from_points(points, names, neutral, face.faces, marker_region=region, max_distance=max_distance,
+                               near_distance=near_distance, initial=initial, snap_to_vertex=snap_to_vertex)
+    return replace(fit, layout=found.layout, far=found.far)
 
 
 def retarget_dataset(dataset: Dataset, neutral) -> Dataset:

@@ -17,6 +17,39 @@ UNITS_PER_MM = 0.1  # the ICT face is in centimetres
 __all__ = ["add_parser"]
 
 
+#: What to run after ``lgi fit-actor --dataset-out``, in order (printed by it and in the folder's README.txt).
+WORKFLOW = ("the workflow from here: 1. lgi fit-actor (done), 2. lgi build --dataset {folder} --layout {layout} "
+            "--out actor_index.npz (reads the folder's face area), 3. lgi solve --index actor_index.npz --markers "
+            "TAKE --stabilise --out result.npz, 4. lgi render / lgi report on the result")
+
+
+def _landmarks(args) -> dict | None:
+    """``--landmarks``: a JSON object, marker name -> ICT (or --neutral) vertex id."""
+    if not getattr(args, "landmarks", None):
+        return None
+    path = Path(args.landmarks)
+    try:
+        pairs = json.loads(path.read_text(encoding="utf-8"))
+    except OSError as exc:
+        raise ValueError(f"--landmarks {args.landmarks}: cannot read it ({exc.strerror})") from None
+    except json.JSONDecodeError as exc:
+        raise ValueError(f"--landmarks {args.landmarks}: not valid JSON ({exc.msg}, line {exc.lineno}); expected "
+                         '{"marker": vertex, ...}') from None
+    if not isinstance(pairs, dict) or not all(isinstance(v, int) and not isinstance(v, bool) for v in pairs.values()):
+        raise ValueError(f"--landmarks {args.landmarks}: expected a JSON object of marker name -> vertex number, "
+                         'e.g. {"nose_tip": 3120, "chin": 2310, "forehead_c": 1880}')
+    return pairs
+
+
+def _alignment_line(fit) -> str:
+    alignment = fit.alignment
+    if alignment is None:
+        return ""
+    how = ("from the pose given" if alignment.n_starts == 1 else
+           f"best of {alignment.n_starts} starting poses ({alignment.start}), robust ICP")
+    return f"aligned to the face area ({how}); "
+
+
 def _read_frame(args):
     from lgi_gpu.capture.takes import read_take
 
@@ -43,11 +76,15 @@ def cmd_layout_from_take(args) -> int:
     else:
         vertices, faces, region = face.neutral, face.faces, face.narrow_face_vertex_count
     fit = layout_from_points(points, take.bundle_names, vertices, faces, marker_region=region,
-                             max_distance=args.max_distance_mm * UNITS_PER_MM, snap_to_vertex=args.snap)
+                             max_distance=args.max_distance_mm * UNITS_PER_MM, landmarks=_landmarks(args),
+                             snap_to_vertex=args.snap)
     save_layout(fit.layout, args.out)
     d = fit.distances / UNITS_PER_MM
-    print(f"wrote {args.out}: {fit.layout.n_bundles} bundles from frame {args.frame} of {args.take}; distance to the "
-          f"surface after alignment mean {d.mean():.2f} mm, max {d.max():.2f} mm")
+    print(f"wrote {args.out}: {fit.layout.n_bundles} bundles from frame {args.frame} of {args.take}; "
+          f"{_alignment_line(fit)}distance to the surface after alignment median {np.median(d):.2f} mm, "
+          f"max {d.max():.2f} mm")
+    if fit.far:
+        print(fit.far_summary())
     return 0
 
 
@@ -69,7 +106,7 @@ def cmd_fit_actor(args) -> int:
         fit = fit_actor_neutral(points[order], layout, noise=args.noise_mm * UNITS_PER_MM)
     else:
         fit = fit_actor_to_take(points, take.bundle_names, noise=args.noise_mm * UNITS_PER_MM,
-                                max_distance=args.max_distance_mm * UNITS_PER_MM)
+                                max_distance=args.max_distance_mm * UNITS_PER_MM, landmarks=_landmarks(args))
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     write_obj(out / "neutral.obj", fit.neutral, face.faces, uv=face.uv, face_uv=face.face_uv)
@@ -78,20 +115,34 @@ def cmd_fit_actor(args) -> int:
               translation=fit.translation, residual=fit.residual)
     print(f"fitted {len(fit.coefficients)} identity coefficients to {fit.layout.n_bundles} markers: residual RMS "
           f"{fit.rms() / UNITS_PER_MM:.2f} mm; wrote {out}/neutral.obj, layout.json, actor.npz")
+    if fit.far:
+        print(f"{len(fit.far)} markers lie off the face area (accepted, each bundle on the nearest point of the area; "
+              "those on the skin outside it are left out of the identity fit): " + ", ".join(f"{name} {mm:.1f} mm" for name, mm in fit.far[:12]))
     if args.dataset_out:
+        from tqdm import tqdm
+
         from lgi_gpu.ict import default_dataset
+        from lgi_gpu.obj_dataset import write_face_area
 
         dataset = retarget_dataset(default_dataset(n_poses=args.poses), fit.neutral)
         folder = Path(args.dataset_out)
         folder.mkdir(parents=True, exist_ok=True)
         write_obj(folder / "neutral.obj", dataset.neutral, dataset.faces, uv=dataset.uv, face_uv=dataset.face_uv)
-        for name, shape in zip(dataset.names, dataset.shapes):
+        for name, shape in tqdm(list(zip(dataset.names, dataset.shapes)), desc="writing shape OBJs", unit="shape",
+                                disable=args.quiet):
             write_obj(folder / f"{name}.obj", dataset.neutral + shape, dataset.faces)
+        write_face_area(folder, dataset.marker_region, dataset.n_vertices)
+        workflow = WORKFLOW.format(folder=folder, layout=out / "layout.json")
         with atomic_open(folder / "README.txt", "w", encoding="utf-8") as stream:
-            stream.write("The default dataset's displacements on the fitted neutral. Build with\n"
-                         f"  lgi build --dataset {folder} --layout {out / 'layout.json'}\n"
-                         f"(marker region: the first {dataset.marker_region} vertices)\n")
-        print(f"wrote the default dataset ({dataset.n_shapes} shapes) on the fitted neutral to {folder}")
+            stream.write("The default dataset's displacements on the fitted neutral, one OBJ per shape; face_area.json "
+                         f"holds the face area (the first {dataset.marker_region} vertices), which lgi build reads.\n"
+                         + workflow.replace(", ", ",\n") + "\n")
+        print(f"wrote the default dataset ({dataset.n_shapes} shapes) on the fitted neutral and its face area "
+              f"(face_area.json) to {folder}")
+        print(workflow)
+    else:
+        print(WORKFLOW.format(folder="DATASET_FOLDER", layout=out / "layout.json")
+              + " (give --dataset-out DATASET_FOLDER to write the actor's dataset for step 2)")
     return 0
 
 
@@ -116,6 +167,7 @@ def cmd_rig(args) -> int:
 
 
 def add_parser(sub) -> None:
+    from lgi_gpu.arguments import number
     from lgi_gpu.backends import BACKENDS
 
     def take_args(p):
@@ -123,8 +175,12 @@ def add_parser(sub) -> None:
         p.add_argument("--frame", type=int, default=0, help="a frame where the actor holds the neutral pose")
         p.add_argument("--mapping", help="JSON/CSV renaming the take's labels (null: leave a label out)")
         p.add_argument("--units", choices=("mm", "cm", "m"), help="units of the take (default: what the file says)")
-        p.add_argument("--max-distance-mm", type=float, default=3.0,
-                       help="refuse markers farther than this from the surface after alignment")
+        p.add_argument("--max-distance-mm", type=number(0.0, strict=True), default=10.0,
+                       help="refuse markers farther than this from the face area after alignment (default 10; "
+                            "those beyond 3 mm are accepted and named)")
+        p.add_argument("--landmarks", metavar="JSON",
+                       help='marker name -> mesh vertex pairs, e.g. {"nose_tip": 3120, ...}: one more starting pose '
+                            "for the alignment (at least 3 pairs; rarely needed)")
 
     p = sub.add_parser("layout-from-take", help="a bundle layout from a neutral-pose frame of a take")
     take_args(p)
@@ -140,6 +196,7 @@ def add_parser(sub) -> None:
     p.add_argument("--out", default="actor", help="folder for neutral.obj, layout.json, actor.npz")
     p.add_argument("--dataset-out", help="also write the default dataset on the fitted neutral here (OBJ folder)")
     p.add_argument("--poses", type=int, default=300, help="with --dataset-out: range-of-motion poses")
+    p.add_argument("--quiet", action="store_true", help="no progress bars")
     p.set_defaults(func=cmd_fit_actor)
 
     p = sub.add_parser("rig", help="actor-specific blendshapes and correctives from the ICT template rig")

@@ -2,11 +2,13 @@
 
 A capture team paints its own markers; the layout the index needs (triangle + barycentric
 coordinates per bundle) is found from a frame of the take where the actor holds the neutral pose:
-the frame is rigidly aligned to the neutral mesh (ICP: closest points on the triangle mesh and a
-weighted Kabsch, the far ones trimmed), then each marker is projected onto its closest point on the
-mesh (libigl's ``point_mesh_squared_distance``). A marker farther from the surface than
-``max_distance`` after alignment is refused: it is not on the face (a helmet marker, a mislabel) or
-the frame is not the neutral pose.
+the frame is rigidly aligned to the neutral mesh from wherever the capture put it
+(:mod:`lgi_gpu.capture.alignment`: a search of starting poses, then ICP with a robust loss), then
+each marker is projected onto its closest point on the mesh (libigl's ``point_mesh_squared_distance``).
+A real marker set has markers just off the face area (a forehead marker above it): those up to
+``max_distance`` (1 cm) are accepted, their bundle on the nearest point of the area, and the ones
+beyond ``near_distance`` (3 mm) are named in :attr:`LayoutFit.far`. A marker beyond ``max_distance``
+is refused: it is not on the face (a helmet marker, a mislabel) or the frame is not the neutral pose.
 """
 
 from __future__ import annotations
@@ -14,11 +16,10 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 from lgi_gpu.model import BundleLayout
 
-__all__ = ["LayoutFit", "closest_points", "align_to_surface", "layout_from_points", "layout_from_take"]
+__all__ = ["LayoutFit", "closest_points", "layout_from_points", "layout_from_take"]
 
 
 @dataclass(frozen=True, eq=False)
@@ -34,6 +35,11 @@ class LayoutFit:
         The alignment: ``mesh frame = rotation @ marker + translation``.
     aligned : (J, 3) float64
         The markers in the mesh frame.
+    far : tuple of (str, float)
+        The markers farther than the near distance from the surface (accepted up to the maximum):
+        name and distance in mm, farthest first.
+    alignment : Alignment or None
+        How the pose was found (None: the markers were in the mesh frame already).
     """
 
     layout: BundleLayout
@@ -41,6 +47,16 @@ class LayoutFit:
     rotation: np.ndarray
     translation: np.ndarray
     aligned: np.ndarray
+    far: tuple = ()
+    alignment: object = None
+
+    def far_summary(self) -> str:
+        """One clause naming the far markers ('' when there is none)."""
+        if not self.far:
+            return ""
+        listing = ", ".join(f"{name} {mm:.1f} mm" for name, mm in self.far[:12])
+        return (f"{len(self.far)} markers lie off the face area (accepted, each bundle on the nearest point of the "
+                f"area): {listing}{', ...' if len(self.far) > 12 else ''}")
 
 
 def _triangles(faces: np.ndarray) -> np.ndarray:
@@ -71,75 +87,9 @@ def closest_points(points, vertices, triangles) -> tuple[np.ndarray, np.ndarray,
     return np.sqrt(sq), tri, bary
 
 
-def align_to_surface(points, vertices, triangles, *, initial=None, iterations: int = 30,
-                     trim: float = 0.5) -> tuple[np.ndarray, np.ndarray]:
-    """Rigid ICP (point-to-plane) of marker positions onto a triangle mesh.
-
-    Parameters
-    ----------
-    points : (J, 3) float array
-        NaN rows are ignored.
-    vertices, triangles : the mesh
-    initial : (rotation (3, 3), translation (3,)), optional
-        Starting guess; default: the identity rotation, the markers' centroid moved onto the
-        centroid of their closest surface points.
-    iterations : int
-    trim : float
-        Dataset units (0.5 cm): closest-point pairs farther than this, or than 3x the median
-        distance, get a weight that falls off (Cauchy), so a few stray markers do not pull.
-
-    Returns
-    -------
-    rotation (3, 3), translation (3,)
-    """
-    points = np.asarray(points, dtype=np.float64)
-    use = ~np.isnan(points).any(axis=1)
-    if use.sum() < 3:
-        raise ValueError("fewer than 3 markers present: cannot align them to the mesh")
-    src = points[use]
-    if initial is None:
-        rotation = np.eye(3)
-        _, tri, bary = closest_points(src, vertices, triangles)
-        target = np.einsum("nc,ncd->nd", bary, np.asarray(vertices, np.float64)[np.asarray(triangles)[tri]])
-        translation = target.mean(axis=0) - src.mean(axis=0)
-    else:
-        rotation, translation = (np.asarray(a, dtype=np.float64) for a in initial)
-    vertices = np.asarray(vertices, dtype=np.float64)
-    triangles = np.asarray(triangles, dtype=np.int64)
-    face_normals = np.cross(vertices[triangles[:, 1]] - vertices[triangles[:, 0]],
-                            vertices[triangles[:, 2]] - vertices[triangles[:, 0]])
-    face_normals /= np.maximum(np.linalg.norm(face_normals, axis=1, keepdims=True), 1e-300)
-    for _ in range(iterations):
-        moved = src @ rotation.T + translation
-        dist, tri, bary = closest_points(moved, vertices, triangles)
-        target = np.einsum("nc,ncd->nd", bary, vertices[triangles[tri]])
-        scale = max(trim, 3.0 * float(np.median(dist)))
-        weights = 1.0 / (1.0 + (dist / scale) ** 2)
-        # Point-to-plane Gauss-Newton step (fast on a smooth surface, where point-to-point ICP
-        # crawls), with a weak point-to-point term so the surface cannot slide freely.
-        normals = face_normals[tri]
-        rows = [np.concatenate([np.cross(moved, normals), normals], axis=1)]  # d(n.(p + w x p + t))/d(w, t)
-        rhs = [np.einsum("nd,nd->n", normals, target - moved)]
-        row_weights = [weights]
-        for axis in range(3):
-            unit = np.zeros(3)
-            unit[axis] = 1.0
-            rows.append(np.concatenate([np.cross(moved, unit), np.tile(unit, (len(moved), 1))], axis=1))
-            rhs.append(target[:, axis] - moved[:, axis])
-            row_weights.append(0.05 * weights)
-        a, b, w = np.concatenate(rows), np.concatenate(rhs), np.concatenate(row_weights)
-        step = np.linalg.solve((a * w[:, None]).T @ a + 1e-12 * np.eye(6), (a * w[:, None]).T @ b)
-        increment = Rotation.from_rotvec(step[:3]).as_matrix()
-        rotation = increment @ rotation
-        translation = increment @ translation + step[3:]
-        if np.abs(step).max() < 1e-9:
-            break
-    return rotation, translation
-
-
 def layout_from_points(points, names, vertices, faces, *, marker_region: int | None = None,
-                       max_distance: float = 0.3, align: bool = True, initial=None, snap_to_vertex: bool = False,
-                       units_per_mm: float = 0.1) -> LayoutFit:
+                       max_distance: float = 1.0, near_distance: float = 0.3, align: bool = True, initial=None,
+                       landmarks=None, snap_to_vertex: bool = False, units_per_mm: float = 0.1) -> LayoutFit:
     """A bundle layout from markers on a neutral-pose face.
 
     Parameters
@@ -153,11 +103,16 @@ def layout_from_points(points, names, vertices, faces, *, marker_region: int | N
     marker_region : int, optional
         Only triangles whose vertices are all below it are candidates (the narrow face).
     max_distance : float
-        Dataset units (0.3 cm = 3 mm): markers farther from the surface after alignment are refused.
+        Dataset units (1 cm): markers farther from the surface after alignment are refused.
+    near_distance : float
+        Dataset units (0.3 cm = 3 mm): markers farther than this are accepted but named (``far``).
     align : bool
-        Rigidly align the markers to the mesh first (ICP); False if they are in its frame already.
+        Rigidly align the markers to the mesh first (:func:`lgi_gpu.capture.alignment.align_markers`);
+        False if they are in its frame already.
     initial : (rotation, translation), optional
-        ICP starting guess.
+        A known pose: the alignment only refines it (no search).
+    landmarks : dict of str -> int, optional
+        Marker name -> mesh vertex it sits on: one more starting pose for the search.
     snap_to_vertex : bool
         Put each bundle on the nearest vertex of its triangle (like the default layout) instead of
         its exact barycentric point.
@@ -183,21 +138,37 @@ def layout_from_points(points, names, vertices, faces, *, marker_region: int | N
         raise ValueError(f"markers {absent[:8]} are missing in the neutral frame; pick a frame where every "
                          "marker is seen")
     vertices = np.asarray(vertices, dtype=np.float64)
-    triangles = _triangles(faces)
-    if marker_region is not None:
-        triangles = triangles[np.all(triangles < int(marker_region), axis=1)]
+    skin = _triangles(faces)
+    triangles = skin if marker_region is None else skin[np.all(skin < int(marker_region), axis=1)]
+    alignment = None
     if align:
-        rotation, translation = align_to_surface(points, vertices, triangles, initial=initial)
+        from lgi_gpu.capture.alignment import align_markers
+
+        rows = None
+        if landmarks:
+            unknown = [n for n in landmarks if n not in names]
+            if unknown:
+                raise ValueError(f"landmark markers {unknown[:5]} are not in the take's markers {names[:5]}...")
+            rows = {names.index(n): int(v) for n, v in landmarks.items()}
+        alignment = align_markers(points, vertices, triangles, skin_triangles=skin, names=names, initial=initial,
+                                  landmarks=rows, units_per_mm=units_per_mm)
+        rotation, translation = alignment.rotation, alignment.translation
     else:
         rotation, translation = np.eye(3), np.zeros(3)
     aligned = points @ rotation.T + translation
     dist, tri, bary = closest_points(aligned, vertices, triangles)
-    far = np.flatnonzero(dist > max_distance)
-    if far.size:
-        listing = ", ".join(f"{names[j]} {dist[j] / units_per_mm:.1f} mm" for j in far[np.argsort(-dist[far])][:8])
-        raise ValueError(f"{far.size} markers are farther than {max_distance / units_per_mm:.1f} mm from the neutral "
-                         f"surface after alignment: {listing}; they are not on the face, mislabelled, or the frame "
-                         "is not a neutral pose")
+    refused = np.flatnonzero(dist > max_distance)
+    if refused.size:
+        listing = ", ".join(f"{names[j]} {dist[j] / units_per_mm:.1f} mm"
+                            for j in refused[np.argsort(-dist[refused])][:8])
+        how = (f"the pose was searched from {alignment.n_starts} starts and refined by robust ICP"
+               if alignment is not None and alignment.n_starts > 1 else "after alignment")
+        raise ValueError(f"{refused.size} of {len(names)} markers are farther than {max_distance / units_per_mm:.1f} mm "
+                         f"from the face area ({how}): {listing}; they are not on the face (a helmet or "
+                         "mislabelled marker: map it to null in --mapping), the frame is not a neutral pose "
+                         "(--frame), or give --max-distance-mm to accept them")
+    near = np.flatnonzero(dist > near_distance)
+    far = tuple((names[j], float(dist[j] / units_per_mm)) for j in near[np.argsort(-dist[near])])
     corners = triangles[tri]
     if snap_to_vertex:
         nearest = corners[np.arange(len(names)), np.argmax(bary, axis=1)]
@@ -215,7 +186,8 @@ def layout_from_points(points, names, vertices, faces, *, marker_region: int | N
                                  f"the same mesh vertex {vertex}; markers closer than the mesh's edge length cannot "
                                  "both be bundles (drop one)")
             owner[vertex] = j
-    return LayoutFit(layout=layout, distances=dist, rotation=rotation, translation=translation, aligned=aligned)
+    return LayoutFit(layout=layout, distances=dist, rotation=rotation, translation=translation, aligned=aligned,
+                     far=far, alignment=alignment)
 
 
 def layout_from_take(path_or_take, frame: int, vertices, faces, *, mapping=None, units=None,

@@ -1,0 +1,269 @@
+"""A take as a real capture exports it: ``lgi layout-from-take`` and ``lgi fit-actor`` on markers in the
+capture's coordinates (the face about 75 cm from the origin, turned, in centimetres, the head moving),
+with forehead markers 5-9 mm off the face area, as C3D and TRC.
+
+The synthetic capture: a 41-marker set (36 at random points of the face area's triangles near the
+default layout's spots, 5 on the forehead just above the area), on the ICT neutral or on another
+identity's, moved by a rigid pose (an arbitrary rotation, 75 cm offset) plus a small head motion
+(0.6-1.7 cm, about 1.5 degrees) and 0.1 mm noise.
+"""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from lgi_gpu.capture.layout_from_take import closest_points
+from lgi_gpu.capture.takes import write_trc
+from lgi_gpu.ict import identity_actor, load_ict_face
+from lgi_gpu.layouts import default_layout
+from lgi_gpu.model import BundleLayout
+
+ezc3d = pytest.importorskip("ezc3d")
+pytest.importorskip("igl")
+
+FPS = 60.0
+N_FRAMES = 30
+N_FACE_MARKERS = 36
+CAPTURE_ROTATION = Rotation.from_rotvec([0.5, 2.4, -0.8]).as_matrix()
+CAPTURE_OFFSET = np.array([38.0, 58.0, -30.0])  # cm: the face ends up about 75 cm from the origin
+NOISE_CM = 0.01  # 0.1 mm per axis
+
+
+@pytest.fixture(scope="module")
+def face():
+    return load_ict_face()
+
+
+def _area_triangles(face):
+    triangles = np.concatenate([face.faces[:, [0, 1, 2]], face.faces[:, [0, 2, 3]]])
+    return triangles[np.all(triangles < face.narrow_face_vertex_count, axis=1)]
+
+
+@pytest.fixture(scope="module")
+def marker_set(face):
+    """(face-area layout of 36 markers, 5 forehead vertex ids, 41 labels)."""
+    base = default_layout(count=N_FACE_MARKERS)
+    triangles = _area_triangles(face)
+    rng = np.random.default_rng(11)
+    chosen, bary = [], []
+    for vertex in base.triangles[:, 0]:
+        candidates = np.flatnonzero((triangles == vertex).any(axis=1))
+        chosen.append(triangles[rng.choice(candidates)])
+        bary.append(rng.dirichlet([2.0, 2.0, 2.0]))
+    names = tuple(f"F{k:02d}" for k in range(N_FACE_MARKERS))
+    on_area = BundleLayout(names, np.array(chosen), np.array(bary))
+    # Forehead markers: vertices outside the face area, in front, above it, 5-9 mm from it, spread
+    # across the brow.
+    neutral = face.neutral.astype(np.float64)
+    outside = np.arange(face.narrow_face_vertex_count, face.n_vertices)
+    distance = closest_points(neutral[outside], neutral, triangles)[0]
+    candidates = outside[(distance > 0.55) & (distance < 0.85) & (neutral[outside, 1] > 6.0)
+                         & (neutral[outside, 2] > 6.0)]
+    spots = np.linspace(neutral[candidates, 0].min() + 1.0, neutral[candidates, 0].max() - 1.0, 5)
+    forehead = np.array([candidates[np.argmin(np.abs(neutral[candidates, 0] - x))] for x in spots])
+    return on_area, forehead, names + tuple(f"FH{k}" for k in range(5))
+
+
+def capture_markers(neutral, marker_set, seed=0):
+    """(F, 41, 3) markers in capture coordinates (cm) and the per-frame capture pose, frame 0 neutral."""
+    on_area, forehead, _ = marker_set
+    points = np.concatenate([on_area.positions(neutral), np.asarray(neutral, np.float64)[forehead]])
+    t = np.linspace(0.0, 1.0, N_FRAMES)
+    wobble = Rotation.from_rotvec(np.stack([0.02 * np.sin(2 * np.pi * t), 0.015 * t, -0.01 * t], axis=1)).as_matrix()
+    drift = np.stack([1.2 * np.sin(np.pi * t), 0.6 * t, -0.8 * t], axis=1)  # up to about 1.7 cm
+    rotations = np.einsum("ij,fjk->fik", CAPTURE_ROTATION, wobble)
+    translations = CAPTURE_OFFSET + drift
+    moved = np.einsum("fij,nj->fni", rotations, points) + translations[:, None]
+    noisy = moved + np.random.default_rng(seed).normal(scale=NOISE_CM, size=moved.shape)
+    return noisy, points, rotations, translations
+
+
+def write_capture_c3d(path, markers_cm, labels):
+    c3d = ezc3d.c3d()
+    c3d["parameters"]["POINT"]["RATE"]["value"] = [FPS]
+    c3d["parameters"]["POINT"]["LABELS"]["value"] = tuple(labels)
+    c3d["parameters"]["POINT"]["UNITS"]["value"] = ["cm"]
+    homogeneous = np.ones((4, markers_cm.shape[1], markers_cm.shape[0]))
+    homogeneous[:3] = markers_cm.transpose(2, 1, 0)
+    c3d["data"]["points"] = homogeneous
+    c3d.write(str(path))
+    return path
+
+
+@pytest.fixture(scope="module")
+def ict_capture(face, marker_set, tmp_path_factory):
+    """The marker set on the ICT neutral, as C3D and TRC in capture coordinates."""
+    folder = tmp_path_factory.mktemp("ict_capture")
+    markers, truth, rotations, translations = capture_markers(face.neutral, marker_set)
+    labels = [f"Actor:{n}" for n in marker_set[2]]
+    write_capture_c3d(folder / "take.c3d", markers, labels)
+    write_trc(folder / "take.trc", markers, labels, fps=FPS, units="cm")
+    return {"folder": folder, "markers": markers, "truth": truth, "rotations": rotations, "translations": translations}
+
+
+def _run(argv, capsys):
+    from lgi_gpu.cli import main
+
+    code = main([str(a) for a in argv])
+    printed = capsys.readouterr()
+    return code, printed.out, printed.err
+
+
+def test_capture_is_what_the_issue_describes(ict_capture):
+    """The fixture itself: 41 markers, the face 50-100 cm from the origin, 0.6-1.7 cm of head motion."""
+    markers = ict_capture["markers"]
+    assert markers.shape == (N_FRAMES, 41, 3)
+    assert 50.0 < np.linalg.norm(markers[0].mean(axis=0)) < 100.0
+    drift = np.linalg.norm(ict_capture["translations"] - ict_capture["translations"][0], axis=1).max()
+    assert 0.6 <= drift <= 1.7, drift
+
+
+@pytest.mark.parametrize("suffix", ["c3d", "trc"])
+def test_layout_from_take_in_capture_coordinates(face, marker_set, ict_capture, suffix, tmp_path, capsys):
+    from lgi_gpu.layouts import load_layout
+
+    on_area, _, names = marker_set
+    code, out, err = _run(["layout-from-take", "--take", ict_capture["folder"] / f"take.{suffix}",
+                           "--out", tmp_path / "layout.json"], capsys)
+    assert code == 0, err
+    found = load_layout(tmp_path / "layout.json")
+    assert found.names == names  # the labels, "Actor:" dropped
+    # Layout error on the face-area markers: within the 0.1 mm noise (stated: 0.5 mm at most, the
+    # alignment's error being a small share of it).
+    error_mm = 10.0 * np.linalg.norm(found.positions(face.neutral)[:N_FACE_MARKERS] - on_area.positions(face.neutral),
+                                     axis=1)
+    assert error_mm.max() < 0.5, error_mm.max()
+    # The forehead markers are accepted and named as off the face area, with their distances.
+    assert "5 markers lie off the face area" in out
+    for k in range(5):
+        assert f"FH{k} " in out
+    assert "starting poses" in out
+
+
+def test_alignment_recovers_the_capture_pose(face, marker_set, ict_capture):
+    from lgi_gpu.capture.alignment import align_markers
+
+    markers = ict_capture["markers"][0]
+    alignment = align_markers(markers, face.neutral, _area_triangles(face), names=marker_set[2])
+    # Stated: 0.1 degrees and 0.5 mm at the markers, with 0.1 mm noise and 5 markers 7-8 mm off the area.
+    truth_rotation = ict_capture["rotations"][0]
+    angle = np.degrees(np.linalg.norm(Rotation.from_matrix(alignment.rotation @ truth_rotation).as_rotvec()))
+    assert angle < 0.1, angle
+    error_mm = 10.0 * np.linalg.norm(alignment.apply(markers) - ict_capture["truth"], axis=1)
+    assert error_mm.max() < 0.5, error_mm.max()
+    assert 10.0 * np.nanmax(alignment.distances[:N_FACE_MARKERS]) < 0.5
+    assert 10.0 * np.min(alignment.distances[N_FACE_MARKERS:]) > 5.0
+    # A start that searches no rotation (the identity pose given) does not get there: the search does the work.
+    from lgi_gpu.capture.alignment import refine_alignment
+
+    rotation, _ = refine_alignment(markers, face.neutral.astype(np.float64), _area_triangles(face), np.eye(3),
+                                   face.neutral[:face.narrow_face_vertex_count].mean(axis=0) - markers.mean(axis=0))
+    assert np.degrees(np.linalg.norm(Rotation.from_matrix(rotation @ truth_rotation).as_rotvec())) > 10.0
+
+
+def test_landmarks_give_a_start(face, marker_set, ict_capture):
+    from lgi_gpu.capture.layout_from_take import layout_from_points
+
+    on_area, _, names = marker_set
+    markers = ict_capture["markers"][0]
+    landmarks = {names[j]: int(on_area.triangles[j, np.argmax(on_area.barycentric[j])]) for j in (0, 10, 20, 30)}
+    fit = layout_from_points(markers, names, face.neutral, face.faces, marker_region=face.narrow_face_vertex_count,
+                             landmarks=landmarks)
+    assert fit.alignment.n_starts == 85  # 24 principal-axis assignments, 60 searched rotations, the landmarks
+    error_mm = 10.0 * np.linalg.norm(fit.layout.positions(face.neutral)[:N_FACE_MARKERS]
+                                     - on_area.positions(face.neutral), axis=1)
+    assert error_mm.max() < 0.5
+    with pytest.raises(ValueError, match=r"landmark markers \['nope'\] are not in the take"):
+        layout_from_points(markers, names, face.neutral, face.faces, landmarks={"nope": 3, "F00": 1, "F01": 2})
+
+
+@pytest.mark.slow(reason="fits an actor's identity on the ICT face (about 15 s on 2 cores)")
+def test_fit_actor_in_capture_coordinates(face, marker_set, tmp_path, capsys):
+    """Another identity (not the ICT face) captured the same way; fit-actor with its defaults."""
+    from lgi_gpu.obj_dataset import read_obj
+
+    actor = identity_actor(7, face=face)  # its face area is 2 mm (mean) from the ICT neutral's
+    markers, _, _, _ = capture_markers(actor.neutral, marker_set, seed=1)
+    take = write_capture_c3d(tmp_path / "actor.c3d", markers, [f"Actor:{n}" for n in marker_set[2]])
+    code, out, err = _run(["fit-actor", "--take", take, "--out", tmp_path / "actor"], capsys)
+    assert code == 0, err
+    region = face.narrow_face_vertex_count
+    fitted = read_obj(tmp_path / "actor" / "neutral.obj")[0]
+    # The fitted neutral is compared after a rigid fit to the truth (the identity modes carry some
+    # rigid motion, so the pose is only known up to it). Stated bound: the mean face-area error under
+    # 0.6 of the generic ICT face's (41 markers on a face area of 6706 vertices; measured about 0.5).
+    from lgi_gpu.capture.stabilise import rigid_fit
+
+    def aligned_error(mesh):
+        r, t = rigid_fit(mesh[:region], actor.neutral[:region], np.ones(region))
+        return 10.0 * np.linalg.norm(mesh[:region] @ r.T + t - actor.neutral[:region], axis=1).mean()
+
+    fitted_mm, generic_mm = aligned_error(fitted), aligned_error(face.neutral.astype(np.float64))
+    assert fitted_mm < 0.6 * generic_mm, (fitted_mm, generic_mm)
+    # Layout error of the face-area markers on the actor's true neutral. Where along the skin a marker
+    # sits is only weakly known (the fit trusts the distance across the skin), so the stated bound is a
+    # median of 2 mm, a fifth of the 1 cm marker spacing.
+    from lgi_gpu.layouts import load_layout
+
+    layout = load_layout(tmp_path / "actor" / "layout.json")
+    placed_mm = 10.0 * np.linalg.norm(layout.positions(actor.neutral)[:N_FACE_MARKERS]
+                                      - marker_set[0].positions(actor.neutral), axis=1)
+    assert np.median(placed_mm) < 2.0, np.median(placed_mm)
+    assert "5 markers lie off the face area" in out
+    assert all(f"FH{k} " in out for k in range(5))
+    assert "lgi build --dataset" in out and "lgi solve" in out  # the workflow, in order
+
+
+# ------------------------------------------------------------------------------------- bad inputs
+
+def _one_line_error(code, err):
+    assert code == 2
+    lines = [line for line in err.splitlines() if line.strip()]
+    assert len(lines) == 1 and lines[0].startswith("lgi: error:"), err
+    return lines[0]
+
+
+def test_markers_that_are_no_face_are_refused(marker_set, tmp_path, capsys):
+    scattered = np.random.default_rng(4).uniform(-40.0, 40.0, size=(2, 41, 3)) + CAPTURE_OFFSET
+    take = write_capture_c3d(tmp_path / "scattered.c3d", scattered, marker_set[2])
+    code, _, err = _run(["layout-from-take", "--take", take, "--out", tmp_path / "l.json"], capsys)
+    line = _one_line_error(code, err)
+    assert "starting poses" in line and "--units" in line and "--landmarks" in line
+    assert not (tmp_path / "l.json").exists()
+
+
+def test_far_markers_beyond_the_limit_are_refused_by_name(ict_capture, tmp_path, capsys):
+    code, _, err = _run(["layout-from-take", "--take", ict_capture["folder"] / "take.c3d", "--max-distance-mm", "4",
+                         "--out", tmp_path / "l.json"], capsys)
+    line = _one_line_error(code, err)
+    assert "5 of 41 markers are farther than 4.0 mm" in line and "FH" in line and "--max-distance-mm" in line
+
+
+@pytest.mark.parametrize("content, message", [
+    ("{oops", "not valid JSON"),
+    ('{"F00": "nose"}', "marker name -> vertex number"),
+    ('{"F00": 1, "F01": 2}', "a pose needs at least 3"),
+    ('{"F00": 1, "F01": 2, "F02": 99999999}', "outside the mesh's"),
+])
+def test_bad_landmarks_are_refused(ict_capture, tmp_path, capsys, content, message):
+    (tmp_path / "landmarks.json").write_text(content)
+    code, _, err = _run(["layout-from-take", "--take", ict_capture["folder"] / "take.c3d", "--landmarks",
+                         tmp_path / "landmarks.json", "--out", tmp_path / "l.json"], capsys)
+    assert message in _one_line_error(code, err)
+
+
+def test_too_few_markers_and_bad_frame(marker_set, tmp_path, capsys):
+    markers = np.full((1, 41, 3), np.nan)
+    markers[0, :2] = [[1.0, 2.0, 3.0], [2.0, 2.0, 3.0]]
+    take = write_capture_c3d(tmp_path / "sparse.c3d", markers, marker_set[2])
+    code, _, err = _run(["layout-from-take", "--take", take, "--out", tmp_path / "l.json"], capsys)
+    assert "missing in the neutral frame" in _one_line_error(code, err)
+    code, _, err = _run(["fit-actor", "--take", take, "--frame", "3", "--out", tmp_path / "a"], capsys)
+    assert "outside the take's 1 frames" in _one_line_error(code, err)
+    with pytest.raises(SystemExit) as exit_info:  # argparse refuses the option itself
+        _run(["layout-from-take", "--take", take, "--max-distance-mm", "0"], capsys)
+    assert exit_info.value.code == 2 and "must be > 0" in capsys.readouterr().err
