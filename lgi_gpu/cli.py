@@ -29,7 +29,7 @@ UNITS_PER_MM = 0.1  # the ICT face and the embedded dataset are in centimetres
 EXTENSION_COMMANDS: tuple[str, ...] = ("lgi_gpu.batch", "lgi_gpu.capture.commands", "lgi_gpu.viz.render", "lgi_gpu.viz.report", "lgi_gpu.viz.preview", "lgi_gpu.set_commands")
 
 
-def _load_dataset(spec: str, poses: int):
+def _load_dataset(spec: str, poses: int, progress: bool = False):
     if spec == "default":
         from lgi_gpu.ict import default_dataset
 
@@ -39,7 +39,7 @@ def _load_dataset(spec: str, poses: int):
         raise ValueError(f"--dataset {spec!r} is neither 'default' nor a folder of OBJ files")
     from lgi_gpu.obj_dataset import load_obj_folder
 
-    return load_obj_folder(path)
+    return load_obj_folder(path, progress=progress)
 
 
 def _load_layout(spec: str, dataset):
@@ -156,7 +156,7 @@ def cmd_build(args) -> int:
     from lgi_gpu.pipeline import build_index
 
     _check_build_paths(args)
-    dataset = _load_dataset(args.dataset, args.poses)
+    dataset = _load_dataset(args.dataset, args.poses, progress=not args.quiet)
     layout = _load_layout(args.layout, dataset)
     layout.check_against(dataset)
     warn_static_bundles(dataset, layout)

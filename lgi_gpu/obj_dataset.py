@@ -6,11 +6,17 @@ on the ICT face: ``process=False`` splits the 138 UV-seam vertices (9547 vertice
 ``process=True`` merges vertices and may reorder them. None keeps both the file's vertex order and
 per-corner uvs. Here the file's ``v`` records are the vertices, exactly, and the per-corner uv
 indices of ``f v/vt`` records are kept as ``face_uv``.
+
+A dataset folder may hold ``face_area.json``, the face area (the dataset's ``marker_region``: where
+markers go, what the index covers and renders frame): ``{"vertex_count": V, "face_area_vertices": N}``
+says vertices ``[0, N)`` of the V are the face area (``lgi fit-actor --dataset-out`` writes it).
 """
 
 from __future__ import annotations
 
 from pathlib import Path
+
+import json
 
 import numpy as np
 
@@ -18,7 +24,47 @@ from lgi_gpu.atomic import atomic_open
 
 from lgi_gpu.model import Dataset
 
-__all__ = ["read_obj", "load_obj_folder", "write_obj"]
+__all__ = ["read_obj", "load_obj_folder", "write_obj", "write_face_area", "read_face_area", "FACE_AREA_FILE"]
+
+FACE_AREA_FILE = "face_area.json"
+
+
+def write_face_area(folder, face_area_vertices: int, vertex_count: int) -> Path:
+    """Write a dataset folder's ``face_area.json``: vertices ``[0, face_area_vertices)`` are the face area."""
+    path = Path(folder) / FACE_AREA_FILE
+    with atomic_open(path, "w", encoding="utf-8") as stream:
+        json.dump({"vertex_count": int(vertex_count), "face_area_vertices": int(face_area_vertices),
+                   "description": "vertices [0, face_area_vertices) are the face area: where markers go, what the "
+                                  "index covers and renders frame"}, stream, indent=1)
+    return path
+
+
+def read_face_area(folder, vertex_count: int) -> int | None:
+    """The face area of a dataset folder (``face_area.json``) as a vertex count, or None without the file.
+
+    Raises
+    ------
+    ValueError
+        Naming the file: unreadable, not the format, or for another vertex count than the neutral's.
+    """
+    path = Path(folder) / FACE_AREA_FILE
+    if not path.is_file():
+        return None
+    try:
+        data = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, json.JSONDecodeError) as exc:
+        raise ValueError(f"{path}: not a readable face area ({exc}); rewrite it or delete it to use every "
+                         "vertex") from None
+    count = data.get("face_area_vertices") if isinstance(data, dict) else None
+    total = data.get("vertex_count") if isinstance(data, dict) else None
+    if not all(isinstance(v, int) and not isinstance(v, bool) for v in (count, total)):
+        raise ValueError(f"{path}: expected {{\"vertex_count\": V, \"face_area_vertices\": N}} with whole numbers")
+    if total != vertex_count:
+        raise ValueError(f"{path}: written for {total} vertices, but neutral.obj has {vertex_count}; rewrite it or "
+                         "delete it to use every vertex")
+    if not 0 < count <= vertex_count:
+        raise ValueError(f"{path}: face_area_vertices {count} is outside (0, {vertex_count}]")
+    return count
 
 
 def _resolve(raw: int, count: int, source: str, what: str) -> int:
@@ -119,7 +165,7 @@ def read_obj(path) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None, np
     return vertices, faces, uv, face_uv
 
 
-def load_obj_folder(path, *, marker_region: int | None = None) -> Dataset:
+def load_obj_folder(path, *, marker_region: int | None = None, progress: bool = False) -> Dataset:
     """A dataset from a folder holding ``neutral.obj`` and one OBJ per shape (same topology).
 
     Shape names are the file stems, in sorted order; vertex order and count are each file's, exactly
@@ -131,7 +177,10 @@ def load_obj_folder(path, *, marker_region: int | None = None) -> Dataset:
     path : str or path-like
         The folder.
     marker_region : int, optional
-        Vertices ``[0, marker_region)`` may hold markers; defaults to all.
+        Vertices ``[0, marker_region)`` may hold markers (the face area); defaults to the folder's
+        ``face_area.json``, else all.
+    progress : bool
+        A progress bar (tqdm) over the shape files.
 
     Returns
     -------
@@ -163,8 +212,12 @@ def load_obj_folder(path, *, marker_region: int | None = None) -> Dataset:
     shape_paths = [p for p in objs if p != neutral_path]
     if not shape_paths:
         raise ValueError(f"{folder}: no shape OBJ besides neutral.obj")
+    if marker_region is None:
+        marker_region = read_face_area(folder, neutral.shape[0])
+    from tqdm import tqdm
+
     shapes = np.empty((len(shape_paths), neutral.shape[0], 3))
-    for k, shape_path in enumerate(shape_paths):
+    for k, shape_path in enumerate(tqdm(shape_paths, desc=f"reading {folder.name}", unit="OBJ", disable=not progress)):
         vertices, shape_faces, _, _ = read_obj(shape_path)
         if vertices.shape[0] != neutral.shape[0]:
             raise ValueError(f"{shape_path}: has {vertices.shape[0]} vertices but neutral.obj has "

@@ -128,3 +128,50 @@ def test_write_obj_is_atomic_and_validates(tmp_path):
     with pytest.raises(ValueError, match="uv and face_uv"):
         write_obj(tmp_path / "x.obj", VERTICES, QUADS, uv=UV)
     assert not (tmp_path / "x.obj").exists()
+
+
+def test_face_area_travels_with_the_folder(tmp_path, capsys):
+    from lgi_gpu.obj_dataset import FACE_AREA_FILE, write_face_area
+
+    folder = _folder(tmp_path, {"smile": np.array([0.0, 0.0, 0.25])})
+    assert load_obj_folder(folder).marker_region == len(VERTICES)  # no file: every vertex
+    write_face_area(folder, 4, len(VERTICES))
+    assert load_obj_folder(folder).marker_region == 4
+    assert load_obj_folder(folder, marker_region=5).marker_region == 5  # an explicit area wins
+    load_obj_folder(folder, progress=True)
+    assert "reading" in capsys.readouterr().err  # tqdm's bar, on stderr
+    write_face_area(folder, 4, 99)
+    with pytest.raises(ValueError, match=r"face_area\.json: written for 99 vertices, but neutral\.obj has 6"):
+        load_obj_folder(folder)
+    (folder / FACE_AREA_FILE).write_text('{"vertex_count": 6, "face_area_vertices": 0}')
+    with pytest.raises(ValueError, match=r"face_area_vertices 0 is outside \(0, 6\]"):
+        load_obj_folder(folder)
+    (folder / FACE_AREA_FILE).write_text("{oops")
+    with pytest.raises(ValueError, match=r"face_area\.json: not a readable face area"):
+        load_obj_folder(folder)
+    (folder / FACE_AREA_FILE).write_text('{"vertex_count": 6}')
+    with pytest.raises(ValueError, match="whole numbers"):
+        load_obj_folder(folder)
+
+
+@pytest.mark.slow(reason="builds a small index of the full ICT face (about 5 s on 2 cores)")
+def test_lgi_build_reads_the_face_area(tmp_path, capsys):
+    """``lgi build`` on an OBJ folder: the index covers the folder's face area, and reading shows progress."""
+    from lgi_gpu.cli import main
+    from lgi_gpu.ict import load_ict_face
+    from lgi_gpu.index import load_index
+    from lgi_gpu.layouts import default_layout, save_layout
+    from lgi_gpu.obj_dataset import write_face_area
+
+    face = load_ict_face()
+    write_obj(tmp_path / "neutral.obj", face.neutral, face.faces, face.uv, face.face_uv)
+    for name in ("jawOpen", "mouthSmile_L", "browInnerUp_L", "eyeBlink_R", "mouthFunnel"):
+        write_obj(tmp_path / f"{name}.obj", face.neutral + face.expression(name), face.faces)
+    write_face_area(tmp_path, face.narrow_face_vertex_count, face.n_vertices)
+    save_layout(default_layout(count=20), tmp_path / "layout.json")
+    code = main(["build", "--dataset", str(tmp_path), "--layout", str(tmp_path / "layout.json"), "--out",
+                 str(tmp_path / "index.npz"), "--workers", "1"])
+    printed = capsys.readouterr()
+    assert code == 0, printed.err
+    assert f"reading {tmp_path.name}" in printed.err
+    assert load_index(tmp_path / "index.npz").marker_region == face.narrow_face_vertex_count

@@ -69,10 +69,16 @@ def cmd_layout_from_take(args) -> int:
     if args.neutral:
         from lgi_gpu.obj_dataset import read_obj
 
+        from lgi_gpu.obj_dataset import read_face_area
+
         vertices, faces, _, _ = read_obj(args.neutral)
         if faces is None:
             raise ValueError(f"{args.neutral}: the neutral has no faces")
-        region = None
+        # The face area: the folder's face_area.json, else the ICT one on the ICT topology (a fitted
+        # actor), else the whole mesh.
+        region = read_face_area(Path(args.neutral).parent, len(vertices))
+        if region is None and len(vertices) == face.n_vertices:
+            region = face.narrow_face_vertex_count
     else:
         vertices, faces, region = face.neutral, face.faces, face.narrow_face_vertex_count
     fit = layout_from_points(points, take.bundle_names, vertices, faces, marker_region=region,
@@ -184,7 +190,8 @@ def add_parser(sub) -> None:
 
     p = sub.add_parser("layout-from-take", help="a bundle layout from a neutral-pose frame of a take")
     take_args(p)
-    p.add_argument("--neutral", help="the actor's neutral OBJ (default: the ICT neutral)")
+    p.add_argument("--neutral", help="the actor's neutral OBJ (default: the ICT neutral); its face area is the "
+                                      "folder's face_area.json, else the ICT face area on the ICT topology")
     p.add_argument("--snap", action="store_true", help="put each bundle on its nearest vertex")
     p.add_argument("--out", default="layout.json")
     p.set_defaults(func=cmd_layout_from_take)
