@@ -78,7 +78,9 @@ def solve_summary(result) -> str:
         p95 = float(np.percentile(gap, 95)) if gap.size else float("nan")
         return (f"noise {result.noise_mm[0]:g} / {result.noise_mm[1]:g} mm (across / along depth), bundle "
                 f"residual p95 {p95:.2f} mm")
-    return f"{100 * result.inside[result.present].mean():.1f}% of present markers inside a tet (the rest projected)"
+    return (f"{100 * result.inside[result.present].mean():.1f}% of present markers inside a tet (the marker lies "
+            "inside one of its bundle's dataset tetrahedra, so the blend of its four shapes passes through it; the rest "
+            "lie outside every tet and were projected onto the nearest one, their offset carried)")
 
 
 def solve_params(args):
@@ -172,8 +174,8 @@ def cmd_build(args) -> int:
 
 
 def cmd_solve(args) -> int:
-    from lgi_gpu.capture.cli_support import check_solve_paths, read_take_for_solve, warn_empty_frames, \
-        write_take_outputs
+    from lgi_gpu.capture.cli_support import check_solve_paths, read_take_for_solve, take_result_arrays, \
+        warn_empty_frames, write_take_outputs
 
     check_solve_paths(args)  # before any work: no output overwrites an input, every output can be written
     if set_commands.wants_set_solve(args):  # an index set, --smooth or --rbf
@@ -189,7 +191,7 @@ def cmd_solve(args) -> int:
     result = solve(index, markers, backend=args.backend, progress=not args.quiet, params=solve_params(args),
                    fps=float(take.fps))
     seconds = max(time.perf_counter() - start, 1e-9)
-    save_result(args.out, result, index, empty_frames=empty)
+    save_result(args.out, result, index, empty_frames=empty, **take_result_arrays(take))
     print(f"solved {result.n_frames} frames in {seconds:.1f} s ({result.n_frames / seconds:.1f} frames/s, "
           f"{result.method} solve); {solve_summary(result)}; wrote {args.out}")
     if args.obj_dir:

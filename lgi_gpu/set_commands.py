@@ -239,7 +239,8 @@ def cmd_solve_set(args) -> int:
               present=result.present, bundle_names=reader.bundle_names, shape_names=np.array(names), empty_frames=empty,
               **extra)
     print(f"solved {result.n_frames} frames in {seconds:.1f} s ({result.n_frames / max(seconds, 1e-9):.1f} frames/s); "
-          f"{100 * result.inside[result.present].mean():.1f}% of present markers inside a tet; wrote {args.out}")
+          f"{100 * result.inside[result.present].mean():.1f}% of present markers inside a tet (inside one of their "
+          f"bundle's dataset tetrahedra; the rest were projected onto the nearest one); wrote {args.out}")
     if args.obj_dir:
         paths = write_frame_objs(args.obj_dir, vertices, reader, range(0, result.n_frames, max(1, args.obj_every)))
         print(f"wrote {len(paths)} OBJ files to {args.obj_dir}")

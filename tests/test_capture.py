@@ -287,6 +287,83 @@ def test_c3d_take_through_lgi_solve_to_usd(c3d_take, capture, layout, index_file
     assert np.median(error_mm) < 0.5, np.median(error_mm)
     rows = motion_csv.read_text().splitlines()
     assert rows[0].startswith("frame,rotation_deg") and len(rows) == N_FRAMES + 1
+    # The result keeps what the surface was solved from: the stabilised markers and the head motion.
+    with np.load(out) as result:
+        stabilised, rotations = result["stabilised_markers"], result["head_rotations"]
+        translations = result["head_translations"]
+    assert stabilised.shape == (N_FRAMES, layout.n_bundles, 3)
+    error_mm = 10.0 * np.linalg.norm(stabilised - capture["clean"], axis=2)[present]
+    assert np.median(error_mm) < 0.5, np.median(error_mm)
+    recaptured = np.einsum("fij,fnj->fni", rotations, stabilised) + translations[:, None]
+    error_mm = 10.0 * np.linalg.norm(recaptured - capture["noisy"], axis=2)[present]
+    assert error_mm.max() < 1e-3, error_mm.max()  # float32 storage of the markers
+
+
+def test_head_motion_summary_is_the_heads_own_motion(capture, layout, dataset):
+    """A capture frame 75 cm and 120 degrees off the dataset's is not head motion: the summary reports
+    the head's motion from its median pose, and the capture offset on its own."""
+    offset_rotation = Rotation.from_rotvec([0.0, np.radians(120.0), 0.0]).as_matrix()
+    offset = np.array([40.0, 55.0, -30.0])  # cm
+    far = capture["moved"] @ offset_rotation.T + offset
+    spread = stabilise.spread_from_dataset(dataset, layout)
+    _, motion = stabilise.stabilise_markers(far, layout.positions(dataset.neutral), spread)
+    degrees, moved = motion.relative_motion()
+    # The truth: the head motion of the capture fixture (up to about 2.5 cm and 8 degrees), measured
+    # at the face's centre from the middle of its range; the far offset adds nothing to it.
+    centre = layout.positions(dataset.neutral).mean(axis=0)
+    path = np.einsum("fij,j->fi", capture["rotations"], centre) + capture["translations"]
+    true_span_mm = 10.0 * np.linalg.norm(path - path.mean(axis=0), axis=1).max()
+    assert 10.0 * moved.max() < 2.0 * true_span_mm and 10.0 * moved.max() > 0.5 * true_span_mm
+    assert degrees.max() < 10.0
+    summary = motion.summary()
+    assert "from its median pose" in summary
+    reported_offset = float(summary.split("puts the face ")[1].split(" mm")[0])
+    # Where the capture puts the face's centre, at the head's middle pose (within the head motion).
+    true_offset_mm = 10.0 * np.linalg.norm(offset_rotation @ path.mean(axis=0) + offset - centre)
+    assert abs(reported_offset - true_offset_mm) < true_span_mm, (reported_offset, true_offset_mm)
+    moved_mm = float(summary.split("moves up to ")[1].split(" mm")[0])
+    assert moved_mm < 50.0  # not the 752 mm to the capture's origin
+
+
+@pytest.mark.slow(reason="solves the take and renders two frames (about 20 s on 2 cores)")
+def test_render_reads_any_take_after_head_removal(c3d_take, capture, layout, index_file, tmp_path, capsys):
+    """``lgi render --markers`` reads the C3D as the solve did (mapping, units) and removes the solve's
+    head motion, so the markers are drawn where the stabilised surface is."""
+    from lgi_gpu.capture.cli_support import read_take_for_view
+    from lgi_gpu.cli import main
+    from lgi_gpu.viz.render import read_result
+
+    index, index_path = index_file
+    path, mapping_path, _, occluded = c3d_take
+    out = tmp_path / "result.npz"
+    assert main(["solve", "--index", str(index_path), "--markers", str(path), "--mapping", str(mapping_path),
+                 "--stabilise", "--out", str(out), "--quiet"]) == 0
+    result = read_result(out)
+    markers = read_take_for_view(index, path, result, mapping=str(mapping_path), log=lambda line: None)
+    present = ~occluded
+    error_mm = 10.0 * np.linalg.norm(markers - capture["clean"], axis=2)[present]
+    assert np.median(error_mm) < 0.5, np.median(error_mm)
+    np.testing.assert_allclose(markers[present], result["stabilised_markers"][present], atol=1e-4)
+    with pytest.raises(ValueError, match="neither bundles"):  # no mapping: the labels are not the bundles
+        read_take_for_view(index, path, result)
+    short = dict(result, head_rotations=result["head_rotations"][:3], head_translations=result["head_translations"][:3])
+    with pytest.raises(ValueError, match="the result's head motion has 3"):
+        read_take_for_view(index, path, short, mapping=str(mapping_path), log=lambda line: None)
+    from lgi_gpu.viz.render import MeshRenderer, RenderError
+
+    try:
+        with MeshRenderer(np.array([[0, 1, 2]]), width=16, height=16, supersample=1):
+            pass
+    except RenderError as exc:
+        pytest.skip(f"headless OpenGL (EGL) unavailable: {exc}")
+    capsys.readouterr()
+    code = main(["render", "--index", str(index_path), "--result", str(out), "--markers", str(path), "--mapping",
+                 str(mapping_path), "--frames", "0:2", "--no-video", "--width", "96", "--height", "112",
+                 "--out", str(tmp_path / "render")])
+    printed = capsys.readouterr()
+    assert code == 0, printed.err
+    assert "removed the head motion stored in the result" in printed.out
+    assert sorted(p.name for p in (tmp_path / "render").iterdir()) == ["frame_00000.png", "frame_00001.png"]
 
 
 def test_lgi_solve_take_errors(c3d_take, index_file, tmp_path, capsys):
@@ -348,3 +425,32 @@ def test_solve_options_fill_and_stabilise(c3d_take, index_file):
     assert any("gap fill" in line for line in lines) and any("head motion" in line for line in lines)
     with pytest.raises(ValueError, match="fill-gaps"):
         read_take_for_solve(index, SimpleNamespace(**{**vars(args), "fill_gaps": -1}), log=lines.append)
+
+
+@pytest.mark.slow(reason="solves a take with LGI and every baseline for the report (about 20 s on 2 cores)")
+def test_report_takes_a_take_file(c3d_take, index_file, tmp_path, capsys):
+    """``lgi report --take FILE``: any take the solve reads, stabilised as the solve does; without ground
+    truth the page and metrics carry the bundle residual and jitter."""
+    from lgi_gpu.cli import main
+
+    _, index_path = index_file
+    path, mapping_path, _, _ = c3d_take
+    code = main(["report", "--index", str(index_path), "--take", str(path), "--mapping", str(mapping_path),
+                 "--stabilise", "--frames", "12", "--start", "4", "--backend", "numpy", "--quiet",
+                 "--out", str(tmp_path / "report")])
+    printed = capsys.readouterr()
+    assert code == 0, printed.err
+    assert "head motion removed" in printed.out
+    metrics = json.loads((tmp_path / "report" / "metrics.json").read_text())
+    assert metrics["take"] == "take.c3d" and metrics["frames"] == 12
+    lgi = next(row for row in metrics["rows"] if row["key"] == "lgi")
+    assert "mean" not in lgi  # no ground truth, no vertex error made up
+    assert 0.0 <= lgi["residual_max"] < 5.0 and lgi["jitter"] > 0.0
+    assert "take take.c3d" in (tmp_path / "report" / "report.html").read_text()
+    code = main(["report", "--index", str(index_path), "--take", str(path), "--mapping", str(mapping_path),
+                 "--stabilise", "--start", "99", "--out", str(tmp_path / "r2")])
+    assert code == 2 and "--start 99 is outside the take's 24 frames" in capsys.readouterr().err
+    # Unstabilised, the capture-frame take is refused as another coordinate frame, naming --stabilise.
+    code = main(["report", "--index", str(index_path), "--take", str(path), "--mapping", str(mapping_path),
+                 "--out", str(tmp_path / "r3")])
+    assert code == 2 and "--stabilise" in capsys.readouterr().err

@@ -14,7 +14,8 @@ from pathlib import Path
 import numpy as np
 
 __all__ = ["add_take_options", "read_take_for_solve", "write_take_outputs", "check_solve_paths",
-           "refuse_overwriting_inputs", "warn_empty_frames", "check_take_frame"]
+           "refuse_overwriting_inputs", "warn_empty_frames", "check_take_frame", "take_result_arrays",
+           "read_take_for_view"]
 
 DATASET_UNITS = "cm"  # the ICT face and the embedded dataset
 UNITS_PER_MM = 0.1
@@ -207,6 +208,43 @@ def read_take_for_solve(index, args, log=print):
         take = replace(take, markers=filled)
         log(report.summary())
     return take
+
+
+def take_result_arrays(take) -> dict:
+    """The arrays a result file keeps of a stabilised take: the markers solved from, in the dataset's
+    frame (``stabilised_markers`` (F, J, 3)), and the head motion removed (``head_rotations`` (F, 3, 3),
+    ``head_translations`` (F, 3): ``captured = R stabilised + t``). Empty when the take was not
+    stabilised (its markers are then the result's own frame already)."""
+    motion = take.head_motion
+    if motion is None:
+        return {}
+    return {"stabilised_markers": np.asarray(take.markers, dtype=np.float32),
+            "head_rotations": np.asarray(motion.rotations, dtype=np.float64),
+            "head_translations": np.asarray(motion.translations, dtype=np.float64)}
+
+
+def read_take_for_view(index, path, result: dict, *, mapping=None, units=None, log=print) -> np.ndarray:
+    """A take read for ``lgi render`` / ``lgi report`` as ``lgi solve`` reads it: any format, labels
+    mapped, units detected. When the result was solved with ``--stabilise`` (it holds the head motion),
+    that same motion is removed, so the markers sit on the stabilised surface.
+
+    Returns
+    -------
+    (F, J, 3) float64 markers in the index's bundle order, dataset units, NaN where missing.
+    """
+    from types import SimpleNamespace
+
+    take = read_take_for_solve(index, SimpleNamespace(markers=str(path), mapping=mapping, units=units, fps=None,
+                                                      stabilise=False, skip_frame_check=True), log=log)
+    markers = take.markers
+    if "head_rotations" in result:
+        rotations, translations = result["head_rotations"], result["head_translations"]
+        if len(rotations) != len(markers):
+            raise ValueError(f"{path}: {len(markers)} frames, but the result's head motion has {len(rotations)}; "
+                             "give the take the result was solved from")
+        markers = np.einsum("fji,fnj->fni", rotations, markers - translations[:, None])  # R^T (x - t)
+        log(f"removed the head motion stored in the result from {path}'s markers")
+    return markers
 
 
 def write_head_motion_csv(path, motion, units_per_mm: float = UNITS_PER_MM) -> Path:

@@ -19,7 +19,7 @@ sample, counts less.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -48,6 +48,9 @@ class HeadMotion:
         frame's pose.
     weights : (J,) float64
         Each bundle's stabilisation weight (0: not used).
+    centre : (3,) float64
+        The face's centre in the stabilised frame (the neutral bundles' centroid): where the head's
+        own motion is measured, so a rotation about a far capture origin does not read as translation.
     """
 
     rotations: np.ndarray
@@ -56,6 +59,7 @@ class HeadMotion:
     rms: np.ndarray
     valid: np.ndarray
     weights: np.ndarray
+    centre: np.ndarray = field(default_factory=lambda: np.zeros(3))
 
     @property
     def n_frames(self) -> int:
@@ -79,11 +83,36 @@ class HeadMotion:
         out[:, 3, :3] = self.translations
         return out
 
+    def median_pose(self) -> tuple[np.ndarray, np.ndarray]:
+        """The take's typical head pose: the mean rotation (``scipy`` ``Rotation.mean``) of the valid
+        frames and the per-axis median of their translations; (3, 3), (3,)."""
+        from scipy.spatial.transform import Rotation
+
+        frames = self.valid if self.valid.any() else np.ones(self.n_frames, dtype=bool)
+        return (Rotation.from_matrix(self.rotations[frames]).mean().as_matrix(),
+                np.median(self.translations[frames], axis=0))
+
+    def relative_motion(self) -> tuple[np.ndarray, np.ndarray]:
+        """Each frame's head motion from the median pose: rotation angle (F,) in degrees and the
+        displacement (F,) of the face's centre, dataset units."""
+        rotation, translation = self.median_pose()
+        relative = np.einsum("fij,kj->fik", self.rotations, rotation)  # R_f R_median^T
+        centre_path = self.rotations @ self.centre + self.translations
+        return _angle_degrees(relative), np.linalg.norm(centre_path - (rotation @ self.centre + translation), axis=1)
+
     def summary(self, units_per_mm: float = 0.1) -> str:
-        t = self.translation_norm() / units_per_mm
-        return (f"head motion removed: rotation max {self.rotation_degrees.max():.2f} deg "
-                f"(mean {self.rotation_degrees.mean():.2f}), translation max {t.max():.1f} mm "
-                f"(mean {t.mean():.1f}); stable-marker RMS after alignment mean "
+        """What was removed, in one line: the head's own motion within the take (from its median pose,
+        at the face's centre), then where the capture frame put the face."""
+        from scipy.spatial.transform import Rotation
+
+        degrees, moved = self.relative_motion()
+        moved = moved / units_per_mm
+        rotation, translation = self.median_pose()
+        offset = np.linalg.norm(rotation @ self.centre + translation - self.centre) / units_per_mm
+        turn = np.degrees(np.linalg.norm(Rotation.from_matrix(rotation).as_rotvec()))
+        return (f"head motion removed: the head moves up to {moved.max():.1f} mm (mean {moved.mean():.1f}) and "
+                f"{degrees.max():.2f} deg (mean {degrees.mean():.2f}) from its median pose; the capture frame puts "
+                f"the face {offset:.0f} mm and {turn:.0f} deg from the dataset's; stable-marker RMS after alignment mean "
                 f"{self.rms[self.valid].mean() / units_per_mm if self.valid.any() else float('nan'):.2f} mm"
                 + (f"; {int((~self.valid).sum())} frames without 3 stable markers took a neighbour's pose"
                    if not self.valid.all() else ""))
@@ -214,7 +243,7 @@ def stabilise_markers(markers, reference, spread, *, fraction: float = 0.3, min_
         nearest = good[np.abs(np.arange(n_frames)[:, None] - good[None]).argmin(axis=1)]
         rotations, translations = rotations[nearest], translations[nearest]
     motion = HeadMotion(rotations=rotations, translations=translations, rotation_degrees=_angle_degrees(rotations),
-                        rms=rms, valid=valid, weights=base)
+                        rms=rms, valid=valid, weights=base, centre=reference.mean(axis=0))
     return motion.remove(markers), motion
 
 

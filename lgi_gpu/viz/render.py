@@ -5,7 +5,8 @@ machine without a GPU, the NVIDIA driver where there is one. Images are (H, W, 3
 written as PNG and, for a sequence, as MP4 (OpenCV ``VideoWriter``, codec ``mp4v``).
 
 ``lgi render`` draws the frames of a result NPZ (``lgi solve``) with the index file's mesh; with
-``--markers`` the markers it was solved from, with ``--truth-take`` or ``--truth`` an error heatmap
+``--markers`` the take it was solved from (any format the solve reads, the solve's head motion
+removed; without it the stabilised markers the result stores), with ``--truth-take`` or ``--truth`` an error heatmap
 against ground truth, and with ``--baselines`` the baselines side by side.
 """
 
@@ -517,7 +518,6 @@ def _frame_selection(spec: str | None, n_frames: int) -> np.ndarray:
 
 
 def cmd_render(args) -> int:
-    from lgi_gpu.markers import read_markers_for
     from lgi_gpu.index import load_index
     from lgi_gpu.viz import methods as m
 
@@ -529,9 +529,16 @@ def cmd_render(args) -> int:
         raise ValueError(f"{args.result}: {vertices.shape[1]} vertices, but the index mesh has {index.n_vertices}")
     n_frames = vertices.shape[0]
     frames = _frame_selection(args.frames, n_frames)
-    markers = read_markers_for(index, args.markers) if args.markers else None
+    markers = None
+    if args.markers:  # read as lgi solve reads it; the solve's head motion removed if it stabilised
+        from lgi_gpu.capture.cli_support import read_take_for_view
+
+        markers = read_take_for_view(index, args.markers, result, mapping=args.mapping, units=args.units)
+    elif "stabilised_markers" in result:  # the markers the solve was given, after head removal
+        markers = np.asarray(result["stabilised_markers"], dtype=np.float64)
     if markers is not None and markers.shape[0] != n_frames:
-        raise ValueError(f"{args.markers}: {markers.shape[0]} frames, the result has {n_frames}")
+        raise ValueError(f"{args.markers or args.result}: {markers.shape[0]} frames of markers, the result has "
+                         f"{n_frames}")
     if markers is None and "present" in result:  # the bundles' surface points where markers were given
         markers = m.index_layout(index).positions(vertices)
         markers[~result["present"]] = np.nan
@@ -619,7 +626,11 @@ def add_parser(subparsers) -> None:
                                           "and the baselines side by side.")
     p.add_argument("--index", required=True, help="the index file the take was solved with")
     p.add_argument("--result", required=True, help="result NPZ from `lgi solve`")
-    p.add_argument("--markers", help="the markers it was solved from (drawn as dots; needed for --baselines)")
+    p.add_argument("--markers", help="the take it was solved from, any format lgi solve reads (C3D, TRC, CSV, NPZ), "
+                                     "drawn as dots after the solve's head-motion removal; needed for --baselines "
+                                     "(default: the stabilised markers the result stores, else the bundles' points)")
+    p.add_argument("--mapping", help="with --markers: the mapping of the take's labels, as given to lgi solve")
+    p.add_argument("--units", choices=("mm", "cm", "m"), help="with --markers: the take's units, as given to lgi solve")
     p.add_argument("--out", default="lgi_render", help="folder for frame_NNNNN.png and take.mp4")
     p.add_argument("--frames", help="START:STOP[:STEP] of the result's frames (default: all)")
     p.add_argument("--truth", help="ground-truth NPZ with (F, V, 3) 'vertices', for --heatmap")

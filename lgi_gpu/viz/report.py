@@ -8,7 +8,9 @@ chosen. Images are embedded (PNG as data URIs): the file can be mailed or attach
 
 With no arguments it runs the embedded default: the 300-pose ICT range-of-motion dataset and
 default layout, take S07-001 (held out) through the non-linear actor, noisy markers with occlusion
-gaps, the first ``--frames`` frames.
+gaps, the first ``--frames`` frames. ``--take`` may also name any take file ``lgi solve`` reads
+(read the same way, ``--stabilise`` included); it has no ground truth, so the page reports the
+bundle residual and jitter per method.
 """
 
 from __future__ import annotations
@@ -425,7 +427,8 @@ def cmd_report(args) -> int:
         t0 = time.perf_counter()
         index = build_index(dataset, default_layout(dataset), progress=not args.quiet)
         build_seconds = time.perf_counter() - t0
-    take = m.embedded_take(index, args.take, frames=args.frames, start=args.start, seed=args.seed)
+    take = _file_take(index, args) if _is_take_file(args.take) else \
+        m.embedded_take(index, args.take, frames=args.frames, start=args.start, seed=args.seed)
     params, tuning = None, None
     if args.tune:
         tune_take = m.embedded_take(index, args.tune_take, frames=args.tune_frames,
@@ -455,6 +458,30 @@ def cmd_report(args) -> int:
     return 0
 
 
+TAKE_SUFFIXES = (".c3d", ".trc", ".csv", ".npz")
+
+
+def _is_take_file(spec: str) -> bool:
+    """Whether ``--take`` names a marker file (a path with a take suffix) rather than an embedded take."""
+    return Path(spec).suffix.lower() in TAKE_SUFFIXES or Path(spec).is_file()
+
+
+def _file_take(index, args) -> m.Take:
+    """``--take FILE``: read as ``lgi solve`` reads it (``--mapping``, ``--units``, ``--stabilise``), the
+    ``--frames`` frames from ``--start``; no ground truth, so the page reports the bundle residual and
+    jitter, not a vertex error."""
+    from types import SimpleNamespace
+
+    from lgi_gpu.capture.cli_support import read_take_for_solve
+
+    read = read_take_for_solve(index, SimpleNamespace(markers=args.take, mapping=args.mapping, units=args.units,
+                                                       fps=None, stabilise=args.stabilise, skip_frame_check=False))
+    if not 0 <= args.start < read.n_frames:
+        raise ValueError(f"{args.take}: --start {args.start} is outside the take's {read.n_frames} frames")
+    numbers = np.arange(args.start, min(read.n_frames, args.start + max(1, args.frames)))
+    return m.Take(name=Path(args.take).name, markers=read.markers[numbers], fps=read.fps, frames=numbers)
+
+
 def _take_length(name: str) -> int:
     from lgi_gpu.ict import load_embedded_take
 
@@ -469,7 +496,13 @@ def add_parser(subparsers) -> None:
                                           "frames, index statistics. No arguments: the embedded default.")
     p.add_argument("--index", help="an index file built from the default dataset (default: build one)")
     p.add_argument("--poses", type=int, default=300, help="range-of-motion poses when building (default 300)")
-    p.add_argument("--take", default="S07-001", help="embedded take to reconstruct (default S07-001, held out)")
+    p.add_argument("--take", default="S07-001",
+                   help="embedded take to reconstruct (default S07-001, held out), or a take file lgi solve reads "
+                        "(C3D, TRC, CSV, NPZ: no ground truth, so bundle residual and jitter are reported)")
+    p.add_argument("--mapping", help="with a take file: the mapping of its labels to the index's bundles")
+    p.add_argument("--units", choices=("mm", "cm", "m"), help="with a take file: its units (default: what it says)")
+    p.add_argument("--stabilise", action="store_true", help="with a take file: remove the head motion, as lgi solve "
+                                                            "--stabilise does")
     p.add_argument("--frames", type=int, default=60, help="frames of the take (default 60, about 3 minutes in all)")
     p.add_argument("--start", type=int, default=0, help="first frame of the take")
     p.add_argument("--seed", type=int, default=0, help="seed of the marker noise and occlusions")
