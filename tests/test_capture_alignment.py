@@ -267,3 +267,51 @@ def test_too_few_markers_and_bad_frame(marker_set, tmp_path, capsys):
     with pytest.raises(SystemExit) as exit_info:  # argparse refuses the option itself
         _run(["layout-from-take", "--take", take, "--max-distance-mm", "0"], capsys)
     assert exit_info.value.code == 2 and "must be > 0" in capsys.readouterr().err
+
+
+@pytest.mark.slow(reason="fits an actor, writes and reads its OBJ dataset, builds and solves (about a minute on 2 cores)")
+def test_capture_through_fit_actor_build_and_solve(face, marker_set, tmp_path, capsys):
+    """The workflow fit-actor prints, on a take in capture coordinates with default settings: the
+    actor's dataset keeps its face area through the build, and the stabilised solve lands on the actor."""
+    from lgi_gpu.index import load_index
+
+    actor = identity_actor(7, face=face)
+    markers, _, _, _ = capture_markers(actor.neutral, marker_set, seed=2)
+    take = write_capture_c3d(tmp_path / "take.c3d", markers, [f"Actor:{n}" for n in marker_set[2]])
+    code, out, err = _run(["fit-actor", "--take", take, "--out", tmp_path / "actor", "--dataset-out",
+                           tmp_path / "dataset", "--poses", "5", "--quiet"], capsys)
+    assert code == 0, err
+    assert (tmp_path / "dataset" / "face_area.json").is_file()
+    assert f"lgi build --dataset {tmp_path / 'dataset'}" in out
+    code, out, err = _run(["build", "--dataset", tmp_path / "dataset", "--layout", tmp_path / "actor" / "layout.json",
+                           "--out", tmp_path / "index.npz", "--workers", "1", "--quiet"], capsys)
+    assert code == 0, err
+    index = load_index(tmp_path / "index.npz")
+    assert index.marker_region == face.narrow_face_vertex_count  # the face area, not the whole head
+    code, out, err = _run(["solve", "--index", tmp_path / "index.npz", "--markers", take, "--stabilise",
+                           "--out", tmp_path / "result.npz", "--quiet"], capsys)
+    assert code == 0, err
+    # The head's own motion is reported (under 2 cm), not the 75 cm to the capture's origin.
+    moved_mm = float(out.split("moves up to ")[1].split(" mm")[0])
+    assert moved_mm < 20.0, out
+    with np.load(tmp_path / "result.npz") as result:
+        vertices, stabilised = result["vertices"], result["stabilised_markers"]
+    region = face.narrow_face_vertex_count
+    # The take holds the neutral pose throughout. Face-area error after a rigid fit (the pose being
+    # free): the fitted neutral is about 1.1 mm from the truth, the solved frames about 2.3 mm (the solve
+    # explains the layout's placement error, median 1.2 mm, with expression shapes). Stated bound: 3 mm,
+    # and no frame more than 3x the fitted neutral's error; an alignment left in the capture frame is
+    # centimetres off.
+    from lgi_gpu.capture.stabilise import rigid_fit
+    from lgi_gpu.obj_dataset import read_obj
+
+    fitted = read_obj(tmp_path / "actor" / "neutral.obj")[0]
+
+    def error_mm(mesh):
+        r, t = rigid_fit(mesh[:region], actor.neutral[:region], np.ones(region))
+        return 10.0 * np.linalg.norm(mesh[:region] @ r.T + t - actor.neutral[:region], axis=1).mean()
+
+    neutral_error = error_mm(fitted)
+    frame_errors = [error_mm(np.asarray(v, np.float64)) for v in vertices[::10]]
+    assert max(frame_errors) < min(3.0, 3.0 * neutral_error), (frame_errors, neutral_error)
+    assert stabilised.shape == (N_FRAMES, 41, 3)
