@@ -211,7 +211,7 @@ def fit_actor_to_take(points, names, *, face=None, rounds: int = 4, max_distance
     ActorFit
         ``layout`` is the marker layout on the fitted neutral (on the ICT topology).
     """
-    from lgi_gpu.capture.layout_from_take import closest_points, layout_from_points
+    from lgi_gpu.capture.layout_from_take import _triangles, closest_points, layout_from_points
     from lgi_gpu.ict import load_ict_face
 
     face = load_ict_face() if face is None else face
@@ -220,15 +220,15 @@ def fit_actor_to_take(points, names, *, face=None, rounds: int = 4, max_distance
     region = face.narrow_face_vertex_count
     initial = None
     rounds = max(1, int(rounds))
-    skin = np.concatenate([face.faces[:, [0, 1, 2]], face.faces[:, [0, 2, 3]]]) if face.faces.shape[1] == 4 \
-        else face.faces
+    skin = _triangles(face.faces)
     for round_ in range(rounds):
         found = layout_from_points(points, names, neutral, face.faces, marker_region=region, max_distance=np.inf,
                                    near_distance=near_distance, initial=initial,
                                    landmarks=landmarks if initial is None else None)
         # A marker on the skin but off the face area (a forehead row above it) is left out of the
         # identity fit once the neutral is the actor's: fitted to the area's edge, it would stretch the
-        # area towards itself. One off both (the identity not fitted yet) stays in.
+        # area towards itself. A marker about as far from the skin as from the area (where the identity
+        # is still off) stays in.
         used = points.copy()
         if round_ > 0:
             on_skin = closest_points(found.aligned, neutral, skin)[0]

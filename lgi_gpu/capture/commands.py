@@ -67,9 +67,7 @@ def cmd_layout_from_take(args) -> int:
     take, points = _read_frame(args)
     face = load_ict_face()
     if args.neutral:
-        from lgi_gpu.obj_dataset import read_obj
-
-        from lgi_gpu.obj_dataset import read_face_area
+        from lgi_gpu.obj_dataset import read_face_area, read_obj
 
         vertices, faces, _, _ = read_obj(args.neutral)
         if faces is None:
@@ -122,8 +120,9 @@ def cmd_fit_actor(args) -> int:
     print(f"fitted {len(fit.coefficients)} identity coefficients to {fit.layout.n_bundles} markers: residual RMS "
           f"{fit.rms() / UNITS_PER_MM:.2f} mm; wrote {out}/neutral.obj, layout.json, actor.npz")
     if fit.far:
+        listing = ", ".join(f"{name} {mm:.1f} mm" for name, mm in fit.far[:12])
         print(f"{len(fit.far)} markers lie off the face area (accepted, each bundle on the nearest point of the area; "
-              "those on the skin outside it are left out of the identity fit): " + ", ".join(f"{name} {mm:.1f} mm" for name, mm in fit.far[:12]))
+              f"those on the skin outside it are left out of the identity fit): {listing}")
     if args.dataset_out:
         from tqdm import tqdm
 
