@@ -175,20 +175,20 @@ def add_parser(sub) -> None:
     from lgi_gpu.arguments import number
     from lgi_gpu.backends import BACKENDS
 
-    def take_args(p):
+    def take_args(p, max_distance_mm: float, why: str = ""):
         p.add_argument("--take", required=True, help="C3D, TRC, CSV or NPZ take")
         p.add_argument("--frame", type=int, default=0, help="a frame where the actor holds the neutral pose")
         p.add_argument("--mapping", help="JSON/CSV renaming the take's labels (null: leave a label out)")
         p.add_argument("--units", choices=("mm", "cm", "m"), help="units of the take (default: what the file says)")
-        p.add_argument("--max-distance-mm", type=number(0.0, strict=True), default=10.0,
-                       help="refuse markers farther than this from the face area after alignment (default 10; "
-                            "those beyond 3 mm are accepted and named)")
+        p.add_argument("--max-distance-mm", type=number(0.0, strict=True), default=max_distance_mm,
+                       help=f"refuse markers farther than this from the face area after alignment (default "
+                            f"{max_distance_mm:g}{why}; those beyond 3 mm are accepted and named)")
         p.add_argument("--landmarks", metavar="JSON",
                        help='marker name -> mesh vertex pairs, e.g. {"nose_tip": 3120, ...}: one more starting pose '
                             "for the alignment (at least 3 pairs; rarely needed)")
 
     p = sub.add_parser("layout-from-take", help="a bundle layout from a neutral-pose frame of a take")
-    take_args(p)
+    take_args(p, 10.0)
     p.add_argument("--neutral", help="the actor's neutral OBJ (default: the ICT neutral); its face area is the "
                                       "folder's face_area.json, else the ICT face area on the ICT topology")
     p.add_argument("--snap", action="store_true", help="put each bundle on its nearest vertex")
@@ -196,7 +196,9 @@ def add_parser(sub) -> None:
     p.set_defaults(func=cmd_layout_from_take)
 
     p = sub.add_parser("fit-actor", help="fit an actor's neutral (ICT identity modes) to a neutral-pose frame")
-    take_args(p)
+    # The face area is fitted too: a forehead marker 9 mm above the actor's area can be a few mm farther
+    # from the fitted one (measured up to 10.2 mm for a marker 8.8 mm off).
+    take_args(p, 15.0, ", with room for the fitted face area's own error")
     p.add_argument("--layout", help="where the markers sit on the ICT face, if known (default: found with the fit)")
     p.add_argument("--noise-mm", type=float, default=0.5, help="marker noise: weighs the data against the prior")
     p.add_argument("--out", default="actor", help="folder for neutral.obj, layout.json, actor.npz")
