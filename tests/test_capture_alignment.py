@@ -216,6 +216,7 @@ def test_fit_actor_in_capture_coordinates(face, marker_set, identity_seed, tmp_p
     assert np.median(placed_mm) < 2.5, np.median(placed_mm)
     assert "5 markers lie off the face area" in out
     assert all(f"FH{k} " in out for k in range(5))
+    assert "identity coefficients to 36 of 41 markers" in out  # the forehead row, on the skin above the area
     assert "lgi build --dataset" in out and "lgi solve" in out  # the workflow, in order
 
 

@@ -117,8 +117,9 @@ def cmd_fit_actor(args) -> int:
     save_layout(fit.layout, out / "layout.json")
     write_npz(out / "actor.npz", neutral=fit.neutral, coefficients=fit.coefficients, rotation=fit.rotation,
               translation=fit.translation, residual=fit.residual)
-    print(f"fitted {len(fit.coefficients)} identity coefficients to {fit.layout.n_bundles} markers: residual RMS "
-          f"{fit.rms() / UNITS_PER_MM:.2f} mm; wrote {out}/neutral.obj, layout.json, actor.npz")
+    fitted = int((~np.isnan(fit.residual).any(axis=1)).sum())
+    print(f"fitted {len(fit.coefficients)} identity coefficients to {fitted} of {fit.layout.n_bundles} markers: "
+          f"residual RMS {fit.rms() / UNITS_PER_MM:.2f} mm; wrote {out}/neutral.obj, layout.json, actor.npz")
     if fit.far:
         listing = ", ".join(f"{name} {mm:.1f} mm" for name, mm in fit.far[:12])
         print(f"{len(fit.far)} markers lie off the face area (accepted, each bundle on the nearest point of the area; "
