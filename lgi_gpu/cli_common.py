@@ -98,8 +98,8 @@ def add_method_options(p) -> None:
 
 # ------------------------------------------------------------------------------------ inputs
 
-def load_dataset(spec: str, poses: int):
-    """``--dataset``: the embedded default with ``poses`` poses, or an OBJ folder."""
+def load_dataset(spec: str, poses: int, progress: bool = False):
+    """``--dataset``: the embedded default with ``poses`` poses, or an OBJ folder (a bar while it reads)."""
     if spec == "default":
         return default_dataset(n_poses=poses)
     path = Path(spec)
@@ -107,7 +107,7 @@ def load_dataset(spec: str, poses: int):
         raise ValueError(f"--dataset {spec!r} is neither 'default' nor a folder of OBJ files")
     from lgi_gpu.obj_dataset import load_obj_folder
 
-    return load_obj_folder(path)
+    return load_obj_folder(path, progress=progress)
 
 
 def load_layout(spec: str, dataset):

@@ -16,7 +16,8 @@ from lgi_gpu.capture.takes import DATASET_UNITS, UNITS_IN_METRES
 from lgi_gpu.cli_common import UNITS_PER_MM, refuse_overwriting_inputs
 
 __all__ = ["add_take_options", "add_reading_options", "read_take_for_solve", "write_take_outputs", "check_solve_paths",
-           "refuse_overwriting_inputs", "warn_empty_frames", "check_take_frame"]
+           "refuse_overwriting_inputs", "warn_empty_frames", "check_take_frame", "take_result_arrays",
+           "read_take_for_view"]
 #: A sample farther than this share of the face's extent outside its bundle's cloud is "far outside".
 FAR_OUTSIDE_SHARE = 0.05
 #: A take where more than this share of the present samples are far outside is refused.
@@ -178,6 +179,43 @@ def read_take_for_solve(index, args, log=print):
         take = replace(take, markers=filled)
         log(report.summary())
     return take
+
+
+def take_result_arrays(take) -> dict:
+    """The arrays a result file keeps of a stabilised take: the markers solved from, in the dataset's
+    frame (``stabilised_markers`` (F, J, 3)), and the head motion removed (``head_rotations`` (F, 3, 3),
+    ``head_translations`` (F, 3): ``captured = R stabilised + t``). Empty when the take was not
+    stabilised (its markers are then the result's own frame already)."""
+    motion = take.head_motion
+    if motion is None:
+        return {}
+    return {"stabilised_markers": np.asarray(take.markers, dtype=np.float32),
+            "head_rotations": np.asarray(motion.rotations, dtype=np.float64),
+            "head_translations": np.asarray(motion.translations, dtype=np.float64)}
+
+
+def read_take_for_view(index, path, result: dict, *, mapping=None, units=None, log=print) -> np.ndarray:
+    """A take read for ``lgi render`` / ``lgi report`` as ``lgi solve`` reads it: any format, labels
+    mapped, units detected. When the result was solved with ``--stabilise`` (it holds the head motion),
+    that same motion is removed, so the markers sit on the stabilised surface.
+
+    Returns
+    -------
+    (F, J, 3) float64 markers in the index's bundle order, dataset units, NaN where missing.
+    """
+    from types import SimpleNamespace
+
+    take = read_take_for_solve(index, SimpleNamespace(markers=str(path), mapping=mapping, units=units, fps=None,
+                                                      stabilise=False, skip_frame_check=True), log=log)
+    markers = take.markers
+    if "head_rotations" in result:
+        rotations, translations = result["head_rotations"], result["head_translations"]
+        if len(rotations) != len(markers):
+            raise ValueError(f"{path}: {len(markers)} frames, but the result's head motion has {len(rotations)}; "
+                             "give the take the result was solved from")
+        markers = np.einsum("fji,fnj->fni", rotations, markers - translations[:, None])  # R^T (x - t)
+        log(f"removed the head motion stored in the result from {path}'s markers")
+    return markers
 
 
 def write_head_motion_csv(path, motion, units_per_mm: float = UNITS_PER_MM) -> Path:
