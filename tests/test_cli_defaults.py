@@ -93,14 +93,14 @@ def test_gap_filling_defaults_to_fill_gaps_own_method(parser, command):
 def test_options_in_mm_leave_the_dataset_unit_defaults_to_their_functions(parser):
     """--threshold-mm, --noise-mm and --max-distance-mm are converted to dataset units only when given;
     the help shows the function's default in mm."""
-    from lgi_gpu.capture.actor_fit import fit_actor_neutral
+    from lgi_gpu.capture.actor_fit import fit_actor_neutral, fit_actor_to_take
     from lgi_gpu.capture.layout_from_take import layout_from_points
     from lgi_gpu.verify import verify_index
 
     units_per_mm = SolveParams().units_per_mm
     for command, dest, function, name in [("verify", "threshold_mm", verify_index, "threshold"),
                                           ("fit-actor", "noise_mm", fit_actor_neutral, "noise"),
-                                          ("fit-actor", "max_distance_mm", layout_from_points, "max_distance"),
+                                          ("fit-actor", "max_distance_mm", fit_actor_to_take, "max_distance"),
                                           ("layout-from-take", "max_distance_mm", layout_from_points, "max_distance")]:
         assert getattr(_defaults(parser, command), dest) is None
         shown = f"{_keyword_default(function, name) / units_per_mm:g}"

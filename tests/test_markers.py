@@ -261,10 +261,14 @@ def test_render_and_preview_read_through_the_same_reader():
     """Every command that reads a take against an index calls read_take_for_index (no second reader)."""
     import inspect
 
+    from lgi_gpu.capture.cli_support import read_take_for_view
     from lgi_gpu.viz import preview, render
 
-    for function in (render.cmd_render, preview._session_from_args, batch.take_markers, read_take_for_solve):
-        assert "read_take_for_index(" in inspect.getsource(function), function.__qualname__
+    calls = {render.cmd_render: "read_take_for_view(", read_take_for_view: "read_take_for_solve(",
+             preview._session_from_args: "read_take_for_index(", batch.take_markers: "read_take_for_index(",
+             read_take_for_solve: "read_take_for_index("}
+    for function, reader in calls.items():
+        assert reader in inspect.getsource(function), function.__qualname__
 
 
 BAD_FILES = {
