@@ -18,6 +18,8 @@ hull candidates get the oracle's float64 weights (and hull points), rounded to f
 
 from __future__ import annotations
 
+import os
+import sys
 import weakref
 
 import numpy as np
@@ -32,7 +34,7 @@ from lgi_gpu.kernels.device_index import device_index
 from lgi_gpu.kernels.projection import PROJECTION_TOLERANCE_F32
 from lgi_gpu.stages import Candidates, Costs, HullCandidates, LocalGeometry, PaperChoice, Spanned, TakePairs
 
-__all__ = ["WarpBackend", "WarpStages", "make_backend", "quiet_warp"]
+__all__ = ["WarpBackend", "WarpStages", "init_warp", "make_backend", "quiet_warp"]
 
 # Frames per blend launch are chosen so one launch's output stays below this many bytes.
 _BLEND_BYTES_PER_LAUNCH = 1 << 30
@@ -44,6 +46,30 @@ def quiet_warp() -> None:
         wp.config.log_level = wp.LOG_WARNING
     else:
         wp.config.quiet = True
+
+
+_WARP_READY: list[bool] = []  # non-empty once init_warp has run: wp.init() is once per process
+
+
+def init_warp() -> None:
+    """``wp.init()`` without its native "CUDA driver not found" line on a machine without a GPU.
+
+    Warp's C library writes that line to file descriptor 2 whatever its log level, so every CPU run
+    would print it; a caller that asked for CUDA is told by :func:`lgi_gpu.backends.get_backend` instead.
+    """
+    quiet_warp()
+    if _WARP_READY:
+        return
+    sys.stderr.flush()
+    saved = os.dup(2)
+    try:
+        with open(os.devnull, "wb") as null:
+            os.dup2(null.fileno(), 2)
+            wp.init()
+    finally:
+        os.dup2(saved, 2)
+        os.close(saved)
+    _WARP_READY.append(True)
 
 
 def _i32(array) -> np.ndarray:
@@ -64,8 +90,7 @@ class WarpBackend:
     """The paper's stage kernels behind the oracle's signatures on one Warp device ("cpu" or "cuda")."""
 
     def __init__(self, device: str) -> None:
-        quiet_warp()
-        wp.init()
+        init_warp()
         self.device = wp.get_device(device)
         self.name = "warp-cuda" if self.device.is_cuda else "warp-cpu"
 
@@ -225,8 +250,7 @@ class WarpStages:
     def __init__(self, device: str) -> None:
         if device not in ("cpu", "cuda"):
             raise ValueError(f"device must be 'cpu' or 'cuda', got {device!r}")
-        quiet_warp()
-        wp.init()
+        init_warp()
         self.device = wp.get_device(device)
         self.name = "warp-cuda" if self.device.is_cuda else "warp-cpu"
 

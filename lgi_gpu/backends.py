@@ -25,10 +25,9 @@ def warp_available(device: str) -> bool:
         import warp as wp
     except ImportError:
         return False
-    from lgi_gpu.kernels.stages import quiet_warp
+    from lgi_gpu.kernels.stages import init_warp
 
-    quiet_warp()
-    wp.init()
+    init_warp()
     if device == "cuda":
         return wp.is_cuda_available()
     return wp.is_cpu_available()

@@ -192,3 +192,15 @@ def test_both_backends_implement_the_stage_protocol(warp_device):
             want = [p for p in inspect.signature(getattr(SolveStages, name)).parameters if p != "self"]
             got = list(inspect.signature(getattr(backend, name)).parameters)[:len(want)]
             assert got == want, f"{backend!r}.{name}{got} is not the protocol's {want}"
+
+
+def test_a_cpu_run_prints_no_warp_cuda_warning():
+    """Warp's native library writes "CUDA driver not found" to stderr on a machine without a GPU; a warp-cpu
+    run must not pass that on (a user who asked for CUDA gets the backend's own error instead)."""
+    import subprocess
+    import sys
+
+    code = "from lgi_gpu.backends import get_backend; get_backend('warp-cpu'); get_backend('auto')"
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr
+    assert "CUDA warning" not in done.stderr and "CUDA warning" not in done.stdout
