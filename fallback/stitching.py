@@ -20,6 +20,7 @@ from dataclasses import dataclass
 import numpy as np
 import potpourri3d as pp3d
 import scipy.sparse as sp
+import shapely
 import scipy.sparse.csgraph as csgraph
 from scipy.spatial import Delaunay, QhullError
 
@@ -29,6 +30,7 @@ __all__ = [
     "StitchingData",
     "bundle_neighbours",
     "bundle_uvs",
+    "uv_chart",
     "geodesic_distances",
     "geodesic_voronoi",
     "natural_neighbour_weights",
@@ -299,13 +301,97 @@ def _voronoi_cells(sites: np.ndarray, domain: tuple[float, float, float, float])
     return cells
 
 
+def uv_chart(uv_triangles: np.ndarray) -> shapely.Geometry:
+    """The UV chart as one (multi)polygon: the union of its triangles, holes (eyes, mouth) left out.
+
+    Parameters
+    ----------
+    uv_triangles : (T, 3, 2) float array
+        The chart's triangles, either orientation; zero-area ones are ignored.
+
+    Returns
+    -------
+    shapely Polygon or MultiPolygon
+        Formed by Shapely (GEOS); the pixels the rasterisers count are those whose centre it holds.
+    """
+    tris = np.asarray(uv_triangles, dtype=np.float64).reshape(-1, 3, 2)
+    doubled = ((tris[:, 1, 0] - tris[:, 0, 0]) * (tris[:, 2, 1] - tris[:, 0, 1])
+               - (tris[:, 2, 0] - tris[:, 0, 0]) * (tris[:, 1, 1] - tris[:, 0, 1]))
+    return shapely.union_all(shapely.polygons(tris[doubled != 0.0]))
+
+
+def _cells_in_chart(cells: np.ndarray, chart: shapely.Geometry) -> tuple[np.ndarray, np.ndarray]:
+    """Each padded convex cell (J, M, 2) intersected with ``chart``, as oriented boundary edges.
+
+    Returns
+    -------
+    offsets : (J + 1,) int64 array
+        Cell j's edges are rows ``offsets[j]:offsets[j + 1]``.
+    edges : (E, 2, 2) float64 array
+        ``(start, end)`` of every boundary edge, outer rings counter-clockwise and holes clockwise,
+        so the shoelace sum over a cell's edges is its area inside the chart.
+    """
+    pieces = shapely.orient_polygons(shapely.intersection(shapely.polygons(cells), chart), exterior_cw=False)
+    parts, part_of = shapely.get_parts(pieces, return_index=True)
+    rings, ring_of = shapely.get_rings(parts, return_index=True)
+    coords, ring = shapely.get_coordinates(rings, return_index=True)
+    # Consecutive points of one ring make an edge (a ring is closed: its last point is its first).
+    same = ring[1:] == ring[:-1]
+    cell_of_edge = part_of[ring_of[ring[:-1][same]]]
+    edges = np.stack([coords[:-1][same], coords[1:][same]], axis=1)
+    offsets = np.zeros(len(cells) + 1, dtype=np.int64)
+    np.cumsum(np.bincount(cell_of_edge, minlength=len(cells)), out=offsets[1:])
+    return offsets, edges[np.argsort(cell_of_edge, kind="stable")]
+
+
+def _half_plane_areas(edges: np.ndarray, normal: np.ndarray, point: np.ndarray) -> np.ndarray:
+    """(N,) area of each region bounded by oriented ``edges`` (N, K, 2, 2) on the side
+    ``(x - point) . normal <= 0`` of its line; zero-length edges (padding) add nothing.
+
+    Green's theorem about a point of the line: the clipped boundary's parts along the line add
+    nothing there, so the area is half the sum of ``a x b`` over each edge clipped to the side.
+    Holds for any region (non-convex, with holes), not only convex ones.
+    """
+    a = edges[:, :, 0] - point[:, None, :]
+    b = edges[:, :, 1] - point[:, None, :]
+    da = np.einsum("nkc,nc->nk", a, normal)
+    db = np.einsum("nkc,nc->nk", b, normal)
+    in_a, in_b = da <= 0.0, db <= 0.0
+    crossing = in_a != in_b
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t = np.where(crossing, da / np.where(crossing, da - db, 1.0), 0.0)
+    hit = a + t[..., None] * (b - a)
+    start = np.where(in_a[..., None], a, hit)
+    end = np.where(in_b[..., None], b, hit)
+    keep = in_a | in_b
+    cross = start[..., 0] * end[..., 1] - start[..., 1] * end[..., 0]
+    return 0.5 * np.where(keep, cross, 0.0).sum(axis=1)
+
+
+def _stolen_areas_in_chart(cells, ids, normal, point, chart) -> np.ndarray:
+    """(C,) area of ``cells[ids] ∩ chart`` on the query's side ``(x - point) . normal <= 0``."""
+    edge_off, edges = _cells_in_chart(cells, chart)
+    count = np.diff(edge_off)[ids]
+    area = np.zeros(ids.size)
+    # Pairs grouped by their cell's edge count (padding to the largest would do several times the work).
+    for size in np.unique(count[count > 0]):
+        pick = np.flatnonzero(count == size)
+        rows = edge_off[ids[pick]][:, None] + np.arange(size)
+        area[pick] = _half_plane_areas(edges[rows], normal[pick], point[pick])
+    return area
+
+
 def sibson_weights(sites: np.ndarray, queries: np.ndarray, candidates=None, *,
-                   domain: tuple[float, float, float, float] = (0.0, 0.0, 1.0, 1.0)
+                   domain: tuple[float, float, float, float] = (0.0, 0.0, 1.0, 1.0),
+                   chart: shapely.Geometry | None = None
                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Exact natural-neighbour (Sibson) coordinates of 2-D queries among 2-D sites.
 
     Each query is inserted into the Voronoi diagram of the sites (cells clipped to ``domain``);
     site i's weight is the area the query's new cell steals from site i's old cell, normalised.
+    With a ``chart`` only the stolen area inside it counts (the cells are clipped to the chart:
+    area in a hole or past the chart's border never counts), which is what the rasterised
+    weights count pixel by pixel.
     Inside old cell i the nearest site is s_i, so the stolen part is
     ``cell_i ∩ {x : |x - q| <= |x - s_i|}``: one half-plane clip of a convex polygon per
     (query, candidate) pair, done for all pairs at once.
@@ -321,7 +407,10 @@ def sibson_weights(sites: np.ndarray, queries: np.ndarray, candidates=None, *,
         normalised over these. Each row must be non-empty. Default: every site for every query.
     domain : (x0, y0, x1, y1) floats
         The box the Voronoi cells are clipped to. Sibson's linear precision
-        (``sum_i w_i s_i == q``) holds where the query's new cell stays inside it.
+        (``sum_i w_i s_i == q``) holds where the query's new cell stays inside it (and inside the
+        chart, when one is given).
+    chart : shapely Polygon or MultiPolygon, optional
+        The region whose area counts (:func:`uv_chart`), inside ``domain``; default the whole box.
 
     Returns
     -------
@@ -357,10 +446,13 @@ def sibson_weights(sites: np.ndarray, queries: np.ndarray, candidates=None, *,
     # Stolen area: the part of cell s closer to q than to s; round-off below zero is clipped. Pairs
     # are clipped in groups of one cell size: padded to the largest cell, most would do twice the work.
     normal, point = s - q, 0.5 * (q + s)
-    area = np.empty(ids.size)
-    for size in np.unique(sizes):
-        pick = np.flatnonzero(sizes == size)
-        area[pick] = _clipped_area(cells[ids[pick], :size], normal[pick], point[pick])
+    if chart is not None:
+        area = _stolen_areas_in_chart(cells, ids, normal, point, chart)
+    else:
+        area = np.empty(ids.size)
+        for size in np.unique(sizes):
+            pick = np.flatnonzero(sizes == size)
+            area[pick] = _clipped_area(cells[ids[pick], :size], normal[pick], point[pick])
     area = np.maximum(area, 0.0)
     total = np.bincount(row, weights=area, minlength=n_queries)
     first = np.zeros(ids.size, dtype=bool)
@@ -465,7 +557,10 @@ class StitchingData:
     domain : (x0, y0, x1, y1) floats
         The UV box the Voronoi cells are clipped to.
     uv_triangles : (T, 3, 2) float64 array
-        The UV chart's triangles: the rasterised weights count only pixels inside them.
+        The UV chart's triangles.
+    chart : shapely Polygon or MultiPolygon, or None
+        The UV chart (:func:`uv_chart`): the Sibson cells are clipped to it, as the rasterised
+        weights count only the chart's pixels. None: the cells are clipped to the box alone.
     """
 
     distances: np.ndarray
@@ -481,10 +576,16 @@ class StitchingData:
     bundle_xyz: np.ndarray
     domain: tuple[float, float, float, float]
     uv_triangles: np.ndarray | None = None
+    chart: shapely.Geometry | None = None
 
     @classmethod
-    def build(cls, dataset: Dataset, layout: BundleLayout, distances: np.ndarray | None = None) -> "StitchingData":
-        """Precompute for ``dataset`` and ``layout``; pass cached ``distances`` (J, V) to skip the solves."""
+    def build(cls, dataset: Dataset, layout: BundleLayout, distances: np.ndarray | None = None, *,
+              clip_to_chart: bool = True) -> "StitchingData":
+        """Precompute for ``dataset`` and ``layout``; pass cached ``distances`` (J, V) to skip the solves.
+
+        ``clip_to_chart`` clips the Sibson cells to the UV chart (the default, and what the
+        rasterised weights count); False clips them to the box around the chart only.
+        """
         if layout.triangles.max() >= dataset.n_vertices:
             raise ValueError(f"bundle layout refers to vertex {int(layout.triangles.max())} but the dataset "
                              f"has {dataset.n_vertices} vertices")
@@ -510,11 +611,12 @@ class StitchingData:
         margin = 0.05 * max(float(np.max(high - low)), 1e-9)
         domain = (low[0] - margin, low[1] - margin, high[0] + margin, high[1] + margin)
         pinned = np.where(layout.barycentric > 0, layout.triangles, -1)
+        uv_triangles = dataset.uv[dataset.triangle_uvs()].astype(np.float64)
         return cls(distances=distances, owner=owner, adjacency=adjacency, bundle_uv=sites,
                    query_vertex=pairs[:, 0].astype(np.int64), query_uv=query_uv, edges=edges,
                    pinned=pinned, referenced=referenced, neutral=neutral,
-                   bundle_xyz=layout.positions(neutral), domain=domain,
-                   uv_triangles=dataset.uv[dataset.triangle_uvs()].astype(np.float64))
+                   bundle_xyz=layout.positions(neutral), domain=domain, uv_triangles=uv_triangles,
+                   chart=uv_chart(uv_triangles) if clip_to_chart else None)
 
     @property
     def n_bundles(self) -> int:
@@ -562,7 +664,7 @@ class StitchingData:
         cand[slot] = adj[np.repeat(adj_off[query_owner], degree) + rank]
         if live.size == n_bundles or live.size < INCREMENTAL_MIN_PRESENT * n_bundles:
             _, site_ids, w = sibson_weights(self.bundle_uv[live], self.query_uv[kept], (cand_off, cand),
-                                            domain=self.domain)
+                                            domain=self.domain, chart=self.chart)
             if live.size == n_bundles:
                 self._cache["full"] = (np.flatnonzero(kept), cand_off, site_ids, w)
         else:
@@ -700,7 +802,8 @@ class StitchingData:
             rows = np.repeat(redo, lengths[redo])
             dst = np.repeat(cand_off[redo], lengths[redo]) + (np.arange(rows.size) - np.repeat(sub_off[:-1], lengths[redo]))
             _, sub_sites, sub_w = sibson_weights(self.bundle_uv[live], self.query_uv[query_index[redo]],
-                                                 (sub_off, cand[dst]), domain=self.domain)
+                                                 (sub_off, cand[dst]), domain=self.domain,
+                                                 chart=self.chart)
             site_ids[dst], w[dst] = sub_sites, sub_w
         return site_ids, w
 
