@@ -19,7 +19,8 @@ import numpy as np
 from lgi_gpu.atomic import atomic_open
 from lgi_gpu.npz import write_npz_stream
 
-FORMAT_VERSION = 1
+# 2: the stitching weights' Sibson cells are clipped to the UV chart (1 clipped them to a box).
+FORMAT_VERSION = 2
 FORMAT_MAGIC = "lgi_gpu-index"
 
 __all__ = ["LgiIndex", "FORMAT_VERSION", "save_index", "load_index", "validate_index", "IndexFileError"]

@@ -9,10 +9,10 @@ line by line: the candidates (the vertex's geodesic owner and the owner's geodes
 neighbours, rebuilt over the present bundles), seam vertices averaging their uvs, unreachable
 vertices taking the nearest bundle, pinned vertices weight exactly 1.
 
-With no chart the pixels are those of the oracle's box and the weights converge to the oracle's
-as the resolution grows. With a chart (the UV triangles) pixels in the eye and mouth holes and
-outside the face never count: queries whose new Voronoi cell reaches into a hole or past the
-chart's border then differ from the (box) oracle by the area that falls there.
+The pixels that count are those of the oracle's own clip: the UV chart (pixels in the eye and
+mouth holes and past the chart's border never count) when the oracle clips its Sibson cells to
+the chart (``StitchingData.chart``, the default), else its whole box. Either way the rasterised
+weights converge to the oracle's as the resolution grows.
 
 For per-frame use hold a :class:`NaturalNeighbourSession` (contexts and uploaded buffers are
 kept); :func:`natural_neighbour_weights` keeps a few sessions cached for you. The session keeps
@@ -116,8 +116,8 @@ class NaturalNeighbourSession:
     resolution : int
         Raster pixels per side (rasterised methods).
     chart : Dataset or (T, 3, 2) float array, optional
-        The UV triangles whose pixels count (holes excluded); default
-        ``stitching.uv_triangles`` when that attribute exists, else the oracle's whole box.
+        The UV triangles whose pixels count (holes excluded); default the oracle's own clip:
+        ``stitching.uv_triangles`` when ``stitching.chart`` is set, else the oracle's whole box.
 
     Raises
     ------
@@ -131,7 +131,9 @@ class NaturalNeighbourSession:
             raise ValueError(f"method must be one of {METHODS}, got {method!r}")
         self.stitching = stitching
         self.resolution = int(resolution)
-        self.chart = getattr(stitching, "uv_triangles", None) if chart is None else chart
+        if chart is None and getattr(stitching, "chart", None) is not None:
+            chart = stitching.uv_triangles
+        self.chart = chart
         self.fallbacks: dict[str, str] = {}
         self.raster = None
         self.device = "numpy (float64 oracle)"

@@ -285,7 +285,10 @@ def check_rows(offsets, ids, weights, stitching, present):
 
 def test_ict_box_converges_to_oracle(method, ict_case):
     dataset, layout, stitching, present, exact, exact_missing = ict_case
-    stitching = dataclasses.replace(stitching, uv_triangles=None)  # the oracle's box, no chart mask
+    # The oracle's box, no chart mask, on both sides.
+    stitching = dataclasses.replace(stitching, uv_triangles=None, chart=None)
+    exact = dense(*stitching.weights(), layout.n_bundles)
+    exact_missing = dense(*stitching.weights(present), layout.n_bundles)
     all_present = np.ones(layout.n_bundles, dtype=bool)
     results = []
     for resolution in (128, 256):
@@ -305,6 +308,28 @@ def test_ict_box_converges_to_oracle(method, ict_case):
     assert p256 < p128 and max256 < max128, results
     assert p256m < p128m and max256m < max128m, results
     assert p256 < 0.04 and p256m < 0.04 and max256 < 0.15, results
+
+
+def test_ict_chart_converges_to_oracle(method, ict_case):
+    # The oracle clips its Sibson cells to the chart as the rasteriser masks its pixels: one
+    # definition, so the rasterised weights close in on the oracle's everywhere, the holes' and
+    # the border's neighbourhoods included.
+    dataset, layout, stitching, present, exact, exact_missing = ict_case
+    assert stitching.chart is not None
+    results = []
+    for resolution in (128, 256, 512):
+        session = NaturalNeighbourSession(stitching, method=method, resolution=resolution)
+        try:
+            results.append(errors(dense(*session.weights(), layout.n_bundles), exact))
+            results.append(errors(dense(*session.weights(present), layout.n_bundles), exact_missing))
+        finally:
+            session.close()
+    (max128, p128), (max128m, p128m), (max256, p256), (max256m, p256m), (max512, p512), (max512m, p512m) = results
+    assert p512 < p256 < p128 and max512 < max128, results
+    assert p512m < p256m < p128m and max512m < max128m, results
+    # About halving per doubling (measured p95 0.077 / 0.027 / 0.012, max 0.23 / 0.11 / 0.03); with
+    # the chart on the rasteriser's side only the p95 stayed at 0.035-0.066 up to 2048 pixels.
+    assert p512 < 0.02 and p512m < 0.02 and max512 < 0.05, results
 
 
 def test_ict_chart_holes_never_count(method, ict_case):
@@ -363,15 +388,19 @@ def test_hole_pixels_take_no_area(method):
     offsets, cand = all_candidates(1, 4)
     exact = dense(*st.sibson_weights(sites, queries, (offsets, cand), domain=domain), 4)[0]
     assert exact[1] > 0.01
+    clipped = dense(*st.sibson_weights(sites, queries, (offsets, cand), domain=domain,
+                                       chart=st.uv_chart(holed_square())), 4)[0]
+    assert clipped[1] == 0.0  # the oracle clipped to the chart: B's stolen part is all hole
     Raster = raster_class(method)
-    for chart, b_weight in ((None, exact[1]), (holed_square(), 0.0)):
+    for chart, want in ((None, exact), (holed_square(), clipped)):
         raster = Raster(domain, queries, 256, chart=chart)
         try:
             counts = raster.counts(sites, offsets, cand)
         finally:
             raster.release()
         w = counts / counts.sum()
-        assert abs(w[1] - b_weight) < 0.01, (chart is None, w, exact)
+        # A 256-pixel raster: a pixel's share of the stolen areas (about 0.1 of the unit square).
+        np.testing.assert_allclose(w, want, rtol=0, atol=0.01, err_msg=f"chart: {chart is not None}")
 
 
 # ------------------------------------------------------------------------------------------

@@ -145,6 +145,66 @@ def test_candidate_restriction_and_degenerate_fallback():
 # Geodesics and the geodesic Voronoi diagram
 # ------------------------------------------------------------------------------------------
 
+# ------------------------------------------------------------------------------------------
+# Sibson cells clipped to a UV chart
+# ------------------------------------------------------------------------------------------
+
+def holed_chart(hole=(0.3, 0.7, 0.4, 0.6)):
+    """(T, 3, 2) uv triangles of the unit square's grid without a rectangular hole."""
+    vertices, triangles = grid_mesh(11, hole=hole)
+    return vertices[triangles][..., :2]
+
+
+def test_chart_clip_matches_polygon_intersection():
+    # Each weight is the stolen polygon's area inside the chart, normalised: against Shapely's own
+    # intersection of the stolen polygon (cell of s, on q's side of their bisector) with the chart.
+    import shapely
+
+    rng = np.random.default_rng(5)
+    sites, queries = rng.random((25, 2)), rng.random((40, 2))
+    domain = (-0.1, -0.1, 1.1, 1.1)
+    chart = st.uv_chart(holed_chart())
+    offsets, ids, w = st.sibson_weights(sites, queries, domain=domain, chart=chart)
+    cells = st._voronoi_cells(sites, domain)
+    row = np.repeat(np.arange(len(queries)), np.diff(offsets))
+    want = np.empty(ids.size)
+    for k, (q, i) in enumerate(zip(queries[row], ids)):
+        normal = (sites[i] - q) / np.linalg.norm(sites[i] - q)
+        along = np.array([-normal[1], normal[0]]) * 10.0  # the side: a 20 x 10 rectangle off the bisector
+        mid = 0.5 * (q + sites[i])
+        side = shapely.Polygon([mid + along, mid + along - 10 * normal, mid - along - 10 * normal, mid - along])
+        want[k] = shapely.intersection(shapely.intersection(shapely.Polygon(cells[i]), side), chart).area
+    total = np.bincount(row, weights=want)
+    # Float64 areas of polygons of area ~0.01 summed from a few edges: 1e-12 leaves room for rounding.
+    np.testing.assert_allclose(w, want / total[row], rtol=0, atol=1e-12)
+    assert np.any((w == 0) & (want == 0) & (st.sibson_weights(sites, queries, domain=domain)[2] > 0.01)), \
+        "no weight the hole swallows: the test would not see a missing clip"
+
+
+def test_chart_covering_the_box_changes_nothing():
+    rng = np.random.default_rng(6)
+    sites, queries = rng.random((30, 2)), rng.random((50, 2))
+    domain = (-0.1, -0.1, 1.1, 1.1)
+    box = np.array([[[-0.1, -0.1], [1.1, -0.1], [1.1, 1.1]], [[-0.1, -0.1], [1.1, 1.1], [-0.1, 1.1]]])
+    plain = st.sibson_weights(sites, queries, domain=domain)[2]
+    clipped = st.sibson_weights(sites, queries, domain=domain, chart=st.uv_chart(box))[2]
+    np.testing.assert_allclose(clipped, plain, rtol=0, atol=1e-12)
+
+
+def test_stitching_clips_to_its_chart_by_default():
+    vertices, triangles = grid_mesh(21, hole=(0.3, 0.7, 0.45, 0.55))
+    dataset = grid_dataset(vertices, triangles)
+    layout = BundleLayout.from_vertices([f"b{k}" for k in range(6)], [nearest_vertex(vertices, p) for p in
+                                        ([0.2, 0.2], [0.5, 0.3], [0.8, 0.2], [0.2, 0.8], [0.5, 0.7], [0.8, 0.8])])
+    clipped = st.StitchingData.build(dataset, layout)
+    boxed = st.StitchingData.build(dataset, layout, distances=clipped.distances, clip_to_chart=False)
+    assert clipped.chart is not None and boxed.chart is None
+    assert abs(clipped.chart.area - (1.0 - 0.4 * 0.1)) < 1e-9  # the unit square less the hole's triangles
+    a, b = dense(*clipped.weights(), 6), dense(*boxed.weights(), 6)
+    assert np.abs(a - b).max() > 0.01  # the hole's and the border's neighbourhoods differ
+    np.testing.assert_allclose(a.sum(axis=1), 1.0, atol=1e-12)
+
+
 def test_clipping_a_polygon_without_its_padding_gives_the_same_area():
     """sibson_weights clips each cell with only its own vertices (_polygon_sizes): the padded and
     the trimmed polygon must clip to the same area, whatever the half-plane."""
