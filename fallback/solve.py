@@ -39,7 +39,7 @@ __all__ = [
 # 8 eps ||M_s||_inf max|corner|: thin simplices have large matrices and amplify the float64
 # rounding of (x - P0) well past 1e-9 (measured up to 2.6e-8 on the ICT index).
 CONTAINMENT_TOLERANCE = 1e-9
-ROUNDING_FACTOR = 8.0 * np.finfo(np.float64).eps
+FLOAT64_BARYCENTRIC_ROUNDING = 8.0 * np.finfo(np.float64).eps  # relative: times ||M_s|| max|corner|
 
 
 def simplex_tolerances(index) -> np.ndarray:
@@ -47,7 +47,7 @@ def simplex_tolerances(index) -> np.ndarray:
     if "simplex_tolerances" not in index._derived:
         norm = np.abs(index.simplex_matrices).sum(axis=2).max(axis=1)
         scale = np.abs(index.simplex_corners).max(axis=(1, 2))
-        index._derived["simplex_tolerances"] = CONTAINMENT_TOLERANCE + ROUNDING_FACTOR * norm * scale
+        index._derived["simplex_tolerances"] = CONTAINMENT_TOLERANCE + FLOAT64_BARYCENTRIC_ROUNDING * norm * scale
     return index._derived["simplex_tolerances"]
 # Fit costs (dataset units) this close to a pair's lowest count as tied (see choose_over_time).
 # A tie is a difference no backend can resolve, not a near-equal cost: the band is the float32

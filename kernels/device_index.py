@@ -17,15 +17,15 @@ from __future__ import annotations
 import numpy as np
 import warp as wp
 
-__all__ = ["DeviceIndex", "device_index", "ROUNDING_FACTOR"]
+__all__ = ["DeviceIndex", "device_index", "FLOAT32_ROUNDING_MULTIPLE"]
 
 # Float32 rounding of a barycentric coordinate, M @ (x - P0) with x inside the simplex, is bounded
-# by about ROUNDING_FACTOR * u * ||M||_inf * max|corner| (u = 2**-24, local coordinates). On the
+# by about FLOAT32_ROUNDING_MULTIPLE * u * ||M||_inf * max|corner| (u = 2**-24, local coordinates). On the
 # ICT index, points exactly on a face or vertex measured at most 2.5 times u * ||M|| * max|corner|
 # (200k samples); 8 leaves a threefold margin. The containment kernels accept coordinates down to
 # -(tolerance + rounding[s]): the oracle's tolerance plus what float32 cannot resolve, a band a few
 # float32 ulps of the coordinates wide, whatever the simplex's shape.
-ROUNDING_FACTOR = 8.0
+FLOAT32_ROUNDING_MULTIPLE = 8.0
 
 
 def _i32(array) -> np.ndarray:
@@ -52,7 +52,7 @@ class DeviceIndex:
         The cloud's span and the projector onto its complement, I - projector (0 for rank 3).
     simplex_shapes : (T,) vec4i ; simplex_p0 : (T,) vec3f local ; simplex_matrix : (T,) mat33f
     simplex_rounding : (T,) float32
-        Bound on the float32 rounding of each simplex's barycentric coordinates (ROUNDING_FACTOR).
+        Bound on the float32 rounding of each simplex's barycentric coordinates (FLOAT32_ROUNDING_MULTIPLE).
     facet_offsets : (J + 1,) int32 ; facet_shapes : (H,) vec3i ; facet_owner : (H,) int32
     grid_origin : (J,) vec3f local ; grid_cell_size : (J,) vec3f ; grid_dims : (J,) vec3i
     grid_cell_offset : (J + 1,) int32 ; grid_cell_start : (C + 1,) int32 ; grid_cell_simplices : (E,) int32
@@ -84,7 +84,7 @@ class DeviceIndex:
         flat = index.bundle_rank[index.simplex_bundle] < 3
         corner_scale = np.where(flat, corner_scale + origin_distance, corner_scale)
         matrix_norm = np.abs(index.simplex_matrices).sum(axis=2).max(axis=1)
-        self.rounding = ROUNDING_FACTOR * 2.0**-24 * matrix_norm * corner_scale  # float64, host
+        self.rounding = FLOAT32_ROUNDING_MULTIPLE * 2.0**-24 * matrix_norm * corner_scale  # float64, host
         self.simplex_rounding = up(_f32(self.rounding), wp.float32)
         if np.any(np.diff(index.facet_offsets) == 0):
             raise ValueError("every bundle needs at least one hull facet for the outside projection; "

@@ -29,7 +29,10 @@ import weakref
 
 import numpy as np
 
-from lgi_gpu.fallback.stitching import _ON_SITE, StitchingData
+from lgi_gpu.fallback import reweighting
+from lgi_gpu.fallback.geodesics import segments as _segments
+from lgi_gpu.fallback.sibson import ON_SITE
+from lgi_gpu.fallback.stitching import StitchingData
 from lgi_gpu.kernels.nn_raster_common import PlatformUnavailable
 
 __all__ = ["METHODS", "NaturalNeighbourSession", "StitchingWeights", "natural_neighbour_weights",
@@ -37,11 +40,6 @@ __all__ = ["METHODS", "NaturalNeighbourSession", "StitchingWeights", "natural_ne
 
 METHODS = ("exact", "moderngl", "opencl", "auto")
 AUTO_ORDER = ("opencl", "moderngl")  # the rasterisers "auto" tries on a GPU, fastest measured first
-# Below this fraction of bundles present the incremental re-weighting costs more than a full
-# rebuild (measured on the ICT face: equal at about 70 of 150 missing).
-INCREMENTAL_MIN_PRESENT = 0.5
-# Nearest bundles kept per vertex for re-owning it when its bundle drops out.
-_NEAREST = 8
 
 
 class StitchingWeights(tuple):
@@ -169,7 +167,7 @@ class NaturalNeighbourSession:
         keys = []
         for j in range(stitching.n_bundles):
             gap = stitching.query_uv - stitching.bundle_uv[j]
-            keys.append(np.flatnonzero(np.einsum("pk,pk->p", gap, gap) < _ON_SITE**2) * stitching.n_bundles + j)
+            keys.append(np.flatnonzero(np.einsum("pk,pk->p", gap, gap) < ON_SITE**2) * stitching.n_bundles + j)
         self._on_site = np.sort(np.concatenate(keys))
         self._near_site = np.zeros(stitching.query_uv.shape[0], dtype=bool)
         self._near_site[self._on_site // stitching.n_bundles] = True
@@ -210,7 +208,7 @@ class NaturalNeighbourSession:
         present, live = sd.checked_present(present)
         setup = {}
         # With most bundles gone nearly every row changes: the full rebuild is then the cheaper one.
-        incremental = incremental and live.size >= INCREMENTAL_MIN_PRESENT * n_bundles
+        incremental = incremental and live.size >= reweighting.INCREMENTAL_MIN_PRESENT * n_bundles
         if incremental and self._base is None:
             self._base = _Base(self)
             setup = {"setup": time.perf_counter() - t0}
@@ -329,14 +327,6 @@ class NaturalNeighbourSession:
 
     def __repr__(self) -> str:
         return f"NaturalNeighbourSession(method={self.method!r}, resolution={self.resolution}, device={self.device!r})"
-
-
-def _segments(start: np.ndarray, length: np.ndarray) -> np.ndarray:
-    """Flat indices ``start[i] + 0 .. start[i] + length[i] - 1`` for all i, in order: (sum(length),) int64."""
-    length = np.asarray(length, dtype=np.int64)
-    end = np.cumsum(length)
-    total = int(end[-1]) if length.size else 0
-    return np.repeat(np.asarray(start, dtype=np.int64) - (end - length), length) + np.arange(total)
 
 
 def _candidate_rows(query_owner, kept, adj_off, adj):
@@ -482,11 +472,9 @@ class _Base:
     single query needs no sort. With bundles missing, only these change (equal to the full
     rebuild; tested):
 
-    * the owner of the vertices the missing bundles owned (and of vertices no bundle reaches);
-    * the adjacency rows of the missing bundles' neighbours and of those vertices' new owners
-      (pairs between present bundles never disappear: their mesh edges keep both owners);
-    * so the candidate rows of the queries owned by a changed row; those rows get new device
-      slots, the other queries keep the base slots already on the device;
+    * the owners and the candidate rows that :class:`lgi_gpu.fallback.reweighting.Reweighting`
+      finds, as for the exact oracle; those rows get new device slots, the other queries keep the
+      base slots already on the device;
     * the counts of a row with unchanged candidates move only where a candidate's cell took
       pixels of a missing bundle (the device recounts only those slots and the new rows): such
       rows are found by comparing with the base counts.
@@ -501,32 +489,14 @@ class _Base:
         sd = session.stitching
         J, V, Q = sd.n_bundles, sd.n_vertices, sd.query_vertex.size
         qv = sd.query_vertex
-        # Vertices of each bundle's cell in the full diagram; row J: those no bundle reaches.
-        owner_key = np.where(sd.owner >= 0, sd.owner, J)
-        self.query_owner_key = owner_key[qv]
-        self.owned = np.split(np.argsort(owner_key, kind="stable"),
-                              np.cumsum(np.bincount(owner_key, minlength=J + 1))[:-1])
-        # Per cell, what a frame missing its bundle reads: its vertices' nearest bundles (the first
-        # _NEAREST, ties by id: the first present one is the oracle's argmin unless none is present
-        # or the row holds a NaN) and the (vertex, mesh neighbour) pairs at them.
-        self.dist_t = np.ascontiguousarray(sd.distances.T)
-        nearest = np.argsort(self.dist_t, axis=1, kind="stable")[:, :_NEAREST]
-        self.nan_row = np.isnan(self.dist_t).any(axis=1)
-        ends = np.concatenate([sd.edges, sd.edges[:, ::-1]])
-        ends = ends[np.argsort(ends[:, 0], kind="stable")]
-        n_nbr = np.bincount(ends[:, 0], minlength=V)
-        nbr_start = np.cumsum(n_nbr) - n_nbr
-        self.cell_nearest = [nearest[v] for v in self.owned]
-        self.cell_pairs = [(np.repeat(v, n_nbr[v]), ends[_segments(nbr_start[v], n_nbr[v]), 1]) for v in self.owned]
+        # The owners, adjacency and rows a missing set changes: the oracle's own incremental logic.
+        self.diagram = sd.reweighting
         # Queries of each vertex (ascending).
         n_queries_of = np.bincount(qv, minlength=V)
         self.v_qoff = np.concatenate([[0], np.cumsum(n_queries_of)])
         self.v_queries = np.argsort(qv, kind="stable")
         self.n_queries_of = n_queries_of.astype(np.float64)
         self.single = n_queries_of == 1
-        adj_off, adj = sd.adjacency
-        self.adjacent = np.zeros((J, J), dtype=bool)
-        self.adjacent[np.repeat(np.arange(J), np.diff(adj_off)), adj] = True
         self.eye = np.eye(J, dtype=bool)
 
         # An empty base, then a first frame that rebuilds every row fills it.
@@ -567,80 +537,65 @@ class _Base:
         slots : ``(cand_off (P + 1,), cand (C,), owner flag (C,), counts (C',), weights (C,))`` of
             the rebuilt rows (the base, when ``rebuild_all``).
         """
-        session, sd = self.session, self.session.stitching
-        J, V = sd.n_bundles, sd.n_vertices
-        qv = sd.query_vertex
-        missing = np.flatnonzero(~present)
+        raster, sd = self.session.raster, self.session.stitching
         # The label pass needs only the sites: a GPU runs it while the candidates are built (a CPU
         # device, PoCL or llvmpipe, would only take the cores the building needs).
-        early = session.raster.is_gpu
+        early = raster.is_gpu
         if early:
-            session.raster.frame_labels(sd.bundle_uv[live], live)
+            raster.frame_labels(sd.bundle_uv[live], live)
+        change = self.diagram.change(present)
+        redone = np.ones(sd.query_vertex.size, dtype=bool) if rebuild_all else change.redo_queries
+        redo_q, p_len, p_cand, p_first, spans = self._new_slots(change, redone)
+        t1 = time.perf_counter()
 
-        # Owners: only the vertices of missing (or no) bundles move, to their nearest present bundle
-        # (argmin with the missing columns at inf keeps the oracle's lowest-id tie rule).
-        cells = [*missing, J]
-        moved = np.concatenate([self.owned[c] for c in cells])
-        ranked = np.concatenate([self.cell_nearest[c] for c in cells])
-        first = np.argmax(present[ranked], axis=1)
-        nearest = ranked[np.arange(moved.size), first]
-        exact = np.flatnonzero(~present[nearest] | self.nan_row[moved])
-        if exact.size:  # no near bundle present, or NaN distances: the oracle's argmin itself
-            d = self.dist_t[moved[exact]]
-            d[:, missing] = np.inf
-            nearest[exact] = np.argmin(d, axis=1)
-        reached = np.isfinite(self.dist_t[moved, nearest])
-        owner = sd.owner.copy()
-        owner[moved] = np.where(reached, nearest, -1)
-        owner_fb = owner
-        lost = np.sort(moved[~reached])
-        if lost.size:
-            # As StitchingData.present_diagram: the Euclidean-nearest present bundle.
-            gap = sd.neutral[lost][:, None, :] - sd.bundle_xyz[live][None]
-            owner_fb = owner.copy()
-            owner_fb[lost] = live[np.argmin(np.einsum("vjk,vjk->vj", gap, gap), axis=1)]
+        if not early:
+            raster.frame_labels(sd.bundle_uv[live], live)
+        counts = raster.frame_counts(spans, p_cand)
+        t2 = time.perf_counter()
 
-        # Adjacency: the full pairs between present bundles plus the pairs across the moved vertices' edges.
-        if rebuild_all:
-            adjacent = self.adjacent
-            redone = np.ones(qv.size, dtype=bool)
-        else:
-            a = owner[np.concatenate([self.cell_pairs[c][0] for c in cells])]
-            b = owner[np.concatenate([self.cell_pairs[c][1] for c in cells])]
-            cut = (a != b) & (a >= 0) & (b >= 0)
-            adjacent = self.adjacent.copy()
-            adjacent[missing] = False
-            adjacent[:, missing] = False
-            adjacent[a[cut], b[cut]] = True
-            adjacent[b[cut], a[cut]] = True
-            changed = np.ones(J + 1, dtype=bool)  # bundles whose candidate row differs; J: unreached vertices
-            changed[:J] = np.any(adjacent != self.adjacent, axis=1) | ~present
-            redone = changed[self.query_owner_key]
+        rows_q, sub_off, sub_len, sub_cand, sub_row, sub_w = self._rebuilt_rows(
+            counts, redone, redo_q, p_len, p_cand, p_first, rebuild_all)
+        out, n_vertices = self._spliced(change, live, rows_q, sub_off, sub_len, sub_cand, sub_row, sub_w, rebuild_all)
+        self.session.rebuilt = {"queries": int(rows_q.size), "stale": int(rows_q.size - redo_q.size),
+                                "vertices": n_vertices}
+        return out, (t1, t2), (np.concatenate([[0], np.cumsum(p_len)]), p_cand, p_first, counts, sub_w)
+
+    def _new_slots(self, change, redone):
+        """Device slots of the rebuilt queries' candidates, after the base's.
+
+        Returns
+        -------
+        redo_q : (P,) int64 array
+            The rebuilt queries.
+        p_len, p_cand, p_first : (P,), (C,), (C,) arrays
+            Their candidate counts, candidates (each bundle and its neighbours, ascending: the
+            query takes its owner's) and owner flags.
+        spans : (Q, 2) int32 array
+            Every query's slot range: the base's, or the new one.
+        """
+        sd = self.session.stitching
+        J = sd.n_bundles
         redo_q = np.flatnonzero(redone)
-        # Candidate templates: each bundle and its neighbours, ascending; a query takes its owner's.
-        keys = np.flatnonzero(adjacent | self.eye)
+        keys = np.flatnonzero(change.adjacent | self.eye)
         t_row = keys // J
         t_cand = keys - t_row * J
         t_len = np.bincount(t_row, minlength=J)
         t_start = np.cumsum(t_len) - t_len
         t_self = t_row == t_cand
-        redo_vertex = qv[redo_q]
-        p_owner = owner_fb[redo_vertex]
-        p_len = np.where(owner[redo_vertex] >= 0, t_len[p_owner], 0)
+        redo_vertex = sd.query_vertex[redo_q]
+        p_owner = change.owner_fallback[redo_vertex]
+        p_len = np.where(change.owner[redo_vertex] >= 0, t_len[p_owner], 0)
         p_idx = _segments(t_start[p_owner], p_len)
-        p_cand, p_first = t_cand[p_idx], t_self[p_idx]
         p_end = np.cumsum(p_len)
         spans = self.spans.copy()
         spans[redo_q, 0] = self.n_base + p_end - p_len
         spans[redo_q, 1] = self.n_base + p_end
-        t1 = time.perf_counter()
+        return redo_q, p_len, t_cand[p_idx], t_self[p_idx], spans
 
-        if not early:
-            session.raster.frame_labels(sd.bundle_uv[live], live)
-        counts = session.raster.frame_counts(spans, p_cand)
-        t2 = time.perf_counter()
-
-        # Rows with base candidates whose counts moved (a candidate's cell took missing pixels).
+    def _rebuilt_rows(self, counts, redone, redo_q, p_len, p_cand, p_first, rebuild_all):
+        """The weights of the rebuilt queries and of the base rows whose counts moved (a candidate's
+        cell took missing pixels): ``(rows_q, sub_off, sub_len, sub_cand, sub_row, sub_w)``."""
+        qv = self.session.stitching.query_vertex
         if rebuild_all:
             stale = np.zeros(0, np.int64)
         else:
@@ -655,10 +610,19 @@ class _Base:
         sub_off = np.zeros(rows_q.size + 1, dtype=np.int64)
         np.cumsum(sub_len, out=sub_off[1:])
         sub_row = np.repeat(np.arange(rows_q.size), sub_len)
-        sub_w = session._slot_weights(sub_off, sub_row, np.concatenate([p_first, self.first[s_idx]]),
-                                      np.concatenate([counts[self.n_base:], counts[s_idx]]), sub_cand, rows_q)
+        sub_w = self.session._slot_weights(sub_off, sub_row, np.concatenate([p_first, self.first[s_idx]]),
+                                           np.concatenate([counts[self.n_base:], counts[s_idx]]), sub_cand, rows_q)
+        return rows_q, sub_off, sub_len, sub_cand, sub_row, sub_w
 
-        # Vertices to reassemble.
+    def _spliced(self, change, live, rows_q, sub_off, sub_len, sub_cand, sub_row, sub_w, rebuild_all):
+        """The vertex CSR: the rebuilt rows' vertices reassembled, spliced into the base rows.
+
+        Returns ``(offsets, ids, weights)`` and the number of vertex rows rebuilt.
+        """
+        session, sd = self.session, self.session.stitching
+        J, V = sd.n_bundles, sd.n_vertices
+        qv = sd.query_vertex
+        owner, owner_fb, lost = change.owner, change.owner_fallback, change.lost
         pin_vertex, pin_bundle, pinned = session._pins(live)
         row_vertex = qv[rows_q]
         if rebuild_all:
@@ -666,9 +630,9 @@ class _Base:
         else:
             redo_v = np.zeros(V, dtype=bool)
             redo_v[row_vertex] = True
-            redo_v[moved] = True
+            redo_v[change.moved] = True
             redo_v &= ~pinned  # a present bundle's pin: the base row
-            pin_missing = sd.pinned[missing].ravel()
+            pin_missing = sd.pinned[change.missing].ravel()
             redo_v[pin_missing[pin_missing >= 0]] = True
         # A vertex with one query, not pinned and not lost: its row is its query's (already sorted).
         fast_row = self.single[row_vertex] & ~pinned[row_vertex] & (owner[row_vertex] >= 0)
@@ -713,8 +677,7 @@ class _Base:
         out_idx = np.repeat(shift[runs], np.diff(np.append(offsets[runs], offsets[-1]))) + np.arange(offsets[-1])
         out = (offsets, np.take(self.ids_pool.fill(sub_cand[take], g_ids), out_idx),
                np.take(self.vals_pool.fill(f_vals, g_vals), out_idx))
-        session.rebuilt = {"queries": int(rows_q.size), "stale": int(stale.size), "vertices": int(vertices.size)}
-        return out, (t1, t2), (np.concatenate([[0], p_end]), p_cand, p_first, counts, sub_w)
+        return out, int(vertices.size)
 
 
 _SESSIONS: list = []  # (weakref to stitching, method asked, resolution, chart, session), most recent last

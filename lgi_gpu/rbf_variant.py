@@ -65,7 +65,7 @@ class RbfWeightBlend:
     def __init__(self, blender, *, width: float | None = None, width_scale: float = 1.0, metric: str = "euclidean",
                  degree: int = 0, ridge: float = 1e-10, residual_kernel: str = "thin_plate_spline") -> None:
         from lgi_gpu.baselines import RbfInterpolation
-        from lgi_gpu.fallback.stitching import _dominant_vertices
+        from lgi_gpu.fallback.stitching import dominant_vertices
 
         if metric not in ("geodesic", "euclidean"):
             raise ValueError(f"metric must be 'geodesic' or 'euclidean', got {metric!r}")
@@ -87,7 +87,7 @@ class RbfWeightBlend:
             finite = np.isfinite(distances)
             distances = np.where(finite, distances, np.inf)
             dvb = distances.T  # (V, J)
-            dominant = _dominant_vertices(self.layout)
+            dominant = dominant_vertices(self.layout)
             dbb = distances[:, dominant]
             dbb = 0.5 * (dbb + dbb.T)
         else:

@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 import scipy.sparse as sp
 
+from lgi_gpu.fallback import sibson
 from lgi_gpu.fallback import stitching as st
 from lgi_gpu.model import BundleLayout, Dataset
 
@@ -165,7 +166,7 @@ def test_chart_clip_matches_polygon_intersection():
     domain = (-0.1, -0.1, 1.1, 1.1)
     chart = st.uv_chart(holed_chart())
     offsets, ids, w = st.sibson_weights(sites, queries, domain=domain, chart=chart)
-    cells = st._voronoi_cells(sites, domain)
+    cells = sibson.voronoi_cells(sites, domain)
     row = np.repeat(np.arange(len(queries)), np.diff(offsets))
     want = np.empty(ids.size)
     for k, (q, i) in enumerate(zip(queries[row], ids)):
@@ -218,10 +219,10 @@ def test_clipping_a_polygon_without_its_padding_gives_the_same_area():
     polygons = np.stack(polygons)
     polygons[0] = 0.0  # an empty cell (all zeros) has no vertex before its padding but one point
     sizes[0] = 1
-    np.testing.assert_array_equal(st._polygon_sizes(polygons), sizes)
+    np.testing.assert_array_equal(sibson._polygon_sizes(polygons), sizes)
     normal, point = rng.normal(size=(300, 2)), rng.uniform(-1.5, 1.5, (300, 2))
-    padded = st._clipped_area(polygons, normal, point)
-    trimmed = np.array([st._clipped_area(polygons[k:k + 1, :n], normal[k:k + 1], point[k:k + 1])[0]
+    padded = sibson._clipped_area(polygons, normal, point)
+    trimmed = np.array([sibson._clipped_area(polygons[k:k + 1, :n], normal[k:k + 1], point[k:k + 1])[0]
                         for k, n in enumerate(sizes)])
     np.testing.assert_allclose(trimmed, padded, rtol=0, atol=1e-14)
     assert 50 < np.count_nonzero(padded > 1e-3) < 290  # the clips cut: neither all kept nor all gone
@@ -455,6 +456,7 @@ def test_ict_missing_bundles(ict):
 def test_incremental_reweighting_equals_a_full_recompute(monkeypatch):
     """Missing markers: the incremental path (copy untouched rows) must equal recomputing all."""
     import lgi_gpu.fallback.stitching as stitching_module
+    from lgi_gpu.fallback import reweighting
 
     dataset, layout = _ict_case_for_incremental()
     state = stitching_module.StitchingData.build(dataset, layout)
@@ -465,7 +467,7 @@ def test_incremental_reweighting_equals_a_full_recompute(monkeypatch):
         mask[rng.choice(layout.n_bundles, n_missing, replace=False)] = False
         masks.append(mask)
     incremental = [state.weights(m) for m in masks]
-    monkeypatch.setattr(stitching_module, "INCREMENTAL_MIN_PRESENT", 1.01)  # force full recomputes
+    monkeypatch.setattr(reweighting, "INCREMENTAL_MIN_PRESENT", 1.01)  # force full recomputes
     fresh = stitching_module.StitchingData.build(dataset, layout, distances=state.distances)
     for mask, got in zip(masks, incremental):
         want = fresh.weights(mask)

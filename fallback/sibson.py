@@ -1,0 +1,311 @@
+"""Exact 2-D natural-neighbour (Sibson) coordinates, with the Voronoi cells clipped to a box or a UV chart.
+
+Float64 NumPy oracle of what the rasterisers (``kernels/nn_raster_*.py``) count pixel by pixel.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import shapely
+from scipy.spatial import Delaunay, QhullError
+
+from lgi_gpu.fallback.geodesics import pairs_to_csr
+
+__all__ = ["ON_SITE", "delaunay_neighbours", "sibson_weights", "uv_chart", "voronoi_cells"]
+
+# A query this close to a site (in the sites' units) takes that site's weight alone: the cell it
+# would steal is then the site's whole cell, which the clip reaches only in the limit.
+ON_SITE = 1e-12
+
+
+def delaunay_neighbours(sites: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """CSR of each site's UV Delaunay neighbours (every other site when Delaunay fails)."""
+    n = sites.shape[0]
+    try:
+        offsets, neighbours = Delaunay(sites).vertex_neighbor_vertices
+        return offsets.astype(np.int64), neighbours.astype(np.int64)
+    except (QhullError, ValueError):
+        everyone = [np.delete(np.arange(n), i) for i in range(n)]
+        return (np.concatenate([[0], np.cumsum([len(e) for e in everyone])]).astype(np.int64),
+                np.concatenate(everyone).astype(np.int64) if n > 1 else np.zeros(0, np.int64))
+
+
+def _clip(polygons: np.ndarray, normal: np.ndarray, point: np.ndarray) -> np.ndarray:
+    """Clip convex polygons by half-planes ``(x - point) . normal <= 0`` (Sutherland-Hodgman).
+
+    Parameters
+    ----------
+    polygons : (N, M, 2) float array
+        Counter-clockwise convex polygons, each padded by repeating its last vertex (the padding
+        makes zero-length edges, which change neither the clip nor the area).
+    normal, point : (N, 2) float arrays
+        One half-plane per polygon; a zero normal keeps everything.
+
+    Returns
+    -------
+    (N, M', 2) float64 array
+        The clipped polygons, padded the same way; an empty result is all zeros.
+    """
+    n, m, _ = polygons.shape
+    d = np.einsum("nmk,nk->nm", polygons - point[:, None, :], normal)
+    inside = d <= 0.0
+    nxt, d_nxt = np.roll(polygons, -1, axis=1), np.roll(d, -1, axis=1)
+    crossing = inside != np.roll(inside, -1, axis=1)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t = np.where(crossing, d / np.where(crossing, d - d_nxt, 1.0), 0.0)
+    hit = polygons + t[..., None] * (nxt - polygons)
+    # Walking each edge a -> b emits a (if kept) then the crossing point (if any): the clipped
+    # polygon in order, with holes where nothing is emitted.
+    points = np.stack([polygons, hit], axis=2).reshape(n, 2 * m, 2)
+    valid = np.stack([inside, crossing], axis=2).reshape(n, 2 * m)
+    order = np.argsort(~valid, axis=1, kind="stable")  # kept points first, order preserved
+    points = np.take_along_axis(points, order[..., None], axis=1)
+    count = valid.sum(axis=1)
+    width = max(int(count.max()), 1)
+    points = points[:, :width]
+    last = np.take_along_axis(points, np.maximum(count - 1, 0)[:, None, None], axis=1)
+    pad = np.arange(width)[None, :] >= count[:, None]
+    points = np.where(pad[..., None], last, points)
+    points[count == 0] = 0.0
+    return points
+
+
+def _clipped_area(polygons: np.ndarray, normal: np.ndarray, point: np.ndarray) -> np.ndarray:
+    """(N,) areas of padded convex polygons (N, M, 2) clipped to ``(x - point) . normal <= 0``.
+
+    The shoelace sum of the clipped polygon, edge by edge and without building it: a kept edge
+    a -> b adds a x b, an exiting edge a x I, an entering edge I x b, and the cut along the line
+    adds I_exit x I_entry (a convex polygon exits and enters at most once). Coordinates are taken
+    about ``point`` for accuracy.
+    """
+    p = polygons - point[:, None, :]
+    d = np.einsum("nmk,nk->nm", p, normal)
+    inside = d <= 0.0
+    nxt, d_nxt, in_nxt = np.roll(p, -1, axis=1), np.roll(d, -1, axis=1), np.roll(inside, -1, axis=1)
+    exiting, entering = inside & ~in_nxt, ~inside & in_nxt
+    crossing = exiting | entering
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t = np.where(crossing, d / np.where(crossing, d - d_nxt, 1.0), 0.0)
+    hit = p + t[..., None] * (nxt - p)
+
+    def cross(a, b):
+        return a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]
+
+    total = np.where(inside & in_nxt, cross(p, nxt), 0.0)
+    total += np.where(exiting, cross(p, hit), 0.0)
+    total += np.where(entering, cross(hit, nxt), 0.0)
+    exit_point = np.einsum("nm,nmk->nk", exiting.astype(np.float64), hit)
+    entry_point = np.einsum("nm,nmk->nk", entering.astype(np.float64), hit)
+    return 0.5 * (total.sum(axis=1) + cross(exit_point, entry_point))
+
+
+def _polygon_sizes(polygons: np.ndarray) -> np.ndarray:
+    """(N,) vertices of padded polygons (N, M, 2) before their padding (the last vertex repeated)."""
+    padding = np.all(polygons == polygons[:, -1:], axis=2)[:, ::-1]  # trailing run, reversed
+    run = np.where(padding.all(axis=1), polygons.shape[1], np.argmin(padding, axis=1))
+    return np.maximum(polygons.shape[1] - run + 1, 1)
+
+
+def voronoi_cells(sites: np.ndarray, domain: tuple[float, float, float, float]) -> np.ndarray:
+    """(J, M, 2): each site's Voronoi cell clipped to the ``domain`` box, as padded convex polygons.
+
+    Cell i is the box cut by the bisector half-planes ``|x - s_i| <= |x - s_j|`` of its Delaunay
+    neighbours j (the only bisectors that bound it). Where Delaunay fails (fewer than 3 sites,
+    all collinear) every other site is used: a superset of half-planes gives the same cell.
+    """
+    n = sites.shape[0]
+    x0, y0, x1, y1 = map(float, domain)
+    box = np.array([[x0, y0], [x1, y0], [x1, y1], [x0, y1]])
+    cells = np.repeat(box[None], n, axis=0)
+    if n < 2:
+        return cells
+    try:
+        if n < 3:
+            raise QhullError("too few sites")
+        indptr, indices = Delaunay(sites).vertex_neighbor_vertices
+        pairs = np.stack([np.repeat(np.arange(n), np.diff(indptr)), indices], axis=1)
+    except QhullError:
+        i, j = np.nonzero(~np.eye(n, dtype=bool))
+        pairs = np.stack([i, j], axis=1)
+    offsets, neighbours = pairs_to_csr(pairs, n)
+    degree = np.diff(offsets)
+    for k in range(int(degree.max())):
+        # Round k clips every site by its k-th neighbour's bisector (a zero normal where it has none).
+        has = degree > k
+        j = np.where(has, neighbours[np.minimum(offsets[:-1] + k, len(neighbours) - 1)], np.arange(n))
+        normal = np.where(has[:, None], sites[j] - sites, 0.0)
+        cells = _clip(cells, normal, 0.5 * (sites + sites[j]))
+    return cells
+
+
+def uv_chart(uv_triangles: np.ndarray) -> shapely.Geometry:
+    """The UV chart as one (multi)polygon: the union of its triangles, holes (eyes, mouth) left out.
+
+    Parameters
+    ----------
+    uv_triangles : (T, 3, 2) float array
+        The chart's triangles, either orientation; zero-area ones are ignored.
+
+    Returns
+    -------
+    shapely Polygon or MultiPolygon
+        Formed by Shapely (GEOS); the pixels the rasterisers count are those whose centre it holds.
+    """
+    tris = np.asarray(uv_triangles, dtype=np.float64).reshape(-1, 3, 2)
+    doubled = ((tris[:, 1, 0] - tris[:, 0, 0]) * (tris[:, 2, 1] - tris[:, 0, 1])
+               - (tris[:, 2, 0] - tris[:, 0, 0]) * (tris[:, 1, 1] - tris[:, 0, 1]))
+    return shapely.union_all(shapely.polygons(tris[doubled != 0.0]))
+
+
+def _cells_in_chart(cells: np.ndarray, chart: shapely.Geometry) -> tuple[np.ndarray, np.ndarray]:
+    """Each padded convex cell (J, M, 2) intersected with ``chart``, as oriented boundary edges.
+
+    Returns
+    -------
+    offsets : (J + 1,) int64 array
+        Cell j's edges are rows ``offsets[j]:offsets[j + 1]``.
+    edges : (E, 2, 2) float64 array
+        ``(start, end)`` of every boundary edge, outer rings counter-clockwise and holes clockwise,
+        so the shoelace sum over a cell's edges is its area inside the chart.
+    """
+    pieces = shapely.orient_polygons(shapely.intersection(shapely.polygons(cells), chart), exterior_cw=False)
+    parts, part_of = shapely.get_parts(pieces, return_index=True)
+    rings, ring_of = shapely.get_rings(parts, return_index=True)
+    coords, ring = shapely.get_coordinates(rings, return_index=True)
+    # Consecutive points of one ring make an edge (a ring is closed: its last point is its first).
+    same = ring[1:] == ring[:-1]
+    cell_of_edge = part_of[ring_of[ring[:-1][same]]]
+    edges = np.stack([coords[:-1][same], coords[1:][same]], axis=1)
+    offsets = np.zeros(len(cells) + 1, dtype=np.int64)
+    np.cumsum(np.bincount(cell_of_edge, minlength=len(cells)), out=offsets[1:])
+    return offsets, edges[np.argsort(cell_of_edge, kind="stable")]
+
+
+def _half_plane_areas(edges: np.ndarray, normal: np.ndarray, point: np.ndarray) -> np.ndarray:
+    """(N,) area of each region bounded by oriented ``edges`` (N, K, 2, 2) on the side
+    ``(x - point) . normal <= 0`` of its line; zero-length edges (padding) add nothing.
+
+    Green's theorem about a point of the line: the clipped boundary's parts along the line add
+    nothing there, so the area is half the sum of ``a x b`` over each edge clipped to the side.
+    Holds for any region (non-convex, with holes), not only convex ones.
+    """
+    a = edges[:, :, 0] - point[:, None, :]
+    b = edges[:, :, 1] - point[:, None, :]
+    da = np.einsum("nkc,nc->nk", a, normal)
+    db = np.einsum("nkc,nc->nk", b, normal)
+    in_a, in_b = da <= 0.0, db <= 0.0
+    crossing = in_a != in_b
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t = np.where(crossing, da / np.where(crossing, da - db, 1.0), 0.0)
+    hit = a + t[..., None] * (b - a)
+    start = np.where(in_a[..., None], a, hit)
+    end = np.where(in_b[..., None], b, hit)
+    keep = in_a | in_b
+    cross = start[..., 0] * end[..., 1] - start[..., 1] * end[..., 0]
+    return 0.5 * np.where(keep, cross, 0.0).sum(axis=1)
+
+
+def _stolen_areas_in_chart(cells, ids, normal, point, chart) -> np.ndarray:
+    """(C,) area of ``cells[ids] ∩ chart`` on the query's side ``(x - point) . normal <= 0``."""
+    edge_off, edges = _cells_in_chart(cells, chart)
+    count = np.diff(edge_off)[ids]
+    area = np.zeros(ids.size)
+    # Pairs grouped by their cell's edge count (padding to the largest would do several times the work).
+    for size in np.unique(count[count > 0]):
+        pick = np.flatnonzero(count == size)
+        rows = edge_off[ids[pick]][:, None] + np.arange(size)
+        area[pick] = _half_plane_areas(edges[rows], normal[pick], point[pick])
+    return area
+
+
+def sibson_weights(sites: np.ndarray, queries: np.ndarray, candidates=None, *,
+                   domain: tuple[float, float, float, float] = (0.0, 0.0, 1.0, 1.0),
+                   chart: shapely.Geometry | None = None
+                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Exact natural-neighbour (Sibson) coordinates of 2-D queries among 2-D sites.
+
+    Each query is inserted into the Voronoi diagram of the sites (cells clipped to ``domain``);
+    site i's weight is the area the query's new cell steals from site i's old cell, normalised.
+    With a ``chart`` only the stolen area inside it counts (the cells are clipped to the chart:
+    area in a hole or past the chart's border never counts), which is what the rasterised
+    weights count pixel by pixel.
+    Inside old cell i the nearest site is s_i, so the stolen part is
+    ``cell_i ∩ {x : |x - q| <= |x - s_i|}``: one half-plane clip of a convex polygon per
+    (query, candidate) pair, done for all pairs at once.
+
+    Parameters
+    ----------
+    sites : (J, 2) float array
+        Site positions (distinct).
+    queries : (Q, 2) float array
+        Query positions.
+    candidates : tuple of (Q + 1,) int array and (C,) int array, optional
+        CSR ``(offsets, site ids)``: the sites each query may take weight from; the weights are
+        normalised over these. Each row must be non-empty. Default: every site for every query.
+    domain : (x0, y0, x1, y1) floats
+        The box the Voronoi cells are clipped to. Sibson's linear precision
+        (``sum_i w_i s_i == q``) holds where the query's new cell stays inside it (and inside the
+        chart, when one is given).
+    chart : shapely Polygon or MultiPolygon, optional
+        The region whose area counts (:func:`uv_chart`), inside ``domain``; default the whole box.
+
+    Returns
+    -------
+    offsets : (Q + 1,) int64 array
+    site_ids : (C,) int64 array
+        The candidates, row by row in the given order (zero weights kept).
+    weights : (C,) float64 array
+        Non-negative, each row summing to 1. A query within 1e-12 of a candidate site gets weight
+        1 there. A row whose candidates lose no area (the query is far from all of them, or
+        outside the domain) falls back to weight 1 on its first candidate; for the mesh that is
+        the vertex's geodesic owner.
+    """
+    sites = np.asarray(sites, dtype=np.float64).reshape(-1, 2)
+    queries = np.asarray(queries, dtype=np.float64).reshape(-1, 2)
+    n_sites, n_queries = sites.shape[0], queries.shape[0]
+    if candidates is None:
+        offsets = np.arange(n_queries + 1, dtype=np.int64) * n_sites
+        ids = np.tile(np.arange(n_sites, dtype=np.int64), n_queries)
+    else:
+        offsets = np.asarray(candidates[0], dtype=np.int64)
+        ids = np.asarray(candidates[1], dtype=np.int64)
+    if offsets.shape != (n_queries + 1,) or offsets[0] != 0 or offsets[-1] != ids.size:
+        raise ValueError(f"candidates offsets must be a ({n_queries + 1},) CSR offset array ending at {ids.size}")
+    counts = np.diff(offsets)
+    if np.any(counts <= 0):
+        raise ValueError("every query needs at least one candidate site")
+    if ids.size and (ids.min() < 0 or ids.max() >= n_sites):
+        raise ValueError(f"candidate site ids must be in [0, {n_sites})")
+    row = np.repeat(np.arange(n_queries), counts)
+    q, s = queries[row], sites[ids]
+    cells = voronoi_cells(sites, domain)
+    sizes = _polygon_sizes(cells)[ids]
+    # Stolen area: the part of cell s closer to q than to s; round-off below zero is clipped. Pairs
+    # are clipped in groups of one cell size: padded to the largest cell, most would do twice the work.
+    normal, point = s - q, 0.5 * (q + s)
+    if chart is not None:
+        area = _stolen_areas_in_chart(cells, ids, normal, point, chart)
+    else:
+        area = np.empty(ids.size)
+        for size in np.unique(sizes):
+            pick = np.flatnonzero(sizes == size)
+            area[pick] = _clipped_area(cells[ids[pick], :size], normal[pick], point[pick])
+    area = np.maximum(area, 0.0)
+    total = np.bincount(row, weights=area, minlength=n_queries)
+    first = np.zeros(ids.size, dtype=bool)
+    first[offsets[:-1]] = True
+    # Degenerate rows (no area stolen) take their first candidate, so no row divides by zero.
+    degenerate = total <= 0.0
+    weights = np.where(degenerate[row], first.astype(np.float64), area / np.where(total > 0.0, total, 1.0)[row])
+    # A query on a candidate site takes that site alone (the cell it would steal is exactly the
+    # site's own, which the clip only reaches in the limit).
+    on_site = np.sum((q - s) ** 2, axis=1) < ON_SITE**2
+    hit_rows = np.unique(row[on_site])
+    if hit_rows.size:
+        in_hit = np.isin(row, hit_rows)
+        weights[in_hit] = 0.0
+        first_hit = np.flatnonzero(on_site)
+        first_hit = first_hit[np.unique(row[first_hit], return_index=True)[1]]  # one site per row
+        weights[first_hit] = 1.0
+    return offsets, ids, weights
+
