@@ -1,12 +1,12 @@
 """Re-weighting the stitching when markers drop out: what a set of missing bundles changes.
 
-Removing bundles changes (a) the geodesic owner of the vertices they owned, (b) the geodesic
+Removing bundles changes (a) the geodesic owner of the vertices they owned and (b) the geodesic
 adjacency rows around them, so the candidate rows of the queries whose owner has such a row, and
-(c) the UV Voronoi cells of their UV Delaunay neighbours, so the weights of every query with such a
-candidate. Everything else is the all-present solution, bit for bit. :class:`Reweighting` finds
-(a)-(c) for a present set from tables built once; the exact oracle
-(:meth:`lgi_gpu.fallback.stitching.StitchingData.weights`) and the rasterised sessions
-(:mod:`lgi_gpu.nn_weights`) both recompute only those rows through it.
+(c) the UV Voronoi cells of their UV Delaunay neighbours. :class:`Reweighting` finds (a) and (b)
+for a present set from tables built once; the exact oracle (through
+:mod:`lgi_gpu.fallback.locality`, which adds (c) as the queries whose natural neighbours are
+missing) and the rasterised sessions (:mod:`lgi_gpu.nn_weights`, which find (c) as the pixel counts
+that moved) both recompute only the rows it names.
 
 Float64 NumPy, no warp and no lgi_gpu.kernels.
 """
@@ -54,8 +54,6 @@ class DiagramChange:
         missing ones included; entry J stands for the vertices no bundle reaches.
     redo_queries : (Q,) bool array
         Queries whose candidates may differ: those whose all-present owner's row changed.
-    changed_cells : (J,) bool array
-        Bundles whose UV Voronoi cell changed: the missing bundles' UV Delaunay neighbours.
     """
 
     missing: np.ndarray
@@ -66,7 +64,6 @@ class DiagramChange:
     adjacent: np.ndarray
     changed_rows: np.ndarray
     redo_queries: np.ndarray
-    changed_cells: np.ndarray
 
 
 class Reweighting:
@@ -102,7 +99,7 @@ class Reweighting:
         adj_off, adj = sd.adjacency
         self.adjacent = np.zeros((J, J), dtype=bool)
         self.adjacent[np.repeat(np.arange(J), np.diff(adj_off)), adj] = True
-        self.uv_neighbours = delaunay_neighbours(sd.bundle_uv)
+        self.uv_neighbours = delaunay_neighbours(sd.bundle_uv)  # CSR of the UV Delaunay neighbours
 
     def change(self, present: np.ndarray) -> DiagramChange:
         """The :class:`DiagramChange` of ``present`` ((J,) bool, at least one True)."""
@@ -123,13 +120,9 @@ class Reweighting:
         adjacent[b[cut], a[cut]] = True
         changed_rows = np.ones(J + 1, dtype=bool)
         changed_rows[:J] = np.any(adjacent != self.adjacent, axis=1) | ~present
-
-        uv_off, uv_nbr = self.uv_neighbours
-        changed_cells = np.zeros(J, dtype=bool)
-        changed_cells[uv_nbr[segments(uv_off[missing], uv_off[missing + 1] - uv_off[missing])]] = True
         return DiagramChange(missing=missing, moved=moved, owner=owner, owner_fallback=owner_fallback, lost=lost,
                              adjacent=adjacent, changed_rows=changed_rows,
-                             redo_queries=changed_rows[self.query_owner_key], changed_cells=changed_cells)
+                             redo_queries=changed_rows[self.query_owner_key])
 
     def _reowned(self, present, missing, cells):
         """Owners with ``missing`` gone: only the vertices of their cells (and unreached ones) move,

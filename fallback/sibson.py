@@ -9,7 +9,7 @@ import numpy as np
 import shapely
 from scipy.spatial import Delaunay, QhullError
 
-from lgi_gpu.fallback.geodesics import pairs_to_csr
+from lgi_gpu.fallback.geodesics import pairs_to_csr, segments
 
 __all__ = ["ON_SITE", "delaunay_neighbours", "sibson_weights", "uv_chart", "voronoi_cells"]
 
@@ -106,18 +106,20 @@ def _polygon_sizes(polygons: np.ndarray) -> np.ndarray:
     return np.maximum(polygons.shape[1] - run + 1, 1)
 
 
-def voronoi_cells(sites: np.ndarray, domain: tuple[float, float, float, float]) -> np.ndarray:
-    """(J, M, 2): each site's Voronoi cell clipped to the ``domain`` box, as padded convex polygons.
+def voronoi_cells(sites: np.ndarray, domain: tuple[float, float, float, float], which=None) -> np.ndarray:
+    """(K, M, 2): the Voronoi cells of ``sites[which]`` (default all J) clipped to the ``domain`` box,
+    as padded convex polygons.
 
     Cell i is the box cut by the bisector half-planes ``|x - s_i| <= |x - s_j|`` of its Delaunay
     neighbours j (the only bisectors that bound it). Where Delaunay fails (fewer than 3 sites,
     all collinear) every other site is used: a superset of half-planes gives the same cell.
     """
     n = sites.shape[0]
+    which = np.arange(n) if which is None else np.asarray(which, dtype=np.int64)
     x0, y0, x1, y1 = map(float, domain)
     box = np.array([[x0, y0], [x1, y0], [x1, y1], [x0, y1]])
-    cells = np.repeat(box[None], n, axis=0)
-    if n < 2:
+    cells = np.repeat(box[None], which.size, axis=0)
+    if n < 2 or which.size == 0:
         return cells
     try:
         if n < 3:
@@ -128,13 +130,13 @@ def voronoi_cells(sites: np.ndarray, domain: tuple[float, float, float, float]) 
         i, j = np.nonzero(~np.eye(n, dtype=bool))
         pairs = np.stack([i, j], axis=1)
     offsets, neighbours = pairs_to_csr(pairs, n)
-    degree = np.diff(offsets)
+    start, degree, own = offsets[:-1][which], np.diff(offsets)[which], sites[which]
     for k in range(int(degree.max())):
-        # Round k clips every site by its k-th neighbour's bisector (a zero normal where it has none).
+        # Round k clips every cell by its site's k-th neighbour's bisector (a zero normal where it has none).
         has = degree > k
-        j = np.where(has, neighbours[np.minimum(offsets[:-1] + k, len(neighbours) - 1)], np.arange(n))
-        normal = np.where(has[:, None], sites[j] - sites, 0.0)
-        cells = _clip(cells, normal, 0.5 * (sites + sites[j]))
+        j = np.where(has, neighbours[np.minimum(start + k, len(neighbours) - 1)], which)
+        normal = np.where(has[:, None], sites[j] - own, 0.0)
+        cells = _clip(cells, normal, 0.5 * (own + sites[j]))
     return cells
 
 
@@ -181,41 +183,33 @@ def _cells_in_chart(cells: np.ndarray, chart: shapely.Geometry) -> tuple[np.ndar
     return offsets, edges[np.argsort(cell_of_edge, kind="stable")]
 
 
-def _half_plane_areas(edges: np.ndarray, normal: np.ndarray, point: np.ndarray) -> np.ndarray:
-    """(N,) area of each region bounded by oriented ``edges`` (N, K, 2, 2) on the side
-    ``(x - point) . normal <= 0`` of its line; zero-length edges (padding) add nothing.
+def _stolen_areas_in_chart(cells, cell_of, normal, point, chart) -> np.ndarray:
+    """(C,) area of ``cells[cell_of] ∩ chart`` on each pair's side ``(x - point) . normal <= 0``.
 
-    Green's theorem about a point of the line: the clipped boundary's parts along the line add
-    nothing there, so the area is half the sum of ``a x b`` over each edge clipped to the side.
-    Holds for any region (non-convex, with holes), not only convex ones.
+    Green's theorem about the pair's point on the line: the clipped boundary's parts along the
+    line add nothing there, so the area is half the sum over the region's oriented edges a -> b of
+    ``(a - p) x (b - p)`` times the fraction of the edge on the kept side (1 inside, ``t`` or
+    ``1 - t`` for an edge that crosses at ``t``, 0 outside). Holds for any region (non-convex, with
+    holes); ``(a - p) x (b - p) = a x b + (b - a) x p`` is one product per (pair, edge).
     """
-    a = edges[:, :, 0] - point[:, None, :]
-    b = edges[:, :, 1] - point[:, None, :]
-    da = np.einsum("nkc,nc->nk", a, normal)
-    db = np.einsum("nkc,nc->nk", b, normal)
+    edge_off, edges = _cells_in_chart(cells, chart)
+    count = np.diff(edge_off)[cell_of]
+    edge = segments(edge_off[cell_of], count)
+    # Flat float64 columns: gathers of 1-D arrays are several times faster than of (E, 2, 2) rows.
+    ax, ay, bx, by = (np.ascontiguousarray(edges[:, i, k])[edge] for i in (0, 1) for k in (0, 1))
+    nx, ny = (np.repeat(normal[:, k], count) for k in (0, 1))
+    px, py = (np.repeat(point[:, k], count) for k in (0, 1))
+    offset = px * nx + py * ny
+    da = ax * nx + ay * ny - offset
+    db = bx * nx + by * ny - offset
     in_a, in_b = da <= 0.0, db <= 0.0
     crossing = in_a != in_b
     with np.errstate(divide="ignore", invalid="ignore"):
         t = np.where(crossing, da / np.where(crossing, da - db, 1.0), 0.0)
-    hit = a + t[..., None] * (b - a)
-    start = np.where(in_a[..., None], a, hit)
-    end = np.where(in_b[..., None], b, hit)
-    keep = in_a | in_b
-    cross = start[..., 0] * end[..., 1] - start[..., 1] * end[..., 0]
-    return 0.5 * np.where(keep, cross, 0.0).sum(axis=1)
-
-
-def _stolen_areas_in_chart(cells, ids, normal, point, chart) -> np.ndarray:
-    """(C,) area of ``cells[ids] ∩ chart`` on the query's side ``(x - point) . normal <= 0``."""
-    edge_off, edges = _cells_in_chart(cells, chart)
-    count = np.diff(edge_off)[ids]
-    area = np.zeros(ids.size)
-    # Pairs grouped by their cell's edge count (padding to the largest would do several times the work).
-    for size in np.unique(count[count > 0]):
-        pick = np.flatnonzero(count == size)
-        rows = edge_off[ids[pick]][:, None] + np.arange(size)
-        area[pick] = _half_plane_areas(edges[rows], normal[pick], point[pick])
-    return area
+    kept = np.where(in_a, np.where(in_b, 1.0, t), np.where(in_b, 1.0 - t, 0.0))
+    cross = ax * by - ay * bx + (bx - ax) * py - (by - ay) * px
+    pair = np.repeat(np.arange(cell_of.size), count)
+    return 0.5 * np.bincount(pair, weights=cross * kept, minlength=cell_of.size)
 
 
 def sibson_weights(sites: np.ndarray, queries: np.ndarray, candidates=None, *,
@@ -278,18 +272,20 @@ def sibson_weights(sites: np.ndarray, queries: np.ndarray, candidates=None, *,
         raise ValueError(f"candidate site ids must be in [0, {n_sites})")
     row = np.repeat(np.arange(n_queries), counts)
     q, s = queries[row], sites[ids]
-    cells = voronoi_cells(sites, domain)
-    sizes = _polygon_sizes(cells)[ids]
+    # Only the candidates' cells: a re-weighting of a few rows reads a few cells.
+    used, cell_of = np.unique(ids, return_inverse=True)
+    cells = voronoi_cells(sites, domain, used)
+    sizes = _polygon_sizes(cells)[cell_of]
     # Stolen area: the part of cell s closer to q than to s; round-off below zero is clipped. Pairs
     # are clipped in groups of one cell size: padded to the largest cell, most would do twice the work.
     normal, point = s - q, 0.5 * (q + s)
     if chart is not None:
-        area = _stolen_areas_in_chart(cells, ids, normal, point, chart)
+        area = _stolen_areas_in_chart(cells, cell_of, normal, point, chart)
     else:
         area = np.empty(ids.size)
         for size in np.unique(sizes):
             pick = np.flatnonzero(sizes == size)
-            area[pick] = _clipped_area(cells[ids[pick], :size], normal[pick], point[pick])
+            area[pick] = _clipped_area(cells[cell_of[pick], :size], normal[pick], point[pick])
     area = np.maximum(area, 0.0)
     total = np.bincount(row, weights=area, minlength=n_queries)
     first = np.zeros(ids.size, dtype=bool)

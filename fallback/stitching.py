@@ -26,6 +26,7 @@ import shapely
 from lgi_gpu.fallback import reweighting
 from lgi_gpu.fallback.geodesics import (cell_adjacency, geodesic_distances, geodesic_voronoi, local_ids, mesh_edges,
                                         nearest_sites, voronoi_on_edges)
+from lgi_gpu.fallback.locality import QueryRows, RemovalTables
 from lgi_gpu.fallback.sibson import ON_SITE, sibson_weights, uv_chart
 from lgi_gpu.model import BundleLayout, Dataset
 
@@ -209,14 +210,17 @@ class StitchingData:
         weights : (W,) float64 array
             Non-negative, each row summing to 1.
         """
-        n_bundles, n_vertices = self.n_bundles, self.n_vertices
         present, live = self.checked_present(present)
-        incremental = n_bundles > live.size >= reweighting.INCREMENTAL_MIN_PRESENT * n_bundles
-        if incremental:
-            change = self.reweighting.change(present)
-            owner, (adj_off, adj), lost = self._changed_diagram(change, live)
-        else:
-            owner, (adj_off, adj), lost = self.present_diagram(live)
+        return self._vertex_rows(live, self.query_rows(present))
+
+    def query_rows(self, present: np.ndarray) -> QueryRows:
+        """The weights of every (vertex, uv) query over ``present`` ((J,) bool), before seams, lost
+        vertices and pins: directly when all or few are present, else through the locality tables."""
+        n_bundles = self.n_bundles
+        live = np.flatnonzero(present)
+        if n_bundles > live.size >= reweighting.INCREMENTAL_MIN_PRESENT * n_bundles:
+            return self.removal_tables.query_rows(present)
+        owner, (adj_off, adj), lost = self.present_diagram(live)
 
         # Candidates of each (vertex, uv) query: its vertex's owner first, then the owner's
         # geodesic neighbours (so no weight comes from across a hole).
@@ -233,23 +237,25 @@ class StitchingData:
         slot = np.flatnonzero(is_neighbour)
         rank = slot - np.repeat(cand_off[:-1] + 1, degree)
         cand[slot] = adj[np.repeat(adj_off[query_owner], degree) + rank]
-        if incremental:
-            site_ids, w = self._reweight_incrementally(change, live, kept, cand_off, cand)
-        else:
-            _, site_ids, w = sibson_weights(self.bundle_uv[live], self.query_uv[kept], (cand_off, cand),
-                                            domain=self.domain, chart=self.chart)
-            if live.size == n_bundles:
-                self._cache["full"] = (np.flatnonzero(kept), cand_off, site_ids, w)
+        _, site_ids, w = sibson_weights(self.bundle_uv[live], self.query_uv[kept], (cand_off, cand),
+                                        domain=self.domain, chart=self.chart)
+        lengths = np.zeros(self.query_vertex.size, dtype=np.int64)
+        lengths[kept] = np.diff(cand_off)
+        lost_vertices = np.flatnonzero(lost)
+        return QueryRows(lengths=lengths, ids=live[site_ids], weights=w, lost=lost_vertices,
+                         lost_owner=live[owner[lost_vertices]])
 
+    def _vertex_rows(self, live: np.ndarray, query: QueryRows) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The vertex CSR of :meth:`weights` from the query rows over the present bundles ``live``."""
+        n_bundles, n_vertices = self.n_bundles, self.n_vertices
+        query_vertex = self.query_vertex[query.lengths > 0]
         # Average the queries of each vertex (seam vertices have several uvs).
         per_vertex = np.bincount(query_vertex, minlength=n_vertices).astype(np.float64)
-        rows = np.repeat(query_vertex, np.diff(cand_off))
-        cols = live[site_ids]
-        vals = w / per_vertex[rows]
-        lost_rows = np.flatnonzero(lost)
-        rows = np.concatenate([rows, lost_rows])
-        cols = np.concatenate([cols, live[owner[lost_rows]]])
-        vals = np.concatenate([vals, np.ones(lost_rows.size)])
+        rows = np.repeat(self.query_vertex, query.lengths)
+        vals = query.weights / per_vertex[rows]
+        rows = np.concatenate([rows, query.lost])
+        cols = np.concatenate([query.ids, query.lost_owner])
+        vals = np.concatenate([vals, np.ones(query.lost.size)])
         matrix = sp.coo_matrix((vals, (rows, cols)), shape=(n_vertices, n_bundles)).tocsr()
 
         # Pinning: each present bundle's triangle vertices take that bundle alone, so the blend
@@ -326,58 +332,12 @@ class StitchingData:
             self._cache["reweighting"] = reweighting.Reweighting(self)
         return self._cache["reweighting"]
 
-    def _changed_diagram(self, change: reweighting.DiagramChange, live: np.ndarray):
-        """:meth:`present_diagram`'s ``(owner, adjacency, lost)`` from a :class:`DiagramChange` (equal)."""
-        owner = local_ids(live, self.n_bundles)[change.owner_fallback]
-        rows, cols = np.nonzero(change.adjacent[np.ix_(live, live)])  # row-major: rows grouped, columns sorted
-        offsets = np.zeros(live.size + 1, dtype=np.int64)
-        np.cumsum(np.bincount(rows, minlength=live.size), out=offsets[1:])
-        lost = np.zeros(self.n_vertices, dtype=bool)
-        lost[change.lost] = True
-        return owner, (offsets, cols.astype(np.int64)), lost
-
-    def _reweight_incrementally(self, change, live, kept, cand_off, cand):
-        """Sibson weights of the kept queries for a present set, recomputing only what changed.
-
-        A query whose candidates (its owner's row, :attr:`DiagramChange.redo_queries`) and whose
-        candidates' UV cells (:attr:`DiagramChange.changed_cells`) are untouched has exactly the
-        weights of the all-present diagram: those are copied; the rest are recomputed. Equal to a
-        full recompute (tested).
-        """
-        if "full" not in self._cache:
-            self.weights(None)
-        full_queries, full_off, full_sites, full_w = self._cache["full"]
-        query_index = np.flatnonzero(kept)
-        touches = change.changed_cells[live[cand]].astype(np.int64)
-        affected = change.redo_queries[query_index] | (np.add.reduceat(touches, cand_off[:-1]) > 0)
-        full_row = np.full(self.query_vertex.size, -1, dtype=np.int64)
-        full_row[full_queries] = np.arange(full_queries.size)
-        affected |= full_row[query_index] < 0  # not a query of the full diagram (was unreachable)
-
-        lengths = np.diff(cand_off)
-        site_ids = np.empty(cand.size, dtype=np.int64)
-        w = np.empty(cand.size)
-        # Untouched rows: the all-present rows, same candidates in the same order.
-        keep_rows = np.flatnonzero(~affected)
-        if keep_rows.size:
-            src = full_row[query_index[keep_rows]]
-            src_start = np.repeat(full_off[src], lengths[keep_rows])
-            dst_start = np.repeat(cand_off[keep_rows], lengths[keep_rows])
-            within = np.arange(dst_start.size) - np.repeat(np.cumsum(lengths[keep_rows]) - lengths[keep_rows],
-                                                           lengths[keep_rows])
-            dst = dst_start + within
-            site_ids[dst] = local_ids(live, self.n_bundles)[full_sites[src_start + within]]
-            w[dst] = full_w[src_start + within]
-        redo = np.flatnonzero(affected)
-        if redo.size:
-            sub_off = np.concatenate([[0], np.cumsum(lengths[redo])])
-            rows = np.repeat(redo, lengths[redo])
-            dst = np.repeat(cand_off[redo], lengths[redo]) + (np.arange(rows.size) - np.repeat(sub_off[:-1], lengths[redo]))
-            _, sub_sites, sub_w = sibson_weights(self.bundle_uv[live], self.query_uv[query_index[redo]],
-                                                 (sub_off, cand[dst]), domain=self.domain,
-                                                 chart=self.chart)
-            site_ids[dst], w[dst] = sub_sites, sub_w
-        return site_ids, w
+    @property
+    def removal_tables(self) -> RemovalTables:
+        """Each bundle's removal as a small table, and their grouping (:mod:`lgi_gpu.fallback.locality`)."""
+        if "removal_tables" not in self._cache:
+            self._cache["removal_tables"] = RemovalTables(self)
+        return self._cache["removal_tables"]
 
     def neighbours(self) -> tuple[np.ndarray, np.ndarray]:
         """CSR ``(offsets (J + 1,), neighbours)``: the geodesic-Voronoi adjacency of all bundles."""

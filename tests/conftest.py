@@ -112,6 +112,8 @@ SLOW_MODULES = {
 SLOW_TESTS = {
     ("test_nn_raster.py", "test_incremental_equals_full_ict"): "rasterises the full ICT face, twice",
     ("test_nn_raster.py", "test_ict_box_converges_to_oracle"): "rasterises the full ICT face at rising sizes",
+    ("test_nn_raster.py", "test_ict_chart_converges_to_oracle"): "rasterises the full ICT face at rising sizes",
+    ("test_locality.py", "test_another_identity"): "builds the stitching of another identity's face",
 }
 
 

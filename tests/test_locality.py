@@ -1,0 +1,149 @@
+"""The locality tables of the re-weighting (lgi_gpu.fallback.locality) against the exact re-weighting.
+
+The reference is the oracle's full recompute over the present bundles (the incremental threshold
+forced above 1). Tolerance 1e-12 on every weight: the tables and the merged groups evaluate the same
+float64 Sibson areas on the same rows; rows they copy from the all-present solution were computed
+from Voronoi cells clipped in another order (the removed site's bisector among them, which misses
+the query's cell), which moves the areas by float64 rounding only (measured up to 6e-14).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import scipy.sparse as sp
+
+from lgi_gpu.fallback import reweighting
+from lgi_gpu.fallback.stitching import StitchingData
+from lgi_gpu.model import Dataset
+
+TOLERANCE = 1e-12
+
+
+def _dense(csr, stitching):
+    offsets, ids, weights = csr
+    return sp.csr_matrix((weights, ids, offsets), shape=(stitching.n_vertices, stitching.n_bundles)).toarray()
+
+
+def _face_case(neutral=None):
+    from lgi_gpu.ict import load_ict_face
+    from lgi_gpu.layouts import default_layout
+
+    face = load_ict_face()
+    neutral = face.neutral if neutral is None else neutral
+    dataset = Dataset(neutral=neutral, faces=face.faces, uv=face.uv, face_uv=face.face_uv,
+                      shapes=np.zeros((1, face.neutral.shape[0], 3), np.float32), names=("zero",),
+                      marker_region=int(face.narrow_face_vertex_count))
+    return dataset, default_layout(dataset)
+
+
+@pytest.fixture(scope="module")
+def face():
+    dataset, layout = _face_case()
+    stitching = StitchingData.build(dataset, layout)
+    # The reference: the same state re-weighted from scratch every time.
+    reference = StitchingData.build(dataset, layout, distances=stitching.distances)
+    return stitching, reference
+
+
+def exact_reweighting(reference, present, monkeypatch):
+    with monkeypatch.context() as patch:
+        patch.setattr(reweighting, "INCREMENTAL_MIN_PRESENT", 1.01)
+        return reference.weights(present)
+
+
+def check(stitching, reference, missing, monkeypatch):
+    present = np.ones(stitching.n_bundles, dtype=bool)
+    present[missing] = False
+    assert present.sum() >= reweighting.INCREMENTAL_MIN_PRESENT * present.size  # the locality path runs
+    got = _dense(stitching.weights(present), stitching)
+    want = _dense(exact_reweighting(reference, present, monkeypatch), stitching)
+    difference = np.abs(got - want).max()
+    assert difference <= TOLERANCE, f"{np.size(missing)} missing: max difference {difference:.3g}"
+    assert not got[:, ~present].any()
+    return stitching.removal_tables.groups(np.flatnonzero(~present))
+
+
+def uv_delaunay_neighbours(stitching, bundle):
+    offsets, neighbours = stitching.reweighting.uv_neighbours
+    return neighbours[offsets[bundle]:offsets[bundle + 1]]
+
+
+def test_random_missing_sets(face, monkeypatch):
+    stitching, reference = face
+    rng = np.random.default_rng(21)
+    for n_missing in (1, 2, 4, 9, 20, 40):
+        check(stitching, reference, rng.choice(stitching.n_bundles, n_missing, replace=False), monkeypatch)
+
+
+def test_far_apart_markers_compose_from_their_tables(face, monkeypatch):
+    stitching, reference = face
+    uv = stitching.bundle_uv
+    # The two bundles farthest apart in uv, and one more far from both: three lone tables.
+    gap = np.linalg.norm(uv[:, None] - uv[None], axis=2)
+    a, b = np.unravel_index(np.argmax(gap), gap.shape)
+    c = int(np.argmax(np.minimum(gap[a], gap[b])))
+    groups = check(stitching, reference, [a, b, c], monkeypatch)
+    assert len(groups) == 3 and all(g.group.size == 1 for g in groups)
+    assert all(g is stitching.removal_tables.single(int(g.group[0])) for g in groups)  # the tables themselves
+
+
+def test_adjacent_missing_pairs(face, monkeypatch):
+    stitching, reference = face
+    rng = np.random.default_rng(22)
+    for a in rng.choice(stitching.n_bundles, 6, replace=False):
+        b = int(rng.choice(uv_delaunay_neighbours(stitching, a)))
+        groups = check(stitching, reference, [a, b], monkeypatch)
+        assert len(groups) == 1 and groups[0].group.size == 2  # touching: re-weighted together
+
+
+def test_clusters_and_a_lone_marker(face, monkeypatch):
+    stitching, reference = face
+    rng = np.random.default_rng(23)
+    for centre in rng.choice(stitching.n_bundles, 4, replace=False):
+        cluster = np.concatenate([[centre], uv_delaunay_neighbours(stitching, centre)])
+        far = int(np.argmax(np.linalg.norm(stitching.bundle_uv - stitching.bundle_uv[centre], axis=1)))
+        check(stitching, reference, np.unique(np.concatenate([cluster, [far]])), monkeypatch)
+
+
+def test_whole_regions(face, monkeypatch):
+    stitching, reference = face
+    uv = stitching.bundle_uv
+    # The bundles nearest a point: a cheek, the mouth, the brow (up to the incremental threshold).
+    for point, count in (((0.25, 0.5), 25), ((0.5, 0.35), 40), ((0.5, 0.7), 60)):
+        region = np.argsort(np.linalg.norm(uv - np.asarray(point), axis=1))[:count]
+        check(stitching, reference, region, monkeypatch)
+
+
+def test_a_removal_changes_only_its_table_rows(face):
+    # Locality itself: every query row outside a bundle's table is the all-present row, bit for bit.
+    stitching, _ = face
+    tables = stitching.removal_tables
+    full = tables.full
+    for bundle in (0, 37, 111):
+        present = np.ones(stitching.n_bundles, dtype=bool)
+        present[bundle] = False
+        rows = stitching.query_rows(present)
+        outside = np.ones(full.lengths.size, dtype=bool)
+        outside[tables.single(bundle).rows] = False
+        np.testing.assert_array_equal(rows.lengths[outside], full.lengths[outside])
+        keep_full = np.repeat(outside, full.lengths)
+        keep_now = np.repeat(outside, rows.lengths)
+        np.testing.assert_array_equal(rows.ids[keep_now], full.ids[keep_full])
+        np.testing.assert_array_equal(rows.weights[keep_now], full.weights[keep_full])
+        # The table is local: a small part of the face's rows.
+        assert tables.single(bundle).rows.size < 0.1 * full.lengths.size
+
+
+def test_another_identity(monkeypatch):
+    from lgi_gpu.ict import other_identity_dataset
+
+    other = other_identity_dataset(7, n_poses=2)
+    dataset, layout = _face_case(neutral=other.neutral)
+    stitching = StitchingData.build(dataset, layout)
+    reference = StitchingData.build(dataset, layout, distances=stitching.distances)
+    rng = np.random.default_rng(24)
+    for n_missing in (3, 12):
+        check(stitching, reference, rng.choice(layout.n_bundles, n_missing, replace=False), monkeypatch)
+    a = int(rng.integers(layout.n_bundles))
+    check(stitching, reference, [a, int(uv_delaunay_neighbours(stitching, a)[0])], monkeypatch)
