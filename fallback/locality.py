@@ -22,12 +22,14 @@ Float64 NumPy, no warp and no lgi_gpu.kernels.
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
 
 from lgi_gpu.fallback.geodesics import local_ids, segments
-from lgi_gpu.fallback.sibson import _clipped_area, _polygon_sizes, sibson_weights, voronoi_cells
+from lgi_gpu.fallback.sibson import (ChartPairs, _clipped_area, _polygon_sizes, chart_pairs, half_plane_areas,
+                                     sibson_weights, voronoi_cells)
 
 __all__ = ["GroupRows", "QueryRows", "RemovalTables", "natural_neighbours"]
 
@@ -68,6 +70,7 @@ class GroupRows:
         Queries whose row may differ from the all-present one, ascending.
     lengths, ids, weights : (R,), (C,), (C,) arrays
         Those rows' new candidates (global ids) and weights; length 0 for a lost vertex's query.
+        ``weights`` is None while the group waits for its area pass (``pending``).
     lost, lost_owner : (L,) int64 arrays
         Vertices the group leaves unreached and their Euclidean-nearest present bundle.
     owners : (J,) bool array
@@ -78,6 +81,9 @@ class GroupRows:
         sites whose cells grow into the group's): removing one of them changes these rows' cells.
     changes : (J,) bool array
         The group and the bundles whose geodesic adjacency row its removal changes.
+
+    pending : ChartPairs or None
+        The Sibson pairs whose areas give ``weights`` (None once they are known).
 
     Two removals whose rows are disjoint, neither of which changes an adjacency row the other's
     rows read nor removes a site in the other's reach, leave each other's rows as they are, and
@@ -94,6 +100,7 @@ class GroupRows:
     owners: np.ndarray
     reach: np.ndarray
     changes: np.ndarray
+    pending: ChartPairs | None = None
 
     def touches(self, other: "GroupRows") -> bool:
         """Whether the two removals interact, so that splicing both results would not be exact."""
@@ -170,14 +177,19 @@ class RemovalTables:
             self._single[bundle] = self.exact_group(np.array([bundle]))
         return self._single[bundle]
 
-    def precompute(self) -> None:
-        """Build every bundle's table now (a session's first occlusions then only look them up)."""
-        for bundle in range(self.stitching.n_bundles):
-            self.single(bundle)
+    def precompute(self, areas=half_plane_areas) -> None:
+        """Build every bundle's table now, in one area pass (occlusions then only look them up)."""
+        missing = [j for j in range(self.stitching.n_bundles) if j not in self._single]
+        for g in self.evaluate([self.plan_group(np.array([j])) for j in missing], areas):
+            self._single[int(g.group[0])] = g
 
     # ----------------------------------------------------------------------------------------
     def exact_group(self, group: np.ndarray) -> GroupRows:
         """The exact re-weighting of the rows that removing ``group`` (ascending ids) may change."""
+        return self.evaluate([self.plan_group(group)])[0]
+
+    def plan_group(self, group: np.ndarray) -> GroupRows:
+        """:meth:`exact_group` up to its area pass (``pending``; with no chart, evaluated at once)."""
         sd = self.stitching
         J = sd.n_bundles
         present = np.ones(J, dtype=bool)
@@ -203,13 +215,14 @@ class RemovalTables:
         ids = t_ids[segments(t_start[row_owner], lengths)].astype(np.int64)
         offsets = np.zeros(int(kept.sum()) + 1, dtype=np.int64)
         np.cumsum(lengths[kept], out=offsets[1:])
-        if ids.size:
-            _, site_ids, weights = sibson_weights(sd.bundle_uv[live], sd.query_uv[rows[kept]],
-                                                  (offsets, local_ids(live, J)[ids]), domain=sd.domain,
-                                                  chart=sd.chart)
-            ids = live[site_ids]
-        else:
-            weights = np.zeros(0)
+        pending, weights = None, np.zeros(0)
+        if ids.size and sd.chart is not None:
+            pending = chart_pairs(sd.bundle_uv[live], sd.query_uv[rows[kept]], (offsets, local_ids(live, J)[ids]),
+                                  domain=sd.domain, chart=sd.chart)
+            weights = None
+        elif ids.size:
+            weights = sibson_weights(sd.bundle_uv[live], sd.query_uv[rows[kept]], (offsets, local_ids(live, J)[ids]),
+                                     domain=sd.domain)[2]
         owners = np.zeros(J, dtype=bool)
         owners[group] = True
         owners[row_owner] = True
@@ -220,16 +233,52 @@ class RemovalTables:
         changes = change.changed_rows[:J].copy()  # the missing ones included
         lost_owner = change.owner_fallback[change.lost]
         return GroupRows(group=np.asarray(group, np.int64), rows=rows, lengths=lengths, ids=ids, weights=weights,
-                         lost=change.lost, lost_owner=lost_owner, owners=owners, reach=reach, changes=changes)
+                         lost=change.lost, lost_owner=lost_owner, owners=owners, reach=reach, changes=changes,
+                         pending=pending)
+
+    @staticmethod
+    def evaluate(groups: list[GroupRows], areas=half_plane_areas) -> list[GroupRows]:
+        """The groups with their weights: every pending group's areas in one ``areas`` pass.
+
+        ``areas`` takes and returns what :func:`lgi_gpu.fallback.sibson.half_plane_areas` does
+        (the NumPy oracle, or the Warp kernel :func:`lgi_gpu.kernels.reweight.half_plane_areas`).
+        """
+        pending = [g for g in groups if g.pending is not None]
+        if not pending:
+            return list(groups)
+        edge_off, edges, cell_of, normal, point = [np.zeros(1, np.int64)], [], [], [], []
+        edge_base = region_base = 0
+        for g in pending:
+            pairs = g.pending
+            edge_off.append(pairs.edge_off[1:] + edge_base)
+            edges.append(pairs.edges)
+            cell_of.append(pairs.cell_of + region_base)
+            normal.append(pairs.normal)
+            point.append(pairs.point)
+            edge_base += pairs.edges.shape[0]
+            region_base += pairs.edge_off.size - 1
+        area = areas(np.concatenate(edge_off), np.concatenate(edges), np.concatenate(cell_of),
+                     np.concatenate(normal), np.concatenate(point))
+        done, at = {}, 0
+        for g in pending:
+            n = g.pending.ids.size
+            done[id(g)] = dataclasses.replace(g, weights=g.pending.weights(area[at:at + n]), pending=None)
+            at += n
+        return [done.get(id(g), g) for g in groups]
 
     def groups(self, missing: np.ndarray) -> list[GroupRows]:
         """The missing bundles in groups that do not touch, each re-weighted (a lone bundle: its table)."""
-        groups = [self.single(int(j)) for j in missing]
+        return self.evaluate(self.grouping(missing))
+
+    def grouping(self, missing: np.ndarray) -> list[GroupRows]:
+        """:meth:`groups` before the area pass: lone bundles' tables (or their plans, when not yet
+        built) and the merged groups' plans."""
+        groups = [self._single.get(int(j)) or self.plan_group(np.array([j])) for j in missing]
         while True:
             merged = self._merge_touching(groups)
             if len(merged) == len(groups):
                 return groups
-            groups = [g if len(members) == 1 else self.exact_group(np.sort(np.concatenate([m.group for m in members])))
+            groups = [g if len(members) == 1 else self.plan_group(np.sort(np.concatenate([m.group for m in members])))
                       for g, members in merged]
 
     @staticmethod
@@ -254,8 +303,34 @@ class RemovalTables:
 
     def query_rows(self, present: np.ndarray) -> QueryRows:
         """The query rows over ``present``: the all-present rows with each group's rows spliced in."""
+        return self.query_rows_many([present])[0]
+
+    def query_rows_many(self, presents, areas=half_plane_areas) -> list[QueryRows]:
+        """:meth:`query_rows` of several present sets, every group they need evaluated in one pass.
+
+        Parameters
+        ----------
+        presents : sequence of (J,) bool arrays
+        areas : callable
+            The area pass (:meth:`evaluate`).
+        """
+        groupings = [self.grouping(np.flatnonzero(~np.asarray(p, dtype=bool))) for p in presents]
+        # A group shared by several sets (a lone marker's table, a recurring cluster) is evaluated once.
+        unique = {}
+        for grouping in groupings:
+            for g in grouping:
+                unique.setdefault(tuple(g.group.tolist()), g)
+        keys = list(unique)
+        evaluated = dict(zip(keys, self.evaluate([unique[k] for k in keys], areas)))
+        for key, g in evaluated.items():
+            if len(key) == 1:
+                self._single[key[0]] = g  # the lone bundle's table, kept
+        return [self._spliced(np.asarray(p, dtype=bool), [evaluated[tuple(g.group.tolist())] for g in grouping])
+                for p, grouping in zip(presents, groupings)]
+
+    def _spliced(self, present: np.ndarray, groups: list[GroupRows]) -> QueryRows:
+        """The all-present rows with each (evaluated, non-touching) group's rows spliced in."""
         full = self.full
-        groups = self.groups(np.flatnonzero(~present))
         lengths = full.lengths.copy()
         # Each output row reads a run of the pool: the full rows, then the groups' rows one after another.
         start = self.full_offsets[:-1].copy()

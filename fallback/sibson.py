@@ -5,13 +5,16 @@ Float64 NumPy oracle of what the rasterisers (``kernels/nn_raster_*.py``) count 
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 import shapely
 from scipy.spatial import Delaunay, QhullError
 
 from lgi_gpu.fallback.geodesics import pairs_to_csr, segments
 
-__all__ = ["ON_SITE", "delaunay_neighbours", "sibson_weights", "uv_chart", "voronoi_cells"]
+__all__ = ["ON_SITE", "ChartPairs", "chart_pairs", "delaunay_neighbours", "half_plane_areas", "sibson_weights",
+           "uv_chart", "voronoi_cells"]
 
 # A query this close to a site (in the sites' units) takes that site's weight alone: the cell it
 # would steal is then the site's whole cell, which the clip reaches only in the limit.
@@ -183,16 +186,34 @@ def _cells_in_chart(cells: np.ndarray, chart: shapely.Geometry) -> tuple[np.ndar
     return offsets, edges[np.argsort(cell_of_edge, kind="stable")]
 
 
-def _stolen_areas_in_chart(cells, cell_of, normal, point, chart) -> np.ndarray:
-    """(C,) area of ``cells[cell_of] ∩ chart`` on each pair's side ``(x - point) . normal <= 0``.
+def half_plane_areas(edge_off: np.ndarray, edges: np.ndarray, cell_of: np.ndarray, normal: np.ndarray,
+                     point: np.ndarray) -> np.ndarray:
+    """Area of each pair's region on its side of its line: the area pass of the chart-clipped weights.
 
+    Parameters
+    ----------
+    edge_off : (K + 1,) int64 array
+        Region k's oriented edges are ``edges[edge_off[k]:edge_off[k + 1]]``.
+    edges : (E, 2, 2) float64 array
+        ``(start, end)`` of each edge; outer rings counter-clockwise, holes clockwise.
+    cell_of : (C,) int64 array
+        The region of each pair.
+    normal, point : (C, 2) float64 arrays
+        Each pair keeps the side ``(x - point) . normal <= 0``.
+
+    Returns
+    -------
+    (C,) float64 array
+
+    Notes
+    -----
     Green's theorem about the pair's point on the line: the clipped boundary's parts along the
-    line add nothing there, so the area is half the sum over the region's oriented edges a -> b of
+    line add nothing there, so the area is half the sum over the region's edges a -> b of
     ``(a - p) x (b - p)`` times the fraction of the edge on the kept side (1 inside, ``t`` or
     ``1 - t`` for an edge that crosses at ``t``, 0 outside). Holds for any region (non-convex, with
-    holes); ``(a - p) x (b - p) = a x b + (b - a) x p`` is one product per (pair, edge).
+    holes); ``(a - p) x (b - p) = a x b + (b - a) x p``. The Warp kernel
+    (:func:`lgi_gpu.kernels.reweight.half_plane_areas`) sums the same terms in the same order.
     """
-    edge_off, edges = _cells_in_chart(cells, chart)
     count = np.diff(edge_off)[cell_of]
     edge = segments(edge_off[cell_of], count)
     # Flat float64 columns: gathers of 1-D arrays are several times faster than of (E, 2, 2) rows.
@@ -210,6 +231,91 @@ def _stolen_areas_in_chart(cells, cell_of, normal, point, chart) -> np.ndarray:
     cross = ax * by - ay * bx + (bx - ax) * py - (by - ay) * px
     pair = np.repeat(np.arange(cell_of.size), count)
     return 0.5 * np.bincount(pair, weights=cross * kept, minlength=cell_of.size)
+
+
+@dataclass(frozen=True, eq=False)
+class ChartPairs:
+    """The (query, candidate) pairs of one chart-clipped Sibson evaluation, before the area pass.
+
+    Attributes
+    ----------
+    offsets : (Q + 1,) int64 array
+    ids : (C,) int64 array
+        The candidates (site ids), row by row.
+    edge_off, edges, cell_of, normal, point
+        The arguments of :func:`half_plane_areas`: the candidates' cells clipped to the chart and
+        each pair's bisector side.
+    on_site : (C,) bool array
+        Pairs whose query is within :data:`ON_SITE` of the candidate's site.
+    """
+
+    offsets: np.ndarray
+    ids: np.ndarray
+    edge_off: np.ndarray
+    edges: np.ndarray
+    cell_of: np.ndarray
+    normal: np.ndarray
+    point: np.ndarray
+    on_site: np.ndarray
+
+    def weights(self, area: np.ndarray) -> np.ndarray:
+        """(C,) Sibson weights from the pairs' ``area`` (:func:`half_plane_areas`)."""
+        return _normalised(self.offsets, area, self.on_site)
+
+
+def chart_pairs(sites, queries, candidates, *, domain, chart) -> ChartPairs:
+    """The :class:`ChartPairs` of :func:`sibson_weights` with a ``chart`` (same arguments)."""
+    sites, queries, offsets, ids = _checked(sites, queries, candidates)
+    row = np.repeat(np.arange(queries.shape[0]), np.diff(offsets))
+    q, s = queries[row], sites[ids]
+    # Only the candidates' cells: a re-weighting of a few rows reads a few cells.
+    used, cell_of = np.unique(ids, return_inverse=True)
+    edge_off, edges = _cells_in_chart(voronoi_cells(sites, domain, used), chart)
+    return ChartPairs(offsets=offsets, ids=ids, edge_off=edge_off, edges=edges, cell_of=cell_of.astype(np.int64),
+                      normal=s - q, point=0.5 * (q + s), on_site=np.sum((q - s) ** 2, axis=1) < ON_SITE**2)
+
+
+def _checked(sites, queries, candidates):
+    """``(sites, queries, offsets, ids)`` of :func:`sibson_weights`' arguments, checked."""
+    sites = np.asarray(sites, dtype=np.float64).reshape(-1, 2)
+    queries = np.asarray(queries, dtype=np.float64).reshape(-1, 2)
+    n_sites, n_queries = sites.shape[0], queries.shape[0]
+    if candidates is None:
+        offsets = np.arange(n_queries + 1, dtype=np.int64) * n_sites
+        ids = np.tile(np.arange(n_sites, dtype=np.int64), n_queries)
+    else:
+        offsets = np.asarray(candidates[0], dtype=np.int64)
+        ids = np.asarray(candidates[1], dtype=np.int64)
+    if offsets.shape != (n_queries + 1,) or offsets[0] != 0 or offsets[-1] != ids.size:
+        raise ValueError(f"candidates offsets must be a ({n_queries + 1},) CSR offset array ending at {ids.size}")
+    if np.any(np.diff(offsets) <= 0):
+        raise ValueError("every query needs at least one candidate site")
+    if ids.size and (ids.min() < 0 or ids.max() >= n_sites):
+        raise ValueError(f"candidate site ids must be in [0, {n_sites})")
+    return sites, queries, offsets, ids
+
+
+def _normalised(offsets: np.ndarray, area: np.ndarray, on_site: np.ndarray) -> np.ndarray:
+    """Stolen areas to Sibson weights, row by row, with the degenerate and on-site rules."""
+    n_rows = offsets.size - 1
+    row = np.repeat(np.arange(n_rows), np.diff(offsets))
+    area = np.maximum(area, 0.0)  # round-off below zero
+    total = np.bincount(row, weights=area, minlength=n_rows)
+    first = np.zeros(area.size, dtype=bool)
+    first[offsets[:-1]] = True
+    # Degenerate rows (no area stolen) take their first candidate, so no row divides by zero.
+    degenerate = total <= 0.0
+    weights = np.where(degenerate[row], first.astype(np.float64), area / np.where(total > 0.0, total, 1.0)[row])
+    # A query on a candidate site takes that site alone (the cell it would steal is exactly the
+    # site's own, which the clip only reaches in the limit).
+    hit_rows = np.unique(row[on_site])
+    if hit_rows.size:
+        in_hit = np.isin(row, hit_rows)
+        weights[in_hit] = 0.0
+        first_hit = np.flatnonzero(on_site)
+        first_hit = first_hit[np.unique(row[first_hit], return_index=True)[1]]  # one site per row
+        weights[first_hit] = 1.0
+    return weights
 
 
 def sibson_weights(sites: np.ndarray, queries: np.ndarray, candidates=None, *,
@@ -254,54 +360,22 @@ def sibson_weights(sites: np.ndarray, queries: np.ndarray, candidates=None, *,
         outside the domain) falls back to weight 1 on its first candidate; for the mesh that is
         the vertex's geodesic owner.
     """
-    sites = np.asarray(sites, dtype=np.float64).reshape(-1, 2)
-    queries = np.asarray(queries, dtype=np.float64).reshape(-1, 2)
-    n_sites, n_queries = sites.shape[0], queries.shape[0]
-    if candidates is None:
-        offsets = np.arange(n_queries + 1, dtype=np.int64) * n_sites
-        ids = np.tile(np.arange(n_sites, dtype=np.int64), n_queries)
-    else:
-        offsets = np.asarray(candidates[0], dtype=np.int64)
-        ids = np.asarray(candidates[1], dtype=np.int64)
-    if offsets.shape != (n_queries + 1,) or offsets[0] != 0 or offsets[-1] != ids.size:
-        raise ValueError(f"candidates offsets must be a ({n_queries + 1},) CSR offset array ending at {ids.size}")
-    counts = np.diff(offsets)
-    if np.any(counts <= 0):
-        raise ValueError("every query needs at least one candidate site")
-    if ids.size and (ids.min() < 0 or ids.max() >= n_sites):
-        raise ValueError(f"candidate site ids must be in [0, {n_sites})")
-    row = np.repeat(np.arange(n_queries), counts)
+    if chart is not None:
+        pairs = chart_pairs(sites, queries, candidates, domain=domain, chart=chart)
+        area = half_plane_areas(pairs.edge_off, pairs.edges, pairs.cell_of, pairs.normal, pairs.point)
+        return pairs.offsets, pairs.ids, pairs.weights(area)
+    sites, queries, offsets, ids = _checked(sites, queries, candidates)
+    row = np.repeat(np.arange(queries.shape[0]), np.diff(offsets))
     q, s = queries[row], sites[ids]
     # Only the candidates' cells: a re-weighting of a few rows reads a few cells.
     used, cell_of = np.unique(ids, return_inverse=True)
     cells = voronoi_cells(sites, domain, used)
     sizes = _polygon_sizes(cells)[cell_of]
-    # Stolen area: the part of cell s closer to q than to s; round-off below zero is clipped. Pairs
-    # are clipped in groups of one cell size: padded to the largest cell, most would do twice the work.
+    # Stolen area: the part of cell s closer to q than to s. Pairs are clipped in groups of one cell
+    # size: padded to the largest cell, most would do twice the work.
     normal, point = s - q, 0.5 * (q + s)
-    if chart is not None:
-        area = _stolen_areas_in_chart(cells, cell_of, normal, point, chart)
-    else:
-        area = np.empty(ids.size)
-        for size in np.unique(sizes):
-            pick = np.flatnonzero(sizes == size)
-            area[pick] = _clipped_area(cells[cell_of[pick], :size], normal[pick], point[pick])
-    area = np.maximum(area, 0.0)
-    total = np.bincount(row, weights=area, minlength=n_queries)
-    first = np.zeros(ids.size, dtype=bool)
-    first[offsets[:-1]] = True
-    # Degenerate rows (no area stolen) take their first candidate, so no row divides by zero.
-    degenerate = total <= 0.0
-    weights = np.where(degenerate[row], first.astype(np.float64), area / np.where(total > 0.0, total, 1.0)[row])
-    # A query on a candidate site takes that site alone (the cell it would steal is exactly the
-    # site's own, which the clip only reaches in the limit).
-    on_site = np.sum((q - s) ** 2, axis=1) < ON_SITE**2
-    hit_rows = np.unique(row[on_site])
-    if hit_rows.size:
-        in_hit = np.isin(row, hit_rows)
-        weights[in_hit] = 0.0
-        first_hit = np.flatnonzero(on_site)
-        first_hit = first_hit[np.unique(row[first_hit], return_index=True)[1]]  # one site per row
-        weights[first_hit] = 1.0
-    return offsets, ids, weights
-
+    area = np.empty(ids.size)
+    for size in np.unique(sizes):
+        pick = np.flatnonzero(sizes == size)
+        area[pick] = _clipped_area(cells[cell_of[pick], :size], normal[pick], point[pick])
+    return offsets, ids, _normalised(offsets, area, np.sum((q - s) ** 2, axis=1) < ON_SITE**2)

@@ -213,6 +213,40 @@ class StitchingData:
         present, live = self.checked_present(present)
         return self._vertex_rows(live, self.query_rows(present))
 
+    def weights_many(self, presents, *, areas=None) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+        """:meth:`weights` of several present sets, re-weighted in one batched pass.
+
+        Parameters
+        ----------
+        presents : (S, J) bool array
+            One present set per row (each with at least one bundle).
+        areas : callable, optional
+            The area pass of the sets the locality tables cannot compose
+            (:meth:`lgi_gpu.fallback.locality.RemovalTables.evaluate`); default the NumPy oracle
+            :func:`lgi_gpu.fallback.sibson.half_plane_areas`, or the Warp kernel
+            :func:`lgi_gpu.kernels.reweight.half_plane_areas` bound to a device.
+
+        Returns
+        -------
+        list of S ``(offsets, bundle_ids, weights)``
+            Each equal to ``weights(presents[s])``.
+        """
+        presents = np.asarray(presents, dtype=bool)
+        if presents.ndim != 2 or presents.shape[1] != self.n_bundles:
+            raise ValueError(f"presents must be an (S, {self.n_bundles}) bool array, got shape {presents.shape}")
+        lives = [self.checked_present(p)[1] for p in presents]
+        n = self.n_bundles
+        local = [k for k, live in enumerate(lives) if n > live.size >= reweighting.INCREMENTAL_MIN_PRESENT * n]
+        out = [None] * len(presents)
+        if local:
+            extra = {} if areas is None else {"areas": areas}
+            for k, rows in zip(local, self.removal_tables.query_rows_many(presents[local], **extra)):
+                out[k] = self._vertex_rows(lives[k], rows)
+        for k in range(len(presents)):
+            if out[k] is None:
+                out[k] = self._vertex_rows(lives[k], self.query_rows(presents[k]))
+        return out
+
     def query_rows(self, present: np.ndarray) -> QueryRows:
         """The weights of every (vertex, uv) query over ``present`` ((J,) bool), before seams, lost
         vertices and pins: directly when all or few are present, else through the locality tables."""

@@ -147,3 +147,80 @@ def test_another_identity(monkeypatch):
         check(stitching, reference, rng.choice(layout.n_bundles, n_missing, replace=False), monkeypatch)
     a = int(rng.integers(layout.n_bundles))
     check(stitching, reference, [a, int(uv_delaunay_neighbours(stitching, a)[0])], monkeypatch)
+
+
+# ------------------------------------------------------------------------------------------
+# The batched re-weighting: every distinct missing set of a take in one pass
+# ------------------------------------------------------------------------------------------
+
+def take_like_sets(n_bundles, seed):
+    """Present sets as a take's gaps make them: runs of a few markers, overlapping in time."""
+    rng = np.random.default_rng(seed)
+    sets = []
+    for _ in range(12):
+        present = np.ones(n_bundles, dtype=bool)
+        present[rng.choice(n_bundles, int(rng.integers(1, 12)), replace=False)] = False
+        sets.append(present)
+    sets.append(np.ones(n_bundles, dtype=bool))  # a frame with every marker
+    return np.array(sets)
+
+
+def test_batched_reweighting_equals_one_set_at_a_time(face, monkeypatch):
+    stitching, reference = face
+    presents = take_like_sets(stitching.n_bundles, 25)
+    batched = stitching.weights_many(presents)
+    for present, got in zip(presents, batched):
+        want = _dense(exact_reweighting(reference, present, monkeypatch), stitching)
+        assert np.abs(_dense(got, stitching) - want).max() <= TOLERANCE
+
+
+def test_batched_reweighting_refuses_a_wrong_shape(face):
+    stitching, _ = face
+    with pytest.raises(ValueError, match=r"presents must be an \(S, 150\) bool array"):
+        stitching.weights_many(np.ones(stitching.n_bundles, dtype=bool))
+    with pytest.raises(ValueError, match="no bundle is present"):
+        stitching.weights_many(np.zeros((2, stitching.n_bundles), dtype=bool))
+
+
+def _warp_devices():
+    warp = pytest.importorskip("warp")
+    warp.init()
+    cuda = pytest.param("cuda:0", marks=pytest.mark.skipif(not warp.is_cuda_available(),
+                                                           reason="no CUDA device here: the lead runs it on the GPU"))
+    return ["cpu", cuda]
+
+
+@pytest.mark.parametrize("device", _warp_devices())
+def test_area_kernel_matches_the_oracle(face, device):
+    # The kernel sums the oracle's terms in the oracle's order in float64: equal up to the
+    # compiler's contraction of a product and a sum (one rounding, 1e-16 of areas below 1).
+    from lgi_gpu.fallback.sibson import half_plane_areas as oracle
+    from lgi_gpu.kernels.reweight import half_plane_areas
+
+    stitching, _ = face
+    tables = stitching.removal_tables
+    rng = np.random.default_rng(26)
+    plans = [tables.plan_group(np.sort(rng.choice(stitching.n_bundles, k, replace=False))) for k in (1, 3, 8)]
+    for plan in plans:
+        pairs = plan.pending
+        args = (pairs.edge_off, pairs.edges, pairs.cell_of, pairs.normal, pairs.point)
+        want = oracle(*args)
+        got = half_plane_areas(*args, device=device)
+        assert np.any(want > 0)
+        np.testing.assert_allclose(got, want, rtol=0, atol=1e-15)
+
+
+@pytest.mark.parametrize("device", _warp_devices())
+def test_batched_reweighting_on_warp(face, device, monkeypatch):
+    import functools
+
+    from lgi_gpu.kernels.reweight import half_plane_areas
+
+    stitching, reference = face
+    presents = take_like_sets(stitching.n_bundles, 27)
+    # A fresh state, so the lone markers' tables are built by the kernel too.
+    fresh = StitchingData.build(*_face_case(), distances=stitching.distances)
+    batched = fresh.weights_many(presents, areas=functools.partial(half_plane_areas, device=device))
+    for present, got in zip(presents, batched):
+        want = _dense(exact_reweighting(reference, present, monkeypatch), stitching)
+        assert np.abs(_dense(got, stitching) - want).max() <= TOLERANCE
