@@ -146,19 +146,29 @@ class SolveParams:
 WEIGHTS_CACHE_SIZE = 64  # distinct sets of present markers kept per index (occlusions come in runs)
 
 
-def clear_weight_cache(stitching: StitchingData | None = None) -> None:
+def clear_weight_cache(stitching: StitchingData | None = None, *, tables: bool = False) -> None:
     """Forget the cached re-weightings of ``stitching`` (default: of every stitching state), for a
-    benchmark's fresh start; solves then re-weight anew."""
+    benchmark's fresh start; solves then re-weight anew. ``tables`` drops the locality tables of
+    ``stitching`` too (each marker's removal, built once per state: the build-time part)."""
     caches = _WEIGHTS_CACHE.values() if stitching is None else [_WEIGHTS_CACHE.get(id(stitching), {})]
     for cache in caches:
         cache.clear()
+    if tables and stitching is not None:
+        stitching._cache.pop("removal_tables", None)
 
 
-def stitching_weights(stitching: StitchingData, present: np.ndarray, method: str, resolution: int):
+def stitching_weights(stitching: StitchingData, present: np.ndarray, method: str, resolution: int, *,
+                      backend: str | None = None):
     """Natural-neighbour weights over the present bundles: CSR (offsets, bundle ids, weights).
 
-    The last WEIGHTS_CACHE_SIZE results are kept per stitching state, so a preview session that
-    solves frame after frame re-weights once per new set of missing markers, not once per frame.
+    ``present`` (J,) gives one CSR. ``present`` (S, J) gives a list of S, re-weighting every set not
+    cached in one batched pass (the exact method: :meth:`StitchingData.weights_many`, its area pass
+    on ``backend``'s device for ``warp-cpu``/``warp-cuda``; a rasterised method: one set after
+    another through its session), all kept in the cache, however many.
+
+    The last WEIGHTS_CACHE_SIZE results (or the last batch, if larger) are kept per stitching state,
+    so a preview session that solves frame after frame re-weights once per new set of missing
+    markers, not once per frame.
     """
     from lgi_gpu.nn_weights import natural_neighbour_weights
 
@@ -166,27 +176,56 @@ def stitching_weights(stitching: StitchingData, present: np.ndarray, method: str
         _WEIGHTS_CACHE[id(stitching)] = OrderedDict()
         weakref.finalize(stitching, _WEIGHTS_CACHE.pop, id(stitching), None)  # dies with its state
     cache = _WEIGHTS_CACHE[id(stitching)]
-    key = (np.asarray(present, dtype=bool).tobytes(), method, int(resolution))
-    if key in cache:
+    masks = np.asarray(present, dtype=bool)
+    batch = masks.ndim == 2
+    masks = masks.reshape(-1, masks.shape[-1]) if masks.ndim else masks
+    keys = [(m.tobytes(), method, int(resolution)) for m in masks]
+    todo = [k for k, key in enumerate(keys) if key not in cache and key not in {keys[i] for i in range(k)}]
+    if todo and method == "exact" and batch:
+        areas = None  # the NumPy oracle's area pass
+        if backend in ("warp-cpu", "warp-cuda"):
+            from lgi_gpu.kernels.reweight import half_plane_areas  # Warp loads only for a Warp backend
+
+            device = "cpu" if backend == "warp-cpu" else "cuda:0"
+            areas = lambda *pairs: half_plane_areas(*pairs, device=device)  # noqa: E731
+        computed = stitching.weights_many(masks[todo], areas=areas)
+    else:
+        computed = [tuple(natural_neighbour_weights(stitching, masks[k], method=method, resolution=resolution))
+                    for k in todo]
+    for k, csr in zip(todo, computed):
+        cache[keys[k]] = tuple(csr)
+    for key in keys:
         cache.move_to_end(key)
-        return cache[key]
-    offsets, bundles, weights = natural_neighbour_weights(stitching, present, method=method, resolution=resolution)
-    cache[key] = (offsets, bundles, weights)
-    if len(cache) > WEIGHTS_CACHE_SIZE:
+    while len(cache) > max(WEIGHTS_CACHE_SIZE, len(keys)):
         cache.popitem(last=False)
-    return cache[key]
+    out = [cache[key] for key in keys]
+    return out if batch else out[0]
 
 
 _WEIGHTS_CACHE: dict[int, OrderedDict] = {}
 
 
-def present_weights(index: LgiIndex, present: np.ndarray):
+def present_weights(index: LgiIndex, present: np.ndarray, *, backend: str | None = None):
     """The stitching CSR of one frame's present markers: the index's own when all are present,
-    else re-weighted by the index's weight method (cached, :func:`stitching_weights`)."""
-    if present.all():
-        return index.stitch_offsets, index.stitch_bundles, index.stitch_weights
-    return stitching_weights(index.stitching(), present, index.params.get("weight_method", "exact"),
-                             index.params.get("weight_resolution", 1024))
+    else re-weighted by the index's weight method (cached, :func:`stitching_weights`).
+
+    ``present`` (S, J), say every distinct set of a take or chunk, gives a list of S CSRs from one
+    batched re-weighting, and leaves them all in the cache: call it once before the solve's other
+    stages and the per-frame calls that follow only look up.
+    """
+    masks = np.asarray(present, dtype=bool)
+    method = index.params.get("weight_method", "exact")
+    resolution = index.params.get("weight_resolution", 1024)
+    own = (index.stitch_offsets, index.stitch_bundles, index.stitch_weights)
+    if masks.ndim == 1:
+        return own if masks.all() else stitching_weights(index.stitching(), masks, method, resolution)
+    partial = np.flatnonzero(~masks.all(axis=1))
+    out = [own] * len(masks)
+    if partial.size:
+        for k, csr in zip(partial, stitching_weights(index.stitching(), masks[partial], method, resolution,
+                                                     backend=backend)):
+            out[k] = csr
+    return out
 
 
 def _progress(iterable, enabled: bool, **kwargs):

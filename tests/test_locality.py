@@ -224,3 +224,24 @@ def test_batched_reweighting_on_warp(face, device, monkeypatch):
     for present, got in zip(presents, batched):
         want = _dense(exact_reweighting(reference, present, monkeypatch), stitching)
         assert np.abs(_dense(got, stitching) - want).max() <= TOLERANCE
+
+
+def test_present_weights_of_a_take_in_one_call(small_index, monkeypatch):
+    # The pipeline's batched form: one call for a take's distinct sets fills the cache; the
+    # per-frame calls then return the very same arrays, and each equals its own re-weighting.
+    from lgi_gpu import pipeline
+
+    n = small_index.stitching().n_bundles
+    rng = np.random.default_rng(28)
+    masks = np.ones((6, n), dtype=bool)
+    for row in masks[1:]:
+        row[rng.choice(n, int(rng.integers(1, max(2, n // 4))), replace=False)] = False
+    pipeline.clear_weight_cache(small_index.stitching())
+    batched = pipeline.present_weights(small_index, masks)
+    assert batched[0][0] is small_index.stitch_offsets  # all present: the index's own
+    for mask, csr in zip(masks[1:], batched[1:]):
+        again = pipeline.present_weights(small_index, mask)
+        assert all(a is b for a, b in zip(again, csr))  # a cache hit
+        want = exact_reweighting(small_index.stitching(), mask, monkeypatch)
+        for got, expected in zip(csr, want):
+            np.testing.assert_allclose(got, expected, rtol=0, atol=TOLERANCE)
