@@ -17,8 +17,10 @@ noise and occlusion gaps (``markers.corrupt_markers``), written as NPZ marker fi
 
 Rows:
 
-* ``serial``: ``pipeline.solve`` + the batch's output write in this process, take after take
-  (no Ray): the baseline. It runs after the Ray rows, so this process holds no CUDA context while
+* ``serial``: the take's batched re-weighting (``pipeline.present_weights`` of all its distinct
+  sets of missing markers, one call), ``pipeline.solve`` + the batch's output write in this process,
+  take after take (no Ray): the baseline. The Ray rows re-weight inside ``pipeline.solve`` (one set
+  at a time) until the solve makes that call itself. It runs after the Ray rows, so this process holds no CUDA context while
   the workers start, as with ``lgi batch``, whose driver never solves.
 * ``ray, N GPU`` (``--gpus``, warp-cuda): a local Ray with N GPUs and N CPUs, one worker per GPU
   (each task asks one GPU, Ray pins it through CUDA_VISIBLE_DEVICES); beside it the scaling
@@ -95,6 +97,10 @@ def serial(index, takes, out_dir: Path, settings) -> float:
     start = time.perf_counter()
     for take in takes:
         markers = read_markers_for(index, take)
+        # Every distinct set of missing markers of the take re-weighted in one batched pass before
+        # the solve, whose per-frame look-ups then hit the cache.
+        gaps = np.isnan(markers).any(axis=2)
+        pipeline.present_weights(index, np.unique(gaps[gaps.any(axis=1)], axis=0), backend=settings.backend)
         result = pipeline.solve(index, markers, backend=settings.backend,
                                 params=pipeline.SolveParams(method="paper", temporal_weight=settings.temporal_weight))
         batch.save_batch_result(out_dir / f"{take.stem}.npz", result, index,
