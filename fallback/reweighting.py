@@ -23,8 +23,8 @@ from lgi_gpu.fallback.sibson import delaunay_neighbours
 __all__ = ["INCREMENTAL_MIN_PRESENT", "DiagramChange", "Reweighting", "NEAREST_KEPT"]
 
 # Below this fraction of bundles present nearly every row changes, and rebuilding them all costs
-# less than finding and splicing the unchanged ones (measured on the ICT face: equal at about 70 of
-# 150 missing, for the exact and the rasterised weights alike).
+# less than finding and splicing the unchanged ones (measured on the ICT face: the rasterised
+# incremental path breaks even at about 70 of 150 missing, the exact one at about 75).
 INCREMENTAL_MIN_PRESENT = 0.5
 # Nearest bundles kept per vertex for re-owning it when its bundle drops out; past them the
 # vertex's whole distance row is searched.

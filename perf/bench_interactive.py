@@ -74,25 +74,30 @@ def main() -> None:
             continue
         for f in range(3):  # warm-up: kernel compiles, device upload
             pipeline.solve(index, markers_gaps[f:f + 1], backend=name, params=params)
-        baseline = None
-        for label, markers, prepare in (("all markers", markers_all, False),
-                                        ("3% occluded, playback, take prepared", markers_gaps, True),
-                                        ("3% occluded, playback, re-weighting on the fly", markers_gaps, False)):
-            pipeline.clear_weight_cache()  # every series re-weights the same missing sets afresh
-            preparation = "-"
-            if prepare:
-                start = time.perf_counter()
-                pipeline.present_weights(index, ~distinct, backend=name)
-                preparation = f"{time.perf_counter() - start:.2f}"
-            times = []
-            for f in range(len(markers)):
+        # All markers and the prepared occluded playback alternate frame by frame, so the load of a
+        # shared machine falls on both alike; the on-the-fly series runs after them.
+        pipeline.clear_weight_cache()  # every backend re-weights the same missing sets afresh
+        start = time.perf_counter()
+        pipeline.present_weights(index, ~distinct, backend=name)
+        preparation = time.perf_counter() - start
+        times = {"all markers": [], "3% occluded, playback, take prepared": []}
+        for f in range(len(run)):
+            for label, markers in zip(times, (markers_all, markers_gaps)):
                 start = time.perf_counter()
                 pipeline.solve(index, markers[f:f + 1], backend=name, params=params)
-                times.append(time.perf_counter() - start)
-            times = np.array(times) * 1e3
-            median, p95 = np.median(times), np.percentile(times, 95)
-            baseline = median if baseline is None else baseline
-            print(f"| {name} | {label} | {median:.1f} | {p95:.1f} | {p95 / baseline:.2f} | {preparation} |")
+                times[label].append(time.perf_counter() - start)
+        pipeline.clear_weight_cache()
+        times["3% occluded, playback, re-weighting on the fly"] = []
+        for f in range(len(run)):
+            start = time.perf_counter()
+            pipeline.solve(index, markers_gaps[f:f + 1], backend=name, params=params)
+            times["3% occluded, playback, re-weighting on the fly"].append(time.perf_counter() - start)
+        baseline = np.median(times["all markers"]) * 1e3
+        for label, series in times.items():
+            series = np.array(series) * 1e3
+            median, p95 = np.median(series), np.percentile(series, 95)
+            prepared = f"{preparation:.2f}" if "prepared" in label else "-"
+            print(f"| {name} | {label} | {median:.1f} | {p95:.1f} | {p95 / baseline:.2f} | {prepared} |")
     print(f"\nload average after {os.getloadavg()[0]:.1f}")
 
 

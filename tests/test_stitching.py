@@ -486,3 +486,17 @@ def _ict_case_for_incremental():
                       shapes=np.zeros((1, face.neutral.shape[0], 3), np.float32), names=("zero",),
                       marker_region=int(face.narrow_face_vertex_count))
     return dataset, default_layout(dataset)
+
+
+def test_an_index_of_the_box_clipped_weights_is_refused(small_index, tmp_path):
+    # Format 1 stitched with Sibson cells clipped to a box; its weights are not this version's.
+    from lgi_gpu.index import IndexFileError, load_index, save_index
+
+    path = save_index(small_index, tmp_path / "index.npz")
+    with np.load(path) as data:
+        arrays = {k: data[k] for k in data.files}
+    arrays["format_version"] = np.array(1)
+    np.savez(path, **arrays)
+    with pytest.raises(IndexFileError, match=r"format version 1; .* reads version 2: rebuild it with `lgi build`") as err:
+        load_index(path)
+    assert "\n" not in str(err.value)
