@@ -204,7 +204,9 @@ def stitching_weights(stitching: StitchingData, present: np.ndarray, method: str
         cache[keys[k]] = tuple(csr)
     for key in keys:
         cache.move_to_end(key)
-    while len(cache) > max(WEIGHTS_CACHE_SIZE, len(keys)):
+    # Only a call that added results evicts, and never its own: a prepared batch stays whole while
+    # the frames look it up.
+    while todo and len(cache) > max(WEIGHTS_CACHE_SIZE, len(keys)):
         cache.popitem(last=False)
     out = [cache[key] for key in keys]
     return out if batch else out[0]

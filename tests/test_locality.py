@@ -245,3 +245,21 @@ def test_present_weights_of_a_take_in_one_call(small_index, monkeypatch):
         want = exact_reweighting(small_index.stitching(), mask, monkeypatch)
         for got, expected in zip(csr, want):
             np.testing.assert_allclose(got, expected, rtol=0, atol=TOLERANCE)
+
+
+def test_a_prepared_take_outlives_the_cache_size(small_index, monkeypatch):
+    # More distinct sets than the cache keeps: looking them up frame after frame evicts none.
+    from lgi_gpu import nn_weights, pipeline
+
+    n = small_index.stitching().n_bundles
+    monkeypatch.setattr(pipeline, "WEIGHTS_CACHE_SIZE", 3)
+    masks = np.ones((6, n), dtype=bool)
+    for k, row in enumerate(masks):
+        row[k % n] = False
+    pipeline.clear_weight_cache(small_index.stitching())
+    pipeline.present_weights(small_index, masks)
+    calls = []
+    monkeypatch.setattr(nn_weights, "natural_neighbour_weights", lambda *a, **k: calls.append(a))
+    for mask in [*masks, *masks]:
+        pipeline.present_weights(small_index, mask)
+    assert calls == []
