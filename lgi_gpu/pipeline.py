@@ -238,6 +238,14 @@ def present_weights(index: LgiIndex, present: np.ndarray, *, backend: str | None
     return out
 
 
+def prepare_present_weights(index: LgiIndex, present: np.ndarray, stages: SolveStages) -> None:
+    """Re-weight every distinct set of present markers of a take (F, J) in one batched pass, on the
+    solve's backend, before the blend: its per-set calls of :func:`present_weights` then only look up."""
+    partial = present[~present.all(axis=1) & present.any(axis=1)]
+    if partial.size:
+        present_weights(index, np.unique(partial, axis=0), backend=stages.name)
+
+
 def _progress(iterable, enabled: bool, **kwargs):
     return tqdm(iterable, disable=not enabled, leave=False, mininterval=0.5, **kwargs)
 
@@ -544,6 +552,8 @@ def solve(index: LgiIndex, markers, *, backend: str | SolveStages = "numpy", par
     present = ~np.isnan(markers).any(axis=2)
     take = stages.upload_take(markers, present)
     choice = paper_stages(stages, index, take, params.temporal_weight).choice
+    if vertices:
+        prepare_present_weights(index, present, stages)
     dense = (blend_take(stages, index, choice.geometry, present, lambda mask: present_weights(index, mask),
                         progress=progress) if vertices else np.zeros((0, index.n_vertices, 3)))
     host = stages.to_host
@@ -657,6 +667,7 @@ def solve_fit(stages: SolveStages, index: LgiIndex, markers: np.ndarray, params:
     dense = np.zeros((n_frames if vertices else 0, index.n_vertices, 3))
     residual = np.zeros((n_frames, n_bundles, 3))
     if vertices:
+        prepare_present_weights(index, present, stages)
         bar = tqdm(total=n_frames, disable=not progress, leave=False, mininterval=0.5, desc="blending", unit="frame")
         for m, mask in enumerate(masks):
             frames = np.flatnonzero(operator == m)

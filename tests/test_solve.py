@@ -150,9 +150,14 @@ def test_reweightings_are_cached_per_missing_set_and_can_be_cleared(small_index,
                                                                    monkeypatch):
     from lgi_gpu import nn_weights
 
-    calls = []
+    from lgi_gpu.fallback.stitching import StitchingData
+
+    calls = []  # one entry per set re-weighted, alone or in the solve's batched pass
     real = nn_weights.natural_neighbour_weights
     monkeypatch.setattr(nn_weights, "natural_neighbour_weights", lambda *a, **k: calls.append(1) or real(*a, **k))
+    real_many = StitchingData.weights_many
+    monkeypatch.setattr(StitchingData, "weights_many",
+                        lambda self, masks, **k: calls.extend([1] * len(masks)) or real_many(self, masks, **k))
     markers = small_index.bundle_points[[1, 2]].copy()
     markers[:, 4] = np.nan  # the same missing set in both frames
     pipeline.clear_weight_cache()
@@ -165,8 +170,6 @@ def test_reweightings_are_cached_per_missing_set_and_can_be_cleared(small_index,
     assert len(calls) == 2
     np.testing.assert_array_equal(first.vertices, again.vertices)
     # Clearing another stitching state's cache keeps this one's; clearing this one's re-weights.
-    from lgi_gpu.fallback.stitching import StitchingData
-
     pipeline.clear_weight_cache(StitchingData.build(small_dataset, small_layout))
     pipeline.solve(small_index, markers, params=PAPER)
     assert len(calls) == 2
