@@ -23,7 +23,7 @@ Only the markers' Gram matrix ``A A^T`` and the cross matrix ``S A^T`` (3V, 3J) 
 frame, so the per-frame cost does not grow with the number of shapes. The inverses depend only
 on which markers are present; :func:`fit_operators` computes them once per set of present markers.
 
-Stages, in order (``lgi_gpu.pipeline.solve`` calls them, or their kernel twins):
+Stages, in order (``lgi_gpu.core.pipeline.solve`` calls them, or their kernel twins):
 
 1. :func:`fit_operators`       per set of present markers: the global and local inverses (host)
 2. :func:`global_coefficients` beta per frame

@@ -5,7 +5,7 @@ adjacency rows around them, so the candidate rows of the queries whose owner has
 (c) the UV Voronoi cells of their UV Delaunay neighbours. :class:`Reweighting` finds (a) and (b)
 for a present set from tables built once; the exact oracle (through
 :mod:`lgi_gpu.fallback.locality`, which adds (c) as the queries whose natural neighbours are
-missing) and the rasterised sessions (:mod:`lgi_gpu.nn_weights`, which find (c) as the pixel counts
+missing) and the rasterised sessions (:mod:`lgi_gpu.stitching.nn_weights`, which find (c) as the pixel counts
 that moved) both recompute only the rows it names.
 
 Float64 NumPy, no warp and no lgi_gpu.kernels.

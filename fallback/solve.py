@@ -1,6 +1,6 @@
 """Solve stages in NumPy, float64: the oracle every kernel is checked against.
 
-Stages, in order (``lgi_gpu.pipeline.solve`` calls them, or their kernel twins):
+Stages, in order (``lgi_gpu.core.pipeline.solve`` calls them, or their kernel twins):
 
 1. :func:`project_to_span`       markers onto each cloud's affine span (flat clouds)
 2. :func:`containing_simplices`  grid lookup + convex barycentric weights (Eq. 1)

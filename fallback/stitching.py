@@ -28,7 +28,7 @@ from lgi_gpu.fallback.geodesics import (cell_adjacency, geodesic_distances, geod
                                         nearest_sites, voronoi_on_edges)
 from lgi_gpu.fallback.locality import QueryRows, RemovalTables
 from lgi_gpu.fallback.sibson import ON_SITE, sibson_weights, uv_chart
-from lgi_gpu.model import BundleLayout, Dataset
+from lgi_gpu.core.model import BundleLayout, Dataset
 
 __all__ = [
     "ON_SITE",

@@ -179,7 +179,7 @@ def filter_markers(markers: np.ndarray, noise_variance: np.ndarray, fps: float, 
     motion_grid : (G,) float array
         Candidate white-acceleration densities (dataset units^2 / s^3).
     chains : object with ``smooth_chains`` and ``chain_log_likelihood``, optional
-        Who runs the chains: a backend (:func:`lgi_gpu.backends.get_backend`); default this module.
+        Who runs the chains: a backend (:func:`lgi_gpu.core.backends.get_backend`); default this module.
 
     Returns
     -------

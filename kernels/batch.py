@@ -1,9 +1,9 @@
 """The Warp backend's glue kernels: what keeps a whole take on the device between the solve stages.
 
 :class:`lgi_gpu.kernels.stages.WarpStages` runs the paper's solve stages
-(:func:`lgi_gpu.pipeline.paper_stages`) on device arrays, with the stage kernels of
+(:func:`lgi_gpu.core.pipeline.paper_stages`) on device arrays, with the stage kernels of
 ``lgi_gpu.kernels`` (containment, projection, choice, blend) and, between them, these kernels in
-place of the NumPy glue of :class:`lgi_gpu.backends.NumpyStages`:
+place of the NumPy glue of :class:`lgi_gpu.core.backends.NumpyStages`:
 
 * pairs from the present mask: exclusive scan of the (F * J) mask -> pair id of each (frame, bundle),
   each pair's frame, bundle and marker (frame-major, the order of ``np.nonzero``);

@@ -40,7 +40,7 @@ def _f32(array) -> np.ndarray:
 
 
 class DeviceIndex:
-    """Device arrays of one LgiIndex (see :class:`lgi_gpu.index.LgiIndex` for the shapes).
+    """Device arrays of one LgiIndex (see :class:`lgi_gpu.core.index.LgiIndex` for the shapes).
 
     Attributes (device arrays unless noted)
     ----------

@@ -1,6 +1,6 @@
 """The Warp backend.
 
-:class:`WarpStages` is the backend the solve runs (:class:`lgi_gpu.stages.SolveStages`): its paper
+:class:`WarpStages` is the backend the solve runs (:class:`lgi_gpu.core.stages.SolveStages`): its paper
 stages take and return device arrays, so a take is uploaded once and its results downloaded once
 (the glue kernels between the stages are :mod:`lgi_gpu.kernels.batch`); the fit and filter stages
 take host arrays.
@@ -32,7 +32,7 @@ from lgi_gpu.kernels import batch, blend, choice, containment, local_fit, projec
 from lgi_gpu.kernels.containment import CONTAINMENT_TOLERANCE_F32
 from lgi_gpu.kernels.device_index import device_index
 from lgi_gpu.kernels.projection import PROJECTION_TOLERANCE_F32
-from lgi_gpu.stages import Candidates, Costs, HullCandidates, LocalGeometry, PaperChoice, Spanned, TakePairs
+from lgi_gpu.core.stages import Candidates, Costs, HullCandidates, LocalGeometry, PaperChoice, Spanned, TakePairs
 
 __all__ = ["WarpBackend", "WarpStages", "init_warp", "make_backend", "quiet_warp"]
 
@@ -55,7 +55,7 @@ def init_warp() -> None:
     """``wp.init()`` without its native "CUDA driver not found" line on a machine without a GPU.
 
     Warp's C library writes that line to file descriptor 2 whatever its log level, so every CPU run
-    would print it; a caller that asked for CUDA is told by :func:`lgi_gpu.backends.get_backend` instead.
+    would print it; a caller that asked for CUDA is told by :func:`lgi_gpu.core.backends.get_backend` instead.
     """
     quiet_warp()
     if _WARP_READY:
@@ -237,7 +237,7 @@ _CONSTANTS: dict = {}
 
 
 class WarpStages:
-    """The solve stages (:class:`lgi_gpu.stages.SolveStages`) on one Warp device, on device arrays.
+    """The solve stages (:class:`lgi_gpu.core.stages.SolveStages`) on one Warp device, on device arrays.
 
     The paper's stages keep the whole take on the device (see :mod:`lgi_gpu.kernels.batch`): the
     markers go up once (:meth:`upload_take`), results and blended chunks come down through

@@ -42,11 +42,12 @@ from pathlib import Path
 import numpy as np
 import scipy.sparse as sp
 
-from lgi_gpu import build_workers, ict, layouts, pipeline
-from lgi_gpu.backends import get_backend, warp_available
+from lgi_gpu.core import build_workers, pipeline
+from lgi_gpu.datasets import ict, layouts
+from lgi_gpu.core.backends import get_backend, warp_available
 from lgi_gpu.fallback import solve as oracle
-from lgi_gpu.index import IndexFileError, load_index, save_index
-from lgi_gpu.model import BundleLayout, Dataset
+from lgi_gpu.core.index import IndexFileError, load_index, save_index
+from lgi_gpu.core.model import BundleLayout, Dataset
 
 N_SINGLE_SHAPES = 108  # the actor's single expressions at 1 and 0.5, and two jaw in-betweens
 

@@ -36,7 +36,7 @@ def cached(cache: Path | None, name: str, fingerprint: str, build, save, load):
 
 def write_report(lines: list[str], out) -> str:
     """Join ``lines`` into the report, print it, and write it atomically to ``out`` when given."""
-    from lgi_gpu.atomic import atomic_open
+    from lgi_gpu.io.atomic import atomic_open
 
     report = "\n".join(lines) + "\n"
     print(report)
@@ -59,7 +59,7 @@ def frame_windows(n_frames: int, frames: int, windows: int) -> list[np.ndarray]:
 
 def window_jitter(windows, region: int, units_per_mm: float = ICT_UNITS_PER_MM) -> float:
     """Mean second-difference norm (mm) pooled over windows, each window its own sequence."""
-    from lgi_gpu.metrics import jitter
+    from lgi_gpu.evaluation.metrics import jitter
 
     total, count = 0.0, 0
     for vertices in windows:
@@ -74,8 +74,8 @@ def window_jitter(windows, region: int, units_per_mm: float = ICT_UNITS_PER_MM) 
 def jaw_benchmark_face(poses: int):
     """The jaw benchmarks' face: the ICT actor, its jaw hinge, the alex_rom_3 range-of-motion dataset of
     ``poses`` poses on that actor (seed 0) and the default layout. Returns (actor, rig, dataset, layout)."""
-    from lgi_gpu import ict, layouts
-    from lgi_gpu.jaw import JawRig
+    from lgi_gpu.datasets import ict, layouts
+    from lgi_gpu.variants.jaw import JawRig
 
     actor = ict.ActorFace()
     dataset = ict.make_rom_dataset(ict.load_embedded_take("alex_rom_3").weights, n_poses=poses, seed=0, actor=actor)

@@ -27,10 +27,11 @@ import time
 
 import numpy as np
 
-from lgi_gpu import ict, pipeline
-from lgi_gpu.backends import get_backend, warp_available
-from lgi_gpu.markers import corrupt_markers
-from lgi_gpu.metrics import format_table
+from lgi_gpu.datasets import ict
+from lgi_gpu.core import pipeline
+from lgi_gpu.core.backends import get_backend, warp_available
+from lgi_gpu.io.markers import corrupt_markers
+from lgi_gpu.evaluation.metrics import format_table
 
 sys.path.insert(0, __file__.rsplit("/", 1)[0])
 from bench_backends import cached_index, take_markers  # noqa: E402

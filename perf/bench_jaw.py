@@ -6,7 +6,7 @@ Usage::
     python perf/bench_jaw.py --poses 40 --bins 1  # quick
     python perf/bench_jaw.py --cache /tmp/lgi_cache --out jaw.md
 
-Ground truth: :class:`lgi_gpu.ict.ActorFace` (the ICT face with a hinge jaw skinned by LBS, combination
+Ground truth: :class:`lgi_gpu.datasets.ict.ActorFace` (the ICT face with a hinge jaw skinned by LBS, combination
 correctives and soft saturation). Dataset: ``make_rom_dataset`` of alex_rom_3 (``--poses`` frames,
 default 300 = ``default_dataset()``) through that actor, whose ``jaw`` column is each shape's jaw
 angle. Layout: ``default_layout`` (150 markers). Both paths index the SAME dataset and get the SAME
@@ -39,12 +39,13 @@ from pathlib import Path  # noqa: E402
 
 import numpy as np  # noqa: E402
 
-from lgi_gpu import ict, pipeline  # noqa: E402
-from lgi_gpu.index import load_index, save_index  # noqa: E402
-from lgi_gpu.index_set import load_index_set, save_index_set  # noqa: E402
-from lgi_gpu.jaw import build_jaw_index, solve_jaw_detailed  # noqa: E402
-from lgi_gpu.markers import corrupt_markers  # noqa: E402
-from lgi_gpu.metrics import bundle_residual, format_table, vertex_errors  # noqa: E402
+from lgi_gpu.datasets import ict
+from lgi_gpu.core import pipeline  # noqa: E402
+from lgi_gpu.core.index import load_index, save_index  # noqa: E402
+from lgi_gpu.variants.index_set import load_index_set, save_index_set  # noqa: E402
+from lgi_gpu.variants.jaw import build_jaw_index, solve_jaw_detailed  # noqa: E402
+from lgi_gpu.io.markers import corrupt_markers  # noqa: E402
+from lgi_gpu.evaluation.metrics import bundle_residual, format_table, vertex_errors  # noqa: E402
 from bench_common import cached, jaw_benchmark_face, log, write_report  # noqa: E402
 
 PAPER = pipeline.SolveParams(method="paper")  # the paper's solve and its variants

@@ -23,10 +23,10 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.spatial import Delaunay
 
-from lgi_gpu import nn_weights
+from lgi_gpu.stitching import nn_weights
 from lgi_gpu.fallback import stitching as st
-from lgi_gpu.model import Dataset
-from lgi_gpu.nn_weights import NaturalNeighbourSession
+from lgi_gpu.core.model import Dataset
+from lgi_gpu.stitching.nn_weights import NaturalNeighbourSession
 
 
 def dense(offsets, ids, weights, n_cols):
@@ -72,7 +72,7 @@ def random_case(n_sites=150, n_queries=9000, seed=0):
 
 @functools.lru_cache(maxsize=1)
 def ict_stitching():
-    from lgi_gpu import ict, layouts
+    from lgi_gpu.datasets import ict, layouts
 
     face = ict.load_ict_face()
     dataset = Dataset(neutral=face.neutral, faces=face.faces, uv=face.uv, face_uv=face.face_uv,

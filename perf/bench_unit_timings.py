@@ -40,8 +40,8 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
 
     from lgi_gpu.fallback import stitching as st
-    from lgi_gpu.ict import ActorFace, default_dataset, load_embedded_take, load_ict_face
-    from lgi_gpu.model import BundleLayout, Dataset
+    from lgi_gpu.datasets.ict import ActorFace, default_dataset, load_embedded_take, load_ict_face
+    from lgi_gpu.core.model import BundleLayout, Dataset
 
     rows = []
     actor = ActorFace()

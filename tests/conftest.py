@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from lgi_gpu.model import BundleLayout, Dataset
+from lgi_gpu.core.model import BundleLayout, Dataset
 
 
 def grid_mesh(n: int = 13, size: float = 4.0):
@@ -70,7 +70,7 @@ def small_layout() -> BundleLayout:
 
 @pytest.fixture(scope="session")
 def small_index(small_dataset, small_layout):
-    from lgi_gpu.pipeline import build_index
+    from lgi_gpu.core.pipeline import build_index
 
     return build_index(small_dataset, small_layout, log=None)
 

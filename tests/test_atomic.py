@@ -7,7 +7,7 @@ import stat
 
 import pytest
 
-from lgi_gpu.atomic import atomic_open
+from lgi_gpu.io.atomic import atomic_open
 
 
 def test_interrupted_write_keeps_the_old_file_and_leaves_no_temp(tmp_path):
@@ -34,9 +34,9 @@ def test_complete_write_replaces_with_umask_permissions(tmp_path):
 def test_a_file_in_the_way_of_the_folder_is_named(small_index, tmp_path, capsys):
     """A file where a folder of the output path should be: an OSError that says so, which `lgi solve`
     prints as one line (exit status 2), and nothing written."""
-    from lgi_gpu.cli import main
-    from lgi_gpu.index import save_index
-    from lgi_gpu.markers import write_markers
+    from lgi_gpu.cli.main import main
+    from lgi_gpu.core.index import save_index
+    from lgi_gpu.io.markers import write_markers
 
     (tmp_path / "blocked").write_text("a file")
     for target in (tmp_path / "blocked" / "out.bin", tmp_path / "blocked" / "deeper" / "out.bin"):

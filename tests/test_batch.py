@@ -1,4 +1,4 @@
-"""Batch solves on Ray (lgi_gpu.batch): equal to the serial solve, chunking, failures, reruns, retries.
+"""Batch solves on Ray (lgi_gpu.batch.runner): equal to the serial solve, chunking, failures, reruns, retries.
 
 One local Ray (2 CPU workers) serves the whole module: starting it costs ~8 s, so it is started
 once and shut down at the end. Tests that need no Ray (the overlap rule, fingerprints) come first
@@ -14,9 +14,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from lgi_gpu import batch, cli
-from lgi_gpu.markers import write_markers
-from lgi_gpu.pipeline import SolveParams, solve
+from lgi_gpu.batch import runner as batch
+from lgi_gpu.cli import main as cli
+from lgi_gpu.io.markers import write_markers
+from lgi_gpu.core.pipeline import SolveParams, solve
 
 PAPER = SolveParams(method="paper")  # the paper's solve, whose internals these tests check
 
@@ -450,7 +451,7 @@ def test_an_auto_weight_method_is_decided_once_for_the_cluster(local_ray, small_
     worker, passed to all (a chunk rasterised next to a chunk solved exactly would not stitch alike)."""
     import dataclasses
 
-    from lgi_gpu.nn_weights import NaturalNeighbourSession
+    from lgi_gpu.stitching.nn_weights import NaturalNeighbourSession
 
     paths, markers = takes  # take0 loses a marker over frames 10-24: it re-weights
     auto_index = dataclasses.replace(small_index, params={**small_index.params, "weight_method": "auto"})
@@ -477,7 +478,7 @@ def test_a_failing_weight_probe_stops_the_batch_with_its_reason(local_ray, small
     before any take starts, with the worker's reason (not a Ray traceback); nothing is written."""
     import dataclasses
 
-    from lgi_gpu.index import save_index
+    from lgi_gpu.core.index import save_index
 
     paths, _ = takes
     # A raster resolution out of range: the worker's first rasteriser raises ValueError.
@@ -531,7 +532,7 @@ def test_gpu_backend_needs_a_gpu_in_the_cluster(local_ray, small_index, takes, t
 
 
 def test_cli_batch(local_ray, small_index, takes, tmp_path, capsys):
-    from lgi_gpu.index import load_index, save_index
+    from lgi_gpu.core.index import load_index, save_index
 
     paths, markers = takes
     index_path = save_index(small_index, tmp_path / "index.npz")
@@ -563,7 +564,7 @@ def test_a_capture_in_mm_with_other_labels_solves_through_batch_as_through_solve
     import json
 
     from lgi_gpu.capture.takes import write_trc
-    from lgi_gpu.index import save_index
+    from lgi_gpu.core.index import save_index
 
     paths, markers = takes
     index_path = save_index(small_index, tmp_path / "index.npz")
@@ -603,7 +604,7 @@ def test_cli_batch_on_an_existing_cluster_at_an_address(small_index, takes, tmp_
     import subprocess
     import sys
 
-    from lgi_gpu.index import load_index, save_index
+    from lgi_gpu.core.index import load_index, save_index
 
     paths, markers = takes
     index_path = save_index(small_index, tmp_path / "index.npz")
@@ -614,7 +615,7 @@ def test_cli_batch_on_an_existing_cluster_at_an_address(small_index, takes, tmp_
         head = subprocess.Popen([ray_cli, "start", "--head", "--block", "--port", str(port), "--num-cpus", "1",
                                  "--include-dashboard", "false", "--disable-usage-stats"],
                                 start_new_session=True, stdout=log, stderr=subprocess.STDOUT)
-    lgi = [sys.executable, "-m", "lgi_gpu.cli", "batch", "--index", str(index_path), "--quiet"]
+    lgi = [sys.executable, "-m", "lgi_gpu.cli.main", "batch", "--index", str(index_path), "--quiet"]
     try:
         for _ in range(600):  # a hang guard of at least 2 minutes, not a speed check: no clock is read
             try:
@@ -659,7 +660,7 @@ def test_an_interrupted_cli_batch_keeps_whole_outputs_and_a_rerun_finishes(local
     import subprocess
     import sys
 
-    from lgi_gpu.index import load_index, save_index
+    from lgi_gpu.core.index import load_index, save_index
 
     index_path = save_index(small_index, tmp_path / "index.npz")
     # Enough work on one worker (~6 s) that the interrupt lands mid-batch.
@@ -667,7 +668,7 @@ def test_an_interrupted_cli_batch_keeps_whole_outputs_and_a_rerun_finishes(local
              for k in range(30)]
     out_dir = tmp_path / "out"
     argv = ["batch", "--index", str(index_path), "--out-dir", str(out_dir), str(tmp_path / "takes" / "*.npz")]
-    child = subprocess.Popen([sys.executable, "-m", "lgi_gpu.cli", *argv, "--num-cpus", "1"], cwd=tmp_path,
+    child = subprocess.Popen([sys.executable, "-m", "lgi_gpu.cli.main", *argv, "--num-cpus", "1"], cwd=tmp_path,
                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                              preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     for line in child.stdout:

@@ -10,8 +10,8 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from lgi_gpu.capture import stabilise, takes
-from lgi_gpu.ict import ActorFace, load_embedded_take, load_ict_face, make_rom_dataset
-from lgi_gpu.layouts import default_layout
+from lgi_gpu.datasets.ict import ActorFace, load_embedded_take, load_ict_face, make_rom_dataset
+from lgi_gpu.datasets.layouts import default_layout
 
 ezc3d = pytest.importorskip("ezc3d")
 
@@ -36,8 +36,8 @@ def layout(dataset):
 
 @pytest.fixture(scope="module")
 def index_file(dataset, layout, tmp_path_factory):
-    from lgi_gpu.index import save_index
-    from lgi_gpu.pipeline import build_index
+    from lgi_gpu.core.index import save_index
+    from lgi_gpu.core.pipeline import build_index
 
     index = build_index(dataset, layout, log=None)
     path = save_index(index, tmp_path_factory.mktemp("index") / "index.npz")
@@ -131,7 +131,7 @@ def test_read_c3d_take(c3d_take, capture, layout):
 
 
 def test_read_take_formats_agree(c3d_take, capture, layout, tmp_path):
-    from lgi_gpu.markers import write_markers
+    from lgi_gpu.io.markers import write_markers
 
     path, mapping_path, mapping, occluded = c3d_take
     reference = takes.read_take(path, bundle_names=layout.names, mapping=mapping_path)
@@ -249,7 +249,7 @@ def test_c3d_take_through_lgi_solve_to_usd(c3d_take, capture, layout, index_file
     to a USD file that usd-core reads back frame for frame."""
     from pxr import Usd, UsdGeom
 
-    from lgi_gpu.cli import main
+    from lgi_gpu.cli.main import main
 
     index, index_path = index_file
     path, mapping_path, _, occluded = c3d_take
@@ -329,8 +329,8 @@ def test_head_motion_summary_is_the_heads_own_motion(capture, layout, dataset):
 def test_render_reads_any_take_after_head_removal(c3d_take, capture, layout, index_file, tmp_path, capsys):
     """``lgi render --markers`` reads the C3D as the solve did (mapping, units) and removes the solve's
     head motion, so the markers are drawn where the stabilised surface is."""
-    from lgi_gpu.capture.cli_support import read_take_for_view
-    from lgi_gpu.cli import main
+    from lgi_gpu.cli.capture_support import read_take_for_view
+    from lgi_gpu.cli.main import main
     from lgi_gpu.viz.render import read_result
 
     index, index_path = index_file
@@ -367,7 +367,7 @@ def test_render_reads_any_take_after_head_removal(c3d_take, capture, layout, ind
 
 
 def test_lgi_solve_take_errors(c3d_take, index_file, tmp_path, capsys):
-    from lgi_gpu.cli import main
+    from lgi_gpu.cli.main import main
 
     _, index_path = index_file
     path, _, _, _ = c3d_take
@@ -413,7 +413,7 @@ def test_solve_options_fill_and_stabilise(c3d_take, index_file):
     """``lgi solve``'s take reading with --stabilise and --fill-gaps (without the solve)."""
     from types import SimpleNamespace
 
-    from lgi_gpu.capture.cli_support import read_take_for_solve
+    from lgi_gpu.cli.capture_support import read_take_for_solve
 
     index, _ = index_file
     path, mapping_path, _, occluded = c3d_take
@@ -431,7 +431,7 @@ def test_solve_options_fill_and_stabilise(c3d_take, index_file):
 def test_report_takes_a_take_file(c3d_take, index_file, tmp_path, capsys):
     """``lgi report --take FILE``: any take the solve reads, stabilised as the solve does; without ground
     truth the page and metrics carry the bundle residual and jitter."""
-    from lgi_gpu.cli import main
+    from lgi_gpu.cli.main import main
 
     _, index_path = index_file
     path, mapping_path, _, _ = c3d_take

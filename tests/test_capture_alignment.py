@@ -17,9 +17,9 @@ from scipy.spatial.transform import Rotation
 
 from lgi_gpu.capture.layout_from_take import closest_points
 from lgi_gpu.capture.takes import write_trc
-from lgi_gpu.ict import identity_actor, load_ict_face
-from lgi_gpu.layouts import default_layout
-from lgi_gpu.model import BundleLayout
+from lgi_gpu.datasets.ict import identity_actor, load_ict_face
+from lgi_gpu.datasets.layouts import default_layout
+from lgi_gpu.core.model import BundleLayout
 
 ezc3d = pytest.importorskip("ezc3d")
 pytest.importorskip("igl")
@@ -105,7 +105,7 @@ def ict_capture(face, marker_set, tmp_path_factory):
 
 
 def _run(argv, capsys):
-    from lgi_gpu.cli import main
+    from lgi_gpu.cli.main import main
 
     code = main([str(a) for a in argv])
     printed = capsys.readouterr()
@@ -123,7 +123,7 @@ def test_capture_is_what_the_issue_describes(ict_capture):
 
 @pytest.mark.parametrize("suffix", ["c3d", "trc"])
 def test_layout_from_take_in_capture_coordinates(face, marker_set, ict_capture, suffix, tmp_path, capsys):
-    from lgi_gpu.layouts import load_layout
+    from lgi_gpu.datasets.layouts import load_layout
 
     on_area, _, names = marker_set
     code, out, err = _run(["layout-from-take", "--take", ict_capture["folder"] / f"take.{suffix}",
@@ -184,7 +184,7 @@ def test_landmarks_give_a_start(face, marker_set, ict_capture):
 @pytest.mark.parametrize("identity_seed", [5, 7])  # face areas 2.9 and 2.0 mm (mean) from the ICT neutral's
 def test_fit_actor_in_capture_coordinates(face, marker_set, identity_seed, tmp_path, capsys):
     """Another identity (not the ICT face) captured the same way; fit-actor with its defaults."""
-    from lgi_gpu.obj_dataset import read_obj
+    from lgi_gpu.datasets.obj_folder import read_obj
 
     actor = identity_actor(identity_seed, face=face)
     markers, _, _, _ = capture_markers(actor.neutral, marker_set, seed=1)
@@ -207,7 +207,7 @@ def test_fit_actor_in_capture_coordinates(face, marker_set, identity_seed, tmp_p
     # Layout error of the face-area markers on the actor's true neutral. Where along the skin a marker
     # sits is only weakly known (the fit trusts the distance across the skin), so the stated bound is a
     # median of 2.5 mm, a quarter of the 1 cm marker spacing (measured 1.2 and 2.1 mm).
-    from lgi_gpu.layouts import load_layout
+    from lgi_gpu.datasets.layouts import load_layout
 
     layout = load_layout(tmp_path / "actor" / "layout.json")
     placed_mm = 10.0 * np.linalg.norm(layout.positions(actor.neutral)[:N_FACE_MARKERS]
@@ -274,7 +274,7 @@ def test_too_few_markers_and_bad_frame(marker_set, tmp_path, capsys):
 def test_capture_through_fit_actor_build_and_solve(face, marker_set, tmp_path, capsys):
     """The workflow fit-actor prints, on a take in capture coordinates with default settings: the
     actor's dataset keeps its face area through the build, and the stabilised solve lands on the actor."""
-    from lgi_gpu.index import load_index
+    from lgi_gpu.core.index import load_index
 
     actor = identity_actor(7, face=face)
     markers, _, _, _ = capture_markers(actor.neutral, marker_set, seed=2)
@@ -304,7 +304,7 @@ def test_capture_through_fit_actor_build_and_solve(face, marker_set, tmp_path, c
     # and no frame more than 3x the fitted neutral's error; an alignment left in the capture frame is
     # centimetres off.
     from lgi_gpu.capture.stabilise import rigid_fit
-    from lgi_gpu.obj_dataset import read_obj
+    from lgi_gpu.datasets.obj_folder import read_obj
 
     fitted = read_obj(tmp_path / "actor" / "neutral.obj")[0]
 

@@ -10,9 +10,9 @@ from scipy.spatial.transform import Rotation
 from lgi_gpu.capture import actor_fit, augment, rig
 from lgi_gpu.capture.layout_from_take import layout_from_points, layout_from_take
 from lgi_gpu.capture.takes import write_trc
-from lgi_gpu.ict import ActorFace, load_embedded_take, load_ict_face, make_rom_dataset
-from lgi_gpu.layouts import default_layout
-from lgi_gpu.model import BundleLayout
+from lgi_gpu.datasets.ict import ActorFace, load_embedded_take, load_ict_face, make_rom_dataset
+from lgi_gpu.datasets.layouts import default_layout
+from lgi_gpu.core.model import BundleLayout
 
 pytest.importorskip("igl")
 
@@ -145,7 +145,7 @@ def test_fit_actor_and_layout_together(face, other_marker_set, actor_from_other_
 @pytest.fixture(scope="module")
 def actor_index(face, identity, actor_from_other_markers):
     """The generic range of motion retargeted onto the fitted neutral, indexed for the found layout."""
-    from lgi_gpu.pipeline import build_index
+    from lgi_gpu.core.pipeline import build_index
 
     _, fit = actor_from_other_markers
     generic = make_rom_dataset(load_embedded_take("alex_rom_3").weights, n_poses=40)
@@ -156,7 +156,7 @@ def actor_index(face, identity, actor_from_other_markers):
 
 
 def test_other_person_take_solves(actor_from_other_markers, actor_index, identity, other_marker_set):
-    from lgi_gpu.pipeline import solve
+    from lgi_gpu.core.pipeline import solve
 
     actor_neutral, fit = actor_from_other_markers
     index, dataset = actor_index
@@ -175,7 +175,7 @@ def test_other_person_take_solves(actor_from_other_markers, actor_index, identit
 # -------------------------------------------------------------------------------------------- rigs
 
 def test_actor_rig_export(actor_index, tmp_path):
-    from lgi_gpu.obj_dataset import read_obj
+    from lgi_gpu.datasets.obj_folder import read_obj
 
     index, _ = actor_index
     combos = (("noseSneer_L", "mouthUpperUp_L"), ("noseSneer_L", "mouthUpperUp_L", "cheekSquint_L"))
@@ -209,8 +209,8 @@ def test_actor_rig_export(actor_index, tmp_path):
 
 
 def test_lgi_rig_command(actor_index, tmp_path, capsys):
-    from lgi_gpu.cli import main
-    from lgi_gpu.index import save_index
+    from lgi_gpu.cli.main import main
+    from lgi_gpu.core.index import save_index
 
     index, _ = actor_index
     path = save_index(index, tmp_path / "actor.npz")
@@ -265,9 +265,9 @@ def test_augment_dataset_with_arap_inbetweens():
 
 
 def test_fit_actor_and_layout_commands(face, identity, tmp_path, capsys):
-    from lgi_gpu.cli import main
-    from lgi_gpu.layouts import load_layout, save_layout
-    from lgi_gpu.obj_dataset import read_obj
+    from lgi_gpu.cli.main import main
+    from lgi_gpu.datasets.layouts import load_layout, save_layout
+    from lgi_gpu.datasets.obj_folder import read_obj
 
     layout = default_layout()
     save_layout(layout, tmp_path / "ict_layout.json")

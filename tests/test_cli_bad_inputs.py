@@ -19,10 +19,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from lgi_gpu.cli import build_parser, main
-from lgi_gpu.index import save_index
-from lgi_gpu.markers import write_markers
-from lgi_gpu.npz import write_npz_stream
+from lgi_gpu.cli.main import build_parser, main
+from lgi_gpu.core.index import save_index
+from lgi_gpu.io.markers import write_markers
+from lgi_gpu.io.npz import write_npz_stream
 
 README = Path(__file__).resolve().parents[1] / "README.md"
 
@@ -95,12 +95,12 @@ def _rewrite_index(src: Path, dst: Path, **changes) -> Path:
 
 
 def _solve_must_not_run(monkeypatch):
-    import lgi_gpu.pipeline
+    import lgi_gpu.core.pipeline
 
     def refuse(*args, **kwargs):
         raise AssertionError("the solve ran: the bad input was not refused first")
 
-    monkeypatch.setattr(lgi_gpu.pipeline, "solve", refuse)
+    monkeypatch.setattr(lgi_gpu.core.pipeline, "solve", refuse)
 
 
 # ------------------------------------------------------------------------------------- marker files
@@ -156,8 +156,8 @@ def test_an_index_set_with_an_out_of_range_id_is_refused_at_load(small_dataset, 
                                                                  capsys):
     from dataclasses import replace
 
-    from lgi_gpu.index_set import save_index_set
-    from lgi_gpu.tag_clouds import build_tag_index
+    from lgi_gpu.variants.index_set import save_index_set
+    from lgi_gpu.variants.tag_clouds import build_tag_index
 
     half = np.arange(small_dataset.n_shapes) < small_dataset.n_shapes // 2
     tagged = replace(small_dataset, tags={"first": half, "second": ~half})
@@ -175,9 +175,9 @@ def test_an_index_set_with_an_out_of_range_id_is_refused_at_load(small_dataset, 
 
 def test_verify_fails_on_any_nan_in_the_reconstruction(index_path, monkeypatch, capsys):
     """Whatever makes a reconstruction NaN, verify exits 1 and says so: never 'max vertex error nan'."""
-    import lgi_gpu.pipeline
+    import lgi_gpu.core.pipeline
 
-    real = lgi_gpu.pipeline.solve
+    real = lgi_gpu.core.pipeline.solve
 
     def nan_solve(index, markers, **kwargs):
         from dataclasses import replace
@@ -187,7 +187,7 @@ def test_verify_fails_on_any_nan_in_the_reconstruction(index_path, monkeypatch, 
         vertices[0, 0, 0] = np.nan
         return replace(result, vertices=vertices)
 
-    monkeypatch.setattr(lgi_gpu.pipeline, "solve", nan_solve)
+    monkeypatch.setattr(lgi_gpu.core.pipeline, "solve", nan_solve)
     code, out, err = _run(capsys, ["verify", "--index", index_path, "--quiet"])
     assert code == 1
     assert "FAILED" in out and "NaN" in out
@@ -197,9 +197,9 @@ def test_verify_fails_on_any_nan_in_the_reconstruction(index_path, monkeypatch, 
 @pytest.mark.parametrize("extra", [[], ["--smooth", "3"]], ids=["plain", "smooth"])
 def test_a_solve_that_gives_nan_writes_nothing(small_index, index_path, tmp_path, capsys, monkeypatch, extra):
     """Never NaN in an output: whatever went wrong upstream, the result is refused, not written."""
-    import lgi_gpu.pipeline
+    import lgi_gpu.core.pipeline
 
-    real = lgi_gpu.pipeline.solve
+    real = lgi_gpu.core.pipeline.solve
 
     def poison(result):
         from dataclasses import replace
@@ -211,12 +211,12 @@ def test_a_solve_that_gives_nan_writes_nothing(small_index, index_path, tmp_path
     def nan_solve(index, markers, **kwargs):
         return poison(real(index, markers, **kwargs))
 
-    monkeypatch.setattr(lgi_gpu.pipeline, "solve", nan_solve)
+    monkeypatch.setattr(lgi_gpu.core.pipeline, "solve", nan_solve)
     if extra:  # the set solve blends again after smoothing: the NaN comes from there
-        import lgi_gpu.smoothing
+        import lgi_gpu.variants.smoothing
 
-        real_smooth = lgi_gpu.smoothing.smooth_solve
-        monkeypatch.setattr(lgi_gpu.smoothing, "smooth_solve",
+        real_smooth = lgi_gpu.variants.smoothing.smooth_solve
+        monkeypatch.setattr(lgi_gpu.variants.smoothing, "smooth_solve",
                             lambda *a, **k: poison(real_smooth(*a, **k)))
     out = tmp_path / "r.npz"
     _refused(capsys, ["solve", "--index", index_path, "--markers", _take(small_index, tmp_path), "--out", out,
@@ -238,7 +238,7 @@ def test_a_marker_sample_at_1e30_is_refused_like_inf(small_index, index_path, tm
 
 
 def test_validate_markers_refuses_a_sample_at_1e30(small_index):
-    from lgi_gpu.pipeline import validate_markers
+    from lgi_gpu.core.pipeline import validate_markers
 
     markers = _clean_markers(small_index)
     markers[1, 0, 2] = -1e30
@@ -327,8 +327,8 @@ def test_out_equal_to_an_input_is_refused_before_any_work(small_index, index_pat
 
 
 def test_build_out_equal_to_the_layout_is_refused_before_any_work(small_layout, tmp_path, capsys, monkeypatch):
-    from lgi_gpu.layouts import save_layout
-    import lgi_gpu.ict
+    from lgi_gpu.datasets.layouts import save_layout
+    import lgi_gpu.datasets.ict
 
     layout = tmp_path / "layout.json"
     save_layout(small_layout, layout)
@@ -337,7 +337,7 @@ def test_build_out_equal_to_the_layout_is_refused_before_any_work(small_layout, 
     def no_dataset(*args, **kwargs):
         raise AssertionError("the dataset was loaded: the bad --out was not refused first")
 
-    monkeypatch.setattr(lgi_gpu.ict, "default_dataset", no_dataset)
+    monkeypatch.setattr(lgi_gpu.datasets.ict, "default_dataset", no_dataset)
     for command in (["build"], ["build-set", "--kind", "jaw"]):
         _refused(capsys, [*command, "--layout", layout, "--out", layout, "--quiet"], "--out", "--layout",
                  "overwritten")
@@ -385,15 +385,15 @@ def test_obj_dir_that_is_a_file_is_refused_before_any_output_is_written(small_in
 
 _DYING_SOLVE = textwrap.dedent("""
     import os, signal, sys
-    import lgi_gpu.export
+    import lgi_gpu.io.export
 
     def dying_write(stream, arrays):
         stream.write(b"half of a result " * 4096)
         stream.flush()
         os.kill(os.getpid(), signal.SIGKILL)
 
-    lgi_gpu.export.write_npz_stream = dying_write
-    from lgi_gpu.cli import main
+    lgi_gpu.io.export.write_npz_stream = dying_write
+    from lgi_gpu.cli.main import main
     sys.exit(main(sys.argv[1:]))
 """)
 
@@ -419,7 +419,7 @@ def test_a_write_killed_by_sigkill_leaves_a_temp_file_that_the_next_write_remove
 
 def test_a_temp_file_of_a_live_writer_is_left_alone(tmp_path):
     """Only temp files whose writer is gone are removed: a concurrent write to the same path keeps its own."""
-    from lgi_gpu.atomic import _HOST, atomic_open
+    from lgi_gpu.io.atomic import _HOST, atomic_open
 
     target = tmp_path / "out.bin"
     live = tmp_path / f".out.bin.{_HOST}-{os.getppid()}.abcdefgh.tmp"  # the parent of this process: alive
@@ -434,7 +434,7 @@ def test_a_temp_file_of_a_live_writer_is_left_alone(tmp_path):
 def test_stale_temp_files_of_older_releases_and_other_hosts(tmp_path):
     """mkstemp names without host and pid (older releases) go once untouched for an hour; another host's
     temp files are never judged from here (its processes cannot be seen)."""
-    from lgi_gpu.atomic import atomic_open
+    from lgi_gpu.io.atomic import atomic_open
 
     target = tmp_path / "out.bin"
     old = tmp_path / ".out.bin.k2j4_x9q.tmp"
@@ -452,12 +452,12 @@ def test_stale_temp_files_of_older_releases_and_other_hosts(tmp_path):
 # -------------------------------------------------------------------------------------------- demo
 
 def _demo_must_not_build(monkeypatch):
-    import lgi_gpu.ict
+    import lgi_gpu.datasets.ict
 
     def refuse(*args, **kwargs):
         raise AssertionError("the demo started building: the bad option was not refused first")
 
-    monkeypatch.setattr(lgi_gpu.ict, "default_dataset", refuse)
+    monkeypatch.setattr(lgi_gpu.datasets.ict, "default_dataset", refuse)
 
 
 @pytest.mark.parametrize("argv, needles", [
@@ -496,8 +496,8 @@ def test_numbers_that_mean_nothing_are_refused(small_index, index_path, tmp_path
 # ----------------------------------------------------------------------------------------- dataset
 
 def test_a_dataset_whose_shapes_all_equal_the_neutral_is_warned(factories, small_layout, tmp_path, capsys):
-    from lgi_gpu.layouts import save_layout
-    from lgi_gpu.obj_dataset import write_obj
+    from lgi_gpu.datasets.layouts import save_layout
+    from lgi_gpu.datasets.obj_folder import write_obj
 
     neutral, faces, uv, face_uv = factories.grid_mesh()
     folder = tmp_path / "dataset"
@@ -512,7 +512,7 @@ def test_a_dataset_whose_shapes_all_equal_the_neutral_is_warned(factories, small
 
 
 def _grid_obj_dataset(factories, folder: Path, shapes) -> Path:
-    from lgi_gpu.obj_dataset import write_obj
+    from lgi_gpu.datasets.obj_folder import write_obj
 
     neutral, faces, uv, face_uv = factories.grid_mesh()
     write_obj(folder / "neutral.obj", neutral, faces, uv=uv, face_uv=face_uv)
@@ -527,8 +527,8 @@ def test_opencl_weights_without_the_linker_are_one_line_not_an_abort(factories, 
     ``--weights opencl`` is refused with one line instead, and the rasteriser tests skip, naming binutils."""
     import shutil
 
-    from lgi_gpu import nn_weights
-    from lgi_gpu.layouts import save_layout
+    from lgi_gpu.stitching import nn_weights
+    from lgi_gpu.datasets.layouts import save_layout
 
     ok, device = nn_weights.platform_available("opencl")
     if not ok or "pthread" not in device.lower() and "cpu" not in device.lower():
@@ -547,8 +547,8 @@ def test_opencl_weights_without_the_linker_are_one_line_not_an_abort(factories, 
 
 
 def test_a_dataset_that_moves_only_some_bundles_names_the_still_ones(factories, small_layout, capsys):
-    from lgi_gpu.cli_common import warn_static_bundles
-    from lgi_gpu.model import Dataset
+    from lgi_gpu.cli.common import warn_static_bundles
+    from lgi_gpu.core.model import Dataset
 
     neutral, faces, uv, face_uv = factories.grid_mesh()
     shapes = np.zeros((2,) + neutral.shape)
@@ -565,15 +565,15 @@ def test_a_dataset_that_moves_only_some_bundles_names_the_still_ones(factories, 
 
 _SLOW_SOLVE = textwrap.dedent("""
     import functools, sys, time
-    import lgi_gpu.pipeline
+    import lgi_gpu.core.pipeline
 
-    @functools.wraps(lgi_gpu.pipeline.solve)  # its signature: the command line reads its defaults from it
+    @functools.wraps(lgi_gpu.core.pipeline.solve)  # its signature: the command line reads its defaults from it
     def slow_solve(*args, **kwargs):
         print("solving", flush=True)
         time.sleep(120)
 
-    lgi_gpu.pipeline.solve = slow_solve
-    from lgi_gpu.cli import main
+    lgi_gpu.core.pipeline.solve = slow_solve
+    from lgi_gpu.cli.main import main
     sys.exit(main(sys.argv[1:]))
 """)
 
@@ -631,18 +631,18 @@ def test_demo_step_3_shows_a_progress_bar_from_the_start(small_dataset, small_la
                                                          monkeypatch):
     """The demo's verification (step 3) draws its bar before the first shape is solved; the build and the
     held-out take are stood in for by the small grid case (the real ones take minutes)."""
-    import lgi_gpu.ict
-    import lgi_gpu.layouts
-    import lgi_gpu.pipeline
+    import lgi_gpu.datasets.ict
+    import lgi_gpu.datasets.layouts
+    import lgi_gpu.core.pipeline
 
-    monkeypatch.setattr(lgi_gpu.ict, "default_dataset", lambda *a, **k: small_dataset)
-    monkeypatch.setattr(lgi_gpu.layouts, "default_layout", lambda *a, **k: small_layout)
-    monkeypatch.setattr(lgi_gpu.pipeline, "build_index", lambda *a, **k: small_index)
+    monkeypatch.setattr(lgi_gpu.datasets.ict, "default_dataset", lambda *a, **k: small_dataset)
+    monkeypatch.setattr(lgi_gpu.datasets.layouts, "default_layout", lambda *a, **k: small_layout)
+    monkeypatch.setattr(lgi_gpu.core.pipeline, "build_index", lambda *a, **k: small_index)
 
     def stop(*args, **kwargs):  # step 4 would drive the ICT actor: the test ends here, as Ctrl-C would
         raise KeyboardInterrupt
 
-    monkeypatch.setattr(lgi_gpu.ict, "ActorFace", stop)
+    monkeypatch.setattr(lgi_gpu.datasets.ict, "ActorFace", stop)
     code, out, err = _run(capsys, ["demo", "--out", tmp_path / "demo", "--frames", "10"])
     assert code == 130
     assert "3/4 verification" in out and "verifying" in err and "0/24" in err

@@ -12,11 +12,12 @@ import inspect
 
 import pytest
 
-from lgi_gpu import batch, pipeline
+from lgi_gpu.batch import runner as batch
+from lgi_gpu.core import pipeline
 from lgi_gpu.capture.gaps import fill_gaps
-from lgi_gpu.cli import build_parser, solve_params
-from lgi_gpu.ict import default_dataset
-from lgi_gpu.pipeline import BuildParams, SolveParams
+from lgi_gpu.cli.main import build_parser, solve_params
+from lgi_gpu.datasets.ict import default_dataset
+from lgi_gpu.core.pipeline import BuildParams, SolveParams
 
 REQUIRED = {
     "build": [],
@@ -95,7 +96,7 @@ def test_options_in_mm_leave_the_dataset_unit_defaults_to_their_functions(parser
     the help shows the function's default in mm."""
     from lgi_gpu.capture.actor_fit import fit_actor_neutral, fit_actor_to_take
     from lgi_gpu.capture.layout_from_take import layout_from_points
-    from lgi_gpu.verify import verify_index
+    from lgi_gpu.evaluation.verify import verify_index
 
     units_per_mm = SolveParams().units_per_mm
     for command, dest, function, name in [("verify", "threshold_mm", verify_index, "threshold"),
@@ -108,9 +109,9 @@ def test_options_in_mm_leave_the_dataset_unit_defaults_to_their_functions(parser
 
 
 def test_verify_without_a_threshold_uses_verify_index_default(small_index, tmp_path, monkeypatch, capsys):
-    from lgi_gpu import verify
-    from lgi_gpu.cli import main
-    from lgi_gpu.index import save_index
+    from lgi_gpu.evaluation import verify
+    from lgi_gpu.cli.main import main
+    from lgi_gpu.core.index import save_index
 
     calls = []
     real = verify.verify_index
@@ -124,19 +125,19 @@ def test_verify_without_a_threshold_uses_verify_index_default(small_index, tmp_p
 
 
 def test_no_subcommand_module_imports_the_cli_back():
-    """`lgi_gpu.cli` imports the modules adding subcommands; they take what they share from
-    `lgi_gpu.cli_common`, never from `lgi_gpu.cli` (an import cycle) nor private names across modules."""
+    """`lgi_gpu.cli.main` imports the modules adding subcommands; they take what they share from
+    `lgi_gpu.cli.common`, never from `lgi_gpu.cli.main` (an import cycle) nor private names across modules."""
     import ast
     import importlib
 
-    from lgi_gpu import cli
+    from lgi_gpu.cli import main as cli
 
-    for name in (*cli.EXTENSION_COMMANDS, "lgi_gpu.cli_common", "lgi_gpu.capture.cli_support"):
+    for name in (*cli.EXTENSION_COMMANDS, "lgi_gpu.cli.common", "lgi_gpu.cli.capture_support"):
         tree = ast.parse(inspect.getsource(importlib.import_module(name)))
         for node in ast.walk(tree):
             if isinstance(node, ast.ImportFrom) and node.module and node.module.startswith("lgi_gpu"):
-                assert node.module != "lgi_gpu.cli", f"{name} imports lgi_gpu.cli"
+                assert node.module != "lgi_gpu.cli.main", f"{name} imports lgi_gpu.cli.main"
                 private = [alias.name for alias in node.names if alias.name.startswith("_")]
                 assert not private, f"{name} imports private {private} from {node.module}"
             elif isinstance(node, ast.Import):
-                assert all(alias.name != "lgi_gpu.cli" for alias in node.names), f"{name} imports lgi_gpu.cli"
+                assert all(alias.name != "lgi_gpu.cli.main" for alias in node.names), f"{name} imports lgi_gpu.cli.main"

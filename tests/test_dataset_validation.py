@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from lgi_gpu.model import BundleLayout, Dataset
+from lgi_gpu.core.model import BundleLayout, Dataset
 
 
 def _parts(factories):

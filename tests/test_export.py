@@ -5,9 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from lgi_gpu import export
-from lgi_gpu.ict import load_ict_face
-from lgi_gpu.obj_dataset import read_obj
+from lgi_gpu.io import export
+from lgi_gpu.datasets.ict import load_ict_face
+from lgi_gpu.datasets.obj_folder import read_obj
 
 pxr = pytest.importorskip("pxr")
 
@@ -99,7 +99,7 @@ def test_usd_rejects_bad_input(tmp_path, animation):
 
 
 def test_obj_sequence(tmp_path, animation, monkeypatch):
-    from lgi_gpu import obj_dataset
+    from lgi_gpu.datasets import obj_folder as obj_dataset
 
     face, frames = animation
     paths = export.write_obj_sequence(tmp_path / "seq", frames[:3], face.faces, face.uv, face.face_uv,

@@ -8,9 +8,9 @@ from dataclasses import fields
 import numpy as np
 import pytest
 
-from lgi_gpu.index import FORMAT_VERSION, IndexFileError, LgiIndex, load_index, save_index
+from lgi_gpu.core.index import FORMAT_VERSION, IndexFileError, LgiIndex, load_index, save_index
 
-from lgi_gpu.pipeline import SolveParams  # noqa: E402
+from lgi_gpu.core.pipeline import SolveParams  # noqa: E402
 
 PAPER = SolveParams(method="paper")  # the paper's solve, whose internals these tests check
 
@@ -33,7 +33,7 @@ def test_round_trip_is_exact(small_index, tmp_path):
 
 
 def test_solve_from_a_loaded_index_matches(small_index, tmp_path):
-    from lgi_gpu.pipeline import solve
+    from lgi_gpu.core.pipeline import solve
 
     loaded = load_index(save_index(small_index, tmp_path / "i.npz"))
     markers = small_index.bundle_points[[2, 5, 9]]
@@ -108,7 +108,7 @@ def test_missing_member_is_refused(small_index, tmp_path):
 
 
 def test_loaded_index_reweights_missing_markers_identically(small_index, tmp_path):
-    from lgi_gpu.pipeline import solve
+    from lgi_gpu.core.pipeline import solve
 
     loaded = load_index(save_index(small_index, tmp_path / "i.npz"))
     markers = small_index.bundle_points[[2, 5, 9]].copy()

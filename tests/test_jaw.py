@@ -8,10 +8,10 @@ from dataclasses import fields
 import numpy as np
 import pytest
 
-from lgi_gpu.index import IndexFileError, LgiIndex, save_index
-from lgi_gpu.index_set import load_index_set, save_index_set
-from lgi_gpu.jaw import JawRig, build_jaw_index, estimate_jaw, jaw_bins, solve_jaw, solve_jaw_detailed, unskin_shapes
-from lgi_gpu.model import BundleLayout, Dataset
+from lgi_gpu.core.index import IndexFileError, LgiIndex, save_index
+from lgi_gpu.variants.index_set import load_index_set, save_index_set
+from lgi_gpu.variants.jaw import JawRig, build_jaw_index, estimate_jaw, jaw_bins, solve_jaw, solve_jaw_detailed, unskin_shapes
+from lgi_gpu.core.model import BundleLayout, Dataset
 
 
 # ----------------------------------------------------------------------------------- factories
@@ -59,9 +59,9 @@ def grid_case(factories):
 @pytest.fixture(scope="module")
 def actor_case():
     """A small ActorFace range of motion (40 poses), its plain index and its jaw index (one bin)."""
-    from lgi_gpu import ict
-    from lgi_gpu.layouts import default_layout
-    from lgi_gpu.pipeline import build_index
+    from lgi_gpu.datasets import ict
+    from lgi_gpu.datasets.layouts import default_layout
+    from lgi_gpu.core.pipeline import build_index
 
     actor = ict.ActorFace()
     dataset = ict.make_rom_dataset(ict.load_embedded_take("alex_rom_3").weights, n_poses=40, actor=actor)
@@ -92,7 +92,7 @@ def test_unskin_then_skin_is_identity(factories, translation):
 
 def test_skinning_is_the_actor_jaw():
     """Unskinning ActorFace's jaw-only pose leaves what the hinge does not explain (no rotation)."""
-    from lgi_gpu import ict
+    from lgi_gpu.datasets import ict
 
     actor = ict.ActorFace()
     rig = JawRig.from_actor(actor)
@@ -155,7 +155,7 @@ def test_estimation_with_translation(factories):
 
 def test_estimation_from_actor_chin_markers(actor_case):
     """On ActorFace (non-rigid lips and chin), the held-out take's angles within half a degree."""
-    from lgi_gpu import ict
+    from lgi_gpu.datasets import ict
 
     actor, dataset, layout, rig, *_ = actor_case
     w = ict.load_embedded_take("S07-001").weights[::20]
@@ -236,8 +236,8 @@ def half_open_combinations(actor, jaw_open: float = 0.5, level: float = 0.7) -> 
 
 def test_jaw_path_beats_no_jaw_at_half_open_combinations(actor_case):
     """Ground truth whose jaw really rotates: jawOpen 0.5 with 15 mouth and face expressions."""
-    from lgi_gpu.metrics import vertex_errors
-    from lgi_gpu.pipeline import solve
+    from lgi_gpu.evaluation.metrics import vertex_errors
+    from lgi_gpu.core.pipeline import solve
 
     actor, dataset, layout, rig, plain, jaw_index = actor_case
     w = half_open_combinations(actor)
@@ -252,8 +252,8 @@ def test_jaw_path_beats_no_jaw_at_half_open_combinations(actor_case):
 
 
 def test_actor_jaw_solve_passes_through_present_markers(actor_case):
-    from lgi_gpu import ict
-    from lgi_gpu.markers import corrupt_markers
+    from lgi_gpu.datasets import ict
+    from lgi_gpu.io.markers import corrupt_markers
 
     actor, dataset, layout, rig, plain, jaw_index = actor_case
     take = ict.load_embedded_take("S07-001").weights

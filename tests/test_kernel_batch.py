@@ -6,7 +6,7 @@ same choices, shape ids and inside flags (the float64 test decides), weights to 
 float32 rounding, vertices to 4 float32 ulps of the largest coordinate plus 2e-6 of the scale.
 Also: the device take's counts (outside pairs, candidates) are the oracle's; a solve without
 vertices has the same choices; a take with no marker; the blend of K != 4 (shape, weight) pairs;
-both backends implement the stage protocol (lgi_gpu.stages.SolveStages).
+both backends implement the stage protocol (lgi_gpu.core.stages.SolveStages).
 
 Cases on the small grid dataset (tests/conftest.py): missing markers, bundles outside every
 simplex, a frame with no marker and one with a single marker; all markers present; one frame;
@@ -19,12 +19,12 @@ import numpy as np
 import pytest
 import warp as wp
 
-from lgi_gpu import pipeline
-from lgi_gpu.backends import NumpyStages
+from lgi_gpu.core import pipeline
+from lgi_gpu.core.backends import NumpyStages
 from lgi_gpu.fallback import solve as oracle
 from lgi_gpu.kernels import stages
 from lgi_gpu.kernels.device_index import device_index
-from lgi_gpu.model import BundleLayout
+from lgi_gpu.core.model import BundleLayout
 
 PAPER = pipeline.SolveParams(method="paper")  # the paper's solve, whose internals these tests check
 
@@ -181,7 +181,7 @@ def test_both_backends_implement_the_stage_protocol(warp_device):
     parameters in its order (a backend may add keyword-only or defaulted tolerances after them)."""
     import inspect
 
-    from lgi_gpu.stages import SolveStages
+    from lgi_gpu.core.stages import SolveStages
 
     methods = [name for name, value in vars(SolveStages).items() if inspect.isfunction(value)
                and not name.startswith("_")]
@@ -200,7 +200,7 @@ def test_a_cpu_run_prints_no_warp_cuda_warning():
     import subprocess
     import sys
 
-    code = "from lgi_gpu.backends import get_backend; get_backend('warp-cpu'); get_backend('auto')"
+    code = "from lgi_gpu.core.backends import get_backend; get_backend('warp-cpu'); get_backend('auto')"
     done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert done.returncode == 0, done.stderr
     assert "CUDA warning" not in done.stderr and "CUDA warning" not in done.stdout

@@ -1,7 +1,7 @@
 """Parity of every Warp solve stage with the NumPy float64 oracle (lgi_gpu.fallback.solve).
 
 The oracle's stage inputs and outputs come from the production driver (``pipeline.paper_stages``
-on :class:`lgi_gpu.backends.NumpyStages`). Each kernel stage gets the oracle's own inputs
+on :class:`lgi_gpu.core.backends.NumpyStages`). Each kernel stage gets the oracle's own inputs
 (:class:`lgi_gpu.kernels.stages.WarpBackend`, the kernels behind the oracle's signatures), and the
 driver on :class:`lgi_gpu.kernels.stages.WarpStages` is compared with it stage by stage and end to
 end, on every available device (warp-cpu always, warp-cuda
@@ -30,12 +30,12 @@ import numpy as np
 import pytest
 import warp as wp
 
-from lgi_gpu import pipeline
-from lgi_gpu.backends import NumpyStages
+from lgi_gpu.core import pipeline
+from lgi_gpu.core.backends import NumpyStages
 from lgi_gpu.fallback import solve as oracle
 from lgi_gpu.kernels import stages
 from lgi_gpu.kernels.device_index import device_index
-from lgi_gpu.model import BundleLayout, Dataset
+from lgi_gpu.core.model import BundleLayout, Dataset
 
 PAPER = pipeline.SolveParams(method="paper")  # the paper's solve, whose internals these tests check
 
@@ -136,7 +136,7 @@ def make_one_bundle_case():
 
 
 def make_ict_case():
-    from lgi_gpu import ict, layouts
+    from lgi_gpu.datasets import ict, layouts
 
     take = ict.load_embedded_take("alex_rom_3")
     actor = ict.ActorFace()

@@ -11,8 +11,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from lgi_gpu import pipeline
-from lgi_gpu.backends import get_backend
+from lgi_gpu.core import pipeline
+from lgi_gpu.core.backends import get_backend
 from lgi_gpu.fallback import local_fit, temporal
 
 EXACT = pipeline.SolveParams(noise_mm=(0.0, 0.0))
@@ -285,7 +285,7 @@ def test_filter_kernels_match_the_oracle(warp_device):
 # ---------------------------------------------------------------------------------------------
 
 def _cli(capsys, argv):
-    from lgi_gpu.cli import main
+    from lgi_gpu.cli.main import main
 
     try:
         code = main([str(a) for a in argv])
@@ -296,8 +296,8 @@ def _cli(capsys, argv):
 
 
 def test_lgi_solve_runs_the_default_and_the_paper_solve(small_index, tmp_path, capsys):
-    from lgi_gpu.index import save_index
-    from lgi_gpu.markers import write_markers
+    from lgi_gpu.core.index import save_index
+    from lgi_gpu.io.markers import write_markers
 
     index_path = save_index(small_index, tmp_path / "index.npz")
     markers = _random_markers(small_index, 40, seed=12, missing=0.05)
@@ -325,7 +325,7 @@ def test_lgi_solve_runs_the_default_and_the_paper_solve(small_index, tmp_path, c
 
 @pytest.mark.parametrize("value", ["nan,1", "-1,0.5", "1,2,3", "loud"])
 def test_lgi_solve_refuses_a_noise_that_is_not_one(small_index, tmp_path, capsys, value):
-    from lgi_gpu.index import save_index
+    from lgi_gpu.core.index import save_index
 
     index_path = save_index(small_index, tmp_path / "index.npz")
     code, _, err = _cli(capsys, ["solve", "--index", index_path, "--markers", tmp_path / "none.npz",

@@ -15,7 +15,7 @@ import scipy.sparse as sp
 
 from lgi_gpu.fallback import reweighting
 from lgi_gpu.fallback.stitching import StitchingData
-from lgi_gpu.model import Dataset
+from lgi_gpu.core.model import Dataset
 
 TOLERANCE = 1e-12
 
@@ -26,8 +26,8 @@ def _dense(csr, stitching):
 
 
 def _face_case(neutral=None):
-    from lgi_gpu.ict import load_ict_face
-    from lgi_gpu.layouts import default_layout
+    from lgi_gpu.datasets.ict import load_ict_face
+    from lgi_gpu.datasets.layouts import default_layout
 
     face = load_ict_face()
     neutral = face.neutral if neutral is None else neutral
@@ -136,7 +136,7 @@ def test_a_removal_changes_only_its_table_rows(face):
 
 
 def test_another_identity(monkeypatch):
-    from lgi_gpu.ict import other_identity_dataset
+    from lgi_gpu.datasets.ict import other_identity_dataset
 
     other = other_identity_dataset(7, n_poses=2)
     dataset, layout = _face_case(neutral=other.neutral)
@@ -229,7 +229,7 @@ def test_batched_reweighting_on_warp(face, device, monkeypatch):
 def test_present_weights_of_a_take_in_one_call(small_index, monkeypatch):
     # The pipeline's batched form: one call for a take's distinct sets fills the cache; the
     # per-frame calls then return the very same arrays, and each equals its own re-weighting.
-    from lgi_gpu import pipeline
+    from lgi_gpu.core import pipeline
 
     n = small_index.stitching().n_bundles
     rng = np.random.default_rng(28)
@@ -249,7 +249,8 @@ def test_present_weights_of_a_take_in_one_call(small_index, monkeypatch):
 
 def test_a_prepared_take_outlives_the_cache_size(small_index, monkeypatch):
     # More distinct sets than the cache keeps: looking them up frame after frame evicts none.
-    from lgi_gpu import nn_weights, pipeline
+    from lgi_gpu.stitching import nn_weights
+    from lgi_gpu.core import pipeline
 
     n = small_index.stitching().n_bundles
     monkeypatch.setattr(pipeline, "WEIGHTS_CACHE_SIZE", 3)

@@ -20,13 +20,13 @@ import scipy.sparse as sp
 import pytest
 from scipy import ndimage
 
-from lgi_gpu import nn_weights
+from lgi_gpu.stitching import nn_weights
 from lgi_gpu.fallback import stitching as st
 from lgi_gpu.kernels import nn_raster_common as common
-from lgi_gpu.model import BundleLayout, Dataset
-from lgi_gpu.nn_weights import NaturalNeighbourSession, natural_neighbour_weights
+from lgi_gpu.core.model import BundleLayout, Dataset
+from lgi_gpu.stitching.nn_weights import NaturalNeighbourSession, natural_neighbour_weights
 
-from lgi_gpu.pipeline import SolveParams  # noqa: E402
+from lgi_gpu.core.pipeline import SolveParams  # noqa: E402
 
 PAPER = SolveParams(method="paper")  # the paper's solve, whose internals these tests check
 
@@ -249,7 +249,7 @@ def test_random_sites_converge_to_oracle(method):
 
 @pytest.fixture(scope="module")
 def ict_case():
-    from lgi_gpu import ict, layouts
+    from lgi_gpu.datasets import ict, layouts
 
     face = ict.load_ict_face()
     dataset = Dataset(neutral=face.neutral, faces=face.faces, uv=face.uv, face_uv=face.face_uv,
@@ -591,7 +591,7 @@ def small_stitching():
     a, b, c, d = idx[:-1, :-1].ravel(), idx[:-1, 1:].ravel(), idx[1:, 1:].ravel(), idx[1:, :-1].ravel()
     triangles = np.concatenate([np.stack([a, b, c], 1), np.stack([a, c, d], 1)])
     dataset = Dataset(vertices, triangles, vertices[:, :2], triangles, np.zeros((1, 81, 3)), ("dummy",))
-    from lgi_gpu.model import BundleLayout
+    from lgi_gpu.core.model import BundleLayout
 
     layout = BundleLayout.from_vertices(["a", "b", "c"], [10, 40, 70])
     return st.StitchingData.build(dataset, layout)
@@ -664,7 +664,7 @@ PASS_THROUGH_ATOL = {"numpy": 1e-9, "warp-cpu": 1e-5}
 
 @pytest.mark.parametrize("backend", sorted(PASS_THROUGH_ATOL))
 def test_solve_with_dropped_markers_passes_through_every_present_one(method, backend, small_dataset, small_layout):
-    from lgi_gpu import pipeline
+    from lgi_gpu.core import pipeline
 
     index = pipeline.build_index(small_dataset, small_layout, log=None,
                                  params=pipeline.BuildParams(weight_method=method, weight_resolution=128))

@@ -1,4 +1,4 @@
-"""lgi_gpu.npz: archives np.load reads back exactly, floats stored, integers deflated."""
+"""lgi_gpu.io.npz: archives np.load reads back exactly, floats stored, integers deflated."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ import zipfile
 import numpy as np
 import pytest
 
-from lgi_gpu.npz import write_npz_stream
+from lgi_gpu.io.npz import write_npz_stream
 
 
 def test_round_trip_and_member_methods():
@@ -35,7 +35,7 @@ def test_object_arrays_are_refused_by_name():
 
 
 def test_write_npz_names_the_file_and_publishes_nothing_on_refusal(tmp_path):
-    from lgi_gpu.export import write_npz
+    from lgi_gpu.io.export import write_npz
 
     target = tmp_path / "result.npz"
     with pytest.raises(ValueError, match=r"result\.npz.*'labels'"):

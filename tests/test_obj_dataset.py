@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from lgi_gpu.obj_dataset import load_obj_folder, read_obj, write_obj
+from lgi_gpu.datasets.obj_folder import load_obj_folder, read_obj, write_obj
 
 # A unit square of two quads whose middle column (vertices 1 and 4) sits on a UV seam: the left quad
 # maps it to u = 0.5, the right one to u = 0.6, so those two vertices own two uvs each.
@@ -44,7 +44,7 @@ def test_round_trip_keeps_order_and_seams(tmp_path):
 
 
 def test_round_trip_ict_face_exact(tmp_path):
-    from lgi_gpu.ict import load_ict_face
+    from lgi_gpu.datasets.ict import load_ict_face
 
     face = load_ict_face()
     write_obj(tmp_path / "neutral.obj", face.neutral, face.faces, face.uv, face.face_uv)
@@ -131,7 +131,7 @@ def test_write_obj_is_atomic_and_validates(tmp_path):
 
 
 def test_face_area_travels_with_the_folder(tmp_path, capsys):
-    from lgi_gpu.obj_dataset import FACE_AREA_FILE, write_face_area
+    from lgi_gpu.datasets.obj_folder import FACE_AREA_FILE, write_face_area
 
     folder = _folder(tmp_path, {"smile": np.array([0.0, 0.0, 0.25])})
     assert load_obj_folder(folder).marker_region == len(VERTICES)  # no file: every vertex
@@ -157,11 +157,11 @@ def test_face_area_travels_with_the_folder(tmp_path, capsys):
 @pytest.mark.slow(reason="builds a small index of the full ICT face (about 5 s on 2 cores)")
 def test_lgi_build_reads_the_face_area(tmp_path, capsys):
     """``lgi build`` on an OBJ folder: the index covers the folder's face area, and reading shows progress."""
-    from lgi_gpu.cli import main
-    from lgi_gpu.ict import load_ict_face
-    from lgi_gpu.index import load_index
-    from lgi_gpu.layouts import default_layout, save_layout
-    from lgi_gpu.obj_dataset import write_face_area
+    from lgi_gpu.cli.main import main
+    from lgi_gpu.datasets.ict import load_ict_face
+    from lgi_gpu.core.index import load_index
+    from lgi_gpu.datasets.layouts import default_layout, save_layout
+    from lgi_gpu.datasets.obj_folder import write_face_area
 
     face = load_ict_face()
     write_obj(tmp_path / "neutral.obj", face.neutral, face.faces, face.uv, face.face_uv)

@@ -1,4 +1,4 @@
-"""The paper's solve on datasets of other actor identities (lgi_gpu.ict.other_identity_dataset).
+"""The paper's solve on datasets of other actor identities (lgi_gpu.datasets.ict.other_identity_dataset).
 
 Small datasets (20 range-of-motion poses, the 53 singles and the 53 halves) built like the default
 on a neutral made from the ICT identity modes, with the default layout. With the old tie band
@@ -26,11 +26,12 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from lgi_gpu import ict, pipeline
+from lgi_gpu.datasets import ict
+from lgi_gpu.core import pipeline
 from lgi_gpu.fallback import solve as oracle
-from lgi_gpu.layouts import default_layout
-from lgi_gpu.model import BundleLayout
-from lgi_gpu.verify import verify_index
+from lgi_gpu.datasets.layouts import default_layout
+from lgi_gpu.core.model import BundleLayout
+from lgi_gpu.evaluation.verify import verify_index
 
 PAPER = pipeline.SolveParams(method="paper")  # the paper's solve, whose internals these tests check
 

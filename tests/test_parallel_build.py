@@ -11,10 +11,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from lgi_gpu import build_workers, pipeline
+from lgi_gpu.core import build_workers, pipeline
 from lgi_gpu.fallback import index_build
-from lgi_gpu.index import LgiIndex, load_index
-from lgi_gpu.model import Dataset
+from lgi_gpu.core.index import LgiIndex, load_index
+from lgi_gpu.core.model import Dataset
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -128,10 +128,10 @@ def test_worker_count_resolution():
 
 
 def test_cli_build_on_every_core_writes_the_serial_index(tmp_path):
-    from lgi_gpu.cli import main
-    from lgi_gpu.ict import default_dataset
-    from lgi_gpu.index import save_index
-    from lgi_gpu.layouts import default_layout
+    from lgi_gpu.cli.main import main
+    from lgi_gpu.datasets.ict import default_dataset
+    from lgi_gpu.core.index import save_index
+    from lgi_gpu.datasets.layouts import default_layout
 
     assert main(["build", "--poses", "4", "--workers", "0", "--out", str(tmp_path / "cli.npz"), "--quiet"]) == 0
     dataset = default_dataset(n_poses=4)
@@ -148,7 +148,7 @@ def test_unguarded_script_fails_with_advice_instead_of_hanging(tmp_path):
         import sys
         sys.path.insert(0, {str(REPO / "tests")!r})
         from conftest import grid_dataset, grid_layout
-        from lgi_gpu.pipeline import build_index
+        from lgi_gpu.core.pipeline import build_index
         build_index(grid_dataset(n_shapes=8), grid_layout(), log=None, workers=2)
     """))
     result = subprocess.run([sys.executable, "-P", str(script)], capture_output=True, text=True, timeout=300,
@@ -159,7 +159,7 @@ def test_unguarded_script_fails_with_advice_instead_of_hanging(tmp_path):
 
 def test_index_sets_build_on_workers_to_the_serial_indexes(factories):
     # build_tag_index (and build_jaw_index, the same pass-through) hands `workers` to every entry's build.
-    from lgi_gpu.tag_clouds import build_tag_index
+    from lgi_gpu.variants.tag_clouds import build_tag_index
 
     base = factories.grid_dataset(n_shapes=16, seed=5)
     happy = np.zeros(16, dtype=bool)

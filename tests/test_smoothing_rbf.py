@@ -5,14 +5,14 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from lgi_gpu.index_set import Blender, load_index_set, save_index_set
-from lgi_gpu.metrics import bundle_residual, jitter
-from lgi_gpu.model import Dataset
-from lgi_gpu.rbf_variant import RbfWeightBlend
-from lgi_gpu.smoothing import merge_pairs, moving_average_weights, smooth_solve
-from lgi_gpu.tag_clouds import build_tag_index, choose_clouds, solve_tags
+from lgi_gpu.variants.index_set import Blender, load_index_set, save_index_set
+from lgi_gpu.evaluation.metrics import bundle_residual, jitter
+from lgi_gpu.core.model import Dataset
+from lgi_gpu.variants.rbf import RbfWeightBlend
+from lgi_gpu.variants.smoothing import merge_pairs, moving_average_weights, smooth_solve
+from lgi_gpu.variants.tag_clouds import build_tag_index, choose_clouds, solve_tags
 
-from lgi_gpu.pipeline import SolveParams  # noqa: E402
+from lgi_gpu.core.pipeline import SolveParams  # noqa: E402
 
 PAPER = SolveParams(method="paper")  # the paper's solve, whose internals these tests check
 
@@ -64,7 +64,7 @@ def test_moving_average_rows_stay_convex_and_skip_missing():
 # ----------------------------------------------------------------------------------- smoothing
 
 def test_window_one_reproduces_the_solve(small_dataset, small_layout, small_index):
-    from lgi_gpu.pipeline import solve
+    from lgi_gpu.core.pipeline import solve
 
     _, markers = noisy_take(small_dataset, small_layout)
     result = solve(small_index, markers, params=PAPER)
@@ -74,7 +74,7 @@ def test_window_one_reproduces_the_solve(small_dataset, small_layout, small_inde
 
 
 def test_smoothing_reduces_jitter_on_a_noisy_take(small_dataset, small_layout, small_index):
-    from lgi_gpu.pipeline import solve
+    from lgi_gpu.core.pipeline import solve
 
     truth, markers = noisy_take(small_dataset, small_layout)
     result = solve(small_index, markers, params=PAPER)
@@ -97,8 +97,8 @@ def test_smoothing_reduces_jitter_on_a_noisy_take(small_dataset, small_layout, s
 
 def test_jaw_path_smoothing_leaves_the_jaw_alone(factories):
     """Only the jaw moves, and jitters: smoothing the unskinned weights must not smooth it away."""
-    from lgi_gpu.jaw import JawRig, build_jaw_index, solve_jaw_detailed
-    from lgi_gpu.pipeline import build_index, solve
+    from lgi_gpu.variants.jaw import JawRig, build_jaw_index, solve_jaw_detailed
+    from lgi_gpu.core.pipeline import build_index, solve
 
     neutral, faces, uv, face_uv = factories.grid_mesh()
     rig = JawRig([0.0, 0.0, -1.5], [1.0, 0.0, 0.0], np.clip((neutral[:, 1] - 1.0) / 2.0, 0.0, 1.0))
@@ -126,7 +126,7 @@ def test_jaw_path_smoothing_leaves_the_jaw_alone(factories):
 # ----------------------------------------------------------------------------------- RBF variant
 
 def test_rbf_variant_passes_through_bundles_after_the_residual_step(small_dataset, small_layout, small_index):
-    from lgi_gpu.pipeline import solve
+    from lgi_gpu.core.pipeline import solve
 
     truth, markers = noisy_take(small_dataset, small_layout, n_frames=12)
     # Exaggerated motion: some bundles fall outside their clouds and are projected (a residual).
@@ -231,9 +231,9 @@ def test_tag_index_set_round_trip(tagged, tmp_path):
 
 def test_solve_set_command_smooths_a_plain_index_and_solves_a_tag_set(small_dataset, small_layout, small_index,
                                                                      tagged, tmp_path):
-    from lgi_gpu.cli import main
-    from lgi_gpu.index import save_index
-    from lgi_gpu.markers import write_markers
+    from lgi_gpu.cli.main import main
+    from lgi_gpu.core.index import save_index
+    from lgi_gpu.io.markers import write_markers
 
     truth, markers = noisy_take(small_dataset, small_layout, n_frames=12)
     take = tmp_path / "take.npz"

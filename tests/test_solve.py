@@ -5,9 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from lgi_gpu import pipeline
+from lgi_gpu.core import pipeline
 from lgi_gpu.fallback import solve as oracle
-from lgi_gpu.verify import verify_index
+from lgi_gpu.evaluation.verify import verify_index
 
 PAPER = pipeline.SolveParams(method="paper")  # the paper's solve, whose internals these tests check
 
@@ -148,7 +148,7 @@ def test_missing_markers_are_solved_without_them(small_index):
 
 def test_reweightings_are_cached_per_missing_set_and_can_be_cleared(small_index, small_dataset, small_layout,
                                                                    monkeypatch):
-    from lgi_gpu import nn_weights
+    from lgi_gpu.stitching import nn_weights
 
     from lgi_gpu.fallback.stitching import StitchingData
 
@@ -180,7 +180,7 @@ def test_reweightings_are_cached_per_missing_set_and_can_be_cleared(small_index,
 
 def test_one_frame_and_one_bundle(factories):
     dataset = factories.grid_dataset(n=9, n_shapes=8, seed=3)
-    from lgi_gpu.model import BundleLayout
+    from lgi_gpu.core.model import BundleLayout
 
     layout = BundleLayout.from_vertices(["only"], [40])
     index = pipeline.build_index(dataset, layout, log=None)
@@ -192,7 +192,7 @@ def test_one_frame_and_one_bundle(factories):
 def test_lower_dimensional_clouds(factories):
     """A bundle the dataset moves only in a plane, only along a line, or never."""
     neutral, faces, uv, face_uv = factories.grid_mesh(9)
-    from lgi_gpu.model import BundleLayout, Dataset
+    from lgi_gpu.core.model import BundleLayout, Dataset
 
     layout = BundleLayout.from_vertices(["plane", "line", "still"], [10, 40, 70])
     rng = np.random.default_rng(9)

@@ -10,7 +10,7 @@ import scipy.sparse as sp
 
 from lgi_gpu.fallback import sibson
 from lgi_gpu.fallback import stitching as st
-from lgi_gpu.model import BundleLayout, Dataset
+from lgi_gpu.core.model import BundleLayout, Dataset
 
 
 def dense(offsets, ids, weights, n_cols):
@@ -478,8 +478,8 @@ def test_incremental_reweighting_equals_a_full_recompute(monkeypatch):
 
 
 def _ict_case_for_incremental():
-    from lgi_gpu.ict import load_ict_face
-    from lgi_gpu.layouts import default_layout
+    from lgi_gpu.datasets.ict import load_ict_face
+    from lgi_gpu.datasets.layouts import default_layout
 
     face = load_ict_face()
     dataset = Dataset(neutral=face.neutral, faces=face.faces, uv=face.uv, face_uv=face.face_uv,
@@ -490,7 +490,7 @@ def _ict_case_for_incremental():
 
 def test_an_index_of_the_box_clipped_weights_is_refused(small_index, tmp_path):
     # Format 1 stitched with Sibson cells clipped to a box; its weights are not this version's.
-    from lgi_gpu.index import IndexFileError, load_index, save_index
+    from lgi_gpu.core.index import IndexFileError, load_index, save_index
 
     path = save_index(small_index, tmp_path / "index.npz")
     with np.load(path) as data:

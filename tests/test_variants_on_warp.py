@@ -1,7 +1,7 @@
 """The paper solve's variants (jaw bins, tag clouds, temporal smoothing) on Warp equal them on NumPy.
 
-Every variant solves through :func:`lgi_gpu.pipeline.solve` and blends through
-:func:`lgi_gpu.pipeline.blend_take` on the backend it is given, so on warp-cpu (and warp-cuda where
+Every variant solves through :func:`lgi_gpu.core.pipeline.solve` and blends through
+:func:`lgi_gpu.core.pipeline.blend_take` on the backend it is given, so on warp-cpu (and warp-cuda where
 there is a GPU) it runs the Warp stages end to end. Tolerances, from tests/test_kernel_parity.py:
 
 * choices (simplex, shape ids, inside flags), the jaw bins and the tag chosen per frame: identical.
@@ -22,12 +22,12 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from lgi_gpu.index_set import Blender
-from lgi_gpu.jaw import JawRig, build_jaw_index, solve_jaw_detailed
-from lgi_gpu.model import Dataset
-from lgi_gpu.pipeline import SolveParams, solve
-from lgi_gpu.smoothing import smooth_solve
-from lgi_gpu.tag_clouds import build_tag_index, solve_tags
+from lgi_gpu.variants.index_set import Blender
+from lgi_gpu.variants.jaw import JawRig, build_jaw_index, solve_jaw_detailed
+from lgi_gpu.core.model import Dataset
+from lgi_gpu.core.pipeline import SolveParams, solve
+from lgi_gpu.variants.smoothing import smooth_solve
+from lgi_gpu.variants.tag_clouds import build_tag_index, solve_tags
 
 PAPER = SolveParams(method="paper")
 EXACT_WEIGHT_ATOL = 1e-6

@@ -15,7 +15,7 @@ import os
 import numpy as np
 import pytest
 
-from lgi_gpu.cli import main, save_result
+from lgi_gpu.cli.main import main, save_result
 
 FRAMES = 8
 REQUIRE = bool(os.environ.get("CI") or os.environ.get("LGI_REQUIRE_RASTER"))
@@ -43,11 +43,11 @@ def egl():
 @pytest.fixture(scope="module")
 def small_take(tmp_path_factory):
     """(folder, index, take, LGI result): the index and take files written to the folder."""
-    from lgi_gpu.ict import load_embedded_take, make_rom_dataset
-    from lgi_gpu.index import save_index
-    from lgi_gpu.layouts import default_layout
-    from lgi_gpu.markers import write_markers
-    from lgi_gpu.pipeline import build_index, solve
+    from lgi_gpu.datasets.ict import load_embedded_take, make_rom_dataset
+    from lgi_gpu.core.index import save_index
+    from lgi_gpu.datasets.layouts import default_layout
+    from lgi_gpu.io.markers import write_markers
+    from lgi_gpu.core.pipeline import build_index, solve
     from lgi_gpu.viz.methods import embedded_take
 
     folder = tmp_path_factory.mktemp("viz")
@@ -198,7 +198,7 @@ def test_lgi_report_html_has_every_method_and_embedded_images(small_take, tmp_pa
 def test_index_statistics_count_every_choice(small_take):
     from lgi_gpu.viz.report import index_statistics
 
-    from lgi_gpu.pipeline import SolveParams, solve
+    from lgi_gpu.core.pipeline import SolveParams, solve
 
     _, index, take, _ = small_take
     result = solve(index, take.markers, params=SolveParams(method="paper"))  # the statistics of the paper's tets
@@ -347,7 +347,7 @@ def test_preview_api_solves_and_validates(preview, small_take):
     import urllib.error
     import urllib.request
 
-    from lgi_gpu.pipeline import SolveParams, solve
+    from lgi_gpu.core.pipeline import SolveParams, solve
 
     _, index, take, _ = small_take
 

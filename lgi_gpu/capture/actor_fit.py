@@ -23,7 +23,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from lgi_gpu.capture.stabilise import rigid_fit
-from lgi_gpu.model import BundleLayout, Dataset
+from lgi_gpu.core.model import BundleLayout, Dataset
 
 __all__ = ["ActorFit", "fit_actor_neutral", "fit_actor_to_take", "retarget_dataset"]
 
@@ -70,7 +70,7 @@ def _bundle_basis(layout: BundleLayout, base: np.ndarray, modes: np.ndarray) -> 
 def _bundle_normals(layout: BundleLayout, vertices: np.ndarray) -> np.ndarray:
     """(J, 3) unit normals of the layout's triangles on ``vertices`` (a bundle on a vertex: the
     vertex normal)."""
-    from lgi_gpu.ict import _vertex_normals, load_ict_face
+    from lgi_gpu.datasets.ict import _vertex_normals, load_ict_face
 
     normals = _vertex_normals(vertices, load_ict_face().faces)
     n = np.einsum("jc,jcd->jd", layout.barycentric, normals[layout.triangles])
@@ -90,7 +90,7 @@ def fit_actor_neutral(markers, layout: BundleLayout, *, face=None, n_modes: int 
     layout : BundleLayout
         Where each marker sits on the ICT topology.
     face : IctFace, optional
-        Defaults to :func:`lgi_gpu.ict.load_ict_face`.
+        Defaults to :func:`lgi_gpu.datasets.ict.load_ict_face`.
     n_modes : int, optional
         Leading identity modes used (default all).
     noise : float
@@ -110,7 +110,7 @@ def fit_actor_neutral(markers, layout: BundleLayout, *, face=None, n_modes: int 
     -------
     ActorFit
     """
-    from lgi_gpu.ict import load_ict_face
+    from lgi_gpu.datasets.ict import load_ict_face
 
     face = load_ict_face() if face is None else face
     markers = np.asarray(markers, dtype=np.float64)
@@ -212,7 +212,7 @@ def fit_actor_to_take(points, names, *, face=None, rounds: int = 4, max_distance
         ``layout`` is the marker layout on the fitted neutral (on the ICT topology).
     """
     from lgi_gpu.capture.layout_from_take import _triangles, closest_points, layout_from_points
-    from lgi_gpu.ict import load_ict_face
+    from lgi_gpu.datasets.ict import load_ict_face
 
     face = load_ict_face() if face is None else face
     points = np.asarray(points, dtype=np.float64)

@@ -26,7 +26,7 @@ import scipy.sparse as sp
 from scipy.sparse.linalg import splu
 from scipy.spatial.transform import Rotation
 
-from lgi_gpu.model import Dataset
+from lgi_gpu.core.model import Dataset
 
 __all__ = ["arap_interpolate", "linear_interpolate", "edge_length_error", "augment_dataset"]
 

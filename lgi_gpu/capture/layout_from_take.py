@@ -17,7 +17,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from lgi_gpu.model import BundleLayout
+from lgi_gpu.core.model import BundleLayout
 
 __all__ = ["LayoutFit", "closest_points", "layout_from_points", "layout_from_take"]
 

@@ -11,7 +11,7 @@ Formats (picked by the file suffix):
 * ``.trc`` (OpenSim / Motion Analysis): the tab-separated header gives ``DataRate`` and ``Units``;
   empty fields, and a marker at exactly (0, 0, 0), are missing.
 * ``.csv``: a header ``frame,<label>_x,<label>_y,<label>_z,...`` (the project's format, see
-  :mod:`lgi_gpu.markers`); the axis may also be upper case or joined by ``.``, ``:`` or a space, a
+  :mod:`lgi_gpu.io.markers`); the axis may also be upper case or joined by ``.``, ``:`` or a space, a
   ``time`` column (seconds) gives the rate, and ``# units: mm`` / ``# fps: 120`` comment lines
   before the header are read. Empty fields and ``nan`` are missing.
 * ``.npz``: keys ``markers`` (F, J, 3) and ``names`` (the project's format), optionally ``fps``
@@ -602,7 +602,7 @@ def read_take_for_index(index, path, *, mapping=None, units: str | None = None, 
 
 def write_trc(path, markers, labels, fps: float, units: str = "mm") -> None:
     """Write marker trajectories (F, N, 3) as a TRC file (empty fields where NaN), atomically."""
-    from lgi_gpu.export import write_bytes
+    from lgi_gpu.io.export import write_bytes
 
     path = Path(path)
     markers = np.asarray(markers, dtype=np.float64)

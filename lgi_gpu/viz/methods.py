@@ -1,6 +1,6 @@
 """LGI and the baselines on one take, with the same inputs (docs/BENCHMARK.md).
 
-The baselines are those of :mod:`lgi_gpu.baselines`, built from what an index file holds (the
+The baselines are those of :mod:`lgi_gpu.evaluation.baselines`, built from what an index file holds (the
 neutral, the dataset shapes, the bundle layout) and, where the index is on the ICT topology, the 53
 ICT expressions. Their parameters were tuned on a take other than the reported one (see
 :data:`TUNED` and :func:`tune_baselines`).
@@ -13,7 +13,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from lgi_gpu.model import BundleLayout
+from lgi_gpu.core.model import BundleLayout
 
 __all__ = ["METHODS", "LABELS", "TUNED", "TUNING", "Take", "index_layout", "make_baselines",
            "tune_baselines", "embedded_take", "run_methods"]
@@ -34,7 +34,7 @@ SHORT_LABELS = {"lgi": "LGI", "blendshape-dataset": "Fit: dataset", "blendshape-
 
 #: Baseline parameters tuned with :func:`tune_baselines` on the embedded default (300-pose dataset
 #: from alex_rom_3, default layout): tuning take ``alex_rom_4``, 30 frames spread over the take,
-#: markers corrupted with :func:`lgi_gpu.markers.corrupt_markers` (seed 1), score = mean vertex error
+#: markers corrupted with :func:`lgi_gpu.io.markers.corrupt_markers` (seed 1), score = mean vertex error
 #: over the narrow face. ``lgi report --tune`` repeats the tuning.
 TUNED = {
     "blendshape-dataset": {"ridge": 1.0},
@@ -59,7 +59,7 @@ def index_layout(index) -> BundleLayout:
 
 
 def _ict_expressions(n_vertices: int):
-    from lgi_gpu.ict import load_ict_face
+    from lgi_gpu.datasets.ict import load_ict_face
 
     face = load_ict_face()
     return face.expressions if face.n_vertices == n_vertices else None
@@ -81,7 +81,7 @@ def make_baselines(index, params: dict | None = None, methods=METHODS) -> dict:
     -------
     dict of method key to solver
     """
-    from lgi_gpu.baselines import BlendshapeFit, RbfInterpolation
+    from lgi_gpu.evaluation.baselines import BlendshapeFit, RbfInterpolation
 
     params = {**TUNED, **(params or {})}
     layout = index_layout(index)
@@ -109,7 +109,7 @@ def tune_baselines(index, markers, truth, *, log=print) -> tuple[dict, dict]:
     scores : dict
         Per method key, ``{value: mean error in mm}``.
     """
-    from lgi_gpu.baselines import BlendshapeFit, RbfInterpolation, tune_parameter, tune_ridge
+    from lgi_gpu.evaluation.baselines import BlendshapeFit, RbfInterpolation, tune_parameter, tune_ridge
 
     layout = index_layout(index)
     neutral = np.asarray(index.neutral)
@@ -152,8 +152,8 @@ def embedded_take(index, name: str = "S07-001", *, frames: int = 120, start: int
     Ground truth is ``ActorFace`` (generic identity) on the index's neutral, as in ``lgi demo``;
     the index must be on the ICT topology.
     """
-    from lgi_gpu.ict import ActorFace, load_embedded_take
-    from lgi_gpu.markers import corrupt_markers
+    from lgi_gpu.datasets.ict import ActorFace, load_embedded_take
+    from lgi_gpu.io.markers import corrupt_markers
 
     actor = ActorFace()
     if actor.n_vertices != index.n_vertices or not np.allclose(actor.neutral, index.neutral, atol=1e-5):
@@ -184,7 +184,7 @@ def run_methods(index, markers, *, methods=METHODS, params: dict | None = None, 
     dict of method key to ``{"vertices": (F, V, 3) float32, "seconds": float or NaN, "result": SolveResult
     (LGI only)}``
     """
-    from lgi_gpu.pipeline import solve
+    from lgi_gpu.core.pipeline import solve
 
     out = {}
     if "lgi" in methods:
@@ -194,7 +194,7 @@ def run_methods(index, markers, *, methods=METHODS, params: dict | None = None, 
             seconds = time.perf_counter() - start
         else:
             seconds = float("nan")
-        from lgi_gpu.backends import get_backend
+        from lgi_gpu.core.backends import get_backend
 
         out["lgi"] = {"vertices": lgi_result.vertices.astype(np.float32), "seconds": seconds,
                       "result": lgi_result, "backend": get_backend(backend).name}

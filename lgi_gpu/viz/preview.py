@@ -74,7 +74,7 @@ class PreviewSession:
     def __init__(self, index, markers, *, truth=None, name: str = "take", fps: float = 30.0, first_frame: int = 0,
                  methods=m.METHODS, solved: dict | None = None, params: dict | None = None,
                  backend: str = "auto") -> None:
-        from lgi_gpu.pipeline import validate_markers
+        from lgi_gpu.core.pipeline import validate_markers
 
         self.index = index
         self.markers = validate_markers(markers, index.n_bundles).astype(np.float32)
@@ -143,7 +143,7 @@ class PreviewSession:
             try:
                 with self._locks[key]:
                     if key == "lgi":
-                        from lgi_gpu.pipeline import solve
+                        from lgi_gpu.core.pipeline import solve
 
                         verts = solve(self.index, self.markers, backend=self.backend).vertices
                     else:
@@ -194,7 +194,7 @@ class PreviewSession:
         start = time.perf_counter()
         with self._locks[method]:
             if method == "lgi":
-                from lgi_gpu.pipeline import SolveParams, solve
+                from lgi_gpu.core.pipeline import SolveParams, solve
 
                 # An edited frame's markers are where the user put them, not measurements: exact, so the
                 # surface passes through each (the take itself is solved with its noise).
@@ -407,14 +407,14 @@ class PreviewServer:
 
 def _session_from_args(args) -> PreviewSession:
     from lgi_gpu.capture.takes import read_take_for_index
-    from lgi_gpu.index import load_index
-    from lgi_gpu.pipeline import build_index
+    from lgi_gpu.core.index import load_index
+    from lgi_gpu.core.pipeline import build_index
 
     if args.index:
         index = load_index(args.index)
     else:
-        from lgi_gpu.ict import default_dataset
-        from lgi_gpu.layouts import default_layout
+        from lgi_gpu.datasets.ict import default_dataset
+        from lgi_gpu.datasets.layouts import default_layout
 
         print(f"building the default index ({args.poses} range-of-motion poses, default layout) ...")
         dataset = default_dataset(n_poses=args.poses)

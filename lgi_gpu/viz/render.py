@@ -451,7 +451,7 @@ def write_video(path, images, fps: float) -> Path:
 # ------------------------------------------------------------------------------------- takes
 
 def read_result(path) -> dict:
-    """A result NPZ written by ``lgi solve`` (:func:`lgi_gpu.cli.save_result`), as a dict of arrays."""
+    """A result NPZ written by ``lgi solve`` (:func:`lgi_gpu.cli.main.save_result`), as a dict of arrays."""
     path = Path(path)
     if not path.is_file():
         raise ValueError(f"result file {str(path)!r} does not exist")
@@ -518,7 +518,7 @@ def _frame_selection(spec: str | None, n_frames: int) -> np.ndarray:
 
 
 def cmd_render(args) -> int:
-    from lgi_gpu.index import load_index
+    from lgi_gpu.core.index import load_index
     from lgi_gpu.viz import methods as m
 
     start_time = time.perf_counter()
@@ -531,7 +531,7 @@ def cmd_render(args) -> int:
     frames = _frame_selection(args.frames, n_frames)
     markers = None
     if args.markers:  # read as lgi solve reads it; the solve's head motion removed if it stabilised
-        from lgi_gpu.capture.cli_support import read_take_for_view
+        from lgi_gpu.cli.capture_support import read_take_for_view
 
         markers = read_take_for_view(index, args.markers, result, mapping=args.mapping, units=args.units)
     elif "stabilised_markers" in result:  # the markers the solve was given, after head removal

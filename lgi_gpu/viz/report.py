@@ -26,7 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
-from lgi_gpu.atomic import atomic_open
+from lgi_gpu.io.atomic import atomic_open
 from lgi_gpu.viz import methods as m
 
 __all__ = ["compute_report", "write_html", "index_statistics", "add_parser"]
@@ -88,7 +88,7 @@ def compute_report(index, take: m.Take, *, params: dict | None = None, backend: 
     fps, seconds, params), ``truth_jitter``, ``errors`` (method -> (F,) mean and max per frame),
     ``solved`` (method -> vertices), ``stats`` (:func:`index_statistics`), ``take``, ``params``.
     """
-    from lgi_gpu.metrics import bundle_residual, jitter, vertex_errors
+    from lgi_gpu.evaluation.metrics import bundle_residual, jitter, vertex_errors
 
     params = {**m.TUNED, **(params or {})}
     if log is not None:
@@ -410,8 +410,8 @@ def _metrics_json(report: dict) -> dict:
 # ------------------------------------------------------------------------------------- command
 
 def cmd_report(args) -> int:
-    from lgi_gpu.index import load_index
-    from lgi_gpu.pipeline import build_index
+    from lgi_gpu.core.index import load_index
+    from lgi_gpu.core.pipeline import build_index
 
     start = time.perf_counter()
     build_seconds = None
@@ -419,8 +419,8 @@ def cmd_report(args) -> int:
         index = load_index(args.index)
         print(f"index {args.index}: {index.n_bundles} bundles, {index.n_shapes - 1} shapes")
     else:
-        from lgi_gpu.ict import default_dataset
-        from lgi_gpu.layouts import default_layout
+        from lgi_gpu.datasets.ict import default_dataset
+        from lgi_gpu.datasets.layouts import default_layout
 
         print(f"building the default index ({args.poses} range-of-motion poses, default layout) ...")
         dataset = default_dataset(n_poses=args.poses)
@@ -448,7 +448,7 @@ def cmd_report(args) -> int:
     path = write_html(report, out / "report.html", n_worst=args.worst)
     with atomic_open(out / "metrics.json", "w", encoding="utf-8") as stream:
         json.dump(_metrics_json(report), stream, indent=1, default=float)
-    from lgi_gpu.metrics import format_table
+    from lgi_gpu.evaluation.metrics import format_table
 
     print(format_table(report["rows"], [("label", "method"), ("mean", "mean mm"), ("p95", "p95 mm"),
                                         ("max", "max mm"), ("residual_max", "residual max mm"),
@@ -472,7 +472,7 @@ def _file_take(index, args) -> m.Take:
     jitter, not a vertex error."""
     from types import SimpleNamespace
 
-    from lgi_gpu.capture.cli_support import read_take_for_solve
+    from lgi_gpu.cli.capture_support import read_take_for_solve
 
     read = read_take_for_solve(index, SimpleNamespace(markers=args.take, mapping=args.mapping, units=args.units,
                                                        fps=None, stabilise=args.stabilise, skip_frame_check=False))
@@ -483,7 +483,7 @@ def _file_take(index, args) -> m.Take:
 
 
 def _take_length(name: str) -> int:
-    from lgi_gpu.ict import load_embedded_take
+    from lgi_gpu.datasets.ict import load_embedded_take
 
     return load_embedded_take(name).n_frames
 

@@ -1,0 +1,1 @@
+"""The ``lgi`` command line: every subcommand, its arguments and their defaults."""

@@ -1,0 +1,1 @@
+"""The model, the index, the solve driver and its stages, and the backends that run them."""

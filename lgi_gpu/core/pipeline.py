@@ -1,0 +1,702 @@
+"""The whole data flow: build stages, then solve stages, in order.
+
+Build (once per dataset and marker layout)::
+
+    dataset, layout
+      -> stitching: geodesic distances, Voronoi neighbours, natural-neighbour weights in UV
+      -> point clouds: every bundle on every shape
+      -> pruning, simplices (overlapping tetrahedra), hull facets, per bundle
+      -> uniform grid over each bundle's simplices
+      -> LgiIndex (saved with lgi_gpu.core.index.save_index)
+
+Solve (per take). Every stage is a method of a backend (:class:`lgi_gpu.core.stages.SolveStages`:
+:class:`lgi_gpu.core.backends.NumpyStages` or :class:`lgi_gpu.kernels.stages.WarpStages`), and this module
+is the only place their order is written: :func:`solve_fit` for the fit, :func:`paper_stages` for
+the paper's stages 1-5, :func:`blend_take` for the blend of both (the jaw, tag and smoothing paths
+blend through it too, :class:`lgi_gpu.variants.index_set.Blender`). The default, the neighbourhood
+fit (``SolveParams.method = "fit"``, :mod:`lgi_gpu.fallback.local_fit`)::
+
+    markers (F, J, 3), NaN = missing
+      -> noise: given, or estimated from the take (Kalman likelihood)
+      -> temporal filter: Kalman + RTS smoother per marker, its motion chosen by likelihood
+      -> per set of present markers: the global and local inverses (host, float64, cached)
+      -> global coefficients: a ridge fit of every shape to every marker
+      -> local coefficients: per bundle, every shape fitted to its neighbourhood's markers
+      -> natural-neighbour blend of the local fits into dense meshes
+
+The paper's solve (``method = "paper"``)::
+
+    markers (F, J, 3), NaN = missing
+      -> the present (frame, bundle) pairs (upload_take: on Warp the take goes up once)
+      -> project onto each cloud's span (project_to_span)
+      -> containing simplices (containing_simplices: grid lookup + barycentric weights)
+      -> projection onto the hull for bundles outside every simplex (project_outside),
+         one candidate list per pair (merge_candidates)
+      -> neighbour-fit cost of every candidate (costs)
+      -> choice along time per bundle, gathered into (F, J) arrays (choose_over_time, gather)
+      -> natural-neighbour blend of the local geometry into dense meshes (blend_vertices per set of
+         present markers; results and vertices come down once, to_host)
+"""
+
+from __future__ import annotations
+
+import time
+import weakref
+from collections import OrderedDict
+from dataclasses import asdict, dataclass
+
+import numpy as np
+import scipy.sparse as sp
+from tqdm.auto import tqdm
+
+from lgi_gpu.core import build_workers
+from lgi_gpu.core.backends import as_stages, get_backend
+from lgi_gpu.fallback import index_build, local_fit, temporal
+from lgi_gpu.fallback.index_build import TetParams
+from lgi_gpu.fallback.stitching import StitchingData
+from lgi_gpu.core.index import LgiIndex, mesh_stitching
+from lgi_gpu.core.model import BundleLayout, Dataset, SolveResult
+from lgi_gpu.core.stages import (Candidates, Costs, HullCandidates, LocalGeometry, PaperChoice, SolveStages, Spanned,
+                            TakePairs)
+
+__all__ = ["BuildParams", "SolveParams", "build_index", "solve", "solve_fit", "paper_stages", "blend_take",
+           "candidate_simplices", "get_backend", "validate_markers"]
+
+
+@dataclass(frozen=True)
+class BuildParams:
+    """Index build options.
+
+    Attributes
+    ----------
+    tets : TetParams
+        Pruning and tetrahedralisation (:class:`lgi_gpu.fallback.index_build.TetParams`).
+    grid_target_per_cell : float
+        Roughly how many simplices each grid cell lists.
+    weight_method : {"exact", "moderngl", "opencl", "auto"}
+        How natural-neighbour weights are computed, at build time and whenever markers drop out:
+        exact Sibson coordinates (NumPy), or rasterised in UV by a GL or OpenCL device
+        (:mod:`lgi_gpu.stitching.nn_weights`). "auto" uses a GPU rasteriser when one exists, else exact.
+    weight_resolution : int
+        Pixels per side of the rasterised UV chart.
+    """
+
+    tets: TetParams = TetParams()
+    grid_target_per_cell: float = 4.0
+    weight_method: str = "exact"
+    weight_resolution: int = 1024
+
+
+SOLVE_METHODS = ("fit", "paper")
+
+
+@dataclass(frozen=True)
+class SolveParams:
+    """Solve options.
+
+    Attributes
+    ----------
+    method : {"fit", "paper"}
+        "fit" (default): each bundle's local geometry is every dataset shape fitted to its own and
+        its neighbours' markers, weighted by their noise, pulled toward a global fit
+        (:mod:`lgi_gpu.fallback.local_fit`), on markers filtered over time. "paper": the paper's
+        solve, four shapes of a tetrahedron through each marker, exact through every marker.
+    noise_mm : (float, float) or None
+        Marker noise standard deviation in mm, across and along the depth axis. None estimates
+        it from the take (:func:`lgi_gpu.fallback.temporal.estimate_noise`). (0, 0) means exact
+        markers: the fit then passes through every present marker. "fit" only.
+    depth_axis : int
+        The capture's depth axis (0, 1 or 2) in dataset coordinates. "fit" only.
+    temporal_filter : bool
+        Smooth the markers over time before the fit ("fit" only; needs the frame rate).
+    global_prior, local_prior : float
+        Prior standard deviation of a shape weight in the global fit, and of a bundle's deviation
+        from it. Chosen on the held-out take alex_rom_4 (``perf/heldout_benchmark.py``).
+    rings : int
+        A bundle's neighbourhood: itself and its stitching neighbours out to this many rings.
+    units_per_mm : float
+        Dataset units per millimetre (0.1: the ICT face is in centimetres).
+    temporal_weight : float
+        "paper" only: cost (dataset units, like the neighbour fit RMS) of switching to a simplex
+        sharing no shape with the previous frame's; 0 turns the temporal criterion off.
+    """
+
+    method: str = "fit"
+    noise_mm: tuple | None = None
+    depth_axis: int = 2
+    temporal_filter: bool = True
+    global_prior: float = 0.03
+    local_prior: float = 0.01
+    rings: int = 2
+    units_per_mm: float = 0.1
+    temporal_weight: float = 0.01
+
+    def __post_init__(self):
+        if self.method not in SOLVE_METHODS:
+            raise ValueError(f"method must be one of {SOLVE_METHODS}, got {self.method!r}")
+        # A negative weight would reward switching shapes; NaN would make every choice compare false.
+        if not (np.isfinite(self.temporal_weight) and self.temporal_weight >= 0):
+            raise ValueError(f"temporal_weight must be a finite number >= 0, got {self.temporal_weight}")
+        for name in ("global_prior", "local_prior", "units_per_mm"):
+            value = getattr(self, name)
+            if not (np.isfinite(value) and value > 0):
+                raise ValueError(f"{name} must be a finite number > 0, got {value}")
+        if self.noise_mm is not None:
+            noise = np.asarray(self.noise_mm, dtype=np.float64)
+            if noise.shape != (2,) or not np.all(np.isfinite(noise)) or np.any(noise < 0):
+                raise ValueError(f"noise_mm must be two finite numbers >= 0 (across, along depth), got {self.noise_mm}")
+        if self.depth_axis not in (0, 1, 2):
+            raise ValueError(f"depth_axis must be 0, 1 or 2, got {self.depth_axis}")
+        if int(self.rings) != self.rings or self.rings < 0:
+            raise ValueError(f"rings must be an integer >= 0, got {self.rings}")
+
+
+WEIGHTS_CACHE_SIZE = 64  # distinct sets of present markers kept per index (occlusions come in runs)
+
+
+def clear_weight_cache(stitching: StitchingData | None = None, *, tables: bool = False) -> None:
+    """Forget the cached re-weightings of ``stitching`` (default: of every stitching state), for a
+    benchmark's fresh start; solves then re-weight anew. ``tables`` drops the locality tables of
+    ``stitching`` too (each marker's removal, built once per state: the build-time part)."""
+    caches = _WEIGHTS_CACHE.values() if stitching is None else [_WEIGHTS_CACHE.get(id(stitching), {})]
+    for cache in caches:
+        cache.clear()
+    if tables and stitching is not None:
+        stitching._cache.pop("removal_tables", None)
+
+
+def stitching_weights(stitching: StitchingData, present: np.ndarray, method: str, resolution: int, *,
+                      backend: str | None = None):
+    """Natural-neighbour weights over the present bundles: CSR (offsets, bundle ids, weights).
+
+    ``present`` (J,) gives one CSR. ``present`` (S, J) gives a list of S, re-weighting every set not
+    cached in one batched pass (the exact method: :meth:`StitchingData.weights_many`, its area pass
+    on ``backend``'s device for ``warp-cpu``/``warp-cuda``; a rasterised method: one set after
+    another through its session), all kept in the cache, however many.
+
+    The last WEIGHTS_CACHE_SIZE results (or the last batch, if larger) are kept per stitching state,
+    so a preview session that solves frame after frame re-weights once per new set of missing
+    markers, not once per frame.
+    """
+    from lgi_gpu.stitching.nn_weights import natural_neighbour_weights
+
+    if id(stitching) not in _WEIGHTS_CACHE:
+        _WEIGHTS_CACHE[id(stitching)] = OrderedDict()
+        weakref.finalize(stitching, _WEIGHTS_CACHE.pop, id(stitching), None)  # dies with its state
+    cache = _WEIGHTS_CACHE[id(stitching)]
+    masks = np.asarray(present, dtype=bool)
+    batch = masks.ndim == 2
+    masks = masks.reshape(-1, masks.shape[-1]) if masks.ndim else masks
+    keys = [(m.tobytes(), method, int(resolution)) for m in masks]
+    todo = [k for k, key in enumerate(keys) if key not in cache and key not in {keys[i] for i in range(k)}]
+    if todo and method == "exact" and batch:
+        areas = None  # the NumPy oracle's area pass
+        if backend in ("warp-cpu", "warp-cuda"):
+            from lgi_gpu.kernels.reweight import half_plane_areas  # Warp loads only for a Warp backend
+
+            device = "cpu" if backend == "warp-cpu" else "cuda:0"
+            areas = lambda *pairs: half_plane_areas(*pairs, device=device)  # noqa: E731
+        computed = stitching.weights_many(masks[todo], areas=areas)
+    else:
+        computed = [tuple(natural_neighbour_weights(stitching, masks[k], method=method, resolution=resolution))
+                    for k in todo]
+    for k, csr in zip(todo, computed):
+        cache[keys[k]] = tuple(csr)
+    for key in keys:
+        cache.move_to_end(key)
+    # Only a call that added results evicts, and never its own: a prepared batch stays whole while
+    # the frames look it up.
+    while todo and len(cache) > max(WEIGHTS_CACHE_SIZE, len(keys)):
+        cache.popitem(last=False)
+    out = [cache[key] for key in keys]
+    return out if batch else out[0]
+
+
+_WEIGHTS_CACHE: dict[int, OrderedDict] = {}
+
+
+def present_weights(index: LgiIndex, present: np.ndarray, *, backend: str | None = None):
+    """The stitching CSR of one frame's present markers: the index's own when all are present,
+    else re-weighted by the index's weight method (cached, :func:`stitching_weights`).
+
+    ``present`` (S, J), say every distinct set of a take or chunk, gives a list of S CSRs from one
+    batched re-weighting, and leaves them all in the cache: call it once before the solve's other
+    stages and the per-frame calls that follow only look up.
+    """
+    masks = np.asarray(present, dtype=bool)
+    method = index.params.get("weight_method", "exact")
+    resolution = index.params.get("weight_resolution", 1024)
+    own = (index.stitch_offsets, index.stitch_bundles, index.stitch_weights)
+    if masks.ndim == 1:
+        return own if masks.all() else stitching_weights(index.stitching(), masks, method, resolution)
+    partial = np.flatnonzero(~masks.all(axis=1))
+    out = [own] * len(masks)
+    if partial.size:
+        for k, csr in zip(partial, stitching_weights(index.stitching(), masks[partial], method, resolution,
+                                                     backend=backend)):
+            out[k] = csr
+    return out
+
+
+def prepare_present_weights(index: LgiIndex, present: np.ndarray, stages: SolveStages) -> None:
+    """Re-weight every distinct set of present markers of a take (F, J) in one batched pass, on the
+    solve's backend, before the blend: its per-set calls of :func:`present_weights` then only look up."""
+    partial = present[~present.all(axis=1) & present.any(axis=1)]
+    if partial.size:
+        present_weights(index, np.unique(partial, axis=0), backend=stages.name)
+
+
+def _progress(iterable, enabled: bool, **kwargs):
+    return tqdm(iterable, disable=not enabled, leave=False, mininterval=0.5, **kwargs)
+
+
+def build_index(dataset: Dataset, layout: BundleLayout, *, params: BuildParams | None = None,
+                progress: bool = False, log=print, workers: int | None = 1) -> LgiIndex:
+    """Build the local geometric index of ``dataset`` for the markers of ``layout``.
+
+    Parameters
+    ----------
+    dataset : Dataset
+    layout : BundleLayout
+    params : BuildParams, optional
+    progress : bool
+        Show a progress bar over the bundles.
+    log : callable or None
+        Receives one line of counts (points kept, simplices kept and removed, seconds, workers).
+    workers : int or None
+        Processes tetrahedralising bundles (stage 3 and the grid): 1 builds in this process;
+        None or 0 uses every core this process may run on. The index is identical whatever the
+        number (each bundle is built alone and the results are gathered in bundle order), so it
+        is not recorded in the index. Workers are spawned processes that import the main
+        script: a script building with workers != 1 must do so under ``if __name__ == "__main__":``.
+
+    Returns
+    -------
+    LgiIndex
+    """
+    params = params or BuildParams()
+    layout.check_against(dataset)
+    start = time.perf_counter()
+    n_bundles = layout.n_bundles
+    workers = build_workers.resolve_workers(workers, n_bundles)
+
+    # Stage 1: stitching. Natural-neighbour weights in UV over the geodesic Voronoi diagram;
+    # bundles whose patches overlap are each other's neighbours.
+    distances = StitchingData.build(dataset, layout).distances.astype(np.float32)
+    # Rebuilt from the float32 arrays the index stores, so a loaded index stitches identically.
+    stitching = mesh_stitching(dataset.neutral, dataset.faces, dataset.uv, dataset.face_uv, dataset.marker_region,
+                               layout.names, layout.triangles, layout.barycentric, distances)
+    stitch_offsets, stitch_bundles, stitch_weights = stitching_weights(
+        stitching, np.ones(n_bundles, dtype=bool), params.weight_method, params.weight_resolution)
+    neighbour_offsets, neighbours = index_build.patch_overlap_neighbours(stitch_offsets, stitch_bundles, n_bundles)
+
+    # Stage 2: point clouds. Every bundle on every shape (row 0: the neutral).
+    # From the float32 arrays the index stores, so the blend reproduces every bundle exactly.
+    neutral32, shapes32 = dataset.neutral.astype(np.float32), dataset.shapes.astype(np.float32)
+    bundle_points = index_build.bundle_point_clouds(shapes32, layout.triangles, layout.barycentric, neutral32)
+    extent = float(np.ptp(dataset.neutral, axis=0).max())
+    absolute_tolerance = max(params.tets.prune_tolerance, 1e-7 * extent)
+
+    # Stage 3: per bundle, pruning, simplices and hull facets (and stage 4's grid over them).
+    bar = _progress(None, progress, total=n_bundles, desc="tetrahedralising", unit="bundle")
+    parts = build_workers.map_bundles(bundle_points, neighbour_offsets, neighbours, absolute_tolerance, params.tets,
+                                      params.grid_target_per_cell, workers, bar)
+    bar.close()
+
+    def offsets(arrays):
+        return np.concatenate([[0], np.cumsum([len(a) for a in arrays])]).astype(np.int64)
+
+    simplex_offsets = offsets([p["simplices"] for p in parts])
+    facet_owner = np.concatenate([p["facet_owner"] + simplex_offsets[j] for j, p in enumerate(parts)])
+    ranks = np.array([p["rank"] for p in parts], dtype=np.int64)
+    origins = np.array([p["origin"] for p in parts], dtype=np.float64).reshape(n_bundles, 3)
+    projectors = np.array([p["projector"] for p in parts], dtype=np.float64).reshape(n_bundles, 3, 3)
+    removed_degenerate = sum(p["removed_degenerate"] for p in parts)
+    removed_quality = sum(p["removed_quality"] for p in parts)
+
+    # Stage 4: a uniform grid per bundle over its simplices' bounding boxes (built with stage 3).
+    grid = index_build.concatenate_grids([p["grid"] for p in parts], simplex_offsets)
+
+    index = LgiIndex(
+        neutral=neutral32,
+        triangles=dataset.triangles(),
+        faces=dataset.faces, face_uv=dataset.face_uv, uv=dataset.uv.astype(np.float32),
+        shapes=np.concatenate([np.zeros((1,) + shapes32.shape[1:], np.float32), shapes32]),
+        shape_names=np.array(("neutral",) + dataset.names),
+        bundle_names=np.array(layout.names),
+        bundle_triangles=layout.triangles, bundle_barycentric=layout.barycentric,
+        bundle_points=bundle_points,
+        cloud_offsets=offsets([p["kept"] for p in parts]),
+        cloud_shapes=np.concatenate([p["kept"] for p in parts]),
+        bundle_rank=ranks, span_origin=origins, span_projector=projectors,
+        simplex_offsets=simplex_offsets, simplex_shapes=np.concatenate([p["simplices"] for p in parts]),
+        facet_offsets=offsets([p["facets"] for p in parts]),
+        facet_shapes=np.concatenate([p["facets"] for p in parts]),
+        facet_owner=facet_owner,
+        grid_origin=grid["origin"], grid_cell_size=grid["cell_size"], grid_dims=grid["dims"],
+        grid_cell_offset=grid["cell_offset"], grid_cell_start=grid["cell_start"],
+        grid_cell_simplices=grid["cell_simplices"],
+        neighbour_offsets=neighbour_offsets, neighbours=neighbours,
+        geodesic_distances=distances,
+        stitch_offsets=stitch_offsets, stitch_bundles=stitch_bundles, stitch_weights=stitch_weights,
+        marker_region=int(dataset.marker_region),
+        params={"tets": asdict(params.tets), "grid_target_per_cell": params.grid_target_per_cell,
+                "weight_method": params.weight_method, "weight_resolution": params.weight_resolution},
+        dataset_fingerprint=dataset.fingerprint(), layout_fingerprint=layout.fingerprint(),
+    )
+    index._derived["stitching"] = stitching
+    if log is not None:
+        summary = index.summary()
+        log(f"index: {n_bundles} bundles, {dataset.n_shapes} shapes, points kept {summary['points_kept']} "
+            f"(mean {summary['points_per_bundle_mean']:.1f}/bundle), simplices kept {index.n_simplices}, "
+            f"removed {removed_degenerate} degenerate + {removed_quality} badly shaped, "
+            f"cloud ranks {summary['ranks']}, {time.perf_counter() - start:.1f} s "
+            f"({workers} worker{'s' if workers > 1 else ''})")
+    return index
+
+
+def validate_markers(markers, n_bundles: int, names=None, bundle_names=None) -> np.ndarray:
+    """Check a take's markers; return (F, J, 3) float64 with NaN for missing samples.
+
+    A marker with any NaN coordinate is missing. Infinite values, a coordinate beyond any plausible
+    face extent (more than 1e6 dataset units from the origin), a wrong shape or wrong names raise
+    ValueError naming the markers.
+    """
+    max_coordinate = 1e6  # dataset units: 10 km for a face in centimetres, 1 km in millimetres
+    try:
+        markers = np.asarray(markers, dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"markers are not a numeric array: {exc}") from None
+    if markers.ndim == 2 and markers.shape[1] == 3:
+        markers = markers[None]
+    if markers.ndim != 3 or markers.shape[2] != 3:
+        raise ValueError(f"markers must have shape (frames, bundles, 3), got {markers.shape}")
+    if markers.shape[0] == 0:
+        raise ValueError("markers hold no frames")
+    if markers.shape[1] != n_bundles:
+        raise ValueError(f"markers have {markers.shape[1]} bundles but the index has {n_bundles}")
+    if np.isinf(markers).any():
+        frame, bundle = np.argwhere(np.isinf(markers).any(axis=2))[0]
+        raise ValueError(f"markers hold infinite values (first at frame {frame}, bundle {bundle}); "
+                         "use NaN for a missing marker")
+    with np.errstate(invalid="ignore"):
+        huge = np.abs(markers) > max_coordinate  # NaN compares false: missing samples pass
+    if huge.any():
+        frame, bundle = np.argwhere(huge.any(axis=2))[0]
+        raise ValueError(f"markers hold {int(huge.any(axis=2).sum())} samples beyond any plausible face extent "
+                         f"(|coordinate| > {max_coordinate:g} dataset units; first at frame {frame}, bundle "
+                         f"{bundle}: {markers[frame, bundle].tolist()}); fix them or use NaN for a missing marker")
+    if names is not None and bundle_names is not None:
+        names = [str(n) for n in names]
+        if names != [str(n) for n in bundle_names]:
+            missing = sorted(set(map(str, bundle_names)) - set(names))
+            extra = sorted(set(names) - set(map(str, bundle_names)))
+            raise ValueError(f"marker names do not match the index's bundles: missing {missing[:5]}, "
+                             f"unknown {extra[:5]}" + ("" if missing or extra else " (order differs)"))
+    missing = np.isnan(markers).any(axis=2)
+    markers[missing] = np.nan
+    return markers
+
+
+def candidate_simplices(stages: SolveStages, index: LgiIndex, pair_markers: np.ndarray, pair_bundle: np.ndarray):
+    """The paper solve's candidate stages (1-3) alone, for pairs given without their take.
+
+    Parameters
+    ----------
+    stages : SolveStages (:func:`lgi_gpu.core.backends.get_backend`)
+    index : LgiIndex
+    pair_markers : (N, 3) float array ; pair_bundle : (N,) int array
+
+    Returns
+    -------
+    pair, simplex : (C,) int64 ; weights : (C, 4) float64
+        Sorted by (pair, simplex); every pair has at least one candidate.
+    outside : (K,) int64
+        Pairs no simplex contained (their candidates hold the closest hull point).
+    """
+    take = stages.upload_pairs(np.asarray(pair_markers, dtype=np.float64), np.asarray(pair_bundle, dtype=np.int64))
+    if take.n_pairs == 0:
+        return np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros((0, 4)), np.zeros(0, np.int64)
+    trace = paper_stages(stages, index, take, temporal_weight=0.0, candidates_only=True)
+    host = stages.to_host
+    return (np.asarray(host(trace.candidates.pair), dtype=np.int64),
+            np.asarray(host(trace.candidates.simplex), dtype=np.int64),
+            np.asarray(host(trace.candidates.weights), dtype=np.float64),
+            np.asarray(host(trace.hull.outside), dtype=np.int64))
+
+
+@dataclass(eq=False)
+class PaperStages:
+    """What each stage of the paper's solve returned (backend-native, :mod:`lgi_gpu.core.stages`); the
+    candidate stages' fields only when the take has a present marker."""
+
+    take: TakePairs
+    spanned: Spanned | None = None
+    inside: Candidates | None = None
+    hull: HullCandidates | None = None
+    candidates: Candidates | None = None
+    costs: Costs | None = None
+    chosen: object | None = None
+    choice: PaperChoice | None = None
+
+
+def paper_stages(stages: SolveStages, index: LgiIndex, take: TakePairs, temporal_weight: float, *,
+                 candidates_only: bool = False) -> PaperStages:
+    """The paper's solve, stages 1-5, in order: the one place their order is written.
+
+    Parameters
+    ----------
+    stages : SolveStages
+    index : LgiIndex
+    take : TakePairs
+        From ``stages.upload_take`` (or ``stages.upload_pairs`` with ``candidates_only``).
+    temporal_weight : float
+        :attr:`SolveParams.temporal_weight`.
+    candidates_only : bool
+        Stop after the candidates (stages 1-3): ``costs``, ``chosen`` and ``choice`` stay None.
+
+    Returns
+    -------
+    PaperStages
+    """
+    trace = PaperStages(take=take)
+    if take.n_pairs:
+        # Stage 1: onto each cloud's span (identity for full-rank clouds).
+        trace.spanned = stages.project_to_span(take, index)
+        # Stage 2: containing simplices, via the grid.
+        trace.inside = stages.containing_simplices(trace.spanned, take, index)
+        # Stage 3: pairs no simplex contains are projected onto the hull; one candidate list per pair.
+        trace.hull = stages.project_outside(trace.spanned, trace.inside, take, index)
+        trace.candidates = stages.merge_candidates(trace.inside, trace.hull, take)
+        if candidates_only:
+            return trace
+        # Stage 4: how well each candidate's local geometry fits the neighbouring markers, plus the
+        # candidate's own distance to its marker (non-zero only for projected bundles).
+        trace.costs = stages.costs(trace.candidates, take, index)
+        # Stage 5: one candidate per pair, along time, gathered into (F, J) arrays.
+        trace.chosen = stages.choose_over_time(trace.candidates, trace.costs, take, index, temporal_weight)
+    trace.choice = stages.gather(take, index, trace.candidates, trace.hull, trace.costs, trace.chosen)
+    return trace
+
+
+def blend_take(stages: SolveStages, mesh, geometry: LocalGeometry, present: np.ndarray, weights_for_mask, *,
+               progress: bool = False) -> np.ndarray:
+    """Stage 6 of both solves: the natural-neighbour blend, one stitching per set of present markers.
+
+    Parameters
+    ----------
+    stages : SolveStages
+    mesh : LgiIndex or lgi_gpu.core.stages.BlendMesh
+        What the shape ids index (``neutral``, ``shapes``, ``n_vertices``).
+    geometry : LocalGeometry
+        Backend-native, (F, J, K).
+    present : (F, J) bool
+    weights_for_mask : callable
+        ``mask (J,) bool -> (offsets, bundles, weights)``, the stitching CSR over the present bundles.
+    progress : bool
+
+    Returns
+    -------
+    (F, V, 3) host array in ``stages.vertex_dtype``; frames with no marker are the neutral.
+    """
+    n_frames = present.shape[0]
+    dense = np.zeros((n_frames, mesh.n_vertices, 3), dtype=stages.vertex_dtype)
+    masks, mask_of_frame = np.unique(present, axis=0, return_inverse=True)
+    mask_of_frame = mask_of_frame.ravel()
+    per_call = stages.blend_chunk_frames(mesh.n_vertices)
+    bar = tqdm(total=n_frames, disable=not progress, leave=False, mininterval=0.5, desc="blending", unit="frame")
+    for m, mask in enumerate(masks):
+        frames = np.flatnonzero(mask_of_frame == m)
+        if not mask.any():
+            dense[frames] = mesh.neutral  # no marker at all: nothing to reconstruct from
+            bar.update(frames.size)
+            continue
+        stitching = weights_for_mask(mask)
+        for chunk in np.array_split(frames, -(-frames.size // per_call)):
+            dense[chunk] = stages.to_host(stages.blend_vertices(mesh, geometry, chunk, stitching))
+            bar.update(chunk.size)
+    bar.close()
+    return dense
+
+
+def solve(index: LgiIndex, markers, *, backend: str | SolveStages = "numpy", params: SolveParams | None = None,
+          progress: bool = False, vertices: bool = True, fps: float = 30.0) -> SolveResult:
+    """Reconstruct a dense mesh per frame from the markers of a take.
+
+    Parameters
+    ----------
+    index : LgiIndex
+    markers : (F, J, 3) float array
+        Bundle positions per frame; NaN marks a missing marker (solved without it).
+    backend : {"numpy", "warp-cpu", "warp-cuda", "auto"} or SolveStages
+    params : SolveParams, optional
+    progress : bool
+        Show a progress bar over the blend.
+    vertices : bool
+        Skip the dense blend when False (the result's ``vertices`` is then empty).
+    fps : float
+        The take's frames per second: the temporal filter's clock (the ARKit takes are 30).
+
+    Returns
+    -------
+    SolveResult
+        Vertices are float64 on NumPy, float32 on Warp.
+    """
+    params = params or SolveParams()
+    stages = as_stages(backend)
+    markers = validate_markers(markers, index.n_bundles)
+    if params.method == "fit":
+        if not (np.isfinite(fps) and fps > 0):
+            raise ValueError(f"fps must be a finite number > 0, got {fps}")
+        return solve_fit(stages, index, markers, params, fps=float(fps), progress=progress, vertices=vertices)
+    present = ~np.isnan(markers).any(axis=2)
+    take = stages.upload_take(markers, present)
+    choice = paper_stages(stages, index, take, params.temporal_weight).choice
+    if vertices:
+        prepare_present_weights(index, present, stages)
+    dense = (blend_take(stages, index, choice.geometry, present, lambda mask: present_weights(index, mask),
+                        progress=progress) if vertices else np.zeros((0, index.n_vertices, 3)))
+    host = stages.to_host
+    return SolveResult(simplex=np.asarray(host(choice.simplex), dtype=np.int64),
+                       shape_ids=np.asarray(host(choice.geometry.shape_ids), dtype=np.int64),
+                       weights=np.asarray(host(choice.geometry.weights), dtype=np.float64),
+                       inside=np.asarray(host(choice.inside), dtype=bool),
+                       residual=np.asarray(host(choice.residual), dtype=np.float64), present=present, vertices=dense)
+
+
+# Noise assumed for takes too short to estimate their own (under a second): a typical optical
+# capture's, mm across and along depth.
+SHORT_TAKE_NOISE_MM = (0.3, 0.6)
+# Added to every marker variance (mm): keeps the fit's inverses well conditioned with exact markers,
+# far below any capture's noise. With exact markers the residual it leaves is carried (see solve_fit).
+NOISE_FLOOR_MM = 0.01
+OPERATOR_CACHE_SIZE = 64  # sets of present markers whose fit inverses are kept per fit model
+FIT_BLEND_CHUNK_FRAMES = 64  # frames per blend_fit call: bounds memory, paces the progress bar
+
+
+def fit_model(index: LgiIndex, rings: int) -> local_fit.FitModel:
+    """The index's fit matrices for neighbourhoods of ``rings`` rings (derived once, cached)."""
+    key = ("fit_model", int(rings))
+    if key not in index._derived:
+        index._derived[key] = local_fit.fit_model(index.bundle_points, index.shapes, index.neighbour_offsets,
+                                                  index.neighbours, int(rings))
+    return index._derived[key]
+
+
+_OPERATOR_CACHE: dict[int, OrderedDict] = {}
+
+
+def fit_operators(model: local_fit.FitModel, present: np.ndarray, variance: np.ndarray, params: SolveParams):
+    """:func:`lgi_gpu.fallback.local_fit.fit_operators` for one set of present markers, cached (a
+    take's gaps repeat the same sets frame after frame), and which bundles' local blocks differ
+    from the all-present ones. Sets with missing markers are downdated from the all-present
+    inverses (:func:`lgi_gpu.fallback.local_fit.downdated_operators`)."""
+    if id(model) not in _OPERATOR_CACHE:
+        _OPERATOR_CACHE[id(model)] = OrderedDict()
+        weakref.finalize(model, _OPERATOR_CACHE.pop, id(model), None)
+    cache = _OPERATOR_CACHE[id(model)]
+    key = (np.asarray(present, bool).tobytes(), np.asarray(variance, np.float64).tobytes(),
+           params.global_prior, params.local_prior)
+    if key in cache:
+        cache.move_to_end(key)
+        return cache[key]
+    present = np.asarray(present, bool)
+    if present.all():
+        global_inverse, local_inverse = local_fit.fit_operators(model, present, variance, params.global_prior,
+                                                                params.local_prior)
+        cache[key] = (global_inverse, local_inverse, np.zeros(present.size, dtype=bool))
+    else:
+        full = fit_operators(model, np.ones_like(present), variance, params)
+        cache[key] = local_fit.downdated_operators(model, present, *full[:2])
+    if len(cache) > OPERATOR_CACHE_SIZE:
+        cache.popitem(last=False)
+    return cache[key]
+
+
+def marker_noise_mm(stages: SolveStages, markers: np.ndarray, params: SolveParams, fps: float) -> tuple[float, float]:
+    """The noise (mm, across and along depth) the fit assumes: given, estimated, or for a short take assumed."""
+    if params.noise_mm is not None:
+        return float(params.noise_mm[0]), float(params.noise_mm[1])
+    if markers.shape[0] < fps:
+        return SHORT_TAKE_NOISE_MM
+    return temporal.estimate_noise(markers, fps, units_per_mm=params.units_per_mm, depth_axis=params.depth_axis,
+                                   chains=stages)
+
+
+def solve_fit(stages: SolveStages, index: LgiIndex, markers: np.ndarray, params: SolveParams, *, fps: float,
+              progress: bool = False, vertices: bool = True) -> SolveResult:
+    """The neighbourhood fit (``SolveParams.method == "fit"``) of validated markers; see :func:`solve`."""
+    n_frames, n_bundles = markers.shape[:2]
+    present = ~np.isnan(markers).any(axis=2)
+    noise_mm = marker_noise_mm(stages, markers, params, fps)
+    exact = noise_mm == (0.0, 0.0)
+    axis_noise = np.full(3, noise_mm[0])
+    axis_noise[params.depth_axis] = noise_mm[1]
+    noise_variance = np.tile((axis_noise * params.units_per_mm) ** 2, (n_bundles, 1))
+
+    # Temporal filter: the markers smoothed over the take, and their variance after smoothing.
+    fitted = markers
+    variance = noise_variance
+    if params.temporal_filter and not exact and n_frames >= 3 and present.any():
+        filtered = temporal.filter_markers(markers, noise_variance, fps, chains=stages)
+        fitted, variance = filtered.markers, filtered.variance
+    variance = variance + (NOISE_FLOOR_MM * params.units_per_mm) ** 2
+
+    model = fit_model(index, params.rings)
+    masks, operator = np.unique(present, axis=0, return_inverse=True)
+    operator = operator.ravel()
+    # Stage: the inverses per set of present markers (host, float64).
+    operators = [fit_operators(model, mask, variance, params) for mask in masks]
+    global_inverse = np.stack([o[0] for o in operators])
+    # Local blocks, each distinct one once: the all-present blocks, then those a gap changed.
+    full_local = fit_operators(model, np.ones(n_bundles, dtype=bool), variance, params)[1]
+    blocks, block_of = [full_local], np.tile(np.arange(n_bundles), (len(operators), 1))
+    n_blocks = n_bundles
+    for o, (_, local_inverse, changed) in enumerate(operators):
+        ids = np.flatnonzero(changed)
+        blocks.append(local_inverse[ids])
+        block_of[o, ids] = n_blocks + np.arange(ids.size)
+        n_blocks += ids.size
+    local_blocks = np.concatenate(blocks)
+    displacement = np.where(present[..., None], fitted - model.rest[None], 0.0).reshape(n_frames, 3 * n_bundles)
+    # Stages: global, then local coefficients of every frame.
+    beta = stages.global_coefficients(global_inverse, operator, displacement)
+    alpha = stages.local_coefficients(model, local_blocks, block_of, operator, displacement, beta, params.global_prior)
+
+    # Stage: the natural-neighbour blend, one call per set of present markers.
+    dense = np.zeros((n_frames if vertices else 0, index.n_vertices, 3))
+    residual = np.zeros((n_frames, n_bundles, 3))
+    if vertices:
+        prepare_present_weights(index, present, stages)
+        bar = tqdm(total=n_frames, disable=not progress, leave=False, mininterval=0.5, desc="blending", unit="frame")
+        for m, mask in enumerate(masks):
+            frames = np.flatnonzero(operator == m)
+            if not mask.any():
+                dense[frames] = index.neutral  # no marker at all: nothing to reconstruct from
+                bar.update(frames.size)
+                continue
+            offsets, bundles, weights = present_weights(index, mask)
+            for chunk in np.array_split(frames, -(-frames.size // FIT_BLEND_CHUNK_FRAMES)):
+                dense[chunk] = stages.blend_fit(model, beta[chunk], alpha[chunk], params.global_prior,
+                                                params.local_prior, index.neutral, offsets, bundles, weights)
+                if exact:
+                    # Exact markers: carry what the noise floor left, so the surface passes through
+                    # each present marker (its triangle is stitched to it alone).
+                    surface = _bundle_points(index, dense[chunk])
+                    carried = np.where(mask[None, :, None], markers[chunk] - surface, 0.0)   # (f, J, 3)
+                    stitch = sp.csr_matrix((weights, bundles, offsets), shape=(index.n_vertices, n_bundles))
+                    spread = stitch @ carried.transpose(1, 0, 2).reshape(n_bundles, -1)
+                    dense[chunk] += spread.reshape(index.n_vertices, chunk.size, 3).transpose(1, 0, 2)
+                bar.update(chunk.size)
+        bar.close()
+        residual = np.where(present[..., None], markers - _bundle_points(index, dense), 0.0)
+    return SolveResult(simplex=np.full((n_frames, n_bundles), -1, dtype=np.int64),
+                       shape_ids=np.zeros((n_frames, n_bundles, 4), dtype=np.int64),
+                       weights=np.tile(np.array([1.0, 0.0, 0.0, 0.0]), (n_frames, n_bundles, 1)),
+                       inside=np.zeros((n_frames, n_bundles), dtype=bool), residual=residual, present=present,
+                       vertices=dense, method="fit", noise_mm=noise_mm, fitted_markers=fitted)
+
+
+def _bundle_points(index: LgiIndex, vertices: np.ndarray) -> np.ndarray:
+    """(F, J, 3): each bundle's surface point on meshes (F, V, 3)."""
+    return np.einsum("fjkc,jk->fjc", vertices[:, index.bundle_triangles], index.bundle_barycentric)

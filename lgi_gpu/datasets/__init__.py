@@ -1,0 +1,1 @@
+"""What an index is built from: the embedded ICT face, OBJ-folder datasets, marker layouts."""

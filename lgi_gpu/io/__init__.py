@@ -1,0 +1,1 @@
+"""Files in and out: marker takes, result exports, NPZ archives, atomic writes."""

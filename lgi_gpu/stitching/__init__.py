@@ -1,0 +1,1 @@
+"""Natural-neighbour stitching weights: exact, or rasterised in UV by GL or OpenCL."""

@@ -1,0 +1,1 @@
+"""Index sets beyond the plain one: jaw skinning, tagged clouds, temporal smoothing, RBF blends."""
