@@ -28,7 +28,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from lgi_gpu.fallback.geodesics import local_ids, segments
-from lgi_gpu.fallback.sibson import (ChartPairs, _clipped_area, _polygon_sizes, chart_pairs, half_plane_areas,
+from lgi_gpu.fallback.sibson import (ChartPairs, clipped_area, polygon_sizes, chart_pairs, half_plane_areas,
                                      sibson_weights, voronoi_cells)
 
 __all__ = ["GroupRows", "QueryRows", "RemovalTables", "natural_neighbours"]
@@ -126,7 +126,7 @@ def natural_neighbours(sites: np.ndarray, queries: np.ndarray, domain) -> tuple[
         Site ids, ascending within each row: ``area(cell_j ∩ {|x - q| <= |x - s_j|}) > 0``.
     """
     cells = voronoi_cells(sites, domain)
-    sizes = _polygon_sizes(cells)
+    sizes = polygon_sizes(cells)
     # The part of cell j nearer q than s_j is empty unless q is within twice the cell's radius of s_j.
     radius = np.sqrt(np.max(np.sum((cells - sites[:, None, :]) ** 2, axis=2), axis=1))
     gap = np.linalg.norm(queries[:, None, :] - sites[None], axis=2)
@@ -135,7 +135,7 @@ def natural_neighbours(sites: np.ndarray, queries: np.ndarray, domain) -> tuple[
     for size in np.unique(sizes[site]):
         pick = np.flatnonzero(sizes[site] == size)
         q, s = queries[query[pick]], sites[site[pick]]
-        area[pick] = _clipped_area(cells[site[pick], :size], s - q, 0.5 * (q + s))
+        area[pick] = clipped_area(cells[site[pick], :size], s - q, 0.5 * (q + s))
     keep = area > 0.0
     offsets = np.zeros(len(queries) + 1, dtype=np.int64)
     np.cumsum(np.bincount(query[keep], minlength=len(queries)), out=offsets[1:])

@@ -13,7 +13,7 @@ from scipy.spatial import Delaunay, QhullError
 
 from lgi_gpu.fallback.geodesics import pairs_to_csr, segments
 
-__all__ = ["ON_SITE", "ChartPairs", "chart_pairs", "delaunay_neighbours", "half_plane_areas", "sibson_weights",
+__all__ = ["ON_SITE", "ChartPairs", "chart_pairs", "clipped_area", "polygon_sizes", "delaunay_neighbours", "half_plane_areas", "sibson_weights",
            "uv_chart", "voronoi_cells"]
 
 # A query this close to a site (in the sites' units) takes that site's weight alone: the cell it
@@ -73,7 +73,7 @@ def _clip(polygons: np.ndarray, normal: np.ndarray, point: np.ndarray) -> np.nda
     return points
 
 
-def _clipped_area(polygons: np.ndarray, normal: np.ndarray, point: np.ndarray) -> np.ndarray:
+def clipped_area(polygons: np.ndarray, normal: np.ndarray, point: np.ndarray) -> np.ndarray:
     """(N,) areas of padded convex polygons (N, M, 2) clipped to ``(x - point) . normal <= 0``.
 
     The shoelace sum of the clipped polygon, edge by edge and without building it: a kept edge
@@ -102,7 +102,7 @@ def _clipped_area(polygons: np.ndarray, normal: np.ndarray, point: np.ndarray) -
     return 0.5 * (total.sum(axis=1) + cross(exit_point, entry_point))
 
 
-def _polygon_sizes(polygons: np.ndarray) -> np.ndarray:
+def polygon_sizes(polygons: np.ndarray) -> np.ndarray:
     """(N,) vertices of padded polygons (N, M, 2) before their padding (the last vertex repeated)."""
     padding = np.all(polygons == polygons[:, -1:], axis=2)[:, ::-1]  # trailing run, reversed
     run = np.where(padding.all(axis=1), polygons.shape[1], np.argmin(padding, axis=1))
@@ -370,12 +370,12 @@ def sibson_weights(sites: np.ndarray, queries: np.ndarray, candidates=None, *,
     # Only the candidates' cells: a re-weighting of a few rows reads a few cells.
     used, cell_of = np.unique(ids, return_inverse=True)
     cells = voronoi_cells(sites, domain, used)
-    sizes = _polygon_sizes(cells)[cell_of]
+    sizes = polygon_sizes(cells)[cell_of]
     # Stolen area: the part of cell s closer to q than to s. Pairs are clipped in groups of one cell
     # size: padded to the largest cell, most would do twice the work.
     normal, point = s - q, 0.5 * (q + s)
     area = np.empty(ids.size)
     for size in np.unique(sizes):
         pick = np.flatnonzero(sizes == size)
-        area[pick] = _clipped_area(cells[cell_of[pick], :size], normal[pick], point[pick])
+        area[pick] = clipped_area(cells[cell_of[pick], :size], normal[pick], point[pick])
     return offsets, ids, _normalised(offsets, area, np.sum((q - s) ** 2, axis=1) < ON_SITE**2)

@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from lgi_gpu.capture.layout_from_take import closest_points
+from lgi_gpu.capture.alignment import closest_points
 from lgi_gpu.capture.takes import write_trc
 from lgi_gpu.datasets.ict import identity_actor, load_ict_face
 from lgi_gpu.datasets.layouts import default_layout

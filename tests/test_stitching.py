@@ -207,7 +207,7 @@ def test_stitching_clips_to_its_chart_by_default():
 
 
 def test_clipping_a_polygon_without_its_padding_gives_the_same_area():
-    """sibson_weights clips each cell with only its own vertices (_polygon_sizes): the padded and
+    """sibson_weights clips each cell with only its own vertices (polygon_sizes): the padded and
     the trimmed polygon must clip to the same area, whatever the half-plane."""
     rng = np.random.default_rng(5)
     polygons, sizes = [], []
@@ -219,10 +219,10 @@ def test_clipping_a_polygon_without_its_padding_gives_the_same_area():
     polygons = np.stack(polygons)
     polygons[0] = 0.0  # an empty cell (all zeros) has no vertex before its padding but one point
     sizes[0] = 1
-    np.testing.assert_array_equal(sibson._polygon_sizes(polygons), sizes)
+    np.testing.assert_array_equal(sibson.polygon_sizes(polygons), sizes)
     normal, point = rng.normal(size=(300, 2)), rng.uniform(-1.5, 1.5, (300, 2))
-    padded = sibson._clipped_area(polygons, normal, point)
-    trimmed = np.array([sibson._clipped_area(polygons[k:k + 1, :n], normal[k:k + 1], point[k:k + 1])[0]
+    padded = sibson.clipped_area(polygons, normal, point)
+    trimmed = np.array([sibson.clipped_area(polygons[k:k + 1, :n], normal[k:k + 1], point[k:k + 1])[0]
                         for k, n in enumerate(sizes)])
     np.testing.assert_allclose(trimmed, padded, rtol=0, atol=1e-14)
     assert 50 < np.count_nonzero(padded > 1e-3) < 290  # the clips cut: neither all kept nor all gone

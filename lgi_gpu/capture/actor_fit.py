@@ -211,7 +211,8 @@ def fit_actor_to_take(points, names, *, face=None, rounds: int = 4, max_distance
     ActorFit
         ``layout`` is the marker layout on the fitted neutral (on the ICT topology).
     """
-    from lgi_gpu.capture.layout_from_take import _triangles, closest_points, layout_from_points
+    from lgi_gpu.capture.alignment import closest_points, triangulate
+    from lgi_gpu.capture.layout_from_take import layout_from_points
     from lgi_gpu.datasets.ict import load_ict_face
 
     face = load_ict_face() if face is None else face
@@ -220,7 +221,7 @@ def fit_actor_to_take(points, names, *, face=None, rounds: int = 4, max_distance
     region = face.narrow_face_vertex_count
     initial = None
     rounds = max(1, int(rounds))
-    skin = _triangles(face.faces)
+    skin = triangulate(face.faces)
     for round_ in range(rounds):
         found = layout_from_points(points, names, neutral, face.faces, marker_region=region, max_distance=np.inf,
                                    near_distance=near_distance, initial=initial,

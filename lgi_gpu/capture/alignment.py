@@ -33,7 +33,8 @@ from scipy.optimize import least_squares
 from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
-__all__ = ["Alignment", "align_markers", "principal_frame", "starting_rotations", "refine_alignment"]
+__all__ = ["Alignment", "align_markers", "closest_points", "principal_frame", "starting_rotations", "refine_alignment",
+           "triangulate"]
 
 #: Share of the marker-surface pairs the coarse ICP fits and scores (the rest may be off the face).
 TRIM_SHARE = 0.75
@@ -41,6 +42,35 @@ TRIM_SHARE = 0.75
 SCREEN_ITERATIONS, COARSE_ITERATIONS, KEEP_STARTS = 4, 16, 6
 #: A pose whose median marker distance exceeds this (dataset units, 1.5 cm) is refused.
 MEDIAN_LIMIT = 1.5
+
+
+def triangulate(faces: np.ndarray) -> np.ndarray:
+    """(T, 3) triangles of a triangle or quad mesh's faces (each quad split along its 0-2 diagonal)."""
+    faces = np.asarray(faces, dtype=np.int64)
+    if faces.shape[1] == 3:
+        return faces
+    return np.concatenate([faces[:, [0, 1, 2]], faces[:, [0, 2, 3]]])
+
+
+def closest_points(points, vertices, triangles) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Closest surface point of each point: (distance (N,), triangle id (N,), barycentric (N, 3))."""
+    import igl
+
+    vertices = np.ascontiguousarray(vertices, dtype=np.float64)
+    triangles = np.ascontiguousarray(triangles, dtype=np.int64)
+    sq, tri, closest = igl.point_mesh_squared_distance(np.ascontiguousarray(points, dtype=np.float64),
+                                                       vertices, triangles)
+    corners = vertices[triangles[tri]]  # (N, 3, 3)
+    # Barycentric coordinates of the closest point (it lies in the triangle, up to rounding).
+    e0, e1, d = corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0], closest - corners[:, 0]
+    d00, d01, d11 = (e0 * e0).sum(1), (e0 * e1).sum(1), (e1 * e1).sum(1)
+    d20, d21 = (d * e0).sum(1), (d * e1).sum(1)
+    denom = np.where(np.abs(d00 * d11 - d01**2) > 0, d00 * d11 - d01**2, 1.0)
+    v = (d11 * d20 - d01 * d21) / denom
+    w = (d00 * d21 - d01 * d20) / denom
+    bary = np.clip(np.stack([1.0 - v - w, v, w], axis=1), 0.0, None)
+    bary /= bary.sum(axis=1, keepdims=True)
+    return np.sqrt(sq), tri, bary
 
 
 @dataclass(frozen=True, eq=False)
@@ -141,7 +171,6 @@ def refine_alignment(points, vertices, triangles, rotation, translation, *, robu
     -------
     rotation (3, 3), translation (3,)
     """
-    from lgi_gpu.capture.layout_from_take import closest_points
 
     points = np.asarray(points, dtype=np.float64)
     normals = np.cross(vertices[triangles[:, 1]] - vertices[triangles[:, 0]],
@@ -235,7 +264,6 @@ def align_markers(points, vertices, triangles, *, skin_triangles=None, names=Non
                     for label, r, t, _ in screened[:KEEP_STARTS]]
         start, rotation, translation, _ = min(finished, key=lambda entry: entry[3])
         n_starts = len(poses)
-    from lgi_gpu.capture.layout_from_take import closest_points
 
     skin = triangles if skin_triangles is None else np.asarray(skin_triangles, dtype=np.int64)
     rotation, translation = refine_alignment(src, vertices, skin, rotation, translation, robust_scale=robust_scale)

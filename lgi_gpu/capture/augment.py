@@ -26,14 +26,10 @@ import scipy.sparse as sp
 from scipy.sparse.linalg import splu
 from scipy.spatial.transform import Rotation
 
+from lgi_gpu.capture.alignment import triangulate
 from lgi_gpu.core.model import Dataset
 
 __all__ = ["arap_interpolate", "linear_interpolate", "edge_length_error", "augment_dataset"]
-
-
-def _triangles(faces) -> np.ndarray:
-    faces = np.asarray(faces, dtype=np.int64)
-    return faces if faces.shape[1] == 3 else np.concatenate([faces[:, [0, 1, 2]], faces[:, [0, 2, 3]]])
 
 
 def _frames(vertices: np.ndarray, triangles: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -86,7 +82,7 @@ def arap_interpolate(vertices_a, vertices_b, faces, ts, *, anchor_weight: float 
     b = np.asarray(vertices_b, dtype=np.float64)
     if a.shape != b.shape or a.ndim != 2 or a.shape[1] != 3:
         raise ValueError(f"the two poses must be (V, 3) arrays of one shape, got {a.shape} and {b.shape}")
-    triangles = _triangles(faces)
+    triangles = triangulate(faces)
     ts = np.atleast_1d(np.asarray(ts, dtype=np.float64))
     frame_a, area2 = _frames(a, triangles)
     frame_b, area2_b = _frames(b, triangles)
@@ -123,7 +119,7 @@ def edge_length_error(vertices, vertices_a, vertices_b, faces, t: float) -> floa
     An in-between that neither stretches nor shrinks the surface more than its ends do scores 0; a
     linear blend through a rotation shortens the rotating edges (the chord).
     """
-    triangles = _triangles(faces)
+    triangles = triangulate(faces)
     i, j = triangles[:, [0, 1, 2]].ravel(), triangles[:, [1, 2, 0]].ravel()
 
     def lengths(v):

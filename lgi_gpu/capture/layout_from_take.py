@@ -17,9 +17,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from lgi_gpu.capture.alignment import align_markers, closest_points, triangulate
 from lgi_gpu.core.model import BundleLayout
 
-__all__ = ["LayoutFit", "closest_points", "layout_from_points", "layout_from_take"]
+__all__ = ["LayoutFit", "layout_from_points", "layout_from_take"]
 
 
 @dataclass(frozen=True, eq=False)
@@ -57,34 +58,6 @@ class LayoutFit:
         listing = ", ".join(f"{name} {mm:.1f} mm" for name, mm in self.far[:12])
         return (f"{len(self.far)} markers lie off the face area (accepted, each bundle on the nearest point of the "
                 f"area): {listing}{', ...' if len(self.far) > 12 else ''}")
-
-
-def _triangles(faces: np.ndarray) -> np.ndarray:
-    faces = np.asarray(faces, dtype=np.int64)
-    if faces.shape[1] == 3:
-        return faces
-    return np.concatenate([faces[:, [0, 1, 2]], faces[:, [0, 2, 3]]])
-
-
-def closest_points(points, vertices, triangles) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Closest surface point of each point: (distance (N,), triangle id (N,), barycentric (N, 3))."""
-    import igl
-
-    vertices = np.ascontiguousarray(vertices, dtype=np.float64)
-    triangles = np.ascontiguousarray(triangles, dtype=np.int64)
-    sq, tri, closest = igl.point_mesh_squared_distance(np.ascontiguousarray(points, dtype=np.float64),
-                                                       vertices, triangles)
-    corners = vertices[triangles[tri]]  # (N, 3, 3)
-    # Barycentric coordinates of the closest point (it lies in the triangle, up to rounding).
-    e0, e1, d = corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0], closest - corners[:, 0]
-    d00, d01, d11 = (e0 * e0).sum(1), (e0 * e1).sum(1), (e1 * e1).sum(1)
-    d20, d21 = (d * e0).sum(1), (d * e1).sum(1)
-    denom = np.where(np.abs(d00 * d11 - d01**2) > 0, d00 * d11 - d01**2, 1.0)
-    v = (d11 * d20 - d01 * d21) / denom
-    w = (d00 * d21 - d01 * d20) / denom
-    bary = np.clip(np.stack([1.0 - v - w, v, w], axis=1), 0.0, None)
-    bary /= bary.sum(axis=1, keepdims=True)
-    return np.sqrt(sq), tri, bary
 
 
 def layout_from_points(points, names, vertices, faces, *, marker_region: int | None = None,
@@ -138,11 +111,10 @@ def layout_from_points(points, names, vertices, faces, *, marker_region: int | N
         raise ValueError(f"markers {absent[:8]} are missing in the neutral frame; pick a frame where every "
                          "marker is seen")
     vertices = np.asarray(vertices, dtype=np.float64)
-    skin = _triangles(faces)
+    skin = triangulate(faces)
     triangles = skin if marker_region is None else skin[np.all(skin < int(marker_region), axis=1)]
     alignment = None
     if align:
-        from lgi_gpu.capture.alignment import align_markers
 
         rows = None
         if landmarks:
