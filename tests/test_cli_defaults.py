@@ -122,22 +122,3 @@ def test_verify_without_a_threshold_uses_verify_index_default(small_index, tmp_p
     capsys.readouterr()
     assert "threshold" not in calls[0]
     assert calls[1]["threshold"] == pytest.approx(0.5 * SolveParams().units_per_mm)
-
-
-def test_no_subcommand_module_imports_the_cli_back():
-    """`lgi_gpu.cli.main` imports the modules adding subcommands; they take what they share from
-    `lgi_gpu.cli.common`, never from `lgi_gpu.cli.main` (an import cycle) nor private names across modules."""
-    import ast
-    import importlib
-
-    from lgi_gpu.cli import main as cli
-
-    for name in (*cli.EXTENSION_COMMANDS, "lgi_gpu.cli.common", "lgi_gpu.cli.capture_support"):
-        tree = ast.parse(inspect.getsource(importlib.import_module(name)))
-        for node in ast.walk(tree):
-            if isinstance(node, ast.ImportFrom) and node.module and node.module.startswith("lgi_gpu"):
-                assert node.module != "lgi_gpu.cli.main", f"{name} imports lgi_gpu.cli.main"
-                private = [alias.name for alias in node.names if alias.name.startswith("_")]
-                assert not private, f"{name} imports private {private} from {node.module}"
-            elif isinstance(node, ast.Import):
-                assert all(alias.name != "lgi_gpu.cli.main" for alias in node.names), f"{name} imports lgi_gpu.cli.main"

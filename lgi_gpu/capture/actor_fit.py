@@ -70,9 +70,9 @@ def _bundle_basis(layout: BundleLayout, base: np.ndarray, modes: np.ndarray) -> 
 def _bundle_normals(layout: BundleLayout, vertices: np.ndarray) -> np.ndarray:
     """(J, 3) unit normals of the layout's triangles on ``vertices`` (a bundle on a vertex: the
     vertex normal)."""
-    from lgi_gpu.datasets.ict import _vertex_normals, load_ict_face
+    from lgi_gpu.datasets.ict import vertex_normals, load_ict_face
 
-    normals = _vertex_normals(vertices, load_ict_face().faces)
+    normals = vertex_normals(vertices, load_ict_face().faces)
     n = np.einsum("jc,jcd->jd", layout.barycentric, normals[layout.triangles])
     return n / np.linalg.norm(n, axis=1, keepdims=True)
 

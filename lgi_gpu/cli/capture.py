@@ -1,6 +1,6 @@
 """``lgi`` subcommands of the capture workflow: ``layout-from-take``, ``fit-actor``, ``rig``.
 
-Registered through ``EXTENSION_COMMANDS`` in :mod:`lgi_gpu.cli.main`.
+Registered by :func:`lgi_gpu.cli.main.build_parser`.
 """
 
 from __future__ import annotations

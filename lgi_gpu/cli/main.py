@@ -9,14 +9,13 @@ reverse), a folder that cannot be written.
 from __future__ import annotations
 
 import argparse
-import importlib
 import sys
 import time
 from pathlib import Path
 
 import numpy as np
 
-from lgi_gpu.cli import set_commands
+from lgi_gpu.cli import batch, capture, preview, render, report, set_commands
 from lgi_gpu.cli.arguments import LgiArgumentParser, number, whole
 from lgi_gpu.cli.common import (SOLVE_DEFAULTS, UNITS_PER_MM, VERIFY_THRESHOLD, add_backend_option,
                                 add_dataset_options, add_method_options, add_solve_io_options,
@@ -27,9 +26,6 @@ from lgi_gpu.io.export import write_npz
 
 __all__ = ["main", "build_parser", "save_result", "solve_params"]
 
-# Modules adding subcommands: each has add_parser(subparsers), registering a parser whose
-# `func(args) -> int` runs the command.
-EXTENSION_COMMANDS: tuple[str, ...] = ("lgi_gpu.batch.runner", "lgi_gpu.cli.capture", "lgi_gpu.viz.render", "lgi_gpu.viz.report", "lgi_gpu.viz.preview", "lgi_gpu.cli.set_commands")
 
 
 DESCRIPTION = "lgi: a dense face mesh per frame from sparse facial markers, by local geometric indexing."
@@ -272,8 +268,8 @@ def build_parser() -> argparse.ArgumentParser:
     common(p)
     p.set_defaults(func=cmd_demo)
 
-    for module_name in EXTENSION_COMMANDS:
-        importlib.import_module(module_name).add_parser(sub)
+    for module in (batch, capture, render, report, preview, set_commands):  # each adds its subcommands
+        module.add_parser(sub)
     width = max(len(name) for name in sub.choices) + 2
     helps = {action.dest: action.help for action in sub._choices_actions}
     parser.epilog = "commands (lgi COMMAND --help for each):\n" + "\n".join(

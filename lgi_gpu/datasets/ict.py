@@ -311,7 +311,7 @@ def load_embedded_take(name: str) -> ArkitTake:
 # The non-linear actor
 
 
-def _vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     tris = np.concatenate([faces[:, [0, 1, 2]], faces[:, [0, 2, 3]]]) if faces.shape[1] == 4 else faces
     p = vertices.astype(np.float64)
     face_n = np.cross(p[tris[:, 1]] - p[tris[:, 0]], p[tris[:, 2]] - p[tris[:, 0]])
@@ -455,7 +455,7 @@ class ActorFace:
         self.corrective_pairs = tuple((names[i], names[j]) for _, i, j in pairs)
         self._pair_i = np.array([i for _, i, _ in pairs], dtype=np.int64)
         self._pair_j = np.array([j for _, _, j in pairs], dtype=np.int64)
-        normals = _vertex_normals(neutral, face.faces)
+        normals = vertex_normals(neutral, face.faces)
         dots = np.einsum("kvd,kvd->kv", expressions[self._pair_i], expressions[self._pair_j])
         bulge = float(corrective_strength) * np.sqrt(np.clip(dots, 0.0, None))
         self._pair_shapes = (bulge[:, :, None] * normals[None]).reshape(len(pairs), -1)  # (K, 3V)

@@ -197,7 +197,7 @@ def default_layout(face_or_dataset=None, *, count: int = DEFAULT_MARKER_COUNT) -
     BundleLayout
         Bundles exactly on vertices (``BundleLayout.from_vertices``).
     """
-    from lgi_gpu.datasets.ict import _vertex_normals, load_ict_face
+    from lgi_gpu.datasets.ict import vertex_normals, load_ict_face
 
     ict = load_ict_face()
     target = ict if face_or_dataset is None else face_or_dataset
@@ -212,7 +212,7 @@ def default_layout(face_or_dataset=None, *, count: int = DEFAULT_MARKER_COUNT) -
     region = int(getattr(target, "marker_region", None) or ict.narrow_face_vertex_count)
     region = min(region, ict.narrow_face_vertex_count)
     excluded = default_layout_exclusions(ict)
-    normals = _vertex_normals(neutral, ict.faces)
+    normals = vertex_normals(neutral, ict.faces)
     allowed = ~excluded["eyelid"] & ~excluded["inner_lip"]
     allowed[region:] = False
     # Markers must be seen: ray-test the non-convex middle of the face (nose, mouth) for occlusion.
