@@ -20,6 +20,8 @@ from __future__ import annotations
 import numpy as np
 import warp as wp
 
+from lgi_gpu.fallback.solve import simplex_tolerances
+
 __all__ = ["CONTAINMENT_TOLERANCE_F32", "span_correction", "containing_simplices", "exclusive_offsets",
            "grid_cell", "barycentric", "clip_convex", "exact_weights_arguments"]
 
@@ -120,7 +122,6 @@ def exact_weights_arguments(index, device) -> tuple[wp.array, wp.array, wp.array
     """Float64 first corners, barycentric matrices and the oracle's containment tolerances
     (:func:`lgi_gpu.fallback.solve.simplex_tolerances`) of every simplex, global coordinates, on
     ``device``; uploaded on first use and cached with the index: 104 bytes a simplex."""
-    from lgi_gpu.fallback.solve import simplex_tolerances
 
     key = ("warp_exact_weights", str(wp.get_device(device)))
     if key not in index._derived:

@@ -131,7 +131,7 @@ __kernel void steal_kernel(__global const int *labels, __global const uint *dist
 def create_context():
     """``(context, queue)`` on an OpenCL GPU device, else any device; :class:`PlatformUnavailable` if none."""
     try:
-        import pyopencl as cl
+        import pyopencl as cl  # heavy, imported on use: loads PyOpenCL
     except ImportError as exc:
         raise PlatformUnavailable(f"pyopencl is not installed ({exc}); pip install pyopencl "
                                   "(and pocl-binary-distribution for a CPU device)") from exc
@@ -170,7 +170,7 @@ class CLRaster(SpanCounts):
         self.grid = grid = RasterGrid.make(domain, resolution, len(query_uv))
         self.n_queries = len(query_uv)
         self.ctx, self.queue = ctx if ctx is not None else create_context()
-        import pyopencl as cl
+        import pyopencl as cl  # heavy, imported on use: loads PyOpenCL
         self.renderer = self.queue.device.name
         self.is_gpu = bool(self.queue.device.type & cl.device_type.GPU)
         self._program = cl.Program(self.ctx, _SOURCE).build()
@@ -216,7 +216,7 @@ class CLRaster(SpanCounts):
         self._base_labels = None
 
     def _const(self, array: np.ndarray):
-        import pyopencl as cl
+        import pyopencl as cl  # heavy, imported on use: loads PyOpenCL
 
         if array.size == 0:
             array = np.zeros(1, dtype=array.dtype)
@@ -224,7 +224,7 @@ class CLRaster(SpanCounts):
 
     def _upload(self, name: str, data: np.ndarray, nbytes: int = 0):
         """Copy ``data`` into the named cached buffer (at least ``nbytes``), growing it when too small."""
-        import pyopencl as cl
+        import pyopencl as cl  # heavy, imported on use: loads PyOpenCL
 
         data = np.ascontiguousarray(data)
         size = max(data.nbytes, nbytes, 4)
@@ -239,7 +239,7 @@ class CLRaster(SpanCounts):
 
     def mask(self) -> np.ndarray:
         """(R, R) bool chart mask, ``[row, column]``."""
-        import pyopencl as cl
+        import pyopencl as cl  # heavy, imported on use: loads PyOpenCL
 
         R = self.grid.resolution
         out = np.empty(R * R, dtype=np.uint8)
@@ -264,7 +264,7 @@ class CLRaster(SpanCounts):
 
     def label_map(self, site_uv) -> tuple[np.ndarray, np.ndarray]:
         """(R, R) int32 nearest site (-1 outside the mask) and (R, R) uint32 squared lattice distance."""
-        import pyopencl as cl
+        import pyopencl as cl  # heavy, imported on use: loads PyOpenCL
 
         self._run_labels(site_uv)
         R = self.grid.resolution
@@ -290,7 +290,7 @@ class CLRaster(SpanCounts):
         self._upload("base_counts", counts)
 
     def _keep_base_labels(self) -> None:
-        import pyopencl as cl
+        import pyopencl as cl  # heavy, imported on use: loads PyOpenCL
 
         R = self.grid.resolution
         if self._base_labels is None:
@@ -302,7 +302,7 @@ class CLRaster(SpanCounts):
     def _span_candidates(self, extra: np.ndarray):
         """The device buffer of ``base ++ extra`` (:class:`SpanCounts`): only ``extra`` is uploaded,
         the base again only when the buffer had to grow."""
-        import pyopencl as cl
+        import pyopencl as cl  # heavy, imported on use: loads PyOpenCL
 
         n_base = self._base.size
         grown = self._cap.get("span_cand", 0) < 4 * (n_base + extra.size)
@@ -316,7 +316,7 @@ class CLRaster(SpanCounts):
 
     def _run_steal(self, spans: np.ndarray, cand_buf, n_slots: int, n_base: int = 0) -> np.ndarray:
         """Run the steal over ``spans`` into ``cand_buf`` (labels already computed); (n_slots,) uint32."""
-        import pyopencl as cl
+        import pyopencl as cl  # heavy, imported on use: loads PyOpenCL
 
         R, grid = self.grid.resolution, self.grid
         span_buf = self._upload("spans", spans)

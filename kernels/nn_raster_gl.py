@@ -140,7 +140,7 @@ void main() {
 def create_context():
     """A headless moderngl context (EGL, GL 4.3+), or :class:`PlatformUnavailable` saying what is missing."""
     try:
-        import moderngl
+        import moderngl  # heavy, imported on use: loads moderngl
     except ImportError as exc:
         raise PlatformUnavailable(f"moderngl is not installed ({exc}); pip install moderngl glcontext") from exc
     try:
@@ -177,7 +177,7 @@ class GLRaster(SpanCounts):
         self.n_queries = len(query_uv)
         self._own_ctx = ctx is None
         self.ctx = ctx if ctx is not None else create_context()
-        import moderngl
+        import moderngl  # heavy, imported on use: loads moderngl
         self.renderer = self.ctx.info.get("GL_RENDERER", "")
         self.is_gpu = not any(name in self.renderer.lower() for name in _SOFTWARE_RENDERERS)
         R = grid.resolution
@@ -221,7 +221,7 @@ class GLRaster(SpanCounts):
         self._base = np.zeros(0, np.int32)
 
     def _draw_chart(self, triangles: np.ndarray) -> None:
-        import moderngl
+        import moderngl  # heavy, imported on use: loads moderngl
 
         ctx, grid = self.ctx, self.grid
         prog = ctx.program(vertex_shader=_MASK_VS, fragment_shader=_MASK_FS)
@@ -269,7 +269,7 @@ class GLRaster(SpanCounts):
     def _run_labels(self, site_uv, site_ids=None, changed=None) -> None:
         """Label map of ``site_uv`` (labels = ``site_ids``); with ``changed`` ((N,) int32 flags, uploaded
         first) also flag the cells that took a pixel of another site than in the base label map."""
-        import moderngl
+        import moderngl  # heavy, imported on use: loads moderngl
 
         sites = self.grid.snap(site_uv)
         ids = np.arange(len(sites), dtype=np.int32) if site_ids is None else np.asarray(site_ids, dtype=np.int32)
@@ -347,7 +347,7 @@ class GLRaster(SpanCounts):
 
     def _run_steal(self, spans: np.ndarray, cand_buf, n_slots: int, n_base: int = 0) -> np.ndarray:
         """Run the steal over ``spans`` into ``cand_buf`` (labels already computed); (n_slots,) uint32."""
-        import moderngl
+        import moderngl  # heavy, imported on use: loads moderngl
 
         self._upload("_spans", np.ascontiguousarray(spans, dtype=np.int32))[0].bind_to_storage_buffer(6)
         cand_buf.bind_to_storage_buffer(7)

@@ -62,6 +62,7 @@ from __future__ import annotations
 
 import glob
 import os
+import socket
 import time
 import zipfile
 from concurrent.futures import ThreadPoolExecutor
@@ -70,9 +71,12 @@ from pathlib import Path
 
 import numpy as np
 
-from lgi_gpu.io.atomic import atomic_open
+import lgi_gpu
 from lgi_gpu.capture.takes import MARKER_SUFFIXES, read_mapping, read_take_for_index
 from lgi_gpu.cli.common import BUILD_DEFAULTS, DEFAULT_BACKEND, SOLVE_DEFAULTS
+from lgi_gpu.core.backends import BACKENDS
+from lgi_gpu.core.index import LgiIndex
+from lgi_gpu.io.atomic import atomic_open
 from lgi_gpu.io.npz import write_npz_stream
 
 __all__ = ["BatchSettings", "TakeOutcome", "BatchReport", "expand_takes", "output_paths", "overlap_start",
@@ -116,8 +120,6 @@ class BatchSettings:
     gpus_per_task: float = 1.0
 
     def __post_init__(self):
-        from lgi_gpu.core.backends import BACKENDS
-
         if self.backend not in BACKENDS:
             raise ValueError(f"backend must be one of {BACKENDS}, got {self.backend!r}")
         if self.chunk_frames is not None and self.chunk_frames < 0:
@@ -128,7 +130,7 @@ class BatchSettings:
             raise ValueError(f"max_retries must be >= 0, got {self.max_retries}")
         if not (np.isfinite(self.gpus_per_task) and self.gpus_per_task > 0):
             raise ValueError(f"gpus_per_task must be > 0 (a fraction shares a GPU), got {self.gpus_per_task}")
-        from lgi_gpu.core.pipeline import SolveParams
+        from lgi_gpu.core.pipeline import SolveParams  # heavy, imported on use: loads potpourri3d
 
         SolveParams(method="paper", temporal_weight=self.temporal_weight)  # its check, before any task starts
 
@@ -203,7 +205,6 @@ def _check_worker_imports() -> None:
     packages: started inside a source checkout with a regular install, the workers would import the
     checkout's ``lgi_gpu/``, where ``kernels/`` and ``fallback/`` are not mapped in, and every take would fail.
     """
-    import lgi_gpu
 
     shadow = Path.cwd() / "lgi_gpu"
     if (shadow / "__init__.py").is_file() and shadow.resolve() != Path(lgi_gpu.__file__).resolve().parent:
@@ -270,7 +271,6 @@ def _check_cluster_address(address: str | None, timeout: float = 5.0) -> None:
     warnings, so a mistyped host or port would look like a hung batch. ``None`` and "auto" are
     Ray's to resolve (it fails at once when this machine runs no cluster).
     """
-    import socket
 
     if address is None or address in ("auto", "local"):
         return
@@ -424,9 +424,8 @@ def _worker_index(box):
     ``key`` names what was put in the object store, so the probe that resolves "auto" and the tasks
     after it share one fetch: the resolved method only makes a shallow copy with other params.
     """
-    import ray
+    import ray  # heavy, imported on use: loads Ray
 
-    from lgi_gpu.core.index import LgiIndex
 
     key, (ref,), weight_method = box
     if key not in _WORKER_INDEX:
@@ -448,7 +447,7 @@ def _worker_index(box):
 
 def _resolve_weight_method(index_box) -> tuple[str, str]:
     """What the index's weight method "auto" is on this worker: (method, device or fallback reasons)."""
-    from lgi_gpu.stitching.nn_weights import NaturalNeighbourSession
+    from lgi_gpu.stitching.nn_weights import NaturalNeighbourSession  # heavy, imported on use: loads potpourri3d
 
     index = _worker_index(index_box)
     session = NaturalNeighbourSession(index.stitching(), method="auto",
@@ -465,7 +464,7 @@ def _solve_chunk(index_box, markers, lead_start: int, start: int, stop: int, bac
                  temporal_weight: float, solve_fn):
     """Solve frames [lead_start, stop); return (state entering ``start``, result of [start, stop))."""
     from lgi_gpu.core.model import SolveResult
-    from lgi_gpu.core.pipeline import SolveParams, solve
+    from lgi_gpu.core.pipeline import SolveParams, solve  # heavy, imported on use: loads potpourri3d
 
     index = _worker_index(index_box)
     window = np.array(markers[lead_start:stop], dtype=np.float64)  # a writable copy of the window
@@ -496,7 +495,7 @@ class BatchError(RuntimeError):
 
 
 def _error_text(exc: BaseException) -> str:
-    import ray
+    import ray  # heavy, imported on use: loads Ray
 
     cause = exc
     if isinstance(exc, ray.exceptions.RayTaskError):
@@ -818,7 +817,7 @@ def run_batch(index, takes, out_dir, *, settings: BatchSettings | None = None, a
     -------
     BatchReport
     """
-    import ray
+    import ray  # heavy, imported on use: loads Ray
 
     settings = settings or BatchSettings()
     log = log or (lambda line: None)

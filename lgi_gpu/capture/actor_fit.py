@@ -22,6 +22,8 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
+from lgi_gpu.capture.alignment import closest_points, triangulate
+from lgi_gpu.capture.layout_from_take import layout_from_points
 from lgi_gpu.capture.stabilise import rigid_fit
 from lgi_gpu.core.model import BundleLayout, Dataset
 
@@ -70,7 +72,7 @@ def _bundle_basis(layout: BundleLayout, base: np.ndarray, modes: np.ndarray) -> 
 def _bundle_normals(layout: BundleLayout, vertices: np.ndarray) -> np.ndarray:
     """(J, 3) unit normals of the layout's triangles on ``vertices`` (a bundle on a vertex: the
     vertex normal)."""
-    from lgi_gpu.datasets.ict import vertex_normals, load_ict_face
+    from lgi_gpu.datasets.ict import load_ict_face, vertex_normals
 
     normals = vertex_normals(vertices, load_ict_face().faces)
     n = np.einsum("jc,jcd->jd", layout.barycentric, normals[layout.triangles])
@@ -211,8 +213,6 @@ def fit_actor_to_take(points, names, *, face=None, rounds: int = 4, max_distance
     ActorFit
         ``layout`` is the marker layout on the fitted neutral (on the ICT topology).
     """
-    from lgi_gpu.capture.alignment import closest_points, triangulate
-    from lgi_gpu.capture.layout_from_take import layout_from_points
     from lgi_gpu.datasets.ict import load_ict_face
 
     face = load_ict_face() if face is None else face

@@ -54,7 +54,7 @@ def triangulate(faces: np.ndarray) -> np.ndarray:
 
 def closest_points(points, vertices, triangles) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Closest surface point of each point: (distance (N,), triangle id (N,), barycentric (N, 3))."""
-    import igl
+    import igl  # heavy, imported on use: loads libigl
 
     vertices = np.ascontiguousarray(vertices, dtype=np.float64)
     triangles = np.ascontiguousarray(triangles, dtype=np.int64)

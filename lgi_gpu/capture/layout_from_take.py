@@ -18,6 +18,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from lgi_gpu.capture.alignment import align_markers, closest_points, triangulate
+from lgi_gpu.capture.takes import Take, read_take
 from lgi_gpu.core.model import BundleLayout
 
 __all__ = ["LayoutFit", "layout_from_points", "layout_from_take"]
@@ -169,7 +170,6 @@ def layout_from_take(path_or_take, frame: int, vertices, faces, *, mapping=None,
     ``mapping`` renames labels (and a label mapped to null is left out); other options as
     :func:`layout_from_points`.
     """
-    from lgi_gpu.capture.takes import Take, read_take
 
     take = path_or_take if isinstance(path_or_take, Take) else read_take(
         path_or_take, mapping=mapping, units=units, dataset_units=dataset_units)

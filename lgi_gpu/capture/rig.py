@@ -21,6 +21,9 @@ from pathlib import Path
 import numpy as np
 
 from lgi_gpu.core.model import BundleLayout
+from lgi_gpu.datasets.ict import load_ict_face
+from lgi_gpu.datasets.obj_folder import write_obj
+from lgi_gpu.io.export import write_npz
 
 __all__ = ["ActorRig", "DEFAULT_COMBINATIONS", "build_actor_rig", "write_rig", "parse_combinations"]
 
@@ -113,11 +116,9 @@ def build_actor_rig(index, *, template=None, names=None, combinations=DEFAULT_CO
     -------
     ActorRig
     """
-    from lgi_gpu.core.pipeline import SolveParams, solve
+    from lgi_gpu.core.pipeline import SolveParams, solve  # heavy, imported on use: loads potpourri3d
 
     if template is None:
-        from lgi_gpu.datasets.ict import load_ict_face
-
         face = load_ict_face()
         template, names = face.expressions, face.expression_names if names is None else names
     template = np.asarray(template, dtype=np.float64)
@@ -168,8 +169,6 @@ def write_rig(rig: ActorRig, folder, faces, uv=None, face_uv=None) -> dict:
     -------
     dict with ``npz`` (Path), ``blendshapes`` and ``correctives`` (lists of Path), ``neutral`` (Path)
     """
-    from lgi_gpu.io.export import write_npz
-    from lgi_gpu.datasets.obj_folder import write_obj
 
     folder = Path(folder)
     (folder / "blendshapes").mkdir(parents=True, exist_ok=True)

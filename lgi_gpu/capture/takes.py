@@ -37,6 +37,8 @@ from pathlib import Path
 
 import numpy as np
 
+from lgi_gpu.io.export import write_bytes
+
 __all__ = ["Take", "read_take", "read_take_for_index", "read_mapping", "unit_scale", "check_plausible",
            "write_trc", "UNITS_IN_METRES", "MARKER_SUFFIXES", "DATASET_UNITS"]
 
@@ -110,7 +112,7 @@ def unit_scale(from_units: str, to_units: str) -> float:
 
 def _read_c3d(path: Path) -> tuple[np.ndarray, list[str], float, str | None]:
     try:
-        import ezc3d
+        import ezc3d  # heavy, imported on use: loads ezc3d
     except ImportError:  # pragma: no cover - a dependency
         raise ValueError(f"{path}: reading C3D needs the ezc3d package (pip install ezc3d)") from None
     try:
@@ -602,7 +604,6 @@ def read_take_for_index(index, path, *, mapping=None, units: str | None = None, 
 
 def write_trc(path, markers, labels, fps: float, units: str = "mm") -> None:
     """Write marker trajectories (F, N, 3) as a TRC file (empty fields where NaN), atomically."""
-    from lgi_gpu.io.export import write_bytes
 
     path = Path(path)
     markers = np.asarray(markers, dtype=np.float64)

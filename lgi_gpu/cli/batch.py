@@ -2,25 +2,17 @@
 
 from __future__ import annotations
 
-import glob
-import os
-import time
-import zipfile
-from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass, field, fields, replace
+import sys
 from pathlib import Path
-import numpy as np
-from lgi_gpu.io.atomic import atomic_open
-from lgi_gpu.capture.takes import MARKER_SUFFIXES, read_mapping, read_take_for_index
-from lgi_gpu.cli.common import BUILD_DEFAULTS, DEFAULT_BACKEND, SOLVE_DEFAULTS
-from lgi_gpu.io.npz import write_npz_stream
+
 from lgi_gpu.batch.runner import BatchError, BatchSettings, expand_takes, run_batch, settings_from_args
+from lgi_gpu.capture.takes import MARKER_SUFFIXES
+from lgi_gpu.cli.arguments import number, whole
+from lgi_gpu.core.backends import BACKENDS
+from lgi_gpu.core.index import load_index
 
 
 def cmd_batch(args) -> int:
-    import sys
-
-    from lgi_gpu.core.index import load_index
 
     specs = list(args.takes)
     if args.takes_from:
@@ -49,10 +41,8 @@ def cmd_batch(args) -> int:
 
 
 def add_parser(subparsers) -> None:
-    from lgi_gpu.cli.arguments import number, whole
-    from lgi_gpu.core.backends import BACKENDS
-    from lgi_gpu.cli.capture_support import add_reading_options
-    from lgi_gpu.cli.common import add_temporal_weight_option
+    from lgi_gpu.cli.capture_support import add_reading_options  # heavy, imported on use: loads potpourri3d
+    from lgi_gpu.cli.common import add_temporal_weight_option  # heavy, imported on use: loads potpourri3d
 
     defaults = BatchSettings()
     p = subparsers.add_parser("batch", help="solve many takes on Ray, one output per take",

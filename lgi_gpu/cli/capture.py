@@ -10,9 +10,17 @@ import json
 from pathlib import Path
 
 import numpy as np
+from tqdm import tqdm
 
-from lgi_gpu.io.atomic import atomic_open
+from lgi_gpu.capture.rig import DEFAULT_COMBINATIONS, build_actor_rig, parse_combinations, write_rig
+from lgi_gpu.capture.takes import UNITS_IN_METRES, read_take
+from lgi_gpu.cli.arguments import number, whole
 from lgi_gpu.cli.common import UNITS_PER_MM
+from lgi_gpu.core.index import load_index
+from lgi_gpu.datasets.ict import default_dataset
+from lgi_gpu.datasets.obj_folder import read_face_area, read_obj, write_face_area, write_obj
+from lgi_gpu.io.atomic import atomic_open
+from lgi_gpu.io.export import write_npz
 
 __all__ = ["add_parser"]
 
@@ -62,8 +70,6 @@ def _alignment_line(fit) -> str:
 
 
 def _read_frame(args):
-    from lgi_gpu.capture.takes import read_take
-
     take = read_take(args.take, mapping=args.mapping, units=args.units)
     if not -take.n_frames <= args.frame < take.n_frames:
         raise ValueError(f"{args.take}: --frame {args.frame} is outside the take's {take.n_frames} frames")
@@ -78,8 +84,6 @@ def cmd_layout_from_take(args) -> int:
     take, points = _read_frame(args)
     face = load_ict_face()
     if args.neutral:
-        from lgi_gpu.datasets.obj_folder import read_face_area, read_obj
-
         vertices, faces, _, _ = read_obj(args.neutral)
         if faces is None:
             raise ValueError(f"{args.neutral}: the neutral has no faces")
@@ -105,10 +109,8 @@ def cmd_layout_from_take(args) -> int:
 
 def cmd_fit_actor(args) -> int:
     from lgi_gpu.capture.actor_fit import fit_actor_neutral, fit_actor_to_take, retarget_dataset
-    from lgi_gpu.io.export import write_npz
     from lgi_gpu.datasets.ict import load_ict_face
     from lgi_gpu.datasets.layouts import load_layout, save_layout
-    from lgi_gpu.datasets.obj_folder import write_obj
 
     face = load_ict_face()
     take, points = _read_frame(args)
@@ -137,10 +139,6 @@ def cmd_fit_actor(args) -> int:
         print(f"{len(fit.far)} markers lie off the face area (accepted, each bundle on the nearest point of the area; "
               f"those on the skin outside it are left out of the identity fit): {listing}")
     if args.dataset_out:
-        from tqdm import tqdm
-
-        from lgi_gpu.datasets.ict import default_dataset
-        from lgi_gpu.datasets.obj_folder import write_face_area
 
         dataset = retarget_dataset(default_dataset(n_poses=args.poses), fit.neutral)
         folder = Path(args.dataset_out)
@@ -165,9 +163,6 @@ def cmd_fit_actor(args) -> int:
 
 
 def cmd_rig(args) -> int:
-    from lgi_gpu.capture.rig import DEFAULT_COMBINATIONS, build_actor_rig, parse_combinations, write_rig
-    from lgi_gpu.core.index import load_index
-
     index = load_index(args.index)
     combinations = parse_combinations(args.combinations) if args.combinations is not None else DEFAULT_COMBINATIONS
     singles = [s.strip() for s in args.singles.split(",") if s.strip()] if args.singles else None
@@ -185,11 +180,9 @@ def cmd_rig(args) -> int:
 
 
 def add_parser(sub) -> None:
-    from lgi_gpu.cli.arguments import number, whole
     from lgi_gpu.capture.actor_fit import fit_actor_neutral, fit_actor_to_take
     from lgi_gpu.capture.layout_from_take import layout_from_points
-    from lgi_gpu.capture.takes import UNITS_IN_METRES
-    from lgi_gpu.cli.common import DEFAULT_POSES, add_backend_option
+    from lgi_gpu.cli.common import DEFAULT_POSES, add_backend_option  # heavy, imported on use: loads potpourri3d
 
     noise_mm = _keyword_default(fit_actor_neutral, "noise") / UNITS_PER_MM
 

@@ -7,13 +7,20 @@ and :func:`write_take_outputs`.
 from __future__ import annotations
 
 import csv
+import inspect
 import io
+from dataclasses import replace
 from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
+from scipy.spatial.transform import Rotation
 
-from lgi_gpu.capture.takes import DATASET_UNITS, UNITS_IN_METRES
+from lgi_gpu.capture.stabilise import stabilise_take
+from lgi_gpu.capture.takes import DATASET_UNITS, UNITS_IN_METRES, read_take_for_index
+from lgi_gpu.cli.arguments import number, whole
 from lgi_gpu.cli.common import UNITS_PER_MM, refuse_overwriting_inputs
+from lgi_gpu.io.export import write_bytes, write_usd
 
 __all__ = ["add_take_options", "add_reading_options", "read_take_for_solve", "write_take_outputs", "check_solve_paths",
            "refuse_overwriting_inputs", "warn_empty_frames", "check_take_frame", "take_result_arrays",
@@ -118,9 +125,7 @@ def add_reading_options(parser) -> None:
 
 def add_take_options(parser) -> None:
     """Add the take-reading and output options to the ``solve`` parser."""
-    import inspect
 
-    from lgi_gpu.cli.arguments import number, whole
     from lgi_gpu.capture.gaps import fill_gaps
 
     add_reading_options(parser)
@@ -148,7 +153,6 @@ def add_take_options(parser) -> None:
 
 def read_take_for_solve(index, args, log=print):
     """The ``--markers`` take as the index's bundles, stabilised and gap-filled as the options ask."""
-    from lgi_gpu.capture.takes import read_take_for_index
 
     if getattr(args, "head_motion", None) and not getattr(args, "stabilise", False):
         raise ValueError("--head-motion needs --stabilise (there is no head motion to write otherwise)")
@@ -161,15 +165,11 @@ def read_take_for_solve(index, args, log=print):
     log(f"read {take.n_frames} frames of {len(take.bundle_names)} markers at {take.fps:g} fps from {args.markers} "
         f"({take.units}); {missing:.1f}% of samples missing")
     if getattr(args, "stabilise", False):
-        from lgi_gpu.capture.stabilise import stabilise_take
-
         take = stabilise_take(take, index)
         log(take.head_motion.summary(UNITS_PER_MM))
     if not getattr(args, "skip_frame_check", False):
         check_take_frame(take, index, stabilised=bool(getattr(args, "stabilise", False)))
     if getattr(args, "fill_gaps", None) is not None:
-        from dataclasses import replace
-
         from lgi_gpu.capture.gaps import fill_gaps
 
         if args.fill_gaps < 0:
@@ -203,7 +203,6 @@ def read_take_for_view(index, path, result: dict, *, mapping=None, units=None, l
     -------
     (F, J, 3) float64 markers in the index's bundle order, dataset units, NaN where missing.
     """
-    from types import SimpleNamespace
 
     take = read_take_for_solve(index, SimpleNamespace(markers=str(path), mapping=mapping, units=units, fps=None,
                                                       stabilise=False, skip_frame_check=True), log=log)
@@ -220,9 +219,7 @@ def read_take_for_view(index, path, result: dict, *, mapping=None, units=None, l
 
 def write_head_motion_csv(path, motion, units_per_mm: float = UNITS_PER_MM) -> Path:
     """Per frame: rotation angle (degrees), rotation vector (degrees), translation (mm), RMS (mm), valid."""
-    from scipy.spatial.transform import Rotation
 
-    from lgi_gpu.io.export import write_bytes
 
     path = Path(path)
     rotvec = np.degrees(Rotation.from_matrix(motion.rotations).as_rotvec())
@@ -246,8 +243,6 @@ def write_take_outputs(args, result, index, take, log=print) -> None:
         path = write_head_motion_csv(args.head_motion, take.head_motion)
         log(f"wrote the head motion of {take.n_frames} frames to {path}")
     if getattr(args, "usd", None):
-        from lgi_gpu.io.export import write_usd
-
         head = take.head_motion.usd_transforms() if getattr(args, "usd_head", False) else None
         path = write_usd(args.usd, result.vertices, index.faces, index.uv, index.face_uv, fps=take.fps,
                          meters_per_unit=0.01 if DATASET_UNITS == "cm" else 1.0, head_transforms=head)

@@ -19,10 +19,14 @@ import numpy as np
 
 from lgi_gpu.cli.arguments import number, whole
 from lgi_gpu.core.backends import BACKENDS
-from lgi_gpu.io.export import write_obj_sequence
-from lgi_gpu.datasets.ict import default_dataset
 from lgi_gpu.core.pipeline import SOLVE_METHODS, BuildParams, SolveParams, solve
+from lgi_gpu.datasets.ict import default_dataset
+from lgi_gpu.datasets.layouts import default_layout
+from lgi_gpu.datasets.layouts import load_layout as read_layout
+from lgi_gpu.datasets.obj_folder import load_obj_folder
 from lgi_gpu.evaluation.verify import verify_index
+from lgi_gpu.io.atomic import check_output_dir, check_output_file
+from lgi_gpu.io.export import write_obj_sequence
 
 __all__ = ["SOLVE_DEFAULTS", "BUILD_DEFAULTS", "DEFAULT_BACKEND", "DEFAULT_POSES", "VERIFY_THRESHOLD",
            "UNITS_PER_MM", "WEIGHT_METHODS", "add_backend_option", "add_dataset_options", "add_method_options",
@@ -105,14 +109,12 @@ def load_dataset(spec: str, poses: int, progress: bool = False):
     path = Path(spec)
     if not path.is_dir():
         raise ValueError(f"--dataset {spec!r} is neither 'default' nor a folder of OBJ files")
-    from lgi_gpu.datasets.obj_folder import load_obj_folder
 
     return load_obj_folder(path, progress=progress)
 
 
 def load_layout(spec: str, dataset):
     """``--layout``: the default layout of ``dataset``, or a layout file on its vertices."""
-    from lgi_gpu.datasets.layouts import default_layout, load_layout as read_layout
 
     if spec == "default":
         return default_layout(dataset)
@@ -143,7 +145,6 @@ def refuse_overwriting_inputs(inputs: dict, files: dict, folders: dict) -> None:
     """Before any work: refuse an output that is an input or another output, then check that every
     output file and folder can be written. ``inputs``, ``files`` and ``folders`` map an option to a path
     (None: not given)."""
-    from lgi_gpu.io.atomic import check_output_dir, check_output_file
 
     outputs = {**{k: v for k, v in files.items() if v is not None},
                **{k: v for k, v in folders.items() if v is not None}}

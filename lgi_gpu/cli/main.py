@@ -17,12 +17,30 @@ import numpy as np
 
 from lgi_gpu.cli import batch, capture, preview, render, report, set_commands
 from lgi_gpu.cli.arguments import LgiArgumentParser, number, whole
-from lgi_gpu.cli.common import (SOLVE_DEFAULTS, UNITS_PER_MM, VERIFY_THRESHOLD, add_backend_option,
-                                add_dataset_options, add_method_options, add_solve_io_options,
-                                add_temporal_weight_option, add_weight_options, add_workers_option, check_build_paths,
-                                check_finite_vertices, load_dataset, load_layout, warn, warn_static_bundles,
-                                write_frame_objs)
+from lgi_gpu.cli.common import (
+    SOLVE_DEFAULTS,
+    UNITS_PER_MM,
+    VERIFY_THRESHOLD,
+    add_backend_option,
+    add_dataset_options,
+    add_method_options,
+    add_solve_io_options,
+    add_temporal_weight_option,
+    add_weight_options,
+    add_workers_option,
+    check_build_paths,
+    check_finite_vertices,
+    load_dataset,
+    load_layout,
+    warn,
+    warn_static_bundles,
+    write_frame_objs,
+)
+from lgi_gpu.datasets.layouts import default_layout, save_layout
+from lgi_gpu.evaluation.metrics import bundle_residual, vertex_errors
+from lgi_gpu.io.atomic import check_output_dir
 from lgi_gpu.io.export import write_npz
+from lgi_gpu.io.markers import corrupt_markers, write_markers
 
 __all__ = ["main", "build_parser", "save_result", "solve_params"]
 
@@ -58,7 +76,7 @@ def solve_summary(result) -> str:
 
 def solve_params(args):
     """SolveParams from ``lgi solve``'s options."""
-    from lgi_gpu.core.pipeline import SolveParams
+    from lgi_gpu.core.pipeline import SolveParams  # heavy, imported on use: loads potpourri3d
 
     return SolveParams(method=args.method, noise_mm=args.noise_mm, depth_axis=args.depth_axis,
                        temporal_filter=args.temporal_filter, temporal_weight=args.temporal_weight)
@@ -66,7 +84,6 @@ def solve_params(args):
 
 def noise_option(text: str):
     """``--noise-mm``: "auto", or ACROSS,DEPTH in mm (one number: the same on every axis)."""
-    import argparse
 
     if text.strip().lower() == "auto":
         return None
@@ -83,14 +100,14 @@ def noise_option(text: str):
 
 def cmd_build(args) -> int:
     from lgi_gpu.core.index import save_index
-    from lgi_gpu.core.pipeline import build_index
+    from lgi_gpu.core.pipeline import build_index  # heavy, imported on use: loads potpourri3d
 
     check_build_paths(args)
     dataset = load_dataset(args.dataset, args.poses, progress=not args.quiet)
     layout = load_layout(args.layout, dataset)
     layout.check_against(dataset)
     warn_static_bundles(dataset, layout)
-    from lgi_gpu.core.pipeline import BuildParams
+    from lgi_gpu.core.pipeline import BuildParams  # heavy, imported on use: loads potpourri3d
 
     params = BuildParams(weight_method=args.weights, weight_resolution=args.weight_resolution)
     if set_commands.wants_set_build(args):  # jaw bins or tag clouds: several indexes in one file
@@ -102,14 +119,19 @@ def cmd_build(args) -> int:
 
 
 def cmd_solve(args) -> int:
-    from lgi_gpu.cli.capture_support import check_solve_paths, read_take_for_solve, take_result_arrays, \
-        warn_empty_frames, write_take_outputs
+    from lgi_gpu.cli.capture_support import (
+        check_solve_paths,
+        read_take_for_solve,
+        take_result_arrays,
+        warn_empty_frames,  # heavy, imported on use: loads potpourri3d
+        write_take_outputs,
+    )
 
     check_solve_paths(args)  # before any work: no output overwrites an input, every output can be written
     if set_commands.wants_set_solve(args):  # an index set, --smooth or --rbf
         return set_commands.cmd_solve_set(args)
     from lgi_gpu.core.index import load_index
-    from lgi_gpu.core.pipeline import solve
+    from lgi_gpu.core.pipeline import solve  # heavy, imported on use: loads potpourri3d
 
     index = load_index(args.index)
     take = read_take_for_solve(index, args)  # C3D/TRC/CSV/NPZ, --mapping/--units/--stabilise/--fill-gaps
@@ -137,7 +159,7 @@ def cmd_verify(args) -> int:
     if args.index:
         index = load_index(args.index)
     else:
-        from lgi_gpu.core.pipeline import build_index
+        from lgi_gpu.core.pipeline import build_index  # heavy, imported on use: loads potpourri3d
 
         dataset = load_dataset(args.dataset, args.poses)
         layout = load_layout(args.layout, dataset)
@@ -156,7 +178,6 @@ def cmd_verify(args) -> int:
 
 def _check_demo_args(args):
     """Before any work: the take exists, the frame count fits it, the output folder can be written."""
-    from lgi_gpu.io.atomic import check_output_dir
     from lgi_gpu.datasets.ict import embedded_take_names, load_embedded_take
 
     known = [n for n in embedded_take_names()]
@@ -169,12 +190,9 @@ def _check_demo_args(args):
 
 
 def cmd_demo(args) -> int:
-    from lgi_gpu.datasets.ict import ActorFace, default_dataset, load_embedded_take
     from lgi_gpu.core.index import save_index
-    from lgi_gpu.datasets.layouts import default_layout, save_layout
-    from lgi_gpu.io.markers import corrupt_markers, write_markers
-    from lgi_gpu.evaluation.metrics import bundle_residual, vertex_errors
-    from lgi_gpu.core.pipeline import build_index, solve
+    from lgi_gpu.core.pipeline import build_index, solve  # heavy, imported on use: loads potpourri3d
+    from lgi_gpu.datasets.ict import ActorFace, default_dataset, load_embedded_take
     from lgi_gpu.evaluation.verify import verify_index
 
     _check_demo_args(args)
@@ -218,7 +236,7 @@ def cmd_demo(args) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from lgi_gpu.cli.capture_support import add_take_options
+    from lgi_gpu.cli.capture_support import add_take_options  # heavy, imported on use: loads potpourri3d
 
     parser = LgiArgumentParser(prog="lgi", usage="lgi [-h] COMMAND ...", description=DESCRIPTION,
                                formatter_class=argparse.RawDescriptionHelpFormatter)

@@ -2,22 +2,13 @@
 
 from __future__ import annotations
 
-import json
-import socket
-import threading
-import time
-from http import HTTPStatus
-from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
-from importlib import resources
-from urllib.parse import parse_qs, urlparse
-import numpy as np
-from lgi_gpu.viz import methods as m
+import signal
+import webbrowser
+
 from lgi_gpu.viz.preview import LOOPBACK, PreviewServer, session_from_args
 
 
 def cmd_preview(args) -> int:
-    import signal
-
     session = session_from_args(args)
     server = PreviewServer(session, host=args.host, port=args.port, max_idle=args.max_idle or None)
     server.start()
@@ -27,8 +18,6 @@ def cmd_preview(args) -> int:
     print("  open it in a browser; stop with Ctrl-C" + (f" (or it stops after {args.max_idle:g} s idle)"
                                                         if args.max_idle else ""))
     if args.open:
-        import webbrowser
-
         webbrowser.open(server.url)
     try:
         while not server.wait(1.0):

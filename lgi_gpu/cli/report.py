@@ -2,23 +2,24 @@
 
 from __future__ import annotations
 
-import base64
-import datetime
-import html
-import io
 import json
-import platform
 import time
 from pathlib import Path
+from types import SimpleNamespace
+
 import numpy as np
+
+from lgi_gpu.core.index import load_index
+from lgi_gpu.datasets.ict import default_dataset, load_embedded_take
+from lgi_gpu.datasets.layouts import default_layout
+from lgi_gpu.evaluation.metrics import format_table
 from lgi_gpu.io.atomic import atomic_open
 from lgi_gpu.viz import methods as m
 from lgi_gpu.viz.report import compute_report, metrics_json, write_html
 
 
 def cmd_report(args) -> int:
-    from lgi_gpu.core.index import load_index
-    from lgi_gpu.core.pipeline import build_index
+    from lgi_gpu.core.pipeline import build_index  # heavy, imported on use: loads potpourri3d
 
     start = time.perf_counter()
     build_seconds = None
@@ -26,9 +27,6 @@ def cmd_report(args) -> int:
         index = load_index(args.index)
         print(f"index {args.index}: {index.n_bundles} bundles, {index.n_shapes - 1} shapes")
     else:
-        from lgi_gpu.datasets.ict import default_dataset
-        from lgi_gpu.datasets.layouts import default_layout
-
         print(f"building the default index ({args.poses} range-of-motion poses, default layout) ...")
         dataset = default_dataset(n_poses=args.poses)
         t0 = time.perf_counter()
@@ -55,7 +53,6 @@ def cmd_report(args) -> int:
     path = write_html(report, out / "report.html", n_worst=args.worst)
     with atomic_open(out / "metrics.json", "w", encoding="utf-8") as stream:
         json.dump(metrics_json(report), stream, indent=1, default=float)
-    from lgi_gpu.evaluation.metrics import format_table
 
     print(format_table(report["rows"], [("label", "method"), ("mean", "mean mm"), ("p95", "p95 mm"),
                                         ("max", "max mm"), ("residual_max", "residual max mm"),
@@ -77,9 +74,8 @@ def _file_take(index, args) -> m.Take:
     """``--take FILE``: read as ``lgi solve`` reads it (``--mapping``, ``--units``, ``--stabilise``), the
     ``--frames`` frames from ``--start``; no ground truth, so the page reports the bundle residual and
     jitter, not a vertex error."""
-    from types import SimpleNamespace
 
-    from lgi_gpu.cli.capture_support import read_take_for_solve
+    from lgi_gpu.cli.capture_support import read_take_for_solve  # heavy, imported on use: loads potpourri3d
 
     read = read_take_for_solve(index, SimpleNamespace(markers=args.take, mapping=args.mapping, units=args.units,
                                                        fps=None, stabilise=args.stabilise, skip_frame_check=False))
@@ -90,8 +86,6 @@ def _file_take(index, args) -> m.Take:
 
 
 def _take_length(name: str) -> int:
-    from lgi_gpu.datasets.ict import load_embedded_take
-
     return load_embedded_take(name).n_frames
 
 

@@ -16,23 +16,27 @@ from __future__ import annotations
 import inspect
 import json
 import time
+import zipfile
 from pathlib import Path
 from types import SimpleNamespace
 
 import numpy as np
 
 from lgi_gpu.cli.arguments import number, whole
+from lgi_gpu.core.index import IndexFileError, load_index, validate_index
+from lgi_gpu.datasets.ict import ActorFace
+from lgi_gpu.io.export import write_npz
+from lgi_gpu.variants.rbf import RbfWeightBlend
+from lgi_gpu.variants.smoothing import smooth_solve
 
 __all__ = ["add_parser", "add_set_build_options", "add_set_solve_options", "build_set", "cmd_solve_set",
            "wants_set_build", "wants_set_solve", "is_index_set_file"]
 
 
 def _rig(spec: str, dataset):
-    from lgi_gpu.variants.jaw import JawRig
+    from lgi_gpu.variants.jaw import JawRig  # heavy, imported on use: loads potpourri3d
 
     if spec == "actor":
-        from lgi_gpu.datasets.ict import ActorFace
-
         actor = ActorFace()
         if actor.n_vertices != dataset.n_vertices:
             raise ValueError(f"--rig actor is the ICT face's hinge ({actor.n_vertices} vertices); the dataset has "
@@ -74,17 +78,17 @@ def wants_set_build(args) -> bool:
 
 def build_set(args, dataset, layout, params, kind: str):
     """Build and save the index set ``kind`` ("jaw" or "tags") the options describe; print a line."""
-    from lgi_gpu.variants.index_set import save_index_set
+    from lgi_gpu.variants.index_set import save_index_set  # heavy, imported on use: loads potpourri3d
 
     start = time.perf_counter()
     if kind == "jaw":
-        from lgi_gpu.variants.jaw import build_jaw_index
+        from lgi_gpu.variants.jaw import build_jaw_index  # heavy, imported on use: loads potpourri3d
 
         index_set = build_jaw_index(dataset, layout, _rig(args.rig, dataset), bins=max(1, args.jaw_bins),
                                     overlap=args.jaw_overlap, spacing=args.jaw_spacing, params=params,
                                     progress=not args.quiet, workers=getattr(args, "workers", 1))
     else:
-        from lgi_gpu.variants.tag_clouds import build_tag_index
+        from lgi_gpu.variants.tag_clouds import build_tag_index  # heavy, imported on use: loads potpourri3d
 
         if args.tags_file:
             dataset = _with_tags(dataset, args.tags_file)
@@ -97,8 +101,13 @@ def build_set(args, dataset, layout, params, kind: str):
 
 
 def cmd_build_set(args) -> int:
-    from lgi_gpu.cli.common import check_build_paths, load_dataset, load_layout, warn_static_bundles
-    from lgi_gpu.core.pipeline import BuildParams
+    from lgi_gpu.cli.common import (  # heavy, imported on use: loads potpourri3d
+        check_build_paths,
+        load_dataset,
+        load_layout,
+        warn_static_bundles,
+    )
+    from lgi_gpu.core.pipeline import BuildParams  # heavy, imported on use: loads potpourri3d
 
     check_build_paths(args)
     dataset = load_dataset(args.dataset, args.poses)
@@ -111,8 +120,7 @@ def cmd_build_set(args) -> int:
 
 def _load_any(path):
     """(index set or None, plain index or None) from an index or index-set file."""
-    from lgi_gpu.core.index import IndexFileError, load_index
-    from lgi_gpu.variants.index_set import load_index_set
+    from lgi_gpu.variants.index_set import load_index_set  # heavy, imported on use: loads potpourri3d
 
     try:
         index_set = load_index_set(path)
@@ -120,8 +128,6 @@ def _load_any(path):
         if "not an lgi_gpu index set" not in str(exc):
             raise ValueError(str(exc)) from None
     else:
-        from lgi_gpu.core.index import validate_index
-
         for entry in index_set.entries:  # ids in range, no NaN: as load_index checks a plain index
             try:
                 validate_index(entry.index, f"index set file {str(path)!r}, entry {entry.name!r},")
@@ -157,7 +163,6 @@ def _set_proxy(index_set):
 
 def is_index_set_file(path) -> bool:
     """Whether ``path`` is an index-set file (an NPZ with a manifest), without loading it."""
-    import zipfile
 
     try:
         with zipfile.ZipFile(path) as archive:
@@ -173,12 +178,19 @@ def wants_set_solve(args) -> bool:
 
 
 def cmd_solve_set(args) -> int:
-    from lgi_gpu.cli.capture_support import check_solve_paths, read_take_for_solve, warn_empty_frames, \
-        write_take_outputs
-    from lgi_gpu.cli.common import check_finite_vertices, warn, write_frame_objs
-    from lgi_gpu.io.export import write_npz
-    from lgi_gpu.variants.index_set import Blender
-    from lgi_gpu.core.pipeline import SolveParams, solve
+    from lgi_gpu.cli.capture_support import (
+        check_solve_paths,
+        read_take_for_solve,
+        warn_empty_frames,
+        write_take_outputs,  # heavy, imported on use: loads potpourri3d
+    )
+    from lgi_gpu.cli.common import (  # heavy, imported on use: loads potpourri3d
+        check_finite_vertices,
+        warn,
+        write_frame_objs,
+    )
+    from lgi_gpu.core.pipeline import SolveParams, solve  # heavy, imported on use: loads potpourri3d
+    from lgi_gpu.variants.index_set import Blender  # heavy, imported on use: loads potpourri3d
 
     check_solve_paths(args)  # before any work: no output overwrites an input, every output can be written
     index_set, index = _load_any(args.index)
@@ -201,7 +213,7 @@ def cmd_solve_set(args) -> int:
         result = solve(index, markers, backend=args.backend, params=params, vertices=not args.rbf)
         blender = Blender.from_index(index)
     elif index_set.kind == "jaw":
-        from lgi_gpu.variants.jaw import solve_jaw_detailed
+        from lgi_gpu.variants.jaw import solve_jaw_detailed  # heavy, imported on use: loads potpourri3d
 
         given = None
         if args.jaw:
@@ -211,7 +223,7 @@ def cmd_solve_set(args) -> int:
         result, jaw, blender = solved.result, solved.jaw, index_set.blender()
         extra = {"jaw": jaw, "jaw_bin": solved.bins}
     else:
-        from lgi_gpu.variants.tag_clouds import solve_tags
+        from lgi_gpu.variants.tag_clouds import solve_tags  # heavy, imported on use: loads potpourri3d
 
         tag = None
         if args.tag:
@@ -221,14 +233,11 @@ def cmd_solve_set(args) -> int:
         result, blender = solved.result, index_set.blender()
         extra = {"cloud": solved.cloud, "cloud_names": np.array(index_set.names)}
     if args.smooth:
-        from lgi_gpu.variants.smoothing import smooth_solve
-
         result = smooth_solve(blender, result, markers, window=args.smooth, recarry=args.recarry, jaw=jaw)
     vertices = result.vertices
     if args.rbf:
         from dataclasses import replace
 
-        from lgi_gpu.variants.rbf import RbfWeightBlend
 
         vertices = RbfWeightBlend(blender, width_scale=args.rbf).solve(result, markers, jaw=jaw)
         result = replace(result, vertices=vertices)
@@ -251,7 +260,7 @@ def cmd_solve_set(args) -> int:
 
 def add_set_build_options(p) -> None:
     """Index-set options of a build parser (``lgi build-set``, or ``lgi build`` once wired)."""
-    from lgi_gpu.variants.jaw import build_jaw_index
+    from lgi_gpu.variants.jaw import build_jaw_index  # heavy, imported on use: loads potpourri3d
 
     jaw_defaults = inspect.signature(build_jaw_index).parameters
     p.add_argument("--rig", default="actor", help="jaw: 'actor' (the ICT actor's hinge) or an NPZ with origin, axis, "
@@ -270,7 +279,7 @@ def add_set_build_options(p) -> None:
 
 def add_set_solve_options(p) -> None:
     """Index-set, smoothing and RBF options of a solve parser (``lgi solve-set``, or ``lgi solve``)."""
-    from lgi_gpu.variants.tag_clouds import solve_tags
+    from lgi_gpu.variants.tag_clouds import solve_tags  # heavy, imported on use: loads potpourri3d
 
     p.add_argument("--jaw", help="jaw set: a text or .npy file of jaw angles per frame (default: estimated)")
     p.add_argument("--tag", help="tag set: the cloud for every frame, or @FILE with one tag per frame "
@@ -287,9 +296,15 @@ def add_set_solve_options(p) -> None:
 
 
 def add_parser(subparsers) -> None:
-    from lgi_gpu.cli.capture_support import add_take_options
-    from lgi_gpu.cli.common import (add_backend_option, add_dataset_options, add_solve_io_options,
-                                    add_temporal_weight_option, add_weight_options, add_workers_option)
+    from lgi_gpu.cli.capture_support import add_take_options  # heavy, imported on use: loads potpourri3d
+    from lgi_gpu.cli.common import (
+        add_backend_option,
+        add_dataset_options,
+        add_solve_io_options,
+        add_temporal_weight_option,  # heavy, imported on use: loads potpourri3d
+        add_weight_options,
+        add_workers_option,
+    )
 
     p = subparsers.add_parser("build-set", help="build several indexes in one file: jaw bins or tag clouds")
     p.add_argument("--kind", choices=("jaw", "tags"), required=True)

@@ -8,10 +8,18 @@ from __future__ import annotations
 
 import numpy as np
 
+from lgi_gpu.core.stages import (
+    Candidates,
+    Costs,
+    HullCandidates,
+    LocalGeometry,
+    PaperChoice,
+    SolveStages,
+    Spanned,
+    TakePairs,
+)
 from lgi_gpu.fallback import local_fit, temporal
 from lgi_gpu.fallback import solve as oracle
-from lgi_gpu.core.stages import (Candidates, Costs, HullCandidates, LocalGeometry, PaperChoice, SolveStages,
-                            Spanned, TakePairs)
 
 __all__ = ["BACKENDS", "NumpyStages", "as_stages", "get_backend", "warp_available"]
 
@@ -22,10 +30,10 @@ BLEND_CHUNK_FRAMES = 64  # frames per NumPy blend call: bounds memory, paces the
 def warp_available(device: str) -> bool:
     """Whether Warp imports and has ``device`` ("cpu" or "cuda")."""
     try:
-        import warp as wp
+        import warp as wp  # heavy, imported on use: loads Warp
     except ImportError:
         return False
-    from lgi_gpu.kernels.stages import init_warp
+    from lgi_gpu.kernels.stages import init_warp  # heavy, imported on use: loads Warp
 
     init_warp()
     if device == "cuda":
@@ -166,7 +174,7 @@ def get_backend(name: str) -> SolveStages:
     device = name.split("-", 1)[1]
     if not warp_available(device):
         raise ValueError(f"backend {name!r} is not available here: Warp found no {device} device")
-    from lgi_gpu.kernels.stages import WarpStages
+    from lgi_gpu.kernels.stages import WarpStages  # heavy, imported on use: loads Warp
 
     return WarpStages(device)
 

@@ -16,6 +16,8 @@ from pathlib import Path
 
 import numpy as np
 
+from lgi_gpu.core.model import BundleLayout, Dataset
+from lgi_gpu.fallback.index_build import simplex_barycentric_matrices
 from lgi_gpu.io.atomic import atomic_open
 from lgi_gpu.io.npz import write_npz_stream
 
@@ -153,8 +155,6 @@ class LgiIndex:
     def simplex_matrices(self) -> np.ndarray:
         """(T, 3, 3) float64 barycentric matrices (derived, not stored)."""
         if "simplex_matrices" not in self._derived:
-            from lgi_gpu.fallback.index_build import simplex_barycentric_matrices
-
             ranks = self.bundle_rank[self.simplex_bundle]
             self._derived["simplex_matrices"] = simplex_barycentric_matrices(self.simplex_corners, ranks)
         return self._derived["simplex_matrices"]
@@ -189,8 +189,7 @@ def mesh_stitching(neutral, faces, uv, face_uv, marker_region, bundle_names, bun
 
     The build and a loaded index both come through here, so both stitch bit-identically.
     """
-    from lgi_gpu.fallback.stitching import StitchingData
-    from lgi_gpu.core.model import BundleLayout, Dataset
+    from lgi_gpu.fallback.stitching import StitchingData  # heavy, imported on use: loads potpourri3d
 
     mesh = Dataset(neutral=np.asarray(neutral, np.float32), faces=faces, uv=np.asarray(uv, np.float32),
                    face_uv=face_uv, shapes=np.zeros((1, len(neutral), 3), np.float32), names=("neutral",),

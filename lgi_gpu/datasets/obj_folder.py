@@ -14,15 +14,14 @@ says vertices ``[0, N)`` of the V are the face area (``lgi fit-actor --dataset-o
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
-import json
-
 import numpy as np
-
-from lgi_gpu.io.atomic import atomic_open
+from tqdm import tqdm
 
 from lgi_gpu.core.model import Dataset
+from lgi_gpu.io.atomic import atomic_open
 
 __all__ = ["read_obj", "load_obj_folder", "write_obj", "write_face_area", "read_face_area", "FACE_AREA_FILE"]
 
@@ -214,7 +213,6 @@ def load_obj_folder(path, *, marker_region: int | None = None, progress: bool = 
         raise ValueError(f"{folder}: no shape OBJ besides neutral.obj")
     if marker_region is None:
         marker_region = read_face_area(folder, neutral.shape[0])
-    from tqdm import tqdm
 
     shapes = np.empty((len(shape_paths), neutral.shape[0], 3))
     for k, shape_path in enumerate(tqdm(shape_paths, desc=f"reading {folder.name}", unit="OBJ", disable=not progress)):

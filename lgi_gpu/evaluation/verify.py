@@ -20,6 +20,7 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from lgi_gpu.core.index import LgiIndex
+from lgi_gpu.fallback.solve import local_geometry
 
 VERIFY_CHUNK_SHAPES = 24  # shapes per solve call: paces the progress bar
 
@@ -146,7 +147,7 @@ def verify_index(index: LgiIndex, *, backend: str = "numpy", threshold: float = 
     -------
     VerificationReport
     """
-    from lgi_gpu.core.pipeline import SolveParams, solve
+    from lgi_gpu.core.pipeline import SolveParams, solve  # heavy, imported on use: loads potpourri3d
 
     if twin_tolerance is None:
         twin_tolerance = float(index.params["tets"]["prune_tolerance"]) * 10
@@ -196,7 +197,6 @@ def verify_index(index: LgiIndex, *, backend: str = "numpy", threshold: float = 
 def _unseen_correction(index: LgiIndex, shape_ids: np.ndarray, result) -> np.ndarray:
     """(K, V, 3): what giving every bundle whose cloud lacks its shape that shape's own local
     geometry would add to each reconstruction (0 where every blended bundle holds the shape)."""
-    from lgi_gpu.fallback.solve import local_geometry
 
     correction = np.zeros((shape_ids.size, index.n_vertices, 3))
     offsets, bundles, weights = index.stitch_offsets, index.stitch_bundles, index.stitch_weights

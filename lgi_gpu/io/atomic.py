@@ -20,6 +20,7 @@ import os
 import re
 import socket
 import tempfile
+import time
 from pathlib import Path
 
 __all__ = ["atomic_open", "atomic_path", "write_bytes", "check_output_file", "check_output_dir",
@@ -56,7 +57,6 @@ def remove_stale_temps(path, suffix: str = "") -> list[Path]:
     of this host that no longer runs, and unattributed ones (older releases) untouched for an hour.
     Returns the removed paths.
     """
-    import time
 
     path = Path(path)
     ours = re.compile(re.escape(f".{path.name}.") + r"(?P<host>[A-Za-z0-9_]+)-(?P<pid>\d+)\.[A-Za-z0-9_]+"

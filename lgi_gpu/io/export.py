@@ -11,6 +11,7 @@ from pathlib import Path
 
 import numpy as np
 
+from lgi_gpu.datasets.obj_folder import write_obj
 from lgi_gpu.io.atomic import atomic_open, atomic_path, write_bytes  # write_bytes: re-exported
 from lgi_gpu.io.npz import write_npz_stream
 
@@ -81,7 +82,7 @@ def write_usd(path, vertices, faces, uv=None, face_uv=None, fps: float = 30.0, *
     -------
     Path
     """
-    from pxr import Gf, Sdf, Usd, UsdGeom, Vt
+    from pxr import Gf, Sdf, Usd, UsdGeom, Vt  # heavy, imported on use: loads USD
 
     path = Path(path)
     if path.suffix.lower() not in (".usd", ".usda", ".usdc"):
@@ -141,7 +142,7 @@ def read_usd_points(path, prim_path: str | None = None) -> dict:
     dict with ``points`` (F, V, 3) float32, ``times`` (F,), ``fps``, ``faces`` (Fc, k),
     ``uv`` (Fc * k, 2) flattened face-varying st (or None), ``start``, ``end``.
     """
-    from pxr import Usd, UsdGeom
+    from pxr import Usd, UsdGeom  # heavy, imported on use: loads USD
 
     stage = Usd.Stage.Open(str(path))
     if stage is None:
@@ -191,7 +192,6 @@ def write_obj_sequence(folder, vertices, faces, uv=None, face_uv=None, *, prefix
     -------
     list of Path
     """
-    from lgi_gpu.datasets.obj_folder import write_obj
 
     folder = Path(folder)
     vertices, faces, uv, face_uv = _check_mesh(vertices, faces, uv, face_uv, str(folder))

@@ -24,6 +24,7 @@ rebuild (``weights(present, incremental=False)``), tested.
 
 from __future__ import annotations
 
+import shutil
 import time
 import weakref
 
@@ -33,7 +34,10 @@ from lgi_gpu.fallback import reweighting
 from lgi_gpu.fallback.geodesics import segments as _segments
 from lgi_gpu.fallback.sibson import ON_SITE
 from lgi_gpu.fallback.stitching import StitchingData
-from lgi_gpu.kernels.nn_raster_common import PlatformUnavailable
+from lgi_gpu.kernels import nn_raster_cl, nn_raster_gl
+from lgi_gpu.kernels.nn_raster_cl import CLRaster
+from lgi_gpu.kernels.nn_raster_common import PlatformUnavailable, RasterGrid
+from lgi_gpu.kernels.nn_raster_gl import GLRaster
 
 __all__ = ["METHODS", "NaturalNeighbourSession", "StitchingWeights", "natural_neighbour_weights",
            "platform_available"]
@@ -56,7 +60,6 @@ class StitchingWeights(tuple):
 def _check_opencl_linker(device) -> None:
     """PoCL links every kernel with the system linker ``ld`` (binutils) at its first launch, and aborts
     the whole process when there is none: refuse such a device up front, as an unavailable platform."""
-    import shutil
 
     platform = str(getattr(getattr(device, "platform", None), "name", "")).lower()
     if ("portable computing language" in platform or "pocl" in platform) and shutil.which("ld") is None:
@@ -67,29 +70,23 @@ def _check_opencl_linker(device) -> None:
 def _make_raster(method: str, stitching: StitchingData, resolution: int, chart):
     """A GLRaster or CLRaster owning its context; PlatformUnavailable when the platform is absent."""
     if method == "moderngl":
-        from lgi_gpu.kernels.nn_raster_gl import GLRaster as Raster
+        raster = GLRaster
     else:
-        from lgi_gpu.kernels import nn_raster_cl
-        from lgi_gpu.kernels.nn_raster_cl import CLRaster as Raster
-        from lgi_gpu.kernels.nn_raster_common import RasterGrid
-
+        raster = CLRaster
         RasterGrid.make(stitching.domain, resolution, len(stitching.query_uv))  # bad arguments first
         _check_opencl_linker(nn_raster_cl.create_context()[1].device)
-    return Raster(stitching.domain, stitching.query_uv, resolution, chart=chart)
+    return raster(stitching.domain, stitching.query_uv, resolution, chart=chart)
 
 
 def platform_available(method: str) -> tuple[bool, str]:
     """Whether ``"moderngl"`` or ``"opencl"`` can run here, and why not (or the device it found)."""
     try:
         if method == "moderngl":
-            from lgi_gpu.kernels import nn_raster_gl
-
             ctx = nn_raster_gl.create_context()
             renderer = ctx.info.get("GL_RENDERER", "")
             ctx.release()
             return True, renderer
         if method == "opencl":
-            from lgi_gpu.kernels import nn_raster_cl
 
             _, queue = nn_raster_cl.create_context()
             _check_opencl_linker(queue.device)

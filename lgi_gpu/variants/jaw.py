@@ -35,13 +35,13 @@ microns on the ICT face; :meth:`lgi_gpu.variants.index_set.Blender.blend` then n
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
 from lgi_gpu.core.backends import as_stages
-from lgi_gpu.variants.index_set import IndexEntry, IndexSet, entry_neutral_and_shapes, rest_stitching_arrays
 from lgi_gpu.core.model import BundleLayout, Dataset, JawRig, SolveResult
+from lgi_gpu.variants.index_set import IndexEntry, IndexSet, entry_neutral_and_shapes, rest_stitching_arrays
 
 __all__ = ["JawRig", "JawSolve", "estimate_jaw", "jaw_bins", "build_jaw_index", "solve_jaw",
            "solve_jaw_detailed", "unskin_shapes"]
@@ -290,7 +290,7 @@ def build_jaw_index(dataset: Dataset, layout: BundleLayout, rig: JawRig, *, bins
         ``kind == "jaw"``; entry k has ``core`` (its frames' angle range), ``members`` (its shapes'
         angle range) and ``reference`` (the re-posing pose: the core's middle, no translation).
     """
-    from lgi_gpu.core.pipeline import BuildParams, build_index
+    from lgi_gpu.core.pipeline import BuildParams, build_index  # heavy, imported on use: loads potpourri3d
 
     params = params or BuildParams()
     layout.check_against(dataset)
@@ -411,9 +411,8 @@ def solve_jaw_detailed(index_set: IndexSet, markers, jaw=None, *, backend: str =
     -------
     JawSolve
     """
-    from dataclasses import replace
 
-    from lgi_gpu.core.pipeline import SolveParams, solve, validate_markers
+    from lgi_gpu.core.pipeline import SolveParams, solve, validate_markers  # heavy, imported on use: loads potpourri3d
 
     if index_set.kind != "jaw" or index_set.rig is None:
         raise ValueError(f"solve_jaw needs a jaw index set, got kind {index_set.kind!r}")

@@ -31,13 +31,15 @@ from __future__ import annotations
 
 import numpy as np
 import scipy.sparse as sp
+from scipy.spatial import cKDTree
+
+from lgi_gpu.evaluation.baselines import RbfInterpolation
 
 __all__ = ["RbfWeightBlend", "mean_bundle_spacing"]
 
 
 def mean_bundle_spacing(bundle_xyz: np.ndarray) -> float:
     """Mean distance from each bundle to its nearest other bundle."""
-    from scipy.spatial import cKDTree
 
     distance, _ = cKDTree(bundle_xyz).query(bundle_xyz, k=2)
     return float(distance[:, 1].mean())
@@ -64,8 +66,7 @@ class RbfWeightBlend:
 
     def __init__(self, blender, *, width: float | None = None, width_scale: float = 1.0, metric: str = "euclidean",
                  degree: int = 0, ridge: float = 1e-10, residual_kernel: str = "thin_plate_spline") -> None:
-        from lgi_gpu.evaluation.baselines import RbfInterpolation
-        from lgi_gpu.fallback.stitching import dominant_vertices
+        from lgi_gpu.fallback.stitching import dominant_vertices  # heavy, imported on use: loads potpourri3d
 
         if metric not in ("geodesic", "euclidean"):
             raise ValueError(f"metric must be 'geodesic' or 'euclidean', got {metric!r}")

@@ -13,7 +13,10 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from lgi_gpu.core.backends import get_backend
 from lgi_gpu.core.model import BundleLayout
+from lgi_gpu.datasets.ict import ActorFace, load_embedded_take, load_ict_face
+from lgi_gpu.io.markers import corrupt_markers
 
 __all__ = ["METHODS", "LABELS", "TUNED", "TUNING", "Take", "index_layout", "make_baselines",
            "tune_baselines", "embedded_take", "run_methods"]
@@ -59,8 +62,6 @@ def index_layout(index) -> BundleLayout:
 
 
 def _ict_expressions(n_vertices: int):
-    from lgi_gpu.datasets.ict import load_ict_face
-
     face = load_ict_face()
     return face.expressions if face.n_vertices == n_vertices else None
 
@@ -152,8 +153,6 @@ def embedded_take(index, name: str = "S07-001", *, frames: int = 120, start: int
     Ground truth is ``ActorFace`` (generic identity) on the index's neutral, as in ``lgi demo``;
     the index must be on the ICT topology.
     """
-    from lgi_gpu.datasets.ict import ActorFace, load_embedded_take
-    from lgi_gpu.io.markers import corrupt_markers
 
     actor = ActorFace()
     if actor.n_vertices != index.n_vertices or not np.allclose(actor.neutral, index.neutral, atol=1e-5):
@@ -184,7 +183,7 @@ def run_methods(index, markers, *, methods=METHODS, params: dict | None = None, 
     dict of method key to ``{"vertices": (F, V, 3) float32, "seconds": float or NaN, "result": SolveResult
     (LGI only)}``
     """
-    from lgi_gpu.core.pipeline import solve
+    from lgi_gpu.core.pipeline import solve  # heavy, imported on use: loads potpourri3d
 
     out = {}
     if "lgi" in methods:
@@ -194,7 +193,6 @@ def run_methods(index, markers, *, methods=METHODS, params: dict | None = None, 
             seconds = time.perf_counter() - start
         else:
             seconds = float("nan")
-        from lgi_gpu.core.backends import get_backend
 
         out["lgi"] = {"vertices": lgi_result.vertices.astype(np.float32), "seconds": seconds,
                       "result": lgi_result, "backend": get_backend(backend).name}

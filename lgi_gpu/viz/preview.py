@@ -36,7 +36,12 @@ from urllib.parse import parse_qs, urlparse
 
 import numpy as np
 
+from lgi_gpu.capture.takes import read_take_for_index
+from lgi_gpu.core.index import load_index
+from lgi_gpu.datasets.ict import default_dataset
+from lgi_gpu.datasets.layouts import default_layout
 from lgi_gpu.viz import methods as m
+from lgi_gpu.viz.render import Camera, read_result
 
 __all__ = ["PreviewSession", "PreviewServer",]
 
@@ -74,7 +79,7 @@ class PreviewSession:
     def __init__(self, index, markers, *, truth=None, name: str = "take", fps: float = 30.0, first_frame: int = 0,
                  methods=m.METHODS, solved: dict | None = None, params: dict | None = None,
                  backend: str = "auto") -> None:
-        from lgi_gpu.core.pipeline import validate_markers
+        from lgi_gpu.core.pipeline import validate_markers  # heavy, imported on use: loads potpourri3d
 
         self.index = index
         self.markers = validate_markers(markers, index.n_bundles).astype(np.float32)
@@ -110,7 +115,6 @@ class PreviewSession:
         self.errors: dict[str, str] = {}
         neutral = np.asarray(index.neutral, np.float64)
         points = neutral[: self.region]
-        from lgi_gpu.viz.render import Camera
 
         camera = Camera.framing(points, aspect=1.25, margin=1.2)
         self.camera = {"target": [float(x) for x in camera.target], "distance": float(camera.distance)}
@@ -143,7 +147,7 @@ class PreviewSession:
             try:
                 with self._locks[key]:
                     if key == "lgi":
-                        from lgi_gpu.core.pipeline import solve
+                        from lgi_gpu.core.pipeline import solve  # heavy, imported on use: loads potpourri3d
 
                         verts = solve(self.index, self.markers, backend=self.backend).vertices
                     else:
@@ -194,7 +198,7 @@ class PreviewSession:
         start = time.perf_counter()
         with self._locks[method]:
             if method == "lgi":
-                from lgi_gpu.core.pipeline import SolveParams, solve
+                from lgi_gpu.core.pipeline import SolveParams, solve  # heavy, imported on use: loads potpourri3d
 
                 # An edited frame's markers are where the user put them, not measurements: exact, so the
                 # surface passes through each (the take itself is solved with its noise).
@@ -406,24 +410,17 @@ class PreviewServer:
 # ------------------------------------------------------------------------------------- command
 
 def session_from_args(args) -> PreviewSession:
-    from lgi_gpu.capture.takes import read_take_for_index
-    from lgi_gpu.core.index import load_index
-    from lgi_gpu.core.pipeline import build_index
+    from lgi_gpu.core.pipeline import build_index  # heavy, imported on use: loads potpourri3d
 
     if args.index:
         index = load_index(args.index)
     else:
-        from lgi_gpu.datasets.ict import default_dataset
-        from lgi_gpu.datasets.layouts import default_layout
-
         print(f"building the default index ({args.poses} range-of-motion poses, default layout) ...")
         dataset = default_dataset(n_poses=args.poses)
         index = build_index(dataset, default_layout(dataset), progress=not args.quiet)
     methods = ["lgi"] + ([] if args.no_baselines else list(m.METHODS[1:]))
     solved = {}
     if args.result:
-        from lgi_gpu.viz.render import read_result
-
         solved["lgi"] = read_result(args.result)["vertices"]
     if args.markers:
         markers = read_take_for_index(index, args.markers).markers

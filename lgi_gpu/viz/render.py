@@ -13,10 +13,10 @@ against ground truth, and with ``--baselines`` the baselines side by side.
 from __future__ import annotations
 
 import math
-import time
 from pathlib import Path
 
 import numpy as np
+
 
 class RenderError(ValueError):
     """No headless OpenGL context could be made (a missing EGL driver)."""
@@ -137,7 +137,7 @@ def ramp_rgb(t: np.ndarray) -> np.ndarray:
 
 def _text(image: np.ndarray, text: str, origin, scale: float, colour=(20, 20, 20), thickness: int = 1,
           outline=None) -> None:
-    import cv2
+    import cv2  # heavy, imported on use: loads OpenCV
 
     if outline is not None:
         cv2.putText(image, text, origin, cv2.FONT_HERSHEY_SIMPLEX, scale, outline, thickness + 2, cv2.LINE_AA)
@@ -278,7 +278,7 @@ class MeshRenderer:
 
     def __init__(self, triangles, *, width: int = 640, height: int = 720, supersample: int = 2,
                  background=(0.97, 0.97, 0.975), ctx=None) -> None:
-        import moderngl
+        import moderngl  # heavy, imported on use: loads moderngl
 
         triangles = np.ascontiguousarray(triangles, dtype=np.int32)
         if triangles.ndim != 2 or triangles.shape[1] != 3 or triangles.size == 0:
@@ -351,7 +351,7 @@ class MeshRenderer:
         -------
         (H, W, 3) uint8 RGB
         """
-        import moderngl
+        import moderngl  # heavy, imported on use: loads moderngl
 
         if self.ctx is None:
             raise RuntimeError("the renderer is closed")
@@ -406,7 +406,7 @@ class MeshRenderer:
         pixels = np.frombuffer(self._fbo.read(components=4), dtype=np.uint8)
         image = pixels.reshape(size[1], size[0], 4)[::-1, :, :3]  # GL rows run bottom-up
         if self.supersample > 1:
-            import cv2
+            import cv2  # heavy, imported on use: loads OpenCV
 
             image = cv2.resize(image, (self.width, self.height), interpolation=cv2.INTER_AREA)
         return np.ascontiguousarray(image)
@@ -414,7 +414,7 @@ class MeshRenderer:
 
 def write_png(path, image: np.ndarray) -> Path:
     """Write an RGB image as PNG."""
-    import cv2
+    import cv2  # heavy, imported on use: loads OpenCV
 
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -425,7 +425,7 @@ def write_png(path, image: np.ndarray) -> Path:
 
 def write_video(path, images, fps: float) -> Path:
     """Write RGB images of one size as MP4 (codec mp4v)."""
-    import cv2
+    import cv2  # heavy, imported on use: loads OpenCV
 
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)

@@ -19,15 +19,15 @@ import base64
 import datetime
 import html
 import io
-import json
 import platform
-import time
 from pathlib import Path
 
 import numpy as np
 
+from lgi_gpu.evaluation.metrics import bundle_residual, jitter, vertex_errors
 from lgi_gpu.io.atomic import atomic_open
 from lgi_gpu.viz import methods as m
+from lgi_gpu.viz.render import MeshRenderer, default_camera, per_vertex_errors_mm, render_panels
 
 __all__ = ["compute_report", "write_html", "index_statistics",]
 
@@ -88,7 +88,6 @@ def compute_report(index, take: m.Take, *, params: dict | None = None, backend: 
     fps, seconds, params), ``truth_jitter``, ``errors`` (method -> (F,) mean and max per frame),
     ``solved`` (method -> vertices), ``stats`` (:func:`index_statistics`), ``take``, ``params``.
     """
-    from lgi_gpu.evaluation.metrics import bundle_residual, jitter, vertex_errors
 
     params = {**m.TUNED, **(params or {})}
     if log is not None:
@@ -124,7 +123,7 @@ def compute_report(index, take: m.Take, *, params: dict | None = None, backend: 
 # ------------------------------------------------------------------------------------- figures
 
 def _png_data_uri(fig) -> str:
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.backends.backend_agg import FigureCanvasAgg  # heavy, imported on use: loads matplotlib
 
     FigureCanvasAgg(fig)
     buffer = io.BytesIO()
@@ -133,7 +132,7 @@ def _png_data_uri(fig) -> str:
 
 
 def _image_data_uri(image: np.ndarray) -> str:
-    import cv2
+    import cv2  # heavy, imported on use: loads OpenCV
 
     ok, data = cv2.imencode(".png", np.ascontiguousarray(image[..., ::-1]))
     if not ok:
@@ -143,7 +142,7 @@ def _image_data_uri(image: np.ndarray) -> str:
 
 def error_plot(report: dict) -> str:
     """Mean and max vertex error per frame for each method, and missing markers per frame."""
-    from matplotlib.figure import Figure
+    from matplotlib.figure import Figure  # heavy, imported on use: loads matplotlib
 
     take = report["take"]
     frames = take.frames if len(take.frames) == take.markers.shape[0] else np.arange(take.markers.shape[0])
@@ -171,7 +170,7 @@ def index_plot(stats: dict) -> str | None:
     """Tet usage: how many tets are chosen how often, and per bundle the tets used out of those built."""
     if "tet_counts" not in stats:
         return None
-    from matplotlib.figure import Figure
+    from matplotlib.figure import Figure  # heavy, imported on use: loads matplotlib
 
     counts = stats["tet_counts"]
     used = np.sort(counts[counts > 0])[::-1]
@@ -209,7 +208,6 @@ def worst_frames(report: dict, count: int = 3) -> list[int]:
 
 def heatmap_renders(report: dict, frames: list[int], *, width: int = 300, height: int = 360) -> list[tuple[int, str, float]]:
     """(row, data URI, vmax) per frame: every method's heatmap against ground truth, side by side."""
-    from lgi_gpu.viz.render import MeshRenderer, default_camera, per_vertex_errors_mm, render_panels
 
     index, take = report["index"], report["take"]
     if take.truth is None or not frames:
