@@ -76,6 +76,7 @@ from lgi_gpu.capture.takes import MARKER_SUFFIXES, read_mapping, read_take_for_i
 from lgi_gpu.cli.common import BUILD_DEFAULTS, DEFAULT_BACKEND, SOLVE_DEFAULTS
 from lgi_gpu.core.backends import BACKENDS
 from lgi_gpu.core.index import LgiIndex
+from lgi_gpu.core.model import SolveResult, fingerprint_arrays
 from lgi_gpu.io.atomic import atomic_open
 from lgi_gpu.io.npz import write_npz_stream
 
@@ -296,7 +297,6 @@ def _check_out_dir(out_dir: Path) -> None:
 
 def index_fingerprint(index) -> str:
     """SHA-256 of every stored field of the index (what the solve reads)."""
-    from lgi_gpu.core.model import fingerprint_arrays
 
     arrays, extra = [], []
     for f in fields(index):
@@ -315,7 +315,6 @@ def solve_fingerprint(index_print: str, markers: np.ndarray, settings: BatchSett
 
     Chunking, retries and GPUs per task are left out: they do not change the result.
     """
-    from lgi_gpu.core.model import fingerprint_arrays
 
     return fingerprint_arrays(np.asarray(markers, dtype=np.float64),
                               extra=f"{index_print}|backend={settings.backend}|"
@@ -463,7 +462,6 @@ def _resolve_weight_method(index_box) -> tuple[str, str]:
 def _solve_chunk(index_box, markers, lead_start: int, start: int, stop: int, backend: str,
                  temporal_weight: float, solve_fn):
     """Solve frames [lead_start, stop); return (state entering ``start``, result of [start, stop))."""
-    from lgi_gpu.core.model import SolveResult
     from lgi_gpu.core.pipeline import SolveParams, solve  # heavy, imported on use: loads potpourri3d
 
     index = _worker_index(index_box)
@@ -478,8 +476,6 @@ def _solve_chunk(index_box, markers, lead_start: int, start: int, stop: int, bac
 
 
 def _concatenate(parts):
-    from lgi_gpu.core.model import SolveResult
-
     return SolveResult(**{f.name: np.concatenate([getattr(p, f.name) for p in parts])
                           if isinstance(getattr(parts[0], f.name), np.ndarray) else getattr(parts[0], f.name)
                           for f in fields(parts[0])})

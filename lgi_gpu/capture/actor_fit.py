@@ -26,6 +26,7 @@ from lgi_gpu.capture.alignment import closest_points, triangulate
 from lgi_gpu.capture.layout_from_take import layout_from_points
 from lgi_gpu.capture.stabilise import rigid_fit
 from lgi_gpu.core.model import BundleLayout, Dataset
+from lgi_gpu.datasets.ict import load_ict_face, vertex_normals
 
 __all__ = ["ActorFit", "fit_actor_neutral", "fit_actor_to_take", "retarget_dataset"]
 
@@ -72,7 +73,6 @@ def _bundle_basis(layout: BundleLayout, base: np.ndarray, modes: np.ndarray) -> 
 def _bundle_normals(layout: BundleLayout, vertices: np.ndarray) -> np.ndarray:
     """(J, 3) unit normals of the layout's triangles on ``vertices`` (a bundle on a vertex: the
     vertex normal)."""
-    from lgi_gpu.datasets.ict import load_ict_face, vertex_normals
 
     normals = vertex_normals(vertices, load_ict_face().faces)
     n = np.einsum("jc,jcd->jd", layout.barycentric, normals[layout.triangles])
@@ -112,7 +112,6 @@ def fit_actor_neutral(markers, layout: BundleLayout, *, face=None, n_modes: int 
     -------
     ActorFit
     """
-    from lgi_gpu.datasets.ict import load_ict_face
 
     face = load_ict_face() if face is None else face
     markers = np.asarray(markers, dtype=np.float64)
@@ -213,7 +212,6 @@ def fit_actor_to_take(points, names, *, face=None, rounds: int = 4, max_distance
     ActorFit
         ``layout`` is the marker layout on the fitted neutral (on the ICT topology).
     """
-    from lgi_gpu.datasets.ict import load_ict_face
 
     face = load_ict_face() if face is None else face
     points = np.asarray(points, dtype=np.float64)

@@ -22,6 +22,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field, replace
 
 import numpy as np
+from scipy.spatial.transform import Rotation
 
 __all__ = ["HeadMotion", "bundle_spread", "spread_from_dataset", "stable_weights", "rigid_fit", "stabilise_markers", "stabilise_take"]
 
@@ -86,7 +87,6 @@ class HeadMotion:
     def median_pose(self) -> tuple[np.ndarray, np.ndarray]:
         """The take's typical head pose: the mean rotation (``scipy`` ``Rotation.mean``) of the valid
         frames and the per-axis median of their translations; (3, 3), (3,)."""
-        from scipy.spatial.transform import Rotation
 
         frames = self.valid if self.valid.any() else np.ones(self.n_frames, dtype=bool)
         return (Rotation.from_matrix(self.rotations[frames]).mean().as_matrix(),
@@ -103,7 +103,6 @@ class HeadMotion:
     def summary(self, units_per_mm: float = 0.1) -> str:
         """What was removed, in one line: the head's own motion within the take (from its median pose,
         at the face's centre), then where the capture frame put the face."""
-        from scipy.spatial.transform import Rotation
 
         degrees, moved = self.relative_motion()
         moved = moved / units_per_mm

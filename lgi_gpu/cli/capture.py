@@ -12,12 +12,15 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
+from lgi_gpu.capture.actor_fit import fit_actor_neutral, fit_actor_to_take, retarget_dataset
+from lgi_gpu.capture.layout_from_take import layout_from_points
 from lgi_gpu.capture.rig import DEFAULT_COMBINATIONS, build_actor_rig, parse_combinations, write_rig
 from lgi_gpu.capture.takes import UNITS_IN_METRES, read_take
 from lgi_gpu.cli.arguments import number, whole
 from lgi_gpu.cli.common import UNITS_PER_MM
 from lgi_gpu.core.index import load_index
-from lgi_gpu.datasets.ict import default_dataset
+from lgi_gpu.datasets.ict import default_dataset, load_ict_face
+from lgi_gpu.datasets.layouts import load_layout, save_layout
 from lgi_gpu.datasets.obj_folder import read_face_area, read_obj, write_face_area, write_obj
 from lgi_gpu.io.atomic import atomic_open
 from lgi_gpu.io.export import write_npz
@@ -77,10 +80,6 @@ def _read_frame(args):
 
 
 def cmd_layout_from_take(args) -> int:
-    from lgi_gpu.capture.layout_from_take import layout_from_points
-    from lgi_gpu.datasets.ict import load_ict_face
-    from lgi_gpu.datasets.layouts import save_layout
-
     take, points = _read_frame(args)
     face = load_ict_face()
     if args.neutral:
@@ -108,10 +107,6 @@ def cmd_layout_from_take(args) -> int:
 
 
 def cmd_fit_actor(args) -> int:
-    from lgi_gpu.capture.actor_fit import fit_actor_neutral, fit_actor_to_take, retarget_dataset
-    from lgi_gpu.datasets.ict import load_ict_face
-    from lgi_gpu.datasets.layouts import load_layout, save_layout
-
     face = load_ict_face()
     take, points = _read_frame(args)
     if args.layout:
@@ -180,8 +175,6 @@ def cmd_rig(args) -> int:
 
 
 def add_parser(sub) -> None:
-    from lgi_gpu.capture.actor_fit import fit_actor_neutral, fit_actor_to_take
-    from lgi_gpu.capture.layout_from_take import layout_from_points
     from lgi_gpu.cli.common import DEFAULT_POSES, add_backend_option  # heavy, imported on use: loads potpourri3d
 
     noise_mm = _keyword_default(fit_actor_neutral, "noise") / UNITS_PER_MM

@@ -16,6 +16,7 @@ from types import SimpleNamespace
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from lgi_gpu.capture.gaps import fill_gaps
 from lgi_gpu.capture.stabilise import stabilise_take
 from lgi_gpu.capture.takes import DATASET_UNITS, UNITS_IN_METRES, read_take_for_index
 from lgi_gpu.cli.arguments import number, whole
@@ -126,7 +127,6 @@ def add_reading_options(parser) -> None:
 def add_take_options(parser) -> None:
     """Add the take-reading and output options to the ``solve`` parser."""
 
-    from lgi_gpu.capture.gaps import fill_gaps
 
     add_reading_options(parser)
 
@@ -170,8 +170,6 @@ def read_take_for_solve(index, args, log=print):
     if not getattr(args, "skip_frame_check", False):
         check_take_frame(take, index, stabilised=bool(getattr(args, "stabilise", False)))
     if getattr(args, "fill_gaps", None) is not None:
-        from lgi_gpu.capture.gaps import fill_gaps
-
         if args.fill_gaps < 0:
             raise ValueError(f"--fill-gaps must be >= 0 frames, got {args.fill_gaps}")
         filled, report = fill_gaps(take.markers, max_short=args.fill_gaps, method=args.fill_method,

@@ -36,8 +36,11 @@ from lgi_gpu.cli.common import (
     warn_static_bundles,
     write_frame_objs,
 )
+from lgi_gpu.core.index import load_index, save_index
+from lgi_gpu.datasets.ict import ActorFace, default_dataset, embedded_take_names, load_embedded_take
 from lgi_gpu.datasets.layouts import default_layout, save_layout
 from lgi_gpu.evaluation.metrics import bundle_residual, vertex_errors
+from lgi_gpu.evaluation.verify import verify_index
 from lgi_gpu.io.atomic import check_output_dir
 from lgi_gpu.io.export import write_npz
 from lgi_gpu.io.markers import corrupt_markers, write_markers
@@ -99,7 +102,6 @@ def noise_option(text: str):
 
 
 def cmd_build(args) -> int:
-    from lgi_gpu.core.index import save_index
     from lgi_gpu.core.pipeline import build_index  # heavy, imported on use: loads potpourri3d
 
     check_build_paths(args)
@@ -125,12 +127,11 @@ def cmd_solve(args) -> int:
         take_result_arrays,
         warn_empty_frames,  # heavy, imported on use: loads potpourri3d
         write_take_outputs,
-    )
+    )  # heavy, imported on use: loads potpourri3d
 
     check_solve_paths(args)  # before any work: no output overwrites an input, every output can be written
     if set_commands.wants_set_solve(args):  # an index set, --smooth or --rbf
         return set_commands.cmd_solve_set(args)
-    from lgi_gpu.core.index import load_index
     from lgi_gpu.core.pipeline import solve  # heavy, imported on use: loads potpourri3d
 
     index = load_index(args.index)
@@ -153,9 +154,6 @@ def cmd_solve(args) -> int:
 
 
 def cmd_verify(args) -> int:
-    from lgi_gpu.core.index import load_index
-    from lgi_gpu.evaluation.verify import verify_index
-
     if args.index:
         index = load_index(args.index)
     else:
@@ -178,7 +176,6 @@ def cmd_verify(args) -> int:
 
 def _check_demo_args(args):
     """Before any work: the take exists, the frame count fits it, the output folder can be written."""
-    from lgi_gpu.datasets.ict import embedded_take_names, load_embedded_take
 
     known = [n for n in embedded_take_names()]
     if args.take not in known:
@@ -190,10 +187,7 @@ def _check_demo_args(args):
 
 
 def cmd_demo(args) -> int:
-    from lgi_gpu.core.index import save_index
     from lgi_gpu.core.pipeline import build_index, solve  # heavy, imported on use: loads potpourri3d
-    from lgi_gpu.datasets.ict import ActorFace, default_dataset, load_embedded_take
-    from lgi_gpu.evaluation.verify import verify_index
 
     _check_demo_args(args)
     out = Path(args.out)

@@ -17,6 +17,7 @@ import inspect
 import json
 import time
 import zipfile
+from dataclasses import replace
 from pathlib import Path
 from types import SimpleNamespace
 
@@ -54,8 +55,6 @@ def _rig(spec: str, dataset):
 
 
 def _with_tags(dataset, path: str):
-    from dataclasses import replace
-
     try:
         spec = json.loads(Path(path).read_text())
     except (OSError, json.JSONDecodeError) as exc:
@@ -183,7 +182,7 @@ def cmd_solve_set(args) -> int:
         read_take_for_solve,
         warn_empty_frames,
         write_take_outputs,  # heavy, imported on use: loads potpourri3d
-    )
+    )  # heavy, imported on use: loads potpourri3d
     from lgi_gpu.cli.common import (  # heavy, imported on use: loads potpourri3d
         check_finite_vertices,
         warn,
@@ -236,8 +235,6 @@ def cmd_solve_set(args) -> int:
         result = smooth_solve(blender, result, markers, window=args.smooth, recarry=args.recarry, jaw=jaw)
     vertices = result.vertices
     if args.rbf:
-        from dataclasses import replace
-
 
         vertices = RbfWeightBlend(blender, width_scale=args.rbf).solve(result, markers, jaw=jaw)
         result = replace(result, vertices=vertices)
@@ -304,7 +301,7 @@ def add_parser(subparsers) -> None:
         add_temporal_weight_option,  # heavy, imported on use: loads potpourri3d
         add_weight_options,
         add_workers_option,
-    )
+    )  # heavy, imported on use: loads potpourri3d
 
     p = subparsers.add_parser("build-set", help="build several indexes in one file: jaw bins or tag clouds")
     p.add_argument("--kind", choices=("jaw", "tags"), required=True)

@@ -14,9 +14,9 @@ from pathlib import Path
 
 import numpy as np
 
-from lgi_gpu.io.atomic import atomic_open
-
 from lgi_gpu.core.model import BundleLayout
+from lgi_gpu.datasets.ict import load_ict_face, vertex_normals
+from lgi_gpu.io.atomic import atomic_open
 
 __all__ = ["default_layout", "default_layout_exclusions", "load_layout", "save_layout"]
 
@@ -75,7 +75,6 @@ def default_layout_exclusions(face=None) -> dict[str, np.ndarray]:
         UV, scaled by ``INNER_LIP_DILATION``; the ICT mouth hole lies within it and the mesh between
         the lip-contact line and the hole is the inner lip surface, hidden when the lips close.
     """
-    from lgi_gpu.datasets.ict import load_ict_face
 
     face = load_ict_face() if face is None else face
     eyelid = np.zeros(face.n_vertices, dtype=bool)
@@ -197,7 +196,6 @@ def default_layout(face_or_dataset=None, *, count: int = DEFAULT_MARKER_COUNT) -
     BundleLayout
         Bundles exactly on vertices (``BundleLayout.from_vertices``).
     """
-    from lgi_gpu.datasets.ict import vertex_normals, load_ict_face
 
     ict = load_ict_face()
     target = ict if face_or_dataset is None else face_or_dataset

@@ -16,6 +16,7 @@ import numpy as np
 from lgi_gpu.core.backends import get_backend
 from lgi_gpu.core.model import BundleLayout
 from lgi_gpu.datasets.ict import ActorFace, load_embedded_take, load_ict_face
+from lgi_gpu.evaluation.baselines import BlendshapeFit, RbfInterpolation, tune_parameter, tune_ridge
 from lgi_gpu.io.markers import corrupt_markers
 
 __all__ = ["METHODS", "LABELS", "TUNED", "TUNING", "Take", "index_layout", "make_baselines",
@@ -82,7 +83,6 @@ def make_baselines(index, params: dict | None = None, methods=METHODS) -> dict:
     -------
     dict of method key to solver
     """
-    from lgi_gpu.evaluation.baselines import BlendshapeFit, RbfInterpolation
 
     params = {**TUNED, **(params or {})}
     layout = index_layout(index)
@@ -110,7 +110,6 @@ def tune_baselines(index, markers, truth, *, log=print) -> tuple[dict, dict]:
     scores : dict
         Per method key, ``{value: mean error in mm}``.
     """
-    from lgi_gpu.evaluation.baselines import BlendshapeFit, RbfInterpolation, tune_parameter, tune_ridge
 
     layout = index_layout(index)
     neutral = np.asarray(index.neutral)
