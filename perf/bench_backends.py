@@ -43,11 +43,11 @@ import numpy as np
 import scipy.sparse as sp
 
 from lgi_gpu.core import build_workers, pipeline
-from lgi_gpu.datasets import ict, layouts
 from lgi_gpu.core.backends import get_backend, warp_available
-from lgi_gpu.fallback import solve as oracle
 from lgi_gpu.core.index import IndexFileError, load_index, save_index
 from lgi_gpu.core.model import BundleLayout, Dataset
+from lgi_gpu.datasets import ict, layouts
+from lgi_gpu.fallback import solve as oracle
 
 N_SINGLE_SHAPES = 108  # the actor's single expressions at 1 and 0.5, and two jaw in-betweens
 

@@ -53,12 +53,12 @@ from pathlib import Path
 import numpy as np
 
 from lgi_gpu.batch import runner as batch
-from lgi_gpu.datasets import ict, layouts
-from lgi_gpu.core import pipeline
 from lgi_gpu.capture.takes import read_take_for_index
+from lgi_gpu.core import pipeline
 from lgi_gpu.core.index import IndexFileError, load_index, save_index
-from lgi_gpu.io.markers import corrupt_markers, write_markers
 from lgi_gpu.core.model import BundleLayout
+from lgi_gpu.datasets import ict, layouts
+from lgi_gpu.io.markers import corrupt_markers, write_markers
 
 
 def cached_index(poses: int, cache_dir: Path, log, weights: str = "exact"):
@@ -120,8 +120,9 @@ def _probe_worker(payload) -> dict:
     """What a GPU worker sees: its pinning, how long importing lgi_gpu and starting Warp take, and
     whether an object-store payload the size of the index arrives."""
     start = time.perf_counter()
-    import lgi_gpu.core.pipeline  # noqa: F401
     import warp as wp
+
+    import lgi_gpu.core.pipeline  # noqa: F401
 
     wp.init()
     seen = {"pid": os.getpid(), "CUDA_VISIBLE_DEVICES": os.environ.get("CUDA_VISIBLE_DEVICES"),

@@ -27,15 +27,16 @@ import time
 
 import numpy as np
 
-from lgi_gpu.datasets import ict
 from lgi_gpu.core import pipeline
 from lgi_gpu.core.backends import get_backend, warp_available
-from lgi_gpu.io.markers import corrupt_markers
+from lgi_gpu.datasets import ict
 from lgi_gpu.evaluation.metrics import format_table
+from lgi_gpu.io.markers import corrupt_markers
 
 sys.path.insert(0, __file__.rsplit("/", 1)[0])
-from bench_backends import cached_index, take_markers  # noqa: E402
 from pathlib import Path  # noqa: E402
+
+from bench_backends import cached_index, take_markers  # noqa: E402
 
 PARAMS = pipeline.SolveParams(noise_mm=(0.5, 1.0))
 

@@ -23,9 +23,9 @@ import time
 
 import numpy as np
 
-from lgi_gpu.datasets import ict, layouts
 from lgi_gpu.core import pipeline
 from lgi_gpu.core.backends import BACKENDS, get_backend
+from lgi_gpu.datasets import ict, layouts
 from lgi_gpu.io.markers import corrupt_markers
 
 

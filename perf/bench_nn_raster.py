@@ -23,9 +23,9 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.spatial import Delaunay
 
-from lgi_gpu.stitching import nn_weights
-from lgi_gpu.fallback import stitching as st
 from lgi_gpu.core.model import Dataset
+from lgi_gpu.fallback import stitching as st
+from lgi_gpu.stitching import nn_weights
 from lgi_gpu.stitching.nn_weights import NaturalNeighbourSession
 
 

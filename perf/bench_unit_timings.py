@@ -39,9 +39,9 @@ def main(argv=None) -> int:
     parser.add_argument("--repeat", type=int, default=3)
     args = parser.parse_args(argv)
 
-    from lgi_gpu.fallback import stitching as st
-    from lgi_gpu.datasets.ict import ActorFace, default_dataset, load_embedded_take, load_ict_face
     from lgi_gpu.core.model import BundleLayout, Dataset
+    from lgi_gpu.datasets.ict import ActorFace, default_dataset, load_embedded_take, load_ict_face
+    from lgi_gpu.fallback import stitching as st
 
     rows = []
     actor = ActorFace()

@@ -51,17 +51,17 @@ import time  # noqa: E402
 from pathlib import Path  # noqa: E402
 
 import numpy as np  # noqa: E402
+from bench_common import cached, frame_windows, jaw_benchmark_face, log, window_jitter, write_report  # noqa: E402
 
-from lgi_gpu.datasets import ict
 from lgi_gpu.core import pipeline  # noqa: E402
 from lgi_gpu.core.index import load_index, save_index  # noqa: E402
+from lgi_gpu.datasets import ict
+from lgi_gpu.evaluation.metrics import bundle_residual, format_table, vertex_errors  # noqa: E402
+from lgi_gpu.io.markers import corrupt_markers  # noqa: E402
 from lgi_gpu.variants.index_set import Blender, load_index_set, save_index_set  # noqa: E402
 from lgi_gpu.variants.jaw import build_jaw_index, solve_jaw_detailed  # noqa: E402
-from lgi_gpu.io.markers import corrupt_markers  # noqa: E402
-from lgi_gpu.evaluation.metrics import bundle_residual, format_table, vertex_errors  # noqa: E402
 from lgi_gpu.variants.rbf import RbfWeightBlend  # noqa: E402
 from lgi_gpu.variants.smoothing import smooth_solve  # noqa: E402
-from bench_common import cached, jaw_benchmark_face, frame_windows, log, window_jitter, write_report  # noqa: E402
 
 PAPER = pipeline.SolveParams(method="paper")  # the paper's solve and its variants
 

@@ -50,14 +50,14 @@ import platform  # noqa: E402
 import time  # noqa: E402
 
 import numpy as np  # noqa: E402
+from bench_common import frame_windows, log, window_jitter, write_report  # noqa: E402
 
-from lgi_gpu.datasets import ict, layouts
 from lgi_gpu.core import pipeline  # noqa: E402
+from lgi_gpu.datasets import ict, layouts
 from lgi_gpu.evaluation.baselines import BlendshapeFit, RbfInterpolation  # noqa: E402
+from lgi_gpu.evaluation.metrics import bundle_residual, format_table, vertex_errors  # noqa: E402
 from lgi_gpu.fallback import temporal  # noqa: E402
 from lgi_gpu.io.markers import corrupt_markers  # noqa: E402
-from lgi_gpu.evaluation.metrics import bundle_residual, format_table, vertex_errors  # noqa: E402
-from bench_common import frame_windows, log, window_jitter, write_report  # noqa: E402
 
 UNITS_PER_MM = 0.1  # ICT is in centimetres
 FPS = 30.0          # the ARKit takes

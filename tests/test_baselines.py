@@ -4,8 +4,8 @@ import numpy as np
 import pytest
 from scipy.optimize import minimize
 
-from lgi_gpu.evaluation.baselines import BlendshapeFit, RbfInterpolation, tune_ridge
 from lgi_gpu.core.model import BundleLayout
+from lgi_gpu.evaluation.baselines import BlendshapeFit, RbfInterpolation, tune_ridge
 
 
 def _grid_mesh(n=12):

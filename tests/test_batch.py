@@ -16,8 +16,8 @@ import pytest
 
 from lgi_gpu.batch import runner as batch
 from lgi_gpu.cli import main as cli
-from lgi_gpu.io.markers import write_markers
 from lgi_gpu.core.pipeline import SolveParams, solve
+from lgi_gpu.io.markers import write_markers
 
 PAPER = SolveParams(method="paper")  # the paper's solve, whose internals these tests check
 

@@ -10,16 +10,15 @@ identity's, moved by a rigid pose (an arbitrary rotation, 75 cm offset) plus a s
 
 from __future__ import annotations
 
-
 import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
 from lgi_gpu.capture.alignment import closest_points
 from lgi_gpu.capture.takes import write_trc
+from lgi_gpu.core.model import BundleLayout
 from lgi_gpu.datasets.ict import identity_actor, load_ict_face
 from lgi_gpu.datasets.layouts import default_layout
-from lgi_gpu.core.model import BundleLayout
 
 ezc3d = pytest.importorskip("ezc3d")
 pytest.importorskip("igl")

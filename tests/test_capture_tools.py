@@ -10,9 +10,9 @@ from scipy.spatial.transform import Rotation
 from lgi_gpu.capture import actor_fit, augment, rig
 from lgi_gpu.capture.layout_from_take import layout_from_points, layout_from_take
 from lgi_gpu.capture.takes import write_trc
+from lgi_gpu.core.model import BundleLayout
 from lgi_gpu.datasets.ict import ActorFace, load_embedded_take, load_ict_face, make_rom_dataset
 from lgi_gpu.datasets.layouts import default_layout
-from lgi_gpu.core.model import BundleLayout
 
 pytest.importorskip("igl")
 

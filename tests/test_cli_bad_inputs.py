@@ -213,10 +213,10 @@ def test_a_solve_that_gives_nan_writes_nothing(small_index, index_path, tmp_path
 
     monkeypatch.setattr(lgi_gpu.core.pipeline, "solve", nan_solve)
     if extra:  # the set solve blends again after smoothing: the NaN comes from there
-        import lgi_gpu.variants.smoothing
+        import lgi_gpu.cli.set_commands
 
-        real_smooth = lgi_gpu.variants.smoothing.smooth_solve
-        monkeypatch.setattr(lgi_gpu.variants.smoothing, "smooth_solve",
+        real_smooth = lgi_gpu.cli.set_commands.smooth_solve
+        monkeypatch.setattr(lgi_gpu.cli.set_commands, "smooth_solve",
                             lambda *a, **k: poison(real_smooth(*a, **k)))
     out = tmp_path / "r.npz"
     _refused(capsys, ["solve", "--index", index_path, "--markers", _take(small_index, tmp_path), "--out", out,
@@ -327,8 +327,8 @@ def test_out_equal_to_an_input_is_refused_before_any_work(small_index, index_pat
 
 
 def test_build_out_equal_to_the_layout_is_refused_before_any_work(small_layout, tmp_path, capsys, monkeypatch):
-    from lgi_gpu.datasets.layouts import save_layout
     import lgi_gpu.datasets.ict
+    from lgi_gpu.datasets.layouts import save_layout
 
     layout = tmp_path / "layout.json"
     save_layout(small_layout, layout)
@@ -527,8 +527,8 @@ def test_opencl_weights_without_the_linker_are_one_line_not_an_abort(factories, 
     ``--weights opencl`` is refused with one line instead, and the rasteriser tests skip, naming binutils."""
     import shutil
 
-    from lgi_gpu.stitching import nn_weights
     from lgi_gpu.datasets.layouts import save_layout
+    from lgi_gpu.stitching import nn_weights
 
     ok, device = nn_weights.platform_available("opencl")
     if not ok or "pthread" not in device.lower() and "cpu" not in device.lower():
@@ -631,18 +631,17 @@ def test_demo_step_3_shows_a_progress_bar_from_the_start(small_dataset, small_la
                                                          monkeypatch):
     """The demo's verification (step 3) draws its bar before the first shape is solved; the build and the
     held-out take are stood in for by the small grid case (the real ones take minutes)."""
-    import lgi_gpu.datasets.ict
-    import lgi_gpu.datasets.layouts
+    import lgi_gpu.cli.main
     import lgi_gpu.core.pipeline
 
-    monkeypatch.setattr(lgi_gpu.datasets.ict, "default_dataset", lambda *a, **k: small_dataset)
-    monkeypatch.setattr(lgi_gpu.datasets.layouts, "default_layout", lambda *a, **k: small_layout)
+    monkeypatch.setattr(lgi_gpu.cli.main, "default_dataset", lambda *a, **k: small_dataset)
+    monkeypatch.setattr(lgi_gpu.cli.main, "default_layout", lambda *a, **k: small_layout)
     monkeypatch.setattr(lgi_gpu.core.pipeline, "build_index", lambda *a, **k: small_index)
 
     def stop(*args, **kwargs):  # step 4 would drive the ICT actor: the test ends here, as Ctrl-C would
         raise KeyboardInterrupt
 
-    monkeypatch.setattr(lgi_gpu.datasets.ict, "ActorFace", stop)
+    monkeypatch.setattr(lgi_gpu.cli.main, "ActorFace", stop)
     code, out, err = _run(capsys, ["demo", "--out", tmp_path / "demo", "--frames", "10"])
     assert code == 130
     assert "3/4 verification" in out and "verifying" in err and "0/24" in err

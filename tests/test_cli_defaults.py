@@ -13,11 +13,11 @@ import inspect
 import pytest
 
 from lgi_gpu.batch import runner as batch
-from lgi_gpu.core import pipeline
 from lgi_gpu.capture.gaps import fill_gaps
 from lgi_gpu.cli.main import build_parser, solve_params
-from lgi_gpu.datasets.ict import default_dataset
+from lgi_gpu.core import pipeline
 from lgi_gpu.core.pipeline import BuildParams, SolveParams
+from lgi_gpu.datasets.ict import default_dataset
 
 REQUIRED = {
     "build": [],
@@ -109,13 +109,14 @@ def test_options_in_mm_leave_the_dataset_unit_defaults_to_their_functions(parser
 
 
 def test_verify_without_a_threshold_uses_verify_index_default(small_index, tmp_path, monkeypatch, capsys):
-    from lgi_gpu.evaluation import verify
+    from lgi_gpu.cli import main as cli
     from lgi_gpu.cli.main import main
     from lgi_gpu.core.index import save_index
+    from lgi_gpu.evaluation import verify
 
     calls = []
     real = verify.verify_index
-    monkeypatch.setattr(verify, "verify_index", lambda index, **kwargs: calls.append(kwargs) or real(index, **kwargs))
+    monkeypatch.setattr(cli, "verify_index", lambda index, **kwargs: calls.append(kwargs) or real(index, **kwargs))
     path = save_index(small_index, tmp_path / "index.npz")
     main(["verify", "--index", str(path), "--quiet"])
     main(["verify", "--index", str(path), "--quiet", "--threshold-mm", "0.5"])

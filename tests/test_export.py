@@ -5,9 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from lgi_gpu.io import export
 from lgi_gpu.datasets.ict import load_ict_face
 from lgi_gpu.datasets.obj_folder import read_obj
+from lgi_gpu.io import export
 
 pxr = pytest.importorskip("pxr")
 
@@ -99,8 +99,6 @@ def test_usd_rejects_bad_input(tmp_path, animation):
 
 
 def test_obj_sequence(tmp_path, animation, monkeypatch):
-    from lgi_gpu.datasets import obj_folder as obj_dataset
-
     face, frames = animation
     paths = export.write_obj_sequence(tmp_path / "seq", frames[:3], face.faces, face.uv, face.face_uv,
                                       prefix="lgi", start_frame=100)
@@ -111,7 +109,7 @@ def test_obj_sequence(tmp_path, animation, monkeypatch):
     np.testing.assert_array_equal(uv[face_uv], face.uv[face.face_uv])
 
     # An interrupt in the middle of the third file leaves two whole files and nothing else.
-    original = obj_dataset.write_obj
+    original = export.write_obj  # write_obj_sequence writes each frame through it
     calls = []
 
     def interrupted(path, *args, **kwargs):
@@ -120,7 +118,7 @@ def test_obj_sequence(tmp_path, animation, monkeypatch):
             raise KeyboardInterrupt
         return original(path, *args, **kwargs)
 
-    monkeypatch.setattr(obj_dataset, "write_obj", interrupted)
+    monkeypatch.setattr(export, "write_obj", interrupted)
     with pytest.raises(KeyboardInterrupt):
         export.write_obj_sequence(tmp_path / "cut", frames, face.faces)
     assert sorted(p.name for p in (tmp_path / "cut").iterdir()) == ["frame_00000.obj", "frame_00001.obj"]

@@ -3,9 +3,16 @@
 import numpy as np
 import pytest
 
-from lgi_gpu.datasets.ict import (ActorFace, default_dataset, embedded_take_names, load_embedded_take,
-                         load_ict_face, make_rom_dataset, read_arkit_csv)
 from lgi_gpu.core.model import Dataset
+from lgi_gpu.datasets.ict import (
+    ActorFace,
+    default_dataset,
+    embedded_take_names,
+    load_embedded_take,
+    load_ict_face,
+    make_rom_dataset,
+    read_arkit_csv,
+)
 
 ARKIT_COLUMNS = (
     "EyeBlinkLeft,EyeLookDownLeft,EyeLookInLeft,EyeLookOutLeft,EyeLookUpLeft,EyeSquintLeft,EyeWideLeft,"

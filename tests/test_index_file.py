@@ -9,7 +9,6 @@ import numpy as np
 import pytest
 
 from lgi_gpu.core.index import FORMAT_VERSION, IndexFileError, LgiIndex, load_index, save_index
-
 from lgi_gpu.core.pipeline import SolveParams  # noqa: E402
 
 PAPER = SolveParams(method="paper")  # the paper's solve, whose internals these tests check

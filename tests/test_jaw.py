@@ -9,10 +9,17 @@ import numpy as np
 import pytest
 
 from lgi_gpu.core.index import IndexFileError, LgiIndex, save_index
-from lgi_gpu.variants.index_set import load_index_set, save_index_set
-from lgi_gpu.variants.jaw import JawRig, build_jaw_index, estimate_jaw, jaw_bins, solve_jaw, solve_jaw_detailed, unskin_shapes
 from lgi_gpu.core.model import BundleLayout, Dataset
-
+from lgi_gpu.variants.index_set import load_index_set, save_index_set
+from lgi_gpu.variants.jaw import (
+    JawRig,
+    build_jaw_index,
+    estimate_jaw,
+    jaw_bins,
+    solve_jaw,
+    solve_jaw_detailed,
+    unskin_shapes,
+)
 
 # ----------------------------------------------------------------------------------- factories
 
@@ -59,9 +66,9 @@ def grid_case(factories):
 @pytest.fixture(scope="module")
 def actor_case():
     """A small ActorFace range of motion (40 poses), its plain index and its jaw index (one bin)."""
+    from lgi_gpu.core.pipeline import build_index
     from lgi_gpu.datasets import ict
     from lgi_gpu.datasets.layouts import default_layout
-    from lgi_gpu.core.pipeline import build_index
 
     actor = ict.ActorFace()
     dataset = ict.make_rom_dataset(ict.load_embedded_take("alex_rom_3").weights, n_poses=40, actor=actor)
@@ -236,8 +243,8 @@ def half_open_combinations(actor, jaw_open: float = 0.5, level: float = 0.7) -> 
 
 def test_jaw_path_beats_no_jaw_at_half_open_combinations(actor_case):
     """Ground truth whose jaw really rotates: jawOpen 0.5 with 15 mouth and face expressions."""
-    from lgi_gpu.evaluation.metrics import vertex_errors
     from lgi_gpu.core.pipeline import solve
+    from lgi_gpu.evaluation.metrics import vertex_errors
 
     actor, dataset, layout, rig, plain, jaw_index = actor_case
     w = half_open_combinations(actor)

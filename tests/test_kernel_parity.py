@@ -32,10 +32,10 @@ import warp as wp
 
 from lgi_gpu.core import pipeline
 from lgi_gpu.core.backends import NumpyStages
+from lgi_gpu.core.model import BundleLayout, Dataset
 from lgi_gpu.fallback import solve as oracle
 from lgi_gpu.kernels import stages
 from lgi_gpu.kernels.device_index import device_index
-from lgi_gpu.core.model import BundleLayout, Dataset
 
 PAPER = pipeline.SolveParams(method="paper")  # the paper's solve, whose internals these tests check
 

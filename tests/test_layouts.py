@@ -5,9 +5,9 @@ import json
 import numpy as np
 import pytest
 
+from lgi_gpu.core.model import BundleLayout, Dataset
 from lgi_gpu.datasets.ict import load_ict_face
 from lgi_gpu.datasets.layouts import default_layout, default_layout_exclusions, load_layout, save_layout
-from lgi_gpu.core.model import BundleLayout, Dataset
 
 
 @pytest.fixture(scope="module")

@@ -13,9 +13,9 @@ import numpy as np
 import pytest
 import scipy.sparse as sp
 
+from lgi_gpu.core.model import Dataset
 from lgi_gpu.fallback import reweighting
 from lgi_gpu.fallback.stitching import StitchingData
-from lgi_gpu.core.model import Dataset
 
 TOLERANCE = 1e-12
 
@@ -249,8 +249,8 @@ def test_present_weights_of_a_take_in_one_call(small_index, monkeypatch):
 
 def test_a_prepared_take_outlives_the_cache_size(small_index, monkeypatch):
     # More distinct sets than the cache keeps: looking them up frame after frame evicts none.
-    from lgi_gpu.stitching import nn_weights
     from lgi_gpu.core import pipeline
+    from lgi_gpu.stitching import nn_weights
 
     n = small_index.stitching().n_bundles
     monkeypatch.setattr(pipeline, "WEIGHTS_CACHE_SIZE", 3)

@@ -8,12 +8,12 @@ import numpy as np
 import pytest
 
 from lgi_gpu.batch import runner as batch
-from lgi_gpu.cli.capture_support import read_take_for_solve
 from lgi_gpu.capture.takes import read_take, read_take_for_index, write_trc
+from lgi_gpu.cli.capture_support import read_take_for_solve
 from lgi_gpu.cli.main import build_parser, main
 from lgi_gpu.core.index import save_index
-from lgi_gpu.io.markers import bundle_positions, corrupt_markers, write_markers
 from lgi_gpu.core.model import BundleLayout
+from lgi_gpu.io.markers import bundle_positions, corrupt_markers, write_markers
 
 
 def test_bundle_positions_are_the_layout_points():
@@ -261,11 +261,12 @@ def test_render_and_preview_read_through_the_same_reader():
     """Every command that reads a take against an index calls read_take_for_index (no second reader)."""
     import inspect
 
+    from lgi_gpu.cli import render
     from lgi_gpu.cli.capture_support import read_take_for_view
-    from lgi_gpu.viz import preview, render
+    from lgi_gpu.viz import preview
 
     calls = {render.cmd_render: "read_take_for_view(", read_take_for_view: "read_take_for_solve(",
-             preview._session_from_args: "read_take_for_index(", batch.take_markers: "read_take_for_index(",
+             preview.session_from_args: "read_take_for_index(", batch.take_markers: "read_take_for_index(",
              read_take_for_solve: "read_take_for_index("}
     for function, reader in calls.items():
         assert reader in inspect.getsource(function), function.__qualname__

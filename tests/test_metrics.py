@@ -3,8 +3,8 @@
 import numpy as np
 import pytest
 
-from lgi_gpu.evaluation.metrics import bundle_residual, format_table, jitter, vertex_errors
 from lgi_gpu.core.model import BundleLayout
+from lgi_gpu.evaluation.metrics import bundle_residual, format_table, jitter, vertex_errors
 
 
 def test_vertex_errors_in_mm_over_the_region():

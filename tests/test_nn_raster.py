@@ -12,21 +12,19 @@ platform cannot be created, and fails instead when ``CI`` or ``LGI_REQUIRE_RASTE
 from __future__ import annotations
 
 import dataclasses
-
 import os
 
 import numpy as np
-import scipy.sparse as sp
 import pytest
+import scipy.sparse as sp
 from scipy import ndimage
 
-from lgi_gpu.stitching import nn_weights
+from lgi_gpu.core.model import BundleLayout, Dataset
+from lgi_gpu.core.pipeline import SolveParams  # noqa: E402
 from lgi_gpu.fallback import stitching as st
 from lgi_gpu.kernels import nn_raster_common as common
-from lgi_gpu.core.model import BundleLayout, Dataset
+from lgi_gpu.stitching import nn_weights
 from lgi_gpu.stitching.nn_weights import NaturalNeighbourSession, natural_neighbour_weights
-
-from lgi_gpu.core.pipeline import SolveParams  # noqa: E402
 
 PAPER = SolveParams(method="paper")  # the paper's solve, whose internals these tests check
 

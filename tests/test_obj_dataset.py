@@ -158,8 +158,8 @@ def test_face_area_travels_with_the_folder(tmp_path, capsys):
 def test_lgi_build_reads_the_face_area(tmp_path, capsys):
     """``lgi build`` on an OBJ folder: the index covers the folder's face area, and reading shows progress."""
     from lgi_gpu.cli.main import main
-    from lgi_gpu.datasets.ict import load_ict_face
     from lgi_gpu.core.index import load_index
+    from lgi_gpu.datasets.ict import load_ict_face
     from lgi_gpu.datasets.layouts import default_layout, save_layout
     from lgi_gpu.datasets.obj_folder import write_face_area
 

@@ -26,12 +26,12 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from lgi_gpu.datasets import ict
 from lgi_gpu.core import pipeline
-from lgi_gpu.fallback import solve as oracle
-from lgi_gpu.datasets.layouts import default_layout
 from lgi_gpu.core.model import BundleLayout
+from lgi_gpu.datasets import ict
+from lgi_gpu.datasets.layouts import default_layout
 from lgi_gpu.evaluation.verify import verify_index
+from lgi_gpu.fallback import solve as oracle
 
 PAPER = pipeline.SolveParams(method="paper")  # the paper's solve, whose internals these tests check
 

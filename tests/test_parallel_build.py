@@ -12,9 +12,9 @@ import numpy as np
 import pytest
 
 from lgi_gpu.core import build_workers, pipeline
-from lgi_gpu.fallback import index_build
 from lgi_gpu.core.index import LgiIndex, load_index
 from lgi_gpu.core.model import Dataset
+from lgi_gpu.fallback import index_build
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -129,8 +129,8 @@ def test_worker_count_resolution():
 
 def test_cli_build_on_every_core_writes_the_serial_index(tmp_path):
     from lgi_gpu.cli.main import main
-    from lgi_gpu.datasets.ict import default_dataset
     from lgi_gpu.core.index import save_index
+    from lgi_gpu.datasets.ict import default_dataset
     from lgi_gpu.datasets.layouts import default_layout
 
     assert main(["build", "--poses", "4", "--workers", "0", "--out", str(tmp_path / "cli.npz"), "--quiet"]) == 0

@@ -9,10 +9,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from lgi_gpu.datasets import ict, layouts
 from lgi_gpu.core import pipeline
-from lgi_gpu.io.markers import corrupt_markers
+from lgi_gpu.datasets import ict, layouts
 from lgi_gpu.evaluation.verify import verify_index
+from lgi_gpu.io.markers import corrupt_markers
 
 PAPER = pipeline.SolveParams(method="paper")  # the paper's solve, whose internals these tests check
 

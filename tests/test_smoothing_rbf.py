@@ -5,14 +5,13 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from lgi_gpu.variants.index_set import Blender, load_index_set, save_index_set
-from lgi_gpu.evaluation.metrics import bundle_residual, jitter
 from lgi_gpu.core.model import Dataset
+from lgi_gpu.core.pipeline import SolveParams  # noqa: E402
+from lgi_gpu.evaluation.metrics import bundle_residual, jitter
+from lgi_gpu.variants.index_set import Blender, load_index_set, save_index_set
 from lgi_gpu.variants.rbf import RbfWeightBlend
 from lgi_gpu.variants.smoothing import merge_pairs, moving_average_weights, smooth_solve
 from lgi_gpu.variants.tag_clouds import build_tag_index, choose_clouds, solve_tags
-
-from lgi_gpu.core.pipeline import SolveParams  # noqa: E402
 
 PAPER = SolveParams(method="paper")  # the paper's solve, whose internals these tests check
 
@@ -97,8 +96,8 @@ def test_smoothing_reduces_jitter_on_a_noisy_take(small_dataset, small_layout, s
 
 def test_jaw_path_smoothing_leaves_the_jaw_alone(factories):
     """Only the jaw moves, and jitters: smoothing the unskinned weights must not smooth it away."""
-    from lgi_gpu.variants.jaw import JawRig, build_jaw_index, solve_jaw_detailed
     from lgi_gpu.core.pipeline import build_index, solve
+    from lgi_gpu.variants.jaw import JawRig, build_jaw_index, solve_jaw_detailed
 
     neutral, faces, uv, face_uv = factories.grid_mesh()
     rig = JawRig([0.0, 0.0, -1.5], [1.0, 0.0, 0.0], np.clip((neutral[:, 1] - 1.0) / 2.0, 0.0, 1.0))

@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 
 from lgi_gpu.core import pipeline
-from lgi_gpu.fallback import solve as oracle
 from lgi_gpu.evaluation.verify import verify_index
+from lgi_gpu.fallback import solve as oracle
 
 PAPER = pipeline.SolveParams(method="paper")  # the paper's solve, whose internals these tests check
 
@@ -148,9 +148,8 @@ def test_missing_markers_are_solved_without_them(small_index):
 
 def test_reweightings_are_cached_per_missing_set_and_can_be_cleared(small_index, small_dataset, small_layout,
                                                                    monkeypatch):
-    from lgi_gpu.stitching import nn_weights
-
     from lgi_gpu.fallback.stitching import StitchingData
+    from lgi_gpu.stitching import nn_weights
 
     calls = []  # one entry per set re-weighted, alone or in the solve's batched pass
     real = nn_weights.natural_neighbour_weights

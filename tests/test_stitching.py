@@ -8,9 +8,9 @@ import numpy as np
 import pytest
 import scipy.sparse as sp
 
+from lgi_gpu.core.model import BundleLayout, Dataset
 from lgi_gpu.fallback import sibson
 from lgi_gpu.fallback import stitching as st
-from lgi_gpu.core.model import BundleLayout, Dataset
 
 
 def dense(offsets, ids, weights, n_cols):

@@ -22,10 +22,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from lgi_gpu.variants.index_set import Blender
-from lgi_gpu.variants.jaw import JawRig, build_jaw_index, solve_jaw_detailed
 from lgi_gpu.core.model import Dataset
 from lgi_gpu.core.pipeline import SolveParams, solve
+from lgi_gpu.variants.index_set import Blender
+from lgi_gpu.variants.jaw import JawRig, build_jaw_index, solve_jaw_detailed
 from lgi_gpu.variants.smoothing import smooth_solve
 from lgi_gpu.variants.tag_clouds import build_tag_index, solve_tags
 

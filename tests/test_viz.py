@@ -43,11 +43,11 @@ def egl():
 @pytest.fixture(scope="module")
 def small_take(tmp_path_factory):
     """(folder, index, take, LGI result): the index and take files written to the folder."""
-    from lgi_gpu.datasets.ict import load_embedded_take, make_rom_dataset
     from lgi_gpu.core.index import save_index
+    from lgi_gpu.core.pipeline import build_index, solve
+    from lgi_gpu.datasets.ict import load_embedded_take, make_rom_dataset
     from lgi_gpu.datasets.layouts import default_layout
     from lgi_gpu.io.markers import write_markers
-    from lgi_gpu.core.pipeline import build_index, solve
     from lgi_gpu.viz.methods import embedded_take
 
     folder = tmp_path_factory.mktemp("viz")
@@ -196,9 +196,8 @@ def test_lgi_report_html_has_every_method_and_embedded_images(small_take, tmp_pa
 
 
 def test_index_statistics_count_every_choice(small_take):
-    from lgi_gpu.viz.report import index_statistics
-
     from lgi_gpu.core.pipeline import SolveParams, solve
+    from lgi_gpu.viz.report import index_statistics
 
     _, index, take, _ = small_take
     result = solve(index, take.markers, params=SolveParams(method="paper"))  # the statistics of the paper's tets
