@@ -37,7 +37,7 @@ from lgi_gpu.cli.common import (
     write_frame_objs,
 )
 from lgi_gpu.core.index import load_index, save_index
-from lgi_gpu.datasets.ict import ActorFace, default_dataset, embedded_take_names, load_embedded_take
+from lgi_gpu.datasets.ict import HELD_OUT_TAKE, ActorFace, default_dataset, embedded_take_names, load_embedded_take
 from lgi_gpu.datasets.layouts import default_layout, save_layout
 from lgi_gpu.evaluation.metrics import bundle_residual, vertex_errors
 from lgi_gpu.evaluation.verify import verify_index
@@ -275,7 +275,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("demo", help="the whole job on the embedded default dataset")
     p.add_argument("--out", default="lgi_demo")
-    p.add_argument("--take", default="S07-001", help="embedded take to reconstruct (held out from the dataset)")
+    p.add_argument("--take", default=HELD_OUT_TAKE,
+                   help="embedded take to reconstruct (default %(default)s, held out from the dataset)")
     p.add_argument("--frames", type=whole(1), default=300, help="frames of the take to reconstruct")
     common(p)
     p.set_defaults(func=cmd_demo)

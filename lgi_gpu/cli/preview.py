@@ -5,6 +5,9 @@ from __future__ import annotations
 import signal
 import webbrowser
 
+from lgi_gpu.cli.arguments import whole
+from lgi_gpu.cli.common import DEFAULT_POSES
+from lgi_gpu.datasets.ict import HELD_OUT_TAKE
 from lgi_gpu.viz.preview import LOOPBACK, PreviewServer, session_from_args
 
 
@@ -37,11 +40,12 @@ def add_parser(subparsers) -> None:
                                           "between LGI, the baselines and ground truth, markers and heatmaps, and drag "
                                           "a marker to re-solve the frame. No arguments: the embedded default.")
     p.add_argument("--index", help="an index file (default: build the default one)")
-    p.add_argument("--poses", type=int, default=300, help="range-of-motion poses when building (default 300)")
+    p.add_argument("--poses", type=whole(1), default=DEFAULT_POSES,
+                   help="range-of-motion poses when building (default %(default)s)")
     p.add_argument("--markers", help="a take's markers (NPZ or CSV); default: the embedded --take")
     p.add_argument("--result", help="LGI result NPZ of those markers (`lgi solve`), not solved again")
     p.add_argument("--truth", help="ground-truth NPZ with (F, V, 3) 'vertices' for --markers")
-    p.add_argument("--take", default="S07-001", help="embedded take (default S07-001), ground truth from the actor")
+    p.add_argument("--take", default=HELD_OUT_TAKE, help="embedded take (default %(default)s), ground truth from the actor")
     p.add_argument("--frames", type=int, default=120, help="frames of the embedded take (default 120)")
     p.add_argument("--start", type=int, default=0, help="first frame of the embedded take")
     p.add_argument("--seed", type=int, default=0, help="seed of the marker noise and occlusions")

@@ -9,8 +9,10 @@ from types import SimpleNamespace
 
 import numpy as np
 
+from lgi_gpu.cli.arguments import whole
+from lgi_gpu.cli.common import DEFAULT_POSES
 from lgi_gpu.core.index import load_index
-from lgi_gpu.datasets.ict import default_dataset, load_embedded_take
+from lgi_gpu.datasets.ict import HELD_OUT_TAKE, default_dataset, load_embedded_take
 from lgi_gpu.datasets.layouts import default_layout
 from lgi_gpu.evaluation.metrics import format_table
 from lgi_gpu.io.atomic import atomic_open
@@ -96,9 +98,10 @@ def add_parser(subparsers) -> None:
                                           "report.html: error table, error over time, heatmaps at the worst "
                                           "frames, index statistics. No arguments: the embedded default.")
     p.add_argument("--index", help="an index file built from the default dataset (default: build one)")
-    p.add_argument("--poses", type=int, default=300, help="range-of-motion poses when building (default 300)")
-    p.add_argument("--take", default="S07-001",
-                   help="embedded take to reconstruct (default S07-001, held out), or a take file lgi solve reads "
+    p.add_argument("--poses", type=whole(1), default=DEFAULT_POSES,
+                   help="range-of-motion poses when building (default %(default)s)")
+    p.add_argument("--take", default=HELD_OUT_TAKE,
+                   help="embedded take to reconstruct (default %(default)s, held out), or a take file lgi solve reads "
                         "(C3D, TRC, CSV, NPZ: no ground truth, so bundle residual and jitter are reported)")
     p.add_argument("--mapping", help="with a take file: the mapping of its labels to the index's bundles")
     p.add_argument("--units", choices=("mm", "cm", "m"), help="with a take file: its units (default: what it says)")

@@ -23,6 +23,7 @@ import numpy as np
 from lgi_gpu.core.model import Dataset
 
 __all__ = [
+    "HELD_OUT_TAKE",
     "IctFace",
     "ArkitTake",
     "ActorFace",
@@ -35,6 +36,9 @@ __all__ = [
     "identity_actor",
     "default_dataset",
 ]
+
+#: The shipped performance no default dataset contains: the demo's, the preview's and the report's take.
+HELD_OUT_TAKE = "S07-001"
 
 _FACE_FILE = "ict_face.npz"
 _TAKES_FILE = "arkit_takes.npz"

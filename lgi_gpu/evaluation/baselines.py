@@ -24,8 +24,8 @@ import numpy as np
 import scipy.linalg
 from scipy.interpolate import RBFInterpolator
 
-from lgi_gpu.evaluation.metrics import vertex_errors
 from lgi_gpu.core.model import BundleLayout
+from lgi_gpu.evaluation.metrics import vertex_errors
 
 __all__ = ["BlendshapeFit", "RbfInterpolation", "tune_ridge", "tune_parameter"]
 

@@ -17,9 +17,8 @@ from pathlib import Path
 
 import numpy as np
 
-from lgi_gpu.io.atomic import write_bytes
-
 from lgi_gpu.core.model import BundleLayout
+from lgi_gpu.io.atomic import write_bytes
 
 __all__ = ["bundle_positions", "corrupt_markers", "write_markers"]
 

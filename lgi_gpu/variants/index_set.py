@@ -39,7 +39,7 @@ from lgi_gpu.core.backends import as_stages
 from lgi_gpu.core.index import FORMAT_VERSION as INDEX_FORMAT_VERSION
 from lgi_gpu.core.index import IndexFileError, LgiIndex, mesh_stitching
 from lgi_gpu.core.model import BundleLayout, JawRig
-from lgi_gpu.core.pipeline import blend_take, clear_weight_cache, stitching_weights
+from lgi_gpu.core.pipeline import BuildParams, blend_take, clear_weight_cache, stitching_weights
 from lgi_gpu.core.stages import BlendMesh, SolveStages
 from lgi_gpu.io.atomic import atomic_open
 from lgi_gpu.io.npz import write_npz_stream
@@ -175,7 +175,7 @@ class IndexSet:
             self._derived["blender"] = Blender(
                 self.neutral, self.basis, self.rest_stitching(), self.rest_stitch, self.layout(),
                 weight_method=first.params.get("weight_method", "exact"),
-                weight_resolution=first.params.get("weight_resolution", 1024), rig=self.rig)
+                weight_resolution=first.params.get("weight_resolution", BuildParams.weight_resolution), rig=self.rig)
         return self._derived["blender"]
 
     def summary(self) -> dict:
@@ -211,7 +211,7 @@ class Blender:
     """
 
     def __init__(self, neutral, basis, stitching, full_weights, layout, *, weight_method: str = "exact",
-                 weight_resolution: int = 1024, rig=None) -> None:
+                 weight_resolution: int = BuildParams.weight_resolution, rig=None) -> None:
         self.neutral = np.asarray(neutral)
         self.basis = np.asarray(basis)
         self.stitching = stitching
@@ -230,7 +230,7 @@ class Blender:
         return cls(index.neutral, index.shapes, index.stitching(),
                    (index.stitch_offsets, index.stitch_bundles, index.stitch_weights), layout,
                    weight_method=index.params.get("weight_method", "exact"),
-                   weight_resolution=index.params.get("weight_resolution", 1024))
+                   weight_resolution=index.params.get("weight_resolution", BuildParams.weight_resolution))
 
     @property
     def n_vertices(self) -> int:
@@ -526,7 +526,7 @@ def load_index_set(path: str | os.PathLike, *, dataset_fingerprint: str | None =
     return result
 
 
-def rest_stitching_arrays(dataset, layout, weight_method: str = "exact", weight_resolution: int = 1024):
+def rest_stitching_arrays(dataset, layout, weight_method: str = "exact", weight_resolution: int = BuildParams.weight_resolution):
     """Geodesic distances (float32) and full-presence stitching weights on ``dataset``'s neutral.
 
     The same stages as :func:`lgi_gpu.core.pipeline.build_index`'s stage 1, so the rest blend of a set

@@ -15,6 +15,7 @@ import numpy as np
 
 from lgi_gpu.core.backends import get_backend
 from lgi_gpu.core.model import BundleLayout
+from lgi_gpu.core.pipeline import SolveParams
 from lgi_gpu.datasets.ict import ActorFace, load_embedded_take, load_ict_face
 from lgi_gpu.evaluation.baselines import BlendshapeFit, RbfInterpolation, tune_parameter, tune_ridge
 from lgi_gpu.io.markers import corrupt_markers
@@ -22,7 +23,7 @@ from lgi_gpu.io.markers import corrupt_markers
 __all__ = ["METHODS", "LABELS", "TUNED", "TUNING", "Take", "index_layout", "make_baselines",
            "tune_baselines", "embedded_take", "run_methods"]
 
-UNITS_PER_MM = 0.1  # the ICT face is in centimetres
+UNITS_PER_MM = SolveParams().units_per_mm  # the ICT face is in centimetres
 
 #: Method keys, in the order they are shown.
 METHODS = ("lgi", "blendshape-dataset", "blendshape-ict", "rbf")
