@@ -23,9 +23,9 @@ export PYTHONPATH=/tmp/warp:/tmp/site:/tmp/pkg PYTHONUNBUFFERED=1
 nvidia-smi -L | tee "$out/gpu.txt"
 for step in "$@"; do
   case $step in
-    parity) timeout 120 python3 -P -m pytest tests/test_local_fit.py tests/test_variants_on_warp.py -q -k "not warp-cpu" \
+    parity) timeout 100 python3 -P -m pytest tests/test_local_fit.py tests/test_variants_on_warp.py -q -k "not warp-cpu" \
               -p no:cacheprovider 2>&1 | tee "$out/parity.txt" | tail -15 ;;
-    bench) timeout 180 python3 -P perf/bench_fit.py --backends warp-cuda --shapes 408,1000 --frames 600 \
+    bench) timeout 150 python3 -P perf/bench_fit.py --backends warp-cuda --shapes 408,1000 --frames 600 \
              --repeat 1 --cache-dir /tmp/lgi_bench 2>&1 | tee "$out/bench_fit.txt" | tail -20 ;;
   esac
 done
