@@ -13,7 +13,8 @@ import numpy as np
 
 from lgi_gpu.model import BundleLayout
 
-__all__ = ["vertex_errors", "bundle_residual", "jitter", "format_table"]
+__all__ = ["vertex_errors", "bundle_residual", "jitter", "triangle_normals", "folded_triangles",
+           "never_flipped_triangles", "motion_statistics", "dominated_vertices", "format_table"]
 
 
 def _meshes(name: str, value, region: int | None) -> np.ndarray:
@@ -123,6 +124,174 @@ def jitter(vertices: np.ndarray, region: int | None = None, *, units_per_mm: flo
         total += float(norms.sum())
         count += norms.size
     return total / count / units_per_mm
+
+
+def triangle_normals(vertices: np.ndarray, triangles: np.ndarray) -> np.ndarray:
+    """Unnormalised triangle normals (cross product of two edges, float64).
+
+    Parameters
+    ----------
+    vertices : (..., V, 3) float array
+    triangles : (T, 3) int array
+
+    Returns
+    -------
+    (..., T, 3) float64 array
+    """
+    p = np.asarray(vertices, dtype=np.float64)
+    a, b, c = (p[..., triangles[:, k], :] for k in range(3))
+    return np.cross(b - a, c - a)
+
+
+def _triangles(triangles, n_vertices: int) -> np.ndarray:
+    tris = np.asarray(triangles)
+    if tris.ndim != 2 or tris.shape[1] != 3 or tris.dtype.kind not in "iu":
+        raise ValueError(f"triangles must be a (T, 3) int array (split quads first: Dataset.triangles()), "
+                         f"got {tris.dtype} {tris.shape}")
+    if tris.size and (tris.min() < 0 or tris.max() >= n_vertices):
+        raise ValueError(f"triangles index vertices outside [0, {n_vertices})")
+    return tris
+
+
+def folded_triangles(vertices: np.ndarray, neutral: np.ndarray, triangles: np.ndarray, *,
+                     chunk: int = 64) -> np.ndarray:
+    """Which triangles are folded in each frame: their normal points against the neutral's.
+
+    A triangle of zero area on the neutral has no orientation to flip and is never folded.
+
+    Parameters
+    ----------
+    vertices : (F, V, 3) float array
+        Meshes.
+    neutral : (V, 3) float array
+        The rest mesh the orientation is judged against.
+    triangles : (T, 3) int array
+    chunk : int
+        Frames per block (bounds the float64 temporaries).
+
+    Returns
+    -------
+    (F, T) bool array
+    """
+    vertices = _meshes("vertices", vertices, None)
+    neutral = np.asarray(neutral, dtype=np.float64)
+    if neutral.shape != vertices.shape[1:]:
+        raise ValueError(f"neutral must have shape {vertices.shape[1:]}, got {neutral.shape}")
+    tris = _triangles(triangles, neutral.shape[0])
+    rest = triangle_normals(neutral, tris)
+    oriented = np.einsum("td,td->t", rest, rest) > 0
+    folded = np.zeros((vertices.shape[0], tris.shape[0]), dtype=bool)
+    for start in range(0, vertices.shape[0], chunk):
+        normals = triangle_normals(vertices[start:start + chunk], tris)
+        folded[start:start + chunk] = (np.einsum("ftd,td->ft", normals, rest) < 0) & oriented
+    return folded
+
+
+def never_flipped_triangles(neutral: np.ndarray, displacements: np.ndarray, triangles: np.ndarray, *,
+                            chunk: int = 64) -> np.ndarray:
+    """The triangles that no shape of a dataset folds (:func:`folded_triangles` of every
+    ``neutral + displacement``), and that have an orientation on the neutral.
+
+    A reconstruction that folds one of these makes a fold the dataset never shows; the others
+    fold in some captured shape, so folding them is not by itself a defect.
+
+    Parameters
+    ----------
+    neutral : (V, 3) float array
+    displacements : (S, V, 3) float array
+        The dataset's shapes as displacements from ``neutral``.
+    triangles : (T, 3) int array
+
+    Returns
+    -------
+    (T,) bool array
+    """
+    neutral = np.asarray(neutral, dtype=np.float64)
+    displacements = _meshes("displacements", displacements, None)
+    tris = _triangles(triangles, neutral.shape[0])
+    rest = triangle_normals(neutral, tris)
+    stable = np.einsum("td,td->t", rest, rest) > 0
+    for start in range(0, displacements.shape[0], chunk):
+        shapes = neutral[None] + np.asarray(displacements[start:start + chunk], dtype=np.float64)
+        stable &= ~folded_triangles(shapes, neutral, tris, chunk=chunk).any(axis=0)
+    return stable
+
+
+def motion_statistics(windows, *, units_per_mm: float = 0.1) -> dict[str, float]:
+    """How fast points move and accelerate from frame to frame, pooled over windows.
+
+    Each window is its own sequence of consecutive frames (no difference spans two windows). A step
+    or a second difference counts only where the point is present (finite) in every frame it uses,
+    so markers with occlusion gaps can be measured as they were given.
+
+    Parameters
+    ----------
+    windows : (F, N, 3) float array, or a sequence of (F_i, N, 3) float arrays
+        Point trajectories (mesh vertices or markers); NaN where missing.
+    units_per_mm : float
+
+    Returns
+    -------
+    dict with, in mm, ``mean_acceleration`` (mean norm of ``x[t+1] - 2 x[t] + x[t-1]``, mm per frame
+    squared), ``max_acceleration``, ``max_step`` (the largest ``|x[t+1] - x[t]|``: the largest
+    single-frame jump) and ``mean_step``; NaN where no window has enough frames.
+    """
+    if isinstance(windows, np.ndarray) and windows.ndim == 3:
+        windows = [windows]
+    total_acc, count_acc, max_acc = 0.0, 0, float("nan")
+    total_step, count_step, max_step = 0.0, 0, float("nan")
+    for window in windows:
+        x = _meshes("window", window, None).astype(np.float64)
+        if x.shape[0] >= 2:
+            step = np.linalg.norm(np.diff(x, axis=0), axis=2)
+            step = step[np.isfinite(step)]
+            if step.size:
+                total_step += float(step.sum())
+                count_step += step.size
+                max_step = float(np.nanmax([max_step, step.max()]))
+        if x.shape[0] >= 3:
+            acc = np.linalg.norm(x[2:] - 2.0 * x[1:-1] + x[:-2], axis=2)
+            acc = acc[np.isfinite(acc)]
+            if acc.size:
+                total_acc += float(acc.sum())
+                count_acc += acc.size
+                max_acc = float(np.nanmax([max_acc, acc.max()]))
+    scale = 1.0 / units_per_mm
+    return {"mean_acceleration": total_acc / count_acc * scale if count_acc else float("nan"),
+            "max_acceleration": max_acc * scale,
+            "mean_step": total_step / count_step * scale if count_step else float("nan"),
+            "max_step": max_step * scale}
+
+
+def dominated_vertices(displacements: np.ndarray, selected, *, min_displacement: float,
+                       dominance: float = 1.0) -> np.ndarray:
+    """Vertices that some of the shapes move most: a region such as the eyelids, found from a rig.
+
+    Parameters
+    ----------
+    displacements : (S, V, 3) float array
+        The rig's shapes (e.g. the ICT expressions).
+    selected : sequence of int
+        Which shapes define the region (e.g. eyeBlink_L and eyeBlink_R).
+    min_displacement : float
+        A vertex counts only where a selected shape moves it at least this far (dataset units).
+    dominance : float
+        ... and at least ``dominance`` times as far as any other shape does.
+
+    Returns
+    -------
+    (n,) int64 array of vertex ids, ascending
+    """
+    displacements = _meshes("displacements", displacements, None)
+    selected = np.unique(np.asarray(selected, dtype=np.int64))
+    n_shapes = displacements.shape[0]
+    if selected.size == 0 or selected.min() < 0 or selected.max() >= n_shapes:
+        raise ValueError(f"selected must name shapes in [0, {n_shapes}), got {selected.tolist()}")
+    length = np.linalg.norm(np.asarray(displacements, dtype=np.float64), axis=2)   # (S, V)
+    others = np.setdiff1d(np.arange(n_shapes), selected)
+    own = length[selected].max(axis=0)
+    rest = length[others].max(axis=0) if others.size else np.zeros_like(own)
+    return np.flatnonzero((own >= min_displacement) & (own >= dominance * rest)).astype(np.int64)
 
 
 def format_table(rows: Iterable[Mapping[str, object]], columns: Sequence[str | tuple[str, str]], *,

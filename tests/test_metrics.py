@@ -3,7 +3,8 @@
 import numpy as np
 import pytest
 
-from lgi_gpu.metrics import bundle_residual, format_table, jitter, vertex_errors
+from lgi_gpu.metrics import (bundle_residual, dominated_vertices, folded_triangles, format_table, jitter,
+                             motion_statistics, never_flipped_triangles, triangle_normals, vertex_errors)
 from lgi_gpu.model import BundleLayout
 
 
@@ -65,3 +66,80 @@ def test_format_table():
     assert lines[3] == "| S07-001 | a\\|b | nan |  |"
     with pytest.raises(ValueError):
         format_table(rows, [])
+
+
+# A unit square in the z = 0 plane, split into two triangles that both face +z.
+SQUARE = np.array([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [1.0, 1.0, 0.0], [0.0, 1.0, 0.0]])
+SQUARE_TRIS = np.array([[0, 1, 2], [0, 2, 3]])
+
+
+def test_triangle_normals_follow_the_winding():
+    normals = triangle_normals(SQUARE, SQUARE_TRIS)
+    assert np.allclose(normals, [[0, 0, 1], [0, 0, 1]])
+    assert np.allclose(triangle_normals(SQUARE, SQUARE_TRIS[:, ::-1]), [[0, 0, -1], [0, 0, -1]])
+
+
+def test_folded_triangles_flags_a_vertex_pushed_through_its_opposite_edge():
+    frames = np.stack([SQUARE, SQUARE, SQUARE])
+    frames[1, 1] = [1.0, 0.0, 0.9]       # lifted out of the plane, not folded
+    frames[2, 1] = [0.8, 1.5, 0.0]       # pushed across the 0-2 diagonal: triangle 0 faces -z
+    folded = folded_triangles(frames, SQUARE, SQUARE_TRIS)
+    assert folded.tolist() == [[False, False], [False, False], [True, False]]
+    degenerate = SQUARE.copy()
+    degenerate[3] = degenerate[2]        # triangle 1 has no area on the rest mesh: never folded
+    assert not folded_triangles(frames, degenerate, SQUARE_TRIS)[:, 1].any()
+    assert folded_triangles(frames, SQUARE, SQUARE_TRIS, chunk=1).tolist() == folded.tolist()
+    with pytest.raises(ValueError, match="neutral"):
+        folded_triangles(frames, SQUARE[:3], SQUARE_TRIS)
+    with pytest.raises(ValueError, match="triangles"):
+        folded_triangles(frames, SQUARE, np.array([[0, 1, 2, 3]]))
+    with pytest.raises(ValueError, match="outside"):
+        folded_triangles(frames, SQUARE, np.array([[0, 1, 4]]))
+
+
+def test_never_flipped_triangles_leaves_out_what_any_shape_folds():
+    shapes = np.zeros((3, 4, 3))
+    shapes[1, 1, 2] = 0.5                      # lifts a corner: no fold
+    shapes[2, 3] = [1.5, -0.2, 0.0]            # vertex 3 across the 0-2 diagonal: triangle 1 folds
+    assert never_flipped_triangles(SQUARE, shapes, SQUARE_TRIS).tolist() == [True, False]
+    assert never_flipped_triangles(SQUARE, shapes[:2], SQUARE_TRIS).tolist() == [True, True]
+    assert never_flipped_triangles(SQUARE, shapes, SQUARE_TRIS, chunk=1).tolist() == [True, False]
+
+
+def test_motion_statistics_of_known_steps_skips_missing_and_pools_windows():
+    x = np.zeros((4, 2, 3))
+    x[:, 0, 0] = [0.0, 0.1, 0.3, 0.6]          # steps 1, 2, 3 mm; second differences 1, 1 mm
+    x[:, 1, 1] = [0.0, 0.0, 0.0, 0.0]          # still
+    stats = motion_statistics(x)
+    assert stats["max_step"] == pytest.approx(3.0)
+    assert stats["mean_step"] == pytest.approx((1 + 2 + 3) / 6)
+    assert stats["mean_acceleration"] == pytest.approx((1 + 1) / 4)
+    assert stats["max_acceleration"] == pytest.approx(1.0)
+    gap = x.copy()
+    gap[2, 1] = np.nan                          # the still point is missing in frame 2: its steps 1-2, 2-3 drop
+    stats = motion_statistics(gap)
+    assert stats["mean_step"] == pytest.approx((1 + 2 + 3) / 4)
+    assert stats["mean_acceleration"] == pytest.approx(2 / 2)
+    # Two windows: no step across their boundary (a 10 mm jump between them is not counted).
+    second = x[:2] + 1.0
+    pooled = motion_statistics([x, second])
+    assert pooled["max_step"] == pytest.approx(3.0)
+    assert pooled["mean_step"] == pytest.approx((1 + 2 + 3 + 1) / 8)
+    assert pooled["mean_acceleration"] == pytest.approx(2 / 4)   # the 2-frame window has no second difference
+    assert np.isnan(motion_statistics(x[:1])["max_step"])
+    assert motion_statistics(x, units_per_mm=1.0)["max_step"] == pytest.approx(0.3)
+
+
+def test_dominated_vertices_finds_the_region_one_shape_moves_most():
+    shapes = np.zeros((3, 5, 3))
+    shapes[0, [0, 1], 2] = [0.5, 0.2]          # the selected shape moves vertices 0 and 1
+    shapes[1, 1, 0] = 0.3                      # another moves vertex 1 further
+    shapes[2, 2, 1] = 0.05                     # a third moves vertex 2 a little
+    shapes[0, 2, 1] = 0.04                     # ... more than the selected shape does
+    shapes[0, 3, 0] = 0.01                     # the selected shape alone, but below the threshold
+    assert dominated_vertices(shapes, [0], min_displacement=0.02).tolist() == [0]
+    assert dominated_vertices(shapes, [0, 1], min_displacement=0.02).tolist() == [0, 1]
+    assert dominated_vertices(shapes, [0], min_displacement=0.005).tolist() == [0, 3]
+    assert dominated_vertices(shapes, [0], min_displacement=0.02, dominance=0.5).tolist() == [0, 1, 2]
+    with pytest.raises(ValueError, match="selected"):
+        dominated_vertices(shapes, [3], min_displacement=0.02)
