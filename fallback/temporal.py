@@ -142,12 +142,21 @@ class FilteredMarkers:
         The measurement noise the filter assumed (given or estimated).
     motion : (J,) float64
         The white-acceleration density chosen for each marker.
+    interpolated : (F, J, 3) float64
+        The smoothed positions inside occlusion gaps too: the smoother's estimate from both sides of
+        a gap. NaN only before a marker's first and after its last present sample (no extrapolation).
+        A fit that uses them keeps the same markers from frame to frame, so a marker that drops out
+        or comes back does not change the solve at once.
+    frame_variance : (F, J, 3) float64
+        The smoothed variance of every sample of ``interpolated`` (it grows toward a gap's middle).
     """
 
     markers: np.ndarray
     variance: np.ndarray
     noise_variance: np.ndarray
     motion: np.ndarray
+    interpolated: np.ndarray
+    frame_variance: np.ndarray
 
 
 def _best_motion(z, variance, dt, n_markers, grid, chains):
@@ -194,15 +203,24 @@ def filter_markers(markers: np.ndarray, noise_variance: np.ndarray, fps: float, 
     motion, _ = _best_motion(z, noise.ravel(), dt, n_markers, np.asarray(motion_grid, dtype=np.float64), chains)
     smoothed, smoothed_var, _ = chains.smooth_chains(z, noise.ravel(), np.repeat(motion, 3), dt)
     smoothed = smoothed.reshape(n_frames, n_markers, 3)
-    missing = np.isnan(markers).any(axis=2)
-    smoothed[missing] = np.nan
     smoothed_var = smoothed_var.reshape(n_frames, n_markers, 3)
+    missing = np.isnan(markers).any(axis=2)
+    # Inside a marker's first-to-last present span the smoother interpolates; outside it would only
+    # extrapolate the last velocity, which is no estimate.
+    frames = np.arange(n_frames)[:, None]
+    seen_any = (~missing).any(axis=0)
+    first = np.where(seen_any, (~missing).argmax(axis=0), n_frames)
+    last = np.where(seen_any, n_frames - 1 - (~missing)[::-1].argmax(axis=0), -1)
+    interpolated = smoothed.copy()
+    interpolated[(frames < first) | (frames > last)] = np.nan
+    smoothed[missing] = np.nan
     var = np.where(missing[..., None], np.nan, smoothed_var)
     seen = (~missing).any(axis=0)      # a marker missing in every frame keeps its measurement noise
     variance = noise.copy()
     if seen.any():
         variance[seen] = np.nanmedian(var[:, seen], axis=0)
-    return FilteredMarkers(markers=smoothed, variance=variance, noise_variance=noise, motion=motion)
+    return FilteredMarkers(markers=smoothed, variance=variance, noise_variance=noise, motion=motion,
+                           interpolated=interpolated, frame_variance=smoothed_var)
 
 
 def estimate_noise(markers: np.ndarray, fps: float, *, units_per_mm: float, depth_axis: int = 2,

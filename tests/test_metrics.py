@@ -143,3 +143,33 @@ def test_dominated_vertices_finds_the_region_one_shape_moves_most():
     assert dominated_vertices(shapes, [0], min_displacement=0.02, dominance=0.5).tolist() == [0, 1, 2]
     with pytest.raises(ValueError, match="selected"):
         dominated_vertices(shapes, [3], min_displacement=0.02)
+
+
+def test_temporal_filter_interpolates_inside_gaps_and_never_extrapolates():
+    # The solve's marker filter (fallback/temporal.py), whose gap estimates the fold benchmark studies:
+    # one marker moving at constant velocity 1 cm/s with 0.01 cm noise, missing in frames 0-4
+    # (before it is first seen), 20-29 (an occlusion) and 55-59 (after it is last seen).
+    from lgi_gpu.fallback.temporal import filter_markers
+
+    fps, n = 30.0, 60
+    t = np.arange(n) / fps
+    clean = np.zeros((n, 1, 3))
+    clean[:, 0, 0] = t
+    noisy = clean + np.random.default_rng(3).normal(scale=0.01, size=clean.shape)
+    missing = np.zeros(n, dtype=bool)
+    missing[[*range(0, 5), *range(20, 30), *range(55, 60)]] = True
+    noisy[missing] = np.nan
+    out = filter_markers(noisy, np.full(3, 0.01 ** 2), fps)
+    assert np.isnan(out.markers[missing]).all() and np.isfinite(out.markers[~missing]).all()
+    inside = np.zeros(n, dtype=bool)
+    inside[5:55] = True
+    assert np.isnan(out.interpolated[~inside]).all() and np.isfinite(out.interpolated[inside]).all()
+    assert np.array_equal(out.interpolated[~missing], out.markers[~missing])
+    # Across the occlusion the estimate follows the line: within a few noise deviations (the smoother
+    # interpolates the velocity measured on both sides; a held last position would be 0.3 cm off).
+    gap = slice(20, 30)
+    assert np.abs(out.interpolated[gap, 0, 0] - clean[gap, 0, 0]).max() < 0.03
+    # Its uncertainty grows toward the middle of the gap and is larger there than where observed.
+    gap_std = np.sqrt(out.frame_variance[gap, 0, 0])
+    assert gap_std.argmax() in (4, 5)
+    assert gap_std.min() > np.sqrt(out.frame_variance[10, 0, 0])
