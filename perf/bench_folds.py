@@ -15,8 +15,9 @@ What it measures, per take, frame rate, marker quality and method (the targets o
   markers' own (the markers the solve was given, and the clean ones; target on a real 60 Hz take: at
   most 1.5x). The truth's row gives the ratio of a surface that is right.
 * **Pops.** The largest single-frame vertex jump over the narrow face against the markers' largest
-  (target: no larger), and the largest single-frame change of the error (surface minus truth) over
-  the narrow face without the eyelids: a jump the truth does not make.
+  (target: no larger), and the largest amount by which a vertex's single-frame jump exceeds the true
+  vertex's, over the narrow face without the eyelids: a jump the truth does not make (0 for a surface
+  that never moves faster than the truth; a lagging surface is not penalised here).
 * **Unseen regions.** The eyelids carry no marker; their vertices are those the ICT rig's
   eyeBlink_L/R move most (at least 1 mm, more than any other expression). Reported: their largest
   displacement from the neutral against the truth's, and their largest error.
@@ -113,10 +114,13 @@ def surface_row(meshes, truth, given, clean, neutral, triangles, counted, region
     markers = motion_statistics(given, units_per_mm=UNITS_PER_MM)
     clean_motion = motion_statistics(clean, units_per_mm=UNITS_PER_MM)
     all_truth = np.concatenate(truth)
-    # A pop is a sudden change of the error: the surface jumps where the truth does not. The eyelids
-    # are left out here: there the truth blinks and no marker sees it (they have their own columns).
+    # A pop: a vertex jumps further in one frame than the truth's vertex does (a surface that lags the
+    # truth changes its error too, but jumps less). The eyelids are left out here: there the truth
+    # blinks and no marker sees it (they have their own columns).
     seen = np.setdiff1d(np.arange(region), eyelids)
-    error_motion = motion_statistics([(m - t)[:, seen] for m, t in zip(meshes, truth)], units_per_mm=UNITS_PER_MM)
+    beyond = max(float((np.linalg.norm(np.diff(m[:, seen], axis=0), axis=2)
+                        - np.linalg.norm(np.diff(t[:, seen], axis=0), axis=2)).max(initial=0.0))
+                 for m, t in zip(meshes, truth)) / UNITS_PER_MM
     lid = np.linalg.norm(all_meshes[:, eyelids] - neutral[eyelids], axis=2).max() / UNITS_PER_MM
     lid_truth = np.linalg.norm(all_truth[:, eyelids] - neutral[eyelids], axis=2).max() / UNITS_PER_MM
     return {
@@ -128,7 +132,7 @@ def surface_row(meshes, truth, given, clean, neutral, triangles, counted, region
         "acc_truth": surface["mean_acceleration"] / true_surface["mean_acceleration"],
         "jump": surface["max_step"],
         "jump_truth": true_surface["max_step"],
-        "error_jump": error_motion["max_step"],
+        "beyond_truth": beyond,
         "marker_jump": markers["max_step"],
         "clean_jump": clean_motion["max_step"],
         "lid": lid,
@@ -207,7 +211,7 @@ def main(argv=None) -> int:
                                fps=row["frames"] / seconds)
                     rows.append(row)
                     log(f"{name} {rate:g} Hz {quality} {label}: folds in {row['fold_frames']} frames (max "
-                        f"{row['fold_max']}), error jump {row['error_jump']:.2f} mm, acceleration x{row['acc_ratio']:.2f} (x{row['acc_ratio_clean']:.2f} "
+                        f"{row['fold_max']}), jump beyond truth {row['beyond_truth']:.2f} mm, acceleration x{row['acc_ratio']:.2f} (x{row['acc_ratio_clean']:.2f} "
                         f"clean), jump {row['jump']:.2f} mm (markers {row['marker_jump']:.2f}), eyelid "
                         f"{row['lid']:.2f} mm (truth {row['lid_truth']:.2f}), error {row['error']:.3f} mm, "
                         f"{row['fps']:.1f} frames/s")
@@ -216,7 +220,7 @@ def main(argv=None) -> int:
                ("fold_frames", "frames with folds"), ("fold_max", "most folded in a frame"),
                ("acc_ratio", "acceleration / given markers'"), ("acc_ratio_clean", "acceleration / clean markers'"),
                ("acc_truth", "acceleration / truth's"), ("jump", "largest jump (mm)"), ("jump_truth", "truth's (mm)"),
-               ("error_jump", "largest error jump (mm)"), ("marker_jump", "given markers' largest (mm)"),
+               ("beyond_truth", "largest jump beyond the truth's (mm)"), ("marker_jump", "given markers' largest (mm)"),
                ("clean_jump", "clean markers' largest (mm)"), ("lid", "eyelid largest motion (mm)"),
                ("lid_truth", "truth's (mm)"), ("lid_error", "eyelid max error (mm)"),
                ("error", "error mean (mm)"), ("fps", "frames/s")]
