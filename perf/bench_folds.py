@@ -157,7 +157,10 @@ def main(argv=None) -> int:
     parser.add_argument("--out", default=None, help="write the report (markdown) here")
     args = parser.parse_args(argv)
     takes = [t.strip() for t in args.takes.split(",") if t.strip()]
-    rates = [float(r) for r in args.rates.split(",") if r.strip()]
+    try:
+        rates = [float(r) for r in args.rates.split(",") if r.strip()]
+    except ValueError:
+        parser.error(f"--rates must be comma-separated frame rates in Hz, got {args.rates!r}")
     qualities = [q.strip() for q in args.qualities.split(",") if q.strip()]
     methods = [m.strip() for m in args.methods.split(",") if m.strip()]
     for value, known, what in ((takes, TAKES, "--takes"), (qualities, QUALITIES, "--qualities"),
