@@ -148,7 +148,10 @@ class FilteredMarkers:
         A fit that uses them keeps the same markers from frame to frame, so a marker that drops out
         or comes back does not change the solve at once.
     frame_variance : (F, J, 3) float64
-        The smoothed variance of every sample of ``interpolated`` (it grows toward a gap's middle).
+        The smoothed variance of every sample of ``interpolated`` (it grows toward a gap's middle),
+        > 0. Where the smoother's covariance recursion rounds it to zero or below (a gap right after
+        a marker's first sample, when the velocity is still vague: a difference of large numbers),
+        the measurement noise variance stands in.
     """
 
     markers: np.ndarray
@@ -220,7 +223,8 @@ def filter_markers(markers: np.ndarray, noise_variance: np.ndarray, fps: float, 
     if seen.any():
         variance[seen] = np.nanmedian(var[:, seen], axis=0)
     return FilteredMarkers(markers=smoothed, variance=variance, noise_variance=noise, motion=motion,
-                           interpolated=interpolated, frame_variance=smoothed_var)
+                           interpolated=interpolated,
+                           frame_variance=np.where(smoothed_var > 0, smoothed_var, noise[None]))
 
 
 def estimate_noise(markers: np.ndarray, fps: float, *, units_per_mm: float, depth_axis: int = 2,

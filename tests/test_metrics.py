@@ -173,3 +173,22 @@ def test_temporal_filter_interpolates_inside_gaps_and_never_extrapolates():
     gap_std = np.sqrt(out.frame_variance[gap, 0, 0])
     assert gap_std.argmax() in (4, 5)
     assert gap_std.min() > np.sqrt(out.frame_variance[10, 0, 0])
+
+
+def test_temporal_filter_gap_variance_stays_positive_after_a_single_first_sample():
+    # Seen once, then missing for four frames: the velocity is still vague across the gap and the
+    # smoother's covariance recursion (a difference of large numbers) rounds the variance of the last
+    # gap frame below zero at the smallest motion density (measured: -7.5e-5 at frame 4).
+    from lgi_gpu.fallback.temporal import filter_markers, smooth_chains
+
+    fps, n = 30.0, 20
+    z = np.cumsum(np.random.default_rng(0).normal(scale=0.01, size=(n, 1)), axis=0)
+    z[1:5] = np.nan
+    _, raw_variance, _ = smooth_chains(z, np.array([0.025 ** 2]), np.array([0.1]), 1.0 / fps)
+    assert raw_variance[4, 0] <= 0          # the rounding the filter guards against
+    markers = np.zeros((n, 1, 3))
+    markers[:, 0, :] = z
+    out = filter_markers(markers, np.full(3, 0.025 ** 2), fps, motion_grid=np.array([0.1]))
+    assert np.all(out.frame_variance > 0)
+    assert np.allclose(out.frame_variance[4, 0], 0.025 ** 2)   # the noise variance stands in
+    assert np.isfinite(out.interpolated[1:5]).all()
