@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # The default solve on the GPU machine: warp-cuda parity of its kernels, then its rates.
 # Needs warp unpacked in /tmp/warp (../shared/tools/warp-for-device.sh; parts travel under .device/warp)
-# and the wheels the image lacks under .whl (potpourri3d, for the stitching's geodesics).
+# and the wheels the image lacks under .whl (potpourri3d for the geodesics, shapely for the UV chart).
 #   bash perf/device_fit.sh unpack parity bench
 set -u
 out=${OUT:-/tmp/out}
@@ -23,9 +23,9 @@ export PYTHONPATH=/tmp/warp:/tmp/site:/tmp/pkg PYTHONUNBUFFERED=1
 nvidia-smi -L | tee "$out/gpu.txt"
 for step in "$@"; do
   case $step in
-    parity) timeout 100 python3 -P -m pytest tests/test_local_fit.py tests/test_variants_on_warp.py -q -k "not warp-cpu" \
+    parity) timeout 130 python3 -P -m pytest tests/test_local_fit.py tests/test_variants_on_warp.py tests/test_locality.py tests/test_kernel_parity.py -q -k cuda \
               -p no:cacheprovider 2>&1 | tee "$out/parity.txt" | tail -15 ;;
-    bench) timeout 150 python3 -P perf/bench_fit.py --backends warp-cuda --shapes 408,1000 --frames 600 \
+    bench) timeout 110 python3 -P perf/bench_fit.py --backends warp-cuda --shapes 1000 --frames 600 \
              --repeat 1 --cache-dir /tmp/lgi_bench 2>&1 | tee "$out/bench_fit.txt" | tail -20 ;;
   esac
 done
