@@ -61,6 +61,7 @@ frames); a large temporal weight makes the choice sticky and needs longer overla
 from __future__ import annotations
 
 import glob
+import inspect
 import os
 import socket
 import time
@@ -73,10 +74,10 @@ import numpy as np
 
 import lgi_gpu
 from lgi_gpu.capture.takes import MARKER_SUFFIXES, read_mapping, read_take_for_index
-from lgi_gpu.cli.common import BUILD_DEFAULTS, DEFAULT_BACKEND, SOLVE_DEFAULTS
 from lgi_gpu.core.backends import BACKENDS
 from lgi_gpu.core.index import LgiIndex
 from lgi_gpu.core.model import SolveResult, fingerprint_arrays
+from lgi_gpu.core.pipeline import BuildParams, SolveParams, solve
 from lgi_gpu.io.atomic import atomic_open
 from lgi_gpu.io.npz import write_npz_stream
 
@@ -113,8 +114,8 @@ class BatchSettings:
         GPUs a warp-cuda task asks for.
     """
 
-    backend: str = DEFAULT_BACKEND
-    temporal_weight: float = SOLVE_DEFAULTS.temporal_weight
+    backend: str = inspect.signature(solve).parameters["backend"].default
+    temporal_weight: float = SolveParams.temporal_weight
     chunk_frames: int | None = None
     overlap: int = DEFAULT_OVERLAP
     max_retries: int = 3
@@ -131,7 +132,6 @@ class BatchSettings:
             raise ValueError(f"max_retries must be >= 0, got {self.max_retries}")
         if not (np.isfinite(self.gpus_per_task) and self.gpus_per_task > 0):
             raise ValueError(f"gpus_per_task must be > 0 (a fraction shares a GPU), got {self.gpus_per_task}")
-        from lgi_gpu.core.pipeline import SolveParams  # heavy, imported on use: loads potpourri3d
 
         SolveParams(method="paper", temporal_weight=self.temporal_weight)  # its check, before any task starts
 
@@ -451,7 +451,7 @@ def _resolve_weight_method(index_box) -> tuple[str, str]:
     index = _worker_index(index_box)
     session = NaturalNeighbourSession(index.stitching(), method="auto",
                                       resolution=int(index.params.get("weight_resolution",
-                                                                      BUILD_DEFAULTS.weight_resolution)))
+                                                                      BuildParams.weight_resolution)))
     try:
         why = "; ".join(f"{m}: {reason}" for m, reason in session.fallbacks.items())
         return session.method, session.device if session.raster is not None else why
@@ -462,7 +462,6 @@ def _resolve_weight_method(index_box) -> tuple[str, str]:
 def _solve_chunk(index_box, markers, lead_start: int, start: int, stop: int, backend: str,
                  temporal_weight: float, solve_fn):
     """Solve frames [lead_start, stop); return (state entering ``start``, result of [start, stop))."""
-    from lgi_gpu.core.pipeline import SolveParams, solve  # heavy, imported on use: loads potpourri3d
 
     index = _worker_index(index_box)
     window = np.array(markers[lead_start:stop], dtype=np.float64)  # a writable copy of the window
@@ -593,7 +592,7 @@ def _put_index(ray, index, settings: BatchSettings, log, stall_seconds: float):
     """
     index_print = index_fingerprint(index)
     box = (index_print, [ray.put(_index_payload(index))], None)
-    weight_method = index.params.get("weight_method", BUILD_DEFAULTS.weight_method)
+    weight_method = index.params.get("weight_method", BuildParams.weight_method)
     if weight_method != "auto":
         return box, index_print, weight_method
     # Decided once, on a worker with a task's resources: per worker, one take (or one chunk of a take)
