@@ -4,7 +4,7 @@
 ``lgi build-set --kind tags --tags-file tags.json --out tags.npz`` one per tag (:mod:`lgi_gpu.variants.tag_clouds`).
 ``lgi solve-set --index FILE --markers TAKE`` solves through such a set, or a plain index, with the
 options ``--jaw`` (angles per frame; default: estimated), ``--tag``/``--switch-cost`` (tag clouds),
-``--smooth W [--recarry]`` (:mod:`lgi_gpu.variants.smoothing`) and ``--rbf SCALE`` (:mod:`lgi_gpu.variants.rbf`).
+``--smooth SECONDS [--recarry]`` (:mod:`lgi_gpu.variants.smoothing`) and ``--rbf SCALE`` (:mod:`lgi_gpu.variants.rbf`).
 
 The same options can join ``lgi build`` / ``lgi solve``: :func:`add_set_build_options` and
 :func:`add_set_solve_options` add them to a parser, :func:`wants_set_build` / :func:`wants_set_solve`
@@ -13,6 +13,7 @@ say whether the parsed arguments need this module, and :func:`build_set` / :func
 
 from __future__ import annotations
 
+import argparse
 import inspect
 import json
 import time
@@ -28,7 +29,7 @@ from lgi_gpu.core.index import IndexFileError, load_index, validate_index
 from lgi_gpu.datasets.ict import ActorFace
 from lgi_gpu.io.export import write_npz
 from lgi_gpu.variants.rbf import RbfWeightBlend
-from lgi_gpu.variants.smoothing import smooth_solve
+from lgi_gpu.variants.smoothing import SmoothingWindow, smooth_solve
 
 __all__ = ["add_parser", "add_set_build_options", "add_set_solve_options", "build_set", "cmd_solve_set",
            "wants_set_build", "wants_set_solve", "is_index_set_file"]
@@ -172,7 +173,7 @@ def is_index_set_file(path) -> bool:
 
 def wants_set_solve(args) -> bool:
     """Whether ``lgi solve`` should go through :func:`cmd_solve_set`: an index set or a set option."""
-    return bool(getattr(args, "smooth", 0) or getattr(args, "rbf", 0.0) or getattr(args, "jaw", None)
+    return bool(getattr(args, "smooth", None) is not None or getattr(args, "rbf", 0.0) or getattr(args, "jaw", None)
                 or getattr(args, "tag", None) or is_index_set_file(args.index))
 
 
@@ -198,7 +199,7 @@ def cmd_solve_set(args) -> int:
         raise ValueError("--tag needs a tag index set (lgi build-set --kind tags)")
     if args.jaw and (index_set is None or index_set.kind != "jaw"):
         raise ValueError("--jaw needs a jaw index set (lgi build-set --kind jaw)")
-    if args.recarry and not args.smooth:
+    if args.recarry and args.smooth is None:
         raise ValueError("--recarry needs --smooth")
     take = read_take_for_solve(reader, args)
     markers = take.markers
@@ -231,8 +232,11 @@ def cmd_solve_set(args) -> int:
                             params=params, vertices=not args.rbf)
         result, blender = solved.result, index_set.blender()
         extra = {"cloud": solved.cloud, "cloud_names": np.array(index_set.names)}
-    if args.smooth:
-        result = smooth_solve(blender, result, markers, window=args.smooth, recarry=args.recarry, jaw=jaw)
+    smoothed = ""
+    if args.smooth is not None:  # the window in seconds becomes frames at the take's own rate
+        result = smooth_solve(blender, result, markers, window=args.smooth.frames_at(take.fps), recarry=args.recarry,
+                              jaw=jaw, backend=args.backend, progress=not args.quiet)
+        smoothed = f"; smoothed over {args.smooth.describe(take.fps)}"
     vertices = result.vertices
     if args.rbf:
 
@@ -247,7 +251,7 @@ def cmd_solve_set(args) -> int:
               **extra)
     print(f"solved {result.n_frames} frames in {seconds:.1f} s ({result.n_frames / max(seconds, 1e-9):.1f} frames/s); "
           f"{100 * result.inside[result.present].mean():.1f}% of present markers inside a tet (inside one of their "
-          f"bundle's dataset tetrahedra; the rest were projected onto the nearest one); wrote {args.out}")
+          f"bundle's dataset tetrahedra; the rest were projected onto the nearest one){smoothed}; wrote {args.out}")
     if args.obj_dir:
         paths = write_frame_objs(args.obj_dir, vertices, reader, range(0, result.n_frames, max(1, args.obj_every)))
         print(f"wrote {len(paths)} OBJ files to {args.obj_dir}")
@@ -274,6 +278,14 @@ def add_set_build_options(p) -> None:
     p.add_argument("--with-all", action="store_true", help="tags: also a cloud 'all' of every shape")
 
 
+def _smooth_window(text: str) -> SmoothingWindow:
+    """``--smooth``'s argparse type: seconds or ``Nf`` frames, refused in one line otherwise."""
+    try:
+        return SmoothingWindow.parse(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+
+
 def add_set_solve_options(p) -> None:
     """Index-set, smoothing and RBF options of a solve parser (``lgi solve-set``, or ``lgi solve``)."""
     from lgi_gpu.variants.tag_clouds import solve_tags  # heavy, imported on use: loads potpourri3d
@@ -285,8 +297,10 @@ def add_set_solve_options(p) -> None:
                    default=inspect.signature(solve_tags).parameters["switch_cost"].default,
                    help="tag set, chosen by fit: cost (dataset units) of changing clouds between frames "
                         "(default %(default)s)")
-    p.add_argument("--smooth", type=whole(0), default=0, metavar="W", help="moving average of the shape weights over W "
-                                                                      "(odd) frames")
+    p.add_argument("--smooth", type=_smooth_window, default=None, metavar="SECONDS",
+                   help="paper's solve: moving average of each marker's shape weights over SECONDS (e.g. 0.1), "
+                        "the odd number of frames nearest at the take's frame rate; or an odd number of "
+                        "frames as 5f (default: no smoothing)")
     p.add_argument("--recarry", action="store_true", help="with --smooth: pass through the markers again")
     p.add_argument("--rbf", type=number(0.0), default=0.0, metavar="SCALE",
                    help="RBF variant: Gaussian width SCALE x the mean bundle spacing (0: natural neighbours)")
