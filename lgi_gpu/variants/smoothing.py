@@ -366,16 +366,17 @@ def average_local_geometry_blend(blender, shape_ids, weights, residual, present,
                         scipy.sparse.csr_matrix((stitch_w, (vertex, bundles)), shape=(n_vertices, n_bundles)))
     # Frames present per bundle up to each frame: the window's count is a difference.
     count_before = np.concatenate([np.zeros((1, n_bundles)), np.cumsum(present, axis=0)])
-    basis = blender.basis
+    basis_rows = np.asarray(blender.basis).reshape(-1, 3)  # row s * V + v is shape s at vertex v
 
     def local_geometry(lo: int, hi: int) -> np.ndarray:
         """L[g, b](v) at every pair for frames lo..hi-1, zero where the bundle is missing: (hi-lo, P, 3)."""
         values = np.empty((hi - lo, n_pairs, 3))
         for start in range(lo, hi, GATHER_CHUNK_FRAMES):
             stop = min(start + GATHER_CHUNK_FRAMES, hi)
-            ids = shape_ids[start:stop][:, pair_bundle]  # (f, P, K)
-            gathered = basis[ids, pair_vertex[:, None], :].astype(np.float64)  # (f, P, K, 3)
-            local = np.einsum("fpk,fpkd->fpd", weights[start:stop][:, pair_bundle], gathered)
+            rows = shape_ids[start:stop][:, pair_bundle] * n_vertices + pair_vertex[:, None]  # (f, P, K)
+            gathered = np.take(basis_rows, rows, axis=0).astype(np.float64)  # (f, P, K, 3)
+            # (1, K) @ (K, 3) per pair: a batched matmul, several times faster than the same einsum.
+            local = np.matmul(weights[start:stop][:, pair_bundle][:, :, None, :], gathered)[:, :, 0]
             values[start - lo:stop - lo] = local * present[start:stop][:, pair_bundle, None]
         return values
 
