@@ -40,7 +40,8 @@ from lgi_gpu.core.backends import NumpyStages, as_stages
 from lgi_gpu.core.model import SolveResult
 from lgi_gpu.core.stages import SolveStages
 
-__all__ = ["moving_average_weights", "merge_pairs", "smooth_solve", "window_frames", "SmoothingWindow"]
+__all__ = ["moving_average_weights", "merge_pairs", "smooth_solve", "average_local_geometry_blend", "window_frames",
+           "SmoothingWindow"]
 
 # Frames of output per step of the NumPy re-blend: bounds the memory of the averaged local geometry
 # (frames x stitched (vertex, bundle) pairs x 3 float64) and sets the progress bar's step.
