@@ -186,7 +186,7 @@ def _warp_devices():
     warp = pytest.importorskip("warp")
     warp.init()
     cuda = pytest.param("cuda:0", marks=pytest.mark.skipif(not warp.is_cuda_available(),
-                                                           reason="no CUDA device here: the lead runs it on the GPU"))
+                                                           reason="no CUDA device here (the GPU machine runs it: perf/device_fit.sh)"))
     return ["cpu", cuda]
 
 
