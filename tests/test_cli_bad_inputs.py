@@ -205,7 +205,8 @@ def test_a_solve_that_gives_nan_writes_nothing(small_index, index_path, tmp_path
         from dataclasses import replace
 
         vertices = np.array(result.vertices, dtype=np.float64)
-        vertices[3, 0, 0] = np.nan
+        if vertices.size:  # a solve asked for no blend (the smoothing blends again) has none to poison
+            vertices[3, 0, 0] = np.nan
         return replace(result, vertices=vertices)
 
     def nan_solve(index, markers, **kwargs):

@@ -206,11 +206,13 @@ def cmd_solve_set(args) -> int:
     empty = warn_empty_frames(take, args.out, warn)
     # The variants (--smooth, --rbf, --jaw, --tag) work on the paper's simplices and weights.
     params = SolveParams(method="paper", temporal_weight=args.temporal_weight)
+    # --smooth and --rbf blend again from the solve's weights: the solve's own blend would be thrown away.
+    blend = not args.rbf and args.smooth is None
     extra = {}
     start = time.perf_counter()
     jaw = None
     if index is not None:
-        result = solve(index, markers, backend=args.backend, params=params, vertices=not args.rbf)
+        result = solve(index, markers, backend=args.backend, params=params, vertices=blend)
         blender = Blender.from_index(index)
     elif index_set.kind == "jaw":
         from lgi_gpu.variants.jaw import solve_jaw_detailed  # heavy, imported on use: loads potpourri3d
@@ -219,7 +221,7 @@ def cmd_solve_set(args) -> int:
         if args.jaw:
             given = np.loadtxt(args.jaw, ndmin=1) if not args.jaw.endswith(".npy") else np.load(args.jaw)
         solved = solve_jaw_detailed(index_set, markers, jaw=given, backend=args.backend, params=params,
-                                    vertices=not args.rbf)
+                                    vertices=blend)
         result, jaw, blender = solved.result, solved.jaw, index_set.blender()
         extra = {"jaw": jaw, "jaw_bin": solved.bins}
     else:
@@ -229,7 +231,7 @@ def cmd_solve_set(args) -> int:
         if args.tag:
             tag = _per_frame(args.tag[1:], markers.shape[0], "--tag") if args.tag.startswith("@") else args.tag
         solved = solve_tags(index_set, markers, tag=tag, switch_cost=args.switch_cost, backend=args.backend,
-                            params=params, vertices=not args.rbf)
+                            params=params, vertices=blend)
         result, blender = solved.result, index_set.blender()
         extra = {"cloud": solved.cloud, "cloud_names": np.array(index_set.names)}
     smoothed = ""
