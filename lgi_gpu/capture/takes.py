@@ -70,7 +70,7 @@ class Take:
     source_labels : tuple of J str
         The file's label read into each bundle.
     head_motion : HeadMotion or None
-        The rigid head motion removed by :func:`lgi_gpu.capture.stabilise.stabilise` (None if the
+        The rigid head motion removed by :func:`lgi_gpu.capture.stabilise.stabilise_take` (None if the
         take was not stabilised).
     bundle_names : tuple of J str
     units : str
