@@ -101,20 +101,30 @@ def test_smoothing_reduces_jitter_on_a_noisy_take(small_dataset, small_layout, s
     assert res_smooth < 10 * 0.02 * np.sqrt(3), f"smoothed residual {res_smooth:.3g} (noise 0.02 per axis)"
 
 
-def test_jaw_path_smoothing_leaves_the_jaw_alone(factories):
-    """Only the jaw moves, and jitters: smoothing the unskinned weights must not smooth it away."""
-    from lgi_gpu.core.pipeline import build_index, solve
-    from lgi_gpu.variants.jaw import JawRig, build_jaw_index, solve_jaw_detailed
+def jaw_dataset(factories, seed: int):
+    """A grid face whose 16 shapes are smooth soft-tissue shapes skinned by a jaw at random angles.
+
+    Returns (rig, dataset, soft (16, V, 3) unskinned shapes, the generator after drawing the angles)."""
+    from lgi_gpu.variants.jaw import JawRig
 
     neutral, faces, uv, face_uv = factories.grid_mesh()
     rig = JawRig([0.0, 0.0, -1.5], [1.0, 0.0, 0.0], np.clip((neutral[:, 1] - 1.0) / 2.0, 0.0, 1.0))
-    rng = np.random.default_rng(2)
+    rng = np.random.default_rng(seed)
     soft = factories.smooth_shapes(neutral, 16, 2, amplitude=0.2)
     angles = rng.uniform(0.0, 0.35, 16)
     shapes = rig.skin(neutral[None] + soft, angles[:, None]) - neutral
     dataset = Dataset(neutral=neutral, faces=faces, uv=uv, face_uv=face_uv, shapes=shapes,
                       names=tuple(f"s{i}" for i in range(16)), jaw=angles[:, None])
-    layout = factories.grid_layout()
+    return rig, dataset, soft, rng
+
+
+def test_jaw_path_smoothing_leaves_the_jaw_alone(factories):
+    """Only the jaw moves, and jitters: smoothing the unskinned weights must not smooth it away."""
+    from lgi_gpu.core.pipeline import build_index, solve
+    from lgi_gpu.variants.jaw import build_jaw_index, solve_jaw_detailed
+
+    rig, dataset, soft, rng = jaw_dataset(factories, seed=2)
+    neutral, layout = dataset.neutral, factories.grid_layout()
     jaw_index = build_jaw_index(dataset, layout, rig, bins=1, log=None)
     theta = 0.15 + 0.1 * np.sin(np.linspace(0.0, 3.0, 30)) + rng.normal(scale=0.02, size=30)
     truth = rig.skin(np.repeat(neutral[None], 30, axis=0), theta[:, None])
@@ -189,17 +199,10 @@ def test_reblend_of_random_local_geometry_equals_the_weighted_blend(small_index)
 
 
 def test_reblend_on_the_jaw_path_equals_blending_the_averaged_weights(factories):
-    from lgi_gpu.variants.jaw import JawRig, build_jaw_index, solve_jaw_detailed
+    from lgi_gpu.variants.jaw import build_jaw_index, solve_jaw_detailed
 
-    neutral, faces, uv, face_uv = factories.grid_mesh()
-    rig = JawRig([0.0, 0.0, -1.5], [1.0, 0.0, 0.0], np.clip((neutral[:, 1] - 1.0) / 2.0, 0.0, 1.0))
-    rng = np.random.default_rng(4)
-    soft = factories.smooth_shapes(neutral, 16, 2, amplitude=0.2)
-    angles = rng.uniform(0.0, 0.35, 16)
-    shapes = rig.skin(neutral[None] + soft, angles[:, None]) - neutral
-    dataset = Dataset(neutral=neutral, faces=faces, uv=uv, face_uv=face_uv, shapes=shapes,
-                      names=tuple(f"s{i}" for i in range(16)), jaw=angles[:, None])
-    layout = factories.grid_layout()
+    rig, dataset, soft, rng = jaw_dataset(factories, seed=4)
+    neutral, layout = dataset.neutral, factories.grid_layout()
     jaw_index = build_jaw_index(dataset, layout, rig, bins=2, log=None)
     theta = 0.15 + 0.1 * np.sin(np.linspace(0.0, 3.0, 40))
     mix = rng.random((40, 16)) * 0.3

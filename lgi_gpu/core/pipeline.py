@@ -507,24 +507,49 @@ def blend_take(stages: SolveStages, mesh, geometry: LocalGeometry, present: np.n
     -------
     (F, V, 3) host array in ``stages.vertex_dtype``; frames with no marker are the neutral.
     """
-    n_frames = present.shape[0]
-    dense = np.zeros((n_frames, mesh.n_vertices, 3), dtype=stages.vertex_dtype)
-    masks, mask_of_frame = np.unique(present, axis=0, return_inverse=True)
-    mask_of_frame = mask_of_frame.ravel()
-    per_call = stages.blend_chunk_frames(mesh.n_vertices)
-    bar = tqdm(total=n_frames, disable=not progress, leave=False, mininterval=0.5, desc="blending", unit="frame")
+    dense = np.zeros((present.shape[0], mesh.n_vertices, 3), dtype=stages.vertex_dtype)
+
+    def blend_set(mask):
+        stitching = weights_for_mask(mask)
+        return lambda chunk: stages.to_host(stages.blend_vertices(mesh, geometry, chunk, stitching))
+
+    masks, set_of_frame = np.unique(present, axis=0, return_inverse=True)
+    blend_by_set(dense, masks, set_of_frame.ravel(), stages.blend_chunk_frames(mesh.n_vertices), mesh.neutral,
+                 blend_set, progress=progress)
+    return dense
+
+
+def blend_by_set(dense: np.ndarray, masks: np.ndarray, set_of_frame: np.ndarray, chunk_frames: int, neutral,
+                 blend_set, *, progress: bool = False) -> None:
+    """The blend loop of both solves: one stitching per set of present markers, frames in chunks.
+
+    Parameters
+    ----------
+    dense : (F, V, 3) array, written in place
+    masks : (S, J) bool
+        The distinct sets of present markers.
+    set_of_frame : (F,) int
+        Each frame's set.
+    chunk_frames : int
+        Frames per blend call (bounds memory, paces the bar).
+    neutral : (V, 3)
+        Frames with no marker at all are the neutral: nothing to reconstruct from.
+    blend_set : callable
+        ``mask (J,) -> (chunk frame ids -> (f, V, 3))``, called once per set with a marker.
+    """
+    bar = tqdm(total=dense.shape[0], disable=not progress, leave=False, mininterval=0.5, desc="blending",
+               unit="frame")
     for m, mask in enumerate(masks):
-        frames = np.flatnonzero(mask_of_frame == m)
+        frames = np.flatnonzero(set_of_frame == m)
         if not mask.any():
-            dense[frames] = mesh.neutral  # no marker at all: nothing to reconstruct from
+            dense[frames] = neutral
             bar.update(frames.size)
             continue
-        stitching = weights_for_mask(mask)
-        for chunk in np.array_split(frames, -(-frames.size // per_call)):
-            dense[chunk] = stages.to_host(stages.blend_vertices(mesh, geometry, chunk, stitching))
+        blend_chunk = blend_set(mask)
+        for chunk in np.array_split(frames, -(-frames.size // chunk_frames)):
+            dense[chunk] = blend_chunk(chunk)
             bar.update(chunk.size)
     bar.close()
-    return dense
 
 
 def solve(index: LgiIndex, markers, *, backend: str | SolveStages = "numpy", params: SolveParams | None = None,
@@ -676,27 +701,26 @@ def solve_fit(stages: SolveStages, index: LgiIndex, markers: np.ndarray, params:
     residual = np.zeros((n_frames, n_bundles, 3))
     if vertices:
         prepare_present_weights(index, present, stages)
-        bar = tqdm(total=n_frames, disable=not progress, leave=False, mininterval=0.5, desc="blending", unit="frame")
-        for m, mask in enumerate(masks):
-            frames = np.flatnonzero(operator == m)
-            if not mask.any():
-                dense[frames] = index.neutral  # no marker at all: nothing to reconstruct from
-                bar.update(frames.size)
-                continue
+
+        def blend_set(mask):
             offsets, bundles, weights = present_weights(index, mask)
-            for chunk in np.array_split(frames, -(-frames.size // FIT_BLEND_CHUNK_FRAMES)):
-                dense[chunk] = stages.blend_fit(model, beta[chunk], alpha[chunk], params.global_prior,
-                                                params.local_prior, index.neutral, offsets, bundles, weights)
+            stitch = sp.csr_matrix((weights, bundles, offsets), shape=(index.n_vertices, n_bundles))
+
+            def blend_chunk(chunk):
+                chunk_dense = np.asarray(stages.blend_fit(model, beta[chunk], alpha[chunk], params.global_prior,
+                                                          params.local_prior, index.neutral, offsets, bundles,
+                                                          weights), dtype=np.float64)
                 if exact:
                     # Exact markers: carry what the noise floor left, so the surface passes through
                     # each present marker (its triangle is stitched to it alone).
-                    surface = _bundle_points(index, dense[chunk])
+                    surface = _bundle_points(index, chunk_dense)
                     carried = np.where(mask[None, :, None], markers[chunk] - surface, 0.0)   # (f, J, 3)
-                    stitch = sp.csr_matrix((weights, bundles, offsets), shape=(index.n_vertices, n_bundles))
                     spread = stitch @ carried.transpose(1, 0, 2).reshape(n_bundles, -1)
-                    dense[chunk] += spread.reshape(index.n_vertices, chunk.size, 3).transpose(1, 0, 2)
-                bar.update(chunk.size)
-        bar.close()
+                    chunk_dense = chunk_dense + spread.reshape(index.n_vertices, chunk.size, 3).transpose(1, 0, 2)
+                return chunk_dense
+            return blend_chunk
+
+        blend_by_set(dense, masks, operator, FIT_BLEND_CHUNK_FRAMES, index.neutral, blend_set, progress=progress)
         residual = np.where(present[..., None], markers - _bundle_points(index, dense), 0.0)
     return SolveResult(simplex=np.full((n_frames, n_bundles), -1, dtype=np.int64),
                        shape_ids=np.zeros((n_frames, n_bundles, 4), dtype=np.int64),
