@@ -107,9 +107,9 @@ def _cycles(edges: dict[str, set[str]]) -> list[list[str]]:
     return components
 
 
-def _heavy(name: str, edges: dict[str, set[str]]) -> bool:
-    """Whether importing this internal module loads a HEAVY third-party package."""
-    seen, todo = set(), [name]
+def _heavy(name: str, edges: dict[str, set[str]]) -> set[str]:
+    """The HEAVY third-party packages that importing this internal module loads (through its top imports)."""
+    seen, todo, found = set(), [name], set()
     while todo:
         module = todo.pop()
         if module in seen:
@@ -118,10 +118,9 @@ def _heavy(name: str, edges: dict[str, set[str]]) -> bool:
         for node in _top_level(TREES[module]):
             roots = [node.module] if isinstance(node, ast.ImportFrom) and node.module else \
                 [a.name for a in node.names] if isinstance(node, ast.Import) else []
-            if any(root.split(".")[0] in HEAVY for root in roots):
-                return True
+            found |= {root.split(".")[0] for root in roots} & HEAVY
         todo += edges.get(module, ())
-    return False
+    return found
 
 
 def test_no_import_cycles_counting_function_local_imports():
@@ -137,18 +136,23 @@ def test_no_private_names_imported_across_modules():
 
 @pytest.mark.parametrize("name", sorted(MODULES))
 def test_function_local_imports_are_heavy_and_say_why(name):
-    """A local import is for a heavy optional dependency (directly or through an internal module), with a
-    comment on its line or the line above saying why; anything else belongs at the top of the module."""
+    """A local import defers a heavy optional dependency (directly or through an internal module) that the
+    module's own top imports do not load already, with a comment on its line or the line above saying
+    why; anything else belongs at the top of the module."""
     lines = MODULES[name].read_text().split("\n")
     edges = _graph(top_level_only=True)
+    loaded = _heavy(name, edges)
     problems = []
     for node in _local(TREES[name]):
         internal = [target for target, _ in _imported(node)]
         roots = [node.module] if isinstance(node, ast.ImportFrom) and node.module else \
             [a.name for a in node.names] if isinstance(node, ast.Import) else []
-        heavy = any(r.split(".")[0] in HEAVY for r in roots) or any(_heavy(t, edges) for t in internal)
-        if not heavy and (internal or roots):
-            problems.append(f"line {node.lineno}: {ast.unparse(node)} is light; import it at the top")
+        deferred = {r.split(".")[0] for r in roots} & HEAVY
+        for target in internal:
+            deferred |= _heavy(target, edges)
+        if not deferred - loaded and (internal or roots):
+            problems.append(f"line {node.lineno}: {ast.unparse(node)} defers nothing heavy the module does not "
+                            "load already; import it at the top")
             continue
         statement, above = lines[node.lineno - 1:node.end_lineno], lines[node.lineno - 2].strip()
         if not any("#" in line for line in statement) and not above.startswith("#"):

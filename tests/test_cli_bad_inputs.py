@@ -95,12 +95,14 @@ def _rewrite_index(src: Path, dst: Path, **changes) -> Path:
 
 
 def _solve_must_not_run(monkeypatch):
+    import lgi_gpu.cli.main
     import lgi_gpu.core.pipeline
 
     def refuse(*args, **kwargs):
         raise AssertionError("the solve ran: the bad input was not refused first")
 
-    monkeypatch.setattr(lgi_gpu.core.pipeline, "solve", refuse)
+    for module in (lgi_gpu.core.pipeline, lgi_gpu.cli.main):  # lgi solve calls it by cli.main's name
+        monkeypatch.setattr(module, "solve", refuse)
 
 
 # ------------------------------------------------------------------------------------- marker files
@@ -212,7 +214,10 @@ def test_a_solve_that_gives_nan_writes_nothing(small_index, index_path, tmp_path
     def nan_solve(index, markers, **kwargs):
         return poison(real(index, markers, **kwargs))
 
-    monkeypatch.setattr(lgi_gpu.core.pipeline, "solve", nan_solve)
+    import lgi_gpu.cli.main
+
+    for module in (lgi_gpu.core.pipeline, lgi_gpu.cli.main):  # lgi solve calls it by cli.main's name
+        monkeypatch.setattr(module, "solve", nan_solve)
     if extra:  # the set solve blends again after smoothing: the NaN comes from there
         import lgi_gpu.cli.set_commands
 
@@ -637,7 +642,7 @@ def test_demo_step_3_shows_a_progress_bar_from_the_start(small_dataset, small_la
 
     monkeypatch.setattr(lgi_gpu.cli.main, "default_dataset", lambda *a, **k: small_dataset)
     monkeypatch.setattr(lgi_gpu.cli.main, "default_layout", lambda *a, **k: small_layout)
-    monkeypatch.setattr(lgi_gpu.core.pipeline, "build_index", lambda *a, **k: small_index)
+    monkeypatch.setattr(lgi_gpu.cli.main, "build_index", lambda *a, **k: small_index)
 
     def stop(*args, **kwargs):  # step 4 would drive the ICT actor: the test ends here, as Ctrl-C would
         raise KeyboardInterrupt

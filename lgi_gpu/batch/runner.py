@@ -80,6 +80,7 @@ from lgi_gpu.core.model import SolveResult, fingerprint_arrays
 from lgi_gpu.core.pipeline import BuildParams, SolveParams, solve
 from lgi_gpu.io.atomic import atomic_open
 from lgi_gpu.io.npz import write_npz_stream
+from lgi_gpu.stitching.nn_weights import NaturalNeighbourSession
 
 __all__ = ["BatchSettings", "TakeOutcome", "BatchReport", "expand_takes", "output_paths", "overlap_start",
            "entry_state", "index_fingerprint", "solve_fingerprint", "finished_output",
@@ -446,7 +447,6 @@ def _worker_index(box):
 
 def _resolve_weight_method(index_box) -> tuple[str, str]:
     """What the index's weight method "auto" is on this worker: (method, device or fallback reasons)."""
-    from lgi_gpu.stitching.nn_weights import NaturalNeighbourSession  # heavy, imported on use: loads potpourri3d
 
     index = _worker_index(index_box)
     session = NaturalNeighbourSession(index.stitching(), method="auto",

@@ -8,6 +8,8 @@ from pathlib import Path
 from lgi_gpu.batch.runner import BatchError, BatchSettings, expand_takes, run_batch, settings_from_args
 from lgi_gpu.capture.takes import MARKER_SUFFIXES
 from lgi_gpu.cli.arguments import number, whole
+from lgi_gpu.cli.capture_support import add_reading_options
+from lgi_gpu.cli.common import add_temporal_weight_option
 from lgi_gpu.core.backends import BACKENDS
 from lgi_gpu.core.index import load_index
 
@@ -41,9 +43,6 @@ def cmd_batch(args) -> int:
 
 
 def add_parser(subparsers) -> None:
-    from lgi_gpu.cli.capture_support import add_reading_options  # heavy, imported on use: loads potpourri3d
-    from lgi_gpu.cli.common import add_temporal_weight_option  # heavy, imported on use: loads potpourri3d
-
     defaults = BatchSettings()
     p = subparsers.add_parser("batch", help="solve many takes on Ray, one output per take",
                               description="Solve many takes on Ray (local by default, or a cluster at --address); "

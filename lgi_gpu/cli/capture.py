@@ -17,7 +17,7 @@ from lgi_gpu.capture.layout_from_take import layout_from_points
 from lgi_gpu.capture.rig import DEFAULT_COMBINATIONS, build_actor_rig, parse_combinations, write_rig
 from lgi_gpu.capture.takes import UNITS_IN_METRES, read_take
 from lgi_gpu.cli.arguments import number, whole
-from lgi_gpu.cli.common import UNITS_PER_MM
+from lgi_gpu.cli.common import DEFAULT_POSES, UNITS_PER_MM, add_backend_option
 from lgi_gpu.core.index import load_index
 from lgi_gpu.datasets.ict import default_dataset, load_ict_face
 from lgi_gpu.datasets.layouts import load_layout, save_layout
@@ -175,8 +175,6 @@ def cmd_rig(args) -> int:
 
 
 def add_parser(sub) -> None:
-    from lgi_gpu.cli.common import DEFAULT_POSES, add_backend_option  # heavy, imported on use: loads potpourri3d
-
     noise_mm = _keyword_default(fit_actor_neutral, "noise") / UNITS_PER_MM
 
     def take_args(p, max_distance_mm: float, why: str = ""):

@@ -17,6 +17,14 @@ import numpy as np
 
 from lgi_gpu.cli import batch, capture, preview, render, report, set_commands
 from lgi_gpu.cli.arguments import LgiArgumentParser, number, whole
+from lgi_gpu.cli.capture_support import (
+    add_take_options,
+    check_solve_paths,
+    read_take_for_solve,
+    take_result_arrays,
+    warn_empty_frames,
+    write_take_outputs,
+)
 from lgi_gpu.cli.common import (
     SOLVE_DEFAULTS,
     UNITS_PER_MM,
@@ -37,6 +45,7 @@ from lgi_gpu.cli.common import (
     write_frame_objs,
 )
 from lgi_gpu.core.index import load_index, save_index
+from lgi_gpu.core.pipeline import BuildParams, SolveParams, build_index, solve
 from lgi_gpu.datasets.ict import HELD_OUT_TAKE, ActorFace, default_dataset, embedded_take_names, load_embedded_take
 from lgi_gpu.datasets.layouts import default_layout, save_layout
 from lgi_gpu.evaluation.metrics import bundle_residual, vertex_errors
@@ -79,7 +88,6 @@ def solve_summary(result) -> str:
 
 def solve_params(args):
     """SolveParams from ``lgi solve``'s options."""
-    from lgi_gpu.core.pipeline import SolveParams  # heavy, imported on use: loads potpourri3d
 
     return SolveParams(method=args.method, noise_mm=args.noise_mm, depth_axis=args.depth_axis,
                        temporal_filter=args.temporal_filter, temporal_weight=args.temporal_weight)
@@ -102,14 +110,11 @@ def noise_option(text: str):
 
 
 def cmd_build(args) -> int:
-    from lgi_gpu.core.pipeline import build_index  # heavy, imported on use: loads potpourri3d
-
     check_build_paths(args)
     dataset = load_dataset(args.dataset, args.poses, progress=not args.quiet)
     layout = load_layout(args.layout, dataset)
     layout.check_against(dataset)
     warn_static_bundles(dataset, layout)
-    from lgi_gpu.core.pipeline import BuildParams  # heavy, imported on use: loads potpourri3d
 
     params = BuildParams(weight_method=args.weights, weight_resolution=args.weight_resolution)
     if set_commands.wants_set_build(args):  # jaw bins or tag clouds: several indexes in one file
@@ -121,18 +126,9 @@ def cmd_build(args) -> int:
 
 
 def cmd_solve(args) -> int:
-    from lgi_gpu.cli.capture_support import (
-        check_solve_paths,
-        read_take_for_solve,
-        take_result_arrays,
-        warn_empty_frames,  # heavy, imported on use: loads potpourri3d
-        write_take_outputs,
-    )  # heavy, imported on use: loads potpourri3d
-
     check_solve_paths(args)  # before any work: no output overwrites an input, every output can be written
     if set_commands.wants_set_solve(args):  # an index set, --smooth or --rbf
         return set_commands.cmd_solve_set(args)
-    from lgi_gpu.core.pipeline import solve  # heavy, imported on use: loads potpourri3d
 
     index = load_index(args.index)
     take = read_take_for_solve(index, args)  # C3D/TRC/CSV/NPZ, --mapping/--units/--stabilise/--fill-gaps
@@ -157,8 +153,6 @@ def cmd_verify(args) -> int:
     if args.index:
         index = load_index(args.index)
     else:
-        from lgi_gpu.core.pipeline import build_index  # heavy, imported on use: loads potpourri3d
-
         dataset = load_dataset(args.dataset, args.poses)
         layout = load_layout(args.layout, dataset)
         layout.check_against(dataset)
@@ -187,8 +181,6 @@ def _check_demo_args(args):
 
 
 def cmd_demo(args) -> int:
-    from lgi_gpu.core.pipeline import build_index, solve  # heavy, imported on use: loads potpourri3d
-
     _check_demo_args(args)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -230,8 +222,6 @@ def cmd_demo(args) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from lgi_gpu.cli.capture_support import add_take_options  # heavy, imported on use: loads potpourri3d
-
     parser = LgiArgumentParser(prog="lgi", usage="lgi [-h] COMMAND ...", description=DESCRIPTION,
                                formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND", help=argparse.SUPPRESS,

@@ -7,6 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
+from lgi_gpu.cli.capture_support import read_take_for_view
 from lgi_gpu.core.index import load_index
 from lgi_gpu.viz import methods as m
 from lgi_gpu.viz.render import (
@@ -32,7 +33,6 @@ def cmd_render(args) -> int:
     frames = frame_selection(args.frames, n_frames)
     markers = None
     if args.markers:  # read as lgi solve reads it; the solve's head motion removed if it stabilised
-        from lgi_gpu.cli.capture_support import read_take_for_view  # heavy, imported on use: loads potpourri3d
 
         markers = read_take_for_view(index, args.markers, result, mapping=args.mapping, units=args.units)
     elif "stabilised_markers" in result:  # the markers the solve was given, after head removal

@@ -10,8 +10,10 @@ from types import SimpleNamespace
 import numpy as np
 
 from lgi_gpu.cli.arguments import whole
+from lgi_gpu.cli.capture_support import read_take_for_solve
 from lgi_gpu.cli.common import DEFAULT_POSES
 from lgi_gpu.core.index import load_index
+from lgi_gpu.core.pipeline import build_index
 from lgi_gpu.datasets.ict import HELD_OUT_TAKE, default_dataset, load_embedded_take
 from lgi_gpu.datasets.layouts import default_layout
 from lgi_gpu.evaluation.metrics import format_table
@@ -21,8 +23,6 @@ from lgi_gpu.viz.report import compute_report, metrics_json, write_html
 
 
 def cmd_report(args) -> int:
-    from lgi_gpu.core.pipeline import build_index  # heavy, imported on use: loads potpourri3d
-
     start = time.perf_counter()
     build_seconds = None
     if args.index:
@@ -77,7 +77,6 @@ def _file_take(index, args) -> m.Take:
     ``--frames`` frames from ``--start``; no ground truth, so the page reports the bundle residual and
     jitter, not a vertex error."""
 
-    from lgi_gpu.cli.capture_support import read_take_for_solve  # heavy, imported on use: loads potpourri3d
 
     read = read_take_for_solve(index, SimpleNamespace(markers=args.take, mapping=args.mapping, units=args.units,
                                                        fps=None, stabilise=args.stabilise, skip_frame_check=False))

@@ -26,6 +26,7 @@ import numpy as np
 
 from lgi_gpu.cli.arguments import number, whole
 from lgi_gpu.core.index import IndexFileError, load_index, validate_index
+from lgi_gpu.core.model import JawRig
 from lgi_gpu.datasets.ict import ActorFace
 from lgi_gpu.io.export import write_npz
 from lgi_gpu.variants.rbf import RbfWeightBlend
@@ -36,8 +37,6 @@ __all__ = ["add_parser", "add_set_build_options", "add_set_solve_options", "buil
 
 
 def _rig(spec: str, dataset):
-    from lgi_gpu.variants.jaw import JawRig  # heavy, imported on use: loads potpourri3d
-
     if spec == "actor":
         actor = ActorFace()
         if actor.n_vertices != dataset.n_vertices:
@@ -178,12 +177,12 @@ def wants_set_solve(args) -> bool:
 
 
 def cmd_solve_set(args) -> int:
-    from lgi_gpu.cli.capture_support import (
+    from lgi_gpu.cli.capture_support import (  # heavy, imported on use: loads potpourri3d
         check_solve_paths,
         read_take_for_solve,
         warn_empty_frames,
-        write_take_outputs,  # heavy, imported on use: loads potpourri3d
-    )  # heavy, imported on use: loads potpourri3d
+        write_take_outputs,
+    )
     from lgi_gpu.cli.common import (  # heavy, imported on use: loads potpourri3d
         check_finite_vertices,
         warn,
@@ -310,14 +309,14 @@ def add_set_solve_options(p) -> None:
 
 def add_parser(subparsers) -> None:
     from lgi_gpu.cli.capture_support import add_take_options  # heavy, imported on use: loads potpourri3d
-    from lgi_gpu.cli.common import (
+    from lgi_gpu.cli.common import (  # heavy, imported on use: loads potpourri3d
         add_backend_option,
         add_dataset_options,
         add_solve_io_options,
-        add_temporal_weight_option,  # heavy, imported on use: loads potpourri3d
+        add_temporal_weight_option,
         add_weight_options,
         add_workers_option,
-    )  # heavy, imported on use: loads potpourri3d
+    )
 
     p = subparsers.add_parser("build-set", help="build several indexes in one file: jaw bins or tag clouds")
     p.add_argument("--kind", choices=("jaw", "tags"), required=True)

@@ -66,6 +66,7 @@ from lgi_gpu.core.stages import (
 from lgi_gpu.fallback import index_build, local_fit, temporal
 from lgi_gpu.fallback.index_build import TetParams
 from lgi_gpu.fallback.stitching import StitchingData
+from lgi_gpu.stitching.nn_weights import natural_neighbour_weights
 
 __all__ = ["BuildParams", "SolveParams", "build_index", "solve", "solve_fit", "paper_stages", "blend_take",
            "candidate_simplices", "get_backend", "validate_markers"]
@@ -186,7 +187,6 @@ def stitching_weights(stitching: StitchingData, present: np.ndarray, method: str
     so a preview session that solves frame after frame re-weights once per new set of missing
     markers, not once per frame.
     """
-    from lgi_gpu.stitching.nn_weights import natural_neighbour_weights  # heavy, imported on use: loads potpourri3d
 
     if id(stitching) not in _WEIGHTS_CACHE:
         _WEIGHTS_CACHE[id(stitching)] = OrderedDict()

@@ -41,6 +41,7 @@ from lgi_gpu.core.index import IndexFileError, LgiIndex, mesh_stitching
 from lgi_gpu.core.model import BundleLayout, JawRig
 from lgi_gpu.core.pipeline import BuildParams, blend_take, clear_weight_cache, stitching_weights
 from lgi_gpu.core.stages import BlendMesh, SolveStages
+from lgi_gpu.fallback.stitching import StitchingData
 from lgi_gpu.io.atomic import atomic_open
 from lgi_gpu.io.npz import write_npz_stream
 
@@ -532,7 +533,6 @@ def rest_stitching_arrays(dataset, layout, weight_method: str = "exact", weight_
     The same stages as :func:`lgi_gpu.core.pipeline.build_index`'s stage 1, so the rest blend of a set
     built from a dataset equals the blend of that dataset's plain index.
     """
-    from lgi_gpu.fallback.stitching import StitchingData  # heavy, imported on use: loads potpourri3d
 
     distances = StitchingData.build(dataset, layout).distances.astype(np.float32)
     stitching = mesh_stitching(dataset.neutral.astype(np.float32), dataset.faces, dataset.uv.astype(np.float32),

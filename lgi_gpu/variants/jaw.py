@@ -41,6 +41,7 @@ import numpy as np
 
 from lgi_gpu.core.backends import as_stages
 from lgi_gpu.core.model import BundleLayout, Dataset, JawRig, SolveResult
+from lgi_gpu.core.pipeline import BuildParams, SolveParams, build_index, solve, validate_markers
 from lgi_gpu.variants.index_set import IndexEntry, IndexSet, entry_neutral_and_shapes, rest_stitching_arrays
 
 __all__ = ["JawRig", "JawSolve", "estimate_jaw", "jaw_bins", "build_jaw_index", "solve_jaw",
@@ -290,7 +291,6 @@ def build_jaw_index(dataset: Dataset, layout: BundleLayout, rig: JawRig, *, bins
         ``kind == "jaw"``; entry k has ``core`` (its frames' angle range), ``members`` (its shapes'
         angle range) and ``reference`` (the re-posing pose: the core's middle, no translation).
     """
-    from lgi_gpu.core.pipeline import BuildParams, build_index  # heavy, imported on use: loads potpourri3d
 
     params = params or BuildParams()
     layout.check_against(dataset)
@@ -412,7 +412,6 @@ def solve_jaw_detailed(index_set: IndexSet, markers, jaw=None, *, backend: str =
     JawSolve
     """
 
-    from lgi_gpu.core.pipeline import SolveParams, solve, validate_markers  # heavy, imported on use: loads potpourri3d
 
     if index_set.kind != "jaw" or index_set.rig is None:
         raise ValueError(f"solve_jaw needs a jaw index set, got kind {index_set.kind!r}")

@@ -36,6 +36,7 @@ import numpy as np
 
 from lgi_gpu.core.backends import as_stages
 from lgi_gpu.core.model import BundleLayout, Dataset, SolveResult
+from lgi_gpu.core.pipeline import BuildParams, SolveParams, build_index, solve, validate_markers
 from lgi_gpu.variants.index_set import IndexEntry, IndexSet, entry_neutral_and_shapes
 
 __all__ = ["TagSolve", "build_tag_index", "frame_costs", "choose_clouds", "solve_tags"]
@@ -67,7 +68,6 @@ def build_tag_index(dataset: Dataset, layout: BundleLayout, *, tags=None, includ
     -------
     IndexSet
     """
-    from lgi_gpu.core.pipeline import BuildParams, build_index  # heavy, imported on use: loads potpourri3d
 
     params = params or BuildParams()
     layout.check_against(dataset)
@@ -220,7 +220,6 @@ def solve_tags(index_set: IndexSet, markers, tag=None, *, switch_cost: float = 0
     TagSolve
     """
 
-    from lgi_gpu.core.pipeline import SolveParams, solve, validate_markers  # heavy, imported on use: loads potpourri3d
 
     params = replace(params or SolveParams(), method="paper")
     stages = as_stages(backend)

@@ -15,7 +15,7 @@ import numpy as np
 
 from lgi_gpu.core.backends import get_backend
 from lgi_gpu.core.model import BundleLayout
-from lgi_gpu.core.pipeline import SolveParams
+from lgi_gpu.core.pipeline import SolveParams, solve
 from lgi_gpu.datasets.ict import ActorFace, load_embedded_take, load_ict_face
 from lgi_gpu.evaluation.baselines import BlendshapeFit, RbfInterpolation, tune_parameter, tune_ridge
 from lgi_gpu.io.markers import corrupt_markers
@@ -183,7 +183,6 @@ def run_methods(index, markers, *, methods=METHODS, params: dict | None = None, 
     dict of method key to ``{"vertices": (F, V, 3) float32, "seconds": float or NaN, "result": SolveResult
     (LGI only)}``
     """
-    from lgi_gpu.core.pipeline import solve  # heavy, imported on use: loads potpourri3d
 
     out = {}
     if "lgi" in methods:

@@ -38,6 +38,7 @@ import numpy as np
 
 from lgi_gpu.capture.takes import read_take_for_index
 from lgi_gpu.core.index import load_index
+from lgi_gpu.core.pipeline import SolveParams, build_index, solve, validate_markers
 from lgi_gpu.datasets.ict import default_dataset
 from lgi_gpu.datasets.layouts import default_layout
 from lgi_gpu.viz import methods as m
@@ -79,8 +80,6 @@ class PreviewSession:
     def __init__(self, index, markers, *, truth=None, name: str = "take", fps: float = 30.0, first_frame: int = 0,
                  methods=m.METHODS, solved: dict | None = None, params: dict | None = None,
                  backend: str = "auto") -> None:
-        from lgi_gpu.core.pipeline import validate_markers  # heavy, imported on use: loads potpourri3d
-
         self.index = index
         self.markers = validate_markers(markers, index.n_bundles).astype(np.float32)
         self.n_frames = self.markers.shape[0]
@@ -147,8 +146,6 @@ class PreviewSession:
             try:
                 with self._locks[key]:
                     if key == "lgi":
-                        from lgi_gpu.core.pipeline import solve  # heavy, imported on use: loads potpourri3d
-
                         verts = solve(self.index, self.markers, backend=self.backend).vertices
                     else:
                         verts = self._baselines[key].solve(self.markers)
@@ -198,8 +195,6 @@ class PreviewSession:
         start = time.perf_counter()
         with self._locks[method]:
             if method == "lgi":
-                from lgi_gpu.core.pipeline import SolveParams, solve  # heavy, imported on use: loads potpourri3d
-
                 # An edited frame's markers are where the user put them, not measurements: exact, so the
                 # surface passes through each (the take itself is solved with its noise).
                 verts = solve(self.index, array, backend=self.backend,
@@ -410,8 +405,6 @@ class PreviewServer:
 # ------------------------------------------------------------------------------------- command
 
 def session_from_args(args) -> PreviewSession:
-    from lgi_gpu.core.pipeline import build_index  # heavy, imported on use: loads potpourri3d
-
     if args.index:
         index = load_index(args.index)
     else:
