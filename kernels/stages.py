@@ -18,6 +18,7 @@ hull candidates get the oracle's float64 weights (and hull points), rounded to f
 
 from __future__ import annotations
 
+import functools
 import os
 import sys
 import weakref
@@ -26,13 +27,13 @@ import numpy as np
 import warp as wp
 from tqdm.auto import tqdm
 
+from lgi_gpu.core.stages import Candidates, Costs, HullCandidates, LocalGeometry, PaperChoice, Spanned, TakePairs
 from lgi_gpu.fallback.solve import TIE_RELATIVE, TIE_TOLERANCE
 from lgi_gpu.fallback.temporal import start_variance
 from lgi_gpu.kernels import batch, blend, choice, containment, local_fit, projection, temporal
 from lgi_gpu.kernels.containment import CONTAINMENT_TOLERANCE_F32
 from lgi_gpu.kernels.device_index import device_index
 from lgi_gpu.kernels.projection import PROJECTION_TOLERANCE_F32
-from lgi_gpu.core.stages import Candidates, Costs, HullCandidates, LocalGeometry, PaperChoice, Spanned, TakePairs
 
 __all__ = ["WarpBackend", "WarpStages", "init_warp", "make_backend", "quiet_warp"]
 
@@ -48,9 +49,7 @@ def quiet_warp() -> None:
         wp.config.quiet = True
 
 
-_WARP_READY: list[bool] = []  # non-empty once init_warp has run: wp.init() is once per process
-
-
+@functools.cache  # wp.init() is once per process
 def init_warp() -> None:
     """``wp.init()`` without its native "CUDA driver not found" line on a machine without a GPU.
 
@@ -58,8 +57,6 @@ def init_warp() -> None:
     would print it; a caller that asked for CUDA is told by :func:`lgi_gpu.core.backends.get_backend` instead.
     """
     quiet_warp()
-    if _WARP_READY:
-        return
     sys.stderr.flush()
     saved = os.dup(2)
     try:
@@ -69,7 +66,6 @@ def init_warp() -> None:
     finally:
         os.dup2(saved, 2)
         os.close(saved)
-    _WARP_READY.append(True)
 
 
 def _i32(array) -> np.ndarray:
