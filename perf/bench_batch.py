@@ -17,11 +17,12 @@ noise and occlusion gaps (``markers.corrupt_markers``), written as NPZ marker fi
 
 Rows:
 
-* ``serial``: the take's batched re-weighting (``pipeline.present_weights`` of all its distinct
-  sets of missing markers, one call), ``pipeline.solve`` + the batch's output write in this process,
-  take after take (no Ray): the baseline. The Ray rows re-weight inside ``pipeline.solve`` (one set
-  at a time) until the solve makes that call itself. It runs after the Ray rows, so this process holds no CUDA context while
-  the workers start, as with ``lgi batch``, whose driver never solves.
+* ``serial``: ``pipeline.solve`` (the paper's solve, as ``lgi batch`` runs it; it re-weights every
+  distinct set of missing markers of the take in one batched pass first) + the batch's output write
+  in this process, take after take (no Ray): the baseline. It runs after the Ray rows, so this process
+  holds no CUDA context while the workers start, as with ``lgi batch``, whose driver never solves.
+* ``serial, clean takes``: the same, on the same frames with the same noise and no marker missing:
+  the rate the with-gaps row is compared with (printed under the table as a ratio).
 * ``ray, N GPU`` (``--gpus``, warp-cuda): a local Ray with N GPUs and N CPUs, one worker per GPU
   (each task asks one GPU, Ray pins it through CUDA_VISIBLE_DEVICES); beside it the scaling
   efficiency (rate / (N x the 1-GPU rate)) and whether every output equals the 1-GPU batch's.
@@ -77,9 +78,11 @@ def cached_index(poses: int, cache_dir: Path, log, weights: str = "exact"):
     return load_index(path)  # the batch ships what a loaded index holds
 
 
-def make_takes(index, n_takes: int, n_frames: int, folder: Path, set_number: int = 0) -> list[Path]:
+def make_takes(index, n_takes: int, n_frames: int, folder: Path, set_number: int = 0,
+               missing_fraction: float = 0.03) -> list[Path]:
     """``n_takes`` takes of ``n_frames`` frames; each set (``set_number``) has its own frames and
-    noise, so a warm batch re-weights its own sets of missing markers, not the cached ones of the last."""
+    noise, so a warm batch re-weights its own sets of missing markers, not the cached ones of the last.
+    ``missing_fraction`` of the samples are dropped in runs of frames (0: clean takes, noise only)."""
     weights = ict.load_embedded_take("S07-001").weights
     layout = BundleLayout(tuple(index.bundle_names), index.bundle_triangles, index.bundle_barycentric)
     actor = ict.ActorFace()
@@ -90,7 +93,8 @@ def make_takes(index, n_takes: int, n_frames: int, folder: Path, set_number: int
         rows = (first + np.arange(n_frames)) % weights.shape[0]
         clean = layout.positions(actor.neutral[None] + actor.displacements(weights[rows]))
         path = folder / f"take_{k:03d}.npz"
-        write_markers(path, corrupt_markers(clean, seed=1000 * set_number + k), [str(n) for n in index.bundle_names])
+        write_markers(path, corrupt_markers(clean, seed=1000 * set_number + k,
+                                                 missing_fraction=missing_fraction), [str(n) for n in index.bundle_names])
         paths.append(path)
     return paths
 
@@ -100,10 +104,6 @@ def serial(index, takes, out_dir: Path, settings) -> float:
     start = time.perf_counter()
     for take in takes:
         markers = read_take_for_index(index, take).markers
-        # Every distinct set of missing markers of the take re-weighted in one batched pass before
-        # the solve, whose per-frame look-ups then hit the cache.
-        gaps = np.isnan(markers).any(axis=2)
-        pipeline.present_weights(index, ~np.unique(gaps[gaps.any(axis=1)], axis=0), backend=settings.backend)
         result = pipeline.solve(index, markers, backend=settings.backend,
                                 params=pipeline.SolveParams(method="paper", temporal_weight=settings.temporal_weight))
         batch.save_batch_result(out_dir / f"{take.stem}.npz", result, index,
@@ -180,7 +180,7 @@ def mismatches(reference: Path, other: Path, takes) -> int:
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--backend", default="numpy", choices=("numpy", "warp-cpu", "warp-cuda"))
-    parser.add_argument("--workers", default="1,2", help="comma-separated local Ray CPU counts")
+    parser.add_argument("--workers", default="1,2", help="comma-separated local Ray CPU counts (empty: no Ray row)")
     parser.add_argument("--takes", type=int, default=6)
     parser.add_argument("--frames", type=int, default=24, help="frames per take")
     parser.add_argument("--poses", type=int, default=300, help="range-of-motion poses of the default dataset")
@@ -195,10 +195,11 @@ def main(argv=None) -> int:
     parser.add_argument("--no-serial", action="store_true", help="skip the serial baseline")
     parser.add_argument("--probe-timeout", type=float, default=120.0,
                         help="seconds a worker may take to start, import lgi_gpu and init Warp before its row is dropped")
+    parser.add_argument("--missing", type=float, default=0.03,
+                        help="share of marker samples missing, in runs of frames (the serial rows also solve "
+                             "the same takes with none missing: the clean-take rate)")
     parser.add_argument("--cache-dir", default=os.environ.get("LGI_BENCH_CACHE", "/tmp/lgi_bench"))
     args = parser.parse_args(argv)
-
-    import ray
 
     def log(line):
         print(line, file=sys.stderr, flush=True)
@@ -210,7 +211,10 @@ def main(argv=None) -> int:
     work = Path(tempfile.mkdtemp(prefix="bench_batch_"))
     # Set 0: the cold batch (and the serial warm-up); sets 1..repeat: the timed batches, each with
     # takes of its own (a batch of takes already solved would find their re-weightings cached).
-    take_sets = [make_takes(index, args.takes, args.frames, work / f"takes{r}", r) for r in range(1 + max(1, args.repeat))]
+    take_sets = [make_takes(index, args.takes, args.frames, work / f"takes{r}", r, args.missing)
+                 for r in range(1 + max(1, args.repeat))]
+    clean_sets = [make_takes(index, args.takes, args.frames, work / f"clean{r}", r, 0.0)
+                  for r in range(1 + max(1, args.repeat))]
     takes = take_sets[1]  # the set whose outputs every row is compared on
     frames = args.takes * args.frames
     # Each distinct set of missing markers in a take is one re-weighting (cached per worker, 64 kept).
@@ -233,6 +237,8 @@ def main(argv=None) -> int:
     configs = ([(g, g) for g in gpu_counts if g <= visible] if gpu_counts
                else [(int(w), 1 if gpu else 0) for w in args.workers.split(",") if w])
     reference = None  # the first Ray row's outputs: later rows are checked equal to them
+    if configs:
+        import ray  # only the Ray rows need it: the serial rows run where Ray is not installed
     for n, n_gpus in configs:
         log(f"ray {n}: start")
         t = time.perf_counter()
@@ -275,8 +281,12 @@ def main(argv=None) -> int:
         seconds = min(serial(index, take_set, work / ("serial" if r == 1 else f"serial_set{r}"), settings)
                       for r, take_set in enumerate(take_sets) if r > 0)
         log(f"serial: {seconds:.2f} s, {frames / seconds:.0f} frames/s")
+        clean_seconds = min(serial(index, take_set, work / f"clean_serial{r}", settings)
+                            for r, take_set in enumerate(clean_sets) if r > 0)
+        log(f"serial, clean takes: {clean_seconds:.2f} s, {frames / clean_seconds:.0f} frames/s")
         rows.insert(0, ("serial (no Ray)", 0, "-", seconds, 0, "-"))
-        for name, n, *_ in rows[1:]:
+        rows.insert(1, ("serial, clean takes (no Ray)", 0, "-", clean_seconds, 0, "-"))
+        for name, n, *_ in rows[2:]:
             bad = mismatches(work / "serial", work / f"ray{n}", takes)
             if bad:
                 log(f"{name}: {bad} outputs differ from the serial solve")
@@ -286,6 +296,9 @@ def main(argv=None) -> int:
               f"failed the probe: {unanswered}")
         return 1
     base = next((r[3] for r in rows if r[1] == 1), rows[0][3])
+    if not args.no_serial:
+        print(f"\nwith {args.missing:.0%} of samples missing: {clean_seconds / seconds:.2f}x the clean-take rate "
+              f"(serial, {frames / seconds:.0f} against {frames / clean_seconds:.0f} frames/s)")
     print(f"\n{args.takes} takes x {args.frames} frames ({frames} frames), backend {args.backend}, "
           f"{index.n_shapes - 1} shapes, {index.n_bundles} markers, {index.n_vertices} vertices, "
           f"{args.weights} weights, {distinct_masks} distinct sets of missing markers, "

@@ -2,7 +2,7 @@
 # The default solve on the GPU machine: warp-cuda parity of its kernels, then its rates.
 # Needs warp unpacked in /tmp/warp (../shared/tools/warp-for-device.sh; parts travel under .device/warp)
 # and the wheels the image lacks under .whl (potpourri3d for the geodesics, shapely for the UV chart).
-#   bash perf/device_fit.sh unpack parity bench
+#   bash perf/device_fit.sh unpack parity bench batch
 set -u
 out=${OUT:-/tmp/out}
 mkdir -p /tmp/warp "$out"
@@ -23,9 +23,11 @@ export PYTHONPATH=/tmp/warp:/tmp/site:/tmp/pkg PYTHONUNBUFFERED=1
 nvidia-smi -L | tee "$out/gpu.txt"
 for step in "$@"; do
   case $step in
-    parity) timeout 130 python3 -P -m pytest tests/test_local_fit.py tests/test_variants_on_warp.py tests/test_locality.py tests/test_kernel_parity.py -q -k cuda \
-              -p no:cacheprovider 2>&1 | tee "$out/parity.txt" | tail -15 ;;
-    bench) timeout 110 python3 -P perf/bench_fit.py --backends warp-cuda --shapes 1000 --frames 600 \
-             --repeat 1 --cache-dir /tmp/lgi_bench 2>&1 | tee "$out/bench_fit.txt" | tail -20 ;;
+    parity) timeout "${PARITY_S:-420}" python3 -P -m pytest tests -q -k cuda -rs -p no:cacheprovider 2>&1 \
+              | tee "$out/parity.txt" | tail -25 ;;
+    bench) timeout 200 python3 -P perf/bench_fit.py --backends warp-cuda --shapes 408,1000 --frames 600 \
+             --repeat 2 --cache-dir /tmp/lgi_bench 2>&1 | tee "$out/bench_fit.txt" | tail -20 ;;
+    batch) timeout 200 python3 -P perf/bench_batch.py --backend warp-cuda --workers "" --takes 4 --frames 300 \
+             --repeat 2 --cache-dir /tmp/lgi_bench 2>&1 | tee "$out/bench_batch.txt" | tail -20 ;;
   esac
 done
