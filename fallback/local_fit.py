@@ -186,14 +186,15 @@ def fit_operators(model: FitModel, present: np.ndarray, variance: np.ndarray, gl
 
 
 def downdated_operators(model: FitModel, present: np.ndarray, full_global: np.ndarray,
-                        full_local: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+                        full_local: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """:func:`fit_operators` for ``present`` from the all-present operators, without a new inverse.
 
     The inverse of a principal block is a Schur complement of the whole inverse H:
     ``inv(C_pp) = H_pp - H_pm inv(H_mm) H_mp`` over the kept rows p and removed rows m, so a set
     of missing markers costs a solve of the size of what is missing, and only the bundles whose
-    neighbourhood lost a marker change at all. Same results as :func:`fit_operators` up to
-    rounding (tested).
+    neighbourhood lost a marker change at all: only their blocks are returned (the others are
+    ``full_local``'s, and a set's copy of all J blocks would be J M^2 floats, ~47 MB on the ICT
+    face). Same results as :func:`fit_operators` up to rounding (tested).
 
     Parameters
     ----------
@@ -203,20 +204,23 @@ def downdated_operators(model: FitModel, present: np.ndarray, full_global: np.nd
 
     Returns
     -------
-    global_inverse : (3J, 3J) float64 ; local_inverse : (J, M, M) float64
+    global_inverse : (3J, 3J) float64
+    changed_blocks : (C, M, M) float64
+        The local inverses of the changed bundles, in bundle order.
     changed : (J,) bool
-        Bundles whose neighbourhood lost a marker (the others' blocks equal ``full_local``).
+        Bundles whose neighbourhood lost a marker (C of them).
     """
     row_present = np.repeat(np.asarray(present, dtype=bool), 3)
     global_inverse = _principal_inverse(full_global, row_present)
-    local_inverse = np.array(full_local, dtype=np.float64, copy=True)
     rows = model.rows
     valid = rows >= 0
     lost = valid & ~row_present[np.where(valid, rows, 0)]
     changed = lost.any(axis=1)
-    for j in np.flatnonzero(changed):
-        local_inverse[j] = _principal_inverse(full_local[j], valid[j] & ~lost[j])
-    return global_inverse, local_inverse, changed
+    ids = np.flatnonzero(changed)
+    changed_blocks = np.zeros((ids.size,) + full_local.shape[1:])
+    for k, j in enumerate(ids):
+        changed_blocks[k] = _principal_inverse(full_local[j], valid[j] & ~lost[j])
+    return global_inverse, changed_blocks, changed
 
 
 def _principal_inverse(inverse: np.ndarray, keep: np.ndarray) -> np.ndarray:
@@ -260,17 +264,21 @@ def global_coefficients(global_inverse: np.ndarray, operator: np.ndarray, displa
     return beta
 
 
-def local_coefficients(model: FitModel, local_blocks: np.ndarray, block_of: np.ndarray, operator: np.ndarray,
-                       displacement: np.ndarray, beta: np.ndarray, global_prior: float) -> np.ndarray:
+def local_coefficients(model: FitModel, full_local: np.ndarray, changed_blocks: np.ndarray, block_of: np.ndarray,
+                       operator: np.ndarray, displacement: np.ndarray, beta: np.ndarray,
+                       global_prior: float) -> np.ndarray:
     """Stage 3: ``alpha`` of every frame and bundle, from what the global fit leaves unexplained.
 
     Parameters
     ----------
     model : FitModel
-    local_blocks : (U, M, M) float array
-        Distinct local inverses (rows of :func:`fit_operators`'s ``local_inverse``).
+    full_local : (J, M, M) float array
+        The all-present local inverses (:func:`fit_operators` with every marker present).
+    changed_blocks : (U, M, M) float array
+        The local inverses a set of missing markers changed (:func:`downdated_operators`), all sets'.
     block_of : (O, J) int array
-        The block of each bundle under each set of present markers.
+        Each bundle's block under each set of present markers: -1 for its all-present block
+        ``full_local[j]``, k >= 0 for ``changed_blocks[k]``.
     operator : (F,) int array ; displacement : (F, 3J) float array ; beta : (F, 3J) float array
 
     Returns
@@ -280,11 +288,23 @@ def local_coefficients(model: FitModel, local_blocks: np.ndarray, block_of: np.n
     misfit = displacement - global_prior ** 2 * beta @ model.gram          # b - A w_g, (F, 3J)
     padded = np.concatenate([misfit, np.zeros((misfit.shape[0], 1))], axis=1)
     local_misfit = padded[:, np.where(model.rows >= 0, model.rows, -1)]   # (F, J, M)
-    alpha = np.zeros_like(local_misfit)
+    alpha = _block_products(full_local, local_misfit)
     for o in np.unique(operator):
-        frames = np.flatnonzero(operator == o)
-        alpha[frames] = np.einsum("jmn,fjn->fjm", local_blocks[block_of[o]], local_misfit[frames])
+        bundles = np.flatnonzero(block_of[o] >= 0)
+        if bundles.size:
+            frames = np.flatnonzero(operator == o)
+            ids = block_of[o, bundles]
+            # The solve lays each set's blocks out in a run: a slice reads them without a copy.
+            run = ids[0] + np.arange(ids.size)
+            blocks = changed_blocks[ids[0]:ids[0] + ids.size] if np.array_equal(ids, run) else changed_blocks[ids]
+            alpha[np.ix_(frames, bundles)] = _block_products(blocks, local_misfit[np.ix_(frames, bundles)])
     return alpha
+
+
+def _block_products(blocks: np.ndarray, vectors: np.ndarray) -> np.ndarray:
+    """(F, J, M): ``blocks[j] @ vectors[f, j]`` for blocks (J, M, M) and vectors (F, J, M), as one
+    batched matrix product with the frames as columns (a few times faster than the einsum)."""
+    return np.matmul(blocks, vectors.transpose(1, 2, 0)).transpose(2, 0, 1)
 
 
 def blend_fit(model: FitModel, beta: np.ndarray, alpha: np.ndarray, global_prior: float, local_prior: float,

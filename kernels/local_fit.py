@@ -54,26 +54,34 @@ def misfit_kernel(gram: wp.array2d(dtype=wp.float64), displacement: wp.array2d(d
 
 
 @wp.kernel
-def local_coefficients_kernel(local_blocks: wp.array3d(dtype=wp.float64), block_of: wp.array2d(dtype=wp.int32),
-                              frame_operator: wp.array(dtype=wp.int32), rows: wp.array2d(dtype=wp.int32),
-                              misfit: wp.array2d(dtype=wp.float64), alpha: wp.array3d(dtype=wp.float64)):
+def local_coefficients_kernel(full_local: wp.array3d(dtype=wp.float64), changed_blocks: wp.array3d(dtype=wp.float64),
+                              block_of: wp.array2d(dtype=wp.int32), frame_operator: wp.array(dtype=wp.int32),
+                              rows: wp.array2d(dtype=wp.int32), misfit: wp.array2d(dtype=wp.float64),
+                              alpha: wp.array3d(dtype=wp.float64)):
     f, j, m = wp.tid()
     blk = block_of[frame_operator[f], j]
     acc = wp.float64(0.0)
     for n in range(rows.shape[1]):
         r = rows[j, n]
         if r >= 0:
-            acc += local_blocks[blk, m, n] * misfit[f, r]
+            if blk < 0:
+                acc += full_local[j, m, n] * misfit[f, r]
+            else:
+                acc += changed_blocks[blk, m, n] * misfit[f, r]
     alpha[f, j, m] = acc
 
 
-def local_coefficients(gram: wp.array, local_blocks: wp.array, block_of: wp.array, frame_operator: wp.array,
-                       rows: wp.array, displacement: wp.array, beta: wp.array, global_prior: float) -> wp.array:
-    """``alpha[f, j] = local_blocks[block_of[frame_operator[f], j]] @ (b - tg^2 gram beta)[f, rows[j]]``.
+def local_coefficients(gram: wp.array, full_local: wp.array, changed_blocks: wp.array, block_of: wp.array,
+                       frame_operator: wp.array, rows: wp.array, displacement: wp.array, beta: wp.array,
+                       global_prior: float) -> wp.array:
+    """``alpha[f, j] = B @ (b - tg^2 gram beta)[f, rows[j]]`` with ``B`` bundle j's block under the
+    frame's set: ``full_local[j]`` where ``block_of[frame_operator[f], j]`` is -1, else
+    ``changed_blocks[block_of[...]]``.
 
     Parameters
     ----------
-    gram : (3J, 3J) float64 ; local_blocks : (U, M, M) float64 ; block_of : (O, J) int32
+    gram : (3J, 3J) float64 ; full_local : (J, M, M) float64
+    changed_blocks : (max(U, 1), M, M) float64 ; block_of : (O, J) int32
     frame_operator : (F,) int32
     rows : (J, M) int32, -1 padded ; displacement, beta : (F, 3J) float64
 
@@ -87,8 +95,9 @@ def local_coefficients(gram: wp.array, local_blocks: wp.array, block_of: wp.arra
               outputs=[misfit], device=device)
     n_frames = displacement.shape[0]
     alpha = wp.empty((n_frames, rows.shape[0], rows.shape[1]), dtype=wp.float64, device=device)
-    wp.launch(local_coefficients_kernel, dim=alpha.shape, inputs=[local_blocks, block_of, frame_operator, rows, misfit],
-              outputs=[alpha], device=device)
+    wp.launch(local_coefficients_kernel, dim=alpha.shape,
+              inputs=[full_local, changed_blocks, block_of, frame_operator, rows, misfit], outputs=[alpha],
+              device=device)
     return alpha
 
 

@@ -218,6 +218,7 @@ class WarpBackend:
 
 # Device copies of fit models, keyed by (id(model), device), each dropped when its model dies.
 _FIT_ARRAYS: dict = {}
+_RESIDENT: dict = {}  # (id(host array), device) -> its device copy, dropped with the host array
 
 
 def make_backend(device: str) -> WarpBackend:
@@ -461,19 +462,31 @@ class WarpStages:
                                              self._up(_i32(operator), wp.int32), self._up(displacement, wp.float64))
         return beta.numpy()
 
-    def local_coefficients(self, model, local_blocks, block_of, operator, displacement, beta,
+    def local_coefficients(self, model, full_local, changed_blocks, block_of, operator, displacement, beta,
                            global_prior: float) -> np.ndarray:
         """See :func:`lgi_gpu.fallback.local_fit.local_coefficients`."""
         arrays = self._fit_arrays(model)
         displacement = np.ascontiguousarray(displacement, dtype=np.float64)
         if displacement.shape[0] == 0:
             return np.zeros((0,) + model.rows.shape)
+        if changed_blocks.shape[0] == 0:  # no set changed a block: one unread block keeps the array non-empty
+            changed_blocks = np.zeros((1,) + full_local.shape[1:])
         alpha = local_fit.local_coefficients(
-            arrays["gram"], self._up(np.ascontiguousarray(local_blocks, dtype=np.float64), wp.float64),
+            arrays["gram"], self._resident(full_local), self._up(np.ascontiguousarray(changed_blocks, dtype=np.float64),
+                                                                  wp.float64),
             self._up(_i32(block_of), wp.int32), self._up(_i32(operator), wp.int32), arrays["rows"],
             self._up(displacement, wp.float64), self._up(np.ascontiguousarray(beta, dtype=np.float64), wp.float64),
             float(global_prior))
         return alpha.numpy()
+
+    def _resident(self, array: np.ndarray) -> wp.array:
+        """A float64 host array uploaded once and kept on the device while it lives (the fit's
+        all-present local inverses: J M^2 floats, the same for every frame of a noise level)."""
+        key = (id(array), str(self.device))
+        if key not in _RESIDENT:
+            _RESIDENT[key] = self._up(np.ascontiguousarray(array, dtype=np.float64), wp.float64)
+            weakref.finalize(array, _RESIDENT.pop, key, None)
+        return _RESIDENT[key]
 
     def blend_fit(self, model, beta, alpha, global_prior: float, local_prior: float, neutral, stitch_offsets,
                   stitch_bundles, stitch_weights) -> np.ndarray:

@@ -72,7 +72,8 @@ def kernels_alone(backend_name, index, markers, repeat):
     disp = wp.array((markers - model.rest[None]).reshape(n_frames, -1), dtype=wp.float64, device=device)
     g_d = wp.array(g[None], dtype=wp.float64, device=device)
     blocks = wp.array(local, dtype=wp.float64, device=device)
-    block_of = wp.array(np.arange(index.n_bundles, dtype=np.int32)[None], dtype=wp.int32, device=device)
+    unread = wp.zeros((1,) + local.shape[1:], dtype=wp.float64, device=device)  # no set changed a block
+    block_of = wp.full((1, index.n_bundles), -1, dtype=wp.int32, device=device)
     frame_op = wp.zeros(n_frames, dtype=wp.int32, device=device)
     neutral = wp.array(index.neutral.astype(np.float64), dtype=wp.vec3d, device=device)
     csr = (wp.array(index.stitch_offsets.astype(np.int32), dtype=wp.int32, device=device),
@@ -81,8 +82,8 @@ def kernels_alone(backend_name, index, markers, repeat):
 
     def run():
         beta = kernels.global_coefficients(g_d, frame_op, disp)
-        alpha = kernels.local_coefficients(arrays["gram"], blocks, block_of, frame_op, arrays["rows"], disp, beta,
-                                           PARAMS.global_prior)
+        alpha = kernels.local_coefficients(arrays["gram"], blocks, unread, block_of, frame_op, arrays["rows"], disp,
+                                           beta, PARAMS.global_prior)
         kernels.blend_fit(arrays["cross"], arrays["rows"], beta, alpha, PARAMS.global_prior, PARAMS.local_prior,
                           neutral, *csr)
         wp.synchronize_device(device)

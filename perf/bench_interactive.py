@@ -4,15 +4,16 @@ Times ``pipeline.solve`` on single frames of a held-out take (S07-001 through th
 noisy markers) against the embedded default index, per backend, after a warm-up.
 
 Occlusions stay off the critical path: the index's locality tables (each marker's removal) are
-built once, as at build time, and a session that opens a take re-weights every distinct set of
-missing markers of the take in one batched call (``pipeline.present_weights(index, masks,
-backend=...)``), reported apart as the take's preparation; playback then only looks the weights up.
+built once, as at build time, and a session that opens a take prepares every distinct set of
+missing markers of the take in one call (``pipeline.prepare_frame_solves``: the batched
+re-weighting, and for the fit its inverses), reported apart as the take's preparation; playback
+then only looks them up.
 The target (2 CPU cores, any machine, so a ratio): playback with occlusions at p95 no more than 1.3x
 the all-markers median, per backend. A last series re-weights on the fly instead (each new set
 when its frame comes), for comparison. The machine's load average is printed: on a shared box
 the ratio is what to compare.
 
-    python perf/bench_interactive.py [--frames 200] [--backends numpy,warp-cpu] [--method paper|fit]
+    python perf/bench_interactive.py [--frames 200] [--backends numpy,warp-cpu] [--method fit|paper]
 """
 
 from __future__ import annotations
@@ -33,7 +34,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--frames", type=int, default=200)
     parser.add_argument("--backends", default="numpy,warp-cpu")
-    parser.add_argument("--method", default="paper", choices=("paper", "fit"),
+    parser.add_argument("--method", default="fit", choices=("paper", "fit"),
                         help="the solve: paper (re-weighting is its occlusion cost) or the default fit, whose "
                              "missing-marker downdates of the local fit (lgi_gpu.fallback.local_fit) cost more")
     parser.add_argument("--weight-method", default="exact", choices=("exact", "moderngl", "opencl", "auto"),
@@ -77,9 +78,10 @@ def main() -> None:
             pipeline.solve(index, markers_gaps[f:f + 1], backend=name, params=params)
         # All markers and the prepared occluded playback alternate frame by frame, so the load of a
         # shared machine falls on both alike; the on-the-fly series runs after them.
-        pipeline.clear_weight_cache()  # every backend re-weights the same missing sets afresh
+        pipeline.clear_weight_cache()  # every backend prepares the same missing sets afresh
+        pipeline.clear_fit_cache()
         start = time.perf_counter()
-        pipeline.present_weights(index, ~distinct, backend=name)
+        pipeline.prepare_frame_solves(index, ~distinct, backend=name, params=params)
         preparation = time.perf_counter() - start
         times = {"all markers": [], "3% occluded, playback, take prepared": []}
         for f in range(len(run)):
@@ -88,6 +90,7 @@ def main() -> None:
                 pipeline.solve(index, markers[f:f + 1], backend=name, params=params)
                 times[label].append(time.perf_counter() - start)
         pipeline.clear_weight_cache()
+        pipeline.clear_fit_cache()
         times["3% occluded, playback, re-weighting on the fly"] = []
         for f in range(len(run)):
             start = time.perf_counter()

@@ -14,6 +14,7 @@ import pytest
 from lgi_gpu.core import pipeline
 from lgi_gpu.core.backends import get_backend
 from lgi_gpu.fallback import local_fit, temporal
+from lgi_gpu.fallback.stitching import StitchingData
 
 EXACT = pipeline.SolveParams(noise_mm=(0.0, 0.0))
 
@@ -107,12 +108,38 @@ def test_downdated_operators_equal_a_new_inverse(small_index):
     for missing in cases:
         present = ~missing
         want_g, want_l = local_fit.fit_operators(model, present, variance, 0.3, 0.1)
-        got_g, got_l, changed = local_fit.downdated_operators(model, present, *full)
+        got_g, got_blocks, changed = local_fit.downdated_operators(model, present, *full)
         np.testing.assert_allclose(got_g, want_g, atol=1e-9 * np.abs(want_g).max())
-        np.testing.assert_allclose(got_l, want_l, atol=1e-9 * np.abs(want_l).max())
+        np.testing.assert_allclose(got_blocks, want_l[changed], atol=1e-9 * np.abs(want_l).max())
+        np.testing.assert_allclose(full[1][~changed], want_l[~changed], atol=1e-9 * np.abs(want_l).max())
         rows = model.rows
         touched = np.array([np.any(missing[rows[j][rows[j] >= 0] // 3]) for j in range(n)])
         assert np.array_equal(changed, touched)
+
+
+@pytest.mark.parametrize("params", [pipeline.SolveParams(), EXACT, pipeline.SolveParams(method="paper")],
+                         ids=["fit", "fit-exact", "paper"])
+def test_prepared_frame_solves_compute_nothing_new_and_equal_unprepared_ones(small_index, monkeypatch, params):
+    """A session prepares its take's sets of missing markers once; each one-frame solve after it
+    only looks up (no downdate, no re-weighting) and gives the face an unprepared solve gives."""
+    markers = _random_markers(small_index, 12, seed=21, missing=0.15)
+    pipeline.clear_weight_cache(small_index.stitching())
+    pipeline.clear_fit_cache()
+    unprepared = [pipeline.solve(small_index, markers[f:f + 1], params=params).vertices for f in range(12)]
+    pipeline.clear_weight_cache(small_index.stitching())
+    pipeline.clear_fit_cache()
+    pipeline.prepare_frame_solves(small_index, ~np.isnan(markers).any(axis=2), params=params)
+
+    def refuse(*args, **kwargs):
+        raise AssertionError("a prepared set was computed again")
+
+    monkeypatch.setattr(local_fit, "downdated_operators", refuse)
+    monkeypatch.setattr(local_fit, "fit_operators", refuse)
+    monkeypatch.setattr(StitchingData, "weights_many", refuse)
+    monkeypatch.setattr(pipeline, "natural_neighbour_weights", refuse)
+    for f in range(12):
+        np.testing.assert_array_equal(pipeline.solve(small_index, markers[f:f + 1], params=params).vertices,
+                                      unprepared[f])
 
 
 def test_the_paper_solve_stays_an_option(small_index):
@@ -212,26 +239,33 @@ def test_smoother_equals_the_kalman_recursion_it_writes_out():
 # ---------------------------------------------------------------------------------------------
 
 def _stage_inputs(index, markers, variance, priors=(0.3, 0.1)):
+    """The fit stages' inputs as the solve builds them (all-present blocks, each set's changed ones)."""
     model = pipeline.fit_model(index, 2)
     present = ~np.isnan(markers).any(axis=2)
     masks, operator = np.unique(present, axis=0, return_inverse=True)
-    ops = [local_fit.fit_operators(model, mask, variance, *priors) for mask in masks]
-    global_inverse = np.stack([o[0] for o in ops])
-    blocks = np.concatenate([o[1] for o in ops])
-    block_of = np.arange(len(ops) * index.n_bundles).reshape(len(ops), index.n_bundles)
+    full = local_fit.fit_operators(model, np.ones(index.n_bundles, dtype=bool), variance, *priors)
+    global_inverse, changed_blocks = [], [np.zeros((0,) + full[1].shape[1:])]
+    block_of = np.full((len(masks), index.n_bundles), -1)
+    for o, mask in enumerate(masks):
+        g, blocks, changed = local_fit.downdated_operators(model, mask, *full)
+        global_inverse.append(g)
+        block_of[o, changed] = sum(b.shape[0] for b in changed_blocks) + np.arange(blocks.shape[0])
+        changed_blocks.append(blocks)
     displacement = np.where(present[..., None], markers - model.rest[None], 0.0).reshape(markers.shape[0], -1)
-    return model, masks, operator.ravel(), global_inverse, blocks, block_of, displacement
+    return (model, masks, operator.ravel(), np.stack(global_inverse), full[1], np.concatenate(changed_blocks),
+            block_of, displacement)
 
 
 def _check_stage_parity(index, markers, variance, warp_device):
     oracle = get_backend("numpy")
     warp = get_backend(f"warp-{warp_device}")
-    model, masks, operator, g, blocks, block_of, disp = _stage_inputs(index, markers, variance)
+    model, masks, operator, g, full_local, blocks, block_of, disp = _stage_inputs(index, markers, variance)
     beta = oracle.global_coefficients(g, operator, disp)
     np.testing.assert_allclose(warp.global_coefficients(g, operator, disp), beta, rtol=1e-9,
                                atol=1e-9 * np.abs(beta).max())
-    alpha = oracle.local_coefficients(model, blocks, block_of, operator, disp, beta, 0.3)
-    got = warp.local_coefficients(model, blocks, block_of, operator, disp, beta, 0.3)
+    assert (block_of >= 0).any() and (block_of < 0).any()  # both kinds of block are read
+    alpha = oracle.local_coefficients(model, full_local, blocks, block_of, operator, disp, beta, 0.3)
+    got = warp.local_coefficients(model, full_local, blocks, block_of, operator, disp, beta, 0.3)
     np.testing.assert_allclose(got, alpha, rtol=1e-9, atol=1e-9 * np.abs(alpha).max())
     for m, mask in enumerate(masks):
         frames = np.flatnonzero(operator == m)

@@ -144,8 +144,10 @@ class NumpyStages:
     def global_coefficients(self, global_inverse, operator, displacement):
         return local_fit.global_coefficients(global_inverse, operator, displacement)
 
-    def local_coefficients(self, model, local_blocks, block_of, operator, displacement, beta, global_prior):
-        return local_fit.local_coefficients(model, local_blocks, block_of, operator, displacement, beta, global_prior)
+    def local_coefficients(self, model, full_local, changed_blocks, block_of, operator, displacement, beta,
+                           global_prior):
+        return local_fit.local_coefficients(model, full_local, changed_blocks, block_of, operator, displacement, beta,
+                                            global_prior)
 
     def blend_fit(self, model, beta, alpha, global_prior, local_prior, neutral, stitch_offsets, stitch_bundles,
                   stitch_weights):

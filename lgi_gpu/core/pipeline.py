@@ -616,16 +616,25 @@ def fit_model(index: LgiIndex, rings: int) -> local_fit.FitModel:
     return index._derived[key]
 
 
-_OPERATOR_CACHE: dict[int, OrderedDict] = {}
+class _OperatorCache(OrderedDict):
+    """A fit model's inverses per set of present markers, least recently used first. ``capacity``
+    grows to the last prepared batch (:func:`prepare_frame_solves`), so a prepared take stays whole."""
+
+    capacity = OPERATOR_CACHE_SIZE
+
+
+_OPERATOR_CACHE: dict[int, _OperatorCache] = {}
 
 
 def fit_operators(model: local_fit.FitModel, present: np.ndarray, variance: np.ndarray, params: SolveParams):
-    """:func:`lgi_gpu.fallback.local_fit.fit_operators` for one set of present markers, cached (a
-    take's gaps repeat the same sets frame after frame), and which bundles' local blocks differ
-    from the all-present ones. Sets with missing markers are downdated from the all-present
-    inverses (:func:`lgi_gpu.fallback.local_fit.downdated_operators`)."""
+    """The fit's inverses for one set of present markers, cached (a take's gaps repeat the same
+    sets frame after frame): ``(global_inverse (3J, 3J), blocks, changed (J,) bool)``. With every
+    marker present ``blocks`` is all J local inverses (:func:`lgi_gpu.fallback.local_fit.fit_operators`)
+    and nothing is ``changed``; otherwise the set is downdated from those
+    (:func:`lgi_gpu.fallback.local_fit.downdated_operators`) and ``blocks`` holds only the
+    changed bundles' local inverses, in bundle order."""
     if id(model) not in _OPERATOR_CACHE:
-        _OPERATOR_CACHE[id(model)] = OrderedDict()
+        _OPERATOR_CACHE[id(model)] = _OperatorCache()
         weakref.finalize(model, _OPERATOR_CACHE.pop, id(model), None)
     cache = _OPERATOR_CACHE[id(model)]
     key = (np.asarray(present, bool).tobytes(), np.asarray(variance, np.float64).tobytes(),
@@ -641,9 +650,59 @@ def fit_operators(model: local_fit.FitModel, present: np.ndarray, variance: np.n
     else:
         full = fit_operators(model, np.ones_like(present), variance, params)
         cache[key] = local_fit.downdated_operators(model, present, *full[:2])
-    if len(cache) > OPERATOR_CACHE_SIZE:
+    value = cache[key]
+    while len(cache) > cache.capacity:
         cache.popitem(last=False)
-    return cache[key]
+    return value
+
+
+def clear_fit_cache() -> None:
+    """Forget every cached fit inverse (for a benchmark's fresh start; solves then compute them anew)."""
+    for cache in _OPERATOR_CACHE.values():
+        cache.clear()
+        cache.capacity = OPERATOR_CACHE_SIZE
+
+
+def fit_variance(noise_mm: tuple[float, float], n_bundles: int, params: SolveParams) -> np.ndarray:
+    """(J, 3) variance of each marker coordinate (dataset units squared) for noise ``noise_mm``
+    (mm across, along depth), before any temporal filter and without the noise floor."""
+    axis_noise = np.full(3, noise_mm[0])
+    axis_noise[params.depth_axis] = noise_mm[1]
+    return np.tile((axis_noise * params.units_per_mm) ** 2, (n_bundles, 1))
+
+
+def prepare_frame_solves(index: LgiIndex, present: np.ndarray, *, backend: str | SolveStages = "numpy",
+                         params: SolveParams | None = None) -> None:
+    """Compute now what one-frame solves (``solve(index, markers[f:f + 1], ...)``) of these sets of
+    present markers will look up: the stitching re-weighting of each, in one batched pass, and for
+    the fit its inverses under the noise a one-frame solve assumes. A session that solves frame by
+    frame (a preview re-solving edited frames, playback of a take) calls it once when it opens the
+    take, with the take's sets: a new set then costs its frame nothing. All the sets stay cached.
+
+    Parameters
+    ----------
+    index : LgiIndex
+    present : (S, J) or (F, J) bool
+        Sets of present markers (repeats are solved once; a set with none present needs nothing).
+    backend, params
+        As the one-frame solves will pass them to :func:`solve`.
+    """
+    params = params or SolveParams()
+    stages = as_stages(backend)
+    masks = np.unique(np.asarray(present, dtype=bool).reshape(-1, index.n_bundles), axis=0)
+    masks = masks[masks.any(axis=1)]
+    prepare_present_weights(index, masks, stages)
+    if params.method != "fit" or not masks.size:
+        return
+    # A one-frame solve is shorter than a second: it assumes SHORT_TAKE_NOISE_MM unless given a noise.
+    noise_mm = params.noise_mm if params.noise_mm is not None else SHORT_TAKE_NOISE_MM
+    variance = fit_variance(noise_mm, index.n_bundles, params) + (NOISE_FLOOR_MM * params.units_per_mm) ** 2
+    model = fit_model(index, params.rings)
+    fit_operators(model, np.ones(index.n_bundles, dtype=bool), variance, params)
+    cache = _OPERATOR_CACHE[id(model)]
+    cache.capacity = max(cache.capacity, len(masks) + 1)
+    for mask in masks:
+        fit_operators(model, mask, variance, params)
 
 
 def marker_noise_mm(stages: SolveStages, markers: np.ndarray, params: SolveParams, fps: float) -> tuple[float, float]:
@@ -663,9 +722,7 @@ def solve_fit(stages: SolveStages, index: LgiIndex, markers: np.ndarray, params:
     present = ~np.isnan(markers).any(axis=2)
     noise_mm = marker_noise_mm(stages, markers, params, fps)
     exact = noise_mm == (0.0, 0.0)
-    axis_noise = np.full(3, noise_mm[0])
-    axis_noise[params.depth_axis] = noise_mm[1]
-    noise_variance = np.tile((axis_noise * params.units_per_mm) ** 2, (n_bundles, 1))
+    noise_variance = fit_variance(noise_mm, n_bundles, params)
 
     # Temporal filter: the markers smoothed over the take, and their variance after smoothing.
     fitted = markers
@@ -681,20 +738,22 @@ def solve_fit(stages: SolveStages, index: LgiIndex, markers: np.ndarray, params:
     # Stage: the inverses per set of present markers (host, float64).
     operators = [fit_operators(model, mask, variance, params) for mask in masks]
     global_inverse = np.stack([o[0] for o in operators])
-    # Local blocks, each distinct one once: the all-present blocks, then those a gap changed.
+    # Local blocks: the all-present ones (-1 in block_of), then each set's changed ones.
     full_local = fit_operators(model, np.ones(n_bundles, dtype=bool), variance, params)[1]
-    blocks, block_of = [full_local], np.tile(np.arange(n_bundles), (len(operators), 1))
-    n_blocks = n_bundles
-    for o, (_, local_inverse, changed) in enumerate(operators):
-        ids = np.flatnonzero(changed)
-        blocks.append(local_inverse[ids])
-        block_of[o, ids] = n_blocks + np.arange(ids.size)
-        n_blocks += ids.size
-    local_blocks = np.concatenate(blocks)
+    block_of = np.full((len(operators), n_bundles), -1)
+    changed_blocks = [np.zeros((0,) + full_local.shape[1:])]
+    n_changed = 0
+    for o, (_, blocks, changed) in enumerate(operators):
+        if changed.any():
+            block_of[o, changed] = n_changed + np.arange(blocks.shape[0])
+            changed_blocks.append(blocks)
+            n_changed += blocks.shape[0]
+    changed_blocks = changed_blocks[-1] if len(changed_blocks) <= 2 else np.concatenate(changed_blocks)
     displacement = np.where(present[..., None], fitted - model.rest[None], 0.0).reshape(n_frames, 3 * n_bundles)
     # Stages: global, then local coefficients of every frame.
     beta = stages.global_coefficients(global_inverse, operator, displacement)
-    alpha = stages.local_coefficients(model, local_blocks, block_of, operator, displacement, beta, params.global_prior)
+    alpha = stages.local_coefficients(model, full_local, changed_blocks, block_of, operator, displacement, beta,
+                                      params.global_prior)
 
     # Stage: the natural-neighbour blend, one call per set of present markers.
     dense = np.zeros((n_frames if vertices else 0, index.n_vertices, 3))

@@ -270,8 +270,9 @@ class SolveStages(Protocol):
         """The ridge fit of every shape to every present marker, per frame
         (:func:`lgi_gpu.fallback.local_fit.global_coefficients`)."""
 
-    def local_coefficients(self, model, local_blocks: np.ndarray, block_of: np.ndarray, operator: np.ndarray,
-                           displacement: np.ndarray, beta: np.ndarray, global_prior: float) -> np.ndarray:
+    def local_coefficients(self, model, full_local: np.ndarray, changed_blocks: np.ndarray, block_of: np.ndarray,
+                           operator: np.ndarray, displacement: np.ndarray, beta: np.ndarray,
+                           global_prior: float) -> np.ndarray:
         """Per bundle, every shape fitted to its neighbourhood's markers, pulled toward the global fit
         (:func:`lgi_gpu.fallback.local_fit.local_coefficients`)."""
 
