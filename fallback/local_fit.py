@@ -21,11 +21,14 @@ of one marker and four shapes.
 
 Only the markers' Gram matrix ``A A^T`` and the cross matrix ``S A^T`` (3V, 3J) are needed per
 frame, so the per-frame cost does not grow with the number of shapes. The inverses depend only
-on which markers are present; :func:`fit_operators` computes them once per set of present markers.
+on which markers are present: :func:`fit_operators` computes them once with every marker present,
+and :func:`downdates` what each set of missing markers changes, as corrections of the size of what
+is missing.
 
 Stages, in order (``lgi_gpu.core.pipeline.solve`` calls them, or their kernel twins):
 
-1. :func:`fit_operators`       per set of present markers: the global and local inverses (host)
+1. :func:`fit_operators`       the all-present global and local inverses (host, once per noise level)
+   :func:`downdates`           per set of present markers, their corrections (host, small)
 2. :func:`global_coefficients` beta per frame
 3. :func:`local_coefficients`  alpha per frame and bundle, from the misfit of the global fit
 4. :func:`blend_fit`           the stitched dense meshes
@@ -46,7 +49,8 @@ __all__ = [
     "fit_model",
     "neighbourhoods",
     "fit_operators",
-    "downdated_operators",
+    "Downdates",
+    "downdates",
     "global_coefficients",
     "local_coefficients",
     "blend_fit",
@@ -185,119 +189,184 @@ def fit_operators(model: FitModel, present: np.ndarray, variance: np.ndarray, gl
     return global_inverse, local_inverse
 
 
-def downdated_operators(model: FitModel, present: np.ndarray, full_global: np.ndarray,
-                        full_local: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """:func:`fit_operators` for ``present`` from the all-present operators, without a new inverse.
+@dataclass(frozen=True, eq=False)
+class Downdates:
+    """What S sets of missing markers change in the all-present inverses, as low-rank corrections.
 
-    The inverse of a principal block is a Schur complement of the whole inverse H:
-    ``inv(C_pp) = H_pp - H_pm inv(H_mm) H_mp`` over the kept rows p and removed rows m, so a set
-    of missing markers costs a solve of the size of what is missing, and only the bundles whose
-    neighbourhood lost a marker change at all: only their blocks are returned (the others are
-    ``full_local``'s, and a set's copy of all J blocks would be J M^2 floats, ~47 MB on the ICT
-    face). Same results as :func:`fit_operators` up to rounding (tested).
+    For a set whose missing rows are m, the inverse over the kept rows p is a Schur complement of the
+    all-present inverse H: ``inv(C_pp) = H_pp - H_pm inv(H_mm) H_mp``. Applied to a vector b with
+    ``b_m = 0`` that is ``y_p - H_mp^T inv(H_mm) y_m`` with ``y = H b`` (H is symmetric; its rows
+    are read, being contiguous), so only ``inv(H_mm)``, of the size of what is missing, is kept per
+    set: no new inverse of the whole and no copy of it (a set's J local blocks would be J M^2
+    floats, ~47 MB on the ICT face). The same holds for each bundle's neighbourhood block, with the
+    neighbourhood rows the set lost.
+
+    Flat arrays with offsets (CSR-like), as the kernels read them. Set s's missing rows are
+    ``global_rows[global_offsets[s]:global_offsets[s + 1]]`` (k of them), their ``inv(H_mm)`` the
+    k x k row-major ``global_schur[global_schur_offsets[s]:...]``. For set s and bundle j (entry
+    ``s * J + j``) the lost positions in ``model.rows[j]`` are
+    ``local_positions[local_offsets[s * J + j]:...]`` and their inverse block
+    ``local_schur[local_schur_offsets[s * J + j]:...]``; a bundle that lost nothing has none.
+
+    Attributes
+    ----------
+    row_present : (S, 3J) bool
+    global_offsets, global_schur_offsets : (S + 1,) int64
+    global_rows : (G,) int64 ; global_schur : (sum of k^2,) float64
+    local_offsets, local_schur_offsets : (S * J + 1,) int64
+    local_positions : (L,) int64 ; local_schur : (sum of k^2,) float64
+    """
+
+    row_present: np.ndarray
+    global_offsets: np.ndarray
+    global_rows: np.ndarray
+    global_schur_offsets: np.ndarray
+    global_schur: np.ndarray
+    local_offsets: np.ndarray
+    local_positions: np.ndarray
+    local_schur_offsets: np.ndarray
+    local_schur: np.ndarray
+
+    def global_part(self, s: int) -> tuple[np.ndarray, np.ndarray]:
+        """Set s's missing rows (k,) and their ``inv(H_mm)`` (k, k)."""
+        rows = self.global_rows[self.global_offsets[s]:self.global_offsets[s + 1]]
+        schur = self.global_schur[self.global_schur_offsets[s]:self.global_schur_offsets[s + 1]]
+        return rows, schur.reshape(rows.size, rows.size)
+
+    def local_part(self, s: int, j: int) -> tuple[np.ndarray, np.ndarray]:
+        """Bundle j's lost neighbourhood positions (k,) under set s and their inverse block (k, k)."""
+        e = s * (self.row_present.shape[1] // 3) + j
+        positions = self.local_positions[self.local_offsets[e]:self.local_offsets[e + 1]]
+        schur = self.local_schur[self.local_schur_offsets[e]:self.local_schur_offsets[e + 1]]
+        return positions, schur.reshape(positions.size, positions.size)
+
+    def local_groups(self, s: int):
+        """Set s's bundles that lost rows, grouped by how many: per group ``(bundles (n,),
+        positions (n, k), schur (n, k, k))``, so a group is corrected in one batched product."""
+        n_bundles = self.row_present.shape[1] // 3
+        entries = s * n_bundles + np.arange(n_bundles)
+        counts = self.local_offsets[entries + 1] - self.local_offsets[entries]
+        for k in np.unique(counts[counts > 0]):
+            bundles = np.flatnonzero(counts == k)
+            positions = self.local_positions[self.local_offsets[entries[bundles]][:, None] + np.arange(k)]
+            schur = self.local_schur[self.local_schur_offsets[entries[bundles]][:, None] + np.arange(k * k)]
+            yield bundles, positions, schur.reshape(bundles.size, k, k)
+
+
+def downdates(model: FitModel, masks: np.ndarray, full_global: np.ndarray, full_local: np.ndarray) -> Downdates:
+    """The low-rank corrections (:class:`Downdates`) of sets of present markers.
 
     Parameters
     ----------
-    model : FitModel ; present : (J,) bool
+    model : FitModel
+    masks : (S, J) bool
+        Sets of present markers.
     full_global : (3J, 3J) float array ; full_local : (J, M, M) float array
-        :func:`fit_operators` with every marker present, same variance and priors.
+        :func:`fit_operators` with every marker present (the same variance and priors as the solve).
 
     Returns
     -------
-    global_inverse : (3J, 3J) float64
-    changed_blocks : (C, M, M) float64
-        The local inverses of the changed bundles, in bundle order.
-    changed : (J,) bool
-        Bundles whose neighbourhood lost a marker (C of them).
+    Downdates
+        Its coefficients equal :func:`fit_operators` of each set up to rounding (tested).
     """
-    row_present = np.repeat(np.asarray(present, dtype=bool), 3)
-    global_inverse = _principal_inverse(full_global, row_present)
-    rows = model.rows
-    valid = rows >= 0
-    lost = valid & ~row_present[np.where(valid, rows, 0)]
-    changed = lost.any(axis=1)
-    ids = np.flatnonzero(changed)
-    changed_blocks = np.zeros((ids.size,) + full_local.shape[1:])
-    for k, j in enumerate(ids):
-        changed_blocks[k] = _principal_inverse(full_local[j], valid[j] & ~lost[j])
-    return global_inverse, changed_blocks, changed
+    masks = np.atleast_2d(np.asarray(masks, dtype=bool))
+    n_sets, n_bundles = masks.shape
+    row_present = np.repeat(masks, 3, axis=1)
+    valid = model.rows >= 0
+    safe = np.where(valid, model.rows, 0)
+    # Global part: one inverse of the missing rows' block per set.
+    global_rows, global_schur = [], []
+    for s in range(n_sets):
+        missing = np.flatnonzero(~row_present[s])
+        global_rows.append(missing)
+        global_schur.append(np.linalg.inv(full_global[np.ix_(missing, missing)]).ravel())
+    # Local part: per set and bundle the neighbourhood positions it lost, in bundle order, and the
+    # inverse of their block; bundles that lost as many rows are inverted as one stack.
+    lost = valid[None] & ~row_present[:, safe]                                   # (S, J, M)
+    counts = lost.sum(axis=2).ravel()                                            # (S J,)
+    local_offsets = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
+    local_positions = np.nonzero(lost.reshape(n_sets * n_bundles, -1))[1].astype(np.int64)
+    local_schur_offsets = np.concatenate([[0], np.cumsum(counts ** 2)]).astype(np.int64)
+    local_schur = np.zeros(local_schur_offsets[-1])
+    for k in np.unique(counts[counts > 0]):
+        entries = np.flatnonzero(counts == k)
+        positions = local_positions[local_offsets[entries][:, None] + np.arange(k)]          # (n, k)
+        blocks = full_local[(entries % n_bundles)[:, None, None], positions[:, :, None], positions[:, None, :]]
+        local_schur[local_schur_offsets[entries][:, None] + np.arange(k * k)] = np.linalg.inv(blocks).reshape(-1, k * k)
+
+    def flat(parts, dtype):
+        return (np.concatenate([[0], np.cumsum([p.size for p in parts])]).astype(np.int64),
+                np.concatenate(parts).astype(dtype))
+
+    global_offsets, global_rows = flat(global_rows, np.int64)
+    global_schur_offsets, global_schur = flat(global_schur, np.float64)
+    return Downdates(row_present, global_offsets, global_rows, global_schur_offsets, global_schur, local_offsets,
+                     local_positions, local_schur_offsets, local_schur)
 
 
-def _principal_inverse(inverse: np.ndarray, keep: np.ndarray) -> np.ndarray:
-    """The inverse of the kept principal block of a matrix whose inverse is ``inverse``, scattered
-    back with zeros in the other rows and columns (which must already be zero or be dropped)."""
-    p, m = np.flatnonzero(keep), np.flatnonzero(~keep)
-    out = np.zeros_like(inverse, dtype=np.float64)
-    if p.size == 0:
-        return out
-    block = inverse[np.ix_(p, p)]
-    if m.size and np.any(inverse[np.ix_(m, m)]):
-        h_mm = inverse[np.ix_(m, m)]
-        live = np.flatnonzero(np.diag(h_mm) != 0)  # rows that were present (padding is zero)
-        if live.size:
-            ml = m[live]
-            block = block - inverse[np.ix_(p, ml)] @ np.linalg.solve(inverse[np.ix_(ml, ml)], inverse[np.ix_(ml, p)])
-    out[np.ix_(p, p)] = block
-    return out
-
-
-def global_coefficients(global_inverse: np.ndarray, operator: np.ndarray, displacement: np.ndarray) -> np.ndarray:
-    """Stage 2: ``beta`` of every frame.
+def global_coefficients(full_global: np.ndarray, corrections: Downdates, operator: np.ndarray,
+                        displacement: np.ndarray) -> np.ndarray:
+    """Stage 2: ``beta`` of every frame: its set's inverse over the present rows applied to its
+    displacement, the all-present inverse corrected for what is missing (:class:`Downdates`).
 
     Parameters
     ----------
-    global_inverse : (O, 3J, 3J) float array
-        One inverse per set of present markers (:func:`fit_operators`).
+    full_global : (3J, 3J) float array
+        The all-present global inverse H (:func:`fit_operators`).
+    corrections : Downdates
+        Of the S sets of present markers.
     operator : (F,) int array
         Which set each frame has.
     displacement : (F, 3J) float array
-        Markers minus the neutral bundle positions, 0 where missing.
+        Markers minus the neutral bundle positions (missing rows are not read).
 
     Returns
     -------
-    (F, 3J) float64
+    (F, 3J) float64, zero in missing rows
     """
-    beta = np.zeros_like(displacement, dtype=np.float64)
+    present = corrections.row_present[operator]
+    y = np.where(present, displacement, 0.0) @ full_global.T
+    beta = y.copy()
     for o in np.unique(operator):
-        frames = np.flatnonzero(operator == o)
-        beta[frames] = displacement[frames] @ global_inverse[o].T
-    return beta
+        missing, schur = corrections.global_part(o)
+        if missing.size:
+            frames = np.flatnonzero(operator == o)
+            beta[frames] -= (y[np.ix_(frames, missing)] @ schur.T) @ full_global[missing, :]
+    return np.where(present, beta, 0.0)
 
 
-def local_coefficients(model: FitModel, full_local: np.ndarray, changed_blocks: np.ndarray, block_of: np.ndarray,
-                       operator: np.ndarray, displacement: np.ndarray, beta: np.ndarray,
-                       global_prior: float) -> np.ndarray:
+def local_coefficients(model: FitModel, full_local: np.ndarray, corrections: Downdates, operator: np.ndarray,
+                       displacement: np.ndarray, beta: np.ndarray, global_prior: float) -> np.ndarray:
     """Stage 3: ``alpha`` of every frame and bundle, from what the global fit leaves unexplained.
 
     Parameters
     ----------
     model : FitModel
     full_local : (J, M, M) float array
-        The all-present local inverses (:func:`fit_operators` with every marker present).
-    changed_blocks : (U, M, M) float array
-        The local inverses a set of missing markers changed (:func:`downdated_operators`), all sets'.
-    block_of : (O, J) int array
-        Each bundle's block under each set of present markers: -1 for its all-present block
-        ``full_local[j]``, k >= 0 for ``changed_blocks[k]``.
+        The all-present local inverses (:func:`fit_operators`).
+    corrections : Downdates
+        Of the S sets of present markers.
     operator : (F,) int array ; displacement : (F, 3J) float array ; beta : (F, 3J) float array
 
     Returns
     -------
     (F, J, M) float64, zero in missing and padded rows
     """
-    misfit = displacement - global_prior ** 2 * beta @ model.gram          # b - A w_g, (F, 3J)
+    present = corrections.row_present[operator]
+    misfit = np.where(present, displacement - global_prior ** 2 * beta @ model.gram, 0.0)  # b - A w_g, (F, 3J)
     padded = np.concatenate([misfit, np.zeros((misfit.shape[0], 1))], axis=1)
     local_misfit = padded[:, np.where(model.rows >= 0, model.rows, -1)]   # (F, J, M)
     alpha = _block_products(full_local, local_misfit)
     for o in np.unique(operator):
-        bundles = np.flatnonzero(block_of[o] >= 0)
-        if bundles.size:
-            frames = np.flatnonzero(operator == o)
-            ids = block_of[o, bundles]
-            # The solve lays each set's blocks out in a run: a slice reads them without a copy.
-            run = ids[0] + np.arange(ids.size)
-            blocks = changed_blocks[ids[0]:ids[0] + ids.size] if np.array_equal(ids, run) else changed_blocks[ids]
-            alpha[np.ix_(frames, bundles)] = _block_products(blocks, local_misfit[np.ix_(frames, bundles)])
+        frames = np.flatnonzero(operator == o)
+        for bundles, lost, schur in corrections.local_groups(o):
+            y = alpha[np.ix_(frames, bundles)]                                       # (f, n, M)
+            y_lost = np.take_along_axis(y, lost[None], axis=2)                       # (f, n, k)
+            h_lost = full_local[bundles[:, None], lost]                            # (n, k, M): H_j[l, :]
+            z = np.einsum("nab,fnb->fna", schur, y_lost)
+            y = y - np.einsum("nam,fna->fnm", h_lost, z)
+            np.put_along_axis(y, np.broadcast_to(lost[None], y_lost.shape), 0.0, axis=2)
+            alpha[np.ix_(frames, bundles)] = y
     return alpha
 
 

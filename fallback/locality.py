@@ -28,8 +28,15 @@ from dataclasses import dataclass
 import numpy as np
 
 from lgi_gpu.fallback.geodesics import local_ids, segments
-from lgi_gpu.fallback.sibson import (ChartPairs, clipped_area, polygon_sizes, chart_pairs, half_plane_areas,
-                                     sibson_weights, voronoi_cells)
+from lgi_gpu.fallback.sibson import (
+    ChartPairs,
+    chart_pairs,
+    clipped_area,
+    half_plane_areas,
+    polygon_sizes,
+    sibson_weights,
+    voronoi_cells,
+)
 
 __all__ = ["GroupRows", "QueryRows", "RemovalTables", "natural_neighbours"]
 

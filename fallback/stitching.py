@@ -23,12 +23,19 @@ import numpy as np
 import scipy.sparse as sp
 import shapely
 
+from lgi_gpu.core.model import BundleLayout, Dataset
 from lgi_gpu.fallback import reweighting
-from lgi_gpu.fallback.geodesics import (cell_adjacency, geodesic_distances, geodesic_voronoi, local_ids, mesh_edges,
-                                        nearest_sites, voronoi_on_edges)
+from lgi_gpu.fallback.geodesics import (
+    cell_adjacency,
+    geodesic_distances,
+    geodesic_voronoi,
+    local_ids,
+    mesh_edges,
+    nearest_sites,
+    voronoi_on_edges,
+)
 from lgi_gpu.fallback.locality import QueryRows, RemovalTables
 from lgi_gpu.fallback.sibson import ON_SITE, sibson_weights, uv_chart
-from lgi_gpu.core.model import BundleLayout, Dataset
 
 __all__ = [
     "ON_SITE",

@@ -9,9 +9,8 @@ without a sort.
 
 from __future__ import annotations
 
-import warp as wp
-
 import numpy as np
+import warp as wp
 
 from lgi_gpu.kernels.containment import containing_simplices, exact_weights_arguments
 

@@ -453,35 +453,58 @@ class WarpStages:
             weakref.finalize(model, _FIT_ARRAYS.pop, key, None)  # the device copy dies with its model
         return cached[0]
 
-    def global_coefficients(self, global_inverse, operator, displacement) -> np.ndarray:
+    def _corrections(self, corrections) -> dict:
+        """The device arrays of a :class:`lgi_gpu.fallback.local_fit.Downdates` (empty ones padded to one entry)."""
+        def flat(array, dtype, wp_dtype):
+            array = np.ascontiguousarray(array, dtype=dtype)
+            return self._up(array if array.size else np.zeros(1, dtype), wp_dtype)
+
+        global_counts = np.diff(corrections.global_offsets)
+        local_counts = np.diff(corrections.local_offsets)
+        return {
+            "row_present": self._up(_i32(corrections.row_present), wp.int32),
+            "global": (flat(corrections.global_offsets, np.int64, wp.int64),
+                       flat(corrections.global_rows, np.int64, wp.int64),
+                       flat(corrections.global_schur_offsets, np.int64, wp.int64),
+                       flat(corrections.global_schur, np.float64, wp.float64),
+                       int(global_counts.max(initial=0))),
+            "local": (flat(corrections.local_offsets, np.int64, wp.int64),
+                      flat(corrections.local_positions, np.int64, wp.int64),
+                      flat(corrections.local_schur_offsets, np.int64, wp.int64),
+                      flat(corrections.local_schur, np.float64, wp.float64),
+                      int(local_counts.max(initial=0))),
+        }
+
+    def global_coefficients(self, full_global, corrections, operator, displacement) -> np.ndarray:
         """See :func:`lgi_gpu.fallback.local_fit.global_coefficients`."""
         displacement = np.ascontiguousarray(displacement, dtype=np.float64)
         if displacement.shape[0] == 0:
             return np.zeros(displacement.shape)
-        beta = local_fit.global_coefficients(self._up(np.ascontiguousarray(global_inverse, dtype=np.float64), wp.float64),
-                                             self._up(_i32(operator), wp.int32), self._up(displacement, wp.float64))
+        parts = self._corrections(corrections)
+        offsets, missing_rows, schur_offsets, schur, max_missing = parts["global"]
+        beta = local_fit.global_coefficients(self._resident(full_global), self._up(_i32(operator), wp.int32),
+                                             parts["row_present"], offsets, missing_rows, schur_offsets, schur,
+                                             max_missing, self._up(displacement, wp.float64))
         return beta.numpy()
 
-    def local_coefficients(self, model, full_local, changed_blocks, block_of, operator, displacement, beta,
+    def local_coefficients(self, model, full_local, corrections, operator, displacement, beta,
                            global_prior: float) -> np.ndarray:
         """See :func:`lgi_gpu.fallback.local_fit.local_coefficients`."""
         arrays = self._fit_arrays(model)
         displacement = np.ascontiguousarray(displacement, dtype=np.float64)
         if displacement.shape[0] == 0:
             return np.zeros((0,) + model.rows.shape)
-        if changed_blocks.shape[0] == 0:  # no set changed a block: one unread block keeps the array non-empty
-            changed_blocks = np.zeros((1,) + full_local.shape[1:])
+        parts = self._corrections(corrections)
+        offsets, positions, schur_offsets, schur, max_lost = parts["local"]
         alpha = local_fit.local_coefficients(
-            arrays["gram"], self._resident(full_local), self._up(np.ascontiguousarray(changed_blocks, dtype=np.float64),
-                                                                  wp.float64),
-            self._up(_i32(block_of), wp.int32), self._up(_i32(operator), wp.int32), arrays["rows"],
-            self._up(displacement, wp.float64), self._up(np.ascontiguousarray(beta, dtype=np.float64), wp.float64),
-            float(global_prior))
+            arrays["gram"], self._resident(full_local), self._up(_i32(operator), wp.int32), parts["row_present"],
+            arrays["rows"], offsets, positions, schur_offsets, schur, max_lost, self._up(displacement, wp.float64),
+            self._up(np.ascontiguousarray(beta, dtype=np.float64), wp.float64), float(global_prior))
         return alpha.numpy()
 
     def _resident(self, array: np.ndarray) -> wp.array:
         """A float64 host array uploaded once and kept on the device while it lives (the fit's
-        all-present local inverses: J M^2 floats, the same for every frame of a noise level)."""
+        all-present inverses: J M^2 floats for the local ones, the same for every frame of a noise level)."""
         key = (id(array), str(self.device))
         if key not in _RESIDENT:
             _RESIDENT[key] = self._up(np.ascontiguousarray(array, dtype=np.float64), wp.float64)

@@ -11,10 +11,11 @@ Datasets and take as ``perf/bench_backends.py`` (the actor's range of motion wit
 
 Rows, each the best of ``--repeat`` after a warm-up (Warp's compile is not counted):
 
-* whole solve: ``pipeline.solve`` end to end - the temporal filter and the per-set inverses on the
-  host, the three fit stages on the backend, the meshes down - on all markers, and with 3% of the
-  samples missing in runs (every new set of present markers then costs a host downdate and a
-  re-weighting of the stitching, both cached within the take);
+* whole solve: ``pipeline.solve`` end to end - the temporal filter, the all-present inverses and
+  each set's corrections on the host, the three fit stages on the backend, the meshes down - on all
+  markers, and with 3% of the samples missing in runs (every new set of present markers then costs
+  its small corrections, ``lgi_gpu.fallback.local_fit.downdates``, and a re-weighting of the
+  stitching, cached within the take);
 * kernels alone: the three fit stages on one set of present markers with their inputs already on
   the device and the meshes left there (Warp backends only): what the GPU itself sustains.
 """
@@ -70,20 +71,25 @@ def kernels_alone(backend_name, index, markers, repeat):
     device = stages.device
     n_frames = markers.shape[0]
     disp = wp.array((markers - model.rest[None]).reshape(n_frames, -1), dtype=wp.float64, device=device)
-    g_d = wp.array(g[None], dtype=wp.float64, device=device)
+    g_d = wp.array(g, dtype=wp.float64, device=device)
     blocks = wp.array(local, dtype=wp.float64, device=device)
-    unread = wp.zeros((1,) + local.shape[1:], dtype=wp.float64, device=device)  # no set changed a block
-    block_of = wp.full((1, index.n_bundles), -1, dtype=wp.int32, device=device)
     frame_op = wp.zeros(n_frames, dtype=wp.int32, device=device)
+    row_present = wp.ones((1, 3 * index.n_bundles), dtype=wp.int32, device=device)
+    none_missing = (wp.zeros(2, dtype=wp.int64, device=device), wp.zeros(1, dtype=wp.int64, device=device),
+                    wp.zeros(2, dtype=wp.int64, device=device), wp.zeros(1, dtype=wp.float64, device=device), 0)
+    none_lost = (wp.zeros(index.n_bundles + 1, dtype=wp.int64, device=device),
+                 wp.zeros(1, dtype=wp.int64, device=device),
+                 wp.zeros(index.n_bundles + 1, dtype=wp.int64, device=device),
+                 wp.zeros(1, dtype=wp.float64, device=device), 0)
     neutral = wp.array(index.neutral.astype(np.float64), dtype=wp.vec3d, device=device)
     csr = (wp.array(index.stitch_offsets.astype(np.int32), dtype=wp.int32, device=device),
            wp.array(index.stitch_bundles.astype(np.int32), dtype=wp.int32, device=device),
            wp.array(index.stitch_weights.astype(np.float64), dtype=wp.float64, device=device))
 
     def run():
-        beta = kernels.global_coefficients(g_d, frame_op, disp)
-        alpha = kernels.local_coefficients(arrays["gram"], blocks, unread, block_of, frame_op, arrays["rows"], disp,
-                                           beta, PARAMS.global_prior)
+        beta = kernels.global_coefficients(g_d, frame_op, row_present, *none_missing, disp)
+        alpha = kernels.local_coefficients(arrays["gram"], blocks, frame_op, row_present, arrays["rows"], *none_lost,
+                                           disp, beta, PARAMS.global_prior)
         kernels.blend_fit(arrays["cross"], arrays["rows"], beta, alpha, PARAMS.global_prior, PARAMS.local_prior,
                           neutral, *csr)
         wp.synchronize_device(device)

@@ -35,8 +35,8 @@ def main() -> None:
     parser.add_argument("--frames", type=int, default=200)
     parser.add_argument("--backends", default="numpy,warp-cpu")
     parser.add_argument("--method", default="fit", choices=("paper", "fit"),
-                        help="the solve: paper (re-weighting is its occlusion cost) or the default fit, whose "
-                             "missing-marker downdates of the local fit (lgi_gpu.fallback.local_fit) cost more")
+                        help="the solve: the default fit (a new set of missing markers costs its re-weighting and "
+                             "the fit's small corrections, lgi_gpu.fallback.local_fit.downdates) or the paper's")
     parser.add_argument("--weight-method", default="exact", choices=("exact", "moderngl", "opencl", "auto"),
                         help="how missing markers re-weight the stitching (a build option of the index)")
     args = parser.parse_args()

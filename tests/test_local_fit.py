@@ -94,7 +94,9 @@ def test_noisy_markers_are_missed_by_about_the_noise_and_beat_the_raw_markers(sm
     assert np.sqrt(np.mean((surface - clean) ** 2)) < 0.7 * np.sqrt(np.mean((noisy - clean) ** 2))
 
 
-def test_downdated_operators_equal_a_new_inverse(small_index):
+def test_downdates_give_the_coefficients_of_a_new_inverse(small_index):
+    """The low-rank corrections of the all-present inverses give, for every set of missing markers,
+    the coefficients that the inverses of that set computed afresh give."""
     index = small_index
     model = pipeline.fit_model(index, 2)
     n = index.n_bundles
@@ -105,23 +107,35 @@ def test_downdated_operators_equal_a_new_inverse(small_index):
     cases = [rng.random(n) < 0.2 for _ in range(3)]                      # random sets
     cases.append(np.isin(np.arange(n), [0, neighbours[0]]))               # an adjacent pair
     cases.append(np.isin(np.arange(n), np.concatenate([[0], neighbours])))  # a whole neighbourhood
-    for missing in cases:
-        present = ~missing
-        want_g, want_l = local_fit.fit_operators(model, present, variance, 0.3, 0.1)
-        got_g, got_blocks, changed = local_fit.downdated_operators(model, present, *full)
-        np.testing.assert_allclose(got_g, want_g, atol=1e-9 * np.abs(want_g).max())
-        np.testing.assert_allclose(got_blocks, want_l[changed], atol=1e-9 * np.abs(want_l).max())
-        np.testing.assert_allclose(full[1][~changed], want_l[~changed], atol=1e-9 * np.abs(want_l).max())
-        rows = model.rows
-        touched = np.array([np.any(missing[rows[j][rows[j] >= 0] // 3]) for j in range(n)])
-        assert np.array_equal(changed, touched)
+    cases.append(np.zeros(n, dtype=bool))                                 # none missing
+    masks = ~np.array(cases)
+    corrections = local_fit.downdates(model, masks, *full)
+    operator = np.repeat(np.arange(len(masks)), 2)                        # two frames per set
+    displacement = rng.normal(scale=0.05, size=(operator.size, 3 * n))
+    beta = local_fit.global_coefficients(full[0], corrections, operator, displacement)
+    alpha = local_fit.local_coefficients(model, full[1], corrections, operator, displacement, beta, 0.3)
+    rows = model.rows
+    for o, mask in enumerate(masks):
+        frames = np.flatnonzero(operator == o)
+        new_global, new_local = local_fit.fit_operators(model, mask, variance, 0.3, 0.1)
+        row_present = np.repeat(mask, 3)
+        want_beta = np.where(row_present, displacement[frames], 0.0) @ new_global.T
+        np.testing.assert_allclose(beta[frames], want_beta, atol=1e-9 * np.abs(want_beta).max())
+        misfit = np.where(row_present, displacement[frames] - 0.3 ** 2 * beta[frames] @ model.gram, 0.0)
+        padded = np.concatenate([misfit, np.zeros((frames.size, 1))], axis=1)[:, np.where(rows >= 0, rows, -1)]
+        want_alpha = np.einsum("jmn,fjn->fjm", new_local, padded)
+        np.testing.assert_allclose(alpha[frames], want_alpha, atol=1e-9 * np.abs(want_alpha).max())
+        lost = [corrections.local_part(o, j)[0] for j in range(n)]
+        touched = [np.flatnonzero((rows[j] >= 0) & ~row_present[np.where(rows[j] >= 0, rows[j], 0)]) for j in range(n)]
+        assert all(np.array_equal(a, b) for a, b in zip(lost, touched))   # only what the set lost is kept
+    assert corrections.global_part(len(masks) - 1)[0].size == 0
 
 
 @pytest.mark.parametrize("params", [pipeline.SolveParams(), EXACT, pipeline.SolveParams(method="paper")],
                          ids=["fit", "fit-exact", "paper"])
 def test_prepared_frame_solves_compute_nothing_new_and_equal_unprepared_ones(small_index, monkeypatch, params):
     """A session prepares its take's sets of missing markers once; each one-frame solve after it
-    only looks up (no downdate, no re-weighting) and gives the face an unprepared solve gives."""
+    computes no inverse and no re-weighting, and gives the face an unprepared solve gives."""
     markers = _random_markers(small_index, 12, seed=21, missing=0.15)
     pipeline.clear_weight_cache(small_index.stitching())
     pipeline.clear_fit_cache()
@@ -133,7 +147,6 @@ def test_prepared_frame_solves_compute_nothing_new_and_equal_unprepared_ones(sma
     def refuse(*args, **kwargs):
         raise AssertionError("a prepared set was computed again")
 
-    monkeypatch.setattr(local_fit, "downdated_operators", refuse)
     monkeypatch.setattr(local_fit, "fit_operators", refuse)
     monkeypatch.setattr(StitchingData, "weights_many", refuse)
     monkeypatch.setattr(pipeline, "natural_neighbour_weights", refuse)
@@ -239,33 +252,26 @@ def test_smoother_equals_the_kalman_recursion_it_writes_out():
 # ---------------------------------------------------------------------------------------------
 
 def _stage_inputs(index, markers, variance, priors=(0.3, 0.1)):
-    """The fit stages' inputs as the solve builds them (all-present blocks, each set's changed ones)."""
+    """The fit stages' inputs as the solve builds them: the all-present inverses, each set's corrections."""
     model = pipeline.fit_model(index, 2)
     present = ~np.isnan(markers).any(axis=2)
     masks, operator = np.unique(present, axis=0, return_inverse=True)
-    full = local_fit.fit_operators(model, np.ones(index.n_bundles, dtype=bool), variance, *priors)
-    global_inverse, changed_blocks = [], [np.zeros((0,) + full[1].shape[1:])]
-    block_of = np.full((len(masks), index.n_bundles), -1)
-    for o, mask in enumerate(masks):
-        g, blocks, changed = local_fit.downdated_operators(model, mask, *full)
-        global_inverse.append(g)
-        block_of[o, changed] = sum(b.shape[0] for b in changed_blocks) + np.arange(blocks.shape[0])
-        changed_blocks.append(blocks)
+    full_global, full_local = local_fit.fit_operators(model, np.ones(index.n_bundles, dtype=bool), variance, *priors)
+    corrections = local_fit.downdates(model, masks, full_global, full_local)
     displacement = np.where(present[..., None], markers - model.rest[None], 0.0).reshape(markers.shape[0], -1)
-    return (model, masks, operator.ravel(), np.stack(global_inverse), full[1], np.concatenate(changed_blocks),
-            block_of, displacement)
+    return model, masks, operator.ravel(), full_global, full_local, corrections, displacement
 
 
 def _check_stage_parity(index, markers, variance, warp_device):
     oracle = get_backend("numpy")
     warp = get_backend(f"warp-{warp_device}")
-    model, masks, operator, g, full_local, blocks, block_of, disp = _stage_inputs(index, markers, variance)
-    beta = oracle.global_coefficients(g, operator, disp)
-    np.testing.assert_allclose(warp.global_coefficients(g, operator, disp), beta, rtol=1e-9,
+    model, masks, operator, full_global, full_local, corrections, disp = _stage_inputs(index, markers, variance)
+    assert corrections.local_positions.size and corrections.global_rows.size  # the corrections are read
+    beta = oracle.global_coefficients(full_global, corrections, operator, disp)
+    np.testing.assert_allclose(warp.global_coefficients(full_global, corrections, operator, disp), beta, rtol=1e-9,
                                atol=1e-9 * np.abs(beta).max())
-    assert (block_of >= 0).any() and (block_of < 0).any()  # both kinds of block are read
-    alpha = oracle.local_coefficients(model, full_local, blocks, block_of, operator, disp, beta, 0.3)
-    got = warp.local_coefficients(model, full_local, blocks, block_of, operator, disp, beta, 0.3)
+    alpha = oracle.local_coefficients(model, full_local, corrections, operator, disp, beta, 0.3)
+    got = warp.local_coefficients(model, full_local, corrections, operator, disp, beta, 0.3)
     np.testing.assert_allclose(got, alpha, rtol=1e-9, atol=1e-9 * np.abs(alpha).max())
     for m, mask in enumerate(masks):
         frames = np.flatnonzero(operator == m)

@@ -141,13 +141,11 @@ class NumpyStages:
                                      frames_per_chunk=max(1, 32 // max(4, n_pairs)))
 
     # The neighbourhood fit and the temporal filter ----------------------------------------------------
-    def global_coefficients(self, global_inverse, operator, displacement):
-        return local_fit.global_coefficients(global_inverse, operator, displacement)
+    def global_coefficients(self, full_global, corrections, operator, displacement):
+        return local_fit.global_coefficients(full_global, corrections, operator, displacement)
 
-    def local_coefficients(self, model, full_local, changed_blocks, block_of, operator, displacement, beta,
-                           global_prior):
-        return local_fit.local_coefficients(model, full_local, changed_blocks, block_of, operator, displacement, beta,
-                                            global_prior)
+    def local_coefficients(self, model, full_local, corrections, operator, displacement, beta, global_prior):
+        return local_fit.local_coefficients(model, full_local, corrections, operator, displacement, beta, global_prior)
 
     def blend_fit(self, model, beta, alpha, global_prior, local_prior, neutral, stitch_offsets, stitch_bundles,
                   stitch_weights):

@@ -603,7 +603,7 @@ SHORT_TAKE_NOISE_MM = (0.3, 0.6)
 # Added to every marker variance (mm): keeps the fit's inverses well conditioned with exact markers,
 # far below any capture's noise. With exact markers the residual it leaves is carried (see solve_fit).
 NOISE_FLOOR_MM = 0.01
-OPERATOR_CACHE_SIZE = 64  # sets of present markers whose fit inverses are kept per fit model
+OPERATOR_CACHE_SIZE = 4  # noise levels whose all-present fit inverses (~50 MB each on the ICT face) are kept
 FIT_BLEND_CHUNK_FRAMES = 64  # frames per blend_fit call: bounds memory, paces the progress bar
 
 
@@ -616,51 +616,32 @@ def fit_model(index: LgiIndex, rings: int) -> local_fit.FitModel:
     return index._derived[key]
 
 
-class _OperatorCache(OrderedDict):
-    """A fit model's inverses per set of present markers, least recently used first. ``capacity``
-    grows to the last prepared batch (:func:`prepare_frame_solves`), so a prepared take stays whole."""
-
-    capacity = OPERATOR_CACHE_SIZE
+_OPERATOR_CACHE: dict[int, OrderedDict] = {}
 
 
-_OPERATOR_CACHE: dict[int, _OperatorCache] = {}
-
-
-def fit_operators(model: local_fit.FitModel, present: np.ndarray, variance: np.ndarray, params: SolveParams):
-    """The fit's inverses for one set of present markers, cached (a take's gaps repeat the same
-    sets frame after frame): ``(global_inverse (3J, 3J), blocks, changed (J,) bool)``. With every
-    marker present ``blocks`` is all J local inverses (:func:`lgi_gpu.fallback.local_fit.fit_operators`)
-    and nothing is ``changed``; otherwise the set is downdated from those
-    (:func:`lgi_gpu.fallback.local_fit.downdated_operators`) and ``blocks`` holds only the
-    changed bundles' local inverses, in bundle order."""
+def all_present_operators(model: local_fit.FitModel, variance: np.ndarray,
+                          params: SolveParams) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`lgi_gpu.fallback.local_fit.fit_operators` with every marker present: the global
+    (3J, 3J) and local (J, M, M) inverses every set of present markers is corrected from, cached
+    per variance and priors (the last OPERATOR_CACHE_SIZE of a model)."""
     if id(model) not in _OPERATOR_CACHE:
-        _OPERATOR_CACHE[id(model)] = _OperatorCache()
+        _OPERATOR_CACHE[id(model)] = OrderedDict()
         weakref.finalize(model, _OPERATOR_CACHE.pop, id(model), None)
     cache = _OPERATOR_CACHE[id(model)]
-    key = (np.asarray(present, bool).tobytes(), np.asarray(variance, np.float64).tobytes(),
-           params.global_prior, params.local_prior)
-    if key in cache:
-        cache.move_to_end(key)
-        return cache[key]
-    present = np.asarray(present, bool)
-    if present.all():
-        global_inverse, local_inverse = local_fit.fit_operators(model, present, variance, params.global_prior,
-                                                                params.local_prior)
-        cache[key] = (global_inverse, local_inverse, np.zeros(present.size, dtype=bool))
-    else:
-        full = fit_operators(model, np.ones_like(present), variance, params)
-        cache[key] = local_fit.downdated_operators(model, present, *full[:2])
-    value = cache[key]
-    while len(cache) > cache.capacity:
-        cache.popitem(last=False)
-    return value
+    key = (np.asarray(variance, np.float64).tobytes(), params.global_prior, params.local_prior)
+    if key not in cache:
+        cache[key] = local_fit.fit_operators(model, np.ones(model.n_bundles, dtype=bool), variance,
+                                             params.global_prior, params.local_prior)
+        while len(cache) > OPERATOR_CACHE_SIZE:
+            cache.popitem(last=False)
+    cache.move_to_end(key)
+    return cache[key]
 
 
 def clear_fit_cache() -> None:
     """Forget every cached fit inverse (for a benchmark's fresh start; solves then compute them anew)."""
     for cache in _OPERATOR_CACHE.values():
         cache.clear()
-        cache.capacity = OPERATOR_CACHE_SIZE
 
 
 def fit_variance(noise_mm: tuple[float, float], n_bundles: int, params: SolveParams) -> np.ndarray:
@@ -675,9 +656,10 @@ def prepare_frame_solves(index: LgiIndex, present: np.ndarray, *, backend: str |
                          params: SolveParams | None = None) -> None:
     """Compute now what one-frame solves (``solve(index, markers[f:f + 1], ...)``) of these sets of
     present markers will look up: the stitching re-weighting of each, in one batched pass, and for
-    the fit its inverses under the noise a one-frame solve assumes. A session that solves frame by
-    frame (a preview re-solving edited frames, playback of a take) calls it once when it opens the
-    take, with the take's sets: a new set then costs its frame nothing. All the sets stay cached.
+    the fit its all-present inverses under the noise a one-frame solve assumes. A session that
+    solves frame by frame (a preview re-solving edited frames, playback of a take) calls it once when
+    it opens the take, with the take's sets: a new set then costs its frame only the fit's small
+    corrections (:func:`lgi_gpu.fallback.local_fit.downdates`). All the re-weightings stay cached.
 
     Parameters
     ----------
@@ -692,17 +674,11 @@ def prepare_frame_solves(index: LgiIndex, present: np.ndarray, *, backend: str |
     masks = np.unique(np.asarray(present, dtype=bool).reshape(-1, index.n_bundles), axis=0)
     masks = masks[masks.any(axis=1)]
     prepare_present_weights(index, masks, stages)
-    if params.method != "fit" or not masks.size:
-        return
-    # A one-frame solve is shorter than a second: it assumes SHORT_TAKE_NOISE_MM unless given a noise.
-    noise_mm = params.noise_mm if params.noise_mm is not None else SHORT_TAKE_NOISE_MM
-    variance = fit_variance(noise_mm, index.n_bundles, params) + (NOISE_FLOOR_MM * params.units_per_mm) ** 2
-    model = fit_model(index, params.rings)
-    fit_operators(model, np.ones(index.n_bundles, dtype=bool), variance, params)
-    cache = _OPERATOR_CACHE[id(model)]
-    cache.capacity = max(cache.capacity, len(masks) + 1)
-    for mask in masks:
-        fit_operators(model, mask, variance, params)
+    if params.method == "fit" and masks.size:
+        # A one-frame solve is shorter than a second: it assumes SHORT_TAKE_NOISE_MM unless given a noise.
+        noise_mm = params.noise_mm if params.noise_mm is not None else SHORT_TAKE_NOISE_MM
+        variance = fit_variance(noise_mm, index.n_bundles, params) + (NOISE_FLOOR_MM * params.units_per_mm) ** 2
+        all_present_operators(fit_model(index, params.rings), variance, params)
 
 
 def marker_noise_mm(stages: SolveStages, markers: np.ndarray, params: SolveParams, fps: float) -> tuple[float, float]:
@@ -735,24 +711,13 @@ def solve_fit(stages: SolveStages, index: LgiIndex, markers: np.ndarray, params:
     model = fit_model(index, params.rings)
     masks, operator = np.unique(present, axis=0, return_inverse=True)
     operator = operator.ravel()
-    # Stage: the inverses per set of present markers (host, float64).
-    operators = [fit_operators(model, mask, variance, params) for mask in masks]
-    global_inverse = np.stack([o[0] for o in operators])
-    # Local blocks: the all-present ones (-1 in block_of), then each set's changed ones.
-    full_local = fit_operators(model, np.ones(n_bundles, dtype=bool), variance, params)[1]
-    block_of = np.full((len(operators), n_bundles), -1)
-    changed_blocks = [np.zeros((0,) + full_local.shape[1:])]
-    n_changed = 0
-    for o, (_, blocks, changed) in enumerate(operators):
-        if changed.any():
-            block_of[o, changed] = n_changed + np.arange(blocks.shape[0])
-            changed_blocks.append(blocks)
-            n_changed += blocks.shape[0]
-    changed_blocks = changed_blocks[-1] if len(changed_blocks) <= 2 else np.concatenate(changed_blocks)
+    # Stage: the all-present inverses and each set's corrections (host, float64).
+    full_global, full_local = all_present_operators(model, variance, params)
+    corrections = local_fit.downdates(model, masks, full_global, full_local)
     displacement = np.where(present[..., None], fitted - model.rest[None], 0.0).reshape(n_frames, 3 * n_bundles)
     # Stages: global, then local coefficients of every frame.
-    beta = stages.global_coefficients(global_inverse, operator, displacement)
-    alpha = stages.local_coefficients(model, full_local, changed_blocks, block_of, operator, displacement, beta,
+    beta = stages.global_coefficients(full_global, corrections, operator, displacement)
+    alpha = stages.local_coefficients(model, full_local, corrections, operator, displacement, beta,
                                       params.global_prior)
 
     # Stage: the natural-neighbour blend, one call per set of present markers.

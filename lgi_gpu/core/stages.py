@@ -265,14 +265,13 @@ class SolveStages(Protocol):
         :class:`BlendMesh`). Returns (len(frames), V, 3) in :attr:`vertex_dtype`."""
 
     # The neighbourhood fit (host arrays) --------------------------------------------------------
-    def global_coefficients(self, global_inverse: np.ndarray, operator: np.ndarray,
+    def global_coefficients(self, full_global: np.ndarray, corrections, operator: np.ndarray,
                             displacement: np.ndarray) -> np.ndarray:
-        """The ridge fit of every shape to every present marker, per frame
-        (:func:`lgi_gpu.fallback.local_fit.global_coefficients`)."""
+        """The ridge fit of every shape to every present marker, per frame: the all-present inverse
+        corrected for each frame's missing markers (:func:`lgi_gpu.fallback.local_fit.global_coefficients`)."""
 
-    def local_coefficients(self, model, full_local: np.ndarray, changed_blocks: np.ndarray, block_of: np.ndarray,
-                           operator: np.ndarray, displacement: np.ndarray, beta: np.ndarray,
-                           global_prior: float) -> np.ndarray:
+    def local_coefficients(self, model, full_local: np.ndarray, corrections, operator: np.ndarray,
+                           displacement: np.ndarray, beta: np.ndarray, global_prior: float) -> np.ndarray:
         """Per bundle, every shape fitted to its neighbourhood's markers, pulled toward the global fit
         (:func:`lgi_gpu.fallback.local_fit.local_coefficients`)."""
 

@@ -38,7 +38,7 @@ import numpy as np
 
 from lgi_gpu.capture.takes import read_take_for_index
 from lgi_gpu.core.index import load_index
-from lgi_gpu.core.pipeline import SolveParams, build_index, solve, validate_markers
+from lgi_gpu.core.pipeline import SolveParams, build_index, prepare_frame_solves, solve, validate_markers
 from lgi_gpu.datasets.ict import default_dataset
 from lgi_gpu.datasets.layouts import default_layout
 from lgi_gpu.viz import methods as m
@@ -49,6 +49,9 @@ __all__ = ["PreviewSession", "PreviewServer",]
 LOOPBACK = ("127.0.0.1", "localhost", "::1")
 MAX_BODY = 4 * 1024 * 1024  # bytes of a POST body
 MAX_FRAMES_PER_REQUEST = 256
+# An edited frame's markers are where the user put them, not measurements: exact, so the surface
+# passes through each (the take itself is solved with its noise).
+EDIT_PARAMS = SolveParams(noise_mm=(0.0, 0.0))
 STATIC = {"/": ("preview.html", "text/html; charset=utf-8"),
           "/preview.html": ("preview.html", "text/html; charset=utf-8"),
           "/preview.js": ("preview.js", "text/javascript; charset=utf-8")}
@@ -152,6 +155,10 @@ class PreviewSession:
                 self.vertices[key] = np.ascontiguousarray(verts, dtype=np.float32)
                 self.seconds[key] = time.perf_counter() - start
                 self.status[key] = "ready"
+                if key == "lgi":  # edits re-solve one frame: its set of markers is then already prepared
+                    with self._locks[key]:
+                        prepare_frame_solves(self.index, ~np.isnan(self.markers).any(axis=2), backend=self.backend,
+                                             params=EDIT_PARAMS)
             except Exception as exc:  # shown in the page; the other methods go on
                 self.errors[key] = f"{type(exc).__name__}: {exc}"
                 self.status[key] = "failed"
@@ -195,10 +202,7 @@ class PreviewSession:
         start = time.perf_counter()
         with self._locks[method]:
             if method == "lgi":
-                # An edited frame's markers are where the user put them, not measurements: exact, so the
-                # surface passes through each (the take itself is solved with its noise).
-                verts = solve(self.index, array, backend=self.backend,
-                              params=SolveParams(noise_mm=(0.0, 0.0))).vertices[0]
+                verts = solve(self.index, array, backend=self.backend, params=EDIT_PARAMS).vertices[0]
             else:
                 verts = self._baselines[method].solve(array)[0]
         return np.ascontiguousarray(verts, dtype=np.float32), time.perf_counter() - start
