@@ -5,7 +5,7 @@ Usage::
     python perf/bench_batch.py                                   # numpy backend: serial, 1 and 2 workers
     python perf/bench_batch.py --workers 1,2,4 --takes 8 --frames 48
     python perf/bench_batch.py --backend warp-cuda --workers 1   # one GPU: tasks ask num_gpus=1
-    python perf/bench_batch.py --chunk-frames 16                 # chunked tasks (overlap 16 samples)
+    python perf/bench_batch.py --method paper --chunk-frames 16  # chunked tasks (overlap 16 samples)
     python perf/bench_batch.py --backend warp-cuda --gpus 1,2,4  # multi-GPU scaling, one worker per GPU
 
 Index: the default ICT dataset (``--poses`` range-of-motion poses, 150-marker default layout),
@@ -17,7 +17,7 @@ noise and occlusion gaps (``markers.corrupt_markers``), written as NPZ marker fi
 
 Rows:
 
-* ``serial``: ``pipeline.solve`` (the paper's solve, as ``lgi batch`` runs it; it re-weights every
+* ``serial``: ``pipeline.solve`` (``--method``, as ``lgi batch`` runs it; it re-weights every
   distinct set of missing markers of the take in one batched pass first) + the batch's output write
   in this process, take after take (no Ray): the baseline. It runs after the Ray rows, so this process
   holds no CUDA context while the workers start, as with ``lgi batch``, whose driver never solves.
@@ -104,8 +104,7 @@ def serial(index, takes, out_dir: Path, settings) -> float:
     start = time.perf_counter()
     for take in takes:
         markers = read_take_for_index(index, take).markers
-        result = pipeline.solve(index, markers, backend=settings.backend,
-                                params=pipeline.SolveParams(method="paper", temporal_weight=settings.temporal_weight))
+        result = pipeline.solve(index, markers, backend=settings.backend, params=settings.solve_params())
         batch.save_batch_result(out_dir / f"{take.stem}.npz", result, index,
                                 batch.solve_fingerprint(fingerprint, markers, settings), str(take))
     return time.perf_counter() - start
@@ -180,6 +179,8 @@ def mismatches(reference: Path, other: Path, takes) -> int:
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--backend", default="numpy", choices=("numpy", "warp-cpu", "warp-cuda"))
+    parser.add_argument("--method", default=batch.BatchSettings.method, choices=("fit", "paper"),
+                        help="the solve (default %(default)s, as lgi batch's)")
     parser.add_argument("--workers", default="1,2", help="comma-separated local Ray CPU counts (empty: no Ray row)")
     parser.add_argument("--takes", type=int, default=6)
     parser.add_argument("--frames", type=int, default=24, help="frames per take")
@@ -220,7 +221,7 @@ def main(argv=None) -> int:
     # Each distinct set of missing markers in a take is one re-weighting (cached per worker, 64 kept).
     distinct_masks = sum(len({tuple(r) for r in np.isnan(read_take_for_index(index, t).markers).any(axis=2)
                               if r.any()}) for t in takes)
-    settings = batch.BatchSettings(backend=args.backend, chunk_frames=args.chunk_frames or None,
+    settings = batch.BatchSettings(method=args.method, backend=args.backend, chunk_frames=args.chunk_frames or None,
                                    gpus_per_task=args.gpus_per_task)
     gpu = args.backend == "warp-cuda"
     gpu_counts = [int(g) for g in args.gpus.split(",") if g]
@@ -301,7 +302,7 @@ def main(argv=None) -> int:
               f"(serial, {frames / seconds:.0f} against {frames / clean_seconds:.0f} frames/s)")
     print(f"\n{args.takes} takes x {args.frames} frames ({frames} frames), backend {args.backend}, "
           f"{index.n_shapes - 1} shapes, {index.n_bundles} markers, {index.n_vertices} vertices, "
-          f"{args.weights} weights, {distinct_masks} distinct sets of missing markers, "
+          f"{args.weights} weights, {args.method} solve, {distinct_masks} distinct sets of missing markers, "
           f"chunks: {args.chunk_frames or 'per take'}; {os.cpu_count()} CPU cores here, load average "
           f"{load_before:.1f} before, {os.getloadavg()[0]:.1f} after\n")
     print("| run | Ray start / cold batch (s) | batch (s) | takes/s | frames/s | vs 1 worker | efficiency "

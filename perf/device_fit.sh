@@ -27,7 +27,9 @@ for step in "$@"; do
               | tee "$out/parity.txt" | tail -25 ;;
     bench) timeout 200 python3 -P perf/bench_fit.py --backends warp-cuda --shapes 408,1000 --frames 600 \
              --repeat 2 --cache-dir /tmp/lgi_bench 2>&1 | tee "$out/bench_fit.txt" | tail -20 ;;
-    batch) timeout 200 python3 -P perf/bench_batch.py --backend warp-cuda --workers "" --takes 4 --frames 300 \
-             --repeat 2 --cache-dir /tmp/lgi_bench 2>&1 | tee "$out/bench_batch.txt" | tail -20 ;;
+    batch) for method in fit paper; do
+             timeout 150 python3 -P perf/bench_batch.py --backend warp-cuda --method $method --workers "" --takes 4 \
+               --frames 300 --repeat 2 --cache-dir /tmp/lgi_bench 2>&1 | tee "$out/bench_batch_$method.txt" | tail -9
+           done ;;
   esac
 done

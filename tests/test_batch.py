@@ -19,7 +19,8 @@ from lgi_gpu.cli import main as cli
 from lgi_gpu.core.pipeline import SolveParams, solve
 from lgi_gpu.io.markers import write_markers
 
-PAPER = SolveParams(method="paper")  # the paper's solve, whose internals these tests check
+PAPER = SolveParams(method="paper")  # the paper's solve, whose internals (chunks) these tests check
+PAPER_BATCH = batch.BatchSettings(method="paper")
 
 ray = pytest.importorskip("ray")
 
@@ -49,9 +50,10 @@ def write_take(index, path, markers):
     return path
 
 
-def assert_same_as_serial(index, output, markers, temporal_weight=0.01):
-    """The output equals pipeline.solve of the whole take, exactly (numpy backend)."""
-    want = solve(index, markers, params=SolveParams(method="paper", temporal_weight=temporal_weight))
+def assert_same_as_serial(index, output, markers, params=None):
+    """The output equals pipeline.solve of the whole take with ``params`` (default: the default
+    solve, as the batch's), exactly (numpy backend)."""
+    want = solve(index, markers, params=params or SolveParams())
     with np.load(output, allow_pickle=False) as got:
         for key in ("simplex", "shape_ids", "weights", "inside", "residual", "present"):
             np.testing.assert_array_equal(got[key], getattr(want, key), err_msg=key)
@@ -110,11 +112,16 @@ def test_settings_and_fingerprints(small_index):
             batch.BatchSettings(temporal_weight=bad)
     markers = make_take(small_index, 5, seed=0)
     base = batch.index_fingerprint(small_index)
-    one = batch.solve_fingerprint(base, markers, batch.BatchSettings())
-    assert one == batch.solve_fingerprint(base, markers.copy(), batch.BatchSettings(chunk_frames=2))
-    assert one != batch.solve_fingerprint(base, markers + 1e-9, batch.BatchSettings())
-    assert one != batch.solve_fingerprint(base, markers, batch.BatchSettings(temporal_weight=0.02))
-    assert one != batch.solve_fingerprint("other index", markers, batch.BatchSettings())
+    one = batch.solve_fingerprint(base, markers, PAPER_BATCH)
+    assert one == batch.solve_fingerprint(base, markers.copy(), batch.BatchSettings(method="paper", chunk_frames=2))
+    assert one != batch.solve_fingerprint(base, markers + 1e-9, PAPER_BATCH)
+    assert one != batch.solve_fingerprint(base, markers, batch.BatchSettings(method="paper", temporal_weight=0.02))
+    assert one != batch.solve_fingerprint("other index", markers, PAPER_BATCH)
+    assert one != batch.solve_fingerprint(base, markers, batch.BatchSettings())  # the default solve, the fit
+    with pytest.raises(ValueError, match="chunk_frames splits the paper's solve only"):
+        batch.BatchSettings(chunk_frames=2)  # the fit filters each take whole
+    with pytest.raises(ValueError, match="method"):
+        batch.BatchSettings(method="blendshape")
 
 
 def test_output_names_and_globs(tmp_path):
@@ -186,20 +193,23 @@ def takes(small_index, tmp_path):
     return paths, markers
 
 
-def test_batch_equals_serial_solve(local_ray, small_index, takes, tmp_path):
+@pytest.mark.parametrize("method", ["fit", "paper"])
+def test_batch_equals_serial_solve(local_ray, small_index, takes, tmp_path, method):
+    """The default batch solves what the default `lgi solve` does (the fit); --method paper the paper's."""
     paths, markers = takes
-    report = batch.run_batch(small_index, paths, tmp_path / "out", log=None)
+    settings = batch.BatchSettings(method=method)
+    report = batch.run_batch(small_index, paths, tmp_path / "out", settings=settings, log=None)
     assert [o.status for o in report.outcomes] == ["solved"] * 3
     for path in paths:
         outcome = report.outcome(path)
         assert outcome.frames == markers[path].shape[0] and outcome.chunks == 1
-        assert_same_as_serial(small_index, outcome.output, markers[path])
+        assert_same_as_serial(small_index, outcome.output, markers[path], params=settings.solve_params())
 
 
 def test_output_format_is_that_of_lgi_solve(local_ray, small_index, takes, tmp_path):
     paths, markers = takes
-    report = batch.run_batch(small_index, paths[:1], tmp_path / "out", log=None)
-    cli.save_result(tmp_path / "serial.npz", solve(small_index, markers[paths[0]], params=PAPER), small_index)
+    report = batch.run_batch(small_index, paths[:1], tmp_path / "out", log=None)  # the default solve
+    cli.save_result(tmp_path / "serial.npz", solve(small_index, markers[paths[0]]), small_index)
     with np.load(tmp_path / "serial.npz") as want, np.load(report.outcomes[0].output) as got:
         assert set(got.files) == set(want.files) | {batch.FINGERPRINT_KEY, batch.TAKE_KEY}
         for key in want.files:
@@ -216,13 +226,13 @@ def test_chunked_equals_whole_take(local_ray, small_index, takes, tmp_path, temp
     the whole-take solve: the check must catch them and extend their overlaps (extensions > 0).
     """
     paths, markers = takes
-    settings = batch.BatchSettings(temporal_weight=temporal_weight, chunk_frames=8, overlap=overlap)
+    settings = batch.BatchSettings(method="paper", temporal_weight=temporal_weight, chunk_frames=8, overlap=overlap)
     report = batch.run_batch(small_index, paths, tmp_path / "out", settings=settings, log=None)
     assert [o.status for o in report.outcomes] == ["solved"] * 3
     for path in paths:
         outcome = report.outcome(path)
         assert outcome.chunks == -(-markers[path].shape[0] // 8)
-        assert_same_as_serial(small_index, outcome.output, markers[path], temporal_weight)
+        assert_same_as_serial(small_index, outcome.output, markers[path], settings.solve_params())
     extensions = sum(o.extensions for o in report.outcomes)
     if temporal_weight == STICKY:
         assert extensions > 0
@@ -238,7 +248,7 @@ def test_warp_batch_equals_its_serial_solve(local_ray, small_index, takes, tmp_p
         pytest.skip("the local Ray has no GPU for a warp-cuda task")
     paths, markers = takes
     report = batch.run_batch(small_index, paths[:2], tmp_path / "out", log=None,
-                             settings=batch.BatchSettings(backend=backend, chunk_frames=16))
+                             settings=batch.BatchSettings(method="paper", backend=backend, chunk_frames=16))
     assert [o.status for o in report.outcomes] == ["solved"] * 2, [o.line() for o in report.outcomes]
     assert report.backend == backend
     tolerance = 1e-5 if backend == "warp-cuda" else 0.0
@@ -463,14 +473,14 @@ def test_an_auto_weight_method_is_decided_once_for_the_cluster(local_ray, small_
 
     lines = []
     report = batch.run_batch(auto_index, paths[:1], tmp_path / "out", log=lines.append, solve_fn=decided_solve,
-                             settings=batch.BatchSettings(chunk_frames=16))
+                             settings=batch.BatchSettings(method="paper", chunk_frames=16))
     assert [o.status for o in report.outcomes] == ["solved"], lines
     here = NaturalNeighbourSession(small_index.stitching(), method="auto")  # this machine's answer
     here.close()
     assert report.weight_method == here.method != "auto"
     assert any(f"weights auto: {here.method} on every task" in line for line in lines)
     if report.weight_method == "exact":  # on a CPU: the same as the exact index's serial solve
-        assert_same_as_serial(small_index, report.outcome(paths[0]).output, markers[paths[0]])
+        assert_same_as_serial(small_index, report.outcome(paths[0]).output, markers[paths[0]], PAPER)
 
 
 def test_a_failing_weight_probe_stops_the_batch_with_its_reason(local_ray, small_index, takes, tmp_path, capsys):
@@ -542,25 +552,32 @@ def test_cli_batch(local_ray, small_index, takes, tmp_path, capsys):
     listing = tmp_path / "list.txt"
     listing.write_text(f"# takes\n{paths[2]}\n")
     (tmp_path / "takes" / "broken.csv").write_text("frame\n")
-    argv = ["batch", "--index", str(index_path), "--out-dir", str(tmp_path / "out"), "--chunk-frames", "16",
-            "--takes-from", str(listing), "--quiet", str(tmp_path / "takes" / "take[01].npz")]
+    argv = ["batch", "--index", str(index_path), "--out-dir", str(tmp_path / "out"), "--method", "paper",
+            "--chunk-frames", "16", "--takes-from", str(listing), "--quiet", str(tmp_path / "takes" / "take[01].npz")]
     assert cli.main(argv) == 0
     assert "3 solved, 0 skipped, 0 failed" in (out := capsys.readouterr().out)
     assert "backend numpy, exact weights" in out  # what the tasks ran, "auto" resolved
     for path in paths:
-        assert_same_as_serial(loaded, tmp_path / "out" / path.name, markers[path])
+        assert_same_as_serial(loaded, tmp_path / "out" / path.name, markers[path], PAPER)
     assert cli.main(argv + [str(tmp_path / "takes" / "*.csv")]) == 1
     captured = capsys.readouterr()
     assert "0 solved, 3 skipped, 1 failed" in captured.out
     assert "broken.csv: failed" in captured.err
     assert cli.main(["batch", "--index", str(index_path), "--out-dir", str(tmp_path / "o"),
                      str(tmp_path / "nothing*.npz")]) == 2
+    capsys.readouterr()
+    # Chunks without --method paper: one line, exit 2, nothing solved.
+    assert cli.main(["batch", "--index", str(index_path), "--out-dir", str(tmp_path / "chunked"), "--chunk-frames", "8",
+                     str(paths[0])]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--chunk-frames" in err[0] and "--method paper" in err[0]
+    assert not (tmp_path / "chunked").exists()
 
 
 def test_a_capture_in_mm_with_other_labels_solves_through_batch_as_through_solve(local_ray, small_index, takes,
                                                                                  tmp_path, capsys):
-    """One reader: a TRC take in mm whose labels a mapping renames gives `lgi batch` exactly the result of
-    `lgi solve --method paper` (the batch's solve), array for array."""
+    """One reader and one solve: a TRC take in mm whose labels a mapping renames gives `lgi batch` exactly
+    the result of `lgi solve` (both the default solve, at the take's 30 Hz), array for array."""
     import json
 
     from lgi_gpu.capture.takes import write_trc
@@ -574,12 +591,12 @@ def test_a_capture_in_mm_with_other_labels_solves_through_batch_as_through_solve
     take = tmp_path / "capture.trc"
     write_trc(take, 10.0 * markers[paths[0]], labels, fps=30.0, units="mm")  # the index is in cm
     common = ["--index", str(index_path), "--mapping", str(tmp_path / "map.json"), "--quiet"]
-    assert cli.main(["solve", "--markers", str(take), "--method", "paper", "--out", str(tmp_path / "solved.npz"),
-                     *common]) == 0
+    assert cli.main(["solve", "--markers", str(take), "--out", str(tmp_path / "solved.npz"), *common]) == 0
     assert cli.main(["batch", "--out-dir", str(tmp_path / "out"), str(take), *common]) == 0
     assert "1 solved" in capsys.readouterr().out
     with np.load(tmp_path / "solved.npz") as solved, np.load(tmp_path / "out" / "capture.npz") as batched:
-        for key in ("vertices", "simplex", "shape_ids", "weights", "inside", "residual", "present"):
+        assert set(batched.files) == set(solved.files) | {batch.FINGERPRINT_KEY, batch.TAKE_KEY}
+        for key in solved.files:
             np.testing.assert_array_equal(batched[key], solved[key], err_msg=key)
 
 

@@ -73,6 +73,7 @@ def test_batch_runs_with_the_batch_settings_defaults(parser):
     assert batch.settings_from_args(_defaults(parser, "batch")) == batch.BatchSettings()
     # and those are the solve's where the two share a parameter
     assert batch.BatchSettings().temporal_weight == SolveParams().temporal_weight
+    assert batch.BatchSettings().method == SolveParams().method
     assert batch.BatchSettings().backend == _keyword_default(pipeline.solve, "backend")
 
 

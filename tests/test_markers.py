@@ -230,8 +230,8 @@ def test_solve_and_batch_read_a_file_into_the_same_markers(small_index, index_pa
     batch_args = parser.parse_args([str(a) for a in ["batch", "--index", index_path, "--out-dir", tmp_path / "out",
                                                      path, *extra]])
     solved = read_take_for_solve(small_index, solve_args, log=lambda line: None).markers
-    batched = batch.take_markers(small_index, batch_args.takes[0], mapping=batch_args.mapping,
-                                 units=batch_args.units)
+    batched = batch.read_batch_take(small_index, batch_args.takes[0], mapping=batch_args.mapping,
+                                    units=batch_args.units).markers
     np.testing.assert_array_equal(batched, solved)
     truth = _clean(small_index)
     np.testing.assert_array_equal(np.isnan(solved), np.isnan(truth))
@@ -245,12 +245,12 @@ def test_units_given_to_batch_are_read_as_solve_reads_them(small_index, tmp_path
     write_markers(path, 10.0 * _clean(small_index), _names(small_index))
     args = SimpleNamespace(markers=path, mapping=None, units="mm", fps=None)
     solved = read_take_for_solve(small_index, args, log=lambda line: None).markers
-    np.testing.assert_array_equal(batch.take_markers(small_index, path, units="mm"), solved)
+    np.testing.assert_array_equal(batch.read_batch_take(small_index, path, units="mm").markers, solved)
     np.testing.assert_allclose(solved, _clean(small_index), rtol=1e-15, atol=0)  # x * 10 * 0.1
     errors = []
     for read in (lambda: read_take_for_solve(small_index, SimpleNamespace(**{**vars(args), "units": None}),
                                              log=lambda line: None),
-                 lambda: batch.take_markers(small_index, path)):
+                 lambda: batch.read_batch_take(small_index, path)):
         with pytest.raises(ValueError, match="are the units wrong") as info:
             read()
         errors.append(str(info.value))
@@ -266,7 +266,7 @@ def test_render_and_preview_read_through_the_same_reader():
     from lgi_gpu.viz import preview
 
     calls = {render.cmd_render: "read_take_for_view(", read_take_for_view: "read_take_for_solve(",
-             preview.session_from_args: "read_take_for_index(", batch.take_markers: "read_take_for_index(",
+             preview.session_from_args: "read_take_for_index(", batch.read_batch_take: "read_take_for_index(",
              read_take_for_solve: "read_take_for_index("}
     for function, reader in calls.items():
         assert reader in inspect.getsource(function), function.__qualname__
@@ -308,7 +308,7 @@ def test_a_bad_marker_file_is_one_line_naming_it_and_exit_2(small_index, index_p
     assert code == 2 and str(path) in line, line
     # batch reports the take with the same reason (its other takes go on): the same reader's message
     with pytest.raises(ValueError) as info:
-        batch.take_markers(small_index, path)
+        batch.read_batch_take(small_index, path)
     assert " ".join(str(info.value).split()) in line
     assert not (tmp_path / "r.npz").exists() and not (tmp_path / "layout.json").exists()
 

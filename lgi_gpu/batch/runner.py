@@ -73,7 +73,7 @@ from pathlib import Path
 import numpy as np
 
 import lgi_gpu
-from lgi_gpu.capture.takes import MARKER_SUFFIXES, read_mapping, read_take_for_index
+from lgi_gpu.capture.takes import MARKER_SUFFIXES, Take, read_mapping, read_take_for_index
 from lgi_gpu.core.backends import BACKENDS
 from lgi_gpu.core.index import LgiIndex
 from lgi_gpu.core.model import SolveResult, fingerprint_arrays
@@ -84,7 +84,7 @@ from lgi_gpu.stitching.nn_weights import NaturalNeighbourSession
 
 __all__ = ["BatchSettings", "TakeOutcome", "BatchReport", "expand_takes", "output_paths", "overlap_start",
            "entry_state", "index_fingerprint", "solve_fingerprint", "finished_output",
-           "save_batch_result", "cluster_backend", "take_markers", "run_batch", "settings_from_args",]
+           "save_batch_result", "cluster_backend", "read_batch_take", "run_batch", "settings_from_args",]
 
 RESULT_KEYS = ("vertices", "simplex", "shape_ids", "weights", "inside", "residual", "present", "bundle_names",
                "shape_names")  # what `lgi solve` writes (lgi_gpu.cli.main.save_result)
@@ -99,6 +99,9 @@ class BatchSettings:
 
     Attributes
     ----------
+    method : {"fit", "paper"}
+        The solve, as ``lgi solve --method`` (and its default, the neighbourhood fit, which filters
+        each take whole: one task per take). The paper's solve can also be split into chunks.
     backend : str
         As for ``lgi solve`` (and its default); "warp-cuda" tasks ask Ray for ``gpus_per_task`` GPUs. "auto" is
         decided once for the cluster, not per worker: warp-cuda (tasks asking GPUs) where the Ray
@@ -106,7 +109,7 @@ class BatchSettings:
     temporal_weight : float
         :attr:`lgi_gpu.core.pipeline.SolveParams.temporal_weight` of the paper's solve (and its default).
     chunk_frames : int or None
-        Frames per task; None (or 0): one task per take.
+        Frames per task (the paper's solve only); None (or 0): one task per take.
     overlap : int
         Present samples per bundle solved before each chunk (see the module docstring).
     max_retries : int
@@ -115,6 +118,7 @@ class BatchSettings:
         GPUs a warp-cuda task asks for.
     """
 
+    method: str = SolveParams.method
     backend: str = inspect.signature(solve).parameters["backend"].default
     temporal_weight: float = SolveParams.temporal_weight
     chunk_frames: int | None = None
@@ -134,7 +138,16 @@ class BatchSettings:
         if not (np.isfinite(self.gpus_per_task) and self.gpus_per_task > 0):
             raise ValueError(f"gpus_per_task must be > 0 (a fraction shares a GPU), got {self.gpus_per_task}")
 
-        SolveParams(method="paper", temporal_weight=self.temporal_weight)  # its check, before any task starts
+        self.solve_params()  # its checks, before any task starts
+        if self.method not in ("fit", "paper"):
+            raise ValueError(f"method must be 'fit' or 'paper', got {self.method!r}")
+        if self.method != "paper" and self.chunk_frames:
+            raise ValueError(f"chunk_frames splits the paper's solve only (its chunks continue one another exactly); "
+                             f"the {self.method} solve filters each take whole: leave chunks out or use method 'paper'")
+
+    def solve_params(self) -> SolveParams:
+        """The SolveParams every task solves with."""
+        return SolveParams(method=self.method, temporal_weight=self.temporal_weight)
 
     @property
     def num_gpus(self) -> float:
@@ -318,7 +331,7 @@ def solve_fingerprint(index_print: str, markers: np.ndarray, settings: BatchSett
     """
 
     return fingerprint_arrays(np.asarray(markers, dtype=np.float64),
-                              extra=f"{index_print}|backend={settings.backend}|"
+                              extra=f"{index_print}|method={settings.method}|backend={settings.backend}|"
                                     f"temporal_weight={float(settings.temporal_weight)!r}")
 
 
@@ -459,15 +472,15 @@ def _resolve_weight_method(index_box) -> tuple[str, str]:
         session.close()
 
 
-def _solve_chunk(index_box, markers, lead_start: int, start: int, stop: int, backend: str,
-                 temporal_weight: float, solve_fn):
-    """Solve frames [lead_start, stop); return (state entering ``start``, result of [start, stop))."""
+def _solve_chunk(index_box, markers, lead_start: int, start: int, stop: int, backend: str, params: SolveParams,
+                 fps: float, solve_fn):
+    """Solve frames [lead_start, stop); return (state entering ``start``, result of [start, stop)).
+    Chunks are the paper's solve's, which continue one another exactly through the entry state;
+    any other solve has one chunk, the whole take."""
 
     index = _worker_index(index_box)
     window = np.array(markers[lead_start:stop], dtype=np.float64)  # a writable copy of the window
-    # The paper's solve: its chunks continue one another exactly through the entry state.
-    result = (solve_fn or solve)(index, window, backend=backend,
-                                 params=SolveParams(method="paper", temporal_weight=temporal_weight))
+    result = (solve_fn or solve)(index, window, backend=backend, params=params, fps=fps)
     lead = start - lead_start
     state = entry_state(result.simplex[:lead])
     own = SolveResult(**{f.name: _frames_of(getattr(result, f.name), slice(lead, None)) for f in fields(result)})
@@ -518,9 +531,9 @@ def _stall_line(ray, stall_seconds: float, n_pending: int) -> str:
 class _Take:
     """One take in flight: its chunks, the accepted prefix and the running state."""
 
-    def __init__(self, number, path, output, markers, fingerprint, chunk_frames):
+    def __init__(self, number, path, output, markers, fingerprint, chunk_frames, fps: float):
         self.number, self.path, self.output = number, path, output
-        self.markers, self.fingerprint = markers, fingerprint
+        self.markers, self.fingerprint, self.fps = markers, fingerprint, fps
         self.present = ~np.isnan(markers).any(axis=2)
         n = markers.shape[0]
         size = n if not chunk_frames else chunk_frames
@@ -535,13 +548,14 @@ class _Take:
         self.markers_ref = None
 
 
-def take_markers(index, path, *, mapping=None, units: str | None = None) -> np.ndarray:
-    """A take's (F, J, 3) markers in the index's bundle order, as every batch task solves them.
+def read_batch_take(index, path, *, mapping=None, units: str | None = None) -> Take:
+    """A take as every batch task solves it: its (F, J, 3) markers in the index's bundle order and
+    its frame rate (the fit's temporal filter runs on the take's clock).
 
     Read by :func:`lgi_gpu.capture.takes.read_take_for_index`, the reader of ``lgi solve`` (which may
     then stabilise or fill gaps, on request): the same formats, units, label mapping and refusals.
     """
-    return read_take_for_index(index, path, mapping=mapping, units=units).markers
+    return read_take_for_index(index, path, mapping=mapping, units=units)
 
 
 def _init_ray(ray, address: str | None, num_cpus: int | None, num_gpus: int | None) -> bool:
@@ -635,7 +649,7 @@ class _BatchRun:
         ``time.perf_counter()`` when the batch started: the time-left estimate counts from it.
     n_takes : int
     read_options : dict
-        ``mapping`` and ``units`` for :func:`take_markers`.
+        ``mapping`` and ``units`` for :func:`read_batch_take`.
     """
 
     def __init__(self, ray, index, box, index_print: str, settings: BatchSettings, *, force: bool, solve_fn, log,
@@ -693,12 +707,13 @@ class _BatchRun:
     def read(self, number: int, path: Path, output: Path) -> None:
         """Read a take; skip it when its output is finished, else submit every chunk."""
         try:
-            markers = take_markers(self.index, path, **self.read_options)
+            read = read_batch_take(self.index, path, **self.read_options)
         except Exception as exc:  # an unreadable or mismatched take: report it, go on
             self.record(number, TakeOutcome(take=path, output=output, status="failed", error=_error_text(exc)))
             return
+        markers = read.markers
         fingerprint = solve_fingerprint(self.index_print, markers, self.settings)
-        take = _Take(number, path, output, markers, fingerprint, self.settings.chunk_frames)
+        take = _Take(number, path, output, markers, fingerprint, self.settings.chunk_frames, read.fps)
         if not self.force and finished_output(output, fingerprint, markers.shape[0]):
             self.finish(take, "skipped")
             return
@@ -711,7 +726,7 @@ class _BatchRun:
         start, stop = take.bounds[chunk]
         lead_start = overlap_start(take.present, start, take.overlaps[chunk])
         ref = self.remote.remote(self.box, take.markers_ref, lead_start, start, stop, self.settings.backend,
-                                 float(self.settings.temporal_weight), self.solve_fn)
+                                 self.settings.solve_params(), take.fps, self.solve_fn)
         self.pending[ref] = (take, chunk)
 
     def advance(self, take: _Take) -> None:
@@ -777,7 +792,7 @@ def run_batch(index, takes, out_dir, *, settings: BatchSettings | None = None, a
     index : LgiIndex
     takes : sequence of paths
         Marker files (.c3d, .trc, .csv or .npz; see :func:`expand_takes` for globs), read as
-        ``lgi solve`` reads them (:func:`take_markers`).
+        ``lgi solve`` reads them (:func:`read_batch_take`).
     out_dir : path
         Outputs ``<take stem>.npz``, in the format of ``lgi solve`` plus ``batch_fingerprint`` and
         ``take``.
@@ -847,6 +862,9 @@ def run_batch(index, takes, out_dir, *, settings: BatchSettings | None = None, a
 
 def settings_from_args(args) -> BatchSettings:
     """BatchSettings from ``lgi batch``'s options."""
-    return BatchSettings(backend=args.backend, temporal_weight=args.temporal_weight,
+    if args.chunk_frames and args.method != "paper":
+        raise ValueError(f"--chunk-frames splits the paper's solve only (its chunks continue one another exactly); "
+                         f"--method {args.method} filters each take whole: drop --chunk-frames or add --method paper")
+    return BatchSettings(method=args.method, backend=args.backend, temporal_weight=args.temporal_weight,
                          chunk_frames=args.chunk_frames or None, overlap=args.overlap,
                          max_retries=args.max_retries, gpus_per_task=args.gpus_per_task)

@@ -53,12 +53,15 @@ def add_parser(subparsers) -> None:
     p.add_argument("--index", required=True)
     p.add_argument("--out-dir", required=True)
     add_reading_options(p)
+    p.add_argument("--method", default=defaults.method, choices=("fit", "paper"),
+                   help="the solve, as lgi solve's --method (default %(default)s; the fit solves each take whole, "
+                        "the paper's can be split with --chunk-frames)")
     p.add_argument("--backend", default=defaults.backend, choices=BACKENDS,
                    help="auto: warp-cuda where the Ray cluster has a GPU per task (tasks then ask for one), else numpy "
                         "(default %(default)s)")
     add_temporal_weight_option(p)
     p.add_argument("--chunk-frames", type=whole(0), default=defaults.chunk_frames,
-                   help="frames per task (default: one task per take)")
+                   help="frames per task, with --method paper (default: one task per take)")
     p.add_argument("--overlap", type=whole(1), default=defaults.overlap,
                    help="present samples per bundle solved before each chunk (extended automatically when short; "
                         "default %(default)s)")
