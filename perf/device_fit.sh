@@ -25,11 +25,12 @@ for step in "$@"; do
   case $step in
     parity) timeout "${PARITY_S:-420}" python3 -P -m pytest tests -q -k cuda -rs -p no:cacheprovider 2>&1 \
               | tee "$out/parity.txt" | tail -25 ;;
-    bench) timeout 200 python3 -P perf/bench_fit.py --backends warp-cuda --shapes 408,1000 --frames 600 \
-             --repeat 2 --cache-dir /tmp/lgi_bench 2>&1 | tee "$out/bench_fit.txt" | tail -20 ;;
+    bench) timeout "${BENCH_S:-200}" python3 -P perf/bench_fit.py --backends warp-cuda --shapes "${SHAPES:-408,1000}" \
+             --frames 600 --repeat "${REPEAT:-2}" --cache-dir /tmp/lgi_bench 2>&1 | tee "$out/bench_fit.txt" | tail -20 ;;
     batch) for method in fit paper; do
-             timeout 150 python3 -P perf/bench_batch.py --backend warp-cuda --method $method --workers "" --takes 4 \
-               --frames 300 --repeat 2 --cache-dir /tmp/lgi_bench 2>&1 | tee "$out/bench_batch_$method.txt" | tail -9
+             timeout "${BATCH_S:-150}" python3 -P perf/bench_batch.py --backend warp-cuda --method $method --workers "" \
+               --takes 4 --frames 300 --repeat "${REPEAT:-2}" --cache-dir /tmp/lgi_bench 2>&1 \
+               | tee "$out/bench_batch_$method.txt" | tail -9
            done ;;
   esac
 done
