@@ -49,6 +49,9 @@ __all__ = [
     "fit_model",
     "neighbourhoods",
     "fit_operators",
+    "BlockCorrections",
+    "block_corrections",
+    "corrected_products",
     "Downdates",
     "downdates",
     "global_coefficients",
@@ -190,67 +193,99 @@ def fit_operators(model: FitModel, present: np.ndarray, variance: np.ndarray, gl
 
 
 @dataclass(frozen=True, eq=False)
+class BlockCorrections:
+    """What S sets of missing markers change in B all-present inverse blocks, as low-rank corrections.
+
+    Block b covers the marker rows ``rows[b]``; a set of present markers takes some of them away:
+    its lost positions l in the block. The inverse over the kept positions p is a Schur complement of
+    the block's all-present inverse H: ``inv(C_pp) = H_pp - H_pl inv(H_ll) H_lp``. Applied to a
+    vector x with ``x_l = 0`` that is ``y_p - H_lp^T inv(H_ll) y_l`` with ``y = H x`` (H is
+    symmetric; its rows are read, being contiguous), so only ``inv(H_ll)``, of the size of what is
+    lost, is kept: no new inverse of the whole and no copy of it (a set's J local blocks would be
+    J M^2 floats, ~47 MB on the ICT face).
+
+    Flat arrays with offsets (CSR-like), as the kernels read them: for set s and block b (entry
+    ``e = s * B + b``) the lost positions are ``positions[offsets[e]:offsets[e + 1]]`` (k of them) and
+    their ``inv(H_ll)`` the k x k row-major ``schur[schur_offsets[e]:schur_offsets[e + 1]]``; a block
+    that lost nothing has none.
+
+    Attributes
+    ----------
+    n_blocks : int
+    offsets, schur_offsets : (S B + 1,) int64
+    positions : (L,) int64 ; schur : (sum of k^2,) float64
+    """
+
+    n_blocks: int
+    offsets: np.ndarray
+    positions: np.ndarray
+    schur_offsets: np.ndarray
+    schur: np.ndarray
+
+    def part(self, s: int, b: int) -> tuple[np.ndarray, np.ndarray]:
+        """Block b's lost positions (k,) under set s and their inverse (k, k)."""
+        e = s * self.n_blocks + b
+        positions = self.positions[self.offsets[e]:self.offsets[e + 1]]
+        schur = self.schur[self.schur_offsets[e]:self.schur_offsets[e + 1]]
+        return positions, schur.reshape(positions.size, positions.size)
+
+    def groups(self, s: int):
+        """Set s's blocks that lost positions, grouped by how many: per group ``(blocks (n,),
+        positions (n, k), schur (n, k, k))``, so a group is corrected in one batched product."""
+        entries = s * self.n_blocks + np.arange(self.n_blocks)
+        counts = self.offsets[entries + 1] - self.offsets[entries]
+        for k in np.unique(counts[counts > 0]):
+            blocks = np.flatnonzero(counts == k)
+            positions = self.positions[self.offsets[entries[blocks]][:, None] + np.arange(k)]
+            schur = self.schur[self.schur_offsets[entries[blocks]][:, None] + np.arange(k * k)]
+            yield blocks, positions, schur.reshape(blocks.size, k, k)
+
+
+def block_corrections(inverses: np.ndarray, rows: np.ndarray, row_present: np.ndarray) -> BlockCorrections:
+    """The :class:`BlockCorrections` of all-present inverse blocks for sets of present rows.
+
+    Parameters
+    ----------
+    inverses : (B, M, M) float array
+        The all-present inverse of each block.
+    rows : (B, M) int array
+        The marker rows of each block's positions, -1 for padding.
+    row_present : (S, R) bool
+        Each set's present marker rows.
+    """
+    n_sets, n_blocks = row_present.shape[0], rows.shape[0]
+    valid = rows >= 0
+    lost = valid[None] & ~row_present[:, np.where(valid, rows, 0)]              # (S, B, M)
+    counts = lost.sum(axis=2).ravel()                                            # (S B,)
+    offsets = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
+    positions = np.nonzero(lost.reshape(n_sets * n_blocks, -1))[1].astype(np.int64)
+    schur_offsets = np.concatenate([[0], np.cumsum(counts ** 2)]).astype(np.int64)
+    schur = np.zeros(schur_offsets[-1])
+    # Blocks that lost as many positions are inverted as one stack.
+    for k in np.unique(counts[counts > 0]):
+        entries = np.flatnonzero(counts == k)
+        lost_k = positions[offsets[entries][:, None] + np.arange(k)]                               # (n, k)
+        kept = inverses[(entries % n_blocks)[:, None, None], lost_k[:, :, None], lost_k[:, None, :]]
+        schur[schur_offsets[entries][:, None] + np.arange(k * k)] = np.linalg.inv(kept).reshape(-1, k * k)
+    return BlockCorrections(n_blocks, offsets, positions, schur_offsets, schur)
+
+
+@dataclass(frozen=True, eq=False)
 class Downdates:
-    """What S sets of missing markers change in the all-present inverses, as low-rank corrections.
-
-    For a set whose missing rows are m, the inverse over the kept rows p is a Schur complement of the
-    all-present inverse H: ``inv(C_pp) = H_pp - H_pm inv(H_mm) H_mp``. Applied to a vector b with
-    ``b_m = 0`` that is ``y_p - H_mp^T inv(H_mm) y_m`` with ``y = H b`` (H is symmetric; its rows
-    are read, being contiguous), so only ``inv(H_mm)``, of the size of what is missing, is kept per
-    set: no new inverse of the whole and no copy of it (a set's J local blocks would be J M^2
-    floats, ~47 MB on the ICT face). The same holds for each bundle's neighbourhood block, with the
-    neighbourhood rows the set lost.
-
-    Flat arrays with offsets (CSR-like), as the kernels read them. Set s's missing rows are
-    ``global_rows[global_offsets[s]:global_offsets[s + 1]]`` (k of them), their ``inv(H_mm)`` the
-    k x k row-major ``global_schur[global_schur_offsets[s]:...]``. For set s and bundle j (entry
-    ``s * J + j``) the lost positions in ``model.rows[j]`` are
-    ``local_positions[local_offsets[s * J + j]:...]`` and their inverse block
-    ``local_schur[local_schur_offsets[s * J + j]:...]``; a bundle that lost nothing has none.
+    """What S sets of missing markers change in the fit's all-present inverses.
 
     Attributes
     ----------
     row_present : (S, 3J) bool
-    global_offsets, global_schur_offsets : (S + 1,) int64
-    global_rows : (G,) int64 ; global_schur : (sum of k^2,) float64
-    local_offsets, local_schur_offsets : (S * J + 1,) int64
-    local_positions : (L,) int64 ; local_schur : (sum of k^2,) float64
+    global_ : BlockCorrections
+        Of the global inverse, one block over all 3J rows.
+    local : BlockCorrections
+        Of the J local inverses, each over its neighbourhood's rows (``model.rows``).
     """
 
     row_present: np.ndarray
-    global_offsets: np.ndarray
-    global_rows: np.ndarray
-    global_schur_offsets: np.ndarray
-    global_schur: np.ndarray
-    local_offsets: np.ndarray
-    local_positions: np.ndarray
-    local_schur_offsets: np.ndarray
-    local_schur: np.ndarray
-
-    def global_part(self, s: int) -> tuple[np.ndarray, np.ndarray]:
-        """Set s's missing rows (k,) and their ``inv(H_mm)`` (k, k)."""
-        rows = self.global_rows[self.global_offsets[s]:self.global_offsets[s + 1]]
-        schur = self.global_schur[self.global_schur_offsets[s]:self.global_schur_offsets[s + 1]]
-        return rows, schur.reshape(rows.size, rows.size)
-
-    def local_part(self, s: int, j: int) -> tuple[np.ndarray, np.ndarray]:
-        """Bundle j's lost neighbourhood positions (k,) under set s and their inverse block (k, k)."""
-        e = s * (self.row_present.shape[1] // 3) + j
-        positions = self.local_positions[self.local_offsets[e]:self.local_offsets[e + 1]]
-        schur = self.local_schur[self.local_schur_offsets[e]:self.local_schur_offsets[e + 1]]
-        return positions, schur.reshape(positions.size, positions.size)
-
-    def local_groups(self, s: int):
-        """Set s's bundles that lost rows, grouped by how many: per group ``(bundles (n,),
-        positions (n, k), schur (n, k, k))``, so a group is corrected in one batched product."""
-        n_bundles = self.row_present.shape[1] // 3
-        entries = s * n_bundles + np.arange(n_bundles)
-        counts = self.local_offsets[entries + 1] - self.local_offsets[entries]
-        for k in np.unique(counts[counts > 0]):
-            bundles = np.flatnonzero(counts == k)
-            positions = self.local_positions[self.local_offsets[entries[bundles]][:, None] + np.arange(k)]
-            schur = self.local_schur[self.local_schur_offsets[entries[bundles]][:, None] + np.arange(k * k)]
-            yield bundles, positions, schur.reshape(bundles.size, k, k)
+    global_: BlockCorrections
+    local: BlockCorrections
 
 
 def downdates(model: FitModel, masks: np.ndarray, full_global: np.ndarray, full_local: np.ndarray) -> Downdates:
@@ -269,39 +304,27 @@ def downdates(model: FitModel, masks: np.ndarray, full_global: np.ndarray, full_
     Downdates
         Its coefficients equal :func:`fit_operators` of each set up to rounding (tested).
     """
-    masks = np.atleast_2d(np.asarray(masks, dtype=bool))
-    n_sets, n_bundles = masks.shape
-    row_present = np.repeat(masks, 3, axis=1)
-    valid = model.rows >= 0
-    safe = np.where(valid, model.rows, 0)
-    # Global part: one inverse of the missing rows' block per set.
-    global_rows, global_schur = [], []
-    for s in range(n_sets):
-        missing = np.flatnonzero(~row_present[s])
-        global_rows.append(missing)
-        global_schur.append(np.linalg.inv(full_global[np.ix_(missing, missing)]).ravel())
-    # Local part: per set and bundle the neighbourhood positions it lost, in bundle order, and the
-    # inverse of their block; bundles that lost as many rows are inverted as one stack.
-    lost = valid[None] & ~row_present[:, safe]                                   # (S, J, M)
-    counts = lost.sum(axis=2).ravel()                                            # (S J,)
-    local_offsets = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
-    local_positions = np.nonzero(lost.reshape(n_sets * n_bundles, -1))[1].astype(np.int64)
-    local_schur_offsets = np.concatenate([[0], np.cumsum(counts ** 2)]).astype(np.int64)
-    local_schur = np.zeros(local_schur_offsets[-1])
-    for k in np.unique(counts[counts > 0]):
-        entries = np.flatnonzero(counts == k)
-        positions = local_positions[local_offsets[entries][:, None] + np.arange(k)]          # (n, k)
-        blocks = full_local[(entries % n_bundles)[:, None, None], positions[:, :, None], positions[:, None, :]]
-        local_schur[local_schur_offsets[entries][:, None] + np.arange(k * k)] = np.linalg.inv(blocks).reshape(-1, k * k)
+    row_present = np.repeat(np.atleast_2d(np.asarray(masks, dtype=bool)), 3, axis=1)
+    all_rows = np.arange(row_present.shape[1])[None]
+    return Downdates(row_present, block_corrections(full_global[None], all_rows, row_present),
+                     block_corrections(full_local, model.rows, row_present))
 
-    def flat(parts, dtype):
-        return (np.concatenate([[0], np.cumsum([p.size for p in parts])]).astype(np.int64),
-                np.concatenate(parts).astype(dtype))
 
-    global_offsets, global_rows = flat(global_rows, np.int64)
-    global_schur_offsets, global_schur = flat(global_schur, np.float64)
-    return Downdates(row_present, global_offsets, global_rows, global_schur_offsets, global_schur, local_offsets,
-                     local_positions, local_schur_offsets, local_schur)
+def corrected_products(inverses: np.ndarray, corrections: BlockCorrections, operator: np.ndarray,
+                       y: np.ndarray) -> np.ndarray:
+    """``y`` (F, B, M), each frame's all-present products ``H_b x_b`` with ``x`` zero where its set
+    lost a row, corrected in place to the products with that set's inverses (:class:`BlockCorrections`)
+    and zero in its lost positions; ``inverses`` (B, M, M) are the all-present H_b."""
+    for o in np.unique(operator):
+        frames = np.flatnonzero(operator == o)
+        for blocks, lost, schur in corrections.groups(o):
+            part = y[np.ix_(frames, blocks)]                                          # (f, n, M)
+            part_lost = np.take_along_axis(part, lost[None], axis=2)                 # (f, n, k)
+            z = np.einsum("nab,fnb->fna", schur, part_lost)
+            part = part - np.einsum("nam,fna->fnm", inverses[blocks[:, None], lost], z)  # H_b[l, :]
+            np.put_along_axis(part, np.broadcast_to(lost[None], part_lost.shape), 0.0, axis=2)
+            y[np.ix_(frames, blocks)] = part
+    return y
 
 
 def global_coefficients(full_global: np.ndarray, corrections: Downdates, operator: np.ndarray,
@@ -324,15 +347,8 @@ def global_coefficients(full_global: np.ndarray, corrections: Downdates, operato
     -------
     (F, 3J) float64, zero in missing rows
     """
-    present = corrections.row_present[operator]
-    y = np.where(present, displacement, 0.0) @ full_global.T
-    beta = y.copy()
-    for o in np.unique(operator):
-        missing, schur = corrections.global_part(o)
-        if missing.size:
-            frames = np.flatnonzero(operator == o)
-            beta[frames] -= (y[np.ix_(frames, missing)] @ schur.T) @ full_global[missing, :]
-    return np.where(present, beta, 0.0)
+    y = np.where(corrections.row_present[operator], displacement, 0.0) @ full_global.T
+    return corrected_products(full_global[None], corrections.global_, operator, y[:, None, :])[:, 0]
 
 
 def local_coefficients(model: FitModel, full_local: np.ndarray, corrections: Downdates, operator: np.ndarray,
@@ -356,18 +372,7 @@ def local_coefficients(model: FitModel, full_local: np.ndarray, corrections: Dow
     misfit = np.where(present, displacement - global_prior ** 2 * beta @ model.gram, 0.0)  # b - A w_g, (F, 3J)
     padded = np.concatenate([misfit, np.zeros((misfit.shape[0], 1))], axis=1)
     local_misfit = padded[:, np.where(model.rows >= 0, model.rows, -1)]   # (F, J, M)
-    alpha = _block_products(full_local, local_misfit)
-    for o in np.unique(operator):
-        frames = np.flatnonzero(operator == o)
-        for bundles, lost, schur in corrections.local_groups(o):
-            y = alpha[np.ix_(frames, bundles)]                                       # (f, n, M)
-            y_lost = np.take_along_axis(y, lost[None], axis=2)                       # (f, n, k)
-            h_lost = full_local[bundles[:, None], lost]                            # (n, k, M): H_j[l, :]
-            z = np.einsum("nab,fnb->fna", schur, y_lost)
-            y = y - np.einsum("nam,fna->fnm", h_lost, z)
-            np.put_along_axis(y, np.broadcast_to(lost[None], y_lost.shape), 0.0, axis=2)
-            alpha[np.ix_(frames, bundles)] = y
-    return alpha
+    return corrected_products(full_local, corrections.local, operator, _block_products(full_local, local_misfit))
 
 
 def _block_products(blocks: np.ndarray, vectors: np.ndarray) -> np.ndarray:

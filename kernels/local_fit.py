@@ -3,95 +3,133 @@
 Every (frame, row), (frame, bundle, row) and (frame, vertex) is one thread writing one output, so
 results do not depend on scheduling. Float64 throughout: the dual coefficients ``beta`` and
 ``alpha`` scale like 1 / noise and cancel in the blend, so float32 would lose the clean-marker
-accuracy (see the oracle's docstring). The inverses themselves are computed on the host in float64,
-once per set of present markers (:func:`lgi_gpu.fallback.local_fit.fit_operators`).
+accuracy (see the oracle's docstring). The inverses themselves are computed on the host in float64:
+the all-present ones once per noise level (:func:`lgi_gpu.fallback.local_fit.fit_operators`), each
+set's small corrections (:func:`lgi_gpu.fallback.local_fit.downdates`) applied here by one kernel
+chain, :func:`corrected_products`, for the global fit (one block) and the local fits (a block a bundle).
 """
 
 from __future__ import annotations
 
 import warp as wp
 
-__all__ = ["global_coefficients", "local_coefficients", "blend_fit"]
+__all__ = ["corrected_products", "global_coefficients", "local_coefficients", "blend_fit"]
 
 
 @wp.kernel
-def all_present_product_kernel(full_global: wp.array2d(dtype=wp.float64), frame_operator: wp.array(dtype=wp.int32),
-                               row_present: wp.array2d(dtype=wp.int32), displacement: wp.array2d(dtype=wp.float64),
-                               y: wp.array2d(dtype=wp.float64)):
-    f, i = wp.tid()
-    o = frame_operator[f]
+def block_product_kernel(inverses: wp.array3d(dtype=wp.float64), rows: wp.array2d(dtype=wp.int32),
+                         x: wp.array2d(dtype=wp.float64), y: wp.array3d(dtype=wp.float64)):
+    f, b, m = wp.tid()
     acc = wp.float64(0.0)
-    for k in range(displacement.shape[1]):
-        if row_present[o, k] != 0:
-            acc += full_global[i, k] * displacement[f, k]
-    y[f, i] = acc
+    for n in range(rows.shape[1]):
+        r = rows[b, n]
+        if r >= 0:
+            acc += inverses[b, m, n] * x[f, r]
+    y[f, b, m] = acc
 
 
 @wp.kernel
-def global_schur_kernel(y: wp.array2d(dtype=wp.float64), frame_operator: wp.array(dtype=wp.int32),
-                        offsets: wp.array(dtype=wp.int64), missing_rows: wp.array(dtype=wp.int64),
-                        schur_offsets: wp.array(dtype=wp.int64), schur: wp.array(dtype=wp.float64),
-                        z: wp.array2d(dtype=wp.float64)):
-    f, a = wp.tid()
-    o = frame_operator[f]
-    start = offsets[o]
-    k = int(offsets[o + 1] - start)
+def schur_kernel(y: wp.array3d(dtype=wp.float64), frame_operator: wp.array(dtype=wp.int32),
+                 offsets: wp.array(dtype=wp.int64), positions: wp.array(dtype=wp.int64),
+                 schur_offsets: wp.array(dtype=wp.int64), schur: wp.array(dtype=wp.float64),
+                 z: wp.array3d(dtype=wp.float64)):
+    f, b, a = wp.tid()
+    e = frame_operator[f] * y.shape[1] + b
+    start = offsets[e]
+    k = int(offsets[e + 1] - start)
     acc = wp.float64(0.0)
     if a < k:
-        base = schur_offsets[o] + wp.int64(a * k)
-        for b in range(k):
-            acc += schur[base + wp.int64(b)] * y[f, int(missing_rows[start + wp.int64(b)])]
-    z[f, a] = acc
+        base = schur_offsets[e] + wp.int64(a * k)
+        for c in range(k):
+            acc += schur[base + wp.int64(c)] * y[f, b, int(positions[start + wp.int64(c)])]
+    z[f, b, a] = acc
 
 
 @wp.kernel
-def global_correction_kernel(full_global: wp.array2d(dtype=wp.float64), y: wp.array2d(dtype=wp.float64),
-                             z: wp.array2d(dtype=wp.float64), frame_operator: wp.array(dtype=wp.int32),
-                             row_present: wp.array2d(dtype=wp.int32), offsets: wp.array(dtype=wp.int64),
-                             missing_rows: wp.array(dtype=wp.int64), beta: wp.array2d(dtype=wp.float64)):
-    f, i = wp.tid()
+def correction_kernel(inverses: wp.array3d(dtype=wp.float64), y: wp.array3d(dtype=wp.float64),
+                      z: wp.array3d(dtype=wp.float64), frame_operator: wp.array(dtype=wp.int32),
+                      row_present: wp.array2d(dtype=wp.int32), rows: wp.array2d(dtype=wp.int32),
+                      offsets: wp.array(dtype=wp.int64), positions: wp.array(dtype=wp.int64),
+                      out: wp.array3d(dtype=wp.float64)):
+    f, b, m = wp.tid()
     o = frame_operator[f]
+    r = rows[b, m]
     value = wp.float64(0.0)
-    if row_present[o, i] != 0:
-        value = y[f, i]
-        start = offsets[o]
-        k = int(offsets[o + 1] - start)
-        for a in range(k):
-            value -= full_global[int(missing_rows[start + wp.int64(a)]), i] * z[f, a]
-    beta[f, i] = value
+    if r >= 0:
+        if row_present[o, r] != 0:
+            value = y[f, b, m]
+            e = o * y.shape[1] + b
+            start = offsets[e]
+            k = int(offsets[e + 1] - start)
+            for a in range(k):
+                value -= inverses[b, int(positions[start + wp.int64(a)]), m] * z[f, b, a]
+    out[f, b, m] = value
 
 
-def global_coefficients(full_global: wp.array, frame_operator: wp.array, row_present: wp.array, offsets: wp.array,
-                        missing_rows: wp.array, schur_offsets: wp.array, schur: wp.array, max_missing: int,
-                        displacement: wp.array) -> wp.array:
-    """``beta[f] = y_p - H_mp^T inv(H_mm) y_m`` with ``y = H b[f]`` over the present rows p of the
-    frame's set and its missing rows m (:class:`lgi_gpu.fallback.local_fit.Downdates`' global part).
+def corrected_products(inverses: wp.array, rows: wp.array, frame_operator: wp.array, row_present: wp.array,
+                       corrections: tuple, x: wp.array) -> wp.array:
+    """``out[f, b] = y_p - H_lp^T inv(H_ll) y_l`` with ``y = H_b x[f, rows[b]]`` over block b's kept
+    positions p and the positions l its frame's set lost (:func:`lgi_gpu.fallback.local_fit.corrected_products`).
 
     Parameters
     ----------
-    full_global : (3J, 3J) float64 ; frame_operator : (F,) int32 ; row_present : (S, 3J) int32
-    offsets, schur_offsets : (S + 1,) int64 ; missing_rows : (max(G, 1),) int64 ; schur : (max(.., 1),) float64
-    max_missing : int
-        The most missing rows of any set (the width of the per-frame scratch).
+    inverses : (B, M, M) float64 ; rows : (B, M) int32, -1 padded
+    frame_operator : (F,) int32 ; row_present : (S, R) int32
+    corrections : (offsets (S B + 1,) int64, positions int64, schur_offsets (S B + 1,) int64, schur float64, max_lost)
+        A :class:`lgi_gpu.fallback.local_fit.BlockCorrections` on the device (empty arrays padded to one
+        entry) and the most positions any block lost.
+    x : (F, R) float64, zero in each frame's missing rows
+
+    Returns
+    -------
+    (F, B, M) float64 on the inputs' device, zero in missing and padded positions
+    """
+    offsets, positions, schur_offsets, schur, max_lost = corrections
+    device = x.device
+    shape = (x.shape[0], rows.shape[0], rows.shape[1])
+    y = wp.empty(shape, dtype=wp.float64, device=device)
+    wp.launch(block_product_kernel, dim=shape, inputs=[inverses, rows, x], outputs=[y], device=device)
+    z = wp.zeros((shape[0], shape[1], max(1, max_lost)), dtype=wp.float64, device=device)
+    if max_lost:
+        wp.launch(schur_kernel, dim=z.shape, inputs=[y, frame_operator, offsets, positions, schur_offsets, schur],
+                  outputs=[z], device=device)
+    out = wp.empty(shape, dtype=wp.float64, device=device)
+    wp.launch(correction_kernel, dim=shape, inputs=[inverses, y, z, frame_operator, row_present, rows, offsets,
+                                                    positions], outputs=[out], device=device)
+    return out
+
+
+@wp.kernel
+def present_rows_kernel(displacement: wp.array2d(dtype=wp.float64), frame_operator: wp.array(dtype=wp.int32),
+                        row_present: wp.array2d(dtype=wp.int32), x: wp.array2d(dtype=wp.float64)):
+    f, i = wp.tid()
+    value = wp.float64(0.0)
+    if row_present[frame_operator[f], i] != 0:
+        value = displacement[f, i]
+    x[f, i] = value
+
+
+def global_coefficients(full_global: wp.array, all_rows: wp.array, frame_operator: wp.array, row_present: wp.array,
+                        corrections: tuple, displacement: wp.array) -> wp.array:
+    """``beta[f]``: the global inverse of the frame's set applied to its present displacement, as the
+    all-present inverse corrected (:func:`corrected_products` with one block over all rows).
+
+    Parameters
+    ----------
+    full_global : (1, 3J, 3J) float64 ; all_rows : (1, 3J) int32, 0 .. 3J - 1
+    frame_operator : (F,) int32 ; row_present : (S, 3J) int32
+    corrections : the global :class:`lgi_gpu.fallback.local_fit.BlockCorrections`, as :func:`corrected_products`
     displacement : (F, 3J) float64
 
     Returns
     -------
     (F, 3J) float64 on the inputs' device, zero in missing rows
     """
-    device = displacement.device
-    y = wp.empty(displacement.shape, dtype=wp.float64, device=device)
-    wp.launch(all_present_product_kernel, dim=displacement.shape,
-              inputs=[full_global, frame_operator, row_present, displacement], outputs=[y], device=device)
-    z = wp.zeros((displacement.shape[0], max(1, max_missing)), dtype=wp.float64, device=device)
-    if max_missing:
-        wp.launch(global_schur_kernel, dim=z.shape, inputs=[y, frame_operator, offsets, missing_rows, schur_offsets,
-                                                            schur], outputs=[z], device=device)
-    beta = wp.empty(displacement.shape, dtype=wp.float64, device=device)
-    wp.launch(global_correction_kernel, dim=displacement.shape,
-              inputs=[full_global, y, z, frame_operator, row_present, offsets, missing_rows], outputs=[beta],
-              device=device)
-    return beta
+    x = wp.empty(displacement.shape, dtype=wp.float64, device=displacement.device)
+    wp.launch(present_rows_kernel, dim=displacement.shape, inputs=[displacement, frame_operator, row_present],
+              outputs=[x], device=displacement.device)
+    return corrected_products(full_global, all_rows, frame_operator, row_present, corrections, x).reshape(
+        displacement.shape)
 
 
 @wp.kernel
@@ -109,95 +147,28 @@ def misfit_kernel(gram: wp.array2d(dtype=wp.float64), displacement: wp.array2d(d
     misfit[f, i] = value
 
 
-@wp.kernel
-def local_product_kernel(full_local: wp.array3d(dtype=wp.float64), rows: wp.array2d(dtype=wp.int32),
-                         misfit: wp.array2d(dtype=wp.float64), y: wp.array3d(dtype=wp.float64)):
-    f, j, m = wp.tid()
-    acc = wp.float64(0.0)
-    for n in range(rows.shape[1]):
-        r = rows[j, n]
-        if r >= 0:
-            acc += full_local[j, m, n] * misfit[f, r]
-    y[f, j, m] = acc
-
-
-@wp.kernel
-def local_schur_kernel(y: wp.array3d(dtype=wp.float64), frame_operator: wp.array(dtype=wp.int32),
-                       offsets: wp.array(dtype=wp.int64), positions: wp.array(dtype=wp.int64),
-                       schur_offsets: wp.array(dtype=wp.int64), schur: wp.array(dtype=wp.float64),
-                       z: wp.array3d(dtype=wp.float64)):
-    f, j, a = wp.tid()
-    e = frame_operator[f] * y.shape[1] + j
-    start = offsets[e]
-    k = int(offsets[e + 1] - start)
-    acc = wp.float64(0.0)
-    if a < k:
-        base = schur_offsets[e] + wp.int64(a * k)
-        for b in range(k):
-            acc += schur[base + wp.int64(b)] * y[f, j, int(positions[start + wp.int64(b)])]
-    z[f, j, a] = acc
-
-
-@wp.kernel
-def local_correction_kernel(full_local: wp.array3d(dtype=wp.float64), y: wp.array3d(dtype=wp.float64),
-                            z: wp.array3d(dtype=wp.float64), frame_operator: wp.array(dtype=wp.int32),
-                            row_present: wp.array2d(dtype=wp.int32), rows: wp.array2d(dtype=wp.int32),
-                            offsets: wp.array(dtype=wp.int64), positions: wp.array(dtype=wp.int64),
-                            alpha: wp.array3d(dtype=wp.float64)):
-    f, j, m = wp.tid()
-    o = frame_operator[f]
-    r = rows[j, m]
-    value = wp.float64(0.0)
-    if r >= 0:
-        if row_present[o, r] != 0:
-            value = y[f, j, m]
-            e = o * y.shape[1] + j
-            start = offsets[e]
-            k = int(offsets[e + 1] - start)
-            for a in range(k):
-                value -= full_local[j, int(positions[start + wp.int64(a)]), m] * z[f, j, a]
-    alpha[f, j, m] = value
-
-
-def local_coefficients(gram: wp.array, full_local: wp.array, frame_operator: wp.array, row_present: wp.array,
-                       rows: wp.array, offsets: wp.array, positions: wp.array, schur_offsets: wp.array,
-                       schur: wp.array, max_lost: int, displacement: wp.array, beta: wp.array,
+def local_coefficients(gram: wp.array, full_local: wp.array, rows: wp.array, frame_operator: wp.array,
+                       row_present: wp.array, corrections: tuple, displacement: wp.array, beta: wp.array,
                        global_prior: float) -> wp.array:
-    """``alpha[f, j] = y_p - H_lp^T inv(H_ll) y_l`` with ``y = H_j (b - tg^2 gram beta)[f, rows[j]]``
-    over bundle j's kept neighbourhood rows p and the rows l its frame's set lost
-    (:class:`lgi_gpu.fallback.local_fit.Downdates`' local part).
+    """``alpha[f, j]``: bundle j's local inverse under the frame's set applied to the misfit of the
+    global fit ``b - tg^2 gram beta`` on its neighbourhood (:func:`corrected_products`, one block a bundle).
 
     Parameters
     ----------
-    gram : (3J, 3J) float64 ; full_local : (J, M, M) float64
-    frame_operator : (F,) int32 ; row_present : (S, 3J) int32 ; rows : (J, M) int32, -1 padded
-    offsets, schur_offsets : (S J + 1,) int64 ; positions, schur : flat, at least one entry
-    max_lost : int
-        The most rows any bundle lost under any set.
+    gram : (3J, 3J) float64 ; full_local : (J, M, M) float64 ; rows : (J, M) int32, -1 padded
+    frame_operator : (F,) int32 ; row_present : (S, 3J) int32
+    corrections : the local :class:`lgi_gpu.fallback.local_fit.BlockCorrections`, as :func:`corrected_products`
     displacement, beta : (F, 3J) float64
 
     Returns
     -------
     (F, J, M) float64 on the inputs' device, zero in missing and padded rows
     """
-    device = displacement.device
-    misfit = wp.empty(displacement.shape, dtype=wp.float64, device=device)
+    misfit = wp.empty(displacement.shape, dtype=wp.float64, device=displacement.device)
     wp.launch(misfit_kernel, dim=displacement.shape,
               inputs=[gram, displacement, beta, wp.float64(global_prior ** 2), frame_operator, row_present],
-              outputs=[misfit], device=device)
-    n_frames = displacement.shape[0]
-    shape = (n_frames, rows.shape[0], rows.shape[1])
-    y = wp.empty(shape, dtype=wp.float64, device=device)
-    wp.launch(local_product_kernel, dim=shape, inputs=[full_local, rows, misfit], outputs=[y], device=device)
-    z = wp.zeros((n_frames, rows.shape[0], max(1, max_lost)), dtype=wp.float64, device=device)
-    if max_lost:
-        wp.launch(local_schur_kernel, dim=z.shape, inputs=[y, frame_operator, offsets, positions, schur_offsets, schur],
-                  outputs=[z], device=device)
-    alpha = wp.empty(shape, dtype=wp.float64, device=device)
-    wp.launch(local_correction_kernel, dim=shape,
-              inputs=[full_local, y, z, frame_operator, row_present, rows, offsets, positions], outputs=[alpha],
-              device=device)
-    return alpha
+              outputs=[misfit], device=displacement.device)
+    return corrected_products(full_local, rows, frame_operator, row_present, corrections, misfit)
 
 
 @wp.kernel

@@ -454,26 +454,23 @@ class WarpStages:
         return cached[0]
 
     def _corrections(self, corrections) -> dict:
-        """The device arrays of a :class:`lgi_gpu.fallback.local_fit.Downdates` (empty ones padded to one entry)."""
-        def flat(array, dtype, wp_dtype):
-            array = np.ascontiguousarray(array, dtype=dtype)
-            return self._up(array if array.size else np.zeros(1, dtype), wp_dtype)
+        """A :class:`lgi_gpu.fallback.local_fit.Downdates` on the device, uploaded once for both fit
+        stages (empty arrays padded to one entry)."""
+        key = (id(corrections), str(self.device))
+        if key not in _RESIDENT:
+            def flat(array, dtype, wp_dtype):
+                array = np.ascontiguousarray(array, dtype=dtype)
+                return self._up(array if array.size else np.zeros(1, dtype), wp_dtype)
 
-        global_counts = np.diff(corrections.global_offsets)
-        local_counts = np.diff(corrections.local_offsets)
-        return {
-            "row_present": self._up(_i32(corrections.row_present), wp.int32),
-            "global": (flat(corrections.global_offsets, np.int64, wp.int64),
-                       flat(corrections.global_rows, np.int64, wp.int64),
-                       flat(corrections.global_schur_offsets, np.int64, wp.int64),
-                       flat(corrections.global_schur, np.float64, wp.float64),
-                       int(global_counts.max(initial=0))),
-            "local": (flat(corrections.local_offsets, np.int64, wp.int64),
-                      flat(corrections.local_positions, np.int64, wp.int64),
-                      flat(corrections.local_schur_offsets, np.int64, wp.int64),
-                      flat(corrections.local_schur, np.float64, wp.float64),
-                      int(local_counts.max(initial=0))),
-        }
+            def blocks(part):
+                return (flat(part.offsets, np.int64, wp.int64), flat(part.positions, np.int64, wp.int64),
+                        flat(part.schur_offsets, np.int64, wp.int64), flat(part.schur, np.float64, wp.float64),
+                        int(np.diff(part.offsets).max(initial=0)))
+
+            _RESIDENT[key] = {"row_present": self._up(_i32(corrections.row_present), wp.int32),
+                              "global": blocks(corrections.global_), "local": blocks(corrections.local)}
+            weakref.finalize(corrections, _RESIDENT.pop, key, None)
+        return _RESIDENT[key]
 
     def global_coefficients(self, full_global, corrections, operator, displacement) -> np.ndarray:
         """See :func:`lgi_gpu.fallback.local_fit.global_coefficients`."""
@@ -481,10 +478,11 @@ class WarpStages:
         if displacement.shape[0] == 0:
             return np.zeros(displacement.shape)
         parts = self._corrections(corrections)
-        offsets, missing_rows, schur_offsets, schur, max_missing = parts["global"]
-        beta = local_fit.global_coefficients(self._resident(full_global), self._up(_i32(operator), wp.int32),
-                                             parts["row_present"], offsets, missing_rows, schur_offsets, schur,
-                                             max_missing, self._up(displacement, wp.float64))
+        n_rows = displacement.shape[1]
+        beta = local_fit.global_coefficients(self._resident(full_global).reshape((1, n_rows, n_rows)),
+                                             self._up(np.arange(n_rows, dtype=np.int32)[None], wp.int32),
+                                             self._up(_i32(operator), wp.int32),
+                                             parts["row_present"], parts["global"], self._up(displacement, wp.float64))
         return beta.numpy()
 
     def local_coefficients(self, model, full_local, corrections, operator, displacement, beta,
@@ -495,10 +493,9 @@ class WarpStages:
         if displacement.shape[0] == 0:
             return np.zeros((0,) + model.rows.shape)
         parts = self._corrections(corrections)
-        offsets, positions, schur_offsets, schur, max_lost = parts["local"]
         alpha = local_fit.local_coefficients(
-            arrays["gram"], self._resident(full_local), self._up(_i32(operator), wp.int32), parts["row_present"],
-            arrays["rows"], offsets, positions, schur_offsets, schur, max_lost, self._up(displacement, wp.float64),
+            arrays["gram"], self._resident(full_local), arrays["rows"], self._up(_i32(operator), wp.int32),
+            parts["row_present"], parts["local"], self._up(displacement, wp.float64),
             self._up(np.ascontiguousarray(beta, dtype=np.float64), wp.float64), float(global_prior))
         return alpha.numpy()
 

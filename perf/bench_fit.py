@@ -71,24 +71,26 @@ def kernels_alone(backend_name, index, markers, repeat):
     device = stages.device
     n_frames = markers.shape[0]
     disp = wp.array((markers - model.rest[None]).reshape(n_frames, -1), dtype=wp.float64, device=device)
-    g_d = wp.array(g, dtype=wp.float64, device=device)
+    n_rows = 3 * index.n_bundles
+    g_d = wp.array(g[None], dtype=wp.float64, device=device)
+    all_rows = wp.array(np.arange(n_rows, dtype=np.int32)[None], dtype=wp.int32, device=device)
     blocks = wp.array(local, dtype=wp.float64, device=device)
     frame_op = wp.zeros(n_frames, dtype=wp.int32, device=device)
-    row_present = wp.ones((1, 3 * index.n_bundles), dtype=wp.int32, device=device)
-    none_missing = (wp.zeros(2, dtype=wp.int64, device=device), wp.zeros(1, dtype=wp.int64, device=device),
-                    wp.zeros(2, dtype=wp.int64, device=device), wp.zeros(1, dtype=wp.float64, device=device), 0)
-    none_lost = (wp.zeros(index.n_bundles + 1, dtype=wp.int64, device=device),
-                 wp.zeros(1, dtype=wp.int64, device=device),
-                 wp.zeros(index.n_bundles + 1, dtype=wp.int64, device=device),
-                 wp.zeros(1, dtype=wp.float64, device=device), 0)
+    row_present = wp.ones((1, n_rows), dtype=wp.int32, device=device)
+
+    def nothing_lost(n_blocks):  # a BlockCorrections of one set that lost nothing, on the device
+        return (wp.zeros(n_blocks + 1, dtype=wp.int64, device=device), wp.zeros(1, dtype=wp.int64, device=device),
+                wp.zeros(n_blocks + 1, dtype=wp.int64, device=device), wp.zeros(1, dtype=wp.float64, device=device), 0)
+
+    none_missing, none_lost = nothing_lost(1), nothing_lost(index.n_bundles)
     neutral = wp.array(index.neutral.astype(np.float64), dtype=wp.vec3d, device=device)
     csr = (wp.array(index.stitch_offsets.astype(np.int32), dtype=wp.int32, device=device),
            wp.array(index.stitch_bundles.astype(np.int32), dtype=wp.int32, device=device),
            wp.array(index.stitch_weights.astype(np.float64), dtype=wp.float64, device=device))
 
     def run():
-        beta = kernels.global_coefficients(g_d, frame_op, row_present, *none_missing, disp)
-        alpha = kernels.local_coefficients(arrays["gram"], blocks, frame_op, row_present, arrays["rows"], *none_lost,
+        beta = kernels.global_coefficients(g_d, all_rows, frame_op, row_present, none_missing, disp)
+        alpha = kernels.local_coefficients(arrays["gram"], blocks, arrays["rows"], frame_op, row_present, none_lost,
                                            disp, beta, PARAMS.global_prior)
         kernels.blend_fit(arrays["cross"], arrays["rows"], beta, alpha, PARAMS.global_prior, PARAMS.local_prior,
                           neutral, *csr)

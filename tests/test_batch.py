@@ -118,7 +118,7 @@ def test_settings_and_fingerprints(small_index):
     assert one != batch.solve_fingerprint(base, markers, batch.BatchSettings(method="paper", temporal_weight=0.02))
     assert one != batch.solve_fingerprint("other index", markers, PAPER_BATCH)
     assert one != batch.solve_fingerprint(base, markers, batch.BatchSettings())  # the default solve, the fit
-    with pytest.raises(ValueError, match="chunk_frames splits the paper's solve only"):
+    with pytest.raises(ValueError, match="split the paper's solve only"):
         batch.BatchSettings(chunk_frames=2)  # the fit filters each take whole
     with pytest.raises(ValueError, match="method"):
         batch.BatchSettings(method="blendshape")

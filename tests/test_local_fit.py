@@ -125,10 +125,10 @@ def test_downdates_give_the_coefficients_of_a_new_inverse(small_index):
         padded = np.concatenate([misfit, np.zeros((frames.size, 1))], axis=1)[:, np.where(rows >= 0, rows, -1)]
         want_alpha = np.einsum("jmn,fjn->fjm", new_local, padded)
         np.testing.assert_allclose(alpha[frames], want_alpha, atol=1e-9 * np.abs(want_alpha).max())
-        lost = [corrections.local_part(o, j)[0] for j in range(n)]
+        lost = [corrections.local.part(o, j)[0] for j in range(n)]
         touched = [np.flatnonzero((rows[j] >= 0) & ~row_present[np.where(rows[j] >= 0, rows[j], 0)]) for j in range(n)]
         assert all(np.array_equal(a, b) for a, b in zip(lost, touched))   # only what the set lost is kept
-    assert corrections.global_part(len(masks) - 1)[0].size == 0
+    assert corrections.global_.part(len(masks) - 1, 0)[0].size == 0
 
 
 @pytest.mark.parametrize("params", [pipeline.SolveParams(), EXACT, pipeline.SolveParams(method="paper")],
@@ -266,7 +266,7 @@ def _check_stage_parity(index, markers, variance, warp_device):
     oracle = get_backend("numpy")
     warp = get_backend(f"warp-{warp_device}")
     model, masks, operator, full_global, full_local, corrections, disp = _stage_inputs(index, markers, variance)
-    assert corrections.local_positions.size and corrections.global_rows.size  # the corrections are read
+    assert corrections.local.positions.size and corrections.global_.positions.size  # the corrections are read
     beta = oracle.global_coefficients(full_global, corrections, operator, disp)
     np.testing.assert_allclose(warp.global_coefficients(full_global, corrections, operator, disp), beta, rtol=1e-9,
                                atol=1e-9 * np.abs(beta).max())

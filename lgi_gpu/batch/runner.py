@@ -142,8 +142,9 @@ class BatchSettings:
         if self.method not in ("fit", "paper"):
             raise ValueError(f"method must be 'fit' or 'paper', got {self.method!r}")
         if self.method != "paper" and self.chunk_frames:
-            raise ValueError(f"chunk_frames splits the paper's solve only (its chunks continue one another exactly); "
-                             f"the {self.method} solve filters each take whole: leave chunks out or use method 'paper'")
+            raise ValueError(f"chunks (--chunk-frames) split the paper's solve only, whose chunks continue one another "
+                             f"exactly; the {self.method} solve filters each take whole: leave chunks out or use the "
+                             f"paper's solve (--method paper)")
 
     def solve_params(self) -> SolveParams:
         """The SolveParams every task solves with."""
@@ -862,9 +863,6 @@ def run_batch(index, takes, out_dir, *, settings: BatchSettings | None = None, a
 
 def settings_from_args(args) -> BatchSettings:
     """BatchSettings from ``lgi batch``'s options."""
-    if args.chunk_frames and args.method != "paper":
-        raise ValueError(f"--chunk-frames splits the paper's solve only (its chunks continue one another exactly); "
-                         f"--method {args.method} filters each take whole: drop --chunk-frames or add --method paper")
     return BatchSettings(method=args.method, backend=args.backend, temporal_weight=args.temporal_weight,
                          chunk_frames=args.chunk_frames or None, overlap=args.overlap,
                          max_retries=args.max_retries, gpus_per_task=args.gpus_per_task)
