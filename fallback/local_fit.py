@@ -194,20 +194,23 @@ def fit_operators(model: FitModel, present: np.ndarray, variance: np.ndarray, gl
 
 @dataclass(frozen=True, eq=False)
 class BlockCorrections:
-    """What S sets of missing markers change in B all-present inverse blocks, as low-rank corrections.
+    """What S sets of present markers change in B all-present inverse blocks, as low-rank corrections.
 
-    Block b covers the marker rows ``rows[b]``; a set of present markers takes some of them away:
-    its lost positions l in the block. The inverse over the kept positions p is a Schur complement of
-    the block's all-present inverse H: ``inv(C_pp) = H_pp - H_pl inv(H_ll) H_lp``. Applied to a
-    vector x with ``x_l = 0`` that is ``y_p - H_lp^T inv(H_ll) y_l`` with ``y = H x`` (H is
-    symmetric; its rows are read, being contiguous), so only ``inv(H_ll)``, of the size of what is
-    lost, is kept: no new inverse of the whole and no copy of it (a set's J local blocks would be
-    J M^2 floats, ~47 MB on the ICT face).
+    Block b covers the marker rows ``rows[b]``. A set changes some of its positions c: a missing
+    marker's rows are lost (their variance becomes infinite), a marker filled in by the temporal
+    filter keeps its rows with more variance ``d`` (the filter's estimate inside an occlusion gap).
+    With H the block's all-present inverse, Woodbury gives the set's inverse as
+    ``H - H_:c S H_c:`` with ``S = inv(diag(1 / d) + H_cc)`` (``1 / d = 0`` for a lost row, which
+    is the Schur complement over the kept rows). Applied to a vector x that is ``y - H_:c S y_c``
+    with ``y = H x`` (H is symmetric; its rows are read, being contiguous), so only S, of the size
+    of what changed, is kept: no new inverse of the whole and no copy of it (a set's J local blocks
+    would be J M^2 floats, ~47 MB on the ICT face). The result in a lost row is zero up to rounding
+    and is set to zero by the caller.
 
     Flat arrays with offsets (CSR-like), as the kernels read them: for set s and block b (entry
-    ``e = s * B + b``) the lost positions are ``positions[offsets[e]:offsets[e + 1]]`` (k of them) and
-    their ``inv(H_ll)`` the k x k row-major ``schur[schur_offsets[e]:schur_offsets[e + 1]]``; a block
-    that lost nothing has none.
+    ``e = s * B + b``) the changed positions are ``positions[offsets[e]:offsets[e + 1]]`` (k of them,
+    ascending) and their S the k x k row-major ``schur[schur_offsets[e]:schur_offsets[e + 1]]``; a
+    block the set leaves as it is has none.
 
     Attributes
     ----------
@@ -223,25 +226,20 @@ class BlockCorrections:
     schur: np.ndarray
 
     def part(self, s: int, b: int) -> tuple[np.ndarray, np.ndarray]:
-        """Block b's lost positions (k,) under set s and their inverse (k, k)."""
+        """Block b's changed positions (k,) under set s and their S (k, k)."""
         e = s * self.n_blocks + b
         positions = self.positions[self.offsets[e]:self.offsets[e + 1]]
         schur = self.schur[self.schur_offsets[e]:self.schur_offsets[e + 1]]
         return positions, schur.reshape(positions.size, positions.size)
 
-    def groups(self, s: int):
-        """Set s's blocks that lost positions, grouped by how many: per group ``(blocks (n,),
-        positions (n, k), schur (n, k, k))``, so a group is corrected in one batched product."""
-        entries = s * self.n_blocks + np.arange(self.n_blocks)
-        counts = self.offsets[entries + 1] - self.offsets[entries]
-        for k in np.unique(counts[counts > 0]):
-            blocks = np.flatnonzero(counts == k)
-            positions = self.positions[self.offsets[entries[blocks]][:, None] + np.arange(k)]
-            schur = self.schur[self.schur_offsets[entries[blocks]][:, None] + np.arange(k * k)]
-            yield blocks, positions, schur.reshape(blocks.size, k, k)
+    @property
+    def max_changed(self) -> int:
+        """The most positions any block of any set changes (0 when none)."""
+        return int(np.diff(self.offsets).max(initial=0))
 
 
-def block_corrections(inverses: np.ndarray, rows: np.ndarray, row_present: np.ndarray) -> BlockCorrections:
+def block_corrections(inverses: np.ndarray, rows: np.ndarray, row_present: np.ndarray,
+                      row_added_variance: np.ndarray | None = None) -> BlockCorrections:
     """The :class:`BlockCorrections` of all-present inverse blocks for sets of present rows.
 
     Parameters
@@ -251,32 +249,55 @@ def block_corrections(inverses: np.ndarray, rows: np.ndarray, row_present: np.nd
     rows : (B, M) int array
         The marker rows of each block's positions, -1 for padding.
     row_present : (S, R) bool
-        Each set's present marker rows.
+        Each set's rows in the fit.
+    row_added_variance : (S, R) float array, optional
+        Variance each set adds to its present rows (>= 0; 0 leaves a row as it is). Default none.
     """
-    n_sets, n_blocks = row_present.shape[0], rows.shape[0]
-    valid = rows >= 0
-    lost = valid[None] & ~row_present[:, np.where(valid, rows, 0)]              # (S, B, M)
-    counts = lost.sum(axis=2).ravel()                                            # (S B,)
+    row_present = np.asarray(row_present, dtype=bool)
+    n_sets, n_rows = row_present.shape
+    n_blocks = rows.shape[0]
+    added = np.zeros(row_present.shape) if row_added_variance is None else np.asarray(row_added_variance, np.float64)
+    # Per set, the rows it changes, and 1 / d for each (0 for a lost row).
+    set_of, changed_row = np.nonzero(~row_present | (added > 0))
+    release = np.where(row_present[set_of, changed_row], 1.0 / np.where(added > 0, added, 1.0)[set_of, changed_row],
+                       0.0)
+    # Every (block, position) a row sits at, grouped by row, so each changed row expands to its blocks.
+    block_of, position_of = np.nonzero(rows >= 0)
+    by_row = np.argsort(rows[block_of, position_of], kind="stable")
+    block_of, position_of = block_of[by_row], position_of[by_row]
+    row_start = np.searchsorted(rows[block_of, position_of], np.arange(n_rows + 1))
+    repeats = np.diff(row_start)[changed_row]
+    first = np.repeat(np.cumsum(repeats) - repeats, repeats)
+    sites = np.repeat(row_start[changed_row], repeats) + np.arange(repeats.sum()) - first
+    entry = np.repeat(set_of, repeats) * n_blocks + block_of[sites]
+    position = position_of[sites]
+    release = np.repeat(release, repeats)
+    order = np.lexsort((position, entry))
+    entry, positions, release = entry[order], position[order].astype(np.int64), release[order]
+
+    counts = np.bincount(entry, minlength=n_sets * n_blocks)
     offsets = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
-    positions = np.nonzero(lost.reshape(n_sets * n_blocks, -1))[1].astype(np.int64)
     schur_offsets = np.concatenate([[0], np.cumsum(counts ** 2)]).astype(np.int64)
     schur = np.zeros(schur_offsets[-1])
-    # Blocks that lost as many positions are inverted as one stack.
+    # Blocks that changed as many positions are inverted as one stack.
     for k in np.unique(counts[counts > 0]):
         entries = np.flatnonzero(counts == k)
-        lost_k = positions[offsets[entries][:, None] + np.arange(k)]                               # (n, k)
-        kept = inverses[(entries % n_blocks)[:, None, None], lost_k[:, :, None], lost_k[:, None, :]]
-        schur[schur_offsets[entries][:, None] + np.arange(k * k)] = np.linalg.inv(kept).reshape(-1, k * k)
+        at = offsets[entries][:, None] + np.arange(k)                                              # (n, k)
+        changed = positions[at]
+        block = inverses[(entries % n_blocks)[:, None, None], changed[:, :, None], changed[:, None, :]]
+        block[:, np.arange(k), np.arange(k)] += release[at]
+        schur[schur_offsets[entries][:, None] + np.arange(k * k)] = np.linalg.inv(block).reshape(-1, k * k)
     return BlockCorrections(n_blocks, offsets, positions, schur_offsets, schur)
 
 
 @dataclass(frozen=True, eq=False)
 class Downdates:
-    """What S sets of missing markers change in the fit's all-present inverses.
+    """What S sets of present markers change in the fit's all-present inverses.
 
     Attributes
     ----------
     row_present : (S, 3J) bool
+        Each set's rows in the fit (measured or filled markers).
     global_ : BlockCorrections
         Of the global inverse, one block over all 3J rows.
     local : BlockCorrections
@@ -288,49 +309,61 @@ class Downdates:
     local: BlockCorrections
 
 
-def downdates(model: FitModel, masks: np.ndarray, full_global: np.ndarray, full_local: np.ndarray) -> Downdates:
+def downdates(model: FitModel, masks: np.ndarray, full_global: np.ndarray, full_local: np.ndarray,
+              added_variance: np.ndarray | None = None) -> Downdates:
     """The low-rank corrections (:class:`Downdates`) of sets of present markers.
 
     Parameters
     ----------
     model : FitModel
     masks : (S, J) bool
-        Sets of present markers.
+        Sets of markers in the fit.
     full_global : (3J, 3J) float array ; full_local : (J, M, M) float array
         :func:`fit_operators` with every marker present (the same variance and priors as the solve).
+    added_variance : (S, J, 3) float array, optional
+        Variance each set adds to its markers' coordinates (>= 0, dataset units squared): a filled
+        marker's is its estimate's variance beyond a measured one's. Default none.
 
     Returns
     -------
     Downdates
-        Its coefficients equal :func:`fit_operators` of each set up to rounding (tested).
+        Its coefficients equal those of :func:`fit_operators` for each set, with the variance
+        ``variance + added_variance``, up to rounding (tested).
     """
     row_present = np.repeat(np.atleast_2d(np.asarray(masks, dtype=bool)), 3, axis=1)
+    added = None if added_variance is None else np.asarray(added_variance, np.float64).reshape(row_present.shape)
     all_rows = np.arange(row_present.shape[1])[None]
-    return Downdates(row_present, block_corrections(full_global[None], all_rows, row_present),
-                     block_corrections(full_local, model.rows, row_present))
+    return Downdates(row_present, block_corrections(full_global[None], all_rows, row_present, added),
+                     block_corrections(full_local, model.rows, row_present, added))
+
+
+CORRECTION_CHUNK = 4096  # (frame, block) pairs corrected per batched product: bounds the gathered rows
 
 
 def corrected_products(inverses: np.ndarray, corrections: BlockCorrections, operator: np.ndarray,
                        y: np.ndarray) -> np.ndarray:
-    """``y`` (F, B, M), each frame's all-present products ``H_b x_b`` with ``x`` zero where its set
-    lost a row, corrected in place to the products with that set's inverses (:class:`BlockCorrections`)
-    and zero in its lost positions; ``inverses`` (B, M, M) are the all-present H_b."""
-    for o in np.unique(operator):
-        frames = np.flatnonzero(operator == o)
-        for blocks, lost, schur in corrections.groups(o):
-            part = y[np.ix_(frames, blocks)]                                          # (f, n, M)
-            part_lost = np.take_along_axis(part, lost[None], axis=2)                 # (f, n, k)
-            z = np.einsum("nab,fnb->fna", schur, part_lost)
-            part = part - np.einsum("nam,fna->fnm", inverses[blocks[:, None], lost], z)  # H_b[l, :]
-            np.put_along_axis(part, np.broadcast_to(lost[None], part_lost.shape), 0.0, axis=2)
-            y[np.ix_(frames, blocks)] = part
+    """``y`` (F, B, M), each frame's all-present products ``H_b x_b``, corrected in place to the
+    products with its set's inverses (:class:`BlockCorrections`); ``inverses`` (B, M, M) are the
+    all-present H_b. Lost rows come out zero only up to rounding (the callers zero them)."""
+    n_blocks = corrections.n_blocks
+    entries = np.asarray(operator)[:, None] * n_blocks + np.arange(n_blocks)                  # (F, B)
+    counts = corrections.offsets[entries + 1] - corrections.offsets[entries]
+    for k in np.unique(counts[counts > 0]):
+        frames, blocks = np.nonzero(counts == k)
+        for part in range(0, frames.size, CORRECTION_CHUNK):
+            f, b = frames[part:part + CORRECTION_CHUNK], blocks[part:part + CORRECTION_CHUNK]
+            e = entries[f, b]
+            changed = corrections.positions[corrections.offsets[e][:, None] + np.arange(k)]          # (n, k)
+            schur = corrections.schur[corrections.schur_offsets[e][:, None] + np.arange(k * k)].reshape(-1, k, k)
+            z = np.einsum("nab,nb->na", schur, y[f[:, None], b[:, None], changed])
+            y[f, b] -= np.einsum("nam,na->nm", inverses[b[:, None], changed], z)   # H_b[c, :] = H_b[:, c]^T
     return y
 
 
 def global_coefficients(full_global: np.ndarray, corrections: Downdates, operator: np.ndarray,
                         displacement: np.ndarray) -> np.ndarray:
     """Stage 2: ``beta`` of every frame: its set's inverse over the present rows applied to its
-    displacement, the all-present inverse corrected for what is missing (:class:`Downdates`).
+    displacement, the all-present inverse corrected for what is missing or filled (:class:`Downdates`).
 
     Parameters
     ----------
@@ -347,8 +380,10 @@ def global_coefficients(full_global: np.ndarray, corrections: Downdates, operato
     -------
     (F, 3J) float64, zero in missing rows
     """
-    y = np.where(corrections.row_present[operator], displacement, 0.0) @ full_global.T
-    return corrected_products(full_global[None], corrections.global_, operator, y[:, None, :])[:, 0]
+    present = corrections.row_present[operator]
+    y = np.where(present, displacement, 0.0) @ full_global.T
+    beta = corrected_products(full_global[None], corrections.global_, operator, y[:, None, :])[:, 0]
+    return np.where(present, beta, 0.0)
 
 
 def local_coefficients(model: FitModel, full_local: np.ndarray, corrections: Downdates, operator: np.ndarray,
@@ -371,8 +406,11 @@ def local_coefficients(model: FitModel, full_local: np.ndarray, corrections: Dow
     present = corrections.row_present[operator]
     misfit = np.where(present, displacement - global_prior ** 2 * beta @ model.gram, 0.0)  # b - A w_g, (F, 3J)
     padded = np.concatenate([misfit, np.zeros((misfit.shape[0], 1))], axis=1)
-    local_misfit = padded[:, np.where(model.rows >= 0, model.rows, -1)]   # (F, J, M)
-    return corrected_products(full_local, corrections.local, operator, _block_products(full_local, local_misfit))
+    local_rows = np.where(model.rows >= 0, model.rows, -1)
+    alpha = corrected_products(full_local, corrections.local, operator,
+                               _block_products(full_local, padded[:, local_rows]))
+    in_fit = np.concatenate([present, np.zeros((present.shape[0], 1), dtype=bool)], axis=1)[:, local_rows]
+    return np.where(in_fit, alpha, 0.0)
 
 
 def _block_products(blocks: np.ndarray, vectors: np.ndarray) -> np.ndarray:

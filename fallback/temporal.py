@@ -7,8 +7,9 @@ the most probable trajectory given the whole take, and its variance, which the f
 the markers' noise. ``q`` is chosen per marker by the take's own likelihood (marker motion differs
 a lot: the jaw's markers accelerate far more than the forehead's), and so is the noise when the
 user does not give it. Every setting is in seconds, never in frames, so a take at 30, 60 or
-120 Hz is filtered alike. Missing samples (NaN) are predicted through and stay missing in the
-output: the solve treats them as it treats any missing marker.
+120 Hz is filtered alike. Missing samples (NaN) are predicted through: they stay missing in the
+filtered markers, and the prediction and its variance are given beside them (``estimated``,
+``frame_variance``), with which the fit fills occlusions.
 """
 
 from __future__ import annotations
@@ -142,23 +143,23 @@ class FilteredMarkers:
         The measurement noise the filter assumed (given or estimated).
     motion : (J,) float64
         The white-acceleration density chosen for each marker.
-    interpolated : (F, J, 3) float64
-        The smoothed positions inside occlusion gaps too: the smoother's estimate from both sides of
-        a gap. NaN only before a marker's first and after its last present sample (no extrapolation).
-        A fit that uses them keeps the same markers from frame to frame, so a marker that drops out
-        or comes back does not change the solve at once.
+    estimated : (F, J, 3) float64
+        The smoother's estimate of every sample, occlusion gaps included: from both sides inside a
+        gap, predicted from the nearest side before a marker's first and after its last present
+        sample. NaN only for a marker never seen. A fit that uses them keeps the same markers from
+        frame to frame, so a marker that drops out or comes back does not change the solve at once.
     frame_variance : (F, J, 3) float64
-        The smoothed variance of every sample of ``interpolated`` (it grows toward a gap's middle),
-        > 0. Where the smoother's covariance recursion rounds it to zero or below (a gap right after
-        a marker's first sample, when the velocity is still vague: a difference of large numbers),
-        the measurement noise variance stands in.
+        The smoothed variance of every sample of ``estimated``: it grows toward a gap's middle and
+        away from a take's seen part. NaN where there is no estimate, and where the smoother's
+        covariance recursion rounds it to zero or below (a gap right after a marker's first
+        sample, when the velocity is still vague: a difference of large numbers).
     """
 
     markers: np.ndarray
     variance: np.ndarray
     noise_variance: np.ndarray
     motion: np.ndarray
-    interpolated: np.ndarray
+    estimated: np.ndarray
     frame_variance: np.ndarray
 
 
@@ -208,23 +209,16 @@ def filter_markers(markers: np.ndarray, noise_variance: np.ndarray, fps: float, 
     smoothed = smoothed.reshape(n_frames, n_markers, 3)
     smoothed_var = smoothed_var.reshape(n_frames, n_markers, 3)
     missing = np.isnan(markers).any(axis=2)
-    # Inside a marker's first-to-last present span the smoother interpolates; outside it would only
-    # extrapolate the last velocity, which is no estimate.
-    frames = np.arange(n_frames)[:, None]
-    seen_any = (~missing).any(axis=0)
-    first = np.where(seen_any, (~missing).argmax(axis=0), n_frames)
-    last = np.where(seen_any, n_frames - 1 - (~missing)[::-1].argmax(axis=0), -1)
-    interpolated = smoothed.copy()
-    interpolated[(frames < first) | (frames > last)] = np.nan
+    seen = (~missing).any(axis=0)      # a marker missing in every frame keeps its measurement noise
+    estimated = np.where(seen[None, :, None], smoothed, np.nan)
+    frame_variance = np.where(seen[None, :, None] & (smoothed_var > 0), smoothed_var, np.nan)
     smoothed[missing] = np.nan
     var = np.where(missing[..., None], np.nan, smoothed_var)
-    seen = (~missing).any(axis=0)      # a marker missing in every frame keeps its measurement noise
     variance = noise.copy()
     if seen.any():
         variance[seen] = np.nanmedian(var[:, seen], axis=0)
     return FilteredMarkers(markers=smoothed, variance=variance, noise_variance=noise, motion=motion,
-                           interpolated=interpolated,
-                           frame_variance=np.where(smoothed_var > 0, smoothed_var, noise[None]))
+                           estimated=estimated, frame_variance=frame_variance)
 
 
 def estimate_noise(markers: np.ndarray, fps: float, *, units_per_mm: float, depth_axis: int = 2,

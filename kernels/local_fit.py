@@ -68,29 +68,30 @@ def correction_kernel(inverses: wp.array3d(dtype=wp.float64), y: wp.array3d(dtyp
 
 def corrected_products(inverses: wp.array, rows: wp.array, frame_operator: wp.array, row_present: wp.array,
                        corrections: tuple, x: wp.array) -> wp.array:
-    """``out[f, b] = y_p - H_lp^T inv(H_ll) y_l`` with ``y = H_b x[f, rows[b]]`` over block b's kept
-    positions p and the positions l its frame's set lost (:func:`lgi_gpu.fallback.local_fit.corrected_products`).
+    """``out[f, b] = y - H_:c S y_c`` with ``y = H_b x[f, rows[b]]``, over the positions c its frame's set
+    changes (lost or given more variance) and zero in its rows not in the fit
+    (:func:`lgi_gpu.fallback.local_fit.corrected_products`, :class:`~lgi_gpu.fallback.local_fit.BlockCorrections`).
 
     Parameters
     ----------
     inverses : (B, M, M) float64 ; rows : (B, M) int32, -1 padded
     frame_operator : (F,) int32 ; row_present : (S, R) int32
-    corrections : (offsets (S B + 1,) int64, positions int64, schur_offsets (S B + 1,) int64, schur float64, max_lost)
+    corrections : (offsets (S B + 1,) int64, positions int64, schur_offsets (S B + 1,) int64, schur float64, max_changed)
         A :class:`lgi_gpu.fallback.local_fit.BlockCorrections` on the device (empty arrays padded to one
-        entry) and the most positions any block lost.
+        entry) and the most positions any block changes.
     x : (F, R) float64, zero in each frame's missing rows
 
     Returns
     -------
     (F, B, M) float64 on the inputs' device, zero in missing and padded positions
     """
-    offsets, positions, schur_offsets, schur, max_lost = corrections
+    offsets, positions, schur_offsets, schur, max_changed = corrections
     device = x.device
     shape = (x.shape[0], rows.shape[0], rows.shape[1])
     y = wp.empty(shape, dtype=wp.float64, device=device)
     wp.launch(block_product_kernel, dim=shape, inputs=[inverses, rows, x], outputs=[y], device=device)
-    z = wp.zeros((shape[0], shape[1], max(1, max_lost)), dtype=wp.float64, device=device)
-    if max_lost:
+    z = wp.zeros((shape[0], shape[1], max(1, max_changed)), dtype=wp.float64, device=device)
+    if max_changed:
         wp.launch(schur_kernel, dim=z.shape, inputs=[y, frame_operator, offsets, positions, schur_offsets, schur],
                   outputs=[z], device=device)
     out = wp.empty(shape, dtype=wp.float64, device=device)

@@ -465,7 +465,7 @@ class WarpStages:
             def blocks(part):
                 return (flat(part.offsets, np.int64, wp.int64), flat(part.positions, np.int64, wp.int64),
                         flat(part.schur_offsets, np.int64, wp.int64), flat(part.schur, np.float64, wp.float64),
-                        int(np.diff(part.offsets).max(initial=0)))
+                        part.max_changed)
 
             _RESIDENT[key] = {"row_present": self._up(_i32(corrections.row_present), wp.int32),
                               "global": blocks(corrections.global_), "local": blocks(corrections.local)}

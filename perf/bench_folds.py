@@ -29,7 +29,8 @@ Markers as in ``perf/heldout_benchmark.py``: the quality's noise per axis / alon
 runs of 0.5 s (15 frames at 30 Hz, 30 at 60 Hz). ``--frames N`` takes N frames of the 30 fps take in
 ``--windows`` contiguous windows; the 60 Hz run covers the same seconds (2N frames). Each window is
 solved on its own. The default solve runs as a user gets it (``SolveParams()``: the noise estimated
-from the take); the paper's with ``SolveParams(method="paper")``.
+from the take); ``fit-no-fill`` the same with ``gap_estimates=False`` (occluded markers left out instead of
+filled by the temporal filter's estimate); the paper's with ``SolveParams(method="paper")``.
 """
 
 from __future__ import annotations
@@ -69,6 +70,7 @@ TAKE_FPS = 30.0     # the shipped ARKit takes
 TAKES = ("S07-001", "alex_rom_4")
 QUALITIES = {"clean": (0.0, 0.0), "0.5/1 mm": (0.5, 1.0)}
 METHODS = {"fit": ("default solve", pipeline.SolveParams()),
+           "fit-no-fill": ("default solve, gaps not filled", pipeline.SolveParams(gap_estimates=False)),
            "paper": ("paper's solve", pipeline.SolveParams(method="paper"))}
 TAKE_SEED = {"S07-001": 11, "alex_rom_4": 12}
 GAP_SECONDS = 0.5           # mean occlusion, as the held-out benchmark's 15 frames at 30 Hz

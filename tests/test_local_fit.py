@@ -94,22 +94,15 @@ def test_noisy_markers_are_missed_by_about_the_noise_and_beat_the_raw_markers(sm
     assert np.sqrt(np.mean((surface - clean) ** 2)) < 0.7 * np.sqrt(np.mean((noisy - clean) ** 2))
 
 
-def test_downdates_give_the_coefficients_of_a_new_inverse(small_index):
-    """The low-rank corrections of the all-present inverses give, for every set of missing markers,
-    the coefficients that the inverses of that set computed afresh give."""
-    index = small_index
+def _check_downdates(index, masks, added=None):
+    """The corrections of sets of markers (missing ones, and with ``added`` filled ones of more
+    variance) give the coefficients that the inverses of each set computed afresh give."""
     model = pipeline.fit_model(index, 2)
     n = index.n_bundles
     rng = np.random.default_rng(2)
     variance = rng.uniform(1e-6, 1e-4, size=(n, 3))
     full = local_fit.fit_operators(model, np.ones(n, dtype=bool), variance, 0.3, 0.1)
-    neighbours = index.neighbours[index.neighbour_offsets[0]:index.neighbour_offsets[1]]
-    cases = [rng.random(n) < 0.2 for _ in range(3)]                      # random sets
-    cases.append(np.isin(np.arange(n), [0, neighbours[0]]))               # an adjacent pair
-    cases.append(np.isin(np.arange(n), np.concatenate([[0], neighbours])))  # a whole neighbourhood
-    cases.append(np.zeros(n, dtype=bool))                                 # none missing
-    masks = ~np.array(cases)
-    corrections = local_fit.downdates(model, masks, *full)
+    corrections = local_fit.downdates(model, masks, *full, added)
     operator = np.repeat(np.arange(len(masks)), 2)                        # two frames per set
     displacement = rng.normal(scale=0.05, size=(operator.size, 3 * n))
     beta = local_fit.global_coefficients(full[0], corrections, operator, displacement)
@@ -117,7 +110,8 @@ def test_downdates_give_the_coefficients_of_a_new_inverse(small_index):
     rows = model.rows
     for o, mask in enumerate(masks):
         frames = np.flatnonzero(operator == o)
-        new_global, new_local = local_fit.fit_operators(model, mask, variance, 0.3, 0.1)
+        set_variance = variance if added is None else variance + added[o]
+        new_global, new_local = local_fit.fit_operators(model, mask, set_variance, 0.3, 0.1)
         row_present = np.repeat(mask, 3)
         want_beta = np.where(row_present, displacement[frames], 0.0) @ new_global.T
         np.testing.assert_allclose(beta[frames], want_beta, atol=1e-9 * np.abs(want_beta).max())
@@ -125,10 +119,43 @@ def test_downdates_give_the_coefficients_of_a_new_inverse(small_index):
         padded = np.concatenate([misfit, np.zeros((frames.size, 1))], axis=1)[:, np.where(rows >= 0, rows, -1)]
         want_alpha = np.einsum("jmn,fjn->fjm", new_local, padded)
         np.testing.assert_allclose(alpha[frames], want_alpha, atol=1e-9 * np.abs(want_alpha).max())
-        lost = [corrections.local.part(o, j)[0] for j in range(n)]
-        touched = [np.flatnonzero((rows[j] >= 0) & ~row_present[np.where(rows[j] >= 0, rows[j], 0)]) for j in range(n)]
-        assert all(np.array_equal(a, b) for a, b in zip(lost, touched))   # only what the set lost is kept
-    assert corrections.global_.part(len(masks) - 1, 0)[0].size == 0
+        # Only what the set changes is kept: its lost rows and the filled ones.
+        changed_rows = ~row_present if added is None else ~row_present | (added[o].ravel() > 0)
+        kept = [corrections.local.part(o, j)[0] for j in range(n)]
+        touched = [np.flatnonzero((rows[j] >= 0) & changed_rows[np.where(rows[j] >= 0, rows[j], 0)]) for j in range(n)]
+        assert all(np.array_equal(a, b) for a, b in zip(kept, touched))
+    return corrections
+
+
+def _set_cases(index, rng):
+    n = index.n_bundles
+    neighbours = index.neighbours[index.neighbour_offsets[0]:index.neighbour_offsets[1]]
+    cases = [rng.random(n) < 0.2 for _ in range(3)]                      # random sets
+    cases.append(np.isin(np.arange(n), [0, neighbours[0]]))               # an adjacent pair
+    cases.append(np.isin(np.arange(n), np.concatenate([[0], neighbours])))  # a whole neighbourhood
+    cases.append(np.zeros(n, dtype=bool))                                 # none
+    return np.array(cases)
+
+
+def test_downdates_give_the_coefficients_of_a_new_inverse(small_index):
+    """Missing markers: every kind of set, against its inverses computed afresh."""
+    masks = ~_set_cases(small_index, np.random.default_rng(3))
+    corrections = _check_downdates(small_index, masks)
+    assert corrections.global_.part(len(masks) - 1, 0)[0].size == 0     # a full set changes nothing
+
+
+def test_downdates_of_filled_markers_give_the_coefficients_of_their_variance(small_index):
+    """Filled markers (in the fit with more variance) beside missing ones, every kind of set: the
+    corrections equal the inverses computed afresh with each set's variance."""
+    rng = np.random.default_rng(4)
+    n = small_index.n_bundles
+    filled = _set_cases(small_index, rng)
+    missing = np.array([rng.random(n) < 0.1 for _ in filled]) & ~filled
+    added = np.where(filled[..., None], rng.uniform(1e-6, 1e-2, size=filled.shape + (3,)), 0.0)
+    added[0, :, 1] = 0.0                                                  # a marker filled on some axes only
+    corrections = _check_downdates(small_index, ~missing, added)
+    # Set 0's global block changes every row of its missing markers and two of each filled one's three.
+    assert corrections.global_.part(0, 0)[0].size == 3 * missing[0].sum() + 2 * filled[0].sum()
 
 
 @pytest.mark.parametrize("params", [pipeline.SolveParams(), EXACT, pipeline.SolveParams(method="paper")],
@@ -251,13 +278,21 @@ def test_smoother_equals_the_kalman_recursion_it_writes_out():
 # Kernels against the oracle
 # ---------------------------------------------------------------------------------------------
 
-def _stage_inputs(index, markers, variance, priors=(0.3, 0.1)):
-    """The fit stages' inputs as the solve builds them: the all-present inverses, each set's corrections."""
+def _stage_inputs(index, markers, variance, priors=(0.3, 0.1), filled=0.1, seed=0):
+    """The fit stages' inputs as the solve builds them: the all-present inverses and each set's
+    corrections, a ``filled`` fraction of the present markers given more variance (as occlusions
+    the temporal filter fills are)."""
     model = pipeline.fit_model(index, 2)
     present = ~np.isnan(markers).any(axis=2)
-    masks, operator = np.unique(present, axis=0, return_inverse=True)
+    rng = np.random.default_rng(seed)
+    added = np.where((present & (rng.random(present.shape) < filled))[..., None],
+                     rng.uniform(0.1, 10.0, size=markers.shape) * variance.mean(), 0.0)
+    keys = np.concatenate([present, added.reshape(present.shape[0], -1)], axis=1)
+    sets, operator = np.unique(keys, axis=0, return_inverse=True)
+    masks = sets[:, :index.n_bundles] > 0
     full_global, full_local = local_fit.fit_operators(model, np.ones(index.n_bundles, dtype=bool), variance, *priors)
-    corrections = local_fit.downdates(model, masks, full_global, full_local)
+    corrections = local_fit.downdates(model, masks, full_global, full_local,
+                                      sets[:, index.n_bundles:].reshape(-1, index.n_bundles, 3))
     displacement = np.where(present[..., None], markers - model.rest[None], 0.0).reshape(markers.shape[0], -1)
     return model, masks, operator.ravel(), full_global, full_local, corrections, displacement
 
@@ -267,6 +302,7 @@ def _check_stage_parity(index, markers, variance, warp_device):
     warp = get_backend(f"warp-{warp_device}")
     model, masks, operator, full_global, full_local, corrections, disp = _stage_inputs(index, markers, variance)
     assert corrections.local.positions.size and corrections.global_.positions.size  # the corrections are read
+    assert corrections.global_.positions.size > (~corrections.row_present).sum()     # filled rows among them
     beta = oracle.global_coefficients(full_global, corrections, operator, disp)
     np.testing.assert_allclose(warp.global_coefficients(full_global, corrections, operator, disp), beta, rtol=1e-9,
                                atol=1e-9 * np.abs(beta).max())
@@ -301,6 +337,7 @@ def test_whole_fit_solve_matches_the_oracle(small_index, warp_device):
     markers = _random_markers(small_index, 12, seed=10, missing=0.1)
     params = pipeline.SolveParams(noise_mm=(0.2, 0.4))
     want = pipeline.solve(small_index, markers, params=params)
+    assert np.isfinite(want.fitted_markers[~want.present]).any()          # occlusions filled: those sets too
     got = pipeline.solve(small_index, markers, params=params, backend=f"warp-{warp_device}")
     assert np.abs(got.vertices - want.vertices).max() < 1e-9
 
@@ -363,6 +400,27 @@ def test_lgi_solve_runs_the_default_and_the_paper_solve(small_index, tmp_path, c
         assert str(data["method"]) == "paper" and (data["simplex"][present] >= 0).all()
 
 
+def test_lgi_solve_fills_occlusions_unless_told_not_to(small_index, tmp_path, capsys):
+    from lgi_gpu.core.index import save_index
+    from lgi_gpu.io.markers import write_markers
+
+    index_path = save_index(small_index, tmp_path / "index.npz")
+    markers = _smooth_take(small_index, 40, 30.0, seed=3)
+    markers[10:20, 1] = np.nan
+    take = tmp_path / "take.npz"
+    write_markers(take, markers, [str(n) for n in small_index.bundle_names])
+    fitted = {}
+    for flags in ([], ["--no-gap-estimates"]):
+        out = tmp_path / f"fit{len(flags)}.npz"
+        code, _, err = _cli(capsys, ["solve", "--index", index_path, "--markers", take, "--out", out,
+                                     "--noise-mm", "0.2,0.2", "--quiet", *flags])
+        assert code == 0, err
+        with np.load(out, allow_pickle=False) as data:
+            assert not data["present"][10:20, 1].any()
+            fitted[len(flags)] = data["fitted_markers"][10:20, 1]
+    assert np.isfinite(fitted[0]).all() and np.isnan(fitted[1]).all()
+
+
 @pytest.mark.parametrize("value", ["nan,1", "-1,0.5", "1,2,3", "loud"])
 def test_lgi_solve_refuses_a_noise_that_is_not_one(small_index, tmp_path, capsys, value):
     from lgi_gpu.core.index import save_index
@@ -378,3 +436,57 @@ def test_a_marker_missing_in_every_frame_is_solved_without(small_index):
     markers[:, 2] = np.nan
     result = pipeline.solve(small_index, markers, params=pipeline.SolveParams(noise_mm=(0.1, 0.2)))
     assert np.isfinite(result.vertices).all() and not result.present[:, 2].any()
+
+
+# ---------------------------------------------------------------------------------------------
+# Occlusions filled by the temporal filter
+# ---------------------------------------------------------------------------------------------
+
+def _smooth_take(index, n_frames, fps, seed):
+    """A face moving smoothly through the dataset's bundle clouds (positive weights, slow sines)."""
+    rng = np.random.default_rng(seed)
+    points = index.bundle_points
+    t = np.arange(n_frames) / fps
+    phase, freq = rng.uniform(0, 6, points.shape[0]), rng.uniform(0.3, 1.0, points.shape[0])
+    weights = np.exp(2 * np.sin(2 * np.pi * freq[None] * t[:, None] + phase[None]))
+    return np.einsum("fs,sjc->fjc", weights / weights.sum(axis=1, keepdims=True), points)
+
+
+def _largest_acceleration_beyond(vertices, reference):
+    """(F - 2,) per frame, the largest vertex second difference of ``vertices`` beyond ``reference``'s."""
+    return np.linalg.norm(np.diff(vertices, 2, axis=0) - np.diff(reference, 2, axis=0), axis=2).max(axis=1)
+
+
+def test_a_marker_dropping_out_and_coming_back_does_not_pop(small_index):
+    """With the gap filled by the filter's estimate, the surface's acceleration where a marker drops
+    out and comes back, beyond that of the same take solved with the marker seen throughout, is at
+    most half what it is with the marker left out (measured: 0.27-0.46x at 0.02-0.5 mm noise)."""
+    fps, j = 30.0, small_index.n_bundles // 2
+    truth = _smooth_take(small_index, 60, fps, seed=0)
+    markers = truth + np.random.default_rng(7).normal(scale=0.02, size=truth.shape)   # 0.2 mm (cm data)
+    gapped = markers.copy()
+    gapped[20:30, j] = np.nan
+    edges = [18, 19, 27, 28]          # second differences centred on frames 19, 20, 28 and 29
+    pops = {}
+    for fill in (True, False):
+        params = pipeline.SolveParams(noise_mm=(0.2, 0.2), gap_estimates=fill)
+        seen = pipeline.solve(small_index, markers, params=params, fps=fps)
+        result = pipeline.solve(small_index, gapped, params=params, fps=fps)
+        pops[fill] = _largest_acceleration_beyond(result.vertices, seen.vertices)[edges].max()
+        assert not result.present[20:30, j].any() and np.all(result.residual[20:30, j] == 0)
+        assert np.isfinite(result.fitted_markers[20:30, j]).all() == fill     # what the fit used
+    assert pops[True] < 0.5 * pops[False], pops
+
+
+def test_a_gap_at_the_take_end_is_filled_while_the_estimate_is_sure(small_index):
+    """The estimate past a marker's last sample grows less sure frame by frame; the fit uses it up to
+    FILL_MAX_MM of standard deviation and leaves the marker out after."""
+    fps, j = 30.0, 1
+    markers = _smooth_take(small_index, 90, fps, seed=1)
+    markers += np.random.default_rng(2).normal(scale=0.02, size=markers.shape)
+    markers[30:, j] = np.nan
+    result = pipeline.solve(small_index, markers, params=pipeline.SolveParams(noise_mm=(0.2, 0.2)), fps=fps)
+    filled = np.isfinite(result.fitted_markers[30:, j]).all(axis=1)
+    assert filled[0] and not filled[-1]
+    assert np.all(np.diff(filled.astype(int)) <= 0)                     # one run from the gap's start
+    assert np.isfinite(result.vertices).all()

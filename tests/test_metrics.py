@@ -154,9 +154,9 @@ def test_dominated_vertices_finds_the_region_one_shape_moves_most():
         dominated_vertices(shapes, [3], min_displacement=0.02)
 
 
-def test_temporal_filter_interpolates_inside_gaps_and_never_extrapolates():
-    # The solve's marker filter (fallback/temporal.py), whose gap estimates the fold benchmark studies:
-    # one marker moving at constant velocity 1 cm/s with 0.01 cm noise, missing in frames 0-4
+def test_temporal_filter_estimates_gaps_and_ends_with_growing_variance():
+    # The solve's marker filter (fallback/temporal.py), whose gap estimates the fit fills occlusions
+    # with: one marker moving at constant velocity 1 cm/s with 0.01 cm noise, missing in frames 0-4
     # (before it is first seen), 20-29 (an occlusion) and 55-59 (after it is last seen).
     from lgi_gpu.fallback.temporal import filter_markers
 
@@ -170,21 +170,24 @@ def test_temporal_filter_interpolates_inside_gaps_and_never_extrapolates():
     noisy[missing] = np.nan
     out = filter_markers(noisy, np.full(3, 0.01 ** 2), fps)
     assert np.isnan(out.markers[missing]).all() and np.isfinite(out.markers[~missing]).all()
-    inside = np.zeros(n, dtype=bool)
-    inside[5:55] = True
-    assert np.isnan(out.interpolated[~inside]).all() and np.isfinite(out.interpolated[inside]).all()
-    assert np.array_equal(out.interpolated[~missing], out.markers[~missing])
+    assert np.isfinite(out.estimated).all() and np.isfinite(out.frame_variance).all()
+    assert np.array_equal(out.estimated[~missing], out.markers[~missing])
     # Across the occlusion the estimate follows the line: within a few noise deviations (the smoother
     # interpolates the velocity measured on both sides; a held last position would be 0.3 cm off).
     gap = slice(20, 30)
-    assert np.abs(out.interpolated[gap, 0, 0] - clean[gap, 0, 0]).max() < 0.03
+    assert np.abs(out.estimated[gap, 0, 0] - clean[gap, 0, 0]).max() < 0.03
     # Its uncertainty grows toward the middle of the gap and is larger there than where observed.
-    gap_std = np.sqrt(out.frame_variance[gap, 0, 0])
-    assert gap_std.argmax() in (4, 5)
-    assert gap_std.min() > np.sqrt(out.frame_variance[10, 0, 0])
+    std = np.sqrt(out.frame_variance[:, 0, 0])
+    assert std[gap].argmax() in (4, 5)
+    assert std[gap].min() > std[10]
+    # Before the first and after the last sample the estimate is the line extended, less sure the
+    # farther it reaches (a held position would be 0.17 cm off five frames out).
+    ends = np.r_[0:5, 55:60]
+    assert np.abs(out.estimated[ends, 0, 0] - clean[ends, 0, 0]).max() < 0.05
+    assert np.all(np.diff(std[:6]) < 0) and np.all(np.diff(std[54:]) > 0)
 
 
-def test_temporal_filter_gap_variance_stays_positive_after_a_single_first_sample():
+def test_temporal_filter_gives_no_variance_where_its_recursion_rounds_below_zero():
     # Seen once, then missing for four frames: the velocity is still vague across the gap and the
     # smoother's covariance recursion (a difference of large numbers) rounds the variance of the last
     # gap frame below zero at the smallest motion density (measured: -7.5e-5 at frame 4).
@@ -198,6 +201,7 @@ def test_temporal_filter_gap_variance_stays_positive_after_a_single_first_sample
     markers = np.zeros((n, 1, 3))
     markers[:, 0, :] = z
     out = filter_markers(markers, np.full(3, 0.025 ** 2), fps, motion_grid=np.array([0.1]))
-    assert np.all(out.frame_variance > 0)
-    assert np.allclose(out.frame_variance[4, 0], 0.025 ** 2)   # the noise variance stands in
-    assert np.isfinite(out.interpolated[1:5]).all()
+    assert np.isnan(out.frame_variance[4, 0]).all()           # no variance: the fit will not fill it
+    keep = np.ones(n, dtype=bool)
+    keep[4] = False
+    assert np.all(out.frame_variance[keep] > 0)

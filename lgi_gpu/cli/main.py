@@ -90,7 +90,8 @@ def solve_params(args):
     """SolveParams from ``lgi solve``'s options."""
 
     return SolveParams(method=args.method, noise_mm=args.noise_mm, depth_axis=args.depth_axis,
-                       temporal_filter=args.temporal_filter, temporal_weight=args.temporal_weight)
+                       temporal_filter=args.temporal_filter, gap_estimates=args.gap_estimates,
+                       temporal_weight=args.temporal_weight)
 
 
 def noise_option(text: str):

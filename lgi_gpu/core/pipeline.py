@@ -18,8 +18,9 @@ fit (``SolveParams.method = "fit"``, :mod:`lgi_gpu.fallback.local_fit`)::
 
     markers (F, J, 3), NaN = missing
       -> noise: given, or estimated from the take (Kalman likelihood)
-      -> temporal filter: Kalman + RTS smoother per marker, its motion chosen by likelihood
-      -> per set of present markers: the global and local inverses (host, float64, cached)
+      -> temporal filter: Kalman + RTS smoother per marker, its motion chosen by likelihood;
+         occlusions filled with its estimate, weighted by the estimate's variance
+      -> per set of fitted markers: the corrections of the all-present inverses (host, float64)
       -> global coefficients: a ridge fit of every shape to every marker
       -> local coefficients: per bundle, every shape fitted to its neighbourhood's markers
       -> natural-neighbour blend of the local fits into dense meshes
@@ -118,6 +119,10 @@ class SolveParams:
         The capture's depth axis (0, 1 or 2) in dataset coordinates. "fit" only.
     temporal_filter : bool
         Smooth the markers over time before the fit ("fit" only; needs the frame rate).
+    gap_estimates : bool
+        With the temporal filter: fit an occluded marker at the filter's estimate, weighted by that
+        estimate's variance (growing into the gap), so a marker dropping out or coming back fades
+        out and in instead of changing the surface at once. Off: missing markers are left out.
     global_prior, local_prior : float
         Prior standard deviation of a shape weight in the global fit, and of a bundle's deviation
         from it. Chosen on the held-out take alex_rom_4 (``perf/heldout_benchmark.py``).
@@ -134,6 +139,7 @@ class SolveParams:
     noise_mm: tuple | None = None
     depth_axis: int = 2
     temporal_filter: bool = True
+    gap_estimates: bool = True
     global_prior: float = 0.03
     local_prior: float = 0.01
     rings: int = 2
@@ -520,7 +526,7 @@ def blend_take(stages: SolveStages, mesh, geometry: LocalGeometry, present: np.n
 
 
 def blend_by_set(dense: np.ndarray, masks: np.ndarray, set_of_frame: np.ndarray, chunk_frames: int, neutral,
-                 blend_set, *, progress: bool = False) -> None:
+                 blend_set, *, progress: bool = False, bar=None) -> None:
     """The blend loop of both solves: one stitching per set of present markers, frames in chunks.
 
     Parameters
@@ -536,9 +542,15 @@ def blend_by_set(dense: np.ndarray, masks: np.ndarray, set_of_frame: np.ndarray,
         Frames with no marker at all are the neutral: nothing to reconstruct from.
     blend_set : callable
         ``mask (J,) -> (chunk frame ids -> (f, V, 3))``, called once per set with a marker.
+    progress : bool
+        Show a bar over the frames.
+    bar : tqdm, optional
+        A bar of the caller's to advance instead (left open).
     """
-    bar = tqdm(total=dense.shape[0], disable=not progress, leave=False, mininterval=0.5, desc="blending",
-               unit="frame")
+    own_bar = bar is None
+    if own_bar:
+        bar = tqdm(total=dense.shape[0], disable=not progress, leave=False, mininterval=0.5, desc="blending",
+                   unit="frame")
     for m, mask in enumerate(masks):
         frames = np.flatnonzero(set_of_frame == m)
         if not mask.any():
@@ -549,7 +561,8 @@ def blend_by_set(dense: np.ndarray, masks: np.ndarray, set_of_frame: np.ndarray,
         for chunk in np.array_split(frames, -(-frames.size // chunk_frames)):
             dense[chunk] = blend_chunk(chunk)
             bar.update(chunk.size)
-    bar.close()
+    if own_bar:
+        bar.close()
 
 
 def solve(index: LgiIndex, markers, *, backend: str | SolveStages = "numpy", params: SolveParams | None = None,
@@ -605,6 +618,12 @@ SHORT_TAKE_NOISE_MM = (0.3, 0.6)
 NOISE_FLOOR_MM = 0.01
 OPERATOR_CACHE_SIZE = 4  # noise levels whose all-present fit inverses (~50 MB each on the ICT face) are kept
 FIT_BLEND_CHUNK_FRAMES = 64  # frames per blend_fit call: bounds memory, paces the progress bar
+FIT_CHUNK_FRAMES = 512  # frames per pass of the coefficient stages: bounds alpha (F, J, M), ~120 MB on the ICT face
+# An occluded marker is filled while the filter's estimate of it is surer than this (mm, standard
+# deviation, any axis). Past it the estimate weighs under ~1/25 of a measured marker's pull where
+# the fit's own prediction is within a millimetre, so leaving it out there changes the surface by
+# little; and a prediction that far out is no estimate to show in the result.
+FILL_MAX_MM = 5.0
 
 
 def fit_model(index: LgiIndex, rings: int) -> local_fit.FitModel:
@@ -691,6 +710,35 @@ def marker_noise_mm(stages: SolveStages, markers: np.ndarray, params: SolveParam
                                    chains=stages)
 
 
+def fill_occlusions(present: np.ndarray, filtered: temporal.FilteredMarkers, params: SolveParams):
+    """The markers the fit uses with occlusions filled by the temporal filter's estimate.
+
+    Parameters
+    ----------
+    present : (F, J) bool
+    filtered : FilteredMarkers
+    params : SolveParams
+
+    Returns
+    -------
+    fitted : (F, J, 3) float64
+        The filtered markers, and where a marker is missing its estimate while that is surer than
+        :data:`FILL_MAX_MM`; NaN elsewhere.
+    in_fit : (F, J) bool
+        Present or filled.
+    added_variance : (F, J, 3) float64
+        A filled sample's variance beyond the filtered markers' (``filtered.variance``), >= 0; zero
+        for a present sample and where nothing is filled.
+    """
+    limit = (FILL_MAX_MM * params.units_per_mm) ** 2
+    with np.errstate(invalid="ignore"):
+        sure = np.all(filtered.frame_variance <= limit, axis=2)       # NaN (no estimate) compares False
+    filled = ~present & sure & np.isfinite(filtered.estimated).all(axis=2)
+    fitted = np.where(filled[..., None], filtered.estimated, filtered.markers)
+    added = np.where(filled[..., None], np.maximum(filtered.frame_variance - filtered.variance[None], 0.0), 0.0)
+    return fitted, present | filled, added
+
+
 def solve_fit(stages: SolveStages, index: LgiIndex, markers: np.ndarray, params: SolveParams, *, fps: float,
               progress: bool = False, vertices: bool = True) -> SolveResult:
     """The neighbourhood fit (``SolveParams.method == "fit"``) of validated markers; see :func:`solve`."""
@@ -700,57 +748,78 @@ def solve_fit(stages: SolveStages, index: LgiIndex, markers: np.ndarray, params:
     exact = noise_mm == (0.0, 0.0)
     noise_variance = fit_variance(noise_mm, n_bundles, params)
 
-    # Temporal filter: the markers smoothed over the take, and their variance after smoothing.
-    fitted = markers
+    # Temporal filter: the markers smoothed over the take, their variance after smoothing, and the
+    # occlusions filled with its estimate (each filled sample's own variance added).
+    fitted, in_fit, added = markers, present, np.zeros(markers.shape)
     variance = noise_variance
     if params.temporal_filter and not exact and n_frames >= 3 and present.any():
         filtered = temporal.filter_markers(markers, noise_variance, fps, chains=stages)
         fitted, variance = filtered.markers, filtered.variance
+        if params.gap_estimates:
+            fitted, in_fit, added = fill_occlusions(present, filtered, params)
     variance = variance + (NOISE_FLOOR_MM * params.units_per_mm) ** 2
 
     model = fit_model(index, params.rings)
-    masks, operator = np.unique(present, axis=0, return_inverse=True)
-    operator = operator.ravel()
-    # Stage: the all-present inverses and each set's corrections (host, float64).
     full_global, full_local = all_present_operators(model, variance, params)
-    corrections = local_fit.downdates(model, masks, full_global, full_local)
-    displacement = np.where(present[..., None], fitted - model.rest[None], 0.0).reshape(n_frames, 3 * n_bundles)
-    # Stages: global, then local coefficients of every frame.
-    beta = stages.global_coefficients(full_global, corrections, operator, displacement)
-    alpha = stages.local_coefficients(model, full_local, corrections, operator, displacement, beta,
-                                      params.global_prior)
-
-    # Stage: the natural-neighbour blend, one call per set of present markers.
+    displacement = np.where(in_fit[..., None], fitted - model.rest[None], 0.0).reshape(n_frames, 3 * n_bundles)
     dense = np.zeros((n_frames if vertices else 0, index.n_vertices, 3))
-    residual = np.zeros((n_frames, n_bundles, 3))
     if vertices:
-        prepare_present_weights(index, present, stages)
-
-        def blend_set(mask):
-            offsets, bundles, weights = present_weights(index, mask)
-            stitch = sp.csr_matrix((weights, bundles, offsets), shape=(index.n_vertices, n_bundles))
-
-            def blend_chunk(chunk):
-                chunk_dense = np.asarray(stages.blend_fit(model, beta[chunk], alpha[chunk], params.global_prior,
-                                                          params.local_prior, index.neutral, offsets, bundles,
-                                                          weights), dtype=np.float64)
-                if exact:
-                    # Exact markers: carry what the noise floor left, so the surface passes through
-                    # each present marker (its triangle is stitched to it alone).
-                    surface = _bundle_points(index, chunk_dense)
-                    carried = np.where(mask[None, :, None], markers[chunk] - surface, 0.0)   # (f, J, 3)
-                    spread = stitch @ carried.transpose(1, 0, 2).reshape(n_bundles, -1)
-                    chunk_dense = chunk_dense + spread.reshape(index.n_vertices, chunk.size, 3).transpose(1, 0, 2)
-                return chunk_dense
-            return blend_chunk
-
-        blend_by_set(dense, masks, operator, FIT_BLEND_CHUNK_FRAMES, index.neutral, blend_set, progress=progress)
-        residual = np.where(present[..., None], markers - _bundle_points(index, dense), 0.0)
+        prepare_present_weights(index, in_fit, stages)   # every stitching the take needs, in one pass
+    bar = tqdm(total=n_frames, disable=not (progress and vertices), leave=False, mininterval=0.5, desc="blending",
+               unit="frame")
+    for start in range(0, n_frames, FIT_CHUNK_FRAMES):
+        chunk = slice(start, min(start + FIT_CHUNK_FRAMES, n_frames))
+        # Stage: each set's corrections of the all-present inverses (host, float64). A set is the
+        # markers in the fit and the variance added to the filled ones (mostly one set per frame
+        # inside an occlusion, as the filled variance changes from frame to frame).
+        keys = np.concatenate([in_fit[chunk], added[chunk].reshape(-1, 3 * n_bundles)], axis=1)
+        sets, operator = np.unique(keys, axis=0, return_inverse=True)
+        corrections = local_fit.downdates(model, sets[:, :n_bundles] > 0, full_global, full_local,
+                                          sets[:, n_bundles:].reshape(-1, n_bundles, 3))
+        operator = operator.ravel()
+        # Stages: global, then local coefficients of every frame.
+        beta = stages.global_coefficients(full_global, corrections, operator, displacement[chunk])
+        alpha = stages.local_coefficients(model, full_local, corrections, operator, displacement[chunk], beta,
+                                          params.global_prior)
+        if vertices:
+            # Stage: the natural-neighbour blend, one stitching per set of markers in the fit.
+            _blend_fit_chunk(stages, index, model, params, dense[chunk], markers[chunk], present[chunk],
+                             in_fit[chunk], beta, alpha, exact, bar)
+    bar.close()
+    residual = (np.where(present[..., None], markers - _bundle_points(index, dense), 0.0) if vertices
+                else np.zeros((n_frames, n_bundles, 3)))
     return SolveResult(simplex=np.full((n_frames, n_bundles), -1, dtype=np.int64),
                        shape_ids=np.zeros((n_frames, n_bundles, 4), dtype=np.int64),
                        weights=np.tile(np.array([1.0, 0.0, 0.0, 0.0]), (n_frames, n_bundles, 1)),
                        inside=np.zeros((n_frames, n_bundles), dtype=bool), residual=residual, present=present,
-                       vertices=dense, method="fit", noise_mm=noise_mm, fitted_markers=fitted)
+                       vertices=dense, method="fit", noise_mm=noise_mm,
+                       fitted_markers=np.where(in_fit[..., None], fitted, np.nan))
+
+
+def _blend_fit_chunk(stages, index, model, params, dense, markers, present, in_fit, beta, alpha, exact, bar):
+    """The blend stage of :func:`solve_fit` for one chunk of frames, into ``dense`` (f, V, 3)."""
+    n_bundles = index.n_bundles
+    masks, stitching_of_frame = np.unique(in_fit, axis=0, return_inverse=True)
+
+    def blend_set(mask):
+        offsets, bundles, weights = present_weights(index, mask)
+        stitch = sp.csr_matrix((weights, bundles, offsets), shape=(index.n_vertices, n_bundles))
+
+        def blend_chunk(frames):
+            chunk_dense = np.asarray(stages.blend_fit(model, beta[frames], alpha[frames], params.global_prior,
+                                                      params.local_prior, index.neutral, offsets, bundles,
+                                                      weights), dtype=np.float64)
+            if exact:
+                # Exact markers: carry what the noise floor left, so the surface passes through
+                # each present marker (its triangle is stitched to it alone).
+                surface = _bundle_points(index, chunk_dense)
+                carried = np.where(present[frames][..., None], markers[frames] - surface, 0.0)   # (f, J, 3)
+                spread = stitch @ carried.transpose(1, 0, 2).reshape(n_bundles, -1)
+                chunk_dense = chunk_dense + spread.reshape(index.n_vertices, frames.size, 3).transpose(1, 0, 2)
+            return chunk_dense
+        return blend_chunk
+
+    blend_by_set(dense, masks, stitching_of_frame.ravel(), FIT_BLEND_CHUNK_FRAMES, index.neutral, blend_set, bar=bar)
 
 
 def _bundle_points(index: LgiIndex, vertices: np.ndarray) -> np.ndarray:
