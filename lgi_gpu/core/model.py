@@ -329,7 +329,8 @@ class SolveResult:
     noise_mm : (float, float) or None
         "fit": the marker noise assumed (mm, across and along depth), given or estimated.
     fitted_markers : (N, J, 3) float array or None
-        "fit": the markers the fit used (after the temporal filter), NaN where missing.
+        "fit": the markers the fit used (after the temporal filter): where ``present`` is False, the
+        filter's estimate it filled the occlusion with, or NaN where it filled none.
     """
 
     simplex: np.ndarray
