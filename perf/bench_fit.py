@@ -15,7 +15,9 @@ Rows, each the best of ``--repeat`` after a warm-up (Warp's compile is not count
   each set's corrections on the host, the three fit stages on the backend, the meshes down - on all
   markers, and with 3% of the samples missing in runs (every new set of present markers then costs
   its small corrections, ``lgi_gpu.fallback.local_fit.downdates``, and a re-weighting of the
-  stitching, cached within the take);
+  stitching, cached within the take); the occlusions filled with the filter's estimate (the default:
+  a set per frame inside a gap, as each filled sample has its own variance) and left out
+  (``gap_estimates=False``);
 * kernels alone: the three fit stages on one set of present markers with their inputs already on
   the device and the meshes left there (Warp backends only): what the GPU itself sustains.
 """
@@ -40,6 +42,7 @@ from pathlib import Path  # noqa: E402
 from bench_backends import cached_index, take_markers  # noqa: E402
 
 PARAMS = pipeline.SolveParams(noise_mm=(0.5, 1.0))
+LEFT_OUT = pipeline.SolveParams(noise_mm=(0.5, 1.0), gap_estimates=False)   # occluded markers not filled
 
 
 def log(message):
@@ -122,10 +125,11 @@ def main(argv=None) -> int:
             if name.startswith("warp") and not warp_available(device):
                 log(f"{name}: not available here, skipped")
                 continue
-            for label, markers in (("all markers", noisy), ("3% missing in runs", gappy)):
-                pipeline.solve(index, markers[:8], backend=name, params=PARAMS)  # compile, fit model
+            for label, markers, params in (("all markers", noisy, PARAMS), ("3% missing in runs", gappy, PARAMS),
+                                           ("3% missing in runs, gaps left out", gappy, LEFT_OUT)):
+                pipeline.solve(index, markers[:8], backend=name, params=params)  # compile, fit model
                 pipeline.clear_weight_cache()
-                seconds = best_of(args.repeat, lambda: pipeline.solve(index, markers, backend=name, params=PARAMS))
+                seconds = best_of(args.repeat, lambda: pipeline.solve(index, markers, backend=name, params=params))
                 n_sets = np.unique(~np.isnan(markers).any(axis=2), axis=0).shape[0]
                 rows.append({"shapes": n_shapes, "backend": name, "what": f"whole solve, {label} ({n_sets} sets)",
                              "frames": args.frames, "fps": args.frames / seconds})

@@ -97,7 +97,7 @@ def test_naive_chunks_differ_from_the_whole_take(small_index):
     assert differs > 0
 
 
-def test_settings_and_fingerprints(small_index):
+def test_settings_and_fingerprints(small_index, monkeypatch):
     assert batch.BatchSettings(backend="warp-cuda").num_gpus == 1.0
     assert batch.BatchSettings(backend="numpy").num_gpus == 0.0
     with pytest.raises(ValueError, match="backend"):
@@ -117,7 +117,11 @@ def test_settings_and_fingerprints(small_index):
     assert one != batch.solve_fingerprint(base, markers + 1e-9, PAPER_BATCH)
     assert one != batch.solve_fingerprint(base, markers, batch.BatchSettings(method="paper", temporal_weight=0.02))
     assert one != batch.solve_fingerprint("other index", markers, PAPER_BATCH)
-    assert one != batch.solve_fingerprint(base, markers, batch.BatchSettings())  # the default solve, the fit
+    fit = batch.solve_fingerprint(base, markers, batch.BatchSettings())
+    assert one != fit  # the default solve, the fit
+    # A solve default that changes (here the occlusion fill) changes the fingerprint: such outputs are solved again.
+    monkeypatch.setattr(batch.BatchSettings, "solve_params", lambda self: SolveParams(gap_estimates=False))
+    assert fit != batch.solve_fingerprint(base, markers, batch.BatchSettings())
     with pytest.raises(ValueError, match="split the paper's solve only"):
         batch.BatchSettings(chunk_frames=2)  # the fit filters each take whole
     with pytest.raises(ValueError, match="method"):

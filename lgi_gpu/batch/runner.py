@@ -331,9 +331,9 @@ def solve_fingerprint(index_print: str, markers: np.ndarray, settings: BatchSett
     Chunking, retries and GPUs per task are left out: they do not change the result.
     """
 
+    # Every SolveParams field, defaults included: an output solved under other defaults is solved again.
     return fingerprint_arrays(np.asarray(markers, dtype=np.float64),
-                              extra=f"{index_print}|method={settings.method}|backend={settings.backend}|"
-                                    f"temporal_weight={float(settings.temporal_weight)!r}")
+                              extra=f"{index_print}|{settings.solve_params()!r}|backend={settings.backend}")
 
 
 def _npz_member_shape(archive: zipfile.ZipFile, key: str):
