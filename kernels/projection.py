@@ -9,6 +9,8 @@ without a sort.
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 import warp as wp
 
@@ -33,20 +35,23 @@ __all__ = ["PROJECTION_TOLERANCE_F32", "project_outside", "closest_point_on_tria
 PROJECTION_TOLERANCE_F32 = 1.0e-7
 
 
+# Generic over the precision (typing.Any, resolved per call): the float32 kernel and the float64
+# one share these; constants take the arguments' type, as Warp's strict typing needs.
 @wp.func
-def safe_ratio(num: float, den: float) -> float:
-    t = float(0.0)
-    if den != 0.0:
+def safe_ratio(num: Any, den: Any):
+    t = type(num)(0.0)
+    if den != type(den)(0.0):
         t = num / den
     return t
 
 
 @wp.func
-def closest_point_on_triangle(p: wp.vec3f, a: wp.vec3f, b: wp.vec3f, c: wp.vec3f) -> wp.vec3f:
+def closest_point_on_triangle(p: Any, a: Any, b: Any, c: Any):
     """Ericson's region tests (Real-Time Collision Detection 5.1.5), in the oracle's order.
 
     One if/elif chain over precomputed region tests and a single return. For proper triangles
-    only: padded facets go through :func:`closest_point_on_facet`.
+    only: padded facets go through :func:`closest_point_on_facet`. Points are ``vec3f`` or
+    ``vec3d``, all four the same.
     """
     ab = b - a
     ac = c - a
@@ -63,25 +68,26 @@ def closest_point_on_triangle(p: wp.vec3f, a: wp.vec3f, b: wp.vec3f, c: wp.vec3f
     vb = d5 * d2 - d1 * d6
     va = d3 * d6 - d5 * d4
     denom = va + vb + vc
+    zero = type(d1)(0.0)
     result = a + safe_ratio(vb, denom) * ab + safe_ratio(vc, denom) * ac  # the face region
-    if d1 <= 0.0 and d2 <= 0.0:
+    if d1 <= zero and d2 <= zero:
         result = a
-    elif d3 >= 0.0 and d4 <= d3:
+    elif d3 >= zero and d4 <= d3:
         result = b
-    elif vc <= 0.0 and d1 >= 0.0 and d3 <= 0.0:
+    elif vc <= zero and d1 >= zero and d3 <= zero:
         result = a + safe_ratio(d1, d1 - d3) * ab
-    elif d6 >= 0.0 and d5 <= d6:
+    elif d6 >= zero and d5 <= d6:
         result = c
-    elif vb <= 0.0 and d2 >= 0.0 and d6 <= 0.0:
+    elif vb <= zero and d2 >= zero and d6 <= zero:
         result = a + safe_ratio(d2, d2 - d6) * ac
-    elif va <= 0.0 and (d4 - d3) >= 0.0 and (d5 - d6) >= 0.0:
+    elif va <= zero and (d4 - d3) >= zero and (d5 - d6) >= zero:
         result = b + safe_ratio(d4 - d3, (d4 - d3) + (d5 - d6)) * (c - b)
     return result
 
 
 @wp.func
-def closest_point_on_facet(p: wp.vec3f, ids: wp.vec3i, a: wp.vec3f, b: wp.vec3f, c: wp.vec3f) -> wp.vec3f:
-    """Closest point on a hull facet, its padding read from the ids.
+def closest_point_on_facet(p: Any, ids: wp.vec3i, a: Any, b: Any, c: Any):
+    """Closest point on a hull facet, its padding read from the ids (``vec3f`` or ``vec3d`` points).
 
     Padded facets (segments ``(a, b, b)`` of flat clouds, points ``(a, a, a)`` of linear ones) get
     their own exact formulas: in Ericson's tests their region determinants are exactly 0 only
@@ -91,7 +97,8 @@ def closest_point_on_facet(p: wp.vec3f, ids: wp.vec3i, a: wp.vec3f, b: wp.vec3f,
     result = a
     if ids[1] == ids[2] and ids[0] != ids[1]:
         ab = b - a
-        t = wp.clamp(safe_ratio(wp.dot(p - a, ab), wp.dot(ab, ab)), 0.0, 1.0)
+        t = safe_ratio(wp.dot(p - a, ab), wp.dot(ab, ab))
+        t = wp.clamp(t, type(t)(0.0), type(t)(1.0))
         result = a + t * ab
     elif ids[0] != ids[1]:
         result = closest_point_on_triangle(p, a, b, c)
@@ -144,62 +151,6 @@ def project_outside(points: wp.array, bundle: wp.array, dindex, tolerance: float
     return closest, offsets, simplex, weights, closest64
 
 
-@wp.func
-def safe_ratio_f64(num: wp.float64, den: wp.float64) -> wp.float64:
-    t = wp.float64(0.0)
-    if den != wp.float64(0.0):
-        t = num / den
-    return t
-
-
-@wp.func
-def closest_point_on_triangle_f64(p: wp.vec3d, a: wp.vec3d, b: wp.vec3d, c: wp.vec3d) -> wp.vec3d:
-    """:func:`closest_point_on_triangle` in float64 (the oracle's region tests and order)."""
-    zero = wp.float64(0.0)
-    ab = b - a
-    ac = c - a
-    ap = p - a
-    bp = p - b
-    cp = p - c
-    d1 = wp.dot(ab, ap)
-    d2 = wp.dot(ac, ap)
-    d3 = wp.dot(ab, bp)
-    d4 = wp.dot(ac, bp)
-    d5 = wp.dot(ab, cp)
-    d6 = wp.dot(ac, cp)
-    vc = d1 * d4 - d3 * d2
-    vb = d5 * d2 - d1 * d6
-    va = d3 * d6 - d5 * d4
-    denom = va + vb + vc
-    result = a + safe_ratio_f64(vb, denom) * ab + safe_ratio_f64(vc, denom) * ac  # the face region
-    if d1 <= zero and d2 <= zero:
-        result = a
-    elif d3 >= zero and d4 <= d3:
-        result = b
-    elif vc <= zero and d1 >= zero and d3 <= zero:
-        result = a + safe_ratio_f64(d1, d1 - d3) * ab
-    elif d6 >= zero and d5 <= d6:
-        result = c
-    elif vb <= zero and d2 >= zero and d6 <= zero:
-        result = a + safe_ratio_f64(d2, d2 - d6) * ac
-    elif va <= zero and (d4 - d3) >= zero and (d5 - d6) >= zero:
-        result = b + safe_ratio_f64(d4 - d3, (d4 - d3) + (d5 - d6)) * (c - b)
-    return result
-
-
-@wp.func
-def closest_point_on_facet_f64(p: wp.vec3d, ids: wp.vec3i, a: wp.vec3d, b: wp.vec3d, c: wp.vec3d) -> wp.vec3d:
-    """:func:`closest_point_on_facet` in float64."""
-    result = a
-    if ids[1] == ids[2] and ids[0] != ids[1]:
-        ab = b - a
-        t = wp.clamp(safe_ratio_f64(wp.dot(p - a, ab), wp.dot(ab, ab)), wp.float64(0.0), wp.float64(1.0))
-        result = a + t * ab
-    elif ids[0] != ids[1]:
-        result = closest_point_on_triangle_f64(p, a, b, c)
-    return result
-
-
 @wp.kernel
 def nearest_facet_f64_kernel(points: wp.array(dtype=wp.vec3d), bundle: wp.array(dtype=wp.int32),
                              bundle_points: wp.array2d(dtype=wp.vec3d), anchor: wp.array(dtype=wp.vec3d),
@@ -215,8 +166,7 @@ def nearest_facet_f64_kernel(points: wp.array(dtype=wp.vec3d), bundle: wp.array(
     best_facet = int(-1)
     for h in range(facet_offsets[j], facet_offsets[j + 1]):
         ids = facet_shapes[h]
-        q = closest_point_on_facet_f64(p, ids, bundle_points[ids[0], j], bundle_points[ids[1], j],
-                                       bundle_points[ids[2], j])
+        q = closest_point_on_facet(p, ids, bundle_points[ids[0], j], bundle_points[ids[1], j], bundle_points[ids[2], j])
         d = wp.length(q - p)
         if d < best:  # strict: the lowest facet id wins ties, as in the oracle
             best = d
