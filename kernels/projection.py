@@ -151,17 +151,14 @@ def project_outside(points: wp.array, bundle: wp.array, dindex, tolerance: float
     return closest, offsets, simplex, weights, closest64
 
 
-@wp.kernel
-def nearest_facet_f64_kernel(points: wp.array(dtype=wp.vec3d), bundle: wp.array(dtype=wp.int32),
-                             bundle_points: wp.array2d(dtype=wp.vec3d), anchor: wp.array(dtype=wp.vec3d),
-                             facet_offsets: wp.array(dtype=wp.int32), facet_shapes: wp.array(dtype=wp.vec3i),
-                             facet_owner: wp.array(dtype=wp.int32), closest64: wp.array(dtype=wp.vec3d),
-                             closest: wp.array(dtype=wp.vec3f), owner: wp.array(dtype=wp.int32)):
-    """:func:`nearest_facet_kernel` in float64, global coordinates; also the closest point local, float32."""
-    i = wp.tid()
-    j = bundle[i]
-    p = points[i]
-    best = wp.float64(1.0e300)
+@wp.func
+def nearest_facet(p: Any, j: wp.int32, bundle_points: wp.array2d(dtype=Any), facet_offsets: wp.array(dtype=wp.int32),
+                  facet_shapes: wp.array(dtype=wp.vec3i), far: Any):
+    """The closest point to ``p`` on bundle ``j``'s hull facets, and that facet's id.
+
+    ``far`` (in the points' precision) exceeds every distance, so the first facet always replaces it.
+    """
+    best = far
     best_point = p
     best_facet = int(-1)
     for h in range(facet_offsets[j], facet_offsets[j + 1]):
@@ -172,6 +169,20 @@ def nearest_facet_f64_kernel(points: wp.array(dtype=wp.vec3d), bundle: wp.array(
             best = d
             best_point = q
             best_facet = h
+    return best_point, best_facet
+
+
+@wp.kernel
+def nearest_facet_f64_kernel(points: wp.array(dtype=wp.vec3d), bundle: wp.array(dtype=wp.int32),
+                             bundle_points: wp.array2d(dtype=wp.vec3d), anchor: wp.array(dtype=wp.vec3d),
+                             facet_offsets: wp.array(dtype=wp.int32), facet_shapes: wp.array(dtype=wp.vec3i),
+                             facet_owner: wp.array(dtype=wp.int32), closest64: wp.array(dtype=wp.vec3d),
+                             closest: wp.array(dtype=wp.vec3f), owner: wp.array(dtype=wp.int32)):
+    """:func:`nearest_facet_kernel` in float64, global coordinates; also the closest point local, float32."""
+    i = wp.tid()
+    j = bundle[i]
+    p = points[i]
+    best_point, best_facet = nearest_facet(p, j, bundle_points, facet_offsets, facet_shapes, wp.float64(1.0e300))
     closest64[i] = best_point
     local = best_point - anchor[j]
     closest[i] = wp.vec3f(wp.float32(local[0]), wp.float32(local[1]), wp.float32(local[2]))
@@ -186,16 +197,6 @@ def nearest_facet_kernel(points: wp.array(dtype=wp.vec3f), bundle: wp.array(dtyp
     i = wp.tid()
     j = bundle[i]
     p = points[i]
-    best = float(3.0e38)
-    best_point = p
-    best_facet = int(-1)
-    for h in range(facet_offsets[j], facet_offsets[j + 1]):
-        ids = facet_shapes[h]
-        q = closest_point_on_facet(p, ids, bundle_points[ids[0], j], bundle_points[ids[1], j], bundle_points[ids[2], j])
-        d = wp.length(q - p)
-        if d < best:  # strict: the lowest facet id wins ties, as in the oracle
-            best = d
-            best_point = q
-            best_facet = h
+    best_point, best_facet = nearest_facet(p, j, bundle_points, facet_offsets, facet_shapes, float(3.0e38))
     closest[i] = best_point
     owner[i] = facet_owner[best_facet]
