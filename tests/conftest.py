@@ -84,6 +84,30 @@ def factories():
                            grid_layout=grid_layout)
 
 
+@pytest.fixture
+def run_lgi(capsys):
+    """``lgi`` run in process, its output taken from ``capsys``.
+
+    Returns
+    -------
+    run : callable
+        ``run(argv) -> (exit status, stdout, stderr)``. Arguments go through ``str`` (paths may be
+        passed as they are); argparse's refusals (SystemExit) come back as their exit status, as a
+        shell would see them.
+    """
+    from lgi_gpu.cli.main import main
+
+    def run(argv):
+        try:
+            code = main([str(a) for a in argv])
+        except SystemExit as exc:
+            code = exc.code
+        captured = capsys.readouterr()
+        return code, captured.out, captured.err
+
+    return run
+
+
 @pytest.fixture(params=[pytest.param("cpu", id="warp-cpu"), pytest.param("cuda", id="warp-cuda")])
 def warp_device(request):
     """Every Warp device a parity test runs on: warp-cpu always, warp-cuda where there is a GPU.

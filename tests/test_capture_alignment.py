@@ -103,14 +103,6 @@ def ict_capture(face, marker_set, tmp_path_factory):
     return {"folder": folder, "markers": markers, "truth": truth, "rotations": rotations, "translations": translations}
 
 
-def _run(argv, capsys):
-    from lgi_gpu.cli.main import main
-
-    code = main([str(a) for a in argv])
-    printed = capsys.readouterr()
-    return code, printed.out, printed.err
-
-
 def test_capture_is_what_the_issue_describes(ict_capture):
     """The fixture itself: 41 markers, the face 50-100 cm from the origin, 0.6-1.7 cm of head motion."""
     markers = ict_capture["markers"]
@@ -121,12 +113,12 @@ def test_capture_is_what_the_issue_describes(ict_capture):
 
 
 @pytest.mark.parametrize("suffix", ["c3d", "trc"])
-def test_layout_from_take_in_capture_coordinates(face, marker_set, ict_capture, suffix, tmp_path, capsys):
+def test_layout_from_take_in_capture_coordinates(face, marker_set, ict_capture, suffix, tmp_path, run_lgi):
     from lgi_gpu.datasets.layouts import load_layout
 
     on_area, _, names = marker_set
-    code, out, err = _run(["layout-from-take", "--take", ict_capture["folder"] / f"take.{suffix}",
-                           "--out", tmp_path / "layout.json"], capsys)
+    code, out, err = run_lgi(["layout-from-take", "--take", ict_capture["folder"] / f"take.{suffix}",
+                              "--out", tmp_path / "layout.json"])
     assert code == 0, err
     found = load_layout(tmp_path / "layout.json")
     assert found.names == names  # the labels, "Actor:" dropped
@@ -181,14 +173,14 @@ def test_landmarks_give_a_start(face, marker_set, ict_capture):
 
 @pytest.mark.slow(reason="fits an actor's identity on the ICT face (about 10 s on 2 cores)")
 @pytest.mark.parametrize("identity_seed", [5, 7])  # face areas 2.9 and 2.0 mm (mean) from the ICT neutral's
-def test_fit_actor_in_capture_coordinates(face, marker_set, identity_seed, tmp_path, capsys):
+def test_fit_actor_in_capture_coordinates(face, marker_set, identity_seed, tmp_path, run_lgi):
     """Another identity (not the ICT face) captured the same way; fit-actor with its defaults."""
     from lgi_gpu.datasets.obj_folder import read_obj
 
     actor = identity_actor(identity_seed, face=face)
     markers, _, _, _ = capture_markers(actor.neutral, marker_set, seed=1)
     take = write_capture_c3d(tmp_path / "actor.c3d", markers, [f"Actor:{n}" for n in marker_set[2]])
-    code, out, err = _run(["fit-actor", "--take", take, "--out", tmp_path / "actor"], capsys)
+    code, out, err = run_lgi(["fit-actor", "--take", take, "--out", tmp_path / "actor"])
     assert code == 0, err
     region = face.narrow_face_vertex_count
     fitted = read_obj(tmp_path / "actor" / "neutral.obj")[0]
@@ -227,18 +219,18 @@ def _one_line_error(code, err):
     return lines[0]
 
 
-def test_markers_that_are_no_face_are_refused(marker_set, tmp_path, capsys):
+def test_markers_that_are_no_face_are_refused(marker_set, tmp_path, run_lgi):
     scattered = np.random.default_rng(4).uniform(-40.0, 40.0, size=(2, 41, 3)) + CAPTURE_OFFSET
     take = write_capture_c3d(tmp_path / "scattered.c3d", scattered, marker_set[2])
-    code, _, err = _run(["layout-from-take", "--take", take, "--out", tmp_path / "l.json"], capsys)
+    code, _, err = run_lgi(["layout-from-take", "--take", take, "--out", tmp_path / "l.json"])
     line = _one_line_error(code, err)
     assert "starting poses" in line and "--units" in line and "--landmarks" in line
     assert not (tmp_path / "l.json").exists()
 
 
-def test_far_markers_beyond_the_limit_are_refused_by_name(ict_capture, tmp_path, capsys):
-    code, _, err = _run(["layout-from-take", "--take", ict_capture["folder"] / "take.c3d", "--max-distance-mm", "4",
-                         "--out", tmp_path / "l.json"], capsys)
+def test_far_markers_beyond_the_limit_are_refused_by_name(ict_capture, tmp_path, run_lgi):
+    code, _, err = run_lgi(["layout-from-take", "--take", ict_capture["folder"] / "take.c3d", "--max-distance-mm", "4",
+                            "--out", tmp_path / "l.json"])
     line = _one_line_error(code, err)
     assert "5 of 41 markers are farther than 4.0 mm" in line and "FH" in line and "--max-distance-mm" in line
 
@@ -249,28 +241,27 @@ def test_far_markers_beyond_the_limit_are_refused_by_name(ict_capture, tmp_path,
     ('{"F00": 1, "F01": 2}', "a pose needs at least 3"),
     ('{"F00": 1, "F01": 2, "F02": 99999999}', "outside the mesh's"),
 ])
-def test_bad_landmarks_are_refused(ict_capture, tmp_path, capsys, content, message):
+def test_bad_landmarks_are_refused(ict_capture, tmp_path, run_lgi, content, message):
     (tmp_path / "landmarks.json").write_text(content)
-    code, _, err = _run(["layout-from-take", "--take", ict_capture["folder"] / "take.c3d", "--landmarks",
-                         tmp_path / "landmarks.json", "--out", tmp_path / "l.json"], capsys)
+    code, _, err = run_lgi(["layout-from-take", "--take", ict_capture["folder"] / "take.c3d", "--landmarks",
+                            tmp_path / "landmarks.json", "--out", tmp_path / "l.json"])
     assert message in _one_line_error(code, err)
 
 
-def test_too_few_markers_and_bad_frame(marker_set, tmp_path, capsys):
+def test_too_few_markers_and_bad_frame(marker_set, tmp_path, run_lgi):
     markers = np.full((1, 41, 3), np.nan)
     markers[0, :2] = [[1.0, 2.0, 3.0], [2.0, 2.0, 3.0]]
     take = write_capture_c3d(tmp_path / "sparse.c3d", markers, marker_set[2])
-    code, _, err = _run(["layout-from-take", "--take", take, "--out", tmp_path / "l.json"], capsys)
+    code, _, err = run_lgi(["layout-from-take", "--take", take, "--out", tmp_path / "l.json"])
     assert "missing in the neutral frame" in _one_line_error(code, err)
-    code, _, err = _run(["fit-actor", "--take", take, "--frame", "3", "--out", tmp_path / "a"], capsys)
+    code, _, err = run_lgi(["fit-actor", "--take", take, "--frame", "3", "--out", tmp_path / "a"])
     assert "outside the take's 1 frames" in _one_line_error(code, err)
-    with pytest.raises(SystemExit) as exit_info:  # argparse refuses the option itself
-        _run(["layout-from-take", "--take", take, "--max-distance-mm", "0"], capsys)
-    assert exit_info.value.code == 2 and "must be > 0" in capsys.readouterr().err
+    code, _, err = run_lgi(["layout-from-take", "--take", take, "--max-distance-mm", "0"])  # argparse refuses it
+    assert code == 2 and "must be > 0" in err
 
 
 @pytest.mark.slow(reason="fits an actor, writes and reads its OBJ dataset, builds and solves (about a minute on 2 cores)")
-def test_capture_through_fit_actor_build_and_solve(face, marker_set, tmp_path, capsys):
+def test_capture_through_fit_actor_build_and_solve(face, marker_set, tmp_path, run_lgi):
     """The workflow fit-actor prints, on a take in capture coordinates with default settings: the
     actor's dataset keeps its face area through the build, and the stabilised solve lands on the actor."""
     from lgi_gpu.core.index import load_index
@@ -278,18 +269,19 @@ def test_capture_through_fit_actor_build_and_solve(face, marker_set, tmp_path, c
     actor = identity_actor(7, face=face)
     markers, _, _, _ = capture_markers(actor.neutral, marker_set, seed=2)
     take = write_capture_c3d(tmp_path / "take.c3d", markers, [f"Actor:{n}" for n in marker_set[2]])
-    code, out, err = _run(["fit-actor", "--take", take, "--out", tmp_path / "actor", "--dataset-out",
-                           tmp_path / "dataset", "--poses", "5", "--quiet"], capsys)
+    code, out, err = run_lgi(["fit-actor", "--take", take, "--out", tmp_path / "actor", "--dataset-out",
+                              tmp_path / "dataset", "--poses", "5", "--quiet"])
     assert code == 0, err
     assert (tmp_path / "dataset" / "face_area.json").is_file()
     assert f"lgi build --dataset {tmp_path / 'dataset'}" in out
-    code, out, err = _run(["build", "--dataset", tmp_path / "dataset", "--layout", tmp_path / "actor" / "layout.json",
-                           "--out", tmp_path / "index.npz", "--workers", "1", "--quiet"], capsys)
+    code, out, err = run_lgi(["build", "--dataset", tmp_path / "dataset", "--layout",
+                              tmp_path / "actor" / "layout.json", "--out", tmp_path / "index.npz", "--workers", "1",
+                              "--quiet"])
     assert code == 0, err
     index = load_index(tmp_path / "index.npz")
     assert index.marker_region == face.narrow_face_vertex_count  # the face area, not the whole head
-    code, out, err = _run(["solve", "--index", tmp_path / "index.npz", "--markers", take, "--stabilise",
-                           "--out", tmp_path / "result.npz", "--quiet"], capsys)
+    code, out, err = run_lgi(["solve", "--index", tmp_path / "index.npz", "--markers", take, "--stabilise",
+                              "--out", tmp_path / "result.npz", "--quiet"])
     assert code == 0, err
     # The head's own motion is reported (under 2 cm), not the 75 cm to the capture's origin.
     moved_mm = float(out.split("moves up to ")[1].split(" mm")[0])

@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from lgi_gpu.cli.main import build_parser, main
+from lgi_gpu.cli.main import build_parser
 from lgi_gpu.core.index import save_index
 from lgi_gpu.io.markers import write_markers
 from lgi_gpu.io.npz import write_npz_stream
@@ -51,16 +51,6 @@ def _clean_markers(index, frames: int = 8) -> np.ndarray:
     return np.array(index.bundle_points[1:frames + 1], dtype=np.float64)
 
 
-def _run(capsys, argv):
-    """``main(argv)``: (exit status, stdout, stderr); argparse's refusals (SystemExit) included."""
-    try:
-        code = main([str(a) for a in argv])
-    except SystemExit as exc:
-        code = exc.code
-    captured = capsys.readouterr()
-    return code, captured.out, captured.err
-
-
 def _error_line(err: str) -> str:
     """The one error line of stderr (progress bars and warnings aside); fails on a traceback."""
     assert "Traceback" not in err, err
@@ -69,8 +59,9 @@ def _error_line(err: str) -> str:
     return lines[0]
 
 
-def _refused(capsys, argv, *needles):
-    code, out, err = _run(capsys, argv)
+def _refused(run_lgi, argv, *needles):
+    """``run_lgi(argv)`` exits 2 with one error line holding every needle; returns that line."""
+    code, out, err = run_lgi(argv)
     assert code == 2, (code, out, err)
     line = _error_line(err)
     for needle in needles:
@@ -107,19 +98,19 @@ def _solve_must_not_run(monkeypatch):
 
 # ------------------------------------------------------------------------------------- marker files
 
-def test_zero_byte_markers_file_is_one_line_naming_it(index_path, tmp_path, capsys):
+def test_zero_byte_markers_file_is_one_line_naming_it(index_path, tmp_path, run_lgi):
     empty = tmp_path / "empty.npz"
     empty.write_bytes(b"")
-    _refused(capsys, ["solve", "--index", index_path, "--markers", empty, "--out", tmp_path / "r.npz", "--quiet"],
-             str(empty), "not a markers file", "empty")
+    _refused(run_lgi, ["solve", "--index", index_path, "--markers", empty, "--out", tmp_path / "r.npz", "--quiet"],
+              str(empty), "not a markers file", "empty")
     assert not (tmp_path / "r.npz").exists()
 
 
-def test_random_bytes_markers_file_is_not_a_markers_file(index_path, tmp_path, capsys):
+def test_random_bytes_markers_file_is_not_a_markers_file(index_path, tmp_path, run_lgi):
     noise = tmp_path / "noise.npz"
     noise.write_bytes(np.random.default_rng(0).integers(0, 256, 4096, dtype=np.uint8).tobytes())
-    line = _refused(capsys, ["solve", "--index", index_path, "--markers", noise, "--out", tmp_path / "r.npz",
-                             "--quiet"], str(noise), "not a markers file")
+    line = _refused(run_lgi, ["solve", "--index", index_path, "--markers", noise, "--out", tmp_path / "r.npz",
+                              "--quiet"], str(noise), "not a markers file")
     assert "pickle" not in line
 
 
@@ -132,17 +123,17 @@ def test_random_bytes_markers_file_is_not_a_markers_file(index_path, tmp_path, c
     ("stitch_bundles", lambda a: (a.__setitem__(0, -1), a)[1], "stitch_bundles"),
 ], ids=["simplex-id", "grid-entry", "offsets", "negative-bundle"])
 @pytest.mark.parametrize("command", ["solve", "verify"])
-def test_an_index_with_out_of_range_ids_is_refused_as_corrupt_at_load(index_path, small_index, tmp_path, capsys,
+def test_an_index_with_out_of_range_ids_is_refused_as_corrupt_at_load(index_path, small_index, tmp_path, run_lgi,
                                                                       member, change, named, command):
     bad = _rewrite_index(index_path, tmp_path / "bad.npz", **{member: change})
     argv = ["verify", "--index", bad, "--quiet"] if command == "verify" else \
         ["solve", "--index", bad, "--markers", _take(small_index, tmp_path), "--out", tmp_path / "r.npz", "--quiet"]
-    _refused(capsys, argv, str(bad), "corrupt", named, "rebuild")
+    _refused(run_lgi, argv, str(bad), "corrupt", named, "rebuild")
     assert not (tmp_path / "r.npz").exists()
 
 
 @pytest.mark.parametrize("command", ["solve", "verify"])
-def test_an_index_whose_shapes_hold_nan_is_refused_at_load(index_path, small_index, tmp_path, capsys, command):
+def test_an_index_whose_shapes_hold_nan_is_refused_at_load(index_path, small_index, tmp_path, run_lgi, command):
     def poison(shapes):
         shapes[3, 5, 1] = np.nan
         return shapes
@@ -150,12 +141,12 @@ def test_an_index_whose_shapes_hold_nan_is_refused_at_load(index_path, small_ind
     bad = _rewrite_index(index_path, tmp_path / "nan.npz", shapes=poison)
     argv = ["verify", "--index", bad, "--quiet"] if command == "verify" else \
         ["solve", "--index", bad, "--markers", _take(small_index, tmp_path), "--out", tmp_path / "r.npz", "--quiet"]
-    _refused(capsys, argv, str(bad), "corrupt", "shapes", "NaN")
+    _refused(run_lgi, argv, str(bad), "corrupt", "shapes", "NaN")
     assert not (tmp_path / "r.npz").exists()
 
 
 def test_an_index_set_with_an_out_of_range_id_is_refused_at_load(small_dataset, small_layout, small_index, tmp_path,
-                                                                 capsys):
+                                                                 run_lgi):
     from dataclasses import replace
 
     from lgi_gpu.variants.index_set import save_index_set
@@ -168,14 +159,14 @@ def test_an_index_set_with_an_out_of_range_id_is_refused_at_load(small_dataset, 
     index_set.entries[0].index.simplex_shapes[0, 0] = 10**6  # a file whose arrays disagree, as a bad edit makes
     bad = save_index_set(index_set, tmp_path / "bad_tags.npz")
     take = _take(small_index, tmp_path)
-    code, _, err = _run(capsys, ["solve", "--index", good, "--markers", take, "--out", tmp_path / "r.npz", "--quiet"])
+    code, _, err = run_lgi(["solve", "--index", good, "--markers", take, "--out", tmp_path / "r.npz", "--quiet"])
     assert code == 0, err
-    _refused(capsys, ["solve", "--index", bad, "--markers", take, "--out", tmp_path / "r2.npz", "--quiet"],
-             str(bad), "corrupt", "simplex_shapes")
+    _refused(run_lgi, ["solve", "--index", bad, "--markers", take, "--out", tmp_path / "r2.npz", "--quiet"],
+              str(bad), "corrupt", "simplex_shapes")
     assert not (tmp_path / "r2.npz").exists()
 
 
-def test_verify_fails_on_any_nan_in_the_reconstruction(index_path, monkeypatch, capsys):
+def test_verify_fails_on_any_nan_in_the_reconstruction(index_path, monkeypatch, run_lgi):
     """Whatever makes a reconstruction NaN, verify exits 1 and says so: never 'max vertex error nan'."""
     import lgi_gpu.core.pipeline
 
@@ -190,14 +181,14 @@ def test_verify_fails_on_any_nan_in_the_reconstruction(index_path, monkeypatch, 
         return replace(result, vertices=vertices)
 
     monkeypatch.setattr(lgi_gpu.core.pipeline, "solve", nan_solve)
-    code, out, err = _run(capsys, ["verify", "--index", index_path, "--quiet"])
+    code, out, err = run_lgi(["verify", "--index", index_path, "--quiet"])
     assert code == 1
     assert "FAILED" in out and "NaN" in out
     assert "error nan" not in out
 
 
 @pytest.mark.parametrize("extra", [[], ["--smooth", "3"]], ids=["plain", "smooth"])
-def test_a_solve_that_gives_nan_writes_nothing(small_index, index_path, tmp_path, capsys, monkeypatch, extra):
+def test_a_solve_that_gives_nan_writes_nothing(small_index, index_path, tmp_path, run_lgi, monkeypatch, extra):
     """Never NaN in an output: whatever went wrong upstream, the result is refused, not written."""
     import lgi_gpu.core.pipeline
 
@@ -225,21 +216,21 @@ def test_a_solve_that_gives_nan_writes_nothing(small_index, index_path, tmp_path
         monkeypatch.setattr(lgi_gpu.cli.set_commands, "smooth_solve",
                             lambda *a, **k: poison(real_smooth(*a, **k)))
     out = tmp_path / "r.npz"
-    _refused(capsys, ["solve", "--index", index_path, "--markers", _take(small_index, tmp_path), "--out", out,
-                      "--quiet", *extra], str(out), "not written", "NaN", "first 3")
+    _refused(run_lgi, ["solve", "--index", index_path, "--markers", _take(small_index, tmp_path), "--out", out,
+                       "--quiet", *extra], str(out), "not written", "NaN", "first 3")
     assert not out.exists()
 
 
 # ----------------------------------------------------------------------------------------- markers
 
 @pytest.mark.parametrize("extra", [[], ["--smooth", "3"], ["--usd", "take.usda"]], ids=["plain", "smooth", "usd"])
-def test_a_marker_sample_at_1e30_is_refused_like_inf(small_index, index_path, tmp_path, capsys, extra):
+def test_a_marker_sample_at_1e30_is_refused_like_inf(small_index, index_path, tmp_path, run_lgi, extra):
     markers = _clean_markers(small_index)
     markers[2, 3] = [1e30, 0.0, 0.0]
     take = _take(small_index, tmp_path, markers=markers)
     extra = [str(tmp_path / e) if e.endswith(".usda") else e for e in extra]
-    _refused(capsys, ["solve", "--index", index_path, "--markers", take, "--out", tmp_path / "r.npz", "--quiet",
-                      *extra], str(take), "beyond any plausible face extent", "frame 2")
+    _refused(run_lgi, ["solve", "--index", index_path, "--markers", take, "--out", tmp_path / "r.npz", "--quiet",
+                       *extra], str(take), "beyond any plausible face extent", "frame 2")
     assert not (tmp_path / "r.npz").exists() and not (tmp_path / "take.usda").exists()
 
 
@@ -257,32 +248,32 @@ def test_validate_markers_refuses_a_sample_at_1e30(small_index):
     (lambda m: m * 2.54, ["about 2.6 times the size", "inches", "--units"]),
     (lambda m: m + np.array([100.0, 0.0, 0.0]), ["offset about 1001 mm", "coordinate frame", "--stabilise"]),
 ], ids=["x2", "inches", "translated-1m"])
-def test_markers_far_outside_every_cloud_are_refused_saying_units_or_frame(small_index, index_path, tmp_path, capsys,
+def test_markers_far_outside_every_cloud_are_refused_saying_units_or_frame(small_index, index_path, tmp_path, run_lgi,
                                                                            monkeypatch, transform, needles):
     take = _take(small_index, tmp_path, markers=transform(_clean_markers(small_index)))
     _solve_must_not_run(monkeypatch)
-    _refused(capsys, ["solve", "--index", index_path, "--markers", take, "--out", tmp_path / "r.npz", "--quiet"],
-             str(take), "far", "outside every cloud", *needles)
+    _refused(run_lgi, ["solve", "--index", index_path, "--markers", take, "--out", tmp_path / "r.npz", "--quiet"],
+              str(take), "far", "outside every cloud", *needles)
     monkeypatch.undo()
     # The user who knows better solves anyway.
-    code, _, err = _run(capsys, ["solve", "--index", index_path, "--markers", take, "--out", tmp_path / "r.npz",
-                                 "--quiet", "--skip-frame-check"])
+    code, _, err = run_lgi(["solve", "--index", index_path, "--markers", take, "--out", tmp_path / "r.npz",
+                            "--quiet", "--skip-frame-check"])
     assert code == 0, err and (tmp_path / "r.npz").is_file()
 
 
-def test_a_translated_take_solves_with_stabilise(small_index, index_path, tmp_path, capsys):
+def test_a_translated_take_solves_with_stabilise(small_index, index_path, tmp_path, run_lgi):
     take = _take(small_index, tmp_path, markers=_clean_markers(small_index) + np.array([100.0, 0.0, 0.0]))
-    code, out, err = _run(capsys, ["solve", "--index", index_path, "--markers", take, "--out", tmp_path / "r.npz",
-                                   "--quiet", "--stabilise"])
+    code, out, err = run_lgi(["solve", "--index", index_path, "--markers", take, "--out", tmp_path / "r.npz",
+                              "--quiet", "--stabilise"])
     assert code == 0, err
 
 
-def test_all_nan_frames_are_warned_and_marked_in_the_result(small_index, index_path, tmp_path, capsys):
+def test_all_nan_frames_are_warned_and_marked_in_the_result(small_index, index_path, tmp_path, run_lgi):
     markers = _clean_markers(small_index)
     markers[[2, 5]] = np.nan
     take = _take(small_index, tmp_path, markers=markers)
     out = tmp_path / "r.npz"
-    code, _, err = _run(capsys, ["solve", "--index", index_path, "--markers", take, "--out", out, "--quiet"])
+    code, _, err = run_lgi(["solve", "--index", index_path, "--markers", take, "--out", out, "--quiet"])
     assert code == 0, err
     assert "warning" in err and "2 of 8 frames" in err and "no marker" in err and "empty_frames" in err
     with np.load(out, allow_pickle=False) as result:
@@ -290,32 +281,32 @@ def test_all_nan_frames_are_warned_and_marked_in_the_result(small_index, index_p
         assert np.all(np.isfinite(result["vertices"]))
 
 
-def test_all_nan_frames_are_marked_through_the_set_solve_too(small_index, index_path, tmp_path, capsys):
+def test_all_nan_frames_are_marked_through_the_set_solve_too(small_index, index_path, tmp_path, run_lgi):
     markers = _clean_markers(small_index)
     markers[0] = np.nan
     take = _take(small_index, tmp_path, markers=markers)
     out = tmp_path / "r.npz"
-    code, _, err = _run(capsys, ["solve", "--index", index_path, "--markers", take, "--out", out, "--quiet",
-                                 "--smooth", "3"])
+    code, _, err = run_lgi(["solve", "--index", index_path, "--markers", take, "--out", out, "--quiet",
+                            "--smooth", "3"])
     assert code == 0, err
     assert "1 of 8 frames" in err
     with np.load(out, allow_pickle=False) as result:
         assert result["empty_frames"].tolist() == [True] + [False] * 7
 
 
-def test_only_three_markers_present_says_too_few_markers(small_index, index_path, tmp_path, capsys):
+def test_only_three_markers_present_says_too_few_markers(small_index, index_path, tmp_path, run_lgi):
     markers = _clean_markers(small_index)
     markers[:, 3:] = np.nan
     take = _take(small_index, tmp_path, markers=markers)
-    line = _refused(capsys, ["solve", "--index", index_path, "--markers", take, "--out", tmp_path / "r.npz",
-                             "--quiet"], str(take), "too few markers", "at most 3 of the index's 9 bundles")
+    line = _refused(run_lgi, ["solve", "--index", index_path, "--markers", take, "--out", tmp_path / "r.npz",
+                              "--quiet"], str(take), "too few markers", "at most 3 of the index's 9 bundles")
     assert "units" not in line
 
 
 # ------------------------------------------------------------------------------------------- paths
 
 @pytest.mark.parametrize("which", ["--markers", "--index"])
-def test_out_equal_to_an_input_is_refused_before_any_work(small_index, index_path, tmp_path, capsys, monkeypatch,
+def test_out_equal_to_an_input_is_refused_before_any_work(small_index, index_path, tmp_path, run_lgi, monkeypatch,
                                                           which):
     import shutil
 
@@ -324,15 +315,15 @@ def test_out_equal_to_an_input_is_refused_before_any_work(small_index, index_pat
     before = {p: _digest(p) for p in (index_copy, take)}
     target = take if which == "--markers" else index_copy
     _solve_must_not_run(monkeypatch)
-    _refused(capsys, ["solve", "--index", index_copy, "--markers", take, "--out", target, "--quiet"],
-             "--out", str(target), which, "overwritten")
+    _refused(run_lgi, ["solve", "--index", index_copy, "--markers", take, "--out", target, "--quiet"],
+              "--out", str(target), which, "overwritten")
     # Through another spelling of the same path, and for the other outputs.
-    _refused(capsys, ["solve", "--index", index_copy, "--markers", take, "--out", tmp_path / "r.npz",
-                      "--usd", tmp_path / "." / target.name, "--quiet"], "--usd", which)
+    _refused(run_lgi, ["solve", "--index", index_copy, "--markers", take, "--out", tmp_path / "r.npz",
+                       "--usd", tmp_path / "." / target.name, "--quiet"], "--usd", which)
     assert {p: _digest(p) for p in (index_copy, take)} == before
 
 
-def test_build_out_equal_to_the_layout_is_refused_before_any_work(small_layout, tmp_path, capsys, monkeypatch):
+def test_build_out_equal_to_the_layout_is_refused_before_any_work(small_layout, tmp_path, run_lgi, monkeypatch):
     import lgi_gpu.datasets.ict
     from lgi_gpu.datasets.layouts import save_layout
 
@@ -345,8 +336,8 @@ def test_build_out_equal_to_the_layout_is_refused_before_any_work(small_layout, 
 
     monkeypatch.setattr(lgi_gpu.datasets.ict, "default_dataset", no_dataset)
     for command in (["build"], ["build-set", "--kind", "jaw"]):
-        _refused(capsys, [*command, "--layout", layout, "--out", layout, "--quiet"], "--out", "--layout",
-                 "overwritten")
+        _refused(run_lgi, [*command, "--layout", layout, "--out", layout, "--quiet"], "--out", "--layout",
+                  "overwritten")
     assert _digest(layout) == before
 
 
@@ -360,7 +351,7 @@ def _unwritable_folder(tmp_path: Path) -> Path:
 
 
 @pytest.mark.parametrize("case", ["read-only folder", "existing folder", "empty"])
-def test_an_unwritable_out_is_refused_before_the_solve_naming_it(small_index, index_path, tmp_path, capsys,
+def test_an_unwritable_out_is_refused_before_the_solve_naming_it(small_index, index_path, tmp_path, run_lgi,
                                                                  monkeypatch, case):
     take = _take(small_index, tmp_path)
     if case == "read-only folder":
@@ -371,21 +362,21 @@ def test_an_unwritable_out_is_refused_before_the_solve_naming_it(small_index, in
     else:
         out, needles = "", ["--out is empty"]
     _solve_must_not_run(monkeypatch)
-    line = _refused(capsys, ["solve", "--index", index_path, "--markers", take, "--out", out, "--quiet"],
-                    "--out", *needles)
+    line = _refused(run_lgi, ["solve", "--index", index_path, "--markers", take, "--out", out, "--quiet"],
+                     "--out", *needles)
     assert ".tmp" not in line
     if case != "empty":
         assert str(out) in line
 
 
-def test_obj_dir_that_is_a_file_is_refused_before_any_output_is_written(small_index, index_path, tmp_path, capsys,
+def test_obj_dir_that_is_a_file_is_refused_before_any_output_is_written(small_index, index_path, tmp_path, run_lgi,
                                                                          monkeypatch):
     take = _take(small_index, tmp_path)
     blocker = tmp_path / "frames"
     blocker.write_text("a file")
     _solve_must_not_run(monkeypatch)
-    _refused(capsys, ["solve", "--index", index_path, "--markers", take, "--out", tmp_path / "r.npz",
-                      "--obj-dir", blocker, "--quiet"], "--obj-dir", str(blocker), "is a file")
+    _refused(run_lgi, ["solve", "--index", index_path, "--markers", take, "--out", tmp_path / "r.npz",
+                       "--obj-dir", blocker, "--quiet"], "--obj-dir", str(blocker), "is a file")
     assert not (tmp_path / "r.npz").exists() and blocker.read_text() == "a file"
 
 
@@ -405,7 +396,7 @@ _DYING_SOLVE = textwrap.dedent("""
 
 
 def test_a_write_killed_by_sigkill_leaves_a_temp_file_that_the_next_write_removes(small_index, index_path, tmp_path,
-                                                                                   capsys):
+                                                                                   run_lgi):
     take = _take(small_index, tmp_path)
     out = tmp_path / "result.npz"
     out.write_bytes(b"the previous result")
@@ -415,7 +406,7 @@ def test_a_write_killed_by_sigkill_leaves_a_temp_file_that_the_next_write_remove
     stale = [p for p in tmp_path.iterdir() if p.name.startswith(".result.npz.") and p.name.endswith(".tmp")]
     assert len(stale) == 1 and stale[0].stat().st_size > 0
     assert out.read_bytes() == b"the previous result"
-    code, _, err = _run(capsys, argv)
+    code, _, err = run_lgi(argv)
     assert code == 0, err
     assert not stale[0].exists()
     assert sorted(p.name for p in tmp_path.iterdir()) == ["result.npz", "take.npz"]
@@ -472,10 +463,10 @@ def _demo_must_not_build(monkeypatch):
     (["--frames", "99999"], ["--frames 99999", "frames"]),
     (["--take", "NOPE"], ["--take 'NOPE'", "S07-001"]),
 ], ids=["frames-negative", "frames-zero", "frames-beyond-the-take", "unknown-take"])
-def test_demo_refuses_bad_options_before_any_work(tmp_path, capsys, monkeypatch, argv, needles):
+def test_demo_refuses_bad_options_before_any_work(tmp_path, run_lgi, monkeypatch, argv, needles):
     _demo_must_not_build(monkeypatch)
     out = tmp_path / "demo"
-    _refused(capsys, ["demo", "--out", out, "--quiet", *argv], *needles)
+    _refused(run_lgi, ["demo", "--out", out, "--quiet", *argv], *needles)
     assert not out.exists()
 
 
@@ -491,17 +482,17 @@ def test_demo_refuses_bad_options_before_any_work(tmp_path, capsys, monkeypatch,
     (["solve-set", "--index", "{index}", "--markers", "{take}", "--obj-every", "0"], ["--obj-every"]),
 ], ids=["threshold-nan", "threshold-negative", "obj-every-negative", "fps-nan", "fps-negative", "temporal-inf",
         "solve-set-obj-every"])
-def test_numbers_that_mean_nothing_are_refused(small_index, index_path, tmp_path, capsys, monkeypatch, argv, needles):
+def test_numbers_that_mean_nothing_are_refused(small_index, index_path, tmp_path, run_lgi, monkeypatch, argv, needles):
     take = _take(small_index, tmp_path)
     _solve_must_not_run(monkeypatch)
     argv = [a.format(index=index_path, take=take) for a in argv]
-    _refused(capsys, [*argv, "--out", tmp_path / "r.npz"] if argv[0] != "verify" else argv, *needles)
+    _refused(run_lgi, [*argv, "--out", tmp_path / "r.npz"] if argv[0] != "verify" else argv, *needles)
     assert not (tmp_path / "r.npz").exists()
 
 
 # ----------------------------------------------------------------------------------------- dataset
 
-def test_a_dataset_whose_shapes_all_equal_the_neutral_is_warned(factories, small_layout, tmp_path, capsys):
+def test_a_dataset_whose_shapes_all_equal_the_neutral_is_warned(factories, small_layout, tmp_path, run_lgi):
     from lgi_gpu.datasets.layouts import save_layout
     from lgi_gpu.datasets.obj_folder import write_obj
 
@@ -511,8 +502,8 @@ def test_a_dataset_whose_shapes_all_equal_the_neutral_is_warned(factories, small
     for k in range(3):
         write_obj(folder / f"still_{k}.obj", neutral, faces, uv=uv, face_uv=face_uv)
     save_layout(small_layout, tmp_path / "layout.json")
-    code, _, err = _run(capsys, ["build", "--dataset", folder, "--layout", tmp_path / "layout.json", "--out",
-                                 tmp_path / "index.npz", "--workers", "1", "--quiet"])
+    code, _, err = run_lgi(["build", "--dataset", folder, "--layout", tmp_path / "layout.json", "--out",
+                            tmp_path / "index.npz", "--workers", "1", "--quiet"])
     assert "does not move these bundles" in err and "every one of its 3 shapes" in err
     assert code == 0, err
 
@@ -527,7 +518,7 @@ def _grid_obj_dataset(factories, folder: Path, shapes) -> Path:
     return folder
 
 
-def test_opencl_weights_without_the_linker_are_one_line_not_an_abort(factories, small_layout, tmp_path, capsys,
+def test_opencl_weights_without_the_linker_are_one_line_not_an_abort(factories, small_layout, tmp_path, run_lgi,
                                                                       monkeypatch):
     """PoCL aborts the process at its first kernel launch when binutils' ld is missing (a fresh machine):
     ``--weights opencl`` is refused with one line instead, and the rasteriser tests skip, naming binutils."""
@@ -546,9 +537,9 @@ def test_opencl_weights_without_the_linker_are_one_line_not_an_abort(factories, 
     neutral = factories.grid_mesh()[0]
     folder = _grid_obj_dataset(factories, tmp_path / "dataset", factories.smooth_shapes(neutral, 6, seed=1))
     save_layout(small_layout, tmp_path / "layout.json")
-    _refused(capsys, ["build", "--dataset", folder, "--layout", tmp_path / "layout.json", "--out",
-                      tmp_path / "index.npz", "--weights", "opencl", "--workers", "1", "--quiet"],
-             "opencl", "not available", "binutils")
+    _refused(run_lgi, ["build", "--dataset", folder, "--layout", tmp_path / "layout.json", "--out",
+                       tmp_path / "index.npz", "--weights", "opencl", "--workers", "1", "--quiet"],
+              "opencl", "not available", "binutils")
     assert not (tmp_path / "index.npz").exists()
 
 
@@ -607,8 +598,8 @@ def test_ctrl_c_in_lgi_solve_exits_130_with_one_line(small_index, index_path, tm
 
 # -------------------------------------------------------------------------------------------- help
 
-def test_help_lists_every_command_with_one_line_each(capsys):
-    code, out, _ = _run(capsys, ["--help"])
+def test_help_lists_every_command_with_one_line_each(run_lgi):
+    code, out, _ = run_lgi(["--help"])
     assert code == 0
     assert "``" not in out
     parser = build_parser()
@@ -626,14 +617,14 @@ def test_help_lists_every_command_with_one_line_each(capsys):
 
 # ---------------------------------------------------------------------------------------- progress
 
-def test_verify_shows_a_progress_bar_from_the_start(index_path, small_index, capsys):
-    code, out, err = _run(capsys, ["verify", "--index", index_path])
+def test_verify_shows_a_progress_bar_from_the_start(index_path, small_index, run_lgi):
+    code, out, err = run_lgi(["verify", "--index", index_path])
     assert code == 0, err
     assert out.splitlines()[0].startswith("verifying 24 shapes")
     assert "verifying" in err and "0/24" in err
 
 
-def test_demo_step_3_shows_a_progress_bar_from_the_start(small_dataset, small_layout, small_index, tmp_path, capsys,
+def test_demo_step_3_shows_a_progress_bar_from_the_start(small_dataset, small_layout, small_index, tmp_path, run_lgi,
                                                          monkeypatch):
     """The demo's verification (step 3) draws its bar before the first shape is solved; the build and the
     held-out take are stood in for by the small grid case (the real ones take minutes)."""
@@ -648,7 +639,7 @@ def test_demo_step_3_shows_a_progress_bar_from_the_start(small_dataset, small_la
         raise KeyboardInterrupt
 
     monkeypatch.setattr(lgi_gpu.cli.main, "ActorFace", stop)
-    code, out, err = _run(capsys, ["demo", "--out", tmp_path / "demo", "--frames", "10"])
+    code, out, err = run_lgi(["demo", "--out", tmp_path / "demo", "--frames", "10"])
     assert code == 130
     assert "3/4 verification" in out and "verifying" in err and "0/24" in err
 

@@ -361,18 +361,7 @@ def test_filter_kernels_match_the_oracle(warp_device):
 # Through the command line
 # ---------------------------------------------------------------------------------------------
 
-def _cli(capsys, argv):
-    from lgi_gpu.cli.main import main
-
-    try:
-        code = main([str(a) for a in argv])
-    except SystemExit as exc:
-        code = exc.code
-    captured = capsys.readouterr()
-    return code, captured.out, captured.err
-
-
-def test_lgi_solve_runs_the_default_and_the_paper_solve(small_index, tmp_path, capsys):
+def test_lgi_solve_runs_the_default_and_the_paper_solve(small_index, tmp_path, run_lgi):
     from lgi_gpu.core.index import save_index
     from lgi_gpu.io.markers import write_markers
 
@@ -381,8 +370,8 @@ def test_lgi_solve_runs_the_default_and_the_paper_solve(small_index, tmp_path, c
     take = tmp_path / "take.npz"
     write_markers(take, markers, [str(n) for n in small_index.bundle_names])
 
-    code, out, err = _cli(capsys, ["solve", "--index", index_path, "--markers", take, "--out", tmp_path / "fit.npz",
-                                   "--noise-mm", "0,0", "--quiet"])
+    code, out, err = run_lgi(["solve", "--index", index_path, "--markers", take, "--out", tmp_path / "fit.npz",
+                              "--noise-mm", "0,0", "--quiet"])
     assert code == 0, err
     assert "fit solve" in out and "bundle residual p95 0.00 mm" in out
     with np.load(tmp_path / "fit.npz", allow_pickle=False) as data:
@@ -392,15 +381,15 @@ def test_lgi_solve_runs_the_default_and_the_paper_solve(small_index, tmp_path, c
     present = ~np.isnan(markers).any(axis=2)
     assert np.abs(_on_surface(small_index, vertices) - markers)[present].max() < 1e-5
 
-    code, out, err = _cli(capsys, ["solve", "--index", index_path, "--markers", take, "--out", tmp_path / "paper.npz",
-                                   "--method", "paper", "--quiet"])
+    code, out, err = run_lgi(["solve", "--index", index_path, "--markers", take, "--out", tmp_path / "paper.npz",
+                              "--method", "paper", "--quiet"])
     assert code == 0, err
     assert "paper solve" in out and "inside a tet" in out
     with np.load(tmp_path / "paper.npz", allow_pickle=False) as data:
         assert str(data["method"]) == "paper" and (data["simplex"][present] >= 0).all()
 
 
-def test_lgi_solve_fills_occlusions_unless_told_not_to(small_index, tmp_path, capsys):
+def test_lgi_solve_fills_occlusions_unless_told_not_to(small_index, tmp_path, run_lgi):
     from lgi_gpu.core.index import save_index
     from lgi_gpu.io.markers import write_markers
 
@@ -412,8 +401,8 @@ def test_lgi_solve_fills_occlusions_unless_told_not_to(small_index, tmp_path, ca
     fitted = {}
     for flags in ([], ["--no-gap-estimates"]):
         out = tmp_path / f"fit{len(flags)}.npz"
-        code, _, err = _cli(capsys, ["solve", "--index", index_path, "--markers", take, "--out", out,
-                                     "--noise-mm", "0.2,0.2", "--quiet", *flags])
+        code, _, err = run_lgi(["solve", "--index", index_path, "--markers", take, "--out", out,
+                                "--noise-mm", "0.2,0.2", "--quiet", *flags])
         assert code == 0, err
         with np.load(out, allow_pickle=False) as data:
             assert not data["present"][10:20, 1].any()
@@ -422,12 +411,12 @@ def test_lgi_solve_fills_occlusions_unless_told_not_to(small_index, tmp_path, ca
 
 
 @pytest.mark.parametrize("value", ["nan,1", "-1,0.5", "1,2,3", "loud"])
-def test_lgi_solve_refuses_a_noise_that_is_not_one(small_index, tmp_path, capsys, value):
+def test_lgi_solve_refuses_a_noise_that_is_not_one(small_index, tmp_path, run_lgi, value):
     from lgi_gpu.core.index import save_index
 
     index_path = save_index(small_index, tmp_path / "index.npz")
-    code, _, err = _cli(capsys, ["solve", "--index", index_path, "--markers", tmp_path / "none.npz",
-                                 "--noise-mm", value])
+    code, _, err = run_lgi(["solve", "--index", index_path, "--markers", tmp_path / "none.npz",
+                            "--noise-mm", value])
     assert code == 2 and "--noise-mm" in err and "Traceback" not in err
 
 

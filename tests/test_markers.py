@@ -10,7 +10,7 @@ import pytest
 from lgi_gpu.batch import runner as batch
 from lgi_gpu.capture.takes import read_take, read_take_for_index, write_trc
 from lgi_gpu.cli.capture_support import read_take_for_solve
-from lgi_gpu.cli.main import build_parser, main
+from lgi_gpu.cli.main import build_parser
 from lgi_gpu.core.index import save_index
 from lgi_gpu.core.model import BundleLayout
 from lgi_gpu.io.markers import bundle_positions, corrupt_markers, write_markers
@@ -282,12 +282,8 @@ BAD_FILES = {
 }
 
 
-def _one_error_line(capsys, argv):
-    try:
-        code = main([str(a) for a in argv])
-    except SystemExit as exc:
-        code = exc.code
-    err = capsys.readouterr().err
+def _one_error_line(run_lgi, argv):
+    code, _, err = run_lgi(argv)
     assert "Traceback" not in err, err
     lines = [line for line in err.splitlines() if "error:" in line]
     assert len(lines) == 1, err
@@ -296,7 +292,7 @@ def _one_error_line(capsys, argv):
 
 @pytest.mark.parametrize("name", sorted(BAD_FILES))
 @pytest.mark.parametrize("command", ["solve", "solve-set", "layout-from-take"])
-def test_a_bad_marker_file_is_one_line_naming_it_and_exit_2(small_index, index_path, tmp_path, capsys, name,
+def test_a_bad_marker_file_is_one_line_naming_it_and_exit_2(small_index, index_path, tmp_path, run_lgi, name,
                                                              command):
     path = tmp_path / name
     path.write_bytes(BAD_FILES[name])
@@ -304,7 +300,7 @@ def test_a_bad_marker_file_is_one_line_naming_it_and_exit_2(small_index, index_p
         argv = [command, "--take", path, "--out", tmp_path / "layout.json"]
     else:
         argv = [command, "--index", index_path, "--markers", path, "--out", tmp_path / "r.npz", "--quiet"]
-    code, line = _one_error_line(capsys, argv)
+    code, line = _one_error_line(run_lgi, argv)
     assert code == 2 and str(path) in line, line
     # batch reports the take with the same reason (its other takes go on): the same reader's message
     with pytest.raises(ValueError) as info:
@@ -313,10 +309,10 @@ def test_a_bad_marker_file_is_one_line_naming_it_and_exit_2(small_index, index_p
     assert not (tmp_path / "r.npz").exists() and not (tmp_path / "layout.json").exists()
 
 
-def test_a_missing_marker_file_is_one_line_naming_it(index_path, tmp_path, capsys):
+def test_a_missing_marker_file_is_one_line_naming_it(index_path, tmp_path, run_lgi):
     path = tmp_path / "nowhere.csv"
-    code, line = _one_error_line(capsys, ["solve", "--index", index_path, "--markers", path, "--out",
-                                          tmp_path / "r.npz"])
+    code, line = _one_error_line(run_lgi, ["solve", "--index", index_path, "--markers", path, "--out",
+                                           tmp_path / "r.npz"])
     assert code == 2 and str(path) in line and "no such marker file" in line
 
 
