@@ -419,6 +419,11 @@ def _block_products(blocks: np.ndarray, vectors: np.ndarray) -> np.ndarray:
     return np.matmul(blocks, vectors.transpose(1, 2, 0)).transpose(2, 0, 1)
 
 
+# From this many frames on, blend_fit goes bundle by bundle (each bundle's cross rows gathered once
+# for all frames, ~0.1 s on the ICT face) instead of frame by frame (~35 ms a frame).
+BUNDLE_BLEND_MIN_FRAMES = 8
+
+
 def blend_fit(model: FitModel, beta: np.ndarray, alpha: np.ndarray, global_prior: float, local_prior: float,
               neutral: np.ndarray, stitch_offsets: np.ndarray, stitch_bundles: np.ndarray,
               stitch_weights: np.ndarray) -> np.ndarray:
@@ -436,13 +441,40 @@ def blend_fit(model: FitModel, beta: np.ndarray, alpha: np.ndarray, global_prior
     -------
     (F, V, 3) float64
     """
-    # Per vertex, one coefficient vector over the 3J marker rows: the global beta plus its bundles'
-    # alphas, each scattered to its neighbourhood's rows and weighted by the stitching; the vertex is
-    # then one dot product with its row of the cross matrix.
     n_frames, n_rows = beta.shape
     n_vertices = model.cross.shape[0]
-    stitch = sp.csr_matrix((np.asarray(stitch_weights, dtype=np.float64), stitch_bundles, stitch_offsets),
-                           shape=(n_vertices, model.n_bundles))
+    stitch_weights = np.asarray(stitch_weights, dtype=np.float64)
+    if n_frames < BUNDLE_BLEND_MIN_FRAMES:
+        return _blend_frame_by_frame(model, beta, alpha, global_prior, local_prior, neutral, stitch_offsets,
+                                     stitch_bundles, stitch_weights)
+    # The global part of every vertex and frame in one product; then each bundle's local fit, on the
+    # vertices stitched to it, from its neighbourhood's cross rows (one product over all frames).
+    dense = (model.cross.reshape(3 * n_vertices, n_rows) @ (global_prior ** 2 * beta.T)).reshape(n_vertices, 3, -1)
+    dense = dense.transpose(2, 0, 1) + neutral[None]
+    stitch_bundles = np.asarray(stitch_bundles)
+    vertex_of = np.repeat(np.arange(n_vertices), np.diff(stitch_offsets))
+    by_bundle = np.argsort(stitch_bundles, kind="stable")
+    bounds = np.searchsorted(stitch_bundles[by_bundle], np.arange(model.n_bundles + 1))
+    for j in range(model.n_bundles):
+        pairs = by_bundle[bounds[j]:bounds[j + 1]]
+        if not pairs.size:
+            continue
+        vertices = vertex_of[pairs]                                  # each once: the CSR has a pair per vertex
+        valid = np.flatnonzero(model.rows[j] >= 0)
+        block = model.cross[np.ix_(vertices, np.arange(3), model.rows[j, valid])]        # (n, 3, m)
+        local = (block.reshape(-1, valid.size) @ alpha[:, j, valid].T).reshape(vertices.size, 3, n_frames)
+        dense[:, vertices] += (local_prior ** 2 * stitch_weights[pairs])[None, :, None] * local.transpose(2, 0, 1)
+    return dense
+
+
+def _blend_frame_by_frame(model, beta, alpha, global_prior, local_prior, neutral, stitch_offsets, stitch_bundles,
+                          stitch_weights) -> np.ndarray:
+    """:func:`blend_fit` for a few frames: per vertex one coefficient vector over the 3J marker rows
+    (the global beta plus its bundles' alphas, each scattered to its neighbourhood's rows and
+    weighted by the stitching), then one dot product with its row of the cross matrix."""
+    n_frames, n_rows = beta.shape
+    n_vertices = model.cross.shape[0]
+    stitch = sp.csr_matrix((stitch_weights, stitch_bundles, stitch_offsets), shape=(n_vertices, model.n_bundles))
     valid = model.rows >= 0
     bundle_of_row = np.repeat(np.arange(model.n_bundles), valid.sum(axis=1))
     dense = np.empty((n_frames, n_vertices, 3))

@@ -158,6 +158,24 @@ def test_downdates_of_filled_markers_give_the_coefficients_of_their_variance(sma
     assert corrections.global_.part(0, 0)[0].size == 3 * missing[0].sum() + 2 * filled[0].sum()
 
 
+def test_blend_bundle_by_bundle_equals_frame_by_frame(small_index, monkeypatch):
+    """The blend's two orders of the same sum (many frames: bundle by bundle; few: frame by frame)
+    agree to rounding, with every marker stitched and with some left out (bundles with no vertex)."""
+    model = pipeline.fit_model(small_index, 2)
+    rng = np.random.default_rng(5)
+    n_frames = local_fit.BUNDLE_BLEND_MIN_FRAMES + 3
+    beta = rng.normal(size=(n_frames, 3 * small_index.n_bundles))
+    alpha = np.where(model.rows[None] >= 0, rng.normal(size=(n_frames,) + model.rows.shape), 0.0)
+    for mask in (np.ones(small_index.n_bundles, dtype=bool), rng.random(small_index.n_bundles) < 0.7):
+        csr = pipeline.present_weights(small_index, mask)
+        by_bundle = local_fit.blend_fit(model, beta, alpha, 0.3, 0.1, small_index.neutral, *csr)
+        monkeypatch.setattr(local_fit, "BUNDLE_BLEND_MIN_FRAMES", n_frames + 1)
+        by_frame = local_fit.blend_fit(model, beta, alpha, 0.3, 0.1, small_index.neutral, *csr)
+        monkeypatch.undo()
+        assert np.abs(by_bundle - small_index.neutral).max() > 1e-3        # the blend moved the face
+        np.testing.assert_allclose(by_bundle, by_frame, rtol=0, atol=1e-12 * np.abs(by_frame).max())
+
+
 @pytest.mark.parametrize("params", [pipeline.SolveParams(), EXACT, pipeline.SolveParams(method="paper")],
                          ids=["fit", "fit-exact", "paper"])
 def test_prepared_frame_solves_compute_nothing_new_and_equal_unprepared_ones(small_index, monkeypatch, params):
