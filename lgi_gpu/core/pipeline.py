@@ -617,7 +617,7 @@ SHORT_TAKE_NOISE_MM = (0.3, 0.6)
 # far below any capture's noise. With exact markers the residual it leaves is carried (see solve_fit).
 NOISE_FLOOR_MM = 0.01
 OPERATOR_CACHE_SIZE = 4  # noise levels whose all-present fit inverses (~50 MB each on the ICT face) are kept
-FIT_BLEND_CHUNK_FRAMES = 64  # frames per blend_fit call: bounds memory, paces the progress bar
+FIT_BLEND_CHUNK_FRAMES = 256  # frames per blend_fit call: bounds memory (~60 MB of vertices), paces the progress bar
 FIT_CHUNK_FRAMES = 512  # frames per pass of the coefficient stages: bounds alpha (F, J, M), ~120 MB on the ICT face
 # An occluded marker is filled while the filter's estimate of it is surer than this (mm, standard
 # deviation, any axis). Past it the estimate weighs under ~1/25 of a measured marker's pull where
