@@ -497,3 +497,21 @@ def test_a_gap_at_the_take_end_is_filled_while_the_estimate_is_sure(small_index)
     assert filled[0] and not filled[-1]
     assert np.all(np.diff(filled.astype(int)) <= 0)                     # one run from the gap's start
     assert np.isfinite(result.vertices).all()
+
+
+def test_a_frame_with_every_marker_occluded_follows_its_neighbours(small_index):
+    """A frame where every marker drops out (a tracking dropout) is solved from the filter's
+    estimates, between its neighbouring frames, not snapped to the neutral (as it is unfilled)."""
+    fps = 30.0
+    markers = _smooth_take(small_index, 60, fps, seed=4)
+    markers += np.random.default_rng(5).normal(scale=0.02, size=markers.shape)
+    markers[20] = np.nan
+    params = pipeline.SolveParams(noise_mm=(0.2, 0.2))
+    filled = pipeline.solve(small_index, markers, params=params, fps=fps).vertices
+    left_out = pipeline.solve(small_index, markers, params=pipeline.SolveParams(noise_mm=(0.2, 0.2), gap_estimates=False),
+                              fps=fps).vertices
+    np.testing.assert_array_equal(left_out[20], small_index.neutral)
+    between = 0.5 * (filled[19] + filled[21])
+    step = np.abs(filled[21] - filled[19]).max()
+    assert np.abs(filled[20] - between).max() < 0.5 * step + 1e-3, (np.abs(filled[20] - between).max(), step)
+    assert np.abs(filled[20] - small_index.neutral).max() > 10 * np.abs(filled[20] - between).max()
