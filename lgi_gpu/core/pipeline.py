@@ -573,7 +573,8 @@ def solve(index: LgiIndex, markers, *, backend: str | SolveStages = "numpy", par
     ----------
     index : LgiIndex
     markers : (F, J, 3) float array
-        Bundle positions per frame; NaN marks a missing marker (solved without it).
+        Bundle positions per frame; NaN marks a missing marker (the fit fills it with the temporal
+        filter's estimate, ``SolveParams.gap_estimates``, or solves without it; the paper's solves without it).
     backend : {"numpy", "warp-cpu", "warp-cuda", "auto"} or SolveStages
     params : SolveParams, optional
     progress : bool
