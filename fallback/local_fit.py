@@ -43,6 +43,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import scipy.sparse as sp
+from threadpoolctl import threadpool_limits
 
 __all__ = [
     "FitModel",
@@ -447,8 +448,21 @@ def blend_fit(model: FitModel, beta: np.ndarray, alpha: np.ndarray, global_prior
     if n_frames < BUNDLE_BLEND_MIN_FRAMES:
         return _blend_frame_by_frame(model, beta, alpha, global_prior, local_prior, neutral, stitch_offsets,
                                      stitch_bundles, stitch_weights)
-    # The global part of every vertex and frame in one product; then each bundle's local fit, on the
-    # vertices stitched to it, from its neighbourhood's cross rows (one product over all frames).
+    # One BLAS thread: the rounding of these large products would otherwise depend on how many
+    # threads BLAS splits them over, and a take would not give the same bits in a batch worker as in
+    # the shell.
+    with threadpool_limits(limits=1, user_api="blas"):
+        return _blend_bundle_by_bundle(model, beta, alpha, global_prior, local_prior, neutral, stitch_offsets,
+                                       stitch_bundles, stitch_weights)
+
+
+def _blend_bundle_by_bundle(model, beta, alpha, global_prior, local_prior, neutral, stitch_offsets, stitch_bundles,
+                            stitch_weights) -> np.ndarray:
+    """:func:`blend_fit` for many frames: the global part of every vertex and frame in one product,
+    then each bundle's local fit on the vertices stitched to it, from its neighbourhood's cross rows
+    (one product over all frames)."""
+    n_frames, n_rows = beta.shape
+    n_vertices = model.cross.shape[0]
     dense = (model.cross.reshape(3 * n_vertices, n_rows) @ (global_prior ** 2 * beta.T)).reshape(n_vertices, 3, -1)
     dense = dense.transpose(2, 0, 1) + neutral[None]
     stitch_bundles = np.asarray(stitch_bundles)

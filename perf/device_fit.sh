@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # The default solve on the GPU machine: warp-cuda parity of its kernels, then its rates.
 # Needs warp unpacked in /tmp/warp (../shared/tools/warp-for-device.sh; parts travel under .device/warp)
-# and the wheels the image lacks under .whl (potpourri3d for the geodesics, shapely for the UV chart).
+# and the wheels the image lacks under .whl (potpourri3d for the geodesics, shapely for the UV chart,
+# threadpoolctl for the oracle blend's one BLAS thread; `pip download --no-deps` them for cp312).
 #   bash perf/device_fit.sh unpack parity bench batch
 set -u
 out=${OUT:-/tmp/out}
