@@ -463,8 +463,8 @@ def _blend_bundle_by_bundle(model, beta, alpha, global_prior, local_prior, neutr
     (one product over all frames)."""
     n_frames, n_rows = beta.shape
     n_vertices = model.cross.shape[0]
+    # Accumulated vertex-major, (V, 3, F): each bundle adds to whole rows of its vertices.
     dense = (model.cross.reshape(3 * n_vertices, n_rows) @ (global_prior ** 2 * beta.T)).reshape(n_vertices, 3, -1)
-    dense = dense.transpose(2, 0, 1) + neutral[None]
     stitch_bundles = np.asarray(stitch_bundles)
     vertex_of = np.repeat(np.arange(n_vertices), np.diff(stitch_offsets))
     by_bundle = np.argsort(stitch_bundles, kind="stable")
@@ -477,8 +477,8 @@ def _blend_bundle_by_bundle(model, beta, alpha, global_prior, local_prior, neutr
         valid = np.flatnonzero(model.rows[j] >= 0)
         block = model.cross[np.ix_(vertices, np.arange(3), model.rows[j, valid])]        # (n, 3, m)
         local = (block.reshape(-1, valid.size) @ alpha[:, j, valid].T).reshape(vertices.size, 3, n_frames)
-        dense[:, vertices] += (local_prior ** 2 * stitch_weights[pairs])[None, :, None] * local.transpose(2, 0, 1)
-    return dense
+        dense[vertices] += (local_prior ** 2 * stitch_weights[pairs])[:, None, None] * local
+    return dense.transpose(2, 0, 1) + neutral[None]
 
 
 def _blend_frame_by_frame(model, beta, alpha, global_prior, local_prior, neutral, stitch_offsets, stitch_bundles,
