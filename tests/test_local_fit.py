@@ -515,3 +515,20 @@ def test_a_frame_with_every_marker_occluded_follows_its_neighbours(small_index):
     step = np.abs(filled[21] - filled[19]).max()
     assert np.abs(filled[20] - between).max() < 0.5 * step + 1e-3, (np.abs(filled[20] - between).max(), step)
     assert np.abs(filled[20] - small_index.neutral).max() > 10 * np.abs(filled[20] - between).max()
+
+
+@pytest.mark.parametrize("noise_mm", [(0.2, 0.2), (0.0, 0.0)], ids=["filtered", "exact"])
+def test_the_fit_in_chunks_of_frames_equals_the_whole_take(small_index, monkeypatch, noise_mm):
+    """Long takes run the coefficient stages in chunks (FIT_CHUNK_FRAMES): chunk edges change nothing,
+    with filled occlusions and with exact markers (whose residual is carried per chunk)."""
+    markers = _smooth_take(small_index, 40, 30.0, seed=6)
+    markers += np.random.default_rng(7).normal(scale=0.02, size=markers.shape)
+    markers[5:17, 2] = np.nan
+    markers[30:, 4] = np.nan
+    params = pipeline.SolveParams(noise_mm=noise_mm)
+    whole = pipeline.solve(small_index, markers, params=params)
+    monkeypatch.setattr(pipeline, "FIT_CHUNK_FRAMES", 7)
+    chunked = pipeline.solve(small_index, markers, params=params)
+    np.testing.assert_allclose(chunked.vertices, whole.vertices, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(chunked.residual, whole.residual, rtol=0, atol=1e-12)
+    np.testing.assert_array_equal(np.isnan(chunked.fitted_markers), np.isnan(whole.fitted_markers))
