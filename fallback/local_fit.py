@@ -442,10 +442,8 @@ def blend_fit(model: FitModel, beta: np.ndarray, alpha: np.ndarray, global_prior
     -------
     (F, V, 3) float64
     """
-    n_frames, n_rows = beta.shape
-    n_vertices = model.cross.shape[0]
     stitch_weights = np.asarray(stitch_weights, dtype=np.float64)
-    if n_frames < BUNDLE_BLEND_MIN_FRAMES:
+    if beta.shape[0] < BUNDLE_BLEND_MIN_FRAMES:
         return _blend_frame_by_frame(model, beta, alpha, global_prior, local_prior, neutral, stitch_offsets,
                                      stitch_bundles, stitch_weights)
     # One BLAS thread: the rounding of these large products would otherwise depend on how many
