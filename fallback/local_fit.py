@@ -21,9 +21,9 @@ of one marker and four shapes.
 
 Only the markers' Gram matrix ``A A^T`` and the cross matrix ``S A^T`` (3V, 3J) are needed per
 frame, so the per-frame cost does not grow with the number of shapes. The inverses depend only
-on which markers are present: :func:`fit_operators` computes them once with every marker present,
-and :func:`downdates` what each set of missing markers changes, as corrections of the size of what
-is missing.
+on which markers are in the fit and their variance: :func:`fit_operators` computes them once with
+every marker present, and :func:`downdates` what each set changes (missing markers, filled ones
+of more variance), as corrections of the size of what changed.
 
 Stages, in order (``lgi_gpu.core.pipeline.solve`` calls them, or their kernel twins):
 

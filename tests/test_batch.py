@@ -122,6 +122,7 @@ def test_settings_and_fingerprints(small_index, monkeypatch):
     # A solve default that changes (here the occlusion fill) changes the fingerprint: such outputs are solved again.
     monkeypatch.setattr(batch.BatchSettings, "solve_params", lambda self: SolveParams(gap_estimates=False))
     assert fit != batch.solve_fingerprint(base, markers, batch.BatchSettings())
+    monkeypatch.undo()
     with pytest.raises(ValueError, match="split the paper's solve only"):
         batch.BatchSettings(chunk_frames=2)  # the fit filters each take whole
     with pytest.raises(ValueError, match="method"):

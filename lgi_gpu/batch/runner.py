@@ -138,9 +138,7 @@ class BatchSettings:
         if not (np.isfinite(self.gpus_per_task) and self.gpus_per_task > 0):
             raise ValueError(f"gpus_per_task must be > 0 (a fraction shares a GPU), got {self.gpus_per_task}")
 
-        self.solve_params()  # its checks, before any task starts
-        if self.method not in ("fit", "paper"):
-            raise ValueError(f"method must be 'fit' or 'paper', got {self.method!r}")
+        self.solve_params()  # its checks (the method, the temporal weight), before any task starts
         if self.method != "paper" and self.chunk_frames:
             raise ValueError(f"chunks (--chunk-frames) split the paper's solve only, whose chunks continue one another "
                              f"exactly; the {self.method} solve filters each take whole: leave chunks out or use the "

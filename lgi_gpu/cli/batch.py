@@ -12,6 +12,7 @@ from lgi_gpu.cli.capture_support import add_reading_options
 from lgi_gpu.cli.common import add_temporal_weight_option
 from lgi_gpu.core.backends import BACKENDS
 from lgi_gpu.core.index import load_index
+from lgi_gpu.core.pipeline import SOLVE_METHODS
 
 
 def cmd_batch(args) -> int:
@@ -53,7 +54,7 @@ def add_parser(subparsers) -> None:
     p.add_argument("--index", required=True)
     p.add_argument("--out-dir", required=True)
     add_reading_options(p)
-    p.add_argument("--method", default=defaults.method, choices=("fit", "paper"),
+    p.add_argument("--method", default=defaults.method, choices=SOLVE_METHODS,
                    help="the solve, as lgi solve's --method (default %(default)s; the fit solves each take whole, "
                         "the paper's can be split with --chunk-frames)")
     p.add_argument("--backend", default=defaults.backend, choices=BACKENDS,

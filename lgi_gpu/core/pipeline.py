@@ -98,6 +98,7 @@ class BuildParams:
 
 
 SOLVE_METHODS = ("fit", "paper")
+SOLVE_FPS = 30.0  # a take's frame rate when none is given (the ARKit takes')
 
 
 @dataclass(frozen=True)
@@ -566,7 +567,7 @@ def blend_by_set(dense: np.ndarray, masks: np.ndarray, set_of_frame: np.ndarray,
 
 
 def solve(index: LgiIndex, markers, *, backend: str | SolveStages = "numpy", params: SolveParams | None = None,
-          progress: bool = False, vertices: bool = True, fps: float = 30.0) -> SolveResult:
+          progress: bool = False, vertices: bool = True, fps: float = SOLVE_FPS) -> SolveResult:
     """Reconstruct a dense mesh per frame from the markers of a take.
 
     Parameters
@@ -695,8 +696,8 @@ def prepare_frame_solves(index: LgiIndex, present: np.ndarray, *, backend: str |
     masks = masks[masks.any(axis=1)]
     prepare_present_weights(index, masks, stages)
     if params.method == "fit" and masks.size:
-        # A one-frame solve is shorter than a second: it assumes SHORT_TAKE_NOISE_MM unless given a noise.
-        noise_mm = params.noise_mm if params.noise_mm is not None else SHORT_TAKE_NOISE_MM
+        # The noise a one-frame solve assumes (too short to estimate its own; no filter either).
+        noise_mm = marker_noise_mm(stages, np.zeros((1, index.n_bundles, 3)), params, fps=SOLVE_FPS)
         variance = fit_variance(noise_mm, index.n_bundles, params) + (NOISE_FLOOR_MM * params.units_per_mm) ** 2
         all_present_operators(fit_model(index, params.rings), variance, params)
 
@@ -766,9 +767,9 @@ def solve_fit(stages: SolveStages, index: LgiIndex, markers: np.ndarray, params:
     dense = np.zeros((n_frames if vertices else 0, index.n_vertices, 3))
     if vertices:
         prepare_present_weights(index, in_fit, stages)   # every stitching the take needs, in one pass
-    bar = tqdm(total=n_frames, disable=not (progress and vertices), leave=False, mininterval=0.5, desc="blending",
-               unit="frame")
-    for start in range(0, n_frames, FIT_CHUNK_FRAMES):
+    bar = tqdm(total=n_frames, disable=not progress, leave=False, mininterval=0.5, desc="blending", unit="frame")
+    # Without vertices the result holds nothing the coefficients would make: no stage runs.
+    for start in range(0, n_frames if vertices else 0, FIT_CHUNK_FRAMES):
         chunk = slice(start, min(start + FIT_CHUNK_FRAMES, n_frames))
         # Stage: each set's corrections of the all-present inverses (host, float64). A set is the
         # markers in the fit and the variance added to the filled ones (mostly one set per frame
@@ -782,10 +783,9 @@ def solve_fit(stages: SolveStages, index: LgiIndex, markers: np.ndarray, params:
         beta = stages.global_coefficients(full_global, corrections, operator, displacement[chunk])
         alpha = stages.local_coefficients(model, full_local, corrections, operator, displacement[chunk], beta,
                                           params.global_prior)
-        if vertices:
-            # Stage: the natural-neighbour blend, one stitching per set of markers in the fit.
-            _blend_fit_chunk(stages, index, model, params, dense[chunk], markers[chunk], present[chunk],
-                             in_fit[chunk], beta, alpha, exact, bar)
+        # Stage: the natural-neighbour blend, one stitching per set of markers in the fit.
+        _blend_fit_chunk(stages, index, model, params, dense[chunk], markers[chunk], present[chunk], in_fit[chunk],
+                         beta, alpha, exact, bar)
     bar.close()
     residual = (np.where(present[..., None], markers - _bundle_points(index, dense), 0.0) if vertices
                 else np.zeros((n_frames, n_bundles, 3)))
@@ -804,7 +804,6 @@ def _blend_fit_chunk(stages, index, model, params, dense, markers, present, in_f
 
     def blend_set(mask):
         offsets, bundles, weights = present_weights(index, mask)
-        stitch = sp.csr_matrix((weights, bundles, offsets), shape=(index.n_vertices, n_bundles))
 
         def blend_chunk(frames):
             chunk_dense = np.asarray(stages.blend_fit(model, beta[frames], alpha[frames], params.global_prior,
@@ -815,6 +814,7 @@ def _blend_fit_chunk(stages, index, model, params, dense, markers, present, in_f
                 # each present marker (its triangle is stitched to it alone).
                 surface = _bundle_points(index, chunk_dense)
                 carried = np.where(present[frames][..., None], markers[frames] - surface, 0.0)   # (f, J, 3)
+                stitch = sp.csr_matrix((weights, bundles, offsets), shape=(index.n_vertices, n_bundles))
                 spread = stitch @ carried.transpose(1, 0, 2).reshape(n_bundles, -1)
                 chunk_dense = chunk_dense + spread.reshape(index.n_vertices, frames.size, 3).transpose(1, 0, 2)
             return chunk_dense
