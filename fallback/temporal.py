@@ -20,7 +20,7 @@ from dataclasses import dataclass
 import numpy as np
 
 __all__ = ["MOTION_GRID", "NOISE_GRID_MM", "FilteredMarkers", "start_variance", "chain_log_likelihood", "smooth_chains",
-           "filter_markers", "estimate_noise"]
+           "filter_markers", "estimate_noise", "nan_median"]
 
 # Candidate white-acceleration densities, dataset units^2 / s^3 (cm for ICT): from a marker that
 # barely moves (forehead) to a jaw snapping open; the likelihood picks one per marker.
@@ -177,6 +177,16 @@ def _best_motion(z, variance, dt, n_markers, grid, chains):
     return grid[scores.argmax(axis=0)], scores.max(axis=0)
 
 
+def nan_median(values: np.ndarray) -> np.ndarray:
+    """``np.nanmedian(values, axis=0)`` of columns with a value each, by one sort (NaN sorts last):
+    NumPy's goes column by column once any NaN is present, ~10x slower on a take."""
+    ordered = np.sort(values, axis=0)
+    count = (~np.isnan(values)).sum(axis=0)
+    low = np.take_along_axis(ordered, ((count - 1) // 2)[None], axis=0)[0]
+    high = np.take_along_axis(ordered, (count // 2)[None], axis=0)[0]
+    return (low + high) / 2
+
+
 def filter_markers(markers: np.ndarray, noise_variance: np.ndarray, fps: float, *,
                    motion_grid: np.ndarray = MOTION_GRID, chains=None) -> FilteredMarkers:
     """Smooth each marker's trajectory with its own motion density, chosen by likelihood.
@@ -216,7 +226,7 @@ def filter_markers(markers: np.ndarray, noise_variance: np.ndarray, fps: float, 
     var = np.where(missing[..., None], np.nan, smoothed_var)
     variance = noise.copy()
     if seen.any():
-        variance[seen] = np.nanmedian(var[:, seen], axis=0)
+        variance[seen] = nan_median(var[:, seen])
     return FilteredMarkers(markers=smoothed, variance=variance, noise_variance=noise, motion=motion,
                            estimated=estimated, frame_variance=frame_variance)
 

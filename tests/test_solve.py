@@ -8,6 +8,7 @@ import pytest
 from lgi_gpu.core import pipeline
 from lgi_gpu.evaluation.verify import verify_index
 from lgi_gpu.fallback import solve as oracle
+from lgi_gpu.fallback import temporal
 
 PAPER = pipeline.SolveParams(method="paper")  # the paper's solve, whose internals these tests check
 
@@ -235,3 +236,30 @@ def test_solve_params_refuse_a_temporal_weight_that_is_not_a_cost():
         with pytest.raises(ValueError, match="temporal_weight must be a finite number >= 0"):
             pipeline.SolveParams(method="paper", temporal_weight=bad)
     assert pipeline.SolveParams(method="paper", temporal_weight=0.0).temporal_weight == 0.0  # off is allowed
+
+
+def test_distinct_rows_equal_numpy_unique_on_runs_and_scattered_rows():
+    """The run-first distinct rows give np.unique's rows and inverse, on takes of long runs, on
+    rows that change every frame and on rows that come back after others."""
+    rng = np.random.default_rng(5)
+    runs = np.repeat(rng.random((6, 4)) < 0.5, rng.integers(1, 30, 6), axis=0)
+    cases = [runs, rng.random((50, 4)) < 0.5, np.concatenate([runs, runs[::-1]]),
+             np.round(rng.random((40, 3)), 1), runs[:1], runs[:0]]
+    for rows in cases:
+        distinct, inverse = pipeline.distinct_rows(rows)
+        if rows.shape[0] == 0:
+            assert distinct.shape == (0, rows.shape[1]) and inverse.size == 0
+            continue
+        expected, expected_inverse = np.unique(rows, axis=0, return_inverse=True)
+        np.testing.assert_array_equal(distinct, expected)
+        np.testing.assert_array_equal(inverse, expected_inverse.ravel())
+        np.testing.assert_array_equal(distinct[inverse], rows)
+
+
+def test_the_filter_median_equals_numpy_nanmedian():
+    rng = np.random.default_rng(6)
+    for shape in [(301, 40), (2, 7), (1, 3), (6, 5)]:
+        values = rng.random(shape)
+        values[rng.random(shape) < 0.4] = np.nan
+        values[0] = np.where(np.isnan(values[0]), 0.25, values[0])     # every column has a value
+        np.testing.assert_array_equal(temporal.nan_median(values), np.nanmedian(values, axis=0))

@@ -253,12 +253,30 @@ def present_weights(index: LgiIndex, present: np.ndarray, *, backend: str | None
     return out
 
 
+def distinct_rows(rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``np.unique(rows, axis=0, return_inverse=True)``, for a take's per-frame rows (F, K).
+
+    The same sorted distinct rows and per-row index, but sorted over the runs of repeated rows only
+    (a take keeps its set of present markers for many frames at once), not over every frame.
+
+    Returns
+    -------
+    distinct : (S, K) ; inverse : (F,) int64
+    """
+    rows = np.asarray(rows)
+    if rows.shape[0] == 0:
+        return rows[:0], np.zeros(0, dtype=np.int64)
+    starts = np.concatenate([[0], 1 + np.flatnonzero((rows[1:] != rows[:-1]).any(axis=1))])
+    distinct, of_run = np.unique(rows[starts], axis=0, return_inverse=True)
+    return distinct, np.repeat(of_run.ravel(), np.diff(np.append(starts, rows.shape[0]))).astype(np.int64)
+
+
 def prepare_present_weights(index: LgiIndex, present: np.ndarray, stages: SolveStages) -> None:
     """Re-weight every distinct set of present markers of a take (F, J) in one batched pass, on the
     solve's backend, before the blend: its per-set calls of :func:`present_weights` then only look up."""
     partial = present[~present.all(axis=1) & present.any(axis=1)]
     if partial.size:
-        present_weights(index, np.unique(partial, axis=0), backend=stages.name)
+        present_weights(index, distinct_rows(partial)[0], backend=stages.name)
 
 
 def _progress(iterable, enabled: bool, **kwargs):
@@ -520,8 +538,8 @@ def blend_take(stages: SolveStages, mesh, geometry: LocalGeometry, present: np.n
         stitching = weights_for_mask(mask)
         return lambda chunk: stages.to_host(stages.blend_vertices(mesh, geometry, chunk, stitching))
 
-    masks, set_of_frame = np.unique(present, axis=0, return_inverse=True)
-    blend_by_set(dense, masks, set_of_frame.ravel(), stages.blend_chunk_frames(mesh.n_vertices), mesh.neutral,
+    masks, set_of_frame = distinct_rows(present)
+    blend_by_set(dense, masks, set_of_frame, stages.blend_chunk_frames(mesh.n_vertices), mesh.neutral,
                  blend_set, progress=progress)
     return dense
 
@@ -560,7 +578,7 @@ def blend_by_set(dense: np.ndarray, masks: np.ndarray, set_of_frame: np.ndarray,
             continue
         blend_chunk = blend_set(mask)
         for chunk in np.array_split(frames, -(-frames.size // chunk_frames)):
-            dense[chunk] = blend_chunk(chunk)
+            dense[_as_slice(chunk)] = blend_chunk(chunk)
             bar.update(chunk.size)
     if own_bar:
         bar.close()
@@ -692,7 +710,7 @@ def prepare_frame_solves(index: LgiIndex, present: np.ndarray, *, backend: str |
     """
     params = params or SolveParams()
     stages = as_stages(backend)
-    masks = np.unique(np.asarray(present, dtype=bool).reshape(-1, index.n_bundles), axis=0)
+    masks = distinct_rows(np.asarray(present, dtype=bool).reshape(-1, index.n_bundles))[0]
     masks = masks[masks.any(axis=1)]
     prepare_present_weights(index, masks, stages)
     if params.method == "fit" and masks.size:
@@ -775,10 +793,9 @@ def solve_fit(stages: SolveStages, index: LgiIndex, markers: np.ndarray, params:
         # markers in the fit and the variance added to the filled ones (mostly one set per frame
         # inside an occlusion, as the filled variance changes from frame to frame).
         keys = np.concatenate([in_fit[chunk], added[chunk].reshape(-1, 3 * n_bundles)], axis=1)
-        sets, operator = np.unique(keys, axis=0, return_inverse=True)
+        sets, operator = distinct_rows(keys)
         corrections = local_fit.downdates(model, sets[:, :n_bundles] > 0, full_global, full_local,
                                           sets[:, n_bundles:].reshape(-1, n_bundles, 3))
-        operator = operator.ravel()
         # Stages: global, then local coefficients of every frame.
         beta = stages.global_coefficients(full_global, corrections, operator, displacement[chunk])
         alpha = stages.local_coefficients(model, full_local, corrections, operator, displacement[chunk], beta,
@@ -800,12 +817,13 @@ def solve_fit(stages: SolveStages, index: LgiIndex, markers: np.ndarray, params:
 def _blend_fit_chunk(stages, index, model, params, dense, markers, present, in_fit, beta, alpha, exact, bar):
     """The blend stage of :func:`solve_fit` for one chunk of frames, into ``dense`` (f, V, 3)."""
     n_bundles = index.n_bundles
-    masks, stitching_of_frame = np.unique(in_fit, axis=0, return_inverse=True)
+    masks, stitching_of_frame = distinct_rows(in_fit)
 
     def blend_set(mask):
         offsets, bundles, weights = present_weights(index, mask)
 
         def blend_chunk(frames):
+            frames = _as_slice(frames)   # a run of frames reads alpha (f, J, M) as a view, not a copy
             chunk_dense = np.asarray(stages.blend_fit(model, beta[frames], alpha[frames], params.global_prior,
                                                       params.local_prior, index.neutral, offsets, bundles,
                                                       weights), dtype=np.float64)
@@ -816,11 +834,18 @@ def _blend_fit_chunk(stages, index, model, params, dense, markers, present, in_f
                 carried = np.where(present[frames][..., None], markers[frames] - surface, 0.0)   # (f, J, 3)
                 stitch = sp.csr_matrix((weights, bundles, offsets), shape=(index.n_vertices, n_bundles))
                 spread = stitch @ carried.transpose(1, 0, 2).reshape(n_bundles, -1)
-                chunk_dense = chunk_dense + spread.reshape(index.n_vertices, frames.size, 3).transpose(1, 0, 2)
+                chunk_dense = chunk_dense + spread.reshape(index.n_vertices, -1, 3).transpose(1, 0, 2)
             return chunk_dense
         return blend_chunk
 
-    blend_by_set(dense, masks, stitching_of_frame.ravel(), FIT_BLEND_CHUNK_FRAMES, index.neutral, blend_set, bar=bar)
+    blend_by_set(dense, masks, stitching_of_frame, FIT_BLEND_CHUNK_FRAMES, index.neutral, blend_set, bar=bar)
+
+
+def _as_slice(frames: np.ndarray):
+    """Sorted frame ids (f,) as a slice where they are a run, else as they are."""
+    if frames.size and frames[-1] - frames[0] + 1 == frames.size:
+        return slice(int(frames[0]), int(frames[-1]) + 1)
+    return frames
 
 
 def _bundle_points(index: LgiIndex, vertices: np.ndarray) -> np.ndarray:
