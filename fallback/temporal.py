@@ -142,7 +142,8 @@ class FilteredMarkers:
     noise_variance : (J, 3) float64
         The measurement noise the filter assumed (given or estimated).
     motion : (J,) float64
-        The white-acceleration density chosen for each marker.
+        The white-acceleration density each marker was smoothed with (its most likely one times
+        ``motion_scale``).
     estimated : (F, J, 3) float64
         The smoother's estimate of every sample, occlusion gaps included: from both sides inside a
         gap, predicted from the nearest side before a marker's first and after its last present
@@ -188,7 +189,7 @@ def nan_median(values: np.ndarray) -> np.ndarray:
 
 
 def filter_markers(markers: np.ndarray, noise_variance: np.ndarray, fps: float, *,
-                   motion_grid: np.ndarray = MOTION_GRID, chains=None) -> FilteredMarkers:
+                   motion_grid: np.ndarray = MOTION_GRID, motion_scale: float = 1.0, chains=None) -> FilteredMarkers:
     """Smooth each marker's trajectory with its own motion density, chosen by likelihood.
 
     Parameters
@@ -201,6 +202,10 @@ def filter_markers(markers: np.ndarray, noise_variance: np.ndarray, fps: float, 
         Frames per second of the take.
     motion_grid : (G,) float array
         Candidate white-acceleration densities (dataset units^2 / s^3).
+    motion_scale : float
+        Smooth with this multiple of each marker's most likely density (> 0). Above 1 the filter
+        smooths less than the markers' own likelihood asks: for a solve that denoises again in space
+        (the fit's shape prior), so that fast motion is not smoothed twice.
     chains : object with ``smooth_chains`` and ``chain_log_likelihood``, optional
         Who runs the chains: a backend (:func:`lgi_gpu.core.backends.get_backend`); default this module.
 
@@ -214,7 +219,10 @@ def filter_markers(markers: np.ndarray, noise_variance: np.ndarray, fps: float, 
     noise = np.broadcast_to(np.asarray(noise_variance, dtype=np.float64), (n_markers, 3)).copy()
     z = markers.reshape(n_frames, 3 * n_markers)
     dt = 1.0 / float(fps)
+    if not (np.isfinite(motion_scale) and motion_scale > 0):
+        raise ValueError(f"motion_scale must be a finite number > 0, got {motion_scale}")
     motion, _ = _best_motion(z, noise.ravel(), dt, n_markers, np.asarray(motion_grid, dtype=np.float64), chains)
+    motion = motion * float(motion_scale)
     smoothed, smoothed_var, _ = chains.smooth_chains(z, noise.ravel(), np.repeat(motion, 3), dt)
     smoothed = smoothed.reshape(n_frames, n_markers, 3)
     smoothed_var = smoothed_var.reshape(n_frames, n_markers, 3)

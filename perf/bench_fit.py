@@ -11,7 +11,8 @@ Datasets and take as ``perf/bench_backends.py`` (the actor's range of motion wit
 
 Rows, each the best of ``--repeat`` after a warm-up (Warp's compile is not counted):
 
-* whole solve: ``pipeline.solve`` end to end - the temporal filter, the all-present inverses and
+* whole solve: ``pipeline.solve`` end to end, each repeat from a fresh start (nothing a solve of
+  the take cached is kept: a new take of a batch) - the temporal filter, the all-present inverses and
   each set's corrections on the host, the three fit stages on the backend, the meshes down - on all
   markers, and with 3% of the samples missing in runs (every new set of present markers then costs
   its small corrections, ``lgi_gpu.fallback.local_fit.downdates``, and a re-weighting of the
@@ -49,13 +50,22 @@ def log(message):
     print(message, file=sys.stderr, flush=True)
 
 
-def best_of(repeat, fn):
+def best_of(repeat, fn, setup=None):
     times = []
     for _ in range(repeat):
+        if setup is not None:
+            setup()
         start = time.perf_counter()
         fn()
         times.append(time.perf_counter() - start)
     return min(times)
+
+
+def fresh_take():
+    """Forget what a solve of the take left cached (its re-weightings, its fit inverses), so each
+    repeat costs what a new take of a batch does."""
+    pipeline.clear_weight_cache()
+    pipeline.clear_fit_cache()
 
 
 def kernels_alone(backend_name, index, markers, repeat):
@@ -128,8 +138,8 @@ def main(argv=None) -> int:
             for label, markers, params in (("all markers", noisy, PARAMS), ("3% missing in runs", gappy, PARAMS),
                                            ("3% missing in runs, gaps left out", gappy, LEFT_OUT)):
                 pipeline.solve(index, markers[:8], backend=name, params=params)  # compile, fit model
-                pipeline.clear_weight_cache()
-                seconds = best_of(args.repeat, lambda: pipeline.solve(index, markers, backend=name, params=params))
+                seconds = best_of(args.repeat, lambda: pipeline.solve(index, markers, backend=name, params=params),
+                                  setup=fresh_take)
                 n_sets = np.unique(~np.isnan(markers).any(axis=2), axis=0).shape[0]
                 rows.append({"shapes": n_shapes, "backend": name, "what": f"whole solve, {label} ({n_sets} sets)",
                              "frames": args.frames, "fps": args.frames / seconds})

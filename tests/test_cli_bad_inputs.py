@@ -479,9 +479,10 @@ def test_demo_refuses_bad_options_before_any_work(tmp_path, run_lgi, monkeypatch
     (["solve", "--index", "{index}", "--markers", "{take}", "--fps", "nan"], ["--fps", "finite"]),
     (["solve", "--index", "{index}", "--markers", "{take}", "--fps", "-5"], ["--fps", "> 0"]),
     (["solve", "--index", "{index}", "--markers", "{take}", "--temporal-weight", "inf"], ["--temporal-weight"]),
+    (["solve", "--index", "{index}", "--markers", "{take}", "--motion-scale", "0"], ["--motion-scale", "> 0"]),
     (["solve-set", "--index", "{index}", "--markers", "{take}", "--obj-every", "0"], ["--obj-every"]),
 ], ids=["threshold-nan", "threshold-negative", "obj-every-negative", "fps-nan", "fps-negative", "temporal-inf",
-        "solve-set-obj-every"])
+        "motion-scale-zero", "solve-set-obj-every"])
 def test_numbers_that_mean_nothing_are_refused(small_index, index_path, tmp_path, run_lgi, monkeypatch, argv, needles):
     take = _take(small_index, tmp_path)
     _solve_must_not_run(monkeypatch)

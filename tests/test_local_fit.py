@@ -237,6 +237,43 @@ def test_filter_reduces_noise_and_keeps_gaps():
     assert np.all(out.variance < 0.05 ** 2)
 
 
+def test_motion_scale_smooths_each_marker_with_that_multiple_of_its_likeliest_density():
+    """Scale 1 is the likeliest density; a larger scale smooths with that multiple of it, so the
+    result follows the raw markers more closely (less smoothing) and its variance grows."""
+    truth = _trajectories(30.0, seed=4)
+    noisy = truth + np.random.default_rng(4).normal(scale=0.05, size=truth.shape)
+    variance = np.full(3, 0.05 ** 2)
+    base = temporal.filter_markers(noisy, variance, 30.0)
+    np.testing.assert_array_equal(temporal.filter_markers(noisy, variance, 30.0, motion_scale=1.0).markers,
+                                  base.markers)
+    loose = temporal.filter_markers(noisy, variance, 30.0, motion_scale=8.0)
+    np.testing.assert_allclose(loose.motion, 8.0 * base.motion, rtol=1e-12)
+    assert np.abs(loose.markers - noisy).mean() < 0.9 * np.abs(base.markers - noisy).mean()
+    assert np.all(loose.variance > base.variance)
+    for bad in (0.0, -1.0, np.nan, np.inf):
+        with pytest.raises(ValueError, match="motion_scale"):
+            temporal.filter_markers(noisy, variance, 30.0, motion_scale=bad)
+        with pytest.raises(ValueError, match="motion_scale"):
+            pipeline.SolveParams(motion_scale=bad)
+
+
+def test_motion_scale_reaches_the_solve_on_every_backend(small_index, warp_device):
+    """SolveParams.motion_scale changes the default solve's surface, the same on numpy and Warp (the
+    fit's kernels are float64 throughout: only the order of sums differs, 1e-9)."""
+    rng = np.random.default_rng(9)
+    markers = np.repeat(small_index.bundle_points[0][None], 24, axis=0)
+    markers = markers + 0.3 * np.sin(np.linspace(0, 6, 24))[:, None, None] * rng.normal(size=markers.shape[1:])
+    markers = markers + rng.normal(scale=0.01, size=markers.shape)
+    results = {}
+    for scale in (1.0, 6.0):
+        params = pipeline.SolveParams(noise_mm=(0.1, 0.1), motion_scale=scale)
+        results[scale] = [pipeline.solve(small_index, markers, backend=b, params=params).vertices
+                          for b in ("numpy", f"warp-{warp_device}")]
+    assert np.abs(results[6.0][0] - results[1.0][0]).max() > 1e-4
+    for scale, (oracle_vertices, backend_vertices) in results.items():
+        np.testing.assert_allclose(backend_vertices, oracle_vertices, rtol=0, atol=1e-9)
+
+
 def test_filter_settings_hold_at_any_frame_rate():
     """The same motion sampled at 30 and 120 Hz picks the same motion density (a setting in seconds)."""
     picked = []

@@ -90,7 +90,8 @@ def add_temporal_weight_option(p, what: str = "") -> None:
 
 
 def add_method_options(p) -> None:
-    """``--method``, ``--depth-axis``, ``--no-temporal-filter`` and ``--no-gap-estimates``: :class:`SolveParams`' choices."""
+    """``--method``, ``--depth-axis``, ``--no-temporal-filter``, ``--motion-scale`` and ``--no-gap-estimates``:
+    :class:`SolveParams`' choices."""
     p.add_argument("--method", choices=SOLVE_METHODS, default=SOLVE_DEFAULTS.method,
                    help="fit (default): every shape fitted to each marker's neighbourhood, weighted by the noise, "
                         "on markers filtered over time; paper: the paper's tets, exact through every marker")
@@ -98,6 +99,9 @@ def add_method_options(p) -> None:
                    help="the capture's depth axis (x=0, y=1, z=2; default %(default)s)")
     p.add_argument("--no-temporal-filter", action="store_false", dest="temporal_filter",
                    default=SOLVE_DEFAULTS.temporal_filter, help="fit each frame alone (no Kalman smoothing)")
+    p.add_argument("--motion-scale", type=number(0.0, strict=True), default=SOLVE_DEFAULTS.motion_scale,
+                   help="the filter's motion density as a multiple of each marker's most likely one: above 1 it "
+                        "smooths less, the fit's shape prior denoising the rest (default %(default)s)")
     p.add_argument("--no-gap-estimates", action="store_false", dest="gap_estimates", default=SOLVE_DEFAULTS.gap_estimates,
                    help="leave occluded markers out of the fit (default: filled with the filter's estimate, "
                         "weighted by its variance, so markers dropping out or coming back do not pop)")

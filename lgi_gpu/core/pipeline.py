@@ -124,6 +124,12 @@ class SolveParams:
         With the temporal filter: fit an occluded marker at the filter's estimate, weighted by that
         estimate's variance (growing into the gap), so a marker dropping out or coming back fades
         out and in instead of changing the surface at once. Off: missing markers are left out.
+    motion_scale : float
+        With the temporal filter: smooth each marker with this multiple of its most likely motion
+        density (:func:`lgi_gpu.fallback.temporal.filter_markers`). Above 1 it smooths less than the
+        markers alone ask (the fit denoises them again with its shape prior), so fast motion lags
+        less. 1 by default: tuned with the priors on one held-out take, a larger scale did not carry
+        over to the other (README, "Accuracy").
     global_prior, local_prior : float
         Prior standard deviation of a shape weight in the global fit, and of a bundle's deviation
         from it. Chosen on the held-out take alex_rom_4 (``perf/heldout_benchmark.py``).
@@ -141,6 +147,7 @@ class SolveParams:
     depth_axis: int = 2
     temporal_filter: bool = True
     gap_estimates: bool = True
+    motion_scale: float = 1.0
     global_prior: float = 0.03
     local_prior: float = 0.01
     rings: int = 2
@@ -153,7 +160,7 @@ class SolveParams:
         # A negative weight would reward switching shapes; NaN would make every choice compare false.
         if not (np.isfinite(self.temporal_weight) and self.temporal_weight >= 0):
             raise ValueError(f"temporal_weight must be a finite number >= 0, got {self.temporal_weight}")
-        for name in ("global_prior", "local_prior", "units_per_mm"):
+        for name in ("global_prior", "local_prior", "units_per_mm", "motion_scale"):
             value = getattr(self, name)
             if not (np.isfinite(value) and value > 0):
                 raise ValueError(f"{name} must be a finite number > 0, got {value}")
@@ -773,7 +780,8 @@ def solve_fit(stages: SolveStages, index: LgiIndex, markers: np.ndarray, params:
     fitted, in_fit, added = markers, present, np.zeros(markers.shape)
     variance = noise_variance
     if params.temporal_filter and not exact and n_frames >= 3 and present.any():
-        filtered = temporal.filter_markers(markers, noise_variance, fps, chains=stages)
+        filtered = temporal.filter_markers(markers, noise_variance, fps, motion_scale=params.motion_scale,
+                                           chains=stages)
         fitted, variance = filtered.markers, filtered.variance
         if params.gap_estimates:
             fitted, in_fit, added = fill_occlusions(present, filtered, params)
