@@ -446,7 +446,13 @@ def test_report_takes_a_take_file(c3d_take, index_file, tmp_path, capsys):
     lgi = next(row for row in metrics["rows"] if row["key"] == "lgi")
     assert "mean" not in lgi  # no ground truth, no vertex error made up
     assert 0.0 <= lgi["residual_max"] < 5.0 and lgi["jitter"] > 0.0
-    assert "take take.c3d" in (tmp_path / "report" / "report.html").read_text()
+    # Per frame: the largest residual (its maximum is the row's) and the folded triangles.
+    assert len(lgi["residual_per_frame"]) == 12 and max(lgi["residual_per_frame"]) == pytest.approx(lgi["residual_max"])
+    assert len(lgi["folds_per_frame"]) == 12 and lgi["folded_max"] == max(lgi["folds_per_frame"])
+    assert lgi["folded_frames"] == sum(n > 0 for n in lgi["folds_per_frame"])
+    html = (tmp_path / "report" / "report.html").read_text()
+    assert "id='per-frame-plot'" in html and "triangles that no dataset shape folds" in html
+    assert "take take.c3d" in html
     code = main(["report", "--index", str(index_path), "--take", str(path), "--mapping", str(mapping_path),
                  "--stabilise", "--start", "99", "--out", str(tmp_path / "r2")])
     assert code == 2 and "--start 99 is outside the take's 24 frames" in capsys.readouterr().err

@@ -58,7 +58,8 @@ def cmd_report(args) -> int:
 
     print(format_table(report["rows"], [("label", "method"), ("mean", "mean mm"), ("p95", "p95 mm"),
                                         ("max", "max mm"), ("residual_max", "residual max mm"),
-                                        ("jitter", "jitter"), ("fps", "frames/s")]), end="")
+                                        ("jitter", "jitter"), ("folded_frames", "frames with folds"),
+                                        ("fps", "frames/s")]), end="")
     print(f"ground-truth jitter {report['truth_jitter']:.4f} mm/frame^2")
     print(f"wrote {path} and metrics.json ({time.perf_counter() - start:.0f} s)")
     return 0

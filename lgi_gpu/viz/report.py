@@ -24,7 +24,13 @@ from pathlib import Path
 
 import numpy as np
 
-from lgi_gpu.evaluation.metrics import bundle_residual, jitter, vertex_errors
+from lgi_gpu.evaluation.metrics import (
+    bundle_residual,
+    folded_triangles,
+    jitter,
+    never_flipped_triangles,
+    vertex_errors,
+)
 from lgi_gpu.io.atomic import atomic_open
 from lgi_gpu.viz import methods as m
 from lgi_gpu.viz.render import MeshRenderer, default_camera, per_vertex_errors_mm, render_panels
@@ -44,6 +50,20 @@ def per_frame_errors(vertices: np.ndarray, truth: np.ndarray, region: int) -> np
     for f in range(vertices.shape[0]):
         out[f] = np.linalg.norm(vertices[f, :region].astype(np.float64) - truth[f, :region], axis=1) / UNITS_PER_MM
     return out
+
+
+def per_frame_residual_max(layout, vertices: np.ndarray, markers: np.ndarray) -> np.ndarray:
+    """(F,) the largest bundle residual (mm) of each frame, NaN where no marker is present."""
+    surface = layout.positions(np.asarray(vertices, dtype=np.float64))
+    distance = np.linalg.norm(surface - markers, axis=2) / UNITS_PER_MM          # NaN where missing
+    present = np.isfinite(distance)
+    return np.where(present.any(axis=1), np.where(present, distance, -np.inf).max(axis=1), np.nan)
+
+
+def per_frame_folds(index, vertices: np.ndarray, counted: np.ndarray) -> np.ndarray:
+    """(F,) int: triangles folded in each frame (normal against the neutral's) among ``counted``, the
+    triangles no dataset shape folds (:func:`lgi_gpu.evaluation.metrics.never_flipped_triangles`)."""
+    return folded_triangles(vertices, index.neutral, index.triangles)[:, counted].sum(axis=1)
 
 
 def index_statistics(index, result=None) -> dict:
@@ -85,8 +105,10 @@ def compute_report(index, take: m.Take, *, params: dict | None = None, backend: 
     Returns
     -------
     dict with ``rows`` (one per method: label, mean, p95, max, residual_max, residual_mean, jitter,
-    fps, seconds, params), ``truth_jitter``, ``errors`` (method -> (F,) mean and max per frame),
-    ``solved`` (method -> vertices), ``stats`` (:func:`index_statistics`), ``take``, ``params``.
+    folded_frames, folded_max, fps, seconds, params; and per frame: residual_per_frame, folds_per_frame),
+    ``truth_jitter``, ``errors`` (method -> (F,) mean and max per frame), ``solved`` (method ->
+    vertices), ``stats`` (:func:`index_statistics`), ``take``, ``params``, ``folds_counted`` (how many
+    triangles the fold counts are over).
     """
 
     params = {**m.TUNED, **(params or {})}
@@ -96,6 +118,7 @@ def compute_report(index, take: m.Take, *, params: dict | None = None, backend: 
     layout = m.index_layout(index)
     region = index.marker_region
     n_frames = take.markers.shape[0]
+    counted = never_flipped_triangles(index.neutral, index.shapes[1:], index.triangles)
     rows, errors = [], {}
     for key, value in solved.items():
         verts = value["vertices"]
@@ -106,6 +129,10 @@ def compute_report(index, take: m.Take, *, params: dict | None = None, backend: 
         residual = bundle_residual(layout, verts, take.markers, units_per_mm=UNITS_PER_MM)
         row["residual_max"], row["residual_mean"] = residual["max"], residual["mean"]
         row["jitter"] = jitter(verts, region, units_per_mm=UNITS_PER_MM) if n_frames >= 3 else float("nan")
+        folds = per_frame_folds(index, verts, counted)
+        row["folded_frames"], row["folded_max"] = int((folds > 0).sum()), int(folds.max(initial=0))
+        row["residual_per_frame"] = per_frame_residual_max(layout, verts, take.markers).tolist()
+        row["folds_per_frame"] = folds.tolist()
         if take.truth is not None:
             row.update(vertex_errors(verts, take.truth, region, units_per_mm=UNITS_PER_MM))
             per_vertex = per_frame_errors(verts, take.truth, region)
@@ -117,7 +144,7 @@ def compute_report(index, take: m.Take, *, params: dict | None = None, backend: 
     stats = index_statistics(index, solved["lgi"]["result"] if "lgi" in solved else None)
     return {"rows": rows, "truth_jitter": truth_jitter, "errors": errors, "solved": solved, "stats": stats,
             "take": take, "params": params, "backend": backend, "build_seconds": build_seconds,
-            "tuning": tuning or m.TUNING, "index": index}
+            "tuning": tuning or m.TUNING, "index": index, "folds_counted": int(counted.sum())}
 
 
 # ------------------------------------------------------------------------------------- figures
@@ -162,6 +189,30 @@ def error_plot(report: dict) -> str:
         ax.grid(alpha=0.3)
     axes[0].set_ylim(bottom=0)
     axes[1].set_ylim(bottom=0)
+    fig.tight_layout()
+    return _png_data_uri(fig)
+
+
+def per_frame_plot(report: dict) -> str:
+    """Each method's largest bundle residual and its folded triangles, frame by frame (no ground truth
+    needed: what a take of one's own can be checked with)."""
+    from matplotlib.figure import Figure  # heavy, imported on use: loads matplotlib
+
+    take = report["take"]
+    frames = take.frames if len(take.frames) == take.markers.shape[0] else np.arange(take.markers.shape[0])
+    fig = Figure(figsize=(10, 4.4))
+    axes = fig.subplots(2, 1, sharex=True)
+    for row in report["rows"]:
+        colour = COLOURS.get(row["key"], "#777777")
+        axes[0].plot(frames, row["residual_per_frame"], color=colour, label=row["label"], lw=1.2)
+        axes[1].plot(frames, row["folds_per_frame"], color=colour, lw=1.2, drawstyle="steps-mid")
+    axes[0].set_ylabel("largest bundle\nresidual (mm)")
+    axes[1].set_ylabel("folded\ntriangles")
+    axes[1].set_xlabel(f"frame of take {take.name}")
+    axes[0].legend(loc="lower left", bbox_to_anchor=(0.0, 1.02), fontsize=8, ncol=4, frameon=False)
+    for ax in axes:
+        ax.grid(alpha=0.3)
+        ax.set_ylim(bottom=0)
     fig.tight_layout()
     return _png_data_uri(fig)
 
@@ -257,8 +308,9 @@ def _table(report: dict) -> str:
     rows = report["rows"]
     cols = [("mean", "mean (mm)", ".3f"), ("p95", "p95 (mm)", ".3f"), ("max", "max (mm)", ".3f"),
             ("residual_max", "bundle residual max (mm)", ".2e"), ("residual_mean", "bundle residual mean (mm)", ".2e"),
-            ("jitter", "jitter (mm/frame²)", ".4f"), ("fps", "frames/s", ".1f")]
-    lower_better = {"mean", "p95", "max", "residual_max", "residual_mean"}
+            ("jitter", "jitter (mm/frame²)", ".4f"), ("folded_frames", "frames with folds", ".0f"),
+            ("folded_max", "most folded in a frame", ".0f"), ("fps", "frames/s", ".1f")]
+    lower_better = {"mean", "p95", "max", "residual_max", "residual_mean", "folded_frames", "folded_max"}
     best = {}
     for key, _, _ in cols:
         values = [r.get(key) for r in rows if r.get(key) is not None and not np.isnan(r.get(key))]
@@ -279,7 +331,7 @@ def _table(report: dict) -> str:
     if not np.isnan(report["truth_jitter"]):
         blank = "<td>&ndash;</td>" * 5
         lines.append(f"<tr data-method='truth'><td class='name'>Ground truth</td>{blank}"
-                     f"<td>{_fmt(report['truth_jitter'], '.4f')}</td><td>&ndash;</td><td class='name'>"
+                     f"<td>{_fmt(report['truth_jitter'], '.4f')}</td>{'<td>&ndash;</td>' * 3}<td class='name'>"
                      "the actor's own motion</td></tr>")
     lines.append("</table>")
     return "\n".join(lines)
@@ -377,6 +429,11 @@ def write_html(report: dict, path, *, n_worst: int = 3) -> Path:
     ]
     if plot:
         parts += ["<h2>Error over time</h2>", f"<img id='error-plot' alt='error over time' src='{plot}'>"]
+    parts += ["<h2>Residual and folds per frame</h2>",
+              f"<p class='note'>Folded: a triangle whose normal points against the neutral's, counted over the "
+              f"{report['folds_counted']:,} of {report['index'].triangles.shape[0]:,} triangles that no dataset shape "
+              "folds (the dataset's own count there is 0). Per-frame values are in metrics.json.</p>",
+              f"<img id='per-frame-plot' alt='residual and folds per frame' src='{per_frame_plot(report)}'>"]
     if renders:
         parts.append("<h2>Heatmaps at the worst frames</h2>")
         parts.append("<p class='note'>Each method against ground truth, one colour scale per row; dots are the "
