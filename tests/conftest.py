@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import os
+
 import numpy as np
 import pytest
 
@@ -121,6 +123,40 @@ def warp_device(request):
     return request.param
 
 
+# ------------------------------------------------------------------------------------ system components
+
+# Renders need a headless OpenGL (Mesa's EGL), the preview page a Chromium: system packages, not pip's.
+# Where one is missing its tests skip, saying which, unless CI or LGI_REQUIRE_RASTER asks for it.
+REQUIRE_SYSTEM = bool(os.environ.get("CI") or os.environ.get("LGI_REQUIRE_RASTER"))
+
+
+def _missing_component(component: str, why: str, install: str):
+    message = f"{component} unavailable: {why} (Debian: apt-get install -y {install})"
+    if REQUIRE_SYSTEM:
+        pytest.fail(f"{message}; CI/LGI_REQUIRE_RASTER is set, so it must run here")
+    pytest.skip(message)
+
+
+@pytest.fixture(scope="session")
+def missing_component():
+    """``missing_component(component, why, install)``: skip (or fail, where CI requires the component)
+    naming what is missing and how to install it."""
+    return _missing_component
+
+
+@pytest.fixture(scope="session")
+def egl():
+    """A headless OpenGL context can be made (the renders); else skip, or fail where CI requires it."""
+    from lgi_gpu.viz.render import MeshRenderer, RenderError
+
+    try:
+        with MeshRenderer(np.array([[0, 1, 2]]), width=16, height=16, supersample=1):
+            pass
+    except RenderError as exc:
+        _missing_component("headless OpenGL (EGL)", str(exc).split(";")[0],
+                          "libegl1 libgl1 libegl-mesa0 libgl1-mesa-dri")
+
+
 # ------------------------------------------------------------------------------------ the fast subset
 
 # `pytest -m "not slow"` is the edit loop's subset (README, "Tests"): it leaves out what takes seconds
@@ -138,6 +174,11 @@ SLOW_TESTS = {
     ("test_nn_raster.py", "test_ict_box_converges_to_oracle"): "rasterises the full ICT face at rising sizes",
     ("test_nn_raster.py", "test_ict_chart_converges_to_oracle"): "rasterises the full ICT face at rising sizes",
     ("test_locality.py", "test_another_identity"): "builds the stitching of another identity's face",
+    ("test_capture_alignment.py", "test_end_to_end_layout_and_actor"):
+        "fits an actor, builds its index and solves a capture (the module's shared end-to-end run)",
+    ("test_capture_alignment.py", "test_end_to_end_surface"): "reads the shared end-to-end run",
+    ("test_capture_alignment.py", "test_end_to_end_report"): "reads the shared end-to-end run",
+    ("test_capture_alignment.py", "test_end_to_end_render"): "reads the shared end-to-end run and renders it",
 }
 
 

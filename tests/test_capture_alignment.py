@@ -127,7 +127,13 @@ def test_layout_from_take_in_capture_coordinates(face, marker_set, ict_capture, 
     error_mm = 10.0 * np.linalg.norm(found.positions(face.neutral)[:N_FACE_MARKERS] - on_area.positions(face.neutral),
                                      axis=1)
     assert error_mm.max() < 0.5, error_mm.max()
-    # The forehead markers are accepted and named as off the face area, with their distances.
+    # The forehead markers are accepted and named as off the face area, with their distances; each
+    # keeps its offset from its bundle's point (the others sit on the area: no offset).
+    offset_mm = 10.0 * np.linalg.norm(found.offsets, axis=1)
+    assert np.all(offset_mm[:N_FACE_MARKERS] == 0.0) and np.all((offset_mm[N_FACE_MARKERS:] > 4.5)
+                                                                  & (offset_mm[N_FACE_MARKERS:] < 9.5)), offset_mm
+    np.testing.assert_allclose(found.marker_positions(face.neutral)[N_FACE_MARKERS:],
+                               face.neutral[marker_set[1]], atol=0.05)   # the forehead vertices, within 0.5 mm
     assert "5 markers lie off the face area" in out
     for k in range(5):
         assert f"FH{k} " in out
@@ -307,3 +313,173 @@ def test_capture_through_fit_actor_build_and_solve(face, marker_set, tmp_path, r
     frame_errors = [error_mm(np.asarray(v, np.float64)) for v in vertices[::10]]
     assert max(frame_errors) < min(3.0, 3.0 * neutral_error), (frame_errors, neutral_error)
     assert stabilised.shape == (N_FRAMES, 41, 3)
+
+
+# ------------------------------------------------------------------------------------- end to end
+
+E2E_SEED = 7            # the performing actor: the identity the workflow test above fits
+E2E_HOLD = 12           # frames of neutral pose the take starts with (fit-actor and layout-from-take read frame 0)
+E2E_RAMP = 12           # frames from the neutral into the performance
+E2E_SOURCE_FRAMES = 40  # frames of S07-001 (30 fps), played at 60 Hz through linear interpolation
+E2E_POSES = 60          # fit-actor --dataset-out's range of motion (default 300: a CI-sized dataset here)
+
+
+def performance_weights():
+    """(F, 53) ARKit weights: a neutral hold, a ramp, then the fastest 40-frame stretch of S07-001 at 60 Hz."""
+    from lgi_gpu.datasets.ict import load_embedded_take
+
+    weights = load_embedded_take("S07-001").weights
+    motion = np.abs(np.diff(weights, axis=0)).sum(axis=1)
+    start = int(np.argmax(np.convolve(motion, np.ones(E2E_SOURCE_FRAMES - 1), mode="valid")))
+    source = weights[start:start + E2E_SOURCE_FRAMES]
+    t = np.arange(0.0, E2E_SOURCE_FRAMES - 1 + 1e-9, 0.5)
+    performance = np.stack([np.interp(t, np.arange(E2E_SOURCE_FRAMES), source[:, k]) for k in range(source.shape[1])],
+                           axis=1)
+    ramp = np.linspace(0.0, 1.0, E2E_RAMP + 1)[:-1, None] * performance[0]
+    return np.concatenate([np.zeros((E2E_HOLD, weights.shape[1])), ramp, performance])
+
+
+@pytest.fixture(scope="module")
+def end_to_end(face, marker_set, tmp_path_factory):
+    """A performance of another identity captured as the issue describes (41 markers, 5 of them 5-9 mm off
+    the face area, 75 cm from the origin, head motion, 0.1 mm noise, C3D at 60 Hz), then the README's
+    workflow from the CLI with default settings: layout-from-take, fit-actor, build, solve --stabilise
+    and report (render is its own test: it needs EGL)."""
+    import contextlib
+    import io
+
+    from lgi_gpu.cli.main import main
+
+    folder = tmp_path_factory.mktemp("end_to_end")
+    actor = identity_actor(E2E_SEED, face=face)
+    weights = performance_weights()
+    truth = actor.neutral[None] + actor.displacements(weights)                  # (F, V, 3) cm
+    on_area, forehead, names = marker_set
+    points = np.concatenate([on_area.positions(truth), truth[:, forehead]], axis=1)
+    n_frames = truth.shape[0]
+    t = np.linspace(0.0, 1.0, n_frames)
+    wobble = Rotation.from_rotvec(np.stack([0.03 * np.sin(2 * np.pi * t), 0.02 * t, -0.015 * t], axis=1)).as_matrix()
+    drift = np.stack([1.2 * np.sin(np.pi * t), 0.6 * t, -0.8 * t], axis=1)
+    rotations = np.einsum("ij,fjk->fik", CAPTURE_ROTATION, wobble)
+    moved = np.einsum("fij,fnj->fni", rotations, points) + (CAPTURE_OFFSET + drift)[:, None]
+    markers = moved + np.random.default_rng(E2E_SEED).normal(scale=NOISE_CM, size=moved.shape)
+    take = write_capture_c3d(folder / "take.c3d", markers, [f"Actor:{n}" for n in names])
+
+    outputs = {}
+
+    def lgi(*argv):
+        out, err = io.StringIO(), io.StringIO()
+        with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+            code = main([str(a) for a in argv])
+        assert code == 0, f"lgi {argv[0]}: {err.getvalue()}"
+        outputs[argv[0]] = out.getvalue()
+
+    lgi("fit-actor", "--take", take, "--out", folder / "actor", "--dataset-out", folder / "dataset",
+        "--poses", E2E_POSES, "--quiet")
+    lgi("layout-from-take", "--take", take, "--neutral", folder / "actor" / "neutral.obj",
+        "--out", folder / "layout_from_take.json")
+    lgi("build", "--dataset", folder / "dataset", "--layout", folder / "actor" / "layout.json",
+        "--out", folder / "index.npz", "--quiet")
+    lgi("solve", "--index", folder / "index.npz", "--markers", take, "--stabilise", "--out", folder / "result.npz",
+        "--quiet")
+    lgi("report", "--index", folder / "index.npz", "--take", take, "--stabilise", "--frames", n_frames,
+        "--backend", "numpy", "--out", folder / "report", "--quiet")
+    return {"folder": folder, "actor": actor, "truth": truth, "take": take, "outputs": outputs,
+            "on_area": on_area}
+
+
+def _aligned_error_mm(mesh, truth, region):
+    """Mean face-area distance (mm) of a mesh to the truth after the rigid fit of one to the other (the
+    capture's pose is only known up to the rigid motion the identity modes carry)."""
+    from lgi_gpu.capture.stabilise import rigid_fit
+
+    r, t = rigid_fit(mesh[:region], truth[:region], np.ones(region))
+    return 10.0 * np.linalg.norm(mesh[:region] @ r.T + t - truth[:region], axis=1).mean()
+
+
+def test_end_to_end_layout_and_actor(end_to_end, face):
+    """Layout error: fit-actor's layout, and layout-from-take's on the fitted neutral, placed on the
+    actor's true neutral against the true marker spots. Stated bound: a median of 2.5 mm, a quarter
+    of the 1 cm marker spacing (along the skin a marker's spot is weakly known; measured 1.2-2.1 mm
+    above). Actor error: the fitted neutral under 0.6 of the generic ICT face's error."""
+    from lgi_gpu.datasets.layouts import load_layout
+    from lgi_gpu.datasets.obj_folder import read_obj
+
+    actor, folder, region = end_to_end["actor"], end_to_end["folder"], face.narrow_face_vertex_count
+    spots = end_to_end["on_area"].positions(actor.neutral)
+    for name in ("actor/layout.json", "layout_from_take.json"):
+        found = load_layout(folder / name)
+        placed_mm = 10.0 * np.linalg.norm(found.positions(actor.neutral)[:N_FACE_MARKERS] - spots, axis=1)
+        assert np.median(placed_mm) < 2.5, (name, np.median(placed_mm))
+    fitted = read_obj(folder / "actor" / "neutral.obj")[0]
+    fitted_mm = _aligned_error_mm(fitted, actor.neutral, region)
+    assert fitted_mm < 0.6 * _aligned_error_mm(face.neutral.astype(np.float64), actor.neutral, region)
+    assert "5 markers lie off the face area" in end_to_end["outputs"]["fit-actor"]
+
+
+def test_end_to_end_surface(end_to_end, face):
+    """The solved performance against the truth: no folds the dataset does not have, the surface's
+    acceleration at most 1.5x the stabilised markers' own (the issue's target on a 60 Hz take), no
+    single-frame jump above the markers' largest, and the vertex error bounded."""
+    from lgi_gpu.core.index import load_index
+    from lgi_gpu.evaluation.metrics import folded_triangles, motion_statistics, never_flipped_triangles
+
+    folder, truth, region = end_to_end["folder"], end_to_end["truth"], face.narrow_face_vertex_count
+    index = load_index(folder / "index.npz")
+    with np.load(folder / "result.npz") as result:
+        vertices, stabilised = result["vertices"].astype(np.float64), result["stabilised_markers"]
+    assert vertices.shape == truth.shape and index.marker_region == region
+    counted = never_flipped_triangles(index.neutral, index.shapes[1:], index.triangles)
+    folds = folded_triangles(vertices, index.neutral, index.triangles)[:, counted].sum(axis=1)
+    assert folds.max() == 0, f"frames with folds: {np.flatnonzero(folds)}"
+    # Acceleration: against the markers' own (the issue's target; their 0.1 mm noise makes theirs
+    # large) and against the truth's, which a surface that makes up no motion keeps near 1 (measured
+    # 0.08 and 1.12). The largest single-frame jump: measured 2.33 mm, the markers' 2.50.
+    surface = motion_statistics(vertices[:, :region])
+    given, true_motion = motion_statistics(stabilised), motion_statistics(truth[:, :region])
+    assert surface["mean_acceleration"] <= 1.5 * given["mean_acceleration"], (surface, given)
+    assert surface["mean_acceleration"] <= 1.5 * true_motion["mean_acceleration"], (surface, true_motion)
+    assert surface["max_step"] <= given["max_step"], (surface, given)
+    # Vertex error, each frame rigidly fitted to the truth (the solve's frame is the stabilised head's).
+    # The fitted neutral is itself about 1.1 mm off the actor's (identity modes fitted to 36 markers);
+    # stated bound: no frame more than 0.5 mm above that (measured: frames 1.19-1.33 mm).
+    from lgi_gpu.datasets.obj_folder import read_obj
+
+    neutral_mm = _aligned_error_mm(read_obj(folder / "actor" / "neutral.obj")[0], end_to_end["actor"].neutral, region)
+    errors = np.array([_aligned_error_mm(v, t, region) for v, t in zip(vertices, truth)])
+    assert errors.max() < neutral_mm + 0.5, (errors.max(), neutral_mm)
+
+
+def test_end_to_end_report(end_to_end):
+    """lgi report on the take file: every method's residual, jitter and folds per frame, no made-up error."""
+    import json
+
+    metrics = json.loads((end_to_end["folder"] / "report" / "metrics.json").read_text())
+    lgi = next(row for row in metrics["rows"] if row["key"] == "lgi")
+    n_frames = end_to_end["truth"].shape[0]
+    assert metrics["frames"] == n_frames and "mean" not in lgi
+    assert len(lgi["residual_per_frame"]) == n_frames and len(lgi["folds_per_frame"]) == n_frames
+    assert lgi["folded_frames"] == 0 and 0.0 <= lgi["residual_max"] < 5.0
+    assert "head motion removed" in end_to_end["outputs"]["report"]
+
+
+def test_end_to_end_render(end_to_end, egl):
+    """lgi render of the result with the take's markers drawn after the head removal: PNG frames."""
+    import contextlib
+    import io
+
+    import cv2
+
+    from lgi_gpu.cli.main import main
+
+    folder = end_to_end["folder"]
+    err = io.StringIO()
+    with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(err):
+        code = main(["render", "--index", str(folder / "index.npz"), "--result", str(folder / "result.npz"),
+                     "--markers", str(end_to_end["take"]), "--frames", "0:60:20", "--no-video",
+                     "--out", str(folder / "render")])
+    assert code == 0, err.getvalue()
+    frames = sorted((folder / "render").glob("frame_*.png"))
+    assert len(frames) == 3
+    image = cv2.imread(str(frames[-1]))
+    assert image is not None and image.std() > 5.0   # a face, not a blank canvas

@@ -116,3 +116,14 @@ def test_loaded_index_reweights_missing_markers_identically(small_index, tmp_pat
     np.testing.assert_array_equal(solve(loaded, markers, params=PAPER).vertices,
                                   solve(small_index, markers, params=PAPER).vertices)
     np.testing.assert_array_equal(solve(loaded, markers).vertices, solve(small_index, markers).vertices)
+
+
+def test_a_version_2_index_reads_as_having_no_marker_offsets(small_index, tmp_path):
+    """Format 2 had no bundle offsets (every marker on the surface): it still loads, with zero offsets."""
+    path = save_index(small_index, tmp_path / "index.npz")
+    with np.load(path) as data:
+        arrays = {k: data[k] for k in data.files if k != "bundle_offsets"}
+    arrays["format_version"] = np.array(2)
+    np.savez(path, **arrays)
+    loaded = load_index(path)
+    assert loaded.bundle_offsets.shape == (small_index.n_bundles, 3) and not loaded.bundle_offsets.any()

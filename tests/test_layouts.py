@@ -105,6 +105,26 @@ def test_json_round_trip(tmp_path, layout):
     assert load_layout(path).fingerprint() == layout.fingerprint()
 
 
+def test_marker_offsets_round_trip_and_move_only_the_markers(tmp_path, layout):
+    """A layout's offsets (markers off the marker region) survive JSON, change the fingerprint only
+    when there are any, and move marker_positions, not the surface points."""
+    offsets = np.zeros((layout.n_bundles, 3))
+    offsets[2] = [0.0, 0.4, 0.6]
+    shifted = BundleLayout(layout.names, layout.triangles, layout.barycentric, offsets)
+    path = tmp_path / "layout.json"
+    save_layout(shifted, path)
+    entries = json.loads(path.read_text())
+    assert entries[2]["offset"] == [0.0, 0.4, 0.6] and "offset" not in entries[0]
+    back = load_layout(path)
+    np.testing.assert_array_equal(back.offsets, offsets)
+    assert back.fingerprint() == shifted.fingerprint() != layout.fingerprint()
+    assert BundleLayout(layout.names, layout.triangles, layout.barycentric,
+                        np.zeros((layout.n_bundles, 3))).fingerprint() == layout.fingerprint()
+    face = load_ict_face()
+    np.testing.assert_array_equal(shifted.positions(face.neutral), layout.positions(face.neutral))
+    np.testing.assert_allclose(shifted.marker_positions(face.neutral) - layout.positions(face.neutral), offsets)
+
+
 def test_csv_formats(tmp_path):
     simple = tmp_path / "simple.csv"
     simple.write_text("name,vertex\nchin_01,5\nnose_01, 7\n\n")
@@ -131,6 +151,8 @@ def test_csv_formats(tmp_path):
     ("nokey.json", "[{\"name\": \"a\", \"vertex\": 1}, {\"name\": \"b\"}]", r"nokey\.json, entry 2"),
     ("tri.json", "[{\"name\": \"a\", \"triangle\": [1, 2], \"barycentric\": [1, 0]}]", r"tri\.json, entry 1"),
     ("obj.json", "{\"a\": 1}", r"obj\.json.*list"),
+    ("off.json", "[{\"name\": \"a\", \"vertex\": 1, \"offset\": [0, 1]}]", r"off\.json, entry 1.*offset"),
+    ("offnan.json", "[{\"name\": \"a\", \"vertex\": 1, \"offset\": [0, NaN, 1]}]", r"offnan\.json.*offset"),
 ])
 def test_bad_layout_files(tmp_path, name, text, match):
     path = tmp_path / name

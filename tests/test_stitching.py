@@ -497,6 +497,6 @@ def test_an_index_of_the_box_clipped_weights_is_refused(small_index, tmp_path):
         arrays = {k: data[k] for k in data.files}
     arrays["format_version"] = np.array(1)
     np.savez(path, **arrays)
-    with pytest.raises(IndexFileError, match=r"format version 1; .* reads version 2: rebuild it with `lgi build`") as err:
+    with pytest.raises(IndexFileError, match=r"format version 1; .* reads versions 2, 3: rebuild it with `lgi build`") as err:
         load_index(path)
     assert "\n" not in str(err.value)

@@ -18,28 +18,6 @@ import pytest
 from lgi_gpu.cli.main import main, save_result
 
 FRAMES = 8
-REQUIRE = bool(os.environ.get("CI") or os.environ.get("LGI_REQUIRE_RASTER"))
-
-
-def _missing(component: str, why: str, install: str):
-    message = f"{component} unavailable: {why} (Debian: apt-get install -y {install})"
-    if REQUIRE:
-        pytest.fail(f"{message}; CI/LGI_REQUIRE_RASTER is set, so it must run here")
-    pytest.skip(message)
-
-
-@pytest.fixture(scope="module")
-def egl():
-    """A headless OpenGL context can be made (the renders); else skip, or fail where CI requires it."""
-    from lgi_gpu.viz.render import MeshRenderer, RenderError
-
-    try:
-        with MeshRenderer(np.array([[0, 1, 2]]), width=16, height=16, supersample=1):
-            pass
-    except RenderError as exc:
-        _missing("headless OpenGL (EGL)", str(exc).split(";")[0], "libegl1 libgl1 libegl-mesa0 libgl1-mesa-dri")
-
-
 @pytest.fixture(scope="module")
 def small_take(tmp_path_factory):
     """(folder, index, take, LGI result): the index and take files written to the folder."""
@@ -234,9 +212,9 @@ def preview(small_take):
 
 
 @pytest.fixture(scope="module")
-def browser():
+def browser(missing_component):
     if not os.path.exists(CHROMIUM):
-        _missing("Chromium", f"{CHROMIUM} is missing", "chromium fonts-dejavu-core")
+        missing_component("Chromium", f"{CHROMIUM} is missing", "chromium fonts-dejavu-core")
     from playwright.sync_api import sync_playwright
 
     with sync_playwright() as playwright:

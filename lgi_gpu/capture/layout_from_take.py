@@ -9,6 +9,8 @@ A real marker set has markers just off the face area (a forehead marker above it
 ``max_distance`` (1 cm) are accepted, their bundle on the nearest point of the area, and the ones
 beyond ``near_distance`` (3 mm) are named in :attr:`LayoutFit.far`. A marker beyond ``max_distance``
 is refused: it is not on the face (a helmet marker, a mislabel) or the frame is not the neutral pose.
+A far marker's layout entry keeps its offset from its bundle's point (``BundleLayout.offsets``): the
+solve then fits the surface point under it, not the surface onto it.
 """
 
 from __future__ import annotations
@@ -58,7 +60,8 @@ class LayoutFit:
             return ""
         listing = ", ".join(f"{name} {mm:.1f} mm" for name, mm in self.far[:12])
         return (f"{len(self.far)} markers lie off the face area (accepted, each bundle on the nearest point of the "
-                f"area): {listing}{', ...' if len(self.far) > 12 else ''}")
+                f"area, the marker's offset from it kept in the layout): {listing}"
+                f"{', ...' if len(self.far) > 12 else ''}")
 
 
 def layout_from_points(points, names, vertices, faces, *, marker_region: int | None = None,
@@ -148,6 +151,10 @@ def layout_from_points(points, names, vertices, faces, *, marker_region: int | N
         layout = BundleLayout.from_vertices(names, nearest)
     else:
         layout = BundleLayout(tuple(names), corners, bary)
+    # A marker beyond the near distance keeps where it is relative to its bundle's point: fitted as if
+    # on the area's edge, a forehead marker 5-9 mm above it would pull the whole face toward itself.
+    offsets = np.where((dist > near_distance)[:, None], aligned - layout.positions(vertices), 0.0)
+    layout = BundleLayout(layout.names, layout.triangles, layout.barycentric, offsets)
     # Each bundle pins its triangle's vertices: two bundles may not share one.
     used = np.where(layout.barycentric > 0, layout.triangles, -1)
     owner: dict[int, int] = {}

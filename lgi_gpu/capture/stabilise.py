@@ -247,9 +247,9 @@ def stabilise_markers(markers, reference, spread, *, fraction: float = 0.3, min_
 
 
 def stabilise_take(take, index, **options):
-    """:func:`stabilise_markers` of a :class:`~lgi_gpu.capture.takes.Take` against an index's neutral
-    bundles (``index.bundle_points[0]``) with the index's per-bundle spread; returns a new Take whose
-    ``head_motion`` is set."""
-    points = np.asarray(index.bundle_points, dtype=np.float64)
+    """:func:`stabilise_markers` of a :class:`~lgi_gpu.capture.takes.Take` against where an index's
+    markers sit on its neutral (``index.bundle_points[0]`` plus ``index.bundle_offsets``) with the
+    index's per-bundle spread; returns a new Take whose ``head_motion`` is set."""
+    points = np.asarray(index.bundle_points, dtype=np.float64) + np.asarray(index.bundle_offsets, np.float64)[None]
     stabilised, motion = stabilise_markers(take.markers, points[0], bundle_spread(points), **options)
     return replace(take, markers=stabilised, head_motion=motion)

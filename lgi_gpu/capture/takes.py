@@ -39,7 +39,7 @@ import numpy as np
 
 from lgi_gpu.io.export import write_bytes
 
-__all__ = ["Take", "read_take", "read_take_for_index", "read_mapping", "unit_scale", "check_plausible",
+__all__ = ["Take", "read_take", "read_take_for_index", "markers_to_skin", "read_mapping", "unit_scale", "check_plausible",
            "write_trc", "UNITS_IN_METRES", "MARKER_SUFFIXES", "DATASET_UNITS"]
 
 #: The units of the embedded dataset and the ICT face.
@@ -600,6 +600,21 @@ def read_take_for_index(index, path, *, mapping=None, units: str | None = None, 
     return read_take(path, bundle_names=[str(n) for n in index.bundle_names], mapping=mapping, units=units,
                      dataset_units=DATASET_UNITS, fps=fps,
                      reference=np.asarray(index.bundle_points[0], dtype=np.float64))
+
+
+def markers_to_skin(index, markers: np.ndarray, log=print, units_per_mm: float = 0.1) -> np.ndarray:
+    """(F, J, 3) markers in the index's frame, each moved by its layout offset (``index.bundle_offsets``,
+    a marker off the marker region) onto its bundle's surface point: what the solve fits. ``log`` gets
+    one line naming the moved markers (None: silent)."""
+    offsets = np.asarray(index.bundle_offsets, dtype=np.float64)
+    moved = np.flatnonzero(np.abs(offsets).sum(axis=1) > 0)
+    if moved.size and log is not None:
+        far = moved[np.argsort(-np.linalg.norm(offsets[moved], axis=1))]
+        listing = ", ".join(f"{index.bundle_names[j]} {np.linalg.norm(offsets[j]) / units_per_mm:.1f} mm"
+                            for j in far[:6])
+        log(f"{moved.size} markers off the face area fitted at the skin point under them (their layout offsets: "
+            f"{listing}{', ...' if moved.size > 6 else ''})")
+    return markers - offsets[None]
 
 
 def write_trc(path, markers, labels, fps: float, units: str = "mm") -> None:

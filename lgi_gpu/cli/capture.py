@@ -131,8 +131,9 @@ def cmd_fit_actor(args) -> int:
           f"residual RMS {fit.rms() / UNITS_PER_MM:.2f} mm; wrote {out}/neutral.obj, layout.json, actor.npz")
     if fit.far:
         listing = ", ".join(f"{name} {mm:.1f} mm" for name, mm in fit.far[:12])
-        print(f"{len(fit.far)} markers lie off the face area (accepted, each bundle on the nearest point of the area; "
-              f"those on the skin outside it are left out of the identity fit): {listing}")
+        print(f"{len(fit.far)} markers lie off the face area (accepted, each bundle on the nearest point of the area, "
+              f"the marker's offset from it kept in layout.json; those on the skin outside it are left out of the "
+              f"identity fit): {listing}")
     if args.dataset_out:
 
         dataset = retarget_dataset(default_dataset(n_poses=args.poses), fit.neutral)

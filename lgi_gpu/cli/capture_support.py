@@ -18,7 +18,7 @@ from scipy.spatial.transform import Rotation
 
 from lgi_gpu.capture.gaps import fill_gaps
 from lgi_gpu.capture.stabilise import stabilise_take
-from lgi_gpu.capture.takes import DATASET_UNITS, UNITS_IN_METRES, read_take_for_index
+from lgi_gpu.capture.takes import DATASET_UNITS, UNITS_IN_METRES, markers_to_skin, read_take_for_index
 from lgi_gpu.cli.arguments import number, whole
 from lgi_gpu.cli.common import UNITS_PER_MM, refuse_overwriting_inputs
 from lgi_gpu.io.export import write_bytes, write_usd
@@ -151,8 +151,14 @@ def add_take_options(parser) -> None:
                              "removed, so the face moves with the head as captured")
 
 
-def read_take_for_solve(index, args, log=print):
-    """The ``--markers`` take as the index's bundles, stabilised and gap-filled as the options ask."""
+def read_take_for_solve(index, args, log=print, *, to_skin: bool = True):
+    """The ``--markers`` take as the index's bundles, stabilised and gap-filled as the options ask.
+
+    With ``to_skin`` the markers that sit off the marker region (``index.bundle_offsets``) are moved by
+    their offsets onto their bundles' surface points, in the index's frame (after ``--stabilise``):
+    what the solve fits. False leaves them where they were captured (a caller that removes a head
+    motion first, then calls :func:`markers_to_skin`).
+    """
 
     if getattr(args, "head_motion", None) and not getattr(args, "stabilise", False):
         raise ValueError("--head-motion needs --stabilise (there is no head motion to write otherwise)")
@@ -167,6 +173,8 @@ def read_take_for_solve(index, args, log=print):
     if getattr(args, "stabilise", False):
         take = stabilise_take(take, index)
         log(take.head_motion.summary(UNITS_PER_MM))
+    if to_skin and np.asarray(index.bundle_offsets).any():
+        take = replace(take, markers=markers_to_skin(index, take.markers, log, units_per_mm=UNITS_PER_MM))
     if not getattr(args, "skip_frame_check", False):
         check_take_frame(take, index, stabilised=bool(getattr(args, "stabilise", False)))
     if getattr(args, "fill_gaps", None) is not None:
@@ -203,7 +211,7 @@ def read_take_for_view(index, path, result: dict, *, mapping=None, units=None, l
     """
 
     take = read_take_for_solve(index, SimpleNamespace(markers=str(path), mapping=mapping, units=units, fps=None,
-                                                      stabilise=False, skip_frame_check=True), log=log)
+                                                      stabilise=False, skip_frame_check=True), log=log, to_skin=False)
     markers = take.markers
     if "head_rotations" in result:
         rotations, translations = result["head_rotations"], result["head_translations"]
@@ -212,7 +220,7 @@ def read_take_for_view(index, path, result: dict, *, mapping=None, units=None, l
                              "give the take the result was solved from")
         markers = np.einsum("fji,fnj->fni", rotations, markers - translations[:, None])  # R^T (x - t)
         log(f"removed the head motion stored in the result from {path}'s markers")
-    return markers
+    return markers_to_skin(index, markers, log=None)
 
 
 def write_head_motion_csv(path, motion, units_per_mm: float = UNITS_PER_MM) -> Path:

@@ -147,7 +147,8 @@ def _per_frame(path: str, n_frames: int, what: str) -> list[str]:
 
 
 def _set_proxy(index_set):
-    """What the take reader and stabiliser read of an index: rest bundle points of every shape."""
+    """What the take reader and stabiliser read of an index: rest bundle points of every shape, and
+    where the markers sit relative to them."""
     layout = index_set.layout()
     blender = index_set.blender()
     n = index_set.basis.shape[0]
@@ -156,8 +157,8 @@ def _set_proxy(index_set):
     if index_set.rig is not None and index_set.basis_jaw is not None:
         points = index_set.rig.skin(points, index_set.basis_jaw, skin=index_set.rig.bundle_skin(layout))
     first = index_set.first
-    return SimpleNamespace(bundle_names=first.bundle_names, bundle_points=points, faces=first.faces, uv=first.uv,
-                           face_uv=first.face_uv)
+    return SimpleNamespace(bundle_names=first.bundle_names, bundle_points=points, bundle_offsets=first.bundle_offsets,
+                           faces=first.faces, uv=first.uv, face_uv=first.face_uv)
 
 
 def is_index_set_file(path) -> bool:

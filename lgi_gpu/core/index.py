@@ -22,7 +22,9 @@ from lgi_gpu.io.atomic import atomic_open
 from lgi_gpu.io.npz import write_npz_stream
 
 # 2: the stitching weights' Sibson cells are clipped to the UV chart (1 clipped them to a box).
-FORMAT_VERSION = 2
+# 3: bundle_offsets (markers off the marker region); a version-2 file reads as having none.
+FORMAT_VERSION = 3
+READABLE_VERSIONS = (2, 3)
 FORMAT_MAGIC = "lgi_gpu-index"
 
 __all__ = ["LgiIndex", "FORMAT_VERSION", "save_index", "load_index", "validate_index", "IndexFileError"]
@@ -55,6 +57,9 @@ class LgiIndex:
     bundle_barycentric : (J, 3) float64
     bundle_points : (S + 1, J, 3) float64
         Every bundle on every shape (the clouds before pruning).
+    bundle_offsets : (J, 3) float64
+        Each marker's place relative to its bundle's surface point (``BundleLayout.offsets``): zero
+        but for markers off the marker region; the solve's readers take them off the markers.
     cloud_offsets : (J + 1,) int64 ; cloud_shapes : (P,) int64
         Kept shape ids per bundle.
     bundle_rank : (J,) int64 ; span_origin : (J, 3) ; span_projector : (J, 3, 3)
@@ -90,6 +95,7 @@ class LgiIndex:
     bundle_triangles: np.ndarray
     bundle_barycentric: np.ndarray
     bundle_points: np.ndarray
+    bundle_offsets: np.ndarray
     cloud_offsets: np.ndarray
     cloud_shapes: np.ndarray
     bundle_rank: np.ndarray
@@ -245,14 +251,16 @@ def load_index(path: str | os.PathLike, *, dataset_fingerprint: str | None = Non
             if "format_magic" not in data.files or str(data["format_magic"]) != FORMAT_MAGIC:
                 raise IndexFileError(f"{str(path)!r} is not an lgi_gpu index file")
             version = int(data["format_version"])
-            if version != FORMAT_VERSION:
+            if version not in READABLE_VERSIONS:
                 raise IndexFileError(
-                    f"index file {str(path)!r} has format version {version}; this lgi_gpu reads version "
-                    f"{FORMAT_VERSION}: rebuild it with `lgi build`")
+                    f"index file {str(path)!r} has format version {version}; this lgi_gpu reads versions "
+                    f"{', '.join(map(str, READABLE_VERSIONS))}: rebuild it with `lgi build`")
             values = {}
             for f in fields(LgiIndex):
                 if f.name.startswith("_"):
                     continue
+                if f.name == "bundle_offsets" and version == 2:
+                    continue   # filled below, once the bundle count is known
                 if f.name not in data.files:
                     raise IndexFileError(f"index file {str(path)!r} lacks {f.name!r}: rebuild it")
                 # One member at a time: a thread pool over the members passed on Python 3.11 but
@@ -271,6 +279,8 @@ def load_index(path: str | os.PathLike, *, dataset_fingerprint: str | None = Non
         raise
     except (zipfile.BadZipFile, zlib.error, EOFError, OSError, ValueError, KeyError) as exc:
         raise IndexFileError(f"index file {str(path)!r} is truncated or corrupt ({type(exc).__name__}: {exc})") from None
+    if "bundle_offsets" not in values:
+        values["bundle_offsets"] = np.zeros((len(values["bundle_names"]), 3))
     index = LgiIndex(**values)
     validate_index(index, f"index file {str(path)!r}")
     if dataset_fingerprint is not None and dataset_fingerprint != index.dataset_fingerprint:
@@ -345,6 +355,7 @@ def validate_index(index: LgiIndex, source: str = "index") -> None:
         _ints("bundle_triangles", index.bundle_triangles, (j, 3), v)
         _floats("bundle_barycentric", index.bundle_barycentric, (j, 3))
         _floats("bundle_points", index.bundle_points, (s1, j, 3))
+        _floats("bundle_offsets", index.bundle_offsets, (j, 3))
         _offsets("cloud_offsets", index.cloud_offsets, j, index.cloud_shapes.shape[0])
         _ints("cloud_shapes", index.cloud_shapes, (None,), s1)
         _ints("bundle_rank", index.bundle_rank, (j,), 4)

@@ -210,11 +210,17 @@ class BundleLayout:
     barycentric : (J, 3) float array
         Barycentric coordinates in that triangle, non-negative, summing to 1. A bundle on a
         vertex has one coordinate equal to 1.
+    offsets : (J, 3) float array, optional
+        Where each marker sits relative to its surface point on the neutral (dataset units): zero
+        for a marker on the skin of the mesh's marker region; a marker on the skin beyond it (a
+        forehead row above the face area) keeps its offset, so that the solve puts the surface
+        point under the marker, not the surface on the marker (``marker_positions``). Default zero.
     """
 
     names: tuple[str, ...]
     triangles: np.ndarray
     barycentric: np.ndarray
+    offsets: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         names = tuple(str(n) for n in self.names)
@@ -239,9 +245,15 @@ class BundleLayout:
             raise ValueError("bundle barycentric coordinates must be non-negative and sum to 1")
         bary = np.clip(bary, 0.0, None)
         bary /= bary.sum(axis=1, keepdims=True)
+        offsets = np.zeros((len(names), 3)) if self.offsets is None else \
+            _float_array("bundle offsets", self.offsets, 2, 3).astype(np.float64)
+        if offsets.shape != (len(names), 3):
+            raise ValueError(f"bundle offsets must have shape ({len(names)}, 3), got {offsets.shape}")
+        _finite("bundle offsets", offsets)
         object.__setattr__(self, "names", names)
         object.__setattr__(self, "triangles", triangles)
         object.__setattr__(self, "barycentric", bary)
+        object.__setattr__(self, "offsets", offsets)
 
     @property
     def n_bundles(self) -> int:
@@ -298,8 +310,15 @@ class BundleLayout:
         corners = vertices[..., self.triangles, :]  # (..., J, 3, 3)
         return np.einsum("...jcd,jc->...jd", corners, self.barycentric)
 
+    def marker_positions(self, vertices: np.ndarray) -> np.ndarray:
+        """(..., J, 3) where the markers are on meshes (..., V, 3): the surface points plus the offsets
+        (held as on the neutral: a marker off the region moves with the surface point it is tied to)."""
+        return self.positions(vertices) + self.offsets
+
     def fingerprint(self) -> str:
-        return fingerprint_arrays(self.triangles, self.barycentric, extra="|".join(self.names))
+        # Offsets join the fingerprint only when there are any: a layout without keeps its fingerprint.
+        arrays = (self.triangles, self.barycentric) + ((self.offsets,) if self.offsets.any() else ())
+        return fingerprint_arrays(*arrays, extra="|".join(self.names))
 
 
 @dataclass(frozen=True, eq=False)

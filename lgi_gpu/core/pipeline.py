@@ -365,7 +365,7 @@ def build_index(dataset: Dataset, layout: BundleLayout, *, params: BuildParams |
         shape_names=np.array(("neutral",) + dataset.names),
         bundle_names=np.array(layout.names),
         bundle_triangles=layout.triangles, bundle_barycentric=layout.barycentric,
-        bundle_points=bundle_points,
+        bundle_points=bundle_points, bundle_offsets=layout.offsets,
         cloud_offsets=offsets([p["kept"] for p in parts]),
         cloud_shapes=np.concatenate([p["kept"] for p in parts]),
         bundle_rank=ranks, span_origin=origins, span_projector=projectors,

@@ -247,6 +247,21 @@ def default_layout(face_or_dataset=None, *, count: int = DEFAULT_MARKER_COUNT) -
 # Layout files
 
 
+def _offset_from_entry(source: str, where: str, name: str, entry) -> np.ndarray:
+    """(3,) a JSON entry's optional ``"offset"`` [x, y, z] (dataset units; default zero)."""
+    offset = entry.get("offset")
+    if offset is None:
+        return np.zeros(3)
+    try:
+        values = np.array([float(v) for v in offset]) if isinstance(offset, (list, tuple)) else None
+    except (TypeError, ValueError):
+        values = None
+    if values is None or values.shape != (3,) or not np.all(np.isfinite(values)):
+        raise ValueError(f"{source}, {where} ({name!r}): offset must be three finite numbers [x, y, z], "
+                         f"got {offset!r}")
+    return values
+
+
 def _bundle_from_entry(source: str, where: str, entry, n_vertices: int | None):
     """(name, triangle (3,), barycentric (3,)) from one JSON entry or CSV row (as a dict)."""
     if not isinstance(entry, dict):
@@ -296,7 +311,8 @@ def load_layout(path, n_vertices: int | None = None) -> BundleLayout:
     """Read a marker layout from JSON or CSV.
 
     JSON: a list of ``{"name": ..., "vertex": i}`` or ``{"name": ..., "triangle": [a, b, c],
-    "barycentric": [u, v, w]}`` (or an object whose ``"bundles"`` holds such a list).
+    "barycentric": [u, v, w]}`` (or an object whose ``"bundles"`` holds such a list); an entry may add
+    ``"offset": [x, y, z]``, the marker's place relative to its surface point (:class:`BundleLayout`).
     CSV: header ``name,vertex`` or ``name,v0,v1,v2,b0,b1,b2``.
 
     Parameters
@@ -333,7 +349,8 @@ def load_layout(path, n_vertices: int | None = None) -> BundleLayout:
         if not isinstance(data, list):
             raise ValueError(f"{source}: expected a JSON list of bundles, got {type(data).__name__}")
         for number, entry in enumerate(data, start=1):
-            bundles.append(_bundle_from_entry(source, f"entry {number}", entry, n_vertices))
+            bundle = _bundle_from_entry(source, f"entry {number}", entry, n_vertices)
+            bundles.append(bundle + (_offset_from_entry(source, f"entry {number}", bundle[0], entry),))
     else:
         reader = csv.reader(text.splitlines())
         header = [h.strip() for h in next(reader, [])]
@@ -352,12 +369,12 @@ def load_layout(path, n_vertices: int | None = None) -> BundleLayout:
                     raise ValueError(f"{source}, line {line} ({cells[0]!r}): empty vertex")
             else:
                 entry = {"name": cells[0], "triangle": cells[1:4], "barycentric": cells[4:7]}
-            bundles.append(_bundle_from_entry(source, f"line {line}", entry, n_vertices))
+            bundles.append(_bundle_from_entry(source, f"line {line}", entry, n_vertices) + (np.zeros(3),))
     if not bundles:
         raise ValueError(f"{source}: the layout holds no bundle")
     try:
         return BundleLayout(tuple(b[0] for b in bundles), np.stack([b[1] for b in bundles]),
-                            np.stack([b[2] for b in bundles]))
+                            np.stack([b[2] for b in bundles]), np.stack([b[3] for b in bundles]))
     except ValueError as exc:
         raise ValueError(f"{source}: {exc}") from None
 
@@ -366,17 +383,20 @@ def save_layout(layout: BundleLayout, path) -> None:
     """Write ``layout`` as JSON (the format :func:`load_layout` reads), atomically.
 
     Bundles sitting on a vertex are written as ``{"name", "vertex"}``, others with their triangle
-    and barycentric coordinates (full float precision).
+    and barycentric coordinates (full float precision); a marker off the surface adds its
+    ``"offset"`` [x, y, z].
     """
     path = Path(path)
     entries = []
-    for name, tri, bary in zip(layout.names, layout.triangles, layout.barycentric):
+    for name, tri, bary, offset in zip(layout.names, layout.triangles, layout.barycentric, layout.offsets):
         corner = int(np.argmax(bary))
         if bary[corner] == 1.0:
             entries.append({"name": name, "vertex": int(tri[corner])})
         else:
             entries.append({"name": name, "triangle": [int(v) for v in tri],
                             "barycentric": [float(b) for b in bary]})
+        if offset.any():
+            entries[-1]["offset"] = [float(v) for v in offset]
     text = json.dumps(entries, indent=1) + "\n"
     with atomic_open(path, "w", encoding="utf-8") as out:
         out.write(text)
