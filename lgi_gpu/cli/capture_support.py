@@ -189,7 +189,8 @@ def read_take_for_solve(index, args, log=print, *, to_skin: bool = True):
 
 def take_result_arrays(take) -> dict:
     """The arrays a result file keeps of a stabilised take: the markers solved from, in the dataset's
-    frame (``stabilised_markers`` (F, J, 3)), and the head motion removed (``head_rotations`` (F, 3, 3),
+    frame (``stabilised_markers`` (F, J, 3); a marker off the face area at the skin point under it,
+    :func:`lgi_gpu.capture.takes.markers_to_skin`), and the head motion removed (``head_rotations`` (F, 3, 3),
     ``head_translations`` (F, 3): ``captured = R stabilised + t``). Empty when the take was not
     stabilised (its markers are then the result's own frame already)."""
     motion = take.head_motion
