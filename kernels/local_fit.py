@@ -175,10 +175,12 @@ def local_coefficients(gram: wp.array, full_local: wp.array, rows: wp.array, fra
 @wp.kernel
 def blend_fit_kernel(cross: wp.array2d(dtype=wp.vec3d), rows: wp.array2d(dtype=wp.int32),
                      beta: wp.array2d(dtype=wp.float64), alpha: wp.array3d(dtype=wp.float64),
-                     global_prior_sq: wp.float64, local_prior_sq: wp.float64, neutral: wp.array(dtype=wp.vec3d),
-                     stitch_offsets: wp.array(dtype=wp.int32), stitch_bundles: wp.array(dtype=wp.int32),
-                     stitch_weights: wp.array(dtype=wp.float64), out: wp.array2d(dtype=wp.vec3d)):
-    f, v = wp.tid()
+                     frames: wp.array(dtype=wp.int32), global_prior_sq: wp.float64, local_prior_sq: wp.float64,
+                     neutral: wp.array(dtype=wp.vec3d), stitch_offsets: wp.array(dtype=wp.int32),
+                     stitch_bundles: wp.array(dtype=wp.int32), stitch_weights: wp.array(dtype=wp.float64),
+                     out: wp.array2d(dtype=wp.vec3d)):
+    i, v = wp.tid()
+    f = frames[i]
     glob = wp.vec3d(wp.float64(0.0), wp.float64(0.0), wp.float64(0.0))
     for r in range(beta.shape[1]):
         glob += beta[f, r] * cross[r, v]
@@ -191,28 +193,31 @@ def blend_fit_kernel(cross: wp.array2d(dtype=wp.vec3d), rows: wp.array2d(dtype=w
             if r >= 0:
                 patch += alpha[f, b, m] * cross[r, v]
         local += stitch_weights[e] * patch
-    out[f, v] = neutral[v] + global_prior_sq * glob + local_prior_sq * local
+    out[i, v] = neutral[v] + global_prior_sq * glob + local_prior_sq * local
 
 
-def blend_fit(cross: wp.array, rows: wp.array, beta: wp.array, alpha: wp.array, global_prior: float,
-              local_prior: float, neutral: wp.array, stitch_offsets: wp.array, stitch_bundles: wp.array,
-              stitch_weights: wp.array) -> wp.array:
-    """The stitched dense meshes of every frame.
+def blend_fit(cross: wp.array, rows: wp.array, beta: wp.array, alpha: wp.array, frames: wp.array,
+              global_prior: float, local_prior: float, neutral: wp.array, stitch_offsets: wp.array,
+              stitch_bundles: wp.array, stitch_weights: wp.array) -> wp.array:
+    """The stitched dense meshes of the listed frames (those of one stitching).
 
     Parameters
     ----------
     cross : (3J, V) vec3d
         The oracle's ``cross`` transposed, so neighbouring threads (vertices) read neighbouring memory.
-    rows : (J, M) int32 ; beta : (F, 3J) float64 ; alpha : (F, J, M) float64 ; neutral : (V,) vec3d
+    rows : (J, M) int32 ; beta : (F, 3J) float64 ; alpha : (F, J, M) float64
+    frames : (n,) int32
+        Rows of beta and alpha to blend (the coefficients stay where the fit stages left them).
+    neutral : (V,) vec3d
     stitch_offsets : (V + 1,) int32 ; stitch_bundles : (W,) int32 ; stitch_weights : (W,) float64
 
     Returns
     -------
-    (F, V) vec3d on the inputs' device
+    (n, V) vec3d on the inputs' device
     """
     device = beta.device
-    out = wp.empty((beta.shape[0], neutral.shape[0]), dtype=wp.vec3d, device=device)
+    out = wp.empty((frames.shape[0], neutral.shape[0]), dtype=wp.vec3d, device=device)
     wp.launch(blend_fit_kernel, dim=out.shape,
-              inputs=[cross, rows, beta, alpha, wp.float64(global_prior ** 2), wp.float64(local_prior ** 2), neutral,
-                      stitch_offsets, stitch_bundles, stitch_weights], outputs=[out], device=device)
+              inputs=[cross, rows, beta, alpha, frames, wp.float64(global_prior ** 2), wp.float64(local_prior ** 2),
+                      neutral, stitch_offsets, stitch_bundles, stitch_weights], outputs=[out], device=device)
     return out

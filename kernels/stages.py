@@ -72,6 +72,10 @@ def _i32(array) -> np.ndarray:
     return np.ascontiguousarray(array, dtype=np.int32)
 
 
+def _f64(array) -> np.ndarray:
+    return np.ascontiguousarray(array, dtype=np.float64)
+
+
 def _f32(array) -> np.ndarray:
     return np.ascontiguousarray(array, dtype=np.float32)
 
@@ -472,32 +476,37 @@ class WarpStages:
             weakref.finalize(corrections, _RESIDENT.pop, key, None)
         return _RESIDENT[key]
 
-    def global_coefficients(self, full_global, corrections, operator, displacement) -> np.ndarray:
-        """See :func:`lgi_gpu.fallback.local_fit.global_coefficients`."""
-        displacement = np.ascontiguousarray(displacement, dtype=np.float64)
+    def upload_fit_rows(self, displacement) -> wp.array:
+        """(f, 3J) float64 displacements onto the device, once for the fit's stages."""
+        return self._up(np.ascontiguousarray(displacement, dtype=np.float64), wp.float64)
+
+    def global_coefficients(self, full_global, corrections, operator, displacement) -> wp.array:
+        """See :func:`lgi_gpu.fallback.local_fit.global_coefficients`; beta (f, 3J) float64 stays on the device."""
         if displacement.shape[0] == 0:
-            return np.zeros(displacement.shape)
+            return self._empty(displacement.shape, wp.float64)
         parts = self._corrections(corrections)
         n_rows = displacement.shape[1]
-        beta = local_fit.global_coefficients(self._resident(full_global).reshape((1, n_rows, n_rows)),
-                                             self._up(np.arange(n_rows, dtype=np.int32)[None], wp.int32),
-                                             self._up(_i32(operator), wp.int32),
-                                             parts["row_present"], parts["global"], self._up(displacement, wp.float64))
-        return beta.numpy()
+        return local_fit.global_coefficients(self._resident(full_global).reshape((1, n_rows, n_rows)),
+                                             self._all_rows(n_rows), self._up(_i32(operator), wp.int32),
+                                             parts["row_present"], parts["global"], displacement)
 
     def local_coefficients(self, model, full_local, corrections, operator, displacement, beta,
-                           global_prior: float) -> np.ndarray:
-        """See :func:`lgi_gpu.fallback.local_fit.local_coefficients`."""
-        arrays = self._fit_arrays(model)
-        displacement = np.ascontiguousarray(displacement, dtype=np.float64)
+                           global_prior: float) -> wp.array:
+        """See :func:`lgi_gpu.fallback.local_fit.local_coefficients`; alpha (f, J, M) float64 stays on the device."""
         if displacement.shape[0] == 0:
-            return np.zeros((0,) + model.rows.shape)
+            return self._empty((0,) + model.rows.shape, wp.float64)
+        arrays = self._fit_arrays(model)
         parts = self._corrections(corrections)
-        alpha = local_fit.local_coefficients(
+        return local_fit.local_coefficients(
             arrays["gram"], self._resident(full_local), arrays["rows"], self._up(_i32(operator), wp.int32),
-            parts["row_present"], parts["local"], self._up(displacement, wp.float64),
-            self._up(np.ascontiguousarray(beta, dtype=np.float64), wp.float64), float(global_prior))
-        return alpha.numpy()
+            parts["row_present"], parts["local"], displacement, beta, float(global_prior))
+
+    def _all_rows(self, n_rows: int) -> wp.array:
+        """(1, 3J) int32 0 .. 3J - 1 (the global fit is one block over every row), uploaded once."""
+        key = ("all_rows", n_rows, str(self.device))
+        if key not in _RESIDENT:
+            _RESIDENT[key] = self._up(np.arange(n_rows, dtype=np.int32)[None], wp.int32)
+        return _RESIDENT[key]
 
     def _resident(self, array: np.ndarray) -> wp.array:
         """A float64 host array uploaded once and kept on the device while it lives (the fit's
@@ -508,20 +517,20 @@ class WarpStages:
             weakref.finalize(array, _RESIDENT.pop, key, None)
         return _RESIDENT[key]
 
-    def blend_fit(self, model, beta, alpha, global_prior: float, local_prior: float, neutral, stitch_offsets,
-                  stitch_bundles, stitch_weights) -> np.ndarray:
-        """See :func:`lgi_gpu.fallback.local_fit.blend_fit`."""
+    def blend_fit(self, model, beta, alpha, frames, global_prior: float, local_prior: float, neutral,
+                  stitch_offsets, stitch_bundles, stitch_weights) -> wp.array:
+        """See :func:`lgi_gpu.fallback.local_fit.blend_fit`: the listed frames of the device-resident
+        beta and alpha; (len(frames), V) vec3d on the device."""
         arrays = self._fit_arrays(model)
-        beta = np.ascontiguousarray(beta, dtype=np.float64)
-        if beta.shape[0] == 0:
-            return np.zeros((0, model.cross.shape[0], 3))
-        dense = local_fit.blend_fit(
-            arrays["cross"], arrays["rows"], self._up(beta, wp.float64),
-            self._up(np.ascontiguousarray(alpha, dtype=np.float64), wp.float64), float(global_prior),
-            float(local_prior), self._up(np.ascontiguousarray(neutral, dtype=np.float64), wp.vec3d),
-            self._up(_i32(stitch_offsets), wp.int32), self._up(_i32(stitch_bundles), wp.int32),
-            self._up(np.ascontiguousarray(stitch_weights, dtype=np.float64), wp.float64))
-        return dense.numpy()
+        frames = _i32(frames)
+        if frames.size == 0:
+            return self._empty((0, model.cross.shape[0]), wp.vec3d)
+        # The neutral and a set's stitching are the same arrays for every chunk: uploaded once each.
+        return local_fit.blend_fit(
+            arrays["cross"], arrays["rows"], beta, alpha, self._up(frames, wp.int32), float(global_prior),
+            float(local_prior), self._constant(neutral, wp.vec3d, _f64),
+            self._constant(stitch_offsets, wp.int32, _i32), self._constant(stitch_bundles, wp.int32, _i32),
+            self._constant(stitch_weights, wp.float64, _f64))
 
 
     # The temporal filter ----------------------------------------------------------------------

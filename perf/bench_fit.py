@@ -96,6 +96,7 @@ def kernels_alone(backend_name, index, markers, repeat):
                 wp.zeros(n_blocks + 1, dtype=wp.int64, device=device), wp.zeros(1, dtype=wp.float64, device=device), 0)
 
     none_missing, none_lost = nothing_lost(1), nothing_lost(index.n_bundles)
+    every_frame = wp.array(np.arange(n_frames, dtype=np.int32), dtype=wp.int32, device=device)
     neutral = wp.array(index.neutral.astype(np.float64), dtype=wp.vec3d, device=device)
     csr = (wp.array(index.stitch_offsets.astype(np.int32), dtype=wp.int32, device=device),
            wp.array(index.stitch_bundles.astype(np.int32), dtype=wp.int32, device=device),
@@ -105,8 +106,8 @@ def kernels_alone(backend_name, index, markers, repeat):
         beta = kernels.global_coefficients(g_d, all_rows, frame_op, row_present, none_missing, disp)
         alpha = kernels.local_coefficients(arrays["gram"], blocks, arrays["rows"], frame_op, row_present, none_lost,
                                            disp, beta, PARAMS.global_prior)
-        kernels.blend_fit(arrays["cross"], arrays["rows"], beta, alpha, PARAMS.global_prior, PARAMS.local_prior,
-                          neutral, *csr)
+        kernels.blend_fit(arrays["cross"], arrays["rows"], beta, alpha, every_frame, PARAMS.global_prior,
+                          PARAMS.local_prior, neutral, *csr)
         wp.synchronize_device(device)
 
     run()

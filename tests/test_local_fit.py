@@ -358,17 +358,20 @@ def _check_stage_parity(index, markers, variance, warp_device):
     model, masks, operator, full_global, full_local, corrections, disp = _stage_inputs(index, markers, variance)
     assert corrections.local.positions.size and corrections.global_.positions.size  # the corrections are read
     assert corrections.global_.positions.size > (~corrections.row_present).sum()     # filled rows among them
-    beta = oracle.global_coefficients(full_global, corrections, operator, disp)
-    np.testing.assert_allclose(warp.global_coefficients(full_global, corrections, operator, disp), beta, rtol=1e-9,
-                               atol=1e-9 * np.abs(beta).max())
+    # Each backend's stages chained on its own arrays, as solve_fit chains them (Warp's stay on the device).
+    rows = warp.upload_fit_rows(disp)
+    beta = oracle.global_coefficients(full_global, corrections, operator, oracle.upload_fit_rows(disp))
+    beta_w = warp.global_coefficients(full_global, corrections, operator, rows)
+    np.testing.assert_allclose(warp.to_host(beta_w), beta, rtol=1e-9, atol=1e-9 * np.abs(beta).max())
     alpha = oracle.local_coefficients(model, full_local, corrections, operator, disp, beta, 0.3)
-    got = warp.local_coefficients(model, full_local, corrections, operator, disp, beta, 0.3)
-    np.testing.assert_allclose(got, alpha, rtol=1e-9, atol=1e-9 * np.abs(alpha).max())
+    alpha_w = warp.local_coefficients(model, full_local, corrections, operator, rows, beta_w, 0.3)
+    np.testing.assert_allclose(warp.to_host(alpha_w), alpha, rtol=1e-9, atol=1e-9 * np.abs(alpha).max())
     for m, mask in enumerate(masks):
         frames = np.flatnonzero(operator == m)
         csr = pipeline.present_weights(index, mask)
-        want = oracle.blend_fit(model, beta[frames], alpha[frames], 0.3, 0.1, index.neutral, *csr)
-        got = warp.blend_fit(model, beta[frames], alpha[frames], 0.3, 0.1, index.neutral, *csr)
+        want = oracle.blend_fit(model, beta, alpha, frames, 0.3, 0.1, index.neutral, *csr)
+        got = warp.to_host(warp.blend_fit(model, beta_w, alpha_w, frames, 0.3, 0.1, index.neutral, *csr))
+        assert got.shape == want.shape == (frames.size, index.n_vertices, 3)
         err = np.abs(got - want).max()
         assert err < 1e-9, f"blend differs by {err:.3g} (frames {frames.tolist()})"
 

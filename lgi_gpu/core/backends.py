@@ -17,6 +17,7 @@ from lgi_gpu.core.stages import (
     SolveStages,
     Spanned,
     TakePairs,
+    frame_run,
 )
 from lgi_gpu.fallback import local_fit, temporal
 from lgi_gpu.fallback import solve as oracle
@@ -141,16 +142,20 @@ class NumpyStages:
                                      frames_per_chunk=max(1, 32 // max(4, n_pairs)))
 
     # The neighbourhood fit and the temporal filter ----------------------------------------------------
+    def upload_fit_rows(self, displacement):
+        return displacement
+
     def global_coefficients(self, full_global, corrections, operator, displacement):
         return local_fit.global_coefficients(full_global, corrections, operator, displacement)
 
     def local_coefficients(self, model, full_local, corrections, operator, displacement, beta, global_prior):
         return local_fit.local_coefficients(model, full_local, corrections, operator, displacement, beta, global_prior)
 
-    def blend_fit(self, model, beta, alpha, global_prior, local_prior, neutral, stitch_offsets, stitch_bundles,
-                  stitch_weights):
-        return local_fit.blend_fit(model, beta, alpha, global_prior, local_prior, neutral, stitch_offsets,
-                                   stitch_bundles, stitch_weights)
+    def blend_fit(self, model, beta, alpha, frames, global_prior, local_prior, neutral, stitch_offsets,
+                  stitch_bundles, stitch_weights):
+        rows = frame_run(frames)   # a run of frames reads alpha (f, J, M) as a view, not a copy
+        return local_fit.blend_fit(model, beta[rows], alpha[rows], global_prior, local_prior, neutral,
+                                   stitch_offsets, stitch_bundles, stitch_weights)
 
     def chain_log_likelihood(self, z, variance, q, dt):
         return temporal.chain_log_likelihood(z, variance, q, dt)

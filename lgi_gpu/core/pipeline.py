@@ -63,6 +63,7 @@ from lgi_gpu.core.stages import (
     SolveStages,
     Spanned,
     TakePairs,
+    frame_run,
 )
 from lgi_gpu.fallback import index_build, local_fit, temporal
 from lgi_gpu.fallback.index_build import TetParams
@@ -585,7 +586,7 @@ def blend_by_set(dense: np.ndarray, masks: np.ndarray, set_of_frame: np.ndarray,
             continue
         blend_chunk = blend_set(mask)
         for chunk in np.array_split(frames, -(-frames.size // chunk_frames)):
-            dense[_as_slice(chunk)] = blend_chunk(chunk)
+            dense[frame_run(chunk)] = blend_chunk(chunk)
             bar.update(chunk.size)
     if own_bar:
         bar.close()
@@ -804,10 +805,10 @@ def solve_fit(stages: SolveStages, index: LgiIndex, markers: np.ndarray, params:
         sets, operator = distinct_rows(keys)
         corrections = local_fit.downdates(model, sets[:, :n_bundles] > 0, full_global, full_local,
                                           sets[:, n_bundles:].reshape(-1, n_bundles, 3))
-        # Stages: global, then local coefficients of every frame.
-        beta = stages.global_coefficients(full_global, corrections, operator, displacement[chunk])
-        alpha = stages.local_coefficients(model, full_local, corrections, operator, displacement[chunk], beta,
-                                          params.global_prior)
+        # Stages: global, then local coefficients of every frame (on the backend, where they stay).
+        rows = stages.upload_fit_rows(displacement[chunk])
+        beta = stages.global_coefficients(full_global, corrections, operator, rows)
+        alpha = stages.local_coefficients(model, full_local, corrections, operator, rows, beta, params.global_prior)
         # Stage: the natural-neighbour blend, one stitching per set of markers in the fit.
         _blend_fit_chunk(stages, index, model, params, dense[chunk], markers[chunk], present[chunk], in_fit[chunk],
                          beta, alpha, exact, bar)
@@ -831,10 +832,10 @@ def _blend_fit_chunk(stages, index, model, params, dense, markers, present, in_f
         offsets, bundles, weights = present_weights(index, mask)
 
         def blend_chunk(frames):
-            frames = _as_slice(frames)   # a run of frames reads alpha (f, J, M) as a view, not a copy
-            chunk_dense = np.asarray(stages.blend_fit(model, beta[frames], alpha[frames], params.global_prior,
-                                                      params.local_prior, index.neutral, offsets, bundles,
-                                                      weights), dtype=np.float64)
+            chunk_dense = np.asarray(stages.to_host(stages.blend_fit(
+                model, beta, alpha, frames, params.global_prior, params.local_prior, index.neutral, offsets, bundles,
+                weights)), dtype=np.float64)
+            frames = frame_run(frames)
             if exact:
                 # Exact markers: carry what the noise floor left, so the surface passes through
                 # each present marker (its triangle is stitched to it alone).
@@ -847,13 +848,6 @@ def _blend_fit_chunk(stages, index, model, params, dense, markers, present, in_f
         return blend_chunk
 
     blend_by_set(dense, masks, stitching_of_frame, FIT_BLEND_CHUNK_FRAMES, index.neutral, blend_set, bar=bar)
-
-
-def _as_slice(frames: np.ndarray):
-    """Sorted frame ids (f,) as a slice where they are a run, else as they are."""
-    if frames.size and frames[-1] - frames[0] + 1 == frames.size:
-        return slice(int(frames[0]), int(frames[-1]) + 1)
-    return frames
 
 
 def _bundle_points(index: LgiIndex, vertices: np.ndarray) -> np.ndarray:

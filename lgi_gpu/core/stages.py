@@ -24,7 +24,7 @@ from typing import Any, Protocol, runtime_checkable
 import numpy as np
 
 __all__ = ["Native", "TakePairs", "Spanned", "Candidates", "HullCandidates", "Costs", "LocalGeometry",
-           "PaperChoice", "BlendMesh", "SolveStages"]
+           "PaperChoice", "BlendMesh", "SolveStages", "frame_run"]
 
 Native = Any  # a backend's array: numpy.ndarray (NumpyStages) or warp.array (WarpStages)
 
@@ -193,6 +193,15 @@ class BlendMesh:
         return int(self.neutral.shape[0])
 
 
+def frame_run(frames: np.ndarray):
+    """Sorted frame ids (f,) as a slice where they are a run (host arrays then index views, not
+    copies), else as they are."""
+    frames = np.asarray(frames)
+    if frames.size and frames[-1] - frames[0] + 1 == frames.size:
+        return slice(int(frames[0]), int(frames[-1]) + 1)
+    return frames
+
+
 @runtime_checkable
 class SolveStages(Protocol):
     """The stages of the solves, one method each; :func:`lgi_gpu.core.pipeline.solve` calls them in order.
@@ -264,21 +273,28 @@ class SolveStages(Protocol):
         for all of them. ``mesh`` has ``neutral``, ``shapes``, ``n_vertices`` (an LgiIndex or a
         :class:`BlendMesh`). Returns (len(frames), V, 3) in :attr:`vertex_dtype`."""
 
-    # The neighbourhood fit (host arrays) --------------------------------------------------------
+    # The neighbourhood fit: the displacements up once, the coefficients stay, the meshes come down ---
+    # (the inverses and each set's corrections are host arrays, uploaded once and kept while they live)
+    def upload_fit_rows(self, displacement: np.ndarray) -> Native:
+        """The frames' marker displacements from the fit's rest (f, 3J) float64 onto the backend."""
+
     def global_coefficients(self, full_global: np.ndarray, corrections, operator: np.ndarray,
-                            displacement: np.ndarray) -> np.ndarray:
+                            displacement: Native) -> Native:
         """The ridge fit of every shape to every present marker, per frame: the all-present inverse
-        corrected for each frame's missing markers (:func:`lgi_gpu.fallback.local_fit.global_coefficients`)."""
+        corrected for each frame's missing markers (:func:`lgi_gpu.fallback.local_fit.global_coefficients`).
+        Returns beta (f, 3J)."""
 
     def local_coefficients(self, model, full_local: np.ndarray, corrections, operator: np.ndarray,
-                           displacement: np.ndarray, beta: np.ndarray, global_prior: float) -> np.ndarray:
+                           displacement: Native, beta: Native, global_prior: float) -> Native:
         """Per bundle, every shape fitted to its neighbourhood's markers, pulled toward the global fit
-        (:func:`lgi_gpu.fallback.local_fit.local_coefficients`)."""
+        (:func:`lgi_gpu.fallback.local_fit.local_coefficients`). Returns alpha (f, J, M)."""
 
-    def blend_fit(self, model, beta: np.ndarray, alpha: np.ndarray, global_prior: float, local_prior: float,
-                  neutral: np.ndarray, stitch_offsets: np.ndarray, stitch_bundles: np.ndarray,
-                  stitch_weights: np.ndarray) -> np.ndarray:
-        """The natural-neighbour blend of the local fits (:func:`lgi_gpu.fallback.local_fit.blend_fit`)."""
+    def blend_fit(self, model, beta: Native, alpha: Native, frames: np.ndarray, global_prior: float,
+                  local_prior: float, neutral: np.ndarray, stitch_offsets: np.ndarray, stitch_bundles: np.ndarray,
+                  stitch_weights: np.ndarray) -> Native:
+        """The natural-neighbour blend of the local fits of the listed ``frames`` (host ints, rows of
+        beta and alpha) with one stitching (host CSR) (:func:`lgi_gpu.fallback.local_fit.blend_fit`).
+        Returns (len(frames), V, 3) float64."""
 
     # The temporal filter (host arrays) ----------------------------------------------------------
     def chain_log_likelihood(self, z: np.ndarray, variance: np.ndarray, q: np.ndarray, dt: float) -> np.ndarray:
