@@ -66,15 +66,21 @@ def marker_set(face):
     return on_area, forehead, names + tuple(f"FH{k}" for k in range(5))
 
 
+def capture_pose(n_frames: int, wobble_scale: float = 1.0):
+    """(F, 3, 3) rotations and (F, 3) translations (cm) of the capture: CAPTURE_ROTATION and
+    CAPTURE_OFFSET, plus a head motion of about 1.5 degrees (times ``wobble_scale``) and up to 1.7 cm."""
+    t = np.linspace(0.0, 1.0, n_frames)
+    wobble = Rotation.from_rotvec(wobble_scale * np.stack([0.02 * np.sin(2 * np.pi * t), 0.015 * t, -0.01 * t],
+                                                          axis=1)).as_matrix()
+    drift = np.stack([1.2 * np.sin(np.pi * t), 0.6 * t, -0.8 * t], axis=1)  # up to about 1.7 cm
+    return np.einsum("ij,fjk->fik", CAPTURE_ROTATION, wobble), CAPTURE_OFFSET + drift
+
+
 def capture_markers(neutral, marker_set, seed=0):
     """(F, 41, 3) markers in capture coordinates (cm) and the per-frame capture pose, frame 0 neutral."""
     on_area, forehead, _ = marker_set
     points = np.concatenate([on_area.positions(neutral), np.asarray(neutral, np.float64)[forehead]])
-    t = np.linspace(0.0, 1.0, N_FRAMES)
-    wobble = Rotation.from_rotvec(np.stack([0.02 * np.sin(2 * np.pi * t), 0.015 * t, -0.01 * t], axis=1)).as_matrix()
-    drift = np.stack([1.2 * np.sin(np.pi * t), 0.6 * t, -0.8 * t], axis=1)  # up to about 1.7 cm
-    rotations = np.einsum("ij,fjk->fik", CAPTURE_ROTATION, wobble)
-    translations = CAPTURE_OFFSET + drift
+    rotations, translations = capture_pose(N_FRAMES)
     moved = np.einsum("fij,nj->fni", rotations, points) + translations[:, None]
     noisy = moved + np.random.default_rng(seed).normal(scale=NOISE_CM, size=moved.shape)
     return noisy, points, rotations, translations
@@ -357,11 +363,8 @@ def end_to_end(face, marker_set, tmp_path_factory):
     on_area, forehead, names = marker_set
     points = np.concatenate([on_area.positions(truth), truth[:, forehead]], axis=1)
     n_frames = truth.shape[0]
-    t = np.linspace(0.0, 1.0, n_frames)
-    wobble = Rotation.from_rotvec(np.stack([0.03 * np.sin(2 * np.pi * t), 0.02 * t, -0.015 * t], axis=1)).as_matrix()
-    drift = np.stack([1.2 * np.sin(np.pi * t), 0.6 * t, -0.8 * t], axis=1)
-    rotations = np.einsum("ij,fjk->fik", CAPTURE_ROTATION, wobble)
-    moved = np.einsum("fij,fnj->fni", rotations, points) + (CAPTURE_OFFSET + drift)[:, None]
+    rotations, translations = capture_pose(n_frames, wobble_scale=1.5)
+    moved = np.einsum("fij,fnj->fni", rotations, points) + translations[:, None]
     markers = moved + np.random.default_rng(E2E_SEED).normal(scale=NOISE_CM, size=moved.shape)
     take = write_capture_c3d(folder / "take.c3d", markers, [f"Actor:{n}" for n in names])
 
