@@ -478,7 +478,7 @@ class WarpStages:
 
     def upload_fit_rows(self, displacement) -> wp.array:
         """(f, 3J) float64 displacements onto the device, once for the fit's stages."""
-        return self._up(np.ascontiguousarray(displacement, dtype=np.float64), wp.float64)
+        return self._up(_f64(displacement), wp.float64)
 
     def global_coefficients(self, full_global, corrections, operator, displacement) -> wp.array:
         """See :func:`lgi_gpu.fallback.local_fit.global_coefficients`; beta (f, 3J) float64 stays on the device."""

@@ -57,7 +57,7 @@ from lgi_gpu.core.index import load_index, save_index  # noqa: E402
 from lgi_gpu.datasets import ict, layouts
 from lgi_gpu.evaluation.metrics import (  # noqa: E402
     dominated_vertices,
-    folded_triangles,
+    fold_counts,
     format_table,
     motion_statistics,
     never_flipped_triangles,
@@ -117,7 +117,7 @@ def take_windows(actor, dataset, layout, name, frames, windows, rate, quality, s
 def surface_row(meshes, truth, given, clean, neutral, triangles, counted, region, eyelids):
     """The fold, acceleration, pop and eyelid numbers of one set of meshes (a list of windows)."""
     all_meshes = np.concatenate(meshes)
-    folds = folded_triangles(all_meshes, neutral, triangles)[:, counted].sum(axis=1)
+    folds = fold_counts(all_meshes, neutral, triangles, counted)
     surface = motion_statistics([m[:, :region] for m in meshes], units_per_mm=UNITS_PER_MM)
     true_surface = motion_statistics([t[:, :region] for t in truth], units_per_mm=UNITS_PER_MM)
     markers = motion_statistics(given, units_per_mm=UNITS_PER_MM)

@@ -138,7 +138,7 @@ def test_layout_from_take_in_capture_coordinates(face, marker_set, ict_capture, 
     offset_mm = 10.0 * np.linalg.norm(found.offsets, axis=1)
     assert np.all(offset_mm[:N_FACE_MARKERS] == 0.0) and np.all((offset_mm[N_FACE_MARKERS:] > 4.5)
                                                                   & (offset_mm[N_FACE_MARKERS:] < 9.5)), offset_mm
-    np.testing.assert_allclose(found.marker_positions(face.neutral)[N_FACE_MARKERS:],
+    np.testing.assert_allclose((found.positions(face.neutral) + found.offsets)[N_FACE_MARKERS:],
                                face.neutral[marker_set[1]], atol=0.05)   # the forehead vertices, within 0.5 mm
     assert "5 markers lie off the face area" in out
     for k in range(5):
@@ -425,7 +425,7 @@ def test_end_to_end_surface(end_to_end, face):
     acceleration at most 1.5x the stabilised markers' own (the issue's target on a 60 Hz take), no
     single-frame jump above the markers' largest, and the vertex error bounded."""
     from lgi_gpu.core.index import load_index
-    from lgi_gpu.evaluation.metrics import folded_triangles, motion_statistics, never_flipped_triangles
+    from lgi_gpu.evaluation.metrics import fold_counts, motion_statistics, never_flipped_triangles
 
     folder, truth, region = end_to_end["folder"], end_to_end["truth"], face.narrow_face_vertex_count
     index = load_index(folder / "index.npz")
@@ -433,7 +433,7 @@ def test_end_to_end_surface(end_to_end, face):
         vertices, stabilised = result["vertices"].astype(np.float64), result["stabilised_markers"]
     assert vertices.shape == truth.shape and index.marker_region == region
     counted = never_flipped_triangles(index.neutral, index.shapes[1:], index.triangles)
-    folds = folded_triangles(vertices, index.neutral, index.triangles)[:, counted].sum(axis=1)
+    folds = fold_counts(vertices, index.neutral, index.triangles, counted)
     assert folds.max() == 0, f"frames with folds: {np.flatnonzero(folds)}"
     # Acceleration: against the markers' own (the issue's target; their 0.1 mm noise makes theirs
     # large) and against the truth's, which a surface that makes up no motion keeps near 1 (measured

@@ -107,7 +107,7 @@ def test_json_round_trip(tmp_path, layout):
 
 def test_marker_offsets_round_trip_and_move_only_the_markers(tmp_path, layout):
     """A layout's offsets (markers off the marker region) survive JSON, change the fingerprint only
-    when there are any, and move marker_positions, not the surface points."""
+    when there are any, and move the markers, not the surface points."""
     offsets = np.zeros((layout.n_bundles, 3))
     offsets[2] = [0.0, 0.4, 0.6]
     shifted = BundleLayout(layout.names, layout.triangles, layout.barycentric, offsets)
@@ -122,7 +122,7 @@ def test_marker_offsets_round_trip_and_move_only_the_markers(tmp_path, layout):
                         np.zeros((layout.n_bundles, 3))).fingerprint() == layout.fingerprint()
     face = load_ict_face()
     np.testing.assert_array_equal(shifted.positions(face.neutral), layout.positions(face.neutral))
-    np.testing.assert_allclose(shifted.marker_positions(face.neutral) - layout.positions(face.neutral), offsets)
+    np.testing.assert_allclose(back.positions(face.neutral) + back.offsets - layout.positions(face.neutral), offsets)
 
 
 def test_csv_formats(tmp_path):

@@ -207,12 +207,11 @@ def test_temporal_filter_gives_no_variance_where_its_recursion_rounds_below_zero
     assert np.all(out.frame_variance[keep] > 0)
 
 
-def test_report_counts_folds_and_the_largest_residual_per_frame(small_index):
+def test_fold_counts_and_the_largest_residual_per_frame(small_index):
     """lgi report's per-frame columns: a frame with one vertex pushed through the surface folds the
     triangles around it, the neutral none; the largest residual is the marker moved farthest."""
-    from lgi_gpu.evaluation.metrics import never_flipped_triangles
+    from lgi_gpu.evaluation.metrics import fold_counts, never_flipped_triangles
     from lgi_gpu.viz import methods
-    from lgi_gpu.viz.report import per_frame_folds, per_frame_residual_max
 
     neutral = small_index.neutral.astype(np.float64)
     counted = never_flipped_triangles(neutral, small_index.shapes[1:], small_index.triangles)
@@ -221,7 +220,7 @@ def test_report_counts_folds_and_the_largest_residual_per_frame(small_index):
     normal = np.cross(*(neutral[small_index.triangles[len(small_index.triangles) // 2, 1:]] - neutral[vertex]))
     around = np.flatnonzero((small_index.triangles == vertex).any(axis=1) & counted)
     pushed[vertex] -= 50.0 * normal / np.linalg.norm(normal) * np.linalg.norm(np.ptp(neutral, axis=0))
-    folds = per_frame_folds(small_index, np.stack([neutral, pushed]), counted)
+    folds = fold_counts(np.stack([neutral, pushed]), neutral, small_index.triangles, counted)
     assert folds[0] == 0 and 0 < folds[1] <= around.size
 
     layout = methods.index_layout(small_index)
@@ -229,6 +228,6 @@ def test_report_counts_folds_and_the_largest_residual_per_frame(small_index):
     markers[1, 2] += [0.0, 0.0, 0.3]          # 3 mm (centimetre data)
     markers[1, 4] += [0.1, 0.0, 0.0]
     markers[2] = np.nan                       # no marker present: no residual to report
-    residual = per_frame_residual_max(layout, np.stack([neutral] * 3), markers)
+    residual = bundle_residual(layout, np.stack([neutral] * 3), markers)["frame_max"]
     np.testing.assert_allclose(residual[:2], [0.0, 3.0], atol=1e-5)
     assert np.isnan(residual[2])

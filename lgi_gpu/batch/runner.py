@@ -73,7 +73,7 @@ from pathlib import Path
 import numpy as np
 
 import lgi_gpu
-from lgi_gpu.capture.takes import MARKER_SUFFIXES, Take, markers_to_skin, read_mapping, read_take_for_index
+from lgi_gpu.capture.takes import MARKER_SUFFIXES, Take, read_mapping, read_take_for_index
 from lgi_gpu.core.backends import BACKENDS
 from lgi_gpu.core.index import LgiIndex
 from lgi_gpu.core.model import SolveResult, fingerprint_arrays
@@ -552,14 +552,10 @@ def read_batch_take(index, path, *, mapping=None, units: str | None = None) -> T
     its frame rate (the fit's temporal filter runs on the take's clock).
 
     Read by :func:`lgi_gpu.capture.takes.read_take_for_index`, the reader of ``lgi solve`` (which may
-    then stabilise or fill gaps, on request): the same formats, units, label mapping and refusals; the
-    markers off the marker region moved onto the skin under them as ``lgi solve`` does
-    (:func:`lgi_gpu.capture.takes.markers_to_skin`).
+    then stabilise or fill gaps, on request): the same formats, units, label mapping and refusals, and
+    the markers off the marker region on the skin under them.
     """
-    take = read_take_for_index(index, path, mapping=mapping, units=units)
-    if np.asarray(index.bundle_offsets).any():
-        take = replace(take, markers=markers_to_skin(index, take.markers, log=None))
-    return take
+    return read_take_for_index(index, path, mapping=mapping, units=units)
 
 
 def _init_ray(ray, address: str | None, num_cpus: int | None, num_gpus: int | None) -> bool:

@@ -32,7 +32,7 @@ import json
 import re
 import zipfile
 import zlib
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -571,7 +571,8 @@ def read_take(path, *, bundle_names=None, mapping=None, units: str | None = None
                 units=take_units, path=source)
 
 
-def read_take_for_index(index, path, *, mapping=None, units: str | None = None, fps: float | None = None) -> Take:
+def read_take_for_index(index, path, *, mapping=None, units: str | None = None, fps: float | None = None,
+                        on_skin: bool = True) -> Take:
     """A take read as an index's bundles: the reader of every command that solves or shows a take.
 
     Every option of :func:`read_take` that the index knows is taken from it: the bundles wanted, in
@@ -580,12 +581,16 @@ def read_take_for_index(index, path, *, mapping=None, units: str | None = None, 
 
     Parameters
     ----------
-    index : LgiIndex or an object with ``bundle_names`` (J,) and ``bundle_points`` (S + 1, J, 3)
-        Its dataset is in :data:`DATASET_UNITS`.
+    index : LgiIndex or an object with ``bundle_names`` (J,), ``bundle_points`` (S + 1, J, 3) and
+        ``bundle_offsets`` (J, 3). Its dataset is in :data:`DATASET_UNITS`.
     path : str or path-like
         ``.c3d``, ``.trc``, ``.csv`` or ``.npz``.
     mapping, units, fps
         As for :func:`read_take`.
+    on_skin : bool
+        Move the markers off the marker region onto the skin point under them
+        (:func:`markers_to_skin`): what the solve fits, for a take in the index's frame. False for a
+        take still in its capture frame (the caller removes the head motion first, then moves them).
 
     Returns
     -------
@@ -597,18 +602,21 @@ def read_take_for_index(index, path, *, mapping=None, units: str | None = None, 
     ValueError
         One line naming the file (see :func:`read_take`).
     """
-    return read_take(path, bundle_names=[str(n) for n in index.bundle_names], mapping=mapping, units=units,
+    take = read_take(path, bundle_names=[str(n) for n in index.bundle_names], mapping=mapping, units=units,
                      dataset_units=DATASET_UNITS, fps=fps,
                      reference=np.asarray(index.bundle_points[0], dtype=np.float64))
+    return replace(take, markers=markers_to_skin(index, take.markers, log=None)) if on_skin else take
 
 
 def markers_to_skin(index, markers: np.ndarray, log=print, units_per_mm: float = 0.1) -> np.ndarray:
     """(F, J, 3) markers in the index's frame, each moved by its layout offset (``index.bundle_offsets``,
     a marker off the marker region) onto its bundle's surface point: what the solve fits. ``log`` gets
-    one line naming the moved markers (None: silent)."""
+    one line naming the moved markers (None: silent). Without offsets the markers come back as given."""
     offsets = np.asarray(index.bundle_offsets, dtype=np.float64)
     moved = np.flatnonzero(np.abs(offsets).sum(axis=1) > 0)
-    if moved.size and log is not None:
+    if not moved.size:
+        return markers
+    if log is not None:
         far = moved[np.argsort(-np.linalg.norm(offsets[moved], axis=1))]
         listing = ", ".join(f"{index.bundle_names[j]} {np.linalg.norm(offsets[j]) / units_per_mm:.1f} mm"
                             for j in far[:6])

@@ -151,13 +151,12 @@ def add_take_options(parser) -> None:
                              "removed, so the face moves with the head as captured")
 
 
-def read_take_for_solve(index, args, log=print, *, to_skin: bool = True):
+def read_take_for_solve(index, args, log=print, *, on_skin: bool = True):
     """The ``--markers`` take as the index's bundles, stabilised and gap-filled as the options ask.
 
-    With ``to_skin`` the markers that sit off the marker region (``index.bundle_offsets``) are moved by
-    their offsets onto their bundles' surface points, in the index's frame (after ``--stabilise``):
-    what the solve fits. False leaves them where they were captured (a caller that removes a head
-    motion first, then calls :func:`markers_to_skin`).
+    ``on_skin``: the markers off the marker region moved onto the skin point under them, in the index's
+    frame (after ``--stabilise``), as :func:`lgi_gpu.capture.takes.read_take_for_index` does; False
+    leaves them where they were captured (a caller that removes a head motion itself).
     """
 
     if getattr(args, "head_motion", None) and not getattr(args, "stabilise", False):
@@ -165,7 +164,7 @@ def read_take_for_solve(index, args, log=print, *, to_skin: bool = True):
     if getattr(args, "usd_head", False) and not (getattr(args, "stabilise", False) and getattr(args, "usd", None)):
         raise ValueError("--usd-head needs --stabilise and --usd")
     take = read_take_for_index(index, args.markers, mapping=getattr(args, "mapping", None),
-                               units=getattr(args, "units", None), fps=getattr(args, "fps", None))
+                               units=getattr(args, "units", None), fps=getattr(args, "fps", None), on_skin=False)
     reference = np.asarray(index.bundle_points[0], dtype=np.float64)
     missing = 100.0 * (1.0 - take.present.mean())
     log(f"read {take.n_frames} frames of {len(take.bundle_names)} markers at {take.fps:g} fps from {args.markers} "
@@ -173,7 +172,7 @@ def read_take_for_solve(index, args, log=print, *, to_skin: bool = True):
     if getattr(args, "stabilise", False):
         take = stabilise_take(take, index)
         log(take.head_motion.summary(UNITS_PER_MM))
-    if to_skin and np.asarray(index.bundle_offsets).any():
+    if on_skin:   # after the stabilisation, which fits the markers where they are
         take = replace(take, markers=markers_to_skin(index, take.markers, log, units_per_mm=UNITS_PER_MM))
     if not getattr(args, "skip_frame_check", False):
         check_take_frame(take, index, stabilised=bool(getattr(args, "stabilise", False)))
@@ -212,7 +211,7 @@ def read_take_for_view(index, path, result: dict, *, mapping=None, units=None, l
     """
 
     take = read_take_for_solve(index, SimpleNamespace(markers=str(path), mapping=mapping, units=units, fps=None,
-                                                      stabilise=False, skip_frame_check=True), log=log, to_skin=False)
+                                                      stabilise=False, skip_frame_check=True), log=log, on_skin=False)
     markers = take.markers
     if "head_rotations" in result:
         rotations, translations = result["head_rotations"], result["head_translations"]

@@ -259,8 +259,9 @@ def load_index(path: str | os.PathLike, *, dataset_fingerprint: str | None = Non
             for f in fields(LgiIndex):
                 if f.name.startswith("_"):
                     continue
-                if f.name == "bundle_offsets" and version == 2:
-                    continue   # filled below, once the bundle count is known
+                if f.name == "bundle_offsets" and version == 2:   # every marker on the surface then
+                    values[f.name] = np.zeros((len(values["bundle_names"]), 3))
+                    continue
                 if f.name not in data.files:
                     raise IndexFileError(f"index file {str(path)!r} lacks {f.name!r}: rebuild it")
                 # One member at a time: a thread pool over the members passed on Python 3.11 but
@@ -279,8 +280,6 @@ def load_index(path: str | os.PathLike, *, dataset_fingerprint: str | None = Non
         raise
     except (zipfile.BadZipFile, zlib.error, EOFError, OSError, ValueError, KeyError) as exc:
         raise IndexFileError(f"index file {str(path)!r} is truncated or corrupt ({type(exc).__name__}: {exc})") from None
-    if "bundle_offsets" not in values:
-        values["bundle_offsets"] = np.zeros((len(values["bundle_names"]), 3))
     index = LgiIndex(**values)
     validate_index(index, f"index file {str(path)!r}")
     if dataset_fingerprint is not None and dataset_fingerprint != index.dataset_fingerprint:

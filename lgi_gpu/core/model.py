@@ -214,7 +214,7 @@ class BundleLayout:
         Where each marker sits relative to its surface point on the neutral (dataset units): zero
         for a marker on the skin of the mesh's marker region; a marker on the skin beyond it (a
         forehead row above the face area) keeps its offset, so that the solve puts the surface
-        point under the marker, not the surface on the marker (``marker_positions``). Default zero.
+        point under the marker, not the surface on the marker. Default zero.
     """
 
     names: tuple[str, ...]
@@ -309,11 +309,6 @@ class BundleLayout:
         vertices = np.asarray(vertices, dtype=np.float64)
         corners = vertices[..., self.triangles, :]  # (..., J, 3, 3)
         return np.einsum("...jcd,jc->...jd", corners, self.barycentric)
-
-    def marker_positions(self, vertices: np.ndarray) -> np.ndarray:
-        """(..., J, 3) where the markers are on meshes (..., V, 3): the surface points plus the offsets
-        (held as on the neutral: a marker off the region moves with the surface point it is tied to)."""
-        return self.positions(vertices) + self.offsets
 
     def fingerprint(self) -> str:
         # Offsets join the fingerprint only when there are any: a layout without keeps its fingerprint.

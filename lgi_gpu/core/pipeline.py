@@ -830,6 +830,7 @@ def _blend_fit_chunk(stages, index, model, params, dense, markers, present, in_f
 
     def blend_set(mask):
         offsets, bundles, weights = present_weights(index, mask)
+        stitch = sp.csr_matrix((weights, bundles, offsets), shape=(index.n_vertices, n_bundles)) if exact else None
 
         def blend_chunk(frames):
             chunk_dense = np.asarray(stages.to_host(stages.blend_fit(
@@ -841,7 +842,6 @@ def _blend_fit_chunk(stages, index, model, params, dense, markers, present, in_f
                 # each present marker (its triangle is stitched to it alone).
                 surface = _bundle_points(index, chunk_dense)
                 carried = np.where(present[frames][..., None], markers[frames] - surface, 0.0)   # (f, J, 3)
-                stitch = sp.csr_matrix((weights, bundles, offsets), shape=(index.n_vertices, n_bundles))
                 spread = stitch @ carried.transpose(1, 0, 2).reshape(n_bundles, -1)
                 chunk_dense = chunk_dense + spread.reshape(index.n_vertices, -1, 3).transpose(1, 0, 2)
             return chunk_dense

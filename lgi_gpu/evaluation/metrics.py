@@ -13,7 +13,7 @@ import numpy as np
 
 from lgi_gpu.core.model import BundleLayout
 
-__all__ = ["vertex_errors", "bundle_residual", "jitter", "triangle_normals", "folded_triangles",
+__all__ = ["vertex_errors", "bundle_residual", "jitter", "triangle_normals", "folded_triangles", "fold_counts",
            "never_flipped_triangles", "motion_statistics", "dominated_vertices", "format_table"]
 
 
@@ -64,7 +64,7 @@ def vertex_errors(pred: np.ndarray, truth: np.ndarray, region: int | None = None
 
 
 def bundle_residual(layout: BundleLayout, pred: np.ndarray, markers: np.ndarray, *,
-                    units_per_mm: float = 0.1) -> dict[str, float]:
+                    units_per_mm: float = 0.1) -> dict:
     """Distance from each present marker to its bundle's surface point on the reconstruction.
 
     An interpolating method (LGI) must give zero here; a fit or a smoothed interpolation does not.
@@ -80,7 +80,8 @@ def bundle_residual(layout: BundleLayout, pred: np.ndarray, markers: np.ndarray,
 
     Returns
     -------
-    dict with ``max`` and ``mean`` in mm (NaN when no marker is present).
+    dict with ``max`` and ``mean`` in mm (NaN when no marker is present), and ``frame_max`` (F,) the
+    largest of each frame (NaN in a frame without a marker).
     """
     pred = _meshes("pred", pred, None)
     markers = np.asarray(markers, dtype=np.float64)
@@ -88,9 +89,10 @@ def bundle_residual(layout: BundleLayout, pred: np.ndarray, markers: np.ndarray,
         raise ValueError(f"markers must have shape {(pred.shape[0], layout.n_bundles, 3)}, got {markers.shape}")
     present = ~np.any(np.isnan(markers), axis=2)
     if not np.any(present):
-        return {"max": float("nan"), "mean": float("nan")}
-    distance = np.linalg.norm(layout.positions(pred) - markers, axis=2)[present] / units_per_mm
-    return {"max": float(distance.max()), "mean": float(distance.mean())}
+        return {"max": float("nan"), "mean": float("nan"), "frame_max": np.full(pred.shape[0], np.nan)}
+    distance = np.linalg.norm(layout.positions(pred) - markers, axis=2) / units_per_mm    # (F, J), NaN where missing
+    frame_max = np.where(present.any(axis=1), np.where(present, distance, -np.inf).max(axis=1), np.nan)
+    return {"max": float(distance[present].max()), "mean": float(distance[present].mean()), "frame_max": frame_max}
 
 
 def jitter(vertices: np.ndarray, region: int | None = None, *, units_per_mm: float = 0.1,
@@ -185,6 +187,12 @@ def folded_triangles(vertices: np.ndarray, neutral: np.ndarray, triangles: np.nd
         normals = triangle_normals(vertices[start:start + chunk], tris)
         folded[start:start + chunk] = (np.einsum("ftd,td->ft", normals, rest) < 0) & oriented
     return folded
+
+
+def fold_counts(vertices: np.ndarray, neutral: np.ndarray, triangles: np.ndarray, counted: np.ndarray) -> np.ndarray:
+    """(F,) int: the triangles folded in each frame (:func:`folded_triangles`) among ``counted`` (T,)
+    bool, usually :func:`never_flipped_triangles`: the folds a dataset itself never shows."""
+    return folded_triangles(vertices, neutral, triangles)[:, counted].sum(axis=1)
 
 
 def never_flipped_triangles(neutral: np.ndarray, displacements: np.ndarray, triangles: np.ndarray, *,

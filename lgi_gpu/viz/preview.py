@@ -36,7 +36,7 @@ from urllib.parse import parse_qs, urlparse
 
 import numpy as np
 
-from lgi_gpu.capture.takes import markers_to_skin, read_take_for_index
+from lgi_gpu.capture.takes import read_take_for_index
 from lgi_gpu.core.index import load_index
 from lgi_gpu.core.pipeline import SolveParams, build_index, prepare_frame_solves, solve, validate_markers
 from lgi_gpu.datasets.ict import default_dataset
@@ -420,7 +420,7 @@ def session_from_args(args) -> PreviewSession:
     if args.result:
         solved["lgi"] = read_result(args.result)["vertices"]
     if args.markers:
-        markers = markers_to_skin(index, read_take_for_index(index, args.markers).markers, log=None)
+        markers = read_take_for_index(index, args.markers).markers
         truth = None
         if args.truth:
             with np.load(args.truth, allow_pickle=False) as data:

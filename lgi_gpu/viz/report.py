@@ -24,13 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
-from lgi_gpu.evaluation.metrics import (
-    bundle_residual,
-    folded_triangles,
-    jitter,
-    never_flipped_triangles,
-    vertex_errors,
-)
+from lgi_gpu.evaluation.metrics import bundle_residual, fold_counts, jitter, never_flipped_triangles, vertex_errors
 from lgi_gpu.io.atomic import atomic_open
 from lgi_gpu.viz import methods as m
 from lgi_gpu.viz.render import MeshRenderer, default_camera, per_vertex_errors_mm, render_panels
@@ -50,20 +44,6 @@ def per_frame_errors(vertices: np.ndarray, truth: np.ndarray, region: int) -> np
     for f in range(vertices.shape[0]):
         out[f] = np.linalg.norm(vertices[f, :region].astype(np.float64) - truth[f, :region], axis=1) / UNITS_PER_MM
     return out
-
-
-def per_frame_residual_max(layout, vertices: np.ndarray, markers: np.ndarray) -> np.ndarray:
-    """(F,) the largest bundle residual (mm) of each frame, NaN where no marker is present."""
-    surface = layout.positions(np.asarray(vertices, dtype=np.float64))
-    distance = np.linalg.norm(surface - markers, axis=2) / UNITS_PER_MM          # NaN where missing
-    present = np.isfinite(distance)
-    return np.where(present.any(axis=1), np.where(present, distance, -np.inf).max(axis=1), np.nan)
-
-
-def per_frame_folds(index, vertices: np.ndarray, counted: np.ndarray) -> np.ndarray:
-    """(F,) int: triangles folded in each frame (normal against the neutral's) among ``counted``, the
-    triangles no dataset shape folds (:func:`lgi_gpu.evaluation.metrics.never_flipped_triangles`)."""
-    return folded_triangles(vertices, index.neutral, index.triangles)[:, counted].sum(axis=1)
 
 
 def index_statistics(index, result=None) -> dict:
@@ -129,9 +109,9 @@ def compute_report(index, take: m.Take, *, params: dict | None = None, backend: 
         residual = bundle_residual(layout, verts, take.markers, units_per_mm=UNITS_PER_MM)
         row["residual_max"], row["residual_mean"] = residual["max"], residual["mean"]
         row["jitter"] = jitter(verts, region, units_per_mm=UNITS_PER_MM) if n_frames >= 3 else float("nan")
-        folds = per_frame_folds(index, verts, counted)
+        folds = fold_counts(verts, index.neutral, index.triangles, counted)
         row["folded_frames"], row["folded_max"] = int((folds > 0).sum()), int(folds.max(initial=0))
-        row["residual_per_frame"] = per_frame_residual_max(layout, verts, take.markers).tolist()
+        row["residual_per_frame"] = residual["frame_max"].tolist()
         row["folds_per_frame"] = folds.tolist()
         if take.truth is not None:
             row.update(vertex_errors(verts, take.truth, region, units_per_mm=UNITS_PER_MM))
