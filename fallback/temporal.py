@@ -1,15 +1,18 @@
-"""Markers filtered over time by their noise and their motion: a Kalman filter with a
-Rauch-Tung-Striebel smoother per marker coordinate, in NumPy, float64.
+"""Markers filtered over time by their noise and their motion: Kalman filters with
+Rauch-Tung-Striebel smoothers, in NumPy, float64.
 
-Each coordinate of each marker is a particle of constant velocity driven by white acceleration of
-spectral density ``q`` (length^2 / s^3), observed with noise of variance ``r``. The smoother gives
-the most probable trajectory given the whole take, and its variance, which the fit then uses as
-the markers' noise. ``q`` is chosen per marker by the take's own likelihood (marker motion differs
-a lot: the jaw's markers accelerate far more than the forehead's), and so is the noise when the
-user does not give it. Every setting is in seconds, never in frames, so a take at 30, 60 or
-120 Hz is filtered alike. Missing samples (NaN) are predicted through: they stay missing in the
-filtered markers, and the prediction and its variance are given beside them (``estimated``,
-``frame_variance``), with which the fit fills occlusions.
+Each chain is a particle of constant velocity driven by white acceleration of spectral density
+``q`` (length^2 / s^3), observed with noise of variance ``r``. The smoother gives the most probable
+trajectory given the whole take, and its variance, which the fit then uses as the markers' noise.
+The chains are of two kinds, whose results the filter blends (:func:`filter_markers`): each marker
+coordinate alone, ``q`` chosen per marker by the take's own likelihood (the jaw's markers
+accelerate far more than the forehead's); and the markers together in the dataset's shape modes
+(:func:`smooth_in_modes`), ``q`` chosen per mode, where a mode that moves the whole face carries
+every marker's motion against one marker's noise and so lags little in fast expressions. The noise
+is chosen by likelihood too when the user does not give it. Every setting is in seconds, never in
+frames, so a take at 30, 60 or 120 Hz is filtered alike. Missing samples (NaN) are predicted
+through: they stay missing in the filtered markers, and the prediction and its variance are given
+beside them (``estimated``, ``frame_variance``), with which the fit fills occlusions.
 """
 
 from __future__ import annotations
@@ -19,14 +22,17 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["MOTION_GRID", "NOISE_GRID_MM", "FilteredMarkers", "start_variance", "chain_log_likelihood", "smooth_chains",
-           "filter_markers", "estimate_noise", "nan_median"]
+__all__ = ["MOTION_GRID", "MODE_MOTION_GRID", "NOISE_GRID_MM", "FilteredMarkers", "start_variance",
+           "chain_log_likelihood", "smooth_chains", "filter_markers", "smooth_in_modes", "estimate_noise", "nan_median"]
 
 # Candidate white-acceleration densities, dataset units^2 / s^3 (cm for ICT): from a marker that
 # barely moves (forehead) to a jaw snapping open; the likelihood picks one per marker.
 MOTION_GRID = 10.0 ** np.arange(-1.0, 6.01, 0.5)
 # Candidate noise standard deviations (mm) when the take's own noise is estimated.
 NOISE_GRID_MM = np.array([0.01, 0.05, 0.1, 0.15, 0.2, 0.3, 0.4, 0.5, 0.7, 1.0, 1.4, 2.0])
+# Candidate densities of a shape mode's chain, in units of its noise (variance 1) per s^3: from a
+# mode the shapes barely use to the one that opens the jaw (its motion is every marker's at once).
+MODE_MOTION_GRID = 10.0 ** np.arange(-2.0, 10.01, 0.5)
 
 
 def start_variance(variance: np.ndarray) -> float:
@@ -189,8 +195,20 @@ def nan_median(values: np.ndarray) -> np.ndarray:
 
 
 def filter_markers(markers: np.ndarray, noise_variance: np.ndarray, fps: float, *,
-                   motion_grid: np.ndarray = MOTION_GRID, motion_scale: float = 1.0, chains=None) -> FilteredMarkers:
-    """Smooth each marker's trajectory with its own motion density, chosen by likelihood.
+                   motion_grid: np.ndarray = MOTION_GRID, motion_scale: float = 1.0, modes: np.ndarray | None = None,
+                   mode_weight: float = 1.0, chains=None) -> FilteredMarkers:
+    """Smooth the markers' trajectories, each with its own motion density chosen by likelihood.
+
+    Two models of the motion, which the result may blend:
+
+    * each marker alone: every coordinate is a chain of its marker's most likely density;
+    * the markers together, in the dataset's shape modes (``modes``): the markers' noise-whitened
+      coordinates are turned into the eigenvectors of the shapes' covariance, which decouples the
+      smoother exactly when the motion's covariance has those axes, and each mode is smoothed with
+      its own most likely density. A mode that moves the whole face gathers the motion of every
+      marker against the noise of one, so fast expressions are smoothed with little lag, while modes
+      the shapes barely use, mostly noise, are smoothed hard. Occluded samples enter as the first
+      model's estimate (a mode mixes every marker).
 
     Parameters
     ----------
@@ -201,17 +219,23 @@ def filter_markers(markers: np.ndarray, noise_variance: np.ndarray, fps: float, 
     fps : float
         Frames per second of the take.
     motion_grid : (G,) float array
-        Candidate white-acceleration densities (dataset units^2 / s^3).
+        Candidate white-acceleration densities of a marker coordinate (dataset units^2 / s^3).
     motion_scale : float
-        Smooth with this multiple of each marker's most likely density (> 0). Above 1 the filter
-        smooths less than the markers' own likelihood asks: for a solve that denoises again in space
-        (the fit's shape prior), so that fast motion is not smoothed twice.
+        Smooth with this multiple of each marker's (and mode's) most likely density (> 0). Above 1
+        the filter smooths less than the markers alone ask.
+    modes : (3J, 3J) float array, optional
+        How the markers' coordinates co-vary over the dataset's shapes (``FitModel.gram``: A A^T,
+        rows x, y, z of each marker). None: each marker alone.
+    mode_weight : float
+        With ``modes``: the smoothed markers are this blend of the modes' estimate and each marker's
+        own (0 to 1; 1 the modes alone). Their variance is blended alike.
     chains : object with ``smooth_chains`` and ``chain_log_likelihood``, optional
         Who runs the chains: a backend (:func:`lgi_gpu.core.backends.get_backend`); default this module.
 
     Returns
     -------
     FilteredMarkers
+        ``estimated`` and ``frame_variance`` (the occlusion fill) are each marker's own.
     """
     chains = chains or _THIS
     markers = np.asarray(markers, dtype=np.float64)
@@ -221,15 +245,23 @@ def filter_markers(markers: np.ndarray, noise_variance: np.ndarray, fps: float, 
     dt = 1.0 / float(fps)
     if not (np.isfinite(motion_scale) and motion_scale > 0):
         raise ValueError(f"motion_scale must be a finite number > 0, got {motion_scale}")
+    if not (np.isfinite(mode_weight) and 0.0 <= mode_weight <= 1.0):
+        raise ValueError(f"mode_weight must be a number from 0 to 1, got {mode_weight}")
     motion, _ = _best_motion(z, noise.ravel(), dt, n_markers, np.asarray(motion_grid, dtype=np.float64), chains)
     motion = motion * float(motion_scale)
     smoothed, smoothed_var, _ = chains.smooth_chains(z, noise.ravel(), np.repeat(motion, 3), dt)
-    smoothed = smoothed.reshape(n_frames, n_markers, 3)
-    smoothed_var = smoothed_var.reshape(n_frames, n_markers, 3)
     missing = np.isnan(markers).any(axis=2)
     seen = (~missing).any(axis=0)      # a marker missing in every frame keeps its measurement noise
-    estimated = np.where(seen[None, :, None], smoothed, np.nan)
-    frame_variance = np.where(seen[None, :, None] & (smoothed_var > 0), smoothed_var, np.nan)
+    estimated = np.where(seen[None, :, None], smoothed.reshape(n_frames, n_markers, 3), np.nan)
+    frame_variance = np.where(seen[None, :, None] & (smoothed_var.reshape(estimated.shape) > 0),
+                              smoothed_var.reshape(estimated.shape), np.nan)
+    if modes is not None and mode_weight > 0:
+        completed = np.where(np.isnan(z), np.nan_to_num(estimated.reshape(z.shape)), z)
+        in_modes, in_modes_var = smooth_in_modes(completed, noise.ravel(), modes, dt, motion_scale, chains)
+        smoothed = mode_weight * in_modes + (1.0 - mode_weight) * smoothed
+        smoothed_var = mode_weight * in_modes_var + (1.0 - mode_weight) * smoothed_var
+    smoothed = smoothed.reshape(n_frames, n_markers, 3)
+    smoothed_var = smoothed_var.reshape(n_frames, n_markers, 3)
     smoothed[missing] = np.nan
     var = np.where(missing[..., None], np.nan, smoothed_var)
     variance = noise.copy()
@@ -237,6 +269,40 @@ def filter_markers(markers: np.ndarray, noise_variance: np.ndarray, fps: float, 
         variance[seen] = nan_median(var[:, seen])
     return FilteredMarkers(markers=smoothed, variance=variance, noise_variance=noise, motion=motion,
                            estimated=estimated, frame_variance=frame_variance)
+
+
+def smooth_in_modes(z: np.ndarray, variance: np.ndarray, modes: np.ndarray, dt: float, motion_scale: float = 1.0,
+                    chains=None) -> tuple[np.ndarray, np.ndarray]:
+    """Smooth complete trajectories in the noise-whitened eigenvectors of ``modes``, each
+    eigenvector's chain with its own most likely density (:data:`MODE_MOTION_GRID`).
+
+    Parameters
+    ----------
+    z : (F, C) float array
+        Every coordinate of every frame (no NaN).
+    variance : (C,) float array
+        Each coordinate's noise variance (>= 0; floored at 1e-6 of the largest).
+    modes : (C, C) float array
+        Symmetric positive semi-definite: how the coordinates co-vary (their motion's axes).
+    dt : float ; motion_scale : float ; chains : as :func:`filter_markers`
+
+    Returns
+    -------
+    smoothed : (F, C) float64
+    smoothed_variance : (F, C) float64
+        Each coordinate's posterior variance (the diagonal of the whitened modes' posterior, back).
+    """
+    chains = chains or _THIS
+    variance = np.asarray(variance, dtype=np.float64)
+    # A coordinate given without noise is floored far below the others, so the whitening stays finite.
+    scale = np.sqrt(np.maximum(variance, 1e-6 * float(np.max(variance, initial=0.0)) + 1e-300))
+    whitened = np.asarray(modes, dtype=np.float64) / scale[:, None] / scale[None, :]
+    _, axes = np.linalg.eigh(0.5 * (whitened + whitened.T))        # (C, C) orthonormal
+    coordinates = (np.asarray(z, dtype=np.float64) / scale[None]) @ axes   # unit noise in every mode
+    unit = np.ones(coordinates.shape[1])
+    motion, _ = _best_motion(coordinates, unit, dt, coordinates.shape[1], MODE_MOTION_GRID, chains)
+    smoothed, smoothed_var, _ = chains.smooth_chains(coordinates, unit, motion * float(motion_scale), dt)
+    return (smoothed @ axes.T) * scale[None], (smoothed_var @ (axes.T ** 2)) * (scale ** 2)[None]
 
 
 def estimate_noise(markers: np.ndarray, fps: float, *, units_per_mm: float, depth_axis: int = 2,

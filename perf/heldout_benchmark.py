@@ -20,12 +20,13 @@ Setup, all from the project's embedded data (docs/BENCHMARK.md says why each cho
 * Methods, all on the same markers: the default solve (``method="fit"``) given the noise, and
   estimating it; the paper's solve (``method="paper"``); the blendshape fit with the dataset
   shapes as rig, per frame and on the markers after the same temporal filter the default solve
-  uses; the fit with the 53 clean ICT expressions as rig; RBF (thin-plate) interpolation of the
+  uses (its tuned mode weight); the fit with the 53 clean ICT expressions as rig; RBF (thin-plate) interpolation of the
   marker displacements, tuned smoothing.
 * Tuning, for every method with a setting, at each quality: the setting with the least mean vertex
   error over the narrow face on the *other* reported take (S07-001's settings on alex_rom_4 and the
   reverse), on ``--tune-frames`` frames in contiguous windows, markers corrupted alike with another
-  seed. The fits' ridge, RBF's smoothing and the default solve's two priors are all tuned so.
+  seed. The fits' ridge, RBF's smoothing and the default solve's two priors with its temporal
+  filter's mode weight are all tuned so; the filtered fit gets the default solve's tuned filter.
 * ``--frames N`` takes N frames per take as ``--windows`` contiguous windows spread over the take
   (jitter and the filter need consecutive frames; each window is solved on its own); 0 = every frame.
 
@@ -66,6 +67,8 @@ QUALITIES = {"clean": (0.0, 0.0), "0.25/0.5 mm": (0.25, 0.5), "0.5/1 mm": (0.5, 
 RIDGE_GRID = tuple(float(v) for v in 10.0 ** np.arange(-5.0, 1.01, 0.5))
 SMOOTHING_GRID = (0.0, 0.1, 0.3, 1.0, 3.0, 10.0, 30.0)
 PRIOR_GRID = ((0.02, 0.005), (0.03, 0.01), (0.05, 0.02), (0.1, 0.05))  # (global_prior, local_prior)
+MODE_WEIGHT_GRID = (0.75, 1.0, 0.5, 0.0)  # the filter's blend of shape modes and markers alone; the default first (a tie picks it)
+SETTINGS_GRID = tuple((g, lp, w) for w in MODE_WEIGHT_GRID for g, lp in PRIOR_GRID)
 TAKE_SEED = {"S07-001": 11, "alex_rom_4": 12}
 TUNE_SEED_OFFSET = 100      # tuning markers use other noise than reported markers of the same take
 FAST_SECONDS = 2.0
@@ -86,13 +89,14 @@ def take_windows(actor, dataset, layout, name, frames, windows, quality, seed):
     return truth, markers
 
 
-def filtered(markers, quality):
-    """The default solve's temporal filter, with the quality's noise, for a per-frame baseline."""
+def filtered(markers, quality, modes, mode_weight):
+    """The default solve's temporal filter (the quality's noise, the dataset's shape modes at the
+    markers, the default solve's tuned blend of them), for a per-frame baseline."""
     noise, depth = QUALITIES[quality]
     if noise == 0 and depth == 0:
         return markers
     variance = (np.array([noise, noise, depth]) * UNITS_PER_MM) ** 2
-    return temporal.filter_markers(markers, variance, FPS).markers
+    return temporal.filter_markers(markers, variance, FPS, modes=modes, mode_weight=mode_weight).markers
 
 
 def solve_windows(solve, markers_windows):
@@ -121,9 +125,11 @@ def tune(label, candidates, make_solve, markers, truth, region):
     return best, scores
 
 
-def fit_solver(index, backend, quality, priors, estimate=False):
+def fit_solver(index, backend, quality, settings, estimate=False):
+    """The default solve with tuned ``settings`` (global prior, local prior, mode weight)."""
     noise = None if estimate else QUALITIES[quality]
-    params = pipeline.SolveParams(noise_mm=noise, global_prior=priors[0], local_prior=priors[1])
+    params = pipeline.SolveParams(noise_mm=noise, global_prior=settings[0], local_prior=settings[1],
+                                  mode_weight=settings[2])
     return lambda m: pipeline.solve(index, m, backend=backend, params=params, fps=FPS).vertices
 
 
@@ -169,6 +175,7 @@ def main(argv=None) -> int:
     index = pipeline.build_index(dataset, layout, workers=0)
     build_seconds = time.perf_counter() - start
     log(f"  {dataset.n_shapes} shapes, {layout.n_bundles} markers, index build {build_seconds:.1f} s")
+    modes = pipeline.fit_model(index, pipeline.SolveParams().rings).gram   # the shapes' covariance at the markers
 
     rows, ratios, notes = [], [], []
     fast_frames = int(round(FAST_SECONDS * FPS))
@@ -178,11 +185,11 @@ def main(argv=None) -> int:
             log(f"[{quality}] {name}: tuning on {other}")
             tune_truth, tune_markers = take_windows(actor, dataset, layout, other, args.tune_frames, args.windows,
                                                     quality, TAKE_SEED[other] + TUNE_SEED_OFFSET)
-            tune_filtered = [filtered(m, quality) for m in tune_markers]
             neutral = dataset.neutral
-            priors, prior_scores = tune("default solve priors", PRIOR_GRID,
-                                        lambda p: fit_solver(index, args.backend, quality, p),
-                                        tune_markers, tune_truth, region)
+            settings, setting_scores = tune("default solve (global prior, local prior, mode weight)", SETTINGS_GRID,
+                                            lambda p: fit_solver(index, args.backend, quality, p),
+                                            tune_markers, tune_truth, region)
+            tune_filtered = [filtered(m, quality, modes, settings[2]) for m in tune_markers]
             ridge, _ = tune("fit ridge", RIDGE_GRID,
                             lambda r: BlendshapeFit(neutral, dataset.shapes, layout, ridge=r).solve,
                             tune_markers, tune_truth, region)
@@ -196,8 +203,9 @@ def main(argv=None) -> int:
                                 lambda v: RbfInterpolation(neutral, layout, smoothing=v).solve,
                                 tune_markers, tune_truth, region)
             notes.append(f"- {quality}, {name}: tuned on {other} ({args.tune_frames} frames, markers seed "
-                         f"{TAKE_SEED[other] + TUNE_SEED_OFFSET}): default solve priors (global, local) {priors} "
-                         f"(mean mm by candidate: {', '.join(f'{k}: {v:.3f}' for k, v in prior_scores.items())}); "
+                         f"{TAKE_SEED[other] + TUNE_SEED_OFFSET}): default solve (global prior, local prior, mode weight) "
+                         f"{settings} (mean mm by candidate: "
+                         f"{', '.join(f'{k}: {v:.3f}' for k, v in setting_scores.items())}); "
                          f"fit ridge {ridge:g}; filtered fit ridge {ridge_f:g}; ICT fit ridge {ridge_ict:g}; "
                          f"RBF smoothing {smoothing:g}")
 
@@ -205,8 +213,8 @@ def main(argv=None) -> int:
                                           TAKE_SEED[name])
             fit_filtered = BlendshapeFit(neutral, dataset.shapes, layout, ridge=ridge_f).solve
             methods = [
-                ("default solve (noise given)", fit_solver(index, args.backend, quality, priors), "lgi"),
-                ("default solve (noise estimated)", fit_solver(index, args.backend, quality, priors, True), None),
+                ("default solve (noise given)", fit_solver(index, args.backend, quality, settings), "lgi"),
+                ("default solve (noise estimated)", fit_solver(index, args.backend, quality, settings, True), None),
             ]
             if not args.no_paper:
                 paper = pipeline.SolveParams(method="paper")
@@ -216,7 +224,7 @@ def main(argv=None) -> int:
                 (f"fit: dataset shapes (ridge {ridge:g})",
                  BlendshapeFit(neutral, dataset.shapes, layout, ridge=ridge).solve, "baseline"),
                 (f"fit: dataset shapes, same filter (ridge {ridge_f:g})",
-                 lambda m: fit_filtered(filtered(m, quality)), "filtered"),
+                 lambda m: fit_filtered(filtered(m, quality, modes, settings[2])), "filtered"),
                 (f"fit: 53 ICT expressions (ridge {ridge_ict:g})",
                  BlendshapeFit(neutral, rig_ict, layout, ridge=ridge_ict).solve, "baseline"),
                 (f"RBF (smoothing {smoothing:g})", RbfInterpolation(neutral, layout, smoothing=smoothing).solve,

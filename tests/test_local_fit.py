@@ -274,6 +274,92 @@ def test_motion_scale_reaches_the_solve_on_every_backend(small_index, warp_devic
         np.testing.assert_allclose(backend_vertices, oracle_vertices, rtol=0, atol=1e-9)
 
 
+def _coherent_take(fps=30.0, seconds=3.0, n_markers=30, seed=6):
+    """Markers that move together along two shape modes (a fast, large one and a slow, small one),
+    with the modes' covariance (3J, 3J) beside them."""
+    rng = np.random.default_rng(seed)
+    t = np.arange(int(seconds * fps)) / fps
+    axes = np.linalg.qr(rng.normal(size=(3 * n_markers, 2)))[0]                       # (3J, 2) orthonormal
+    amplitude = np.array([4.0, 0.5])
+    motion = np.stack([np.sin(2 * np.pi * 2.5 * t) ** 3, np.sin(2 * np.pi * 0.4 * t)], axis=1) * amplitude
+    truth = (motion @ axes.T).reshape(t.size, n_markers, 3) + rng.normal(size=(1, n_markers, 3))
+    modes = (axes * amplitude ** 2) @ axes.T
+    return truth, modes
+
+
+def test_shape_modes_follow_coherent_fast_motion_with_less_lag_than_each_marker_alone():
+    """Thirty markers moving together: in the modes the fast mode's motion is every marker's against
+    one marker's noise, so it is smoothed with little lag, and the modes nobody moves are smoothed
+    flat. The per-marker filter must trade lag for noise marker by marker."""
+    truth, modes = _coherent_take()
+    noise = 0.1
+    noisy = truth + np.random.default_rng(7).normal(scale=noise, size=truth.shape)
+    variance = np.full(3, noise ** 2)
+    alone = temporal.filter_markers(noisy, variance, 30.0)
+    together = temporal.filter_markers(noisy, variance, 30.0, modes=modes, mode_weight=1.0)
+    error = {name: np.sqrt(np.mean((out.markers - truth) ** 2)) for name, out in (("alone", alone), ("modes", together))}
+    assert error["modes"] < 0.5 * error["alone"], error
+    assert error["alone"] < noise                           # both still filter
+    half = temporal.filter_markers(noisy, variance, 30.0, modes=modes, mode_weight=0.5)
+    np.testing.assert_allclose(half.markers, 0.5 * (alone.markers + together.markers), rtol=0, atol=1e-12)
+    assert np.all(together.variance < alone.variance)
+
+
+def test_a_mode_weight_of_zero_is_each_marker_alone_and_gaps_stay_gaps():
+    truth, modes = _coherent_take(seed=8)
+    noisy = truth + np.random.default_rng(8).normal(scale=0.1, size=truth.shape)
+    noisy[20:40, 3] = np.nan
+    noisy[:, 5] = np.nan                                    # never seen
+    variance = np.full(3, 0.1 ** 2)
+    alone = temporal.filter_markers(noisy, variance, 30.0)
+    zero = temporal.filter_markers(noisy, variance, 30.0, modes=modes, mode_weight=0.0)
+    for field in ("markers", "variance", "estimated", "frame_variance"):
+        np.testing.assert_array_equal(getattr(zero, field), getattr(alone, field), err_msg=field)
+    together = temporal.filter_markers(noisy, variance, 30.0, modes=modes, mode_weight=1.0)
+    missing = np.isnan(noisy).any(axis=2)
+    assert np.isnan(together.markers[missing]).all() and np.isfinite(together.markers[~missing]).all()
+    np.testing.assert_array_equal(together.estimated, alone.estimated)   # the occlusion fill is each marker's own
+    for bad in (-0.1, 1.5, np.nan):
+        with pytest.raises(ValueError, match="mode_weight"):
+            temporal.filter_markers(noisy, variance, 30.0, modes=modes, mode_weight=bad)
+        with pytest.raises(ValueError, match="mode_weight"):
+            pipeline.SolveParams(mode_weight=bad)
+
+
+def test_smoothing_in_modes_turns_with_the_coordinates():
+    """Rotating the coordinates and the modes alike rotates the result: the smoother works in the
+    modes' own axes, whatever the coordinates they are written in. (The modes' eigenvalues are made
+    distinct: within a repeated eigenvalue the axes, and so each axis's density, are a free choice.)"""
+    truth, modes = _coherent_take(n_markers=8, seed=9)
+    basis = np.linalg.qr(np.random.default_rng(11).normal(size=modes.shape))[0]
+    modes = modes + (basis * np.geomspace(1e-3, 1e-1, modes.shape[0])) @ basis.T
+    z = (truth + np.random.default_rng(9).normal(scale=0.1, size=truth.shape)).reshape(truth.shape[0], -1)
+    turn = np.linalg.qr(np.random.default_rng(10).normal(size=(z.shape[1], z.shape[1])))[0]
+    unit = np.full(z.shape[1], 0.01)
+    plain, plain_var = temporal.smooth_in_modes(z, unit, modes, 1 / 30)
+    turned, _ = temporal.smooth_in_modes(z @ turn, unit, turn.T @ modes @ turn, 1 / 30)
+    np.testing.assert_allclose(turned, plain @ turn, rtol=0, atol=1e-9)
+    assert np.all(plain_var > 0) and np.all(plain_var < 0.01)
+
+
+def test_mode_weight_reaches_the_solve_on_every_backend(small_index, warp_device):
+    """SolveParams.mode_weight changes the default solve's surface, the same on numpy and Warp (the
+    chains are float64 on both: only the order of sums differs, 1e-9)."""
+    rng = np.random.default_rng(12)
+    markers = np.repeat(small_index.bundle_points[0][None], 24, axis=0)
+    markers = markers + 0.3 * np.sin(np.linspace(0, 6, 24))[:, None, None] * rng.normal(size=markers.shape[1:])
+    markers = markers + rng.normal(scale=0.01, size=markers.shape)
+    markers[5:9, 2] = np.nan
+    results = {}
+    for weight in (0.0, 1.0):
+        params = pipeline.SolveParams(noise_mm=(0.1, 0.1), mode_weight=weight)
+        results[weight] = [pipeline.solve(small_index, markers, backend=b, params=params).vertices
+                           for b in ("numpy", f"warp-{warp_device}")]
+    assert np.abs(results[1.0][0] - results[0.0][0]).max() > 1e-4
+    for weight, (oracle_vertices, backend_vertices) in results.items():
+        np.testing.assert_allclose(backend_vertices, oracle_vertices, rtol=0, atol=1e-9)
+
+
 def test_filter_settings_hold_at_any_frame_rate():
     """The same motion sampled at 30 and 120 Hz picks the same motion density (a setting in seconds)."""
     picked = []
@@ -466,6 +552,15 @@ def test_lgi_solve_fills_occlusions_unless_told_not_to(small_index, tmp_path, ru
             assert not data["present"][10:20, 1].any()
             fitted[len(flags)] = data["fitted_markers"][10:20, 1]
     assert np.isfinite(fitted[0]).all() and np.isnan(fitted[1]).all()
+
+
+@pytest.mark.parametrize("option", [("--mode-weight", "1.5"), ("--mode-weight", "-0.2"), ("--motion-scale", "0")])
+def test_lgi_solve_refuses_a_filter_setting_out_of_range(small_index, tmp_path, run_lgi, option):
+    from lgi_gpu.core.index import save_index
+
+    index_path = save_index(small_index, tmp_path / "index.npz")
+    code, _, err = run_lgi(["solve", "--index", index_path, "--markers", tmp_path / "none.npz", *option])
+    assert code == 2 and option[0] in err and "Traceback" not in err and len(err.strip().splitlines()) == 1
 
 
 @pytest.mark.parametrize("value", ["nan,1", "-1,0.5", "1,2,3", "loud"])

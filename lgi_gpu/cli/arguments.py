@@ -35,8 +35,10 @@ def whole(minimum: int = 0):
     return parse
 
 
-def number(minimum: float | None = None, *, strict: bool = False, below: float | None = None):
-    """A finite number (never NaN or infinity), >= ``minimum`` (> with ``strict``) and < ``below``."""
+def number(minimum: float | None = None, *, strict: bool = False, below: float | None = None,
+           maximum: float | None = None):
+    """A finite number (never NaN or infinity), >= ``minimum`` (> with ``strict``), < ``below`` and
+    <= ``maximum``."""
 
     def parse(text: str) -> float:
         try:
@@ -49,6 +51,8 @@ def number(minimum: float | None = None, *, strict: bool = False, below: float |
             raise argparse.ArgumentTypeError(f"must be {'>' if strict else '>='} {minimum:g}, got {value:g}")
         if below is not None and value >= below:
             raise argparse.ArgumentTypeError(f"must be < {below:g}, got {value:g}")
+        if maximum is not None and value > maximum:
+            raise argparse.ArgumentTypeError(f"must be <= {maximum:g}, got {value:g}")
         return value
 
     parse.__name__ = "number"

@@ -90,8 +90,8 @@ def add_temporal_weight_option(p, what: str = "") -> None:
 
 
 def add_method_options(p) -> None:
-    """``--method``, ``--depth-axis``, ``--no-temporal-filter``, ``--motion-scale`` and ``--no-gap-estimates``:
-    :class:`SolveParams`' choices."""
+    """``--method``, ``--depth-axis``, ``--no-temporal-filter``, ``--motion-scale``, ``--mode-weight`` and
+    ``--no-gap-estimates``: :class:`SolveParams`' choices."""
     p.add_argument("--method", choices=SOLVE_METHODS, default=SOLVE_DEFAULTS.method,
                    help="fit (default): every shape fitted to each marker's neighbourhood, weighted by the noise, "
                         "on markers filtered over time; paper: the paper's tets, exact through every marker")
@@ -102,6 +102,9 @@ def add_method_options(p) -> None:
     p.add_argument("--motion-scale", type=number(0.0, strict=True), default=SOLVE_DEFAULTS.motion_scale,
                    help="the filter's motion density as a multiple of each marker's most likely one: above 1 it "
                         "smooths less, the fit's shape prior denoising the rest (default %(default)s)")
+    p.add_argument("--mode-weight", type=number(0.0, maximum=1.0), default=SOLVE_DEFAULTS.mode_weight,
+                   help="the filter's blend, 0 to 1, of the markers smoothed together in the dataset's shape modes "
+                        "(less lag in fast expressions) and of each marker smoothed alone (default %(default)s)")
     p.add_argument("--no-gap-estimates", action="store_false", dest="gap_estimates", default=SOLVE_DEFAULTS.gap_estimates,
                    help="leave occluded markers out of the fit (default: filled with the filter's estimate, "
                         "weighted by its variance, so markers dropping out or coming back do not pop)")

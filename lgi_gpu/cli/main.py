@@ -91,7 +91,8 @@ def solve_params(args):
 
     return SolveParams(method=args.method, noise_mm=args.noise_mm, depth_axis=args.depth_axis,
                        temporal_filter=args.temporal_filter, gap_estimates=args.gap_estimates,
-                       motion_scale=args.motion_scale, temporal_weight=args.temporal_weight)
+                       motion_scale=args.motion_scale, mode_weight=args.mode_weight,
+                       temporal_weight=args.temporal_weight)
 
 
 def noise_option(text: str):

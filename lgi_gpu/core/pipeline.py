@@ -131,6 +131,13 @@ class SolveParams:
         markers alone ask (the fit denoises them again with its shape prior), so fast motion lags
         less. 1 by default: tuned with the priors on one held-out take, a larger scale did not carry
         over to the other (README, "Accuracy").
+    mode_weight : float
+        With the temporal filter: the filtered markers are this blend (0 to 1) of the markers smoothed
+        together in the dataset's shape modes, each mode with its own motion density, and of each
+        marker smoothed alone (:func:`lgi_gpu.fallback.temporal.filter_markers`). The modes follow
+        fast expressions with less lag; each marker alone spreads what noise is left evenly over
+        the markers, where the modes' is where the fit's response is largest. Chosen on the
+        held-out take alex_rom_4 with the priors.
     global_prior, local_prior : float
         Prior standard deviation of a shape weight in the global fit, and of a bundle's deviation
         from it. Chosen on the held-out take alex_rom_4 (``perf/heldout_benchmark.py``).
@@ -149,6 +156,7 @@ class SolveParams:
     temporal_filter: bool = True
     gap_estimates: bool = True
     motion_scale: float = 1.0
+    mode_weight: float = 0.75
     global_prior: float = 0.03
     local_prior: float = 0.01
     rings: int = 2
@@ -165,6 +173,8 @@ class SolveParams:
             value = getattr(self, name)
             if not (np.isfinite(value) and value > 0):
                 raise ValueError(f"{name} must be a finite number > 0, got {value}")
+        if not (np.isfinite(self.mode_weight) and 0.0 <= self.mode_weight <= 1.0):
+            raise ValueError(f"mode_weight must be a number from 0 to 1, got {self.mode_weight}")
         if self.noise_mm is not None:
             noise = np.asarray(self.noise_mm, dtype=np.float64)
             if noise.shape != (2,) or not np.all(np.isfinite(noise)) or np.any(noise < 0):
@@ -778,17 +788,17 @@ def solve_fit(stages: SolveStages, index: LgiIndex, markers: np.ndarray, params:
 
     # Temporal filter: the markers smoothed over the take, their variance after smoothing, and the
     # occlusions filled with its estimate (each filled sample's own variance added).
+    model = fit_model(index, params.rings)
     fitted, in_fit, added = markers, present, np.zeros(markers.shape)
     variance = noise_variance
     if params.temporal_filter and not exact and n_frames >= 3 and present.any():
         filtered = temporal.filter_markers(markers, noise_variance, fps, motion_scale=params.motion_scale,
-                                           chains=stages)
+                                           modes=model.gram, mode_weight=params.mode_weight, chains=stages)
         fitted, variance = filtered.markers, filtered.variance
         if params.gap_estimates:
             fitted, in_fit, added = fill_occlusions(present, filtered, params)
     variance = variance + (NOISE_FLOOR_MM * params.units_per_mm) ** 2
 
-    model = fit_model(index, params.rings)
     full_global, full_local = all_present_operators(model, variance, params)
     displacement = np.where(in_fit[..., None], fitted - model.rest[None], 0.0).reshape(n_frames, 3 * n_bundles)
     dense = np.zeros((n_frames if vertices else 0, index.n_vertices, 3))
