@@ -235,7 +235,8 @@ def filter_markers(markers: np.ndarray, noise_variance: np.ndarray, fps: float, 
     Returns
     -------
     FilteredMarkers
-        ``estimated`` and ``frame_variance`` (the occlusion fill) are each marker's own.
+        ``estimated`` (the occlusion fill) is the same blend as ``markers``, given in every frame;
+        ``frame_variance`` is each marker's own smoothed variance, scaled to the blend's median.
     """
     chains = chains or _THIS
     markers = np.asarray(markers, dtype=np.float64)
@@ -260,6 +261,9 @@ def filter_markers(markers: np.ndarray, noise_variance: np.ndarray, fps: float, 
         in_modes, in_modes_var = smooth_in_modes(completed, noise.ravel(), modes, dt, motion_scale, chains)
         smoothed = mode_weight * in_modes + (1.0 - mode_weight) * smoothed
         smoothed_var = mode_weight * in_modes_var + (1.0 - mode_weight) * smoothed_var
+        # The occlusion fill is the same blend, so a marker dropping out or coming back does not switch
+        # from one model's estimate to the other's in one frame.
+        estimated = np.where(seen[None, :, None], smoothed.reshape(estimated.shape), np.nan)
     smoothed = smoothed.reshape(n_frames, n_markers, 3)
     smoothed_var = smoothed_var.reshape(n_frames, n_markers, 3)
     smoothed[missing] = np.nan
@@ -267,6 +271,13 @@ def filter_markers(markers: np.ndarray, noise_variance: np.ndarray, fps: float, 
     variance = noise.copy()
     if seen.any():
         variance[seen] = nan_median(var[:, seen])
+        if modes is not None and mode_weight > 0:
+            # The marker's own variance over time (how it grows toward a gap) at the blend's level:
+            # the modes' variance does not see the gaps (they took the fill as a measurement).
+            own = nan_median(np.where(missing[..., None], np.nan, frame_variance)[:, seen])
+            ratio = np.ones_like(variance)
+            ratio[seen] = np.where(own > 0, variance[seen] / np.where(own > 0, own, 1.0), 1.0)
+            frame_variance = frame_variance * ratio[None]
     return FilteredMarkers(markers=smoothed, variance=variance, noise_variance=noise, motion=motion,
                            estimated=estimated, frame_variance=frame_variance)
 

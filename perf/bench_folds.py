@@ -30,7 +30,8 @@ runs of 0.5 s (15 frames at 30 Hz, 30 at 60 Hz). ``--frames N`` takes N frames o
 ``--windows`` contiguous windows; the 60 Hz run covers the same seconds (2N frames). Each window is
 solved on its own. The default solve runs as a user gets it (``SolveParams()``: the noise estimated
 from the take); ``fit-no-fill`` the same with ``gap_estimates=False`` (occluded markers left out instead of
-filled by the temporal filter's estimate); the paper's with ``SolveParams(method="paper")``.
+filled by the temporal filter's estimate); ``fit-per-marker`` with ``mode_weight=0`` (each marker filtered
+alone, not in the dataset's shape modes); the paper's with ``SolveParams(method="paper")``.
 """
 
 from __future__ import annotations
@@ -71,6 +72,7 @@ TAKES = ("S07-001", "alex_rom_4")
 QUALITIES = {"clean": (0.0, 0.0), "0.5/1 mm": (0.5, 1.0)}
 METHODS = {"fit": ("default solve", pipeline.SolveParams()),
            "fit-no-fill": ("default solve, gaps not filled", pipeline.SolveParams(gap_estimates=False)),
+           "fit-per-marker": ("default solve, per-marker filter only", pipeline.SolveParams(mode_weight=0.0)),
            "paper": ("paper's solve", pipeline.SolveParams(method="paper"))}
 TAKE_SEED = {"S07-001": 11, "alex_rom_4": 12}
 GAP_SECONDS = 0.5           # mean occlusion, as the held-out benchmark's 15 frames at 30 Hz

@@ -220,7 +220,7 @@ def main(argv=None) -> int:
                ("jitter", "jitter (mm)"), ("truth_jitter", "truth jitter (mm)"), ("fps", "frames/s")]
     table = format_table(rows, columns, floatfmt=".3f")
     lines = [
-        "# Issue 5: jaw, smoothing and RBF variant on a held-out take", "",
+        "# Jaw, smoothing and RBF variants on a held-out take", "",
         f"Take {REPORTED}: {n_frames} frames in {len(data['spans'])} contiguous windows of "
         f"{data['spans'][0].size}; ground truth `ict.ActorFace`; dataset `make_rom_dataset(alex_rom_3, "
         f"n_poses={args.poses})` ({dataset.n_shapes} shapes), {layout.n_bundles} markers, errors over the narrow face "

@@ -318,7 +318,14 @@ def test_a_mode_weight_of_zero_is_each_marker_alone_and_gaps_stay_gaps():
     together = temporal.filter_markers(noisy, variance, 30.0, modes=modes, mode_weight=1.0)
     missing = np.isnan(noisy).any(axis=2)
     assert np.isnan(together.markers[missing]).all() and np.isfinite(together.markers[~missing]).all()
-    np.testing.assert_array_equal(together.estimated, alone.estimated)   # the occlusion fill is each marker's own
+    # The occlusion fill is the same blend as the filtered markers (no switch at a gap's edge), and its
+    # variance the marker's own profile in time (growing into the gap) at the blend's level.
+    np.testing.assert_array_equal(together.estimated[~missing], together.markers[~missing])
+    assert np.isfinite(together.estimated[20:40, 3]).all() and np.isnan(together.estimated[:, 5]).all()
+    ratio = together.frame_variance[:, 3] / alone.frame_variance[:, 3]
+    np.testing.assert_allclose(ratio, np.broadcast_to(ratio[0], ratio.shape), rtol=1e-12)
+    np.testing.assert_allclose(temporal.nan_median(together.frame_variance[~missing[:, 3], 3]), together.variance[3],
+                               rtol=1e-12)
     for bad in (-0.1, 1.5, np.nan):
         with pytest.raises(ValueError, match="mode_weight"):
             temporal.filter_markers(noisy, variance, 30.0, modes=modes, mode_weight=bad)
@@ -618,6 +625,26 @@ def test_a_marker_dropping_out_and_coming_back_does_not_pop(small_index):
         assert not result.present[20:30, j].any() and np.all(result.residual[20:30, j] == 0)
         assert np.isfinite(result.fitted_markers[20:30, j]).all() == fill     # what the fit used
     assert pops[True] < 0.5 * pops[False], pops
+
+
+def test_the_fits_trust_in_a_marker_fades_across_a_gaps_edge(small_index):
+    """The variance the fit adds to a marker (``fill_occlusions``) rises over the frames around a gap,
+    present ones included, instead of all at the gap's first frame: its largest step from one frame to
+    the next is at most 0.6x the step there if present samples added nothing (measured 0.49x), and
+    samples away from gaps and the take's ends add nothing (they share their inverses)."""
+    fps, j = 30.0, small_index.n_bundles // 2
+    markers = _smooth_take(small_index, 60, fps, seed=0) + np.random.default_rng(7).normal(scale=0.02,
+                                                                                          size=(60, small_index.n_bundles, 3))
+    markers[20:30, j] = np.nan
+    params = pipeline.SolveParams(noise_mm=(0.2, 0.2))
+    filtered = temporal.filter_markers(markers, pipeline.fit_variance((0.2, 0.2), small_index.n_bundles, params), fps)
+    present = ~np.isnan(markers).any(axis=2)
+    _, in_fit, added = pipeline.fill_occlusions(present, filtered, params)
+    assert in_fit[20:30, j].all() and np.all(added[20:30, j] > 0)
+    edge_step = filtered.frame_variance[20, j] - filtered.variance[j]       # present samples adding nothing
+    assert np.all(np.abs(np.diff(added[:, j], axis=0)) <= 0.6 * edge_step)
+    np.testing.assert_array_equal(added[8:15, j], 0.0)
+    assert np.count_nonzero(added.max(axis=2)[present] > 0) < 0.1 * present.sum()
 
 
 def test_a_gap_at_the_take_end_is_filled_while_the_estimate_is_sure(small_index):

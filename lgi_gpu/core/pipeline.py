@@ -662,6 +662,11 @@ FIT_CHUNK_FRAMES = 512  # frames per pass of the coefficient stages: bounds alph
 # the fit's own prediction is within a millimetre, so leaving it out there changes the surface by
 # little; and a prediction that far out is no estimate to show in the result.
 FILL_MAX_MM = 5.0
+# A sample whose smoothed variance is within this factor above its marker's typical one counts as
+# typical (fill_occlusions). At 1 the surface's largest single-frame jump beyond the truth's fell
+# from 0.76 to 0.20 mm on the folds benchmark's worst case (a marker dropping out) for about 1.3x
+# the fit's time; at 0.25, 0.15 mm for 1.5x; at 2, 0.40 mm at no cost.
+VARIANCE_RISE_FREE = 1.0
 
 
 def fit_model(index: LgiIndex, rings: int) -> local_fit.FitModel:
@@ -765,16 +770,24 @@ def fill_occlusions(present: np.ndarray, filtered: temporal.FilteredMarkers, par
     in_fit : (F, J) bool
         Present or filled.
     added_variance : (F, J, 3) float64
-        A filled sample's variance beyond the filtered markers' (``filtered.variance``), >= 0; zero
-        for a present sample and where nothing is filled.
+        What a sample's own smoothed variance (``filtered.frame_variance``) exceeds
+        ``1 + VARIANCE_RISE_FREE`` times the marker's typical one (``filtered.variance``) by, >= 0:
+        filled samples, and present ones beside gaps and at the take's ends; zero out of the fit.
     """
     limit = (FILL_MAX_MM * params.units_per_mm) ** 2
     with np.errstate(invalid="ignore"):
         sure = np.all(filtered.frame_variance <= limit, axis=2)       # NaN (no estimate) compares False
     filled = ~present & sure & np.isfinite(filtered.estimated).all(axis=2)
     fitted = np.where(filled[..., None], filtered.estimated, filtered.markers)
-    added = np.where(filled[..., None], np.maximum(filtered.frame_variance - filtered.variance[None], 0.0), 0.0)
-    return fitted, present | filled, added
+    in_fit = present | filled
+    # Up to VARIANCE_RISE_FREE times the typical variance above it, a sample counts as typical (so most
+    # frames share their inverses); beyond, the excess is added, continuously from zero, so the fit's
+    # trust in a marker fades over the frames where the smoother already sees a gap coming (or a take's
+    # end) instead of dropping at the gap's first frame.
+    with np.errstate(invalid="ignore"):
+        excess = np.nan_to_num(filtered.frame_variance - (1.0 + VARIANCE_RISE_FREE) * filtered.variance[None])
+    added = np.where(in_fit[..., None], np.maximum(excess, 0.0), 0.0)
+    return fitted, in_fit, added
 
 
 def solve_fit(stages: SolveStages, index: LgiIndex, markers: np.ndarray, params: SolveParams, *, fps: float,
