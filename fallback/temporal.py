@@ -160,6 +160,10 @@ class FilteredMarkers:
         away from a take's seen part. NaN where there is no estimate, and where the smoother's
         covariance recursion rounds it to zero or below (a gap right after a marker's first
         sample, when the velocity is still vague: a difference of large numbers).
+    typical_variance : (F, J, 3) float64
+        What ``frame_variance`` would be had the marker been measured in every frame: ``variance``
+        in the take's middle, rising toward its ends, where the smoother sees one side only. Beyond
+        it, a sample's variance says a gap is near.
     """
 
     markers: np.ndarray
@@ -168,6 +172,7 @@ class FilteredMarkers:
     motion: np.ndarray
     estimated: np.ndarray
     frame_variance: np.ndarray
+    typical_variance: np.ndarray
 
 
 def _best_motion(z, variance, dt, n_markers, grid, chains):
@@ -251,6 +256,8 @@ def filter_markers(markers: np.ndarray, noise_variance: np.ndarray, fps: float, 
     motion, _ = _best_motion(z, noise.ravel(), dt, n_markers, np.asarray(motion_grid, dtype=np.float64), chains)
     motion = motion * float(motion_scale)
     smoothed, smoothed_var, _ = chains.smooth_chains(z, noise.ravel(), np.repeat(motion, 3), dt)
+    # The variance recursion does not depend on the data: the same chains over a take without gaps.
+    _, measured_var, _ = chains.smooth_chains(np.zeros_like(z), noise.ravel(), np.repeat(motion, 3), dt)
     missing = np.isnan(markers).any(axis=2)
     seen = (~missing).any(axis=0)      # a marker missing in every frame keeps its measurement noise
     estimated = np.where(seen[None, :, None], smoothed.reshape(n_frames, n_markers, 3), np.nan)
@@ -278,8 +285,10 @@ def filter_markers(markers: np.ndarray, noise_variance: np.ndarray, fps: float, 
             ratio = np.ones_like(variance)
             ratio[seen] = np.where(own > 0, variance[seen] / np.where(own > 0, own, 1.0), 1.0)
             frame_variance = frame_variance * ratio[None]
+    measured_var = measured_var.reshape(estimated.shape)
+    typical_variance = variance[None] * measured_var / np.maximum(np.median(measured_var, axis=0), 1e-300)[None]
     return FilteredMarkers(markers=smoothed, variance=variance, noise_variance=noise, motion=motion,
-                           estimated=estimated, frame_variance=frame_variance)
+                           estimated=estimated, frame_variance=frame_variance, typical_variance=typical_variance)
 
 
 def smooth_in_modes(z: np.ndarray, variance: np.ndarray, modes: np.ndarray, dt: float, motion_scale: float = 1.0,

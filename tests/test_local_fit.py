@@ -647,6 +647,20 @@ def test_the_fits_trust_in_a_marker_fades_across_a_gaps_edge(small_index):
     assert np.count_nonzero(added.max(axis=2)[present] > 0) < 0.1 * present.sum()
 
 
+def test_a_take_without_gaps_adds_no_variance_at_its_ends(small_index):
+    """Every marker's smoothed variance rises toward the take's ends alike; that is no gap, so the fit
+    trusts the first and last frames as it does the middle (typical_variance is the variance itself)."""
+    fps = 30.0
+    markers = _smooth_take(small_index, 40, fps, seed=3) + np.random.default_rng(4).normal(scale=0.02,
+                                                                                          size=(40, small_index.n_bundles, 3))
+    params = pipeline.SolveParams(noise_mm=(0.2, 0.2))
+    filtered = temporal.filter_markers(markers, pipeline.fit_variance((0.2, 0.2), small_index.n_bundles, params), fps)
+    assert np.all(filtered.frame_variance[0] > 1.5 * filtered.variance)           # the ends are less sure
+    np.testing.assert_allclose(filtered.typical_variance, filtered.frame_variance, rtol=1e-9)
+    _, in_fit, added = pipeline.fill_occlusions(np.ones(markers.shape[:2], bool), filtered, params)
+    assert in_fit.all() and not added.any()
+
+
 def test_a_gap_at_the_take_end_is_filled_while_the_estimate_is_sure(small_index):
     """The estimate past a marker's last sample grows less sure frame by frame; the fit uses it up to
     FILL_MAX_MM of standard deviation and leaves the marker out after."""

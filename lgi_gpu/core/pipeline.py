@@ -771,8 +771,8 @@ def fill_occlusions(present: np.ndarray, filtered: temporal.FilteredMarkers, par
         Present or filled.
     added_variance : (F, J, 3) float64
         What a sample's own smoothed variance (``filtered.frame_variance``) exceeds
-        ``1 + VARIANCE_RISE_FREE`` times the marker's typical one (``filtered.variance``) by, >= 0:
-        filled samples, and present ones beside gaps and at the take's ends; zero out of the fit.
+        ``1 + VARIANCE_RISE_FREE`` times a measured sample's (``filtered.typical_variance``) by, >= 0:
+        filled samples, and present ones beside gaps; zero out of the fit.
     """
     limit = (FILL_MAX_MM * params.units_per_mm) ** 2
     with np.errstate(invalid="ignore"):
@@ -780,12 +780,13 @@ def fill_occlusions(present: np.ndarray, filtered: temporal.FilteredMarkers, par
     filled = ~present & sure & np.isfinite(filtered.estimated).all(axis=2)
     fitted = np.where(filled[..., None], filtered.estimated, filtered.markers)
     in_fit = present | filled
-    # Up to VARIANCE_RISE_FREE times the typical variance above it, a sample counts as typical (so most
-    # frames share their inverses); beyond, the excess is added, continuously from zero, so the fit's
-    # trust in a marker fades over the frames where the smoother already sees a gap coming (or a take's
-    # end) instead of dropping at the gap's first frame.
+    # Up to VARIANCE_RISE_FREE times a measured sample's variance above it (filtered.typical_variance),
+    # a sample counts as measured (so most frames share their inverses); beyond, the excess is added,
+    # continuously from zero, so the fit's trust in a marker fades over the frames where the smoother
+    # already sees a gap coming instead of dropping at the gap's first frame. A take's ends, where
+    # every marker's variance rises alike, do not count as gaps.
     with np.errstate(invalid="ignore"):
-        excess = np.nan_to_num(filtered.frame_variance - (1.0 + VARIANCE_RISE_FREE) * filtered.variance[None])
+        excess = np.nan_to_num(filtered.frame_variance - (1.0 + VARIANCE_RISE_FREE) * filtered.typical_variance)
     added = np.where(in_fit[..., None], np.maximum(excess, 0.0), 0.0)
     return fitted, in_fit, added
 
