@@ -242,8 +242,9 @@ def half_open_combinations(actor, jaw_open: float = 0.5, level: float = 0.7) -> 
 
 
 def test_jaw_path_beats_no_jaw_at_half_open_combinations(actor_case):
-    """Ground truth whose jaw really rotates: jawOpen 0.5 with 15 mouth and face expressions."""
-    from lgi_gpu.core.pipeline import solve
+    """Ground truth whose jaw really rotates: jawOpen 0.5 with 15 mouth and face expressions. The jaw
+    path is a variant of the paper's solve, so it is held against the paper's solve without it."""
+    from lgi_gpu.core.pipeline import SolveParams, solve
     from lgi_gpu.evaluation.metrics import vertex_errors
 
     actor, dataset, layout, rig, plain, jaw_index = actor_case
@@ -251,7 +252,7 @@ def test_jaw_path_beats_no_jaw_at_half_open_combinations(actor_case):
     truth = dataset.neutral[None].astype(np.float64) + actor.displacements(w)
     markers = layout.positions(truth)
     region = dataset.marker_region
-    no_jaw = vertex_errors(solve(plain, markers).vertices, truth, region)["mean"]
+    no_jaw = vertex_errors(solve(plain, markers, params=SolveParams(method="paper")).vertices, truth, region)["mean"]
     given = vertex_errors(solve_jaw(jaw_index, markers, jaw=actor.jaw_angle(w)).vertices, truth, region)["mean"]
     estimated = vertex_errors(solve_jaw(jaw_index, markers).vertices, truth, region)["mean"]
     assert given < 0.9 * no_jaw, f"jaw path (given angles) {given:.3f} mm vs no jaw {no_jaw:.3f} mm"
