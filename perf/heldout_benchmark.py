@@ -26,7 +26,8 @@ Setup, all from the project's embedded data (docs/BENCHMARK.md says why each cho
   error over the narrow face on the *other* reported take (S07-001's settings on alex_rom_4 and the
   reverse), on ``--tune-frames`` frames in contiguous windows, markers corrupted alike with another
   seed. The fits' ridge, RBF's smoothing and the default solve's two priors with its temporal
-  filter's mode weight are all tuned so; the filtered fit gets the default solve's tuned filter.
+  filter's mode weight are all tuned so (the priors on a 4 x 4 grid at the default mode weight, then
+  the mode weight at those priors); the filtered fit gets the default solve's tuned filter.
 * ``--frames N`` takes N frames per take as ``--windows`` contiguous windows spread over the take
   (jitter and the filter need consecutive frames; each window is solved on its own); 0 = every frame.
 
@@ -66,9 +67,12 @@ REPORTED = ("S07-001", "alex_rom_4")
 QUALITIES = {"clean": (0.0, 0.0), "0.25/0.5 mm": (0.25, 0.5), "0.5/1 mm": (0.5, 1.0)}
 RIDGE_GRID = tuple(float(v) for v in 10.0 ** np.arange(-5.0, 1.01, 0.5))
 SMOOTHING_GRID = (0.0, 0.1, 0.3, 1.0, 3.0, 10.0, 30.0)
-PRIOR_GRID = ((0.02, 0.005), (0.03, 0.01), (0.05, 0.02), (0.1, 0.05))  # (global_prior, local_prior)
-MODE_WEIGHT_GRID = (0.75, 1.0, 0.5, 0.0)  # the filter's blend of shape modes and markers alone; the default first (a tie picks it)
-SETTINGS_GRID = tuple((g, lp, w) for w in MODE_WEIGHT_GRID for g, lp in PRIOR_GRID)
+# The default solve's settings, each grid with the default first (a tie picks it): the priors
+# (global_prior, local_prior) as a full grid, then the filter's blend of shape modes and markers alone.
+GLOBAL_PRIOR_GRID = (0.03, 0.02, 0.05, 0.1)
+LOCAL_PRIOR_GRID = (0.01, 0.005, 0.02, 0.05)
+PRIOR_GRID = tuple((g, lp) for g in GLOBAL_PRIOR_GRID for lp in LOCAL_PRIOR_GRID)
+MODE_WEIGHT_GRID = (0.75, 1.0, 0.5, 0.0)
 TAKE_SEED = {"S07-001": 11, "alex_rom_4": 12}
 TUNE_SEED_OFFSET = 100      # tuning markers use other noise than reported markers of the same take
 FAST_SECONDS = 2.0
@@ -186,9 +190,16 @@ def main(argv=None) -> int:
             tune_truth, tune_markers = take_windows(actor, dataset, layout, other, args.tune_frames, args.windows,
                                                     quality, TAKE_SEED[other] + TUNE_SEED_OFFSET)
             neutral = dataset.neutral
-            settings, setting_scores = tune("default solve (global prior, local prior, mode weight)", SETTINGS_GRID,
-                                            lambda p: fit_solver(index, args.backend, quality, p),
-                                            tune_markers, tune_truth, region)
+            # The priors at the default mode weight, then the mode weight at those priors.
+            priors, prior_scores = tune("default solve (global prior, local prior, mode weight)",
+                                        [(g, lp, MODE_WEIGHT_GRID[0]) for g, lp in PRIOR_GRID],
+                                        lambda p: fit_solver(index, args.backend, quality, p),
+                                        tune_markers, tune_truth, region)
+            settings, weight_scores = tune("default solve (global prior, local prior, mode weight)",
+                                           [priors[:2] + (w,) for w in MODE_WEIGHT_GRID],
+                                           lambda p: fit_solver(index, args.backend, quality, p),
+                                           tune_markers, tune_truth, region)
+            setting_scores = {**prior_scores, **weight_scores}
             tune_filtered = [filtered(m, quality, modes, settings[2]) for m in tune_markers]
             ridge, _ = tune("fit ridge", RIDGE_GRID,
                             lambda r: BlendshapeFit(neutral, dataset.shapes, layout, ridge=r).solve,
