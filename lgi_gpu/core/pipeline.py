@@ -662,10 +662,11 @@ FIT_CHUNK_FRAMES = 512  # frames per pass of the coefficient stages: bounds alph
 # the fit's own prediction is within a millimetre, so leaving it out there changes the surface by
 # little; and a prediction that far out is no estimate to show in the result.
 FILL_MAX_MM = 5.0
-# A sample whose smoothed variance is within this factor above its marker's typical one counts as
-# typical (fill_occlusions). At 1 the surface's largest single-frame jump beyond the truth's fell
-# from 0.76 to 0.20 mm on the folds benchmark's worst case (a marker dropping out) for about 1.3x
-# the fit's time; at 0.25, 0.15 mm for 1.5x; at 2, 0.40 mm at no cost.
+# A sample whose smoothed variance is within this factor above a measured sample's counts as measured
+# (fill_occlusions). On the folds benchmark's worst case (alex_rom_4 at 60 Hz, 0.5 / 1 mm, a marker
+# dropping out) the largest single-frame jump beyond the truth's is 0.18 mm at 1 (1.16 mm with no
+# fade), 0.09 mm at 0.25 and 0.39 mm at 2; with gaps the solve runs at 0.93x its rate with no fade at
+# 1 and 0.6x at 0.25 (more distinct sets of variances).
 VARIANCE_RISE_FREE = 1.0
 
 
