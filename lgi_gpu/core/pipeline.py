@@ -665,8 +665,8 @@ FILL_MAX_MM = 5.0
 # A sample whose smoothed variance is within this factor above a measured sample's counts as measured
 # (fill_occlusions). On the folds benchmark's worst case (alex_rom_4 at 60 Hz, 0.5 / 1 mm, a marker
 # dropping out) the largest single-frame jump beyond the truth's is 0.18 mm at 1 (1.16 mm with no
-# fade), 0.09 mm at 0.25 and 0.39 mm at 2; with gaps the solve runs at 0.93x its rate with no fade at
-# 1 and 0.6x at 0.25 (more distinct sets of variances).
+# fade), 0.09 mm at 0.25 and 0.39 mm at 2. At 0.25 a take with gaps solves at 0.6x the rate it
+# has at 1 (more distinct sets of variances).
 VARIANCE_RISE_FREE = 1.0
 
 
