@@ -272,19 +272,21 @@ def filter_markers(markers: np.ndarray, noise_variance: np.ndarray, fps: float, 
         # from one model's estimate to the other's in one frame.
         estimated = np.where(seen[None, :, None], smoothed.reshape(estimated.shape), np.nan)
     smoothed = smoothed.reshape(n_frames, n_markers, 3)
-    smoothed_var = smoothed_var.reshape(n_frames, n_markers, 3)
     smoothed[missing] = np.nan
-    var = np.where(missing[..., None], np.nan, smoothed_var)
-    variance = noise.copy()
-    if seen.any():
-        variance[seen] = nan_median(var[:, seen])
-        if modes is not None and mode_weight > 0:
-            # The marker's own variance over time (how it grows toward a gap) at the blend's level:
-            # the modes' variance does not see the gaps (they took the fill as a measurement).
-            own = nan_median(np.where(missing[..., None], np.nan, frame_variance)[:, seen])
-            ratio = np.ones_like(variance)
-            ratio[seen] = np.where(own > 0, variance[seen] / np.where(own > 0, own, 1.0), 1.0)
-            frame_variance = frame_variance * ratio[None]
+
+    def over_present_frames(sample_variance):
+        """(J, 3): the median over each marker's present frames; a marker never seen keeps its noise."""
+        median = noise.copy()
+        if seen.any():
+            median[seen] = nan_median(np.where(missing[..., None], np.nan, sample_variance)[:, seen])
+        return median
+
+    variance = over_present_frames(smoothed_var.reshape(estimated.shape))
+    if modes is not None and mode_weight > 0:
+        # The marker's own variance over time (how it grows toward a gap) at the blend's level: the
+        # modes' variance does not see the gaps (they took the fill as a measurement).
+        own = over_present_frames(frame_variance)
+        frame_variance = frame_variance * np.where(own > 0, variance / np.where(own > 0, own, 1.0), 1.0)[None]
     measured_var = measured_var.reshape(estimated.shape)
     typical_variance = variance[None] * measured_var / np.maximum(np.median(measured_var, axis=0), 1e-300)[None]
     return FilteredMarkers(markers=smoothed, variance=variance, noise_variance=noise, motion=motion,

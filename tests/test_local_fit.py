@@ -257,20 +257,24 @@ def test_motion_scale_smooths_each_marker_with_that_multiple_of_its_likeliest_de
             pipeline.SolveParams(motion_scale=bad)
 
 
-def test_motion_scale_reaches_the_solve_on_every_backend(small_index, warp_device):
-    """SolveParams.motion_scale changes the default solve's surface, the same on numpy and Warp (the
-    fit's kernels are float64 throughout: only the order of sums differs, 1e-9)."""
-    rng = np.random.default_rng(9)
+@pytest.mark.parametrize("setting, values, seed, gap", [("motion_scale", (1.0, 6.0), 9, False),
+                                                        ("mode_weight", (0.0, 1.0), 12, True)])
+def test_filter_settings_reach_the_solve_on_every_backend(small_index, warp_device, setting, values, seed, gap):
+    """SolveParams.motion_scale and mode_weight change the default solve's surface, the same on numpy
+    and Warp (the fit's kernels and the chains are float64 on both: only the order of sums differs, 1e-9)."""
+    rng = np.random.default_rng(seed)
     markers = np.repeat(small_index.bundle_points[0][None], 24, axis=0)
     markers = markers + 0.3 * np.sin(np.linspace(0, 6, 24))[:, None, None] * rng.normal(size=markers.shape[1:])
     markers = markers + rng.normal(scale=0.01, size=markers.shape)
+    if gap:
+        markers[5:9, 2] = np.nan
     results = {}
-    for scale in (1.0, 6.0):
-        params = pipeline.SolveParams(noise_mm=(0.1, 0.1), motion_scale=scale)
-        results[scale] = [pipeline.solve(small_index, markers, backend=b, params=params).vertices
+    for value in values:
+        params = pipeline.SolveParams(noise_mm=(0.1, 0.1), **{setting: value})
+        results[value] = [pipeline.solve(small_index, markers, backend=b, params=params).vertices
                           for b in ("numpy", f"warp-{warp_device}")]
-    assert np.abs(results[6.0][0] - results[1.0][0]).max() > 1e-4
-    for scale, (oracle_vertices, backend_vertices) in results.items():
+    assert np.abs(results[values[1]][0] - results[values[0]][0]).max() > 1e-4
+    for value, (oracle_vertices, backend_vertices) in results.items():
         np.testing.assert_allclose(backend_vertices, oracle_vertices, rtol=0, atol=1e-9)
 
 
@@ -347,24 +351,6 @@ def test_smoothing_in_modes_turns_with_the_coordinates():
     turned, _ = temporal.smooth_in_modes(z @ turn, unit, turn.T @ modes @ turn, 1 / 30)
     np.testing.assert_allclose(turned, plain @ turn, rtol=0, atol=1e-9)
     assert np.all(plain_var > 0) and np.all(plain_var < 0.01)
-
-
-def test_mode_weight_reaches_the_solve_on_every_backend(small_index, warp_device):
-    """SolveParams.mode_weight changes the default solve's surface, the same on numpy and Warp (the
-    chains are float64 on both: only the order of sums differs, 1e-9)."""
-    rng = np.random.default_rng(12)
-    markers = np.repeat(small_index.bundle_points[0][None], 24, axis=0)
-    markers = markers + 0.3 * np.sin(np.linspace(0, 6, 24))[:, None, None] * rng.normal(size=markers.shape[1:])
-    markers = markers + rng.normal(scale=0.01, size=markers.shape)
-    markers[5:9, 2] = np.nan
-    results = {}
-    for weight in (0.0, 1.0):
-        params = pipeline.SolveParams(noise_mm=(0.1, 0.1), mode_weight=weight)
-        results[weight] = [pipeline.solve(small_index, markers, backend=b, params=params).vertices
-                           for b in ("numpy", f"warp-{warp_device}")]
-    assert np.abs(results[1.0][0] - results[0.0][0]).max() > 1e-4
-    for weight, (oracle_vertices, backend_vertices) in results.items():
-        np.testing.assert_allclose(backend_vertices, oracle_vertices, rtol=0, atol=1e-9)
 
 
 def test_filter_settings_hold_at_any_frame_rate():

@@ -783,8 +783,8 @@ def fill_occlusions(present: np.ndarray, filtered: temporal.FilteredMarkers, par
     in_fit = present | filled
     # Up to VARIANCE_RISE_FREE times a measured sample's variance above it (filtered.typical_variance),
     # a sample counts as measured (so most frames share their inverses); beyond, the excess is added,
-    # continuously from zero, so the fit's trust in a marker fades over the frames where the smoother
-    # already sees a gap coming instead of dropping at the gap's first frame. A take's ends, where
+    # so the fit's trust in a marker falls continuously from full, with the smoother's variance,
+    # instead of dropping by the sample's whole variance at a gap's first frame. A take's ends, where
     # every marker's variance rises alike, do not count as gaps.
     with np.errstate(invalid="ignore"):
         excess = np.nan_to_num(filtered.frame_variance - (1.0 + VARIANCE_RISE_FREE) * filtered.typical_variance)
