@@ -6,7 +6,8 @@ that predicts the surface worse than a fit constrained by all markers, so here e
 geometry is a combination of *all* dataset shapes fitted to its own marker and its neighbours'
 markers, pulled toward a global fit and weighted by the markers' noise. With ``b`` the marker
 displacements from the neutral bundle positions (3J,), ``A`` (3J, K) the bundles' displacements on
-the K dataset shapes and ``R`` the noise variances (diagonal, per bundle and axis)::
+the K dataset shapes and ``R`` the noise covariance (per bundle and axis; diagonal, unless the
+temporal filter says how the smoothed markers' errors co-vary)::
 
     global     w_g = tg^2 A^T beta,                 beta    = (tg^2 A A^T + R)^-1 b
     local      w_j = w_g + tl^2 A_Nj^T alpha_j,     alpha_j = (tl^2 A_Nj A_Nj^T + R_Nj)^-1 (b_Nj - A_Nj w_g)
@@ -149,7 +150,7 @@ def fit_model(bundle_points: np.ndarray, shapes: np.ndarray, neighbour_offsets: 
 
 
 def fit_operators(model: FitModel, present: np.ndarray, variance: np.ndarray, global_prior: float,
-                  local_prior: float) -> tuple[np.ndarray, np.ndarray]:
+                  local_prior: float, covariance: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """The global and local inverses for one set of present markers.
 
     Parameters
@@ -157,9 +158,12 @@ def fit_operators(model: FitModel, present: np.ndarray, variance: np.ndarray, gl
     model : FitModel
     present : (J,) bool
     variance : (J, 3) float array
-        Noise variance of each bundle's coordinates (dataset units squared), > 0.
+        Noise variance of each bundle's coordinates (dataset units squared), > 0: R's diagonal.
     global_prior, local_prior : float
         ``tg`` and ``tl`` of the module docstring (shape-weight standard deviations).
+    covariance : (3J, 3J) float array, optional
+        How the noise co-varies between coordinates (``FilteredMarkers.covariance``, rows x, y, z of
+        each bundle): R's terms off the diagonal. Its diagonal is not read. None: R is diagonal.
 
     Returns
     -------
@@ -171,11 +175,16 @@ def fit_operators(model: FitModel, present: np.ndarray, variance: np.ndarray, gl
     """
     n_rows = 3 * model.n_bundles
     noise = np.asarray(variance, dtype=np.float64).reshape(n_rows)
+    if covariance is None:
+        noise_covariance = np.diag(noise)
+    else:
+        noise_covariance = np.array(covariance, dtype=np.float64).reshape(n_rows, n_rows)
+        noise_covariance[np.diag_indices(n_rows)] = noise
     row_present = np.repeat(np.asarray(present, dtype=bool), 3)
     p = np.flatnonzero(row_present)
     global_inverse = np.zeros((n_rows, n_rows))
     if p.size:
-        block = global_prior ** 2 * model.gram[np.ix_(p, p)] + np.diag(noise[p])
+        block = global_prior ** 2 * model.gram[np.ix_(p, p)] + noise_covariance[np.ix_(p, p)]
         global_inverse[np.ix_(p, p)] = np.linalg.inv(block)
 
     # Local blocks, all bundles at once: absent rows (missing or padding) become identity rows so
@@ -184,8 +193,8 @@ def fit_operators(model: FitModel, present: np.ndarray, variance: np.ndarray, gl
     valid = rows >= 0
     safe = np.where(valid, rows, 0)
     use = valid & row_present[safe]
-    blocks = local_prior ** 2 * model.gram[safe[:, :, None], safe[:, None, :]]
-    blocks[..., np.arange(rows.shape[1]), np.arange(rows.shape[1])] += noise[safe]
+    blocks = (local_prior ** 2 * model.gram[safe[:, :, None], safe[:, None, :]]
+              + noise_covariance[safe[:, :, None], safe[:, None, :]])
     keep = use[:, :, None] & use[:, None, :]
     blocks = np.where(keep, blocks, 0.0)
     blocks[..., np.arange(rows.shape[1]), np.arange(rows.shape[1])] += ~use

@@ -164,6 +164,13 @@ class FilteredMarkers:
         What ``frame_variance`` would be had the marker been measured in every frame: ``variance``
         in the take's middle, rising toward its ends, where the smoother sees one side only. Beyond
         it, a sample's variance says a gap is near.
+    covariance : (3J, 3J) float64 or None
+        How the smoothed markers' errors co-vary in a measured frame (rows x, y, z of each marker):
+        ``variance`` on the diagonal, and off it the modes' smoothed covariance times the mode
+        weight, blended as the variances are. The modes' chains smooth each mode by its own amount,
+        so the error left is large along the modes that move fast and small along those smoothed
+        hard, which the diagonal alone cannot say. None without modes (each marker's chains are
+        independent).
     """
 
     markers: np.ndarray
@@ -173,6 +180,7 @@ class FilteredMarkers:
     estimated: np.ndarray
     frame_variance: np.ndarray
     typical_variance: np.ndarray
+    covariance: np.ndarray | None = None
 
 
 def _best_motion(z, variance, dt, n_markers, grid, chains):
@@ -263,9 +271,11 @@ def filter_markers(markers: np.ndarray, noise_variance: np.ndarray, fps: float, 
     estimated = np.where(seen[None, :, None], smoothed.reshape(n_frames, n_markers, 3), np.nan)
     frame_variance = np.where(seen[None, :, None] & (smoothed_var.reshape(estimated.shape) > 0),
                               smoothed_var.reshape(estimated.shape), np.nan)
+    covariance = None
     if modes is not None and mode_weight > 0:
         completed = np.where(np.isnan(z), np.nan_to_num(estimated.reshape(z.shape)), z)
-        in_modes, in_modes_var = smooth_in_modes(completed, noise.ravel(), modes, dt, motion_scale, chains)
+        in_modes, in_modes_var, in_modes_cov = smooth_in_modes(completed, noise.ravel(), modes, dt, motion_scale,
+                                                               chains)
         smoothed = mode_weight * in_modes + (1.0 - mode_weight) * smoothed
         smoothed_var = mode_weight * in_modes_var + (1.0 - mode_weight) * smoothed_var
         # The occlusion fill is the same blend, so a marker dropping out or coming back does not switch
@@ -287,10 +297,14 @@ def filter_markers(markers: np.ndarray, noise_variance: np.ndarray, fps: float, 
         # modes' variance does not see the gaps (they took the fill as a measurement).
         own = over_present_frames(frame_variance)
         frame_variance = frame_variance * np.where(own > 0, variance / np.where(own > 0, own, 1.0), 1.0)[None]
+        # Off the diagonal only the modes' chains co-vary; on it, the blend's own variance.
+        covariance = mode_weight * in_modes_cov
+        covariance[np.diag_indices_from(covariance)] = variance.ravel()
     measured_var = measured_var.reshape(estimated.shape)
     typical_variance = variance[None] * measured_var / np.maximum(np.median(measured_var, axis=0), 1e-300)[None]
     return FilteredMarkers(markers=smoothed, variance=variance, noise_variance=noise, motion=motion,
-                           estimated=estimated, frame_variance=frame_variance, typical_variance=typical_variance)
+                           estimated=estimated, frame_variance=frame_variance, typical_variance=typical_variance,
+                           covariance=covariance)
 
 
 def smooth_in_modes(z: np.ndarray, variance: np.ndarray, modes: np.ndarray, dt: float, motion_scale: float = 1.0,
@@ -313,6 +327,9 @@ def smooth_in_modes(z: np.ndarray, variance: np.ndarray, modes: np.ndarray, dt: 
     smoothed : (F, C) float64
     smoothed_variance : (F, C) float64
         Each coordinate's posterior variance (the diagonal of the whitened modes' posterior, back).
+    covariance : (C, C) float64
+        The coordinates' posterior covariance in a typical frame: each mode's median posterior
+        variance over the frames, turned back from the whitened modes.
     """
     chains = chains or _THIS
     variance = np.asarray(variance, dtype=np.float64)
@@ -324,7 +341,10 @@ def smooth_in_modes(z: np.ndarray, variance: np.ndarray, modes: np.ndarray, dt: 
     unit = np.ones(coordinates.shape[1])
     motion, _ = _best_motion(coordinates, unit, dt, coordinates.shape[1], MODE_MOTION_GRID, chains)
     smoothed, smoothed_var, _ = chains.smooth_chains(coordinates, unit, motion * float(motion_scale), dt)
-    return (smoothed @ axes.T) * scale[None], (smoothed_var @ (axes.T ** 2)) * (scale ** 2)[None]
+    typical = np.median(smoothed_var, axis=0)                             # (C,) per mode
+    covariance = (axes * typical[None]) @ axes.T * scale[:, None] * scale[None, :]
+    return ((smoothed @ axes.T) * scale[None], (smoothed_var @ (axes.T ** 2)) * (scale ** 2)[None],
+            0.5 * (covariance + covariance.T))
 
 
 def estimate_noise(markers: np.ndarray, fps: float, *, units_per_mm: float, depth_axis: int = 2,

@@ -4,6 +4,7 @@
 # and the wheels the image lacks under .whl (potpourri3d for the geodesics, shapely for the UV chart,
 # threadpoolctl for the oracle blend's one BLAS thread; `pip download --no-deps` them for cp312).
 #   bash perf/device_fit.sh unpack parity bench batch
+# Limits per step (s): PARITY_S, BENCH_S, BATCH_S; PARITY_TESTS (default tests), SHAPES, REPEAT, METHODS.
 set -u
 out=${OUT:-/tmp/out}
 mkdir -p /tmp/warp "$out"
@@ -28,7 +29,7 @@ for step in "$@"; do
               | tee "$out/parity.txt" | tail -25 ;;
     bench) timeout "${BENCH_S:-200}" python3 -P perf/bench_fit.py --backends warp-cuda --shapes "${SHAPES:-408,1000}" \
              --frames 600 --repeat "${REPEAT:-2}" --cache-dir /tmp/lgi_bench 2>&1 | tee "$out/bench_fit.txt" | tail -20 ;;
-    batch) for method in fit paper; do
+    batch) for method in ${METHODS:-fit paper}; do
              timeout "${BATCH_S:-150}" python3 -P perf/bench_batch.py --backend warp-cuda --method $method --workers "" \
                --takes 4 --frames 300 --repeat "${REPEAT:-2}" --cache-dir /tmp/lgi_bench 2>&1 \
                | tee "$out/bench_batch_$method.txt" | tail -9

@@ -94,14 +94,15 @@ def test_noisy_markers_are_missed_by_about_the_noise_and_beat_the_raw_markers(sm
     assert np.sqrt(np.mean((surface - clean) ** 2)) < 0.7 * np.sqrt(np.mean((noisy - clean) ** 2))
 
 
-def _check_downdates(index, masks, added=None):
+def _check_downdates(index, masks, added=None, covariance=None):
     """The corrections of sets of markers (missing ones, and with ``added`` filled ones of more
-    variance) give the coefficients that the inverses of each set computed afresh give."""
+    variance) give the coefficients that the inverses of each set computed afresh give, with the
+    noise ``covariance``'s terms off the diagonal if given."""
     model = pipeline.fit_model(index, 2)
     n = index.n_bundles
     rng = np.random.default_rng(2)
     variance = rng.uniform(1e-6, 1e-4, size=(n, 3))
-    full = local_fit.fit_operators(model, np.ones(n, dtype=bool), variance, 0.3, 0.1)
+    full = local_fit.fit_operators(model, np.ones(n, dtype=bool), variance, 0.3, 0.1, covariance)
     corrections = local_fit.downdates(model, masks, *full, added)
     operator = np.repeat(np.arange(len(masks)), 2)                        # two frames per set
     displacement = rng.normal(scale=0.05, size=(operator.size, 3 * n))
@@ -111,7 +112,7 @@ def _check_downdates(index, masks, added=None):
     for o, mask in enumerate(masks):
         frames = np.flatnonzero(operator == o)
         set_variance = variance if added is None else variance + added[o]
-        new_global, new_local = local_fit.fit_operators(model, mask, set_variance, 0.3, 0.1)
+        new_global, new_local = local_fit.fit_operators(model, mask, set_variance, 0.3, 0.1, covariance)
         row_present = np.repeat(mask, 3)
         want_beta = np.where(row_present, displacement[frames], 0.0) @ new_global.T
         np.testing.assert_allclose(beta[frames], want_beta, atol=1e-9 * np.abs(want_beta).max())
@@ -156,6 +157,48 @@ def test_downdates_of_filled_markers_give_the_coefficients_of_their_variance(sma
     corrections = _check_downdates(small_index, ~missing, added)
     # Set 0's global block changes every row of its missing markers and two of each filled one's three.
     assert corrections.global_.part(0, 0)[0].size == 3 * missing[0].sum() + 2 * filled[0].sum()
+
+
+def _correlated_noise(n_bundles, rng):
+    """(3J, 3J) covariance of noise that co-varies along a few directions, and its diagonal (J, 3)."""
+    directions = rng.normal(size=(3 * n_bundles, 4))
+    covariance = 1e-5 * directions @ directions.T / 4 + np.diag(rng.uniform(1e-6, 1e-5, 3 * n_bundles))
+    return covariance, np.diag(covariance).reshape(n_bundles, 3)
+
+
+def test_fit_operators_use_the_noise_covariance_off_the_diagonal(small_index):
+    """With a noise covariance the global inverse is (tg^2 A A^T + R)^-1 with R's diagonal the given
+    variance and R's other terms the covariance's, and each local block is the same over its rows;
+    with the covariance's diagonal alone it is the diagonal fit, bit for bit."""
+    model = pipeline.fit_model(small_index, 2)
+    n = small_index.n_bundles
+    rng = np.random.default_rng(12)
+    covariance, diagonal = _correlated_noise(n, rng)
+    variance = diagonal + 1e-6                                             # e.g. the solve's noise floor
+    present = np.ones(n, dtype=bool)
+    global_inverse, local_inverse = local_fit.fit_operators(model, present, variance, 0.3, 0.1, covariance)
+    noise = covariance + np.diag(np.full(3 * n, 1e-6))
+    np.testing.assert_allclose(global_inverse @ (0.3 ** 2 * model.gram + noise), np.eye(3 * n), rtol=0, atol=1e-8)
+    j = 0
+    rows = model.rows[j][model.rows[j] >= 0]
+    block = 0.1 ** 2 * model.gram[np.ix_(rows, rows)] + noise[np.ix_(rows, rows)]
+    np.testing.assert_allclose(local_inverse[j][:rows.size, :rows.size] @ block, np.eye(rows.size), rtol=0, atol=1e-8)
+    plain = local_fit.fit_operators(model, present, variance, 0.3, 0.1)
+    diagonal_only = local_fit.fit_operators(model, present, variance, 0.3, 0.1, np.diag(np.diag(covariance)))
+    for a, b in zip(plain, diagonal_only):
+        np.testing.assert_array_equal(a, b)
+    assert not np.allclose(global_inverse, plain[0])
+
+
+def test_downdates_hold_with_correlated_noise(small_index):
+    """Missing and filled markers under noise that co-varies between markers: the corrections of
+    the all-present inverses still equal each set's inverses computed afresh."""
+    rng = np.random.default_rng(13)
+    n = small_index.n_bundles
+    filled = _set_cases(small_index, rng)
+    missing = np.array([rng.random(n) < 0.1 for _ in filled]) & ~filled
+    added = np.where(filled[..., None], rng.uniform(1e-6, 1e-2, size=filled.shape + (3,)), 0.0)
+    _check_downdates(small_index, ~missing, added, covariance=_correlated_noise(n, rng)[0])
 
 
 def test_blend_bundle_by_bundle_equals_frame_by_frame(small_index, monkeypatch):
@@ -347,10 +390,34 @@ def test_smoothing_in_modes_turns_with_the_coordinates():
     z = (truth + np.random.default_rng(9).normal(scale=0.1, size=truth.shape)).reshape(truth.shape[0], -1)
     turn = np.linalg.qr(np.random.default_rng(10).normal(size=(z.shape[1], z.shape[1])))[0]
     unit = np.full(z.shape[1], 0.01)
-    plain, plain_var = temporal.smooth_in_modes(z, unit, modes, 1 / 30)
-    turned, _ = temporal.smooth_in_modes(z @ turn, unit, turn.T @ modes @ turn, 1 / 30)
+    plain, plain_var, plain_cov = temporal.smooth_in_modes(z, unit, modes, 1 / 30)
+    turned, _, turned_cov = temporal.smooth_in_modes(z @ turn, unit, turn.T @ modes @ turn, 1 / 30)
     np.testing.assert_allclose(turned, plain @ turn, rtol=0, atol=1e-9)
     assert np.all(plain_var > 0) and np.all(plain_var < 0.01)
+    # The covariance turns with them too, and is a covariance (symmetric, no negative variance).
+    np.testing.assert_allclose(turned_cov, turn.T @ plain_cov @ turn, rtol=0, atol=1e-12)
+    np.testing.assert_array_equal(plain_cov, plain_cov.T)
+    assert np.linalg.eigvalsh(plain_cov).min() > -1e-12
+
+
+def test_filtered_markers_say_how_their_errors_co_vary_along_the_modes():
+    """The filter's covariance: its diagonal is the variance the fit uses, off it the mode weight
+    times the modes' own covariance; the modes smooth the slow, small mode far harder than the
+    fast one, so the error left along the slow mode is the smaller. Without modes there is none."""
+    truth, modes = _coherent_take(seed=14)
+    noisy = truth + np.random.default_rng(14).normal(scale=0.1, size=truth.shape)
+    noisy[30:45, 2] = np.nan
+    variance = np.full(3, 0.1 ** 2)
+    assert temporal.filter_markers(noisy, variance, 30.0).covariance is None
+    assert temporal.filter_markers(noisy, variance, 30.0, modes=modes, mode_weight=0.0).covariance is None
+    half = temporal.filter_markers(noisy, variance, 30.0, modes=modes, mode_weight=0.5)
+    together = temporal.filter_markers(noisy, variance, 30.0, modes=modes, mode_weight=1.0)
+    np.testing.assert_array_equal(np.diag(half.covariance), half.variance.ravel())
+    off = ~np.eye(modes.shape[0], dtype=bool)
+    np.testing.assert_allclose(half.covariance[off], 0.5 * together.covariance[off], rtol=1e-12, atol=0)
+    axes = np.linalg.eigh(modes)[1][:, -2:]                               # the slow mode, then the fast one
+    along = np.diag(axes.T @ together.covariance @ axes)
+    assert along[0] < 0.5 * along[1], along
 
 
 def test_filter_settings_hold_at_any_frame_rate():

@@ -41,6 +41,7 @@ The paper's solve (``method = "paper"``)::
 
 from __future__ import annotations
 
+import hashlib
 import time
 import weakref
 from collections import OrderedDict
@@ -682,19 +683,22 @@ def fit_model(index: LgiIndex, rings: int) -> local_fit.FitModel:
 _OPERATOR_CACHE: dict[int, OrderedDict] = {}
 
 
-def all_present_operators(model: local_fit.FitModel, variance: np.ndarray,
-                          params: SolveParams) -> tuple[np.ndarray, np.ndarray]:
+def all_present_operators(model: local_fit.FitModel, variance: np.ndarray, params: SolveParams,
+                          covariance: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """:func:`lgi_gpu.fallback.local_fit.fit_operators` with every marker present: the global
     (3J, 3J) and local (J, M, M) inverses every set of present markers is corrected from, cached
-    per variance and priors (the last OPERATOR_CACHE_SIZE of a model)."""
+    per noise (variance and covariance) and priors (the last OPERATOR_CACHE_SIZE of a model)."""
     if id(model) not in _OPERATOR_CACHE:
         _OPERATOR_CACHE[id(model)] = OrderedDict()
         weakref.finalize(model, _OPERATOR_CACHE.pop, id(model), None)
     cache = _OPERATOR_CACHE[id(model)]
-    key = (np.asarray(variance, np.float64).tobytes(), params.global_prior, params.local_prior)
+    noise = hashlib.sha1(np.asarray(variance, np.float64).tobytes())
+    if covariance is not None:
+        noise.update(np.asarray(covariance, np.float64).tobytes())
+    key = (noise.hexdigest(), covariance is None, params.global_prior, params.local_prior)
     if key not in cache:
         cache[key] = local_fit.fit_operators(model, np.ones(model.n_bundles, dtype=bool), variance,
-                                             params.global_prior, params.local_prior)
+                                             params.global_prior, params.local_prior, covariance)
         while len(cache) > OPERATOR_CACHE_SIZE:
             cache.popitem(last=False)
     cache.move_to_end(key)
@@ -801,20 +805,21 @@ def solve_fit(stages: SolveStages, index: LgiIndex, markers: np.ndarray, params:
     exact = noise_mm == (0.0, 0.0)
     noise_variance = fit_variance(noise_mm, n_bundles, params)
 
-    # Temporal filter: the markers smoothed over the take, their variance after smoothing, and the
-    # occlusions filled with its estimate (each filled sample's own variance added).
+    # Temporal filter: the markers smoothed over the take, their variance after smoothing (and how
+    # it co-varies along the shape modes), and the occlusions filled with its estimate (each filled
+    # sample's own variance added).
     model = fit_model(index, params.rings)
     fitted, in_fit, added = markers, present, np.zeros(markers.shape)
-    variance = noise_variance
+    variance, covariance = noise_variance, None
     if params.temporal_filter and not exact and n_frames >= 3 and present.any():
         filtered = temporal.filter_markers(markers, noise_variance, fps, motion_scale=params.motion_scale,
                                            modes=model.gram, mode_weight=params.mode_weight, chains=stages)
-        fitted, variance = filtered.markers, filtered.variance
+        fitted, variance, covariance = filtered.markers, filtered.variance, filtered.covariance
         if params.gap_estimates:
             fitted, in_fit, added = fill_occlusions(present, filtered, params)
     variance = variance + (NOISE_FLOOR_MM * params.units_per_mm) ** 2
 
-    full_global, full_local = all_present_operators(model, variance, params)
+    full_global, full_local = all_present_operators(model, variance, params, covariance)
     displacement = np.where(in_fit[..., None], fitted - model.rest[None], 0.0).reshape(n_frames, 3 * n_bundles)
     dense = np.zeros((n_frames if vertices else 0, index.n_vertices, 3))
     if vertices:
