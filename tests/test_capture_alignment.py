@@ -452,7 +452,7 @@ def test_end_to_end_surface(end_to_end, face):
     assert surface["max_step"] <= 1.05 * max(given["max_step"], true_motion["max_step"]), (surface, given, true_motion)
     # Vertex error, each frame rigidly fitted to the truth (the solve's frame is the stabilised head's).
     # The fitted neutral is itself about 1.1 mm off the actor's (identity modes fitted to 36 markers);
-    # stated bound: no frame more than 0.5 mm above that (measured: frames 1.19-1.33 mm).
+    # stated bound: no frame more than 0.5 mm above that (measured: frames 1.17-1.36 mm).
     from lgi_gpu.datasets.obj_folder import read_obj
 
     neutral_mm = _aligned_error_mm(read_obj(folder / "actor" / "neutral.obj")[0], end_to_end["actor"].neutral, region)
