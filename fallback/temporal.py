@@ -263,9 +263,12 @@ def filter_markers(markers: np.ndarray, noise_variance: np.ndarray, fps: float, 
         raise ValueError(f"mode_weight must be a number from 0 to 1, got {mode_weight}")
     motion, _ = _best_motion(z, noise.ravel(), dt, n_markers, np.asarray(motion_grid, dtype=np.float64), chains)
     motion = motion * float(motion_scale)
-    smoothed, smoothed_var, _ = chains.smooth_chains(z, noise.ravel(), np.repeat(motion, 3), dt)
-    # The variance recursion does not depend on the data: the same chains over a take without gaps.
-    _, measured_var, _ = chains.smooth_chains(np.zeros_like(z), noise.ravel(), np.repeat(motion, 3), dt)
+    # Beside the take's chains, the same chains over a take without gaps (the variance recursion does
+    # not depend on the data, so zeros do): what a measured sample's variance is at each frame. The
+    # chains are independent, so both run as one pass.
+    both, both_var, _ = chains.smooth_chains(np.concatenate([z, np.zeros_like(z)], axis=1), np.tile(noise.ravel(), 2),
+                                             np.tile(np.repeat(motion, 3), 2), dt)
+    smoothed, smoothed_var, measured_var = both[:, :z.shape[1]], both_var[:, :z.shape[1]], both_var[:, z.shape[1]:]
     missing = np.isnan(markers).any(axis=2)
     seen = (~missing).any(axis=0)      # a marker missing in every frame keeps its measurement noise
     estimated = np.where(seen[None, :, None], smoothed.reshape(n_frames, n_markers, 3), np.nan)

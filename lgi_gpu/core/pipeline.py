@@ -695,7 +695,7 @@ def all_present_operators(model: local_fit.FitModel, variance: np.ndarray, param
     noise = hashlib.sha1(np.asarray(variance, np.float64).tobytes())
     if covariance is not None:
         noise.update(np.asarray(covariance, np.float64).tobytes())
-    key = (noise.hexdigest(), covariance is None, params.global_prior, params.local_prior)
+    key = (noise.hexdigest(), params.global_prior, params.local_prior)
     if key not in cache:
         cache[key] = local_fit.fit_operators(model, np.ones(model.n_bundles, dtype=bool), variance,
                                              params.global_prior, params.local_prior, covariance)
