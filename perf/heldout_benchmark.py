@@ -75,6 +75,7 @@ PRIOR_GRID = tuple((g, lp) for g in GLOBAL_PRIOR_GRID for lp in LOCAL_PRIOR_GRID
 MODE_WEIGHT_GRID = (0.75, 1.0, 0.5, 0.0)
 TAKE_SEED = {"S07-001": 11, "alex_rom_4": 12}
 TUNE_SEED_OFFSET = 100      # tuning markers use other noise than reported markers of the same take
+DRAW_SEED_STEP = 1000       # --noise-draw K moves every markers seed by K steps, clear of the others
 FAST_SECONDS = 2.0
 
 
@@ -163,10 +164,14 @@ def main(argv=None) -> int:
     parser.add_argument("--takes", default=",".join(REPORTED), help="comma-separated reported takes")
     parser.add_argument("--qualities", default=",".join(QUALITIES), help="comma-separated marker qualities")
     parser.add_argument("--no-paper", action="store_true", help="leave out the paper's solve (the slowest row)")
+    parser.add_argument("--noise-draw", type=int, default=0,
+                        help="another draw of the same noise and gaps: every markers seed moves by this many steps "
+                             "(0 = the README's draw)")
     parser.add_argument("--out", default=None, help="write the tables (markdown) here")
     args = parser.parse_args(argv)
     takes = [t.strip() for t in args.takes.split(",") if t.strip()]
     qualities = [q.strip() for q in args.qualities.split(",") if q.strip()]
+    draw = DRAW_SEED_STEP * args.noise_draw
     wall = time.perf_counter()
 
     log("dataset: default_dataset() from alex_rom_3 ...")
@@ -187,8 +192,9 @@ def main(argv=None) -> int:
         for name in takes:
             other = [t for t in REPORTED if t != name][0]
             log(f"[{quality}] {name}: tuning on {other}")
+            tune_seed = TAKE_SEED[other] + TUNE_SEED_OFFSET + draw
             tune_truth, tune_markers = take_windows(actor, dataset, layout, other, args.tune_frames, args.windows,
-                                                    quality, TAKE_SEED[other] + TUNE_SEED_OFFSET)
+                                                    quality, tune_seed)
             neutral = dataset.neutral
             # The priors at the default mode weight, then the mode weight at those priors.
             priors, prior_scores = tune("default solve (global prior, local prior, mode weight)",
@@ -214,14 +220,14 @@ def main(argv=None) -> int:
                                 lambda v: RbfInterpolation(neutral, layout, smoothing=v).solve,
                                 tune_markers, tune_truth, region)
             notes.append(f"- {quality}, {name}: tuned on {other} ({args.tune_frames} frames, markers seed "
-                         f"{TAKE_SEED[other] + TUNE_SEED_OFFSET}): default solve (global prior, local prior, mode weight) "
+                         f"{tune_seed}): default solve (global prior, local prior, mode weight) "
                          f"{settings} (mean mm by candidate: "
                          f"{', '.join(f'{k}: {v:.3f}' for k, v in setting_scores.items())}); "
                          f"fit ridge {ridge:g}; filtered fit ridge {ridge_f:g}; ICT fit ridge {ridge_ict:g}; "
                          f"RBF smoothing {smoothing:g}")
 
             truth, markers = take_windows(actor, dataset, layout, name, args.frames, args.windows, quality,
-                                          TAKE_SEED[name])
+                                          TAKE_SEED[name] + draw)
             fit_filtered = BlendshapeFit(neutral, dataset.shapes, layout, ridge=ridge_f).solve
             methods = [
                 ("default solve (noise given)", fit_solver(index, args.backend, quality, settings), "lgi"),
