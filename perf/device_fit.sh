@@ -25,7 +25,7 @@ export PYTHONPATH=/tmp/warp:/tmp/site:/tmp/pkg PYTHONUNBUFFERED=1
 nvidia-smi -L | tee "$out/gpu.txt"
 for step in "$@"; do
   case $step in
-    parity) timeout "${PARITY_S:-420}" python3 -P -m pytest ${PARITY_TESTS:-tests} -q -k cuda -rs -p no:cacheprovider 2>&1 \
+    parity) timeout "${PARITY_S:-420}" python3 -P -m pytest ${PARITY_TESTS:-tests} -v --tb=short -k cuda -rs -p no:cacheprovider 2>&1 \
               | tee "$out/parity.txt" | tail -25 ;;
     bench) timeout "${BENCH_S:-200}" python3 -P perf/bench_fit.py --backends warp-cuda --shapes "${SHAPES:-408,1000}" \
              --frames 600 --repeat "${REPEAT:-2}" --cache-dir /tmp/lgi_bench 2>&1 | tee "$out/bench_fit.txt" | tail -20 ;;
