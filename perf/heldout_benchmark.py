@@ -16,7 +16,8 @@ Setup, all from the project's embedded data (docs/BENCHMARK.md says why each cho
 * Reported takes: ``S07-001`` (a performance) and ``alex_rom_4`` (a second range of motion), neither
   in the dataset. Ground truth = ``ActorFace().displacements(take.weights)`` + neutral.
 * Marker qualities: clean (no noise), 0.25 mm per axis and 0.5 mm along depth z, 0.5 / 1 mm; each
-  with 3% of samples missing in runs of ~15 frames (``markers.corrupt_markers``), seeded per take.
+  with 3% of samples missing in runs of ~15 frames (``markers.corrupt_markers``), seeded per take;
+  ``--noise-draw K`` draws them anew (every seed moves by 1000 K), to see what of a max is luck.
 * Methods, all on the same markers: the default solve (``method="fit"``) given the noise, and
   estimating it; the paper's solve (``method="paper"``); the blendshape fit with the dataset
   shapes as rig, per frame and on the markers after the same temporal filter the default solve
@@ -291,7 +292,7 @@ def main(argv=None) -> int:
         f"Dataset: `default_dataset()` ({dataset.n_shapes} shapes from alex_rom_3 through the non-linear "
         f"ActorFace), {layout.n_bundles} markers (`default_layout`); errors over the narrow face "
         f"({region} vertices). Markers: the quality's noise per axis / along z, 3% missing in runs "
-        f"(mean 15 frames). Frames: "
+        f"(mean 15 frames), noise draw {args.noise_draw}. Frames: "
         + ("every frame" if args.frames <= 0 else f"{args.frames} per take in {args.windows} contiguous windows")
         + f". Backend `{args.backend}`. Machine: {platform.machine()}, {os.cpu_count()} CPUs, "
         f"OPENBLAS_NUM_THREADS={os.environ.get('OPENBLAS_NUM_THREADS')}. Index build {build_seconds:.1f} s.",
