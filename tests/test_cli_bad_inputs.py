@@ -98,6 +98,13 @@ def _solve_must_not_run(monkeypatch):
 
 # ------------------------------------------------------------------------------------- marker files
 
+@pytest.mark.parametrize("command", ["solve", "build", "batch"])
+def test_a_missing_option_names_the_subcommand(run_lgi, command):
+    """The refusal and its pointer to help name ``lgi COMMAND``, as the user typed it."""
+    line = _refused(run_lgi, [command, "--no-such-option"], f"lgi {command}: error:", f"see lgi {command} --help")
+    assert "COMMAND" not in line, line
+
+
 def test_zero_byte_markers_file_is_one_line_naming_it(index_path, tmp_path, run_lgi):
     empty = tmp_path / "empty.npz"
     empty.write_bytes(b"")

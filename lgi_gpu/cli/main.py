@@ -226,8 +226,9 @@ def cmd_demo(args) -> int:
 def build_parser() -> argparse.ArgumentParser:
     parser = LgiArgumentParser(prog="lgi", usage="lgi [-h] COMMAND ...", description=DESCRIPTION,
                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    # prog: the subcommands' usage and errors say "lgi solve", not the top-level usage string.
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND", help=argparse.SUPPRESS,
-                                parser_class=LgiArgumentParser)
+                                parser_class=LgiArgumentParser, prog="lgi")
 
     def common(p, backend=True):
         p.add_argument("--quiet", action="store_true", help="no progress bars")
@@ -279,12 +280,15 @@ def build_parser() -> argparse.ArgumentParser:
     helps = {action.dest: action.help for action in sub._choices_actions}
     parser.epilog = "commands (lgi COMMAND --help for each):\n" + "\n".join(
         f"  {name:<{width}}{' '.join(str(helps.get(name, '')).split())}" for name in sub.choices)
+    parser.set_defaults(command_parsers=sub.choices)
     return parser
 
 
 def main(argv=None) -> int:
     parser = build_parser()
-    args = parser.parse_args(argv)
+    args, unknown = parser.parse_known_args(argv)
+    if unknown:  # refused by the subcommand's parser, so the line says "lgi solve", as typed
+        args.command_parsers[args.command].error(f"unrecognized arguments: {' '.join(unknown)}")
     try:
         return args.func(args)
     except KeyboardInterrupt:  # Ctrl-C: every file written so far is whole (atomic writes), none half-written
