@@ -48,5 +48,5 @@ def test_a_file_in_the_way_of_the_folder_is_named(small_index, tmp_path, capsys)
     write_markers(markers, small_index.bundle_points[:1], [str(n) for n in small_index.bundle_names])  # the neutral
     out = tmp_path / "blocked" / "result.npz"
     assert main(["solve", "--index", str(index_path), "--markers", str(markers), "--out", str(out), "--quiet"]) == 2
-    assert f"lgi: error: cannot write {out}: a file is in the way" in capsys.readouterr().err
+    assert f"lgi solve: error: cannot write {out}: a file is in the way" in capsys.readouterr().err
     assert (tmp_path / "blocked").read_text() == "a file"

@@ -374,7 +374,7 @@ def test_lgi_solve_take_errors(c3d_take, index_file, tmp_path, capsys):
     code = main(["solve", "--index", str(index_path), "--markers", str(path), "--out", str(tmp_path / "r.npz"),
                  "--quiet"])
     assert code == 2
-    assert "lgi: error:" in capsys.readouterr().err and not (tmp_path / "r.npz").exists()
+    assert "lgi solve: error:" in capsys.readouterr().err and not (tmp_path / "r.npz").exists()
 
 
 # ------------------------------------------------------------------------------------------- gaps

@@ -10,6 +10,8 @@ identity's, moved by a rigid pose (an arbitrary rotation, 75 cm offset) plus a s
 
 from __future__ import annotations
 
+import re
+
 import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
@@ -227,7 +229,7 @@ def test_fit_actor_in_capture_coordinates(face, marker_set, identity_seed, tmp_p
 def _one_line_error(code, err):
     assert code == 2
     lines = [line for line in err.splitlines() if line.strip()]
-    assert len(lines) == 1 and lines[0].startswith("lgi: error:"), err
+    assert len(lines) == 1 and re.match(r"lgi [a-z-]+: error:", lines[0]), err
     return lines[0]
 
 

@@ -1,7 +1,7 @@
 """The ``lgi`` command and its subcommands (``lgi --help`` lists them).
 
 Every error a user can cause (a bad file, wrong markers, a stale index, a bad option) ends in one line
-``lgi: error: ...`` and exit status 2, never a traceback; Ctrl-C ends in one line and exit status 130.
+``lgi COMMAND: error: ...`` and exit status 2, never a traceback; Ctrl-C ends in one line and exit status 130.
 Paths are checked before any work: an output that is an input, a folder where a file goes (or the
 reverse), a folder that cannot be written.
 """
@@ -296,7 +296,7 @@ def main(argv=None) -> int:
               "or not at all)", file=sys.stderr)
         return 130
     except (ValueError, OSError) as exc:  # bad input, or a path that cannot be read or written: one line
-        print(f"lgi: error: {' '.join(str(exc).split())}", file=sys.stderr)
+        print(f"lgi {args.command}: error: {' '.join(str(exc).split())}", file=sys.stderr)
         return 2
 
 
