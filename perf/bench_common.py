@@ -5,6 +5,7 @@ Imported as a sibling module (``python perf/bench_jaw.py`` puts ``perf/`` on ``s
 
 from __future__ import annotations
 
+import hashlib
 import sys
 from pathlib import Path
 
@@ -23,10 +24,12 @@ def cached(cache: Path | None, name: str, fingerprint: str, build, save, load):
 
     Returns ``(value, hit)``. ``save(value, path)`` must write atomically (the index writers do), so an
     interrupted run never leaves a file that a later run would load. ``cache=None`` always builds.
+    The file is named by a digest of the whole ``fingerprint`` (callers join several, such as the
+    dataset's and the layout's: each part must tell the files apart).
     """
     if cache is None:
         return build(), False
-    path = cache / f"{name}-{fingerprint[:16]}.npz"
+    path = cache / f"{name}-{hashlib.sha256(fingerprint.encode()).hexdigest()[:20]}.npz"
     if path.is_file():
         return load(path), True
     value = build()
