@@ -12,7 +12,8 @@ Setup, all from the project's embedded data (docs/BENCHMARK.md says why each cho
 * Dataset: ``ict.default_dataset()`` - the generic ICT actor (``ict.ActorFace``: jaw on a hinge,
   combination correctives, soft saturation; not a sum of blendshapes) through ~300 poses of the
   ``alex_rom_3`` range-of-motion take plus single shapes and in-betweens. Layout:
-  ``layouts.default_layout`` (150 markers on the narrow face, none on eyelids or in the lip gap).
+  ``layouts.default_layout`` (150 markers on the narrow face, none on eyelids or in the lip gap);
+  ``--eyelid-markers`` adds one on each upper lid (``default_layout(eyelid_markers=True)``).
 * Reported takes: ``S07-001`` (a performance) and ``alex_rom_4`` (a second range of motion), neither
   in the dataset. Ground truth = ``ActorFace().displacements(take.weights)`` + neutral.
 * Marker qualities: clean (no noise), 0.25 mm per axis and 0.5 mm along depth z, 0.5 / 1 mm; each
@@ -168,6 +169,8 @@ def main(argv=None) -> int:
     parser.add_argument("--noise-draw", type=int, default=0,
                         help="another draw of the same noise and gaps: every markers seed moves by this many steps "
                              "(0 = the README's draw)")
+    parser.add_argument("--eyelid-markers", action="store_true",
+                        help="the default layout plus one marker on each upper lid (every method gets them)")
     parser.add_argument("--out", default=None, help="write the tables (markdown) here")
     args = parser.parse_args(argv)
     takes = [t.strip() for t in args.takes.split(",") if t.strip()]
@@ -177,7 +180,7 @@ def main(argv=None) -> int:
 
     log("dataset: default_dataset() from alex_rom_3 ...")
     dataset = ict.default_dataset()
-    layout = layouts.default_layout(dataset)
+    layout = layouts.default_layout(dataset, eyelid_markers=args.eyelid_markers)
     region = int(dataset.marker_region)
     rig_ict = ict.load_ict_face().expressions
     actor = ict.ActorFace()
@@ -290,7 +293,8 @@ def main(argv=None) -> int:
         "# Held-out benchmark",
         "",
         f"Dataset: `default_dataset()` ({dataset.n_shapes} shapes from alex_rom_3 through the non-linear "
-        f"ActorFace), {layout.n_bundles} markers (`default_layout`); errors over the narrow face "
+        f"ActorFace), {layout.n_bundles} markers (`default_layout`"
+        + (", eyelid_markers=True" if args.eyelid_markers else "") + f"); errors over the narrow face "
         f"({region} vertices). Markers: the quality's noise per axis / along z, 3% missing in runs "
         f"(mean 15 frames), noise draw {args.noise_draw}. Frames: "
         + ("every frame" if args.frames <= 0 else f"{args.frames} per take in {args.windows} contiguous windows")

@@ -80,6 +80,22 @@ def test_default_layout_names_and_determinism(layout, face):
     assert default_layout(_tiny_dataset(face)).fingerprint() == layout.fingerprint()
 
 
+def test_eyelid_markers_add_one_on_each_upper_lid(layout, face):
+    """The option appends two markers, each where its side's blink moves the lid most, on the upper
+    lid (above the eye's corners), and leaves the other markers as they were."""
+    with_lids = default_layout(face, eyelid_markers=True)
+    assert with_lids.names[:-2] == layout.names and np.array_equal(with_lids.triangles[:-2], layout.triangles)
+    assert with_lids.names[-2:] == ("eyelid_L_01", "eyelid_R_01")
+    excluded = default_layout_exclusions(face)
+    for name, vertex in zip(("eyeBlink_L", "eyeBlink_R"), with_lids.triangles[-2:, 0]):
+        moved = np.linalg.norm(face.expression(name), axis=1)
+        assert excluded["eyelid"][vertex] and moved[vertex] == moved.max()
+        assert moved[vertex] > 0.5  # cm: the lid closes, the marker follows it
+        lid = moved > 0.05 * moved.max()
+        assert face.neutral[vertex, 1] > np.median(face.neutral[lid, 1])  # the upper lid
+    assert face.neutral[with_lids.triangles[-2, 0], 0] > 0 > face.neutral[with_lids.triangles[-1, 0], 0]
+
+
 def test_default_layout_needs_ict_topology(face):
     small = Dataset(neutral=np.eye(3), faces=[[0, 1, 2]], uv=np.zeros((3, 2)), face_uv=[[0, 1, 2]],
                     shapes=np.ones((1, 3, 3)), names=("s",))

@@ -3,7 +3,8 @@
 The default layout imitates what a capture team paints on an actor: markers spread evenly over the
 narrow face area, none on the eyelids (a blink would hide them and they would track the lid, not the
 face) and none inside the lips (the inner lip surface disappears into the mouth and is not seen by
-the cameras when the lips close).
+the cameras when the lips close). Optionally one marker more on each upper lid: then the solve sees
+the lids, which no other marker does (``default_layout(eyelid_markers=True)``).
 """
 
 from __future__ import annotations
@@ -171,7 +172,8 @@ def _farthest_vertices(points: np.ndarray, count: int, first: int) -> np.ndarray
     return np.array(chosen, dtype=np.int64)
 
 
-def default_layout(face_or_dataset=None, *, count: int = DEFAULT_MARKER_COUNT) -> BundleLayout:
+def default_layout(face_or_dataset=None, *, count: int = DEFAULT_MARKER_COUNT,
+                   eyelid_markers: bool = False) -> BundleLayout:
     """The default marker layout on the ICT face.
 
     ``count`` vertices of the narrow face area, chosen by farthest-point sampling (Euclidean, on the
@@ -189,7 +191,11 @@ def default_layout(face_or_dataset=None, *, count: int = DEFAULT_MARKER_COUNT) -
     face_or_dataset : IctFace or Dataset, optional
         Whose neutral the spacing is measured on; must have the ICT topology. Defaults to the ICT face.
     count : int
-        Number of markers.
+        Number of markers spread over the face.
+    eyelid_markers : bool
+        Also one marker on each upper lid, ``eyelid_L_01`` and ``eyelid_R_01`` after the ``count``
+        others (which stay as they are): the vertex that eyeBlink_L or eyeBlink_R moves most. The
+        dataset's full blink closes the lid by 9 mm and moves no other marker by more than 0.27 mm.
 
     Returns
     -------
@@ -240,6 +246,11 @@ def default_layout(face_or_dataset=None, *, count: int = DEFAULT_MARKER_COUNT) -
         counters[labels[i]] = counters.get(labels[i], 0) + 1
         names.append(f"{labels[i]}_{counters[labels[i]]:02d}")
         vertices.append(int(chosen[i]))
+    if eyelid_markers:
+        for side in ("L", "R"):
+            moved = np.linalg.norm(ict.expression(f"eyeBlink_{side}")[:region], axis=1)
+            names.append(f"eyelid_{side}_01")
+            vertices.append(int(np.argmax(moved)))
     return BundleLayout.from_vertices(names, np.array(vertices, dtype=np.int64))
 
 
