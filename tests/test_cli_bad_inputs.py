@@ -105,6 +105,16 @@ def test_a_missing_option_names_the_subcommand(run_lgi, command):
     assert "COMMAND" not in line, line
 
 
+def test_a_value_that_looks_like_an_option_says_how_to_write_it(small_index, index_path, tmp_path, run_lgi):
+    """``--noise-mm -1,2``: argparse reads the value as an option; the line says to write ``--noise-mm=-1,2``,
+    and that form is then refused for what it is, a negative noise."""
+    take = _take(small_index, tmp_path)
+    argv = ["solve", "--index", index_path, "--markers", take, "--out", tmp_path / "r.npz"]
+    _refused(run_lgi, argv + ["--noise-mm", "-1,2"], "--noise-mm", "--option=VALUE")
+    line = _refused(run_lgi, argv + ["--noise-mm=-1,2"], "--noise-mm")
+    assert "--option=VALUE" not in line and not (tmp_path / "r.npz").exists()
+
+
 def test_zero_byte_markers_file_is_one_line_naming_it(index_path, tmp_path, run_lgi):
     empty = tmp_path / "empty.npz"
     empty.write_bytes(b"")

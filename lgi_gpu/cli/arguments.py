@@ -16,6 +16,9 @@ class LgiArgumentParser(argparse.ArgumentParser):
     """An ArgumentParser whose errors are one line (no usage block), exit status 2."""
 
     def error(self, message):  # noqa: D401 - argparse's hook
+        if message.endswith("expected one argument"):
+            # argparse takes a value such as "-1,2" for an option, and says only that the value is missing.
+            message += "; a value that starts with '-' is written --option=VALUE"
         self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
 
 
