@@ -96,11 +96,11 @@ def _solve_must_not_run(monkeypatch):
         monkeypatch.setattr(module, "solve", refuse)
 
 
-# ------------------------------------------------------------------------------------- marker files
+# ------------------------------------------------------------------------------------ options
 
 @pytest.mark.parametrize("command", ["solve", "build", "batch"])
-def test_a_missing_option_names_the_subcommand(run_lgi, command):
-    """The refusal and its pointer to help name ``lgi COMMAND``, as the user typed it."""
+def test_an_unknown_option_names_the_subcommand(run_lgi, command):
+    """The refusal and its pointer to help name ``lgi COMMAND`` as typed, not the top-level usage."""
     line = _refused(run_lgi, [command, "--no-such-option"], f"lgi {command}: error:", f"see lgi {command} --help")
     assert "COMMAND" not in line, line
 
@@ -114,6 +114,8 @@ def test_a_value_that_looks_like_an_option_says_how_to_write_it(small_index, ind
     line = _refused(run_lgi, argv + ["--noise-mm=-1,2"], "--noise-mm")
     assert "--option=VALUE" not in line and not (tmp_path / "r.npz").exists()
 
+
+# ------------------------------------------------------------------------------------- marker files
 
 def test_zero_byte_markers_file_is_one_line_naming_it(index_path, tmp_path, run_lgi):
     empty = tmp_path / "empty.npz"

@@ -82,7 +82,7 @@ def test_default_layout_names_and_determinism(layout, face):
 
 def test_eyelid_markers_add_one_on_each_upper_lid(layout, face):
     """The option appends two markers, each where its side's blink moves the lid most, on the upper
-    lid (above the eye's corners), and leaves the other markers as they were."""
+    lid (above the lid region's median height), and leaves the other markers as they were."""
     with_lids = default_layout(face, eyelid_markers=True)
     assert with_lids.names[:-2] == layout.names and np.array_equal(with_lids.triangles[:-2], layout.triangles)
     assert with_lids.names[-2:] == ("eyelid_L_01", "eyelid_R_01")
