@@ -151,6 +151,17 @@ def test_bad_npz_names_the_file(tmp_path):
         read_markers(path)
 
 
+def test_infinite_samples_name_the_first_and_say_to_write_nan(tmp_path):
+    path = tmp_path / "take.npz"
+    markers = np.zeros((4, 2, 3))
+    markers[2, 1, 0] = np.inf
+    markers[3, 0, 2] = -np.inf
+    np.savez(path, markers=markers, names=np.array(["a", "b"]))
+    with pytest.raises(ValueError, match=r"take\.npz: 2 marker samples hold infinite coordinates "
+                                         r"\(first: frame 2, marker 'b'\); write them as NaN"):
+        read_take(path)
+
+
 def test_write_rejects_bad_input(tmp_path):
     with pytest.raises(ValueError, match=r"x\.csv.*2 names for 3 markers"):
         write_markers(tmp_path / "x.csv", np.zeros((2, 3, 3)), ["a", "b"])

@@ -555,8 +555,11 @@ def read_take(path, *, bundle_names=None, mapping=None, units: str | None = None
         if column is not None:
             markers[:, j] = xyz[:, column] * scale
     markers[np.isnan(markers).any(axis=2)] = np.nan
-    if np.isinf(markers).any():
-        raise ValueError(f"{source}: the take holds infinite coordinates")
+    infinite = np.isinf(markers).any(axis=2)
+    if infinite.any():
+        frame, marker = np.argwhere(infinite)[0]
+        raise ValueError(f"{source}: {int(infinite.sum())} marker samples hold infinite coordinates (first: "
+                         f"frame {frame}, marker {bundle_names[marker]!r}); write them as NaN, a missing marker")
     if np.isnan(markers).all():
         raise ValueError(f"{source}: every marker sample of the take is missing")
     if reference is not None:
