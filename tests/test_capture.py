@@ -197,6 +197,9 @@ def test_read_take_errors(c3d_take, layout, tmp_path):
     (tmp_path / "bad.trc").write_text("hello\n")
     with pytest.raises(ValueError, match=r"bad\.trc: not a TRC"):
         takes.read_take(tmp_path / "bad.trc", bundle_names=["a"])
+    (tmp_path / "noise.trc").write_bytes(bytes(range(256)) * 4)   # not text: the TRC check says so
+    with pytest.raises(ValueError, match=r"noise\.trc: not a TRC"):
+        takes.read_take(tmp_path / "noise.trc", bundle_names=["a"])
     (tmp_path / "map.json").write_text("{oops")
     with pytest.raises(ValueError, match=r"map\.json: not valid JSON"):
         takes.read_take(path, bundle_names=layout.names, mapping=tmp_path / "map.json")
@@ -460,3 +463,16 @@ def test_report_takes_a_take_file(c3d_take, index_file, tmp_path, capsys):
     code = main(["report", "--index", str(index_path), "--take", str(path), "--mapping", str(mapping_path),
                  "--out", str(tmp_path / "r3")])
     assert code == 2 and "--stabilise" in capsys.readouterr().err
+
+
+def test_a_windows_code_page_export_is_read(tmp_path):
+    """A TRC or CSV whose labels are in Latin-1 (a Windows exporter's code page) reads as UTF-8 would."""
+    trc = ("PathFileType\t4\t(X/Y/Z)\ttake.trc\n"
+           "DataRate\tCameraRate\tNumFrames\tNumMarkers\tUnits\n30\t30\t2\t1\tmm\n"
+           "Frame#\tTime\tl\u00e8vre\t\t\n\t\tX1\tY1\tZ1\n1\t0\t1\t2\t3\n2\t0.033\t4\t5\t6\n")
+    (tmp_path / "take.trc").write_bytes(trc.encode("latin-1"))
+    (tmp_path / "take.csv").write_bytes("frame,l\u00e8vre_x,l\u00e8vre_y,l\u00e8vre_z\n0,1,2,3\n1,4,5,6\n"
+                                        .encode("latin-1"))
+    for name in ("take.trc", "take.csv"):
+        take = takes.read_take(tmp_path / name, bundle_names=["l\u00e8vre"], units="mm", dataset_units="mm")
+        np.testing.assert_array_equal(take.markers[:, 0], [[1, 2, 3], [4, 5, 6]])

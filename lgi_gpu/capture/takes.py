@@ -149,11 +149,24 @@ def _read_c3d(path: Path) -> tuple[np.ndarray, list[str], float, str | None]:
     return xyz, labels, rate, units
 
 
-def _read_trc(path: Path) -> tuple[np.ndarray, list[str], float | None, str | None]:
+def _read_export_text(path: Path, what: str) -> str:
+    """The text of a capture system's export: UTF-8 (with or without a BOM), else Latin-1.
+
+    Windows exporters write labels in the system's code page; Latin-1 decodes any byte, so a file
+    that is not text at all reaches the format's own check, which says what the file lacks.
+    """
     try:
-        lines = path.read_text(encoding="utf-8-sig").splitlines()
-    except (OSError, UnicodeDecodeError) as exc:
-        raise ValueError(f"{path}: cannot read TRC file: {exc}") from None
+        data = path.read_bytes()
+    except OSError as exc:
+        raise ValueError(f"{path}: cannot read {what}: {exc.strerror or exc}") from None
+    try:
+        return data.decode("utf-8-sig")
+    except UnicodeDecodeError:
+        return data.decode("latin-1")
+
+
+def _read_trc(path: Path) -> tuple[np.ndarray, list[str], float | None, str | None]:
+    lines = _read_export_text(path, "TRC file").splitlines()
     if len(lines) < 5 or not lines[0].startswith("PathFileType"):
         raise ValueError(f"{path}: not a TRC file (the first line must start with 'PathFileType')")
     keys = [k.strip() for k in lines[1].split("\t")]
@@ -207,11 +220,7 @@ _AXIS_COLUMN = re.compile(r"^(?P<label>.+?)[_.: ](?P<axis>[xyzXYZ])$")
 
 
 def _read_csv(path: Path) -> tuple[np.ndarray, list[str], float | None, str | None]:
-    try:
-        text = path.read_text(encoding="utf-8-sig")
-    except (OSError, UnicodeDecodeError) as exc:
-        raise ValueError(f"{path}: cannot read marker CSV: {exc}") from None
-    lines = text.splitlines()
+    lines = _read_export_text(path, "marker CSV").splitlines()
     meta: dict[str, str] = {}
     start = 0
     while start < len(lines) and (lines[start].startswith("#") or not lines[start].strip()):
@@ -329,10 +338,7 @@ def read_mapping(path) -> dict[str, str | None]:
     ignores the label.
     """
     path = Path(path)
-    try:
-        text = path.read_text(encoding="utf-8-sig")
-    except (OSError, UnicodeDecodeError) as exc:
-        raise ValueError(f"{path}: cannot read marker mapping: {exc}") from None
+    text = _read_export_text(path, "marker mapping")
     mapping: dict[str, str | None] = {}
 
     def add(label, bundle, where):
