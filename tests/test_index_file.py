@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import pickle
 import zipfile
 from dataclasses import fields
 
@@ -70,10 +71,18 @@ def test_not_an_index_and_missing_file(tmp_path):
         load_index(other)
     with pytest.raises(IndexFileError, match="does not exist"):
         load_index(tmp_path / "nope.npz")
+    # Not a zip at all: text, a .npy array (np.load would hand back an array) and a pickle (np.load's own
+    # refusal would suggest loading it unsafely) are each called what they are not, with what to do.
     text = tmp_path / "text.npz"
     text.write_text("hello")
-    with pytest.raises(IndexFileError, match="truncated or corrupt"):
-        load_index(text)
+    array = tmp_path / "array.npz"
+    with open(array, "wb") as stream:
+        np.save(stream, np.zeros(3))
+    pickled = tmp_path / "pickled.npz"
+    pickled.write_bytes(pickle.dumps({"neutral": [0.0]}))
+    for path in (text, array, pickled):
+        with pytest.raises(IndexFileError, match=r"not an lgi_gpu index file \(not an NPZ archive\): build one"):
+            load_index(path)
 
 
 def test_other_format_version_is_refused(small_index, tmp_path):

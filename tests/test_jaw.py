@@ -330,3 +330,24 @@ def test_truncated_or_foreign_index_set_is_refused(grid_case, tmp_path):
         load_index_set(plain)
     with pytest.raises(IndexFileError, match="does not exist"):
         load_index_set(tmp_path / "nope.npz")
+
+
+def test_a_rig_npz_reads_back_and_what_is_not_one_is_named(factories, tmp_path):
+    neutral, *_ = factories.grid_mesh()
+    rig = grid_rig(neutral)
+    path = tmp_path / "rig.npz"
+    np.savez(path, origin=rig.origin, axis=rig.axis, skin_weights=rig.skin_weights, translation=True)
+    back = JawRig.read_npz(path)
+    np.testing.assert_array_equal(back.skin_weights, rig.skin_weights)
+    np.testing.assert_allclose(back.axis, rig.axis)
+    assert back.translation and back.n_params == 4
+    np.savez(path, origin=rig.origin, axis=rig.axis)
+    with pytest.raises(ValueError, match=r"rig\.npz: a rig NPZ needs keys .* lacks \['skin_weights'\]"):
+        JawRig.read_npz(path)
+    np.savez(path, origin=rig.origin, axis=np.zeros(3), skin_weights=rig.skin_weights)
+    with pytest.raises(ValueError, match=r"rig\.npz: axis must be a finite non-zero vector"):
+        JawRig.read_npz(path)
+    with open(path, "wb") as stream:   # a .npy array, which np.load would hand back as one
+        np.save(stream, rig.skin_weights)
+    with pytest.raises(ValueError, match=r"rig\.npz: not a rig NPZ \(not an NPZ archive\)"):
+        JawRig.read_npz(path)

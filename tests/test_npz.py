@@ -41,3 +41,21 @@ def test_write_npz_names_the_file_and_publishes_nothing_on_refusal(tmp_path):
     with pytest.raises(ValueError, match=r"result\.npz.*'labels'"):
         write_npz(target, vertices=np.zeros((2, 3), np.float32), labels=np.array([None, 1], dtype=object))
     assert list(tmp_path.iterdir()) == []  # no target, no temporary file
+
+
+def test_is_npz_archive_tells_an_archive_from_what_np_load_would_misread(tmp_path):
+    from lgi_gpu.io.npz import is_npz_archive
+
+    archive, empty_archive = tmp_path / "a.npz", tmp_path / "empty.npz"
+    np.savez(archive, x=np.zeros(3))
+    np.savez(empty_archive)
+    truncated = tmp_path / "cut.npz"
+    truncated.write_bytes(archive.read_bytes()[:40])   # a reader then says truncated, not "not an archive"
+    array, pickled, text, nothing = (tmp_path / name for name in ("x.npz", "p.npz", "t.npz", "0.npz"))
+    with open(array, "wb") as stream:
+        np.save(stream, np.zeros(3))
+    pickled.write_bytes(b"\x80\x04\x95" + bytes(20))   # a pickle's protocol-4 opening
+    text.write_text("vertices")
+    nothing.write_bytes(b"")
+    assert [is_npz_archive(p) for p in (archive, empty_archive, truncated)] == [True, True, True]
+    assert [is_npz_archive(p) for p in (array, pickled, text, nothing)] == [False, False, False, False]

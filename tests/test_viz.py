@@ -119,6 +119,38 @@ def test_lgi_render_rejects_bad_inputs(small_take, tmp_path, capsys):
     assert "ground truth" in capsys.readouterr().err
     assert main(base + ["--result", str(folder / "result.npz"), "--frames", "50:60"]) == 2
     assert "selects no frame" in capsys.readouterr().err
+    # A .npy array or a pickle under an .npz name is called what it is not (np.load would return an array
+    # for the one and suggest loading the other unsafely).
+    not_npz = tmp_path / "array.npz"
+    with open(not_npz, "wb") as stream:
+        np.save(stream, np.zeros((FRAMES, 3, 3)))
+    assert main(base + ["--result", str(not_npz)]) == 2
+    assert "not an lgi result (not an NPZ archive)" in capsys.readouterr().err
+    assert main(base + ["--result", str(folder / "result.npz"), "--truth", str(not_npz), "--heatmap"]) == 2
+    assert "not a ground-truth NPZ (not an NPZ archive)" in capsys.readouterr().err
+
+
+def test_read_truth_takes_vertices_or_the_only_member_and_refuses_the_rest(tmp_path):
+    from lgi_gpu.viz.render import read_truth
+
+    vertices = np.arange(24, dtype=np.float32).reshape(2, 4, 3)
+    np.savez(tmp_path / "named.npz", vertices=vertices, other=np.zeros(2))
+    np.savez(tmp_path / "only.npz", truth=vertices)
+    for name in ("named.npz", "only.npz"):
+        np.testing.assert_array_equal(read_truth(tmp_path / name), vertices)
+    np.savez(tmp_path / "two.npz", a=vertices, b=vertices)
+    with pytest.raises(ValueError, match=r"two\.npz: a ground-truth NPZ needs a 'vertices' member"):
+        read_truth(tmp_path / "two.npz")
+    np.savez(tmp_path / "flat.npz", vertices=vertices.reshape(2, 12))
+    with pytest.raises(ValueError, match=r"flat\.npz: ground truth must be finite \(F, V, 3\)"):
+        read_truth(tmp_path / "flat.npz")
+    bad = vertices.copy()
+    bad[1, 2, 0] = np.nan
+    np.savez(tmp_path / "nan.npz", vertices=bad)
+    with pytest.raises(ValueError, match=r"nan\.npz: ground truth must be finite"):
+        read_truth(tmp_path / "nan.npz")
+    with pytest.raises(ValueError, match="does not exist"):
+        read_truth(tmp_path / "missing.npz")
 
 
 # ------------------------------------------------------------------------------------------ report

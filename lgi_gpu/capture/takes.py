@@ -38,6 +38,7 @@ from pathlib import Path
 import numpy as np
 
 from lgi_gpu.io.export import write_bytes
+from lgi_gpu.io.npz import is_npz_archive
 
 __all__ = ["Take", "read_take", "read_take_for_index", "markers_to_skin", "read_mapping", "unit_scale", "check_plausible",
            "write_trc", "UNITS_IN_METRES", "MARKER_SUFFIXES", "DATASET_UNITS"]
@@ -286,13 +287,12 @@ def _check_npz_archive(path: Path) -> None:
     would read anything else as a pickle, and an empty file as an EOFError."""
     try:
         size = path.stat().st_size
-        with open(path, "rb") as stream:
-            head = stream.read(4)
+        is_zip = is_npz_archive(path)
     except OSError as exc:
         raise ValueError(f"{path}: cannot read the markers file ({exc.strerror or exc})") from None
     if size == 0:
         raise ValueError(f"{path}: not a markers file: it is empty (0 bytes)")
-    if head not in (b"PK\x03\x04", b"PK\x05\x06") or not zipfile.is_zipfile(path):
+    if not is_zip or not zipfile.is_zipfile(path):
         raise ValueError(f"{path}: not a markers file: not an NPZ archive (keys 'markers' and 'names')")
 
 

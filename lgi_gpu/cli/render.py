@@ -16,6 +16,7 @@ from lgi_gpu.viz.render import (
     frame_selection,
     per_vertex_errors_mm,
     read_result,
+    read_truth,
     render_panels,
     write_png,
     write_video,
@@ -46,9 +47,7 @@ def cmd_render(args) -> int:
 
     truth = None
     if args.truth:
-        with np.load(args.truth, allow_pickle=False) as data:
-            key = "vertices" if "vertices" in data.files else data.files[0]
-            truth = np.asarray(data[key])
+        truth = read_truth(args.truth)
     elif args.truth_take:
         take = m.embedded_take(index, args.truth_take, frames=n_frames, start=args.truth_start)
         truth = take.truth

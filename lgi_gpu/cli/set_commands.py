@@ -46,12 +46,7 @@ def _rig(spec: str, dataset):
     path = Path(spec)
     if not path.is_file():
         raise ValueError(f"--rig {spec!r} is neither 'actor' nor a rig NPZ file")
-    with np.load(path, allow_pickle=False) as data:
-        missing = [k for k in ("origin", "axis", "skin_weights") if k not in data.files]
-        if missing:
-            raise ValueError(f"{path}: a rig NPZ needs keys origin, axis, skin_weights; lacks {missing}")
-        translation = bool(data["translation"]) if "translation" in data.files else False
-        return JawRig(data["origin"], data["axis"], data["skin_weights"], translation=translation)
+    return JawRig.read_npz(path)   # build_jaw_index checks its vertex count against the dataset's
 
 
 def _with_tags(dataset, path: str):

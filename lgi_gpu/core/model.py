@@ -12,6 +12,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from lgi_gpu.io.npz import is_npz_archive
+
 __all__ = ["Dataset", "BundleLayout", "SolveResult", "JawRig", "fingerprint_arrays"]
 
 
@@ -411,6 +413,30 @@ class JawRig:
     def from_actor(cls, actor, *, translation: bool = False) -> "JawRig":
         """The hinge of an :class:`lgi_gpu.datasets.ict.ActorFace` (its ground truth jaw, angle = parameter)."""
         return cls(actor.jaw_hinge_origin, actor.jaw_hinge_axis, actor.jaw_skin_weights, translation=translation)
+
+    @classmethod
+    def read_npz(cls, path) -> "JawRig":
+        """A rig saved as an NPZ of ``origin``, ``axis``, ``skin_weights`` and optionally ``translation``.
+
+        Raises
+        ------
+        ValueError
+            Naming the file: not an NPZ archive, a member missing, or values the rig refuses.
+        """
+        if not is_npz_archive(path):
+            raise ValueError(f"{path}: not a rig NPZ (not an NPZ archive); save origin, axis and skin_weights "
+                             "with np.savez")
+        try:
+            with open(path, "rb") as stream, np.load(stream, allow_pickle=False) as data:
+                missing = [k for k in ("origin", "axis", "skin_weights") if k not in data.files]
+                if missing:
+                    raise ValueError(f"a rig NPZ needs keys origin, axis, skin_weights; lacks {missing}")
+                translation = bool(data["translation"]) if "translation" in data.files else False
+                return cls(data["origin"], data["axis"], data["skin_weights"], translation=translation)
+        except ValueError as exc:
+            raise ValueError(f"{path}: {exc}") from None
+        except Exception as exc:   # a corrupt archive raises zipfile, zlib or EOF errors
+            raise ValueError(f"{path}: not a readable rig NPZ ({type(exc).__name__}: {exc})") from None
 
     @property
     def n_params(self) -> int:

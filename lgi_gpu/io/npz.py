@@ -13,7 +13,7 @@ from typing import BinaryIO
 
 import numpy as np
 
-__all__ = ["write_npz_stream"]
+__all__ = ["is_npz_archive", "write_npz_stream"]
 
 
 def write_npz_stream(stream: BinaryIO, arrays: dict) -> None:
@@ -34,3 +34,22 @@ def write_npz_stream(stream: BinaryIO, arrays: dict) -> None:
             archive.compression = zipfile.ZIP_STORED if value.dtype.kind in "fc" else zipfile.ZIP_DEFLATED
             with archive.open(f"{name}.npy", "w", force_zip64=True) as member:
                 np.lib.format.write_array(member, value, allow_pickle=False)
+
+
+_ZIP_MAGICS = (b"PK\x03\x04", b"PK\x05\x06")   # a zip's first entry, or an empty zip
+
+
+def is_npz_archive(path) -> bool:
+    """Whether the file at ``path`` starts as a ZIP archive does (an ``.npz`` is one), before numpy sees it.
+
+    ``np.load`` hands back an array for a ``.npy`` file, and refuses a pickle with advice to load it
+    unsafely; a reader asks this first to say instead what the file is not. A truncated archive still
+    starts as one: ``np.load`` then fails on it, and the reader says it is truncated or corrupt.
+
+    Raises
+    ------
+    OSError
+        The file cannot be read.
+    """
+    with open(path, "rb") as stream:
+        return stream.read(4) in _ZIP_MAGICS

@@ -42,7 +42,7 @@ from lgi_gpu.core.pipeline import SolveParams, build_index, prepare_frame_solves
 from lgi_gpu.datasets.ict import default_dataset
 from lgi_gpu.datasets.layouts import default_layout
 from lgi_gpu.viz import methods as m
-from lgi_gpu.viz.render import Camera, read_result
+from lgi_gpu.viz.render import Camera, read_result, read_truth
 
 __all__ = ["PreviewSession", "PreviewServer",]
 
@@ -423,8 +423,7 @@ def session_from_args(args) -> PreviewSession:
         markers = read_take_for_index(index, args.markers).markers
         truth = None
         if args.truth:
-            with np.load(args.truth, allow_pickle=False) as data:
-                truth = data["vertices"] if "vertices" in data.files else data[data.files[0]]
+            truth = read_truth(args.truth)
         name = str(args.markers)
         first = 0
         fps = args.fps or 30.0

@@ -17,6 +17,8 @@ from pathlib import Path
 
 import numpy as np
 
+from lgi_gpu.io.npz import is_npz_archive
+
 
 class RenderError(ValueError):
     """No headless OpenGL context could be made (a missing EGL driver)."""
@@ -455,6 +457,8 @@ def read_result(path) -> dict:
     path = Path(path)
     if not path.is_file():
         raise ValueError(f"result file {str(path)!r} does not exist")
+    if not is_npz_archive(path):
+        raise ValueError(f"{path}: not an lgi result (not an NPZ archive); write one with `lgi solve`")
     try:
         with open(path, "rb") as stream, np.load(stream, allow_pickle=False) as data:
             result = {k: data[k] for k in data.files}
@@ -463,6 +467,37 @@ def read_result(path) -> dict:
     if "vertices" not in result or result["vertices"].ndim != 3:
         raise ValueError(f"{path}: not an lgi result (no (F, V, 3) 'vertices'); write one with `lgi solve`")
     return result
+
+
+def read_truth(path) -> np.ndarray:
+    """Ground-truth vertices from an NPZ: its ``vertices`` member, else its only member.
+
+    Returns
+    -------
+    (F, V, 3) float array
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise ValueError(f"ground-truth file {str(path)!r} does not exist")
+    if not is_npz_archive(path):
+        raise ValueError(f"{path}: not a ground-truth NPZ (not an NPZ archive); save (F, V, 3) 'vertices' with np.savez")
+    try:
+        with open(path, "rb") as stream, np.load(stream, allow_pickle=False) as data:
+            if "vertices" in data.files:
+                truth = np.asarray(data["vertices"])
+            elif len(data.files) == 1:
+                truth = np.asarray(data[data.files[0]])
+            else:
+                raise ValueError(f"{path}: a ground-truth NPZ needs a 'vertices' member; has {sorted(data.files)}")
+    except ValueError as exc:
+        if str(path) in str(exc):
+            raise
+        raise ValueError(f"{path}: not a readable ground-truth NPZ ({exc})") from None
+    except Exception as exc:   # a corrupt archive raises zipfile, zlib or EOF errors
+        raise ValueError(f"{path}: not a readable ground-truth NPZ ({type(exc).__name__}: {exc})") from None
+    if truth.ndim != 3 or truth.shape[-1] != 3 or truth.dtype.kind not in "fiu" or not np.isfinite(truth).all():
+        raise ValueError(f"{path}: ground truth must be finite (F, V, 3) vertices, got {truth.dtype} {truth.shape}")
+    return truth
 
 
 def per_vertex_errors_mm(pred: np.ndarray, truth: np.ndarray, units_per_mm: float = 0.1) -> np.ndarray:
