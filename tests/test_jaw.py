@@ -351,3 +351,21 @@ def test_a_rig_npz_reads_back_and_what_is_not_one_is_named(factories, tmp_path):
         np.save(stream, rig.skin_weights)
     with pytest.raises(ValueError, match=r"rig\.npz: not a rig NPZ \(not an NPZ archive\)"):
         JawRig.read_npz(path)
+
+
+def test_jaw_parameters_per_frame_are_read_or_refused_naming_the_file(tmp_path):
+    from lgi_gpu.cli.set_commands import read_jaw_parameters
+
+    (tmp_path / "jaw.txt").write_text("0.1\n0.25\n")
+    np.testing.assert_array_equal(read_jaw_parameters(str(tmp_path / "jaw.txt")), [0.1, 0.25])
+    np.save(tmp_path / "jaw.npy", np.array([[0.1, 0.0, 0.2, 0.0]]))
+    assert read_jaw_parameters(str(tmp_path / "jaw.npy")).shape == (1, 4)
+    (tmp_path / "word.txt").write_text("0.1\nopen\n")
+    np.savez(tmp_path / "zip.npz", a=np.zeros(2))
+    (tmp_path / "zip.npz").rename(tmp_path / "zip.npy")   # an archive under a .npy name
+    (tmp_path / "nan.txt").write_text("0.1\nnan\n")
+    for name, reason in [("word.txt", "not jaw parameters"), ("zip.npy", "an NPZ archive, not a .npy array"),
+                         ("nan.txt", "must be finite"), ("missing.txt", "no such file")]:
+        with pytest.raises(ValueError, match=rf"--jaw '.*{name}': .*{reason}") as info:
+            read_jaw_parameters(str(tmp_path / name))
+        assert "\n" not in str(info.value)

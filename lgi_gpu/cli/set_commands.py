@@ -141,6 +141,27 @@ def _per_frame(path: str, n_frames: int, what: str) -> list[str]:
     return text
 
 
+def read_jaw_parameters(path: str) -> np.ndarray:
+    """``--jaw``: the jaw's parameters per frame from a text file (a line a frame) or a ``.npy`` array."""
+    source = Path(path)
+    if not source.is_file():
+        raise ValueError(f"--jaw {path!r}: no such file")
+    how = "write a line per frame (the angle, then the slide if the rig has one), or a .npy array"
+    try:
+        if source.suffix.lower() == ".npy":
+            jaw = np.load(source, allow_pickle=False)
+            if not isinstance(jaw, np.ndarray):   # np.load opens a zip, whatever its name, as an NpzFile
+                jaw.close()
+                raise ValueError("an NPZ archive, not a .npy array")
+        else:
+            jaw = np.loadtxt(source, ndmin=1)
+    except (ValueError, OSError, EOFError) as exc:
+        raise ValueError(f"--jaw {path!r}: not jaw parameters ({exc}); {how}") from None
+    if jaw.dtype.kind not in "fiu" or jaw.ndim > 2 or not np.isfinite(jaw).all():
+        raise ValueError(f"--jaw {path!r}: jaw parameters must be finite numbers, got {jaw.dtype} {jaw.shape}; {how}")
+    return jaw.astype(np.float64)
+
+
 def _set_proxy(index_set):
     """What the take reader and stabiliser read of an index: rest bundle points of every shape, and
     where the markers sit relative to them."""
@@ -214,7 +235,7 @@ def cmd_solve_set(args) -> int:
 
         given = None
         if args.jaw:
-            given = np.loadtxt(args.jaw, ndmin=1) if not args.jaw.endswith(".npy") else np.load(args.jaw)
+            given = read_jaw_parameters(args.jaw)
         solved = solve_jaw_detailed(index_set, markers, jaw=given, backend=args.backend, params=params,
                                     vertices=blend)
         result, jaw, blender = solved.result, solved.jaw, index_set.blender()
