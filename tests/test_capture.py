@@ -466,13 +466,15 @@ def test_report_takes_a_take_file(c3d_take, index_file, tmp_path, capsys):
 
 
 def test_a_windows_code_page_export_is_read(tmp_path):
-    """A TRC or CSV whose labels are in Latin-1 (a Windows exporter's code page) reads as UTF-8 would."""
+    """A TRC or CSV whose labels are in Latin-1 (a Windows exporter's code page), with CRLF line ends or not,
+    reads as UTF-8 would."""
     trc = ("PathFileType\t4\t(X/Y/Z)\ttake.trc\n"
            "DataRate\tCameraRate\tNumFrames\tNumMarkers\tUnits\n30\t30\t2\t1\tmm\n"
            "Frame#\tTime\tl\u00e8vre\t\t\n\t\tX1\tY1\tZ1\n1\t0\t1\t2\t3\n2\t0.033\t4\t5\t6\n")
     (tmp_path / "take.trc").write_bytes(trc.encode("latin-1"))
     (tmp_path / "take.csv").write_bytes("frame,l\u00e8vre_x,l\u00e8vre_y,l\u00e8vre_z\n0,1,2,3\n1,4,5,6\n"
                                         .encode("latin-1"))
-    for name in ("take.trc", "take.csv"):
+    (tmp_path / "crlf.csv").write_bytes((tmp_path / "take.csv").read_bytes().replace(b"\n", b"\r\n"))
+    for name in ("take.trc", "take.csv", "crlf.csv"):
         take = takes.read_take(tmp_path / name, bundle_names=["l\u00e8vre"], units="mm", dataset_units="mm")
         np.testing.assert_array_equal(take.markers[:, 0], [[1, 2, 3], [4, 5, 6]])

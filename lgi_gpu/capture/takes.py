@@ -151,7 +151,7 @@ def _read_c3d(path: Path) -> tuple[np.ndarray, list[str], float, str | None]:
 
 
 def _read_export_text(path: Path, what: str) -> str:
-    """The text of a capture system's export: UTF-8 (with or without a BOM), else Latin-1.
+    """The text of a capture system's export: UTF-8 (with or without a BOM), else Latin-1; newlines as ``\\n``.
 
     Windows exporters write labels in the system's code page; Latin-1 decodes any byte, so a file
     that is not text at all reaches the format's own check, which says what the file lacks.
@@ -161,9 +161,10 @@ def _read_export_text(path: Path, what: str) -> str:
     except OSError as exc:
         raise ValueError(f"{path}: cannot read {what}: {exc.strerror or exc}") from None
     try:
-        return data.decode("utf-8-sig")
+        text = data.decode("utf-8-sig")
     except UnicodeDecodeError:
-        return data.decode("latin-1")
+        text = data.decode("latin-1")
+    return text.replace("\r\n", "\n").replace("\r", "\n")   # universal newlines, as read_text gives
 
 
 def _read_trc(path: Path) -> tuple[np.ndarray, list[str], float | None, str | None]:
@@ -229,7 +230,10 @@ def _read_csv(path: Path) -> tuple[np.ndarray, list[str], float | None, str | No
         if match:
             meta[match.group(1).lower()] = match.group(2)
         start += 1
-    rows = list(csv.reader(io.StringIO("\n".join(lines[start:]))))
+    try:
+        rows = list(csv.reader(io.StringIO("\n".join(lines[start:]))))
+    except csv.Error as exc:
+        raise ValueError(f"{path}: not a marker CSV ({exc})") from None
     if not rows:
         raise ValueError(f"{path}: empty marker CSV; expected a header frame,<label>_x,<label>_y,<label>_z,...")
     header = [h.strip() for h in rows[0]]
@@ -338,7 +342,10 @@ def read_mapping(path) -> dict[str, str | None]:
     ignores the label.
     """
     path = Path(path)
-    text = _read_export_text(path, "marker mapping")
+    try:   # written by hand or by a script: UTF-8, as JSON is
+        text = path.read_text(encoding="utf-8-sig")
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ValueError(f"{path}: cannot read marker mapping: {exc}; write it as UTF-8 text") from None
     mapping: dict[str, str | None] = {}
 
     def add(label, bundle, where):
@@ -368,7 +375,12 @@ def read_mapping(path) -> dict[str, str | None]:
         else:
             raise ValueError(f"{path}: a mapping is a JSON object or list, got {type(data).__name__}")
     else:
-        for number, row in enumerate(csv.reader(io.StringIO(text)), start=1):
+        try:
+            rows = list(csv.reader(io.StringIO(text)))
+        except csv.Error as exc:
+            raise ValueError(f"{path}: not a marker mapping CSV ({exc}); write a line 'label,bundle' per marker") \
+                from None
+        for number, row in enumerate(rows, start=1):
             if not row or all(not c.strip() for c in row) or row[0].lstrip().startswith("#"):
                 continue
             if len(row) not in (1, 2):
