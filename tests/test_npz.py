@@ -59,3 +59,28 @@ def test_is_npz_archive_tells_an_archive_from_what_np_load_would_misread(tmp_pat
     nothing.write_bytes(b"")
     assert [is_npz_archive(p) for p in (archive, empty_archive, truncated)] == [True, True, True]
     assert [is_npz_archive(p) for p in (array, pickled, text, nothing)] == [False, False, False, False]
+
+
+def _with_unknown_zip_version(path):
+    """The archive at ``path`` with its first member's 'version needed to extract' set to 11.9, which
+    zipfile refuses with NotImplementedError (not one of the errors of a cut or garbled zip)."""
+    data = bytearray(path.read_bytes())
+    entry = data.find(b"PK\x01\x02")   # the first central-directory record
+    data[entry + 6] = 119
+    path.write_bytes(bytes(data))
+
+
+def test_an_archive_zipfile_cannot_read_is_a_readers_error_naming_the_file(small_index, tmp_path):
+    from lgi_gpu.capture.takes import read_take
+    from lgi_gpu.core.index import IndexFileError, load_index, save_index
+
+    take = tmp_path / "take.npz"
+    np.savez(take, markers=np.zeros((2, 1, 3)), names=np.array(["a"]))
+    _with_unknown_zip_version(take)
+    with pytest.raises(ValueError, match=r"take\.npz: not a markers file: its NPZ archive is unreadable "
+                                         r"\(NotImplementedError"):
+        read_take(take, bundle_names=["a"])
+    index = save_index(small_index, tmp_path / "index.npz")
+    _with_unknown_zip_version(index)
+    with pytest.raises(IndexFileError, match=r"index\.npz' is truncated or corrupt \(NotImplementedError"):
+        load_index(index)

@@ -79,7 +79,7 @@ from lgi_gpu.core.index import LgiIndex
 from lgi_gpu.core.model import SolveResult, fingerprint_arrays
 from lgi_gpu.core.pipeline import BuildParams, SolveParams, solve
 from lgi_gpu.io.atomic import atomic_open
-from lgi_gpu.io.npz import write_npz_stream
+from lgi_gpu.io.npz import NPZ_READ_ERRORS, write_npz_stream
 from lgi_gpu.stitching.nn_weights import NaturalNeighbourSession
 
 __all__ = ["BatchSettings", "TakeOutcome", "BatchReport", "expand_takes", "output_paths", "overlap_start",
@@ -362,7 +362,7 @@ def finished_output(path, fingerprint: str, n_frames: int) -> bool:
                 return False
             return all(_npz_member_shape(archive, k)[:1] == (n_frames,)
                        for k in ("vertices", "simplex", "weights", "present"))
-    except (zipfile.BadZipFile, OSError, ValueError, KeyError, EOFError):
+    except (*NPZ_READ_ERRORS, ValueError):
         return False
 
 

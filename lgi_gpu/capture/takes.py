@@ -31,14 +31,13 @@ import io
 import json
 import re
 import zipfile
-import zlib
 from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
 
 from lgi_gpu.io.export import write_bytes
-from lgi_gpu.io.npz import is_npz_archive
+from lgi_gpu.io.npz import NPZ_READ_ERRORS, is_npz_archive
 
 __all__ = ["Take", "read_take", "read_take_for_index", "markers_to_skin", "read_mapping", "unit_scale", "check_plausible",
            "write_trc", "UNITS_IN_METRES", "MARKER_SUFFIXES", "DATASET_UNITS"]
@@ -303,7 +302,8 @@ def _check_npz_archive(path: Path) -> None:
 def _read_npz(path: Path) -> tuple[np.ndarray, list[str], float | None, str | None]:
     _check_npz_archive(path)
     try:
-        with np.load(path, allow_pickle=False) as data:
+        # Our own handle: np.load leaks the file it opened when the zip is corrupt.
+        with open(path, "rb") as stream, np.load(stream, allow_pickle=False) as data:
             if "markers" not in data.files or "names" not in data.files:
                 raise ValueError(f"{path}: NPZ must hold keys 'markers' and 'names', has {sorted(data.files)}")
             markers = np.asarray(data["markers"])
@@ -314,7 +314,7 @@ def _read_npz(path: Path) -> tuple[np.ndarray, list[str], float | None, str | No
         if str(path) in str(exc):
             raise
         raise ValueError(f"{path}: not a readable marker NPZ ({exc})") from None
-    except (OSError, EOFError, zipfile.BadZipFile, zlib.error, KeyError) as exc:
+    except NPZ_READ_ERRORS as exc:
         raise ValueError(f"{path}: not a markers file: its NPZ archive is unreadable ({type(exc).__name__}: "
                          f"{exc})") from None
     if markers.dtype.kind not in "fiu":

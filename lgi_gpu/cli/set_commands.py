@@ -29,6 +29,7 @@ from lgi_gpu.core.index import IndexFileError, load_index, validate_index
 from lgi_gpu.core.model import JawRig
 from lgi_gpu.datasets.ict import ActorFace
 from lgi_gpu.io.export import write_npz
+from lgi_gpu.io.npz import NPZ_READ_ERRORS
 from lgi_gpu.variants.rbf import RbfWeightBlend
 from lgi_gpu.variants.smoothing import SmoothingWindow, smooth_solve
 
@@ -183,7 +184,7 @@ def is_index_set_file(path) -> bool:
     try:
         with zipfile.ZipFile(path) as archive:
             return "manifest.npy" in archive.namelist()
-    except (OSError, zipfile.BadZipFile):
+    except NPZ_READ_ERRORS:
         return False
 
 

@@ -9,8 +9,6 @@ from __future__ import annotations
 
 import json
 import os
-import zipfile
-import zlib
 from dataclasses import dataclass, field, fields
 from pathlib import Path
 
@@ -19,7 +17,7 @@ import numpy as np
 from lgi_gpu.core.model import BundleLayout, Dataset
 from lgi_gpu.fallback.index_build import simplex_barycentric_matrices
 from lgi_gpu.io.atomic import atomic_open
-from lgi_gpu.io.npz import is_npz_archive, write_npz_stream
+from lgi_gpu.io.npz import NPZ_READ_ERRORS, is_npz_archive, write_npz_stream
 
 # 2: the stitching weights' Sibson cells are clipped to the UV chart (1 clipped them to a box).
 # 3: bundle_offsets (markers off the marker region); a version-2 file reads as having none.
@@ -285,7 +283,7 @@ def load_index(path: str | os.PathLike, *, dataset_fingerprint: str | None = Non
                 values[f.name] = value
     except IndexFileError:
         raise
-    except (zipfile.BadZipFile, zlib.error, EOFError, OSError, ValueError, KeyError) as exc:
+    except (*NPZ_READ_ERRORS, ValueError) as exc:
         raise IndexFileError(f"index file {str(path)!r} is truncated or corrupt ({type(exc).__name__}: {exc})") from None
     index = LgiIndex(**values)
     validate_index(index, f"index file {str(path)!r}")

@@ -9,11 +9,12 @@ compressed at level 1, as small as level 6 within 5 % and twice as fast.
 from __future__ import annotations
 
 import zipfile
+import zlib
 from typing import BinaryIO
 
 import numpy as np
 
-__all__ = ["is_npz_archive", "write_npz_stream"]
+__all__ = ["NPZ_READ_ERRORS", "is_npz_archive", "write_npz_stream"]
 
 
 def write_npz_stream(stream: BinaryIO, arrays: dict) -> None:
@@ -35,6 +36,11 @@ def write_npz_stream(stream: BinaryIO, arrays: dict) -> None:
             with archive.open(f"{name}.npy", "w", force_zip64=True) as member:
                 np.lib.format.write_array(member, value, allow_pickle=False)
 
+
+# What reading a damaged archive raises besides ValueError: a cut or garbled zip (BadZipFile, EOFError),
+# a garbled member (zlib.error), a header naming a zip version or method zipfile lacks (NotImplementedError),
+# a member missing from the directory (KeyError), the file itself (OSError).
+NPZ_READ_ERRORS = (zipfile.BadZipFile, zlib.error, EOFError, NotImplementedError, KeyError, OSError)
 
 _ZIP_MAGICS = (b"PK\x03\x04", b"PK\x05\x06")   # a zip's first entry, or an empty zip
 
