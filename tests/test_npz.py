@@ -84,3 +84,11 @@ def test_an_archive_zipfile_cannot_read_is_a_readers_error_naming_the_file(small
     _with_unknown_zip_version(index)
     with pytest.raises(IndexFileError, match=r"index\.npz' is truncated or corrupt \(NotImplementedError"):
         load_index(index)
+
+
+def test_read_error_text_is_one_line_with_the_type():
+    from lgi_gpu.io.npz import read_error_text
+
+    assert read_error_text(ValueError("Header info length (58230) is large.\nTo allow loading, adjust ...")) == \
+        "ValueError: Header info length (58230) is large."
+    assert read_error_text(EOFError()) == "EOFError"

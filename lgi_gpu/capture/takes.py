@@ -37,7 +37,7 @@ from pathlib import Path
 import numpy as np
 
 from lgi_gpu.io.export import write_bytes
-from lgi_gpu.io.npz import NPZ_READ_ERRORS, is_npz_archive
+from lgi_gpu.io.npz import NPZ_READ_ERRORS, is_npz_archive, read_error_text
 
 __all__ = ["Take", "read_take", "read_take_for_index", "markers_to_skin", "read_mapping", "unit_scale", "check_plausible",
            "write_trc", "UNITS_IN_METRES", "MARKER_SUFFIXES", "DATASET_UNITS"]
@@ -313,10 +313,10 @@ def _read_npz(path: Path) -> tuple[np.ndarray, list[str], float | None, str | No
     except (ValueError, IndexError, TypeError) as exc:  # IndexError, TypeError: an empty or odd fps / units
         if str(path) in str(exc):
             raise
-        raise ValueError(f"{path}: not a readable marker NPZ ({exc})") from None
+        raise ValueError(f"{path}: not a readable marker NPZ ({read_error_text(exc)})") from None
     except NPZ_READ_ERRORS as exc:
-        raise ValueError(f"{path}: not a markers file: its NPZ archive is unreadable ({type(exc).__name__}: "
-                         f"{exc})") from None
+        raise ValueError(f"{path}: not a markers file: its NPZ archive is unreadable ({read_error_text(exc)})") \
+            from None
     if markers.dtype.kind not in "fiu":
         raise ValueError(f"{path}: markers must be numeric, got dtype {markers.dtype}")
     if markers.ndim != 3 or markers.shape[2] != 3:

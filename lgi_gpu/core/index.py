@@ -17,7 +17,7 @@ import numpy as np
 from lgi_gpu.core.model import BundleLayout, Dataset
 from lgi_gpu.fallback.index_build import simplex_barycentric_matrices
 from lgi_gpu.io.atomic import atomic_open
-from lgi_gpu.io.npz import NPZ_READ_ERRORS, is_npz_archive, write_npz_stream
+from lgi_gpu.io.npz import NPZ_READ_ERRORS, is_npz_archive, read_error_text, write_npz_stream
 
 # 2: the stitching weights' Sibson cells are clipped to the UV chart (1 clipped them to a box).
 # 3: bundle_offsets (markers off the marker region); a version-2 file reads as having none.
@@ -284,7 +284,7 @@ def load_index(path: str | os.PathLike, *, dataset_fingerprint: str | None = Non
     except IndexFileError:
         raise
     except (*NPZ_READ_ERRORS, ValueError) as exc:
-        raise IndexFileError(f"index file {str(path)!r} is truncated or corrupt ({type(exc).__name__}: {exc})") from None
+        raise IndexFileError(f"index file {str(path)!r} is truncated or corrupt ({read_error_text(exc)})") from None
     index = LgiIndex(**values)
     validate_index(index, f"index file {str(path)!r}")
     if dataset_fingerprint is not None and dataset_fingerprint != index.dataset_fingerprint:

@@ -12,7 +12,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from lgi_gpu.io.npz import is_npz_archive
+from lgi_gpu.io.npz import NPZ_READ_ERRORS, is_npz_archive, read_error_text
 
 __all__ = ["Dataset", "BundleLayout", "SolveResult", "JawRig", "fingerprint_arrays"]
 
@@ -433,10 +433,10 @@ class JawRig:
                     raise ValueError(f"a rig NPZ needs keys origin, axis, skin_weights; lacks {missing}")
                 translation = bool(data["translation"]) if "translation" in data.files else False
                 return cls(data["origin"], data["axis"], data["skin_weights"], translation=translation)
-        except ValueError as exc:
-            raise ValueError(f"{path}: {exc}") from None
-        except Exception as exc:   # a corrupt archive raises zipfile, zlib or EOF errors
-            raise ValueError(f"{path}: not a readable rig NPZ ({type(exc).__name__}: {exc})") from None
+        except ValueError as exc:   # the rig's own refusal, or numpy's (several lines: its first)
+            raise ValueError(f"{path}: {read_error_text(exc).removeprefix('ValueError: ')}") from None
+        except NPZ_READ_ERRORS as exc:
+            raise ValueError(f"{path}: not a readable rig NPZ ({read_error_text(exc)})") from None
 
     @property
     def n_params(self) -> int:

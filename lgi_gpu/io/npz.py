@@ -8,13 +8,14 @@ compressed at level 1, as small as level 6 within 5 % and twice as fast.
 
 from __future__ import annotations
 
+import tokenize
 import zipfile
 import zlib
 from typing import BinaryIO
 
 import numpy as np
 
-__all__ = ["NPZ_READ_ERRORS", "is_npz_archive", "write_npz_stream"]
+__all__ = ["NPZ_READ_ERRORS", "is_npz_archive", "read_error_text", "write_npz_stream"]
 
 
 def write_npz_stream(stream: BinaryIO, arrays: dict) -> None:
@@ -39,8 +40,10 @@ def write_npz_stream(stream: BinaryIO, arrays: dict) -> None:
 
 # What reading a damaged archive raises besides ValueError: a cut or garbled zip (BadZipFile, EOFError),
 # a garbled member (zlib.error), a header naming a zip version or method zipfile lacks (NotImplementedError),
+# a member flagged encrypted (RuntimeError), a garbled .npy header (numpy tokenizes it: TokenError),
 # a member missing from the directory (KeyError), the file itself (OSError).
-NPZ_READ_ERRORS = (zipfile.BadZipFile, zlib.error, EOFError, NotImplementedError, KeyError, OSError)
+NPZ_READ_ERRORS = (zipfile.BadZipFile, zlib.error, EOFError, NotImplementedError, RuntimeError, tokenize.TokenError,
+                   KeyError, OSError)
 
 _ZIP_MAGICS = (b"PK\x03\x04", b"PK\x05\x06")   # a zip's first entry, or an empty zip
 
@@ -59,3 +62,9 @@ def is_npz_archive(path) -> bool:
     """
     with open(path, "rb") as stream:
         return stream.read(4) in _ZIP_MAGICS
+
+
+def read_error_text(exc: BaseException) -> str:
+    """One line for a reader's message: the error's type and its first line (numpy's run to several)."""
+    lines = str(exc).strip().splitlines()
+    return f"{type(exc).__name__}: {lines[0].strip() if lines else ''}".rstrip(": ")

@@ -42,7 +42,7 @@ from lgi_gpu.core.pipeline import BuildParams, blend_take, clear_weight_cache, s
 from lgi_gpu.core.stages import BlendMesh, SolveStages
 from lgi_gpu.fallback.stitching import StitchingData
 from lgi_gpu.io.atomic import atomic_open
-from lgi_gpu.io.npz import NPZ_READ_ERRORS, is_npz_archive, write_npz_stream
+from lgi_gpu.io.npz import NPZ_READ_ERRORS, is_npz_archive, read_error_text, write_npz_stream
 
 __all__ = ["IndexEntry", "IndexSet", "Blender", "entry_neutral_and_shapes", "save_index_set", "load_index_set",
            "IndexFileError", "SET_FORMAT_VERSION"]
@@ -525,7 +525,7 @@ def load_index_set(path: str | os.PathLike, *, dataset_fingerprint: str | None =
         raise
     except (*NPZ_READ_ERRORS, ValueError, TypeError) as exc:
         raise IndexFileError(f"index set file {str(path)!r} is truncated or corrupt "
-                             f"({type(exc).__name__}: {exc})") from None
+                             f"({read_error_text(exc)})") from None
     if dataset_fingerprint is not None and dataset_fingerprint != result.dataset_fingerprint:
         raise IndexFileError(f"index set file {str(path)!r} is stale: it was built from another dataset")
     if layout_fingerprint is not None and layout_fingerprint != result.layout_fingerprint:

@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
-from lgi_gpu.io.npz import is_npz_archive
+from lgi_gpu.io.npz import NPZ_READ_ERRORS, is_npz_archive, read_error_text
 
 
 class RenderError(ValueError):
@@ -462,8 +462,8 @@ def read_result(path) -> dict:
     try:
         with open(path, "rb") as stream, np.load(stream, allow_pickle=False) as data:
             result = {k: data[k] for k in data.files}
-    except Exception as exc:
-        raise ValueError(f"{path}: not a readable result NPZ ({exc})") from None
+    except (*NPZ_READ_ERRORS, ValueError) as exc:
+        raise ValueError(f"{path}: not a readable result NPZ ({read_error_text(exc)})") from None
     if "vertices" not in result or result["vertices"].ndim != 3:
         raise ValueError(f"{path}: not an lgi result (no (F, V, 3) 'vertices'); write one with `lgi solve`")
     return result
@@ -492,9 +492,9 @@ def read_truth(path) -> np.ndarray:
     except ValueError as exc:
         if str(path) in str(exc):
             raise
-        raise ValueError(f"{path}: not a readable ground-truth NPZ ({exc})") from None
-    except Exception as exc:   # a corrupt archive raises zipfile, zlib or EOF errors
-        raise ValueError(f"{path}: not a readable ground-truth NPZ ({type(exc).__name__}: {exc})") from None
+        raise ValueError(f"{path}: not a readable ground-truth NPZ ({read_error_text(exc)})") from None
+    except NPZ_READ_ERRORS as exc:
+        raise ValueError(f"{path}: not a readable ground-truth NPZ ({read_error_text(exc)})") from None
     if truth.ndim != 3 or truth.shape[-1] != 3 or truth.dtype.kind not in "fiu" or not np.isfinite(truth).all():
         raise ValueError(f"{path}: ground truth must be finite (F, V, 3) vertices, got {truth.dtype} {truth.shape}")
     return truth
