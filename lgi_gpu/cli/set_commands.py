@@ -29,7 +29,7 @@ from lgi_gpu.core.index import IndexFileError, load_index, validate_index
 from lgi_gpu.core.model import JawRig
 from lgi_gpu.datasets.ict import ActorFace
 from lgi_gpu.io.export import write_npz
-from lgi_gpu.io.npz import NPZ_READ_ERRORS
+from lgi_gpu.io.npz import NPZ_READ_ERRORS, read_error_text
 from lgi_gpu.variants.rbf import RbfWeightBlend
 from lgi_gpu.variants.smoothing import SmoothingWindow, smooth_solve
 
@@ -156,8 +156,8 @@ def read_jaw_parameters(path: str) -> np.ndarray:
                 raise ValueError("an NPZ archive, not a .npy array")
         else:
             jaw = np.loadtxt(source, ndmin=1)
-    except (ValueError, OSError, EOFError) as exc:
-        raise ValueError(f"--jaw {path!r}: not jaw parameters ({exc}); {how}") from None
+    except (*NPZ_READ_ERRORS, ValueError) as exc:   # a damaged .npy fails as an archive member would
+        raise ValueError(f"--jaw {path!r}: not jaw parameters ({read_error_text(exc)}); {how}") from None
     if jaw.dtype.kind not in "fiu" or jaw.ndim > 2 or not np.isfinite(jaw).all():
         raise ValueError(f"--jaw {path!r}: jaw parameters must be finite numbers, got {jaw.dtype} {jaw.shape}; {how}")
     return jaw.astype(np.float64)

@@ -8,6 +8,7 @@ compressed at level 1, as small as level 6 within 5 % and twice as fast.
 
 from __future__ import annotations
 
+import lzma
 import tokenize
 import zipfile
 import zlib
@@ -38,12 +39,15 @@ def write_npz_stream(stream: BinaryIO, arrays: dict) -> None:
                 np.lib.format.write_array(member, value, allow_pickle=False)
 
 
-# What reading a damaged archive raises besides ValueError: a cut or garbled zip (BadZipFile, EOFError),
-# a garbled member (zlib.error), a header naming a zip version or method zipfile lacks (NotImplementedError),
-# a member flagged encrypted (RuntimeError), a garbled .npy header (numpy tokenizes it: TokenError),
-# a member missing from the directory (KeyError), the file itself (OSError).
-NPZ_READ_ERRORS = (zipfile.BadZipFile, zlib.error, EOFError, NotImplementedError, RuntimeError, tokenize.TokenError,
-                   KeyError, OSError)
+# What reading a damaged archive raises besides ValueError:
+# - a cut or garbled zip: BadZipFile, EOFError;
+# - a garbled member: zlib.error, or lzma.LZMAError (OSError from bz2) where a header names those methods;
+# - a header naming a zip version or method zipfile lacks: NotImplementedError;
+# - a member flagged encrypted: RuntimeError;
+# - a garbled .npy header, which numpy tokenizes and compares: tokenize.TokenError, TypeError;
+# - a member missing from the directory: KeyError; the file itself: OSError.
+NPZ_READ_ERRORS = (zipfile.BadZipFile, EOFError, zlib.error, lzma.LZMAError, NotImplementedError, RuntimeError,
+                   tokenize.TokenError, TypeError, KeyError, OSError)
 
 _ZIP_MAGICS = (b"PK\x03\x04", b"PK\x05\x06")   # a zip's first entry, or an empty zip
 

@@ -480,7 +480,8 @@ def read_truth(path) -> np.ndarray:
     if not path.is_file():
         raise ValueError(f"ground-truth file {str(path)!r} does not exist")
     if not is_npz_archive(path):
-        raise ValueError(f"{path}: not a ground-truth NPZ (not an NPZ archive); save (F, V, 3) 'vertices' with np.savez")
+        raise ValueError(f"{path}: not a ground-truth NPZ (not an NPZ archive); save (F, V, 3) 'vertices' "
+                         "with np.savez")
     try:
         with open(path, "rb") as stream, np.load(stream, allow_pickle=False) as data:
             if "vertices" in data.files:
