@@ -92,3 +92,18 @@ def test_read_error_text_is_one_line_with_the_type():
     assert read_error_text(ValueError("Header info length (58230) is large.\nTo allow loading, adjust ...")) == \
         "ValueError: Header info length (58230) is large."
     assert read_error_text(EOFError()) == "EOFError"
+
+
+def test_require_npz_archive_raises_the_readers_error_in_one_line(tmp_path):
+    from lgi_gpu.io.npz import require_npz_archive
+
+    class ReaderError(ValueError):
+        pass
+
+    (tmp_path / "text.npz").write_text("hello")
+    with pytest.raises(ReaderError, match=r"text\.npz: not a thing \(not an NPZ archive\): make one"):
+        require_npz_archive(tmp_path / "text.npz", "a thing", "make one", ReaderError)
+    with pytest.raises(ReaderError, match=r": cannot be read: "):   # a folder cannot be opened as a file
+        require_npz_archive(tmp_path, "a thing", "make one", ReaderError)
+    np.savez(tmp_path / "a.npz", x=np.zeros(2))
+    require_npz_archive(tmp_path / "a.npz", "a thing", "make one")

@@ -17,7 +17,7 @@ import numpy as np
 from lgi_gpu.core.model import BundleLayout, Dataset
 from lgi_gpu.fallback.index_build import simplex_barycentric_matrices
 from lgi_gpu.io.atomic import atomic_open
-from lgi_gpu.io.npz import NPZ_READ_ERRORS, is_npz_archive, read_error_text, write_npz_stream
+from lgi_gpu.io.npz import NPZ_READ_ERRORS, read_error_text, require_npz_archive, write_npz_stream
 
 # 2: the stitching weights' Sibson cells are clipped to the UV chart (1 clipped them to a box).
 # 3: bundle_offsets (markers off the marker region); a version-2 file reads as having none.
@@ -243,13 +243,8 @@ def load_index(path: str | os.PathLike, *, dataset_fingerprint: str | None = Non
     path = Path(path)
     if not path.is_file():
         raise IndexFileError(f"index file {str(path)!r} does not exist")
-    try:
-        is_zip = is_npz_archive(path)
-    except OSError as exc:
-        raise IndexFileError(f"index file {str(path)!r} cannot be read: {exc.strerror or exc}") from None
-    if not is_zip:   # np.load would read a .npy array, or refuse a pickle in words that suggest loading one
-        raise IndexFileError(f"{str(path)!r} is not an lgi_gpu index file (not an NPZ archive): "
-                             "build one with `lgi build`")
+    # np.load would read a .npy array, or refuse a pickle in words that suggest loading one.
+    require_npz_archive(path, "an lgi_gpu index file", "build one with `lgi build`", IndexFileError)
     try:
         # Our own handle: np.load leaks its file when the zip is corrupt.
         with open(path, "rb") as stream, np.load(stream, allow_pickle=False) as data:

@@ -12,7 +12,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from lgi_gpu.io.npz import NPZ_READ_ERRORS, is_npz_archive, read_error_text
+from lgi_gpu.io.npz import NPZ_READ_ERRORS, read_error_text, require_npz_archive
 
 __all__ = ["Dataset", "BundleLayout", "SolveResult", "JawRig", "fingerprint_arrays"]
 
@@ -423,9 +423,7 @@ class JawRig:
         ValueError
             Naming the file: not an NPZ archive, a member missing, or values the rig refuses.
         """
-        if not is_npz_archive(path):
-            raise ValueError(f"{path}: not a rig NPZ (not an NPZ archive); save origin, axis and skin_weights "
-                             "with np.savez")
+        require_npz_archive(path, "a rig NPZ", "save origin, axis and skin_weights with np.savez")
         try:
             with open(path, "rb") as stream, np.load(stream, allow_pickle=False) as data:
                 missing = [k for k in ("origin", "axis", "skin_weights") if k not in data.files]

@@ -16,7 +16,7 @@ from typing import BinaryIO
 
 import numpy as np
 
-__all__ = ["NPZ_READ_ERRORS", "is_npz_archive", "read_error_text", "write_npz_stream"]
+__all__ = ["NPZ_READ_ERRORS", "is_npz_archive", "require_npz_archive", "read_error_text", "write_npz_stream"]
 
 
 def write_npz_stream(stream: BinaryIO, arrays: dict) -> None:
@@ -66,6 +66,26 @@ def is_npz_archive(path) -> bool:
     """
     with open(path, "rb") as stream:
         return stream.read(4) in _ZIP_MAGICS
+
+
+def require_npz_archive(path, what: str, how: str, error: type[ValueError] = ValueError) -> None:
+    """Refuse, in one line naming ``path``, a file that cannot be read or is not an archive.
+
+    Parameters
+    ----------
+    what : str
+        What the file should be ("an lgi_gpu index file").
+    how : str
+        How to make one ("build one with `lgi build`").
+    error : ValueError subclass
+        The reader's own error.
+    """
+    try:
+        is_zip = is_npz_archive(path)
+    except OSError as exc:
+        raise error(f"{path}: cannot be read: {exc.strerror or exc}") from None
+    if not is_zip:
+        raise error(f"{path}: not {what} (not an NPZ archive): {how}")
 
 
 def read_error_text(exc: BaseException) -> str:

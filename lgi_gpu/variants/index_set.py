@@ -42,7 +42,7 @@ from lgi_gpu.core.pipeline import BuildParams, blend_take, clear_weight_cache, s
 from lgi_gpu.core.stages import BlendMesh, SolveStages
 from lgi_gpu.fallback.stitching import StitchingData
 from lgi_gpu.io.atomic import atomic_open
-from lgi_gpu.io.npz import NPZ_READ_ERRORS, is_npz_archive, read_error_text, write_npz_stream
+from lgi_gpu.io.npz import NPZ_READ_ERRORS, read_error_text, require_npz_archive, write_npz_stream
 
 __all__ = ["IndexEntry", "IndexSet", "Blender", "entry_neutral_and_shapes", "save_index_set", "load_index_set",
            "IndexFileError", "SET_FORMAT_VERSION"]
@@ -436,13 +436,7 @@ def load_index_set(path: str | os.PathLike, *, dataset_fingerprint: str | None =
     path = Path(path)
     if not path.is_file():
         raise IndexFileError(f"index set file {str(path)!r} does not exist")
-    try:
-        is_zip = is_npz_archive(path)
-    except OSError as exc:
-        raise IndexFileError(f"index set file {str(path)!r} cannot be read: {exc.strerror or exc}") from None
-    if not is_zip:
-        raise IndexFileError(f"{str(path)!r} is not an lgi_gpu index set file (not an NPZ archive): "
-                             "build one with `lgi build-set`")
+    require_npz_archive(path, "an lgi_gpu index set file", "build one with `lgi build-set`", IndexFileError)
     try:
         with open(path, "rb") as stream, np.load(stream, allow_pickle=False) as data:
             if "manifest" not in data.files:
@@ -523,7 +517,7 @@ def load_index_set(path: str | os.PathLike, *, dataset_fingerprint: str | None =
                 layout_fingerprint=manifest["layout_fingerprint"])
     except IndexFileError:
         raise
-    except (*NPZ_READ_ERRORS, ValueError, TypeError) as exc:
+    except (*NPZ_READ_ERRORS, ValueError) as exc:
         raise IndexFileError(f"index set file {str(path)!r} is truncated or corrupt "
                              f"({read_error_text(exc)})") from None
     if dataset_fingerprint is not None and dataset_fingerprint != result.dataset_fingerprint:

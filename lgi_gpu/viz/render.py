@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
-from lgi_gpu.io.npz import NPZ_READ_ERRORS, is_npz_archive, read_error_text
+from lgi_gpu.io.npz import NPZ_READ_ERRORS, read_error_text, require_npz_archive
 
 
 class RenderError(ValueError):
@@ -457,8 +457,7 @@ def read_result(path) -> dict:
     path = Path(path)
     if not path.is_file():
         raise ValueError(f"result file {str(path)!r} does not exist")
-    if not is_npz_archive(path):
-        raise ValueError(f"{path}: not an lgi result (not an NPZ archive); write one with `lgi solve`")
+    require_npz_archive(path, "an lgi result", "write one with `lgi solve`")
     try:
         with open(path, "rb") as stream, np.load(stream, allow_pickle=False) as data:
             result = {k: data[k] for k in data.files}
@@ -479,9 +478,7 @@ def read_truth(path) -> np.ndarray:
     path = Path(path)
     if not path.is_file():
         raise ValueError(f"ground-truth file {str(path)!r} does not exist")
-    if not is_npz_archive(path):
-        raise ValueError(f"{path}: not a ground-truth NPZ (not an NPZ archive); save (F, V, 3) 'vertices' "
-                         "with np.savez")
+    require_npz_archive(path, "a ground-truth NPZ", "save (F, V, 3) 'vertices' with np.savez")
     try:
         with open(path, "rb") as stream, np.load(stream, allow_pickle=False) as data:
             if "vertices" in data.files:
@@ -490,11 +487,9 @@ def read_truth(path) -> np.ndarray:
                 truth = np.asarray(data[data.files[0]])
             else:
                 raise ValueError(f"{path}: a ground-truth NPZ needs a 'vertices' member; has {sorted(data.files)}")
-    except ValueError as exc:
-        if str(path) in str(exc):
+    except (*NPZ_READ_ERRORS, ValueError) as exc:
+        if isinstance(exc, ValueError) and str(path) in str(exc):   # our own refusal above
             raise
-        raise ValueError(f"{path}: not a readable ground-truth NPZ ({read_error_text(exc)})") from None
-    except NPZ_READ_ERRORS as exc:
         raise ValueError(f"{path}: not a readable ground-truth NPZ ({read_error_text(exc)})") from None
     if truth.ndim != 3 or truth.shape[-1] != 3 or truth.dtype.kind not in "fiu" or not np.isfinite(truth).all():
         raise ValueError(f"{path}: ground truth must be finite (F, V, 3) vertices, got {truth.dtype} {truth.shape}")
