@@ -128,8 +128,32 @@ __kernel void steal_kernel(__global const int *labels, __global const uint *dist
 """
 
 
+_PROBE_SOURCE = "__kernel void probe(__global float *x) { x[get_global_id(0)] = sqrt(x[get_global_id(0)]); }"
+_probed: dict = {}  # (platform, version, device) -> None if its compiler builds, else why not
+
+
+def _compiler_failure(cl, device) -> str | None:
+    """None if ``device``'s OpenCL compiler builds a small program, else the reason in one line.
+
+    A driver can list a device whose compiler cannot build for it: PoCL's wheel (LLVM 14) asks LLVM for
+    the host CPU and passes the answer on, and on a CPU newer than its LLVM (AMD Zen 5, say) that is
+    "generic", which its clang refuses ("unknown target CPU 'generic'"). Built, not launched: PoCL
+    links at the first launch, which :func:`lgi_gpu.stitching.nn_weights` checks apart.
+    """
+    key = (device.platform.name, device.platform.version, device.name)
+    if key not in _probed:
+        try:
+            cl.Program(cl.Context([device]), _PROBE_SOURCE).build()
+            _probed[key] = None
+        except Exception as exc:  # pyopencl raises RuntimeError/LogicError with the build log
+            lines = [line.strip() for line in str(exc).splitlines() if "error" in line.lower()]
+            _probed[key] = (lines[-1] if lines else str(exc).strip().splitlines()[0])[:200]
+    return _probed[key]
+
+
 def create_context():
-    """``(context, queue)`` on an OpenCL GPU device, else any device; :class:`PlatformUnavailable` if none."""
+    """``(context, queue)`` on an OpenCL GPU device, else any device, whose compiler builds a small
+    program; :class:`PlatformUnavailable` if none."""
     try:
         import pyopencl as cl  # heavy, imported on use: loads PyOpenCL
     except ImportError as exc:
@@ -150,12 +174,20 @@ def create_context():
         raise PlatformUnavailable("OpenCL platforms exist but none has a device; install an OpenCL driver, e.g. "
                                   "pip install pocl-binary-distribution")
     gpus = [d for d in devices if d.type & cl.device_type.GPU]
-    device = (gpus or devices)[0]
-    try:
-        ctx = cl.Context([device])
-        return ctx, cl.CommandQueue(ctx)
-    except Exception as exc:
-        raise PlatformUnavailable(f"could not create an OpenCL context on {device.name!r}: {exc}") from exc
+    failures = []
+    for device in gpus + [d for d in devices if not d.type & cl.device_type.GPU]:
+        why = _compiler_failure(cl, device)
+        if why is not None:
+            failures.append(f"{device.name!r}: {why}")
+            continue
+        try:
+            ctx = cl.Context([device])
+            return ctx, cl.CommandQueue(ctx)
+        except Exception as exc:
+            failures.append(f"{device.name!r}: could not create a context ({exc})")
+    raise PlatformUnavailable(f"no OpenCL device here can build kernels ({'; '.join(failures)}); install a driver "
+                              "whose compiler knows this processor, e.g. the system's PoCL "
+                              "(Debian: apt-get install -y pocl-opencl-icd)")
 
 
 class CLRaster(SpanCounts):

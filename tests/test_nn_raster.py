@@ -621,6 +621,70 @@ def test_absent_platforms_raise_or_fall_back(monkeypatch):
     assert nn_weights.platform_available("moderngl")[0] is False
 
 
+def test_opencl_skips_a_device_whose_compiler_fails(monkeypatch):
+    # A listed device whose compiler refuses every program (PoCL's wheel on a CPU newer than its LLVM:
+    # "unknown target CPU 'generic'") is passed over for one that builds; with none, one line says why.
+    cl = pytest.importorskip("pyopencl")
+    from lgi_gpu.kernels import nn_raster_cl
+
+    class FakePlatform:
+        def __init__(self, name, devices):
+            self.name, self.version, self._devices = name, "OpenCL 3.0 fake", devices
+
+        def get_devices(self):
+            return self._devices
+
+    class FakeDevice:
+        type = cl.device_type.CPU
+
+        def __init__(self, name, builds):
+            self.name, self.builds, self.platform = name, builds, None
+
+    built = []
+
+    class FakeProgram:
+        def __init__(self, ctx, source):
+            self.device = ctx
+
+        def build(self):
+            built.append(self.device.name)
+            if not self.device.builds:
+                raise RuntimeError("clBuildProgram failed: BUILD_PROGRAM_FAILURE\n\nerror: unknown target CPU "
+                                   "'generic'\nDevice failed to build the program")
+            return self
+
+    def platforms_of(*devices):
+        platforms = []
+        for i, device in enumerate(devices):
+            platform = FakePlatform(f"fake {i}", [device])
+            device.platform = platform
+            platforms.append(platform)
+        return platforms
+
+    broken, working = FakeDevice("broken CPU", False), FakeDevice("working CPU", True)
+    monkeypatch.setattr(nn_raster_cl, "_probed", {})
+    monkeypatch.setattr(cl, "Program", FakeProgram)
+    monkeypatch.setattr(cl, "Context", lambda devices: devices[0])
+    monkeypatch.setattr(cl, "CommandQueue", lambda ctx: ("queue on", ctx.name))
+    monkeypatch.setattr(cl, "get_platforms", lambda: platforms_of(broken, working))
+    ctx, queue = nn_raster_cl.create_context()
+    assert ctx is working and queue == ("queue on", "working CPU")
+    assert built == ["broken CPU", "working CPU"]
+    nn_raster_cl.create_context()
+    assert built == ["broken CPU", "working CPU"], "each device's compiler is probed once a process"
+
+    monkeypatch.setattr(nn_raster_cl, "_probed", {})
+    monkeypatch.setattr(cl, "get_platforms", lambda: platforms_of(FakeDevice("broken CPU", False)))
+    with pytest.raises(common.PlatformUnavailable, match=r"no OpenCL device here can build kernels \('broken CPU': "
+                                                  r"error: unknown target CPU 'generic'\).*pocl-opencl-icd") as err:
+        nn_raster_cl.create_context()
+    assert "\n" not in str(err.value)
+    ok, why = nn_weights.platform_available("opencl")
+    assert not ok and "unknown target CPU" in why
+    session = NaturalNeighbourSession(small_stitching(), method="auto", resolution=64)
+    assert "opencl" in session.fallbacks and session.method in ("exact", "moderngl")
+
+
 def test_auto_prefers_opencl_on_a_gpu(monkeypatch):
     # Both platforms claiming a GPU: "auto" takes OpenCL, measured far faster than moderngl on the
     # NVIDIA GL driver; moderngl is only tried when OpenCL is absent or not a GPU.
