@@ -667,3 +667,19 @@ def test_demo_step_3_shows_a_progress_bar_from_the_start(small_dataset, small_la
 def test_readme_says_how_long_the_install_takes():
     head = README.read_text().split("\n## ")[0]
     assert "pip -q" in head and "prints nothing" in head and "about 2 minutes" in head
+
+
+def test_an_npz_output_under_another_name_is_written_with_a_warning(small_index, index_path, tmp_path, run_lgi):
+    # `--out take.obj` still gets the NPZ result (numpy reads it by its bytes), and stderr says so.
+    take = _take(small_index, tmp_path)
+    out = tmp_path / "take.obj"
+    code, _, err = run_lgi(["solve", "--index", index_path, "--markers", take, "--out", out, "--quiet"])
+    assert code == 0, err
+    warning = [line for line in err.splitlines() if "warning" in line and "take.obj" in line]
+    assert len(warning) == 1 and "NPZ archive" in warning[0] and "name it .npz" in warning[0], err
+    assert "--obj-dir" in warning[0]
+    with np.load(out, allow_pickle=False) as result:
+        assert np.all(np.isfinite(result["vertices"]))
+    code, _, err = run_lgi(["solve", "--index", index_path, "--markers", take, "--out", tmp_path / "R.NPZ",
+                            "--quiet"])
+    assert code == 0 and "NPZ archive" not in err, err

@@ -20,7 +20,7 @@ from lgi_gpu.capture.gaps import fill_gaps
 from lgi_gpu.capture.stabilise import stabilise_take
 from lgi_gpu.capture.takes import DATASET_UNITS, UNITS_IN_METRES, markers_to_skin, read_take_for_index
 from lgi_gpu.cli.arguments import number, whole
-from lgi_gpu.cli.common import UNITS_PER_MM, refuse_overwriting_inputs
+from lgi_gpu.cli.common import UNITS_PER_MM, refuse_overwriting_inputs, warn_unless_npz_name
 from lgi_gpu.io.export import write_bytes, write_usd
 
 __all__ = ["add_take_options", "add_reading_options", "read_take_for_solve", "write_take_outputs", "check_solve_paths",
@@ -39,6 +39,7 @@ def check_solve_paths(args) -> None:
               "--jaw": getattr(args, "jaw", None), "--tag": tag[1:] if tag and tag.startswith("@") else None}
     files = {"--out": args.out, "--usd": getattr(args, "usd", None), "--head-motion": getattr(args, "head_motion", None)}
     refuse_overwriting_inputs(inputs, files, {"--obj-dir": getattr(args, "obj_dir", None)})
+    warn_unless_npz_name(args.out, "--out", " (meshes: --obj-dir, --usd)")
 
 
 def warn_empty_frames(take, out, warn) -> np.ndarray:

@@ -32,6 +32,7 @@ __all__ = ["SOLVE_DEFAULTS", "BUILD_DEFAULTS", "DEFAULT_BACKEND", "DEFAULT_POSES
            "UNITS_PER_MM", "WEIGHT_METHODS", "add_backend_option", "add_dataset_options", "add_method_options",
            "add_weight_options", "add_workers_option", "add_solve_io_options", "add_temporal_weight_option",
            "load_dataset", "load_layout", "check_build_paths", "refuse_overwriting_inputs", "warn",
+           "warn_unless_npz_name",
            "check_finite_vertices", "warn_static_bundles", "write_frame_objs"]
 
 SOLVE_DEFAULTS = SolveParams()
@@ -140,6 +141,15 @@ def check_build_paths(args) -> None:
         for obj in sorted(Path(args.dataset).glob("*.obj")):
             inputs[f"--dataset file {obj.name}"] = str(obj)
     refuse_overwriting_inputs(inputs, {"--out": args.out}, {})
+    warn_unless_npz_name(args.out, "--out")
+
+
+def warn_unless_npz_name(path, option: str, hint: str = "") -> None:
+    """Warn when an output that is always an NPZ archive is given another name (``--out take.obj``):
+    numpy reads it whatever its name, but a TD or a pipeline tool going by the name would not."""
+    if path is not None and Path(path).suffix.lower() != ".npz":
+        warn(f"{option} {str(path)!r} is written as an NPZ archive (numpy.load and lgi read it), whatever its "
+             f"name; name it .npz{hint}")
 
 
 # ------------------------------------------------------------------------------------ outputs
