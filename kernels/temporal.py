@@ -3,6 +3,12 @@ chain (a coordinate of a marker under one candidate motion density), frames in o
 
 The recursion is the oracle's, component by component, in float64: a chain's filter is sequential
 in time, and thousands of chains (markers x coordinates x candidates) make the parallelism.
+
+Compiled without floating-point contraction: the vague start makes a chain's first covariances
+differences of numbers far larger than themselves, so how each product is rounded shows in the first
+frames' smoothed variance (the float64 oracle is itself only good to 2.4e-4 relative there, against
+extended precision, on the parity test's chains). With CUDA's default fused multiply-adds the
+kernels differed from the oracle by that much; unfused, each operation rounds as NumPy's does.
 """
 
 from __future__ import annotations
@@ -10,6 +16,8 @@ from __future__ import annotations
 import warp as wp
 
 __all__ = ["chain_log_likelihood", "smooth_chains"]
+
+wp.set_module_options({"fuse_fp": False})
 
 
 @wp.func

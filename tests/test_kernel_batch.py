@@ -201,6 +201,7 @@ def test_a_cpu_run_prints_no_warp_cuda_warning():
     import sys
 
     code = "from lgi_gpu.core.backends import get_backend; get_backend('warp-cpu'); get_backend('auto')"
-    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    # -P: the installed package, not a folder of that name in the working directory.
+    done = subprocess.run([sys.executable, "-P", "-c", code], capture_output=True, text=True, timeout=120)
     assert done.returncode == 0, done.stderr
     assert "CUDA warning" not in done.stderr and "CUDA warning" not in done.stdout
