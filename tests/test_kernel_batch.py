@@ -20,7 +20,7 @@ import pytest
 import warp as wp
 
 from lgi_gpu.core import pipeline
-from lgi_gpu.core.backends import NumpyStages
+from lgi_gpu.core.backends import NumpyStages, warp_available
 from lgi_gpu.core.model import BundleLayout
 from lgi_gpu.fallback import solve as oracle
 from lgi_gpu.kernels import stages
@@ -200,6 +200,8 @@ def test_a_cpu_run_prints_no_warp_cuda_warning():
     import subprocess
     import sys
 
+    if not warp_available("cpu"):
+        pytest.skip("Warp has no CPU device here (a build without its CPU compiler, as packed for the GPU machine)")
     code = "from lgi_gpu.core.backends import get_backend; get_backend('warp-cpu'); get_backend('auto')"
     # -P: the installed package, not a folder of that name in the working directory.
     done = subprocess.run([sys.executable, "-P", "-c", code], capture_output=True, text=True, timeout=120)
