@@ -135,10 +135,11 @@ _probed: dict = {}  # (platform, version, device) -> None if its compiler builds
 def _compiler_failure(cl, device) -> str | None:
     """None if ``device``'s OpenCL compiler builds a small program, else the reason in one line.
 
-    A driver can list a device whose compiler cannot build for it: PoCL's wheel (LLVM 14) asks LLVM for
-    the host CPU and passes the answer on, and on a CPU newer than its LLVM (AMD Zen 5, say) that is
-    "generic", which its clang refuses ("unknown target CPU 'generic'"). Built, not launched: PoCL
-    links at the first launch, which :func:`lgi_gpu.stitching.nn_weights` checks apart.
+    A driver can list a device whose compiler cannot build for it: the PoCL inside pyopencl's wheel
+    (LLVM 14) asks LLVM for the host CPU and passes the answer on, and on a CPU newer than its LLVM
+    (AMD Zen 5, say) that is "generic", which its clang refuses ("unknown target CPU 'generic'").
+    Built, not launched: PoCL links at the first launch, which :func:`lgi_gpu.stitching.nn_weights`
+    checks apart.
     """
     key = (device.platform.name, device.platform.version, device.name)
     if key not in _probed:
@@ -147,7 +148,7 @@ def _compiler_failure(cl, device) -> str | None:
             _probed[key] = None
         except Exception as exc:  # pyopencl raises RuntimeError/LogicError with the build log
             lines = [line.strip() for line in str(exc).splitlines() if "error" in line.lower()]
-            _probed[key] = (lines[-1] if lines else str(exc).strip().splitlines()[0])[:200]
+            _probed[key] = (lines[-1] if lines else (str(exc).strip() or type(exc).__name__).splitlines()[0])[:200]
     return _probed[key]
 
 
