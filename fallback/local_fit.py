@@ -187,18 +187,17 @@ def fit_operators(model: FitModel, present: np.ndarray, variance: np.ndarray, gl
         block = global_prior ** 2 * model.gram[np.ix_(p, p)] + noise_covariance[np.ix_(p, p)]
         global_inverse[np.ix_(p, p)] = np.linalg.inv(block)
 
-    # Local blocks, all bundles at once: absent rows (missing or padding) become identity rows so
-    # the stack stays invertible, and are zeroed afterwards.
+    # Local blocks, bundle by bundle over the positions of its neighbourhood that are present: the
+    # neighbourhoods differ in size (90-198 rows on the ICT face), and inverting each at its own
+    # size costs a third of inverting all at the widest.
     rows = model.rows
-    valid = rows >= 0
-    safe = np.where(valid, rows, 0)
-    use = valid & row_present[safe]
-    blocks = (local_prior ** 2 * model.gram[safe[:, :, None], safe[:, None, :]]
-              + noise_covariance[safe[:, :, None], safe[:, None, :]])
-    keep = use[:, :, None] & use[:, None, :]
-    blocks = np.where(keep, blocks, 0.0)
-    blocks[..., np.arange(rows.shape[1]), np.arange(rows.shape[1])] += ~use
-    local_inverse = np.where(keep, np.linalg.inv(blocks), 0.0)
+    local_inverse = np.zeros((model.n_bundles, rows.shape[1], rows.shape[1]))
+    for j in range(model.n_bundles):
+        positions = np.flatnonzero((rows[j] >= 0) & row_present[np.maximum(rows[j], 0)])
+        r = rows[j, positions]
+        if r.size:
+            block = local_prior ** 2 * model.gram[np.ix_(r, r)] + noise_covariance[np.ix_(r, r)]
+            local_inverse[j][np.ix_(positions, positions)] = np.linalg.inv(block)
     return global_inverse, local_inverse
 
 

@@ -190,6 +190,28 @@ def test_fit_operators_use_the_noise_covariance_off_the_diagonal(small_index):
     assert not np.allclose(global_inverse, plain[0])
 
 
+def test_each_local_block_inverts_its_present_rows_and_is_zero_elsewhere(small_index):
+    """Every bundle's local inverse, with markers missing inside and outside its neighbourhood: its
+    present rows' block times the inverse is the identity there; missing and padded rows are zero.
+    One ring: the neighbourhoods differ in size, so some are padded."""
+    model = pipeline.fit_model(small_index, 1)
+    n = small_index.n_bundles
+    rng = np.random.default_rng(21)
+    covariance, diagonal = _correlated_noise(n, rng)
+    present = rng.random(n) > 0.3
+    present[0] = False
+    _, local_inverse = local_fit.fit_operators(model, present, diagonal, 0.3, 0.1, covariance)
+    row_present = np.repeat(present, 3)
+    for j in range(n):
+        rows = model.rows[j]
+        kept = (rows >= 0) & row_present[np.maximum(rows, 0)]
+        r = rows[kept]
+        block = 0.1 ** 2 * model.gram[np.ix_(r, r)] + covariance[np.ix_(r, r)]
+        np.testing.assert_allclose(local_inverse[j][np.ix_(kept, kept)] @ block, np.eye(r.size), rtol=0, atol=1e-8)
+        assert not local_inverse[j][~kept].any() and not local_inverse[j][:, ~kept].any()
+    assert (model.rows >= 0).sum(axis=1).min() < model.rows.shape[1], "some neighbourhood is padded"
+
+
 def test_downdates_hold_with_correlated_noise(small_index):
     """Missing and filled markers under noise that co-varies between markers: the corrections of
     the all-present inverses still equal each set's inverses computed afresh."""
