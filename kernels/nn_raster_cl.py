@@ -132,8 +132,9 @@ _PROBE_SOURCE = "__kernel void probe(__global float *x) { x[get_global_id(0)] = 
 _probed: dict = {}  # (platform, version, device) -> None if its compiler builds, else why not
 
 
-def _compiler_failure(cl, device) -> str | None:
-    """None if ``device``'s OpenCL compiler builds a small program, else the reason in one line.
+def _compiler_failure(cl, ctx, device) -> str | None:
+    """None if ``device``'s OpenCL compiler builds a small program in ``ctx`` (a context on it), else the
+    reason in one line.
 
     A driver can list a device whose compiler cannot build for it: the PoCL inside pyopencl's wheel
     (LLVM 14) asks LLVM for the host CPU and passes the answer on, and on a CPU newer than its LLVM
@@ -144,7 +145,7 @@ def _compiler_failure(cl, device) -> str | None:
     key = (device.platform.name, device.platform.version, device.name)
     if key not in _probed:
         try:
-            cl.Program(cl.Context([device]), _PROBE_SOURCE).build()
+            cl.Program(ctx, _PROBE_SOURCE).build()
             _probed[key] = None
         except Exception as exc:  # pyopencl raises RuntimeError/LogicError with the build log
             lines = [line.strip() for line in str(exc).splitlines() if "error" in line.lower()]
@@ -177,15 +178,15 @@ def create_context():
     gpus = [d for d in devices if d.type & cl.device_type.GPU]
     failures = []
     for device in gpus + [d for d in devices if not d.type & cl.device_type.GPU]:
-        why = _compiler_failure(cl, device)
-        if why is not None:
-            failures.append(f"{device.name!r}: {why}")
-            continue
         try:
             ctx = cl.Context([device])
-            return ctx, cl.CommandQueue(ctx)
         except Exception as exc:
             failures.append(f"{device.name!r}: could not create a context ({exc})")
+            continue
+        why = _compiler_failure(cl, ctx, device)
+        if why is None:
+            return ctx, cl.CommandQueue(ctx)
+        failures.append(f"{device.name!r}: {why}")
     raise PlatformUnavailable(f"no OpenCL device here can build kernels ({'; '.join(failures)}); install a driver "
                               "whose compiler knows this processor, e.g. the system's PoCL "
                               "(Debian: apt-get install -y pocl-opencl-icd)")

@@ -41,9 +41,11 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
     cache = Path(args.cache_dir)
     cache.mkdir(parents=True, exist_ok=True)
-    index, _ = cached_index("base", args.shapes, ict.ActorFace(), cache, print)
-    clean = take_markers(index, ict.ActorFace(), args.frames)
-    markers = corrupt_markers(clean, seed=0, missing_fraction=0.03 if args.gaps else 0.0)
+    actor = ict.ActorFace()
+    index, _ = cached_index("base", args.shapes, actor, cache, print)
+    clean = take_markers(index, actor, args.frames)
+    # As perf/bench_fit.py: corrupt_markers' default gaps, or none.
+    markers = corrupt_markers(clean, seed=0) if args.gaps else corrupt_markers(clean, seed=0, missing_fraction=0.0)
     pipeline.solve(index, markers[:8], backend=args.backend, params=PARAMS)  # compile, fit model
     fresh_take()
     profile = cProfile.Profile()
