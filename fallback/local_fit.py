@@ -50,6 +50,8 @@ __all__ = [
     "FitModel",
     "fit_model",
     "neighbourhoods",
+    "noise_matrix",
+    "global_operator",
     "fit_operators",
     "BlockCorrections",
     "block_corrections",
@@ -149,6 +151,30 @@ def fit_model(bundle_points: np.ndarray, shapes: np.ndarray, neighbour_offsets: 
     return FitModel(rest=rest, gram=design @ design.T, cross=cross, rows=rows)
 
 
+def noise_matrix(variance: np.ndarray, covariance: np.ndarray | None = None) -> np.ndarray:
+    """(3J, 3J) float64 R: ``variance`` (J, 3) on the diagonal, ``covariance``'s terms off it (zero
+    without one); see :func:`fit_operators`."""
+    noise = np.asarray(variance, dtype=np.float64).ravel()
+    if covariance is None:
+        return np.diag(noise)
+    matrix = np.array(covariance, dtype=np.float64).reshape(noise.size, noise.size)
+    matrix[np.diag_indices(noise.size)] = noise
+    return matrix
+
+
+def global_operator(model: FitModel, row_present: np.ndarray, noise_covariance: np.ndarray,
+                    global_prior: float) -> np.ndarray:
+    """(3J, 3J) float64 ``(tg^2 A_p A_p^T + R_p)^-1`` over the present rows (``row_present`` (3J,)
+    bool), zero in the others: :func:`fit_operators`' global inverse."""
+    n_rows = row_present.size
+    p = np.flatnonzero(row_present)
+    global_inverse = np.zeros((n_rows, n_rows))
+    if p.size:
+        block = global_prior ** 2 * model.gram[np.ix_(p, p)] + noise_covariance[np.ix_(p, p)]
+        global_inverse[np.ix_(p, p)] = np.linalg.inv(block)
+    return global_inverse
+
+
 def fit_operators(model: FitModel, present: np.ndarray, variance: np.ndarray, global_prior: float,
                   local_prior: float, covariance: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """The global and local inverses for one set of present markers.
@@ -173,19 +199,9 @@ def fit_operators(model: FitModel, present: np.ndarray, variance: np.ndarray, gl
         Per bundle, ``(tl^2 A_Nj A_Nj^T + R_Nj)^-1`` over the present rows of its neighbourhood
         (ordered as ``model.rows[j]``), zero in missing and padded rows and columns.
     """
-    n_rows = 3 * model.n_bundles
-    noise = np.asarray(variance, dtype=np.float64).reshape(n_rows)
-    if covariance is None:
-        noise_covariance = np.diag(noise)
-    else:
-        noise_covariance = np.array(covariance, dtype=np.float64).reshape(n_rows, n_rows)
-        noise_covariance[np.diag_indices(n_rows)] = noise
+    noise_covariance = noise_matrix(variance, covariance)
     row_present = np.repeat(np.asarray(present, dtype=bool), 3)
-    p = np.flatnonzero(row_present)
-    global_inverse = np.zeros((n_rows, n_rows))
-    if p.size:
-        block = global_prior ** 2 * model.gram[np.ix_(p, p)] + noise_covariance[np.ix_(p, p)]
-        global_inverse[np.ix_(p, p)] = np.linalg.inv(block)
+    global_inverse = global_operator(model, row_present, noise_covariance, global_prior)
 
     # Local blocks, bundle by bundle over the positions of its neighbourhood that are present: the
     # neighbourhoods differ in size (90-198 rows on the ICT face), and inverting each at its own
@@ -253,8 +269,9 @@ def block_corrections(inverses: np.ndarray, rows: np.ndarray, row_present: np.nd
 
     Parameters
     ----------
-    inverses : (B, M, M) float array
-        The all-present inverse of each block.
+    inverses : (B, M, M) float array-like
+        The all-present inverse of each block (read through ``np.asarray``, and only when a set
+        changes a block: a backend's device-resident inverses stay there otherwise).
     rows : (B, M) int array
         The marker rows of each block's positions, -1 for padding.
     row_present : (S, R) bool
@@ -288,6 +305,8 @@ def block_corrections(inverses: np.ndarray, rows: np.ndarray, row_present: np.nd
     offsets = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
     schur_offsets = np.concatenate([[0], np.cumsum(counts ** 2)]).astype(np.int64)
     schur = np.zeros(schur_offsets[-1])
+    if counts.any():
+        inverses = np.asarray(inverses)   # a backend's device-resident inverses come to the host here
     # Blocks that changed as many positions are inverted as one stack.
     for k in np.unique(counts[counts > 0]):
         entries = np.flatnonzero(counts == k)

@@ -80,10 +80,15 @@ def _forward(z, r, q, dt, store: bool):
 
 
 def chain_log_likelihood(z: np.ndarray, variance: np.ndarray, q: np.ndarray, dt: float) -> np.ndarray:
-    """(C,) log-likelihood of each chain's observations after its first, under the filter's model
-    (the forward pass alone: no per-frame storage). Arguments as :func:`smooth_chains`."""
+    """(G C,) log-likelihood of each chain's observations after its first, under the filter's model
+    (the forward pass alone: no per-frame storage). Arguments as :func:`smooth_chains`, except that
+    ``q`` (G C,) may give G candidate densities of every column: chain i observes column i mod C,
+    with its variance."""
     z = np.asarray(z, dtype=np.float64)
-    return _forward(z, np.asarray(variance, np.float64), np.asarray(q, np.float64), float(dt), store=False)[0]
+    q = np.asarray(q, np.float64)
+    n_candidates = q.size // max(z.shape[1], 1)
+    return _forward(np.tile(z, (1, n_candidates)), np.tile(np.asarray(variance, np.float64), n_candidates), q,
+                    float(dt), store=False)[0]
 
 
 def smooth_chains(z: np.ndarray, variance: np.ndarray, q: np.ndarray, dt: float):
@@ -191,8 +196,7 @@ def _best_motion(z, variance, dt, n_markers, grid, chains):
     """
     n_chains = z.shape[1]
     per_marker = n_chains // n_markers
-    log_likelihood = chains.chain_log_likelihood(np.tile(z, (1, grid.size)), np.tile(variance, grid.size),
-                                                 np.repeat(grid, n_chains), dt)
+    log_likelihood = chains.chain_log_likelihood(z, variance, np.repeat(grid, n_chains), dt)
     scores = log_likelihood.reshape(grid.size, n_markers, per_marker).sum(axis=2)   # (G, n_markers)
     return grid[scores.argmax(axis=0)], scores.max(axis=0)
 

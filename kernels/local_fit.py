@@ -3,17 +3,97 @@
 Every (frame, row), (frame, bundle, row) and (frame, vertex) is one thread writing one output, so
 results do not depend on scheduling. Float64 throughout: the dual coefficients ``beta`` and
 ``alpha`` scale like 1 / noise and cancel in the blend, so float32 would lose the clean-marker
-accuracy (see the oracle's docstring). The inverses themselves are computed on the host in float64:
-the all-present ones once per noise level (:func:`lgi_gpu.fallback.local_fit.fit_operators`), each
-set's small corrections (:func:`lgi_gpu.fallback.local_fit.downdates`) applied here by one kernel
-chain, :func:`corrected_products`, for the global fit (one block) and the local fits (a block a bundle).
+accuracy (see the oracle's docstring). The all-present local inverses, one block per bundle, are
+inverted here once per noise level (:func:`local_inverses`); the global one (a single block) and
+each set's small corrections are computed on the host in float64
+(:func:`lgi_gpu.fallback.local_fit.global_operator`, :func:`lgi_gpu.fallback.local_fit.downdates`)
+and applied here by one kernel chain, :func:`corrected_products`, for the global fit (one block)
+and the local fits (a block a bundle).
 """
 
 from __future__ import annotations
 
 import warp as wp
 
-__all__ = ["corrected_products", "global_coefficients", "local_coefficients", "blend_fit"]
+__all__ = ["local_inverses", "corrected_products", "global_coefficients", "local_coefficients", "blend_fit"]
+
+
+@wp.kernel
+def local_blocks_kernel(gram: wp.array2d(dtype=wp.float64), noise_covariance: wp.array2d(dtype=wp.float64),
+                        rows: wp.array2d(dtype=wp.int32), local_prior_sq: wp.float64,
+                        blocks: wp.array3d(dtype=wp.float64), first_column: wp.array2d(dtype=wp.float64)):
+    b, m, n = wp.tid()
+    rm = rows[b, m]
+    rn = rows[b, n]
+    value = wp.float64(0.0)
+    if rm >= 0 and rn >= 0:
+        value = local_prior_sq * gram[rm, rn] + noise_covariance[rm, rn]
+    blocks[b, m, n] = value
+    if n == 0:
+        first_column[b, m] = value
+
+
+@wp.kernel
+def sweep_kernel(blocks: wp.array3d(dtype=wp.float64), sizes: wp.array(dtype=wp.int32), k: int,
+                 pivot_column: wp.array2d(dtype=wp.float64), next_column: wp.array2d(dtype=wp.float64)):
+    # Pivot k of the sweep operator on every block, in place: thread (b, j) owns column j of block b.
+    # The pivot column is read from its copy (its owner rewrites it meanwhile); the next pivot's
+    # owner leaves its new column in ``next_column`` for the next launch.
+    b, j = wp.tid()
+    n = sizes[b]
+    if k < n and j < n:
+        pivot = pivot_column[b, k]
+        if j == k:
+            for i in range(n):
+                blocks[b, i, k] = pivot_column[b, i] / pivot
+            blocks[b, k, k] = wp.float64(-1.0) / pivot
+        else:
+            scale = blocks[b, k, j] / pivot
+            for i in range(n):
+                blocks[b, i, j] = blocks[b, i, j] - pivot_column[b, i] * scale
+            blocks[b, k, j] = scale
+            if j == k + 1:
+                for i in range(n):
+                    next_column[b, i] = blocks[b, i, j]
+
+
+@wp.kernel
+def negate_kernel(blocks: wp.array3d(dtype=wp.float64)):
+    b, m, n = wp.tid()
+    blocks[b, m, n] = -blocks[b, m, n]
+
+
+def local_inverses(gram: wp.array, noise_covariance: wp.array, rows: wp.array, sizes: wp.array,
+                   local_prior: float) -> wp.array:
+    """Every bundle's all-present local inverse ``(tl^2 A_Nj A_Nj^T + R_Nj)^-1``, all blocks at
+    once (:func:`lgi_gpu.fallback.local_fit.fit_operators`' local part, every marker present).
+
+    The blocks are symmetric positive definite, so the sweep operator (Gauss-Jordan elimination on
+    the diagonal, no pivot search) inverts them in place: one launch per pivot over every block, a
+    thread a column, each block over its own rows only. The launches return at once; the host goes
+    on meanwhile.
+
+    Parameters
+    ----------
+    gram : (3J, 3J) float64 ; noise_covariance : (3J, 3J) float64 (R, as ``fallback.local_fit.noise_matrix``)
+    rows : (J, M) int32, -1 padded at the end ; sizes : (J,) int32, each block's rows (not -1)
+    local_prior : float
+
+    Returns
+    -------
+    (J, M, M) float64 on the inputs' device, zero in padded rows and columns
+    """
+    device = gram.device
+    shape = (rows.shape[0], rows.shape[1], rows.shape[1])
+    blocks = wp.empty(shape, dtype=wp.float64, device=device)
+    columns = [wp.empty(shape[:2], dtype=wp.float64, device=device) for _ in range(2)]
+    wp.launch(local_blocks_kernel, dim=shape, inputs=[gram, noise_covariance, rows, wp.float64(local_prior ** 2)],
+              outputs=[blocks, columns[0]], device=device)
+    for k in range(shape[1]):
+        wp.launch(sweep_kernel, dim=shape[:2], inputs=[blocks, sizes, k, columns[k % 2]],
+                  outputs=[columns[(k + 1) % 2]], device=device)
+    wp.launch(negate_kernel, dim=shape, inputs=[blocks], device=device)   # the sweep leaves -inverse
+    return blocks
 
 
 @wp.kernel

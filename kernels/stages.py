@@ -28,6 +28,7 @@ import warp as wp
 from tqdm.auto import tqdm
 
 from lgi_gpu.core.stages import Candidates, Costs, HullCandidates, LocalGeometry, PaperChoice, Spanned, TakePairs
+from lgi_gpu.fallback import local_fit as fit_oracle
 from lgi_gpu.fallback.solve import TIE_RELATIVE, TIE_TOLERANCE
 from lgi_gpu.fallback.temporal import start_variance
 from lgi_gpu.kernels import batch, blend, choice, containment, local_fit, projection, temporal
@@ -235,6 +236,28 @@ def make_backend(device: str) -> WarpBackend:
 # Device copies of host constants (stitching CSRs, blend meshes), keyed by (id(array), dtype,
 # device), each dropped when its host array dies.
 _CONSTANTS: dict = {}
+
+
+class DeviceInverses:
+    """(B, M, M) float64 inverse blocks resident on a Warp device, as a stage returns them:
+    ``np.asarray`` brings them to the host (once; the host copy is kept), for the host's corrections."""
+
+    def __init__(self, array: wp.array) -> None:
+        self.array = array
+        self._host = None
+
+    @property
+    def device(self):
+        return self.array.device
+
+    @property
+    def shape(self) -> tuple:
+        return tuple(self.array.shape)
+
+    def __array__(self, dtype=None, copy=None) -> np.ndarray:
+        if self._host is None:
+            self._host = self.array.numpy()
+        return self._host if dtype is None else self._host.astype(dtype)
 
 
 class WarpStages:
@@ -452,6 +475,7 @@ class WarpStages:
                 "gram": wp.array(model.gram, dtype=wp.float64, device=self.device),
                 "cross": wp.array(cross.reshape(-1, n_vertices, 3), dtype=wp.vec3d, device=self.device),
                 "rows": self._up(_i32(model.rows), wp.int32),
+                "sizes": self._up(_i32((model.rows >= 0).sum(axis=1)), wp.int32),   # rows padded at the end
             },)
             _FIT_ARRAYS[key] = cached
             weakref.finalize(model, _FIT_ARRAYS.pop, key, None)  # the device copy dies with its model
@@ -475,6 +499,24 @@ class WarpStages:
                               "global": blocks(corrections.global_), "local": blocks(corrections.local)}
             weakref.finalize(corrections, _RESIDENT.pop, key, None)
         return _RESIDENT[key]
+
+    def fit_operators(self, model, variance, global_prior: float, local_prior: float, covariance=None) -> tuple:
+        """See :meth:`lgi_gpu.core.stages.SolveStages.fit_operators`. On a GPU the local blocks are
+        swept on the device (:func:`lgi_gpu.kernels.local_fit.local_inverses`) while the host inverts
+        the global one (a single 3J x 3J block, as the oracle does), and they stay on the device. On
+        the CPU device the host's LAPACK inverts them (the oracle's call): Warp runs a CPU kernel on
+        one thread, ~70x slower here (6 s against 0.08 s for the ICT face); the kernel's CPU parity
+        is tested on its own."""
+        if not self.device.is_cuda:
+            return fit_oracle.fit_operators(model, np.ones(model.n_bundles, dtype=bool), variance, global_prior,
+                                            local_prior, covariance)
+        arrays = self._fit_arrays(model)
+        noise_covariance = fit_oracle.noise_matrix(variance, covariance)
+        local = local_fit.local_inverses(arrays["gram"], self._up(noise_covariance, wp.float64), arrays["rows"],
+                                         arrays["sizes"], float(local_prior))
+        global_inverse = fit_oracle.global_operator(model, np.ones(noise_covariance.shape[0], dtype=bool),
+                                                    noise_covariance, global_prior)
+        return global_inverse, DeviceInverses(local)
 
     def upload_fit_rows(self, displacement) -> wp.array:
         """(f, 3J) float64 displacements onto the device, once for the fit's stages."""
@@ -508,9 +550,12 @@ class WarpStages:
             _RESIDENT[key] = self._up(np.arange(n_rows, dtype=np.int32)[None], wp.int32)
         return _RESIDENT[key]
 
-    def _resident(self, array: np.ndarray) -> wp.array:
+    def _resident(self, array) -> wp.array:
         """A float64 host array uploaded once and kept on the device while it lives (the fit's
-        all-present inverses: J M^2 floats for the local ones, the same for every frame of a noise level)."""
+        all-present inverses: J M^2 floats for the local ones, the same for every frame of a noise
+        level); a :class:`DeviceInverses` of this device is already there."""
+        if isinstance(array, DeviceInverses) and array.device == self.device:
+            return array.array
         key = (id(array), str(self.device))
         if key not in _RESIDENT:
             _RESIDENT[key] = self._up(np.ascontiguousarray(array, dtype=np.float64), wp.float64)
@@ -542,7 +587,7 @@ class WarpStages:
     def chain_log_likelihood(self, z, variance, q, dt: float) -> np.ndarray:
         """See :func:`lgi_gpu.fallback.temporal.chain_log_likelihood`."""
         if np.asarray(z).size == 0:
-            return np.zeros(np.asarray(z).shape[1])
+            return np.zeros(np.asarray(q).size)
         return temporal.chain_log_likelihood(*self._chains(z, variance, q), float(dt), start_variance(variance)).numpy()
 
     def smooth_chains(self, z, variance, q, dt: float):

@@ -43,16 +43,17 @@ def filter_chains_kernel(z: wp.array2d(dtype=wp.float64), r: wp.array(dtype=wp.f
                          q: wp.array(dtype=wp.float64), dt: wp.float64, start_var: wp.float64, store: int,
                          log_likelihood: wp.array(dtype=wp.float64), filtered: wp.array3d(dtype=wp.float64),
                          predicted: wp.array3d(dtype=wp.float64)):
-    c = wp.tid()
+    chain = wp.tid()
+    c = chain % z.shape[1]   # the column it observes: candidates of one column share it
     rc = r[c]
     x0 = _first_observation(z, c)
     x1 = wp.float64(0.0)
     p00 = start_var
     p01 = wp.float64(0.0)
     p11 = wp.float64(1.0e6)
-    q00 = q[c] * dt * dt * dt / wp.float64(3.0)
-    q01 = q[c] * dt * dt / wp.float64(2.0)
-    q11 = q[c] * dt
+    q00 = q[chain] * dt * dt * dt / wp.float64(3.0)
+    q01 = q[chain] * dt * dt / wp.float64(2.0)
+    q11 = q[chain] * dt
     ll = wp.float64(0.0)
     seen = int(0)
     for f in range(z.shape[0]):
@@ -65,7 +66,7 @@ def filter_chains_kernel(z: wp.array2d(dtype=wp.float64), r: wp.array(dtype=wp.f
             p01 = n01
             p11 = n11
         if store != 0:
-            _store_state(predicted, f, c, x0, x1, p00, p01, p11)
+            _store_state(predicted, f, chain, x0, x1, p00, p01, p11)
         obs = z[f, c]
         if not wp.isnan(obs):
             s = p00 + rc
@@ -84,8 +85,8 @@ def filter_chains_kernel(z: wp.array2d(dtype=wp.float64), r: wp.array(dtype=wp.f
                 ll -= wp.float64(0.5) * (wp.log(wp.float64(6.283185307179586) * s) + innovation * innovation / s)
             seen = 1
         if store != 0:
-            _store_state(filtered, f, c, x0, x1, p00, p01, p11)
-    log_likelihood[c] = ll
+            _store_state(filtered, f, chain, x0, x1, p00, p01, p11)
+    log_likelihood[chain] = ll
 
 
 @wp.kernel
@@ -140,13 +141,14 @@ def smooth_backward_kernel(filtered: wp.array3d(dtype=wp.float64), predicted: wp
 
 
 def chain_log_likelihood(z: wp.array, r: wp.array, q: wp.array, dt: float, start_variance: float) -> wp.array:
-    """(C,) float64 log-likelihood per chain. z : (F, C) float64 (NaN missing); r, q : (C,) float64;
-    ``start_variance``: the position variance before the first observation
-    (:func:`lgi_gpu.fallback.temporal.start_variance`)."""
+    """(G C,) float64 log-likelihood per chain. z : (F, C) float64 (NaN missing); r : (C,) float64;
+    q : (G C,) float64, G candidate densities of every column (chain i observes column i mod C, so
+    the take goes up once for all candidates); ``start_variance``: the position variance before the
+    first observation (:func:`lgi_gpu.fallback.temporal.start_variance`)."""
     device = z.device
-    ll = wp.empty(z.shape[1], dtype=wp.float64, device=device)
+    ll = wp.empty(q.shape[0], dtype=wp.float64, device=device)
     empty = wp.empty((5, 0, 0), dtype=wp.float64, device=device)
-    wp.launch(filter_chains_kernel, dim=z.shape[1],
+    wp.launch(filter_chains_kernel, dim=q.shape[0],
               inputs=[z, r, q, wp.float64(dt), wp.float64(start_variance), 0], outputs=[ll, empty, empty],
               device=device)
     return ll

@@ -86,6 +86,37 @@ def factories():
                            grid_layout=grid_layout)
 
 
+# The sweep (Gauss-Jordan on the diagonal) and LAPACK's LU inverse differ by rounding times the
+# blocks' condition number (up to ~1e3 on the test faces and the ICT face): 1e-10 of the largest
+# entry bounds it with a hundredfold margin; a wrong row, sign or prior is off by order one.
+INVERSE_RTOL = 1e-10
+
+
+@pytest.fixture(scope="session")
+def check_local_inverses():
+    """Check the local-inverse kernel (``lgi_gpu.kernels.local_fit.local_inverses``) on a Warp device
+    against the oracle's local blocks (``fallback.local_fit.fit_operators``, every marker present)."""
+    def check(model, variance, warp_device, covariance=None, local_prior=0.1):
+        import warp as wp
+
+        from lgi_gpu.fallback import local_fit
+        from lgi_gpu.kernels import local_fit as kernels
+        from lgi_gpu.kernels.stages import WarpStages
+
+        arrays = WarpStages(warp_device)._fit_arrays(model)
+        noise = wp.array(local_fit.noise_matrix(variance, covariance), dtype=wp.float64,
+                         device=wp.get_device(warp_device))
+        got = kernels.local_inverses(arrays["gram"], noise, arrays["rows"], arrays["sizes"], local_prior).numpy()
+        _, want = local_fit.fit_operators(model, np.ones(model.n_bundles, dtype=bool), variance, 0.3, local_prior,
+                                          covariance)
+        assert got.shape == want.shape
+        np.testing.assert_allclose(got, want, rtol=0, atol=INVERSE_RTOL * np.abs(want).max())
+        padded = model.rows < 0
+        assert not got[np.broadcast_to(padded[:, :, None], got.shape)].any()
+        assert not got[np.broadcast_to(padded[:, None, :], got.shape)].any()
+    return check
+
+
 @pytest.fixture
 def run_lgi(capsys):
     """``lgi`` run in process, its output taken from ``capsys``.

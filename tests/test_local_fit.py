@@ -544,6 +544,44 @@ def _check_stage_parity(index, markers, variance, warp_device):
         assert err < 1e-9, f"blend differs by {err:.3g} (frames {frames.tolist()})"
 
 
+def test_local_inverse_kernel_matches_the_oracle_on_seeded_blocks(warp_device, check_local_inverses):
+    """Seeded random neighbourhoods of different sizes (so most blocks are padded), shapes and a
+    noise that co-varies between markers."""
+    rng = np.random.default_rng(31)
+    n, n_shapes = 12, 20
+    design = rng.normal(size=(3 * n, n_shapes))
+    members = [np.unique(np.concatenate([[j], rng.choice(n, rng.integers(0, 6), replace=False)])) for j in range(n)]
+    width = 3 * max(m.size for m in members)
+    rows = np.full((n, width), -1, dtype=np.int64)
+    for j, m in enumerate(members):
+        rows[j, :3 * m.size] = local_fit.bundle_rows(m)
+    model = local_fit.FitModel(rest=np.zeros((n, 3)), gram=design @ design.T, cross=np.zeros((4, 3, 3 * n)), rows=rows)
+    assert (rows < 0).any(axis=1).mean() > 0.5, "most blocks padded"
+    covariance, diagonal = _correlated_noise(n, rng)
+    check_local_inverses(model, diagonal + 1e-4, warp_device, covariance)
+    check_local_inverses(model, rng.uniform(1e-4, 1e-2, size=(n, 3)), warp_device)
+
+
+def test_local_inverse_kernel_matches_the_oracle_on_the_test_face(small_index, warp_device, check_local_inverses):
+    covariance, diagonal = _correlated_noise(small_index.n_bundles, np.random.default_rng(32))
+    one_ring = pipeline.fit_model(small_index, 1)
+    assert (one_ring.rows < 0).any(), "some neighbourhood is padded"
+    check_local_inverses(one_ring, diagonal, warp_device, covariance)
+    check_local_inverses(pipeline.fit_model(small_index, 2), diagonal, warp_device)
+
+
+def test_the_fit_operators_stage_is_the_oracles_on_every_backend(small_index, warp_device):
+    """The stage as the solve calls it: the global inverse the host's, the local ones the oracle's
+    to rounding (conftest's check_local_inverses), brought to the host by ``np.asarray`` wherever the backend keeps them."""
+    model = pipeline.fit_model(small_index, 2)
+    covariance, diagonal = _correlated_noise(small_index.n_bundles, np.random.default_rng(33))
+    want = local_fit.fit_operators(model, np.ones(small_index.n_bundles, dtype=bool), diagonal, 0.3, 0.1, covariance)
+    got = get_backend(f"warp-{warp_device}").fit_operators(model, diagonal, 0.3, 0.1, covariance)
+    np.testing.assert_array_equal(got[0], want[0])
+    local = np.asarray(got[1])
+    np.testing.assert_allclose(local, want[1], rtol=0, atol=1e-10 * np.abs(want[1]).max())  # as check_local_inverses
+
+
 def test_fit_kernels_match_the_oracle_on_seeded_inputs(small_index, warp_device):
     rng = np.random.default_rng(8)
     markers = _random_markers(small_index, 7, seed=8, missing=0.2)
@@ -581,6 +619,12 @@ def test_filter_kernels_match_the_oracle(warp_device):
     for a, b, what in zip(got, want, ("smoothed", "variance", "log-likelihood")):
         np.testing.assert_allclose(a, b, rtol=1e-9, atol=1e-12, err_msg=what)
     np.testing.assert_allclose(warp.chain_log_likelihood(z, r, q, 1 / 30), want[2], rtol=1e-9)
+    # Three candidate densities of every column at once (chain i observes column i mod 30): each
+    # candidate's log-likelihoods are those of its own chains, on both sides.
+    grid = np.concatenate([q, 10 * q, 0.1 * q])
+    each = [oracle.smooth_chains(z, r, candidate, 1 / 30)[2] for candidate in (q, 10 * q, 0.1 * q)]
+    np.testing.assert_allclose(oracle.chain_log_likelihood(z, r, grid, 1 / 30), np.concatenate(each), rtol=1e-12)
+    np.testing.assert_allclose(warp.chain_log_likelihood(z, r, grid, 1 / 30), np.concatenate(each), rtol=1e-9)
 
 
 # ---------------------------------------------------------------------------------------------

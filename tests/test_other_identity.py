@@ -238,3 +238,10 @@ def test_kernels_verify_another_identity(warp_device, seed1_index, seed1_report)
     assert len(report.failures) == 0, "\n".join(report.lines(MM))
     # Float32 vertices (~1e-6 cm) and the rare float32-band choice apart, the errors are the oracle's.
     assert np.abs(report.max_error - seed1_report.max_error).max() < 0.1 * FLOOR
+
+
+def test_local_inverse_kernel_on_another_identity(warp_device, seed1_index, check_local_inverses):
+    """The default fit's local blocks of another identity's index, inverted by the kernel, at the
+    noise floor alone (exact markers: the worst-conditioned blocks the solve inverts)."""
+    variance = np.full((seed1_index.n_bundles, 3), (pipeline.NOISE_FLOOR_MM * MM) ** 2)
+    check_local_inverses(pipeline.fit_model(seed1_index, 2), variance, warp_device, local_prior=0.01)

@@ -49,3 +49,11 @@ def test_held_out_take_passes_through_every_present_marker(face_index):
     assert residual.max() <= 1e-4 * MM  # issue target, projected bundles included
     error = np.linalg.norm(result.vertices - truth, axis=2)[:, : dataset.marker_region]
     assert error.mean() < 2.0 * MM  # a sanity bound: the benchmark reports the real numbers
+
+
+def test_local_inverse_kernel_on_the_ict_face(face_index, warp_device, check_local_inverses):
+    """The default fit's local blocks of the ICT face (150 neighbourhoods of 90-198 rows), inverted by
+    the kernel, at the noise the README's benchmark gives (0.5 mm across, 1 mm in depth)."""
+    index = face_index[2]
+    variance = np.tile((np.array([0.5, 0.5, 1.0]) * MM) ** 2, (index.n_bundles, 1))
+    check_local_inverses(pipeline.fit_model(index, 2), variance, warp_device, local_prior=0.01)

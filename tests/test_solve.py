@@ -244,7 +244,7 @@ def test_distinct_rows_equal_numpy_unique_on_runs_and_scattered_rows():
     rng = np.random.default_rng(5)
     runs = np.repeat(rng.random((6, 4)) < 0.5, rng.integers(1, 30, 6), axis=0)
     cases = [runs, rng.random((50, 4)) < 0.5, np.concatenate([runs, runs[::-1]]),
-             np.round(rng.random((40, 3)), 1), runs[:1], runs[:0]]
+             np.round(rng.random((40, 3)), 1), runs[:1], np.repeat(runs[2:3], 7, axis=0), runs[:0]]
     for rows in cases:
         distinct, inverse = pipeline.distinct_rows(rows)
         if rows.shape[0] == 0:

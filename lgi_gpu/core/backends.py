@@ -142,6 +142,10 @@ class NumpyStages:
                                      frames_per_chunk=max(1, 32 // max(4, n_pairs)))
 
     # The neighbourhood fit and the temporal filter ----------------------------------------------------
+    def fit_operators(self, model, variance, global_prior, local_prior, covariance=None):
+        return local_fit.fit_operators(model, np.ones(model.n_bundles, dtype=bool), variance, global_prior,
+                                       local_prior, covariance)
+
     def upload_fit_rows(self, displacement):
         return displacement
 

@@ -20,6 +20,7 @@ fit (``SolveParams.method = "fit"``, :mod:`lgi_gpu.fallback.local_fit`)::
       -> noise: given, or estimated from the take (Kalman likelihood)
       -> temporal filter: Kalman + RTS smoother per marker, its motion chosen by likelihood;
          occlusions filled with its estimate, weighted by the estimate's variance
+      -> the all-present inverses (fit_operators: the local blocks on the backend, the global on the host)
       -> per set of fitted markers: the corrections of the all-present inverses (host, float64)
       -> global coefficients: a ridge fit of every shape to every marker
       -> local coefficients: per bundle, every shape fitted to its neighbourhood's markers
@@ -286,6 +287,8 @@ def distinct_rows(rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     if rows.shape[0] == 0:
         return rows[:0], np.zeros(0, dtype=np.int64)
     starts = np.concatenate([[0], 1 + np.flatnonzero((rows[1:] != rows[:-1]).any(axis=1))])
+    if starts.size == 1:   # one run (a one-frame solve, a take without gaps): np.unique's sort costs ms
+        return rows[:1].copy(), np.zeros(rows.shape[0], dtype=np.int64)
     distinct, of_run = np.unique(rows[starts], axis=0, return_inverse=True)
     return distinct, np.repeat(of_run.ravel(), np.diff(np.append(starts, rows.shape[0]))).astype(np.int64)
 
@@ -683,11 +686,12 @@ def fit_model(index: LgiIndex, rings: int) -> local_fit.FitModel:
 _OPERATOR_CACHE: dict[int, OrderedDict] = {}
 
 
-def all_present_operators(model: local_fit.FitModel, variance: np.ndarray, params: SolveParams,
-                          covariance: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
-    """:func:`lgi_gpu.fallback.local_fit.fit_operators` with every marker present: the global
-    (3J, 3J) and local (J, M, M) inverses every set of present markers is corrected from, cached
-    per noise (variance and covariance) and priors (the last OPERATOR_CACHE_SIZE of a model)."""
+def all_present_operators(stages: SolveStages, model: local_fit.FitModel, variance: np.ndarray, params: SolveParams,
+                          covariance: np.ndarray | None = None) -> tuple:
+    """The backend's ``fit_operators`` stage (:func:`lgi_gpu.fallback.local_fit.fit_operators` with
+    every marker present): the global (3J, 3J) and local (J, M, M) inverses every set of present
+    markers is corrected from, cached per backend, noise (variance and covariance) and priors (the
+    last OPERATOR_CACHE_SIZE of a model)."""
     if id(model) not in _OPERATOR_CACHE:
         _OPERATOR_CACHE[id(model)] = OrderedDict()
         weakref.finalize(model, _OPERATOR_CACHE.pop, id(model), None)
@@ -695,10 +699,9 @@ def all_present_operators(model: local_fit.FitModel, variance: np.ndarray, param
     noise = hashlib.sha1(np.asarray(variance, np.float64).tobytes())
     if covariance is not None:
         noise.update(np.asarray(covariance, np.float64).tobytes())
-    key = (noise.hexdigest(), params.global_prior, params.local_prior)
+    key = (stages.name, noise.hexdigest(), params.global_prior, params.local_prior)
     if key not in cache:
-        cache[key] = local_fit.fit_operators(model, np.ones(model.n_bundles, dtype=bool), variance,
-                                             params.global_prior, params.local_prior, covariance)
+        cache[key] = stages.fit_operators(model, variance, params.global_prior, params.local_prior, covariance)
         while len(cache) > OPERATOR_CACHE_SIZE:
             cache.popitem(last=False)
     cache.move_to_end(key)
@@ -745,7 +748,7 @@ def prepare_frame_solves(index: LgiIndex, present: np.ndarray, *, backend: str |
         # The noise a one-frame solve assumes (too short to estimate its own; no filter either).
         noise_mm = marker_noise_mm(stages, np.zeros((1, index.n_bundles, 3)), params, fps=SOLVE_FPS)
         variance = fit_variance(noise_mm, index.n_bundles, params) + (NOISE_FLOOR_MM * params.units_per_mm) ** 2
-        all_present_operators(fit_model(index, params.rings), variance, params)
+        all_present_operators(stages, fit_model(index, params.rings), variance, params)
 
 
 def marker_noise_mm(stages: SolveStages, markers: np.ndarray, params: SolveParams, fps: float) -> tuple[float, float]:
@@ -819,7 +822,7 @@ def solve_fit(stages: SolveStages, index: LgiIndex, markers: np.ndarray, params:
             fitted, in_fit, added = fill_occlusions(present, filtered, params)
     variance = variance + (NOISE_FLOOR_MM * params.units_per_mm) ** 2
 
-    full_global, full_local = all_present_operators(model, variance, params, covariance)
+    full_global, full_local = all_present_operators(stages, model, variance, params, covariance)
     displacement = np.where(in_fit[..., None], fitted - model.rest[None], 0.0).reshape(n_frames, 3 * n_bundles)
     dense = np.zeros((n_frames if vertices else 0, index.n_vertices, 3))
     if vertices:

@@ -11,9 +11,9 @@ upload (:meth:`SolveStages.upload_take`) and one download (:meth:`SolveStages.to
 results and of each blended chunk). Which backend-native form a container field has is the
 backend's business; the driver only hands the containers from one stage to the next.
 
-The neighbourhood fit's stages and the temporal filter's take and return host NumPy arrays: the fit's
-operators are built on the host in float64 per set of present markers, and the filter's motion
-search (:mod:`lgi_gpu.fallback.temporal`) calls its chains stage from the host.
+The neighbourhood fit's coefficients stay native from stage to stage; its all-present local inverses
+are native too (the global one and each set's small corrections are built on the host in float64),
+and the filter's motion search (:mod:`lgi_gpu.fallback.temporal`) calls its chains stage from the host.
 """
 
 from __future__ import annotations
@@ -274,7 +274,13 @@ class SolveStages(Protocol):
         :class:`BlendMesh`). Returns (len(frames), V, 3) in :attr:`vertex_dtype`."""
 
     # The neighbourhood fit: the displacements up once, the coefficients stay, the meshes come down ---
-    # (the inverses and each set's corrections are host arrays, uploaded once and kept while they live)
+    # (each set's corrections are host arrays, uploaded once and kept while they live)
+    def fit_operators(self, model, variance: np.ndarray, global_prior: float, local_prior: float,
+                      covariance: np.ndarray | None = None) -> tuple:
+        """The all-present global and local inverses (:func:`lgi_gpu.fallback.local_fit.fit_operators`
+        with every marker present). Returns (global (3J, 3J) host float64, local (J, M, M)): the local
+        ones native (``np.asarray`` brings them to the host), as the coefficient stages read them."""
+
     def upload_fit_rows(self, displacement: np.ndarray) -> Native:
         """The frames' marker displacements from the fit's rest (f, 3J) float64 onto the backend."""
 
@@ -298,7 +304,8 @@ class SolveStages(Protocol):
 
     # The temporal filter (host arrays) ----------------------------------------------------------
     def chain_log_likelihood(self, z: np.ndarray, variance: np.ndarray, q: np.ndarray, dt: float) -> np.ndarray:
-        """Each chain's Kalman log-likelihood (:func:`lgi_gpu.fallback.temporal.chain_log_likelihood`)."""
+        """Each chain's Kalman log-likelihood (:func:`lgi_gpu.fallback.temporal.chain_log_likelihood`):
+        z (F, C), variance (C,), q (G C,), G candidate densities of every column; returns (G C,)."""
 
     def smooth_chains(self, z: np.ndarray, variance: np.ndarray, q: np.ndarray, dt: float):
         """Kalman filter and RTS smoother per chain (:func:`lgi_gpu.fallback.temporal.smooth_chains`)."""
