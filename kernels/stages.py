@@ -340,8 +340,17 @@ class WarpStages:
         return LocalGeometry(shape_ids=ids_d, weights=weights_d, residual=self._up(_f32(residual), wp.vec3f),
                              n_frames=int(shape_ids.shape[0]))
 
-    def to_host(self, array) -> np.ndarray:
-        return array.numpy()
+    def to_host(self, array, out=None) -> np.ndarray:
+        if out is None:
+            return array.numpy()
+        host = wp.array(out, dtype=array.dtype, device="cpu", copy=False) if out.flags.c_contiguous else None
+        if host is None or host.ptr != out.ctypes.data or host.shape != array.shape:   # not a view of out
+            out[...] = array.numpy()
+            return out
+        # Straight into the caller's memory: no host array of its own to allocate and copy from.
+        wp.copy(host, array)
+        wp.synchronize_device(self.device)
+        return out
 
     # The paper's solve -------------------------------------------------------------------------
     def project_to_span(self, take: TakePairs, index) -> Spanned:

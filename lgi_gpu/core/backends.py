@@ -66,8 +66,11 @@ class NumpyStages:
     def upload_geometry(self, shape_ids, weights, residual) -> LocalGeometry:
         return LocalGeometry(shape_ids=shape_ids, weights=weights, residual=residual, n_frames=int(shape_ids.shape[0]))
 
-    def to_host(self, array) -> np.ndarray:
-        return array
+    def to_host(self, array, out=None) -> np.ndarray:
+        if out is None:
+            return array
+        out[...] = array
+        return out
 
     # The paper's solve -------------------------------------------------------------------------
     def project_to_span(self, take: TakePairs, index) -> Spanned:

@@ -558,7 +558,7 @@ def blend_take(stages: SolveStages, mesh, geometry: LocalGeometry, present: np.n
 
     def blend_set(mask):
         stitching = weights_for_mask(mask)
-        return lambda chunk: stages.to_host(stages.blend_vertices(mesh, geometry, chunk, stitching))
+        return lambda chunk, out: stages.to_host(stages.blend_vertices(mesh, geometry, chunk, stitching), out=out)
 
     masks, set_of_frame = distinct_rows(present)
     blend_by_set(dense, masks, set_of_frame, stages.blend_chunk_frames(mesh.n_vertices), mesh.neutral,
@@ -582,7 +582,9 @@ def blend_by_set(dense: np.ndarray, masks: np.ndarray, set_of_frame: np.ndarray,
     neutral : (V, 3)
         Frames with no marker at all are the neutral: nothing to reconstruct from.
     blend_set : callable
-        ``mask (J,) -> (chunk frame ids -> (f, V, 3))``, called once per set with a marker.
+        ``mask (J,) -> blend_chunk``, called once per set with a marker; ``blend_chunk(frame ids (f,),
+        out)`` returns the chunk's (f, V, 3) meshes, written into ``out`` (a view of ``dense``, or None
+        where the frames are not a run) when given.
     progress : bool
         Show a bar over the frames.
     bar : tqdm, optional
@@ -600,7 +602,11 @@ def blend_by_set(dense: np.ndarray, masks: np.ndarray, set_of_frame: np.ndarray,
             continue
         blend_chunk = blend_set(mask)
         for chunk in np.array_split(frames, -(-frames.size // chunk_frames)):
-            dense[frame_run(chunk)] = blend_chunk(chunk)
+            run = frame_run(chunk)
+            out = dense[run] if isinstance(run, slice) else None   # a view: the chunk comes down into it
+            result = blend_chunk(chunk, out)
+            if result is not out:
+                dense[run] = result
             bar.update(chunk.size)
     if own_bar:
         bar.close()
@@ -865,10 +871,10 @@ def _blend_fit_chunk(stages, index, model, params, dense, markers, present, in_f
         offsets, bundles, weights = present_weights(index, mask)
         stitch = sp.csr_matrix((weights, bundles, offsets), shape=(index.n_vertices, n_bundles)) if exact else None
 
-        def blend_chunk(frames):
+        def blend_chunk(frames, out):
             chunk_dense = np.asarray(stages.to_host(stages.blend_fit(
                 model, beta, alpha, frames, params.global_prior, params.local_prior, index.neutral, offsets, bundles,
-                weights)), dtype=np.float64)
+                weights), out=out), dtype=np.float64)
             frames = frame_run(frames)
             if exact:
                 # Exact markers: carry what the noise floor left, so the surface passes through
@@ -876,7 +882,7 @@ def _blend_fit_chunk(stages, index, model, params, dense, markers, present, in_f
                 surface = _bundle_points(index, chunk_dense)
                 carried = np.where(present[frames][..., None], markers[frames] - surface, 0.0)   # (f, J, 3)
                 spread = stitch @ carried.transpose(1, 0, 2).reshape(n_bundles, -1)
-                chunk_dense = chunk_dense + spread.reshape(index.n_vertices, -1, 3).transpose(1, 0, 2)
+                chunk_dense += spread.reshape(index.n_vertices, -1, 3).transpose(1, 0, 2)
             return chunk_dense
         return blend_chunk
 

@@ -229,8 +229,10 @@ class SolveStages(Protocol):
     def upload_geometry(self, shape_ids: np.ndarray, weights: np.ndarray, residual: np.ndarray) -> LocalGeometry:
         """Host local geometry (F, J, K) ids and weights, (F, J, 3) residual, onto the backend."""
 
-    def to_host(self, array: Native) -> np.ndarray:
-        """A backend array as a NumPy array (vector dtypes become a trailing axis)."""
+    def to_host(self, array: Native, out: np.ndarray | None = None) -> np.ndarray:
+        """A backend array as a NumPy array (vector dtypes become a trailing axis); with ``out`` (a
+        contiguous host array of that shape) copied into it and ``out`` returned, so a take's meshes
+        come down straight into the result."""
 
     # The paper's solve -------------------------------------------------------------------------
     def project_to_span(self, take: TakePairs, index) -> Spanned:
