@@ -252,6 +252,20 @@ def local_coefficients(gram: wp.array, full_local: wp.array, rows: wp.array, fra
     return corrected_products(full_local, rows, frame_operator, row_present, corrections, misfit)
 
 
+BLEND_FRAME_TILE = 8   # frames a blend thread carries: each cross entry it reads serves all of them
+_frame_values = wp.types.vector(length=BLEND_FRAME_TILE, dtype=wp.float64)
+
+
+@wp.func
+def _tile_coefficients(coefficients: wp.array2d(dtype=wp.float64), frames: wp.array(dtype=wp.int32), first: int,
+                       r: int) -> _frame_values:
+    values = _frame_values()
+    for u in range(BLEND_FRAME_TILE):
+        i = wp.min(first + u, frames.shape[0] - 1)   # past the last frame: repeat it (not written)
+        values[u] = coefficients[frames[i], r]
+    return values
+
+
 @wp.kernel
 def blend_fit_kernel(cross: wp.array2d(dtype=wp.vec3d), rows: wp.array2d(dtype=wp.int32),
                      beta: wp.array2d(dtype=wp.float64), alpha: wp.array3d(dtype=wp.float64),
@@ -259,21 +273,39 @@ def blend_fit_kernel(cross: wp.array2d(dtype=wp.vec3d), rows: wp.array2d(dtype=w
                      neutral: wp.array(dtype=wp.vec3d), stitch_offsets: wp.array(dtype=wp.int32),
                      stitch_bundles: wp.array(dtype=wp.int32), stitch_weights: wp.array(dtype=wp.float64),
                      out: wp.array2d(dtype=wp.vec3d)):
-    i, v = wp.tid()
-    f = frames[i]
-    glob = wp.vec3d(wp.float64(0.0), wp.float64(0.0), wp.float64(0.0))
+    # Thread (t, v): vertex v in frames[t * TILE:(t + 1) * TILE], its x, y, z sums one vector each.
+    t, v = wp.tid()
+    first = t * BLEND_FRAME_TILE
+    gx = _frame_values()
+    gy = _frame_values()
+    gz = _frame_values()
     for r in range(beta.shape[1]):
-        glob += beta[f, r] * cross[r, v]
-    local = wp.vec3d(wp.float64(0.0), wp.float64(0.0), wp.float64(0.0))
+        c = cross[r, v]
+        b = _tile_coefficients(beta, frames, first, r)
+        gx += b * c[0]
+        gy += b * c[1]
+        gz += b * c[2]
+    lx = _frame_values()
+    ly = _frame_values()
+    lz = _frame_values()
     for e in range(stitch_offsets[v], stitch_offsets[v + 1]):
-        b = stitch_bundles[e]
-        patch = wp.vec3d(wp.float64(0.0), wp.float64(0.0), wp.float64(0.0))
+        bundle = stitch_bundles[e]
+        weight = stitch_weights[e]
         for m in range(rows.shape[1]):
-            r = rows[b, m]
+            r = rows[bundle, m]
             if r >= 0:
-                patch += alpha[f, b, m] * cross[r, v]
-        local += stitch_weights[e] * patch
-    out[i, v] = neutral[v] + global_prior_sq * glob + local_prior_sq * local
+                c = cross[r, v] * weight
+                a = _frame_values()
+                for u in range(BLEND_FRAME_TILE):
+                    a[u] = alpha[frames[wp.min(first + u, frames.shape[0] - 1)], bundle, m]
+                lx += a * c[0]
+                ly += a * c[1]
+                lz += a * c[2]
+    for u in range(BLEND_FRAME_TILE):
+        i = first + u
+        if i < frames.shape[0]:
+            out[i, v] = neutral[v] + global_prior_sq * wp.vec3d(gx[u], gy[u], gz[u]) \
+                + local_prior_sq * wp.vec3d(lx[u], ly[u], lz[u])
 
 
 def blend_fit(cross: wp.array, rows: wp.array, beta: wp.array, alpha: wp.array, frames: wp.array,
@@ -297,7 +329,10 @@ def blend_fit(cross: wp.array, rows: wp.array, beta: wp.array, alpha: wp.array, 
     """
     device = beta.device
     out = wp.empty((frames.shape[0], neutral.shape[0]), dtype=wp.vec3d, device=device)
-    wp.launch(blend_fit_kernel, dim=out.shape,
+    if frames.shape[0] == 0:
+        return out
+    tiles = -(-frames.shape[0] // BLEND_FRAME_TILE)
+    wp.launch(blend_fit_kernel, dim=(tiles, neutral.shape[0]),
               inputs=[cross, rows, beta, alpha, frames, wp.float64(global_prior ** 2), wp.float64(local_prior ** 2),
                       neutral, stitch_offsets, stitch_bundles, stitch_weights], outputs=[out], device=device)
     return out
