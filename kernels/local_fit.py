@@ -1,7 +1,8 @@
 """The neighbourhood fit's per-frame stages as Warp kernels (twins of :mod:`lgi_gpu.fallback.local_fit`).
 
-Every (frame, row), (frame, bundle, row) and (frame, vertex) is one thread writing one output, so
-results do not depend on scheduling. Float64 throughout: the dual coefficients ``beta`` and
+Every (frame, row), (frame, bundle, row) and (frame, vertex) output is written by one thread, so
+results do not depend on scheduling; the block products and the blend give a thread FRAME_TILE
+frames of one row or vertex, so each matrix entry it reads serves them all. Float64 throughout: the dual coefficients ``beta`` and
 ``alpha`` scale like 1 / noise and cancel in the blend, so float32 would lose the clean-marker
 accuracy (see the oracle's docstring). The all-present local inverses, one block per bundle, are
 inverted here once per noise level (:func:`local_inverses`); the global one (a single block) and
@@ -96,16 +97,29 @@ def local_inverses(gram: wp.array, noise_covariance: wp.array, rows: wp.array, s
     return blocks
 
 
+FRAME_TILE = 8   # frames a thread of the block products and the blend carries: each matrix entry it reads serves all
+_frame_values = wp.types.vector(length=FRAME_TILE, dtype=wp.float64)
+
+
 @wp.kernel
 def block_product_kernel(inverses: wp.array3d(dtype=wp.float64), rows: wp.array2d(dtype=wp.int32),
                          x: wp.array2d(dtype=wp.float64), y: wp.array3d(dtype=wp.float64)):
-    f, b, m = wp.tid()
-    acc = wp.float64(0.0)
+    # Thread (t, b, m): row m of block b times frames t * TILE .. (t + 1) * TILE of x.
+    t, b, m = wp.tid()
+    first = t * FRAME_TILE
+    last = x.shape[0] - 1
+    acc = _frame_values()
     for n in range(rows.shape[1]):
         r = rows[b, n]
         if r >= 0:
-            acc += inverses[b, m, n] * x[f, r]
-    y[f, b, m] = acc
+            h = inverses[b, m, n]
+            values = _frame_values()
+            for u in range(FRAME_TILE):
+                values[u] = x[wp.min(first + u, last), r]   # past the last frame: repeat it (not written)
+            acc += values * h
+    for u in range(FRAME_TILE):
+        if first + u <= last:
+            y[first + u, b, m] = acc[u]
 
 
 @wp.kernel
@@ -169,7 +183,9 @@ def corrected_products(inverses: wp.array, rows: wp.array, frame_operator: wp.ar
     device = x.device
     shape = (x.shape[0], rows.shape[0], rows.shape[1])
     y = wp.empty(shape, dtype=wp.float64, device=device)
-    wp.launch(block_product_kernel, dim=shape, inputs=[inverses, rows, x], outputs=[y], device=device)
+    if shape[0]:
+        wp.launch(block_product_kernel, dim=(-(-shape[0] // FRAME_TILE), shape[1], shape[2]),
+                  inputs=[inverses, rows, x], outputs=[y], device=device)
     z = wp.zeros((shape[0], shape[1], max(1, max_changed)), dtype=wp.float64, device=device)
     if max_changed:
         wp.launch(schur_kernel, dim=z.shape, inputs=[y, frame_operator, offsets, positions, schur_offsets, schur],
@@ -252,15 +268,11 @@ def local_coefficients(gram: wp.array, full_local: wp.array, rows: wp.array, fra
     return corrected_products(full_local, rows, frame_operator, row_present, corrections, misfit)
 
 
-BLEND_FRAME_TILE = 8   # frames a blend thread carries: each cross entry it reads serves all of them
-_frame_values = wp.types.vector(length=BLEND_FRAME_TILE, dtype=wp.float64)
-
-
 @wp.func
 def _tile_coefficients(coefficients: wp.array2d(dtype=wp.float64), frames: wp.array(dtype=wp.int32), first: int,
                        r: int) -> _frame_values:
     values = _frame_values()
-    for u in range(BLEND_FRAME_TILE):
+    for u in range(FRAME_TILE):
         i = wp.min(first + u, frames.shape[0] - 1)   # past the last frame: repeat it (not written)
         values[u] = coefficients[frames[i], r]
     return values
@@ -275,7 +287,7 @@ def blend_fit_kernel(cross: wp.array2d(dtype=wp.vec3d), rows: wp.array2d(dtype=w
                      out: wp.array2d(dtype=wp.vec3d)):
     # Thread (t, v): vertex v in frames[t * TILE:(t + 1) * TILE], its x, y, z sums one vector each.
     t, v = wp.tid()
-    first = t * BLEND_FRAME_TILE
+    first = t * FRAME_TILE
     gx = _frame_values()
     gy = _frame_values()
     gz = _frame_values()
@@ -296,12 +308,12 @@ def blend_fit_kernel(cross: wp.array2d(dtype=wp.vec3d), rows: wp.array2d(dtype=w
             if r >= 0:
                 c = cross[r, v] * weight
                 a = _frame_values()
-                for u in range(BLEND_FRAME_TILE):
+                for u in range(FRAME_TILE):
                     a[u] = alpha[frames[wp.min(first + u, frames.shape[0] - 1)], bundle, m]
                 lx += a * c[0]
                 ly += a * c[1]
                 lz += a * c[2]
-    for u in range(BLEND_FRAME_TILE):
+    for u in range(FRAME_TILE):
         i = first + u
         if i < frames.shape[0]:
             out[i, v] = neutral[v] + global_prior_sq * wp.vec3d(gx[u], gy[u], gz[u]) \
@@ -331,7 +343,7 @@ def blend_fit(cross: wp.array, rows: wp.array, beta: wp.array, alpha: wp.array, 
     out = wp.empty((frames.shape[0], neutral.shape[0]), dtype=wp.vec3d, device=device)
     if frames.shape[0] == 0:
         return out
-    tiles = -(-frames.shape[0] // BLEND_FRAME_TILE)
+    tiles = -(-frames.shape[0] // FRAME_TILE)
     wp.launch(blend_fit_kernel, dim=(tiles, neutral.shape[0]),
               inputs=[cross, rows, beta, alpha, frames, wp.float64(global_prior ** 2), wp.float64(local_prior ** 2),
                       neutral, stitch_offsets, stitch_bundles, stitch_weights], outputs=[out], device=device)
