@@ -1,8 +1,9 @@
 """The neighbourhood fit's per-frame stages as Warp kernels (twins of :mod:`lgi_gpu.fallback.local_fit`).
 
 Every (frame, row), (frame, bundle, row) and (frame, vertex) output is written by one thread, so
-results do not depend on scheduling; the block products and the blend give a thread FRAME_TILE
-frames of one row or vertex, so each matrix entry it reads serves them all. Float64 throughout: the dual coefficients ``beta`` and
+results do not depend on scheduling; for FRAME_TILE frames or more, the block products and the
+blend give a thread FRAME_TILE frames of one row or vertex, so each matrix entry it reads serves
+them all (for fewer, as a preview solves, a thread a frame: a tile would compute FRAME_TILE). Float64 throughout: the dual coefficients ``beta`` and
 ``alpha`` scale like 1 / noise and cancel in the blend, so float32 would lose the clean-marker
 accuracy (see the oracle's docstring). The all-present local inverses, one block per bundle, are
 inverted here once per noise level (:func:`local_inverses`); the global one (a single block) and
@@ -123,6 +124,18 @@ def block_product_kernel(inverses: wp.array3d(dtype=wp.float64), rows: wp.array2
 
 
 @wp.kernel
+def block_product_frame_kernel(inverses: wp.array3d(dtype=wp.float64), rows: wp.array2d(dtype=wp.int32),
+                         x: wp.array2d(dtype=wp.float64), y: wp.array3d(dtype=wp.float64)):
+    f, b, m = wp.tid()
+    acc = wp.float64(0.0)
+    for n in range(rows.shape[1]):
+        r = rows[b, n]
+        if r >= 0:
+            acc += inverses[b, m, n] * x[f, r]
+    y[f, b, m] = acc
+
+
+@wp.kernel
 def schur_kernel(y: wp.array3d(dtype=wp.float64), frame_operator: wp.array(dtype=wp.int32),
                  offsets: wp.array(dtype=wp.int64), positions: wp.array(dtype=wp.int64),
                  schur_offsets: wp.array(dtype=wp.int64), schur: wp.array(dtype=wp.float64),
@@ -183,9 +196,11 @@ def corrected_products(inverses: wp.array, rows: wp.array, frame_operator: wp.ar
     device = x.device
     shape = (x.shape[0], rows.shape[0], rows.shape[1])
     y = wp.empty(shape, dtype=wp.float64, device=device)
-    if shape[0]:
+    if shape[0] >= FRAME_TILE:
         wp.launch(block_product_kernel, dim=(-(-shape[0] // FRAME_TILE), shape[1], shape[2]),
                   inputs=[inverses, rows, x], outputs=[y], device=device)
+    else:   # a preview's frame or a few: a tile would compute FRAME_TILE
+        wp.launch(block_product_frame_kernel, dim=shape, inputs=[inverses, rows, x], outputs=[y], device=device)
     z = wp.zeros((shape[0], shape[1], max(1, max_changed)), dtype=wp.float64, device=device)
     if max_changed:
         wp.launch(schur_kernel, dim=z.shape, inputs=[y, frame_operator, offsets, positions, schur_offsets, schur],
@@ -320,6 +335,30 @@ def blend_fit_kernel(cross: wp.array2d(dtype=wp.vec3d), rows: wp.array2d(dtype=w
                 + local_prior_sq * wp.vec3d(lx[u], ly[u], lz[u])
 
 
+@wp.kernel
+def blend_fit_frame_kernel(cross: wp.array2d(dtype=wp.vec3d), rows: wp.array2d(dtype=wp.int32),
+                     beta: wp.array2d(dtype=wp.float64), alpha: wp.array3d(dtype=wp.float64),
+                     frames: wp.array(dtype=wp.int32), global_prior_sq: wp.float64, local_prior_sq: wp.float64,
+                     neutral: wp.array(dtype=wp.vec3d), stitch_offsets: wp.array(dtype=wp.int32),
+                     stitch_bundles: wp.array(dtype=wp.int32), stitch_weights: wp.array(dtype=wp.float64),
+                     out: wp.array2d(dtype=wp.vec3d)):
+    i, v = wp.tid()
+    f = frames[i]
+    glob = wp.vec3d(wp.float64(0.0), wp.float64(0.0), wp.float64(0.0))
+    for r in range(beta.shape[1]):
+        glob += beta[f, r] * cross[r, v]
+    local = wp.vec3d(wp.float64(0.0), wp.float64(0.0), wp.float64(0.0))
+    for e in range(stitch_offsets[v], stitch_offsets[v + 1]):
+        b = stitch_bundles[e]
+        patch = wp.vec3d(wp.float64(0.0), wp.float64(0.0), wp.float64(0.0))
+        for m in range(rows.shape[1]):
+            r = rows[b, m]
+            if r >= 0:
+                patch += alpha[f, b, m] * cross[r, v]
+        local += stitch_weights[e] * patch
+    out[i, v] = neutral[v] + global_prior_sq * glob + local_prior_sq * local
+
+
 def blend_fit(cross: wp.array, rows: wp.array, beta: wp.array, alpha: wp.array, frames: wp.array,
               global_prior: float, local_prior: float, neutral: wp.array, stitch_offsets: wp.array,
               stitch_bundles: wp.array, stitch_weights: wp.array) -> wp.array:
@@ -343,8 +382,9 @@ def blend_fit(cross: wp.array, rows: wp.array, beta: wp.array, alpha: wp.array, 
     out = wp.empty((frames.shape[0], neutral.shape[0]), dtype=wp.vec3d, device=device)
     if frames.shape[0] == 0:
         return out
-    tiles = -(-frames.shape[0] // FRAME_TILE)
-    wp.launch(blend_fit_kernel, dim=(tiles, neutral.shape[0]),
+    tiled = frames.shape[0] >= FRAME_TILE   # else a preview's frame or a few: a tile would compute FRAME_TILE
+    wp.launch(blend_fit_kernel if tiled else blend_fit_frame_kernel,
+              dim=(-(-frames.shape[0] // FRAME_TILE) if tiled else frames.shape[0], neutral.shape[0]),
               inputs=[cross, rows, beta, alpha, frames, wp.float64(global_prior ** 2), wp.float64(local_prior ** 2),
                       neutral, stitch_offsets, stitch_bundles, stitch_weights], outputs=[out], device=device)
     return out

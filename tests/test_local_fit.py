@@ -606,6 +606,20 @@ def test_whole_fit_solve_matches_the_oracle(small_index, warp_device):
     assert np.abs(got.vertices - want.vertices).max() < 1e-9
 
 
+@pytest.mark.parametrize("n_frames", [21, 1], ids=["tiles of frames", "one frame"])
+def test_fit_kernels_on_a_run_of_frames_and_on_one_match_the_oracle(small_index, warp_device, n_frames):
+    """Every marker present, no filter: one set whose frames the block products and the blend take
+    FRAME_TILE at a time (21: two whole tiles and a partial one), or a thread a frame (one frame)."""
+    from lgi_gpu.kernels.local_fit import FRAME_TILE
+
+    assert n_frames == 1 or (n_frames > 2 * FRAME_TILE and n_frames % FRAME_TILE)
+    markers = _random_markers(small_index, n_frames, seed=13)
+    params = pipeline.SolveParams(noise_mm=(0.2, 0.4), temporal_filter=False)
+    want = pipeline.solve(small_index, markers, params=params)
+    got = pipeline.solve(small_index, markers, params=params, backend=f"warp-{warp_device}")
+    assert np.abs(got.vertices - want.vertices).max() < 1e-9
+
+
 def test_filter_kernels_match_the_oracle(warp_device):
     rng = np.random.default_rng(11)
     z = np.cumsum(rng.normal(scale=0.1, size=(40, 30)), axis=0)
