@@ -18,6 +18,8 @@ beside them (``estimated``, ``frame_variance``), with which the fit fills occlus
 from __future__ import annotations
 
 import sys
+import weakref
+from collections import OrderedDict
 from dataclasses import dataclass
 
 import numpy as np
@@ -314,6 +316,27 @@ def filter_markers(markers: np.ndarray, noise_variance: np.ndarray, fps: float, 
                            covariance=covariance)
 
 
+_AXES_CACHE: OrderedDict = OrderedDict()   # (id of modes, noise scale) -> eigenvectors, the last few
+AXES_CACHE_SIZE = 8
+
+
+def _whitened_axes(modes: np.ndarray, scale: np.ndarray) -> np.ndarray:
+    """The eigenvectors of ``modes`` whitened by ``scale`` (C, C). A batch's takes share the modes
+    (the index's) and mostly their noise, so the last few are kept: each is an eigendecomposition
+    of a 3J x 3J matrix (~17 ms for the ICT face's 450 rows on 2 cores), the same for every take."""
+    key = (id(modes), np.shape(modes), np.asarray(scale, np.float64).tobytes())
+    axes = _AXES_CACHE.get(key)
+    if axes is None:
+        whitened = np.asarray(modes, dtype=np.float64) / scale[:, None] / scale[None, :]
+        axes = np.linalg.eigh(0.5 * (whitened + whitened.T))[1]
+        if isinstance(modes, np.ndarray):   # an entry lives no longer than its modes (ids are reused)
+            _AXES_CACHE[key] = axes
+            weakref.finalize(modes, _AXES_CACHE.pop, key, None)
+            while len(_AXES_CACHE) > AXES_CACHE_SIZE:
+                _AXES_CACHE.popitem(last=False)
+    return axes
+
+
 def smooth_in_modes(z: np.ndarray, variance: np.ndarray, modes: np.ndarray, dt: float, motion_scale: float = 1.0,
                     chains=None) -> tuple[np.ndarray, np.ndarray]:
     """Smooth complete trajectories in the noise-whitened eigenvectors of ``modes``, each
@@ -342,8 +365,7 @@ def smooth_in_modes(z: np.ndarray, variance: np.ndarray, modes: np.ndarray, dt: 
     variance = np.asarray(variance, dtype=np.float64)
     # A coordinate given without noise is floored far below the others, so the whitening stays finite.
     scale = np.sqrt(np.maximum(variance, 1e-6 * float(np.max(variance, initial=0.0)) + 1e-300))
-    whitened = np.asarray(modes, dtype=np.float64) / scale[:, None] / scale[None, :]
-    _, axes = np.linalg.eigh(0.5 * (whitened + whitened.T))        # (C, C) orthonormal
+    axes = _whitened_axes(modes, scale)                               # (C, C) orthonormal
     coordinates = (np.asarray(z, dtype=np.float64) / scale[None]) @ axes   # unit noise in every mode
     unit = np.ones(coordinates.shape[1])
     motion, _ = _best_motion(coordinates, unit, dt, coordinates.shape[1], MODE_MOTION_GRID, chains)

@@ -422,6 +422,31 @@ def test_smoothing_in_modes_turns_with_the_coordinates():
     assert np.linalg.eigvalsh(plain_cov).min() > -1e-12
 
 
+def test_the_modes_axes_are_kept_per_noise_and_die_with_their_modes(monkeypatch):
+    """A second take with the same modes and noise reuses the eigendecomposition (bit-identical
+    result); another noise, or modes equal in value but another array, decompose anew."""
+    truth, modes = _coherent_take(n_markers=8, seed=15)
+    z = (truth + np.random.default_rng(15).normal(scale=0.1, size=truth.shape)).reshape(truth.shape[0], -1)
+    unit = np.full(z.shape[1], 0.01)
+    calls = []
+    eigh = np.linalg.eigh
+    monkeypatch.setattr(temporal.np.linalg, "eigh", lambda a: calls.append(1) or eigh(a))
+    first = temporal.smooth_in_modes(z, unit, modes, 1 / 30)
+    again = temporal.smooth_in_modes(z, unit, modes, 1 / 30)
+    assert len(calls) == 1
+    for a, b in zip(first, again):
+        np.testing.assert_array_equal(a, b)
+    temporal.smooth_in_modes(z, 2 * unit, modes, 1 / 30)
+    assert len(calls) == 2
+    other = modes.copy()
+    temporal.smooth_in_modes(z, unit, other, 1 / 30)
+    assert len(calls) == 3
+    key = (id(other), other.shape, np.sqrt(unit).tobytes())
+    assert key in temporal._AXES_CACHE
+    del other
+    assert key not in temporal._AXES_CACHE
+
+
 def test_filtered_markers_say_how_their_errors_co_vary_along_the_modes():
     """The filter's covariance: its diagonal is the variance the fit uses, off it the mode weight
     times the modes' own covariance; the modes smooth the slow, small mode far harder than the
