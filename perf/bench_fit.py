@@ -13,14 +13,17 @@ Rows, each the best of ``--repeat`` after a warm-up (Warp's compile is not count
 
 * whole solve: ``pipeline.solve`` end to end, each repeat from a fresh start (nothing a solve of
   the take cached is kept: a new take of a batch) - the temporal filter, the all-present inverses and
-  each set's corrections on the host, the three fit stages on the backend, the meshes down - on all
+  each set's corrections, the three fit stages on the backend, the meshes down - on all
   markers, and with 3% of the samples missing in runs (every new set of present markers then costs
   its small corrections, ``lgi_gpu.fallback.local_fit.downdates``, and a re-weighting of the
   stitching, cached within the take); the occlusions filled with the filter's estimate (the default:
   a set per frame inside a gap, as each filled sample has its own variance) and left out
   (``gap_estimates=False``);
 * kernels alone: the three fit stages on one set of present markers with their inputs already on
-  the device and the meshes left there (Warp backends only): what the GPU itself sustains.
+  the device and the meshes left there (Warp backends only): what the GPU itself sustains;
+* the all-present inverses: the backend's ``fit_operators`` stage alone, which every take pays once
+  for its noise after the filter (on warp-cuda the local blocks on the device, the global one on
+  the host; on numpy and warp-cpu all on the host), as frames/s of a take of ``--frames``.
 """
 
 from __future__ import annotations
@@ -114,6 +117,24 @@ def kernels_alone(backend_name, index, markers, repeat):
     return best_of(repeat, run)
 
 
+def inverses_alone(backend_name, index, repeat):
+    """Seconds of the backend's fit_operators stage (once per take: its noise after the filter),
+    until the local inverses are ready where the coefficient stages read them."""
+    stages = get_backend(backend_name)
+    model = pipeline.fit_model(index, PARAMS.rings)
+    variance = np.tile((np.array([0.5, 0.5, 1.0]) * PARAMS.units_per_mm) ** 2, (index.n_bundles, 1))
+
+    def run():
+        _, local = stages.fit_operators(model, variance, PARAMS.global_prior, PARAMS.local_prior)
+        if backend_name.startswith("warp"):
+            import warp as wp
+
+            wp.synchronize_device(stages.device)
+
+    run()
+    return best_of(repeat, run)
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--backends", default="numpy,warp-cpu")
@@ -150,6 +171,10 @@ def main(argv=None) -> int:
                 rows.append({"shapes": n_shapes, "backend": name, "what": "kernels alone, device-resident",
                              "frames": args.frames, "fps": args.frames / seconds})
                 log(f"{rows[-1]}")
+            seconds = inverses_alone(name, index, args.repeat)
+            rows.append({"shapes": n_shapes, "backend": name, "what": f"the all-present inverses: {seconds * 1e3:.1f} ms",
+                         "frames": args.frames, "fps": args.frames / seconds})
+            log(f"{rows[-1]}")
     print(format_table(rows, [("shapes", "shapes"), ("backend", "backend"), ("what", "what"), ("frames", "frames"),
                               ("fps", "frames/s")], floatfmt=".1f"))
     return 0
