@@ -31,7 +31,8 @@ for step in "$@"; do
     bench) timeout "${BENCH_S:-200}" python3 -P perf/bench_fit.py --backends warp-cuda --shapes "${SHAPES:-408,1000}" \
              --frames 600 --repeat "${REPEAT:-2}" --cache-dir /tmp/lgi_bench 2>&1 | tee "$out/bench_fit.txt" | tail -20 ;;
     profile) timeout "${PROFILE_S:-120}" python3 -P perf/profile_fit.py --backend warp-cuda --shapes "${SHAPES%%,*}" \
-               --frames 600 ${GAPS:+--gaps} --cache-dir /tmp/lgi_bench 2>&1 | tee "$out/profile_fit.txt" | sed -n 1,45p ;;
+               --frames 600 ${GAPS:+--gaps} --cache-dir /tmp/lgi_bench 2>&1 | tee "$out/profile_fit${GAPS:+_gaps}.txt" \
+               | sed -n 1,45p ;;
     batch) for method in ${METHODS:-fit paper}; do
              timeout "${BATCH_S:-150}" python3 -P perf/bench_batch.py --backend warp-cuda --method $method --workers "" \
                --takes 4 --frames 300 --repeat "${REPEAT:-2}" --cache-dir /tmp/lgi_bench 2>&1 \
