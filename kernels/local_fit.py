@@ -17,7 +17,8 @@ from __future__ import annotations
 
 import warp as wp
 
-__all__ = ["local_inverses", "corrected_products", "global_coefficients", "local_coefficients", "blend_fit"]
+__all__ = ["local_inverses", "corrected_products", "global_coefficients", "local_coefficients", "blend_fit",
+           "to_float32"]
 
 
 @wp.kernel
@@ -387,4 +388,19 @@ def blend_fit(cross: wp.array, rows: wp.array, beta: wp.array, alpha: wp.array, 
               dim=(-(-frames.shape[0] // FRAME_TILE) if tiled else frames.shape[0], neutral.shape[0]),
               inputs=[cross, rows, beta, alpha, frames, wp.float64(global_prior ** 2), wp.float64(local_prior ** 2),
                       neutral, stitch_offsets, stitch_bundles, stitch_weights], outputs=[out], device=device)
+    return out
+
+
+@wp.kernel
+def to_float32_kernel(meshes: wp.array2d(dtype=wp.vec3d), out: wp.array2d(dtype=wp.vec3f)):
+    i, v = wp.tid()
+    out[i, v] = wp.vec3f(meshes[i, v])
+
+
+def to_float32(meshes: wp.array) -> wp.array:
+    """(n, V) vec3d meshes rounded to vec3f on their device (the solve's result dtype on Warp: half
+    the bytes to bring down)."""
+    out = wp.empty(meshes.shape, dtype=wp.vec3f, device=meshes.device)
+    if meshes.size:
+        wp.launch(to_float32_kernel, dim=meshes.shape, inputs=[meshes], outputs=[out], device=meshes.device)
     return out

@@ -343,6 +343,8 @@ class WarpStages:
     def to_host(self, array, out=None) -> np.ndarray:
         if out is None:
             return array.numpy()
+        if out.dtype == np.float32 and array.dtype == wp.vec3d:
+            array = local_fit.to_float32(array)   # rounded on the device: half the bytes come down
         host = wp.array(out, dtype=array.dtype, device="cpu", copy=False) if out.flags.c_contiguous else None
         if host is None or host.ptr != out.ctypes.data or host.shape != array.shape:   # not a view of out
             out[...] = array.numpy()

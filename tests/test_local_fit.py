@@ -4,6 +4,7 @@ the Warp kernels against the oracle on every Warp device.
 Tolerances: the kernels and the oracle both compute in float64 and differ only in summation order;
 the dual coefficients reach ~1 / noise floor (1e3-1e4 for the grid datasets), so the meshes agree
 to ~1e-9 dataset units and coefficients to 1e-9 relative. A looser bound would hide a wrong index.
+Warp's solve returns its meshes in float32 (rounded once, on the device): one float32 step more.
 """
 
 from __future__ import annotations
@@ -17,6 +18,14 @@ from lgi_gpu.fallback import local_fit, temporal
 from lgi_gpu.fallback.stitching import StitchingData
 
 EXACT = pipeline.SolveParams(noise_mm=(0.0, 0.0))
+
+
+def assert_backend_vertices(got, want):
+    """A backend's meshes against the oracle's: its float64 sums agree to ~1e-9 (above), and Warp
+    rounds them to float32 once, so each coordinate is the oracle's to within one float32 step."""
+    got = np.asarray(got)
+    step = np.spacing(np.abs(want).astype(got.dtype)).astype(np.float64) if got.dtype == np.float32 else 0.0
+    assert np.all(np.abs(got.astype(np.float64) - want) <= step + 1e-9), np.abs(got - want).max()
 
 
 def _on_surface(index, vertices):
@@ -340,7 +349,7 @@ def test_filter_settings_reach_the_solve_on_every_backend(small_index, warp_devi
                           for b in ("numpy", f"warp-{warp_device}")]
     assert np.abs(results[values[1]][0] - results[values[0]][0]).max() > 1e-4
     for value, (oracle_vertices, backend_vertices) in results.items():
-        np.testing.assert_allclose(backend_vertices, oracle_vertices, rtol=0, atol=1e-9)
+        assert_backend_vertices(backend_vertices, oracle_vertices)
 
 
 def _coherent_take(fps=30.0, seconds=3.0, n_markers=30, seed=6):
@@ -628,7 +637,7 @@ def test_whole_fit_solve_matches_the_oracle(small_index, warp_device):
     want = pipeline.solve(small_index, markers, params=params)
     assert np.isfinite(want.fitted_markers[~want.present]).any()          # occlusions filled: those sets too
     got = pipeline.solve(small_index, markers, params=params, backend=f"warp-{warp_device}")
-    assert np.abs(got.vertices - want.vertices).max() < 1e-9
+    assert_backend_vertices(got.vertices, want.vertices)
 
 
 @pytest.mark.parametrize("n_frames", [21, 1], ids=["tiles of frames", "one frame"])
@@ -642,7 +651,8 @@ def test_fit_kernels_on_a_run_of_frames_and_on_one_match_the_oracle(small_index,
     params = pipeline.SolveParams(noise_mm=(0.2, 0.4), temporal_filter=False)
     want = pipeline.solve(small_index, markers, params=params)
     got = pipeline.solve(small_index, markers, params=params, backend=f"warp-{warp_device}")
-    assert np.abs(got.vertices - want.vertices).max() < 1e-9
+    assert got.vertices.dtype == np.float32 and want.vertices.dtype == np.float64
+    assert_backend_vertices(got.vertices, want.vertices)
 
 
 def test_filter_kernels_match_the_oracle(warp_device):

@@ -830,7 +830,9 @@ def solve_fit(stages: SolveStages, index: LgiIndex, markers: np.ndarray, params:
 
     full_global, full_local = all_present_operators(stages, model, variance, params, covariance)
     displacement = np.where(in_fit[..., None], fitted - model.rest[None], 0.0).reshape(n_frames, 3 * n_bundles)
-    dense = np.zeros((n_frames if vertices else 0, index.n_vertices, 3))
+    # The meshes in the backend's vertex dtype (float32 on Warp: half the bytes to bring down and
+    # write; the fit's sums are float64 on every backend and round once, at the end).
+    dense = np.zeros((n_frames if vertices else 0, index.n_vertices, 3), dtype=stages.vertex_dtype)
     if vertices:
         prepare_present_weights(index, in_fit, stages)   # every stitching the take needs, in one pass
     bar = tqdm(total=n_frames, disable=not progress, leave=False, mininterval=0.5, desc="blending", unit="frame")
@@ -872,17 +874,18 @@ def _blend_fit_chunk(stages, index, model, params, dense, markers, present, in_f
         stitch = sp.csr_matrix((weights, bundles, offsets), shape=(index.n_vertices, n_bundles)) if exact else None
 
         def blend_chunk(frames, out):
-            chunk_dense = np.asarray(stages.to_host(stages.blend_fit(
-                model, beta, alpha, frames, params.global_prior, params.local_prior, index.neutral, offsets, bundles,
-                weights), out=out), dtype=np.float64)
+            meshes = stages.blend_fit(model, beta, alpha, frames, params.global_prior, params.local_prior,
+                                      index.neutral, offsets, bundles, weights)
+            if not exact:
+                return stages.to_host(meshes, out=out)
+            # Exact markers: carry what the noise floor left, so the surface passes through each
+            # present marker (its triangle is stitched to it alone); float64 until the result.
+            chunk_dense = np.asarray(stages.to_host(meshes), dtype=np.float64)
             frames = frame_run(frames)
-            if exact:
-                # Exact markers: carry what the noise floor left, so the surface passes through
-                # each present marker (its triangle is stitched to it alone).
-                surface = _bundle_points(index, chunk_dense)
-                carried = np.where(present[frames][..., None], markers[frames] - surface, 0.0)   # (f, J, 3)
-                spread = stitch @ carried.transpose(1, 0, 2).reshape(n_bundles, -1)
-                chunk_dense += spread.reshape(index.n_vertices, -1, 3).transpose(1, 0, 2)
+            surface = _bundle_points(index, chunk_dense)
+            carried = np.where(present[frames][..., None], markers[frames] - surface, 0.0)   # (f, J, 3)
+            spread = stitch @ carried.transpose(1, 0, 2).reshape(n_bundles, -1)
+            chunk_dense += spread.reshape(index.n_vertices, -1, 3).transpose(1, 0, 2)
             return chunk_dense
         return blend_chunk
 
