@@ -54,6 +54,7 @@ __all__ = [
     "global_operator",
     "fit_operators",
     "BlockCorrections",
+    "gather_blocks",
     "block_corrections",
     "corrected_products",
     "Downdates",
@@ -269,9 +270,8 @@ def block_corrections(inverses: np.ndarray, rows: np.ndarray, row_present: np.nd
 
     Parameters
     ----------
-    inverses : (B, M, M) float array-like
-        The all-present inverse of each block (read through ``np.asarray``, and only when a set
-        changes a block: a backend's device-resident inverses stay there otherwise).
+    inverses : (B, M, M) float array, or device-resident blocks (:func:`gather_blocks`)
+        The all-present inverse of each block; only the entries of changed positions are read.
     rows : (B, M) int array
         The marker rows of each block's positions, -1 for padding.
     row_present : (S, R) bool
@@ -305,17 +305,25 @@ def block_corrections(inverses: np.ndarray, rows: np.ndarray, row_present: np.nd
     offsets = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
     schur_offsets = np.concatenate([[0], np.cumsum(counts ** 2)]).astype(np.int64)
     schur = np.zeros(schur_offsets[-1])
-    if counts.any():
-        inverses = np.asarray(inverses)   # a backend's device-resident inverses come to the host here
     # Blocks that changed as many positions are inverted as one stack.
     for k in np.unique(counts[counts > 0]):
         entries = np.flatnonzero(counts == k)
         at = offsets[entries][:, None] + np.arange(k)                                              # (n, k)
         changed = positions[at]
-        block = inverses[(entries % n_blocks)[:, None, None], changed[:, :, None], changed[:, None, :]]
+        block = gather_blocks(inverses, entries % n_blocks, changed)
         block[:, np.arange(k), np.arange(k)] += release[at]
         schur[schur_offsets[entries][:, None] + np.arange(k * k)] = np.linalg.inv(block).reshape(-1, k * k)
     return BlockCorrections(n_blocks, offsets, positions, schur_offsets, schur)
+
+
+def gather_blocks(inverses, blocks: np.ndarray, positions: np.ndarray) -> np.ndarray:
+    """(n, k, k) float64: ``inverses[blocks[i]][positions[i]][:, positions[i]]`` for each i.
+
+    ``inverses`` is a (B, M, M) array, or a backend's device-resident blocks with a ``gather``
+    method doing the same where they are (only the gathered entries then come to the host)."""
+    if hasattr(inverses, "gather"):
+        return inverses.gather(blocks, positions)
+    return np.asarray(inverses)[np.asarray(blocks)[:, None, None], positions[:, :, None], positions[:, None, :]]
 
 
 @dataclass(frozen=True, eq=False)

@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import warp as wp
 
-__all__ = ["local_inverses", "corrected_products", "global_coefficients", "local_coefficients", "blend_fit",
+__all__ = ["local_inverses", "gather_blocks", "corrected_products", "global_coefficients", "local_coefficients", "blend_fit",
            "to_float32"]
 
 
@@ -122,6 +122,24 @@ def block_product_kernel(inverses: wp.array3d(dtype=wp.float64), rows: wp.array2
     for u in range(FRAME_TILE):
         if first + u <= last:
             y[first + u, b, m] = acc[u]
+
+
+@wp.kernel
+def gather_blocks_kernel(inverses: wp.array3d(dtype=wp.float64), blocks: wp.array(dtype=wp.int32),
+                         positions: wp.array2d(dtype=wp.int32), out: wp.array3d(dtype=wp.float64)):
+    i, a, c = wp.tid()
+    out[i, a, c] = inverses[blocks[i], positions[i, a], positions[i, c]]
+
+
+def gather_blocks(inverses: wp.array, blocks: wp.array, positions: wp.array) -> wp.array:
+    """(n, k, k) float64 on the device: ``inverses[blocks[i]]`` at rows and columns ``positions[i]``
+    (:func:`lgi_gpu.fallback.local_fit.gather_blocks`). blocks : (n,) int32 ; positions : (n, k) int32."""
+    out = wp.empty((positions.shape[0], positions.shape[1], positions.shape[1]), dtype=wp.float64,
+                   device=inverses.device)
+    if out.size:
+        wp.launch(gather_blocks_kernel, dim=out.shape, inputs=[inverses, blocks, positions], outputs=[out],
+                  device=inverses.device)
+    return out
 
 
 @wp.kernel

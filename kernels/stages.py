@@ -239,8 +239,9 @@ _CONSTANTS: dict = {}
 
 
 class DeviceInverses:
-    """(B, M, M) float64 inverse blocks resident on a Warp device, as a stage returns them:
-    ``np.asarray`` brings them to the host (once; the host copy is kept), for the host's corrections."""
+    """(B, M, M) float64 inverse blocks resident on a Warp device, as a stage returns them. The
+    host's corrections read a few entries of them (:meth:`gather`); ``np.asarray`` brings them all
+    to the host (once; the host copy is kept)."""
 
     def __init__(self, array: wp.array) -> None:
         self.array = array
@@ -253,6 +254,15 @@ class DeviceInverses:
     @property
     def shape(self) -> tuple:
         return tuple(self.array.shape)
+
+    def gather(self, blocks: np.ndarray, positions: np.ndarray) -> np.ndarray:
+        """As :func:`lgi_gpu.fallback.local_fit.gather_blocks`: gathered on the device, the (n, k, k)
+        entries alone brought down (a take's sets need a few of the ICT face's 47 MB)."""
+        if self._host is not None:
+            return fit_oracle.gather_blocks(self._host, blocks, positions)
+        device = self.array.device
+        return local_fit.gather_blocks(self.array, wp.array(_i32(blocks), dtype=wp.int32, device=device),
+                                       wp.array(_i32(positions), dtype=wp.int32, device=device)).numpy()
 
     def __array__(self, dtype=None, copy=None) -> np.ndarray:
         if self._host is None:

@@ -640,6 +640,34 @@ def test_whole_fit_solve_matches_the_oracle(small_index, warp_device):
     assert_backend_vertices(got.vertices, want.vertices)
 
 
+def test_device_resident_inverses_give_the_hosts_corrections(warp_device):
+    """The corrections of sets read a few entries of the all-present inverses: gathered where a
+    backend keeps them, they are the entries the host indexes, and the corrections are the same."""
+    import warp as wp
+
+    from lgi_gpu.kernels.stages import DeviceInverses
+
+    rng = np.random.default_rng(34)
+    n_blocks, width, n_rows = 6, 9, 15
+    inverses = rng.normal(size=(n_blocks, width, width))
+    inverses = inverses + inverses.transpose(0, 2, 1) + 20 * np.eye(width)   # symmetric, well away from singular
+    rows = np.stack([rng.choice(n_rows, width, replace=False) for _ in range(n_blocks)])
+    rows[:, -2:] = -1                                                        # padded at the end
+    device_inverses = DeviceInverses(wp.array(inverses, dtype=wp.float64, device=wp.get_device(warp_device)))
+    blocks = rng.integers(0, n_blocks, 7)
+    positions = np.sort(np.stack([rng.choice(width - 2, 3, replace=False) for _ in blocks]), axis=1)
+    np.testing.assert_array_equal(local_fit.gather_blocks(device_inverses, blocks, positions),
+                                  local_fit.gather_blocks(inverses, blocks, positions))
+    row_present = rng.random((4, n_rows)) > 0.3
+    added = np.where(row_present & (rng.random((4, n_rows)) < 0.3), rng.uniform(0.1, 1.0, (4, n_rows)), 0.0)
+    got = local_fit.block_corrections(device_inverses, rows, row_present, added)
+    want = local_fit.block_corrections(inverses, rows, row_present, added)
+    assert want.positions.size
+    for field in ("offsets", "positions", "schur_offsets", "schur"):
+        np.testing.assert_array_equal(getattr(got, field), getattr(want, field), err_msg=field)
+    assert device_inverses._host is None, "only the gathered entries came to the host"
+
+
 @pytest.mark.parametrize("n_frames", [21, 1], ids=["tiles of frames", "one frame"])
 def test_fit_kernels_on_a_run_of_frames_and_on_one_match_the_oracle(small_index, warp_device, n_frames):
     """Every marker present, no filter: one set whose frames the block products and the blend take

@@ -287,10 +287,17 @@ def distinct_rows(rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     if rows.shape[0] == 0:
         return rows[:0], np.zeros(0, dtype=np.int64)
     starts = np.concatenate([[0], 1 + np.flatnonzero((rows[1:] != rows[:-1]).any(axis=1))])
-    if starts.size == 1:   # one run (a one-frame solve, a take without gaps): np.unique's sort costs ms
+    if starts.size == 1:   # one run (a one-frame solve, a take without gaps)
         return rows[:1].copy(), np.zeros(rows.shape[0], dtype=np.int64)
-    distinct, of_run = np.unique(rows[starts], axis=0, return_inverse=True)
-    return distinct, np.repeat(of_run.ravel(), np.diff(np.append(starts, rows.shape[0]))).astype(np.int64)
+    # np.unique(axis=0)'s order (rows sorted lexicographically), by one lexsort of the runs' rows:
+    # np.unique compares them as structured records, ~30x slower on a take's hundreds of sets.
+    run_rows = rows[starts]
+    order = np.lexsort(run_rows.T[::-1])
+    ordered = run_rows[order]
+    first = np.concatenate([[True], (ordered[1:] != ordered[:-1]).any(axis=1)])
+    of_run = np.empty(starts.size, dtype=np.int64)
+    of_run[order] = np.cumsum(first) - 1
+    return ordered[first], np.repeat(of_run, np.diff(np.append(starts, rows.shape[0])))
 
 
 def prepare_present_weights(index: LgiIndex, present: np.ndarray, stages: SolveStages) -> None:
