@@ -16,8 +16,9 @@ Stages timed (each after a warm-up call on a few frames, so Warp's compile is no
 
 * containment: span projection, grid lookup + containment, hull projection of the outside pairs
 * choice: reproduced points, neighbour-fit costs, the choice along time
-* batch (Warp): the whole take end to end through ``pipeline.solve`` on ``WarpStages``
-  (:mod:`lgi_gpu.kernels.batch`): markers up once, every stage and the blend on the device,
+* batch (Warp): the whole take end to end through ``pipeline.solve`` on ``WarpStages``, the paper's
+  solve (:mod:`lgi_gpu.kernels.batch`) and the default one (the neighbourhood fit, with the
+  README's 0.5 / 1 mm noise given; each repeat a new take): markers up once, every stage and the blend on the device,
   the results and float32 vertices down once (best of 3)
 * blend: the dense natural-neighbour blend; for Warp also the kernel alone on device-resident
   inputs (no upload, no download), beside the memory-bandwidth floor: the bytes that must move
@@ -266,14 +267,20 @@ def warp_blend_kernel_seconds(stages, index, shape_ids, weights, residual, offse
     return best / frames  # seconds per frame
 
 
-def warp_batch_seconds(stages, index, markers, repeat: int = 3) -> float:
+PAPER = pipeline.SolveParams(method="paper")
+DEFAULT_FIT = pipeline.SolveParams(noise_mm=(0.5, 1.0))   # the default solve, the README's noise given
+
+
+def warp_batch_seconds(stages, index, markers, repeat: int = 3, params=PAPER) -> float:
     """The whole take through ``pipeline.solve`` on the Warp stages: upload, every stage, the blend,
-    the float32 download (best of ``repeat``, after a warm-up on a few frames)."""
-    paper = pipeline.SolveParams(method="paper")
-    pipeline.solve(index, markers[:4], backend=stages, params=paper)
+    the float32 download (best of ``repeat``, after a warm-up on a few frames). Each repeat is a
+    new take: what a solve of the take cached (the fit's inverses, re-weightings) is forgotten."""
+    pipeline.solve(index, markers[:4], backend=stages, params=params)
     best = np.inf
     for _ in range(repeat):
-        _, seconds = timed(lambda: pipeline.solve(index, markers, backend=stages, params=paper))
+        pipeline.clear_fit_cache()
+        pipeline.clear_weight_cache()
+        _, seconds = timed(lambda: pipeline.solve(index, markers, backend=stages, params=params))
         best = min(best, seconds)
     return best
 
@@ -346,6 +353,7 @@ def bench_one(backend_name, index, markers, baseline_frames, log):
     if backend_name.startswith("warp"):
         t_batch = warp_batch_seconds(solve_stages, index, m)
         row["batch"] = fmt_rate(frames, t_batch)
+        row["fit_batch"] = fmt_rate(frames, warp_batch_seconds(solve_stages, index, m, params=DEFAULT_FIT))
         row["staged_sum"] = fmt_rate(frames, t_contain + t_choice + t_blend)
         per_frame = warp_blend_kernel_seconds(stages, index, shape_ids, weights, residual, offsets, bundles,
                                               stitch_weights)
@@ -359,6 +367,7 @@ def bench_one(backend_name, index, markers, baseline_frames, log):
         row["solve_mem"] = fmt_bytes(solve_bytes)
     else:
         row["batch"] = "-"
+        row["fit_batch"] = "-"
         row["kernel"] = "-"
         row["device_index"] = "-"
         row["solve_mem"] = fmt_bytes(c["simplex"].size * (8 + 32 + 8 + 8) + frames * index.n_vertices * 24)
@@ -436,9 +445,10 @@ def main(argv=None) -> int:
             del index
 
     header = ["mesh", "vertices", "shapes", "simplices", "backend", "frames", "containment f/s", "choice f/s",
-              "blend f/s", "batch f/s", "blend kernel f/s", "blend floor f/s", "copy bandwidth", "candidates",
+              "blend f/s", "batch f/s", "default solve batch f/s", "blend kernel f/s", "blend floor f/s", "copy bandwidth", "candidates",
               "host index", "device index", "solve memory"]
-    keys = ["mesh", "vertices", "shapes", "simplices", "backend", "frames", "contain", "choice", "blend", "batch", "kernel",
+    keys = ["mesh", "vertices", "shapes", "simplices", "backend", "frames", "contain", "choice", "blend", "batch", "fit_batch",
+            "kernel",
             "floor", "bandwidth", "candidates", "host_index", "device_index", "solve_mem"]
     print("| " + " | ".join(header) + " |")
     print("|" + "---|" * len(header))
@@ -449,7 +459,9 @@ def main(argv=None) -> int:
           "neighbour-fit costs + choice along time; blend = dense blend, NumPy in and out (for Warp: upload, "
           "kernel, float32 download); batch = the whole take end to end through pipeline.solve on WarpStages "
           "(markers up once, every stage and the blend on the device, results and float32 vertices down once; "
-          "best of 3); blend kernel = the Warp kernel alone on device-resident inputs; blend floor = "
+          "best of 3); default solve batch = the same for the default solve (the neighbourhood fit, 0.5 / 1 mm "
+          "noise given: the filter, the fit's inverses, its three kernels, float32 vertices down; each repeat a "
+          "new take); blend kernel = the Warp kernel alone on device-resident inputs; blend floor = "
           "copy bandwidth / (float32 output + distinct shape rows read per frame). The NumPy baseline is timed on "
           f"{args.baseline_frames} frames spread over the take.")
     for line in builds:
