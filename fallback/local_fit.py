@@ -54,7 +54,7 @@ __all__ = [
     "global_operator",
     "fit_operators",
     "BlockCorrections",
-    "gather_blocks",
+    "changed_block_inverses",
     "block_corrections",
     "corrected_products",
     "Downdates",
@@ -270,7 +270,7 @@ def block_corrections(inverses: np.ndarray, rows: np.ndarray, row_present: np.nd
 
     Parameters
     ----------
-    inverses : (B, M, M) float array, or device-resident blocks (:func:`gather_blocks`)
+    inverses : (B, M, M) float array, or device-resident blocks (:func:`changed_block_inverses`)
         The all-present inverse of each block; only the entries of changed positions are read.
     rows : (B, M) int array
         The marker rows of each block's positions, -1 for padding.
@@ -298,7 +298,7 @@ def block_corrections(inverses: np.ndarray, rows: np.ndarray, row_present: np.nd
     entry = np.repeat(set_of, repeats) * n_blocks + block_of[sites]
     position = position_of[sites]
     release = np.repeat(release, repeats)
-    order = np.lexsort((position, entry))
+    order = np.argsort(entry * rows.shape[1] + position)   # by entry, then position (each pair once)
     entry, positions, release = entry[order], position[order].astype(np.int64), release[order]
 
     counts = np.bincount(entry, minlength=n_sets * n_blocks)
@@ -310,20 +310,23 @@ def block_corrections(inverses: np.ndarray, rows: np.ndarray, row_present: np.nd
         entries = np.flatnonzero(counts == k)
         at = offsets[entries][:, None] + np.arange(k)                                              # (n, k)
         changed = positions[at]
-        block = gather_blocks(inverses, entries % n_blocks, changed)
-        block[:, np.arange(k), np.arange(k)] += release[at]
-        schur[schur_offsets[entries][:, None] + np.arange(k * k)] = np.linalg.inv(block).reshape(-1, k * k)
+        schur[schur_offsets[entries][:, None] + np.arange(k * k)] = changed_block_inverses(
+            inverses, entries % n_blocks, changed, release[at]).reshape(-1, k * k)
     return BlockCorrections(n_blocks, offsets, positions, schur_offsets, schur)
 
 
-def gather_blocks(inverses, blocks: np.ndarray, positions: np.ndarray) -> np.ndarray:
-    """(n, k, k) float64: ``inverses[blocks[i]][positions[i]][:, positions[i]]`` for each i.
+def changed_block_inverses(inverses, blocks: np.ndarray, positions: np.ndarray, release: np.ndarray) -> np.ndarray:
+    """(n, k, k) float64 S of :class:`BlockCorrections`: ``inv(H[c, c] + diag(release[i]))`` with H
+    ``inverses[blocks[i]]`` and c ``positions[i]`` (n, k), ``release`` (n, k) ``1 / d`` (0: lost).
 
-    ``inverses`` is a (B, M, M) array, or a backend's device-resident blocks with a ``gather``
-    method doing the same where they are (only the gathered entries then come to the host)."""
-    if hasattr(inverses, "gather"):
-        return inverses.gather(blocks, positions)
-    return np.asarray(inverses)[np.asarray(blocks)[:, None, None], positions[:, :, None], positions[:, None, :]]
+    ``inverses`` is a (B, M, M) array, or a backend's device-resident blocks with a
+    ``changed_block_inverses`` method doing the same where they are (only S then comes to the host)."""
+    if hasattr(inverses, "changed_block_inverses"):
+        return inverses.changed_block_inverses(blocks, positions, release)
+    block = np.asarray(inverses)[np.asarray(blocks)[:, None, None], positions[:, :, None], positions[:, None, :]]
+    k = positions.shape[1]
+    block[:, np.arange(k), np.arange(k)] += release
+    return np.linalg.inv(block)
 
 
 @dataclass(frozen=True, eq=False)

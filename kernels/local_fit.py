@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import warp as wp
 
-__all__ = ["local_inverses", "gather_blocks", "corrected_products", "global_coefficients", "local_coefficients", "blend_fit",
+__all__ = ["local_inverses", "changed_block_inverses", "corrected_products", "global_coefficients", "local_coefficients", "blend_fit",
            "to_float32"]
 
 
@@ -92,10 +92,7 @@ def local_inverses(gram: wp.array, noise_covariance: wp.array, rows: wp.array, s
     columns = [wp.empty(shape[:2], dtype=wp.float64, device=device) for _ in range(2)]
     wp.launch(local_blocks_kernel, dim=shape, inputs=[gram, noise_covariance, rows, wp.float64(local_prior ** 2)],
               outputs=[blocks, columns[0]], device=device)
-    for k in range(shape[1]):
-        wp.launch(sweep_kernel, dim=shape[:2], inputs=[blocks, sizes, k, columns[k % 2]],
-                  outputs=[columns[(k + 1) % 2]], device=device)
-    wp.launch(negate_kernel, dim=shape, inputs=[blocks], device=device)   # the sweep leaves -inverse
+    _sweep(blocks, sizes, columns)
     return blocks
 
 
@@ -125,21 +122,41 @@ def block_product_kernel(inverses: wp.array3d(dtype=wp.float64), rows: wp.array2
 
 
 @wp.kernel
-def gather_blocks_kernel(inverses: wp.array3d(dtype=wp.float64), blocks: wp.array(dtype=wp.int32),
-                         positions: wp.array2d(dtype=wp.int32), out: wp.array3d(dtype=wp.float64)):
+def changed_blocks_kernel(inverses: wp.array3d(dtype=wp.float64), blocks: wp.array(dtype=wp.int32),
+                          positions: wp.array2d(dtype=wp.int32), release: wp.array2d(dtype=wp.float64),
+                          out: wp.array3d(dtype=wp.float64), first_column: wp.array2d(dtype=wp.float64)):
     i, a, c = wp.tid()
-    out[i, a, c] = inverses[blocks[i], positions[i, a], positions[i, c]]
+    value = inverses[blocks[i], positions[i, a], positions[i, c]]
+    if a == c:
+        value += release[i, a]
+    out[i, a, c] = value
+    if c == 0:
+        first_column[i, a] = value
 
 
-def gather_blocks(inverses: wp.array, blocks: wp.array, positions: wp.array) -> wp.array:
-    """(n, k, k) float64 on the device: ``inverses[blocks[i]]`` at rows and columns ``positions[i]``
-    (:func:`lgi_gpu.fallback.local_fit.gather_blocks`). blocks : (n,) int32 ; positions : (n, k) int32."""
-    out = wp.empty((positions.shape[0], positions.shape[1], positions.shape[1]), dtype=wp.float64,
-                   device=inverses.device)
-    if out.size:
-        wp.launch(gather_blocks_kernel, dim=out.shape, inputs=[inverses, blocks, positions], outputs=[out],
-                  device=inverses.device)
+def changed_block_inverses(inverses: wp.array, blocks: wp.array, positions: wp.array, release: wp.array) -> wp.array:
+    """(n, k, k) float64 on the device: ``inv(inverses[blocks[i]][c, c] + diag(release[i]))`` with c
+    ``positions[i]`` (:func:`lgi_gpu.fallback.local_fit.changed_block_inverses`), gathered and swept
+    where the inverses are. blocks : (n,) int32 ; positions : (n, k) int32 ; release : (n, k) float64."""
+    device = inverses.device
+    n, k = positions.shape
+    out = wp.empty((n, k, k), dtype=wp.float64, device=device)
+    if out.size == 0:
+        return out
+    columns = [wp.empty((n, k), dtype=wp.float64, device=device) for _ in range(2)]
+    wp.launch(changed_blocks_kernel, dim=out.shape, inputs=[inverses, blocks, positions, release],
+              outputs=[out, columns[0]], device=device)
+    _sweep(out, wp.full(n, k, dtype=wp.int32, device=device), columns)
     return out
+
+
+def _sweep(blocks: wp.array, sizes: wp.array, columns: list) -> None:
+    """Invert SPD ``blocks`` (B, M, M) in place over their first ``sizes`` rows; ``columns`` two (B, M)
+    buffers, the first holding each block's first column."""
+    for k in range(blocks.shape[1]):
+        wp.launch(sweep_kernel, dim=blocks.shape[:2], inputs=[blocks, sizes, k, columns[k % 2]],
+                  outputs=[columns[(k + 1) % 2]], device=blocks.device)
+    wp.launch(negate_kernel, dim=blocks.shape, inputs=[blocks], device=blocks.device)   # the sweep leaves -inverse
 
 
 @wp.kernel

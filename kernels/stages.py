@@ -240,8 +240,8 @@ _CONSTANTS: dict = {}
 
 class DeviceInverses:
     """(B, M, M) float64 inverse blocks resident on a Warp device, as a stage returns them. The
-    host's corrections read a few entries of them (:meth:`gather`); ``np.asarray`` brings them all
-    to the host (once; the host copy is kept)."""
+    host's corrections of each set invert a few entries of them there (:meth:`changed_block_inverses`);
+    ``np.asarray`` brings them all to the host (once; the host copy is kept)."""
 
     def __init__(self, array: wp.array) -> None:
         self.array = array
@@ -255,14 +255,14 @@ class DeviceInverses:
     def shape(self) -> tuple:
         return tuple(self.array.shape)
 
-    def gather(self, blocks: np.ndarray, positions: np.ndarray) -> np.ndarray:
-        """As :func:`lgi_gpu.fallback.local_fit.gather_blocks`: gathered on the device, the (n, k, k)
-        entries alone brought down (a take's sets need a few of the ICT face's 47 MB)."""
-        if self._host is not None:
-            return fit_oracle.gather_blocks(self._host, blocks, positions)
+    def changed_block_inverses(self, blocks: np.ndarray, positions: np.ndarray, release: np.ndarray) -> np.ndarray:
+        """As :func:`lgi_gpu.fallback.local_fit.changed_block_inverses`: gathered and inverted on the
+        device, the (n, k, k) results alone brought down (a take's sets read a few of the ICT face's 47 MB)."""
         device = self.array.device
-        return local_fit.gather_blocks(self.array, wp.array(_i32(blocks), dtype=wp.int32, device=device),
-                                       wp.array(_i32(positions), dtype=wp.int32, device=device)).numpy()
+        return local_fit.changed_block_inverses(
+            self.array, wp.array(_i32(blocks), dtype=wp.int32, device=device),
+            wp.array(_i32(positions), dtype=wp.int32, device=device),
+            wp.array(np.ascontiguousarray(release, dtype=np.float64), dtype=wp.float64, device=device)).numpy()
 
     def __array__(self, dtype=None, copy=None) -> np.ndarray:
         if self._host is None:

@@ -641,31 +641,35 @@ def test_whole_fit_solve_matches_the_oracle(small_index, warp_device):
 
 
 def test_device_resident_inverses_give_the_hosts_corrections(warp_device):
-    """The corrections of sets read a few entries of the all-present inverses: gathered where a
-    backend keeps them, they are the entries the host indexes, and the corrections are the same."""
+    """The corrections of sets invert a few entries of the all-present inverses: done where a
+    backend keeps them, they are the host's to rounding (the sweep against LAPACK's LU: 1e-10 of
+    the largest, as the local inverses), and the positions and offsets are the same."""
     import warp as wp
 
     from lgi_gpu.kernels.stages import DeviceInverses
 
     rng = np.random.default_rng(34)
     n_blocks, width, n_rows = 6, 9, 15
-    inverses = rng.normal(size=(n_blocks, width, width))
-    inverses = inverses + inverses.transpose(0, 2, 1) + 20 * np.eye(width)   # symmetric, well away from singular
+    factors = rng.normal(size=(n_blocks, width, width))
+    inverses = factors @ factors.transpose(0, 2, 1) + np.eye(width)          # SPD, as the fit's are
     rows = np.stack([rng.choice(n_rows, width, replace=False) for _ in range(n_blocks)])
     rows[:, -2:] = -1                                                        # padded at the end
     device_inverses = DeviceInverses(wp.array(inverses, dtype=wp.float64, device=wp.get_device(warp_device)))
     blocks = rng.integers(0, n_blocks, 7)
     positions = np.sort(np.stack([rng.choice(width - 2, 3, replace=False) for _ in blocks]), axis=1)
-    np.testing.assert_array_equal(local_fit.gather_blocks(device_inverses, blocks, positions),
-                                  local_fit.gather_blocks(inverses, blocks, positions))
+    release = np.where(rng.random(positions.shape) < 0.5, 0.0, rng.uniform(0.5, 5.0, positions.shape))
+    want = local_fit.changed_block_inverses(inverses, blocks, positions, release)
+    got = local_fit.changed_block_inverses(device_inverses, blocks, positions, release)
+    np.testing.assert_allclose(got, want, rtol=0, atol=1e-10 * np.abs(want).max())
     row_present = rng.random((4, n_rows)) > 0.3
     added = np.where(row_present & (rng.random((4, n_rows)) < 0.3), rng.uniform(0.1, 1.0, (4, n_rows)), 0.0)
     got = local_fit.block_corrections(device_inverses, rows, row_present, added)
     want = local_fit.block_corrections(inverses, rows, row_present, added)
-    assert want.positions.size
-    for field in ("offsets", "positions", "schur_offsets", "schur"):
+    assert want.positions.size and np.unique(np.diff(want.offsets)).size > 2, "blocks change 0, 1, 2, ... positions"
+    for field in ("offsets", "positions", "schur_offsets"):
         np.testing.assert_array_equal(getattr(got, field), getattr(want, field), err_msg=field)
-    assert device_inverses._host is None, "only the gathered entries came to the host"
+    np.testing.assert_allclose(got.schur, want.schur, rtol=0, atol=1e-10 * np.abs(want.schur).max())
+    assert device_inverses._host is None, "only the corrections came to the host"
 
 
 @pytest.mark.parametrize("n_frames", [21, 1], ids=["tiles of frames", "one frame"])
