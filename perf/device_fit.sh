@@ -3,8 +3,9 @@
 # Needs warp unpacked in /tmp/warp (../shared/tools/warp-for-device.sh; parts travel under .device/warp)
 # and the wheels the image lacks under .whl (potpourri3d for the geodesics, shapely for the UV chart,
 # threadpoolctl for the oracle blend's one BLAS thread; `pip download --no-deps` them for cp312).
-#   bash perf/device_fit.sh unpack parity bench profile batch
-# Limits per step (s): PARITY_S, BENCH_S, PROFILE_S, BATCH_S; PARITY_TESTS (default tests), SHAPES, REPEAT,
+#   bash perf/device_fit.sh unpack parity bench profile batch backends
+# Limits per step (s): PARITY_S, BENCH_S, PROFILE_S, BATCH_S, BACKENDS_S; PARITY_TESTS (default tests), SHAPES, FRAMES,
+# REPEAT,
 # METHODS, GAPS (profile a take with 3% missing when set).
 set -u
 out=${OUT:-/tmp/out}
@@ -33,6 +34,9 @@ for step in "$@"; do
     profile) timeout "${PROFILE_S:-120}" python3 -P perf/profile_fit.py --backend warp-cuda --shapes "${SHAPES%%,*}" \
                --frames 600 ${GAPS:+--gaps} --cache-dir /tmp/lgi_bench 2>&1 | tee "$out/profile_fit${GAPS:+_gaps}.txt" \
                | sed -n 1,45p ;;
+    backends) timeout "${BACKENDS_S:-200}" python3 -P perf/bench_backends.py --backends warp-cuda --meshes base \
+                --shapes "${SHAPES%%,*}" --frames "${FRAMES:-1000}" --cache-dir /tmp/lgi_bench 2>&1 \
+                | tee "$out/bench_backends.txt" | tail -6 ;;
     batch) for method in ${METHODS:-fit paper}; do
              timeout "${BATCH_S:-150}" python3 -P perf/bench_batch.py --backend warp-cuda --method $method --workers "" \
                --takes 4 --frames 300 --repeat "${REPEAT:-2}" --cache-dir /tmp/lgi_bench 2>&1 \
