@@ -4,9 +4,8 @@
 # and the wheels the image lacks under .whl (potpourri3d for the geodesics, shapely for the UV chart,
 # threadpoolctl for the oracle blend's one BLAS thread; `pip download --no-deps` them for cp312).
 #   bash perf/device_fit.sh unpack parity bench profile batch backends
-# Limits per step (s): PARITY_S, BENCH_S, PROFILE_S, BATCH_S, BACKENDS_S; PARITY_TESTS (default tests), SHAPES, FRAMES,
-# REPEAT,
-# METHODS, GAPS (profile a take with 3% missing when set).
+# Limits per step (s): PARITY_S, BENCH_S, PROFILE_S, BATCH_S, BACKENDS_S; PARITY_TESTS (default tests), SHAPES,
+# FRAMES (bench_backends' take), REPEAT, METHODS, GAPS (profile a take with 3% missing when set).
 set -u
 out=${OUT:-/tmp/out}
 mkdir -p /tmp/warp "$out"
