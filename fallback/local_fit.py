@@ -28,8 +28,10 @@ of more variance), as corrections of the size of what changed.
 
 Stages, in order (``lgi_gpu.core.pipeline.solve`` calls them, or their kernel twins):
 
-1. :func:`fit_operators`       the all-present global and local inverses (host, once per noise level)
-   :func:`downdates`           per set of present markers, their corrections (host, small)
+1. :func:`fit_operators`       the all-present global and local inverses (once per noise level; on a
+                               GPU the local blocks are inverted there, :mod:`lgi_gpu.kernels.local_fit`)
+   :func:`downdates`           per set of present markers, their corrections (host, small; their
+                               small inverses where the all-present ones are)
 2. :func:`global_coefficients` beta per frame
 3. :func:`local_coefficients`  alpha per frame and bundle, from the misfit of the global fit
 4. :func:`blend_fit`           the stitched dense meshes
