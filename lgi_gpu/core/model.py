@@ -337,7 +337,7 @@ class SolveResult:
     present : (N, J) bool
         Markers that were given (not NaN).
     vertices : (N, V, 3) float array
-        Reconstructed meshes.
+        Reconstructed meshes, in the backend's vertex dtype (float64 NumPy, float32 Warp).
     method : {"paper", "fit"}
         The solve that made it (``lgi_gpu.core.pipeline.SolveParams.method``). A "fit" result has no
         simplices: ``simplex`` is -1, ``shape_ids`` 0, ``weights`` (1, 0, 0, 0), ``inside`` False,
