@@ -1,30 +1,33 @@
 """The neighbourhood fit's per-frame stages as Warp kernels (twins of :mod:`lgi_gpu.fallback.local_fit`).
 
 Every (frame, row), (frame, bundle, row) and (frame, vertex) output is written by one thread, so
-results do not depend on scheduling; for FRAME_TILE frames or more, the block products and the
-blend give a thread FRAME_TILE frames of one row or vertex, so each matrix entry it reads serves
-them all (for fewer, as a preview solves, a thread a frame: a tile would compute FRAME_TILE). Float64 throughout: the dual coefficients ``beta`` and
-``alpha`` scale like 1 / noise and cancel in the blend, so float32 would lose the clean-marker
-accuracy (see the oracle's docstring). The all-present local inverses, one block per bundle, are
-inverted here once per noise level (:func:`local_inverses`); the global one (a single block) and
-each set's small corrections are computed on the host in float64
-(:func:`lgi_gpu.fallback.local_fit.global_operator`, :func:`lgi_gpu.fallback.local_fit.downdates`)
-and applied here by one kernel chain, :func:`corrected_products`, for the global fit (one block)
-and the local fits (a block a bundle).
+results do not depend on scheduling. From FRAME_TILE frames on, the block products and the blend
+give a thread FRAME_TILE frames of one row or vertex, so each matrix entry it reads serves them all;
+for fewer (a preview's frame) a thread takes one frame, as a tile would compute FRAME_TILE.
+
+Float64 throughout: the dual coefficients ``beta`` and ``alpha`` scale like 1 / noise and cancel in
+the blend, so float32 would lose the clean-marker accuracy (see the oracle's docstring); only the
+finished meshes are rounded to float32 (:func:`to_float32`). The all-present local inverses, one
+block per bundle, are inverted here once per noise level (:func:`local_inverses`), and so are the
+small inverses of each set's corrections (:func:`changed_block_inverses`), by the same in-place
+sweep. The global inverse (a single block) and the corrections' bookkeeping are host float64
+(:func:`lgi_gpu.fallback.local_fit.global_operator`, :func:`lgi_gpu.fallback.local_fit.downdates`);
+one kernel chain, :func:`corrected_products`, applies the corrections, for the global fit (one
+block) and the local fits (a block a bundle).
 """
 
 from __future__ import annotations
 
 import warp as wp
 
-__all__ = ["local_inverses", "changed_block_inverses", "corrected_products", "global_coefficients", "local_coefficients", "blend_fit",
-           "to_float32"]
+__all__ = ["local_inverses", "changed_block_inverses", "corrected_products", "global_coefficients",
+           "local_coefficients", "blend_fit", "to_float32"]
 
 
 @wp.kernel
 def local_blocks_kernel(gram: wp.array2d(dtype=wp.float64), noise_covariance: wp.array2d(dtype=wp.float64),
                         rows: wp.array2d(dtype=wp.int32), local_prior_sq: wp.float64,
-                        blocks: wp.array3d(dtype=wp.float64), first_column: wp.array2d(dtype=wp.float64)):
+                        blocks: wp.array3d(dtype=wp.float64)):
     b, m, n = wp.tid()
     rm = rows[b, m]
     rn = rows[b, n]
@@ -32,8 +35,12 @@ def local_blocks_kernel(gram: wp.array2d(dtype=wp.float64), noise_covariance: wp
     if rm >= 0 and rn >= 0:
         value = local_prior_sq * gram[rm, rn] + noise_covariance[rm, rn]
     blocks[b, m, n] = value
-    if n == 0:
-        first_column[b, m] = value
+
+
+@wp.kernel
+def first_column_kernel(blocks: wp.array3d(dtype=wp.float64), column: wp.array2d(dtype=wp.float64)):
+    b, m = wp.tid()
+    column[b, m] = blocks[b, m, 0]
 
 
 @wp.kernel
@@ -89,10 +96,9 @@ def local_inverses(gram: wp.array, noise_covariance: wp.array, rows: wp.array, s
     device = gram.device
     shape = (rows.shape[0], rows.shape[1], rows.shape[1])
     blocks = wp.empty(shape, dtype=wp.float64, device=device)
-    columns = [wp.empty(shape[:2], dtype=wp.float64, device=device) for _ in range(2)]
     wp.launch(local_blocks_kernel, dim=shape, inputs=[gram, noise_covariance, rows, wp.float64(local_prior ** 2)],
-              outputs=[blocks, columns[0]], device=device)
-    _sweep(blocks, sizes, columns)
+              outputs=[blocks], device=device)
+    _sweep(blocks, sizes)
     return blocks
 
 
@@ -124,14 +130,12 @@ def block_product_kernel(inverses: wp.array3d(dtype=wp.float64), rows: wp.array2
 @wp.kernel
 def changed_blocks_kernel(inverses: wp.array3d(dtype=wp.float64), blocks: wp.array(dtype=wp.int32),
                           positions: wp.array2d(dtype=wp.int32), release: wp.array2d(dtype=wp.float64),
-                          out: wp.array3d(dtype=wp.float64), first_column: wp.array2d(dtype=wp.float64)):
+                          out: wp.array3d(dtype=wp.float64)):
     i, a, c = wp.tid()
     value = inverses[blocks[i], positions[i, a], positions[i, c]]
     if a == c:
         value += release[i, a]
     out[i, a, c] = value
-    if c == 0:
-        first_column[i, a] = value
 
 
 def changed_block_inverses(inverses: wp.array, blocks: wp.array, positions: wp.array, release: wp.array) -> wp.array:
@@ -143,16 +147,16 @@ def changed_block_inverses(inverses: wp.array, blocks: wp.array, positions: wp.a
     out = wp.empty((n, k, k), dtype=wp.float64, device=device)
     if out.size == 0:
         return out
-    columns = [wp.empty((n, k), dtype=wp.float64, device=device) for _ in range(2)]
-    wp.launch(changed_blocks_kernel, dim=out.shape, inputs=[inverses, blocks, positions, release],
-              outputs=[out, columns[0]], device=device)
-    _sweep(out, wp.full(n, k, dtype=wp.int32, device=device), columns)
+    wp.launch(changed_blocks_kernel, dim=out.shape, inputs=[inverses, blocks, positions, release], outputs=[out],
+              device=device)
+    _sweep(out, wp.full(n, k, dtype=wp.int32, device=device))
     return out
 
 
-def _sweep(blocks: wp.array, sizes: wp.array, columns: list) -> None:
-    """Invert SPD ``blocks`` (B, M, M) in place over their first ``sizes`` rows; ``columns`` two (B, M)
-    buffers, the first holding each block's first column."""
+def _sweep(blocks: wp.array, sizes: wp.array) -> None:
+    """Invert SPD ``blocks`` (B, M, M) in place over their first ``sizes`` (B,) rows and columns."""
+    columns = [wp.empty(blocks.shape[:2], dtype=wp.float64, device=blocks.device) for _ in range(2)]
+    wp.launch(first_column_kernel, dim=blocks.shape[:2], inputs=[blocks], outputs=[columns[0]], device=blocks.device)
     for k in range(blocks.shape[1]):
         wp.launch(sweep_kernel, dim=blocks.shape[:2], inputs=[blocks, sizes, k, columns[k % 2]],
                   outputs=[columns[(k + 1) % 2]], device=blocks.device)

@@ -251,10 +251,6 @@ class DeviceInverses:
     def device(self):
         return self.array.device
 
-    @property
-    def shape(self) -> tuple:
-        return tuple(self.array.shape)
-
     def changed_block_inverses(self, blocks: np.ndarray, positions: np.ndarray, release: np.ndarray) -> np.ndarray:
         """As :func:`lgi_gpu.fallback.local_fit.changed_block_inverses`: gathered and inverted on the
         device, the (n, k, k) results alone brought down (a take's sets read a few of the ICT face's 47 MB)."""
@@ -526,8 +522,8 @@ class WarpStages:
         swept on the device (:func:`lgi_gpu.kernels.local_fit.local_inverses`) while the host inverts
         the global one (a single 3J x 3J block, as the oracle does), and they stay on the device. On
         the CPU device the host's LAPACK inverts them (the oracle's call): Warp runs a CPU kernel on
-        one thread, ~70x slower here (6 s against 0.08 s for the ICT face); the kernel's CPU parity
-        is tested on its own."""
+        one thread, ~25x slower there (2.1 s against 0.08 s for the ICT face on 2 cores); the
+        kernel's CPU parity is tested on its own."""
         if not self.device.is_cuda:
             return fit_oracle.fit_operators(model, np.ones(model.n_bundles, dtype=bool), variance, global_prior,
                                             local_prior, covariance)

@@ -21,7 +21,8 @@ fit (``SolveParams.method = "fit"``, :mod:`lgi_gpu.fallback.local_fit`)::
       -> temporal filter: Kalman + RTS smoother per marker, its motion chosen by likelihood;
          occlusions filled with its estimate, weighted by the estimate's variance
       -> the all-present inverses (fit_operators: the local blocks on the backend, the global on the host)
-      -> per set of fitted markers: the corrections of the all-present inverses (host, float64)
+      -> per set of fitted markers: the corrections of the all-present inverses (host float64; their
+         small inverses where the all-present ones are)
       -> global coefficients: a ridge fit of every shape to every marker
       -> local coefficients: per bundle, every shape fitted to its neighbourhood's markers
       -> natural-neighbour blend of the local fits into dense meshes

@@ -12,8 +12,9 @@ results and of each blended chunk). Which backend-native form a container field 
 backend's business; the driver only hands the containers from one stage to the next.
 
 The neighbourhood fit's coefficients stay native from stage to stage; its all-present local inverses
-are native too (the global one and each set's small corrections are built on the host in float64),
-and the filter's motion search (:mod:`lgi_gpu.fallback.temporal`) calls its chains stage from the host.
+are native too (the global one and the bookkeeping of each set's corrections are host float64; the
+corrections' small inverses are computed where the local inverses are), and the filter's motion
+search (:mod:`lgi_gpu.fallback.temporal`) calls its chains stage from the host.
 """
 
 from __future__ import annotations
