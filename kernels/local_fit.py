@@ -18,6 +18,9 @@ block) and the local fits (a block a bundle).
 
 from __future__ import annotations
 
+import threading
+from collections import OrderedDict
+
 import warp as wp
 
 __all__ = ["local_inverses", "changed_block_inverses", "corrected_products", "global_coefficients",
@@ -46,25 +49,26 @@ def first_column_kernel(blocks: wp.array3d(dtype=wp.float64), column: wp.array2d
 @wp.kernel
 def sweep_kernel(blocks: wp.array3d(dtype=wp.float64), sizes: wp.array(dtype=wp.int32), k: int,
                  pivot_column: wp.array2d(dtype=wp.float64), next_column: wp.array2d(dtype=wp.float64)):
-    # Pivot k of the sweep operator on every block, in place: thread (b, j) owns column j of block b.
-    # The pivot column is read from its copy (its owner rewrites it meanwhile); the next pivot's
-    # owner leaves its new column in ``next_column`` for the next launch.
-    b, j = wp.tid()
+    # Pivot k of the sweep operator on every block, in place: thread (b, i, j) owns entry (i, j) of
+    # block b. It reads column k from its copy (row k is the same, the block being symmetric), so no
+    # thread reads what another writes; the owners of column k + 1 leave it in ``next_column`` for
+    # the next launch. The update c_i c_j / p is symmetric in i and j, so the blocks stay exactly so.
+    b, i, j = wp.tid()
     n = sizes[b]
-    if k < n and j < n:
+    if k < n and i < n and j < n:
         pivot = pivot_column[b, k]
-        if j == k:
-            for i in range(n):
-                blocks[b, i, k] = pivot_column[b, i] / pivot
-            blocks[b, k, k] = wp.float64(-1.0) / pivot
+        value = wp.float64(0.0)
+        if i == k and j == k:
+            value = wp.float64(-1.0) / pivot
+        elif i == k:
+            value = pivot_column[b, j] / pivot
+        elif j == k:
+            value = pivot_column[b, i] / pivot
         else:
-            scale = blocks[b, k, j] / pivot
-            for i in range(n):
-                blocks[b, i, j] = blocks[b, i, j] - pivot_column[b, i] * scale
-            blocks[b, k, j] = scale
-            if j == k + 1:
-                for i in range(n):
-                    next_column[b, i] = blocks[b, i, j]
+            value = blocks[b, i, j] - pivot_column[b, i] * pivot_column[b, j] / pivot
+        blocks[b, i, j] = value
+        if j == k + 1:
+            next_column[b, i] = value
 
 
 @wp.kernel
@@ -80,8 +84,9 @@ def local_inverses(gram: wp.array, noise_covariance: wp.array, rows: wp.array, s
 
     The blocks are symmetric positive definite, so the sweep operator (Gauss-Jordan elimination on
     the diagonal, no pivot search) inverts them in place: one launch per pivot over every block, a
-    thread a column, each block over its own rows only. The launches return at once; the host goes
-    on meanwhile.
+    thread an entry, each block over its own rows only. The launches are one captured graph per
+    block shape and device (:class:`_SweepGraph`), so M pivots cost one launch of the host's; it
+    returns at once, and the host goes on meanwhile.
 
     Parameters
     ----------
@@ -95,11 +100,43 @@ def local_inverses(gram: wp.array, noise_covariance: wp.array, rows: wp.array, s
     """
     device = gram.device
     shape = (rows.shape[0], rows.shape[1], rows.shape[1])
-    blocks = wp.empty(shape, dtype=wp.float64, device=device)
-    wp.launch(local_blocks_kernel, dim=shape, inputs=[gram, noise_covariance, rows, wp.float64(local_prior ** 2)],
-              outputs=[blocks], device=device)
-    _sweep(blocks, sizes)
-    return blocks
+    with _SweepGraph.lock:
+        sweep = _SweepGraph.of(device, shape)
+        wp.launch(local_blocks_kernel, dim=shape,
+                  inputs=[gram, noise_covariance, rows, wp.float64(local_prior ** 2)], outputs=[sweep.blocks],
+                  device=device)
+        wp.copy(sweep.sizes, sizes)
+        wp.capture_launch(sweep.graph)
+        return wp.clone(sweep.blocks)   # the workspace is the next call's: the result is a copy of its own
+
+
+class _SweepGraph:
+    """The sweep of (B, M, M) blocks on one device as a captured graph over a workspace of its own:
+    its blocks and sizes are filled, the graph replayed (M + 2 launches in one), and the blocks
+    copied out. Kept per (device, shape), the last few; one caller at a time (``lock``)."""
+
+    lock = threading.Lock()
+    _graphs: OrderedDict = OrderedDict()
+    CACHE_SIZE = 4
+
+    def __init__(self, device, shape) -> None:
+        self.blocks = wp.zeros(shape, dtype=wp.float64, device=device)
+        self.sizes = wp.zeros(shape[0], dtype=wp.int32, device=device)
+        # Every buffer the graph touches lives as long as it: nothing is allocated while capturing.
+        self.columns = [wp.zeros(shape[:2], dtype=wp.float64, device=device) for _ in range(2)]
+        with wp.ScopedCapture(device=device, force_module_load=True) as capture:
+            _sweep(self.blocks, self.sizes, self.columns)
+        self.graph = capture.graph
+
+    @classmethod
+    def of(cls, device, shape) -> "_SweepGraph":
+        key = (str(device), tuple(shape))
+        if key not in cls._graphs:
+            cls._graphs[key] = cls(device, shape)
+            while len(cls._graphs) > cls.CACHE_SIZE:
+                cls._graphs.popitem(last=False)
+        cls._graphs.move_to_end(key)
+        return cls._graphs[key]
 
 
 FRAME_TILE = 8   # frames a thread of the block products and the blend carries: each matrix entry it reads serves all
@@ -153,14 +190,16 @@ def changed_block_inverses(inverses: wp.array, blocks: wp.array, positions: wp.a
     return out
 
 
-def _sweep(blocks: wp.array, sizes: wp.array) -> None:
-    """Invert SPD ``blocks`` (B, M, M) in place over their first ``sizes`` (B,) rows and columns."""
-    columns = [wp.empty(blocks.shape[:2], dtype=wp.float64, device=blocks.device) for _ in range(2)]
-    wp.launch(first_column_kernel, dim=blocks.shape[:2], inputs=[blocks], outputs=[columns[0]], device=blocks.device)
+def _sweep(blocks: wp.array, sizes: wp.array, columns: list | None = None) -> None:
+    """Invert SPD ``blocks`` (B, M, M) in place over their first ``sizes`` (B,) rows and columns;
+    ``columns``: two (B, M) float64 buffers of the pivot columns (allocated when not given)."""
+    device = blocks.device
+    columns = columns or [wp.empty(blocks.shape[:2], dtype=wp.float64, device=device) for _ in range(2)]
+    wp.launch(first_column_kernel, dim=blocks.shape[:2], inputs=[blocks], outputs=[columns[0]], device=device)
     for k in range(blocks.shape[1]):
-        wp.launch(sweep_kernel, dim=blocks.shape[:2], inputs=[blocks, sizes, k, columns[k % 2]],
-                  outputs=[columns[(k + 1) % 2]], device=blocks.device)
-    wp.launch(negate_kernel, dim=blocks.shape, inputs=[blocks], device=blocks.device)   # the sweep leaves -inverse
+        wp.launch(sweep_kernel, dim=blocks.shape, inputs=[blocks, sizes, k, columns[k % 2]],
+                  outputs=[columns[(k + 1) % 2]], device=device)
+    wp.launch(negate_kernel, dim=blocks.shape, inputs=[blocks], device=device)   # the sweep leaves -inverse
 
 
 @wp.kernel

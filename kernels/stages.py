@@ -238,6 +238,61 @@ def make_backend(device: str) -> WarpBackend:
 _CONSTANTS: dict = {}
 
 
+# Device-to-host copies of results go through two page-locked host buffers of about this many
+# bytes each, kept per device: page-locked memory comes down at the link's rate, where a copy into
+# pageable memory goes through the driver's own staging (~1-2 GB/s measured on the H100 host for the
+# meshes of a take), and copying one buffer into the result while the other fills overlaps the two.
+STAGING_BYTES = 16 << 20
+_STAGING: dict = {}   # (device, row shape, dtype) -> two page-locked buffers of whole rows
+
+
+def _same_layout(array: wp.array, out: np.ndarray) -> bool:
+    """Whether contiguous ``array`` and C-contiguous ``out`` hold the same rows of the same scalars."""
+    scalar = np.dtype(wp.dtype_to_numpy(getattr(array.dtype, "_wp_scalar_type_", array.dtype)))
+    return (array.is_contiguous and out.flags.c_contiguous and out.dtype == scalar and out.ndim >= array.ndim
+            and out.shape[:array.ndim] == tuple(array.shape)
+            and out.size * out.itemsize == array.size * wp.types.type_size_in_bytes(array.dtype))
+
+
+def _download_staged(array: wp.array, out: np.ndarray, staging_bytes: int = STAGING_BYTES) -> np.ndarray:
+    """``out`` (a C-contiguous host array of ``array``'s shape and scalar type, :func:`_same_layout`)
+    filled from the contiguous ``array``, a block of rows at a time through the page-locked buffers."""
+    n_rows = array.shape[0]
+    if n_rows == 0:
+        return out
+    row_bytes = max(out[0].nbytes, 1)
+    rows = max(1, min(n_rows, staging_bytes // row_bytes))
+    key = (str(array.device), tuple(array.shape[1:]), array.dtype)
+    slots = _STAGING.get(key)
+    if slots is None or slots[0].shape[0] < rows:
+        _STAGING.pop(key, None)
+        slots = [wp.empty((rows,) + tuple(array.shape[1:]), dtype=array.dtype, device="cpu",
+                          pinned=array.device.is_cuda)
+                 for _ in range(2)]
+        _STAGING[key] = slots
+        while len(_STAGING) > 2:    # the meshes of two layouts at most (a take's and a preview's, say)
+            _STAGING.pop(next(iter(_STAGING)))
+    rows = slots[0].shape[0]
+    pending = None
+
+    def finish(pending):
+        event, slot, start, stop = pending
+        if event is not None:
+            wp.synchronize_event(event)
+        out[start:stop] = slot.numpy()
+
+    for i, start in enumerate(range(0, n_rows, rows)):
+        stop = min(start + rows, n_rows)
+        slot = slots[i % 2][:stop - start]
+        wp.copy(slot, array[start:stop])
+        event = array.device.stream.record_event() if array.device.is_cuda else None
+        if pending is not None:
+            finish(pending)   # the previous block into the result while this one comes down
+        pending = (event, slot, start, stop)
+    finish(pending)
+    return out
+
+
 class DeviceInverses:
     """(B, M, M) float64 inverse blocks resident on a Warp device, as a stage returns them. The
     host's corrections of each set invert a few entries of them there (:meth:`changed_block_inverses`);
@@ -351,6 +406,8 @@ class WarpStages:
             return array.numpy()
         if out.dtype == np.float32 and array.dtype == wp.vec3d:
             array = local_fit.to_float32(array)   # rounded on the device: half the bytes come down
+        if self.device.is_cuda and _same_layout(array, out):
+            return _download_staged(array, out)
         host = wp.array(out, dtype=array.dtype, device="cpu", copy=False) if out.flags.c_contiguous else None
         if host is None or host.ptr != out.ctypes.data or host.shape != array.shape:   # not a view of out
             out[...] = array.numpy()

@@ -163,6 +163,26 @@ def test_blend_of_any_number_of_pairs(warp_device, small_index, n_pairs):
     np.testing.assert_allclose(got, want, rtol=0, atol=4 * ULP * float(np.abs(want).max()) + 1e-6 * scale)
 
 
+@pytest.mark.parametrize("staging_rows", [1, 5, 37, 100])
+def test_staged_download_brings_every_row(warp_device, staging_rows):
+    """Results come down a block of rows at a time through two reused page-locked buffers (plain
+    host buffers on warp-cpu): every row lands in place, whether the take is one block, a few, or
+    ends in a part-block; a second download through the same buffers is not mixed with the first."""
+    rng = np.random.default_rng(staging_rows)
+    n_rows, n_vertices = 37, 11
+    for seed in range(2):
+        host = rng.standard_normal((n_rows, n_vertices, 3)).astype(np.float32) + seed
+        out = np.full_like(host, np.nan)
+        got = stages._download_staged(wp.array(host, dtype=wp.vec3f, device=warp_device), out,
+                                      staging_bytes=staging_rows * n_vertices * 12)
+        assert got is out
+        np.testing.assert_array_equal(out, host)
+    assert stages._same_layout(wp.zeros((3, 4), dtype=wp.vec3f, device=warp_device), np.zeros((3, 4, 3), np.float32))
+    assert not stages._same_layout(wp.zeros((3, 4), dtype=wp.vec3f, device=warp_device), np.zeros((3, 4, 3)))
+    assert not stages._same_layout(wp.zeros((3, 4), dtype=wp.vec3f, device=warp_device),
+                                   np.zeros((3, 8, 3), np.float32)[:, ::2])
+
+
 def test_tolerance_defaults_are_the_per_stage_ones():
     """The driver's Warp stages use the per-stage kernels' float32 tolerances and the oracle's tie band."""
     import inspect

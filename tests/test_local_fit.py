@@ -596,6 +596,31 @@ def test_local_inverse_kernel_matches_the_oracle_on_seeded_blocks(warp_device, c
     check_local_inverses(model, rng.uniform(1e-4, 1e-2, size=(n, 3)), warp_device)
 
 
+def test_local_inverses_of_one_shape_share_a_graph_not_a_result(small_index, warp_device):
+    """The sweep of one block shape is one captured graph over a workspace of its own, replayed per
+    call: each call's result is its own (a later call does not overwrite an earlier one), and the
+    blocks come out exactly symmetric (the update c_i c_j / p is)."""
+    import warp as wp
+
+    from lgi_gpu.kernels import local_fit as kernels
+    from lgi_gpu.kernels.stages import WarpStages
+
+    model = pipeline.fit_model(small_index, 1)
+    arrays = WarpStages(warp_device)._fit_arrays(model)
+    rng = np.random.default_rng(33)
+    results, wants = [], []
+    for _ in range(3):
+        variance = rng.uniform(1e-4, 1e-2, size=(small_index.n_bundles, 3))
+        noise = wp.array(local_fit.noise_matrix(variance), dtype=wp.float64, device=wp.get_device(warp_device))
+        results.append(kernels.local_inverses(arrays["gram"], noise, arrays["rows"], arrays["sizes"], 0.1))
+        wants.append(local_fit.fit_operators(model, np.ones(model.n_bundles, dtype=bool), variance, 0.3, 0.1)[1])
+    for got, want in zip(results, wants):
+        got = got.numpy()
+        np.testing.assert_allclose(got, want, rtol=0, atol=1e-10 * np.abs(want).max())
+        np.testing.assert_array_equal(got, np.transpose(got, (0, 2, 1)))
+    assert len({r.ptr for r in results}) == 3
+
+
 def test_local_inverse_kernel_matches_the_oracle_on_the_test_face(small_index, warp_device, check_local_inverses):
     covariance, diagonal = _correlated_noise(small_index.n_bundles, np.random.default_rng(32))
     one_ring = pipeline.fit_model(small_index, 1)
