@@ -360,7 +360,9 @@ def downdates(model: FitModel, masks: np.ndarray, full_global: np.ndarray, full_
     masks : (S, J) bool
         Sets of markers in the fit.
     full_global : (3J, 3J) float array ; full_local : (J, M, M) float array
-        :func:`fit_operators` with every marker present (the same variance and priors as the solve).
+        :func:`fit_operators` with every marker present (the same variance and priors as the solve),
+        or a backend's device-resident blocks (:func:`changed_block_inverses`; the global one as
+        (1, 3J, 3J)).
     added_variance : (S, J, 3) float array, optional
         Variance each set adds to its markers' coordinates (>= 0, dataset units squared): a filled
         marker's is its estimate's variance beyond a measured one's. Default none.
@@ -374,7 +376,9 @@ def downdates(model: FitModel, masks: np.ndarray, full_global: np.ndarray, full_
     row_present = np.repeat(np.atleast_2d(np.asarray(masks, dtype=bool)), 3, axis=1)
     added = None if added_variance is None else np.asarray(added_variance, np.float64).reshape(row_present.shape)
     all_rows = np.arange(row_present.shape[1])[None]
-    return Downdates(row_present, block_corrections(full_global[None], all_rows, row_present, added),
+    # The global inverse as a stack of one block over every row (a backend's device-resident one is kept so).
+    global_block = full_global if hasattr(full_global, "changed_block_inverses") else np.asarray(full_global)[None]
+    return Downdates(row_present, block_corrections(global_block, all_rows, row_present, added),
                      block_corrections(full_local, model.rows, row_present, added))
 
 

@@ -7,13 +7,12 @@ for fewer (a preview's frame) a thread takes one frame, as a tile would compute 
 
 Float64 throughout: the dual coefficients ``beta`` and ``alpha`` scale like 1 / noise and cancel in
 the blend, so float32 would lose the clean-marker accuracy (see the oracle's docstring); only the
-finished meshes are rounded to float32 (:func:`to_float32`). The all-present local inverses, one
-block per bundle, are inverted here once per noise level (:func:`local_inverses`), and so are the
-small inverses of each set's corrections (:func:`changed_block_inverses`), by the same in-place
-sweep. The global inverse (a single block) and the corrections' bookkeeping are host float64
-(:func:`lgi_gpu.fallback.local_fit.global_operator`, :func:`lgi_gpu.fallback.local_fit.downdates`);
-one kernel chain, :func:`corrected_products`, applies the corrections, for the global fit (one
-block) and the local fits (a block a bundle).
+finished meshes are rounded to float32 (:func:`to_float32`). The all-present inverses, one block
+per bundle and one over every row, are inverted here once per noise level (:func:`block_inverses`),
+and so are the small inverses of each set's corrections (:func:`changed_block_inverses`), by the
+same in-place sweep. The corrections' bookkeeping is host float64
+(:func:`lgi_gpu.fallback.local_fit.downdates`); one kernel chain, :func:`corrected_products`,
+applies them, for the global fit (one block) and the local fits (a block a bundle).
 """
 
 from __future__ import annotations
@@ -23,20 +22,20 @@ from collections import OrderedDict
 
 import warp as wp
 
-__all__ = ["local_inverses", "changed_block_inverses", "corrected_products", "global_coefficients",
+__all__ = ["block_inverses", "changed_block_inverses", "corrected_products", "global_coefficients",
            "local_coefficients", "blend_fit", "to_float32"]
 
 
 @wp.kernel
-def local_blocks_kernel(gram: wp.array2d(dtype=wp.float64), noise_covariance: wp.array2d(dtype=wp.float64),
-                        rows: wp.array2d(dtype=wp.int32), local_prior_sq: wp.float64,
+def gather_blocks_kernel(gram: wp.array2d(dtype=wp.float64), noise_covariance: wp.array2d(dtype=wp.float64),
+                        rows: wp.array2d(dtype=wp.int32), prior_sq: wp.float64,
                         blocks: wp.array3d(dtype=wp.float64)):
     b, m, n = wp.tid()
     rm = rows[b, m]
     rn = rows[b, n]
     value = wp.float64(0.0)
     if rm >= 0 and rn >= 0:
-        value = local_prior_sq * gram[rm, rn] + noise_covariance[rm, rn]
+        value = prior_sq * gram[rm, rn] + noise_covariance[rm, rn]
     blocks[b, m, n] = value
 
 
@@ -77,10 +76,12 @@ def negate_kernel(blocks: wp.array3d(dtype=wp.float64)):
     blocks[b, m, n] = -blocks[b, m, n]
 
 
-def local_inverses(gram: wp.array, noise_covariance: wp.array, rows: wp.array, sizes: wp.array,
-                   local_prior: float) -> wp.array:
-    """Every bundle's all-present local inverse ``(tl^2 A_Nj A_Nj^T + R_Nj)^-1``, all blocks at
-    once (:func:`lgi_gpu.fallback.local_fit.fit_operators`' local part, every marker present).
+def block_inverses(gram: wp.array, noise_covariance: wp.array, rows: wp.array, sizes: wp.array,
+                   prior: float) -> wp.array:
+    """The inverses ``(t^2 A_r A_r^T + R_r)^-1`` of the blocks over the marker rows ``rows[b]``, all
+    at once: with a bundle's neighbourhood per block and ``tl`` the all-present local inverses, with
+    one block over every row and ``tg`` the global inverse (:func:`lgi_gpu.fallback.local_fit.fit_operators`,
+    every marker present).
 
     The blocks are symmetric positive definite, so the sweep operator (Gauss-Jordan elimination on
     the diagonal, no pivot search) inverts them in place: one launch per pivot over every block, a
@@ -91,19 +92,20 @@ def local_inverses(gram: wp.array, noise_covariance: wp.array, rows: wp.array, s
     Parameters
     ----------
     gram : (3J, 3J) float64 ; noise_covariance : (3J, 3J) float64 (R, as ``fallback.local_fit.noise_matrix``)
-    rows : (J, M) int32, -1 padded at the end ; sizes : (J,) int32, each block's rows (not -1)
-    local_prior : float
+    rows : (B, M) int32, -1 padded at the end ; sizes : (B,) int32, each block's rows (not -1)
+    prior : float
+        ``t``, the shape weights' standard deviation.
 
     Returns
     -------
-    (J, M, M) float64 on the inputs' device, zero in padded rows and columns
+    (B, M, M) float64 on the inputs' device, zero in padded rows and columns
     """
     device = gram.device
     shape = (rows.shape[0], rows.shape[1], rows.shape[1])
     with _SweepGraph.lock:
         sweep = _SweepGraph.of(device, shape)
-        wp.launch(local_blocks_kernel, dim=shape,
-                  inputs=[gram, noise_covariance, rows, wp.float64(local_prior ** 2)], outputs=[sweep.blocks],
+        wp.launch(gather_blocks_kernel, dim=shape,
+                  inputs=[gram, noise_covariance, rows, wp.float64(prior ** 2)], outputs=[sweep.blocks],
                   device=device)
         wp.copy(sweep.sizes, sizes)
         wp.capture_launch(sweep.graph)

@@ -260,8 +260,7 @@ def _download_staged(array: wp.array, out: np.ndarray, staging_bytes: int = STAG
     n_rows = array.shape[0]
     if n_rows == 0:
         return out
-    row_bytes = max(out[0].nbytes, 1)
-    rows = max(1, min(n_rows, staging_bytes // row_bytes))
+    rows = max(1, staging_bytes // max(out[0].nbytes, 1))   # full-size buffers from the first call: they are kept
     key = (str(array.device), tuple(array.shape[1:]), array.dtype)
     slots = _STAGING.get(key)
     if slots is None or slots[0].shape[0] < rows:
@@ -295,11 +294,19 @@ def _download_staged(array: wp.array, out: np.ndarray, staging_bytes: int = STAG
 
 class DeviceInverses:
     """(B, M, M) float64 inverse blocks resident on a Warp device, as a stage returns them. The
-    host's corrections of each set invert a few entries of them there (:meth:`changed_block_inverses`);
-    ``np.asarray`` brings them all to the host (once; the host copy is kept)."""
+    host's corrections of each set invert a few entries of them (:meth:`changed_block_inverses`);
+    ``np.asarray`` brings them all to the host (once; the host copy is kept), in ``host_shape`` when
+    given (the global inverse, one (1, 3J, 3J) block on the device, is (3J, 3J) on the host)."""
 
-    def __init__(self, array: wp.array) -> None:
+    # Blocks up to this many bytes come down once for their corrections, which the host's LAPACK
+    # then inverts in stacks: the global inverse (1.6 MB on the ICT face), whose sets change up to
+    # 3J positions, would take a launch per position on the device. Larger ones (the local blocks,
+    # 47 MB) stay there.
+    HOST_CORRECTIONS_BYTES = 4 << 20
+
+    def __init__(self, array: wp.array, host_shape: tuple | None = None) -> None:
         self.array = array
+        self.host_shape = host_shape
         self._host = None
 
     @property
@@ -307,18 +314,26 @@ class DeviceInverses:
         return self.array.device
 
     def changed_block_inverses(self, blocks: np.ndarray, positions: np.ndarray, release: np.ndarray) -> np.ndarray:
-        """As :func:`lgi_gpu.fallback.local_fit.changed_block_inverses`: gathered and inverted on the
-        device, the (n, k, k) results alone brought down (a take's sets read a few of the ICT face's 47 MB)."""
+        """As :func:`lgi_gpu.fallback.local_fit.changed_block_inverses`: for large blocks gathered and
+        inverted on the device, the (n, k, k) results alone brought down (a take's sets read a few of
+        the ICT face's 47 MB); small ones on the host (``HOST_CORRECTIONS_BYTES``)."""
+        if self.array.capacity <= self.HOST_CORRECTIONS_BYTES:
+            return fit_oracle.changed_block_inverses(self._blocks(), blocks, positions, release)
         device = self.array.device
         return local_fit.changed_block_inverses(
             self.array, wp.array(_i32(blocks), dtype=wp.int32, device=device),
             wp.array(_i32(positions), dtype=wp.int32, device=device),
             wp.array(np.ascontiguousarray(release, dtype=np.float64), dtype=wp.float64, device=device)).numpy()
 
-    def __array__(self, dtype=None, copy=None) -> np.ndarray:
+    def _blocks(self) -> np.ndarray:
+        """(B, M, M) on the host, brought down once."""
         if self._host is None:
             self._host = self.array.numpy()
-        return self._host if dtype is None else self._host.astype(dtype)
+        return self._host
+
+    def __array__(self, dtype=None, copy=None) -> np.ndarray:
+        host = self._blocks() if self.host_shape is None else self._blocks().reshape(self.host_shape)
+        return host if dtype is None else host.astype(dtype)
 
 
 class WarpStages:
@@ -575,22 +590,23 @@ class WarpStages:
         return _RESIDENT[key]
 
     def fit_operators(self, model, variance, global_prior: float, local_prior: float, covariance=None) -> tuple:
-        """See :meth:`lgi_gpu.core.stages.SolveStages.fit_operators`. On a GPU the local blocks are
-        swept on the device (:func:`lgi_gpu.kernels.local_fit.local_inverses`) while the host inverts
-        the global one (a single 3J x 3J block, as the oracle does), and they stay on the device. On
-        the CPU device the host's LAPACK inverts them (the oracle's call): Warp runs a CPU kernel on
-        one thread, ~25x slower there (2.1 s against 0.08 s for the ICT face on 2 cores); the
-        kernel's CPU parity is tested on its own."""
+        """See :meth:`lgi_gpu.core.stages.SolveStages.fit_operators`. On a GPU both are swept on the
+        device (:func:`lgi_gpu.kernels.local_fit.block_inverses`: the local blocks, and the global
+        inverse as one block over every row) and stay there; the host goes on meanwhile. On the CPU
+        device the host's LAPACK inverts them (the oracle's call): Warp runs a CPU kernel on one
+        thread, ~25x slower there (2.1 s against 0.08 s for the ICT face's local blocks on 2 cores);
+        the kernel's CPU parity is tested on its own."""
         if not self.device.is_cuda:
             return fit_oracle.fit_operators(model, np.ones(model.n_bundles, dtype=bool), variance, global_prior,
                                             local_prior, covariance)
         arrays = self._fit_arrays(model)
-        noise_covariance = fit_oracle.noise_matrix(variance, covariance)
-        local = local_fit.local_inverses(arrays["gram"], self._up(noise_covariance, wp.float64), arrays["rows"],
-                                         arrays["sizes"], float(local_prior))
-        global_inverse = fit_oracle.global_operator(model, np.ones(noise_covariance.shape[0], dtype=bool),
-                                                    noise_covariance, global_prior)
-        return global_inverse, DeviceInverses(local)
+        noise_covariance = self._up(fit_oracle.noise_matrix(variance, covariance), wp.float64)
+        n_rows = noise_covariance.shape[0]
+        local = local_fit.block_inverses(arrays["gram"], noise_covariance, arrays["rows"], arrays["sizes"],
+                                         float(local_prior))
+        whole = local_fit.block_inverses(arrays["gram"], noise_covariance, self._all_rows(n_rows),
+                                         self._row_count(n_rows), float(global_prior))
+        return DeviceInverses(whole, host_shape=(n_rows, n_rows)), DeviceInverses(local)
 
     def upload_fit_rows(self, displacement) -> wp.array:
         """(f, 3J) float64 displacements onto the device, once for the fit's stages."""
@@ -622,6 +638,13 @@ class WarpStages:
         key = ("all_rows", n_rows, str(self.device))
         if key not in _RESIDENT:
             _RESIDENT[key] = self._up(np.arange(n_rows, dtype=np.int32)[None], wp.int32)
+        return _RESIDENT[key]
+
+    def _row_count(self, n_rows: int) -> wp.array:
+        """(1,) int32 ``n_rows``: the size of the one block over every row, uploaded once."""
+        key = ("row_count", n_rows, str(self.device))
+        if key not in _RESIDENT:
+            _RESIDENT[key] = self._up(np.array([n_rows], dtype=np.int32), wp.int32)
         return _RESIDENT[key]
 
     def _resident(self, array) -> wp.array:

@@ -119,13 +119,13 @@ def kernels_alone(backend_name, index, markers, repeat):
 
 def inverses_alone(backend_name, index, repeat):
     """Seconds of the backend's fit_operators stage (once per take: its noise after the filter),
-    until the local inverses are ready where the coefficient stages read them."""
+    until the inverses are ready where the coefficient stages read them."""
     stages = get_backend(backend_name)
     model = pipeline.fit_model(index, PARAMS.rings)
     variance = np.tile((np.array([0.5, 0.5, 1.0]) * PARAMS.units_per_mm) ** 2, (index.n_bundles, 1))
 
     def run():
-        _, local = stages.fit_operators(model, variance, PARAMS.global_prior, PARAMS.local_prior)
+        stages.fit_operators(model, variance, PARAMS.global_prior, PARAMS.local_prior)
         if backend_name.startswith("warp"):
             import warp as wp
 

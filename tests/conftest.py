@@ -87,33 +87,55 @@ def factories():
 
 
 # The sweep (Gauss-Jordan on the diagonal) and LAPACK's LU inverse differ by rounding times the
-# blocks' condition number (up to ~1e3 on the test faces and the ICT face): 1e-10 of the largest
-# entry bounds it with a hundredfold margin; a wrong row, sign or prior is off by order one.
+# blocks' condition number (up to ~1e3 for the local blocks of the test faces and the ICT face):
+# 1e-10 of the largest entry bounds it with a hundredfold margin; a wrong row, sign or prior is off
+# by order one. The global block, over every marker, is worse conditioned (~7e6 on the ICT face at
+# the noise floor): both inverses are within about cond x eps of the true one, so they may differ by
+# that, and 10 cond eps (at least 1e-10) is allowed there.
 INVERSE_RTOL = 1e-10
+
+
+def _inverse_tolerance(matrix: np.ndarray) -> float:
+    """The relative tolerance (of the largest entry) of a swept inverse of SPD ``matrix`` against LAPACK's."""
+    return max(INVERSE_RTOL, 10 * np.linalg.cond(matrix) * np.finfo(np.float64).eps)
+
+
+@pytest.fixture(scope="session")
+def inverse_tolerance():
+    """:func:`_inverse_tolerance`, for tests (which cannot import conftest)."""
+    return _inverse_tolerance
 
 
 @pytest.fixture(scope="session")
 def check_local_inverses():
-    """Check the local-inverse kernel (``lgi_gpu.kernels.local_fit.local_inverses``) on a Warp device
-    against the oracle's local blocks (``fallback.local_fit.fit_operators``, every marker present)."""
-    def check(model, variance, warp_device, covariance=None, local_prior=0.1):
+    """Check the inverse kernel (``lgi_gpu.kernels.local_fit.block_inverses``) on a Warp device
+    against the oracle's (``fallback.local_fit.fit_operators``, every marker present): the local
+    blocks, and the global inverse as one block over every row."""
+    def check(model, variance, warp_device, covariance=None, local_prior=0.1, global_prior=0.3):
         import warp as wp
 
         from lgi_gpu.fallback import local_fit
         from lgi_gpu.kernels import local_fit as kernels
         from lgi_gpu.kernels.stages import WarpStages
 
-        arrays = WarpStages(warp_device)._fit_arrays(model)
-        noise = wp.array(local_fit.noise_matrix(variance, covariance), dtype=wp.float64,
-                         device=wp.get_device(warp_device))
-        got = kernels.local_inverses(arrays["gram"], noise, arrays["rows"], arrays["sizes"], local_prior).numpy()
-        _, want = local_fit.fit_operators(model, np.ones(model.n_bundles, dtype=bool), variance, 0.3, local_prior,
-                                          covariance)
+        stages = WarpStages(warp_device)
+        arrays = stages._fit_arrays(model)
+        noise_matrix = local_fit.noise_matrix(variance, covariance)
+        noise = wp.array(noise_matrix, dtype=wp.float64, device=wp.get_device(warp_device))
+        got = kernels.block_inverses(arrays["gram"], noise, arrays["rows"], arrays["sizes"], local_prior).numpy()
+        want_global, want = local_fit.fit_operators(model, np.ones(model.n_bundles, dtype=bool), variance,
+                                                    global_prior, local_prior, covariance)
         assert got.shape == want.shape
         np.testing.assert_allclose(got, want, rtol=0, atol=INVERSE_RTOL * np.abs(want).max())
         padded = model.rows < 0
         assert not got[np.broadcast_to(padded[:, :, None], got.shape)].any()
         assert not got[np.broadcast_to(padded[:, None, :], got.shape)].any()
+        n_rows = noise_matrix.shape[0]
+        got_global = kernels.block_inverses(arrays["gram"], noise, stages._all_rows(n_rows), stages._row_count(n_rows),
+                                            global_prior).numpy()
+        assert got_global.shape == (1, n_rows, n_rows)
+        tolerance = _inverse_tolerance(global_prior ** 2 * model.gram + noise_matrix)
+        np.testing.assert_allclose(got_global[0], want_global, rtol=0, atol=tolerance * np.abs(want_global).max())
     return check
 
 

@@ -612,7 +612,7 @@ def test_local_inverses_of_one_shape_share_a_graph_not_a_result(small_index, war
     for _ in range(3):
         variance = rng.uniform(1e-4, 1e-2, size=(small_index.n_bundles, 3))
         noise = wp.array(local_fit.noise_matrix(variance), dtype=wp.float64, device=wp.get_device(warp_device))
-        results.append(kernels.local_inverses(arrays["gram"], noise, arrays["rows"], arrays["sizes"], 0.1))
+        results.append(kernels.block_inverses(arrays["gram"], noise, arrays["rows"], arrays["sizes"], 0.1))
         wants.append(local_fit.fit_operators(model, np.ones(model.n_bundles, dtype=bool), variance, 0.3, 0.1)[1])
     for got, want in zip(results, wants):
         got = got.numpy()
@@ -629,15 +629,20 @@ def test_local_inverse_kernel_matches_the_oracle_on_the_test_face(small_index, w
     check_local_inverses(pipeline.fit_model(small_index, 2), diagonal, warp_device)
 
 
-def test_the_fit_operators_stage_is_the_oracles_on_every_backend(small_index, warp_device):
-    """The stage as the solve calls it: the global inverse the host's, the local ones the oracle's
-    to rounding (conftest's check_local_inverses), brought to the host by ``np.asarray`` wherever the backend keeps them."""
+def test_the_fit_operators_stage_is_the_oracles_on_every_backend(small_index, warp_device, inverse_tolerance):
+    """The stage as the solve calls it: both inverses the oracle's to rounding (conftest's
+    check_local_inverses; on warp-cpu the host's LAPACK computes them, so they are equal), brought
+    to the host by ``np.asarray`` wherever the backend keeps them."""
     model = pipeline.fit_model(small_index, 2)
     covariance, diagonal = _correlated_noise(small_index.n_bundles, np.random.default_rng(33))
     want = local_fit.fit_operators(model, np.ones(small_index.n_bundles, dtype=bool), diagonal, 0.3, 0.1, covariance)
     got = get_backend(f"warp-{warp_device}").fit_operators(model, diagonal, 0.3, 0.1, covariance)
-    np.testing.assert_array_equal(got[0], want[0])
-    local = np.asarray(got[1])
+    global_inverse, local = np.asarray(got[0]), np.asarray(got[1])
+    assert global_inverse.shape == want[0].shape and local.shape == want[1].shape
+    if warp_device == "cpu":
+        np.testing.assert_array_equal(global_inverse, want[0])
+    tolerance = inverse_tolerance(0.3 ** 2 * model.gram + local_fit.noise_matrix(diagonal, covariance))
+    np.testing.assert_allclose(global_inverse, want[0], rtol=0, atol=tolerance * np.abs(want[0]).max())
     np.testing.assert_allclose(local, want[1], rtol=0, atol=1e-10 * np.abs(want[1]).max())  # as check_local_inverses
 
 
@@ -665,13 +670,17 @@ def test_whole_fit_solve_matches_the_oracle(small_index, warp_device):
     assert_backend_vertices(got.vertices, want.vertices)
 
 
-def test_device_resident_inverses_give_the_hosts_corrections(warp_device):
+@pytest.mark.parametrize("where", ["device", "host"])
+def test_device_resident_inverses_give_the_hosts_corrections(warp_device, where, monkeypatch):
     """The corrections of sets invert a few entries of the all-present inverses: done where a
-    backend keeps them, they are the host's to rounding (the sweep against LAPACK's LU: 1e-10 of
-    the largest, as the local inverses), and the positions and offsets are the same."""
+    backend keeps them (large blocks), they are the host's to rounding (the sweep against LAPACK's
+    LU: 1e-10 of the largest, as the local inverses), and the positions and offsets are the same.
+    Small blocks (the global inverse) come down once and are corrected on the host, equal to it."""
     import warp as wp
 
     from lgi_gpu.kernels.stages import DeviceInverses
+
+    monkeypatch.setattr(DeviceInverses, "HOST_CORRECTIONS_BYTES", -1 if where == "device" else 1 << 30)
 
     rng = np.random.default_rng(34)
     n_blocks, width, n_rows = 6, 9, 15
@@ -694,7 +703,10 @@ def test_device_resident_inverses_give_the_hosts_corrections(warp_device):
     for field in ("offsets", "positions", "schur_offsets"):
         np.testing.assert_array_equal(getattr(got, field), getattr(want, field), err_msg=field)
     np.testing.assert_allclose(got.schur, want.schur, rtol=0, atol=1e-10 * np.abs(want.schur).max())
-    assert device_inverses._host is None, "only the corrections came to the host"
+    if where == "device":
+        assert device_inverses._host is None, "only the corrections came to the host"
+    else:
+        np.testing.assert_array_equal(got.schur, want.schur)
 
 
 @pytest.mark.parametrize("n_frames", [21, 1], ids=["tiles of frames", "one frame"])

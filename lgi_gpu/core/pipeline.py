@@ -20,7 +20,7 @@ fit (``SolveParams.method = "fit"``, :mod:`lgi_gpu.fallback.local_fit`)::
       -> noise: given, or estimated from the take (Kalman likelihood)
       -> temporal filter: Kalman + RTS smoother per marker, its motion chosen by likelihood;
          occlusions filled with its estimate, weighted by the estimate's variance
-      -> the all-present inverses (fit_operators: the local blocks on the backend, the global on the host)
+      -> the all-present inverses (fit_operators: the local blocks and the global one, on the backend)
       -> per set of fitted markers: the corrections of the all-present inverses (host float64; their
          small inverses where the all-present ones are)
       -> global coefficients: a ridge fit of every shape to every marker

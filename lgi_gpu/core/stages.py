@@ -281,13 +281,14 @@ class SolveStages(Protocol):
     def fit_operators(self, model, variance: np.ndarray, global_prior: float, local_prior: float,
                       covariance: np.ndarray | None = None) -> tuple:
         """The all-present global and local inverses (:func:`lgi_gpu.fallback.local_fit.fit_operators`
-        with every marker present). Returns (global (3J, 3J) host float64, local (J, M, M)): the local
-        ones native (``np.asarray`` brings them to the host), as the coefficient stages read them."""
+        with every marker present). Returns (global (3J, 3J), local (J, M, M)) float64, both native
+        (``np.asarray`` brings them to the host), as the coefficient stages and the corrections
+        (:func:`lgi_gpu.fallback.local_fit.downdates`) read them."""
 
     def upload_fit_rows(self, displacement: np.ndarray) -> Native:
         """The frames' marker displacements from the fit's rest (f, 3J) float64 onto the backend."""
 
-    def global_coefficients(self, full_global: np.ndarray, corrections, operator: np.ndarray,
+    def global_coefficients(self, full_global, corrections, operator: np.ndarray,
                             displacement: Native) -> Native:
         """The ridge fit of every shape to every present marker, per frame: the all-present inverse
         corrected for each frame's missing markers (:func:`lgi_gpu.fallback.local_fit.global_coefficients`).
