@@ -21,7 +21,9 @@ from __future__ import annotations
 import functools
 import os
 import sys
+import threading
 import weakref
+from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 import warp as wp
@@ -239,57 +241,123 @@ _CONSTANTS: dict = {}
 
 
 # Device-to-host copies of results go through two page-locked host buffers of about this many
-# bytes each, kept per device: page-locked memory comes down at the link's rate, where a copy into
-# pageable memory goes through the driver's own staging (~1-2 GB/s measured on the H100 host for the
-# meshes of a take), and copying one buffer into the result while the other fills overlaps the two.
-STAGING_BYTES = 16 << 20
-_STAGING: dict = {}   # (device, row shape, dtype) -> two page-locked buffers of whole rows
+# bytes each, kept per device and row layout: page-locked memory comes down at the link's rate
+# (~2 ms for a 1000-frame take's 113 MB of float32 meshes on the H100), where a copy into pageable
+# memory goes through the driver's own staging (~30 ms for the same). A buffer holds a fit blend
+# chunk whole (256 ICT frames, 29 MB), so one chunk can come down while the next one's kernels run.
+STAGING_BYTES = 32 << 20
+# From the buffer into the result, in this many threads at most: the result is new memory, whose
+# first touch (a page fault per page) costs more than the copy itself (113 MB: 26 ms in one thread,
+# 4.6 ms in eight, on the H100 machine's host).
+COPY_THREADS = 8
+COPY_THREAD_BYTES = 4 << 20   # the least a thread is given: below, threads cost more than they save
+_STAGING: dict = {}   # device -> _Staging
+_COPY_POOL: list = []
+
+
+def _copy_rows(out: np.ndarray, source: np.ndarray) -> None:
+    """``out[...] = source`` (same shape), split by rows over threads when large (NumPy lets go of
+    the GIL while it copies)."""
+    n_threads = int(min(COPY_THREADS, os.cpu_count() or 1, out.nbytes // COPY_THREAD_BYTES, out.shape[0]))
+    if n_threads <= 1:
+        out[...] = source
+        return
+    if not _COPY_POOL:
+        _COPY_POOL.append(ThreadPoolExecutor(max_workers=COPY_THREADS, thread_name_prefix="lgi-copy"))
+    bounds = np.linspace(0, out.shape[0], n_threads + 1).astype(int)
+    list(_COPY_POOL[0].map(lambda i: np.copyto(out[bounds[i]:bounds[i + 1]], source[bounds[i]:bounds[i + 1]]),
+                           range(n_threads)))
 
 
 def _same_layout(array: wp.array, out: np.ndarray) -> bool:
-    """Whether contiguous ``array`` and C-contiguous ``out`` hold the same rows of the same scalars."""
+    """Whether contiguous ``array`` and C-contiguous ``out`` hold the same rows of the same scalars,
+    a row fitting a staging buffer."""
     scalar = np.dtype(wp.dtype_to_numpy(getattr(array.dtype, "_wp_scalar_type_", array.dtype)))
     return (array.is_contiguous and out.flags.c_contiguous and out.dtype == scalar and out.ndim >= array.ndim
             and out.shape[:array.ndim] == tuple(array.shape)
-            and out.size * out.itemsize == array.size * wp.types.type_size_in_bytes(array.dtype))
+            and out.size * out.itemsize == array.size * wp.types.type_size_in_bytes(array.dtype)
+            and (out.size == 0 or out[0].nbytes <= STAGING_BYTES))
 
 
-def _download_staged(array: wp.array, out: np.ndarray, staging_bytes: int = STAGING_BYTES) -> np.ndarray:
-    """``out`` (a C-contiguous host array of ``array``'s shape and scalar type, :func:`_same_layout`)
-    filled from the contiguous ``array``, a block of rows at a time through the page-locked buffers."""
-    n_rows = array.shape[0]
-    if n_rows == 0:
-        return out
-    rows = max(1, staging_bytes // max(out[0].nbytes, 1))   # full-size buffers from the first call: they are kept
-    key = (str(array.device), tuple(array.shape[1:]), array.dtype)
-    slots = _STAGING.get(key)
-    if slots is None or slots[0].shape[0] < rows:
-        _STAGING.pop(key, None)
-        slots = [wp.empty((rows,) + tuple(array.shape[1:]), dtype=array.dtype, device="cpu",
-                          pinned=array.device.is_cuda)
-                 for _ in range(2)]
-        _STAGING[key] = slots
-        while len(_STAGING) > 2:    # the meshes of two layouts at most (a take's and a preview's, say)
-            _STAGING.pop(next(iter(_STAGING)))
-    rows = slots[0].shape[0]
-    pending = None
+class _Staging:
+    """Two page-locked byte buffers of one device (plain host memory on warp-cpu), used in turn,
+    viewed as whole rows of whatever comes down. A download may be left pending (:meth:`start`): its
+    buffer is emptied into the result when its finisher is called, or before the buffer is filled
+    again, whichever comes first."""
 
-    def finish(pending):
-        event, slot, start, stop = pending
-        if event is not None:
-            wp.synchronize_event(event)
-        out[start:stop] = slot.numpy()
+    def __init__(self, device, n_bytes: int) -> None:
+        self.slots = [wp.empty(n_bytes, dtype=wp.uint8, device="cpu", pinned=device.is_cuda) for _ in range(2)]
+        self.n_bytes = n_bytes
+        self.pending = [None, None]   # per buffer: the finisher of a download not yet emptied
+        self.turn = 0
+        self.lock = threading.RLock()
 
-    for i, start in enumerate(range(0, n_rows, rows)):
-        stop = min(start + rows, n_rows)
-        slot = slots[i % 2][:stop - start]
-        wp.copy(slot, array[start:stop])
+    @classmethod
+    def of(cls, device, n_bytes: int) -> "_Staging":
+        staging = _STAGING.get(str(device))
+        if staging is None or staging.n_bytes != n_bytes:
+            if staging is not None:
+                staging.finish_all()
+            staging = _STAGING[str(device)] = cls(device, n_bytes)
+        return staging
+
+    def _fill(self, array: wp.array, out: np.ndarray, start: int, stop: int):
+        """Rows start:stop of ``array`` into the next buffer (its pending download emptied first);
+        the finisher that empties them into ``out``."""
+        i = self.turn
+        self.turn ^= 1
+        if self.pending[i] is not None:
+            self.pending[i]()
+        view = wp.array(ptr=self.slots[i].ptr, dtype=array.dtype, shape=(stop - start,) + tuple(array.shape[1:]),
+                        device="cpu")
+        wp.copy(view, array[start:stop])
         event = array.device.stream.record_event() if array.device.is_cuda else None
-        if pending is not None:
-            finish(pending)   # the previous block into the result while this one comes down
-        pending = (event, slot, start, stop)
-    finish(pending)
-    return out
+
+        def finish() -> np.ndarray:
+            with self.lock:
+                if self.pending[i] is finish:
+                    if event is not None:
+                        wp.synchronize_event(event)
+                    _copy_rows(out[start:stop], view.numpy().reshape(out[start:stop].shape))
+                    self.pending[i] = None
+            return out
+
+        self.pending[i] = finish
+        return finish
+
+    def start(self, array: wp.array, out: np.ndarray):
+        """Begin bringing ``array`` into ``out`` (a row at most ``n_bytes``); returns a function that
+        waits for it and returns ``out``. Whole when it fits a buffer (left pending); else block by
+        block, each emptied while the next comes down (done when this returns)."""
+        with self.lock:
+            n_rows = array.shape[0]
+            rows = max(1, self.n_bytes // max(out[0].nbytes, 1))
+            if n_rows <= rows:
+                return self._fill(array, out, 0, n_rows)
+            previous = None
+            for start in range(0, n_rows, rows):
+                finish = self._fill(array, out, start, min(start + rows, n_rows))
+                if previous is not None:
+                    previous()
+                previous = finish
+            previous()
+            return lambda: out
+
+    def finish_all(self) -> None:
+        with self.lock:
+            for finish in list(self.pending):
+                if finish is not None:
+                    finish()
+
+
+def _download_staged(array: wp.array, out: np.ndarray, staging_bytes: int = STAGING_BYTES, wait: bool = True):
+    """Bring the contiguous ``array`` into ``out`` (a C-contiguous host array of its shape and scalar
+    type, :func:`_same_layout`) through the page-locked buffers: ``out`` when ``wait``, else the
+    function that waits for it and returns ``out``."""
+    if array.shape[0] == 0:
+        return out if wait else (lambda: out)
+    finish = _Staging.of(array.device, staging_bytes).start(array, out)
+    return finish() if wait else finish
 
 
 class DeviceInverses:
@@ -418,7 +486,11 @@ class WarpStages:
 
     def to_host(self, array, out=None) -> np.ndarray:
         if out is None:
-            return array.numpy()
+            if not (self.device.is_cuda and array.is_contiguous and array.size):
+                return array.numpy()
+            scalar = getattr(array.dtype, "_wp_scalar_type_", array.dtype)
+            out = np.empty(tuple(array.shape) + tuple(getattr(array.dtype, "_shape_", ())),
+                           dtype=wp.dtype_to_numpy(scalar))
         if out.dtype == np.float32 and array.dtype == wp.vec3d:
             array = local_fit.to_float32(array)   # rounded on the device: half the bytes come down
         if self.device.is_cuda and _same_layout(array, out):
@@ -431,6 +503,16 @@ class WarpStages:
         wp.copy(host, array)
         wp.synchronize_device(self.device)
         return out
+
+    def start_to_host(self, array, out: np.ndarray):
+        """See :meth:`lgi_gpu.core.stages.SolveStages.start_to_host`: on a GPU the copy is queued
+        behind the kernels that make ``array`` and its host part left for the returned function."""
+        if out.dtype == np.float32 and array.dtype == wp.vec3d:
+            array = local_fit.to_float32(array)
+        if self.device.is_cuda and _same_layout(array, out):
+            return _download_staged(array, out, wait=False)
+        self.to_host(array, out=out)
+        return lambda: out
 
     # The paper's solve -------------------------------------------------------------------------
     def project_to_span(self, take: TakePairs, index) -> Spanned:

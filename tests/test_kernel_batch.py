@@ -167,7 +167,8 @@ def test_blend_of_any_number_of_pairs(warp_device, small_index, n_pairs):
 def test_staged_download_brings_every_row(warp_device, staging_rows):
     """Results come down a block of rows at a time through two reused page-locked buffers (plain
     host buffers on warp-cpu): every row lands in place, whether the take is one block, a few, or
-    ends in a part-block; a second download through the same buffers is not mixed with the first."""
+    ends in a part-block; a second download through the same buffers is not mixed with the first;
+    downloads left pending are finished right, in any order."""
     rng = np.random.default_rng(staging_rows)
     n_rows, n_vertices = 37, 11
     for seed in range(2):
@@ -177,10 +178,31 @@ def test_staged_download_brings_every_row(warp_device, staging_rows):
                                       staging_bytes=staging_rows * n_vertices * 12)
         assert got is out
         np.testing.assert_array_equal(out, host)
+    # Left pending, as the blend loop leaves a chunk while the next one's kernels run: three takes
+    # through two buffers, finished out of order or not at all until the buffer is needed again.
+    takes = [rng.standard_normal((n_rows, n_vertices, 3)).astype(np.float32) for _ in range(3)]
+    outs = [np.full_like(take, np.nan) for take in takes]
+    finishers = [stages._download_staged(wp.array(take, dtype=wp.vec3f, device=warp_device), out,
+                                         staging_bytes=100 * n_vertices * 12, wait=False)
+                 for take, out in zip(takes, outs)]
+    np.testing.assert_array_equal(outs[0], takes[0])   # its buffer was refilled by the third: emptied first
+    assert finishers[2]() is outs[2] and finishers[1]() is outs[1] and finishers[0]() is outs[0]
+    for take, out in zip(takes, outs):
+        np.testing.assert_array_equal(out, take)
     assert stages._same_layout(wp.zeros((3, 4), dtype=wp.vec3f, device=warp_device), np.zeros((3, 4, 3), np.float32))
     assert not stages._same_layout(wp.zeros((3, 4), dtype=wp.vec3f, device=warp_device), np.zeros((3, 4, 3)))
     assert not stages._same_layout(wp.zeros((3, 4), dtype=wp.vec3f, device=warp_device),
                                    np.zeros((3, 8, 3), np.float32)[:, ::2])
+
+
+def test_large_copies_split_over_threads_land_whole():
+    """The copy out of a staging buffer is split by rows over threads when large (here 2 or more
+    threads for 12 MB): every row lands, the row split uneven included."""
+    rng = np.random.default_rng(5)
+    source = rng.standard_normal((1001, 1000, 3)).astype(np.float32)
+    out = np.full_like(source, np.nan)
+    stages._copy_rows(out, source)
+    np.testing.assert_array_equal(out, source)
 
 
 def test_tolerance_defaults_are_the_per_stage_ones():

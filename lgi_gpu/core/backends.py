@@ -72,6 +72,10 @@ class NumpyStages:
         out[...] = array
         return out
 
+    def start_to_host(self, array, out):
+        self.to_host(array, out=out)
+        return lambda: out
+
     # The paper's solve -------------------------------------------------------------------------
     def project_to_span(self, take: TakePairs, index) -> Spanned:
         return Spanned(oracle.project_to_span(take.pair_markers, take.pair_bundle, index.span_origin,

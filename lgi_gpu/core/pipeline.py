@@ -566,7 +566,10 @@ def blend_take(stages: SolveStages, mesh, geometry: LocalGeometry, present: np.n
 
     def blend_set(mask):
         stitching = weights_for_mask(mask)
-        return lambda chunk, out: stages.to_host(stages.blend_vertices(mesh, geometry, chunk, stitching), out=out)
+        def blend_chunk(chunk, out):
+            meshes = stages.blend_vertices(mesh, geometry, chunk, stitching)
+            return stages.to_host(meshes) if out is None else stages.start_to_host(meshes, out)
+        return blend_chunk
 
     masks, set_of_frame = distinct_rows(present)
     blend_by_set(dense, masks, set_of_frame, stages.blend_chunk_frames(mesh.n_vertices), mesh.neutral,
@@ -592,7 +595,9 @@ def blend_by_set(dense: np.ndarray, masks: np.ndarray, set_of_frame: np.ndarray,
     blend_set : callable
         ``mask (J,) -> blend_chunk``, called once per set with a marker; ``blend_chunk(frame ids (f,),
         out)`` returns the chunk's (f, V, 3) meshes, written into ``out`` (a view of ``dense``, or None
-        where the frames are not a run) when given.
+        where the frames are not a run) when given; or, with ``out``, the function that finishes
+        writing them there (:meth:`lgi_gpu.core.stages.SolveStages.start_to_host`), which the loop
+        calls once the next chunk is begun.
     progress : bool
         Show a bar over the frames.
     bar : tqdm, optional
@@ -602,6 +607,7 @@ def blend_by_set(dense: np.ndarray, masks: np.ndarray, set_of_frame: np.ndarray,
     if own_bar:
         bar = tqdm(total=dense.shape[0], disable=not progress, leave=False, mininterval=0.5, desc="blending",
                    unit="frame")
+    pending = None
     for m, mask in enumerate(masks):
         frames = np.flatnonzero(set_of_frame == m)
         if not mask.any():
@@ -613,9 +619,15 @@ def blend_by_set(dense: np.ndarray, masks: np.ndarray, set_of_frame: np.ndarray,
             run = frame_run(chunk)
             out = dense[run] if isinstance(run, slice) else None   # a view: the chunk comes down into it
             result = blend_chunk(chunk, out)
-            if result is not out:
+            if callable(result):   # coming down into out: finished after the next chunk is begun
+                if pending is not None:
+                    pending()
+                pending = result
+            elif result is not out:
                 dense[run] = result
             bar.update(chunk.size)
+    if pending is not None:
+        pending()
     if own_bar:
         bar.close()
 
@@ -885,7 +897,7 @@ def _blend_fit_chunk(stages, index, model, params, dense, markers, present, in_f
             meshes = stages.blend_fit(model, beta, alpha, frames, params.global_prior, params.local_prior,
                                       index.neutral, offsets, bundles, weights)
             if not exact:
-                return stages.to_host(meshes, out=out)
+                return stages.to_host(meshes) if out is None else stages.start_to_host(meshes, out)
             # Exact markers: carry what the noise floor left, so the surface passes through each
             # present marker (its triangle is stitched to it alone); float64 until the result.
             chunk_dense = np.asarray(stages.to_host(meshes), dtype=np.float64)

@@ -19,6 +19,7 @@ search (:mod:`lgi_gpu.fallback.temporal`) calls its chains stage from the host.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any, Protocol, runtime_checkable
 
@@ -234,6 +235,11 @@ class SolveStages(Protocol):
         """A backend array as a NumPy array (vector dtypes become a trailing axis); with ``out`` (a
         contiguous host array of that shape) copied into it and ``out`` returned, so a take's meshes
         come down straight into the result."""
+
+    def start_to_host(self, array: Native, out: np.ndarray) -> Callable[[], np.ndarray]:
+        """:meth:`to_host` into ``out``, begun: returns the function that waits for it and returns
+        ``out``. The blend loop calls it after the next chunk's kernels are launched, so a GPU
+        computes one chunk while the host receives the last. A backend may finish at once."""
 
     # The paper's solve -------------------------------------------------------------------------
     def project_to_span(self, take: TakePairs, index) -> Spanned:
