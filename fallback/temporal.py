@@ -205,7 +205,9 @@ def _best_motion(z, variance, dt, n_markers, grid, chains):
 
 def nan_median(values: np.ndarray) -> np.ndarray:
     """``np.nanmedian(values, axis=0)`` of columns with a value each, by one sort (NaN sorts last):
-    NumPy's goes column by column once any NaN is present, ~10x slower on a take."""
+    NumPy's goes column by column once any NaN is present, ~10x slower on a take; without NaN it
+    is ``np.median(values, axis=0)``, ~2.5x faster (a sort of a take's columns against NumPy's
+    partition of each)."""
     ordered = np.sort(values, axis=0)
     count = (~np.isnan(values)).sum(axis=0)
     low = np.take_along_axis(ordered, ((count - 1) // 2)[None], axis=0)[0]
@@ -270,11 +272,17 @@ def filter_markers(markers: np.ndarray, noise_variance: np.ndarray, fps: float, 
     motion, _ = _best_motion(z, noise.ravel(), dt, n_markers, np.asarray(motion_grid, dtype=np.float64), chains)
     motion = motion * float(motion_scale)
     # Beside the take's chains, the same chains over a take without gaps (the variance recursion does
-    # not depend on the data, so zeros do): what a measured sample's variance is at each frame. The
-    # chains are independent, so both run as one pass.
-    both, both_var, _ = chains.smooth_chains(np.concatenate([z, np.zeros_like(z)], axis=1), np.tile(noise.ravel(), 2),
-                                             np.tile(np.repeat(motion, 3), 2), dt)
-    smoothed, smoothed_var, measured_var = both[:, :z.shape[1]], both_var[:, :z.shape[1]], both_var[:, z.shape[1]:]
+    # not depend on the data, so zeros do): what a measured sample's variance is at each frame. It
+    # depends on a chain's noise and motion alone, so one chain per distinct pair (a few dozen for
+    # the J x 3 coordinates) runs, in the same pass (the chains are independent).
+    noise_motion = np.stack([noise.ravel(), np.repeat(motion, 3)], axis=1)
+    pairs, pair_of_column = np.unique(noise_motion, axis=0, return_inverse=True)
+    pair_of_column = pair_of_column.ravel()
+    n_columns = z.shape[1]
+    both, both_var, _ = chains.smooth_chains(np.concatenate([z, np.zeros((n_frames, pairs.shape[0]))], axis=1),
+                                             np.concatenate([noise.ravel(), pairs[:, 0]]),
+                                             np.concatenate([np.repeat(motion, 3), pairs[:, 1]]), dt)
+    smoothed, smoothed_var, measured_pairs = both[:, :n_columns], both_var[:, :n_columns], both_var[:, n_columns:]
     missing = np.isnan(markers).any(axis=2)
     seen = (~missing).any(axis=0)      # a marker missing in every frame keeps its measurement noise
     estimated = np.where(seen[None, :, None], smoothed.reshape(n_frames, n_markers, 3), np.nan)
@@ -293,10 +301,14 @@ def filter_markers(markers: np.ndarray, noise_variance: np.ndarray, fps: float, 
     smoothed = smoothed.reshape(n_frames, n_markers, 3)
     smoothed[missing] = np.nan
 
+    any_missing = missing.any()
+
     def over_present_frames(sample_variance):
         """(J, 3): the median over each marker's present frames; a marker never seen keeps its noise."""
         median = noise.copy()
-        if seen.any():
+        if not any_missing:
+            median[...] = nan_median(sample_variance.reshape(n_frames, -1)).reshape(median.shape)
+        elif seen.any():
             median[seen] = nan_median(np.where(missing[..., None], np.nan, sample_variance)[:, seen])
         return median
 
@@ -309,8 +321,9 @@ def filter_markers(markers: np.ndarray, noise_variance: np.ndarray, fps: float, 
         # Off the diagonal only the modes' chains co-vary; on it, the blend's own variance.
         covariance = mode_weight * in_modes_cov
         covariance[np.diag_indices_from(covariance)] = variance.ravel()
-    measured_var = measured_var.reshape(estimated.shape)
-    typical_variance = variance[None] * measured_var / np.maximum(np.median(measured_var, axis=0), 1e-300)[None]
+    measured_var = measured_pairs[:, pair_of_column].reshape(estimated.shape)
+    measured_median = np.maximum(nan_median(measured_pairs), 1e-300)[pair_of_column].reshape(variance.shape)
+    typical_variance = variance[None] * measured_var / measured_median[None]
     return FilteredMarkers(markers=smoothed, variance=variance, noise_variance=noise, motion=motion,
                            estimated=estimated, frame_variance=frame_variance, typical_variance=typical_variance,
                            covariance=covariance)
@@ -370,7 +383,7 @@ def smooth_in_modes(z: np.ndarray, variance: np.ndarray, modes: np.ndarray, dt: 
     unit = np.ones(coordinates.shape[1])
     motion, _ = _best_motion(coordinates, unit, dt, coordinates.shape[1], MODE_MOTION_GRID, chains)
     smoothed, smoothed_var, _ = chains.smooth_chains(coordinates, unit, motion * float(motion_scale), dt)
-    typical = np.median(smoothed_var, axis=0)                             # (C,) per mode
+    typical = nan_median(smoothed_var)                                    # (C,) per mode
     covariance = (axes * typical[None]) @ axes.T * scale[:, None] * scale[None, :]
     return ((smoothed @ axes.T) * scale[None], (smoothed_var @ (axes.T ** 2)) * (scale ** 2)[None],
             0.5 * (covariance + covariance.T))

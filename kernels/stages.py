@@ -775,5 +775,5 @@ class WarpStages:
         if z.size == 0:
             return z.copy(), z.copy(), np.zeros(z.shape[1])
         smoothed, var, ll = temporal.smooth_chains(*self._chains(z, variance, q), float(dt), start_variance(variance))
-        return smoothed.numpy(), var.numpy(), ll.numpy()
+        return self.to_host(smoothed), self.to_host(var), ll.numpy()
 

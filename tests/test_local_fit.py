@@ -668,6 +668,12 @@ def test_whole_fit_solve_matches_the_oracle(small_index, warp_device):
     assert np.isfinite(want.fitted_markers[~want.present]).any()          # occlusions filled: those sets too
     got = pipeline.solve(small_index, markers, params=params, backend=f"warp-{warp_device}")
     assert_backend_vertices(got.vertices, want.vertices)
+    # The residual, measured as each chunk of meshes lands, is each present marker's miss on the result.
+    for result in (want, got):
+        surface = np.einsum("fjkc,jk->fjc", result.vertices[:, small_index.bundle_triangles].astype(np.float64),
+                            small_index.bundle_barycentric)
+        np.testing.assert_allclose(result.residual, np.where(result.present[..., None], markers - surface, 0.0),
+                                   rtol=0, atol=1e-12)
 
 
 @pytest.mark.parametrize("where", ["device", "host"])

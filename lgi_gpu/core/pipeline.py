@@ -808,12 +808,15 @@ def fill_occlusions(present: np.ndarray, filtered: temporal.FilteredMarkers, par
         ``1 + VARIANCE_RISE_FREE`` times a measured sample's (``filtered.typical_variance``) by, >= 0:
         filled samples, and present ones beside gaps; zero out of the fit.
     """
-    limit = (FILL_MAX_MM * params.units_per_mm) ** 2
-    with np.errstate(invalid="ignore"):
-        sure = np.all(filtered.frame_variance <= limit, axis=2)       # NaN (no estimate) compares False
-    filled = ~present & sure & np.isfinite(filtered.estimated).all(axis=2)
-    fitted = np.where(filled[..., None], filtered.estimated, filtered.markers)
-    in_fit = present | filled
+    if present.all():   # nothing to fill
+        fitted, in_fit = filtered.markers, present
+    else:
+        limit = (FILL_MAX_MM * params.units_per_mm) ** 2
+        with np.errstate(invalid="ignore"):
+            sure = np.all(filtered.frame_variance <= limit, axis=2)       # NaN (no estimate) compares False
+        filled = ~present & sure & np.isfinite(filtered.estimated).all(axis=2)
+        fitted = np.where(filled[..., None], filtered.estimated, filtered.markers)
+        in_fit = present | filled
     # Up to VARIANCE_RISE_FREE times a measured sample's variance above it (filtered.typical_variance),
     # a sample counts as measured (so most frames share their inverses); beyond, the excess is added,
     # so the fit's trust in a marker falls continuously from full, with the smoother's variance,
@@ -856,6 +859,8 @@ def solve_fit(stages: SolveStages, index: LgiIndex, markers: np.ndarray, params:
     if vertices:
         prepare_present_weights(index, in_fit, stages)   # every stitching the take needs, in one pass
     bar = tqdm(total=n_frames, disable=not progress, leave=False, mininterval=0.5, desc="blending", unit="frame")
+    # Each present marker's miss, measured on the result's meshes as each chunk lands (measured).
+    residual, measured = np.zeros((n_frames, n_bundles, 3)), np.zeros(n_frames, dtype=bool)
     # Without vertices the result holds nothing the coefficients would make: no stage runs.
     for start in range(0, n_frames if vertices else 0, FIT_CHUNK_FRAMES):
         chunk = slice(start, min(start + FIT_CHUNK_FRAMES, n_frames))
@@ -872,10 +877,11 @@ def solve_fit(stages: SolveStages, index: LgiIndex, markers: np.ndarray, params:
         alpha = stages.local_coefficients(model, full_local, corrections, operator, rows, beta, params.global_prior)
         # Stage: the natural-neighbour blend, one stitching per set of markers in the fit.
         _blend_fit_chunk(stages, index, model, params, dense[chunk], markers[chunk], present[chunk], in_fit[chunk],
-                         beta, alpha, exact, bar)
+                         beta, alpha, exact, bar, residual[chunk], measured[chunk])
     bar.close()
-    residual = (np.where(present[..., None], markers - _bundle_points(index, dense), 0.0) if vertices
-                else np.zeros((n_frames, n_bundles, 3)))
+    if vertices and not measured.all():   # chunks the blend left unmeasured (not a run of frames; exact markers)
+        rest = ~measured
+        residual[rest] = _bundle_residual(index, dense[rest], markers[rest], present[rest])
     return SolveResult(simplex=np.full((n_frames, n_bundles), -1, dtype=np.int64),
                        shape_ids=np.zeros((n_frames, n_bundles, 4), dtype=np.int64),
                        weights=np.tile(np.array([1.0, 0.0, 0.0, 0.0]), (n_frames, n_bundles, 1)),
@@ -884,8 +890,11 @@ def solve_fit(stages: SolveStages, index: LgiIndex, markers: np.ndarray, params:
                        fitted_markers=np.where(in_fit[..., None], fitted, np.nan))
 
 
-def _blend_fit_chunk(stages, index, model, params, dense, markers, present, in_fit, beta, alpha, exact, bar):
-    """The blend stage of :func:`solve_fit` for one chunk of frames, into ``dense`` (f, V, 3)."""
+def _blend_fit_chunk(stages, index, model, params, dense, markers, present, in_fit, beta, alpha, exact, bar,
+                     residual, measured):
+    """The blend stage of :func:`solve_fit` for one chunk of frames, into ``dense`` (f, V, 3). A run
+    of frames that comes down into ``dense`` has its bundle residual written into ``residual``
+    (f, J, 3) as it lands (while the next run's kernels run), and is marked in ``measured`` (f,)."""
     n_bundles = index.n_bundles
     masks, stitching_of_frame = distinct_rows(in_fit)
 
@@ -897,7 +906,17 @@ def _blend_fit_chunk(stages, index, model, params, dense, markers, present, in_f
             meshes = stages.blend_fit(model, beta, alpha, frames, params.global_prior, params.local_prior,
                                       index.neutral, offsets, bundles, weights)
             if not exact:
-                return stages.to_host(meshes) if out is None else stages.start_to_host(meshes, out)
+                if out is None:
+                    return stages.to_host(meshes)
+                finish = stages.start_to_host(meshes, out)
+
+                def finish_and_measure():
+                    finish()
+                    run = frame_run(frames)
+                    residual[run] = _bundle_residual(index, out, markers[run], present[run])
+                    measured[run] = True
+                    return out
+                return finish_and_measure
             # Exact markers: carry what the noise floor left, so the surface passes through each
             # present marker (its triangle is stitched to it alone); float64 until the result.
             chunk_dense = np.asarray(stages.to_host(meshes), dtype=np.float64)
@@ -910,6 +929,11 @@ def _blend_fit_chunk(stages, index, model, params, dense, markers, present, in_f
         return blend_chunk
 
     blend_by_set(dense, masks, stitching_of_frame, FIT_BLEND_CHUNK_FRAMES, index.neutral, blend_set, bar=bar)
+
+
+def _bundle_residual(index: LgiIndex, vertices: np.ndarray, markers: np.ndarray, present: np.ndarray) -> np.ndarray:
+    """(F, J, 3): each present marker minus its bundle's point on meshes (F, V, 3); zero where missing."""
+    return np.where(present[..., None], markers - _bundle_points(index, vertices), 0.0)
 
 
 def _bundle_points(index: LgiIndex, vertices: np.ndarray) -> np.ndarray:
