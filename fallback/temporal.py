@@ -25,7 +25,8 @@ from dataclasses import dataclass
 import numpy as np
 
 __all__ = ["MOTION_GRID", "MODE_MOTION_GRID", "NOISE_GRID_MM", "FilteredMarkers", "start_variance",
-           "chain_log_likelihood", "smooth_chains", "filter_markers", "smooth_in_modes", "estimate_noise", "nan_median"]
+           "chain_log_likelihood", "smooth_chains", "filter_markers", "smooth_in_modes", "whitened_axes", "mode_scale",
+           "modes_covariance", "estimate_noise", "nan_median"]
 
 # Candidate white-acceleration densities, dataset units^2 / s^3 (cm for ICT): from a marker that
 # barely moves (forehead) to a jaw snapping open; the likelihood picks one per marker.
@@ -291,8 +292,9 @@ def filter_markers(markers: np.ndarray, noise_variance: np.ndarray, fps: float, 
     covariance = None
     if modes is not None and mode_weight > 0:
         completed = np.where(np.isnan(z), np.nan_to_num(estimated.reshape(z.shape)), z)
-        in_modes, in_modes_var, in_modes_cov = smooth_in_modes(completed, noise.ravel(), modes, dt, motion_scale,
-                                                               chains)
+        # A backend that runs the chains may smooth in the modes itself (the take stays where the chains are).
+        in_modes, in_modes_var, in_modes_cov = getattr(chains, "smooth_in_modes", smooth_in_modes)(
+            completed, noise.ravel(), modes, dt, motion_scale, chains)
         smoothed = mode_weight * in_modes + (1.0 - mode_weight) * smoothed
         smoothed_var = mode_weight * in_modes_var + (1.0 - mode_weight) * smoothed_var
         # The occlusion fill is the same blend, so a marker dropping out or coming back does not switch
@@ -333,7 +335,7 @@ _AXES_CACHE: OrderedDict = OrderedDict()   # (id of modes, noise scale) -> eigen
 AXES_CACHE_SIZE = 8
 
 
-def _whitened_axes(modes: np.ndarray, scale: np.ndarray) -> np.ndarray:
+def whitened_axes(modes: np.ndarray, scale: np.ndarray) -> np.ndarray:
     """The eigenvectors of ``modes`` whitened by ``scale`` (C, C). A batch's takes share the modes
     (the index's) and mostly their noise, so the last few are kept: each is an eigendecomposition
     of a 3J x 3J matrix (~17 ms for the ICT face's 450 rows on 2 cores), the same for every take."""
@@ -348,6 +350,20 @@ def _whitened_axes(modes: np.ndarray, scale: np.ndarray) -> np.ndarray:
             while len(_AXES_CACHE) > AXES_CACHE_SIZE:
                 _AXES_CACHE.popitem(last=False)
     return axes
+
+
+def mode_scale(variance: np.ndarray) -> np.ndarray:
+    """(C,) each coordinate's noise standard deviation, by which the modes are whitened; a coordinate
+    given without noise is floored far below the others, so the whitening stays finite."""
+    variance = np.asarray(variance, dtype=np.float64)
+    return np.sqrt(np.maximum(variance, 1e-6 * float(np.max(variance, initial=0.0)) + 1e-300))
+
+
+def modes_covariance(axes: np.ndarray, typical: np.ndarray, scale: np.ndarray) -> np.ndarray:
+    """(C, C) the coordinates' posterior covariance from each whitened mode's typical posterior
+    variance ``typical`` (C,): :func:`smooth_in_modes`' third result."""
+    covariance = (axes * typical[None]) @ axes.T * scale[:, None] * scale[None, :]
+    return 0.5 * (covariance + covariance.T)
 
 
 def smooth_in_modes(z: np.ndarray, variance: np.ndarray, modes: np.ndarray, dt: float, motion_scale: float = 1.0,
@@ -375,18 +391,15 @@ def smooth_in_modes(z: np.ndarray, variance: np.ndarray, modes: np.ndarray, dt: 
         variance over the frames, turned back from the whitened modes.
     """
     chains = chains or _THIS
-    variance = np.asarray(variance, dtype=np.float64)
-    # A coordinate given without noise is floored far below the others, so the whitening stays finite.
-    scale = np.sqrt(np.maximum(variance, 1e-6 * float(np.max(variance, initial=0.0)) + 1e-300))
-    axes = _whitened_axes(modes, scale)                               # (C, C) orthonormal
+    scale = mode_scale(variance)
+    axes = whitened_axes(modes, scale)                                # (C, C) orthonormal
     coordinates = (np.asarray(z, dtype=np.float64) / scale[None]) @ axes   # unit noise in every mode
     unit = np.ones(coordinates.shape[1])
     motion, _ = _best_motion(coordinates, unit, dt, coordinates.shape[1], MODE_MOTION_GRID, chains)
     smoothed, smoothed_var, _ = chains.smooth_chains(coordinates, unit, motion * float(motion_scale), dt)
     typical = nan_median(smoothed_var)                                    # (C,) per mode
-    covariance = (axes * typical[None]) @ axes.T * scale[:, None] * scale[None, :]
     return ((smoothed @ axes.T) * scale[None], (smoothed_var @ (axes.T ** 2)) * (scale ** 2)[None],
-            0.5 * (covariance + covariance.T))
+            modes_covariance(axes, typical, scale))
 
 
 def estimate_noise(markers: np.ndarray, fps: float, *, units_per_mm: float, depth_axis: int = 2,

@@ -31,6 +31,7 @@ from tqdm.auto import tqdm
 
 from lgi_gpu.core.stages import Candidates, Costs, HullCandidates, LocalGeometry, PaperChoice, Spanned, TakePairs
 from lgi_gpu.fallback import local_fit as fit_oracle
+from lgi_gpu.fallback import temporal as fallback_temporal
 from lgi_gpu.fallback.solve import TIE_RELATIVE, TIE_TOLERANCE
 from lgi_gpu.fallback.temporal import start_variance
 from lgi_gpu.kernels import batch, blend, choice, containment, local_fit, projection, temporal
@@ -768,6 +769,34 @@ class WarpStages:
         if np.asarray(z).size == 0:
             return np.zeros(np.asarray(q).size)
         return temporal.chain_log_likelihood(*self._chains(z, variance, q), float(dt), start_variance(variance)).numpy()
+
+    def smooth_in_modes(self, z, variance, modes, dt: float, motion_scale: float = 1.0, chains=None):
+        """See :func:`lgi_gpu.fallback.temporal.smooth_in_modes`: the take goes up once and stays on the
+        device through the turn into the modes, their chains and median and the turn back; the
+        smoothed coordinates and their variance come down. The eigenvectors (host, cached per modes
+        and noise) go up once while they are kept; each mode's density is chosen on the host from
+        the chains' likelihoods, as the oracle does."""
+        z = np.asarray(z, dtype=np.float64)
+        if z.size == 0:
+            return fallback_temporal.smooth_in_modes(z, variance, modes, dt, motion_scale)
+        scale = fallback_temporal.mode_scale(variance)
+        axes = fallback_temporal.whitened_axes(modes, scale)
+        axes_d, scale_d = self._constant(axes, wp.float64, _f64), self._up(scale, wp.float64)
+        n_frames, n_modes = z.shape
+        coordinates = temporal.to_modes(self._up(z, wp.float64), scale_d, axes_d)
+        unit = np.ones(n_modes)
+        unit_d = self._up(unit, wp.float64)
+        grid = fallback_temporal.MODE_MOTION_GRID
+        log_likelihood = temporal.chain_log_likelihood(coordinates, unit_d, self._up(np.repeat(grid, n_modes), wp.float64),
+                                                       float(dt), start_variance(unit)).numpy()
+        motion = grid[log_likelihood.reshape(grid.size, n_modes).argmax(axis=0)]
+        smoothed, smoothed_var, _ = temporal.smooth_chains(coordinates, unit_d,
+                                                           self._up(motion * float(motion_scale), wp.float64),
+                                                           float(dt), start_variance(unit))
+        low, high = temporal.column_median(smoothed_var)
+        back, back_var = temporal.from_modes(smoothed, smoothed_var, axes_d, scale_d)
+        typical = (low.numpy() + high.numpy()) / 2
+        return self.to_host(back), self.to_host(back_var), fallback_temporal.modes_covariance(axes, typical, scale)
 
     def smooth_chains(self, z, variance, q, dt: float):
         """See :func:`lgi_gpu.fallback.temporal.smooth_chains`."""

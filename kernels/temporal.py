@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import warp as wp
 
-__all__ = ["chain_log_likelihood", "smooth_chains"]
+__all__ = ["chain_log_likelihood", "smooth_chains", "to_modes", "from_modes", "column_median"]
 
 wp.set_module_options({"fuse_fp": False})
 
@@ -170,3 +170,82 @@ def smooth_chains(z: wp.array, r: wp.array, q: wp.array, dt: float, start_varian
     wp.launch(smooth_backward_kernel, dim=n_chains, inputs=[filtered, predicted, wp.float64(dt)],
               outputs=[smoothed, smoothed_var], device=device)
     return smoothed, smoothed_var, ll
+
+
+@wp.kernel
+def to_modes_kernel(z: wp.array2d(dtype=wp.float64), scale: wp.array(dtype=wp.float64),
+                    axes: wp.array2d(dtype=wp.float64), out: wp.array2d(dtype=wp.float64)):
+    # Thread (f, m): frame f's whitened coordinates along eigenvector m, ``(z / scale) @ axes``.
+    f, m = wp.tid()
+    acc = wp.float64(0.0)
+    for c in range(z.shape[1]):
+        acc += z[f, c] / scale[c] * axes[c, m]
+    out[f, m] = acc
+
+
+@wp.kernel
+def from_modes_kernel(smoothed: wp.array2d(dtype=wp.float64), smoothed_var: wp.array2d(dtype=wp.float64),
+                      axes: wp.array2d(dtype=wp.float64), scale: wp.array(dtype=wp.float64),
+                      out: wp.array2d(dtype=wp.float64), out_var: wp.array2d(dtype=wp.float64)):
+    # Thread (f, c): coordinate c back from the modes, ``(s @ axes.T) * scale`` and the variance's
+    # diagonal ``(v @ axes.T ** 2) * scale ** 2``.
+    f, c = wp.tid()
+    acc = wp.float64(0.0)
+    acc_var = wp.float64(0.0)
+    for m in range(axes.shape[1]):
+        a = axes[c, m]
+        acc += smoothed[f, m] * a
+        acc_var += smoothed_var[f, m] * (a * a)
+    out[f, c] = acc * scale[c]
+    out_var[f, c] = acc_var * (scale[c] * scale[c])
+
+
+@wp.kernel
+def column_median_kernel(values: wp.array2d(dtype=wp.float64), low: wp.array(dtype=wp.float64),
+                         high: wp.array(dtype=wp.float64)):
+    # Thread (i, c): whether value i of column c is its order statistic (F - 1) // 2 or F // 2 (no
+    # NaN), counting the values below and equal to it. Equal values write the same number.
+    i, c = wp.tid()
+    n = values.shape[0]
+    v = values[i, c]
+    below = int(0)
+    equal = int(0)
+    for j in range(n):
+        w = values[j, c]
+        if w < v:
+            below += 1
+        elif w == v:
+            equal += 1
+    k_low = (n - 1) // 2
+    k_high = n // 2
+    if below <= k_low and k_low < below + equal:
+        low[c] = v
+    if below <= k_high and k_high < below + equal:
+        high[c] = v
+
+
+def to_modes(z: wp.array, scale: wp.array, axes: wp.array) -> wp.array:
+    """(F, C) float64 ``(z / scale) @ axes``: z (F, C), scale (C,), axes (C, C), on their device."""
+    out = wp.empty(z.shape, dtype=wp.float64, device=z.device)
+    wp.launch(to_modes_kernel, dim=z.shape, inputs=[z, scale, axes], outputs=[out], device=z.device)
+    return out
+
+
+def from_modes(smoothed: wp.array, smoothed_var: wp.array, axes: wp.array, scale: wp.array):
+    """(F, C) ``(smoothed @ axes.T) * scale`` and (F, C) ``(smoothed_var @ axes.T ** 2) * scale ** 2``, float64."""
+    device = smoothed.device
+    out = wp.empty(smoothed.shape, dtype=wp.float64, device=device)
+    out_var = wp.empty(smoothed.shape, dtype=wp.float64, device=device)
+    wp.launch(from_modes_kernel, dim=smoothed.shape, inputs=[smoothed, smoothed_var, axes, scale],
+              outputs=[out, out_var], device=device)
+    return out, out_var
+
+
+def column_median(values: wp.array) -> tuple:
+    """Each column's order statistics (F - 1) // 2 and F // 2, (C,) float64 each, of ``values``
+    (F, C) float64 without NaN: their mean is the median, as :func:`lgi_gpu.fallback.temporal.nan_median`'s."""
+    device = values.device
+    low = wp.empty(values.shape[1], dtype=wp.float64, device=device)
+    high = wp.empty(values.shape[1], dtype=wp.float64, device=device)
+    wp.launch(column_median_kernel, dim=values.shape, inputs=[values], outputs=[low, high], device=device)
+    return low, high

@@ -751,6 +751,46 @@ def test_filter_kernels_match_the_oracle(warp_device):
     np.testing.assert_allclose(warp.chain_log_likelihood(z, r, grid, 1 / 30), np.concatenate(each), rtol=1e-9)
 
 
+def test_smoothing_in_modes_on_warp_matches_the_oracle(warp_device):
+    """The modes' stage on the device (the turn into the modes, their chains, median and the turn
+    back there): the oracle's results within the chains' tolerance (test_filter_kernels_match_the_oracle),
+    the covariance too; each mode chooses the same density (the likelihoods agree to 1e-9)."""
+    truth, modes = _coherent_take(n_markers=8, seed=21)
+    z = (truth + np.random.default_rng(21).normal(scale=0.1, size=truth.shape)).reshape(truth.shape[0], -1)
+    variance = np.random.default_rng(22).uniform(0.005, 0.02, size=z.shape[1])
+    warp = get_backend(f"warp-{warp_device}")
+    for motion_scale in (1.0, 3.0):
+        want = temporal.smooth_in_modes(z, variance, modes, 1 / 30, motion_scale)
+        got = warp.smooth_in_modes(z, variance, modes, 1 / 30, motion_scale)
+        for a, b, what in zip(got, want, ("smoothed", "variance", "covariance")):
+            assert a.shape == b.shape, what
+            np.testing.assert_allclose(a, b, rtol=1e-9, atol=1e-12 * np.abs(b).max(), err_msg=what)
+    # Through the filter, which hands the modes to the backend that runs its chains.
+    markers = z.reshape(truth.shape)
+    want = temporal.filter_markers(markers, variance.reshape(-1, 3), 30.0, modes=modes, mode_weight=0.7)
+    got = temporal.filter_markers(markers, variance.reshape(-1, 3), 30.0, modes=modes, mode_weight=0.7, chains=warp)
+    for field in ("markers", "variance", "estimated", "frame_variance", "typical_variance", "covariance"):
+        np.testing.assert_allclose(getattr(got, field), getattr(want, field), rtol=1e-9,
+                                   atol=1e-12 * np.abs(getattr(want, field)).max(), err_msg=field)
+
+
+@pytest.mark.parametrize("n_frames", [1, 2, 7, 40])
+def test_column_median_kernel_is_the_oracles(warp_device, n_frames):
+    """Each column's two middle order statistics by counting (ties included: repeated values, a
+    constant column), their mean the oracle's median exactly."""
+    import warp as wp
+
+    from lgi_gpu.kernels import temporal as kernels
+
+    rng = np.random.default_rng(n_frames)
+    values = rng.normal(size=(n_frames, 9))
+    values[:, 3] = np.round(values[:, 3])          # ties
+    values[:, 4] = 2.5                             # a constant column
+    low, high = kernels.column_median(wp.array(values, dtype=wp.float64, device=wp.get_device(warp_device)))
+    np.testing.assert_array_equal((low.numpy() + high.numpy()) / 2, temporal.nan_median(values))
+    np.testing.assert_array_equal((low.numpy() + high.numpy()) / 2, np.median(values, axis=0))
+
+
 # ---------------------------------------------------------------------------------------------
 # Through the command line
 # ---------------------------------------------------------------------------------------------

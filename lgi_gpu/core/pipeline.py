@@ -578,7 +578,7 @@ def blend_take(stages: SolveStages, mesh, geometry: LocalGeometry, present: np.n
 
 
 def blend_by_set(dense: np.ndarray, masks: np.ndarray, set_of_frame: np.ndarray, chunk_frames: int, neutral,
-                 blend_set, *, progress: bool = False, bar=None) -> None:
+                 blend_set, *, progress: bool = False, bar=None, pending=None, finish: bool = True):
     """The blend loop of both solves: one stitching per set of present markers, frames in chunks.
 
     Parameters
@@ -602,12 +602,16 @@ def blend_by_set(dense: np.ndarray, masks: np.ndarray, set_of_frame: np.ndarray,
         Show a bar over the frames.
     bar : tqdm, optional
         A bar of the caller's to advance instead (left open).
+    pending : callable, optional
+        A caller's chunk still coming down (as ``blend_chunk`` returns them), finished after this
+        call's first chunk is begun.
+    finish : bool
+        Finish the last chunk before returning (else it is returned, still pending, or None).
     """
     own_bar = bar is None
     if own_bar:
         bar = tqdm(total=dense.shape[0], disable=not progress, leave=False, mininterval=0.5, desc="blending",
                    unit="frame")
-    pending = None
     for m, mask in enumerate(masks):
         frames = np.flatnonzero(set_of_frame == m)
         if not mask.any():
@@ -626,10 +630,12 @@ def blend_by_set(dense: np.ndarray, masks: np.ndarray, set_of_frame: np.ndarray,
             elif result is not out:
                 dense[run] = result
             bar.update(chunk.size)
-    if pending is not None:
+    if finish and pending is not None:
         pending()
+        pending = None
     if own_bar:
         bar.close()
+    return pending
 
 
 def solve(index: LgiIndex, markers, *, backend: str | SolveStages = "numpy", params: SolveParams | None = None,
@@ -823,8 +829,8 @@ def fill_occlusions(present: np.ndarray, filtered: temporal.FilteredMarkers, par
     # instead of dropping by the sample's whole variance at a gap's first frame. A take's ends, where
     # every marker's variance rises alike, do not count as gaps.
     with np.errstate(invalid="ignore"):
-        excess = np.nan_to_num(filtered.frame_variance - (1.0 + VARIANCE_RISE_FREE) * filtered.typical_variance)
-    added = np.where(in_fit[..., None], np.maximum(excess, 0.0), 0.0)
+        excess = filtered.frame_variance - (1.0 + VARIANCE_RISE_FREE) * filtered.typical_variance
+        added = np.where(in_fit[..., None] & (excess > 0), excess, 0.0)   # NaN (no estimate) compares False
     return fitted, in_fit, added
 
 
@@ -861,6 +867,7 @@ def solve_fit(stages: SolveStages, index: LgiIndex, markers: np.ndarray, params:
     bar = tqdm(total=n_frames, disable=not progress, leave=False, mininterval=0.5, desc="blending", unit="frame")
     # Each present marker's miss, measured on the result's meshes as each chunk lands (measured).
     residual, measured = np.zeros((n_frames, n_bundles, 3)), np.zeros(n_frames, dtype=bool)
+    pending = None
     # Without vertices the result holds nothing the coefficients would make: no stage runs.
     for start in range(0, n_frames if vertices else 0, FIT_CHUNK_FRAMES):
         chunk = slice(start, min(start + FIT_CHUNK_FRAMES, n_frames))
@@ -876,8 +883,11 @@ def solve_fit(stages: SolveStages, index: LgiIndex, markers: np.ndarray, params:
         beta = stages.global_coefficients(full_global, corrections, operator, rows)
         alpha = stages.local_coefficients(model, full_local, corrections, operator, rows, beta, params.global_prior)
         # Stage: the natural-neighbour blend, one stitching per set of markers in the fit.
-        _blend_fit_chunk(stages, index, model, params, dense[chunk], markers[chunk], present[chunk], in_fit[chunk],
-                         beta, alpha, exact, bar, residual[chunk], measured[chunk])
+        # The last chunk's meshes may still be coming down: the next chunk's stages run meanwhile.
+        pending = _blend_fit_chunk(stages, index, model, params, dense[chunk], markers[chunk], present[chunk],
+                                   in_fit[chunk], beta, alpha, exact, bar, residual[chunk], measured[chunk], pending)
+    if pending is not None:
+        pending()
     bar.close()
     if vertices and not measured.all():   # chunks the blend left unmeasured (not a run of frames; exact markers)
         rest = ~measured
@@ -891,10 +901,11 @@ def solve_fit(stages: SolveStages, index: LgiIndex, markers: np.ndarray, params:
 
 
 def _blend_fit_chunk(stages, index, model, params, dense, markers, present, in_fit, beta, alpha, exact, bar,
-                     residual, measured):
+                     residual, measured, pending):
     """The blend stage of :func:`solve_fit` for one chunk of frames, into ``dense`` (f, V, 3). A run
     of frames that comes down into ``dense`` has its bundle residual written into ``residual``
-    (f, J, 3) as it lands (while the next run's kernels run), and is marked in ``measured`` (f,)."""
+    (f, J, 3) as it lands (while the next run's kernels run), and is marked in ``measured`` (f,).
+    ``pending``: the previous chunk's last download (:func:`blend_by_set`); returns this one's."""
     n_bundles = index.n_bundles
     masks, stitching_of_frame = distinct_rows(in_fit)
 
@@ -928,7 +939,8 @@ def _blend_fit_chunk(stages, index, model, params, dense, markers, present, in_f
             return chunk_dense
         return blend_chunk
 
-    blend_by_set(dense, masks, stitching_of_frame, FIT_BLEND_CHUNK_FRAMES, index.neutral, blend_set, bar=bar)
+    return blend_by_set(dense, masks, stitching_of_frame, FIT_BLEND_CHUNK_FRAMES, index.neutral, blend_set, bar=bar,
+                        pending=pending, finish=False)
 
 
 def _bundle_residual(index: LgiIndex, vertices: np.ndarray, markers: np.ndarray, present: np.ndarray) -> np.ndarray:
