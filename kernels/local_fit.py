@@ -364,32 +364,42 @@ def local_coefficients(gram: wp.array, full_local: wp.array, rows: wp.array, fra
     return corrected_products(full_local, rows, frame_operator, row_present, corrections, misfit)
 
 
-@wp.func
-def _tile_coefficients(coefficients: wp.array2d(dtype=wp.float64), frames: wp.array(dtype=wp.int32), first: int,
-                       r: int) -> _frame_values:
-    values = _frame_values()
-    for u in range(FRAME_TILE):
-        i = wp.min(first + u, frames.shape[0] - 1)   # past the last frame: repeat it (not written)
-        values[u] = coefficients[frames[i], r]
-    return values
+@wp.kernel
+def gather_rows_t_kernel(beta: wp.array2d(dtype=wp.float64), frames: wp.array(dtype=wp.int32),
+                         out: wp.array2d(dtype=wp.float64)):
+    # out[r, i] = beta[frames[i], r], the last frame repeated past the end (a tile's padding).
+    r, i = wp.tid()
+    out[r, i] = beta[frames[wp.min(i, frames.shape[0] - 1)], r]
+
+
+@wp.kernel
+def gather_blocks_t_kernel(alpha: wp.array3d(dtype=wp.float64), frames: wp.array(dtype=wp.int32),
+                           out: wp.array3d(dtype=wp.float64)):
+    # out[b, m, i] = alpha[frames[i], b, m], padded as gather_rows_t_kernel.
+    b, m, i = wp.tid()
+    out[b, m, i] = alpha[frames[wp.min(i, frames.shape[0] - 1)], b, m]
 
 
 @wp.kernel
 def blend_fit_kernel(cross: wp.array2d(dtype=wp.vec3d), rows: wp.array2d(dtype=wp.int32),
-                     beta: wp.array2d(dtype=wp.float64), alpha: wp.array3d(dtype=wp.float64),
-                     frames: wp.array(dtype=wp.int32), global_prior_sq: wp.float64, local_prior_sq: wp.float64,
+                     beta_t: wp.array2d(dtype=wp.float64), alpha_t: wp.array3d(dtype=wp.float64), n_frames: int,
+                     global_prior_sq: wp.float64, local_prior_sq: wp.float64,
                      neutral: wp.array(dtype=wp.vec3d), stitch_offsets: wp.array(dtype=wp.int32),
                      stitch_bundles: wp.array(dtype=wp.int32), stitch_weights: wp.array(dtype=wp.float64),
                      out: wp.array2d(dtype=wp.vec3d)):
-    # Thread (t, v): vertex v in frames[t * TILE:(t + 1) * TILE], its x, y, z sums one vector each.
+    # Thread (t, v): vertex v in frames t * TILE .. (t + 1) * TILE, its x, y, z sums one vector each.
+    # The coefficients come frame-last (beta_t (3J, n), alpha_t (J, M, n), padded to whole tiles),
+    # so a tile's values of one row are neighbours in memory.
     t, v = wp.tid()
     first = t * FRAME_TILE
     gx = _frame_values()
     gy = _frame_values()
     gz = _frame_values()
-    for r in range(beta.shape[1]):
+    for r in range(beta_t.shape[0]):
         c = cross[r, v]
-        b = _tile_coefficients(beta, frames, first, r)
+        b = _frame_values()
+        for u in range(FRAME_TILE):
+            b[u] = beta_t[r, first + u]
         gx += b * c[0]
         gy += b * c[1]
         gz += b * c[2]
@@ -405,13 +415,13 @@ def blend_fit_kernel(cross: wp.array2d(dtype=wp.vec3d), rows: wp.array2d(dtype=w
                 c = cross[r, v] * weight
                 a = _frame_values()
                 for u in range(FRAME_TILE):
-                    a[u] = alpha[frames[wp.min(first + u, frames.shape[0] - 1)], bundle, m]
+                    a[u] = alpha_t[bundle, m, first + u]
                 lx += a * c[0]
                 ly += a * c[1]
                 lz += a * c[2]
     for u in range(FRAME_TILE):
         i = first + u
-        if i < frames.shape[0]:
+        if i < n_frames:
             out[i, v] = neutral[v] + global_prior_sq * wp.vec3d(gx[u], gy[u], gz[u]) \
                 + local_prior_sq * wp.vec3d(lx[u], ly[u], lz[u])
 
@@ -463,11 +473,20 @@ def blend_fit(cross: wp.array, rows: wp.array, beta: wp.array, alpha: wp.array, 
     out = wp.empty((frames.shape[0], neutral.shape[0]), dtype=wp.vec3d, device=device)
     if frames.shape[0] == 0:
         return out
-    tiled = frames.shape[0] >= FRAME_TILE   # else a preview's frame or a few: a tile would compute FRAME_TILE
-    wp.launch(blend_fit_kernel if tiled else blend_fit_frame_kernel,
-              dim=(-(-frames.shape[0] // FRAME_TILE) if tiled else frames.shape[0], neutral.shape[0]),
-              inputs=[cross, rows, beta, alpha, frames, wp.float64(global_prior ** 2), wp.float64(local_prior ** 2),
-                      neutral, stitch_offsets, stitch_bundles, stitch_weights], outputs=[out], device=device)
+    n_frames = frames.shape[0]
+    priors = [wp.float64(global_prior ** 2), wp.float64(local_prior ** 2)]
+    stitching = [neutral, stitch_offsets, stitch_bundles, stitch_weights]
+    if n_frames < FRAME_TILE:   # a preview's frame or a few: a tile would compute FRAME_TILE
+        wp.launch(blend_fit_frame_kernel, dim=(n_frames, neutral.shape[0]),
+                  inputs=[cross, rows, beta, alpha, frames, *priors, *stitching], outputs=[out], device=device)
+        return out
+    n_tiles = -(-n_frames // FRAME_TILE)
+    beta_t = wp.empty((beta.shape[1], n_tiles * FRAME_TILE), dtype=wp.float64, device=device)
+    alpha_t = wp.empty((alpha.shape[1], alpha.shape[2], n_tiles * FRAME_TILE), dtype=wp.float64, device=device)
+    wp.launch(gather_rows_t_kernel, dim=beta_t.shape, inputs=[beta, frames], outputs=[beta_t], device=device)
+    wp.launch(gather_blocks_t_kernel, dim=alpha_t.shape, inputs=[alpha, frames], outputs=[alpha_t], device=device)
+    wp.launch(blend_fit_kernel, dim=(n_tiles, neutral.shape[0]),
+              inputs=[cross, rows, beta_t, alpha_t, n_frames, *priors, *stitching], outputs=[out], device=device)
     return out
 
 

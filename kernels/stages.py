@@ -351,6 +351,65 @@ class _Staging:
                     finish()
 
 
+# Uploads go through a ring of page-locked memory of this many bytes per device: a copy from
+# pageable memory waits for every kernel queued before it (CUDA synchronises the stream first), so
+# the fit's per-chunk uploads would hold the host until the GPU caught up; from page-locked memory
+# the copy is queued like a kernel. An upload of over a quarter of the ring goes the plain way.
+UPLOAD_RING_BYTES = 64 << 20
+_UPLOAD_ALIGN = 256
+_UPLOADS: dict = {}   # device -> _UploadRing
+
+
+class _UploadRing:
+    """Page-locked host memory handed out in turn to uploads: each is copied in, queued to the
+    device, and its part reused only after its copy's event (waited for when the ring comes round)."""
+
+    def __init__(self, device, n_bytes: int) -> None:
+        self.buffer = wp.empty(n_bytes, dtype=wp.uint8, device="cpu", pinned=device.is_cuda)
+        self.n_bytes = n_bytes
+        self.head = 0
+        self.in_flight: list = []   # (start, stop, event), oldest first
+        self.lock = threading.Lock()
+
+    @classmethod
+    def of(cls, device) -> "_UploadRing":
+        ring = _UPLOADS.get(str(device))
+        if ring is None:
+            ring = _UPLOADS[str(device)] = cls(device, UPLOAD_RING_BYTES)
+        return ring
+
+    def upload(self, array: np.ndarray, dtype, device) -> wp.array:
+        array = np.ascontiguousarray(array)
+        n_bytes = -(-max(array.nbytes, 1) // _UPLOAD_ALIGN) * _UPLOAD_ALIGN
+        with self.lock:
+            if self.head + n_bytes > self.n_bytes:
+                self.head = 0
+            start, stop = self.head, self.head + n_bytes
+            # The oldest uploads lie just ahead of the head: wait for those this one overwrites.
+            while self.in_flight and self.in_flight[0][0] < stop and start < self.in_flight[0][1]:
+                event = self.in_flight.pop(0)[2]
+                if event is not None:
+                    wp.synchronize_event(event)
+            self.head = stop
+            staged = wp.array(ptr=self.buffer.ptr + start, dtype=wp.uint8, shape=array.nbytes, device="cpu")
+            staged.numpy()[...] = array.reshape(-1).view(np.uint8)
+            dest = wp.empty(array.shape[:array.ndim - len(getattr(dtype, "_shape_", ()))], dtype=dtype, device=device)
+            wp.copy(wp.array(ptr=dest.ptr, dtype=wp.uint8, shape=array.nbytes, device=device), staged)
+            self.in_flight.append((start, stop, device.stream.record_event() if device.is_cuda else None))
+            return dest
+
+
+def _upload(array, dtype, device) -> wp.array:
+    """``wp.array(array, dtype=dtype, device=device)``, through the page-locked ring on a GPU."""
+    array = np.asarray(array)
+    if not device.is_cuda or array.nbytes == 0 or array.nbytes > UPLOAD_RING_BYTES // 4:
+        return wp.array(array, dtype=dtype, device=device)
+    scalar = np.dtype(wp.dtype_to_numpy(getattr(dtype, "_wp_scalar_type_", dtype)))
+    if array.dtype != scalar:
+        array = array.astype(scalar)
+    return _UploadRing.of(device).upload(array, dtype, device)
+
+
 def _download_staged(array: wp.array, out: np.ndarray, staging_bytes: int = STAGING_BYTES, wait: bool = True):
     """Bring the contiguous ``array`` into ``out`` (a C-contiguous host array of its shape and scalar
     type, :func:`_same_layout`) through the page-locked buffers: ``out`` when ``wait``, else the
@@ -427,7 +486,7 @@ class WarpStages:
         return f"WarpStages({str(self.device)!r})"
 
     def _up(self, array, dtype) -> wp.array:
-        return wp.array(array, dtype=dtype, device=self.device)
+        return _upload(array, dtype, self.device)
 
     def _empty(self, shape, dtype) -> wp.array:
         return wp.empty(shape, dtype=dtype, device=self.device)

@@ -195,6 +195,36 @@ def test_staged_download_brings_every_row(warp_device, staging_rows):
                                    np.zeros((3, 8, 3), np.float32)[:, ::2])
 
 
+def test_uploads_through_the_ring_arrive_whole(warp_device):
+    """Uploads through the page-locked ring (plain host memory on warp-cpu): each arrives as
+    ``wp.array`` would make it (dtype cast, vector dtypes, shapes), also when the ring comes round
+    and reuses the memory of earlier uploads while they are still referenced on the device."""
+    device = wp.get_device(warp_device)
+    ring = stages._UploadRing(device, 4096)
+    rng = np.random.default_rng(6)
+    kept = []
+    for k in range(40):
+        n = int(rng.integers(1, 60))
+        kind = k % 3
+        if kind == 0:
+            host, dtype = rng.standard_normal(n), wp.float64
+        elif kind == 1:
+            host, dtype = rng.integers(-5, 5, n), wp.int32
+        else:
+            host, dtype = rng.standard_normal((n, 3)), wp.vec3f
+        if kind == 1:
+            host = host.astype(np.int32)
+        elif kind == 2:
+            host = host.astype(np.float32)
+        kept.append((ring.upload(host, dtype, device), wp.array(host, dtype=dtype, device=device)))
+    assert ring.head < 4096 and len(ring.in_flight) < 40, "the ring came round"
+    for got, want in kept:
+        assert got.shape == want.shape and got.dtype == want.dtype
+        np.testing.assert_array_equal(got.numpy(), want.numpy())
+    got = stages._upload(np.arange(5, dtype=np.int64), wp.int32, device)
+    np.testing.assert_array_equal(got.numpy(), np.arange(5))
+
+
 def test_large_copies_split_over_threads_land_whole():
     """The copy out of a staging buffer is split by rows over threads when large (here 2 or more
     threads for 12 MB): every row lands, the row split uneven included."""
