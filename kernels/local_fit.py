@@ -146,12 +146,20 @@ _frame_values = wp.types.vector(length=FRAME_TILE, dtype=wp.float64)
 
 
 @wp.kernel
+def frames_last_kernel(x: wp.array2d(dtype=wp.float64), out: wp.array2d(dtype=wp.float64)):
+    # out[r, i] = x[i, r], the last frame repeated past the end (a tile's padding).
+    r, i = wp.tid()
+    out[r, i] = x[wp.min(i, x.shape[0] - 1), r]
+
+
+@wp.kernel
 def block_product_kernel(inverses: wp.array3d(dtype=wp.float64), rows: wp.array2d(dtype=wp.int32),
-                         x: wp.array2d(dtype=wp.float64), y: wp.array3d(dtype=wp.float64)):
-    # Thread (t, b, m): row m of block b times frames t * TILE .. (t + 1) * TILE of x.
-    t, b, m = wp.tid()
+                         x_t: wp.array2d(dtype=wp.float64), n_frames: int, y: wp.array3d(dtype=wp.float64)):
+    # Thread (b, m, t): row m of block b times frames t * TILE .. (t + 1) * TILE of x. Neighbouring
+    # threads take neighbouring tiles: one load of the inverse's entry serves the warp, and x comes
+    # frame-last (x_t (R, n), padded to whole tiles), so their values are neighbours.
+    b, m, t = wp.tid()
     first = t * FRAME_TILE
-    last = x.shape[0] - 1
     acc = _frame_values()
     for n in range(rows.shape[1]):
         r = rows[b, n]
@@ -159,10 +167,10 @@ def block_product_kernel(inverses: wp.array3d(dtype=wp.float64), rows: wp.array2
             h = inverses[b, m, n]
             values = _frame_values()
             for u in range(FRAME_TILE):
-                values[u] = x[wp.min(first + u, last), r]   # past the last frame: repeat it (not written)
+                values[u] = x_t[r, first + u]
             acc += values * h
     for u in range(FRAME_TILE):
-        if first + u <= last:
+        if first + u < n_frames:
             y[first + u, b, m] = acc[u]
 
 
@@ -278,8 +286,11 @@ def corrected_products(inverses: wp.array, rows: wp.array, frame_operator: wp.ar
     shape = (x.shape[0], rows.shape[0], rows.shape[1])
     y = wp.empty(shape, dtype=wp.float64, device=device)
     if shape[0] >= FRAME_TILE:
-        wp.launch(block_product_kernel, dim=(-(-shape[0] // FRAME_TILE), shape[1], shape[2]),
-                  inputs=[inverses, rows, x], outputs=[y], device=device)
+        n_tiles = -(-shape[0] // FRAME_TILE)
+        x_t = wp.empty((x.shape[1], n_tiles * FRAME_TILE), dtype=wp.float64, device=device)
+        wp.launch(frames_last_kernel, dim=x_t.shape, inputs=[x], outputs=[x_t], device=device)
+        wp.launch(block_product_kernel, dim=(shape[1], shape[2], n_tiles), inputs=[inverses, rows, x_t, shape[0]],
+                  outputs=[y], device=device)
     else:   # a preview's frame or a few: a tile would compute FRAME_TILE
         wp.launch(block_product_frame_kernel, dim=shape, inputs=[inverses, rows, x], outputs=[y], device=device)
     z = wp.zeros((shape[0], shape[1], max(1, max_changed)), dtype=wp.float64, device=device)
@@ -387,10 +398,11 @@ def blend_fit_kernel(cross: wp.array2d(dtype=wp.vec3d), rows: wp.array2d(dtype=w
                      neutral: wp.array(dtype=wp.vec3d), stitch_offsets: wp.array(dtype=wp.int32),
                      stitch_bundles: wp.array(dtype=wp.int32), stitch_weights: wp.array(dtype=wp.float64),
                      out: wp.array2d(dtype=wp.vec3d)):
-    # Thread (t, v): vertex v in frames t * TILE .. (t + 1) * TILE, its x, y, z sums one vector each.
-    # The coefficients come frame-last (beta_t (3J, n), alpha_t (J, M, n), padded to whole tiles),
-    # so a tile's values of one row are neighbours in memory.
-    t, v = wp.tid()
+    # Thread (v, t): vertex v in frames t * TILE .. (t + 1) * TILE, its x, y, z sums one vector each.
+    # Neighbouring threads take neighbouring tiles of one vertex: they read the same entries of
+    # ``cross`` (one load serves the warp) and walk the same stitching, and the coefficients come
+    # frame-last (beta_t (3J, n), alpha_t (J, M, n), padded to whole tiles), so theirs are neighbours.
+    v, t = wp.tid()
     first = t * FRAME_TILE
     gx = _frame_values()
     gy = _frame_values()
@@ -485,7 +497,7 @@ def blend_fit(cross: wp.array, rows: wp.array, beta: wp.array, alpha: wp.array, 
     alpha_t = wp.empty((alpha.shape[1], alpha.shape[2], n_tiles * FRAME_TILE), dtype=wp.float64, device=device)
     wp.launch(gather_rows_t_kernel, dim=beta_t.shape, inputs=[beta, frames], outputs=[beta_t], device=device)
     wp.launch(gather_blocks_t_kernel, dim=alpha_t.shape, inputs=[alpha, frames], outputs=[alpha_t], device=device)
-    wp.launch(blend_fit_kernel, dim=(n_tiles, neutral.shape[0]),
+    wp.launch(blend_fit_kernel, dim=(neutral.shape[0], n_tiles),
               inputs=[cross, rows, beta_t, alpha_t, n_frames, *priors, *stitching], outputs=[out], device=device)
     return out
 
