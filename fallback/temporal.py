@@ -26,7 +26,7 @@ import numpy as np
 
 __all__ = ["MOTION_GRID", "MODE_MOTION_GRID", "NOISE_GRID_MM", "FilteredMarkers", "start_variance",
            "chain_log_likelihood", "smooth_chains", "filter_markers", "smooth_in_modes", "whitened_axes", "mode_scale",
-           "modes_covariance", "estimate_noise", "nan_median"]
+           "modes_covariance", "check_filter_settings", "noise_motion_pairs", "estimate_noise", "nan_median"]
 
 # Candidate white-acceleration densities, dataset units^2 / s^3 (cm for ICT): from a marker that
 # barely moves (forehead) to a jaw snapping open; the likelihood picks one per marker.
@@ -216,6 +216,22 @@ def nan_median(values: np.ndarray) -> np.ndarray:
     return (low + high) / 2
 
 
+def check_filter_settings(motion_scale: float, mode_weight: float) -> None:
+    """Raise ValueError, naming the setting, for a motion scale not > 0 or a mode weight not in 0..1."""
+    if not (np.isfinite(motion_scale) and motion_scale > 0):
+        raise ValueError(f"motion_scale must be a finite number > 0, got {motion_scale}")
+    if not (np.isfinite(mode_weight) and 0.0 <= mode_weight <= 1.0):
+        raise ValueError(f"mode_weight must be a number from 0 to 1, got {mode_weight}")
+
+
+def noise_motion_pairs(noise: np.ndarray, motion: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The distinct (noise variance, motion density) pairs of a take's J x 3 chains, (U, 2), and
+    each chain's pair (3J,): ``noise`` (J, 3), ``motion`` (J,) (a marker's coordinates share it)."""
+    noise_motion = np.stack([np.asarray(noise).ravel(), np.repeat(motion, 3)], axis=1)
+    pairs, pair_of_column = np.unique(noise_motion, axis=0, return_inverse=True)
+    return pairs, pair_of_column.ravel()
+
+
 def filter_markers(markers: np.ndarray, noise_variance: np.ndarray, fps: float, *,
                    motion_grid: np.ndarray = MOTION_GRID, motion_scale: float = 1.0, modes: np.ndarray | None = None,
                    mode_weight: float = 1.0, chains=None) -> FilteredMarkers:
@@ -266,19 +282,14 @@ def filter_markers(markers: np.ndarray, noise_variance: np.ndarray, fps: float, 
     noise = np.broadcast_to(np.asarray(noise_variance, dtype=np.float64), (n_markers, 3)).copy()
     z = markers.reshape(n_frames, 3 * n_markers)
     dt = 1.0 / float(fps)
-    if not (np.isfinite(motion_scale) and motion_scale > 0):
-        raise ValueError(f"motion_scale must be a finite number > 0, got {motion_scale}")
-    if not (np.isfinite(mode_weight) and 0.0 <= mode_weight <= 1.0):
-        raise ValueError(f"mode_weight must be a number from 0 to 1, got {mode_weight}")
+    check_filter_settings(motion_scale, mode_weight)
     motion, _ = _best_motion(z, noise.ravel(), dt, n_markers, np.asarray(motion_grid, dtype=np.float64), chains)
     motion = motion * float(motion_scale)
     # Beside the take's chains, the same chains over a take without gaps (the variance recursion does
     # not depend on the data, so zeros do): what a measured sample's variance is at each frame. It
     # depends on a chain's noise and motion alone, so one chain per distinct pair (a few dozen for
     # the J x 3 coordinates) runs, in the same pass (the chains are independent).
-    noise_motion = np.stack([noise.ravel(), np.repeat(motion, 3)], axis=1)
-    pairs, pair_of_column = np.unique(noise_motion, axis=0, return_inverse=True)
-    pair_of_column = pair_of_column.ravel()
+    pairs, pair_of_column = noise_motion_pairs(noise, motion)
     n_columns = z.shape[1]
     both, both_var, _ = chains.smooth_chains(np.concatenate([z, np.zeros((n_frames, pairs.shape[0]))], axis=1),
                                              np.concatenate([noise.ravel(), pairs[:, 0]]),

@@ -351,6 +351,12 @@ class _Staging:
                     finish()
 
 
+# The filter's medians over frames are counted on a GPU up to this many frames (O(F^2) a column:
+# ~1 ms for 1000 frames of the ICT face's 450 columns on the H100), on warp-cpu (one thread) up to
+# the second; a longer take's columns come down to the host's sort.
+MEDIAN_ON_DEVICE_FRAMES = 4096
+MEDIAN_ON_CPU_FRAMES = 128
+
 # Uploads go through a ring of page-locked memory of this many bytes per device: a copy from
 # pageable memory waits for every kernel queued before it (CUDA synchronises the stream first), so
 # the fit's per-chunk uploads would hold the host until the GPU caught up; from page-locked memory
@@ -832,17 +838,23 @@ class WarpStages:
     def smooth_in_modes(self, z, variance, modes, dt: float, motion_scale: float = 1.0, chains=None):
         """See :func:`lgi_gpu.fallback.temporal.smooth_in_modes`: the take goes up once and stays on the
         device through the turn into the modes, their chains and median and the turn back; the
-        smoothed coordinates and their variance come down. The eigenvectors (host, cached per modes
-        and noise) go up once while they are kept; each mode's density is chosen on the host from
-        the chains' likelihoods, as the oracle does."""
+        smoothed coordinates and their variance come down."""
         z = np.asarray(z, dtype=np.float64)
         if z.size == 0:
             return fallback_temporal.smooth_in_modes(z, variance, modes, dt, motion_scale)
+        back, back_var, covariance = self._smooth_in_modes(self._up(z, wp.float64), variance, modes, dt, motion_scale)
+        return self.to_host(back), self.to_host(back_var), covariance
+
+    def _smooth_in_modes(self, z, variance, modes, dt: float, motion_scale: float):
+        """:meth:`smooth_in_modes` of a device take z (F, C): device (F, C) smoothed coordinates and
+        variance, host covariance. The eigenvectors (host, cached per modes and noise) go up once
+        while they are kept; each mode's density is chosen on the host from the chains'
+        likelihoods, as the oracle does."""
         scale = fallback_temporal.mode_scale(variance)
         axes = fallback_temporal.whitened_axes(modes, scale)
         axes_d, scale_d = self._constant(axes, wp.float64, _f64), self._up(scale, wp.float64)
-        n_frames, n_modes = z.shape
-        coordinates = temporal.to_modes(self._up(z, wp.float64), scale_d, axes_d)
+        n_modes = z.shape[1]
+        coordinates = temporal.to_modes(z, scale_d, axes_d)
         unit = np.ones(n_modes)
         unit_d = self._up(unit, wp.float64)
         grid = fallback_temporal.MODE_MOTION_GRID
@@ -852,10 +864,100 @@ class WarpStages:
         smoothed, smoothed_var, _ = temporal.smooth_chains(coordinates, unit_d,
                                                            self._up(motion * float(motion_scale), wp.float64),
                                                            float(dt), start_variance(unit))
-        low, high = temporal.column_median(smoothed_var)
+        typical = self._column_median(smoothed_var)
         back, back_var = temporal.from_modes(smoothed, smoothed_var, axes_d, scale_d)
-        typical = (low.numpy() + high.numpy()) / 2
-        return self.to_host(back), self.to_host(back_var), fallback_temporal.modes_covariance(axes, typical, scale)
+        return back, back_var, fallback_temporal.modes_covariance(axes, typical, scale)
+
+    def _column_median(self, values: wp.array, missing: wp.array | None = None) -> np.ndarray:
+        """(C,) the median of each column of device ``values`` (F, C) over its present (``missing``
+        (F, C // 3) int32 zero), non-NaN samples, NaN where none. The kernels count, O(F^2) a
+        column: past MEDIAN_ON_DEVICE_FRAMES frames (MEDIAN_ON_CPU_FRAMES on warp-cpu) the columns
+        come down to the host's sort."""
+        if values.shape[0] > (MEDIAN_ON_DEVICE_FRAMES if self.device.is_cuda else MEDIAN_ON_CPU_FRAMES):
+            host = self.to_host(values)
+            if missing is not None:
+                host = np.where(np.repeat(missing.numpy(), 3, axis=1) != 0, np.nan, host)
+            return fallback_temporal.nan_median(host)
+        if missing is None:
+            low, high = temporal.column_median(values)
+        else:
+            low, high = temporal.present_median(values, missing)
+        return (low.numpy() + high.numpy()) / 2
+
+    def filter_markers(self, markers, noise_variance, fps: float, motion_scale: float = 1.0, modes=None,
+                       mode_weight: float = 1.0) -> "fallback_temporal.FilteredMarkers":
+        """See :func:`lgi_gpu.fallback.temporal.filter_markers` (its default motion grid), step for
+        step with the take on the device: the chains, the modes, the blend, the medians over
+        present frames; the host keeps the choices of density and the (J, 3) and (3J, 3J) results,
+        and the four (F, J, 3) results come down once."""
+        markers = np.asarray(markers, dtype=np.float64)
+        n_frames, n_markers, _ = markers.shape
+        fallback_temporal.check_filter_settings(motion_scale, mode_weight)
+        if n_frames == 0 or n_markers == 0:
+            return fallback_temporal.filter_markers(markers, noise_variance, fps, motion_scale=motion_scale,
+                                                    modes=modes, mode_weight=mode_weight)
+        noise = np.broadcast_to(np.asarray(noise_variance, dtype=np.float64), (n_markers, 3)).copy()
+        shape = (n_frames, 3 * n_markers)
+        dt = 1.0 / float(fps)
+        z = self._up(markers.reshape(shape), wp.float64)
+        noise_d = self._up(noise.ravel(), wp.float64)
+        grid = fallback_temporal.MOTION_GRID
+        log_likelihood = temporal.chain_log_likelihood(z, noise_d, self._up(np.repeat(grid, shape[1]), wp.float64),
+                                                       dt, start_variance(noise.ravel())).numpy()
+        scores = log_likelihood.reshape(grid.size, n_markers, 3).sum(axis=2)
+        motion = grid[scores.argmax(axis=0)] * float(motion_scale)
+        pairs, pair_of_column = fallback_temporal.noise_motion_pairs(noise, motion)
+        smoothed, smoothed_var, _ = temporal.smooth_chains(z, noise_d, self._up(np.repeat(motion, 3), wp.float64), dt,
+                                                           start_variance(noise.ravel()))
+        zeros = wp.zeros((n_frames, pairs.shape[0]), dtype=wp.float64, device=self.device)
+        _, measured, _ = temporal.smooth_chains(zeros, self._up(pairs[:, 0], wp.float64),
+                                                self._up(pairs[:, 1], wp.float64), dt, start_variance(noise.ravel()))
+        missing = np.isnan(markers).any(axis=2)
+        seen = (~missing).any(axis=0)
+        missing_d, seen_d = self._up(_i32(missing), wp.int32), self._up(_i32(seen), wp.int32)
+        estimated, frame_variance, completed = (self._empty(shape, wp.float64) for _ in range(3))
+        wp.launch(temporal.estimates_kernel, dim=shape, inputs=[z, smoothed, smoothed_var, seen_d],
+                  outputs=[estimated, frame_variance, completed], device=self.device)
+        with_modes = modes is not None and mode_weight > 0
+        filtered = self._empty(shape, wp.float64)
+        if with_modes:
+            in_modes, in_modes_var, in_modes_cov = self._smooth_in_modes(completed, noise.ravel(), modes, dt,
+                                                                         motion_scale)
+            blended_var = self._empty(shape, wp.float64)
+            wp.launch(temporal.blend_models_kernel, dim=shape,
+                      inputs=[in_modes, in_modes_var, smoothed, smoothed_var, float(mode_weight),
+                              1.0 - float(mode_weight), seen_d, missing_d],
+                      outputs=[filtered, estimated, blended_var], device=self.device)
+            smoothed_var = blended_var
+        else:
+            wp.launch(temporal.mask_missing_kernel, dim=shape, inputs=[smoothed, missing_d], outputs=[filtered],
+                      device=self.device)
+
+        def over_present_frames(sample_variance):
+            median = noise.copy()
+            median[seen] = self._column_median(sample_variance, missing_d).reshape(n_markers, 3)[seen]
+            return median
+
+        variance = over_present_frames(smoothed_var)
+        covariance = None
+        if with_modes:
+            own = over_present_frames(frame_variance)
+            factor = np.where(own > 0, variance / np.where(own > 0, own, 1.0), 1.0)
+            scaled = self._empty(shape, wp.float64)
+            wp.launch(temporal.scale_columns_kernel, dim=shape, inputs=[frame_variance, self._up(factor.ravel(), wp.float64)],
+                      outputs=[scaled], device=self.device)
+            frame_variance = scaled
+            covariance = mode_weight * in_modes_cov
+            covariance[np.diag_indices_from(covariance)] = variance.ravel()
+        median = np.maximum(self._column_median(measured), 1e-300)
+        typical = self._empty(shape, wp.float64)
+        wp.launch(temporal.typical_variance_kernel, dim=shape,
+                  inputs=[measured, self._up(_i32(pair_of_column), wp.int32), self._up(variance.ravel(), wp.float64),
+                          self._up(median, wp.float64)], outputs=[typical], device=self.device)
+        host = [self.to_host(a).reshape(n_frames, n_markers, 3) for a in (filtered, estimated, frame_variance, typical)]
+        return fallback_temporal.FilteredMarkers(markers=host[0], variance=variance, noise_variance=noise, motion=motion,
+                                                 estimated=host[1], frame_variance=host[2], typical_variance=host[3],
+                                                 covariance=covariance)
 
     def smooth_chains(self, z, variance, q, dt: float):
         """See :func:`lgi_gpu.fallback.temporal.smooth_chains`."""

@@ -13,6 +13,7 @@ kernels differed from the oracle by that much; unfused, each operation rounds as
 
 from __future__ import annotations
 
+import numpy as np
 import warp as wp
 
 __all__ = ["chain_log_likelihood", "smooth_chains", "to_modes", "from_modes", "column_median"]
@@ -248,4 +249,139 @@ def column_median(values: wp.array) -> tuple:
     low = wp.empty(values.shape[1], dtype=wp.float64, device=device)
     high = wp.empty(values.shape[1], dtype=wp.float64, device=device)
     wp.launch(column_median_kernel, dim=values.shape, inputs=[values], outputs=[low, high], device=device)
+    return low, high
+
+
+# The filter's per-sample steps (twins of lgi_gpu.fallback.temporal.filter_markers' array steps,
+# operation for operation, so they round as NumPy does). Column c is coordinate c % 3 of marker
+# c // 3; ``seen`` (J,) and ``missing`` (F, J) are int32 flags.
+
+@wp.func
+def _nan_to_num(x: wp.float64) -> wp.float64:
+    if wp.isnan(x):
+        return wp.float64(0.0)
+    if wp.isinf(x):
+        if x > wp.float64(0.0):
+            return wp.float64(1.7976931348623157e308)
+        return wp.float64(-1.7976931348623157e308)
+    return x
+
+
+@wp.kernel
+def estimates_kernel(z: wp.array2d(dtype=wp.float64), smoothed: wp.array2d(dtype=wp.float64),
+                     smoothed_var: wp.array2d(dtype=wp.float64), seen: wp.array(dtype=wp.int32),
+                     estimated: wp.array2d(dtype=wp.float64), frame_variance: wp.array2d(dtype=wp.float64),
+                     completed: wp.array2d(dtype=wp.float64)):
+    # Each marker's own estimate and its variance (NaN for a marker never seen, or a variance the
+    # recursion rounded to zero or below), and the take with its missing samples filled by them.
+    f, c = wp.tid()
+    nan = wp.float64(wp.nan)
+    estimate = nan
+    variance = nan
+    if seen[c // 3] != 0:
+        estimate = smoothed[f, c]
+        if smoothed_var[f, c] > wp.float64(0.0):
+            variance = smoothed_var[f, c]
+    estimated[f, c] = estimate
+    frame_variance[f, c] = variance
+    sample = z[f, c]
+    if wp.isnan(sample):
+        sample = _nan_to_num(estimate)
+    completed[f, c] = sample
+
+
+@wp.kernel
+def blend_models_kernel(in_modes: wp.array2d(dtype=wp.float64), in_modes_var: wp.array2d(dtype=wp.float64),
+                        smoothed: wp.array2d(dtype=wp.float64), smoothed_var: wp.array2d(dtype=wp.float64),
+                        weight: wp.float64, rest: wp.float64, seen: wp.array(dtype=wp.int32),
+                        missing: wp.array2d(dtype=wp.int32), markers: wp.array2d(dtype=wp.float64),
+                        estimated: wp.array2d(dtype=wp.float64), variance: wp.array2d(dtype=wp.float64)):
+    # The blend of the modes' estimate (``weight``) and each marker's own (``rest`` = 1 - weight):
+    # the filtered markers (NaN where missing), the occlusion fill, and their variance.
+    f, c = wp.tid()
+    blended = weight * in_modes[f, c] + rest * smoothed[f, c]
+    variance[f, c] = weight * in_modes_var[f, c] + rest * smoothed_var[f, c]
+    estimate = wp.float64(wp.nan)
+    if seen[c // 3] != 0:
+        estimate = blended
+    estimated[f, c] = estimate
+    if missing[f, c // 3] != 0:
+        blended = wp.float64(wp.nan)
+    markers[f, c] = blended
+
+
+@wp.kernel
+def mask_missing_kernel(smoothed: wp.array2d(dtype=wp.float64), missing: wp.array2d(dtype=wp.int32),
+                        markers: wp.array2d(dtype=wp.float64)):
+    f, c = wp.tid()
+    value = smoothed[f, c]
+    if missing[f, c // 3] != 0:
+        value = wp.float64(wp.nan)
+    markers[f, c] = value
+
+
+@wp.kernel
+def count_present_kernel(values: wp.array2d(dtype=wp.float64), missing: wp.array2d(dtype=wp.int32),
+                         count: wp.array(dtype=wp.int32)):
+    f, c = wp.tid()
+    if missing[f, c // 3] == 0 and not wp.isnan(values[f, c]):
+        wp.atomic_add(count, c, 1)
+
+
+@wp.kernel
+def present_median_kernel(values: wp.array2d(dtype=wp.float64), missing: wp.array2d(dtype=wp.int32),
+                          count: wp.array(dtype=wp.int32), low: wp.array(dtype=wp.float64),
+                          high: wp.array(dtype=wp.float64)):
+    # As column_median_kernel, over each column's present, non-NaN samples (``count`` of them).
+    i, c = wp.tid()
+    v = values[i, c]
+    if missing[i, c // 3] != 0 or wp.isnan(v):
+        return
+    below = int(0)
+    equal = int(0)
+    for j in range(values.shape[0]):
+        w = values[j, c]
+        if missing[j, c // 3] == 0 and not wp.isnan(w):
+            if w < v:
+                below += 1
+            elif w == v:
+                equal += 1
+    k_low = (count[c] - 1) // 2
+    k_high = count[c] // 2
+    if below <= k_low and k_low < below + equal:
+        low[c] = v
+    if below <= k_high and k_high < below + equal:
+        high[c] = v
+
+
+@wp.kernel
+def scale_columns_kernel(values: wp.array2d(dtype=wp.float64), factor: wp.array(dtype=wp.float64),
+                         out: wp.array2d(dtype=wp.float64)):
+    f, c = wp.tid()
+    out[f, c] = values[f, c] * factor[c]
+
+
+@wp.kernel
+def typical_variance_kernel(measured: wp.array2d(dtype=wp.float64), pair_of_column: wp.array(dtype=wp.int32),
+                            variance: wp.array(dtype=wp.float64), median: wp.array(dtype=wp.float64),
+                            out: wp.array2d(dtype=wp.float64)):
+    # A measured sample's variance at each frame, at the take's level: its (noise, motion) pair's
+    # chain relative to that chain's median.
+    f, c = wp.tid()
+    p = pair_of_column[c]
+    out[f, c] = variance[c] * measured[f, p] / median[p]
+
+
+def present_median(values: wp.array, missing: wp.array) -> tuple:
+    """Each column's order statistics (n - 1) // 2 and n // 2 over its n present, non-NaN samples
+    ((C,) float64 each, NaN where n is 0): their mean is the median. values : (F, C) float64 ;
+    missing : (F, C // 3) int32."""
+    device = values.device
+    n_columns = values.shape[1]
+    count = wp.zeros(n_columns, dtype=wp.int32, device=device)
+    low = wp.full(n_columns, wp.float64(np.nan), dtype=wp.float64, device=device)
+    high = wp.full(n_columns, wp.float64(np.nan), dtype=wp.float64, device=device)
+    wp.launch(count_present_kernel, dim=values.shape, inputs=[values, missing], outputs=[count], device=device)
+    wp.launch(present_median_kernel, dim=values.shape, inputs=[values, missing, count], outputs=[low, high],
+              device=device)
     return low, high

@@ -774,6 +774,41 @@ def test_smoothing_in_modes_on_warp_matches_the_oracle(warp_device):
                                    atol=1e-12 * np.abs(getattr(want, field)).max(), err_msg=field)
 
 
+@pytest.mark.parametrize("case", ["gaps", "no gaps", "no modes", "long take"])
+def test_filter_stage_on_warp_matches_the_oracle(warp_device, case, monkeypatch):
+    """The filter as a backend stage, the take on the device from the chains to the medians over
+    present frames: every field of the oracle's result within the chains' tolerance, on a take with
+    occlusions and a marker never seen, without gaps, without modes, and one longer than the
+    device's medians count (its columns come down to the host's sort, here forced)."""
+    from lgi_gpu.kernels import stages as kernel_stages
+
+    truth, modes = _coherent_take(n_markers=8, seed=23)
+    rng = np.random.default_rng(23)
+    markers = truth + rng.normal(scale=0.05, size=truth.shape)
+    if case in ("gaps", "no modes", "long take"):
+        markers[rng.random(markers.shape[:2]) < 0.05] = np.nan
+        markers[10:25, 2] = np.nan                  # an occlusion
+        markers[:, 5] = np.nan                      # a marker never seen
+        markers[3, 1, 0] = np.nan                   # one coordinate of a sample
+    if case == "long take":
+        monkeypatch.setattr(kernel_stages, "MEDIAN_ON_DEVICE_FRAMES", 10)
+        monkeypatch.setattr(kernel_stages, "MEDIAN_ON_CPU_FRAMES", 10)
+    noise = np.tile(np.array([0.05, 0.05, 0.1]) ** 2, (markers.shape[1], 1))
+    use_modes = None if case == "no modes" else modes
+    want = get_backend("numpy").filter_markers(markers, noise, 30.0, 1.5, use_modes, 0.7)
+    got = get_backend(f"warp-{warp_device}").filter_markers(markers, noise, 30.0, 1.5, use_modes, 0.7)
+    np.testing.assert_array_equal(got.motion, want.motion)
+    for field in ("markers", "variance", "noise_variance", "estimated", "frame_variance", "typical_variance",
+                  "covariance"):
+        a, b = getattr(got, field), getattr(want, field)
+        if b is None:
+            assert a is None, field
+            continue
+        assert a.shape == b.shape, field
+        np.testing.assert_array_equal(np.isnan(a), np.isnan(b), err_msg=field)
+        np.testing.assert_allclose(a, b, rtol=1e-9, atol=1e-12 * np.nanmax(np.abs(b)), err_msg=field)
+
+
 @pytest.mark.parametrize("n_frames", [1, 2, 7, 40])
 def test_column_median_kernel_is_the_oracles(warp_device, n_frames):
     """Each column's two middle order statistics by counting (ties included: repeated values, a

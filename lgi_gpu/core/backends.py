@@ -168,6 +168,10 @@ class NumpyStages:
         return local_fit.blend_fit(model, beta[rows], alpha[rows], global_prior, local_prior, neutral,
                                    stitch_offsets, stitch_bundles, stitch_weights)
 
+    def filter_markers(self, markers, noise_variance, fps, motion_scale=1.0, modes=None, mode_weight=1.0):
+        return temporal.filter_markers(markers, noise_variance, fps, motion_scale=motion_scale, modes=modes,
+                                       mode_weight=mode_weight)
+
     def chain_log_likelihood(self, z, variance, q, dt):
         return temporal.chain_log_likelihood(z, variance, q, dt)
 

@@ -850,8 +850,8 @@ def solve_fit(stages: SolveStages, index: LgiIndex, markers: np.ndarray, params:
     fitted, in_fit, added = markers, present, np.zeros(markers.shape)
     variance, covariance = noise_variance, None
     if params.temporal_filter and not exact and n_frames >= 3 and present.any():
-        filtered = temporal.filter_markers(markers, noise_variance, fps, motion_scale=params.motion_scale,
-                                           modes=model.gram, mode_weight=params.mode_weight, chains=stages)
+        filtered = stages.filter_markers(markers, noise_variance, fps, params.motion_scale, model.gram,
+                                         params.mode_weight)
         fitted, variance, covariance = filtered.markers, filtered.variance, filtered.covariance
         if params.gap_estimates:
             fitted, in_fit, added = fill_occlusions(present, filtered, params)

@@ -313,6 +313,11 @@ class SolveStages(Protocol):
         Returns (len(frames), V, 3) float64."""
 
     # The temporal filter (host arrays) ----------------------------------------------------------
+    def filter_markers(self, markers: np.ndarray, noise_variance: np.ndarray, fps: float, motion_scale: float = 1.0,
+                       modes: np.ndarray | None = None, mode_weight: float = 1.0):
+        """The temporal filter of a take (:func:`lgi_gpu.fallback.temporal.filter_markers`, its default
+        motion grid): markers (F, J, 3), NaN missing; returns its ``FilteredMarkers`` (host arrays)."""
+
     def chain_log_likelihood(self, z: np.ndarray, variance: np.ndarray, q: np.ndarray, dt: float) -> np.ndarray:
         """Each chain's Kalman log-likelihood (:func:`lgi_gpu.fallback.temporal.chain_log_likelihood`):
         z (F, C), variance (C,), q (G C,), G candidate densities of every column; returns (G C,)."""
