@@ -146,20 +146,14 @@ _frame_values = wp.types.vector(length=FRAME_TILE, dtype=wp.float64)
 
 
 @wp.kernel
-def frames_last_kernel(x: wp.array2d(dtype=wp.float64), out: wp.array2d(dtype=wp.float64)):
-    # out[r, i] = x[i, r], the last frame repeated past the end (a tile's padding).
-    r, i = wp.tid()
-    out[r, i] = x[wp.min(i, x.shape[0] - 1), r]
-
-
-@wp.kernel
 def block_product_kernel(inverses: wp.array3d(dtype=wp.float64), rows: wp.array2d(dtype=wp.int32),
-                         x_t: wp.array2d(dtype=wp.float64), n_frames: int, y: wp.array3d(dtype=wp.float64)):
-    # Thread (b, m, t): row m of block b times frames t * TILE .. (t + 1) * TILE of x. Neighbouring
-    # threads take neighbouring tiles: one load of the inverse's entry serves the warp, and x comes
-    # frame-last (x_t (R, n), padded to whole tiles), so their values are neighbours.
-    b, m, t = wp.tid()
+                         x: wp.array2d(dtype=wp.float64), y: wp.array3d(dtype=wp.float64)):
+    # Thread (t, b, m): row m of block b times frames t * TILE .. (t + 1) * TILE of x. (Neighbouring
+    # threads take neighbouring rows m of one block, whose reads of x are the same: one load serves
+    # the warp. Tiles in neighbouring threads, as the blend has them, ran 2x slower on the H100.)
+    t, b, m = wp.tid()
     first = t * FRAME_TILE
+    last = x.shape[0] - 1
     acc = _frame_values()
     for n in range(rows.shape[1]):
         r = rows[b, n]
@@ -167,10 +161,10 @@ def block_product_kernel(inverses: wp.array3d(dtype=wp.float64), rows: wp.array2
             h = inverses[b, m, n]
             values = _frame_values()
             for u in range(FRAME_TILE):
-                values[u] = x_t[r, first + u]
+                values[u] = x[wp.min(first + u, last), r]   # past the last frame: repeat it (not written)
             acc += values * h
     for u in range(FRAME_TILE):
-        if first + u < n_frames:
+        if first + u <= last:
             y[first + u, b, m] = acc[u]
 
 
@@ -286,11 +280,8 @@ def corrected_products(inverses: wp.array, rows: wp.array, frame_operator: wp.ar
     shape = (x.shape[0], rows.shape[0], rows.shape[1])
     y = wp.empty(shape, dtype=wp.float64, device=device)
     if shape[0] >= FRAME_TILE:
-        n_tiles = -(-shape[0] // FRAME_TILE)
-        x_t = wp.empty((x.shape[1], n_tiles * FRAME_TILE), dtype=wp.float64, device=device)
-        wp.launch(frames_last_kernel, dim=x_t.shape, inputs=[x], outputs=[x_t], device=device)
-        wp.launch(block_product_kernel, dim=(shape[1], shape[2], n_tiles), inputs=[inverses, rows, x_t, shape[0]],
-                  outputs=[y], device=device)
+        wp.launch(block_product_kernel, dim=(-(-shape[0] // FRAME_TILE), shape[1], shape[2]),
+                  inputs=[inverses, rows, x], outputs=[y], device=device)
     else:   # a preview's frame or a few: a tile would compute FRAME_TILE
         wp.launch(block_product_frame_kernel, dim=shape, inputs=[inverses, rows, x], outputs=[y], device=device)
     z = wp.zeros((shape[0], shape[1], max(1, max_changed)), dtype=wp.float64, device=device)
