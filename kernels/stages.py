@@ -492,7 +492,27 @@ class WarpStages:
         return f"WarpStages({str(self.device)!r})"
 
     def _up(self, array, dtype) -> wp.array:
+        return wp.array(array, dtype=dtype, device=self.device)
+
+    def _up_queued(self, array, dtype) -> wp.array:
+        """:meth:`_up` queued behind the kernels before it (the page-locked ring, :func:`_upload`): for
+        the fit's per-chunk inputs, which follow the inverses' and the last chunk's kernels, so the
+        host prepares the next chunk while they run. (Elsewhere, as for each set's stitching, the
+        ring's few calls more per upload cost more than the wait they save.)"""
         return _upload(array, dtype, self.device)
+
+    def _frame_ids(self, frames: np.ndarray) -> wp.array:
+        """Frame ids (n,) int32 on the device: a run of frames is a view of a kept 0, 1, 2, ...
+        (nothing to upload), other ids go up."""
+        frames = _i32(frames)
+        if frames.size and frames[-1] - frames[0] + 1 == frames.size:
+            key = ("frame_ids", str(self.device))
+            ids = _RESIDENT.get(key)
+            if ids is None or ids.shape[0] < frames[-1] + 1:
+                ids = _RESIDENT[key] = self._up(np.arange(max(2 * (int(frames[-1]) + 1), 1024), dtype=np.int32),
+                                                wp.int32)
+            return ids[int(frames[0]):int(frames[-1]) + 1]
+        return self._up(frames, wp.int32)
 
     def _empty(self, shape, dtype) -> wp.array:
         return wp.empty(shape, dtype=dtype, device=self.device)
@@ -725,14 +745,14 @@ class WarpStages:
         if key not in _RESIDENT:
             def flat(array, dtype, wp_dtype):
                 array = np.ascontiguousarray(array, dtype=dtype)
-                return self._up(array if array.size else np.zeros(1, dtype), wp_dtype)
+                return self._up_queued(array if array.size else np.zeros(1, dtype), wp_dtype)
 
             def blocks(part):
                 return (flat(part.offsets, np.int64, wp.int64), flat(part.positions, np.int64, wp.int64),
                         flat(part.schur_offsets, np.int64, wp.int64), flat(part.schur, np.float64, wp.float64),
                         part.max_changed)
 
-            _RESIDENT[key] = {"row_present": self._up(_i32(corrections.row_present), wp.int32),
+            _RESIDENT[key] = {"row_present": self._up_queued(_i32(corrections.row_present), wp.int32),
                               "global": blocks(corrections.global_), "local": blocks(corrections.local)}
             weakref.finalize(corrections, _RESIDENT.pop, key, None)
         return _RESIDENT[key]
@@ -748,7 +768,7 @@ class WarpStages:
             return fit_oracle.fit_operators(model, np.ones(model.n_bundles, dtype=bool), variance, global_prior,
                                             local_prior, covariance)
         arrays = self._fit_arrays(model)
-        noise_covariance = self._up(fit_oracle.noise_matrix(variance, covariance), wp.float64)
+        noise_covariance = self._up_queued(fit_oracle.noise_matrix(variance, covariance), wp.float64)
         n_rows = noise_covariance.shape[0]
         local = local_fit.block_inverses(arrays["gram"], noise_covariance, arrays["rows"], arrays["sizes"],
                                          float(local_prior))
@@ -758,7 +778,7 @@ class WarpStages:
 
     def upload_fit_rows(self, displacement) -> wp.array:
         """(f, 3J) float64 displacements onto the device, once for the fit's stages."""
-        return self._up(_f64(displacement), wp.float64)
+        return self._up_queued(_f64(displacement), wp.float64)
 
     def global_coefficients(self, full_global, corrections, operator, displacement) -> wp.array:
         """See :func:`lgi_gpu.fallback.local_fit.global_coefficients`; beta (f, 3J) float64 stays on the device."""
@@ -767,7 +787,7 @@ class WarpStages:
         parts = self._corrections(corrections)
         n_rows = displacement.shape[1]
         return local_fit.global_coefficients(self._resident(full_global).reshape((1, n_rows, n_rows)),
-                                             self._all_rows(n_rows), self._up(_i32(operator), wp.int32),
+                                             self._all_rows(n_rows), self._up_queued(_i32(operator), wp.int32),
                                              parts["row_present"], parts["global"], displacement)
 
     def local_coefficients(self, model, full_local, corrections, operator, displacement, beta,
@@ -778,7 +798,7 @@ class WarpStages:
         arrays = self._fit_arrays(model)
         parts = self._corrections(corrections)
         return local_fit.local_coefficients(
-            arrays["gram"], self._resident(full_local), arrays["rows"], self._up(_i32(operator), wp.int32),
+            arrays["gram"], self._resident(full_local), arrays["rows"], self._up_queued(_i32(operator), wp.int32),
             parts["row_present"], parts["local"], displacement, beta, float(global_prior))
 
     def _all_rows(self, n_rows: int) -> wp.array:
@@ -817,7 +837,7 @@ class WarpStages:
             return self._empty((0, model.cross.shape[0]), wp.vec3d)
         # The neutral and a set's stitching are the same arrays for every chunk: uploaded once each.
         return local_fit.blend_fit(
-            arrays["cross"], arrays["rows"], beta, alpha, self._up(frames, wp.int32), float(global_prior),
+            arrays["cross"], arrays["rows"], beta, alpha, self._frame_ids(frames), float(global_prior),
             float(local_prior), self._constant(neutral, wp.vec3d, _f64),
             self._constant(stitch_offsets, wp.int32, _i32), self._constant(stitch_bundles, wp.int32, _i32),
             self._constant(stitch_weights, wp.float64, _f64))

@@ -225,6 +225,17 @@ def test_uploads_through_the_ring_arrive_whole(warp_device):
     np.testing.assert_array_equal(got.numpy(), np.arange(5))
 
 
+def test_frame_ids_of_a_run_need_no_upload(warp_device):
+    """The blend's frame ids: a run is a view of one kept device range (the same memory each time),
+    other ids are uploaded; both read back as the ids."""
+    backend = stages.WarpStages(warp_device)
+    run, later, scattered = np.arange(5, 300), np.arange(2000, 2300), np.array([3, 9, 10, 40])
+    got = [backend._frame_ids(ids) for ids in (run, later, run, scattered)]
+    for ids, array in zip((run, later, run, scattered), got):
+        np.testing.assert_array_equal(array.numpy(), ids)
+    assert got[2].ptr == backend._frame_ids(run).ptr
+
+
 def test_large_copies_split_over_threads_land_whole():
     """The copy out of a staging buffer is split by rows over threads when large (here 2 or more
     threads for 12 MB): every row lands, the row split uneven included."""
