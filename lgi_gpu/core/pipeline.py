@@ -18,14 +18,15 @@ fit (``SolveParams.method = "fit"``, :mod:`lgi_gpu.fallback.local_fit`)::
 
     markers (F, J, 3), NaN = missing
       -> noise: given, or estimated from the take (Kalman likelihood)
-      -> temporal filter: Kalman + RTS smoother per marker, its motion chosen by likelihood;
-         occlusions filled with its estimate, weighted by the estimate's variance
+      -> temporal filter (filter_markers): Kalman + RTS smoother per marker and per shape mode, its
+         motion chosen by likelihood; occlusions filled with its estimate, weighted by its variance
       -> the all-present inverses (fit_operators: the local blocks and the global one, on the backend)
       -> per set of fitted markers: the corrections of the all-present inverses (host float64; their
          small inverses where the all-present ones are)
       -> global coefficients: a ridge fit of every shape to every marker
       -> local coefficients: per bundle, every shape fitted to its neighbourhood's markers
-      -> natural-neighbour blend of the local fits into dense meshes
+      -> natural-neighbour blend of the local fits into dense meshes (each chunk's download left
+         pending while the next chunk's kernels run, start_to_host; its bundle residual as it lands)
 
 The paper's solve (``method = "paper"``)::
 
