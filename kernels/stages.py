@@ -21,9 +21,7 @@ from __future__ import annotations
 import functools
 import os
 import sys
-import threading
 import weakref
-from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 import warp as wp
@@ -34,7 +32,7 @@ from lgi_gpu.fallback import local_fit as fit_oracle
 from lgi_gpu.fallback import temporal as fallback_temporal
 from lgi_gpu.fallback.solve import TIE_RELATIVE, TIE_TOLERANCE
 from lgi_gpu.fallback.temporal import start_variance
-from lgi_gpu.kernels import batch, blend, choice, containment, local_fit, projection, temporal
+from lgi_gpu.kernels import batch, blend, choice, containment, local_fit, projection, temporal, transfers
 from lgi_gpu.kernels.containment import CONTAINMENT_TOLERANCE_F32
 from lgi_gpu.kernels.device_index import device_index
 from lgi_gpu.kernels.projection import PROJECTION_TOLERANCE_F32
@@ -241,190 +239,11 @@ def make_backend(device: str) -> WarpBackend:
 _CONSTANTS: dict = {}
 
 
-# Device-to-host copies of results go through two page-locked host buffers of about this many
-# bytes each, kept per device and row layout: page-locked memory comes down at the link's rate
-# (~2 ms for a 1000-frame take's 113 MB of float32 meshes on the H100), where a copy into pageable
-# memory goes through the driver's own staging (~30 ms for the same). A buffer holds a fit blend
-# chunk whole (256 ICT frames, 29 MB), so one chunk can come down while the next one's kernels run.
-STAGING_BYTES = 32 << 20
-# From the buffer into the result, in this many threads at most: the result is new memory, whose
-# first touch (a page fault per page) costs more than the copy itself (113 MB: 26 ms in one thread,
-# 4.6 ms in eight, on the H100 machine's host).
-COPY_THREADS = 8
-COPY_THREAD_BYTES = 4 << 20   # the least a thread is given: below, threads cost more than they save
-_STAGING: dict = {}   # device -> _Staging
-_COPY_POOL: list = []
-
-
-def _copy_rows(out: np.ndarray, source: np.ndarray) -> None:
-    """``out[...] = source`` (same shape), split by rows over threads when large (NumPy lets go of
-    the GIL while it copies)."""
-    n_threads = int(min(COPY_THREADS, os.cpu_count() or 1, out.nbytes // COPY_THREAD_BYTES, out.shape[0]))
-    if n_threads <= 1:
-        out[...] = source
-        return
-    if not _COPY_POOL:
-        _COPY_POOL.append(ThreadPoolExecutor(max_workers=COPY_THREADS, thread_name_prefix="lgi-copy"))
-    bounds = np.linspace(0, out.shape[0], n_threads + 1).astype(int)
-    list(_COPY_POOL[0].map(lambda i: np.copyto(out[bounds[i]:bounds[i + 1]], source[bounds[i]:bounds[i + 1]]),
-                           range(n_threads)))
-
-
-def _same_layout(array: wp.array, out: np.ndarray) -> bool:
-    """Whether contiguous ``array`` and C-contiguous ``out`` hold the same rows of the same scalars,
-    a row fitting a staging buffer."""
-    scalar = np.dtype(wp.dtype_to_numpy(getattr(array.dtype, "_wp_scalar_type_", array.dtype)))
-    return (array.is_contiguous and out.flags.c_contiguous and out.dtype == scalar and out.ndim >= array.ndim
-            and out.shape[:array.ndim] == tuple(array.shape)
-            and out.size * out.itemsize == array.size * wp.types.type_size_in_bytes(array.dtype)
-            and (out.size == 0 or out[0].nbytes <= STAGING_BYTES))
-
-
-class _Staging:
-    """Two page-locked byte buffers of one device (plain host memory on warp-cpu), used in turn,
-    viewed as whole rows of whatever comes down. A download may be left pending (:meth:`start`): its
-    buffer is emptied into the result when its finisher is called, or before the buffer is filled
-    again, whichever comes first."""
-
-    def __init__(self, device, n_bytes: int) -> None:
-        self.slots = [wp.empty(n_bytes, dtype=wp.uint8, device="cpu", pinned=device.is_cuda) for _ in range(2)]
-        self.n_bytes = n_bytes
-        self.pending = [None, None]   # per buffer: the finisher of a download not yet emptied
-        self.turn = 0
-        self.lock = threading.RLock()
-
-    @classmethod
-    def of(cls, device, n_bytes: int) -> "_Staging":
-        staging = _STAGING.get(str(device))
-        if staging is None or staging.n_bytes != n_bytes:
-            if staging is not None:
-                staging.finish_all()
-            staging = _STAGING[str(device)] = cls(device, n_bytes)
-        return staging
-
-    def _fill(self, array: wp.array, out: np.ndarray, start: int, stop: int):
-        """Rows start:stop of ``array`` into the next buffer (its pending download emptied first);
-        the finisher that empties them into ``out``."""
-        i = self.turn
-        self.turn ^= 1
-        if self.pending[i] is not None:
-            self.pending[i]()
-        view = wp.array(ptr=self.slots[i].ptr, dtype=array.dtype, shape=(stop - start,) + tuple(array.shape[1:]),
-                        device="cpu")
-        wp.copy(view, array[start:stop])
-        event = array.device.stream.record_event() if array.device.is_cuda else None
-
-        def finish() -> np.ndarray:
-            with self.lock:
-                if self.pending[i] is finish:
-                    if event is not None:
-                        wp.synchronize_event(event)
-                    _copy_rows(out[start:stop], view.numpy().reshape(out[start:stop].shape))
-                    self.pending[i] = None
-            return out
-
-        self.pending[i] = finish
-        return finish
-
-    def start(self, array: wp.array, out: np.ndarray):
-        """Begin bringing ``array`` into ``out`` (a row at most ``n_bytes``); returns a function that
-        waits for it and returns ``out``. Whole when it fits a buffer (left pending); else block by
-        block, each emptied while the next comes down (done when this returns)."""
-        with self.lock:
-            n_rows = array.shape[0]
-            rows = max(1, self.n_bytes // max(out[0].nbytes, 1))
-            if n_rows <= rows:
-                return self._fill(array, out, 0, n_rows)
-            previous = None
-            for start in range(0, n_rows, rows):
-                finish = self._fill(array, out, start, min(start + rows, n_rows))
-                if previous is not None:
-                    previous()
-                previous = finish
-            previous()
-            return lambda: out
-
-    def finish_all(self) -> None:
-        with self.lock:
-            for finish in list(self.pending):
-                if finish is not None:
-                    finish()
-
-
 # The filter's medians over frames are counted on a GPU up to this many frames (O(F^2) a column:
 # ~1 ms for 1000 frames of the ICT face's 450 columns on the H100), on warp-cpu (one thread) up to
 # the second; a longer take's columns come down to the host's sort.
 MEDIAN_ON_DEVICE_FRAMES = 4096
 MEDIAN_ON_CPU_FRAMES = 128
-
-# Uploads go through a ring of page-locked memory of this many bytes per device: a copy from
-# pageable memory waits for every kernel queued before it (CUDA synchronises the stream first), so
-# the fit's per-chunk uploads would hold the host until the GPU caught up; from page-locked memory
-# the copy is queued like a kernel. An upload of over a quarter of the ring goes the plain way.
-UPLOAD_RING_BYTES = 64 << 20
-_UPLOAD_ALIGN = 256
-_UPLOADS: dict = {}   # device -> _UploadRing
-
-
-class _UploadRing:
-    """Page-locked host memory handed out in turn to uploads: each is copied in, queued to the
-    device, and its part reused only after its copy's event (waited for when the ring comes round)."""
-
-    def __init__(self, device, n_bytes: int) -> None:
-        self.buffer = wp.empty(n_bytes, dtype=wp.uint8, device="cpu", pinned=device.is_cuda)
-        self.n_bytes = n_bytes
-        self.head = 0
-        self.in_flight: list = []   # (start, stop, event), oldest first
-        self.lock = threading.Lock()
-
-    @classmethod
-    def of(cls, device) -> "_UploadRing":
-        ring = _UPLOADS.get(str(device))
-        if ring is None:
-            ring = _UPLOADS[str(device)] = cls(device, UPLOAD_RING_BYTES)
-        return ring
-
-    def upload(self, array: np.ndarray, dtype, device) -> wp.array:
-        array = np.ascontiguousarray(array)
-        n_bytes = -(-max(array.nbytes, 1) // _UPLOAD_ALIGN) * _UPLOAD_ALIGN
-        with self.lock:
-            if self.head + n_bytes > self.n_bytes:
-                self.head = 0
-            start, stop = self.head, self.head + n_bytes
-            # The oldest uploads lie just ahead of the head: wait for those this one overwrites.
-            while self.in_flight and self.in_flight[0][0] < stop and start < self.in_flight[0][1]:
-                event = self.in_flight.pop(0)[2]
-                if event is not None:
-                    wp.synchronize_event(event)
-            self.head = stop
-            staged = wp.array(ptr=self.buffer.ptr + start, dtype=wp.uint8, shape=array.nbytes, device="cpu")
-            staged.numpy()[...] = array.reshape(-1).view(np.uint8)
-            dest = wp.empty(array.shape[:array.ndim - len(getattr(dtype, "_shape_", ()))], dtype=dtype, device=device)
-            wp.copy(wp.array(ptr=dest.ptr, dtype=wp.uint8, shape=array.nbytes, device=device), staged)
-            self.in_flight.append((start, stop, device.stream.record_event() if device.is_cuda else None))
-            return dest
-
-
-def _upload(array, dtype, device) -> wp.array:
-    """``wp.array(array, dtype=dtype, device=device)``, through the page-locked ring on a GPU."""
-    array = np.asarray(array)
-    if not device.is_cuda or array.nbytes == 0 or array.nbytes > UPLOAD_RING_BYTES // 4:
-        return wp.array(array, dtype=dtype, device=device)
-    scalar = np.dtype(wp.dtype_to_numpy(getattr(dtype, "_wp_scalar_type_", dtype)))
-    if array.dtype != scalar:
-        array = array.astype(scalar)
-    return _UploadRing.of(device).upload(array, dtype, device)
-
-
-def _download_staged(array: wp.array, out: np.ndarray, staging_bytes: int = STAGING_BYTES, wait: bool = True):
-    """Bring the contiguous ``array`` into ``out`` (a C-contiguous host array of its shape and scalar
-    type, :func:`_same_layout`) through the page-locked buffers: ``out`` when ``wait``, else the
-    function that waits for it and returns ``out``."""
-    if array.shape[0] == 0:
-        return out if wait else (lambda: out)
-    finish = _Staging.of(array.device, staging_bytes).start(array, out)
-    return finish() if wait else finish
-
 
 class DeviceInverses:
     """(B, M, M) float64 inverse blocks resident on a Warp device, as a stage returns them. The
@@ -499,7 +318,7 @@ class WarpStages:
         the fit's per-chunk inputs, which follow the inverses' and the last chunk's kernels, so the
         host prepares the next chunk while they run. (Elsewhere, as for each set's stitching, the
         ring's few calls more per upload cost more than the wait they save.)"""
-        return _upload(array, dtype, self.device)
+        return transfers.upload(array, dtype, self.device)
 
     def _frame_ids(self, frames: np.ndarray) -> wp.array:
         """Frame ids (n,) int32 on the device: a run of frames is a view of a kept 0, 1, 2, ...
@@ -579,8 +398,8 @@ class WarpStages:
                            dtype=wp.dtype_to_numpy(scalar))
         if out.dtype == np.float32 and array.dtype == wp.vec3d:
             array = local_fit.to_float32(array)   # rounded on the device: half the bytes come down
-        if self.device.is_cuda and _same_layout(array, out):
-            return _download_staged(array, out)
+        if self.device.is_cuda and transfers.same_layout(array, out):
+            return transfers.download(array, out)
         host = wp.array(out, dtype=array.dtype, device="cpu", copy=False) if out.flags.c_contiguous else None
         if host is None or host.ptr != out.ctypes.data or host.shape != array.shape:   # not a view of out
             out[...] = array.numpy()
@@ -595,8 +414,8 @@ class WarpStages:
         behind the kernels that make ``array`` and its host part left for the returned function."""
         if out.dtype == np.float32 and array.dtype == wp.vec3d:
             array = local_fit.to_float32(array)
-        if self.device.is_cuda and _same_layout(array, out):
-            return _download_staged(array, out, wait=False)
+        if self.device.is_cuda and transfers.same_layout(array, out):
+            return transfers.download(array, out, wait=False)
         self.to_host(array, out=out)
         return lambda: out
 

@@ -23,7 +23,7 @@ from lgi_gpu.core import pipeline
 from lgi_gpu.core.backends import NumpyStages, warp_available
 from lgi_gpu.core.model import BundleLayout
 from lgi_gpu.fallback import solve as oracle
-from lgi_gpu.kernels import stages
+from lgi_gpu.kernels import stages, transfers
 from lgi_gpu.kernels.device_index import device_index
 
 PAPER = pipeline.SolveParams(method="paper")  # the paper's solve, whose internals these tests check
@@ -174,7 +174,7 @@ def test_staged_download_brings_every_row(warp_device, staging_rows):
     for seed in range(2):
         host = rng.standard_normal((n_rows, n_vertices, 3)).astype(np.float32) + seed
         out = np.full_like(host, np.nan)
-        got = stages._download_staged(wp.array(host, dtype=wp.vec3f, device=warp_device), out,
+        got = transfers.download(wp.array(host, dtype=wp.vec3f, device=warp_device), out,
                                       staging_bytes=staging_rows * n_vertices * 12)
         assert got is out
         np.testing.assert_array_equal(out, host)
@@ -182,16 +182,16 @@ def test_staged_download_brings_every_row(warp_device, staging_rows):
     # through two buffers, finished out of order or not at all until the buffer is needed again.
     takes = [rng.standard_normal((n_rows, n_vertices, 3)).astype(np.float32) for _ in range(3)]
     outs = [np.full_like(take, np.nan) for take in takes]
-    finishers = [stages._download_staged(wp.array(take, dtype=wp.vec3f, device=warp_device), out,
+    finishers = [transfers.download(wp.array(take, dtype=wp.vec3f, device=warp_device), out,
                                          staging_bytes=100 * n_vertices * 12, wait=False)
                  for take, out in zip(takes, outs)]
     np.testing.assert_array_equal(outs[0], takes[0])   # its buffer was refilled by the third: emptied first
     assert finishers[2]() is outs[2] and finishers[1]() is outs[1] and finishers[0]() is outs[0]
     for take, out in zip(takes, outs):
         np.testing.assert_array_equal(out, take)
-    assert stages._same_layout(wp.zeros((3, 4), dtype=wp.vec3f, device=warp_device), np.zeros((3, 4, 3), np.float32))
-    assert not stages._same_layout(wp.zeros((3, 4), dtype=wp.vec3f, device=warp_device), np.zeros((3, 4, 3)))
-    assert not stages._same_layout(wp.zeros((3, 4), dtype=wp.vec3f, device=warp_device),
+    assert transfers.same_layout(wp.zeros((3, 4), dtype=wp.vec3f, device=warp_device), np.zeros((3, 4, 3), np.float32))
+    assert not transfers.same_layout(wp.zeros((3, 4), dtype=wp.vec3f, device=warp_device), np.zeros((3, 4, 3)))
+    assert not transfers.same_layout(wp.zeros((3, 4), dtype=wp.vec3f, device=warp_device),
                                    np.zeros((3, 8, 3), np.float32)[:, ::2])
 
 
@@ -200,7 +200,7 @@ def test_uploads_through_the_ring_arrive_whole(warp_device):
     ``wp.array`` would make it (dtype cast, vector dtypes, shapes), also when the ring comes round
     and reuses the memory of earlier uploads while they are still referenced on the device."""
     device = wp.get_device(warp_device)
-    ring = stages._UploadRing(device, 4096)
+    ring = transfers.UploadRing(device, 4096)
     rng = np.random.default_rng(6)
     kept = []
     for k in range(40):
@@ -221,7 +221,7 @@ def test_uploads_through_the_ring_arrive_whole(warp_device):
     for got, want in kept:
         assert got.shape == want.shape and got.dtype == want.dtype
         np.testing.assert_array_equal(got.numpy(), want.numpy())
-    got = stages._upload(np.arange(5, dtype=np.int64), wp.int32, device)
+    got = transfers.upload(np.arange(5, dtype=np.int64), wp.int32, device)
     np.testing.assert_array_equal(got.numpy(), np.arange(5))
 
 
@@ -242,7 +242,7 @@ def test_large_copies_split_over_threads_land_whole():
     rng = np.random.default_rng(5)
     source = rng.standard_normal((1001, 1000, 3)).astype(np.float32)
     out = np.full_like(source, np.nan)
-    stages._copy_rows(out, source)
+    transfers.copy_rows(out, source)
     np.testing.assert_array_equal(out, source)
 
 
