@@ -6,6 +6,11 @@
 #   bash perf/device_fit.sh unpack parity bench profile batch backends
 # Limits per step (s): PARITY_S, BENCH_S, PROFILE_S, BATCH_S, BACKENDS_S; PARITY_TESTS (default tests), SHAPES,
 # FRAMES (bench_backends' take), REPEAT, METHODS, GAPS (profile a take with 3% missing when set).
+# Step `base`: the `backends` step with an older version's code, on the same machine in the same call
+# (the lent machines' hosts differ too much to compare across calls). BASE names its folder, made here by
+#   rm -rf .device/base && mkdir -p .device/base && git archive COMMIT lgi_gpu kernels fallback perf \
+#     | tar -x -C .device/base && rm -rf .device/base/lgi_gpu/data
+# (the embedded data comes from this checkout); carry it. Its results go to $OUT/base.
 set -u
 out=${OUT:-/tmp/out}
 mkdir -p /tmp/warp "$out"
@@ -36,6 +41,14 @@ for step in "$@"; do
     backends) timeout "${BACKENDS_S:-200}" python3 -P perf/bench_backends.py --backends warp-cuda --meshes base \
                 --shapes "${SHAPES%%,*}" --frames "${FRAMES:-1000}" --cache-dir /tmp/lgi_bench 2>&1 \
                 | tee "$out/bench_backends.txt" | tail -6 ;;
+    base) base=${BASE:-.device/base}
+          ln -sfn "$PWD/lgi_gpu/data" "$base/lgi_gpu/data"
+          (cd "$base" && OUT="$out/base" SHAPES="${SHAPES:-1000}" BACKENDS_S="${BACKENDS_S:-200}" \
+             bash perf/device_fit.sh backends >/dev/null 2>&1)
+          grep "warp-cuda:" "$out/base/bench_backends.txt" | cut -c1-300
+          # The package layout of this checkout again, for the steps after this one.
+          rm -rf /tmp/pkg && mkdir -p /tmp/pkg/lgi_gpu && ln -sf "$PWD"/lgi_gpu/* /tmp/pkg/lgi_gpu/ \
+            && ln -sfn "$PWD/kernels" /tmp/pkg/lgi_gpu/kernels && ln -sfn "$PWD/fallback" /tmp/pkg/lgi_gpu/fallback ;;
     batch) for method in ${METHODS:-fit paper}; do
              timeout "${BATCH_S:-150}" python3 -P perf/bench_batch.py --backend warp-cuda --method $method --workers "" \
                --takes 4 --frames 300 --repeat "${REPEAT:-2}" --cache-dir /tmp/lgi_bench 2>&1 \
