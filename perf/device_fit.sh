@@ -3,8 +3,8 @@
 # Needs warp unpacked in /tmp/warp (../shared/tools/warp-for-device.sh; parts travel under .device/warp)
 # and the wheels the image lacks under .whl (potpourri3d for the geodesics, shapely for the UV chart,
 # threadpoolctl for the oracle blend's one BLAS thread; `pip download --no-deps` them for cp312).
-#   bash perf/device_fit.sh unpack parity bench profile batch backends
-# Limits per step (s): PARITY_S, BENCH_S, PROFILE_S, BATCH_S, BACKENDS_S; PARITY_TESTS (default tests), SHAPES,
+#   bash perf/device_fit.sh unpack parity bench profile batch backends levers base
+# Limits per step (s): PARITY_S, BENCH_S, PROFILE_S, BATCH_S, BACKENDS_S, LEVERS_S; PARITY_TESTS (default tests), SHAPES,
 # FRAMES (bench_backends' take), REPEAT, METHODS, GAPS (profile a take with 3% missing when set).
 # Step `base`: the `backends` step with an older version's code, on the same machine in the same call
 # (the lent machines' hosts differ too much to compare across calls). BASE names its folder, made here by
@@ -49,6 +49,8 @@ for step in "$@"; do
           # The package layout of this checkout again, for the steps after this one.
           rm -rf /tmp/pkg && mkdir -p /tmp/pkg/lgi_gpu && ln -sf "$PWD"/lgi_gpu/* /tmp/pkg/lgi_gpu/ \
             && ln -sfn "$PWD/kernels" /tmp/pkg/lgi_gpu/kernels && ln -sfn "$PWD/fallback" /tmp/pkg/lgi_gpu/fallback ;;
+    levers) timeout "${LEVERS_S:-200}" python3 -P perf/bench_levers.py --shapes "${SHAPES%%,*}" --frames "${FRAMES:-1000}" \
+              --cache-dir /tmp/lgi_bench 2>&1 | tee "$out/bench_levers.txt" | tail -12 ;;
     batch) for method in ${METHODS:-fit paper}; do
              timeout "${BATCH_S:-150}" python3 -P perf/bench_batch.py --backend warp-cuda --method $method --workers "" \
                --takes 4 --frames 300 --repeat "${REPEAT:-2}" --cache-dir /tmp/lgi_bench 2>&1 \
