@@ -49,7 +49,8 @@ for step in "$@"; do
           # The package layout of this checkout again, for the steps after this one.
           rm -rf /tmp/pkg && mkdir -p /tmp/pkg/lgi_gpu && ln -sf "$PWD"/lgi_gpu/* /tmp/pkg/lgi_gpu/ \
             && ln -sfn "$PWD/kernels" /tmp/pkg/lgi_gpu/kernels && ln -sfn "$PWD/fallback" /tmp/pkg/lgi_gpu/fallback ;;
-    levers) timeout "${LEVERS_S:-200}" python3 -P perf/bench_levers.py --shapes "${SHAPES%%,*}" --frames "${FRAMES:-1000}" \
+    levers) shapes=${SHAPES:-1000}
+            timeout "${LEVERS_S:-200}" python3 -P perf/bench_levers.py --shapes "${shapes%%,*}" --frames "${FRAMES:-1000}" \
               --cache-dir /tmp/lgi_bench 2>&1 | tee "$out/bench_levers.txt" | tail -12 ;;
     batch) for method in ${METHODS:-fit paper}; do
              timeout "${BATCH_S:-150}" python3 -P perf/bench_batch.py --backend warp-cuda --method $method --workers "" \
