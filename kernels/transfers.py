@@ -164,11 +164,14 @@ class UploadRing:
             if self.head + n_bytes > self.n_bytes:
                 self.head = 0
             start, stop = self.head, self.head + n_bytes
-            # The oldest uploads lie just ahead of the head: wait for those this one overwrites.
-            while self.in_flight and self.in_flight[0][0] < stop and start < self.in_flight[0][1]:
-                event = self.in_flight.pop(0)[2]
+            # Wait for the newest upload this one overwrites; the stream copies in order, so every
+            # upload before it is done too and its part free.
+            overwritten = [k for k, (first, last, _) in enumerate(self.in_flight) if first < stop and start < last]
+            if overwritten:
+                event = self.in_flight[overwritten[-1]][2]
                 if event is not None:
                     wp.synchronize_event(event)
+                del self.in_flight[:overwritten[-1] + 1]
             self.head = stop
             staged = wp.array(ptr=self.buffer.ptr + start, dtype=wp.uint8, shape=array.nbytes, device="cpu")
             staged.numpy()[...] = array.reshape(-1).view(np.uint8)
