@@ -16,7 +16,7 @@ from __future__ import annotations
 import numpy as np
 import warp as wp
 
-__all__ = ["chain_log_likelihood", "smooth_chains", "to_modes", "from_modes", "column_median"]
+__all__ = ["chain_log_likelihood", "smooth_chains", "to_modes", "from_modes", "column_median", "present_median"]
 
 wp.set_module_options({"fuse_fp": False})
 
@@ -201,30 +201,6 @@ def from_modes_kernel(smoothed: wp.array2d(dtype=wp.float64), smoothed_var: wp.a
     out_var[f, c] = acc_var * (scale[c] * scale[c])
 
 
-@wp.kernel
-def column_median_kernel(values: wp.array2d(dtype=wp.float64), low: wp.array(dtype=wp.float64),
-                         high: wp.array(dtype=wp.float64)):
-    # Thread (i, c): whether value i of column c is its order statistic (F - 1) // 2 or F // 2 (no
-    # NaN), counting the values below and equal to it. Equal values write the same number.
-    i, c = wp.tid()
-    n = values.shape[0]
-    v = values[i, c]
-    below = int(0)
-    equal = int(0)
-    for j in range(n):
-        w = values[j, c]
-        if w < v:
-            below += 1
-        elif w == v:
-            equal += 1
-    k_low = (n - 1) // 2
-    k_high = n // 2
-    if below <= k_low and k_low < below + equal:
-        low[c] = v
-    if below <= k_high and k_high < below + equal:
-        high[c] = v
-
-
 def to_modes(z: wp.array, scale: wp.array, axes: wp.array) -> wp.array:
     """(F, C) float64 ``(z / scale) @ axes``: z (F, C), scale (C,), axes (C, C), on their device."""
     out = wp.empty(z.shape, dtype=wp.float64, device=z.device)
@@ -244,12 +220,10 @@ def from_modes(smoothed: wp.array, smoothed_var: wp.array, axes: wp.array, scale
 
 def column_median(values: wp.array) -> tuple:
     """Each column's order statistics (F - 1) // 2 and F // 2, (C,) float64 each, of ``values``
-    (F, C) float64 without NaN: their mean is the median, as :func:`lgi_gpu.fallback.temporal.nan_median`'s."""
-    device = values.device
-    low = wp.empty(values.shape[1], dtype=wp.float64, device=device)
-    high = wp.empty(values.shape[1], dtype=wp.float64, device=device)
-    wp.launch(column_median_kernel, dim=values.shape, inputs=[values], outputs=[low, high], device=device)
-    return low, high
+    (F, C) float64 without NaN: their mean is the median, as :func:`lgi_gpu.fallback.temporal.nan_median`'s
+    (:func:`present_median` with every sample present)."""
+    every_sample = wp.zeros((values.shape[0], 1), dtype=wp.int32, device=values.device)
+    return present_median(values, every_sample, group=max(values.shape[1], 1))
 
 
 # The filter's per-sample steps (twins of lgi_gpu.fallback.temporal.filter_markers' array steps,
@@ -321,27 +295,29 @@ def mask_missing_kernel(smoothed: wp.array2d(dtype=wp.float64), missing: wp.arra
 
 
 @wp.kernel
-def count_present_kernel(values: wp.array2d(dtype=wp.float64), missing: wp.array2d(dtype=wp.int32),
+def count_present_kernel(values: wp.array2d(dtype=wp.float64), missing: wp.array2d(dtype=wp.int32), group: int,
                          count: wp.array(dtype=wp.int32)):
     f, c = wp.tid()
-    if missing[f, c // 3] == 0 and not wp.isnan(values[f, c]):
+    if missing[f, c // group] == 0 and not wp.isnan(values[f, c]):
         wp.atomic_add(count, c, 1)
 
 
 @wp.kernel
-def present_median_kernel(values: wp.array2d(dtype=wp.float64), missing: wp.array2d(dtype=wp.int32),
+def present_median_kernel(values: wp.array2d(dtype=wp.float64), missing: wp.array2d(dtype=wp.int32), group: int,
                           count: wp.array(dtype=wp.int32), low: wp.array(dtype=wp.float64),
                           high: wp.array(dtype=wp.float64)):
-    # As column_median_kernel, over each column's present, non-NaN samples (``count`` of them).
+    # Thread (i, c): whether sample i of column c is its order statistic (n - 1) // 2 or n // 2 among
+    # its n = count[c] present (missing[i, c // group] zero), non-NaN samples, counting those below
+    # and equal to it. Equal values write the same number.
     i, c = wp.tid()
     v = values[i, c]
-    if missing[i, c // 3] != 0 or wp.isnan(v):
+    if missing[i, c // group] != 0 or wp.isnan(v):
         return
     below = int(0)
     equal = int(0)
     for j in range(values.shape[0]):
         w = values[j, c]
-        if missing[j, c // 3] == 0 and not wp.isnan(w):
+        if missing[j, c // group] == 0 and not wp.isnan(w):
             if w < v:
                 below += 1
             elif w == v:
@@ -372,16 +348,18 @@ def typical_variance_kernel(measured: wp.array2d(dtype=wp.float64), pair_of_colu
     out[f, c] = variance[c] * measured[f, p] / median[p]
 
 
-def present_median(values: wp.array, missing: wp.array) -> tuple:
+def present_median(values: wp.array, missing: wp.array, group: int = 3) -> tuple:
     """Each column's order statistics (n - 1) // 2 and n // 2 over its n present, non-NaN samples
     ((C,) float64 each, NaN where n is 0): their mean is the median. values : (F, C) float64 ;
-    missing : (F, C // 3) int32."""
+    missing : (F, C // group) int32, nonzero where the ``group`` columns of a marker (its x, y, z)
+    are missing in a frame."""
     device = values.device
     n_columns = values.shape[1]
     count = wp.zeros(n_columns, dtype=wp.int32, device=device)
     low = wp.full(n_columns, wp.float64(np.nan), dtype=wp.float64, device=device)
     high = wp.full(n_columns, wp.float64(np.nan), dtype=wp.float64, device=device)
-    wp.launch(count_present_kernel, dim=values.shape, inputs=[values, missing], outputs=[count], device=device)
-    wp.launch(present_median_kernel, dim=values.shape, inputs=[values, missing, count], outputs=[low, high],
+    wp.launch(count_present_kernel, dim=values.shape, inputs=[values, missing, int(group)], outputs=[count],
               device=device)
+    wp.launch(present_median_kernel, dim=values.shape, inputs=[values, missing, int(group), count],
+              outputs=[low, high], device=device)
     return low, high
