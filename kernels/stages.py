@@ -245,6 +245,7 @@ _CONSTANTS: dict = {}
 MEDIAN_ON_DEVICE_FRAMES = 4096
 MEDIAN_ON_CPU_FRAMES = 128
 
+
 class DeviceInverses:
     """(B, M, M) float64 inverse blocks resident on a Warp device, as a stage returns them. The
     host's corrections of each set invert a few entries of them (:meth:`changed_block_inverses`);
@@ -314,7 +315,7 @@ class WarpStages:
         return wp.array(array, dtype=dtype, device=self.device)
 
     def _up_queued(self, array, dtype) -> wp.array:
-        """:meth:`_up` queued behind the kernels before it (the page-locked ring, :func:`_upload`): for
+        """:meth:`_up` queued behind the kernels before it (:func:`lgi_gpu.kernels.transfers.upload`): for
         the fit's per-chunk inputs, which follow the inverses' and the last chunk's kernels, so the
         host prepares the next chunk while they run. (Elsewhere, as for each set's stitching, the
         ring's few calls more per upload cost more than the wait they save.)"""
@@ -396,28 +397,26 @@ class WarpStages:
             scalar = getattr(array.dtype, "_wp_scalar_type_", array.dtype)
             out = np.empty(tuple(array.shape) + tuple(getattr(array.dtype, "_shape_", ())),
                            dtype=wp.dtype_to_numpy(scalar))
-        if out.dtype == np.float32 and array.dtype == wp.vec3d:
-            array = local_fit.to_float32(array)   # rounded on the device: half the bytes come down
-        if self.device.is_cuda and transfers.same_layout(array, out):
-            return transfers.download(array, out)
-        host = wp.array(out, dtype=array.dtype, device="cpu", copy=False) if out.flags.c_contiguous else None
-        if host is None or host.ptr != out.ctypes.data or host.shape != array.shape:   # not a view of out
-            out[...] = array.numpy()
-            return out
-        # Straight into the caller's memory: no host array of its own to allocate and copy from.
-        wp.copy(host, array)
-        wp.synchronize_device(self.device)
-        return out
+        return self._into(array, out, wait=True)
 
     def start_to_host(self, array, out: np.ndarray):
         """See :meth:`lgi_gpu.core.stages.SolveStages.start_to_host`: on a GPU the copy is queued
         behind the kernels that make ``array`` and its host part left for the returned function."""
+        return self._into(array, out, wait=False)
+
+    def _into(self, array, out: np.ndarray, wait: bool):
+        """``array`` into ``out``: ``out`` when ``wait``, else the function that finishes and returns it."""
         if out.dtype == np.float32 and array.dtype == wp.vec3d:
-            array = local_fit.to_float32(array)
+            array = local_fit.to_float32(array)   # rounded on the device: half the bytes come down
         if self.device.is_cuda and transfers.same_layout(array, out):
-            return transfers.download(array, out, wait=False)
-        self.to_host(array, out=out)
-        return lambda: out
+            return transfers.download(array, out, wait=wait)
+        host = wp.array(out, dtype=array.dtype, device="cpu", copy=False) if out.flags.c_contiguous else None
+        if host is None or host.ptr != out.ctypes.data or host.shape != array.shape:   # not a view of out
+            out[...] = array.numpy()
+        else:   # straight into the caller's memory: no host array of its own to allocate and copy from
+            wp.copy(host, array)
+            wp.synchronize_device(self.device)
+        return out if wait else (lambda: out)
 
     # The paper's solve -------------------------------------------------------------------------
     def project_to_span(self, take: TakePairs, index) -> Spanned:

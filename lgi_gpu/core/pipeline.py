@@ -933,8 +933,7 @@ def _blend_fit_chunk(stages, index, model, params, dense, markers, present, in_f
             # present marker (its triangle is stitched to it alone); float64 until the result.
             chunk_dense = np.asarray(stages.to_host(meshes), dtype=np.float64)
             frames = frame_run(frames)
-            surface = _bundle_points(index, chunk_dense)
-            carried = np.where(present[frames][..., None], markers[frames] - surface, 0.0)   # (f, J, 3)
+            carried = _bundle_residual(index, chunk_dense, markers[frames], present[frames])   # (f, J, 3)
             spread = stitch @ carried.transpose(1, 0, 2).reshape(n_bundles, -1)
             chunk_dense += spread.reshape(index.n_vertices, -1, 3).transpose(1, 0, 2)
             return chunk_dense
