@@ -303,9 +303,8 @@ def filter_markers(markers: np.ndarray, noise_variance: np.ndarray, fps: float, 
     covariance = None
     if modes is not None and mode_weight > 0:
         completed = np.where(np.isnan(z), np.nan_to_num(estimated.reshape(z.shape)), z)
-        # A backend that runs the chains may smooth in the modes itself (the take stays where the chains are).
-        in_modes, in_modes_var, in_modes_cov = getattr(chains, "smooth_in_modes", smooth_in_modes)(
-            completed, noise.ravel(), modes, dt, motion_scale, chains)
+        in_modes, in_modes_var, in_modes_cov = smooth_in_modes(completed, noise.ravel(), modes, dt, motion_scale,
+                                                               chains)
         smoothed = mode_weight * in_modes + (1.0 - mode_weight) * smoothed
         smoothed_var = mode_weight * in_modes_var + (1.0 - mode_weight) * smoothed_var
         # The occlusion fill is the same blend, so a marker dropping out or coming back does not switch
