@@ -139,6 +139,30 @@ def check_local_inverses():
     return check
 
 
+@pytest.fixture(scope="session")
+def check_filter_stage():
+    """Check the temporal filter stage on a Warp device (``WarpStages.filter_markers``: the take on
+    the device from the chains to the medians) against the oracle's (``NumpyStages.filter_markers``):
+    the same densities chosen, every field within the chains' tolerance (1e-9 relative, float64
+    recursions summed in another order), NaN in the same places."""
+    def check(markers, noise, warp_device, modes=None, motion_scale=1.0, mode_weight=1.0, fps=30.0):
+        from lgi_gpu.core.backends import get_backend
+
+        want = get_backend("numpy").filter_markers(markers, noise, fps, motion_scale, modes, mode_weight)
+        got = get_backend(f"warp-{warp_device}").filter_markers(markers, noise, fps, motion_scale, modes, mode_weight)
+        np.testing.assert_array_equal(got.motion, want.motion)
+        for field in ("markers", "variance", "noise_variance", "estimated", "frame_variance", "typical_variance",
+                      "covariance"):
+            a, b = getattr(got, field), getattr(want, field)
+            if b is None:
+                assert a is None, field
+                continue
+            assert a.shape == b.shape, field
+            np.testing.assert_array_equal(np.isnan(a), np.isnan(b), err_msg=field)
+            np.testing.assert_allclose(a, b, rtol=1e-9, atol=1e-12 * np.nanmax(np.abs(b)), err_msg=field)
+    return check
+
+
 @pytest.fixture
 def run_lgi(capsys):
     """``lgi`` run in process, its output taken from ``capsys``.

@@ -765,7 +765,7 @@ def test_smoothing_in_modes_on_warp_matches_the_oracle(warp_device):
         for a, b, what in zip(got, want, ("smoothed", "variance", "covariance")):
             assert a.shape == b.shape, what
             np.testing.assert_allclose(a, b, rtol=1e-9, atol=1e-12 * np.abs(b).max(), err_msg=what)
-    # Through the filter, which hands the modes to the backend that runs its chains.
+    # The oracle's filter with the device running its chains (the modes' turns and medians on the host).
     markers = z.reshape(truth.shape)
     want = temporal.filter_markers(markers, variance.reshape(-1, 3), 30.0, modes=modes, mode_weight=0.7)
     got = temporal.filter_markers(markers, variance.reshape(-1, 3), 30.0, modes=modes, mode_weight=0.7, chains=warp)
@@ -775,7 +775,7 @@ def test_smoothing_in_modes_on_warp_matches_the_oracle(warp_device):
 
 
 @pytest.mark.parametrize("case", ["gaps", "no gaps", "no modes", "long take"])
-def test_filter_stage_on_warp_matches_the_oracle(warp_device, case, monkeypatch):
+def test_filter_stage_on_warp_matches_the_oracle(warp_device, case, monkeypatch, check_filter_stage):
     """The filter as a backend stage, the take on the device from the chains to the medians over
     present frames: every field of the oracle's result within the chains' tolerance, on a take with
     occlusions and a marker never seen, without gaps, without modes, and one longer than the
@@ -795,18 +795,7 @@ def test_filter_stage_on_warp_matches_the_oracle(warp_device, case, monkeypatch)
         monkeypatch.setattr(kernel_stages, "MEDIAN_ON_CPU_FRAMES", 10)
     noise = np.tile(np.array([0.05, 0.05, 0.1]) ** 2, (markers.shape[1], 1))
     use_modes = None if case == "no modes" else modes
-    want = get_backend("numpy").filter_markers(markers, noise, 30.0, 1.5, use_modes, 0.7)
-    got = get_backend(f"warp-{warp_device}").filter_markers(markers, noise, 30.0, 1.5, use_modes, 0.7)
-    np.testing.assert_array_equal(got.motion, want.motion)
-    for field in ("markers", "variance", "noise_variance", "estimated", "frame_variance", "typical_variance",
-                  "covariance"):
-        a, b = getattr(got, field), getattr(want, field)
-        if b is None:
-            assert a is None, field
-            continue
-        assert a.shape == b.shape, field
-        np.testing.assert_array_equal(np.isnan(a), np.isnan(b), err_msg=field)
-        np.testing.assert_allclose(a, b, rtol=1e-9, atol=1e-12 * np.nanmax(np.abs(b)), err_msg=field)
+    check_filter_stage(markers, noise, warp_device, use_modes, motion_scale=1.5, mode_weight=0.7)
 
 
 @pytest.mark.parametrize("n_frames", [1, 2, 7, 40])

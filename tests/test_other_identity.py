@@ -32,6 +32,7 @@ from lgi_gpu.datasets import ict
 from lgi_gpu.datasets.layouts import default_layout
 from lgi_gpu.evaluation.verify import verify_index
 from lgi_gpu.fallback import solve as oracle
+from lgi_gpu.io.markers import corrupt_markers
 
 PAPER = pipeline.SolveParams(method="paper")  # the paper's solve, whose internals these tests check
 
@@ -238,6 +239,19 @@ def test_kernels_verify_another_identity(warp_device, seed1_index, seed1_report)
     assert len(report.failures) == 0, "\n".join(report.lines(MM))
     # Float32 vertices (~1e-6 cm) and the rare float32-band choice apart, the errors are the oracle's.
     assert np.abs(report.max_error - seed1_report.max_error).max() < 0.1 * FLOOR
+
+
+def test_filter_stage_on_warp_on_another_identity(warp_device, seed1_index, check_filter_stage):
+    """The filter stage's kernels on another identity's index: its shapes' modes, a take of its own
+    shapes blended over time with noise and gaps, against the oracle."""
+    rng = np.random.default_rng(7)
+    points = seed1_index.bundle_points                                       # (S, J, 3)
+    weights = np.cumsum(rng.normal(scale=0.05, size=(60, points.shape[0])), axis=0)
+    markers = points[0][None] + np.einsum("fs,sjc->fjc", np.clip(weights, 0, 1) / points.shape[0],
+                                          points - points[0][None])
+    markers = corrupt_markers(markers, seed=3)
+    variance = np.tile((np.array([0.3, 0.3, 0.6]) * MM) ** 2, (seed1_index.n_bundles, 1))
+    check_filter_stage(markers, variance, warp_device, pipeline.fit_model(seed1_index, 2).gram, mode_weight=0.7)
 
 
 def test_local_inverse_kernel_on_another_identity(warp_device, seed1_index, check_local_inverses):

@@ -51,6 +51,17 @@ def test_held_out_take_passes_through_every_present_marker(face_index):
     assert error.mean() < 2.0 * MM  # a sanity bound: the benchmark reports the real numbers
 
 
+def test_filter_stage_on_warp_on_the_ict_face(face_index, warp_device, check_filter_stage):
+    """The filter stage's kernels on the ICT face: a held-out take's noisy markers with gaps, in the
+    default fit's shape modes (the 450 coordinates of 150 markers), against the oracle."""
+    dataset, layout, index = face_index
+    take = ict.load_embedded_take("S07-001").weights[:60]
+    truth = dataset.neutral[None].astype(np.float64) + ict.ActorFace().displacements(take)
+    markers = corrupt_markers(layout.positions(truth), seed=2)
+    variance = np.tile((np.array([0.5, 0.5, 1.0]) * MM) ** 2, (index.n_bundles, 1))
+    check_filter_stage(markers, variance, warp_device, pipeline.fit_model(index, 2).gram)
+
+
 def test_local_inverse_kernel_on_the_ict_face(face_index, warp_device, check_local_inverses):
     """The default fit's local blocks of the ICT face (150 neighbourhoods of 90-198 rows), inverted by
     the kernel, at the noise the README's benchmark gives (0.5 mm across, 1 mm in depth)."""
