@@ -306,29 +306,41 @@ def block_corrections(inverses: np.ndarray, rows: np.ndarray, row_present: np.nd
     counts = np.bincount(entry, minlength=n_sets * n_blocks)
     offsets = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
     schur_offsets = np.concatenate([[0], np.cumsum(counts ** 2)]).astype(np.int64)
-    schur = np.zeros(schur_offsets[-1])
-    # Blocks that changed as many positions are inverted as one stack.
-    for k in np.unique(counts[counts > 0]):
-        entries = np.flatnonzero(counts == k)
-        at = offsets[entries][:, None] + np.arange(k)                                              # (n, k)
-        changed = positions[at]
-        schur[schur_offsets[entries][:, None] + np.arange(k * k)] = changed_block_inverses(
-            inverses, entries % n_blocks, changed, release[at]).reshape(-1, k * k)
+    # Every changed block in one call, its positions padded to the most any has (the padding repeats
+    # its last position and is not read): the S of the blocks in entry order are the whole of ``schur``.
+    changed = np.flatnonzero(counts)
+    sizes = counts[changed]
+    at = offsets[changed][:, None] + np.minimum(np.arange(sizes.max(initial=0)), sizes[:, None] - 1)
+    schur = changed_block_inverses(inverses, changed % n_blocks, positions[at], release[at], sizes)
     return BlockCorrections(n_blocks, offsets, positions, schur_offsets, schur)
 
 
-def changed_block_inverses(inverses, blocks: np.ndarray, positions: np.ndarray, release: np.ndarray) -> np.ndarray:
-    """(n, k, k) float64 S of :class:`BlockCorrections`: ``inv(H[c, c] + diag(release[i]))`` with H
-    ``inverses[blocks[i]]`` and c ``positions[i]`` (n, k), ``release`` (n, k) ``1 / d`` (0: lost).
+def changed_block_inverses(inverses, blocks: np.ndarray, positions: np.ndarray, release: np.ndarray,
+                           sizes: np.ndarray) -> np.ndarray:
+    """The S of :class:`BlockCorrections`, ``inv(H[c, c] + diag(release[i, :k]))`` with H
+    ``inverses[blocks[i]]``, k ``sizes[i]`` and c ``positions[i, :k]``, each k x k row-major, one
+    after the other: (sum of sizes^2,) float64.
 
-    ``inverses`` is a (B, M, M) array, or a backend's device-resident blocks with a
-    ``changed_block_inverses`` method doing the same where they are (only S then comes to the host)."""
+    Parameters
+    ----------
+    inverses : (B, M, M) float array, or a backend's device-resident blocks with a
+        ``changed_block_inverses`` method doing the same where they are (only S then comes to the host)
+    blocks : (n,) int ; sizes : (n,) int, >= 1
+    positions : (n, K) int, K >= every size: the changed positions, ascending, then any padding
+    release : (n, K) float, ``1 / d`` of each position (0: a lost row)
+    """
     if hasattr(inverses, "changed_block_inverses"):
-        return inverses.changed_block_inverses(blocks, positions, release)
-    block = np.asarray(inverses)[np.asarray(blocks)[:, None, None], positions[:, :, None], positions[:, None, :]]
-    k = positions.shape[1]
-    block[:, np.arange(k), np.arange(k)] += release
-    return np.linalg.inv(block)
+        return inverses.changed_block_inverses(blocks, positions, release, sizes)
+    inverses, sizes = np.asarray(inverses), np.asarray(sizes, dtype=np.int64)
+    starts = np.concatenate([[0], np.cumsum(sizes ** 2)]).astype(np.int64)
+    out = np.empty(starts[-1])
+    for k in np.unique(sizes):   # blocks that changed as many positions are inverted as one stack
+        same = np.flatnonzero(sizes == k)
+        c = positions[same, :k]
+        block = inverses[np.asarray(blocks)[same, None, None], c[:, :, None], c[:, None, :]]
+        block[:, np.arange(k), np.arange(k)] += release[same, :k]
+        out[starts[same][:, None] + np.arange(k * k)] = np.linalg.inv(block).reshape(-1, k * k)
+    return out
 
 
 @dataclass(frozen=True, eq=False)

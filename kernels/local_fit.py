@@ -171,27 +171,47 @@ def block_product_kernel(inverses: wp.array3d(dtype=wp.float64), rows: wp.array2
 @wp.kernel
 def changed_blocks_kernel(inverses: wp.array3d(dtype=wp.float64), blocks: wp.array(dtype=wp.int32),
                           positions: wp.array2d(dtype=wp.int32), release: wp.array2d(dtype=wp.float64),
-                          out: wp.array3d(dtype=wp.float64)):
+                          sizes: wp.array(dtype=wp.int32), out: wp.array3d(dtype=wp.float64)):
     i, a, c = wp.tid()
-    value = inverses[blocks[i], positions[i, a], positions[i, c]]
-    if a == c:
-        value += release[i, a]
+    k = sizes[i]
+    value = wp.float64(0.0)
+    if a < k and c < k:
+        value = inverses[blocks[i], positions[i, a], positions[i, c]]
+        if a == c:
+            value += release[i, a]
     out[i, a, c] = value
 
 
-def changed_block_inverses(inverses: wp.array, blocks: wp.array, positions: wp.array, release: wp.array) -> wp.array:
-    """(n, k, k) float64 on the device: ``inv(inverses[blocks[i]][c, c] + diag(release[i]))`` with c
-    ``positions[i]`` (:func:`lgi_gpu.fallback.local_fit.changed_block_inverses`), gathered and swept
-    where the inverses are. blocks : (n,) int32 ; positions : (n, k) int32 ; release : (n, k) float64."""
+@wp.kernel
+def pack_blocks_kernel(blocks: wp.array3d(dtype=wp.float64), sizes: wp.array(dtype=wp.int32),
+                       starts: wp.array(dtype=wp.int64), packed: wp.array(dtype=wp.float64)):
+    i, a, c = wp.tid()
+    k = sizes[i]
+    if a < k and c < k:
+        packed[starts[i] + wp.int64(a * k + c)] = blocks[i, a, c]
+
+
+def changed_block_inverses(inverses: wp.array, blocks: wp.array, positions: wp.array, release: wp.array,
+                           sizes: wp.array, starts: wp.array, total: int) -> wp.array:
+    """(total,) float64 on the device: the S of every changed block one after the other, as
+    :func:`lgi_gpu.fallback.local_fit.changed_block_inverses` has them (``inv(inverses[blocks[i]][c, c]
+    + diag(release[i, :k]))``, c ``positions[i, :k]``, k ``sizes[i]``, row-major from ``starts[i]``).
+    All blocks are gathered, padded to the widest, swept in one pass (a launch per position of the
+    widest, each block pivoting over its own size only) and packed where the inverses are.
+
+    blocks, sizes : (n,) int32 ; positions : (n, K) int32 ; release : (n, K) float64 ; starts : (n,) int64
+    """
     device = inverses.device
-    n, k = positions.shape
-    out = wp.empty((n, k, k), dtype=wp.float64, device=device)
-    if out.size == 0:
-        return out
-    wp.launch(changed_blocks_kernel, dim=out.shape, inputs=[inverses, blocks, positions, release], outputs=[out],
-              device=device)
-    _sweep(out, wp.full(n, k, dtype=wp.int32, device=device))
-    return out
+    packed = wp.empty(total, dtype=wp.float64, device=device)
+    n, width = positions.shape
+    if n == 0 or width == 0:
+        return packed
+    padded = wp.empty((n, width, width), dtype=wp.float64, device=device)
+    wp.launch(changed_blocks_kernel, dim=padded.shape, inputs=[inverses, blocks, positions, release, sizes],
+              outputs=[padded], device=device)
+    _sweep(padded, sizes)
+    wp.launch(pack_blocks_kernel, dim=padded.shape, inputs=[padded, sizes, starts], outputs=[packed], device=device)
+    return packed
 
 
 def _sweep(blocks: wp.array, sizes: wp.array, columns: list | None = None) -> None:

@@ -267,17 +267,23 @@ class DeviceInverses:
     def device(self):
         return self.array.device
 
-    def changed_block_inverses(self, blocks: np.ndarray, positions: np.ndarray, release: np.ndarray) -> np.ndarray:
-        """As :func:`lgi_gpu.fallback.local_fit.changed_block_inverses`: for large blocks gathered and
-        inverted on the device, the (n, k, k) results alone brought down (a take's sets read a few of
-        the ICT face's 47 MB); small ones on the host (``HOST_CORRECTIONS_BYTES``)."""
+    def changed_block_inverses(self, blocks: np.ndarray, positions: np.ndarray, release: np.ndarray,
+                               sizes: np.ndarray) -> np.ndarray:
+        """As :func:`lgi_gpu.fallback.local_fit.changed_block_inverses`: for large blocks gathered,
+        inverted and packed on the device in one pass, the packed S alone brought down (a take's
+        sets read a few of the ICT face's 47 MB); small ones on the host (``HOST_CORRECTIONS_BYTES``)."""
         if self.array.capacity <= self.HOST_CORRECTIONS_BYTES:
-            return fit_oracle.changed_block_inverses(self._blocks(), blocks, positions, release)
+            return fit_oracle.changed_block_inverses(self._blocks(), blocks, positions, release, sizes)
         device = self.array.device
-        return local_fit.changed_block_inverses(
+        sizes = np.asarray(sizes, dtype=np.int64)
+        starts = np.concatenate([[0], np.cumsum(sizes ** 2)])
+        packed = local_fit.changed_block_inverses(
             self.array, wp.array(_i32(blocks), dtype=wp.int32, device=device),
             wp.array(_i32(positions), dtype=wp.int32, device=device),
-            wp.array(np.ascontiguousarray(release, dtype=np.float64), dtype=wp.float64, device=device)).numpy()
+            wp.array(np.ascontiguousarray(release, dtype=np.float64), dtype=wp.float64, device=device),
+            wp.array(_i32(sizes), dtype=wp.int32, device=device),
+            wp.array(starts[:-1], dtype=wp.int64, device=device), int(starts[-1]))
+        return packed.numpy()
 
     def _blocks(self) -> np.ndarray:
         """(B, M, M) on the host, brought down once."""

@@ -18,8 +18,9 @@ noise and occlusion gaps (``markers.corrupt_markers``), written as NPZ marker fi
 Rows:
 
 * ``serial``: ``pipeline.solve`` (``--method``, as ``lgi batch`` runs it; it re-weights every
-  distinct set of missing markers of the take in one batched pass first) + the batch's output write
-  in this process, take after take (no Ray): the baseline. It runs after the Ray rows, so this process
+  distinct set of missing markers of the take in one batched pass first) take after take in this
+  process (no Ray), each output written by the batch's writer on a thread while the next take
+  solves, as ``lgi batch``'s driver writes them: the baseline. It runs after the Ray rows, so this process
   holds no CUDA context while the workers start, as with ``lgi batch``, whose driver never solves.
 * ``serial, clean takes``: the same, on the same frames with the same noise and no marker missing:
   the rate the with-gaps row is compared with (printed under the table as a ratio).
@@ -48,6 +49,7 @@ import os
 import sys
 import tempfile
 import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import fields
 from pathlib import Path
 
@@ -100,13 +102,19 @@ def make_takes(index, n_takes: int, n_frames: int, folder: Path, set_number: int
 
 
 def serial(index, takes, out_dir: Path, settings) -> float:
-    fingerprint = batch.index_fingerprint(index)
+    """Seconds to read, solve and write ``takes`` one after the other in this process, each output
+    written on one of two writer threads while the next take solves (as ``lgi batch``'s driver writes)."""
     start = time.perf_counter()
-    for take in takes:
-        markers = read_take_for_index(index, take).markers
-        result = pipeline.solve(index, markers, backend=settings.backend, params=settings.solve_params())
-        batch.save_batch_result(out_dir / f"{take.stem}.npz", result, index,
-                                batch.solve_fingerprint(fingerprint, markers, settings), str(take))
+    fingerprint = batch.index_fingerprint(index)   # hashed once per index object (the warm-up's)
+    with ThreadPoolExecutor(max_workers=2) as writers:
+        writes = []
+        for take in takes:
+            markers = read_take_for_index(index, take).markers
+            result = pipeline.solve(index, markers, backend=settings.backend, params=settings.solve_params())
+            writes.append(writers.submit(batch.save_batch_result, out_dir / f"{take.stem}.npz", result, index,
+                                         batch.solve_fingerprint(fingerprint, markers, settings), str(take)))
+        for write in writes:
+            write.result()
     return time.perf_counter() - start
 
 

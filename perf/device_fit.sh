@@ -6,7 +6,7 @@
 #   bash perf/device_fit.sh unpack parity bench profile batch backends levers base
 # Limits per step (s): PARITY_S, BENCH_S, PROFILE_S, BATCH_S, BACKENDS_S, LEVERS_S; PARITY_TESTS (default tests), SHAPES,
 # FRAMES (bench_backends' take), REPEAT, METHODS, GAPS (profile a take with 3% missing when set).
-# Step `base`: the `backends` step with an older version's code, on the same machine in the same call
+# Step `base`: the steps BASE_STEPS (default `backends`) with an older version's code, on the same machine in the same call
 # (the lent machines' hosts differ too much to compare across calls). BASE names its folder, made here by
 #   rm -rf .device/base && mkdir -p .device/base && git archive COMMIT lgi_gpu kernels fallback perf \
 #     | tar -x -C .device/base && rm -rf .device/base/lgi_gpu/data
@@ -44,8 +44,8 @@ for step in "$@"; do
     base) base=${BASE:-.device/base}
           ln -sfn "$PWD/lgi_gpu/data" "$base/lgi_gpu/data"
           (cd "$base" && OUT="$out/base" SHAPES="${SHAPES:-1000}" BACKENDS_S="${BACKENDS_S:-200}" \
-             bash perf/device_fit.sh backends >/dev/null 2>&1)
-          grep "warp-cuda:" "$out/base/bench_backends.txt" | cut -c1-300
+             bash perf/device_fit.sh ${BASE_STEPS:-backends} >/dev/null 2>&1)
+          grep -h -e "warp-cuda:" -e "clean-take rate" "$out"/base/bench_*.txt | cut -c1-300
           # The package layout of this checkout again, for the steps after this one.
           rm -rf /tmp/pkg && mkdir -p /tmp/pkg/lgi_gpu && ln -sf "$PWD"/lgi_gpu/* /tmp/pkg/lgi_gpu/ \
             && ln -sfn "$PWD/kernels" /tmp/pkg/lgi_gpu/kernels && ln -sfn "$PWD/fallback" /tmp/pkg/lgi_gpu/fallback ;;

@@ -309,8 +309,17 @@ def _check_out_dir(out_dir: Path) -> None:
 
 
 def index_fingerprint(index) -> str:
-    """SHA-256 of every stored field of the index (what the solve reads)."""
+    """SHA-256 of every stored field of the index (what the solve reads); hashed once per index
+    object (an index is not changed in place) and kept with its derived arrays."""
+    if _FINGERPRINT_KEY not in index._derived:
+        index._derived[_FINGERPRINT_KEY] = _index_fingerprint(index)
+    return index._derived[_FINGERPRINT_KEY]
 
+
+_FINGERPRINT_KEY = "batch fingerprint"
+
+
+def _index_fingerprint(index) -> str:
     arrays, extra = [], []
     for f in fields(index):
         if f.name.startswith("_"):
@@ -452,7 +461,8 @@ def _worker_index(box):
         return index
     if (key, weight_method) not in _WORKER_INDEX:  # kept, so what its solves derive is derived once
         resolved = replace(index, params={**index.params, "weight_method": weight_method})
-        resolved._derived.update(index._derived)  # the same arrays, so the same derived ones
+        # The same arrays, so the same derived ones (not the fingerprint: its params differ).
+        resolved._derived.update({k: v for k, v in index._derived.items() if k != _FINGERPRINT_KEY})
         _WORKER_INDEX[key, weight_method] = resolved
     return _WORKER_INDEX[key, weight_method]
 

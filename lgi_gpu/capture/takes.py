@@ -436,21 +436,23 @@ def _resolve_labels(source: str, labels: list[str], bundle_names: list[str], map
     return [column_of.get(name) for name in bundle_names], [label_of.get(name, "") for name in bundle_names]
 
 
-def _rms_spread(points: np.ndarray) -> float:
-    return float(np.sqrt(np.mean(np.sum((points - points.mean(axis=0)) ** 2, axis=1))))
-
-
 def _spread_ratio(markers: np.ndarray, reference: np.ndarray) -> float:
     """Median over frames of the markers' spread (RMS distance from their centroid) over the spread of
-    the same bundles on the reference: only the bundles present in each frame are compared."""
-    values = []
-    for frame in markers:
-        present = ~np.isnan(frame).any(axis=1)
-        if present.sum() >= 3:
-            below = _rms_spread(reference[present])
-            if below > 0:
-                values.append(_rms_spread(frame[present]) / below)
-    return float(np.median(values)) if values else float("nan")
+    the same bundles on the reference: only the bundles present in each frame are compared.
+    markers : (F, J, 3) with NaN rows for missing samples ; reference : (J, 3)."""
+    present = ~np.isnan(markers).any(axis=2)
+    counted = present.sum(axis=1) >= 3
+    present, count = present[counted], present[counted].sum(axis=1)[:, None]
+
+    def spread(points):   # (G, J, 3) per frame over its present bundles
+        points = np.where(present[..., None], points, 0.0)
+        centred = np.where(present[..., None], points - points.sum(axis=1, keepdims=True) / count[..., None], 0.0)
+        return np.sqrt((centred ** 2).sum(axis=(1, 2)) / count[:, 0])
+
+    below = spread(np.broadcast_to(reference, (present.shape[0],) + reference.shape))
+    above = spread(markers[counted])
+    values = above[below > 0] / below[below > 0]
+    return float(np.median(values)) if values.size else float("nan")
 
 
 #: A sample farther than this many face extents from the reference face is no marker of it.

@@ -64,7 +64,7 @@ def fingerprint_arrays(*arrays: np.ndarray, extra: str = "") -> str:
     for array in arrays:
         array = np.ascontiguousarray(array)
         digest.update(f"{array.dtype.str}{array.shape}".encode())
-        digest.update(array.tobytes())
+        digest.update(array.tobytes() if array.dtype.hasobject else memoryview(array.reshape(-1)).cast("B"))
     digest.update(extra.encode())
     return digest.hexdigest()
 

@@ -36,7 +36,13 @@ def write_npz_stream(stream: BinaryIO, arrays: dict) -> None:
             # ZipFile.open(name, "w") takes the archive's current method, so switch it per member.
             archive.compression = zipfile.ZIP_STORED if value.dtype.kind in "fc" else zipfile.ZIP_DEFLATED
             with archive.open(f"{name}.npy", "w", force_zip64=True) as member:
-                np.lib.format.write_array(member, value, allow_pickle=False)
+                if value.flags.c_contiguous and value.dtype.kind in "fc":
+                    # numpy's own header, then the array's memory as it is: write_array would copy
+                    # it first in 16 MB pieces (a take's meshes are a few hundred MB).
+                    np.lib.format.write_array_header_1_0(member, np.lib.format.header_data_from_array_1_0(value))
+                    member.write(memoryview(value.reshape(-1)).cast("B"))
+                else:
+                    np.lib.format.write_array(member, value, allow_pickle=False)
 
 
 # What reading a damaged archive raises besides ValueError:
