@@ -43,17 +43,19 @@ def start_variance(variance: np.ndarray) -> float:
     return 1e4 * float(np.max(variance, initial=1.0)) + 1.0
 
 
-def _forward(z, r, q, dt, store: bool):
+def _forward(z, r, q, dt, store: bool, vague: float | None = None):
     """The Kalman filter over frames, the 2 x 2 algebra written out per component so that every
     chain advances in one vectorised step. Returns the log-likelihood (C,) and, when ``store``,
-    the per-frame filtered and predicted states (x0, x1, p00, p01, p11 each (F, C))."""
+    the per-frame filtered and predicted states (x0, x1, p00, p01, p11 each (F, C)). ``vague``:
+    the position variance before the first observation (default :func:`start_variance` of ``r``)."""
     n_frames, n_chains = z.shape
     observed = ~np.isnan(z)
     first = np.where(observed.any(axis=0), observed.argmax(axis=0), 0)
     start = z[first, np.arange(n_chains)]
     x0, x1 = np.where(np.isfinite(start), start, 0.0), np.zeros(n_chains)
     # Vague start: the first observation decides the position, the next ones the velocity.
-    p00, p01, p11 = np.full(n_chains, start_variance(r)), np.zeros(n_chains), np.full(n_chains, 1e6)
+    p00, p01, p11 = (np.full(n_chains, start_variance(r) if vague is None else vague), np.zeros(n_chains),
+                     np.full(n_chains, 1e6))
     q00, q01, q11 = q * dt ** 3 / 3.0, q * dt ** 2 / 2.0, q * dt
     log_likelihood = np.zeros(n_chains)
     seen = np.zeros(n_chains, dtype=bool)
@@ -86,12 +88,24 @@ def chain_log_likelihood(z: np.ndarray, variance: np.ndarray, q: np.ndarray, dt:
     """(G C,) log-likelihood of each chain's observations after its first, under the filter's model
     (the forward pass alone: no per-frame storage). Arguments as :func:`smooth_chains`, except that
     ``q`` (G C,) may give G candidate densities of every column: chain i observes column i mod C,
-    with its variance."""
+    with ``variance[i mod C]``, or with ``variance[i]`` when ``variance`` is (G C,) as ``q`` is. Every
+    chain starts from the one vague :func:`start_variance` of all the variances given."""
     z = np.asarray(z, dtype=np.float64)
     q = np.asarray(q, np.float64)
-    n_candidates = q.size // max(z.shape[1], 1)
-    return _forward(np.tile(z, (1, n_candidates)), np.tile(np.asarray(variance, np.float64), n_candidates), q,
-                    float(dt), store=False)[0]
+    n_columns = max(z.shape[1], 1)
+    variance = np.asarray(variance, np.float64)
+    per_chain = variance if variance.size == q.size else np.tile(variance, q.size // n_columns)
+    vague = start_variance(variance)
+    # Candidates in groups, so the tiled observations stay near CHAIN_GROUP_VALUES values: chains
+    # are independent, so grouping does not change a result.
+    group = max(1, CHAIN_GROUP_VALUES // max(z.size, 1)) * n_columns
+    return np.concatenate([
+        _forward(np.tile(z, (1, (stop - first) // n_columns)), per_chain[first:stop], q[first:stop], float(dt),
+                 store=False, vague=vague)[0]
+        for first, stop in ((g, min(g + group, q.size)) for g in range(0, q.size, group))] or [np.zeros(0)])
+
+
+CHAIN_GROUP_VALUES = 1 << 22   # observation values (32 MB) the oracle tiles for one pass of candidate chains
 
 
 def smooth_chains(z: np.ndarray, variance: np.ndarray, q: np.ndarray, dt: float):
@@ -438,12 +452,19 @@ def estimate_noise(markers: np.ndarray, fps: float, *, units_per_mm: float, dept
     n_frames, n_markers, _ = markers.shape
     dt = 1.0 / float(fps)
     grid = np.asarray(motion_grid, dtype=np.float64)
+    noise_grid_mm = np.asarray(noise_grid_mm, dtype=np.float64)
     best = []
     for axes in ([a for a in range(3) if a != depth_axis], [depth_axis]):
         z = markers[:, :, axes].reshape(n_frames, n_markers * len(axes))
-        totals = [_best_motion(z, np.full(z.shape[1], (sigma * units_per_mm) ** 2), dt, n_markers, grid, chains)[1].sum()
-                  for sigma in noise_grid_mm]
-        best.append(float(noise_grid_mm[int(np.argmax(totals))]))
+        n_chains = z.shape[1]
+        # Every (noise, motion) candidate of every column in one pass of chains: noise-major, then
+        # motion, then column, as chain_log_likelihood reads them.
+        variance = np.repeat((noise_grid_mm * units_per_mm) ** 2, grid.size * n_chains)
+        density = np.tile(np.repeat(grid, n_chains), noise_grid_mm.size)
+        log_likelihood = chains.chain_log_likelihood(z, variance, density, dt)
+        scores = log_likelihood.reshape(noise_grid_mm.size, grid.size, n_markers, -1).sum(axis=3)
+        # Each candidate noise scores every marker at its own best motion; the sum over markers decides.
+        best.append(float(noise_grid_mm[int(np.argmax(scores.max(axis=1).sum(axis=1)))]))
     return best[0], best[1]
 
 

@@ -46,7 +46,7 @@ def filter_chains_kernel(z: wp.array2d(dtype=wp.float64), r: wp.array(dtype=wp.f
                          predicted: wp.array3d(dtype=wp.float64)):
     chain = wp.tid()
     c = chain % z.shape[1]   # the column it observes: candidates of one column share it
-    rc = r[c]
+    rc = r[chain % r.shape[0]]   # its column's variance, or its own (one per chain)
     x0 = _first_observation(z, c)
     x1 = wp.float64(0.0)
     p00 = start_var
@@ -142,10 +142,11 @@ def smooth_backward_kernel(filtered: wp.array3d(dtype=wp.float64), predicted: wp
 
 
 def chain_log_likelihood(z: wp.array, r: wp.array, q: wp.array, dt: float, start_variance: float) -> wp.array:
-    """(G C,) float64 log-likelihood per chain. z : (F, C) float64 (NaN missing); r : (C,) float64;
-    q : (G C,) float64, G candidate densities of every column (chain i observes column i mod C, so
-    the take goes up once for all candidates); ``start_variance``: the position variance before the
-    first observation (:func:`lgi_gpu.fallback.temporal.start_variance`)."""
+    """(G C,) float64 log-likelihood per chain. z : (F, C) float64 (NaN missing); r : (C,) or (G C,)
+    float64, per column or per chain; q : (G C,) float64, G candidate densities of every column
+    (chain i observes column i mod C, so the take goes up once for all candidates);
+    ``start_variance``: the position variance before the first observation
+    (:func:`lgi_gpu.fallback.temporal.start_variance`)."""
     device = z.device
     ll = wp.empty(q.shape[0], dtype=wp.float64, device=device)
     empty = wp.empty((5, 0, 0), dtype=wp.float64, device=device)

@@ -736,7 +736,7 @@ def test_fit_kernels_on_a_run_of_frames_and_on_one_match_the_oracle(small_index,
     assert_backend_vertices(got.vertices, want.vertices)
 
 
-def test_filter_kernels_match_the_oracle(warp_device):
+def test_filter_kernels_match_the_oracle(warp_device, monkeypatch):
     rng = np.random.default_rng(11)
     z = np.cumsum(rng.normal(scale=0.1, size=(40, 30)), axis=0)
     z[rng.random(z.shape) < 0.1] = np.nan
@@ -755,6 +755,18 @@ def test_filter_kernels_match_the_oracle(warp_device):
     each = [oracle.smooth_chains(z, r, candidate, 1 / 30)[2] for candidate in (q, 10 * q, 0.1 * q)]
     np.testing.assert_allclose(oracle.chain_log_likelihood(z, r, grid, 1 / 30), np.concatenate(each), rtol=1e-12)
     np.testing.assert_allclose(warp.chain_log_likelihood(z, r, grid, 1 / 30), np.concatenate(each), rtol=1e-9)
+    # A variance per chain (candidate noises as well as densities), all from the largest's vague start.
+    per_chain = np.concatenate([r, 4 * r, 0.25 * r])
+    vague = temporal.start_variance(per_chain)
+    each = [temporal._forward(z, variance, candidate, 1 / 30, store=False, vague=vague)[0]
+            for variance, candidate in ((r, q), (4 * r, 10 * q), (0.25 * r, 0.1 * q))]
+    np.testing.assert_allclose(oracle.chain_log_likelihood(z, per_chain, grid, 1 / 30), np.concatenate(each),
+                               rtol=1e-12)
+    np.testing.assert_allclose(warp.chain_log_likelihood(z, per_chain, grid, 1 / 30), np.concatenate(each), rtol=1e-9)
+    # The oracle tiles the observations for a group of candidates at a time: any grouping, the same values.
+    whole = oracle.chain_log_likelihood(z, per_chain, grid, 1 / 30)
+    monkeypatch.setattr(temporal, "CHAIN_GROUP_VALUES", z.size + 1)
+    np.testing.assert_array_equal(oracle.chain_log_likelihood(z, per_chain, grid, 1 / 30), whole)
 
 
 def test_smoothing_in_modes_on_warp_matches_the_oracle(warp_device):

@@ -436,10 +436,15 @@ def _resolve_labels(source: str, labels: list[str], bundle_names: list[str], map
     return [column_of.get(name) for name in bundle_names], [label_of.get(name, "") for name in bundle_names]
 
 
+SPREAD_FRAMES = 128
+
+
 def _spread_ratio(markers: np.ndarray, reference: np.ndarray) -> float:
-    """Median over frames of the markers' spread (RMS distance from their centroid) over the spread of
-    the same bundles on the reference: only the bundles present in each frame are compared.
+    """Median over frames (up to SPREAD_FRAMES of them, evenly spaced) of the markers' spread (RMS
+    distance from their centroid) over the spread of the same bundles on the reference: only the
+    bundles present in each frame are compared.
     markers : (F, J, 3) with NaN rows for missing samples ; reference : (J, 3)."""
+    markers = markers[::-(-markers.shape[0] // SPREAD_FRAMES)]   # a check of units: evenly spaced frames suffice
     present = ~np.isnan(markers).any(axis=2)
     counted = present.sum(axis=1) >= 3
     present, count = present[counted], present[counted].sum(axis=1)[:, None]
