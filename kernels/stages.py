@@ -252,11 +252,12 @@ class DeviceInverses:
     ``np.asarray`` brings them all to the host (once; the host copy is kept), in ``host_shape`` when
     given (the global inverse, one (1, 3J, 3J) block on the device, is (3J, 3J) on the host)."""
 
-    # Blocks up to this many bytes come down once for their corrections, which the host's LAPACK
-    # then inverts in stacks: the global inverse (1.6 MB on the ICT face), whose sets change up to
-    # 3J positions, would take a launch per position on the device. Larger ones (the local blocks,
-    # 47 MB) stay there.
+    # Blocks up to this many bytes whose sets change more than HOST_SWEEP_WIDTH positions come down
+    # once for their corrections, which the host's LAPACK then inverts in stacks: the device's sweep
+    # takes a launch per position of the widest (the global inverse, 1.6 MB on the ICT face, has sets
+    # that change up to 3J). Narrower ones, and larger blocks (the local ones, 47 MB), stay there.
     HOST_CORRECTIONS_BYTES = 4 << 20
+    HOST_SWEEP_WIDTH = 64
 
     def __init__(self, array: wp.array, host_shape: tuple | None = None) -> None:
         self.array = array
@@ -269,10 +270,10 @@ class DeviceInverses:
 
     def changed_block_inverses(self, blocks: np.ndarray, positions: np.ndarray, release: np.ndarray,
                                sizes: np.ndarray) -> np.ndarray:
-        """As :func:`lgi_gpu.fallback.local_fit.changed_block_inverses`: for large blocks gathered,
-        inverted and packed on the device in one pass, the packed S alone brought down (a take's
-        sets read a few of the ICT face's 47 MB); small ones on the host (``HOST_CORRECTIONS_BYTES``)."""
-        if self.array.capacity <= self.HOST_CORRECTIONS_BYTES:
+        """As :func:`lgi_gpu.fallback.local_fit.changed_block_inverses`: gathered, inverted and packed
+        on the device in one pass, the packed S alone brought down (a take's sets read a few of the
+        ICT face's 47 MB); small blocks with wide changes on the host (``HOST_CORRECTIONS_BYTES``)."""
+        if self.array.capacity <= self.HOST_CORRECTIONS_BYTES and positions.shape[1] > self.HOST_SWEEP_WIDTH:
             return fit_oracle.changed_block_inverses(self._blocks(), blocks, positions, release, sizes)
         device = self.array.device
         sizes = np.asarray(sizes, dtype=np.int64)

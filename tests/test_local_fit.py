@@ -681,12 +681,14 @@ def test_device_resident_inverses_give_the_hosts_corrections(warp_device, where,
     """The corrections of sets invert a few entries of the all-present inverses: done where a
     backend keeps them (large blocks), they are the host's to rounding (the sweep against LAPACK's
     LU: 1e-10 of the largest, as the local inverses), and the positions and offsets are the same.
-    Small blocks (the global inverse) come down once and are corrected on the host, equal to it."""
+    Small blocks whose sets change many positions (the global inverse) come down once and are
+    corrected on the host, equal to it."""
     import warp as wp
 
     from lgi_gpu.kernels.stages import DeviceInverses
 
     monkeypatch.setattr(DeviceInverses, "HOST_CORRECTIONS_BYTES", -1 if where == "device" else 1 << 30)
+    monkeypatch.setattr(DeviceInverses, "HOST_SWEEP_WIDTH", 64 if where == "device" else 0)
 
     rng = np.random.default_rng(34)
     n_blocks, width, n_rows = 6, 9, 15
