@@ -37,7 +37,7 @@ from lgi_gpu.kernels.containment import CONTAINMENT_TOLERANCE_F32
 from lgi_gpu.kernels.device_index import device_index
 from lgi_gpu.kernels.projection import PROJECTION_TOLERANCE_F32
 
-__all__ = ["WarpBackend", "WarpStages", "init_warp", "make_backend", "quiet_warp"]
+__all__ = ["WarpBackend", "WarpStages", "init_warp", "keep_pool_memory", "make_backend", "quiet_warp"]
 
 # Frames per blend launch are chosen so one launch's output stays below this many bytes.
 _BLEND_BYTES_PER_LAUNCH = 1 << 30
@@ -68,6 +68,24 @@ def init_warp() -> None:
     finally:
         os.dup2(saved, 2)
         os.close(saved)
+    for device in wp.get_cuda_devices() if wp.is_cuda_available() else []:
+        keep_pool_memory(device)
+
+
+# Device memory a CUDA device's allocation pool keeps when freed, at most (and at most this share of
+# the device): CUDA's default keeps none, handing every freed block back to the driver at the next
+# synchronisation, so a take's working arrays were mapped anew, in the host's time, on every solve.
+POOL_KEEP_BYTES, POOL_KEEP_SHARE = 8 << 30, 0.25
+
+
+def keep_pool_memory(device) -> None:
+    """Raise ``device``'s memory-pool release threshold to :data:`POOL_KEEP_BYTES` (or its share of
+    the device); a higher threshold set by the caller stays. Devices without a pool are left alone."""
+    if not (device.is_cuda and wp.is_mempool_enabled(device)):
+        return
+    keep = int(min(POOL_KEEP_BYTES, POOL_KEEP_SHARE * device.total_memory))
+    if wp.get_mempool_release_threshold(device) < keep:
+        wp.set_mempool_release_threshold(device, keep)
 
 
 def _i32(array) -> np.ndarray:

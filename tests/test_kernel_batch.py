@@ -236,6 +236,28 @@ def test_frame_ids_of_a_run_need_no_upload(warp_device):
     assert got[2].ptr == backend._frame_ids(run).ptr
 
 
+def test_cuda_memory_pool_keeps_what_a_take_frees():
+    """Warp's start raises each CUDA device's pool release threshold, so freed blocks stay mapped for
+    the next take; a higher threshold the caller set is kept."""
+    import warp as wp
+
+    if not wp.is_cuda_available():
+        pytest.skip("warp.is_cuda_available() is False: no CUDA device here")
+    stages.init_warp()
+    device = wp.get_device("cuda")
+    if not wp.is_mempool_enabled(device):
+        pytest.skip(f"{device} has no memory pool enabled")
+    keep = int(min(stages.POOL_KEEP_BYTES, stages.POOL_KEEP_SHARE * device.total_memory))
+    before = wp.get_mempool_release_threshold(device)
+    assert before >= keep
+    try:
+        wp.set_mempool_release_threshold(device, before + keep)
+        stages.keep_pool_memory(device)
+        assert wp.get_mempool_release_threshold(device) == before + keep
+    finally:
+        wp.set_mempool_release_threshold(device, before)
+
+
 def test_large_copies_split_over_threads_land_whole():
     """The copy out of a staging buffer is split by rows over threads when large (here 2 or more
     threads for 12 MB): every row lands, the row split uneven included."""
