@@ -244,7 +244,9 @@ class BlockCorrections:
     ----------
     n_blocks : int
     offsets, schur_offsets : (S B + 1,) int64
-    positions : (L,) int64 ; schur : (sum of k^2,) float64
+    positions : (L,) int64
+    schur : (sum of k^2,) float64, or a backend's vector left on its device with the inverses it came
+        from (:func:`changed_block_inverses`; ``np.asarray`` and indexing bring it to the host)
     """
 
     n_blocks: int
@@ -324,7 +326,8 @@ def changed_block_inverses(inverses, blocks: np.ndarray, positions: np.ndarray, 
     Parameters
     ----------
     inverses : (B, M, M) float array, or a backend's device-resident blocks with a
-        ``changed_block_inverses`` method doing the same where they are (only S then comes to the host)
+        ``changed_block_inverses`` method doing the same where they are (S then stays there, as
+        a vector ``np.asarray`` brings down)
     blocks : (n,) int ; sizes : (n,) int, >= 1
     positions : (n, K) int, K >= every size: the changed positions, ascending, then any padding
     release : (n, K) float, ``1 / d`` of each position (0: a lost row)

@@ -296,13 +296,15 @@ class DeviceInverses:
         device = self.array.device
         sizes = np.asarray(sizes, dtype=np.int64)
         starts = np.concatenate([[0], np.cumsum(sizes ** 2)])
+        # Through the page-locked ring: a pageable upload would wait for the device's queue (the
+        # take's inverses, which these read), and nothing here needs the host to wait.
         packed = local_fit.changed_block_inverses(
-            self.array, wp.array(_i32(blocks), dtype=wp.int32, device=device),
-            wp.array(_i32(positions), dtype=wp.int32, device=device),
-            wp.array(np.ascontiguousarray(release, dtype=np.float64), dtype=wp.float64, device=device),
-            wp.array(_i32(sizes), dtype=wp.int32, device=device),
-            wp.array(starts[:-1], dtype=wp.int64, device=device), int(starts[-1]))
-        return packed.numpy()
+            self.array, transfers.upload(_i32(blocks), wp.int32, device),
+            transfers.upload(_i32(positions), wp.int32, device),
+            transfers.upload(_f64(release), wp.float64, device),
+            transfers.upload(_i32(sizes), wp.int32, device),
+            transfers.upload(starts[:-1], wp.int64, device), int(starts[-1]))
+        return DevicePacked(packed)
 
     def _blocks(self) -> np.ndarray:
         """(B, M, M) on the host, brought down once."""
@@ -313,6 +315,38 @@ class DeviceInverses:
     def __array__(self, dtype=None, copy=None) -> np.ndarray:
         host = self._blocks() if self.host_shape is None else self._blocks().reshape(self.host_shape)
         return host if dtype is None else host.astype(dtype)
+
+
+class DevicePacked:
+    """A float64 vector left where it was computed (the packed S of a set's corrections, on the device
+    with the inverses they come from): the device's stages read :attr:`array` in place; the host's
+    ``np.asarray`` and indexing bring it down, once."""
+
+    def __init__(self, array: wp.array) -> None:
+        self.array = array
+        self._host = None
+
+    @property
+    def size(self) -> int:
+        return int(self.array.shape[0])
+
+    @property
+    def shape(self) -> tuple:
+        return (self.size,)
+
+    def __len__(self) -> int:
+        return self.size
+
+    def _values(self) -> np.ndarray:
+        if self._host is None:
+            self._host = self.array.numpy()
+        return self._host
+
+    def __getitem__(self, key):
+        return self._values()[key]
+
+    def __array__(self, dtype=None, copy=None) -> np.ndarray:
+        return self._values() if dtype is None else self._values().astype(dtype)
 
 
 class WarpStages:
@@ -583,20 +617,28 @@ class WarpStages:
 
     def _corrections(self, corrections) -> dict:
         """A :class:`lgi_gpu.fallback.local_fit.Downdates` on the device, uploaded once for both fit
-        stages (empty arrays padded to one entry)."""
+        stages (empty arrays padded to one entry): its integer arrays in one upload (views of it),
+        its S read in place where the device computed them."""
         key = (id(corrections), str(self.device))
         if key not in _RESIDENT:
-            def flat(array, dtype, wp_dtype):
-                array = np.ascontiguousarray(array, dtype=dtype)
-                return self._up_queued(array if array.size else np.zeros(1, dtype), wp_dtype)
+            parts = (corrections.global_, corrections.local)
+            integers = [np.ascontiguousarray(a, dtype=np.int64) for part in parts
+                        for a in (part.offsets, part.positions, part.schur_offsets)]
+            integers = [a if a.size else np.zeros(1, np.int64) for a in integers]
+            bounds = np.cumsum([0] + [a.size for a in integers])
+            together = self._up_queued(np.concatenate(integers), wp.int64)
+            views = [together[bounds[i]:bounds[i + 1]] for i in range(len(integers))]
 
-            def blocks(part):
-                return (flat(part.offsets, np.int64, wp.int64), flat(part.positions, np.int64, wp.int64),
-                        flat(part.schur_offsets, np.int64, wp.int64), flat(part.schur, np.float64, wp.float64),
-                        part.max_changed)
+            def schur(part):
+                if isinstance(part.schur, DevicePacked) and part.schur.size:   # computed here: read in place
+                    return part.schur.array
+                values = np.ascontiguousarray(part.schur, dtype=np.float64)
+                return self._up_queued(values if values.size else np.zeros(1), wp.float64)
 
+            blocks = [(views[3 * p], views[3 * p + 1], views[3 * p + 2], schur(part), part.max_changed)
+                      for p, part in enumerate(parts)]
             _RESIDENT[key] = {"row_present": self._up_queued(_i32(corrections.row_present), wp.int32),
-                              "global": blocks(corrections.global_), "local": blocks(corrections.local)}
+                              "global": blocks[0], "local": blocks[1]}
             weakref.finalize(corrections, _RESIDENT.pop, key, None)
         return _RESIDENT[key]
 

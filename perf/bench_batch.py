@@ -286,7 +286,10 @@ def main(argv=None) -> int:
     # mode a second context would be refused).
     if not args.no_serial:
         log(f"serial: {args.takes} takes x {args.frames} frames")
-        serial(index, take_sets[0][:1], work / "warm", settings)  # imports, Warp compile
+        # The index's stitching state (the re-weighting's, ~0.7 s), built before the takes as run_batch's
+        # driver builds it to ship it; then imports and Warp's compile on one take.
+        index.stitching()
+        serial(index, take_sets[0][:1], work / "warm", settings)
         seconds = min(serial(index, take_set, work / ("serial" if r == 1 else f"serial_set{r}"), settings)
                       for r, take_set in enumerate(take_sets) if r > 0)
         log(f"serial: {seconds:.2f} s, {frames / seconds:.0f} frames/s")

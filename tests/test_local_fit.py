@@ -685,7 +685,7 @@ def test_device_resident_inverses_give_the_hosts_corrections(warp_device, where,
     corrected on the host, equal to it."""
     import warp as wp
 
-    from lgi_gpu.kernels.stages import DeviceInverses
+    from lgi_gpu.kernels.stages import DeviceInverses, DevicePacked
 
     monkeypatch.setattr(DeviceInverses, "HOST_CORRECTIONS_BYTES", -1 if where == "device" else 1 << 30)
     monkeypatch.setattr(DeviceInverses, "HOST_SWEEP_WIDTH", 64 if where == "device" else 0)
@@ -719,6 +719,7 @@ def test_device_resident_inverses_give_the_hosts_corrections(warp_device, where,
     np.testing.assert_allclose(got.schur, want.schur, rtol=0, atol=1e-10 * np.abs(want.schur).max())
     if where == "device":
         assert device_inverses._host is None, "only the corrections came to the host"
+        assert isinstance(got.schur, DevicePacked), "S stays on the device, for its stages"
     else:
         np.testing.assert_array_equal(got.schur, want.schur)
 
