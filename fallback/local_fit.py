@@ -313,7 +313,8 @@ def block_corrections(inverses: np.ndarray, rows: np.ndarray, row_present: np.nd
     changed = np.flatnonzero(counts)
     sizes = counts[changed]
     at = offsets[changed][:, None] + np.minimum(np.arange(sizes.max(initial=0)), sizes[:, None] - 1)
-    schur = changed_block_inverses(inverses, changed % n_blocks, positions[at], release[at], sizes)
+    schur = (changed_block_inverses(inverses, changed % n_blocks, positions[at], release[at], sizes) if changed.size
+             else np.zeros(0))   # nothing changed: no call (a device's would wait for its queue)
     return BlockCorrections(n_blocks, offsets, positions, schur_offsets, schur)
 
 

@@ -338,8 +338,8 @@ class DevicePacked:
         return self.size
 
     def _values(self) -> np.ndarray:
-        if self._host is None:
-            self._host = self.array.numpy()
+        if self._host is None:   # empty: nothing to wait for
+            self._host = self.array.numpy() if self.size else np.zeros(0)
         return self._host
 
     def __getitem__(self, key):
