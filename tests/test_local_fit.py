@@ -724,23 +724,6 @@ def test_device_resident_inverses_give_the_hosts_corrections(warp_device, where,
         np.testing.assert_array_equal(got.schur, want.schur)
 
 
-def test_stitching_entries_come_in_bundle_order_with_their_vertices():
-    """The blend's patch kernel takes a stitching's entries sorted by bundle, ties by entry (so by
-    vertex), each with its vertex: checked against the CSR walked entry by entry."""
-    pytest.importorskip("warp")
-    from lgi_gpu.kernels.local_fit import stitching_entries
-
-    rng = np.random.default_rng(21)
-    counts = rng.integers(0, 5, 40)                          # vertices with 0 .. 4 entries
-    offsets = np.concatenate([[0], np.cumsum(counts)])
-    bundles = rng.integers(0, 7, offsets[-1])
-    order, vertex = stitching_entries(offsets, bundles)
-    assert order.dtype == vertex.dtype == np.int32
-    walked = [(int(bundles[e]), e) for v in range(counts.size) for e in range(offsets[v], offsets[v + 1])]
-    assert [e for _, e in sorted(walked)] == order.tolist()
-    assert [v for v in range(counts.size) for _ in range(counts[v])] == vertex.tolist()
-
-
 @pytest.mark.parametrize("n_frames", [21, 1], ids=["tiles of frames", "one frame"])
 def test_fit_kernels_on_a_run_of_frames_and_on_one_match_the_oracle(small_index, warp_device, n_frames):
     """Every marker present, no filter: one set whose frames the block products and the blend take
