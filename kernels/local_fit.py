@@ -20,11 +20,10 @@ from __future__ import annotations
 import threading
 from collections import OrderedDict
 
-import numpy as np
 import warp as wp
 
 __all__ = ["block_inverses", "changed_block_inverses", "corrected_products", "global_coefficients",
-           "local_coefficients", "blend_fit", "stitching_entries", "to_float32"]
+           "local_coefficients", "blend_fit", "to_float32"]
 
 
 @wp.kernel
@@ -403,56 +402,17 @@ def gather_blocks_t_kernel(alpha: wp.array3d(dtype=wp.float64), frames: wp.array
     out[b, m, i] = alpha[frames[wp.min(i, frames.shape[0] - 1)], b, m]
 
 
-PATCH_LANES = 32   # stitching entries one warp of the patch kernel takes: sorted by bundle, mostly of one
-
-
 @wp.kernel
-def blend_patches_kernel(cross: wp.array2d(dtype=wp.vec3d), rows: wp.array2d(dtype=wp.int32),
-                         alpha_t: wp.array3d(dtype=wp.float64), entry_order: wp.array(dtype=wp.int32),
-                         entry_vertex: wp.array(dtype=wp.int32), stitch_bundles: wp.array(dtype=wp.int32),
-                         stitch_weights: wp.array(dtype=wp.float64), patches: wp.array2d(dtype=wp.vec3d)):
-    # Thread (g, t, lane): stitching entry e = entry_order[g * LANES + lane] (vertex v, bundle b) in
-    # frames t * TILE .. (t + 1) * TILE: w_e sum_m alpha[f, b, m] cross[rows[b, m], v], its local
-    # geometry's part at v. Entries come sorted by bundle, so the lanes of a warp read one bundle's
-    # coefficients (one load serves them all) and the warps after it take the next tiles of the same
-    # entries, whose rows of ``cross`` are then still cached: each coefficient and each row of
-    # ``cross`` is read about once per take instead of once per vertex.
-    g, t, lane = wp.tid()
-    i = g * PATCH_LANES + lane
-    if i >= entry_order.shape[0]:
-        return
-    e = entry_order[i]
-    v = entry_vertex[e]
-    bundle = stitch_bundles[e]
-    weight = stitch_weights[e]
-    first = t * FRAME_TILE
-    lx = _frame_values()
-    ly = _frame_values()
-    lz = _frame_values()
-    for m in range(rows.shape[1]):
-        r = rows[bundle, m]
-        if r >= 0:
-            c = cross[r, v] * weight
-            a = _frame_values()
-            for u in range(FRAME_TILE):
-                a[u] = alpha_t[bundle, m, first + u]
-            lx += a * c[0]
-            ly += a * c[1]
-            lz += a * c[2]
-    for u in range(FRAME_TILE):
-        patches[e, first + u] = wp.vec3d(lx[u], ly[u], lz[u])
-
-
-@wp.kernel
-def blend_fit_kernel(cross: wp.array2d(dtype=wp.vec3d), beta_t: wp.array2d(dtype=wp.float64),
-                     patches: wp.array2d(dtype=wp.vec3d), n_frames: int, global_prior_sq: wp.float64,
-                     local_prior_sq: wp.float64, neutral: wp.array(dtype=wp.vec3d),
-                     stitch_offsets: wp.array(dtype=wp.int32), out: wp.array2d(dtype=wp.vec3d)):
-    # Thread (v, t): vertex v in frames t * TILE .. (t + 1) * TILE, its x, y, z sums one vector each:
-    # the global fit's geometry, then the local patches of its stitching entries (blend_patches_kernel),
-    # in the entries' order. Neighbouring threads take neighbouring tiles of one vertex: they read the
-    # same entries of ``cross`` (one load serves the warp), and the coefficients come frame-last
-    # (beta_t (3J, n), padded to whole tiles), as do the patches, so theirs are neighbours.
+def blend_fit_kernel(cross: wp.array2d(dtype=wp.vec3d), rows: wp.array2d(dtype=wp.int32),
+                     beta_t: wp.array2d(dtype=wp.float64), alpha_t: wp.array3d(dtype=wp.float64), n_frames: int,
+                     global_prior_sq: wp.float64, local_prior_sq: wp.float64,
+                     neutral: wp.array(dtype=wp.vec3d), stitch_offsets: wp.array(dtype=wp.int32),
+                     stitch_bundles: wp.array(dtype=wp.int32), stitch_weights: wp.array(dtype=wp.float64),
+                     out: wp.array2d(dtype=wp.vec3d)):
+    # Thread (v, t): vertex v in frames t * TILE .. (t + 1) * TILE, its x, y, z sums one vector each.
+    # Neighbouring threads take neighbouring tiles of one vertex: they read the same entries of
+    # ``cross`` (one load serves the warp) and walk the same stitching, and the coefficients come
+    # frame-last (beta_t (3J, n), alpha_t (J, M, n), padded to whole tiles), so theirs are neighbours.
     v, t = wp.tid()
     first = t * FRAME_TILE
     gx = _frame_values()
@@ -470,11 +430,18 @@ def blend_fit_kernel(cross: wp.array2d(dtype=wp.vec3d), beta_t: wp.array2d(dtype
     ly = _frame_values()
     lz = _frame_values()
     for e in range(stitch_offsets[v], stitch_offsets[v + 1]):
-        for u in range(FRAME_TILE):
-            p = patches[e, first + u]
-            lx[u] = lx[u] + p[0]
-            ly[u] = ly[u] + p[1]
-            lz[u] = lz[u] + p[2]
+        bundle = stitch_bundles[e]
+        weight = stitch_weights[e]
+        for m in range(rows.shape[1]):
+            r = rows[bundle, m]
+            if r >= 0:
+                c = cross[r, v] * weight
+                a = _frame_values()
+                for u in range(FRAME_TILE):
+                    a[u] = alpha_t[bundle, m, first + u]
+                lx += a * c[0]
+                ly += a * c[1]
+                lz += a * c[2]
     for u in range(FRAME_TILE):
         i = first + u
         if i < n_frames:
@@ -508,8 +475,7 @@ def blend_fit_frame_kernel(cross: wp.array2d(dtype=wp.vec3d), rows: wp.array2d(d
 
 def blend_fit(cross: wp.array, rows: wp.array, beta: wp.array, alpha: wp.array, frames: wp.array,
               global_prior: float, local_prior: float, neutral: wp.array, stitch_offsets: wp.array,
-              stitch_bundles: wp.array, stitch_weights: wp.array, entry_order: wp.array,
-              entry_vertex: wp.array) -> wp.array:
+              stitch_bundles: wp.array, stitch_weights: wp.array) -> wp.array:
     """The stitched dense meshes of the listed frames (those of one stitching).
 
     Parameters
@@ -521,9 +487,6 @@ def blend_fit(cross: wp.array, rows: wp.array, beta: wp.array, alpha: wp.array, 
         Rows of beta and alpha to blend (the coefficients stay where the fit stages left them).
     neutral : (V,) vec3d
     stitch_offsets : (V + 1,) int32 ; stitch_bundles : (W,) int32 ; stitch_weights : (W,) float64
-    entry_order, entry_vertex : (W,) int32
-        The stitching's entries sorted by bundle (stably), and each entry's vertex
-        (:func:`stitching_entries`); needed from FRAME_TILE frames on.
 
     Returns
     -------
@@ -545,25 +508,9 @@ def blend_fit(cross: wp.array, rows: wp.array, beta: wp.array, alpha: wp.array, 
     alpha_t = wp.empty((alpha.shape[1], alpha.shape[2], n_tiles * FRAME_TILE), dtype=wp.float64, device=device)
     wp.launch(gather_rows_t_kernel, dim=beta_t.shape, inputs=[beta, frames], outputs=[beta_t], device=device)
     wp.launch(gather_blocks_t_kernel, dim=alpha_t.shape, inputs=[alpha, frames], outputs=[alpha_t], device=device)
-    n_entries = stitch_bundles.shape[0]
-    patches = wp.empty((n_entries, n_tiles * FRAME_TILE), dtype=wp.vec3d, device=device)
-    if n_entries:
-        wp.launch(blend_patches_kernel, dim=(-(-n_entries // PATCH_LANES), n_tiles, PATCH_LANES),
-                  inputs=[cross, rows, alpha_t, entry_order, entry_vertex, stitch_bundles, stitch_weights],
-                  outputs=[patches], device=device)
     wp.launch(blend_fit_kernel, dim=(neutral.shape[0], n_tiles),
-              inputs=[cross, beta_t, patches, n_frames, *priors, neutral, stitch_offsets], outputs=[out],
-              device=device)
+              inputs=[cross, rows, beta_t, alpha_t, n_frames, *priors, *stitching], outputs=[out], device=device)
     return out
-
-
-def stitching_entries(stitch_offsets: np.ndarray, stitch_bundles: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """A stitching's entries in bundle order (stable: by vertex within a bundle) and each entry's
-    vertex, (W,) int32 each: the order :func:`blend_fit`'s patch kernel takes them in."""
-    offsets = np.asarray(stitch_offsets, dtype=np.int64)
-    order = np.argsort(np.asarray(stitch_bundles), kind="stable").astype(np.int32)
-    vertex = np.repeat(np.arange(offsets.size - 1, dtype=np.int32), np.diff(offsets))
-    return order, vertex
 
 
 @wp.kernel

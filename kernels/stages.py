@@ -725,17 +725,7 @@ class WarpStages:
             arrays["cross"], arrays["rows"], beta, alpha, self._frame_ids(frames), float(global_prior),
             float(local_prior), self._constant(neutral, wp.vec3d, _f64),
             self._constant(stitch_offsets, wp.int32, _i32), self._constant(stitch_bundles, wp.int32, _i32),
-            self._constant(stitch_weights, wp.float64, _f64), *self._stitching_entries(stitch_offsets, stitch_bundles))
-
-    def _stitching_entries(self, stitch_offsets, stitch_bundles) -> tuple:
-        """:func:`lgi_gpu.kernels.local_fit.stitching_entries` of a stitching on the device, once while it lives."""
-        key = (id(stitch_bundles), "entries", str(self.device))
-        cached = _CONSTANTS.get(key)
-        if cached is None:
-            order, vertex = local_fit.stitching_entries(stitch_offsets, stitch_bundles)
-            cached = _CONSTANTS[key] = (self._up(order, wp.int32), self._up(vertex, wp.int32))
-            weakref.finalize(stitch_bundles, _CONSTANTS.pop, key, None)
-        return cached
+            self._constant(stitch_weights, wp.float64, _f64))
 
 
     # The temporal filter ----------------------------------------------------------------------

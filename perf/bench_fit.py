@@ -103,9 +103,7 @@ def kernels_alone(backend_name, index, markers, repeat):
     neutral = wp.array(index.neutral.astype(np.float64), dtype=wp.vec3d, device=device)
     csr = (wp.array(index.stitch_offsets.astype(np.int32), dtype=wp.int32, device=device),
            wp.array(index.stitch_bundles.astype(np.int32), dtype=wp.int32, device=device),
-           wp.array(index.stitch_weights.astype(np.float64), dtype=wp.float64, device=device),
-           *(wp.array(a, dtype=wp.int32, device=device)
-             for a in kernels.stitching_entries(index.stitch_offsets, index.stitch_bundles)))
+           wp.array(index.stitch_weights.astype(np.float64), dtype=wp.float64, device=device))
 
     def run():
         beta = kernels.global_coefficients(g_d, all_rows, frame_op, row_present, none_missing, disp)
