@@ -129,6 +129,23 @@ def test_settings_and_fingerprints(small_index, monkeypatch):
         batch.BatchSettings(method="blendshape")
 
 
+def test_an_index_is_hashed_once_and_a_copy_with_other_params_has_its_own_fingerprint(small_index, monkeypatch):
+    """The index's fingerprint is kept per index object: asked again it is not recomputed; a
+    ``dataclasses.replace`` copy with other params (which shares the derived arrays) gets its own."""
+    import dataclasses
+
+    hashed = []
+    real = batch._index_fingerprint
+    monkeypatch.setattr(batch, "_index_fingerprint", lambda index: hashed.append(index) or real(index))
+    index = dataclasses.replace(small_index)
+    first = batch.index_fingerprint(index)
+    assert batch.index_fingerprint(index) == first and hashed == [index]
+    other = dataclasses.replace(index, params={**index.params, "weight_resolution": 3})
+    assert other._derived is index._derived          # what a cache kept with the derived arrays would share
+    assert batch.index_fingerprint(other) != first and len(hashed) == 2
+    assert first == real(small_index)                # the same fields, the same hash
+
+
 def test_output_names_and_globs(tmp_path):
     (tmp_path / "a").mkdir()
     (tmp_path / "b").mkdir()

@@ -65,6 +65,7 @@ import inspect
 import os
 import socket
 import time
+import weakref
 import zipfile
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field, fields, replace
@@ -310,13 +311,14 @@ def _check_out_dir(out_dir: Path) -> None:
 
 def index_fingerprint(index) -> str:
     """SHA-256 of every stored field of the index (what the solve reads); hashed once per index
-    object (an index is not changed in place) and kept with its derived arrays."""
-    if _FINGERPRINT_KEY not in index._derived:
-        index._derived[_FINGERPRINT_KEY] = _index_fingerprint(index)
-    return index._derived[_FINGERPRINT_KEY]
+    object (an index is not changed in place). Kept by the object itself, not with its derived
+    arrays: ``dataclasses.replace`` hands those to a copy with other params."""
+    if index not in _FINGERPRINTS:
+        _FINGERPRINTS[index] = _index_fingerprint(index)
+    return _FINGERPRINTS[index]
 
 
-_FINGERPRINT_KEY = "batch fingerprint"
+_FINGERPRINTS: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()   # index (by identity) -> its hash
 
 
 def _index_fingerprint(index) -> str:
@@ -461,8 +463,7 @@ def _worker_index(box):
         return index
     if (key, weight_method) not in _WORKER_INDEX:  # kept, so what its solves derive is derived once
         resolved = replace(index, params={**index.params, "weight_method": weight_method})
-        # The same arrays, so the same derived ones (not the fingerprint: its params differ).
-        resolved._derived.update({k: v for k, v in index._derived.items() if k != _FINGERPRINT_KEY})
+        resolved._derived.update(index._derived)  # the same arrays, so the same derived ones
         _WORKER_INDEX[key, weight_method] = resolved
     return _WORKER_INDEX[key, weight_method]
 
