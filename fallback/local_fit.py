@@ -308,41 +308,44 @@ def block_corrections(inverses: np.ndarray, rows: np.ndarray, row_present: np.nd
     counts = np.bincount(entry, minlength=n_sets * n_blocks)
     offsets = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
     schur_offsets = np.concatenate([[0], np.cumsum(counts ** 2)]).astype(np.int64)
-    # Every changed block in one call, its positions padded to the most any has (the padding repeats
-    # its last position and is not read): the S of the blocks in entry order are the whole of ``schur``.
+    # Every changed block in one call: their positions are the whole of ``positions`` (a block that
+    # changed nothing has none), so their S in entry order are the whole of ``schur``.
     changed = np.flatnonzero(counts)
-    sizes = counts[changed]
-    at = offsets[changed][:, None] + np.minimum(np.arange(sizes.max(initial=0)), sizes[:, None] - 1)
-    schur = (changed_block_inverses(inverses, changed % n_blocks, positions[at], release[at], sizes) if changed.size
+    schur = (changed_block_inverses(inverses, changed % n_blocks, positions, release,
+                                    np.append(offsets[changed], offsets[-1])) if changed.size
              else np.zeros(0))   # nothing changed: no call (a device's would wait for its queue)
     return BlockCorrections(n_blocks, offsets, positions, schur_offsets, schur)
 
 
 def changed_block_inverses(inverses, blocks: np.ndarray, positions: np.ndarray, release: np.ndarray,
-                           sizes: np.ndarray) -> np.ndarray:
-    """The S of :class:`BlockCorrections`, ``inv(H[c, c] + diag(release[i, :k]))`` with H
-    ``inverses[blocks[i]]``, k ``sizes[i]`` and c ``positions[i, :k]``, each k x k row-major, one
-    after the other: (sum of sizes^2,) float64.
+                           offsets: np.ndarray) -> np.ndarray:
+    """The S of :class:`BlockCorrections`, ``inv(H[c, c] + diag(release[s]))`` with H
+    ``inverses[blocks[i]]`` and c ``positions[s]``, s the slice ``offsets[i]:offsets[i + 1]`` (k of
+    them, k >= 1), each k x k row-major, one after the other: (sum of k^2,) float64.
 
     Parameters
     ----------
     inverses : (B, M, M) float array, or a backend's device-resident blocks with a
         ``changed_block_inverses`` method doing the same where they are (S then stays there, as
         a vector ``np.asarray`` brings down)
-    blocks : (n,) int ; sizes : (n,) int, >= 1
-    positions : (n, K) int, K >= every size: the changed positions, ascending, then any padding
-    release : (n, K) float, ``1 / d`` of each position (0: a lost row)
+    blocks : (n,) int
+    positions : (L,) int ; release : (L,) float
+        Each block's changed positions, ascending, and their ``1 / d`` (0: a lost row), one block
+        after the other
+    offsets : (n + 1,) int, ascending
     """
     if hasattr(inverses, "changed_block_inverses"):
-        return inverses.changed_block_inverses(blocks, positions, release, sizes)
-    inverses, sizes = np.asarray(inverses), np.asarray(sizes, dtype=np.int64)
+        return inverses.changed_block_inverses(blocks, positions, release, offsets)
+    inverses, offsets = np.asarray(inverses), np.asarray(offsets, dtype=np.int64)
+    sizes = np.diff(offsets)
     starts = np.concatenate([[0], np.cumsum(sizes ** 2)]).astype(np.int64)
     out = np.empty(starts[-1])
     for k in np.unique(sizes):   # blocks that changed as many positions are inverted as one stack
         same = np.flatnonzero(sizes == k)
-        c = positions[same, :k]
+        at = offsets[same][:, None] + np.arange(k)                                             # (n_k, k)
+        c = np.asarray(positions)[at]
         block = inverses[np.asarray(blocks)[same, None, None], c[:, :, None], c[:, None, :]]
-        block[:, np.arange(k), np.arange(k)] += release[same, :k]
+        block[:, np.arange(k), np.arange(k)] += np.asarray(release)[at]
         out[starts[same][:, None] + np.arange(k * k)] = np.linalg.inv(block).reshape(-1, k * k)
     return out
 

@@ -170,15 +170,16 @@ def block_product_kernel(inverses: wp.array3d(dtype=wp.float64), rows: wp.array2
 
 @wp.kernel
 def changed_blocks_kernel(inverses: wp.array3d(dtype=wp.float64), blocks: wp.array(dtype=wp.int32),
-                          positions: wp.array2d(dtype=wp.int32), release: wp.array2d(dtype=wp.float64),
-                          sizes: wp.array(dtype=wp.int32), out: wp.array3d(dtype=wp.float64)):
+                          positions: wp.array(dtype=wp.int32), release: wp.array(dtype=wp.float64),
+                          offsets: wp.array(dtype=wp.int64), out: wp.array3d(dtype=wp.float64)):
     i, a, c = wp.tid()
-    k = sizes[i]
+    start = offsets[i]
+    k = int(offsets[i + 1] - start)
     value = wp.float64(0.0)
     if a < k and c < k:
-        value = inverses[blocks[i], positions[i, a], positions[i, c]]
+        value = inverses[blocks[i], positions[start + wp.int64(a)], positions[start + wp.int64(c)]]
         if a == c:
-            value += release[i, a]
+            value += release[start + wp.int64(a)]
     out[i, a, c] = value
 
 
@@ -192,22 +193,24 @@ def pack_blocks_kernel(blocks: wp.array3d(dtype=wp.float64), sizes: wp.array(dty
 
 
 def changed_block_inverses(inverses: wp.array, blocks: wp.array, positions: wp.array, release: wp.array,
-                           sizes: wp.array, starts: wp.array, total: int) -> wp.array:
+                           offsets: wp.array, sizes: wp.array, starts: wp.array, width: int, total: int) -> wp.array:
     """(total,) float64 on the device: the S of every changed block one after the other, as
     :func:`lgi_gpu.fallback.local_fit.changed_block_inverses` has them (``inv(inverses[blocks[i]][c, c]
-    + diag(release[i, :k]))``, c ``positions[i, :k]``, k ``sizes[i]``, row-major from ``starts[i]``).
-    All blocks are gathered, padded to the widest, swept in one pass (a launch per position of the
-    widest, each block pivoting over its own size only) and packed where the inverses are.
+    + diag(release[s]))``, c ``positions[s]``, s ``offsets[i]:offsets[i + 1]``, row-major from
+    ``starts[i]``). All blocks are gathered, padded to the widest (``width`` positions), swept in one
+    pass (a launch per position of the widest, each block pivoting over its own size only) and
+    packed where the inverses are.
 
-    blocks, sizes : (n,) int32 ; positions : (n, K) int32 ; release : (n, K) float64 ; starts : (n,) int64
+    blocks, sizes : (n,) int32 ; positions : (L,) int32 ; release : (L,) float64 ; offsets : (n + 1,) int64 ;
+    starts : (n,) int64
     """
     device = inverses.device
     packed = wp.empty(total, dtype=wp.float64, device=device)
-    n, width = positions.shape
+    n = blocks.shape[0]
     if n == 0 or width == 0:
         return packed
     padded = wp.empty((n, width, width), dtype=wp.float64, device=device)
-    wp.launch(changed_blocks_kernel, dim=padded.shape, inputs=[inverses, blocks, positions, release, sizes],
+    wp.launch(changed_blocks_kernel, dim=padded.shape, inputs=[inverses, blocks, positions, release, offsets],
               outputs=[padded], device=device)
     _sweep(padded, sizes)
     wp.launch(pack_blocks_kernel, dim=padded.shape, inputs=[padded, sizes, starts], outputs=[packed], device=device)

@@ -287,23 +287,25 @@ class DeviceInverses:
         return self.array.device
 
     def changed_block_inverses(self, blocks: np.ndarray, positions: np.ndarray, release: np.ndarray,
-                               sizes: np.ndarray) -> np.ndarray:
+                               offsets: np.ndarray) -> np.ndarray:
         """As :func:`lgi_gpu.fallback.local_fit.changed_block_inverses`: gathered, inverted and packed
-        on the device in one pass, the packed S alone brought down (a take's sets read a few of the
-        ICT face's 47 MB); small blocks with wide changes on the host (``HOST_CORRECTIONS_BYTES``)."""
-        if self.array.capacity <= self.HOST_CORRECTIONS_BYTES and positions.shape[1] > self.HOST_SWEEP_WIDTH:
-            return fit_oracle.changed_block_inverses(self._blocks(), blocks, positions, release, sizes)
+        on the device in one pass, the packed S left there (:class:`DevicePacked`; a take's sets read
+        a few of the ICT face's 47 MB); small blocks with wide changes on the host
+        (``HOST_CORRECTIONS_BYTES``)."""
+        offsets = np.asarray(offsets, dtype=np.int64)
+        sizes = np.diff(offsets)
+        width = int(sizes.max(initial=0))
+        if self.array.capacity <= self.HOST_CORRECTIONS_BYTES and width > self.HOST_SWEEP_WIDTH:
+            return fit_oracle.changed_block_inverses(self._blocks(), blocks, positions, release, offsets)
         device = self.array.device
-        sizes = np.asarray(sizes, dtype=np.int64)
         starts = np.concatenate([[0], np.cumsum(sizes ** 2)])
         # Through the page-locked ring: a pageable upload would wait for the device's queue (the
         # take's inverses, which these read), and nothing here needs the host to wait.
         packed = local_fit.changed_block_inverses(
             self.array, transfers.upload(_i32(blocks), wp.int32, device),
-            transfers.upload(_i32(positions), wp.int32, device),
-            transfers.upload(_f64(release), wp.float64, device),
-            transfers.upload(_i32(sizes), wp.int32, device),
-            transfers.upload(starts[:-1], wp.int64, device), int(starts[-1]))
+            transfers.upload(_i32(positions), wp.int32, device), transfers.upload(_f64(release), wp.float64, device),
+            transfers.upload(offsets, wp.int64, device), transfers.upload(_i32(sizes), wp.int32, device),
+            transfers.upload(starts[:-1], wp.int64, device), width, int(starts[-1]))
         return DevicePacked(packed)
 
     def _blocks(self) -> np.ndarray:

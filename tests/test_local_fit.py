@@ -698,17 +698,17 @@ def test_device_resident_inverses_give_the_hosts_corrections(warp_device, where,
     rows[:, -2:] = -1                                                        # padded at the end
     device_inverses = DeviceInverses(wp.array(inverses, dtype=wp.float64, device=wp.get_device(warp_device)))
     blocks = rng.integers(0, n_blocks, 9)
-    sizes = rng.integers(1, 6, blocks.size)       # blocks of several sizes in one call, padded to the widest
-    positions = np.stack([np.concatenate([np.sort(rng.choice(width - 2, k, replace=False)),
-                                          rng.integers(0, width, 5 - k)]) for k in sizes])
+    sizes = rng.integers(1, 6, blocks.size)       # blocks of several sizes in one call (padded on the device)
+    offsets = np.concatenate([[0], np.cumsum(sizes)])
+    positions = np.concatenate([np.sort(rng.choice(width - 2, k, replace=False)) for k in sizes])
     release = np.where(rng.random(positions.shape) < 0.5, 0.0, rng.uniform(0.5, 5.0, positions.shape))
-    want = local_fit.changed_block_inverses(inverses, blocks, positions, release, sizes)
-    got = local_fit.changed_block_inverses(device_inverses, blocks, positions, release, sizes)
-    assert got.shape == want.shape == ((sizes ** 2).sum(),)
+    want = local_fit.changed_block_inverses(inverses, blocks, positions, release, offsets)
+    got = local_fit.changed_block_inverses(device_inverses, blocks, positions, release, offsets)
+    assert np.shape(got) == want.shape == ((sizes ** 2).sum(),)
     np.testing.assert_allclose(got, want, rtol=0, atol=1e-10 * np.abs(want).max())
-    first = inverses[blocks[0]][np.ix_(positions[0, :sizes[0]], positions[0, :sizes[0]])]
+    first = inverses[blocks[0]][np.ix_(positions[:sizes[0]], positions[:sizes[0]])]
     np.testing.assert_allclose(want[:sizes[0] ** 2].reshape(sizes[0], sizes[0]),
-                               np.linalg.inv(first + np.diag(release[0, :sizes[0]])), rtol=1e-12)
+                               np.linalg.inv(first + np.diag(release[:sizes[0]])), rtol=1e-12)
     row_present = rng.random((4, n_rows)) > 0.3
     added = np.where(row_present & (rng.random((4, n_rows)) < 0.3), rng.uniform(0.1, 1.0, (4, n_rows)), 0.0)
     got = local_fit.block_corrections(device_inverses, rows, row_present, added)
