@@ -294,7 +294,9 @@ def distinct_rows(rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     # np.unique(axis=0)'s order (rows sorted lexicographically), by one lexsort of the runs' rows:
     # np.unique compares them as structured records, ~30x slower on a take's hundreds of sets.
     run_rows = rows[starts]
-    order = np.lexsort(run_rows.T[::-1])
+    # Columns equal in every run decide no comparison: sorting by the others gives the same order.
+    varying = np.flatnonzero((run_rows != run_rows[:1]).any(axis=0))
+    order = np.lexsort(run_rows[:, varying].T[::-1])
     ordered = run_rows[order]
     first = np.concatenate([[True], (ordered[1:] != ordered[:-1]).any(axis=1)])
     of_run = np.empty(starts.size, dtype=np.int64)
