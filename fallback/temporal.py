@@ -327,14 +327,10 @@ def filter_markers(markers: np.ndarray, noise_variance: np.ndarray, fps: float, 
     smoothed = smoothed.reshape(n_frames, n_markers, 3)
     smoothed[missing] = np.nan
 
-    any_missing = missing.any()
-
     def over_present_frames(sample_variance):
         """(J, 3): the median over each marker's present frames; a marker never seen keeps its noise."""
         median = noise.copy()
-        if not any_missing:
-            median[...] = nan_median(sample_variance.reshape(n_frames, -1)).reshape(median.shape)
-        elif seen.any():
+        if seen.any():
             median[seen] = nan_median(np.where(missing[..., None], np.nan, sample_variance)[:, seen])
         return median
 

@@ -171,10 +171,13 @@ def block_product_kernel(inverses: wp.array3d(dtype=wp.float64), rows: wp.array2
 @wp.kernel
 def changed_blocks_kernel(inverses: wp.array3d(dtype=wp.float64), blocks: wp.array(dtype=wp.int32),
                           positions: wp.array(dtype=wp.int32), release: wp.array(dtype=wp.float64),
-                          offsets: wp.array(dtype=wp.int64), out: wp.array3d(dtype=wp.float64)):
+                          offsets: wp.array(dtype=wp.int64), out: wp.array3d(dtype=wp.float64),
+                          sizes: wp.array(dtype=wp.int32)):
     i, a, c = wp.tid()
     start = offsets[i]
     k = int(offsets[i + 1] - start)
+    if a == 0 and c == 0:
+        sizes[i] = k   # for the sweep and the packing, which follow in the stream
     value = wp.float64(0.0)
     if a < k and c < k:
         value = inverses[blocks[i], positions[start + wp.int64(a)], positions[start + wp.int64(c)]]
@@ -193,7 +196,7 @@ def pack_blocks_kernel(blocks: wp.array3d(dtype=wp.float64), sizes: wp.array(dty
 
 
 def changed_block_inverses(inverses: wp.array, blocks: wp.array, positions: wp.array, release: wp.array,
-                           offsets: wp.array, sizes: wp.array, starts: wp.array, width: int, total: int) -> wp.array:
+                           offsets: wp.array, starts: wp.array, width: int, total: int) -> wp.array:
     """(total,) float64 on the device: the S of every changed block one after the other, as
     :func:`lgi_gpu.fallback.local_fit.changed_block_inverses` has them (``inv(inverses[blocks[i]][c, c]
     + diag(release[s]))``, c ``positions[s]``, s ``offsets[i]:offsets[i + 1]``, row-major from
@@ -201,7 +204,7 @@ def changed_block_inverses(inverses: wp.array, blocks: wp.array, positions: wp.a
     pass (a launch per position of the widest, each block pivoting over its own size only) and
     packed where the inverses are.
 
-    blocks, sizes : (n,) int32 ; positions : (L,) int32 ; release : (L,) float64 ; offsets : (n + 1,) int64 ;
+    blocks : (n,) int32 ; positions : (L,) int32 ; release : (L,) float64 ; offsets : (n + 1,) int64 ;
     starts : (n,) int64
     """
     device = inverses.device
@@ -210,8 +213,9 @@ def changed_block_inverses(inverses: wp.array, blocks: wp.array, positions: wp.a
     if n == 0 or width == 0:
         return packed
     padded = wp.empty((n, width, width), dtype=wp.float64, device=device)
+    sizes = wp.empty(n, dtype=wp.int32, device=device)
     wp.launch(changed_blocks_kernel, dim=padded.shape, inputs=[inverses, blocks, positions, release, offsets],
-              outputs=[padded], device=device)
+              outputs=[padded, sizes], device=device)
     _sweep(padded, sizes)
     wp.launch(pack_blocks_kernel, dim=padded.shape, inputs=[padded, sizes, starts], outputs=[packed], device=device)
     return packed

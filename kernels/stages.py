@@ -264,18 +264,10 @@ MEDIAN_ON_DEVICE_FRAMES = 4096
 MEDIAN_ON_CPU_FRAMES = 128
 
 
-class DeviceInverses:
-    """(B, M, M) float64 inverse blocks resident on a Warp device, as a stage returns them. The
-    host's corrections of each set invert a few entries of them (:meth:`changed_block_inverses`);
-    ``np.asarray`` brings them all to the host (once; the host copy is kept), in ``host_shape`` when
-    given (the global inverse, one (1, 3J, 3J) block on the device, is (3J, 3J) on the host)."""
-
-    # Blocks up to this many bytes whose sets change more than HOST_SWEEP_WIDTH positions come down
-    # once for their corrections, which the host's LAPACK then inverts in stacks: the device's sweep
-    # takes a launch per position of the widest (the global inverse, 1.6 MB on the ICT face, has sets
-    # that change up to 3J). Narrower ones, and larger blocks (the local ones, 47 MB), stay there.
-    HOST_CORRECTIONS_BYTES = 4 << 20
-    HOST_SWEEP_WIDTH = 64
+class _OnDevice:
+    """A float64 array left on its Warp device, as a stage returns it: the device's stages read
+    :attr:`array` in place; ``np.asarray`` (and indexing) bring it to the host once (the host copy
+    is kept), in ``host_shape`` when given."""
 
     def __init__(self, array: wp.array, host_shape: tuple | None = None) -> None:
         self.array = array
@@ -286,8 +278,31 @@ class DeviceInverses:
     def device(self):
         return self.array.device
 
+    def _blocks(self) -> np.ndarray:
+        """The array on the host, in the device's shape, brought down once."""
+        if self._host is None:
+            self._host = self.array.numpy()
+        return self._host
+
+    def __array__(self, dtype=None, copy=None) -> np.ndarray:
+        host = self._blocks() if self.host_shape is None else self._blocks().reshape(self.host_shape)
+        return host if dtype is None else host.astype(dtype)
+
+
+class DeviceInverses(_OnDevice):
+    """(B, M, M) float64 inverse blocks resident on a Warp device, as a stage returns them. The
+    host's corrections of each set invert a few entries of them (:meth:`changed_block_inverses`);
+    the global inverse, one (1, 3J, 3J) block on the device, is (3J, 3J) on the host (``host_shape``)."""
+
+    # Blocks up to this many bytes whose sets change more than HOST_SWEEP_WIDTH positions come down
+    # once for their corrections, which the host's LAPACK then inverts in stacks: the device's sweep
+    # takes a launch per position of the widest (the global inverse, 1.6 MB on the ICT face, has sets
+    # that change up to 3J). Narrower ones, and larger blocks (the local ones, 47 MB), stay there.
+    HOST_CORRECTIONS_BYTES = 4 << 20
+    HOST_SWEEP_WIDTH = 64
+
     def changed_block_inverses(self, blocks: np.ndarray, positions: np.ndarray, release: np.ndarray,
-                               offsets: np.ndarray) -> np.ndarray:
+                               offsets: np.ndarray):
         """As :func:`lgi_gpu.fallback.local_fit.changed_block_inverses`: gathered, inverted and packed
         on the device in one pass, the packed S left there (:class:`DevicePacked`; a take's sets read
         a few of the ICT face's 47 MB); small blocks with wide changes on the host
@@ -304,29 +319,14 @@ class DeviceInverses:
         packed = local_fit.changed_block_inverses(
             self.array, transfers.upload(_i32(blocks), wp.int32, device),
             transfers.upload(_i32(positions), wp.int32, device), transfers.upload(_f64(release), wp.float64, device),
-            transfers.upload(offsets, wp.int64, device), transfers.upload(_i32(sizes), wp.int32, device),
-            transfers.upload(starts[:-1], wp.int64, device), width, int(starts[-1]))
+            transfers.upload(offsets, wp.int64, device), transfers.upload(starts[:-1], wp.int64, device), width,
+            int(starts[-1]))
         return DevicePacked(packed)
 
-    def _blocks(self) -> np.ndarray:
-        """(B, M, M) on the host, brought down once."""
-        if self._host is None:
-            self._host = self.array.numpy()
-        return self._host
 
-    def __array__(self, dtype=None, copy=None) -> np.ndarray:
-        host = self._blocks() if self.host_shape is None else self._blocks().reshape(self.host_shape)
-        return host if dtype is None else host.astype(dtype)
-
-
-class DevicePacked:
+class DevicePacked(_OnDevice):
     """A float64 vector left where it was computed (the packed S of a set's corrections, on the device
-    with the inverses they come from): the device's stages read :attr:`array` in place; the host's
-    ``np.asarray`` and indexing bring it down, once."""
-
-    def __init__(self, array: wp.array) -> None:
-        self.array = array
-        self._host = None
+    with the inverses they come from); indexing reads the host copy."""
 
     @property
     def size(self) -> int:
@@ -339,16 +339,8 @@ class DevicePacked:
     def __len__(self) -> int:
         return self.size
 
-    def _values(self) -> np.ndarray:
-        if self._host is None:   # empty: nothing to wait for
-            self._host = self.array.numpy() if self.size else np.zeros(0)
-        return self._host
-
     def __getitem__(self, key):
-        return self._values()[key]
-
-    def __array__(self, dtype=None, copy=None) -> np.ndarray:
-        return self._values() if dtype is None else self._values().astype(dtype)
+        return self._blocks()[key]
 
 
 class WarpStages:
@@ -455,9 +447,8 @@ class WarpStages:
         if out is None:
             if not (self.device.is_cuda and array.is_contiguous and array.size):
                 return array.numpy()
-            scalar = getattr(array.dtype, "_wp_scalar_type_", array.dtype)
             out = np.empty(tuple(array.shape) + tuple(getattr(array.dtype, "_shape_", ())),
-                           dtype=wp.dtype_to_numpy(scalar))
+                           dtype=transfers.scalar_dtype(array.dtype))
         return self._into(array, out, wait=True)
 
     def start_to_host(self, array, out: np.ndarray):
@@ -632,7 +623,7 @@ class WarpStages:
             views = [together[bounds[i]:bounds[i + 1]] for i in range(len(integers))]
 
             def schur(part):
-                if isinstance(part.schur, DevicePacked) and part.schur.size:   # computed here: read in place
+                if isinstance(part.schur, DevicePacked):   # computed here: read in place
                     return part.schur.array
                 values = np.ascontiguousarray(part.schur, dtype=np.float64)
                 return self._up_queued(values if values.size else np.zeros(1), wp.float64)

@@ -17,7 +17,7 @@ import numpy as np
 import warp as wp
 
 __all__ = ["STAGING_BYTES", "UPLOAD_RING_BYTES", "Staging", "UploadRing", "copy_rows", "download", "same_layout",
-           "upload"]
+           "scalar_dtype", "upload"]
 
 
 # Device-to-host copies of results go through two page-locked host buffers of about this many
@@ -49,10 +49,15 @@ def copy_rows(out: np.ndarray, source: np.ndarray) -> None:
                            range(n_threads)))
 
 
+def scalar_dtype(dtype) -> np.dtype:
+    """The NumPy scalar type of a Warp dtype (of its components for a vector type)."""
+    return np.dtype(wp.dtype_to_numpy(getattr(dtype, "_wp_scalar_type_", dtype)))
+
+
 def same_layout(array: wp.array, out: np.ndarray) -> bool:
     """Whether contiguous ``array`` and C-contiguous ``out`` hold the same rows of the same scalars,
     a row fitting a staging buffer."""
-    scalar = np.dtype(wp.dtype_to_numpy(getattr(array.dtype, "_wp_scalar_type_", array.dtype)))
+    scalar = scalar_dtype(array.dtype)
     return (array.is_contiguous and out.flags.c_contiguous and out.dtype == scalar and out.ndim >= array.ndim
             and out.shape[:array.ndim] == tuple(array.shape)
             and out.size * out.itemsize == array.size * wp.types.type_size_in_bytes(array.dtype)
@@ -186,7 +191,7 @@ def upload(array, dtype, device) -> wp.array:
     array = np.asarray(array)
     if not device.is_cuda or array.nbytes == 0 or array.nbytes > UPLOAD_RING_BYTES // 4:
         return wp.array(array, dtype=dtype, device=device)
-    scalar = np.dtype(wp.dtype_to_numpy(getattr(dtype, "_wp_scalar_type_", dtype)))
+    scalar = scalar_dtype(dtype)
     if array.dtype != scalar:
         array = array.astype(scalar)
     return UploadRing.of(device).upload(array, dtype, device)

@@ -25,8 +25,11 @@ for step in "$@"; do
   esac
 done
 # The package layout without a build step: kernels/ and fallback/ inside lgi_gpu, as installed.
-rm -rf /tmp/pkg && mkdir -p /tmp/pkg/lgi_gpu && ln -sf "$PWD"/lgi_gpu/* /tmp/pkg/lgi_gpu/ \
-  && ln -sfn "$PWD/kernels" /tmp/pkg/lgi_gpu/kernels && ln -sfn "$PWD/fallback" /tmp/pkg/lgi_gpu/fallback
+package_layout() {
+  rm -rf /tmp/pkg && mkdir -p /tmp/pkg/lgi_gpu && ln -sf "$PWD"/lgi_gpu/* /tmp/pkg/lgi_gpu/ \
+    && ln -sfn "$PWD/kernels" /tmp/pkg/lgi_gpu/kernels && ln -sfn "$PWD/fallback" /tmp/pkg/lgi_gpu/fallback
+}
+package_layout
 export PYTHONPATH=/tmp/warp:/tmp/site:/tmp/pkg PYTHONUNBUFFERED=1
 nvidia-smi -L | tee "$out/gpu.txt"
 for step in "$@"; do
@@ -46,9 +49,7 @@ for step in "$@"; do
           (cd "$base" && OUT="$out/base" SHAPES="${SHAPES:-1000}" BACKENDS_S="${BACKENDS_S:-200}" \
              bash perf/device_fit.sh ${BASE_STEPS:-backends} >/dev/null 2>&1)
           grep -h -e "warp-cuda:" -e "clean-take rate" "$out"/base/bench_*.txt | cut -c1-300
-          # The package layout of this checkout again, for the steps after this one.
-          rm -rf /tmp/pkg && mkdir -p /tmp/pkg/lgi_gpu && ln -sf "$PWD"/lgi_gpu/* /tmp/pkg/lgi_gpu/ \
-            && ln -sfn "$PWD/kernels" /tmp/pkg/lgi_gpu/kernels && ln -sfn "$PWD/fallback" /tmp/pkg/lgi_gpu/fallback ;;
+          package_layout ;;   # this checkout's again, for the steps after this one
     levers) shapes=${SHAPES:-1000}
             timeout "${LEVERS_S:-200}" python3 -P perf/bench_levers.py --shapes "${shapes%%,*}" --frames "${FRAMES:-1000}" \
               --cache-dir /tmp/lgi_bench 2>&1 | tee "$out/bench_levers.txt" | tail -12 ;;

@@ -11,10 +11,10 @@ upload (:meth:`SolveStages.upload_take`) and one download (:meth:`SolveStages.to
 results and of each blended chunk). Which backend-native form a container field has is the
 backend's business; the driver only hands the containers from one stage to the next.
 
-The neighbourhood fit's coefficients stay native from stage to stage; its all-present local inverses
-are native too (the global one and the bookkeeping of each set's corrections are host float64; the
-corrections' small inverses are computed where the local inverses are), and the filter's motion
-search (:mod:`lgi_gpu.fallback.temporal`) calls its chains stage from the host.
+The neighbourhood fit's coefficients stay native from stage to stage; its all-present local and
+global inverses are native too (the bookkeeping of each set's corrections is host float64; their
+small inverses are computed where the all-present ones are), and the noise estimate's motion search
+(:mod:`lgi_gpu.fallback.temporal`) calls its chains stage from the host.
 """
 
 from __future__ import annotations
@@ -320,7 +320,8 @@ class SolveStages(Protocol):
 
     def chain_log_likelihood(self, z: np.ndarray, variance: np.ndarray, q: np.ndarray, dt: float) -> np.ndarray:
         """Each chain's Kalman log-likelihood (:func:`lgi_gpu.fallback.temporal.chain_log_likelihood`):
-        z (F, C), variance (C,), q (G C,), G candidate densities of every column; returns (G C,)."""
+        z (F, C), variance (C,) or one per chain (G C,), q (G C,), G candidate densities of every column;
+        returns (G C,)."""
 
     def smooth_chains(self, z: np.ndarray, variance: np.ndarray, q: np.ndarray, dt: float):
         """Kalman filter and RTS smoother per chain (:func:`lgi_gpu.fallback.temporal.smooth_chains`)."""
