@@ -64,6 +64,7 @@ __all__ = [
     "global_coefficients",
     "local_coefficients",
     "blend_fit",
+    "bundle_residual",
     "bundle_rows",
 ]
 
@@ -559,3 +560,25 @@ def _blend_frame_by_frame(model, beta, alpha, global_prior, local_prior, neutral
         coefficients = global_prior ** 2 * beta[f][None] + local_prior ** 2 * (stitch @ scattered)  # (V, 3J)
         dense[f] = neutral + np.einsum("vcr,vr->vc", model.cross, coefficients)
     return dense
+
+
+def bundle_residual(vertices: np.ndarray, triangles: np.ndarray, barycentric: np.ndarray,
+                    markers: np.ndarray) -> np.ndarray:
+    """Each present marker minus its bundle's point on the meshes: the solve's bundle residual.
+
+    Parameters
+    ----------
+    vertices : (F, V, 3) float array
+    triangles : (J, 3) int array ; barycentric : (J, 3) float array
+        Each bundle's triangle on the mesh and its barycentric point there.
+    markers : (F, J, 3) float array
+        NaN marks a missing marker.
+
+    Returns
+    -------
+    (F, J, 3) float64, zero where the marker is missing
+    """
+    vertices = np.asarray(vertices, dtype=np.float64)
+    points = np.einsum("fjkc,jk->fjc", vertices[:, triangles], np.asarray(barycentric, dtype=np.float64))
+    present = ~np.isnan(markers).any(axis=2)
+    return np.where(present[..., None], markers - points, 0.0)

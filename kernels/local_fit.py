@@ -23,7 +23,7 @@ from collections import OrderedDict
 import warp as wp
 
 __all__ = ["block_inverses", "changed_block_inverses", "corrected_products", "global_coefficients",
-           "local_coefficients", "blend_fit", "to_float32"]
+           "local_coefficients", "blend_fit", "bundle_residual", "to_float32"]
 
 
 @wp.kernel
@@ -517,6 +517,48 @@ def blend_fit(cross: wp.array, rows: wp.array, beta: wp.array, alpha: wp.array, 
     wp.launch(gather_blocks_t_kernel, dim=alpha_t.shape, inputs=[alpha, frames], outputs=[alpha_t], device=device)
     wp.launch(blend_fit_kernel, dim=(neutral.shape[0], n_tiles),
               inputs=[cross, rows, beta_t, alpha_t, n_frames, *priors, *stitching], outputs=[out], device=device)
+    return out
+
+
+@wp.kernel
+def bundle_residual_kernel(meshes: wp.array2d(dtype=wp.vec3d), triangles: wp.array2d(dtype=wp.int32),
+                           barycentric: wp.array2d(dtype=wp.float64), markers: wp.array2d(dtype=wp.vec3d),
+                           as_float32: int, out: wp.array2d(dtype=wp.vec3d)):
+    i, j = wp.tid()
+    marker = markers[i, j]
+    if wp.isnan(marker[0]) or wp.isnan(marker[1]) or wp.isnan(marker[2]):
+        out[i, j] = wp.vec3d(wp.float64(0.0), wp.float64(0.0), wp.float64(0.0))
+        return
+    point = wp.vec3d(wp.float64(0.0), wp.float64(0.0), wp.float64(0.0))
+    for k in range(3):
+        vertex = meshes[i, triangles[j, k]]
+        if as_float32 != 0:   # the vertex as the result holds it (to_float32_kernel's rounding)
+            vertex = wp.vec3d(wp.vec3f(vertex))
+        point += barycentric[j, k] * vertex
+    out[i, j] = marker - point
+
+
+def bundle_residual(meshes: wp.array, triangles: wp.array, barycentric: wp.array, markers: wp.array,
+                    as_float32: bool) -> wp.array:
+    """:func:`lgi_gpu.fallback.local_fit.bundle_residual` on the device, before the meshes come down.
+
+    Parameters
+    ----------
+    meshes : (n, V) vec3d
+    triangles : (J, 3) int32 ; barycentric : (J, 3) float64
+    markers : (n, J) vec3d, NaN where missing
+    as_float32 : bool
+        Measure on the vertices rounded to float32, as :func:`to_float32` brings them down.
+
+    Returns
+    -------
+    (n, J) vec3d, zero where the marker is missing
+    """
+    out = wp.empty(markers.shape, dtype=wp.vec3d, device=meshes.device)
+    if markers.size:
+        wp.launch(bundle_residual_kernel, dim=markers.shape,
+                  inputs=[meshes, triangles, barycentric, markers, int(bool(as_float32))], outputs=[out],
+                  device=meshes.device)
     return out
 
 

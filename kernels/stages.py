@@ -27,6 +27,7 @@ import numpy as np
 import warp as wp
 from tqdm.auto import tqdm
 
+from lgi_gpu.core.model import missing_markers
 from lgi_gpu.core.stages import Candidates, Costs, HullCandidates, LocalGeometry, PaperChoice, Spanned, TakePairs
 from lgi_gpu.fallback import local_fit as fit_oracle
 from lgi_gpu.fallback import temporal as fallback_temporal
@@ -720,6 +721,13 @@ class WarpStages:
             self._constant(stitch_offsets, wp.int32, _i32), self._constant(stitch_bundles, wp.int32, _i32),
             self._constant(stitch_weights, wp.float64, _f64))
 
+    def bundle_residual(self, meshes, triangles, barycentric, markers) -> wp.array:
+        """See :meth:`lgi_gpu.core.stages.SolveStages.bundle_residual`: on the device, from the meshes
+        before they are rounded, each vertex rounded as it comes down."""
+        return local_fit.bundle_residual(meshes, self._constant(triangles, wp.int32, _i32),
+                                         self._constant(barycentric, wp.float64, _f64),
+                                         self._up(np.ascontiguousarray(markers, dtype=np.float64), wp.vec3d),
+                                         as_float32=np.dtype(self.vertex_dtype) == np.float32)
 
     # The temporal filter ----------------------------------------------------------------------
     def _chains(self, z, variance, q):
@@ -810,7 +818,7 @@ class WarpStages:
         zeros = wp.zeros((n_frames, pairs.shape[0]), dtype=wp.float64, device=self.device)
         _, measured, _ = temporal.smooth_chains(zeros, self._up(pairs[:, 0], wp.float64),
                                                 self._up(pairs[:, 1], wp.float64), dt, start_variance(noise.ravel()))
-        missing = np.isnan(markers).any(axis=2)
+        missing = missing_markers(markers)
         seen = (~missing).any(axis=0)
         missing_d, seen_d = self._up(_i32(missing), wp.int32), self._up(_i32(seen), wp.int32)
         estimated, frame_variance, completed = (self._empty(shape, wp.float64) for _ in range(3))

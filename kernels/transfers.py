@@ -16,7 +16,7 @@ from concurrent.futures import ThreadPoolExecutor
 import numpy as np
 import warp as wp
 
-__all__ = ["STAGING_BYTES", "UPLOAD_RING_BYTES", "Staging", "UploadRing", "copy_rows", "download", "same_layout",
+__all__ = ["SMALL_STAGING_BYTES", "STAGING_BYTES", "UPLOAD_RING_BYTES", "Staging", "UploadRing", "copy_rows", "download", "same_layout",
            "scalar_dtype", "upload"]
 
 
@@ -26,12 +26,15 @@ __all__ = ["STAGING_BYTES", "UPLOAD_RING_BYTES", "Staging", "UploadRing", "copy_
 # memory goes through the driver's own staging (~30 ms for the same). A buffer holds a fit blend
 # chunk whole (256 ICT frames, 29 MB), so one chunk can come down while the next one's kernels run.
 STAGING_BYTES = 32 << 20
+# Downloads of up to this many bytes (a chunk's bundle residual, a take's small results) go through
+# a pair of buffers of their own, so they never hold a mesh buffer the next chunk's meshes wait for.
+SMALL_STAGING_BYTES = 4 << 20
 # From the buffer into the result, in this many threads at most: the result is new memory, whose
 # first touch (a page fault per page) costs more than the copy itself (113 MB: 26 ms in one thread,
 # 4.6 ms in eight, on the H100 machine's host).
 COPY_THREADS = 8
 COPY_THREAD_BYTES = 4 << 20   # the least a thread is given: below, threads cost more than they save
-_STAGING: dict = {}   # device -> Staging
+_STAGING: dict = {}   # (device, buffer bytes) -> Staging
 _COPY_POOL: list = []
 
 
@@ -79,11 +82,9 @@ class Staging:
 
     @classmethod
     def of(cls, device, n_bytes: int) -> "Staging":
-        staging = _STAGING.get(str(device))
-        if staging is None or staging.n_bytes != n_bytes:
-            if staging is not None:
-                staging.finish_all()
-            staging = _STAGING[str(device)] = cls(device, n_bytes)
+        staging = _STAGING.get((str(device), n_bytes))
+        if staging is None:
+            staging = _STAGING[(str(device), n_bytes)] = cls(device, n_bytes)
         return staging
 
     def _fill(self, array: wp.array, out: np.ndarray, start: int, stop: int):
@@ -203,5 +204,7 @@ def download(array: wp.array, out: np.ndarray, staging_bytes: int = STAGING_BYTE
     function that waits for it and returns ``out``."""
     if array.shape[0] == 0:
         return out if wait else (lambda: out)
+    if out.nbytes <= SMALL_STAGING_BYTES < staging_bytes:
+        staging_bytes = SMALL_STAGING_BYTES
     finish = Staging.of(array.device, staging_bytes).start(array, out)
     return finish() if wait else finish

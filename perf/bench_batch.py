@@ -22,8 +22,8 @@ Rows:
   process (no Ray), each output written by the batch's writer on a thread while the next take
   solves, as ``lgi batch``'s driver writes them: the baseline. It runs after the Ray rows, so this process
   holds no CUDA context while the workers start, as with ``lgi batch``, whose driver never solves.
-* ``serial, clean takes``: the same, on the same frames with the same noise and no marker missing:
-  the rate the with-gaps row is compared with (printed under the table as a ratio).
+  Its clean column: the same, on the same frames with the same noise and no marker missing, the
+  rate the with-gaps one is compared with (also printed under the table as a ratio).
 * ``ray, N GPU`` (``--gpus``, warp-cuda): a local Ray with N GPUs and N CPUs, one worker per GPU
   (each task asks one GPU, Ray pins it through CUDA_VISIBLE_DEVICES); beside it the scaling
   efficiency (rate / (N x the 1-GPU rate)) and whether every output equals the 1-GPU batch's.
@@ -32,7 +32,9 @@ Rows:
   processes start, fetch the index, build its derived arrays, Warp compiles) is reported apart;
   the row's rates are from the following ``--repeat`` batches (warm workers), the fastest of
   them, each on a take set of its own (other frames, other noise and gaps: nothing of the
-  batch before is cached). Ray's start is not counted.
+  batch before is cached), then as many of the same frames clean (its clean column). Ray's start
+  is not counted. Several workers on one GPU: ``--workers N --gpus-per-task 1/N`` (each task asks
+  that share of the GPU, so N solve at once).
 
 Wall-clock rates are only as good as the machine is quiet: the load average is printed with the
 table. The serial baseline runs NumPy with its default threads; Ray workers get one thread per
@@ -268,8 +270,12 @@ def main(argv=None) -> int:
                                  settings=settings, log=None)
                  for r, take_set in enumerate(take_sets) if r > 0]
         warm = min(warms, key=lambda r: r.seconds)
+        # The same frames with nothing missing, on the same warm workers: this row's clean-take rate.
+        cleans = [batch.run_batch(index, take_set, work / f"ray{n}_clean{r}", settings=settings, log=None)
+                  for r, take_set in enumerate(clean_sets) if r > 0]
+        clean = min(cleans, key=lambda r: r.seconds)
         ray.shutdown()
-        failed = cold.failed + [o for r in warms for o in r.failed]
+        failed = cold.failed + [o for r in warms + cleans for o in r.failed]
         if failed:
             log(f"ray {n}: {len(failed)} failures, first: {failed[0].line()}")
         if reference is None:
@@ -279,7 +285,7 @@ def main(argv=None) -> int:
             equal = "yes" if differ == 0 else f"no ({differ} takes differ)"
         extensions = sum(o.extensions for o in warm.outcomes)
         name = f"ray, {n} GPU ({n} workers)" if gpu_counts else f"ray, {n} CPU" + (" + 1 GPU" if gpu else "")
-        rows.append((name, n, f"{init:.1f} / {cold.seconds:.1f}", warm.seconds, extensions, equal))
+        rows.append((name, n, f"{init:.1f} / {cold.seconds:.1f}", warm.seconds, clean.seconds, extensions, equal))
 
     # The serial baseline runs after the Ray rows: with warp-cuda it gives this process a CUDA context,
     # and `lgi batch`'s driver never holds one while its workers start (on a GPU in exclusive-process
@@ -296,9 +302,8 @@ def main(argv=None) -> int:
         clean_seconds = min(serial(index, take_set, work / f"clean_serial{r}", settings)
                             for r, take_set in enumerate(clean_sets) if r > 0)
         log(f"serial, clean takes: {clean_seconds:.2f} s, {frames / clean_seconds:.0f} frames/s")
-        rows.insert(0, ("serial (no Ray)", 0, "-", seconds, 0, "-"))
-        rows.insert(1, ("serial, clean takes (no Ray)", 0, "-", clean_seconds, 0, "-"))
-        for name, n, *_ in rows[2:]:
+        rows.insert(0, ("serial (no Ray)", 0, "-", seconds, clean_seconds, 0, "-"))
+        for name, n, *_ in rows[1:]:
             bad = mismatches(work / "serial", work / f"ray{n}", takes)
             if bad:
                 log(f"{name}: {bad} outputs differ from the serial solve")
@@ -316,18 +321,19 @@ def main(argv=None) -> int:
           f"{args.weights} weights, {args.method} solve, {distinct_masks} distinct sets of missing markers, "
           f"chunks: {args.chunk_frames or 'per take'}; {os.cpu_count()} CPU cores here, load average "
           f"{load_before:.1f} before, {os.getloadavg()[0]:.1f} after\n")
-    print("| run | Ray start / cold batch (s) | batch (s) | takes/s | frames/s | vs 1 worker | efficiency "
-          "| overlap redos | equal to first Ray row |")
-    print("| --- | --- | --- | --- | --- | --- | --- | --- | --- |")
-    for name, n, cold, seconds, ext, equal in rows:
+    print(f"| run | Ray start / cold batch (s) | batch (s) | takes/s | frames/s, {args.missing:.0%} missing "
+          "| frames/s, clean | vs clean | vs 1 worker | efficiency | overlap redos | equal to first Ray row |")
+    print("| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |")
+    for name, n, cold, seconds, clean_seconds, ext, equal in rows:
         efficiency = f"{base / seconds / n:.0%}" if n else "-"
         print(f"| {name} | {cold} | {seconds:.2f} | {args.takes / seconds:.2f} | {frames / seconds:.1f} | "
-              f"{base / seconds:.2f}x | {efficiency} | {ext} | {equal} |")
+              f"{frames / clean_seconds:.1f} | {clean_seconds / seconds:.2f}x | {base / seconds:.2f}x | {efficiency} "
+              f"| {ext} | {equal} |")
     for g in not_run:
-        print(f"| ray, {g} GPU | not run: {visible} GPU(s) on this machine | | | | | | | |")
+        print(f"| ray, {g} GPU | not run: {visible} GPU(s) on this machine | | | | | | | | | |")
     for n in unanswered:
         print(f"| ray, {n} {'GPU' if gpu_counts else 'CPU'} | not run: its workers failed the probe (see the log) "
-              "| | | | | | | |")
+              "| | | | | | | | | |")
     return 0
 
 

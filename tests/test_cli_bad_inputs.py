@@ -262,6 +262,22 @@ def test_validate_markers_refuses_a_sample_at_1e30(small_index):
         validate_markers(markers, small_index.n_bundles)
 
 
+def test_validate_markers_makes_a_partly_missing_marker_missing_without_touching_the_input(small_index):
+    from lgi_gpu.core.model import missing_markers
+    from lgi_gpu.core.pipeline import validate_markers
+
+    markers = _clean_markers(small_index)
+    markers[1, 0, 2] = np.nan    # one coordinate lost: the whole marker is missing
+    markers[2, 1] = np.nan
+    given = markers.copy()
+    checked = validate_markers(markers, small_index.n_bundles)
+    assert np.isnan(checked[1, 0]).all() and np.isnan(checked[2, 1]).all()
+    np.testing.assert_array_equal(checked[~missing_markers(given)], given[~missing_markers(given)])
+    np.testing.assert_array_equal(markers, given)   # NaN compares equal here: the caller's array as given
+    expected = np.isnan(given).any(axis=2)
+    np.testing.assert_array_equal(missing_markers(given), expected)
+
+
 @pytest.mark.parametrize("transform, needles", [
     (lambda m: m * 2.0, ["about 2.1 times the size", "units", "--units"]),
     (lambda m: m * 2.54, ["about 2.6 times the size", "inches", "--units"]),

@@ -189,6 +189,18 @@ def test_staged_download_brings_every_row(warp_device, staging_rows):
     assert finishers[2]() is outs[2] and finishers[1]() is outs[1] and finishers[0]() is outs[0]
     for take, out in zip(takes, outs):
         np.testing.assert_array_equal(out, take)
+    # Small downloads (a chunk's residual beside its meshes) have buffers of their own: they come
+    # down without emptying a pending mesh download, which is finished only when asked.
+    big = rng.standard_normal((4, transfers.SMALL_STAGING_BYTES // 48 + 1, 3)).astype(np.float32)
+    big_out = np.full_like(big, np.nan)
+    finish_big = transfers.download(wp.array(big, dtype=wp.vec3f, device=warp_device), big_out, wait=False)
+    for take, out in zip(takes, outs):
+        out[...] = np.nan
+        assert transfers.download(wp.array(take, dtype=wp.vec3f, device=warp_device), out) is out
+        np.testing.assert_array_equal(out, take)
+    assert finish_big in transfers.Staging.of(wp.get_device(warp_device), transfers.STAGING_BYTES).pending
+    assert finish_big() is big_out
+    np.testing.assert_array_equal(big_out, big)
     assert transfers.same_layout(wp.zeros((3, 4), dtype=wp.vec3f, device=warp_device), np.zeros((3, 4, 3), np.float32))
     assert not transfers.same_layout(wp.zeros((3, 4), dtype=wp.vec3f, device=warp_device), np.zeros((3, 4, 3)))
     assert not transfers.same_layout(wp.zeros((3, 4), dtype=wp.vec3f, device=warp_device),

@@ -572,10 +572,20 @@ def _check_stage_parity(index, markers, variance, warp_device):
         frames = np.flatnonzero(operator == m)
         csr = pipeline.present_weights(index, mask)
         want = oracle.blend_fit(model, beta, alpha, frames, 0.3, 0.1, index.neutral, *csr)
-        got = warp.to_host(warp.blend_fit(model, beta_w, alpha_w, frames, 0.3, 0.1, index.neutral, *csr))
+        meshes = warp.blend_fit(model, beta_w, alpha_w, frames, 0.3, 0.1, index.neutral, *csr)
+        got = warp.to_host(meshes)
         assert got.shape == want.shape == (frames.size, index.n_vertices, 3)
         err = np.abs(got - want).max()
         assert err < 1e-9, f"blend differs by {err:.3g} (frames {frames.tolist()})"
+        # The bundle residual, on the device from the meshes before they come down, is the oracle's
+        # on the meshes as they come down (float32 on Warp): the same float64 sums of the same values.
+        residual = warp.to_host(warp.bundle_residual(meshes, index.bundle_triangles, index.bundle_barycentric,
+                                                     markers[frames]))
+        on_host = local_fit.bundle_residual(warp.to_host(meshes, np.empty(want.shape, dtype=warp.vertex_dtype)),
+                                            index.bundle_triangles, index.bundle_barycentric, markers[frames])
+        np.testing.assert_allclose(residual, on_host, rtol=0, atol=1e-12)
+        missing = np.isnan(markers[frames]).any(axis=2)
+        assert np.all(residual[missing] == 0.0) and np.abs(residual[~missing]).max() > 0
 
 
 def test_local_inverse_kernel_matches_the_oracle_on_seeded_blocks(warp_device, check_local_inverses):

@@ -77,7 +77,7 @@ import lgi_gpu
 from lgi_gpu.capture.takes import MARKER_SUFFIXES, Take, read_mapping, read_take_for_index
 from lgi_gpu.core.backends import BACKENDS
 from lgi_gpu.core.index import LgiIndex
-from lgi_gpu.core.model import SolveResult, fingerprint_arrays
+from lgi_gpu.core.model import SolveResult, fingerprint_arrays, missing_markers
 from lgi_gpu.core.pipeline import BuildParams, SolveParams, solve
 from lgi_gpu.io.atomic import atomic_open
 from lgi_gpu.io.npz import NPZ_READ_ERRORS, write_npz_stream
@@ -544,7 +544,7 @@ class _Take:
     def __init__(self, number, path, output, markers, fingerprint, chunk_frames, fps: float):
         self.number, self.path, self.output = number, path, output
         self.markers, self.fingerprint, self.fps = markers, fingerprint, fps
-        self.present = ~np.isnan(markers).any(axis=2)
+        self.present = ~missing_markers(markers)
         n = markers.shape[0]
         size = n if not chunk_frames else chunk_frames
         self.bounds = [(s, min(s + size, n)) for s in range(0, n, size)]

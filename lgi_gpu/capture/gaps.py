@@ -21,6 +21,7 @@ import numpy as np
 from scipy.interpolate import CubicSpline
 
 from lgi_gpu.capture.stabilise import rigid_fit
+from lgi_gpu.core.model import missing_markers
 
 __all__ = ["GapReport", "find_gaps", "fill_gaps"]
 
@@ -135,7 +136,7 @@ def fill_gaps(markers, *, max_short: int = 10, method: str = "cubic", rigid: boo
     if markers.ndim != 3 or markers.shape[2] != 3:
         raise ValueError(f"markers must be (frames, markers, 3), got {markers.shape}")
     n_frames, n_markers = markers.shape[:2]
-    present = ~np.isnan(markers).any(axis=2)
+    present = ~missing_markers(markers)
     report = np.zeros((n_frames, n_markers), dtype=np.int8)
     long_gaps = []
     for j in range(n_markers):
@@ -169,4 +170,4 @@ def fill_gaps(markers, *, max_short: int = 10, method: str = "cubic", rigid: boo
                 if value is not None:
                     markers[frame, j] = value
                     report[frame, j] = RIGID
-    return markers, GapReport(filled=report, still_missing=np.isnan(markers).any(axis=2))
+    return markers, GapReport(filled=report, still_missing=missing_markers(markers))

@@ -24,6 +24,8 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from lgi_gpu.core.model import missing_markers
+
 __all__ = ["HeadMotion", "bundle_spread", "spread_from_dataset", "stable_weights", "rigid_fit", "stabilise_markers", "stabilise_take"]
 
 
@@ -220,7 +222,7 @@ def stabilise_markers(markers, reference, spread, *, fraction: float = 0.3, min_
     translations = np.zeros((n_frames, 3))
     rms = np.full(n_frames, np.nan)
     valid = np.zeros(n_frames, dtype=bool)
-    present = ~np.isnan(markers).any(axis=2)
+    present = ~missing_markers(markers)
     for f in range(n_frames):
         use = present[f] & (base > 0)
         if use.sum() < 3:

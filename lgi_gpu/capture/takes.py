@@ -36,6 +36,7 @@ from pathlib import Path
 
 import numpy as np
 
+from lgi_gpu.core.model import missing_markers
 from lgi_gpu.io.export import write_bytes
 from lgi_gpu.io.npz import NPZ_READ_ERRORS, is_npz_archive, read_error_text
 
@@ -93,7 +94,7 @@ class Take:
     @property
     def present(self) -> np.ndarray:
         """(F, J) bool: samples that are not missing."""
-        return ~np.isnan(self.markers).any(axis=2)
+        return ~missing_markers(self.markers)
 
 
 def _norm_unit(value, source: str) -> str:
@@ -132,7 +133,7 @@ def _read_c3d(path: Path) -> tuple[np.ndarray, list[str], float, str | None]:
     if len(labels) < n_points:
         labels += [f"point{k:03d}" for k in range(len(labels), n_points)]
     xyz = points[:3].transpose(2, 1, 0).copy()  # (F, N, 3)
-    missing = np.isnan(xyz).any(axis=2) | np.all(xyz == 0.0, axis=2)
+    missing = missing_markers(xyz) | np.all(xyz == 0.0, axis=2)
     residuals = c3d["data"].get("meta_points", {}).get("residuals")
     if residuals is not None and np.size(residuals):
         residuals = np.asarray(residuals, dtype=np.float64)
@@ -445,7 +446,7 @@ def _spread_ratio(markers: np.ndarray, reference: np.ndarray) -> float:
     bundles present in each frame are compared.
     markers : (F, J, 3) with NaN rows for missing samples ; reference : (J, 3)."""
     markers = markers[::-(-markers.shape[0] // SPREAD_FRAMES)]   # a check of units: evenly spaced frames suffice
-    present = ~np.isnan(markers).any(axis=2)
+    present = ~missing_markers(markers)
     counted = present.sum(axis=1) >= 3
     present, count = present[counted], present[counted].sum(axis=1)[:, None]
 
@@ -472,7 +473,7 @@ def check_plausible(markers: np.ndarray, reference: np.ndarray, source: str, bun
     every frame to reconstruct a face from."""
     low, high = reference.min(axis=0), reference.max(axis=0)
     centre, extent = 0.5 * (low + high), float(np.linalg.norm(high - low)) or 1.0
-    present = ~np.isnan(markers).any(axis=2)
+    present = ~missing_markers(markers)
     with np.errstate(over="ignore", invalid="ignore"):
         distance = np.linalg.norm(markers - centre, axis=2)
     implausible = present & ~(distance <= IMPLAUSIBLE_EXTENTS * extent)
@@ -579,7 +580,7 @@ def read_take(path, *, bundle_names=None, mapping=None, units: str | None = None
     for j, column in enumerate(columns):
         if column is not None:
             markers[:, j] = xyz[:, column] * scale
-    markers[np.isnan(markers).any(axis=2)] = np.nan
+    markers[missing_markers(markers)] = np.nan
     infinite = np.isinf(markers).any(axis=2)
     if infinite.any():
         frame, marker = np.argwhere(infinite)[0]

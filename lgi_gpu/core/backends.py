@@ -168,6 +168,9 @@ class NumpyStages:
         return local_fit.blend_fit(model, beta[rows], alpha[rows], global_prior, local_prior, neutral,
                                    stitch_offsets, stitch_bundles, stitch_weights)
 
+    def bundle_residual(self, meshes, triangles, barycentric, markers):
+        return local_fit.bundle_residual(meshes, triangles, barycentric, markers)
+
     def filter_markers(self, markers, noise_variance, fps, motion_scale=1.0, modes=None, mode_weight=1.0):
         return temporal.filter_markers(markers, noise_variance, fps, motion_scale=motion_scale, modes=modes,
                                        mode_weight=mode_weight)

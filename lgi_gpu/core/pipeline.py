@@ -57,7 +57,7 @@ from tqdm.auto import tqdm
 from lgi_gpu.core import build_workers
 from lgi_gpu.core.backends import as_stages, get_backend
 from lgi_gpu.core.index import LgiIndex, mesh_stitching
-from lgi_gpu.core.model import BundleLayout, Dataset, SolveResult
+from lgi_gpu.core.model import BundleLayout, Dataset, SolveResult, missing_markers
 from lgi_gpu.core.stages import (
     Candidates,
     Costs,
@@ -459,8 +459,11 @@ def validate_markers(markers, n_bundles: int, names=None, bundle_names=None) -> 
             extra = sorted(set(names) - set(map(str, bundle_names)))
             raise ValueError(f"marker names do not match the index's bundles: missing {missing[:5]}, "
                              f"unknown {extra[:5]}" + ("" if missing or extra else " (order differs)"))
-    missing = np.isnan(markers).any(axis=2)
-    markers[missing] = np.nan
+    missing = missing_markers(markers)
+    partly = missing & ~(np.isnan(markers[..., 0]) & np.isnan(markers[..., 1]) & np.isnan(markers[..., 2]))
+    if partly.any():   # a copy: the caller's array stays as given
+        markers = markers.copy()
+        markers[partly] = np.nan
     return markers
 
 
@@ -672,7 +675,7 @@ def solve(index: LgiIndex, markers, *, backend: str | SolveStages = "numpy", par
         if not (np.isfinite(fps) and fps > 0):
             raise ValueError(f"fps must be a finite number > 0, got {fps}")
         return solve_fit(stages, index, markers, params, fps=float(fps), progress=progress, vertices=vertices)
-    present = ~np.isnan(markers).any(axis=2)
+    present = ~missing_markers(markers)
     take = stages.upload_take(markers, present)
     choice = paper_stages(stages, index, take, params.temporal_weight).choice
     if vertices:
@@ -841,7 +844,7 @@ def solve_fit(stages: SolveStages, index: LgiIndex, markers: np.ndarray, params:
               progress: bool = False, vertices: bool = True) -> SolveResult:
     """The neighbourhood fit (``SolveParams.method == "fit"``) of validated markers; see :func:`solve`."""
     n_frames, n_bundles = markers.shape[:2]
-    present = ~np.isnan(markers).any(axis=2)
+    present = ~missing_markers(markers)
     noise_mm = marker_noise_mm(stages, markers, params, fps)
     exact = noise_mm == (0.0, 0.0)
     noise_variance = fit_variance(noise_mm, n_bundles, params)
@@ -887,14 +890,15 @@ def solve_fit(stages: SolveStages, index: LgiIndex, markers: np.ndarray, params:
         alpha = stages.local_coefficients(model, full_local, corrections, operator, rows, beta, params.global_prior)
         # Stage: the natural-neighbour blend, one stitching per set of markers in the fit.
         # The last chunk's meshes may still be coming down: the next chunk's stages run meanwhile.
-        pending = _blend_fit_chunk(stages, index, model, params, dense[chunk], markers[chunk], present[chunk],
+        pending = _blend_fit_chunk(stages, index, model, params, dense[chunk], markers[chunk],
                                    in_fit[chunk], beta, alpha, exact, bar, residual[chunk], measured[chunk], pending)
     if pending is not None:
         pending()
     bar.close()
     if vertices and not measured.all():   # chunks the blend left unmeasured (not a run of frames; exact markers)
         rest = ~measured
-        residual[rest] = _bundle_residual(index, dense[rest], markers[rest], present[rest])
+        residual[rest] = local_fit.bundle_residual(dense[rest], index.bundle_triangles, index.bundle_barycentric,
+                                                   markers[rest])
     return SolveResult(simplex=np.full((n_frames, n_bundles), -1, dtype=np.int64),
                        shape_ids=np.zeros((n_frames, n_bundles, 4), dtype=np.int64),
                        weights=np.tile(np.array([1.0, 0.0, 0.0, 0.0]), (n_frames, n_bundles, 1)),
@@ -903,11 +907,11 @@ def solve_fit(stages: SolveStages, index: LgiIndex, markers: np.ndarray, params:
                        fitted_markers=np.where(in_fit[..., None], fitted, np.nan))
 
 
-def _blend_fit_chunk(stages, index, model, params, dense, markers, present, in_fit, beta, alpha, exact, bar,
+def _blend_fit_chunk(stages, index, model, params, dense, markers, in_fit, beta, alpha, exact, bar,
                      residual, measured, pending):
     """The blend stage of :func:`solve_fit` for one chunk of frames, into ``dense`` (f, V, 3). A run
-    of frames that comes down into ``dense`` has its bundle residual written into ``residual``
-    (f, J, 3) as it lands (while the next run's kernels run), and is marked in ``measured`` (f,).
+    of frames that comes down into ``dense`` has its bundle residual measured on the backend and
+    brought down with it into ``residual`` (f, J, 3), and is marked in ``measured`` (f,).
     ``pending``: the previous chunk's last download (:func:`blend_by_set`); returns this one's."""
     n_bundles = index.n_bundles
     masks, stitching_of_frame = distinct_rows(in_fit)
@@ -922,12 +926,14 @@ def _blend_fit_chunk(stages, index, model, params, dense, markers, present, in_f
             if not exact:
                 if out is None:
                     return stages.to_host(meshes)
+                run = frame_run(frames)
+                misses = stages.bundle_residual(meshes, index.bundle_triangles, index.bundle_barycentric, markers[run])
                 finish = stages.start_to_host(meshes, out)
+                finish_misses = stages.start_to_host(misses, residual[run])
 
                 def finish_and_measure():
                     finish()
-                    run = frame_run(frames)
-                    residual[run] = _bundle_residual(index, out, markers[run], present[run])
+                    finish_misses()
                     measured[run] = True
                     return out
                 return finish_and_measure
@@ -935,7 +941,8 @@ def _blend_fit_chunk(stages, index, model, params, dense, markers, present, in_f
             # present marker (its triangle is stitched to it alone); float64 until the result.
             chunk_dense = np.asarray(stages.to_host(meshes), dtype=np.float64)
             frames = frame_run(frames)
-            carried = _bundle_residual(index, chunk_dense, markers[frames], present[frames])   # (f, J, 3)
+            carried = local_fit.bundle_residual(chunk_dense, index.bundle_triangles, index.bundle_barycentric,
+                                                markers[frames])   # (f, J, 3)
             spread = stitch @ carried.transpose(1, 0, 2).reshape(n_bundles, -1)
             chunk_dense += spread.reshape(index.n_vertices, -1, 3).transpose(1, 0, 2)
             return chunk_dense
@@ -945,11 +952,3 @@ def _blend_fit_chunk(stages, index, model, params, dense, markers, present, in_f
                         pending=pending, finish=False)
 
 
-def _bundle_residual(index: LgiIndex, vertices: np.ndarray, markers: np.ndarray, present: np.ndarray) -> np.ndarray:
-    """(F, J, 3): each present marker minus its bundle's point on meshes (F, V, 3); zero where missing."""
-    return np.where(present[..., None], markers - _bundle_points(index, vertices), 0.0)
-
-
-def _bundle_points(index: LgiIndex, vertices: np.ndarray) -> np.ndarray:
-    """(F, J, 3): each bundle's surface point on meshes (F, V, 3)."""
-    return np.einsum("fjkc,jk->fjc", vertices[:, index.bundle_triangles], index.bundle_barycentric)

@@ -312,6 +312,14 @@ class SolveStages(Protocol):
         beta and alpha) with one stitching (host CSR) (:func:`lgi_gpu.fallback.local_fit.blend_fit`).
         Returns (len(frames), V, 3) float64."""
 
+    def bundle_residual(self, meshes: Native, triangles: np.ndarray, barycentric: np.ndarray,
+                        markers: np.ndarray) -> Native:
+        """Each present marker minus its bundle's point on ``meshes`` (n, V, 3) as :meth:`blend_fit`
+        made them, measured in the vertex dtype they come down in
+        (:func:`lgi_gpu.fallback.local_fit.bundle_residual`): ``triangles`` (J, 3), ``barycentric``
+        (J, 3) and ``markers`` (n, J, 3) host arrays, NaN missing. Returns (n, J, 3) float64, zero
+        where missing, for :meth:`start_to_host`."""
+
     # The temporal filter (host arrays) ----------------------------------------------------------
     def filter_markers(self, markers: np.ndarray, noise_variance: np.ndarray, fps: float, motion_scale: float = 1.0,
                        modes: np.ndarray | None = None, mode_weight: float = 1.0):

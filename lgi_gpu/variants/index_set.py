@@ -37,7 +37,7 @@ import numpy as np
 from lgi_gpu.core.backends import as_stages
 from lgi_gpu.core.index import FORMAT_VERSION as INDEX_FORMAT_VERSION
 from lgi_gpu.core.index import IndexFileError, LgiIndex, mesh_stitching
-from lgi_gpu.core.model import BundleLayout, JawRig
+from lgi_gpu.core.model import BundleLayout, JawRig, missing_markers
 from lgi_gpu.core.pipeline import BuildParams, blend_take, clear_weight_cache, stitching_weights
 from lgi_gpu.core.stages import BlendMesh, SolveStages
 from lgi_gpu.fallback.stitching import StitchingData
@@ -316,7 +316,7 @@ def nudge_to_markers(vertices: np.ndarray, layout, markers: np.ndarray) -> np.nd
     Vertices of distinct bundles are distinct (the layout's rule), so the nudges never interfere.
     """
     markers = np.asarray(markers, dtype=np.float64)
-    present = ~np.isnan(markers).any(axis=2)
+    present = ~missing_markers(markers)
     r = np.where(present[..., None], markers - layout.positions(vertices), 0.0)  # (F, J, 3)
     bary = layout.barycentric
     scale = bary / np.sum(bary ** 2, axis=1, keepdims=True)  # (J, 3)

@@ -40,7 +40,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from lgi_gpu.core.backends import as_stages
-from lgi_gpu.core.model import BundleLayout, Dataset, JawRig, SolveResult
+from lgi_gpu.core.model import BundleLayout, Dataset, JawRig, SolveResult, missing_markers
 from lgi_gpu.core.pipeline import BuildParams, SolveParams, build_index, solve, validate_markers
 from lgi_gpu.variants.index_set import IndexEntry, IndexSet, entry_neutral_and_shapes, rest_stitching_arrays
 
@@ -147,7 +147,7 @@ def estimate_jaw(rig: JawRig, neutral, layout: BundleLayout, markers, *, min_ski
     s = rig.bundle_skin(layout)[used]  # (B,)
     p0 = layout.positions(np.asarray(neutral, dtype=np.float64))[used]  # (B, 3)
     m = markers[:, used]  # (F, B, 3)
-    valid = ~np.isnan(m).any(axis=2)
+    valid = ~missing_markers(m)
     m = np.where(valid[..., None], m, 0.0)
     q = p0 - rig.origin
     u = q - (q @ rig.axis)[:, None] * rig.axis
@@ -424,7 +424,7 @@ def solve_jaw_detailed(index_set: IndexSet, markers, jaw=None, *, backend: str =
     if estimated:
         jaw = estimate_jaw(rig, index_set.neutral, layout, markers, **(estimate or {}))
     jaw = rig.params(jaw, n_frames)
-    present = ~np.isnan(markers).any(axis=2)
+    present = ~missing_markers(markers)
     skin_b = rig.bundle_skin(layout)
     bins = frame_bins(index_set, jaw[:, 0])
 

@@ -35,7 +35,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from lgi_gpu.core.backends import as_stages
-from lgi_gpu.core.model import BundleLayout, Dataset, SolveResult
+from lgi_gpu.core.model import BundleLayout, Dataset, SolveResult, missing_markers
 from lgi_gpu.core.pipeline import BuildParams, SolveParams, build_index, solve, validate_markers
 from lgi_gpu.variants.index_set import IndexEntry, IndexSet, entry_neutral_and_shapes
 
@@ -248,7 +248,7 @@ def solve_tags(index_set: IndexSet, markers, tag=None, *, switch_cost: float = 0
             raise ValueError(f"unknown tags {unknown}; the index set has clouds {list(names)}")
         cloud = np.array([names.index(t) for t in frame_tags], dtype=np.int64)
     n_bundles = index_set.n_bundles
-    present = ~np.isnan(markers).any(axis=2)
+    present = ~missing_markers(markers)
     simplex = np.full((n_frames, n_bundles), -1, dtype=np.int64)
     shape_ids = np.zeros((n_frames, n_bundles, 4), dtype=np.int64)
     weights = np.zeros((n_frames, n_bundles, 4))

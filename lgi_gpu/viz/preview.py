@@ -38,6 +38,7 @@ import numpy as np
 
 from lgi_gpu.capture.takes import read_take_for_index
 from lgi_gpu.core.index import load_index
+from lgi_gpu.core.model import missing_markers
 from lgi_gpu.core.pipeline import SolveParams, build_index, prepare_frame_solves, solve, validate_markers
 from lgi_gpu.datasets.ict import default_dataset
 from lgi_gpu.datasets.layouts import default_layout
@@ -157,7 +158,7 @@ class PreviewSession:
                 self.status[key] = "ready"
                 if key == "lgi":  # edits re-solve one frame: its set of markers is then already prepared
                     with self._locks[key]:
-                        prepare_frame_solves(self.index, ~np.isnan(self.markers).any(axis=2), backend=self.backend,
+                        prepare_frame_solves(self.index, ~missing_markers(self.markers), backend=self.backend,
                                              params=EDIT_PARAMS)
             except Exception as exc:  # shown in the page; the other methods go on
                 self.errors[key] = f"{type(exc).__name__}: {exc}"
