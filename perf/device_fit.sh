@@ -19,7 +19,10 @@ for step in "$@"; do
     copy-aa) cp .device/warp/part.aa /tmp/warp/ ;;
     unpack)
       [ -f .device/warp/part.aa ] && cp .device/warp/part.aa /tmp/warp/
-      if [ ! -d /tmp/warp/warp ]; then cat /tmp/warp/part.aa .device/warp/part.ab | xz -d | tar -x -C /tmp/warp || echo "warp unpack failed"; fi
+      # Only with both parts: a first part alone would unpack a partial warp that later calls keep.
+      if [ ! -d /tmp/warp/warp ] && [ -f /tmp/warp/part.aa ] && [ -f .device/warp/part.ab ]; then
+        cat /tmp/warp/part.aa .device/warp/part.ab | xz -d | tar -x -C /tmp/warp || { echo "warp unpack failed"; rm -rf /tmp/warp/warp; }
+      fi
       for w in .whl/*.whl; do [ -f "$w" ] && python3 -m pip install -q --no-index --no-deps --no-compile --target /tmp/site "$w"; done
       ;;
   esac

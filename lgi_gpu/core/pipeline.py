@@ -698,7 +698,10 @@ SHORT_TAKE_NOISE_MM = (0.3, 0.6)
 NOISE_FLOOR_MM = 0.01
 OPERATOR_CACHE_SIZE = 4  # noise levels whose all-present fit inverses (~50 MB each on the ICT face) are kept
 FIT_BLEND_CHUNK_FRAMES = 256  # frames per blend_fit call: bounds memory (~60 MB of vertices), paces the progress bar
-FIT_CHUNK_FRAMES = 512  # frames per pass of the coefficient stages: bounds alpha (F, J, M), ~120 MB on the ICT face
+# Frames per pass of the coefficient stages: bounds alpha (F, J, M), ~240 MB on the ICT face. A pass has
+# a fixed host cost (its sets, corrections, uploads, launches): on the H100 a 1000-frame take in one
+# pass solved in 90 ms against 110 ms in two (best of 4 each, interleaved).
+FIT_CHUNK_FRAMES = 1024
 # An occluded marker is filled while the filter's estimate of it is surer than this (mm, standard
 # deviation, any axis). Past it the estimate weighs under ~1/25 of a measured marker's pull where
 # the fit's own prediction is within a millimetre, so leaving it out there changes the surface by
