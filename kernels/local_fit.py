@@ -39,92 +39,35 @@ def gather_blocks_kernel(gram: wp.array2d(dtype=wp.float64), noise_covariance: w
     blocks[b, m, n] = value
 
 
-# Pivots the sweep takes at once: each pass over a block's entries eliminates this many of its rows,
-# so the blocks are read and written M / SWEEP_PIVOTS times instead of M times.
-SWEEP_PIVOTS = 4
-_pivot_matrix = wp.types.matrix(shape=(SWEEP_PIVOTS, SWEEP_PIVOTS), dtype=wp.float64)
-_pivot_row = wp.types.vector(length=SWEEP_PIVOTS, dtype=wp.float64)
+@wp.kernel
+def first_column_kernel(blocks: wp.array3d(dtype=wp.float64), column: wp.array2d(dtype=wp.float64)):
+    b, m = wp.tid()
+    column[b, m] = blocks[b, m, 0]
 
 
 @wp.kernel
-def pivot_inverse_kernel(blocks: wp.array3d(dtype=wp.float64), sizes: wp.array(dtype=wp.int32), k: int,
-                         inverse: wp.array(dtype=_pivot_matrix)):
-    # The inverse of block b's pivot block (rows and columns k .. k + P of what the passes before left,
-    # an SPD Schur complement), by the scalar sweep in registers; zero where k + p is past the block.
-    b = wp.tid()
-    n = sizes[b]
-    s = _pivot_matrix()
-    for p in range(SWEEP_PIVOTS):
-        for q in range(SWEEP_PIVOTS):
-            if k + p < n and k + q < n:
-                s[p, q] = blocks[b, k + p, k + q]
-            elif p == q:
-                s[p, q] = wp.float64(1.0)
-    for t in range(SWEEP_PIVOTS):
-        pivot = s[t, t]
-        column = _pivot_row()
-        for p in range(SWEEP_PIVOTS):
-            column[p] = s[p, t]
-        for p in range(SWEEP_PIVOTS):
-            for q in range(SWEEP_PIVOTS):
-                if p == t and q == t:
-                    s[p, q] = wp.float64(-1.0) / pivot
-                elif p == t:
-                    s[p, q] = column[q] / pivot
-                elif q == t:
-                    s[p, q] = column[p] / pivot
-                else:
-                    s[p, q] = s[p, q] - column[p] * column[q] / pivot
-    out = _pivot_matrix()
-    for p in range(SWEEP_PIVOTS):
-        for q in range(SWEEP_PIVOTS):
-            if k + p < n and k + q < n:
-                out[p, q] = -s[p, q]   # the sweep leaves -inverse
-    inverse[b] = out
-
-
-@wp.kernel
-def pivot_factors_kernel(blocks: wp.array3d(dtype=wp.float64), sizes: wp.array(dtype=wp.int32), k: int,
-                         inverse: wp.array(dtype=_pivot_matrix), columns: wp.array2d(dtype=_pivot_row),
-                         factors: wp.array2d(dtype=_pivot_row)):
-    # Row i of block b: its entries in the pivot columns (before this pass) and those times the pivot
-    # block's inverse, which the pass's update reads instead of the entries it overwrites.
-    b, i = wp.tid()
-    n = sizes[b]
-    c = _pivot_row()
-    if i < n:
-        for p in range(SWEEP_PIVOTS):
-            if k + p < n:
-                c[p] = blocks[b, i, k + p]
-    columns[b, i] = c
-    factors[b, i] = c * inverse[b]
-
-
-@wp.kernel
-def pivot_update_kernel(blocks: wp.array3d(dtype=wp.float64), sizes: wp.array(dtype=wp.int32), k: int,
-                        inverse: wp.array(dtype=_pivot_matrix), columns: wp.array2d(dtype=_pivot_row),
-                        factors: wp.array2d(dtype=_pivot_row)):
-    # The sweep over pivots K = k .. k + P at once, thread (b, i, j) on entry (i, j): A_KK <- -A_KK^-1,
-    # A_iK <- A_iK A_KK^-1 (and its transpose), A_ij <- A_ij - A_iK A_KK^-1 A_Kj. Each thread reads only
-    # its own entry and the pass's per-row vectors, so no thread reads what another writes.
+def sweep_kernel(blocks: wp.array3d(dtype=wp.float64), sizes: wp.array(dtype=wp.int32), k: int,
+                 pivot_column: wp.array2d(dtype=wp.float64), next_column: wp.array2d(dtype=wp.float64)):
+    # Pivot k of the sweep operator on every block, in place: thread (b, i, j) owns entry (i, j) of
+    # block b. It reads column k from its copy (row k is the same, the block being symmetric), so no
+    # thread reads what another writes; the owners of column k + 1 leave it in ``next_column`` for
+    # the next launch. The update c_i c_j / p is symmetric in i and j, so the blocks stay exactly so.
     b, i, j = wp.tid()
     n = sizes[b]
     if k < n and i < n and j < n:
-        ii = i - k
-        jj = j - k
-        in_i = ii >= 0 and ii < SWEEP_PIVOTS
-        in_j = jj >= 0 and jj < SWEEP_PIVOTS
-        if in_i and in_j:
-            blocks[b, i, j] = -inverse[b][ii, jj]
-        elif in_i:
-            blocks[b, i, j] = factors[b, j][ii]
-        elif in_j:
-            blocks[b, i, j] = factors[b, i][jj]
+        pivot = pivot_column[b, k]
+        value = wp.float64(0.0)
+        if i == k and j == k:
+            value = wp.float64(-1.0) / pivot
+        elif i == k:
+            value = pivot_column[b, j] / pivot
+        elif j == k:
+            value = pivot_column[b, i] / pivot
         else:
-            # Both orders of the product, halved: entries (i, j) and (j, i) round alike, so the blocks
-            # stay exactly symmetric, as the scalar sweep kept them.
-            update = wp.dot(factors[b, i], columns[b, j]) + wp.dot(factors[b, j], columns[b, i])
-            blocks[b, i, j] = blocks[b, i, j] - wp.float64(0.5) * update
+            value = blocks[b, i, j] - pivot_column[b, i] * pivot_column[b, j] / pivot
+        blocks[b, i, j] = value
+        if j == k + 1:
+            next_column[b, i] = value
 
 
 @wp.kernel
@@ -141,10 +84,10 @@ def block_inverses(gram: wp.array, noise_covariance: wp.array, rows: wp.array, s
     every marker present).
 
     The blocks are symmetric positive definite, so the sweep operator (Gauss-Jordan elimination on
-    the diagonal, no pivot search) inverts them in place: SWEEP_PIVOTS pivots a pass over every block
-    (:func:`_sweep`), a thread an entry, each block over its own rows only. The launches are one
-    captured graph per block shape and device (:class:`_SweepGraph`), so the passes cost one launch
-    of the host's; it returns at once, and the host goes on meanwhile.
+    the diagonal, no pivot search) inverts them in place: one launch per pivot over every block, a
+    thread an entry, each block over its own rows only. The launches are one captured graph per
+    block shape and device (:class:`_SweepGraph`), so M pivots cost one launch of the host's; it
+    returns at once, and the host goes on meanwhile.
 
     Parameters
     ----------
@@ -182,9 +125,9 @@ class _SweepGraph:
         self.blocks = wp.zeros(shape, dtype=wp.float64, device=device)
         self.sizes = wp.zeros(shape[0], dtype=wp.int32, device=device)
         # Every buffer the graph touches lives as long as it: nothing is allocated while capturing.
-        self.workspace = _SweepWorkspace(device, shape)
+        self.columns = [wp.zeros(shape[:2], dtype=wp.float64, device=device) for _ in range(2)]
         with wp.ScopedCapture(device=device, force_module_load=True) as capture:
-            _sweep(self.blocks, self.sizes, self.workspace)
+            _sweep(self.blocks, self.sizes, self.columns)
         self.graph = capture.graph
 
     @classmethod
@@ -278,29 +221,16 @@ def changed_block_inverses(inverses: wp.array, blocks: wp.array, positions: wp.a
     return packed
 
 
-def _sweep(blocks: wp.array, sizes: wp.array, workspace: "_SweepWorkspace | None" = None) -> None:
-    """Invert SPD ``blocks`` (B, M, M) in place over their first ``sizes`` (B,) rows and columns: the
-    sweep operator, SWEEP_PIVOTS pivots a pass (three launches: the pivot block's inverse, the rows'
-    factors, the update). ``workspace``: the passes' buffers (allocated when not given)."""
+def _sweep(blocks: wp.array, sizes: wp.array, columns: list | None = None) -> None:
+    """Invert SPD ``blocks`` (B, M, M) in place over their first ``sizes`` (B,) rows and columns;
+    ``columns``: two (B, M) float64 buffers of the pivot columns (allocated when not given)."""
     device = blocks.device
-    workspace = workspace or _SweepWorkspace(device, blocks.shape)
-    for k in range(0, blocks.shape[1], SWEEP_PIVOTS):
-        wp.launch(pivot_inverse_kernel, dim=blocks.shape[0], inputs=[blocks, sizes, k], outputs=[workspace.inverse],
-                  device=device)
-        wp.launch(pivot_factors_kernel, dim=blocks.shape[:2], inputs=[blocks, sizes, k, workspace.inverse],
-                  outputs=[workspace.columns, workspace.factors], device=device)
-        wp.launch(pivot_update_kernel, dim=blocks.shape,
-                  inputs=[blocks, sizes, k, workspace.inverse, workspace.columns, workspace.factors], device=device)
+    columns = columns or [wp.empty(blocks.shape[:2], dtype=wp.float64, device=device) for _ in range(2)]
+    wp.launch(first_column_kernel, dim=blocks.shape[:2], inputs=[blocks], outputs=[columns[0]], device=device)
+    for k in range(blocks.shape[1]):
+        wp.launch(sweep_kernel, dim=blocks.shape, inputs=[blocks, sizes, k, columns[k % 2]],
+                  outputs=[columns[(k + 1) % 2]], device=device)
     wp.launch(negate_kernel, dim=blocks.shape, inputs=[blocks], device=device)   # the sweep leaves -inverse
-
-
-class _SweepWorkspace:
-    """The buffers a sweep's passes share: each block's pivot inverse, its rows' pivot columns and factors."""
-
-    def __init__(self, device, shape) -> None:
-        self.inverse = wp.zeros(shape[0], dtype=_pivot_matrix, device=device)
-        self.columns = wp.zeros(shape[:2], dtype=_pivot_row, device=device)
-        self.factors = wp.zeros(shape[:2], dtype=_pivot_row, device=device)
 
 
 @wp.kernel
