@@ -48,13 +48,16 @@ def first_column_kernel(blocks: wp.array3d(dtype=wp.float64), column: wp.array2d
 @wp.kernel
 def sweep_kernel(blocks: wp.array3d(dtype=wp.float64), sizes: wp.array(dtype=wp.int32), k: int,
                  pivot_column: wp.array2d(dtype=wp.float64), next_column: wp.array2d(dtype=wp.float64)):
-    # Pivot k of the sweep operator on every block, in place: thread (b, i, j) owns entry (i, j) of
-    # block b. It reads column k from its copy (row k is the same, the block being symmetric), so no
-    # thread reads what another writes; the owners of column k + 1 leave it in ``next_column`` for
-    # the next launch. The update c_i c_j / p is symmetric in i and j, so the blocks stay exactly so.
+    # Pivot k of the sweep operator on every block, in place, over the upper triangle: thread
+    # (b, i, j), j >= i, owns entry (i, j) of block b. The update c_i c_j / p is symmetric in i and j,
+    # so the lower triangle would be the upper's mirror bit for bit: it is written once, at the end
+    # (negate_mirror_kernel), and each pivot reads and writes half the entries. The thread reads
+    # column k from its copy, so no thread reads what another writes; the owners of column k + 1
+    # above the diagonal and of row k + 1 right of it (the column below, by symmetry) leave it in
+    # ``next_column`` for the next launch.
     b, i, j = wp.tid()
     n = sizes[b]
-    if k < n and i < n and j < n:
+    if k < n and i <= j and j < n:
         pivot = pivot_column[b, k]
         value = wp.float64(0.0)
         if i == k and j == k:
@@ -68,12 +71,19 @@ def sweep_kernel(blocks: wp.array3d(dtype=wp.float64), sizes: wp.array(dtype=wp.
         blocks[b, i, j] = value
         if j == k + 1:
             next_column[b, i] = value
+        if i == k + 1:
+            next_column[b, j] = value
 
 
 @wp.kernel
-def negate_kernel(blocks: wp.array3d(dtype=wp.float64)):
-    b, m, n = wp.tid()
-    blocks[b, m, n] = -blocks[b, m, n]
+def negate_mirror_kernel(blocks: wp.array3d(dtype=wp.float64)):
+    # The sweep leaves -inverse in the upper triangle: negated there and mirrored below, each entry
+    # pair by the thread of its upper one (the lower one's thread does nothing, so no read races a write).
+    b, i, j = wp.tid()
+    if i <= j:
+        value = -blocks[b, i, j]
+        blocks[b, i, j] = value
+        blocks[b, j, i] = value
 
 
 def block_inverses(gram: wp.array, noise_covariance: wp.array, rows: wp.array, sizes: wp.array,
@@ -85,7 +95,8 @@ def block_inverses(gram: wp.array, noise_covariance: wp.array, rows: wp.array, s
 
     The blocks are symmetric positive definite, so the sweep operator (Gauss-Jordan elimination on
     the diagonal, no pivot search) inverts them in place: one launch per pivot over every block, a
-    thread an entry, each block over its own rows only. The launches are one captured graph per
+    thread an entry of the upper triangle (the sweep keeps the blocks exactly symmetric), each block
+    over its own rows only. The launches are one captured graph per
     block shape and device (:class:`_SweepGraph`), so M pivots cost one launch of the host's; it
     returns at once, and the host goes on meanwhile.
 
@@ -230,7 +241,7 @@ def _sweep(blocks: wp.array, sizes: wp.array, columns: list | None = None) -> No
     for k in range(blocks.shape[1]):
         wp.launch(sweep_kernel, dim=blocks.shape, inputs=[blocks, sizes, k, columns[k % 2]],
                   outputs=[columns[(k + 1) % 2]], device=device)
-    wp.launch(negate_kernel, dim=blocks.shape, inputs=[blocks], device=device)   # the sweep leaves -inverse
+    wp.launch(negate_mirror_kernel, dim=blocks.shape, inputs=[blocks], device=device)
 
 
 @wp.kernel
