@@ -25,8 +25,8 @@ from dataclasses import dataclass
 import numpy as np
 
 __all__ = ["MOTION_GRID", "MODE_MOTION_GRID", "NOISE_GRID_MM", "FilteredMarkers", "start_variance",
-           "chain_log_likelihood", "smooth_chains", "filter_markers", "smooth_in_modes", "whitened_axes", "mode_scale",
-           "modes_covariance", "check_filter_settings", "noise_motion_pairs", "estimate_noise", "nan_median"]
+           "chain_log_likelihood", "smooth_chains", "filter_markers", "smooth_in_modes", "whitened_axes", "mode_motion",
+           "mode_scale", "modes_covariance", "check_filter_settings", "noise_motion_pairs", "estimate_noise", "nan_median"]
 
 # Candidate white-acceleration densities, dataset units^2 / s^3 (cm for ICT): from a marker that
 # barely moves (forehead) to a jaw snapping open; the likelihood picks one per marker.
@@ -351,25 +351,41 @@ def filter_markers(markers: np.ndarray, noise_variance: np.ndarray, fps: float, 
                            covariance=covariance)
 
 
-_AXES_CACHE: OrderedDict = OrderedDict()   # (id of modes, noise scale) -> eigenvectors, the last few
+_AXES_CACHE: OrderedDict = OrderedDict()   # (id of modes, noise scale) -> (eigenvectors, null), the last few
 AXES_CACHE_SIZE = 8
+# Whitened modes whose eigenvalue is below this fraction of the largest are the shapes' null space at
+# the markers: their eigenvectors are whatever basis LAPACK picks (it changes with its thread count),
+# so they share one motion density and one chain setting, which makes their smoothing the same in any basis.
+NULL_MODE_RTOL = 1e-9
 
 
-def whitened_axes(modes: np.ndarray, scale: np.ndarray) -> np.ndarray:
-    """The eigenvectors of ``modes`` whitened by ``scale`` (C, C). A batch's takes share the modes
-    (the index's) and mostly their noise, so the last few are kept: each is an eigendecomposition
-    of a 3J x 3J matrix (~17 ms for the ICT face's 450 rows on 2 cores), the same for every take."""
+def whitened_axes(modes: np.ndarray, scale: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The eigenvectors of ``modes`` whitened by ``scale`` (C, C), and which of them span its null
+    space (C,) bool (:data:`NULL_MODE_RTOL`). A batch's takes share the modes (the index's) and
+    mostly their noise, so the last few are kept: each is an eigendecomposition of a 3J x 3J matrix
+    (~17 ms for the ICT face's 450 rows on 2 cores), the same for every take."""
     key = (id(modes), np.shape(modes), np.asarray(scale, np.float64).tobytes())
-    axes = _AXES_CACHE.get(key)
-    if axes is None:
+    entry = _AXES_CACHE.get(key)
+    if entry is None:
         whitened = np.asarray(modes, dtype=np.float64) / scale[:, None] / scale[None, :]
-        axes = np.linalg.eigh(0.5 * (whitened + whitened.T))[1]
+        eigenvalues, axes = np.linalg.eigh(0.5 * (whitened + whitened.T))
+        entry = (axes, eigenvalues <= NULL_MODE_RTOL * max(float(eigenvalues.max(initial=0.0)), 1e-300))
         if isinstance(modes, np.ndarray):   # an entry lives no longer than its modes (ids are reused)
-            _AXES_CACHE[key] = axes
+            _AXES_CACHE[key] = entry
             weakref.finalize(modes, _AXES_CACHE.pop, key, None)
             while len(_AXES_CACHE) > AXES_CACHE_SIZE:
                 _AXES_CACHE.popitem(last=False)
-    return axes
+    return entry
+
+
+def mode_motion(log_likelihood: np.ndarray, null: np.ndarray, grid: np.ndarray) -> np.ndarray:
+    """(C,) each whitened mode's density: the grid's likeliest for it alone, and for the null-space
+    modes together (``null`` (C,) bool) the likeliest for all of them, by their summed likelihood.
+    ``log_likelihood`` (G, C): each grid density's chain log-likelihood per mode."""
+    motion = grid[log_likelihood.argmax(axis=0)]
+    if null.any():
+        motion[null] = grid[log_likelihood[:, null].sum(axis=1).argmax()]
+    return motion
 
 
 def mode_scale(variance: np.ndarray) -> np.ndarray:
@@ -389,7 +405,9 @@ def modes_covariance(axes: np.ndarray, typical: np.ndarray, scale: np.ndarray) -
 def smooth_in_modes(z: np.ndarray, variance: np.ndarray, modes: np.ndarray, dt: float, motion_scale: float = 1.0,
                     chains=None) -> tuple[np.ndarray, np.ndarray]:
     """Smooth complete trajectories in the noise-whitened eigenvectors of ``modes``, each
-    eigenvector's chain with its own most likely density (:data:`MODE_MOTION_GRID`).
+    eigenvector's chain with its own most likely density (:data:`MODE_MOTION_GRID`), those of the
+    null space with one density for all (:func:`mode_motion`), so the result does not depend on the
+    basis LAPACK picks for it.
 
     Parameters
     ----------
@@ -412,10 +430,12 @@ def smooth_in_modes(z: np.ndarray, variance: np.ndarray, modes: np.ndarray, dt: 
     """
     chains = chains or _THIS
     scale = mode_scale(variance)
-    axes = whitened_axes(modes, scale)                                # (C, C) orthonormal
+    axes, null = whitened_axes(modes, scale)                          # (C, C) orthonormal
     coordinates = (np.asarray(z, dtype=np.float64) / scale[None]) @ axes   # unit noise in every mode
     unit = np.ones(coordinates.shape[1])
-    motion, _ = _best_motion(coordinates, unit, dt, coordinates.shape[1], MODE_MOTION_GRID, chains)
+    grid = MODE_MOTION_GRID
+    log_likelihood = chains.chain_log_likelihood(coordinates, unit, np.repeat(grid, unit.size), dt)
+    motion = mode_motion(log_likelihood.reshape(grid.size, unit.size), null, grid)
     smoothed, smoothed_var, _ = chains.smooth_chains(coordinates, unit, motion * float(motion_scale), dt)
     typical = nan_median(smoothed_var)                                    # (C,) per mode
     return ((smoothed @ axes.T) * scale[None], (smoothed_var @ (axes.T ** 2)) * (scale ** 2)[None],

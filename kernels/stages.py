@@ -757,7 +757,7 @@ class WarpStages:
         while they are kept; each mode's density is chosen on the host from the chains'
         likelihoods, as the oracle does."""
         scale = fallback_temporal.mode_scale(variance)
-        axes = fallback_temporal.whitened_axes(modes, scale)
+        axes, null = fallback_temporal.whitened_axes(modes, scale)
         axes_d, scale_d = self._constant(axes, wp.float64, _f64), self._up(scale, wp.float64)
         n_modes = z.shape[1]
         coordinates = temporal.to_modes(z, scale_d, axes_d)
@@ -766,7 +766,7 @@ class WarpStages:
         grid = fallback_temporal.MODE_MOTION_GRID
         log_likelihood = temporal.chain_log_likelihood(coordinates, unit_d, self._up(np.repeat(grid, n_modes), wp.float64),
                                                        float(dt), start_variance(unit)).numpy()
-        motion = grid[log_likelihood.reshape(grid.size, n_modes).argmax(axis=0)]
+        motion = fallback_temporal.mode_motion(log_likelihood.reshape(grid.size, n_modes), null, grid)
         smoothed, smoothed_var, _ = temporal.smooth_chains(coordinates, unit_d,
                                                            self._up(motion * float(motion_scale), wp.float64),
                                                            float(dt), start_variance(unit))

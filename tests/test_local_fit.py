@@ -431,6 +431,40 @@ def test_smoothing_in_modes_turns_with_the_coordinates():
     assert np.linalg.eigvalsh(plain_cov).min() > -1e-12
 
 
+def test_smoothing_in_modes_is_the_same_in_any_basis_of_the_null_space(monkeypatch):
+    """The shapes' null space at the markers (here modes of rank 2: 3J - 2 zero eigenvalues) has no
+    basis of its own, and LAPACK's pick changes with its thread count. Its modes share one density,
+    so another orthonormal basis of it gives the same result; with each mode's own likeliest density
+    (what the data below make differ between the two bases) it would not."""
+    truth, modes = _coherent_take(n_markers=8, seed=21)
+    rng = np.random.default_rng(21)
+    n_frames, n_columns = truth.shape[0], modes.shape[0]
+    # Slow motion outside the modes too (a face the dataset does not hold exactly).
+    values, vectors = np.linalg.eigh(modes)
+    outside = vectors[:, values < 1e-9 * values.max()] @ rng.normal(size=int((values < 1e-9 * values.max()).sum()))
+    drift = np.outer(np.sin(2 * np.pi * 0.3 * np.arange(n_frames) / 30), outside)
+    z = truth.reshape(n_frames, -1) + 0.2 * drift + rng.normal(scale=0.1, size=(n_frames, n_columns))
+    unit = np.full(n_columns, 0.01)
+    axes, null = temporal.whitened_axes(modes, temporal.mode_scale(unit))
+    assert null.sum() == n_columns - 2
+    turned_axes = axes.copy()
+    turned_axes[:, null] = axes[:, null] @ np.linalg.qr(rng.normal(size=(null.sum(), null.sum())))[0]
+
+    def own_densities(basis):
+        coordinates = (z / np.sqrt(unit)[None]) @ basis
+        grid = temporal.MODE_MOTION_GRID
+        log_likelihood = temporal.chain_log_likelihood(coordinates, np.ones(n_columns), np.repeat(grid, n_columns),
+                                                       1 / 30)
+        return grid[log_likelihood.reshape(grid.size, n_columns).argmax(axis=0)][null]
+    assert not np.array_equal(np.sort(own_densities(axes)), np.sort(own_densities(turned_axes)))
+
+    plain = temporal.smooth_in_modes(z, unit, modes, 1 / 30)
+    monkeypatch.setattr(temporal, "whitened_axes", lambda *_: (turned_axes, null))
+    turned = temporal.smooth_in_modes(z, unit, modes, 1 / 30)
+    for a, b in zip(plain, turned):
+        np.testing.assert_allclose(b, a, rtol=0, atol=1e-9 * np.abs(a).max())
+
+
 def test_the_modes_axes_are_kept_per_noise_and_die_with_their_modes(monkeypatch):
     """A second take with the same modes and noise reuses the eigendecomposition (bit-identical
     result); another noise, or modes equal in value but another array, decompose anew."""
