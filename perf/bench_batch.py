@@ -26,7 +26,7 @@ Rows:
   rate the with-gaps one is compared with (also printed under the table as a ratio).
 * ``ray, N GPU`` (``--gpus``, warp-cuda): a local Ray with N GPUs and N CPUs, one worker per GPU
   (each task asks one GPU, Ray pins it through CUDA_VISIBLE_DEVICES); beside it the scaling
-  efficiency (rate / (N x the 1-GPU rate)) and whether every output equals the 1-GPU batch's.
+  efficiency (rate / (N x the 1-GPU rate)) and whether every output equals the 1-GPU batch's (within SAME_OUTPUT_ATOL).
   GPU counts above what this machine has are reported as not run.
 * ``ray N``: a local Ray with N CPUs (and one GPU for warp-cuda). A first batch (cold: worker
   processes start, fetch the index, build its derived arrays, Warp compiles) is reported apart;
@@ -175,15 +175,37 @@ def payload_nbytes(index) -> int:
                if not f.name.startswith("_") and isinstance(getattr(index, f.name), np.ndarray))
 
 
-def mismatches(reference: Path, other: Path, takes) -> int:
-    bad = 0
+# Outputs of one take agree when every result array does within this much (dataset units, cm: 1e-6 mm)
+# plus two of its float type's roundings: processes with other BLAS thread counts (a Ray worker has one)
+# round the host's sums otherwise, and a float32 mesh's last bit can then flip.
+SAME_OUTPUT_ATOL = 1e-7
+
+
+def mismatches(reference: Path, other: Path, takes) -> tuple[int, float]:
+    """The takes whose outputs in ``other`` differ from ``reference``'s by more than SAME_OUTPUT_ATOL
+    and two roundings (a missing output counts), and the largest difference of any result array."""
+    bad, largest = 0, 0.0
     for take in takes:
         if not (reference / f"{take.stem}.npz").is_file() or not (other / f"{take.stem}.npz").is_file():
             bad += 1  # a failed take has no output: it counts as differing
             continue
         with np.load(reference / f"{take.stem}.npz") as a, np.load(other / f"{take.stem}.npz") as b:
-            bad += not all(np.array_equal(a[k], b[k]) for k in batch.RESULT_KEYS)
-    return bad
+            for k in batch.RESULT_KEYS:
+                x, y = a[k], b[k]
+                if x.shape != y.shape or x.dtype != y.dtype:
+                    same, difference = False, np.inf
+                elif x.dtype.kind == "f":
+                    rtol = 2 * np.finfo(x.dtype).eps
+                    same = np.allclose(x, y, rtol=rtol, atol=SAME_OUTPUT_ATOL, equal_nan=True)
+                    difference = float(np.nanmax(np.abs(x.astype(np.float64) - y), initial=0.0))
+                else:
+                    same = np.array_equal(x, y)
+                    difference = 0.0 if same else np.inf
+                largest = max(largest, difference)
+                if not same:
+                    bad += 1
+                    break
+    return bad, largest
 
 
 def main(argv=None) -> int:
@@ -281,8 +303,8 @@ def main(argv=None) -> int:
         if reference is None:
             reference, equal = work / f"ray{n}", "-"
         else:
-            differ = mismatches(reference, work / f"ray{n}", takes)
-            equal = "yes" if differ == 0 else f"no ({differ} takes differ)"
+            differ, largest = mismatches(reference, work / f"ray{n}", takes)
+            equal = f"yes (within {largest:.1e})" if differ == 0 else f"no ({differ} takes differ, by up to {largest:.1e})"
         extensions = sum(o.extensions for o in warm.outcomes)
         name = f"ray, {n} GPU ({n} workers)" if gpu_counts else f"ray, {n} CPU" + (" + 1 GPU" if gpu else "")
         rows.append((name, n, f"{init:.1f} / {cold.seconds:.1f}", warm.seconds, clean.seconds, extensions, equal))
@@ -304,9 +326,9 @@ def main(argv=None) -> int:
         log(f"serial, clean takes: {clean_seconds:.2f} s, {frames / clean_seconds:.0f} frames/s")
         rows.insert(0, ("serial (no Ray)", 0, "-", seconds, clean_seconds, 0, "-"))
         for name, n, *_ in rows[1:]:
-            bad = mismatches(work / "serial", work / f"ray{n}", takes)
-            if bad:
-                log(f"{name}: {bad} outputs differ from the serial solve")
+            bad, largest = mismatches(work / "serial", work / f"ray{n}", takes)
+            log(f"{name}: {bad} outputs differ from the serial solve by more than {SAME_OUTPUT_ATOL:g} "
+                f"and two roundings (the largest difference {largest:.1e})")
 
     if not rows:
         print(f"no row could run: GPU counts {not_run} asked, {visible} GPU(s) here; rows whose workers "
