@@ -257,10 +257,10 @@ def filter_markers(markers: np.ndarray, noise_variance: np.ndarray, fps: float, 
     * the markers together, in the dataset's shape modes (``modes``): the markers' noise-whitened
       coordinates are turned into the eigenvectors of the shapes' covariance, which decouples the
       smoother exactly when the motion's covariance has those axes, and each mode is smoothed with
-      its own most likely density. A mode that moves the whole face gathers the motion of every
-      marker against the noise of one, so fast expressions are smoothed with little lag, while modes
-      the shapes barely use, mostly noise, are smoothed hard. Occluded samples enter as the first
-      model's estimate (a mode mixes every marker).
+      its own most likely density (the shapes' null space with one density for all of its modes). A
+      mode that moves the whole face gathers the motion of every marker against the noise of one, so
+      fast expressions are smoothed with little lag, while modes the shapes barely use, mostly noise,
+      are smoothed hard. Occluded samples enter as the first model's estimate (a mode mixes every marker).
 
     Parameters
     ----------
