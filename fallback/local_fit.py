@@ -48,6 +48,8 @@ import numpy as np
 import scipy.sparse as sp
 from threadpoolctl import threadpool_limits
 
+from lgi_gpu.core.model import missing_markers
+
 __all__ = [
     "FitModel",
     "fit_model",
@@ -580,5 +582,4 @@ def bundle_residual(vertices: np.ndarray, triangles: np.ndarray, barycentric: np
     """
     vertices = np.asarray(vertices, dtype=np.float64)
     points = np.einsum("fjkc,jk->fjc", vertices[:, triangles], np.asarray(barycentric, dtype=np.float64))
-    present = ~np.isnan(markers).any(axis=2)
-    return np.where(present[..., None], markers - points, 0.0)
+    return np.where(~missing_markers(markers)[..., None], markers - points, 0.0)

@@ -24,9 +24,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from lgi_gpu.core.model import missing_markers
+
 __all__ = ["MOTION_GRID", "MODE_MOTION_GRID", "NOISE_GRID_MM", "FilteredMarkers", "start_variance",
            "chain_log_likelihood", "smooth_chains", "filter_markers", "smooth_in_modes", "whitened_axes", "mode_motion",
-           "mode_scale", "modes_covariance", "check_filter_settings", "noise_motion_pairs", "estimate_noise", "nan_median"]
+           "mode_scale", "modes_covariance", "check_filter_settings", "noise_motion_pairs", "estimate_noise",
+           "nan_median"]
 
 # Candidate white-acceleration densities, dataset units^2 / s^3 (cm for ICT): from a marker that
 # barely moves (forehead) to a jaw snapping open; the likelihood picks one per marker.
@@ -309,7 +312,7 @@ def filter_markers(markers: np.ndarray, noise_variance: np.ndarray, fps: float, 
                                              np.concatenate([noise.ravel(), pairs[:, 0]]),
                                              np.concatenate([np.repeat(motion, 3), pairs[:, 1]]), dt)
     smoothed, smoothed_var, measured_pairs = both[:, :n_columns], both_var[:, :n_columns], both_var[:, n_columns:]
-    missing = np.isnan(markers).any(axis=2)
+    missing = missing_markers(markers)
     seen = (~missing).any(axis=0)      # a marker missing in every frame keeps its measurement noise
     estimated = np.where(seen[None, :, None], smoothed.reshape(n_frames, n_markers, 3), np.nan)
     frame_variance = np.where(seen[None, :, None] & (smoothed_var.reshape(estimated.shape) > 0),

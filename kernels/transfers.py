@@ -16,8 +16,8 @@ from concurrent.futures import ThreadPoolExecutor
 import numpy as np
 import warp as wp
 
-__all__ = ["SMALL_STAGING_BYTES", "STAGING_BYTES", "UPLOAD_RING_BYTES", "Staging", "UploadRing", "copy_rows", "download", "same_layout",
-           "scalar_dtype", "upload"]
+__all__ = ["SMALL_STAGING_BYTES", "STAGING_BYTES", "UPLOAD_RING_BYTES", "Staging", "UploadRing", "copy_rows",
+           "download", "same_layout", "scalar_dtype", "upload"]
 
 
 # Device-to-host copies of results go through two page-locked host buffers of about this many

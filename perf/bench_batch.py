@@ -26,7 +26,8 @@ Rows:
   rate the with-gaps one is compared with (also printed under the table as a ratio).
 * ``ray, N GPU`` (``--gpus``, warp-cuda): a local Ray with N GPUs and N CPUs, one worker per GPU
   (each task asks one GPU, Ray pins it through CUDA_VISIBLE_DEVICES); beside it the scaling
-  efficiency (rate / (N x the 1-GPU rate)) and whether every output equals the 1-GPU batch's (within SAME_OUTPUT_ATOL).
+  efficiency (rate / (N x the 1-GPU rate)) and whether every output equals the 1-GPU batch's
+  (within SAME_OUTPUT_ATOL and two roundings).
   GPU counts above what this machine has are reported as not run.
 * ``ray N``: a local Ray with N CPUs (and one GPU for warp-cuda). A first batch (cold: worker
   processes start, fetch the index, build its derived arrays, Warp compiles) is reported apart;
@@ -190,21 +191,17 @@ def mismatches(reference: Path, other: Path, takes) -> tuple[int, float]:
             bad += 1  # a failed take has no output: it counts as differing
             continue
         with np.load(reference / f"{take.stem}.npz") as a, np.load(other / f"{take.stem}.npz") as b:
+            same = True
             for k in batch.RESULT_KEYS:
                 x, y = a[k], b[k]
                 if x.shape != y.shape or x.dtype != y.dtype:
-                    same, difference = False, np.inf
+                    same, largest = False, np.inf
                 elif x.dtype.kind == "f":
-                    rtol = 2 * np.finfo(x.dtype).eps
-                    same = np.allclose(x, y, rtol=rtol, atol=SAME_OUTPUT_ATOL, equal_nan=True)
-                    difference = float(np.nanmax(np.abs(x.astype(np.float64) - y), initial=0.0))
-                else:
-                    same = np.array_equal(x, y)
-                    difference = 0.0 if same else np.inf
-                largest = max(largest, difference)
-                if not same:
-                    bad += 1
-                    break
+                    same &= np.allclose(x, y, rtol=2 * np.finfo(x.dtype).eps, atol=SAME_OUTPUT_ATOL, equal_nan=True)
+                    largest = max(largest, float(np.nanmax(np.abs(x.astype(np.float64) - y), initial=0.0)))
+                elif not np.array_equal(x, y):
+                    same, largest = False, np.inf
+            bad += not same
     return bad, largest
 
 
@@ -304,7 +301,8 @@ def main(argv=None) -> int:
             reference, equal = work / f"ray{n}", "-"
         else:
             differ, largest = mismatches(reference, work / f"ray{n}", takes)
-            equal = f"yes (within {largest:.1e})" if differ == 0 else f"no ({differ} takes differ, by up to {largest:.1e})"
+            equal = (f"yes (within {largest:.1e})" if differ == 0
+                     else f"no ({differ} takes differ, by up to {largest:.1e})")
         extensions = sum(o.extensions for o in warm.outcomes)
         name = f"ray, {n} GPU ({n} workers)" if gpu_counts else f"ray, {n} CPU" + (" + 1 GPU" if gpu else "")
         rows.append((name, n, f"{init:.1f} / {cold.seconds:.1f}", warm.seconds, clean.seconds, extensions, equal))

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import argparse
 import sys
+import tempfile
 import time
 from collections import defaultdict
 from pathlib import Path
@@ -26,13 +27,11 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).parent))
-from bench_batch import cached_index  # noqa: E402
+from bench_batch import cached_index, make_takes  # noqa: E402
 
+from lgi_gpu.capture.takes import read_take_for_index  # noqa: E402
 from lgi_gpu.core import pipeline  # noqa: E402
 from lgi_gpu.core.backends import warp_available  # noqa: E402
-from lgi_gpu.core.model import BundleLayout  # noqa: E402
-from lgi_gpu.datasets import ict  # noqa: E402
-from lgi_gpu.io.markers import corrupt_markers  # noqa: E402
 
 MISSING = {"gaps": 0.03, "clean": 0.0}
 
@@ -73,17 +72,16 @@ def main(argv=None) -> int:
     cache = Path(args.cache_dir)
     cache.mkdir(parents=True, exist_ok=True)
     index = cached_index(args.poses, cache, lambda line: print(line, file=sys.stderr))
-    weights = ict.load_embedded_take("S07-001").weights
-    layout = BundleLayout(tuple(index.bundle_names), index.bundle_triangles, index.bundle_barycentric)
-    actor = ict.ActorFace()
-    seed = 0
+    folder = tempfile.TemporaryDirectory(prefix="profile_gpu_kernels_")   # removed at exit
+    work = Path(folder.name)
+    set_number = 0
 
     def new_take(n_frames: int, missing: float) -> np.ndarray:
-        nonlocal seed
-        seed += 1
-        rows = (seed * 997 + np.arange(n_frames)) % weights.shape[0]
-        clean = layout.positions(actor.neutral[None] + actor.displacements(weights[rows]))
-        return corrupt_markers(clean, seed=seed, missing_fraction=missing)
+        """bench_batch's take of a set of its own: other frames and noise than every take before."""
+        nonlocal set_number
+        set_number += 1
+        path, = make_takes(index, 1, n_frames, work / f"set{set_number}", set_number, missing)
+        return read_take_for_index(index, path).markers
 
     def solve(markers) -> float:
         wp.synchronize()

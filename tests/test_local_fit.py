@@ -441,7 +441,8 @@ def test_smoothing_in_modes_is_the_same_in_any_basis_of_the_null_space(monkeypat
     n_frames, n_columns = truth.shape[0], modes.shape[0]
     # Slow motion outside the modes too (a face the dataset does not hold exactly).
     values, vectors = np.linalg.eigh(modes)
-    outside = vectors[:, values < 1e-9 * values.max()] @ rng.normal(size=int((values < 1e-9 * values.max()).sum()))
+    unmoved = vectors[:, values < temporal.NULL_MODE_RTOL * values.max()]
+    outside = unmoved @ rng.normal(size=unmoved.shape[1])
     drift = np.outer(np.sin(2 * np.pi * 0.3 * np.arange(n_frames) / 30), outside)
     z = truth.reshape(n_frames, -1) + 0.2 * drift + rng.normal(scale=0.1, size=(n_frames, n_columns))
     unit = np.full(n_columns, 0.01)
