@@ -445,7 +445,7 @@ def _spread_ratio(markers: np.ndarray, reference: np.ndarray) -> float:
     distance from their centroid) over the spread of the same bundles on the reference: only the
     bundles present in each frame are compared.
     markers : (F, J, 3) with NaN rows for missing samples ; reference : (J, 3)."""
-    markers = markers[::-(-markers.shape[0] // SPREAD_FRAMES)]   # a check of units: evenly spaced frames suffice
+    markers = markers[::max(1, -(-markers.shape[0] // SPREAD_FRAMES))]   # a check of units: evenly spaced frames suffice
     present = ~missing_markers(markers)
     counted = present.sum(axis=1) >= 3
     present, count = present[counted], present[counted].sum(axis=1)[:, None]
