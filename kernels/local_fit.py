@@ -20,6 +20,7 @@ from __future__ import annotations
 import threading
 from collections import OrderedDict
 
+import numpy as np
 import warp as wp
 
 __all__ = ["block_inverses", "changed_block_inverses", "corrected_products", "global_coefficients",
@@ -86,8 +87,57 @@ def negate_mirror_kernel(blocks: wp.array3d(dtype=wp.float64)):
         blocks[b, j, i] = value
 
 
-def block_inverses(gram: wp.array, noise_covariance: wp.array, rows: wp.array, sizes: wp.array,
-                   prior: float) -> wp.array:
+@wp.func
+def _triangle_entry(t: int):
+    # Entry t of an upper triangle listed column by column ((0, 0), (0, 1), (1, 1), (0, 2), ...), so
+    # an n x n block's triangle is its first n (n + 1) / 2 entries: j is the largest with
+    # j (j + 1) / 2 <= t. sqrt is correctly rounded in float64, exact on the perfect squares.
+    j = int(wp.floor((wp.sqrt(wp.float64(8 * t + 1)) - wp.float64(1.0)) * wp.float64(0.5)))
+    return wp.vec2i(t - j * (j + 1) // 2, j)
+
+
+@wp.kernel
+def packed_sweep_kernel(blocks: wp.array3d(dtype=wp.float64), entry_block: wp.array(dtype=wp.int32),
+                        block_start: wp.array(dtype=wp.int32), k: int,
+                        pivot_column: wp.array2d(dtype=wp.float64), next_column: wp.array2d(dtype=wp.float64)):
+    # sweep_kernel's pivot k over the listed upper-triangle entries only: thread e owns entry e of the
+    # blocks still pivoting (those larger than k come first, so they are a prefix of the list), so no
+    # thread is launched for a padded entry or a finished block.
+    e = wp.tid()
+    b = entry_block[e]
+    ij = _triangle_entry(e - block_start[b])
+    i = ij[0]
+    j = ij[1]
+    pivot = pivot_column[b, k]
+    value = wp.float64(0.0)
+    if i == k and j == k:
+        value = wp.float64(-1.0) / pivot
+    elif i == k:
+        value = pivot_column[b, j] / pivot
+    elif j == k:
+        value = pivot_column[b, i] / pivot
+    else:
+        value = blocks[b, i, j] - pivot_column[b, i] * pivot_column[b, j] / pivot
+    blocks[b, i, j] = value
+    if j == k + 1:
+        next_column[b, i] = value
+    if i == k + 1:
+        next_column[b, j] = value
+
+
+@wp.kernel
+def packed_negate_mirror_kernel(blocks: wp.array3d(dtype=wp.float64), entry_block: wp.array(dtype=wp.int32),
+                                block_start: wp.array(dtype=wp.int32)):
+    # negate_mirror_kernel over the listed entries.
+    e = wp.tid()
+    b = entry_block[e]
+    ij = _triangle_entry(e - block_start[b])
+    value = -blocks[b, ij[0], ij[1]]
+    blocks[b, ij[0], ij[1]] = value
+    blocks[b, ij[1], ij[0]] = value
+
+
+def block_inverses(gram: wp.array, noise_covariance: wp.array, rows: wp.array, sizes, prior: float) -> wp.array:
     """The inverses ``(t^2 A_r A_r^T + R_r)^-1`` of the blocks over the marker rows ``rows[b]``, all
     at once: with a bundle's neighbourhood per block and ``tl`` the all-present local inverses, with
     one block over every row and ``tg`` the global inverse (:func:`lgi_gpu.fallback.local_fit.fit_operators`,
@@ -96,14 +146,18 @@ def block_inverses(gram: wp.array, noise_covariance: wp.array, rows: wp.array, s
     The blocks are symmetric positive definite, so the sweep operator (Gauss-Jordan elimination on
     the diagonal, no pivot search) inverts them in place: one launch per pivot over every block, a
     thread an entry of the upper triangle (the sweep keeps the blocks exactly symmetric), each block
-    over its own rows only. The launches are one captured graph per
-    block shape and device (:class:`_SweepGraph`), so M pivots cost one launch of the host's; it
-    returns at once, and the host goes on meanwhile.
+    over its own rows only. The launches are one captured graph per block shape, sizes and device
+    (:class:`_SweepGraph`), so M pivots cost one launch of the host's; it returns at once, and the
+    host goes on meanwhile. A pivot's launch lists the entries it updates (:func:`triangle_entries`):
+    the neighbourhoods differ in size (90-198 rows on the ICT face), and a launch over every
+    (block, row, column) would run ~3x as many threads, most of them idle.
 
     Parameters
     ----------
     gram : (3J, 3J) float64 ; noise_covariance : (3J, 3J) float64 (R, as ``fallback.local_fit.noise_matrix``)
-    rows : (B, M) int32, -1 padded at the end ; sizes : (B,) int32, each block's rows (not -1)
+    rows : (B, M) int32, -1 padded at the end
+    sizes : (B,) int, host
+        Each block's rows (not -1).
     prior : float
         ``t``, the shape weights' standard deviation.
 
@@ -114,38 +168,81 @@ def block_inverses(gram: wp.array, noise_covariance: wp.array, rows: wp.array, s
     device = gram.device
     shape = (rows.shape[0], rows.shape[1], rows.shape[1])
     with _SweepGraph.lock:
-        sweep = _SweepGraph.of(device, shape)
+        sweep = _SweepGraph.of(device, shape, np.asarray(sizes, dtype=np.int64))
         wp.launch(gather_blocks_kernel, dim=shape,
                   inputs=[gram, noise_covariance, rows, wp.float64(prior ** 2)], outputs=[sweep.blocks],
                   device=device)
-        wp.copy(sweep.sizes, sizes)
         wp.capture_launch(sweep.graph)
         return wp.clone(sweep.blocks)   # the workspace is the next call's: the result is a copy of its own
 
 
+def triangle_entries(sizes: np.ndarray, width: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The upper-triangle entries of blocks of ``sizes`` rows, listed for :func:`packed_sweep_kernel`.
+
+    Parameters
+    ----------
+    sizes : (B,) int, each <= width
+    width : int
+
+    Returns
+    -------
+    entry_block : (E,) int32
+        The block of each entry, E = sum n (n + 1) / 2: the largest block's entries first, so the
+        entries of the blocks larger than k are the first ``active[k]``.
+    block_start : (B,) int32
+        Where each block's entries start (its entry t is :func:`_triangle_entry` of t).
+    active : (width,) int64
+        Entries pivot k updates.
+    """
+    sizes = np.asarray(sizes, dtype=np.int64)
+    if sizes.size and (sizes.min() < 0 or sizes.max() > width):
+        raise ValueError(f"block sizes must be within 0..{width}, got {sizes.min()}..{sizes.max()}")
+    order = np.argsort(-sizes, kind="stable")
+    counts = sizes[order] * (sizes[order] + 1) // 2
+    starts = np.concatenate([[0], np.cumsum(counts)])
+    if starts[-1] >= np.iinfo(np.int32).max:
+        raise ValueError(f"{starts[-1]} triangle entries do not fit int32 indices")
+    entry_block = np.repeat(order, counts).astype(np.int32)
+    block_start = np.empty(sizes.size, dtype=np.int32)
+    block_start[order] = starts[:-1]
+    larger = (sizes[order][None, :] > np.arange(width)[:, None]).sum(axis=1)   # blocks still pivoting at k
+    return entry_block, block_start, starts[larger]
+
+
 class _SweepGraph:
-    """The sweep of (B, M, M) blocks on one device as a captured graph over a workspace of its own:
-    its blocks and sizes are filled, the graph replayed (M + 2 launches in one), and the blocks
-    copied out. Kept per (device, shape), the last few; one caller at a time (``lock``)."""
+    """The sweep of (B, M, M) blocks of given sizes on one device as a captured graph over a workspace
+    of its own: its blocks are filled, the graph replayed (M + 2 launches in one), and the blocks
+    copied out. Kept per (device, shape, sizes), the last few; one caller at a time (``lock``)."""
 
     lock = threading.Lock()
     _graphs: OrderedDict = OrderedDict()
     CACHE_SIZE = 4
 
-    def __init__(self, device, shape) -> None:
-        self.blocks = wp.zeros(shape, dtype=wp.float64, device=device)
-        self.sizes = wp.zeros(shape[0], dtype=wp.int32, device=device)
+    def __init__(self, device, shape, sizes: np.ndarray) -> None:
+        entry_block, block_start, active = triangle_entries(sizes, shape[1])
         # Every buffer the graph touches lives as long as it: nothing is allocated while capturing.
+        self.blocks = wp.zeros(shape, dtype=wp.float64, device=device)
+        self.entry_block = wp.array(entry_block, dtype=wp.int32, device=device)
+        self.block_start = wp.array(block_start, dtype=wp.int32, device=device)
         self.columns = [wp.zeros(shape[:2], dtype=wp.float64, device=device) for _ in range(2)]
         with wp.ScopedCapture(device=device, force_module_load=True) as capture:
-            _sweep(self.blocks, self.sizes, self.columns)
+            wp.launch(first_column_kernel, dim=shape[:2], inputs=[self.blocks], outputs=[self.columns[0]],
+                      device=device)
+            for k in range(shape[1]):
+                if active[k]:
+                    wp.launch(packed_sweep_kernel, dim=int(active[k]),
+                              inputs=[self.blocks, self.entry_block, self.block_start, k, self.columns[k % 2]],
+                              outputs=[self.columns[(k + 1) % 2]], device=device)
+            if entry_block.size:
+                wp.launch(packed_negate_mirror_kernel, dim=entry_block.size,
+                          inputs=[self.blocks, self.entry_block, self.block_start], device=device)
         self.graph = capture.graph
 
     @classmethod
-    def of(cls, device, shape) -> "_SweepGraph":
-        key = (str(device), tuple(shape))
+    def of(cls, device, shape, sizes: np.ndarray) -> "_SweepGraph":
+        key = (str(device), tuple(shape), sizes.tobytes())
         if key not in cls._graphs:
-            cls._graphs[key] = cls(device, shape)
+            cls._graphs[key] = cls(device, shape, sizes)
             while len(cls._graphs) > cls.CACHE_SIZE:
                 cls._graphs.popitem(last=False)
         cls._graphs.move_to_end(key)

@@ -603,7 +603,6 @@ class WarpStages:
                 "gram": wp.array(model.gram, dtype=wp.float64, device=self.device),
                 "cross": wp.array(cross.reshape(-1, n_vertices, 3), dtype=wp.vec3d, device=self.device),
                 "rows": self._up(_i32(model.rows), wp.int32),
-                "sizes": self._up(_i32((model.rows >= 0).sum(axis=1)), wp.int32),   # rows padded at the end
             },)
             _FIT_ARRAYS[key] = cached
             weakref.finalize(model, _FIT_ARRAYS.pop, key, None)  # the device copy dies with its model
@@ -649,10 +648,10 @@ class WarpStages:
         arrays = self._fit_arrays(model)
         noise_covariance = self._up_queued(fit_oracle.noise_matrix(variance, covariance), wp.float64)
         n_rows = noise_covariance.shape[0]
-        local = local_fit.block_inverses(arrays["gram"], noise_covariance, arrays["rows"], arrays["sizes"],
-                                         float(local_prior))
-        whole = local_fit.block_inverses(arrays["gram"], noise_covariance, self._all_rows(n_rows),
-                                         self._row_count(n_rows), float(global_prior))
+        local = local_fit.block_inverses(arrays["gram"], noise_covariance, arrays["rows"],
+                                         (model.rows >= 0).sum(axis=1), float(local_prior))
+        whole = local_fit.block_inverses(arrays["gram"], noise_covariance, self._all_rows(n_rows), [n_rows],
+                                         float(global_prior))
         return DeviceInverses(whole, host_shape=(n_rows, n_rows)), DeviceInverses(local)
 
     def upload_fit_rows(self, displacement) -> wp.array:
@@ -685,13 +684,6 @@ class WarpStages:
         key = ("all_rows", n_rows, str(self.device))
         if key not in _RESIDENT:
             _RESIDENT[key] = self._up(np.arange(n_rows, dtype=np.int32)[None], wp.int32)
-        return _RESIDENT[key]
-
-    def _row_count(self, n_rows: int) -> wp.array:
-        """(1,) int32 ``n_rows``: the size of the one block over every row, uploaded once."""
-        key = ("row_count", n_rows, str(self.device))
-        if key not in _RESIDENT:
-            _RESIDENT[key] = self._up(np.array([n_rows], dtype=np.int32), wp.int32)
         return _RESIDENT[key]
 
     def _resident(self, array) -> wp.array:

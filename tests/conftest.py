@@ -122,7 +122,8 @@ def check_local_inverses():
         arrays = stages._fit_arrays(model)
         noise_matrix = local_fit.noise_matrix(variance, covariance)
         noise = wp.array(noise_matrix, dtype=wp.float64, device=wp.get_device(warp_device))
-        got = kernels.block_inverses(arrays["gram"], noise, arrays["rows"], arrays["sizes"], local_prior).numpy()
+        got = kernels.block_inverses(arrays["gram"], noise, arrays["rows"], (model.rows >= 0).sum(axis=1),
+                                     local_prior).numpy()
         want_global, want = local_fit.fit_operators(model, np.ones(model.n_bundles, dtype=bool), variance,
                                                     global_prior, local_prior, covariance)
         assert got.shape == want.shape
@@ -131,8 +132,7 @@ def check_local_inverses():
         assert not got[np.broadcast_to(padded[:, :, None], got.shape)].any()
         assert not got[np.broadcast_to(padded[:, None, :], got.shape)].any()
         n_rows = noise_matrix.shape[0]
-        got_global = kernels.block_inverses(arrays["gram"], noise, stages._all_rows(n_rows), stages._row_count(n_rows),
-                                            global_prior).numpy()
+        got_global = kernels.block_inverses(arrays["gram"], noise, stages._all_rows(n_rows), [n_rows], global_prior).numpy()
         assert got_global.shape == (1, n_rows, n_rows)
         tolerance = _inverse_tolerance(global_prior ** 2 * model.gram + noise_matrix)
         np.testing.assert_allclose(got_global[0], want_global, rtol=0, atol=tolerance * np.abs(want_global).max())

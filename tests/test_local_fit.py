@@ -641,6 +641,43 @@ def test_local_inverse_kernel_matches_the_oracle_on_seeded_blocks(warp_device, c
     check_local_inverses(model, rng.uniform(1e-4, 1e-2, size=(n, 3)), warp_device)
 
 
+def test_the_packed_sweep_lists_each_upper_triangle_entry_once(warp_device):
+    """The packed sweep's entry list: every block's upper triangle (i <= j < its size) exactly once,
+    decoded by the kernel's own function, the larger blocks first so that the blocks still pivoting
+    at k are the first ``active[k]`` entries."""
+    import warp as wp
+
+    from lgi_gpu.kernels import local_fit as kernels
+
+    @wp.kernel
+    def decode(entry_block: wp.array(dtype=wp.int32), block_start: wp.array(dtype=wp.int32),
+               out: wp.array2d(dtype=wp.int32)):
+        e = wp.tid()
+        b = entry_block[e]
+        ij = kernels._triangle_entry(e - block_start[b])
+        out[e, 0] = b
+        out[e, 1] = ij[0]
+        out[e, 2] = ij[1]
+
+    sizes = np.array([3, 0, 450, 7, 1, 7, 198])
+    width = 450
+    entry_block, block_start, active = kernels.triangle_entries(sizes, width)
+    device = wp.get_device(warp_device)
+    out = wp.zeros((entry_block.size, 3), dtype=wp.int32, device=device)
+    wp.launch(decode, dim=entry_block.size, inputs=[wp.array(entry_block, dtype=wp.int32, device=device),
+                                                    wp.array(block_start, dtype=wp.int32, device=device)],
+              outputs=[out], device=device)
+    got = {tuple(row) for row in out.numpy()}
+    want = {(b, i, j) for b, n in enumerate(sizes) for j in range(n) for i in range(j + 1)}
+    assert len(got) == entry_block.size == len(want) and got == want
+    decoded = out.numpy()
+    for k in (0, 2, 3, 6, 7, 197, 198, 449):
+        pivoting = sizes[decoded[:, 0]] > k
+        assert active[k] == pivoting.sum() and pivoting[:active[k]].all(), k
+    with pytest.raises(ValueError, match="within 0..4"):
+        kernels.triangle_entries(np.array([5]), 4)
+
+
 def test_local_inverses_of_one_shape_share_a_graph_not_a_result(small_index, warp_device):
     """The sweep of one block shape is one captured graph over a workspace of its own, replayed per
     call: each call's result is its own (a later call does not overwrite an earlier one), and the
@@ -657,7 +694,8 @@ def test_local_inverses_of_one_shape_share_a_graph_not_a_result(small_index, war
     for _ in range(3):
         variance = rng.uniform(1e-4, 1e-2, size=(small_index.n_bundles, 3))
         noise = wp.array(local_fit.noise_matrix(variance), dtype=wp.float64, device=wp.get_device(warp_device))
-        results.append(kernels.block_inverses(arrays["gram"], noise, arrays["rows"], arrays["sizes"], 0.1))
+        results.append(kernels.block_inverses(arrays["gram"], noise, arrays["rows"], (model.rows >= 0).sum(axis=1),
+                                               0.1))
         wants.append(local_fit.fit_operators(model, np.ones(model.n_bundles, dtype=bool), variance, 0.3, 0.1)[1])
     for got, want in zip(results, wants):
         got = got.numpy()
