@@ -1,9 +1,10 @@
 """The neighbourhood fit's per-frame stages as Warp kernels (twins of :mod:`lgi_gpu.fallback.local_fit`).
 
 Every (frame, row), (frame, bundle, row) and (frame, vertex) output is written by one thread, so
-results do not depend on scheduling. From FRAME_TILE frames on, the block products and the blend
-give a thread FRAME_TILE frames of one row or vertex, so each matrix entry it reads serves them all;
-for fewer (a preview's frame) a thread takes one frame, as a tile would compute FRAME_TILE.
+results do not depend on scheduling. From FRAME_TILE frames on, the block products give a thread
+FRAME_TILE frames of one row, so each matrix entry it reads serves them all, and the blend a few
+vertices by a few frames (BLEND_SHAPE); for fewer (a preview's frame) a thread takes one frame, as a
+tile would compute FRAME_TILE.
 
 Float64 throughout: the dual coefficients ``beta`` and ``alpha`` scale like 1 / noise and cancel in
 the blend, so float32 would lose the clean-marker accuracy (see the oracle's docstring); only the
@@ -22,6 +23,8 @@ from collections import OrderedDict
 
 import numpy as np
 import warp as wp
+
+from lgi_gpu.kernels import transfers
 
 __all__ = ["block_inverses", "changed_block_inverses", "corrected_products", "global_coefficients",
            "local_coefficients", "blend_fit", "bundle_residual", "to_float32"]
@@ -46,52 +49,12 @@ def first_column_kernel(blocks: wp.array3d(dtype=wp.float64), column: wp.array2d
     column[b, m] = blocks[b, m, 0]
 
 
-@wp.kernel
-def sweep_kernel(blocks: wp.array3d(dtype=wp.float64), sizes: wp.array(dtype=wp.int32), k: int,
-                 pivot_column: wp.array2d(dtype=wp.float64), next_column: wp.array2d(dtype=wp.float64)):
-    # Pivot k of the sweep operator on every block, in place, over the upper triangle: thread
-    # (b, i, j), j >= i, owns entry (i, j) of block b. The update c_i c_j / p is symmetric in i and j,
-    # so the lower triangle would be the upper's mirror bit for bit: it is written once, at the end
-    # (negate_mirror_kernel), and each pivot reads and writes half the entries. The thread reads
-    # column k from its copy, so no thread reads what another writes; the owners of column k + 1
-    # above the diagonal and of row k + 1 right of it (the column below, by symmetry) leave it in
-    # ``next_column`` for the next launch.
-    b, i, j = wp.tid()
-    n = sizes[b]
-    if k < n and i <= j and j < n:
-        pivot = pivot_column[b, k]
-        value = wp.float64(0.0)
-        if i == k and j == k:
-            value = wp.float64(-1.0) / pivot
-        elif i == k:
-            value = pivot_column[b, j] / pivot
-        elif j == k:
-            value = pivot_column[b, i] / pivot
-        else:
-            value = blocks[b, i, j] - pivot_column[b, i] * pivot_column[b, j] / pivot
-        blocks[b, i, j] = value
-        if j == k + 1:
-            next_column[b, i] = value
-        if i == k + 1:
-            next_column[b, j] = value
-
-
-@wp.kernel
-def negate_mirror_kernel(blocks: wp.array3d(dtype=wp.float64)):
-    # The sweep leaves -inverse in the upper triangle: negated there and mirrored below, each entry
-    # pair by the thread of its upper one (the lower one's thread does nothing, so no read races a write).
-    b, i, j = wp.tid()
-    if i <= j:
-        value = -blocks[b, i, j]
-        blocks[b, i, j] = value
-        blocks[b, j, i] = value
-
-
 @wp.func
 def _triangle_entry(t: int):
-    # Entry t of an upper triangle listed column by column ((0, 0), (0, 1), (1, 1), (0, 2), ...), so
-    # an n x n block's triangle is its first n (n + 1) / 2 entries: j is the largest with
-    # j (j + 1) / 2 <= t. sqrt is correctly rounded in float64, exact on the perfect squares.
+    # Entry t of a triangle listed row by row of the lower one ((0, 0), (1, 0), (1, 1), (2, 0), ...),
+    # as (i, j) with i <= j: column i of row j, so consecutive entries are neighbours in memory (the
+    # blocks are row-major) and an n x n block's triangle is its first n (n + 1) / 2 entries; j is the
+    # largest with j (j + 1) / 2 <= t (sqrt is correctly rounded in float64, exact on the perfect squares).
     j = int(wp.floor((wp.sqrt(wp.float64(8 * t + 1)) - wp.float64(1.0)) * wp.float64(0.5)))
     return wp.vec2i(t - j * (j + 1) // 2, j)
 
@@ -100,9 +63,14 @@ def _triangle_entry(t: int):
 def packed_sweep_kernel(blocks: wp.array3d(dtype=wp.float64), entry_block: wp.array(dtype=wp.int32),
                         block_start: wp.array(dtype=wp.int32), k: int,
                         pivot_column: wp.array2d(dtype=wp.float64), next_column: wp.array2d(dtype=wp.float64)):
-    # sweep_kernel's pivot k over the listed upper-triangle entries only: thread e owns entry e of the
-    # blocks still pivoting (those larger than k come first, so they are a prefix of the list), so no
-    # thread is launched for a padded entry or a finished block.
+    # Pivot k of the sweep operator, in place, on the listed entries of one triangle: thread e owns
+    # entry e of the blocks still pivoting (those larger than k come first, so they are a prefix of the
+    # list), so no thread runs for a padded entry or a finished block. Entry (i, j), i <= j, lives at
+    # [j, i], in the lower triangle, where neighbouring threads touch neighbouring memory. The update
+    # c_i c_j / p is symmetric in i and j, so the other triangle would be this one's mirror bit for bit:
+    # it is written once, at the end (packed_negate_mirror_kernel). The thread reads column k from its
+    # copy, so no thread reads what another writes; the owners of column k + 1 below the diagonal and of
+    # row k + 1 left of it (the column above, by symmetry) leave it in ``next_column`` for the next launch.
     e = wp.tid()
     b = entry_block[e]
     ij = _triangle_entry(e - block_start[b])
@@ -117,8 +85,8 @@ def packed_sweep_kernel(blocks: wp.array3d(dtype=wp.float64), entry_block: wp.ar
     elif j == k:
         value = pivot_column[b, i] / pivot
     else:
-        value = blocks[b, i, j] - pivot_column[b, i] * pivot_column[b, j] / pivot
-    blocks[b, i, j] = value
+        value = blocks[b, j, i] - pivot_column[b, i] * pivot_column[b, j] / pivot
+    blocks[b, j, i] = value
     if j == k + 1:
         next_column[b, i] = value
     if i == k + 1:
@@ -128,11 +96,12 @@ def packed_sweep_kernel(blocks: wp.array3d(dtype=wp.float64), entry_block: wp.ar
 @wp.kernel
 def packed_negate_mirror_kernel(blocks: wp.array3d(dtype=wp.float64), entry_block: wp.array(dtype=wp.int32),
                                 block_start: wp.array(dtype=wp.int32)):
-    # negate_mirror_kernel over the listed entries.
+    # The sweep leaves -inverse in the lower triangle: negated there and mirrored above, each pair of
+    # entries by one thread.
     e = wp.tid()
     b = entry_block[e]
     ij = _triangle_entry(e - block_start[b])
-    value = -blocks[b, ij[0], ij[1]]
+    value = -blocks[b, ij[1], ij[0]]
     blocks[b, ij[0], ij[1]] = value
     blocks[b, ij[1], ij[0]] = value
 
@@ -145,8 +114,8 @@ def block_inverses(gram: wp.array, noise_covariance: wp.array, rows: wp.array, s
 
     The blocks are symmetric positive definite, so the sweep operator (Gauss-Jordan elimination on
     the diagonal, no pivot search) inverts them in place: one launch per pivot over every block, a
-    thread an entry of the upper triangle (the sweep keeps the blocks exactly symmetric), each block
-    over its own rows only. The launches are one captured graph per block shape, sizes and device
+    thread an entry of one triangle (the sweep keeps the blocks exactly symmetric), each block over
+    its own rows only. The launches are one captured graph per block shape, sizes and device
     (:class:`_SweepGraph`), so M pivots cost one launch of the host's; it returns at once, and the
     host goes on meanwhile. A pivot's launch lists the entries it updates (:func:`triangle_entries`):
     the neighbourhoods differ in size (90-198 rows on the ICT face), and a launch over every
@@ -177,7 +146,7 @@ def block_inverses(gram: wp.array, noise_covariance: wp.array, rows: wp.array, s
 
 
 def triangle_entries(sizes: np.ndarray, width: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """The upper-triangle entries of blocks of ``sizes`` rows, listed for :func:`packed_sweep_kernel`.
+    """The triangle entries (i <= j) of blocks of ``sizes`` rows, listed for :func:`packed_sweep_kernel`.
 
     Parameters
     ----------
@@ -226,16 +195,7 @@ class _SweepGraph:
         self.block_start = wp.array(block_start, dtype=wp.int32, device=device)
         self.columns = [wp.zeros(shape[:2], dtype=wp.float64, device=device) for _ in range(2)]
         with wp.ScopedCapture(device=device, force_module_load=True) as capture:
-            wp.launch(first_column_kernel, dim=shape[:2], inputs=[self.blocks], outputs=[self.columns[0]],
-                      device=device)
-            for k in range(shape[1]):
-                if active[k]:
-                    wp.launch(packed_sweep_kernel, dim=int(active[k]),
-                              inputs=[self.blocks, self.entry_block, self.block_start, k, self.columns[k % 2]],
-                              outputs=[self.columns[(k + 1) % 2]], device=device)
-            if entry_block.size:
-                wp.launch(packed_negate_mirror_kernel, dim=entry_block.size,
-                          inputs=[self.blocks, self.entry_block, self.block_start], device=device)
+            _packed_sweep(self.blocks, self.entry_block, self.block_start, active, self.columns)
         self.graph = capture.graph
 
     @classmethod
@@ -304,41 +264,50 @@ def pack_blocks_kernel(blocks: wp.array3d(dtype=wp.float64), sizes: wp.array(dty
 
 
 def changed_block_inverses(inverses: wp.array, blocks: wp.array, positions: wp.array, release: wp.array,
-                           offsets: wp.array, starts: wp.array, width: int, total: int) -> wp.array:
+                           offsets: wp.array, starts: wp.array, sizes: np.ndarray, total: int) -> wp.array:
     """(total,) float64 on the device: the S of every changed block one after the other, as
     :func:`lgi_gpu.fallback.local_fit.changed_block_inverses` has them (``inv(inverses[blocks[i]][c, c]
     + diag(release[s]))``, c ``positions[s]``, s ``offsets[i]:offsets[i + 1]``, row-major from
-    ``starts[i]``). All blocks are gathered, padded to the widest (``width`` positions), swept in one
-    pass (a launch per position of the widest, each block pivoting over its own size only) and
-    packed where the inverses are.
+    ``starts[i]``). All blocks are gathered, padded to the widest, swept in one pass (a launch per
+    position of the widest, each over the entries of the blocks still pivoting) and packed where the
+    inverses are.
 
     blocks : (n,) int32 ; positions : (L,) int32 ; release : (L,) float64 ; offsets : (n + 1,) int64 ;
-    starts : (n,) int64
+    starts : (n,) int64 ; sizes : (n,) int, host (``offsets``' differences)
     """
     device = inverses.device
     packed = wp.empty(total, dtype=wp.float64, device=device)
     n = blocks.shape[0]
+    width = int(np.max(sizes, initial=0))
     if n == 0 or width == 0:
         return packed
     padded = wp.empty((n, width, width), dtype=wp.float64, device=device)
-    sizes = wp.empty(n, dtype=wp.int32, device=device)
+    device_sizes = wp.empty(n, dtype=wp.int32, device=device)
     wp.launch(changed_blocks_kernel, dim=padded.shape, inputs=[inverses, blocks, positions, release, offsets],
-              outputs=[padded, sizes], device=device)
-    _sweep(padded, sizes)
-    wp.launch(pack_blocks_kernel, dim=padded.shape, inputs=[padded, sizes, starts], outputs=[packed], device=device)
+              outputs=[padded, device_sizes], device=device)
+    entry_block, block_start, active = triangle_entries(sizes, width)
+    columns = [wp.empty((n, width), dtype=wp.float64, device=device) for _ in range(2)]
+    _packed_sweep(padded, transfers.upload(entry_block, wp.int32, device),
+                  transfers.upload(block_start, wp.int32, device), active, columns)
+    wp.launch(pack_blocks_kernel, dim=padded.shape, inputs=[padded, device_sizes, starts], outputs=[packed],
+              device=device)
     return packed
 
 
-def _sweep(blocks: wp.array, sizes: wp.array, columns: list | None = None) -> None:
-    """Invert SPD ``blocks`` (B, M, M) in place over their first ``sizes`` (B,) rows and columns;
-    ``columns``: two (B, M) float64 buffers of the pivot columns (allocated when not given)."""
+def _packed_sweep(blocks: wp.array, entry_block: wp.array, block_start: wp.array, active: np.ndarray,
+                  columns: list) -> None:
+    """Invert SPD ``blocks`` (B, M, M) in place over the entries :func:`triangle_entries` listed
+    (``active`` of them at pivot k); ``columns``: two (B, M) float64 buffers of the pivot columns."""
     device = blocks.device
-    columns = columns or [wp.empty(blocks.shape[:2], dtype=wp.float64, device=device) for _ in range(2)]
     wp.launch(first_column_kernel, dim=blocks.shape[:2], inputs=[blocks], outputs=[columns[0]], device=device)
     for k in range(blocks.shape[1]):
-        wp.launch(sweep_kernel, dim=blocks.shape, inputs=[blocks, sizes, k, columns[k % 2]],
+        if not active[k]:
+            break
+        wp.launch(packed_sweep_kernel, dim=int(active[k]), inputs=[blocks, entry_block, block_start, k, columns[k % 2]],
                   outputs=[columns[(k + 1) % 2]], device=device)
-    wp.launch(negate_mirror_kernel, dim=blocks.shape, inputs=[blocks], device=device)
+    if entry_block.shape[0]:
+        wp.launch(packed_negate_mirror_kernel, dim=entry_block.shape[0], inputs=[blocks, entry_block, block_start],
+                  device=device)
 
 
 @wp.kernel
@@ -517,51 +486,127 @@ def gather_blocks_t_kernel(alpha: wp.array3d(dtype=wp.float64), frames: wp.array
     out[b, m, i] = alpha[frames[wp.min(i, frames.shape[0] - 1)], b, m]
 
 
-@wp.kernel
-def blend_fit_kernel(cross: wp.array2d(dtype=wp.vec3d), rows: wp.array2d(dtype=wp.int32),
-                     beta_t: wp.array2d(dtype=wp.float64), alpha_t: wp.array3d(dtype=wp.float64), n_frames: int,
-                     global_prior_sq: wp.float64, local_prior_sq: wp.float64,
-                     neutral: wp.array(dtype=wp.vec3d), stitch_offsets: wp.array(dtype=wp.int32),
-                     stitch_bundles: wp.array(dtype=wp.int32), stitch_weights: wp.array(dtype=wp.float64),
-                     out: wp.array2d(dtype=wp.vec3d)):
-    # Thread (v, t): vertex v in frames t * TILE .. (t + 1) * TILE, its x, y, z sums one vector each.
-    # Neighbouring threads take neighbouring tiles of one vertex: they read the same entries of
-    # ``cross`` (one load serves the warp) and walk the same stitching, and the coefficients come
-    # frame-last (beta_t (3J, n), alpha_t (J, M, n), padded to whole tiles), so theirs are neighbours.
-    v, t = wp.tid()
-    first = t * FRAME_TILE
-    gx = _frame_values()
-    gy = _frame_values()
-    gz = _frame_values()
-    for r in range(beta_t.shape[0]):
-        c = cross[r, v]
-        b = _frame_values()
-        for u in range(FRAME_TILE):
-            b[u] = beta_t[r, first + u]
-        gx += b * c[0]
-        gy += b * c[1]
-        gz += b * c[2]
-    lx = _frame_values()
-    ly = _frame_values()
-    lz = _frame_values()
-    for e in range(stitch_offsets[v], stitch_offsets[v + 1]):
-        bundle = stitch_bundles[e]
-        weight = stitch_weights[e]
+# A blend thread's share: BLEND_SHAPE[0] vertices (the global part) or stitching entries of one
+# bundle (the local part) in BLEND_SHAPE[1] frames, so each coefficient it reads serves the first
+# number and each cross entry the second (a thread of one vertex and 8 frames read 2.4 KB of
+# coefficients per vertex and row, most of the blend's time).
+BLEND_SHAPE = (4, 4)
+_BLEND_KERNELS: dict = {}
+
+
+def _blend_kernels(group: int, tile: int):
+    """The tiled blend's two kernels for threads of ``group`` vertices or entries by ``tile`` frames."""
+    key = (group, tile)
+    if key in _BLEND_KERNELS:
+        return _BLEND_KERNELS[key]
+    values = wp.types.matrix(shape=(group, tile), dtype=wp.float64)
+    members = wp.types.vector(length=group, dtype=wp.int32)
+    coefficients = wp.types.vector(length=tile, dtype=wp.float64)
+
+    @wp.kernel(module="unique")
+    def local_patches_kernel(cross: wp.array2d(dtype=wp.vec3d), rows: wp.array2d(dtype=wp.int32),
+                             alpha_t: wp.array3d(dtype=wp.float64), group_bundle: wp.array(dtype=wp.int32),
+                             group_entries: wp.array2d(dtype=wp.int32), entry_vertex: wp.array(dtype=wp.int32),
+                             stitch_weights: wp.array(dtype=wp.float64), patches: wp.array2d(dtype=wp.vec3d)):
+        # Thread (q, t): the stitching entries of group q (one bundle's) in frames t * tile ..: each
+        # its weight times the bundle's local fit at the entry's vertex, into patches[entry, frame].
+        # Neighbouring threads take neighbouring tiles of one group: they read the same cross entries
+        # (one load serves the warp) and neighbouring coefficients (alpha_t frame-last).
+        q, t = wp.tid()
+        b = group_bundle[q]
+        first = t * tile
+        vertex = members()
+        for g in range(group):
+            vertex[g] = entry_vertex[wp.max(group_entries[q, g], wp.int32(0))]   # a padded entry computes, is not kept
+        px = values()
+        py = values()
+        pz = values()
         for m in range(rows.shape[1]):
-            r = rows[bundle, m]
+            r = rows[b, m]
             if r >= 0:
-                c = cross[r, v] * weight
-                a = _frame_values()
-                for u in range(FRAME_TILE):
-                    a[u] = alpha_t[bundle, m, first + u]
-                lx += a * c[0]
-                ly += a * c[1]
-                lz += a * c[2]
-    for u in range(FRAME_TILE):
-        i = first + u
-        if i < n_frames:
-            out[i, v] = neutral[v] + global_prior_sq * wp.vec3d(gx[u], gy[u], gz[u]) \
-                + local_prior_sq * wp.vec3d(lx[u], ly[u], lz[u])
+                a = coefficients()
+                for u in range(tile):
+                    a[u] = alpha_t[b, m, first + u]
+                for g in range(group):
+                    c = cross[r, vertex[g]]
+                    for u in range(tile):
+                        px[g, u] += a[u] * c[0]
+                        py[g, u] += a[u] * c[1]
+                        pz[g, u] += a[u] * c[2]
+        for g in range(group):
+            e = group_entries[q, g]
+            if e >= 0:
+                w = stitch_weights[e]
+                for u in range(tile):
+                    patches[e, first + u] = w * wp.vec3d(px[g, u], py[g, u], pz[g, u])
+
+    @wp.kernel(module="unique")
+    def blend_fit_kernel(cross: wp.array2d(dtype=wp.vec3d), beta_t: wp.array2d(dtype=wp.float64), n_frames: int,
+                         global_prior_sq: wp.float64, local_prior_sq: wp.float64,
+                         neutral: wp.array(dtype=wp.vec3d), stitch_offsets: wp.array(dtype=wp.int32),
+                         patches: wp.array2d(dtype=wp.vec3d), out: wp.array2d(dtype=wp.vec3d)):
+        # Thread (q, t): vertices q * group .. in frames t * tile ..: the global fit, plus the vertex's
+        # patches in stitching order, on the neutral. Neighbouring threads: as local_patches_kernel.
+        q, t = wp.tid()
+        first = t * tile
+        n_vertices = neutral.shape[0]
+        gx = values()
+        gy = values()
+        gz = values()
+        for r in range(beta_t.shape[0]):
+            a = coefficients()
+            for u in range(tile):
+                a[u] = beta_t[r, first + u]
+            for g in range(group):
+                c = cross[r, wp.min(q * group + g, n_vertices - 1)]   # past the end: computed, not kept
+                for u in range(tile):
+                    gx[g, u] += a[u] * c[0]
+                    gy[g, u] += a[u] * c[1]
+                    gz[g, u] += a[u] * c[2]
+        for g in range(group):
+            v = q * group + g
+            if v < n_vertices:
+                for u in range(tile):
+                    i = first + u
+                    if i < n_frames:
+                        local = wp.vec3d(wp.float64(0.0), wp.float64(0.0), wp.float64(0.0))
+                        for e in range(stitch_offsets[v], stitch_offsets[v + 1]):
+                            local += patches[e, i]
+                        out[i, v] = neutral[v] + global_prior_sq * wp.vec3d(gx[g, u], gy[g, u], gz[g, u]) \
+                            + local_prior_sq * local
+
+    _BLEND_KERNELS[key] = (local_patches_kernel, blend_fit_kernel)
+    return _BLEND_KERNELS[key]
+
+
+def stitch_groups(stitch_offsets: np.ndarray, stitch_bundles: np.ndarray, n_bundles: int,
+                  group: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """A stitching's entries (CSR over vertices) in groups of up to ``group`` of one bundle, for the
+    tiled blend's local part.
+
+    Parameters
+    ----------
+    stitch_offsets : (V + 1,) int ; stitch_bundles : (W,) int
+    n_bundles, group : int
+
+    Returns
+    -------
+    group_bundle : (Q,) int32
+    group_entries : (Q, group) int32
+        Each group's entries (indices into the CSR), -1 past a bundle's last.
+    entry_vertex : (W,) int32
+    """
+    stitch_bundles = np.asarray(stitch_bundles, dtype=np.int64)
+    order = np.argsort(stitch_bundles, kind="stable")
+    counts = np.bincount(stitch_bundles, minlength=n_bundles)
+    rank = np.arange(order.size) - np.concatenate([[0], np.cumsum(counts)])[stitch_bundles[order]]
+    groups = -(-counts // group)
+    first_group = np.concatenate([[0], np.cumsum(groups)])
+    group_entries = np.full((first_group[-1], group), -1, dtype=np.int32)
+    group_entries[first_group[stitch_bundles[order]] + rank // group, rank % group] = order
+    group_bundle = np.repeat(np.arange(n_bundles), groups).astype(np.int32)
+    entry_vertex = np.repeat(np.arange(len(stitch_offsets) - 1), np.diff(stitch_offsets)).astype(np.int32)
+    return group_bundle, group_entries, entry_vertex
 
 
 @wp.kernel
@@ -590,7 +635,7 @@ def blend_fit_frame_kernel(cross: wp.array2d(dtype=wp.vec3d), rows: wp.array2d(d
 
 def blend_fit(cross: wp.array, rows: wp.array, beta: wp.array, alpha: wp.array, frames: wp.array,
               global_prior: float, local_prior: float, neutral: wp.array, stitch_offsets: wp.array,
-              stitch_bundles: wp.array, stitch_weights: wp.array) -> wp.array:
+              stitch_bundles: wp.array, stitch_weights: wp.array, groups: tuple | None = None) -> wp.array:
     """The stitched dense meshes of the listed frames (those of one stitching).
 
     Parameters
@@ -602,6 +647,8 @@ def blend_fit(cross: wp.array, rows: wp.array, beta: wp.array, alpha: wp.array, 
         Rows of beta and alpha to blend (the coefficients stay where the fit stages left them).
     neutral : (V,) vec3d
     stitch_offsets : (V + 1,) int32 ; stitch_bundles : (W,) int32 ; stitch_weights : (W,) float64
+    groups : (group_bundle, group_entries, entry_vertex) on the device
+        :func:`stitch_groups` of this stitching for ``BLEND_SHAPE[0]``; needed from FRAME_TILE frames on.
 
     Returns
     -------
@@ -613,18 +660,27 @@ def blend_fit(cross: wp.array, rows: wp.array, beta: wp.array, alpha: wp.array, 
         return out
     n_frames = frames.shape[0]
     priors = [wp.float64(global_prior ** 2), wp.float64(local_prior ** 2)]
-    stitching = [neutral, stitch_offsets, stitch_bundles, stitch_weights]
-    if n_frames < FRAME_TILE:   # a preview's frame or a few: a tile would compute FRAME_TILE
+    if n_frames < FRAME_TILE:   # a preview's frame or a few: a tile would compute frames not asked for
         wp.launch(blend_fit_frame_kernel, dim=(n_frames, neutral.shape[0]),
-                  inputs=[cross, rows, beta, alpha, frames, *priors, *stitching], outputs=[out], device=device)
+                  inputs=[cross, rows, beta, alpha, frames, *priors, neutral, stitch_offsets, stitch_bundles,
+                          stitch_weights], outputs=[out], device=device)
         return out
-    n_tiles = -(-n_frames // FRAME_TILE)
-    beta_t = wp.empty((beta.shape[1], n_tiles * FRAME_TILE), dtype=wp.float64, device=device)
-    alpha_t = wp.empty((alpha.shape[1], alpha.shape[2], n_tiles * FRAME_TILE), dtype=wp.float64, device=device)
+    group, tile = BLEND_SHAPE
+    local_patches, blend_kernel = _blend_kernels(group, tile)
+    group_bundle, group_entries, entry_vertex = groups
+    n_tiles = -(-n_frames // tile)
+    beta_t = wp.empty((beta.shape[1], n_tiles * tile), dtype=wp.float64, device=device)
+    alpha_t = wp.empty((alpha.shape[1], alpha.shape[2], n_tiles * tile), dtype=wp.float64, device=device)
+    patches = wp.empty((stitch_bundles.shape[0], n_tiles * tile), dtype=wp.vec3d, device=device)
     wp.launch(gather_rows_t_kernel, dim=beta_t.shape, inputs=[beta, frames], outputs=[beta_t], device=device)
     wp.launch(gather_blocks_t_kernel, dim=alpha_t.shape, inputs=[alpha, frames], outputs=[alpha_t], device=device)
-    wp.launch(blend_fit_kernel, dim=(neutral.shape[0], n_tiles),
-              inputs=[cross, rows, beta_t, alpha_t, n_frames, *priors, *stitching], outputs=[out], device=device)
+    if group_bundle.shape[0]:
+        wp.launch(local_patches, dim=(group_bundle.shape[0], n_tiles),
+                  inputs=[cross, rows, alpha_t, group_bundle, group_entries, entry_vertex, stitch_weights],
+                  outputs=[patches], device=device)
+    wp.launch(blend_kernel, dim=(-(-neutral.shape[0] // group), n_tiles),
+              inputs=[cross, beta_t, n_frames, *priors, neutral, stitch_offsets, patches], outputs=[out],
+              device=device)
     return out
 
 

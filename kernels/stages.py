@@ -320,7 +320,7 @@ class DeviceInverses(_OnDevice):
         packed = local_fit.changed_block_inverses(
             self.array, transfers.upload(_i32(blocks), wp.int32, device),
             transfers.upload(_i32(positions), wp.int32, device), transfers.upload(_f64(release), wp.float64, device),
-            transfers.upload(offsets, wp.int64, device), transfers.upload(starts[:-1], wp.int64, device), width,
+            transfers.upload(offsets, wp.int64, device), transfers.upload(starts[:-1], wp.int64, device), sizes,
             int(starts[-1]))
         return DevicePacked(packed)
 
@@ -711,7 +711,21 @@ class WarpStages:
             arrays["cross"], arrays["rows"], beta, alpha, self._frame_ids(frames), float(global_prior),
             float(local_prior), self._constant(neutral, wp.vec3d, _f64),
             self._constant(stitch_offsets, wp.int32, _i32), self._constant(stitch_bundles, wp.int32, _i32),
-            self._constant(stitch_weights, wp.float64, _f64))
+            self._constant(stitch_weights, wp.float64, _f64),
+            self._stitch_groups(stitch_offsets, stitch_bundles, model.n_bundles)
+            if frames.size >= local_fit.FRAME_TILE else None)
+
+    def _stitch_groups(self, stitch_offsets, stitch_bundles, n_bundles: int) -> tuple:
+        """:func:`lgi_gpu.kernels.local_fit.stitch_groups` of a stitching on the device, made and
+        uploaded once while its arrays live (a set's stitching serves each of its chunks)."""
+        group = local_fit.BLEND_SHAPE[0]
+        key = ("stitch_groups", id(stitch_bundles), group, str(self.device))
+        cached = _CONSTANTS.get(key)
+        if cached is None:
+            tables = local_fit.stitch_groups(stitch_offsets, stitch_bundles, n_bundles, group)
+            cached = _CONSTANTS[key] = tuple(self._up(a, wp.int32) for a in tables)
+            weakref.finalize(stitch_bundles, _CONSTANTS.pop, key, None)
+        return cached
 
     def bundle_residual(self, meshes, triangles, barycentric, markers) -> wp.array:
         """See :meth:`lgi_gpu.core.stages.SolveStages.bundle_residual`: on the device, from the meshes
