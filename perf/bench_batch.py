@@ -83,6 +83,9 @@ def cached_index(poses: int, cache_dir: Path, log, weights: str = "exact"):
     return load_index(path)  # the batch ships what a loaded index holds
 
 
+_CLEAN_POSITIONS: dict = {}   # (bundle names, first frame, frames) -> the actor's marker positions
+
+
 def make_takes(index, n_takes: int, n_frames: int, folder: Path, set_number: int = 0,
                missing_fraction: float = 0.03) -> list[Path]:
     """``n_takes`` takes of ``n_frames`` frames; each set (``set_number``) has its own frames and
@@ -95,8 +98,11 @@ def make_takes(index, n_takes: int, n_frames: int, folder: Path, set_number: int
     paths = []
     for k in range(n_takes):
         first = (set_number * n_takes + k) * n_frames
-        rows = (first + np.arange(n_frames)) % weights.shape[0]
-        clean = layout.positions(actor.neutral[None] + actor.displacements(weights[rows]))
+        key = (tuple(index.bundle_names), first, n_frames)
+        if key not in _CLEAN_POSITIONS:   # a set's clean twin has the same frames: the actor runs once for both
+            rows = (first + np.arange(n_frames)) % weights.shape[0]
+            _CLEAN_POSITIONS[key] = layout.positions(actor.neutral[None] + actor.displacements(weights[rows]))
+        clean = _CLEAN_POSITIONS[key]
         path = folder / f"take_{k:03d}.npz"
         write_markers(path, corrupt_markers(clean, seed=1000 * set_number + k,
                                                  missing_fraction=missing_fraction), [str(n) for n in index.bundle_names])

@@ -6,6 +6,8 @@
 
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 
 from lgi_gpu.core.stages import (
@@ -28,8 +30,9 @@ BACKENDS = ("numpy", "warp-cpu", "warp-cuda", "auto")
 BLEND_CHUNK_FRAMES = 64  # frames per NumPy blend call: bounds memory, paces the progress bar
 
 
+@functools.cache
 def warp_available(device: str) -> bool:
-    """Whether Warp imports and has ``device`` ("cpu" or "cuda")."""
+    """Whether Warp imports and has ``device`` ("cpu" or "cuda"); asked once per process and device."""
     try:
         import warp as wp  # heavy, imported on use: loads Warp
     except ImportError:
