@@ -498,6 +498,10 @@ def _solve_chunk(index_box, markers, lead_start: int, start: int, stop: int, bac
 
 
 def _concatenate(parts):
+    """One result of a take's chunks, in order (a take of one chunk is its result as it came, not a
+    copy: a 300-frame take's meshes are 34 MB, copied in the driver's one thread)."""
+    if len(parts) == 1:
+        return parts[0]
     return SolveResult(**{f.name: np.concatenate([getattr(p, f.name) for p in parts])
                           if isinstance(getattr(parts[0], f.name), np.ndarray) else getattr(parts[0], f.name)
                           for f in fields(parts[0])})
