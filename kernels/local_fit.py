@@ -491,6 +491,9 @@ def gather_blocks_t_kernel(alpha: wp.array3d(dtype=wp.float64), frames: wp.array
 # number and each cross entry the second (a thread of one vertex and 8 frames read 2.4 KB of
 # coefficients per vertex and row, most of the blend's time).
 BLEND_SHAPE = (4, 4)
+# The per-entry patches the blend's two kernels pass on, at most (~4 entries a vertex): 256 frames of
+# the ICT face are 230 MB, of a face of 148k vertices 3.6 GB, so such a face goes a few tiles at a time.
+PATCH_BYTES = 1 << 30
 _BLEND_KERNELS: dict = {}
 
 
@@ -507,14 +510,16 @@ def _blend_kernels(group: int, tile: int):
     def local_patches_kernel(cross: wp.array2d(dtype=wp.vec3d), rows: wp.array2d(dtype=wp.int32),
                              alpha_t: wp.array3d(dtype=wp.float64), group_bundle: wp.array(dtype=wp.int32),
                              group_entries: wp.array2d(dtype=wp.int32), entry_vertex: wp.array(dtype=wp.int32),
-                             stitch_weights: wp.array(dtype=wp.float64), patches: wp.array2d(dtype=wp.vec3d)):
-        # Thread (q, t): the stitching entries of group q (one bundle's) in frames t * tile ..: each
-        # its weight times the bundle's local fit at the entry's vertex, into patches[entry, frame].
+                             stitch_weights: wp.array(dtype=wp.float64), first_tile: int,
+                             patches: wp.array2d(dtype=wp.vec3d)):
+        # Thread (q, t): the stitching entries of group q (one bundle's) in frames (first_tile + t) * tile ..:
+        # each its weight times the bundle's local fit at the entry's vertex, into patches[entry, frame
+        # - first_tile * tile].
         # Neighbouring threads take neighbouring tiles of one group: they read the same cross entries
         # (one load serves the warp) and neighbouring coefficients (alpha_t frame-last).
         q, t = wp.tid()
         b = group_bundle[q]
-        first = t * tile
+        first = (first_tile + t) * tile
         vertex = members()
         for g in range(group):
             vertex[g] = entry_vertex[wp.max(group_entries[q, g], wp.int32(0))]   # a padded entry computes, is not kept
@@ -538,17 +543,18 @@ def _blend_kernels(group: int, tile: int):
             if e >= 0:
                 w = stitch_weights[e]
                 for u in range(tile):
-                    patches[e, first + u] = w * wp.vec3d(px[g, u], py[g, u], pz[g, u])
+                    patches[e, t * tile + u] = w * wp.vec3d(px[g, u], py[g, u], pz[g, u])
 
     @wp.kernel(module="unique")
     def blend_fit_kernel(cross: wp.array2d(dtype=wp.vec3d), beta_t: wp.array2d(dtype=wp.float64), n_frames: int,
                          global_prior_sq: wp.float64, local_prior_sq: wp.float64,
                          neutral: wp.array(dtype=wp.vec3d), stitch_offsets: wp.array(dtype=wp.int32),
-                         patches: wp.array2d(dtype=wp.vec3d), out: wp.array2d(dtype=wp.vec3d)):
-        # Thread (q, t): vertices q * group .. in frames t * tile ..: the global fit, plus the vertex's
-        # patches in stitching order, on the neutral. Neighbouring threads: as local_patches_kernel.
+                         first_tile: int, patches: wp.array2d(dtype=wp.vec3d), out: wp.array2d(dtype=wp.vec3d)):
+        # Thread (q, t): vertices q * group .. in frames (first_tile + t) * tile ..: the global fit,
+        # plus the vertex's patches in stitching order, on the neutral. Neighbouring threads: as
+        # local_patches_kernel.
         q, t = wp.tid()
-        first = t * tile
+        first = (first_tile + t) * tile
         n_vertices = neutral.shape[0]
         gx = values()
         gy = values()
@@ -571,7 +577,7 @@ def _blend_kernels(group: int, tile: int):
                     if i < n_frames:
                         local = wp.vec3d(wp.float64(0.0), wp.float64(0.0), wp.float64(0.0))
                         for e in range(stitch_offsets[v], stitch_offsets[v + 1]):
-                            local += patches[e, i]
+                            local += patches[e, t * tile + u]
                         out[i, v] = neutral[v] + global_prior_sq * wp.vec3d(gx[g, u], gy[g, u], gz[g, u]) \
                             + local_prior_sq * local
 
@@ -671,16 +677,20 @@ def blend_fit(cross: wp.array, rows: wp.array, beta: wp.array, alpha: wp.array, 
     n_tiles = -(-n_frames // tile)
     beta_t = wp.empty((beta.shape[1], n_tiles * tile), dtype=wp.float64, device=device)
     alpha_t = wp.empty((alpha.shape[1], alpha.shape[2], n_tiles * tile), dtype=wp.float64, device=device)
-    patches = wp.empty((stitch_bundles.shape[0], n_tiles * tile), dtype=wp.vec3d, device=device)
     wp.launch(gather_rows_t_kernel, dim=beta_t.shape, inputs=[beta, frames], outputs=[beta_t], device=device)
     wp.launch(gather_blocks_t_kernel, dim=alpha_t.shape, inputs=[alpha, frames], outputs=[alpha_t], device=device)
-    if group_bundle.shape[0]:
-        wp.launch(local_patches, dim=(group_bundle.shape[0], n_tiles),
-                  inputs=[cross, rows, alpha_t, group_bundle, group_entries, entry_vertex, stitch_weights],
-                  outputs=[patches], device=device)
-    wp.launch(blend_kernel, dim=(-(-neutral.shape[0] // group), n_tiles),
-              inputs=[cross, beta_t, n_frames, *priors, neutral, stitch_offsets, patches], outputs=[out],
-              device=device)
+    # The patches of as many tiles at a time as PATCH_BYTES hold (every tile at once on the ICT face).
+    step = max(1, min(n_tiles, PATCH_BYTES // max(1, 24 * tile * stitch_bundles.shape[0])))
+    patches = wp.empty((stitch_bundles.shape[0], step * tile), dtype=wp.vec3d, device=device)
+    for first_tile in range(0, n_tiles, step):
+        tiles = min(step, n_tiles - first_tile)
+        if group_bundle.shape[0]:
+            wp.launch(local_patches, dim=(group_bundle.shape[0], tiles),
+                      inputs=[cross, rows, alpha_t, group_bundle, group_entries, entry_vertex, stitch_weights,
+                              first_tile], outputs=[patches], device=device)
+        wp.launch(blend_kernel, dim=(-(-neutral.shape[0] // group), tiles),
+                  inputs=[cross, beta_t, n_frames, *priors, neutral, stitch_offsets, first_tile, patches],
+                  outputs=[out], device=device)
     return out
 
 

@@ -736,11 +736,12 @@ def test_fit_kernels_match_the_oracle_on_seeded_inputs(small_index, warp_device)
     _check_stage_parity(small_index, markers, variance, warp_device)
 
 
-@pytest.mark.parametrize("blend_shape", [(4, 4), (3, 5)])
-def test_tiled_blend_matches_the_oracle(small_index, warp_device, blend_shape, monkeypatch):
+@pytest.mark.parametrize("blend_shape, patch_tiles", [((4, 4), None), ((3, 5), None), ((4, 4), 2)])
+def test_tiled_blend_matches_the_oracle(small_index, warp_device, blend_shape, patch_tiles, monkeypatch):
     """The blend from FRAME_TILE frames on (threads of a few vertices or stitching entries by a few
     frames): frames not a whole number of tiles, listed out of order, vertices and bundles' entries
-    not whole groups, all markers present and some missing (another stitching)."""
+    not whole groups, all markers present and some missing (another stitching); with the patches
+    all at once and ``patch_tiles`` tiles at a time (a large face's)."""
     import warp as wp
 
     from lgi_gpu.kernels import local_fit as kernels
@@ -757,6 +758,8 @@ def test_tiled_blend_matches_the_oracle(small_index, warp_device, blend_shape, m
     assert small_index.n_vertices % blend_shape[0]
     for mask in (np.ones(small_index.n_bundles, dtype=bool), rng.random(small_index.n_bundles) > 0.3):
         csr = pipeline.present_weights(small_index, mask)
+        if patch_tiles:
+            monkeypatch.setattr(kernels, "PATCH_BYTES", patch_tiles * 24 * blend_shape[1] * csr[1].size)
         entries = np.bincount(csr[1], minlength=small_index.n_bundles)
         assert (entries[entries > 0] % blend_shape[0]).any()   # some bundle's last group is partial
         for frames in (np.arange(n_frames), np.array([20, 3, 4, 5, 9, 10, 11, 12, 0, 1, 2, 17, 16])):
