@@ -215,9 +215,13 @@ def takes(small_index, tmp_path):
     return paths, markers
 
 
-@pytest.mark.parametrize("method", ["fit", "paper"])
-def test_batch_equals_serial_solve(local_ray, small_index, takes, tmp_path, method):
-    """The default batch solves what the default `lgi solve` does (the fit); --method paper the paper's."""
+@pytest.mark.parametrize("method, workers_write", [("fit", True), ("paper", True), ("fit", False)])
+def test_batch_equals_serial_solve(local_ray, small_index, takes, tmp_path, method, workers_write, monkeypatch):
+    """The default batch solves what the default `lgi solve` does (the fit); --method paper the paper's.
+    On a cluster of this machine the tasks write the outputs; elsewhere (a cluster whose workers do
+    not see the driver's files) the driver writes them: the same files."""
+    assert batch._cluster_is_this_machine(ray)   # the local Ray
+    monkeypatch.setattr(batch, "_cluster_is_this_machine", lambda ray: workers_write)
     paths, markers = takes
     settings = batch.BatchSettings(method=method)
     report = batch.run_batch(small_index, paths, tmp_path / "out", settings=settings, log=None)
@@ -317,6 +321,18 @@ def test_bad_takes_are_reported_and_the_rest_finish(local_ray, small_index, take
     assert [line.split("]")[0].split(",")[0] for line in counted] == [f"[{k}/6" for k in range(1, 7)]
     assert all(" left]" in line for line in counted[1:-1]) and " left]" not in counted[-1]
     assert_same_as_serial(small_index, report.outcome(paths[2]).output, markers[paths[2]])
+
+
+def test_an_output_a_task_cannot_write_fails_its_take_only(local_ray, small_index, takes, tmp_path):
+    """A folder where one take's output goes: that take fails with what the write said (the task
+    solved it, then could not write), the others are written."""
+    paths, _ = takes
+    out = tmp_path / "out"
+    (out / f"{paths[1].stem}.npz").mkdir(parents=True)
+    report = batch.run_batch(small_index, paths, out, log=None)
+    assert [o.status for o in report.outcomes] == ["solved", "failed", "solved"]
+    assert report.outcomes[1].error.startswith(f"writing {out / paths[1].stem}.npz: ")
+    assert (out / f"{paths[1].stem}.npz").is_dir() and not [p for p in out.iterdir() if p.name.endswith(".tmp")]
 
 
 def test_an_out_dir_that_cannot_be_a_folder_is_refused_before_any_solve(local_ray, small_index, takes, tmp_path):

@@ -483,10 +483,12 @@ def _resolve_weight_method(index_box) -> tuple[str, str]:
 
 
 def _solve_chunk(index_box, markers, lead_start: int, start: int, stop: int, backend: str, params: SolveParams,
-                 fps: float, solve_fn):
+                 fps: float, solve_fn, output: tuple | None = None):
     """Solve frames [lead_start, stop); return (state entering ``start``, result of [start, stop)).
     Chunks are the paper's solve's, which continue one another exactly through the entry state;
-    any other solve has one chunk, the whole take."""
+    any other solve has one chunk, the whole take. With ``output`` (path, fingerprint, take) a
+    whole take's result is written here (:func:`save_batch_result`) and None returned in its place:
+    its meshes (34 MB a 300-frame take) then cross no object store and no driver thread."""
 
     index = _worker_index(index_box)
     window = np.array(markers[lead_start:stop], dtype=np.float64)  # a writable copy of the window
@@ -494,7 +496,18 @@ def _solve_chunk(index_box, markers, lead_start: int, start: int, stop: int, bac
     lead = start - lead_start
     state = entry_state(result.simplex[:lead])
     own = SolveResult(**{f.name: _frames_of(getattr(result, f.name), slice(lead, None)) for f in fields(result)})
-    return state, own
+    if output is None:
+        return state, own
+    path, fingerprint, take = output
+    try:
+        save_batch_result(path, own, index, fingerprint, take)
+    except Exception as exc:   # the take fails with what the driver's writer would have said
+        raise OutputWriteError(f"writing {path}: {_error_text(exc)}") from None
+    return state, None
+
+
+class OutputWriteError(RuntimeError):
+    """A task solved its take but could not write the output."""
 
 
 def _concatenate(parts):
@@ -525,6 +538,8 @@ def _error_text(exc: BaseException) -> str:
         if isinstance(cause, ray.exceptions.RayTaskError):  # no cause kept: first line of the remote error
             return str(cause).strip().splitlines()[-1]
     text = str(cause).strip().splitlines()
+    if isinstance(cause, OutputWriteError):   # already says what failed: "writing <path>: <error>"
+        return text[0]
     return f"{type(cause).__name__}: {text[0] if text else ''}".rstrip(": ")
 
 
@@ -643,10 +658,18 @@ def _put_index(ray, index, settings: BatchSettings, log, stall_seconds: float):
     return (box[0], box[1], weight_method), f"{index_print}|weights={weight_method}", weight_method
 
 
+def _cluster_is_this_machine(ray) -> bool:
+    """Whether every live node of the cluster is the driver's machine (a local Ray, or one at an
+    address on it), so that a task's worker can write where the driver would."""
+    here = ray.util.get_node_ip_address()
+    nodes = [n for n in ray.nodes() if n.get("Alive")]
+    return bool(nodes) and all(n.get("NodeManagerAddress") == here for n in nodes)
+
+
 class _BatchRun:
     """The driver's loop over a batch's takes: read each take, submit its chunks as Ray tasks, accept
     the chunks in order (redoing one whose entry state differs), and write each finished take's output
-    on a writer thread.
+    on a writer thread; on a cluster of this machine alone a whole take's task writes it instead.
 
     Parameters
     ----------
@@ -676,6 +699,8 @@ class _BatchRun:
                                                        max_retries=settings.max_retries, retry_exceptions=False)
         self.pending = {}  # object ref -> (take, chunk number)
         self.writes = {}  # future -> take
+        # Workers that see the driver's files write whole takes' outputs themselves.
+        self.workers_write = _cluster_is_this_machine(ray)
         self.outcomes = {}  # take number -> TakeOutcome
         self.failed_takes = set()
         self.pool = None  # the writer threads, while solve_all runs
@@ -740,8 +765,10 @@ class _BatchRun:
     def submit(self, take: _Take, chunk: int) -> None:
         start, stop = take.bounds[chunk]
         lead_start = overlap_start(take.present, start, take.overlaps[chunk])
+        output = ((str(take.output), take.fingerprint, str(take.path))
+                  if self.workers_write and len(take.bounds) == 1 else None)
         ref = self.remote.remote(self.box, take.markers_ref, lead_start, start, stop, self.settings.backend,
-                                 self.settings.solve_params(), take.fps, self.solve_fn)
+                                 self.settings.solve_params(), take.fps, self.solve_fn, output)
         self.pending[ref] = (take, chunk)
 
     def advance(self, take: _Take) -> None:
@@ -759,11 +786,15 @@ class _BatchRun:
                 take.extensions += 1
                 self.submit(take, c)
                 return
-            take.state = entry_state(part.simplex, take.state)
+            if part is not None:   # None: the worker wrote the take (a whole take has no next chunk)
+                take.state = entry_state(part.simplex, take.state)
             take.parts.append(part)
             take.results[c] = None
             take.accepted += 1
-        if take.accepted == len(take.bounds):
+        if take.accepted == len(take.bounds) and take.parts and take.parts[0] is None:   # the worker wrote it
+            take.parts, take.markers_ref = [], None
+            self.finish(take, "solved")
+        elif take.accepted == len(take.bounds):
             result = _concatenate(take.parts)
             take.parts = []
             take.markers_ref = None

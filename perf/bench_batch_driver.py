@@ -1,0 +1,99 @@
+"""The ceiling ``lgi batch``'s driver and Ray put on a batch: takes/s when every solve returns at once.
+
+Usage::
+
+    python perf/bench_batch_driver.py                    # 32 takes x 300 frames, 2 workers
+    python perf/bench_batch_driver.py --workers 8 --takes 64
+
+Each task's solve is replaced (``run_batch``'s ``solve_fn``) by one that returns a zero result of the
+real size at once: the ICT face's meshes (300 frames: 34 MB of float32), the markers as the fitted
+ones. What is left is the batch's own work per take: the driver reads the take, hashes it and ships
+its markers; a worker writes the output file (on a cluster of this machine; ``--driver-writes``: the
+result comes back through Ray's object store and the driver writes it, as for a remote cluster).
+Beside the rate, the driver's CPU time per take (all its threads): on a many-core host the driver
+is the one serial part of a batch. Takes and index are ``perf/bench_batch.py``'s.
+A cold batch first (workers start, fetch the index); the rate is the fastest of ``--repeat`` warm
+batches, each on takes of its own. Wall-clock rates: the load average is printed beside them.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).parent))
+from bench_batch import cached_index, make_takes  # noqa: E402
+
+from lgi_gpu.batch import runner as batch  # noqa: E402
+from lgi_gpu.core.model import SolveResult  # noqa: E402
+
+
+def instant_solve(index, markers, backend=None, params=None, fps=None) -> SolveResult:
+    """A fit result of ``markers``' shape with zero meshes, made without solving."""
+    n, j = markers.shape[:2]
+    return SolveResult(simplex=np.full((n, j), -1, dtype=np.int64), shape_ids=np.zeros((n, j, 4), dtype=np.int64),
+                       weights=np.tile(np.array([1.0, 0.0, 0.0, 0.0]), (n, j, 1)), inside=np.zeros((n, j), dtype=bool),
+                       residual=np.zeros((n, j, 3)), present=~np.isnan(markers).any(axis=2),
+                       vertices=np.zeros((n, index.n_vertices, 3), dtype=np.float32), method="fit",
+                       noise_mm=(0.5, 1.0), fitted_markers=np.array(markers))
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--workers", type=int, default=2, help="local Ray CPUs (one task each)")
+    parser.add_argument("--takes", type=int, default=32)
+    parser.add_argument("--frames", type=int, default=300)
+    parser.add_argument("--repeat", type=int, default=2, help="warm batches (the fastest is kept)")
+    parser.add_argument("--poses", type=int, default=300)
+    parser.add_argument("--driver-writes", action="store_true",
+                        help="the driver writes every output, as for a cluster whose workers do not see its files")
+    parser.add_argument("--cache-dir", default=os.environ.get("LGI_BENCH_CACHE", "/tmp/lgi_bench"))
+    args = parser.parse_args(argv)
+    if min(args.workers, args.takes, args.frames, args.repeat) < 1:
+        parser.error("--workers, --takes, --frames and --repeat must be at least 1")
+    import ray
+
+    if args.driver_writes:
+        batch._cluster_is_this_machine = lambda ray: False
+    cache = Path(args.cache_dir)
+    cache.mkdir(parents=True, exist_ok=True)
+    index = cached_index(args.poses, cache, lambda line: print(line, file=sys.stderr), "exact")
+    work = Path(tempfile.mkdtemp(prefix="bench_batch_driver_"))
+    take_sets = [make_takes(index, args.takes, args.frames, work / f"takes{r}", r) for r in range(1 + args.repeat)]
+    load_before = os.getloadavg()[0]
+    ray.init(address="local", num_cpus=args.workers, include_dashboard=False, logging_level="WARNING")
+    try:
+        settings = batch.BatchSettings(method="fit", backend="numpy")
+        batch.run_batch(index, take_sets[0], work / "cold", settings=settings, log=None, solve_fn=instant_solve)
+        seconds, driver_cpu = [], []
+        for r, takes in enumerate(take_sets[1:], 1):
+            start, cpu = time.perf_counter(), time.process_time()
+            report = batch.run_batch(index, takes, work / f"warm{r}", settings=settings, log=None,
+                                     solve_fn=instant_solve)
+            seconds.append(time.perf_counter() - start)
+            driver_cpu.append(time.process_time() - cpu)
+            if len(report.solved) != args.takes:
+                print(f"batch {r}: {len(report.solved)} of {args.takes} takes solved; first failure: "
+                      f"{report.failed[0].line() if report.failed else '-'}")
+                return 1
+    finally:
+        ray.shutdown()
+    best = min(seconds)
+    print(f"{args.takes} takes x {args.frames} frames, {index.n_vertices} vertices, {args.workers} workers, "
+          f"{os.cpu_count()} CPU cores here, load average {load_before:.1f} before, {os.getloadavg()[0]:.1f} after")
+    writer = "the driver" if args.driver_writes else "the workers"
+    print(f"instant solves, outputs written by {writer}: {best:.2f} s a batch (of "
+          f"{', '.join('%.2f' % s for s in seconds)}): {args.takes / best:.1f} takes/s, "
+          f"{args.takes * args.frames / best:.0f} frames/s; the driver's CPU time (all its threads) "
+          f"{1e3 * min(driver_cpu) / args.takes:.1f} ms a take")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
