@@ -671,6 +671,8 @@ def blend_fit(cross: wp.array, rows: wp.array, beta: wp.array, alpha: wp.array, 
                   inputs=[cross, rows, beta, alpha, frames, *priors, neutral, stitch_offsets, stitch_bundles,
                           stitch_weights], outputs=[out], device=device)
         return out
+    if groups is None:
+        raise ValueError(f"blend_fit of {n_frames} frames needs the stitching's groups (stitch_groups)")
     group, tile = BLEND_SHAPE
     local_patches, blend_kernel = _blend_kernels(group, tile)
     group_bundle, group_entries, entry_vertex = groups

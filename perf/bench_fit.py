@@ -104,13 +104,15 @@ def kernels_alone(backend_name, index, markers, repeat):
     csr = (wp.array(index.stitch_offsets.astype(np.int32), dtype=wp.int32, device=device),
            wp.array(index.stitch_bundles.astype(np.int32), dtype=wp.int32, device=device),
            wp.array(index.stitch_weights.astype(np.float64), dtype=wp.float64, device=device))
+    groups = tuple(wp.array(a, dtype=wp.int32, device=device) for a in kernels.stitch_groups(
+        index.stitch_offsets, index.stitch_bundles, index.n_bundles, kernels.BLEND_SHAPE[0]))
 
     def run():
         beta = kernels.global_coefficients(g_d, all_rows, frame_op, row_present, none_missing, disp)
         alpha = kernels.local_coefficients(arrays["gram"], blocks, arrays["rows"], frame_op, row_present, none_lost,
                                            disp, beta, PARAMS.global_prior)
         kernels.blend_fit(arrays["cross"], arrays["rows"], beta, alpha, every_frame, PARAMS.global_prior,
-                          PARAMS.local_prior, neutral, *csr)
+                          PARAMS.local_prior, neutral, *csr, groups)
         wp.synchronize_device(device)
 
     run()
