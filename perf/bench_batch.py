@@ -20,7 +20,8 @@ Rows:
 * ``serial``: ``pipeline.solve`` (``--method``, as ``lgi batch`` runs it; it re-weights every
   distinct set of missing markers of the take in one batched pass first) take after take in this
   process (no Ray), each output written by the batch's writer on a thread while the next take
-  solves, as ``lgi batch``'s driver writes them: the baseline. It runs after the Ray rows, so this process
+  solves (as ``lgi batch``'s driver writes them for a cluster of other machines; on a local Ray the
+  tasks write their own): the baseline. It runs after the Ray rows, so this process
   holds no CUDA context while the workers start, as with ``lgi batch``, whose driver never solves.
   Its clean column: the same, on the same frames with the same noise and no marker missing, the
   rate the with-gaps one is compared with (also printed under the table as a ratio).
@@ -112,7 +113,8 @@ def make_takes(index, n_takes: int, n_frames: int, folder: Path, set_number: int
 
 def serial(index, takes, out_dir: Path, settings) -> float:
     """Seconds to read, solve and write ``takes`` one after the other in this process, each output
-    written on one of two writer threads while the next take solves (as ``lgi batch``'s driver writes)."""
+    written on one of two writer threads while the next take solves (as ``lgi batch``'s driver writes
+    for a cluster of other machines)."""
     start = time.perf_counter()
     fingerprint = batch.index_fingerprint(index)   # hashed once per index object (the warm-up's)
     with ThreadPoolExecutor(max_workers=2) as writers:
