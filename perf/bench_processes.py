@@ -27,6 +27,8 @@ import tempfile
 import time
 from pathlib import Path
 
+import numpy as np
+
 sys.path.insert(0, str(Path(__file__).parent))
 from bench_batch import cached_index, make_takes  # noqa: E402
 
@@ -42,8 +44,11 @@ def solve_takes(paths: list[str], backend: str, start_at: float, threads: int, c
     index = cached_index(300, Path(cache_dir), lambda line: None)
     params = batch.BatchSettings(backend=backend, method="fit").solve_params()
     takes = [batch.read_batch_take(index, Path(p)) for p in paths]
-    index.stitching()
     pipeline.solve(index, takes[0].markers, backend=backend, params=params, fps=takes[0].fps)
+    # The locality tables, built on a process's first re-weighting (the warm-up take may need none).
+    one_missing = np.ones((1, index.n_bundles), dtype=bool)
+    one_missing[0, 0] = False
+    pipeline.prepare_present_weights(index, one_missing, pipeline.as_stages(backend))
     while time.time() < start_at:
         time.sleep(0.005)
     start = time.perf_counter()
