@@ -192,6 +192,24 @@ def test_an_address_where_no_cluster_answers_is_refused_at_once():
     batch._check_cluster_address("auto")
 
 
+def test_tasks_write_outputs_only_on_a_cluster_of_this_machine():
+    """Where any live node is another machine, its workers may not see the driver's files: the
+    driver writes. Dead nodes do not count; a cluster with no live node is not this machine."""
+    class FakeRay:
+        def __init__(self, nodes):
+            self.util = type("util", (), {"get_node_ip_address": staticmethod(lambda: "10.0.0.1")})
+            self._nodes = nodes
+
+        def nodes(self):
+            return self._nodes
+
+    here, there = {"Alive": True, "NodeManagerAddress": "10.0.0.1"}, {"Alive": True, "NodeManagerAddress": "10.0.0.2"}
+    assert batch._cluster_is_this_machine(FakeRay([here, dict(here)]))
+    assert not batch._cluster_is_this_machine(FakeRay([here, there]))
+    assert batch._cluster_is_this_machine(FakeRay([here, dict(there, Alive=False)]))
+    assert not batch._cluster_is_this_machine(FakeRay([]))
+
+
 # --------------------------------------------------------------------------------------- on Ray
 
 @pytest.fixture(scope="module")
