@@ -36,7 +36,9 @@ Rows:
   them, each on a take set of its own (other frames, other noise and gaps: nothing of the
   batch before is cached), then as many of the same frames clean (its clean column). Ray's start
   is not counted. Several workers on one GPU: ``--workers N --gpus-per-task 1/N`` (each task asks
-  that share of the GPU, so N solve at once).
+  that share of the GPU, so N solve at once). Its last column: this process's CPU time over the
+  warm batch (every thread, Ray's own too) as a share of one core; near 100% the driver, whose
+  loop is one Python thread, is what sets the rate.
 
 Wall-clock rates are only as good as the machine is quiet: the load average is printed with the
 table. The serial baseline runs NumPy with its default threads; Ray workers get one thread per
@@ -293,9 +295,13 @@ def main(argv=None) -> int:
             continue
         cold = batch.run_batch(index, take_sets[0], work / f"ray{n}_cold", settings=settings, log=log)
         log(f"ray {n}: cold batch {cold.seconds:.1f} s")
-        warms = [batch.run_batch(index, take_set, work / (f"ray{n}" if r == 1 else f"ray{n}_set{r}"),
-                                 settings=settings, log=None)
-                 for r, take_set in enumerate(take_sets) if r > 0]
+        warms, driver_cpu = [], {}
+        for r, take_set in enumerate(take_sets):
+            if r > 0:
+                cpu = time.process_time()
+                warms.append(batch.run_batch(index, take_set, work / (f"ray{n}" if r == 1 else f"ray{n}_set{r}"),
+                                             settings=settings, log=None))
+                driver_cpu[id(warms[-1])] = time.process_time() - cpu
         warm = min(warms, key=lambda r: r.seconds)
         # The same frames with nothing missing, on the same warm workers: this row's clean-take rate.
         cleans = [batch.run_batch(index, take_set, work / f"ray{n}_clean{r}", settings=settings, log=None)
@@ -313,7 +319,11 @@ def main(argv=None) -> int:
                      else f"no ({differ} takes differ, by up to {largest:.1e})")
         extensions = sum(o.extensions for o in warm.outcomes)
         name = f"ray, {n} GPU ({n} workers)" if gpu_counts else f"ray, {n} CPU" + (" + 1 GPU" if gpu else "")
-        rows.append((name, n, f"{init:.1f} / {cold.seconds:.1f}", warm.seconds, clean.seconds, extensions, equal))
+        # This process's CPU time over the batch (all its threads, Ray's own among them) as a share of
+        # one core: near or above 100% the driver's one Python thread, not the workers, sets the rate.
+        driver = f"{driver_cpu[id(warm)] / warm.seconds:.0%}"
+        rows.append((name, n, f"{init:.1f} / {cold.seconds:.1f}", warm.seconds, clean.seconds, extensions, equal,
+                     driver))
 
     # The serial baseline runs after the Ray rows: with warp-cuda it gives this process a CUDA context,
     # and `lgi batch`'s driver never holds one while its workers start (on a GPU in exclusive-process
@@ -330,7 +340,7 @@ def main(argv=None) -> int:
         clean_seconds = min(serial(index, take_set, work / f"clean_serial{r}", settings)
                             for r, take_set in enumerate(clean_sets) if r > 0)
         log(f"serial, clean takes: {clean_seconds:.2f} s, {frames / clean_seconds:.0f} frames/s")
-        rows.insert(0, ("serial (no Ray)", 0, "-", seconds, clean_seconds, 0, "-"))
+        rows.insert(0, ("serial (no Ray)", 0, "-", seconds, clean_seconds, 0, "-", "-"))
         for name, n, *_ in rows[1:]:
             bad, largest = mismatches(work / "serial", work / f"ray{n}", takes)
             log(f"{name}: {bad} outputs differ from the serial solve by more than {SAME_OUTPUT_ATOL:g} "
@@ -350,18 +360,19 @@ def main(argv=None) -> int:
           f"chunks: {args.chunk_frames or 'per take'}; {os.cpu_count()} CPU cores here, load average "
           f"{load_before:.1f} before, {os.getloadavg()[0]:.1f} after\n")
     print(f"| run | Ray start / cold batch (s) | batch (s) | takes/s | frames/s, {args.missing:.0%} missing "
-          "| frames/s, clean | vs clean | vs 1 worker | efficiency | overlap redos | equal to first Ray row |")
-    print("| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |")
-    for name, n, cold, seconds, clean_seconds, ext, equal in rows:
+          "| frames/s, clean | vs clean | vs 1 worker | efficiency | overlap redos | equal to first Ray row "
+          "| driver CPU, of one core |")
+    print("| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |")
+    for name, n, cold, seconds, clean_seconds, ext, equal, driver in rows:
         efficiency = f"{base / seconds / n:.0%}" if n else "-"
         print(f"| {name} | {cold} | {seconds:.2f} | {args.takes / seconds:.2f} | {frames / seconds:.1f} | "
               f"{frames / clean_seconds:.1f} | {clean_seconds / seconds:.2f}x | {base / seconds:.2f}x | {efficiency} "
-              f"| {ext} | {equal} |")
+              f"| {ext} | {equal} | {driver} |")
     for g in not_run:
-        print(f"| ray, {g} GPU | not run: {visible} GPU(s) on this machine | | | | | | | | | |")
+        print(f"| ray, {g} GPU | not run: {visible} GPU(s) on this machine | | | | | | | | | | |")
     for n in unanswered:
         print(f"| ray, {n} {'GPU' if gpu_counts else 'CPU'} | not run: its workers failed the probe (see the log) "
-              "| | | | | | | | | |")
+              "| | | | | | | | | | |")
     return 0
 
 
