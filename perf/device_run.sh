@@ -18,6 +18,9 @@
 #     --platform manylinux2014_x86_64 -d .whl tqdm==4.70.1 potpourri3d==1.4.0 pyopencl==2026.1.5 \
 #     pytools==2026.1.1 platformdirs==4.14.10 siphash24==1.9
 #   PATH=$PWD/.venv/bin:$PATH bash perf/pack_ray_for_device.sh    (the venv's Ray version; re-splits warp)
+# The default solve's batch (steps batch-fit, processes, driver; its index is prebuild-fit's): warp's
+# second part, Ray and the ~13 MB tree together exceed one call's 64 MiB, so part.ab travels in a call
+# of its own (`bash perf/device_run.sh prebuild-fit`), then Ray with the steps.
 # Steps run in the order given; each writes its table under $OUT; one failing does not stop the rest.
 set -u
 out=${OUT:-/tmp/out}
@@ -80,6 +83,14 @@ for name in "$@"; do
     prebuild) mkdir -p /tmp/lgi_bench && rm -rf /tmp/pkg_pre && cp -rL /tmp/pkg /tmp/pkg_pre && cp -r perf /tmp/pkg_pre/perf
               PYTHONPATH=/tmp/site:/tmp/pkg_pre setsid nohup bash -c "cd /tmp && python3 -P -c \"import sys; sys.path.insert(0, '/tmp/pkg_pre/perf'); from pathlib import Path; from bench_batch import cached_index; cached_index(300, Path('/tmp/lgi_bench'), print, 'opencl')\"; echo rc=\$? >> /tmp/lgi_bench/prebuild.log" > /tmp/lgi_bench/prebuild.log 2>&1 < /dev/null &
               echo $! > /tmp/lgi_bench/prebuild.pid; echo "prebuild started (pid $!)" ;;
+    # The exact-weights index the default solve's benches use, built in the background (call 1 or 2).
+    prebuild-fit) mkdir -p /tmp/lgi_bench
+                  # A file with a main guard: the index build spawns its workers, which import the main module.
+                  printf '%s\n' "import sys" "from pathlib import Path" "sys.path.insert(0, '$repo/perf')" \
+                    "if __name__ == '__main__':" "    import bench_batch" \
+                    "    bench_batch.cached_index(300, Path('/tmp/lgi_bench'), print)" > /tmp/prebuild_fit.py
+                  setsid nohup python3 -P /tmp/prebuild_fit.py > /tmp/lgi_bench/prebuild-fit.log 2>&1 < /dev/null &
+                  echo "prebuild-fit started" ;;
     # The one-GPU figure in the least device time: 4 takes x 300 frames, OpenCL weights, one timed batch.
     batch-min) p=$(cat /tmp/lgi_bench/prebuild.pid 2>/dev/null); for i in $(seq 60); do [ -n "$p" ] && kill -0 "$p" 2>/dev/null || break; sleep 1; done
                cat /tmp/lgi_bench/prebuild.log 2>/dev/null | tail -3
@@ -88,6 +99,13 @@ for name in "$@"; do
     # The Ray batch test on warp-cuda (a GPU task per chunk), from an empty folder as above (the pack has
     # no warp-clang, so no warp-cpu here).
     batch-test) run batch-test 120 bash -c "cd /tmp/run && python3 -P -m pytest $repo/tests/test_batch.py -q -rs -k 'warp_batch and not warp-cpu' -p no:cacheprovider" ;;
+    # The default solve's batch at a show's scale: serial, then Ray workers sharing the GPU, each row
+    # with the driver's CPU share (is the driver what sets the rate?); then the same host without Ray
+    # (processes solving at once) and the batch's own ceiling (solves that return at once).
+    batch-fit) run batch-fit 420 bash -c "cd /tmp/run && python3 -P $repo/perf/bench_batch.py --backend warp-cuda --method fit --workers ${WORKERS:-4,8} --gpus-per-task 0.125 --takes ${TAKES:-64} --frames 300 --repeat 1 --probe-timeout 60 --cache-dir /tmp/lgi_bench"
+               raylogs batch-fit ;;
+    processes) run processes 300 python3 -P perf/bench_processes.py --backend warp-cuda ${MODES:-p1 p4 p8} --takes-each 4 --cache-dir /tmp/lgi_bench ;;
+    driver) run driver 200 bash -c "cd /tmp/run && python3 -P $repo/perf/bench_batch_driver.py --workers ${WORKERS_DRIVER:-8} --takes ${TAKES:-64} --cache-dir /tmp/lgi_bench" ;;
     *) echo "unknown step $name" ;;
   esac
 done
