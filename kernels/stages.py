@@ -53,11 +53,8 @@ def quiet_warp() -> None:
 
 
 @functools.cache  # wp.init() is once per process
-@functools.cache
 def init_warp() -> None:
-    """``wp.init()`` without its native "CUDA driver not found" line on a machine without a GPU,
-    once per process (each solve asks for its backend; the pools' settings and the driver's queries
-    cost a solve ~25 ms on the H200 machine's host when repeated).
+    """``wp.init()`` without its native "CUDA driver not found" line on a machine without a GPU.
 
     Warp's C library writes that line to file descriptor 2 whatever its log level, so every CPU run
     would print it; a caller that asked for CUDA is told by :func:`lgi_gpu.core.backends.get_backend` instead.

@@ -85,14 +85,14 @@ def main(argv=None) -> int:
         parser.error("--takes-each and --frames must be at least 1")
     index = cached_index(300, Path(args.cache_dir), lambda line: print(line, file=sys.stderr))
     folder = tempfile.TemporaryDirectory(prefix="bench_processes_")
-    per_set = lambda threads: args.takes_each * threads + 1   # noqa: E731  (+1: the warm-up take)
-    pool = make_takes(index, max(procs * per_set(threads) for _, procs, threads in modes), args.frames,
-                      Path(folder.name))
+    # A process's takes: its threads' timed ones and one warm-up take.
+    pool = make_takes(index, max(procs * (args.takes_each * threads + 1) for _, procs, threads in modes),
+                      args.frames, Path(folder.name))
     print(f"{args.backend}, {index.n_shapes - 1} shapes, takes of {args.frames} frames with 3% missing, "
           f"{os.cpu_count()} CPU cores here, load average {os.getloadavg()[0]:.1f}")
     env = dict(os.environ, OMP_NUM_THREADS="1", OPENBLAS_NUM_THREADS="1", MKL_NUM_THREADS="1")
     for mode, procs, threads in modes:
-        size = per_set(threads)
+        size = args.takes_each * threads + 1
         start_at = time.time() + args.start_delay
         children = [subprocess.Popen(
             [sys.executable, __file__, "--backend", args.backend, "--cache-dir", args.cache_dir, "--child",

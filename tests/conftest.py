@@ -106,6 +106,44 @@ def inverse_tolerance():
     return _inverse_tolerance
 
 
+@pytest.fixture
+def check_tiled_blend(monkeypatch):
+    """Check the tiled blend (``lgi_gpu.kernels.local_fit.blend_fit`` from FRAME_TILE frames on:
+    threads of a few vertices or stitching entries by a few frames) on a Warp device against the
+    oracle's ``blend_fit``, on seeded coefficients of ``index``'s fit: frames not a whole number of
+    tiles and listed out of order, vertices and bundles' entries not whole groups, all markers present
+    and some missing (another stitching). ``patch_tiles``: the patches that many tiles at a time.
+    Tolerance 1e-10 of the largest coordinate: the same float64 sums in another order."""
+    def check(index, warp_device, blend_shape=(4, 4), patch_tiles=None):
+        import warp as wp
+
+        from lgi_gpu.core import pipeline
+        from lgi_gpu.core.backends import get_backend
+        from lgi_gpu.kernels import local_fit as kernels
+
+        monkeypatch.setattr(kernels, "BLEND_SHAPE", blend_shape)
+        oracle, warp = get_backend("numpy"), get_backend(f"warp-{warp_device}")
+        rng = np.random.default_rng(12)
+        model = pipeline.fit_model(index, 2)
+        n_frames = 23
+        beta = rng.normal(size=(n_frames, 3 * index.n_bundles))
+        alpha = rng.normal(size=(n_frames,) + model.rows.shape) * (model.rows >= 0)
+        beta_w, alpha_w = warp._up(beta, wp.float64), warp._up(alpha, wp.float64)
+        for mask in (np.ones(index.n_bundles, dtype=bool), rng.random(index.n_bundles) > 0.3):
+            csr = pipeline.present_weights(index, mask)
+            if patch_tiles:
+                monkeypatch.setattr(kernels, "PATCH_BYTES", patch_tiles * 24 * blend_shape[1] * csr[1].size)
+            entries = np.bincount(csr[1], minlength=index.n_bundles)
+            assert (entries[entries > 0] % blend_shape[0]).any()   # some bundle's last group is partial
+            for frames in (np.arange(n_frames), np.array([20, 3, 4, 5, 9, 10, 11, 12, 0, 1, 2, 17, 16])):
+                assert frames.size >= kernels.FRAME_TILE and frames.size % blend_shape[1]
+                want = oracle.blend_fit(model, beta, alpha, frames, 0.3, 0.1, index.neutral, *csr)
+                got = warp.to_host(warp.blend_fit(model, beta_w, alpha_w, frames, 0.3, 0.1, index.neutral, *csr))
+                assert got.shape == want.shape == (frames.size, index.n_vertices, 3)
+                np.testing.assert_allclose(got, want, rtol=0, atol=1e-10 * np.abs(want).max())
+    return check
+
+
 @pytest.fixture(scope="session")
 def check_local_inverses():
     """Check the inverse kernel (``lgi_gpu.kernels.local_fit.block_inverses``) on a Warp device

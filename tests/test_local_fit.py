@@ -737,37 +737,11 @@ def test_fit_kernels_match_the_oracle_on_seeded_inputs(small_index, warp_device)
 
 
 @pytest.mark.parametrize("blend_shape, patch_tiles", [((4, 4), None), ((3, 5), None), ((4, 4), 2)])
-def test_tiled_blend_matches_the_oracle(small_index, warp_device, blend_shape, patch_tiles, monkeypatch):
-    """The blend from FRAME_TILE frames on (threads of a few vertices or stitching entries by a few
-    frames): frames not a whole number of tiles, listed out of order, vertices and bundles' entries
-    not whole groups, all markers present and some missing (another stitching); with the patches
-    all at once and ``patch_tiles`` tiles at a time (a large face's)."""
-    import warp as wp
-
-    from lgi_gpu.kernels import local_fit as kernels
-
-    monkeypatch.setattr(kernels, "BLEND_SHAPE", blend_shape)
-    oracle = get_backend("numpy")
-    warp = get_backend(f"warp-{warp_device}")
-    rng = np.random.default_rng(12)
-    model = pipeline.fit_model(small_index, 2)
-    n_frames = 23
-    beta = rng.normal(size=(n_frames, 3 * small_index.n_bundles))
-    alpha = rng.normal(size=(n_frames,) + model.rows.shape) * (model.rows >= 0)
-    beta_w, alpha_w = warp._up(beta, wp.float64), warp._up(alpha, wp.float64)
-    assert small_index.n_vertices % blend_shape[0]
-    for mask in (np.ones(small_index.n_bundles, dtype=bool), rng.random(small_index.n_bundles) > 0.3):
-        csr = pipeline.present_weights(small_index, mask)
-        if patch_tiles:
-            monkeypatch.setattr(kernels, "PATCH_BYTES", patch_tiles * 24 * blend_shape[1] * csr[1].size)
-        entries = np.bincount(csr[1], minlength=small_index.n_bundles)
-        assert (entries[entries > 0] % blend_shape[0]).any()   # some bundle's last group is partial
-        for frames in (np.arange(n_frames), np.array([20, 3, 4, 5, 9, 10, 11, 12, 0, 1, 2, 17, 16])):
-            assert frames.size >= kernels.FRAME_TILE and frames.size % blend_shape[1]
-            want = oracle.blend_fit(model, beta, alpha, frames, 0.3, 0.1, small_index.neutral, *csr)
-            got = warp.to_host(warp.blend_fit(model, beta_w, alpha_w, frames, 0.3, 0.1, small_index.neutral, *csr))
-            assert got.shape == want.shape == (frames.size, small_index.n_vertices, 3)
-            np.testing.assert_allclose(got, want, rtol=0, atol=1e-10 * np.abs(want).max())
+def test_tiled_blend_matches_the_oracle(small_index, warp_device, blend_shape, patch_tiles, check_tiled_blend):
+    """The blend from FRAME_TILE frames on, seeded coefficients on the test face, three thread shapes
+    and the patches all at once or two tiles at a time (a large face's); see ``check_tiled_blend``."""
+    assert small_index.n_vertices % blend_shape[0]   # the last vertex group is partial
+    check_tiled_blend(small_index, warp_device, blend_shape, patch_tiles)
 
 
 def test_fit_kernels_match_the_oracle_on_another_dataset(factories, warp_device):

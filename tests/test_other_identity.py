@@ -254,6 +254,11 @@ def test_filter_stage_on_warp_on_another_identity(warp_device, seed1_index, chec
     check_filter_stage(markers, variance, warp_device, pipeline.fit_model(seed1_index, 2).gram, mode_weight=0.7)
 
 
+def test_tiled_blend_on_another_identity(warp_device, seed1_index, check_tiled_blend):
+    """The default fit's blend kernels on another identity's index."""
+    check_tiled_blend(seed1_index, warp_device)
+
+
 def test_local_inverse_kernel_on_another_identity(warp_device, seed1_index, check_local_inverses):
     """The default fit's local blocks of another identity's index, inverted by the kernel, at the
     noise floor alone (exact markers: the worst-conditioned blocks the solve inverts)."""

@@ -62,6 +62,11 @@ def test_filter_stage_on_warp_on_the_ict_face(face_index, warp_device, check_fil
     check_filter_stage(markers, variance, warp_device, pipeline.fit_model(index, 2).gram)
 
 
+def test_tiled_blend_on_the_ict_face(face_index, warp_device, check_tiled_blend):
+    """The default fit's blend kernels on the ICT face (9,409 vertices, ~4 stitching entries each)."""
+    check_tiled_blend(face_index[2], warp_device)
+
+
 def test_local_inverse_kernel_on_the_ict_face(face_index, warp_device, check_local_inverses):
     """The default fit's local blocks of the ICT face (150 neighbourhoods of 90-198 rows), inverted by
     the kernel, at the noise the README's benchmark gives (0.5 mm across, 1 mm in depth)."""

@@ -32,7 +32,8 @@ BLEND_CHUNK_FRAMES = 64  # frames per NumPy blend call: bounds memory, paces the
 
 @functools.cache
 def warp_available(device: str) -> bool:
-    """Whether Warp imports and has ``device`` ("cpu" or "cuda"); asked once per process and device."""
+    """Whether Warp imports and has ``device`` ("cpu" or "cuda"); asked once per process and device
+    (every solve asks for its backend, and Warp's answer cost a solve ~25 ms on a GPU host)."""
     try:
         import warp as wp  # heavy, imported on use: loads Warp
     except ImportError:
