@@ -4,10 +4,11 @@ from __future__ import annotations
 
 import os
 import stat
+from pathlib import Path
 
 import pytest
 
-from lgi_gpu.io.atomic import atomic_open
+from lgi_gpu.io.atomic import atomic_open, publish_staged, staged_open
 
 
 def test_interrupted_write_keeps_the_old_file_and_leaves_no_temp(tmp_path):
@@ -29,6 +30,46 @@ def test_complete_write_replaces_with_umask_permissions(tmp_path):
     umask = os.umask(0)
     os.umask(umask)
     assert stat.S_IMODE(target.stat().st_mode) == 0o666 & ~umask
+
+
+def test_a_staged_file_appears_only_when_published_from_another_process(tmp_path):
+    """A staged write leaves the old file in place, complete but hidden beside it; publishing it,
+    here from another process than the writer, replaces the target whole and leaves no temporary."""
+    import subprocess
+    import sys
+
+    target = tmp_path / "out.bin"
+    target.write_bytes(b"old")
+    with staged_open(target) as (stream, temp):
+        stream.write(b"new contents")
+    assert target.read_bytes() == b"old" and Path(temp).read_bytes() == b"new contents"
+    assert Path(temp).parent == tmp_path and Path(temp).name.startswith(".out.bin.")
+    subprocess.run([sys.executable, "-c", "import sys; from lgi_gpu.io.atomic import publish_staged; "
+                    "publish_staged(sys.argv[1], sys.argv[2])", temp, str(target)], check=True)
+    assert target.read_bytes() == b"new contents"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["out.bin"]
+    umask = os.umask(0)
+    os.umask(umask)
+    assert stat.S_IMODE(target.stat().st_mode) == 0o666 & ~umask
+
+
+def test_a_failed_stage_or_publish_leaves_no_temporary(tmp_path):
+    target = tmp_path / "out.bin"
+    target.write_bytes(b"old")
+    with pytest.raises(RuntimeError):
+        with staged_open(target) as (stream, temp):
+            stream.write(b"half")
+            raise RuntimeError("interrupted")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["out.bin"]
+    # A folder took the target's place between the write and its publishing: refused, nothing left.
+    folder = tmp_path / "taken"
+    with staged_open(folder) as (stream, temp):
+        stream.write(b"whole")
+    folder.mkdir()
+    with pytest.raises(OSError):
+        publish_staged(temp, folder)
+    assert folder.is_dir() and not list(folder.iterdir())
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["out.bin", "taken"]
 
 
 def test_a_file_in_the_way_of_the_folder_is_named(small_index, tmp_path, capsys):

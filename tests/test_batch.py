@@ -236,8 +236,9 @@ def takes(small_index, tmp_path):
 @pytest.mark.parametrize("method, workers_write", [("fit", True), ("paper", True), ("fit", False)])
 def test_batch_equals_serial_solve(local_ray, small_index, takes, tmp_path, method, workers_write, monkeypatch):
     """The default batch solves what the default `lgi solve` does (the fit); --method paper the paper's.
-    On a cluster of this machine the tasks write the outputs; elsewhere (a cluster whose workers do
-    not see the driver's files) the driver writes them: the same files."""
+    On a cluster of this machine the tasks read the takes and stage the outputs, which the driver
+    publishes; elsewhere (a cluster whose workers do not see the driver's files) the driver reads
+    and writes: the same files."""
     assert batch._cluster_is_this_machine(ray)   # the local Ray
     monkeypatch.setattr(batch, "_cluster_is_this_machine", lambda ray: workers_write)
     paths, markers = takes

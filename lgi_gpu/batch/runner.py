@@ -11,9 +11,14 @@
   weight method "auto" by one probe task with a task's resources, whose answer (a rasteriser or
   exact) every task then uses: decided per worker, two chunks of one take could re-weight
   differently and no longer equal the whole-take solve.
-* **Only the driver touches files.** It reads each take, ships the markers through the object
-  store and writes each output, so the workers of a remote cluster need no shared file system
-  (they need lgi_gpu installed).
+* **Who touches files.** On a cluster of other machines only the driver does: it reads each
+  take, ships the markers through the object store and writes each output, so the workers need no
+  shared file system (they need lgi_gpu installed). On a cluster of this machine alone (a local
+  Ray) a take's task reads it, skips it when its output is finished, and writes the output beside
+  its place, complete but not yet renamed; the driver then syncs it to disk and renames it into
+  place (``lgi_gpu.io.atomic.publish_staged``) on a writer thread. The driver's one thread then only
+  schedules, and no solve waits for the disk. (A take split into chunks is read by the driver,
+  which checks the chunks against one another.)
 * **Failures.** A take that cannot be read or whose solve raises is reported (take, error) and
   the others go on. A worker that dies (killed, out of memory, node lost) is a system failure:
   Ray re-runs its task (``max_retries``); an exception raised by the solve is not retried (it
@@ -79,7 +84,7 @@ from lgi_gpu.core.backends import BACKENDS
 from lgi_gpu.core.index import LgiIndex
 from lgi_gpu.core.model import SolveResult, fingerprint_arrays, missing_markers
 from lgi_gpu.core.pipeline import BuildParams, SolveParams, solve
-from lgi_gpu.io.atomic import atomic_open
+from lgi_gpu.io.atomic import atomic_open, publish_staged, remove_stale_temps, staged_open
 from lgi_gpu.io.npz import NPZ_READ_ERRORS, write_npz_stream
 from lgi_gpu.stitching.nn_weights import NaturalNeighbourSession
 
@@ -377,15 +382,27 @@ def finished_output(path, fingerprint: str, n_frames: int) -> bool:
         return False
 
 
-def save_batch_result(path, result, index, fingerprint: str, take: str = "") -> Path:
-    """The arrays ``lgi solve`` writes, plus the fingerprint and the take; atomic (temp file + rename)."""
-    path = Path(path)
+def _output_arrays(result, index, fingerprint: str, take: str) -> dict:
     arrays = result.file_arrays(index.bundle_names, index.shape_names)
     arrays[FINGERPRINT_KEY] = np.array(fingerprint)
     arrays[TAKE_KEY] = np.array(str(take))
+    return arrays
+
+
+def save_batch_result(path, result, index, fingerprint: str, take: str = "") -> Path:
+    """The arrays ``lgi solve`` writes, plus the fingerprint and the take; atomic (temp file + rename)."""
+    path = Path(path)
     with atomic_open(path) as stream:
-        write_npz_stream(stream, arrays)
+        write_npz_stream(stream, _output_arrays(result, index, fingerprint, take))
     return path
+
+
+def stage_batch_result(path, result, index, fingerprint: str, take: str = "") -> str:
+    """:func:`save_batch_result`'s file, written complete beside ``path`` and left there (the
+    temporary's path is returned) for :func:`lgi_gpu.io.atomic.publish_staged` to sync and rename."""
+    with staged_open(Path(path)) as (stream, temp):
+        write_npz_stream(stream, _output_arrays(result, index, fingerprint, take))
+    return temp
 
 
 # ------------------------------------------------------------------------------- the chunk/overlap rule
@@ -504,6 +521,40 @@ def _solve_chunk(index_box, markers, lead_start: int, start: int, stop: int, bac
     except Exception as exc:   # the take fails with what the driver's writer would have said
         raise OutputWriteError(f"writing {path}: {_error_text(exc)}") from None
     return state, None
+
+
+def _solve_take_file(index_box, path: str, output: str, read_options: dict, settings: BatchSettings, index_print: str,
+                     force: bool, solve_fn):
+    """A whole take on a worker that sees the driver's files: read, skipped when ``output`` is a
+    finished one (:func:`finished_output`), else solved and its output staged beside ``output``
+    (:func:`stage_batch_result`) for the driver to publish. Returns (status, frames, the staged
+    file or None): ("skipped", F, None) or ("solved", F, temp). The driver then only schedules: a
+    take's reading, hashing and markers cross no driver thread and no object store."""
+
+    index = _worker_index(index_box)
+    read = read_batch_take(index, path, **read_options)
+    markers = read.markers
+    fingerprint = solve_fingerprint(index_print, markers, settings)
+    if not force and finished_output(output, fingerprint, markers.shape[0]):
+        return "skipped", markers.shape[0], None
+    result = (solve_fn or solve)(index, np.array(markers, dtype=np.float64), backend=settings.backend,
+                                 params=settings.solve_params(), fps=read.fps)
+    try:
+        temp = stage_batch_result(output, result, index, fingerprint, path)
+    except Exception as exc:   # the take fails with what the driver's writer would have said
+        raise OutputWriteError(f"writing {output}: {_error_text(exc)}") from None
+    return "solved", markers.shape[0], temp
+
+
+@dataclass
+class _FileTask:
+    """A whole take in flight as one task that reads and stages it (:func:`_solve_take_file`)."""
+
+    number: int
+    path: Path
+    output: Path
+    started: float = field(default_factory=time.perf_counter)
+    frames: int = 0
 
 
 class OutputWriteError(RuntimeError):
@@ -697,36 +748,84 @@ class _BatchRun:
         self.start_time, self.n_takes, self.read_options = start_time, n_takes, read_options
         self.remote = ray.remote(_solve_chunk).options(num_cpus=1, num_gpus=settings.num_gpus,
                                                        max_retries=settings.max_retries, retry_exceptions=False)
-        self.pending = {}  # object ref -> (take, chunk number)
-        self.writes = {}  # future -> take
-        # Workers that see the driver's files write whole takes' outputs themselves.
+        self.pending = {}  # object ref -> (take, chunk number), or (_FileTask, None)
+        self.writes = {}  # future -> take or _FileTask
+        # Workers that see the driver's files write whole takes' outputs themselves; unchunked, they
+        # read each take too, and the driver publishes what they staged.
         self.workers_write = _cluster_is_this_machine(ray)
+        self.workers_read = self.workers_write and not settings.chunk_frames
+        self.remote_file = ray.remote(_solve_take_file).options(num_cpus=1, num_gpus=settings.num_gpus,
+                                                                max_retries=settings.max_retries,
+                                                                retry_exceptions=False)
         self.outcomes = {}  # take number -> TakeOutcome
         self.failed_takes = set()
         self.pool = None  # the writer threads, while solve_all runs
+        self.abandoned = []  # outputs of file tasks still in flight when the batch stopped
 
     def solve_all(self, takes, outputs, *, max_pending_tasks: int, writers: int, stall_seconds: float) -> list:
         """Solve every take; its outcomes, in the order of ``takes``."""
         waiting = list(enumerate(zip(takes, outputs)))[::-1]  # a stack: takes not yet read
+        # The publishing in flight finishes on the way out (the pool's exit waits for it), also when
+        # interrupted; what the tasks still in flight stage is removed instead.
         with ThreadPoolExecutor(max_workers=max(1, writers)) as self.pool:
-            last_progress = time.perf_counter()
-            while waiting or self.pending or self.writes:
-                while waiting and len(self.pending) < max_pending_tasks:
-                    number, (path, output) = waiting.pop()
-                    self.read(number, path, output)
-                self.collect_writes()
-                if not self.pending:
-                    if self.writes:
-                        time.sleep(0.01)
-                    continue
-                done, _ = self.ray.wait(list(self.pending), num_returns=1, timeout=0.2)
-                if done:
-                    last_progress = time.perf_counter()
-                elif time.perf_counter() - last_progress > stall_seconds:
-                    last_progress = time.perf_counter()
-                    self.log(_stall_line(self.ray, stall_seconds, len(self.pending)))
-                self.collect_results(done)
+            try:
+                self.loop(waiting, max_pending_tasks, stall_seconds)
+            except BaseException:
+                self.abandon_staged()
+                raise
         return [self.outcomes[n] for n in sorted(self.outcomes)]
+
+    def loop(self, waiting: list, max_pending_tasks: int, stall_seconds: float) -> None:
+        last_progress = time.perf_counter()
+        while waiting or self.pending or self.writes:
+            while waiting and len(self.pending) < max_pending_tasks:
+                number, (path, output) = waiting.pop()
+                if self.workers_read:
+                    self.submit_file(_FileTask(number, path, output))
+                else:
+                    self.read(number, path, output)
+            self.collect_writes()
+            if not self.pending:
+                if self.writes:
+                    time.sleep(0.01)
+                continue
+            done, _ = self.ray.wait(list(self.pending), num_returns=1, timeout=0.2)
+            if done:
+                last_progress = time.perf_counter()
+            elif time.perf_counter() - last_progress > stall_seconds:
+                last_progress = time.perf_counter()
+                self.log(_stall_line(self.ray, stall_seconds, len(self.pending)))
+            self.collect_results(done)
+
+    def abandon_staged(self) -> None:
+        """A batch stopped with file tasks in flight: the file a finished one staged is removed now;
+        a running one is cancelled (its worker stops), and its outputs' temporaries are removed once
+        their workers are gone (:meth:`remove_abandoned`)."""
+        for ref, (task, _) in list(self.pending.items()):
+            if not isinstance(task, _FileTask):
+                continue
+            self.abandoned.append(task.output)
+            try:
+                if self.ray.wait([ref], timeout=0)[0]:
+                    temp = self.ray.get(ref)[2]
+                    if temp and os.path.exists(temp):
+                        os.unlink(temp)
+                else:
+                    self.ray.cancel(ref, force=True)
+            except Exception:   # the task failed, or Ray is going down: its worker's temporary is stale
+                continue
+
+    def remove_abandoned(self, wait_seconds: float = 5.0) -> None:
+        """Remove the temporaries of abandoned outputs whose workers have stopped (waiting for them
+        a few seconds: a cancelled or shut down worker exits soon after)."""
+        deadline = time.perf_counter() + wait_seconds
+        while self.abandoned:
+            for output in self.abandoned:
+                remove_stale_temps(output)
+            self.abandoned = [o for o in self.abandoned if any(Path(o).parent.glob(f".{Path(o).name}.*.tmp"))]
+            if not self.abandoned or time.perf_counter() > deadline:
+                return
+            time.sleep(0.1)
 
     def record(self, number: int, outcome: TakeOutcome) -> None:
         """Keep a take's outcome; log it with the count done and, once takes have run, the time left."""
@@ -761,6 +860,29 @@ class _BatchRun:
         take.overlaps = [self.settings.overlap] * len(take.bounds)
         for c in range(len(take.bounds)):
             self.submit(take, c)
+
+    def submit_file(self, task: _FileTask) -> None:
+        """A whole take as one task that reads, solves and stages it (:func:`_solve_take_file`)."""
+        ref = self.remote_file.remote(self.box, str(task.path), str(task.output), self.read_options, self.settings,
+                                      self.index_print, self.force, self.solve_fn)
+        self.pending[ref] = (task, None)
+
+    def file_outcome(self, task: _FileTask, status: str, error: str | None = None) -> None:
+        self.record(task.number, TakeOutcome(take=task.path, output=task.output, status=status, error=error,
+                                             frames=task.frames, chunks=1 if task.frames else 0,
+                                             seconds=time.perf_counter() - task.started))
+
+    def collect_file(self, ref, task: _FileTask) -> None:
+        """A file task's answer: skipped, or staged (published on a writer thread), or failed."""
+        try:
+            status, task.frames, temp = self.ray.get(ref)
+        except Exception as exc:   # the take could not be read, its solve raised, or its worker died
+            self.file_outcome(task, "failed", _error_text(exc))
+            return
+        if status == "skipped":
+            self.file_outcome(task, "skipped")
+        else:
+            self.writes[self.pool.submit(publish_staged, temp, task.output)] = task
 
     def submit(self, take: _Take, chunk: int) -> None:
         start, stop = take.bounds[chunk]
@@ -805,16 +927,20 @@ class _BatchRun:
         """Outcomes of the outputs written since the last call."""
         for future in [f for f in self.writes if f.done()]:
             take = self.writes.pop(future)
+            finish = self.file_outcome if isinstance(take, _FileTask) else self.finish
             try:
                 future.result()
-                self.finish(take, "solved")
+                finish(take, "solved")
             except Exception as exc:
-                self.finish(take, "failed", f"writing {take.output}: {_error_text(exc)}")
+                finish(take, "failed", f"writing {take.output}: {_error_text(exc)}")
 
     def collect_results(self, done) -> None:
         """Take in the finished tasks ``done``; a task that raised fails its take."""
         for ref in done:
             take, chunk = self.pending.pop(ref)
+            if isinstance(take, _FileTask):
+                self.collect_file(ref, take)
+                continue
             if take.number in self.failed_takes:
                 continue
             try:
@@ -829,7 +955,7 @@ class _BatchRun:
 
 def run_batch(index, takes, out_dir, *, settings: BatchSettings | None = None, address: str | None = None,
               num_cpus: int | None = None, num_gpus: int | None = None, force: bool = False,
-              max_pending_tasks: int | None = None, writers: int = 2, log=print, solve_fn=None,
+              max_pending_tasks: int | None = None, writers: int = 4, log=print, solve_fn=None,
               stall_seconds: float = 300.0, mapping=None, units: str | None = None) -> BatchReport:
     """Solve every take on Ray and write one output per take into ``out_dir``.
 
@@ -854,7 +980,9 @@ def run_batch(index, takes, out_dir, *, settings: BatchSettings | None = None, a
     max_pending_tasks : int, optional
         Tasks submitted and not yet collected (Ray's usual back-pressure); default 2 per CPU.
     writers : int
-        Threads writing outputs (see lgi_gpu.io.npz) while the solves go on.
+        The driver's threads that write outputs (see lgi_gpu.io.npz) while the solves go on, or on a
+        cluster of this machine publish the outputs the tasks staged (each a sync to disk: a wait,
+        not CPU work).
     log : callable or None
         Receives one line per take.
     solve_fn : callable, optional
@@ -886,6 +1014,7 @@ def run_batch(index, takes, out_dir, *, settings: BatchSettings | None = None, a
     started_here = _init_ray(ray, address, num_cpus, num_gpus)
     start_time = time.perf_counter()
     report = BatchReport()
+    run = None
     try:
         settings = _settle_backend(ray, settings, log)
         report.backend = settings.backend
@@ -901,6 +1030,8 @@ def run_batch(index, takes, out_dir, *, settings: BatchSettings | None = None, a
         report.seconds = time.perf_counter() - start_time
         if started_here:
             ray.shutdown()
+        if run is not None:
+            run.remove_abandoned()
     return report
 
 

@@ -23,8 +23,8 @@ import tempfile
 import time
 from pathlib import Path
 
-__all__ = ["atomic_open", "atomic_path", "write_bytes", "check_output_file", "check_output_dir",
-           "remove_stale_temps"]
+__all__ = ["atomic_open", "atomic_path", "staged_open", "publish_staged", "write_bytes", "check_output_file",
+           "check_output_dir", "remove_stale_temps"]
 
 _HOST = re.sub(r"[^A-Za-z0-9_]", "_", socket.gethostname())[:40] or "host"
 # mkstemp's names before the host and pid were part of them: removed once older than this.
@@ -86,11 +86,8 @@ def remove_stale_temps(path, suffix: str = "") -> list[Path]:
     return removed
 
 
-@contextlib.contextmanager
-def atomic_path(path, suffix: str = ""):
-    """Yield a temporary path beside ``path`` (ending in ``suffix``, for writers that pick a format
-    by extension, such as USD) and rename it over ``path`` once the block succeeds."""
-    path = Path(path)
+def _temp_beside(path: Path, suffix: str) -> str:
+    """A new empty temporary file beside ``path`` (its folder made), stale ones of ``path`` removed."""
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
     except (FileExistsError, NotADirectoryError):  # a file where a folder of the path should be
@@ -104,12 +101,25 @@ def atomic_path(path, suffix: str = ""):
     except OSError as exc:
         raise OSError(f"cannot write {path}: {exc.strerror or exc} (in its folder {path.parent})") from None
     os.close(handle)
+    return temp
+
+
+def _remove(temp: str) -> None:
+    if os.path.exists(temp):
+        os.unlink(temp)
+
+
+@contextlib.contextmanager
+def atomic_path(path, suffix: str = ""):
+    """Yield a temporary path beside ``path`` (ending in ``suffix``, for writers that pick a format
+    by extension, such as USD) and rename it over ``path`` once the block succeeds."""
+    path = Path(path)
+    temp = _temp_beside(path, suffix)
     try:
         yield temp
         _publish(temp, path)
     except BaseException:
-        if os.path.exists(temp):
-            os.unlink(temp)
+        _remove(temp)
         raise
 
 
@@ -121,6 +131,39 @@ def atomic_open(path, mode: str = "wb", encoding: str | None = None):
             yield stream
             stream.flush()
             os.fsync(stream.fileno())
+
+
+@contextlib.contextmanager
+def staged_open(path, mode: str = "wb"):
+    """Open a temporary file beside ``path`` for writing and leave it there, complete but neither
+    synced nor renamed: yields ``(stream, temp)``; :func:`publish_staged` ``(temp, path)`` finishes
+    the write later, in any process of this machine (a batch's worker writes an output, its driver
+    publishes it, so the worker's solve does not wait for the disk). Removed on an error."""
+    path = Path(path)
+    temp = _temp_beside(path, "")
+    try:
+        with open(temp, mode) as stream:
+            yield stream, temp
+    except BaseException:
+        _remove(temp)
+        raise
+
+
+def publish_staged(temp, path) -> Path:
+    """Sync the complete file ``temp`` (:func:`staged_open`) to disk and rename it over ``path``, as
+    :func:`atomic_open` ends; ``temp`` is removed if that fails. Returns ``path``."""
+    path = Path(path)
+    try:
+        handle = os.open(temp, os.O_RDONLY)
+        try:
+            os.fsync(handle)   # syncs the file's data, whichever process wrote it
+        finally:
+            os.close(handle)
+        _publish(temp, path)
+    except BaseException:
+        _remove(temp)
+        raise
+    return path
 
 
 def write_bytes(path, payload: bytes) -> Path:
