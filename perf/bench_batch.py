@@ -40,6 +40,11 @@ Rows:
   warm batch (every thread, Ray's own too) as a share of one core; near 100% the driver, whose
   loop is one Python thread, is what sets the rate.
 
+Outputs: ``--sync yes`` (``lgi batch``'s default) syncs each to disk before it is published; ``no``
+publishes each as soon as it is complete (``lgi batch --no-sync``); ``both`` adds a row of each per Ray
+run, on the same warm workers. A 300-frame take's output is 37 MB on the ICT face, so where the disk's
+synced writes are slower than the solves they set the synced rows' rate.
+
 Wall-clock rates are only as good as the machine is quiet: the load average is printed with the
 table. The serial baseline runs NumPy with its default threads; Ray workers get one thread per
 task (OMP_NUM_THREADS=1, set by Ray).
@@ -113,10 +118,10 @@ def make_takes(index, n_takes: int, n_frames: int, folder: Path, set_number: int
     return paths
 
 
-def serial(index, takes, out_dir: Path, settings) -> float:
+def serial(index, takes, out_dir: Path, settings, sync: bool = True) -> float:
     """Seconds to read, solve and write ``takes`` one after the other in this process, each output
     written on one of two writer threads while the next take solves (as ``lgi batch``'s driver writes
-    for a cluster of other machines)."""
+    for a cluster of other machines; ``sync`` as its ``sync_outputs``)."""
     start = time.perf_counter()
     fingerprint = batch.index_fingerprint(index)   # hashed once per index object (the warm-up's)
     with ThreadPoolExecutor(max_workers=2) as writers:
@@ -125,7 +130,7 @@ def serial(index, takes, out_dir: Path, settings) -> float:
             markers = read_take_for_index(index, take).markers
             result = pipeline.solve(index, markers, backend=settings.backend, params=settings.solve_params())
             writes.append(writers.submit(batch.save_batch_result, out_dir / f"{take.stem}.npz", result, index,
-                                         batch.solve_fingerprint(fingerprint, markers, settings), str(take)))
+                                         batch.solve_fingerprint(fingerprint, markers, settings), str(take), sync))
         for write in writes:
             write.result()
     return time.perf_counter() - start
@@ -238,8 +243,12 @@ def main(argv=None) -> int:
     parser.add_argument("--missing", type=float, default=0.03,
                         help="share of marker samples missing, in runs of frames (the serial rows also solve "
                              "the same takes with none missing: the clean-take rate)")
+    parser.add_argument("--sync", default="yes", choices=("yes", "no", "both"),
+                        help="whether each output is synced to disk before it is published (lgi batch's default) "
+                             "or not (lgi batch --no-sync); both: a row of each on the same warm workers")
     parser.add_argument("--cache-dir", default=os.environ.get("LGI_BENCH_CACHE", "/tmp/lgi_bench"))
     args = parser.parse_args(argv)
+    syncs = {"yes": [True], "no": [False], "both": [True, False]}[args.sync]
 
     def log(line):
         print(line, file=sys.stderr, flush=True)
@@ -293,37 +302,44 @@ def main(argv=None) -> int:
             ray.shutdown()
             unanswered.append(n)
             continue
-        cold = batch.run_batch(index, take_sets[0], work / f"ray{n}_cold", settings=settings, log=log)
+        cold = batch.run_batch(index, take_sets[0], work / f"ray{n}_cold", settings=settings, log=log,
+                               sync_outputs=syncs[0])
         log(f"ray {n}: cold batch {cold.seconds:.1f} s")
-        warms, driver_cpu = [], {}
-        for r, take_set in enumerate(take_sets):
-            if r > 0:
-                cpu = time.process_time()
-                warms.append(batch.run_batch(index, take_set, work / (f"ray{n}" if r == 1 else f"ray{n}_set{r}"),
-                                             settings=settings, log=None))
-                driver_cpu[id(warms[-1])] = time.process_time() - cpu
-        warm = min(warms, key=lambda r: r.seconds)
-        # The same frames with nothing missing, on the same warm workers: this row's clean-take rate.
-        cleans = [batch.run_batch(index, take_set, work / f"ray{n}_clean{r}", settings=settings, log=None)
-                  for r, take_set in enumerate(clean_sets) if r > 0]
-        clean = min(cleans, key=lambda r: r.seconds)
+        for sync in syncs:
+            tag = "" if sync else "_nosync"
+            warms, driver_cpu = [], {}
+            for r, take_set in enumerate(take_sets):
+                if r > 0:
+                    cpu = time.process_time()
+                    warms.append(batch.run_batch(index, take_set, work / (f"ray{n}{tag}" if r == 1 else
+                                                                          f"ray{n}{tag}_set{r}"),
+                                                 settings=settings, log=None, sync_outputs=sync))
+                    driver_cpu[id(warms[-1])] = time.process_time() - cpu
+            warm = min(warms, key=lambda r: r.seconds)
+            # The same frames with nothing missing, on the same warm workers: this row's clean-take rate.
+            cleans = [batch.run_batch(index, take_set, work / f"ray{n}{tag}_clean{r}", settings=settings, log=None,
+                                      sync_outputs=sync)
+                      for r, take_set in enumerate(clean_sets) if r > 0]
+            clean = min(cleans, key=lambda r: r.seconds)
+            failed = cold.failed + [o for r in warms + cleans for o in r.failed]
+            if failed:
+                log(f"ray {n}: {len(failed)} failures, first: {failed[0].line()}")
+            out = work / f"ray{n}{tag}"
+            if reference is None:
+                reference, equal = out, "-"
+            else:
+                differ, largest = mismatches(reference, out, takes)
+                equal = (f"yes (within {largest:.1e})" if differ == 0
+                         else f"no ({differ} takes differ, by up to {largest:.1e})")
+            extensions = sum(o.extensions for o in warm.outcomes)
+            name = f"ray, {n} GPU ({n} workers)" if gpu_counts else f"ray, {n} CPU" + (" + 1 GPU" if gpu else "")
+            name += "" if sync else ", outputs not synced"
+            # This process's CPU time over the batch (all its threads, Ray's own among them) as a share of
+            # one core: near or above 100% the driver's one Python thread, not the workers, sets the rate.
+            driver = f"{driver_cpu[id(warm)] / warm.seconds:.0%}"
+            rows.append((name, n, f"{init:.1f} / {cold.seconds:.1f}", warm.seconds, clean.seconds, extensions, equal,
+                         driver, out))
         ray.shutdown()
-        failed = cold.failed + [o for r in warms + cleans for o in r.failed]
-        if failed:
-            log(f"ray {n}: {len(failed)} failures, first: {failed[0].line()}")
-        if reference is None:
-            reference, equal = work / f"ray{n}", "-"
-        else:
-            differ, largest = mismatches(reference, work / f"ray{n}", takes)
-            equal = (f"yes (within {largest:.1e})" if differ == 0
-                     else f"no ({differ} takes differ, by up to {largest:.1e})")
-        extensions = sum(o.extensions for o in warm.outcomes)
-        name = f"ray, {n} GPU ({n} workers)" if gpu_counts else f"ray, {n} CPU" + (" + 1 GPU" if gpu else "")
-        # This process's CPU time over the batch (all its threads, Ray's own among them) as a share of
-        # one core: near or above 100% the driver's one Python thread, not the workers, sets the rate.
-        driver = f"{driver_cpu[id(warm)] / warm.seconds:.0%}"
-        rows.append((name, n, f"{init:.1f} / {cold.seconds:.1f}", warm.seconds, clean.seconds, extensions, equal,
-                     driver))
 
     # The serial baseline runs after the Ray rows: with warp-cuda it gives this process a CUDA context,
     # and `lgi batch`'s driver never holds one while its workers start (on a GPU in exclusive-process
@@ -333,16 +349,16 @@ def main(argv=None) -> int:
         # The index's stitching state (the re-weighting's, ~0.7 s), built before the takes as run_batch's
         # driver builds it to ship it; then imports and Warp's compile on one take.
         index.stitching()
-        serial(index, take_sets[0][:1], work / "warm", settings)
-        seconds = min(serial(index, take_set, work / ("serial" if r == 1 else f"serial_set{r}"), settings)
+        serial(index, take_sets[0][:1], work / "warm", settings, syncs[0])
+        seconds = min(serial(index, take_set, work / ("serial" if r == 1 else f"serial_set{r}"), settings, syncs[0])
                       for r, take_set in enumerate(take_sets) if r > 0)
         log(f"serial: {seconds:.2f} s, {frames / seconds:.0f} frames/s")
-        clean_seconds = min(serial(index, take_set, work / f"clean_serial{r}", settings)
+        clean_seconds = min(serial(index, take_set, work / f"clean_serial{r}", settings, syncs[0])
                             for r, take_set in enumerate(clean_sets) if r > 0)
         log(f"serial, clean takes: {clean_seconds:.2f} s, {frames / clean_seconds:.0f} frames/s")
-        rows.insert(0, ("serial (no Ray)", 0, "-", seconds, clean_seconds, 0, "-", "-"))
-        for name, n, *_ in rows[1:]:
-            bad, largest = mismatches(work / "serial", work / f"ray{n}", takes)
+        rows.insert(0, ("serial (no Ray)", 0, "-", seconds, clean_seconds, 0, "-", "-", work / "serial"))
+        for name, n, *_, out in rows[1:]:
+            bad, largest = mismatches(work / "serial", out, takes)
             log(f"{name}: {bad} outputs differ from the serial solve by more than {SAME_OUTPUT_ATOL:g} "
                 f"and two roundings (the largest difference {largest:.1e})")
 
@@ -357,13 +373,14 @@ def main(argv=None) -> int:
     print(f"\n{args.takes} takes x {args.frames} frames ({frames} frames), backend {args.backend}, "
           f"{index.n_shapes - 1} shapes, {index.n_bundles} markers, {index.n_vertices} vertices, "
           f"{args.weights} weights, {args.method} solve, {distinct_masks} distinct sets of missing markers, "
-          f"chunks: {args.chunk_frames or 'per take'}; {os.cpu_count()} CPU cores here, load average "
+          f"chunks: {args.chunk_frames or 'per take'}; outputs {'synced' if syncs[0] else 'not synced'} before "
+          f"they are published (serial, cold, and rows not marked); {os.cpu_count()} CPU cores here, load average "
           f"{load_before:.1f} before, {os.getloadavg()[0]:.1f} after\n")
     print(f"| run | Ray start / cold batch (s) | batch (s) | takes/s | frames/s, {args.missing:.0%} missing "
           "| frames/s, clean | vs clean | vs 1 worker | efficiency | overlap redos | equal to first Ray row "
           "| driver CPU, of one core |")
     print("| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |")
-    for name, n, cold, seconds, clean_seconds, ext, equal, driver in rows:
+    for name, n, cold, seconds, clean_seconds, ext, equal, driver, _ in rows:
         efficiency = f"{base / seconds / n:.0%}" if n else "-"
         print(f"| {name} | {cold} | {seconds:.2f} | {args.takes / seconds:.2f} | {frames / seconds:.1f} | "
               f"{frames / clean_seconds:.1f} | {clean_seconds / seconds:.2f}x | {base / seconds:.2f}x | {efficiency} "

@@ -307,6 +307,27 @@ def test_warp_batch_equals_its_serial_solve(local_ray, small_index, takes, tmp_p
             np.testing.assert_allclose(got["vertices"], want.vertices.astype(np.float32), rtol=0, atol=tolerance)
 
 
+@pytest.mark.parametrize("sync_outputs", [True, False])
+def test_the_driver_syncs_what_the_tasks_staged_unless_told_not_to(local_ray, small_index, takes, tmp_path,
+                                                                   monkeypatch, sync_outputs):
+    """On a cluster of this machine each output is synced to disk by the driver before it is renamed
+    into place (the tasks only stage it); with sync_outputs=False (lgi batch --no-sync) it is renamed
+    at once. Either way the outputs are the serial solve's and no temporary is left."""
+    import lgi_gpu.io.atomic as atomic
+
+    synced = []
+    real_fsync = atomic.os.fsync
+    monkeypatch.setattr(atomic.os, "fsync", lambda fd: (synced.append(fd), real_fsync(fd))[1])
+    paths, markers = takes
+    out = tmp_path / "out"
+    report = batch.run_batch(small_index, paths, out, log=None, sync_outputs=sync_outputs)
+    assert [o.status for o in report.outcomes] == ["solved"] * 3
+    assert len(synced) == (3 if sync_outputs else 0)
+    assert sorted(p.name for p in out.iterdir()) == sorted(f"{p.stem}.npz" for p in paths)
+    for path in paths:
+        assert_same_as_serial(small_index, report.outcome(path).output, markers[path])
+
+
 def test_bad_takes_are_reported_and_the_rest_finish(local_ray, small_index, takes, tmp_path):
     paths, markers = takes
     broken = tmp_path / "takes" / "broken.csv"
@@ -629,6 +650,11 @@ def test_cli_batch(local_ray, small_index, takes, tmp_path, capsys):
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "--chunk-frames" in err[0] and "--method paper" in err[0]
     assert not (tmp_path / "chunked").exists()
+    # --no-sync: the default solve's outputs, renamed into place without waiting for the disk.
+    assert cli.main(["batch", "--index", str(index_path), "--out-dir", str(tmp_path / "unsynced"), "--no-sync",
+                     "--quiet", str(paths[0])]) == 0
+    assert "1 solved, 0 skipped, 0 failed" in capsys.readouterr().out
+    assert_same_as_serial(loaded, tmp_path / "unsynced" / paths[0].name, markers[paths[0]])
 
 
 def test_a_capture_in_mm_with_other_labels_solves_through_batch_as_through_solve(local_ray, small_index, takes,

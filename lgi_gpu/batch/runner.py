@@ -389,10 +389,11 @@ def _output_arrays(result, index, fingerprint: str, take: str) -> dict:
     return arrays
 
 
-def save_batch_result(path, result, index, fingerprint: str, take: str = "") -> Path:
-    """The arrays ``lgi solve`` writes, plus the fingerprint and the take; atomic (temp file + rename)."""
+def save_batch_result(path, result, index, fingerprint: str, take: str = "", sync: bool = True) -> Path:
+    """The arrays ``lgi solve`` writes, plus the fingerprint and the take; atomic (temp file + rename),
+    synced to disk first unless ``sync`` is False (:func:`lgi_gpu.io.atomic.atomic_open`)."""
     path = Path(path)
-    with atomic_open(path) as stream:
+    with atomic_open(path, sync=sync) as stream:
         write_npz_stream(stream, _output_arrays(result, index, fingerprint, take))
     return path
 
@@ -503,7 +504,7 @@ def _solve_chunk(index_box, markers, lead_start: int, start: int, stop: int, bac
                  fps: float, solve_fn, output: tuple | None = None):
     """Solve frames [lead_start, stop); return (state entering ``start``, result of [start, stop)).
     Chunks are the paper's solve's, which continue one another exactly through the entry state;
-    any other solve has one chunk, the whole take. With ``output`` (path, fingerprint, take) a
+    any other solve has one chunk, the whole take. With ``output`` (path, fingerprint, take, sync) a
     whole take's result is written here (:func:`save_batch_result`) and None returned in its place:
     its meshes (34 MB a 300-frame take) then cross no object store and no driver thread."""
 
@@ -515,9 +516,9 @@ def _solve_chunk(index_box, markers, lead_start: int, start: int, stop: int, bac
     own = SolveResult(**{f.name: _frames_of(getattr(result, f.name), slice(lead, None)) for f in fields(result)})
     if output is None:
         return state, own
-    path, fingerprint, take = output
+    path, fingerprint, take, sync = output
     try:
-        save_batch_result(path, own, index, fingerprint, take)
+        save_batch_result(path, own, index, fingerprint, take, sync)
     except Exception as exc:   # the take fails with what the driver's writer would have said
         raise OutputWriteError(f"writing {path}: {_error_text(exc)}") from None
     return state, None
@@ -742,10 +743,11 @@ class _BatchRun:
     """
 
     def __init__(self, ray, index, box, index_print: str, settings: BatchSettings, *, force: bool, solve_fn, log,
-                 start_time: float, n_takes: int, read_options: dict):
+                 start_time: float, n_takes: int, read_options: dict, sync_outputs: bool = True):
         self.ray, self.index, self.box, self.index_print, self.settings = ray, index, box, index_print, settings
         self.force, self.solve_fn, self.log = force, solve_fn, log
         self.start_time, self.n_takes, self.read_options = start_time, n_takes, read_options
+        self.sync_outputs = sync_outputs
         self.remote = ray.remote(_solve_chunk).options(num_cpus=1, num_gpus=settings.num_gpus,
                                                        max_retries=settings.max_retries, retry_exceptions=False)
         self.pending = {}  # object ref -> (take, chunk number), or (_FileTask, None)
@@ -882,12 +884,12 @@ class _BatchRun:
         if status == "skipped":
             self.file_outcome(task, "skipped")
         else:
-            self.writes[self.pool.submit(publish_staged, temp, task.output)] = task
+            self.writes[self.pool.submit(publish_staged, temp, task.output, self.sync_outputs)] = task
 
     def submit(self, take: _Take, chunk: int) -> None:
         start, stop = take.bounds[chunk]
         lead_start = overlap_start(take.present, start, take.overlaps[chunk])
-        output = ((str(take.output), take.fingerprint, str(take.path))
+        output = ((str(take.output), take.fingerprint, str(take.path), self.sync_outputs)
                   if self.workers_write and len(take.bounds) == 1 else None)
         ref = self.remote.remote(self.box, take.markers_ref, lead_start, start, stop, self.settings.backend,
                                  self.settings.solve_params(), take.fps, self.solve_fn, output)
@@ -921,7 +923,7 @@ class _BatchRun:
             take.parts = []
             take.markers_ref = None
             self.writes[self.pool.submit(save_batch_result, take.output, result, self.index, take.fingerprint,
-                                         str(take.path))] = take
+                                         str(take.path), self.sync_outputs)] = take
 
     def collect_writes(self) -> None:
         """Outcomes of the outputs written since the last call."""
@@ -956,7 +958,8 @@ class _BatchRun:
 def run_batch(index, takes, out_dir, *, settings: BatchSettings | None = None, address: str | None = None,
               num_cpus: int | None = None, num_gpus: int | None = None, force: bool = False,
               max_pending_tasks: int | None = None, writers: int = 4, log=print, solve_fn=None,
-              stall_seconds: float = 300.0, mapping=None, units: str | None = None) -> BatchReport:
+              stall_seconds: float = 300.0, mapping=None, units: str | None = None,
+              sync_outputs: bool = True) -> BatchReport:
     """Solve every take on Ray and write one output per take into ``out_dir``.
 
     Parameters
@@ -996,6 +999,12 @@ def run_batch(index, takes, out_dir, *, settings: BatchSettings | None = None, a
         Every take's label mapping (:func:`lgi_gpu.capture.takes.read_take`).
     units : {"mm", "cm", "m"}, optional
         Every take's units; default: what each file states, else the dataset's.
+    sync_outputs : bool
+        Sync each output to disk before it is renamed into place and reported solved. False renames
+        it as soon as it is complete: whole after any process's crash, but a power loss may lose the
+        latest outputs (or leave them empty), which a rerun then solves again. Where the disk's synced
+        writes (a 300-frame take's output is 37 MB on the ICT face) are slower than the solves, this
+        sets the batch's rate.
 
     Returns
     -------
@@ -1023,7 +1032,7 @@ def run_batch(index, takes, out_dir, *, settings: BatchSettings | None = None, a
         box, index_print, report.weight_method = _put_index(ray, index, settings, log, stall_seconds)
         run = _BatchRun(ray, index, box, index_print, settings, force=force, solve_fn=solve_fn, log=log,
                         start_time=start_time, n_takes=len(takes),
-                        read_options={"mapping": mapping, "units": units})
+                        read_options={"mapping": mapping, "units": units}, sync_outputs=sync_outputs)
         report.outcomes = run.solve_all(takes, outputs, max_pending_tasks=max_pending_tasks, writers=writers,
                                         stall_seconds=stall_seconds)
     finally:

@@ -29,7 +29,8 @@ def cmd_batch(args) -> int:
     try:
         report = run_batch(index, takes, args.out_dir, settings=settings, address=args.address,
                            num_cpus=args.num_cpus, num_gpus=args.num_gpus, force=args.force,
-                           log=None if args.quiet else print, mapping=args.mapping, units=args.units)
+                           log=None if args.quiet else print, mapping=args.mapping, units=args.units,
+                           sync_outputs=not args.no_sync)
     except BatchError as exc:
         print(f"lgi batch: error: {exc}", file=sys.stderr)
         return 1
@@ -75,5 +76,9 @@ def add_parser(subparsers) -> None:
     p.add_argument("--max-retries", type=whole(0), default=defaults.max_retries,
                    help="re-runs of a task whose worker died (default %(default)s)")
     p.add_argument("--force", action="store_true", help="solve again even where a finished output exists")
+    p.add_argument("--no-sync", action="store_true",
+                   help="rename each finished output into place without waiting for the disk to have it: faster "
+                        "where the disk's synced writes are slower than the solves; a power loss may then lose the "
+                        "latest outputs, which a rerun solves again (default: each output is synced first)")
     p.add_argument("--quiet", action="store_true", help="only the summary and the failures")
     p.set_defaults(func=cmd_batch)

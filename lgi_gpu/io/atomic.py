@@ -124,13 +124,16 @@ def atomic_path(path, suffix: str = ""):
 
 
 @contextlib.contextmanager
-def atomic_open(path, mode: str = "wb", encoding: str | None = None):
-    """Open a temporary file beside ``path`` for writing; flush, fsync and rename on success."""
+def atomic_open(path, mode: str = "wb", encoding: str | None = None, sync: bool = True):
+    """Open a temporary file beside ``path`` for writing; flush, fsync and rename on success.
+    Without ``sync`` it is renamed without waiting for the disk: whole after any process's crash,
+    but a power loss may then leave it empty or lose it."""
     with atomic_path(path) as temp:
         with open(temp, mode, encoding=encoding) as stream:
             yield stream
             stream.flush()
-            os.fsync(stream.fileno())
+            if sync:
+                os.fsync(stream.fileno())
 
 
 @contextlib.contextmanager
@@ -149,16 +152,17 @@ def staged_open(path, mode: str = "wb"):
         raise
 
 
-def publish_staged(temp, path) -> Path:
+def publish_staged(temp, path, sync: bool = True) -> Path:
     """Sync the complete file ``temp`` (:func:`staged_open`) to disk and rename it over ``path``, as
-    :func:`atomic_open` ends; ``temp`` is removed if that fails. Returns ``path``."""
+    :func:`atomic_open` ends (``sync`` as there); ``temp`` is removed if that fails. Returns ``path``."""
     path = Path(path)
     try:
-        handle = os.open(temp, os.O_RDONLY)
-        try:
-            os.fsync(handle)   # syncs the file's data, whichever process wrote it
-        finally:
-            os.close(handle)
+        if sync:
+            handle = os.open(temp, os.O_RDONLY)
+            try:
+                os.fsync(handle)   # syncs the file's data, whichever process wrote it
+            finally:
+                os.close(handle)
         _publish(temp, path)
     except BaseException:
         _remove(temp)
