@@ -100,8 +100,13 @@ def make_takes(index, n_takes: int, n_frames: int, folder: Path, set_number: int
     noise, so a warm batch re-weights its own sets of missing markers, not the cached ones of the last.
     ``missing_fraction`` of the samples are dropped in runs of frames (0: clean takes, noise only)."""
     weights = ict.load_embedded_take("S07-001").weights
-    layout = BundleLayout(tuple(index.bundle_names), index.bundle_triangles, index.bundle_barycentric)
+    # The actor moves only the vertices of the markers' triangles (each vertex's motion is its own):
+    # a 300-frame take's markers in ~20 ms instead of a whole mesh's ~0.5 s.
+    used, triangles = np.unique(index.bundle_triangles, return_inverse=True)
+    layout = BundleLayout(tuple(index.bundle_names), triangles.reshape(index.bundle_triangles.shape),
+                          index.bundle_barycentric)
     actor = ict.ActorFace()
+    neutral = actor.neutral[used]
     folder.mkdir(parents=True, exist_ok=True)
     paths = []
     for k in range(n_takes):
@@ -109,7 +114,7 @@ def make_takes(index, n_takes: int, n_frames: int, folder: Path, set_number: int
         key = (tuple(index.bundle_names), first, n_frames)
         if key not in _CLEAN_POSITIONS:   # a set's clean twin has the same frames: the actor runs once for both
             rows = (first + np.arange(n_frames)) % weights.shape[0]
-            _CLEAN_POSITIONS[key] = layout.positions(actor.neutral[None] + actor.displacements(weights[rows]))
+            _CLEAN_POSITIONS[key] = layout.positions(neutral[None] + actor.displacements(weights[rows], vertices=used))
         clean = _CLEAN_POSITIONS[key]
         path = folder / f"take_{k:03d}.npz"
         write_markers(path, corrupt_markers(clean, seed=1000 * set_number + k,

@@ -192,6 +192,20 @@ def test_displacements_vectorised(actor):
         actor.displacements(np.zeros((2, 52)))
 
 
+def test_displacements_of_some_vertices_are_those_of_the_whole_mesh(actor):
+    """A subset of vertices (the triangles markers sit on) moves as it does in the whole mesh: each
+    vertex's displacement, jaw and correctives included, is its own. Float32 results, so within a
+    float32 rounding of the whole-mesh sums (the subset's products are summed in another blocking)."""
+    take = load_embedded_take("S07-001").weights[::37]
+    whole = actor.displacements(take)
+    picked = np.array([5, 0, 9408, 4000, 4000 + 1, 140, 6705, 8])   # any order, jaw and upper face alike
+    assert actor.jaw_skin_weights[picked].max() > 0.5 and actor.jaw_skin_weights[picked].min() == 0
+    part = actor.displacements(take, vertices=picked, chunk=4)
+    assert part.shape == (take.shape[0], picked.size, 3) and part.dtype == np.float32
+    np.testing.assert_allclose(part, whole[:, picked], rtol=1e-6, atol=1e-6)
+    assert np.abs(whole[:, picked]).max() > 0.1   # the picked vertices do move
+
+
 def test_identity_actor(face):
     coeffs = np.zeros(face.identities.shape[0])
     coeffs[0] = 1.0

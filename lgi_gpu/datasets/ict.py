@@ -487,17 +487,17 @@ class ActorFace:
         weights = np.asarray(weights, dtype=np.float64)
         return weights[..., self._jaw_index] * self.theta_max
 
-    def _saturate(self, disp: np.ndarray) -> np.ndarray:
-        """Soft per-vertex saturation of displacement lengths, disp (n, V, 3)."""
+    def _saturate(self, disp: np.ndarray, vertices=slice(None)) -> np.ndarray:
+        """Soft per-vertex saturation of displacement lengths, disp (n, V', 3) of ``vertices``."""
         length = np.linalg.norm(disp, axis=2)
-        knee, span = self._knee[None], self._span[None]
+        knee, span = self._knee[vertices][None], self._span[vertices][None]
         excess = np.clip(length - knee, 0.0, None)
         safe_span = np.where(span > 0, span, 1.0)
         target = np.where(excess > 0, knee + safe_span * np.tanh(excess / safe_span), length)
         scale = np.where(length > 0, target / np.where(length > 0, length, 1.0), 1.0)
         return disp * scale[..., None]
 
-    def displacements(self, weights, *, chunk: int = 256) -> np.ndarray:
+    def displacements(self, weights, *, chunk: int = 256, vertices=None) -> np.ndarray:
         """Displacement from the actor's neutral for each frame of weights.
 
         Parameters
@@ -506,26 +506,36 @@ class ActorFace:
             ICT expression weights (values outside [0, 1] are allowed but not meaningful).
         chunk : int
             Frames evaluated at once, to bound memory.
+        vertices : (V',) int array, optional
+            Only these vertices (each vertex's displacement depends on its own shapes alone): what
+            markers on a few triangles need, without the whole mesh.
 
         Returns
         -------
-        (N, V, 3) float32
+        (N, V, 3) float32, or (N, V', 3) for ``vertices``
         """
         weights = np.asarray(weights, dtype=np.float64)
         if weights.ndim != 2 or weights.shape[1] != len(self.expression_names):
             raise ValueError(f"weights must be (N, {len(self.expression_names)}), got shape {weights.shape}")
         if not np.all(np.isfinite(weights)):
             raise ValueError("weights hold NaN or infinite values")
-        n_frames, n_vertices = weights.shape[0], self.n_vertices
+        picked = slice(None) if vertices is None else np.asarray(vertices, dtype=np.int64)
+        n_frames = weights.shape[0]
+        n_vertices = self.n_vertices if vertices is None else picked.size
+        soft_shapes, pair_shapes = self._soft, self._pair_shapes
+        if vertices is not None:   # the picked vertices' three columns each
+            soft_shapes = soft_shapes.reshape(len(soft_shapes), -1, 3)[:, picked].reshape(len(soft_shapes), -1)
+            pair_shapes = pair_shapes.reshape(len(pair_shapes), -1, 3)[:, picked].reshape(len(pair_shapes), -1)
+        neutral = self.neutral[picked]
         out = np.empty((n_frames, n_vertices, 3), dtype=np.float32)
-        skin = self.jaw_skin_weights[None, :, None]
+        skin = self.jaw_skin_weights[picked][None, :, None]
         for start in range(0, n_frames, max(1, int(chunk))):
             w = weights[start : start + chunk]
-            linear = w @ self._soft
+            linear = w @ soft_shapes
             if len(self._pair_i):
-                linear += (w[:, self._pair_i] * w[:, self._pair_j]) @ self._pair_shapes
-            soft = self._saturate(linear.reshape(len(w), n_vertices, 3))
-            surface = self.neutral[None] + soft
+                linear += (w[:, self._pair_i] * w[:, self._pair_j]) @ pair_shapes
+            soft = self._saturate(linear.reshape(len(w), n_vertices, 3), picked)
+            surface = neutral[None] + soft
             rel = surface - self.jaw_hinge_origin
             rotated = _rotate(rel, self.jaw_hinge_axis, self.jaw_angle(w)) + self.jaw_hinge_origin
             out[start : start + chunk] = soft + skin * (rotated - surface)  # LBS: blend rest and rotated
