@@ -18,9 +18,11 @@
 #     --platform manylinux2014_x86_64 -d .whl tqdm==4.70.1 potpourri3d==1.4.0 pyopencl==2026.1.5 \
 #     pytools==2026.1.1 platformdirs==4.14.10 siphash24==1.9
 #   PATH=$PWD/.venv/bin:$PATH bash perf/pack_ray_for_device.sh    (the venv's Ray version; re-splits warp)
-# The default solve's batch (steps batch-fit, processes, driver; its index is prebuild-fit's): warp's
-# second part, Ray and the ~13 MB tree together exceed one call's 64 MiB, so part.ab travels in a call
-# of its own (`bash perf/device_run.sh prebuild-fit`), then Ray with the steps.
+# The default solve's batch (steps disk, batch-fit, batch-test, processes, driver; its index is
+# prebuild-fit's), in two calls since perf/pack_ray_for_device.sh leaves part.ab small enough to travel
+# with Ray and the ~13 MB tree:
+#   call 1: carry .device/warp/part.aa .whl      command: bash perf/device_run.sh prebuild-fit
+#   call 2: carry .device/warp/part.ab .device/ray   command: bash perf/device_run.sh disk batch-fit batch-test
 # Steps run in the order given; each writes its table under $OUT; one failing does not stop the rest.
 set -u
 out=${OUT:-/tmp/out}
@@ -102,8 +104,13 @@ for name in "$@"; do
     # The default solve's batch at a show's scale: serial, then Ray workers sharing the GPU, each row
     # with the driver's CPU share (is the driver what sets the rate?); then the same host without Ray
     # (processes solving at once) and the batch's own ceiling (solves that return at once).
-    batch-fit) run batch-fit 420 bash -c "cd /tmp/run && python3 -P $repo/perf/bench_batch.py --backend warp-cuda --method fit --workers ${WORKERS:-4,8} --gpus-per-task 0.125 --takes ${TAKES:-64} --frames 300 --repeat 1 --probe-timeout 60 --cache-dir /tmp/lgi_bench"
+    # Synced outputs by default and --no-sync on the same warm workers (SYNC=both): where the disk's
+    # synced writes (step disk) are slower than the solves, they set the synced rows' rate.
+    batch-fit) for i in $(seq 120); do [ -f /tmp/lgi_bench/ict_default_300.npz ] && break; sleep 1; done
+               tail -2 /tmp/lgi_bench/prebuild-fit.log 2>/dev/null
+               run batch-fit 420 bash -c "cd /tmp/run && python3 -P $repo/perf/bench_batch.py --backend warp-cuda --method fit --workers ${WORKERS:-12,14} --gpus-per-task ${GPUS_PER_TASK:-0.07} --takes ${TAKES:-64} --frames 300 --repeat 1 --sync ${SYNC:-both} --probe-timeout 60 --cache-dir /tmp/lgi_bench"
                raylogs batch-fit ;;
+    disk) run disk 120 python3 -P perf/bench_disk.py --folder /tmp --processes 1,8,14 ;;
     processes) run processes 300 python3 -P perf/bench_processes.py --backend warp-cuda ${MODES:-p1 p4 p8} --takes-each 4 --cache-dir /tmp/lgi_bench ;;
     driver) run driver 200 bash -c "cd /tmp/run && python3 -P $repo/perf/bench_batch_driver.py --workers ${WORKERS_DRIVER:-8} --takes ${TAKES:-64} --cache-dir /tmp/lgi_bench" ;;
     *) echo "unknown step $name" ;;

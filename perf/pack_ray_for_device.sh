@@ -21,12 +21,14 @@ mkdir -p "$out"; (cd "$tmp/site" && tar -cf - . | xz -T0 -9e) > "$out/ray.tar.xz
 # Warp's two parts (../shared/tools/warp-for-device.sh) re-split so that the first one travels with the
 # wheels a batch imports that the image lacks (.whl/: tqdm, potpourri3d, pyopencl, pytools, platformdirs,
 # siphash24), which call 1 installs before it builds the batch's index in the background, and the second
-# one with Ray: part.aa = 64 MiB - the tracked tree - those wheels - 1.5 MB of margin.
+# one with Ray and the run's scripts: part.aa = 64 MiB - the tracked tree - those wheels - 0.5 MB of
+# margin (with the ICT tree at 13.1 MB and the three wheels the fit needs, part.ab + Ray + tree then
+# fit one call too, with ~0.6 MB to spare).
 warp="$top/.device/warp"
 if [ -f "$warp/part.aa" ] && [ -f "$warp/part.ab" ]; then
   tree=$(git -C "$top" ls-files -z | (cd "$top" && xargs -0 du -cb) | tail -1 | cut -f1)
   wheels=$(cat "$top"/.whl/*.whl | wc -c)
-  first=$(( 67108864 - tree - wheels - 1500000 ))
+  first=$(( 67108864 - tree - wheels - 500000 ))
   cat "$warp"/part.aa "$warp"/part.ab > "$tmp/warp.xz" && rm "$warp"/part.*
   split -b "$first" "$tmp/warp.xz" "$warp/part."
 fi
