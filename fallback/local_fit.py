@@ -305,7 +305,9 @@ def block_corrections(inverses: np.ndarray, rows: np.ndarray, row_present: np.nd
     entry = np.repeat(set_of, repeats) * n_blocks + block_of[sites]
     position = position_of[sites]
     release = np.repeat(release, repeats)
-    order = np.argsort(entry * rows.shape[1] + position)   # by entry, then position (each pair once)
+    # By entry, then position (each pair once). A set's entries come as one ascending run per changed
+    # row: the stable sort (a merge of runs) takes ~a third of the default's time here.
+    order = np.argsort(entry * rows.shape[1] + position, kind="stable")
     entry, positions, release = entry[order], position[order].astype(np.int64), release[order]
 
     counts = np.bincount(entry, minlength=n_sets * n_blocks)
