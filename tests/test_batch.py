@@ -328,6 +328,23 @@ def test_the_driver_syncs_what_the_tasks_staged_unless_told_not_to(local_ray, sm
         assert_same_as_serial(small_index, report.outcome(path).output, markers[path])
 
 
+def test_relative_paths_are_the_drivers_whatever_the_workers_folder(local_ray, small_index, takes, tmp_path,
+                                                                   monkeypatch):
+    """Takes and an out-dir given relative to the driver's working folder are read and written there
+    by workers started elsewhere (Ray's workers keep the folder they started in); each output records
+    its take as it was given."""
+    paths, markers = takes
+    monkeypatch.chdir(tmp_path)   # the workers of the module's Ray started in another folder
+    relative = [p.relative_to(tmp_path) for p in paths]
+    report = batch.run_batch(small_index, relative, Path("relative_out"), log=None)
+    assert [o.status for o in report.outcomes] == ["solved"] * 3
+    for given, path in zip(relative, paths):
+        written = tmp_path / "relative_out" / f"{path.stem}.npz"
+        assert_same_as_serial(small_index, written, markers[path])
+        with np.load(written) as archive:
+            assert str(archive[batch.TAKE_KEY]) == str(given)
+
+
 def test_bad_takes_are_reported_and_the_rest_finish(local_ray, small_index, takes, tmp_path):
     paths, markers = takes
     broken = tmp_path / "takes" / "broken.csv"

@@ -525,12 +525,14 @@ def _solve_chunk(index_box, markers, lead_start: int, start: int, stop: int, bac
 
 
 def _solve_take_file(index_box, path: str, output: str, read_options: dict, settings: BatchSettings, index_print: str,
-                     force: bool, solve_fn):
+                     force: bool, solve_fn, take_name: str):
     """A whole take on a worker that sees the driver's files: read, skipped when ``output`` is a
     finished one (:func:`finished_output`), else solved and its output staged beside ``output``
     (:func:`stage_batch_result`) for the driver to publish. Returns (status, frames, the staged
     file or None): ("skipped", F, None) or ("solved", F, temp). The driver then only schedules: a
-    take's reading, hashing and markers cross no driver thread and no object store."""
+    take's reading, hashing and markers cross no driver thread and no object store. ``path`` and
+    ``output`` are absolute (a worker's working folder need not be the driver's); ``take_name`` is
+    the take as it was given, which the output records."""
 
     index = _worker_index(index_box)
     read = read_batch_take(index, path, **read_options)
@@ -541,7 +543,7 @@ def _solve_take_file(index_box, path: str, output: str, read_options: dict, sett
     result = (solve_fn or solve)(index, np.array(markers, dtype=np.float64), backend=settings.backend,
                                  params=settings.solve_params(), fps=read.fps)
     try:
-        temp = stage_batch_result(output, result, index, fingerprint, path)
+        temp = stage_batch_result(output, result, index, fingerprint, take_name)
     except Exception as exc:   # the take fails with what the driver's writer would have said
         raise OutputWriteError(f"writing {output}: {_error_text(exc)}") from None
     return "solved", markers.shape[0], temp
@@ -865,8 +867,9 @@ class _BatchRun:
 
     def submit_file(self, task: _FileTask) -> None:
         """A whole take as one task that reads, solves and stages it (:func:`_solve_take_file`)."""
-        ref = self.remote_file.remote(self.box, str(task.path), str(task.output), self.read_options, self.settings,
-                                      self.index_print, self.force, self.solve_fn)
+        ref = self.remote_file.remote(self.box, os.path.abspath(task.path), os.path.abspath(task.output),
+                                      self.read_options, self.settings, self.index_print, self.force, self.solve_fn,
+                                      str(task.path))
         self.pending[ref] = (task, None)
 
     def file_outcome(self, task: _FileTask, status: str, error: str | None = None) -> None:
@@ -889,7 +892,7 @@ class _BatchRun:
     def submit(self, take: _Take, chunk: int) -> None:
         start, stop = take.bounds[chunk]
         lead_start = overlap_start(take.present, start, take.overlaps[chunk])
-        output = ((str(take.output), take.fingerprint, str(take.path), self.sync_outputs)
+        output = ((os.path.abspath(take.output), take.fingerprint, str(take.path), self.sync_outputs)
                   if self.workers_write and len(take.bounds) == 1 else None)
         ref = self.remote.remote(self.box, take.markers_ref, lead_start, start, stop, self.settings.backend,
                                  self.settings.solve_params(), take.fps, self.solve_fn, output)
