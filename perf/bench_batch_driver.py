@@ -5,13 +5,15 @@ Usage::
     python perf/bench_batch_driver.py                    # 32 takes x 300 frames, 2 workers
     python perf/bench_batch_driver.py --workers 8 --takes 64
 
-Each task's solve is replaced (``run_batch``'s ``solve_fn``) by one that returns a zero result of the
-real size at once: the ICT face's meshes (300 frames: 34 MB of float32), the markers as the fitted
-ones. What is left is the batch's own work per take: the driver reads the take, hashes it and ships
-its markers; a worker writes the output file (on a cluster of this machine; ``--driver-writes``: the
-result comes back through Ray's object store and the driver writes it, as for a remote cluster).
-Beside the rate, the driver's CPU time per take (all its threads): on a many-core host the driver
-is the one serial part of a batch. Takes and index are ``perf/bench_batch.py``'s.
+Each task's solve is replaced (``run_batch``'s ``solve_fn``) by one that returns a result of the real
+size at once: random meshes of the ICT face (300 frames: 34 MB of float32, made once per worker;
+zeros could write faster than meshes do), the markers as the fitted ones. What is left is the batch's
+own work per take: on a cluster of this machine a task reads its take, hashes it and writes the
+output, which the driver syncs and renames (``--driver-writes``: the remote cluster's path, where
+the driver reads the take, ships its markers and writes the result that comes back through Ray's
+object store). ``--no-sync``: outputs not synced (``lgi batch --no-sync``). Beside the rate, the
+driver's CPU time per take (all its threads): on a many-core host the driver is the one serial part
+of a batch. Takes and index are ``perf/bench_batch.py``'s.
 A cold batch first (workers start, fetch the index); the rate is the fastest of ``--repeat`` warm
 batches, each on takes of its own. Wall-clock rates: the load average is printed beside them.
 """
@@ -33,14 +35,25 @@ from bench_batch import cached_index, make_takes  # noqa: E402
 from lgi_gpu.batch import runner as batch  # noqa: E402
 from lgi_gpu.core.model import SolveResult  # noqa: E402
 
+_MESHES: dict = {}   # (frames, vertices) -> random float32 meshes, made once per worker
+
+
+def ready_meshes(n_frames: int, n_vertices: int) -> np.ndarray:
+    """Random float32 meshes of that size: what a write costs does not depend on them being zeros
+    (a file system or disk that compresses or skips zero blocks would flatter zeros)."""
+    key = (n_frames, n_vertices)
+    if key not in _MESHES:
+        _MESHES[key] = np.random.default_rng(0).normal(size=(n_frames, n_vertices, 3)).astype(np.float32)
+    return _MESHES[key]
+
 
 def instant_solve(index, markers, backend=None, params=None, fps=None) -> SolveResult:
-    """A fit result of ``markers``' shape with zero meshes, made without solving."""
+    """A fit result of ``markers``' shape with ready random meshes, made without solving."""
     n, j = markers.shape[:2]
     return SolveResult(simplex=np.full((n, j), -1, dtype=np.int64), shape_ids=np.zeros((n, j, 4), dtype=np.int64),
                        weights=np.tile(np.array([1.0, 0.0, 0.0, 0.0]), (n, j, 1)), inside=np.zeros((n, j), dtype=bool),
                        residual=np.zeros((n, j, 3)), present=~np.isnan(markers).any(axis=2),
-                       vertices=np.zeros((n, index.n_vertices, 3), dtype=np.float32), method="fit",
+                       vertices=ready_meshes(n, index.n_vertices), method="fit",
                        noise_mm=(0.5, 1.0), fitted_markers=np.array(markers))
 
 
@@ -53,6 +66,7 @@ def main(argv=None) -> int:
     parser.add_argument("--poses", type=int, default=300)
     parser.add_argument("--driver-writes", action="store_true",
                         help="the driver writes every output, as for a cluster whose workers do not see its files")
+    parser.add_argument("--no-sync", action="store_true", help="outputs renamed into place without a sync to disk")
     parser.add_argument("--cache-dir", default=os.environ.get("LGI_BENCH_CACHE", "/tmp/lgi_bench"))
     args = parser.parse_args(argv)
     if min(args.workers, args.takes, args.frames, args.repeat) < 1:
@@ -70,12 +84,13 @@ def main(argv=None) -> int:
     ray.init(address="local", num_cpus=args.workers, include_dashboard=False, logging_level="WARNING")
     try:
         settings = batch.BatchSettings(method="fit", backend="numpy")
-        batch.run_batch(index, take_sets[0], work / "cold", settings=settings, log=None, solve_fn=instant_solve)
+        batch.run_batch(index, take_sets[0], work / "cold", settings=settings, log=None, solve_fn=instant_solve,
+                        sync_outputs=not args.no_sync)
         seconds, driver_cpu = [], []
         for r, takes in enumerate(take_sets[1:], 1):
             start, cpu = time.perf_counter(), time.process_time()
             report = batch.run_batch(index, takes, work / f"warm{r}", settings=settings, log=None,
-                                     solve_fn=instant_solve)
+                                     solve_fn=instant_solve, sync_outputs=not args.no_sync)
             seconds.append(time.perf_counter() - start)
             driver_cpu.append(time.process_time() - cpu)
             if len(report.solved) != args.takes:
@@ -88,7 +103,8 @@ def main(argv=None) -> int:
     print(f"{args.takes} takes x {args.frames} frames, {index.n_vertices} vertices, {args.workers} workers, "
           f"{os.cpu_count()} CPU cores here, load average {load_before:.1f} before, {os.getloadavg()[0]:.1f} after")
     writer = "the driver" if args.driver_writes else "the workers"
-    print(f"instant solves, outputs written by {writer}: {best:.2f} s a batch (of "
+    synced = "not synced" if args.no_sync else "synced"
+    print(f"instant solves, outputs written by {writer}, {synced}: {best:.2f} s a batch (of "
           f"{', '.join('%.2f' % s for s in seconds)}): {args.takes / best:.1f} takes/s, "
           f"{args.takes * args.frames / best:.0f} frames/s; the driver's CPU time (all its threads) "
           f"{1e3 * min(driver_cpu) / args.takes:.1f} ms a take")
