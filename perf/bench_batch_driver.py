@@ -27,34 +27,11 @@ import tempfile
 import time
 from pathlib import Path
 
-import numpy as np
-
 sys.path.insert(0, str(Path(__file__).parent))
 from bench_batch import cached_index, make_takes  # noqa: E402
+from ready_results import instant_solve  # noqa: E402
 
 from lgi_gpu.batch import runner as batch  # noqa: E402
-from lgi_gpu.core.model import SolveResult  # noqa: E402
-
-_MESHES: dict = {}   # (frames, vertices) -> random float32 meshes, made once per worker
-
-
-def ready_meshes(n_frames: int, n_vertices: int) -> np.ndarray:
-    """Random float32 meshes of that size: what a write costs does not depend on them being zeros
-    (a file system or disk that compresses or skips zero blocks would flatter zeros)."""
-    key = (n_frames, n_vertices)
-    if key not in _MESHES:
-        _MESHES[key] = np.random.default_rng(0).normal(size=(n_frames, n_vertices, 3)).astype(np.float32)
-    return _MESHES[key]
-
-
-def instant_solve(index, markers, backend=None, params=None, fps=None) -> SolveResult:
-    """A fit result of ``markers``' shape with ready random meshes, made without solving."""
-    n, j = markers.shape[:2]
-    return SolveResult(simplex=np.full((n, j), -1, dtype=np.int64), shape_ids=np.zeros((n, j, 4), dtype=np.int64),
-                       weights=np.tile(np.array([1.0, 0.0, 0.0, 0.0]), (n, j, 1)), inside=np.zeros((n, j), dtype=bool),
-                       residual=np.zeros((n, j, 3)), present=~np.isnan(markers).any(axis=2),
-                       vertices=ready_meshes(n, index.n_vertices), method="fit",
-                       noise_mm=(0.5, 1.0), fitted_markers=np.array(markers))
 
 
 def main(argv=None) -> int:
@@ -81,6 +58,10 @@ def main(argv=None) -> int:
     work = Path(tempfile.mkdtemp(prefix="bench_batch_driver_"))
     take_sets = [make_takes(index, args.takes, args.frames, work / f"takes{r}", r) for r in range(1 + args.repeat)]
     load_before = os.getloadavg()[0]
+    # The workers import the instant solve by name (its ready meshes then persist from task to task,
+    # which a function pickled by value would lose): perf/ goes on their path.
+    here = str(Path(__file__).resolve().parent)
+    os.environ["PYTHONPATH"] = os.pathsep.join(p for p in (here, os.environ.get("PYTHONPATH")) if p)
     ray.init(address="local", num_cpus=args.workers, include_dashboard=False, logging_level="WARNING")
     try:
         settings = batch.BatchSettings(method="fit", backend="numpy")
