@@ -23,6 +23,7 @@
 # with Ray and the ~13 MB tree:
 #   call 1: carry .device/warp/part.aa .whl      command: bash perf/device_run.sh prebuild-fit
 #   call 2: carry .device/warp/part.ab .device/ray   command: bash perf/device_run.sh disk batch-fit batch-test
+#   (then, on the warm machine: bash perf/device_run.sh batch-fit-1000, the 1000-shape figure)
 # Steps run in the order given; each writes its table under $OUT; one failing does not stop the rest.
 set -u
 out=${OUT:-/tmp/out}
@@ -90,7 +91,8 @@ for name in "$@"; do
                   # A file with a main guard: the index build spawns its workers, which import the main module.
                   printf '%s\n' "import sys" "from pathlib import Path" "sys.path.insert(0, '$repo/perf')" \
                     "if __name__ == '__main__':" "    import bench_batch" \
-                    "    bench_batch.cached_index(300, Path('/tmp/lgi_bench'), print)" > /tmp/prebuild_fit.py
+                    "    for poses in (300, 892):   # 408 and 1000 shapes" \
+                    "        bench_batch.cached_index(poses, Path('/tmp/lgi_bench'), print)" > /tmp/prebuild_fit.py
                   setsid nohup python3 -P /tmp/prebuild_fit.py > /tmp/lgi_bench/prebuild-fit.log 2>&1 < /dev/null &
                   echo "prebuild-fit started" ;;
     # The one-GPU figure in the least device time: 4 takes x 300 frames, OpenCL weights, one timed batch.
@@ -111,6 +113,10 @@ for name in "$@"; do
                run batch-fit 420 bash -c "cd /tmp/run && python3 -P $repo/perf/bench_batch.py --backend warp-cuda --method fit --workers ${WORKERS:-12,14} --gpus-per-task ${GPUS_PER_TASK:-0.07} --takes ${TAKES:-64} --frames 300 --repeat 1 --sync ${SYNC:-both} --probe-timeout 60 --cache-dir /tmp/lgi_bench"
                raylogs batch-fit ;;
     disk) run disk 120 python3 -P perf/bench_disk.py --folder /tmp --processes 1,8,14 ;;
+    # The same with the 1000-shape index (892 range-of-motion poses), its index prebuild-fit's second.
+    batch-fit-1000) for i in $(seq 180); do [ -f /tmp/lgi_bench/ict_default_892.npz ] && break; sleep 1; done
+                    run batch-fit-1000 400 bash -c "cd /tmp/run && python3 -P $repo/perf/bench_batch.py --backend warp-cuda --method fit --poses 892 --workers ${WORKERS_1000:-12} --gpus-per-task ${GPUS_PER_TASK:-0.07} --takes ${TAKES:-64} --frames 300 --repeat 1 --sync ${SYNC:-both} --no-serial --probe-timeout 60 --cache-dir /tmp/lgi_bench"
+                    raylogs batch-fit-1000 ;;
     processes) run processes 300 python3 -P perf/bench_processes.py --backend warp-cuda ${MODES:-p1 p4 p8} --takes-each 4 --cache-dir /tmp/lgi_bench ;;
     driver) run driver 200 bash -c "cd /tmp/run && python3 -P $repo/perf/bench_batch_driver.py --workers ${WORKERS_DRIVER:-8} --takes ${TAKES:-64} --cache-dir /tmp/lgi_bench" ;;
     *) echo "unknown step $name" ;;
