@@ -21,7 +21,7 @@
 # The default solve's batch (steps disk, batch-fit, batch-test, processes, driver; its index is
 # prebuild-fit's), in two calls since perf/pack_ray_for_device.sh leaves part.ab small enough to travel
 # with Ray and the ~13 MB tree:
-#   call 1: carry .device/warp/part.aa .whl      command: bash perf/device_run.sh prebuild-fit
+#   call 1: carry .device/warp/part.aa .whl      command: PREBUILD_POSES="300 892" bash perf/device_run.sh prebuild-fit
 #   call 2: carry .device/warp/part.ab .device/ray   command: bash perf/device_run.sh disk batch-fit batch-test
 #   (then, on the warm machine: bash perf/device_run.sh batch-fit-1000, the 1000-shape figure)
 # Steps run in the order given; each writes its table under $OUT; one failing does not stop the rest.
@@ -91,9 +91,12 @@ for name in "$@"; do
                   # A file with a main guard: the index build spawns its workers, which import the main module.
                   printf '%s\n' "import sys" "from pathlib import Path" "sys.path.insert(0, '$repo/perf')" \
                     "if __name__ == '__main__':" "    import bench_batch" \
-                    "    for poses in (300, 892):   # 408 and 1000 shapes" \
-                    "        bench_batch.cached_index(poses, Path('/tmp/lgi_bench'), print)" > /tmp/prebuild_fit.py
-                  setsid nohup python3 -P /tmp/prebuild_fit.py > /tmp/lgi_bench/prebuild-fit.log 2>&1 < /dev/null &
+                    "    for poses in sys.argv[1:]:" \
+                    "        bench_batch.cached_index(int(poses), Path('/tmp/lgi_bench'), print)" > /tmp/prebuild_fit.py
+                  # PREBUILD_POSES="300 892": the 1000-shape index too (step batch-fit-1000), ~1 min more.
+                  rm -f /tmp/lgi_bench/prebuild-fit.done
+                  setsid nohup bash -c "python3 -P /tmp/prebuild_fit.py ${PREBUILD_POSES:-300}; touch /tmp/lgi_bench/prebuild-fit.done" \
+                    > /tmp/lgi_bench/prebuild-fit.log 2>&1 < /dev/null &
                   echo "prebuild-fit started" ;;
     # The one-GPU figure in the least device time: 4 takes x 300 frames, OpenCL weights, one timed batch.
     batch-min) p=$(cat /tmp/lgi_bench/prebuild.pid 2>/dev/null); for i in $(seq 60); do [ -n "$p" ] && kill -0 "$p" 2>/dev/null || break; sleep 1; done
@@ -108,13 +111,14 @@ for name in "$@"; do
     # (processes solving at once) and the batch's own ceiling (solves that return at once).
     # Synced outputs by default and --no-sync on the same warm workers (SYNC=both): where the disk's
     # synced writes (step disk) are slower than the solves, they set the synced rows' rate.
-    batch-fit) for i in $(seq 120); do [ -f /tmp/lgi_bench/ict_default_300.npz ] && break; sleep 1; done
+    # Every index built first: a build beside a timed batch would take its CPUs.
+    batch-fit) for i in $(seq 240); do [ -f /tmp/lgi_bench/prebuild-fit.done ] && break; sleep 1; done
                tail -2 /tmp/lgi_bench/prebuild-fit.log 2>/dev/null
                run batch-fit 420 bash -c "cd /tmp/run && python3 -P $repo/perf/bench_batch.py --backend warp-cuda --method fit --workers ${WORKERS:-12,14} --gpus-per-task ${GPUS_PER_TASK:-0.07} --takes ${TAKES:-64} --frames 300 --repeat 1 --sync ${SYNC:-both} --probe-timeout 60 --cache-dir /tmp/lgi_bench"
                raylogs batch-fit ;;
     disk) run disk 120 python3 -P perf/bench_disk.py --folder /tmp --processes 1,8,14 ;;
-    # The same with the 1000-shape index (892 range-of-motion poses), its index prebuild-fit's second.
-    batch-fit-1000) for i in $(seq 180); do [ -f /tmp/lgi_bench/ict_default_892.npz ] && break; sleep 1; done
+    # The same with the 1000-shape index (892 range-of-motion poses; PREBUILD_POSES="300 892" builds it).
+    batch-fit-1000) for i in $(seq 240); do [ -f /tmp/lgi_bench/prebuild-fit.done ] && break; sleep 1; done
                     run batch-fit-1000 400 bash -c "cd /tmp/run && python3 -P $repo/perf/bench_batch.py --backend warp-cuda --method fit --poses 892 --workers ${WORKERS_1000:-12} --gpus-per-task ${GPUS_PER_TASK:-0.07} --takes ${TAKES:-64} --frames 300 --repeat 1 --sync ${SYNC:-both} --no-serial --probe-timeout 60 --cache-dir /tmp/lgi_bench"
                     raylogs batch-fit-1000 ;;
     processes) run processes 300 python3 -P perf/bench_processes.py --backend warp-cuda ${MODES:-p1 p4 p8} --takes-each 4 --cache-dir /tmp/lgi_bench ;;
