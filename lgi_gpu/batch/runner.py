@@ -723,7 +723,9 @@ def _cluster_is_this_machine(ray) -> bool:
 class _BatchRun:
     """The driver's loop over a batch's takes: read each take, submit its chunks as Ray tasks, accept
     the chunks in order (redoing one whose entry state differs), and write each finished take's output
-    on a writer thread; on a cluster of this machine alone a whole take's task writes it instead.
+    on a writer thread. On a cluster of this machine alone an unchunked take is one task that reads it
+    and stages its output, which a writer thread publishes (a chunked take's one-chunk task writes its
+    own output).
 
     Parameters
     ----------
@@ -742,6 +744,8 @@ class _BatchRun:
     n_takes : int
     read_options : dict
         ``mapping`` and ``units`` for :func:`read_batch_take`.
+    sync_outputs : bool
+        As :func:`run_batch`'s.
     """
 
     def __init__(self, ray, index, box, index_print: str, settings: BatchSettings, *, force: bool, solve_fn, log,
