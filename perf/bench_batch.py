@@ -36,9 +36,11 @@ Rows:
   them, each on a take set of its own (other frames, other noise and gaps: nothing of the
   batch before is cached), then as many of the same frames clean (its clean column). Ray's start
   is not counted. Several workers on one GPU: ``--workers N --gpus-per-task 1/N`` (each task asks
-  that share of the GPU, so N solve at once). Its last column: this process's CPU time over the
+  that share of the GPU, so N solve at once). Its driver column: this process's CPU time over the
   warm batch (every thread, Ray's own too) as a share of one core; near 100% the driver, whose
-  loop is one Python thread, is what sets the rate.
+  loop is one Python thread, is what sets the rate. Its last: N x the batch's time over its takes,
+  what a take costs a worker with the others beside it (``perf/bench_processes.py`` gives the same
+  for bare solves).
 
 Outputs: ``--sync yes`` (``lgi batch``'s default) syncs each to disk before it is published; ``no``
 publishes each as soon as it is complete (``lgi batch --no-sync``); ``both`` adds a row of each per Ray
@@ -383,18 +385,21 @@ def main(argv=None) -> int:
           f"{load_before:.1f} before, {os.getloadavg()[0]:.1f} after\n")
     print(f"| run | Ray start / cold batch (s) | batch (s) | takes/s | frames/s, {args.missing:.0%} missing "
           "| frames/s, clean | vs clean | vs 1 worker | efficiency | overlap redos | equal to first Ray row "
-          "| driver CPU, of one core |")
-    print("| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |")
+          "| driver CPU, of one core | ms a take, per worker |")
+    print("| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |")
     for name, n, cold, seconds, clean_seconds, ext, equal, driver, _ in rows:
         efficiency = f"{base / seconds / n:.0%}" if n else "-"
+        # What a take costs a worker with the others busy beside it (1 for the serial row): beside
+        # perf/bench_processes.py's time a take, what a Ray task adds to a solve.
+        per_take = 1e3 * max(n, 1) * seconds / args.takes
         print(f"| {name} | {cold} | {seconds:.2f} | {args.takes / seconds:.2f} | {frames / seconds:.1f} | "
               f"{frames / clean_seconds:.1f} | {clean_seconds / seconds:.2f}x | {base / seconds:.2f}x | {efficiency} "
-              f"| {ext} | {equal} | {driver} |")
+              f"| {ext} | {equal} | {driver} | {per_take:.0f} |")
     for g in not_run:
-        print(f"| ray, {g} GPU | not run: {visible} GPU(s) on this machine | | | | | | | | | | |")
+        print(f"| ray, {g} GPU | not run: {visible} GPU(s) on this machine | | | | | | | | | | | |")
     for n in unanswered:
         print(f"| ray, {n} {'GPU' if gpu_counts else 'CPU'} | not run: its workers failed the probe (see the log) "
-              "| | | | | | | | | | |")
+              "| | | | | | | | | | | |")
     return 0
 
 
