@@ -209,7 +209,9 @@ class _SweepGraph:
         return cls._graphs[key]
 
 
-FRAME_TILE = 8   # frames a thread of the block products and the blend carries: each matrix entry it reads serves all
+# Frames a thread of the block products carries (each matrix entry it reads serves all), and from
+# how many frames on the blend is tiled (BLEND_SHAPE).
+FRAME_TILE = 8
 _frame_values = wp.types.vector(length=FRAME_TILE, dtype=wp.float64)
 
 

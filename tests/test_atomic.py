@@ -8,7 +8,7 @@ from pathlib import Path
 
 import pytest
 
-from lgi_gpu.io.atomic import atomic_open, publish_staged, staged_open
+from lgi_gpu.io.atomic import atomic_open, publish_staged, remove_stale_temps, staged_open, temps_in_use
 
 
 def test_interrupted_write_keeps_the_old_file_and_leaves_no_temp(tmp_path):
@@ -70,6 +70,25 @@ def test_a_failed_stage_or_publish_leaves_no_temporary(tmp_path):
         publish_staged(temp, folder)
     assert folder.is_dir() and not list(folder.iterdir())
     assert sorted(p.name for p in tmp_path.iterdir()) == ["out.bin", "taken"]
+
+
+def test_temps_in_use_are_those_of_running_processes(tmp_path):
+    """A staged file of this process is in use; one a process that is gone left is not, and is what
+    remove_stale_temps removes."""
+    import subprocess
+    import sys
+
+    from lgi_gpu.io import atomic
+
+    target = tmp_path / "out.npz"
+    with staged_open(target) as (stream, live):
+        stream.write(b"x")
+    gone = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True,
+                          text=True, check=True).stdout.strip()
+    left = tmp_path / f".out.npz.{atomic._HOST}-{gone}.abc123.tmp"
+    left.write_bytes(b"y")
+    assert temps_in_use(target) == [Path(live)]
+    assert remove_stale_temps(target) == [left] and temps_in_use(target) == [Path(live)]
 
 
 def test_a_file_in_the_way_of_the_folder_is_named(small_index, tmp_path, capsys):

@@ -84,7 +84,7 @@ from lgi_gpu.core.backends import BACKENDS
 from lgi_gpu.core.index import LgiIndex
 from lgi_gpu.core.model import SolveResult, fingerprint_arrays, missing_markers
 from lgi_gpu.core.pipeline import BuildParams, SolveParams, solve
-from lgi_gpu.io.atomic import atomic_open, publish_staged, remove_stale_temps, staged_open
+from lgi_gpu.io.atomic import atomic_open, publish_staged, remove_stale_temps, staged_open, temps_in_use
 from lgi_gpu.io.npz import NPZ_READ_ERRORS, write_npz_stream
 from lgi_gpu.stitching.nn_weights import NaturalNeighbourSession
 
@@ -501,27 +501,18 @@ def _resolve_weight_method(index_box) -> tuple[str, str]:
 
 
 def _solve_chunk(index_box, markers, lead_start: int, start: int, stop: int, backend: str, params: SolveParams,
-                 fps: float, solve_fn, output: tuple | None = None):
+                 fps: float, solve_fn):
     """Solve frames [lead_start, stop); return (state entering ``start``, result of [start, stop)).
-    Chunks are the paper's solve's, which continue one another exactly through the entry state;
-    any other solve has one chunk, the whole take. With ``output`` (path, fingerprint, take, sync) a
-    whole take's result is written here (:func:`save_batch_result`) and None returned in its place:
-    its meshes (34 MB a 300-frame take) then cross no object store and no driver thread."""
+    Chunks are the paper's solve's, which continue one another exactly through the entry state; the
+    driver checks them against one another and writes the take."""
 
     index = _worker_index(index_box)
     window = np.array(markers[lead_start:stop], dtype=np.float64)  # a writable copy of the window
     result = (solve_fn or solve)(index, window, backend=backend, params=params, fps=fps)
     lead = start - lead_start
     state = entry_state(result.simplex[:lead])
-    own = SolveResult(**{f.name: _frames_of(getattr(result, f.name), slice(lead, None)) for f in fields(result)})
-    if output is None:
-        return state, own
-    path, fingerprint, take, sync = output
-    try:
-        save_batch_result(path, own, index, fingerprint, take, sync)
-    except Exception as exc:   # the take fails with what the driver's writer would have said
-        raise OutputWriteError(f"writing {path}: {_error_text(exc)}") from None
-    return state, None
+    return state, SolveResult(**{f.name: _frames_of(getattr(result, f.name), slice(lead, None))
+                                 for f in fields(result)})
 
 
 def _solve_take_file(index_box, path: str, output: str, read_options: dict, settings: BatchSettings, index_print: str,
@@ -540,8 +531,8 @@ def _solve_take_file(index_box, path: str, output: str, read_options: dict, sett
     fingerprint = solve_fingerprint(index_print, markers, settings)
     if not force and finished_output(output, fingerprint, markers.shape[0]):
         return "skipped", markers.shape[0], None
-    result = (solve_fn or solve)(index, np.array(markers, dtype=np.float64), backend=settings.backend,
-                                 params=settings.solve_params(), fps=read.fps)
+    result = (solve_fn or solve)(index, markers, backend=settings.backend, params=settings.solve_params(),
+                                 fps=read.fps)
     try:
         temp = stage_batch_result(output, result, index, fingerprint, take_name)
     except Exception as exc:   # the take fails with what the driver's writer would have said
@@ -724,8 +715,7 @@ class _BatchRun:
     """The driver's loop over a batch's takes: read each take, submit its chunks as Ray tasks, accept
     the chunks in order (redoing one whose entry state differs), and write each finished take's output
     on a writer thread. On a cluster of this machine alone an unchunked take is one task that reads it
-    and stages its output, which a writer thread publishes (a chunked take's one-chunk task writes its
-    own output).
+    and stages its output, which a writer thread publishes.
 
     Parameters
     ----------
@@ -758,10 +748,9 @@ class _BatchRun:
                                                        max_retries=settings.max_retries, retry_exceptions=False)
         self.pending = {}  # object ref -> (take, chunk number), or (_FileTask, None)
         self.writes = {}  # future -> take or _FileTask
-        # Workers that see the driver's files write whole takes' outputs themselves; unchunked, they
-        # read each take too, and the driver publishes what they staged.
-        self.workers_write = _cluster_is_this_machine(ray)
-        self.workers_read = self.workers_write and not settings.chunk_frames
+        # Workers that see the driver's files read unchunked takes and stage their outputs, which the
+        # driver publishes.
+        self.workers_read = not settings.chunk_frames and _cluster_is_this_machine(ray)
         self.remote_file = ray.remote(_solve_take_file).options(num_cpus=1, num_gpus=settings.num_gpus,
                                                                 max_retries=settings.max_retries,
                                                                 retry_exceptions=False)
@@ -830,7 +819,7 @@ class _BatchRun:
         while self.abandoned:
             for output in self.abandoned:
                 remove_stale_temps(output)
-            self.abandoned = [o for o in self.abandoned if any(Path(o).parent.glob(f".{Path(o).name}.*.tmp"))]
+            self.abandoned = [o for o in self.abandoned if temps_in_use(o)]
             if not self.abandoned or time.perf_counter() > deadline:
                 return
             time.sleep(0.1)
@@ -896,10 +885,8 @@ class _BatchRun:
     def submit(self, take: _Take, chunk: int) -> None:
         start, stop = take.bounds[chunk]
         lead_start = overlap_start(take.present, start, take.overlaps[chunk])
-        output = ((os.path.abspath(take.output), take.fingerprint, str(take.path), self.sync_outputs)
-                  if self.workers_write and len(take.bounds) == 1 else None)
         ref = self.remote.remote(self.box, take.markers_ref, lead_start, start, stop, self.settings.backend,
-                                 self.settings.solve_params(), take.fps, self.solve_fn, output)
+                                 self.settings.solve_params(), take.fps, self.solve_fn)
         self.pending[ref] = (take, chunk)
 
     def advance(self, take: _Take) -> None:
@@ -917,15 +904,11 @@ class _BatchRun:
                 take.extensions += 1
                 self.submit(take, c)
                 return
-            if part is not None:   # None: the worker wrote the take (a whole take has no next chunk)
-                take.state = entry_state(part.simplex, take.state)
+            take.state = entry_state(part.simplex, take.state)
             take.parts.append(part)
             take.results[c] = None
             take.accepted += 1
-        if take.accepted == len(take.bounds) and take.parts and take.parts[0] is None:   # the worker wrote it
-            take.parts, take.markers_ref = [], None
-            self.finish(take, "solved")
-        elif take.accepted == len(take.bounds):
+        if take.accepted == len(take.bounds):
             result = _concatenate(take.parts)
             take.parts = []
             take.markers_ref = None

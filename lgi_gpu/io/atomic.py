@@ -24,7 +24,7 @@ import time
 from pathlib import Path
 
 __all__ = ["atomic_open", "atomic_path", "staged_open", "publish_staged", "write_bytes", "check_output_file",
-           "check_output_dir", "remove_stale_temps"]
+           "check_output_dir", "remove_stale_temps", "temps_in_use"]
 
 _HOST = re.sub(r"[^A-Za-z0-9_]", "_", socket.gethostname())[:40] or "host"
 # mkstemp's names before the host and pid were part of them: removed once older than this.
@@ -59,8 +59,7 @@ def remove_stale_temps(path, suffix: str = "") -> list[Path]:
     """
 
     path = Path(path)
-    ours = re.compile(re.escape(f".{path.name}.") + r"(?P<host>[A-Za-z0-9_]+)-(?P<pid>\d+)\.[A-Za-z0-9_]+"
-                      + re.escape(f".tmp{suffix}") + "$")
+    ours = _temp_name_pattern(path, suffix)
     legacy = re.compile(re.escape(f".{path.name}.") + r"[a-z0-9_]{8}" + re.escape(f".tmp{suffix}") + "$")
     removed = []
     try:
@@ -84,6 +83,25 @@ def remove_stale_temps(path, suffix: str = "") -> list[Path]:
         except OSError:  # gone meanwhile, or not ours to remove: leave it
             continue
     return removed
+
+
+def _temp_name_pattern(path: Path, suffix: str) -> re.Pattern:
+    return re.compile(re.escape(f".{path.name}.") + r"(?P<host>[A-Za-z0-9_]+)-(?P<pid>\d+)\.[A-Za-z0-9_]+"
+                      + re.escape(f".tmp{suffix}") + "$")
+
+
+def temps_in_use(path, suffix: str = "") -> list[Path]:
+    """The temporary files beside ``path`` of writes by processes of this host that still run (what
+    :func:`remove_stale_temps` leaves of this host's)."""
+    path = Path(path)
+    ours = _temp_name_pattern(path, suffix)
+    try:
+        names = [entry.name for entry in os.scandir(path.parent)]
+    except OSError:
+        return []
+    matches = [(name, ours.match(name)) for name in names if name.startswith(f".{path.name}.")]
+    return [path.parent / name for name, match in matches
+            if match and match["host"] == _HOST and _pid_alive(int(match["pid"]))]
 
 
 def _temp_beside(path: Path, suffix: str) -> str:
