@@ -51,14 +51,20 @@ Wall-clock rates are only as good as the machine is quiet: the load average is p
 table. The serial baseline runs NumPy with its default threads; Ray workers get one thread per
 task (OMP_NUM_THREADS=1, set by Ray).
 
-Every batch output is compared with the serial run's (same backend): equal for numpy; for Warp
-they are equal if the kernels are deterministic. A mismatch is printed, not fatal.
+Every Ray row's outputs are compared with the first Ray row's, and those with the serial run's (same
+backend): equal for numpy; for Warp they are equal if the kernels are deterministic. A mismatch is
+printed, not fatal. Only those two rows' outputs are kept while the bench runs (the others are removed
+once compared: 128 takes are ~5 GB a batch), and the work folder is removed at the end, also when the
+run is stopped by SIGTERM. Each row is logged as soon as it is measured; a row with failed takes is
+marked not valid (a failed take ends early).
 """
 
 from __future__ import annotations
 
 import argparse
 import os
+import shutil
+import signal
 import sys
 import tempfile
 import time
@@ -204,6 +210,11 @@ def payload_nbytes(index) -> int:
 SAME_OUTPUT_ATOL = 1e-7
 
 
+def discard(folder: Path) -> None:
+    """Remove a batch's outputs once they are measured (and compared, where they are)."""
+    shutil.rmtree(folder, ignore_errors=True)
+
+
 def mismatches(reference: Path, other: Path, takes) -> tuple[int, float]:
     """The takes whose outputs in ``other`` differ from ``reference``'s by more than SAME_OUTPUT_ATOL
     and two roundings (a missing output counts), and the largest difference of any result array."""
@@ -264,143 +275,169 @@ def main(argv=None) -> int:
     cache = Path(args.cache_dir)
     cache.mkdir(parents=True, exist_ok=True)
     index = cached_index(args.poses, cache, log, args.weights)
+    # Removed however the run ends (the device's time limit sends SIGTERM, turned into SystemExit
+    # below): 128 takes' outputs are ~5 GB a batch, and a killed run's folders filled a 64 GB disk.
     work = Path(tempfile.mkdtemp(prefix="bench_batch_"))
-    # Set 0: the cold batch (and the serial warm-up); sets 1..repeat: the timed batches, each with
-    # takes of its own (a batch of takes already solved would find their re-weightings cached).
-    take_sets = [make_takes(index, args.takes, args.frames, work / f"takes{r}", r, args.missing)
-                 for r in range(1 + max(1, args.repeat))]
-    clean_sets = [make_takes(index, args.takes, args.frames, work / f"clean{r}", r, 0.0)
-                  for r in range(1 + max(1, args.repeat))]
-    takes = take_sets[1]  # the set whose outputs every row is compared on
-    frames = args.takes * args.frames
-    # Each distinct set of missing markers in a take is one re-weighting (cached per worker, 64 kept).
-    distinct_masks = sum(len({tuple(r) for r in np.isnan(read_take_for_index(index, t).markers).any(axis=2)
-                              if r.any()}) for t in takes)
-    settings = batch.BatchSettings(method=args.method, backend=args.backend, chunk_frames=args.chunk_frames or None,
-                                   gpus_per_task=args.gpus_per_task)
-    gpu = args.backend == "warp-cuda"
-    gpu_counts = [int(g) for g in args.gpus.split(",") if g]
-    if gpu_counts and not gpu:
-        parser.error("--gpus needs --backend warp-cuda")
-    visible = visible_gpus() if gpu else 0
-    if gpu and visible == 0:
-        print(f"not run: backend warp-cuda asked for, but Warp sees no CUDA device here (GPU counts {gpu_counts or [1]})")
-        return 1
-    rows = []
-    not_run = [g for g in gpu_counts if g > visible]
-    unanswered = []  # rows whose workers failed the probe
-    # One row per local Ray: (CPUs, GPUs). With --gpus one worker (CPU) per GPU.
-    configs = ([(g, g) for g in gpu_counts if g <= visible] if gpu_counts
-               else [(int(w), 1 if gpu else 0) for w in args.workers.split(",") if w])
-    reference = None  # the first Ray row's outputs: later rows are checked equal to them
-    if configs:
-        import ray  # only the Ray rows need it: the serial rows run where Ray is not installed
-    for n, n_gpus in configs:
-        log(f"ray {n}: start")
-        t = time.perf_counter()
-        # Worker output reaches this process's stderr: on a machine seen only through its logs, a
-        # worker's Warp or import error is the first thing to read.
-        # WARNING: Ray's own warnings (a worker that failed to start, an unschedulable task, /dev/shm
-        # too small) are what explains a hang on a machine seen only through its logs.
-        ray.init(address="local", num_cpus=n, num_gpus=n_gpus, include_dashboard=False, logging_level="WARNING",
-                 log_to_driver=True)
-        init = time.perf_counter() - t
-        if not probe_workers(ray, n_gpus, payload_nbytes(index), args.probe_timeout, log):
+    try:
+        # Set 0: the cold batch (and the serial warm-up); sets 1..repeat: the timed batches, each with
+        # takes of its own (a batch of takes already solved would find their re-weightings cached).
+        take_sets = [make_takes(index, args.takes, args.frames, work / f"takes{r}", r, args.missing)
+                     for r in range(1 + max(1, args.repeat))]
+        clean_sets = [make_takes(index, args.takes, args.frames, work / f"clean{r}", r, 0.0)
+                      for r in range(1 + max(1, args.repeat))]
+        takes = take_sets[1]  # the set whose outputs every row is compared on
+        frames = args.takes * args.frames
+        # Each distinct set of missing markers in a take is one re-weighting (cached per worker, 64 kept).
+        distinct_masks = sum(len({tuple(r) for r in np.isnan(read_take_for_index(index, t).markers).any(axis=2)
+                                  if r.any()}) for t in takes)
+        settings = batch.BatchSettings(method=args.method, backend=args.backend, chunk_frames=args.chunk_frames or None,
+                                       gpus_per_task=args.gpus_per_task)
+        gpu = args.backend == "warp-cuda"
+        gpu_counts = [int(g) for g in args.gpus.split(",") if g]
+        if gpu_counts and not gpu:
+            parser.error("--gpus needs --backend warp-cuda")
+        visible = visible_gpus() if gpu else 0
+        if gpu and visible == 0:
+            print(f"not run: backend warp-cuda asked for, but Warp sees no CUDA device here (GPU counts {gpu_counts or [1]})")
+            return 1
+        rows = []
+        not_run = [g for g in gpu_counts if g > visible]
+        unanswered = []  # rows whose workers failed the probe
+        # One row per local Ray: (CPUs, GPUs). With --gpus one worker (CPU) per GPU.
+        configs = ([(g, g) for g in gpu_counts if g <= visible] if gpu_counts
+                   else [(int(w), 1 if gpu else 0) for w in args.workers.split(",") if w])
+        reference = None  # the first Ray row's outputs: later rows are checked equal to them
+        if configs:
+            import ray  # only the Ray rows need it: the serial rows run where Ray is not installed
+        for n, n_gpus in configs:
+            log(f"ray {n}: start")
+            t = time.perf_counter()
+            # Worker output reaches this process's stderr: on a machine seen only through its logs, a
+            # worker's Warp or import error is the first thing to read.
+            # WARNING: Ray's own warnings (a worker that failed to start, an unschedulable task, /dev/shm
+            # too small) are what explains a hang on a machine seen only through its logs.
+            ray.init(address="local", num_cpus=n, num_gpus=n_gpus, include_dashboard=False, logging_level="WARNING",
+                     log_to_driver=True)
+            init = time.perf_counter() - t
+            if not probe_workers(ray, n_gpus, payload_nbytes(index), args.probe_timeout, log):
+                ray.shutdown()
+                unanswered.append(n)
+                continue
+            cold = batch.run_batch(index, take_sets[0], work / f"ray{n}_cold", settings=settings, log=log,
+                                   sync_outputs=syncs[0])
+            discard(work / f"ray{n}_cold")
+            log(f"ray {n}: cold batch {cold.seconds:.1f} s")
+            for sync in syncs:
+                tag = "" if sync else "_nosync"
+                warms, driver_cpu = [], {}
+                for r, take_set in enumerate(take_sets):
+                    if r > 0:
+                        out = work / (f"ray{n}{tag}" if r == 1 else f"ray{n}{tag}_set{r}")
+                        cpu = time.process_time()
+                        warms.append(batch.run_batch(index, take_set, out, settings=settings, log=None, sync_outputs=sync))
+                        driver_cpu[id(warms[-1])] = time.process_time() - cpu
+                        if r > 1:
+                            discard(out)
+                warm = min(warms, key=lambda r: r.seconds)
+                # The same frames with nothing missing, on the same warm workers: this row's clean-take rate.
+                cleans = []
+                for r, take_set in enumerate(clean_sets):
+                    if r > 0:
+                        cleans.append(batch.run_batch(index, take_set, work / f"ray{n}{tag}_clean{r}", settings=settings,
+                                                      log=None, sync_outputs=sync))
+                        discard(work / f"ray{n}{tag}_clean{r}")
+                clean = min(cleans, key=lambda r: r.seconds)
+                failed = cold.failed + [o for r in warms + cleans for o in r.failed]
+                if failed:
+                    log(f"ray {n}: {len(failed)} failures, first: {failed[0].line()}")
+                out = work / f"ray{n}{tag}"
+                if reference is None:
+                    reference, equal = out, "-"
+                else:
+                    differ, largest = mismatches(reference, out, takes)
+                    equal = (f"yes (within {largest:.1e})" if differ == 0
+                             else f"no ({differ} takes differ, by up to {largest:.1e})")
+                    discard(out)   # compared: only the reference row's outputs are kept (a row is ~5 GB at 128 takes)
+                extensions = sum(o.extensions for o in warm.outcomes)
+                name = f"ray, {n} GPU ({n} workers)" if gpu_counts else f"ray, {n} CPU" + (" + 1 GPU" if gpu else "")
+                name += "" if sync else ", outputs not synced"
+                if failed:   # a failed take ends early: the row's rates do not measure solves
+                    name += f", NOT VALID: {len(failed)} takes failed"
+                # This process's CPU time over the batch (all its threads, Ray's own among them) as a share of
+                # one core: near or above 100% the driver's one Python thread, not the workers, sets the rate.
+                driver = f"{driver_cpu[id(warm)] / warm.seconds:.0%}"
+                rows.append((name, n, f"{init:.1f} / {cold.seconds:.1f}", warm.seconds, clean.seconds, extensions, equal,
+                             driver))
+                # Each row as it is measured: a run cut short by its time limit still leaves its rows.
+                log(f"row: {name}: {frames / warm.seconds:.0f} frames/s with gaps, {frames / clean.seconds:.0f} clean "
+                    f"({clean.seconds / warm.seconds:.2f}x), driver CPU {driver}, equal to the first Ray row: {equal}")
             ray.shutdown()
-            unanswered.append(n)
-            continue
-        cold = batch.run_batch(index, take_sets[0], work / f"ray{n}_cold", settings=settings, log=log,
-                               sync_outputs=syncs[0])
-        log(f"ray {n}: cold batch {cold.seconds:.1f} s")
-        for sync in syncs:
-            tag = "" if sync else "_nosync"
-            warms, driver_cpu = [], {}
+
+        # The serial baseline runs after the Ray rows: with warp-cuda it gives this process a CUDA context,
+        # and `lgi batch`'s driver never holds one while its workers start (on a GPU in exclusive-process
+        # mode a second context would be refused).
+        if not args.no_serial:
+            log(f"serial: {args.takes} takes x {args.frames} frames")
+            # The index's stitching state (the re-weighting's, ~0.7 s), built before the takes as run_batch's
+            # driver builds it to ship it; then imports and Warp's compile on one take.
+            index.stitching()
+            serial(index, take_sets[0][:1], work / "warm", settings, syncs[0])
+            seconds = []
             for r, take_set in enumerate(take_sets):
                 if r > 0:
-                    cpu = time.process_time()
-                    warms.append(batch.run_batch(index, take_set, work / (f"ray{n}{tag}" if r == 1 else
-                                                                          f"ray{n}{tag}_set{r}"),
-                                                 settings=settings, log=None, sync_outputs=sync))
-                    driver_cpu[id(warms[-1])] = time.process_time() - cpu
-            warm = min(warms, key=lambda r: r.seconds)
-            # The same frames with nothing missing, on the same warm workers: this row's clean-take rate.
-            cleans = [batch.run_batch(index, take_set, work / f"ray{n}{tag}_clean{r}", settings=settings, log=None,
-                                      sync_outputs=sync)
-                      for r, take_set in enumerate(clean_sets) if r > 0]
-            clean = min(cleans, key=lambda r: r.seconds)
-            failed = cold.failed + [o for r in warms + cleans for o in r.failed]
-            if failed:
-                log(f"ray {n}: {len(failed)} failures, first: {failed[0].line()}")
-            out = work / f"ray{n}{tag}"
-            if reference is None:
-                reference, equal = out, "-"
-            else:
-                differ, largest = mismatches(reference, out, takes)
-                equal = (f"yes (within {largest:.1e})" if differ == 0
-                         else f"no ({differ} takes differ, by up to {largest:.1e})")
-            extensions = sum(o.extensions for o in warm.outcomes)
-            name = f"ray, {n} GPU ({n} workers)" if gpu_counts else f"ray, {n} CPU" + (" + 1 GPU" if gpu else "")
-            name += "" if sync else ", outputs not synced"
-            # This process's CPU time over the batch (all its threads, Ray's own among them) as a share of
-            # one core: near or above 100% the driver's one Python thread, not the workers, sets the rate.
-            driver = f"{driver_cpu[id(warm)] / warm.seconds:.0%}"
-            rows.append((name, n, f"{init:.1f} / {cold.seconds:.1f}", warm.seconds, clean.seconds, extensions, equal,
-                         driver, out))
-        ray.shutdown()
+                    seconds.append(serial(index, take_set, work / ("serial" if r == 1 else f"serial_set{r}"), settings,
+                                          syncs[0]))
+                    if r > 1:
+                        discard(work / f"serial_set{r}")
+            seconds = min(seconds)
+            log(f"serial: {seconds:.2f} s, {frames / seconds:.0f} frames/s")
+            clean_seconds = []
+            for r, take_set in enumerate(clean_sets):
+                if r > 0:
+                    clean_seconds.append(serial(index, take_set, work / f"clean_serial{r}", settings, syncs[0]))
+                    discard(work / f"clean_serial{r}")
+            clean_seconds = min(clean_seconds)
+            log(f"serial, clean takes: {clean_seconds:.2f} s, {frames / clean_seconds:.0f} frames/s")
+            rows.insert(0, ("serial (no Ray)", 0, "-", seconds, clean_seconds, 0, "-", "-"))
+            if reference is not None:   # every Ray row was compared with the first one, which is compared here
+                bad, largest = mismatches(work / "serial", reference, takes)
+                log(f"{rows[1][0]}: {bad} outputs differ from the serial solve by more than {SAME_OUTPUT_ATOL:g} "
+                    f"and two roundings (the largest difference {largest:.1e})")
 
-    # The serial baseline runs after the Ray rows: with warp-cuda it gives this process a CUDA context,
-    # and `lgi batch`'s driver never holds one while its workers start (on a GPU in exclusive-process
-    # mode a second context would be refused).
-    if not args.no_serial:
-        log(f"serial: {args.takes} takes x {args.frames} frames")
-        # The index's stitching state (the re-weighting's, ~0.7 s), built before the takes as run_batch's
-        # driver builds it to ship it; then imports and Warp's compile on one take.
-        index.stitching()
-        serial(index, take_sets[0][:1], work / "warm", settings, syncs[0])
-        seconds = min(serial(index, take_set, work / ("serial" if r == 1 else f"serial_set{r}"), settings, syncs[0])
-                      for r, take_set in enumerate(take_sets) if r > 0)
-        log(f"serial: {seconds:.2f} s, {frames / seconds:.0f} frames/s")
-        clean_seconds = min(serial(index, take_set, work / f"clean_serial{r}", settings, syncs[0])
-                            for r, take_set in enumerate(clean_sets) if r > 0)
-        log(f"serial, clean takes: {clean_seconds:.2f} s, {frames / clean_seconds:.0f} frames/s")
-        rows.insert(0, ("serial (no Ray)", 0, "-", seconds, clean_seconds, 0, "-", "-", work / "serial"))
-        for name, n, *_, out in rows[1:]:
-            bad, largest = mismatches(work / "serial", out, takes)
-            log(f"{name}: {bad} outputs differ from the serial solve by more than {SAME_OUTPUT_ATOL:g} "
-                f"and two roundings (the largest difference {largest:.1e})")
-
-    if not rows:
-        print(f"no row could run: GPU counts {not_run} asked, {visible} GPU(s) here; rows whose workers "
-              f"failed the probe: {unanswered}")
-        return 1
-    base = next((r[3] for r in rows if r[1] == 1), rows[0][3])
-    if not args.no_serial:
-        print(f"\nwith {args.missing:.0%} of samples missing: {clean_seconds / seconds:.2f}x the clean-take rate "
-              f"(serial, {frames / seconds:.0f} against {frames / clean_seconds:.0f} frames/s)")
-    print(f"\n{args.takes} takes x {args.frames} frames ({frames} frames), backend {args.backend}, "
-          f"{index.n_shapes - 1} shapes, {index.n_bundles} markers, {index.n_vertices} vertices, "
-          f"{args.weights} weights, {args.method} solve, {distinct_masks} distinct sets of missing markers, "
-          f"chunks: {args.chunk_frames or 'per take'}; outputs {'synced' if syncs[0] else 'not synced'} before "
-          f"they are published (serial, cold, and rows not marked); {os.cpu_count()} CPU cores here, load average "
-          f"{load_before:.1f} before, {os.getloadavg()[0]:.1f} after\n")
-    print(f"| run | Ray start / cold batch (s) | batch (s) | takes/s | frames/s, {args.missing:.0%} missing "
-          "| frames/s, clean | vs clean | vs 1 worker | efficiency | overlap redos | equal to first Ray row "
-          "| driver CPU, of one core | ms a take, per worker |")
-    print("| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |")
-    for name, n, cold, seconds, clean_seconds, ext, equal, driver, _ in rows:
-        efficiency = f"{base / seconds / n:.0%}" if n else "-"
-        # What a take costs a worker with the others busy beside it (1 for the serial row): beside
-        # perf/bench_processes.py's time a take, what a Ray task adds to a solve.
-        per_take = 1e3 * max(n, 1) * seconds / args.takes
-        print(f"| {name} | {cold} | {seconds:.2f} | {args.takes / seconds:.2f} | {frames / seconds:.1f} | "
-              f"{frames / clean_seconds:.1f} | {clean_seconds / seconds:.2f}x | {base / seconds:.2f}x | {efficiency} "
-              f"| {ext} | {equal} | {driver} | {per_take:.0f} |")
-    for g in not_run:
-        print(f"| ray, {g} GPU | not run: {visible} GPU(s) on this machine | | | | | | | | | | | |")
-    for n in unanswered:
-        print(f"| ray, {n} {'GPU' if gpu_counts else 'CPU'} | not run: its workers failed the probe (see the log) "
-              "| | | | | | | | | | | |")
-    return 0
+        if not rows:
+            print(f"no row could run: GPU counts {not_run} asked, {visible} GPU(s) here; rows whose workers "
+                  f"failed the probe: {unanswered}")
+            return 1
+        base = next((r[3] for r in rows if r[1] == 1), rows[0][3])
+        if not args.no_serial:
+            print(f"\nwith {args.missing:.0%} of samples missing: {clean_seconds / seconds:.2f}x the clean-take rate "
+                  f"(serial, {frames / seconds:.0f} against {frames / clean_seconds:.0f} frames/s)")
+        print(f"\n{args.takes} takes x {args.frames} frames ({frames} frames), backend {args.backend}, "
+              f"{index.n_shapes - 1} shapes, {index.n_bundles} markers, {index.n_vertices} vertices, "
+              f"{args.weights} weights, {args.method} solve, {distinct_masks} distinct sets of missing markers, "
+              f"chunks: {args.chunk_frames or 'per take'}; outputs {'synced' if syncs[0] else 'not synced'} before "
+              f"they are published (serial, cold, and rows not marked); {os.cpu_count()} CPU cores here, load average "
+              f"{load_before:.1f} before, {os.getloadavg()[0]:.1f} after\n")
+        print(f"| run | Ray start / cold batch (s) | batch (s) | takes/s | frames/s, {args.missing:.0%} missing "
+              "| frames/s, clean | vs clean | vs 1 worker | efficiency | overlap redos | equal to first Ray row "
+              "| driver CPU, of one core | ms a take, per worker |")
+        print("| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |")
+        for name, n, cold, seconds, clean_seconds, ext, equal, driver in rows:
+            efficiency = f"{base / seconds / n:.0%}" if n else "-"
+            # What a take costs a worker with the others busy beside it (1 for the serial row): beside
+            # perf/bench_processes.py's time a take, what a Ray task adds to a solve.
+            per_take = 1e3 * max(n, 1) * seconds / args.takes
+            print(f"| {name} | {cold} | {seconds:.2f} | {args.takes / seconds:.2f} | {frames / seconds:.1f} | "
+                  f"{frames / clean_seconds:.1f} | {clean_seconds / seconds:.2f}x | {base / seconds:.2f}x | {efficiency} "
+                  f"| {ext} | {equal} | {driver} | {per_take:.0f} |")
+        for g in not_run:
+            print(f"| ray, {g} GPU | not run: {visible} GPU(s) on this machine | | | | | | | | | | | |")
+        for n in unanswered:
+            print(f"| ray, {n} {'GPU' if gpu_counts else 'CPU'} | not run: its workers failed the probe (see the log) "
+                  "| | | | | | | | | | | |")
+        return 0
+    finally:
+        shutil.rmtree(work, ignore_errors=True)
 
 
 def visible_gpus() -> int:
@@ -415,4 +452,5 @@ def visible_gpus() -> int:
 
 
 if __name__ == "__main__":
+    signal.signal(signal.SIGTERM, lambda *_: sys.exit(143))   # `timeout`'s signal: main's cleanup runs
     sys.exit(main())

@@ -22,6 +22,8 @@ from __future__ import annotations
 
 import argparse
 import os
+import shutil
+import signal
 import sys
 import tempfile
 import time
@@ -80,6 +82,7 @@ def main(argv=None) -> int:
                 return 1
     finally:
         ray.shutdown()
+        shutil.rmtree(work, ignore_errors=True)   # also when stopped by SIGTERM (see below)
     best = min(seconds)
     print(f"{args.takes} takes x {args.frames} frames, {index.n_vertices} vertices, {args.workers} workers, "
           f"{os.cpu_count()} CPU cores here, load average {load_before:.1f} before, {os.getloadavg()[0]:.1f} after")
@@ -93,4 +96,5 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
+    signal.signal(signal.SIGTERM, lambda *_: sys.exit(143))   # `timeout`'s signal: main's cleanup runs
     sys.exit(main())
