@@ -106,9 +106,9 @@ for name in "$@"; do
     # The Ray batch test on warp-cuda (a GPU task per chunk), from an empty folder as above (the pack has
     # no warp-clang, so no warp-cpu here).
     batch-test) run batch-test 120 bash -c "cd /tmp/run && python3 -P -m pytest $repo/tests/test_batch.py -q -rs -k 'warp_batch and not warp-cpu' -p no:cacheprovider" ;;
-    # The default solve's batch at a show's scale: serial, then Ray workers sharing the GPU, each row
+    # The default solve's batch at a show's scale: Ray workers sharing the GPU (14 x 0.07 of it), each row
     # with the driver's CPU share (is the driver what sets the rate?); then the same host without Ray
-    # (processes solving at once) and the batch's own ceiling (solves that return at once).
+    # (processes solving at once) and the batch's own ceiling (solves that return at once); the serial rows after the Ray rows.
     # Synced outputs by default and --no-sync on the same warm workers (SYNC=both): where the disk's
     # synced writes (step disk) are slower than the solves, they set the synced rows' rate. 128 takes:
     # the last, partly filled round of 12-14 workers weighs less than in 64.
@@ -116,12 +116,12 @@ for name in "$@"; do
     # BATCH_FLAGS: more of bench_batch.py's flags (--no-serial: the serial rows take ~60 s at 128 takes).
     batch-fit) for i in $(seq 240); do [ -f /tmp/lgi_bench/prebuild-fit.done ] && break; sleep 1; done
                tail -2 /tmp/lgi_bench/prebuild-fit.log 2>/dev/null
-               run batch-fit 420 bash -c "cd /tmp/run && python3 -P $repo/perf/bench_batch.py --backend warp-cuda --method fit --workers ${WORKERS:-12,14} --gpus-per-task ${GPUS_PER_TASK:-0.07} --takes ${TAKES:-128} --frames 300 --repeat 1 --sync ${SYNC:-both} --probe-timeout 60 --cache-dir /tmp/lgi_bench ${BATCH_FLAGS:-}"
+               run batch-fit 420 bash -c "cd /tmp/run && python3 -P $repo/perf/bench_batch.py --backend warp-cuda --method fit --workers ${WORKERS:-14} --gpus-per-task ${GPUS_PER_TASK:-0.07} --takes ${TAKES:-128} --frames 300 --repeat 1 --sync ${SYNC:-both} --probe-timeout 60 --cache-dir /tmp/lgi_bench ${BATCH_FLAGS:-}"
                raylogs batch-fit ;;
     disk) run disk 120 python3 -P perf/bench_disk.py --folder /tmp --processes 1,8,14 ;;
     # The same with the 1000-shape index (892 range-of-motion poses; PREBUILD_POSES="300 892" builds it).
     batch-fit-1000) for i in $(seq 240); do [ -f /tmp/lgi_bench/prebuild-fit.done ] && break; sleep 1; done
-                    run batch-fit-1000 400 bash -c "cd /tmp/run && python3 -P $repo/perf/bench_batch.py --backend warp-cuda --method fit --poses 892 --workers ${WORKERS_1000:-12} --gpus-per-task ${GPUS_PER_TASK:-0.07} --takes ${TAKES:-128} --frames 300 --repeat 1 --sync ${SYNC:-both} --no-serial --probe-timeout 60 --cache-dir /tmp/lgi_bench ${BATCH_FLAGS:-}"
+                    run batch-fit-1000 400 bash -c "cd /tmp/run && python3 -P $repo/perf/bench_batch.py --backend warp-cuda --method fit --poses 892 --workers ${WORKERS_1000:-14} --gpus-per-task ${GPUS_PER_TASK:-0.07} --takes ${TAKES:-128} --frames 300 --repeat 1 --sync ${SYNC:-both} --no-serial --probe-timeout 60 --cache-dir /tmp/lgi_bench ${BATCH_FLAGS:-}"
                     raylogs batch-fit-1000 ;;
     processes) run processes 300 python3 -P perf/bench_processes.py --backend warp-cuda ${MODES:-p1 p4 p8} --takes-each 4 --cache-dir /tmp/lgi_bench ;;
     driver) run driver 200 bash -c "cd /tmp/run && python3 -P $repo/perf/bench_batch_driver.py --workers ${WORKERS_DRIVER:-8} --takes ${TAKES:-64} --cache-dir /tmp/lgi_bench" ;;
