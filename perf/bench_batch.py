@@ -215,6 +215,18 @@ def discard(folder: Path) -> None:
     shutil.rmtree(folder, ignore_errors=True)
 
 
+def timed_runs(sets, run, folder, keep_first: bool) -> list:
+    """``run(take_set, out)`` on each timed set (``sets[1:]``: set 0 is the cold batch's and the
+    warm-up's), each into its own ``folder(r)``, removed once measured but for the first timed set's
+    when ``keep_first`` (the outputs rows are compared on). What each run returned, in order."""
+    results = []
+    for r, take_set in enumerate(sets[1:], 1):
+        results.append(run(take_set, folder(r)))
+        if r > 1 or not keep_first:
+            discard(folder(r))
+    return results
+
+
 def mismatches(reference: Path, other: Path, takes) -> tuple[int, float]:
     """The takes whose outputs in ``other`` differ from ``reference``'s by more than SAME_OUTPUT_ATOL
     and two roundings (a missing output counts), and the largest difference of any result array."""
@@ -329,28 +341,20 @@ def main(argv=None) -> int:
             log(f"ray {n}: cold batch {cold.seconds:.1f} s")
             for sync in syncs:
                 tag = "" if sync else "_nosync"
-                warms, driver_cpu = [], {}
-                for r, take_set in enumerate(take_sets):
-                    if r > 0:
-                        out = work / (f"ray{n}{tag}" if r == 1 else f"ray{n}{tag}_set{r}")
-                        cpu = time.process_time()
-                        warms.append(batch.run_batch(index, take_set, out, settings=settings, log=None, sync_outputs=sync))
-                        driver_cpu[id(warms[-1])] = time.process_time() - cpu
-                        if r > 1:
-                            discard(out)
-                warm = min(warms, key=lambda r: r.seconds)
+                def ray_batch(take_set, out, sync=sync):
+                    cpu = time.process_time()
+                    report = batch.run_batch(index, take_set, out, settings=settings, log=None, sync_outputs=sync)
+                    return report, time.process_time() - cpu
+
+                warms = timed_runs(take_sets, ray_batch, lambda r: work / f"ray{n}{tag}_set{r}", keep_first=True)
+                warm, warm_cpu = min(warms, key=lambda run: run[0].seconds)
                 # The same frames with nothing missing, on the same warm workers: this row's clean-take rate.
-                cleans = []
-                for r, take_set in enumerate(clean_sets):
-                    if r > 0:
-                        cleans.append(batch.run_batch(index, take_set, work / f"ray{n}{tag}_clean{r}", settings=settings,
-                                                      log=None, sync_outputs=sync))
-                        discard(work / f"ray{n}{tag}_clean{r}")
-                clean = min(cleans, key=lambda r: r.seconds)
-                failed = cold.failed + [o for r in warms + cleans for o in r.failed]
+                cleans = timed_runs(clean_sets, ray_batch, lambda r: work / f"ray{n}{tag}_clean{r}", keep_first=False)
+                clean = min((report for report, _ in cleans), key=lambda report: report.seconds)
+                failed = cold.failed + [o for report, _ in warms + cleans for o in report.failed]
                 if failed:
                     log(f"ray {n}: {len(failed)} failures, first: {failed[0].line()}")
-                out = work / f"ray{n}{tag}"
+                out = work / f"ray{n}{tag}_set1"
                 if reference is None:
                     reference, equal = out, "-"
                 else:
@@ -365,7 +369,7 @@ def main(argv=None) -> int:
                     name += f", NOT VALID: {len(failed)} takes failed"
                 # This process's CPU time over the batch (all its threads, Ray's own among them) as a share of
                 # one core: near or above 100% the driver's one Python thread, not the workers, sets the rate.
-                driver = f"{driver_cpu[id(warm)] / warm.seconds:.0%}"
+                driver = f"{warm_cpu / warm.seconds:.0%}"
                 rows.append((name, n, f"{init:.1f} / {cold.seconds:.1f}", warm.seconds, clean.seconds, extensions, equal,
                              driver))
                 # Each row as it is measured: a run cut short by its time limit still leaves its rows.
@@ -382,25 +386,17 @@ def main(argv=None) -> int:
             # driver builds it to ship it; then imports and Warp's compile on one take.
             index.stitching()
             serial(index, take_sets[0][:1], work / "warm", settings, syncs[0])
-            seconds = []
-            for r, take_set in enumerate(take_sets):
-                if r > 0:
-                    seconds.append(serial(index, take_set, work / ("serial" if r == 1 else f"serial_set{r}"), settings,
-                                          syncs[0]))
-                    if r > 1:
-                        discard(work / f"serial_set{r}")
-            seconds = min(seconds)
+            def serial_run(take_set, out):
+                return serial(index, take_set, out, settings, syncs[0])
+
+            seconds = min(timed_runs(take_sets, serial_run, lambda r: work / f"serial_set{r}", keep_first=True))
             log(f"serial: {seconds:.2f} s, {frames / seconds:.0f} frames/s")
-            clean_seconds = []
-            for r, take_set in enumerate(clean_sets):
-                if r > 0:
-                    clean_seconds.append(serial(index, take_set, work / f"clean_serial{r}", settings, syncs[0]))
-                    discard(work / f"clean_serial{r}")
-            clean_seconds = min(clean_seconds)
+            clean_seconds = min(timed_runs(clean_sets, serial_run, lambda r: work / f"clean_serial{r}",
+                                           keep_first=False))
             log(f"serial, clean takes: {clean_seconds:.2f} s, {frames / clean_seconds:.0f} frames/s")
             rows.insert(0, ("serial (no Ray)", 0, "-", seconds, clean_seconds, 0, "-", "-"))
             if reference is not None:   # every Ray row was compared with the first one, which is compared here
-                bad, largest = mismatches(work / "serial", reference, takes)
+                bad, largest = mismatches(work / "serial_set1", reference, takes)
                 log(f"{rows[1][0]}: {bad} outputs differ from the serial solve by more than {SAME_OUTPUT_ATOL:g} "
                     f"and two roundings (the largest difference {largest:.1e})")
 

@@ -515,6 +515,16 @@ def _solve_chunk(index_box, markers, lead_start: int, start: int, stop: int, bac
                                  for f in fields(result)})
 
 
+def _read_for_output(index, path, output, read_options: dict, settings: BatchSettings, index_print: str,
+                     force: bool) -> tuple[Take, str, bool]:
+    """A take as the batch reads it (:func:`read_batch_take`), its solve's fingerprint, and whether
+    ``output`` is already that solve's finished output (never with ``force``): the driver's check of a
+    take and a file task's alike."""
+    read = read_batch_take(index, path, **read_options)
+    fingerprint = solve_fingerprint(index_print, read.markers, settings)
+    return read, fingerprint, not force and finished_output(output, fingerprint, read.markers.shape[0])
+
+
 def _solve_take_file(index_box, path: str, output: str, read_options: dict, settings: BatchSettings, index_print: str,
                      force: bool, solve_fn, take_name: str):
     """A whole take on a worker that sees the driver's files: read, skipped when ``output`` is a
@@ -526,10 +536,9 @@ def _solve_take_file(index_box, path: str, output: str, read_options: dict, sett
     the take as it was given, which the output records."""
 
     index = _worker_index(index_box)
-    read = read_batch_take(index, path, **read_options)
+    read, fingerprint, finished = _read_for_output(index, path, output, read_options, settings, index_print, force)
     markers = read.markers
-    fingerprint = solve_fingerprint(index_print, markers, settings)
-    if not force and finished_output(output, fingerprint, markers.shape[0]):
+    if finished:
         return "skipped", markers.shape[0], None
     result = (solve_fn or solve)(index, markers, backend=settings.backend, params=settings.solve_params(),
                                  fps=read.fps)
@@ -805,8 +814,8 @@ class _BatchRun:
             try:
                 if self.ray.wait([ref], timeout=0)[0]:
                     temp = self.ray.get(ref)[2]
-                    if temp and os.path.exists(temp):
-                        os.unlink(temp)
+                    if temp:
+                        Path(temp).unlink(missing_ok=True)
                 else:
                     self.ray.cancel(ref, force=True)
             except Exception:   # the task failed, or Ray is going down: its worker's temporary is stale
@@ -843,14 +852,14 @@ class _BatchRun:
     def read(self, number: int, path: Path, output: Path) -> None:
         """Read a take; skip it when its output is finished, else submit every chunk."""
         try:
-            read = read_batch_take(self.index, path, **self.read_options)
+            read, fingerprint, finished = _read_for_output(self.index, path, output, self.read_options, self.settings,
+                                                           self.index_print, self.force)
         except Exception as exc:  # an unreadable or mismatched take: report it, go on
             self.record(number, TakeOutcome(take=path, output=output, status="failed", error=_error_text(exc)))
             return
         markers = read.markers
-        fingerprint = solve_fingerprint(self.index_print, markers, self.settings)
         take = _Take(number, path, output, markers, fingerprint, self.settings.chunk_frames, read.fps)
-        if not self.force and finished_output(output, fingerprint, markers.shape[0]):
+        if finished:
             self.finish(take, "skipped")
             return
         take.markers_ref = self.ray.put(markers)
